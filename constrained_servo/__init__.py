@@ -1,0 +1,86 @@
+"""constrained_servo: epipolar-constrained stereo visual servoing with Pinocchio.
+
+After "Controlling Robots With Two Cameras: How to Do it Properly" (ICRA 2000).
+"""
+
+from __future__ import annotations
+
+from .camera import Camera, Projection, look_at
+from .controller import ControlOutput, StereoServoController
+from .epipolar import (
+    correct_goal,
+    epipolar_gradient,
+    epipolar_projector,
+    epipolar_residual,
+    fundamental_matrix,
+)
+from .exceptions import (
+    BackendNotInstalledError,
+    CameraError,
+    ConstrainedServoError,
+    DegenerateRigError,
+    InfeasibleProblemError,
+    InvalidInputError,
+    NonFiniteError,
+    RobotConfigError,
+    RobotDataNotFoundError,
+    ShapeError,
+    SingularTaskError,
+    SolverError,
+    UnknownNameError,
+    VisibilityError,
+)
+from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
+from .kinematics import KinematicState
+from .laws import Law, constrained_screw, monocular_screw, stacked_screw
+from .pose import estimate_tool_pose, fit_rigid_transform
+from .robot import RobotSetup, available_robots, load_robot
+from .simulation import Scenario, Trace, make_controller, simulate
+from .stereo import StereoRig, camera_rows
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BackendNotInstalledError",
+    "Camera",
+    "CameraError",
+    "ConstrainedServoError",
+    "ControlOutput",
+    "DegenerateRigError",
+    "InfeasibleProblemError",
+    "InvalidInputError",
+    "KinematicState",
+    "Law",
+    "NonFiniteError",
+    "Projection",
+    "RobotConfigError",
+    "RobotDataNotFoundError",
+    "RobotSetup",
+    "Scenario",
+    "ShapeError",
+    "SingularTaskError",
+    "SolverError",
+    "StereoRig",
+    "StereoServoController",
+    "Trace",
+    "UnknownNameError",
+    "VisibilityError",
+    "available_robots",
+    "camera_rows",
+    "constrained_screw",
+    "correct_goal",
+    "epipolar_gradient",
+    "epipolar_projector",
+    "epipolar_residual",
+    "estimate_tool_pose",
+    "fit_rigid_transform",
+    "fundamental_matrix",
+    "limit_joint_velocity",
+    "load_robot",
+    "look_at",
+    "make_controller",
+    "monocular_screw",
+    "screw_to_joint_velocity",
+    "simulate",
+    "stacked_screw",
+]

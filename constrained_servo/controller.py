@@ -1,0 +1,191 @@
+"""The stereo servo controller: plugs into an existing Pinocchio stack.
+
+Build it once from a ``pin.Model``, a tool frame, a :class:`StereoRig` and the
+control points; call :meth:`StereoServoController.compute` each cycle with q,
+the measured features and the goal features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import as_array, as_feature_vector
+from .exceptions import InvalidInputError, ShapeError, SolverError, UnknownNameError
+from .fast_laws import (
+    constrained_normal_matrix,
+    gradient_operator,
+    screw_from_normal_matrix,
+    stacked_normal_matrix,
+)
+from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
+from .kinematics import KinematicState
+from .laws import Law
+from .pose import estimate_tool_pose
+from .stereo import StereoRig, camera_rows
+
+FloatArray = NDArray[np.float64]
+JacobianMode = Literal["current", "desired"]
+JACOBIAN_MODES: tuple[str, ...] = ("current", "desired")
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """What one control cycle commands, and why."""
+
+    qdot: FloatArray
+    """(nv,) joint velocities [rad/s], within the velocity and position limits."""
+    screw: FloatArray
+    """(6,) tool screw (v [m/s], w [rad/s]) actually commanded, world-aligned at the tool."""
+    error: FloatArray
+    """(4m,) feature error s - s* [px]."""
+    at_limit: NDArray[np.intp]
+    """Joints whose position bound clipped the command this cycle."""
+    info: dict[str, Any] | None = None
+    """Law-specific details (QP: active limits, solve time)."""
+
+
+class StereoServoController:
+    """Image-based servoing of a tool seen by a fixed stereo rig.
+
+    Args:
+        model: Pinocchio model of the arm (the controller owns its own ``pin.Data``).
+        tool_frame: Name of the tool frame carrying the points.
+        rig: The calibrated stereo rig.
+        points_tool: (m, 3) control points in the tool frame [m].
+        law: 'left', 'right', 'stereo', 'constrained' or 'qp'.
+        gain: Task gain g [1/s].
+        dt: Control period [s], used to keep q inside its limits over one cycle.
+        jacobian: 'current' (true depth at the current pose) or 'desired' (at the goal,
+            estimated once per goal from the goal images by triangulation).
+        damping: Damping lambda of the screw-to-joint least squares [-].
+        q_rest: Rest posture [rad] pulled toward in the null space (redundant arms).
+        posture_gain: Gain of that null-space pull [1/s]; 0 disables it.
+        qp: Options of the QP law (see :mod:`constrained_servo.qp`), for law='qp'.
+    """
+
+    def __init__(
+        self,
+        model: pin.Model,
+        tool_frame: str,
+        rig: StereoRig,
+        points_tool: ArrayLike,
+        law: str | Law = Law.CONSTRAINED,
+        gain: float = 1.0,
+        dt: float = 0.01,
+        jacobian: JacobianMode | str = "current",
+        damping: float = 1e-3,
+        q_rest: ArrayLike | None = None,
+        posture_gain: float = 0.0,
+        qp: Any = None,
+    ) -> None:
+        self.kin = KinematicState(model, tool_frame)
+        self.rig = rig
+        self.points_tool = as_array(points_tool, "points_tool", (None, 3))
+        self.m = self.points_tool.shape[0]
+        if self.m == 0:
+            raise ShapeError("points_tool must hold at least one point")
+        self.law = Law.parse(law)
+        if jacobian not in JACOBIAN_MODES:
+            raise UnknownNameError(
+                f"unknown jacobian mode {jacobian!r}; valid choices: {', '.join(JACOBIAN_MODES)}"
+            )
+        self.jacobian_mode = jacobian
+        for name, val in (("gain [1/s]", gain), ("dt [s]", dt)):
+            if not np.isfinite(val) or val <= 0:
+                raise InvalidInputError(f"{name} must be finite and positive, got {val}")
+        if not np.isfinite(damping) or damping < 0 or not np.isfinite(posture_gain) or posture_gain < 0:
+            raise InvalidInputError("damping and posture_gain must be finite and non-negative")
+        self.gain = float(gain)
+        self.dt = float(dt)
+        self.damping = float(damping)
+        self.posture_gain = float(posture_gain)
+        self.q_rest = (
+            self.kin.check_configuration(q_rest, "q_rest") if q_rest is not None else None
+        )
+        self.F = rig.F
+        self._grad_B, self._grad_b0 = gradient_operator(self.F)
+        self._Je = np.empty((4 * self.m, 7))  # [J | e], reused every cycle
+        self._rows = (
+            camera_rows(self.law.value, self.m) if self.law in (Law.LEFT, Law.RIGHT) else None
+        )
+        self._desired_key: bytes | None = None
+        self._desired_J: FloatArray | None = None
+        self._qp = None
+        if self.law is Law.QP:
+            from .qp import QPLaw  # optional dependency tree, imported only when asked
+
+            self._qp = QPLaw.for_controller(self, qp)
+
+    # -- Jacobians ---------------------------------------------------------------
+    def image_jacobian(self, s_goal: FloatArray) -> FloatArray:
+        """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`)."""
+        if self.jacobian_mode == "desired":
+            return self._desired_jacobian(s_goal)
+        p = self.kin.points_world(self.points_tool)
+        return self.rig.features_and_jacobian(p, self.kin.tool_position).jacobian
+
+    def _desired_jacobian(self, s_goal: FloatArray) -> FloatArray:
+        key = s_goal.tobytes()
+        if key != self._desired_key or self._desired_J is None:
+            pose = estimate_tool_pose(self.rig, s_goal, self.points_tool)
+            p = self.points_tool @ pose.rotation.T + pose.translation
+            self._desired_J = self.rig.features_and_jacobian(p, pose.translation).jacobian
+            self._desired_key = key
+        return self._desired_J
+
+    # -- the cycle ----------------------------------------------------------------
+    def compute(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike) -> ControlOutput:
+        """One control cycle.
+
+        Args:
+            q: (nq,) joint configuration [rad].
+            s: (4m,) measured features [px], layout (u_l, v_l, u_r, v_r) per point.
+            s_goal: (4m,) goal features [px].
+
+        Returns:
+            The joint velocities and the screw, inside the joint limits.
+        """
+        s = as_feature_vector(s, "s")
+        s_goal = as_feature_vector(s_goal, "s_goal")
+        if s.size != 4 * self.m or s_goal.size != 4 * self.m:
+            raise ShapeError(
+                f"s and s_goal must have length 4m = {4 * self.m}, got {s.size} and {s_goal.size}"
+            )
+        self.kin.update(q)
+        q = self.kin.q
+        J = self.image_jacobian(s_goal)
+        e = s - s_goal
+        info = None
+        if self._qp is not None:
+            step = self._qp.compute(self.kin, J, e, s)
+            qdot, at_limit, info = step.qdot, step.at_limit, step.info
+        else:
+            screw = self.closed_form_screw(J, e, s)
+            z = None
+            if self.q_rest is not None and self.posture_gain > 0.0:
+                z = -self.posture_gain * (q - self.q_rest)
+            qdot = screw_to_joint_velocity(self.kin.tool_jacobian, screw, self.damping, z)
+            qdot, at_limit, _ = limit_joint_velocity(
+                q, qdot, self.dt, self.kin.lower, self.kin.upper, self.kin.velocity_limit
+            )
+        if not np.all(np.isfinite(qdot)):
+            raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {qdot}")
+        return ControlOutput(qdot, self.kin.tool_jacobian @ qdot, e, at_limit, info)
+
+    def closed_form_screw(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
+        """Screw of the closed-form law for image Jacobian J, error e, measured features s."""
+        Je = self._Je
+        Je[:, :6] = J
+        Je[:, 6] = e
+        if self.law is Law.CONSTRAINED:
+            M = constrained_normal_matrix(Je, s, self._grad_B, self._grad_b0)
+        elif self._rows is not None:
+            M = stacked_normal_matrix(Je[self._rows])
+        else:
+            M = stacked_normal_matrix(Je)
+        return screw_from_normal_matrix(M, self.gain, f"law {self.law.value!r}")

@@ -1,0 +1,67 @@
+"""One exception tree for the whole toolkit.
+
+Every class also inherits the matching builtin, so ``except ValueError`` in user
+code keeps working while ``except ConstrainedServoError`` catches everything
+raised by this package.
+"""
+
+from __future__ import annotations
+
+
+class ConstrainedServoError(Exception):
+    """Base class of every exception raised by ``constrained_servo``."""
+
+
+class InvalidInputError(ConstrainedServoError, ValueError):
+    """An argument has the wrong shape, a non-finite value or an invalid value."""
+
+
+class ShapeError(InvalidInputError):
+    """An array argument has the wrong shape or length."""
+
+
+class NonFiniteError(InvalidInputError):
+    """An array argument contains NaN or infinity."""
+
+
+class CameraError(InvalidInputError):
+    """A camera is ill-defined (singular intrinsics, invalid pose or size)."""
+
+
+class VisibilityError(InvalidInputError):
+    """A point is behind a camera or outside its image."""
+
+
+class DegenerateRigError(ConstrainedServoError, ArithmeticError):
+    """The stereo geometry is degenerate: F undefined or G rank deficient."""
+
+
+class SingularTaskError(ConstrainedServoError, ArithmeticError):
+    """A task matrix is singular, so the requested law has no unique solution."""
+
+
+class RobotConfigError(ConstrainedServoError, ValueError):
+    """A robot setup file or model is invalid, or a robot/frame name is unknown."""
+
+
+class RobotDataNotFoundError(RobotConfigError, FileNotFoundError):
+    """The robot description files (URDF, meshes) cannot be found."""
+
+
+class UnknownNameError(InvalidInputError, KeyError):
+    """A name (law, backend, secondary task, study, ...) is not one of the valid choices."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class BackendNotInstalledError(ConstrainedServoError, ImportError):
+    """An optional backend was requested but its package is not installed."""
+
+
+class SolverError(ConstrainedServoError, RuntimeError):
+    """A numerical solver failed or reported an infeasible problem."""
+
+
+class InfeasibleProblemError(SolverError):
+    """The QP has no feasible point."""

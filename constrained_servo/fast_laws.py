@@ -1,0 +1,70 @@
+r"""Fused closed-form laws for the control loop.
+
+Every closed-form law solves the normal equations
+:math:`(J^\top W J) T = -g J^\top W e`, with W = I (stacked, monocular rows)
+or W = P (constrained). P is block diagonal with 4x4 blocks
+:math:`I - g_i g_i^\top / \|g_i\|^2`, so with :math:`n_i = J_i^\top g_i`:
+
+.. math::
+    J^\top P J = J^\top J - \sum_i n_i n_i^\top / \|g_i\|^2, \qquad
+    J^\top P e = J^\top e - \sum_i n_i (g_i^\top e_i) / \|g_i\|^2
+
+which never forms the 4m x 4m projector. Both products come from one matrix
+:math:`[J \mid e]^\top W [J \mid e]` (7 x 7): its top-left block is the normal
+matrix and its last column the right-hand side.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import lapack
+
+from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
+from .exceptions import SingularTaskError
+
+FloatArray = NDArray[np.float64]
+_dposv = lapack.dposv
+
+
+def solve_spd(A: FloatArray, b: FloatArray, what: str) -> FloatArray:
+    """Solve A x = b for a symmetric positive definite A through LAPACK's dposv."""
+    _, x, info = _dposv(A, b)
+    if info != 0:
+        raise SingularTaskError(
+            f"{what}: the normal matrix is singular (LAPACK dposv info={info}); "
+            "the features constrain fewer than 6 DOF of the tool (too few points?)"
+        )
+    return x
+
+
+def gradient_operator(F: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(B, b0) such that the per-point epipolar gradients are ``s.reshape(m, 4) @ B + b0``."""
+    B = np.zeros((4, 4))
+    B[2:4, 0:2] = F[:2, :2].T  # dh/d(u_l, v_l) = (F s~r)[:2]
+    B[0:2, 2:4] = F[:2, :2]  # dh/d(u_r, v_r) = (F^T s~l)[:2]
+    b0 = np.array([F[0, 2], F[1, 2], F[2, 0], F[2, 1]])
+    return B, b0
+
+
+def stacked_normal_matrix(Je: FloatArray) -> FloatArray:
+    """[J | e]^T [J | e]."""
+    return Je.T @ Je
+
+
+def constrained_normal_matrix(
+    Je: FloatArray, s: FloatArray, B: FloatArray, b0: FloatArray
+) -> FloatArray:
+    """[J | e]^T P [J | e], with P taken at the measured features s."""
+    m = Je.shape[0] // 4
+    g = s.reshape(m, 4) @ B + b0
+    norms2 = np.einsum("mi,mi->m", g, g)
+    if not norms2.min() > DEGENERATE_GRADIENT_TOL**2 * max(1.0, norms2.max()):
+        check_gradient_rank(g)  # raises with the offending points
+    n = np.matmul(g[:, None, :], Je.reshape(m, 4, Je.shape[1])).reshape(m, Je.shape[1])
+    return Je.T @ Je - (n.T / norms2) @ n
+
+
+def screw_from_normal_matrix(M: FloatArray, gain: float, what: str) -> FloatArray:
+    """T = -g A^{-1} b from the 7x7 matrix [[A, b], [b^T, .]]."""
+    return solve_spd(M[:6, :6], M[:6, 6] * -gain, what)

@@ -1,0 +1,92 @@
+"""Kinematic state of the arm: one object around ``pin.Model`` and ``pin.Data``.
+
+Forward kinematics and the tool Jacobian run once per cycle in :meth:`update`
+and are reused by everything that needs them in that cycle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import as_array
+from .exceptions import RobotConfigError
+
+FloatArray = NDArray[np.float64]
+
+
+class KinematicState:
+    """Tool pose and Jacobian of a Pinocchio model at the last configuration.
+
+    Args:
+        model: The Pinocchio model (not modified).
+        tool_frame: Name of the tool frame.
+    """
+
+    def __init__(self, model: pin.Model, tool_frame: str) -> None:
+        if not model.existFrame(tool_frame):
+            names = ", ".join(f.name for f in model.frames)
+            raise RobotConfigError(f"unknown frame {tool_frame!r}; the model's frames are: {names}")
+        self.model = model
+        self.data = model.createData()
+        self.tool_frame = tool_frame
+        self.frame_id = model.getFrameId(tool_frame)
+        self.q = pin.neutral(model)
+        self.tool_jacobian: FloatArray = np.zeros((6, model.nv))
+        self.tool_rotation: FloatArray = np.eye(3)
+        self.tool_position: FloatArray = np.zeros(3)
+        self.update(self.q)
+
+    @property
+    def nq(self) -> int:
+        """Number of configuration variables."""
+        return int(self.model.nq)
+
+    @property
+    def nv(self) -> int:
+        """Number of joint velocities."""
+        return int(self.model.nv)
+
+    @property
+    def lower(self) -> FloatArray:
+        """Lower joint position limits [rad or m]."""
+        return self.model.lowerPositionLimit
+
+    @property
+    def upper(self) -> FloatArray:
+        """Upper joint position limits [rad or m]."""
+        return self.model.upperPositionLimit
+
+    @property
+    def velocity_limit(self) -> FloatArray:
+        """Joint velocity limits [rad/s or m/s]."""
+        return self.model.velocityLimit
+
+    def check_configuration(self, q: ArrayLike, name: str = "q") -> FloatArray:
+        """q as a finite array of length nq, or a clear error."""
+        return as_array(q, name, (self.nq,))
+
+    def update(self, q: ArrayLike) -> None:
+        """Run forward kinematics and the tool Jacobian at ``q`` (once per cycle)."""
+        q = self.check_configuration(q)
+        self.q = q
+        # computeFrameJacobian runs the forward kinematics it needs and updates oMf[frame].
+        self.tool_jacobian = pin.computeFrameJacobian(
+            self.model, self.data, q, self.frame_id, pin.LOCAL_WORLD_ALIGNED
+        )
+        M = self.data.oMf[self.frame_id]
+        self.tool_rotation = M.rotation
+        self.tool_position = M.translation
+
+    def tool_pose(self) -> pin.SE3:
+        """world_T_tool at the last update."""
+        return pin.SE3(self.tool_rotation, self.tool_position)
+
+    def points_world(self, points_tool: FloatArray) -> FloatArray:
+        """Tool-fixed points (m, 3) expressed in the world at the last update [m]."""
+        return points_tool @ self.tool_rotation.T + self.tool_position
+
+    def integrate(self, q: FloatArray, qdot: FloatArray, dt: float) -> FloatArray:
+        """q advanced by qdot over dt [s] on the configuration manifold."""
+        return pin.integrate(self.model, q, qdot * dt)

@@ -1,0 +1,92 @@
+r"""Closed-form servo laws: the readable reference implementations.
+
+All three are least-squares solutions of :math:`W (J T + g e) \approx 0`:
+
+- monocular (eq. 2): :math:`T = -g J_c^+ e_c`;
+- stacked stereo (eq. 4): :math:`T = -g J^+ e`;
+- constrained (eq. 9): :math:`T = -g (J^\top P J)^{-1} J^\top P e`.
+
+The controller uses a fused, allocation-light version of the same algebra
+(:mod:`constrained_servo.fast_laws`); tests compare both.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import as_array
+from .exceptions import ShapeError, SingularTaskError, UnknownNameError
+
+FloatArray = NDArray[np.float64]
+
+
+class Law(str, Enum):
+    """Names of the control laws."""
+
+    LEFT = "left"
+    RIGHT = "right"
+    STEREO = "stereo"
+    CONSTRAINED = "constrained"
+    QP = "qp"
+
+    @classmethod
+    def parse(cls, name: str | Law) -> Law:
+        """Law from its name; the error lists the valid names."""
+        try:
+            return cls(name)
+        except ValueError as e:
+            choices = ", ".join(x.value for x in cls)
+            raise UnknownNameError(f"unknown law {name!r}; valid choices: {choices}") from e
+
+
+CLOSED_FORM_LAWS = (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED)
+
+
+def _check(J: ArrayLike, error: ArrayLike, gain: float) -> tuple[FloatArray, FloatArray, float]:
+    J = as_array(J, "J", (None, 6))
+    e = as_array(error, "error", (J.shape[0],))
+    g = float(gain)
+    if not np.isfinite(g) or g <= 0.0:
+        raise ShapeError(f"gain [1/s] must be finite and positive, got {gain}")
+    return J, e, g
+
+
+def stacked_screw(J: ArrayLike, error: ArrayLike, gain: float) -> FloatArray:
+    r"""Stacked stereo law (eq. 4), :math:`T = -g J^+ e`.
+
+    Args:
+        J: (k, 6) image Jacobian [px/m, px/rad].
+        error: (k,) feature error s - s* [px].
+        gain: g [1/s].
+
+    Returns:
+        The screw (v [m/s], w [rad/s]), world-aligned at the tool origin.
+    """
+    J, e, g = _check(J, error, gain)
+    return -g * (np.linalg.pinv(J) @ e)
+
+
+def monocular_screw(J_c: ArrayLike, error_c: ArrayLike, gain: float) -> FloatArray:
+    """Monocular law (eq. 2): the stacked law on one camera's 2m rows."""
+    return stacked_screw(J_c, error_c, gain)
+
+
+def constrained_screw(J: ArrayLike, P: ArrayLike, error: ArrayLike, gain: float) -> FloatArray:
+    r"""Epipolar-constrained law (eq. 9), :math:`T = -g (J^\top P J)^{-1} J^\top P e`.
+
+    Raises:
+        SingularTaskError: if :math:`J^\top P J` is singular (an under-constrained
+            task: too few points); use the QP law with secondary tasks then.
+    """
+    J, e, g = _check(J, error, gain)
+    P = as_array(P, "P", (J.shape[0], J.shape[0]))
+    A = J.T @ P @ J
+    if np.linalg.matrix_rank(A, tol=1e-10 * max(1.0, np.abs(A).max())) < 6:
+        raise SingularTaskError(
+            "J^T P J is singular: the task constrains fewer than 6 DOF (too few points?); "
+            "use law 'qp' with secondary tasks for under-constrained tasks"
+        )
+    return -g * np.linalg.solve(A, J.T @ (P @ e))

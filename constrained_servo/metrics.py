@@ -1,0 +1,56 @@
+"""Trajectory measures shared by the simulation, the demo and the studies."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def path_straightness(path: ArrayLike) -> float:
+    """Chord length over path length of a polyline (n, d): 1 for a straight path.
+
+    A path that does not move counts as straight.
+    """
+    x = np.asarray(path, dtype=np.float64)
+    length = float(np.linalg.norm(np.diff(x, axis=0), axis=1).sum())
+    if length < 1e-12:
+        return 1.0
+    return float(np.linalg.norm(x[-1] - x[0]) / length)
+
+
+def image_straightness(features: ArrayLike) -> FloatArray:
+    """Straightness of every point's image trajectory, shape (m, 2) [left, right].
+
+    Args:
+        features: (n, 4m) feature history [px].
+    """
+    f = np.asarray(features, dtype=np.float64)
+    m = f.shape[1] // 4
+    tracks = f.reshape(f.shape[0], m, 2, 2)
+    out = np.empty((m, 2))
+    for i in range(m):
+        for c in range(2):
+            out[i, c] = path_straightness(tracks[:, i, c, :])
+    return out
+
+
+def settling_step(values: ArrayLike, fraction: float = 0.01) -> int:
+    """First index after which |x_k - x_final| stays below ``fraction`` of |x_0 - x_final|.
+
+    Args:
+        values: (n, d) history, e.g. the tool position [m].
+    """
+    x = np.asarray(values, dtype=np.float64)
+    x = x.reshape(x.shape[0], -1)
+    dist = np.linalg.norm(x - x[-1], axis=1)
+    tol = fraction * dist[0]
+    outside = np.flatnonzero(dist > tol)
+    return int(outside[-1] + 1) if outside.size else 0
+
+
+def rms_pixel_error(error: ArrayLike) -> float:
+    """Root-mean-square image distance per point and camera [px] of a (4m,) error."""
+    e = np.asarray(error, dtype=np.float64).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))

@@ -1,0 +1,240 @@
+"""Closed-loop simulation: a kinematic arm, a perfect stereo rig, optional noise.
+
+The arm integrates the commanded joint velocities exactly (q <- q + qdot dt);
+the rig projects the true control points, plus Gaussian pixel noise.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .controller import ControlOutput, StereoServoController
+from .kinematics import KinematicState
+from .laws import Law
+from .metrics import path_straightness, rms_pixel_error, settling_step
+from .robot import RobotSetup
+
+FloatArray = NDArray[np.float64]
+StepCallback = Callable[[int, FloatArray, ControlOutput], None]
+
+#: Net speed of the control points [m/s] over the last tenth of a run below which it has settled.
+CONVERGED_SPEED = 1e-3
+
+
+@dataclass
+class Trace:
+    """A recorded closed-loop run (the JSON trace of ``constrained-servo run``)."""
+
+    robot: str
+    law: str
+    dt: float
+    gain: float
+    q: FloatArray
+    qdot: FloatArray
+    screw: FloatArray
+    features: FloatArray
+    goal_features: FloatArray
+    tool_position: FloatArray
+    goal_tool_position: FloatArray
+    points_world: FloatArray
+    goal_points_world: FloatArray
+    joint_lower: FloatArray
+    joint_upper: FloatArray
+    extra: dict[str, list[Any]] = field(default_factory=dict)
+
+    @property
+    def final_error_3d_m(self) -> float:
+        """Mean distance of the control points to their goal positions at the end [m]."""
+        d = self.points_world[-1] - self.goal_points_world
+        return float(np.linalg.norm(d, axis=1).mean())
+
+    @property
+    def final_error_px(self) -> float:
+        """RMS image error to the (possibly noisy) goal at the end [px]."""
+        return rms_pixel_error(self.features[-1] - self.goal_features)
+
+    @property
+    def converged(self) -> bool:
+        """Whether the run has settled: the points' net speed over the last tenth of the
+        run is below :data:`CONVERGED_SPEED` (net, so measurement jitter does not count)."""
+        n = len(self.points_world) - 1
+        if n < 1:
+            return False
+        w = max(1, n // 10)
+        moved = np.linalg.norm(self.points_world[-1] - self.points_world[-1 - w], axis=1).max()
+        return bool(moved / (w * self.dt) < CONVERGED_SPEED)
+
+    @property
+    def iterations_to_converge(self) -> int:
+        """Steps until the tool stays within 1 % of its initial distance to the final pose."""
+        return settling_step(self.points_world.reshape(len(self.points_world), -1))
+
+    @property
+    def path_straightness(self) -> float:
+        """Straightness (chord / length) of the control points' centroid path."""
+        return path_straightness(self.points_world.mean(axis=1))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-ready trace."""
+        d: dict[str, Any] = {
+            "robot": self.robot,
+            "law": self.law,
+            "dt": self.dt,
+            "gain": self.gain,
+            "q": self.q.tolist(),
+            "qdot": self.qdot.tolist(),
+            "screw": self.screw.tolist(),
+            "features": self.features.tolist(),
+            "goal_features": self.goal_features.tolist(),
+            "tool_position": self.tool_position.tolist(),
+            "goal_tool_position": self.goal_tool_position.tolist(),
+            "final_error_3d_m": self.final_error_3d_m,
+            "final_error_px": self.final_error_px,
+            "converged": self.converged,
+            "iterations_to_converge": self.iterations_to_converge,
+            "path_straightness": self.path_straightness,
+            "joint_limits": {"lower": self.joint_lower.tolist(), "upper": self.joint_upper.tolist()},
+        }
+        d.update(self.extra)
+        return d
+
+    def write_json(self, path: str | Path) -> None:
+        """Write :meth:`to_dict` as JSON."""
+        Path(path).write_text(json.dumps(self.to_dict()))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What to simulate: robot, start, goal, noise."""
+
+    setup: RobotSetup
+    q_start: FloatArray
+    q_goal: FloatArray
+    goal_noise_px: float = 0.0
+    noise_px: float = 0.0
+    seed: int = 0
+
+    @classmethod
+    def from_setup(
+        cls,
+        setup: RobotSetup,
+        q_start: ArrayLike | None = None,
+        q_goal: ArrayLike | None = None,
+        goal_noise_px: float = 0.0,
+        noise_px: float = 0.0,
+        seed: int = 0,
+    ) -> Scenario:
+        """A scenario with the setup's start and goal unless overridden."""
+        kin = KinematicState(setup.model, setup.tool_frame)
+        qs = setup.q_start if q_start is None else kin.check_configuration(q_start, "start")
+        qg = setup.q_goal if q_goal is None else kin.check_configuration(q_goal, "goal")
+        for name, v in (("goal_noise_px", goal_noise_px), ("noise_px", noise_px)):
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} [px] must be finite and >= 0, got {v}")
+        return cls(setup, qs, qg, float(goal_noise_px), float(noise_px), int(seed))
+
+
+def simulate(
+    scenario: Scenario,
+    controller: StereoServoController,
+    steps: int,
+    on_step: StepCallback | None = None,
+) -> Trace:
+    """Run the closed loop for ``steps`` cycles of ``controller.dt``.
+
+    Args:
+        scenario: Robot, start, goal and noise levels.
+        controller: A controller built for ``scenario.setup``'s model and rig.
+        steps: Number of control cycles.
+        on_step: Called after each cycle with (k, q_next, output), e.g. a live viewer.
+    """
+    setup = scenario.setup
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    rng = np.random.default_rng(scenario.seed)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(scenario.q_goal)
+    goal_points = kin.points_world(setup.points_tool)
+    goal_tool = kin.tool_position.copy()
+    s_goal_true = setup.rig.features(goal_points)
+    s_goal = s_goal_true + rng.normal(0.0, scenario.goal_noise_px, s_goal_true.shape) if (
+        scenario.goal_noise_px > 0
+    ) else s_goal_true
+
+    nq, n4 = setup.model.nq, s_goal.size
+    q_hist = np.empty((steps + 1, nq))
+    qd_hist = np.empty((steps, setup.model.nv))
+    screw_hist = np.empty((steps, 6))
+    feat_hist = np.empty((steps + 1, n4))
+    tool_hist = np.empty((steps + 1, 3))
+    pts_hist = np.empty((steps + 1, len(setup.points_tool), 3))
+    extra: dict[str, list[Any]] = {}
+
+    q = scenario.q_start.copy()
+    for k in range(steps + 1):
+        kin.update(q)
+        pts = kin.points_world(setup.points_tool)
+        s_true = setup.rig.features(pts)
+        q_hist[k], feat_hist[k], tool_hist[k], pts_hist[k] = q, s_true, kin.tool_position, pts
+        if k == steps:
+            break
+        s_meas = s_true + rng.normal(0.0, scenario.noise_px, n4) if scenario.noise_px > 0 else s_true
+        out = controller.compute(q, s_meas, s_goal)
+        qd_hist[k], screw_hist[k] = out.qdot, out.screw
+        extra.setdefault("at_limit", []).append(out.at_limit.tolist())
+        for key, val in (out.info or {}).items():
+            extra.setdefault(key, []).append(val)
+        q = kin.integrate(q, out.qdot, controller.dt)
+        if on_step is not None:
+            on_step(k, q, out)
+    return Trace(
+        robot=setup.name,
+        law=controller.law.value,
+        dt=controller.dt,
+        gain=controller.gain,
+        q=q_hist,
+        qdot=qd_hist,
+        screw=screw_hist,
+        features=feat_hist,
+        goal_features=s_goal,
+        tool_position=tool_hist,
+        goal_tool_position=goal_tool,
+        points_world=pts_hist,
+        goal_points_world=goal_points,
+        joint_lower=setup.model.lowerPositionLimit.copy(),
+        joint_upper=setup.model.upperPositionLimit.copy(),
+        extra=extra,
+    )
+
+
+def make_controller(
+    setup: RobotSetup,
+    law: str | Law,
+    gain: float | None = None,
+    dt: float | None = None,
+    jacobian: str = "current",
+    posture_gain: float = 0.0,
+    qp: Any = None,
+) -> StereoServoController:
+    """A controller for ``setup`` with the setup's gain, period and damping unless overridden."""
+    return StereoServoController(
+        setup.model,
+        setup.tool_frame,
+        setup.rig,
+        setup.points_tool,
+        law=law,
+        gain=setup.gain if gain is None else gain,
+        dt=setup.dt if dt is None else dt,
+        jacobian=jacobian,
+        damping=setup.damping,
+        q_rest=setup.q_rest,
+        posture_gain=posture_gain,
+        qp=qp,
+    )

@@ -1,0 +1,178 @@
+r"""A fixed, calibrated stereo rig: features, image Jacobian, epipolar geometry.
+
+Feature layout (binding): :math:`s_i = (u^l_i, v^l_i, u^r_i, v^r_i)`, stacked
+over the m points into a vector of length 4m.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from typing import Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import as_array, as_feature_vector, as_points
+from .camera import Camera
+from .epipolar import fundamental_matrix
+from .exceptions import UnknownNameError, VisibilityError
+
+FloatArray = NDArray[np.float64]
+CameraName = Literal["left", "right"]
+CAMERA_NAMES: tuple[CameraName, ...] = ("left", "right")
+
+
+class FeaturesAndJacobian(NamedTuple):
+    """Features s (4m,) [px], image Jacobian J (4m, 6) and depths (2, m) [m]."""
+
+    features: FloatArray
+    jacobian: FloatArray
+    depths: FloatArray
+
+
+def camera_rows(camera: CameraName | str, m: int) -> NDArray[np.intp]:
+    """Indices of one camera's 2m features inside the 4m stereo vector."""
+    if camera not in CAMERA_NAMES:
+        raise UnknownNameError(f"unknown camera {camera!r}; valid choices: {', '.join(CAMERA_NAMES)}")
+    offset = 0 if camera == "left" else 2
+    base = 4 * np.arange(m)[:, None] + offset + np.arange(2)[None, :]
+    return base.reshape(-1)
+
+
+class StereoRig:
+    """Two fixed calibrated cameras.
+
+    Args:
+        left: The left camera (its pixels come first in every point's block).
+        right: The right camera.
+    """
+
+    def __init__(self, left: Camera, right: Camera) -> None:
+        if not isinstance(left, Camera) or not isinstance(right, Camera):
+            raise TypeError("StereoRig expects two Camera instances")
+        self.left = left
+        self.right = right
+        # Stacked per-camera data so one vectorised pass serves both cameras.
+        self._R = np.stack([left.rotation, right.rotation])  # (2, 3, 3)
+        self._C = np.stack([left.center, right.center])  # (2, 3)
+        self._K2 = np.stack([left.K[:2, :2], right.K[:2, :2]])  # (2, 2, 2)
+        self._c = np.stack([left.K[:2, 2], right.K[:2, 2]])  # (2, 2)
+        # Projection of both cameras in one product: H = p @ lin + off, (m, 6).
+        proj = [cam.K @ np.hstack([cam.rotation.T, (-cam.rotation.T @ cam.center)[:, None]])
+                for cam in (left, right)]
+        self._proj_lin = np.hstack([P[:, :3].T for P in proj])  # (3, 6)
+        self._proj_off = np.concatenate([P[:, 3] for P in proj])  # (6,)
+        self._M = np.stack([cam.K[:2, :2] @ cam.rotation.T[:2] for cam in (left, right)])  # (2,2,3)
+        self._axis = np.stack([left.rotation[:, 2], right.rotation[:, 2]])  # (2, 3)
+        self._sizes = np.array([[left.width, left.height], [right.width, right.height]], float)
+        self.F  # noqa: B018 -- fail early on a degenerate rig
+
+    @cached_property
+    def F(self) -> FloatArray:
+        """Fundamental matrix, paper convention, unit Frobenius norm."""
+        return fundamental_matrix(self.left, self.right)
+
+    @property
+    def baseline(self) -> float:
+        """Distance between the optical centres [m]."""
+        return float(np.linalg.norm(self.right.center - self.left.center))
+
+    def camera(self, name: CameraName | str) -> Camera:
+        """The camera called ``name`` ('left' or 'right')."""
+        if name not in CAMERA_NAMES:
+            raise UnknownNameError(f"unknown camera {name!r}; valid choices: {', '.join(CAMERA_NAMES)}")
+        return self.left if name == "left" else self.right
+
+    # -- features --------------------------------------------------------------
+    def _camera_coords(self, p: FloatArray) -> FloatArray:
+        return np.matmul(p[None, :, :] - self._C[:, None, :], self._R)  # (2, m, 3)
+
+    def features(self, points_world: ArrayLike, check: bool = True) -> FloatArray:
+        """Stereo features (4m,) [px] of world points.
+
+        Raises:
+            VisibilityError: with ``check``, if a point is behind a camera.
+        """
+        p = as_points(points_world, "points_world")
+        pc = self._camera_coords(p)
+        if check:
+            _check_depths(pc[:, :, 2])
+        return self._pixels(pc).transpose(1, 0, 2).reshape(-1)
+
+    def _pixels(self, pc: FloatArray) -> FloatArray:
+        xy = pc[:, :, :2] / pc[:, :, 2:3]
+        return np.matmul(xy, self._K2.transpose(0, 2, 1)) + self._c[:, None, :]  # (2, m, 2)
+
+    def image_jacobian(self, points_world: ArrayLike, tool_origin: ArrayLike) -> FloatArray:
+        """Image Jacobian (4m, 6) w.r.t. the tool screw (v, w), world-aligned at ``tool_origin``."""
+        p = as_points(points_world, "points_world")
+        o = as_array(tool_origin, "tool_origin", (3,))
+        return self.features_and_jacobian(p, o).jacobian
+
+    def features_and_jacobian(
+        self, points_world: FloatArray, tool_origin: FloatArray, check: bool = True
+    ) -> FeaturesAndJacobian:
+        r"""Features and image Jacobian in one vectorised pass (inputs unchecked: hot path).
+
+        Per camera, with projection rows :math:`K R^\top`, the pixel velocity of a
+        world displacement is :math:`(M - d\, r_3^\top)/Z` where
+        :math:`M = K_{2\times2} R^\top_{[0:2]}`, d the pixel minus the principal
+        point and :math:`r_3` the optical axis: the classic interaction matrix,
+        without forming it in the camera frame.
+        """
+        m = points_world.shape[0]
+        H = (points_world @ self._proj_lin + self._proj_off).reshape(m, 2, 3)
+        Z = H[:, :, 2]
+        if check and not Z.min() > 1e-9:
+            _check_depths(Z.T)
+        inv_z = 1.0 / Z
+        pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
+        d = pix - self._c
+        J = np.empty((m, 4, 6))
+        A = J[:, :, :3].reshape(m, 2, 2, 3)
+        np.subtract(self._M, d[:, :, :, None] * self._axis[:, None, :], out=A)
+        A *= inv_z[:, :, None, None]
+        # Rows of A (-[r]x) are r x a_i; -[r]x is a linear map of r.
+        S = ((points_world - tool_origin) @ _NEG_SKEW_MAP).reshape(m, 3, 3)
+        np.matmul(J[:, :, :3], S, out=J[:, :, 3:])
+        return FeaturesAndJacobian(pix.reshape(-1), J.reshape(-1, 6), Z.T)
+
+    def in_images(self, s: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
+        """(m, 2) mask: is point i inside camera c's image with ``margin`` [px]."""
+        uv = as_feature_vector(s, "s").reshape(-1, 2, 2)
+        return np.all((uv >= margin) & (uv <= self._sizes[None] - margin), axis=2)
+
+    def check_visible(self, points_world: ArrayLike, margin: float = 0.0) -> None:
+        """Raise :class:`VisibilityError` unless every point is visible in both images."""
+        s = self.features(points_world, check=True)
+        mask = self.in_images(s, margin)
+        if not np.all(mask):
+            bad = [(int(i), CAMERA_NAMES[c]) for i, c in zip(*np.nonzero(~mask))]
+            raise VisibilityError(f"(point, camera) pairs outside the image: {bad}")
+
+    def triangulate(self, s: ArrayLike) -> FloatArray:
+        """Linear (DLT) triangulation of stereo features into world points (m, 3) [m]."""
+        uv = as_feature_vector(s, "s").reshape(-1, 2, 2)
+        projs = []
+        for cam in (self.left, self.right):
+            Rt = cam.rotation.T
+            projs.append(cam.K @ np.hstack([Rt, (-Rt @ cam.center)[:, None]]))
+        Pm = np.stack(projs)  # (2, 3, 4)
+        rows = uv[:, :, :, None] * Pm[None, :, 2:3, :] - Pm[None, :, :2, :]  # (m, 2, 2, 4)
+        A = rows.reshape(-1, 4, 4)
+        _, _, vt = np.linalg.svd(A)
+        X = vt[:, -1, :]
+        return X[:, :3] / X[:, 3:4]
+
+
+# vec(-[r]x) = r @ _NEG_SKEW_MAP, with -[r]x = [[0, r3, -r2], [-r3, 0, r1], [r2, -r1, 0]].
+_NEG_SKEW_MAP = np.zeros((3, 9))
+for _flat, _src, _sign in ((1, 2, 1.0), (2, 1, -1.0), (3, 2, -1.0), (5, 0, 1.0), (6, 1, 1.0), (7, 0, -1.0)):
+    _NEG_SKEW_MAP[_src, _flat] = _sign
+
+
+def _check_depths(Z: FloatArray) -> None:
+    if np.any(Z <= 1e-9):
+        cams, pts = np.nonzero(Z <= 1e-9)
+        pairs = [(int(i), CAMERA_NAMES[c]) for c, i in zip(cams, pts)]
+        raise VisibilityError(f"(point, camera) pairs behind the camera: {pairs}")
