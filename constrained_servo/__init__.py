@@ -22,6 +22,7 @@ from .exceptions import (
     InfeasibleProblemError,
     InvalidInputError,
     NonFiniteError,
+    PoseEstimationError,
     RobotConfigError,
     RobotDataNotFoundError,
     ShapeError,
@@ -32,8 +33,8 @@ from .exceptions import (
 )
 from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
 from .kinematics import KinematicState
-from .laws import Law, constrained_screw, monocular_screw, stacked_screw
-from .pose import estimate_tool_pose, fit_rigid_transform
+from .laws import AdaptiveGain, Law, constrained_screw, monocular_screw, stacked_screw
+from .pose import estimate_tool_pose, estimate_tool_pose_monocular, fit_rigid_transform
 from .robot import RobotSetup, available_robots, load_robot
 from .simulation import Scenario, Trace, make_controller, simulate
 from .stereo import StereoRig, camera_rows
@@ -41,6 +42,9 @@ from .stereo import StereoRig, camera_rows
 __version__ = "0.1.0"
 
 __all__ = [
+    "AdaptiveGain",
+    "PoseEstimationError",
+    "estimate_tool_pose_monocular",
     "BackendNotInstalledError",
     "Camera",
     "CameraError",

@@ -33,7 +33,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal-noise", type=float, default=0.0, help="Gaussian noise on s* [px]")
     p.add_argument("--noise", type=float, default=0.0, help="measurement noise on s [px]")
     p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--jacobian", choices=("current", "desired"), default="current")
+    p.add_argument("--jacobian", choices=("current", "desired", "estimated"), default="current",
+                   help="where the image Jacobian is evaluated")
     p.add_argument("--posture-gain", type=float, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
 

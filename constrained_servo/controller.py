@@ -24,13 +24,13 @@ from .fast_laws import (
 )
 from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
 from .kinematics import KinematicState
-from .laws import Law
-from .pose import estimate_tool_pose
+from .laws import AdaptiveGain, Law
+from .pose import estimate_tool_pose, estimate_tool_pose_monocular
 from .stereo import StereoRig, camera_rows
 
 FloatArray = NDArray[np.float64]
-JacobianMode = Literal["current", "desired"]
-JACOBIAN_MODES: tuple[str, ...] = ("current", "desired")
+JacobianMode = Literal["current", "desired", "estimated"]
+JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
 
 
 @dataclass(frozen=True)
@@ -58,10 +58,13 @@ class StereoServoController:
         rig: The calibrated stereo rig.
         points_tool: (m, 3) control points in the tool frame [m].
         law: 'left', 'right', 'stereo', 'constrained' or 'qp'.
-        gain: Task gain g [1/s].
+        gain: Task gain g [1/s], or an :class:`AdaptiveGain` of the error norm.
         dt: Control period [s], used to keep q inside its limits over one cycle.
-        jacobian: 'current' (true depth at the current pose) or 'desired' (at the goal,
-            estimated once per goal from the goal images by triangulation).
+        jacobian: 'current' (true depth and pose from the kinematics), 'desired' (at
+            the goal, estimated once per goal from the goal images by triangulation) or
+            'estimated' (re-estimated every cycle from the measured images alone:
+            triangulation for stereo laws, planar PnP in the law's camera for monocular
+            ones).
         damping: Damping lambda of the screw-to-joint least squares [-].
         q_rest: Rest posture [rad] pulled toward in the null space (redundant arms).
         posture_gain: Gain of that null-space pull [1/s]; 0 disables it.
@@ -75,7 +78,7 @@ class StereoServoController:
         rig: StereoRig,
         points_tool: ArrayLike,
         law: str | Law = Law.CONSTRAINED,
-        gain: float = 1.0,
+        gain: float | AdaptiveGain = 1.0,
         dt: float = 0.01,
         jacobian: JacobianMode | str = "current",
         damping: float = 1e-3,
@@ -95,6 +98,9 @@ class StereoServoController:
                 f"unknown jacobian mode {jacobian!r}; valid choices: {', '.join(JACOBIAN_MODES)}"
             )
         self.jacobian_mode = jacobian
+        self.gain_schedule = gain if isinstance(gain, AdaptiveGain) else None
+        if self.gain_schedule is not None:
+            gain = self.gain_schedule.at_infinity
         for name, val in (("gain [1/s]", gain), ("dt [s]", dt)):
             if not np.isfinite(val) or val <= 0:
                 raise InvalidInputError(f"{name} must be finite and positive, got {val}")
@@ -122,19 +128,29 @@ class StereoServoController:
             self._qp = QPLaw.for_controller(self, qp)
 
     # -- Jacobians ---------------------------------------------------------------
-    def image_jacobian(self, s_goal: FloatArray) -> FloatArray:
+    def image_jacobian(self, s: FloatArray, s_goal: FloatArray) -> FloatArray:
         """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`)."""
         if self.jacobian_mode == "desired":
             return self._desired_jacobian(s_goal)
+        if self.jacobian_mode == "estimated":
+            return self._jacobian_at(self._estimate_pose(s))
         p = self.kin.points_world(self.points_tool)
         return self.rig.features_and_jacobian(p, self.kin.tool_position).jacobian
+
+    def _jacobian_at(self, world_T_tool: pin.SE3) -> FloatArray:
+        p = self.points_tool @ world_T_tool.rotation.T + world_T_tool.translation
+        return self.rig.features_and_jacobian(p, world_T_tool.translation).jacobian
+
+    def _estimate_pose(self, s: FloatArray) -> pin.SE3:
+        if self._rows is None:
+            return estimate_tool_pose(self.rig, s, self.points_tool)
+        cam = self.rig.camera(self.law.value)
+        return estimate_tool_pose_monocular(cam, s[self._rows].reshape(-1, 2), self.points_tool)
 
     def _desired_jacobian(self, s_goal: FloatArray) -> FloatArray:
         key = s_goal.tobytes()
         if key != self._desired_key or self._desired_J is None:
-            pose = estimate_tool_pose(self.rig, s_goal, self.points_tool)
-            p = self.points_tool @ pose.rotation.T + pose.translation
-            self._desired_J = self.rig.features_and_jacobian(p, pose.translation).jacobian
+            self._desired_J = self._jacobian_at(estimate_tool_pose(self.rig, s_goal, self.points_tool))
             self._desired_key = key
         return self._desired_J
 
@@ -158,7 +174,7 @@ class StereoServoController:
             )
         self.kin.update(q)
         q = self.kin.q
-        J = self.image_jacobian(s_goal)
+        J = self.image_jacobian(s, s_goal)
         e = s - s_goal
         info = None
         if self._qp is not None:
@@ -188,4 +204,7 @@ class StereoServoController:
             M = stacked_normal_matrix(Je[self._rows])
         else:
             M = stacked_normal_matrix(Je)
-        return screw_from_normal_matrix(M, self.gain, f"law {self.law.value!r}")
+        gain = self.gain
+        if self.gain_schedule is not None:
+            gain = self.gain_schedule(float(np.sqrt(M[6, 6])))  # M[6, 6] = |W^1/2 e|^2
+        return screw_from_normal_matrix(M, gain, f"law {self.law.value!r}")

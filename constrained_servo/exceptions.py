@@ -40,6 +40,10 @@ class SingularTaskError(ConstrainedServoError, ArithmeticError):
     """A task matrix is singular, so the requested law has no unique solution."""
 
 
+class PoseEstimationError(ConstrainedServoError, RuntimeError):
+    """The tool pose could not be estimated from the images."""
+
+
 class RobotConfigError(ConstrainedServoError, ValueError):
     """A robot setup file or model is invalid, or a robot/frame name is unknown."""
 

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._checks import as_array
-from .exceptions import ShapeError, SingularTaskError, UnknownNameError
+from .exceptions import InvalidInputError, SingularTaskError, UnknownNameError
 
 FloatArray = NDArray[np.float64]
 
@@ -50,7 +50,7 @@ def _check(J: ArrayLike, error: ArrayLike, gain: float) -> tuple[FloatArray, Flo
     e = as_array(error, "error", (J.shape[0],))
     g = float(gain)
     if not np.isfinite(g) or g <= 0.0:
-        raise ShapeError(f"gain [1/s] must be finite and positive, got {gain}")
+        raise InvalidInputError(f"gain [1/s] must be finite and positive, got {gain}")
     return J, e, g
 
 
@@ -90,3 +90,43 @@ def constrained_screw(J: ArrayLike, P: ArrayLike, error: ArrayLike, gain: float)
             "use law 'qp' with secondary tasks for under-constrained tasks"
         )
     return -g * np.linalg.solve(A, J.T @ (P @ e))
+
+
+class AdaptiveGain:
+    r"""A gain that grows as the error shrinks (speeds up the end of convergence).
+
+    .. math::
+        g(x) = (g_0 - g_\infty)\, e^{-g'_0 x / (g_0 - g_\infty)} + g_\infty
+
+    with x the error norm [px]: :math:`g(0) = g_0`, :math:`g(\infty) = g_\infty`
+    and slope :math:`-g'_0` at zero (the scheme ViSP calls an adaptive gain).
+
+    Args:
+        at_zero: g_0, gain at zero error [1/s].
+        at_infinity: g_inf, gain for large errors [1/s].
+        slope_at_zero: g'_0, decrease rate at zero [1/(s px)].
+    """
+
+    def __init__(self, at_zero: float, at_infinity: float, slope_at_zero: float) -> None:
+        vals = np.array([at_zero, at_infinity, slope_at_zero], dtype=float)
+        if not np.all(np.isfinite(vals)) or np.any(vals <= 0) or at_zero < at_infinity:
+            raise InvalidInputError(
+                "AdaptiveGain needs finite positive values with at_zero >= at_infinity, got "
+                f"at_zero={at_zero}, at_infinity={at_infinity}, slope_at_zero={slope_at_zero}"
+            )
+        self.at_zero = float(at_zero)
+        self.at_infinity = float(at_infinity)
+        self.slope_at_zero = float(slope_at_zero)
+
+    def __call__(self, error_norm: float) -> float:
+        """Gain [1/s] for an error of norm ``error_norm`` [px]."""
+        span = self.at_zero - self.at_infinity
+        if span <= 0.0:
+            return self.at_infinity
+        return span * float(np.exp(-self.slope_at_zero * error_norm / span)) + self.at_infinity
+
+    def __repr__(self) -> str:
+        return (
+            f"AdaptiveGain(at_zero={self.at_zero}, at_infinity={self.at_infinity}, "
+            f"slope_at_zero={self.slope_at_zero})"
+        )

@@ -1,4 +1,4 @@
-"""Tool pose from stereo images: triangulation, then a rigid fit to the known points."""
+"""Tool pose from images: stereo triangulation + rigid fit, or monocular PnP (OpenCV)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from ._checks import as_array
-from .exceptions import ShapeError
+from .camera import Camera
+from .exceptions import PoseEstimationError, ShapeError
 from .stereo import StereoRig
 
 
@@ -27,3 +28,34 @@ def fit_rigid_transform(points_world: ArrayLike, points_tool: ArrayLike) -> pin.
 def estimate_tool_pose(rig: StereoRig, s: ArrayLike, points_tool: ArrayLike) -> pin.SE3:
     """world_T_tool from stereo features: triangulate each point, then fit the tool model."""
     return fit_rigid_transform(rig.triangulate(s), points_tool)
+
+
+def _coplanar(points: np.ndarray, tol: float = 1e-6) -> bool:
+    centred = points - points.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    return bool(sv[-1] <= tol * max(sv[0], 1e-12))
+
+
+def estimate_tool_pose_monocular(
+    camera: Camera, pixels: ArrayLike, points_tool: ArrayLike
+) -> pin.SE3:
+    """world_T_tool from one camera's pixels (m, 2) [px] of the known tool points (PnP).
+
+    Coplanar points use OpenCV's IPPE, whose planar solution can flip about a
+    plane parallel to the image (the paper's monocular peaks); others use SQPnP.
+    """
+    import cv2  # optional at import time of the package: only pose estimation needs it
+
+    uv = as_array(pixels, "pixels", (None, 2))
+    pts = as_array(points_tool, "points_tool", (uv.shape[0], 3))
+    if uv.shape[0] < 4:
+        raise ShapeError(f"monocular pose estimation needs at least 4 points, got {uv.shape[0]}")
+    flag = cv2.SOLVEPNP_IPPE if _coplanar(pts) else cv2.SOLVEPNP_SQPNP
+    try:
+        ok, rvec, tvec = cv2.solvePnP(pts, uv, camera.K, None, flags=flag)
+    except cv2.error as e:
+        raise PoseEstimationError(f"solvePnP failed: {e}") from e
+    if not ok:
+        raise PoseEstimationError("solvePnP found no pose for the given pixels")
+    camera_T_tool = pin.SE3(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    return pin.SE3(camera.world_T_camera) * camera_T_tool

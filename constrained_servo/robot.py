@@ -110,10 +110,10 @@ class RobotSetup:
 
     def load_visual_model(self) -> pin.GeometryModel:
         """The visual geometry (meshes resolved) of the reduced model."""
-        full = pin.buildModelFromUrdf(str(self.urdf_path))
-        visual = pin.buildGeometryModelFromUrdf(
-            full, str(self.urdf_path), pin.GeometryType.VISUAL,
+        full, visual = pin.buildModelsFromUrdf(
+            str(self.urdf_path),
             package_dirs=[str(d) for d in self.package_dirs],
+            geometry_types=pin.GeometryType.VISUAL,
         )
         lock = [full.getJointId(n) for n in self.locked_joints]
         if not lock:

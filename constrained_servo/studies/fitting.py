@@ -1,0 +1,115 @@
+r"""Distribution fits of 3-D positioning errors (scipy.stats).
+
+If the 3-D error vector is isotropic Gaussian with per-axis deviation a, its norm is
+a·χ₃ (the Maxwell distribution) and its squared norm a²·χ²₃. The paper says the
+norm follows "χ²₃"; we fit all three readings and a χ with free degrees of freedom
+(its df measures how far the error is from isotropic: 1 = one dominant axis).
+
+Goodness of fit: the Kolmogorov–Smirnov statistic D and p-value (parameters are
+fitted on the same data, so the p-values are optimistic, as in Lilliefors' test).
+Maxwell on the norm and χ²₃ on the squared norm are the same model (their MLE scales
+agree, a² = mean(x²)/3), so they have the same D: KS is invariant under the monotone
+map x -> x².
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy import stats
+
+from ..exceptions import InvalidInputError
+
+#: p-value above which a fit is called "not rejected".
+ALPHA = 0.05
+
+
+class DistributionFit(NamedTuple):
+    """One fitted distribution and its goodness of fit."""
+
+    name: str
+    """'maxwell (chi3) on |e|', 'chi2(3) on |e|^2', ..."""
+    data: str
+    """'norm' or 'squared norm'."""
+    dist: str
+    """scipy.stats name."""
+    params: tuple[float, ...]
+    """scipy shape(s), loc, scale."""
+    ks_statistic: float
+    ks_pvalue: float
+    log_likelihood: float
+
+    @property
+    def accepted(self) -> bool:
+        """KS does not reject the fit at :data:`ALPHA`."""
+        return self.ks_pvalue > ALPHA
+
+    def pdf(self, x: ArrayLike) -> np.ndarray:
+        """Density at x (in the fitted data's units)."""
+        return getattr(stats, self.dist).pdf(np.asarray(x, float), *self.params)
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready."""
+        return {"name": self.name, "data": self.data, "dist": self.dist,
+                "params": list(self.params), "ks_statistic": self.ks_statistic,
+                "ks_pvalue": self.ks_pvalue, "log_likelihood": self.log_likelihood,
+                "accepted": self.accepted}
+
+
+class ErrorFits(NamedTuple):
+    """The fits of one sample of error norms."""
+
+    maxwell_norm: DistributionFit
+    chi2_squared: DistributionFit
+    chi2_norm: DistributionFit
+    chi_free_norm: DistributionFit
+
+    @property
+    def best_on_norm(self) -> DistributionFit:
+        """The fit of the norm itself with the smallest KS statistic."""
+        return min((self.maxwell_norm, self.chi2_norm, self.chi_free_norm),
+                   key=lambda f: f.ks_statistic)
+
+    def verdict(self) -> str:
+        """One sentence: which reading of the paper's claim fits."""
+        mx, c2n, cf = self.maxwell_norm, self.chi2_norm, self.chi_free_norm
+        ok = lambda f: "fits" if f.accepted else "rejected"  # noqa: E731
+        return (
+            f"Maxwell (chi, 3 DOF) on the norm {ok(mx)} (D={mx.ks_statistic:.3f}, "
+            f"p={mx.ks_pvalue:.2g}), as does chi2(3) on the squared norm (same model); "
+            f"chi2(3) on the norm itself {ok(c2n)} (D={c2n.ks_statistic:.3f}, p={c2n.ks_pvalue:.2g}); "
+            f"a free-DOF chi gives df={cf.params[0]:.2f} (D={cf.ks_statistic:.3f})."
+        )
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready."""
+        return {k: getattr(self, k).as_dict() for k in self._fields} | {
+            "best_on_norm": self.best_on_norm.name}
+
+
+def _fit(name: str, data_name: str, dist: str, x: np.ndarray, **fixed: float) -> DistributionFit:
+    d = getattr(stats, dist)
+    params = tuple(float(p) for p in d.fit(x, **fixed))
+    ks = stats.kstest(x, dist, args=params)
+    ll = float(np.sum(d.logpdf(x, *params)))
+    return DistributionFit(name, data_name, dist, params, float(ks.statistic), float(ks.pvalue), ll)
+
+
+def fit_error_distributions(errors: ArrayLike) -> ErrorFits:
+    """Fit Maxwell / χ²₃ / free-DOF χ to positive error norms ``errors`` [m].
+
+    Raises:
+        InvalidInputError: with fewer than 3 finite positive values.
+    """
+    x = np.asarray(errors, dtype=float)
+    x = x[np.isfinite(x) & (x > 0)]
+    if x.size < 3:
+        raise InvalidInputError(f"need at least 3 positive errors to fit, got {x.size}")
+    return ErrorFits(
+        maxwell_norm=_fit("maxwell (chi, 3 DOF) on |e|", "norm", "maxwell", x, floc=0.0),
+        chi2_squared=_fit("chi2(3) on |e|^2", "squared norm", "chi2", x * x, f0=3.0, floc=0.0),
+        chi2_norm=_fit("chi2(3) on |e| (paper's wording)", "norm", "chi2", x, f0=3.0, floc=0.0),
+        chi_free_norm=_fit("chi (free DOF) on |e|", "norm", "chi", x, floc=0.0),
+    )

@@ -1,0 +1,195 @@
+"""Thin layer over meshcat: import guard, an in-process recording window, static HTML.
+
+:class:`RecordingWindow` stands in for meshcat's ``ViewerWindow``: it keeps the scene tree
+exactly as meshcat's server does, but in this process, so a replay file needs no server,
+no port and no subprocess. :func:`scene_html` packs that tree into a self-contained page
+the same way the server's ``get_scene`` does (viewer JavaScript inlined).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+from typing import Any
+
+from ..exceptions import BackendNotInstalledError
+
+try:
+    import meshcat
+    import meshcat.geometry as mg
+    import meshcat.transformations as mtf
+    import umsgpack
+    from meshcat.animation import Animation
+except ImportError as _e:  # pragma: no cover - meshcat is a declared dependency
+    raise BackendNotInstalledError(
+        "the meshcat viewer needs the 'meshcat' package: pip install 'meshcat>=0.3.2'"
+    ) from _e
+
+__all__ = ["Animation", "RecordingWindow", "meshcat", "mg", "mtf", "scene_html", "viewer_js_path"]
+
+
+def viewer_js_path() -> Path:
+    """The bundled meshcat viewer script (``viewer/dist/main.min.js``)."""
+    return Path(meshcat.__file__).resolve().parent / "viewer" / "dist" / "main.min.js"
+
+
+class _Node(dict):  # type: ignore[type-arg]
+    """One node of the recorded scene tree (same fields as meshcat's server tree)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.object: bytes | None = None
+        self.transform: bytes | None = None
+        self.properties: list[bytes] = []
+
+    def child(self, name: str) -> _Node:
+        if name not in self:
+            self[name] = _Node()
+        node: _Node = self[name]
+        return node
+
+
+class RecordingWindow:
+    """A meshcat window that records commands in memory instead of sending them.
+
+    Use it as ``meshcat.Visualizer(window=RecordingWindow())``.
+    """
+
+    def __init__(self) -> None:
+        self.tree = _Node()
+        self.animation: bytes | None = None
+        self.web_url = ""
+        self.commands = 0
+
+    def send(self, command: Any) -> None:
+        """Record one meshcat command (``set_object``, ``set_transform``, ...)."""
+        data = command.lower()
+        packed = umsgpack.packb(data)
+        self.commands += 1
+        kind = data["type"]
+        if kind == "set_animation":
+            self.animation = packed
+            return
+        parts = [p for p in str(data["path"]).split("/") if p]
+        if kind == "delete":
+            self._delete(parts)
+            return
+        node = self.tree
+        for p in parts:
+            node = node.child(p)
+        if kind == "set_object":
+            node.object = packed
+            node.properties = []
+        elif kind == "set_transform":
+            node.transform = packed
+        elif kind == "set_property":
+            node.properties.append(packed)
+
+    def _delete(self, parts: list[str]) -> None:
+        if not parts:
+            self.tree = _Node()
+            return
+        node = self.tree
+        for p in parts[:-1]:
+            if p not in node:
+                return
+            node = node[p]
+        node.pop(parts[-1], None)
+
+    def node(self, path: str) -> _Node | None:
+        """The recorded node at ``path`` ('/meshcat/a/b'), or None."""
+        node = self.tree
+        for p in (p for p in path.split("/") if p):
+            if p not in node:
+                return None
+            node = node[p]
+        return node
+
+    def paths(self) -> list[str]:
+        """Paths of every node holding an object, e.g. '/meshcat/constrained_servo/...'."""
+        out: list[str] = []
+
+        def walk(node: _Node, prefix: str) -> None:
+            if node.object is not None:
+                out.append(prefix)
+            for k, v in node.items():
+                walk(v, f"{prefix}/{k}")
+
+        walk(self.tree, "")
+        return out
+
+    def messages(self) -> list[bytes]:
+        """Every recorded message in replay order (objects, properties, transforms, animation)."""
+        out: list[bytes] = []
+
+        def walk(node: _Node) -> None:
+            if node.object is not None:
+                out.append(node.object)
+            out.extend(node.properties)
+            if node.transform is not None:
+                out.append(node.transform)
+            for v in node.values():
+                walk(v)
+
+        walk(self.tree)
+        if self.animation is not None:
+            out.append(self.animation)
+        return out
+
+    # ViewerWindow API used by meshcat.Visualizer / pinocchio, unused offline.
+    def get_image(self) -> None:  # pragma: no cover
+        """Not available offline."""
+        return None
+
+
+def scene_html(window: RecordingWindow, title: str, overlay_html: str = "") -> str:
+    """A self-contained HTML page replaying ``window``'s scene (no network access needed).
+
+    Args:
+        window: The recorded scene.
+        title: Page title.
+        overlay_html: HTML placed over the 3D view (e.g. a legend), top left.
+    """
+    js = viewer_js_path().read_text(encoding="utf-8")
+    payload = ",\n".join(
+        '"' + base64.b64encode(m).decode("ascii") + '"' for m in window.messages()
+    )
+    # The commands are decoded synchronously (meshcat's own page uses fetch() of data: URLs,
+    # which runs asynchronously and in arbitrary order).
+    return f"""<!DOCTYPE html>
+<html>
+<head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>
+body {{ margin: 0; }}
+#meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
+#cs-overlay {{ position: absolute; left: 8px; top: 8px; z-index: 10; pointer-events: none;
+  font: 14px/1.35 sans-serif; color: #111; background: rgba(255,255,255,0.85);
+  padding: 6px 10px; border-radius: 4px; }}
+#cs-overlay .sw {{ display: inline-block; width: 14px; height: 14px; margin-right: 6px;
+  vertical-align: -2px; border: 1px solid #333; }}
+</style>
+</head>
+<body>
+<div id="meshcat-pane"></div>
+<div id="cs-overlay">{overlay_html}</div>
+<script>
+{js}
+</script>
+<script>
+var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+(function () {{
+  var messages = [
+{payload}
+  ];
+  for (var i = 0; i < messages.length; i++) {{
+    var bin = atob(messages[i]);
+    var bytes = new Uint8Array(bin.length);
+    for (var j = 0; j < bin.length; j++) bytes[j] = bin.charCodeAt(j);
+    viewer.handle_command_bytearray(bytes);
+  }}
+}})();
+</script>
+</body>
+</html>
+"""

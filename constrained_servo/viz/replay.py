@@ -1,0 +1,130 @@
+"""Replay: recorded runs as a self-contained, animated meshcat HTML page (the compare view)."""
+
+from __future__ import annotations
+
+import html
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from ..exceptions import InvalidInputError
+from ..robot import RobotSetup
+from ..simulation import Trace
+from ._meshcat import Animation, RecordingWindow, meshcat, scene_html
+from .scene import GOAL_COLOR, SceneBuilder, css_color, law_colors
+
+#: Default frame rate of the replay animation [1/s]; runs are subsampled to about this.
+REPLAY_FPS = 25.0
+
+
+def primary_law(traces: Mapping[str, Trace]) -> str:
+    """The law whose run moves the robot: 'constrained' if present, else the last one."""
+    if not traces:
+        raise InvalidInputError("write_replay_html needs at least one trace")
+    return "constrained" if "constrained" in traces else list(traces)[-1]
+
+
+def frame_indices(n_samples: int, dt: float, fps: float = REPLAY_FPS) -> tuple[np.ndarray, float]:
+    """Sample indices of a run of ``n_samples`` samples every ``dt`` [s], and the replay fps [1/s].
+
+    The last sample is always included so the replay ends on the final state.
+    """
+    if n_samples < 1 or not dt > 0 or not fps > 0:
+        raise InvalidInputError(f"need n_samples >= 1, dt > 0, fps > 0; got {n_samples}, {dt}, {fps}")
+    stride = max(1, int(round(1.0 / (dt * fps))))
+    idx = np.arange(0, n_samples, stride)
+    if idx[-1] != n_samples - 1:
+        idx = np.append(idx, n_samples - 1)
+    return idx, 1.0 / (dt * stride)
+
+
+def legend_html(traces: Mapping[str, Trace], colors: Mapping[str, int], robot_law: str) -> str:
+    """The legend overlay: one coloured swatch per law, with its final 3D error."""
+    rows = ["<b>constrained_servo replay</b>"]
+    for law, tr in traces.items():
+        err = 1e3 * tr.final_error_3d_m
+        rows.append(
+            f'<span class="sw" style="background:{css_color(colors[law])}"></span>'
+            f"{html.escape(law)} &mdash; final 3D error {err:.2f} mm"
+        )
+    rows.append(
+        f'<span class="sw" style="background:{css_color(GOAL_COLOR)}"></span>'
+        "goal (cubes in 3D, + on the image planes)"
+    )
+    rows.append(f"robot follows: {html.escape(robot_law)}")
+    return "<br>".join(rows)
+
+
+def build_replay(
+    setup: RobotSetup,
+    traces: Mapping[str, Trace],
+    image_depth: float = 0.3,
+    fps: float = REPLAY_FPS,
+    robot: bool = True,
+) -> tuple[RecordingWindow, str]:
+    """Record the replay scene in memory.
+
+    Returns:
+        (window, legend): the recorded scene and its legend's HTML.
+    """
+    law = primary_law(traces)
+    window = RecordingWindow()
+    vis = meshcat.Visualizer(window=window)
+    scene = SceneBuilder(vis, setup, image_depth=image_depth)
+    colors = law_colors(list(traces))
+    if robot:
+        scene.add_robot()
+    scene.add_cameras()
+    first = next(iter(traces.values()))
+    scene.add_goal(first.goal_points_world, first.goal_features)
+    for name, tr in traces.items():
+        scene.add_law(name, colors[name], tr.points_world, tr.tool_position, tr.features)
+    main = traces[law]
+    scene.set_transforms(scene.robot_transforms(main.q[0]))
+    scene.set_view()
+    scene.hide_grid()
+
+    n = max(len(tr.q) for tr in traces.values())
+    idx, anim_fps = frame_indices(n, main.dt, fps)
+    anim = Animation(default_framerate=anim_fps)
+    for frame, k in enumerate(idx):
+        transforms = scene.robot_transforms(main.q[min(k, len(main.q) - 1)])
+        for name, tr in traces.items():
+            j = min(k, len(tr.q) - 1)
+            transforms.update(scene.law_transforms(name, tr.points_world[j], tr.features[j]))
+        with anim.at_frame(vis, frame) as fv:
+            for path, T in transforms.items():
+                fv[path].set_transform(T)
+    vis.set_animation(anim, play=True, repetitions=1)
+    return window, legend_html(traces, colors, law)
+
+
+def write_replay_html(
+    setup: RobotSetup,
+    traces: Mapping[str, Trace],
+    path: str | Path,
+    image_depth: float = 0.3,
+    fps: float = REPLAY_FPS,
+) -> Path:
+    """Write one or more recorded runs as a self-contained animated HTML page.
+
+    With several traces this is the compare view: each law's paths, points and image
+    trajectories in its own colour, a legend, the robot following the primary law
+    (see :func:`primary_law`). The page opens offline: meshcat's viewer is inlined.
+
+    Args:
+        setup: The robot setup the traces were recorded with.
+        traces: Runs by law name.
+        path: Output ``.html`` file (folders are created).
+        image_depth: Distance of the drawn image planes from the optical centres [m].
+        fps: Replay frame rate [1/s] (runs are subsampled, real-time playback).
+
+    Returns:
+        The written path.
+    """
+    window, legend = build_replay(setup, traces, image_depth=image_depth, fps=fps)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(scene_html(window, f"constrained_servo: {setup.name}", legend), encoding="utf-8")
+    return out

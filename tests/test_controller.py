@@ -1,0 +1,143 @@
+import numpy as np
+import pytest
+
+from constrained_servo import (
+    KinematicState,
+    Law,
+    Scenario,
+    StereoServoController,
+    constrained_screw,
+    epipolar_gradient,
+    epipolar_projector,
+    make_controller,
+    simulate,
+)
+from conftest import goal_features
+
+CLOSED = ["left", "right", "stereo", "constrained"]
+
+
+def _starts(setup, rng, n=3):
+    """The robot's start and random starts around it, whose points stay visible."""
+    kin = KinematicState(setup.model, setup.tool_frame)
+    out = [setup.q_start]
+    while len(out) < n:
+        q = setup.q_start + rng.normal(scale=0.12, size=setup.model.nq)
+        kin.update(q)
+        if setup.rig.in_images(setup.rig.features(kin.points_world(setup.points_tool)), 40).all():
+            out.append(q)
+    return out
+
+
+@pytest.mark.parametrize("law", CLOSED)
+def test_closed_loop_converges(setup, law, rng):
+    for q0 in _starts(setup, rng):
+        sc = Scenario.from_setup(setup, q_start=q0)
+        tr = simulate(sc, make_controller(setup, law, gain=2.0), steps=300)
+        assert tr.converged
+        assert tr.final_error_px < 0.05
+        assert tr.final_error_3d_m < 1e-4
+        assert np.all(tr.q >= setup.model.lowerPositionLimit - 1e-12)
+        assert np.all(tr.q <= setup.model.upperPositionLimit + 1e-12)
+
+
+def test_controller_matches_reference_law_along_a_run(panda):
+    """The fused controller law equals eq. 9 built from the public reference functions."""
+    c = make_controller(panda, "constrained", gain=1.5)
+    rng = np.random.default_rng(3)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    sg = goal_features(panda)
+    q = panda.q_start.copy()
+    for _ in range(30):
+        kin.update(q)
+        pts = kin.points_world(panda.points_tool)
+        s = panda.rig.features(pts) + rng.normal(scale=0.3, size=sg.size)
+        out = c.compute(q, s, sg)
+        J = panda.rig.image_jacobian(pts, kin.tool_position)
+        P = epipolar_projector(epipolar_gradient(panda.rig.F, s))
+        ref = constrained_screw(J, P, s - sg, 1.5)
+        np.testing.assert_allclose(c.closed_form_screw(J, s - sg, s), ref, rtol=1e-9)
+        # the joint mapping realises the screw (up to the small damping)
+        np.testing.assert_allclose(out.screw, ref, rtol=1e-3, atol=1e-6)
+        q = q + out.qdot * c.dt
+
+
+def test_stereo_and_constrained_identical_noiseless_differ_with_noise(panda):
+    base = Scenario.from_setup(panda, goal_noise_px=2.0, seed=1)
+    a = simulate(base, make_controller(panda, "stereo"), 60)
+    b = simulate(base, make_controller(panda, "constrained"), 60)
+    np.testing.assert_allclose(a.screw, b.screw, rtol=1e-8, atol=1e-12)
+    noisy = Scenario.from_setup(panda, goal_noise_px=2.0, noise_px=1.0, seed=1)
+    a = simulate(noisy, make_controller(panda, "stereo"), 60)
+    b = simulate(noisy, make_controller(panda, "constrained"), 60)
+    assert np.abs(a.screw - b.screw).max() > 1e-7
+
+
+@pytest.mark.parametrize("jacobian", ["desired", "estimated"])
+def test_other_jacobians_converge(panda, jacobian):
+    for law in ("left", "constrained"):
+        tr = simulate(Scenario.from_setup(panda), make_controller(panda, law, 2.0, jacobian=jacobian), 300)
+        assert tr.converged and tr.final_error_3d_m < 1e-4
+
+
+def test_posture_term_moves_only_the_self_motion(panda):
+    c0 = make_controller(panda, "constrained")
+    c1 = make_controller(panda, "constrained", posture_gain=2.0)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    q = panda.q_start + np.array([0.3, -0.2, 0.4, 0.1, -0.3, 0.2, 0.5])
+    kin.update(q)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    o0, o1 = c0.compute(q, s, goal_features(panda)), c1.compute(q, s, goal_features(panda))
+    assert np.linalg.norm(o1.qdot - o0.qdot) > 1e-3
+    np.testing.assert_allclose(o1.screw, o0.screw, atol=1e-5)
+
+
+def test_goal_beyond_a_joint_limit_stops_at_the_bound(panda):
+    """The goal has joint 1 at 0.35 rad; its upper bound is moved to the start, 0 rad."""
+    import dataclasses
+
+    import pinocchio as pin
+
+    model = pin.Model(panda.model)
+    upper = model.upperPositionLimit.copy()
+    upper[0] = 0.0
+    model.upperPositionLimit = upper
+    tight = dataclasses.replace(panda, model=model)
+    tr = simulate(Scenario.from_setup(tight), make_controller(tight, "constrained", 2.0), 200)
+    assert np.all(tr.q <= upper + 1e-12)
+    assert np.all(tr.q >= model.lowerPositionLimit - 1e-12)
+    assert np.isclose(tr.q[:, 0].max(), 0.0, atol=1e-12)  # pressed against the bound
+    assert any(0 in a for a in tr.extra["at_limit"])
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (lambda s: np.where(np.arange(s.size) == 2, np.nan, s), "NaN"),
+        (lambda s: np.where(np.arange(s.size) == 5, np.inf, s), "NaN or inf"),
+        (lambda s: s[:-4], "length 4m"),
+        (lambda s: s[:-1], "multiple of 4"),
+    ],
+)
+def test_bad_features_raise(panda, bad, match):
+    c = make_controller(panda, "constrained")
+    sg = goal_features(panda)
+    with pytest.raises(ValueError, match=match):
+        c.compute(panda.q_start, bad(sg.copy()), sg)
+
+
+def test_bad_configuration_and_names(panda):
+    c = make_controller(panda, "stereo")
+    sg = goal_features(panda)
+    with pytest.raises(ValueError, match=r"q must have shape \(7\)"):
+        c.compute(np.zeros(6), sg, sg)
+    with pytest.raises(ValueError, match="valid choices"):
+        make_controller(panda, "telepathy")
+    with pytest.raises(ValueError, match="unknown frame .nope."):
+        StereoServoController(panda.model, "nope", panda.rig, panda.points_tool)
+    with pytest.raises(ValueError, match="jacobian"):
+        make_controller(panda, "stereo", jacobian="sideways")
+
+
+def test_law_names():
+    assert [x.value for x in Law] == ["left", "right", "stereo", "constrained", "qp"]
