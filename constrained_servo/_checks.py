@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -31,6 +33,21 @@ def as_array(
             raise ShapeError(f"{name} must have shape {want_s}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise NonFiniteError(f"{name} contains NaN or inf: {arr}")
+    return arr
+
+
+def fast_vector(value: ArrayLike, n: int, name: str) -> NDArray[np.float64]:
+    """A finite float64 vector of length n; fast when it already is one (control-loop path)."""
+    if (
+        type(value) is np.ndarray
+        and value.dtype == np.float64
+        and value.shape == (n,)
+        and math.isfinite(np.add.reduce(value))  # NaN and inf both propagate into the sum
+    ):
+        return value
+    arr = as_array(value, name, None)
+    if arr.shape != (n,):
+        raise ShapeError(f"{name} must be a vector of length {n}, got shape {arr.shape}")
     return arr
 
 

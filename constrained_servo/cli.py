@@ -37,6 +37,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="where the image Jacobian is evaluated")
     p.add_argument("--posture-gain", type=float, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
+    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="numpy",
+                   help="closed-form step in numpy (reference) or compiled C (CasADi codegen)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
@@ -107,7 +109,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     controller = make_controller(
-        setup, args.law, args.gain, args.dt, args.jacobian, args.posture_gain, qp_options(args)
+        setup, args.law, args.gain, args.dt, args.jacobian, args.posture_gain, qp_options(args),
+        accelerate=args.accelerate,
     )
     on_step = None
     viewer = None
@@ -168,7 +171,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     laws = [law.value for law in CLOSED_FORM_LAWS]
     traces: dict[str, Trace] = {}
     for law in laws:
-        controller = make_controller(setup, law, args.gain, args.dt, args.jacobian, args.posture_gain)
+        controller = make_controller(
+            setup, law, args.gain, args.dt, args.jacobian, args.posture_gain,
+            accelerate=args.accelerate,
+        )
         traces[law] = simulate(scenario, controller, args.steps)
     table = _table(traces)
     print(f"robot {setup.name}: goal noise {scenario.goal_noise_px} px, "

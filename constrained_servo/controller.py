@@ -7,16 +7,24 @@ the measured features and the goal features.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Literal
+import math
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array, as_feature_vector
-from .exceptions import InvalidInputError, ShapeError, SolverError, UnknownNameError
+from ._checks import as_array, fast_vector
+from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
+from .exceptions import (
+    InvalidInputError,
+    ShapeError,
+    SingularTaskError,
+    SolverError,
+    UnknownNameError,
+)
 from .fast_laws import (
+    SINGULAR_RATIO,
     constrained_normal_matrix,
     gradient_operator,
     screw_from_normal_matrix,
@@ -31,10 +39,10 @@ from .stereo import StereoRig, camera_rows
 FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
+ACCELERATIONS: tuple[str, ...] = ("numpy", "compiled", "auto")
 
 
-@dataclass(frozen=True)
-class ControlOutput:
+class ControlOutput(NamedTuple):
     """What one control cycle commands, and why."""
 
     qdot: FloatArray
@@ -69,6 +77,10 @@ class StereoServoController:
         q_rest: Rest posture [rad] pulled toward in the null space (redundant arms).
         posture_gain: Gain of that null-space pull [1/s]; 0 disables it.
         qp: Options of the QP law (see :mod:`constrained_servo.qp`), for law='qp'.
+        accelerate: 'numpy' (the readable reference), 'compiled' (the same step generated
+            as C by CasADi and compiled once, see :mod:`constrained_servo.codegen`; needs
+            a C compiler; closed-form laws, fixed gain, 'current' Jacobian) or 'auto'
+            (compiled where possible, numpy otherwise).
     """
 
     def __init__(
@@ -85,6 +97,7 @@ class StereoServoController:
         q_rest: ArrayLike | None = None,
         posture_gain: float = 0.0,
         qp: Any = None,
+        accelerate: Literal["numpy", "compiled", "auto"] = "numpy",
     ) -> None:
         self.kin = KinematicState(model, tool_frame)
         self.rig = rig
@@ -92,6 +105,7 @@ class StereoServoController:
         self.m = self.points_tool.shape[0]
         if self.m == 0:
             raise ShapeError("points_tool must hold at least one point")
+        self._n_features = 4 * self.m
         self.law = Law.parse(law)
         if jacobian not in JACOBIAN_MODES:
             raise UnknownNameError(
@@ -121,11 +135,45 @@ class StereoServoController:
         )
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
+        self._compiled = self._make_compiled(accelerate)
         self._qp = None
         if self.law is Law.QP:
             from .qp import QPLaw  # optional dependency tree, imported only when asked
 
             self._qp = QPLaw.for_controller(self, qp)
+
+    def _make_compiled(self, accelerate: str) -> Any:
+        if accelerate not in ACCELERATIONS:
+            raise UnknownNameError(
+                f"unknown accelerate {accelerate!r}; valid choices: {', '.join(ACCELERATIONS)}"
+            )
+        if accelerate == "numpy":
+            return None
+        supported = (
+            self.law is not Law.QP
+            and self.gain_schedule is None
+            and self.jacobian_mode == "current"
+        )
+        if not supported:
+            if accelerate == "compiled":
+                raise InvalidInputError(
+                    "accelerate='compiled' supports the closed-form laws with a fixed gain and "
+                    f"jacobian='current' (got law={self.law.value!r}, "
+                    f"jacobian={self.jacobian_mode!r}, gain={self.gain_schedule or self.gain})"
+                )
+            return None
+        from .codegen import CompiledLaw, find_compiler
+
+        if accelerate == "auto" and find_compiler() is None:
+            return None
+        compiled = CompiledLaw(self.law, self.m, self.kin.nv)
+        rest = self.q_rest if self.q_rest is not None else np.zeros(self.kin.nq)
+        compiled.set_parameters(
+            self.rig, self.points_tool, self.gain, self.damping, self.dt,
+            self.posture_gain if self.q_rest is not None else 0.0,
+            self.kin.lower, self.kin.upper, self.kin.velocity_limit, rest,
+        )
+        return compiled
 
     # -- Jacobians ---------------------------------------------------------------
     def image_jacobian(self, s: FloatArray, s_goal: FloatArray) -> FloatArray:
@@ -166,14 +214,12 @@ class StereoServoController:
         Returns:
             The joint velocities and the screw, inside the joint limits.
         """
-        s = as_feature_vector(s, "s")
-        s_goal = as_feature_vector(s_goal, "s_goal")
-        if s.size != 4 * self.m or s_goal.size != 4 * self.m:
-            raise ShapeError(
-                f"s and s_goal must have length 4m = {4 * self.m}, got {s.size} and {s_goal.size}"
-            )
+        s = fast_vector(s, self._n_features, "s")
+        s_goal = fast_vector(s_goal, self._n_features, "s_goal")
         self.kin.update(q)
         q = self.kin.q
+        if self._compiled is not None:
+            return self._compute_compiled(q, s, s_goal)
         J = self.image_jacobian(s, s_goal)
         e = s - s_goal
         info = None
@@ -189,9 +235,23 @@ class StereoServoController:
             qdot, at_limit, _ = limit_joint_velocity(
                 q, qdot, self.dt, self.kin.lower, self.kin.upper, self.kin.velocity_limit
             )
-        if not np.all(np.isfinite(qdot)):
+        if not math.isfinite(np.add.reduce(qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {qdot}")
         return ControlOutput(qdot, self.kin.tool_jacobian @ qdot, e, at_limit, info)
+
+    def _compute_compiled(self, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> ControlOutput:
+        kin = self.kin
+        out = self._compiled(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
+        if not out.min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
+            check_gradient_rank(s.reshape(-1, 4) @ self._grad_B + self._grad_b0)
+        if not out.min_depth > 1e-9:
+            self.rig.features(kin.points_world(self.points_tool))  # raises with the details
+        if not (out.hadamard_ratio > SINGULAR_RATIO and math.isfinite(np.add.reduce(out.qdot))):
+            raise SingularTaskError(
+                f"law {self.law.value!r}: the normal matrix is singular; the features "
+                "constrain fewer than 6 DOF of the tool (too few points?)"
+            )
+        return ControlOutput(out.qdot, out.screw, s - s_goal, out.at_limit, None)
 
     def closed_form_screw(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
         """Screw of the closed-form law for image Jacobian J, error e, measured features s."""

@@ -24,7 +24,8 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
-#: Relative gradient norm below which a point's constraint is called degenerate.
+#: Gradient norm (F of unit Frobenius norm, pixel units) below which a point's constraint
+#: is called degenerate.
 DEGENERATE_GRADIENT_TOL = 1e-12
 
 
@@ -93,7 +94,7 @@ def epipolar_gradient(F: ArrayLike, s: ArrayLike) -> FloatArray:
 def check_gradient_rank(g: FloatArray) -> FloatArray:
     """Squared row norms of G; raise if a row vanishes (the paper's degenerate case, eq. 7)."""
     norms2 = np.einsum("mi,mi->m", g, g)
-    bad = norms2 <= DEGENERATE_GRADIENT_TOL**2 * max(1.0, float(norms2.max(initial=0.0)))
+    bad = ~(norms2 > DEGENERATE_GRADIENT_TOL**2)
     if np.any(bad):
         raise DegenerateRigError(
             f"epipolar gradient vanishes for points {np.flatnonzero(bad).tolist()}: both "

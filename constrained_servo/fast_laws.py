@@ -25,14 +25,31 @@ from .exceptions import SingularTaskError
 
 FloatArray = NDArray[np.float64]
 _dposv = lapack.dposv
+_sum = np.add.reduce
+_min = np.minimum.reduce
+_prod = np.multiply.reduce
 
 
-def solve_spd(A: FloatArray, b: FloatArray, what: str) -> FloatArray:
-    """Solve A x = b for a symmetric positive definite A through LAPACK's dposv."""
-    _, x, info = _dposv(A, b)
+#: Hadamard ratio det(A) / prod(diag(A)) below which a normal matrix counts as singular.
+#: It is 1 for orthogonal columns and 0 for dependent ones, whatever the column units
+#: (px/m against px/rad); four points give ~1e-3 (monocular) to ~0.2 (stereo).
+SINGULAR_RATIO = 1e-10
+
+
+def solve_spd(A: FloatArray, b: FloatArray, what: str, check_rank: bool = False) -> FloatArray:
+    """Solve A x = b for a symmetric positive definite A through LAPACK's dposv.
+
+    With ``check_rank``, also reject a numerically singular A (see :data:`SINGULAR_RATIO`),
+    which round-off can leave barely positive definite.
+    """
+    c, x, info = _dposv(A, b)
+    if info == 0 and check_rank:
+        d = c.diagonal()
+        if not _prod(d * d / A.diagonal()) > SINGULAR_RATIO:
+            info = -1
     if info != 0:
         raise SingularTaskError(
-            f"{what}: the normal matrix is singular (LAPACK dposv info={info}); "
+            f"{what}: the normal matrix is singular; "
             "the features constrain fewer than 6 DOF of the tool (too few points?)"
         )
     return x
@@ -58,8 +75,8 @@ def constrained_normal_matrix(
     """[J | e]^T P [J | e], with P taken at the measured features s."""
     m = Je.shape[0] // 4
     g = s.reshape(m, 4) @ B + b0
-    norms2 = np.einsum("mi,mi->m", g, g)
-    if not norms2.min() > DEGENERATE_GRADIENT_TOL**2 * max(1.0, norms2.max()):
+    norms2 = _sum(g * g, axis=1)  # ufunc reduce: no Python wrapper in the hot path
+    if not _min(norms2) > DEGENERATE_GRADIENT_TOL**2:  # F has unit norm: an absolute scale
         check_gradient_rank(g)  # raises with the offending points
     n = np.matmul(g[:, None, :], Je.reshape(m, 4, Je.shape[1])).reshape(m, Je.shape[1])
     return Je.T @ Je - (n.T / norms2) @ n
@@ -67,4 +84,4 @@ def constrained_normal_matrix(
 
 def screw_from_normal_matrix(M: FloatArray, gain: float, what: str) -> FloatArray:
     """T = -g A^{-1} b from the 7x7 matrix [[A, b], [b^T, .]]."""
-    return solve_spd(M[:6, :6], M[:6, 6] * -gain, what)
+    return solve_spd(M[:6, :6], M[:6, 6] * -gain, what, check_rank=True)

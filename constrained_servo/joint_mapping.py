@@ -57,13 +57,14 @@ def limit_joint_velocity(
     joint at its bound must stop whatever the others do. A q already outside its
     bounds is only allowed to move back toward them.
     """
-    worst = float((np.abs(qdot) / velocity_limit).max())
+    worst = float(np.maximum.reduce(np.abs(qdot) / velocity_limit))
     scale = 1.0 / worst if worst > 1.0 else 1.0
     v = qdot * scale if worst > 1.0 else qdot
     vmin = np.minimum(lower - q, 0.0) / dt
     vmax = np.maximum(upper - q, 0.0) / dt
     clipped = np.minimum(np.maximum(v, vmin), vmax)
-    at_limit = _NONE if (clipped == v).all() else np.flatnonzero(clipped != v)
+    changed = clipped != v
+    at_limit = np.flatnonzero(changed) if np.logical_or.reduce(changed) else _NONE
     return LimitedVelocity(clipped, at_limit, scale)
 
 

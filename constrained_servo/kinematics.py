@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array
+from ._checks import as_array, fast_vector
 from .exceptions import RobotConfigError
 
 FloatArray = NDArray[np.float64]
@@ -32,6 +32,8 @@ class KinematicState:
         self.data = model.createData()
         self.tool_frame = tool_frame
         self.frame_id = model.getFrameId(tool_frame)
+        self._nq = int(model.nq)
+        self.refresh_limits()
         self.q = pin.neutral(model)
         self.tool_jacobian: FloatArray = np.zeros((6, model.nv))
         self.tool_rotation: FloatArray = np.eye(3)
@@ -41,27 +43,25 @@ class KinematicState:
     @property
     def nq(self) -> int:
         """Number of configuration variables."""
-        return int(self.model.nq)
+        return self._nq
 
     @property
     def nv(self) -> int:
         """Number of joint velocities."""
         return int(self.model.nv)
 
-    @property
-    def lower(self) -> FloatArray:
+    def refresh_limits(self) -> None:
+        """Re-read the joint limits from the model (call after changing them on the model)."""
+        self.lower: FloatArray = np.array(self.model.lowerPositionLimit)
         """Lower joint position limits [rad or m]."""
-        return self.model.lowerPositionLimit
-
-    @property
-    def upper(self) -> FloatArray:
+        self.upper: FloatArray = np.array(self.model.upperPositionLimit)
         """Upper joint position limits [rad or m]."""
-        return self.model.upperPositionLimit
-
-    @property
-    def velocity_limit(self) -> FloatArray:
+        self.velocity_limit: FloatArray = np.array(self.model.velocityLimit)
         """Joint velocity limits [rad/s or m/s]."""
-        return self.model.velocityLimit
+        if not np.all(self.velocity_limit > 0):
+            raise RobotConfigError(
+                f"velocity limits must be positive, got {self.velocity_limit}"
+            )
 
     def check_configuration(self, q: ArrayLike, name: str = "q") -> FloatArray:
         """q as a finite array of length nq, or a clear error."""
@@ -69,7 +69,7 @@ class KinematicState:
 
     def update(self, q: ArrayLike) -> None:
         """Run forward kinematics and the tool Jacobian at ``q`` (once per cycle)."""
-        q = self.check_configuration(q)
+        q = fast_vector(q, self.nq, "q")
         self.q = q
         # computeFrameJacobian runs the forward kinematics it needs and updates oMf[frame].
         self.tool_jacobian = pin.computeFrameJacobian(

@@ -222,6 +222,7 @@ def make_controller(
     jacobian: str = "current",
     posture_gain: float = 0.0,
     qp: Any = None,
+    accelerate: str = "numpy",
 ) -> StereoServoController:
     """A controller for ``setup`` with the setup's gain, period and damping unless overridden."""
     return StereoServoController(
@@ -237,4 +238,5 @@ def make_controller(
         q_rest=setup.q_rest,
         posture_gain=posture_gain,
         qp=qp,
+        accelerate=accelerate,  # type: ignore[arg-type]
     )

@@ -123,18 +123,17 @@ class StereoRig:
         m = points_world.shape[0]
         H = (points_world @ self._proj_lin + self._proj_off).reshape(m, 2, 3)
         Z = H[:, :, 2]
-        if check and not Z.min() > 1e-9:
+        if check and not _min(Z, axis=None) > 1e-9:
             _check_depths(Z.T)
         inv_z = 1.0 / Z
         pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
-        d = pix - self._c
-        J = np.empty((m, 4, 6))
-        A = J[:, :, :3].reshape(m, 2, 2, 3)
-        np.subtract(self._M, d[:, :, :, None] * self._axis[:, None, :], out=A)
-        A *= inv_z[:, :, None, None]
-        # Rows of A (-[r]x) are r x a_i; -[r]x is a linear map of r.
-        S = ((points_world - tool_origin) @ _NEG_SKEW_MAP).reshape(m, 3, 3)
-        np.matmul(J[:, :, :3], S, out=J[:, :, 3:])
+        # (m, 2 cameras, 2 rows, 3): pixel velocity per world displacement of the point
+        A = (self._M - (pix - self._c)[:, :, :, None] * self._axis[:, None, :]) * inv_z[
+            :, :, None, None
+        ]
+        # A point moves by [I | -[r]x] T; that 3x6 map is affine in r = p - o.
+        W = ((points_world - tool_origin) @ _TWIST_MAP + _TWIST_OFFSET).reshape(m, 3, 6)
+        J = np.matmul(A.reshape(m, 4, 3), W)
         return FeaturesAndJacobian(pix.reshape(-1), J.reshape(-1, 6), Z.T)
 
     def in_images(self, s: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
@@ -165,10 +164,15 @@ class StereoRig:
         return X[:, :3] / X[:, 3:4]
 
 
-# vec(-[r]x) = r @ _NEG_SKEW_MAP, with -[r]x = [[0, r3, -r2], [-r3, 0, r1], [r2, -r1, 0]].
-_NEG_SKEW_MAP = np.zeros((3, 9))
-for _flat, _src, _sign in ((1, 2, 1.0), (2, 1, -1.0), (3, 2, -1.0), (5, 0, 1.0), (6, 1, 1.0), (7, 0, -1.0)):
-    _NEG_SKEW_MAP[_src, _flat] = _sign
+# vec([I | -[r]x]) = r @ _TWIST_MAP + _TWIST_OFFSET (row-major 3x6), with
+# -[r]x = [[0, r3, -r2], [-r3, 0, r1], [r2, -r1, 0]].
+_TWIST_MAP = np.zeros((3, 18))
+for _row, _col, _src, _sign in (
+    (0, 1, 2, 1.0), (0, 2, 1, -1.0), (1, 0, 2, -1.0), (1, 2, 0, 1.0), (2, 0, 1, 1.0), (2, 1, 0, -1.0)
+):
+    _TWIST_MAP[_src, 6 * _row + 3 + _col] = _sign
+_TWIST_OFFSET = np.hstack([np.eye(3), np.zeros((3, 3))]).reshape(-1)
+_min = np.minimum.reduce
 
 
 def _check_depths(Z: FloatArray) -> None:

@@ -115,8 +115,8 @@ def test_goal_beyond_a_joint_limit_stops_at_the_bound(panda):
     [
         (lambda s: np.where(np.arange(s.size) == 2, np.nan, s), "NaN"),
         (lambda s: np.where(np.arange(s.size) == 5, np.inf, s), "NaN or inf"),
-        (lambda s: s[:-4], "length 4m"),
-        (lambda s: s[:-1], "multiple of 4"),
+        (lambda s: s[:-4], "length 16, got shape .12,."),
+        (lambda s: s[:, None], "length 16, got shape .16, 1."),
     ],
 )
 def test_bad_features_raise(panda, bad, match):
@@ -129,7 +129,7 @@ def test_bad_features_raise(panda, bad, match):
 def test_bad_configuration_and_names(panda):
     c = make_controller(panda, "stereo")
     sg = goal_features(panda)
-    with pytest.raises(ValueError, match=r"q must have shape \(7\)"):
+    with pytest.raises(ValueError, match=r"q must be a vector of length 7"):
         c.compute(np.zeros(6), sg, sg)
     with pytest.raises(ValueError, match="valid choices"):
         make_controller(panda, "telepathy")
@@ -141,3 +141,18 @@ def test_bad_configuration_and_names(panda):
 
 def test_law_names():
     assert [x.value for x in Law] == ["left", "right", "stereo", "constrained", "qp"]
+
+
+@pytest.mark.parametrize("law", CLOSED)
+def test_too_few_points_is_a_clear_error(panda, law):
+    import dataclasses
+
+    from constrained_servo import SingularTaskError
+
+    two = dataclasses.replace(panda, points_tool=panda.points_tool[:2])
+    c = make_controller(two, law)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    s = panda.rig.features(kin.points_world(two.points_tool))
+    with pytest.raises(SingularTaskError, match="fewer than 6 DOF"):
+        c.compute(panda.q_start, s, s + 1.0)
