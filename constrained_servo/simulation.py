@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .controller import ControlOutput, StereoServoController
+from .exceptions import InvalidInputError
 from .kinematics import KinematicState
 from .laws import Law
 from .metrics import path_straightness, rms_pixel_error, settling_step
@@ -137,7 +138,7 @@ class Scenario:
         qg = setup.q_goal if q_goal is None else kin.check_configuration(q_goal, "goal")
         for name, v in (("goal_noise_px", goal_noise_px), ("noise_px", noise_px)):
             if not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} [px] must be finite and >= 0, got {v}")
+                raise InvalidInputError(f"{name} [px] must be finite and >= 0, got {v}")
         return cls(setup, qs, qg, float(goal_noise_px), float(noise_px), int(seed))
 
 
@@ -157,7 +158,7 @@ def simulate(
     """
     setup = scenario.setup
     if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
+        raise InvalidInputError(f"steps must be >= 1, got {steps}")
     rng = np.random.default_rng(scenario.seed)
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(scenario.q_goal)

@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from ._checks import as_array, as_feature_vector, as_points
 from .camera import Camera
 from .epipolar import fundamental_matrix
-from .exceptions import UnknownNameError, VisibilityError
+from .exceptions import InvalidInputError, UnknownNameError, VisibilityError
 
 FloatArray = NDArray[np.float64]
 CameraName = Literal["left", "right"]
@@ -49,7 +49,10 @@ class StereoRig:
 
     def __init__(self, left: Camera, right: Camera) -> None:
         if not isinstance(left, Camera) or not isinstance(right, Camera):
-            raise TypeError("StereoRig expects two Camera instances")
+            raise InvalidInputError(
+                f"StereoRig expects two Camera instances, got {type(left).__name__} "
+                f"and {type(right).__name__}"
+            )
         self.left = left
         self.right = right
         # Stacked per-camera data so one vectorised pass serves both cameras.
