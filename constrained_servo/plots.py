@@ -16,6 +16,12 @@ from .simulation import Trace  # noqa: E402
 from .stereo import StereoRig  # noqa: E402
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+# Distinct dashes too: the stacked and constrained laws often superpose exactly.
+STYLES = ("-", "--", "-.", ":")
+
+
+def _style(j: int) -> dict[str, str]:
+    return {"color": COLORS[j % len(COLORS)], "linestyle": STYLES[j % len(STYLES)]}
 
 
 def plot_image_trajectories(traces: Mapping[str, Trace], rig: StereoRig, path: Path) -> Path:
@@ -24,9 +30,8 @@ def plot_image_trajectories(traces: Mapping[str, Trace], rig: StereoRig, path: P
     for c, (ax, cam) in enumerate(zip(axes, (rig.left, rig.right))):
         for j, (name, tr) in enumerate(traces.items()):
             f = tr.features.reshape(len(tr.features), -1, 2, 2)[:, :, c, :]
-            col = COLORS[j % len(COLORS)]
             for i in range(f.shape[1]):
-                ax.plot(f[:, i, 0], f[:, i, 1], color=col, lw=1.2, label=name if i == 0 else None)
+                ax.plot(f[:, i, 0], f[:, i, 1], lw=1.2, label=name if i == 0 else None, **_style(j))
             g = tr.goal_features.reshape(-1, 2, 2)[:, c, :]
             ax.plot(g[:, 0], g[:, 1], "x", color="k", ms=7)
             ax.plot(f[0, :, 0], f[0, :, 1], "o", color="0.4", ms=4)
@@ -46,7 +51,7 @@ def plot_tool_paths(traces: Mapping[str, Trace], path: Path) -> Path:
     ax = fig.add_subplot(projection="3d")
     for j, (name, tr) in enumerate(traces.items()):
         p = tr.tool_position
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=COLORS[j % len(COLORS)], label=name)
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], label=name, **_style(j))
     first = next(iter(traces.values()))
     ax.scatter(*first.tool_position[0], color="0.4", label="start")
     ax.scatter(*first.goal_tool_position, color="k", marker="x", label="goal")
@@ -83,9 +88,8 @@ def plot_errors(traces: Mapping[str, Trace], path: Path) -> Path:
         t = np.arange(len(tr.features)) * tr.dt
         e2 = [rms_pixel_error(f - tr.goal_features) for f in tr.features]
         e3 = np.linalg.norm(tr.points_world - tr.goal_points_world, axis=2).mean(axis=1)
-        col = COLORS[j % len(COLORS)]
-        axes[0].semilogy(t, np.maximum(e2, 1e-6), color=col, label=name)
-        axes[1].semilogy(t, np.maximum(e3, 1e-9), color=col, label=name)
+        axes[0].semilogy(t, np.maximum(e2, 1e-6), label=name, **_style(j))
+        axes[1].semilogy(t, np.maximum(e3, 1e-9), label=name, **_style(j))
     axes[0].set_ylabel("RMS image error [px]")
     axes[1].set_ylabel("mean 3-D point error [m]")
     for ax in axes:
