@@ -56,6 +56,8 @@ def _add_view_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("meshcat")
     g.add_argument("--meshcat", action="store_true", help="animate live in meshcat (loopback)")
     g.add_argument("--html", type=Path, default=None, help="write a static HTML replay here")
+    g.add_argument("--meshcat-url", default=None,
+                   help="connect to a running meshcat-server (loopback), e.g. tcp://127.0.0.1:6000")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(goal_noise=1.0, noise=0.1)
     demo.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder")
     demo.add_argument("--no-html", action="store_true", help="skip the meshcat HTML replay")
+
+    shot = sub.add_parser("screenshot", help="render a replay HTML to a PNG in headless Chromium")
+    shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
+    shot.add_argument("png", type=Path, help="output PNG")
+    shot.add_argument("--width", type=int, default=1280, help="window width [px]")
+    shot.add_argument("--height", type=int, default=800, help="window height [px]")
+    shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
 
     study = sub.add_parser("study", help="run a study (see --help of each)", add_help=False)
     study.add_argument("name", nargs="?", default=None)
@@ -117,11 +126,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.meshcat:
         from .viz import LiveViewer
 
-        viewer = LiveViewer(setup, scenario)
+        viewer = LiveViewer(setup, scenario, zmq_url=args.meshcat_url, dt=args.dt)
         print(f"meshcat: {viewer.url}")
         on_step = viewer.on_step
     try:
         trace = simulate(scenario, controller, args.steps, on_step=on_step)
+        if viewer is not None:
+            viewer.finish()
+            viewer.hold()
     finally:
         if viewer is not None:
             viewer.close()
@@ -199,6 +211,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_screenshot(args: argparse.Namespace) -> int:
+    """``constrained-servo screenshot HTML PNG``: the replay rendered by headless Chromium."""
+    from .viz import screenshot_html
+
+    at = args.at if args.at == "end" else float(args.at)
+    png = screenshot_html(args.html, args.png, width=args.width, height=args.height, at=at)
+    print(f"screenshot written to {png}")
+    return 0
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     """``constrained-servo study NAME ...``: forwards to the study's own parser."""
     from .studies import run_study
@@ -214,6 +236,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_run(args)
         if args.command == "demo":
             return cmd_demo(args)
+        if args.command == "screenshot":
+            return cmd_screenshot(args)
         return cmd_study(args)
     except (ConstrainedServoError, InvalidInputError, ValueError) as e:
         print(f"constrained-servo: error: {e}", file=sys.stderr)

@@ -129,7 +129,8 @@ def build_function(law: Law, layout: Layout) -> ca.Function:
     gain, damping, dt, posture_gain = (cut(p, 1) for _ in range(4))
     lower, upper, vlim, q_rest = (cut(p, n) for _ in range(4))
 
-    rows, min_depth = [], ca.inf
+    rows: list[ca.SX] = []
+    min_depth = ca.SX(ca.inf)
     for i in range(m):
         r = R @ pts[i, :].T
         pw = r + o
@@ -150,7 +151,7 @@ def build_function(law: Law, layout: Layout) -> ca.Function:
     A, b = J.T @ J, J.T @ e
     min_g2 = ca.SX(1.0)
     if law is Law.CONSTRAINED:
-        min_g2 = ca.inf
+        min_g2 = ca.SX(ca.inf)
         for i in range(m):
             g = (s[4 * i : 4 * i + 4].T @ B).T + b0
             g2 = ca.dot(g, g)

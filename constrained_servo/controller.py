@@ -113,14 +113,14 @@ class StereoServoController:
             )
         self.jacobian_mode = jacobian
         self.gain_schedule = gain if isinstance(gain, AdaptiveGain) else None
-        if self.gain_schedule is not None:
-            gain = self.gain_schedule.at_infinity
-        for name, val in (("gain [1/s]", gain), ("dt [s]", dt)):
+        nominal = gain.at_infinity if isinstance(gain, AdaptiveGain) else float(gain)
+        for name, val in (("gain [1/s]", nominal), ("dt [s]", dt)):
             if not np.isfinite(val) or val <= 0:
                 raise InvalidInputError(f"{name} must be finite and positive, got {val}")
         if not np.isfinite(damping) or damping < 0 or not np.isfinite(posture_gain) or posture_gain < 0:
             raise InvalidInputError("damping and posture_gain must be finite and non-negative")
-        self.gain = float(gain)
+        self.gain = nominal
+        """Nominal gain [1/s] (for an adaptive gain, its value for large errors)."""
         self.dt = float(dt)
         self.damping = float(damping)
         self.posture_gain = float(posture_gain)
@@ -217,9 +217,9 @@ class StereoServoController:
         s = fast_vector(s, self._n_features, "s")
         s_goal = fast_vector(s_goal, self._n_features, "s_goal")
         self.kin.update(q)
-        q = self.kin.q
+        q_now = self.kin.q
         if self._compiled is not None:
-            return self._compute_compiled(q, s, s_goal)
+            return self._compute_compiled(q_now, s, s_goal)
         J = self.image_jacobian(s, s_goal)
         e = s - s_goal
         info = None
@@ -230,10 +230,10 @@ class StereoServoController:
             screw = self.closed_form_screw(J, e, s)
             z = None
             if self.q_rest is not None and self.posture_gain > 0.0:
-                z = -self.posture_gain * (q - self.q_rest)
+                z = -self.posture_gain * (q_now - self.q_rest)
             qdot = screw_to_joint_velocity(self.kin.tool_jacobian, screw, self.damping, z)
             qdot, at_limit, _ = limit_joint_velocity(
-                q, qdot, self.dt, self.kin.lower, self.kin.upper, self.kin.velocity_limit
+                q_now, qdot, self.dt, self.kin.lower, self.kin.upper, self.kin.velocity_limit
             )
         if not math.isfinite(np.add.reduce(qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {qdot}")

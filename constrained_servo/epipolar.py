@@ -41,8 +41,8 @@ def fundamental_matrix(left: Camera, right: Camera) -> FloatArray:
     Raises:
         DegenerateRigError: if both cameras share a centre (F undefined).
     """
-    baseline = np.linalg.norm(right.center - left.center)
-    scale = max(np.linalg.norm(left.center), np.linalg.norm(right.center), 1.0)
+    baseline = float(np.linalg.norm(right.center - left.center))
+    scale = max(float(np.linalg.norm(left.center)), float(np.linalg.norm(right.center)), 1.0)
     if baseline < 1e-9 * scale:
         raise DegenerateRigError(
             "the two cameras have the same centre (baseline "

@@ -66,7 +66,8 @@ def stacked_screw(J: ArrayLike, error: ArrayLike, gain: float) -> FloatArray:
         The screw (v [m/s], w [rad/s]), world-aligned at the tool origin.
     """
     J, e, g = _check(J, error, gain)
-    return -g * (np.linalg.pinv(J) @ e)
+    screw: FloatArray = -g * (np.linalg.pinv(J) @ e)
+    return screw
 
 
 def monocular_screw(J_c: ArrayLike, error_c: ArrayLike, gain: float) -> FloatArray:

@@ -8,12 +8,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from .metrics import rms_pixel_error  # noqa: E402
-from .simulation import Trace  # noqa: E402
-from .stereo import StereoRig  # noqa: E402
+from .metrics import rms_pixel_error
+from .simulation import Trace
+from .stereo import StereoRig
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 # Distinct dashes too: the stacked and constrained laws often superpose exactly.

@@ -7,14 +7,14 @@ URDFs and meshes under its install prefix, with no Python module), found through
 
 from __future__ import annotations
 
-import importlib.metadata as metadata
-import tomllib
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
+import tomllib
 from numpy.typing import NDArray
 
 from ._checks import as_array
@@ -73,7 +73,7 @@ def find_distribution_file(distribution: str, relative: str) -> tuple[Path, Path
         ) from e
     for f in dist.files or ():
         if str(f).replace("\\", "/").endswith(relative):
-            path = Path(dist.locate_file(f)).resolve()
+            path = Path(str(dist.locate_file(f))).resolve()
             if path.is_file():
                 root = Path(str(path)[: -len(relative)])
                 return path, root

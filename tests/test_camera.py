@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pinocchio as pin
 import pytest
+from jacobian_check import assert_jacobian
 
 from constrained_servo import Camera, CameraError, VisibilityError, look_at
-from jacobian_check import assert_jacobian
 
 
 def _camera(rng):

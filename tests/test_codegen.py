@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import goal_features
 
 from constrained_servo import (
     DegenerateRigError,
@@ -12,7 +13,6 @@ from constrained_servo import (
     make_controller,
 )
 from constrained_servo.codegen import find_compiler
-from conftest import goal_features
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (apt-get install gcc)")
 

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from conftest import goal_features
 
 from constrained_servo import (
     KinematicState,
@@ -12,7 +13,6 @@ from constrained_servo import (
     make_controller,
     simulate,
 )
-from conftest import goal_features
 
 CLOSED = ["left", "right", "stereo", "constrained"]
 

@@ -1,6 +1,8 @@
 import cv2
 import numpy as np
 import pytest
+from conftest import random_points, random_rig
+from jacobian_check import assert_jacobian
 
 from constrained_servo import (
     Camera,
@@ -13,8 +15,6 @@ from constrained_servo import (
     fundamental_matrix,
     look_at,
 )
-from conftest import random_points, random_rig
-from jacobian_check import assert_jacobian
 
 
 def _features(rig, m, rng):

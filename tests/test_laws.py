@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from conftest import random_points, random_rig
 
 from constrained_servo import (
     AdaptiveGain,
@@ -15,7 +16,6 @@ from constrained_servo.fast_laws import (
     screw_from_normal_matrix,
     stacked_normal_matrix,
 )
-from conftest import random_points, random_rig
 
 
 def _real(rng, m=4):

@@ -1,8 +1,10 @@
+import os
+
 import numpy as np
 import pytest
 
 from constrained_servo import RobotConfigError, RobotDataNotFoundError, available_robots, load_robot
-from constrained_servo.robot import find_distribution_file
+from constrained_servo.robot import find_distribution_file, robot_file
 
 
 def test_shipped_robots():
@@ -31,7 +33,7 @@ def test_visual_model_meshes_resolve(panda):
         path = getattr(g, "meshPath", "")
         if path:
             assert not path.startswith("package://")
-            assert __import__("os").path.isfile(path), path
+            assert os.path.isfile(path), path
 
 
 def test_start_and_goal_visible(setup):
@@ -49,7 +51,7 @@ def test_unknown_robot_lists_choices():
 
 
 def test_unknown_frame_and_joint(tmp_path):
-    text = (load_robot("panda").raw and open(__import__("constrained_servo").robot.robot_file("panda")).read())
+    text = robot_file("panda").read_text()
     (tmp_path / "a.toml").write_text(text.replace('tool_frame = "panda_hand_tcp"', 'tool_frame = "nope"'))
     with pytest.raises(RobotConfigError, match="unknown tool frame 'nope'"):
         load_robot(tmp_path / "a.toml")

@@ -1,10 +1,10 @@
 import numpy as np
 import pinocchio as pin
 import pytest
-
-from constrained_servo import VisibilityError, camera_rows
 from conftest import random_points, random_rig
 from jacobian_check import assert_jacobian
+
+from constrained_servo import VisibilityError, camera_rows
 
 
 def test_feature_layout(rng):
