@@ -43,8 +43,6 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AdaptiveGain",
-    "PoseEstimationError",
-    "estimate_tool_pose_monocular",
     "BackendNotInstalledError",
     "Camera",
     "CameraError",
@@ -56,6 +54,7 @@ __all__ = [
     "KinematicState",
     "Law",
     "NonFiniteError",
+    "PoseEstimationError",
     "Projection",
     "RobotConfigError",
     "RobotDataNotFoundError",
@@ -77,6 +76,7 @@ __all__ = [
     "epipolar_projector",
     "epipolar_residual",
     "estimate_tool_pose",
+    "estimate_tool_pose_monocular",
     "fit_rigid_transform",
     "fundamental_matrix",
     "limit_joint_velocity",

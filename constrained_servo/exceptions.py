@@ -63,6 +63,10 @@ class BackendNotInstalledError(ConstrainedServoError, ImportError):
     """An optional backend was requested but its package is not installed."""
 
 
+class ViewerError(ConstrainedServoError, RuntimeError):
+    """A viewer failed: the meshcat server did not start or a headless browser did not render."""
+
+
 class SolverError(ConstrainedServoError, RuntimeError):
     """A numerical solver failed or reported an infeasible problem."""
 

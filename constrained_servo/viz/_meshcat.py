@@ -140,7 +140,7 @@ class RecordingWindow:
     # ViewerWindow API used by meshcat.Visualizer / pinocchio, unused offline.
     def get_image(self) -> None:  # pragma: no cover
         """Not available offline."""
-        return None
+        return
 
 
 def scene_html(window: RecordingWindow, title: str, overlay_html: str = "") -> str:
@@ -149,7 +149,7 @@ def scene_html(window: RecordingWindow, title: str, overlay_html: str = "") -> s
     Args:
         window: The recorded scene.
         title: Page title.
-        overlay_html: HTML placed over the 3D view (e.g. a legend), top left.
+        overlay_html: HTML placed over the 3D view (e.g. a legend), bottom left.
     """
     js = viewer_js_path().read_text(encoding="utf-8")
     payload = ",\n".join(
@@ -163,7 +163,7 @@ def scene_html(window: RecordingWindow, title: str, overlay_html: str = "") -> s
 <style>
 body {{ margin: 0; }}
 #meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
-#cs-overlay {{ position: absolute; left: 8px; top: 8px; z-index: 10; pointer-events: none;
+#cs-overlay {{ position: absolute; left: 8px; bottom: 8px; z-index: 10; pointer-events: none;
   font: 14px/1.35 sans-serif; color: #111; background: rgba(255,255,255,0.85);
   padding: 6px 10px; border-radius: 4px; }}
 #cs-overlay .sw {{ display: inline-block; width: 14px; height: 14px; margin-right: 6px;
@@ -187,6 +187,13 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
     var bytes = new Uint8Array(bin.length);
     for (var j = 0; j < bin.length; j++) bytes[j] = bin.charCodeAt(j);
     viewer.handle_command_bytearray(bytes);
+  }}
+  // replay.html#t=SECONDS or #t=end: show that instant of the animation, paused.
+  var m = /[#&]t=([0-9.]+|end)/.exec(window.location.hash);
+  var a = viewer.animator;
+  if (m && a && a.actions.length > 0) {{
+    a.pause();
+    a.seek(m[1] === "end" ? a.duration : parseFloat(m[1]));
   }}
 }})();
 </script>

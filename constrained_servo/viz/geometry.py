@@ -117,3 +117,32 @@ def epipolar_lines(F: ArrayLike, left_px: ArrayLike, right_px: ArrayLike) -> tup
     sl = np.append(np.asarray(left_px, dtype=np.float64).reshape(2), 1.0)
     sr = np.append(np.asarray(right_px, dtype=np.float64).reshape(2), 1.0)
     return Fm @ sr, Fm.T @ sl
+
+
+def view_pixels(
+    eye: ArrayLike,
+    target: ArrayLike,
+    points_world: ArrayLike,
+    width: int,
+    height: int,
+    fov_deg: float,
+    up: ArrayLike = (0.0, 0.0, 1.0),
+) -> FloatArray:
+    """Pixels (n, 2) [px] of world points in a look-at perspective view (three.js convention).
+
+    The view looks from ``eye`` [m] at ``target`` [m] with ``up`` up and a vertical field of
+    view ``fov_deg`` [deg]; (0, 0) is the top-left corner. Points behind the eye get NaN.
+    """
+    e = np.asarray(eye, dtype=np.float64)
+    f = np.asarray(target, dtype=np.float64) - e
+    f /= np.linalg.norm(f)
+    r = np.cross(f, np.asarray(up, dtype=np.float64))
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3) - e
+    x, y, z = p @ r, p @ u, p @ f
+    focal = 0.5 * height / np.tan(0.5 * np.radians(fov_deg))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = np.column_stack([0.5 * width + focal * x / z, 0.5 * height - focal * y / z])
+    px[z <= 1e-9] = np.nan
+    return px

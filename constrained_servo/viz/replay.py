@@ -5,8 +5,10 @@ from __future__ import annotations
 import html
 from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError
 from ..robot import RobotSetup
@@ -16,6 +18,21 @@ from .scene import GOAL_COLOR, SceneBuilder, css_color, law_colors
 
 #: Default frame rate of the replay animation [1/s]; runs are subsampled to about this.
 REPLAY_FPS = 25.0
+
+
+class Replay(NamedTuple):
+    """A recorded replay scene and what is needed to check its rendering."""
+
+    window: RecordingWindow
+    """The recorded meshcat scene."""
+    legend: str
+    """The legend overlay's HTML."""
+    eye: NDArray[np.float64]
+    """Position of the default view [m], world."""
+    target: NDArray[np.float64]
+    """Point the default view looks at [m], world."""
+    robot_law: str
+    """The law whose run moves the robot."""
 
 
 def primary_law(traces: Mapping[str, Trace]) -> str:
@@ -32,7 +49,7 @@ def frame_indices(n_samples: int, dt: float, fps: float = REPLAY_FPS) -> tuple[n
     """
     if n_samples < 1 or not dt > 0 or not fps > 0:
         raise InvalidInputError(f"need n_samples >= 1, dt > 0, fps > 0; got {n_samples}, {dt}, {fps}")
-    stride = max(1, int(round(1.0 / (dt * fps))))
+    stride = max(1, round(1.0 / (dt * fps)))
     idx = np.arange(0, n_samples, stride)
     if idx[-1] != n_samples - 1:
         idx = np.append(idx, n_samples - 1)
@@ -61,20 +78,24 @@ def build_replay(
     traces: Mapping[str, Trace],
     image_depth: float = 0.3,
     fps: float = REPLAY_FPS,
-    robot: bool = True,
-) -> tuple[RecordingWindow, str]:
-    """Record the replay scene in memory.
+    meshes: str | None = "compact",
+) -> Replay:
+    """Record the replay scene in memory (arguments as :func:`write_replay_html`).
 
-    Returns:
-        (window, legend): the recorded scene and its legend's HTML.
+    Args:
+        setup: The robot setup the traces were recorded with.
+        traces: Runs by law name.
+        image_depth: Distance of the drawn image planes from the optical centres [m].
+        fps: Replay frame rate [1/s].
+        meshes: Robot mesh embedding (``"compact"``, ``"dae"``), or None for no robot.
     """
     law = primary_law(traces)
     window = RecordingWindow()
     vis = meshcat.Visualizer(window=window)
     scene = SceneBuilder(vis, setup, image_depth=image_depth)
     colors = law_colors(list(traces))
-    if robot:
-        scene.add_robot()
+    if meshes is not None:
+        scene.add_robot(meshes)
     scene.add_cameras()
     first = next(iter(traces.values()))
     scene.add_goal(first.goal_points_world, first.goal_features)
@@ -82,7 +103,8 @@ def build_replay(
         scene.add_law(name, colors[name], tr.points_world, tr.tool_position, tr.features)
     main = traces[law]
     scene.set_transforms(scene.robot_transforms(main.q[0]))
-    scene.set_view()
+    eye, target = scene.set_view()
+    scene.set_background()
     scene.hide_grid()
 
     n = max(len(tr.q) for tr in traces.values())
@@ -97,7 +119,7 @@ def build_replay(
             for path, T in transforms.items():
                 fv[path].set_transform(T)
     vis.set_animation(anim, play=True, repetitions=1)
-    return window, legend_html(traces, colors, law)
+    return Replay(window, legend_html(traces, colors, law), eye, target, law)
 
 
 def write_replay_html(
@@ -106,6 +128,7 @@ def write_replay_html(
     path: str | Path,
     image_depth: float = 0.3,
     fps: float = REPLAY_FPS,
+    meshes: str = "compact",
 ) -> Path:
     """Write one or more recorded runs as a self-contained animated HTML page.
 
@@ -119,12 +142,15 @@ def write_replay_html(
         path: Output ``.html`` file (folders are created).
         image_depth: Distance of the drawn image planes from the optical centres [m].
         fps: Replay frame rate [1/s] (runs are subsampled, real-time playback).
+        meshes: Robot mesh embedding, ``"compact"`` or ``"dae"`` (see
+            :meth:`SceneBuilder.add_robot`).
 
     Returns:
         The written path.
     """
-    window, legend = build_replay(setup, traces, image_depth=image_depth, fps=fps)
+    replay = build_replay(setup, traces, image_depth=image_depth, fps=fps, meshes=meshes)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(scene_html(window, f"constrained_servo: {setup.name}", legend), encoding="utf-8")
+    page = scene_html(replay.window, f"constrained_servo: {setup.name}", replay.legend)
+    out.write_text(page, encoding="utf-8")
     return out

@@ -1,6 +1,7 @@
 """The meshcat scene: robot, stereo rig as frusta, control points, paths, image-plane views.
 
-Node layout (under meshcat's ``/meshcat``)::
+Node layout (under meshcat's ``/meshcat``; the root ``constrained_servo`` is the world frame
+shifted by minus the view target, see :meth:`SceneBuilder.set_view`)::
 
     constrained_servo/robot/visuals/<geometry>     robot meshes (one law drives them)
     constrained_servo/cameras/<cam>                world_T_camera; children in the optical frame
@@ -48,6 +49,14 @@ EXTRA_COLORS = (0x8C564B, 0xE377C2, 0x17BECF, 0xBCBD22, 0x7F7F7F)
 GOAL_COLOR = 0x111111
 CAMERA_COLORS: dict[str, int] = {"left": 0x0B3D91, "right": 0x7A1F9E}
 IMAGE_PLANE_COLOR = 0xF4F4F0
+#: Vertical field of view of meshcat's default view camera [deg].
+VIEW_FOV_DEG = 75.0
+#: Default view direction from the target: (toward the rig, sideways, up), normalised.
+VIEW_DIRECTION = (0.8, 1.0, 0.5)
+BACKGROUND_TOP = (0.80, 0.84, 0.90)
+BACKGROUND_BOTTOM = (0.42, 0.47, 0.56)
+#: How robot meshes are embedded, see :meth:`SceneBuilder.add_robot`.
+MESH_MODES = ("compact", "dae")
 
 
 def camera_path(camera: str) -> str:
@@ -83,6 +92,21 @@ def _points(p: ArrayLike) -> mg.PointsGeometry:
     return mg.PointsGeometry(np.asarray(p, dtype=np.float32).reshape(-1, 3).T)
 
 
+def _triangle_mesh(obj: pin.GeometryObject) -> mg.TriangularMeshGeometry | None:
+    """The triangles of a geometry object's loaded mesh (coal BVH), or None if it has none."""
+    geom = obj.geometry
+    if not hasattr(geom, "tri_indices") or not hasattr(geom, "vertices"):
+        return None
+    vertices = np.asarray(geom.vertices(), dtype=np.float32)
+    faces = np.array(
+        [[t[0], t[1], t[2]] for t in (geom.tri_indices(i) for i in range(geom.num_tris))],
+        dtype=np.uint32,
+    )
+    if len(vertices) == 0 or len(faces) == 0:
+        return None
+    return mg.TriangularMeshGeometry(vertices, faces)
+
+
 def _translation(p: ArrayLike) -> FloatArray:
     return np.asarray(mtf.translation_matrix(np.asarray(p, dtype=np.float64)), dtype=np.float64)
 
@@ -115,6 +139,7 @@ class SceneBuilder:
         # Image markers sit slightly in front of the plane so they are not hidden by it.
         self._mark_depth = self.image_depth * 0.995
         self._line_depth = self.image_depth * 0.997
+        self.view: tuple[FloatArray, FloatArray] | None = None
 
     @property
     def cameras(self) -> dict[str, Camera]:
@@ -122,14 +147,34 @@ class SceneBuilder:
         return {name: self.setup.rig.camera(name) for name in CAMERA_NAMES}
 
     # -- robot ------------------------------------------------------------------------
-    def add_robot(self, visual_model: pin.GeometryModel | None = None) -> None:
-        """Load the robot's visual meshes under :data:`ROBOT` (via pinocchio's MeshcatVisualizer)."""
-        from pinocchio.visualize import MeshcatVisualizer
+    def add_robot(self, meshes: str = "compact", visual_model: pin.GeometryModel | None = None) -> None:
+        """Load the robot's visual meshes under :data:`ROBOT`.
 
+        Args:
+            meshes: ``"compact"``: the visual meshes as binary triangle lists (small file, fast
+                to load, one colour per link); ``"dae"``: the original Collada files through
+                pinocchio's MeshcatVisualizer (their own colours; about 5x larger and slower).
+            visual_model: The visual geometry; default ``setup.load_visual_model()``.
+        """
+        if meshes not in MESH_MODES:
+            raise InvalidInputError(f"unknown meshes {meshes!r}; valid choices: {', '.join(MESH_MODES)}")
         visual = self.setup.load_visual_model() if visual_model is None else visual_model
-        viz = MeshcatVisualizer(self.setup.model, None, visual)
-        viz.initViewer(viewer=self.vis)
-        viz.loadViewerModel(rootNodeName=ROBOT)
+        if meshes == "dae":
+            from pinocchio.visualize import MeshcatVisualizer
+
+            viz = MeshcatVisualizer(self.setup.model, None, visual)
+            viz.initViewer(viewer=self.vis)
+            viz.loadViewerModel(rootNodeName=ROBOT)
+        else:
+            for obj in visual.geometryObjects:
+                mesh = _triangle_mesh(obj)
+                if mesh is None:
+                    continue
+                rgba = np.clip(np.asarray(obj.meshColor, dtype=np.float64), 0.0, 1.0)
+                color = int(rgba[0] * 255) << 16 | int(rgba[1] * 255) << 8 | int(rgba[2] * 255)
+                self.vis[f"{ROBOT}/visuals/{obj.name}"].set_object(
+                    mesh, mg.MeshPhongMaterial(color=color, shininess=30.0)
+                )
         self._visual = visual
         self._visual_data = pin.GeometryData(visual)
 
@@ -217,7 +262,7 @@ class SceneBuilder:
         tool_position: ArrayLike,
         features: ArrayLike,
     ) -> None:
-        """Static paths of one run plus its (movable) current markers.
+        """Static paths of one run plus its current markers, placed at the run's start.
 
         Args:
             law: Law name (node name).
@@ -227,25 +272,55 @@ class SceneBuilder:
             features: (n, 4m) features over time [px].
         """
         pw = np.asarray(points_world, dtype=np.float64)
+        self.add_law_markers(law, color, pw.shape[1])
+        self.draw_law_paths(law, color, pw, tool_position, features)
+        self.set_transforms(self.law_transforms(law, pw[0], np.asarray(features)[0]))
+
+    def add_law_markers(self, law: str, color: int, m: int) -> None:
+        """Spheres for the current control points of a law, in 3D and on both image planes."""
+        sphere = mg.Sphere(self.marker_radius)
+        node = self.vis[law_path(law)]
+        for i in range(m):
+            node[f"points/{i}"].set_object(sphere, mg.MeshLambertMaterial(color=color))
+        for name, cam in self.cameras.items():
+            inode = self.vis[image_law_path(name, law)]
+            r = self._image_marker_radius(cam)
+            for i in range(m):
+                inode[f"points/{i}"].set_object(mg.Sphere(r), mg.MeshBasicMaterial(color=color))
+
+    def draw_law_paths(
+        self,
+        law: str,
+        color: int,
+        points_world: ArrayLike,
+        tool_position: ArrayLike,
+        features: ArrayLike,
+    ) -> None:
+        """(Re)draw a law's tool and point paths in 3D and its image trajectories.
+
+        Args:
+            law: Law name (node name).
+            color: 0xRRGGBB.
+            points_world: (n, m, 3) control points over time [m], n >= 2.
+            tool_position: (n, 3) tool origin over time [m].
+            features: (n, 4m) features over time [px].
+        """
+        pw = np.asarray(points_world, dtype=np.float64)
         n, m = pw.shape[:2]
+        if n < 2:
+            return
         s = np.asarray(features, dtype=np.float64).reshape(n, m, 2, 2)
         line = mg.LineBasicMaterial(color=color)
         node = self.vis[law_path(law)]
         node["tool_path"].set_object(mg.Line(_points(tool_position), line))
         segs = np.concatenate([geo.polyline_segments(pw[:, i]) for i in range(m)])
         node["point_paths"].set_object(mg.LineSegments(_points(segs), line))
-        sphere = mg.Sphere(self.marker_radius)
-        for i in range(m):
-            node[f"points/{i}"].set_object(sphere, mg.MeshLambertMaterial(color=color))
         for c, (name, cam) in enumerate(self.cameras.items()):
-            inode = self.vis[image_law_path(name, law)]
             traj = [geo.back_project(cam, s[:, i, c], self._line_depth) for i in range(m)]
             segs = np.concatenate([geo.polyline_segments(t) for t in traj])
-            inode["trajectory"].set_object(mg.LineSegments(_points(segs), line))
-            r = self._image_marker_radius(cam)
-            for i in range(m):
-                inode[f"points/{i}"].set_object(mg.Sphere(r), mg.MeshBasicMaterial(color=color))
-        self.set_transforms(self.law_transforms(law, pw[0], s[0].reshape(-1)))
+            self.vis[image_law_path(name, law)]["trajectory"].set_object(
+                mg.LineSegments(_points(segs), line)
+            )
 
     def _image_marker_radius(self, cam: Camera) -> float:
         """About 4 px on the image plane [m]."""
@@ -270,30 +345,62 @@ class SceneBuilder:
             self.vis[path].set_transform(T)
 
     # -- view -------------------------------------------------------------------------
-    def set_view(self, target: ArrayLike | None = None, eye: ArrayLike | None = None) -> None:
+    def set_view(
+        self, target: ArrayLike | None = None, eye: ArrayLike | None = None
+    ) -> tuple[FloatArray, FloatArray]:
         """Place meshcat's orbit camera at ``eye`` [m] looking at ``target`` [m] (world).
 
-        Defaults: between the robot base and the rig, from the side, so that the robot, both
-        frusta and their image planes are in view.
+        Defaults frame the robot (at the start configuration), both frusta and their image
+        planes: the target is the centre of their bounding box, the eye is beside and above
+        the rig, far enough for the bounding sphere to fit the view.
+
+        Returns:
+            (eye, target) [m], world. meshcat's view camera has a vertical field of view of
+            :data:`VIEW_FOV_DEG` and world z up.
         """
-        cams = list(self.cameras.values())
-        rig_center = np.mean([c.center for c in cams], axis=0)
-        if target is None:
-            target = 0.5 * rig_center + 0.5 * np.array([0.25, 0.0, 0.45])
-        t = np.asarray(target, dtype=np.float64)
+        pts = self._framing_points()
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        t = 0.5 * (lo + hi) if target is None else np.asarray(target, dtype=np.float64)
         if eye is None:
-            forward = rig_center - np.array([0.0, 0.0, rig_center[2]])
+            rig = np.mean([c.center for c in self.cameras.values()], axis=0)
+            forward = np.array([rig[0], rig[1], 0.0])
+            forward /= max(float(np.linalg.norm(forward)), 1e-9)
             side = np.cross([0.0, 0.0, 1.0], forward)
-            side /= max(np.linalg.norm(side), 1e-9)
-            eye = t + 1.9 * side + np.array([0.35, 0.0, 0.55])
+            direction = VIEW_DIRECTION[0] * forward + VIEW_DIRECTION[1] * side
+            direction = direction + np.array([0.0, 0.0, VIEW_DIRECTION[2]])
+            direction /= np.linalg.norm(direction)
+            radius = float(np.linalg.norm(pts - t, axis=1).max())
+            distance = 0.8 * radius / np.sin(np.radians(0.5 * VIEW_FOV_DEG))
+            eye = t + distance * direction
         e = np.asarray(eye, dtype=np.float64) - t
-        self.vis["/Cameras/default"].set_transform(_translation(t))
+        # meshcat 0.3's orbit controls always look at the scene origin, so the scene root is
+        # shifted by -target instead of moving the orbit target.
+        self.vis[ROOT].set_transform(_translation(-t))
         # meshcat's camera node is rotated +90 deg about x (three.js is y-up): world (x, y, z)
         # is (x, z, -y) in the camera's parent frame.
         self.vis["/Cameras/default/rotated/<object>"].set_property(
             "position", [float(e[0]), float(e[2]), float(-e[1])]
         )
+        self.view = (t + e, t)
+        return t + e, t
+
+    def _framing_points(self) -> FloatArray:
+        """World points the default view must show [m]: robot links, camera frusta."""
+        self.kin.update(self.setup.q_start)
+        pts = [self.kin.data.oMi[j].translation.copy() for j in range(self.setup.model.njoints)]
+        pts.append(self.kin.tool_position.copy())
+        for cam in self.cameras.values():
+            pts.extend(geo.to_world(cam, geo.frustum_segments(cam, self.image_depth)))
+        return np.array(pts)
+
+    def set_background(
+        self, top: Sequence[float] = BACKGROUND_TOP, bottom: Sequence[float] = BACKGROUND_BOTTOM
+    ) -> None:
+        """Background gradient, RGB in [0, 1] (the robot's light grey must stand out)."""
+        self.vis["/Background"].set_property("top_color", [float(x) for x in top])
+        self.vis["/Background"].set_property("bottom_color", [float(x) for x in bottom])
 
     def hide_grid(self) -> None:
-        """Hide meshcat's default ground grid (keeps the screenshot uncluttered)."""
+        """Hide meshcat's default grid and axes (they sit at the view target, not the world origin)."""
         self.vis["/Grid"].set_property("visible", False)
+        self.vis["/Axes"].set_property("visible", False)
