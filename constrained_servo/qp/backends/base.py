@@ -1,0 +1,93 @@
+"""The interface every QP backend implements, and the registry the backends join."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ...exceptions import InfeasibleProblemError, SolverError
+from ..problem import QPProblem
+
+FloatArray = NDArray[np.float64]
+
+#: Stand-in for an infinite bound, understood by every backend.
+INFINITY = 1e30
+
+
+class QPSolution(NamedTuple):
+    """What a backend returns."""
+
+    x: FloatArray
+    """(n,) the minimiser."""
+    status: str
+    """The solver's status word."""
+    iterations: int
+    """Solver iterations (0 when the solver does not say)."""
+
+
+class QPBackend(ABC):
+    """A QP solver behind one interface: :meth:`solve` one :class:`QPProblem` at a time.
+
+    Persistent backends keep their solver object between calls (set up once per problem
+    structure, then updated and warm-started); a new structure triggers a new setup.
+
+    Args:
+        solver: Sub-solver or plugin name (``qpsolvers:SOLVER``, ``casadi:PLUGIN``).
+        settings: Solver settings passed through, on top of accurate defaults.
+    """
+
+    name: ClassVar[str]
+    default_solver: ClassVar[str | None] = None
+
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
+        self.solver = solver or self.default_solver
+        self.settings = dict(settings or {})
+
+    @property
+    def spec(self) -> str:
+        """The backend's full name, e.g. ``casadi:qpoases``."""
+        return self.name if self.solver is None else f"{self.name}:{self.solver}"
+
+    @abstractmethod
+    def solve(self, problem: QPProblem) -> QPSolution:
+        """Solve ``problem``.
+
+        Raises:
+            InfeasibleProblemError: the solver proved the problem infeasible.
+            SolverError: any other failure (iteration limit, numerical trouble).
+        """
+
+    def reset(self) -> None:
+        """Forget persistent state (warm start, factorisations)."""
+
+    @classmethod
+    def variants(cls) -> list[str]:
+        """Full specs of this backend usable here (empty if its package is missing)."""
+        return [cls.name]
+
+    def _fail(self, status: str, infeasible: bool) -> SolverError:
+        kind = InfeasibleProblemError if infeasible else SolverError
+        return kind(f"QP backend {self.spec!r} failed: {status}")
+
+
+_REGISTRY: dict[str, type[QPBackend]] = {}
+
+
+def register(cls: type[QPBackend]) -> type[QPBackend]:
+    """Class decorator: make a backend available under ``cls.name``."""
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def registry() -> Mapping[str, type[QPBackend]]:
+    """Registered backends by name."""
+    return _REGISTRY
+
+
+def looks_infeasible(status: object) -> bool:
+    """Whether a solver's status text says 'infeasible'."""
+    return "infeasib" in str(status).lower()

@@ -1,0 +1,121 @@
+"""CasADi's conic interface: one ``casadi.conic`` function per problem structure.
+
+Plugin osqp by default; qpoases (and the other conic plugins of the installed CasADi
+build) on request. Warm-started from the previous primal and dual solution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ...exceptions import BackendNotInstalledError, SolverError
+from ..problem import QPProblem
+from .base import INFINITY, QPBackend, QPSolution, looks_infeasible, register
+
+#: Conic plugins worth offering for a small dense QP, in order of preference.
+PLUGINS = ("osqp", "qpoases", "proxqp", "daqp", "qrqp", "highs", "hpipm")
+
+DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000,
+                      "polishing": False}, "warm_start_primal": True, "warm_start_dual": True},
+    "qpoases": {"printLevel": "none", "sparse": False, "schur": False},
+    "proxqp": {"proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0}},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "hpipm": {"hpipm": {"tol_stat": 1e-10, "tol_eq": 1e-10, "tol_ineq": 1e-10, "tol_comp": 1e-10}},
+}
+
+
+def _casadi() -> Any:
+    try:
+        import casadi
+    except ImportError as e:
+        raise BackendNotInstalledError(
+            "QP backend 'casadi' needs the casadi package: pip install casadi"
+        ) from e
+    return casadi
+
+
+@register
+class CasadiBackend(QPBackend):
+    """Backend ``casadi[:PLUGIN]`` (default plugin osqp)."""
+
+    name = "casadi"
+    default_solver = "osqp"
+
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
+        super().__init__(solver, settings)
+        self._ca = _casadi()
+        if not self._has(self.solver):
+            have = [p for p in PLUGINS if self._has(p)]
+            raise BackendNotInstalledError(
+                f"CasADi conic plugin {self.solver!r} is not available in this CasADi build "
+                f"(available: {', '.join(have)}); pip install casadi ships osqp and qpoases"
+            )
+        self._opts = {**DEFAULT_OPTIONS.get(self.solver, {}), "error_on_fail": False, **self.settings}
+        self.reset()
+
+    def _has(self, plugin: str | None) -> bool:
+        try:
+            return bool(self._ca.has_conic(str(plugin)))
+        except RuntimeError:
+            return False
+
+    @classmethod
+    def variants(cls) -> list[str]:
+        try:
+            ca = _casadi()
+        except BackendNotInstalledError:
+            return []
+        return [f"{cls.name}:{p}" for p in ("osqp", "qpoases") if ca.has_conic(p)]
+
+    def reset(self) -> None:
+        self._fn: Any = None
+        self._structure: tuple[int, int, int, bool] | None = None
+        self._warm: dict[str, Any] = {}
+
+    def _setup(self, problem: QPProblem) -> None:
+        ca = self._ca
+        n, k, p, boxed = problem.structure
+        rows = k + p
+        sp = {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(rows, n)}
+        try:
+            self._fn = ca.conic("servo_qp", self.solver, sp, self._opts)
+        except RuntimeError as e:
+            raise SolverError(f"QP backend {self.spec!r}: CasADi setup failed: {e}") from e
+        self._C = np.zeros((rows, n))
+        self._lc = np.full(rows, -INFINITY)
+        self._uc = np.full(rows, INFINITY)
+        self._lx = np.full(n, -INFINITY)
+        self._ux = np.full(n, INFINITY)
+        self._structure = problem.structure
+        self._warm = {}
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        if self._structure != problem.structure:
+            self._setup(problem)
+        n, k, p, boxed = problem.structure
+        if k:
+            self._C[:k] = problem.G
+            self._uc[:k] = problem.h
+        if p:
+            self._C[k:] = problem.A
+            self._lc[k:] = self._uc[k:] = problem.b
+        if boxed:
+            self._lx[:], self._ux[:] = problem.lb, problem.ub
+        try:
+            r = self._fn(h=problem.P, g=problem.q, a=self._C, lba=self._lc, uba=self._uc,
+                         lbx=self._lx, ubx=self._ux, **self._warm)
+        except RuntimeError as e:
+            self._warm = {}
+            raise SolverError(f"QP backend {self.spec!r} raised: {e}") from e
+        stats = self._fn.stats()
+        if not stats.get("success", False):
+            self._warm = {}
+            status = stats.get("return_status", "unknown")
+            raise self._fail(str(status), looks_infeasible(status))
+        x = np.asarray(r["x"], dtype=float).reshape(-1)
+        self._warm = {"x0": r["x"], "lam_x0": r["lam_x"], "lam_a0": r["lam_a"]}
+        return QPSolution(x, str(stats.get("return_status", "solved")), int(stats.get("iter_count", 0) or 0))

@@ -1,0 +1,80 @@
+"""ProxSuite's dense ProxQP directly: one solver object, updated each cycle.
+
+Not warm-started from the previous result: with proxsuite 0.8 that stops early and
+loses about 1e-5 relative accuracy on the screw, and it crashes before a first solve.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ...exceptions import BackendNotInstalledError
+from ..problem import QPProblem
+from .base import QPBackend, QPSolution, register
+
+DEFAULT_SETTINGS: dict[str, Any] = {"eps_abs": 1e-10, "eps_rel": 1e-10, "verbose": False}
+
+
+def _proxsuite() -> Any:
+    try:
+        import proxsuite
+    except ImportError as e:
+        raise BackendNotInstalledError(
+            "QP backend 'proxsuite' needs the proxsuite package: pip install proxsuite"
+        ) from e
+    return proxsuite
+
+
+@register
+class ProxsuiteBackend(QPBackend):
+    """Backend ``proxsuite``: ``proxsuite.proxqp.dense.QP`` kept between cycles."""
+
+    name = "proxsuite"
+
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
+        super().__init__(solver, settings)
+        self._px = _proxsuite()
+        self._settings = {**DEFAULT_SETTINGS, **self.settings}
+        self.reset()
+
+    @classmethod
+    def variants(cls) -> list[str]:
+        try:
+            _proxsuite()
+        except BackendNotInstalledError:
+            return []
+        return [cls.name]
+
+    def reset(self) -> None:
+        self._qp: Any = None
+        self._structure: tuple[int, int, int, bool] | None = None
+
+    def _args(self, problem: QPProblem) -> tuple[Any, ...]:
+        n, k, p, boxed = problem.structure
+        G, h = (problem.G, problem.h) if k else (None, None)
+        lo = None if not k else self._lo
+        A, b = (problem.A, problem.b) if p else (None, None)
+        return (problem.P, problem.q, A, b, G, lo, h, problem.lb, problem.ub)
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        px = self._px.proxqp
+        n, k, p, boxed = problem.structure
+        if self._structure != problem.structure:
+            self._lo = np.full(k, -1e20)
+            self._qp = px.dense.QP(n, p, k, boxed)
+            for key, val in self._settings.items():
+                setattr(self._qp.settings, key, val)
+            self._qp.init(*self._args(problem))
+            self._structure = problem.structure
+        else:
+            self._qp.update(*self._args(problem), update_preconditioner=False)
+        self._qp.solve()
+        res = self._qp.results
+        status = res.info.status
+        if status != px.QPSolverOutput.PROXQP_SOLVED:
+            self.reset()
+            raise self._fail(str(status), status == px.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE)
+        return QPSolution(np.array(res.x), "solved", int(res.info.iter))

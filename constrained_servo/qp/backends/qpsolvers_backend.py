@@ -1,0 +1,91 @@
+"""qpsolvers: any installed solver through one call (converts the problem every call)."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ...exceptions import BackendNotInstalledError, SolverError, UnknownNameError
+from ..problem import QPProblem
+from .base import QPBackend, QPSolution, looks_infeasible, register
+
+#: Accurate defaults per solver (the control law needs about 1e-9 on the screw).
+DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
+    "osqp": {"eps_abs": 1e-13, "eps_rel": 1e-10, "max_iter": 20000, "polishing": False,
+             "verbose": False},
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+    "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
+}
+
+
+def _qpsolvers() -> Any:
+    try:
+        import qpsolvers
+    except ImportError as e:
+        raise BackendNotInstalledError(
+            "QP backend 'qpsolvers' needs the qpsolvers package: pip install qpsolvers"
+        ) from e
+    return qpsolvers
+
+
+def _known_solvers(qpsolvers: Any) -> list[str]:
+    suffix = "_solve_problem"
+    return sorted(n[: -len(suffix)] for n in dir(qpsolvers.solvers) if n.endswith(suffix))
+
+
+def _empty_to_none(a: np.ndarray | None) -> np.ndarray | None:
+    return None if a is None or a.shape[0] == 0 else a
+
+
+@register
+class QpsolversBackend(QPBackend):
+    """Backend ``qpsolvers[:SOLVER]`` (default solver osqp)."""
+
+    name = "qpsolvers"
+    default_solver = "osqp"
+
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
+        super().__init__(solver, settings)
+        self._qps = _qpsolvers()
+        known = _known_solvers(self._qps)
+        if self.solver not in known:
+            raise UnknownNameError(
+                f"unknown qpsolvers solver {self.solver!r}; valid choices: {', '.join(known)} "
+                f"(installed: {', '.join(self._qps.available_solvers)})"
+            )
+        if self.solver not in self._qps.available_solvers:
+            raise BackendNotInstalledError(
+                f"qpsolvers solver {self.solver!r} is not installed: pip install "
+                f"'qpsolvers[{self.solver}]' (installed: {', '.join(self._qps.available_solvers)})"
+            )
+        self._kwargs = {**DEFAULT_SETTINGS.get(self.solver, {}), **self.settings}
+
+    @classmethod
+    def variants(cls) -> list[str]:
+        try:
+            qps = _qpsolvers()
+        except BackendNotInstalledError:
+            return []
+        return [f"{cls.name}:{s}" for s in qps.available_solvers]
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        qps = self._qps
+        prob = qps.Problem(
+            problem.P, problem.q, _empty_to_none(problem.G), _empty_to_none(problem.h),
+            _empty_to_none(problem.A), _empty_to_none(problem.b), problem.lb, problem.ub,
+        )
+        try:
+            with warnings.catch_warnings():  # its per-call dense-to-sparse conversion notes
+                warnings.filterwarnings("ignore", message="Converted matrix")
+                warnings.filterwarnings("ignore", message="The default value of raise_error")
+                warnings.filterwarnings("ignore", message="OSQP exited with status")
+                sol = qps.solve_problem(prob, solver=self.solver, **self._kwargs)
+        except Exception as e:  # the solvers raise anything from ValueError to their own types
+            raise SolverError(f"QP backend {self.spec!r} raised: {e}") from e
+        if not sol.found or sol.x is None:
+            raise self._fail(f"no solution found ({sol.extras})", looks_infeasible(sol.extras))
+        return QPSolution(np.asarray(sol.x, dtype=float), "solved", 0)

@@ -1,0 +1,107 @@
+"""Options of the QP law, from a :class:`QPOptions`, a dict (the CLI's) or None."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from ..exceptions import InvalidInputError, UnknownNameError
+from .tasks import SecondaryTask
+
+OBJECTIVES: tuple[str, ...] = ("constrained", "stacked")
+PRIORITIES: tuple[str, ...] = ("strict", "weighted")
+ON_FAILURE: tuple[str, ...] = ("zero", "raise")
+
+
+@dataclass(frozen=True)
+class QPOptions:
+    """How the QP law is posed and solved.
+
+    Attributes:
+        backend: ``qpsolvers[:SOLVER]``, ``osqp``, ``casadi[:PLUGIN]``, ``daqp`` or ``proxsuite``.
+        objective: 'constrained' (P = epipolar projector, eq. 9) or 'stacked' (P = I, eq. 4).
+        secondary: Secondary tasks, names ('posture', 'joint-limits', 'image-centre',
+            'orientation') or :class:`SecondaryTask` objects.
+        priority: 'strict' (secondary tasks only in the primary task's null space,
+            two stages) or 'weighted' (their costs added to the primary one).
+        visibility_margin: Keep every point this far inside both images [px]; None: off.
+        limit_margin: Distance kept from the joint position limits [rad].
+        velocity_scale: Fraction of the URDF velocity limits allowed [-], in (0, 1].
+        recovery: Fraction of an existing limit violation recovered per period [-].
+        damping: Damping of qdot, relative to the normalised primary cost [-]; keeps the
+            QP strictly convex (redundant arms, under-constrained tasks). It shifts the
+            screw by about damping / (smallest task eigenvalue), 1e-7 relative by default.
+        weights: Weight per task name, overriding the tasks' defaults [-].
+        on_failure: 'zero' (zero velocity and a warning) or 'raise' (strict mode:
+            :class:`SolverError` / :class:`InfeasibleProblemError`).
+        settings: Solver settings passed to the backend.
+    """
+
+    backend: str = "osqp"
+    objective: Literal["constrained", "stacked"] = "constrained"
+    secondary: tuple[str | SecondaryTask, ...] = ()
+    priority: Literal["strict", "weighted"] = "strict"
+    visibility_margin: float | None = None
+    limit_margin: float = 1e-3
+    velocity_scale: float = 1.0
+    recovery: float = 0.2
+    damping: float = 1e-10
+    weights: Mapping[str, float] = field(default_factory=dict)
+    on_failure: Literal["zero", "raise"] = "zero"
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, value, choices in (("objective", self.objective, OBJECTIVES),
+                                     ("priority", self.priority, PRIORITIES),
+                                     ("on_failure", self.on_failure, ON_FAILURE)):
+            if value not in choices:
+                raise UnknownNameError(
+                    f"unknown QP {name} {value!r}; valid choices: {', '.join(choices)}"
+                )
+        sec = self.secondary
+        if isinstance(sec, (str, SecondaryTask)):
+            sec = (sec,)
+        flat: list[str | SecondaryTask] = []
+        for item in sec:
+            if isinstance(item, str):
+                flat.extend(x.strip() for x in item.split(",") if x.strip())
+            else:
+                flat.append(item)
+        object.__setattr__(self, "secondary", tuple(flat))
+        if self.visibility_margin is not None and not (
+            np.isfinite(self.visibility_margin) and self.visibility_margin >= 0
+        ):
+            raise InvalidInputError(
+                f"visibility_margin [px] must be >= 0 or None, got {self.visibility_margin}"
+            )
+        if not np.isfinite(self.damping) or self.damping < 0:
+            raise InvalidInputError(f"damping [-] must be finite and >= 0, got {self.damping}")
+
+    @classmethod
+    def parse(cls, value: QPOptions | Mapping[str, Any] | None) -> QPOptions:
+        """Options from a QPOptions (returned as is), a mapping of its fields, or None."""
+        if value is None:
+            return cls()
+        if isinstance(value, QPOptions):
+            return value
+        if not isinstance(value, Mapping):
+            raise InvalidInputError(
+                f"QP options must be QPOptions, a dict or None, got {type(value).__name__}"
+            )
+        valid = [f.name for f in fields(cls)]
+        unknown = [k for k in value if k not in valid]
+        if unknown:
+            raise UnknownNameError(
+                f"unknown QP option(s) {unknown}; valid choices: {', '.join(valid)}"
+            )
+        given = {k: v for k, v in value.items() if v is not None or k == "visibility_margin"}
+        if given.get("secondary") is None:
+            given.pop("secondary", None)
+        return cls(**given)
+
+    def with_(self, **changes: Any) -> QPOptions:
+        """A copy with some fields changed."""
+        return replace(self, **changes)

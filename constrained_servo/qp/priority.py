@@ -1,0 +1,69 @@
+r"""Strict priority: the secondary tasks act only where the primary task is indifferent.
+
+After the first stage gives :math:`\dot q_1`, every optimum of the primary task within
+the limits is :math:`\dot q_1 + Z z` with Z a basis of the null space of the primary
+Hessian (the primary cost is strictly convex in :math:`W J_q \dot q`). The second
+stage minimises the secondary costs over z subject to the same limits:
+
+.. math::
+    \min_z \sum_k \tfrac{w_k}{2} \|A_k (\dot q_1 + Z z) - b_k\|^2 + \tfrac{\delta}{2}\|z\|^2
+    \quad\text{s.t.}\quad lb \le \dot q_1 + Z z \le ub,\; G (\dot q_1 + Z z) \le h
+
+so the primary task's image velocity (and, with enough points, its screw) is
+untouched: a lexicographic QP solved in the null space.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .problem import QPProblem
+from .tasks import TaskRows
+
+FloatArray = NDArray[np.float64]
+
+#: Eigenvalues of the normalised primary Hessian below this (times the largest) span its null space.
+NULL_SPACE_TOL = 1e-8
+
+
+def null_space_basis(H: FloatArray, tol: float = NULL_SPACE_TOL) -> FloatArray:
+    """Orthonormal basis (n, k) of the directions the symmetric PSD matrix H ignores."""
+    w, V = np.linalg.eigh(H)
+    return V[:, w <= tol * max(float(w[-1]), 0.0)]
+
+
+class SecondaryStage(NamedTuple):
+    """The second-stage QP over z and its null-space basis."""
+
+    problem: QPProblem
+    Z: FloatArray
+    """(n, k) null-space basis: qdot = qdot_1 + Z z."""
+
+
+def secondary_stage(
+    Z: FloatArray,
+    x1: FloatArray,
+    task_rows: Sequence[tuple[float, TaskRows]],
+    stage1: QPProblem,
+    damping: float,
+) -> SecondaryStage:
+    """Build the second stage around the first stage's solution x1 (n,)."""
+    k = Z.shape[1]
+    P = np.zeros((k, k))
+    q = np.zeros(k)
+    for w, (A, b) in task_rows:
+        AZ = A @ Z
+        P += w * (AZ.T @ AZ)
+        q += w * (AZ.T @ (A @ x1 - b))
+    P.flat[:: k + 1] += damping * max(float(np.trace(P)) / k, 1.0) + 1e-12
+    G_parts, h_parts = [Z, -Z], [stage1.ub - x1, x1 - stage1.lb]
+    if stage1.G is not None and stage1.G.shape[0]:
+        G_parts.append(stage1.G @ Z)
+        h_parts.append(stage1.h - stage1.G @ x1)
+    G = np.vstack(G_parts)
+    h = np.maximum(np.concatenate(h_parts), 0.0)  # x1 is feasible up to solver tolerance
+    return SecondaryStage(QPProblem(P, q, G, h), Z)
