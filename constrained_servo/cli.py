@@ -50,6 +50,14 @@ def _add_qp_options(p: argparse.ArgumentParser) -> None:
                    help="comma-separated secondary tasks, e.g. posture,joint-limits")
     g.add_argument("--visibility-margin", type=float, default=None,
                    help="keep points this far inside both images [px]")
+    g.add_argument("--priority", choices=("strict", "weighted"), default="strict",
+                   help="secondary tasks in the primary task's null space, or weighted")
+    g.add_argument("--velocity-scale", type=float, default=1.0,
+                   help="fraction of the URDF velocity limits allowed, in (0, 1]")
+    g.add_argument("--limit-margin", type=float, default=1e-3,
+                   help="distance kept from the joint position limits [rad]")
+    g.add_argument("--strict", action="store_true",
+                   help="raise on solver failure instead of commanding zero velocity")
 
 
 def _add_view_options(p: argparse.ArgumentParser) -> None:
@@ -103,6 +111,10 @@ def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
         "objective": args.objective,
         "secondary": [s for s in args.secondary.split(",") if s],
         "visibility_margin": args.visibility_margin,
+        "priority": args.priority,
+        "velocity_scale": args.velocity_scale,
+        "limit_margin": args.limit_margin,
+        "on_failure": "raise" if args.strict else "zero",
     }
 
 
