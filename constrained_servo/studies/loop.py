@@ -44,6 +44,7 @@ def servo(
     seed: int = 0,
     goal_transform: GoalTransform | None = None,
     stop_joint_step: float | None = 1e-7,
+    record_measured: bool = False,
 ) -> Trace:
     """Run the loop for at most ``steps`` cycles.
 
@@ -62,6 +63,8 @@ def servo(
             transformed goal).
         stop_joint_step: Stop once max |q_{k+1} - q_k| stays below this [rad] for
             three cycles; None runs all ``steps``.
+        record_measured: Keep the measured (noisy) features of every cycle in
+            ``extra["measured"]``.
 
     Returns:
         The trace; ``extra["step_time_s"]`` holds the time of each cycle [s].
@@ -93,6 +96,8 @@ def servo(
         if k == steps:
             break
         s_meas = s_true + rng.normal(0.0, noise_px, s_true.size) if noise_px > 0 else s_true
+        if record_measured:
+            extra.setdefault("measured", []).append(s_meas)
         t0 = time.perf_counter()
         out = controller.compute(q, s_meas, s_goal)
         times.append(time.perf_counter() - t0)

@@ -16,11 +16,13 @@ from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from typing import Any, TypeVar
 
 from tqdm import tqdm
+from typing_extensions import Self
 
 from ..exceptions import InvalidInputError
 
 T = TypeVar("T")
 R = TypeVar("R")
+SelfRunner = TypeVar("SelfRunner", bound="TrialRunner")
 
 
 def local_cores() -> int:
@@ -62,7 +64,7 @@ class TrialRunner:
             return f"Dask cluster at {self.scheduler}"
         return "serial" if self.workers == 1 else f"local process pool ({self.workers} workers)"
 
-    def __enter__(self) -> TrialRunner:
+    def __enter__(self) -> Self:
         if self.scheduler:
             from distributed import Client, LocalCluster
 

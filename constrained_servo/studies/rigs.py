@@ -10,6 +10,7 @@ the tool plate is seen nearly edge-on, are rejected and redrawn.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -80,20 +81,21 @@ class WorkspaceView(NamedTuple):
     """The control points at the start and goal, and the plate normals there."""
 
     points: FloatArray
-    """(2m, 3) control points at start and goal [m]."""
+    """(k m, 3) control points at the k configurations [m]."""
     normals: FloatArray
-    """(2, 3) unit normal of the tool plate (tool z axis) at start and goal."""
+    """(k, 3) unit normal of the tool plate (tool z axis) at each configuration."""
     centre: FloatArray
     """(3,) centroid of ``points`` [m]."""
 
 
 def workspace_view(setup: RobotSetup, q_start: FloatArray | None = None,
-                   q_goal: FloatArray | None = None) -> WorkspaceView:
-    """Control points and plate normals at the start and goal configurations."""
+                   q_goal: FloatArray | None = None,
+                   configurations: Sequence[FloatArray] = ()) -> WorkspaceView:
+    """Control points and plate normals at the start, the goal and ``configurations`` [rad]."""
     kin = KinematicState(setup.model, setup.tool_frame)
     pts, normals = [], []
     for q in (setup.q_start if q_start is None else q_start,
-              setup.q_goal if q_goal is None else q_goal):
+              setup.q_goal if q_goal is None else q_goal, *configurations):
         kin.update(q)
         pts.append(kin.points_world(setup.points_tool))
         normals.append(kin.tool_rotation[:, 2].copy())
@@ -128,7 +130,7 @@ def placement_ok(rig: StereoRig, view: WorkspaceView, geometry: RigGeometry) -> 
         if not np.all(cam.visible(view.points, geometry.margin_px)):
             return False
         for k, n in enumerate(view.normals):
-            m = len(view.points) // 2
+            m = len(view.points) // len(view.normals)
             sight = view.points[k * m:(k + 1) * m].mean(axis=0) - cam.center
             if abs(n @ sight) / np.linalg.norm(sight) < geometry.min_plate_cos:
                 return False
@@ -136,8 +138,12 @@ def placement_ok(rig: StereoRig, view: WorkspaceView, geometry: RigGeometry) -> 
 
 
 def generate_rigs(setup: RobotSetup, n: int, seed: int, geometry: RigGeometry | None = None,
-                  max_tries: int = 200) -> list[RigPlacement]:
+                  max_tries: int = 200,
+                  configurations: Sequence[FloatArray] = ()) -> list[RigPlacement]:
     """``n`` rig positions around ``setup``'s robot, the same for the same ``seed``.
+
+    The points must be visible at the start, the goal and any extra ``configurations``
+    [rad]; the aim point is the centroid of the start and goal points either way.
 
     Raises:
         InvalidInputError: if ``n`` < 1, or if no valid placement is found in
@@ -146,14 +152,15 @@ def generate_rigs(setup: RobotSetup, n: int, seed: int, geometry: RigGeometry | 
     if n < 1:
         raise InvalidInputError(f"the number of rig positions must be >= 1, got {n}")
     geo = geometry or RigGeometry()
-    view = workspace_view(setup)
+    view = workspace_view(setup, configurations=configurations)
+    centre = workspace_view(setup).centre
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x51A6]))
     out: list[RigPlacement] = []
     for i in range(n):
         for _ in range(max_tries):
             az = rng.uniform(*geo.azimuth_deg)
             el = rng.uniform(*geo.elevation_deg)
-            target = view.centre + rng.uniform(-1.0, 1.0, 3) * geo.target_jitter_m
+            target = centre + rng.uniform(-1.0, 1.0, 3) * geo.target_jitter_m
             rig = rig_at(target, geo.distance_m, geo.baseline_m, az, el, geo)
             if placement_ok(rig, view, geo):
                 out.append(RigPlacement(rig, float(az), float(el), target))

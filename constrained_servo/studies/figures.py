@@ -1,0 +1,181 @@
+"""Figures shared by the studies (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from numpy.typing import NDArray
+from scipy import stats
+
+from .fitting import ErrorFits
+
+COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+def error_histograms(samples: Mapping[str, NDArray[np.float64]],
+                     fits: Mapping[str, ErrorFits], title: str) -> plt.Figure:
+    """Per sample: histogram of |e| [m] with Maxwell and chi2(3)-on-norm fits (top),
+    histogram of |e|^2 [m^2] with the chi2(3) fit (bottom)."""
+    n = len(samples)
+    fig, axes = plt.subplots(2, n, figsize=(3.6 * n, 6.2), squeeze=False)
+    for j, (name, x) in enumerate(samples.items()):
+        f = fits[name]
+        ax = axes[0, j]
+        ax.hist(x, bins="auto", density=True, color="0.8", edgecolor="0.5")
+        grid = np.linspace(0.0, x.max() * 1.1, 300)
+        ax.plot(grid, f.maxwell_norm.pdf(grid), color=COLORS[0],
+                label=f"Maxwell (D={f.maxwell_norm.ks_statistic:.2f})")
+        ax.plot(grid, f.chi2_norm.pdf(grid), color=COLORS[1], ls="--",
+                label=f"chi2(3) on |e| (D={f.chi2_norm.ks_statistic:.2f})")
+        ax.plot(grid, f.chi_free_norm.pdf(grid), color=COLORS[2], ls=":",
+                label=f"chi df={f.chi_free_norm.params[0]:.1f} (D={f.chi_free_norm.ks_statistic:.2f})")
+        ax.set_title(f"{name}: mean {1e3 * x.mean():.2f} mm")
+        ax.set_xlabel("3-D error |e| [m]")
+        ax.legend(fontsize=7)
+        ax = axes[1, j]
+        x2 = x * x
+        ax.hist(x2, bins="auto", density=True, color="0.8", edgecolor="0.5")
+        grid2 = np.linspace(1e-12, x2.max() * 1.1, 300)
+        ax.plot(grid2, f.chi2_squared.pdf(grid2), color=COLORS[3],
+                label=f"chi2(3) (D={f.chi2_squared.ks_statistic:.2f})")
+        ax.set_xlabel("squared error |e|^2 [m^2]")
+        ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel("density [1/m]")
+    axes[1, 0].set_ylabel("density [1/m^2]")
+    fig.suptitle(title)
+    return fig
+
+
+def residual_densities(panels: Mapping[str, NDArray[np.float64]], title: str) -> plt.Figure:
+    """Gaussian-KDE densities of image residuals (du, dv) [px], one panel per sample (Figure 5)."""
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(3.5 * n, 3.6), squeeze=False)
+    lim = max(float(np.percentile(np.abs(v), 99.5)) for v in panels.values()) * 1.1
+    for ax, (name, r) in zip(axes[0], panels.items()):
+        g = np.linspace(-lim, lim, 80)
+        X, Y = np.meshgrid(g, g)
+        kde = stats.gaussian_kde(r.T)
+        ax.contourf(X, Y, kde(np.vstack([X.ravel(), Y.ravel()])).reshape(X.shape), levels=12,
+                    cmap="viridis")
+        ax.plot(r[:, 0], r[:, 1], ".", color="w", ms=1.5, alpha=0.5)
+        rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+        ax.set_title(f"{name}\nRMS {rms:.2f} px, n={len(r)}", fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("du [px]")
+    axes[0, 0].set_ylabel("dv [px]")
+    fig.suptitle(title)
+    return fig
+
+
+def sweep_plot(sweeps: Mapping[str, Sequence[tuple[float, float]]], units: Mapping[str, str],
+               reference: float, default: Mapping[str, float]) -> plt.Figure:
+    """Ratio mono / stereo against each swept parameter, with the paper's value."""
+    n = len(sweeps)
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.4), squeeze=False)
+    for ax, (name, pts) in zip(axes[0], sweeps.items()):
+        x, y = zip(*pts)
+        ax.plot(x, y, "o-", color=COLORS[0])
+        ax.axhline(reference, color="k", ls="--", lw=1, label=f"paper {reference:.2f}")
+        ax.axvline(default[name], color="0.6", ls=":", lw=1, label="default")
+        ax.set_xlabel(f"{name} [{units[name]}]")
+        ax.set_ylabel("mono / stereo mean 3-D error")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    return fig
+
+
+def per_position(values: Mapping[str, NDArray[np.float64]], ylabel: str, title: str,
+                 difference: tuple[str, str] | None = None) -> plt.Figure:
+    """Per-position values per law; optionally their difference in a second panel (Fig. 9)."""
+    ncols = 2 if difference else 1
+    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 3.6), squeeze=False)
+    for j, (name, v) in enumerate(values.items()):
+        axes[0, 0].plot(np.arange(len(v)), v, "o-" if len(v) < 40 else "-", ms=3,
+                        color=COLORS[j % len(COLORS)], label=name, lw=1)
+    axes[0, 0].set_xlabel("rig position")
+    axes[0, 0].set_ylabel(ylabel)
+    axes[0, 0].legend(fontsize=8)
+    axes[0, 0].set_title(title)
+    if difference:
+        a, b = difference
+        d = values[a] - values[b]
+        axes[0, 1].plot(np.arange(len(d)), d, color="k", lw=1)
+        axes[0, 1].set_xlabel("rig position")
+        axes[0, 1].set_ylabel(f"{a} - {b} [m]")
+        axes[0, 1].set_title("difference")
+        axes[0, 1].ticklabel_format(axis="y", style="sci", scilimits=(-3, 3))
+    return fig
+
+
+def screws(series: Mapping[str, NDArray[np.float64]], dt: float, title: str,
+           overlay: bool = False) -> plt.Figure:
+    """Translational [m/s] and rotational [deg/s] screw over time (Figures 8 and 10).
+
+    With ``overlay`` every series goes on the same two panels (solid / dashed).
+    """
+    rows = 1 if overlay else len(series)
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 2.5 * rows + 0.6), squeeze=False, sharex=True)
+    for r, (name, T) in enumerate(series.items()):
+        row = 0 if overlay else r
+        t = np.arange(len(T)) * dt
+        ls = ("-", "--", ":", "-.")[r % 4] if overlay else "-"
+        for k, lab in enumerate("xyz"):
+            pre = f"{name} " if overlay else ""
+            axes[row, 0].plot(t, T[:, k], ls=ls, color=COLORS[k], lw=1.1,
+                              label=f"{pre}v{lab}" if overlay or r == 0 else None)
+            axes[row, 1].plot(t, np.degrees(T[:, 3 + k]), ls=ls, color=COLORS[k], lw=1.1,
+                              label=f"{pre}w{lab}" if overlay or r == 0 else None)
+        if not overlay:
+            axes[row, 0].set_ylabel(f"{name}\n[m/s]")
+            axes[row, 1].set_ylabel("[deg/s]")
+    if overlay:
+        axes[0, 0].set_ylabel("[m/s]")
+        axes[0, 1].set_ylabel("[deg/s]")
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    axes[0, 1].legend(fontsize=7, ncol=2)
+    axes[-1, 0].set_xlabel("time [s]")
+    axes[-1, 1].set_xlabel("time [s]")
+    fig.suptitle(title)
+    return fig
+
+
+def boxes(samples: Mapping[str, NDArray[np.float64]], ylabel: str, title: str,
+          reference: float | None = None, log: bool = True) -> plt.Figure:
+    """One box per sample (e.g. |difference| per variant), optional reference line."""
+    fig, ax = plt.subplots(figsize=(1.6 * len(samples) + 2, 4))
+    data = [np.maximum(v, 1e-12) if log else v for v in samples.values()]
+    ax.boxplot(data, showfliers=True)
+    ax.set_xticks(range(1, len(samples) + 1), list(samples), rotation=25, ha="right", fontsize=8)
+    if log:
+        ax.set_yscale("log")
+    if reference is not None:
+        ax.axhline(reference, color="r", ls="--", lw=1, label=f"{reference:g}")
+        ax.legend(fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    return fig
+
+
+def grouped_bars(groups: Mapping[str, Sequence[float]], labels: Sequence[str], ylabel: str,
+                 title: str, log: bool = True) -> plt.Figure:
+    """One group of bars per key of ``groups``, one bar per label."""
+    fig, ax = plt.subplots(figsize=(2.6 * len(groups) + 2.5, 4))
+    width = 0.8 / len(labels)
+    for j, lab in enumerate(labels):
+        vals = [max(float(v[j]), 1e-12) if log else float(v[j]) for v in groups.values()]
+        ax.bar(np.arange(len(groups)) + (j - (len(labels) - 1) / 2) * width, vals, width,
+               label=lab, color=COLORS[j % len(COLORS)])
+    ax.set_xticks(range(len(groups)), list(groups))
+    if log:
+        ax.set_yscale("log")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y", which="both")
+    return fig

@@ -1,0 +1,338 @@
+"""Study ``smoothness`` (paper, section 5.2.4): screws with a re-estimated Jacobian.
+
+Every cycle the image Jacobian is re-estimated from the measured (noisy) images alone
+(controller option ``jacobian="estimated"``): monocular laws from the pose of the 4
+coplanar points by OpenCV's IPPE PnP in their camera (a planar pose has two
+near-equivalent solutions and can flip), stereo laws from triangulation plus a rigid
+fit. A variable (adaptive) gain, no filtering. Outputs the screws over time (Figure 8),
+peak counts and total variation per law over many rig positions, how often the pose
+estimate behind the Jacobian is far off (flips), and the image trajectories (Figure 4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from ..exceptions import ConstrainedServoError
+from ..kinematics import KinematicState
+from ..laws import AdaptiveGain
+from ..metrics import image_straightness
+from ..plots import plot_image_trajectories
+from ..pose import estimate_tool_pose, estimate_tool_pose_monocular
+from ..simulation import Trace
+from ..stereo import camera_rows
+from . import figures
+from .common import (
+    Stopwatch,
+    add_common_arguments,
+    common_options,
+    parse,
+    robot,
+    runner,
+    trial_seed,
+    write_json,
+)
+from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
+from .report import Report
+from .rigs import generate_rigs
+from .trials import LawRun, TrialTask, run_trial
+
+NAME = "smoothness"
+LAWS = ("left", "right", "stereo")
+FloatArray = NDArray[np.float64]
+#: A pose estimate whose rotation is this far from the truth counts as a flip [deg].
+FLIP_DEG = 20.0
+#: Suffix of the control runs (exact Jacobian from the kinematics, same noise).
+CONTROL = " (exact J)"
+
+
+class ScrewMeasures(NamedTuple):
+    """How rough one screw history is."""
+
+    peaks: int
+    """Cycles whose screw jump exceeds the threshold (translation or rotation)."""
+    total_variation_v: float
+    """Sum of |v_{k+1} - v_k| [m/s]."""
+    total_variation_w: float
+    """Sum of |w_{k+1} - w_k| [rad/s]."""
+    max_jump_v: float
+    """Largest |v_{k+1} - v_k| [m/s]."""
+    max_jump_w: float
+    """Largest |w_{k+1} - w_k| [rad/s]."""
+
+
+def screw_measures(screw: FloatArray, jump_fraction: float) -> ScrewMeasures:
+    """Peaks and total variation of a (n, 6) screw history.
+
+    A peak is a cycle whose translational (rotational) jump exceeds ``jump_fraction``
+    of the initial translational (rotational) speed of the same run.
+    """
+    d = np.diff(screw, axis=0)
+    dv = np.linalg.norm(d[:, :3], axis=1)
+    dw = np.linalg.norm(d[:, 3:], axis=1)
+    v0 = max(float(np.linalg.norm(screw[0, :3])), 1e-12)
+    w0 = max(float(np.linalg.norm(screw[0, 3:])), 1e-12)
+    peaks = int(np.count_nonzero((dv > jump_fraction * v0) | (dw > jump_fraction * w0)))
+    return ScrewMeasures(peaks, float(dv.sum()), float(dw.sum()),
+                         float(dv.max(initial=0.0)), float(dw.max(initial=0.0)))
+
+
+class PoseErrors(NamedTuple):
+    """Errors of the per-cycle pose estimate behind the Jacobian."""
+
+    rotation_deg: FloatArray
+    """(n,) rotation error of each cycle's estimate [deg]."""
+    flips: int
+    """Cycles with a rotation error above :data:`FLIP_DEG`."""
+    flip_cycles: NDArray[np.intp]
+    """Indices of those cycles."""
+
+
+def pose_errors(trace: Trace, law: str, task: TrialTask) -> PoseErrors:
+    """Re-run the estimator of ``law`` on the recorded measurements; compare with the truth."""
+    setup = robot(task.robot)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    m = len(setup.points_tool)
+    errs = []
+    for q, s in zip(trace.q, trace.extra["measured"]):
+        kin.update(q)
+        if law in ("left", "right"):
+            uv = s[camera_rows(law, m)].reshape(-1, 2)
+            est = estimate_tool_pose_monocular(task.rig.camera(law), uv, setup.points_tool)
+        else:
+            est = estimate_tool_pose(task.rig, s, setup.points_tool)
+        R = est.rotation.T @ kin.tool_rotation
+        errs.append(np.degrees(Rotation.from_matrix(R).magnitude()))
+    e = np.array(errs)
+    return PoseErrors(e, int(np.count_nonzero(e > FLIP_DEG)), np.flatnonzero(e > FLIP_DEG))
+
+
+class SmoothnessOutcome(NamedTuple):
+    """One rig position."""
+
+    position: int
+    measures: dict[str, ScrewMeasures]
+    pose_rotation_p95_deg: dict[str, float]
+    flips: dict[str, int]
+    flip_jumps: dict[str, list[float]]
+    """Per law: translational screw jump into each flip cycle over the initial speed [-]."""
+    error_3d_m: dict[str, float]
+    image_straightness: dict[str, FloatArray]
+    failures: dict[str, str]
+    traces: dict[str, Trace] | None
+
+
+@dataclasses.dataclass(frozen=True)
+class SmoothnessTask:
+    """A trial plus the peak threshold."""
+
+    trial: TrialTask
+    jump_fraction: float
+
+
+def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome:
+    """Run the laws of one position and measure their screws."""
+    res = run_trial(dataclasses.replace(task.trial, keep_traces=True, record_measured=True))
+    traces = res.traces or {}
+    meas, p95, flips, err, straight, jumps = {}, {}, {}, {}, {}, {}
+    failures = dict(res.failures)
+    for law, tr in traces.items():
+        meas[law] = screw_measures(tr.screw, task.jump_fraction)
+        try:
+            pe = pose_errors(tr, tr.law, task.trial)
+            p95[law], flips[law] = float(np.percentile(pe.rotation_deg, 95)), pe.flips
+            dv = np.linalg.norm(np.diff(tr.screw[:, :3], axis=0), axis=1)
+            v0 = max(float(np.linalg.norm(tr.screw[0, :3])), 1e-12)
+            jumps[law] = [float(dv[k - 1] / v0) for k in pe.flip_cycles if 0 < k <= len(dv)]
+        except ConstrainedServoError as e:
+            failures[f"{law} pose"] = str(e)
+        err[law] = tr.final_error_3d_m
+        straight[law] = image_straightness(tr.features)
+    keep = traces if task.trial.position == 0 else None
+    return SmoothnessOutcome(res.position, meas, p95, flips, jumps, err, straight, failures, keep)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Options of the study."""
+    p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_arguments(p, "study_output/smoothness", 30)
+    p.add_argument("--noise", type=float, default=0.5,
+                   help="measurement noise on s [px] (default 0.5)")
+    p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,
+                   help=f"Gaussian error on s* [px] (default {DEFAULT_GOAL_NOISE})")
+    p.add_argument("--steps", type=int, default=100, help="control cycles (default 100)")
+    p.add_argument("--gain", type=float, nargs=3, default=(8.0, 2.0, 4.0),
+                   metavar=("AT_ZERO", "AT_INF", "SLOPE"),
+                   help="adaptive gain: g(0) [1/s], g(inf) [1/s], slope at 0 [1/(s px)] "
+                        "(default 8 2 4)")
+    p.add_argument("--jump-fraction", type=float, default=0.25,
+                   help="a peak is a screw jump above this fraction of the run's initial "
+                        "speed (default 0.25)")
+    p.add_argument("--no-control", action="store_true",
+                   help="skip the control runs with the exact Jacobian (same noise)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the study; returns the exit status."""
+    args = parse(build_parser(), argv)
+    opts = common_options(args)
+    clock = Stopwatch()
+    out = opts.out
+    out.mkdir(parents=True, exist_ok=True)
+    gain = AdaptiveGain(*args.gain)
+    rigs = generate_rigs(robot(opts.robot), opts.positions, opts.seed, DEFAULT_GEOMETRY)
+    runs = tuple(LawRun(law, law, jacobian="estimated", gain=gain) for law in LAWS)
+    if not args.no_control:
+        runs += tuple(LawRun(f"{law}{CONTROL}", law, jacobian="current", gain=gain) for law in LAWS)
+    tasks = [SmoothnessTask(TrialTask(i, opts.robot, r.rig, trial_seed(opts.seed, i), runs,
+                                      goal_noise_px=args.goal_noise, noise_px=args.noise,
+                                      steps=args.steps, stop_early=False), args.jump_fraction)
+             for i, r in enumerate(rigs)]
+    with runner(opts) as run:
+        results = run.map(run_smoothness_trial, tasks, desc=f"{NAME}: positions")
+        where = run.description
+    t_trials = clock.elapsed
+    names = [r.name for r in runs]
+    ok = [r for r in results if all(n in r.measures and n in r.flips for n in names)]
+    laws: dict[str, Any] = {}
+    for law in names:
+        ms = [r.measures[law] for r in ok]
+        laws[law] = {
+            "mean_peaks": float(np.mean([m.peaks for m in ms])),
+            "peaks": [m.peaks for m in ms],
+            "mean_total_variation_v_m_s": float(np.mean([m.total_variation_v for m in ms])),
+            "mean_total_variation_w_deg_s": float(np.degrees(np.mean([m.total_variation_w for m in ms]))),
+            "mean_max_jump_v_m_s": float(np.mean([m.max_jump_v for m in ms])),
+            "mean_max_jump_w_deg_s": float(np.degrees(np.mean([m.max_jump_w for m in ms]))),
+            "mean_flips": float(np.mean([r.flips[law] for r in ok])),
+            "positions_with_flips": int(sum(r.flips[law] > 0 for r in ok)),
+            "flip_jumps_over_v0": [j for r in ok for j in r.flip_jumps.get(law, [])],
+            "mean_pose_rotation_p95_deg": float(np.mean([r.pose_rotation_p95_deg[law] for r in ok])),
+            "mean_3d_error_m": float(np.mean([r.error_3d_m[law] for r in ok])),
+            "image_straightness_left": float(np.mean([r.image_straightness[law][:, 0].mean() for r in ok])),
+            "image_straightness_right": float(np.mean([r.image_straightness[law][:, 1].mean() for r in ok])),
+        }
+    more_peaks = all(laws[m]["mean_peaks"] > laws["stereo"]["mean_peaks"] for m in ("left", "right"))
+    summary: dict[str, Any] = {
+        "study": NAME, "positions": opts.positions, "seed": opts.seed, "noise_px": args.noise,
+        "goal_noise_px": args.goal_noise, "steps": args.steps, "adaptive_gain": list(args.gain),
+        "jump_fraction": args.jump_fraction, "flip_threshold_deg": FLIP_DEG,
+        "laws": {k: v for k, v in laws.items() if k in LAWS},
+        "controls_exact_jacobian": {k.replace(CONTROL, ""): v for k, v in laws.items()
+                                    if k not in LAWS},
+        "mono_more_peaks_than_stereo": bool(more_peaks),
+        "positions_mono_more_peaks": int(sum(
+            min(r.measures["left"].peaks, r.measures["right"].peaks) > r.measures["stereo"].peaks
+            for r in ok)),
+        "rig_geometry": dataclasses.asdict(DEFAULT_GEOMETRY),
+        "failures": {str(r.position): r.failures for r in results if r.failures},
+        "executor": where,
+    }
+    _report(out, summary, results, tasks, args)
+    summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
+    write_json(out / "summary.json", summary)
+    print(f"{NAME}: mean peaks left {laws['left']['mean_peaks']:.1f}, right "
+          f"{laws['right']['mean_peaks']:.1f}, stereo {laws['stereo']['mean_peaks']:.1f}; "
+          f"{clock.elapsed:.1f} s; report: {out / 'report.md'}")
+    return 0
+
+
+def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutcome],
+            tasks: Sequence[SmoothnessTask], args: argparse.Namespace) -> None:
+    """Figures and report.md."""
+    rep = Report(out, "Movement smoothness with a re-estimated Jacobian (paper, section 5.2.4)")
+    laws = dict(summary["laws"])
+    laws.update({k + CONTROL: v for k, v in summary["controls_exact_jacobian"].items()})
+    g0, ginf, slope = summary["adaptive_gain"]
+    rep.text(
+        f"{summary['positions']} rig positions (seed {summary['seed']}, same geometry as "
+        f"mono-vs-stereo). Each cycle the Jacobian is re-estimated from the measured images "
+        f"alone: monocular laws by OpenCV IPPE planar PnP on the law's camera, stereo by "
+        f"triangulation and a rigid fit. Measurement noise {summary['noise_px']:g} px, goal "
+        f"noise {summary['goal_noise_px']:g} px, adaptive gain g(0) = {g0:g}, g(inf) = {ginf:g} "
+        f"1/s, slope {slope:g}, dt = {tasks[0].trial.dt:g} s, {summary['steps']} cycles, no "
+        f"filtering. A *peak* is a cycle whose screw jump exceeds {summary['jump_fraction']:g} "
+        f"of the run's initial translational (or rotational) speed. A *flip* is a cycle whose "
+        f"pose estimate is more than {FLIP_DEG:g} deg off in rotation."
+    )
+    rep.table(
+        ["law", "mean peaks / run", "mean TV v [m/s]", "mean TV w [deg/s]",
+         "mean max jump v [m/s]", "mean max jump w [deg/s]", "pose rot. err p95 [deg]",
+         "flips / run", "runs with flips", "mean 3-D error [m]"],
+        [[law, p["mean_peaks"], p["mean_total_variation_v_m_s"], p["mean_total_variation_w_deg_s"],
+          p["mean_max_jump_v_m_s"], p["mean_max_jump_w_deg_s"], p["mean_pose_rotation_p95_deg"],
+          p["mean_flips"], p["positions_with_flips"], p["mean_3d_error_m"]]
+         for law, p in laws.items()], 3)
+    verdict = "more" if summary["mono_more_peaks_than_stereo"] else "NOT more"
+    rep.text(
+        f"Monocular re-estimated screws show {verdict} peaks than stereo ones on average; at "
+        f"{summary['positions_mono_more_peaks']} of {summary['positions']} positions both "
+        f"monocular laws have more peaks than stereo."
+    )
+    rep.text(_why(summary))
+    example = next((r for r in results if r.traces), None)
+    if example is not None and example.traces:
+        rep.figure(figures.screws({k: v.screw for k, v in example.traces.items()},
+                                  tasks[0].trial.dt, f"screws at rig position {example.position} "
+                                  "(Figure 8): left, right, stereo"),
+                   "fig8_screws.png", "Figure 8: kinematic screws, re-estimated Jacobian")
+        rig = tasks[example.position].trial.rig
+        tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
+              for law, t in example.traces.items()}
+        path = plot_image_trajectories(tr, rig, out / "fig4_image_trajectories_estimated.png")
+        rep.link(path, "Figure 4: image trajectories with the re-estimated Jacobian "
+                 "(S = mean image straightness)")
+    rep.table(["law", "image straightness left", "image straightness right"],
+              [[law, p["image_straightness_left"], p["image_straightness_right"]]
+               for law, p in laws.items()], 5)
+    if summary["failures"]:
+        rep.heading("Failures")
+        rep.text("\n".join(f"- position {k}: {v}" for k, v in summary["failures"].items()))
+    rep.text(f"Trials ran on: {summary['executor']}.")
+    rep.write()
+
+
+def _why(summary: dict[str, Any]) -> str:
+    """The explanation, with this run's numbers (and the exact-Jacobian controls if run)."""
+    laws, ctl = summary["laws"], summary.get("controls_exact_jacobian", {})
+    text = (
+        "Why. Two mechanisms. (1) Noise propagation: one camera observes the depth of an 8 cm "
+        "plate poorly, so the monocular interaction matrix is ill-conditioned and J+ maps "
+        "pixel noise into large screw jitter along the line of sight; two views observe depth "
+        "by disparity and the stacked J+ averages 4m rows instead of 2m. (2) Re-estimation: "
+        "the planar PnP pose can flip about a plane parallel to the image (IPPE's two "
+        f"solutions); here the monocular estimate was off by more than {FLIP_DEG:g} deg in "
+        f"{laws['left']['mean_flips']:.2f} (left) and {laws['right']['mean_flips']:.2f} (right) "
+        f"cycles per run on average (stereo: {laws['stereo']['mean_flips']:.2f}). "
+    )
+    if ctl:
+        text += (
+            "The control runs with the exact Jacobian (same noise draws) separate the two: "
+            f"peaks per run left {ctl['left']['mean_peaks']:.1f} vs {laws['left']['mean_peaks']:.1f} "
+            f"re-estimated, right {ctl['right']['mean_peaks']:.1f} vs "
+            f"{laws['right']['mean_peaks']:.1f}, stereo {ctl['stereo']['mean_peaks']:.1f} vs "
+            f"{laws['stereo']['mean_peaks']:.1f}. In this simulation most of the monocular "
+            "roughness is mechanism (1): flips are rare, isolated cycles. "
+        )
+    fj = laws["left"]["flip_jumps_over_v0"] + laws["right"]["flip_jumps_over_v0"]
+    if fj:
+        text += (f"The translational screw jump into a flip cycle was {np.median(fj):.2f} of the "
+                 f"initial speed (median over {len(fj)} flips, max {max(fj):.2f}), against the "
+                 f"peak threshold {summary['jump_fraction']:g}. ")
+    text += "The paper attributes its sharp peaks to (2). "
+    text += ("The adaptive gain raises the gain near convergence, which amplifies the noise "
+             "there (the paper's oscillations near convergence).")
+    return text
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,186 @@
+"""One trial = the robot servoed from S to S* under several laws, seen by one rig.
+
+Trial functions run in worker processes (or Dask workers): they take a small
+picklable task and return a small result; the robot is loaded once per process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..controller import StereoServoController
+from ..exceptions import ConstrainedServoError
+from ..laws import AdaptiveGain
+from ..metrics import image_straightness
+from ..simulation import Trace
+from ..stereo import StereoRig
+from .common import STUDY_DT, STUDY_GAIN, robot
+from .loop import final_image_residual, servo
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LawRun:
+    """One law of a trial, and how the controller is built for it.
+
+    Attributes:
+        name: Key of the result ('stereo', 'constrained/desired', ...).
+        law: Law name given to the controller.
+        jacobian: 'current', 'desired' or 'estimated'.
+        controller_rig: The rig the controller believes in (None: the true rig).
+        correct_goal: Move s* onto the controller rig's epipolar manifold first.
+        gain: Gain [1/s] or an AdaptiveGain (None: the study gain).
+        qp: QP options for law 'qp'.
+        posture_gain: Null-space pull toward the rest posture [1/s].
+        q_goal: Goal configuration [rad] (None: the setup's).
+    """
+
+    name: str
+    law: str
+    jacobian: str = "current"
+    controller_rig: StereoRig | None = None
+    correct_goal: bool = False
+    gain: float | AdaptiveGain | None = None
+    qp: dict[str, Any] | None = None
+    posture_gain: float = 0.0
+    q_goal: FloatArray | None = None
+
+
+@dataclass(frozen=True)
+class TrialTask:
+    """A trial: one rig, one goal-noise draw, several laws.
+
+    Attributes:
+        position: Rig position index.
+        robot: Robot name or TOML path.
+        rig: The true rig.
+        seed: Seed of the noises (the same for every law: they see the same s*).
+        runs: The laws to run.
+        goal_noise_px: Deviation of the Gaussian error on s* [px].
+        noise_px: Deviation of the measurement noise [px].
+        steps: Maximum control cycles.
+        dt: Control period [s].
+        keep_traces: Return the full traces (for figures).
+        stop_early: Stop once the joints are still (noiseless runs).
+        record_measured: Keep the measured features in the traces (``extra["measured"]``).
+        q_start: Start configuration [rad] (None: the setup's).
+        tags: Free labels carried to the outcome (sweep parameters, variants).
+    """
+
+    position: int
+    robot: str
+    rig: StereoRig
+    seed: int
+    runs: tuple[LawRun, ...]
+    goal_noise_px: float = 0.0
+    noise_px: float = 0.0
+    steps: int = 60
+    dt: float = STUDY_DT
+    keep_traces: bool = False
+    stop_early: bool = True
+    record_measured: bool = False
+    q_start: FloatArray | None = None
+    tags: dict[str, Any] = field(default_factory=dict)
+
+
+class LawOutcome(NamedTuple):
+    """What one law reached."""
+
+    error_3d_m: float
+    """Mean distance of the control points to their true goal positions at the end [m]."""
+    centroid_error_m: FloatArray
+    """(3,) final minus goal centroid of the control points [m]."""
+    residual_px: FloatArray
+    """(k, 2) final s - s* per point and servoed image [px]."""
+    rms_2d_px: float
+    """RMS of ``residual_px`` [px]."""
+    path_straightness: float
+    """Chord / length of the control points' centroid path [-]."""
+    image_straightness: FloatArray
+    """(m, 2) chord / length of each point's image path, left and right [-]."""
+    iterations: int
+    """Cycles until within 1 % of the initial distance to the final pose."""
+    converged: bool
+    steps_run: int
+    mean_step_time_s: float
+    """Mean wall-clock time of one control cycle [s]."""
+    min_limit_margin_rad: float
+    """Smallest distance of any joint to its position limits over the run [rad]."""
+    final_limit_margins_rad: FloatArray
+    """(n,) distance of each joint to its nearer position limit at the end [rad]."""
+
+
+class TrialOutcome(NamedTuple):
+    """All laws of one trial."""
+
+    position: int
+    outcomes: dict[str, LawOutcome]
+    failures: dict[str, str]
+    traces: dict[str, Trace] | None
+    tags: dict[str, Any]
+
+
+def outcome_of(trace: Trace, law: str) -> LawOutcome:
+    """The measures of a finished run."""
+    res = final_image_residual(trace, law if law in ("left", "right") else "stereo")
+    margin = np.minimum(trace.q - trace.joint_lower, trace.joint_upper - trace.q).min()
+    times = trace.extra.get("step_time_s", [])
+    return LawOutcome(
+        error_3d_m=trace.final_error_3d_m,
+        centroid_error_m=trace.points_world[-1].mean(0) - trace.goal_points_world.mean(0),
+        residual_px=res,
+        rms_2d_px=float(np.sqrt(np.mean(np.sum(res * res, axis=1)))),
+        path_straightness=trace.path_straightness,
+        image_straightness=image_straightness(trace.features),
+        iterations=trace.iterations_to_converge,
+        converged=trace.converged,
+        steps_run=len(trace.screw),
+        mean_step_time_s=float(np.mean(times)) if len(times) else float("nan"),
+        min_limit_margin_rad=float(margin),
+        final_limit_margins_rad=np.minimum(trace.q[-1] - trace.joint_lower,
+                                           trace.joint_upper - trace.q[-1]),
+    )
+
+
+def build_controller(task: TrialTask, run: LawRun) -> StereoServoController:
+    """The controller of one law of a trial."""
+    setup = robot(task.robot)
+    return StereoServoController(
+        setup.model, setup.tool_frame, run.controller_rig or task.rig, setup.points_tool,
+        law=run.law, gain=STUDY_GAIN if run.gain is None else run.gain, dt=task.dt,
+        jacobian=run.jacobian, damping=setup.damping, q_rest=setup.q_rest,
+        posture_gain=run.posture_gain, qp=run.qp,
+    )
+
+
+def run_trial(task: TrialTask) -> TrialOutcome:
+    """Run every law of ``task``; a law that raises is reported, not fatal."""
+    from ..epipolar import correct_goal
+
+    setup = robot(task.robot)
+    outcomes: dict[str, LawOutcome] = {}
+    failures: dict[str, str] = {}
+    traces: dict[str, Trace] = {}
+    for run in task.runs:
+        try:
+            ctrl = build_controller(task, run)
+            transform = (lambda s, F=ctrl.F: correct_goal(F, s)) if run.correct_goal else None
+            tr = servo(
+                setup, ctrl, task.steps, q_start=task.q_start, q_goal=run.q_goal, true_rig=task.rig,
+                goal_noise_px=task.goal_noise_px, noise_px=task.noise_px, seed=task.seed,
+                goal_transform=transform, record_measured=task.record_measured,
+                stop_joint_step=1e-7 if task.stop_early and task.noise_px == 0 else None,
+            )
+        except ConstrainedServoError as e:
+            failures[run.name] = f"{type(e).__name__}: {e}"
+            continue
+        outcomes[run.name] = outcome_of(tr, run.law)
+        if task.keep_traces:
+            traces[run.name] = tr
+    return TrialOutcome(task.position, outcomes, failures, traces if task.keep_traces else None,
+                        task.tags)

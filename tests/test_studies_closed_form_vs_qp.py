@@ -1,0 +1,43 @@
+"""The closed-form-vs-qp study on small sizes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from constrained_servo.studies import run_study
+
+
+@pytest.fixture(scope="module")
+def summary(tmp_path_factory):
+    out = tmp_path_factory.mktemp("qp")
+    assert run_study("closed-form-vs-qp", ["--positions", "2", "--steps", "120", "--out", str(out),
+                                           "--workers", "1", "--no-progress"]) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_without_active_limits_the_qp_matches_the_closed_form(summary):
+    laws = summary["cases"]["limits inactive"]["laws"]
+    assert laws["closed-form"]["mean_final_3d_error_m"] < 1e-6
+    assert laws["qp"]["mean_final_3d_error_m"] == pytest.approx(
+        laws["closed-form"]["mean_final_3d_error_m"], rel=1e-2, abs=1e-9)
+    assert laws["qp"]["mean_iterations"] == pytest.approx(laws["closed-form"]["mean_iterations"], abs=1)
+
+
+def test_a_goal_beyond_a_limit_needs_the_qp_and_its_joint_limit_task(summary):
+    laws = summary["cases"]["goal beyond a limit"]["laws"]
+    assert laws["closed-form"]["mean_final_3d_error_m"] > 1e-3  # stuck at the bound
+    assert laws["closed-form"]["min_joint_limit_margin_rad"] >= 0.0
+    assert laws["qp + joint-limits"]["mean_final_3d_error_m"] < 1e-5
+    assert laws["qp + joint-limits"]["mean_final_margin_driven_joint_rad"] > 0.1
+    for law in laws.values():
+        assert law["min_joint_limit_margin_rad"] >= -1e-9  # nobody leaves the limits
+        assert law["median_step_time_ms"] > 0
+
+
+def test_every_case_and_law_is_reported(summary):
+    assert set(summary["cases"]) == {"limits inactive", "goal near a limit", "goal beyond a limit"}
+    for case in summary["cases"].values():
+        assert set(case["laws"]) == {"closed-form", "closed-form + posture", "qp",
+                                     "qp + posture", "qp + joint-limits"}

@@ -1,0 +1,42 @@
+"""The smoothness study (re-estimated Jacobian) on small sizes, and its peak measure."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from constrained_servo.studies import run_study
+from constrained_servo.studies.smoothness import screw_measures
+
+
+def test_peaks_count_jumps_above_the_fraction_of_the_initial_speed():
+    T = np.zeros((10, 6))
+    T[:, 0] = 1.0  # |v0| = 1 m/s
+    T[:, 3] = 0.5  # |w0| = 0.5 rad/s
+    T[4, 0] = 1.5  # up 0.5 then down 0.5: two translational jumps
+    T[7, 3] = 0.6  # rotational jumps of 0.1 rad/s = 0.2 |w0|: below 0.25
+    m = screw_measures(T, 0.25)
+    assert m.peaks == 2
+    assert m.total_variation_v == pytest.approx(1.0)
+    assert m.total_variation_w == pytest.approx(0.2)
+    assert m.max_jump_v == pytest.approx(0.5)
+    assert screw_measures(T, 0.15).peaks == 4
+
+
+def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
+    out = tmp_path / "sm"
+    assert run_study("smoothness", ["--positions", "3", "--steps", "60", "--out", str(out),
+                                    "--workers", "1", "--no-progress", "--seed", "1"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    laws = s["laws"]
+    assert set(laws) == {"left", "right", "stereo"}
+    assert set(s["controls_exact_jacobian"]) == {"left", "right", "stereo"}
+    for mono in ("left", "right"):
+        assert laws[mono]["mean_peaks"] > laws["stereo"]["mean_peaks"]
+        assert laws[mono]["mean_total_variation_v_m_s"] > laws["stereo"]["mean_total_variation_v_m_s"]
+    assert s["mono_more_peaks_than_stereo"] is True
+    assert len(laws["left"]["peaks"]) == 3
+    assert (out / "fig8_screws.png").stat().st_size > 1000
+    assert "(fig8_screws.png)" in (out / "report.md").read_text()
