@@ -7,6 +7,7 @@ the rig projects the true control points, plus Gaussian pixel noise.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,7 @@ from .kinematics import KinematicState
 from .laws import Law
 from .metrics import path_straightness, rms_pixel_error, settling_step
 from .robot import RobotSetup
+from .stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 StepCallback = Callable[[int, FloatArray, ControlOutput], None]
@@ -64,7 +66,10 @@ class Trace:
     @property
     def converged(self) -> bool:
         """Whether the run has settled: the points' net speed over the last tenth of the
-        run is below :data:`CONVERGED_SPEED` (net, so measurement jitter does not count)."""
+        run is below :data:`CONVERGED_SPEED` (net, so measurement jitter does not count).
+
+        Settled is not "at the goal": an arm stopped by a joint limit has settled too;
+        :attr:`final_error_3d_m` and ``extra["at_limit"]`` tell the two apart."""
         n = len(self.points_world) - 1
         if n < 1:
             return False
@@ -113,7 +118,7 @@ class Trace:
 
 @dataclass(frozen=True)
 class Scenario:
-    """What to simulate: robot, start, goal, noise."""
+    """What to simulate: robot, start, goal, noise, and the rig that really projects."""
 
     setup: RobotSetup
     q_start: FloatArray
@@ -121,6 +126,14 @@ class Scenario:
     goal_noise_px: float = 0.0
     noise_px: float = 0.0
     seed: int = 0
+    true_rig: StereoRig | None = None
+    """The rig that projects the points (default ``setup.rig``); a controller built with
+    another rig is a miscalibrated one."""
+
+    @property
+    def rig(self) -> StereoRig:
+        """The rig that really projects the points."""
+        return self.true_rig if self.true_rig is not None else self.setup.rig
 
     @classmethod
     def from_setup(
@@ -131,6 +144,7 @@ class Scenario:
         goal_noise_px: float = 0.0,
         noise_px: float = 0.0,
         seed: int = 0,
+        true_rig: StereoRig | None = None,
     ) -> Scenario:
         """A scenario with the setup's start and goal unless overridden."""
         kin = KinematicState(setup.model, setup.tool_frame)
@@ -139,7 +153,10 @@ class Scenario:
         for name, v in (("goal_noise_px", goal_noise_px), ("noise_px", noise_px)):
             if not np.isfinite(v) or v < 0:
                 raise InvalidInputError(f"{name} [px] must be finite and >= 0, got {v}")
-        return cls(setup, qs, qg, float(goal_noise_px), float(noise_px), int(seed))
+        return cls(setup, qs, qg, float(goal_noise_px), float(noise_px), int(seed), true_rig)
+
+
+GoalTransform = Callable[[FloatArray], FloatArray]
 
 
 def simulate(
@@ -147,16 +164,32 @@ def simulate(
     controller: StereoServoController,
     steps: int,
     on_step: StepCallback | None = None,
+    *,
+    goal_transform: GoalTransform | None = None,
+    stop_joint_step: float | None = None,
+    record_measured: bool = False,
 ) -> Trace:
-    """Run the closed loop for ``steps`` cycles of ``controller.dt``.
+    """Run the closed loop for at most ``steps`` cycles of ``controller.dt``.
+
+    The random draws are: the goal noise first, then one measurement-noise vector per
+    cycle, so a seed fixes the whole run.
 
     Args:
-        scenario: Robot, start, goal and noise levels.
-        controller: A controller built for ``scenario.setup``'s model and rig.
-        steps: Number of control cycles.
+        scenario: Robot, start, goal, noise levels and true rig.
+        controller: A controller built for ``scenario.setup``'s model (and its own rig).
+        steps: Maximum number of control cycles.
         on_step: Called after each cycle with (k, q_next, output), e.g. a live viewer.
+        goal_transform: Applied once to the (noisy) goal features before the loop, e.g.
+            :func:`~constrained_servo.correct_goal`; the trace keeps the transformed goal.
+        stop_joint_step: Stop once max |q_{k+1} - q_k| stays below this [rad] for three
+            cycles; None runs every step.
+        record_measured: Keep the measured (noisy) features in ``extra["measured"]``.
+
+    Returns:
+        The trace; ``extra`` holds per step ``at_limit``, ``step_time_s`` [s] (wall clock
+        of ``controller.compute``) and the law's own values (QP: ``active_limits``, ...).
     """
-    setup = scenario.setup
+    setup, rig = scenario.setup, scenario.rig
     if steps < 1:
         raise InvalidInputError(f"steps must be >= 1, got {steps}")
     rng = np.random.default_rng(scenario.seed)
@@ -164,10 +197,11 @@ def simulate(
     kin.update(scenario.q_goal)
     goal_points = kin.points_world(setup.points_tool)
     goal_tool = kin.tool_position.copy()
-    s_goal_true = setup.rig.features(goal_points)
-    s_goal = s_goal_true + rng.normal(0.0, scenario.goal_noise_px, s_goal_true.shape) if (
-        scenario.goal_noise_px > 0
-    ) else s_goal_true
+    s_goal = rig.features(goal_points)
+    if scenario.goal_noise_px > 0:
+        s_goal = s_goal + rng.normal(0.0, scenario.goal_noise_px, s_goal.shape)
+    if goal_transform is not None:
+        s_goal = goal_transform(s_goal)
 
     nq, n4 = setup.model.nq, s_goal.size
     q_hist = np.empty((steps + 1, nq))
@@ -176,38 +210,47 @@ def simulate(
     feat_hist = np.empty((steps + 1, n4))
     tool_hist = np.empty((steps + 1, 3))
     pts_hist = np.empty((steps + 1, len(setup.points_tool), 3))
-    extra: dict[str, list[Any]] = {}
+    extra: dict[str, list[Any]] = {"at_limit": [], "step_time_s": []}
 
     q = scenario.q_start.copy()
-    for k in range(steps + 1):
+    quiet, k = 0, 0
+    while True:
         kin.update(q)
         pts = kin.points_world(setup.points_tool)
-        s_true = setup.rig.features(pts)
+        s_true = rig.features(pts)
         q_hist[k], feat_hist[k], tool_hist[k], pts_hist[k] = q, s_true, kin.tool_position, pts
-        if k == steps:
+        if k == steps or quiet >= 3:
             break
         s_meas = s_true + rng.normal(0.0, scenario.noise_px, n4) if scenario.noise_px > 0 else s_true
+        if record_measured:
+            extra.setdefault("measured", []).append(s_meas)
+        t0 = time.perf_counter()
         out = controller.compute(q, s_meas, s_goal)
+        extra["step_time_s"].append(time.perf_counter() - t0)
         qd_hist[k], screw_hist[k] = out.qdot, out.screw
-        extra.setdefault("at_limit", []).append(out.at_limit.tolist())
+        extra["at_limit"].append(out.at_limit.tolist())
         for key, val in (out.info or {}).items():
             extra.setdefault(key, []).append(val)
-        q = kin.integrate(q, out.qdot, controller.dt)
+        q_next = kin.integrate(q, out.qdot, controller.dt)
+        if stop_joint_step is not None:
+            quiet = quiet + 1 if np.max(np.abs(q_next - q)) < stop_joint_step else 0
+        q = q_next
         if on_step is not None:
             on_step(k, q, out)
+        k += 1
     return Trace(
         robot=setup.name,
         law=controller.law.value,
         dt=controller.dt,
         gain=controller.gain,
-        q=q_hist,
-        qdot=qd_hist,
-        screw=screw_hist,
-        features=feat_hist,
+        q=q_hist[: k + 1],
+        qdot=qd_hist[:k],
+        screw=screw_hist[:k],
+        features=feat_hist[: k + 1],
         goal_features=s_goal,
-        tool_position=tool_hist,
+        tool_position=tool_hist[: k + 1],
         goal_tool_position=goal_tool,
-        points_world=pts_hist,
+        points_world=pts_hist[: k + 1],
         goal_points_world=goal_points,
         joint_lower=setup.model.lowerPositionLimit.copy(),
         joint_upper=setup.model.upperPositionLimit.copy(),
