@@ -1,4 +1,4 @@
-"""Benchmark one closed-form control step (kinematics, features, Jacobians, P, law, joints).
+"""Benchmark one control step (kinematics, features, Jacobians, P, law, joints).
 
 Run: ``python studies/bench_control.py [--steps N] [--points 4 16 50]``. Prints a Markdown
 table of the median and p99 time per step [us] for each law and number of points.
@@ -28,7 +28,11 @@ def time_law(robot: str, law: str, m: int, steps: int, accelerate: str = "numpy"
     """Per-step times [s] of ``controller.compute`` along a closed-loop run."""
     setup = load_robot(robot)
     setup = dataclasses.replace(setup, points_tool=grid_points(m))
-    controller = make_controller(setup, law, accelerate=accelerate)
+    if law.startswith("qp"):  # "qp:BACKEND": the full controller step with the QP law
+        backend = law.partition(":")[2] or "daqp"
+        controller = make_controller(setup, "qp", qp={"backend": backend})
+    else:
+        controller = make_controller(setup, law, accelerate=accelerate)
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(setup.q_goal)
     s_goal = setup.rig.features(kin.points_world(setup.points_tool))
@@ -52,12 +56,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--robot", default="panda")
     parser.add_argument("--steps", type=int, default=5000, help="timed steps per case")
     parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50])
-    parser.add_argument("--laws", nargs="+", default=["constrained", "stereo", "left"])
+    parser.add_argument("--laws", nargs="+", default=["constrained", "stereo", "left"],
+                        help="closed-form laws, or qp:BACKEND for the full step with the QP law")
     parser.add_argument("--accelerate", nargs="+", default=["numpy", "compiled"],
                         choices=["numpy", "compiled"], help="implementations to time")
     args = parser.parse_args(argv)
     rows = []
-    cases = [(law, m, acc) for m in args.points for law in args.laws for acc in args.accelerate]
+    cases = [
+        (law, m, acc if not law.startswith("qp") else "numpy")
+        for m in args.points
+        for law in args.laws
+        for acc in (args.accelerate if not law.startswith("qp") else ["numpy"])
+    ]
     for law, m, acc in tqdm(cases, desc="benchmark"):
         t = time_law(args.robot, law, m, args.steps, acc) * 1e6
         rows.append((law, m, acc, np.median(t), np.percentile(t, 99)))
