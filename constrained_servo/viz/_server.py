@@ -63,7 +63,9 @@ def start_loopback_server(timeout_s: float = 30.0) -> tuple[subprocess.Popen[byt
         [sys.executable, "-u", "-m", "constrained_servo.viz._server"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True,
     )
-    assert proc.stdout is not None
+    if proc.stdout is None:  # cannot happen with stdout=PIPE; keeps type checkers honest
+        _kill(proc)
+        raise ViewerError("the meshcat server process has no stdout pipe")
     urls: dict[str, str] = {}
     deadline = time.monotonic() + timeout_s
     fd = proc.stdout.fileno()
