@@ -69,6 +69,11 @@ class Layout(NamedTuple):
         return 66 + 3 * self.m + 4 + 4 * self.n
 
     @property
+    def n_params_qp(self) -> int:
+        """Fixed input of the QP cost: rig and F (66), points (3m), gain, two dampings."""
+        return 66 + 3 * self.m + 3
+
+    @property
     def n_out(self) -> int:
         """Output: qdot (n), screw (6), at-limit flags (n), min depth, min |g|^2, Hadamard ratio."""
         return 2 * self.n + 9
@@ -98,42 +103,54 @@ def _cholesky_solve(A: ca.SX, b: ca.SX) -> tuple[ca.SX, ca.SX]:
     return ca.vertcat(*x), ratio
 
 
-def build_function(law: Law, layout: Layout) -> ca.Function:
-    """The symbolic control step (see module docstring) for one law and size."""
-    m, n = layout
-    x = ca.SX.sym("x", layout.n_cycle)
-    p = ca.SX.sym("p", layout.n_params)
-    off = 0
+class _Reader:
+    """Consecutive slices of a flat symbolic vector."""
 
-    def cut(vec: ca.SX, size: int) -> ca.SX:
-        nonlocal off
-        part = vec[off : off + size]
-        off += size
+    def __init__(self, vec: ca.SX) -> None:
+        self.vec, self.off = vec, 0
+
+    def take(self, size: int) -> ca.SX:
+        part = self.vec[self.off : self.off + size]
+        self.off += size
         return part
 
-    R = _row_major(cut(x, 9), 3, 3)
-    o = cut(x, 3)
-    J_tool = _row_major(cut(x, 6 * n), 6, n)
-    s = cut(x, 4 * m)
-    s_goal = cut(x, 4 * m)
-    q = cut(x, n)
-    off = 0
-    lin = _row_major(cut(p, 18), 3, 6)
-    proj_off = cut(p, 6)
-    M = [_row_major(cut(p, 6), 2, 3) for _ in range(2)]
-    axis = [cut(p, 3) for _ in range(2)]
-    centre = [cut(p, 2) for _ in range(2)]
-    B = _row_major(cut(p, 16), 4, 4)
-    b0 = cut(p, 4)
-    pts = _row_major(cut(p, 3 * m), m, 3)
-    gain, damping, dt, posture_gain = (cut(p, 1) for _ in range(4))
-    lower, upper, vlim, q_rest = (cut(p, n) for _ in range(4))
+    def matrix(self, rows: int, cols: int) -> ca.SX:
+        return _row_major(self.take(rows * cols), rows, cols)
 
+
+class _Cycle(NamedTuple):
+    R: ca.SX
+    o: ca.SX
+    J_tool: ca.SX
+    s: ca.SX
+    s_goal: ca.SX
+    q: ca.SX
+
+
+def _read_cycle(x: ca.SX, m: int, n: int) -> _Cycle:
+    r = _Reader(x)
+    return _Cycle(r.matrix(3, 3), r.take(3), r.matrix(6, n), r.take(4 * m), r.take(4 * m), r.take(n))
+
+
+def _image_jacobian(cycle: _Cycle, rig: _Reader, m: int) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Image Jacobian (4m x 6) at the current pose, min depth, and the gradient operator (B, b0).
+
+    Reads the rig block of the parameters: projection (18 + 6), M (2 x 6), optical axes
+    (2 x 3), principal points (2 x 2), B (16), b0 (4), then the points (3m).
+    """
+    lin = rig.matrix(3, 6)
+    proj_off = rig.take(6)
+    M = [rig.matrix(2, 3) for _ in range(2)]
+    axis = [rig.take(3) for _ in range(2)]
+    centre = [rig.take(2) for _ in range(2)]
+    B = rig.matrix(4, 4)
+    b0 = rig.take(4)
+    pts = rig.matrix(m, 3)
     rows: list[ca.SX] = []
     min_depth = ca.SX(ca.inf)
     for i in range(m):
-        r = R @ pts[i, :].T
-        pw = r + o
+        r = cycle.R @ pts[i, :].T
+        pw = r + cycle.o
         for c in range(2):
             h = lin[:, 3 * c : 3 * c + 3].T @ pw + proj_off[3 * c : 3 * c + 3]
             Z = h[2]
@@ -142,8 +159,13 @@ def build_function(law: Law, layout: Layout) -> ca.Function:
                 d = h[k] / Z - centre[c][k]
                 a = (M[c][k, :].T - d * axis[c]) / Z
                 rows.append(ca.horzcat(a.T, ca.cross(r, a).T))
-    J = ca.vertcat(*rows)
-    e = s - s_goal
+    return ca.vertcat(*rows), min_depth, B, b0
+
+
+def _normal_equations(
+    law: Law, J: ca.SX, e: ca.SX, s: ca.SX, B: ca.SX, b0: ca.SX, m: int
+) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """(J^T W J, J^T W e, min |g_i|^2) as in :mod:`constrained_servo.fast_laws`."""
     if law in (Law.LEFT, Law.RIGHT):
         first = 0 if law is Law.LEFT else 2
         idx = [4 * i + first + k for i in range(m) for k in range(2)]
@@ -159,8 +181,23 @@ def build_function(law: Law, layout: Layout) -> ca.Function:
             n_i = (g.T @ J[4 * i : 4 * i + 4, :]).T
             A = A - (n_i @ n_i.T) / g2
             b = b - n_i * (ca.dot(g, e[4 * i : 4 * i + 4]) / g2)
+    return A, b, min_g2
+
+
+def build_function(law: Law, layout: Layout) -> ca.Function:
+    """The symbolic closed-form control step (see module docstring) for one law and size."""
+    m, n = layout
+    x = ca.SX.sym("x", layout.n_cycle)
+    p = ca.SX.sym("p", layout.n_params)
+    cyc = _read_cycle(x, m, n)
+    rd = _Reader(p)
+    J, min_depth, B, b0 = _image_jacobian(cyc, rd, m)
+    gain, damping, dt, posture_gain = (rd.take(1) for _ in range(4))
+    lower, upper, vlim, q_rest = (rd.take(n) for _ in range(4))
+    A, b, min_g2 = _normal_equations(law, J, cyc.s - cyc.s_goal, cyc.s, B, b0, m)
     x_task, ratio = _cholesky_solve(A, b)
     screw = -gain * x_task
+    J_tool, q = cyc.J_tool, cyc.q
     D = J_tool @ J_tool.T + damping * damping * ca.SX.eye(6)
     z = -posture_gain * (q - q_rest)
     qdot = z + J_tool.T @ _cholesky_solve(D, screw - J_tool @ z)[0]
@@ -172,6 +209,41 @@ def build_function(law: Law, layout: Layout) -> ca.Function:
     at_limit = ca.fabs(clipped - v) > 0
     out = ca.vertcat(clipped, J_tool @ clipped, at_limit, min_depth, min_g2, ratio)
     return ca.Function(f"cs_{law.value}_{m}_{n}", [x, p], [out])
+
+
+def build_qp_cost_function(objective: Law, layout: Layout) -> ca.Function:
+    r"""The QP law's primary cost, as :class:`~constrained_servo.qp.builder.QPBuilder` forms it.
+
+    Output: the Hessian :math:`J_{tool}^\top A J_{tool}` + damping (n x n, row-major), the
+    gradient (n), sigma, min depth, min |g|^2. Parameters after the rig block: gain [1/s],
+    damping and self-motion damping [-] (relative to the normalised cost).
+    """
+    m, n = layout
+    x = ca.SX.sym("x", layout.n_cycle)
+    p = ca.SX.sym("p", layout.n_params_qp)
+    cyc = _read_cycle(x, m, n)
+    rd = _Reader(p)
+    J, min_depth, B, b0 = _image_jacobian(cyc, rd, m)
+    gain, damping, smd = (rd.take(1) for _ in range(3))
+    A0, b, min_g2 = _normal_equations(objective, J, cyc.s - cyc.s_goal, cyc.s, B, b0, m)
+    Jt = cyc.J_tool
+    JJ = Jt @ Jt.T
+    sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
+    sigma = ca.if_else(sigma > 0, sigma, 1.0)
+    A = A0 / sigma
+    eye6 = ca.SX.eye(6)
+    inv_jj = ca.horzcat(*[_cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
+                          for k in range(6)])
+    A = A - smd * inv_jj
+    H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
+    f = (Jt.T @ b) * (gain / sigma)
+    out = ca.vertcat(ca.reshape(H.T, n * n, 1), f, sigma, min_depth, min_g2)
+    name = f"cs_qpcost_{objective.value}_{m}_{n}"
+    return ca.Function(name, [x, p], [out])
+
+
+#: Squared regularisation of J_tool J_tool^T in the self-motion projector (as the QP builder).
+SELF_MOTION_EPS2 = 1e-12
 
 
 def compile_function(f: ca.Function) -> Path:
@@ -220,21 +292,18 @@ class CompiledStep(NamedTuple):
     hadamard_ratio: float
 
 
-class CompiledLaw:
-    """A closed-form law compiled to C for fixed (law, m, n); parameters set at runtime."""
+class _CompiledFunction:
+    """A generated CasADi function of (x, p) -> out behind ctypes, with preallocated buffers."""
 
-    def __init__(self, law: Law, m: int, n: int) -> None:
-        if law not in (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED):
-            raise SolverError(f"law {law.value!r} has no compiled form")
-        self.layout = Layout(m, n)
-        f = build_function(law, self.layout)
+    def __init__(self, f: ca.Function, layout: Layout, n_params: int, n_out: int) -> None:
+        self.layout = layout
         self._lib = ctypes.CDLL(str(compile_function(f)))
         self._fn = getattr(self._lib, f.name())
         self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
         self._fn.restype = ctypes.c_int
-        self._x = np.zeros(self.layout.n_cycle)
-        self._p = np.zeros(self.layout.n_params)
-        self._out = np.zeros(self.layout.n_out)
+        self._x = np.zeros(layout.n_cycle)
+        self._p = np.zeros(n_params)
+        self._out = np.zeros(n_out)
         self._iw = np.zeros(max(1, f.sz_iw()), dtype=np.int64)
         self._w = np.zeros(max(1, f.sz_w()))
         self._args = (_DP * max(2, f.sz_arg()))(
@@ -247,12 +316,51 @@ class CompiledLaw:
             self._iw.ctypes.data,
             self._w.ctypes.data,
         )
-        m4, n6 = 4 * m, 6 * n
+        m4, n6 = 4 * layout.m, 6 * layout.n
         x = self._x
         self._R, self._o, self._Jt = x[0:9], x[9:12], x[12 : 12 + n6]
         self._s = x[12 + n6 : 12 + n6 + m4]
         self._sg = x[12 + n6 + m4 : 12 + n6 + 2 * m4]
         self._q = x[12 + n6 + 2 * m4 :]
+
+    def _set_parameters(self, rig: object, points_tool: FloatArray, rest: list[object]) -> None:
+        B, b0 = gradient_operator(rig.F)  # type: ignore[attr-defined]
+        parts = [
+            rig._proj_lin.reshape(-1), rig._proj_off,  # type: ignore[attr-defined]
+            rig._M[0].reshape(-1), rig._M[1].reshape(-1),  # type: ignore[attr-defined]
+            rig._axis[0], rig._axis[1], rig._c[0], rig._c[1],  # type: ignore[attr-defined]
+            B.reshape(-1), b0, np.asarray(points_tool, float).reshape(-1), *rest,
+        ]
+        self._p[:] = np.concatenate([np.ravel(np.asarray(a, dtype=float)) for a in parts])
+
+    def _evaluate(
+        self,
+        R: FloatArray,
+        o: FloatArray,
+        J_tool: FloatArray,
+        s: FloatArray,
+        s_goal: FloatArray,
+        q: FloatArray,
+    ) -> FloatArray:
+        np.copyto(self._R, R.reshape(-1))
+        np.copyto(self._o, o)
+        np.copyto(self._Jt, J_tool.reshape(-1))
+        np.copyto(self._s, s)
+        np.copyto(self._sg, s_goal)
+        np.copyto(self._q, q)
+        if self._fn(*self._ptrs, 0) != 0:
+            raise SolverError("the compiled control law reported an evaluation error")
+        return self._out.copy()
+
+
+class CompiledLaw(_CompiledFunction):
+    """A closed-form law compiled to C for fixed (law, m, n); parameters set at runtime."""
+
+    def __init__(self, law: Law, m: int, n: int) -> None:
+        if law not in (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED):
+            raise SolverError(f"law {law.value!r} has no compiled form")
+        layout = Layout(m, n)
+        super().__init__(build_function(law, layout), layout, layout.n_params, layout.n_out)
 
     def set_parameters(
         self,
@@ -268,15 +376,8 @@ class CompiledLaw:
         q_rest: FloatArray,
     ) -> None:
         """Load the rig (a :class:`StereoRig`), points, gains [1/s], dt [s] and limits."""
-        B, b0 = gradient_operator(rig.F)  # type: ignore[attr-defined]
-        parts = [
-            rig._proj_lin.reshape(-1), rig._proj_off,  # type: ignore[attr-defined]
-            rig._M[0].reshape(-1), rig._M[1].reshape(-1),  # type: ignore[attr-defined]
-            rig._axis[0], rig._axis[1], rig._c[0], rig._c[1],  # type: ignore[attr-defined]
-            B.reshape(-1), b0, np.asarray(points_tool, float).reshape(-1),
-            [gain, damping, dt, posture_gain], lower, upper, velocity_limit, q_rest,
-        ]
-        self._p[:] = np.concatenate([np.ravel(a) for a in parts])
+        rest = [[gain, damping, dt, posture_gain], lower, upper, velocity_limit, q_rest]
+        self._set_parameters(rig, points_tool, rest)
 
     def __call__(
         self,
@@ -288,19 +389,58 @@ class CompiledLaw:
         q: FloatArray,
     ) -> CompiledStep:
         """One cycle: inputs as the numpy path gets them (R, o, J_tool from Pinocchio)."""
-        np.copyto(self._R, R.reshape(-1))
-        np.copyto(self._o, o)
-        np.copyto(self._Jt, J_tool.reshape(-1))
-        np.copyto(self._s, s)
-        np.copyto(self._sg, s_goal)
-        np.copyto(self._q, q)
-        if self._fn(*self._ptrs, 0) != 0:
-            raise SolverError("the compiled control law reported an evaluation error")
+        out = self._evaluate(R, o, J_tool, s, s_goal, q)
         n = self.layout.n
-        out = self._out.copy()
         flags = out[n + 6 : 2 * n + 6]
         at_limit = np.flatnonzero(flags) if flags.any() else _NONE
         return CompiledStep(out[:n], out[n : n + 6], at_limit, out[-3], out[-2], out[-1])
+
+
+class CompiledCost(NamedTuple):
+    """The QP's primary cost from the compiled function."""
+
+    hessian: FloatArray
+    """(n, n) normalised, damped Hessian."""
+    gradient: FloatArray
+    """(n,) gradient."""
+    scale: float
+    """sigma, the normalisation of the cost."""
+    min_depth: float
+    min_gradient_norm2: float
+
+
+class CompiledQPCost(_CompiledFunction):
+    """The QP law's primary cost compiled to C for fixed (objective, m, n)."""
+
+    def __init__(self, objective: Law, m: int, n: int) -> None:
+        if objective not in (Law.STEREO, Law.CONSTRAINED):
+            raise SolverError(f"objective {objective.value!r} has no compiled QP cost")
+        layout = Layout(m, n)
+        f = build_qp_cost_function(objective, layout)
+        super().__init__(f, layout, layout.n_params_qp, n * n + n + 3)
+
+    def set_parameters(
+        self, rig: object, points_tool: FloatArray, gain: float, damping: float,
+        self_motion_damping: float,
+    ) -> None:
+        """Load the rig, points, gain [1/s] and the two relative dampings [-]."""
+        self._set_parameters(rig, points_tool, [[gain, damping, self_motion_damping]])
+
+    def __call__(
+        self,
+        R: FloatArray,
+        o: FloatArray,
+        J_tool: FloatArray,
+        s: FloatArray,
+        s_goal: FloatArray,
+        q: FloatArray,
+    ) -> CompiledCost:
+        """The cost of one cycle (q is unused by the cost; kept for one input layout)."""
+        out = self._evaluate(R, o, J_tool, s, s_goal, q)
+        n = self.layout.n
+        return CompiledCost(
+            out[: n * n].reshape(n, n), out[n * n : n * n + n], out[-3], out[-2], out[-1]
+        )
 
 
 _NONE = np.zeros(0, dtype=np.intp)

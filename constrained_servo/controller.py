@@ -79,8 +79,9 @@ class StereoServoController:
         qp: Options of the QP law (see :mod:`constrained_servo.qp`), for law='qp'.
         accelerate: 'numpy' (the readable reference), 'compiled' (the same step generated
             as C by CasADi and compiled once, see :mod:`constrained_servo.codegen`; needs
-            a C compiler; closed-form laws, fixed gain, 'current' Jacobian) or 'auto'
-            (compiled where possible, numpy otherwise).
+            a C compiler; fixed gain, 'current' Jacobian; for law 'qp' the primary cost is
+            compiled, without secondary tasks or visibility rows) or 'auto' (compiled where
+            possible, numpy otherwise).
     """
 
     def __init__(
@@ -135,12 +136,12 @@ class StereoServoController:
         )
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
-        self._compiled = self._make_compiled(accelerate)
         self._qp = None
         if self.law is Law.QP:
             from .qp import QPLaw  # optional dependency tree, imported only when asked
 
             self._qp = QPLaw.for_controller(self, qp)
+        self._compiled = self._make_compiled(accelerate)
 
     def _make_compiled(self, accelerate: str) -> Any:
         if accelerate not in ACCELERATIONS:
@@ -150,22 +151,31 @@ class StereoServoController:
         if accelerate == "numpy":
             return None
         supported = (
-            self.law is not Law.QP
-            and self.gain_schedule is None
+            self.gain_schedule is None
             and self.jacobian_mode == "current"
+            and (self._qp is None or self._qp.primary_only)
         )
         if not supported:
             if accelerate == "compiled":
                 raise InvalidInputError(
-                    "accelerate='compiled' supports the closed-form laws with a fixed gain and "
-                    f"jacobian='current' (got law={self.law.value!r}, "
-                    f"jacobian={self.jacobian_mode!r}, gain={self.gain_schedule or self.gain})"
+                    "accelerate='compiled' supports a fixed gain, jacobian='current', and for "
+                    "law 'qp' neither secondary tasks nor visibility constraints (got "
+                    f"law={self.law.value!r}, jacobian={self.jacobian_mode!r}, "
+                    f"gain={self.gain_schedule or self.gain})"
                 )
             return None
-        from .codegen import CompiledLaw, find_compiler
+        from .codegen import CompiledLaw, CompiledQPCost, find_compiler
 
         if accelerate == "auto" and find_compiler() is None:
             return None
+        if self._qp is not None:
+            objective = Law.CONSTRAINED if self._qp.builder.constrained else Law.STEREO
+            cost = CompiledQPCost(objective, self.m, self.kin.nv)
+            cost.set_parameters(
+                self.rig, self.points_tool, self.gain, self._qp.builder.damping,
+                self._qp.builder.self_motion_damping,
+            )
+            return cost
         compiled = CompiledLaw(self.law, self.m, self.kin.nv)
         rest = self.q_rest if self.q_rest is not None else np.zeros(self.kin.nq)
         compiled.set_parameters(
@@ -219,6 +229,8 @@ class StereoServoController:
         self.kin.update(q)
         q_now = self.kin.q
         if self._compiled is not None:
+            if self._qp is not None:
+                return self._compute_compiled_qp(q_now, s, s_goal)
             return self._compute_compiled(q_now, s, s_goal)
         J = self.image_jacobian(s, s_goal)
         e = s - s_goal
@@ -239,13 +251,26 @@ class StereoServoController:
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {qdot}")
         return ControlOutput(qdot, self.kin.tool_jacobian @ qdot, e, at_limit, info)
 
+    def _check_compiled(self, s: FloatArray, min_depth: float, min_gradient_norm2: float) -> None:
+        if not min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
+            check_gradient_rank(s.reshape(-1, 4) @ self._grad_B + self._grad_b0)
+        if not min_depth > 1e-9:
+            self.rig.features(self.kin.points_world(self.points_tool))  # raises with the details
+
+    def _compute_compiled_qp(self, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> ControlOutput:
+        kin, qp = self.kin, self._qp
+        cost = self._compiled(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
+        self._check_compiled(s, cost.min_depth, cost.min_gradient_norm2)
+        step = qp.solve_cycle(qp.builder.build_from_cost(kin, cost.hessian, cost.gradient, cost.scale))
+        qdot = step.qdot
+        if not math.isfinite(np.add.reduce(qdot)):
+            raise SolverError(f"law 'qp' produced a non-finite velocity: {qdot}")
+        return ControlOutput(qdot, kin.tool_jacobian @ qdot, s - s_goal, step.at_limit, step.info)
+
     def _compute_compiled(self, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> ControlOutput:
         kin = self.kin
         out = self._compiled(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
-        if not out.min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
-            check_gradient_rank(s.reshape(-1, 4) @ self._grad_B + self._grad_b0)
-        if not out.min_depth > 1e-9:
-            self.rig.features(kin.points_world(self.points_tool))  # raises with the details
+        self._check_compiled(s, out.min_depth, out.min_gradient_norm2)
         if not (out.hadamard_ratio > SINGULAR_RATIO and math.isfinite(np.add.reduce(out.qdot))):
             raise SingularTaskError(
                 f"law {self.law.value!r}: the normal matrix is singular; the features "

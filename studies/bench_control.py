@@ -30,7 +30,7 @@ def time_law(robot: str, law: str, m: int, steps: int, accelerate: str = "numpy"
     setup = dataclasses.replace(setup, points_tool=grid_points(m))
     if law.startswith("qp"):  # "qp:BACKEND": the full controller step with the QP law
         backend = law.partition(":")[2] or "daqp"
-        controller = make_controller(setup, "qp", qp={"backend": backend})
+        controller = make_controller(setup, "qp", qp={"backend": backend}, accelerate=accelerate)
     else:
         controller = make_controller(setup, law, accelerate=accelerate)
     kin = KinematicState(setup.model, setup.tool_frame)
@@ -62,12 +62,7 @@ def main(argv: list[str] | None = None) -> None:
                         choices=["numpy", "compiled"], help="implementations to time")
     args = parser.parse_args(argv)
     rows = []
-    cases = [
-        (law, m, acc if not law.startswith("qp") else "numpy")
-        for m in args.points
-        for law in args.laws
-        for acc in (args.accelerate if not law.startswith("qp") else ["numpy"])
-    ]
+    cases = [(law, m, acc) for m in args.points for law in args.laws for acc in args.accelerate]
     for law, m, acc in tqdm(cases, desc="benchmark"):
         t = time_law(args.robot, law, m, args.steps, acc) * 1e6
         rows.append((law, m, acc, np.median(t), np.percentile(t, 99)))

@@ -81,3 +81,31 @@ def test_compiled_degenerate_rig_raises():
     s = np.concatenate([good, degenerate_features(rig.F)])
     with pytest.raises(DegenerateRigError, match=r"points \[1\]"):
         c.compute(panda.q_start, s, s)
+
+
+@pytest.mark.parametrize("objective", ["constrained", "stacked"])
+def test_compiled_qp_cost_equals_numpy_qp(setup, objective):
+    from constrained_servo.qp.backends import available_backends
+
+    backend = "daqp" if "daqp" in available_backends() else "osqp"
+    opts = {"backend": backend, "objective": objective}
+    a = make_controller(setup, "qp", gain=1.5, qp=opts)
+    b = make_controller(setup, "qp", gain=1.5, qp=opts, accelerate="compiled")
+    kin = KinematicState(setup.model, setup.tool_frame)
+    sg = goal_features(setup)
+    rng = np.random.default_rng(9)
+    q = setup.q_start.copy()
+    for _ in range(30):
+        kin.update(q)
+        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.5, sg.size)
+        x, y = a.compute(q, s, sg), b.compute(q, s, sg)
+        np.testing.assert_allclose(y.qdot, x.qdot, rtol=1e-7, atol=1e-9 * np.abs(x.qdot).max())
+        assert y.info["active_limits"] == x.info["active_limits"]
+        q = q + x.qdot * a.dt
+
+
+def test_compiled_qp_needs_a_primary_only_cost(panda):
+    with pytest.raises(ValueError, match="neither secondary tasks nor visibility"):
+        make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="compiled")
+    auto = make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="auto")
+    assert auto._compiled is None  # falls back to numpy

@@ -33,6 +33,7 @@ from ..fast_laws import (
     solve_spd,
     stacked_normal_matrix,
 )
+from ..exceptions import InvalidInputError
 from ..kinematics import KinematicState
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .problem import QPProblem
@@ -171,6 +172,26 @@ class QPBuilder:
             vis = self.visibility.rows(Jq, s)
             prob.G, prob.h, vis_relaxed = vis.G, vis.h, vis.relaxed
         return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed)
+
+    def build_from_cost(
+        self, kin: KinematicState, hessian: FloatArray, gradient: FloatArray, scale: float
+    ) -> CycleQP:
+        """The QP of this cycle from a primary cost formed elsewhere (the compiled path).
+
+        Only for a builder without secondary tasks or visibility rows, whose cost is
+        the primary one alone: ``hessian`` and ``gradient`` are then :meth:`build`'s.
+        """
+        if self.tasks or self.visibility is not None:
+            raise InvalidInputError(
+                "a precomputed primary cost serves only a QP without secondary tasks "
+                "or visibility constraints"
+            )
+        prob = self.problem
+        np.copyto(self._P, hessian)
+        np.copyto(self._q, gradient)
+        bounds = self.limits.bounds(kin.q)
+        prob.lb, prob.ub = bounds.lower, bounds.upper
+        return CycleQP(prob, bounds, None, scale, (), _NONE)
 
 
 _NONE = np.zeros(0, dtype=np.intp)

@@ -145,7 +145,15 @@ class QPLaw:
 
     def compute(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray) -> QPStep:
         """One cycle: joint velocities [rad/s] for kinematics kin, image Jacobian J, error e, features s."""
-        cyc = self.build(kin, J, e, s)
+        return self.solve_cycle(self.build(kin, J, e, s))
+
+    @property
+    def primary_only(self) -> bool:
+        """Whether the cost is the primary task alone (no secondary task, no visibility rows)."""
+        return not self.tasks and self.builder.visibility is None and not callable(self.gain)
+
+    def solve_cycle(self, cyc: CycleQP) -> QPStep:
+        """Solve a built cycle safely: warnings for relaxed bounds, fallback, report."""
         if cyc.bounds.relaxed.size or cyc.visibility_relaxed.size or self._relaxed_joints or self._relaxed_rows:
             self._warn_relaxed(cyc)
         t0 = time.perf_counter()
@@ -155,7 +163,7 @@ class QPLaw:
         except SolverError as err:
             if self.options.on_failure == "raise":
                 raise
-            warnings.warn(f"QP law: {err}; commanding zero joint velocity", RuntimeWarning, stacklevel=2)
+            warnings.warn(f"QP law: {err}; commanding zero joint velocity", RuntimeWarning, stacklevel=3)
             x, fallback = self._zero.copy(), True
         solve_time = time.perf_counter() - t0
         active = cyc.bounds.at_position_bound(x, self.limits.vmax, ACTIVE_TOL)
@@ -168,13 +176,13 @@ class QPLaw:
             warnings.warn(
                 f"QP law: joints {list(joints)} are outside their position limits (less the "
                 f"margin); their bounds are relaxed to recover {self.options.recovery:g} of the "
-                "excess per period", RuntimeWarning, stacklevel=3,
+                "excess per period", RuntimeWarning, stacklevel=4,
             )
         self._relaxed_joints = joints
         rows = bool(cyc.visibility_relaxed.size)
         if rows and not self._relaxed_rows:
             warnings.warn(
                 "QP law: control points are outside the visibility margin; the visibility "
-                "bounds are relaxed toward the images", RuntimeWarning, stacklevel=3,
+                "bounds are relaxed toward the images", RuntimeWarning, stacklevel=4,
             )
         self._relaxed_rows = rows
