@@ -38,7 +38,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--posture-gain", type=float, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
     p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="numpy",
-                   help="closed-form step in numpy (reference) or compiled C (CasADi codegen)")
+                   help="control step in numpy (reference) or compiled C (CasADi codegen)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
