@@ -27,8 +27,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .epipolar import gradient_operator
 from .exceptions import BackendNotInstalledError, SolverError
-from .fast_laws import gradient_operator
+from .fast_laws import SELF_MOTION_EPS2
 from .laws import Law
 
 FloatArray = NDArray[np.float64]
@@ -240,10 +241,6 @@ def build_qp_cost_function(objective: Law, layout: Layout) -> ca.Function:
     out = ca.vertcat(ca.reshape(H.T, n * n, 1), f, sigma, min_depth, min_g2)
     name = f"cs_qpcost_{objective.value}_{m}_{n}"
     return ca.Function(name, [x, p], [out])
-
-
-#: Squared regularisation of J_tool J_tool^T in the self-motion projector (as the QP builder).
-SELF_MOTION_EPS2 = 1e-12
 
 
 def compile_function(f: ca.Function) -> Path:

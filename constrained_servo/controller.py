@@ -15,7 +15,12 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from ._checks import as_array, fast_vector
-from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
+from .epipolar import (
+    DEGENERATE_GRADIENT_TOL,
+    check_gradient_rank,
+    epipolar_gradient_rows,
+    gradient_operator,
+)
 from .exceptions import (
     InvalidInputError,
     ShapeError,
@@ -26,7 +31,6 @@ from .exceptions import (
 from .fast_laws import (
     SINGULAR_RATIO,
     constrained_normal_matrix,
-    gradient_operator,
     screw_from_normal_matrix,
     stacked_normal_matrix,
 )
@@ -253,7 +257,7 @@ class StereoServoController:
 
     def _check_compiled(self, s: FloatArray, min_depth: float, min_gradient_norm2: float) -> None:
         if not min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
-            check_gradient_rank(s.reshape(-1, 4) @ self._grad_B + self._grad_b0)
+            check_gradient_rank(epipolar_gradient_rows(self.F, s))
         if not min_depth > 1e-9:
             self.rig.features(self.kin.points_world(self.points_tool))  # raises with the details
 

@@ -70,14 +70,19 @@ def epipolar_residual(F: ArrayLike, s: ArrayLike) -> FloatArray:
     return np.einsum("mi,mi->m", left, Fr[:, :2]) + Fr[:, 2]
 
 
+def gradient_operator(F: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(B, b0) such that the per-point epipolar gradients are ``s.reshape(m, 4) @ B + b0``."""
+    B = np.zeros((4, 4))
+    B[2:4, 0:2] = F[:2, :2].T  # dh/d(u_l, v_l) = (F s~r)[:2]
+    B[0:2, 2:4] = F[:2, :2]  # dh/d(u_r, v_r) = (F^T s~l)[:2]
+    b0 = np.array([F[0, 2], F[1, 2], F[2, 0], F[2, 1]])
+    return B, b0
+
+
 def epipolar_gradient_rows(F: FloatArray, s: FloatArray) -> FloatArray:
     """Per-point gradients (m, 4): the non-zero entries of G, unchecked."""
-    pts = s.reshape(-1, 4)
-    g = np.empty_like(pts)
-    # dh/d(u_l, v_l) = first two entries of F s~r ; dh/d(u_r, v_r) = first two of F^T s~l
-    g[:, 0:2] = pts[:, 2:4] @ F[:2, :2].T + F[:2, 2]
-    g[:, 2:4] = pts[:, 0:2] @ F[:2, :2] + F[2, :2]
-    return g
+    B, b0 = gradient_operator(F)
+    return s.reshape(-1, 4) @ B + b0
 
 
 def epipolar_gradient(F: ArrayLike, s: ArrayLike) -> FloatArray:

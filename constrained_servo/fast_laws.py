@@ -24,6 +24,10 @@ from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
 from .exceptions import SingularTaskError
 
 FloatArray = NDArray[np.float64]
+#: Squared regularisation of J_tool J_tool^T in the QP's self-motion projector (numpy
+#: builder and generated C alike).
+SELF_MOTION_EPS2 = 1e-12
+
 _dposv = lapack.dposv
 _sum = np.add.reduce
 _min = np.minimum.reduce
@@ -53,15 +57,6 @@ def solve_spd(A: FloatArray, b: FloatArray, what: str, check_rank: bool = False)
             "the features constrain fewer than 6 DOF of the tool (too few points?)"
         )
     return x
-
-
-def gradient_operator(F: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """(B, b0) such that the per-point epipolar gradients are ``s.reshape(m, 4) @ B + b0``."""
-    B = np.zeros((4, 4))
-    B[2:4, 0:2] = F[:2, :2].T  # dh/d(u_l, v_l) = (F s~r)[:2]
-    B[0:2, 2:4] = F[:2, :2]  # dh/d(u_r, v_r) = (F^T s~l)[:2]
-    b0 = np.array([F[0, 2], F[1, 2], F[2, 0], F[2, 1]])
-    return B, b0
 
 
 def stacked_normal_matrix(Je: FloatArray) -> FloatArray:

@@ -10,9 +10,9 @@ from constrained_servo import (
     epipolar_projector,
     stacked_screw,
 )
+from constrained_servo.epipolar import gradient_operator
 from constrained_servo.fast_laws import (
     constrained_normal_matrix,
-    gradient_operator,
     screw_from_normal_matrix,
     stacked_normal_matrix,
 )

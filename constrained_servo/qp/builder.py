@@ -27,13 +27,14 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from ..epipolar import gradient_operator
+from ..exceptions import InvalidInputError
 from ..fast_laws import (
+    SELF_MOTION_EPS2,
     constrained_normal_matrix,
-    gradient_operator,
     solve_spd,
     stacked_normal_matrix,
 )
-from ..exceptions import InvalidInputError
 from ..kinematics import KinematicState
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .problem import QPProblem
@@ -147,7 +148,7 @@ class QPBuilder:
         H1 = Jt.T @ A @ Jt if self.keep_primary_hessian else None
         if self.self_motion_damping > 0.0:
             # delta_N (I - Jt^T (Jt Jt^T + eps^2 I)^-1 Jt), folded into the 6x6 middle factor.
-            JJ.flat[::7] += _EPS2
+            JJ.flat[::7] += SELF_MOTION_EPS2
             A -= self.self_motion_damping * solve_spd(JJ, _I6, "self-motion damping")
         P, q = self._P, self._q
         np.matmul(Jt.T @ A, Jt, out=P)
@@ -196,4 +197,3 @@ class QPBuilder:
 
 _NONE = np.zeros(0, dtype=np.intp)
 _I6 = np.eye(6)
-_EPS2 = 1e-12  # squared regularisation of Jt Jt^T in the self-motion projector
