@@ -6,7 +6,7 @@ After "Controlling Robots With Two Cameras: How to Do it Properly" (ICRA 2000).
 from __future__ import annotations
 
 from .camera import Camera, Projection, look_at
-from .controller import ControlOutput, StereoServoController
+from .controller import ControlOutput, ControlStatus, StereoServoController
 from .epipolar import (
     correct_goal,
     epipolar_gradient,
@@ -48,6 +48,7 @@ __all__ = [
     "CameraError",
     "ConstrainedServoError",
     "ControlOutput",
+    "ControlStatus",
     "DegenerateRigError",
     "InfeasibleProblemError",
     "InvalidInputError",

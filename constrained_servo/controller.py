@@ -8,57 +8,34 @@ the measured features and the goal features.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from ._checks import as_array, fast_vector
-from .epipolar import (
-    DEGENERATE_GRADIENT_TOL,
-    check_gradient_rank,
-    epipolar_gradient_rows,
-    gradient_operator,
-)
+from .control_output import ControlOutput, ControlStatus
+from .epipolar import gradient_operator
 from .exceptions import (
     InvalidInputError,
+    NonFiniteError,
+    PoseEstimationError,
     ShapeError,
-    SingularTaskError,
     SolverError,
     UnknownNameError,
 )
-from .fast_laws import (
-    SINGULAR_RATIO,
-    constrained_normal_matrix,
-    screw_from_normal_matrix,
-    stacked_normal_matrix,
-)
-from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
+from .fast_laws import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
 from .kinematics import KinematicState
+from .law_steps import ACCELERATIONS, LawStep, make_law_step
 from .laws import AdaptiveGain, Law
 from .pose import estimate_tool_pose, estimate_tool_pose_monocular
-from .stereo import StereoRig, camera_rows
+from .stereo import StereoRig, _check_depths, camera_rows
 
 FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
-ACCELERATIONS: tuple[str, ...] = ("numpy", "compiled", "auto")
-
-
-class ControlOutput(NamedTuple):
-    """What one control cycle commands, and why."""
-
-    qdot: FloatArray
-    """(nv,) joint velocities [rad/s], within the velocity and position limits."""
-    screw: FloatArray
-    """(6,) tool screw (v [m/s], w [rad/s]) actually commanded, world-aligned at the tool."""
-    error: FloatArray
-    """(4m,) feature error s - s* [px]."""
-    at_limit: NDArray[np.intp]
-    """Joints whose position bound clipped the command this cycle."""
-    info: dict[str, Any] | None = None
-    """Law-specific details (QP: active limits, solve time)."""
+__all__ = ["ACCELERATIONS", "ControlOutput", "ControlStatus", "StereoServoController"]
 
 
 class StereoServoController:
@@ -140,74 +117,58 @@ class StereoServoController:
         )
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
-        self._qp = None
-        if self.law is Law.QP:
-            from .qp import QPLaw  # optional dependency tree, imported only when asked
+        self._law_step: LawStep = make_law_step(self, accelerate, qp)
 
-            self._qp = QPLaw.for_controller(self, qp)
-        self._compiled = self._make_compiled(accelerate)
+    @property
+    def implementation(self) -> str:
+        """'numpy' or 'compiled': what runs the law (chosen once, at construction)."""
+        return self._law_step.implementation
 
-    def _make_compiled(self, accelerate: str) -> Any:
-        if accelerate not in ACCELERATIONS:
-            raise UnknownNameError(
-                f"unknown accelerate {accelerate!r}; valid choices: {', '.join(ACCELERATIONS)}"
-            )
-        if accelerate == "numpy":
-            return None
-        supported = (
-            self.gain_schedule is None
-            and self.jacobian_mode == "current"
-            and (self._qp is None or self._qp.primary_only)
-        )
-        if not supported:
-            if accelerate == "compiled":
-                raise InvalidInputError(
-                    "accelerate='compiled' supports a fixed gain, jacobian='current', and for "
-                    "law 'qp' neither secondary tasks nor visibility constraints (got "
-                    f"law={self.law.value!r}, jacobian={self.jacobian_mode!r}, "
-                    f"gain={self.gain_schedule or self.gain})"
-                )
-            return None
-        from .codegen import CompiledLaw, CompiledQPCost, find_compiler
-
-        if accelerate == "auto" and find_compiler() is None:
-            return None
-        if self._qp is not None:
-            objective = Law.CONSTRAINED if self._qp.builder.constrained else Law.STEREO
-            cost = CompiledQPCost(objective, self.m, self.kin.nv)
-            cost.set_parameters(
-                self.rig, self.points_tool, self.gain, self._qp.builder.damping,
-                self._qp.builder.self_motion_damping,
-            )
-            return cost
-        compiled = CompiledLaw(self.law, self.m, self.kin.nv)
-        rest = self.q_rest if self.q_rest is not None else np.zeros(self.kin.nq)
-        compiled.set_parameters(
-            self.rig, self.points_tool, self.gain, self.damping, self.dt,
-            self.posture_gain if self.q_rest is not None else 0.0,
-            self.kin.lower, self.kin.upper, self.kin.velocity_limit, rest,
-        )
-        return compiled
+    @property
+    def law_step(self) -> LawStep:
+        """The law object every cycle dispatches to (see :mod:`constrained_servo.law_steps`)."""
+        return self._law_step
 
     # -- Jacobians ---------------------------------------------------------------
-    def image_jacobian(self, s: FloatArray, s_goal: FloatArray) -> FloatArray:
-        """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`)."""
+    def image_jacobian(
+        self, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None = None
+    ) -> FloatArray:
+        """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`).
+
+        Args:
+            s: (4m,) measured features [px] (finite; lost points filled with any finite value).
+            s_goal: (4m,) goal features [px].
+            visible: (m,) mask of the measured points, or None for all of them. The pose of
+                the 'estimated' mode comes from the visible points only; depths are checked
+                for the visible points only.
+        """
         if self.jacobian_mode == "desired":
             return self._desired_jacobian(s_goal)
         if self.jacobian_mode == "estimated":
-            return self._jacobian_at(self._estimate_pose(s))
+            return self._jacobian_at(self._estimate_pose(s, visible))
         p = self.kin.points_world(self.points_tool)
-        return self.rig.features_and_jacobian(p, self.kin.tool_position).jacobian
+        fj = self.rig.features_and_jacobian(p, self.kin.tool_position, check=visible is None)
+        if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > 1e-9:
+            _check_depths(np.where(visible, fj.depths, 1.0))
+        return fj.jacobian
 
     def _jacobian_at(self, world_T_tool: pin.SE3) -> FloatArray:
         p = self.points_tool @ world_T_tool.rotation.T + world_T_tool.translation
         return self.rig.features_and_jacobian(p, world_T_tool.translation).jacobian
 
-    def _estimate_pose(self, s: FloatArray) -> pin.SE3:
-        if self._rows is None:
-            return estimate_tool_pose(self.rig, s, self.points_tool)
-        cam = self.rig.camera(self.law.value)
-        return estimate_tool_pose_monocular(cam, s[self._rows].reshape(-1, 2), self.points_tool)
+    def _estimate_pose(self, s: FloatArray, visible: NDArray[np.bool_] | None = None) -> pin.SE3:
+        pts = self.points_tool
+        if visible is not None:
+            s = s.reshape(-1, 4)[visible].reshape(-1)
+            pts = pts[visible]
+        try:
+            if self._rows is None:
+                return estimate_tool_pose(self.rig, s, pts)
+            cam = self.rig.camera(self.law.value)
+            uv = s[camera_rows(self.law.value, len(pts))].reshape(-1, 2)
+            return estimate_tool_pose_monocular(cam, uv, pts)
+        except ShapeError as e:  # too few points for the estimator
+            raise PoseEstimationError(f"tool pose not estimable from the images: {e}") from e
 
     def _desired_jacobian(self, s_goal: FloatArray) -> FloatArray:
         key = s_goal.tobytes()
@@ -217,70 +178,69 @@ class StereoServoController:
         return self._desired_J
 
     # -- the cycle ----------------------------------------------------------------
-    def compute(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike) -> ControlOutput:
+    def compute(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: ArrayLike | None = None
+    ) -> ControlOutput:
         """One control cycle.
 
         Args:
             q: (nq,) joint configuration [rad].
-            s: (4m,) measured features [px], layout (u_l, v_l, u_r, v_r) per point.
+            s: (4m,) measured features [px], layout (u_l, v_l, u_r, v_r) per point. A lost
+                point (not detected in one image or both) has NaN entries.
             s_goal: (4m,) goal features [px].
+            visible: Optional (m,) boolean mask of the points measured this cycle, combined
+                with the NaN entries of ``s``.
 
         Returns:
-            The joint velocities and the screw, inside the joint limits.
+            The joint velocities and the screw, inside the joint limits. With lost points
+            the law runs on the others (``status`` 'reduced'); when they no longer constrain
+            the 6 DOF of the tool, or none is left, the command is zero and ``status`` says
+            why. Never NaN.
+
+        Raises:
+            ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
-        s = fast_vector(s, self._n_features, "s")
         s_goal = fast_vector(s_goal, self._n_features, "s_goal")
+        s, mask = self._measured(s, visible, s_goal)
         self.kin.update(q)
-        q_now = self.kin.q
-        if self._compiled is not None:
-            if self._qp is not None:
-                return self._compute_compiled_qp(q_now, s, s_goal)
-            return self._compute_compiled(q_now, s, s_goal)
-        J = self.image_jacobian(s, s_goal)
-        e = s - s_goal
-        info = None
-        if self._qp is not None:
-            step = self._qp.compute(self.kin, J, e, s)
-            qdot, at_limit, info = step.qdot, step.at_limit, step.info
-        else:
-            screw = self.closed_form_screw(J, e, s)
-            z = None
-            if self.q_rest is not None and self.posture_gain > 0.0:
-                z = -self.posture_gain * (q_now - self.q_rest)
-            qdot = screw_to_joint_velocity(self.kin.tool_jacobian, screw, self.damping, z)
-            qdot, at_limit, _ = limit_joint_velocity(
-                q_now, qdot, self.dt, self.kin.lower, self.kin.upper, self.kin.velocity_limit
+        if mask is not None and not mask.any():
+            return ControlOutput(np.zeros(self.kin.nv), np.zeros(6), np.zeros(self._n_features),
+                                 np.zeros(0, dtype=np.intp),
+                                 {"dropped": list(range(self.m)), "stop_reason": "no point measured"},
+                                 ControlStatus.STOPPED_NO_POINTS)
+        out = self._law_step.step(self.kin.q, s, s_goal, mask)
+        if not math.isfinite(np.add.reduce(out.qdot)):
+            raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
+        return out
+
+    def _measured(
+        self, s: ArrayLike, visible: ArrayLike | None, s_goal: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
+        """Finite features and the mask of measured points (None: all of them)."""
+        if visible is None and (
+            type(s) is np.ndarray and s.dtype == np.float64 and s.shape == (self._n_features,)
+            and math.isfinite(np.add.reduce(s))
+        ):
+            return s, None  # the fast path of a full measurement
+        arr = np.asarray(s, dtype=float)
+        if arr.shape != (self._n_features,):
+            raise ShapeError(f"s must be a vector of length {self._n_features}, got shape {arr.shape}")
+        if np.isinf(arr).any():
+            raise NonFiniteError(
+                f"s has infinite entries {np.flatnonzero(np.isinf(arr)).tolist()}: a lost point "
+                "is marked by NaN (or visible=False), an infinite pixel is garbage"
             )
-        if not math.isfinite(np.add.reduce(qdot)):
-            raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {qdot}")
-        return ControlOutput(qdot, self.kin.tool_jacobian @ qdot, e, at_limit, info)
-
-    def _check_compiled(self, s: FloatArray, min_depth: float, min_gradient_norm2: float) -> None:
-        if not min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
-            check_gradient_rank(epipolar_gradient_rows(self.F, s))
-        if not min_depth > 1e-9:
-            self.rig.features(self.kin.points_world(self.points_tool))  # raises with the details
-
-    def _compute_compiled_qp(self, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> ControlOutput:
-        kin, qp = self.kin, self._qp
-        cost = self._compiled(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
-        self._check_compiled(s, cost.min_depth, cost.min_gradient_norm2)
-        step = qp.solve_cycle(qp.builder.build_from_cost(kin, cost.hessian, cost.gradient, cost.scale))
-        qdot = step.qdot
-        if not math.isfinite(np.add.reduce(qdot)):
-            raise SolverError(f"law 'qp' produced a non-finite velocity: {qdot}")
-        return ControlOutput(qdot, kin.tool_jacobian @ qdot, s - s_goal, step.at_limit, step.info)
-
-    def _compute_compiled(self, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> ControlOutput:
-        kin = self.kin
-        out = self._compiled(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
-        self._check_compiled(s, out.min_depth, out.min_gradient_norm2)
-        if not (out.hadamard_ratio > SINGULAR_RATIO and math.isfinite(np.add.reduce(out.qdot))):
-            raise SingularTaskError(
-                f"law {self.law.value!r}: the normal matrix is singular; the features "
-                "constrain fewer than 6 DOF of the tool (too few points?)"
-            )
-        return ControlOutput(out.qdot, out.screw, s - s_goal, out.at_limit, None)
+        mask = ~np.isnan(arr).reshape(self.m, 4).any(axis=1)
+        if visible is not None:
+            vis = np.asarray(visible)
+            if vis.shape != (self.m,) or vis.dtype != np.bool_:
+                raise ShapeError(f"visible must be a boolean vector of length {self.m}, "
+                                 f"got {vis.dtype} of shape {vis.shape}")
+            mask &= vis
+        if mask.all():
+            return arr, None
+        filled = np.where(np.repeat(mask, 4), arr, s_goal)
+        return filled, mask
 
     def closed_form_screw(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
         """Screw of the closed-form law for image Jacobian J, error e, measured features s."""

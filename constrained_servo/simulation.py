@@ -210,7 +210,7 @@ def simulate(
     feat_hist = np.empty((steps + 1, n4))
     tool_hist = np.empty((steps + 1, 3))
     pts_hist = np.empty((steps + 1, len(setup.points_tool), 3))
-    extra: dict[str, list[Any]] = {"at_limit": [], "step_time_s": []}
+    extra: dict[str, list[Any]] = {"at_limit": [], "step_time_s": [], "status": []}
 
     q = scenario.q_start.copy()
     quiet, k = 0, 0
@@ -229,8 +229,13 @@ def simulate(
         extra["step_time_s"].append(time.perf_counter() - t0)
         qd_hist[k], screw_hist[k] = out.qdot, out.screw
         extra["at_limit"].append(out.at_limit.tolist())
+        extra["status"].append(str(out.status))
         for key, val in (out.info or {}).items():
-            extra.setdefault(key, []).append(val)
+            # a key seen in some cycles only (e.g. 'dropped') is None in the others
+            extra.setdefault(key, [None] * k).append(val)
+        for rows in extra.values():
+            if len(rows) == k:
+                rows.append(None)
         q_next = kin.integrate(q, out.qdot, controller.dt)
         if stop_joint_step is not None:
             quiet = quiet + 1 if np.max(np.abs(q_next - q)) < stop_joint_step else 0

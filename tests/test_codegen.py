@@ -108,4 +108,4 @@ def test_compiled_qp_needs_a_primary_only_cost(panda):
     with pytest.raises(ValueError, match="neither secondary tasks nor visibility"):
         make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="compiled")
     auto = make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="auto")
-    assert auto._compiled is None  # falls back to numpy
+    assert auto.implementation == "numpy"  # falls back to numpy

@@ -113,8 +113,8 @@ def test_goal_beyond_a_joint_limit_stops_at_the_bound(panda):
 @pytest.mark.parametrize(
     "bad, match",
     [
-        (lambda s: np.where(np.arange(s.size) == 2, np.nan, s), "NaN"),
-        (lambda s: np.where(np.arange(s.size) == 5, np.inf, s), "NaN or inf"),
+        (lambda s: np.where(np.arange(s.size) == 5, np.inf, s), "infinite"),
+        (lambda s: np.where(np.arange(s.size) == 5, -np.inf, s), "infinite"),
         (lambda s: s[:-4], "length 16, got shape .12,."),
         (lambda s: s[:, None], "length 16, got shape .16, 1."),
     ],

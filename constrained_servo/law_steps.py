@@ -1,0 +1,288 @@
+r"""The law behind :class:`~constrained_servo.StereoServoController`: one object per implementation.
+
+The controller checks its inputs, updates the kinematics and calls ``step``; everything
+specific to a law and its implementation lives here, behind one interface:
+
+.. code-block:: python
+
+    step(q, s, s_goal, visible) -> ControlOutput
+
+``q`` is the checked configuration (the controller's :class:`KinematicState` is already
+updated at it), ``s`` and ``s_goal`` are finite (4m,) feature vectors [px] and ``visible``
+is None (every point measured) or an (m,) boolean mask with at least one False. A lost
+point weighs zero: its rows of the image Jacobian and of the error are zeroed, which for
+the constrained law also removes its projector term (:math:`n_i = J_i^\top g_i = 0`), and
+the controller fills its features with the goal's so that every quantity stays finite.
+
+Adding a law, or a compiled variant of one, means adding a class here and a line in
+:func:`make_law_step`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .control_output import ControlOutput, ControlStatus
+from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank, epipolar_gradient_rows
+from .exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
+from .fast_laws import SINGULAR_RATIO
+from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
+from .laws import Law
+
+if TYPE_CHECKING:
+    from .controller import StereoServoController
+
+FloatArray = NDArray[np.float64]
+ACCELERATIONS: tuple[str, ...] = ("numpy", "compiled", "auto")
+_NONE = np.zeros(0, dtype=np.intp)
+
+
+class LawStep(Protocol):
+    """One implementation of one law: what the controller dispatches to every cycle."""
+
+    implementation: str
+    """'numpy' or 'compiled'."""
+
+    def step(
+        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
+    ) -> ControlOutput:
+        """Joint velocities for this cycle (see the module docstring for the arguments)."""
+        ...
+
+
+def stopped(ctrl: StereoServoController, e: FloatArray, status: ControlStatus, why: str,
+            visible: NDArray[np.bool_] | None) -> ControlOutput:
+    """The defined safe command: zero joint velocity, with the reason in the output."""
+    info: dict[str, Any] = {"stop_reason": why}
+    if visible is not None:
+        info["dropped"] = np.flatnonzero(~visible).tolist()
+    return ControlOutput(np.zeros(ctrl.kin.nv), np.zeros(6), e, _NONE, info, status)
+
+
+def masked_rows(J: FloatArray, e: FloatArray, visible: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
+    """J and e with the rows of lost points zeroed (copies)."""
+    lost = np.repeat(~visible, 4)
+    J, e = J.copy(), e.copy()
+    J[lost] = 0.0
+    e[lost] = 0.0
+    return J, e
+
+
+def constrains_six_dof(J: FloatArray) -> bool:
+    """Whether the image Jacobian J (rows of lost points zeroed) has rank 6 (Hadamard ratio)."""
+    A = J.T @ J
+    d = A.diagonal()
+    if not np.all(d > 0.0):
+        return False
+    return bool(np.linalg.det(A) / np.prod(d) > SINGULAR_RATIO)
+
+
+def _reduced_info(visible: NDArray[np.bool_] | None, info: dict[str, Any] | None) -> tuple[
+    ControlStatus, dict[str, Any] | None
+]:
+    if visible is None:
+        return ControlStatus.OK, info
+    out = dict(info or {})
+    out["dropped"] = np.flatnonzero(~visible).tolist()
+    return ControlStatus.REDUCED, out
+
+
+class NumpyClosedForm:
+    """The closed-form laws (monocular eq. 2, stacked eq. 4, constrained eq. 9) in numpy."""
+
+    implementation = "numpy"
+
+    def __init__(self, ctrl: StereoServoController) -> None:
+        self.ctrl = ctrl
+
+    def step(
+        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
+    ) -> ControlOutput:
+        """One cycle of the closed-form law, damped least squares to the joints, limits."""
+        ctrl, kin = self.ctrl, self.ctrl.kin
+        e = s - s_goal
+        try:
+            J = ctrl.image_jacobian(s, s_goal, visible)
+        except PoseEstimationError as err:
+            if visible is None:
+                raise
+            return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+        if visible is not None:
+            J, e = masked_rows(J, e, visible)
+        try:
+            screw = ctrl.closed_form_screw(J, e, s)
+        except SingularTaskError as err:
+            if visible is None:
+                raise
+            return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+        z = None
+        if ctrl.q_rest is not None and ctrl.posture_gain > 0.0:
+            z = -ctrl.posture_gain * (q - ctrl.q_rest)
+        qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, ctrl.damping, z)
+        qdot, at_limit, _ = limit_joint_velocity(
+            q, qdot, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit
+        )
+        status, info = _reduced_info(visible, None)
+        return ControlOutput(qdot, kin.tool_jacobian @ qdot, e, at_limit, info, status)
+
+
+class NumpyQP:
+    """The QP law (:mod:`constrained_servo.qp`) with the cost built in numpy."""
+
+    implementation = "numpy"
+
+    def __init__(self, ctrl: StereoServoController, options: Any) -> None:
+        from .qp import QPLaw  # optional dependency tree, imported only when asked
+
+        self.ctrl = ctrl
+        self.qp = QPLaw.for_controller(ctrl, options)
+
+    def step(
+        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
+    ) -> ControlOutput:
+        """One cycle of the QP law."""
+        ctrl = self.ctrl
+        e = s - s_goal
+        try:
+            J = ctrl.image_jacobian(s, s_goal, visible)
+        except PoseEstimationError as err:
+            if visible is None:
+                raise
+            return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+        if visible is not None:
+            J, e = masked_rows(J, e, visible)
+            if not constrains_six_dof(J):
+                return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED,
+                               "the visible points constrain fewer than 6 DOF of the tool",
+                               visible)
+        res = self.qp.compute(ctrl.kin, J, e, s)
+        status, info = _reduced_info(visible, res.info)
+        return ControlOutput(res.qdot, ctrl.kin.tool_jacobian @ res.qdot, e, res.at_limit, info, status)
+
+
+def _check_compiled(ctrl: StereoServoController, s: FloatArray, min_depth: float,
+                    min_gradient_norm2: float) -> None:
+    """Re-run the numpy checks that raise with details, when the compiled step flags a problem."""
+    if not min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
+        check_gradient_rank(epipolar_gradient_rows(ctrl.F, s))
+    if not min_depth > 1e-9:
+        ctrl.rig.features(ctrl.kin.points_world(ctrl.points_tool))  # raises with the details
+
+
+class CompiledClosedForm:
+    """The closed-form step generated as C by CasADi (:mod:`constrained_servo.codegen`).
+
+    A cycle with lost points runs the numpy step (the generated step has no mask yet).
+    """
+
+    implementation = "compiled"
+
+    def __init__(self, ctrl: StereoServoController) -> None:
+        from .codegen import CompiledLaw
+
+        self.ctrl = ctrl
+        self.fallback = NumpyClosedForm(ctrl)
+        kin = ctrl.kin
+        self.fn = CompiledLaw(ctrl.law, ctrl.m, kin.nv)
+        rest = ctrl.q_rest if ctrl.q_rest is not None else np.zeros(kin.nq)
+        self.fn.set_parameters(
+            ctrl.rig, ctrl.points_tool, ctrl.gain, ctrl.damping, ctrl.dt,
+            ctrl.posture_gain if ctrl.q_rest is not None else 0.0,
+            kin.lower, kin.upper, kin.velocity_limit, rest,
+        )
+
+    def step(
+        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
+    ) -> ControlOutput:
+        """One cycle in generated C."""
+        if visible is not None:
+            return self.fallback.step(q, s, s_goal, visible)
+        ctrl, kin = self.ctrl, self.ctrl.kin
+        out = self.fn(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
+        _check_compiled(ctrl, s, out.min_depth, out.min_gradient_norm2)
+        if not (out.hadamard_ratio > SINGULAR_RATIO and math.isfinite(np.add.reduce(out.qdot))):
+            raise SingularTaskError(
+                f"law {ctrl.law.value!r}: the normal matrix is singular; the features "
+                "constrain fewer than 6 DOF of the tool (too few points?)"
+            )
+        return ControlOutput(out.qdot, out.screw, s - s_goal, out.at_limit, None, ControlStatus.OK)
+
+
+class CompiledQP:
+    """The QP law with its primary cost generated as C (no secondary task, no visibility row).
+
+    A cycle with lost points builds the cost in numpy.
+    """
+
+    implementation = "compiled"
+
+    def __init__(self, ctrl: StereoServoController, numpy_qp: NumpyQP) -> None:
+        from .codegen import CompiledQPCost
+
+        self.ctrl = ctrl
+        self.fallback = numpy_qp
+        self.qp = numpy_qp.qp
+        objective = Law.CONSTRAINED if self.qp.builder.constrained else Law.STEREO
+        self.fn = CompiledQPCost(objective, ctrl.m, ctrl.kin.nv)
+        self.fn.set_parameters(
+            ctrl.rig, ctrl.points_tool, ctrl.gain, self.qp.builder.damping,
+            self.qp.builder.self_motion_damping,
+        )
+
+    def step(
+        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
+    ) -> ControlOutput:
+        """One cycle: compiled cost, numpy bounds, the QP backend."""
+        if visible is not None:
+            return self.fallback.step(q, s, s_goal, visible)
+        ctrl, kin, qp = self.ctrl, self.ctrl.kin, self.qp
+        cost = self.fn(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
+        _check_compiled(ctrl, s, cost.min_depth, cost.min_gradient_norm2)
+        res = qp.solve_cycle(qp.builder.build_from_cost(kin, cost.hessian, cost.gradient, cost.scale))
+        return ControlOutput(res.qdot, kin.tool_jacobian @ res.qdot, s - s_goal, res.at_limit,
+                             res.info, ControlStatus.OK)
+
+
+def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any) -> LawStep:
+    """The law object for a controller: chosen once, at construction.
+
+    Args:
+        ctrl: The controller (its law, gain, Jacobian mode, points, limits are read).
+        accelerate: 'numpy', 'compiled' or 'auto' (compiled where supported and a C compiler
+            is found, numpy otherwise).
+        qp_options: Options of the QP law, for law 'qp'.
+    """
+    if accelerate not in ACCELERATIONS:
+        raise UnknownNameError(
+            f"unknown accelerate {accelerate!r}; valid choices: {', '.join(ACCELERATIONS)}"
+        )
+    numpy_step: NumpyQP | NumpyClosedForm = (
+        NumpyQP(ctrl, qp_options) if ctrl.law is Law.QP else NumpyClosedForm(ctrl)
+    )
+    if accelerate == "numpy":
+        return numpy_step
+    supported = (
+        ctrl.gain_schedule is None
+        and ctrl.jacobian_mode == "current"
+        and (not isinstance(numpy_step, NumpyQP) or numpy_step.qp.primary_only)
+    )
+    if not supported:
+        if accelerate == "compiled":
+            raise InvalidInputError(
+                "accelerate='compiled' supports a fixed gain, jacobian='current', and for "
+                "law 'qp' neither secondary tasks nor visibility constraints (got "
+                f"law={ctrl.law.value!r}, jacobian={ctrl.jacobian_mode!r}, "
+                f"gain={ctrl.gain_schedule or ctrl.gain})"
+            )
+        return numpy_step
+    from .codegen import find_compiler
+
+    if accelerate == "auto" and find_compiler() is None:
+        return numpy_step
+    if isinstance(numpy_step, NumpyQP):
+        return CompiledQP(ctrl, numpy_step)
+    return CompiledClosedForm(ctrl)
