@@ -75,6 +75,20 @@ class StereoRig:
         """Fundamental matrix, paper convention, unit Frobenius norm."""
         return fundamental_matrix(self.left, self.right)
 
+    def with_fundamental(self, F: ArrayLike) -> StereoRig:
+        """The same cameras with another fundamental matrix (e.g. estimated from images).
+
+        The controller takes G and P from ``rig.F``; the image Jacobian still comes from the
+        cameras. F is normalised to unit Frobenius norm (paper convention, left on the left).
+        """
+        F = as_array(F, "F", (3, 3))
+        norm = float(np.linalg.norm(F))
+        if not norm > 0.0:
+            raise InvalidInputError("F must not be zero")
+        rig = StereoRig(self.left, self.right)
+        rig.__dict__["F"] = F / norm  # overrides the cached property
+        return rig
+
     @property
     def baseline(self) -> float:
         """Distance between the optical centres [m]."""

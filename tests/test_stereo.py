@@ -64,3 +64,14 @@ def test_unknown_camera_name(rng):
     rig = random_rig(rng)
     with pytest.raises(KeyError, match="valid choices: left, right"):
         rig.camera("middle")
+
+
+def test_with_fundamental_overrides_F_only(rng):
+    rig = random_rig(rng)
+    F = rig.F + 1e-3 * rng.normal(size=(3, 3))
+    other = rig.with_fundamental(3.0 * F)
+    np.testing.assert_allclose(other.F, F / np.linalg.norm(F), rtol=1e-12)
+    np.testing.assert_allclose(rig.F, rig.with_fundamental(rig.F).F, rtol=1e-12)
+    assert other.left is rig.left and other.right is rig.right
+    with pytest.raises(ValueError, match="zero"):
+        rig.with_fundamental(np.zeros((3, 3)))
