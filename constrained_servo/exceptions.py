@@ -73,3 +73,7 @@ class SolverError(ConstrainedServoError, RuntimeError):
 
 class InfeasibleProblemError(SolverError):
     """The QP has no feasible point."""
+
+
+class TargetNotSetError(ConstrainedServoError, RuntimeError):
+    """A task was evaluated before its target was set."""
