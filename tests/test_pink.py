@@ -317,3 +317,25 @@ def test_module_imports_the_real_pink():
 
     assert ours.pink is pink and issubclass(StereoServoTask, pink.tasks.Task)
     assert issubclass(VisibilityBarrier, pink.barriers.Barrier)
+
+
+def _script(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "studies" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"_study_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pink_stack_script_runs_briefly(tmp_path, capsys):
+    html = tmp_path / "pink.html"
+    assert _script("pink_stack").main(["--steps", "5", "--html", str(html)]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| ")]
+    assert [r.split(" | ")[0][2:] for r in rows[1:]] == [
+        "closed-form constrained", "qp", "pink task", "pink stack"]
+    assert "iterations" in rows[0] and "median step [us]" in rows[0]
+    assert html.stat().st_size > 100_000 and "pink stack" in html.read_text()
