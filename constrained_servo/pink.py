@@ -40,6 +40,7 @@ from .exceptions import (
     TargetNotSetError,
     UnknownNameError,
 )
+from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank, gradient_operator
 from .stereo import StereoRig, camera_rows
 
 try:  # absolute import: the PyPI package pin-pink, not this module
@@ -57,6 +58,7 @@ FloatArray = NDArray[np.float64]
 
 #: Laws of :class:`StereoServoTask`.
 PINK_LAWS: tuple[str, ...] = ("constrained", "stereo", "left", "right")
+_ACCELERATE: tuple[str, ...] = ("numpy", "compiled", "auto")
 
 
 class ToolImages(NamedTuple):
@@ -208,6 +210,9 @@ class StereoServoTask(Task):
         gain: Pink's task gain :math:`\alpha \in [0, 1]` per ``solve_ik`` call
             (:math:`\alpha = g\, \mathrm{d}t` for our gain g [1/s]).
         lm_damping: Pink's Levenberg-Marquardt damping [-].
+        accelerate: 'numpy', 'compiled' (the same algebra generated as C by CasADi,
+            compiled once per law, m and nv; needs a C compiler) or 'auto' (compiled
+            when possible, else numpy).
     """
 
     def __init__(
@@ -219,9 +224,18 @@ class StereoServoTask(Task):
         cost: float | ArrayLike = 1.0,
         gain: float = 1.0,
         lm_damping: float = 0.0,
+        *,
+        accelerate: str = "numpy",
     ) -> None:
         if law not in PINK_LAWS:
             raise UnknownNameError(f"unknown law {law!r}; valid choices: {', '.join(PINK_LAWS)}")
+        if accelerate not in _ACCELERATE:
+            raise UnknownNameError(
+                f"unknown accelerate {accelerate!r}; valid choices: {', '.join(_ACCELERATE)}"
+            )
+        self.accelerate = accelerate
+        self._fast: _CompiledTask | None = None
+        self._fast_version = -1
         self.law = law
         self.points = ToolPointsModel(rig, tool_frame, points_tool)
         m = self.points.m
@@ -232,8 +246,6 @@ class StereoServoTask(Task):
             raise InvalidInputError(f"lm_damping must be finite and >= 0, got {lm_damping}")
         super().__init__(cost=self._check_cost(cost), gain=_check_gain(gain, "gain"),
                          lm_damping=lm)
-        from .epipolar import gradient_operator
-
         self._B, self._b0 = gradient_operator(rig.F)
         self._aug = np.empty((m, 4, 4))  # [d pix / d p | e] per point, projected in place
         self.s_goal: FloatArray | None = None
@@ -292,6 +304,13 @@ class StereoServoTask(Task):
         if (c is not None and c[0] is configuration.q and c[1] is configuration.data
                 and c[2] == self._version):
             return c[3], c[4]
+        if self.accelerate != "numpy":
+            fast = self._compiled(configuration.model)
+            if fast is not None:
+                e, J, min_n2 = self._evaluate_compiled(fast, configuration)
+                if min_n2 > DEGENERATE_GRADIENT_TOL**2:
+                    self._cache = (configuration.q, configuration.data, self._version, e, J)
+                    return e, J  # else the numpy path below names the degenerate points
         img = self.points.evaluate(configuration)
         m = self.points.m
         s = img.features if self.s_measured is None else self.s_measured
@@ -301,9 +320,7 @@ class StereoServoTask(Task):
         if self.law == "constrained":
             g = s.reshape(m, 4) @ self._B + self._b0
             norms2 = np.add.reduce(g * g, axis=1)
-            if not np.minimum.reduce(norms2) > 0.0:
-                from .epipolar import check_gradient_rank
-
+            if not np.minimum.reduce(norms2) > DEGENERATE_GRADIENT_TOL**2:
                 check_gradient_rank(g)  # raises DegenerateRigError naming the points
             aug -= (g / norms2[:, None])[:, :, None] * np.matmul(g[:, None, :], aug)
         J = np.matmul(aug[:, :, :3], img.point_jacobian).reshape(4 * m, -1)
@@ -312,6 +329,33 @@ class StereoServoTask(Task):
             J, e = J[self.rows], e[self.rows]
         self._cache = (configuration.q, configuration.data, self._version, e, J)
         return e, J
+
+    def _compiled(self, model: pin.Model) -> _CompiledTask | None:
+        fast = self._fast
+        if fast is None or fast.n != model.nv:
+            try:
+                fast = _CompiledTask(self.law, self.points, self._B, self._b0, model.nv)
+            except (BackendNotInstalledError, SolverError):
+                if self.accelerate == "compiled":
+                    raise
+                self.accelerate = "numpy"  # 'auto' without a working C compiler
+                return None
+            self._fast, self._fast_version = fast, -1
+        return fast
+
+    def _evaluate_compiled(
+        self, fast: _CompiledTask, configuration: pink.Configuration
+    ) -> tuple[FloatArray, FloatArray, float]:
+        if self._fast_version != self._version:
+            np.copyto(fast.s_goal, self.s_goal)  # type: ignore[arg-type]
+            measured = self.s_measured is not None
+            if measured:
+                np.copyto(fast.s_meas, self.s_measured)  # type: ignore[arg-type]
+            fast.flag[0] = 1.0 if measured else 0.0
+            self._fast_version = self._version
+        model, data = configuration.model, configuration.data
+        fid = self.points.frame_id(model)
+        return fast(data.oMf[fid].homogeneous, pin.getFrameJacobian(model, data, fid, pin.LOCAL))
 
     def compute_error(self, configuration: pink.Configuration) -> FloatArray:
         r"""Task error e (``dim``,) [px]: :math:`s - s^*`, one camera's rows, or
@@ -448,6 +492,7 @@ class PinkServoController:
         damping: ``solve_ik``'s Tikhonov damping of :math:`\Delta q` [cost^2].
         name: The law name recorded in traces.
         safety_break: Passed to ``solve_ik``: raise if q is outside its limits.
+        accelerate: The task's implementation ('numpy', 'compiled', 'auto').
     """
 
     def __init__(
@@ -466,6 +511,7 @@ class PinkServoController:
         damping: float = 1e-12,
         name: str = "pink",
         safety_break: bool = True,
+        accelerate: str = "numpy",
     ) -> None:
         dt = float(dt)
         if not (np.isfinite(dt) and dt > 0.0):
@@ -473,7 +519,8 @@ class PinkServoController:
         self.dt = dt
         self.gain = float(gain)
         self.task = StereoServoTask(rig, tool_frame, points_tool, law=law,
-                                    gain=_check_gain(self.gain * dt, "gain * dt"))
+                                    gain=_check_gain(self.gain * dt, "gain * dt"),
+                                    accelerate=accelerate)
         self.task.points.frame_id(model)  # fail early on an unknown frame
         self.tasks: list[Task] = [self.task, *tasks]
         self.limits = None if limits is None else list(limits)
@@ -538,3 +585,96 @@ __all__ = [
     "ToolPointsModel",
     "VisibilityBarrier",
 ]
+
+
+def _build_task_function(law: str, m: int, n: int):  # -> casadi.Function
+    """The task's error and Jacobian as one CasADi SX function (see :class:`_CompiledTask`)."""
+    import casadi as ca
+
+    x, p = ca.SX.sym("x", 16 + 6 * n + 8 * m + 1), ca.SX.sym("p", 24 + 22 * m + 20)
+
+    def rows(vec: ca.SX, off: int, r: int, c: int) -> ca.SX:
+        return ca.reshape(vec[off : off + r * c], c, r).T  # row-major block
+
+    Mh, J_local = rows(x, 0, 4, 4), rows(x, 16, 6, n)
+    s_meas, s_goal = x[16 + 6 * n : 16 + 6 * n + 4 * m], x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
+    flag = x[16 + 6 * n + 8 * m]
+    proj, t_h, wt = rows(p, 0, 4, 6), rows(p, 24, m, 4), rows(p, 24 + 4 * m, 3 * m, 6)
+    B, b0 = rows(p, 24 + 22 * m, 4, 4), p[24 + 22 * m + 16 : 24 + 22 * m + 20].T
+    C = Mh.T @ proj
+    es, Js, min_n2 = [], [], None
+    for i in range(m):
+        s_pred, rate = [], []
+        for c in range(2):
+            Cc = C[:, 3 * c : 3 * c + 3]
+            H = t_h[i, :] @ Cc
+            pix = H[0, :2] / H[0, 2]
+            Q = Cc[:3, :].T
+            s_pred.append(pix.T)
+            rate.append((Q[:2, :] - pix.T @ Q[2, :]) / H[0, 2])
+        sp = ca.vertcat(*s_pred)
+        s = flag * s_meas[4 * i : 4 * i + 4] + (1 - flag) * sp
+        e = s - s_goal[4 * i : 4 * i + 4]
+        J = ca.vertcat(*rate) @ (wt[3 * i : 3 * i + 3, :] @ J_local)
+        if law == "constrained":
+            g = (s.T @ B + b0).T
+            n2 = ca.dot(g, g)
+            J = J - g @ (g.T @ J) / n2
+            e = e - g * (ca.dot(g, e) / n2)
+            min_n2 = n2 if min_n2 is None else ca.fmin(min_n2, n2)
+        es.append(e)
+        Js.append(J)
+    e_all, J_all = ca.vertcat(*es), ca.vertcat(*Js)
+    if law in ("left", "right"):
+        sel = camera_rows(law, m).tolist()
+        e_all, J_all = e_all[sel], J_all[sel, :]
+    k = e_all.shape[0]
+    out = ca.vertcat(e_all, ca.reshape(J_all.T, k * n, 1), 1.0 if min_n2 is None else min_n2)
+    return ca.Function(f"cs_pink_task_{law}_{m}_{n}", [x, p], [out])
+
+
+class _CompiledTask:
+    """:class:`StereoServoTask`'s error and Jacobian as generated C, called through ctypes
+    (compiled once per law, m and nv by :func:`constrained_servo.codegen.compile_function`)."""
+
+    def __init__(self, law: str, points: ToolPointsModel, B: FloatArray, b0: FloatArray,
+                 n: int) -> None:
+        import ctypes
+
+        from .codegen import compile_function
+
+        m = points.m
+        f = _build_task_function(law, m, n)
+        self._lib = ctypes.CDLL(str(compile_function(f)))
+        self._fn = getattr(self._lib, f.name())
+        self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        self._fn.restype = ctypes.c_int
+        dp = ctypes.POINTER(ctypes.c_double)
+        self.n, self.k = n, (2 * m if law in ("left", "right") else 4 * m)
+        self._x = np.zeros(16 + 6 * n + 8 * m + 1)
+        self._p = np.concatenate([points._proj.reshape(-1), points._t_h.reshape(-1),
+                                  points._wt.reshape(-1), B.reshape(-1), b0])
+        self._out = np.zeros(self.k * (n + 1) + 1)
+        self._iw = np.zeros(max(1, f.sz_iw()), dtype=np.int64)
+        self._w = np.zeros(max(1, f.sz_w()))
+        self._args = (dp * max(2, f.sz_arg()))(self._x.ctypes.data_as(dp),
+                                                self._p.ctypes.data_as(dp))
+        self._res = (dp * max(1, f.sz_res()))(self._out.ctypes.data_as(dp))
+        self._ptrs = (ctypes.cast(self._args, ctypes.c_void_p),
+                      ctypes.cast(self._res, ctypes.c_void_p),
+                      self._iw.ctypes.data, self._w.ctypes.data)
+        x = self._x
+        self.pose, self.jacobian = x[0:16], x[16 : 16 + 6 * n]
+        self.s_meas = x[16 + 6 * n : 16 + 6 * n + 4 * m]
+        self.s_goal = x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
+        self.flag = x[16 + 6 * n + 8 * m :]
+
+    def __call__(self, homogeneous: FloatArray, J_local: FloatArray) -> tuple[FloatArray,
+                                                                              FloatArray, float]:
+        """(e, J, smallest squared epipolar gradient norm) from the tool pose and Jacobian."""
+        np.copyto(self.pose, homogeneous.reshape(-1))
+        np.copyto(self.jacobian, J_local.reshape(-1))
+        if self._fn(*self._ptrs, 0) != 0:
+            raise SolverError("the compiled pink task reported an evaluation error")
+        out, k = self._out, self.k
+        return out[:k].copy(), out[k:-1].reshape(k, self.n).copy(), float(out[-1])

@@ -339,3 +339,30 @@ def test_pink_stack_script_runs_briefly(tmp_path, capsys):
         "closed-form constrained", "qp", "pink task", "pink stack"]
     assert "iterations" in rows[0] and "median step [us]" in rows[0]
     assert html.stat().st_size > 100_000 and "pink stack" in html.read_text()
+
+
+@pytest.mark.parametrize("law", ["constrained", "stereo", "left", "right"])
+def test_compiled_task_matches_numpy(panda, law, rng):
+    from constrained_servo.codegen import find_compiler
+
+    if find_compiler() is None:
+        pytest.skip("needs a C compiler (apt-get install gcc)")
+    ref = StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, law=law)
+    fast = StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, law=law,
+                           accelerate="compiled")
+    s_goal = _goal(panda)
+    for task in (ref, fast):
+        task.set_target(s_goal)
+    noise = rng.normal(0.0, 2.0, s_goal.size)
+    for k in range(3):
+        conf = _configuration(panda, _q_near_start(panda, rng))
+        if k == 2:  # then with a measurement: the compiled buffers follow set_measurement
+            s = _truth(panda, conf.q)[0].features + noise
+            ref.set_measurement(s)
+            fast.set_measurement(s)
+        J = ref.compute_jacobian(conf)
+        np.testing.assert_allclose(fast.compute_jacobian(conf), J, atol=1e-9 * np.abs(J).max())
+        np.testing.assert_allclose(fast.compute_error(conf), ref.compute_error(conf), atol=1e-9)
+    assert fast._fast is not None  # the compiled path ran
+    with pytest.raises(UnknownNameError, match="numpy, compiled, auto"):
+        StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, accelerate="gpu")
