@@ -40,4 +40,15 @@ def test_every_case_and_law_is_reported(summary):
     assert set(summary["cases"]) == {"limits inactive", "goal near a limit", "goal beyond a limit"}
     for case in summary["cases"].values():
         assert set(case["laws"]) == {"closed-form", "closed-form + posture", "qp",
-                                     "qp + posture", "qp + joint-limits"}
+                                     "qp + posture", "qp + joint-limits", "pink"}
+
+
+def test_pink_column_matches_the_qp_without_active_limits(summary):
+    """Our task in pink.solve_ik poses the QP law's problem (same weighting, negligible
+    damping): with no limit active it reaches the same goal in the same iterations."""
+    laws = summary["cases"]["limits inactive"]["laws"]
+    assert laws["pink"]["failures"] == 0
+    assert laws["pink"]["mean_final_3d_error_m"] == pytest.approx(
+        laws["qp"]["mean_final_3d_error_m"], rel=1e-2, abs=1e-9)
+    assert laws["pink"]["mean_iterations"] == pytest.approx(laws["qp"]["mean_iterations"], abs=1)
+    assert laws["pink"]["median_step_time_ms"] > 0

@@ -5,7 +5,8 @@ Over a few rig positions and three tasks, limits inactive (the setup's goal), ac
 joint's goal beyond its limit), the closed-form constrained law (eq. 9, joint limits
 by clipping the joint velocities) and the QP law (``law="qp"``, limits as hard
 constraints) are run, each with and without secondary tasks (posture; joint-limit
-avoidance). Outputs the final 3-D error, the joint-limit margin, the iterations to
+avoidance), and, when pink is installed, our stereo task in ``pink.solve_ik`` (daqp,
+pink's configuration and velocity limits: the "pink" column). Outputs the final 3-D error, the joint-limit margin, the iterations to
 converge and the time per control cycle.
 """
 
@@ -21,8 +22,10 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures
 from .common import (
+    STUDY_GAIN,
     Stopwatch,
     add_common_arguments,
     common_options,
@@ -32,10 +35,11 @@ from .common import (
     trial_seed,
     write_json,
 )
+from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
 from .rigs import generate_rigs
-from .trials import LawOutcome, LawRun, TrialTask, run_trial
+from .trials import LawOutcome, LawRun, TrialTask, outcome_of, run_trial
 
 NAME = "closed-form-vs-qp"
 FloatArray = NDArray[np.float64]
@@ -98,12 +102,44 @@ class QPTrialOutcome(NamedTuple):
     failures: dict[str, str]
 
 
+#: Name of the pink column (our stereo task in ``pink.solve_ik``).
+PINK = "pink"
+
+
+def pink_available() -> bool:
+    """Whether pink (PyPI pin-pink) is installed, for the pink column."""
+    try:
+        import constrained_servo.pink  # noqa: F401
+    except BackendNotInstalledError:
+        return False
+    return True
+
+
+def run_pink(task: TrialTask, q_goal: FloatArray | None) -> LawOutcome:
+    """Our constrained task in ``pink.solve_ik`` (daqp; pink's default configuration and
+    velocity limits), gain and period as the other laws, through the same loop."""
+    from ..pink import PinkServoController
+
+    setup = robot(task.robot)
+    ctrl = PinkServoController(setup.model, setup.tool_frame, task.rig, setup.points_tool,
+                               STUDY_GAIN, task.dt, solver="daqp", name=PINK)
+    tr = servo(setup, ctrl, task.steps, q_start=task.q_start, q_goal=q_goal,  # type: ignore[arg-type]
+               true_rig=task.rig, seed=task.seed, stop_joint_step=1e-7)
+    return outcome_of(tr, "constrained")
+
+
 def run_qp_trial(task: TrialTask) -> QPTrialOutcome:
-    """Run the laws; count the QP fallbacks (zero velocity after a solver failure)."""
+    """Run the laws (and pink's, if installed); count the QP fallbacks (zero velocity
+    after a solver failure)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # relaxed bounds / fallbacks: counted
         res = run_trial(dataclasses.replace(task, keep_traces=True))
     fb = {k: int(np.sum(tr.extra.get("qp_fallback", []))) for k, tr in (res.traces or {}).items()}
+    if pink_available():
+        try:
+            res.outcomes[PINK] = run_pink(task, task.runs[0].q_goal)
+        except ConstrainedServoError as e:
+            res.failures[PINK] = f"{type(e).__name__}: {e}"
     return QPTrialOutcome(res.position, task.tags["case"], res.outcomes, fb, res.failures)
 
 
@@ -137,6 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     configs = [q for c in cs for q in (c.q_start, c.q_goal)]
     rigs = generate_rigs(setup, opts.positions, opts.seed, DEFAULT_GEOMETRY, configurations=configs)
     runs = law_runs(args.backend, args.posture_gain)
+    names = [r.name for r in runs] + ([PINK] if pink_available() else [])
     tasks = []
     for case in cs:
         case_runs = tuple(dataclasses.replace(r, q_goal=case.q_goal) for r in runs)
@@ -153,11 +190,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     for case in cs:
         rs = [r for r in results if r.case == case.name]
         table[case.name] = {"note": case.note, "laws": {}}
-        for lr in runs:
-            os_ = [r.outcomes[lr.name] for r in rs if lr.name in r.outcomes]
+        for name in names:
+            os_ = [r.outcomes[name] for r in rs if name in r.outcomes]
             if not os_:
                 continue
-            table[case.name]["laws"][lr.name] = {
+            table[case.name]["laws"][name] = {
                 "mean_final_3d_error_m": float(np.mean([o.error_3d_m for o in os_])),
                 "max_final_3d_error_m": float(np.max([o.error_3d_m for o in os_])),
                 "min_joint_limit_margin_rad": float(np.min([o.min_limit_margin_rad for o in os_])),
@@ -166,8 +203,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "mean_iterations": float(np.mean([o.iterations for o in os_])),
                 "converged_fraction": float(np.mean([o.converged for o in os_])),
                 "median_step_time_ms": float(1e3 * np.median([o.mean_step_time_s for o in os_])),
-                "qp_fallbacks": int(sum(r.fallbacks.get(lr.name, 0) for r in rs)),
-                "failures": int(sum(lr.name in r.failures for r in rs)),
+                "qp_fallbacks": int(sum(r.fallbacks.get(name, 0) for r in rs)),
+                "failures": int(sum(name in r.failures for r in rs)),
                 "runs": len(os_),
             }
     summary: dict[str, Any] = {
@@ -198,7 +235,8 @@ def _report(out: Path, summary: dict[str, Any]) -> None:
         f"(the same task as the closed form), joint position and velocity limits as hard "
         f"constraints. The closed form respects the limits by clipping each joint's velocity "
         f"(limit_joint_velocity). Margin: smallest distance of any joint to its limits over the "
-        f"run. Step time: wall clock of one controller cycle (median over runs of the mean), on "
+        f"run. Column 'pink': our constrained task in pink.solve_ik (daqp, pink's configuration "
+        f"and velocity limits, gain x dt per step), when pink is installed. Step time: wall clock of one controller cycle (median over runs of the mean), on "
         f"this shared machine with trials running in parallel, so indicative only."
     )
     for case, c in summary["cases"].items():
@@ -272,7 +310,22 @@ def _reading(summary: dict[str, Any]) -> str:
         f"{fm(bey, 'qp + joint-limits'):.3g} rad inside its limit, "
         f"{bey['qp + joint-limits']['mean_iterations']:.0f} iterations). QP fallbacks (solver "
         f"failure, zero velocity, cycles summed over runs): {fallbacks}."
-    )
+    ) + (_reading_pink(c) if PINK in free else "")
+
+
+def _reading_pink(c: dict[str, Any]) -> str:
+    """What the pink column says."""
+    parts = []
+    for case, d in c.items():
+        p, q = d["laws"][PINK], d["laws"]["qp"]
+        parts.append(
+            f"{case}: {1e3 * p['mean_final_3d_error_m']:.3g} mm (qp {1e3 * q['mean_final_3d_error_m']:.3g}"
+            f" mm), margin {p['min_joint_limit_margin_rad']:.3g} rad, "
+            f"{p['median_step_time_ms']:.2f} ms per cycle"
+        )
+    return (" Pink (our task in pink.solve_ik, pink's limits): " + "; ".join(parts) + ". "
+            "Pink's configuration limit lets a joint close half its remaining distance to a "
+            "bound per cycle, so it approaches a bound geometrically instead of stopping at it.")
 
 
 if __name__ == "__main__":  # pragma: no cover
