@@ -73,3 +73,11 @@ class SolverError(ConstrainedServoError, RuntimeError):
 
 class InfeasibleProblemError(SolverError):
     """The QP has no feasible point."""
+
+
+class WorldError(ConstrainedServoError, RuntimeError):
+    """The simulated world cannot be built or stepped (e.g. a mesh MuJoCo cannot load)."""
+
+
+class RenderError(WorldError):
+    """Offscreen rendering is unavailable (no EGL or OSMesa OpenGL library)."""

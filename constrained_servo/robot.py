@@ -84,6 +84,48 @@ def find_distribution_file(distribution: str, relative: str) -> tuple[Path, Path
 
 
 @dataclass(frozen=True)
+class TagSpec:
+    """Fiducial markers on the tool, from the TOML's ``[tags]`` section.
+
+    Tag ``ids[i]`` is centred on control point i, in the plane of the points.
+
+    Args:
+        family: Marker family (OpenCV AprilTag name), e.g. ``"tag36h11"``.
+        ids: One marker id per control point.
+        size_m: Side of the black square (the marker's outer black border) [m].
+        normal: (3,) unit normal of the tagged face in the tool frame: the tags are printed on
+            the face of the plate that this vector points out of (towards the cameras).
+        up: (3,) unit in-plane direction of the tool frame that the top edge of each tag image
+            points along (from the tag's centre towards its top edge).
+        margin_m: Plate border beyond the outermost tags' white quiet zones [m].
+    """
+
+    family: str
+    ids: tuple[int, ...]
+    size_m: float
+    normal: FloatArray
+    up: FloatArray
+    margin_m: float = 0.01
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """Parameters of the simulated plant, from the TOML's ``[world]`` section.
+
+    Args:
+        physics_dt: Physics time step [s].
+        kp: Position gain of the velocity-tracking servo, per joint or one for all [N m/rad].
+        kv: Velocity gain, per joint or one for all [N m s/rad].
+        armature: Reflected rotor inertia added to every joint [kg m^2].
+    """
+
+    physics_dt: float = 1e-3
+    kp: FloatArray | float = 4000.0
+    kv: FloatArray | float = 200.0
+    armature: float = 0.1
+
+
+@dataclass(frozen=True)
 class RobotSetup:
     """Everything a servoing experiment needs about one robot, from its TOML file."""
 
@@ -102,6 +144,8 @@ class RobotSetup:
     damping: float
     locked_joints: tuple[str, ...]
     raw: dict[str, Any] = field(repr=False)
+    tags: TagSpec | None = None
+    world: WorldSpec = field(default_factory=WorldSpec)
 
     @property
     def joint_names(self) -> list[str]:
@@ -139,6 +183,71 @@ def _camera(raw: dict[str, Any], where: str) -> Camera:
     if "fov_deg" in raw:
         return Camera.from_fov(float(raw["fov_deg"]), width, height, pose)
     raise RobotConfigError(f"{where}: give either 'K' or 'fov_deg'")
+
+
+def _plane_normal(points: FloatArray) -> FloatArray:
+    """Unit normal of the best-fit plane through the points, signed so that its z is >= 0."""
+    if len(points) < 3:
+        return np.array([0.0, 0.0, 1.0])
+    _, _, vt = np.linalg.svd(points - points.mean(axis=0))
+    n = vt[2]
+    return -n if n[2] < 0 else n
+
+
+def _unit(raw: Any, where: str) -> FloatArray:
+    try:
+        v = as_array(raw, where, (3,))
+    except ValueError as e:
+        raise RobotConfigError(f"{where}: {e}") from e
+    n = np.linalg.norm(v)
+    if n < 1e-9:
+        raise RobotConfigError(f"{where}: must be a non-zero vector, got {v.tolist()}")
+    return v / n
+
+
+def _tags(raw: dict[str, Any], points: FloatArray, where: str) -> TagSpec:
+    m = len(points)
+    ids = tuple(int(i) for i in raw.get("ids", range(m)))
+    if len(ids) != m or len(set(ids)) != m or min(ids, default=0) < 0:
+        raise RobotConfigError(f"{where}.ids: need {m} distinct non-negative ids, got {list(ids)}")
+    size = float(raw.get("size", 0.04))
+    margin = float(raw.get("margin", 0.01))
+    if not (size > 0.0 and np.isfinite(size)) or not (margin >= 0.0 and np.isfinite(margin)):
+        raise RobotConfigError(f"{where}: size must be > 0 and margin >= 0, got {size}, {margin}")
+    normal = _unit(raw["normal"], f"{where}.normal") if "normal" in raw else _plane_normal(points)
+    if m >= 3 and np.abs((points - points.mean(axis=0)) @ normal).max() > 1e-6:
+        raise RobotConfigError(f"{where}.normal: the control points are not in a plane of this normal")
+    if "up" in raw:
+        up = _unit(raw["up"], f"{where}.up")
+    else:  # the tool axis closest to the plane, for a stable default
+        axes = np.eye(3)
+        up = axes[int(np.argmin(np.abs(axes @ normal)))]
+    up = up - (up @ normal) * normal
+    if np.linalg.norm(up) < 1e-6:
+        raise RobotConfigError(f"{where}.up: must not be parallel to the normal")
+    return TagSpec(
+        family=str(raw.get("family", "tag36h11")), ids=ids, size_m=size,
+        normal=normal, up=up / np.linalg.norm(up), margin_m=margin,
+    )
+
+
+def _world(raw: dict[str, Any], nv: int, where: str) -> WorldSpec:
+    def gain(key: str, default: float) -> FloatArray | float:
+        v = raw.get(key, default)
+        arr = np.asarray(v, dtype=float)
+        if arr.ndim == 0:
+            arr = np.full(nv, float(arr))
+        if arr.shape != (nv,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise RobotConfigError(f"{where}.{key}: need a non-negative number or {nv} of them, got {v}")
+        return arr
+
+    dt = float(raw.get("physics_dt", 1e-3))
+    if not 0.0 < dt <= 0.01:
+        raise RobotConfigError(f"{where}.physics_dt: must be in (0, 0.01] s, got {dt}")
+    return WorldSpec(
+        physics_dt=dt, kp=gain("kp", 4000.0), kv=gain("kv", 200.0),
+        armature=float(raw.get("armature", 0.1)),
+    )
 
 
 def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
@@ -185,6 +294,8 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         cams = raw["cameras"]
         rig = StereoRig(_camera(cams["left"], "cameras.left"), _camera(cams["right"], "cameras.right"))
         control = raw.get("control", {})
+        tags = _tags(raw.get("tags", {}), points, f"{path}: tags")
+        world = _world(raw.get("world", {}), model.nv, f"{path}: world")
     except KeyError as e:
         raise RobotConfigError(f"{path}: missing key {e}") from e
     return RobotSetup(
@@ -203,4 +314,6 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         damping=float(control.get("damping", 1e-3)),
         locked_joints=locked,
         raw=raw,
+        tags=tags,
+        world=world,
     )
