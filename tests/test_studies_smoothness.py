@@ -27,7 +27,8 @@ def test_peaks_count_jumps_above_the_fraction_of_the_initial_speed():
 
 def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
     out = tmp_path / "sm"
-    assert run_study("smoothness", ["--positions", "3", "--steps", "60", "--out", str(out),
+    # Four rig positions: with three, one rig where stereo triangulation jitters decides alone.
+    assert run_study("smoothness", ["--positions", "4", "--steps", "60", "--out", str(out),
                                     "--workers", "1", "--no-progress", "--seed", "1"]) == 0
     s = json.loads((out / "summary.json").read_text())
     laws = s["laws"]
@@ -37,6 +38,6 @@ def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
         assert laws[mono]["mean_peaks"] > laws["stereo"]["mean_peaks"]
         assert laws[mono]["mean_total_variation_v_m_s"] > laws["stereo"]["mean_total_variation_v_m_s"]
     assert s["mono_more_peaks_than_stereo"] is True
-    assert len(laws["left"]["peaks"]) == 3
+    assert len(laws["left"]["peaks"]) == 4
     assert (out / "fig8_screws.png").stat().st_size > 1000
     assert "(fig8_screws.png)" in (out / "report.md").read_text()
