@@ -167,6 +167,9 @@ class MujocoWorld:
             for _ in range(n):
                 mujoco.mj_step(self.model, self.data)
                 self._history.append(self._get_state())
+        # mj_step leaves poses of the step's start: bring them to the new joint positions.
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         if not np.all(np.isfinite(self.data.qpos)):
             raise WorldError("the simulation diverged (non-finite joint positions)")
 
@@ -242,6 +245,7 @@ class MujocoWorld:
                 state = history[max(len(history) - 1 - back, 0)]
                 mujoco.mj_setState(self.model, self.data, state, self._state_spec)
                 mujoco.mj_kinematics(self.model, self.data)
+                mujoco.mj_camlight(self.model, self.data)
                 imgs = self._render_now()
                 acc = [i.astype(np.float32) for i in imgs] if not acc else [
                     a + i for a, i in zip(acc, imgs)]
