@@ -197,6 +197,9 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     spec.visual.quality.shadowsize = 0
+    # Multisampling only smooths silhouettes (tag edges are texture edges) and costs 3-4x
+    # on Mesa's software rasteriser.
+    spec.visual.quality.offsamples = 0
     spec.visual.headlight.active = 0
     spec.visual.map.znear = 0.01
     spec.stat.extent = 2.0
@@ -219,8 +222,10 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
         light.specular = [0.0] * 3
         light.ambient = [0.15] * 3
     if floor:
+        # size[2] is the spacing of the quads MuJoCo draws a plane with: a fine grid costs
+        # four times the whole arm on a software rasteriser.
         spec.worldbody.add_geom(
-            name="cs_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.01],
+            name="cs_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 1.0],
             rgba=[0.45, 0.47, 0.5, 1.0], contype=0, conaffinity=0,
         )
 
