@@ -77,3 +77,11 @@ class InfeasibleProblemError(SolverError):
 
 class TargetNotSetError(ConstrainedServoError, RuntimeError):
     """A task was evaluated before its target was set."""
+
+
+class WorldError(ConstrainedServoError, RuntimeError):
+    """The simulated world cannot be built or stepped (e.g. a mesh MuJoCo cannot load)."""
+
+
+class RenderError(WorldError):
+    """Offscreen rendering is unavailable (no EGL or OSMesa OpenGL library)."""
