@@ -15,7 +15,9 @@ from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
 from .base import QPBackend, QPSolution, register
 
-DEFAULT_SETTINGS: dict[str, Any] = {"eps_abs": 1e-10, "eps_rel": 1e-10, "verbose": False}
+# eps_rel is relative to the data norms; with the unit-mean-stiffness cost it stopped early
+# enough to leave 1e-6 relative screw errors (UR5), so only the absolute tolerance counts.
+DEFAULT_SETTINGS: dict[str, Any] = {"eps_abs": 1e-10, "eps_rel": 0.0, "verbose": False}
 
 
 def _proxsuite() -> Any:
