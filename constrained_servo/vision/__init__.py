@@ -1,0 +1,40 @@
+"""Perception: images -> tag corners, stereo features, fundamental matrix, calibration.
+
+Built on OpenCV (``cv2.aruco``, ``findFundamentalMat``, ``calibrateCamera``, ...). This
+layer never imports the simulated world: it sees images and numbers only, so the same
+code runs on a real rig's frames.
+"""
+
+from __future__ import annotations
+
+from .features import POINT_KINDS, TagFeatures, quad_centre, stereo_features
+from .fundamental import (
+    METHODS,
+    FundamentalEstimate,
+    estimate_fundamental,
+    estimate_fundamental_with_inliers,
+    normalise_fundamental,
+    refine_fundamental,
+    sampson_distances,
+)
+from .tags import DEFAULT_REFINEMENT, FAMILIES, REFINEMENTS, as_grey_image, detect_tags, dictionary
+
+__all__ = [
+    "DEFAULT_REFINEMENT",
+    "FAMILIES",
+    "METHODS",
+    "POINT_KINDS",
+    "REFINEMENTS",
+    "FundamentalEstimate",
+    "TagFeatures",
+    "as_grey_image",
+    "detect_tags",
+    "dictionary",
+    "estimate_fundamental",
+    "estimate_fundamental_with_inliers",
+    "normalise_fundamental",
+    "quad_centre",
+    "refine_fundamental",
+    "sampson_distances",
+    "stereo_features",
+]

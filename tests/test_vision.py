@@ -1,0 +1,323 @@
+"""Perception: tag detection on synthetic warped tags, stereo features, fundamental matrix."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from conftest import random_rig
+from constrained_servo import (
+    Camera,
+    DegenerateRigError,
+    InvalidInputError,
+    NonFiniteError,
+    ShapeError,
+    UnknownNameError,
+    fundamental_matrix,
+    look_at,
+)
+from constrained_servo.vision import (
+    FAMILIES,
+    detect_tags,
+    estimate_fundamental,
+    estimate_fundamental_with_inliers,
+    quad_centre,
+    sampson_distances,
+    stereo_features,
+)
+from constrained_servo.vision.synthetic import (
+    apply_homography,
+    homography,
+    render_textures,
+    tag_texture,
+)
+
+CAMERA = Camera.from_fov(45.0, 640, 480, np.eye(4))
+
+
+def tag_view(rng, camera=CAMERA, size=0.06, distance=(0.5, 0.9)):
+    """Image corners (4, 2) [px] of a square tag of side ``size`` [m] in a random pose
+    facing ``camera`` (tilted up to ~50 deg, any roll), via ``Camera.project``."""
+    h = 0.5 * size
+    square = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    while True:
+        tilt = rng.normal(0.0, 0.45, 2)
+        R = pin.exp3(np.array([tilt[0], tilt[1], 0.0])) @ pin.exp3(
+            np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+        )
+        z = rng.uniform(*distance)
+        c = np.array([rng.uniform(-0.3, 0.3) * z, rng.uniform(-0.22, 0.22) * z, z])
+        uv = camera.project(square @ R.T + c).pixels
+        if camera.in_image(uv, 15.0).all():
+            return uv
+
+
+def render_tag(rng, tag_id=7, family="tag36h11", blur=0.7, noise=2.0, **kw):
+    tex = tag_texture(family, tag_id)
+    uv = tag_view(rng, **kw)
+    img = render_textures([(tex.image, homography(tex.corners, uv))], (640, 480),
+                          blur_sigma=blur, noise_sigma=noise, rng=rng)
+    return img, uv
+
+
+# --- detect_tags ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("blur,noise", [(0.0, 0.0), (0.7, 2.0), (1.2, 4.0)])
+def test_detect_tags_corner_accuracy(blur, noise):
+    rng = np.random.default_rng(3)
+    errors, missed = [], 0
+    for _ in range(25):
+        img, uv = render_tag(rng, blur=blur, noise=noise)
+        tags = detect_tags(img)
+        if 7 not in tags:
+            missed += 1
+            continue
+        assert set(tags) == {7}
+        assert tags[7].shape == (4, 2) and tags[7].dtype == np.float64
+        errors.append(np.linalg.norm(tags[7] - uv, axis=1))
+    e = np.concatenate(errors)
+    assert missed <= 2
+    assert np.median(e) <= 0.3
+    assert np.percentile(e, 95) <= 0.6
+
+
+def test_detect_tags_no_bias_and_order():
+    # Mean signed corner error is well below a pixel: a half-pixel convention slip
+    # (AprilTag's quad fit uses half-integer pixel centres) would show as +-0.5.
+    rng = np.random.default_rng(11)
+    signed = []
+    for _ in range(20):
+        img, uv = render_tag(rng)
+        tags = detect_tags(img)
+        if 7 in tags:
+            # OpenCV order: the corner matched to the texture's top-left comes first, and the
+            # error per corner is small, so a rotated order would fail here.
+            assert np.all(np.linalg.norm(tags[7] - uv, axis=1) < 1.0)
+            signed.append(tags[7] - uv)
+    mean = np.concatenate(signed).mean(axis=0)
+    assert np.all(np.abs(mean) < 0.15), mean
+
+
+def test_detect_tags_rgb_equals_grey_and_several_tags():
+    rng = np.random.default_rng(5)
+    textures, truth = [], {}
+    for tag_id, centre in zip((0, 3, 12), ((150, 150), (450, 170), (300, 360))):
+        tex = tag_texture("tag36h11", tag_id)
+        a = rng.uniform(0, 2 * np.pi)
+        r = 55.0
+        uv = np.array([[centre[0] + r * np.cos(a + k * np.pi / 2), centre[1] + r * np.sin(a + k * np.pi / 2)]
+                       for k in range(4)])
+        textures.append((tex.image, homography(tex.corners, uv)))
+        truth[tag_id] = uv
+    grey = render_textures(textures, (640, 480), blur_sigma=0.5, noise_sigma=1.0, rng=rng)
+    rgb = np.repeat(grey[:, :, None], 3, axis=2)
+    tags_g, tags_rgb = detect_tags(grey), detect_tags(rgb)
+    assert set(tags_g) == set(truth) == set(tags_rgb)
+    for i in truth:
+        np.testing.assert_allclose(tags_rgb[i], tags_g[i])
+        assert np.median(np.linalg.norm(tags_g[i] - truth[i], axis=1)) < 0.3
+
+
+@pytest.mark.parametrize("family", ["tag25h9", "tag16h5", "tag36h10", "4x4_50", "6x6_250"])
+def test_detect_tags_other_families(family):
+    rng = np.random.default_rng(1)
+    found = 0
+    for _ in range(3):
+        img, uv = render_tag(rng, tag_id=2, family=family, size=0.08)
+        tags = detect_tags(img, family=family)
+        if 2 in tags:
+            found += 1
+            assert np.median(np.linalg.norm(tags[2] - uv, axis=1)) < 0.5
+    assert found >= 2
+
+
+def test_detect_tags_empty_image_and_wrong_family():
+    assert detect_tags(np.full((480, 640), 128, np.uint8)) == {}
+    # A tag36h11 tag is not decoded as an ArUco 4x4 tag.
+    img, _ = render_tag(np.random.default_rng(0))
+    assert 7 not in detect_tags(img, family="4x4_50")
+
+
+def test_detect_tags_bad_input():
+    with pytest.raises(UnknownNameError, match="tag36h11"):
+        detect_tags(np.zeros((48, 64), np.uint8), family="tag99h1")
+    with pytest.raises(UnknownNameError, match="apriltag"):
+        detect_tags(np.zeros((48, 64), np.uint8), refinement="magic")
+    with pytest.raises(InvalidInputError, match="uint8"):
+        detect_tags(np.zeros((48, 64), np.float32))
+    with pytest.raises(ShapeError, match=r"\(H, W\)"):
+        detect_tags(np.zeros((48, 64, 4), np.uint8))
+    with pytest.raises(ShapeError):
+        detect_tags(np.zeros((48,), np.uint8))
+    with pytest.raises(InvalidInputError):
+        detect_tags([[0, 1], [2, 3]])
+    assert "tag36h11" in FAMILIES and "4x4_50" in FAMILIES
+
+
+# --- stereo features -----------------------------------------------------------------------
+
+def test_quad_centre_is_projected_centre():
+    h = 0.05
+    square = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    R = pin.exp3(np.array([0.7, -0.4, 0.3]))
+    c = np.array([0.05, -0.02, 0.4])
+    uv = CAMERA.project(square @ R.T + c).pixels
+    centre = CAMERA.project(c).pixels[0]
+    np.testing.assert_allclose(quad_centre(uv), centre, atol=1e-9)
+    # The corner mean is biased under this strong perspective, so the test discriminates.
+    assert np.linalg.norm(uv.mean(axis=0) - centre) > 0.5
+    with pytest.raises(InvalidInputError, match="degenerate"):
+        quad_centre([[0, 0], [1, 0], [2, 0], [3, 0]])
+
+
+def test_stereo_features_layout_and_mask():
+    quads = {i: np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float) + 20 * i for i in range(4)}
+    left = {0: quads[0], 1: quads[1], 3: quads[3]}
+    right = {0: quads[0] + [100, 1], 2: quads[2] + 100, 3: quads[3] + [100, 2]}
+    f = stereo_features(left, right, [3, 0, 1, 2])
+    assert f.s.shape == (16,) and f.valid.tolist() == [True, True, False, False]
+    np.testing.assert_allclose(f.s[0:4], [65, 65, 165, 67])  # tag 3: (u_l, v_l, u_r, v_r)
+    np.testing.assert_allclose(f.s[4:8], [5, 5, 105, 6])
+    assert np.isnan(f.s[8:]).all()
+    fc = stereo_features(left, right, [0, 1], point="corners")
+    assert fc.s.shape == (32,) and fc.valid.tolist() == [True] * 4 + [False] * 4
+    np.testing.assert_allclose(fc.s[:16].reshape(4, 4)[:, :2], quads[0])
+    np.testing.assert_allclose(fc.s[:16].reshape(4, 4)[:, 2:], quads[0] + [100, 1])
+
+
+def test_stereo_features_bad_input():
+    q = {0: np.zeros((4, 2)) + [[0, 0], [1, 0], [1, 1], [0, 1]]}
+    with pytest.raises(UnknownNameError, match="centre"):
+        stereo_features(q, q, [0], point="middle")
+    with pytest.raises(ShapeError):
+        stereo_features(q, q, [])
+    with pytest.raises(InvalidInputError, match="distinct"):
+        stereo_features(q, q, [0, 0])
+    with pytest.raises(ShapeError):
+        stereo_features({0: np.zeros((3, 2))}, q, [0])
+    # A degenerate quadrilateral is a failed detection: invalid, not an exception.
+    flat = {0: np.array([[0, 0], [1, 0], [2, 0], [3, 0]], float)}
+    assert stereo_features(flat, q, [0]).valid.tolist() == [False]
+
+
+def test_stereo_features_from_rendered_stereo_pair():
+    # Two synthetic cameras see a plate with three tags; features match Camera.project.
+    rng = np.random.default_rng(8)
+    target = np.array([0.0, 0.0, 0.8])
+    left = Camera.from_fov(50.0, 640, 480, look_at([-0.1, -0.05, 0.0], target, [0, -1, 0]))
+    right = Camera.from_fov(50.0, 640, 480, look_at([0.12, -0.03, 0.0], target, [0, -1, 0]))
+    h = 0.03
+    centres = {1: [-0.08, 0.0], 4: [0.08, 0.0], 9: [0.0, 0.07]}
+    images, truth = [], {}
+    for cam in (left, right):
+        textures = []
+        for tid, (x, y) in centres.items():
+            tex = tag_texture("tag36h11", tid)
+            corners = np.array([[x - h, y - h, 0.8], [x + h, y - h, 0.8], [x + h, y + h, 0.8], [x - h, y + h, 0.8]])
+            uv = cam.project(corners).pixels
+            textures.append((tex.image, homography(tex.corners, uv)))
+            truth.setdefault(tid, []).append(cam.project([x, y, 0.8]).pixels[0])
+        images.append(render_textures(textures, (640, 480), blur_sigma=0.6, noise_sigma=1.5, rng=rng))
+    f = stereo_features(detect_tags(images[0]), detect_tags(images[1]), [9, 1, 4, 42])
+    assert f.valid.tolist() == [True, True, True, False]
+    want = np.concatenate([np.concatenate(truth[t]) for t in (9, 1, 4)])
+    err = np.abs(f.s[:12] - want)
+    assert np.median(err) < 0.2 and np.max(err) < 0.6
+    assert np.isnan(f.s[12:]).all()
+
+
+# --- fundamental matrix --------------------------------------------------------------------
+
+def correspondences(rng, n=50, outliers=10, noise=0.5):
+    rig = random_rig(rng)
+    P = rng.uniform(-0.25, 0.25, (n, 3))
+    l0, r0 = rig.left.project(P).pixels, rig.right.project(P).pixels
+    ul = l0 + rng.normal(0.0, noise, l0.shape)
+    ur = r0 + rng.normal(0.0, noise, r0.shape)
+    bad = rng.choice(n, outliers, replace=False)
+    ur[bad] = rng.uniform([0, 0], [640, 480], (outliers, 2))
+    is_out = np.zeros(n, bool)
+    is_out[bad] = True
+    return rig, ul, ur, l0, r0, is_out
+
+
+@pytest.mark.parametrize("method", ["ransac", "lmeds", "magsac"])
+@pytest.mark.parametrize("seed", range(4))
+def test_estimate_fundamental_with_outliers(method, seed):
+    rng = np.random.default_rng(100 + seed)
+    rig, ul, ur, l0, r0, is_out = correspondences(rng)
+    F_true = fundamental_matrix(rig.left, rig.right)
+    est = estimate_fundamental_with_inliers(ul, ur, method=method)
+    F = est.F
+    assert F.shape == (3, 3)
+    assert np.linalg.norm(F) == pytest.approx(1.0)
+    assert np.linalg.matrix_rank(F, tol=1e-9) == 2
+    assert F.flat[np.argmax(np.abs(F))] > 0
+    assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 0.02
+    # The noise-free correspondences lie within a fraction of the noise of F's epipolar
+    # geometry (the noisy ones at about the 0.5 px noise).
+    clean = np.sqrt(np.mean(sampson_distances(F, l0[~is_out], r0[~is_out]) ** 2))
+    assert clean < 0.5
+    assert est.sampson_rms_px < 0.8
+    # Every gross outlier that is far from its true epipolar line is rejected.
+    far = is_out & (np.abs(sampson_distances(F_true, ul, ur)) > 3.0)
+    assert not np.any(est.inliers & far)
+    assert est.inliers[~is_out].mean() > 0.8
+    if method == "lmeds":  # deterministic, so the array-only entry point returns the same F
+        np.testing.assert_array_equal(estimate_fundamental(ul, ur, method=method), F)
+
+
+def test_estimate_fundamental_matches_opencv_transpose_noise_free():
+    import cv2
+
+    rng = np.random.default_rng(7)
+    rig, _, _, l0, r0, _ = correspondences(rng, n=30, outliers=0)
+    F = estimate_fundamental(l0, r0, method="8point")
+    F_true = fundamental_matrix(rig.left, rig.right)
+    assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 1e-6
+    Fcv, _ = cv2.findFundamentalMat(l0, r0, cv2.FM_8POINT)
+    Fcv = Fcv.T / np.linalg.norm(Fcv)
+    assert min(np.linalg.norm(F - Fcv), np.linalg.norm(F + Fcv)) < 1e-6
+    # Paper convention: x_l^T F x_r = 0.
+    hl, hr = np.column_stack([l0, np.ones(30)]), np.column_stack([r0, np.ones(30)])
+    assert np.max(np.abs(np.einsum("ni,ij,nj->n", hl, F, hr))) < 1e-6
+
+
+def test_sampson_refinement_reduces_error():
+    from constrained_servo.vision import refine_fundamental
+
+    rng = np.random.default_rng(9)
+    rig, ul, ur, _, _, _ = correspondences(rng, n=40, outliers=0, noise=1.0)
+    F0 = estimate_fundamental_with_inliers(ul, ur, method="8point", refine=False).F
+    F1 = refine_fundamental(F0, ul, ur)
+    rms = lambda F: np.sqrt(np.mean(sampson_distances(F, ul, ur) ** 2))  # noqa: E731
+    assert rms(F1) < rms(F0)
+    assert np.linalg.matrix_rank(F1, tol=1e-9) == 2
+
+
+def test_estimate_fundamental_bad_input():
+    rng = np.random.default_rng(0)
+    _, ul, ur, _, _, _ = correspondences(rng, n=12, outliers=0)
+    with pytest.raises(InvalidInputError, match="at least 8"):
+        estimate_fundamental(ul[:7], ur[:7])
+    with pytest.raises(ShapeError, match="same shape"):
+        estimate_fundamental(ul, ur[:10])
+    with pytest.raises(ShapeError):
+        estimate_fundamental(ul[:, :1], ur[:, :1])
+    bad = ul.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(NonFiniteError):
+        estimate_fundamental(bad, ur)
+    with pytest.raises(UnknownNameError, match="ransac"):
+        estimate_fundamental(ul, ur, method="sgd")
+    with pytest.raises(InvalidInputError):
+        estimate_fundamental(ul, ur, threshold_px=0.0)
+    # Degenerate: every correspondence the same pair of pixels.
+    with pytest.raises(DegenerateRigError):
+        estimate_fundamental(np.full((10, 2), 100.0), np.full((10, 2), 200.0))
+    # Degenerate: noise-free coplanar points (a homography does not fix F).
+    rig = random_rig(rng)
+    P = np.column_stack([rng.uniform(-0.2, 0.2, (20, 2)), np.zeros(20)])
+    with pytest.raises(DegenerateRigError):
+        estimate_fundamental(rig.left.project(P).pixels, rig.right.project(P).pixels)
