@@ -16,6 +16,7 @@ from .epipolar import (
 )
 from .exceptions import (
     BackendNotInstalledError,
+    CalibrationError,
     CameraError,
     ConstrainedServoError,
     DegenerateRigError,
@@ -44,6 +45,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AdaptiveGain",
     "BackendNotInstalledError",
+    "CalibrationError",
     "Camera",
     "CameraError",
     "ConstrainedServoError",

@@ -73,3 +73,7 @@ class SolverError(ConstrainedServoError, RuntimeError):
 
 class InfeasibleProblemError(SolverError):
     """The QP has no feasible point."""
+
+
+class CalibrationError(ConstrainedServoError, RuntimeError):
+    """A calibration did not converge: too few views or corners, or an OpenCV routine failed."""

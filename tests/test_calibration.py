@@ -1,0 +1,184 @@
+"""Calibration maths on synthetic board observations (projected with known cameras)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from constrained_servo import Camera, fundamental_matrix, load_robot
+from constrained_servo.exceptions import CalibrationError, InvalidInputError
+from constrained_servo.vision.calibration import (
+    BoardObservation,
+    board_corners_3d,
+    board_image,
+    board_size_m,
+    calibrate_camera,
+    calibrate_rig,
+    calibrate_stereo,
+    detect_board,
+    epipolar_rms_px,
+    hand_eye,
+    make_board,
+)
+from constrained_servo.vision.synthetic import homography, render_textures
+
+BOARD = make_board()
+BW, BH = board_size_m(BOARD)
+CORNERS = board_corners_3d(BOARD)
+
+
+def rot_err_deg(A, B):
+    return float(np.degrees(np.linalg.norm(pin.log3(A.T @ B))))
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return load_robot("panda").rig
+
+
+@pytest.fixture(scope="module")
+def tool_T_board():
+    T = np.eye(4)
+    T[:3, :3] = pin.exp3(np.array([0.1, -0.05, 0.2]))
+    T[:3, 3] = [-0.5 * BW + 0.01, -0.5 * BH, 0.03]
+    return T
+
+
+def tool_poses(rng, rig, tool_T_board, n, target=(0.5, 0.0, 0.35)):
+    """Tool poses holding the board, face towards the rig, tilted up to ~40 deg."""
+    target = np.asarray(target)
+    z = target - 0.5 * (rig.left.center + rig.right.center)
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    base = np.column_stack([x, np.cross(z, x), z])  # board z away from the cameras
+    out = []
+    for _ in range(n):
+        world_T_board = np.eye(4)
+        world_T_board[:3, :3] = base @ pin.exp3(rng.normal(0.0, 0.35, 3))
+        world_T_board[:3, 3] = (target + rng.normal(0.0, 0.08, 3)
+                                - world_T_board[:3, :3] @ [0.5 * BW, 0.5 * BH, 0.0])
+        out.append(world_T_board @ np.linalg.inv(tool_T_board))
+    return out
+
+
+def observe(rng, cam: Camera, world_T_tool, tool_T_board, noise):
+    """The corners a camera sees (in the image, board facing it), with pixel noise."""
+    wb = world_T_tool @ tool_T_board
+    pw = CORNERS @ wb[:3, :3].T + wb[:3, 3]
+    pr = cam.project(pw, check=False)
+    ok = (pr.depths > 0) & cam.in_image(pr.pixels, 5.0)
+    view = pw.mean(axis=0) - cam.center
+    if wb[:3, 2] @ view / np.linalg.norm(view) < 0.3 or ok.sum() < 8:
+        return None
+    return BoardObservation(np.flatnonzero(ok).astype(np.int32),
+                            pr.pixels[ok] + rng.normal(0.0, noise, (ok.sum(), 2)), CORNERS[ok])
+
+
+def dataset(rig, tool_T_board, n=20, noise=0.1, seed=0):
+    rng = np.random.default_rng(seed)
+    W = tool_poses(rng, rig, tool_T_board, n)
+    L = [observe(rng, rig.left, w, tool_T_board, noise) for w in W]
+    R = [observe(rng, rig.right, w, tool_T_board, noise) for w in W]
+    return W, L, R
+
+
+def test_noise_free_stereo_and_hand_eye_exact(rig, tool_T_board):
+    W, L, R = dataset(rig, tool_T_board, n=8, noise=0.0)
+    cl = calibrate_camera(L, (640, 480))
+    # OpenCV takes the points as float32: pixels carry ~3e-5 px rounding.
+    np.testing.assert_allclose(cl.K, rig.left.K, atol=2e-3)
+    assert cl.rms_px < 1e-3
+    st = calibrate_stereo(L, R, (640, 480), rig.left.K, rig.right.K)
+    true_right_T_left = np.linalg.inv(rig.right.world_T_camera) @ rig.left.world_T_camera
+    np.testing.assert_allclose(st.right_T_left, true_right_T_left, atol=1e-5)
+    F_true = fundamental_matrix(rig.left, rig.right)
+    assert min(np.linalg.norm(st.F - F_true), np.linalg.norm(st.F + F_true)) < 1e-5
+    # Eye-to-hand closed form, fed with the exact board poses in the camera.
+    exact = [np.linalg.inv(rig.left.world_T_camera) @ w @ tool_T_board for w in W]
+    world_T_cam, t_T_b = hand_eye(exact, W)
+    np.testing.assert_allclose(world_T_cam, rig.left.world_T_camera, atol=1e-8)
+    np.testing.assert_allclose(t_T_b, tool_T_board, atol=1e-8)
+
+
+def test_calibrate_rig_recovers_truth(rig, tool_T_board):
+    noise = 0.1
+    W, L, R = dataset(rig, tool_T_board, n=20, noise=noise, seed=1)
+    cal = calibrate_rig(L, R, W, (640, 480))
+    for est, cam, world_T in ((cal.left, rig.left, cal.world_T_left),
+                              (cal.right, rig.right, cal.world_T_right)):
+        assert abs(est.K[0, 0] / cam.K[0, 0] - 1) < 0.005  # focal length within 0.5 %
+        assert abs(est.K[1, 1] / cam.K[1, 1] - 1) < 0.005
+        assert np.linalg.norm(est.K[:2, 2] - cam.K[:2, 2]) < 1.5  # principal point [px]
+        assert np.linalg.norm(world_T[:3, 3] - cam.center) < 5e-3  # position [m]
+        assert rot_err_deg(world_T[:3, :3], cam.rotation) < 0.1  # rotation [deg]
+        # calibrateCamera's RMS is the 2-D noise, sqrt(2) * sigma (less the fitted DOF).
+        assert 0.8 * np.sqrt(2) * noise < est.rms_px < 1.2 * np.sqrt(2) * noise
+    assert np.linalg.norm(cal.tool_T_board[:3, 3] - tool_T_board[:3, 3]) < 2e-3
+    assert 0.8 * np.sqrt(2) * noise < cal.hand_eye_rms_px < 1.2 * np.sqrt(2) * noise
+    F_true = fundamental_matrix(rig.left, rig.right)
+    assert min(np.linalg.norm(cal.stereo.F - F_true), np.linalg.norm(cal.stereo.F + F_true)) < 1e-3
+    # Held-out views: epipolar distances of the noisy corners are about the noise.
+    _, Lh, Rh = dataset(rig, tool_T_board, n=6, noise=noise, seed=2)
+    assert epipolar_rms_px(cal.stereo.F, Lh, Rh) < 2 * noise
+    assert epipolar_rms_px(F_true, Lh, Rh) < 2 * noise
+    rig_est = cal.rig()
+    assert rig_est.left.width == 640 and rig_est.right.height == 480
+
+
+def test_joint_refinement_beats_per_camera_intrinsics(rig, tool_T_board):
+    W, L, R = dataset(rig, tool_T_board, n=20, noise=0.2, seed=3)
+    fixed = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=False)
+    joint = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=True)
+    err = lambda c: (np.linalg.norm(c.world_T_left[:3, 3] - rig.left.center)  # noqa: E731
+                     + np.linalg.norm(c.world_T_right[:3, 3] - rig.right.center))
+    assert err(joint) < err(fixed)
+    assert joint.hand_eye_rms_px <= fixed.hand_eye_rms_px
+
+
+def test_epipolar_rms_separates_right_and_wrong_F(rig, tool_T_board):
+    _, L, R = dataset(rig, tool_T_board, n=6, noise=0.0, seed=4)
+    F_true = fundamental_matrix(rig.left, rig.right)
+    assert epipolar_rms_px(F_true, L, R) < 1e-6
+    wrong = Camera(rig.right.K, pin.SE3(pin.exp3(np.array([0.0, 0.02, 0.0])),
+                                       np.zeros(3)).homogeneous @ rig.right.world_T_camera, 640, 480)
+    assert epipolar_rms_px(fundamental_matrix(rig.left, wrong), L, R) > 1.0
+
+
+def test_calibration_errors(rig, tool_T_board):
+    W, L, R = dataset(rig, tool_T_board, n=3, noise=0.1, seed=5)
+    with pytest.raises(CalibrationError, match="at least 4"):
+        calibrate_camera(L, (640, 480))
+    with pytest.raises(CalibrationError):
+        calibrate_rig([None] * 3, [None] * 3, W, (640, 480))
+    with pytest.raises(InvalidInputError):
+        calibrate_rig(L, R[:2], W, (640, 480))
+    with pytest.raises(CalibrationError, match="at least 3"):
+        hand_eye([None, None], W[:2])
+    with pytest.raises(CalibrationError):
+        epipolar_rms_px(np.eye(3), [None], [None])
+    with pytest.raises(InvalidInputError):
+        make_board(marker_m=0.05, square_m=0.04)
+
+
+def test_detect_board_on_synthetic_image(rig, tool_T_board):
+    # Render the board image warped onto its projected outline; corners match the truth.
+    rng = np.random.default_rng(6)
+    img_board = board_image(BOARD, 64)
+    h, w = img_board.shape
+    tex_corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    outline = np.array([[0, 0, 0], [BW, 0, 0], [BW, BH, 0], [0, BH, 0]], float)
+    errors = []
+    for world_T_tool in tool_poses(rng, rig, tool_T_board, 3):
+        wb = world_T_tool @ tool_T_board
+        uv = rig.left.project(outline @ wb[:3, :3].T + wb[:3, 3]).pixels
+        image = render_textures([(img_board, homography(tex_corners, uv))], (640, 480),
+                                background=90, blur_sigma=0.6, noise_sigma=1.5, rng=rng)
+        obs = detect_board(np.repeat(image[:, :, None], 3, axis=2), BOARD)
+        assert obs is not None and len(obs.ids) >= 0.8 * len(CORNERS)
+        np.testing.assert_allclose(obs.object_points, CORNERS[obs.ids])
+        truth = rig.left.project(obs.object_points @ wb[:3, :3].T + wb[:3, 3]).pixels
+        errors.append(np.linalg.norm(obs.image_points - truth, axis=1))
+    assert np.median(np.concatenate(errors)) < 0.2
+    assert detect_board(np.full((480, 640), 200, np.uint8), BOARD) is None
