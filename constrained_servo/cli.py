@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     shot.add_argument("--height", type=int, default=800, help="window height [px]")
     shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
 
+    cal = sub.add_parser("calibrate", help="calibrate the stereo rig from rendered ChArUco views")
+    cal.add_argument("--robot", default="panda", help="robot name or TOML path")
+    cal.add_argument("--out", type=Path, required=True, help="write the calibrated rig (TOML) here")
+    cal.add_argument("--views", type=int, default=20, help="arm poses showing the board")
+    cal.add_argument("--seed", type=int, default=0, help="seed of the poses and the sensor noise")
+
     study = sub.add_parser("study", help="run a study (see --help of each)", add_help=False)
     study.add_argument("name", nargs="?", default=None)
     study.add_argument("args", nargs=argparse.REMAINDER)
@@ -233,6 +239,19 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``constrained-servo calibrate``: ChArUco views in the simulated world -> rig TOML."""
+    from .calibration import run_calibration, write_rig_toml
+
+    setup = load_robot(args.robot)
+    report = run_calibration(setup, views=args.views, seed=args.seed)
+    print(report.table())
+    path = write_rig_toml(args.out, report.calibration, report.F_estimated,
+                          header=f"robot {setup.name}, {args.views} views, seed {args.seed}")
+    print(f"rig written to {path}")
+    return 0
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     """``constrained-servo study NAME ...``: forwards to the study's own parser."""
     from .studies import run_study
@@ -250,6 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_demo(args)
         if args.command == "screenshot":
             return cmd_screenshot(args)
+        if args.command == "calibrate":
+            return cmd_calibrate(args)
         return cmd_study(args)
     except (ConstrainedServoError, InvalidInputError, ValueError) as e:
         print(f"constrained-servo: error: {e}", file=sys.stderr)

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from ._checks import as_array
 from .camera import Camera, look_at
-from .exceptions import RobotConfigError, RobotDataNotFoundError
+from .exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
 from .stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
@@ -131,9 +131,32 @@ def _vector(raw: dict[str, Any], key: str, n: int, where: str) -> FloatArray:
         raise RobotConfigError(f"{where}.{key}: {e}") from e
 
 
+def _camera_pose(raw: dict[str, Any], where: str) -> pin.SE3 | FloatArray:
+    # Explicit pose (a calibration's output) or look-at (a hand-written rig).
+    if "world_T_camera" in raw:
+        try:
+            return as_array(raw["world_T_camera"], f"{where}.world_T_camera", (4, 4))
+        except ValueError as e:
+            raise RobotConfigError(f"{where}.world_T_camera: {e}") from e
+    if "position" in raw or "rotation" in raw:
+        try:
+            T = np.eye(4)
+            T[:3, :3] = as_array(raw["rotation"], f"{where}.rotation", (3, 3))
+            T[:3, 3] = as_array(raw["position"], f"{where}.position", (3,))
+        except (KeyError, ValueError) as e:
+            raise RobotConfigError(f"{where}: give both 'position' and 'rotation' ({e})") from e
+        return T
+    if "eye" not in raw or "target" not in raw:
+        raise RobotConfigError(
+            f"{where}: give the pose as 'eye' + 'target' (+ 'up'), 'position' + 'rotation' "
+            "(3x3, columns = camera axes in the world), or 'world_T_camera' (4x4)"
+        )
+    return look_at(raw["eye"], raw["target"], raw.get("up", (0.0, 0.0, 1.0)))
+
+
 def _camera(raw: dict[str, Any], where: str) -> Camera:
     width, height = int(raw.get("width", 640)), int(raw.get("height", 480))
-    pose = look_at(raw["eye"], raw["target"], raw.get("up", (0.0, 0.0, 1.0)))
+    pose = _camera_pose(raw, where)
     if "K" in raw:
         return Camera(np.asarray(raw["K"], float), pose, width, height)
     if "fov_deg" in raw:
@@ -204,3 +227,33 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         locked_joints=locked,
         raw=raw,
     )
+
+
+def load_rig(path: str | Path) -> StereoRig:
+    """A stereo rig from a TOML file with ``[cameras.left]`` and ``[cameras.right]``.
+
+    The camera tables take the robot file's schema (``width``, ``height``, ``K`` or
+    ``fov_deg``, and the pose as ``eye``/``target``/``up``, ``position``/``rotation`` or
+    ``world_T_camera``), so a robot file is also a rig file; ``constrained-servo
+    calibrate`` writes one.
+
+    Raises:
+        RobotConfigError: a missing file or key, invalid TOML or an invalid camera.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise RobotConfigError(f"rig file {p} does not exist")
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise RobotConfigError(f"{p}: invalid TOML: {e}") from e
+    cams = raw.get("cameras", {})
+    missing = [n for n in ("left", "right") if n not in cams]
+    if missing:
+        raise RobotConfigError(f"{p}: missing table(s) {', '.join(f'[cameras.{n}]' for n in missing)}")
+    try:
+        return StereoRig(_camera(cams["left"], f"{p}: cameras.left"),
+                         _camera(cams["right"], f"{p}: cameras.right"))
+    except CameraError as e:
+        raise RobotConfigError(f"{p}: {e}") from e
+

@@ -182,3 +182,68 @@ def test_detect_board_on_synthetic_image(rig, tool_T_board):
         errors.append(np.linalg.norm(obs.image_points - truth, axis=1))
     assert np.median(np.concatenate(errors)) < 0.2
     assert detect_board(np.full((480, 640), 200, np.uint8), BOARD) is None
+
+
+def test_rig_toml_round_trip(rig, tool_T_board, tmp_path):
+    from constrained_servo.calibration import read_fundamental, write_rig_toml
+    from constrained_servo.robot import load_rig
+
+    W, L, R = dataset(rig, tool_T_board, n=12, noise=0.1, seed=7)
+    cal = calibrate_rig(L, R, W, (640, 480))
+    path = write_rig_toml(tmp_path / "out" / "rig.toml", cal, F_estimated=-cal.stereo.F,
+                          header="test rig")
+    loaded = load_rig(path)
+    est = cal.rig()
+    for a, b in ((loaded.left, est.left), (loaded.right, est.right)):
+        np.testing.assert_allclose(a.K, b.K, rtol=1e-15)
+        np.testing.assert_allclose(a.world_T_camera, b.world_T_camera, atol=1e-15)
+        assert (a.width, a.height) == (640, 480)
+    np.testing.assert_allclose(read_fundamental(path), cal.stereo.F, rtol=1e-15)
+    np.testing.assert_allclose(read_fundamental(path, "F_estimated"), -cal.stereo.F, rtol=1e-15)
+
+
+def test_load_rig_pose_schemas(tmp_path, rig):
+    from constrained_servo.exceptions import RobotConfigError
+    from constrained_servo.robot import load_rig
+
+    T = rig.left.world_T_camera
+    def fmt(M):
+        return "[" + ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in M) + "]"
+    text = (
+        f"[cameras.left]\nfov_deg = 45.0\nworld_T_camera = {fmt(T)}\n"
+        "[cameras.right]\nfov_deg = 45.0\neye = [1.20, -0.35, 1.10]\ntarget = [0.5, 0.0, 0.35]\n"
+    )
+    (tmp_path / "a.toml").write_text(text)
+    loaded = load_rig(tmp_path / "a.toml")
+    np.testing.assert_allclose(loaded.left.world_T_camera, T, atol=1e-15)
+    np.testing.assert_allclose(loaded.right.world_T_camera, rig.right.world_T_camera, atol=1e-12)
+    # The robot file itself is a rig file.
+    from constrained_servo.robot import robot_file
+    np.testing.assert_allclose(load_rig(robot_file("panda")).left.K, rig.left.K)
+    bad = {
+        "b.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n[cameras.right]\nfov_deg = 45.0\nposition = [0, 0, 1]\n",
+        "c.toml": "[cameras.left]\nfov_deg = 45.0\n",
+        "d.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\nrotation = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]\n"
+                  "[cameras.right]\nfov_deg = 45.0\neye = [1, 0, 0]\ntarget = [0, 0, 0]\n",
+        "e.toml": "[cameras.left]\nfov_deg = 45.0\n[cameras.right]\nfov_deg = 45.0\n",
+        "f.toml": "not = [toml",
+    }
+    for name, body in bad.items():
+        (tmp_path / name).write_text(body)
+        with pytest.raises(RobotConfigError):
+            load_rig(tmp_path / name)
+    with pytest.raises(RobotConfigError, match="does not exist"):
+        load_rig(tmp_path / "missing.toml")
+
+
+@pytest.mark.parametrize("argv", [
+    ["calibrate", "--views", "3"],
+    ["calibrate", "--robot", "no_such_robot"],
+])
+def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
+    from constrained_servo.cli import main
+
+    assert main([*argv, "--out", str(tmp_path / "rig.toml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("constrained-servo: error:") and "\n" not in err
+    assert not (tmp_path / "rig.toml").exists()
