@@ -43,7 +43,8 @@ REFINEMENTS: dict[str, int] = {
 
 #: Refinement used by :func:`detect_tags` unless told otherwise. Chosen by measurement
 #: (``studies/bench_vision.py``, synthetic warped tags with blur and noise): AprilTag's
-#: edge fit is several times more accurate than SUBPIX or CONTOUR; see the README.
+#: edge fit is 2-6 times more accurate than SUBPIX or CONTOUR (median 0.08-0.12 px against
+#: 0.2-0.6 px); it runs in a crop around each tag found by the fast contour detector.
 DEFAULT_REFINEMENT = "apriltag"
 
 #: Shift [px] added to the corners of each refinement to reach the pixel-centre
@@ -122,7 +123,9 @@ def detect_tags(
     Args:
         image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
         family: Tag family, a key of :data:`FAMILIES` (``"tag36h11"``, ``"4x4_50"``, ...).
-        refinement: Corner refinement, a key of :data:`REFINEMENTS`.
+        refinement: Corner refinement, a key of :data:`REFINEMENTS`: ``"apriltag"``
+            (most accurate, ~2-3 ms per tag), ``"subpix"`` (fast: ~2 ms per frame, about
+            0.25 px median error on sharp images), ``"contour"``, ``"none"``.
 
     Returns:
         Tag id -> (4, 2) corners [px] in OpenCV's order (clockwise in the image, starting at
@@ -133,13 +136,51 @@ def detect_tags(
         UnknownNameError: for an unknown family or refinement.
         InvalidInputError: for an image of the wrong dtype (``ShapeError`` for a wrong shape).
     """
-    detector = _detector(family, refinement)
+    _choice(REFINEMENTS, refinement, "corner refinement")
     grey = as_grey_image(image)
-    corners, ids, _ = detector.detectMarkers(grey)
+    if refinement == "apriltag":
+        return _detect_apriltag_roi(grey, family)
+    corners, ids, _ = _detector(family, refinement).detectMarkers(grey)
     out: dict[int, FloatArray] = {}
     if ids is None:
         return out
-    shift = _CORNER_SHIFT.get(refinement, 0.0)
     for c, i in zip(corners, ids.ravel()):
-        out.setdefault(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2) + shift)
+        out.setdefault(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2))
+    return out
+
+
+#: Margin of the crop around a tag for the AprilTag edge fit [fraction of its side, px].
+_ROI_MARGIN = (0.25, 3)
+
+
+def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> dict[int, FloatArray]:
+    # AprilTag's quad fit costs ~0.25 us per pixel of the whole image (~80 ms at 640x480
+    # here); ArUco's contour detector finds the tags in ~2 ms. So: find them coarsely,
+    # then fit AprilTag's edges in a small crop around each tag only.
+    corners, ids, _ = _detector(family, "none").detectMarkers(grey)
+    out: dict[int, FloatArray] = {}
+    if ids is None:
+        return out
+    fine = _detector(family, "apriltag")
+    height, width = grey.shape
+    shift = _CORNER_SHIFT["apriltag"]
+    for c, i in zip(corners, ids.ravel()):
+        tag = int(i)
+        if tag in out:
+            continue
+        c = np.asarray(c, dtype=np.float64).reshape(4, 2)
+        side = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
+        m = int(np.ceil(_ROI_MARGIN[0] * side)) + _ROI_MARGIN[1]
+        x0, y0 = max(int(c[:, 0].min()) - m, 0), max(int(c[:, 1].min()) - m, 0)
+        x1 = min(int(np.ceil(c[:, 0].max())) + m + 1, width)
+        y1 = min(int(np.ceil(c[:, 1].max())) + m + 1, height)
+        c2, i2, _ = fine.detectMarkers(np.ascontiguousarray(grey[y0:y1, x0:x1]))
+        refined = None
+        if i2 is not None:
+            for cc, k in zip(c2, i2.ravel()):
+                if int(k) == tag:
+                    refined = np.asarray(cc, np.float64).reshape(4, 2) + [x0 + shift, y0 + shift]
+                    break
+        # The edge fit can fail on a crop the coarse pass accepted: keep the coarse corners.
+        out[tag] = refined if refined is not None else c
     return out
