@@ -77,3 +77,11 @@ class InfeasibleProblemError(SolverError):
 
 class CalibrationError(ConstrainedServoError, RuntimeError):
     """A calibration did not converge: too few views or corners, or an OpenCV routine failed."""
+
+
+class WorldError(ConstrainedServoError, RuntimeError):
+    """The simulated world cannot be built or stepped (e.g. a mesh MuJoCo cannot load)."""
+
+
+class RenderError(WorldError):
+    """Offscreen rendering is unavailable (no EGL or OSMesa OpenGL library)."""
