@@ -247,3 +247,35 @@ def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("constrained-servo: error:") and "\n" not in err
     assert not (tmp_path / "rig.toml").exists()
+
+
+def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
+    """Rendered ChArUco views in the MuJoCo world -> calibrated rig within tolerances."""
+    pytest.importorskip("constrained_servo.world")
+    from constrained_servo.calibration import read_fundamental, run_calibration
+    from constrained_servo.cli import main
+    from constrained_servo.exceptions import RenderError
+    from constrained_servo.robot import load_rig
+
+    setup = load_robot("panda")
+    try:
+        report = run_calibration(setup, views=10, seed=3)
+    except RenderError as e:  # only when no offscreen GL at all
+        pytest.skip(f"no offscreen OpenGL: {e}")
+    assert report.views_used >= 6 and report.views_held_out >= 1
+    for name in ("left", "right"):
+        e = report.errors[name]
+        assert e.focal_pct < 0.5 and e.principal_px < 2.0
+        assert e.position_mm < 5.0 and e.rotation_deg < 0.2
+        assert getattr(report.calibration, name).rms_px < 0.3
+    assert report.epipolar_rms_px < 0.5
+    F_true = fundamental_matrix(setup.rig.left, setup.rig.right)
+    for F in (report.calibration.stereo.F, report.F_estimated):
+        assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 0.01
+    out = tmp_path / "rig.toml"
+    assert main(["calibrate", "--robot", "panda", "--out", str(out), "--views", "8", "--seed", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "held-out epipolar RMS" in text and "camera position error [mm]" in text
+    rig = load_rig(out)
+    assert np.linalg.norm(rig.left.center - setup.rig.left.center) < 5e-3
+    assert read_fundamental(out).shape == (3, 3)

@@ -321,3 +321,25 @@ def test_estimate_fundamental_bad_input():
     P = np.column_stack([rng.uniform(-0.2, 0.2, (20, 2)), np.zeros(20)])
     with pytest.raises(DegenerateRigError):
         estimate_fundamental(rig.left.project(P).pixels, rig.right.project(P).pixels)
+
+
+def test_detect_tags_on_rendered_world_frames():
+    """Tag centres detected in MuJoCo frames land on Camera.project of the control points."""
+    world_mod = pytest.importorskip("constrained_servo.world")
+    from constrained_servo import load_robot
+    from constrained_servo.exceptions import RenderError
+
+    setup = load_robot("panda")
+    try:
+        world = world_mod.MujocoWorld(setup, options=world_mod.WorldOptions(noise_std=2.0))
+    except RenderError as e:  # only when no offscreen GL at all
+        pytest.skip(f"no offscreen OpenGL: {e}")
+    errors = []
+    for q in (setup.q_start, setup.q_goal):
+        world.reset(q)
+        frame = world.render()
+        f = stereo_features(detect_tags(frame.left), detect_tags(frame.right), list(setup.tags.ids))
+        assert f.valid.all()
+        errors.append(np.abs(f.s - setup.rig.features(world.points_world())))
+    e = np.concatenate(errors)
+    assert np.median(e) <= 0.3 and e.max() < 0.6
