@@ -79,6 +79,10 @@ class TargetNotSetError(ConstrainedServoError, RuntimeError):
     """A task was evaluated before its target was set."""
 
 
+class CalibrationError(ConstrainedServoError, RuntimeError):
+    """A calibration did not converge: too few views or corners, or an OpenCV routine failed."""
+
+
 class WorldError(ConstrainedServoError, RuntimeError):
     """The simulated world cannot be built or stepped (e.g. a mesh MuJoCo cannot load)."""
 
