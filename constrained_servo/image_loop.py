@@ -104,7 +104,8 @@ class Measurement:
         return res.s, res.valid
 
 
-def _goal_features(world: Any, measure: Measurement, q_goal: FloatArray) -> FloatArray:
+def _goal_features(world: Any, measure: Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]],
+                   q_goal: FloatArray) -> FloatArray:
     world.reset(q_goal)
     s_goal, valid = measure(world.render())
     if not valid.all():
@@ -126,6 +127,7 @@ def simulate_images(
     on_step: Callable[[int, FloatArray, ControlOutput], None] | None = None,
     on_frame: FrameCallback | None = None,
     progress: bool = False,
+    measure: Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]] | None = None,
 ) -> Trace:
     """Servo the world's arm from the images of its cameras.
 
@@ -140,6 +142,8 @@ def simulate_images(
         on_step: Called after each cycle with (k, q_measured, output).
         on_frame: Called with (frame index, the frame, features, mask) when a frame is taken.
         progress: Show a progress bar (tqdm).
+        measure: Frame -> (features (4m,) with NaN where lost, (m,) mask); default the tag
+            tracker (:class:`Measurement`). A :class:`KinematicWorld` comes with its own.
 
     Returns:
         The trace: every key of :func:`~constrained_servo.simulate`'s, with the true
@@ -154,7 +158,8 @@ def simulate_images(
     kin = KinematicState(setup.model, setup.tool_frame)
     qs = setup.q_start if q_start is None else kin.check_configuration(q_start, "start")
     qg = setup.q_goal if q_goal is None else kin.check_configuration(q_goal, "goal")
-    measure = Measurement(setup)
+    if measure is None:
+        measure = getattr(world, "measure", None) or Measurement(setup)
     true_rig: StereoRig = world.rig
     dt = controller.dt
 
@@ -229,7 +234,7 @@ def simulate_images(
         bar.close()
     det = np.asarray(detected, bool)
     extra.update(
-        world="mujoco",
+        world=getattr(world, "name", "mujoco"),
         camera_rate_hz=timing.rate_hz,
         latency_s=timing.latency,
         predict=timing.predict,

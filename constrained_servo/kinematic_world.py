@@ -1,0 +1,112 @@
+"""A kinematic stand-in for the world: exact integration, projected features, no pixels.
+
+It has the interface of :class:`~constrained_servo.world.MujocoWorld` that
+:func:`~constrained_servo.image_loop.simulate_images` uses, and its "frames" carry the
+true rig's projection of the control points plus Gaussian pixel noise. Camera rate,
+latency, hold and prediction can then be studied without rendering (fast sweeps), and
+the loop's timing logic tested on its own.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from ._checks import fast_vector
+from .exceptions import InvalidInputError
+from .kinematics import KinematicState
+from .robot import RobotSetup
+from .stereo import StereoRig
+
+FloatArray = NDArray[np.float64]
+
+
+class FeatureFrame(NamedTuple):
+    """A "frame" of the kinematic world: features instead of pixels."""
+
+    features: FloatArray
+    """(4m,) projected features plus noise [px], NaN for hidden points."""
+    time_s: float
+    """Capture time [s]."""
+
+
+class KinematicWorld:
+    """q integrates the command exactly; frames are projections plus noise.
+
+    Args:
+        setup: The robot setup (model, tool frame, points).
+        rig: The true rig (default the setup's).
+        noise_px: Standard deviation of the pixel noise [px].
+        seed: Seed of the noise.
+    """
+
+    name = "kinematic"
+
+    def __init__(self, setup: RobotSetup, rig: StereoRig | None = None, noise_px: float = 0.0,
+                 seed: int = 0) -> None:
+        if not (np.isfinite(noise_px) and noise_px >= 0):
+            raise InvalidInputError(f"noise [px] must be finite and >= 0, got {noise_px}")
+        self.setup = setup
+        self.rig = rig if rig is not None else setup.rig
+        self.noise_px = float(noise_px)
+        self._rng = np.random.default_rng(seed)
+        self._kin = KinematicState(setup.model, setup.tool_frame)
+        self._q = setup.q_start.copy()
+        self._qdot = np.zeros(setup.model.nv)
+        self._time = 0.0
+        self.hidden: NDArray[np.bool_] = np.zeros(len(setup.points_tool), bool)
+        """Points the cameras cannot see (set it to occlude)."""
+
+    def reset(self, q: ArrayLike) -> None:
+        """Joint positions [rad], zero command, time 0."""
+        self._q = fast_vector(np.asarray(q, float), self._kin.nq, "q").copy()
+        self._qdot[:] = 0.0
+        self._time = 0.0
+
+    def command(self, qdot: ArrayLike) -> None:
+        """Joint velocities [rad/s] held until the next command."""
+        self._qdot = fast_vector(np.asarray(qdot, float), self._kin.nv, "qdot").copy()
+
+    def advance(self, duration: float) -> None:
+        """q <- q + qdot duration on the configuration manifold."""
+        self._q = pin.integrate(self.setup.model, self._q, self._qdot * duration)
+        self._time += duration
+
+    @property
+    def q(self) -> FloatArray:
+        """Joint encoders [rad]."""
+        return self._q.copy()
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return self._time
+
+    def tool_pose(self) -> pin.SE3:
+        """True world_T_tool."""
+        self._kin.update(self._q)
+        return self._kin.tool_pose()
+
+    def points_world(self) -> FloatArray:
+        """True control points in the world [m]."""
+        self._kin.update(self._q)
+        return self._kin.points_world(self.setup.points_tool)
+
+    def render(self) -> FeatureFrame:
+        """The frame of now: projected features plus noise, NaN for hidden points."""
+        s = self.rig.features(self.points_world(), check=False)
+        if self.noise_px > 0:
+            s = s + self._rng.normal(0.0, self.noise_px, s.shape)
+        s[np.repeat(self.hidden, 4)] = np.nan
+        return FeatureFrame(s, self._time)
+
+    def measure(self, frame: FeatureFrame) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """The features of a frame and their (m,) validity mask."""
+        s = frame.features
+        return s, ~np.isnan(s).reshape(-1, 4).any(axis=1)
+
+    def close(self) -> None:
+        """Nothing to free."""

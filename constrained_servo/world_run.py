@@ -1,0 +1,193 @@
+"""One image-in-the-loop run, put together: world, believed rig, F, controller, loop.
+
+What ``constrained-servo run --world mujoco`` and ``demo --world mujoco`` do, callable from
+Python. The world renders with the setup's (true) rig; the controller believes the rig of
+``rig_file`` (default: the same, i.e. a perfect calibration) and takes F from that rig or
+estimates it from the tag correspondences of a short calibration run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .exceptions import InvalidInputError, UnknownNameError
+from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
+from .robot import RobotSetup
+from .simulation import Trace, make_controller
+from .stereo import StereoRig
+
+FloatArray = NDArray[np.float64]
+FUNDAMENTAL_SOURCES: tuple[str, ...] = ("rig", "estimated")
+
+
+@dataclass(frozen=True)
+class WorldRun:
+    """Settings of an image-in-the-loop run (the CLI's ``--world mujoco`` options)."""
+
+    camera_rate_hz: float = 30.0
+    latency_s: float | None = None
+    predict: bool = False
+    rig_file: Path | None = None
+    fundamental: str = "rig"
+    noise_std: float = 0.0
+    seed: int = 0
+    calibration_views: int = 12
+
+    def __post_init__(self) -> None:
+        if self.fundamental not in FUNDAMENTAL_SOURCES:
+            raise UnknownNameError(
+                f"unknown fundamental source {self.fundamental!r}; valid choices: "
+                f"{', '.join(FUNDAMENTAL_SOURCES)}"
+            )
+
+    @property
+    def timing(self) -> CameraTiming:
+        """The camera timing of the run."""
+        return CameraTiming(self.camera_rate_hz, self.latency_s, self.predict)
+
+
+def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
+    """The rig the controller believes: from ``rig_file`` (a calibration), or the setup's."""
+    if rig_file is None:
+        return setup.rig
+    from .robot import load_rig
+
+    return load_rig(rig_file)
+
+
+def correspondences(world: Any, setup: RobotSetup, views: int, seed: int) -> tuple[FloatArray, FloatArray]:
+    """Tag-corner correspondences (N, 2) in both images, over random arm poses near the path.
+
+    The arm visits ``views`` configurations between start and goal (plus a seeded
+    perturbation); every tag corner seen in both images is one correspondence.
+    """
+    from .vision import detect_tags
+
+    rng = np.random.default_rng(seed)
+    family = setup.tags.family if setup.tags is not None else "tag36h11"
+    left: list[FloatArray] = []
+    right: list[FloatArray] = []
+    for a in np.linspace(0.0, 1.0, views):
+        q = (1 - a) * setup.q_start + a * setup.q_goal + rng.normal(scale=0.05, size=setup.model.nq)
+        q = np.clip(q, setup.model.lowerPositionLimit, setup.model.upperPositionLimit)
+        world.reset(q)
+        frame = world.render()
+        tl, tr = detect_tags(frame.left, family), detect_tags(frame.right, family)
+        for tag_id in sorted(set(tl) & set(tr)):
+            left.append(tl[tag_id])
+            right.append(tr[tag_id])
+    if not left:
+        raise InvalidInputError("no tag was seen in both images during the calibration run")
+    return np.concatenate(left), np.concatenate(right)
+
+
+def run_in_world(
+    setup: RobotSetup,
+    law: str,
+    steps: int,
+    settings: WorldRun | None = None,
+    q_start: FloatArray | None = None,
+    q_goal: FloatArray | None = None,
+    gain: float | None = None,
+    dt: float | None = None,
+    controller_options: dict[str, Any] | None = None,
+    world: Any = None,
+    progress: bool = False,
+) -> Trace:
+    """Servo ``setup``'s arm in the MuJoCo world from its rendered images.
+
+    Args:
+        setup: The robot setup; its rig is the world's true rig.
+        law: The control law name.
+        steps: Control cycles.
+        settings: Camera timing, believed rig, source of F, sensor noise.
+        q_start: Start configuration [rad].
+        q_goal: Goal configuration [rad], where the goal images are rendered.
+        gain: Task gain [1/s] (the setup's unless given).
+        dt: Control period [s] (default 2 ms).
+        controller_options: More keyword arguments of :func:`make_controller`
+            (``jacobian``, ``posture_gain``, ``qp``, ``accelerate``).
+        world: A world to reuse (built from ``setup`` otherwise, and closed at the end).
+        progress: Show a progress bar.
+    """
+    from .world import MujocoWorld, WorldOptions
+
+    settings = settings or WorldRun()
+    rig = believed_rig(setup, settings.rig_file)
+    own = world is None
+    if own:
+        world = MujocoWorld(setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed))
+    try:
+        if settings.fundamental == "estimated":
+            from .vision import estimate_fundamental
+
+            pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed)
+            rig = rig.with_fundamental(estimate_fundamental(pl, pr))
+        believed = _with_rig(setup, rig)
+        controller = make_controller(
+            believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **(controller_options or {})
+        )
+        trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
+                                settings.timing, progress=progress)
+    finally:
+        if own:
+            world.close()
+    trace.extra["fundamental"] = settings.fundamental
+    trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
+    return trace
+
+
+def _with_rig(setup: RobotSetup, rig: StereoRig) -> RobotSetup:
+    import dataclasses
+
+    return dataclasses.replace(setup, rig=rig)
+
+
+class FrameRecorder:
+    """Keeps the first and last stereo frames of a run and a subsampled left-camera movie."""
+
+    def __init__(self, every: int = 3) -> None:
+        self.every = every
+        self.first: tuple[Any, FloatArray] | None = None
+        self.last: tuple[Any, FloatArray] | None = None
+        self.movie: list[NDArray[np.uint8]] = []
+
+    def __call__(self, index: int, frame: Any, s: FloatArray, valid: NDArray[np.bool_]) -> None:
+        if self.first is None:
+            self.first = (frame, s)
+        self.last = (frame, s)
+        if index % self.every == 0:
+            self.movie.append(frame.left)
+
+
+def write_frames(
+    recorder: FrameRecorder, rig: StereoRig, s_goal: FloatArray, family: str, out: Path,
+    fps: float,
+) -> list[Path]:
+    """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
+    import imageio.v2 as imageio
+
+    from .viz.frames import annotate_frame
+    from .vision import detect_tags
+
+    written: list[Path] = []
+    for name, item in (("start", recorder.first), ("end", recorder.last)):
+        if item is None:
+            continue
+        frame, s = item
+        for cam in ("left", "right"):
+            img = getattr(frame, cam)
+            ann = annotate_frame(img, cam, rig.F, s_goal, detect_tags(img, family), s)
+            path = out / f"frame_{name}_{cam}.png"
+            imageio.imwrite(path, ann)
+            written.append(path)
+    if recorder.movie:
+        path = out / "left_camera.gif"
+        imageio.mimsave(path, recorder.movie, duration=1.0 / fps, loop=0)
+        written.append(path)
+    return written
