@@ -1,0 +1,819 @@
+r"""The whole control step from q to qdot generated as C by CasADi: one C call per cycle.
+
+The numpy laws are the readable reference; this module builds the *same* step as one
+CasADi graph and compiles it once:
+
+- the tool pose and Jacobian from the ``pin.Model`` itself
+  (:mod:`constrained_servo.symbolic_kinematics`), so Pinocchio is not called;
+- per point, with CasADi's ``map`` (a loop in C, so the code size does not grow with m):
+  the image Jacobian rows, the epipolar weighting and the point's share of the 7x7 normal
+  matrix :math:`[J \mid e]^\top W [J \mid e]` (see :mod:`constrained_servo.fast_laws`);
+  a lost point (``visible[i]`` false or a NaN in its features) weighs zero;
+- the law (eq. 2/4/9, Cholesky with the Hadamard-ratio rank test), the damped joint
+  mapping with the posture term, the joint-limit clipping; or, for the QP law, the
+  normalised cost and the joint bounds of one period;
+- every input check the numpy path makes, as a status code (:data:`STATUS`); Python maps a
+  non-zero status to the project exception the numpy path raises, with its message.
+
+The rig, the points, the gains and the limits are parameters, so one library serves every
+rig of a given (law, m, model). Libraries are cached on disk per (law, m, model digest,
+generator version) in :func:`constrained_servo.codegen.cache_dir`: a second process loads
+them without building a graph or calling the compiler. Each library exports one entry
+point per step, ``int cs_run(double *mem)``, working on one preallocated buffer (inputs,
+parameters, outputs, work): Python calls it through ctypes with a cached pointer.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from .codegen import _cholesky_solve, cache_dir, find_compiler
+from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
+from .exceptions import BackendNotInstalledError, SolverError
+from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
+from .laws import Law
+from .symbolic_kinematics import model_digest, tool_kinematics
+
+FloatArray = NDArray[np.float64]
+
+#: Status codes of the generated step, in the order the numpy path checks.
+STATUS = {
+    0: "ok",
+    1: "q is not finite",
+    2: "s_goal is not finite",
+    3: "s is not finite",
+    4: "a point is behind a camera",
+    5: "the epipolar gradient vanishes",
+    6: "the normal matrix is singular",
+    7: "the step is not finite",
+}
+#: Depth below which a point counts as behind a camera [m] (as :mod:`constrained_servo.stereo`).
+MIN_DEPTH = 1e-9
+RIG_SIZE = 66
+_SOURCES = ("compiled.py", "symbolic_kinematics.py", "codegen.py", "fast_laws.py", "epipolar.py")
+
+
+def _generator_version() -> str:
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256(ca.__version__.encode())
+    for name in _SOURCES:
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:12]
+
+
+_VERSION = _generator_version()
+
+
+# -- layouts -------------------------------------------------------------------------------
+class StepLayout(NamedTuple):
+    """Offsets of the closed-form step's buffer: x (inputs), p (parameters), out, w."""
+
+    m: int
+    nq: int
+    n: int
+
+    @property
+    def n_x(self) -> int:
+        """q (nq), s (4m), s* (4m), visible (m)."""
+        return self.nq + 9 * self.m
+
+    @property
+    def n_p(self) -> int:
+        """Rig (66), points (3m), gain (3), damping, dt, posture gain, limits and rest (4n)."""
+        return RIG_SIZE + 3 * self.m + 6 + 4 * self.n
+
+    @property
+    def n_out(self) -> int:
+        """qdot (n), screw (6), e (4m), at-limit flags (n), count, status, Hadamard ratio."""
+        return 2 * self.n + 6 + 4 * self.m + 3
+
+
+class QPLayout(NamedTuple):
+    """Offsets of the QP step's buffer."""
+
+    m: int
+    nq: int
+    n: int
+
+    @property
+    def n_x(self) -> int:
+        """q (nq), s (4m), s* (4m), visible (m), the solver's solution (n)."""
+        return self.nq + 9 * self.m + self.n
+
+    @property
+    def n_p(self) -> int:
+        """Rig (66), points (3m), gain (3), dampings (2), dt, recovery, q box (2n), vmax (n)."""
+        return RIG_SIZE + 3 * self.m + 7 + 3 * self.n
+
+    @property
+    def n_out(self) -> int:
+        """H (n^2), f, lb, ub (n each), e (4m), relaxed flags (n), count, status, sigma, J_tool (6n)."""
+        return self.n * self.n + 4 * self.n + 4 * self.m + 3 + 6 * self.n
+
+    @property
+    def n_post(self) -> int:
+        """qdot (n), screw (6), active flags (n), count, status, violation."""
+        return 2 * self.n + 9
+
+
+# -- symbolic pieces ----------------------------------------------------------------------
+class _Reader:
+    def __init__(self, vec: ca.SX | ca.MX) -> None:
+        self.vec, self.off = vec, 0
+
+    def take(self, size: int) -> ca.SX | ca.MX:
+        part = self.vec[self.off : self.off + size]
+        self.off += size
+        return part
+
+
+def _row_major(x: ca.SX, rows: int, cols: int) -> ca.SX:
+    return ca.reshape(x, cols, rows).T
+
+
+def _finite(x: ca.SX) -> ca.SX:
+    """1 when every entry is finite (NaN and inf fail |x| < inf)."""
+    ok = ca.SX(1.0)
+    for k in range(x.numel()):
+        ok = ca.logic_and(ok, ca.fabs(x[k]) < ca.inf)
+    return ok
+
+
+def _point_function(law: Law) -> ca.Function:
+    r"""One point's share of [J | e]^T W [J | e] (A 6x6, b 6, e^T W e), its error and flags.
+
+    Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig.
+    """
+    R, o = ca.SX.sym("R", 3, 3), ca.SX.sym("o", 3)
+    pt, s, sg, vis = ca.SX.sym("pt", 3), ca.SX.sym("s", 4), ca.SX.sym("sg", 4), ca.SX.sym("vis")
+    rig = ca.SX.sym("rig", RIG_SIZE)
+    rd = _Reader(rig)
+    lin = _row_major(rd.take(18), 3, 6)
+    proj_off = rd.take(6)
+    M = [_row_major(rd.take(6), 2, 3) for _ in range(2)]
+    axis = [rd.take(3) for _ in range(2)]
+    centre = [rd.take(2) for _ in range(2)]
+    B = _row_major(rd.take(16), 4, 4)
+    b0 = rd.take(4)
+    # NaN features mark a lost point; inf stays an error (status 3).
+    has_nan = ca.SX(0.0)
+    for k in range(4):
+        has_nan = ca.logic_or(has_nan, ca.logic_not(ca.fabs(s[k]) <= ca.inf))
+    lost = ca.logic_or(vis == 0, has_nan)
+    bad_s = ca.logic_and(ca.logic_not(lost), ca.logic_not(_finite(s)))
+    bad_goal = ca.logic_not(_finite(sg))
+    s_safe = ca.if_else(lost, sg, s)
+    r = R @ pt
+    pw = r + o
+    rows, min_z = [], ca.SX(ca.inf)
+    for c in range(2):
+        h = lin[:, 3 * c : 3 * c + 3].T @ pw + proj_off[3 * c : 3 * c + 3]
+        Z = h[2]
+        min_z = ca.fmin(min_z, Z)
+        for k in range(2):
+            d = h[k] / Z - centre[c][k]
+            a = (M[c][k, :].T - d * axis[c]) / Z
+            rows.append(ca.horzcat(a.T, ca.cross(r, a).T))
+    J = ca.vertcat(*rows)
+    e = s_safe - sg
+    if law in (Law.LEFT, Law.RIGHT):
+        first = 0 if law is Law.LEFT else 2
+        Jc, ec = J[first : first + 2, :], e[first : first + 2]
+        A, b, ee = Jc.T @ Jc, Jc.T @ ec, ca.dot(ec, ec)
+        bad_grad = ca.SX(0.0)
+    else:
+        A, b, ee = J.T @ J, J.T @ e, ca.dot(e, e)
+        bad_grad = ca.SX(0.0)
+        if law is Law.CONSTRAINED:
+            g = (s_safe.T @ B).T + b0
+            g2 = ca.dot(g, g)
+            bad_grad = ca.logic_not(g2 > DEGENERATE_GRADIENT_TOL**2)
+            g2 = ca.if_else(bad_grad, 1.0, g2)
+            n_i = J.T @ g
+            ge = ca.dot(g, e)
+            A = A - (n_i @ n_i.T) / g2
+            b = b - n_i * (ge / g2)
+            ee = ee - ge * ge / g2
+    keep = ca.logic_not(lost)
+    normal = ca.if_else(keep, ca.vertcat(ca.vec(A), b, ee), ca.SX.zeros(43, 1))
+    flags = ca.vertcat(
+        bad_goal,
+        bad_s,
+        ca.logic_and(keep, ca.logic_not(min_z > MIN_DEPTH)),
+        ca.logic_and(keep, bad_grad),
+    )
+    e_out = ca.if_else(lost, ca.SX(np.full(4, np.nan)), e)
+    return ca.Function(
+        f"cs_point_{law.value}", [R, o, pt, s, sg, vis, rig], [normal, flags, e_out]
+    )
+
+
+def _per_point(law: Law, m: int, R: ca.MX, o: ca.MX, x: _Reader, p_points: ca.MX, rig: ca.MX):
+    """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked."""
+    f = _point_function(law)
+    s = ca.reshape(x.take(4 * m), 4, m)
+    sg = ca.reshape(x.take(4 * m), 4, m)
+    vis = ca.reshape(x.take(m), 1, m)
+    pts = ca.reshape(p_points, 3, m)
+    if m == 1:
+        normal, flags, e = f(R, o, pts, s, sg, vis, rig)
+        return normal, flags, e
+    F = f.map(f"{f.name()}_map{m}", "serial", m, [0, 1, 6], [0, 1])
+    normal, flags, e = F(R, o, pts, s, sg, vis, rig)
+    return normal, flags, ca.vec(e)
+
+
+def _gain(ee: ca.SX, g_inf: ca.SX, span: ca.SX, slope: ca.SX) -> ca.SX:
+    """The adaptive gain of the weighted error norm (a fixed one when span = 0)."""
+    x = ca.sqrt(ca.fmax(ee, 0.0))
+    return ca.if_else(span > 0, span * ca.exp(-slope * x / ca.if_else(span > 0, span, 1.0)), 0.0) + g_inf
+
+
+def _status(checks: list[ca.SX]) -> ca.SX:
+    """The code of the first failing check (1-based), 0 if none fails."""
+    status = ca.SX(0.0)
+    for code in reversed(range(len(checks))):
+        status = ca.if_else(checks[code], code + 1, status)
+    return status
+
+
+def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
+    """Normal matrix, kinematics and parameters -> the closed-form step's output."""
+    n, nq = layout.n, layout.nq
+    normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 4)
+    q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
+    par = ca.SX.sym("par", 6 + 4 * n)
+    rd = _Reader(par)
+    g_inf, span, slope, damping, dt, posture_gain = (rd.take(1) for _ in range(6))
+    lower, upper, vlim, q_rest = (rd.take(n) for _ in range(4))
+    A = ca.reshape(normal[:36], 6, 6)
+    b, ee = normal[36:42], normal[42]
+    gain = _gain(ee, g_inf, span, slope)
+    x_task, ratio = _cholesky_solve(A, b)
+    screw = -gain * x_task
+    z = -posture_gain * (q - q_rest)
+    D = Jt @ Jt.T + damping * damping * ca.SX.eye(6)
+    qdot = z + Jt.T @ _cholesky_solve(D, screw - Jt @ z)[0]
+    worst = ca.mmax(ca.fabs(qdot) / vlim)
+    v = qdot * ca.if_else(worst > 1, 1 / ca.if_else(worst > 1, worst, 1.0), 1)
+    vmin = ca.fmin(lower - q, 0) / dt
+    vmax = ca.fmax(upper - q, 0) / dt
+    clipped = ca.fmin(ca.fmax(v, vmin), vmax)
+    at_limit = ca.fabs(clipped - v) > 0
+    status = _status([
+        ca.logic_not(_finite(q)), flags[0] > 0, flags[1] > 0, flags[2] > 0, flags[3] > 0,
+        ca.logic_not(ratio > SINGULAR_RATIO), ca.logic_not(_finite(clipped)),
+    ])
+    ok = status == 0
+    qdot_out = ca.if_else(ok, clipped, ca.SX.zeros(n))
+    screw_out = ca.if_else(ok, Jt @ clipped, ca.SX.zeros(6))
+    out = ca.vertcat(qdot_out, screw_out, at_limit, ca.sum1(at_limit), status, ratio)
+    return ca.Function(f"cs_tail_{law.value}", [normal, flags, q, Jt, par], [out])
+
+
+def build_step(law: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
+    """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function."""
+    layout = StepLayout(m, int(model.nq), int(model.nv))
+    x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
+    xr, pr = _Reader(x), _Reader(p)
+    q = xr.take(layout.nq)
+    rig = pr.take(RIG_SIZE)
+    points = pr.take(3 * m)
+    fk = _kinematics(model, frame)
+    R, o, Jt = fk(q)
+    normal, flags, e = _per_point(law, m, R, o, xr, points, rig)
+    tail = _closed_form_tail(law, layout)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
+    n = layout.n
+    out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
+    return ca.Function(f"cs_step_{law.value}", [x, p], [out])
+
+
+def _kinematics(model: pin.Model, frame: str) -> ca.Function:
+    qs = ca.SX.sym("q", model.nq)
+    k = tool_kinematics(model, frame, qs)
+    return ca.Function("cs_kinematics", [qs], [k.rotation, k.position, k.jacobian])
+
+
+def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
+    """Normal matrix, kinematics and parameters -> the QP cost and the joint bounds."""
+    n, nq = layout.n, layout.nq
+    normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 4)
+    q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
+    par = ca.SX.sym("par", 7 + 3 * n)
+    rd = _Reader(par)
+    g_inf, span, slope, damping, smd, dt, recovery = (rd.take(1) for _ in range(7))
+    q_lo, q_hi, vmax = (rd.take(n) for _ in range(3))
+    A0 = ca.reshape(normal[:36], 6, 6)
+    b, ee = normal[36:42], normal[42]
+    gain = _gain(ee, g_inf, span, slope)
+    JJ = Jt @ Jt.T
+    sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
+    sigma = ca.if_else(sigma > 0, sigma, 1.0)
+    eye6 = ca.SX.eye(6)
+    inv_jj = ca.horzcat(*[_cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
+                          for k in range(6)])
+    A = A0 / sigma - smd * inv_jj
+    H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
+    f = (Jt.T @ b) * (gain / sigma)
+    lo, hi = (q_lo - q) / dt, (q_hi - q) / dt
+    out_lo, out_hi = lo > 0, hi < 0
+    lo = ca.if_else(out_lo, lo * recovery, lo)
+    hi = ca.if_else(out_hi, hi * recovery, hi)
+    relaxed = ca.logic_or(out_lo, out_hi)
+    lo = ca.fmax(ca.fmin(lo, vmax), -vmax)
+    hi = ca.fmax(ca.fmin(hi, vmax), -vmax)
+    status = _status([
+        ca.logic_not(_finite(q)), flags[0] > 0, flags[1] > 0, flags[2] > 0, flags[3] > 0,
+        ca.SX(0.0), ca.logic_not(ca.logic_and(_finite(H), _finite(f))),
+    ])
+    out = ca.vertcat(ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, ca.vec(Jt))
+    return ca.Function(f"cs_qptail_{objective.value}", [normal, flags, q, Jt, par], [out])
+
+
+def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
+    """The QP step's cost and bounds ``(x, p) -> out`` (see :class:`QPLayout`)."""
+    layout = QPLayout(m, int(model.nq), int(model.nv))
+    x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
+    xr, pr = _Reader(x), _Reader(p)
+    q = xr.take(layout.nq)
+    rig = pr.take(RIG_SIZE)
+    points = pr.take(3 * m)
+    R, o, Jt = _kinematics(model, frame)(q)
+    normal, flags, e = _per_point(objective, m, R, o, xr, points, rig)
+    tail = _qp_tail(objective, layout)(normal, flags, q, Jt, pr.take(7 + 3 * layout.n))
+    n = layout.n
+    k = n * n + 3 * n
+    out = ca.vertcat(tail[:k], e, tail[k:])
+    return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [out])
+
+
+def build_qp_post(n: int, feasibility_tol: float, active_tol: float) -> ca.Function:
+    """The solution check: clip into the bounds, violation, active position bounds, screw."""
+    x, lo, hi = ca.SX.sym("x", n), ca.SX.sym("lb", n), ca.SX.sym("ub", n)
+    Jt, vmax = ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n)
+    xc = ca.fmin(ca.fmax(x, lo), hi)
+    viol = ca.mmax(ca.fabs(xc - x))
+    active = ca.logic_or(
+        ca.logic_and(xc >= hi - active_tol, hi < vmax),
+        ca.logic_and(xc <= lo + active_tol, lo > -vmax),
+    )
+    status = _status([ca.logic_not(_finite(x)), viol > feasibility_tol])
+    ok = status == 0
+    out = ca.vertcat(
+        ca.if_else(ok, xc, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xc, ca.SX.zeros(6)),
+        active, ca.sum1(active), status, viol,
+    )
+    return ca.Function("cs_qppost", [x, lo, hi, Jt, vmax], [out])
+
+
+# -- C generation, compilation, cache ----------------------------------------------------
+class _Entry(NamedTuple):
+    """One exported entry point: a generated function and where its arguments live in mem."""
+
+    name: str
+    function: ca.Function
+    args: tuple[int, ...]
+    """Offsets (in doubles) of each input inside mem."""
+    out: int
+    """Offset of the (single) output inside mem."""
+    status: int
+    """Offset of the status inside mem."""
+
+
+def _wrapper(entries: list[_Entry], w_offset: int) -> str:
+    lines = ["", "/* constrained_servo: one entry point per step on one buffer */"]
+    for e in entries:
+        f = e.function
+        lines += [
+            f"int {e.name}(casadi_real* mem) {{",
+            f"  const casadi_real* arg[{max(1, f.sz_arg())}];",
+            f"  casadi_real* res[{max(1, f.sz_res())}];",
+            f"  casadi_int iw[{max(1, f.sz_iw())}];",
+        ]
+        lines += [f"  arg[{i}] = mem + {off};" for i, off in enumerate(e.args)]
+        lines += [
+            f"  res[0] = mem + {e.out};",
+            f"  if ({f.name()}(arg, res, iw, mem + {w_offset}, 0)) return -1;",
+            f"  return (int) mem[{e.status}];",
+            "}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def _compile(name: str, build, cache_key: str) -> tuple[Path, dict]:
+    """The cached library for ``cache_key``, building it with ``build()`` when missing.
+
+    ``build()`` returns (entries, n_mem_without_work, extra metadata).
+    """
+    folder = cache_dir()
+    lib = folder / f"{name}_{cache_key}.so"
+    meta_file = lib.with_suffix(".json")
+    if lib.exists() and meta_file.exists():
+        return lib, json.loads(meta_file.read_text())
+    compiler = find_compiler()
+    if compiler is None:
+        raise BackendNotInstalledError(
+            "the compiled control law needs a C compiler: install one "
+            "(e.g. 'apt-get install gcc') or use accelerate='numpy'"
+        )
+    entries, n_mem, meta = build()
+    sz_w = max(max(1, e.function.sz_w()) for e in entries)
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        for e in entries:
+            cg.add(e.function)
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            cg.generate()
+        finally:
+            os.chdir(cwd)
+        code = (Path(tmp) / f"{name}.c").read_text() + _wrapper(entries, n_mem)
+    c_file = lib.with_suffix(f".{os.getpid()}.c")
+    c_file.write_text(code)
+    tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
+    cmd = [compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(c_file)]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, text=True)
+    except subprocess.CalledProcessError as e:
+        raise SolverError(f"compiling the control law failed: {e.stderr.strip()[:500]}") from e
+    finally:
+        c_file.unlink(missing_ok=True)
+    meta = {**meta, "n_mem": n_mem + sz_w}
+    tmp_meta = meta_file.with_suffix(f".{os.getpid()}.jsontmp")
+    tmp_meta.write_text(json.dumps(meta))
+    os.replace(tmp_lib, lib)  # atomic: parallel workers may compile the same law
+    os.replace(tmp_meta, meta_file)
+    return lib, meta
+
+
+def cache_key(kind: str, law: Law, m: int, model: pin.Model, frame: str) -> str:
+    """The cache key of a compiled step: (kind, law, m, model digest, generator version)."""
+    text = f"{kind} {law.value} {m} {model_digest(model, frame)} {_VERSION}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class Library:
+    """A loaded step library: its buffer ``mem`` and its entry points as ctypes functions."""
+
+    def __init__(self, path: Path, meta: dict, entries: tuple[str, ...]) -> None:
+        self.path = path
+        self._lib = ctypes.CDLL(str(path))
+        self.mem = np.zeros(int(meta["n_mem"]))
+        self.pointer = ctypes.c_void_p(self.mem.ctypes.data)
+        self.functions = []
+        for name in entries:
+            fn = getattr(self._lib, name)
+            fn.argtypes = [ctypes.c_void_p]
+            fn.restype = ctypes.c_int
+            self.functions.append(fn)
+
+
+def rig_parameters(rig: object) -> FloatArray:
+    """The rig block (66) of the parameters: projections, pixel-velocity rows, B, b0."""
+    B, b0 = gradient_operator(rig.F)  # type: ignore[attr-defined]
+    parts = [
+        rig._proj_lin.reshape(-1), rig._proj_off,  # type: ignore[attr-defined]
+        rig._M[0].reshape(-1), rig._M[1].reshape(-1),  # type: ignore[attr-defined]
+        rig._axis[0], rig._axis[1], rig._c[0], rig._c[1],  # type: ignore[attr-defined]
+        B.reshape(-1), b0,
+    ]
+    return np.concatenate([np.ravel(np.asarray(a, dtype=float)) for a in parts])
+
+
+# -- the steps -----------------------------------------------------------------------------
+_ERRORS: dict[int, type[Exception]] = {}
+
+
+def _error_classes() -> dict[int, type[Exception]]:
+    from .exceptions import (
+        DegenerateRigError,
+        NonFiniteError,
+        SingularTaskError,
+        VisibilityError,
+    )
+
+    return {1: NonFiniteError, 2: NonFiniteError, 3: NonFiniteError, 4: VisibilityError,
+            5: DegenerateRigError, 6: SingularTaskError, 7: SolverError}
+
+
+def _gain_parameters(gain: float, schedule: object | None) -> list[float]:
+    """(g_inf, span, slope): a fixed gain, or an :class:`AdaptiveGain`'s."""
+    if schedule is None:
+        return [float(gain), 0.0, 0.0]
+    return [schedule.at_infinity, schedule.at_zero - schedule.at_infinity,  # type: ignore[attr-defined]
+            schedule.slope_at_zero]  # type: ignore[attr-defined]
+
+
+class _Step:
+    """Shared input handling of the compiled steps: buffers, checks, error mapping."""
+
+    kind: str
+
+    def _setup(self, law: Law, model: pin.Model, frame: str, m: int, layout, build,
+               entries: tuple[str, ...]) -> None:
+        self.law, self.m, self.layout = law, m, layout
+        key = cache_key(self.kind, law, m, model, frame)
+        path, meta = _compile(f"cs_{self.kind}_{law.value}_{m}", build, key)
+        self.library = Library(path, meta, entries)
+        mem = self.library.mem
+        nq = layout.nq
+        x = mem[: layout.n_x]
+        self._q, self._s = x[:nq], x[nq : nq + 4 * m]
+        self._sg, self._vis = x[nq + 4 * m : nq + 8 * m], x[nq + 8 * m : nq + 9 * m]
+        self._vis[:] = 1.0
+        self._all_visible = True
+        self._p = mem[layout.n_x : layout.n_x + layout.n_p]
+        self._out = mem[layout.n_x + layout.n_p : layout.n_x + layout.n_p + layout.n_out]
+        self._ptr = self.library.pointer
+        self._sizes = (nq, 4 * m, 4 * m)
+
+    def _load(self, q: object, s: object, s_goal: object, visible: object) -> None:
+        """Copy one cycle's inputs into the buffer (shapes checked here, values in C)."""
+        for value, buf, name in ((q, self._q, "q"), (s, self._s, "s"), (s_goal, self._sg, "s_goal")):
+            if type(value) is np.ndarray and value.shape == buf.shape and value.dtype == np.float64:
+                _copyto(buf, value)
+            else:
+                _copyto(buf, _vector(value, buf.size, name))
+        if visible is None:
+            if not self._all_visible:
+                self._vis[:] = 1.0
+                self._all_visible = True
+        else:
+            mask = np.asarray(visible)
+            if mask.shape != (self.m,):
+                from .exceptions import ShapeError
+
+                raise ShapeError(f"visible must be a vector of length {self.m}, got shape {mask.shape}")
+            _copyto(self._vis, mask, casting="unsafe")
+            self._all_visible = False
+
+    def _raise(self, status: int, q: object, s: object, s_goal: object, visible: object) -> None:
+        """Raise what the numpy path raises for this failure (its message), else the mapped class."""
+        from ._checks import as_array
+
+        if status == 1:
+            as_array(q, "q")
+        if status == 2:
+            as_array(s_goal, "s_goal")
+        if status == 3:
+            as_array(np.where(np.isnan(np.asarray(s, float)), 0.0, s), "s")
+        if self.reference is not None:
+            self.reference(q, s, s_goal, visible)  # raises with the numpy path's details
+        global _ERRORS
+        _ERRORS = _ERRORS or _error_classes()
+        raise _ERRORS.get(status, SolverError)(
+            f"law {self.law.value!r}: compiled step failed: {STATUS.get(status, status)}"
+        )
+
+
+def _vector(value: object, n: int, name: str) -> FloatArray:
+    from ._checks import as_array
+    from .exceptions import ShapeError
+
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = as_array(value, name)  # raises the numpy path's message
+    if arr.shape != (n,):
+        raise ShapeError(f"{name} must be a vector of length {n}, got shape {arr.shape}")
+    return arr
+
+
+_copyto = np.copyto
+_clock = time.perf_counter
+_NONE = np.zeros(0, dtype=np.intp)
+
+
+class StepResult(NamedTuple):
+    """What one compiled cycle returns (the controller wraps it in its ControlOutput)."""
+
+    qdot: FloatArray
+    screw: FloatArray
+    error: FloatArray
+    at_limit: NDArray[np.intp]
+    info: dict | None
+
+
+class CompiledClosedFormStep(_Step):
+    """The closed-form step (left, right, stereo, constrained) as one C call.
+
+    Args:
+        law: The closed-form law.
+        model: The Pinocchio model (its kinematics are generated from it).
+        frame: The tool frame.
+        rig: The :class:`StereoRig`.
+        points_tool: (m, 3) control points in the tool frame [m].
+        gain: Task gain [1/s] (with ``schedule``, its value at infinity).
+        damping: Damping of the joint mapping [-].
+        dt: Control period [s].
+        posture_gain: Null-space posture gain [1/s].
+        q_rest: Rest posture [rad].
+        lower, upper, velocity_limit: Joint limits [rad, rad/s].
+        schedule: An :class:`AdaptiveGain`, or None.
+        reference: A callable (q, s, s_goal, visible) running the numpy step, called only
+            to raise the numpy path's exception when the compiled step reports a failure.
+    """
+
+    kind = "step"
+
+    def __init__(self, law: Law, model: pin.Model, frame: str, rig: object, points_tool: FloatArray,
+                 gain: float, damping: float, dt: float, posture_gain: float, q_rest: FloatArray,
+                 lower: FloatArray, upper: FloatArray, velocity_limit: FloatArray,
+                 schedule: object | None = None, reference=None) -> None:
+        if law not in (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED):
+            raise SolverError(f"law {law.value!r} has no compiled closed form")
+        m = int(points_tool.shape[0])
+        layout = StepLayout(m, int(model.nq), int(model.nv))
+        self.reference = reference
+
+        def build():
+            f = build_step(law, model, frame, m)
+            n_x, n_p = layout.n_x, layout.n_p
+            st = n_x + n_p + layout.n_out - 2
+            return [_Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
+
+        self._setup(law, model, frame, m, layout, build, ("cs_run",))
+        self._p[:] = np.concatenate([
+            rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
+            _gain_parameters(gain, schedule), [damping, dt, posture_gain],
+            lower, upper, velocity_limit, q_rest,
+        ])
+        n, out = layout.n, self._out
+        self._qdot, self._screw = out[:n], out[n : n + 6]
+        self._e = out[n + 6 : n + 6 + 4 * m]
+        self._flags = out[n + 6 + 4 * m : 2 * n + 6 + 4 * m]
+        self._count = out[2 * n + 6 + 4 * m :][:1]
+        self._run = self.library.functions[0]
+
+    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> StepResult:
+        """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
+        self._load(q, s, s_goal, visible)
+        status = self._run(self._ptr)
+        if status:
+            self._raise(status, q, s, s_goal, visible)
+        at_limit = np.flatnonzero(self._flags) if self._count[0] else _NONE
+        return StepResult(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit, None)
+
+
+class CompiledQPStep(_Step):
+    """The QP step (primary task, joint position and velocity bounds) with daqp.
+
+    One C call builds the normalised cost and the bounds, daqp's own workspace solves
+    (warm-started), a second C call checks and clips the solution and forms the screw.
+
+    Args:
+        objective: ``Law.CONSTRAINED`` or ``Law.STEREO`` (the 'stacked' objective).
+        model, frame, rig, points_tool: As :class:`CompiledClosedFormStep`.
+        gain: Task gain [1/s] (with ``schedule``, its value at infinity).
+        dt: Control period [s].
+        lower, upper, velocity_limit: Joint limits [rad, rad/s].
+        options: The :class:`~constrained_servo.qp.QPOptions` (backend daqp, no secondary task).
+        schedule: An :class:`AdaptiveGain`, or None.
+        self_motion_damping: Relative self-motion damping [-] (as the QP builder's).
+        reference: As :class:`CompiledClosedFormStep`.
+    """
+
+    kind = "qp"
+
+    def __init__(self, objective: Law, model: pin.Model, frame: str, rig: object,
+                 points_tool: FloatArray, gain: float, dt: float, lower: FloatArray,
+                 upper: FloatArray, velocity_limit: FloatArray, options: object,
+                 schedule: object | None = None, self_motion_damping: float = 1e-3,
+                 reference=None) -> None:
+        from .qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
+        from .qp.law import ACTIVE_TOL, FEASIBILITY_TOL
+
+        m = int(points_tool.shape[0])
+        n = int(model.nv)
+        layout = QPLayout(m, int(model.nq), n)
+        self.reference = reference
+        self.options = opts = options
+
+        def build():
+            f = build_qp_cost(objective, model, frame, m)
+            g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL)
+            n_x, n_p, n_out = layout.n_x, layout.n_p, layout.n_out
+            o = n_x + n_p
+            nn = n * n
+            post = o + n_out
+            jt = o + nn + 4 * n + 4 * m + 3
+            entries = [
+                _Entry("cs_cost", f, (0, n_x), o, o + nn + 4 * n + 4 * m + 1),
+                _Entry("cs_post", g, (n_x - n, o + nn + n, o + nn + 2 * n, jt, n_x + n_p - n),
+                       post, post + 2 * n + 7),
+            ]
+            return entries, post + layout.n_post, {}
+
+        self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"))
+        self._p[:] = np.concatenate([
+            rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
+            _gain_parameters(gain, schedule),
+            [opts.damping, self_motion_damping, dt, opts.recovery],
+            lower + opts.limit_margin, upper - opts.limit_margin,
+            opts.velocity_scale * np.asarray(velocity_limit, float),
+        ])
+        self.vmax = self._p[-n:]
+        out, nn = self._out, n * n
+        self._H = out[:nn].reshape(n, n)  # H^T, the same symmetric matrix
+        self._f = out[nn : nn + n]
+        self._lb, self._ub = out[nn + n : nn + 2 * n], out[nn + 2 * n : nn + 3 * n]
+        self._e = out[nn + 3 * n : nn + 3 * n + 4 * m]
+        k = nn + 3 * n + 4 * m
+        self._relaxed, self._n_relaxed = out[k : k + n], out[k + n : k + n + 1]
+        self.sigma = out[k + n + 2 : k + n + 3]
+        self._sol = self.library.mem[layout.n_x - n : layout.n_x]
+        post = self.library.mem[layout.n_x + layout.n_p + layout.n_out :][: layout.n_post]
+        self._qdot, self._screw = post[:n], post[n : n + 6]
+        self._active, self._n_active = post[n + 6 : 2 * n + 6], post[2 * n + 6 : 2 * n + 7]
+        self._viol = post[2 * n + 8 : 2 * n + 9]
+        self._cost, self._post = self.library.functions
+        self._daqp = _daqp()
+        self._settings = {**DEFAULT_SETTINGS, **dict(opts.settings)}
+        self._model = None
+        self._relaxed_joints: tuple[int, ...] = ()
+        self._zero_C = np.zeros((0, n))
+        self._sense = np.zeros(n, dtype=np.int32)
+
+    def _setup_solver(self) -> None:
+        self._model = self._daqp.Model()
+        self._model.setup(self._H, self._f, self._zero_C, self._ub, self._lb, self._sense)
+        settings = self._model.settings
+        settings.update(self._settings)
+        self._model.settings = settings
+
+    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> StepResult:
+        """One cycle: cost and bounds (C), daqp, check and clip (C)."""
+        self._load(q, s, s_goal, visible)
+        status = self._cost(self._ptr)
+        if status:
+            self._raise(status, q, s, s_goal, visible)
+        if self._n_relaxed[0] or self._relaxed_joints:
+            self._warn_relaxed()
+        t0 = _clock()
+        if self._model is None:
+            self._setup_solver()
+        else:
+            self._model.update(H=self._H, f=self._f, bupper=self._ub, blower=self._lb)
+        x, _, flag, _ = self._model.solve()
+        fallback = False
+        if flag in (1, 2):
+            _copyto(self._sol, x)
+            status = self._post(self._ptr)
+        else:
+            status = -flag + 10 if flag else 10
+        if status:
+            fallback = self._fail(status, flag)
+        elapsed = _clock() - t0
+        active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
+        info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": fallback}
+        return StepResult(self._qdot.copy(), self._screw.copy(), self._e.copy(), active, info)
+
+    def _fail(self, status: int, flag: int) -> bool:
+        from .exceptions import InfeasibleProblemError
+        from .qp.backends.daqp_backend import EXIT_FLAGS
+
+        self._model = None  # as the daqp backend: set up again after a failure
+        if status == 1:
+            err: SolverError = SolverError("QP backend 'daqp' returned a non-finite solution")
+        elif status == 2:
+            err = SolverError(
+                f"QP backend 'daqp' returned a point violating its constraints by {self._viol[0]:.3g}"
+            )
+        else:
+            kind = InfeasibleProblemError if flag == -1 else SolverError
+            err = kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
+        if self.options.on_failure == "raise":
+            raise err
+        import warnings
+
+        warnings.warn(f"QP law: {err}; commanding zero joint velocity", RuntimeWarning, stacklevel=4)
+        self._sol[:] = 0.0
+        self._post(self._ptr)
+        return True
+
+    def _warn_relaxed(self) -> None:
+        import warnings
+
+        joints = tuple(np.flatnonzero(self._relaxed).tolist())
+        if joints and joints != self._relaxed_joints:
+            warnings.warn(
+                f"QP law: joints {list(joints)} are outside their position limits (less the "
+                f"margin); their bounds are relaxed to recover {self.options.recovery:g} of the "
+                "excess per period", RuntimeWarning, stacklevel=4,
+            )
+        self._relaxed_joints = joints
