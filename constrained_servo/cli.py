@@ -37,8 +37,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="where the image Jacobian is evaluated")
     p.add_argument("--posture-gain", type=float, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
-    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="numpy",
-                   help="control step in numpy (reference) or compiled C (CasADi codegen)")
+    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
+                   help="control step compiled to C where possible (auto, the default), in "
+                        "numpy (the reference) or compiled only (CasADi codegen)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:

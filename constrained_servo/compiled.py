@@ -32,6 +32,8 @@ import os
 import subprocess
 import tempfile
 import time
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -40,7 +42,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .codegen import _cholesky_solve, cache_dir, find_compiler
+from .codegen import cholesky_solve, cache_dir, find_compiler
+from .control_output import ControlOutput, ControlStatus
 from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
 from .exceptions import BackendNotInstalledError, SolverError
 from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
@@ -52,9 +55,9 @@ FloatArray = NDArray[np.float64]
 #: Status codes of the generated step, in the order the numpy path checks.
 STATUS = {
     0: "ok",
-    1: "q is not finite",
-    2: "s_goal is not finite",
-    3: "s is not finite",
+    1: "s_goal is not finite",
+    2: "s has infinite entries",
+    3: "q is not finite",
     4: "a point is behind a camera",
     5: "the epipolar gradient vanishes",
     6: "the normal matrix is singular",
@@ -97,8 +100,8 @@ class StepLayout(NamedTuple):
 
     @property
     def n_out(self) -> int:
-        """qdot (n), screw (6), e (4m), at-limit flags (n), count, status, Hadamard ratio."""
-        return 2 * self.n + 6 + 4 * self.m + 3
+        """qdot (n), screw (6), e (4m), at-limit flags (n), count, status, Hadamard ratio, lost."""
+        return 2 * self.n + 6 + 4 * self.m + 4
 
 
 class QPLayout(NamedTuple):
@@ -120,8 +123,9 @@ class QPLayout(NamedTuple):
 
     @property
     def n_out(self) -> int:
-        """H (n^2), f, lb, ub (n each), e (4m), relaxed flags (n), count, status, sigma, J_tool (6n)."""
-        return self.n * self.n + 4 * self.n + 4 * self.m + 3 + 6 * self.n
+        """H (n^2), f, lb, ub (n each), e (4m), relaxed flags (n), count, status, sigma, lost,
+        J_tool (6n)."""
+        return self.n * self.n + 4 * self.n + 4 * self.m + 4 + 6 * self.n
 
     @property
     def n_post(self) -> int:
@@ -152,10 +156,13 @@ def _finite(x: ca.SX) -> ca.SX:
     return ok
 
 
-def _point_function(law: Law) -> ca.Function:
+def _point_function(law: Law, stacked: bool = False) -> ca.Function:
     r"""One point's share of [J | e]^T W [J | e] (A 6x6, b 6, e^T W e), its error and flags.
 
     Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig.
+    Flags: goal not finite, s infinite, behind a camera (measured points), vanishing
+    gradient, lost. With ``stacked``, the share of the unweighted J^T J follows (36), for
+    the rank test of the visible points.
     """
     R, o = ca.SX.sym("R", 3, 3), ca.SX.sym("o", 3)
     pt, s, sg, vis = ca.SX.sym("pt", 3), ca.SX.sym("s", 4), ca.SX.sym("sg", 4), ca.SX.sym("vis")
@@ -168,12 +175,12 @@ def _point_function(law: Law) -> ca.Function:
     centre = [rd.take(2) for _ in range(2)]
     B = _row_major(rd.take(16), 4, 4)
     b0 = rd.take(4)
-    # NaN features mark a lost point; inf stays an error (status 3).
-    has_nan = ca.SX(0.0)
+    # NaN features mark a lost point (as the controller's mask); inf is an error.
+    has_nan, bad_s = ca.SX(0.0), ca.SX(0.0)
     for k in range(4):
         has_nan = ca.logic_or(has_nan, ca.logic_not(ca.fabs(s[k]) <= ca.inf))
+        bad_s = ca.logic_or(bad_s, ca.fabs(s[k]) == ca.inf)
     lost = ca.logic_or(vis == 0, has_nan)
-    bad_s = ca.logic_and(ca.logic_not(lost), ca.logic_not(_finite(s)))
     bad_goal = ca.logic_not(_finite(sg))
     s_safe = ca.if_else(lost, sg, s)
     r = R @ pt
@@ -208,22 +215,21 @@ def _point_function(law: Law) -> ca.Function:
             b = b - n_i * (ge / g2)
             ee = ee - ge * ge / g2
     keep = ca.logic_not(lost)
-    normal = ca.if_else(keep, ca.vertcat(ca.vec(A), b, ee), ca.SX.zeros(43, 1))
+    share = ca.vertcat(ca.vec(A), b, ee)
+    if stacked:
+        share = ca.vertcat(share, ca.vec(J.T @ J))
+    normal = ca.if_else(keep, share, ca.SX.zeros(share.numel(), 1))
     flags = ca.vertcat(
-        bad_goal,
-        bad_s,
-        ca.logic_and(keep, ca.logic_not(min_z > MIN_DEPTH)),
-        ca.logic_and(keep, bad_grad),
+        bad_goal, bad_s, ca.logic_and(keep, ca.logic_not(min_z > MIN_DEPTH)), bad_grad, lost
     )
-    e_out = ca.if_else(lost, ca.SX(np.full(4, np.nan)), e)
-    return ca.Function(
-        f"cs_point_{law.value}", [R, o, pt, s, sg, vis, rig], [normal, flags, e_out]
-    )
+    name = f"cs_point_{law.value}" + ("_rank" if stacked else "")
+    return ca.Function(name, [R, o, pt, s, sg, vis, rig], [normal, flags, e])
 
 
-def _per_point(law: Law, m: int, R: ca.MX, o: ca.MX, x: _Reader, p_points: ca.MX, rig: ca.MX):
+def _per_point(law: Law, m: int, R: ca.MX, o: ca.MX, x: _Reader, p_points: ca.MX, rig: ca.MX,
+               stacked: bool = False):
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked."""
-    f = _point_function(law)
+    f = _point_function(law, stacked)
     s = ca.reshape(x.take(4 * m), 4, m)
     sg = ca.reshape(x.take(4 * m), 4, m)
     vis = ca.reshape(x.take(m), 1, m)
@@ -253,7 +259,7 @@ def _status(checks: list[ca.SX]) -> ca.SX:
 def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     """Normal matrix, kinematics and parameters -> the closed-form step's output."""
     n, nq = layout.n, layout.nq
-    normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 4)
+    normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 5)
     q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
     par = ca.SX.sym("par", 6 + 4 * n)
     rd = _Reader(par)
@@ -262,11 +268,11 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     A = ca.reshape(normal[:36], 6, 6)
     b, ee = normal[36:42], normal[42]
     gain = _gain(ee, g_inf, span, slope)
-    x_task, ratio = _cholesky_solve(A, b)
+    x_task, ratio = cholesky_solve(A, b)
     screw = -gain * x_task
     z = -posture_gain * (q - q_rest)
     D = Jt @ Jt.T + damping * damping * ca.SX.eye(6)
-    qdot = z + Jt.T @ _cholesky_solve(D, screw - Jt @ z)[0]
+    qdot = z + Jt.T @ cholesky_solve(D, screw - Jt @ z)[0]
     worst = ca.mmax(ca.fabs(qdot) / vlim)
     v = qdot * ca.if_else(worst > 1, 1 / ca.if_else(worst > 1, worst, 1.0), 1)
     vmin = ca.fmin(lower - q, 0) / dt
@@ -274,13 +280,13 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     clipped = ca.fmin(ca.fmax(v, vmin), vmax)
     at_limit = ca.fabs(clipped - v) > 0
     status = _status([
-        ca.logic_not(_finite(q)), flags[0] > 0, flags[1] > 0, flags[2] > 0, flags[3] > 0,
+        flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
         ca.logic_not(ratio > SINGULAR_RATIO), ca.logic_not(_finite(clipped)),
     ])
     ok = status == 0
     qdot_out = ca.if_else(ok, clipped, ca.SX.zeros(n))
     screw_out = ca.if_else(ok, Jt @ clipped, ca.SX.zeros(6))
-    out = ca.vertcat(qdot_out, screw_out, at_limit, ca.sum1(at_limit), status, ratio)
+    out = ca.vertcat(qdot_out, screw_out, at_limit, ca.sum1(at_limit), status, ratio, flags[4])
     return ca.Function(f"cs_tail_{law.value}", [normal, flags, q, Jt, par], [out])
 
 
@@ -310,7 +316,7 @@ def _kinematics(model: pin.Model, frame: str) -> ca.Function:
 def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     """Normal matrix, kinematics and parameters -> the QP cost and the joint bounds."""
     n, nq = layout.n, layout.nq
-    normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 4)
+    normal, flags = ca.SX.sym("normal", 79), ca.SX.sym("flags", 5)
     q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
     par = ca.SX.sym("par", 7 + 3 * n)
     rd = _Reader(par)
@@ -323,7 +329,7 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
     sigma = ca.if_else(sigma > 0, sigma, 1.0)
     eye6 = ca.SX.eye(6)
-    inv_jj = ca.horzcat(*[_cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
+    inv_jj = ca.horzcat(*[cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
                           for k in range(6)])
     A = A0 / sigma - smd * inv_jj
     H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
@@ -335,11 +341,15 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     relaxed = ca.logic_or(out_lo, out_hi)
     lo = ca.fmax(ca.fmin(lo, vmax), -vmax)
     hi = ca.fmax(ca.fmin(hi, vmax), -vmax)
+    # With lost points, the visible ones must constrain the 6 DOF (Hadamard ratio of J^T J).
+    rank_ratio = cholesky_solve(ca.reshape(normal[43:79], 6, 6), ca.SX.zeros(6))[1]
     status = _status([
-        ca.logic_not(_finite(q)), flags[0] > 0, flags[1] > 0, flags[2] > 0, flags[3] > 0,
-        ca.SX(0.0), ca.logic_not(ca.logic_and(_finite(H), _finite(f))),
+        flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
+        ca.logic_and(flags[4] > 0, ca.logic_not(rank_ratio > SINGULAR_RATIO)),
+        ca.logic_not(ca.logic_and(_finite(H), _finite(f))),
     ])
-    out = ca.vertcat(ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, ca.vec(Jt))
+    out = ca.vertcat(ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, flags[4],
+                     ca.vec(Jt))
     return ca.Function(f"cs_qptail_{objective.value}", [normal, flags, q, Jt, par], [out])
 
 
@@ -352,7 +362,7 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int) -> ca.Fu
     rig = pr.take(RIG_SIZE)
     points = pr.take(3 * m)
     R, o, Jt = _kinematics(model, frame)(q)
-    normal, flags, e = _per_point(objective, m, R, o, xr, points, rig)
+    normal, flags, e = _per_point(objective, m, R, o, xr, points, rig, stacked=True)
     tail = _qp_tail(objective, layout)(normal, flags, q, Jt, pr.take(7 + 3 * layout.n))
     n = layout.n
     k = n * n + 3 * n
@@ -496,21 +506,6 @@ def rig_parameters(rig: object) -> FloatArray:
 
 
 # -- the steps -----------------------------------------------------------------------------
-_ERRORS: dict[int, type[Exception]] = {}
-
-
-def _error_classes() -> dict[int, type[Exception]]:
-    from .exceptions import (
-        DegenerateRigError,
-        NonFiniteError,
-        SingularTaskError,
-        VisibilityError,
-    )
-
-    return {1: NonFiniteError, 2: NonFiniteError, 3: NonFiniteError, 4: VisibilityError,
-            5: DegenerateRigError, 6: SingularTaskError, 7: SolverError}
-
-
 def _gain_parameters(gain: float, schedule: object | None) -> list[float]:
     """(g_inf, span, slope): a fixed gain, or an :class:`AdaptiveGain`'s."""
     if schedule is None:
@@ -519,14 +514,29 @@ def _gain_parameters(gain: float, schedule: object | None) -> list[float]:
             schedule.slope_at_zero]  # type: ignore[attr-defined]
 
 
+def _error_class(status: int) -> type[Exception]:
+    from .exceptions import DegenerateRigError, NonFiniteError, SingularTaskError, VisibilityError
+
+    return {1: NonFiniteError, 2: NonFiniteError, 3: NonFiniteError, 4: VisibilityError,
+            5: DegenerateRigError, 6: SingularTaskError}.get(status, SolverError)
+
+
+Reference = Callable[[object, object, object, object], object]
+
+
 class _Step:
-    """Shared input handling of the compiled steps: buffers, checks, error mapping."""
+    """Shared input handling of the compiled steps: buffers, shape checks, error mapping.
+
+    Values (finite, depth, rank) are checked in C; when C reports a failure, ``reference``
+    (the numpy path) runs on the same inputs to raise its exception with its message.
+    """
 
     kind: str
+    implementation = "compiled"
 
     def _setup(self, law: Law, model: pin.Model, frame: str, m: int, layout, build,
-               entries: tuple[str, ...]) -> None:
-        self.law, self.m, self.layout = law, m, layout
+               entries: tuple[str, ...], reference: Reference | None) -> None:
+        self.law, self.m, self.layout, self.reference = law, m, layout, reference
         key = cache_key(self.kind, law, m, model, frame)
         path, meta = _compile(f"cs_{self.kind}_{law.value}_{m}", build, key)
         self.library = Library(path, meta, entries)
@@ -540,11 +550,11 @@ class _Step:
         self._p = mem[layout.n_x : layout.n_x + layout.n_p]
         self._out = mem[layout.n_x + layout.n_p : layout.n_x + layout.n_p + layout.n_out]
         self._ptr = self.library.pointer
-        self._sizes = (nq, 4 * m, 4 * m)
+        self._n_nan = np.zeros(1)
 
     def _load(self, q: object, s: object, s_goal: object, visible: object) -> None:
         """Copy one cycle's inputs into the buffer (shapes checked here, values in C)."""
-        for value, buf, name in ((q, self._q, "q"), (s, self._s, "s"), (s_goal, self._sg, "s_goal")):
+        for value, buf, name in ((s_goal, self._sg, "s_goal"), (s, self._s, "s"), (q, self._q, "q")):
             if type(value) is np.ndarray and value.shape == buf.shape and value.dtype == np.float64:
                 _copyto(buf, value)
             else:
@@ -553,32 +563,40 @@ class _Step:
             if not self._all_visible:
                 self._vis[:] = 1.0
                 self._all_visible = True
-        else:
-            mask = np.asarray(visible)
-            if mask.shape != (self.m,):
-                from .exceptions import ShapeError
-
-                raise ShapeError(f"visible must be a vector of length {self.m}, got shape {mask.shape}")
-            _copyto(self._vis, mask, casting="unsafe")
+        elif type(visible) is np.ndarray and visible.dtype == np.bool_ and visible.shape == (self.m,):
+            _copyto(self._vis, visible, casting="unsafe")
             self._all_visible = False
+        else:
+            from .exceptions import ShapeError
+
+            vis = np.asarray(visible)
+            raise ShapeError(f"visible must be a boolean vector of length {self.m}, "
+                             f"got {vis.dtype} of shape {vis.shape}")
 
     def _raise(self, status: int, q: object, s: object, s_goal: object, visible: object) -> None:
         """Raise what the numpy path raises for this failure (its message), else the mapped class."""
-        from ._checks import as_array
-
-        if status == 1:
-            as_array(q, "q")
-        if status == 2:
-            as_array(s_goal, "s_goal")
-        if status == 3:
-            as_array(np.where(np.isnan(np.asarray(s, float)), 0.0, s), "s")
         if self.reference is not None:
             self.reference(q, s, s_goal, visible)  # raises with the numpy path's details
-        global _ERRORS
-        _ERRORS = _ERRORS or _error_classes()
-        raise _ERRORS.get(status, SolverError)(
+        raise _error_class(status)(
             f"law {self.law.value!r}: compiled step failed: {STATUS.get(status, status)}"
         )
+
+    def _dropped(self) -> list[int]:
+        vis = self._vis.copy()
+        vis[np.isnan(self._s.reshape(-1, 4)).any(axis=1)] = 0.0
+        return np.flatnonzero(vis == 0.0).tolist()
+
+    def _stopped(self, e: FloatArray, why: str | None) -> ControlOutput:
+        """Zero velocity when the measured points constrain fewer than 6 DOF, or none is left."""
+        dropped = self._dropped()
+        n = self.layout.n
+        if len(dropped) == self.m:
+            return ControlOutput(np.zeros(n), np.zeros(6), np.zeros(4 * self.m), _NONE,
+                                 {"dropped": dropped, "stop_reason": "no point measured"},
+                                 ControlStatus.STOPPED_NO_POINTS)
+        return ControlOutput(np.zeros(n), np.zeros(6), e, _NONE,
+                             {"stop_reason": why, "dropped": dropped},
+                             ControlStatus.STOPPED_UNDERCONSTRAINED)
 
 
 def _vector(value: object, n: int, name: str) -> FloatArray:
@@ -597,16 +615,7 @@ def _vector(value: object, n: int, name: str) -> FloatArray:
 _copyto = np.copyto
 _clock = time.perf_counter
 _NONE = np.zeros(0, dtype=np.intp)
-
-
-class StepResult(NamedTuple):
-    """What one compiled cycle returns (the controller wraps it in its ControlOutput)."""
-
-    qdot: FloatArray
-    screw: FloatArray
-    error: FloatArray
-    at_limit: NDArray[np.intp]
-    info: dict | None
+_OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
 
 
 class CompiledClosedFormStep(_Step):
@@ -621,9 +630,11 @@ class CompiledClosedFormStep(_Step):
         gain: Task gain [1/s] (with ``schedule``, its value at infinity).
         damping: Damping of the joint mapping [-].
         dt: Control period [s].
-        posture_gain: Null-space posture gain [1/s].
+        posture_gain: Null-space posture gain [1/s] (0: none).
         q_rest: Rest posture [rad].
-        lower, upper, velocity_limit: Joint limits [rad, rad/s].
+        lower: Lower joint limits [rad].
+        upper: Upper joint limits [rad].
+        velocity_limit: Joint velocity limits [rad/s].
         schedule: An :class:`AdaptiveGain`, or None.
         reference: A callable (q, s, s_goal, visible) running the numpy step, called only
             to raise the numpy path's exception when the compiled step reports a failure.
@@ -634,20 +645,19 @@ class CompiledClosedFormStep(_Step):
     def __init__(self, law: Law, model: pin.Model, frame: str, rig: object, points_tool: FloatArray,
                  gain: float, damping: float, dt: float, posture_gain: float, q_rest: FloatArray,
                  lower: FloatArray, upper: FloatArray, velocity_limit: FloatArray,
-                 schedule: object | None = None, reference=None) -> None:
+                 schedule: object | None = None, reference: Reference | None = None) -> None:
         if law not in (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED):
             raise SolverError(f"law {law.value!r} has no compiled closed form")
         m = int(points_tool.shape[0])
         layout = StepLayout(m, int(model.nq), int(model.nv))
-        self.reference = reference
 
         def build():
             f = build_step(law, model, frame, m)
             n_x, n_p = layout.n_x, layout.n_p
-            st = n_x + n_p + layout.n_out - 2
+            st = n_x + n_p + layout.n_out - 3
             return [_Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
 
-        self._setup(law, model, frame, m, layout, build, ("cs_run",))
+        self._setup(law, model, frame, m, layout, build, ("cs_run",), reference)
         self._p[:] = np.concatenate([
             rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
             _gain_parameters(gain, schedule), [damping, dt, posture_gain],
@@ -658,16 +668,27 @@ class CompiledClosedFormStep(_Step):
         self._e = out[n + 6 : n + 6 + 4 * m]
         self._flags = out[n + 6 + 4 * m : 2 * n + 6 + 4 * m]
         self._count = out[2 * n + 6 + 4 * m :][:1]
+        self._lost = out[-1:]
         self._run = self.library.functions[0]
+        self._what = f"law {law.value!r}"
 
-    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> StepResult:
+    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
         """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
         self._load(q, s, s_goal, visible)
         status = self._run(self._ptr)
+        lost = self._lost[0]
         if status:
+            if status == 6 and lost:
+                return self._stopped(self._e.copy(), (
+                    f"{self._what}: the normal matrix is singular; the features constrain "
+                    "fewer than 6 DOF of the tool (too few points?)"))
             self._raise(status, q, s, s_goal, visible)
         at_limit = np.flatnonzero(self._flags) if self._count[0] else _NONE
-        return StepResult(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit, None)
+        if lost:
+            return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit,
+                                 {"dropped": self._dropped()}, _REDUCED)
+        return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit,
+                             None, _OK)
 
 
 class CompiledQPStep(_Step):
@@ -678,11 +699,17 @@ class CompiledQPStep(_Step):
 
     Args:
         objective: ``Law.CONSTRAINED`` or ``Law.STEREO`` (the 'stacked' objective).
-        model, frame, rig, points_tool: As :class:`CompiledClosedFormStep`.
+        model: As :class:`CompiledClosedFormStep`.
+        frame: The tool frame.
+        rig: The stereo rig.
+        points_tool: (m, 3) control points [m].
         gain: Task gain [1/s] (with ``schedule``, its value at infinity).
         dt: Control period [s].
-        lower, upper, velocity_limit: Joint limits [rad, rad/s].
-        options: The :class:`~constrained_servo.qp.QPOptions` (backend daqp, no secondary task).
+        lower: Lower joint limits [rad].
+        upper: Upper joint limits [rad].
+        velocity_limit: Joint velocity limits [rad/s].
+        options: The :class:`~constrained_servo.qp.QPOptions` (no secondary task, no
+            visibility rows).
         schedule: An :class:`AdaptiveGain`, or None.
         self_motion_damping: Relative self-motion damping [-] (as the QP builder's).
         reference: As :class:`CompiledClosedFormStep`.
@@ -694,14 +721,13 @@ class CompiledQPStep(_Step):
                  points_tool: FloatArray, gain: float, dt: float, lower: FloatArray,
                  upper: FloatArray, velocity_limit: FloatArray, options: object,
                  schedule: object | None = None, self_motion_damping: float = 1e-3,
-                 reference=None) -> None:
+                 reference: Reference | None = None) -> None:
         from .qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
         from .qp.law import ACTIVE_TOL, FEASIBILITY_TOL
 
         m = int(points_tool.shape[0])
         n = int(model.nv)
         layout = QPLayout(m, int(model.nq), n)
-        self.reference = reference
         self.options = opts = options
 
         def build():
@@ -711,7 +737,7 @@ class CompiledQPStep(_Step):
             o = n_x + n_p
             nn = n * n
             post = o + n_out
-            jt = o + nn + 4 * n + 4 * m + 3
+            jt = o + nn + 4 * n + 4 * m + 4
             entries = [
                 _Entry("cs_cost", f, (0, n_x), o, o + nn + 4 * n + 4 * m + 1),
                 _Entry("cs_post", g, (n_x - n, o + nn + n, o + nn + 2 * n, jt, n_x + n_p - n),
@@ -719,7 +745,7 @@ class CompiledQPStep(_Step):
             ]
             return entries, post + layout.n_post, {}
 
-        self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"))
+        self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"), reference)
         self._p[:] = np.concatenate([
             rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
             _gain_parameters(gain, schedule),
@@ -727,7 +753,6 @@ class CompiledQPStep(_Step):
             lower + opts.limit_margin, upper - opts.limit_margin,
             opts.velocity_scale * np.asarray(velocity_limit, float),
         ])
-        self.vmax = self._p[-n:]
         out, nn = self._out, n * n
         self._H = out[:nn].reshape(n, n)  # H^T, the same symmetric matrix
         self._f = out[nn : nn + n]
@@ -736,6 +761,7 @@ class CompiledQPStep(_Step):
         k = nn + 3 * n + 4 * m
         self._relaxed, self._n_relaxed = out[k : k + n], out[k + n : k + n + 1]
         self.sigma = out[k + n + 2 : k + n + 3]
+        self._lost = out[k + n + 3 : k + n + 4]
         self._sol = self.library.mem[layout.n_x - n : layout.n_x]
         post = self.library.mem[layout.n_x + layout.n_p + layout.n_out :][: layout.n_post]
         self._qdot, self._screw = post[:n], post[n : n + 6]
@@ -744,7 +770,7 @@ class CompiledQPStep(_Step):
         self._cost, self._post = self.library.functions
         self._daqp = _daqp()
         self._settings = {**DEFAULT_SETTINGS, **dict(opts.settings)}
-        self._model = None
+        self._model: object = None
         self._relaxed_joints: tuple[int, ...] = ()
         self._zero_C = np.zeros((0, n))
         self._sense = np.zeros(n, dtype=np.int32)
@@ -756,11 +782,14 @@ class CompiledQPStep(_Step):
         settings.update(self._settings)
         self._model.settings = settings
 
-    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> StepResult:
+    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
         """One cycle: cost and bounds (C), daqp, check and clip (C)."""
         self._load(q, s, s_goal, visible)
         status = self._cost(self._ptr)
         if status:
+            if status == 6:
+                return self._stopped(self._e.copy(),
+                                     "the visible points constrain fewer than 6 DOF of the tool")
             self._raise(status, q, s, s_goal, visible)
         if self._n_relaxed[0] or self._relaxed_joints:
             self._warn_relaxed()
@@ -771,19 +800,24 @@ class CompiledQPStep(_Step):
             self._model.update(H=self._H, f=self._f, bupper=self._ub, blower=self._lb)
         x, _, flag, _ = self._model.solve()
         fallback = False
-        if flag in (1, 2):
+        if flag == 1 or flag == 2:
             _copyto(self._sol, x)
             status = self._post(self._ptr)
         else:
-            status = -flag + 10 if flag else 10
+            status = 10
         if status:
             fallback = self._fail(status, flag)
         elapsed = _clock() - t0
         active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
         info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": fallback}
-        return StepResult(self._qdot.copy(), self._screw.copy(), self._e.copy(), active, info)
+        if self._lost[0]:
+            info["dropped"] = self._dropped()
+            return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), active,
+                                 info, _REDUCED)
+        return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), active, info, _OK)
 
     def _fail(self, status: int, flag: int) -> bool:
+        """The QP law's failure handling: raise, or zero velocity and a warning."""
         from .exceptions import InfeasibleProblemError
         from .qp.backends.daqp_backend import EXIT_FLAGS
 
@@ -799,16 +833,12 @@ class CompiledQPStep(_Step):
             err = kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
         if self.options.on_failure == "raise":
             raise err
-        import warnings
-
         warnings.warn(f"QP law: {err}; commanding zero joint velocity", RuntimeWarning, stacklevel=4)
         self._sol[:] = 0.0
         self._post(self._ptr)
         return True
 
     def _warn_relaxed(self) -> None:
-        import warnings
-
         joints = tuple(np.flatnonzero(self._relaxed).tolist())
         if joints and joints != self._relaxed_joints:
             warnings.warn(

@@ -58,11 +58,13 @@ class StereoServoController:
         q_rest: Rest posture [rad] pulled toward in the null space (redundant arms).
         posture_gain: Gain of that null-space pull [1/s]; 0 disables it.
         qp: Options of the QP law (see :mod:`constrained_servo.qp`), for law='qp'.
-        accelerate: 'numpy' (the readable reference), 'compiled' (the same step generated
-            as C by CasADi and compiled once, see :mod:`constrained_servo.codegen`; needs
-            a C compiler; fixed gain, 'current' Jacobian; for law 'qp' the primary cost is
-            compiled, without secondary tasks or visibility rows) or 'auto' (compiled where
-            possible, numpy otherwise).
+        accelerate: 'auto' (the default: compiled where possible, numpy otherwise; a
+            missing C compiler gives one warning here), 'numpy' (the readable reference) or
+            'compiled' (the whole step from q, kinematics included, generated as C by CasADi
+            and compiled once, see :mod:`constrained_servo.compiled`; needs a C compiler and
+            the 'current' Jacobian; for law 'qp' backend 'daqp' without secondary tasks or
+            visibility rows). The compiled step runs its own kinematics: ``self.kin`` is
+            then not updated by :meth:`compute` (call ``kin.update(q)`` to read the pose).
     """
 
     def __init__(
@@ -79,7 +81,7 @@ class StereoServoController:
         q_rest: ArrayLike | None = None,
         posture_gain: float = 0.0,
         qp: Any = None,
-        accelerate: Literal["numpy", "compiled", "auto"] = "numpy",
+        accelerate: Literal["numpy", "compiled", "auto"] = "auto",
     ) -> None:
         self.kin = KinematicState(model, tool_frame)
         self.rig = rig
@@ -118,6 +120,8 @@ class StereoServoController:
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
         self._law_step: LawStep = make_law_step(self, accelerate, qp)
+        # A compiled law checks the raw inputs itself and needs no Pinocchio update.
+        self._raw_step = self._law_step.step if getattr(self._law_step, "checks_inputs", False) else None
 
     @property
     def implementation(self) -> str:
@@ -200,6 +204,15 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
+        if self._raw_step is not None:
+            return self._raw_step(q, s, s_goal, visible)  # type: ignore[no-any-return]
+        return self.compute_with(self._law_step, q, s, s_goal, visible)
+
+    def compute_with(
+        self, law_step: LawStep, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike,
+        visible: ArrayLike | None = None,
+    ) -> ControlOutput:
+        """:meth:`compute` with a given law object taking checked inputs (the numpy path)."""
         s_goal = fast_vector(s_goal, self._n_features, "s_goal")
         s, mask = self._measured(s, visible, s_goal)
         self.kin.update(q)
@@ -208,7 +221,7 @@ class StereoServoController:
                                  np.zeros(0, dtype=np.intp),
                                  {"dropped": list(range(self.m)), "stop_reason": "no point measured"},
                                  ControlStatus.STOPPED_NO_POINTS)
-        out = self._law_step.step(self.kin.q, s, s_goal, mask)
+        out = law_step.step(self.kin.q, s, s_goal, mask)
         if not math.isfinite(np.add.reduce(out.qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
         return out

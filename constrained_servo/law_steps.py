@@ -20,14 +20,13 @@ Adding a law, or a compiled variant of one, means adding a class here and a line
 
 from __future__ import annotations
 
-import math
+import warnings
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .control_output import ControlOutput, ControlStatus
-from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank, epipolar_gradient_rows
 from .exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
 from .fast_laws import SINGULAR_RATIO
 from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
@@ -164,87 +163,52 @@ class NumpyQP:
         return ControlOutput(res.qdot, ctrl.kin.tool_jacobian @ res.qdot, e, res.at_limit, info, status)
 
 
-def _check_compiled(ctrl: StereoServoController, s: FloatArray, min_depth: float,
-                    min_gradient_norm2: float) -> None:
-    """Re-run the numpy checks that raise with details, when the compiled step flags a problem."""
-    if not min_gradient_norm2 > DEGENERATE_GRADIENT_TOL**2:
-        check_gradient_rank(epipolar_gradient_rows(ctrl.F, s))
-    if not min_depth > 1e-9:
-        ctrl.rig.features(ctrl.kin.points_world(ctrl.points_tool))  # raises with the details
-
-
 class CompiledClosedForm:
-    """The closed-form step generated as C by CasADi (:mod:`constrained_servo.codegen`).
+    """The closed-form step generated as C (:mod:`constrained_servo.compiled`), masks included.
 
-    A cycle with lost points runs the numpy step (the generated step has no mask yet).
+    It takes the cycle's raw inputs (``checks_inputs``): the controller hands them over
+    unchecked, the generated step checks them and runs the kinematics itself.
     """
 
     implementation = "compiled"
+    checks_inputs = True
 
-    def __init__(self, ctrl: StereoServoController) -> None:
-        from .codegen import CompiledLaw
+    def __init__(self, ctrl: StereoServoController, reference: Any) -> None:
+        from .compiled import CompiledClosedFormStep
 
-        self.ctrl = ctrl
-        self.fallback = NumpyClosedForm(ctrl)
         kin = ctrl.kin
-        self.fn = CompiledLaw(ctrl.law, ctrl.m, kin.nv)
-        rest = ctrl.q_rest if ctrl.q_rest is not None else np.zeros(kin.nq)
-        self.fn.set_parameters(
-            ctrl.rig, ctrl.points_tool, ctrl.gain, ctrl.damping, ctrl.dt,
-            ctrl.posture_gain if ctrl.q_rest is not None else 0.0,
-            kin.lower, kin.upper, kin.velocity_limit, rest,
+        use_rest = ctrl.q_rest is not None
+        self.fn = CompiledClosedFormStep(
+            ctrl.law, kin.model, kin.tool_frame, ctrl.rig, ctrl.points_tool, ctrl.gain,
+            ctrl.damping, ctrl.dt, ctrl.posture_gain if use_rest else 0.0,
+            ctrl.q_rest if use_rest else np.zeros(kin.nq), kin.lower, kin.upper,
+            kin.velocity_limit, ctrl.gain_schedule, reference,
         )
-
-    def step(
-        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
-    ) -> ControlOutput:
-        """One cycle in generated C."""
-        if visible is not None:
-            return self.fallback.step(q, s, s_goal, visible)
-        ctrl, kin = self.ctrl, self.ctrl.kin
-        out = self.fn(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
-        _check_compiled(ctrl, s, out.min_depth, out.min_gradient_norm2)
-        if not (out.hadamard_ratio > SINGULAR_RATIO and math.isfinite(np.add.reduce(out.qdot))):
-            raise SingularTaskError(
-                f"law {ctrl.law.value!r}: the normal matrix is singular; the features "
-                "constrain fewer than 6 DOF of the tool (too few points?)"
-            )
-        return ControlOutput(out.qdot, out.screw, s - s_goal, out.at_limit, None, ControlStatus.OK)
+        self.step = self.fn.step
 
 
 class CompiledQP:
-    """The QP law with its primary cost generated as C (no secondary task, no visibility row).
+    """The QP law generated as C (cost, bounds, solution check) around daqp's workspace.
 
-    A cycle with lost points builds the cost in numpy.
+    Primary task with joint position and velocity limits, lost-point masks included; no
+    secondary task, no visibility row (those run in numpy). Takes raw inputs, as
+    :class:`CompiledClosedForm`.
     """
 
     implementation = "compiled"
+    checks_inputs = True
 
-    def __init__(self, ctrl: StereoServoController, numpy_qp: NumpyQP) -> None:
-        from .codegen import CompiledQPCost
+    def __init__(self, ctrl: StereoServoController, numpy_qp: NumpyQP, reference: Any) -> None:
+        from .compiled import CompiledQPStep
 
-        self.ctrl = ctrl
-        self.fallback = numpy_qp
-        self.qp = numpy_qp.qp
-        objective = Law.CONSTRAINED if self.qp.builder.constrained else Law.STEREO
-        self.fn = CompiledQPCost(objective, ctrl.m, ctrl.kin.nv)
-        self.fn.set_parameters(
-            ctrl.rig, ctrl.points_tool, ctrl.gain, self.qp.builder.damping,
-            self.qp.builder.self_motion_damping,
+        qp, kin = numpy_qp.qp, ctrl.kin
+        objective = Law.CONSTRAINED if qp.builder.constrained else Law.STEREO
+        self.fn = CompiledQPStep(
+            objective, kin.model, kin.tool_frame, ctrl.rig, ctrl.points_tool, ctrl.gain, ctrl.dt,
+            kin.lower, kin.upper, kin.velocity_limit, qp.options, ctrl.gain_schedule,
+            qp.builder.self_motion_damping, reference,
         )
-
-    def step(
-        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
-    ) -> ControlOutput:
-        """One cycle: compiled cost, numpy bounds, the QP backend."""
-        if visible is not None:
-            return self.fallback.step(q, s, s_goal, visible)
-        ctrl, kin, qp = self.ctrl, self.ctrl.kin, self.qp
-        cost = self.fn(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
-        _check_compiled(ctrl, s, cost.min_depth, cost.min_gradient_norm2)
-        res = qp.solve_cycle(qp.builder.build_from_cost(kin, cost.hessian, cost.gradient, cost.scale))
-        return ControlOutput(res.qdot, kin.tool_jacobian @ res.qdot, s - s_goal, res.at_limit,
-                             res.info, ControlStatus.OK)
+        self.step = self.fn.step
 
 
 def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any) -> LawStep:
@@ -253,7 +217,7 @@ def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any)
     Args:
         ctrl: The controller (its law, gain, Jacobian mode, points, limits are read).
         accelerate: 'numpy', 'compiled' or 'auto' (compiled where supported and a C compiler
-            is found, numpy otherwise).
+            is found, numpy otherwise, with one warning when only the compiler is missing).
         qp_options: Options of the QP law, for law 'qp'.
     """
     if accelerate not in ACCELERATIONS:
@@ -265,24 +229,42 @@ def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any)
     )
     if accelerate == "numpy":
         return numpy_step
-    supported = (
-        ctrl.gain_schedule is None
-        and ctrl.jacobian_mode == "current"
-        and (not isinstance(numpy_step, NumpyQP) or numpy_step.qp.primary_only)
-    )
-    if not supported:
+    why = _not_compilable(ctrl, numpy_step)
+    if why:
         if accelerate == "compiled":
             raise InvalidInputError(
-                "accelerate='compiled' supports a fixed gain, jacobian='current', and for "
-                "law 'qp' neither secondary tasks nor visibility constraints (got "
-                f"law={ctrl.law.value!r}, jacobian={ctrl.jacobian_mode!r}, "
-                f"gain={ctrl.gain_schedule or ctrl.gain})"
+                f"accelerate='compiled' supports jacobian='current', nq == nv, and for law 'qp' "
+                f"backend 'daqp' without secondary tasks or visibility constraints: {why}"
             )
         return numpy_step
     from .codegen import find_compiler
 
     if accelerate == "auto" and find_compiler() is None:
+        warnings.warn(
+            "no C compiler found (cc, gcc, clang or $CC): the control law runs in numpy, "
+            "several times slower; install one (e.g. 'apt-get install gcc') or pass "
+            "accelerate='numpy' to choose numpy explicitly", RuntimeWarning, stacklevel=3,
+        )
         return numpy_step
+
+    def reference(q: Any, s: Any, s_goal: Any, visible: Any) -> Any:
+        return ctrl.compute_with(numpy_step, q, s, s_goal, visible)
+
     if isinstance(numpy_step, NumpyQP):
-        return CompiledQP(ctrl, numpy_step)
-    return CompiledClosedForm(ctrl)
+        return CompiledQP(ctrl, numpy_step, reference)
+    return CompiledClosedForm(ctrl, reference)
+
+
+def _not_compilable(ctrl: StereoServoController, numpy_step: Any) -> str:
+    """Why the compiled step cannot serve this controller ('' when it can)."""
+    if ctrl.jacobian_mode != "current":
+        return f"got jacobian={ctrl.jacobian_mode!r}"
+    if ctrl.kin.nq != ctrl.kin.nv:
+        return f"got nq={ctrl.kin.nq}, nv={ctrl.kin.nv}"
+    if isinstance(numpy_step, NumpyQP):
+        qp = numpy_step.qp
+        if qp.tasks or qp.builder.visibility is not None:
+            return "got secondary tasks or visibility constraints"
+        if qp.options.backend != "daqp":
+            return f"got backend {qp.options.backend!r}"
+    return ""

@@ -271,7 +271,7 @@ def make_controller(
     jacobian: str = "current",
     posture_gain: float = 0.0,
     qp: Any = None,
-    accelerate: str = "numpy",
+    accelerate: str = "auto",
 ) -> StereoServoController:
     """A controller for ``setup`` with the setup's gain, period and damping unless overridden."""
     return StereoServoController(

@@ -21,7 +21,8 @@ class QPOptions:
     """How the QP law is posed and solved.
 
     Attributes:
-        backend: ``qpsolvers[:SOLVER]``, ``osqp``, ``casadi[:PLUGIN]``, ``daqp`` or ``proxsuite``.
+        backend: ``daqp`` (the default), ``qpsolvers[:SOLVER]``, ``osqp``, ``casadi[:PLUGIN]``
+            or ``proxsuite``.
         objective: 'constrained' (P = epipolar projector, eq. 9) or 'stacked' (P = I, eq. 4).
         secondary: Secondary tasks, names ('posture', 'joint-limits', 'image-centre',
             'orientation') or :class:`SecondaryTask` objects.
@@ -40,7 +41,7 @@ class QPOptions:
         settings: Solver settings passed to the backend.
     """
 
-    backend: str = "osqp"
+    backend: str = "daqp"
     objective: Literal["constrained", "stacked"] = "constrained"
     secondary: tuple[str | SecondaryTask, ...] = ()
     priority: Literal["strict", "weighted"] = "strict"

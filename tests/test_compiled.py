@@ -1,4 +1,4 @@
-"""The compiled control step against the numpy reference."""
+"""The compiled control step (constrained_servo.compiled) against the numpy reference."""
 
 import dataclasses
 
@@ -62,7 +62,7 @@ def test_compiled_errors(panda):
     s = one.rig.features(kin.points_world(one.points_tool))
     with pytest.raises(SingularTaskError, match="fewer than 6"):
         c.compute(panda.q_start, s, s + 1.0)
-    with pytest.raises(ValueError, match="accelerate='compiled' supports"):
+    with pytest.raises(ValueError, match="accelerate='compiled' supports.*got jacobian='desired'"):
         make_controller(panda, "stereo", jacobian="desired", accelerate="compiled")
     with pytest.raises(ValueError, match="valid choices: numpy, compiled, auto"):
         make_controller(panda, "stereo", accelerate="fortran")
@@ -105,7 +105,7 @@ def test_compiled_qp_cost_equals_numpy_qp(setup, objective):
 
 
 def test_compiled_qp_needs_a_primary_only_cost(panda):
-    with pytest.raises(ValueError, match="neither secondary tasks nor visibility"):
+    with pytest.raises(ValueError, match="got secondary tasks or visibility constraints"):
         make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="compiled")
     auto = make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="auto")
     assert auto.implementation == "numpy"  # falls back to numpy
