@@ -7,9 +7,12 @@ import pytest
 from conftest import goal_features
 
 from constrained_servo import (
+    AdaptiveGain,
     DegenerateRigError,
     KinematicState,
+    NonFiniteError,
     SingularTaskError,
+    VisibilityError,
     make_controller,
 )
 from constrained_servo.codegen import find_compiler
@@ -109,3 +112,167 @@ def test_compiled_qp_needs_a_primary_only_cost(panda):
         make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="compiled")
     auto = make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="auto")
     assert auto.implementation == "numpy"  # falls back to numpy
+
+
+# -- the numpy path against the compiled path, every law, robot and mode ---------------------
+CASES = [
+    ("left", {}), ("right", {}), ("stereo", {}), ("constrained", {}),
+    ("qp", {"objective": "constrained"}), ("qp", {"objective": "stacked"}),
+]
+
+
+def _pair(setup, law, qp, **kw):
+    a = make_controller(setup, law, qp=qp or None, accelerate="numpy", **kw)
+    b = make_controller(setup, law, qp=qp or None, accelerate="compiled", **kw)
+    assert (a.implementation, b.implementation) == ("numpy", "compiled")
+    return a, b
+
+
+def _assert_same(x, y):
+    scale = max(np.abs(x.qdot).max(), 1e-12)
+    np.testing.assert_allclose(y.qdot, x.qdot, rtol=1e-8, atol=1e-8 * scale)
+    np.testing.assert_allclose(y.screw, x.screw, rtol=1e-8, atol=1e-8 * max(np.abs(x.screw).max(), 1e-12))
+    np.testing.assert_array_equal(y.error, x.error)
+    np.testing.assert_array_equal(y.at_limit, x.at_limit)
+    assert y.status == x.status
+    if x.info is not None:
+        assert set(y.info) == set(x.info)
+        for key in ("dropped", "active_limits", "stop_reason", "qp_fallback"):
+            assert y.info.get(key) == x.info.get(key)
+    else:
+        assert y.info is None
+
+
+@pytest.mark.parametrize(("law", "qp"), CASES)
+def test_numpy_and_compiled_agree_along_a_run_with_lost_points(setup, law, qp):
+    gain = AdaptiveGain(4.0, 1.0, 2.0) if law == "stereo" else 1.5
+    a, b = _pair(setup, law, qp, gain=gain, posture_gain=0.0 if law == "qp" else 0.7)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    sg = goal_features(setup)
+    rng = np.random.default_rng(21)
+    q = setup.q_start.copy()
+    m = len(setup.points_tool)
+    for k in range(30):
+        kin.update(q)
+        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.5, sg.size)
+        visible = None
+        if k % 3 == 1:
+            s[4 * (k % m) + 2] = np.nan  # one point lost in the right image
+        if k % 3 == 2:
+            visible = np.ones(m, bool)
+            visible[(k + 1) % m] = False
+        x, y = a.compute(q, s, sg, visible), b.compute(q, s, sg, visible)
+        _assert_same(x, y)
+        assert (x.status == "reduced") == (k % 3 != 0)
+        q = q + x.qdot * a.dt
+
+
+@pytest.mark.parametrize(("law", "qp"), CASES)
+def test_numpy_and_compiled_stop_alike(panda, law, qp):
+    a, b = _pair(panda, law, qp)
+    sg = goal_features(panda)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    two = s.copy()
+    two[8:] = np.nan
+    _assert_same(a.compute(panda.q_start, two, sg), b.compute(panda.q_start, two, sg))
+    none = np.full_like(s, np.nan)
+    x, y = a.compute(panda.q_start, none, sg), b.compute(panda.q_start, none, sg)
+    _assert_same(x, y)
+    assert y.status == "stopped-no-points"
+
+
+def _messages(c, *args, **kw):
+    try:
+        c.compute(*args, **kw)
+    except Exception as err:  # noqa: BLE001 -- comparing what each path raises
+        return type(err), str(err)
+    return None
+
+
+@pytest.mark.parametrize("law", ["constrained", "qp"])
+def test_bad_input_raises_the_numpy_exception_and_message(panda, law):
+    a, b = _pair(panda, law, {})
+    sg = goal_features(panda)
+    q = panda.q_start
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(q)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    bad_q, bad_goal, bad_s = q.copy(), sg.copy(), s.copy()
+    bad_q[2] = np.nan
+    bad_goal[3] = np.inf
+    bad_s[5] = np.inf
+    for args in [(bad_q, s, sg), (q, s, bad_goal), (q, bad_s, sg), (q[:3], s, sg),
+                 (q, s[:5], sg), (list(q), list(s), list(sg))]:
+        x, y = _messages(a, *args), _messages(b, *args)
+        assert x == y
+    assert _messages(b, bad_q, s, sg)[0] is NonFiniteError
+    assert _messages(b, q, s, sg, visible=[1, 0, 1, 1]) == _messages(a, q, s, sg, visible=[1, 0, 1, 1])
+
+
+def test_point_behind_a_camera_raises_like_numpy(panda):
+    from constrained_servo import Camera, StereoRig, look_at
+
+    # The right camera looks away from the tool: every point is behind it.
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    tool = kin.tool_position
+    K = panda.rig.left.K
+    rig = StereoRig(Camera(K, look_at(tool + [0.0, 0.0, 0.5], tool, (1.0, 0.0, 0.0)), 640, 480),
+                    Camera(K, look_at(tool + [0.3, 0.0, 0.0], tool + [1.0, 0.0, 0.0]), 640, 480))
+    setup = dataclasses.replace(panda, rig=rig)
+    a, b = _pair(setup, "stereo", {})
+    s = np.full(16, 100.0)
+    x, y = _messages(a, panda.q_start, s, s + 1.0), _messages(b, panda.q_start, s, s + 1.0)
+    assert x == y and x[0] is VisibilityError
+
+
+def test_artefacts_are_reused_by_a_process_without_a_compiler(panda, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "CONSTRAINED_SERVO_CACHE": str(tmp_path)}
+    script = (
+        "import warnings; warnings.simplefilter('error');"
+        "from constrained_servo import load_robot, make_controller;"
+        "from constrained_servo.codegen import find_compiler;"
+        "s = load_robot('panda');"
+        "c = make_controller(s, 'constrained', accelerate='{acc}');"
+        "print(find_compiler(), c.implementation)"
+    )
+    first = subprocess.run([sys.executable, "-c", script.format(acc="compiled")], env=env,
+                           capture_output=True, text=True, check=True)
+    assert first.stdout.split()[-1] == "compiled"
+    assert list(tmp_path.glob("cs_step_constrained_4_*.so"))
+    no_cc = {**env, "PATH": str(tmp_path / "empty"), "CC": ""}
+    second = subprocess.run([sys.executable, "-c", script.format(acc="compiled")], env=no_cc,
+                            capture_output=True, text=True, check=True)
+    assert second.stdout.split() == ["None", "compiled"]
+
+
+def test_missing_compiler_falls_back_to_numpy_with_one_warning(panda, monkeypatch, tmp_path):
+    monkeypatch.setenv("CONSTRAINED_SERVO_CACHE", str(tmp_path))
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.delenv("CC", raising=False)
+    with pytest.warns(RuntimeWarning, match="no C compiler found") as record:
+        c = make_controller(panda, "constrained")
+    assert len(record) == 1 and c.implementation == "numpy"
+    with pytest.raises(ImportError, match="needs a C compiler"):
+        make_controller(panda, "constrained", accelerate="compiled")
+
+
+def test_generated_code_does_not_grow_with_m(tmp_path, monkeypatch):
+    from constrained_servo import load_robot
+    from constrained_servo.compiled import build_step
+    from constrained_servo.laws import Law
+
+    panda = load_robot("panda")
+    sizes = []
+    for m in (4, 200):
+        f = build_step(Law.CONSTRAINED, panda.model, panda.tool_frame, m)
+        monkeypatch.chdir(tmp_path)
+        f.generate(f"f{m}.c")
+        sizes.append((tmp_path / f"f{m}.c").stat().st_size)
+    assert sizes[1] < 1.05 * sizes[0]
