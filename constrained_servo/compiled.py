@@ -547,6 +547,8 @@ class _Step:
         self._sg, self._vis = x[nq + 4 * m : nq + 8 * m], x[nq + 8 * m : nq + 9 * m]
         self._vis[:] = 1.0
         self._all_visible = True
+        self.last_q = self._q
+        """The q of the last cycle (a view of the buffer)."""
         self._p = mem[layout.n_x : layout.n_x + layout.n_p]
         self._out = mem[layout.n_x + layout.n_p : layout.n_x + layout.n_p + layout.n_out]
         self._ptr = self.library.pointer

@@ -63,8 +63,8 @@ class StereoServoController:
             'compiled' (the whole step from q, kinematics included, generated as C by CasADi
             and compiled once, see :mod:`constrained_servo.compiled`; needs a C compiler and
             the 'current' Jacobian; for law 'qp' backend 'daqp' without secondary tasks or
-            visibility rows). The compiled step runs its own kinematics: ``self.kin`` is
-            then not updated by :meth:`compute` (call ``kin.update(q)`` to read the pose).
+            visibility rows). The compiled step runs its own kinematics in C; ``self.kin``
+            is brought to the last q only when read.
     """
 
     def __init__(
@@ -83,7 +83,8 @@ class StereoServoController:
         qp: Any = None,
         accelerate: Literal["numpy", "compiled", "auto"] = "auto",
     ) -> None:
-        self.kin = KinematicState(model, tool_frame)
+        self._kin = KinematicState(model, tool_frame)
+        self._kin_stale = False
         self.rig = rig
         self.points_tool = as_array(points_tool, "points_tool", (None, 3))
         self.m = self.points_tool.shape[0]
@@ -122,6 +123,14 @@ class StereoServoController:
         self._law_step: LawStep = make_law_step(self, accelerate, qp)
         # A compiled law checks the raw inputs itself and needs no Pinocchio update.
         self._raw_step = self._law_step.step if getattr(self._law_step, "checks_inputs", False) else None
+
+    @property
+    def kin(self) -> KinematicState:
+        """The arm's kinematics at the last cycle's q (updated lazily after a compiled cycle)."""
+        if self._kin_stale:
+            self._kin_stale = False
+            self._kin.update(self._law_step.fn.last_q.copy())  # type: ignore[attr-defined]
+        return self._kin
 
     @property
     def implementation(self) -> str:
@@ -205,7 +214,9 @@ class StereoServoController:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
         if self._raw_step is not None:
-            return self._raw_step(q, s, s_goal, visible)  # type: ignore[no-any-return]
+            out = self._raw_step(q, s, s_goal, visible)
+            self._kin_stale = True
+            return out  # type: ignore[no-any-return]
         return self.compute_with(self._law_step, q, s, s_goal, visible)
 
     def compute_with(

@@ -1,0 +1,114 @@
+"""Benchmark one control step against pink's ``solve_ik``, in one process, interleaved rounds.
+
+Run: ``python studies/bench_step.py [--rounds R] [--steps N] [--points 4 16 50 200 500]``.
+Times, on the Panda, pink's step (FrameTask + PostureTask, daqp; ``configuration.update``
+included, the forward kinematics it needs) against our controller's full ``compute``:
+the numpy closed-form constrained law, the compiled one and the compiled QP law (daqp,
+joint position and velocity limits). Each round times every case once, ``--steps`` calls
+each, so that a load change on the machine hits all cases alike. Prints a Markdown table
+of the median and p99 [us], and each median relative to pink's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from constrained_servo import KinematicState, load_robot, make_controller
+
+
+def grid_points(m: int, half: float = 0.04) -> np.ndarray:
+    """m coplanar tool points on a square grid of side 2*half [m] (m = 4 is the corners)."""
+    n = int(np.ceil(np.sqrt(m)))
+    u = np.linspace(-half, half, n)
+    return np.array([[x, y, 0.02] for x in u for y in u])[:m]
+
+
+def pink_case(setup):
+    """A closure running one pink step (FrameTask + PostureTask, daqp) on the Panda."""
+    import pink
+    import pinocchio as pin
+    from pink.tasks import FrameTask, PostureTask
+
+    data = setup.model.createData()
+    configuration = pink.Configuration(setup.model, data, setup.q_start.copy())
+    frame = FrameTask(setup.tool_frame, position_cost=1.0, orientation_cost=1.0)
+    posture = PostureTask(cost=1e-3)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    frame.set_target(pin.SE3(kin.tool_rotation, kin.tool_position))
+    posture.set_target(setup.q_rest)
+    tasks = [frame, posture]
+    q = setup.q_start.copy()
+
+    def step() -> None:
+        configuration.update(q)
+        pink.solve_ik(configuration, tasks, setup.dt, solver="daqp")
+
+    return step
+
+
+def controller_case(setup, m: int, law: str, accelerate: str):
+    """A closure running one ``controller.compute`` with m points, and its implementation."""
+    setup = dataclasses.replace(setup, points_tool=grid_points(m))
+    qp = {"backend": "daqp"} if law == "qp" else None
+    c = make_controller(setup, law, qp=qp, accelerate=accelerate)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    s_goal = setup.rig.features(kin.points_world(setup.points_tool))
+    q = setup.q_start.copy()
+    kin.update(q)
+    s = setup.rig.features(kin.points_world(setup.points_tool))
+    s += np.random.default_rng(0).normal(0, 0.05, s.size)
+
+    def step() -> None:
+        c.compute(q, s, s_goal)
+
+    return step, c.implementation
+
+
+def timed(fn, steps: int) -> np.ndarray:
+    """Per-call times [ns] of ``steps`` calls."""
+    out = np.empty(steps, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for k in range(steps):
+        t0 = clock()
+        fn()
+        out[k] = clock() - t0
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
+    parser.add_argument("--steps", type=int, default=500, help="calls per case and round")
+    parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50, 200, 500])
+    args = parser.parse_args(argv)
+    setup = load_robot("panda")
+    cases = {("pink FrameTask+PostureTask, daqp", 0): pink_case(setup)}
+    for m in args.points:
+        for law, acc in (("constrained", "numpy"), ("constrained", "compiled"), ("qp", "compiled")):
+            fn, impl = controller_case(setup, m, law, acc)
+            cases[(f"{law}, {impl}", m)] = fn
+    for fn in cases.values():  # warm-up
+        timed(fn, 200)
+    times: dict = {k: [] for k in cases}
+    for _ in range(args.rounds):
+        for key, fn in cases.items():
+            times[key].append(timed(fn, args.steps))
+    pink_med = float(np.median(np.concatenate(times[next(iter(cases))])))
+    print(f"\nOne step on the Panda, {args.rounds} interleaved rounds x {args.steps} calls:\n")
+    print("| step | points m | median [us] | p99 [us] | median / pink's |")
+    print("|---|---|---|---|---|")
+    for (name, m), t in times.items():
+        t = np.concatenate(t) / 1e3
+        med = float(np.median(t))
+        print(f"| {name} | {m or '-'} | {med:.1f} | {np.percentile(t, 99):.1f} | "
+              f"{med / (pink_med / 1e3):.2f} |")
+
+
+if __name__ == "__main__":
+    main()
