@@ -44,8 +44,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("QP law (--law qp)")
-    g.add_argument("--backend", default="osqp",
-                   help="qpsolvers[:SOLVER] | osqp | casadi[:PLUGIN] (default osqp)")
+    g.add_argument("--backend", default="daqp",
+                   help="daqp | qpsolvers[:SOLVER] | osqp | proxsuite | casadi[:PLUGIN] (default daqp)")
     g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained")
     g.add_argument("--secondary", default="",
                    help="comma-separated secondary tasks, e.g. posture,joint-limits")

@@ -30,6 +30,8 @@ def time_law(robot: str, law: str, m: int, steps: int, accelerate: str = "numpy"
     setup = dataclasses.replace(setup, points_tool=grid_points(m))
     if law.startswith("qp"):  # "qp:BACKEND": the full controller step with the QP law
         backend = law.partition(":")[2] or "daqp"
+        if backend != "daqp" and accelerate == "compiled":
+            return np.full(steps, np.nan)  # the compiled QP step is daqp's
         controller = make_controller(setup, "qp", qp={"backend": backend}, accelerate=accelerate)
     else:
         controller = make_controller(setup, law, accelerate=accelerate)
@@ -55,7 +57,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", default="panda")
     parser.add_argument("--steps", type=int, default=5000, help="timed steps per case")
-    parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50])
+    parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50, 200, 500])
     parser.add_argument("--laws", nargs="+", default=["constrained", "stereo", "left"],
                         help="closed-form laws, or qp:BACKEND for the full step with the QP law")
     parser.add_argument("--accelerate", nargs="+", default=["numpy", "compiled"],
