@@ -37,14 +37,15 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="where the image Jacobian is evaluated")
     p.add_argument("--posture-gain", type=float, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
-    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="numpy",
-                   help="control step in numpy (reference) or compiled C (CasADi codegen)")
+    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
+                   help="control step compiled to C where possible (auto, the default), in "
+                        "numpy (the reference) or compiled only (CasADi codegen)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("QP law (--law qp)")
-    g.add_argument("--backend", default="osqp",
-                   help="qpsolvers[:SOLVER] | osqp | casadi[:PLUGIN] (default osqp)")
+    g.add_argument("--backend", default="daqp",
+                   help="daqp | qpsolvers[:SOLVER] | osqp | proxsuite | casadi[:PLUGIN] (default daqp)")
     g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained")
     g.add_argument("--secondary", default="",
                    help="comma-separated secondary tasks, e.g. posture,joint-limits")
