@@ -29,7 +29,6 @@ import ctypes
 import hashlib
 import json
 import os
-import subprocess
 import tempfile
 import time
 import warnings
@@ -42,10 +41,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .codegen import cholesky_solve, cache_dir, find_compiler
+from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
 from .control_output import ControlOutput, ControlStatus
 from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
-from .exceptions import BackendNotInstalledError, SolverError
+from .exceptions import SolverError
 from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
 from .laws import Law
 from .symbolic_kinematics import model_digest, tool_kinematics
@@ -433,15 +432,9 @@ def _compile(name: str, build, cache_key: str) -> tuple[Path, dict]:
     meta_file = lib.with_suffix(".json")
     if lib.exists() and meta_file.exists():
         return lib, json.loads(meta_file.read_text())
-    compiler = find_compiler()
-    if compiler is None:
-        raise BackendNotInstalledError(
-            "the compiled control law needs a C compiler: install one "
-            "(e.g. 'apt-get install gcc') or use accelerate='numpy'"
-        )
+    require_compiler()
     entries, n_mem, meta = build()
     sz_w = max(max(1, e.function.sz_w()) for e in entries)
-    folder.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for e in entries:
@@ -453,20 +446,10 @@ def _compile(name: str, build, cache_key: str) -> tuple[Path, dict]:
         finally:
             os.chdir(cwd)
         code = (Path(tmp) / f"{name}.c").read_text() + _wrapper(entries, n_mem)
-    c_file = lib.with_suffix(f".{os.getpid()}.c")
-    c_file.write_text(code)
-    tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
-    cmd = [compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(c_file)]
-    try:
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
-    except subprocess.CalledProcessError as e:
-        raise SolverError(f"compiling the control law failed: {e.stderr.strip()[:500]}") from e
-    finally:
-        c_file.unlink(missing_ok=True)
+    build_shared_library(code, lib)
     meta = {**meta, "n_mem": n_mem + sz_w}
     tmp_meta = meta_file.with_suffix(f".{os.getpid()}.jsontmp")
     tmp_meta.write_text(json.dumps(meta))
-    os.replace(tmp_lib, lib)  # atomic: parallel workers may compile the same law
     os.replace(tmp_meta, meta_file)
     return lib, meta
 

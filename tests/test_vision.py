@@ -27,7 +27,6 @@ from constrained_servo.vision import (
     stereo_features,
 )
 from constrained_servo.vision.synthetic import (
-    apply_homography,
     homography,
     render_textures,
     tag_texture,

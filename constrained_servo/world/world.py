@@ -16,12 +16,11 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from .._checks import as_array
 from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldError
 from ..robot import RobotSetup
 from ..stereo import StereoRig
 from ._gl import make_renderer, mujoco
-from .model import CAMERA_NAMES, PLATE_BODY, build_spec, tool_parent
+from .model import CAMERA_NAMES, build_spec, tool_parent
 from .plate import Plate, tag_plate
 
 FloatArray = NDArray[np.float64]
