@@ -1,60 +1,207 @@
-"""Command line: ``constrained-servo run | demo | study``."""
+"""Command line: ``constrained-servo run | demo | screenshot | study``.
+
+Each subcommand is one ``add_<name>_parser(sub)`` function that builds its parser and sets
+``func`` to its ``cmd_<name>(args) -> int``; :func:`main` turns every project error into
+one line on stderr and exit status 2 (argparse's own usage errors exit 2 too).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import sys
-from collections.abc import Sequence
+import textwrap
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
+from ._paths import check_output_dir, check_output_file
 from .exceptions import ConstrainedServoError, InvalidInputError
 from .laws import CLOSED_FORM_LAWS, Law
 from .robot import RobotSetup, load_robot
-from .simulation import Scenario, Trace, make_controller, simulate
+from .simulation import (
+    REACHED_3D_M,
+    REACHED_PX,
+    Scenario,
+    Trace,
+    limit_violations,
+    make_controller,
+    simulate,
+)
+
+PROG = "constrained-servo"
+
+#: One line per law for ``--help``.
+LAW_HELP = {
+    "left": "left camera only (eq. 2)",
+    "right": "right camera only (eq. 2)",
+    "stereo": "both cameras, stacked (eq. 4)",
+    "constrained": "both cameras, epipolar-constrained (eq. 9)",
+    "qp": "constrained task as a QP over the joint velocities, with limits",
+}
+
+#: What each column of the results table means (printed under it, and in the README).
+COLUMNS = {
+    "iterations": "control cycles until every control point stays within 1 % of its "
+                  "start-to-final distance of its final position (where it settles, at the goal "
+                  "or not)",
+    "settled": "the points' net speed over the last tenth of the run is below 1 mm/s (at the "
+               "goal or not; the trace's 'converged' is the same)",
+    "reached": f"final 3D error <= {1e3 * REACHED_3D_M:g} mm and final pixel error <= "
+               f"{REACHED_PX:g} px",
+    "final 3D error": "mean distance of the control points to their goal positions",
+    "final pixel error": "RMS image distance to the goal features (with their noise) over the "
+                         "points and both images",
+    "path straightness": "chord / length of the control points' centroid path (1 = straight)",
+}
 
 
+def table_legend(width: int = 88) -> str:
+    """The column legend, one wrapped entry per column."""
+    pad = max(len(k) for k in COLUMNS) + 2
+    lines = []
+    for key, text in COLUMNS.items():
+        wrapped = textwrap.wrap(text, width - pad) or [""]
+        lines.append(f"{key:<{pad}}{wrapped[0]}")
+        lines += [" " * pad + w for w in wrapped[1:]]
+    return "\n".join(lines)
+
+
+TABLE_LEGEND = table_legend()
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (the full usage is in ``--help``)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows defaults (except None and off switches) and keeps descriptions as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        d = action.default
+        if d is None or d is False or d == "" or d == argparse.SUPPRESS:
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+# -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
 def _joint_list(text: str) -> np.ndarray:
     try:
-        return np.array([float(x) for x in text.split(",")])
+        q = np.array([float(x) for x in text.split(",")])
     except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles, got {text!r}") from e
+        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles [rad], got {text!r}") from e
+    if not np.all(np.isfinite(q)):
+        raise argparse.ArgumentTypeError(f"joint angles must be finite, got {text!r}")
+    return q
 
 
+def _number(kind: str, low: float, high: float = math.inf, low_open: bool = False,
+            unit: str = "") -> Callable[[str], float]:
+    """An argparse type: a finite float in [low, high] (or (low, high])."""
+    unit_s = f" [{unit}]" if unit else ""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
+        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
+        if not ok:
+            rng = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+            raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
+        return v
+
+    parse.__name__ = kind
+    return parse
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+_px = _number("pixels", 0.0, unit="px")
+_positive = _number("positive", 0.0, low_open=True)
+_nonnegative = _number("non-negative", 0.0)
+
+
+def backend_specs() -> list[str]:
+    """The QP backend specs for help texts: ``daqp``, ``qpsolvers[:SOLVER]``, ..."""
+    from .qp.backends import registry
+
+    out = []
+    for name, cls in sorted(registry().items()):
+        sub = "" if cls.default_solver is None else (":PLUGIN" if name == "casadi" else ":SOLVER")
+        out.append(f"{name}[{sub}]" if sub else name)
+    return out
+
+
+def _backend(text: str) -> str:
+    from .qp.backends import registry
+
+    name = text.strip().partition(":")[0].lower()
+    if name not in registry():
+        raise argparse.ArgumentTypeError(
+            f"unknown QP backend {text!r}; valid choices: {', '.join(backend_specs())}"
+        )
+    return text
+
+
+# -- parsers --------------------------------------------------------------------------
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--steps", type=int, default=400, help="control cycles")
-    p.add_argument("--dt", type=float, default=None, help="control period [s] (robot file)")
-    p.add_argument("--gain", type=float, default=None, help="task gain [1/s] (robot file)")
-    p.add_argument("--start", type=_joint_list, default=None, help="start q, comma-separated [rad]")
-    p.add_argument("--goal", type=_joint_list, default=None, help="goal q, comma-separated [rad]")
-    p.add_argument("--goal-noise", type=float, default=0.0, help="Gaussian noise on s* [px]")
-    p.add_argument("--noise", type=float, default=0.0, help="measurement noise on s [px]")
+    p.add_argument("--steps", type=_positive_int, default=400, help="control cycles")
+    p.add_argument("--dt", type=_positive, default=None,
+                   help="control period [s] (default: the robot file's)")
+    p.add_argument("--gain", type=_positive, default=None,
+                   help="task gain [1/s] (default: the robot file's)")
+    p.add_argument("--start", type=_joint_list, default=None,
+                   help="start q, comma-separated [rad] (default: the robot file's)")
+    p.add_argument("--goal", type=_joint_list, default=None,
+                   help="goal q, comma-separated [rad] (default: the robot file's)")
+    p.add_argument("--goal-noise", type=_px, default=0.0, help="Gaussian noise on s* [px]")
+    p.add_argument("--noise", type=_px, default=0.0, help="measurement noise on s [px]")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--jacobian", choices=("current", "desired", "estimated"), default="current",
-                   help="where the image Jacobian is evaluated")
-    p.add_argument("--posture-gain", type=float, default=0.0,
+                   help="where the image Jacobian is evaluated: the current pose, the goal pose "
+                        "estimated from s*, or a pose re-estimated from the images each cycle")
+    p.add_argument("--posture-gain", type=_nonnegative, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
     p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="numpy",
-                   help="control step in numpy (reference) or compiled C (CasADi codegen)")
+                   help="control step in numpy (reference) or compiled C (CasADi codegen); "
+                        "auto compiles where it can")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("QP law (--law qp)")
-    g.add_argument("--backend", default="osqp",
-                   help="qpsolvers[:SOLVER] | osqp | casadi[:PLUGIN] (default osqp)")
-    g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained")
+    g = p.add_argument_group("QP law (only with --law qp)")
+    g.add_argument("--backend", type=_backend, default="osqp",
+                   help="QP solver: " + " | ".join(backend_specs()))
+    g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained",
+                   help="primary cost: epipolar-projected (eq. 9) or stacked (eq. 4) error")
+    from .qp import task_names
+
     g.add_argument("--secondary", default="",
-                   help="comma-separated secondary tasks, e.g. posture,joint-limits")
-    g.add_argument("--visibility-margin", type=float, default=None,
-                   help="keep points this far inside both images [px]")
+                   help=f"comma-separated secondary tasks: {', '.join(task_names())} "
+                        "(default: none)")
+    g.add_argument("--visibility-margin", type=_px, default=None,
+                   help="keep points this far inside both images [px] (default: no visibility rows)")
     g.add_argument("--priority", choices=("strict", "weighted"), default="strict",
                    help="secondary tasks in the primary task's null space, or weighted")
-    g.add_argument("--velocity-scale", type=float, default=1.0,
-                   help="fraction of the URDF velocity limits allowed, in (0, 1]")
-    g.add_argument("--limit-margin", type=float, default=1e-3,
+    g.add_argument("--velocity-scale", type=_number("fraction", 0.0, 1.0, low_open=True),
+                   default=1.0, help="fraction of the URDF velocity limits allowed, in (0, 1]")
+    g.add_argument("--limit-margin", type=_nonnegative, default=1e-3,
                    help="distance kept from the joint position limits [rad]")
     g.add_argument("--strict", action="store_true",
                    help="raise on solver failure instead of commanding zero velocity")
@@ -63,43 +210,104 @@ def _add_qp_options(p: argparse.ArgumentParser) -> None:
 def _add_view_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("meshcat")
     g.add_argument("--meshcat", action="store_true", help="animate live in meshcat (loopback)")
+    g.add_argument("--no-wait", action="store_true",
+                   help="with --meshcat: stop the viewer when the run ends, without waiting for Enter")
     g.add_argument("--html", type=Path, default=None, help="write a static HTML replay here")
     g.add_argument("--meshcat-url", default=None,
-                   help="connect to a running meshcat-server (loopback), e.g. tcp://127.0.0.1:6000")
+                   help="with --meshcat: use a running meshcat-server (loopback), e.g. "
+                        "tcp://127.0.0.1:6000")
+
+
+def add_run_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo run``."""
+    laws = "\n".join(f"  {k:<12} {v}" for k, v in LAW_HELP.items())
+    run = sub.add_parser(
+        "run", help="servo one robot under one law, optionally write a JSON trace",
+        description=f"Servo one robot from its start to its goal under one law.\n\nlaws:\n{laws}",
+        epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
+    )
+    _add_run_options(run)
+    run.add_argument("--law", default="constrained", choices=[x.value for x in Law],
+                     help="control law (see the list above)")
+    run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
+    _add_qp_options(run)
+    _add_view_options(run)
+    run.set_defaults(func=cmd_run, parser=run)
+    return run
+
+
+def add_demo_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo demo``."""
+    demo = sub.add_parser(
+        "demo", help="compare the laws on the Panda: table, plots, traces, replay",
+        description="Servo the robot under every closed-form law on one scenario; print a "
+                    "comparison table, write plots, JSON traces, comparison.md and a replay.",
+        epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
+    )
+    _add_run_options(demo)
+    demo.set_defaults(goal_noise=1.0, noise=0.1)
+    demo.add_argument("--out", type=Path, default=Path("demo_output"),
+                      help="output folder (its files of the same names are overwritten)")
+    demo.add_argument("--no-html", action="store_true", help="skip the meshcat HTML replay")
+    demo.set_defaults(func=cmd_demo, parser=demo)
+    return demo
+
+
+def add_screenshot_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo screenshot``."""
+    shot = sub.add_parser("screenshot", help="render a replay HTML to a PNG in headless Chromium",
+                          formatter_class=HelpFormatter)
+    shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
+    shot.add_argument("png", type=Path, help="output PNG")
+    shot.add_argument("--width", type=_positive_int, default=1280, help="window width [px]")
+    shot.add_argument("--height", type=_positive_int, default=800, help="window height [px]")
+    shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
+    shot.set_defaults(func=cmd_screenshot, parser=shot)
+    return shot
+
+
+def add_study_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo study NAME [options]``: the options belong to the study."""
+    from .studies import study_summaries
+
+    listing = "\n".join(f"  {k:<24} {v}" for k, v in study_summaries().items())
+    study = sub.add_parser(
+        "study", help="run one of the paper's experiments (study --help lists them)",
+        usage=f"{PROG} study NAME [options]",
+        description=f"Run a study. 'study NAME --help' shows its options.\n\nstudies:\n{listing}",
+        formatter_class=HelpFormatter,
+    )
+    study.add_argument("name", nargs="?", default=None, metavar="NAME", help="the study")
+    study.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    study.set_defaults(func=cmd_study, parser=study)
+    return study
+
+
+#: The subcommands, in the order ``--help`` lists them; add yours here.
+SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
+    add_run_parser, add_demo_parser, add_screenshot_parser, add_study_parser,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``constrained-servo`` command."""
-    parser = argparse.ArgumentParser(
-        prog="constrained-servo",
-        description="Epipolar-constrained stereo visual servoing of URDF arms.",
+    from . import __version__
+
+    parser = ArgumentParser(
+        prog=PROG, description="Epipolar-constrained stereo visual servoing of URDF arms.",
+        formatter_class=HelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    run = sub.add_parser("run", help="servo one robot under one law, optionally write a JSON trace")
-    _add_run_options(run)
-    run.add_argument("--law", default="constrained", choices=[x.value for x in Law])
-    run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
-    _add_qp_options(run)
-    _add_view_options(run)
-
-    demo = sub.add_parser("demo", help="compare the laws on the Panda: table and plots")
-    _add_run_options(demo)
-    demo.set_defaults(goal_noise=1.0, noise=0.1)
-    demo.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder")
-    demo.add_argument("--no-html", action="store_true", help="skip the meshcat HTML replay")
-
-    shot = sub.add_parser("screenshot", help="render a replay HTML to a PNG in headless Chromium")
-    shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
-    shot.add_argument("png", type=Path, help="output PNG")
-    shot.add_argument("--width", type=int, default=1280, help="window width [px]")
-    shot.add_argument("--height", type=int, default=800, help="window height [px]")
-    shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
-
-    study = sub.add_parser("study", help="run a study (see --help of each)", add_help=False)
-    study.add_argument("name", nargs="?", default=None)
-    study.add_argument("args", nargs=argparse.REMAINDER)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in SUBCOMMANDS:
+        add(sub)
     return parser
+
+
+# -- shared pieces --------------------------------------------------------------------
+def warn(message: str) -> None:
+    """One warning line on stderr."""
+    print(f"{PROG}: warning: {' '.join(message.split())}", file=sys.stderr)
 
 
 def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -118,57 +326,162 @@ def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
     }
 
 
+#: QP options: (dest, flag); given with another law they are ignored, with a warning.
+QP_FLAGS = (("backend", "--backend"), ("objective", "--objective"), ("secondary", "--secondary"),
+            ("visibility_margin", "--visibility-margin"), ("priority", "--priority"),
+            ("velocity_scale", "--velocity-scale"), ("limit_margin", "--limit-margin"),
+            ("strict", "--strict"))
+
+
+def ignored_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[str]:
+    """Flags given (with a value other than their default) that the chosen law or view
+    does not use."""
+    def given(dest: str) -> bool:
+        return bool(getattr(args, dest, None) != parser.get_default(dest))
+
+    out = []
+    if args.law != Law.QP.value:
+        flags = [flag for dest, flag in QP_FLAGS if given(dest)]
+        if flags:
+            out.append(f"{', '.join(flags)}: QP options, ignored unless --law qp")
+    elif given("posture_gain"):
+        out.append("--posture-gain: ignored with --law qp (use --secondary posture)")
+    if not args.meshcat:
+        flags = [flag for dest, flag in (("meshcat_url", "--meshcat-url"), ("no_wait", "--no-wait"))
+                 if given(dest)]
+        if flags:
+            out.append(f"{', '.join(flags)}: ignored without --meshcat")
+    return out
+
+
+def _check_joint_option(value: np.ndarray | None, flag: str, setup: RobotSetup) -> None:
+    if value is not None and value.shape != (setup.model.nq,):
+        raise InvalidInputError(
+            f"{flag}: expected {setup.model.nq} comma-separated joint angles [rad] for "
+            f"{setup.name} ({setup.joint_names[0]} .. {setup.joint_names[-1]}), got {value.size}"
+        )
+
+
 def _scenario(args: argparse.Namespace, setup: RobotSetup) -> Scenario:
+    _check_joint_option(args.start, "--start", setup)
+    _check_joint_option(args.goal, "--goal", setup)
     return Scenario.from_setup(
         setup, args.start, args.goal, goal_noise_px=args.goal_noise, noise_px=args.noise,
         seed=args.seed,
     )
 
 
+def _limit_action(law: str) -> str:
+    if law == Law.QP.value:
+        return "the qp law relaxes its bounds so that it moves back toward the limits"
+    return f"the {law} law clips the joint velocities so that it can only move back toward the limits"
+
+
+def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Sequence[str],
+                              given: bool = True) -> None:
+    """One warning line per joint of the start outside its limits, saying what the laws do.
+
+    Args:
+        given: The start came from ``--start`` (else from the robot file).
+    """
+    where = "--start" if given else f"start of {setup.name}"
+    action = (_limit_action(laws[0]) if len(laws) == 1 else
+              "every closed-form law clips the joint velocities so that it can only move back "
+              "toward the limits")
+    for v in limit_violations(setup, scenario.q_start):
+        warn(f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
+             f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}")
+
+
+def run_header(setup: RobotSetup, scenario: Scenario, law: str, steps: int, dt: float,
+               gain: float, jacobian: str) -> str:
+    """The line printed before a run: robot, law, rig, noise, steps."""
+    rig = setup.rig
+    baseline = float(np.linalg.norm(rig.left.center - rig.right.center))
+    return (
+        f"robot {setup.name}, law {law}, rig: 2 cameras {rig.left.width}x{rig.left.height} px, "
+        f"baseline {baseline:.3g} m; goal noise {scenario.goal_noise_px:g} px, measurement "
+        f"noise {scenario.noise_px:g} px; {steps} steps of {dt:g} s, gain {gain:g} 1/s, "
+        f"Jacobian {jacobian}"
+    )
+
+
+@contextlib.contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Python warnings (e.g. the QP law's) as one line each on stderr, each message once."""
+    seen: set[str] = set()
+
+    def show(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> None:
+        text = str(message)
+        if text not in seen:
+            seen.add(text)
+            warn(text)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        # Said once before the run by warn_start_outside_limits.
+        warnings.filterwarnings("ignore", message=r"QP law: joints .* outside their position limits")
+        warnings.showwarning = show  # type: ignore[assignment]
+        yield
+
+
+# -- run ------------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace) -> int:
     """``constrained-servo run``."""
+    if args.json is not None:
+        check_output_file(args.json, "--json")
+    if args.html is not None:
+        check_output_file(args.html, "--html")
+    for line in ignored_options(args, args.parser):
+        warn(line)
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     controller = make_controller(
         setup, args.law, args.gain, args.dt, args.jacobian, args.posture_gain, qp_options(args),
         accelerate=args.accelerate,
     )
-    on_step = None
+    print(run_header(setup, scenario, args.law, args.steps, controller.dt, controller.gain,
+                     args.jacobian))
+    warn_start_outside_limits(setup, scenario, [args.law], args.start is not None)
     viewer = None
+    on_step = None
     if args.meshcat:
         from .viz import LiveViewer
 
-        viewer = LiveViewer(setup, scenario, zmq_url=args.meshcat_url, dt=args.dt)
-        print(f"meshcat: {viewer.url}")
+        viewer = LiveViewer(setup, scenario, zmq_url=args.meshcat_url, dt=controller.dt)
+        print(f"meshcat: {viewer.url}", flush=True)
         on_step = viewer.on_step
     try:
         trace = simulate(scenario, controller, args.steps, on_step=on_step)
         if viewer is not None:
             viewer.finish()
+        print(format_table({args.law: trace}))
+        if args.json is not None:
+            trace.write_json(args.json)
+            print(f"trace written to {args.json}")
+        if args.html is not None:
+            from .viz import write_replay_html
+
+            write_replay_html(setup, {args.law: trace}, args.html)
+            print(f"replay written to {args.html}")
+        if viewer is not None and not args.no_wait:
+            sys.stdout.flush()
             viewer.hold()
     finally:
         if viewer is not None:
             viewer.close()
-    print(_table({args.law: trace}))
-    if args.json is not None:
-        trace.write_json(args.json)
-        print(f"trace written to {args.json}")
-    if args.html is not None:
-        from .viz import write_replay_html
-
-        write_replay_html(setup, {args.law: trace}, args.html)
-        print(f"replay written to {args.html}")
     return 0
 
 
 def comparison_rows(traces: dict[str, Trace]) -> list[dict[str, Any]]:
-    """One row of comparison measures per law."""
+    """One row of comparison measures per law (columns explained by :data:`TABLE_LEGEND`)."""
     rows = []
     for name, tr in traces.items():
         rows.append({
             "law": name,
             "iterations": tr.iterations_to_converge,
-            "converged": tr.converged,
+            "settled": tr.settled,
+            "reached": tr.reached,
             "final 3D error [mm]": 1e3 * tr.final_error_3d_m,
             "final pixel error [px]": tr.final_error_px,
             "path straightness": tr.path_straightness,
@@ -176,7 +489,8 @@ def comparison_rows(traces: dict[str, Trace]) -> list[dict[str, Any]]:
     return rows
 
 
-def _table(traces: dict[str, Trace]) -> str:
+def markdown_table(traces: dict[str, Trace]) -> str:
+    """The comparison table as Markdown (no legend)."""
     rows = comparison_rows(traces)
     head = list(rows[0])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -186,73 +500,96 @@ def _table(traces: dict[str, Trace]) -> str:
     return "\n".join(lines)
 
 
+def format_table(traces: dict[str, Trace]) -> str:
+    """The comparison table followed by its column legend."""
+    return markdown_table(traces) + "\n\n" + TABLE_LEGEND
+
+
+# -- demo -----------------------------------------------------------------------------
 def cmd_demo(args: argparse.Namespace) -> int:
-    """``constrained-servo demo``: every closed-form law (and the QP law) on one scenario."""
+    """``constrained-servo demo``: every closed-form law on one scenario."""
+    out: Path = check_output_dir(args.out, "--out")
     from .plots import plot_all
 
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     laws = [law.value for law in CLOSED_FORM_LAWS]
-    traces: dict[str, Trace] = {}
-    for law in laws:
-        controller = make_controller(
-            setup, law, args.gain, args.dt, args.jacobian, args.posture_gain,
-            accelerate=args.accelerate,
-        )
-        traces[law] = simulate(scenario, controller, args.steps)
-    table = _table(traces)
-    print(f"robot {setup.name}: goal noise {scenario.goal_noise_px} px, "
-          f"measurement noise {scenario.noise_px} px, {args.steps} steps of {traces[laws[0]].dt} s\n")
-    print(table)
-    out: Path = args.out
-    figures = plot_all(traces, setup.rig, out)
-    (out / "comparison.md").write_text(table + "\n")
+    controllers = {law: make_controller(setup, law, args.gain, args.dt, args.jacobian,
+                                        args.posture_gain, accelerate=args.accelerate)
+                   for law in laws}
+    first = controllers[laws[0]]
+    print(run_header(setup, scenario, ", ".join(laws), args.steps, first.dt, first.gain,
+                     args.jacobian) + "\n")
+    warn_start_outside_limits(setup, scenario, laws, args.start is not None)
+    traces = {law: simulate(scenario, c, args.steps, record_measured=True)
+              for law, c in controllers.items()}
+    print(format_table(traces))
+    out.mkdir(parents=True, exist_ok=True)
+    written = list(plot_all(traces, setup.rig, out))
+    comparison = out / "comparison.md"
+    comparison.write_text(markdown_table(traces) + "\n\n" + TABLE_LEGEND + "\n")
+    written.append(comparison)
     for law, tr in traces.items():
-        tr.write_json(out / f"trace_{law}.json")
+        path = out / f"trace_{law}.json"
+        tr.write_json(path)
+        written.append(path)
     if not args.no_html:
         try:
             from .viz import write_replay_html
-        except ImportError:
-            pass
+        except ImportError as e:
+            warn(f"no replay written: {e}")
         else:
-            html = write_replay_html(setup, traces, out / "replay.html")
-            figures = [*figures, html]
+            written.append(write_replay_html(setup, traces, out / "replay.html"))
     print(f"\noutput folder: {out.resolve()}")
-    for f in figures:
-        print(f"  {f}")
+    for f in written:
+        print(f"  {f.name}")
     return 0
 
 
+# -- screenshot -----------------------------------------------------------------------
 def cmd_screenshot(args: argparse.Namespace) -> int:
     """``constrained-servo screenshot HTML PNG``: the replay rendered by headless Chromium."""
+    check_output_file(args.png, "PNG")
+    if not args.html.is_file():
+        raise InvalidInputError(f"HTML: no such file: {args.html}")
+    if args.at != "end":
+        try:
+            at: str | float = float(args.at)
+        except ValueError as e:
+            raise InvalidInputError(f"--at: expected a time [s] or 'end', got {args.at!r}") from e
+    else:
+        at = "end"
     from .viz import screenshot_html
 
-    at = args.at if args.at == "end" else float(args.at)
     png = screenshot_html(args.html, args.png, width=args.width, height=args.height, at=at)
     print(f"screenshot written to {png}")
     return 0
 
 
+# -- study ----------------------------------------------------------------------------
 def cmd_study(args: argparse.Namespace) -> int:
     """``constrained-servo study NAME ...``: forwards to the study's own parser."""
-    from .studies import run_study
+    from .studies import STUDIES, run_study
 
+    if args.name is None:
+        args.parser.error(f"a study NAME is required; valid choices: {', '.join(STUDIES)}")
     return run_study(args.name, args.args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``constrained-servo`` console script."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
     try:
-        if args.command == "run":
-            return cmd_run(args)
-        if args.command == "demo":
-            return cmd_demo(args)
-        if args.command == "screenshot":
-            return cmd_screenshot(args)
-        return cmd_study(args)
-    except (ConstrainedServoError, InvalidInputError, ValueError) as e:
-        print(f"constrained-servo: error: {e}", file=sys.stderr)
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version (0) and usage errors (2): a status, not an exit
+        return e.code if isinstance(e.code, int) else 2
+    try:
+        with _one_line_warnings():
+            return int(args.func(args))
+    except SystemExit as e:  # a usage error raised by a subcommand's parser
+        return e.code if isinstance(e.code, int) else 2
+    except (ConstrainedServoError, ValueError, OSError) as e:
+        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
 

@@ -73,3 +73,9 @@ class SolverError(ConstrainedServoError, RuntimeError):
 
 class InfeasibleProblemError(SolverError):
     """The QP has no feasible point."""
+
+
+class OutputPathError(InvalidInputError):
+    """An output path cannot be written: a folder where a file is expected, a file where a
+    folder is expected, a parent that cannot be created, no permission, or a non-empty
+    folder that would be overwritten."""

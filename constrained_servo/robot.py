@@ -7,6 +7,7 @@ URDFs and meshes under its install prefix, with no Python module), found through
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -123,22 +124,56 @@ class RobotSetup:
 
 
 def _vector(raw: dict[str, Any], key: str, n: int, where: str) -> FloatArray:
+    """``raw[key]`` as a vector of length n; ``where`` ("file: table") prefixes errors once."""
     if key not in raw:
         raise RobotConfigError(f"{where}: missing key {key!r}")
     try:
         return as_array(raw[key], f"{where}.{key}", (n,))
     except ValueError as e:
-        raise RobotConfigError(f"{where}.{key}: {e}") from e
+        raise RobotConfigError(str(e)) from e
+
+
+def _number(raw: dict[str, Any], key: str, default: float, where: str) -> float:
+    """``raw[key]`` (or ``default``) as a float, or an error naming the file and key."""
+    v = raw.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise RobotConfigError(f"{where}.{key}: expected a number, got {v!r}")
+    return float(v)
 
 
 def _camera(raw: dict[str, Any], where: str) -> Camera:
-    width, height = int(raw.get("width", 640)), int(raw.get("height", 480))
-    pose = look_at(raw["eye"], raw["target"], raw.get("up", (0.0, 0.0, 1.0)))
-    if "K" in raw:
-        return Camera(np.asarray(raw["K"], float), pose, width, height)
-    if "fov_deg" in raw:
-        return Camera.from_fov(float(raw["fov_deg"]), width, height, pose)
+    for key in ("eye", "target"):
+        if key not in raw:
+            raise RobotConfigError(f"{where}: missing key {key!r}")
+    width = int(_number(raw, "width", 640, where))
+    height = int(_number(raw, "height", 480, where))
+    try:
+        pose = look_at(raw["eye"], raw["target"], raw.get("up", (0.0, 0.0, 1.0)))
+        if "K" in raw:
+            return Camera(np.asarray(raw["K"], float), pose, width, height)
+        if "fov_deg" in raw:
+            return Camera.from_fov(_number(raw, "fov_deg", 0.0, where), width, height, pose)
+    except (ValueError, TypeError) as e:
+        if isinstance(e, RobotConfigError):
+            raise
+        raise RobotConfigError(f"{where}: {' '.join(str(e).split())}") from e
     raise RobotConfigError(f"{where}: give either 'K' or 'fov_deg'")
+
+
+#: At most this many frame names are listed when a tool frame is unknown.
+MAX_LISTED_FRAMES = 10
+
+
+def _unknown_frame(path: Path, name: str, model: pin.Model) -> RobotConfigError:
+    """A short error for an unknown tool frame: close matches, else a few frame names."""
+    frames = [f.name for f in model.frames]
+    close = difflib.get_close_matches(name, frames, n=3, cutoff=0.6)
+    if close:
+        hint = "did you mean " + " or ".join(repr(c) for c in close) + "?"
+    else:
+        shown = [f for f in frames if f != "universe"][-MAX_LISTED_FRAMES:]
+        hint = f"{len(frames)} frames, the last ones: {', '.join(shown)}"
+    return RobotConfigError(f"{path}: model.tool_frame: unknown tool frame {name!r}; {hint}")
 
 
 def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
@@ -171,11 +206,11 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         )
         tool_frame = raw["model"]["tool_frame"]
         if not model.existFrame(tool_frame):
-            raise RobotConfigError(
-                f"{path}: unknown tool frame {tool_frame!r}; frames: "
-                + ", ".join(f.name for f in model.frames)
-            )
-        points = as_array(raw["points"]["tool"], f"{path}: points.tool", (None, 3))
+            raise _unknown_frame(path, tool_frame, model)
+        try:
+            points = as_array(raw["points"]["tool"], f"{path}: points.tool", (None, 3))
+        except ValueError as e:
+            raise RobotConfigError(str(e)) from e
         cfg = raw["configurations"]
         q_start = _vector(cfg, "start", model.nq, f"{path}: configurations")
         q_goal = _vector(cfg, "goal", model.nq, f"{path}: configurations")
@@ -183,8 +218,13 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
             0.5 * (model.lowerPositionLimit + model.upperPositionLimit)
         )
         cams = raw["cameras"]
-        rig = StereoRig(_camera(cams["left"], "cameras.left"), _camera(cams["right"], "cameras.right"))
+        rig = StereoRig(_camera(cams["left"], f"{path}: cameras.left"),
+                        _camera(cams["right"], f"{path}: cameras.right"))
         control = raw.get("control", {})
+        where = f"{path}: control"
+        gain = _number(control, "gain", 1.0, where)
+        dt = _number(control, "dt", 0.01, where)
+        damping = _number(control, "damping", 1e-3, where)
     except KeyError as e:
         raise RobotConfigError(f"{path}: missing key {e}") from e
     return RobotSetup(
@@ -198,9 +238,9 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         q_goal=q_goal,
         q_rest=q_rest,
         rig=rig,
-        gain=float(control.get("gain", 1.0)),
-        dt=float(control.get("dt", 0.01)),
-        damping=float(control.get("damping", 1e-3)),
+        gain=gain,
+        dt=dt,
+        damping=damping,
         locked_joints=locked,
         raw=raw,
     )

@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,6 +29,10 @@ StepCallback = Callable[[int, FloatArray, ControlOutput], None]
 
 #: Net speed of the control points [m/s] over the last tenth of a run below which it has settled.
 CONVERGED_SPEED = 1e-3
+#: A run has *reached* its goal when its final mean 3-D point error is at most this [m] ...
+REACHED_3D_M = 5e-3
+#: ... and its final RMS image error to the (possibly noisy) goal at most this [px].
+REACHED_PX = 2.0
 
 
 @dataclass
@@ -64,12 +68,12 @@ class Trace:
         return rms_pixel_error(self.features[-1] - self.goal_features)
 
     @property
-    def converged(self) -> bool:
+    def settled(self) -> bool:
         """Whether the run has settled: the points' net speed over the last tenth of the
         run is below :data:`CONVERGED_SPEED` (net, so measurement jitter does not count).
 
-        Settled is not "at the goal": an arm stopped by a joint limit has settled too;
-        :attr:`final_error_3d_m` and ``extra["at_limit"]`` tell the two apart."""
+        Settled is not "at the goal": an arm stopped by a joint limit, or a monocular law
+        resting 2 cm from the goal, has settled too; :attr:`reached` says whether it is there."""
         n = len(self.points_world) - 1
         if n < 1:
             return False
@@ -78,8 +82,21 @@ class Trace:
         return bool(moved / (w * self.dt) < CONVERGED_SPEED)
 
     @property
+    def converged(self) -> bool:
+        """Same as :attr:`settled` (the older name, kept for existing readers of the trace)."""
+        return self.settled
+
+    @property
+    def reached(self) -> bool:
+        """Whether the run ended at its goal: :attr:`final_error_3d_m` <= :data:`REACHED_3D_M`
+        (5 mm) and :attr:`final_error_px` <= :data:`REACHED_PX` (2 px)."""
+        return bool(self.final_error_3d_m <= REACHED_3D_M and self.final_error_px <= REACHED_PX)
+
+    @property
     def iterations_to_converge(self) -> int:
-        """Steps until the tool stays within 1 % of its initial distance to the final pose."""
+        """Iterations: the control cycle after which every control point stays within 1 % of
+        its start-to-final distance of its *final* position (where the run settles, at the
+        goal or not); 0 if it never moved."""
         return settling_step(self.points_world.reshape(len(self.points_world), -1))
 
     @property
@@ -104,11 +121,15 @@ class Trace:
             "final_error_3d_m": self.final_error_3d_m,
             "final_error_px": self.final_error_px,
             "converged": self.converged,
+            "settled": self.settled,
+            "reached": self.reached,
+            "reached_tolerance": {"error_3d_m": REACHED_3D_M, "error_px": REACHED_PX},
             "iterations_to_converge": self.iterations_to_converge,
             "path_straightness": self.path_straightness,
             "joint_limits": {"lower": self.joint_lower.tolist(), "upper": self.joint_upper.tolist()},
         }
-        d.update(self.extra)
+        d.update({k: [np.asarray(v).tolist() if isinstance(v, np.ndarray) else v for v in vals]
+                  for k, vals in self.extra.items()})
         return d
 
     def write_json(self, path: str | Path) -> None:
@@ -154,6 +175,31 @@ class Scenario:
             if not np.isfinite(v) or v < 0:
                 raise InvalidInputError(f"{name} [px] must be finite and >= 0, got {v}")
         return cls(setup, qs, qg, float(goal_noise_px), float(noise_px), int(seed), true_rig)
+
+
+class LimitViolation(NamedTuple):
+    """A joint outside its position limits."""
+
+    index: int
+    """Joint index in q."""
+    name: str
+    """Joint name."""
+    value: float
+    """Its angle [rad]."""
+    lower: float
+    """Lower limit [rad]."""
+    upper: float
+    """Upper limit [rad]."""
+
+
+def limit_violations(setup: RobotSetup, q: ArrayLike) -> list[LimitViolation]:
+    """The joints of ``q`` [rad] outside the model's position limits."""
+    qa = np.asarray(q, dtype=np.float64)
+    lo, hi = setup.model.lowerPositionLimit, setup.model.upperPositionLimit
+    names = setup.joint_names
+    return [LimitViolation(int(i), names[i] if i < len(names) else str(i), float(qa[i]),
+                           float(lo[i]), float(hi[i]))
+            for i in np.flatnonzero((qa < lo) | (qa > hi))]
 
 
 GoalTransform = Callable[[FloatArray], FloatArray]

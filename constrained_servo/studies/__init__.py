@@ -6,7 +6,10 @@ Each study is a module with ``main(argv) -> int``; run it as
 
 from __future__ import annotations
 
+import ast
 import importlib
+import importlib.util
+import re
 from collections.abc import Sequence
 
 from ..exceptions import UnknownNameError
@@ -23,6 +26,22 @@ STUDIES: dict[str, str] = {
 def study_names() -> list[str]:
     """Names of the available studies."""
     return list(STUDIES)
+
+
+def study_summaries() -> dict[str, str]:
+    """Study name -> the one-line description of its module (read without importing it)."""
+    out: dict[str, str] = {}
+    for name, module in STUDIES.items():
+        spec = importlib.util.find_spec(f"{__name__}.{module}")
+        doc = ""
+        if spec is not None and spec.origin:
+            with open(spec.origin, encoding="utf-8") as f:
+                doc = ast.get_docstring(ast.parse(f.read())) or ""
+        line = doc.strip().splitlines()[0] if doc.strip() else ""
+        # "Study ``name`` (paper, 5.2): what it does." -> "what it does. (paper, 5.2)"
+        m = re.match(r"Study ``[^`]+``\s*(\([^)]*\))?\s*:\s*(.*)", line)
+        out[name] = (m.group(2).rstrip(".") + (f" {m.group(1)}" if m.group(1) else "")) if m else line
+    return out
 
 
 def run_study(name: str | None, argv: Sequence[str] | None = None) -> int:
@@ -49,4 +68,4 @@ def run_study(name: str | None, argv: Sequence[str] | None = None) -> int:
     return int(mod.main(list(argv or [])))
 
 
-__all__ = ["STUDIES", "run_study", "study_names"]
+__all__ = ["STUDIES", "run_study", "study_names", "study_summaries"]

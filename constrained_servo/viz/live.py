@@ -207,8 +207,11 @@ class LiveViewer:
         self.vis.set_animation(anim, play=False, repetitions=1)
         self.scene.set_transforms(self._transforms(len(self.q) - 1))
 
-    def hold(self, prompt: str = "meshcat: press Enter to stop the viewer ") -> None:
-        """Keep a private server up until Enter is pressed (interactive terminals only)."""
+    def hold(self, prompt: str = "meshcat: press Enter to stop the viewer\n") -> None:
+        """Keep a private server up until Enter is pressed (interactive terminals only).
+
+        The command line prints its results before calling this, and skips it with
+        ``--no-wait``."""
         if self.owns_server and not self._closed and sys.stdin is not None and sys.stdin.isatty():
             with contextlib.suppress(EOFError, KeyboardInterrupt):
                 input(prompt)
