@@ -399,7 +399,8 @@ def run_header(setup: RobotSetup, scenario: Scenario, law: str, steps: int, dt: 
     rig = setup.rig
     baseline = float(np.linalg.norm(rig.left.center - rig.right.center))
     return (
-        f"robot {setup.name}, law {law}, rig: 2 cameras {rig.left.width}x{rig.left.height} px, "
+        f"robot {setup.name}; {'laws' if ',' in law else 'law'} {law}; rig: 2 cameras "
+        f"{rig.left.width}x{rig.left.height} px, "
         f"baseline {baseline:.3g} m; goal noise {scenario.goal_noise_px:g} px, measurement "
         f"noise {scenario.noise_px:g} px; {steps} steps of {dt:g} s, gain {gain:g} 1/s, "
         f"Jacobian {jacobian}"
@@ -525,7 +526,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
               for law, c in controllers.items()}
     print(format_table(traces))
     out.mkdir(parents=True, exist_ok=True)
-    written = list(plot_all(traces, setup.rig, out))
+    written = list(plot_all(traces, setup.rig, out, setup.joint_names))
     comparison = out / "comparison.md"
     comparison.write_text(markdown_table(traces) + "\n\n" + TABLE_LEGEND + "\n")
     written.append(comparison)

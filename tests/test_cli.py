@@ -55,8 +55,15 @@ def test_demo_prints_table_and_writes_plots(tmp_path, capsys):
     text = capsys.readouterr().out
     for law in ("left", "right", "stereo", "constrained"):
         assert f"| {law} |" in text
-    for name in ("image_trajectories", "tool_paths", "screws", "errors"):
+    for name in ("image_trajectories", "tool_paths", "screws", "errors", "epipolar_residual",
+                 "joints"):
         assert (out / f"{name}.png").stat().st_size > 10_000
+    listed = text.split("output folder:")[1]
+    written = sorted(p.name for p in out.iterdir())
+    assert {"comparison.md", "trace_left.json", "trace_constrained.json"} <= set(written)
+    for name in written:  # the demo lists everything it wrote
+        assert f"  {name}\n" in listed, name
+    assert "reached" in (out / "comparison.md").read_text()
 
 
 # -- help, version, studies -------------------------------------------------------------
@@ -225,7 +232,7 @@ def test_options_of_another_law_are_warned_about(capsys):
 def test_run_prints_a_header(capsys):
     assert main(["run", "--law", "stereo", "--steps", "3", "--noise", "0.5"]) == 0
     head = capsys.readouterr().out.splitlines()[0]
-    for word in ("robot panda", "law stereo", "rig", "baseline", "measurement noise 0.5 px",
+    for word in ("robot panda;", "law stereo;", "rig", "baseline", "measurement noise 0.5 px",
                  "3 steps of 0.02 s"):
         assert word in head, (word, head)
 
