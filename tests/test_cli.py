@@ -325,3 +325,51 @@ def test_live_viewer_prompt_ends_with_a_newline():
     from constrained_servo.viz import LiveViewer
 
     assert inspect.signature(LiveViewer.hold).parameters["prompt"].default.endswith("\n")
+
+
+# -- study output folders --------------------------------------------------------------
+def test_study_default_folders_are_shared_by_script_and_cli():
+    import importlib
+    from pathlib import Path
+
+    from constrained_servo.studies import STUDIES
+
+    for name, module in STUDIES.items():
+        parser = importlib.import_module(f"constrained_servo.studies.{module}").build_parser()
+        assert parser.get_default("out") == Path("study_output") / module, name
+
+
+def test_study_refuses_a_non_empty_folder_without_force(tmp_path, capsys, monkeypatch):
+    import constrained_servo.studies.smoothness as smoothness
+
+    def boom(*a, **k):
+        raise AssertionError("the study started before checking --out")
+
+    monkeypatch.setattr(smoothness, "generate_rigs", boom)
+    out = tmp_path / "previous"
+    out.mkdir()
+    (out / "report.md").write_text("an earlier run")
+    assert main(["study", "smoothness", "--out", str(out)]) == 2
+    assert "--force" in _one_line_error(capsys, "--out")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    assert main(["study", "smoothness", "--out", str(a_file)]) == 2
+    _one_line_error(capsys, "--out")
+    with pytest.raises(AssertionError, match="before checking"):  # --force lets it start
+        main(["study", "smoothness", "--out", str(out), "--force"])
+
+
+def test_study_script_form_errors_are_one_line(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "previous"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    r = subprocess.run([sys.executable, str(root / "studies" / "smoothness.py"), "--out", str(out)],
+                       capture_output=True, text=True, cwd=tmp_path,
+                       env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "--force" in r.stderr, r.stderr

@@ -25,6 +25,7 @@ from . import figures
 from .common import (
     Stopwatch,
     add_common_arguments,
+    default_out,
     common_options,
     parse,
     robot,
@@ -111,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Options of the study."""
     p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, "study_output/closed_form_vs_qp", 10)
+    add_common_arguments(p, str(default_out(NAME)), 10)
     p.add_argument("--backend", default="osqp", help="QP backend (default osqp)")
     p.add_argument("--steps", type=int, default=300, help="max control cycles (default 300)")
     p.add_argument("--joint", type=int, default=7,

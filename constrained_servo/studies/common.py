@@ -5,14 +5,17 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .._paths import check_output_dir
+from ..exceptions import ConstrainedServoError
 from ..robot import RobotSetup, load_robot
 from .parallel import TrialRunner
 
@@ -35,10 +38,22 @@ class CommonOptions:
     robot: str
 
 
-def add_common_arguments(p: argparse.ArgumentParser, default_out: str, positions: int) -> None:
-    """``--out --seed --positions --scheduler --workers --no-progress --robot``."""
-    p.add_argument("--out", type=Path, default=Path(default_out),
-                   help=f"output folder (default {default_out})")
+#: Parent of every study's default output folder, ``study_output/<module name>``.
+OUTPUT_ROOT = Path("study_output")
+
+
+def default_out(name: str) -> Path:
+    """The default output folder of study ``name`` (``mono-vs-stereo`` or ``mono_vs_stereo``),
+    the same for ``python studies/NAME.py`` and ``constrained-servo study NAME``."""
+    return OUTPUT_ROOT / name.replace("-", "_")
+
+
+def add_common_arguments(p: argparse.ArgumentParser, default_folder: str, positions: int) -> None:
+    """``--out --force --seed --positions --scheduler --workers --no-progress --robot``."""
+    p.add_argument("--out", type=Path, default=Path(default_folder),
+                   help=f"output folder (default {default_folder}); a non-empty one needs --force")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite the files of a non-empty --out folder")
     p.add_argument("--seed", type=int, default=0, help="random seed of rigs and noise (default 0)")
     p.add_argument("--positions", type=int, default=positions,
                    help=f"number of rig positions (default {positions})")
@@ -52,7 +67,13 @@ def add_common_arguments(p: argparse.ArgumentParser, default_out: str, positions
 
 
 def common_options(args: argparse.Namespace) -> CommonOptions:
-    """The :class:`CommonOptions` of parsed arguments."""
+    """The :class:`CommonOptions` of parsed arguments; checks ``--out`` before any work.
+
+    Raises:
+        OutputPathError: ``--out`` is a file, cannot be created, or is a non-empty folder
+            without ``--force``.
+    """
+    check_output_dir(args.out, "--out", force=args.force)
     return CommonOptions(args.out, args.seed, args.positions, args.scheduler, args.workers,
                          not args.no_progress, args.robot)
 
@@ -110,3 +131,13 @@ class Stopwatch:
 def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
     """Parse ``argv`` (None: sys.argv)."""
     return parser.parse_args(None if argv is None else list(argv))
+
+
+def script_main(main: Callable[[Sequence[str]], int], argv: Sequence[str]) -> int:
+    """Run a study's ``main`` as ``python studies/NAME.py`` does: a project error is one
+    line on stderr and exit status 2, as with ``constrained-servo study NAME``."""
+    try:
+        return int(main(list(argv)))
+    except ConstrainedServoError as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2

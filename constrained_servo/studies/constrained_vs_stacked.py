@@ -27,6 +27,7 @@ from . import figures
 from .common import (
     Stopwatch,
     add_common_arguments,
+    default_out,
     common_options,
     parse,
     robot,
@@ -153,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Options of the study."""
     p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, "study_output/constrained_vs_stacked", 99)
+    add_common_arguments(p, str(default_out(NAME)), 99)
     p.add_argument("--noise", type=float, default=0.05,
                    help="measurement noise on s [px] (default 0.05)")
     p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -52,22 +53,69 @@ def error_histograms(samples: Mapping[str, NDArray[np.float64]],
 
 
 def residual_densities(panels: Mapping[str, NDArray[np.float64]], title: str) -> plt.Figure:
-    """Gaussian-KDE densities of image residuals (du, dv) [px], one panel per sample (Figure 5)."""
+    """Gaussian-KDE densities of image residuals (du, dv) [px], one panel per sample (Figure 5).
+
+    Every panel has the same axis limits and colour scale (densities [1/px^2]), the density
+    fills the whole panel (levels start at 0) and the samples are drawn on top."""
     n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(3.5 * n, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(3.3 * n + 1.0, 3.9), squeeze=False,
+                             sharex=True, sharey=True, layout="constrained")
     lim = max(float(np.percentile(np.abs(v), 99.5)) for v in panels.values()) * 1.1
+    g = np.linspace(-lim, lim, 120)
+    X, Y = np.meshgrid(g, g)
+    dens = {name: stats.gaussian_kde(r.T)(np.vstack([X.ravel(), Y.ravel()])).reshape(X.shape)
+            for name, r in panels.items()}
+    top = max(float(d.max()) for d in dens.values())
+    levels = np.linspace(0.0, top, 13)
+    cs = None
     for ax, (name, r) in zip(axes[0], panels.items()):
-        g = np.linspace(-lim, lim, 80)
-        X, Y = np.meshgrid(g, g)
-        kde = stats.gaussian_kde(r.T)
-        ax.contourf(X, Y, kde(np.vstack([X.ravel(), Y.ravel()])).reshape(X.shape), levels=12,
-                    cmap="viridis")
+        cs = ax.contourf(X, Y, dens[name], levels=levels, cmap="viridis", extend="max")
         ax.plot(r[:, 0], r[:, 1], ".", color="w", ms=1.5, alpha=0.5)
         rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
         ax.set_title(f"{name}\nRMS {rms:.2f} px, n={len(r)}", fontsize=9)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
         ax.set_aspect("equal")
         ax.set_xlabel("du [px]")
     axes[0, 0].set_ylabel("dv [px]")
+    if cs is not None:
+        fig.colorbar(cs, ax=axes[0, :].tolist(), shrink=0.8, label="density [1/px$^2$]")
+    fig.suptitle(title)
+    return fig
+
+
+def image_paths_per_law(traces: Mapping[str, Any], rig: Any, title: str) -> plt.Figure:
+    """Image paths of the control points, one column per law, one row per image (Figure 4).
+
+    Each panel is zoomed on the paths (same limits along a row) and names the mean
+    straightness S (chord / length) of the paths in that image; o start, x goal."""
+    from ..metrics import image_straightness
+
+    laws = list(traces)
+    fig, axes = plt.subplots(2, len(laws), figsize=(3.6 * len(laws), 6.4), squeeze=False,
+                             layout="constrained")
+    for c, cam_name in enumerate(("left", "right")):
+        tracks = {k: t.features.reshape(len(t.features), -1, 2, 2)[:, :, c, :] for k, t in traces.items()}
+        goals = {k: t.goal_features.reshape(-1, 2, 2)[:, c, :] for k, t in traces.items()}
+        pts = np.vstack([np.vstack([v.reshape(-1, 2), goals[k]]) for k, v in tracks.items()])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        pad = 0.08 * float(np.max(hi - lo))
+        for j, law in enumerate(laws):
+            ax = axes[c, j]
+            f = tracks[law]
+            for i in range(f.shape[1]):
+                ax.plot(f[:, i, 0], f[:, i, 1], color=COLORS[i % len(COLORS)], lw=1.3)
+            ax.plot(f[0, :, 0], f[0, :, 1], "o", color="0.3", ms=4)
+            ax.plot(goals[law][:, 0], goals[law][:, 1], "x", color="k", ms=7, mew=1.4)
+            S = float(image_straightness(traces[law].features)[:, c].mean())
+            ax.set_title(f"{law} law, {cam_name} image\nS = {S:.4f}", fontsize=9)
+            ax.set_xlim(lo[0] - pad, hi[0] + pad)
+            ax.set_ylim(hi[1] + pad, lo[1] - pad)
+            ax.set_aspect("equal")
+            ax.set_xlabel("u [px]", fontsize=8)
+            if j == 0:
+                ax.set_ylabel("v [px]", fontsize=8)
+            ax.tick_params(labelsize=7)
     fig.suptitle(title)
     return fig
 

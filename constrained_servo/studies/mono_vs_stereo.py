@@ -25,6 +25,7 @@ from . import figures
 from .common import (
     Stopwatch,
     add_common_arguments,
+    default_out,
     common_options,
     parse,
     robot,
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Options of the study."""
     p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, "study_output/mono_vs_stereo", 99)
+    add_common_arguments(p, str(default_out(NAME)), 99)
     p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,
                    help=f"Gaussian error on s* [px] (default {DEFAULT_GOAL_NOISE})")
     p.add_argument("--distance", type=float, default=DEFAULT_GEOMETRY.distance_m,

@@ -58,8 +58,9 @@ class Report:
     def figure(self, fig: plt.Figure, name: str, caption: str) -> Path:
         """Save ``fig`` as ``out/name`` (PNG), close it and link it with a caption."""
         path = self.out / name
-        fig.tight_layout()
-        fig.savefig(path, dpi=100)
+        if fig.get_layout_engine() is None:
+            fig.tight_layout()
+        fig.savefig(path, dpi=100, bbox_inches="tight")  # labels and suptitles never cut
         plt.close(fig)
         self.figures.append(path)
         self.parts.append(f"![{caption}]({name})\n\n*{caption}*")

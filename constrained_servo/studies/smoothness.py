@@ -24,7 +24,6 @@ from ..exceptions import ConstrainedServoError
 from ..kinematics import KinematicState
 from ..laws import AdaptiveGain
 from ..metrics import image_straightness
-from ..plots import plot_image_trajectories
 from ..pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..simulation import Trace
 from ..stereo import camera_rows
@@ -32,6 +31,7 @@ from . import figures
 from .common import (
     Stopwatch,
     add_common_arguments,
+    default_out,
     common_options,
     parse,
     robot,
@@ -42,7 +42,7 @@ from .common import (
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs
-from .trials import LawRun, TrialTask, run_trial
+from .trials import LawRun, TrialOutcome, TrialTask, run_trial
 
 NAME = "smoothness"
 LAWS = ("left", "right", "stereo")
@@ -51,6 +51,8 @@ FloatArray = NDArray[np.float64]
 FLIP_DEG = 20.0
 #: Suffix of the control runs (exact Jacobian from the kinematics, same noise).
 CONTROL = " (exact J)"
+#: Suffix of the Figure 4 runs (Jacobian at the goal, position 0).
+DESIRED = " (desired J)"
 
 
 class ScrewMeasures(NamedTuple):
@@ -163,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Options of the study."""
     p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, "study_output/smoothness", 30)
+    add_common_arguments(p, str(default_out(NAME)), 30)
     p.add_argument("--noise", type=float, default=0.5,
                    help="measurement noise on s [px] (default 0.5)")
     p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,
@@ -197,9 +199,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                                       goal_noise_px=args.goal_noise, noise_px=args.noise,
                                       steps=args.steps, stop_early=False), args.jump_fraction)
              for i, r in enumerate(rigs)]
+    # Figure 4: the same laws at position 0 with the Jacobian at the goal (the paper's
+    # classical setting), where a monocular law's image paths curve; noiseless measurements
+    # so that the straightness measures the shape, not the jitter.
+    desired_runs = tuple(LawRun(f"{law}{DESIRED}", law, jacobian="desired") for law in LAWS)
+    fig4_task = dataclasses.replace(tasks[0].trial, runs=desired_runs, keep_traces=True,
+                                    noise_px=0.0, record_measured=False)
     with runner(opts) as run:
         results = run.map(run_smoothness_trial, tasks, desc=f"{NAME}: positions")
         where = run.description
+    fig4 = run_trial(fig4_task)
     t_trials = clock.elapsed
     names = [r.name for r in runs]
     ok = [r for r in results if all(n in r.measures and n in r.flips for n in names)]
@@ -237,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "failures": {str(r.position): r.failures for r in results if r.failures},
         "executor": where,
     }
-    _report(out, summary, results, tasks, args)
+    _report(out, summary, results, tasks, args, fig4)
     summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
     write_json(out / "summary.json", summary)
     print(f"{NAME}: mean peaks left {laws['left']['mean_peaks']:.1f}, right "
@@ -247,7 +256,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutcome],
-            tasks: Sequence[SmoothnessTask], args: argparse.Namespace) -> None:
+            tasks: Sequence[SmoothnessTask], args: argparse.Namespace,
+            fig4: TrialOutcome | None = None) -> None:
     """Figures and report.md."""
     rep = Report(out, "Movement smoothness with a re-estimated Jacobian (paper, section 5.2.4)")
     laws = dict(summary["laws"])
@@ -286,11 +296,22 @@ def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutco
                                   "(Figure 8): left, right, stereo"),
                    "fig8_screws.png", "Figure 8: kinematic screws, re-estimated Jacobian")
         rig = tasks[example.position].trial.rig
-        tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
-              for law, t in example.traces.items()}
-        path = plot_image_trajectories(tr, rig, out / "fig4_image_trajectories_estimated.png")
-        rep.link(path, "Figure 4: image trajectories with the re-estimated Jacobian "
-                 "(S = mean image straightness)")
+        estimated = {law: t for law, t in example.traces.items() if law in LAWS}
+        rep.figure(figures.image_paths_per_law(
+            estimated, rig, f"image paths at rig position {example.position}, Jacobian "
+            "re-estimated from the images"),
+            "fig4_image_trajectories_estimated.png",
+            "Image paths with the re-estimated Jacobian (S = mean straightness in that image)")
+    if fig4 is not None and fig4.traces:
+        rig = tasks[fig4.position].trial.rig
+        desired = {k.replace(DESIRED, ""): t for k, t in fig4.traces.items()}
+        rep.figure(figures.image_paths_per_law(
+            desired, rig, f"image paths at rig position {fig4.position}, Jacobian at the goal, "
+            "noiseless measurements (Figure 4)"),
+            "fig4_image_trajectories_desired.png",
+            "Figure 4: image paths with the Jacobian at the goal (desired J), one column per "
+            "law; compare a monocular law in the other camera's image with stereo (S = mean "
+            "straightness in that image, 1 = straight)")
     rep.table(["law", "image straightness left", "image straightness right"],
               [[law, p["image_straightness_left"], p["image_straightness_right"]]
                for law, p in laws.items()], 5)
