@@ -40,3 +40,6 @@ def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
     assert len(laws["left"]["peaks"]) == 3
     assert (out / "fig8_screws.png").stat().st_size > 1000
     assert "(fig8_screws.png)" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    for fig in ("fig4_image_trajectories_desired.png", "fig4_image_trajectories_estimated.png"):
+        assert (out / fig).stat().st_size > 1000 and f"({fig})" in report
