@@ -16,7 +16,10 @@ from PIL import Image
 from constrained_servo.kinematics import KinematicState
 from constrained_servo.robot import load_robot
 from constrained_servo.simulation import Scenario, make_controller, simulate
+import re
+
 from constrained_servo.viz import find_chromium, screenshot_html, write_replay_html
+from constrained_servo.viz.browser import page_dom
 from constrained_servo.viz.geometry import view_pixels
 from constrained_servo.viz.replay import build_replay
 from constrained_servo.viz.scene import LAW_COLORS, VIEW_FOV_DEG
@@ -84,3 +87,23 @@ def test_replay_renders_in_headless_chromium(chromium, tmp_path):
         rgb = np.array([(c >> 16) & 255, (c >> 8) & 255, c & 255], float)
         near = np.linalg.norm(region - rgb, axis=2) < 60
         assert near.sum() >= 5, f"no {law} pixels around the control points"
+
+
+def test_time_readout_follows_the_animation_clock(chromium, tmp_path):
+    """The overlay shows the instant asked for in the URL, and changes between two instants."""
+    setup = load_robot("panda")
+    sc = Scenario.from_setup(setup)
+    steps = 150
+    traces = {"constrained": simulate(sc, make_controller(setup, "constrained"), steps)}
+    html = write_replay_html(setup, traces, tmp_path / "replay.html")
+    duration = steps * traces["constrained"].dt
+
+    def readout(at):
+        m = re.search(r'<div id="cs-time"[^>]*>([^<]*)</div>', page_dom(html, at=at))
+        assert m, "no time readout in the page"
+        return m.group(1)
+
+    early, late = readout(0.5), readout("end")
+    assert early != late
+    assert early == f"t = 0.50 s / {duration:.2f} s"
+    assert late == f"t = {duration:.2f} s / {duration:.2f} s"

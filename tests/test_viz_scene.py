@@ -184,8 +184,11 @@ def test_image_trajectories_reproject_to_the_features(setup, traces, replay):
     px = cam.project(geo.to_world(cam, segs)).pixels
     m = len(setup.points_tool)
     s = traces[law].features.reshape(len(traces[law].features), m, 2, 2)[:, :, 0]  # left camera
-    first_point = px.reshape(-1, 2, 2)[: len(s) - 1, 0]  # segment starts of point 0
+    # Segments in time order (step, point, end): the starts of point 0 are every m-th.
+    first_point = px.reshape(len(s) - 1, m, 2, 2)[:, 0, 0]
     np.testing.assert_allclose(first_point, s[:-1, 0], atol=1e-2)
+    ends = px.reshape(len(s) - 1, m, 2, 2)[:, :, 1]
+    np.testing.assert_allclose(ends, s[1:], atol=1e-2)
 
 
 def test_goal_markers_at_goal_positions(traces, replay):
@@ -230,3 +233,82 @@ def test_html_is_self_contained_with_a_legend(setup, traces, replay):
 def test_dae_meshes_are_optional(setup, traces):
     with pytest.raises(InvalidInputError):
         build_replay(setup, traces, meshes="ply")
+
+
+def test_tracks_segments_are_in_time_order():
+    t = np.arange(4 * 2 * 3, dtype=float).reshape(4, 2, 3)  # 4 steps, 2 points
+    segs = geo.tracks_segments(t)
+    assert segs.shape == (2 * 2 * 3, 3)
+    np.testing.assert_array_equal(segs[0], t[0, 0])
+    np.testing.assert_array_equal(segs[1], t[1, 0])
+    np.testing.assert_array_equal(segs[2], t[0, 1])
+    np.testing.assert_array_equal(segs[4], t[1, 0])  # step 1 starts after 2 m rows
+    with pytest.raises(InvalidInputError):
+        geo.tracks_segments(np.zeros((3, 3)))
+
+
+def test_floor_grid_and_world_axes(replay):
+    grid = _positions(replay.window, f"/meshcat/{ROOT}/world/floor")
+    np.testing.assert_allclose(grid[:, 2], 0.0)
+    xs = np.unique(np.round(grid[:, 0], 9))
+    assert np.allclose(np.diff(xs), 0.1) and xs.min() < 0.0 < xs.max()
+    for k, axis in enumerate("xyz"):
+        seg = _positions(replay.window, f"/meshcat/{ROOT}/world/axes/{axis}")
+        np.testing.assert_allclose(seg[0], 0.0)
+        assert seg[1][k] > 0 and np.count_nonzero(seg[1]) == 1
+
+
+def test_frusta_at_one_scale(setup, traces):
+    """Cameras with different focal lengths get image planes of the same width."""
+    import dataclasses
+
+    from constrained_servo import Camera, StereoRig
+
+    left = setup.rig.left
+    K = left.K.copy()
+    K[0, 0] *= 2.0
+    K[1, 1] *= 2.0
+    rig = StereoRig(left, Camera(K, setup.rig.right.world_T_camera, left.width, left.height))
+    other = dataclasses.replace(setup, rig=rig)
+    rp = build_replay(other, traces, image_depth=0.3, meshes=None)
+    widths = []
+    for name in ("left", "right"):
+        segs = _positions(rp.window, f"/meshcat/{camera_path(name)}/frustum")
+        corners = segs[1:8:2]
+        widths.append(np.linalg.norm(corners[1] - corners[0]))
+    assert widths[0] == pytest.approx(widths[1], rel=1e-6)
+
+
+def test_progressive_paths_cover_every_path(setup, traces, replay):
+    m = len(setup.points_tool)
+    spec = {p.path: p for p in replay.progressive}
+    for law, tr in traces.items():
+        n = len(tr.points_world)
+        tool = spec[f"/meshcat/{law_path(law)}/tool_path"]
+        assert (tool.base, tool.per_step, tool.total) == (1, 1, n)
+        assert _positions(replay.window, tool.path).shape[0] == tool.total
+        for path in (f"/meshcat/{law_path(law)}/point_paths",
+                     f"/meshcat/{image_law_path('left', law)}/trajectory"):
+            p = spec[path]
+            assert p.dt == tr.dt and p.per_step == 2 * m and p.base == 0
+            assert _positions(replay.window, path).shape[0] == p.total
+    assert replay.duration == pytest.approx((len(traces["constrained"].q) - 1) * 0.02)
+    page = scene_html(replay.window, "t", replay.legend,
+                      progressive=[p._asdict() for p in replay.progressive],
+                      duration=replay.duration)
+    assert 'id="cs-time"' in page and "setDrawRange" in page
+
+
+def test_default_view_frames_the_tool_workspace(setup, traces, replay):
+    """The view target is the centre of the tool's workspace, and the control points'
+    spread covers a good part of the view (not a few pixels)."""
+    pts = np.vstack([tr.points_world.reshape(-1, 3) for tr in traces.values()])
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    goal = next(iter(traces.values())).goal_points_world
+    centre = 0.5 * (np.minimum(pts.min(axis=0), goal.min(axis=0))
+                    + np.maximum(pts.max(axis=0), goal.max(axis=0)))
+    np.testing.assert_allclose(replay.target, centre, atol=1e-9)
+    px = geo.view_pixels(replay.eye, replay.target, pts, 1280, 800, VIEW_FOV_DEG)
+    assert np.all(np.isfinite(px))
+    extent = px.max(axis=0) - px.min(axis=0)
+    assert extent.max() > 80, extent

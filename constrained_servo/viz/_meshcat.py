@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import base64
 import html
+import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -143,18 +145,30 @@ class RecordingWindow:
         return
 
 
-def scene_html(window: RecordingWindow, title: str, overlay_html: str = "") -> str:
+def scene_html(
+    window: RecordingWindow,
+    title: str,
+    overlay_html: str = "",
+    progressive: Sequence[Mapping[str, Any]] = (),
+    duration: float | None = None,
+) -> str:
     """A self-contained HTML page replaying ``window``'s scene (no network access needed).
 
     Args:
         window: The recorded scene.
         title: Page title.
         overlay_html: HTML placed over the 3D view (e.g. a legend), bottom left.
+        progressive: Paths revealed as the animation clock advances: mappings with ``path``
+            (meshcat node), ``dt`` [s], ``base``, ``per_step`` and ``total`` (vertices), see
+            :class:`~constrained_servo.viz.replay.ProgressivePath`.
+        duration: Length of the animation [s]; with it, a time readout (``#cs-time``,
+            top left) follows the animation clock.
     """
     js = viewer_js_path().read_text(encoding="utf-8")
     payload = ",\n".join(
         '"' + base64.b64encode(m).decode("ascii") + '"' for m in window.messages()
     )
+    config = json.dumps({"progressive": [dict(p) for p in progressive], "duration": duration})
     # The commands are decoded synchronously (meshcat's own page uses fetch() of data: URLs,
     # which runs asynchronously and in arbitrary order).
     return f"""<!DOCTYPE html>
@@ -166,6 +180,9 @@ body {{ margin: 0; }}
 #cs-overlay {{ position: absolute; left: 8px; bottom: 8px; z-index: 10; pointer-events: none;
   font: 14px/1.35 sans-serif; color: #111; background: rgba(255,255,255,0.85);
   padding: 6px 10px; border-radius: 4px; }}
+#cs-time {{ position: absolute; left: 8px; top: 8px; z-index: 10; pointer-events: none;
+  font: bold 18px/1.3 monospace; color: #111; background: rgba(255,255,255,0.85);
+  padding: 4px 10px; border-radius: 4px; }}
 #cs-overlay .sw {{ display: inline-block; width: 14px; height: 14px; margin-right: 6px;
   vertical-align: -2px; border: 1px solid #333; }}
 </style>
@@ -173,6 +190,7 @@ body {{ margin: 0; }}
 <body>
 <div id="meshcat-pane"></div>
 <div id="cs-overlay">{overlay_html}</div>
+<div id="cs-time"{'' if duration is not None else ' hidden'}></div>
 <script>
 {js}
 </script>
@@ -195,6 +213,36 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
     a.pause();
     a.seek(m[1] === "end" ? a.duration : parseFloat(m[1]));
   }}
+  // Follow the animation clock: the time readout and the paths drawn up to now.
+  var config = {config};
+  var readout = document.getElementById("cs-time");
+  var paths = config.progressive.map(function (p) {{
+    var parts = p.path.split("/").filter(function (x) {{ return x.length > 0; }});
+    return {{spec: p, node: viewer.scene_tree.find(parts), drawn: -1}};
+  }});
+  function clock() {{
+    if (!a || a.actions.length === 0) return 0;
+    return a.actions.reduce(function (t, x) {{ return Math.max(t, x.time); }}, 0);
+  }}
+  function follow() {{
+    var t = clock();
+    if (config.duration !== null) {{
+      readout.textContent = "t = " + t.toFixed(2) + " s / " + config.duration.toFixed(2) + " s";
+    }}
+    var changed = false;
+    paths.forEach(function (p) {{
+      var s = p.spec;
+      var n = Math.min(s.total, s.base + s.per_step * Math.floor(t / s.dt + 1e-6));
+      if (n !== p.drawn) {{
+        p.node.object.traverse(function (o) {{ if (o.geometry) o.geometry.setDrawRange(0, n); }});
+        p.drawn = n;
+        changed = true;
+      }}
+    }});
+    if (changed) viewer.set_dirty();
+    window.requestAnimationFrame(follow);
+  }}
+  follow();
 }})();
 </script>
 </body>

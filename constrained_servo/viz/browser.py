@@ -121,6 +121,43 @@ def screenshot_html(
     return out
 
 
+def page_dom(
+    html_path: str | Path,
+    at: str | float | None = "end",
+    settle_ms: int = 2000,
+    timeout_s: float = 180.0,
+) -> str:
+    """The page's DOM (HTML text) after its scripts ran in headless Chromium, e.g. to read
+    the replay's time readout (``#cs-time``) at the instant ``at`` [s] or ``"end"``.
+
+    Raises:
+        BackendNotInstalledError: no Chromium found.
+        ViewerError: Chromium failed.
+    """
+    src = Path(html_path).resolve()
+    if not src.is_file():
+        raise InvalidInputError(f"no such HTML file: {src}")
+    exe = find_chromium()
+    if exe is None:
+        raise BackendNotInstalledError(f"no Chromium executable found; {INSTALL_HINT}")
+    with tempfile.TemporaryDirectory(prefix="cs-chromium-") as profile:
+        cmd = [exe, *BASE_FLAGS, f"--user-data-dir={profile}", "--window-size=640,400",
+               f"--virtual-time-budget={int(settle_ms)}", "--dump-dom",
+               src.as_uri() + ("" if at is None else f"#t={_fragment_time(at)}")]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                start_new_session=True)
+        try:
+            out, err = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired as e:
+            raise ViewerError(f"Chromium did not finish within {timeout_s} s") from e
+        finally:
+            _kill_group(proc)
+    if proc.returncode != 0 or not out:
+        tail = err.decode("utf-8", "replace")[-2000:]
+        raise ViewerError(f"Chromium exited with {proc.returncode} and no DOM:\n{tail}")
+    return out.decode("utf-8", "replace")
+
+
 def _fragment_time(at: str | float) -> str:
     if at == "end":
         return "end"

@@ -73,6 +73,28 @@ def polyline_segments(points: ArrayLike) -> FloatArray:
     return np.stack([p[:-1], p[1:]], axis=1).reshape(-1, 3)
 
 
+def tracks_segments(tracks: ArrayLike) -> FloatArray:
+    """m polylines sampled together, (n, m, 3), as segments (2 m (n-1), 3) in time order:
+    step 0 of every point, then step 1, ...; the first 2 m k rows draw the first k steps."""
+    t = np.asarray(tracks, dtype=np.float64)
+    if t.ndim != 3 or t.shape[2] != 3:
+        raise InvalidInputError(f"tracks must have shape (n, m, 3), got {t.shape}")
+    if len(t) < 2:
+        return np.empty((0, 3))
+    return np.stack([t[:-1], t[1:]], axis=2).reshape(-1, 3)
+
+
+def grid_segments(lo: ArrayLike, hi: ArrayLike, spacing: float, z: float = 0.0) -> FloatArray:
+    """Segments (2k, 3) [m] of a square grid on the plane z covering [lo, hi] (x, y) [m],
+    lines on multiples of ``spacing`` [m]."""
+    lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    xs = np.arange(np.floor(lo_a[0] / spacing), np.ceil(hi_a[0] / spacing) + 1) * spacing
+    ys = np.arange(np.floor(lo_a[1] / spacing), np.ceil(hi_a[1] / spacing) + 1) * spacing
+    segs = [p for x in xs for p in ((x, ys[0], z), (x, ys[-1], z))]
+    segs += [p for y in ys for p in ((xs[0], y, z), (xs[-1], y, z))]
+    return np.array(segs, dtype=np.float64)
+
+
 def cross_segments(camera: Camera, pixels: ArrayLike, depth: float, half_px: float) -> FloatArray:
     """Segments (4n, 3) [m] of '+' marks of half-size ``half_px`` [px] at pixels (n, 2), camera frame."""
     uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)

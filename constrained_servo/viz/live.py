@@ -137,12 +137,15 @@ class LiveViewer:
         self.kin = KinematicState(setup.model, setup.tool_frame)
         self.scene.add_robot(meshes)
         self.scene.add_cameras()
+        self.scene.add_floor()
+        self.kin.update(self.scenario.q_start)
+        start = self.kin.points_world(setup.points_tool)
         self.kin.update(self.scenario.q_goal)
         goal = self.kin.points_world(setup.points_tool)
         self.scene.add_goal(goal, setup.rig.features(goal, check=False))
         self.color = law_colors([LIVE_LAW])[LIVE_LAW]
         self.scene.add_law_markers(LIVE_LAW, self.color, len(setup.points_tool))
-        self.scene.set_view()
+        self.scene.set_view(workspace=np.vstack([start, goal]))
         self.scene.set_background()
         self.scene.hide_grid()
         self.q: list[FloatArray] = []

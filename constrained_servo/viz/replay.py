@@ -14,7 +14,14 @@ from ..exceptions import InvalidInputError
 from ..robot import RobotSetup
 from ..simulation import Trace
 from ._meshcat import Animation, RecordingWindow, meshcat, scene_html
-from .scene import GOAL_COLOR, SceneBuilder, css_color, law_colors
+from .scene import (
+    GOAL_COLOR,
+    SceneBuilder,
+    css_color,
+    image_law_path,
+    law_colors,
+    law_path,
+)
 
 #: Default frame rate of the replay animation [1/s]; runs are subsampled to about this.
 REPLAY_FPS = 25.0
@@ -33,6 +40,41 @@ class Replay(NamedTuple):
     """Point the default view looks at [m], world."""
     robot_law: str
     """The law whose run moves the robot."""
+    progressive: list[ProgressivePath]
+    """The paths the page reveals as the animation clock advances."""
+    duration: float
+    """Length of the replay [s] (simulated time)."""
+
+
+class ProgressivePath(NamedTuple):
+    """A path geometry revealed step by step: at replay time t it draws
+    ``min(base + per_step * floor(t / dt), total)`` vertices."""
+
+    path: str
+    """meshcat node of the path ('/meshcat/constrained_servo/laws/left/tool_path')."""
+    dt: float
+    """Sample period of the path [s]."""
+    base: int
+    """Vertices drawn at t = 0 (1 for a line strip, 0 for segments)."""
+    per_step: int
+    """Vertices added per sample."""
+    total: int
+    """All its vertices."""
+
+
+def progressive_paths(traces: Mapping[str, Trace]) -> list[ProgressivePath]:
+    """The tool path (line strip), point paths and image trajectories (segments in time
+    order, see :func:`~constrained_servo.viz.geometry.tracks_segments`) of every law."""
+    out = []
+    for name, tr in traces.items():
+        n, m = tr.points_world.shape[:2]
+        out.append(ProgressivePath(f"/meshcat/{law_path(name)}/tool_path", tr.dt, 1, 1, n))
+        seg = ProgressivePath(f"/meshcat/{law_path(name)}/point_paths", tr.dt, 0, 2 * m,
+                              2 * m * (n - 1))
+        out.append(seg)
+        for cam in ("left", "right"):
+            out.append(seg._replace(path=f"/meshcat/{image_law_path(cam, name)}/trajectory"))
+    return out
 
 
 def primary_law(traces: Mapping[str, Trace]) -> str:
@@ -97,13 +139,16 @@ def build_replay(
     if meshes is not None:
         scene.add_robot(meshes)
     scene.add_cameras()
+    scene.add_floor()
     first = next(iter(traces.values()))
     scene.add_goal(first.goal_points_world, first.goal_features)
     for name, tr in traces.items():
         scene.add_law(name, colors[name], tr.points_world, tr.tool_position, tr.features)
     main = traces[law]
     scene.set_transforms(scene.robot_transforms(main.q[0]))
-    eye, target = scene.set_view()
+    workspace = np.vstack([first.goal_points_world,
+                           *(tr.points_world.reshape(-1, 3) for tr in traces.values())])
+    eye, target = scene.set_view(workspace=workspace)
     scene.set_background()
     scene.hide_grid()
 
@@ -119,7 +164,9 @@ def build_replay(
             for path, T in transforms.items():
                 fv[path].set_transform(T)
     vis.set_animation(anim, play=True, repetitions=1)
-    return Replay(window, legend_html(traces, colors, law), eye, target, law)
+    duration = float((n - 1) * main.dt)
+    return Replay(window, legend_html(traces, colors, law), eye, target, law,
+                  progressive_paths(traces), duration)
 
 
 def write_replay_html(
@@ -151,6 +198,8 @@ def write_replay_html(
     replay = build_replay(setup, traces, image_depth=image_depth, fps=fps, meshes=meshes)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    page = scene_html(replay.window, f"constrained_servo: {setup.name}", replay.legend)
+    page = scene_html(replay.window, f"constrained_servo: {setup.name}", replay.legend,
+                      progressive=[p._asdict() for p in replay.progressive],
+                      duration=replay.duration)
     out.write_text(page, encoding="utf-8")
     return out

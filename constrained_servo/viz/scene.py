@@ -10,6 +10,7 @@ shifted by minus the view target, see :meth:`SceneBuilder.set_view`)::
         epipolar                                    epipolar lines of the selected goal point
         image/<law>/trajectory                     image trajectories of the law's points
         image/<law>/points/<i>                     current image of point i (animated)
+    constrained_servo/world/floor, world/axes/<x|y|z>  floor grid (z = 0) and world axes
     constrained_servo/goal/points/<i>              goal positions of the control points
     constrained_servo/laws/<law>/tool_path         3D path of the tool origin
     constrained_servo/laws/<law>/point_paths       3D paths of the control points
@@ -53,8 +54,16 @@ IMAGE_PLANE_COLOR = 0xF4F4F0
 VIEW_FOV_DEG = 75.0
 #: Default view direction from the target: (toward the rig, sideways, up), normalised.
 VIEW_DIRECTION = (0.8, 1.0, 0.5)
-BACKGROUND_TOP = (0.80, 0.84, 0.90)
-BACKGROUND_BOTTOM = (0.42, 0.47, 0.56)
+#: The default view's distance: this times the distance that just fits the framed points.
+VIEW_MARGIN = 1.0
+#: Radius around the tool's workspace that the default replay view frames at least [m].
+WORKSPACE_RADIUS = 0.4
+#: Floor grid spacing [m] and colour, world axes length [m].
+FLOOR_SPACING = 0.1
+FLOOR_COLOR = 0x8A93A3
+AXIS_LENGTH = 0.25
+BACKGROUND_TOP = (0.66, 0.71, 0.79)
+BACKGROUND_BOTTOM = (0.36, 0.41, 0.50)
 #: How robot meshes are embedded, see :meth:`SceneBuilder.add_robot`.
 MESH_MODES = ("compact", "dae")
 
@@ -131,14 +140,18 @@ class SceneBuilder:
         self.vis = vis
         self.setup = setup
         self.image_depth = geo.check_depth(image_depth)
+        # Every frustum at one scale: the image planes all as wide as the left camera's at
+        # image_depth, whatever each camera's focal length and image width.
+        ref = self.setup.rig.left
+        width_m = self.image_depth * ref.width / float(ref.K[0, 0])
+        self.depths: dict[str, float] = {
+            name: width_m * float(cam.K[0, 0]) / cam.width for name, cam in self.cameras.items()
+        }
         self.marker_radius = float(marker_radius)
         self.kin = KinematicState(setup.model, setup.tool_frame)
         self._visual: pin.GeometryModel | None = None
         self._visual_data: pin.GeometryData | None = None
         self._data = setup.model.createData()
-        # Image markers sit slightly in front of the plane so they are not hidden by it.
-        self._mark_depth = self.image_depth * 0.995
-        self._line_depth = self.image_depth * 0.997
         self.view: tuple[FloatArray, FloatArray] | None = None
 
     @property
@@ -198,11 +211,11 @@ class SceneBuilder:
             node = self.vis[camera_path(name)]
             node.set_transform(cam.world_T_camera)
             color = CAMERA_COLORS.get(name, 0x333333)
-            segs = geo.frustum_segments(cam, self.image_depth)
+            segs = geo.frustum_segments(cam, self.depths[name])
             node["frustum"].set_object(
                 mg.LineSegments(_points(segs), mg.LineBasicMaterial(color=color))
             )
-            verts, faces = geo.image_plane_triangles(cam, self.image_depth)
+            verts, faces = geo.image_plane_triangles(cam, self.depths[name])
             node["image_plane"].set_object(
                 mg.TriangularMeshGeometry(verts, faces),
                 mg.MeshBasicMaterial(color=IMAGE_PLANE_COLOR, opacity=0.55, transparent=True,
@@ -234,7 +247,7 @@ class SceneBuilder:
             n.set_transform(_translation(p))
         for c, (name, cam) in enumerate(self.cameras.items()):
             node = self.vis[camera_path(name)]
-            crosses = geo.cross_segments(cam, s[:, c], self._mark_depth, half_px=9.0)
+            crosses = geo.cross_segments(cam, s[:, c], self._mark_depth(name), half_px=9.0)
             node["goal"].set_object(
                 mg.LineSegments(_points(crosses), mg.LineBasicMaterial(color=GOAL_COLOR))
             )
@@ -248,7 +261,7 @@ class SceneBuilder:
             ends = geo.clip_line_to_image(line, cam.width, cam.height)
             if ends is None:
                 continue
-            pts = geo.back_project(cam, ends, self._line_depth)
+            pts = geo.back_project(cam, ends, self._line_depth(name))
             self.vis[camera_path(name)]["epipolar"].set_object(
                 mg.LineSegments(_points(pts), mg.LineBasicMaterial(color=0x888888))
             )
@@ -284,7 +297,7 @@ class SceneBuilder:
             node[f"points/{i}"].set_object(sphere, mg.MeshLambertMaterial(color=color))
         for name, cam in self.cameras.items():
             inode = self.vis[image_law_path(name, law)]
-            r = self._image_marker_radius(cam)
+            r = self._image_marker_radius(name, cam)
             for i in range(m):
                 inode[f"points/{i}"].set_object(mg.Sphere(r), mg.MeshBasicMaterial(color=color))
 
@@ -313,18 +326,27 @@ class SceneBuilder:
         line = mg.LineBasicMaterial(color=color)
         node = self.vis[law_path(law)]
         node["tool_path"].set_object(mg.Line(_points(tool_position), line))
-        segs = np.concatenate([geo.polyline_segments(pw[:, i]) for i in range(m)])
+        # Segments in time order (step, then point): the replay reveals them step by step.
+        segs = geo.tracks_segments(pw)
         node["point_paths"].set_object(mg.LineSegments(_points(segs), line))
         for c, (name, cam) in enumerate(self.cameras.items()):
-            traj = [geo.back_project(cam, s[:, i, c], self._line_depth) for i in range(m)]
-            segs = np.concatenate([geo.polyline_segments(t) for t in traj])
+            traj = geo.back_project(cam, s[:, :, c].reshape(-1, 2), self._line_depth(name))
+            segs = geo.tracks_segments(traj.reshape(n, m, 3))
             self.vis[image_law_path(name, law)]["trajectory"].set_object(
                 mg.LineSegments(_points(segs), line)
             )
 
-    def _image_marker_radius(self, cam: Camera) -> float:
+    def _image_marker_radius(self, name: str, cam: Camera) -> float:
         """About 4 px on the image plane [m]."""
-        return 4.0 * self.image_depth / float(cam.K[0, 0])
+        return 4.0 * self.depths[name] / float(cam.K[0, 0])
+
+    def _mark_depth(self, name: str) -> float:
+        """Depth of image markers [m]: slightly in front of the plane so it does not hide them."""
+        return self.depths[name] * 0.995
+
+    def _line_depth(self, name: str) -> float:
+        """Depth of image lines (trajectories, epipolar lines) [m]."""
+        return self.depths[name] * 0.997
 
     def law_transforms(self, law: str, points_world: ArrayLike, features: ArrayLike) -> Transforms:
         """Transforms of a law's current markers: 3D points and their images [m]."""
@@ -334,7 +356,7 @@ class SceneBuilder:
         for i, p in enumerate(pw):
             out[f"{law_path(law)}/points/{i}"] = _translation(p)
         for c, (name, cam) in enumerate(self.cameras.items()):
-            pc = geo.back_project(cam, s[:, c], self._mark_depth)
+            pc = geo.back_project(cam, s[:, c], self._mark_depth(name))
             for i, p in enumerate(pc):
                 out[f"{image_law_path(name, law)}/points/{i}"] = _translation(p)
         return out
@@ -346,21 +368,35 @@ class SceneBuilder:
 
     # -- view -------------------------------------------------------------------------
     def set_view(
-        self, target: ArrayLike | None = None, eye: ArrayLike | None = None
+        self,
+        target: ArrayLike | None = None,
+        eye: ArrayLike | None = None,
+        workspace: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """Place meshcat's orbit camera at ``eye`` [m] looking at ``target`` [m] (world).
 
-        Defaults frame the robot (at the start configuration), both frusta and their image
-        planes: the target is the centre of their bounding box, the eye is beside and above
-        the rig, far enough for the bounding sphere to fit the view.
+        With ``workspace`` (the tool's points over the runs, (k, 3) [m]) the default target is
+        the centre of the workspace and the view frames it and the robot (at its start
+        configuration); without it, the robot and both frusta. The eye is beside and above
+        the rig, just far enough for those points to fit the view.
 
         Returns:
             (eye, target) [m], world. meshcat's view camera has a vertical field of view of
             :data:`VIEW_FOV_DEG` and world z up.
         """
-        pts = self._framing_points()
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        t = 0.5 * (lo + hi) if target is None else np.asarray(target, dtype=np.float64)
+        robot = self._robot_points()
+        if workspace is not None:
+            ws = np.asarray(workspace, dtype=np.float64).reshape(-1, 3)
+            centre = 0.5 * (ws.min(axis=0) + ws.max(axis=0))
+            # The workspace and the robot's joints near it (wrist, hand), at least a sphere of
+            # WORKSPACE_RADIUS: the points and paths fill the view, the arm gives context.
+            near = robot[np.linalg.norm(robot - centre, axis=1) < WORKSPACE_RADIUS]
+            ring = centre + WORKSPACE_RADIUS * np.vstack([np.eye(3), -np.eye(3)])
+            pts = np.vstack([ws, near, ring])
+        else:
+            pts = np.vstack([robot, self._frusta_points()])
+            centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        t = centre if target is None else np.asarray(target, dtype=np.float64)
         if eye is None:
             rig = np.mean([c.center for c in self.cameras.values()], axis=0)
             forward = np.array([rig[0], rig[1], 0.0])
@@ -370,7 +406,7 @@ class SceneBuilder:
             direction = direction + np.array([0.0, 0.0, VIEW_DIRECTION[2]])
             direction /= np.linalg.norm(direction)
             radius = float(np.linalg.norm(pts - t, axis=1).max())
-            distance = 0.8 * radius / np.sin(np.radians(0.5 * VIEW_FOV_DEG))
+            distance = VIEW_MARGIN * radius / np.sin(np.radians(0.5 * VIEW_FOV_DEG))
             eye = t + distance * direction
         e = np.asarray(eye, dtype=np.float64) - t
         # meshcat 0.3's orbit controls always look at the scene origin, so the scene root is
@@ -384,14 +420,40 @@ class SceneBuilder:
         self.view = (t + e, t)
         return t + e, t
 
-    def _framing_points(self) -> FloatArray:
-        """World points the default view must show [m]: robot links, camera frusta."""
+    def _robot_points(self) -> FloatArray:
+        """Joint origins and tool of the robot at its start configuration [m], world."""
         self.kin.update(self.setup.q_start)
         pts = [self.kin.data.oMi[j].translation.copy() for j in range(self.setup.model.njoints)]
         pts.append(self.kin.tool_position.copy())
-        for cam in self.cameras.values():
-            pts.extend(geo.to_world(cam, geo.frustum_segments(cam, self.image_depth)))
         return np.array(pts)
+
+    def _frusta_points(self) -> FloatArray:
+        """End points of both frusta [m], world."""
+        return np.vstack([geo.to_world(cam, geo.frustum_segments(cam, self.depths[name]))
+                          for name, cam in self.cameras.items()])
+
+    def _framing_points(self) -> FloatArray:
+        """World points the default view without a workspace must show [m]: robot, frusta."""
+        return np.vstack([self._robot_points(), self._frusta_points()])
+
+    def add_floor(self, spacing: float = FLOOR_SPACING, axis_length: float = AXIS_LENGTH) -> None:
+        """A grid on the floor (z = 0) under the robot and the rig, and the world axes at the
+        origin (x red, y green, z blue), in world coordinates (meshcat's own grid and axes
+        sit at the view target, see :meth:`hide_grid`)."""
+        pts = np.vstack([self._robot_points(), self._frusta_points()])
+        lo = np.minimum(pts.min(axis=0), 0.0) - 2 * spacing
+        hi = np.maximum(pts.max(axis=0), 0.0) + 2 * spacing
+        self.vis[f"{ROOT}/world/floor"].set_object(
+            mg.LineSegments(_points(geo.grid_segments(lo, hi, spacing)),
+                            mg.LineBasicMaterial(color=FLOOR_COLOR))
+        )
+        for k, (name, color) in enumerate((("x", 0xD62728), ("y", 0x2CA02C), ("z", 0x1F4FD6))):
+            end = np.zeros(3)
+            end[k] = axis_length
+            self.vis[f"{ROOT}/world/axes/{name}"].set_object(
+                mg.LineSegments(_points(np.array([np.zeros(3), end])),
+                                mg.LineBasicMaterial(color=color, linewidth=3))
+            )
 
     def set_background(
         self, top: Sequence[float] = BACKGROUND_TOP, bottom: Sequence[float] = BACKGROUND_BOTTOM
