@@ -419,7 +419,7 @@ def _one_line_warnings() -> Iterator[None]:
             warn(text)
 
     with warnings.catch_warnings():
-        warnings.simplefilter("always")
+        warnings.simplefilter("ignore", DeprecationWarning)  # third-party import noise
         # Said once before the run by warn_start_outside_limits.
         warnings.filterwarnings("ignore", message=r"QP law: joints .* outside their position limits")
         warnings.showwarning = show  # type: ignore[assignment]
