@@ -299,8 +299,6 @@ class _FakeViewer:
 
 @pytest.mark.parametrize("no_wait", [False, True])
 def test_live_viewer_table_before_prompt_and_no_wait(monkeypatch, capsys, no_wait):
-    import sys
-
     import constrained_servo.viz as viz
 
     _FakeViewer.events = []
@@ -316,7 +314,6 @@ def test_live_viewer_table_before_prompt_and_no_wait(monkeypatch, capsys, no_wai
     else:
         assert _FakeViewer.events == ["finish", "hold", "close"]
         assert "| constrained |" in printed[0]  # the table was out before the prompt
-    del sys
 
 
 def test_live_viewer_prompt_ends_with_a_newline():

@@ -303,7 +303,6 @@ def test_default_view_frames_the_tool_workspace(setup, traces, replay):
     """The view target is the centre of the tool's workspace, and the control points'
     spread covers a good part of the view (not a few pixels)."""
     pts = np.vstack([tr.points_world.reshape(-1, 3) for tr in traces.values()])
-    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
     goal = next(iter(traces.values())).goal_points_world
     centre = 0.5 * (np.minimum(pts.min(axis=0), goal.min(axis=0))
                     + np.maximum(pts.max(axis=0), goal.max(axis=0)))
