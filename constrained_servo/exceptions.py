@@ -89,3 +89,9 @@ class WorldError(ConstrainedServoError, RuntimeError):
 
 class RenderError(WorldError):
     """Offscreen rendering is unavailable (no EGL or OSMesa OpenGL library)."""
+
+
+class OutputPathError(InvalidInputError):
+    """An output path cannot be written: a folder where a file is expected, a file where a
+    folder is expected, a parent that cannot be created, no permission, or a non-empty
+    folder that would be overwritten."""

@@ -137,12 +137,15 @@ class LiveViewer:
         self.kin = KinematicState(setup.model, setup.tool_frame)
         self.scene.add_robot(meshes)
         self.scene.add_cameras()
+        self.scene.add_floor()
+        self.kin.update(self.scenario.q_start)
+        start = self.kin.points_world(setup.points_tool)
         self.kin.update(self.scenario.q_goal)
         goal = self.kin.points_world(setup.points_tool)
         self.scene.add_goal(goal, setup.rig.features(goal, check=False))
         self.color = law_colors([LIVE_LAW])[LIVE_LAW]
         self.scene.add_law_markers(LIVE_LAW, self.color, len(setup.points_tool))
-        self.scene.set_view()
+        self.scene.set_view(workspace=np.vstack([start, goal]))
         self.scene.set_background()
         self.scene.hide_grid()
         self.q: list[FloatArray] = []
@@ -207,8 +210,11 @@ class LiveViewer:
         self.vis.set_animation(anim, play=False, repetitions=1)
         self.scene.set_transforms(self._transforms(len(self.q) - 1))
 
-    def hold(self, prompt: str = "meshcat: press Enter to stop the viewer ") -> None:
-        """Keep a private server up until Enter is pressed (interactive terminals only)."""
+    def hold(self, prompt: str = "meshcat: press Enter to stop the viewer\n") -> None:
+        """Keep a private server up until Enter is pressed (interactive terminals only).
+
+        The command line prints its results before calling this, and skips it with
+        ``--no-wait``."""
         if self.owns_server and not self._closed and sys.stdin is not None and sys.stdin.isatty():
             with contextlib.suppress(EOFError, KeyboardInterrupt):
                 input(prompt)
