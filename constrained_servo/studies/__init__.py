@@ -17,6 +17,7 @@ STUDIES: dict[str, str] = {
     "smoothness": "smoothness",
     "constrained-vs-stacked": "constrained_vs_stacked",
     "closed-form-vs-qp": "closed_form_vs_qp",
+    "calibration": "calibration",
 }
 
 

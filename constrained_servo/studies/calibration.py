@@ -1,0 +1,435 @@
+"""Study ``calibration``: mono, stereo and constrained laws when the controller's rig is wrong.
+
+Over rig positions around the robot (as mono-vs-stereo), the controller is given a rig
+that is wrong the ways real rigs are: focal lengths off by a few percent (each camera,
+random sign), principal points off by a few pixels (random direction), the right camera's
+extrinsics off by millimetres or tenths of a degree, or F estimated from N noisy
+correspondences (``constrained_servo.vision.estimate_fundamental``) while the cameras are
+exact. The world always projects with the true rig (kinematic world).
+
+Two ways of giving the goal: *taught* (s* = the true cameras' images at the goal, plus the
+goal noise: the classic "teach by showing", where an image-based law converges to s = s*
+whatever its calibration) and *modelled* (s* = the goal points projected through the
+controller's believed rig, plus noise: the goal comes from a model, so calibration errors
+become 3-D errors). Per condition: the 3-D error at convergence per law, mono / stereo,
+|G J| / |J| at the start (0: eq. 9 and eq. 4 coincide) and the difference between the
+constrained and stacked laws.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from ..camera import Camera
+from ..epipolar import epipolar_gradient_rows
+from ..exceptions import ConstrainedServoError
+from ..stereo import StereoRig
+from . import ci_figures
+from . import stats as st
+from .common import STUDY_DT, STUDY_GAIN, robot
+from .framework import Claim, Context, Option, Study
+from .loop import servo
+from .mono_vs_stereo import DEFAULT_GEOMETRY
+from .report import Report
+from .rigs import generate_rigs, perturb_rig
+
+LAWS = ("left", "right", "stereo", "constrained")
+#: Kind -> (label, unit, default levels).
+KINDS: dict[str, tuple[str, str, tuple[float, ...]]] = {
+    "focal": ("focal length error", "%", (1.0, 2.0, 5.0)),
+    "principal": ("principal point error", "px", (2.0, 5.0, 10.0)),
+    "translation": ("right-camera translation error", "mm", (1.0, 3.0, 10.0)),
+    "rotation": ("right-camera rotation error", "deg", (0.1, 0.3, 1.0)),
+    "fundamental": ("F estimated from N correspondences", "N", (8.0, 15.0, 30.0, 60.0, 200.0)),
+}
+GOALS = ("taught", "modelled")
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CalibrationTask:
+    """One rig position, one calibration error, one goal mode, every law."""
+
+    position: int
+    robot: str
+    rig: StereoRig
+    kind: str
+    level: float
+    goal: str
+    seed: int
+    """Seed of the goal noise (per position: every condition sees the same s* error)."""
+    error_seed: int
+    """Seed of the calibration error's signs, directions and correspondences."""
+    goal_noise_px: float
+    f_noise_px: float
+    steps: int
+
+
+class CalibrationOutcome(NamedTuple):
+    """Results of one task."""
+
+    position: int
+    kind: str
+    level: float
+    goal: str
+    error_3d_m: dict[str, float]
+    gj_ratio: float
+    screw_rel_diff: float
+    failures: dict[str, str]
+
+
+def _camera_with_K(cam: Camera, K: FloatArray) -> Camera:
+    return Camera(K, cam.world_T_camera, cam.width, cam.height)
+
+
+def _estimate_fundamental(left: FloatArray, right: FloatArray) -> FloatArray:
+    """F (paper convention) from pixel correspondences: the image front end's estimator."""
+    try:
+        from ..vision import estimate_fundamental
+    except ImportError:  # front end not in this tree: OpenCV's 8-point, transposed
+        import cv2
+
+        F, _ = cv2.findFundamentalMat(left, right, cv2.FM_8POINT)
+        return F.T / np.linalg.norm(F)
+    return np.asarray(estimate_fundamental(left, right, method="lmeds"), float)
+
+
+def believed_rig(true: StereoRig, kind: str, level: float, rng: np.random.Generator,
+                 workspace: FloatArray, f_noise_px: float) -> StereoRig:
+    """The rig the controller believes in for one calibration error.
+
+    Args:
+        true: The true rig.
+        kind: A key of :data:`KINDS` ('exact' for no error).
+        level: Size of the error in the kind's unit.
+        rng: Draws signs and directions (and the correspondences for 'fundamental').
+        workspace: (3,) centre of the volume correspondences are drawn from [m].
+        f_noise_px: Pixel noise on those correspondences [px].
+    """
+    if kind == "exact":
+        return true
+    if kind == "focal":
+        cams = []
+        for cam in (true.left, true.right):
+            K = cam.K.copy()
+            K[:2, :2] *= 1.0 + rng.choice([-1.0, 1.0]) * level / 100.0
+            cams.append(_camera_with_K(cam, K))
+        return StereoRig(*cams)
+    if kind == "principal":
+        cams = []
+        for cam in (true.left, true.right):
+            K = cam.K.copy()
+            a = rng.uniform(0.0, 2 * np.pi)
+            K[:2, 2] += level * np.array([np.cos(a), np.sin(a)])
+            cams.append(_camera_with_K(cam, K))
+        return StereoRig(*cams)
+    if kind == "translation":
+        return perturb_rig(true, 0.0, level * 1e-3, rng)
+    if kind == "rotation":
+        return perturb_rig(true, level, 0.0, rng)
+    if kind == "fundamental":
+        n = int(level)
+        for _ in range(20):
+            pts = workspace + rng.uniform(-0.15, 0.15, (n, 3))
+            pl, pr = true.left.project(pts).pixels, true.right.project(pts).pixels
+            pl = pl + rng.normal(0.0, f_noise_px, pl.shape)
+            pr = pr + rng.normal(0.0, f_noise_px, pr.shape)
+            try:
+                return true.with_fundamental(_estimate_fundamental(pl, pr))
+            except (ConstrainedServoError, ValueError, TypeError):
+                continue
+        return true
+    raise ValueError(f"unknown calibration kind {kind!r}; valid choices: exact, {', '.join(KINDS)}")
+
+
+def gj_ratio(ctrl: Any, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> float:
+    r"""|G_n J|_F / |J|_F with G (unit rows) at ``s`` and J the controller's at ``q``:
+    0 when the constrained and stacked laws coincide [-]."""
+    ctrl.kin.update(q)
+    J = ctrl.image_jacobian(s, s_goal)
+    g = epipolar_gradient_rows(ctrl.F, s)
+    gn = g / np.linalg.norm(g, axis=1, keepdims=True)
+    m = g.shape[0]
+    GJ = np.einsum("mi,mij->mj", gn, J.reshape(m, 4, 6))
+    return float(np.linalg.norm(GJ) / np.linalg.norm(J))
+
+
+def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
+    """Servo under every law with the believed rig; the world projects with the true one."""
+    from ..controller import StereoServoController
+    from ..kinematics import KinematicState
+
+    setup = robot(task.robot)
+    rng = np.random.default_rng(task.error_seed)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    goal_pts = kin.points_world(setup.points_tool)
+    kin.update(setup.q_start)
+    centre = 0.5 * (goal_pts.mean(0) + kin.points_world(setup.points_tool).mean(0))
+    wrong = believed_rig(task.rig, task.kind, task.level, rng, centre, task.f_noise_px)
+    offset = (wrong.features(goal_pts, check=False) - task.rig.features(goal_pts, check=False)
+              if task.goal == "modelled" else np.zeros(4 * len(goal_pts)))
+    errors: dict[str, float] = {}
+    failures: dict[str, str] = {}
+    screws: dict[str, FloatArray] = {}
+    gj = float("nan")
+    for law in LAWS:
+        try:
+            ctrl = StereoServoController(
+                setup.model, setup.tool_frame, wrong, setup.points_tool, law=law,
+                gain=STUDY_GAIN, dt=STUDY_DT, damping=setup.damping, q_rest=setup.q_rest)
+            tr = servo(setup, ctrl, task.steps, true_rig=task.rig, goal_noise_px=task.goal_noise_px,
+                       seed=task.seed, goal_transform=lambda s: s + offset)
+        except ConstrainedServoError as e:
+            failures[law] = f"{type(e).__name__}: {e}"
+            continue
+        errors[law] = tr.final_error_3d_m
+        screws[law] = tr.screw
+        if law == "constrained":
+            gj = gj_ratio(ctrl, tr.q[0], tr.features[0], tr.goal_features)
+    rel = float("nan")
+    if "stereo" in screws and "constrained" in screws:
+        a, b = screws["stereo"], screws["constrained"]
+        n = min(len(a), len(b))
+        rel = float(np.mean(np.linalg.norm(a[:n] - b[:n], axis=1)
+                            / np.maximum(np.linalg.norm(a[:n], axis=1), 1e-12)))
+    return CalibrationOutcome(task.position, task.kind, task.level, task.goal, errors, gj, rel,
+                              failures)
+
+
+def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
+    lv = {k: v[2] for k, v in KINDS.items()}
+    if ctx.quick:
+        lv = {k: (v[0], v[-1]) for k, v in lv.items()}
+    return lv
+
+
+def tasks(ctx: Context) -> list[CalibrationTask]:
+    """Every (position, kind, level, goal mode); F estimation only with taught goals
+    (its cameras are exact, so a modelled goal is the taught one)."""
+    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
+    out = []
+    conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
+    for i, r in enumerate(rigs):
+        for ci, (kind, level) in enumerate(conds):
+            for gi, goal in enumerate(GOALS):
+                if kind in ("exact", "fundamental") and goal == "modelled":
+                    continue
+                # the same rig error for both goal modes; the same goal noise for every condition
+                out.append(CalibrationTask(i, ctx.robot, r.rig, kind, level, goal,
+                                           ctx.seed_of(i), ctx.seed_of(i, ci),
+                                           ctx.goal_noise, ctx.f_noise, ctx.steps))
+    return out
+
+
+def _group(results: list[CalibrationOutcome], kind: str, level: float, goal: str) -> list[CalibrationOutcome]:
+    if kind == "exact":
+        return [r for r in results if r.kind == "exact"]
+    return sorted((r for r in results if r.kind == kind and r.level == level and r.goal == goal),
+                  key=lambda r: r.position)
+
+
+def _errs(group: list[CalibrationOutcome], law: str) -> FloatArray:
+    return np.array([r.error_3d_m.get(law, np.nan) for r in group])
+
+
+def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
+    d: dict[str, Any] = {"laws": {}}
+    for j, law in enumerate(LAWS):
+        d["laws"][law] = st.describe(_errs(group, law), seed + j, prefix="error_3d_m_")
+    left, right, stereo = (_errs(group, k) for k in ("left", "right", "stereo"))
+    st.with_ci(d, "ratio_mono_over_stereo", st.bootstrap_ci(
+        [left, right, stereo], st.mono_ratio, seed + 7, paired=True))
+    diff = np.abs(_errs(group, "constrained") - stereo)
+    st.with_ci(d, "constrained_minus_stacked_abs_m", st.mean_ci(diff, seed + 8))
+    st.with_ci(d, "gj_ratio", st.mean_ci([r.gj_ratio for r in group], seed + 9))
+    st.with_ci(d, "screw_rel_diff", st.mean_ci([r.screw_rel_diff for r in group], seed + 10))
+    d["failures"] = sum(len(r.failures) for r in group)
+    return d
+
+
+def summarize(ctx: Context, results: list[CalibrationOutcome]) -> dict[str, Any]:
+    """Per kind, goal mode and level: per-law error statistics, ratios, G J, law difference."""
+    exact = _condition(_group(results, "exact", 0.0, "taught"), ctx.seed)
+    kinds: dict[str, Any] = {}
+    for ki, (kind, levels) in enumerate(_levels(ctx).items()):
+        kinds[kind] = {"label": KINDS[kind][0], "unit": KINDS[kind][1], "goals": {}}
+        for goal in GOALS:
+            if kind == "fundamental" and goal == "modelled":
+                continue
+            pts = []
+            for li, lv in enumerate(levels):
+                c = _condition(_group(results, kind, lv, goal), ctx.seed + 100 * ki + 11 * li)
+                c["level"] = lv
+                pts.append(c)
+            kinds[kind]["goals"][goal] = pts
+    sentences = _sentences(exact, kinds, results, ctx.seed)
+    return {"goal_noise_px": ctx.goal_noise, "f_noise_px": ctx.f_noise, "steps_max": ctx.steps,
+            "rig_geometry": DEFAULT_GEOMETRY.describe(), "exact": exact, "kinds": kinds,
+            "sentences": sentences}
+
+
+def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[CalibrationOutcome],
+               seed: int) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for kind, k in kinds.items():
+        for goal, pts in k["goals"].items():
+            top = pts[-1]
+            lv = top["level"]
+            grp = _group(results, kind, lv, goal)
+            ex = _group(results, "exact", 0.0, "taught")
+            stereo = _errs(grp, "stereo")
+            mono = (_errs(grp, "left") + _errs(grp, "right")) / 2
+            name = f"{k['label']} {lv:g} {k['unit']}, {goal} goal"
+            v1 = st.compare_sentence("stereo", "mono (mean of left and right)",
+                                     st.Interval(1 / top["ratio_mono_over_stereo"],
+                                                 1 / top["ratio_mono_over_stereo_ci95"][1],
+                                                 1 / top["ratio_mono_over_stereo_ci95"][0]),
+                                     "3-D error", ratio=True)
+            ex_by_pos = {r.position: r.error_3d_m.get("stereo", np.nan) for r in ex}
+            base = np.array([ex_by_pos.get(r.position, np.nan) for r in grp])
+            v2 = st.compare_sentence("the miscalibrated stereo law", "the exact one",
+                                     st.difference_ci(stereo, base, seed), "3-D error",
+                                     scale=1e3, unit="mm")
+            v3 = st.compare_sentence(
+                "the constrained law", "the stacked law",
+                st.difference_ci(_errs(grp, "constrained"), stereo, seed + 1), "3-D error",
+                scale=1e3, unit="mm", digits=2)
+            out[f"{kind}/{goal}"] = f"{name}: {v1.sentence} {v2.sentence} {v3.sentence}"
+            del mono
+    return out
+
+
+def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], rep: Report) -> None:
+    """Tables per kind, the figures and the computed sentences."""
+    rep.text(
+        f"{s['positions']} rig positions ({s['rig_geometry']}); goal noise "
+        f"{s['goal_noise_px']:g} px; correspondences for F with {s['f_noise_px']:g} px noise in "
+        f"a 0.3 m cube around the workspace. Each cell: mean over positions with its 95 % "
+        "bootstrap interval. *Taught* goal: s* is what the true cameras saw at the goal; "
+        "*modelled* goal: s* is the goal projected through the controller's (wrong) rig.")
+    ex = s["exact"]
+    rep.heading("Exact rig (control)")
+    rep.table(["law", "mean 3-D error [mm]", "95 % CI [mm]"],
+              [[law, 1e3 * ex["laws"][law]["error_3d_m_mean"],
+                _ci_mm(ex["laws"][law]["error_3d_m_mean_ci95"])] for law in LAWS], 3)
+    rep.text(f"|G J| / |J| = {ex['gj_ratio']:.2g}; constrained - stacked |delta| = "
+             f"{1e3 * ex['constrained_minus_stacked_abs_m']:.2g} mm (noiseless measurements, exact "
+             "rig: the laws coincide).")
+    panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+    gj_panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+    for kind, k in s["kinds"].items():
+        rep.heading(f"{k['label']} [{k['unit']}]")
+        rows = []
+        for goal, pts in k["goals"].items():
+            for p in pts:
+                rows.append([goal, p["level"]] + [
+                    f"{1e3 * p['laws'][law]['error_3d_m_mean']:.3g} {_ci_mm(p['laws'][law]['error_3d_m_mean_ci95'])}"
+                    for law in LAWS] + [
+                    f"{p['ratio_mono_over_stereo']:.3g} [{p['ratio_mono_over_stereo_ci95'][0]:.3g}, "
+                    f"{p['ratio_mono_over_stereo_ci95'][1]:.3g}]",
+                    f"{p['gj_ratio']:.2g}", f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g}"])
+                for law in ("left", "stereo", "constrained"):
+                    if kind == "fundamental" and law == "left":
+                        continue
+                    L = p["laws"][law]
+                    panels.setdefault(k["label"], {}).setdefault(f"{law}, {goal}", []).append(
+                        (p["level"], 1e3 * L["error_3d_m_mean"], 1e3 * L["error_3d_m_mean_ci95"][0],
+                         1e3 * L["error_3d_m_mean_ci95"][1]))
+                gj_panels.setdefault(k["label"], {}).setdefault(f"|GJ|/|J|, {goal}", []).append(
+                    (p["level"], p["gj_ratio"], *p["gj_ratio_ci95"]))
+                gj_panels[k["label"]].setdefault(f"|c - s| / |s| screw, {goal}", []).append(
+                    (p["level"], p["screw_rel_diff"], *p["screw_rel_diff_ci95"]))
+        rep.table(["goal", f"level [{k['unit']}]"] + [f"{law} [mm]" for law in LAWS]
+                  + ["mono / stereo", "|GJ|/|J|", "|constrained - stacked| [mm]"], rows, 3)
+        for goal in k["goals"]:
+            rep.text(s["sentences"][f"{kind}/{goal}"])
+    xl = {k["label"]: f"{k['label']} [{k['unit']}]" for k in s["kinds"].values()}
+    rep.figure(ci_figures.curves_with_ci(panels, xl, "3-D error at convergence [mm]",
+                                         "3-D error against calibration error", logy=True),
+               "calibration_error_3d.png", "3-D error at convergence against each calibration error")
+    rep.figure(ci_figures.curves_with_ci(gj_panels, xl, "[-]",
+                                         "Where eq. 9 departs from eq. 4", logy=True),
+               "calibration_gj.png", "|G J| / |J| at the start and the mean relative screw difference "
+               "between the constrained and stacked laws")
+
+
+def _ci_mm(ci: list[float]) -> str:
+    return f"[{1e3 * ci[0]:.3g}, {1e3 * ci[1]:.3g}]"
+
+
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """Verdicts: stereo more accurate than mono under miscalibration; laws differ only when G J != 0."""
+    out = []
+    worst = []
+    for kind, k in s["kinds"].items():
+        for goal, pts in k["goals"].items():
+            p = pts[-1]
+            worst.append((f"{kind} {p['level']:g} {k['unit']} ({goal})", p["ratio_mono_over_stereo"],
+                          p["ratio_mono_over_stereo_ci95"]))
+    above = [w for w in worst if w[2][0] > 1]
+    below = [w for w in worst if w[2][1] < 1]
+    verdict = ("reproduced" if not below and len(above) == len(worst) else
+               "reproduced qualitatively" if not below else "contradicted")
+    out.append(Claim(
+        "Stereo is more accurate in 3-D than one camera, also with calibration errors",
+        verdict,
+        f"mono / stereo > 1 with its CI in {len(above)} of {len(worst)} largest-error conditions"
+        + (f"; < 1 in {', '.join(w[0] for w in below)}" if below else "")
+        + "; range " + ", ".join(f"{w[0]}: {w[1]:.2f}" for w in worst[:4]) + ", ..."))
+    ex = s["exact"]
+    f = s["kinds"].get("fundamental", {}).get("goals", {}).get("taught", [])
+    if f:
+        p = f[0]
+        diff = p["gj_ratio"] > 10 * max(ex["gj_ratio"], 1e-12)
+        out.append(Claim(
+            "Eq. 9 and eq. 4 coincide when the features come from real rigid points (G J = 0); "
+            "they differ only when F or J is not exact",
+            "reproduced" if diff else "contradicted",
+            f"|GJ|/|J| = {ex['gj_ratio']:.2g} with the exact rig, {p['gj_ratio']:.2g} with F from "
+            f"N = {p['level']:g} correspondences; |constrained - stacked| 3-D = "
+            f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g} mm"))
+    return out
+
+
+def headline(s: dict[str, Any]) -> str:
+    """Printed at the end."""
+    k = s["kinds"]
+    parts = []
+    for kind in ("focal", "rotation"):
+        if kind in k:
+            p = k[kind]["goals"]["modelled"][-1]
+            parts.append(f"{kind} {p['level']:g} {k[kind]['unit']} modelled: stereo "
+                         f"{1e3 * p['laws']['stereo']['error_3d_m_mean']:.2f} mm, mono/stereo "
+                         f"{p['ratio_mono_over_stereo']:.2f}")
+    return "; ".join(parts)
+
+
+STUDY = Study(
+    name="calibration",
+    title="Calibration errors: mono, stereo and constrained laws with a wrong rig",
+    description=__doc__ or "",
+    positions=40,
+    quick_positions=3,
+    options=(
+        Option("--goal-noise", float, 1.0, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        Option("--f-noise", float, 0.5, "pixel noise on the correspondences F is estimated from [px]",
+               low=0.0, high=20.0),
+        Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
+    ),
+    tasks=tasks,
+    trial=run_calibration,
+    summarize=summarize,
+    report=report,
+    claims=claims,
+    headline=headline,
+)
+main = STUDY.main
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,291 @@
+"""One study framework: a study is a declaration, one runner runs them all.
+
+A :class:`Study` declares its options, its trials (a list of small picklable tasks built
+from the options and the seed, and one module-level function that runs a task: a pure
+function of it), its summary (dict for ``summary.json``, intervals included), its report
+(tables, figures, sentences computed from the numbers) and its claims (verdicts on the
+paper's statements, for ``study all``). :func:`execute` owns the rest: the common options
+(``--positions --seed --out --workers --scheduler --no-progress --force --quick --robot``),
+checking every option before any trial runs, the local pool or Dask
+(:class:`~constrained_servo.studies.parallel.TrialRunner`), the tqdm bar, and writing
+``summary.json`` and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from ..exceptions import ConstrainedServoError, InvalidInputError
+from .common import Stopwatch, trial_seed, write_json
+from .parallel import TrialRunner
+from .report import Report
+
+VERDICTS = ("reproduced", "reproduced qualitatively", "contradicted", "not testable")
+
+
+class Claim(NamedTuple):
+    """One statement of the paper, our verdict and the number behind it."""
+
+    claim: str
+    verdict: str
+    evidence: str
+
+
+@dataclass(frozen=True)
+class Option:
+    """A study-specific command-line option, with its range.
+
+    Attributes:
+        flag: ``--name``.
+        type: ``int``, ``float``, ``str`` or ``bool`` (a ``store_true`` switch).
+        default: Default value.
+        help: Help text (the default is appended).
+        low: Smallest valid value (each element for lists).
+        high: Largest valid value.
+        nargs: argparse ``nargs`` (e.g. ``"+"``).
+        choices: Valid values.
+        quick: Value under ``--quick`` (None: the default).
+    """
+
+    flag: str
+    type: type
+    default: Any
+    help: str
+    low: float | None = None
+    high: float | None = None
+    nargs: str | None = None
+    choices: tuple[Any, ...] | None = None
+    quick: Any = None
+
+    @property
+    def dest(self) -> str:
+        """The attribute name in the parsed namespace."""
+        return self.flag.lstrip("-").replace("-", "_")
+
+
+@dataclass
+class Context:
+    """What a study's functions see: parsed options and where to write."""
+
+    study: Study
+    args: argparse.Namespace
+    out: Path
+
+    @property
+    def seed(self) -> int:
+        """The study seed."""
+        return int(self.args.seed)
+
+    @property
+    def positions(self) -> int:
+        """Number of rig positions."""
+        return int(self.args.positions)
+
+    @property
+    def robot(self) -> str:
+        """Robot name or TOML path."""
+        return str(self.args.robot)
+
+    def seed_of(self, *keys: int) -> int:
+        """A trial seed derived from the study seed and integer keys."""
+        return trial_seed(self.seed, *keys)
+
+    def __getattr__(self, name: str) -> Any:  # the study's own options
+        args = self.__dict__.get("args")
+        if args is not None and hasattr(args, name):
+            return getattr(args, name)
+        raise AttributeError(name)
+
+
+@dataclass(frozen=True)
+class Study:
+    """A study, declared.
+
+    Attributes:
+        name: CLI name (``calibration``).
+        title: Report title.
+        description: ``--help`` text.
+        positions: Default number of rig positions.
+        quick_positions: Positions under ``--quick``.
+        options: The study's own options.
+        tasks: ``tasks(ctx) -> list`` of picklable trial specs (seeded, deterministic).
+        trial: Module-level ``trial(task) -> result`` (a pure function of the task).
+        summarize: ``summarize(ctx, results) -> dict`` (``summary.json``, intervals included).
+        report: ``report(ctx, summary, results, rep)`` adds tables, figures and sentences.
+        claims: ``claims(summary) -> list[Claim]`` for ``study all``.
+        headline: ``headline(summary) -> str``, the line printed at the end.
+    """
+
+    name: str
+    title: str
+    description: str
+    positions: int
+    quick_positions: int
+    options: tuple[Option, ...]
+    tasks: Callable[[Context], list[Any]]
+    trial: Callable[[Any], Any]
+    summarize: Callable[[Context, list[Any]], dict[str, Any]]
+    report: Callable[[Context, dict[str, Any], list[Any], Report], None]
+    claims: Callable[[dict[str, Any]], list[Claim]] = field(default=lambda s: [])
+    headline: Callable[[dict[str, Any]], str] = field(default=lambda s: "")
+
+    @property
+    def module(self) -> str:
+        """Folder-friendly name (``constrained_vs_stacked``)."""
+        return self.name.replace("-", "_")
+
+    def main(self, argv: Sequence[str] | None = None) -> int:
+        """Run from the command line; returns the exit status."""
+        return execute(self, argv).status
+
+
+class StudyParser(argparse.ArgumentParser):
+    """argparse whose errors raise :class:`InvalidInputError` (one line, no usage dump)."""
+
+    def error(self, message: str) -> Any:  # type: ignore[override]
+        raise InvalidInputError(f"{self.prog}: {message}")
+
+
+def build_parser(study: Study) -> StudyParser:
+    """The study's parser: common options, then its own."""
+    p = StudyParser(prog=f"constrained-servo study {study.name}", description=study.description,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    default_out = f"study_output/{study.module}"
+    p.add_argument("--out", type=Path, default=Path(default_out),
+                   help=f"output folder (default {default_out})")
+    p.add_argument("--seed", type=int, default=0, help="random seed of rigs and noise (default 0)")
+    p.add_argument("--positions", type=int, default=None,
+                   help=f"number of rig positions (default {study.positions}; "
+                        f"{study.quick_positions} with --quick)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="Dask scheduler address (tcp://host:port), or 'local' for a loopback "
+                        "LocalCluster; default: a local process pool")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local worker processes (default: all cores; 1 = serial)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite an output folder that already holds a study's summary.json")
+    p.add_argument("--quick", action="store_true", help="small sizes (tests, smoke runs)")
+    p.add_argument("--robot", default="panda", help="robot name or TOML path (default panda)")
+    for o in study.options:
+        if o.type is bool:
+            p.add_argument(o.flag, action="store_true", help=o.help)
+            continue
+        extra = f" (default {o.default}" + (f"; {o.quick} with --quick)" if o.quick is not None else ")")
+        p.add_argument(o.flag, type=o.type, default=None, nargs=o.nargs, choices=o.choices,
+                       help=o.help + extra)
+    return p
+
+
+def parse_options(study: Study, argv: Sequence[str] | None) -> argparse.Namespace:
+    """Parsed and checked options (defaults resolved, ``--quick`` applied).
+
+    Raises:
+        InvalidInputError: a wrong type, a value out of range, an unusable output folder.
+    """
+    args = build_parser(study).parse_args(None if argv is None else list(argv))
+    if args.positions is None:
+        args.positions = study.quick_positions if args.quick else study.positions
+    _check(f"{study.name}: --positions", args.positions, 1, None)
+    if args.workers is not None:
+        _check(f"{study.name}: --workers", args.workers, 1, None)
+    for o in study.options:
+        v = getattr(args, o.dest)
+        if o.type is bool:
+            continue
+        if v is None:
+            v = o.quick if (args.quick and o.quick is not None) else o.default
+            setattr(args, o.dest, v)
+        for x in (v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                _check(f"{study.name}: {o.flag}", x, o.low, o.high)
+    check_out_folder(args.out, args.force, study.name)
+    return args
+
+
+def _check(name: str, value: float, low: float | None, high: float | None) -> None:
+    ok = value == value and value not in (float("inf"), float("-inf"))
+    if not ok or (low is not None and value < low) or (high is not None and value > high):
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        raise InvalidInputError(f"{name} must be in [{lo}, {hi}], got {value}")
+
+
+def check_out_folder(out: Path, force: bool, name: str) -> None:
+    """Refuse a file, an unwritable folder, or an earlier study's folder without ``--force``."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"{name}: output folder {str(out)!r} is a file")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InvalidInputError(f"{name}: output folder {str(out)!r} is not writable")
+    if (out / "summary.json").exists() and not force:
+        raise InvalidInputError(
+            f"{name}: {str(out)!r} already holds a study's results; pass --force to overwrite"
+        )
+    try:  # root passes os.access: create the folder and a probe file for real
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as e:
+        raise InvalidInputError(f"{name}: output folder {str(out)!r} is not writable ({e.strerror})") from e
+
+
+class StudyResult(NamedTuple):
+    """What :func:`execute` wrote."""
+
+    status: int
+    summary: dict[str, Any]
+    out: Path
+    claims: list[Claim]
+
+
+def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
+    """Check the options, run the trials, write ``summary.json`` and ``report.md``."""
+    args = parse_options(study, argv)
+    clock = Stopwatch()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = Context(study, args, out)
+    tasks = study.tasks(ctx)
+    with TrialRunner(args.scheduler, args.workers, not args.no_progress) as run:
+        results = run.map(study.trial, tasks, desc=f"{study.name}: trials")
+        where = run.description
+    t_trials = clock.elapsed
+    summary: dict[str, Any] = {"study": study.name, "seed": ctx.seed, "positions": ctx.positions,
+                               "robot": ctx.robot, "quick": bool(args.quick)}
+    summary.update(study.summarize(ctx, results))
+    summary["executor"] = where
+    summary["trials"] = len(tasks)
+    rep = Report(out, study.title)
+    study.report(ctx, summary, results, rep)
+    claims = study.claims(summary)
+    if claims:
+        rep.heading("The paper's claims tested here")
+        rep.table(["claim", "verdict", "evidence"], [list(c) for c in claims])
+    rep.text(f"Trials ran on: {where}; {len(tasks)} trials in {t_trials:.1f} s.")
+    rep.write()
+    summary["claims"] = [c._asdict() for c in claims]
+    summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
+    write_json(out / "summary.json", summary)
+    line = study.headline(summary)
+    print(f"{study.name}: {line}{'; ' if line else ''}{clock.elapsed:.1f} s; report: {out / 'report.md'}")
+    return StudyResult(0, summary, out, claims)
+
+
+def script_main(study: Study, argv: Sequence[str] | None = None) -> int:
+    """``studies/NAME.py``: run, print a one-line error (exit status 2) on bad input."""
+    try:
+        return study.main(sys.argv[1:] if argv is None else argv)
+    except ConstrainedServoError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
