@@ -18,6 +18,7 @@ STUDIES: dict[str, str] = {
     "constrained-vs-stacked": "constrained_vs_stacked",
     "closed-form-vs-qp": "closed_form_vs_qp",
     "calibration": "calibration",
+    "latency": "latency",
 }
 
 

@@ -169,8 +169,8 @@ def compare_sentence(name_a: str, name_b: str, iv: Interval, quantity: str, *, r
                      digits: int = 3, scale: float = 1.0, unit: str = "") -> Verdict:
     """A sentence on ``iv`` = difference a - b (or ratio a / b with ``ratio``).
 
-    Example: "stereo's 3-D error is smaller than mono's: ratio 0.43 (95 % CI 0.38..0.49);
-    the interval excludes 1, so the difference is significant at 95 %."
+    Example: "The 3-D error of stereo is smaller than that of mono: ratio 0.43 (95 % CI
+    0.38..0.49); the interval excludes 1: the difference is significant at 95 %."
     """
     null = 1.0 if ratio else 0.0
     if not np.isfinite(iv.value):
@@ -180,8 +180,9 @@ def compare_sentence(name_a: str, name_b: str, iv: Interval, quantity: str, *, r
     word = {1: "larger", -1: "smaller", 0: "equal"}[direction]
     sig = bool(np.isfinite(iv.low) and iv.excludes(null))
     kind = "ratio" if ratio else "difference"
-    body = (f"{name_a}'s {quantity} is {word} than {name_b}'s" if direction else
-            f"{name_a}'s and {name_b}'s {quantity} are equal")
+    body = (f"the {quantity} of {name_a} is {word} than that of {name_b}" if direction else
+            f"the {quantity} of {name_a} and of {name_b} are equal")
+    body = body[0].upper() + body[1:]
     num = iv.text(digits, 1.0 if ratio else scale, "" if ratio else unit)
     tail = (f"the interval excludes {null:g}: the difference is significant at 95 %" if sig else
             f"the interval includes {null:g}: no difference is shown at 95 %")
