@@ -19,6 +19,7 @@ STUDIES: dict[str, str] = {
     "closed-form-vs-qp": "closed_form_vs_qp",
     "calibration": "calibration",
     "latency": "latency",
+    "under-constrained": "under_constrained",
 }
 
 
