@@ -51,7 +51,7 @@ class Variant:
     Attributes:
         name: Label.
         noise_px: Measurement noise [px] (None: the study's ``--noise``).
-        jacobian: 'current' or 'desired'.
+        jacobian: 'current', 'desired' or 'estimated'.
         miscalibrated: Give the controller a perturbed rig.
         correct_goal: Correct s* onto the controller rig's epipolar manifold first.
         why: What makes G J non-zero here (for the report).
@@ -85,6 +85,10 @@ def variants(noise: float, large: Sequence[float], gross: float = 4.0) -> list[V
                 why=f"the same, with a {gross:g} times larger extrinsics error"),
     ]
     out += [Variant(f"noise {v:g} px", noise_px=v, why="G J grows with the noise") for v in large]
+    # the paper's Figures 9-10 condition: J re-estimated every cycle from the measured images
+    out += [Variant(f"estimated J, {v:g} px", noise_px=v, jacobian="estimated",
+                    why="depths triangulated from the noisy images every cycle")
+            for v in dict.fromkeys((noise, 0.05, 0.5))]
     out += [
         Variant("goal corrected", correct_goal=True,
                 why="s* moved onto h = 0 first; G J still O(noise)"),
