@@ -62,11 +62,15 @@ def run_study(name: str | None, argv: Sequence[str] | None = None) -> int:
     """
     if name in (None, "-h", "--help"):
         print("usage: constrained-servo study NAME [options]   (NAME --help for its options)")
-        print("studies: " + ", ".join(STUDIES))
+        print("studies: " + ", ".join(STUDIES) + "; all (every study, one report)")
         return 0
+    if name == "all":
+        from .suite import main as run_all
+
+        return int(run_all(list(argv or [])))
     module = STUDIES.get(name) or STUDIES.get(name.replace("_", "-"))
     if module is None:
-        raise UnknownNameError(f"unknown study {name!r}; valid choices: {', '.join(STUDIES)}")
+        raise UnknownNameError(f"unknown study {name!r}; valid choices: {', '.join(STUDIES)}, all")
     mod = importlib.import_module(f"{__name__}.{module}")
     return int(mod.main(list(argv or [])))
 

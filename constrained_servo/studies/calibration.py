@@ -366,22 +366,24 @@ def _ci_mm(ci: list[float]) -> str:
 def claims(s: dict[str, Any]) -> list[Claim]:
     """Verdicts: stereo more accurate than mono under miscalibration; laws differ only when G J != 0."""
     out = []
-    worst = []
-    for kind, k in s["kinds"].items():
-        for goal, pts in k["goals"].items():
-            p = pts[-1]
-            worst.append((f"{kind} {p['level']:g} {k['unit']} ({goal})", p["ratio_mono_over_stereo"],
-                          p["ratio_mono_over_stereo_ci95"]))
-    above = [w for w in worst if w[2][0] > 1]
-    below = [w for w in worst if w[2][1] < 1]
-    verdict = ("reproduced" if not below and len(above) == len(worst) else
-               "reproduced qualitatively" if not below else "contradicted")
-    out.append(Claim(
-        "Stereo is more accurate in 3-D than one camera, also with calibration errors",
-        verdict,
-        f"mono / stereo > 1 with its CI in {len(above)} of {len(worst)} largest-error conditions"
-        + (f"; < 1 in {', '.join(w[0] for w in below)}" if below else "")
-        + "; range " + ", ".join(f"{w[0]}: {w[1]:.2f}" for w in worst[:4]) + ", ..."))
+    for goal, what in (("taught", "goals taught by showing (the paper's setting)"),
+                       ("modelled", "goals from a model of the goal (not the paper's setting)")):
+        worst = []
+        for kind, k in s["kinds"].items():
+            if goal in k["goals"]:
+                p = k["goals"][goal][-1]
+                worst.append((f"{kind} {p['level']:g} {k['unit']}", p["ratio_mono_over_stereo"],
+                              p["ratio_mono_over_stereo_ci95"]))
+        above = [w for w in worst if w[2][0] > 1]
+        below = [w for w in worst if w[2][1] < 1]
+        verdict = ("reproduced" if len(above) == len(worst) else
+                   "reproduced qualitatively" if not below else "contradicted")
+        out.append(Claim(
+            f"Stereo is more accurate in 3-D than one camera, also with calibration errors: {what}",
+            verdict,
+            f"mono / stereo > 1 with its CI in {len(above)} of {len(worst)} largest-error conditions"
+            + (f"; < 1 in {', '.join(w[0] for w in below)}" if below else "")
+            + "; " + ", ".join(f"{w[0]}: {w[1]:.2f}" for w in worst)))
     ex = s["exact"]
     f = s["kinds"].get("fundamental", {}).get("goals", {}).get("taught", [])
     if f:

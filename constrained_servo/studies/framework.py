@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from ..exceptions import ConstrainedServoError, InvalidInputError
-from .common import Stopwatch, trial_seed, write_json
+from ..exceptions import InvalidInputError
+from .._paths import check_output_dir
+from .common import Stopwatch, default_out, trial_seed, write_json
 from .parallel import TrialRunner
 from .report import Report
 
@@ -157,9 +158,9 @@ def build_parser(study: Study) -> StudyParser:
     """The study's parser: common options, then its own."""
     p = StudyParser(prog=f"constrained-servo study {study.name}", description=study.description,
                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    default_out = f"study_output/{study.module}"
-    p.add_argument("--out", type=Path, default=Path(default_out),
-                   help=f"output folder (default {default_out})")
+    folder = default_out(study.name)
+    p.add_argument("--out", type=Path, default=folder,
+                   help=f"output folder (default {folder}); a non-empty one needs --force")
     p.add_argument("--seed", type=int, default=0, help="random seed of rigs and noise (default 0)")
     p.add_argument("--positions", type=int, default=None,
                    help=f"number of rig positions (default {study.positions}; "
@@ -171,7 +172,7 @@ def build_parser(study: Study) -> StudyParser:
                    help="local worker processes (default: all cores; 1 = serial)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--force", action="store_true",
-                   help="overwrite an output folder that already holds a study's summary.json")
+                   help="overwrite the files of a non-empty --out folder")
     p.add_argument("--quick", action="store_true", help="small sizes (tests, smoke runs)")
     p.add_argument("--robot", default="panda", help="robot name or TOML path (default panda)")
     for o in study.options:
@@ -219,19 +220,8 @@ def _check(name: str, value: float, low: float | None, high: float | None) -> No
 
 
 def check_out_folder(out: Path, force: bool, name: str) -> None:
-    """Refuse a file, an unwritable folder, or an earlier study's folder without ``--force``."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InvalidInputError(f"{name}: output folder {str(out)!r} is a file")
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InvalidInputError(f"{name}: output folder {str(out)!r} is not writable")
-    if (out / "summary.json").exists() and not force:
-        raise InvalidInputError(
-            f"{name}: {str(out)!r} already holds a study's results; pass --force to overwrite"
-        )
+    """Refuse a file, an unwritable folder, or a non-empty folder without ``--force``."""
+    out = check_output_dir(out, f"{name}: --out", force=force)
     try:  # root passes os.access: create the folder and a probe file for real
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=out):
@@ -283,9 +273,7 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
 
 
 def script_main(study: Study, argv: Sequence[str] | None = None) -> int:
-    """``studies/NAME.py``: run, print a one-line error (exit status 2) on bad input."""
-    try:
-        return study.main(sys.argv[1:] if argv is None else argv)
-    except ConstrainedServoError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    """``studies/NAME.py``: run; a project error is one line on stderr and exit status 2."""
+    from .common import script_main as run_script
+
+    return run_script(study.main, sys.argv[1:] if argv is None else list(argv))

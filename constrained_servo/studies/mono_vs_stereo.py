@@ -22,6 +22,7 @@ from ..metrics import image_straightness
 from ..plots import plot_image_trajectories, plot_tool_paths
 from ..stereo import StereoRig
 from . import figures
+from . import stats
 from .common import (
     Stopwatch,
     add_common_arguments,
@@ -130,6 +131,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     fits = {law: fit_error_distributions(errors[law]) for law in LAWS}
     fits["mono (left+right)"] = fit_error_distributions(mono)
     ratio = float(mono.mean() / errors["stereo"].mean())
+    # paired by rig position: left, right and stereo of one position share its rig and s*
+    ratio_ci = stats.bootstrap_ci([errors["left"], errors["right"], errors["stereo"]],
+                                  stats.mono_ratio, opts.seed, paired=True)
 
     sweep: dict[str, list[tuple[float, float]]] = {}
     for param, values in SWEEP.items():
@@ -155,6 +159,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "mean_iterations": float(np.mean([r.outcomes[law].iterations for r in ok])),
             "converged_fraction": float(np.mean([r.outcomes[law].converged for r in ok])),
             "fits": fits[law].as_dict(),
+            "mean_3d_error_m_ci95": stats.mean_ci(errors[law], opts.seed + 1).ci,
+            "var_3d_error_m2_ci95": stats.var_ci(errors[law], opts.seed + 2).ci,
             "paper_mean_3d_error_m": PAPER.get(law, (None, None))[0],
             "paper_var_3d_error_m2": PAPER.get(law, (None, None))[1],
         }
@@ -167,6 +173,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "laws": laws_summary,
         "mono_pooled": {
             "mean_3d_error_m": mono_mean, "var_3d_error_m2": mono_var,
+            "mean_3d_error_m_ci95": stats.mean_ci(mono, opts.seed + 3).ci,
+            "var_3d_error_m2_ci95": stats.var_ci(mono, opts.seed + 4).ci,
+            "ratio_to_stereo": ratio, "ratio_to_stereo_ci95": ratio_ci.ci,
             "mean_2d_error_px": float(np.mean(
                 [r.outcomes[c].rms_2d_px for r in ok for c in ("left", "right")])),
             "fits": fits["mono (left+right)"].as_dict(),
@@ -222,12 +231,21 @@ def _write_report(out: Path, summary: dict[str, Any], errors: dict[str, np.ndarr
                  PAPER["mono"][0], PAPER["mono"][1], mp["mean_2d_error_px"]])
     rep.table(["law", "mean 3-D error [m]", "variance [m^2]", "paper mean [m]",
                "paper variance [m^2]", "mean 2-D error [px]"], rows, 3)
+    rci = mp["ratio_to_stereo_ci95"]
+    rep.text(stats.compare_sentence(
+        "pooled mono", "stereo", stats.Interval(summary["ratio_mono_over_stereo"], rci[0], rci[1]),
+        "3-D error", ratio=True).sentence + " The paper's ratio "
+        f"{PAPER_RATIO:.2f} is {'inside' if rci[0] <= PAPER_RATIO <= rci[1] else 'outside'} "
+        "this interval.")
     rep.text(
         f"**Ratio mono / stereo = {summary['ratio_mono_over_stereo']:.2f}** (paper "
         f"{PAPER_RATIO:.2f} = 0.0108 / 0.0047), at goal noise {summary['goal_noise_px']:g} px "
         f"with a {geometry.baseline_m:g} m baseline at {geometry.distance_m:g} m. Stereo's 2-D "
-        f"error is larger than mono's ({laws['stereo']['mean_2d_error_px']:.2f} vs "
-        f"{mp['mean_2d_error_px']:.2f} px) while its 3-D error is smaller: a noisy s* is "
+        f"error is {'larger' if laws['stereo']['mean_2d_error_px'] > mp['mean_2d_error_px'] else 'not larger'} "
+        f"than mono's ({laws['stereo']['mean_2d_error_px']:.2f} vs "
+        f"{mp['mean_2d_error_px']:.2f} px) while its 3-D error is "
+        f"{'smaller' if laws['stereo']['mean_3d_error_m'] < mp['mean_3d_error_m'] else 'not smaller'}"
+        f": a noisy s* is "
         f"reachable in one image, not in both at once, and stereo compromises (paper, 5.2.2). "
         f"Stacked and constrained coincide to rounding (noiseless measurements: G J = 0). "
         f"Left and right are alike here: the simulation has no lighting or specularity bias, "

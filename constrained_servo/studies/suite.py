@@ -1,0 +1,230 @@
+"""``constrained-servo study all``: every study into ``DIR/NAME/``, one index and one HTML report.
+
+``DIR/index.md`` lists the studies, their headline numbers and the paper's claims with our
+verdict (reproduced / reproduced qualitatively / contradicted / not testable) and the
+number behind it, every verdict computed from the summaries. ``DIR/report.html`` is the
+same plus every study's report, figures inlined as base64 PNG: one file to open offline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import html
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .._paths import check_output_dir
+from ..exceptions import InvalidInputError
+from . import STUDIES, run_study
+from .common import Stopwatch
+from .framework import Claim, StudyParser
+
+#: Sizes of ``study all`` (default and ``--quick``) for the studies whose own defaults are
+#: larger than the 10-minute budget of the whole suite on two cores allows.
+SIZES: dict[str, tuple[list[str], list[str]]] = {
+    "mono-vs-stereo": (["--sweep-positions", "20"],
+                       ["--positions", "4", "--no-sweep", "--steps", "40"]),
+    "smoothness": (["--positions", "30"], ["--positions", "3", "--steps", "60"]),
+    "constrained-vs-stacked": (["--positions", "30"],
+                               ["--positions", "3", "--steps", "40", "--large-noise", "2"]),
+    "closed-form-vs-qp": ([], ["--steps", "150"]),
+    "calibration": ([], ["--quick"]),
+    "latency": ([], ["--quick"]),
+    "under-constrained": ([], ["--quick"]),
+}
+NOT_RUN = {"images": "needs the MuJoCo world and the image front end (constrained_servo.world, "
+                     "constrained_servo.vision), not in this tree yet"}
+
+
+def build_parser() -> StudyParser:
+    """Options of ``study all``."""
+    p = StudyParser(prog="constrained-servo study all", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("study_output/all"),
+                   help="output folder (default study_output/all); a non-empty one needs --force")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.add_argument("--quick", action="store_true", help="small sizes (tests, smoke runs)")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler address")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                   help="run only these studies (default all)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the suite; returns the exit status."""
+    args = build_parser().parse_args(None if argv is None else list(argv))
+    names = [n for n in STUDIES if n in SIZES]
+    if args.only:
+        bad = [n for n in args.only if n not in SIZES]
+        if bad:
+            raise InvalidInputError(f"study all: unknown study {bad[0]!r}; valid choices: "
+                                    f"{', '.join(SIZES)}")
+        names = [n for n in names if n in args.only]
+    if args.workers is not None and args.workers < 1:
+        raise InvalidInputError(f"study all: --workers must be >= 1, got {args.workers}")
+    out = check_output_dir(args.out, "study all: --out", force=args.force)
+    for n in names:  # fail before any trial runs
+        check_output_dir(out / n.replace("-", "_"), f"study all: {n}", force=args.force)
+    clock = Stopwatch()
+    timings: dict[str, float] = {}
+    for n in names:
+        sub = out / n.replace("-", "_")
+        own = ["--out", str(sub), "--seed", str(args.seed)]
+        own += ["--no-progress"] if args.no_progress else []
+        own += ["--force"] if args.force else []
+        own += ["--workers", str(args.workers)] if args.workers else []
+        own += ["--scheduler", args.scheduler] if args.scheduler else []
+        t = Stopwatch()
+        run_study(n, own + SIZES[n][1 if args.quick else 0])
+        timings[n] = t.elapsed
+    summaries = {n: json.loads((out / n.replace("-", "_") / "summary.json").read_text())
+                 for n in names}
+    claims = collect_claims(summaries)
+    write_index(out, summaries, claims, timings, clock.elapsed)
+    write_html(out, summaries, claims, timings)
+    print(f"study all: {len(names)} studies in {clock.elapsed:.0f} s; {out / 'index.md'}, "
+          f"{out / 'report.html'}")
+    return 0
+
+
+def _in(ci: Sequence[float] | None, x: float) -> bool:
+    return bool(ci and ci[0] is not None and ci[0] <= x <= ci[1])
+
+
+def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Claim]]:
+    """The paper's claims, each with our verdict, from the studies' summaries."""
+    out: list[tuple[str, Claim]] = []
+    mvs = summaries.get("mono-vs-stereo")
+    if mvs:
+        mp = mvs["mono_pooled"]
+        r, ci, paper = mp.get("ratio_to_stereo", mvs["ratio_mono_over_stereo"]), mp.get("ratio_to_stereo_ci95"), mvs["paper_ratio_mono_over_stereo"]
+        v = ("reproduced" if _in(ci, paper) else
+             "reproduced qualitatively" if ci and ci[0] is not None and ci[0] > 1 else "contradicted")
+        out.append(("mono-vs-stereo", Claim(
+            "Stereo is about 2.3 times more accurate in 3-D than one camera (section 5.2.3)", v,
+            f"mono / stereo = {r:.2f} (95 % CI {ci[0]:.2f}..{ci[1]:.2f}) against the paper's "
+            f"{paper:.2f}; it depends on the rig (see the sweep)")))
+        st2, mo2 = mvs["laws"]["stereo"]["mean_2d_error_px"], mp["mean_2d_error_px"]
+        out.append(("mono-vs-stereo", Claim(
+            "2-D error at convergence is larger for stereo than for mono (section 5.2.2)",
+            "reproduced" if st2 > mo2 else "contradicted",
+            f"stereo {st2:.3f} px vs mono {mo2:.3f} px")))
+        lm, rm = mvs["laws"]["left"]["mean_3d_error_m"], mvs["laws"]["right"]["mean_3d_error_m"]
+        lci, rci = mvs["laws"]["left"].get("mean_3d_error_m_ci95"), mvs["laws"]["right"].get("mean_3d_error_m_ci95")
+        overlap = lci and rci and not (lci[1] < rci[0] or rci[1] < lci[0])
+        out.append(("mono-vs-stereo", Claim(
+            "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m)",
+            "not testable" if overlap else "reproduced qualitatively",
+            f"left {1e3 * lm:.2f} mm, right {1e3 * rm:.2f} mm; the simulation has no per-camera "
+            "bias (lighting, specularity), so a difference can only come from the rig geometry")))
+    sm = summaries.get("smoothness")
+    if sm:
+        more = sm.get("mono_more_peaks_than_stereo")
+        laws = sm.get("laws", {})
+        ev = ", ".join(f"{k}: {v.get('mean_peaks', float('nan')):.2f} peaks" for k, v in laws.items())
+        out.append(("smoothness", Claim(
+            "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
+            "stereo ones do not (section 5.2.4)", "reproduced" if more else "contradicted", ev)))
+    cvs = summaries.get("constrained-vs-stacked")
+    if cvs:
+        paper = cvs["variants"].get("paper (noise)", {})
+        mx = cvs.get("max_abs_difference_m", float("nan"))
+        est = {k: v for k, v in cvs["variants"].items() if k.startswith("estimated J")}
+        ev = f"at {cvs['noise_px']:g} px the laws differ by at most {1e3 * mx:.2g} mm"
+        ev += "".join(f"; {k}: max {1e3 * v['max_abs_difference_m']:.2g} mm" for k, v in est.items())
+        out.append(("constrained-vs-stacked", Claim(
+            "With precise detection (0.05 px) constrained and stacked 3-D results differ by well "
+            "under a millimetre (section 5.3)",
+            "reproduced" if cvs.get("well_under_1mm") and all(
+                v["max_abs_difference_m"] < 1e-3 for v in est.values()) else "contradicted", ev)))
+        del paper
+    for n, s in summaries.items():
+        for c in s.get("claims", []):
+            out.append((n, Claim(c["claim"], c["verdict"], c["evidence"])))
+    for n, why in NOT_RUN.items():
+        out.append((n, Claim("Detected features from rendered images: left/right asymmetry, "
+                             "1.6-3.7x larger variances, pose-flip peaks", "not testable", why)))
+    return out
+
+
+def _headline(s: dict[str, Any]) -> str:
+    n = s.get("study")
+    if n == "mono-vs-stereo":
+        mp = s["mono_pooled"]
+        ci = mp.get("ratio_to_stereo_ci95", [float("nan")] * 2)
+        return (f"stereo {1e3 * s['laws']['stereo']['mean_3d_error_m']:.2f} mm, mono "
+                f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {s['ratio_mono_over_stereo']:.2f} "
+                f"[{ci[0]:.2f}, {ci[1]:.2f}]")
+    if n == "constrained-vs-stacked":
+        return f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm at {s['noise_px']:g} px"
+    if n == "smoothness":
+        return "mono more peaks than stereo: " + str(s.get("mono_more_peaks_than_stereo"))
+    return ", ".join(f"{c['verdict']}" for c in s.get("claims", [])) or "-"
+
+
+def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tuple[str, Claim]],
+                timings: dict[str, float], total: float) -> Path:
+    """``DIR/index.md``."""
+    from .report import md_table
+
+    lines = ["# Studies: every result and the paper's claims", "",
+             f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
+             + (", ".join(f"`{k}` ({v})" for k, v in NOT_RUN.items()) or "none") + ".", "",
+             "## The paper's claims", "",
+             md_table(["study", "claim", "verdict", "evidence"],
+                      [[n, c.claim, c.verdict, c.evidence] for n, c in claims]), "",
+             "## Studies", "",
+             md_table(["study", "report", "headline", "time [s]"],
+                      [[n, f"[{n.replace('-', '_')}/report.md]({n.replace('-', '_')}/report.md)",
+                        _headline(s), f"{timings.get(n, float('nan')):.0f}"]
+                       for n, s in summaries.items()])]
+    path = out / "index.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+_IMG = re.compile(r'<img alt="([^"]*)" src="([^"]+)"\s*/?>')
+
+
+def _inline_images(body: str, folder: Path) -> str:
+    def sub(m: re.Match[str]) -> str:
+        p = folder / m.group(2)
+        if not p.is_file():
+            return m.group(0)
+        data = base64.b64encode(p.read_bytes()).decode("ascii")
+        return f'<img alt="{m.group(1)}" src="data:image/png;base64,{data}"/>'
+
+    return _IMG.sub(sub, body)
+
+
+def write_html(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tuple[str, Claim]],
+               timings: dict[str, float]) -> Path:
+    """``DIR/report.html``: self-contained (figures inlined), index first, then every report."""
+    import markdown
+
+    md = markdown.Markdown(extensions=["tables"])
+    parts = [md.convert((out / "index.md").read_text())]
+    for n in summaries:
+        folder = out / n.replace("-", "_")
+        md.reset()
+        body = md.convert((folder / "report.md").read_text())
+        parts.append(f'<hr/><section id="{html.escape(n)}">{_inline_images(body, folder)}</section>')
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
+             "table{border-collapse:collapse;font-size:85%}td,th{border:1px solid #bbb;padding:2px 6px}"
+             "img{max-width:100%}")
+    doc = ("<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>constrained_servo studies"
+           f"</title><style>{style}</style></head><body>" + "\n".join(parts) + "</body></html>\n")
+    path = out / "report.html"
+    path.write_text(doc)
+    return path
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
