@@ -46,3 +46,22 @@ def test_process_pool_keeps_the_order_of_the_tasks():
 def test_runner_rejects_zero_workers():
     with pytest.raises(InvalidInputError):
         TrialRunner(workers=0)
+
+
+def test_the_calibration_sweep_gives_the_same_numbers_on_dask_as_in_the_local_pool(tmp_path):
+    args = ["--quick", "--positions", "2", "--steps", "30", "--seed", "5", "--no-progress"]
+    pool_out, dask_out = tmp_path / "pool", tmp_path / "dask"
+    assert run_study("calibration", [*args, "--workers", "2", "--out", str(pool_out)]) == 0
+    cluster = distributed.LocalCluster(host="127.0.0.1", n_workers=1, threads_per_worker=2,
+                                       processes=False, protocol="tcp://",
+                                       dashboard_address=None)
+    try:
+        assert run_study("calibration", [*args, "--scheduler", cluster.scheduler_address,
+                                         "--out", str(dask_out)]) == 0
+    finally:
+        cluster.close()
+    pool = json.loads((pool_out / "summary.json").read_text())
+    on_dask = json.loads((dask_out / "summary.json").read_text())
+    assert on_dask["executor"].startswith("Dask cluster at tcp://127.0.0.1")
+    assert pool["executor"].startswith("local process pool")
+    assert on_dask["kinds"] == pool["kinds"] and on_dask["exact"] == pool["exact"]

@@ -1,0 +1,35 @@
+"""``study all`` on its smallest sizes: index, self-contained HTML, computed verdicts."""
+
+from __future__ import annotations
+
+import pytest
+
+from constrained_servo import InvalidInputError
+from constrained_servo.studies import run_study
+from constrained_servo.studies.framework import VERDICTS
+
+
+def test_study_all_writes_an_index_and_a_self_contained_report(tmp_path):
+    out = tmp_path / "all"
+    assert run_study("all", ["--quick", "--out", str(out), "--no-progress", "--workers", "1",
+                             "--only", "under-constrained", "latency"]) == 0
+    index = (out / "index.md").read_text()
+    html = (out / "report.html").read_text()
+    assert (out / "latency" / "summary.json").exists()
+    assert (out / "under_constrained" / "summary.json").exists()
+    assert "data:image/png;base64," in html and 'src="latency_' not in html
+    rows = [line for line in index.splitlines() if line.startswith("| ") and "|" in line[2:]]
+    verdicts = [v for v in VERDICTS if any(f"| {v} |" in r for r in rows)]
+    assert verdicts  # every claim row carries one of the verdicts
+    assert "| images |" in index and "not testable" in index
+
+
+def test_study_all_rejects_bad_input_before_running(tmp_path):
+    with pytest.raises(InvalidInputError, match="unknown study"):
+        run_study("all", ["--only", "nope", "--out", str(tmp_path / "a")])
+    f = tmp_path / "f"
+    f.write_text("x")
+    with pytest.raises(InvalidInputError, match="is a file"):
+        run_study("all", ["--out", str(f)])
+    with pytest.raises(InvalidInputError, match="unknown study"):
+        run_study("nope", [])

@@ -1,0 +1,49 @@
+"""The under-constrained study on tiny sizes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from constrained_servo.studies import run_study
+from constrained_servo.studies.common import robot
+from constrained_servo.studies.mono_vs_stereo import DEFAULT_GEOMETRY
+from constrained_servo.studies.rigs import generate_rigs
+from constrained_servo.studies.under_constrained import ranks
+
+QP = "QP constrained + orientation + posture"
+
+
+@pytest.fixture(scope="module")
+def summary(tmp_path_factory):
+    out = tmp_path_factory.mktemp("uc")
+    assert run_study("under-constrained", ["--quick", "--out", str(out), "--workers", "1",
+                                           "--no-progress"]) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.parametrize(("m", "stacked", "mono"), [(1, 3, 2), (2, 5, 4), (4, 6, 6)])
+def test_task_ranks(m, stacked, mono):
+    s = robot("panda")
+    s = dataclasses.replace(s, points_tool=s.points_tool[:m])
+    rig = generate_rigs(robot("panda"), 1, 3, DEFAULT_GEOMETRY)[0].rig
+    r_s, r_c, r_m, J = ranks(s, rig, s.q_start)
+    assert (r_s, r_c, r_m) == (stacked, stacked, mono)
+    assert np.linalg.matrix_rank(J) == stacked  # independent of the SVD threshold used
+
+
+def test_closed_form_laws_refuse_and_the_qp_with_tasks_converges(summary):
+    for m in ("1", "2"):
+        laws = summary["points"][m]["laws"]
+        for name in ("stacked (eq. 4)", "constrained (eq. 9)", "left (eq. 2)"):
+            assert laws[name]["refused_fraction"] == 1.0
+        assert laws[QP]["pose_converged_fraction"] == 1.0
+        free = laws["QP constrained"]
+        assert free["image_converged_fraction"] == 1.0
+        assert free["pose_converged_fraction"] == 0.0  # the free DOF drift
+        assert free["free_error"] > 10 * free["controlled_error"]
+    assert summary["points"]["2"]["rank_stacked"] == [5]
+    assert summary["points"]["4"]["laws"]["stacked (eq. 4)"]["pose_converged_fraction"] == 1.0
