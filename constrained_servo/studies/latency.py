@@ -24,7 +24,8 @@ from . import ci_figures
 from . import stats as st
 from .common import robot
 from .delayed_loop import delayed_servo
-from .framework import Claim, Context, Option, Study
+from .framework import Claim, Context, Option, Study, StudyParser
+from .framework import build_parser as parser_of
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
 from .rigs import generate_rigs
@@ -316,6 +317,11 @@ STUDY = Study(
     headline=headline,
 )
 main = STUDY.main
+
+
+def build_parser() -> StudyParser:
+    """The study's command-line parser (common options and its own)."""
+    return parser_of(STUDY)
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

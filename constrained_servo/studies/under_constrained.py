@@ -29,7 +29,8 @@ from ..qp.tasks import OrientationTask
 from ..stereo import StereoRig, camera_rows
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, Study
+from .framework import Claim, Context, Option, Study, StudyParser
+from .framework import build_parser as parser_of
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -288,6 +289,11 @@ STUDY = Study(
     headline=headline,
 )
 main = STUDY.main
+
+
+def build_parser() -> StudyParser:
+    """The study's command-line parser (common options and its own)."""
+    return parser_of(STUDY)
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
