@@ -283,6 +283,18 @@ def test_estimate_fundamental_matches_opencv_transpose_noise_free():
     assert np.max(np.abs(np.einsum("ni,ij,nj->n", hl, F, hr))) < 1e-6
 
 
+@pytest.mark.parametrize("method", ["8point", "lmeds"])
+def test_estimate_fundamental_from_exactly_eight_points(method):
+    """Eight generic correspondences determine F: the minimum the issue names."""
+    rng = np.random.default_rng(11)
+    rig, _, _, l0, r0, _ = correspondences(rng, n=8, outliers=0)
+    F = estimate_fundamental(l0, r0, method=method)
+    F_true = fundamental_matrix(rig.left, rig.right)
+    assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 1e-6
+    noisy = estimate_fundamental(l0 + rng.normal(0, 0.3, l0.shape), r0, method=method)
+    assert 1e-6 < min(np.linalg.norm(noisy - F_true), np.linalg.norm(noisy + F_true)) < 0.5
+
+
 def test_sampson_refinement_reduces_error():
     from constrained_servo.vision import refine_fundamental
 

@@ -14,7 +14,6 @@ checking every option before any trial runs, the local pool or Dask
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 from collections.abc import Callable, Sequence

@@ -161,7 +161,7 @@ def _check_spread(left: FloatArray, right: FloatArray) -> None:
     hb = np.column_stack([b, np.ones(len(b))])
     A = np.einsum("ni,nj->nij", ha, hb).reshape(len(a), 9)
     sv = np.linalg.svd(A, compute_uv=False)
-    if len(sv) < 9 or sv[7] < 1e-9 * sv[0]:
+    if len(sv) < 8 or sv[7] < 1e-9 * sv[0]:  # an 8 x 9 design matrix has 8 singular values
         raise DegenerateRigError(
             "the correspondences do not determine F (the 8-point design matrix has rank < 8: "
             "too few distinct points, or all points on a line or a plane without noise)"
@@ -188,6 +188,8 @@ def estimate_fundamental_with_inliers(
         confidence: Probability that the robust estimator finds an outlier-free sample.
         refine: Refine on the inliers (8-point, then Sampson least squares).
 
+    With exactly 8 correspondences every method is the 8-point algorithm on all of them.
+
     Raises:
         InvalidInputError: fewer than 8 correspondences (``ShapeError``: shape mismatch,
             ``NonFiniteError``: NaN/inf), a non-positive threshold.
@@ -203,7 +205,9 @@ def estimate_fundamental_with_inliers(
     left, right = _check_pairs(pixels_left, pixels_right)
     _check_spread(left, right)
     n = len(left)
-    if method == "8point":
+    if method == "8point" or n == MIN_CORRESPONDENCES:
+        # A minimal set has no redundancy: no estimator can tell an outlier in it, and
+        # RANSAC/LMedS would only reject good points after the rank-2 projection.
         F = _eight_point(left, right)
         inliers = np.ones(n, dtype=bool)
     else:
@@ -227,7 +231,7 @@ def estimate_fundamental_with_inliers(
     if refine:
         F = _eight_point(left[inliers], right[inliers])
         F = refine_fundamental(F, left[inliers], right[inliers])
-        if method != "8point":
+        if method != "8point" and n > MIN_CORRESPONDENCES:
             # OpenCV's inlier test (distance to the epipolar lines, at F from a minimal
             # sample) drops many good points at a 1 px threshold; re-select with the
             # refined F and the Sampson distance, and refit until the set is stable.
