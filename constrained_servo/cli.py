@@ -22,6 +22,7 @@ import numpy as np
 from ._paths import check_output_dir, check_output_file
 from .exceptions import ConstrainedServoError, InvalidInputError
 from .laws import CLOSED_FORM_LAWS, Law
+from .world_run import FUNDAMENTAL_SOURCES, run_in_world
 from .robot import RobotSetup, load_robot
 from .simulation import (
     REACHED_3D_M,
@@ -34,6 +35,11 @@ from .simulation import (
 )
 
 PROG = "constrained-servo"
+#: Worlds a run can take place in.
+WORLDS = ("kinematic", "mujoco")
+#: Default control cycles in the kinematic world, and in the MuJoCo world (10 s of 2 ms).
+KINEMATIC_STEPS = 400
+WORLD_STEPS = 5000
 
 #: One line per law for ``--help``.
 LAW_HELP = {
@@ -162,9 +168,11 @@ def _backend(text: str) -> str:
 # -- parsers --------------------------------------------------------------------------
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--steps", type=_positive_int, default=400, help="control cycles")
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help=f"control cycles (default: {KINEMATIC_STEPS}; {WORLD_STEPS} with --world "
+                        "mujoco, i.e. 10 s of 2 ms)")
     p.add_argument("--dt", type=_positive, default=None,
-                   help="control period [s] (default: the robot file's)")
+                   help="control period [s] (default: the robot file's; 0.002 with --world mujoco)")
     p.add_argument("--gain", type=_positive, default=None,
                    help="task gain [1/s] (default: the robot file's)")
     p.add_argument("--start", type=_joint_list, default=None,
@@ -182,6 +190,28 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
                    help="control step compiled to C where possible (auto), in numpy (the "
                         "readable reference) or compiled only (CasADi codegen; error if unsupported)")
+
+
+def _add_world_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("images in the loop (--world mujoco)")
+    g.add_argument("--world", choices=WORLDS, default="kinematic",
+                   help="kinematic: exact projections of an arm that integrates qdot exactly; "
+                        "mujoco: a dynamic arm whose two cameras render images, tracked by the "
+                        "AprilTag detector")
+    g.add_argument("--rig", type=Path, default=None,
+                   help="the rig the controller believes (a TOML from 'calibrate'; default: the "
+                        "robot file's, i.e. a perfect calibration); the world renders with the "
+                        "robot file's rig")
+    g.add_argument("--camera-rate", type=_positive, default=30.0, help="camera frame rate [Hz]")
+    g.add_argument("--latency", type=_nonnegative, default=None,
+                   help="delay from capture to the controller [s] (default: one camera period)")
+    g.add_argument("--predict", action="store_true",
+                   help="advance the held features with the commanded motion since capture")
+    g.add_argument("--fundamental", choices=FUNDAMENTAL_SOURCES, default="rig",
+                   help="F from the believed rig, or estimated from tag correspondences of a "
+                        "short calibration run")
+    g.add_argument("--sensor-noise", type=_nonnegative, default=0.0,
+                   help="Gaussian noise of the rendered images [grey levels]")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
@@ -227,6 +257,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
         epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
     )
     _add_run_options(run)
+    _add_world_options(run)
     run.add_argument("--law", default="constrained", choices=[x.value for x in Law],
                      help="control law (see the list above)")
     run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
@@ -245,6 +276,7 @@ def add_demo_parser(sub: Any) -> argparse.ArgumentParser:
         epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
     )
     _add_run_options(demo)
+    _add_world_options(demo)
     demo.set_defaults(goal_noise=1.0, noise=0.1)
     demo.add_argument("--out", type=Path, default=Path("demo_output"),
                       help="output folder (its files of the same names are overwritten)")
@@ -338,6 +370,11 @@ def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
     }
 
 
+#: Image-loop options: (dest, flag); ignored, with a warning, unless --world mujoco.
+WORLD_FLAGS = (("rig", "--rig"), ("camera_rate", "--camera-rate"), ("latency", "--latency"),
+               ("predict", "--predict"), ("fundamental", "--fundamental"),
+               ("sensor_noise", "--sensor-noise"))
+
 #: QP options: (dest, flag); given with another law they are ignored, with a warning.
 QP_FLAGS = (("backend", "--backend"), ("objective", "--objective"), ("secondary", "--secondary"),
             ("visibility_margin", "--visibility-margin"), ("priority", "--priority"),
@@ -357,13 +394,26 @@ def ignored_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -
         return bool(getattr(args, dest, None) != parser.get_default(dest))
 
     out = []
-    if args.law != Law.QP.value:
+    law = getattr(args, "law", None)
+    if law is None:
+        pass  # demo: no QP options
+    elif law != Law.QP.value:
         flags = [flag for dest, flag in QP_FLAGS if given(dest)]
         if flags:
             out.append(f"{', '.join(flags)}: QP options, ignored unless --law qp")
     elif given("posture_gain"):
         out.append("--posture-gain: ignored with --law qp (use --secondary posture)")
-    if not args.meshcat:
+    if getattr(args, "world", "kinematic") != "mujoco":
+        flags = [flag for dest, flag in WORLD_FLAGS if given(dest)]
+        if flags:
+            out.append(f"{', '.join(flags)}: image-loop options, ignored unless --world mujoco")
+    else:
+        flags = [flag for dest, flag in (("noise", "--noise"), ("goal_noise", "--goal-noise"))
+                 if given(dest)]
+        if flags:
+            out.append(f"{', '.join(flags)}: kinematic-world noise, ignored with --world mujoco "
+                       "(the images carry their own; see --sensor-noise)")
+    if not getattr(args, "meshcat", False):
         flags = [flag for dest, flag in (("meshcat_url", "--meshcat-url"), ("no_wait", "--no-wait"))
                  if given(dest)]
         if flags:
@@ -410,6 +460,42 @@ def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Seque
              f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}")
 
 
+def _resolve_world_defaults(args: argparse.Namespace) -> None:
+    """Fill the defaults that depend on the world: steps and period."""
+    world = getattr(args, "world", "kinematic")
+    if args.steps is None:
+        args.steps = WORLD_STEPS if world == "mujoco" else KINEMATIC_STEPS
+    if world == "mujoco" and args.dt is None:
+        from .image_loop import DEFAULT_WORLD_DT
+
+        args.dt = DEFAULT_WORLD_DT
+    if world == "mujoco" and args.rig is not None and not args.rig.is_file():
+        raise InvalidInputError(f"--rig: no such file: {args.rig}")
+
+
+def world_settings(args: argparse.Namespace) -> Any:
+    """The image-loop settings of the command line."""
+    from .world_run import WorldRun
+
+    return WorldRun(camera_rate_hz=args.camera_rate, latency_s=args.latency, predict=args.predict,
+                    rig_file=args.rig, fundamental=args.fundamental,
+                    noise_std=args.sensor_noise, seed=args.seed)
+
+
+def world_header(args: argparse.Namespace) -> str:
+    """The image-loop line of the run header."""
+    latency = f"{args.latency:g} s" if args.latency is not None else "one camera period"
+    rig = f"believed rig {args.rig}" if args.rig is not None else "believed rig = true rig"
+    return (f"world mujoco: camera {args.camera_rate:g} Hz, latency {latency}, "
+            f"{'predicted' if args.predict else 'held'} features, {rig}, F from "
+            f"{args.fundamental}, sensor noise {args.sensor_noise:g} grey levels")
+
+
+def _controller_options(args: argparse.Namespace, qp: Any) -> dict[str, Any]:
+    return {"jacobian": args.jacobian, "posture_gain": args.posture_gain, "qp": qp,
+            "accelerate": args.accelerate}
+
+
 def run_header(setup: RobotSetup, scenario: Scenario, law: str, steps: int, dt: float,
                gain: float, jacobian: str) -> str:
     """The line printed before a run: robot, law, rig, noise, steps."""
@@ -454,12 +540,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         warn(line)
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
+    _resolve_world_defaults(args)
     controller = make_controller(
         setup, args.law, args.gain, args.dt, args.jacobian, args.posture_gain, qp_options(args),
         accelerate=args.accelerate,
     )
     print(run_header(setup, scenario, args.law, args.steps, controller.dt, controller.gain,
                      args.jacobian))
+    if args.world == "mujoco":
+        print(world_header(args))
     warn_start_outside_limits(setup, scenario, [args.law], args.start is not None)
     viewer = None
     on_step = None
@@ -470,7 +559,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"meshcat: {viewer.url}", flush=True)
         on_step = viewer.on_step
     try:
-        trace = simulate(scenario, controller, args.steps, on_step=on_step)
+        if args.world == "mujoco":
+            trace = run_in_world(setup, args.law, args.steps, world_settings(args),
+                                 scenario.q_start, scenario.q_goal, args.gain, args.dt,
+                                 _controller_options(args, qp_options(args)),
+                                 progress=sys.stderr.isatty(), on_step=on_step)
+        else:
+            trace = simulate(scenario, controller, args.steps, on_step=on_step)
         if viewer is not None:
             viewer.finish()
         print(format_table({args.law: trace}))
@@ -531,6 +626,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
+    _resolve_world_defaults(args)
+    for line in ignored_options(args, args.parser):
+        warn(line)
     laws = [law.value for law in CLOSED_FORM_LAWS]
     controllers = {law: make_controller(setup, law, args.gain, args.dt, args.jacobian,
                                         args.posture_gain, accelerate=args.accelerate)
@@ -538,12 +636,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     first = controllers[laws[0]]
     print(run_header(setup, scenario, ", ".join(laws), args.steps, first.dt, first.gain,
                      args.jacobian) + "\n")
+    if args.world == "mujoco":
+        print(world_header(args) + "\n")
     warn_start_outside_limits(setup, scenario, laws, args.start is not None)
-    traces = {law: simulate(scenario, c, args.steps, record_measured=True)
-              for law, c in controllers.items()}
-    print(format_table(traces))
     out.mkdir(parents=True, exist_ok=True)
-    written = list(plot_all(traces, setup.rig, out, setup.joint_names))
+    written: list[Path] = []
+    if args.world == "mujoco":
+        traces, frames = _demo_in_world(args, setup, scenario, laws, out)
+        written += frames
+    else:
+        traces = {law: simulate(scenario, c, args.steps, record_measured=True)
+                  for law, c in controllers.items()}
+    print(format_table(traces))
+    written += list(plot_all(traces, setup.rig, out, setup.joint_names))
     comparison = out / "comparison.md"
     comparison.write_text(markdown_table(traces) + "\n\n" + TABLE_LEGEND + "\n")
     written.append(comparison)
@@ -562,6 +667,29 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for f in written:
         print(f"  {f.name}")
     return 0
+
+
+def _demo_in_world(args: argparse.Namespace, setup: RobotSetup, scenario: Scenario,
+                   laws: Sequence[str], out: Path) -> tuple[dict[str, Trace], list[Path]]:
+    """Every law servoed from the rendered images of one world; frames of the last law."""
+    from .world import MujocoWorld, WorldOptions
+    from .world_run import FrameRecorder, believed_rig, write_frames
+
+    settings = world_settings(args)
+    recorder = FrameRecorder()
+    traces: dict[str, Trace] = {}
+    with MujocoWorld(setup, options=WorldOptions(noise_std=args.sensor_noise, seed=args.seed)) as w:
+        for law in laws:
+            traces[law] = run_in_world(
+                setup, law, args.steps, settings, scenario.q_start, scenario.q_goal, args.gain,
+                args.dt, _controller_options(args, None), world=w,
+                progress=sys.stderr.isatty(), on_frame=recorder if law == laws[-1] else None,
+            )
+    rig = believed_rig(setup, args.rig)
+    family = setup.tags.family if setup.tags is not None else "tag36h11"
+    frames = write_frames(recorder, rig, traces[laws[-1]].goal_features, family, out,
+                          fps=args.camera_rate / recorder.every)
+    return traces, frames
 
 
 # -- screenshot -----------------------------------------------------------------------

@@ -128,13 +128,23 @@ class Trace:
             "path_straightness": self.path_straightness,
             "joint_limits": {"lower": self.joint_lower.tolist(), "upper": self.joint_upper.tolist()},
         }
-        d.update({k: [np.asarray(v).tolist() if isinstance(v, np.ndarray) else v for v in vals]
-                  for k, vals in self.extra.items()})
+        d.update({k: _json_ready(vals) for k, vals in self.extra.items()})
         return d
 
     def write_json(self, path: str | Path) -> None:
         """Write :meth:`to_dict` as JSON."""
         Path(path).write_text(json.dumps(self.to_dict()))
+
+
+def _json_ready(value: Any) -> Any:
+    """Per-step lists (of arrays) and run-level scalars of ``Trace.extra`` for JSON."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [v.tolist() if isinstance(v, np.ndarray) else v for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 @dataclass(frozen=True)

@@ -98,6 +98,8 @@ def run_in_world(
     controller_options: dict[str, Any] | None = None,
     world: Any = None,
     progress: bool = False,
+    on_step: Any = None,
+    on_frame: Any = None,
 ) -> Trace:
     """Servo ``setup``'s arm in the MuJoCo world from its rendered images.
 
@@ -114,6 +116,8 @@ def run_in_world(
             (``jacobian``, ``posture_gain``, ``qp``, ``accelerate``).
         world: A world to reuse (built from ``setup`` otherwise, and closed at the end).
         progress: Show a progress bar.
+        on_step: Called after each cycle with (k, q, output), e.g. a live viewer.
+        on_frame: Called with each frame (see :func:`simulate_images`).
     """
     from .world import MujocoWorld, WorldOptions
 
@@ -133,7 +137,8 @@ def run_in_world(
             believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **(controller_options or {})
         )
         trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
-                                settings.timing, progress=progress)
+                                settings.timing, on_step=on_step, on_frame=on_frame,
+                                progress=progress)
     finally:
         if own:
             world.close()

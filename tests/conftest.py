@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from constrained_servo import Camera, KinematicState, StereoRig, load_robot, look_at
 
 ROBOTS = ("panda", "ur5")
+
+# MuJoCo picks its OpenGL backend when first imported: headless EGL unless told otherwise,
+# whichever test module imports it first.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def no_gl(error: Exception) -> None:
+    """Skip a test that needs offscreen rendering, or fail it when CI requires rendering
+    (CONSTRAINED_SERVO_REQUIRE_GL set), so that a missing EGL never passes silently."""
+    msg = f"no offscreen OpenGL: {error}"
+    if os.environ.get("CONSTRAINED_SERVO_REQUIRE_GL"):
+        pytest.fail(msg + " (required: CONSTRAINED_SERVO_REQUIRE_GL is set)")
+    pytest.skip(msg)
 
 
 @pytest.fixture(scope="session", params=ROBOTS)

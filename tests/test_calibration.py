@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import no_gl
 
 from constrained_servo import Camera, fundamental_matrix, load_robot
 from constrained_servo.exceptions import CalibrationError, InvalidInputError
@@ -261,7 +262,7 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     try:
         report = run_calibration(setup, views=10, seed=3)
     except RenderError as e:  # only when no offscreen GL at all
-        pytest.skip(f"no offscreen OpenGL: {e}")
+        no_gl(e)
     assert report.views_used >= 6 and report.views_held_out >= 1
     for name in ("left", "right"):
         e = report.errors[name]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import no_gl
 
 from constrained_servo import ControlStatus, load_robot, make_controller
 from constrained_servo.image_loop import CameraTiming, simulate_images
@@ -86,7 +87,7 @@ def world(panda):
 
         w = MujocoWorld(panda)
     except RenderError as e:
-        pytest.skip(f"no offscreen OpenGL: {e}")
+        no_gl(e)
     yield w
     w.close()
 

@@ -6,7 +6,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from conftest import random_rig
+from conftest import random_rig, no_gl
 from constrained_servo import (
     Camera,
     DegenerateRigError,
@@ -344,7 +344,7 @@ def test_detect_tags_on_rendered_world_frames():
     try:
         world = world_mod.MujocoWorld(setup, options=world_mod.WorldOptions(noise_std=2.0))
     except RenderError as e:  # only when no offscreen GL at all
-        pytest.skip(f"no offscreen OpenGL: {e}")
+        no_gl(e)
     errors = []
     for q in (setup.q_start, setup.q_goal):
         world.reset(q)

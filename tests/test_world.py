@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import no_gl
 
 from constrained_servo import Camera, StereoRig, load_robot
 from constrained_servo.exceptions import (
@@ -37,7 +38,7 @@ def _make_world(setup, **kw):
     try:
         return MujocoWorld(setup, **kw)
     except world_mod._gl.RenderError as e:  # only when no GL at all
-        pytest.skip(f"no offscreen OpenGL: {e}")
+        no_gl(e)
 
 
 @pytest.fixture(scope="module", params=ROBOTS)
