@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._checks import as_array, as_feature_vector
-from .exceptions import DegenerateRigError, ShapeError
+from .exceptions import DegenerateRigError, NonFiniteError, ShapeError
 
 if TYPE_CHECKING:
     from .camera import Camera
@@ -99,6 +99,11 @@ def epipolar_gradient(F: ArrayLike, s: ArrayLike) -> FloatArray:
 def check_gradient_rank(g: FloatArray) -> FloatArray:
     """Squared row norms of G; raise if a row vanishes (the paper's degenerate case, eq. 7)."""
     norms2 = np.einsum("mi,mi->m", g, g)
+    if not np.all(np.isfinite(norms2)):
+        raise NonFiniteError(
+            f"features of points {np.flatnonzero(~np.isfinite(norms2)).tolist()} are not finite "
+            "or absurdly large: their epipolar gradient overflows"
+        )
     bad = ~(norms2 > DEGENERATE_GRADIENT_TOL**2)
     if np.any(bad):
         raise DegenerateRigError(

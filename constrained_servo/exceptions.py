@@ -73,3 +73,7 @@ class SolverError(ConstrainedServoError, RuntimeError):
 
 class InfeasibleProblemError(SolverError):
     """The QP has no feasible point."""
+
+
+class UnsafeQPDataError(SolverError):
+    """QP data that is not finite or absurdly scaled, rejected before it reaches a solver."""

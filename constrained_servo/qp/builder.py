@@ -58,6 +58,8 @@ class CycleQP(NamedTuple):
     """(weight, rows) of each secondary task at this cycle."""
     visibility_relaxed: NDArray[np.intp]
     """Visibility rows relaxed because a point is already outside its margin."""
+    q: FloatArray | None = None
+    """(n,) the configuration [rad] the bounds were built at (strict final clipping)."""
 
 
 class QPBuilder:
@@ -124,6 +126,7 @@ class QPBuilder:
         e: FloatArray,
         s: FloatArray,
         gain: float | Callable[[float], float],
+        qdot_prev: FloatArray | None = None,
     ) -> CycleQP:
         """The QP of this cycle.
 
@@ -133,6 +136,7 @@ class QPBuilder:
             e: (4m,) feature error s - s* [px].
             s: (4m,) measured features [px].
             gain: Task gain g [1/s], or a function of the weighted error norm [px].
+            qdot_prev: (n,) previous command [rad/s] (acceleration limit), or None.
         """
         M = self.normal_matrix(J, e, s)
         g = gain(float(np.sqrt(max(M[6, 6], 0.0)))) if callable(gain) else gain
@@ -165,17 +169,18 @@ class QPBuilder:
                 for w, (A, b) in rows:
                     P += w * (A.T @ A)
                     q -= w * (A.T @ b)
-        bounds = self.limits.bounds(kin.q)
+        bounds = self.limits.bounds(kin.q, qdot_prev)
         prob = self.problem
         prob.lb, prob.ub = bounds.lower, bounds.upper
         vis_relaxed = _NONE
         if self.visibility is not None:
             vis = self.visibility.rows(Jq, s)
             prob.G, prob.h, vis_relaxed = vis.G, vis.h, vis.relaxed
-        return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed)
+        return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, kin.q)
 
     def build_from_cost(
-        self, kin: KinematicState, hessian: FloatArray, gradient: FloatArray, scale: float
+        self, kin: KinematicState, hessian: FloatArray, gradient: FloatArray, scale: float,
+        qdot_prev: FloatArray | None = None,
     ) -> CycleQP:
         """The QP of this cycle from a primary cost formed elsewhere (the compiled path).
 
@@ -190,9 +195,9 @@ class QPBuilder:
         prob = self.problem
         np.copyto(self._P, hessian)
         np.copyto(self._q, gradient)
-        bounds = self.limits.bounds(kin.q)
+        bounds = self.limits.bounds(kin.q, qdot_prev)
         prob.lb, prob.ub = bounds.lower, bounds.upper
-        return CycleQP(prob, bounds, None, scale, (), _NONE)
+        return CycleQP(prob, bounds, None, scale, (), _NONE, kin.q)
 
 
 _NONE = np.zeros(0, dtype=np.intp)

@@ -10,14 +10,15 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import InvalidInputError, SolverError
+from ..exceptions import ConstrainedServoError, InvalidInputError, SolverError, UnsafeQPDataError
+from ..joint_mapping import strict_velocity_box
 from ..kinematics import KinematicState
 from ..stereo import StereoRig
-from .backends import QPBackend, make_backend
+from .backends import QPBackend, SolveBudget, make_backend
 from .builder import CycleQP, QPBuilder
 from .limits import JointLimits, VisibilityLimit
-from .options import QPOptions
-from .priority import null_space_basis, secondary_stage
+from .options import TIME_BUDGET_FRACTION, QPOptions
+from .priority import null_space_basis, secondary_stage, stage_is_pinned
 from .problem import QPProblem
 from .tasks import SecondaryTask, make_task
 
@@ -27,6 +28,28 @@ FloatArray = NDArray[np.float64]
 FEASIBILITY_TOL = 1e-5
 #: A joint within this of its position bound [rad/s] is reported at the bound.
 ACTIVE_TOL = 1e-6
+#: QP data above this magnitude is absurd and never reaches a solver: the builder normalises
+#: the cost to unit mean stiffness, bounds are in rad/s, visibility rows in px.
+DATA_SCALE_LIMIT = 1e10
+#: What a cycle reports in ``info["status"]``.
+STATUSES: tuple[str, ...] = ("ok", "stage1-only", "closed-form-fallback", "zero-fallback")
+
+Fallback = Callable[[], FloatArray]
+
+
+def unsafe_data(prob: QPProblem, limit: float = DATA_SCALE_LIMIT) -> str | None:
+    """Why ``prob`` must not reach a solver (not finite, absurdly scaled), or None if it may."""
+    for name in ("P", "q", "G", "h", "A", "b", "lb", "ub"):
+        a = getattr(prob, name)
+        if a is None or not a.size:
+            continue
+        big = float(np.max(np.abs(a)))
+        if not np.isfinite(big):
+            return f"{name} contains NaN or inf"
+        if big > limit:
+            return (f"{name} reaches {big:.3g}, beyond {limit:.0e} (absurdly scaled: a feature "
+                    "far outside any image, or a degenerate Jacobian)")
+    return None
 
 
 class QPStep(NamedTuple):
@@ -37,7 +60,8 @@ class QPStep(NamedTuple):
     at_limit: NDArray[np.intp]
     """Joints at a position bound."""
     info: dict[str, Any]
-    """JSON-ready per-step values: active_limits, solve_time_s, qp_fallback."""
+    """JSON-ready per-step values: active_limits, solve_time_s, qp_fallback (true when the
+    cycle fell back), status (one of :data:`STATUSES`), fallback_cause, over_budget."""
 
 
 class QPLaw:
@@ -74,7 +98,7 @@ class QPLaw:
         self.gain = gain
         self.dt = float(dt)
         self.limits = JointLimits(lower, upper, velocity_limit, dt, opts.limit_margin,
-                                  opts.velocity_scale, opts.recovery)
+                                  opts.velocity_scale, opts.recovery, opts.acceleration_limit)
         vis = None
         if opts.visibility_margin is not None:
             vis = VisibilityLimit(rig, m, opts.visibility_margin, dt, opts.recovery)
@@ -86,8 +110,18 @@ class QPLaw:
         self.strict = opts.priority == "strict" and bool(tasks)
         self.builder = QPBuilder(F, m, n, opts.objective, self.limits, vis, tasks,
                                  weighted=not self.strict, damping=opts.damping)
-        self.backend: QPBackend = make_backend(opts.backend, opts.settings)
-        self._stage2: QPBackend | None = make_backend(opts.backend, opts.settings) if self.strict else None
+        self.time_budget = float(opts.time_budget or TIME_BUDGET_FRACTION * self.dt)
+        """Wall-clock budget of one cycle's solve [s]."""
+        self.stage_budget = self.time_budget / (2.0 if self.strict else 1.0)
+        """Budget of each stage [s] (strict priority halves the cycle's)."""
+        budget = SolveBudget(self.stage_budget, opts.max_iter)
+        self.backend: QPBackend = make_backend(opts.backend, opts.settings, budget)
+        self._stage2: QPBackend | None = (
+            make_backend(opts.backend, opts.settings, budget) if self.strict else None
+        )
+        self.previous_qdot: FloatArray | None = None
+        """The last command (acceleration limit); :meth:`reset` forgets it."""
+        self._warned: set[str] = set()
         self._relaxed_joints: tuple[int, ...] = ()
         self._relaxed_rows = False
         self._zero = np.zeros(n)
@@ -107,29 +141,69 @@ class QPLaw:
 
     def build(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray) -> CycleQP:
         """The QP of this cycle (no solver involved): inspect it, or hand it to a backend."""
-        return self.builder.build(kin, J, e, s, self.gain)
+        return self.builder.build(kin, J, e, s, self.gain, self._previous())
+
+    def _previous(self) -> FloatArray | None:
+        """The previous command for the acceleration limit (an episode starts at rest)."""
+        if self.limits.acceleration_limit is None:
+            return None
+        return self._zero if self.previous_qdot is None else self.previous_qdot
 
     def solve(self, cyc: CycleQP) -> FloatArray:
-        """Solve a built cycle (both stages in strict priority).
+        """Solve a built cycle (both stages in strict priority), raising on any failure.
 
         Raises:
-            SolverError: the solver failed or returned an unusable point.
+            SolverError: the solver failed, returned an unusable point, or the data is
+                not finite or absurdly scaled (:class:`UnsafeQPDataError`).
             InfeasibleProblemError: the constraints cannot all hold.
         """
-        prob = cyc.problem
-        x = self._checked(self.backend.solve(prob).x, prob)
-        if self._stage2 is not None:
-            Z = null_space_basis(cyc.primary_hessian)
-            if Z.shape[1]:
-                st = secondary_stage(Z, x, cyc.task_rows, prob, self.options.damping)
-                z = self._checked(self._stage2.solve(st.problem).x, st.problem)
-                x = np.minimum(np.maximum(x + Z @ z, prob.lb), prob.ub)
-        return x
+        x = self._stage1(cyc)
+        return self._stage2_from(cyc, x)
 
-    def _checked(self, x: FloatArray, prob: QPProblem) -> FloatArray:
+    def _stage1(self, cyc: CycleQP) -> FloatArray:
+        prob = cyc.problem
+        reason = unsafe_data(prob)
+        if reason is not None:
+            raise UnsafeQPDataError(f"QP data rejected before the solver: {reason}")
+        return self._solve_with(self.backend, prob)
+
+    def _stage2_from(self, cyc: CycleQP, x: FloatArray) -> FloatArray:
+        if self._stage2 is None:
+            return x
+        prob = cyc.problem
+        Z = null_space_basis(cyc.primary_hessian)
+        if not Z.shape[1]:
+            return x
+        st = secondary_stage(Z, x, cyc.task_rows, prob, self.options.damping)
+        if Z.shape[1] == 1 and stage_is_pinned(st.problem):
+            return x  # the only feasible z is 0: nothing to solve (solvers may call it infeasible)
+        reason = unsafe_data(st.problem)
+        if reason is not None:
+            raise UnsafeQPDataError(f"stage-2 QP data rejected before the solver: {reason}")
+        try:
+            z = self._solve_with(self._stage2, st.problem)
+        except SolverError:
+            if stage_is_pinned(st.problem):
+                return x
+            raise
+        return np.minimum(np.maximum(x + Z @ z, prob.lb), prob.ub)
+
+    def _solve_with(self, backend: QPBackend, prob: QPProblem) -> FloatArray:
+        """One backend solve, checked; a failed persistent solver is reset for the next cycle."""
+        try:
+            return self._checked(backend.solve(prob).x, prob, backend)
+        except SolverError:
+            backend.reset()
+            raise
+        except Exception as e:  # a solver's own exception type: the tree's SolverError
+            backend.reset()
+            raise SolverError(f"QP backend {backend.spec!r} raised: {e}") from e
+
+    def _checked(self, x: FloatArray, prob: QPProblem, backend: QPBackend | None = None) -> FloatArray:
         """x clipped into its bounds, after checking it is finite and feasible to tolerance."""
+        spec = (backend or self.backend).spec
         if x.shape != (prob.n,) or not np.isfinite(x.sum()):
-            raise SolverError(f"QP backend {self.backend.spec!r} returned a non-finite solution")
+            raise SolverError(f"QP backend {spec!r} returned a non-finite solution")
         viol = 0.0
         if prob.lb is not None:
             xc = np.minimum(np.maximum(x, prob.lb), prob.ub)
@@ -139,36 +213,116 @@ class QPLaw:
             viol = max(viol, float((prob.G @ x - prob.h).max()))
         if viol > FEASIBILITY_TOL:
             raise SolverError(
-                f"QP backend {self.backend.spec!r} returned a point violating its constraints by {viol:.3g}"
+                f"QP backend {spec!r} returned a point violating its constraints by {viol:.3g}"
             )
         return x
 
-    def compute(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray) -> QPStep:
-        """One cycle: joint velocities [rad/s] for kinematics kin, image Jacobian J, error e, features s."""
-        return self.solve_cycle(self.build(kin, J, e, s))
+    def compute(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray,
+                fallback: Fallback | None = None) -> QPStep:
+        """One cycle: joint velocities [rad/s] for kinematics kin, image Jacobian J, error e,
+        features s (``fallback``: see :meth:`solve_cycle`)."""
+        return self.solve_cycle(self.build(kin, J, e, s), fallback)
 
     @property
     def primary_only(self) -> bool:
         """Whether the cost is the primary task alone (no secondary task, no visibility rows)."""
         return not self.tasks and self.builder.visibility is None and not callable(self.gain)
 
-    def solve_cycle(self, cyc: CycleQP) -> QPStep:
-        """Solve a built cycle safely: warnings for relaxed bounds, fallback, report."""
+    def reset(self) -> None:
+        """Start a new episode: forget the previous command, the solvers' state and the
+        warnings already given."""
+        self.previous_qdot = None
+        self._warned.clear()
+        self.backend.reset()
+        if self._stage2 is not None:
+            self._stage2.reset()
+
+    def solve_cycle(self, cyc: CycleQP, fallback: Fallback | None = None) -> QPStep:
+        """Solve a built cycle safely within the time budget, falling back when it fails.
+
+        The fallback chain: if only stage 2 fails (or the budget is spent by stage 1), the
+        stage-1 solution (``status`` 'stage1-only'); if stage 1 fails, ``fallback()`` (the
+        controller's closed-form command) clipped to this cycle's bounds
+        ('closed-form-fallback'); if there is none or it fails too, or the data is not
+        finite or absurdly scaled, the bounded velocity nearest zero ('zero-fallback').
+        A warning is given once per episode (:meth:`reset`) and cause.
+
+        Args:
+            cyc: The built cycle.
+            fallback: Called without arguments on a stage-1 failure; returns (n,) joint
+                velocities [rad/s]. It may raise any :class:`ConstrainedServoError`.
+
+        Raises:
+            SolverError: with ``on_failure='raise'``, on any failure.
+        """
         if cyc.bounds.relaxed.size or cyc.visibility_relaxed.size or self._relaxed_joints or self._relaxed_rows:
             self._warn_relaxed(cyc)
         t0 = time.perf_counter()
-        fallback = False
+        status, cause = "ok", ""
+        prob = cyc.problem
         try:
-            x = self.solve(cyc)
+            x = self._stage1(cyc)
         except SolverError as err:
             if self.options.on_failure == "raise":
                 raise
-            warnings.warn(f"QP law: {err}; commanding zero joint velocity", RuntimeWarning, stacklevel=3)
-            x, fallback = self._zero.copy(), True
+            cause = str(err)
+            x, status = self._fall_back(cyc, fallback, err)
+        else:
+            if self._stage2 is not None:
+                if time.perf_counter() - t0 > self.stage_budget:
+                    status, cause = "stage1-only", "stage 1 spent the stage's time budget"
+                else:
+                    try:
+                        x = self._stage2_from(cyc, x)
+                    except SolverError as err:
+                        if self.options.on_failure == "raise":
+                            raise
+                        status, cause = "stage1-only", f"stage 2: {err}"
+                        self._warn_once(f"stage2:{type(err).__name__}",
+                                        f"QP law: stage 2 failed ({err}); commanding the stage-1 "
+                                        "solution (the secondary tasks are skipped)")
+        x = self._strict(cyc, x)
         solve_time = time.perf_counter() - t0
+        self.previous_qdot = x.copy()
         active = cyc.bounds.at_position_bound(x, self.limits.vmax, ACTIVE_TOL)
-        info = {"active_limits": active.tolist(), "solve_time_s": solve_time, "qp_fallback": fallback}
+        info = {
+            "active_limits": active.tolist(), "solve_time_s": solve_time,
+            "qp_fallback": status != "ok", "status": status, "fallback_cause": cause,
+            "over_budget": solve_time > self.time_budget,
+        }
         return QPStep(x, active, info)
+
+    def _fall_back(self, cyc: CycleQP, fallback: Fallback | None, err: SolverError) -> tuple[FloatArray, str]:
+        prob = cyc.problem
+        lb, ub = prob.lb, prob.ub
+        kind = "data" if isinstance(err, UnsafeQPDataError) else type(err).__name__
+        if fallback is not None and kind != "data":
+            try:
+                v = np.asarray(fallback(), dtype=float)
+                if v.shape == (prob.n,) and np.isfinite(v.sum()):
+                    self._warn_once(f"closed-form:{kind}",
+                                    f"QP law: {err}; commanding the closed-form law clipped to the limits")
+                    return np.minimum(np.maximum(v, lb), ub), "closed-form-fallback"
+            except ConstrainedServoError:
+                pass
+        self._warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
+        zero = self._zero.copy()
+        if lb is not None and np.isfinite(lb.sum() + ub.sum()):
+            zero = np.minimum(np.maximum(zero, lb), ub)  # a state outside its limits moves back
+        return zero, "zero-fallback"
+
+    def _strict(self, cyc: CycleQP, x: FloatArray) -> FloatArray:
+        """x inside the URDF limits exactly in floating point (the QP's margin aside)."""
+        if cyc.q is None:
+            return x
+        lim = self.limits
+        box = strict_velocity_box(cyc.q, lim.dt, lim.lower, lim.upper, lim.vmax)
+        return np.minimum(np.maximum(x, box.lower), box.upper)
+
+    def _warn_once(self, key: str, message: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            warnings.warn(message, RuntimeWarning, stacklevel=4)
 
     def _warn_relaxed(self, cyc: CycleQP) -> None:
         joints = tuple(cyc.bounds.relaxed.tolist())

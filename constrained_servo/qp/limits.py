@@ -70,6 +70,9 @@ class JointLimits:
         margin: Distance kept from the position limits [rad].
         velocity_scale: Fraction of the URDF velocity limits allowed [-], in (0, 1].
         recovery: Fraction of an existing violation recovered per period [-], in (0, 1].
+        acceleration_limit: Acceleration limit [rad/s^2], scalar or (n,); None: off. The
+            bounds then also keep |qdot - qdot_prev| <= a_max dt where the position and
+            velocity bounds allow it (they take precedence).
     """
 
     def __init__(
@@ -81,6 +84,7 @@ class JointLimits:
         margin: float = 1e-3,
         velocity_scale: float = 1.0,
         recovery: float = 0.2,
+        acceleration_limit: float | FloatArray | None = None,
     ) -> None:
         if not np.isfinite(margin) or margin < 0 or np.any(upper - lower <= 2.0 * margin):
             raise InvalidInputError(
@@ -101,9 +105,18 @@ class JointLimits:
         self._v_lo = np.stack([-self.vmax, -self.vmax])
         self._v_hi = np.stack([self.vmax, self.vmax])
         self._box = np.empty_like(self._q_box)
+        self.acceleration_limit = (
+            None if acceleration_limit is None
+            else np.broadcast_to(np.asarray(acceleration_limit, float), self.vmax.shape).copy()
+        )
 
-    def bounds(self, q: FloatArray) -> JointBounds:
-        """Box bounds on qdot at configuration q [rad] (arrays reused by the next call)."""
+    def bounds(self, q: FloatArray, qdot_prev: FloatArray | None = None) -> JointBounds:
+        """Box bounds on qdot at configuration q [rad] (arrays reused by the next call).
+
+        Args:
+            q: (n,) configuration [rad].
+            qdot_prev: (n,) previous command [rad/s], for the acceleration limit.
+        """
         box = self._box
         np.subtract(self._q_box, q, out=box)
         box *= 1.0 / self.dt
@@ -116,6 +129,12 @@ class JointLimits:
             relaxed = np.flatnonzero(out_lo | out_hi)
         np.minimum(box, self._v_hi, out=box)
         np.maximum(box, self._v_lo, out=box)
+        if self.acceleration_limit is not None and qdot_prev is not None:
+            step = self.acceleration_limit * self.dt
+            # narrow toward [prev - a dt, prev + a dt] without leaving the position box
+            a_lo = np.clip(qdot_prev - step, lo, hi)
+            a_hi = np.clip(qdot_prev + step, lo, hi)
+            lo[:], hi[:] = a_lo, a_hi
         return JointBounds(lo, hi, relaxed)
 
 

@@ -14,6 +14,8 @@ from .tasks import SecondaryTask
 OBJECTIVES: tuple[str, ...] = ("constrained", "stacked")
 PRIORITIES: tuple[str, ...] = ("strict", "weighted")
 ON_FAILURE: tuple[str, ...] = ("zero", "raise")
+#: Default time budget of one QP cycle, as a fraction of the control period [-].
+TIME_BUDGET_FRACTION = 0.8
 
 
 @dataclass(frozen=True)
@@ -35,9 +37,19 @@ class QPOptions:
             QP strictly convex (redundant arms, under-constrained tasks). It shifts the
             screw by about damping / (smallest task eigenvalue), 1e-7 relative by default.
         weights: Weight per task name, overriding the tasks' defaults [-].
-        on_failure: 'zero' (zero velocity and a warning) or 'raise' (strict mode:
-            :class:`SolverError` / :class:`InfeasibleProblemError`).
-        settings: Solver settings passed to the backend.
+        on_failure: 'zero' (fall back: the stage-1 result, else the closed form clipped to
+            the limits when the controller supplies it, else zero; one warning per episode
+            and cause) or 'raise' (strict mode: :class:`SolverError` /
+            :class:`InfeasibleProblemError`).
+        settings: Solver settings passed to the backend (they override the budget's).
+        time_budget: Wall-clock budget of one cycle's solve [s] (both stages together);
+            None: :data:`TIME_BUDGET_FRACTION` of the control period. Solvers with a time
+            limit get it; every solver gets an iteration cap. A solve that fails or runs
+            out falls back (see :class:`~constrained_servo.qp.QPLaw`).
+        max_iter: Iteration cap of one solve; None: the backend's own finite default.
+        acceleration_limit: Per-joint acceleration limit [rad/s^2] (scalar or one per
+            joint), as bounds |qdot - qdot_prev| <= a_max dt; None: off. Position and
+            velocity bounds take precedence where they conflict.
     """
 
     backend: str = "osqp"
@@ -52,6 +64,9 @@ class QPOptions:
     weights: Mapping[str, float] = field(default_factory=dict)
     on_failure: Literal["zero", "raise"] = "zero"
     settings: Mapping[str, Any] = field(default_factory=dict)
+    time_budget: float | None = None
+    max_iter: int | None = None
+    acceleration_limit: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         for name, value, choices in (("objective", self.objective, OBJECTIVES),
@@ -77,6 +92,19 @@ class QPOptions:
             raise InvalidInputError(
                 f"visibility_margin [px] must be >= 0 or None, got {self.visibility_margin}"
             )
+        if self.time_budget is not None and not (np.isfinite(self.time_budget) and self.time_budget > 0):
+            raise InvalidInputError(f"time_budget [s] must be positive or None, got {self.time_budget}")
+        if self.max_iter is not None and not (int(self.max_iter) == self.max_iter and self.max_iter >= 1):
+            raise InvalidInputError(f"max_iter must be a positive integer or None, got {self.max_iter}")
+        if self.acceleration_limit is not None:
+            a = np.asarray(self.acceleration_limit, float)
+            if a.ndim > 1 or not np.all(np.isfinite(a)) or not np.all(a > 0):
+                raise InvalidInputError(
+                    f"acceleration_limit [rad/s^2] must be positive (scalar or per joint) or None, "
+                    f"got {self.acceleration_limit}"
+                )
+            object.__setattr__(self, "acceleration_limit",
+                               float(a) if a.ndim == 0 else tuple(a.tolist()))
         if not np.isfinite(self.damping) or self.damping < 0:
             raise InvalidInputError(f"damping [-] must be finite and >= 0, got {self.damping}")
 

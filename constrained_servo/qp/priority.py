@@ -67,3 +67,36 @@ def secondary_stage(
     G = np.vstack(G_parts)
     h = np.maximum(np.concatenate(h_parts), 0.0)  # x1 is feasible up to solver tolerance
     return SecondaryStage(QPProblem(P, q, G, h), Z)
+
+
+#: Stage-2 rows with less slack than this [rad/s] are active at z = 0.
+PINNED_TOL = 1e-9
+
+
+def stage_is_pinned(stage2: QPProblem, tol: float = PINNED_TOL) -> bool:
+    r"""Whether z = 0 is the only feasible point of a second stage (rows G z <= h, h >= 0).
+
+    The feasible set near 0 is the cone :math:`\{z : A z \le 0\}` of the rows A active at 0
+    (slack below ``tol``). It is {0} iff A's rows positively span the space: A has full
+    column rank and :math:`A^\top y = 0` has a solution with every :math:`y_i \ge 1`
+    (a linear programme, scipy's HiGHS; closed form for one null-space direction).
+    Such a stage is feasible, not failed: stage 1 sits on bounds that leave no self-motion.
+    """
+    G, h = stage2.G, stage2.h
+    if G is None or not G.shape[0]:
+        return False
+    k = G.shape[1]
+    A = G[h <= tol]
+    if A.shape[0] < k + 1:
+        return False
+    scale = max(float(np.abs(A).max()), 1e-300)
+    if k == 1:
+        a = A[:, 0] / scale
+        return bool(a.max() > 1e-9 and a.min() < -1e-9)
+    if np.linalg.matrix_rank(A) < k:
+        return False
+    from scipy.optimize import linprog
+
+    res = linprog(np.zeros(A.shape[0]), A_eq=A.T / scale, b_eq=np.zeros(k),
+                  bounds=[(1.0, None)] * A.shape[0], method="highs")
+    return bool(res.status == 0)

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from ...exceptions import UnknownNameError
-from .base import INFINITY, QPBackend, QPSolution, register, registry
+from .base import INFINITY, QPBackend, QPSolution, SolveBudget, register, registry
 
 for _mod in pkgutil.iter_modules(__path__):
     if _mod.name != "base":
@@ -35,7 +35,9 @@ def available_backends() -> list[str]:
     return out
 
 
-def make_backend(spec: str, settings: Mapping[str, Any] | None = None) -> QPBackend:
+def make_backend(
+    spec: str, settings: Mapping[str, Any] | None = None, budget: SolveBudget | None = None
+) -> QPBackend:
     """A backend from its spec, e.g. ``'osqp'``, ``'qpsolvers:daqp'``, ``'casadi:qpoases'``.
 
     Raises:
@@ -52,13 +54,14 @@ def make_backend(spec: str, settings: Mapping[str, Any] | None = None) -> QPBack
         )
     if sub and cls.default_solver is None:
         raise UnknownNameError(f"QP backend {name!r} takes no sub-solver, got {spec!r}")
-    return cls(sub or None, settings)
+    return cls(sub or None, settings, budget)
 
 
 __all__ = [
     "INFINITY",
     "QPBackend",
     "QPSolution",
+    "SolveBudget",
     "available_backends",
     "backend_names",
     "make_backend",

@@ -18,6 +18,15 @@ FloatArray = NDArray[np.float64]
 INFINITY = 1e30
 
 
+class SolveBudget(NamedTuple):
+    """How long one solve may take: every backend maps it onto its own settings."""
+
+    time_limit: float | None = None
+    """Wall-clock limit of one solve [s] (solvers check it between iterations); None: none."""
+    max_iter: int | None = None
+    """Iteration cap; None: the backend's own finite default (:attr:`QPBackend.default_max_iter`)."""
+
+
 class QPSolution(NamedTuple):
     """What a backend returns."""
 
@@ -37,15 +46,35 @@ class QPBackend(ABC):
 
     Args:
         solver: Sub-solver or plugin name (``qpsolvers:SOLVER``, ``casadi:PLUGIN``).
-        settings: Solver settings passed through, on top of accurate defaults.
+        settings: Solver settings passed through, on top of accurate defaults and the budget
+            (so a setting given here overrides the budget's iteration or time limit).
+        budget: Time limit and iteration cap of one solve; None: the backend's finite
+            default iteration cap and no time limit.
     """
 
     name: ClassVar[str]
     default_solver: ClassVar[str | None] = None
+    default_max_iter: ClassVar[int] = 1000
+    """Iteration cap when the budget gives none (always finite: no solve may run unbounded)."""
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        solver: str | None = None,
+        settings: Mapping[str, Any] | None = None,
+        budget: SolveBudget | None = None,
+    ) -> None:
         self.solver = solver or self.default_solver
-        self.settings = dict(settings or {})
+        self.budget = budget or SolveBudget()
+        self.settings = {**self.budget_settings(), **dict(settings or {})}
+
+    @property
+    def max_iter(self) -> int:
+        """The iteration cap in force."""
+        return int(self.budget.max_iter or self.default_max_iter)
+
+    def budget_settings(self) -> dict[str, Any]:
+        """The budget as this backend's settings (overridden per backend)."""
+        return {}
 
     @property
     def spec(self) -> str:

@@ -13,7 +13,8 @@ import numpy as np
 
 from ...exceptions import BackendNotInstalledError, SolverError
 from ..problem import QPProblem
-from .base import INFINITY, QPBackend, QPSolution, looks_infeasible, register
+from .base import INFINITY, QPBackend, QPSolution, SolveBudget, looks_infeasible, register
+from .proxsuite_backend import PROXQP_MAX_ITER_IN
 
 #: Conic plugins worth offering for a small dense QP, in order of preference.
 PLUGINS = ("osqp", "qpoases", "proxqp", "daqp", "qrqp", "highs", "hpipm")
@@ -38,6 +39,18 @@ def _casadi() -> Any:
     return casadi
 
 
+def _merge(*dicts: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge option dicts, one level deep for nested solver options (``{"osqp": {...}}``)."""
+    out: dict[str, Any] = {}
+    for d in dicts:
+        for k, v in d.items():
+            if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+                out[k] = {**out[k], **v}
+            else:
+                out[k] = dict(v) if isinstance(v, Mapping) else v
+    return out
+
+
 @register
 class CasadiBackend(QPBackend):
     """Backend ``casadi[:PLUGIN]`` (default plugin osqp)."""
@@ -45,8 +58,9 @@ class CasadiBackend(QPBackend):
     name = "casadi"
     default_solver = "osqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
-        super().__init__(solver, settings)
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
+                 budget: SolveBudget | None = None) -> None:
+        super().__init__(solver, settings, budget)
         self._ca = _casadi()
         if not self._has(self.solver):
             have = [p for p in PLUGINS if self._has(p)]
@@ -54,8 +68,21 @@ class CasadiBackend(QPBackend):
                 f"CasADi conic plugin {self.solver!r} is not available in this CasADi build "
                 f"(available: {', '.join(have)}); pip install casadi ships osqp and qpoases"
             )
-        self._opts = {**DEFAULT_OPTIONS.get(self.solver, {}), "error_on_fail": False, **self.settings}
+        self._opts = _merge(DEFAULT_OPTIONS.get(self.solver, {}), {"error_on_fail": False},
+                            self.settings)
         self.reset()
+
+    def budget_settings(self) -> dict[str, Any]:
+        t, it = float(self.budget.time_limit or 0.0), self.max_iter
+        if self.solver == "osqp":  # CasADi's OSQP has no time limit: cap the iterations
+            return {"osqp": {"max_iter": 20000 if self.budget.max_iter is None else it}}
+        if self.solver == "qpoases":  # working-set recalculations and CPU seconds
+            return {"nWSR": it, **({"CPUtime": t} if t else {})}
+        if self.solver == "proxqp":
+            return {"proxqp": {"max_iter": it, "max_iter_in": PROXQP_MAX_ITER_IN}}
+        if self.solver == "daqp":
+            return {"daqp": {"iter_limit": it, **({"time_limit": t} if t else {})}}
+        return {}
 
     def _has(self, plugin: str | None) -> bool:
         try:

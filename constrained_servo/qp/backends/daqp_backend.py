@@ -13,7 +13,7 @@ import numpy as np
 
 from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
-from .base import INFINITY, QPBackend, QPSolution, register
+from .base import INFINITY, QPBackend, QPSolution, SolveBudget, register
 
 EXIT_FLAGS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling",
               -3: "unbounded", -4: "iteration limit", -5: "non-convex", -6: "overdetermined start"}
@@ -36,8 +36,9 @@ class DaqpBackend(QPBackend):
 
     name = "daqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
-        super().__init__(solver, settings)
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
+                 budget: SolveBudget | None = None) -> None:
+        super().__init__(solver, settings, budget)
         self._daqp = _daqp()
         self._settings = {**DEFAULT_SETTINGS, **self.settings}
         self.reset()
@@ -49,6 +50,9 @@ class DaqpBackend(QPBackend):
         except BackendNotInstalledError:
             return []
         return [cls.name]
+
+    def budget_settings(self) -> dict[str, Any]:
+        return {"iter_limit": self.max_iter, "time_limit": float(self.budget.time_limit or 0.0)}
 
     def reset(self) -> None:
         self._model: Any = None

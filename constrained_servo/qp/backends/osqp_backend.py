@@ -15,7 +15,7 @@ import numpy as np
 
 from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
-from .base import INFINITY, QPBackend, QPSolution, looks_infeasible, register
+from .base import INFINITY, QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 
 DEFAULT_SETTINGS: dict[str, Any] = {
     "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000, "polishing": False,
@@ -39,8 +39,11 @@ class OsqpBackend(QPBackend):
 
     name = "osqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
-        super().__init__(solver, settings)
+    default_max_iter = 20000  # first-order: many cheap iterations; the time limit binds first
+
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
+                 budget: SolveBudget | None = None) -> None:
+        super().__init__(solver, settings, budget)
         self._osqp = _osqp()
         self._kwargs = {**DEFAULT_SETTINGS, **self.settings}
         self.reset()
@@ -52,6 +55,10 @@ class OsqpBackend(QPBackend):
         except BackendNotInstalledError:
             return []
         return [cls.name]
+
+    def budget_settings(self) -> dict[str, Any]:
+        t = self.budget.time_limit
+        return {"max_iter": self.max_iter, **({"time_limit": float(t)} if t else {})}
 
     def reset(self) -> None:
         self._solver: Any = None

@@ -13,9 +13,11 @@ import numpy as np
 
 from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
-from .base import QPBackend, QPSolution, register
+from .base import QPBackend, QPSolution, SolveBudget, register
 
 DEFAULT_SETTINGS: dict[str, Any] = {"eps_abs": 1e-10, "eps_rel": 1e-10, "verbose": False}
+#: Inner (semi-smooth Newton) iterations per outer ProxQP iteration.
+PROXQP_MAX_ITER_IN = 10
 
 
 def _proxsuite() -> Any:
@@ -33,9 +35,11 @@ class ProxsuiteBackend(QPBackend):
     """Backend ``proxsuite``: ``proxsuite.proxqp.dense.QP`` kept between cycles."""
 
     name = "proxsuite"
+    default_max_iter = 100
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
-        super().__init__(solver, settings)
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
+                 budget: SolveBudget | None = None) -> None:
+        super().__init__(solver, settings, budget)
         self._px = _proxsuite()
         self._settings = {**DEFAULT_SETTINGS, **self.settings}
         self.reset()
@@ -47,6 +51,11 @@ class ProxsuiteBackend(QPBackend):
         except BackendNotInstalledError:
             return []
         return [cls.name]
+
+    def budget_settings(self) -> dict[str, Any]:
+        # ProxQP has no time limit: cap the outer and the inner iterations (the inner loop,
+        # 1500 by default, is where absurdly scaled data spent minutes).
+        return {"max_iter": self.max_iter, "max_iter_in": PROXQP_MAX_ITER_IN}
 
     def reset(self) -> None:
         self._qp: Any = None

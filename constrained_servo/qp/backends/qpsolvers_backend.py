@@ -10,7 +10,7 @@ import numpy as np
 
 from ...exceptions import BackendNotInstalledError, SolverError, UnknownNameError
 from ..problem import QPProblem
-from .base import QPBackend, QPSolution, looks_infeasible, register
+from .base import QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 
 #: Accurate defaults per solver (the control law needs about 1e-9 on the screw).
 DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
@@ -48,9 +48,10 @@ class QpsolversBackend(QPBackend):
     name = "qpsolvers"
     default_solver = "osqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None) -> None:
-        super().__init__(solver, settings)
+    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
+                 budget: SolveBudget | None = None) -> None:
         self._qps = _qpsolvers()
+        super().__init__(solver, settings, budget)
         known = _known_solvers(self._qps)
         if self.solver not in known:
             raise UnknownNameError(
@@ -63,6 +64,18 @@ class QpsolversBackend(QPBackend):
                 f"'qpsolvers[{self.solver}]' (installed: {', '.join(self._qps.available_solvers)})"
             )
         self._kwargs = {**DEFAULT_SETTINGS.get(self.solver, {}), **self.settings}
+
+    def budget_settings(self) -> dict[str, Any]:
+        t, it = float(self.budget.time_limit or 0.0), self.max_iter
+        per_solver: dict[str, dict[str, Any]] = {
+            "osqp": {"max_iter": 20000 if self.budget.max_iter is None else it,
+                     **({"time_limit": t} if t else {})},
+            "proxqp": {"max_iter": it},  # its one-call API takes no inner cap
+            "daqp": {"iter_limit": it, **({"time_limit": t} if t else {})},
+            "clarabel": {"max_iter": it, **({"time_limit": t} if t else {})},
+            "piqp": {"max_iter": it},
+        }
+        return per_solver.get(str(self.solver), {})
 
     @classmethod
     def variants(cls) -> list[str]:
