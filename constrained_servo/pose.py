@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from ._checks import as_array
 from .camera import Camera
 from .exceptions import PoseEstimationError, ShapeError
 from .stereo import StereoRig
+
+FloatArray = NDArray[np.float64]
 
 
 def fit_rigid_transform(points_world: ArrayLike, points_tool: ArrayLike) -> pin.SE3:
@@ -25,9 +27,46 @@ def fit_rigid_transform(points_world: ArrayLike, points_tool: ArrayLike) -> pin.
     return pin.SE3(R, ca - R @ cb)
 
 
+#: Smallest stereo disparity f b / Z [px] at which triangulation is trusted: below it one
+#: pixel of noise moves a point by more than its own depth.
+MIN_DISPARITY_PX = 2.0
+
+
+def check_triangulation(rig: StereoRig, points_world: FloatArray) -> None:
+    """Raise :class:`PoseEstimationError` naming the cause if triangulated points are unusable.
+
+    Causes, in order: a baseline too short for the points' depth (the rays are nearly
+    parallel, so noise puts the intersection anywhere, even behind the rig), then
+    points whose rays meet behind a camera (a wrong stereo pair).
+    """
+    depths = np.stack([(points_world - cam.center) @ cam.rotation[:, 2] for cam in (rig.left, rig.right)])
+    focal = 0.5 * (rig.left.K[0, 0] + rig.left.K[1, 1])
+    z = float(np.median(np.abs(depths[0])))
+    disparity = focal * rig.baseline / max(z, 1e-12)
+    if not disparity >= MIN_DISPARITY_PX:
+        raise PoseEstimationError(
+            f"stereo triangulation is ill-conditioned: the baseline of {rig.baseline:.3g} m gives "
+            f"a disparity of {disparity:.3g} px at the points' depth (~{z:.3g} m), below "
+            f"{MIN_DISPARITY_PX:g} px; use a wider rig or jacobian='current'"
+        )
+    behind = np.flatnonzero(np.any(~(depths > 1e-9), axis=0))
+    if behind.size:
+        raise PoseEstimationError(
+            f"the left and right rays of points {behind.tolist()} meet behind a camera: "
+            "their features are not a stereo pair of one point (an outlier or swapped pair)"
+        )
+
+
 def estimate_tool_pose(rig: StereoRig, s: ArrayLike, points_tool: ArrayLike) -> pin.SE3:
-    """world_T_tool from stereo features: triangulate each point, then fit the tool model."""
-    return fit_rigid_transform(rig.triangulate(s), points_tool)
+    """world_T_tool from stereo features: triangulate each point, then fit the tool model.
+
+    Raises:
+        PoseEstimationError: the triangulation is ill-conditioned (baseline too short for
+            the depth) or puts points behind a camera (see :func:`check_triangulation`).
+    """
+    pts = rig.triangulate(s)
+    check_triangulation(rig, pts)
+    return fit_rigid_transform(pts, points_tool)
 
 
 def _coplanar(points: np.ndarray, tol: float = 1e-6) -> bool:
@@ -58,4 +97,10 @@ def estimate_tool_pose_monocular(
     if not ok:
         raise PoseEstimationError("solvePnP found no pose for the given pixels")
     camera_T_tool = pin.SE3(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    depth = pts @ camera_T_tool.rotation[2] + camera_T_tool.translation[2]
+    if not np.all(depth > 1e-9):
+        raise PoseEstimationError(
+            f"solvePnP returned a pose with points {np.flatnonzero(~(depth > 1e-9)).tolist()} "
+            "behind the camera: the pixels do not fit the tool model (an outlier?)"
+        )
     return pin.SE3(camera.world_T_camera) * camera_T_tool
