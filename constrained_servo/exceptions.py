@@ -75,5 +75,9 @@ class InfeasibleProblemError(SolverError):
     """The QP has no feasible point."""
 
 
+class TargetNotSetError(ConstrainedServoError, RuntimeError):
+    """A task was evaluated before its target was set."""
+
+
 class UnsafeQPDataError(SolverError):
     """QP data that is not finite or absurdly scaled, rejected before it reaches a solver."""
