@@ -23,7 +23,15 @@ class ControlStatus(str, Enum):
     """The visible points no longer constrain the 6 DOF of the tool: zero velocity;
     ``info["stop_reason"]`` says why."""
     STOPPED_NO_POINTS = "stopped-no-points"
-    """No point was measured: zero velocity."""
+    """No point was measured (or the gate dropped every point): zero velocity."""
+    STAGE1_ONLY = "stage1-only"
+    """QP: the second (secondary-task) stage failed; the first stage's solution is commanded."""
+    CLOSED_FORM_FALLBACK = "closed-form-fallback"
+    """QP: the solve failed or ran out of time; the closed-form law clipped to the limits is
+    commanded. ``info["fallback_cause"]`` says why."""
+    ZERO_FALLBACK = "zero-fallback"
+    """QP: the solve failed and no closed form could stand in (or the data was absurd): the
+    bounded velocity nearest zero. ``info["fallback_cause"]`` says why."""
 
     def __str__(self) -> str:
         return self.value

@@ -25,6 +25,8 @@ from .exceptions import (
     SolverError,
     UnknownNameError,
 )
+from .gating import MeasurementGate
+from .joint_mapping import limit_joint_velocity
 from .fast_laws import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
 from .kinematics import KinematicState
 from .law_steps import ACCELERATIONS, LawStep, make_law_step
@@ -35,6 +37,8 @@ from .stereo import StereoRig, _check_depths, camera_rows
 FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
+#: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
+ABSURD_PX = 1e6
 __all__ = ["ACCELERATIONS", "ControlOutput", "ControlStatus", "StereoServoController"]
 
 
@@ -63,6 +67,19 @@ class StereoServoController:
             a C compiler; fixed gain, 'current' Jacobian; for law 'qp' the primary cost is
             compiled, without secondary tasks or visibility rows) or 'auto' (compiled where
             possible, numpy otherwise).
+        gate: A :class:`~constrained_servo.gating.MeasurementGate` flagging implausible
+            features (outside the image, epipolar outliers, unexplained jumps) before the
+            law sees them; True for one with default thresholds; None (default): off, since
+            its thresholds depend on the tracker's noise and on the calibration, which the
+            controller cannot know (a gate tuned for one rig drops every point of a
+            miscalibrated one). Flagged points are dropped like lost ones (``status``
+            'reduced', ``info["dropped"]``, reasons in ``info["gate"]``); with too few left
+            the command is a safe stop. Features beyond :data:`ABSURD_PX` are always
+            treated as lost.
+        acceleration_limit: Per-joint acceleration limit [rad/s^2] (scalar or (nv,)), as
+            |qdot_k - qdot_{k-1}| <= a_max dt for every law (QP: as bounds); None: off. An
+            episode starts at rest (:meth:`reset`); position and velocity limits take
+            precedence where they conflict.
     """
 
     def __init__(
@@ -80,6 +97,8 @@ class StereoServoController:
         posture_gain: float = 0.0,
         qp: Any = None,
         accelerate: Literal["numpy", "compiled", "auto"] = "numpy",
+        gate: MeasurementGate | bool | None = None,
+        acceleration_limit: float | ArrayLike | None = None,
     ) -> None:
         self.kin = KinematicState(model, tool_frame)
         self.rig = rig
@@ -117,7 +136,36 @@ class StereoServoController:
         )
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
+        self.acceleration_limit: FloatArray | None = None
+        """Per-joint acceleration limit [rad/s^2], or None."""
+        if acceleration_limit is not None:
+            a = np.broadcast_to(np.asarray(acceleration_limit, float), (self.kin.nv,)).copy()
+            if not np.all(np.isfinite(a)) or not np.all(a > 0):
+                raise InvalidInputError(
+                    f"acceleration_limit [rad/s^2] must be positive (scalar or per joint), got {acceleration_limit}"
+                )
+            self.acceleration_limit = a
+        if gate is True:
+            gate = MeasurementGate(rig, velocity_limit=self.kin.velocity_limit)
+        elif gate is False:
+            gate = None
+        if gate is not None and not isinstance(gate, MeasurementGate):
+            raise InvalidInputError(f"gate must be a MeasurementGate, True, False or None, got {gate!r}")
+        self.gate: MeasurementGate | None = gate
+        self.previous_qdot: FloatArray | None = None
+        """The last command [rad/s] (acceleration limit, jump gate); None at the start of an episode."""
+        self._gate_Jq: FloatArray | None = None
         self._law_step: LawStep = make_law_step(self, accelerate, qp)
+
+    def reset(self) -> None:
+        """Start a new episode: at rest, no gate history, warnings given again."""
+        self.previous_qdot = None
+        self._gate_Jq = None
+        if self.gate is not None:
+            self.gate.reset()
+        qp = getattr(self._law_step, "qp", None)
+        if qp is not None:
+            qp.reset()
 
     @property
     def implementation(self) -> str:
@@ -142,6 +190,10 @@ class StereoServoController:
                 the 'estimated' mode comes from the visible points only; depths are checked
                 for the visible points only.
         """
+        if self.jacobian_mode != "current":
+            # the Jacobian comes from elsewhere, but a point behind a camera must still stop
+            # the law: its mirrored features would be obeyed at full speed
+            self._check_current_depths(visible)
         if self.jacobian_mode == "desired":
             return self._desired_jacobian(s_goal)
         if self.jacobian_mode == "estimated":
@@ -151,6 +203,13 @@ class StereoServoController:
         if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > 1e-9:
             _check_depths(np.where(visible, fj.depths, 1.0))
         return fj.jacobian
+
+    def _check_current_depths(self, visible: NDArray[np.bool_] | None) -> None:
+        """Raise :class:`VisibilityError` if a (visible) point is behind a camera now (kinematics)."""
+        p = self.kin.points_world(self.points_tool)
+        if visible is not None:
+            p = p[visible]
+        self.rig.features(p, check=True)
 
     def _jacobian_at(self, world_T_tool: pin.SE3) -> FloatArray:
         p = self.points_tool @ world_T_tool.rotation.T + world_T_tool.translation
@@ -203,15 +262,52 @@ class StereoServoController:
         s_goal = fast_vector(s_goal, self._n_features, "s_goal")
         s, mask = self._measured(s, visible, s_goal)
         self.kin.update(q)
+        gated: dict[int, str] = {}
+        if self.gate is not None:
+            s, mask, gated = self._gated(s, mask, s_goal)
         if mask is not None and not mask.any():
-            return ControlOutput(np.zeros(self.kin.nv), np.zeros(6), np.zeros(self._n_features),
-                                 np.zeros(0, dtype=np.intp),
-                                 {"dropped": list(range(self.m)), "stop_reason": "no point measured"},
-                                 ControlStatus.STOPPED_NO_POINTS)
-        out = self._law_step.step(self.kin.q, s, s_goal, mask)
+            info: dict[str, Any] = {"dropped": list(range(self.m)), "stop_reason": "no point measured"}
+            if gated:
+                info["gate"] = gated
+                info["stop_reason"] = "the gate dropped every measured point"
+            out = ControlOutput(np.zeros(self.kin.nv), np.zeros(6), np.zeros(self._n_features),
+                                np.zeros(0, dtype=np.intp), info, ControlStatus.STOPPED_NO_POINTS)
+        else:
+            out = self._law_step.step(self.kin.q, s, s_goal, mask)
+            if gated:
+                out = out._replace(info={**(out.info or {}), "gate": gated})
         if not math.isfinite(np.add.reduce(out.qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
+        out = self._strictly_limited(out)
+        self.previous_qdot = out.qdot
         return out
+
+    def _gated(
+        self, s: FloatArray, mask: NDArray[np.bool_] | None, s_goal: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.bool_] | None, dict[int, str]]:
+        """Run the gate on the measured points; flagged points join the lost ones."""
+        kin = self.kin
+        raw = s if mask is None else np.where(np.repeat(mask, 4), s, np.nan)
+        res = self.gate.filter(raw, self.previous_qdot, self._gate_Jq, self.dt)
+        fj = self.rig.features_and_jacobian(kin.points_world(self.points_tool), kin.tool_position,
+                                            check=False)
+        self._gate_Jq = fj.jacobian @ kin.tool_jacobian  # for the next cycle's jump bound
+        lost = set() if mask is None else set(np.flatnonzero(~mask).tolist())
+        gated = {i: why for i, why in res.reasons.items() if i not in lost}
+        if not gated:
+            return s, mask, {}
+        keep = res.valid if mask is None else (mask & res.valid)
+        return np.where(np.repeat(keep, 4), s, s_goal), keep, gated
+
+    def _strictly_limited(self, out: ControlOutput) -> ControlOutput:
+        """The command inside every limit exactly (ulps of a compiled step, a stop under an
+        acceleration limit); a no-op for a command the law already limited."""
+        kin = self.kin
+        lim = limit_joint_velocity(kin.q, out.qdot, self.dt, kin.lower, kin.upper,
+                                   kin.velocity_limit, self.previous_qdot, self.acceleration_limit)
+        if np.array_equal(lim.qdot, out.qdot):
+            return out
+        return out._replace(qdot=lim.qdot, screw=kin.tool_jacobian @ lim.qdot)
 
     def _measured(
         self, s: ArrayLike, visible: ArrayLike | None, s_goal: FloatArray
@@ -219,7 +315,7 @@ class StereoServoController:
         """Finite features and the mask of measured points (None: all of them)."""
         if visible is None and (
             type(s) is np.ndarray and s.dtype == np.float64 and s.shape == (self._n_features,)
-            and math.isfinite(np.add.reduce(s))
+            and math.isfinite(np.add.reduce(s)) and np.maximum.reduce(np.abs(s)) < ABSURD_PX
         ):
             return s, None  # the fast path of a full measurement
         arr = np.asarray(s, dtype=float)
@@ -230,6 +326,9 @@ class StereoServoController:
                 f"s has infinite entries {np.flatnonzero(np.isinf(arr)).tolist()}: a lost point "
                 "is marked by NaN (or visible=False), an infinite pixel is garbage"
             )
+        with np.errstate(invalid="ignore"):
+            absurd = np.abs(arr) >= ABSURD_PX  # garbage from a tracker: treated as lost
+        arr = np.where(absurd, np.nan, arr)
         mask = ~np.isnan(arr).reshape(self.m, 4).any(axis=1)
         if visible is not None:
             vis = np.asarray(visible)

@@ -30,7 +30,13 @@ from .control_output import ControlOutput, ControlStatus
 from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank, epipolar_gradient_rows
 from .exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
 from .fast_laws import SINGULAR_RATIO
-from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
+from .fast_laws import screw_from_normal_matrix
+from .joint_mapping import (
+    limit_joint_velocity,
+    limit_with_secondary,
+    screw_to_joint_velocity,
+    screw_to_joint_velocity_parts,
+)
 from .laws import Law
 
 if TYPE_CHECKING:
@@ -84,11 +90,32 @@ def constrains_six_dof(J: FloatArray) -> bool:
 def _reduced_info(visible: NDArray[np.bool_] | None, info: dict[str, Any] | None) -> tuple[
     ControlStatus, dict[str, Any] | None
 ]:
+    qp_status = (info or {}).get("status", "ok")
+    status = ControlStatus.OK if qp_status == "ok" else ControlStatus(qp_status)
     if visible is None:
-        return ControlStatus.OK, info
+        return status, info
     out = dict(info or {})
     out["dropped"] = np.flatnonzero(~visible).tolist()
-    return ControlStatus.REDUCED, out
+    return (ControlStatus.REDUCED if status is ControlStatus.OK else status), out
+
+
+def qp_closed_form_fallback(ctrl: StereoServoController, qp: Any, J: FloatArray, e: FloatArray,
+                            s: FloatArray, q: FloatArray) -> Any:
+    """The QP law's stand-in when its solve fails: the closed form of its objective (eq. 9 or
+    eq. 4) at this cycle's data, mapped to the joints and limited strictly."""
+
+    def closed_form() -> FloatArray:
+        kin = ctrl.kin
+        M = qp.builder.normal_matrix(J, e, s)
+        gain = ctrl.gain
+        if ctrl.gain_schedule is not None:
+            gain = ctrl.gain_schedule(float(np.sqrt(max(M[6, 6], 0.0))))
+        screw = screw_from_normal_matrix(M, gain, "QP fallback (closed form)")
+        qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, ctrl.damping)
+        return limit_joint_velocity(q, qdot, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit,
+                                    ctrl.previous_qdot, ctrl.acceleration_limit).qdot
+
+    return closed_form
 
 
 class NumpyClosedForm:
@@ -119,13 +146,19 @@ class NumpyClosedForm:
             if visible is None:
                 raise
             return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
-        z = None
+        prev, accel = ctrl.previous_qdot, ctrl.acceleration_limit
         if ctrl.q_rest is not None and ctrl.posture_gain > 0.0:
             z = -ctrl.posture_gain * (q - ctrl.q_rest)
-        qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, ctrl.damping, z)
-        qdot, at_limit, _ = limit_joint_velocity(
-            q, qdot, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit
-        )
+            task, null = screw_to_joint_velocity_parts(kin.tool_jacobian, screw, ctrl.damping, z)
+            # the posture is scaled to fit, never clipped per joint: no leak into the task
+            qdot, at_limit, _ = limit_with_secondary(
+                q, task, null, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit, prev, accel
+            )
+        else:
+            qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, ctrl.damping)
+            qdot, at_limit, _ = limit_joint_velocity(
+                q, qdot, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit, prev, accel
+            )
         status, info = _reduced_info(visible, None)
         return ControlOutput(qdot, kin.tool_jacobian @ qdot, e, at_limit, info, status)
 
@@ -159,7 +192,8 @@ class NumpyQP:
                 return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED,
                                "the visible points constrain fewer than 6 DOF of the tool",
                                visible)
-        res = self.qp.compute(ctrl.kin, J, e, s)
+        self.qp.previous_qdot = ctrl.previous_qdot
+        res = self.qp.compute(ctrl.kin, J, e, s, qp_closed_form_fallback(ctrl, self.qp, J, e, s, q))
         status, info = _reduced_info(visible, res.info)
         return ControlOutput(res.qdot, ctrl.kin.tool_jacobian @ res.qdot, e, res.at_limit, info, status)
 
@@ -242,9 +276,17 @@ class CompiledQP:
         ctrl, kin, qp = self.ctrl, self.ctrl.kin, self.qp
         cost = self.fn(kin.tool_rotation, kin.tool_position, kin.tool_jacobian, s, s_goal, q)
         _check_compiled(ctrl, s, cost.min_depth, cost.min_gradient_norm2)
-        res = qp.solve_cycle(qp.builder.build_from_cost(kin, cost.hessian, cost.gradient, cost.scale))
+        qp.previous_qdot = ctrl.previous_qdot
+        cyc = qp.builder.build_from_cost(kin, cost.hessian, cost.gradient, cost.scale, qp._previous())
+
+        def fallback() -> FloatArray:  # the numpy Jacobian only when the solve failed
+            J = ctrl.image_jacobian(s, s_goal)
+            return qp_closed_form_fallback(ctrl, qp, J, s - s_goal, s, q)()
+
+        res = qp.solve_cycle(cyc, fallback)
+        status, info = _reduced_info(None, res.info)
         return ControlOutput(res.qdot, kin.tool_jacobian @ res.qdot, s - s_goal, res.at_limit,
-                             res.info, ControlStatus.OK)
+                             info, status)
 
 
 def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any) -> LawStep:

@@ -21,7 +21,7 @@ def _cycle(setup, opts, big=None, q=None):
     if big is not None:
         s[0] = big
     ctrl.kin.update(q)
-    return ctrl, ctrl._qp.build(ctrl.kin, ctrl.image_jacobian(s, s_goal), s - s_goal, s)
+    return ctrl, ctrl.law_step.qp.build(ctrl.kin, ctrl.image_jacobian(s, s_goal), s - s_goal, s)
 
 
 @pytest.mark.parametrize("bad", [np.inf, np.nan, 1e11])
@@ -38,15 +38,15 @@ def test_absurd_data_never_reaches_a_solver(panda, big):
         ctrl, cyc = _cycle(panda, QPOptions(backend="proxsuite"), big)
     assert unsafe_data(cyc.problem) is not None
     with pytest.raises(UnsafeQPDataError):
-        ctrl._qp.solve(cyc)
+        ctrl.law_step.qp.solve(cyc)
 
     def must_not_be_called(*args, **kwargs):
         raise AssertionError("the solver was called with absurd data")
 
-    ctrl._qp.backend.solve = must_not_be_called
+    ctrl.law_step.qp.backend.solve = must_not_be_called
     called = []
     with pytest.warns(RuntimeWarning, match="zero joint velocity"):
-        step = ctrl._qp.solve_cycle(cyc, fallback=lambda: called.append(1) or np.ones(7))
+        step = ctrl.law_step.qp.solve_cycle(cyc, fallback=lambda: called.append(1) or np.ones(7))
     assert step.info["status"] == "zero-fallback" and step.info["qp_fallback"]
     assert "rejected before the solver" in step.info["fallback_cause"]
     assert not called  # garbage in: the closed form would obey it too
@@ -115,14 +115,14 @@ def _pinned_case(setup):
 def test_stage2_failure_commands_stage1_not_zero(panda):
     opts = QPOptions(backend="daqp", secondary=("posture",))
     ctrl, cyc = _cycle(panda, opts)
-    x1 = ctrl._qp._stage1(cyc)
+    x1 = ctrl.law_step.qp._stage1(cyc)
 
     def fail(problem):
         raise SolverError("stage 2 broke")
 
-    ctrl._qp._stage2.solve = fail
+    ctrl.law_step.qp._stage2.solve = fail
     with pytest.warns(RuntimeWarning, match="stage-1 solution"):
-        step = ctrl._qp.solve_cycle(cyc)
+        step = ctrl.law_step.qp.solve_cycle(cyc)
     assert step.info["status"] == "stage1-only" and step.info["qp_fallback"]
     np.testing.assert_allclose(step.qdot, x1, atol=1e-12)
     assert np.abs(step.qdot).max() > 1e-3  # not locked at zero
@@ -134,7 +134,7 @@ def test_stage1_failure_uses_the_closed_form_clipped(panda):
     lb, ub = cyc.problem.lb.copy(), cyc.problem.ub.copy()
     wild = np.linspace(-50.0, 50.0, 7)
     with pytest.warns(RuntimeWarning, match="closed-form law"):
-        step = ctrl._qp.solve_cycle(cyc, fallback=lambda: wild)
+        step = ctrl.law_step.qp.solve_cycle(cyc, fallback=lambda: wild)
     assert step.info["status"] == "closed-form-fallback"
     assert np.all(step.qdot >= lb) and np.all(step.qdot <= ub)
     np.testing.assert_array_equal(step.qdot, np.clip(wild, lb, ub))
@@ -155,18 +155,18 @@ def test_failing_fallback_ends_at_zero_and_warns_once(panda):
         for _ in range(5):
             ctrl.kin.update(panda.q_start)
             J = ctrl.image_jacobian(s, s_goal)
-            step = ctrl._qp.compute(ctrl.kin, J, s - s_goal, s, fallback=broken)
+            step = ctrl.law_step.qp.compute(ctrl.kin, J, s - s_goal, s, fallback=broken)
             assert step.info["status"] == "zero-fallback"
     assert sum("zero joint velocity" in str(w.message) for w in rec) == 1
-    ctrl._qp.reset()  # a new episode warns again
+    ctrl.law_step.qp.reset()  # a new episode warns again
     with pytest.warns(RuntimeWarning, match="zero joint velocity"):
-        ctrl._qp.compute(ctrl.kin, J, s - s_goal, s, fallback=broken)
+        ctrl.law_step.qp.compute(ctrl.kin, J, s - s_goal, s, fallback=broken)
 
 
 def test_failed_persistent_solver_is_reset(panda):
     opts = QPOptions(backend="daqp")
     ctrl, cyc = _cycle(panda, opts)
-    law = ctrl._qp
+    law = ctrl.law_step.qp
     law.solve_cycle(cyc)
     resets = []
     real_reset = law.backend.reset
@@ -180,7 +180,7 @@ def test_failed_persistent_solver_is_reset(panda):
 
 def test_status_is_ok_on_a_normal_cycle(panda):
     _, cyc = _cycle(panda, QPOptions(backend="daqp", secondary=("posture",)))
-    law = make_controller(panda, "qp", qp=QPOptions(backend="daqp", secondary=("posture",)))._qp
+    law = make_controller(panda, "qp", qp=QPOptions(backend="daqp", secondary=("posture",))).law_step.qp
     step = law.solve_cycle(cyc)
     assert step.info["status"] == "ok" and not step.info["qp_fallback"]
     assert set(STATUSES) >= {step.info["status"]}

@@ -125,9 +125,11 @@ def test_infeasible_qp_strict_raises_default_stops(panda):
         warnings.simplefilter("ignore")  # the visibility-relaxation notice
         ctrl.compute(panda.q_start, s, s_goal)
     ctrl = make_controller(panda, "qp", qp=opts)
-    with pytest.warns(RuntimeWarning, match="zero joint velocity"):
+    with pytest.warns(RuntimeWarning, match="closed-form law clipped"):
         out = ctrl.compute(panda.q_start, s, s_goal)
-    assert np.all(out.qdot == 0.0) and out.info["qp_fallback"]
+    # the fallback chain: the closed form, clipped to bounds of 1e-9 of the velocity limits
+    assert out.info["qp_fallback"] and out.status == "closed-form-fallback"
+    assert np.all(np.abs(out.qdot) <= 1e-9 * ctrl.kin.velocity_limit)
 
 
 def test_solver_failure_strict_raises_default_stops(panda):
@@ -135,9 +137,13 @@ def test_solver_failure_strict_raises_default_stops(panda):
     opts = QPOptions(backend="osqp", settings={"max_iter": 1})
     with pytest.raises(SolverError, match="maximum iterations"):
         make_controller(panda, "qp", qp=opts.with_(on_failure="raise")).compute(panda.q_start, s, s_goal)
-    with pytest.warns(RuntimeWarning, match="zero joint velocity"):
-        out = make_controller(panda, "qp", qp=opts).compute(panda.q_start, s, s_goal)
-    assert np.all(np.isfinite(out.qdot)) and np.all(out.qdot == 0.0)
+    ctrl = make_controller(panda, "qp", qp=opts)
+    with pytest.warns(RuntimeWarning, match="closed-form law clipped"):
+        out = ctrl.compute(panda.q_start, s, s_goal)
+    assert np.all(np.isfinite(out.qdot)) and out.status == "closed-form-fallback"
+    # the stand-in is the closed form of the QP's objective (eq. 9), within the limits
+    ref = make_controller(panda, "constrained").compute(panda.q_start, s, s_goal)
+    np.testing.assert_allclose(out.screw, ref.screw, rtol=1e-6, atol=1e-9)
 
 
 def _goal_leaving_the_image(setup):

@@ -130,6 +130,9 @@ class QPLaw:
     def for_controller(cls, controller: Any, options: QPOptions | Mapping[str, Any] | None = None) -> QPLaw:
         """The QP law for a :class:`StereoServoController` (its gain, dt, rig, limits, q_rest)."""
         opts = QPOptions.parse(options)
+        accel = getattr(controller, "acceleration_limit", None)
+        if opts.acceleration_limit is None and accel is not None:
+            opts = opts.with_(acceleration_limit=accel)
         kin: KinematicState = controller.kin
         if kin.nq != kin.nv:
             raise InvalidInputError(f"the QP law needs nq == nv, got nq={kin.nq}, nv={kin.nv}")
