@@ -153,13 +153,15 @@ class StereoServoController:
             raise InvalidInputError(f"gate must be a MeasurementGate, True, False or None, got {gate!r}")
         self.gate: MeasurementGate | None = gate
         self.previous_qdot: FloatArray | None = None
-        """The last command [rad/s] (acceleration limit, jump gate); None at the start of an episode."""
+        """The last command [rad/s] (acceleration limit, jump gate); at the start of an episode
+        zero with an acceleration limit (at rest), None without."""
         self._gate_Jq: FloatArray | None = None
         self._law_step: LawStep = make_law_step(self, accelerate, qp)
+        self.reset()
 
     def reset(self) -> None:
         """Start a new episode: at rest, no gate history, warnings given again."""
-        self.previous_qdot = None
+        self.previous_qdot = None if self.acceleration_limit is None else np.zeros(self.kin.nv)
         self._gate_Jq = None
         if self.gate is not None:
             self.gate.reset()

@@ -272,8 +272,11 @@ def make_controller(
     posture_gain: float = 0.0,
     qp: Any = None,
     accelerate: str = "numpy",
+    gate: Any = None,
+    acceleration_limit: Any = None,
 ) -> StereoServoController:
-    """A controller for ``setup`` with the setup's gain, period and damping unless overridden."""
+    """A controller for ``setup`` with the setup's gain, period and damping unless overridden
+    (``gate`` and ``acceleration_limit``: see :class:`StereoServoController`)."""
     return StereoServoController(
         setup.model,
         setup.tool_frame,
@@ -288,4 +291,6 @@ def make_controller(
         posture_gain=posture_gain,
         qp=qp,
         accelerate=accelerate,  # type: ignore[arg-type]
+        gate=gate,
+        acceleration_limit=acceleration_limit,
     )
