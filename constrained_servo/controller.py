@@ -74,7 +74,8 @@ class StereoServoController:
             controller cannot know (a gate tuned for one rig drops every point of a
             miscalibrated one). Flagged points are dropped like lost ones (``status``
             'reduced', ``info["dropped"]``, reasons in ``info["gate"]``); with too few left
-            the command is a safe stop. Features beyond :data:`ABSURD_PX` are always
+            the command is a safe stop. On a cycle the gate cut, |qdot| never exceeds the
+            previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond :data:`ABSURD_PX` are always
             treated as lost.
         acceleration_limit: Per-joint acceleration limit [rad/s^2] (scalar or (nv,)), as
             |qdot_k - qdot_{k-1}| <= a_max dt for every law (QP: as bounds); None: off. An
@@ -277,7 +278,7 @@ class StereoServoController:
         else:
             out = self._law_step.step(self.kin.q, s, s_goal, mask)
             if gated:
-                out = out._replace(info={**(out.info or {}), "gate": gated})
+                out = self._held(out._replace(info={**(out.info or {}), "gate": gated}))
         if not math.isfinite(np.add.reduce(out.qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
         out = self._strictly_limited(out)
@@ -300,6 +301,19 @@ class StereoServoController:
             return s, mask, {}
         keep = res.valid if mask is None else (mask & res.valid)
         return np.where(np.repeat(keep, 4), s, s_goal), keep, gated
+
+    def _held(self, out: ControlOutput) -> ControlOutput:
+        """On a cycle the gate cut, |qdot| may not exceed the previous cycle's: a glitch, or the
+        changed balance of a reduced point set, cannot speed the arm up (scaled, direction kept)."""
+        prev = self.previous_qdot
+        if prev is None:
+            return out
+        n, n_prev = float(np.linalg.norm(out.qdot)), float(np.linalg.norm(prev))
+        if not n > n_prev:
+            return out
+        qdot = out.qdot * (n_prev / n)
+        return out._replace(qdot=qdot, screw=self.kin.tool_jacobian @ qdot,
+                            info={**(out.info or {}), "gate_hold": n_prev / n})
 
     def _strictly_limited(self, out: ControlOutput) -> ControlOutput:
         """The command inside every limit exactly (ulps of a compiled step, a stop under an
