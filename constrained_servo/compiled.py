@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
 from .control_output import ControlOutput, ControlStatus
 from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
-from .exceptions import SolverError
+from .exceptions import CompiledSolveFailed, SolverError
 from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
 from .laws import Law
 from .symbolic_kinematics import model_digest, tool_kinematics
@@ -714,6 +714,9 @@ class CompiledQPStep(_Step):
         n = int(model.nv)
         layout = QPLayout(m, int(model.nq), n)
         self.options = opts = options
+        from .qp.options import TIME_BUDGET_FRACTION
+
+        self.time_budget = float(getattr(opts, "time_budget", None) or TIME_BUDGET_FRACTION * dt)
 
         def build():
             f = build_qp_cost(objective, model, frame, m)
@@ -794,7 +797,8 @@ class CompiledQPStep(_Step):
             fallback = self._fail(status, flag)
         elapsed = _clock() - t0
         active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
-        info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": fallback}
+        info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": fallback,
+                "status": "ok", "fallback_cause": "", "over_budget": elapsed > self.time_budget}
         if self._lost[0]:
             info["dropped"] = self._dropped()
             return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), active,
@@ -818,10 +822,7 @@ class CompiledQPStep(_Step):
             err = kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
         if self.options.on_failure == "raise":
             raise err
-        warnings.warn(f"QP law: {err}; commanding zero joint velocity", RuntimeWarning, stacklevel=4)
-        self._sol[:] = 0.0
-        self._post(self._ptr)
-        return True
+        raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
 
     def _warn_relaxed(self) -> None:
         joints = tuple(np.flatnonzero(self._relaxed).tolist())

@@ -95,3 +95,13 @@ class OutputPathError(InvalidInputError):
     """An output path cannot be written: a folder where a file is expected, a file where a
     folder is expected, a parent that cannot be created, no permission, or a non-empty
     folder that would be overwritten."""
+
+
+class UnsafeQPDataError(SolverError):
+    """QP data that is not finite or absurdly scaled, rejected before it reaches a solver."""
+
+
+class CompiledSolveFailed(SolverError):
+    """The compiled QP step's solve failed: the cycle is redone by the numpy QP law, whose
+    fallback chain (stage 1, closed form, zero) decides the command. Internal: never leaves
+    :meth:`StereoServoController.compute`."""

@@ -328,8 +328,11 @@ def make_controller(
     posture_gain: float = 0.0,
     qp: Any = None,
     accelerate: str = "auto",
+    gate: Any = None,
+    acceleration_limit: Any = None,
 ) -> StereoServoController:
-    """A controller for ``setup`` with the setup's gain, period and damping unless overridden."""
+    """A controller for ``setup`` with the setup's gain, period and damping unless overridden
+    (``gate`` and ``acceleration_limit``: see :class:`StereoServoController`)."""
     return StereoServoController(
         setup.model,
         setup.tool_frame,
@@ -344,4 +347,6 @@ def make_controller(
         posture_gain=posture_gain,
         qp=qp,
         accelerate=accelerate,  # type: ignore[arg-type]
+        gate=gate,
+        acceleration_limit=acceleration_limit,
     )

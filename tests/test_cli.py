@@ -90,7 +90,7 @@ def test_help_of_every_subcommand_exits_0(capsys):
 def test_run_help_shows_defaults_choices_and_backends(capsys):
     _, out, _ = _exit_code(["run", "--help"], capsys)
     text = " ".join(re.sub(r"-\n\s+", "-", out).split())  # undo argparse's line wrapping
-    assert "(default: 400)" in text and "(default: constrained)" in text
+    assert "(default: 400;" in text and "(default: constrained)" in text  # 400 steps, kinematic world
     for law in ("left", "right", "stereo", "constrained", "qp"):
         assert f"  {law} " in out, law
     for backend in ("daqp", "proxsuite", "osqp", "qpsolvers[:SOLVER]", "casadi[:PLUGIN]"):
