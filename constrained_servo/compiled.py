@@ -41,6 +41,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from ._checks import ABSURD_PX
 from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
 from .control_output import ControlOutput, ControlStatus
 from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
@@ -99,8 +100,9 @@ class StepLayout(NamedTuple):
 
     @property
     def n_out(self) -> int:
-        """qdot (n), screw (6), e (4m), at-limit flags (n), count, status, Hadamard ratio, lost."""
-        return 2 * self.n + 6 + 4 * self.m + 4
+        """qdot (n), screw (6), e (4m), at-limit flags (n), count, inexact, status, Hadamard
+        ratio, lost."""
+        return 2 * self.n + 6 + 4 * self.m + 5
 
 
 class QPLayout(NamedTuple):
@@ -175,9 +177,12 @@ def _point_function(law: Law, stacked: bool = False) -> ca.Function:
     B = _row_major(rd.take(16), 4, 4)
     b0 = rd.take(4)
     # NaN features mark a lost point (as the controller's mask); inf is an error.
+    # A finite feature beyond ABSURD_PX is tracker garbage: lost too, as in the numpy path.
     has_nan, bad_s = ca.SX(0.0), ca.SX(0.0)
     for k in range(4):
         has_nan = ca.logic_or(has_nan, ca.logic_not(ca.fabs(s[k]) <= ca.inf))
+        has_nan = ca.logic_or(has_nan, ca.logic_and(ca.fabs(s[k]) >= ABSURD_PX,
+                                                    ca.fabs(s[k]) < ca.inf))
         bad_s = ca.logic_or(bad_s, ca.fabs(s[k]) == ca.inf)
     lost = ca.logic_or(vis == 0, has_nan)
     bad_goal = ca.logic_not(_finite(sg))
@@ -285,7 +290,13 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     ok = status == 0
     qdot_out = ca.if_else(ok, clipped, ca.SX.zeros(n))
     screw_out = ca.if_else(ok, Jt @ clipped, ca.SX.zeros(6))
-    out = ca.vertcat(qdot_out, screw_out, at_limit, ca.sum1(at_limit), status, ratio, flags[4])
+    # Rounding can leave q + qdot dt an ulp past a bound (or q starts outside): flag the
+    # command for the exact limit pass of the controller, which then runs in numpy.
+    nxt = q + qdot_out * dt
+    inexact = ca.logic_or(ca.mmax(nxt - upper) > 0, ca.mmax(lower - nxt) > 0)
+    inexact = ca.logic_or(inexact, ca.mmax(ca.fabs(qdot_out) - vlim) > 0)
+    out = ca.vertcat(qdot_out, screw_out, at_limit, ca.sum1(at_limit), inexact, status, ratio,
+                     flags[4])
     return ca.Function(f"cs_tail_{law.value}", [normal, flags, q, Jt, par], [out])
 
 
@@ -568,7 +579,9 @@ class _Step:
 
     def _dropped(self) -> list[int]:
         vis = self._vis.copy()
-        vis[np.isnan(self._s.reshape(-1, 4)).any(axis=1)] = 0.0
+        with np.errstate(invalid="ignore"):
+            bad = np.isnan(self._s) | (np.abs(self._s) >= ABSURD_PX)
+        vis[bad.reshape(-1, 4).any(axis=1)] = 0.0
         return np.flatnonzero(vis == 0.0).tolist()
 
     def _stopped(self, e: FloatArray, why: str | None) -> ControlOutput:
@@ -653,6 +666,8 @@ class CompiledClosedFormStep(_Step):
         self._e = out[n + 6 : n + 6 + 4 * m]
         self._flags = out[n + 6 + 4 * m : 2 * n + 6 + 4 * m]
         self._count = out[2 * n + 6 + 4 * m :][:1]
+        self.strict_flag = out[2 * n + 7 + 4 * m :][:1]
+        """1 when the command needs the controller's exact limit pass (a view of the buffer)."""
         self._lost = out[-1:]
         self._run = self.library.functions[0]
         self._what = f"law {law.value!r}"
@@ -756,6 +771,10 @@ class CompiledQPStep(_Step):
         self._active, self._n_active = post[n + 6 : 2 * n + 6], post[2 * n + 6 : 2 * n + 7]
         self._viol = post[2 * n + 8 : 2 * n + 9]
         self._cost, self._post = self.library.functions
+        self.strict_flag = np.zeros(1)
+        """1 when the command needs the controller's exact limit pass: only a zero limit margin
+        or a start outside the limits can put q + qdot dt within an ulp of a bound."""
+        self._margin_zero = not opts.limit_margin > 0
         self._daqp = _daqp()
         self._settings = {**DEFAULT_SETTINGS, **dict(opts.settings)}
         self._model: object = None
@@ -781,6 +800,7 @@ class CompiledQPStep(_Step):
             self._raise(status, q, s, s_goal, visible)
         if self._n_relaxed[0] or self._relaxed_joints:
             self._warn_relaxed()
+        self.strict_flag[0] = 1.0 if (self._margin_zero or self._n_relaxed[0]) else 0.0
         t0 = _clock()
         if self._model is None:
             self._setup_solver()

@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array, fast_vector
+from ._checks import ABSURD_PX, as_array, fast_vector
 from .control_output import ControlOutput, ControlStatus
 from .epipolar import gradient_operator
 from .exceptions import (
@@ -39,7 +39,6 @@ FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
-ABSURD_PX = 1e6
 __all__ = ["ACCELERATIONS", "ControlOutput", "ControlStatus", "StereoServoController"]
 
 
@@ -278,36 +277,23 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
-        if (
-            self._raw_step is not None and self.gate is None and visible is None
-            and type(s) is np.ndarray
-            and np.maximum.reduce(np.abs(s), axis=None) < ABSURD_PX  # False for NaN: lost points
-        ):
-            # the compiled fast path: the generated step checks and computes everything
+        if self._raw_step is not None and self.gate is None:
+            # the compiled fast path: the generated step checks the inputs (lost and absurd
+            # points included), runs the kinematics, the law and the limits, and flags a
+            # command the exact limit test of :meth:`_strictly_limited` must see
             try:
-                out = self._raw_step(q, s, s_goal, None)
+                out = self._raw_step(q, s, s_goal, visible)
             except CompiledSolveFailed:
                 return self.compute_with(self._numpy_step, q, s, s_goal, visible)
             self._kin_stale = True
-            out = self._strict_fast(out)
+            if self._law_step.fn.strict_flag[0]:  # type: ignore[attr-defined]
+                out = self._strictly_limited(out)
             self.previous_qdot = out.qdot
             return out
         try:
             return self.compute_with(self._law_step, q, s, s_goal, visible)
         except CompiledSolveFailed:
             return self.compute_with(self._numpy_step, q, s, s_goal, visible)
-
-    def _strict_fast(self, out: ControlOutput) -> ControlOutput:
-        """The strict limit pass of a compiled cycle: three exact comparisons, and the full
-        pass (:meth:`_strictly_limited`) only when one of them fails."""
-        kin, qdot = self._kin, out.qdot
-        q = self._law_step.fn.last_q  # type: ignore[attr-defined]
-        nxt = q + qdot * self.dt  # the sum pin.integrate forms for revolute/prismatic joints
-        if (np.logical_and.reduce(np.abs(qdot) <= kin.velocity_limit)
-                and np.logical_and.reduce(nxt <= kin.upper)
-                and np.logical_and.reduce(nxt >= kin.lower)):
-            return out
-        return self._strictly_limited(out)
 
     def compute_with(
         self, law_step: LawStep, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike,

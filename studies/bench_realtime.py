@@ -12,6 +12,12 @@ permanent generation (no collection ever scans them again) and ``gc.disable()`` 
 the collector off during the loop (the step allocates only small, acyclic objects,
 freed by reference counting); it is re-enabled after the run.
 
+Scheduling: with ``--priority fifo`` (the default) the loop asks for the real-time
+scheduler (``SCHED_FIFO``, priority 50) and pins itself to the last core, as a robot's
+control thread would; it needs root or CAP_SYS_NICE and falls back to the normal scheduler
+(and says so) without it. The loop sleeps most of each period, so it cannot starve the
+machine.
+
 Prints a Markdown table: cycles, misses, misses per 10^4, step median, p99, p99.9, max.
 """
 
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import time
 
 import numpy as np
@@ -77,6 +84,18 @@ def soak(law: str, seconds: float, rate: float, spin: float) -> dict:
             "misses": int(late.sum()), "cycles": n}
 
 
+def real_time_scheduling(priority: str) -> str:
+    """Ask for SCHED_FIFO on the last core; returns what the loop got."""
+    if priority != "fifo":
+        return "normal scheduler"
+    try:
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (AttributeError, OSError) as e:  # not Linux, or no privilege
+        return f"normal scheduler (SCHED_FIFO refused: {e})"
+    return "SCHED_FIFO priority 50, pinned to one core"
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="soak length per law [s]")
@@ -84,10 +103,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--spin", type=float, default=2e-4,
                         help="busy-wait before each deadline [s]")
     parser.add_argument("--laws", nargs="+", default=["constrained", "qp"])
+    parser.add_argument("--priority", choices=("fifo", "normal"), default="fifo",
+                        help="real-time scheduler (SCHED_FIFO, one core) or the normal one")
     args = parser.parse_args(argv)
+    sched = real_time_scheduling(args.priority)
     rows = [soak(law, args.seconds, args.rate, args.spin) for law in args.laws]
     print(f"\nReal-time soak, Panda, m = 4, {args.rate:g} Hz, {args.seconds:g} s per law "
-          "(gc.freeze() after warm-up, gc.disable() in the loop):\n")
+          f"(gc.freeze() after warm-up, gc.disable() in the loop; {sched}):\n")
     print("| law | implementation | cycles | deadline misses | per 10^4 | step median [us] "
           "| p99 [us] | p99.9 [us] | max [us] |")
     print("|---|---|---|---|---|---|---|---|---|")
