@@ -37,6 +37,8 @@ from .simulation import (
 PROG = "constrained-servo"
 #: Worlds a run can take place in.
 WORLDS = ("kinematic", "mujoco")
+#: Tag detectors of the image loop (constrained_servo.vision.BACKENDS, without importing cv2).
+DETECTORS = ("opencv", "apriltag")
 #: Default control cycles in the kinematic world, and in the MuJoCo world (10 s of 2 ms).
 KINEMATIC_STEPS = 400
 WORLD_STEPS = 5000
@@ -212,6 +214,9 @@ def _add_world_options(p: argparse.ArgumentParser) -> None:
                         "short calibration run")
     g.add_argument("--sensor-noise", type=_nonnegative, default=0.0,
                    help="Gaussian noise of the rendered images [grey levels]")
+    g.add_argument("--detector", choices=DETECTORS, default="opencv",
+                   help="tag detector: OpenCV's cv2.aruco, or the AprilTag library "
+                        "(pupil-apriltags: faster and more accurate)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:
@@ -373,7 +378,7 @@ def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
 #: Image-loop options: (dest, flag); ignored, with a warning, unless --world mujoco.
 WORLD_FLAGS = (("rig", "--rig"), ("camera_rate", "--camera-rate"), ("latency", "--latency"),
                ("predict", "--predict"), ("fundamental", "--fundamental"),
-               ("sensor_noise", "--sensor-noise"))
+               ("sensor_noise", "--sensor-noise"), ("detector", "--detector"))
 
 #: QP options: (dest, flag); given with another law they are ignored, with a warning.
 QP_FLAGS = (("backend", "--backend"), ("objective", "--objective"), ("secondary", "--secondary"),
@@ -479,7 +484,7 @@ def world_settings(args: argparse.Namespace) -> Any:
 
     return WorldRun(camera_rate_hz=args.camera_rate, latency_s=args.latency, predict=args.predict,
                     rig_file=args.rig, fundamental=args.fundamental,
-                    noise_std=args.sensor_noise, seed=args.seed)
+                    noise_std=args.sensor_noise, seed=args.seed, detector=args.detector)
 
 
 def world_header(args: argparse.Namespace) -> str:
@@ -488,7 +493,8 @@ def world_header(args: argparse.Namespace) -> str:
     rig = f"believed rig {args.rig}" if args.rig is not None else "believed rig = true rig"
     return (f"world mujoco: camera {args.camera_rate:g} Hz, latency {latency}, "
             f"{'predicted' if args.predict else 'held'} features, {rig}, F from "
-            f"{args.fundamental}, sensor noise {args.sensor_noise:g} grey levels")
+            f"{args.fundamental}, sensor noise {args.sensor_noise:g} grey levels, detector "
+            f"{args.detector}")
 
 
 def _controller_options(args: argparse.Namespace, qp: Any) -> dict[str, Any]:
@@ -688,7 +694,7 @@ def _demo_in_world(args: argparse.Namespace, setup: RobotSetup, scenario: Scenar
     rig = believed_rig(setup, args.rig)
     family = setup.tags.family if setup.tags is not None else "tag36h11"
     frames = write_frames(recorder, rig, traces[laws[-1]].goal_features, family, out,
-                          fps=args.camera_rate / recorder.every)
+                          fps=args.camera_rate / recorder.every, detector=args.detector)
     return traces, frames
 
 

@@ -82,9 +82,14 @@ class CameraTiming:
 class Measurement:
     """Frames to features: the tracker of the loop (detection, tag ids to control points)."""
 
-    def __init__(self, setup: RobotSetup) -> None:
-        from .vision import detect_tags, stereo_features
+    def __init__(self, setup: RobotSetup, detector: str = "opencv") -> None:
+        from .vision import BACKENDS, detect_tags, stereo_features
 
+        if detector not in BACKENDS:
+            raise InvalidInputError(
+                f"unknown detector {detector!r}; valid choices: {', '.join(BACKENDS)}"
+            )
+        self.detector = detector
         self._detect = detect_tags
         self._assemble = stereo_features
         tags = setup.tags
@@ -98,8 +103,8 @@ class Measurement:
 
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
-        left = self._detect(frame.left, self.family)
-        right = self._detect(frame.right, self.family)
+        left = self._detect(frame.left, self.family, backend=self.detector)
+        right = self._detect(frame.right, self.family, backend=self.detector)
         res = self._assemble(left, right, self.ids)
         return res.s, res.valid
 

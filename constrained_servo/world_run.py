@@ -37,6 +37,7 @@ class WorldRun:
     noise_std: float = 0.0
     seed: int = 0
     calibration_views: int = 12
+    detector: str = "opencv"
 
     def __post_init__(self) -> None:
         if self.fundamental not in FUNDAMENTAL_SOURCES:
@@ -60,7 +61,8 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
     return load_rig(rig_file)
 
 
-def correspondences(world: Any, setup: RobotSetup, views: int, seed: int) -> tuple[FloatArray, FloatArray]:
+def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
+                    detector: str = "opencv") -> tuple[FloatArray, FloatArray]:
     """Tag-corner correspondences (N, 2) in both images, over random arm poses near the path.
 
     The arm visits ``views`` configurations between start and goal (plus a seeded
@@ -77,7 +79,8 @@ def correspondences(world: Any, setup: RobotSetup, views: int, seed: int) -> tup
         q = np.clip(q, setup.model.lowerPositionLimit, setup.model.upperPositionLimit)
         world.reset(q)
         frame = world.render()
-        tl, tr = detect_tags(frame.left, family), detect_tags(frame.right, family)
+        tl = detect_tags(frame.left, family, backend=detector)
+        tr = detect_tags(frame.right, family, backend=detector)
         for tag_id in sorted(set(tl) & set(tr)):
             left.append(tl[tag_id])
             right.append(tr[tag_id])
@@ -130,19 +133,23 @@ def run_in_world(
         if settings.fundamental == "estimated":
             from .vision import estimate_fundamental
 
-            pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed)
+            pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed,
+                                     settings.detector)
             rig = rig.with_fundamental(estimate_fundamental(pl, pr))
         believed = _with_rig(setup, rig)
         controller = make_controller(
             believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **(controller_options or {})
         )
+        from .image_loop import Measurement
+
         trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
                                 settings.timing, on_step=on_step, on_frame=on_frame,
-                                progress=progress)
+                                progress=progress, measure=Measurement(setup, settings.detector))
     finally:
         if own:
             world.close()
     trace.extra["fundamental"] = settings.fundamental
+    trace.extra["detector"] = settings.detector
     trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
     return trace
 
@@ -172,7 +179,7 @@ class FrameRecorder:
 
 def write_frames(
     recorder: FrameRecorder, rig: StereoRig, s_goal: FloatArray, family: str, out: Path,
-    fps: float,
+    fps: float, detector: str = "opencv",
 ) -> list[Path]:
     """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
     import imageio.v2 as imageio
@@ -187,7 +194,7 @@ def write_frames(
         frame, s = item
         for cam in ("left", "right"):
             img = getattr(frame, cam)
-            ann = annotate_frame(img, cam, rig.F, s_goal, detect_tags(img, family), s)
+            ann = annotate_frame(img, cam, rig.F, s_goal, detect_tags(img, family, backend=detector), s)
             path = out / f"frame_{name}_{cam}.png"
             imageio.imwrite(path, ann)
             written.append(path)

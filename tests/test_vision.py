@@ -354,3 +354,61 @@ def test_detect_tags_on_rendered_world_frames():
         errors.append(np.abs(f.s - setup.rig.features(world.points_world())))
     e = np.concatenate(errors)
     assert np.median(e) <= 0.3 and e.max() < 0.6
+
+
+# --- the AprilTag library backend -----------------------------------------------------------
+
+@pytest.mark.parametrize("blur,noise", [(0.0, 0.0), (0.7, 2.0)])
+def test_apriltag_library_backend_matches_opencv_order_and_accuracy(blur, noise):
+    """Same corners, order and pixel convention as the OpenCV backend, at least as accurate."""
+    pytest.importorskip("pupil_apriltags")
+    rng = np.random.default_rng(8)
+    errors, signed = [], []
+    for _ in range(25):
+        img, uv = render_tag(rng, blur=blur, noise=noise)
+        lib = detect_tags(img, backend="apriltag")
+        if 7 not in lib:
+            continue
+        assert set(lib) == {7} and lib[7].shape == (4, 2)
+        d = lib[7] - uv
+        assert np.all(np.linalg.norm(d, axis=1) < 1.0)  # a rotated or mirrored order fails
+        errors.append(np.linalg.norm(d, axis=1))
+        signed.append(d)
+    assert len(errors) >= 22
+    assert np.median(np.concatenate(errors)) <= 0.3
+    assert np.all(np.abs(np.concatenate(signed).mean(axis=0)) < 0.15)  # no half-pixel slip
+
+
+def test_apriltag_library_backend_bad_input():
+    pytest.importorskip("pupil_apriltags")
+    img = np.zeros((64, 64), np.uint8)
+    with pytest.raises(ValueError, match="valid choices: tag36h11"):
+        detect_tags(img, family="4x4_50", backend="apriltag")
+    with pytest.raises(ValueError, match="valid choices: opencv, apriltag"):
+        detect_tags(img, backend="zbar")
+    assert detect_tags(img, backend="apriltag") == {}
+
+
+def test_apriltag_library_backend_on_rendered_world_frames():
+    pytest.importorskip("pupil_apriltags")
+    world_mod = pytest.importorskip("constrained_servo.world")
+    from constrained_servo import load_robot
+    from constrained_servo.exceptions import RenderError
+
+    setup = load_robot("panda")
+    try:
+        world = world_mod.MujocoWorld(setup, options=world_mod.WorldOptions(noise_std=2.0))
+    except RenderError as e:
+        no_gl(e)
+    errors = []
+    for q in (setup.q_start, setup.q_goal):
+        world.reset(q)
+        frame = world.render()
+        tl = detect_tags(frame.left, backend="apriltag")
+        tr = detect_tags(frame.right, backend="apriltag")
+        f = stereo_features(tl, tr, list(setup.tags.ids))
+        assert f.valid.all()
+        errors.append(np.abs(f.s - setup.rig.features(world.points_world())))
+    world.close()
+    e = np.concatenate(errors)
+    assert np.median(e) <= 0.2 and e.max() < 0.5

@@ -92,3 +92,12 @@ def test_epipolar_line_ends_lie_on_the_line():
         for x, y in ends:
             assert abs(line[0] * x + line[1] * y + line[2]) / np.hypot(*line[:2]) < 1.0
             assert -1 <= x <= 640 and -1 <= y <= 480
+
+
+def test_apriltag_library_detector_drives_the_loop(gl, tmp_path):
+    pytest.importorskip("pupil_apriltags")
+    path = tmp_path / "t.json"
+    assert main(["run", "--world", "mujoco", "--detector", "apriltag", "--steps", "400",
+                 "--gain", "3", "--json", str(path)]) == 0
+    d = json.loads(path.read_text())
+    assert d["detector"] == "apriltag" and d["detected_fraction"] == 1.0

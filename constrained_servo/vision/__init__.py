@@ -17,9 +17,18 @@ from .fundamental import (
     refine_fundamental,
     sampson_distances,
 )
-from .tags import DEFAULT_REFINEMENT, FAMILIES, REFINEMENTS, as_grey_image, detect_tags, dictionary
+from .tags import (
+    BACKENDS,
+    DEFAULT_REFINEMENT,
+    FAMILIES,
+    REFINEMENTS,
+    as_grey_image,
+    detect_tags,
+    dictionary,
+)
 
 __all__ = [
+    "BACKENDS",
     "DEFAULT_REFINEMENT",
     "FAMILIES",
     "METHODS",

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import InvalidInputError, ShapeError, UnknownNameError
+from ..exceptions import BackendNotInstalledError, InvalidInputError, ShapeError, UnknownNameError
 
 FloatArray = NDArray[np.float64]
 
@@ -51,6 +51,17 @@ DEFAULT_REFINEMENT = "apriltag"
 #: convention. OpenCV's AprilTag quad fit (ported from the AprilTag library) puts pixel
 #: centres at half-integers; measured: corners +0.5 px too far right and down without it.
 _CORNER_SHIFT: dict[str, float] = {"apriltag": -0.5}
+
+
+#: Detection backends: OpenCV's ``cv2.aruco`` (every family, the default), or the AprilTag
+#: library itself (``pupil-apriltags``: AprilTag families only; measured on rendered frames
+#: about twice as accurate, 0.04-0.07 px median corner error, and 2-3 times faster).
+BACKENDS: tuple[str, ...] = ("opencv", "apriltag")
+#: Families the AprilTag library knows (project name = the library's name).
+APRILTAG_LIBRARY_FAMILIES: tuple[str, ...] = ("tag36h11", "tag25h9", "tag16h5")
+#: The AprilTag library's quad detection runs on an image decimated by this factor; its edge
+#: refinement then works at full resolution (measured: no accuracy lost for tags >= 30 px).
+APRILTAG_DECIMATE = 2.0
 
 
 def _choice(table: dict[str, int], name: str, what: str) -> int:
@@ -116,7 +127,8 @@ def as_grey_image(image: Any) -> NDArray[np.uint8]:
 
 
 def detect_tags(
-    image: NDArray[np.uint8], family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT
+    image: NDArray[np.uint8], family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
+    backend: str = "opencv",
 ) -> dict[int, FloatArray]:
     """Detect fiducial tags and return their sub-pixel corners.
 
@@ -125,7 +137,10 @@ def detect_tags(
         family: Tag family, a key of :data:`FAMILIES` (``"tag36h11"``, ``"4x4_50"``, ...).
         refinement: Corner refinement, a key of :data:`REFINEMENTS`: ``"apriltag"``
             (most accurate, ~2-3 ms per tag), ``"subpix"`` (fast: ~2 ms per frame, about
-            0.25 px median error on sharp images), ``"contour"``, ``"none"``.
+            0.25 px median error on sharp images), ``"contour"``, ``"none"`` (OpenCV backend).
+        backend: ``"opencv"`` (``cv2.aruco``) or ``"apriltag"`` (the AprilTag library through
+            ``pupil-apriltags``, AprilTag families only: faster and more accurate, see
+            :data:`BACKENDS`); both return the same corners, in the same order and convention.
 
     Returns:
         Tag id -> (4, 2) corners [px] in OpenCV's order (clockwise in the image, starting at
@@ -136,8 +151,13 @@ def detect_tags(
         UnknownNameError: for an unknown family or refinement.
         InvalidInputError: for an image of the wrong dtype (``ShapeError`` for a wrong shape).
     """
+    if backend not in BACKENDS:
+        raise UnknownNameError(f"unknown detection backend {backend!r}; valid choices: "
+                               f"{', '.join(BACKENDS)}")
     _choice(REFINEMENTS, refinement, "corner refinement")
     grey = as_grey_image(image)
+    if backend == "apriltag":
+        return _detect_apriltag_library(grey, family)
     if refinement == "apriltag":
         return _detect_apriltag_roi(grey, family)
     corners, ids, _ = _detector(family, refinement).detectMarkers(grey)
@@ -183,4 +203,31 @@ def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> dict[int, Floa
                     break
         # The edge fit can fail on a crop the coarse pass accepted: keep the coarse corners.
         out[tag] = refined if refined is not None else c
+    return out
+
+
+@lru_cache(maxsize=None)
+def _apriltag_detector(family: str) -> Any:
+    if family not in APRILTAG_LIBRARY_FAMILIES:
+        raise UnknownNameError(
+            f"tag family {family!r} is not available with backend 'apriltag'; valid choices: "
+            f"{', '.join(APRILTAG_LIBRARY_FAMILIES)} (or backend 'opencv' for every family)"
+        )
+    try:
+        from pupil_apriltags import Detector
+    except ImportError as e:
+        raise BackendNotInstalledError(
+            "detection backend 'apriltag' needs the AprilTag library: "
+            "pip install \"constrained-servo[apriltag]\" (pupil-apriltags)"
+        ) from e
+    return Detector(families=family, nthreads=1, quad_decimate=APRILTAG_DECIMATE, refine_edges=1)
+
+
+def _detect_apriltag_library(grey: NDArray[np.uint8], family: str) -> dict[int, FloatArray]:
+    # The library puts pixel centres at half-integers and lists the corners the other way
+    # round, starting two corners later, than cv2.aruco: map both to OpenCV's convention.
+    out: dict[int, FloatArray] = {}
+    for det in _apriltag_detector(family).detect(grey):
+        c = np.roll(np.asarray(det.corners, np.float64)[::-1], 2, axis=0) - 0.5
+        out.setdefault(int(det.tag_id), c)
     return out
