@@ -503,15 +503,18 @@ def _controller_options(args: argparse.Namespace, qp: Any) -> dict[str, Any]:
 
 
 def run_header(setup: RobotSetup, scenario: Scenario, law: str, steps: int, dt: float,
-               gain: float, jacobian: str) -> str:
+               gain: float, jacobian: str, world: str = "kinematic") -> str:
     """The line printed before a run: robot, law, rig, noise, steps."""
     rig = setup.rig
     baseline = float(np.linalg.norm(rig.left.center - rig.right.center))
+    noise = (
+        f"goal noise {scenario.goal_noise_px:g} px, measurement noise {scenario.noise_px:g} px"
+        if world == "kinematic" else "features detected in the rendered images"
+    )
     return (
         f"robot {setup.name}; {'laws' if ',' in law else 'law'} {law}; rig: 2 cameras "
         f"{rig.left.width}x{rig.left.height} px, "
-        f"baseline {baseline:.3g} m; goal noise {scenario.goal_noise_px:g} px, measurement "
-        f"noise {scenario.noise_px:g} px; {steps} steps of {dt:g} s, gain {gain:g} 1/s, "
+        f"baseline {baseline:.3g} m; {noise}; {steps} steps of {dt:g} s, gain {gain:g} 1/s, "
         f"Jacobian {jacobian}"
     )
 
@@ -552,7 +555,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         accelerate=args.accelerate,
     )
     print(run_header(setup, scenario, args.law, args.steps, controller.dt, controller.gain,
-                     args.jacobian))
+                     args.jacobian, args.world))
     if args.world == "mujoco":
         print(world_header(args))
     warn_start_outside_limits(setup, scenario, [args.law], args.start is not None)
@@ -641,7 +644,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                    for law in laws}
     first = controllers[laws[0]]
     print(run_header(setup, scenario, ", ".join(laws), args.steps, first.dt, first.gain,
-                     args.jacobian) + "\n")
+                     args.jacobian, args.world) + "\n")
     if args.world == "mujoco":
         print(world_header(args) + "\n")
     warn_start_outside_limits(setup, scenario, laws, args.start is not None)
