@@ -210,9 +210,9 @@ class StereoServoTask(Task):
         gain: Pink's task gain :math:`\alpha \in [0, 1]` per ``solve_ik`` call
             (:math:`\alpha = g\, \mathrm{d}t` for our gain g [1/s]).
         lm_damping: Pink's Levenberg-Marquardt damping [-].
-        accelerate: 'numpy', 'compiled' (the same algebra generated as C by CasADi,
-            compiled once per law, m and nv; needs a C compiler) or 'auto' (compiled
-            when possible, else numpy).
+        accelerate: 'auto' (the default, as the controller's: compiled when a C compiler
+            is found, else numpy), 'numpy' (the readable reference) or 'compiled' (the same
+            algebra generated as C by CasADi, compiled once per law, m and nv and cached).
     """
 
     def __init__(
@@ -225,7 +225,7 @@ class StereoServoTask(Task):
         gain: float = 1.0,
         lm_damping: float = 0.0,
         *,
-        accelerate: str = "numpy",
+        accelerate: str = "auto",
     ) -> None:
         if law not in PINK_LAWS:
             raise UnknownNameError(f"unknown law {law!r}; valid choices: {', '.join(PINK_LAWS)}")
@@ -511,7 +511,7 @@ class PinkServoController:
         damping: float = 1e-12,
         name: str = "pink",
         safety_break: bool = True,
-        accelerate: str = "numpy",
+        accelerate: str = "auto",
     ) -> None:
         dt = float(dt)
         if not (np.isfinite(dt) and dt > 0.0):
