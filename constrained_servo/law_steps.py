@@ -77,6 +77,24 @@ def masked_rows(J: FloatArray, e: FloatArray, visible: NDArray[np.bool_]) -> tup
     return J, e
 
 
+def task_rows(
+    ctrl: StereoServoController, s: FloatArray, s_goal: FloatArray,
+    visible: NDArray[np.bool_] | None,
+) -> tuple[FloatArray, FloatArray] | ControlOutput:
+    """The cycle's image Jacobian and error (lost points' rows zeroed), or the safe stop
+    when the pose the Jacobian needs cannot be estimated from the visible points."""
+    e = s - s_goal
+    try:
+        J = ctrl.image_jacobian(s, s_goal, visible)
+    except PoseEstimationError as err:
+        if visible is None:
+            raise
+        return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+    if visible is not None:
+        J, e = masked_rows(J, e, visible)
+    return J, e
+
+
 def constrains_six_dof(J: FloatArray) -> bool:
     """Whether the image Jacobian J (rows of lost points zeroed) has rank 6 (Hadamard ratio)."""
     A = J.T @ J
@@ -130,15 +148,10 @@ class NumpyClosedForm:
     ) -> ControlOutput:
         """One cycle of the closed-form law, damped least squares to the joints, limits."""
         ctrl, kin = self.ctrl, self.ctrl.kin
-        e = s - s_goal
-        try:
-            J = ctrl.image_jacobian(s, s_goal, visible)
-        except PoseEstimationError as err:
-            if visible is None:
-                raise
-            return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
-        if visible is not None:
-            J, e = masked_rows(J, e, visible)
+        task = task_rows(ctrl, s, s_goal, visible)
+        if isinstance(task, ControlOutput):
+            return task
+        J, e = task
         try:
             screw = ctrl.closed_form_screw(J, e, s)
         except SingularTaskError as err:
@@ -178,15 +191,11 @@ class NumpyQP:
     ) -> ControlOutput:
         """One cycle of the QP law."""
         ctrl = self.ctrl
-        e = s - s_goal
-        try:
-            J = ctrl.image_jacobian(s, s_goal, visible)
-        except PoseEstimationError as err:
-            if visible is None:
-                raise
-            return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+        task = task_rows(ctrl, s, s_goal, visible)
+        if isinstance(task, ControlOutput):
+            return task
+        J, e = task
         if visible is not None:
-            J, e = masked_rows(J, e, visible)
             if not constrains_six_dof(J):
                 return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED,
                                "the visible points constrain fewer than 6 DOF of the tool",
