@@ -83,14 +83,13 @@ class Measurement:
     """Frames to features: the tracker of the loop (detection, tag ids to control points)."""
 
     def __init__(self, setup: RobotSetup, detector: str = "opencv") -> None:
-        from .vision import BACKENDS, detect_tags, stereo_features
+        from .vision import BACKENDS, TagTracker, stereo_features
 
         if detector not in BACKENDS:
             raise InvalidInputError(
                 f"unknown detector {detector!r}; valid choices: {', '.join(BACKENDS)}"
             )
         self.detector = detector
-        self._detect = detect_tags
         self._assemble = stereo_features
         tags = setup.tags
         if tags is None:
@@ -100,11 +99,18 @@ class Measurement:
             )
         self.family = tags.family
         self.ids = list(tags.ids)
+        self.trackers = (TagTracker(self.family, backend=detector),
+                         TagTracker(self.family, backend=detector))
+        """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
+
+    def reset(self) -> None:
+        """Forget the last frames' tags (a new run, or a jump of the scene)."""
+        for t in self.trackers:
+            t.reset()
 
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
-        left = self._detect(frame.left, self.family, backend=self.detector)
-        right = self._detect(frame.right, self.family, backend=self.detector)
+        left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
         res = self._assemble(left, right, self.ids)
         return res.s, res.valid
 
@@ -112,6 +118,8 @@ class Measurement:
 def _goal_features(world: Any, measure: Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]],
                    q_goal: FloatArray) -> FloatArray:
     world.reset(q_goal)
+    if hasattr(measure, "reset"):
+        measure.reset()  # the goal and the start are different scenes for a tracker
     s_goal, valid = measure(world.render())
     if not valid.all():
         raise VisibilityError(
@@ -172,6 +180,8 @@ def simulate_images(
     goal_points = world.points_world()
     goal_tool = world.tool_pose().translation.copy()
     world.reset(qs)
+    if hasattr(measure, "reset"):
+        measure.reset()
 
     nq, nv, m = setup.model.nq, setup.model.nv, len(setup.points_tool)
     q_hist = np.empty((steps + 1, nq))

@@ -17,6 +17,7 @@ from .fundamental import (
     refine_fundamental,
     sampson_distances,
 )
+from .tracker import TagTracker
 from .tags import (
     BACKENDS,
     DEFAULT_REFINEMENT,
@@ -36,6 +37,7 @@ __all__ = [
     "REFINEMENTS",
     "FundamentalEstimate",
     "TagFeatures",
+    "TagTracker",
     "as_grey_image",
     "detect_tags",
     "dictionary",
