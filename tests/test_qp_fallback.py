@@ -204,7 +204,7 @@ def test_ur5_elbow_singularity_is_not_a_failure():
 def test_acceleration_limit_as_qp_bounds(panda):
     a = 2.0
     ctrl = make_controller(panda, "qp", qp=QPOptions(backend="daqp", acceleration_limit=a))
-    s, s_goal = features(panda, panda.q_start), goal_features(panda)
+    s_goal = goal_features(panda)
     s_goal = s_goal + 40.0  # a large error asks for a large step
     prev = np.zeros(7)
     q = panda.q_start.copy()
