@@ -357,11 +357,25 @@ class StereoServoController:
         """The command inside every limit exactly (ulps of a compiled step, a stop under an
         acceleration limit); a no-op for a command the law already limited."""
         kin = self.kin
+        if self._exactly_within(kin.q, out.qdot):
+            return out
         lim = limit_joint_velocity(kin.q, out.qdot, self.dt, kin.lower, kin.upper,
                                    kin.velocity_limit, self.previous_qdot, self.acceleration_limit)
         if np.array_equal(lim.qdot, out.qdot):
             return out
         return out._replace(qdot=lim.qdot, screw=kin.tool_jacobian @ lim.qdot)
+
+    def _exactly_within(self, q: FloatArray, qdot: FloatArray) -> bool:
+        """Whether qdot keeps every limit in floating point as :func:`strict_velocity_box`
+        defines them (|qdot|, q + qdot dt as ``pin.integrate`` sums it, the acceleration)."""
+        kin, all_ = self._kin, np.logical_and.reduce
+        nxt = q + qdot * self.dt
+        if not (all_(np.abs(qdot) <= kin.velocity_limit) and all_(nxt <= kin.upper)
+                and all_(nxt >= kin.lower)):
+            return False
+        if self.acceleration_limit is None or self.previous_qdot is None:
+            return True
+        return bool(all_(np.abs(qdot - self.previous_qdot) <= self.acceleration_limit * self.dt))
 
     def _measured(
         self, s: ArrayLike, visible: ArrayLike | None, s_goal: FloatArray
