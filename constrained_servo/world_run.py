@@ -131,11 +131,7 @@ def run_in_world(
         world = MujocoWorld(setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed))
     try:
         if settings.fundamental == "estimated":
-            from .vision import estimate_fundamental
-
-            pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed,
-                                     settings.detector)
-            rig = rig.with_fundamental(estimate_fundamental(pl, pr))
+            rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings))
         believed = _with_rig(setup, rig)
         controller = make_controller(
             believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **(controller_options or {})
@@ -152,6 +148,25 @@ def run_in_world(
     trace.extra["detector"] = settings.detector
     trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
     return trace
+
+
+def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun) -> FloatArray:
+    """F from correspondences alone: the rig file's ``[fundamental] F_estimated`` (written
+    by ``calibrate`` from the board corners) when it has one, else the tag corners of a
+    short calibration run of ``settings.calibration_views`` poses."""
+    from .exceptions import RobotConfigError
+    from .vision import estimate_fundamental
+
+    if settings.rig_file is not None:
+        from .calibration import read_fundamental
+
+        try:
+            return read_fundamental(settings.rig_file, "F_estimated")
+        except RobotConfigError:
+            pass  # a rig file without it: estimate here
+    pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed,
+                             settings.detector)
+    return estimate_fundamental(pl, pr)
 
 
 def _with_rig(setup: RobotSetup, rig: StereoRig) -> RobotSetup:

@@ -54,6 +54,13 @@ def test_calibrated_rig_and_estimated_f_drive_the_loop(gl, tmp_path, capsys):
     d = json.loads(path.read_text())
     assert d["fundamental"] == "estimated" and d["rig_file"] == str(rig)
     assert d["final_error_3d_m"] < 0.01
+    # the rig file's F from correspondences is the one used (no world needed to get it)
+    from constrained_servo import load_robot
+    from constrained_servo.calibration import read_fundamental
+    from constrained_servo.world_run import WorldRun, _estimated_fundamental
+
+    F = _estimated_fundamental(None, load_robot("panda"), WorldRun(rig_file=rig, fundamental="estimated"))
+    np.testing.assert_array_equal(F, read_fundamental(rig, "F_estimated"))
 
 
 def test_world_options_without_the_world_are_warned_about(capsys):
