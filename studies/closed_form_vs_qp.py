@@ -1,21 +1,7 @@
 #!/usr/bin/env python
-"""Study ``closed-form-vs-qp``: Closed-form constrained law vs the QP law (limits, secondary tasks).
+"""Study ``closed-form-vs-qp``: same as ``constrained-servo study closed-form-vs-qp [options]``; ``--help`` lists the options."""
 
-Same as ``constrained-servo study closed-form-vs-qp [options]``; ``--help`` lists the options.
-"""
-
-import sys
-from pathlib import Path
-
-try:
-    from constrained_servo.studies.common import script_main
-    from constrained_servo.studies.closed_form_vs_qp import main
-except ModuleNotFoundError as e:  # run from a clone without installing: use the repo's package
-    if e.name != "constrained_servo":
-        raise
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    from constrained_servo.studies.common import script_main
-    from constrained_servo.studies.closed_form_vs_qp import main
+from _study_script import run
 
 if __name__ == "__main__":
-    sys.exit(script_main(main, sys.argv[1:]))
+    raise SystemExit(run("closed-form-vs-qp"))

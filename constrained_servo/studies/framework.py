@@ -145,6 +145,35 @@ class Study:
         """Run from the command line; returns the exit status."""
         return execute(self, argv).status
 
+    def parser(self) -> StudyParser:
+        """The study's command-line parser (common options and its own)."""
+        return build_parser(self)
+
+
+#: The functions :func:`declare` takes from a study module, by name.
+HOOKS = ("tasks", "summarize", "report", "claims", "headline")
+
+
+def declare(module: str, **fields: Any) -> Study:
+    """A :class:`Study` whose hooks are the module's functions of the same names.
+
+    Args:
+        module: ``__name__`` of the study module; its functions ``tasks``, ``summarize``,
+            ``report`` and, if defined, ``claims`` and ``headline`` become the hooks, and its
+            docstring the ``--help`` text unless ``description`` is given.
+        **fields: The other :class:`Study` fields (``name``, ``title``, ``positions``, ...).
+
+    Returns:
+        The declaration.
+    """
+    mod = sys.modules[module]
+    for hook in HOOKS:
+        if hook not in fields and hasattr(mod, hook):
+            fields[hook] = getattr(mod, hook)
+    fields.setdefault("description", mod.__doc__ or "")
+    fields.setdefault("options", ())
+    return Study(**fields)
+
 
 class StudyParser(argparse.ArgumentParser):
     """argparse whose errors raise :class:`InvalidInputError` (one line, no usage dump)."""
@@ -270,9 +299,3 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     print(f"{study.name}: {line}{'; ' if line else ''}{clock.elapsed:.1f} s; report: {out / 'report.md'}")
     return StudyResult(0, summary, out, claims)
 
-
-def script_main(study: Study, argv: Sequence[str] | None = None) -> int:
-    """``studies/NAME.py``: run; a project error is one line on stderr and exit status 2."""
-    from .common import script_main as run_script
-
-    return run_script(study.main, sys.argv[1:] if argv is None else list(argv))

@@ -10,31 +10,19 @@ sweep of the mono / stereo ratio over noise, baseline and distance.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..metrics import image_straightness
 from ..plots import plot_image_trajectories, plot_tool_paths
-from ..stereo import StereoRig
 from . import figures
 from . import stats
-from .common import (
-    Stopwatch,
-    add_common_arguments,
-    default_out,
-    common_options,
-    parse,
-    robot,
-    runner,
-    trial_seed,
-    write_json,
-)
-from .fitting import ErrorFits, fit_error_distributions
+from .common import robot, trial_seed
+from .fitting import fit_error_distributions
+from .framework import Claim, Context, Option, declare
 from .report import Report
 from .rigs import RigGeometry, generate_rigs
 from .trials import LawRun, TrialOutcome, TrialTask, run_trial
@@ -55,24 +43,6 @@ SWEEP = {
 SWEEP_UNITS = {"goal noise": "px", "baseline": "m", "distance": "m"}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Options of the study."""
-    p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, str(default_out(NAME)), 99)
-    p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,
-                   help=f"Gaussian error on s* [px] (default {DEFAULT_GOAL_NOISE})")
-    p.add_argument("--distance", type=float, default=DEFAULT_GEOMETRY.distance_m,
-                   help=f"rig distance to the workspace [m] (default {DEFAULT_GEOMETRY.distance_m})")
-    p.add_argument("--baseline", type=float, default=DEFAULT_GEOMETRY.baseline_m,
-                   help=f"rig baseline [m] (default {DEFAULT_GEOMETRY.baseline_m})")
-    p.add_argument("--steps", type=int, default=60, help="max control cycles per run (default 60)")
-    p.add_argument("--sweep-positions", type=int, default=30,
-                   help="rig positions per sweep point (default 30, capped at --positions)")
-    p.add_argument("--no-sweep", action="store_true", help="skip the noise/baseline/distance sweep")
-    return p
-
-
 def _tasks(robot_name: str, geometry: RigGeometry, n: int, seed: int, noise: float, steps: int,
            laws: Sequence[str], keep_first: bool, tags: dict[str, Any] | None = None) -> list[TrialTask]:
     rigs = generate_rigs(robot(robot_name), n, seed, geometry)
@@ -82,175 +52,199 @@ def _tasks(robot_name: str, geometry: RigGeometry, n: int, seed: int, noise: flo
             for i, r in enumerate(rigs)]
 
 
-def _ratio(results: Sequence[TrialOutcome]) -> float:
-    mono = [r.outcomes[c].error_3d_m for r in results for c in ("left", "right") if c in r.outcomes]
-    st = [r.outcomes["stereo"].error_3d_m for r in results if "stereo" in r.outcomes]
-    return float(np.mean(mono) / np.mean(st))
+def _geometry(ctx: Context) -> RigGeometry:
+    return dataclasses.replace(DEFAULT_GEOMETRY, distance_m=ctx.distance, baseline_m=ctx.baseline)
 
 
-def _stats(x: np.ndarray) -> tuple[float, float]:
-    return float(np.mean(x)), float(np.var(x, ddof=1)) if len(x) > 1 else 0.0
+def _sweep_positions(ctx: Context) -> int:
+    return 0 if ctx.no_sweep else min(ctx.sweep_positions, ctx.positions)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the study; returns the exit status."""
-    args = parse(build_parser(), argv)
-    opts = common_options(args)
-    clock = Stopwatch()
-    out = opts.out
-    out.mkdir(parents=True, exist_ok=True)
-    geometry = dataclasses.replace(DEFAULT_GEOMETRY, distance_m=args.distance,
-                                   baseline_m=args.baseline)
-    tasks = _tasks(opts.robot, geometry, opts.positions, opts.seed, args.goal_noise, args.steps,
-                   LAWS, keep_first=True)
-    sweep_tasks: list[TrialTask] = []
-    if not args.no_sweep:
-        k = min(args.sweep_positions, opts.positions)
-        for param, values in SWEEP.items():
-            for v in values:
-                geo, noise = geometry, args.goal_noise
-                if param == "goal noise":
-                    noise = v
-                elif param == "baseline":
-                    geo = dataclasses.replace(geometry, baseline_m=v)
-                else:
-                    geo = dataclasses.replace(geometry, distance_m=v)
-                sweep_tasks += _tasks(opts.robot, geo, k, opts.seed, noise, args.steps,
-                                      ("left", "right", "stereo"), False, {"param": param, "value": v})
-    with runner(opts) as run:
-        results = run.map(run_trial, tasks, desc=f"{NAME}: positions")
-        sweep_results = run.map(run_trial, sweep_tasks, desc=f"{NAME}: sweep") if sweep_tasks else []
-        where = run.description
-    t_trials = clock.elapsed
+def tasks(ctx: Context) -> list[TrialTask]:
+    """The positions (every law), then the sweep points (left, right, stereo), tagged."""
+    geometry = _geometry(ctx)
+    out = _tasks(ctx.robot, geometry, ctx.positions, ctx.seed, ctx.goal_noise, ctx.steps, LAWS,
+                 keep_first=True)
+    k = _sweep_positions(ctx)
+    for param, values in (SWEEP.items() if k else ()):
+        for v in values:
+            geo, noise = geometry, ctx.goal_noise
+            if param == "goal noise":
+                noise = v
+            elif param == "baseline":
+                geo = dataclasses.replace(geometry, baseline_m=v)
+            else:
+                geo = dataclasses.replace(geometry, distance_m=v)
+            out += _tasks(ctx.robot, geo, k, ctx.seed, noise, ctx.steps, ("left", "right", "stereo"),
+                          False, {"param": param, "value": v})
+    return out
 
-    failures = {r.position: r.failures for r in results if r.failures}
-    ok = [r for r in results if all(law in r.outcomes for law in LAWS)]
-    errors = {law: np.array([r.outcomes[law].error_3d_m for r in ok]) for law in LAWS}
+
+def paired_errors(results: Sequence[TrialOutcome], laws: Sequence[str]) -> dict[str, np.ndarray]:
+    """Per law, the 3-D errors of the positions where every law ran (same index = same rig)."""
+    ok = [r for r in results if all(law in r.outcomes for law in laws)]
+    return {law: np.array([r.outcomes[law].error_3d_m for r in ok]) for law in laws}
+
+
+def ratio_interval(errors: dict[str, np.ndarray], seed: int) -> stats.Interval:
+    """Pooled mono over stereo 3-D error, paired by rig position."""
+    # left, right and stereo of one position share its rig and s*
+    return stats.bootstrap_ci([errors["left"], errors["right"], errors["stereo"]],
+                              stats.mono_ratio, seed, paired=True)
+
+
+def error_statistics(x: np.ndarray, seed: int) -> dict[str, Any]:
+    """Mean and variance of 3-D errors [m, m^2] with their intervals."""
+    d: dict[str, Any] = {}
+    stats.with_ci(d, "mean_3d_error_m", stats.mean_ci(x, seed))
+    stats.with_ci(d, "var_3d_error_m2", stats.var_ci(x, seed + 1))
+    return d
+
+
+def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
+    """Per law: errors, means and variances with intervals, fits; the ratio; the sweep."""
+    main_runs = [r for r in results if "param" not in r.tags]
+    sweep_runs = [r for r in results if "param" in r.tags]
+    ok = [r for r in main_runs if all(law in r.outcomes for law in LAWS)]
+    errors = paired_errors(main_runs, LAWS)
+    mono = np.concatenate([errors["left"], errors["right"]])
+    ratio = ratio_interval(errors, ctx.seed)
+    laws_summary: dict[str, Any] = {}
+    for k, law in enumerate(LAWS):
+        o = [r.outcomes[law] for r in ok]
+        d = error_statistics(errors[law], ctx.seed + 10 * k + 1)
+        d["errors_3d_m"] = [r.outcomes[law].error_3d_m if law in r.outcomes else None
+                            for r in main_runs]
+        stats.put_means(d, ctx.seed + 10 * k + 3,
+               mean_2d_error_px=[x.rms_2d_px for x in o],
+               path_straightness=[x.path_straightness for x in o],
+               image_straightness_left=[x.image_straightness[:, 0].mean() for x in o],
+               image_straightness_right=[x.image_straightness[:, 1].mean() for x in o],
+               mean_iterations=[x.iterations for x in o],
+               converged_fraction=[x.converged for x in o])
+        d["fits"] = fit_error_distributions(errors[law]).as_dict()
+        d["paper_mean_3d_error_m"] = PAPER.get(law, (None, None))[0]
+        d["paper_var_3d_error_m2"] = PAPER.get(law, (None, None))[1]
+        laws_summary[law] = d
+    pooled = error_statistics(mono, ctx.seed + 100)
+    stats.with_ci(pooled, "ratio_to_stereo", ratio)
+    stats.put_means(pooled, ctx.seed + 102, mean_2d_error_px=[
+        r.outcomes[c].rms_2d_px for r in ok for c in ("left", "right")])
+    pooled["fits"] = fit_error_distributions(mono).as_dict()
+    pooled["paper_mean_3d_error_m"], pooled["paper_var_3d_error_m2"] = PAPER["mono"]
+    sweep: dict[str, list[dict[str, Any]]] = {}
+    for param, values in SWEEP.items():
+        for j, v in enumerate(values):
+            group = [r for r in sweep_runs if r.tags["param"] == param and r.tags["value"] == v]
+            if group:
+                iv = ratio_interval(paired_errors(group, ("left", "right", "stereo")),
+                                    ctx.seed + 200 + j)
+                sweep.setdefault(param, []).append(
+                    stats.with_ci({"value": v}, "ratio", iv))
+    s: dict[str, Any] = {
+        "goal_noise_px": ctx.goal_noise,
+        "laws": laws_summary,
+        "mono_pooled": pooled,
+        "ratio_mono_over_stereo": ratio.value,
+        "ratio_mono_over_stereo_ci95": ratio.ci,
+        "paper_ratio_mono_over_stereo": PAPER_RATIO,
+        "rig_geometry": dataclasses.asdict(_geometry(ctx)),
+        "steps_max": ctx.steps,
+        "sweep": sweep,
+        "sweep_positions": _sweep_positions(ctx) if sweep else 0,
+        "failures": {str(r.position): r.failures for r in main_runs if r.failures},
+    }
+    s["sentences"] = _sentences(s, errors, ok, ctx.seed)
+    return s
+
+
+def _sentences(s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[TrialOutcome],
+               seed: int) -> dict[str, str]:
+    """Every comparison of the report, computed from the numbers."""
+    laws, mp = s["laws"], s["mono_pooled"]
+    out = {}
+    r = stats.Interval(mp["ratio_to_stereo"], *mp["ratio_to_stereo_ci95"])
+    out["ratio"] = (stats.compare_sentence("pooled mono", "stereo", r, "3-D error", ratio=True).sentence
+                    + f" The paper's ratio {PAPER_RATIO:.2f} is "
+                    f"{'inside' if r.low <= PAPER_RATIO <= r.high else 'outside'} this interval.")
+    mono2d = np.array([(o.outcomes["left"].rms_2d_px + o.outcomes["right"].rms_2d_px) / 2 for o in ok])
+    st2d = np.array([o.outcomes["stereo"].rms_2d_px for o in ok])
+    out["2d"] = stats.compare_sentence("stereo", "mono (mean of left and right)",
+                                       stats.difference_ci(st2d, mono2d, seed + 300),
+                                       "2-D error at convergence", unit="px").sentence
+    diff = np.abs(errors["constrained"] - errors["stereo"])
+    out["pair"] = (f"Stacked and constrained final 3-D errors differ by at most "
+                   f"{diff.max(initial=0.0):.2g} m over {len(diff)} positions (noiseless "
+                   "measurements: G J = 0 makes the laws identical up to rounding).")
+    out["left_right"] = stats.compare_sentence(
+        "the right law", "the left law",
+        stats.ratio_of_means_ci(errors["right"], errors["left"], seed + 301, paired=True),
+        "3-D error", ratio=True).sentence + (
+        f" (paper: right / left = {PAPER['right'][0] / PAPER['left'][0]:.2f}; this simulation "
+        "has no per-camera bias, so a difference can only come from the rig geometry.)")
+    return out
+
+
+def _sweep_text(sweep: dict[str, list[dict[str, Any]]]) -> str:
+    """What the sweep shows, with its numbers: how far the ratio moves per parameter."""
+    parts, spans = [], {}
+    for param, pts in sweep.items():
+        rs = [p["ratio"] for p in pts]
+        spans[param] = max(rs) / min(rs)
+        a, b = pts[0], pts[-1]
+        excl = not (a["ratio_ci95"][1] >= b["ratio_ci95"][0] and b["ratio_ci95"][1] >= a["ratio_ci95"][0])
+        parts.append(f"{param} {a['value']:g} -> {b['value']:g} {SWEEP_UNITS[param]}: ratio "
+                     f"{a['ratio']:.2f} -> {b['ratio']:.2f} (range {min(rs):.2f}..{max(rs):.2f}; "
+                     f"the end points' intervals {'do not overlap' if excl else 'overlap'})")
+    if not spans:
+        return ""
+    top = max(spans, key=spans.get)  # type: ignore[arg-type]
+    low = min(spans, key=spans.get)  # type: ignore[arg-type]
+    return ("; ".join(parts) + f". The ratio depends most on the {top} (max / min "
+            f"{spans[top]:.2f}) and least on the {low} ({spans[low]:.2f}).")
+
+
+def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], rep: Report) -> None:
+    """Tables, figures and sentences."""
+    out = ctx.out
+    main_runs = [r for r in results if "param" not in r.tags]
+    ok = [r for r in main_runs if all(law in r.outcomes for law in LAWS)]
+    errors = paired_errors(main_runs, LAWS)
     mono = np.concatenate([errors["left"], errors["right"]])
     residuals = {law: np.vstack([r.outcomes[law].residual_px for r in ok]) for law in LAWS}
     fits = {law: fit_error_distributions(errors[law]) for law in LAWS}
     fits["mono (left+right)"] = fit_error_distributions(mono)
-    ratio = float(mono.mean() / errors["stereo"].mean())
-    # paired by rig position: left, right and stereo of one position share its rig and s*
-    ratio_ci = stats.bootstrap_ci([errors["left"], errors["right"], errors["stereo"]],
-                                  stats.mono_ratio, opts.seed, paired=True)
-
-    sweep: dict[str, list[tuple[float, float]]] = {}
-    for param, values in SWEEP.items():
-        for v in values:
-            group = [r for r in sweep_results if r.tags["param"] == param and r.tags["value"] == v]
-            if group:
-                sweep.setdefault(param, []).append((v, _ratio(group)))
-
-    laws_summary: dict[str, Any] = {}
-    for law in LAWS:
-        mean, var = _stats(errors[law])
-        laws_summary[law] = {
-            "mean_3d_error_m": mean,
-            "var_3d_error_m2": var,
-            "errors_3d_m": [r.outcomes[law].error_3d_m if law in r.outcomes else None
-                            for r in results],
-            "mean_2d_error_px": float(np.mean([r.outcomes[law].rms_2d_px for r in ok])),
-            "path_straightness": float(np.mean([r.outcomes[law].path_straightness for r in ok])),
-            "image_straightness_left": float(np.mean(
-                [r.outcomes[law].image_straightness[:, 0].mean() for r in ok])),
-            "image_straightness_right": float(np.mean(
-                [r.outcomes[law].image_straightness[:, 1].mean() for r in ok])),
-            "mean_iterations": float(np.mean([r.outcomes[law].iterations for r in ok])),
-            "converged_fraction": float(np.mean([r.outcomes[law].converged for r in ok])),
-            "fits": fits[law].as_dict(),
-            "mean_3d_error_m_ci95": stats.mean_ci(errors[law], opts.seed + 1).ci,
-            "var_3d_error_m2_ci95": stats.var_ci(errors[law], opts.seed + 2).ci,
-            "paper_mean_3d_error_m": PAPER.get(law, (None, None))[0],
-            "paper_var_3d_error_m2": PAPER.get(law, (None, None))[1],
-        }
-    mono_mean, mono_var = _stats(mono)
-    summary: dict[str, Any] = {
-        "study": NAME,
-        "positions": opts.positions,
-        "goal_noise_px": args.goal_noise,
-        "seed": opts.seed,
-        "laws": laws_summary,
-        "mono_pooled": {
-            "mean_3d_error_m": mono_mean, "var_3d_error_m2": mono_var,
-            "mean_3d_error_m_ci95": stats.mean_ci(mono, opts.seed + 3).ci,
-            "var_3d_error_m2_ci95": stats.var_ci(mono, opts.seed + 4).ci,
-            "ratio_to_stereo": ratio, "ratio_to_stereo_ci95": ratio_ci.ci,
-            "mean_2d_error_px": float(np.mean(
-                [r.outcomes[c].rms_2d_px for r in ok for c in ("left", "right")])),
-            "fits": fits["mono (left+right)"].as_dict(),
-            "paper_mean_3d_error_m": PAPER["mono"][0], "paper_var_3d_error_m2": PAPER["mono"][1],
-        },
-        "ratio_mono_over_stereo": ratio,
-        "paper_ratio_mono_over_stereo": PAPER_RATIO,
-        "rig_geometry": dataclasses.asdict(geometry),
-        "robot": opts.robot,
-        "steps_max": args.steps,
-        "sweep": {p: [{"value": v, "ratio": r} for v, r in pts] for p, pts in sweep.items()},
-        "sweep_positions": min(args.sweep_positions, opts.positions) if sweep else 0,
-        "failures": {str(k): v for k, v in failures.items()},
-        "executor": where,
-    }
-    _write_report(out, summary, errors, mono, residuals, fits, results,
-                  {t.position: t.rig for t in tasks}, sweep, geometry, args)
-    summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
-    write_json(out / "summary.json", summary)
-    print(f"{NAME}: stereo {1e3 * laws_summary['stereo']['mean_3d_error_m']:.2f} mm, mono pooled "
-          f"{1e3 * mono_mean:.2f} mm, ratio {ratio:.2f} (paper {PAPER_RATIO:.2f}); "
-          f"{clock.elapsed:.1f} s; report: {out / 'report.md'}")
-    return 0
-
-
-def _write_report(out: Path, summary: dict[str, Any], errors: dict[str, np.ndarray],
-                  mono: np.ndarray, residuals: dict[str, np.ndarray], fits: dict[str, ErrorFits],
-                  results: Sequence[TrialOutcome], rigs: dict[int, StereoRig],
-                  sweep: dict[str, list[tuple[float, float]]], geometry: RigGeometry,
-                  args: argparse.Namespace) -> None:
-    """Figures and report.md."""
-    rep = Report(out, "Mono vs stereo servoing (paper, section 5.2)")
+    geometry = _geometry(ctx)
+    sweep = summary["sweep"]
+    sent = summary["sentences"]
     laws = summary["laws"]
     rep.text(
         f"{summary['positions']} rig positions around the {summary['robot']} robot (seed "
         f"{summary['seed']}; {geometry.describe()}). The robot is servoed from S to S* with "
         f"s* drawn with a Gaussian error of {summary['goal_noise_px']:g} px per coordinate; "
         f"noiseless measurements, Jacobian at the current pose, gain x dt = 0.3, at most "
-        f"{args.steps} cycles (stopping once still). The 3-D error is the mean distance of the "
+        f"{ctx.steps} cycles (stopping once still). The 3-D error is the mean distance of the "
         f"4 control points to their true goal positions; the 2-D error is the RMS residual "
-        f"s - s* in the images the law servoes. Variances are sample variances (ddof = 1)."
+        f"s - s* in the images the law servoes. Variances are sample variances (ddof = 1); "
+        "[low, high] are 95 % bootstrap intervals over positions."
     )
     rep.heading("3-D positioning error at convergence (Figures 6 and 7)")
     rows = []
     for law in ("left", "right", "stereo", "constrained"):
         p = laws[law]
-        rows.append([law, p["mean_3d_error_m"], p["var_3d_error_m2"],
+        rows.append([law, stats.cell(p, "mean_3d_error_m"), stats.cell(p, "var_3d_error_m2"),
                      p["paper_mean_3d_error_m"] if p["paper_mean_3d_error_m"] else "-",
                      p["paper_var_3d_error_m2"] if p["paper_var_3d_error_m2"] else "-",
-                     p["mean_2d_error_px"]])
+                     stats.cell(p, "mean_2d_error_px")])
     mp = summary["mono_pooled"]
-    rows.append(["mono (left+right pooled)", mp["mean_3d_error_m"], mp["var_3d_error_m2"],
-                 PAPER["mono"][0], PAPER["mono"][1], mp["mean_2d_error_px"]])
+    rows.append(["mono (left+right pooled)", stats.cell(mp, "mean_3d_error_m"), stats.cell(mp, "var_3d_error_m2"),
+                 PAPER["mono"][0], PAPER["mono"][1], stats.cell(mp, "mean_2d_error_px")])
     rep.table(["law", "mean 3-D error [m]", "variance [m^2]", "paper mean [m]",
                "paper variance [m^2]", "mean 2-D error [px]"], rows, 3)
-    rci = mp["ratio_to_stereo_ci95"]
-    rep.text(stats.compare_sentence(
-        "pooled mono", "stereo", stats.Interval(summary["ratio_mono_over_stereo"], rci[0], rci[1]),
-        "3-D error", ratio=True).sentence + " The paper's ratio "
-        f"{PAPER_RATIO:.2f} is {'inside' if rci[0] <= PAPER_RATIO <= rci[1] else 'outside'} "
-        "this interval.")
-    rep.text(
-        f"**Ratio mono / stereo = {summary['ratio_mono_over_stereo']:.2f}** (paper "
-        f"{PAPER_RATIO:.2f} = 0.0108 / 0.0047), at goal noise {summary['goal_noise_px']:g} px "
-        f"with a {geometry.baseline_m:g} m baseline at {geometry.distance_m:g} m. Stereo's 2-D "
-        f"error is {'larger' if laws['stereo']['mean_2d_error_px'] > mp['mean_2d_error_px'] else 'not larger'} "
-        f"than mono's ({laws['stereo']['mean_2d_error_px']:.2f} vs "
-        f"{mp['mean_2d_error_px']:.2f} px) while its 3-D error is "
-        f"{'smaller' if laws['stereo']['mean_3d_error_m'] < mp['mean_3d_error_m'] else 'not smaller'}"
-        f": a noisy s* is "
-        f"reachable in one image, not in both at once, and stereo compromises (paper, 5.2.2). "
-        f"Stacked and constrained coincide to rounding (noiseless measurements: G J = 0). "
-        f"Left and right are alike here: the simulation has no lighting or specularity bias, "
-        f"which the paper blames for its left/right difference."
-    )
+    rep.text(f"**Ratio mono / stereo = {stats.cell(mp, 'ratio_to_stereo')}** (paper {PAPER_RATIO:.2f} = "
+             f"0.0108 / 0.0047), at goal noise {summary['goal_noise_px']:g} px with a "
+             f"{geometry.baseline_m:g} m baseline at {geometry.distance_m:g} m. " + sent["ratio"])
+    rep.text(sent["2d"] + " " + sent["pair"] + " " + sent["left_right"])
     rep.heading("Fitted distributions", 3)
     frows = []
     for name, f in fits.items():
@@ -295,19 +289,22 @@ def _write_report(out: Path, summary: dict[str, Any], errors: dict[str, np.ndarr
               [[law, laws[law]["image_straightness_left"], laws[law]["image_straightness_right"],
                 laws[law]["path_straightness"], laws[law]["mean_iterations"],
                 laws[law]["converged_fraction"]] for law in LAWS], 5)
+    st_l, st_r = laws["stereo"]["image_straightness_left"], laws["stereo"]["image_straightness_right"]
     rep.text(
         "Straightness = chord / length of each point's image path (1 = straight), averaged "
-        "over points and positions; 3-D: of the control points' centroid. With the exact "
-        "Jacobian a monocular law draws straight lines in its own image only; in the other "
-        "image and in 3-D the path bends. The stereo law keeps both images (nearly) straight, "
-        "which forces a straight 3-D path. (Figure 4 of the paper has the Jacobian "
-        "re-estimated from the images: see the smoothness study.)"
-    )
+        "over points and positions; 3-D: of the control points' centroid. "
+        f"Left law: {laws['left']['image_straightness_left']:.5f} in its own image, "
+        f"{laws['left']['image_straightness_right']:.5f} in the other; right law: "
+        f"{laws['right']['image_straightness_right']:.5f} in its own, "
+        f"{laws['right']['image_straightness_left']:.5f} in the other; stereo: {st_l:.5f} / {st_r:.5f}. "
+        "(Figure 4 of the paper has the Jacobian re-estimated from the images: see the "
+        "smoothness study.)")
     example = next((r for r in results if r.traces), None)
     if example is not None and example.traces:
         tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
               for law, t in example.traces.items() if law != "constrained"}
-        path = plot_image_trajectories(tr, rigs[example.position],
+        rig = next(t.rig for t in tasks(ctx) if t.position == example.position)
+        path = plot_image_trajectories(tr, rig,
                                        out / "fig4_image_trajectories.png")
         rep.link(path, f"Figure 4: image trajectories at rig position {example.position} "
                  "(S = mean image straightness)")
@@ -318,9 +315,10 @@ def _write_report(out: Path, summary: dict[str, Any], errors: dict[str, np.ndarr
         rep.text(
             f"Each point: {summary['sweep_positions']} rig positions (same seed), one parameter "
             "changed from the default. " + _sweep_text(sweep))
-        srows = [[p, v, r] for p, pts in sweep.items() for v, r in pts]
-        rep.table(["parameter", "value", "ratio mono / stereo"], srows, 3)
-        rep.figure(figures.sweep_plot(sweep, SWEEP_UNITS, PAPER_RATIO,
+        srows = [[p, x["value"], stats.cell(x, "ratio")] for p, pts in sweep.items() for x in pts]
+        rep.table(["parameter", "value", "ratio mono / stereo [95 % CI]"], srows, 3)
+        pts = {p: [(x["value"], x["ratio"]) for x in v] for p, v in sweep.items()}
+        rep.figure(figures.sweep_plot(pts, SWEEP_UNITS, PAPER_RATIO,
                                       {"goal noise": summary["goal_noise_px"],
                                        "baseline": geometry.baseline_m,
                                        "distance": geometry.distance_m}),
@@ -328,27 +326,35 @@ def _write_report(out: Path, summary: dict[str, Any], errors: dict[str, np.ndarr
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- position {k}: {v}" for k, v in summary["failures"].items()))
-    rep.text(f"Trials ran on: {summary['executor']}.")
-    rep.write()
 
 
-def _sweep_text(sweep: dict[str, list[tuple[float, float]]]) -> str:
-    """What the sweep shows, with its numbers."""
-    parts = []
-    for param, pts in sweep.items():
-        (x0, r0), (x1, r1) = pts[0], pts[-1]
-        lo, hi = min(r for _, r in pts), max(r for _, r in pts)
-        parts.append(f"{param} {x0:g} -> {x1:g} {SWEEP_UNITS[param]}: ratio {r0:.2f} -> {r1:.2f} "
-                     f"(range {lo:.2f}..{hi:.2f})")
-    return (
-        "; ".join(parts) + ". Reading: in the linear regime both errors scale with the pixel "
-        "noise, so the ratio hardly moves with it. Monocular depth comes from the apparent size "
-        "of the 8 cm plate (error ~ Z^2 sigma / (f L)), stereo depth from the disparity (error "
-        "~ Z^2 sigma / (f b)): both grow as Z^2, so the ratio depends little on the distance "
-        "and mostly on the baseline b against the plate size L. The paper's 2.3 is matched by "
-        "a short baseline (0.15 m at 1 m); wider rigs make stereo much better still."
-    )
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """None here: ``study all`` reads the paper's section 5.2 claims from the summary."""
+    return []
 
 
+def headline(s: dict[str, Any]) -> str:
+    """Printed at the end."""
+    mp = s["mono_pooled"]
+    return (f"stereo {1e3 * s['laws']['stereo']['mean_3d_error_m']:.2f} mm, mono pooled "
+            f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {stats.cell(mp, 'ratio_to_stereo')} "
+            f"(paper {PAPER_RATIO:.2f})")
+
+
+STUDY = declare(
+    __name__, name=NAME, title="Mono vs stereo servoing (paper, section 5.2)", positions=99,
+    quick_positions=4, trial=run_trial,
+    options=(
+        Option("--goal-noise", float, DEFAULT_GOAL_NOISE, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        Option("--distance", float, DEFAULT_GEOMETRY.distance_m, "rig distance to the workspace [m]",
+               low=0.1, high=10.0),
+        Option("--baseline", float, DEFAULT_GEOMETRY.baseline_m, "rig baseline [m]", low=0.01, high=5.0),
+        Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
+        Option("--sweep-positions", int, 30, "rig positions per sweep point (capped at --positions)",
+               low=1, high=100000),
+        Option("--no-sweep", bool, False, "skip the noise/baseline/distance sweep"),
+    ),
+)
+main, build_parser = STUDY.main, STUDY.parser
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

@@ -155,6 +155,23 @@ def with_ci(d: dict[str, Any], key: str, iv: Interval) -> dict[str, Any]:
     return d
 
 
+def cell(d: dict[str, Any], key: str, digits: int = 3, scale: float = 1.0) -> str:
+    """A table cell ``value [low, high]`` from ``d[key]`` and ``d[key + '_ci95']`` (times ``scale``)."""
+    lo, hi = d.get(key + "_ci95") or (None, None)
+
+    def f(v: float | None) -> str:
+        return "-" if v is None or not np.isfinite(v) else f"{v * scale:.{digits}g}"
+
+    return f"{f(d[key])} [{f(lo)}, {f(hi)}]"
+
+
+def put_means(d: dict[str, Any], seed: int, **samples: ArrayLike) -> dict[str, Any]:
+    """``d[key]`` = mean of each sample and ``d[key + '_ci95']`` its interval; returns ``d``."""
+    for i, (key, x) in enumerate(samples.items()):
+        with_ci(d, key, mean_ci(np.asarray(x, dtype=float), seed + i))
+    return d
+
+
 class Verdict(NamedTuple):
     """Which way a comparison goes and whether its interval excludes no difference."""
 
