@@ -11,7 +11,6 @@ estimate behind the Jacobian is far off (flips), and the image trajectories (Fig
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -28,17 +27,9 @@ from ..pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..simulation import Trace
 from ..stereo import camera_rows
 from . import figures
-from .common import (
-    Stopwatch,
-    add_common_arguments,
-    default_out,
-    common_options,
-    parse,
-    robot,
-    runner,
-    trial_seed,
-    write_json,
-)
+from . import stats
+from .common import STUDY_DT, robot
+from .framework import Claim, Context, Option, declare
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs
@@ -133,14 +124,17 @@ class SmoothnessOutcome(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class SmoothnessTask:
-    """A trial plus the peak threshold."""
+    """A trial plus the peak threshold; ``figure4``: the plain trial of the Figure 4 runs."""
 
     trial: TrialTask
     jump_fraction: float
+    figure4: bool = False
 
 
-def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome:
-    """Run the laws of one position and measure their screws."""
+def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome | TrialOutcome:
+    """Run the laws of one position and measure their screws (or the Figure 4 trial)."""
+    if task.figure4:
+        return run_trial(task.trial)
     res = run_trial(dataclasses.replace(task.trial, keep_traces=True, record_measured=True))
     traces = res.traces or {}
     meas, p95, flips, err, straight, jumps = {}, {}, {}, {}, {}, {}
@@ -161,80 +155,65 @@ def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome:
     return SmoothnessOutcome(res.position, meas, p95, flips, jumps, err, straight, failures, keep)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Options of the study."""
-    p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, str(default_out(NAME)), 30)
-    p.add_argument("--noise", type=float, default=0.5,
-                   help="measurement noise on s [px] (default 0.5)")
-    p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,
-                   help=f"Gaussian error on s* [px] (default {DEFAULT_GOAL_NOISE})")
-    p.add_argument("--steps", type=int, default=100, help="control cycles (default 100)")
-    p.add_argument("--gain", type=float, nargs=3, default=(8.0, 2.0, 4.0),
-                   metavar=("AT_ZERO", "AT_INF", "SLOPE"),
-                   help="adaptive gain: g(0) [1/s], g(inf) [1/s], slope at 0 [1/(s px)] "
-                        "(default 8 2 4)")
-    p.add_argument("--jump-fraction", type=float, default=0.25,
-                   help="a peak is a screw jump above this fraction of the run's initial "
-                        "speed (default 0.25)")
-    p.add_argument("--no-control", action="store_true",
-                   help="skip the control runs with the exact Jacobian (same noise)")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the study; returns the exit status."""
-    args = parse(build_parser(), argv)
-    opts = common_options(args)
-    clock = Stopwatch()
-    out = opts.out
-    out.mkdir(parents=True, exist_ok=True)
-    gain = AdaptiveGain(*args.gain)
-    rigs = generate_rigs(robot(opts.robot), opts.positions, opts.seed, DEFAULT_GEOMETRY)
+def tasks(ctx: Context) -> list[SmoothnessTask]:
+    """Every position with the re-estimated (and, unless ``--no-control``, exact) Jacobian,
+    then the Figure 4 runs at position 0."""
+    gain = AdaptiveGain(*ctx.gain)
+    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
     runs = tuple(LawRun(law, law, jacobian="estimated", gain=gain) for law in LAWS)
-    if not args.no_control:
+    if not ctx.no_control:
         runs += tuple(LawRun(f"{law}{CONTROL}", law, jacobian="current", gain=gain) for law in LAWS)
-    tasks = [SmoothnessTask(TrialTask(i, opts.robot, r.rig, trial_seed(opts.seed, i), runs,
-                                      goal_noise_px=args.goal_noise, noise_px=args.noise,
-                                      steps=args.steps, stop_early=False), args.jump_fraction)
-             for i, r in enumerate(rigs)]
+    out = [SmoothnessTask(TrialTask(i, ctx.robot, r.rig, ctx.seed_of(i), runs,
+                                    goal_noise_px=ctx.goal_noise, noise_px=ctx.noise,
+                                    steps=ctx.steps, stop_early=False), ctx.jump_fraction)
+           for i, r in enumerate(rigs)]
     # Figure 4: the same laws at position 0 with the Jacobian at the goal (the paper's
     # classical setting), where a monocular law's image paths curve; noiseless measurements
     # so that the straightness measures the shape, not the jitter.
     desired_runs = tuple(LawRun(f"{law}{DESIRED}", law, jacobian="desired") for law in LAWS)
-    fig4_task = dataclasses.replace(tasks[0].trial, runs=desired_runs, keep_traces=True,
-                                    noise_px=0.0, record_measured=False)
-    with runner(opts) as run:
-        results = run.map(run_smoothness_trial, tasks, desc=f"{NAME}: positions")
-        where = run.description
-    fig4 = run_trial(fig4_task)
-    t_trials = clock.elapsed
-    names = [r.name for r in runs]
-    ok = [r for r in results if all(n in r.measures and n in r.flips for n in names)]
-    laws: dict[str, Any] = {}
-    for law in names:
-        ms = [r.measures[law] for r in ok]
-        laws[law] = {
-            "mean_peaks": float(np.mean([m.peaks for m in ms])),
-            "peaks": [m.peaks for m in ms],
-            "mean_total_variation_v_m_s": float(np.mean([m.total_variation_v for m in ms])),
-            "mean_total_variation_w_deg_s": float(np.degrees(np.mean([m.total_variation_w for m in ms]))),
-            "mean_max_jump_v_m_s": float(np.mean([m.max_jump_v for m in ms])),
-            "mean_max_jump_w_deg_s": float(np.degrees(np.mean([m.max_jump_w for m in ms]))),
-            "mean_flips": float(np.mean([r.flips[law] for r in ok])),
-            "positions_with_flips": int(sum(r.flips[law] > 0 for r in ok)),
-            "flip_jumps_over_v0": [j for r in ok for j in r.flip_jumps.get(law, [])],
-            "mean_pose_rotation_p95_deg": float(np.mean([r.pose_rotation_p95_deg[law] for r in ok])),
-            "mean_3d_error_m": float(np.mean([r.error_3d_m[law] for r in ok])),
-            "image_straightness_left": float(np.mean([r.image_straightness[law][:, 0].mean() for r in ok])),
-            "image_straightness_right": float(np.mean([r.image_straightness[law][:, 1].mean() for r in ok])),
-        }
+    fig4 = dataclasses.replace(out[0].trial, runs=desired_runs, keep_traces=True, noise_px=0.0,
+                               record_measured=False)
+    return out + [SmoothnessTask(fig4, ctx.jump_fraction, figure4=True)]
+
+
+def law_measures(outcomes: Sequence[SmoothnessOutcome], law: str, seed: int) -> dict[str, Any]:
+    """One law's peaks, variations, flips and errors over positions, means with intervals."""
+    ms = [r.measures[law] for r in outcomes]
+    d: dict[str, Any] = {"peaks": [m.peaks for m in ms]}
+    stats.put_means(
+        d, seed,
+        mean_peaks=[m.peaks for m in ms],
+        mean_total_variation_v_m_s=[m.total_variation_v for m in ms],
+        mean_total_variation_w_deg_s=[np.degrees(m.total_variation_w) for m in ms],
+        mean_max_jump_v_m_s=[m.max_jump_v for m in ms],
+        mean_max_jump_w_deg_s=[np.degrees(m.max_jump_w) for m in ms],
+        mean_flips=[r.flips[law] for r in outcomes],
+        mean_pose_rotation_p95_deg=[r.pose_rotation_p95_deg[law] for r in outcomes],
+        mean_3d_error_m=[r.error_3d_m[law] for r in outcomes],
+        image_straightness_left=[r.image_straightness[law][:, 0].mean() for r in outcomes],
+        image_straightness_right=[r.image_straightness[law][:, 1].mean() for r in outcomes])
+    d["positions_with_flips"] = int(sum(r.flips[law] > 0 for r in outcomes))
+    d["flip_jumps_over_v0"] = [j for r in outcomes for j in r.flip_jumps.get(law, [])]
+    return d
+
+
+def _split(results: Sequence[Any]) -> tuple[list[SmoothnessOutcome], TrialOutcome | None]:
+    runs = [r for r in results if isinstance(r, SmoothnessOutcome)]
+    fig4 = next((r for r in results if isinstance(r, TrialOutcome)), None)
+    return runs, fig4
+
+
+def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
+    """Per law: peaks, variations, flips with intervals; the mono-vs-stereo comparisons."""
+    runs, _ = _split(results)
+    names = list(LAWS) + ([] if ctx.no_control else [f"{law}{CONTROL}" for law in LAWS])
+    ok = [r for r in runs if all(n in r.measures and n in r.flips for n in names)]
+    laws = {law: law_measures(ok, law, ctx.seed + 20 * k) for k, law in enumerate(names)}
     more_peaks = all(laws[m]["mean_peaks"] > laws["stereo"]["mean_peaks"] for m in ("left", "right"))
-    summary: dict[str, Any] = {
-        "study": NAME, "positions": opts.positions, "seed": opts.seed, "noise_px": args.noise,
-        "goal_noise_px": args.goal_noise, "steps": args.steps, "adaptive_gain": list(args.gain),
-        "jump_fraction": args.jump_fraction, "flip_threshold_deg": FLIP_DEG,
+    s: dict[str, Any] = {
+        "noise_px": ctx.noise, "goal_noise_px": ctx.goal_noise, "steps": ctx.steps,
+        "adaptive_gain": list(ctx.gain), "jump_fraction": ctx.jump_fraction,
+        "flip_threshold_deg": FLIP_DEG, "dt": STUDY_DT,
         "laws": {k: v for k, v in laws.items() if k in LAWS},
         "controls_exact_jacobian": {k.replace(CONTROL, ""): v for k, v in laws.items()
                                     if k not in LAWS},
@@ -243,23 +222,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             min(r.measures["left"].peaks, r.measures["right"].peaks) > r.measures["stereo"].peaks
             for r in ok)),
         "rig_geometry": dataclasses.asdict(DEFAULT_GEOMETRY),
-        "failures": {str(r.position): r.failures for r in results if r.failures},
-        "executor": where,
+        "failures": {str(r.position): r.failures for r in runs if r.failures},
     }
-    _report(out, summary, results, tasks, args, fig4)
-    summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
-    write_json(out / "summary.json", summary)
-    print(f"{NAME}: mean peaks left {laws['left']['mean_peaks']:.1f}, right "
-          f"{laws['right']['mean_peaks']:.1f}, stereo {laws['stereo']['mean_peaks']:.1f}; "
-          f"{clock.elapsed:.1f} s; report: {out / 'report.md'}")
-    return 0
+    s["sentences"] = peak_sentences(s["laws"], ctx.seed)
+    s["sentences"]["why"] = _why(s)
+    return s
 
 
-def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutcome],
-            tasks: Sequence[SmoothnessTask], args: argparse.Namespace,
-            fig4: TrialOutcome | None = None) -> None:
-    """Figures and report.md."""
-    rep = Report(out, "Movement smoothness with a re-estimated Jacobian (paper, section 5.2.4)")
+def peak_sentences(laws: dict[str, Any], seed: int) -> dict[str, str]:
+    """Each monocular law's peaks against stereo's (paired by position), computed."""
+    out = {}
+    for k, mono in enumerate(("left", "right")):
+        if mono in laws and "stereo" in laws:
+            iv = stats.difference_ci(laws[mono]["peaks"], laws["stereo"]["peaks"], seed + 700 + k)
+            out[mono] = stats.compare_sentence(f"the {mono} law", "stereo", iv,
+                                               "peaks per run", digits=2).sentence
+    return out
+
+
+def report(ctx: Context, summary: dict[str, Any], results: list[Any], rep: Report) -> None:
+    """Tables, figures and sentences."""
+    runs, fig4 = _split(results)
+    all_tasks = tasks(ctx)
     laws = dict(summary["laws"])
     laws.update({k + CONTROL: v for k, v in summary["controls_exact_jacobian"].items()})
     g0, ginf, slope = summary["adaptive_gain"]
@@ -269,33 +253,35 @@ def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutco
         f"alone: monocular laws by OpenCV IPPE planar PnP on the law's camera, stereo by "
         f"triangulation and a rigid fit. Measurement noise {summary['noise_px']:g} px, goal "
         f"noise {summary['goal_noise_px']:g} px, adaptive gain g(0) = {g0:g}, g(inf) = {ginf:g} "
-        f"1/s, slope {slope:g}, dt = {tasks[0].trial.dt:g} s, {summary['steps']} cycles, no "
+        f"1/s, slope {slope:g}, dt = {summary['dt']:g} s, {summary['steps']} cycles, no "
         f"filtering. A *peak* is a cycle whose screw jump exceeds {summary['jump_fraction']:g} "
         f"of the run's initial translational (or rotational) speed. A *flip* is a cycle whose "
-        f"pose estimate is more than {FLIP_DEG:g} deg off in rotation."
+        f"pose estimate is more than {FLIP_DEG:g} deg off in rotation. Means over positions "
+        "with 95 % bootstrap intervals."
     )
     rep.table(
         ["law", "mean peaks / run", "mean TV v [m/s]", "mean TV w [deg/s]",
          "mean max jump v [m/s]", "mean max jump w [deg/s]", "pose rot. err p95 [deg]",
          "flips / run", "runs with flips", "mean 3-D error [m]"],
-        [[law, p["mean_peaks"], p["mean_total_variation_v_m_s"], p["mean_total_variation_w_deg_s"],
-          p["mean_max_jump_v_m_s"], p["mean_max_jump_w_deg_s"], p["mean_pose_rotation_p95_deg"],
-          p["mean_flips"], p["positions_with_flips"], p["mean_3d_error_m"]]
+        [[law] + [stats.cell(p, k) for k in (
+            "mean_peaks", "mean_total_variation_v_m_s", "mean_total_variation_w_deg_s",
+            "mean_max_jump_v_m_s", "mean_max_jump_w_deg_s", "mean_pose_rotation_p95_deg",
+            "mean_flips")] + [p["positions_with_flips"], stats.cell(p, "mean_3d_error_m")]
          for law, p in laws.items()], 3)
     verdict = "more" if summary["mono_more_peaks_than_stereo"] else "NOT more"
     rep.text(
         f"Monocular re-estimated screws show {verdict} peaks than stereo ones on average; at "
         f"{summary['positions_mono_more_peaks']} of {summary['positions']} positions both "
-        f"monocular laws have more peaks than stereo."
-    )
-    rep.text(_why(summary))
-    example = next((r for r in results if r.traces), None)
+        f"monocular laws have more peaks than stereo. " + " ".join(
+            summary["sentences"][k] for k in ("left", "right") if k in summary["sentences"]))
+    rep.text(summary["sentences"]["why"])
+    example = next((r for r in runs if r.traces), None)
     if example is not None and example.traces:
         rep.figure(figures.screws({k: v.screw for k, v in example.traces.items()},
-                                  tasks[0].trial.dt, f"screws at rig position {example.position} "
+                                  summary["dt"], f"screws at rig position {example.position} "
                                   "(Figure 8): left, right, stereo"),
                    "fig8_screws.png", "Figure 8: kinematic screws, re-estimated Jacobian")
-        rig = tasks[example.position].trial.rig
+        rig = all_tasks[example.position].trial.rig
         estimated = {law: t for law, t in example.traces.items() if law in LAWS}
         rep.figure(figures.image_paths_per_law(
             estimated, rig, f"image paths at rig position {example.position}, Jacobian "
@@ -303,7 +289,7 @@ def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutco
             "fig4_image_trajectories_estimated.png",
             "Image paths with the re-estimated Jacobian (S = mean straightness in that image)")
     if fig4 is not None and fig4.traces:
-        rig = tasks[fig4.position].trial.rig
+        rig = all_tasks[fig4.position].trial.rig
         desired = {k.replace(DESIRED, ""): t for k, t in fig4.traces.items()}
         rep.figure(figures.image_paths_per_law(
             desired, rig, f"image paths at rig position {fig4.position}, Jacobian at the goal, "
@@ -313,13 +299,11 @@ def _report(out: Any, summary: dict[str, Any], results: Sequence[SmoothnessOutco
             "law; compare a monocular law in the other camera's image with stereo (S = mean "
             "straightness in that image, 1 = straight)")
     rep.table(["law", "image straightness left", "image straightness right"],
-              [[law, p["image_straightness_left"], p["image_straightness_right"]]
-               for law, p in laws.items()], 5)
+              [[law, stats.cell(p, "image_straightness_left", 5),
+                stats.cell(p, "image_straightness_right", 5)] for law, p in laws.items()])
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- position {k}: {v}" for k, v in summary["failures"].items()))
-    rep.text(f"Trials ran on: {summary['executor']}.")
-    rep.write()
 
 
 def _why(summary: dict[str, Any]) -> str:
@@ -341,18 +325,50 @@ def _why(summary: dict[str, Any]) -> str:
             f"peaks per run left {ctl['left']['mean_peaks']:.1f} vs {laws['left']['mean_peaks']:.1f} "
             f"re-estimated, right {ctl['right']['mean_peaks']:.1f} vs "
             f"{laws['right']['mean_peaks']:.1f}, stereo {ctl['stereo']['mean_peaks']:.1f} vs "
-            f"{laws['stereo']['mean_peaks']:.1f}. In this simulation most of the monocular "
-            "roughness is mechanism (1): flips are rare, isolated cycles. "
+            f"{laws['stereo']['mean_peaks']:.1f} re-estimated. "
         )
+        mono_est = laws["left"]["mean_peaks"] + laws["right"]["mean_peaks"]
+        mono_ctl = ctl["left"]["mean_peaks"] + ctl["right"]["mean_peaks"]
+        if mono_est > 0:
+            kept = mono_ctl / mono_est
+            text += (f"The exact Jacobian keeps {100 * kept:.0f} % of the monocular peaks, so "
+                     + ("most of the monocular roughness is mechanism (1), noise propagation. "
+                        if kept >= 0.5 else "most of the monocular roughness comes from the "
+                        "re-estimation, mechanism (2). "))
     fj = laws["left"]["flip_jumps_over_v0"] + laws["right"]["flip_jumps_over_v0"]
     if fj:
         text += (f"The translational screw jump into a flip cycle was {np.median(fj):.2f} of the "
                  f"initial speed (median over {len(fj)} flips, max {max(fj):.2f}), against the "
                  f"peak threshold {summary['jump_fraction']:g}. ")
-    text += "The paper attributes its sharp peaks to (2). "
-    text += ("The adaptive gain raises the gain near convergence, which amplifies the noise "
-             "there (the paper's oscillations near convergence).")
+    text += "The paper attributes its sharp peaks to (2)."
     return text
+
+
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """None here: ``study all`` reads the section 5.2.4 claim from the summary."""
+    return []
+
+
+def headline(s: dict[str, Any]) -> str:
+    """Printed at the end."""
+    return ", ".join(f"{law} {stats.cell(s['laws'][law], 'mean_peaks', 2)}" for law in LAWS) + " peaks"
+
+
+STUDY = declare(
+    __name__, name=NAME, positions=30, quick_positions=3, trial=run_smoothness_trial,
+    title="Movement smoothness with a re-estimated Jacobian (paper, section 5.2.4)",
+    options=(
+        Option("--noise", float, 0.5, "measurement noise on s [px]", low=0.0, high=50.0),
+        Option("--goal-noise", float, DEFAULT_GOAL_NOISE, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        Option("--steps", int, 100, "control cycles", low=2, high=100000, quick=60),
+        Option("--gain", float, (8.0, 2.0, 4.0), "adaptive gain: g(0) [1/s], g(inf) [1/s], "
+               "slope at 0 [1/(s px)]", low=0.0, high=1e3, nargs=3),
+        Option("--jump-fraction", float, 0.25, "a peak is a screw jump above this fraction of "
+               "the run's initial speed", low=0.0, high=100.0),
+        Option("--no-control", bool, False, "skip the control runs with the exact Jacobian (same noise)"),
+    ),
+)
+main, build_parser = STUDY.main, STUDY.parser
 
 
 if __name__ == "__main__":  # pragma: no cover
