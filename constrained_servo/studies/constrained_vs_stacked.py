@@ -12,10 +12,8 @@ onto the epipolar manifold beforehand (Sampson step, ``correct_goal``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -24,17 +22,9 @@ from numpy.typing import NDArray
 from ..epipolar import epipolar_gradient_rows, epipolar_residual
 from ..simulation import Trace
 from . import figures
-from .common import (
-    Stopwatch,
-    add_common_arguments,
-    default_out,
-    common_options,
-    parse,
-    robot,
-    runner,
-    trial_seed,
-    write_json,
-)
+from . import stats
+from .common import robot
+from .framework import Context, Option, declare
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
@@ -154,116 +144,92 @@ def run_pair(task: PairTask) -> PairOutcome:
     return PairOutcome(res.position, task.variant, err, rel, gj, samp, res.failures, keep)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Options of the study."""
-    p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, str(default_out(NAME)), 99)
-    p.add_argument("--noise", type=float, default=0.05,
-                   help="measurement noise on s [px] (default 0.05)")
-    p.add_argument("--goal-noise", type=float, default=DEFAULT_GOAL_NOISE,
-                   help=f"Gaussian error on s* [px] (default {DEFAULT_GOAL_NOISE})")
-    p.add_argument("--large-noise", type=float, nargs="*", default=[0.5, 2.0],
-                   help="larger measurement noises to compare [px] (default 0.5 2)")
-    p.add_argument("--miscalibration", type=float, nargs=2, default=(0.5, 0.005),
-                   metavar=("DEG", "M"),
-                   help="right-camera extrinsics error of the miscalibrated rig: rotation [deg] "
-                        "and translation [m] (default 0.5 0.005)")
-    p.add_argument("--steps", type=int, default=60, help="control cycles (default 60)")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the study; returns the exit status."""
-    args = parse(build_parser(), argv)
-    opts = common_options(args)
-    clock = Stopwatch()
-    out: Path = opts.out
-    out.mkdir(parents=True, exist_ok=True)
-    rigs = generate_rigs(robot(opts.robot), opts.positions, opts.seed, DEFAULT_GEOMETRY)
-    vs = variants(args.noise, args.large_noise)
-    tasks: list[PairTask] = []
-    for vi, v in enumerate(vs):
+def tasks(ctx: Context) -> list[PairTask]:
+    """Every variant at every position (the first variant's position 0 keeps its traces)."""
+    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
+    out: list[PairTask] = []
+    for vi, v in enumerate(variants(ctx.noise, ctx.large_noise)):
         for i, r in enumerate(rigs):
             wrong = None
             if v.miscalibrated:
-                rng = np.random.default_rng(trial_seed(opts.seed, i, 777))
+                rng = np.random.default_rng(ctx.seed_of(i, 777))
                 k = v.miscalibration_scale
-                wrong = perturb_rig(r.rig, k * args.miscalibration[0], k * args.miscalibration[1], rng)
+                wrong = perturb_rig(r.rig, k * ctx.miscalibration[0], k * ctx.miscalibration[1], rng)
             runs = tuple(LawRun(law, law, jacobian=v.jacobian, controller_rig=wrong,
                                 correct_goal=v.correct_goal) for law in PAIR)
-            noise = args.noise if v.noise_px is None else v.noise_px
-            trial = TrialTask(i, opts.robot, r.rig, trial_seed(opts.seed, i), runs,
-                              goal_noise_px=args.goal_noise, noise_px=noise, steps=args.steps,
+            noise = ctx.noise if v.noise_px is None else v.noise_px
+            trial = TrialTask(i, ctx.robot, r.rig, ctx.seed_of(i), runs,
+                              goal_noise_px=ctx.goal_noise, noise_px=noise, steps=ctx.steps,
                               keep_traces=(vi == 0 and i == 0))
-            tasks.append(PairTask(trial, v.name, v.jacobian))
-    with runner(opts) as run:
-        results = run.map(run_pair, tasks, desc=f"{NAME}: trials")
-        where = run.description
-    t_trials = clock.elapsed
+            out.append(PairTask(trial, v.name, v.jacobian))
+    return out
 
+
+def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
+    """Per variant: both laws' errors, their difference, |G J|/|J|, means with intervals."""
+    vs = variants(ctx.noise, ctx.large_noise)
     table: dict[str, Any] = {}
-    for v in vs:
-        rs = [r for r in results if r.variant == v.name and all(k in r.error_3d_m for k in PAIR)]
+    for k, v in enumerate(vs):
+        rs = [r for r in results if r.variant == v.name and all(x in r.error_3d_m for x in PAIR)]
         es = np.array([r.error_3d_m["stereo"] for r in rs])
         ec = np.array([r.error_3d_m["constrained"] for r in rs])
         d = ec - es
-        table[v.name] = {
-            "noise_px": args.noise if v.noise_px is None else v.noise_px,
+        row: dict[str, Any] = {
+            "noise_px": ctx.noise if v.noise_px is None else v.noise_px,
             "jacobian": v.jacobian, "miscalibrated": v.miscalibrated,
             "goal_corrected": v.correct_goal, "why": v.why,
-            "mean_3d_error_stacked_m": float(es.mean()),
-            "mean_3d_error_constrained_m": float(ec.mean()),
-            "mean_abs_difference_m": float(np.abs(d).mean()),
-            "max_abs_difference_m": float(np.abs(d).max()),
-            "mean_difference_m": float(d.mean()),
-            "mean_screw_rel_difference": float(np.nanmean([r.screw_rel_diff for r in rs])),
-            "mean_gj_ratio": float(np.nanmean([r.gj_ratio for r in rs])),
-            "goal_sampson_rms_px": float(np.nanmean([r.goal_sampson_px for r in rs])),
-            "errors_3d_stacked_m": es.tolist(),
-            "errors_3d_constrained_m": ec.tolist(),
-            "positions_ok": len(rs),
         }
+        stats.put_means(row, ctx.seed + 10 * k,
+                        mean_3d_error_stacked_m=es, mean_3d_error_constrained_m=ec,
+                        mean_abs_difference_m=np.abs(d), mean_difference_m=d,
+                        mean_screw_rel_difference=[r.screw_rel_diff for r in rs],
+                        mean_gj_ratio=[r.gj_ratio for r in rs],
+                        goal_sampson_rms_px=[r.goal_sampson_px for r in rs])
+        row.update({"max_abs_difference_m": float(np.abs(d).max(initial=0.0)),
+                    "errors_3d_stacked_m": es.tolist(), "errors_3d_constrained_m": ec.tolist(),
+                    "positions_ok": len(rs)})
+        table[v.name] = row
     base = table[vs[0].name]
-    summary: dict[str, Any] = {
-        "study": NAME, "positions": opts.positions, "seed": opts.seed, "noise_px": args.noise,
-        "goal_noise_px": args.goal_noise, "steps": args.steps,
-        "miscalibration": {"rotation_deg": args.miscalibration[0],
-                           "translation_m": args.miscalibration[1]},
+    s: dict[str, Any] = {
+        "noise_px": ctx.noise, "goal_noise_px": ctx.goal_noise, "steps": ctx.steps,
+        "miscalibration": {"rotation_deg": ctx.miscalibration[0],
+                           "translation_m": ctx.miscalibration[1]},
         "variants": table,
         "max_abs_difference_m": base["max_abs_difference_m"],
         "well_under_1mm": bool(base["max_abs_difference_m"] < 1e-4),
         "rig_geometry": dataclasses.asdict(DEFAULT_GEOMETRY),
         "failures": {f"{r.variant}/{r.position}": r.failures for r in results if r.failures},
-        "executor": where,
     }
-    _report(out, summary, vs, results)
-    summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
-    write_json(out / "summary.json", summary)
-    print(f"{NAME}: at {args.noise:g} px the laws differ by at most "
-          f"{1e3 * base['max_abs_difference_m']:.2g} mm; {clock.elapsed:.1f} s; "
-          f"report: {out / 'report.md'}")
-    return 0
+    s["sentences"] = {"base": stats.compare_sentence(
+        "the constrained law", "the stacked law",
+        stats.difference_ci(base["errors_3d_constrained_m"], base["errors_3d_stacked_m"],
+                            ctx.seed + 999),
+        f"3-D error at {ctx.noise:g} px", digits=2, scale=1e3, unit="mm").sentence,
+        "reading": _reading(s)}
+    return s
 
 
-def _report(out: Path, summary: dict[str, Any], vs: Sequence[Variant],
-            results: Sequence[PairOutcome]) -> None:
-    """Figures and report.md."""
-    rep = Report(out, "Constrained vs stacked stereo servoing (paper, section 5.3)")
+def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], rep: Report) -> None:
+    """Tables, figures and sentences."""
     t = summary["variants"]
-    base = t[vs[0].name]
+    base = next(iter(t.values()))
     rep.text(
         f"{summary['positions']} rig positions (as mono-vs-stereo, seed {summary['seed']}), goal "
         f"noise {summary['goal_noise_px']:g} px, measurement noise {summary['noise_px']:g} px "
         f"unless the variant says otherwise; both laws see the same goal and the same noise "
-        f"draws. The difference is constrained minus stacked final 3-D error per position."
+        f"draws. The difference is constrained minus stacked final 3-D error per position; "
+        "[low, high]: 95 % bootstrap intervals over positions."
     )
     rep.heading("Precise detection: the paper's result (Figures 9 and 10)")
+    below = "below" if base["max_abs_difference_m"] < 1e-3 else "NOT below"
     rep.text(
-        f"At {summary['noise_px']:g} px the two laws differ by {1e3 * base['mean_abs_difference_m']:.2g} mm "
-        f"on average and {1e3 * base['max_abs_difference_m']:.2g} mm at most (paper: 'below the "
-        f"millimetre'); mean 3-D errors {1e3 * base['mean_3d_error_stacked_m']:.3f} mm (stacked) and "
-        f"{1e3 * base['mean_3d_error_constrained_m']:.3f} mm (constrained)."
+        f"At {summary['noise_px']:g} px the two laws differ by "
+        f"{stats.cell(base, 'mean_abs_difference_m', 2, 1e3)} mm on average and "
+        f"{1e3 * base['max_abs_difference_m']:.2g} mm at most, {below} the millimetre (paper: "
+        f"'below the millimetre'); mean 3-D errors "
+        f"{stats.cell(base, 'mean_3d_error_stacked_m', 3, 1e3)} mm (stacked) and "
+        f"{stats.cell(base, 'mean_3d_error_constrained_m', 3, 1e3)} mm (constrained). "
+        + summary["sentences"]["base"]
     )
     rep.figure(figures.per_position({"stacked": np.array(base["errors_3d_stacked_m"]),
                                      "constrained": np.array(base["errors_3d_constrained_m"])},
@@ -285,13 +251,15 @@ def _report(out: Path, summary: dict[str, Any], vs: Sequence[Variant],
         "(unit-normalised gradient rows, at the start) measures that, the Sampson column how "
         "far s* is from the controller's epipolar manifold."
     )
-    rows = [[name, v["noise_px"], v["mean_3d_error_stacked_m"], v["mean_3d_error_constrained_m"],
-             v["mean_abs_difference_m"], v["max_abs_difference_m"], v["mean_screw_rel_difference"],
-             v["mean_gj_ratio"], v["goal_sampson_rms_px"], v["why"]] for name, v in t.items()]
+    rows = [[name, v["noise_px"], stats.cell(v, "mean_3d_error_stacked_m"),
+             stats.cell(v, "mean_3d_error_constrained_m"), stats.cell(v, "mean_abs_difference_m"),
+             v["max_abs_difference_m"], stats.cell(v, "mean_screw_rel_difference"),
+             stats.cell(v, "mean_gj_ratio", 2), stats.cell(v, "goal_sampson_rms_px", 2), v["why"]]
+            for name, v in t.items()]
     rep.table(["variant", "noise [px]", "stacked 3-D err [m]", "constrained 3-D err [m]",
                "mean abs diff [m]", "max abs diff [m]", "screw rel. diff", "|G J|/|J|",
                "s* Sampson [px]", "why G J != 0"], rows, 3)
-    rep.text(_reading(summary))
+    rep.text(summary["sentences"]["reading"])
     rep.figure(figures.boxes({k: np.abs(np.array(v["errors_3d_constrained_m"])
                                         - np.array(v["errors_3d_stacked_m"])) for k, v in t.items()},
                              "|constrained - stacked| [m]", "difference per variant",
@@ -300,8 +268,6 @@ def _report(out: Path, summary: dict[str, Any], vs: Sequence[Variant],
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- {k}: {v}" for k, v in summary["failures"].items()))
-    rep.text(f"Trials ran on: {summary['executor']}.")
-    rep.write()
 
 
 def _reading(summary: dict[str, Any]) -> str:
@@ -315,10 +281,10 @@ def _reading(summary: dict[str, Any]) -> str:
     big = [n for n in names if n.startswith("noise ")]
     parts = [
         (
-            f"Noiseless, the laws agree to rounding (max {nl['max_abs_difference_m']:.1g} m, "
+            f"Noiseless, the laws differ by at most {nl['max_abs_difference_m']:.1g} m ("
             f"|G J|/|J| = {nl['mean_gj_ratio']:.1g}). With {summary['noise_px']:g} px noise, "
-            f"|G J|/|J| = {base['mean_gj_ratio']:.2g} and the difference stays far below a "
-            f"millimetre."
+            f"|G J|/|J| = {base['mean_gj_ratio']:.2g} and the difference is at most "
+            f"{1e3 * base['max_abs_difference_m']:.2g} mm."
         ),
         (
             f"Desired Jacobian: |G J|/|J| = {des['mean_gj_ratio']:.2g}; the laws differ by "
@@ -334,34 +300,58 @@ def _reading(summary: dict[str, Any]) -> str:
             f"{t[gross]['mean_gj_ratio']:.2g}, difference {1e3 * t[gross]['mean_abs_difference_m']:.3g} mm "
             f"(max {1e3 * t[gross]['max_abs_difference_m']:.3g} mm). The controller's J is the wrong "
             f"rig's Jacobian at the true points, consistent with the wrong F; G is taken at the true "
-            f"features, which violate it by a few pixels, so G J stays small. (3-D errors: "
+            f"features, which violate it by a few pixels. (3-D errors: "
             f"{1e3 * mis['mean_3d_error_stacked_m']:.3g} mm stacked, "
             f"{1e3 * t[gross]['mean_3d_error_stacked_m']:.3g} mm grossly miscalibrated, vs "
             f"{1e3 * base['mean_3d_error_stacked_m']:.3g} mm calibrated.)"
         ),
     ]
+    prev = base
     for n in big:
+        grows = t[n]["mean_abs_difference_m"] > prev["mean_abs_difference_m"]
         parts.append(f"{n}: difference {1e3 * t[n]['mean_abs_difference_m']:.3g} mm on average "
                      f"(max {1e3 * t[n]['max_abs_difference_m']:.3g} mm), |G J|/|J| = "
-                     f"{t[n]['mean_gj_ratio']:.2g}: the difference grows with the noise.")
+                     f"{t[n]['mean_gj_ratio']:.2g}: the difference "
+                     f"{'grows' if grows else 'does not grow'} with the noise.")
+        prev = t[n]
     parts.append(
         f"Goal corrected onto h = 0 (Sampson distance of s* "
         f"{base['goal_sampson_rms_px']:.2g} -> {cor['goal_sampson_rms_px']:.1g} px): the laws "
-        f"still coincide ({1e3 * cor['mean_abs_difference_m']:.2g} mm): equivalence never needed "
-        f"a consistent goal. Nor does the correction change where they converge (3-D error "
+        f"differ by {1e3 * cor['mean_abs_difference_m']:.2g} mm (uncorrected "
+        f"{1e3 * base['mean_abs_difference_m']:.2g} mm). The correction moves where they "
+        f"converge by {1e3 * abs(cor['mean_3d_error_stacked_m'] - base['mean_3d_error_stacked_m']):.2g} mm (3-D error "
         f"{1e3 * base['mean_3d_error_stacked_m']:.4g} -> {1e3 * cor['mean_3d_error_stacked_m']:.4g} mm): "
         f"the Sampson step moves s* along G^T, and J^T G^T = (G J)^T = 0, so J^T (s - s*), "
         f"whose zero is the fixed point, does not see it to first order. With the miscalibrated "
         f"rig, correcting the goal onto the wrong manifold gives a difference of "
         f"{1e3 * mcor['mean_abs_difference_m']:.3g} mm.")
     parts.append(
-        "Summary: every realistic source of G J != 0 tested here leaves the laws within "
-        f"{1e3 * max(v['max_abs_difference_m'] for v in t.values()):.2g} mm of each other; the "
-        "difference scales with |G J| times the part of the error the projector removes, both "
-        "small near convergence. The third case of the note, an under-constrained task (too "
-        "few points), is not run here: there J^T P J is singular and the constrained form "
-        "needs the QP law's secondary tasks.")
+        "Summary: every source of G J != 0 tested here leaves the laws within "
+        f"{1e3 * max(v['max_abs_difference_m'] for v in t.values()):.2g} mm of each other. The third case of the note, an under-constrained task (too "
+        "few points), is the under-constrained study's.")
     return " ".join(parts)
+
+
+def headline(s: dict[str, Any]) -> str:
+    """Printed at the end."""
+    return (f"at {s['noise_px']:g} px the laws differ by at most "
+            f"{1e3 * s['max_abs_difference_m']:.2g} mm")
+
+
+STUDY = declare(
+    __name__, name=NAME, positions=99, quick_positions=3, trial=run_pair,
+    title="Constrained vs stacked stereo servoing (paper, section 5.3)",
+    options=(
+        Option("--noise", float, 0.05, "measurement noise on s [px]", low=0.0, high=50.0),
+        Option("--goal-noise", float, DEFAULT_GOAL_NOISE, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        Option("--large-noise", float, [0.5, 2.0], "larger measurement noises to compare [px]",
+               low=0.0, high=50.0, nargs="*", quick=[2.0]),
+        Option("--miscalibration", float, (0.5, 0.005), "right-camera extrinsics error of the "
+               "miscalibrated rig: rotation [deg] and translation [m]", low=0.0, high=90.0, nargs=2),
+        Option("--steps", int, 60, "control cycles", low=1, high=100000, quick=40),
+    ),
+)
+main, build_parser = STUDY.main, STUDY.parser
 
 
 if __name__ == "__main__":  # pragma: no cover
