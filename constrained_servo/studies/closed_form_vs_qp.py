@@ -12,11 +12,9 @@ converge and the time per control cycle.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import warnings
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -24,18 +22,9 @@ from numpy.typing import NDArray
 
 from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures
-from .common import (
-    STUDY_GAIN,
-    Stopwatch,
-    add_common_arguments,
-    default_out,
-    common_options,
-    parse,
-    robot,
-    runner,
-    trial_seed,
-    write_json,
-)
+from . import stats
+from .common import STUDY_GAIN, robot
+from .framework import Context, Option, declare
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -144,91 +133,62 @@ def run_qp_trial(task: TrialTask) -> QPTrialOutcome:
     return QPTrialOutcome(res.position, task.tags["case"], res.outcomes, fb, res.failures)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Options of the study."""
-    p = argparse.ArgumentParser(prog=f"constrained-servo study {NAME}", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p, str(default_out(NAME)), 10)
-    p.add_argument("--backend", default="osqp", help="QP backend (default osqp)")
-    p.add_argument("--steps", type=int, default=300, help="max control cycles (default 300)")
-    p.add_argument("--joint", type=int, default=7,
-                   help="joint (1-based) driven to its upper limit (default 7, the wrist)")
-    p.add_argument("--near", type=float, default=0.03,
-                   help="goal distance inside the limit [rad] (default 0.03)")
-    p.add_argument("--beyond", type=float, default=0.15,
-                   help="goal distance past the limit [rad] (default 0.15)")
-    p.add_argument("--posture-gain", type=float, default=1.0,
-                   help="closed-form null-space posture gain [1/s] (default 1)")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the study; returns the exit status."""
-    args = parse(build_parser(), argv)
-    opts = common_options(args)
-    clock = Stopwatch()
-    out: Path = opts.out
-    out.mkdir(parents=True, exist_ok=True)
-    cs = cases(opts.robot, args.joint - 1, args.near, args.beyond, 0.45)
-    setup = robot(opts.robot)
+def tasks(ctx: Context) -> list[TrialTask]:
+    """Every case at every position (rigs that see the points in every start and goal)."""
+    cs = cases(ctx.robot, ctx.joint - 1, ctx.near, ctx.beyond, 0.45)
     configs = [q for c in cs for q in (c.q_start, c.q_goal)]
-    rigs = generate_rigs(setup, opts.positions, opts.seed, DEFAULT_GEOMETRY, configurations=configs)
-    runs = law_runs(args.backend, args.posture_gain)
-    names = [r.name for r in runs] + ([PINK] if pink_available() else [])
-    tasks = []
+    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY,
+                         configurations=configs)
+    runs = law_runs(ctx.backend, ctx.posture_gain)
+    out = []
     for case in cs:
         case_runs = tuple(dataclasses.replace(r, q_goal=case.q_goal) for r in runs)
-        for i, r in enumerate(rigs):
-            tasks.append(TrialTask(i, opts.robot, r.rig, trial_seed(opts.seed, i), case_runs,
-                                   steps=args.steps, q_start=case.q_start,
-                                   tags={"case": case.name}))
-    with runner(opts) as run:
-        results = run.map(run_qp_trial, tasks, desc=f"{NAME}: trials")
-        where = run.description
-    t_trials = clock.elapsed
+        out += [TrialTask(i, ctx.robot, r.rig, ctx.seed_of(i), case_runs, steps=ctx.steps,
+                          q_start=case.q_start, tags={"case": case.name})
+                for i, r in enumerate(rigs)]
+    return out
 
+
+def summarize(ctx: Context, results: list[QPTrialOutcome]) -> dict[str, Any]:
+    """Per case and law: errors, margins, iterations, step times, means with intervals."""
+    cs = cases(ctx.robot, ctx.joint - 1, ctx.near, ctx.beyond, 0.45)
+    names = [r.name for r in law_runs(ctx.backend, ctx.posture_gain)]
+    names += [PINK] if pink_available() else []
     table: dict[str, Any] = {}
-    for case in cs:
+    for ci, case in enumerate(cs):
         rs = [r for r in results if r.case == case.name]
         table[case.name] = {"note": case.note, "laws": {}}
-        for name in names:
+        for li, name in enumerate(names):
             os_ = [r.outcomes[name] for r in rs if name in r.outcomes]
             if not os_:
                 continue
-            table[case.name]["laws"][name] = {
-                "mean_final_3d_error_m": float(np.mean([o.error_3d_m for o in os_])),
+            d: dict[str, Any] = {}
+            stats.put_means(d, ctx.seed + 100 * ci + 10 * li,
+                            mean_final_3d_error_m=[o.error_3d_m for o in os_],
+                            mean_final_margin_driven_joint_rad=[
+                                o.final_limit_margins_rad[ctx.joint - 1] for o in os_],
+                            mean_iterations=[o.iterations for o in os_],
+                            converged_fraction=[o.converged for o in os_])
+            d.update({
                 "max_final_3d_error_m": float(np.max([o.error_3d_m for o in os_])),
                 "min_joint_limit_margin_rad": float(np.min([o.min_limit_margin_rad for o in os_])),
-                "mean_final_margin_driven_joint_rad": float(np.mean(
-                    [o.final_limit_margins_rad[args.joint - 1] for o in os_])),
-                "mean_iterations": float(np.mean([o.iterations for o in os_])),
-                "converged_fraction": float(np.mean([o.converged for o in os_])),
                 "median_step_time_ms": float(1e3 * np.median([o.mean_step_time_s for o in os_])),
                 "qp_fallbacks": int(sum(r.fallbacks.get(name, 0) for r in rs)),
                 "failures": int(sum(name in r.failures for r in rs)),
                 "runs": len(os_),
-            }
-    summary: dict[str, Any] = {
-        "study": NAME, "positions": opts.positions, "seed": opts.seed, "backend": args.backend,
-        "steps_max": args.steps, "joint": args.joint, "near_rad": args.near,
-        "beyond_rad": args.beyond, "cases": table,
+            })
+            table[case.name]["laws"][name] = d
+    s: dict[str, Any] = {
+        "backend": ctx.backend, "steps_max": ctx.steps, "joint": ctx.joint, "near_rad": ctx.near,
+        "beyond_rad": ctx.beyond, "cases": table,
         "failures": {f"{r.case}/{r.position}": r.failures for r in results if r.failures},
-        "executor": where,
     }
-    _report(out, summary)
-    summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
-    write_json(out / "summary.json", summary)
-    b = table["goal beyond a limit"]["laws"]
-    print(f"{NAME}: goal beyond a limit: closed-form {1e3 * b['closed-form']['mean_final_3d_error_m']:.2f} mm, "
-          f"qp {1e3 * b['qp']['mean_final_3d_error_m']:.2f} mm, qp + joint-limits "
-          f"{1e3 * b['qp + joint-limits']['mean_final_3d_error_m']:.2f} mm; {clock.elapsed:.1f} s; "
-          f"report: {out / 'report.md'}")
-    return 0
+    s["sentences"] = {"reading": _reading(s)}
+    return s
 
 
-def _report(out: Path, summary: dict[str, Any]) -> None:
-    """Figures and report.md."""
-    rep = Report(out, "Closed-form constrained law vs QP law")
+def report(ctx: Context, summary: dict[str, Any], results: list[QPTrialOutcome], rep: Report) -> None:
+    """Tables, figures and sentences."""
     rep.text(
         f"{summary['positions']} rig positions (mono-vs-stereo geometry, seed {summary['seed']}), "
         f"noiseless, exact goal, Jacobian at the current pose, gain x dt = 0.3, at most "
@@ -237,8 +197,9 @@ def _report(out: Path, summary: dict[str, Any]) -> None:
         f"constraints. The closed form respects the limits by clipping each joint's velocity "
         f"(limit_joint_velocity). Margin: smallest distance of any joint to its limits over the "
         f"run. Column 'pink': our constrained task in pink.solve_ik (daqp, pink's configuration "
-        f"and velocity limits, gain x dt per step), when pink is installed. Step time: wall clock of one controller cycle (median over runs of the mean), on "
-        f"this shared machine with trials running in parallel, so indicative only."
+        f"and velocity limits, gain x dt per step), when pink is installed. Step time: wall clock "
+        f"of one controller cycle (median over runs of the mean), on this shared machine with "
+        f"trials running in parallel, so indicative only. [low, high]: 95 % bootstrap intervals."
     )
     for case, c in summary["cases"].items():
         rep.heading(f"{case}", 3)
@@ -246,11 +207,12 @@ def _report(out: Path, summary: dict[str, Any]) -> None:
         rep.table(["law", "mean final 3-D error [m]", "max [m]", "min limit margin [rad]",
                    f"final margin joint {summary['joint']} [rad]", "mean iterations", "settled",
                    "step time [ms]", "QP fallbacks"],
-                  [[k, v["mean_final_3d_error_m"], v["max_final_3d_error_m"],
-                    v["min_joint_limit_margin_rad"], v["mean_final_margin_driven_joint_rad"],
-                    v["mean_iterations"], v["converged_fraction"],
+                  [[k, stats.cell(v, "mean_final_3d_error_m"), v["max_final_3d_error_m"],
+                    v["min_joint_limit_margin_rad"],
+                    stats.cell(v, "mean_final_margin_driven_joint_rad"),
+                    stats.cell(v, "mean_iterations"), stats.cell(v, "converged_fraction"),
                     v["median_step_time_ms"], v["qp_fallbacks"]] for k, v in c["laws"].items()], 3)
-    rep.text(_reading(summary))
+    rep.text(summary["sentences"]["reading"])
     names = list(next(iter(summary["cases"].values()))["laws"])
     fig = figures.grouped_bars(
         {case: [c["laws"][n]["mean_final_3d_error_m"] for n in names]
@@ -265,8 +227,6 @@ def _report(out: Path, summary: dict[str, Any]) -> None:
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- {k}: {v}" for k, v in summary["failures"].items()))
-    rep.text(f"Trials ran on: {summary['executor']}.")
-    rep.write()
 
 
 def _reading(summary: dict[str, Any]) -> str:
@@ -289,7 +249,8 @@ def _reading(summary: dict[str, Any]) -> str:
                           for k, v in d["laws"].items() if v["qp_fallbacks"]) or "none"
     qp_vs_cf = "closer than" if mm(bey, "qp") < mm(bey, "closed-form") else "farther than"
     return (
-        f"Limits inactive: the QP law without secondary tasks matches the closed form "
+        f"Limits inactive: the QP law without secondary tasks "
+        f"{'matches' if abs(mm(free, 'qp') - mm(free, 'closed-form')) < 0.1 else 'differs from'} the closed form "
         f"({mm(free, 'qp'):.2g} vs {mm(free, 'closed-form'):.2g} mm, "
         f"{free['qp']['mean_iterations']:.1f} vs {free['closed-form']['mean_iterations']:.1f} "
         f"iterations) at {ms(free, 'qp') / max(ms(free, 'closed-form'), 1e-9):.1f} times the cost "
@@ -297,17 +258,14 @@ def _reading(summary: dict[str, Any]) -> str:
         f"Goal near a limit: closed form {mm(near, 'closed-form'):.2g} mm with joint {jn} ending "
         f"{fm(near, 'closed-form'):.3g} rad from its limit; the QP with the joint-limit task "
         f"ends {mm(near, 'qp + joint-limits'):.2g} mm off with joint {jn} "
-        f"{fm(near, 'qp + joint-limits'):.3g} rad from it: it reaches the same tool pose through "
-        f"the arm's redundancy ({near['qp + joint-limits']['mean_iterations']:.0f} iterations "
+        f"{fm(near, 'qp + joint-limits'):.3g} rad from it ({near['qp + joint-limits']['mean_iterations']:.0f} iterations "
         f"against {near['closed-form']['mean_iterations']:.0f}). "
         f"Goal beyond a limit: clipping stops joint {jn} at its bound and the closed form ends "
-        f"{mm(bey, 'closed-form'):.3g} mm off (the clipped velocity is not redistributed to the "
-        f"other joints; it settles there in {bey['closed-form']['converged_fraction']:.0%} of the runs). The plain QP, "
+        f"{mm(bey, 'closed-form'):.3g} mm off (it settles there in {bey['closed-form']['converged_fraction']:.0%} of the runs). The plain QP, "
         f"which solves the task under the bound, ends {mm(bey, 'qp'):.3g} mm off, {qp_vs_cf} the "
-        f"closed form after {summary['steps_max']} cycles: it gets there through a large "
-        f"reconfiguration of the arm, slowly ({bey['qp']['mean_iterations']:.0f} iterations on "
-        f"average, settled in {bey['qp']['converged_fraction']:.0%} of the runs); with the joint-limit task it reaches the goal "
-        f"tool pose ({mm(bey, 'qp + joint-limits'):.2g} mm, joint {jn} "
+        f"closed form after {summary['steps_max']} cycles ({bey['qp']['mean_iterations']:.0f} iterations on "
+        f"average, settled in {bey['qp']['converged_fraction']:.0%} of the runs); with the joint-limit task it ends "
+        f"({mm(bey, 'qp + joint-limits'):.2g} mm, joint {jn} "
         f"{fm(bey, 'qp + joint-limits'):.3g} rad inside its limit, "
         f"{bey['qp + joint-limits']['mean_iterations']:.0f} iterations). QP fallbacks (solver "
         f"failure, zero velocity, cycles summed over runs): {fallbacks}."
@@ -327,6 +285,31 @@ def _reading_pink(c: dict[str, Any]) -> str:
     return (" Pink (our task in pink.solve_ik, pink's limits): " + "; ".join(parts) + ". "
             "Pink's configuration limit lets a joint close half its remaining distance to a "
             "bound per cycle, so it approaches a bound geometrically instead of stopping at it.")
+
+
+def headline(s: dict[str, Any]) -> str:
+    """Printed at the end."""
+    b = s["cases"]["goal beyond a limit"]["laws"]
+    return (f"goal beyond a limit: closed-form {1e3 * b['closed-form']['mean_final_3d_error_m']:.2f} mm, "
+            f"qp {1e3 * b['qp']['mean_final_3d_error_m']:.2f} mm, qp + joint-limits "
+            f"{1e3 * b['qp + joint-limits']['mean_final_3d_error_m']:.2f} mm")
+
+
+STUDY = declare(
+    __name__, name=NAME, positions=10, quick_positions=2, trial=run_qp_trial,
+    title="Closed-form constrained law vs QP law",
+    options=(
+        Option("--backend", str, "osqp", "QP backend"),
+        Option("--steps", int, 300, "max control cycles", low=1, high=100000, quick=150),
+        Option("--joint", int, 7, "joint (1-based) driven to its upper limit (7: the wrist)",
+               low=1, high=100),
+        Option("--near", float, 0.03, "goal distance inside the limit [rad]", low=0.0, high=3.0),
+        Option("--beyond", float, 0.15, "goal distance past the limit [rad]", low=0.0, high=3.0),
+        Option("--posture-gain", float, 1.0, "closed-form null-space posture gain [1/s]",
+               low=0.0, high=100.0),
+    ),
+)
+main, build_parser = STUDY.main, STUDY.parser
 
 
 if __name__ == "__main__":  # pragma: no cover
