@@ -31,8 +31,7 @@ from ..stereo import StereoRig
 from . import ci_figures
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, Study, StudyParser
-from .framework import build_parser as parser_of
+from .framework import Claim, Context, Option, declare
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -412,10 +411,10 @@ def headline(s: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
-STUDY = Study(
+STUDY = declare(
+    __name__,
     name="calibration",
     title="Calibration errors: mono, stereo and constrained laws with a wrong rig",
-    description=__doc__ or "",
     positions=40,
     quick_positions=3,
     options=(
@@ -424,19 +423,10 @@ STUDY = Study(
                low=0.0, high=20.0),
         Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
     ),
-    tasks=tasks,
     trial=run_calibration,
-    summarize=summarize,
-    report=report,
-    claims=claims,
-    headline=headline,
 )
-main = STUDY.main
+main, build_parser = STUDY.main, STUDY.parser
 
-
-def build_parser() -> StudyParser:
-    """The study's command-line parser (common options and its own)."""
-    return parser_of(STUDY)
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

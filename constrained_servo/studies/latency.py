@@ -24,8 +24,7 @@ from . import ci_figures
 from . import stats as st
 from .common import robot
 from .delayed_loop import delayed_servo
-from .framework import Claim, Context, Option, Study, StudyParser
-from .framework import build_parser as parser_of
+from .framework import Claim, Context, Option, declare
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
 from .rigs import generate_rigs
@@ -293,10 +292,10 @@ def headline(s: dict[str, Any]) -> str:
                      if not x["predict"] or x["latency_s"] == g[-1]["latency_s"])
 
 
-STUDY = Study(
+STUDY = declare(
+    __name__,
     name="latency",
     title="Camera rate and latency: convergence, overshoot and the largest stable gain",
-    description=__doc__ or "",
     positions=6,
     quick_positions=2,
     options=(
@@ -309,19 +308,10 @@ STUDY = Study(
         Option("--bisections", int, 7, "bisection steps of the stable-gain search", low=1, high=30,
                quick=3),
     ),
-    tasks=tasks,
     trial=run_latency,
-    summarize=summarize,
-    report=report,
-    claims=claims,
-    headline=headline,
 )
-main = STUDY.main
+main, build_parser = STUDY.main, STUDY.parser
 
-
-def build_parser() -> StudyParser:
-    """The study's command-line parser (common options and its own)."""
-    return parser_of(STUDY)
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

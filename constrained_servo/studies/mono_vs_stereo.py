@@ -161,7 +161,7 @@ def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
 def _sentences(s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[TrialOutcome],
                seed: int) -> dict[str, str]:
     """Every comparison of the report, computed from the numbers."""
-    laws, mp = s["laws"], s["mono_pooled"]
+    mp = s["mono_pooled"]
     out = {}
     r = stats.Interval(mp["ratio_to_stereo"], *mp["ratio_to_stereo_ci95"])
     out["ratio"] = (stats.compare_sentence("pooled mono", "stereo", r, "3-D error", ratio=True).sentence

@@ -29,8 +29,7 @@ from ..qp.tasks import OrientationTask
 from ..stereo import StereoRig, camera_rows
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, Study, StudyParser
-from .framework import build_parser as parser_of
+from .framework import Claim, Context, Option, declare
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -271,29 +270,20 @@ def headline(s: dict[str, Any]) -> str:
                      f"{d['laws'][qp]['pose_converged_fraction']:.0%}" for m, d in s["points"].items())
 
 
-STUDY = Study(
+STUDY = declare(
+    __name__,
     name="under-constrained",
     title="Under-constrained tasks: one and two points (paper, section 4)",
-    description=__doc__ or "",
     positions=10,
     quick_positions=2,
     options=(
         Option("--steps", int, 200, "max control cycles per run", low=1, high=100000, quick=120),
         Option("--orientation-gain", float, 3.0, "gain of the orientation task [1/s]", low=0.0, high=100.0),
     ),
-    tasks=tasks,
     trial=run_under,
-    summarize=summarize,
-    report=report,
-    claims=claims,
-    headline=headline,
 )
-main = STUDY.main
+main, build_parser = STUDY.main, STUDY.parser
 
-
-def build_parser() -> StudyParser:
-    """The study's command-line parser (common options and its own)."""
-    return parser_of(STUDY)
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
