@@ -23,6 +23,7 @@ STUDIES: dict[str, str] = {
     "calibration": "calibration",
     "latency": "latency",
     "under-constrained": "under_constrained",
+    "images": "images",
 }
 
 

@@ -162,7 +162,7 @@ def cell(d: dict[str, Any], key: str, digits: int = 3, scale: float = 1.0) -> st
     def f(v: float | None) -> str:
         return "-" if v is None or not np.isfinite(v) else f"{v * scale:.{digits}g}"
 
-    return f"{f(d[key])} [{f(lo)}, {f(hi)}]"
+    return f"{f(d.get(key))} [{f(lo)}, {f(hi)}]" if key in d else "-"
 
 
 def put_means(d: dict[str, Any], seed: int, **samples: ArrayLike) -> dict[str, Any]:

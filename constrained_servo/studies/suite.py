@@ -35,9 +35,8 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
     "calibration": ([], ["--quick"]),
     "latency": ([], ["--quick"]),
     "under-constrained": ([], ["--quick"]),
+    "images": ([], ["--quick", "--positions", "1"]),
 }
-NOT_RUN = {"images": "needs the MuJoCo world and the image front end (constrained_servo.world, "
-                     "constrained_servo.vision), not in this tree yet"}
 
 
 def build_parser() -> StudyParser:
@@ -148,9 +147,10 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
     for n, s in summaries.items():
         for c in s.get("claims", []):
             out.append((n, Claim(c["claim"], c["verdict"], c["evidence"])))
-    for n, why in NOT_RUN.items():
-        out.append((n, Claim("Detected features from rendered images: left/right asymmetry, "
-                             "1.6-3.7x larger variances, pose-flip peaks", "not testable", why)))
+    if "images" not in summaries:
+        out.append(("images", Claim("Detected features from rendered images: left/right "
+                                    "asymmetry, larger monocular variances, pose-flip peaks",
+                                    "not testable", "the images study was not run")))
     return out
 
 
@@ -166,6 +166,10 @@ def _headline(s: dict[str, Any]) -> str:
         return f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm at {s['noise_px']:g} px"
     if n == "smoothness":
         return "mono more peaks than stereo: " + str(s.get("mono_more_peaks_than_stereo"))
+    if n == "images":
+        from .images import headline
+
+        return headline(s)
     return ", ".join(f"{c['verdict']}" for c in s.get("claims", [])) or "-"
 
 
@@ -176,7 +180,7 @@ def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tu
 
     lines = ["# Studies: every result and the paper's claims", "",
              f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
-             + (", ".join(f"`{k}` ({v})" for k, v in NOT_RUN.items()) or "none") + ".", "",
+             + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none") + ".", "",
              "## The paper's claims", "",
              md_table(["study", "claim", "verdict", "evidence"],
                       [[n, c.claim, c.verdict, c.evidence] for n, c in claims]), "",
