@@ -211,9 +211,13 @@ def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
 def tasks(ctx: Context) -> list[CalibrationTask]:
     """Every (position, kind, level, goal mode); F estimation only with taught goals
     (its cameras are exact, so a modelled goal is the taught one)."""
+    conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
+    if ctx.trials:  # as many positions as --trials needs; the summary reports them
+        per_position = sum(1 for kind, _ in conds for goal in GOALS
+                           if not (kind in ("exact", "fundamental") and goal == "modelled"))
+        ctx.args.positions = -(-ctx.trials // per_position)
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
     out = []
-    conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
     for i, r in enumerate(rigs):
         for ci, (kind, level) in enumerate(conds):
             for gi, goal in enumerate(GOALS):
@@ -422,6 +426,8 @@ STUDY = declare(
         Option("--f-noise", float, 0.5, "pixel noise on the correspondences F is estimated from [px]",
                low=0.0, high=20.0),
         Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
+        Option("--trials", int, 0, "at least this many trials: sets the number of positions "
+               "(0: --positions decides)", low=0, high=10**7),
     ),
     trial=run_calibration,
 )

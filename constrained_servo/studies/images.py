@@ -267,10 +267,6 @@ def _sentences(s: dict[str, Any], seed: int) -> dict[str, str]:
     return out
 
 
-def _inside_above(ci: Sequence[float | None] | None, x: float) -> bool:
-    return bool(ci and ci[0] is not None and ci[0] > x)
-
-
 def _inside(iv: stats.Interval, x: float) -> bool:
     return bool(np.isfinite(iv.low) and iv.low <= x <= iv.high)
 
@@ -384,9 +380,16 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                          f"right / left = {a.text(3)} (the rendering has no per-camera lighting "
                          "bias; a difference comes from the rig geometry)"))
         lv, rv = acc["laws"]["left"], acc["laws"]["right"]
-        above = all(_inside_above(x.get("var_ratio_to_stereo_ci95"), 1.0) for x in (lv, rv))
-        out.append(Claim("Monocular variances are several times stereo's (paper: left 3.8x, "
-                         "right 12x)", "reproduced qualitatively" if above else "contradicted",
+        cis = [x.get("var_ratio_to_stereo_ci95") or [None, None] for x in (lv, rv)]
+        if all(c[0] is not None and c[0] > 1 for c in cis):
+            v = "reproduced qualitatively"
+        elif any(c[1] is not None and c[1] < 1 for c in cis):
+            v = "contradicted"
+        else:  # too few positions for the interval of a variance ratio to exclude 1
+            v = "not testable"
+        out.append(Claim(f"Monocular variances are several times stereo's (paper: left "
+                         f"{PAPER['left'][1] / PAPER['stereo'][1]:.1f}x, right "
+                         f"{PAPER['right'][1] / PAPER['stereo'][1]:.1f}x)", v,
                          f"left / stereo {stats.cell(lv, 'var_ratio_to_stereo')}, right / stereo "
                          f"{stats.cell(rv, 'var_ratio_to_stereo')}"))
     sm = s["estimated_jacobian"]
