@@ -31,7 +31,7 @@ from ..stereo import StereoRig
 from . import ci_figures
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare
+from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -422,10 +422,10 @@ STUDY = declare(
     positions=40,
     quick_positions=3,
     options=(
-        Option("--goal-noise", float, 1.0, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        goal_noise_option(),
         Option("--f-noise", float, 0.5, "pixel noise on the correspondences F is estimated from [px]",
                low=0.0, high=20.0),
-        Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
+        steps_option(60, 40),
         Option("--trials", int, 0, "at least this many trials: sets the number of positions "
                "(0: --positions decides)", low=0, high=10**7),
     ),

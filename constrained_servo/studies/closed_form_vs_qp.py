@@ -23,7 +23,7 @@ from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures
 from . import stats
 from .common import STUDY_GAIN, robot
-from .framework import Context, Option, declare
+from .framework import Context, Option, declare, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -299,7 +299,7 @@ STUDY = declare(
     title="Closed-form constrained law vs QP law",
     options=(
         Option("--backend", str, "osqp", "QP backend"),
-        Option("--steps", int, 300, "max control cycles", low=1, high=100000, quick=150),
+        steps_option(300, 150),
         Option("--joint", int, 7, "joint (1-based) driven to its upper limit (7: the wrist)",
                low=1, high=100),
         Option("--near", float, 0.03, "goal distance inside the limit [rad]", low=0.0, high=3.0),

@@ -24,7 +24,7 @@ from ..simulation import Trace
 from . import figures
 from . import stats
 from .common import robot
-from .framework import Context, Option, declare
+from .framework import Context, Option, declare, goal_noise_option, noise_option, steps_option
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
@@ -342,13 +342,13 @@ STUDY = declare(
     __name__, name=NAME, positions=99, quick_positions=3, trial=run_pair,
     title="Constrained vs stacked stereo servoing (paper, section 5.3)",
     options=(
-        Option("--noise", float, 0.05, "measurement noise on s [px]", low=0.0, high=50.0),
-        Option("--goal-noise", float, DEFAULT_GOAL_NOISE, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        noise_option(0.05),
+        goal_noise_option(DEFAULT_GOAL_NOISE),
         Option("--large-noise", float, [0.5, 2.0], "larger measurement noises to compare [px]",
                low=0.0, high=50.0, nargs="*", quick=[2.0]),
         Option("--miscalibration", float, (0.5, 0.005), "right-camera extrinsics error of the "
                "miscalibrated rig: rotation [deg] and translation [m]", low=0.0, high=90.0, nargs=2),
-        Option("--steps", int, 60, "control cycles", low=1, high=100000, quick=40),
+        steps_option(60, 40),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

@@ -70,6 +70,22 @@ class Option:
         return self.flag.lstrip("-").replace("-", "_")
 
 
+def goal_noise_option(default: float = 1.0) -> Option:
+    """``--goal-noise``: the Gaussian error on s* [px]."""
+    return Option("--goal-noise", float, default, "Gaussian error on s* [px]", low=0.0, high=50.0)
+
+
+def noise_option(default: float) -> Option:
+    """``--noise``: the measurement noise on s [px]."""
+    return Option("--noise", float, default, "measurement noise on s [px]", low=0.0, high=50.0)
+
+
+def steps_option(default: int, quick: int) -> Option:
+    """``--steps``: the (maximum) control cycles per run."""
+    return Option("--steps", int, default, "max control cycles per run", low=1, high=100000,
+                  quick=quick)
+
+
 @dataclass
 class Context:
     """What a study's functions see: parsed options and where to write."""

@@ -22,7 +22,7 @@ from . import figures
 from . import stats
 from .common import robot, trial_seed
 from .fitting import fit_error_distributions
-from .framework import Claim, Context, Option, declare
+from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
 from .report import Report
 from .rigs import RigGeometry, generate_rigs
 from .trials import LawRun, TrialOutcome, TrialTask, run_trial
@@ -345,11 +345,11 @@ STUDY = declare(
     __name__, name=NAME, title="Mono vs stereo servoing (paper, section 5.2)", positions=99,
     quick_positions=4, trial=run_trial,
     options=(
-        Option("--goal-noise", float, DEFAULT_GOAL_NOISE, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        goal_noise_option(DEFAULT_GOAL_NOISE),
         Option("--distance", float, DEFAULT_GEOMETRY.distance_m, "rig distance to the workspace [m]",
                low=0.1, high=10.0),
         Option("--baseline", float, DEFAULT_GEOMETRY.baseline_m, "rig baseline [m]", low=0.01, high=5.0),
-        Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
+        steps_option(60, 40),
         Option("--sweep-positions", int, 30, "rig positions per sweep point (capped at --positions)",
                low=1, high=100000),
         Option("--no-sweep", bool, False, "skip the noise/baseline/distance sweep"),

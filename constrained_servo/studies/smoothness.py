@@ -29,7 +29,7 @@ from ..stereo import camera_rows
 from . import figures
 from . import stats
 from .common import STUDY_DT, robot
-from .framework import Claim, Context, Option, declare
+from .framework import Claim, Context, Option, declare, goal_noise_option, noise_option, steps_option
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs
@@ -358,9 +358,9 @@ STUDY = declare(
     __name__, name=NAME, positions=30, quick_positions=3, trial=run_smoothness_trial,
     title="Movement smoothness with a re-estimated Jacobian (paper, section 5.2.4)",
     options=(
-        Option("--noise", float, 0.5, "measurement noise on s [px]", low=0.0, high=50.0),
-        Option("--goal-noise", float, DEFAULT_GOAL_NOISE, "Gaussian error on s* [px]", low=0.0, high=50.0),
-        Option("--steps", int, 100, "control cycles", low=2, high=100000, quick=60),
+        noise_option(0.5),
+        goal_noise_option(DEFAULT_GOAL_NOISE),
+        steps_option(100, 60),
         Option("--gain", float, (8.0, 2.0, 4.0), "adaptive gain: g(0) [1/s], g(inf) [1/s], "
                "slope at 0 [1/(s px)]", low=0.0, high=1e3, nargs=3),
         Option("--jump-fraction", float, 0.25, "a peak is a screw jump above this fraction of "

@@ -29,7 +29,7 @@ from ..qp.tasks import OrientationTask
 from ..stereo import StereoRig, camera_rows
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare
+from .framework import Claim, Context, Option, declare, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -277,7 +277,7 @@ STUDY = declare(
     positions=10,
     quick_positions=2,
     options=(
-        Option("--steps", int, 200, "max control cycles per run", low=1, high=100000, quick=120),
+        steps_option(200, 120),
         Option("--orientation-gain", float, 3.0, "gain of the orientation task [1/s]", low=0.0, high=100.0),
     ),
     trial=run_under,
