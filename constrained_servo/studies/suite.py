@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import base64
 import html
+import importlib
 import json
 import re
 from collections.abc import Sequence
@@ -166,10 +167,11 @@ def _headline(s: dict[str, Any]) -> str:
         return f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm at {s['noise_px']:g} px"
     if n == "smoothness":
         return "mono more peaks than stereo: " + str(s.get("mono_more_peaks_than_stereo"))
-    if n == "images":
-        from .images import headline
-
-        return headline(s)
+    module = STUDIES.get(str(n))
+    if module is not None:  # the study's own headline line
+        line = importlib.import_module(f"{__package__}.{module}").STUDY.headline(s)
+        if line:
+            return line
     return ", ".join(f"{c['verdict']}" for c in s.get("claims", [])) or "-"
 
 
