@@ -8,7 +8,9 @@ paper's statements, for ``study all``). :func:`execute` owns the rest: the commo
 (``--positions --seed --out --workers --scheduler --no-progress --force --quick --robot``),
 checking every option before any trial runs, the local pool or Dask
 (:class:`~constrained_servo.studies.parallel.TrialRunner`), the tqdm bar, and writing
-``summary.json`` and ``report.md``.
+``summary.json`` and ``report.md``. A study module ends with ``STUDY = declare(__name__, ...)``
+(its functions ``tasks``, ``summarize``, ``report``, ``claims``, ``headline`` become the hooks)
+and ``main, build_parser = STUDY.main, STUDY.parser``.
 """
 
 from __future__ import annotations
