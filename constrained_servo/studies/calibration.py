@@ -31,8 +31,7 @@ from ..stereo import StereoRig
 from . import ci_figures
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, Study, StudyParser
-from .framework import build_parser as parser_of
+from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -212,9 +211,13 @@ def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
 def tasks(ctx: Context) -> list[CalibrationTask]:
     """Every (position, kind, level, goal mode); F estimation only with taught goals
     (its cameras are exact, so a modelled goal is the taught one)."""
+    conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
+    if ctx.trials:  # as many positions as --trials needs; the summary reports them
+        per_position = sum(1 for kind, _ in conds for goal in GOALS
+                           if not (kind in ("exact", "fundamental") and goal == "modelled"))
+        ctx.args.positions = -(-ctx.trials // per_position)
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
     out = []
-    conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
     for i, r in enumerate(rigs):
         for ci, (kind, level) in enumerate(conds):
             for gi, goal in enumerate(GOALS):
@@ -412,31 +415,24 @@ def headline(s: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
-STUDY = Study(
+STUDY = declare(
+    __name__,
     name="calibration",
     title="Calibration errors: mono, stereo and constrained laws with a wrong rig",
-    description=__doc__ or "",
     positions=40,
     quick_positions=3,
     options=(
-        Option("--goal-noise", float, 1.0, "Gaussian error on s* [px]", low=0.0, high=50.0),
+        goal_noise_option(),
         Option("--f-noise", float, 0.5, "pixel noise on the correspondences F is estimated from [px]",
                low=0.0, high=20.0),
-        Option("--steps", int, 60, "max control cycles per run", low=1, high=100000, quick=40),
+        steps_option(60, 40),
+        Option("--trials", int, 0, "at least this many trials: sets the number of positions "
+               "(0: --positions decides)", low=0, high=10**7),
     ),
-    tasks=tasks,
     trial=run_calibration,
-    summarize=summarize,
-    report=report,
-    claims=claims,
-    headline=headline,
 )
-main = STUDY.main
+main, build_parser = STUDY.main, STUDY.parser
 
-
-def build_parser() -> StudyParser:
-    """The study's command-line parser (common options and its own)."""
-    return parser_of(STUDY)
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

@@ -8,7 +8,9 @@ paper's statements, for ``study all``). :func:`execute` owns the rest: the commo
 (``--positions --seed --out --workers --scheduler --no-progress --force --quick --robot``),
 checking every option before any trial runs, the local pool or Dask
 (:class:`~constrained_servo.studies.parallel.TrialRunner`), the tqdm bar, and writing
-``summary.json`` and ``report.md``.
+``summary.json`` and ``report.md``. A study module ends with ``STUDY = declare(__name__, ...)``
+(its functions ``tasks``, ``summarize``, ``report``, ``claims``, ``headline`` become the hooks)
+and ``main, build_parser = STUDY.main, STUDY.parser``.
 """
 
 from __future__ import annotations
@@ -68,6 +70,22 @@ class Option:
     def dest(self) -> str:
         """The attribute name in the parsed namespace."""
         return self.flag.lstrip("-").replace("-", "_")
+
+
+def goal_noise_option(default: float = 1.0) -> Option:
+    """``--goal-noise``: the Gaussian error on s* [px]."""
+    return Option("--goal-noise", float, default, "Gaussian error on s* [px]", low=0.0, high=50.0)
+
+
+def noise_option(default: float) -> Option:
+    """``--noise``: the measurement noise on s [px]."""
+    return Option("--noise", float, default, "measurement noise on s [px]", low=0.0, high=50.0)
+
+
+def steps_option(default: int, quick: int) -> Option:
+    """``--steps``: the (maximum) control cycles per run."""
+    return Option("--steps", int, default, "max control cycles per run", low=1, high=100000,
+                  quick=quick)
 
 
 @dataclass
@@ -144,6 +162,35 @@ class Study:
     def main(self, argv: Sequence[str] | None = None) -> int:
         """Run from the command line; returns the exit status."""
         return execute(self, argv).status
+
+    def parser(self) -> StudyParser:
+        """The study's command-line parser (common options and its own)."""
+        return build_parser(self)
+
+
+#: The functions :func:`declare` takes from a study module, by name.
+HOOKS = ("tasks", "summarize", "report", "claims", "headline")
+
+
+def declare(module: str, **fields: Any) -> Study:
+    """A :class:`Study` whose hooks are the module's functions of the same names.
+
+    Args:
+        module: ``__name__`` of the study module; its functions ``tasks``, ``summarize``,
+            ``report`` and, if defined, ``claims`` and ``headline`` become the hooks, and its
+            docstring the ``--help`` text unless ``description`` is given.
+        **fields: The other :class:`Study` fields (``name``, ``title``, ``positions``, ...).
+
+    Returns:
+        The declaration.
+    """
+    mod = sys.modules[module]
+    for hook in HOOKS:
+        if hook not in fields and hasattr(mod, hook):
+            fields[hook] = getattr(mod, hook)
+    fields.setdefault("description", mod.__doc__ or "")
+    fields.setdefault("options", ())
+    return Study(**fields)
 
 
 class StudyParser(argparse.ArgumentParser):
@@ -270,9 +317,3 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     print(f"{study.name}: {line}{'; ' if line else ''}{clock.elapsed:.1f} s; report: {out / 'report.md'}")
     return StudyResult(0, summary, out, claims)
 
-
-def script_main(study: Study, argv: Sequence[str] | None = None) -> int:
-    """``studies/NAME.py``: run; a project error is one line on stderr and exit status 2."""
-    from .common import script_main as run_script
-
-    return run_script(study.main, sys.argv[1:] if argv is None else list(argv))
