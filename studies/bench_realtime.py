@@ -34,7 +34,14 @@ from constrained_servo import KinematicState, load_robot, make_controller
 
 
 def soak(law: str, seconds: float, rate: float, spin: float) -> dict:
-    """One soak run; returns the per-cycle step times [s] and the miss count."""
+    """One soak run; returns the per-cycle step times [s] and the miss count.
+
+    ``law="none"`` runs the same loop with no work in it: the misses the machine itself
+    causes (a virtual machine's vCPU can be descheduled by its host), the floor of the
+    others.
+    """
+    if law == "none":
+        return _soak_loop(lambda q: (q, 0.0), None, seconds, rate, spin, law, "-")
     setup = load_robot("panda")
     ctrl = make_controller(setup, law, qp={"backend": "daqp"} if law == "qp" else None)
     kin = KinematicState(setup.model, setup.tool_frame)
@@ -42,7 +49,7 @@ def soak(law: str, seconds: float, rate: float, spin: float) -> dict:
     s_goal = setup.rig.features(kin.points_world(setup.points_tool))
     period = 1.0 / rate
     q = setup.q_start.copy()
-    clock, sleep = time.perf_counter, time.sleep
+    clock = time.perf_counter
 
     def cycle(q: np.ndarray) -> tuple[np.ndarray, float]:
         kin.update(q)
@@ -57,6 +64,13 @@ def soak(law: str, seconds: float, rate: float, spin: float) -> dict:
 
     for _ in range(2000):  # warm-up
         q, _ = cycle(q)
+    return _soak_loop(cycle, q, seconds, rate, spin, law, ctrl.implementation)
+
+
+def _soak_loop(cycle, q, seconds: float, rate: float, spin: float, law: str,
+               implementation: str) -> dict:
+    clock, sleep = time.perf_counter, time.sleep
+    period = 1.0 / rate
     n = int(seconds * rate)
     steps = np.empty(n)
     late = np.zeros(n, dtype=bool)
@@ -80,7 +94,7 @@ def soak(law: str, seconds: float, rate: float, spin: float) -> dict:
     finally:
         gc.enable()
         gc.unfreeze()
-    return {"law": law, "implementation": ctrl.implementation, "steps": steps,
+    return {"law": law, "implementation": implementation, "steps": steps,
             "misses": int(late.sum()), "cycles": n}
 
 
@@ -100,9 +114,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="soak length per law [s]")
     parser.add_argument("--rate", type=float, default=1000.0, help="loop rate [Hz]")
-    parser.add_argument("--spin", type=float, default=2e-4,
+    parser.add_argument("--spin", type=float, default=5e-4,
                         help="busy-wait before each deadline [s]")
-    parser.add_argument("--laws", nargs="+", default=["constrained", "qp"])
+    parser.add_argument("--laws", nargs="+", default=["none", "constrained", "qp"],
+                        help="laws to run; 'none' is the empty loop (the machine's own misses)")
     parser.add_argument("--priority", choices=("fifo", "normal"), default="fifo",
                         help="real-time scheduler (SCHED_FIFO, one core) or the normal one")
     args = parser.parse_args(argv)
