@@ -16,16 +16,16 @@ import numpy as np
 
 from constrained_servo import load_robot
 from constrained_servo.image_loop import Measurement
-from constrained_servo.world import MujocoWorld
+from constrained_servo.world import MujocoWorld, WorldOptions
 from constrained_servo.world_run import WorldRun, run_in_world
 
 DETECTORS = ("opencv", "apriltag")
 
 
-def frame_times(frames: int) -> dict[str, dict[str, list[float]]]:
+def frame_times(frames: int, floor: bool = True) -> dict[str, dict[str, list[float]]]:
     """Per-frame render, detection and total times [s] per detector, interleaved."""
     setup = load_robot("panda")
-    world = MujocoWorld(setup)
+    world = MujocoWorld(setup, options=WorldOptions(floor=floor))
     measures = {d: Measurement(setup, d) for d in DETECTORS}
     out = {d: {"render": [], "detect": [], "total": []} for d in DETECTORS}
     path = np.linspace(0.0, 1.0, frames)
@@ -56,14 +56,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated run length [s]")
     args = parser.parse_args(argv)
 
-    times = frame_times(args.frames)
-    print(f"\nOne stereo frame (2 x 640x480), Panda, {args.frames} frames along the path:\n")
-    print("| detector | render median [ms] | render p99 [ms] | detect both + features median [ms] "
-          "| p99 [ms] | total median [ms] | total p99 [ms] |")
-    print("|---|---|---|---|---|---|---|")
-    for d in DETECTORS:
-        t = times[d]
-        print(f"| {d} | {_ms(t['render'])} | {_ms(t['detect'])} | {_ms(t['total'])} |")
+    print(f"\nOne stereo frame (2 x 640x480), Panda, {args.frames} frames along the path "
+          "(tags tracked):\n")
+    print("| scene | detector | render median [ms] | render p99 [ms] | detect both + features "
+          "median [ms] | p99 [ms] | total median [ms] | total p99 [ms] |")
+    print("|---|---|---|---|---|---|---|---|")
+    for floor in (True, False):
+        times = frame_times(args.frames, floor)
+        for d in DETECTORS:
+            t = times[d]
+            scene = "with floor (default)" if floor else "no floor"
+            print(f"| {scene} | {d} | {_ms(t['render'])} | {_ms(t['detect'])} | {_ms(t['total'])} |")
 
     setup = load_robot("panda")
     steps = int(round(args.seconds / 0.002))
