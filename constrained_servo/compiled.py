@@ -31,7 +31,6 @@ import json
 import os
 import tempfile
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
@@ -845,11 +844,9 @@ class CompiledQPStep(_Step):
         raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
 
     def _warn_relaxed(self) -> None:
-        joints = tuple(np.flatnonzero(self._relaxed).tolist())
-        if joints and joints != self._relaxed_joints:
-            warnings.warn(
-                f"QP law: joints {list(joints)} are outside their position limits (less the "
-                f"margin); their bounds are relaxed to recover {self.options.recovery:g} of the "
-                "excess per period", RuntimeWarning, stacklevel=4,
-            )
-        self._relaxed_joints = joints
+        from .qp.law import warn_relaxed_joints
+
+        self._relaxed_joints = warn_relaxed_joints(
+            tuple(np.flatnonzero(self._relaxed).tolist()), self._relaxed_joints,
+            self.options.recovery,
+        )

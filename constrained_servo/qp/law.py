@@ -327,14 +327,9 @@ class QPLaw:
             warnings.warn(message, RuntimeWarning, stacklevel=4)
 
     def _warn_relaxed(self, cyc: CycleQP) -> None:
-        joints = tuple(cyc.bounds.relaxed.tolist())
-        if joints and joints != self._relaxed_joints:
-            warnings.warn(
-                f"QP law: joints {list(joints)} are outside their position limits (less the "
-                f"margin); their bounds are relaxed to recover {self.options.recovery:g} of the "
-                "excess per period", RuntimeWarning, stacklevel=4,
-            )
-        self._relaxed_joints = joints
+        self._relaxed_joints = warn_relaxed_joints(
+            tuple(cyc.bounds.relaxed.tolist()), self._relaxed_joints, self.options.recovery
+        )
         rows = bool(cyc.visibility_relaxed.size)
         if rows and not self._relaxed_rows:
             warnings.warn(
@@ -342,3 +337,16 @@ class QPLaw:
                 "bounds are relaxed toward the images", RuntimeWarning, stacklevel=4,
             )
         self._relaxed_rows = rows
+
+
+def warn_relaxed_joints(joints: tuple[int, ...], before: tuple[int, ...], recovery: float
+                        ) -> tuple[int, ...]:
+    """Warn (once per change of the set) that joints outside their limits have relaxed bounds;
+    returns the set to remember."""
+    if joints and joints != before:
+        warnings.warn(
+            f"QP law: joints {list(joints)} are outside their position limits (less the "
+            f"margin); their bounds are relaxed to recover {recovery:g} of the "
+            "excess per period", RuntimeWarning, stacklevel=5,
+        )
+    return joints
