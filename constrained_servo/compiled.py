@@ -273,15 +273,25 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     gain = _gain(ee, g_inf, span, slope)
     x_task, ratio = cholesky_solve(A, b)
     screw = -gain * x_task
+    # Task and null-space parts of the damped least squares (joint_mapping's
+    # screw_to_joint_velocity_parts), limited as limit_with_secondary: the task part scaled
+    # into the velocity limits and clipped to the position bounds, the posture part then
+    # scaled (never clipped per joint, which would leak it into the task) to fit.
     z = -posture_gain * (q - q_rest)
     D = Jt @ Jt.T + damping * damping * ca.SX.eye(6)
-    qdot = z + Jt.T @ cholesky_solve(D, screw - Jt @ z)[0]
-    worst = ca.mmax(ca.fabs(qdot) / vlim)
-    v = qdot * ca.if_else(worst > 1, 1 / ca.if_else(worst > 1, worst, 1.0), 1)
-    vmin = ca.fmin(lower - q, 0) / dt
-    vmax = ca.fmax(upper - q, 0) / dt
-    clipped = ca.fmin(ca.fmax(v, vmin), vmax)
-    at_limit = ca.fabs(clipped - v) > 0
+    task = Jt.T @ cholesky_solve(D, screw)[0]
+    null = z - Jt.T @ cholesky_solve(D, Jt @ z)[0]
+    worst = ca.mmax(ca.fabs(task) / vlim)
+    v = task * ca.if_else(worst > 1, 1 / ca.if_else(worst > 1, worst, 1.0), 1)
+    lo = ca.fmax(ca.fmin(lower - q, 0) / dt, -vlim)
+    hi = ca.fmin(ca.fmax(upper - q, 0) / dt, vlim)
+    t = ca.fmin(ca.fmax(v, lo), hi)
+    at_limit = ca.fabs(t - v) > 0
+    safe_null = ca.if_else(null == 0, 1.0, null)
+    room = ca.if_else(null > 0, (hi - t) / safe_null,
+                      ca.if_else(null < 0, (lo - t) / safe_null, ca.inf))
+    alpha = ca.fmin(ca.fmax(ca.mmin(room), 0.0), 1.0)
+    clipped = ca.fmin(ca.fmax(t + alpha * null, lo), hi)
     status = _status([
         flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
         ca.logic_not(ratio > SINGULAR_RATIO), ca.logic_not(_finite(clipped)),

@@ -268,18 +268,22 @@ def test_solver_failure_falls_back_to_the_closed_form(robots, backend):
             assert o.info["fallback_cause"]
 
 
-def test_posture_does_not_leak_into_the_task(robots):
+@pytest.mark.parametrize("accelerate", ["numpy", "compiled"])
+def test_posture_does_not_leak_into_the_task(robots, accelerate):
     """A strong posture pull with a joint held at its bound: the arm still converges."""
+    import dataclasses
+
     setup = robots["panda"]
     kin = KinematicState(setup.model, setup.tool_frame)
     q_goal = setup.q_goal
     s_goal = _goal(setup, q_goal)
     q = q_goal.copy()
     q[0] += 0.05
-    ctrl = make_controller(setup, "constrained", posture_gain=5.0, gain=2.0)
     # q_rest far beyond joint 3's upper bound: the posture pull pins that joint at its bound
-    ctrl.q_rest = q_goal.copy()
-    ctrl.q_rest[3] = kin.upper[3] + 1.0
+    rest = q_goal.copy()
+    rest[3] = kin.upper[3] + 1.0
+    ctrl = make_controller(dataclasses.replace(setup, q_rest=rest), "constrained",
+                           posture_gain=5.0, gain=2.0, accelerate=accelerate)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for _ in range(150):
@@ -301,3 +305,26 @@ def test_every_error_is_from_the_tree(robots):
         for bad in (np.full(s_goal.size, np.inf), np.zeros(3)):
             with pytest.raises(ConstrainedServoError):
                 ctrl.compute(setup.q_start, bad, s_goal)
+
+
+def test_compiled_posture_limiting_is_the_numpy_one(robots):
+    """At a bound the posture pull is scaled, not clipped per joint, in the generated step too
+    (``limit_with_secondary``, tested on its own in test_joint_mapping): the same command."""
+    import dataclasses
+
+    setup = robots["panda"]
+    kin = KinematicState(setup.model, setup.tool_frame)
+    s_goal = _goal(setup)
+    q = setup.q_goal.copy()
+    q[0] += 0.05
+    q[3] = kin.upper[3] - 1e-4  # next to its bound, the posture pushing it further
+    rest = setup.q_goal.copy()
+    rest[3] = kin.upper[3] + 1.0
+    lim = dataclasses.replace(setup, q_rest=rest)
+    kin.update(q)
+    s = setup.rig.features(kin.points_world(setup.points_tool))
+    a = make_controller(lim, "constrained", posture_gain=5.0, gain=2.0, accelerate="numpy")
+    b = make_controller(lim, "constrained", posture_gain=5.0, gain=2.0, accelerate="compiled")
+    x, y = a.compute(q, s, s_goal), b.compute(q, s, s_goal)
+    assert 3 in x.at_limit.tolist()  # the case this test is about: a joint at its bound
+    np.testing.assert_allclose(y.qdot, x.qdot, rtol=1e-8, atol=1e-12)
