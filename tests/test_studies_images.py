@@ -56,6 +56,21 @@ def test_detected_features_servo_to_millimetres_and_stereo_beats_mono(summary):
                                                       laws["right"]["mean_3d_error_m"])
 
 
+def test_dim_light_and_the_apriltag_library_conditions(summary):
+    _, s = summary
+    keys = {"dim"} | ({"apriltag"} if __import__("importlib").util.find_spec("pupil_apriltags") else set())
+    assert set(s["other_conditions"]) == keys
+    for key in keys:
+        acc = s["other_conditions"][key]
+        assert acc["positions"] == 2
+        for law in LAWS:
+            p = acc["laws"][law]
+            assert p["detected_fraction"] == 1.0  # a quarter of the light: every tag still seen
+            assert 0 < p["mean_3d_error_m"] < 5e-3
+            assert _inside(p["mean_3d_error_m"], p["mean_3d_error_m_ci95"])
+        assert key in s["sentences"]
+
+
 def test_report_has_the_figures_and_claims(summary):
     out, s = summary
     report = (out / "report.md").read_text()

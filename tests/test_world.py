@@ -269,3 +269,20 @@ def test_urdf_with_a_missing_mesh_names_the_file(tmp_path):
     with pytest.raises(ConstrainedServoError, match="junk.stl"):
         MujocoWorld(broken)
     shutil.rmtree(meshes)
+
+
+def test_light_option_dims_the_images_and_is_checked():
+    from constrained_servo.world import WorldOptions
+
+    with pytest.raises(ValueError, match="light"):
+        WorldOptions(light=0.0)
+    setup = load_robot("panda")
+    means = []
+    for light in (1.0, 0.25):
+        w = _make_world(setup, options=WorldOptions(light=light))
+        try:
+            w.reset(setup.q_start)
+            means.append(w.render().left.mean())
+        finally:
+            w.close()
+    assert means[1] < 0.6 * means[0]

@@ -14,6 +14,8 @@ every cycle (``jacobian="estimated"``).
 
 from __future__ import annotations
 
+import importlib.util
+
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -39,6 +41,11 @@ LAWS = ("left", "right", "stereo", "constrained")
 SMOOTH_LAWS = ("left", "right", "stereo")
 #: Paper: right / left mean 3-D error.
 PAPER_RIGHT_LEFT = PAPER["right"][0] / PAPER["left"][0]
+#: Brightness of the dim-light condition (a factor of the default scene's lights).
+DIM_LIGHT = 0.25
+#: Other conditions at the default noise level: key -> what the report calls them.
+OTHER_CONDITIONS = {"dim": f"dim light ({DIM_LIGHT:g} of the default)",
+                    "apriltag": "AprilTag library detector (~0.05 px class)"}
 #: Tags must stay this far inside both images at start and goal [px] (tags are ~50 px wide).
 TAG_MARGIN_PX = 40.0
 
@@ -61,6 +68,9 @@ class ImageTask:
         rate_hz: Camera rate [Hz].
         seed: Seed of the sensor noise.
         keep_traces: Return the traces (figures).
+        light: Brightness of the scene's lights (1: the default scene).
+        detector: Tag detector ('opencv', or 'apriltag': the AprilTag library, the
+            ~0.05 px class of precision).
     """
 
     position: int
@@ -76,6 +86,8 @@ class ImageTask:
     rate_hz: float
     seed: int
     keep_traces: bool = False
+    light: float = 1.0
+    detector: str = "opencv"
 
 
 class ImageLawOutcome(NamedTuple):
@@ -106,14 +118,14 @@ def _gain(g: float | tuple[float, float, float]) -> float | AdaptiveGain:
 
 def run_images(task: ImageTask) -> ImageOutcome:
     """Render the world with the task's rig and servo every law from its detections."""
-    from ..image_loop import CameraTiming, simulate_images
+    from ..image_loop import CameraTiming, Measurement, simulate_images
     from ..simulation import make_controller
     from ..world import MujocoWorld, WorldOptions
 
     setup = robot(task.robot)
     believed = with_rig(setup, task.rig)
-    world = MujocoWorld(setup, rig=task.rig,
-                        options=WorldOptions(noise_std=task.noise_std, seed=task.seed))
+    world = MujocoWorld(setup, rig=task.rig, options=WorldOptions(
+        noise_std=task.noise_std, seed=task.seed, light=task.light))
     outcomes: dict[str, ImageLawOutcome] = {}
     failures: dict[str, str] = {}
     traces: dict[str, Any] = {}
@@ -124,7 +136,8 @@ def run_images(task: ImageTask) -> ImageOutcome:
                 ctrl = make_controller(believed, law, gain=_gain(task.gain), dt=task.dt,
                                        jacobian=task.jacobian)
                 tr = simulate_images(setup, ctrl, world, task.steps,
-                                     timing=CameraTiming(task.rate_hz))
+                                     timing=CameraTiming(task.rate_hz),
+                                     measure=Measurement(setup, task.detector))
             except ConstrainedServoError as e:
                 failures[law] = f"{type(e).__name__}: {e}"
                 continue
@@ -172,13 +185,17 @@ def tasks(ctx: Context) -> list[ImageTask]:
     out = []
     for i, rig in enumerate(visible_rigs(ctx)):
         def task(condition: str, noise: float, laws: tuple[str, ...], gain: Any,
-                 jacobian: str = "current", key: int = 0) -> ImageTask:
+                 jacobian: str = "current", key: int = 0, **kw: Any) -> ImageTask:
             return ImageTask(i, ctx.robot, rig, condition, float(noise), laws, gain, jacobian,
                              steps, ctx.dt, ctx.camera_rate, ctx.seed_of(i, key),
-                             keep_traces=(i == 0 and noise == mid))
+                             keep_traces=(i == 0 and noise == mid
+                                          and condition not in OTHER_CONDITIONS), **kw)
         out += [task("fixed", n, LAWS, ctx.gain, key=k) for k, n in enumerate(ctx.noise_levels)]
         out.append(task("adaptive", mid, LAWS, tuple(ctx.adaptive_gain), key=100))
         out.append(task("estimated", mid, SMOOTH_LAWS, ctx.gain, "estimated", key=200))
+        out.append(task("dim", mid, LAWS, ctx.gain, key=300, light=DIM_LIGHT))
+        if importlib.util.find_spec("pupil_apriltags") is not None:
+            out.append(task("apriltag", mid, LAWS, ctx.gain, key=400, detector="apriltag"))
     return out
 
 
@@ -222,6 +239,9 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
     fixed = {f"{n:g}": accuracy(_condition(results, "fixed", n, LAWS), ctx.seed + 1000 * k)
              for k, n in enumerate(ctx.noise_levels)}
     adaptive = accuracy(_condition(results, "adaptive", mid, LAWS), ctx.seed + 5000)
+    others = {key: accuracy(rs, ctx.seed + 7000 + 100 * k)
+              for k, key in enumerate(OTHER_CONDITIONS)
+              if (rs := _condition(results, key, mid, LAWS))}
     est = _condition(results, "estimated", mid, SMOOTH_LAWS)
     smooth: dict[str, Any] = {}
     for k, law in enumerate(SMOOTH_LAWS):
@@ -238,6 +258,7 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
         "rig_geometry": {"distance_m": ctx.distance, "baseline_m": ctx.baseline},
         "rig_positions_used": len({r.position for r in results}),
         "fixed_gain": fixed, "adaptive_gain_results": adaptive, "estimated_jacobian": smooth,
+        "other_conditions": others,
         "paper": {law: {"mean_3d_error_m": m, "var_3d_error_m2": v} for law, (m, v) in PAPER.items()},
         "paper_ratio_mono_over_stereo": PAPER_RATIO, "paper_ratio_right_over_left": PAPER_RIGHT_LEFT,
         "failures": {f"{r.condition}/{r.noise_std:g}/{r.position}": r.failures
@@ -249,13 +270,16 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
 
 def _sentences(s: dict[str, Any], seed: int) -> dict[str, str]:
     out: dict[str, str] = {}
-    for key, acc in list(s["fixed_gain"].items()) + [("adaptive", s["adaptive_gain_results"])]:
+    conds = list(s["fixed_gain"].items()) + [("adaptive", s["adaptive_gain_results"])]
+    conds += list(s.get("other_conditions", {}).items())
+    for key, acc in conds:
         if "ratio_to_stereo" not in acc["mono_pooled"]:
             continue
         mp = acc["mono_pooled"]
         r = stats.Interval(mp["ratio_to_stereo"], *mp["ratio_to_stereo_ci95"])
         a = stats.Interval(acc["ratio_right_over_left"], *acc["ratio_right_over_left_ci95"])
-        where = "adaptive gain" if key == "adaptive" else f"noise {key} grey levels"
+        where = ("adaptive gain" if key == "adaptive" else OTHER_CONDITIONS[key]
+                 if key in OTHER_CONDITIONS else f"noise {key} grey levels")
         out[key] = (f"At {where}: " + stats.compare_sentence(
             "pooled mono", "stereo", r, "3-D error", ratio=True).sentence
             + f" The paper's {PAPER_RATIO:.2f} is {'inside' if _inside(r, PAPER_RATIO) else 'outside'} "
@@ -290,6 +314,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
     rows = []
     conds = [(f"fixed gain, noise {k}", acc) for k, acc in s["fixed_gain"].items()]
     conds.append((f"adaptive gain, noise {s['default_noise']:g}", s["adaptive_gain_results"]))
+    conds += [(f"{OTHER_CONDITIONS[k]}, noise {s['default_noise']:g}", acc)
+              for k, acc in s.get("other_conditions", {}).items()]
     for name, acc in conds:
         for law in LAWS:
             p = acc["laws"][law]
@@ -302,7 +328,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
             rows.append([name, "right / left", stats.cell(acc, "ratio_right_over_left"), "", ""])
     rep.table(["condition", "law", "mean 3-D error [mm]", "variance [mm^2]",
                "tags detected"], rows, 3)
-    rep.text(" ".join(s["sentences"].get(k, "") for k in list(s["fixed_gain"]) + ["adaptive"]))
+    rep.text(" ".join(s["sentences"].get(k, "") for k in list(s["fixed_gain"]) + ["adaptive"]
+                      + list(s.get("other_conditions", {}))))
     rep.heading("Variances beside the paper's table")
     acc = s["fixed_gain"][f"{s['default_noise']:g}"]
     vrows = []

@@ -181,7 +181,8 @@ def tool_parent(setup: RobotSetup) -> tuple[str | None, pin.SE3]:
     return (model.names[joint] if joint > 0 else None), pin.SE3(frame.placement)
 
 
-def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = True) -> "mujoco.MjSpec":
+def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = True,
+               light: float = 1.0) -> "mujoco.MjSpec":
     """The MuJoCo model of the setup as an ``MjSpec``, ready to ``compile()``.
 
     Raises:
@@ -213,14 +214,15 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
         geom.rgba = [0.82, 0.83, 0.85, 1.0]
 
     # -- lights and floor (visual only) -------------------------------------------------
+    light_scale = float(light)
     for pos, diffuse in (((1.5, 1.0, 2.5), 0.55), ((1.5, -1.0, 2.5), 0.45), ((-0.5, 0.0, 3.0), 0.25)):
         light = spec.worldbody.add_light(pos=pos, castshadow=False)
         light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
         d = -np.asarray(pos, float)
         light.dir = d / np.linalg.norm(d)
-        light.diffuse = [diffuse] * 3
+        light.diffuse = [diffuse * light_scale] * 3
         light.specular = [0.0] * 3
-        light.ambient = [0.15] * 3
+        light.ambient = [0.15 * light_scale] * 3
     if floor:
         # size[2] is the spacing of the quads MuJoCo draws a plane with: a fine grid costs
         # four times the whole arm on a software rasteriser.

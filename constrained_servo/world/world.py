@@ -52,6 +52,9 @@ class WorldOptions:
             keeps the states of the last exposure, one per physics step.
         blur_samples: Sub-frames per exposure (used when ``exposure_s > 0``).
         floor: Render a floor (visual only, never in contact).
+        light: Brightness of the scene's lights, a factor of the default (1): below 1 a dim
+            scene (lower contrast, so the sensor noise weighs more), above 1 a bright one
+            (saturation).
     """
 
     noise_std: float = 0.0
@@ -59,8 +62,11 @@ class WorldOptions:
     exposure_s: float = 0.0
     blur_samples: int = 4
     floor: bool = True
+    light: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.light) and self.light > 0):
+            raise InvalidInputError(f"light must be a positive factor, got {self.light}")
         if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
             raise InvalidInputError(f"noise_std must be >= 0, got {self.noise_std}")
         if not (np.isfinite(self.exposure_s) and self.exposure_s >= 0):
@@ -95,7 +101,8 @@ class MujocoWorld:
         self.rig = setup.rig if rig is None else rig
         self.options = WorldOptions() if options is None else options
         self.plate = tag_plate(setup) if plate is None else plate
-        spec = build_spec(setup, self.rig, self.plate, floor=self.options.floor)
+        spec = build_spec(setup, self.rig, self.plate, floor=self.options.floor,
+                          light=self.options.light)
         try:
             self.model = spec.compile()
         except Exception as e:  # noqa: BLE001 -- MuJoCo reports mesh and model errors alike
