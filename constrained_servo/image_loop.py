@@ -36,7 +36,7 @@ from .controller import StereoServoController
 from .exceptions import InvalidInputError, VisibilityError
 from .kinematics import KinematicState
 from .robot import RobotSetup
-from .simulation import Trace
+from .simulation import Trace, TraceRecorder
 from .stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
@@ -183,14 +183,9 @@ def simulate_images(
     if hasattr(measure, "reset"):
         measure.reset()
 
-    nq, nv, m = setup.model.nq, setup.model.nv, len(setup.points_tool)
-    q_hist = np.empty((steps + 1, nq))
-    qd_hist = np.empty((steps, nv))
-    screw_hist = np.empty((steps, 6))
-    feat_hist = np.empty((steps + 1, 4 * m))
-    tool_hist = np.empty((steps + 1, 3))
-    pts_hist = np.empty((steps + 1, m, 3))
-    extra: dict[str, Any] = {"at_limit": [], "step_time_s": [], "status": [], "dropped": []}
+    m = len(setup.points_tool)
+    rec = TraceRecorder(setup, steps, defaults={"dropped": []})
+    extra = rec.extra
     detected: list[list[bool]] = []
     frame_times: list[float] = []
     frame_wall: list[float] = []
@@ -219,9 +214,7 @@ def simulate_images(
             _, held_capture, held, _ = pending.popleft()
         q = world.q
         pts = world.points_world()
-        q_hist[k], pts_hist[k] = q, pts
-        tool_hist[k] = world.tool_pose().translation
-        feat_hist[k] = true_rig.features(pts, check=False)
+        rec.state(k, q, pts, world.tool_pose().translation, true_rig.features(pts, check=False))
         if k == steps:
             break
         s_meas = held
@@ -232,11 +225,7 @@ def simulate_images(
                 s_meas = held + np.sum([inc for _, inc in increments], axis=0)
         t0 = time.perf_counter()
         out = controller.compute(q, s_meas, s_goal)
-        extra["step_time_s"].append(time.perf_counter() - t0)
-        qd_hist[k], screw_hist[k] = out.qdot, out.screw
-        extra["at_limit"].append(out.at_limit.tolist())
-        extra["status"].append(str(out.status))
-        extra["dropped"].append((out.info or {}).get("dropped", []))
+        rec.output(k, out, time.perf_counter() - t0)
         if timing.predict:
             increments.append((t, _image_motion(controller, out.qdot) * dt))
         world.command(out.qdot)
@@ -258,24 +247,7 @@ def simulate_images(
         frame_wall_s=frame_wall,
         detected_fraction=float(det.mean()) if det.size else 0.0,
     )
-    return Trace(
-        robot=setup.name,
-        law=controller.law.value,
-        dt=dt,
-        gain=controller.gain,
-        q=q_hist,
-        qdot=qd_hist,
-        screw=screw_hist,
-        features=feat_hist,
-        goal_features=s_goal,
-        tool_position=tool_hist,
-        goal_tool_position=goal_tool,
-        points_world=pts_hist,
-        goal_points_world=goal_points,
-        joint_lower=setup.model.lowerPositionLimit.copy(),
-        joint_upper=setup.model.upperPositionLimit.copy(),
-        extra=extra,
-    )
+    return rec.trace(steps, controller, s_goal, goal_tool, goal_points)
 
 
 def _image_motion(controller: StereoServoController, qdot: FloatArray) -> FloatArray:

@@ -212,6 +212,76 @@ def limit_violations(setup: RobotSetup, q: ArrayLike) -> list[LimitViolation]:
             for i in np.flatnonzero((qa < lo) | (qa > hi))]
 
 
+class TraceRecorder:
+    """The preallocated histories of one closed-loop run, and the :class:`Trace` they make.
+
+    Shared by every loop (kinematic, image-in-the-loop): per state ``state(k, ...)``, per
+    command ``output(k, out, step_time)``; ``extra`` collects the per-cycle values, and a
+    law's ``info`` key seen in some cycles only gets ``defaults[key]`` (else None) in the
+    others, so that every list has one entry per cycle.
+
+    Args:
+        setup: The robot setup (sizes, limits, name).
+        steps: Maximum number of control cycles.
+        defaults: Value of an ``info`` key in the cycles that lack it (the key is recorded
+            from the first cycle on).
+    """
+
+    def __init__(self, setup: RobotSetup, steps: int, defaults: dict[str, Any] | None = None) -> None:
+        m, nv = len(setup.points_tool), setup.model.nv
+        self.setup = setup
+        self.q = np.empty((steps + 1, setup.model.nq))
+        self.qdot = np.empty((steps, nv))
+        self.screw = np.empty((steps, 6))
+        self.features = np.empty((steps + 1, 4 * m))
+        self.tool = np.empty((steps + 1, 3))
+        self.points = np.empty((steps + 1, m, 3))
+        self.defaults = dict(defaults or {})
+        self.extra: dict[str, Any] = {"at_limit": [], "step_time_s": [], "status": []}
+        self.extra.update({key: [] for key in self.defaults})
+
+    def state(self, k: int, q: FloatArray, points: FloatArray, tool_position: FloatArray,
+              features: FloatArray) -> None:
+        """The state at cycle k: q [rad], control points and tool origin [m], true features [px]."""
+        self.q[k], self.points[k], self.tool[k], self.features[k] = q, points, tool_position, features
+
+    def output(self, k: int, out: ControlOutput, step_time: float) -> None:
+        """The command of cycle k and the wall time [s] of ``compute``."""
+        extra = self.extra
+        self.qdot[k], self.screw[k] = out.qdot, out.screw
+        extra["step_time_s"].append(step_time)
+        extra["at_limit"].append(out.at_limit.tolist())
+        extra["status"].append(str(out.status))
+        for key, val in (out.info or {}).items():
+            extra.setdefault(key, [None] * k).append(val)
+        for key, rows in extra.items():
+            if len(rows) == k:
+                rows.append(self.defaults.get(key))
+
+    def trace(self, k: int, controller: StereoServoController, s_goal: FloatArray,
+              goal_tool: FloatArray, goal_points: FloatArray) -> Trace:
+        """The trace of the first k cycles (k + 1 states)."""
+        setup = self.setup
+        return Trace(
+            robot=setup.name,
+            law=controller.law.value,
+            dt=controller.dt,
+            gain=controller.gain,
+            q=self.q[: k + 1],
+            qdot=self.qdot[:k],
+            screw=self.screw[:k],
+            features=self.features[: k + 1],
+            goal_features=s_goal,
+            tool_position=self.tool[: k + 1],
+            goal_tool_position=goal_tool,
+            points_world=self.points[: k + 1],
+            goal_points_world=goal_points,
+            joint_lower=setup.model.lowerPositionLimit.copy(),
+            joint_upper=setup.model.upperPositionLimit.copy(),
+            extra=self.extra,
+        )
+
+
 GoalTransform = Callable[[FloatArray], FloatArray]
 
 
@@ -259,14 +329,9 @@ def simulate(
     if goal_transform is not None:
         s_goal = goal_transform(s_goal)
 
-    nq, n4 = setup.model.nq, s_goal.size
-    q_hist = np.empty((steps + 1, nq))
-    qd_hist = np.empty((steps, setup.model.nv))
-    screw_hist = np.empty((steps, 6))
-    feat_hist = np.empty((steps + 1, n4))
-    tool_hist = np.empty((steps + 1, 3))
-    pts_hist = np.empty((steps + 1, len(setup.points_tool), 3))
-    extra: dict[str, list[Any]] = {"at_limit": [], "step_time_s": [], "status": []}
+    n4 = s_goal.size
+    rec = TraceRecorder(setup, steps)
+    extra = rec.extra
 
     q = scenario.q_start.copy()
     quiet, k = 0, 0
@@ -274,7 +339,7 @@ def simulate(
         kin.update(q)
         pts = kin.points_world(setup.points_tool)
         s_true = rig.features(pts)
-        q_hist[k], feat_hist[k], tool_hist[k], pts_hist[k] = q, s_true, kin.tool_position, pts
+        rec.state(k, q, pts, kin.tool_position, s_true)
         if k == steps or quiet >= 3:
             break
         s_meas = s_true + rng.normal(0.0, scenario.noise_px, n4) if scenario.noise_px > 0 else s_true
@@ -282,16 +347,7 @@ def simulate(
             extra.setdefault("measured", []).append(s_meas)
         t0 = time.perf_counter()
         out = controller.compute(q, s_meas, s_goal)
-        extra["step_time_s"].append(time.perf_counter() - t0)
-        qd_hist[k], screw_hist[k] = out.qdot, out.screw
-        extra["at_limit"].append(out.at_limit.tolist())
-        extra["status"].append(str(out.status))
-        for key, val in (out.info or {}).items():
-            # a key seen in some cycles only (e.g. 'dropped') is None in the others
-            extra.setdefault(key, [None] * k).append(val)
-        for rows in extra.values():
-            if len(rows) == k:
-                rows.append(None)
+        rec.output(k, out, time.perf_counter() - t0)
         q_next = kin.integrate(q, out.qdot, controller.dt)
         if stop_joint_step is not None:
             quiet = quiet + 1 if np.max(np.abs(q_next - q)) < stop_joint_step else 0
@@ -299,24 +355,7 @@ def simulate(
         if on_step is not None:
             on_step(k, q, out)
         k += 1
-    return Trace(
-        robot=setup.name,
-        law=controller.law.value,
-        dt=controller.dt,
-        gain=controller.gain,
-        q=q_hist[: k + 1],
-        qdot=qd_hist[:k],
-        screw=screw_hist[:k],
-        features=feat_hist[: k + 1],
-        goal_features=s_goal,
-        tool_position=tool_hist[: k + 1],
-        goal_tool_position=goal_tool,
-        points_world=pts_hist[: k + 1],
-        goal_points_world=goal_points,
-        joint_lower=setup.model.lowerPositionLimit.copy(),
-        joint_upper=setup.model.upperPositionLimit.copy(),
-        extra=extra,
-    )
+    return rec.trace(k, controller, s_goal, goal_tool, goal_points)
 
 
 def make_controller(
