@@ -44,8 +44,8 @@ from ._checks import ABSURD_PX
 from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
 from .control_output import ControlOutput, ControlStatus
 from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
-from .exceptions import CompiledSolveFailed, SolverError
-from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
+from .exceptions import SolverError
+from .fast_laws import SINGULAR_RATIO
 from .laws import Law
 from .symbolic_kinematics import model_digest, tool_kinematics
 
@@ -65,7 +65,8 @@ STATUS = {
 #: Depth below which a point counts as behind a camera [m] (as :mod:`constrained_servo.stereo`).
 MIN_DEPTH = 1e-9
 RIG_SIZE = 66
-_SOURCES = ("compiled.py", "symbolic_kinematics.py", "codegen.py", "fast_laws.py", "epipolar.py")
+_SOURCES = ("compiled.py", "compiled_qp.py", "compiled_tasks.py", "symbolic_kinematics.py",
+            "codegen.py", "fast_laws.py", "epipolar.py")
 
 
 def _generator_version() -> str:
@@ -104,35 +105,6 @@ class StepLayout(NamedTuple):
         return 2 * self.n + 6 + 4 * self.m + 5
 
 
-class QPLayout(NamedTuple):
-    """Offsets of the QP step's buffer."""
-
-    m: int
-    nq: int
-    n: int
-
-    @property
-    def n_x(self) -> int:
-        """q (nq), s (4m), s* (4m), visible (m), the solver's solution (n)."""
-        return self.nq + 9 * self.m + self.n
-
-    @property
-    def n_p(self) -> int:
-        """Rig (66), points (3m), gain (3), dampings (2), dt, recovery, q box (2n), vmax (n)."""
-        return RIG_SIZE + 3 * self.m + 7 + 3 * self.n
-
-    @property
-    def n_out(self) -> int:
-        """H (n^2), f, lb, ub (n each), e (4m), relaxed flags (n), count, status, sigma, lost,
-        J_tool (6n)."""
-        return self.n * self.n + 4 * self.n + 4 * self.m + 4 + 6 * self.n
-
-    @property
-    def n_post(self) -> int:
-        """qdot (n), screw (6), active flags (n), count, status, violation."""
-        return 2 * self.n + 9
-
-
 # -- symbolic pieces ----------------------------------------------------------------------
 class _Reader:
     def __init__(self, vec: ca.SX | ca.MX) -> None:
@@ -156,13 +128,21 @@ def _finite(x: ca.SX) -> ca.SX:
     return ok
 
 
-def _point_function(law: Law, stacked: bool = False) -> ca.Function:
+def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Function:
     r"""One point's share of [J | e]^T W [J | e] (A 6x6, b 6, e^T W e), its error and flags.
 
     Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig.
     Flags: goal not finite, s infinite, behind a camera (measured points), vanishing
     gradient, lost. With ``stacked``, the share of the unweighted J^T J follows (36), for
     the rank test of the visible points.
+
+    With ``rows = n`` (the QP's visibility rows or image-centre task), two more inputs, the
+    tool Jacobian (6 x n) and the visibility block (upper bounds (4), lower bound, recovery,
+    dt), and more outputs: the point's joint-space image Jacobian rows
+    :math:`J_{q,i} = J_i J_{tool}` row-major (4n, zero for a lost point) twice (stacked and
+    summed), its features (its goal when lost) for the sum, its visibility rows
+    :math:`\pm J_{q,i} \Delta t` and bounds (relaxed by ``recovery`` where already
+    violated), the count of relaxed rows and a flag for non-finite rows.
     """
     R, o = ca.SX.sym("R", 3, 3), ca.SX.sym("o", 3)
     pt, s, sg, vis = ca.SX.sym("pt", 3), ca.SX.sym("s", 4), ca.SX.sym("sg", 4), ca.SX.sym("vis")
@@ -188,7 +168,7 @@ def _point_function(law: Law, stacked: bool = False) -> ca.Function:
     s_safe = ca.if_else(lost, sg, s)
     r = R @ pt
     pw = r + o
-    rows, min_z = [], ca.SX(ca.inf)
+    jrows, min_z = [], ca.SX(ca.inf)
     for c in range(2):
         h = lin[:, 3 * c : 3 * c + 3].T @ pw + proj_off[3 * c : 3 * c + 3]
         Z = h[2]
@@ -196,8 +176,8 @@ def _point_function(law: Law, stacked: bool = False) -> ca.Function:
         for k in range(2):
             d = h[k] / Z - centre[c][k]
             a = (M[c][k, :].T - d * axis[c]) / Z
-            rows.append(ca.horzcat(a.T, ca.cross(r, a).T))
-    J = ca.vertcat(*rows)
+            jrows.append(ca.horzcat(a.T, ca.cross(r, a).T))
+    J = ca.vertcat(*jrows)
     e = s_safe - sg
     if law in (Law.LEFT, Law.RIGHT):
         first = 0 if law is Law.LEFT else 2
@@ -225,24 +205,70 @@ def _point_function(law: Law, stacked: bool = False) -> ca.Function:
     flags = ca.vertcat(
         bad_goal, bad_s, ca.logic_and(keep, ca.logic_not(min_z > MIN_DEPTH)), bad_grad, lost
     )
-    name = f"cs_point_{law.value}" + ("_rank" if stacked else "")
-    return ca.Function(name, [R, o, pt, s, sg, vis, rig], [normal, flags, e])
+    name = f"cs_point_{law.value}" + ("_rank" if stacked else "") + (f"_rows{rows}" if rows else "")
+    if not rows:
+        return ca.Function(name, [R, o, pt, s, sg, vis, rig], [normal, flags, e])
+    Jt, vpar = ca.SX.sym("Jt", 6, rows), ca.SX.sym("vpar", 7)
+    high, low, recovery, dt = vpar[:4], vpar[4], vpar[5], vpar[6]
+    jq = ca.if_else(keep, ca.vec((J @ Jt).T), ca.SX.zeros(4 * rows, 1))
+    h_up, h_lo = high - s_safe, s_safe - low
+    n_relaxed = ca.sum1(h_up < 0) + ca.sum1(h_lo < 0)
+    h_up = ca.if_else(h_up < 0, h_up * recovery, h_up)
+    h_lo = ca.if_else(h_lo < 0, h_lo * recovery, h_lo)
+    bad_rows = ca.logic_not(ca.logic_and(_finite(jq), _finite(ca.vertcat(h_up, h_lo))))
+    return ca.Function(name, [R, o, pt, s, sg, vis, rig, Jt, vpar], [
+        normal, flags, e, jq, jq, s_safe, jq * dt, -jq * dt, h_up, h_lo,
+        ca.vertcat(n_relaxed, bad_rows),
+    ])
+
+
+class PointSums(NamedTuple):
+    """The per-point outputs over all points (the C loop of :func:`_per_point`)."""
+
+    normal: ca.MX
+    """Summed normal matrix shares (43, or 79 with the rank block)."""
+    flags: ca.MX
+    """Summed flags (5)."""
+    e: ca.MX
+    """(4m,) errors."""
+    jq_sum: ca.MX | None = None
+    """(4n,) sum of the joint-space image Jacobian rows (row-major 4 x n)."""
+    s_sum: ca.MX | None = None
+    """(4,) sum of the (goal-filled) features."""
+    G: ca.MX | None = None
+    """(8m n,) visibility rows, row-major (8m, n): upper sides of all features, then lower."""
+    h: ca.MX | None = None
+    """(8m,) their bounds."""
+    row_flags: ca.MX | None = None
+    """(2,) relaxed row count, non-finite rows."""
 
 
 def _per_point(law: Law, m: int, R: ca.MX, o: ca.MX, x: _Reader, p_points: ca.MX, rig: ca.MX,
-               stacked: bool = False):
-    """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked."""
-    f = _point_function(law, stacked)
+               stacked: bool = False, Jt: ca.MX | None = None,
+               vpar: ca.MX | None = None) -> PointSums:
+    """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
+
+    With ``Jt`` and ``vpar`` (see :func:`_point_function`), the image rows too.
+    """
+    rows = 0 if Jt is None else int(Jt.shape[1])
+    f = _point_function(law, stacked, rows)
     s = ca.reshape(x.take(4 * m), 4, m)
     sg = ca.reshape(x.take(4 * m), 4, m)
     vis = ca.reshape(x.take(m), 1, m)
     pts = ca.reshape(p_points, 3, m)
+    args = [R, o, pts, s, sg, vis, rig] + ([Jt, vpar] if rows else [])
     if m == 1:
-        normal, flags, e = f(R, o, pts, s, sg, vis, rig)
-        return normal, flags, e
-    F = f.map(f"{f.name()}_map{m}", "serial", m, [0, 1, 6], [0, 1])
-    normal, flags, e = F(R, o, pts, s, sg, vis, rig)
-    return normal, flags, ca.vec(e)
+        res = f(*args)
+    else:
+        fixed = [0, 1, 6] + ([7, 8] if rows else [])
+        reduced = [0, 1] + ([4, 5, 10] if rows else [])
+        res = f.map(f"{f.name()}_map{m}", "serial", m, fixed, reduced)(*args)
+    if not rows:
+        return PointSums(res[0], res[1], ca.vec(res[2]))
+    normal, flags, e, jq, jq_sum, s_sum, g_up, g_lo, h_up, h_lo, row_flags = res
+    return PointSums(normal, flags, ca.vec(e), jq_sum, s_sum,
+                     ca.vertcat(ca.vec(g_up), ca.vec(g_lo)), ca.vertcat(ca.vec(h_up), ca.vec(h_lo)),
+                     row_flags)
 
 
 def _gain(ee: ca.SX, g_inf: ca.SX, span: ca.SX, slope: ca.SX) -> ca.SX:
@@ -319,7 +345,7 @@ def build_step(law: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
     points = pr.take(3 * m)
     fk = _kinematics(model, frame)
     R, o, Jt = fk(q)
-    normal, flags, e = _per_point(law, m, R, o, xr, points, rig)
+    normal, flags, e = _per_point(law, m, R, o, xr, points, rig)[:3]
     tail = _closed_form_tail(law, layout)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
@@ -330,82 +356,6 @@ def _kinematics(model: pin.Model, frame: str) -> ca.Function:
     qs = ca.SX.sym("q", model.nq)
     k = tool_kinematics(model, frame, qs)
     return ca.Function("cs_kinematics", [qs], [k.rotation, k.position, k.jacobian])
-
-
-def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
-    """Normal matrix, kinematics and parameters -> the QP cost and the joint bounds."""
-    n, nq = layout.n, layout.nq
-    normal, flags = ca.SX.sym("normal", 79), ca.SX.sym("flags", 5)
-    q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
-    par = ca.SX.sym("par", 7 + 3 * n)
-    rd = _Reader(par)
-    g_inf, span, slope, damping, smd, dt, recovery = (rd.take(1) for _ in range(7))
-    q_lo, q_hi, vmax = (rd.take(n) for _ in range(3))
-    A0 = ca.reshape(normal[:36], 6, 6)
-    b, ee = normal[36:42], normal[42]
-    gain = _gain(ee, g_inf, span, slope)
-    JJ = Jt @ Jt.T
-    sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
-    sigma = ca.if_else(sigma > 0, sigma, 1.0)
-    eye6 = ca.SX.eye(6)
-    inv_jj = ca.horzcat(*[cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
-                          for k in range(6)])
-    A = A0 / sigma - smd * inv_jj
-    H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
-    f = (Jt.T @ b) * (gain / sigma)
-    lo, hi = (q_lo - q) / dt, (q_hi - q) / dt
-    out_lo, out_hi = lo > 0, hi < 0
-    lo = ca.if_else(out_lo, lo * recovery, lo)
-    hi = ca.if_else(out_hi, hi * recovery, hi)
-    relaxed = ca.logic_or(out_lo, out_hi)
-    lo = ca.fmax(ca.fmin(lo, vmax), -vmax)
-    hi = ca.fmax(ca.fmin(hi, vmax), -vmax)
-    # With lost points, the visible ones must constrain the 6 DOF (Hadamard ratio of J^T J).
-    rank_ratio = cholesky_solve(ca.reshape(normal[43:79], 6, 6), ca.SX.zeros(6))[1]
-    status = _status([
-        flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
-        ca.logic_and(flags[4] > 0, ca.logic_not(rank_ratio > SINGULAR_RATIO)),
-        ca.logic_not(ca.logic_and(_finite(H), _finite(f))),
-    ])
-    out = ca.vertcat(ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, flags[4],
-                     ca.vec(Jt))
-    return ca.Function(f"cs_qptail_{objective.value}", [normal, flags, q, Jt, par], [out])
-
-
-def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
-    """The QP step's cost and bounds ``(x, p) -> out`` (see :class:`QPLayout`)."""
-    layout = QPLayout(m, int(model.nq), int(model.nv))
-    x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
-    xr, pr = _Reader(x), _Reader(p)
-    q = xr.take(layout.nq)
-    rig = pr.take(RIG_SIZE)
-    points = pr.take(3 * m)
-    R, o, Jt = _kinematics(model, frame)(q)
-    normal, flags, e = _per_point(objective, m, R, o, xr, points, rig, stacked=True)
-    tail = _qp_tail(objective, layout)(normal, flags, q, Jt, pr.take(7 + 3 * layout.n))
-    n = layout.n
-    k = n * n + 3 * n
-    out = ca.vertcat(tail[:k], e, tail[k:])
-    return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [out])
-
-
-def build_qp_post(n: int, feasibility_tol: float, active_tol: float) -> ca.Function:
-    """The solution check: clip into the bounds, violation, active position bounds, screw."""
-    x, lo, hi = ca.SX.sym("x", n), ca.SX.sym("lb", n), ca.SX.sym("ub", n)
-    Jt, vmax = ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n)
-    xc = ca.fmin(ca.fmax(x, lo), hi)
-    viol = ca.mmax(ca.fabs(xc - x))
-    active = ca.logic_or(
-        ca.logic_and(xc >= hi - active_tol, hi < vmax),
-        ca.logic_and(xc <= lo + active_tol, lo > -vmax),
-    )
-    status = _status([ca.logic_not(_finite(x)), viol > feasibility_tol])
-    ok = status == 0
-    out = ca.vertcat(
-        ca.if_else(ok, xc, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xc, ca.SX.zeros(6)),
-        active, ca.sum1(active), status, viol,
-    )
-    return ca.Function("cs_qppost", [x, lo, hi, Jt, vmax], [out])
 
 
 # -- C generation, compilation, cache ----------------------------------------------------
@@ -538,10 +488,12 @@ class _Step:
     implementation = "compiled"
 
     def _setup(self, law: Law, model: pin.Model, frame: str, m: int, layout, build,
-               entries: tuple[str, ...], reference: Reference | None) -> None:
+               entries: tuple[str, ...], reference: Reference | None, variant: str = "") -> None:
+        """Load (or build and cache) the library; ``variant`` names a compile-time option set."""
         self.law, self.m, self.layout, self.reference = law, m, layout, reference
-        key = cache_key(self.kind, law, m, model, frame)
-        path, meta = _compile(f"cs_{self.kind}_{law.value}_{m}", build, key)
+        kind = f"{self.kind}{variant}"
+        key = cache_key(kind, law, m, model, frame)
+        path, meta = _compile(f"cs_{kind}_{law.value}_{m}", build, key)
         self.library = Library(path, meta, entries)
         mem = self.library.mem
         nq = layout.nq
@@ -698,165 +650,3 @@ class CompiledClosedFormStep(_Step):
                                  {"dropped": self._dropped()}, _REDUCED)
         return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit,
                              None, _OK)
-
-
-class CompiledQPStep(_Step):
-    """The QP step (primary task, joint position and velocity bounds) with daqp.
-
-    One C call builds the normalised cost and the bounds, daqp's own workspace solves
-    (warm-started), a second C call checks and clips the solution and forms the screw.
-
-    Args:
-        objective: ``Law.CONSTRAINED`` or ``Law.STEREO`` (the 'stacked' objective).
-        model: As :class:`CompiledClosedFormStep`.
-        frame: The tool frame.
-        rig: The stereo rig.
-        points_tool: (m, 3) control points [m].
-        gain: Task gain [1/s] (with ``schedule``, its value at infinity).
-        dt: Control period [s].
-        lower: Lower joint limits [rad].
-        upper: Upper joint limits [rad].
-        velocity_limit: Joint velocity limits [rad/s].
-        options: The :class:`~constrained_servo.qp.QPOptions` (no secondary task, no
-            visibility rows).
-        schedule: An :class:`AdaptiveGain`, or None.
-        self_motion_damping: Relative self-motion damping [-] (as the QP builder's).
-        reference: As :class:`CompiledClosedFormStep`.
-    """
-
-    kind = "qp"
-
-    def __init__(self, objective: Law, model: pin.Model, frame: str, rig: object,
-                 points_tool: FloatArray, gain: float, dt: float, lower: FloatArray,
-                 upper: FloatArray, velocity_limit: FloatArray, options: object,
-                 schedule: object | None = None, self_motion_damping: float = 1e-3,
-                 reference: Reference | None = None) -> None:
-        from .qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
-        from .qp.law import ACTIVE_TOL, FEASIBILITY_TOL
-
-        m = int(points_tool.shape[0])
-        n = int(model.nv)
-        layout = QPLayout(m, int(model.nq), n)
-        self.options = opts = options
-        from .qp.options import TIME_BUDGET_FRACTION
-
-        self.time_budget = float(getattr(opts, "time_budget", None) or TIME_BUDGET_FRACTION * dt)
-
-        def build():
-            f = build_qp_cost(objective, model, frame, m)
-            g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL)
-            n_x, n_p, n_out = layout.n_x, layout.n_p, layout.n_out
-            o = n_x + n_p
-            nn = n * n
-            post = o + n_out
-            jt = o + nn + 4 * n + 4 * m + 4
-            entries = [
-                _Entry("cs_cost", f, (0, n_x), o, o + nn + 4 * n + 4 * m + 1),
-                _Entry("cs_post", g, (n_x - n, o + nn + n, o + nn + 2 * n, jt, n_x + n_p - n),
-                       post, post + 2 * n + 7),
-            ]
-            return entries, post + layout.n_post, {}
-
-        self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"), reference)
-        self._p[:] = np.concatenate([
-            rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
-            _gain_parameters(gain, schedule),
-            [opts.damping, self_motion_damping, dt, opts.recovery],
-            lower + opts.limit_margin, upper - opts.limit_margin,
-            opts.velocity_scale * np.asarray(velocity_limit, float),
-        ])
-        out, nn = self._out, n * n
-        self._H = out[:nn].reshape(n, n)  # H^T, the same symmetric matrix
-        self._f = out[nn : nn + n]
-        self._lb, self._ub = out[nn + n : nn + 2 * n], out[nn + 2 * n : nn + 3 * n]
-        self._e = out[nn + 3 * n : nn + 3 * n + 4 * m]
-        k = nn + 3 * n + 4 * m
-        self._relaxed, self._n_relaxed = out[k : k + n], out[k + n : k + n + 1]
-        self.sigma = out[k + n + 2 : k + n + 3]
-        self._lost = out[k + n + 3 : k + n + 4]
-        self._sol = self.library.mem[layout.n_x - n : layout.n_x]
-        post = self.library.mem[layout.n_x + layout.n_p + layout.n_out :][: layout.n_post]
-        self._qdot, self._screw = post[:n], post[n : n + 6]
-        self._active, self._n_active = post[n + 6 : 2 * n + 6], post[2 * n + 6 : 2 * n + 7]
-        self._viol = post[2 * n + 8 : 2 * n + 9]
-        self._cost, self._post = self.library.functions
-        self.strict_flag = np.zeros(1)
-        """1 when the command needs the controller's exact limit pass: only a zero limit margin
-        or a start outside the limits can put q + qdot dt within an ulp of a bound."""
-        self._margin_zero = not opts.limit_margin > 0
-        self._daqp = _daqp()
-        self._settings = {**DEFAULT_SETTINGS, **dict(opts.settings)}
-        self._model: object = None
-        self._relaxed_joints: tuple[int, ...] = ()
-        self._zero_C = np.zeros((0, n))
-        self._sense = np.zeros(n, dtype=np.int32)
-
-    def _setup_solver(self) -> None:
-        self._model = self._daqp.Model()
-        self._model.setup(self._H, self._f, self._zero_C, self._ub, self._lb, self._sense)
-        settings = self._model.settings
-        settings.update(self._settings)
-        self._model.settings = settings
-
-    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
-        """One cycle: cost and bounds (C), daqp, check and clip (C)."""
-        self._load(q, s, s_goal, visible)
-        status = self._cost(self._ptr)
-        if status:
-            if status == 6:
-                return self._stopped(self._e.copy(),
-                                     "the visible points constrain fewer than 6 DOF of the tool")
-            self._raise(status, q, s, s_goal, visible)
-        if self._n_relaxed[0] or self._relaxed_joints:
-            self._warn_relaxed()
-        self.strict_flag[0] = 1.0 if (self._margin_zero or self._n_relaxed[0]) else 0.0
-        t0 = _clock()
-        if self._model is None:
-            self._setup_solver()
-        else:
-            self._model.update(H=self._H, f=self._f, bupper=self._ub, blower=self._lb)
-        x, _, flag, _ = self._model.solve()
-        fallback = False
-        if flag == 1 or flag == 2:
-            _copyto(self._sol, x)
-            status = self._post(self._ptr)
-        else:
-            status = 10
-        if status:
-            fallback = self._fail(status, flag)
-        elapsed = _clock() - t0
-        active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
-        info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": fallback,
-                "status": "ok", "fallback_cause": "", "over_budget": elapsed > self.time_budget}
-        if self._lost[0]:
-            info["dropped"] = self._dropped()
-            return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), active,
-                                 info, _REDUCED)
-        return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), active, info, _OK)
-
-    def _fail(self, status: int, flag: int) -> bool:
-        """The QP law's failure handling: raise, or zero velocity and a warning."""
-        from .exceptions import InfeasibleProblemError
-        from .qp.backends.daqp_backend import EXIT_FLAGS
-
-        self._model = None  # as the daqp backend: set up again after a failure
-        if status == 1:
-            err: SolverError = SolverError("QP backend 'daqp' returned a non-finite solution")
-        elif status == 2:
-            err = SolverError(
-                f"QP backend 'daqp' returned a point violating its constraints by {self._viol[0]:.3g}"
-            )
-        else:
-            kind = InfeasibleProblemError if flag == -1 else SolverError
-            err = kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
-        if self.options.on_failure == "raise":
-            raise err
-        raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
-
-    def _warn_relaxed(self) -> None:
-        from .qp.law import warn_relaxed_joints
-
-        self._relaxed_joints = warn_relaxed_joints(
-            tuple(np.flatnonzero(self._relaxed).tolist()), self._relaxed_joints,
-            self.options.recovery,
-        )

@@ -231,10 +231,10 @@ class CompiledClosedForm:
 
 
 class CompiledQP:
-    """The QP law generated as C (cost, bounds, solution check) around daqp's workspace.
-
-    Primary task with joint position and velocity limits, lost-point masks included; no
-    secondary task, no visibility row (those run in numpy). Takes raw inputs, as
+    """The QP law generated as C around daqp (:mod:`constrained_servo.compiled_qp`): the
+    cycle's data (cost, bounds, visibility rows, secondary tasks) in one C call, lost-point
+    masks included. Weighted priority solves with daqp's workspace directly; strict priority
+    runs the numpy law's two stages on the compiled data. Takes raw inputs, as
     :class:`CompiledClosedForm`.
     """
 
@@ -242,16 +242,13 @@ class CompiledQP:
     checks_inputs = True
 
     def __init__(self, ctrl: StereoServoController, numpy_qp: NumpyQP, reference: Any) -> None:
-        from .compiled import CompiledQPStep
+        from .compiled_qp import CompiledQPStep, CompiledStrictQPStep
 
         qp, kin = numpy_qp.qp, ctrl.kin
         self.qp = qp  # the numpy QP law: options, and the cycle redone when the solve fails
-        objective = Law.CONSTRAINED if qp.builder.constrained else Law.STEREO
-        self.fn = CompiledQPStep(
-            objective, kin.model, kin.tool_frame, ctrl.rig, ctrl.points_tool, ctrl.gain, ctrl.dt,
-            kin.lower, kin.upper, kin.velocity_limit, qp.options, ctrl.gain_schedule,
-            qp.builder.self_motion_damping, reference,
-        )
+        kind = CompiledStrictQPStep if qp.strict else CompiledQPStep
+        self.fn = kind(qp, kin.model, kin.tool_frame, ctrl.rig, ctrl.points_tool, ctrl.gain,
+                       ctrl.gain_schedule, reference)
         self.step = self.fn.step
 
 
@@ -279,7 +276,7 @@ def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any)
         if accelerate == "compiled":
             raise InvalidInputError(
                 f"accelerate='compiled' supports jacobian='current', nq == nv, and for law 'qp' "
-                f"backend 'daqp' without secondary tasks or visibility constraints: {why}"
+                f"backend 'daqp' and the built-in secondary tasks: {why}"
             )
         return numpy_step
     from .codegen import find_compiler
@@ -310,8 +307,10 @@ def _not_compilable(ctrl: StereoServoController, numpy_step: Any) -> str:
         return "got an acceleration limit"
     if isinstance(numpy_step, NumpyQP):
         qp = numpy_step.qp
-        if qp.tasks or qp.builder.visibility is not None:
-            return "got secondary tasks or visibility constraints"
+        from .compiled_tasks import task_kinds
+
+        if task_kinds(qp.tasks) is None:
+            return "got a secondary task of a class with no compiled form"
         if qp.options.backend != "daqp":
             return f"got backend {qp.options.backend!r}"
         if getattr(qp.options, "acceleration_limit", None) is not None:

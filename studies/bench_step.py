@@ -4,9 +4,11 @@ Run: ``python studies/bench_step.py [--rounds R] [--steps N] [--points 4 16 50 2
 Times, on the Panda, pink's step (FrameTask + PostureTask, daqp; ``configuration.update``
 included, the forward kinematics it needs) against our controller's full ``compute``:
 the numpy closed-form constrained law, the compiled one and the compiled QP law (daqp,
-joint position and velocity limits). Each round times every case once, ``--steps`` calls
-each, so that a load change on the machine hits all cases alike. Prints a Markdown table
-of the median and p99 [us], and each median relative to pink's.
+joint position and velocity limits) for each m; then, at the first m, the QP law with a
+posture task (weighted and strict priority) and with visibility rows, numpy and compiled.
+Each round times every case once, ``--steps`` calls each, so that a load change on the
+machine hits all cases alike. Prints a Markdown table of the median and p99 [us], and
+each median relative to pink's.
 """
 
 from __future__ import annotations
@@ -51,10 +53,21 @@ def pink_case(setup):
     return step
 
 
-def controller_case(setup, m: int, law: str, accelerate: str):
+#: The QP variants timed at the first m: (name, options).
+QP_VARIANTS = (
+    ("qp + posture, weighted", {"secondary": ["posture"], "priority": "weighted"}),
+    ("qp + posture, strict", {"secondary": ["posture"], "priority": "strict"}),
+    ("qp + visibility rows", {"visibility_margin": 10.0}),
+    ("qp + posture, weighted + visibility rows",
+     {"secondary": ["posture"], "priority": "weighted", "visibility_margin": 10.0}),
+)
+
+
+def controller_case(setup, m: int, law: str, accelerate: str, qp: dict | None = None):
     """A closure running one ``controller.compute`` with m points, and its implementation."""
     setup = dataclasses.replace(setup, points_tool=grid_points(m))
-    qp = {"backend": "daqp"} if law == "qp" else None
+    if law == "qp":
+        qp = {"backend": "daqp", **(qp or {})}
     c = make_controller(setup, law, qp=qp, accelerate=accelerate)
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(setup.q_goal)
@@ -93,6 +106,10 @@ def main(argv: list[str] | None = None) -> None:
         for law, acc in (("constrained", "numpy"), ("constrained", "compiled"), ("qp", "compiled")):
             fn, impl = controller_case(setup, m, law, acc)
             cases[(f"{law}, {impl}", m)] = fn
+    for name, opts in QP_VARIANTS:
+        for acc in ("numpy", "compiled"):
+            fn, impl = controller_case(setup, args.points[0], "qp", acc, opts)
+            cases[(f"{name}, {impl}", args.points[0])] = fn
     for fn in cases.values():  # warm-up
         timed(fn, 200)
     times: dict = {k: [] for k in cases}

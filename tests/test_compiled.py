@@ -107,11 +107,109 @@ def test_compiled_qp_cost_equals_numpy_qp(setup, objective):
         q = q + x.qdot * a.dt
 
 
-def test_compiled_qp_needs_a_primary_only_cost(panda):
-    with pytest.raises(ValueError, match="got secondary tasks or visibility constraints"):
-        make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="compiled")
-    auto = make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="auto")
+def test_compiled_qp_needs_built_in_tasks(panda):
+    from constrained_servo.qp.tasks import PostureTask
+
+    class MyPosture(PostureTask):
+        name = "my-posture"
+
+    task = MyPosture(panda.q_rest)
+    with pytest.raises(ValueError, match="secondary task of a class with no compiled form"):
+        make_controller(panda, "qp", qp={"secondary": [task]}, accelerate="compiled")
+    auto = make_controller(panda, "qp", qp={"secondary": [task]}, accelerate="auto")
     assert auto.implementation == "numpy"  # falls back to numpy
+    built_in = make_controller(panda, "qp", qp={"secondary": ["posture"]}, accelerate="auto")
+    assert built_in.implementation == "compiled"
+
+
+def test_log3_matches_pinocchio():
+    import casadi as ca
+    import pinocchio as pin
+
+    from constrained_servo.compiled_tasks import NEAR_PI, log3
+
+    R = ca.SX.sym("R", 3, 3)
+    f = ca.Function("log3", [R], [log3(R)])
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(60, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0, np.pi, 20), np.pi - rng.uniform(0, 2 * NEAR_PI, 20),
+                             rng.uniform(0, 1e-5, 10), [0.0] * 5, [np.pi] * 5])
+    for a, theta in zip(axes, angles):
+        Rm = pin.exp3(a * theta)
+        np.testing.assert_allclose(np.array(f(Rm)).ravel(), pin.log3(Rm), atol=1e-12)
+
+
+QP_TASK_CASES = [
+    ("weighted", ("posture",), None), ("weighted", ("joint-limits",), None),
+    ("weighted", ("image-centre",), None), ("weighted", ("orientation",), None),
+    ("weighted", ("posture", "image-centre", "orientation", "joint-limits"), 30.0),
+    ("strict", ("posture",), None), ("strict", ("orientation", "posture"), None),
+    ("strict", ("posture", "image-centre", "joint-limits"), 30.0),
+    ("strict", (), 30.0),
+]
+
+
+@pytest.mark.parametrize(("priority", "secondary", "margin"), QP_TASK_CASES)
+def test_compiled_qp_with_tasks_and_visibility_equals_numpy(setup, priority, secondary, margin):
+    qp = {"secondary": list(secondary), "priority": priority, "visibility_margin": margin}
+    a, b = _pair(setup, "qp", qp, gain=AdaptiveGain(4.0, 1.0, 2.0))
+    kin = KinematicState(setup.model, setup.tool_frame)
+    sg = goal_features(setup)
+    rng = np.random.default_rng(11)
+    q = setup.q_start.copy()
+    m = len(setup.points_tool)
+    for k in range(25):
+        kin.update(q)
+        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.5, sg.size)
+        if k % 4 == 3:
+            s[4 * (k % m) + 1] = np.nan  # one point lost
+        x, y = a.compute(q, s, sg), b.compute(q, s, sg)
+        _assert_same(x, y)
+        q = q + x.qdot * a.dt
+
+
+@pytest.mark.parametrize("priority", ["weighted", "strict"])
+def test_compiled_visibility_rows_bind_like_numpy(panda, priority):
+    """A margin that the free motion would cross: the rows change the command, alike."""
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    sizes = np.tile([panda.rig.left.width, panda.rig.left.height,
+                     panda.rig.right.width, panda.rig.right.height], len(panda.points_tool))
+    room = np.minimum(s, sizes - s).min()  # the closest feature's distance to its border [px]
+    sg = goal_features(panda)
+    free = make_controller(panda, "qp", gain=20.0, accelerate="numpy",
+                           qp={"secondary": ["posture"], "priority": priority})
+    opts = {"secondary": ["posture"], "priority": priority, "visibility_margin": room - 0.05}
+    a, b = _pair(panda, "qp", opts, gain=20.0)
+    x, y = a.compute(panda.q_start, s, sg), b.compute(panda.q_start, s, sg)
+    _assert_same(x, y)
+    assert np.abs(free.compute(panda.q_start, s, sg).qdot - x.qdot).max() > 1e-3
+
+
+def test_compiled_strict_qp_falls_back_like_numpy(panda):
+    """A stage-1 failure of the compiled strict QP: the numpy law redoes the cycle."""
+    from constrained_servo.exceptions import SolverError
+
+    opts = {"secondary": ["posture"], "priority": "strict"}
+    a, b = _pair(panda, "qp", opts)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    sg = goal_features(panda)
+    def broken(*args):
+        raise SolverError("injected failure")
+
+    for c in (a, b):
+        c.law_step.qp.backend.solve = broken
+    b.law_step.fn._stage1 = broken  # the compiled stage 1 solves with its own workspace
+    with pytest.warns(RuntimeWarning, match="injected failure"):
+        x = a.compute(panda.q_start, s, sg)
+    with pytest.warns(RuntimeWarning, match="injected failure"):
+        y = b.compute(panda.q_start, s, sg)
+    assert x.status == y.status == "closed-form-fallback"
+    _assert_same(x, y)
 
 
 # -- the numpy path against the compiled path, every law, robot and mode ---------------------
@@ -275,4 +373,21 @@ def test_generated_code_does_not_grow_with_m(tmp_path, monkeypatch):
         monkeypatch.chdir(tmp_path)
         f.generate(f"f{m}.c")
         sizes.append((tmp_path / f"f{m}.c").stat().st_size)
+    assert sizes[1] < 1.05 * sizes[0]
+
+
+def test_generated_qp_code_does_not_grow_with_m(tmp_path, monkeypatch):
+    """Visibility rows and image-centre sums included: the per-point work is a C loop."""
+    from constrained_servo import load_robot
+    from constrained_servo.compiled_qp import QPConfig, build_qp_cost, build_qp_post
+    from constrained_servo.laws import Law
+
+    panda = load_robot("panda")
+    config = QPConfig(("posture", "image-centre", "orientation"), False, True)
+    monkeypatch.chdir(tmp_path)
+    sizes = []
+    for m in (4, 200):
+        build_qp_cost(Law.CONSTRAINED, panda.model, panda.tool_frame, m, config).generate(f"c{m}.c")
+        build_qp_post(7, 1e-5, 1e-6, 8 * m).generate(f"p{m}.c")
+        sizes.append(sum((tmp_path / f"{k}{m}.c").stat().st_size for k in "cp"))
     assert sizes[1] < 1.05 * sizes[0]

@@ -1,5 +1,6 @@
 """The QP law under failure: data guard, time budget, pinned second stage, fallback chain."""
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -112,15 +113,16 @@ def _pinned_case(setup):
     return q, lo, hi
 
 
-def test_stage2_failure_commands_stage1_not_zero(panda):
+def test_stage2_failure_commands_stage1_not_zero(panda, monkeypatch):
     opts = QPOptions(backend="daqp", secondary=("posture",))
     ctrl, cyc = _cycle(panda, opts)
     x1 = ctrl.law_step.qp._stage1(cyc)
 
-    def fail(problem):
+    def fail(*args):
         raise SolverError("stage 2 broke")
 
     ctrl.law_step.qp._stage2.solve = fail
+    monkeypatch.setattr("constrained_servo.qp.law.line_stage", fail)  # the Panda's one direction
     with pytest.warns(RuntimeWarning, match="stage-1 solution"):
         step = ctrl.law_step.qp.solve_cycle(cyc)
     assert step.info["status"] == "stage1-only" and step.info["qp_fallback"]
@@ -226,3 +228,34 @@ def test_options_check_the_new_fields():
     with pytest.raises(InvalidInputError, match="acceleration_limit"):
         QPOptions(acceleration_limit=-1.0)
     assert QPOptions(acceleration_limit=[1, 2]).acceleration_limit == (1.0, 2.0)
+
+
+def test_line_stage_is_the_solved_second_stage(panda):
+    """The closed form of a one-direction second stage against daqp on the same QP."""
+    from constrained_servo.qp.backends import make_backend
+    from constrained_servo.qp.priority import line_stage, null_space_basis, secondary_stage
+
+    rng = np.random.default_rng(4)
+    backend = make_backend("daqp")
+    clipped = 0
+    cycles = [_cycle(panda, QPOptions(backend="daqp", secondary=("posture", "joint-limits"),
+                                      visibility_margin=margin)) for margin in (None, 20.0)]
+    for trial in range(40):
+        ctrl, cyc = cycles[trial % 2]
+        x1 = ctrl.law_step.qp._stage1(cyc)
+        Z = null_space_basis(cyc.primary_hessian)
+        assert Z.shape[1] == 1
+        prob = cyc.problem
+        # random task data, and bounds narrowed around x1 so that some trials clip
+        A = rng.normal(size=(3, 7))
+        rows = ((1.0, type(cyc.task_rows[0][1])(A, rng.normal(size=3))),)
+        width = 10.0 ** rng.uniform(-4, 0)
+        lb, ub = np.maximum(prob.lb, x1 - width), np.minimum(prob.ub, x1 + width)
+        narrowed = dataclasses.replace(prob, lb=lb, ub=ub)
+        z = line_stage(Z[:, 0], x1, rows, narrowed, 1e-10)
+        st = secondary_stage(Z, x1, rows, narrowed, 1e-10)
+        z_qp = backend.solve(st.problem).x[0]
+        assert z == pytest.approx(z_qp, rel=1e-7, abs=1e-12)
+        free = -st.problem.q[0] / st.problem.P[0, 0]
+        clipped += not np.isclose(z, free)
+    assert 5 < clipped < 35  # both the interior and the clipped cases are exercised

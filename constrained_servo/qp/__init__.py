@@ -14,7 +14,7 @@ from .builder import CycleQP, QPBuilder
 from .law import QPLaw, QPStep
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .options import QPOptions
-from .priority import null_space_basis, secondary_stage
+from .priority import line_stage, null_space_basis, secondary_stage
 from .problem import QPProblem
 from .tasks import (
     ImageCentreTask,
@@ -52,6 +52,7 @@ __all__ = [
     "make_backend",
     "make_task",
     "null_space_basis",
+    "line_stage",
     "secondary_stage",
     "task_names",
 ]

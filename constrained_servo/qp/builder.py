@@ -38,7 +38,7 @@ from ..fast_laws import (
 from ..kinematics import KinematicState
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .problem import QPProblem
-from .tasks import SecondaryTask, TaskContext, TaskRows
+from .tasks import SecondaryTask, TaskContext, TaskGram, TaskRows, task_gram
 
 FloatArray = NDArray[np.float64]
 
@@ -60,6 +60,8 @@ class CycleQP(NamedTuple):
     """Visibility rows relaxed because a point is already outside its margin."""
     q: FloatArray | None = None
     """(n,) the configuration [rad] the bounds were built at (strict final clipping)."""
+    task_gram: TaskGram | None = None
+    """The secondary tasks' Gram form (strict priority: the second stage's cost)."""
 
 
 class QPBuilder:
@@ -162,13 +164,14 @@ class QPBuilder:
 
         Jq = J @ Jt if self.needs_image_jacobian else None
         rows: tuple[tuple[float, TaskRows], ...] = ()
+        gram = None
         if self.tasks:
             ctx = TaskContext(kin, s, Jq, inv)
             rows = tuple((t.weight, t.rows(ctx)) for t in self.tasks)
+            gram = task_gram(rows, n)
             if self.weighted:
-                for w, (A, b) in rows:
-                    P += w * (A.T @ A)
-                    q -= w * (A.T @ b)
+                P += gram.H
+                q -= gram.g
         bounds = self.limits.bounds(kin.q, qdot_prev)
         prob = self.problem
         prob.lb, prob.ub = bounds.lower, bounds.upper
@@ -176,7 +179,7 @@ class QPBuilder:
         if self.visibility is not None:
             vis = self.visibility.rows(Jq, s)
             prob.G, prob.h, vis_relaxed = vis.G, vis.h, vis.relaxed
-        return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, kin.q)
+        return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, kin.q, gram)
 
     def build_from_cost(
         self, kin: KinematicState, hessian: FloatArray, gradient: FloatArray, scale: float,

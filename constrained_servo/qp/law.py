@@ -10,7 +10,13 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import ConstrainedServoError, InvalidInputError, SolverError, UnsafeQPDataError
+from ..exceptions import (
+    CompiledSolveFailed,
+    ConstrainedServoError,
+    InvalidInputError,
+    SolverError,
+    UnsafeQPDataError,
+)
 from ..joint_mapping import strict_velocity_box
 from ..kinematics import KinematicState
 from ..stereo import StereoRig
@@ -18,7 +24,7 @@ from .backends import QPBackend, SolveBudget, make_backend
 from .builder import CycleQP, QPBuilder
 from .limits import JointLimits, VisibilityLimit
 from .options import TIME_BUDGET_FRACTION, QPOptions
-from .priority import null_space_basis, secondary_stage, stage_is_pinned
+from .priority import line_stage, null_space_basis, secondary_stage, stage_is_pinned
 from .problem import QPProblem
 from .tasks import SecondaryTask, make_task
 
@@ -177,7 +183,13 @@ class QPLaw:
         Z = null_space_basis(cyc.primary_hessian)
         if not Z.shape[1]:
             return x
-        st = secondary_stage(Z, x, cyc.task_rows, prob, self.options.damping)
+        tasks = cyc.task_gram if cyc.task_gram is not None else cyc.task_rows
+        if Z.shape[1] == 1:  # the usual case (one redundant DOF): exact, no solver
+            z = line_stage(Z[:, 0], x, tasks, prob, self.options.damping)
+            return np.minimum(np.maximum(x + Z[:, 0] * z, prob.lb), prob.ub)
+        st = secondary_stage(Z, x, tasks, prob, self.options.damping)
+        if not st.acts:
+            return x  # the tasks cannot move anything the primary task leaves free
         if Z.shape[1] == 1 and stage_is_pinned(st.problem):
             return x  # the only feasible z is 0: nothing to solve (solvers may call it infeasible)
         reason = unsafe_data(st.problem)
@@ -240,7 +252,8 @@ class QPLaw:
         if self._stage2 is not None:
             self._stage2.reset()
 
-    def solve_cycle(self, cyc: CycleQP, fallback: Fallback | None = None) -> QPStep:
+    def solve_cycle(self, cyc: CycleQP, fallback: Fallback | None = None,
+                    stage1: Callable[[CycleQP], FloatArray] | None = None) -> QPStep:
         """Solve a built cycle safely within the time budget, falling back when it fails.
 
         The fallback chain: if only stage 2 fails (or the budget is spent by stage 1), the
@@ -254,6 +267,9 @@ class QPLaw:
             cyc: The built cycle.
             fallback: Called without arguments on a stage-1 failure; returns (n,) joint
                 velocities [rad/s]. It may raise any :class:`ConstrainedServoError`.
+            stage1: Solves stage 1 of ``cyc`` in place of this law's backend (the compiled
+                step's own daqp workspace), returning the checked, clipped solution or
+                raising :class:`SolverError`; None: the backend.
 
         Raises:
             SolverError: with ``on_failure='raise'``, on any failure.
@@ -263,7 +279,7 @@ class QPLaw:
         t0 = time.perf_counter()
         status, cause = "ok", ""
         try:
-            x = self._stage1(cyc)
+            x = (stage1 or self._stage1)(cyc)
         except SolverError as err:
             if self.options.on_failure == "raise":
                 raise
@@ -305,6 +321,8 @@ class QPLaw:
                     self._warn_once(f"closed-form:{kind}",
                                     f"QP law: {err}; commanding the closed-form law clipped to the limits")
                     return np.minimum(np.maximum(v, lb), ub), "closed-form-fallback"
+            except CompiledSolveFailed:
+                raise  # a compiled cycle: the numpy law redoes it with its own fallback
             except ConstrainedServoError:
                 pass
         self._warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
@@ -318,6 +336,9 @@ class QPLaw:
         if cyc.q is None:
             return x
         lim = self.limits
+        nxt = cyc.q + x * lim.dt  # the sum pin.integrate forms
+        if (np.abs(x) <= lim.vmax).all() and (nxt <= lim.upper).all() and (nxt >= lim.lower).all():
+            return x  # already inside, exactly: the usual case with a positive margin
         box = strict_velocity_box(cyc.q, lim.dt, lim.lower, lim.upper, lim.vmax)
         return np.minimum(np.maximum(x, box.lower), box.upper)
 
@@ -327,10 +348,18 @@ class QPLaw:
             warnings.warn(message, RuntimeWarning, stacklevel=4)
 
     def _warn_relaxed(self, cyc: CycleQP) -> None:
-        self._relaxed_joints = warn_relaxed_joints(
-            tuple(cyc.bounds.relaxed.tolist()), self._relaxed_joints, self.options.recovery
-        )
-        rows = bool(cyc.visibility_relaxed.size)
+        self.warn_relaxed(tuple(cyc.bounds.relaxed.tolist()), bool(cyc.visibility_relaxed.size))
+
+    @property
+    def warned_relaxed(self) -> bool:
+        """Whether the last cycle had relaxed bounds or rows (the next one may end them)."""
+        return bool(self._relaxed_joints) or self._relaxed_rows
+
+    def warn_relaxed(self, joints: tuple[int, ...], rows: bool) -> None:
+        """Warn once per change that joints (outside their limits) or visibility rows (points
+        outside their margin) have relaxed bounds; remembers the sets for the next cycle."""
+        self._relaxed_joints = warn_relaxed_joints(joints, self._relaxed_joints,
+                                                   self.options.recovery)
         if rows and not self._relaxed_rows:
             warnings.warn(
                 "QP law: control points are outside the visibility margin; the visibility "

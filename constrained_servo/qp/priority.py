@@ -21,8 +21,9 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from ..exceptions import UnsafeQPDataError
 from .problem import QPProblem
-from .tasks import TaskRows
+from .tasks import TaskGram, TaskRows, task_gram
 
 FloatArray = NDArray[np.float64]
 
@@ -36,29 +37,41 @@ def null_space_basis(H: FloatArray, tol: float = NULL_SPACE_TOL) -> FloatArray:
     return V[:, w <= tol * max(float(w[-1]), 0.0)]
 
 
+#: The tasks act in the null space when tr(Z^T T Z) exceeds this times tr(T); below it the
+#: second stage's cost is rounding noise, which its damping would amplify into a z.
+NULL_SPACE_ACTION_TOL = 1e-8
+
+
 class SecondaryStage(NamedTuple):
     """The second-stage QP over z and its null-space basis."""
 
     problem: QPProblem
     Z: FloatArray
     """(n, k) null-space basis: qdot = qdot_1 + Z z."""
+    acts: bool = True
+    """Whether the tasks act in the null space at all (:data:`NULL_SPACE_ACTION_TOL`); if
+    not, z = 0 and the stage needs no solve."""
 
 
 def secondary_stage(
     Z: FloatArray,
     x1: FloatArray,
-    task_rows: Sequence[tuple[float, TaskRows]],
+    tasks: TaskGram | Sequence[tuple[float, TaskRows]],
     stage1: QPProblem,
     damping: float,
 ) -> SecondaryStage:
-    """Build the second stage around the first stage's solution x1 (n,)."""
+    r"""Build the second stage around the first stage's solution x1 (n,).
+
+    ``tasks``: their Gram form (T, t), or (weight, rows) pairs: the cost over z is
+    :math:`\tfrac12 z^\top Z^\top T Z z + z^\top Z^\top (T x_1 - t)`.
+    """
     k = Z.shape[1]
-    P = np.zeros((k, k))
-    q = np.zeros(k)
-    for w, (A, b) in task_rows:
-        AZ = A @ Z
-        P += w * (AZ.T @ AZ)
-        q += w * (AZ.T @ (A @ x1 - b))
+    gram = tasks if isinstance(tasks, TaskGram) else task_gram(tuple(tasks), Z.shape[0])
+    TZ = gram.H @ Z
+    P = Z.T @ TZ
+    P = 0.5 * (P + P.T)  # exactly symmetric for the solvers
+    q = TZ.T @ x1 - Z.T @ gram.g
+    acts = float(np.trace(P)) > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H))
     P.flat[:: k + 1] += damping * max(float(np.trace(P)) / k, 1.0) + 1e-12
     G_parts, h_parts = [Z, -Z], [stage1.ub - x1, x1 - stage1.lb]
     if stage1.G is not None and stage1.G.shape[0]:
@@ -66,7 +79,44 @@ def secondary_stage(
         h_parts.append(stage1.h - stage1.G @ x1)
     G = np.vstack(G_parts)
     h = np.maximum(np.concatenate(h_parts), 0.0)  # x1 is feasible up to solver tolerance
-    return SecondaryStage(QPProblem(P, q, G, h), Z)
+    return SecondaryStage(QPProblem(P, q, G, h), Z, acts)
+
+
+def line_stage(
+    z_dir: FloatArray,
+    x1: FloatArray,
+    tasks: TaskGram | Sequence[tuple[float, TaskRows]],
+    stage1: QPProblem,
+    damping: float,
+) -> float:
+    r"""The second stage when the null space is one direction ``z_dir`` (n,), solved exactly.
+
+    The same QP as :func:`secondary_stage` builds, over a scalar z: the minimiser
+    :math:`-c / p` of :math:`\tfrac12 p z^2 + c z` clipped to the interval its rows allow
+    (it holds 0, since x1 is feasible; a stage pinned at its bounds gives [0, 0]).
+    Returns 0 when the tasks do not act along ``z_dir`` (:data:`NULL_SPACE_ACTION_TOL`).
+
+    Raises:
+        UnsafeQPDataError: the stage's data is not finite.
+    """
+    gram = tasks if isinstance(tasks, TaskGram) else task_gram(tuple(tasks), x1.size)
+    Tz = gram.H @ z_dir
+    p = float(z_dir @ Tz)
+    if not p > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H)):
+        return 0.0
+    c = float(Tz @ x1 - z_dir @ gram.g)
+    p += damping * max(p, 1.0) + 1e-12
+    rows, rhs = [z_dir, -z_dir], [stage1.ub - x1, x1 - stage1.lb]
+    if stage1.G is not None and stage1.G.shape[0]:
+        rows.append(stage1.G @ z_dir)
+        rhs.append(stage1.h - stage1.G @ x1)
+    a, b = np.concatenate(rows), np.maximum(np.concatenate(rhs), 0.0)
+    if not (np.isfinite(p) and np.isfinite(c) and np.isfinite(a.sum() + b.sum())):
+        raise UnsafeQPDataError("stage-2 QP data rejected: not finite")
+    up, down = a > 0.0, a < 0.0
+    hi = float(np.min(b[up] / a[up], initial=np.inf))
+    lo = float(np.max(b[down] / a[down], initial=-np.inf))
+    return min(max(-c / p, lo), hi)
 
 
 #: Stage-2 rows with less slack than this [rad/s] are active at z = 0.

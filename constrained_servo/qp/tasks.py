@@ -33,6 +33,25 @@ class TaskRows(NamedTuple):
     """(r,) desired task velocity."""
 
 
+class TaskGram(NamedTuple):
+    r"""The weighted Gram form of a set of tasks: :math:`\sum_k \tfrac{w_k}{2}
+    \|A_k \dot q - b_k\|^2 = \tfrac12 \dot q^\top H \dot q - g^\top \dot q + c`."""
+
+    H: FloatArray
+    """(n, n) sum of w A^T A."""
+    g: FloatArray
+    """(n,) sum of w A^T b."""
+
+
+def task_gram(rows: tuple[tuple[float, TaskRows], ...], n: int) -> TaskGram:
+    """The Gram form of (weight, rows) pairs over n joints."""
+    H, g = np.zeros((n, n)), np.zeros(n)
+    for w, (A, b) in rows:
+        H += w * (A.T @ A)
+        g += w * (A.T @ b)
+    return TaskGram(H, g)
+
+
 @dataclass
 class TaskContext:
     """What a task may read in one cycle (filled by the builder, arrays not to be modified)."""

@@ -1,0 +1,520 @@
+r"""The QP law's step generated as C around daqp: cost, bounds, rows and tasks in one call.
+
+The numpy QP law (:mod:`constrained_servo.qp`) is the reference; one C call
+(:func:`build_qp_cost`) builds *its* cycle from q, s and s*: the kinematics, the
+normalised primary cost with its self-motion damping, the joint bounds of one period, the
+visibility rows :math:`\pm J_q \Delta t` (per point, in the C loop of
+:mod:`constrained_servo.compiled`) and the secondary tasks
+(:mod:`constrained_servo.compiled_tasks`). Lost points weigh zero, as in numpy.
+
+- **Weighted priority** (or no secondary task), :class:`CompiledQPStep`: the tasks are in
+  the cost; daqp's own workspace solves it (bounds as simple bounds, visibility rows as
+  general ones, warm-started by the last active set) straight from the C buffers; a
+  second C call checks the solution (finite, feasible to tolerance), clips it into its
+  bounds and forms the screw.
+- **Strict priority** with secondary tasks, :class:`CompiledStrictQPStep`: the C call
+  also returns the undamped primary Hessian and the tasks' Gram form; the two stages,
+  the time budget and the fallback chain are the numpy law's own
+  (:meth:`~constrained_servo.qp.QPLaw.solve_cycle`), on the compiled data.
+
+A solve the numpy law would fall back from raises :class:`CompiledSolveFailed`: the
+controller redoes the cycle in numpy, whose fallback chain decides the command.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any, NamedTuple
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+
+from .codegen import cholesky_solve
+from .compiled import (
+    RIG_SIZE,
+    _NONE,
+    _REDUCED,
+    Reference,
+    _clock,
+    _copyto,
+    _Entry,
+    _finite,
+    _gain,
+    _gain_parameters,
+    _kinematics,
+    _per_point,
+    _Reader,
+    _row_major,
+    _status,
+    _Step,
+    rig_parameters,
+)
+from .compiled_tasks import parameter_size, task_gram, task_kinds, task_parameters, TaskInputs
+from .control_output import ControlOutput, ControlStatus
+from .exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
+from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
+from .laws import Law
+
+FloatArray = np.ndarray
+#: Size of the visibility block of the parameters: upper bounds (4), lower bound, recovery, dt.
+VISIBILITY_SIZE = 7
+
+
+class QPConfig(NamedTuple):
+    """What a compiled QP library is generated for (its numbers are parameters)."""
+
+    tasks: tuple[str, ...] = ()
+    """Kinds of the secondary tasks, in order (:data:`compiled_tasks.COMPILED_TASKS`)."""
+    strict: bool = False
+    """Strict priority: the tasks are kept apart for the second stage."""
+    visibility: bool = False
+    """Visibility rows."""
+
+    @property
+    def rows(self) -> bool:
+        """Whether the per-point loop forms the joint-space image rows."""
+        return self.visibility or "image-centre" in self.tasks
+
+    def tag(self) -> str:
+        """A short name for the library (empty for the primary task alone)."""
+        if self == QPConfig():
+            return ""
+        text = f"{'+'.join(self.tasks)}|{self.strict}|{self.visibility}"
+        return "_" + hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+def qp_config(qp: Any) -> QPConfig | None:
+    """The config of a numpy :class:`~constrained_servo.qp.QPLaw`, or None when some part
+    of it has no compiled form (a task of another class)."""
+    kinds = task_kinds(qp.tasks)
+    if kinds is None:
+        return None
+    return QPConfig(kinds, bool(qp.strict), qp.builder.visibility is not None)
+
+
+class QPLayout(NamedTuple):
+    """Offsets of the QP step's buffer: x (inputs), p (parameters), out, post, w."""
+
+    m: int
+    nq: int
+    n: int
+    config: QPConfig = QPConfig()
+
+    @property
+    def n_x(self) -> int:
+        """q (nq), s (4m), s* (4m), visible (m), the solver's solution (n)."""
+        return self.nq + 9 * self.m + self.n
+
+    @property
+    def n_tasks(self) -> int:
+        """Size of the tasks' parameter block."""
+        return sum(parameter_size(k, self.n) for k in self.config.tasks)
+
+    @property
+    def n_p(self) -> int:
+        """Rig (66), points (3m), gain (3), dampings (2), dt, recovery, q box (2n), vmax (n),
+        visibility block, tasks."""
+        vis = VISIBILITY_SIZE if self.config.rows else 0
+        return RIG_SIZE + 3 * self.m + 7 + 3 * self.n + vis + self.n_tasks
+
+    @property
+    def vmax(self) -> int:
+        """Offset of vmax in the parameters."""
+        return RIG_SIZE + 3 * self.m + 7 + 2 * self.n
+
+    def segments(self) -> list[tuple[str, int]]:
+        """The cost call's output, in order."""
+        n, m = self.n, self.m
+        seg = [("H", n * n), ("f", n), ("lb", n), ("ub", n), ("e", 4 * m), ("relaxed", n),
+               ("n_relaxed", 1), ("status", 1), ("sigma", 1), ("lost", 1), ("Jt", 6 * n)]
+        if self.config.visibility:
+            seg += [("G", 8 * m * n), ("h", 8 * m), ("n_vis_relaxed", 1)]
+        if self.config.strict:
+            seg += [("H1", n * n), ("T", n * n), ("t", n)]
+        return seg
+
+    def offsets(self) -> dict[str, tuple[int, int]]:
+        """(start, size) of each output segment, relative to the output."""
+        out, k = {}, 0
+        for name, size in self.segments():
+            out[name] = (k, size)
+            k += size
+        return out
+
+    @property
+    def n_out(self) -> int:
+        """Size of the cost call's output."""
+        return sum(size for _, size in self.segments())
+
+    @property
+    def n_post(self) -> int:
+        """qdot (n), screw (6), active flags (n), count, status, violation."""
+        return 2 * self.n + 9
+
+
+def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
+    """Normal matrix, kinematics, sums and parameters -> the QP data (see :class:`QPLayout`)."""
+    n, nq, cfg = layout.n, layout.nq, layout.config
+    normal, flags = ca.SX.sym("normal", 79), ca.SX.sym("flags", 5)
+    q, Jt, R = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n), ca.SX.sym("R", 3, 3)
+    par = ca.SX.sym("par", 7 + 3 * n)
+    tpar = ca.SX.sym("tasks", layout.n_tasks)
+    jq_sum, s_sum, row_bad = ca.SX.sym("jq_sum", 4 * n), ca.SX.sym("s_sum", 4), ca.SX.sym("bad")
+    rd = _Reader(par)
+    g_inf, span, slope, damping, smd, dt, recovery = (rd.take(1) for _ in range(7))
+    q_lo, q_hi, vmax = (rd.take(n) for _ in range(3))
+    A0 = ca.reshape(normal[:36], 6, 6)
+    b, ee = normal[36:42], normal[42]
+    gain = _gain(ee, g_inf, span, slope)
+    JJ = Jt @ Jt.T
+    sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
+    sigma = ca.if_else(sigma > 0, sigma, 1.0)
+    eye6 = ca.SX.eye(6)
+    inv_jj = ca.horzcat(*[cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
+                          for k in range(6)])
+    A = A0 / sigma - smd * inv_jj
+    H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
+    f = (Jt.T @ b) * (gain / sigma)
+    extra: list[ca.SX] = []
+    if cfg.tasks:
+        inputs = TaskInputs(q, R, Jt, _row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m,
+                            1.0 / sigma)
+        T, t = task_gram(cfg.tasks, tpar, inputs)
+        if cfg.strict:
+            extra = [ca.vec(Jt.T @ (A0 / sigma) @ Jt), ca.vec(T), t]
+        else:
+            H, f = H + T, f - t
+    lo, hi = (q_lo - q) / dt, (q_hi - q) / dt
+    out_lo, out_hi = lo > 0, hi < 0
+    lo = ca.if_else(out_lo, lo * recovery, lo)
+    hi = ca.if_else(out_hi, hi * recovery, hi)
+    relaxed = ca.logic_or(out_lo, out_hi)
+    lo = ca.fmax(ca.fmin(lo, vmax), -vmax)
+    hi = ca.fmax(ca.fmin(hi, vmax), -vmax)
+    # With lost points, the visible ones must constrain the 6 DOF (Hadamard ratio of J^T J).
+    rank_ratio = cholesky_solve(ca.reshape(normal[43:79], 6, 6), ca.SX.zeros(6))[1]
+    data_ok = ca.logic_and(_finite(H), _finite(f))
+    for x in extra:
+        data_ok = ca.logic_and(data_ok, _finite(x))
+    status = _status([
+        flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
+        ca.logic_and(flags[4] > 0, ca.logic_not(rank_ratio > SINGULAR_RATIO)),
+        ca.logic_not(ca.logic_and(data_ok, row_bad == 0)),
+    ])
+    out = ca.vertcat(ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, flags[4],
+                     ca.vec(Jt), *extra)
+    return ca.Function(f"cs_qptail_{objective.value}", [normal, flags, q, Jt, R, par, tpar,
+                                                         jq_sum, s_sum, row_bad], [out])
+
+
+def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
+                  config: QPConfig = QPConfig()) -> ca.Function:
+    """The QP step's data ``(x, p) -> out`` (see :class:`QPLayout`) as one CasADi function."""
+    layout = QPLayout(m, int(model.nq), int(model.nv), config)
+    n = layout.n
+    x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
+    xr, pr = _Reader(x), _Reader(p)
+    q = xr.take(layout.nq)
+    rig = pr.take(RIG_SIZE)
+    points = pr.take(3 * m)
+    par = pr.take(7 + 3 * n)
+    vpar = pr.take(VISIBILITY_SIZE) if config.rows else None
+    tpar = pr.take(layout.n_tasks)
+    R, o, Jt = _kinematics(model, frame)(q)
+    sums = _per_point(objective, m, R, o, xr, points, rig, stacked=True,
+                      Jt=Jt if config.rows else None, vpar=vpar)
+    if config.rows:
+        jq_sum, s_sum, row_bad = sums.jq_sum, sums.s_sum, sums.row_flags[1]
+    else:
+        jq_sum, s_sum, row_bad = ca.MX.zeros(4 * n), ca.MX.zeros(4), ca.MX(0.0)
+    tail = _qp_tail(objective, layout)(sums.normal, sums.flags, q, Jt, R, par, tpar, jq_sum,
+                                       s_sum, row_bad)
+    k = n * n + 3 * n
+    head = n + 4 + 6 * n  # relaxed .. Jt
+    parts = [tail[:k], sums.e, tail[k : k + head]]
+    if config.visibility:
+        parts += [sums.G, sums.h, sums.row_flags[0]]
+    parts.append(tail[k + head :])
+    return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [ca.vertcat(*parts)])
+
+
+def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int = 0) -> ca.Function:
+    """The solution check: clip into the bounds, violation (bounds, and ``rows`` general rows
+    G x <= h), active position bounds, screw."""
+    core_x, lo, hi = ca.SX.sym("x", n), ca.SX.sym("lb", n), ca.SX.sym("ub", n)
+    Jt, vmax, row_viol = ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n), ca.SX.sym("row_viol")
+    xc = ca.fmin(ca.fmax(core_x, lo), hi)
+    viol = ca.fmax(ca.mmax(ca.fabs(xc - core_x)), row_viol)
+    active = ca.logic_or(
+        ca.logic_and(xc >= hi - active_tol, hi < vmax),
+        ca.logic_and(xc <= lo + active_tol, lo > -vmax),
+    )
+    status = _status([ca.logic_not(_finite(core_x)), viol > feasibility_tol])
+    ok = status == 0
+    out = ca.vertcat(
+        ca.if_else(ok, xc, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xc, ca.SX.zeros(6)),
+        active, ca.sum1(active), status, viol,
+    )
+    core = ca.Function("cs_qppost_core", [core_x, lo, hi, Jt, vmax, row_viol], [out])
+    if not rows:
+        return ca.Function("cs_qppost", [core_x, lo, hi, Jt, vmax],
+                           [core(core_x, lo, hi, Jt, vmax, 0.0)])
+    # the rows' product in MX: a loop in C, whatever the number of rows
+    x, l, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
+    J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
+    G, h = ca.MX.sym("G", n * rows), ca.MX.sym("h", rows)
+    xc_mx = ca.fmin(ca.fmax(x, l), u)
+    row_viol_mx = ca.mmax(ca.reshape(G, n, rows).T @ xc_mx - h)
+    return ca.Function("cs_qppost", [x, l, u, J, v, G, h], [core(x, l, u, J, v, row_viol_mx)])
+
+
+class _QPBase(_Step):
+    """The compiled QP's C calls, buffers and daqp workspace, shared by both priorities.
+
+    Args:
+        qp: The numpy :class:`~constrained_servo.qp.QPLaw` of the controller (its options,
+            limits, tasks, visibility limit and gain), which the compiled step reproduces.
+        model: The Pinocchio model (its kinematics are generated from it).
+        frame: The tool frame.
+        rig: The stereo rig.
+        points_tool: (m, 3) control points [m].
+        gain: Task gain [1/s] (with ``schedule``, its value at infinity).
+        schedule: An :class:`AdaptiveGain`, or None.
+        reference: A callable (q, s, s_goal, visible) running the numpy step, called only
+            to raise the numpy path's exception when the compiled step reports a failure.
+    """
+
+    kind = "qp"
+
+    def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
+                 gain: float, schedule: object | None = None,
+                 reference: Reference | None = None) -> None:
+        from .qp.backends.base import INFINITY
+        from .qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
+        from .qp.law import ACTIVE_TOL, FEASIBILITY_TOL
+
+        config = qp_config(qp)
+        if config is None:
+            raise SolverError("a secondary task of this QP has no compiled form")
+        objective = Law.CONSTRAINED if qp.builder.constrained else Law.STEREO
+        self.qp, self.options = qp, qp.options
+        m, n = int(points_tool.shape[0]), int(model.nv)
+        layout = QPLayout(m, int(model.nq), n, config)
+        self.config = config
+        n_rows = 8 * m if config.visibility else 0
+        off = layout.offsets()
+
+        def build():
+            f = build_qp_cost(objective, model, frame, m, config)
+            g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
+            n_x, n_p = layout.n_x, layout.n_p
+            o = n_x + n_p
+            post = o + layout.n_out
+            args = [n_x - n, o + off["lb"][0], o + off["ub"][0], o + off["Jt"][0],
+                    n_x + layout.vmax]
+            if n_rows:
+                args += [o + off["G"][0], o + off["h"][0]]
+            entries = [_Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
+                       _Entry("cs_post", g, tuple(args), post, post + 2 * n + 7)]
+            return entries, post + layout.n_post, {}
+
+        self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"), reference,
+                    config.tag())
+        lim = qp.limits
+        par = [rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
+               _gain_parameters(gain, schedule),
+               [self.options.damping, qp.builder.self_motion_damping, lim.dt, lim.recovery],
+               lim._q_box[0], lim._q_box[1], lim.vmax]
+        if config.rows:
+            vis = qp.builder.visibility
+            high = vis.high[:4] if vis is not None else np.zeros(4)
+            par.append([*high, vis.margin if vis is not None else 0.0,
+                        vis.recovery if vis is not None else 1.0, lim.dt])
+        par.append([v for t in qp.tasks for v in task_parameters(t)])
+        self._p[:] = np.concatenate([np.asarray(a, float).reshape(-1) for a in par])
+        out = self._out
+
+        def seg(name: str) -> FloatArray:
+            start, size = off[name]
+            return out[start : start + size]
+
+        self._seg = seg
+        self._H, self._f = seg("H").reshape(n, n), seg("f")  # H^T, the same symmetric matrix
+        self._lb, self._ub, self._e = seg("lb"), seg("ub"), seg("e")
+        self._relaxed, self._n_relaxed = seg("relaxed"), seg("n_relaxed")
+        self.sigma, self._lost = seg("sigma"), seg("lost")
+        self._Jt = seg("Jt").reshape(n, 6).T  # column-major in the buffer
+        self._G = seg("G").reshape(n_rows, n) if n_rows else np.zeros((0, n))
+        self._h = seg("h") if n_rows else np.zeros(0)
+        self._n_vis = seg("n_vis_relaxed") if n_rows else np.zeros(1)
+        self._cost, self._post = self.library.functions
+        self.strict_flag = np.zeros(1)
+        """1 when the command needs the controller's exact limit pass: only a zero limit margin
+        or a start outside the limits can put q + qdot dt within an ulp of a bound."""
+        self._margin_zero = not self.options.limit_margin > 0
+        # the solution check's output and daqp's workspace (set up at the first solve)
+        self._sol = self.library.mem[layout.n_x - n : layout.n_x]
+        post = self.library.mem[layout.n_x + layout.n_p + layout.n_out :][: layout.n_post]
+        self._qdot, self._screw = post[:n], post[n : n + 6]
+        self._active, self._n_active = post[n + 6 : 2 * n + 6], post[2 * n + 6 : 2 * n + 7]
+        self._viol = post[2 * n + 8 : 2 * n + 9]
+        self._daqp = _daqp()
+        self._settings = {**DEFAULT_SETTINGS, **qp.backend.settings}
+        self._model: object = None
+        self._flag = 0
+        self._sense = np.zeros(n + n_rows, dtype=np.int32)
+        if n_rows:  # simple bounds first, then the rows' upper sides (their lower sides open)
+            self._bu, self._bl = np.empty(n + n_rows), np.full(n + n_rows, -INFINITY)
+        else:
+            self._bu, self._bl = self._ub, self._lb
+
+    def _built(self, q: object, s: object, s_goal: object, visible: object) -> ControlOutput | None:
+        """Load the inputs and run the cost call; the stop or the raise of a failed check."""
+        self._load(q, s, s_goal, visible)
+        status = self._cost(self._ptr)
+        if status:
+            if status == 6:
+                return self._stopped(self._e.copy(),
+                                     "the visible points constrain fewer than 6 DOF of the tool")
+            if status == 7:  # QP data not finite: the numpy law's zero fallback decides
+                raise CompiledSolveFailed("the compiled QP data is not finite")
+            self._raise(status, q, s, s_goal, visible)
+        self.strict_flag[0] = 1.0 if (self._margin_zero or self._n_relaxed[0]) else 0.0
+        if self._n_relaxed[0] or self._n_vis[0] or self.qp.warned_relaxed:
+            joints = tuple(np.flatnonzero(self._relaxed).tolist()) if self._n_relaxed[0] else ()
+            self.qp.warn_relaxed(joints, bool(self._n_vis[0]))
+        return None
+
+    def _solve(self) -> int:
+        """Stage 1 with daqp's workspace, then the C check; 0 when the solution is usable."""
+        k = self._G.shape[0]
+        if k:
+            n = self.layout.n
+            _copyto(self._bu[:n], self._ub)
+            _copyto(self._bu[n:], self._h)
+            _copyto(self._bl[:n], self._lb)
+        if self._model is None:
+            self._model = model = self._daqp.Model()
+            model.setup(self._H, self._f, self._G, self._bu, self._bl, self._sense)
+            settings = model.settings
+            settings.update(self._settings)
+            model.settings = settings
+        elif k:
+            self._model.update(H=self._H, f=self._f, A=self._G, bupper=self._bu, blower=self._bl)
+        else:
+            self._model.update(H=self._H, f=self._f, bupper=self._bu, blower=self._bl)
+        x, _, flag, _ = self._model.solve()
+        self._flag = flag
+        if flag != 1 and flag != 2:
+            self._model = None  # as the daqp backend: set up again after a failure
+            return 10
+        _copyto(self._sol, x)
+        status = self._post(self._ptr)
+        if status:
+            self._model = None
+        return status
+
+    def _error(self, status: int) -> SolverError:
+        """The error the numpy law's daqp backend and solution check give for this failure."""
+        from .qp.backends.daqp_backend import EXIT_FLAGS
+
+        if status == 1:
+            return SolverError("QP backend 'daqp' returned a non-finite solution")
+        if status == 2:
+            return SolverError(
+                f"QP backend 'daqp' returned a point violating its constraints by {self._viol[0]:.3g}"
+            )
+        flag = self._flag
+        kind = InfeasibleProblemError if flag == -1 else SolverError
+        return kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
+
+    def _output(self, qdot: FloatArray, screw: FloatArray, active: Any, info: dict) -> ControlOutput:
+        status = ControlStatus.OK if info["status"] == "ok" else ControlStatus(info["status"])
+        if self._lost[0]:
+            info["dropped"] = self._dropped()
+            if status is ControlStatus.OK:
+                status = _REDUCED
+        return ControlOutput(qdot, screw, self._e.copy(), active, info, status)
+
+
+class CompiledQPStep(_QPBase):
+    """The QP step, weighted priority (or no secondary task): one C call builds the cycle,
+    daqp's own workspace solves it (warm-started), a second C call checks and clips the
+    solution and forms the screw. Arguments: as :class:`_QPBase`."""
+
+    def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
+                 gain: float, schedule: object | None = None,
+                 reference: Reference | None = None) -> None:
+        from .qp.options import TIME_BUDGET_FRACTION
+
+        super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
+        self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)
+
+    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
+        """One cycle: the QP's data (C), daqp, check and clip (C)."""
+        stop = self._built(q, s, s_goal, visible)
+        if stop is not None:
+            return stop
+        t0 = _clock()
+        status = self._solve()
+        if status:
+            err = self._error(status)
+            if self.options.on_failure == "raise":
+                raise err
+            raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
+        elapsed = _clock() - t0
+        active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
+        info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": False,
+                "status": "ok", "fallback_cause": "", "over_budget": elapsed > self.time_budget}
+        self.qp.previous_qdot = self._qdot.copy()
+        return self._output(self._qdot.copy(), self._screw.copy(), active, info)
+
+
+class CompiledStrictQPStep(_QPBase):
+    """The QP step, strict priority with secondary tasks: the C call builds both stages' data
+    (primary cost, bounds, visibility rows, undamped primary Hessian, the tasks' Gram form)
+    and stage 1 is solved as in :class:`CompiledQPStep`; the numpy law's
+    :meth:`~constrained_servo.qp.QPLaw.solve_cycle` runs the second stage, the time budget
+    and the fallback chain on the compiled data. Arguments: as :class:`_QPBase`."""
+
+    def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
+                 gain: float, schedule: object | None = None,
+                 reference: Reference | None = None) -> None:
+        from .qp.builder import CycleQP
+        from .qp.limits import JointBounds
+        from .qp.problem import QPProblem
+        from .qp.tasks import TaskGram
+
+        super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
+        n, seg = self.layout.n, self._seg
+        G = self._G if self._G.shape[0] else None
+        problem = QPProblem(self._H, self._f, G, self._h if G is not None else None,
+                            lb=self._lb, ub=self._ub)
+        gram = TaskGram(seg("T").reshape(n, n), seg("t"))
+        self._cycle = CycleQP(problem, JointBounds(self._lb, self._ub, _NONE),
+                              seg("H1").reshape(n, n), 1.0, (), _NONE, self._q, gram)
+
+    def _stage1(self, cyc: object) -> FloatArray:
+        status = self._solve()
+        if status:
+            raise self._error(status)
+        return self._qdot.copy()
+
+    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
+        """One cycle: both stages' data (C), stage 1 (daqp, C check), the numpy law's stage 2."""
+        stop = self._built(q, s, s_goal, visible)
+        if stop is not None:
+            return stop
+        cyc = self._cycle
+        if self._n_relaxed[0]:  # only for the notice, which _built gave already
+            cyc = cyc._replace(bounds=cyc.bounds._replace(relaxed=np.flatnonzero(self._relaxed)))
+        res = self.qp.solve_cycle(cyc, _redo_in_numpy, self._stage1)
+        qdot = res.qdot
+        return self._output(qdot, self._Jt @ qdot, res.at_limit, res.info)
+
+
+def _redo_in_numpy() -> FloatArray:
+    """The compiled cycle's stand-in for the closed-form fallback: the numpy law redoes the
+    whole cycle (its fallback has the image Jacobian the compiled step never forms)."""
+    raise CompiledSolveFailed("stage 1 of the compiled QP failed")
