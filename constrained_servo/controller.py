@@ -164,6 +164,7 @@ class StereoServoController:
         self._numpy_step: LawStep = getattr(self, "_numpy_step", self._law_step)
         # A compiled law checks the raw inputs itself and needs no Pinocchio update.
         self._raw_step = self._law_step.step if getattr(self._law_step, "checks_inputs", False) else None
+        self.reset()
 
     @property
     def kin(self) -> KinematicState:
@@ -172,7 +173,6 @@ class StereoServoController:
             self._kin_stale = False
             self._kin.update(self._law_step.fn.last_q.copy())  # type: ignore[attr-defined]
         return self._kin
-        self.reset()
 
     def reset(self) -> None:
         """Start a new episode: at rest, no gate history, warnings given again."""

@@ -156,3 +156,19 @@ def test_too_few_points_is_a_clear_error(panda, law):
     s = panda.rig.features(kin.points_world(two.points_tool))
     with pytest.raises(SingularTaskError, match="fewer than 6 DOF"):
         c.compute(panda.q_start, s, s + 1.0)
+
+
+@pytest.mark.parametrize("law", ["constrained", "qp"])
+def test_a_new_controller_starts_at_rest_under_an_acceleration_limit(panda, law):
+    """No reset() needed: the first command of a new controller is within a_max dt of zero."""
+    from conftest import goal_features
+
+    from constrained_servo import KinematicState, make_controller
+
+    c = make_controller(panda, law, gain=5.0, acceleration_limit=2.0)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    out = c.compute(panda.q_start, panda.rig.features(kin.points_world(panda.points_tool)),
+                    goal_features(panda))
+    assert np.abs(out.qdot).max() > 0.0
+    assert np.all(np.abs(out.qdot) <= 2.0 * c.dt * (1 + 1e-12))
