@@ -10,8 +10,8 @@ CasADi graph and compiles it once:
   matrix :math:`[J \mid e]^\top W [J \mid e]` (see :mod:`constrained_servo.fast_laws`);
   a lost point (``visible[i]`` false or a NaN in its features) weighs zero;
 - the law (eq. 2/4/9, Cholesky with the Hadamard-ratio rank test), the damped joint
-  mapping with the posture term, the joint-limit clipping; or, for the QP law, the
-  normalised cost and the joint bounds of one period;
+  mapping with the posture term, the joint-limit clipping (the QP law's step, built on
+  the same per-point loop, is in :mod:`constrained_servo.compiled_qp`);
 - every input check the numpy path makes, as a status code (:data:`STATUS`); Python maps a
   non-zero status to the project exception the numpy path raises, with its message.
 

@@ -66,8 +66,8 @@ class StereoServoController:
             missing C compiler gives one warning here), 'numpy' (the readable reference) or
             'compiled' (the whole step from q, kinematics included, generated as C by CasADi
             and compiled once, see :mod:`constrained_servo.compiled`; needs a C compiler and
-            the 'current' Jacobian; for law 'qp' backend 'daqp' without secondary tasks or
-            visibility rows). The compiled step runs its own kinematics in C; ``self.kin``
+            the 'current' Jacobian; for law 'qp' backend 'daqp' and the built-in secondary
+            tasks, visibility rows included). The compiled step runs its own kinematics in C; ``self.kin``
             is brought to the last q only when read.
         gate: A :class:`~constrained_servo.gating.MeasurementGate` flagging implausible
             features (outside the image, epipolar outliers, unexplained jumps) before the

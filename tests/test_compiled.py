@@ -154,19 +154,14 @@ QP_TASK_CASES = [
 def test_compiled_qp_with_tasks_and_visibility_equals_numpy(setup, priority, secondary, margin):
     qp = {"secondary": list(secondary), "priority": priority, "visibility_margin": margin}
     a, b = _pair(setup, "qp", qp, gain=AdaptiveGain(4.0, 1.0, 2.0))
-    kin = KinematicState(setup.model, setup.tool_frame)
-    sg = goal_features(setup)
-    rng = np.random.default_rng(11)
-    q = setup.q_start.copy()
     m = len(setup.points_tool)
-    for k in range(25):
-        kin.update(q)
-        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.5, sg.size)
+
+    def damage(k, s):
         if k % 4 == 3:
             s[4 * (k % m) + 1] = np.nan  # one point lost
-        x, y = a.compute(q, s, sg), b.compute(q, s, sg)
-        _assert_same(x, y)
-        q = q + x.qdot * a.dt
+        return None
+
+    assert len(list(_run_both(setup, a, b, 25, 11, damage))) == 25
 
 
 @pytest.mark.parametrize("priority", ["weighted", "strict"])
@@ -241,28 +236,40 @@ def _assert_same(x, y):
         assert y.info is None
 
 
+def _run_both(setup, a, b, steps, seed, damage):
+    """A noisy run driven by ``a``: at each cycle ``damage(k, s)`` may lose points in s (and
+    return a visibility mask); a and b must command the same. Yields (k, a's output)."""
+    kin = KinematicState(setup.model, setup.tool_frame)
+    sg = goal_features(setup)
+    rng = np.random.default_rng(seed)
+    q = setup.q_start.copy()
+    for k in range(steps):
+        kin.update(q)
+        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.5, sg.size)
+        visible = damage(k, s)
+        x, y = a.compute(q, s, sg, visible), b.compute(q, s, sg, visible)
+        _assert_same(x, y)
+        yield k, x
+        q = q + x.qdot * a.dt
+
+
 @pytest.mark.parametrize(("law", "qp"), CASES)
 def test_numpy_and_compiled_agree_along_a_run_with_lost_points(setup, law, qp):
     gain = AdaptiveGain(4.0, 1.0, 2.0) if law == "stereo" else 1.5
     a, b = _pair(setup, law, qp, gain=gain, posture_gain=0.0 if law == "qp" else 0.7)
-    kin = KinematicState(setup.model, setup.tool_frame)
-    sg = goal_features(setup)
-    rng = np.random.default_rng(21)
-    q = setup.q_start.copy()
     m = len(setup.points_tool)
-    for k in range(30):
-        kin.update(q)
-        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.5, sg.size)
-        visible = None
+
+    def damage(k, s):
         if k % 3 == 1:
             s[4 * (k % m) + 2] = np.nan  # one point lost in the right image
         if k % 3 == 2:
             visible = np.ones(m, bool)
             visible[(k + 1) % m] = False
-        x, y = a.compute(q, s, sg, visible), b.compute(q, s, sg, visible)
-        _assert_same(x, y)
+            return visible
+        return None
+
+    for k, x in _run_both(setup, a, b, 30, 21, damage):
         assert (x.status == "reduced") == (k % 3 != 0)
-        q = q + x.qdot * a.dt
 
 
 @pytest.mark.parametrize(("law", "qp"), CASES)
