@@ -116,7 +116,8 @@ class QPLayout(NamedTuple):
         """Rig (66), points (3m), gain (3), dampings (2), dt, recovery, q box (2n), vmax (n),
         visibility block, tasks."""
         vis = VISIBILITY_SIZE if self.config.rows else 0
-        return RIG_SIZE + 3 * self.m + 7 + 3 * self.n + vis + self.n_tasks
+        stage2 = 1 if self.config.strict else 0  # the second stage's switch, set per cycle
+        return RIG_SIZE + 3 * self.m + 7 + 3 * self.n + vis + self.n_tasks + stage2
 
     @property
     def vmax(self) -> int:
@@ -131,7 +132,7 @@ class QPLayout(NamedTuple):
         if self.config.visibility:
             seg += [("G", 8 * m * n), ("h", 8 * m), ("n_vis_relaxed", 1)]
         if self.config.strict:
-            seg += [("H1", n * n), ("T", n * n), ("t", n)]
+            seg += [("H1", n * n), ("T", n * n), ("t", n), ("z", n), ("cert", 1)]
         return seg
 
     def offsets(self) -> dict[str, tuple[int, int]]:
@@ -149,8 +150,9 @@ class QPLayout(NamedTuple):
 
     @property
     def n_post(self) -> int:
-        """qdot (n), screw (6), active flags (n), count, status, violation."""
-        return 2 * self.n + 9
+        """qdot (n), screw (6), active flags (n), count, status, violation; strict: whether
+        the second stage's data was not finite."""
+        return 2 * self.n + 9 + (1 if self.config.strict else 0)
 
 
 def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
@@ -182,7 +184,9 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
                             1.0 / sigma)
         T, t = task_gram(cfg.tasks, tpar, inputs)
         if cfg.strict:
-            extra = [ca.vec(Jt.T @ (A0 / sigma) @ Jt), ca.vec(T), t]
+            H1 = Jt.T @ (A0 / sigma) @ Jt
+            z, cert = _null_direction(H1, Jt, JJ)
+            extra = [ca.vec(H1), ca.vec(T), t, z, cert]
         else:
             H, f = H + T, f - t
     lo, hi = (q_lo - q) / dt, (q_hi - q) / dt
@@ -206,6 +210,47 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
                      ca.vec(Jt), *extra)
     return ca.Function(f"cs_qptail_{objective.value}", [normal, flags, q, Jt, R, par, tpar,
                                                          jq_sum, s_sum, row_bad], [out])
+
+
+def _positive_definite(A: ca.SX) -> ca.SX:
+    """1 when the symmetric A is positive definite (every Cholesky pivot positive)."""
+    ok = ca.SX(1.0)
+    for j in range(A.shape[0]):
+        ok = ca.logic_and(ok, A[j, j] > 0)
+    return ca.logic_and(ok, cholesky_solve(A, ca.SX.zeros(A.shape[0]))[1] > 0)
+
+
+def _null_direction(H1: ca.SX, Jt: ca.SX, JJ: ca.SX) -> tuple[ca.SX, ca.SX]:
+    r"""The null space of the primary Hessian for the second stage, when it is simple.
+
+    For n = 7 the unit vector z spanning the null space of :math:`J_{tool}` (the largest
+    column of :math:`I - J_{tool}^\top (J_{tool} J_{tool}^\top)^{-1} J_{tool}`), for n = 6
+    none. ``cert`` is 1 when :func:`~constrained_servo.qp.priority.null_space_basis` of
+    H1 is exactly span{z} (or empty): every other eigenvalue exceeds its tolerance, shown by
+    :math:`H_1 + \mathrm{tr}(H_1) z z^\top - \tau I \succ 0` with
+    :math:`\tau = \mathrm{NULL\_SPACE\_TOL}\, \mathrm{tr}(H_1) \ge` the tolerance. Other
+    arms, and a Hessian that fails the test (near a singularity), leave the second stage to
+    numpy.
+    """
+    from .qp.priority import NULL_SPACE_TOL
+
+    n = H1.shape[0]
+    tr = ca.trace(H1)
+    tau = NULL_SPACE_TOL * tr
+    if n == 6:
+        return ca.SX.zeros(n), _positive_definite(H1 - tau * ca.SX.eye(n))
+    if n != 7:
+        return ca.SX.zeros(n), ca.SX(0.0)
+    inv = ca.horzcat(*[cholesky_solve(JJ, ca.SX.eye(6)[:, k])[0] for k in range(6)])
+    N = ca.SX.eye(n) - Jt.T @ inv @ Jt
+    best, z = N[0, 0], N[:, 0]
+    for k in range(1, n):
+        better = N[k, k] > best
+        z = ca.if_else(better, N[:, k], z)
+        best = ca.if_else(better, N[k, k], best)
+    z = z / ca.sqrt(ca.fmax(best, 1e-300))
+    cert = _positive_definite(H1 + tr * (z @ z.T) - tau * ca.SX.eye(n))
+    return z, ca.logic_and(cert, best > 0)
 
 
 def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
@@ -269,6 +314,78 @@ def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int =
     return ca.Function("cs_qppost", [x, l, u, J, v, G, h], [core(x, l, u, J, v, row_viol_mx)])
 
 
+def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: int = 0) -> ca.Function:
+    r"""The strict QP's solution check and its second stage along one null direction z.
+
+    The stage-1 solution x (daqp's) is checked and clipped as :func:`build_qp_post` does,
+    giving x1; then, when ``cert`` and ``on`` are 1, the second stage of
+    :func:`constrained_servo.qp.priority.line_stage` (its cost from the tasks' Gram form
+    (T, t), its interval from the bounds and the ``rows`` general rows G x <= h), and the
+    final clip into the bounds.
+    """
+    from .qp.priority import NULL_SPACE_ACTION_TOL
+
+    x, l, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
+    J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
+    T, t, z = ca.MX.sym("T", n * n), ca.MX.sym("t", n), ca.MX.sym("z", n)
+    cert, damping, on = ca.MX.sym("cert"), ca.MX.sym("damping"), ca.MX.sym("on")
+    G, h = ca.MX.sym("G", n * rows), ca.MX.sym("h", rows)
+    x1 = ca.fmin(ca.fmax(x, l), u)
+    if rows:  # the rows' products in MX: loops in C, whatever the number of rows
+        Gm = ca.reshape(G, n, rows).T
+        gx1 = Gm @ x1
+        row_viol = ca.mmax(gx1 - h)
+        a, b = Gm @ z, ca.fmax(h - gx1, 0.0)
+        safe = ca.if_else(a == 0, 1.0, a)
+        row_hi = ca.mmin(ca.if_else(a > 0, b / safe, ca.inf))
+        row_lo = ca.mmax(ca.if_else(a < 0, b / safe, -ca.inf))
+        rows_ok = ca.logic_and(ca.mmax(ca.fabs(a)) < ca.inf, ca.mmax(b) < ca.inf)
+    else:
+        row_viol, row_hi, row_lo, rows_ok = ca.MX(-ca.inf), ca.MX(ca.inf), ca.MX(-ca.inf), ca.MX(1)
+
+    sx, slo, shi = ca.SX.sym("x", n), ca.SX.sym("lb", n), ca.SX.sym("ub", n)
+    sJ, svmax, sT, st, sz = (ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n), ca.SX.sym("T", n, n),
+                             ca.SX.sym("t", n), ca.SX.sym("z", n))
+    sc, sd, son = ca.SX.sym("cert"), ca.SX.sym("damping"), ca.SX.sym("on")
+    sviol_rows, shi_rows, slo_rows, sok_rows = (ca.SX.sym(k) for k in ("rv", "rh", "rl", "rok"))
+    sx1 = ca.fmin(ca.fmax(sx, slo), shi)
+    viol = ca.fmax(ca.mmax(ca.fabs(sx1 - sx)), sviol_rows)
+    Tz = sT @ sz
+    p_raw = ca.dot(sz, Tz)
+    acts = p_raw > NULL_SPACE_ACTION_TOL * ca.trace(sT)
+    c = ca.dot(Tz, sx1) - ca.dot(sz, st)
+    p = p_raw + sd * ca.fmax(p_raw, 1.0) + 1e-12
+    b_up, b_lo = ca.fmax(shi - sx1, 0.0), ca.fmax(sx1 - slo, 0.0)
+    safe_z = ca.if_else(sz == 0, 1.0, sz)
+    hi = ca.fmin(ca.mmin(ca.if_else(sz > 0, b_up / safe_z, ca.inf)),
+                 ca.mmin(ca.if_else(sz < 0, -b_lo / safe_z, ca.inf)))
+    lo = ca.fmax(ca.mmax(ca.if_else(sz < 0, b_up / safe_z, -ca.inf)),
+                 ca.mmax(ca.if_else(sz > 0, -b_lo / safe_z, -ca.inf)))
+    hi, lo = ca.fmin(hi, shi_rows), ca.fmax(lo, slo_rows)
+    step = ca.fmin(ca.fmax(-c / p, lo), hi)
+    finite = ca.logic_and(ca.logic_and(_finite(ca.vertcat(p, c)), sok_rows), _finite(sT))
+    use = ca.logic_and(ca.logic_and(sc > 0, son > 0), acts)
+    bad2 = ca.logic_and(ca.logic_and(sc > 0, son > 0), ca.logic_not(finite))
+    step = ca.if_else(ca.logic_and(use, finite), step, 0.0)
+    xf = ca.fmin(ca.fmax(sx1 + sz * step, slo), shi)
+    active = ca.logic_or(
+        ca.logic_and(xf >= shi - active_tol, shi < svmax),
+        ca.logic_and(xf <= slo + active_tol, slo > -svmax),
+    )
+    status = _status([ca.logic_not(_finite(sx)), viol > feasibility_tol])
+    ok = status == 0
+    out = ca.vertcat(
+        ca.if_else(ok, xf, ca.SX.zeros(n)), ca.if_else(ok, sJ @ xf, ca.SX.zeros(6)),
+        active, ca.sum1(active), status, viol, bad2,
+    )
+    core = ca.Function("cs_strictpost_core", [sx, slo, shi, sJ, svmax, sT, st, sz, sc, sd, son,
+                                              sviol_rows, shi_rows, slo_rows, sok_rows], [out])
+    res = core(x, l, u, J, v, ca.reshape(T, n, n), t, z, cert, damping, on, row_viol, row_hi,
+               row_lo, rows_ok)
+    inputs = [x, l, u, J, v, T, t, z, cert, damping, on] + ([G, h] if rows else [])
+    return ca.Function("cs_strictpost", inputs, [res])
+
+
 class _QPBase(_Step):
     """The compiled QP's C calls, buffers and daqp workspace, shared by both priorities.
 
@@ -307,12 +424,18 @@ class _QPBase(_Step):
 
         def build():
             f = build_qp_cost(objective, model, frame, m, config)
-            g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
             n_x, n_p = layout.n_x, layout.n_p
             o = n_x + n_p
             post = o + layout.n_out
             args = [n_x - n, o + off["lb"][0], o + off["ub"][0], o + off["Jt"][0],
                     n_x + layout.vmax]
+            if config.strict:
+                g = build_strict_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
+                damping = n_x + RIG_SIZE + 3 * m + 3
+                args += [o + off[k][0] for k in ("T", "t", "z", "cert")]
+                args += [damping, n_x + n_p - 1]
+            else:
+                g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
             if n_rows:
                 args += [o + off["G"][0], o + off["h"][0]]
             entries = [_Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
@@ -332,6 +455,8 @@ class _QPBase(_Step):
             par.append([*high, vis.margin if vis is not None else 0.0,
                         vis.recovery if vis is not None else 1.0, lim.dt])
         par.append([v for t in qp.tasks for v in task_parameters(t)])
+        if config.strict:
+            par.append([1.0])  # the second stage's switch
         self._p[:] = np.concatenate([np.asarray(a, float).reshape(-1) for a in par])
         out = self._out
 
@@ -410,10 +535,14 @@ class _QPBase(_Step):
             self._model = None  # as the daqp backend: set up again after a failure
             return 10
         _copyto(self._sol, x)
+        self._before_post()
         status = self._post(self._ptr)
         if status:
             self._model = None
         return status
+
+    def _before_post(self) -> None:
+        """Called between daqp and the solution check (the strict step's budget switch)."""
 
     def _error(self, status: int) -> SolverError:
         """The error the numpy law's daqp backend and solution check give for this failure."""
@@ -472,11 +601,17 @@ class CompiledQPStep(_QPBase):
 
 
 class CompiledStrictQPStep(_QPBase):
-    """The QP step, strict priority with secondary tasks: the C call builds both stages' data
-    (primary cost, bounds, visibility rows, undamped primary Hessian, the tasks' Gram form)
-    and stage 1 is solved as in :class:`CompiledQPStep`; the numpy law's
-    :meth:`~constrained_servo.qp.QPLaw.solve_cycle` runs the second stage, the time budget
-    and the fallback chain on the compiled data. Arguments: as :class:`_QPBase`."""
+    """The QP step, strict priority with secondary tasks.
+
+    The C call builds both stages' data (primary cost, bounds, visibility rows, the tasks'
+    Gram form, the undamped primary Hessian and its null direction). When that direction is
+    certain (:func:`_null_direction`: one redundant joint, or none, away from singularities)
+    daqp solves stage 1 and the second C call checks it and solves the second stage exactly
+    (as :func:`~constrained_servo.qp.priority.line_stage`), within the stage's time budget.
+    Otherwise the numpy law's :meth:`~constrained_servo.qp.QPLaw.solve_cycle` runs both
+    stages on the compiled data (stage 1 still with this workspace). Arguments: as
+    :class:`_QPBase`.
+    """
 
     def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
                  gain: float, schedule: object | None = None,
@@ -494,18 +629,54 @@ class CompiledStrictQPStep(_QPBase):
         gram = TaskGram(seg("T").reshape(n, n), seg("t"))
         self._cycle = CycleQP(problem, JointBounds(self._lb, self._ub, _NONE),
                               seg("H1").reshape(n, n), 1.0, (), _NONE, self._q, gram)
+        self._cert = seg("cert")
+        self._on = self._p[-1:]
+        post = self.library.mem[self.layout.n_x + self.layout.n_p + self.layout.n_out :]
+        self._bad2 = post[self.layout.n_post - 1 : self.layout.n_post]
+        self.stage_budget = qp.stage_budget
+        self._t0 = 0.0
+
+    def _before_post(self) -> None:
+        self._on[0] = 1.0 if _clock() - self._t0 <= self.stage_budget else 0.0
 
     def _stage1(self, cyc: object) -> FloatArray:
+        self._on[0] = 0.0  # the second stage is numpy's here
         status = self._solve()
         if status:
             raise self._error(status)
         return self._qdot.copy()
 
     def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
-        """One cycle: both stages' data (C), stage 1 (daqp, C check), the numpy law's stage 2."""
+        """One cycle: both stages' data (C), stage 1 (daqp), check and stage 2 (C)."""
         stop = self._built(q, s, s_goal, visible)
         if stop is not None:
             return stop
+        if not self._cert[0]:
+            return self._numpy_stages()
+        self._t0 = t0 = _clock()
+        status = self._solve()
+        if status:
+            err = self._error(status)
+            if self.options.on_failure == "raise":
+                raise err
+            raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
+        elapsed = _clock() - t0
+        cause = ""
+        if not self._on[0]:
+            cause = "stage 1 spent the stage's time budget"
+        elif self._bad2[0]:
+            cause = "stage 2: stage-2 QP data rejected: not finite"
+            self.qp._warn_once("stage2:UnsafeQPDataError",
+                               "QP law: stage 2 failed (stage-2 QP data rejected: not finite); "
+                               "commanding the stage-1 solution (the secondary tasks are skipped)")
+        active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
+        info = {"active_limits": active.tolist(), "solve_time_s": elapsed,
+                "qp_fallback": bool(cause), "status": "stage1-only" if cause else "ok",
+                "fallback_cause": cause, "over_budget": elapsed > self.qp.time_budget}
+        self.qp.previous_qdot = self._qdot.copy()
+        return self._output(self._qdot.copy(), self._screw.copy(), active, info)
+
+    def _numpy_stages(self) -> ControlOutput:
         cyc = self._cycle
         if self._n_relaxed[0]:  # only for the notice, which _built gave already
             cyc = cyc._replace(bounds=cyc.bounds._replace(relaxed=np.flatnonzero(self._relaxed)))

@@ -1,6 +1,7 @@
 """The compiled control step (constrained_servo.compiled) against the numpy reference."""
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -198,7 +199,13 @@ def test_compiled_strict_qp_falls_back_like_numpy(panda):
 
     for c in (a, b):
         c.law_step.qp.backend.solve = broken
-    b.law_step.fn._stage1 = broken  # the compiled stage 1 solves with its own workspace
+    fn = b.law_step.fn
+
+    def exhausted():  # the compiled stage 1 solves with its own workspace
+        fn._flag = -4  # daqp's iteration limit
+        return 10
+
+    fn._solve = exhausted
     with pytest.warns(RuntimeWarning, match="injected failure"):
         x = a.compute(panda.q_start, s, sg)
     with pytest.warns(RuntimeWarning, match="injected failure"):
@@ -398,3 +405,57 @@ def test_generated_qp_code_does_not_grow_with_m(tmp_path, monkeypatch):
         build_qp_post(7, 1e-5, 1e-6, 8 * m).generate(f"p{m}.c")
         sizes.append(sum((tmp_path / f"{k}{m}.c").stat().st_size for k in "cp"))
     assert sizes[1] < 1.05 * sizes[0]
+
+
+def test_null_direction_certifies_the_numpy_null_space():
+    """cert = 1 only where null_space_basis finds exactly span{z} (Panda) or nothing (UR5)."""
+    import casadi as ca
+
+    from constrained_servo import load_robot
+    from constrained_servo.compiled_qp import _null_direction
+    from constrained_servo.qp.priority import null_space_basis
+
+    rng = np.random.default_rng(8)
+    for name in ("panda", "ur5"):
+        robot = load_robot(name)
+        n = robot.model.nv
+        H1, Jt = ca.SX.sym("H1", n, n), ca.SX.sym("Jt", 6, n)
+        f = ca.Function("nd", [H1, Jt], list(_null_direction(H1, Jt, Jt @ Jt.T)))
+        kin = KinematicState(robot.model, robot.tool_frame)
+        lo, hi = kin.lower, kin.upper
+        configs = [rng.uniform(lo, hi) for _ in range(30)] + [np.zeros(n)]
+        certified = 0
+        for q in configs:
+            kin.update(q)
+            J = kin.tool_jacobian
+            B = rng.normal(size=(6, 6))
+            H = J.T @ (B @ B.T + 0.1 * np.eye(6)) @ J
+            z, cert = (np.array(v).ravel() for v in f(H, J))
+            Z = null_space_basis(H)
+            if cert[0]:
+                certified += 1
+                assert Z.shape[1] == n - 6
+                if n == 7:
+                    assert abs(abs(z @ Z[:, 0]) - 1.0) < 1e-9
+            if n == 7 and not np.any(q):  # the stretched-out Panda: its Jacobian loses rank
+                assert Z.shape[1] == 2 and not cert[0]
+        assert certified >= 25  # generic configurations are certified
+
+
+@pytest.mark.parametrize("budget", [None, 1e-9])
+def test_compiled_strict_qp_at_a_singularity_and_over_budget_equals_numpy(panda, budget):
+    """Where the null direction is not certain, numpy's stages run on the compiled data; a
+    stage 1 over its budget skips stage 2 on both paths."""
+    import dataclasses as dc
+
+    opts = {"secondary": ["posture"], "priority": "strict", "time_budget": budget}
+    singular = np.zeros(7)  # stretched out (the elbow 0.07 rad past its limit): rank 5
+    for q0 in (panda.q_start, singular):
+        setup = dc.replace(panda, q_start=q0)
+        a, b = _pair(setup, "qp", opts)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # relaxed bounds, stage1-only
+            for k, x in _run_both(setup, a, b, 5, 3, lambda k, s: None):
+                assert x.status == ("stage1-only" if budget else "ok")
+                if k == 0:  # the null direction is certain except at the singularity
+                    assert b.law_step.fn._cert[0] == (q0 is not singular)

@@ -102,16 +102,18 @@ def line_stage(
     gram = tasks if isinstance(tasks, TaskGram) else task_gram(tuple(tasks), x1.size)
     Tz = gram.H @ z_dir
     p = float(z_dir @ Tz)
+    c = float(Tz @ x1 - z_dir @ gram.g)
+    if not (np.isfinite(p) and np.isfinite(c)):
+        raise UnsafeQPDataError("stage-2 QP data rejected: not finite")
     if not p > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H)):
         return 0.0
-    c = float(Tz @ x1 - z_dir @ gram.g)
     p += damping * max(p, 1.0) + 1e-12
     rows, rhs = [z_dir, -z_dir], [stage1.ub - x1, x1 - stage1.lb]
     if stage1.G is not None and stage1.G.shape[0]:
         rows.append(stage1.G @ z_dir)
         rhs.append(stage1.h - stage1.G @ x1)
     a, b = np.concatenate(rows), np.maximum(np.concatenate(rhs), 0.0)
-    if not (np.isfinite(p) and np.isfinite(c) and np.isfinite(a.sum() + b.sum())):
+    if not np.isfinite(a.sum() + b.sum()):
         raise UnsafeQPDataError("stage-2 QP data rejected: not finite")
     up, down = a > 0.0, a < 0.0
     hi = float(np.min(b[up] / a[up], initial=np.inf))
