@@ -284,6 +284,21 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
     return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [ca.vertcat(*parts)])
 
 
+def _post_output(x: ca.SX, xf: ca.SX, viol: ca.SX, lo: ca.SX, hi: ca.SX, Jt: ca.SX,
+                 vmax: ca.SX, active_tol: float, feasibility_tol: float) -> list[ca.SX]:
+    """The solution check's output for the solver's x and the command xf: qdot, screw (zero
+    when the check fails), active position bounds and their count, status, violation."""
+    n = x.numel()
+    active = ca.logic_or(
+        ca.logic_and(xf >= hi - active_tol, hi < vmax),
+        ca.logic_and(xf <= lo + active_tol, lo > -vmax),
+    )
+    status = _status([ca.logic_not(_finite(x)), viol > feasibility_tol])
+    ok = status == 0
+    return [ca.if_else(ok, xf, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xf, ca.SX.zeros(6)),
+            active, ca.sum1(active), status, viol]
+
+
 def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int = 0) -> ca.Function:
     """The solution check: clip into the bounds, violation (bounds, and ``rows`` general rows
     G x <= h), active position bounds, screw."""
@@ -291,16 +306,8 @@ def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int =
     Jt, vmax, row_viol = ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n), ca.SX.sym("row_viol")
     xc = ca.fmin(ca.fmax(core_x, lo), hi)
     viol = ca.fmax(ca.mmax(ca.fabs(xc - core_x)), row_viol)
-    active = ca.logic_or(
-        ca.logic_and(xc >= hi - active_tol, hi < vmax),
-        ca.logic_and(xc <= lo + active_tol, lo > -vmax),
-    )
-    status = _status([ca.logic_not(_finite(core_x)), viol > feasibility_tol])
-    ok = status == 0
-    out = ca.vertcat(
-        ca.if_else(ok, xc, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xc, ca.SX.zeros(6)),
-        active, ca.sum1(active), status, viol,
-    )
+    out = ca.vertcat(*_post_output(core_x, xc, viol, lo, hi, Jt, vmax, active_tol,
+                                   feasibility_tol))
     core = ca.Function("cs_qppost_core", [core_x, lo, hi, Jt, vmax, row_viol], [out])
     if not rows:
         return ca.Function("cs_qppost", [core_x, lo, hi, Jt, vmax],
@@ -368,16 +375,8 @@ def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: i
     bad2 = ca.logic_and(ca.logic_and(sc > 0, son > 0), ca.logic_not(finite))
     step = ca.if_else(ca.logic_and(use, finite), step, 0.0)
     xf = ca.fmin(ca.fmax(sx1 + sz * step, slo), shi)
-    active = ca.logic_or(
-        ca.logic_and(xf >= shi - active_tol, shi < svmax),
-        ca.logic_and(xf <= slo + active_tol, slo > -svmax),
-    )
-    status = _status([ca.logic_not(_finite(sx)), viol > feasibility_tol])
-    ok = status == 0
-    out = ca.vertcat(
-        ca.if_else(ok, xf, ca.SX.zeros(n)), ca.if_else(ok, sJ @ xf, ca.SX.zeros(6)),
-        active, ca.sum1(active), status, viol, bad2,
-    )
+    out = ca.vertcat(*_post_output(sx, xf, viol, slo, shi, sJ, svmax, active_tol,
+                                   feasibility_tol), bad2)
     core = ca.Function("cs_strictpost_core", [sx, slo, shi, sJ, svmax, sT, st, sz, sc, sd, son,
                                               sviol_rows, shi_rows, slo_rows, sok_rows], [out])
     res = core(x, l, u, J, v, ca.reshape(T, n, n), t, z, cert, damping, on, row_viol, row_hi,
