@@ -13,9 +13,12 @@ visibility rows :math:`\pm J_q \Delta t` (per point, in the C loop of
   second C call checks the solution (finite, feasible to tolerance), clips it into its
   bounds and forms the screw.
 - **Strict priority** with secondary tasks, :class:`CompiledStrictQPStep`: the C call
-  also returns the undamped primary Hessian and the tasks' Gram form; the two stages,
-  the time budget and the fallback chain are the numpy law's own
-  (:meth:`~constrained_servo.qp.QPLaw.solve_cycle`), on the compiled data.
+  also returns the tasks' Gram form and the null direction of the primary Hessian with a
+  certificate that numpy's null-space basis is exactly it; stage 1 as above, then the
+  solution-check C call solves the second stage exactly along that direction (within the
+  stage's time budget). Without the certificate (a singularity, more than one redundant
+  joint) the numpy law's :meth:`~constrained_servo.qp.QPLaw.solve_cycle` runs the second
+  stage and the fallback chain on the compiled data.
 
 A solve the numpy law would fall back from raises :class:`CompiledSolveFailed`: the
 controller redoes the cycle in numpy, whose fallback chain decides the command.
