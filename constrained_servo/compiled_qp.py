@@ -680,8 +680,10 @@ class CompiledStrictQPStep(_QPBase):
 
     def _numpy_stages(self) -> ControlOutput:
         cyc = self._cycle
-        if self._n_relaxed[0]:  # only for the notice, which _built gave already
-            cyc = cyc._replace(bounds=cyc.bounds._replace(relaxed=np.flatnonzero(self._relaxed)))
+        if self._n_relaxed[0] or self._n_vis[0]:  # the notices' state, as _built left it
+            cyc = cyc._replace(
+                bounds=cyc.bounds._replace(relaxed=np.flatnonzero(self._relaxed)),
+                visibility_relaxed=np.flatnonzero(self._h < 0) if self._n_vis[0] else _NONE)
         res = self.qp.solve_cycle(cyc, _redo_in_numpy, self._stage1)
         qdot = res.qdot
         return self._output(qdot, self._Jt @ qdot, res.at_limit, res.info)

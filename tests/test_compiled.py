@@ -303,9 +303,12 @@ def _messages(c, *args, **kw):
     return None
 
 
-@pytest.mark.parametrize("law", ["constrained", "qp"])
-def test_bad_input_raises_the_numpy_exception_and_message(panda, law):
-    a, b = _pair(panda, law, {})
+@pytest.mark.parametrize(("law", "qp"), [
+    ("constrained", {}), ("qp", {}),
+    ("qp", {"secondary": ["posture", "orientation"], "visibility_margin": 10.0}),
+])
+def test_bad_input_raises_the_numpy_exception_and_message(panda, law, qp):
+    a, b = _pair(panda, law, qp)
     sg = goal_features(panda)
     q = panda.q_start
     kin = KinematicState(panda.model, panda.tool_frame)
@@ -459,3 +462,25 @@ def test_compiled_strict_qp_at_a_singularity_and_over_budget_equals_numpy(panda,
                 assert x.status == ("stage1-only" if budget else "ok")
                 if k == 0:  # the null direction is certain except at the singularity
                     assert b.law_step.fn._cert[0] == (q0 is not singular)
+
+
+@pytest.mark.parametrize("route", ["compiled stage 2", "numpy stage 2"])
+def test_relaxed_visibility_notice_comes_once_like_numpy(panda, route):
+    """A point inside the margin (rows relaxed), both routes of the compiled strict QP."""
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    size = np.tile([640.0, 480.0, 640.0, 480.0], len(panda.points_tool))
+    margin = float(np.minimum(s, size - s).min()) + 5.0  # the nearest border is 5 px too close
+    opts = {"secondary": ["posture"], "priority": "strict", "visibility_margin": margin}
+    counts = []
+    for acc in ("numpy", "compiled"):
+        c = make_controller(panda, "qp", qp=opts, accelerate=acc)
+        if acc == "compiled" and route == "numpy stage 2":
+            c.law_step.fn._cert = np.zeros(1)  # as where the null direction is not certain
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            outs = [c.compute(panda.q_start, s, goal_features(panda)) for _ in range(4)]
+        assert all(o.status == "ok" for o in outs)
+        counts.append(sum("visibility margin" in str(w.message) for w in caught))
+    assert counts == [1, 1]
