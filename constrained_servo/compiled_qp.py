@@ -490,6 +490,7 @@ class _QPBase(_Step):
         self._settings = {**DEFAULT_SETTINGS, **qp.backend.settings}
         self._model: object = None
         self._flag = 0
+        self._t0 = 0.0
         self._sense = np.zeros(n + n_rows, dtype=np.int32)
         if n_rows:  # simple bounds first, then the rows' upper sides (their lower sides open)
             self._bu, self._bl = np.empty(n + n_rows), np.full(n + n_rows, -INFINITY)
@@ -546,6 +547,19 @@ class _QPBase(_Step):
     def _before_post(self) -> None:
         """Called between daqp and the solution check (the strict step's budget switch)."""
 
+    def _solved(self) -> float:
+        """Solve and check (:meth:`_solve`), raising what the QP law's failure handling does:
+        the error (``on_failure='raise'``), else :class:`CompiledSolveFailed` for the numpy
+        law to redo the cycle. Returns the time it took [s]."""
+        self._t0 = _clock()
+        status = self._solve()
+        if status:
+            err = self._error(status)
+            if self.options.on_failure == "raise":
+                raise err
+            raise CompiledSolveFailed(str(err)) from err
+        return _clock() - self._t0
+
     def _error(self, status: int) -> SolverError:
         """The error the numpy law's daqp backend and solution check give for this failure."""
         from .qp.backends.daqp_backend import EXIT_FLAGS
@@ -587,14 +601,7 @@ class CompiledQPStep(_QPBase):
         stop = self._built(q, s, s_goal, visible)
         if stop is not None:
             return stop
-        t0 = _clock()
-        status = self._solve()
-        if status:
-            err = self._error(status)
-            if self.options.on_failure == "raise":
-                raise err
-            raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
-        elapsed = _clock() - t0
+        elapsed = self._solved()
         active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
         info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": False,
                 "status": "ok", "fallback_cause": "", "over_budget": elapsed > self.time_budget}
@@ -636,13 +643,14 @@ class CompiledStrictQPStep(_QPBase):
         post = self.library.mem[self.layout.n_x + self.layout.n_p + self.layout.n_out :]
         self._bad2 = post[self.layout.n_post - 1 : self.layout.n_post]
         self.stage_budget = qp.stage_budget
-        self._t0 = 0.0
+        self._stage2_in_c = True
 
     def _before_post(self) -> None:
-        self._on[0] = 1.0 if _clock() - self._t0 <= self.stage_budget else 0.0
+        on = self._stage2_in_c and _clock() - self._t0 <= self.stage_budget
+        self._on[0] = 1.0 if on else 0.0
 
     def _stage1(self, cyc: object) -> FloatArray:
-        self._on[0] = 0.0  # the second stage is numpy's here
+        self._stage2_in_c = False  # the second stage is numpy's on this route
         status = self._solve()
         if status:
             raise self._error(status)
@@ -655,14 +663,8 @@ class CompiledStrictQPStep(_QPBase):
             return stop
         if not self._cert[0]:
             return self._numpy_stages()
-        self._t0 = t0 = _clock()
-        status = self._solve()
-        if status:
-            err = self._error(status)
-            if self.options.on_failure == "raise":
-                raise err
-            raise CompiledSolveFailed(str(err)) from err  # the numpy QP law redoes the cycle
-        elapsed = _clock() - t0
+        self._stage2_in_c = True
+        elapsed = self._solved()
         cause = ""
         if not self._on[0]:
             cause = "stage 1 spent the stage's time budget"
