@@ -82,7 +82,8 @@ def compile_function(f: ca.Function) -> Path:
 
 
 def cholesky_solve(A: ca.SX, b: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """x = A^{-1} b by Cholesky (as LAPACK's dposv), and the Hadamard ratio prod(L_jj^2 / A_jj)."""
+    """X = A^{-1} B by one Cholesky factorisation (as LAPACK's dposv), B a vector or a matrix
+    of right-hand sides, and the Hadamard ratio prod(L_jj^2 / A_jj)."""
     k = A.shape[0]
     L = [[ca.SX(0.0)] * k for _ in range(k)]
     ratio = ca.SX(1.0)
@@ -94,7 +95,7 @@ def cholesky_solve(A: ca.SX, b: ca.SX) -> tuple[ca.SX, ca.SX]:
             L[r][j] = (A[r, j] - sum((L[r][i] * L[j][i] for i in range(j)), ca.SX(0.0))) / L[j][j]
     y = [ca.SX(0.0)] * k
     for r in range(k):
-        y[r] = (b[r] - sum((L[r][i] * y[i] for i in range(r)), ca.SX(0.0))) / L[r][r]
+        y[r] = (b[r, :] - sum((L[r][i] * y[i] for i in range(r)), ca.SX(0.0))) / L[r][r]
     x = [ca.SX(0.0)] * k
     for r in reversed(range(k)):
         x[r] = (y[r] - sum((L[i][r] * x[i] for i in range(r + 1, k)), ca.SX(0.0))) / L[r][r]

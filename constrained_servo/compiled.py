@@ -305,8 +305,8 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     # scaled (never clipped per joint, which would leak it into the task) to fit.
     z = -posture_gain * (q - q_rest)
     D = Jt @ Jt.T + damping * damping * ca.SX.eye(6)
-    task = Jt.T @ cholesky_solve(D, screw)[0]
-    null = z - Jt.T @ cholesky_solve(D, Jt @ z)[0]
+    both = Jt.T @ cholesky_solve(D, ca.horzcat(screw, Jt @ z))[0]  # one factorisation
+    task, null = both[:, 0], z - both[:, 1]
     worst = ca.mmax(ca.fabs(task) / vlim)
     v = task * ca.if_else(worst > 1, 1 / ca.if_else(worst > 1, worst, 1.0), 1)
     lo = ca.fmax(ca.fmin(lower - q, 0) / dt, -vlim)

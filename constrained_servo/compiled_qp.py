@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 import pinocchio as pin
+from numpy.typing import NDArray
 
 from .codegen import cholesky_solve
 from .compiled import (
@@ -59,7 +60,7 @@ from .exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
 from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
 from .laws import Law
 
-FloatArray = np.ndarray
+FloatArray = NDArray[np.float64]
 #: Size of the visibility block of the parameters: upper bounds (4), lower bound, recovery, dt.
 VISIBILITY_SIZE = 7
 
@@ -176,8 +177,7 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
     sigma = ca.if_else(sigma > 0, sigma, 1.0)
     eye6 = ca.SX.eye(6)
-    inv_jj = ca.horzcat(*[cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6[:, k])[0]
-                          for k in range(6)])
+    inv_jj = cholesky_solve(JJ + SELF_MOTION_EPS2 * eye6, eye6)[0]
     A = A0 / sigma - smd * inv_jj
     H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
     f = (Jt.T @ b) * (gain / sigma)
@@ -244,7 +244,7 @@ def _null_direction(H1: ca.SX, Jt: ca.SX, JJ: ca.SX) -> tuple[ca.SX, ca.SX]:
         return ca.SX.zeros(n), _positive_definite(H1 - tau * ca.SX.eye(n))
     if n != 7:
         return ca.SX.zeros(n), ca.SX(0.0)
-    inv = ca.horzcat(*[cholesky_solve(JJ, ca.SX.eye(6)[:, k])[0] for k in range(6)])
+    inv = cholesky_solve(JJ, ca.SX.eye(6))[0]
     N = ca.SX.eye(n) - Jt.T @ inv @ Jt
     best, z = N[0, 0], N[:, 0]
     for k in range(1, n):
@@ -605,7 +605,6 @@ class CompiledQPStep(_QPBase):
         active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
         info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": False,
                 "status": "ok", "fallback_cause": "", "over_budget": elapsed > self.time_budget}
-        self.qp.previous_qdot = self._qdot.copy()
         return self._output(self._qdot.copy(), self._screw.copy(), active, info)
 
 
@@ -677,7 +676,6 @@ class CompiledStrictQPStep(_QPBase):
         info = {"active_limits": active.tolist(), "solve_time_s": elapsed,
                 "qp_fallback": bool(cause), "status": "stage1-only" if cause else "ok",
                 "fallback_cause": cause, "over_budget": elapsed > self.qp.time_budget}
-        self.qp.previous_qdot = self._qdot.copy()
         return self._output(self._qdot.copy(), self._screw.copy(), active, info)
 
     def _numpy_stages(self) -> ControlOutput:

@@ -28,7 +28,7 @@ from .exceptions import (
 from .exceptions import CompiledSolveFailed
 from .fast_laws import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
 from .gating import MeasurementGate
-from .joint_mapping import limit_joint_velocity
+from .joint_mapping import exactly_within, limit_joint_velocity
 from .kinematics import KinematicState
 from .law_steps import ACCELERATIONS, LawStep, make_law_step
 from .laws import AdaptiveGain, Law
@@ -368,14 +368,13 @@ class StereoServoController:
     def _exactly_within(self, q: FloatArray, qdot: FloatArray) -> bool:
         """Whether qdot keeps every limit in floating point as :func:`strict_velocity_box`
         defines them (|qdot|, q + qdot dt as ``pin.integrate`` sums it, the acceleration)."""
-        kin, all_ = self._kin, np.logical_and.reduce
-        nxt = q + qdot * self.dt
-        if not (all_(np.abs(qdot) <= kin.velocity_limit) and all_(nxt <= kin.upper)
-                and all_(nxt >= kin.lower)):
+        kin = self._kin
+        if not exactly_within(q, qdot, self.dt, kin.lower, kin.upper, kin.velocity_limit):
             return False
         if self.acceleration_limit is None or self.previous_qdot is None:
             return True
-        return bool(all_(np.abs(qdot - self.previous_qdot) <= self.acceleration_limit * self.dt))
+        return bool(np.logical_and.reduce(
+            np.abs(qdot - self.previous_qdot) <= self.acceleration_limit * self.dt))
 
     def _measured(
         self, s: ArrayLike, visible: ArrayLike | None, s_goal: FloatArray

@@ -134,17 +134,18 @@ def _soak_loop(cycle, q, seconds: float, rate: float, spin: float, law: str,
             "over_budget": int((steps > BUDGET_FRACTION * period).sum()), "steal": stolen}
 
 
-def real_time_scheduling(priority: str, cpu: int | None = None) -> str:
-    """Ask for SCHED_FIFO on one core (the last one by default); returns what the loop got."""
+def real_time_scheduling(priority: str, cpu: int | None = None) -> tuple[bool, str]:
+    """Ask for SCHED_FIFO on one core (the last one by default); returns whether the loop got
+    it, and what it got."""
     if priority != "fifo":
-        return "normal scheduler"
+        return False, "normal scheduler"
     try:
         core = max(os.sched_getaffinity(0)) if cpu is None else cpu
         os.sched_setaffinity(0, {core})
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
     except (AttributeError, OSError) as e:  # not Linux, or no privilege
-        return f"normal scheduler (SCHED_FIFO refused: {e})"
-    return f"SCHED_FIFO priority 50, pinned to core {core}"
+        return False, f"normal scheduler (SCHED_FIFO refused: {e})"
+    return True, f"SCHED_FIFO priority 50, pinned to core {core}"
 
 
 def machine_gaps(seconds: float, threshold: float = 2e-4) -> np.ndarray:
@@ -178,23 +179,30 @@ class RealTimeThrottling:
 
     def __init__(self, enabled: bool) -> None:
         self.enabled, self.saved = enabled, None
+        self.off = False
+        """Whether throttling is off during the run."""
+        self.text = "real-time throttling: unknown"
 
-    def __enter__(self) -> str:
+    def __enter__(self) -> RealTimeThrottling:
         try:
             with open(RT_RUNTIME) as f:
                 self.saved = f.read().strip()
         except OSError:
-            return "real-time throttling: unknown"
-        if self.enabled or self.saved == "-1":
-            return f"real-time throttling on ({self.saved} us per s)" if self.saved != "-1" \
-                else "real-time throttling off"
+            return self
+        self.off = self.saved == "-1"
+        if self.enabled or self.off:
+            self.text = "real-time throttling off" if self.off else \
+                f"real-time throttling on ({self.saved} us per s)"
+            return self
         try:
             with open(RT_RUNTIME, "w") as f:
                 f.write("-1")
         except OSError as e:
             self.saved = None
-            return f"real-time throttling on (could not turn it off: {e})"
-        return "real-time throttling off for the run"
+            self.text = f"real-time throttling on (could not turn it off: {e})"
+            return self
+        self.off, self.text = True, "real-time throttling off for the run"
+        return self
 
     def __exit__(self, *exc: object) -> None:
         if self.saved is not None and not self.enabled and self.saved != "-1":
@@ -223,16 +231,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="turn the kernel's real-time throttling off for the run (root; "
                              "restored after) so that the loop may busy-wait its whole period")
     args = parser.parse_args(argv)
-    sched = real_time_scheduling(args.priority, args.cpu)
+    fifo, sched = real_time_scheduling(args.priority, args.cpu)
     with RealTimeThrottling(args.rt_throttling == "on") as throttling:
         spin = args.spin
         if spin is None:
-            free = "off" in throttling and "could not" not in throttling
-            spin = 1.0 / args.rate if (free and "SCHED_FIFO" in sched) else 5e-4
+            spin = 1.0 / args.rate if (fifo and throttling.off) else 5e-4
         rows = [soak(law, args.seconds, args.rate, spin) for law in args.laws]
         gaps = machine_gaps(args.gap_seconds) if args.gap_seconds > 0 else None
     print(f"\nReal-time soak, Panda, m = 4, {args.rate:g} Hz, {args.seconds:g} s per law "
-          f"(gc.freeze() after warm-up, gc.disable() in the loop; {sched}; {throttling}; "
+          f"(gc.freeze() after warm-up, gc.disable() in the loop; {sched}; {throttling.text}; "
           f"busy-wait {1e3 * spin:g} ms before each deadline):\n")
     print("| law | implementation | cycles | deadline misses | per 10^4 | misses late by, median "
           "[ms] | steps over budget | host steal [ms] | step median [us] | p99 [us] | p99.9 [us] "

@@ -23,8 +23,7 @@ pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compi
 
 @pytest.mark.parametrize("law", ["left", "right", "stereo", "constrained"])
 def test_compiled_step_equals_numpy_step(setup, law):
-    a = make_controller(setup, law, gain=1.5, posture_gain=0.7)
-    b = make_controller(setup, law, gain=1.5, posture_gain=0.7, accelerate="compiled")
+    a, b = _pair(setup, law, {}, gain=1.5, posture_gain=0.7)  # the default is compiled
     kin = KinematicState(setup.model, setup.tool_frame)
     sg = goal_features(setup)
     rng = np.random.default_rng(5)
@@ -93,7 +92,7 @@ def test_compiled_qp_cost_equals_numpy_qp(setup, objective):
 
     backend = "daqp" if "daqp" in available_backends() else "osqp"
     opts = {"backend": backend, "objective": objective}
-    a = make_controller(setup, "qp", gain=1.5, qp=opts)
+    a = make_controller(setup, "qp", gain=1.5, qp=opts, accelerate="numpy")
     b = make_controller(setup, "qp", gain=1.5, qp=opts, accelerate="compiled")
     kin = KinematicState(setup.model, setup.tool_frame)
     sg = goal_features(setup)

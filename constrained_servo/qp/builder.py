@@ -28,7 +28,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..epipolar import gradient_operator
-from ..exceptions import InvalidInputError
 from ..fast_laws import (
     SELF_MOTION_EPS2,
     constrained_normal_matrix,
@@ -180,27 +179,6 @@ class QPBuilder:
             vis = self.visibility.rows(Jq, s)
             prob.G, prob.h, vis_relaxed = vis.G, vis.h, vis.relaxed
         return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, kin.q, gram)
-
-    def build_from_cost(
-        self, kin: KinematicState, hessian: FloatArray, gradient: FloatArray, scale: float,
-        qdot_prev: FloatArray | None = None,
-    ) -> CycleQP:
-        """The QP of this cycle from a primary cost formed elsewhere (the compiled path).
-
-        Only for a builder without secondary tasks or visibility rows, whose cost is
-        the primary one alone: ``hessian`` and ``gradient`` are then :meth:`build`'s.
-        """
-        if self.tasks or self.visibility is not None:
-            raise InvalidInputError(
-                "a precomputed primary cost serves only a QP without secondary tasks "
-                "or visibility constraints"
-            )
-        prob = self.problem
-        np.copyto(self._P, hessian)
-        np.copyto(self._q, gradient)
-        bounds = self.limits.bounds(kin.q, qdot_prev)
-        prob.lb, prob.ub = bounds.lower, bounds.upper
-        return CycleQP(prob, bounds, None, scale, (), _NONE, kin.q)
 
 
 _NONE = np.zeros(0, dtype=np.intp)

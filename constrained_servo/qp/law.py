@@ -17,7 +17,7 @@ from ..exceptions import (
     SolverError,
     UnsafeQPDataError,
 )
-from ..joint_mapping import strict_velocity_box
+from ..joint_mapping import exactly_within, strict_velocity_box
 from ..kinematics import KinematicState
 from ..stereo import StereoRig
 from .backends import QPBackend, SolveBudget, make_backend
@@ -336,8 +336,7 @@ class QPLaw:
         if cyc.q is None:
             return x
         lim = self.limits
-        nxt = cyc.q + x * lim.dt  # the sum pin.integrate forms
-        if (np.abs(x) <= lim.vmax).all() and (nxt <= lim.upper).all() and (nxt >= lim.lower).all():
+        if exactly_within(cyc.q, x, lim.dt, lim.lower, lim.upper, lim.vmax):
             return x  # already inside, exactly: the usual case with a positive margin
         box = strict_velocity_box(cyc.q, lim.dt, lim.lower, lim.upper, lim.vmax)
         return np.minimum(np.maximum(x, box.lower), box.upper)
