@@ -5,9 +5,9 @@ After "Controlling Robots With Two Cameras: How to Do it Properly" (ICRA 2000).
 
 from __future__ import annotations
 
-from .camera import Camera, Projection, look_at
-from .controller import ControlOutput, ControlStatus, StereoServoController
-from .epipolar import (
+from .geometry.camera import Camera, Projection, look_at
+from .controller.controller import ControlOutput, ControlStatus, StereoServoController
+from .geometry.epipolar import (
     correct_goal,
     epipolar_gradient,
     epipolar_projector,
@@ -33,13 +33,13 @@ from .exceptions import (
     UnknownNameError,
     VisibilityError,
 )
-from .joint_mapping import limit_joint_velocity, screw_to_joint_velocity
-from .kinematics import KinematicState
-from .laws import AdaptiveGain, Law, constrained_screw, monocular_screw, stacked_screw
-from .pose import estimate_tool_pose, estimate_tool_pose_monocular, fit_rigid_transform
-from .robot import RobotSetup, available_robots, load_robot
-from .simulation import Scenario, Trace, make_controller, simulate
-from .stereo import StereoRig, camera_rows
+from .robot.joint_mapping import limit_joint_velocity, screw_to_joint_velocity
+from .robot.kinematics import KinematicState
+from .laws.reference import AdaptiveGain, Law, constrained_screw, monocular_screw, stacked_screw
+from .geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular, fit_rigid_transform
+from .robot.setup import RobotSetup, available_robots, load_robot
+from .loops.simulation import Scenario, Trace, make_controller, simulate
+from .geometry.stereo import StereoRig, camera_rows
 
 __version__ = "0.1.0"
 

@@ -15,9 +15,9 @@ import time
 import numpy as np
 
 from constrained_servo import load_robot
-from constrained_servo.image_loop import Measurement
+from constrained_servo.loops.image_loop import Measurement
 from constrained_servo.world import MujocoWorld, WorldOptions
-from constrained_servo.world_run import WorldRun, run_in_world
+from constrained_servo.loops.world_run import WorldRun, run_in_world
 
 DETECTORS = ("opencv", "apriltag")
 

@@ -52,7 +52,7 @@ def run(robot: str, steps: int, laws: Sequence[str], solver: str,
     """The Markdown table."""
     import pink
 
-    from constrained_servo.pink import StereoServoTask
+    from constrained_servo.interop.pink import StereoServoTask
 
     setup = load_robot(robot)
     model = setup.model

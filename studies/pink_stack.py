@@ -1,9 +1,9 @@
 """The Panda servoed by pink: our stereo task in a pink stack, beside our own laws.
 
-The stack: :class:`~constrained_servo.pink.StereoServoTask` (epipolar-constrained),
+The stack: :class:`~constrained_servo.interop.pink.StereoServoTask` (epipolar-constrained),
 pink's ``PostureTask`` (toward the rest posture, a small cost: it shapes the redundant
 DOF), ``ConfigurationLimit`` and ``VelocityLimit``, and the
-:class:`~constrained_servo.pink.VisibilityBarrier`, solved by ``pink.solve_ik`` with
+:class:`~constrained_servo.interop.pink.VisibilityBarrier`, solved by ``pink.solve_ik`` with
 daqp every cycle. The same scenario runs the task alone in pink and our closed-form
 and QP laws; prints the convergence table of ``constrained-servo demo`` and, with
 ``--html``, writes the meshcat replay of all runs.
@@ -29,7 +29,7 @@ except ModuleNotFoundError as e:  # run from a clone without installing: use the
 import numpy as np
 
 from constrained_servo import Scenario, Trace, load_robot, make_controller, simulate
-from constrained_servo.cli import comparison_rows
+from constrained_servo.cli.commands import comparison_rows
 from constrained_servo.qp import QPOptions
 
 
@@ -59,7 +59,7 @@ def pink_controllers(setup, gain: float, args: argparse.Namespace) -> dict[str, 
     import pink
     from pink.limits import ConfigurationLimit, VelocityLimit
 
-    from constrained_servo.pink import PinkServoController, VisibilityBarrier
+    from constrained_servo.interop.pink import PinkServoController, VisibilityBarrier
 
     posture = pink.tasks.PostureTask(cost=args.posture_cost)
     posture.set_target(setup.q_rest)

@@ -186,8 +186,8 @@ def test_detect_board_on_synthetic_image(rig, tool_T_board):
 
 
 def test_rig_toml_round_trip(rig, tool_T_board, tmp_path):
-    from constrained_servo.calibration import read_fundamental, write_rig_toml
-    from constrained_servo.robot import load_rig
+    from constrained_servo.loops.calibration import read_fundamental, write_rig_toml
+    from constrained_servo.robot.setup import load_rig
 
     W, L, R = dataset(rig, tool_T_board, n=12, noise=0.1, seed=7)
     cal = calibrate_rig(L, R, W, (640, 480))
@@ -205,7 +205,7 @@ def test_rig_toml_round_trip(rig, tool_T_board, tmp_path):
 
 def test_load_rig_pose_schemas(tmp_path, rig):
     from constrained_servo.exceptions import RobotConfigError
-    from constrained_servo.robot import load_rig
+    from constrained_servo.robot.setup import load_rig
 
     T = rig.left.world_T_camera
     def fmt(M):
@@ -219,7 +219,7 @@ def test_load_rig_pose_schemas(tmp_path, rig):
     np.testing.assert_allclose(loaded.left.world_T_camera, T, atol=1e-15)
     np.testing.assert_allclose(loaded.right.world_T_camera, rig.right.world_T_camera, atol=1e-12)
     # The robot file itself is a rig file.
-    from constrained_servo.robot import robot_file
+    from constrained_servo.robot.setup import robot_file
     np.testing.assert_allclose(load_rig(robot_file("panda")).left.K, rig.left.K)
     bad = {
         "b.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n[cameras.right]\nfov_deg = 45.0\nposition = [0, 0, 1]\n",
@@ -242,7 +242,7 @@ def test_load_rig_pose_schemas(tmp_path, rig):
     ["calibrate", "--robot", "no_such_robot"],
 ])
 def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
-    from constrained_servo.cli import main
+    from constrained_servo.cli.commands import main
 
     assert main([*argv, "--out", str(tmp_path / "rig.toml")]) == 2
     err = capsys.readouterr().err.strip()
@@ -253,10 +253,10 @@ def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
 def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     """Rendered ChArUco views in the MuJoCo world -> calibrated rig within tolerances."""
     pytest.importorskip("constrained_servo.world")
-    from constrained_servo.calibration import read_fundamental, run_calibration
-    from constrained_servo.cli import main
+    from constrained_servo.loops.calibration import read_fundamental, run_calibration
+    from constrained_servo.cli.commands import main
     from constrained_servo.exceptions import RenderError
-    from constrained_servo.robot import load_rig
+    from constrained_servo.robot.setup import load_rig
 
     setup = load_robot("panda")
     try:

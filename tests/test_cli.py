@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from constrained_servo.cli import main
+from constrained_servo.cli.commands import main
 
 TRACE_KEYS = {
     "robot", "law", "dt", "gain", "q", "qdot", "screw", "features", "goal_features",
@@ -121,7 +121,7 @@ def test_study_without_name_is_a_usage_error(capsys):
 @pytest.fixture
 def no_work(monkeypatch):
     """Fail the test if anything is simulated."""
-    import constrained_servo.cli as cli
+    import constrained_servo.cli.commands as cli
 
     def boom(*a, **k):
         raise AssertionError("simulate was called before the output path was checked")
@@ -194,7 +194,7 @@ def test_wrong_joint_count_names_the_flag(capsys, no_work):
 
 
 def test_robot_file_errors_name_file_and_key(tmp_path, capsys, no_work):
-    from constrained_servo.robot import robot_file
+    from constrained_servo.robot.setup import robot_file
 
     text = robot_file("panda").read_text()
     bad = tmp_path / "x.toml"
@@ -257,7 +257,7 @@ def test_start_outside_the_limits_is_one_warning_line(capsys, law):
 
 # -- words: settled, reached, iterations ------------------------------------------------
 def test_settled_is_not_reached(tmp_path, capsys):
-    from constrained_servo.simulation import REACHED_3D_M, REACHED_PX
+    from constrained_servo.loops.simulation import REACHED_3D_M, REACHED_PX
 
     out = tmp_path / "left.json"
     assert main(["run", "--law", "left", "--steps", "300", "--goal-noise", "1", "--json",

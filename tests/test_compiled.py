@@ -1,4 +1,4 @@
-"""The compiled control step (constrained_servo.compiled) against the numpy reference."""
+"""The compiled control step (constrained_servo.compiled.closed_form) against the numpy reference."""
 
 import dataclasses
 import warnings
@@ -16,7 +16,7 @@ from constrained_servo import (
     VisibilityError,
     make_controller,
 )
-from constrained_servo.codegen import find_compiler
+from constrained_servo.compiled.codegen import find_compiler
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (apt-get install gcc)")
 
@@ -126,7 +126,7 @@ def test_log3_matches_pinocchio():
     import casadi as ca
     import pinocchio as pin
 
-    from constrained_servo.compiled_tasks import NEAR_PI, log3
+    from constrained_servo.compiled.tasks import NEAR_PI, log3
 
     R = ca.SX.sym("R", 3, 3)
     f = ca.Function("log3", [R], [log3(R)])
@@ -351,7 +351,7 @@ def test_artefacts_are_reused_by_a_process_without_a_compiler(panda, tmp_path):
     script = (
         "import warnings; warnings.simplefilter('error');"
         "from constrained_servo import load_robot, make_controller;"
-        "from constrained_servo.codegen import find_compiler;"
+        "from constrained_servo.compiled.codegen import find_compiler;"
         "s = load_robot('panda');"
         "c = make_controller(s, 'constrained', accelerate='{acc}');"
         "print(find_compiler(), c.implementation)"
@@ -379,8 +379,8 @@ def test_missing_compiler_falls_back_to_numpy_with_one_warning(panda, monkeypatc
 
 def test_generated_code_does_not_grow_with_m(tmp_path, monkeypatch):
     from constrained_servo import load_robot
-    from constrained_servo.compiled import build_step
-    from constrained_servo.laws import Law
+    from constrained_servo.compiled.closed_form import build_step
+    from constrained_servo.laws.reference import Law
 
     panda = load_robot("panda")
     sizes = []
@@ -395,8 +395,8 @@ def test_generated_code_does_not_grow_with_m(tmp_path, monkeypatch):
 def test_generated_qp_code_does_not_grow_with_m(tmp_path, monkeypatch):
     """Visibility rows and image-centre sums included: the per-point work is a C loop."""
     from constrained_servo import load_robot
-    from constrained_servo.compiled_qp import QPConfig, build_qp_cost, build_qp_post
-    from constrained_servo.laws import Law
+    from constrained_servo.compiled.qp import QPConfig, build_qp_cost, build_qp_post
+    from constrained_servo.laws.reference import Law
 
     panda = load_robot("panda")
     config = QPConfig(("posture", "image-centre", "orientation"), False, True)
@@ -414,7 +414,7 @@ def test_null_direction_certifies_the_numpy_null_space():
     import casadi as ca
 
     from constrained_servo import load_robot
-    from constrained_servo.compiled_qp import _null_direction
+    from constrained_servo.compiled.qp import _null_direction
     from constrained_servo.qp.priority import null_space_basis
 
     rng = np.random.default_rng(8)

@@ -5,7 +5,7 @@ import pytest
 from conftest import random_rig
 
 from constrained_servo import InvalidInputError, KinematicState, load_robot
-from constrained_servo.gating import MeasurementGate
+from constrained_servo.controller.gating import MeasurementGate
 
 
 def _scene(rng):

@@ -34,7 +34,7 @@ def test_limits_respected(rng):
 import pinocchio as pin  # noqa: E402
 
 from constrained_servo import load_robot  # noqa: E402
-from constrained_servo.joint_mapping import (  # noqa: E402
+from constrained_servo.robot.joint_mapping import (  # noqa: E402
     limit_with_secondary,
     screw_to_joint_velocity_parts,
     strict_velocity_box,

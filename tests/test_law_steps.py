@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from constrained_servo import ControlStatus, KinematicState, make_controller
-from constrained_servo.codegen import find_compiler
+from constrained_servo.compiled.codegen import find_compiler
 from constrained_servo.qp import QPOptions
 
 LAWS = ["left", "right", "stereo", "constrained", "qp"]

@@ -10,8 +10,8 @@ from constrained_servo import (
     epipolar_projector,
     stacked_screw,
 )
-from constrained_servo.epipolar import gradient_operator
-from constrained_servo.fast_laws import (
+from constrained_servo.geometry.epipolar import gradient_operator
+from constrained_servo.laws.fused import (
     constrained_normal_matrix,
     screw_from_normal_matrix,
     stacked_normal_matrix,

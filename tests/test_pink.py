@@ -1,4 +1,4 @@
-"""constrained_servo.pink: the stereo task and the visibility barrier inside pink."""
+"""constrained_servo.interop.pink: the stereo task and the visibility barrier inside pink."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from constrained_servo import (  # noqa: E402
     simulate,
 )
 from constrained_servo.exceptions import InvalidInputError, TargetNotSetError  # noqa: E402
-from constrained_servo.pink import (  # noqa: E402
+from constrained_servo.interop.pink import (  # noqa: E402
     PinkServoController,
     StereoServoTask,
     ToolPointsModel,
@@ -306,14 +306,14 @@ def test_task_with_vector_cost_in_pinks_objective(panda):
 
 def test_import_without_pink_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "pink", None)
-    monkeypatch.delitem(sys.modules, "constrained_servo.pink")
+    monkeypatch.delitem(sys.modules, "constrained_servo.interop.pink")
     with pytest.raises(BackendNotInstalledError, match=r'pip install "constrained-servo\[pink\]"'):
-        importlib.import_module("constrained_servo.pink")
+        importlib.import_module("constrained_servo.interop.pink")
     assert isinstance(BackendNotInstalledError("x"), ImportError)
 
 
 def test_module_imports_the_real_pink():
-    import constrained_servo.pink as ours
+    import constrained_servo.interop.pink as ours
 
     assert ours.pink is pink and issubclass(StereoServoTask, pink.tasks.Task)
     assert issubclass(VisibilityBarrier, pink.barriers.Barrier)
@@ -343,7 +343,7 @@ def test_pink_stack_script_runs_briefly(tmp_path, capsys):
 
 @pytest.mark.parametrize("law", ["constrained", "stereo", "left", "right"])
 def test_compiled_task_matches_numpy(panda, law, rng):
-    from constrained_servo.codegen import find_compiler
+    from constrained_servo.compiled.codegen import find_compiler
 
     if find_compiler() is None:
         pytest.skip("needs a C compiler (apt-get install gcc)")

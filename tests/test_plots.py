@@ -7,7 +7,7 @@ import pytest
 from scipy.optimize import minimize
 
 from constrained_servo import Scenario, epipolar_residual, load_robot, make_controller, simulate
-from constrained_servo.plots import (
+from constrained_servo.viz.plots import (
     _epipolar_segments,
     coinciding_pairs,
     plot_all,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from constrained_servo import Camera, KinematicState, PoseEstimationError, StereoRig, load_robot
-from constrained_servo.pose import estimate_tool_pose
+from constrained_servo.geometry.pose import estimate_tool_pose
 
 
 def _tiny_baseline_rig(setup, baseline):
@@ -32,7 +32,7 @@ def test_swapped_pair_meets_behind_the_cameras():
     kin.update(setup.q_start)
     s = setup.rig.features(kin.points_world(setup.points_tool)).reshape(-1, 4)
     pts = setup.rig.triangulate(s.reshape(-1))
-    from constrained_servo.pose import check_triangulation
+    from constrained_servo.geometry.pose import check_triangulation
 
     check_triangulation(setup.rig, pts)  # the true pair is fine
     mirrored = setup.rig.left.center + (setup.rig.left.center - pts)  # behind the left camera

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from constrained_servo import RobotConfigError, RobotDataNotFoundError, available_robots, load_robot
-from constrained_servo.robot import find_distribution_file, robot_file
+from constrained_servo.robot.setup import find_distribution_file, robot_file
 
 
 def test_shipped_robots():

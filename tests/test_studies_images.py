@@ -85,7 +85,7 @@ def test_kept_rigs_see_every_tag_with_the_margin(panda, tmp_path):
     ctx = Context(STUDY, args, args.out)
     rigs = visible_rigs(ctx)
     assert len(rigs) == 2
-    from constrained_servo.kinematics import KinematicState
+    from constrained_servo.robot.kinematics import KinematicState
 
     kin = KinematicState(panda.model, panda.tool_frame)
     for q in (panda.q_start, panda.q_goal):

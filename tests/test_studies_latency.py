@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from constrained_servo.controller import StereoServoController
+from constrained_servo.controller.controller import StereoServoController
 from constrained_servo.studies import run_study
 from constrained_servo.studies.common import robot
 from constrained_servo.studies.delayed_loop import delayed_servo

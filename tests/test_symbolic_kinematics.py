@@ -5,7 +5,7 @@ import pinocchio as pin
 import pytest
 
 from constrained_servo.exceptions import UnknownNameError
-from constrained_servo.symbolic_kinematics import (
+from constrained_servo.compiled.symbolic_kinematics import (
     SUPPORTED_JOINTS,
     kinematics_function,
     model_digest,

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from constrained_servo.kinematics import KinematicState
-from constrained_servo.robot import load_robot
-from constrained_servo.simulation import Scenario, make_controller, simulate
+from constrained_servo.robot.kinematics import KinematicState
+from constrained_servo.robot.setup import load_robot
+from constrained_servo.loops.simulation import Scenario, make_controller, simulate
 import re
 
 from constrained_servo.viz import find_chromium, screenshot_html, write_replay_html

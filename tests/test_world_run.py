@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import no_gl
 
-from constrained_servo.cli import main
-from constrained_servo.viz.frames import _line_ends
+from constrained_servo.cli.commands import main
+from constrained_servo.vision.overlay import _line_ends
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +56,8 @@ def test_calibrated_rig_and_estimated_f_drive_the_loop(gl, tmp_path, capsys):
     assert d["final_error_3d_m"] < 0.01
     # the rig file's F from correspondences is the one used (no world needed to get it)
     from constrained_servo import load_robot
-    from constrained_servo.calibration import read_fundamental
-    from constrained_servo.world_run import WorldRun, _estimated_fundamental
+    from constrained_servo.loops.calibration import read_fundamental
+    from constrained_servo.loops.world_run import WorldRun, _estimated_fundamental
 
     F = _estimated_fundamental(None, load_robot("panda"), WorldRun(rig_file=rig, fundamental="estimated"))
     np.testing.assert_array_equal(F, read_fundamental(rig, "F_estimated"))

@@ -7,7 +7,7 @@ Primary cost, with :math:`J_q = J J_{tool}` the joint-space image Jacobian:
     \quad H_1 = J_{tool}^\top (J^\top W J) J_{tool}, \quad f_1 = g J_{tool}^\top J^\top W e
 
 with W = P (epipolar projector, 'constrained') or I ('stacked'). :math:`J^\top W J` and
-:math:`J^\top W e` come from the fused 7x7 product of :mod:`constrained_servo.fast_laws`,
+:math:`J^\top W e` come from the fused 7x7 product of :mod:`constrained_servo.laws.fused`,
 so P (4m x 4m) is never formed. The cost is divided by :math:`\sigma = \mathrm{tr}(H_1)/n`
 (unit mean stiffness): the minimiser is unchanged, solvers see well-scaled data, and the
 secondary weights and the damping are relative to it. Two small dampings keep the QP
@@ -27,14 +27,14 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..epipolar import gradient_operator
-from ..fast_laws import (
+from ..geometry.epipolar import gradient_operator
+from ..laws.fused import (
     SELF_MOTION_EPS2,
     constrained_normal_matrix,
     solve_spd,
     stacked_normal_matrix,
 )
-from ..kinematics import KinematicState
+from ..robot.kinematics import KinematicState
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .problem import QPProblem
 from .tasks import SecondaryTask, TaskContext, TaskGram, TaskRows, task_gram

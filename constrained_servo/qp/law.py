@@ -17,9 +17,9 @@ from ..exceptions import (
     SolverError,
     UnsafeQPDataError,
 )
-from ..joint_mapping import exactly_within, strict_velocity_box
-from ..kinematics import KinematicState
-from ..stereo import StereoRig
+from ..robot.joint_mapping import exactly_within, strict_velocity_box
+from ..robot.kinematics import KinematicState
+from ..geometry.stereo import StereoRig
 from .backends import QPBackend, SolveBudget, make_backend
 from .builder import CycleQP, QPBuilder
 from .limits import JointLimits, VisibilityLimit

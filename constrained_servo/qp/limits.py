@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError
-from ..stereo import StereoRig
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]

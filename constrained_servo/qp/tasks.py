@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
 from ..exceptions import InvalidInputError, UnknownNameError
-from ..kinematics import KinematicState
+from ..robot.kinematics import KinematicState
 
 FloatArray = NDArray[np.float64]
 

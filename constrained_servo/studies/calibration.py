@@ -24,10 +24,10 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..camera import Camera
-from ..epipolar import epipolar_gradient_rows
+from ..geometry.camera import Camera
+from ..geometry.epipolar import epipolar_gradient_rows
 from ..exceptions import ConstrainedServoError
-from ..stereo import StereoRig
+from ..geometry.stereo import StereoRig
 from . import ci_figures
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
@@ -160,8 +160,8 @@ def gj_ratio(ctrl: Any, q: FloatArray, s: FloatArray, s_goal: FloatArray) -> flo
 
 def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
     """Servo under every law with the believed rig; the world projects with the true one."""
-    from ..controller import StereoServoController
-    from ..kinematics import KinematicState
+    from ..controller.controller import StereoServoController
+    from ..robot.kinematics import KinematicState
 
     setup = robot(task.robot)
     rng = np.random.default_rng(task.error_seed)

@@ -98,7 +98,7 @@ PINK = "pink"
 def pink_available() -> bool:
     """Whether pink (PyPI pin-pink) is installed, for the pink column."""
     try:
-        import constrained_servo.pink  # noqa: F401
+        import constrained_servo.interop.pink  # noqa: F401
     except BackendNotInstalledError:
         return False
     return True
@@ -107,7 +107,7 @@ def pink_available() -> bool:
 def run_pink(task: TrialTask, q_goal: FloatArray | None) -> LawOutcome:
     """Our constrained task in ``pink.solve_ik`` (daqp; pink's default configuration and
     velocity limits), gain and period as the other laws, through the same loop."""
-    from ..pink import PinkServoController
+    from ..interop.pink import PinkServoController
 
     setup = robot(task.robot)
     ctrl = PinkServoController(setup.model, setup.tool_frame, task.rig, setup.points_tool,

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import ConstrainedServoError
-from ..robot import RobotSetup, load_robot
+from ..robot.setup import RobotSetup, load_robot
 
 #: Control period and gain of the study runs: g dt = 0.3, so a noiseless run settles
 #: (to 1e-7 rad per cycle) in about 40 cycles.

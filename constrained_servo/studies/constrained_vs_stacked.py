@@ -19,8 +19,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..epipolar import epipolar_gradient_rows, epipolar_residual
-from ..simulation import Trace
+from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
+from ..loops.simulation import Trace
 from . import figures
 from . import stats
 from .common import robot

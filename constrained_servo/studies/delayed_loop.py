@@ -6,7 +6,7 @@ points, plus optional pixel noise) and reach the controller ``latency`` [s] late
 frames the newest one is held. With ``predict`` the held features are advanced by the image
 motion the commands sent since capture should have caused (the controller's own model:
 :math:`\hat s = s_{t_c} + \sum_k J(q_k) J_{tool}(q_k) \dot q_k\, dt`), as
-:func:`constrained_servo.image_loop.simulate_images` does over a rendered world.
+:func:`constrained_servo.loops.image_loop.simulate_images` does over a rendered world.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..controller import StereoServoController
+from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError
-from ..kinematics import KinematicState
-from ..robot import RobotSetup
-from ..stereo import StereoRig
+from ..robot.kinematics import KinematicState
+from ..robot.setup import RobotSetup
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

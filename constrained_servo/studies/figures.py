@@ -89,7 +89,7 @@ def image_paths_per_law(traces: Mapping[str, Any], rig: Any, title: str) -> plt.
 
     Each panel is zoomed on the paths (same limits along a row) and names the mean
     straightness S (chord / length) of the paths in that image; o start, x goal."""
-    from ..metrics import image_straightness
+    from ..loops.metrics import image_straightness
 
     laws = list(traces)
     fig, axes = plt.subplots(2, len(laws), figsize=(3.6 * len(laws), 6.4), squeeze=False,

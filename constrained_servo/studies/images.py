@@ -1,7 +1,7 @@
 """Study ``images`` (paper, section 5.2 from rendered images): mono vs stereo on detected tags.
 
 The MuJoCo world renders the arm's tag plate with the true rig; the controller servos from
-the tags detected in those images (:func:`~constrained_servo.image_loop.simulate_images`:
+the tags detected in those images (:func:`~constrained_servo.loops.image_loop.simulate_images`:
 goal images rendered at the goal configuration and detected, frames at ``--camera-rate``
 held between frames, one camera period of latency). A handful of rig positions (the
 mono-vs-stereo generation, keeping rigs that see every tag with a margin at start and goal)
@@ -24,9 +24,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..exceptions import ConstrainedServoError
-from ..kinematics import KinematicState
-from ..laws import AdaptiveGain
-from ..stereo import StereoRig
+from ..robot.kinematics import KinematicState
+from ..laws.reference import AdaptiveGain
+from ..geometry.stereo import StereoRig
 from . import ci_figures, figures
 from . import stats
 from .common import robot
@@ -118,8 +118,8 @@ def _gain(g: float | tuple[float, float, float]) -> float | AdaptiveGain:
 
 def run_images(task: ImageTask) -> ImageOutcome:
     """Render the world with the task's rig and servo every law from its detections."""
-    from ..image_loop import CameraTiming, Measurement, simulate_images
-    from ..simulation import make_controller
+    from ..loops.image_loop import CameraTiming, Measurement, simulate_images
+    from ..loops.simulation import make_controller
     from ..world import MujocoWorld, WorldOptions
 
     setup = robot(task.robot)

@@ -18,8 +18,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..controller import StereoServoController
-from ..stereo import StereoRig
+from ..controller.controller import StereoServoController
+from ..geometry.stereo import StereoRig
 from . import ci_figures
 from . import stats as st
 from .common import robot

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ..controller import StereoServoController
-from ..robot import RobotSetup
-from ..simulation import GoalTransform, Scenario, Trace, simulate
-from ..stereo import StereoRig
+from ..controller.controller import StereoServoController
+from ..robot.setup import RobotSetup
+from ..loops.simulation import GoalTransform, Scenario, Trace, simulate
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 
@@ -64,7 +64,7 @@ def servo(
 
 def servoed_rows(law: str, m: int) -> NDArray[np.intp]:
     """Indices of the features a law servoes: one camera's 2m for 'left'/'right', else all 4m."""
-    from ..stereo import camera_rows
+    from ..geometry.stereo import camera_rows
 
     if law in ("left", "right"):
         return camera_rows(law, m)

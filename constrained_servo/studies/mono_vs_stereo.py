@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from ..metrics import image_straightness
-from ..plots import plot_image_trajectories, plot_tool_paths
+from ..loops.metrics import image_straightness
+from ..viz.plots import plot_image_trajectories, plot_tool_paths
 from . import figures
 from . import stats
 from .common import robot, trial_seed

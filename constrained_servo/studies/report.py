@@ -67,7 +67,7 @@ class Report:
         return path
 
     def link(self, path: Path, caption: str) -> None:
-        """Link a figure written elsewhere (e.g. by :mod:`constrained_servo.plots`)."""
+        """Link a figure written elsewhere (e.g. by :mod:`constrained_servo.viz.plots`)."""
         self.figures.append(path)
         self.parts.append(f"![{caption}]({path.name})\n\n*{caption}*")
 

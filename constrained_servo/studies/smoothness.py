@@ -20,12 +20,12 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from ..exceptions import ConstrainedServoError
-from ..kinematics import KinematicState
-from ..laws import AdaptiveGain
-from ..metrics import image_straightness
-from ..pose import estimate_tool_pose, estimate_tool_pose_monocular
-from ..simulation import Trace
-from ..stereo import camera_rows
+from ..robot.kinematics import KinematicState
+from ..laws.reference import AdaptiveGain
+from ..loops.metrics import image_straightness
+from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
+from ..loops.simulation import Trace
+from ..geometry.stereo import camera_rows
 from . import figures
 from . import stats
 from .common import STUDY_DT, robot

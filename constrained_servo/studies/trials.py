@@ -12,12 +12,12 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..controller import StereoServoController
+from ..controller.controller import StereoServoController
 from ..exceptions import ConstrainedServoError
-from ..laws import AdaptiveGain
-from ..metrics import image_straightness
-from ..simulation import Trace
-from ..stereo import StereoRig
+from ..laws.reference import AdaptiveGain
+from ..loops.metrics import image_straightness
+from ..loops.simulation import Trace
+from ..geometry.stereo import StereoRig
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .loop import final_image_residual, servo
 
@@ -160,7 +160,7 @@ def build_controller(task: TrialTask, run: LawRun) -> StereoServoController:
 
 def run_trial(task: TrialTask) -> TrialOutcome:
     """Run every law of ``task``; a law that raises is reported, not fatal."""
-    from ..epipolar import correct_goal
+    from ..geometry.epipolar import correct_goal
 
     setup = robot(task.robot)
     outcomes: dict[str, LawOutcome] = {}

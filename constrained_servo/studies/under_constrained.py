@@ -21,12 +21,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import pinocchio as pin
 
-from ..controller import StereoServoController
-from ..epipolar import epipolar_gradient, epipolar_projector
+from ..controller.controller import StereoServoController
+from ..geometry.epipolar import epipolar_gradient, epipolar_projector
 from ..exceptions import ConstrainedServoError
-from ..kinematics import KinematicState
+from ..robot.kinematics import KinematicState
 from ..qp.tasks import OrientationTask
-from ..stereo import StereoRig, camera_rows
+from ..geometry.stereo import StereoRig, camera_rows
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .framework import Claim, Context, Option, declare, steps_option

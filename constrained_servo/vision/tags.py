@@ -1,7 +1,7 @@
 r"""Fiducial tag detection with OpenCV's ``cv2.aruco`` (AprilTag and ArUco families).
 
 Pixel convention: pixel centres sit at integer coordinates, as in OpenCV, so that the
-corner returned for a world point lands where :meth:`constrained_servo.camera.Camera.project`
+corner returned for a world point lands where :meth:`constrained_servo.geometry.camera.Camera.project`
 puts it (:math:`u = K (X/Z, Y/Z, 1)` in the same continuous pixel frame).
 """
 

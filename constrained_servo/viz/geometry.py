@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..camera import Camera
+from ..geometry.camera import Camera
 from ..exceptions import InvalidInputError
 
 FloatArray = NDArray[np.float64]

@@ -36,10 +36,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from ..camera import Camera
+from ..geometry.camera import Camera
 from ..exceptions import RobotConfigError, RobotDataNotFoundError, WorldError
-from ..robot import RobotSetup
-from ..stereo import StereoRig
+from ..robot.setup import RobotSetup
+from ..geometry.stereo import StereoRig
 from ._gl import mujoco
 from .plate import Plate
 
@@ -56,7 +56,7 @@ _PIXEL_PITCH = 1e-5
 
 
 class CameraParameters(NamedTuple):
-    """MuJoCo camera attributes equivalent to a :class:`~constrained_servo.camera.Camera`."""
+    """MuJoCo camera attributes equivalent to a :class:`~constrained_servo.geometry.camera.Camera`."""
 
     pos: FloatArray
     """(3,) optical centre in the world [m]."""

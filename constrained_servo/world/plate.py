@@ -17,7 +17,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError, RobotConfigError, UnknownNameError
-from ..robot import RobotSetup
+from ..robot.setup import RobotSetup
 from ._gl import mujoco
 
 FloatArray = NDArray[np.float64]

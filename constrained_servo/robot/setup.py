@@ -18,17 +18,17 @@ import pinocchio as pin
 import tomllib
 from numpy.typing import NDArray
 
-from ._checks import as_array
-from .camera import Camera, look_at
-from .exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
-from .stereo import StereoRig
+from .._checks import as_array
+from ..geometry.camera import Camera, look_at
+from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 
 #: Folder holding the robot files shipped with the project (also installed as package data).
 ROBOTS_DIRS = (
-    Path(__file__).resolve().parent / "robots",
     Path(__file__).resolve().parent.parent / "robots",
+    Path(__file__).resolve().parent.parent.parent / "robots",
 )
 
 

@@ -7,7 +7,7 @@ All three are least-squares solutions of :math:`W (J T + g e) \approx 0`:
 - constrained (eq. 9): :math:`T = -g (J^\top P J)^{-1} J^\top P e`.
 
 The controller uses a fused, allocation-light version of the same algebra
-(:mod:`constrained_servo.fast_laws`); tests compare both.
+(:mod:`constrained_servo.laws.fused`); tests compare both.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from enum import Enum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array
-from .exceptions import InvalidInputError, SingularTaskError, UnknownNameError
+from .._checks import as_array
+from ..exceptions import InvalidInputError, SingularTaskError, UnknownNameError
 
 FloatArray = NDArray[np.float64]
 

@@ -4,8 +4,8 @@ The numpy QP law (:mod:`constrained_servo.qp`) is the reference; one C call
 (:func:`build_qp_cost`) builds *its* cycle from q, s and s*: the kinematics, the
 normalised primary cost with its self-motion damping, the joint bounds of one period, the
 visibility rows :math:`\pm J_q \Delta t` (per point, in the C loop of
-:mod:`constrained_servo.compiled`) and the secondary tasks
-(:mod:`constrained_servo.compiled_tasks`). Lost points weigh zero, as in numpy.
+:mod:`constrained_servo.compiled.closed_form`) and the secondary tasks
+(:mod:`constrained_servo.compiled.tasks`). Lost points weigh zero, as in numpy.
 
 - **Weighted priority** (or no secondary task), :class:`CompiledQPStep`: the tasks are in
   the cost; daqp's own workspace solves it (bounds as simple bounds, visibility rows as
@@ -35,7 +35,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from .codegen import cholesky_solve
-from .compiled import (
+from .closed_form import (
     RIG_SIZE,
     _NONE,
     _REDUCED,
@@ -54,11 +54,11 @@ from .compiled import (
     _Step,
     rig_parameters,
 )
-from .compiled_tasks import parameter_size, task_gram, task_kinds, task_parameters, TaskInputs
-from .control_output import ControlOutput, ControlStatus
-from .exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
-from .fast_laws import SELF_MOTION_EPS2, SINGULAR_RATIO
-from .laws import Law
+from .tasks import parameter_size, task_gram, task_kinds, task_parameters, TaskInputs
+from ..laws.output import ControlOutput, ControlStatus
+from ..exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
+from ..laws.fused import SELF_MOTION_EPS2, SINGULAR_RATIO
+from ..laws.reference import Law
 
 FloatArray = NDArray[np.float64]
 #: Size of the visibility block of the parameters: upper bounds (4), lower bound, recovery, dt.
@@ -235,7 +235,7 @@ def _null_direction(H1: ca.SX, Jt: ca.SX, JJ: ca.SX) -> tuple[ca.SX, ca.SX]:
     arms, and a Hessian that fails the test (near a singularity), leave the second stage to
     numpy.
     """
-    from .qp.priority import NULL_SPACE_TOL
+    from ..qp.priority import NULL_SPACE_TOL
 
     n = H1.shape[0]
     tr = ca.trace(H1)
@@ -333,7 +333,7 @@ def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: i
     (T, t), its interval from the bounds and the ``rows`` general rows G x <= h), and the
     final clip into the bounds.
     """
-    from .qp.priority import NULL_SPACE_ACTION_TOL
+    from ..qp.priority import NULL_SPACE_ACTION_TOL
 
     x, l, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
     J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
@@ -409,9 +409,9 @@ class _QPBase(_Step):
     def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
                  gain: float, schedule: object | None = None,
                  reference: Reference | None = None) -> None:
-        from .qp.backends.base import INFINITY
-        from .qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
-        from .qp.law import ACTIVE_TOL, FEASIBILITY_TOL
+        from ..qp.backends.base import INFINITY
+        from ..qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
+        from ..qp.law import ACTIVE_TOL, FEASIBILITY_TOL
 
         config = qp_config(qp)
         if config is None:
@@ -562,7 +562,7 @@ class _QPBase(_Step):
 
     def _error(self, status: int) -> SolverError:
         """The error the numpy law's daqp backend and solution check give for this failure."""
-        from .qp.backends.daqp_backend import EXIT_FLAGS
+        from ..qp.backends.daqp_backend import EXIT_FLAGS
 
         if status == 1:
             return SolverError("QP backend 'daqp' returned a non-finite solution")
@@ -591,7 +591,7 @@ class CompiledQPStep(_QPBase):
     def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
                  gain: float, schedule: object | None = None,
                  reference: Reference | None = None) -> None:
-        from .qp.options import TIME_BUDGET_FRACTION
+        from ..qp.options import TIME_BUDGET_FRACTION
 
         super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
         self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)
@@ -624,10 +624,10 @@ class CompiledStrictQPStep(_QPBase):
     def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
                  gain: float, schedule: object | None = None,
                  reference: Reference | None = None) -> None:
-        from .qp.builder import CycleQP
-        from .qp.limits import JointBounds
-        from .qp.problem import QPProblem
-        from .qp.tasks import TaskGram
+        from ..qp.builder import CycleQP
+        from ..qp.limits import JointBounds
+        from ..qp.problem import QPProblem
+        from ..qp.tasks import TaskGram
 
         super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
         n, seg = self.layout.n, self._seg

@@ -10,8 +10,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array, fast_vector
-from .exceptions import RobotConfigError
+from .._checks import as_array, fast_vector
+from ..exceptions import RobotConfigError
 
 FloatArray = NDArray[np.float64]
 

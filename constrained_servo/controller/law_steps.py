@@ -26,17 +26,17 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from .control_output import ControlOutput, ControlStatus
-from .exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
-from .fast_laws import SINGULAR_RATIO
-from .fast_laws import screw_from_normal_matrix
-from .joint_mapping import (
+from ..laws.output import ControlOutput, ControlStatus
+from ..exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
+from ..laws.fused import SINGULAR_RATIO
+from ..laws.fused import screw_from_normal_matrix
+from ..robot.joint_mapping import (
     limit_joint_velocity,
     limit_with_secondary,
     screw_to_joint_velocity,
     screw_to_joint_velocity_parts,
 )
-from .laws import Law
+from ..laws.reference import Law
 
 if TYPE_CHECKING:
     from .controller import StereoServoController
@@ -181,7 +181,7 @@ class NumpyQP:
     implementation = "numpy"
 
     def __init__(self, ctrl: StereoServoController, options: Any) -> None:
-        from .qp import QPLaw  # optional dependency tree, imported only when asked
+        from ..qp import QPLaw  # optional dependency tree, imported only when asked
 
         self.ctrl = ctrl
         self.qp = QPLaw.for_controller(ctrl, options)
@@ -207,7 +207,7 @@ class NumpyQP:
 
 
 class CompiledClosedForm:
-    """The closed-form step generated as C (:mod:`constrained_servo.compiled`), masks included.
+    """The closed-form step generated as C (:mod:`constrained_servo.compiled.closed_form`), masks included.
 
     It takes the cycle's raw inputs (``checks_inputs``): the controller hands them over
     unchecked, the generated step checks them and runs the kinematics itself.
@@ -217,7 +217,7 @@ class CompiledClosedForm:
     checks_inputs = True
 
     def __init__(self, ctrl: StereoServoController, reference: Any) -> None:
-        from .compiled import CompiledClosedFormStep
+        from ..compiled.closed_form import CompiledClosedFormStep
 
         kin = ctrl.kin
         use_rest = ctrl.q_rest is not None
@@ -231,7 +231,7 @@ class CompiledClosedForm:
 
 
 class CompiledQP:
-    """The QP law generated as C around daqp (:mod:`constrained_servo.compiled_qp`): the
+    """The QP law generated as C around daqp (:mod:`constrained_servo.compiled.qp`): the
     cycle's data (cost, bounds, visibility rows, secondary tasks) in one C call, lost-point
     masks included. Weighted priority solves with daqp's workspace directly; strict priority
     runs the numpy law's two stages on the compiled data. Takes raw inputs, as
@@ -242,7 +242,7 @@ class CompiledQP:
     checks_inputs = True
 
     def __init__(self, ctrl: StereoServoController, numpy_qp: NumpyQP, reference: Any) -> None:
-        from .compiled_qp import CompiledQPStep, CompiledStrictQPStep
+        from ..compiled.qp import CompiledQPStep, CompiledStrictQPStep
 
         qp, kin = numpy_qp.qp, ctrl.kin
         self.qp = qp  # the numpy QP law: options, and the cycle redone when the solve fails
@@ -279,7 +279,7 @@ def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any)
                 f"backend 'daqp' and the built-in secondary tasks: {why}"
             )
         return numpy_step
-    from .codegen import find_compiler
+    from ..compiled.codegen import find_compiler
 
     if accelerate == "auto" and find_compiler() is None:
         warnings.warn(
@@ -307,7 +307,7 @@ def _not_compilable(ctrl: StereoServoController, numpy_step: Any) -> str:
         return "got an acceleration limit"
     if isinstance(numpy_step, NumpyQP):
         qp = numpy_step.qp
-        from .compiled_tasks import task_kinds
+        from ..compiled.tasks import task_kinds
 
         if task_kinds(qp.tasks) is None:
             return "got a secondary task of a class with no compiled form"

@@ -26,10 +26,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array
-from .epipolar import epipolar_gradient_rows, epipolar_residual
-from .exceptions import InvalidInputError, ShapeError
-from .stereo import CAMERA_NAMES, StereoRig
+from .._checks import as_array
+from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
+from ..exceptions import InvalidInputError, ShapeError
+from ..geometry.stereo import CAMERA_NAMES, StereoRig
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -19,12 +19,12 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from ._paths import check_output_dir, check_output_file
-from .exceptions import ConstrainedServoError, InvalidInputError
-from .laws import CLOSED_FORM_LAWS, Law
-from .world_run import FUNDAMENTAL_SOURCES, run_in_world
-from .robot import RobotSetup, load_robot
-from .simulation import (
+from .._paths import check_output_dir, check_output_file
+from ..exceptions import ConstrainedServoError, InvalidInputError
+from ..laws.reference import CLOSED_FORM_LAWS, Law
+from ..loops.world_run import FUNDAMENTAL_SOURCES, run_in_world
+from ..robot.setup import RobotSetup, load_robot
+from ..loops.simulation import (
     REACHED_3D_M,
     REACHED_PX,
     Scenario,
@@ -147,7 +147,7 @@ _nonnegative = _number("non-negative", 0.0)
 
 def backend_specs() -> list[str]:
     """The QP backend specs for help texts: ``daqp``, ``qpsolvers[:SOLVER]``, ..."""
-    from .qp.backends import registry
+    from ..qp.backends import registry
 
     out = []
     for name, cls in sorted(registry().items()):
@@ -157,7 +157,7 @@ def backend_specs() -> list[str]:
 
 
 def _backend(text: str) -> str:
-    from .qp.backends import registry
+    from ..qp.backends import registry
 
     name = text.strip().partition(":")[0].lower()
     if name not in registry():
@@ -225,7 +225,7 @@ def _add_qp_options(p: argparse.ArgumentParser) -> None:
                    help="QP solver: " + " | ".join(backend_specs()))
     g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained",
                    help="primary cost: epipolar-projected (eq. 9) or stacked (eq. 4) error")
-    from .qp import task_names
+    from ..qp import task_names
 
     g.add_argument("--secondary", default="",
                    help=f"comma-separated secondary tasks: {', '.join(task_names())} "
@@ -317,7 +317,7 @@ def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
 
 def add_study_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo study NAME [options]``: the options belong to the study."""
-    from .studies import study_summaries
+    from ..studies import study_summaries
 
     listing = "\n".join(f"  {k:<24} {v}" for k, v in study_summaries().items())
     study = sub.add_parser(
@@ -340,7 +340,7 @@ SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``constrained-servo`` command."""
-    from . import __version__
+    from .. import __version__
 
     parser = ArgumentParser(
         prog=PROG, description="Epipolar-constrained stereo visual servoing of URDF arms.",
@@ -471,7 +471,7 @@ def _resolve_world_defaults(args: argparse.Namespace) -> None:
     if args.steps is None:
         args.steps = WORLD_STEPS if world == "mujoco" else KINEMATIC_STEPS
     if world == "mujoco" and args.dt is None:
-        from .image_loop import DEFAULT_WORLD_DT
+        from ..loops.image_loop import DEFAULT_WORLD_DT
 
         args.dt = DEFAULT_WORLD_DT
     if world == "mujoco" and args.rig is not None and not args.rig.is_file():
@@ -480,7 +480,7 @@ def _resolve_world_defaults(args: argparse.Namespace) -> None:
 
 def world_settings(args: argparse.Namespace) -> Any:
     """The image-loop settings of the command line."""
-    from .world_run import WorldRun
+    from ..loops.world_run import WorldRun
 
     return WorldRun(camera_rate_hz=args.camera_rate, latency_s=args.latency, predict=args.predict,
                     rig_file=args.rig, fundamental=args.fundamental,
@@ -562,7 +562,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     viewer = None
     on_step = None
     if args.meshcat:
-        from .viz import LiveViewer
+        from ..viz import LiveViewer
 
         viewer = LiveViewer(setup, scenario, zmq_url=args.meshcat_url, dt=controller.dt)
         print(f"meshcat: {viewer.url}", flush=True)
@@ -582,7 +582,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             trace.write_json(args.json)
             print(f"trace written to {args.json}")
         if args.html is not None:
-            from .viz import write_replay_html
+            from ..viz import write_replay_html
 
             write_replay_html(setup, {args.law: trace}, args.html)
             print(f"replay written to {args.html}")
@@ -631,7 +631,7 @@ def format_table(traces: dict[str, Trace]) -> str:
 def cmd_demo(args: argparse.Namespace) -> int:
     """``constrained-servo demo``: every closed-form law on one scenario."""
     out: Path = check_output_dir(args.out, "--out")
-    from .plots import plot_all
+    from ..viz.plots import plot_all
 
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
@@ -667,7 +667,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         written.append(path)
     if not args.no_html:
         try:
-            from .viz import write_replay_html
+            from ..viz import write_replay_html
         except ImportError as e:
             warn(f"no replay written: {e}")
         else:
@@ -681,8 +681,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _demo_in_world(args: argparse.Namespace, setup: RobotSetup, scenario: Scenario,
                    laws: Sequence[str], out: Path) -> tuple[dict[str, Trace], list[Path]]:
     """Every law servoed from the rendered images of one world; frames of the last law."""
-    from .world import MujocoWorld, WorldOptions
-    from .world_run import FrameRecorder, believed_rig, write_frames
+    from ..world import MujocoWorld, WorldOptions
+    from ..loops.world_run import FrameRecorder, believed_rig, write_frames
 
     settings = world_settings(args)
     recorder = FrameRecorder()
@@ -714,7 +714,7 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
             raise InvalidInputError(f"--at: expected a time [s] or 'end', got {args.at!r}") from e
     else:
         at = "end"
-    from .viz import screenshot_html
+    from ..viz import screenshot_html
 
     png = screenshot_html(args.html, args.png, width=args.width, height=args.height, at=at)
     print(f"screenshot written to {png}")
@@ -725,7 +725,7 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``constrained-servo calibrate``: ChArUco views in the simulated world -> rig TOML."""
     check_output_file(args.out, "--out")
-    from .calibration import run_calibration, write_rig_toml
+    from ..loops.calibration import run_calibration, write_rig_toml
 
     setup = load_robot(args.robot)
     report = run_calibration(setup, views=args.views, seed=args.seed)
@@ -739,7 +739,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 # -- study ----------------------------------------------------------------------------
 def cmd_study(args: argparse.Namespace) -> int:
     """``constrained-servo study NAME ...``: forwards to the study's own parser."""
-    from .studies import STUDIES, run_study
+    from ..studies import STUDIES, run_study
 
     if args.name is None:
         args.parser.error(f"a study NAME is required; valid choices: {', '.join(STUDIES)}")

@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array, as_feature_vector
-from .exceptions import DegenerateRigError, NonFiniteError, ShapeError
+from .._checks import as_array, as_feature_vector
+from ..exceptions import DegenerateRigError, NonFiniteError, ShapeError
 
 if TYPE_CHECKING:
     from .camera import Camera

@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .qp.tasks import ImageCentreTask, JointLimitTask, OrientationTask, PostureTask, SecondaryTask
+from ..qp.tasks import ImageCentreTask, JointLimitTask, OrientationTask, PostureTask, SecondaryTask
 
 FloatArray = NDArray[np.float64]
 

@@ -14,10 +14,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import ABSURD_PX, as_array, fast_vector
-from .control_output import ControlOutput, ControlStatus
-from .epipolar import gradient_operator
-from .exceptions import (
+from .._checks import ABSURD_PX, as_array, fast_vector
+from ..laws.output import ControlOutput, ControlStatus
+from ..geometry.epipolar import gradient_operator
+from ..exceptions import (
     InvalidInputError,
     NonFiniteError,
     PoseEstimationError,
@@ -25,15 +25,15 @@ from .exceptions import (
     SolverError,
     UnknownNameError,
 )
-from .exceptions import CompiledSolveFailed
-from .fast_laws import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
+from ..exceptions import CompiledSolveFailed
+from ..laws.fused import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
 from .gating import MeasurementGate
-from .joint_mapping import exactly_within, limit_joint_velocity
-from .kinematics import KinematicState
+from ..robot.joint_mapping import exactly_within, limit_joint_velocity
+from ..robot.kinematics import KinematicState
 from .law_steps import ACCELERATIONS, LawStep, make_law_step
-from .laws import AdaptiveGain, Law
-from .pose import estimate_tool_pose, estimate_tool_pose_monocular
-from .stereo import StereoRig, _check_depths, camera_rows
+from ..laws.reference import AdaptiveGain, Law
+from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
+from ..geometry.stereo import StereoRig, _check_depths, camera_rows
 
 FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
@@ -65,11 +65,11 @@ class StereoServoController:
         accelerate: 'auto' (the default: compiled where possible, numpy otherwise; a
             missing C compiler gives one warning here), 'numpy' (the readable reference) or
             'compiled' (the whole step from q, kinematics included, generated as C by CasADi
-            and compiled once, see :mod:`constrained_servo.compiled`; needs a C compiler and
+            and compiled once, see :mod:`constrained_servo.compiled.closed_form`; needs a C compiler and
             the 'current' Jacobian; for law 'qp' backend 'daqp' and the built-in secondary
             tasks, visibility rows included). The compiled step runs its own kinematics in C; ``self.kin``
             is brought to the last q only when read.
-        gate: A :class:`~constrained_servo.gating.MeasurementGate` flagging implausible
+        gate: A :class:`~constrained_servo.controller.gating.MeasurementGate` flagging implausible
             features (outside the image, epipolar outliers, unexplained jumps) before the
             law sees them; True for one with default thresholds; None (default): off, since
             its thresholds depend on the tracker's noise and on the calibration, which the
@@ -192,7 +192,7 @@ class StereoServoController:
 
     @property
     def law_step(self) -> LawStep:
-        """The law object every cycle dispatches to (see :mod:`constrained_servo.law_steps`)."""
+        """The law object every cycle dispatches to (see :mod:`constrained_servo.controller.law_steps`)."""
         return self._law_step
 
     # -- Jacobians ---------------------------------------------------------------

@@ -16,13 +16,13 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .controller import ControlOutput, StereoServoController
-from .exceptions import InvalidInputError
-from .kinematics import KinematicState
-from .laws import Law
+from ..controller.controller import ControlOutput, StereoServoController
+from ..exceptions import InvalidInputError
+from ..robot.kinematics import KinematicState
+from ..laws.reference import Law
 from .metrics import path_straightness, rms_pixel_error, settling_step
-from .robot import RobotSetup
-from .stereo import StereoRig
+from ..robot.setup import RobotSetup
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 StepCallback = Callable[[int, FloatArray, ControlOutput], None]

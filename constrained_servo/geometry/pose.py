@@ -7,9 +7,9 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from ._checks import as_array
+from .._checks import as_array
 from .camera import Camera
-from .exceptions import PoseEstimationError, ShapeError
+from ..exceptions import PoseEstimationError, ShapeError
 from .stereo import StereoRig
 
 FloatArray = NDArray[np.float64]

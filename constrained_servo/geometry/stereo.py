@@ -12,10 +12,10 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array, as_feature_vector, as_points
+from .._checks import as_array, as_feature_vector, as_points
 from .camera import Camera
 from .epipolar import fundamental_matrix
-from .exceptions import InvalidInputError, UnknownNameError, VisibilityError
+from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 
 FloatArray = NDArray[np.float64]
 CameraName = Literal["left", "right"]

@@ -4,7 +4,7 @@ Tool layer: drives the simulated world (:mod:`constrained_servo.world`) through 
 poses, renders both cameras, detects the board and hands corners plus the robot's own tool
 poses (forward kinematics of the joint encoders) to :mod:`constrained_servo.vision.calibration`.
 Writes the rig as TOML in the robot file's camera schema (``run --rig FILE`` reads it with
-:func:`constrained_servo.robot.load_rig`), and, since this is a simulation, compares it with
+:func:`constrained_servo.robot.setup.load_rig`), and, since this is a simulation, compares it with
 the true rig the world rendered with.
 
 The simulated cameras have no lens distortion; the calibration fixes it to zero.
@@ -21,16 +21,16 @@ import pinocchio as pin
 import tomllib
 from numpy.typing import NDArray
 
-from .exceptions import (
+from ..exceptions import (
     BackendNotInstalledError,
     CalibrationError,
     InvalidInputError,
     RobotConfigError,
 )
-from .kinematics import KinematicState
-from .robot import RobotSetup
-from .stereo import StereoRig
-from .vision.calibration import (
+from ..robot.kinematics import KinematicState
+from ..robot.setup import RobotSetup
+from ..geometry.stereo import StereoRig
+from ..vision.calibration import (
     BoardObservation,
     RigCalibration,
     board_corners_3d,
@@ -41,7 +41,7 @@ from .vision.calibration import (
     epipolar_rms_px,
     make_board,
 )
-from .vision.fundamental import estimate_fundamental
+from ..vision.fundamental import estimate_fundamental
 
 FloatArray = NDArray[np.float64]
 
@@ -203,7 +203,7 @@ def run_calibration(
     if not 0.0 < holdout < 1.0:
         raise InvalidInputError(f"holdout must be in (0, 1), got {holdout}")
     try:
-        from .world import MujocoWorld, Plate, WorldOptions
+        from ..world import MujocoWorld, Plate, WorldOptions
     except ImportError as e:
         raise BackendNotInstalledError(
             f"the simulated world is unavailable ({e}); install the 'mujoco' package"
@@ -252,7 +252,7 @@ def run_calibration(
             pl.append(a.image_points[ia])
             pr.append(b.image_points[ib])
     F_est = estimate_fundamental(np.concatenate(pl), np.concatenate(pr))
-    from .epipolar import fundamental_matrix
+    from ..geometry.epipolar import fundamental_matrix
 
     held_l, held_r = left_obs[-n_out:], right_obs[-n_out:]
     return CalibrationReport(

@@ -4,20 +4,20 @@ The numpy laws are the readable reference; this module builds the *same* step as
 CasADi graph and compiles it once:
 
 - the tool pose and Jacobian from the ``pin.Model`` itself
-  (:mod:`constrained_servo.symbolic_kinematics`), so Pinocchio is not called;
+  (:mod:`constrained_servo.compiled.symbolic_kinematics`), so Pinocchio is not called;
 - per point, with CasADi's ``map`` (a loop in C, so the code size does not grow with m):
   the image Jacobian rows, the epipolar weighting and the point's share of the 7x7 normal
-  matrix :math:`[J \mid e]^\top W [J \mid e]` (see :mod:`constrained_servo.fast_laws`);
+  matrix :math:`[J \mid e]^\top W [J \mid e]` (see :mod:`constrained_servo.laws.fused`);
   a lost point (``visible[i]`` false or a NaN in its features) weighs zero;
 - the law (eq. 2/4/9, Cholesky with the Hadamard-ratio rank test), the damped joint
   mapping with the posture term, the joint-limit clipping (the QP law's step, built on
-  the same per-point loop, is in :mod:`constrained_servo.compiled_qp`);
+  the same per-point loop, is in :mod:`constrained_servo.compiled.qp`);
 - every input check the numpy path makes, as a status code (:data:`STATUS`); Python maps a
   non-zero status to the project exception the numpy path raises, with its message.
 
 The rig, the points, the gains and the limits are parameters, so one library serves every
 rig of a given (law, m, model). Libraries are cached on disk per (law, m, model digest,
-generator version) in :func:`constrained_servo.codegen.cache_dir`: a second process loads
+generator version) in :func:`constrained_servo.compiled.codegen.cache_dir`: a second process loads
 them without building a graph or calling the compiler. Each library exports one entry
 point per step, ``int cs_run(double *mem)``, working on one preallocated buffer (inputs,
 parameters, outputs, work): Python calls it through ctypes with a cached pointer.
@@ -40,13 +40,13 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from ._checks import ABSURD_PX
+from .._checks import ABSURD_PX
 from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
-from .control_output import ControlOutput, ControlStatus
-from .epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
-from .exceptions import SolverError
-from .fast_laws import SINGULAR_RATIO
-from .laws import Law
+from ..laws.output import ControlOutput, ControlStatus
+from ..geometry.epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
+from ..exceptions import SolverError
+from ..laws.fused import SINGULAR_RATIO
+from ..laws.reference import Law
 from .symbolic_kinematics import model_digest, tool_kinematics
 
 FloatArray = NDArray[np.float64]
@@ -62,22 +62,26 @@ STATUS = {
     6: "the normal matrix is singular",
     7: "the step is not finite",
 }
-#: Depth below which a point counts as behind a camera [m] (as :mod:`constrained_servo.stereo`).
+#: Depth below which a point counts as behind a camera [m] (as :mod:`constrained_servo.geometry.stereo`).
 MIN_DEPTH = 1e-9
 RIG_SIZE = 66
-_SOURCES = ("compiled.py", "compiled_qp.py", "compiled_tasks.py", "symbolic_kinematics.py",
-            "codegen.py", "fast_laws.py", "epipolar.py")
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 
 
-def _generator_version() -> str:
-    here = Path(__file__).resolve().parent
+def generator_version(root: Path = PACKAGE_ROOT) -> str:
+    """Hash of every source file of the package and of CasADi's version.
+
+    The generated C bakes in constants from many modules (checks, tolerances, layouts):
+    hashing them all is the only key that cannot go stale when one of them changes.
+    """
     h = hashlib.sha256(ca.__version__.encode())
-    for name in _SOURCES:
-        h.update((here / name).read_bytes())
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
     return h.hexdigest()[:12]
 
 
-_VERSION = _generator_version()
+_VERSION = generator_version()
 
 
 # -- layouts -------------------------------------------------------------------------------
@@ -468,7 +472,7 @@ def _gain_parameters(gain: float, schedule: object | None) -> list[float]:
 
 
 def _error_class(status: int) -> type[Exception]:
-    from .exceptions import DegenerateRigError, NonFiniteError, SingularTaskError, VisibilityError
+    from ..exceptions import DegenerateRigError, NonFiniteError, SingularTaskError, VisibilityError
 
     return {1: NonFiniteError, 2: NonFiniteError, 3: NonFiniteError, 4: VisibilityError,
             5: DegenerateRigError, 6: SingularTaskError}.get(status, SolverError)
@@ -524,7 +528,7 @@ class _Step:
             _copyto(self._vis, visible, casting="unsafe")
             self._all_visible = False
         else:
-            from .exceptions import ShapeError
+            from ..exceptions import ShapeError
 
             vis = np.asarray(visible)
             raise ShapeError(f"visible must be a boolean vector of length {self.m}, "
@@ -559,8 +563,8 @@ class _Step:
 
 
 def _vector(value: object, n: int, name: str) -> FloatArray:
-    from ._checks import as_array
-    from .exceptions import ShapeError
+    from .._checks import as_array
+    from ..exceptions import ShapeError
 
     try:
         arr = np.asarray(value, dtype=np.float64)

@@ -31,13 +31,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .control_output import ControlOutput
-from .controller import StereoServoController
-from .exceptions import InvalidInputError, VisibilityError
-from .kinematics import KinematicState
-from .robot import RobotSetup
+from ..laws.output import ControlOutput
+from ..controller.controller import StereoServoController
+from ..exceptions import InvalidInputError, VisibilityError
+from ..robot.kinematics import KinematicState
+from ..robot.setup import RobotSetup
 from .simulation import Trace, TraceRecorder
-from .stereo import StereoRig
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 FrameCallback = Callable[[int, Any, FloatArray, NDArray[np.bool_]], None]
@@ -83,7 +83,7 @@ class Measurement:
     """Frames to features: the tracker of the loop (detection, tag ids to control points)."""
 
     def __init__(self, setup: RobotSetup, detector: str = "opencv") -> None:
-        from .vision import BACKENDS, TagTracker, stereo_features
+        from ..vision import BACKENDS, TagTracker, stereo_features
 
         if detector not in BACKENDS:
             raise InvalidInputError(

@@ -20,10 +20,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .epipolar import epipolar_gradient_rows, epipolar_residual
-from .metrics import rms_pixel_error
-from .simulation import Trace
-from .stereo import StereoRig
+from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
+from ..loops.metrics import rms_pixel_error
+from ..loops.simulation import Trace
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

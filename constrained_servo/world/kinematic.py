@@ -1,7 +1,7 @@
 """A kinematic stand-in for the world: exact integration, projected features, no pixels.
 
 It has the interface of :class:`~constrained_servo.world.MujocoWorld` that
-:func:`~constrained_servo.image_loop.simulate_images` uses, and its "frames" carry the
+:func:`~constrained_servo.loops.image_loop.simulate_images` uses, and its "frames" carry the
 true rig's projection of the control points plus Gaussian pixel noise. Camera rate,
 latency, hold and prediction can then be studied without rendering (fast sweeps), and
 the loop's timing logic tested on its own.
@@ -15,11 +15,11 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import fast_vector
-from .exceptions import InvalidInputError
-from .kinematics import KinematicState
-from .robot import RobotSetup
-from .stereo import StereoRig
+from .._checks import fast_vector
+from ..exceptions import InvalidInputError
+from ..robot.kinematics import KinematicState
+from ..robot.setup import RobotSetup
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

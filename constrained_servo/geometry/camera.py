@@ -14,8 +14,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import as_array, as_points
-from .exceptions import CameraError, VisibilityError
+from .._checks import as_array, as_points
+from ..exceptions import CameraError, VisibilityError
 
 FloatArray = NDArray[np.float64]
 

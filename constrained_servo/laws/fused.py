@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
-from .epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
-from .exceptions import SingularTaskError
+from ..geometry.epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
+from ..exceptions import SingularTaskError
 
 FloatArray = NDArray[np.float64]
 #: Squared regularisation of J_tool J_tool^T in the QP's self-motion projector (numpy

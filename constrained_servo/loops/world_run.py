@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .exceptions import InvalidInputError, UnknownNameError
+from ..exceptions import InvalidInputError, UnknownNameError
 from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
-from .robot import RobotSetup
+from ..robot.setup import RobotSetup
 from .simulation import Trace, make_controller
-from .stereo import StereoRig
+from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 FUNDAMENTAL_SOURCES: tuple[str, ...] = ("rig", "estimated")
@@ -56,7 +56,7 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
     """The rig the controller believes: from ``rig_file`` (a calibration), or the setup's."""
     if rig_file is None:
         return setup.rig
-    from .robot import load_rig
+    from ..robot.setup import load_rig
 
     return load_rig(rig_file)
 
@@ -68,7 +68,7 @@ def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
     The arm visits ``views`` configurations between start and goal (plus a seeded
     perturbation); every tag corner seen in both images is one correspondence.
     """
-    from .vision import detect_tags
+    from ..vision import detect_tags
 
     rng = np.random.default_rng(seed)
     family = setup.tags.family if setup.tags is not None else "tag36h11"
@@ -122,7 +122,7 @@ def run_in_world(
         on_step: Called after each cycle with (k, q, output), e.g. a live viewer.
         on_frame: Called with each frame (see :func:`simulate_images`).
     """
-    from .world import MujocoWorld, WorldOptions
+    from ..world import MujocoWorld, WorldOptions
 
     settings = settings or WorldRun()
     rig = believed_rig(setup, settings.rig_file)
@@ -154,8 +154,8 @@ def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun) ->
     """F from correspondences alone: the rig file's ``[fundamental] F_estimated`` (written
     by ``calibrate`` from the board corners) when it has one, else the tag corners of a
     short calibration run of ``settings.calibration_views`` poses."""
-    from .exceptions import RobotConfigError
-    from .vision import estimate_fundamental
+    from ..exceptions import RobotConfigError
+    from ..vision import estimate_fundamental
 
     if settings.rig_file is not None:
         from .calibration import read_fundamental
@@ -199,8 +199,8 @@ def write_frames(
     """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
     import imageio.v2 as imageio
 
-    from .viz.frames import annotate_frame
-    from .vision import detect_tags
+    from ..vision.overlay import annotate_frame
+    from ..vision import detect_tags
 
     written: list[Path] = []
     for name, item in (("start", recorder.first), ("end", recorder.last)):

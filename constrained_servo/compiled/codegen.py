@@ -1,6 +1,6 @@
 r"""C code generation helpers: the compiler, the cache folder, a symbolic SPD solve.
 
-The compiled control steps themselves are in :mod:`constrained_servo.compiled`.
+The compiled control steps themselves are in :mod:`constrained_servo.compiled.closed_form`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from .exceptions import BackendNotInstalledError, SolverError
+from ..exceptions import BackendNotInstalledError, SolverError
 
 
 def find_compiler() -> str | None:

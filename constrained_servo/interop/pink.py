@@ -1,0 +1,680 @@
+r"""The epipolar stereo task as a `pink <https://github.com/stephane-caron/pink>`_ task.
+
+:class:`StereoServoTask` is a :class:`pink.tasks.Task`: next to a ``FrameTask``, a
+``PostureTask``, pink's limits and barriers, ``pink.solve_ik`` drives the control
+points' images to their goal images. :class:`VisibilityBarrier` is a
+:class:`pink.barriers.Barrier` that keeps every point inside both images and in front
+of both cameras. :class:`PinkServoController` runs ``solve_ik`` with these as a drop-in
+for :func:`~constrained_servo.simulate` (same traces and metrics as our own laws).
+
+Pink's conventions: a task returns an error :math:`e(q)` and its Jacobian
+:math:`J(q) = \partial e / \partial q` w.r.t. the configuration tangent (pink's
+``FrameTask`` and ``PostureTask`` do the same), and ``solve_ik`` minimises
+:math:`\tfrac12 \|W (J \Delta q + \alpha e)\|^2` over the displacement
+:math:`\Delta q = \dot q\, \mathrm{d}t`, W = diag(cost). With gain :math:`\alpha`
+per call, :math:`J \Delta q = -\alpha e` matches our closed-form law of gain g [1/s]
+and period dt [s] when :math:`\alpha = g\, \mathrm{d}t`.
+
+Importing this module without pink installed raises
+:class:`~constrained_servo.exceptions.BackendNotInstalledError`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from .._checks import as_array, as_points
+from ..controller.controller import ControlOutput
+from ..exceptions import (
+    BackendNotInstalledError,
+    InvalidInputError,
+    RobotConfigError,
+    ShapeError,
+    SolverError,
+    TargetNotSetError,
+    UnknownNameError,
+)
+from ..geometry.epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank, gradient_operator
+from ..geometry.stereo import StereoRig, camera_rows
+
+try:  # absolute import: the PyPI package pin-pink, not this module
+    import pink
+    from pink.barriers import Barrier
+    from pink.exceptions import NoSolutionFound, NotWithinConfigurationLimits
+    from pink.limits import ConfigurationLimit, Limit
+    from pink.tasks import Task
+except ImportError as e:
+    raise BackendNotInstalledError(
+        'constrained_servo.interop.pink needs pink (PyPI: pin-pink): pip install "constrained-servo[pink]"'
+    ) from e
+
+FloatArray = NDArray[np.float64]
+
+#: Laws of :class:`StereoServoTask`.
+PINK_LAWS: tuple[str, ...] = ("constrained", "stereo", "left", "right")
+_ACCELERATE: tuple[str, ...] = ("numpy", "compiled", "auto")
+
+
+class ToolImages(NamedTuple):
+    """The tool points seen by the rig at one configuration (see :class:`ToolPointsModel`)."""
+
+    features: FloatArray
+    """(4m,) predicted features s(q) [px]."""
+    depths: FloatArray
+    """(m, 2) depth of each point in the left and right camera [m]."""
+    pixel_rate: FloatArray
+    """(m, 4, 3) pixel velocity per body-frame velocity of each point [px/m]."""
+    point_jacobian: FloatArray
+    """(m, 3, nv) body-frame point velocity per joint velocity [m/rad]."""
+    depth_rows: FloatArray
+    """(2, 3) depth rate per body-frame point velocity, left and right [-]."""
+
+
+class ToolPointsModel:
+    r"""Features of tool-fixed points and their joint-space Jacobian, from pink's kinematics.
+
+    Uses the forward kinematics a :class:`pink.Configuration` has already run
+    (``computeJointJacobians`` and ``updateFramePlacements``): the frame pose
+    ``data.oMf`` and the frame Jacobian read from ``data.J``; nothing is recomputed.
+    In tool coordinates, camera c projects point :math:`t_i` through
+    :math:`\Pi_c\, {}^0T_{tool} \tilde t_i` (one 4x6 product for both cameras), and the
+    point's body velocity is :math:`[I \mid -[t_i]_\times] J_{local}(q)\, \dot q` with a
+    constant left factor, so the Jacobian is three small products per cycle. It equals
+    ``rig.features_and_jacobian(...)`` times the LOCAL_WORLD_ALIGNED tool Jacobian
+    (tested).
+
+    Args:
+        rig: The calibrated stereo rig.
+        tool_frame: Name of the frame carrying the points.
+        points_tool: (m, 3) control points in the tool frame [m].
+    """
+
+    def __init__(self, rig: StereoRig, tool_frame: str, points_tool: ArrayLike) -> None:
+        if not isinstance(rig, StereoRig):
+            raise InvalidInputError(f"rig must be a StereoRig, got {type(rig).__name__}")
+        if not isinstance(tool_frame, str):
+            raise InvalidInputError(f"tool_frame must be a frame name, got {tool_frame!r}")
+        t = as_points(points_tool, "points_tool")
+        self.rig = rig
+        self.tool_frame = tool_frame
+        self.points_tool = t.copy()
+        self.m = m = t.shape[0]
+        # Rows of both projection matrices K [R^T | -R^T c], as columns: H = p~ @ proj.
+        proj = np.zeros((4, 6))
+        for c, cam in enumerate((rig.left, rig.right)):
+            Rt = cam.rotation.T
+            proj[:, 3 * c : 3 * c + 3] = (cam.K @ np.hstack([Rt, (-Rt @ cam.center)[:, None]])).T
+        self._proj = proj
+        self._t_h = np.hstack([t, np.ones((m, 1))])
+        wt = np.zeros((m, 3, 6))
+        wt[:, :, :3] = np.eye(3)
+        wt[:, 0, 4], wt[:, 0, 5] = t[:, 2], -t[:, 1]  # -[t]x, row by row
+        wt[:, 1, 3], wt[:, 1, 5] = -t[:, 2], t[:, 0]
+        wt[:, 2, 3], wt[:, 2, 4] = t[:, 1], -t[:, 0]
+        self._wt = wt.reshape(3 * m, 6)
+        self._model: pin.Model | None = None
+        self._frame_id = -1
+        self._key: tuple[object, object] | None = None
+        self._images: ToolImages | None = None
+
+    def frame_id(self, model: pin.Model) -> int:
+        """The tool frame's index in ``model``.
+
+        Raises:
+            RobotConfigError: if the model has no such frame (the error lists its frames).
+        """
+        if model is not self._model:
+            if not model.existFrame(self.tool_frame):
+                names = ", ".join(f.name for f in model.frames)
+                raise RobotConfigError(
+                    f"tool frame {self.tool_frame!r} is not in the configuration's model; "
+                    f"valid choices: {names}"
+                )
+            self._frame_id = model.getFrameId(self.tool_frame)
+            self._model = model
+        return self._frame_id
+
+    def evaluate(self, configuration: pink.Configuration) -> ToolImages:
+        """Features and Jacobians at ``configuration`` (cached on its q and data objects:
+        pink's ``Configuration.update`` replaces q, so a new configuration recomputes)."""
+        key = (configuration.q, configuration.data)
+        if self._key is not None and key[0] is self._key[0] and key[1] is self._key[1]:
+            return self._images  # type: ignore[return-value]
+        model, data = configuration.model, configuration.data
+        fid = self.frame_id(model)
+        m = self.m
+        C = data.oMf[fid].homogeneous.T @ self._proj  # (4, 6): both cameras in tool coords
+        H = (self._t_h @ C).reshape(m, 2, 3)
+        Z = H[:, :, 2]
+        inv_z = 1.0 / Z
+        pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
+        Q = C[:3].reshape(3, 2, 3).transpose(1, 2, 0)  # (2 cams, 3 rows, 3): Pi_c R
+        # d pix / d p_tool = (Q[:2] - pix Q[2]) / Z, per point and camera
+        rate = (Q[None, :, :2, :] - pix[:, :, :, None] * Q[None, :, 2:3, :]) * inv_z[
+            :, :, None, None
+        ]
+        J_local = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
+        WJ = (self._wt @ J_local).reshape(m, 3, -1)
+        images = ToolImages(pix.reshape(-1), Z, rate.reshape(m, 4, 3), WJ, Q[:, 2, :])
+        self._key, self._images = key, images
+        return images
+
+
+def _check_gain(gain: float, name: str) -> float:
+    g = float(gain)
+    if not (np.isfinite(g) and 0.0 <= g <= 1.0):
+        raise InvalidInputError(f"{name} is pink's per-step gain, in [0, 1]; got {gain}")
+    return g
+
+
+class StereoServoTask(Task):
+    r"""Drive the control points' stereo images to goal images, as a pink task.
+
+    Error and Jacobian (pink's sign convention: :math:`J = \partial e / \partial q`,
+    ``solve_ik`` seeks :math:`J \Delta q = -\alpha e`):
+
+    * ``"stereo"``: :math:`e = s - s^*` (4m) and :math:`J = J_s J_{tool}`, with
+      :math:`J_s` the image Jacobian w.r.t. the tool screw (eq. 4's task).
+    * ``"left"`` / ``"right"``: the 2m rows of one camera (eq. 2).
+    * ``"constrained"``: :math:`e = P (s - s^*)` and :math:`J = P J_s J_{tool}`, with the
+      epipolar projector :math:`P = I - G^\top (G G^\top)^{-1} G` taken at the measured
+      features (eq. 9's weighting). P is symmetric and idempotent, so
+      :math:`\|P(J_q \Delta q + \alpha e)\|^2 = (J_q \Delta q + \alpha e)^\top P
+      (J_q \Delta q + \alpha e)`, whose normal equations are eq. 9's,
+      :math:`(J^\top P J)\, T = -g J^\top P e` with :math:`T = J_{tool} \Delta q /
+      \mathrm{d}t` and :math:`g = \alpha / \mathrm{d}t`: the same minimiser. P is the
+      cycle's weight, frozen at the measurement: J is the derivative of :math:`P(s(q)
+      - s^*)` with P held fixed (eq. 9 does not differentiate P either). P is block
+      diagonal (4x4 blocks :math:`I - g_i g_i^\top / \|g_i\|^2`), applied per point.
+
+    Features are always the full stereo vector (4m) [px], laid out
+    :math:`s_i = (u^l_i, v^l_i, u^r_i, v^r_i)`. Until :meth:`set_measurement` is called
+    (or after ``set_measurement(None)``), s is predicted from the configuration,
+    :math:`s(q)` = ``rig.features(points_world)``: then the error is a function of q
+    and J its exact derivative for 'stereo', 'left' and 'right'. With a measurement,
+    the error uses it and J stays the kinematic one at the configuration (our
+    controller's ``jacobian="current"``).
+
+    Args:
+        rig: The calibrated stereo rig.
+        tool_frame: Name of the frame carrying the points.
+        points_tool: (m, 3) control points in the tool frame [m].
+        law: 'constrained', 'stereo', 'left' or 'right'.
+        cost: Weight of a pixel of error [cost]/[px], scalar or one per error row.
+        gain: Pink's task gain :math:`\alpha \in [0, 1]` per ``solve_ik`` call
+            (:math:`\alpha = g\, \mathrm{d}t` for our gain g [1/s]).
+        lm_damping: Pink's Levenberg-Marquardt damping [-].
+        accelerate: 'auto' (the default, as the controller's: compiled when a C compiler
+            is found, else numpy), 'numpy' (the readable reference) or 'compiled' (the same
+            algebra generated as C by CasADi, compiled once per law, m and nv and cached).
+    """
+
+    def __init__(
+        self,
+        rig: StereoRig,
+        tool_frame: str,
+        points_tool: ArrayLike,
+        law: str = "constrained",
+        cost: float | ArrayLike = 1.0,
+        gain: float = 1.0,
+        lm_damping: float = 0.0,
+        *,
+        accelerate: str = "auto",
+    ) -> None:
+        if law not in PINK_LAWS:
+            raise UnknownNameError(f"unknown law {law!r}; valid choices: {', '.join(PINK_LAWS)}")
+        if accelerate not in _ACCELERATE:
+            raise UnknownNameError(
+                f"unknown accelerate {accelerate!r}; valid choices: {', '.join(_ACCELERATE)}"
+            )
+        self.accelerate = accelerate
+        self._fast: _CompiledTask | None = None
+        self._fast_version = -1
+        self.law = law
+        self.points = ToolPointsModel(rig, tool_frame, points_tool)
+        m = self.points.m
+        self.rows = camera_rows(law, m) if law in ("left", "right") else None
+        self.dim = 2 * m if self.rows is not None else 4 * m
+        lm = float(lm_damping)
+        if not (np.isfinite(lm) and lm >= 0.0):
+            raise InvalidInputError(f"lm_damping must be finite and >= 0, got {lm_damping}")
+        super().__init__(cost=self._check_cost(cost), gain=_check_gain(gain, "gain"),
+                         lm_damping=lm)
+        self._B, self._b0 = gradient_operator(rig.F)
+        self._aug = np.empty((m, 4, 4))  # [d pix / d p | e] per point, projected in place
+        self.s_goal: FloatArray | None = None
+        self.s_measured: FloatArray | None = None
+        self._version = 0
+        self._cache: tuple[object, object, int, FloatArray, FloatArray] | None = None
+
+    @property
+    def rig(self) -> StereoRig:
+        """The stereo rig."""
+        return self.points.rig
+
+    @property
+    def tool_frame(self) -> str:
+        """Name of the frame carrying the points."""
+        return self.points.tool_frame
+
+    def _check_cost(self, cost: float | ArrayLike) -> float | FloatArray:
+        # pink's Task accepts a float or a vector (np.diag of an int would fail).
+        if np.ndim(cost) == 0:
+            c = as_array(cost, "cost", ())
+            out: float | FloatArray = float(c)
+        else:
+            out = as_array(cost, "cost", (self.dim,))
+            c = out
+        if np.any(np.asarray(c) < 0.0):
+            raise InvalidInputError(f"cost must be >= 0, got {cost}")
+        return out
+
+    def _features(self, value: ArrayLike, name: str) -> FloatArray:
+        n = 4 * self.points.m
+        arr = as_array(value, name, None)
+        if arr.shape != (n,):
+            raise ShapeError(
+                f"{name} must be the stereo feature vector of length 4m = {n} "
+                f"(u_l, v_l, u_r, v_r per point) [px], got shape {arr.shape}"
+            )
+        return arr.copy()
+
+    def set_target(self, s_goal: ArrayLike) -> None:
+        """Set the goal features s* (4m,) [px]."""
+        self.s_goal = self._features(s_goal, "s_goal")
+        self._version += 1
+
+    def set_measurement(self, s: ArrayLike | None) -> None:
+        """Set the latest measured features s (4m,) [px]; None predicts s from q again."""
+        self.s_measured = None if s is None else self._features(s, "s")
+        self._version += 1
+
+    def _evaluate(self, configuration: pink.Configuration) -> tuple[FloatArray, FloatArray]:
+        if self.s_goal is None:
+            raise TargetNotSetError(
+                "StereoServoTask has no target: call set_target(s_goal) with the goal features"
+            )
+        c = self._cache
+        if (c is not None and c[0] is configuration.q and c[1] is configuration.data
+                and c[2] == self._version):
+            return c[3], c[4]
+        if self.accelerate != "numpy":
+            fast = self._compiled(configuration.model)
+            if fast is not None:
+                e, J, min_n2 = self._evaluate_compiled(fast, configuration)
+                if min_n2 > DEGENERATE_GRADIENT_TOL**2:
+                    self._cache = (configuration.q, configuration.data, self._version, e, J)
+                    return e, J  # else the numpy path below names the degenerate points
+        img = self.points.evaluate(configuration)
+        m = self.points.m
+        s = img.features if self.s_measured is None else self.s_measured
+        aug = self._aug
+        aug[:, :, :3] = img.pixel_rate
+        np.subtract(s.reshape(m, 4), self.s_goal.reshape(m, 4), out=aug[:, :, 3])
+        if self.law == "constrained":
+            g = s.reshape(m, 4) @ self._B + self._b0
+            norms2 = np.add.reduce(g * g, axis=1)
+            if not np.minimum.reduce(norms2) > DEGENERATE_GRADIENT_TOL**2:
+                check_gradient_rank(g)  # raises DegenerateRigError naming the points
+            aug -= (g / norms2[:, None])[:, :, None] * np.matmul(g[:, None, :], aug)
+        J = np.matmul(aug[:, :, :3], img.point_jacobian).reshape(4 * m, -1)
+        e = aug[:, :, 3].reshape(-1)
+        if self.rows is not None:
+            J, e = J[self.rows], e[self.rows]
+        self._cache = (configuration.q, configuration.data, self._version, e, J)
+        return e, J
+
+    def _compiled(self, model: pin.Model) -> _CompiledTask | None:
+        fast = self._fast
+        if fast is None or fast.n != model.nv:
+            try:
+                fast = _CompiledTask(self.law, self.points, self._B, self._b0, model.nv)
+            except (BackendNotInstalledError, SolverError):
+                if self.accelerate == "compiled":
+                    raise
+                self.accelerate = "numpy"  # 'auto' without a working C compiler
+                return None
+            self._fast, self._fast_version = fast, -1
+        return fast
+
+    def _evaluate_compiled(
+        self, fast: _CompiledTask, configuration: pink.Configuration
+    ) -> tuple[FloatArray, FloatArray, float]:
+        if self._fast_version != self._version:
+            np.copyto(fast.s_goal, self.s_goal)  # type: ignore[arg-type]
+            measured = self.s_measured is not None
+            if measured:
+                np.copyto(fast.s_meas, self.s_measured)  # type: ignore[arg-type]
+            fast.flag[0] = 1.0 if measured else 0.0
+            self._fast_version = self._version
+        model, data = configuration.model, configuration.data
+        fid = self.points.frame_id(model)
+        return fast(data.oMf[fid].homogeneous, pin.getFrameJacobian(model, data, fid, pin.LOCAL))
+
+    def compute_error(self, configuration: pink.Configuration) -> FloatArray:
+        r"""Task error e (``dim``,) [px]: :math:`s - s^*`, one camera's rows, or
+        :math:`P (s - s^*)` ('constrained').
+
+        Raises:
+            TargetNotSetError: if :meth:`set_target` was never called.
+            RobotConfigError: if the tool frame is not in the configuration's model.
+        """
+        return self._evaluate(configuration)[0]
+
+    def compute_jacobian(self, configuration: pink.Configuration) -> FloatArray:
+        r"""Task Jacobian (``dim``, nv) [px/rad]: :math:`\partial e / \partial q` (P frozen)."""
+        return self._evaluate(configuration)[1]
+
+    def __repr__(self) -> str:
+        """Human-readable representation of the task."""
+        return (
+            f"StereoServoTask(tool_frame={self.tool_frame!r}, m={self.points.m}, "
+            f"law={self.law!r}, cost={self.cost}, gain={self.gain}, "
+            f"lm_damping={self.lm_damping})"
+        )
+
+
+class VisibilityBarrier(Barrier):
+    r"""Keep every control point ``margin_px`` inside both images and in front of both cameras.
+
+    Per point and camera, five barrier rows :math:`h \geq 0` (point-major, left camera
+    first): :math:`u - \mu`, :math:`W - \mu - u`, :math:`v - \mu`, :math:`H - \mu - v`
+    [px] and :math:`Z - Z_{min}` [m], with :math:`\mu` the margin. Pink enforces
+    :math:`\dot h \geq -\gamma h` (each row in its own unit, so mixing px and m is
+    harmless), with :math:`\gamma` = ``gain`` [1/s].
+
+    Args:
+        rig: The calibrated stereo rig.
+        tool_frame: Name of the frame carrying the points.
+        points_tool: (m, 3) control points in the tool frame [m].
+        margin_px: Distance kept from the image borders [px].
+        gain: Barrier gain :math:`\gamma` [1/s], scalar or one per row.
+        safe_displacement_gain: Pink's safe-displacement cost gain [-] (0: off).
+        min_depth: Smallest depth in front of each camera [m].
+        gain_function: Pink's class-kappa function of h (default identity).
+    """
+
+    def __init__(
+        self,
+        rig: StereoRig,
+        tool_frame: str,
+        points_tool: ArrayLike,
+        margin_px: float,
+        gain: float | ArrayLike = 1.0,
+        safe_displacement_gain: float = 0.0,
+        min_depth: float = 0.05,
+        gain_function: Callable[[float], float] | None = None,
+    ) -> None:
+        self.points = ToolPointsModel(rig, tool_frame, points_tool)
+        for name, v in (("margin_px", margin_px), ("min_depth", min_depth),
+                        ("safe_displacement_gain", safe_displacement_gain)):
+            if not (np.isfinite(v) and v >= 0.0):
+                raise InvalidInputError(f"{name} must be finite and >= 0, got {v}")
+        m = self.points.m
+        dim = 10 * m
+        gains = np.asarray(gain, dtype=np.float64)
+        if gains.ndim == 0:
+            gains = np.full(dim, float(gains))
+        gains = as_array(gains, "gain", (dim,))
+        if np.any(gains < 0.0):
+            raise InvalidInputError(f"gain [1/s] must be >= 0, got {gain}")
+        super().__init__(dim, gain=gains, gain_function=gain_function,
+                         safe_displacement_gain=float(safe_displacement_gain))
+        self.margin_px = float(margin_px)
+        self.min_depth = float(min_depth)
+        sizes = np.array([[rig.left.width, rig.left.height], [rig.right.width, rig.right.height]],
+                         dtype=np.float64)
+        self._upper = sizes - self.margin_px  # (2 cams, 2)
+
+    def compute_barrier(self, configuration: pink.Configuration) -> FloatArray:
+        """Barrier values h(q) (10m,) [px, px, px, px, m per point and camera]."""
+        img = self.points.evaluate(configuration)
+        m = self.points.m
+        uv = img.features.reshape(m, 2, 2)
+        h = np.empty((m, 2, 5))
+        h[:, :, 0:4:2] = uv - self.margin_px
+        h[:, :, 1:4:2] = self._upper - uv
+        h[:, :, 4] = img.depths - self.min_depth
+        return h.reshape(-1)
+
+    def compute_jacobian(self, configuration: pink.Configuration) -> FloatArray:
+        """Jacobian dh/dq (10m, nv) [px/rad and m/rad]."""
+        img = self.points.evaluate(configuration)
+        m = self.points.m
+        duv = np.matmul(img.pixel_rate, img.point_jacobian).reshape(m, 2, 2, -1)
+        J = np.empty((m, 2, 5, duv.shape[-1]))
+        J[:, :, 0:4:2] = duv
+        J[:, :, 1:4:2] = -duv
+        J[:, :, 4] = img.depth_rows @ img.point_jacobian
+        return J.reshape(10 * m, -1)
+
+    def __repr__(self) -> str:
+        """Human-readable representation of the barrier."""
+        return (
+            f"VisibilityBarrier(tool_frame={self.points.tool_frame!r}, m={self.points.m}, "
+            f"margin_px={self.margin_px}, min_depth={self.min_depth}, dim={self.dim})"
+        )
+
+
+class _LawLabel(NamedTuple):
+    """The law name a :class:`~constrained_servo.Trace` records (``controller.law.value``)."""
+
+    value: str
+
+
+class PinkServoController:
+    r"""``pink.solve_ik`` with a :class:`StereoServoTask` behind our controller interface.
+
+    ``compute(q, s, s_goal)`` returns a :class:`~constrained_servo.ControlOutput`, so
+    :func:`~constrained_servo.simulate` and the studies run pink stacks like our own laws.
+    The task gain is :math:`\alpha = g\, \mathrm{d}t` (pink's per-step gain), the
+    commanded velocity ``solve_ik``'s :math:`\Delta q / \mathrm{d}t`.
+
+    Args:
+        model: Pinocchio model of the arm (the controller owns its configuration).
+        tool_frame: Name of the frame carrying the points.
+        rig: The calibrated stereo rig.
+        points_tool: (m, 3) control points in the tool frame [m].
+        gain: Our task gain g [1/s]; g dt must lie in [0, 1].
+        dt: Control period [s].
+        law: The task's law ('constrained', 'stereo', 'left', 'right').
+        tasks: Further pink tasks (e.g. a ``PostureTask`` with its target set).
+        limits: Pink limits (None: pink's default configuration and velocity limits;
+            ``[]``: none).
+        barriers: Pink barriers (e.g. a :class:`VisibilityBarrier`).
+        solver: qpsolvers solver name (``"daqp"``, ``"proxqp"``, ``"osqp"``, ...).
+        damping: ``solve_ik``'s Tikhonov damping of :math:`\Delta q` [cost^2].
+        name: The law name recorded in traces.
+        safety_break: Passed to ``solve_ik``: raise if q is outside its limits.
+        accelerate: The task's implementation ('numpy', 'compiled', 'auto').
+    """
+
+    def __init__(
+        self,
+        model: pin.Model,
+        tool_frame: str,
+        rig: StereoRig,
+        points_tool: ArrayLike,
+        gain: float,
+        dt: float,
+        law: str = "constrained",
+        tasks: Sequence[Task] = (),
+        limits: Sequence[Limit] | None = None,
+        barriers: Sequence[Barrier] = (),
+        solver: str = "daqp",
+        damping: float = 1e-12,
+        name: str = "pink",
+        safety_break: bool = True,
+        accelerate: str = "auto",
+    ) -> None:
+        dt = float(dt)
+        if not (np.isfinite(dt) and dt > 0.0):
+            raise InvalidInputError(f"dt [s] must be finite and > 0, got {dt}")
+        self.dt = dt
+        self.gain = float(gain)
+        self.task = StereoServoTask(rig, tool_frame, points_tool, law=law,
+                                    gain=_check_gain(self.gain * dt, "gain * dt"),
+                                    accelerate=accelerate)
+        self.task.points.frame_id(model)  # fail early on an unknown frame
+        self.tasks: list[Task] = [self.task, *tasks]
+        self.limits = None if limits is None else list(limits)
+        self.barriers = list(barriers)
+        self.solver = solver
+        self.damping = float(damping)
+        self.safety_break = safety_break
+        self.law = _LawLabel(name)
+        self.configuration = pink.Configuration(model, model.createData(), pin.neutral(model))
+        self._frame_id = self.task.points.frame_id(model)
+
+    def compute(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike) -> ControlOutput:
+        """One cycle: joint velocities [rad/s] from the measured and goal features [px].
+
+        Raises:
+            SolverError: if the QP solver finds no solution.
+            InvalidInputError: if q is outside its limits (with ``safety_break``).
+        """
+        conf = self.configuration
+        conf.update(as_array(q, "q", (conf.model.nq,)))
+        self.task.set_measurement(s)
+        self.task.set_target(s_goal)
+        t0 = time.perf_counter()
+        try:
+            v = pink.solve_ik(conf, self.tasks, self.dt, solver=self.solver,
+                              damping=self.damping, limits=self.limits, barriers=self.barriers,
+                              safety_break=self.safety_break)
+        except NoSolutionFound as e:
+            raise SolverError(f"pink found no solution with solver {self.solver!r}: {e}") from e
+        except NotWithinConfigurationLimits as e:
+            raise InvalidInputError(f"pink: the configuration is outside its limits: {e}") from e
+        solve = time.perf_counter() - t0
+        J_tool = pin.getFrameJacobian(conf.model, conf.data, self._frame_id,
+                                      pin.LOCAL_WORLD_ALIGNED)
+        error = self.task.s_measured - self.task.s_goal  # type: ignore[operator]
+        return ControlOutput(v, J_tool @ v, error, self._at_limit(v),
+                             {"solve_time_s": solve})
+
+    def _at_limit(self, v: FloatArray) -> NDArray[np.intp]:
+        """Joints held by an active configuration-limit row this cycle."""
+        conf = self.configuration
+        limits = self.limits if self.limits is not None else [conf.model.configuration_limit]
+        dq = v * self.dt
+        active: list[int] = []
+        for limit in limits:
+            if not isinstance(limit, ConfigurationLimit):
+                continue
+            Gh = limit.compute_qp_inequalities(conf, self.dt)
+            if Gh is None:
+                continue
+            G, h = Gh
+            rows = np.flatnonzero(G @ dq >= h - 1e-9 * np.maximum(1.0, np.abs(h)))
+            active.extend(np.flatnonzero(np.abs(G[rows]).sum(axis=0)).tolist())
+        return np.array(sorted(set(active)), dtype=np.intp)
+
+
+__all__ = [
+    "PINK_LAWS",
+    "PinkServoController",
+    "StereoServoTask",
+    "ToolImages",
+    "ToolPointsModel",
+    "VisibilityBarrier",
+]
+
+
+def _build_task_function(law: str, m: int, n: int):  # -> casadi.Function
+    """The task's error and Jacobian as one CasADi SX function (see :class:`_CompiledTask`)."""
+    import casadi as ca
+
+    x, p = ca.SX.sym("x", 16 + 6 * n + 8 * m + 1), ca.SX.sym("p", 24 + 22 * m + 20)
+
+    def rows(vec: ca.SX, off: int, r: int, c: int) -> ca.SX:
+        return ca.reshape(vec[off : off + r * c], c, r).T  # row-major block
+
+    Mh, J_local = rows(x, 0, 4, 4), rows(x, 16, 6, n)
+    s_meas, s_goal = x[16 + 6 * n : 16 + 6 * n + 4 * m], x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
+    flag = x[16 + 6 * n + 8 * m]
+    proj, t_h, wt = rows(p, 0, 4, 6), rows(p, 24, m, 4), rows(p, 24 + 4 * m, 3 * m, 6)
+    B, b0 = rows(p, 24 + 22 * m, 4, 4), p[24 + 22 * m + 16 : 24 + 22 * m + 20].T
+    C = Mh.T @ proj
+    es, Js, min_n2 = [], [], None
+    for i in range(m):
+        s_pred, rate = [], []
+        for c in range(2):
+            Cc = C[:, 3 * c : 3 * c + 3]
+            H = t_h[i, :] @ Cc
+            pix = H[0, :2] / H[0, 2]
+            Q = Cc[:3, :].T
+            s_pred.append(pix.T)
+            rate.append((Q[:2, :] - pix.T @ Q[2, :]) / H[0, 2])
+        sp = ca.vertcat(*s_pred)
+        s = flag * s_meas[4 * i : 4 * i + 4] + (1 - flag) * sp
+        e = s - s_goal[4 * i : 4 * i + 4]
+        J = ca.vertcat(*rate) @ (wt[3 * i : 3 * i + 3, :] @ J_local)
+        if law == "constrained":
+            g = (s.T @ B + b0).T
+            n2 = ca.dot(g, g)
+            J = J - g @ (g.T @ J) / n2
+            e = e - g * (ca.dot(g, e) / n2)
+            min_n2 = n2 if min_n2 is None else ca.fmin(min_n2, n2)
+        es.append(e)
+        Js.append(J)
+    e_all, J_all = ca.vertcat(*es), ca.vertcat(*Js)
+    if law in ("left", "right"):
+        sel = camera_rows(law, m).tolist()
+        e_all, J_all = e_all[sel], J_all[sel, :]
+    k = e_all.shape[0]
+    out = ca.vertcat(e_all, ca.reshape(J_all.T, k * n, 1), 1.0 if min_n2 is None else min_n2)
+    return ca.Function(f"cs_pink_task_{law}_{m}_{n}", [x, p], [out])
+
+
+class _CompiledTask:
+    """:class:`StereoServoTask`'s error and Jacobian as generated C, called through ctypes
+    (compiled once per law, m and nv by :func:`constrained_servo.compiled.codegen.compile_function`)."""
+
+    def __init__(self, law: str, points: ToolPointsModel, B: FloatArray, b0: FloatArray,
+                 n: int) -> None:
+        import ctypes
+
+        from ..compiled.codegen import compile_function
+
+        m = points.m
+        f = _build_task_function(law, m, n)
+        self._lib = ctypes.CDLL(str(compile_function(f)))
+        self._fn = getattr(self._lib, f.name())
+        self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        self._fn.restype = ctypes.c_int
+        dp = ctypes.POINTER(ctypes.c_double)
+        self.n, self.k = n, (2 * m if law in ("left", "right") else 4 * m)
+        self._x = np.zeros(16 + 6 * n + 8 * m + 1)
+        self._p = np.concatenate([points._proj.reshape(-1), points._t_h.reshape(-1),
+                                  points._wt.reshape(-1), B.reshape(-1), b0])
+        self._out = np.zeros(self.k * (n + 1) + 1)
+        self._iw = np.zeros(max(1, f.sz_iw()), dtype=np.int64)
+        self._w = np.zeros(max(1, f.sz_w()))
+        self._args = (dp * max(2, f.sz_arg()))(self._x.ctypes.data_as(dp),
+                                                self._p.ctypes.data_as(dp))
+        self._res = (dp * max(1, f.sz_res()))(self._out.ctypes.data_as(dp))
+        self._ptrs = (ctypes.cast(self._args, ctypes.c_void_p),
+                      ctypes.cast(self._res, ctypes.c_void_p),
+                      self._iw.ctypes.data, self._w.ctypes.data)
+        x = self._x
+        self.pose, self.jacobian = x[0:16], x[16 : 16 + 6 * n]
+        self.s_meas = x[16 + 6 * n : 16 + 6 * n + 4 * m]
+        self.s_goal = x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
+        self.flag = x[16 + 6 * n + 8 * m :]
+
+    def __call__(self, homogeneous: FloatArray, J_local: FloatArray) -> tuple[FloatArray,
+                                                                              FloatArray, float]:
+        """(e, J, smallest squared epipolar gradient norm) from the tool pose and Jacobian."""
+        np.copyto(self.pose, homogeneous.reshape(-1))
+        np.copyto(self.jacobian, J_local.reshape(-1))
+        if self._fn(*self._ptrs, 0) != 0:
+            raise SolverError("the compiled pink task reported an evaluation error")
+        out, k = self._out, self.k
+        return out[:k].copy(), out[k:-1].reshape(k, self.n).copy(), float(out[-1])
