@@ -29,7 +29,7 @@ except ModuleNotFoundError as e:  # run from a clone without installing: use the
 import numpy as np
 
 from constrained_servo import Scenario, Trace, load_robot, make_controller, simulate
-from constrained_servo.cli.commands import comparison_rows
+from constrained_servo.cli.tables import comparison_rows
 from constrained_servo.qp import QPOptions
 
 

@@ -242,7 +242,7 @@ def test_load_rig_pose_schemas(tmp_path, rig):
     ["calibrate", "--robot", "no_such_robot"],
 ])
 def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
-    from constrained_servo.cli.commands import main
+    from constrained_servo.cli import main
 
     assert main([*argv, "--out", str(tmp_path / "rig.toml")]) == 2
     err = capsys.readouterr().err.strip()
@@ -254,7 +254,7 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     """Rendered ChArUco views in the MuJoCo world -> calibrated rig within tolerances."""
     pytest.importorskip("constrained_servo.world")
     from constrained_servo.loops.calibration import read_fundamental, run_calibration
-    from constrained_servo.cli.commands import main
+    from constrained_servo.cli import main
     from constrained_servo.exceptions import RenderError
     from constrained_servo.robot.setup import load_rig
 

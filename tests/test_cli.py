@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from constrained_servo.cli.commands import main
+from constrained_servo.cli import main
 
 TRACE_KEYS = {
     "robot", "law", "dt", "gain", "q", "qdot", "screw", "features", "goal_features",

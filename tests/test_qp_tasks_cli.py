@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from constrained_servo import KinematicState, make_controller
-from constrained_servo.cli.commands import main
+from constrained_servo.cli import main
 from constrained_servo.qp import (
     ImageCentreTask,
     JointLimitTask,

@@ -12,7 +12,7 @@ import pytest
 from scipy import stats
 
 from constrained_servo import Scenario, UnknownNameError, make_controller, simulate
-from constrained_servo.cli.commands import main as cli_main
+from constrained_servo.cli import main as cli_main
 from constrained_servo.studies import STUDIES, run_study
 from constrained_servo.studies.fitting import fit_error_distributions
 from constrained_servo.studies.loop import servo

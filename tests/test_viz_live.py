@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from constrained_servo.cli.commands import main
+from constrained_servo.cli import main
 from constrained_servo.exceptions import InvalidInputError
 from constrained_servo.robot.setup import load_robot
 from constrained_servo.loops.simulation import Scenario, make_controller, simulate

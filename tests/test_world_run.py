@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import no_gl
 
-from constrained_servo.cli.commands import main
+from constrained_servo.cli import main
 from constrained_servo.vision.overlay import _line_ends
 
 

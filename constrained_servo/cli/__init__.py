@@ -1,6 +1,12 @@
-"""The ``constrained-servo`` command: :mod:`.parser` builds it, :mod:`.commands` runs it,
-:mod:`.tables` formats what it prints. Nothing imports this package."""
+"""The ``constrained-servo`` command, the top layer (nothing imports it).
 
-from .commands import main
+* :mod:`.parser`: the argument parser, one ``add_<name>_parser`` per subcommand (add yours to
+  ``SUBCOMMANDS``).
+* :mod:`.commands`: what each subcommand does, ``cmd_<name>(args) -> int``.
+* :mod:`.tables`: the results tables it prints.
+* :mod:`.main`: :func:`main`, which turns every project error into one line and exit status 2.
+"""
+
+from .main import main
 
 __all__ = ["main"]

@@ -1,32 +1,27 @@
-"""Command line: ``constrained-servo run | demo | screenshot | study``.
+"""What the ``constrained-servo`` subcommands do: one ``cmd_<name>(args) -> int`` each.
 
 Each subcommand is one ``add_<name>_parser(sub)`` function that builds its parser and sets
 ``func`` to its ``cmd_<name>(args) -> int``; :func:`main` turns every project error into
 one line on stderr and exit status 2 (argparse's own usage errors exit 2 too).
 """
-
 from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import sys
-import textwrap
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
 from .._paths import check_output_dir, check_output_file
-from ..exceptions import ConstrainedServoError, InvalidInputError
+from ..exceptions import InvalidInputError
 from ..laws.reference import CLOSED_FORM_LAWS, Law
-from ..loops.world_run import FUNDAMENTAL_SOURCES, run_in_world
+from ..loops.world_run import run_in_world
 from ..robot.setup import RobotSetup, load_robot
 from ..loops.simulation import (
-    REACHED_3D_M,
-    REACHED_PX,
     Scenario,
     Trace,
     limit_violations,
@@ -34,330 +29,8 @@ from ..loops.simulation import (
     simulate,
 )
 
-PROG = "constrained-servo"
-#: Worlds a run can take place in.
-WORLDS = ("kinematic", "mujoco")
-#: Tag detectors of the image loop (constrained_servo.vision.BACKENDS, without importing cv2).
-DETECTORS = ("opencv", "apriltag")
-#: Default control cycles in the kinematic world, and in the MuJoCo world (10 s of 2 ms).
-KINEMATIC_STEPS = 400
-WORLD_STEPS = 5000
-
-#: One line per law for ``--help``.
-LAW_HELP = {
-    "left": "left camera only (eq. 2)",
-    "right": "right camera only (eq. 2)",
-    "stereo": "both cameras, stacked (eq. 4)",
-    "constrained": "both cameras, epipolar-constrained (eq. 9)",
-    "qp": "constrained task as a QP over the joint velocities, with limits",
-}
-
-#: What each column of the results table means (printed under it, and in the README).
-COLUMNS = {
-    "iterations": "control cycles until every control point stays within 1 % of its "
-                  "start-to-final distance of its final position (where it settles, at the goal "
-                  "or not)",
-    "settled": "the points' net speed over the last tenth of the run is below 1 mm/s (at the "
-               "goal or not; the trace's 'converged' is the same)",
-    "reached": f"final 3D error <= {1e3 * REACHED_3D_M:g} mm and final pixel error <= "
-               f"{REACHED_PX:g} px",
-    "final 3D error": "mean distance of the control points to their goal positions",
-    "final pixel error": "RMS image distance to the goal features (with their noise) over the "
-                         "points and both images",
-    "path straightness": "chord / length of the control points' centroid path (1 = straight)",
-}
-
-
-def table_legend(width: int = 88) -> str:
-    """The column legend, one wrapped entry per column."""
-    pad = max(len(k) for k in COLUMNS) + 2
-    lines = []
-    for key, text in COLUMNS.items():
-        wrapped = textwrap.wrap(text, width - pad) or [""]
-        lines.append(f"{key:<{pad}}{wrapped[0]}")
-        lines += [" " * pad + w for w in wrapped[1:]]
-    return "\n".join(lines)
-
-
-TABLE_LEGEND = table_legend()
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line usage errors (the full usage is in ``--help``)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults (except None and off switches) and keeps descriptions as written."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        d = action.default
-        if d is None or d is False or d == "" or d == argparse.SUPPRESS:
-            return action.help or ""
-        return super()._get_help_string(action)
-
-
-# -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
-def _joint_list(text: str) -> np.ndarray:
-    try:
-        q = np.array([float(x) for x in text.split(",")])
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles [rad], got {text!r}") from e
-    if not np.all(np.isfinite(q)):
-        raise argparse.ArgumentTypeError(f"joint angles must be finite, got {text!r}")
-    return q
-
-
-def _number(kind: str, low: float, high: float = math.inf, low_open: bool = False,
-            unit: str = "") -> Callable[[str], float]:
-    """An argparse type: a finite float in [low, high] (or (low, high])."""
-    unit_s = f" [{unit}]" if unit else ""
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
-        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
-        if not ok:
-            rng = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
-            raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
-        return v
-
-    parse.__name__ = kind
-    return parse
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-_px = _number("pixels", 0.0, unit="px")
-_positive = _number("positive", 0.0, low_open=True)
-_nonnegative = _number("non-negative", 0.0)
-
-
-def backend_specs() -> list[str]:
-    """The QP backend specs for help texts: ``daqp``, ``qpsolvers[:SOLVER]``, ..."""
-    from ..qp.backends import registry
-
-    out = []
-    for name, cls in sorted(registry().items()):
-        sub = "" if cls.default_solver is None else (":PLUGIN" if name == "casadi" else ":SOLVER")
-        out.append(f"{name}[{sub}]" if sub else name)
-    return out
-
-
-def _backend(text: str) -> str:
-    from ..qp.backends import registry
-
-    name = text.strip().partition(":")[0].lower()
-    if name not in registry():
-        raise argparse.ArgumentTypeError(
-            f"unknown QP backend {text!r}; valid choices: {', '.join(backend_specs())}"
-        )
-    return text
-
-
-# -- parsers --------------------------------------------------------------------------
-def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--steps", type=_positive_int, default=None,
-                   help=f"control cycles (default: {KINEMATIC_STEPS}; {WORLD_STEPS} with --world "
-                        "mujoco, i.e. 10 s of 2 ms)")
-    p.add_argument("--dt", type=_positive, default=None,
-                   help="control period [s] (default: the robot file's; 0.002 with --world mujoco)")
-    p.add_argument("--gain", type=_positive, default=None,
-                   help="task gain [1/s] (default: the robot file's)")
-    p.add_argument("--start", type=_joint_list, default=None,
-                   help="start q, comma-separated [rad] (default: the robot file's)")
-    p.add_argument("--goal", type=_joint_list, default=None,
-                   help="goal q, comma-separated [rad] (default: the robot file's)")
-    p.add_argument("--goal-noise", type=_px, default=0.0, help="Gaussian noise on s* [px]")
-    p.add_argument("--noise", type=_px, default=0.0, help="measurement noise on s [px]")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--jacobian", choices=("current", "desired", "estimated"), default="current",
-                   help="where the image Jacobian is evaluated: the current pose, the goal pose "
-                        "estimated from s*, or a pose re-estimated from the images each cycle")
-    p.add_argument("--posture-gain", type=_nonnegative, default=0.0,
-                   help="null-space pull toward the rest posture [1/s] (closed-form laws)")
-    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
-                   help="control step compiled to C where possible (auto), in numpy (the "
-                        "readable reference) or compiled only (CasADi codegen; error if unsupported)")
-
-
-def _add_world_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("images in the loop (--world mujoco)")
-    g.add_argument("--world", choices=WORLDS, default="kinematic",
-                   help="kinematic: exact projections of an arm that integrates qdot exactly; "
-                        "mujoco: a dynamic arm whose two cameras render images, tracked by the "
-                        "AprilTag detector")
-    g.add_argument("--rig", type=Path, default=None,
-                   help="the rig the controller believes (a TOML from 'calibrate'; default: the "
-                        "robot file's, i.e. a perfect calibration); the world renders with the "
-                        "robot file's rig")
-    g.add_argument("--camera-rate", type=_positive, default=30.0, help="camera frame rate [Hz]")
-    g.add_argument("--latency", type=_nonnegative, default=None,
-                   help="delay from capture to the controller [s] (default: one camera period)")
-    g.add_argument("--predict", action="store_true",
-                   help="advance the held features with the commanded motion since capture")
-    g.add_argument("--fundamental", choices=FUNDAMENTAL_SOURCES, default="rig",
-                   help="F from the believed rig, or estimated from tag correspondences of a "
-                        "short calibration run")
-    g.add_argument("--sensor-noise", type=_nonnegative, default=0.0,
-                   help="Gaussian noise of the rendered images [grey levels]")
-    g.add_argument("--detector", choices=DETECTORS, default="opencv",
-                   help="tag detector: OpenCV's cv2.aruco, or the AprilTag library "
-                        "(pupil-apriltags: faster and more accurate)")
-
-
-def _add_qp_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("QP law (only with --law qp)")
-    g.add_argument("--backend", type=_backend, default="daqp",
-                   help="QP solver: " + " | ".join(backend_specs()))
-    g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained",
-                   help="primary cost: epipolar-projected (eq. 9) or stacked (eq. 4) error")
-    from ..qp import task_names
-
-    g.add_argument("--secondary", default="",
-                   help=f"comma-separated secondary tasks: {', '.join(task_names())} "
-                        "(default: none)")
-    g.add_argument("--visibility-margin", type=_px, default=None,
-                   help="keep points this far inside both images [px] (default: no visibility rows)")
-    g.add_argument("--priority", choices=("strict", "weighted"), default="strict",
-                   help="secondary tasks in the primary task's null space, or weighted")
-    g.add_argument("--velocity-scale", type=_number("fraction", 0.0, 1.0, low_open=True),
-                   default=1.0, help="fraction of the URDF velocity limits allowed, in (0, 1]")
-    g.add_argument("--limit-margin", type=_nonnegative, default=1e-3,
-                   help="distance kept from the joint position limits [rad]")
-    g.add_argument("--strict", action="store_true",
-                   help="raise on solver failure instead of commanding zero velocity")
-
-
-def _add_view_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("meshcat")
-    g.add_argument("--meshcat", action="store_true", help="animate live in meshcat (loopback)")
-    g.add_argument("--no-wait", action="store_true",
-                   help="with --meshcat: stop the viewer when the run ends, without waiting for Enter")
-    g.add_argument("--html", type=Path, default=None, help="write a static HTML replay here")
-    g.add_argument("--meshcat-url", default=None,
-                   help="with --meshcat: use a running meshcat-server (loopback), e.g. "
-                        "tcp://127.0.0.1:6000")
-
-
-def add_run_parser(sub: Any) -> argparse.ArgumentParser:
-    """``constrained-servo run``."""
-    laws = "\n".join(f"  {k:<12} {v}" for k, v in LAW_HELP.items())
-    run = sub.add_parser(
-        "run", help="servo one robot under one law, optionally write a JSON trace",
-        description=f"Servo one robot from its start to its goal under one law.\n\nlaws:\n{laws}",
-        epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
-    )
-    _add_run_options(run)
-    _add_world_options(run)
-    run.add_argument("--law", default="constrained", choices=[x.value for x in Law],
-                     help="control law (see the list above)")
-    run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
-    _add_qp_options(run)
-    _add_view_options(run)
-    run.set_defaults(func=cmd_run, parser=run)
-    return run
-
-
-def add_demo_parser(sub: Any) -> argparse.ArgumentParser:
-    """``constrained-servo demo``."""
-    demo = sub.add_parser(
-        "demo", help="compare the laws on the Panda: table, plots, traces, replay",
-        description="Servo the robot under every closed-form law on one scenario; print a "
-                    "comparison table, write plots, JSON traces, comparison.md and a replay.",
-        epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
-    )
-    _add_run_options(demo)
-    _add_world_options(demo)
-    demo.set_defaults(goal_noise=1.0, noise=0.1)
-    demo.add_argument("--out", type=Path, default=Path("demo_output"),
-                      help="output folder (its files of the same names are overwritten)")
-    demo.add_argument("--no-html", action="store_true", help="skip the meshcat HTML replay")
-    demo.set_defaults(func=cmd_demo, parser=demo)
-    return demo
-
-
-def add_screenshot_parser(sub: Any) -> argparse.ArgumentParser:
-    """``constrained-servo screenshot``."""
-    shot = sub.add_parser("screenshot", help="render a replay HTML to a PNG in headless Chromium",
-                          formatter_class=HelpFormatter)
-    shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
-    shot.add_argument("png", type=Path, help="output PNG")
-    shot.add_argument("--width", type=_positive_int, default=1280, help="window width [px]")
-    shot.add_argument("--height", type=_positive_int, default=800, help="window height [px]")
-    shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
-    shot.set_defaults(func=cmd_screenshot, parser=shot)
-    return shot
-
-
-def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
-    """``constrained-servo calibrate``."""
-    cal = sub.add_parser("calibrate", help="calibrate the stereo rig from rendered ChArUco views",
-                         formatter_class=HelpFormatter)
-    cal.add_argument("--robot", default="panda", help="robot name or TOML path")
-    cal.add_argument("--out", type=Path, required=True, help="write the calibrated rig (TOML) here")
-    cal.add_argument("--views", type=_positive_int, default=20, help="arm poses showing the board")
-    cal.add_argument("--seed", type=int, default=0, help="seed of the poses and the sensor noise")
-    cal.set_defaults(func=cmd_calibrate, parser=cal)
-    return cal
-
-
-def add_study_parser(sub: Any) -> argparse.ArgumentParser:
-    """``constrained-servo study NAME [options]``: the options belong to the study."""
-    from ..studies import study_summaries
-
-    listing = "\n".join(f"  {k:<24} {v}" for k, v in study_summaries().items())
-    study = sub.add_parser(
-        "study", help="run one of the paper's experiments (study --help lists them)",
-        usage=f"{PROG} study NAME [options]",
-        description=f"Run a study. 'study NAME --help' shows its options.\n\nstudies:\n{listing}",
-        formatter_class=HelpFormatter,
-    )
-    study.add_argument("name", nargs="?", default=None, metavar="NAME", help="the study")
-    study.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-    study.set_defaults(func=cmd_study, parser=study)
-    return study
-
-
-#: The subcommands, in the order ``--help`` lists them; add yours here.
-SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
-    add_run_parser, add_demo_parser, add_screenshot_parser, add_calibrate_parser, add_study_parser,
-]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the ``constrained-servo`` command."""
-    from .. import __version__
-
-    parser = ArgumentParser(
-        prog=PROG, description="Epipolar-constrained stereo visual servoing of URDF arms.",
-        formatter_class=HelpFormatter,
-    )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in SUBCOMMANDS:
-        add(sub)
-    return parser
-
-
-# -- shared pieces --------------------------------------------------------------------
-def warn(message: str) -> None:
-    """One warning line on stderr."""
-    print(f"{PROG}: warning: {' '.join(message.split())}", file=sys.stderr)
-
+from .common import KINEMATIC_STEPS, WORLD_STEPS, warn
+from .tables import TABLE_LEGEND, format_table, markdown_table
 
 def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
     """The QP options given on the command line, for ``--law qp``."""
@@ -520,7 +193,7 @@ def run_header(setup: RobotSetup, scenario: Scenario, law: str, steps: int, dt: 
 
 
 @contextlib.contextmanager
-def _one_line_warnings() -> Iterator[None]:
+def one_line_warnings() -> Iterator[None]:
     """Python warnings (e.g. the QP law's) as one line each on stderr, each message once."""
     seen: set[str] = set()
 
@@ -595,39 +268,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def comparison_rows(traces: dict[str, Trace]) -> list[dict[str, Any]]:
-    """One row of comparison measures per law (columns explained by :data:`TABLE_LEGEND`)."""
-    rows = []
-    for name, tr in traces.items():
-        rows.append({
-            "law": name,
-            "iterations": tr.iterations_to_converge,
-            "settled": tr.settled,
-            "reached": tr.reached,
-            "final 3D error [mm]": 1e3 * tr.final_error_3d_m,
-            "final pixel error [px]": tr.final_error_px,
-            "path straightness": tr.path_straightness,
-        })
-    return rows
-
-
-def markdown_table(traces: dict[str, Trace]) -> str:
-    """The comparison table as Markdown (no legend)."""
-    rows = comparison_rows(traces)
-    head = list(rows[0])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in r.values()]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def format_table(traces: dict[str, Trace]) -> str:
-    """The comparison table followed by its column legend."""
-    return markdown_table(traces) + "\n\n" + TABLE_LEGEND
-
-
-# -- demo -----------------------------------------------------------------------------
 def cmd_demo(args: argparse.Namespace) -> int:
     """``constrained-servo demo``: every closed-form law on one scenario."""
     out: Path = check_output_dir(args.out, "--out")
@@ -745,25 +385,3 @@ def cmd_study(args: argparse.Namespace) -> int:
         args.parser.error(f"a study NAME is required; valid choices: {', '.join(STUDIES)}")
     return run_study(args.name, args.args)
 
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``constrained-servo`` console script."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-        args.given_flags = {a.split("=", 1)[0] for a in (sys.argv[1:] if argv is None else argv)
-                            if a.startswith("-")}
-    except SystemExit as e:  # --help, --version (0) and usage errors (2): a status, not an exit
-        return e.code if isinstance(e.code, int) else 2
-    try:
-        with _one_line_warnings():
-            return int(args.func(args))
-    except SystemExit as e:  # a usage error raised by a subcommand's parser
-        return e.code if isinstance(e.code, int) else 2
-    except (ConstrainedServoError, ValueError, OSError) as e:
-        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

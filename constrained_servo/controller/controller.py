@@ -8,6 +8,7 @@ the measured features and the goal features.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Literal
 
 import numpy as np
@@ -79,6 +80,10 @@ class StereoServoController:
             the command is a safe stop. On a cycle the gate cut, |qdot| never exceeds the
             previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond :data:`ABSURD_PX` are always
             treated as lost.
+        max_feature_age: Oldest features [s] the controller obeys: a cycle whose
+            ``features_stamp`` is older than this at ``now`` is the defined stop
+            (``status`` 'stopped-stale'). None (default): no age check. The image loops and
+            the runtime set it (a few camera periods plus the latency).
         acceleration_limit: Per-joint acceleration limit [rad/s^2] (scalar or (nv,)), as
             |qdot_k - qdot_{k-1}| <= a_max dt for every law (QP: as bounds); None: off. An
             episode starts at rest (:meth:`reset`); position and velocity limits take
@@ -99,9 +104,10 @@ class StereoServoController:
         q_rest: ArrayLike | None = None,
         posture_gain: float = 0.0,
         qp: Any = None,
-        accelerate: Literal["auto", "compiled", "auto"] = "auto",
+        accelerate: Literal["auto", "numpy", "compiled"] = "auto",
         gate: MeasurementGate | bool | None = None,
         acceleration_limit: float | ArrayLike | None = None,
+        max_feature_age: float | None = None,
     ) -> None:
         self._kin = KinematicState(model, tool_frame)
         self._kin_stale = False
@@ -156,6 +162,14 @@ class StereoServoController:
         if gate is not None and not isinstance(gate, MeasurementGate):
             raise InvalidInputError(f"gate must be a MeasurementGate, True, False or None, got {gate!r}")
         self.gate: MeasurementGate | None = gate
+        if max_feature_age is not None and not (
+            math.isfinite(max_feature_age) and max_feature_age > 0
+        ):
+            raise InvalidInputError(
+                f"max_feature_age [s] must be finite and positive (or None), got {max_feature_age}"
+            )
+        self.max_feature_age = None if max_feature_age is None else float(max_feature_age)
+        """Oldest features obeyed [s], or None (no age check)."""
         self.previous_qdot: FloatArray | None = None
         """The last command [rad/s] (acceleration limit, jump gate); at the start of an episode
         zero with an acceleration limit (at rest), None without."""
@@ -256,7 +270,8 @@ class StereoServoController:
 
     # -- the cycle ----------------------------------------------------------------
     def compute(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: ArrayLike | None = None
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: ArrayLike | None = None,
+        *, features_stamp: float | None = None, now: float | None = None,
     ) -> ControlOutput:
         """One control cycle.
 
@@ -267,6 +282,9 @@ class StereoServoController:
             s_goal: (4m,) goal features [px].
             visible: Optional (m,) boolean mask of the points measured this cycle, combined
                 with the NaN entries of ``s``.
+            features_stamp: Capture time of the images ``s`` comes from [s], on the clock of
+                ``now``; None: not stamped (no age check).
+            now: The cycle's time [s]; None: ``time.monotonic()``.
 
         Returns:
             The joint velocities and the screw, inside the joint limits. With lost points
@@ -277,6 +295,10 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
+        if self.max_feature_age is not None and features_stamp is not None:
+            age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
+            if not age <= self.max_feature_age:  # a NaN age is stale too
+                return self.stale_stop(q, s_goal, age)
         if self._raw_step is not None and self.gate is None:
             # the compiled fast path: the generated step checks the inputs (lost and absurd
             # points included), runs the kinematics, the law and the limits, and flags a
@@ -319,6 +341,26 @@ class StereoServoController:
                 out = self._held(out._replace(info={**(out.info or {}), "gate": gated}))
         if not math.isfinite(np.add.reduce(out.qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
+        out = self._strictly_limited(out)
+        self.previous_qdot = out.qdot
+        return out
+
+    def stale_stop(self, q: ArrayLike, s_goal: ArrayLike, age: float) -> ControlOutput:
+        """The defined stop for features too old to obey: zero velocity, or under an
+        acceleration limit the fastest stop it allows; ``status`` 'stopped-stale'."""
+        s_goal = fast_vector(s_goal, self._n_features, "s_goal")
+        kin = self.kin
+        kin.update(q)
+        qdot = np.zeros(kin.nv)
+        prev, a = self.previous_qdot, self.acceleration_limit
+        if a is not None and prev is not None:  # each joint slows as fast as allowed
+            qdot = np.sign(prev) * np.maximum(np.abs(prev) - a * self.dt, 0.0)
+            qdot = limit_joint_velocity(kin.q, qdot, self.dt, kin.lower, kin.upper,
+                                        kin.velocity_limit).qdot
+        info = {"feature_age_s": float(age), "stop_reason": (
+            f"features are {age:.3f} s old, older than max_feature_age {self.max_feature_age} s")}
+        out = ControlOutput(qdot, kin.tool_jacobian @ qdot, np.zeros(self._n_features),
+                            np.zeros(0, dtype=np.intp), info, ControlStatus.STOPPED_STALE)
         out = self._strictly_limited(out)
         self.previous_qdot = out.qdot
         return out

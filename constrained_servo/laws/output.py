@@ -24,6 +24,16 @@ class ControlStatus(str, Enum):
     ``info["stop_reason"]`` says why."""
     STOPPED_NO_POINTS = "stopped-no-points"
     """No point was measured (or the gate dropped every point): zero velocity."""
+    STOPPED_STALE = "stopped-stale"
+    """The features are older than the controller's ``max_feature_age``: the defined stop
+    (zero velocity, or the fastest stop an acceleration limit allows);
+    ``info["feature_age_s"]`` is their age [s]."""
+    STOPPED_CAMERA_FAULT = "stopped-camera-fault"
+    """A loop stopped after several dropped frames in a row (refused, missing or failed
+    frames): zero velocity."""
+    STOPPED_DESYNC = "stopped-desync"
+    """A loop stopped because the two cameras' capture times stayed further apart than its
+    skew limit: zero velocity."""
     STAGE1_ONLY = "stage1-only"
     """QP: the second (secondary-task) stage failed; the first stage's solution is commanded."""
     CLOSED_FORM_FALLBACK = "closed-form-fallback"

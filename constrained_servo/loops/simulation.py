@@ -369,9 +369,11 @@ def make_controller(
     accelerate: str = "auto",
     gate: Any = None,
     acceleration_limit: Any = None,
+    max_feature_age: float | None = None,
 ) -> StereoServoController:
     """A controller for ``setup`` with the setup's gain, period and damping unless overridden
-    (``gate`` and ``acceleration_limit``: see :class:`StereoServoController`)."""
+    (``gate``, ``acceleration_limit``, ``max_feature_age``: see
+    :class:`StereoServoController`)."""
     return StereoServoController(
         setup.model,
         setup.tool_frame,
@@ -388,4 +390,5 @@ def make_controller(
         accelerate=accelerate,  # type: ignore[arg-type]
         gate=gate,
         acceleration_limit=acceleration_limit,
+        max_feature_age=max_feature_age,
     )

@@ -1,0 +1,23 @@
+"""Constants and helpers shared by the command line's parser and commands."""
+
+from __future__ import annotations
+
+import sys
+
+
+
+PROG = "constrained-servo"
+#: Worlds a run can take place in.
+WORLDS = ("kinematic", "mujoco")
+#: Tag detectors of the image loop (constrained_servo.vision.BACKENDS, without importing cv2).
+DETECTORS = ("opencv", "apriltag")
+#: Default control cycles in the kinematic world, and in the MuJoCo world (10 s of 2 ms).
+KINEMATIC_STEPS = 400
+WORLD_STEPS = 5000
+
+#: One line per law for ``--help``.
+
+def warn(message: str) -> None:
+    """One warning line on stderr."""
+    print(f"{PROG}: warning: {' '.join(message.split())}", file=sys.stderr)
+

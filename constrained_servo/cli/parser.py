@@ -1,0 +1,299 @@
+"""The ``constrained-servo`` argument parser: one ``add_<name>_parser(sub)`` per subcommand,
+each setting ``func`` to its ``cmd_<name>(args) -> int`` (:mod:`.commands`)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from ..laws.reference import Law
+from ..loops.world_run import FUNDAMENTAL_SOURCES
+
+from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
+from .tables import TABLE_LEGEND
+from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
+
+LAW_HELP = {
+    "left": "left camera only (eq. 2)",
+    "right": "right camera only (eq. 2)",
+    "stereo": "both cameras, stacked (eq. 4)",
+    "constrained": "both cameras, epipolar-constrained (eq. 9)",
+    "qp": "constrained task as a QP over the joint velocities, with limits",
+}
+
+#: What each column of the results table means (printed under it, and in the README).
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (the full usage is in ``--help``)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows defaults (except None and off switches) and keeps descriptions as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        d = action.default
+        if d is None or d is False or d == "" or d == argparse.SUPPRESS:
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+# -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
+def _joint_list(text: str) -> np.ndarray:
+    try:
+        q = np.array([float(x) for x in text.split(",")])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles [rad], got {text!r}") from e
+    if not np.all(np.isfinite(q)):
+        raise argparse.ArgumentTypeError(f"joint angles must be finite, got {text!r}")
+    return q
+
+
+def _number(kind: str, low: float, high: float = math.inf, low_open: bool = False,
+            unit: str = "") -> Callable[[str], float]:
+    """An argparse type: a finite float in [low, high] (or (low, high])."""
+    unit_s = f" [{unit}]" if unit else ""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
+        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
+        if not ok:
+            rng = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+            raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
+        return v
+
+    parse.__name__ = kind
+    return parse
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+_px = _number("pixels", 0.0, unit="px")
+_positive = _number("positive", 0.0, low_open=True)
+_nonnegative = _number("non-negative", 0.0)
+
+
+def backend_specs() -> list[str]:
+    """The QP backend specs for help texts: ``daqp``, ``qpsolvers[:SOLVER]``, ..."""
+    from ..qp.backends import registry
+
+    out = []
+    for name, cls in sorted(registry().items()):
+        sub = "" if cls.default_solver is None else (":PLUGIN" if name == "casadi" else ":SOLVER")
+        out.append(f"{name}[{sub}]" if sub else name)
+    return out
+
+
+def _backend(text: str) -> str:
+    from ..qp.backends import registry
+
+    name = text.strip().partition(":")[0].lower()
+    if name not in registry():
+        raise argparse.ArgumentTypeError(
+            f"unknown QP backend {text!r}; valid choices: {', '.join(backend_specs())}"
+        )
+    return text
+
+
+# -- parsers --------------------------------------------------------------------------
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help=f"control cycles (default: {KINEMATIC_STEPS}; {WORLD_STEPS} with --world "
+                        "mujoco, i.e. 10 s of 2 ms)")
+    p.add_argument("--dt", type=_positive, default=None,
+                   help="control period [s] (default: the robot file's; 0.002 with --world mujoco)")
+    p.add_argument("--gain", type=_positive, default=None,
+                   help="task gain [1/s] (default: the robot file's)")
+    p.add_argument("--start", type=_joint_list, default=None,
+                   help="start q, comma-separated [rad] (default: the robot file's)")
+    p.add_argument("--goal", type=_joint_list, default=None,
+                   help="goal q, comma-separated [rad] (default: the robot file's)")
+    p.add_argument("--goal-noise", type=_px, default=0.0, help="Gaussian noise on s* [px]")
+    p.add_argument("--noise", type=_px, default=0.0, help="measurement noise on s [px]")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--jacobian", choices=("current", "desired", "estimated"), default="current",
+                   help="where the image Jacobian is evaluated: the current pose, the goal pose "
+                        "estimated from s*, or a pose re-estimated from the images each cycle")
+    p.add_argument("--posture-gain", type=_nonnegative, default=0.0,
+                   help="null-space pull toward the rest posture [1/s] (closed-form laws)")
+    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
+                   help="control step compiled to C where possible (auto), in numpy (the "
+                        "readable reference) or compiled only (CasADi codegen; error if unsupported)")
+
+
+def _add_world_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("images in the loop (--world mujoco)")
+    g.add_argument("--world", choices=WORLDS, default="kinematic",
+                   help="kinematic: exact projections of an arm that integrates qdot exactly; "
+                        "mujoco: a dynamic arm whose two cameras render images, tracked by the "
+                        "AprilTag detector")
+    g.add_argument("--rig", type=Path, default=None,
+                   help="the rig the controller believes (a TOML from 'calibrate'; default: the "
+                        "robot file's, i.e. a perfect calibration); the world renders with the "
+                        "robot file's rig")
+    g.add_argument("--camera-rate", type=_positive, default=30.0, help="camera frame rate [Hz]")
+    g.add_argument("--latency", type=_nonnegative, default=None,
+                   help="delay from capture to the controller [s] (default: one camera period)")
+    g.add_argument("--predict", action="store_true",
+                   help="advance the held features with the commanded motion since capture")
+    g.add_argument("--fundamental", choices=FUNDAMENTAL_SOURCES, default="rig",
+                   help="F from the believed rig, or estimated from tag correspondences of a "
+                        "short calibration run")
+    g.add_argument("--sensor-noise", type=_nonnegative, default=0.0,
+                   help="Gaussian noise of the rendered images [grey levels]")
+    g.add_argument("--detector", choices=DETECTORS, default="opencv",
+                   help="tag detector: OpenCV's cv2.aruco, or the AprilTag library "
+                        "(pupil-apriltags: faster and more accurate)")
+
+
+def _add_qp_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("QP law (only with --law qp)")
+    g.add_argument("--backend", type=_backend, default="daqp",
+                   help="QP solver: " + " | ".join(backend_specs()))
+    g.add_argument("--objective", choices=("constrained", "stacked"), default="constrained",
+                   help="primary cost: epipolar-projected (eq. 9) or stacked (eq. 4) error")
+    from ..qp import task_names
+
+    g.add_argument("--secondary", default="",
+                   help=f"comma-separated secondary tasks: {', '.join(task_names())} "
+                        "(default: none)")
+    g.add_argument("--visibility-margin", type=_px, default=None,
+                   help="keep points this far inside both images [px] (default: no visibility rows)")
+    g.add_argument("--priority", choices=("strict", "weighted"), default="strict",
+                   help="secondary tasks in the primary task's null space, or weighted")
+    g.add_argument("--velocity-scale", type=_number("fraction", 0.0, 1.0, low_open=True),
+                   default=1.0, help="fraction of the URDF velocity limits allowed, in (0, 1]")
+    g.add_argument("--limit-margin", type=_nonnegative, default=1e-3,
+                   help="distance kept from the joint position limits [rad]")
+    g.add_argument("--strict", action="store_true",
+                   help="raise on solver failure instead of commanding zero velocity")
+
+
+def _add_view_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("meshcat")
+    g.add_argument("--meshcat", action="store_true", help="animate live in meshcat (loopback)")
+    g.add_argument("--no-wait", action="store_true",
+                   help="with --meshcat: stop the viewer when the run ends, without waiting for Enter")
+    g.add_argument("--html", type=Path, default=None, help="write a static HTML replay here")
+    g.add_argument("--meshcat-url", default=None,
+                   help="with --meshcat: use a running meshcat-server (loopback), e.g. "
+                        "tcp://127.0.0.1:6000")
+
+
+def add_run_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo run``."""
+    laws = "\n".join(f"  {k:<12} {v}" for k, v in LAW_HELP.items())
+    run = sub.add_parser(
+        "run", help="servo one robot under one law, optionally write a JSON trace",
+        description=f"Servo one robot from its start to its goal under one law.\n\nlaws:\n{laws}",
+        epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
+    )
+    _add_run_options(run)
+    _add_world_options(run)
+    run.add_argument("--law", default="constrained", choices=[x.value for x in Law],
+                     help="control law (see the list above)")
+    run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
+    _add_qp_options(run)
+    _add_view_options(run)
+    run.set_defaults(func=cmd_run, parser=run)
+    return run
+
+
+def add_demo_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo demo``."""
+    demo = sub.add_parser(
+        "demo", help="compare the laws on the Panda: table, plots, traces, replay",
+        description="Servo the robot under every closed-form law on one scenario; print a "
+                    "comparison table, write plots, JSON traces, comparison.md and a replay.",
+        epilog="columns of the results table:\n" + TABLE_LEGEND, formatter_class=HelpFormatter,
+    )
+    _add_run_options(demo)
+    _add_world_options(demo)
+    demo.set_defaults(goal_noise=1.0, noise=0.1)
+    demo.add_argument("--out", type=Path, default=Path("demo_output"),
+                      help="output folder (its files of the same names are overwritten)")
+    demo.add_argument("--no-html", action="store_true", help="skip the meshcat HTML replay")
+    demo.set_defaults(func=cmd_demo, parser=demo)
+    return demo
+
+
+def add_screenshot_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo screenshot``."""
+    shot = sub.add_parser("screenshot", help="render a replay HTML to a PNG in headless Chromium",
+                          formatter_class=HelpFormatter)
+    shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
+    shot.add_argument("png", type=Path, help="output PNG")
+    shot.add_argument("--width", type=_positive_int, default=1280, help="window width [px]")
+    shot.add_argument("--height", type=_positive_int, default=800, help="window height [px]")
+    shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
+    shot.set_defaults(func=cmd_screenshot, parser=shot)
+    return shot
+
+
+def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo calibrate``."""
+    cal = sub.add_parser("calibrate", help="calibrate the stereo rig from rendered ChArUco views",
+                         formatter_class=HelpFormatter)
+    cal.add_argument("--robot", default="panda", help="robot name or TOML path")
+    cal.add_argument("--out", type=Path, required=True, help="write the calibrated rig (TOML) here")
+    cal.add_argument("--views", type=_positive_int, default=20, help="arm poses showing the board")
+    cal.add_argument("--seed", type=int, default=0, help="seed of the poses and the sensor noise")
+    cal.set_defaults(func=cmd_calibrate, parser=cal)
+    return cal
+
+
+def add_study_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo study NAME [options]``: the options belong to the study."""
+    from ..studies import study_summaries
+
+    listing = "\n".join(f"  {k:<24} {v}" for k, v in study_summaries().items())
+    study = sub.add_parser(
+        "study", help="run one of the paper's experiments (study --help lists them)",
+        usage=f"{PROG} study NAME [options]",
+        description=f"Run a study. 'study NAME --help' shows its options.\n\nstudies:\n{listing}",
+        formatter_class=HelpFormatter,
+    )
+    study.add_argument("name", nargs="?", default=None, metavar="NAME", help="the study")
+    study.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    study.set_defaults(func=cmd_study, parser=study)
+    return study
+
+
+#: The subcommands, in the order ``--help`` lists them; add yours here.
+SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
+    add_run_parser, add_demo_parser, add_screenshot_parser, add_calibrate_parser, add_study_parser,
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``constrained-servo`` command."""
+    from .. import __version__
+
+    parser = ArgumentParser(
+        prog=PROG, description="Epipolar-constrained stereo visual servoing of URDF arms.",
+        formatter_class=HelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
