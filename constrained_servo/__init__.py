@@ -5,15 +5,7 @@ After "Controlling Robots With Two Cameras: How to Do it Properly" (ICRA 2000).
 
 from __future__ import annotations
 
-from .geometry.camera import Camera, Projection, look_at
 from .controller.controller import ControlOutput, ControlStatus, StereoServoController
-from .geometry.epipolar import (
-    correct_goal,
-    epipolar_gradient,
-    epipolar_projector,
-    epipolar_residual,
-    fundamental_matrix,
-)
 from .exceptions import (
     BackendNotInstalledError,
     CalibrationError,
@@ -33,13 +25,21 @@ from .exceptions import (
     UnknownNameError,
     VisibilityError,
 )
+from .geometry.camera import Camera, Projection, look_at
+from .geometry.epipolar import (
+    correct_goal,
+    epipolar_gradient,
+    epipolar_projector,
+    epipolar_residual,
+    fundamental_matrix,
+)
+from .geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular, fit_rigid_transform
+from .geometry.stereo import StereoRig, camera_rows
+from .laws.reference import AdaptiveGain, Law, constrained_screw, monocular_screw, stacked_screw
+from .loops.simulation import Scenario, Trace, make_controller, simulate
 from .robot.joint_mapping import limit_joint_velocity, screw_to_joint_velocity
 from .robot.kinematics import KinematicState
-from .laws.reference import AdaptiveGain, Law, constrained_screw, monocular_screw, stacked_screw
-from .geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular, fit_rigid_transform
 from .robot.setup import RobotSetup, available_robots, load_robot
-from .loops.simulation import Scenario, Trace, make_controller, simulate
-from .geometry.stereo import StereoRig, camera_rows
 
 __version__ = "0.1.0"
 

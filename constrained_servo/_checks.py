@@ -72,7 +72,3 @@ def as_points(value: ArrayLike, name: str = "points") -> NDArray[np.float64]:
         raise ShapeError(f"{name} must hold at least one point, got none")
     return arr
 
-
-#: A feature beyond this many pixels [px] is tracker garbage, not a measurement: every law
-#: (numpy and compiled) treats its point as lost.
-ABSURD_PX = 1e6

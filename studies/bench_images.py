@@ -16,8 +16,8 @@ import numpy as np
 
 from constrained_servo import load_robot
 from constrained_servo.loops.image_loop import Measurement
-from constrained_servo.world import MujocoWorld, WorldOptions
 from constrained_servo.loops.world_run import WorldRun, run_in_world
+from constrained_servo.world import MujocoWorld, WorldOptions
 
 DETECTORS = ("opencv", "apriltag")
 

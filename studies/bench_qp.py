@@ -19,8 +19,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from constrained_servo import KinematicState, load_robot, make_controller
-from constrained_servo.robot.joint_mapping import limit_joint_velocity, screw_to_joint_velocity
 from constrained_servo.qp import QPLaw, QPOptions, available_backends
+from constrained_servo.robot.joint_mapping import limit_joint_velocity, screw_to_joint_velocity
 
 
 def _states(setup, steps: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:

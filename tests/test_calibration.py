@@ -253,9 +253,9 @@ def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
 def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     """Rendered ChArUco views in the MuJoCo world -> calibrated rig within tolerances."""
     pytest.importorskip("constrained_servo.world")
-    from constrained_servo.loops.calibration import read_fundamental, run_calibration
     from constrained_servo.cli import main
     from constrained_servo.exceptions import RenderError
+    from constrained_servo.loops.calibration import read_fundamental, run_calibration
     from constrained_servo.robot.setup import load_rig
 
     setup = load_robot("panda")

@@ -8,8 +8,8 @@ from conftest import no_gl
 
 from constrained_servo import ControlStatus, load_robot, make_controller
 from constrained_servo.loops.image_loop import CameraTiming, simulate_images
-from constrained_servo.world.kinematic import KinematicWorld
 from constrained_servo.qp import QPOptions
+from constrained_servo.world.kinematic import KinematicWorld
 
 
 @pytest.fixture(scope="module")

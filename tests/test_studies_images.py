@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from constrained_servo.studies import run_study
-from constrained_servo.studies.images import LAWS, TAG_MARGIN_PX, visible_rigs
 from constrained_servo.studies.framework import VERDICTS, Context, parse_options
-from constrained_servo.studies.images import STUDY
+from constrained_servo.studies.images import LAWS, STUDY, TAG_MARGIN_PX, visible_rigs
 
 pytest.importorskip("mujoco")
 

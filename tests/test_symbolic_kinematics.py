@@ -4,12 +4,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from constrained_servo.exceptions import UnknownNameError
 from constrained_servo.compiled.symbolic_kinematics import (
     SUPPORTED_JOINTS,
     kinematics_function,
     model_digest,
 )
+from constrained_servo.exceptions import UnknownNameError
 
 
 def _check_against_pinocchio(model, frame, rng, trials=20):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import no_gl, random_rig
 
-from conftest import random_rig, no_gl
 from constrained_servo import (
     Camera,
     DegenerateRigError,

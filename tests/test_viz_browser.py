@@ -7,17 +7,16 @@ in which case a missing browser fails the test.
 from __future__ import annotations
 
 import os
+import re
 import time
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from constrained_servo.loops.simulation import Scenario, make_controller, simulate
 from constrained_servo.robot.kinematics import KinematicState
 from constrained_servo.robot.setup import load_robot
-from constrained_servo.loops.simulation import Scenario, make_controller, simulate
-import re
-
 from constrained_servo.viz import find_chromium, screenshot_html, write_replay_html
 from constrained_servo.viz.browser import page_dom
 from constrained_servo.viz.geometry import view_pixels

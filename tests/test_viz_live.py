@@ -10,8 +10,8 @@ import pytest
 
 from constrained_servo.cli import main
 from constrained_servo.exceptions import InvalidInputError
-from constrained_servo.robot.setup import load_robot
 from constrained_servo.loops.simulation import Scenario, make_controller, simulate
+from constrained_servo.robot.setup import load_robot
 from constrained_servo.viz import LiveViewer
 from constrained_servo.viz.live import LIVE_LAW, check_loopback
 from constrained_servo.viz.scene import law_path

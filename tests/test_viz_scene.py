@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import umsgpack
 
-from constrained_servo.geometry.camera import Camera, look_at
 from constrained_servo.exceptions import InvalidInputError
-from constrained_servo.robot.setup import load_robot
+from constrained_servo.geometry.camera import Camera, look_at
 from constrained_servo.loops.simulation import Scenario, make_controller, simulate
+from constrained_servo.robot.setup import load_robot
 from constrained_servo.viz import geometry as geo
 from constrained_servo.viz._meshcat import scene_html
 from constrained_servo.viz.replay import build_replay, frame_indices, primary_law

@@ -14,9 +14,9 @@ from constrained_servo.vision.overlay import _line_ends
 
 @pytest.fixture(scope="module")
 def gl():
+    from constrained_servo import load_robot
     from constrained_servo.exceptions import RenderError
     from constrained_servo.world import MujocoWorld
-    from constrained_servo import load_robot
 
     try:
         MujocoWorld(load_robot("panda")).close()

@@ -19,8 +19,6 @@ import numpy as np
 from .._paths import check_output_dir, check_output_file
 from ..exceptions import InvalidInputError
 from ..laws.reference import CLOSED_FORM_LAWS, Law
-from ..loops.world_run import run_in_world
-from ..robot.setup import RobotSetup, load_robot
 from ..loops.simulation import (
     Scenario,
     Trace,
@@ -28,9 +26,11 @@ from ..loops.simulation import (
     make_controller,
     simulate,
 )
-
+from ..loops.world_run import run_in_world
+from ..robot.setup import RobotSetup, load_robot
 from .common import KINEMATIC_STEPS, WORLD_STEPS, warn
 from .tables import TABLE_LEGEND, format_table, markdown_table
+
 
 def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
     """The QP options given on the command line, for ``--law qp``."""
@@ -321,8 +321,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _demo_in_world(args: argparse.Namespace, setup: RobotSetup, scenario: Scenario,
                    laws: Sequence[str], out: Path) -> tuple[dict[str, Trace], list[Path]]:
     """Every law servoed from the rendered images of one world; frames of the last law."""
-    from ..world import MujocoWorld, WorldOptions
     from ..loops.world_run import FrameRecorder, believed_rig, write_frames
+    from ..world import MujocoWorld, WorldOptions
 
     settings = world_settings(args)
     recorder = FrameRecorder()

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 
-
-
 PROG = "constrained-servo"
 #: Worlds a run can take place in.
 WORLDS = ("kinematic", "mujoco")

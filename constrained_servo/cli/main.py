@@ -5,11 +5,9 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-
 from ..exceptions import ConstrainedServoError
-
-from .common import PROG
 from .commands import one_line_warnings
+from .common import PROG
 from .parser import build_parser
 
 

@@ -13,10 +13,9 @@ import numpy as np
 
 from ..laws.reference import Law
 from ..loops.world_run import FUNDAMENTAL_SOURCES
-
+from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
 from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
 from .tables import TABLE_LEGEND
-from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
 
 LAW_HELP = {
     "left": "left camera only (eq. 2)",

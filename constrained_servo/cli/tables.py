@@ -5,7 +5,6 @@ from __future__ import annotations
 import textwrap
 from typing import Any
 
-
 from ..loops.simulation import (
     REACHED_3D_M,
     REACHED_PX,

@@ -40,13 +40,12 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .._checks import ABSURD_PX
-from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
-from ..laws.output import ControlOutput, ControlStatus
-from ..geometry.epipolar import DEGENERATE_GRADIENT_TOL, gradient_operator
+from ..constants import ABSURD_PX, DEGENERATE_GRADIENT_TOL, MIN_DEPTH, SINGULAR_RATIO
 from ..exceptions import SolverError
-from ..laws.fused import SINGULAR_RATIO
+from ..geometry.epipolar import gradient_operator
+from ..laws.output import ControlOutput, ControlStatus
 from ..laws.reference import Law
+from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
 from .symbolic_kinematics import model_digest, tool_kinematics
 
 FloatArray = NDArray[np.float64]
@@ -62,8 +61,6 @@ STATUS = {
     6: "the normal matrix is singular",
     7: "the step is not finite",
 }
-#: Depth below which a point counts as behind a camera [m] (as :mod:`constrained_servo.geometry.stereo`).
-MIN_DEPTH = 1e-9
 RIG_SIZE = 66
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 

@@ -34,11 +34,14 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .codegen import cholesky_solve
+from ..constants import SELF_MOTION_EPS2, SINGULAR_RATIO
+from ..exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
+from ..laws.output import ControlOutput, ControlStatus
+from ..laws.reference import Law
 from .closed_form import (
-    RIG_SIZE,
     _NONE,
     _REDUCED,
+    RIG_SIZE,
     Reference,
     _clock,
     _copyto,
@@ -54,11 +57,8 @@ from .closed_form import (
     _Step,
     rig_parameters,
 )
-from .tasks import parameter_size, task_gram, task_kinds, task_parameters, TaskInputs
-from ..laws.output import ControlOutput, ControlStatus
-from ..exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
-from ..laws.fused import SELF_MOTION_EPS2, SINGULAR_RATIO
-from ..laws.reference import Law
+from .codegen import cholesky_solve
+from .tasks import TaskInputs, parameter_size, task_gram, task_kinds, task_parameters
 
 FloatArray = NDArray[np.float64]
 #: Size of the visibility block of the parameters: upper bounds (4), lower bound, recovery, dt.
@@ -235,7 +235,7 @@ def _null_direction(H1: ca.SX, Jt: ca.SX, JJ: ca.SX) -> tuple[ca.SX, ca.SX]:
     arms, and a Hessian that fails the test (near a singularity), leave the second stage to
     numpy.
     """
-    from ..qp.priority import NULL_SPACE_TOL
+    from ..constants import NULL_SPACE_TOL
 
     n = H1.shape[0]
     tr = ca.trace(H1)
@@ -333,7 +333,7 @@ def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: i
     (T, t), its interval from the bounds and the ``rows`` general rows G x <= h), and the
     final clip into the bounds.
     """
-    from ..qp.priority import NULL_SPACE_ACTION_TOL
+    from ..constants import NULL_SPACE_ACTION_TOL
 
     x, l, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
     J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
@@ -409,9 +409,8 @@ class _QPBase(_Step):
     def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
                  gain: float, schedule: object | None = None,
                  reference: Reference | None = None) -> None:
-        from ..qp.backends.base import INFINITY
+        from ..constants import ACTIVE_TOL, FEASIBILITY_TOL, INFINITY
         from ..qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
-        from ..qp.law import ACTIVE_TOL, FEASIBILITY_TOL
 
         config = qp_config(qp)
         if config is None:
@@ -591,7 +590,7 @@ class CompiledQPStep(_QPBase):
     def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
                  gain: float, schedule: object | None = None,
                  reference: Reference | None = None) -> None:
-        from ..qp.options import TIME_BUDGET_FRACTION
+        from ..constants import TIME_BUDGET_FRACTION
 
         super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
         self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)

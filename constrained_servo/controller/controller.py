@@ -15,10 +15,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from .._checks import ABSURD_PX, as_array, fast_vector
-from ..laws.output import ControlOutput, ControlStatus
-from ..geometry.epipolar import gradient_operator
+from .._checks import as_array, fast_vector
+from ..constants import ABSURD_PX, MIN_DEPTH
 from ..exceptions import (
+    CompiledSolveFailed,
     InvalidInputError,
     NonFiniteError,
     PoseEstimationError,
@@ -26,15 +26,16 @@ from ..exceptions import (
     SolverError,
     UnknownNameError,
 )
-from ..exceptions import CompiledSolveFailed
-from ..laws.fused import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
-from .gating import MeasurementGate
-from ..robot.joint_mapping import exactly_within, limit_joint_velocity
-from ..robot.kinematics import KinematicState
-from .law_steps import ACCELERATIONS, LawStep, make_law_step
-from ..laws.reference import AdaptiveGain, Law
+from ..geometry.epipolar import gradient_operator
 from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..geometry.stereo import StereoRig, _check_depths, camera_rows
+from ..laws.fused import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
+from ..laws.output import ControlOutput, ControlStatus
+from ..laws.reference import AdaptiveGain, Law
+from ..robot.joint_mapping import exactly_within, limit_joint_velocity
+from ..robot.kinematics import KinematicState
+from .gating import MeasurementGate
+from .law_steps import ACCELERATIONS, LawStep, make_law_step
 
 FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
@@ -232,7 +233,7 @@ class StereoServoController:
             return self._jacobian_at(self._estimate_pose(s, visible))
         p = self.kin.points_world(self.points_tool)
         fj = self.rig.features_and_jacobian(p, self.kin.tool_position, check=visible is None)
-        if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > 1e-9:
+        if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > MIN_DEPTH:
             _check_depths(np.where(visible, fj.depths, 1.0))
         return fj.jacobian
 

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
-from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..exceptions import InvalidInputError, ShapeError
+from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..geometry.stereo import CAMERA_NAMES, StereoRig
 
 FloatArray = NDArray[np.float64]

@@ -26,17 +26,17 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from ..laws.output import ControlOutput, ControlStatus
+from ..constants import SINGULAR_RATIO
 from ..exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
-from ..laws.fused import SINGULAR_RATIO
 from ..laws.fused import screw_from_normal_matrix
+from ..laws.output import ControlOutput, ControlStatus
+from ..laws.reference import Law
 from ..robot.joint_mapping import (
     limit_joint_velocity,
     limit_with_secondary,
     screw_to_joint_velocity,
     screw_to_joint_velocity_parts,
 )
-from ..laws.reference import Law
 
 if TYPE_CHECKING:
     from .controller import StereoServoController

@@ -15,6 +15,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_points
+from ..constants import MIN_DEPTH
 from ..exceptions import CameraError, VisibilityError
 
 FloatArray = NDArray[np.float64]
@@ -104,8 +105,8 @@ class Camera:
         """
         pc = self.to_camera(points_world)
         Z = pc[:, 2]
-        if check and np.any(Z <= 1e-9):
-            bad = np.flatnonzero(Z <= 1e-9).tolist()
+        if check and np.any(Z <= MIN_DEPTH):
+            bad = np.flatnonzero(Z <= MIN_DEPTH).tolist()
             raise VisibilityError(f"points {bad} are behind the camera (depths {Z[bad]})")
         xy = pc[:, :2] / Z[:, None]
         pixels = xy @ self.K[:2, :2].T + self.K[:2, 2]
@@ -124,7 +125,7 @@ class Camera:
     def visible(self, points_world: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
         """Which points are in front of the camera and inside the image."""
         proj = self.project(points_world, check=False)
-        return (proj.depths > 1e-9) & self.in_image(proj.pixels, margin)
+        return (proj.depths > MIN_DEPTH) & self.in_image(proj.pixels, margin)
 
     def check_visible(self, points_world: ArrayLike, margin: float = 0.0) -> None:
         """Raise :class:`VisibilityError` unless every point is visible."""
@@ -155,8 +156,8 @@ class Camera:
         o = as_array(tool_origin, "tool_origin", (3,))
         pc = (p - self.center) @ self.rotation
         Z = pc[:, 2]
-        if np.any(Z <= 1e-9):
-            raise VisibilityError(f"points {np.flatnonzero(Z <= 1e-9).tolist()} are behind the camera")
+        if np.any(Z <= MIN_DEPTH):
+            raise VisibilityError(f"points {np.flatnonzero(Z <= MIN_DEPTH).tolist()} are behind the camera")
         return _point_jacobian(self.K[:2, :2], self.rotation, pc, p - o)
 
     def look_at_pose(self) -> pin.SE3:

@@ -17,16 +17,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_feature_vector
+from ..constants import DEGENERATE_GRADIENT_TOL
 from ..exceptions import DegenerateRigError, NonFiniteError, ShapeError
 
 if TYPE_CHECKING:
     from .camera import Camera
 
 FloatArray = NDArray[np.float64]
-
-#: Gradient norm (F of unit Frobenius norm, pixel units) below which a point's constraint
-#: is called degenerate.
-DEGENERATE_GRADIENT_TOL = 1e-12
 
 
 def skew(v: ArrayLike) -> FloatArray:

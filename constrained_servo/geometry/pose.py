@@ -8,8 +8,9 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from .._checks import as_array
-from .camera import Camera
+from ..constants import MIN_DEPTH
 from ..exceptions import PoseEstimationError, ShapeError
+from .camera import Camera
 from .stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
@@ -49,7 +50,7 @@ def check_triangulation(rig: StereoRig, points_world: FloatArray) -> None:
             f"a disparity of {disparity:.3g} px at the points' depth (~{z:.3g} m), below "
             f"{MIN_DISPARITY_PX:g} px; use a wider rig or jacobian='current'"
         )
-    behind = np.flatnonzero(np.any(~(depths > 1e-9), axis=0))
+    behind = np.flatnonzero(np.any(~(depths > MIN_DEPTH), axis=0))
     if behind.size:
         raise PoseEstimationError(
             f"the left and right rays of points {behind.tolist()} meet behind a camera: "
@@ -98,9 +99,9 @@ def estimate_tool_pose_monocular(
         raise PoseEstimationError("solvePnP found no pose for the given pixels")
     camera_T_tool = pin.SE3(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
     depth = pts @ camera_T_tool.rotation[2] + camera_T_tool.translation[2]
-    if not np.all(depth > 1e-9):
+    if not np.all(depth > MIN_DEPTH):
         raise PoseEstimationError(
-            f"solvePnP returned a pose with points {np.flatnonzero(~(depth > 1e-9)).tolist()} "
+            f"solvePnP returned a pose with points {np.flatnonzero(~(depth > MIN_DEPTH)).tolist()} "
             "behind the camera: the pixels do not fit the tool model (an outlier?)"
         )
     return pin.SE3(camera.world_T_camera) * camera_T_tool

@@ -13,9 +13,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_feature_vector, as_points
+from ..constants import MIN_DEPTH
+from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from .camera import Camera
 from .epipolar import fundamental_matrix
-from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 
 FloatArray = NDArray[np.float64]
 CameraName = Literal["left", "right"]
@@ -140,7 +141,7 @@ class StereoRig:
         m = points_world.shape[0]
         H = (points_world @ self._proj_lin + self._proj_off).reshape(m, 2, 3)
         Z = H[:, :, 2]
-        if check and not _min(Z, axis=None) > 1e-9:
+        if check and not _min(Z, axis=None) > MIN_DEPTH:
             _check_depths(Z.T)
         inv_z = 1.0 / Z
         pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
@@ -193,7 +194,7 @@ _min = np.minimum.reduce
 
 
 def _check_depths(Z: FloatArray) -> None:
-    if np.any(Z <= 1e-9):
-        cams, pts = np.nonzero(Z <= 1e-9)
+    if np.any(Z <= MIN_DEPTH):
+        cams, pts = np.nonzero(Z <= MIN_DEPTH)
         pairs = [(int(i), CAMERA_NAMES[c]) for c, i in zip(cams, pts)]
         raise VisibilityError(f"(point, camera) pairs behind the camera: {pairs}")

@@ -30,6 +30,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_points
+from ..constants import DEGENERATE_GRADIENT_TOL
 from ..controller.controller import ControlOutput
 from ..exceptions import (
     BackendNotInstalledError,
@@ -40,7 +41,7 @@ from ..exceptions import (
     TargetNotSetError,
     UnknownNameError,
 )
-from ..geometry.epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank, gradient_operator
+from ..geometry.epipolar import check_gradient_rank, gradient_operator
 from ..geometry.stereo import StereoRig, camera_rows
 
 try:  # absolute import: the PyPI package pin-pink, not this module

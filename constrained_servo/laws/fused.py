@@ -20,43 +20,17 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
-from ..geometry.epipolar import DEGENERATE_GRADIENT_TOL, check_gradient_rank
-from ..exceptions import SingularTaskError
+from ..constants import DEGENERATE_GRADIENT_TOL
+from ..geometry.epipolar import check_gradient_rank
+from ..linalg import solve_spd
 
 FloatArray = NDArray[np.float64]
-#: Squared regularisation of J_tool J_tool^T in the QP's self-motion projector (numpy
-#: builder and generated C alike).
-SELF_MOTION_EPS2 = 1e-12
 
 _dposv = lapack.dposv
 _sum = np.add.reduce
 _min = np.minimum.reduce
 _prod = np.multiply.reduce
 
-
-#: Hadamard ratio det(A) / prod(diag(A)) below which a normal matrix counts as singular.
-#: It is 1 for orthogonal columns and 0 for dependent ones, whatever the column units
-#: (px/m against px/rad); four points give ~1e-3 (monocular) to ~0.2 (stereo).
-SINGULAR_RATIO = 1e-10
-
-
-def solve_spd(A: FloatArray, b: FloatArray, what: str, check_rank: bool = False) -> FloatArray:
-    """Solve A x = b for a symmetric positive definite A through LAPACK's dposv.
-
-    With ``check_rank``, also reject a numerically singular A (see :data:`SINGULAR_RATIO`),
-    which round-off can leave barely positive definite.
-    """
-    c, x, info = _dposv(A, b)
-    if info == 0 and check_rank:
-        d = c.diagonal()
-        if not _prod(d * d / A.diagonal()) > SINGULAR_RATIO:
-            info = -1
-    if info != 0:
-        raise SingularTaskError(
-            f"{what}: the normal matrix is singular; "
-            "the features constrain fewer than 6 DOF of the tool (too few points?)"
-        )
-    return x
 
 
 def stacked_normal_matrix(Je: FloatArray) -> FloatArray:

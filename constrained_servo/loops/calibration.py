@@ -27,9 +27,9 @@ from ..exceptions import (
     InvalidInputError,
     RobotConfigError,
 )
+from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..geometry.stereo import StereoRig
 from ..vision.calibration import (
     BoardObservation,
     RigCalibration,

@@ -31,13 +31,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..laws.output import ControlOutput
 from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError, VisibilityError
+from ..geometry.stereo import StereoRig
+from ..laws.output import ControlOutput
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from .simulation import Trace, TraceRecorder
-from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 FrameCallback = Callable[[int, Any, FloatArray, NDArray[np.bool_]], None]

@@ -18,11 +18,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..controller.controller import ControlOutput, StereoServoController
 from ..exceptions import InvalidInputError
-from ..robot.kinematics import KinematicState
-from ..laws.reference import Law
-from .metrics import path_straightness, rms_pixel_error, settling_step
-from ..robot.setup import RobotSetup
 from ..geometry.stereo import StereoRig
+from ..laws.reference import Law
+from ..robot.kinematics import KinematicState
+from ..robot.setup import RobotSetup
+from .metrics import path_straightness, rms_pixel_error, settling_step
 
 FloatArray = NDArray[np.float64]
 StepCallback = Callable[[int, FloatArray, ControlOutput], None]

@@ -16,10 +16,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError, UnknownNameError
-from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
-from ..robot.setup import RobotSetup
-from .simulation import Trace, make_controller
 from ..geometry.stereo import StereoRig
+from ..robot.setup import RobotSetup
+from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
+from .simulation import Trace, make_controller
 
 FloatArray = NDArray[np.float64]
 FUNDAMENTAL_SOURCES: tuple[str, ...] = ("rig", "estimated")
@@ -199,8 +199,8 @@ def write_frames(
     """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
     import imageio.v2 as imageio
 
-    from ..vision.overlay import annotate_frame
     from ..vision import detect_tags
+    from ..vision.overlay import annotate_frame
 
     written: list[Path] = []
     for name, item in (("start", recorder.first), ("end", recorder.last)):

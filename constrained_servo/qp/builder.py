@@ -28,12 +28,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..geometry.epipolar import gradient_operator
-from ..laws.fused import (
-    SELF_MOTION_EPS2,
-    constrained_normal_matrix,
-    solve_spd,
-    stacked_normal_matrix,
-)
+from ..constants import SELF_MOTION_EPS2
+from ..laws.fused import constrained_normal_matrix, stacked_normal_matrix
+from ..linalg import solve_spd
 from ..robot.kinematics import KinematicState
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .problem import QPProblem

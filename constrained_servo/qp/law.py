@@ -10,6 +10,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from ..constants import ACTIVE_TOL, DATA_SCALE_LIMIT, FEASIBILITY_TOL, TIME_BUDGET_FRACTION
 from ..exceptions import (
     CompiledSolveFailed,
     ConstrainedServoError,
@@ -17,26 +18,19 @@ from ..exceptions import (
     SolverError,
     UnsafeQPDataError,
 )
+from ..geometry.stereo import StereoRig
 from ..robot.joint_mapping import exactly_within, strict_velocity_box
 from ..robot.kinematics import KinematicState
-from ..geometry.stereo import StereoRig
 from .backends import QPBackend, SolveBudget, make_backend
 from .builder import CycleQP, QPBuilder
 from .limits import JointLimits, VisibilityLimit
-from .options import TIME_BUDGET_FRACTION, QPOptions
+from .options import QPOptions
 from .priority import line_stage, null_space_basis, secondary_stage, stage_is_pinned
 from .problem import QPProblem
 from .tasks import SecondaryTask, make_task
 
 FloatArray = NDArray[np.float64]
 
-#: A solution may violate a constraint by this much [rad/s, px] before it counts as a failure.
-FEASIBILITY_TOL = 1e-5
-#: A joint within this of its position bound [rad/s] is reported at the bound.
-ACTIVE_TOL = 1e-6
-#: QP data above this magnitude is absurd and never reaches a solver: the builder normalises
-#: the cost to unit mean stiffness, bounds are in rad/s, visibility rows in px.
-DATA_SCALE_LIMIT = 1e10
 #: What a cycle reports in ``info["status"]``.
 STATUSES: tuple[str, ...] = ("ok", "stage1-only", "closed-form-fallback", "zero-fallback")
 

@@ -14,8 +14,6 @@ from .tasks import SecondaryTask
 OBJECTIVES: tuple[str, ...] = ("constrained", "stacked")
 PRIORITIES: tuple[str, ...] = ("strict", "weighted")
 ON_FAILURE: tuple[str, ...] = ("zero", "raise")
-#: Default time budget of one QP cycle, as a fraction of the control period [-].
-TIME_BUDGET_FRACTION = 0.8
 
 
 @dataclass(frozen=True)

@@ -21,14 +21,12 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from ..constants import NULL_SPACE_ACTION_TOL, NULL_SPACE_TOL, PINNED_TOL
 from ..exceptions import UnsafeQPDataError
 from .problem import QPProblem
 from .tasks import TaskGram, TaskRows, task_gram
 
 FloatArray = NDArray[np.float64]
-
-#: Eigenvalues of the normalised primary Hessian below this (times the largest) span its null space.
-NULL_SPACE_TOL = 1e-8
 
 
 def null_space_basis(H: FloatArray, tol: float = NULL_SPACE_TOL) -> FloatArray:
@@ -36,10 +34,6 @@ def null_space_basis(H: FloatArray, tol: float = NULL_SPACE_TOL) -> FloatArray:
     w, V = np.linalg.eigh(H)
     return V[:, w <= tol * max(float(w[-1]), 0.0)]
 
-
-#: The tasks act in the null space when tr(Z^T T Z) exceeds this times tr(T); below it the
-#: second stage's cost is rounding noise, which its damping would amplify into a z.
-NULL_SPACE_ACTION_TOL = 1e-8
 
 
 class SecondaryStage(NamedTuple):
@@ -120,9 +114,6 @@ def line_stage(
     lo = float(np.max(b[down] / a[down], initial=-np.inf))
     return min(max(-c / p, lo), hi)
 
-
-#: Stage-2 rows with less slack than this [rad/s] are active at z = 0.
-PINNED_TOL = 1e-9
 
 
 def stage_is_pinned(stage2: QPProblem, tol: float = PINNED_TOL) -> bool:

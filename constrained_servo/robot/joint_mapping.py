@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..laws.fused import solve_spd
+from ..linalg import solve_spd
 
 FloatArray = NDArray[np.float64]
 

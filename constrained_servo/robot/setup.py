@@ -19,8 +19,8 @@ import tomllib
 from numpy.typing import NDArray
 
 from .._checks import as_array
-from ..geometry.camera import Camera, look_at
 from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
+from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]

@@ -24,9 +24,9 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from ..exceptions import ConstrainedServoError
 from ..geometry.camera import Camera
 from ..geometry.epipolar import epipolar_gradient_rows
-from ..exceptions import ConstrainedServoError
 from ..geometry.stereo import StereoRig
 from . import ci_figures
 from . import stats as st

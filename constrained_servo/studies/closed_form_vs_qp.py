@@ -20,8 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import BackendNotInstalledError, ConstrainedServoError
-from . import figures
-from . import stats
+from . import figures, stats
 from .common import STUDY_GAIN, robot
 from .framework import Context, Option, declare, steps_option
 from .loop import servo

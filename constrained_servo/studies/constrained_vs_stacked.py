@@ -21,8 +21,7 @@ from numpy.typing import NDArray
 
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..loops.simulation import Trace
-from . import figures
-from . import stats
+from . import figures, stats
 from .common import robot
 from .framework import Context, Option, declare, goal_noise_option, noise_option, steps_option
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE

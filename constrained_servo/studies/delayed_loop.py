@@ -20,9 +20,9 @@ from numpy.typing import NDArray
 
 from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError
+from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

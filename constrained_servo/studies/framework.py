@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from ..exceptions import InvalidInputError
 from .._paths import check_output_dir
+from ..exceptions import InvalidInputError
 from .common import Stopwatch, default_out, trial_seed, write_json
 from .parallel import TrialRunner
 from .report import Report

@@ -14,9 +14,8 @@ every cycle (``jacobian="estimated"``).
 
 from __future__ import annotations
 
-import importlib.util
-
 import dataclasses
+import importlib.util
 import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -24,11 +23,10 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..exceptions import ConstrainedServoError
-from ..robot.kinematics import KinematicState
-from ..laws.reference import AdaptiveGain
 from ..geometry.stereo import StereoRig
-from . import ci_figures, figures
-from . import stats
+from ..laws.reference import AdaptiveGain
+from ..robot.kinematics import KinematicState
+from . import ci_figures, figures, stats
 from .common import robot
 from .framework import Claim, Context, Option, declare
 from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO, error_statistics, ratio_interval

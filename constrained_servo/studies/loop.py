@@ -7,9 +7,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..controller.controller import StereoServoController
-from ..robot.setup import RobotSetup
-from ..loops.simulation import GoalTransform, Scenario, Trace, simulate
 from ..geometry.stereo import StereoRig
+from ..loops.simulation import GoalTransform, Scenario, Trace, simulate
+from ..robot.setup import RobotSetup
 
 FloatArray = NDArray[np.float64]
 

@@ -18,8 +18,7 @@ import numpy as np
 
 from ..loops.metrics import image_straightness
 from ..viz.plots import plot_image_trajectories, plot_tool_paths
-from . import figures
-from . import stats
+from . import figures, stats
 from .common import robot, trial_seed
 from .fitting import fit_error_distributions
 from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option

@@ -18,11 +18,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from ..geometry.camera import Camera, look_at
 from ..exceptions import InvalidInputError
+from ..geometry.camera import Camera, look_at
+from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

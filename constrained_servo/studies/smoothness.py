@@ -20,16 +20,23 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from ..exceptions import ConstrainedServoError
-from ..robot.kinematics import KinematicState
+from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
+from ..geometry.stereo import camera_rows
 from ..laws.reference import AdaptiveGain
 from ..loops.metrics import image_straightness
-from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..loops.simulation import Trace
-from ..geometry.stereo import camera_rows
-from . import figures
-from . import stats
+from ..robot.kinematics import KinematicState
+from . import figures, stats
 from .common import STUDY_DT, robot
-from .framework import Claim, Context, Option, declare, goal_noise_option, noise_option, steps_option
+from .framework import (
+    Claim,
+    Context,
+    Option,
+    declare,
+    goal_noise_option,
+    noise_option,
+    steps_option,
+)
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs

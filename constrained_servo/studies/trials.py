@@ -14,10 +14,10 @@ from numpy.typing import NDArray
 
 from ..controller.controller import StereoServoController
 from ..exceptions import ConstrainedServoError
+from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain
 from ..loops.metrics import image_straightness
 from ..loops.simulation import Trace
-from ..geometry.stereo import StereoRig
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .loop import final_image_residual, servo
 

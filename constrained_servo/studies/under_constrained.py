@@ -22,11 +22,11 @@ import numpy as np
 import pinocchio as pin
 
 from ..controller.controller import StereoServoController
-from ..geometry.epipolar import epipolar_gradient, epipolar_projector
 from ..exceptions import ConstrainedServoError
-from ..robot.kinematics import KinematicState
-from ..qp.tasks import OrientationTask
+from ..geometry.epipolar import epipolar_gradient, epipolar_projector
 from ..geometry.stereo import StereoRig, camera_rows
+from ..qp.tasks import OrientationTask
+from ..robot.kinematics import KinematicState
 from . import stats as st
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .framework import Claim, Context, Option, declare, steps_option

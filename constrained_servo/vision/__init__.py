@@ -17,7 +17,6 @@ from .fundamental import (
     refine_fundamental,
     sampson_distances,
 )
-from .tracker import TagTracker
 from .tags import (
     BACKENDS,
     DEFAULT_REFINEMENT,
@@ -27,6 +26,7 @@ from .tags import (
     detect_tags,
     dictionary,
 )
+from .tracker import TagTracker
 
 __all__ = [
     "BACKENDS",

@@ -25,8 +25,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from .._checks import as_array
-from ..geometry.camera import Camera
 from ..exceptions import CalibrationError, InvalidInputError
+from ..geometry.camera import Camera
 from ..geometry.stereo import StereoRig
 from .fundamental import normalise_fundamental
 from .tags import as_grey_image, dictionary

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..geometry.camera import Camera
 from ..exceptions import InvalidInputError
+from ..geometry.camera import Camera
 
 FloatArray = NDArray[np.float64]
 

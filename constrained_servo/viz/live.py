@@ -22,9 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError, ViewerError
+from ..loops.simulation import Scenario
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..loops.simulation import Scenario
 from ._meshcat import Animation, meshcat
 from ._server import start_loopback_server
 from .replay import frame_indices

@@ -21,9 +21,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
+from ..geometry.stereo import StereoRig
 from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import Trace
-from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError
-from ..robot.setup import RobotSetup
 from ..loops.simulation import Trace
+from ..robot.setup import RobotSetup
 from ._meshcat import Animation, RecordingWindow, meshcat, scene_html
 from .scene import (
     GOAL_COLOR,

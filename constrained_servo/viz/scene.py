@@ -25,11 +25,11 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ..geometry.camera import Camera
 from ..exceptions import InvalidInputError
+from ..geometry.camera import Camera
+from ..geometry.stereo import CAMERA_NAMES
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..geometry.stereo import CAMERA_NAMES
 from . import geometry as geo
 from ._meshcat import meshcat, mg, mtf
 

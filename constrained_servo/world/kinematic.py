@@ -17,9 +17,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import fast_vector
 from ..exceptions import InvalidInputError
+from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 

@@ -36,10 +36,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from ..geometry.camera import Camera
 from ..exceptions import RobotConfigError, RobotDataNotFoundError, WorldError
-from ..robot.setup import RobotSetup
+from ..geometry.camera import Camera
 from ..geometry.stereo import StereoRig
+from ..robot.setup import RobotSetup
 from ._gl import mujoco
 from .plate import Plate
 

@@ -17,8 +17,8 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldError
-from ..robot.setup import RobotSetup
 from ..geometry.stereo import StereoRig
+from ..robot.setup import RobotSetup
 from ._gl import make_renderer, mujoco
 from .model import CAMERA_NAMES, build_spec, tool_parent
 from .plate import Plate, tag_plate

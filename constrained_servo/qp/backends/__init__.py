@@ -14,8 +14,9 @@ import pkgutil
 from collections.abc import Mapping
 from typing import Any
 
+from ...constants import INFINITY
 from ...exceptions import UnknownNameError
-from .base import INFINITY, QPBackend, QPSolution, SolveBudget, register, registry
+from .base import QPBackend, QPSolution, SolveBudget, register, registry
 
 for _mod in pkgutil.iter_modules(__path__):
     if _mod.name != "base":

@@ -14,9 +14,6 @@ from ..problem import QPProblem
 
 FloatArray = NDArray[np.float64]
 
-#: Stand-in for an infinite bound, understood by every backend.
-INFINITY = 1e30
-
 
 class SolveBudget(NamedTuple):
     """How long one solve may take: every backend maps it onto its own settings."""

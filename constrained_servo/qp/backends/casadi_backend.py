@@ -11,9 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from ...constants import INFINITY
 from ...exceptions import BackendNotInstalledError, SolverError
 from ..problem import QPProblem
-from .base import INFINITY, QPBackend, QPSolution, SolveBudget, looks_infeasible, register
+from .base import QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 from .proxsuite_backend import PROXQP_MAX_ITER_IN
 
 #: Conic plugins worth offering for a small dense QP, in order of preference.

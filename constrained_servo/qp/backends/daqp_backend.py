@@ -11,9 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from ...constants import INFINITY
 from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
-from .base import INFINITY, QPBackend, QPSolution, SolveBudget, register
+from .base import QPBackend, QPSolution, SolveBudget, register
 
 EXIT_FLAGS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling",
               -3: "unbounded", -4: "iteration limit", -5: "non-convex", -6: "overdetermined start"}

@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from ...constants import INFINITY
 from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
-from .base import INFINITY, QPBackend, QPSolution, SolveBudget, looks_infeasible, register
+from .base import QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 
 DEFAULT_SETTINGS: dict[str, Any] = {
     "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000, "polishing": False,
