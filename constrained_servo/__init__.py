@@ -5,7 +5,7 @@ After "Controlling Robots With Two Cameras: How to Do it Properly" (ICRA 2000).
 
 from __future__ import annotations
 
-from .controller.controller import ControlOutput, ControlStatus, StereoServoController
+from .controller.controller import StereoServoController
 from .exceptions import (
     BackendNotInstalledError,
     CalibrationError,
@@ -35,6 +35,7 @@ from .geometry.epipolar import (
 )
 from .geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular, fit_rigid_transform
 from .geometry.stereo import StereoRig, camera_rows
+from .laws.output import ControlOutput, ControlStatus, CycleInfo
 from .laws.reference import AdaptiveGain, Law, constrained_screw, monocular_screw, stacked_screw
 from .loops.simulation import Scenario, Trace, make_controller, simulate
 from .robot.joint_mapping import limit_joint_velocity, screw_to_joint_velocity
@@ -52,6 +53,7 @@ __all__ = [
     "ConstrainedServoError",
     "ControlOutput",
     "ControlStatus",
+    "CycleInfo",
     "DegenerateRigError",
     "InfeasibleProblemError",
     "InvalidInputError",

@@ -221,6 +221,10 @@ CASES = [
 
 
 def _pair(setup, law, qp, **kw):
+    if law == "qp":
+        # numpy and compiled must agree on the maths, not on the wall clock: a loaded machine
+        # can spend a control period's stage budget and turn one side's cycle stage1-only
+        qp = {"time_budget": 10.0, **(qp or {})}
     a = make_controller(setup, law, qp=qp or None, accelerate="numpy", **kw)
     b = make_controller(setup, law, qp=qp or None, accelerate="compiled", **kw)
     assert (a.implementation, b.implementation) == ("numpy", "compiled")

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import goal_features
 
 from constrained_servo import ControlStatus, KinematicState, make_controller
 from constrained_servo.compiled.codegen import find_compiler
@@ -122,3 +123,27 @@ def test_loop_survives_a_point_hidden_mid_run(panda, law):
     kin.update(q)
     final = panda.rig.features(kin.points_world(panda.points_tool))
     assert np.abs(final - s_goal).max() < 0.05
+
+
+@pytest.mark.parametrize("law", ["left", "stereo", "constrained", "qp"])
+def test_law_step_stands_alone(panda, law):
+    """A law step built from a LawConfig and a KinematicState, without any controller, gives
+    the controller's command."""
+    from constrained_servo.controller.config import LawConfig
+    from constrained_servo.controller.law_steps import make_law_step
+
+    ctrl = make_controller(panda, law, accelerate="numpy")
+    config = LawConfig(law=ctrl.law, rig=panda.rig, points_tool=panda.points_tool,
+                       gain=ctrl.gain, gain_schedule=None, dt=ctrl.dt, damping=ctrl.damping,
+                       q_rest=panda.q_rest, posture_gain=0.0)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    steps = make_law_step(config, kin, "numpy", None)
+    assert steps.step is steps.numpy and not steps.step.checks_inputs
+    kin.update(panda.q_start)
+    sg = goal_features(panda)
+    s = panda.rig.features(kin.points_world(panda.points_tool))
+    alone = steps.step.step(kin.q, s, sg, None, None)
+    with_ctrl = ctrl.compute(panda.q_start, s, sg)
+    np.testing.assert_allclose(alone.qdot, with_ctrl.qdot, rtol=1e-12, atol=1e-15)
+    assert alone.status == with_ctrl.status == "ok"
+    assert np.abs(alone.qdot).max() > 1e-3

@@ -1,21 +1,32 @@
-"""The README's Python examples run as written."""
+"""The README's and the docs pages' Python examples run as written; their links resolve."""
 
 import re
 from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parent.parent / "README.md"
-BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
+BLOCKS = [(p, code) for p in PAGES
+          for code in re.findall(r"```python\n(.*?)```", p.read_text(), flags=re.S)]
 
 
 def test_readme_has_examples():
+    assert len(re.findall(r"```python\n", README.read_text())) >= 1
     assert len(BLOCKS) >= 2
 
 
-@pytest.mark.parametrize("code", BLOCKS, ids=[f"block{i}" for i in range(len(BLOCKS))])
-def test_readme_example_runs(code, capsys):
-    exec(compile(code, str(README), "exec"), {})
+@pytest.mark.parametrize("page, code", BLOCKS,
+                         ids=[f"{p.stem}-{i}" for i, (p, _) in enumerate(BLOCKS)])
+def test_example_runs(page, code, capsys):
+    exec(compile(code, str(page), "exec"), {})
     out = capsys.readouterr().out
     if "largest image error" in out:
         assert float(out.split("error")[1].split("px")[0]) < 0.01
+
+
+@pytest.mark.parametrize("page", PAGES, ids=[p.stem for p in PAGES])
+def test_relative_links_resolve(page):
+    for target in re.findall(r"\]\(([^)#:]+)(?:#[^)]*)?\)", page.read_text()):
+        assert (page.parent / target).exists(), f"{page.name}: broken link {target}"

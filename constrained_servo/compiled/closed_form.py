@@ -33,7 +33,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -43,12 +43,14 @@ from numpy.typing import NDArray
 from ..constants import ABSURD_PX, DEGENERATE_GRADIENT_TOL, MIN_DEPTH, SINGULAR_RATIO
 from ..exceptions import SolverError
 from ..geometry.epipolar import gradient_operator
-from ..laws.output import ControlOutput, ControlStatus
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
 from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
 from .symbolic_kinematics import model_digest, tool_kinematics
 
 FloatArray = NDArray[np.float64]
+#: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
+Sym = Any
 
 #: Status codes of the generated step, in the order the numpy path checks.
 STATUS = {
@@ -71,7 +73,7 @@ def generator_version(root: Path = PACKAGE_ROOT) -> str:
     The generated C bakes in constants from many modules (checks, tolerances, layouts):
     hashing them all is the only key that cannot go stale when one of them changes.
     """
-    h = hashlib.sha256(ca.__version__.encode())
+    h = hashlib.sha256(getattr(ca, "__version__", "").encode())
     for path in sorted(root.rglob("*.py")):
         h.update(path.relative_to(root).as_posix().encode())
         h.update(path.read_bytes())
@@ -108,20 +110,20 @@ class StepLayout(NamedTuple):
 
 # -- symbolic pieces ----------------------------------------------------------------------
 class _Reader:
-    def __init__(self, vec: ca.SX | ca.MX) -> None:
+    def __init__(self, vec: Sym) -> None:
         self.vec, self.off = vec, 0
 
-    def take(self, size: int) -> ca.SX | ca.MX:
+    def take(self, size: int) -> Sym:
         part = self.vec[self.off : self.off + size]
         self.off += size
         return part
 
 
-def _row_major(x: ca.SX, rows: int, cols: int) -> ca.SX:
+def _row_major(x: Sym, rows: int, cols: int) -> Sym:
     return ca.reshape(x, cols, rows).T
 
 
-def _finite(x: ca.SX) -> ca.SX:
+def _finite(x: Sym) -> Sym:
     """1 when every entry is finite (NaN and inf fail |x| < inf)."""
     ok = ca.SX(1.0)
     for k in range(x.numel()):
@@ -226,27 +228,27 @@ def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functi
 class PointSums(NamedTuple):
     """The per-point outputs over all points (the C loop of :func:`_per_point`)."""
 
-    normal: ca.MX
+    normal: Sym
     """Summed normal matrix shares (43, or 79 with the rank block)."""
-    flags: ca.MX
+    flags: Sym
     """Summed flags (5)."""
-    e: ca.MX
+    e: Sym
     """(4m,) errors."""
-    jq_sum: ca.MX | None = None
+    jq_sum: Sym | None = None
     """(4n,) sum of the joint-space image Jacobian rows (row-major 4 x n)."""
-    s_sum: ca.MX | None = None
+    s_sum: Sym | None = None
     """(4,) sum of the (goal-filled) features."""
-    G: ca.MX | None = None
+    G: Sym | None = None
     """(8m n,) visibility rows, row-major (8m, n): upper sides of all features, then lower."""
-    h: ca.MX | None = None
+    h: Sym | None = None
     """(8m,) their bounds."""
-    row_flags: ca.MX | None = None
+    row_flags: Sym | None = None
     """(2,) relaxed row count, non-finite rows."""
 
 
-def _per_point(law: Law, m: int, R: ca.MX, o: ca.MX, x: _Reader, p_points: ca.MX, rig: ca.MX,
-               stacked: bool = False, Jt: ca.MX | None = None,
-               vpar: ca.MX | None = None) -> PointSums:
+def _per_point(law: Law, m: int, R: Sym, o: Sym, x: _Reader, p_points: Sym, rig: Sym,
+               stacked: bool = False, Jt: Sym | None = None,
+               vpar: Sym | None = None) -> PointSums:
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
 
     With ``Jt`` and ``vpar`` (see :func:`_point_function`), the image rows too.
@@ -272,13 +274,13 @@ def _per_point(law: Law, m: int, R: ca.MX, o: ca.MX, x: _Reader, p_points: ca.MX
                      row_flags)
 
 
-def _gain(ee: ca.SX, g_inf: ca.SX, span: ca.SX, slope: ca.SX) -> ca.SX:
+def _gain(ee: Sym, g_inf: Sym, span: Sym, slope: Sym) -> Sym:
     """The adaptive gain of the weighted error norm (a fixed one when span = 0)."""
     x = ca.sqrt(ca.fmax(ee, 0.0))
     return ca.if_else(span > 0, span * ca.exp(-slope * x / ca.if_else(span > 0, span, 1.0)), 0.0) + g_inf
 
 
-def _status(checks: list[ca.SX]) -> ca.SX:
+def _status(checks: list[Sym]) -> Sym:
     """The code of the first failing check (1-based), 0 if none fails."""
     status = ca.SX(0.0)
     for code in reversed(range(len(checks))):
@@ -551,12 +553,13 @@ class _Step:
         dropped = self._dropped()
         n = self.layout.n
         if len(dropped) == self.m:
-            return ControlOutput(np.zeros(n), np.zeros(6), np.zeros(4 * self.m), _NONE,
-                                 {"dropped": dropped, "stop_reason": "no point measured"},
-                                 ControlStatus.STOPPED_NO_POINTS)
-        return ControlOutput(np.zeros(n), np.zeros(6), e, _NONE,
-                             {"stop_reason": why, "dropped": dropped},
-                             ControlStatus.STOPPED_UNDERCONSTRAINED)
+            return ControlOutput(
+                qdot=np.zeros(n), screw=np.zeros(6), error=np.zeros(4 * self.m), at_limit=_NONE,
+                info=CycleInfo(dropped=dropped, stop_reason="no point measured"),
+                status=ControlStatus.STOPPED_NO_POINTS)
+        return ControlOutput(qdot=np.zeros(n), screw=np.zeros(6), error=e, at_limit=_NONE,
+                             info=CycleInfo(stop_reason=why, dropped=dropped),
+                             status=ControlStatus.STOPPED_UNDERCONSTRAINED)
 
 
 def _vector(value: object, n: int, name: str) -> FloatArray:
@@ -647,7 +650,8 @@ class CompiledClosedFormStep(_Step):
             self._raise(status, q, s, s_goal, visible)
         at_limit = np.flatnonzero(self._flags) if self._count[0] else _NONE
         if lost:
-            return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit,
-                                 {"dropped": self._dropped()}, _REDUCED)
-        return ControlOutput(self._qdot.copy(), self._screw.copy(), self._e.copy(), at_limit,
-                             None, _OK)
+            return ControlOutput(qdot=self._qdot.copy(), screw=self._screw.copy(),
+                                 error=self._e.copy(), at_limit=at_limit,
+                                 info=CycleInfo(dropped=self._dropped()), status=_REDUCED)
+        return ControlOutput(qdot=self._qdot.copy(), screw=self._screw.copy(),
+                             error=self._e.copy(), at_limit=at_limit, info=None, status=_OK)

@@ -11,10 +11,15 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 
 from ..exceptions import BackendNotInstalledError, SolverError
+
+#: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
+Sym = Any
+
 
 
 def find_compiler() -> str | None:
@@ -81,7 +86,7 @@ def compile_function(f: ca.Function) -> Path:
     return lib if lib.exists() else build_shared_library(code, lib)
 
 
-def cholesky_solve(A: ca.SX, b: ca.SX) -> tuple[ca.SX, ca.SX]:
+def cholesky_solve(A: Sym, b: Sym) -> tuple[Sym, Sym]:
     """X = A^{-1} B by one Cholesky factorisation (as LAPACK's dposv), B a vector or a matrix
     of right-hand sides, and the Hadamard ratio prod(L_jj^2 / A_jj)."""
     k = A.shape[0]

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from ..constants import SELF_MOTION_EPS2, SINGULAR_RATIO
 from ..exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
-from ..laws.output import ControlOutput, ControlStatus
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
 from .closed_form import (
     _NONE,
@@ -61,6 +61,8 @@ from .codegen import cholesky_solve
 from .tasks import TaskInputs, parameter_size, task_gram, task_kinds, task_parameters
 
 FloatArray = NDArray[np.float64]
+#: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
+Sym = Any
 #: Size of the visibility block of the parameters: upper bounds (4), lower bound, recovery, dt.
 VISIBILITY_SIZE = 7
 
@@ -181,7 +183,7 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     A = A0 / sigma - smd * inv_jj
     H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
     f = (Jt.T @ b) * (gain / sigma)
-    extra: list[ca.SX] = []
+    extra: list[Sym] = []
     if cfg.tasks:
         inputs = TaskInputs(q, R, Jt, _row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m,
                             1.0 / sigma)
@@ -215,7 +217,7 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
                                                          jq_sum, s_sum, row_bad], [out])
 
 
-def _positive_definite(A: ca.SX) -> ca.SX:
+def _positive_definite(A: Sym) -> Sym:
     """1 when the symmetric A is positive definite (every Cholesky pivot positive)."""
     ok = ca.SX(1.0)
     for j in range(A.shape[0]):
@@ -223,7 +225,7 @@ def _positive_definite(A: ca.SX) -> ca.SX:
     return ca.logic_and(ok, cholesky_solve(A, ca.SX.zeros(A.shape[0]))[1] > 0)
 
 
-def _null_direction(H1: ca.SX, Jt: ca.SX, JJ: ca.SX) -> tuple[ca.SX, ca.SX]:
+def _null_direction(H1: Sym, Jt: Sym, JJ: Sym) -> tuple[Sym, Sym]:
     r"""The null space of the primary Hessian for the second stage, when it is simple.
 
     For n = 7 the unit vector z spanning the null space of :math:`J_{tool}` (the largest
@@ -287,8 +289,8 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
     return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [ca.vertcat(*parts)])
 
 
-def _post_output(x: ca.SX, xf: ca.SX, viol: ca.SX, lo: ca.SX, hi: ca.SX, Jt: ca.SX,
-                 vmax: ca.SX, active_tol: float, feasibility_tol: float) -> list[ca.SX]:
+def _post_output(x: Sym, xf: Sym, viol: Sym, lo: Sym, hi: Sym, Jt: Sym,
+                 vmax: Sym, active_tol: float, feasibility_tol: float) -> list[Sym]:
     """The solution check's output for the solver's x and the command xf: qdot, screw (zero
     when the check fails), active position bounds and their count, status, violation."""
     n = x.numel()
@@ -573,13 +575,15 @@ class _QPBase(_Step):
         kind = InfeasibleProblemError if flag == -1 else SolverError
         return kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
 
-    def _output(self, qdot: FloatArray, screw: FloatArray, active: Any, info: dict) -> ControlOutput:
-        status = ControlStatus.OK if info["status"] == "ok" else ControlStatus(info["status"])
+    def _output(self, qdot: FloatArray, screw: FloatArray, active: Any,
+                info: CycleInfo) -> ControlOutput:
+        status = info.status or ControlStatus.OK
         if self._lost[0]:
-            info["dropped"] = self._dropped()
+            info = info.replace(dropped=self._dropped())
             if status is ControlStatus.OK:
                 status = _REDUCED
-        return ControlOutput(qdot, screw, self._e.copy(), active, info, status)
+        return ControlOutput(qdot=qdot, screw=screw, error=self._e.copy(), at_limit=active,
+                             info=info, status=status)
 
 
 class CompiledQPStep(_QPBase):
@@ -602,8 +606,9 @@ class CompiledQPStep(_QPBase):
             return stop
         elapsed = self._solved()
         active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
-        info = {"active_limits": active.tolist(), "solve_time_s": elapsed, "qp_fallback": False,
-                "status": "ok", "fallback_cause": "", "over_budget": elapsed > self.time_budget}
+        info = CycleInfo(active_limits=active.tolist(), solve_time_s=elapsed, qp_fallback=False,
+                         status=ControlStatus.OK, fallback_cause="",
+                         over_budget=elapsed > self.time_budget)
         return self._output(self._qdot.copy(), self._screw.copy(), active, info)
 
 
@@ -672,9 +677,10 @@ class CompiledStrictQPStep(_QPBase):
                                "QP law: stage 2 failed (stage-2 QP data rejected: not finite); "
                                "commanding the stage-1 solution (the secondary tasks are skipped)")
         active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
-        info = {"active_limits": active.tolist(), "solve_time_s": elapsed,
-                "qp_fallback": bool(cause), "status": "stage1-only" if cause else "ok",
-                "fallback_cause": cause, "over_budget": elapsed > self.qp.time_budget}
+        info = CycleInfo(active_limits=active.tolist(), solve_time_s=elapsed,
+                         qp_fallback=bool(cause),
+                         status=ControlStatus.STAGE1_ONLY if cause else ControlStatus.OK,
+                         fallback_cause=cause, over_budget=elapsed > self.qp.time_budget)
         return self._output(self._qdot.copy(), self._screw.copy(), active, info)
 
     def _numpy_stages(self) -> ControlOutput:

@@ -20,7 +20,7 @@ the screw): for a revolute joint j, :math:`\omega_j = R_j a_j` and
 from __future__ import annotations
 
 import hashlib
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -35,15 +35,19 @@ UNBOUNDED = ("JointModelRUBX", "JointModelRUBY", "JointModelRUBZ")
 PRISMATIC = ("JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned")
 SUPPORTED_JOINTS: tuple[str, ...] = REVOLUTE + UNBOUNDED + PRISMATIC
 
+#: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
+Sym = Any
+
+
 
 class ToolKinematics(NamedTuple):
     """Symbolic tool pose and Jacobian."""
 
-    rotation: ca.SX
+    rotation: Sym
     """(3, 3) world_R_tool."""
-    position: ca.SX
+    position: Sym
     """(3, 1) tool origin in the world [m]."""
-    jacobian: ca.SX
+    jacobian: Sym
     """(6, nv) LOCAL_WORLD_ALIGNED frame Jacobian, rows (v, omega)."""
 
 
@@ -59,7 +63,7 @@ def _skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-def _rotation(axis: np.ndarray, c: ca.SX, s: ca.SX) -> ca.SX:
+def _rotation(axis: np.ndarray, c: Sym, s: Sym) -> Sym:
     K = _skew(axis)
     K2 = K @ K
     return ca.SX(np.eye(3)) + s * ca.SX(K) + (1 - c) * ca.SX(K2)
@@ -87,7 +91,7 @@ def _chain(model: pin.Model, frame_id: int) -> list[int]:
     return chain
 
 
-def tool_kinematics(model: pin.Model, frame: str | int, q: ca.SX) -> ToolKinematics:
+def tool_kinematics(model: pin.Model, frame: str | int, q: Sym) -> ToolKinematics:
     """Tool pose and Jacobian at the symbolic configuration q (nq,).
 
     Raises:
@@ -96,7 +100,7 @@ def tool_kinematics(model: pin.Model, frame: str | int, q: ca.SX) -> ToolKinemat
     fid = _frame_id(model, frame)
     chain = _chain(model, fid)
     R, p = ca.SX.eye(3), ca.SX.zeros(3, 1)
-    columns: dict[int, tuple[ca.SX, ca.SX, bool]] = {}  # idx_v -> (world axis, origin, revolute)
+    columns: dict[int, tuple[Sym, Sym, bool]] = {}  # idx_v -> (world axis, origin, revolute)
     for j in chain:
         joint, kind = model.joints[j], model.joints[j].shortname()
         X = model.jointPlacements[j]

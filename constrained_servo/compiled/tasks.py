@@ -17,7 +17,7 @@ controller then runs the numpy QP.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -26,6 +26,8 @@ from numpy.typing import NDArray
 from ..qp.tasks import ImageCentreTask, JointLimitTask, OrientationTask, PostureTask, SecondaryTask
 
 FloatArray = NDArray[np.float64]
+#: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
+Sym = Any
 
 #: The task classes with a compiled form, by kind.
 COMPILED_TASKS: dict[type[SecondaryTask], str] = {
@@ -69,7 +71,7 @@ def task_parameters(task: SecondaryTask) -> list[float]:
     raise TypeError(f"task {task!r} has no compiled form")
 
 
-def log3(R: ca.SX) -> ca.SX:
+def log3(R: Sym) -> Sym:
     r"""The rotation vector of R (3x3): :math:`\theta a` with :math:`R = \exp([\theta a]_\times)`.
 
     The antisymmetric part gives it away from :math:`\pi`; within :data:`NEAR_PI` of
@@ -95,21 +97,21 @@ def log3(R: ca.SX) -> ca.SX:
 class TaskInputs(NamedTuple):
     """What a symbolic task may read in one cycle."""
 
-    q: ca.SX
+    q: Sym
     """(n,) configuration [rad]."""
-    rotation: ca.SX
+    rotation: Sym
     """(3, 3) tool rotation world_R_tool."""
-    Jt: ca.SX
+    Jt: Sym
     """(6, n) tool Jacobian (LOCAL_WORLD_ALIGNED)."""
-    Jq_mean: ca.SX
+    Jq_mean: Sym
     """(4, n) mean over the points of the joint-space image Jacobian (lost points: zero rows)."""
-    s_mean: ca.SX
+    s_mean: Sym
     """(4,) mean over the points of the features (lost points: their goal) [px]."""
-    pixel_weight: ca.SX
+    pixel_weight: Sym
     """1 / sigma, the primary cost's normalisation [rad^2/px^2]."""
 
 
-def task_gram(kinds: tuple[str, ...], par: ca.SX, inputs: TaskInputs) -> tuple[ca.SX, ca.SX]:
+def task_gram(kinds: tuple[str, ...], par: Sym, inputs: TaskInputs) -> tuple[Sym, Sym]:
     """(T, t) of the tasks ``kinds`` whose parameters are ``par`` (concatenated, in order)."""
     n = inputs.q.numel()
     T, t = ca.SX.zeros(n, n), ca.SX.zeros(n, 1)
@@ -125,7 +127,7 @@ def task_gram(kinds: tuple[str, ...], par: ca.SX, inputs: TaskInputs) -> tuple[c
     return T, t
 
 
-def _rows(kind: str, gain: ca.SX, own: ca.SX, x: TaskInputs) -> tuple[ca.SX, ca.SX]:
+def _rows(kind: str, gain: Sym, own: Sym, x: TaskInputs) -> tuple[Sym, Sym]:
     """One task's rows A qdot ~ b (as its class in :mod:`constrained_servo.qp.tasks`)."""
     n = x.q.numel()
     if kind == "posture":

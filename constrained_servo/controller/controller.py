@@ -16,32 +16,31 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
-from ..constants import ABSURD_PX, MIN_DEPTH
+from ..constants import ABSURD_PX
 from ..exceptions import (
     CompiledSolveFailed,
     InvalidInputError,
     NonFiniteError,
-    PoseEstimationError,
     ShapeError,
     SolverError,
     UnknownNameError,
 )
-from ..geometry.epipolar import gradient_operator
-from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
-from ..geometry.stereo import StereoRig, _check_depths, camera_rows
-from ..laws.fused import constrained_normal_matrix, screw_from_normal_matrix, stacked_normal_matrix
-from ..laws.output import ControlOutput, ControlStatus
+from ..geometry.stereo import StereoRig
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import AdaptiveGain, Law
 from ..robot.joint_mapping import exactly_within, limit_joint_velocity
 from ..robot.kinematics import KinematicState
+from .config import JACOBIAN_MODES, LawConfig
 from .gating import MeasurementGate
-from .law_steps import ACCELERATIONS, LawStep, make_law_step
+from .jacobians import ImageJacobian
+from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
 
 FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated"]
-JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
-__all__ = ["ACCELERATIONS", "ControlOutput", "ControlStatus", "StereoServoController"]
+__all__ = [
+    "ACCELERATIONS", "JACOBIAN_MODES", "ControlOutput", "ControlStatus", "StereoServoController",
+]
 
 
 class StereoServoController:
@@ -140,13 +139,6 @@ class StereoServoController:
             self.kin.check_configuration(q_rest, "q_rest") if q_rest is not None else None
         )
         self.F = rig.F
-        self._grad_B, self._grad_b0 = gradient_operator(self.F)
-        self._Je = np.empty((4 * self.m, 7))  # [J | e], reused every cycle
-        self._rows = (
-            camera_rows(self.law.value, self.m) if self.law in (Law.LEFT, Law.RIGHT) else None
-        )
-        self._desired_key: bytes | None = None
-        self._desired_J: FloatArray | None = None
         self.acceleration_limit: FloatArray | None = None
         """Per-joint acceleration limit [rad/s^2], or None."""
         if acceleration_limit is not None:
@@ -175,10 +167,20 @@ class StereoServoController:
         """The last command [rad/s] (acceleration limit, jump gate); at the start of an episode
         zero with an acceleration limit (at rest), None without."""
         self._gate_Jq: FloatArray | None = None
-        self._law_step: LawStep = make_law_step(self, accelerate, qp)
-        self._numpy_step: LawStep = getattr(self, "_numpy_step", self._law_step)
+        self.config = LawConfig(
+            law=self.law, rig=rig, points_tool=self.points_tool, gain=self.gain,
+            gain_schedule=self.gain_schedule, dt=self.dt, damping=self.damping,
+            q_rest=self.q_rest, posture_gain=self.posture_gain, jacobian_mode=jacobian,
+            acceleration_limit=self.acceleration_limit,
+        )
+        """The law's frozen configuration (what its step was built from)."""
+        self._jacobian = ImageJacobian(self.config)
+        self._screw = ClosedFormScrew(self.config)
+        steps = make_law_step(self.config, self._kin, accelerate, qp)
+        self._law_step: LawStep = steps.step
+        self._numpy_step: LawStep = steps.numpy
         # A compiled law checks the raw inputs itself and needs no Pinocchio update.
-        self._raw_step = self._law_step.step if getattr(self._law_step, "checks_inputs", False) else None
+        self._raw_step = self._law_step.step if self._law_step.checks_inputs else None
         self.reset()
 
     @property
@@ -186,7 +188,7 @@ class StereoServoController:
         """The arm's kinematics at the last cycle's q (updated lazily after a compiled cycle)."""
         if self._kin_stale:
             self._kin_stale = False
-            self._kin.update(self._law_step.fn.last_q.copy())  # type: ignore[attr-defined]
+            self._kin.update(self._law_step.last_q.copy())  # type: ignore[attr-defined]
         return self._kin
 
     def reset(self) -> None:
@@ -195,10 +197,9 @@ class StereoServoController:
         self._gate_Jq = None
         if self.gate is not None:
             self.gate.reset()
-        for step in (self._law_step, self._numpy_step):
-            qp = getattr(step, "qp", None)
-            if qp is not None:
-                qp.reset()
+        self._law_step.reset()
+        if self._numpy_step is not self._law_step:
+            self._numpy_step.reset()
 
     @property
     def implementation(self) -> str:
@@ -214,60 +215,9 @@ class StereoServoController:
     def image_jacobian(
         self, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None = None
     ) -> FloatArray:
-        """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`).
-
-        Args:
-            s: (4m,) measured features [px] (finite; lost points filled with any finite value).
-            s_goal: (4m,) goal features [px].
-            visible: (m,) mask of the measured points, or None for all of them. The pose of
-                the 'estimated' mode comes from the visible points only; depths are checked
-                for the visible points only.
-        """
-        if self.jacobian_mode != "current":
-            # the Jacobian comes from elsewhere, but a point behind a camera must still stop
-            # the law: its mirrored features would be obeyed at full speed
-            self._check_current_depths(visible)
-        if self.jacobian_mode == "desired":
-            return self._desired_jacobian(s_goal)
-        if self.jacobian_mode == "estimated":
-            return self._jacobian_at(self._estimate_pose(s, visible))
-        p = self.kin.points_world(self.points_tool)
-        fj = self.rig.features_and_jacobian(p, self.kin.tool_position, check=visible is None)
-        if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > MIN_DEPTH:
-            _check_depths(np.where(visible, fj.depths, 1.0))
-        return fj.jacobian
-
-    def _check_current_depths(self, visible: NDArray[np.bool_] | None) -> None:
-        """Raise :class:`VisibilityError` if a (visible) point is behind a camera now (kinematics)."""
-        p = self.kin.points_world(self.points_tool)
-        if visible is not None:
-            p = p[visible]
-        self.rig.features(p, check=True)
-
-    def _jacobian_at(self, world_T_tool: pin.SE3) -> FloatArray:
-        p = self.points_tool @ world_T_tool.rotation.T + world_T_tool.translation
-        return self.rig.features_and_jacobian(p, world_T_tool.translation).jacobian
-
-    def _estimate_pose(self, s: FloatArray, visible: NDArray[np.bool_] | None = None) -> pin.SE3:
-        pts = self.points_tool
-        if visible is not None:
-            s = s.reshape(-1, 4)[visible].reshape(-1)
-            pts = pts[visible]
-        try:
-            if self._rows is None:
-                return estimate_tool_pose(self.rig, s, pts)
-            cam = self.rig.camera(self.law.value)
-            uv = s[camera_rows(self.law.value, len(pts))].reshape(-1, 2)
-            return estimate_tool_pose_monocular(cam, uv, pts)
-        except ShapeError as e:  # too few points for the estimator
-            raise PoseEstimationError(f"tool pose not estimable from the images: {e}") from e
-
-    def _desired_jacobian(self, s_goal: FloatArray) -> FloatArray:
-        key = s_goal.tobytes()
-        if key != self._desired_key or self._desired_J is None:
-            self._desired_J = self._jacobian_at(estimate_tool_pose(self.rig, s_goal, self.points_tool))
-            self._desired_key = key
-        return self._desired_J
+        """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`), in
+        the controller's Jacobian mode (see :class:`~.jacobians.ImageJacobian`)."""
+        return self._jacobian(self.kin, s, s_goal, visible)
 
     # -- the cycle ----------------------------------------------------------------
     def compute(
@@ -305,11 +255,11 @@ class StereoServoController:
             # points included), runs the kinematics, the law and the limits, and flags a
             # command the exact limit test of :meth:`_strictly_limited` must see
             try:
-                out = self._raw_step(q, s, s_goal, visible)
+                out = self._raw_step(q, s, s_goal, visible, self.previous_qdot)
             except CompiledSolveFailed:
                 return self.compute_with(self._numpy_step, q, s, s_goal, visible)
             self._kin_stale = True
-            if self._law_step.fn.strict_flag[0]:  # type: ignore[attr-defined]
+            if self._law_step.needs_strict_pass():
                 out = self._strictly_limited(out)
             self.previous_qdot = out.qdot
             return out
@@ -330,16 +280,18 @@ class StereoServoController:
         if self.gate is not None:
             s, mask, gated = self._gated(s, mask, s_goal)
         if mask is not None and not mask.any():
-            info: dict[str, Any] = {"dropped": list(range(self.m)), "stop_reason": "no point measured"}
+            info = CycleInfo(dropped=list(range(self.m)), stop_reason="no point measured")
             if gated:
-                info["gate"] = gated
-                info["stop_reason"] = "the gate dropped every measured point"
-            out = ControlOutput(np.zeros(self.kin.nv), np.zeros(6), np.zeros(self._n_features),
-                                np.zeros(0, dtype=np.intp), info, ControlStatus.STOPPED_NO_POINTS)
+                info = info.replace(gate=gated, stop_reason="the gate dropped every measured point")
+            out = ControlOutput(qdot=np.zeros(self.kin.nv), screw=np.zeros(6),
+                                error=np.zeros(self._n_features),
+                                at_limit=np.zeros(0, dtype=np.intp), info=info,
+                                status=ControlStatus.STOPPED_NO_POINTS)
         else:
-            out = law_step.step(self.kin.q, s, s_goal, mask)
+            out = law_step.step(self.kin.q, s, s_goal, mask, self.previous_qdot)
             if gated:
-                out = self._held(out._replace(info={**(out.info or {}), "gate": gated}))
+                info = CycleInfo(gate=gated) if out.info is None else out.info.replace(gate=gated)
+                out = self._held(out._replace(info=info))
         if not math.isfinite(np.add.reduce(out.qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
         out = self._strictly_limited(out)
@@ -358,10 +310,11 @@ class StereoServoController:
             qdot = np.sign(prev) * np.maximum(np.abs(prev) - a * self.dt, 0.0)
             qdot = limit_joint_velocity(kin.q, qdot, self.dt, kin.lower, kin.upper,
                                         kin.velocity_limit).qdot
-        info = {"feature_age_s": float(age), "stop_reason": (
-            f"features are {age:.3f} s old, older than max_feature_age {self.max_feature_age} s")}
-        out = ControlOutput(qdot, kin.tool_jacobian @ qdot, np.zeros(self._n_features),
-                            np.zeros(0, dtype=np.intp), info, ControlStatus.STOPPED_STALE)
+        info = CycleInfo(feature_age_s=float(age), stop_reason=(
+            f"features are {age:.3f} s old, older than max_feature_age {self.max_feature_age} s"))
+        out = ControlOutput(qdot=qdot, screw=kin.tool_jacobian @ qdot,
+                            error=np.zeros(self._n_features), at_limit=np.zeros(0, dtype=np.intp),
+                            info=info, status=ControlStatus.STOPPED_STALE)
         out = self._strictly_limited(out)
         self.previous_qdot = out.qdot
         return out
@@ -394,7 +347,7 @@ class StereoServoController:
             return out
         qdot = out.qdot * (n_prev / n)
         return out._replace(qdot=qdot, screw=self.kin.tool_jacobian @ qdot,
-                            info={**(out.info or {}), "gate_hold": n_prev / n})
+                            info=(out.info or CycleInfo()).replace(gate_hold=n_prev / n))
 
     def _strictly_limited(self, out: ControlOutput) -> ControlOutput:
         """The command inside every limit exactly (ulps of a compiled step, a stop under an
@@ -453,16 +406,4 @@ class StereoServoController:
 
     def closed_form_screw(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
         """Screw of the closed-form law for image Jacobian J, error e, measured features s."""
-        Je = self._Je
-        Je[:, :6] = J
-        Je[:, 6] = e
-        if self.law is Law.CONSTRAINED:
-            M = constrained_normal_matrix(Je, s, self._grad_B, self._grad_b0)
-        elif self._rows is not None:
-            M = stacked_normal_matrix(Je[self._rows])
-        else:
-            M = stacked_normal_matrix(Je)
-        gain = self.gain
-        if self.gain_schedule is not None:
-            gain = self.gain_schedule(float(np.sqrt(M[6, 6])))  # M[6, 6] = |W^1/2 e|^2
-        return screw_from_normal_matrix(M, gain, f"law {self.law.value!r}")
+        return self._screw(J, e, s)

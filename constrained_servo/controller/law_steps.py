@@ -1,18 +1,24 @@
 r"""The law behind :class:`~constrained_servo.StereoServoController`: one object per implementation.
 
-The controller checks its inputs, updates the kinematics and calls ``step``; everything
-specific to a law and its implementation lives here, behind one interface:
+A law step is built from a frozen :class:`~constrained_servo.controller.config.LawConfig` and
+a :class:`~constrained_servo.robot.KinematicState`; it never holds or reads the controller,
+so each can be built and tested alone. Every cycle the caller calls
 
 .. code-block:: python
 
-    step(q, s, s_goal, visible) -> ControlOutput
+    step(q, s, s_goal, visible, previous_qdot) -> ControlOutput
 
-``q`` is the checked configuration (the controller's :class:`KinematicState` is already
-updated at it), ``s`` and ``s_goal`` are finite (4m,) feature vectors [px] and ``visible``
-is None (every point measured) or an (m,) boolean mask with at least one False. A lost
-point weighs zero: its rows of the image Jacobian and of the error are zeroed, which for
-the constrained law also removes its projector term (:math:`n_i = J_i^\top g_i = 0`), and
-the controller fills its features with the goal's so that every quantity stays finite.
+A step with ``checks_inputs = False`` (numpy) takes checked inputs: the caller has updated
+its ``KinematicState`` at ``q``, ``s`` and ``s_goal`` are finite (4m,) feature vectors [px]
+and ``visible`` is None (every point measured) or an (m,) boolean mask with at least one
+False, the lost points' features filled with the goal's. A step with ``checks_inputs =
+True`` (compiled) takes the raw inputs, checks them and runs its own kinematics; when its
+check fails it raises :class:`~constrained_servo.exceptions.CompiledSolveFailed` and the
+caller runs the numpy step on the same inputs, whose exception carries the details.
+``needs_strict_pass()`` says whether the last command needs the caller's exact limit pass.
+
+A lost point weighs zero: its rows of the image Jacobian and of the error are zeroed, which
+for the constrained law also removes its projector term (:math:`n_i = J_i^\top g_i = 0`).
 
 Adding a law, or a compiled variant of one, means adding a class here and a line in
 :func:`make_law_step`.
@@ -21,15 +27,28 @@ Adding a law, or a compiled variant of one, means adding a class here and a line
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING, Any, Protocol
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..constants import SINGULAR_RATIO
-from ..exceptions import InvalidInputError, PoseEstimationError, SingularTaskError, UnknownNameError
-from ..laws.fused import screw_from_normal_matrix
-from ..laws.output import ControlOutput, ControlStatus
+from ..exceptions import (
+    CompiledSolveFailed,
+    InvalidInputError,
+    PoseEstimationError,
+    SingularTaskError,
+    UnknownNameError,
+)
+from ..geometry.epipolar import gradient_operator
+from ..geometry.stereo import camera_rows
+from ..laws.fused import (
+    constrained_normal_matrix,
+    screw_from_normal_matrix,
+    stacked_normal_matrix,
+)
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
 from ..robot.joint_mapping import (
     limit_joint_velocity,
@@ -37,11 +56,13 @@ from ..robot.joint_mapping import (
     screw_to_joint_velocity,
     screw_to_joint_velocity_parts,
 )
-
-if TYPE_CHECKING:
-    from .controller import StereoServoController
+from ..robot.kinematics import KinematicState
+from .config import LawConfig
+from .jacobians import ImageJacobian
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+#: Values of the controller's ``accelerate`` argument.
 ACCELERATIONS: tuple[str, ...] = ("numpy", "compiled", "auto")
 _NONE = np.zeros(0, dtype=np.intp)
 
@@ -51,24 +72,41 @@ class LawStep(Protocol):
 
     implementation: str
     """'numpy' or 'compiled'."""
+    checks_inputs: bool
+    """True: ``step`` takes the raw inputs and runs its own kinematics (see the module)."""
 
-    def step(
-        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
-    ) -> ControlOutput:
+    def step(self, q: Any, s: Any, s_goal: Any, visible: Any,
+             previous_qdot: FloatArray | None) -> ControlOutput:
         """Joint velocities for this cycle (see the module docstring for the arguments)."""
         ...
 
+    def needs_strict_pass(self) -> bool:
+        """Whether the last command needs the caller's exact limit pass."""
+        ...
 
-def stopped(ctrl: StereoServoController, e: FloatArray, status: ControlStatus, why: str,
-            visible: NDArray[np.bool_] | None) -> ControlOutput:
+    def reset(self) -> None:
+        """Start a new episode (warm starts, one-time notices)."""
+        ...
+
+
+class LawSteps(NamedTuple):
+    """The step a controller runs, and the numpy step behind it (the same object when numpy
+    runs): the readable reference, and where a failed compiled cycle is redone."""
+
+    step: LawStep
+    numpy: LawStep
+
+
+def stopped(nv: int, e: FloatArray, status: ControlStatus, why: str,
+            visible: BoolArray | None) -> ControlOutput:
     """The defined safe command: zero joint velocity, with the reason in the output."""
-    info: dict[str, Any] = {"stop_reason": why}
-    if visible is not None:
-        info["dropped"] = np.flatnonzero(~visible).tolist()
-    return ControlOutput(np.zeros(ctrl.kin.nv), np.zeros(6), e, _NONE, info, status)
+    dropped = None if visible is None else np.flatnonzero(~visible).tolist()
+    info = CycleInfo(stop_reason=why, dropped=dropped)
+    return ControlOutput(qdot=np.zeros(nv), screw=np.zeros(6), error=e, at_limit=_NONE,
+                         info=info, status=status)
 
 
-def masked_rows(J: FloatArray, e: FloatArray, visible: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
+def masked_rows(J: FloatArray, e: FloatArray, visible: BoolArray) -> tuple[FloatArray, FloatArray]:
     """J and e with the rows of lost points zeroed (copies)."""
     lost = np.repeat(~visible, 4)
     J, e = J.copy(), e.copy()
@@ -77,19 +115,17 @@ def masked_rows(J: FloatArray, e: FloatArray, visible: NDArray[np.bool_]) -> tup
     return J, e
 
 
-def task_rows(
-    ctrl: StereoServoController, s: FloatArray, s_goal: FloatArray,
-    visible: NDArray[np.bool_] | None,
-) -> tuple[FloatArray, FloatArray] | ControlOutput:
+def task_rows(jacobian: ImageJacobian, kin: KinematicState, s: FloatArray, s_goal: FloatArray,
+              visible: BoolArray | None) -> tuple[FloatArray, FloatArray] | ControlOutput:
     """The cycle's image Jacobian and error (lost points' rows zeroed), or the safe stop
     when the pose the Jacobian needs cannot be estimated from the visible points."""
     e = s - s_goal
     try:
-        J = ctrl.image_jacobian(s, s_goal, visible)
+        J = jacobian(kin, s, s_goal, visible)
     except PoseEstimationError as err:
         if visible is None:
             raise
-        return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+        return stopped(kin.nv, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
     if visible is not None:
         J, e = masked_rows(J, e, visible)
     return J, e
@@ -104,33 +140,60 @@ def constrains_six_dof(J: FloatArray) -> bool:
     return bool(np.linalg.det(A) / np.prod(d) > SINGULAR_RATIO)
 
 
-def _reduced_info(visible: NDArray[np.bool_] | None, info: dict[str, Any] | None) -> tuple[
-    ControlStatus, dict[str, Any] | None
+def _reduced_info(visible: BoolArray | None, info: CycleInfo | None) -> tuple[
+    ControlStatus, CycleInfo | None
 ]:
-    qp_status = (info or {}).get("status", "ok")
-    status = ControlStatus.OK if qp_status == "ok" else ControlStatus(qp_status)
+    status = ControlStatus.OK if info is None or info.status is None else info.status
     if visible is None:
         return status, info
-    out = dict(info or {})
-    out["dropped"] = np.flatnonzero(~visible).tolist()
+    dropped = np.flatnonzero(~visible).tolist()
+    out = CycleInfo(dropped=dropped) if info is None else info.replace(dropped=dropped)
     return (ControlStatus.REDUCED if status is ControlStatus.OK else status), out
 
 
-def qp_closed_form_fallback(ctrl: StereoServoController, qp: Any, J: FloatArray, e: FloatArray,
-                            s: FloatArray, q: FloatArray) -> Any:
+class ClosedFormScrew:
+    """The screw of a closed-form law (eq. 2, 4 or 9) from the fused normal matrix."""
+
+    def __init__(self, config: LawConfig) -> None:
+        self.config = config
+        self._grad_B, self._grad_b0 = gradient_operator(config.F)
+        self._Je = np.empty((4 * config.m, 7))  # [J | e], reused every cycle
+        law = config.law
+        self._rows = camera_rows(law.value, config.m) if law in (Law.LEFT, Law.RIGHT) else None
+
+    def __call__(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
+        """Screw for image Jacobian J, error e [px], measured features s [px]."""
+        cfg, Je = self.config, self._Je
+        Je[:, :6] = J
+        Je[:, 6] = e
+        if cfg.law is Law.CONSTRAINED:
+            M = constrained_normal_matrix(Je, s, self._grad_B, self._grad_b0)
+        elif self._rows is not None:
+            M = stacked_normal_matrix(Je[self._rows])
+        else:
+            M = stacked_normal_matrix(Je)
+        gain = cfg.gain
+        if cfg.gain_schedule is not None:
+            gain = cfg.gain_schedule(float(np.sqrt(M[6, 6])))  # M[6, 6] = |W^1/2 e|^2
+        return screw_from_normal_matrix(M, gain, f"law {cfg.law.value!r}")
+
+
+def qp_closed_form_fallback(config: LawConfig, kin: KinematicState, qp: Any, J: FloatArray,
+                            e: FloatArray, s: FloatArray, q: FloatArray,
+                            previous_qdot: FloatArray | None) -> Callable[[], FloatArray]:
     """The QP law's stand-in when its solve fails: the closed form of its objective (eq. 9 or
     eq. 4) at this cycle's data, mapped to the joints and limited strictly."""
 
     def closed_form() -> FloatArray:
-        kin = ctrl.kin
         M = qp.builder.normal_matrix(J, e, s)
-        gain = ctrl.gain
-        if ctrl.gain_schedule is not None:
-            gain = ctrl.gain_schedule(float(np.sqrt(max(M[6, 6], 0.0))))
+        gain = config.gain
+        if config.gain_schedule is not None:
+            gain = config.gain_schedule(float(np.sqrt(max(M[6, 6], 0.0))))
         screw = screw_from_normal_matrix(M, gain, "QP fallback (closed form)")
-        qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, ctrl.damping)
-        return limit_joint_velocity(q, qdot, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit,
-                                    ctrl.previous_qdot, ctrl.acceleration_limit).qdot
+        qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, config.damping)
+        return limit_joint_velocity(q, qdot, config.dt, kin.lower, kin.upper,
+                                    kin.velocity_limit, previous_qdot,
+                                    config.acceleration_limit).qdot
 
     return closed_form
 
@@ -139,124 +202,182 @@ class NumpyClosedForm:
     """The closed-form laws (monocular eq. 2, stacked eq. 4, constrained eq. 9) in numpy."""
 
     implementation = "numpy"
+    checks_inputs = False
 
-    def __init__(self, ctrl: StereoServoController) -> None:
-        self.ctrl = ctrl
+    def __init__(self, config: LawConfig, kin: KinematicState) -> None:
+        self.config, self.kin = config, kin
+        self.jacobian = ImageJacobian(config)
+        self.screw = ClosedFormScrew(config)
 
-    def step(
-        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
-    ) -> ControlOutput:
+    def step(self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: BoolArray | None,
+             previous_qdot: FloatArray | None) -> ControlOutput:
         """One cycle of the closed-form law, damped least squares to the joints, limits."""
-        ctrl, kin = self.ctrl, self.ctrl.kin
-        task = task_rows(ctrl, s, s_goal, visible)
+        cfg, kin = self.config, self.kin
+        task = task_rows(self.jacobian, kin, s, s_goal, visible)
         if isinstance(task, ControlOutput):
             return task
         J, e = task
         try:
-            screw = ctrl.closed_form_screw(J, e, s)
+            screw = self.screw(J, e, s)
         except SingularTaskError as err:
             if visible is None:
                 raise
-            return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
-        prev, accel = ctrl.previous_qdot, ctrl.acceleration_limit
-        if ctrl.q_rest is not None and ctrl.posture_gain > 0.0:
-            z = -ctrl.posture_gain * (q - ctrl.q_rest)
-            task, null = screw_to_joint_velocity_parts(kin.tool_jacobian, screw, ctrl.damping, z)
+            return stopped(kin.nv, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
+        accel = cfg.acceleration_limit
+        if cfg.q_rest is not None and cfg.posture_gain > 0.0:
+            z = -cfg.posture_gain * (q - cfg.q_rest)
+            task_q, null = screw_to_joint_velocity_parts(kin.tool_jacobian, screw, cfg.damping, z)
             # the posture is scaled to fit, never clipped per joint: no leak into the task
             qdot, at_limit, _ = limit_with_secondary(
-                q, task, null, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit, prev, accel
+                q, task_q, null, cfg.dt, kin.lower, kin.upper, kin.velocity_limit,
+                previous_qdot, accel,
             )
         else:
-            qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, ctrl.damping)
+            qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, cfg.damping)
             qdot, at_limit, _ = limit_joint_velocity(
-                q, qdot, ctrl.dt, kin.lower, kin.upper, kin.velocity_limit, prev, accel
+                q, qdot, cfg.dt, kin.lower, kin.upper, kin.velocity_limit, previous_qdot, accel
             )
         status, info = _reduced_info(visible, None)
-        return ControlOutput(qdot, kin.tool_jacobian @ qdot, e, at_limit, info, status)
+        return ControlOutput(qdot=qdot, screw=kin.tool_jacobian @ qdot, error=e,
+                             at_limit=at_limit, info=info, status=status)
+
+    def needs_strict_pass(self) -> bool:
+        """Always: the exact check is cheap next to a numpy cycle."""
+        return True
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+
+class TaskSetup(NamedTuple):
+    """What the QP's secondary tasks are built from (:func:`~constrained_servo.qp.make_task`)."""
+
+    kin: KinematicState
+    rig: Any
+    m: int
+    q_rest: FloatArray | None
 
 
 class NumpyQP:
     """The QP law (:mod:`constrained_servo.qp`) with the cost built in numpy."""
 
     implementation = "numpy"
+    checks_inputs = False
 
-    def __init__(self, ctrl: StereoServoController, options: Any) -> None:
+    def __init__(self, config: LawConfig, kin: KinematicState, options: Any) -> None:
         from ..qp import QPLaw  # optional dependency tree, imported only when asked
 
-        self.ctrl = ctrl
-        self.qp = QPLaw.for_controller(ctrl, options)
+        self.config, self.kin = config, kin
+        self.jacobian = ImageJacobian(config)
+        setup = TaskSetup(kin, config.rig, config.m, config.q_rest)
+        self.qp = QPLaw.for_config(config, setup, options)
 
-    def step(
-        self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
-    ) -> ControlOutput:
+    def step(self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: BoolArray | None,
+             previous_qdot: FloatArray | None) -> ControlOutput:
         """One cycle of the QP law."""
-        ctrl = self.ctrl
-        task = task_rows(ctrl, s, s_goal, visible)
+        kin = self.kin
+        task = task_rows(self.jacobian, kin, s, s_goal, visible)
         if isinstance(task, ControlOutput):
             return task
         J, e = task
-        if visible is not None:
-            if not constrains_six_dof(J):
-                return stopped(ctrl, e, ControlStatus.STOPPED_UNDERCONSTRAINED,
-                               "the visible points constrain fewer than 6 DOF of the tool",
-                               visible)
-        self.qp.previous_qdot = ctrl.previous_qdot
-        res = self.qp.compute(ctrl.kin, J, e, s, qp_closed_form_fallback(ctrl, self.qp, J, e, s, q))
+        if visible is not None and not constrains_six_dof(J):
+            return stopped(kin.nv, e, ControlStatus.STOPPED_UNDERCONSTRAINED,
+                           "the visible points constrain fewer than 6 DOF of the tool", visible)
+        self.qp.previous_qdot = previous_qdot
+        fallback = qp_closed_form_fallback(self.config, kin, self.qp, J, e, s, q, previous_qdot)
+        res = self.qp.compute(kin, J, e, s, fallback)
         status, info = _reduced_info(visible, res.info)
-        return ControlOutput(res.qdot, ctrl.kin.tool_jacobian @ res.qdot, e, res.at_limit, info, status)
+        return ControlOutput(qdot=res.qdot, screw=kin.tool_jacobian @ res.qdot, error=e,
+                             at_limit=res.at_limit, info=info, status=status)
+
+    def needs_strict_pass(self) -> bool:
+        """Always: the exact check is cheap next to a numpy cycle."""
+        return True
+
+    def reset(self) -> None:
+        """A new episode for the QP law (warm start, notices)."""
+        self.qp.reset()
 
 
-class CompiledClosedForm:
-    """The closed-form step generated as C (:mod:`constrained_servo.compiled.closed_form`), masks included.
+def _defer(q: object, s: object, s_goal: object, visible: object) -> None:
+    """A compiled check failed: the caller redoes the cycle in numpy, which raises with the
+    details (or, for a QP, decides the fallback)."""
+    raise CompiledSolveFailed("the compiled step's checks failed; the numpy step has details")
 
-    It takes the cycle's raw inputs (``checks_inputs``): the controller hands them over
-    unchecked, the generated step checks them and runs the kinematics itself.
-    """
+
+class _Compiled:
+    """Shared parts of the compiled steps (the generated function is ``fn``)."""
 
     implementation = "compiled"
     checks_inputs = True
+    fn: Any
 
-    def __init__(self, ctrl: StereoServoController, reference: Any) -> None:
+    def step(self, q: Any, s: Any, s_goal: Any, visible: Any,
+             previous_qdot: FloatArray | None) -> ControlOutput:
+        """One cycle from the raw inputs (the generated step checks them)."""
+        out: ControlOutput = self.fn.step(q, s, s_goal, visible)
+        return out
+
+    def needs_strict_pass(self) -> bool:
+        """Only when the generated step flagged its command (a zero limit margin, relaxed rows)."""
+        return bool(self.fn.strict_flag[0])
+
+    @property
+    def last_q(self) -> FloatArray:
+        """The q of the last cycle (the generated step's kinematics ran at it)."""
+        q: FloatArray = self.fn.last_q
+        return q
+
+    def reset(self) -> None:
+        """A new episode."""
+        qp = getattr(self, "qp", None)
+        if qp is not None:
+            qp.reset()
+
+
+class CompiledClosedForm(_Compiled):
+    """The closed-form step generated as C (:mod:`constrained_servo.compiled.closed_form`),
+    masks included; takes the cycle's raw inputs."""
+
+    def __init__(self, config: LawConfig, kin: KinematicState) -> None:
         from ..compiled.closed_form import CompiledClosedFormStep
 
-        kin = ctrl.kin
-        use_rest = ctrl.q_rest is not None
+        use_rest = config.q_rest is not None
         self.fn = CompiledClosedFormStep(
-            ctrl.law, kin.model, kin.tool_frame, ctrl.rig, ctrl.points_tool, ctrl.gain,
-            ctrl.damping, ctrl.dt, ctrl.posture_gain if use_rest else 0.0,
-            ctrl.q_rest if use_rest else np.zeros(kin.nq), kin.lower, kin.upper,
-            kin.velocity_limit, ctrl.gain_schedule, reference,
+            config.law, kin.model, kin.tool_frame, config.rig, config.points_tool, config.gain,
+            config.damping, config.dt, config.posture_gain if use_rest else 0.0,
+            config.q_rest if use_rest else np.zeros(kin.nq), kin.lower, kin.upper,
+            kin.velocity_limit, config.gain_schedule, _defer,
         )
-        self.step = self.fn.step
 
 
-class CompiledQP:
+class CompiledQP(_Compiled):
     """The QP law generated as C around daqp (:mod:`constrained_servo.compiled.qp`): the
     cycle's data (cost, bounds, visibility rows, secondary tasks) in one C call, lost-point
     masks included. Weighted priority solves with daqp's workspace directly; strict priority
-    runs the numpy law's two stages on the compiled data. Takes raw inputs, as
-    :class:`CompiledClosedForm`.
+    runs the numpy law's two stages on the compiled data. Takes raw inputs.
     """
 
-    implementation = "compiled"
-    checks_inputs = True
-
-    def __init__(self, ctrl: StereoServoController, numpy_qp: NumpyQP, reference: Any) -> None:
+    def __init__(self, config: LawConfig, kin: KinematicState, numpy_qp: NumpyQP) -> None:
         from ..compiled.qp import CompiledQPStep, CompiledStrictQPStep
 
-        qp, kin = numpy_qp.qp, ctrl.kin
+        qp = numpy_qp.qp
         self.qp = qp  # the numpy QP law: options, and the cycle redone when the solve fails
         kind = CompiledStrictQPStep if qp.strict else CompiledQPStep
-        self.fn = kind(qp, kin.model, kin.tool_frame, ctrl.rig, ctrl.points_tool, ctrl.gain,
-                       ctrl.gain_schedule, reference)
-        self.step = self.fn.step
+        self.fn = kind(qp, kin.model, kin.tool_frame, config.rig, config.points_tool,
+                       config.gain, config.gain_schedule, _defer)
+
+    def reset(self) -> None:
+        """Nothing of its own: the numpy QP law it shares is reset with the numpy step."""
 
 
-def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any) -> LawStep:
-    """The law object for a controller: chosen once, at construction.
+def make_law_step(config: LawConfig, kin: KinematicState, accelerate: str,
+                  qp_options: Any) -> LawSteps:
+    """The law objects for a configuration: chosen once, at construction.
 
     Args:
-        ctrl: The controller (its law, gain, Jacobian mode, points, limits are read).
+        config: The law's fixed parameters.
+        kin: The kinematic state the numpy step reads (its caller updates it at q).
         accelerate: 'numpy', 'compiled' or 'auto' (compiled where supported and a C compiler
             is found, numpy otherwise, with one warning when only the compiler is missing).
         qp_options: Options of the QP law, for law 'qp'.
@@ -266,19 +387,18 @@ def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any)
             f"unknown accelerate {accelerate!r}; valid choices: {', '.join(ACCELERATIONS)}"
         )
     numpy_step: NumpyQP | NumpyClosedForm = (
-        NumpyQP(ctrl, qp_options) if ctrl.law is Law.QP else NumpyClosedForm(ctrl)
+        NumpyQP(config, kin, qp_options) if config.law is Law.QP else NumpyClosedForm(config, kin)
     )
-    ctrl._numpy_step = numpy_step  # the reference, and the fallback of a failed compiled QP
     if accelerate == "numpy":
-        return numpy_step
-    why = _not_compilable(ctrl, numpy_step)
+        return LawSteps(numpy_step, numpy_step)
+    why = _not_compilable(config, kin, numpy_step)
     if why:
         if accelerate == "compiled":
             raise InvalidInputError(
                 f"accelerate='compiled' supports jacobian='current', nq == nv, and for law 'qp' "
                 f"backend 'daqp' and the built-in secondary tasks: {why}"
             )
-        return numpy_step
+        return LawSteps(numpy_step, numpy_step)
     from ..compiled.codegen import find_compiler
 
     if accelerate == "auto" and find_compiler() is None:
@@ -287,23 +407,19 @@ def make_law_step(ctrl: StereoServoController, accelerate: str, qp_options: Any)
             "several times slower; install one (e.g. 'apt-get install gcc') or pass "
             "accelerate='numpy' to choose numpy explicitly", RuntimeWarning, stacklevel=3,
         )
-        return numpy_step
-
-    def reference(q: Any, s: Any, s_goal: Any, visible: Any) -> Any:
-        return ctrl.compute_with(numpy_step, q, s, s_goal, visible)
-
+        return LawSteps(numpy_step, numpy_step)
     if isinstance(numpy_step, NumpyQP):
-        return CompiledQP(ctrl, numpy_step, reference)
-    return CompiledClosedForm(ctrl, reference)
+        return LawSteps(CompiledQP(config, kin, numpy_step), numpy_step)
+    return LawSteps(CompiledClosedForm(config, kin), numpy_step)
 
 
-def _not_compilable(ctrl: StereoServoController, numpy_step: Any) -> str:
-    """Why the compiled step cannot serve this controller ('' when it can)."""
-    if ctrl.jacobian_mode != "current":
-        return f"got jacobian={ctrl.jacobian_mode!r}"
-    if ctrl.kin.nq != ctrl.kin.nv:
-        return f"got nq={ctrl.kin.nq}, nv={ctrl.kin.nv}"
-    if getattr(ctrl, "acceleration_limit", None) is not None:
+def _not_compilable(config: LawConfig, kin: KinematicState, numpy_step: Any) -> str:
+    """Why the compiled step cannot serve this configuration ('' when it can)."""
+    if config.jacobian_mode != "current":
+        return f"got jacobian={config.jacobian_mode!r}"
+    if kin.nq != kin.nv:
+        return f"got nq={kin.nq}, nv={kin.nv}"
+    if config.acceleration_limit is not None:
         return "got an acceleration limit"
     if isinstance(numpy_step, NumpyQP):
         qp = numpy_step.qp

@@ -114,7 +114,7 @@ class StereoRig:
         p = as_points(points_world, "points_world")
         pc = self._camera_coords(p)
         if check:
-            _check_depths(pc[:, :, 2])
+            check_depths(pc[:, :, 2])
         return self._pixels(pc).transpose(1, 0, 2).reshape(-1)
 
     def _pixels(self, pc: FloatArray) -> FloatArray:
@@ -142,7 +142,7 @@ class StereoRig:
         H = (points_world @ self._proj_lin + self._proj_off).reshape(m, 2, 3)
         Z = H[:, :, 2]
         if check and not _min(Z, axis=None) > MIN_DEPTH:
-            _check_depths(Z.T)
+            check_depths(Z.T)
         inv_z = 1.0 / Z
         pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
         # (m, 2 cameras, 2 rows, 3): pixel velocity per world displacement of the point
@@ -193,7 +193,9 @@ _TWIST_OFFSET = np.hstack([np.eye(3), np.zeros((3, 3))]).reshape(-1)
 _min = np.minimum.reduce
 
 
-def _check_depths(Z: FloatArray) -> None:
+def check_depths(Z: FloatArray) -> None:
+    """Raise :class:`VisibilityError` naming the (point, camera) pairs of depths Z (2, m) [m]
+    at or below :data:`~constrained_servo.constants.MIN_DEPTH`."""
     if np.any(Z <= MIN_DEPTH):
         cams, pts = np.nonzero(Z <= MIN_DEPTH)
         pairs = [(int(i), CAMERA_NAMES[c]) for c, i in zip(cams, pts)]

@@ -31,7 +31,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_points
 from ..constants import DEGENERATE_GRADIENT_TOL
-from ..controller.controller import ControlOutput
 from ..exceptions import (
     BackendNotInstalledError,
     InvalidInputError,
@@ -43,6 +42,7 @@ from ..exceptions import (
 )
 from ..geometry.epipolar import check_gradient_rank, gradient_operator
 from ..geometry.stereo import StereoRig, camera_rows
+from ..laws.output import ControlOutput, CycleInfo
 
 try:  # absolute import: the PyPI package pin-pink, not this module
     import pink
@@ -557,8 +557,8 @@ class PinkServoController:
         J_tool = pin.getFrameJacobian(conf.model, conf.data, self._frame_id,
                                       pin.LOCAL_WORLD_ALIGNED)
         error = self.task.s_measured - self.task.s_goal  # type: ignore[operator]
-        return ControlOutput(v, J_tool @ v, error, self._at_limit(v),
-                             {"solve_time_s": solve})
+        return ControlOutput(qdot=v, screw=J_tool @ v, error=error, at_limit=self._at_limit(v),
+                             info=CycleInfo(solve_time_s=solve))
 
     def _at_limit(self, v: FloatArray) -> NDArray[np.intp]:
         """Joints held by an active configuration-limit row this cycle."""

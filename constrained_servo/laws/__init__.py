@@ -8,7 +8,7 @@ A new closed-form law goes in :mod:`.reference` (its definition) and :mod:`.fuse
 per-cycle form); its step object goes in :mod:`constrained_servo.controller.law_steps`.
 """
 
-from .output import ControlOutput, ControlStatus
+from .output import ControlOutput, ControlStatus, CycleInfo
 from .reference import (
     CLOSED_FORM_LAWS,
     AdaptiveGain,
@@ -19,6 +19,6 @@ from .reference import (
 )
 
 __all__ = [
-    "CLOSED_FORM_LAWS", "AdaptiveGain", "ControlOutput", "ControlStatus", "Law",
+    "CLOSED_FORM_LAWS", "AdaptiveGain", "ControlOutput", "ControlStatus", "CycleInfo", "Law",
     "constrained_screw", "monocular_screw", "stacked_screw",
 ]

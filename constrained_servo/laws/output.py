@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, fields, replace
 from enum import Enum
 from typing import Any, NamedTuple
 
@@ -47,6 +50,72 @@ class ControlStatus(str, Enum):
         return self.value
 
 
+@dataclass(frozen=True, slots=True)
+class CycleInfo(Mapping[str, Any]):
+    """What a cycle reports beyond its command: typed fields, None where not reported.
+
+    Also a read-only mapping of the fields that are set, so ``out.info["dropped"]``,
+    ``out.info.get("status")``, ``"gate" in out.info`` and ``dict(out.info)`` read as
+    before; an unknown key raises :class:`KeyError` naming the valid ones instead of
+    yielding None silently. Build a changed copy with :meth:`replace`.
+    """
+
+    dropped: list[int] | None = None
+    """Points not used this cycle (lost, or dropped by the gate)."""
+    stop_reason: str | None = None
+    """Why a stop was commanded."""
+    gate: dict[int, str] | None = None
+    """Points the measurement gate dropped, with its reasons."""
+    gate_hold: float | None = None
+    """Factor applied to |q̇| on a cycle the gate cut (never faster than the last cycle)."""
+    feature_age_s: float | None = None
+    """Age of features too old to obey [s] (status 'stopped-stale')."""
+    active_limits: list[int] | None = None
+    """QP: joints at a position bound."""
+    solve_time_s: float | None = None
+    """QP: wall time of the solve [s]."""
+    qp_fallback: bool | None = None
+    """QP: whether a fallback was commanded instead of the QP's solution."""
+    status: ControlStatus | None = None
+    """QP: what the QP law commanded (its own status, before lost points are counted)."""
+    fallback_cause: str | None = None
+    """QP: why it fell back ('' when it did not)."""
+    over_budget: bool | None = None
+    """QP: whether the solve exceeded its time budget."""
+
+    def __getitem__(self, key: str) -> Any:
+        value = getattr(self, key, None) if key in _INFO_KEYS else _unknown_key(key)
+        if value is None:
+            raise KeyError(key)
+        return value
+
+    def __iter__(self) -> Iterator[str]:
+        return (k for k in _INFO_KEYS if getattr(self, k) is not None)
+
+    def __len__(self) -> int:
+        return sum(getattr(self, k) is not None for k in _INFO_KEYS)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """The field ``key`` if set, else ``default`` (an unknown key raises KeyError)."""
+        if key not in _INFO_KEYS:
+            _unknown_key(key)
+        value = getattr(self, key)
+        return default if value is None else value
+
+    def replace(self, **changes: Any) -> CycleInfo:
+        """A copy with some fields changed (an unknown field raises TypeError)."""
+        return replace(self, **changes)
+
+
+def _unknown_key(key: str) -> Any:
+    close = difflib.get_close_matches(str(key), _INFO_KEYS, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise KeyError(f"unknown cycle info key {key!r}{hint} valid keys: {', '.join(_INFO_KEYS)}")
+
+
+_INFO_KEYS: tuple[str, ...] = tuple(f.name for f in fields(CycleInfo))
+
+
 class ControlOutput(NamedTuple):
     """What one control cycle commands, and why."""
 
@@ -58,7 +127,7 @@ class ControlOutput(NamedTuple):
     """(4m,) feature error s - s* [px] (zero for lost points: they weigh zero)."""
     at_limit: NDArray[np.intp]
     """Joints whose position bound clipped the command this cycle."""
-    info: dict[str, Any] | None = None
-    """Law-specific details (QP: active limits, solve time; lost points: ``dropped``)."""
+    info: CycleInfo | None = None
+    """What the cycle reports beyond its command (see :class:`CycleInfo`), or None."""
     status: ControlStatus = ControlStatus.OK
     """What was commanded: see :class:`ControlStatus`."""

@@ -27,8 +27,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..geometry.epipolar import gradient_operator
 from ..constants import SELF_MOTION_EPS2
+from ..geometry.epipolar import gradient_operator
 from ..laws.fused import constrained_normal_matrix, stacked_normal_matrix
 from ..linalg import solve_spd
 from ..robot.kinematics import KinematicState

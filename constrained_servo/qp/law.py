@@ -19,6 +19,7 @@ from ..exceptions import (
     UnsafeQPDataError,
 )
 from ..geometry.stereo import StereoRig
+from ..laws.output import ControlStatus, CycleInfo
 from ..robot.joint_mapping import exactly_within, strict_velocity_box
 from ..robot.kinematics import KinematicState
 from .backends import QPBackend, SolveBudget, make_backend
@@ -59,7 +60,7 @@ class QPStep(NamedTuple):
     """(n,) joint velocities [rad/s], within the (relaxed) bounds, never NaN."""
     at_limit: NDArray[np.intp]
     """Joints at a position bound."""
-    info: dict[str, Any]
+    info: CycleInfo
     """JSON-ready per-step values: active_limits, solve_time_s, qp_fallback (true when the
     cycle fell back), status (one of :data:`STATUSES`), fallback_cause, over_budget."""
 
@@ -129,18 +130,33 @@ class QPLaw:
     @classmethod
     def for_controller(cls, controller: Any, options: QPOptions | Mapping[str, Any] | None = None) -> QPLaw:
         """The QP law for a :class:`StereoServoController` (its gain, dt, rig, limits, q_rest)."""
+        return cls.for_config(controller, controller, options)
+
+    @classmethod
+    def for_config(cls, config: Any, setup: Any,
+                   options: QPOptions | Mapping[str, Any] | None = None) -> QPLaw:
+        """The QP law for a law configuration.
+
+        Args:
+            config: A :class:`~constrained_servo.controller.config.LawConfig` (or anything
+                with its ``F``, ``rig``, ``m``, ``dt``, ``gain``, ``gain_schedule`` and
+                ``acceleration_limit``).
+            setup: What the secondary tasks are built from: ``kin``, ``rig``, ``m``,
+                ``q_rest`` (see :func:`~constrained_servo.qp.make_task`).
+            options: The QP options.
+        """
         opts = QPOptions.parse(options)
-        accel = getattr(controller, "acceleration_limit", None)
+        accel = getattr(config, "acceleration_limit", None)
         if opts.acceleration_limit is None and accel is not None:
             opts = opts.with_(acceleration_limit=accel)
-        kin: KinematicState = controller.kin
+        kin: KinematicState = setup.kin
         if kin.nq != kin.nv:
             raise InvalidInputError(f"the QP law needs nq == nv, got nq={kin.nq}, nv={kin.nv}")
-        tasks = [make_task(t, controller) for t in opts.secondary]
-        schedule = getattr(controller, "gain_schedule", None)
-        return cls(controller.F, controller.rig, controller.m, kin.lower.copy(), kin.upper.copy(),
-                   kin.velocity_limit.copy(), controller.dt,
-                   schedule if schedule is not None else controller.gain, tasks, opts)
+        tasks = [make_task(t, setup) for t in opts.secondary]
+        schedule = getattr(config, "gain_schedule", None)
+        return cls(config.F, config.rig, config.m, kin.lower.copy(), kin.upper.copy(),
+                   kin.velocity_limit.copy(), config.dt,
+                   schedule if schedule is not None else config.gain, tasks, opts)
 
     def build(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray) -> CycleQP:
         """The QP of this cycle (no solver involved): inspect it, or hand it to a backend."""
@@ -297,11 +313,11 @@ class QPLaw:
         solve_time = time.perf_counter() - t0
         self.previous_qdot = x.copy()
         active = cyc.bounds.at_position_bound(x, self.limits.vmax, ACTIVE_TOL)
-        info = {
-            "active_limits": active.tolist(), "solve_time_s": solve_time,
-            "qp_fallback": status != "ok", "status": status, "fallback_cause": cause,
-            "over_budget": solve_time > self.time_budget,
-        }
+        info = CycleInfo(
+            active_limits=active.tolist(), solve_time_s=solve_time, qp_fallback=status != "ok",
+            status=ControlStatus(status), fallback_cause=cause,
+            over_budget=solve_time > self.time_budget,
+        )
         return QPStep(x, active, info)
 
     def _fall_back(self, cyc: CycleQP, fallback: Fallback | None, err: SolverError) -> tuple[FloatArray, str]:

@@ -270,7 +270,12 @@ def task_names() -> tuple[str, ...]:
 
 
 def make_task(spec: str | SecondaryTask, controller: Any, **kwargs: Any) -> SecondaryTask:
-    """A task from its name (defaults from ``controller``) or a ready task object."""
+    """A task from its name (defaults from ``controller``) or a ready task object.
+
+    ``controller`` is a :class:`~constrained_servo.StereoServoController` or anything with
+    its ``kin``, ``rig``, ``m`` and ``q_rest`` (e.g.
+    :class:`~constrained_servo.controller.law_steps.TaskSetup`).
+    """
     if isinstance(spec, SecondaryTask):
         return spec
     key = _ALIASES.get(str(spec).strip().lower(), str(spec).strip().lower())

@@ -1,0 +1,89 @@
+"""The image Jacobian a law uses each cycle: at the true pose, at the goal, or estimated."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from ..constants import MIN_DEPTH
+from ..exceptions import PoseEstimationError, ShapeError
+from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
+from ..geometry.stereo import camera_rows, check_depths
+from ..laws.reference import Law
+from ..robot.kinematics import KinematicState
+from .config import LawConfig
+
+FloatArray = NDArray[np.float64]
+
+
+class ImageJacobian:
+    """The (4m, 6) image Jacobian of a law's cycle, in the mode its configuration names.
+
+    'current': true depths and pose from the kinematics; 'desired': at the goal pose,
+    estimated once per goal from the goal images by triangulation; 'estimated': at a pose
+    re-estimated every cycle from the measured images alone (triangulation for stereo laws,
+    planar PnP in the law's camera for monocular ones).
+    """
+
+    def __init__(self, config: LawConfig) -> None:
+        self.config = config
+        law = config.law
+        self._camera = law.value if law in (Law.LEFT, Law.RIGHT) else None
+        self._desired_key: bytes | None = None
+        self._desired_J: FloatArray | None = None
+
+    def __call__(self, kin: KinematicState, s: FloatArray, s_goal: FloatArray,
+                 visible: NDArray[np.bool_] | None = None) -> FloatArray:
+        """The Jacobian at this cycle (``kin`` updated at q).
+
+        Args:
+            kin: The arm's kinematics at this cycle's q.
+            s: (4m,) measured features [px] (finite; lost points filled with any finite value).
+            s_goal: (4m,) goal features [px].
+            visible: (m,) mask of the measured points, or None for all of them. The pose of
+                the 'estimated' mode comes from the visible points only; depths are checked
+                for the visible points only.
+        """
+        cfg = self.config
+        mode = cfg.jacobian_mode
+        if mode != "current":
+            # the Jacobian comes from elsewhere, but a point behind a camera must still stop
+            # the law: its mirrored features would be obeyed at full speed
+            p = kin.points_world(cfg.points_tool)
+            cfg.rig.features(p if visible is None else p[visible], check=True)
+        if mode == "desired":
+            return self._desired(s_goal)
+        if mode == "estimated":
+            return self.at_pose(self._estimate_pose(s, visible))
+        p = kin.points_world(cfg.points_tool)
+        fj = cfg.rig.features_and_jacobian(p, kin.tool_position, check=visible is None)
+        if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > MIN_DEPTH:
+            check_depths(np.where(visible, fj.depths, 1.0))
+        return fj.jacobian
+
+    def at_pose(self, world_T_tool: pin.SE3) -> FloatArray:
+        """The Jacobian with the tool at ``world_T_tool``."""
+        p = self.config.points_tool @ world_T_tool.rotation.T + world_T_tool.translation
+        return self.config.rig.features_and_jacobian(p, world_T_tool.translation).jacobian
+
+    def _estimate_pose(self, s: FloatArray, visible: NDArray[np.bool_] | None) -> pin.SE3:
+        pts, rig = self.config.points_tool, self.config.rig
+        if visible is not None:
+            s = s.reshape(-1, 4)[visible].reshape(-1)
+            pts = pts[visible]
+        try:
+            if self._camera is None:
+                return estimate_tool_pose(rig, s, pts)
+            uv = s[camera_rows(self._camera, len(pts))].reshape(-1, 2)
+            return estimate_tool_pose_monocular(rig.camera(self._camera), uv, pts)
+        except ShapeError as e:  # too few points for the estimator
+            raise PoseEstimationError(f"tool pose not estimable from the images: {e}") from e
+
+    def _desired(self, s_goal: FloatArray) -> FloatArray:
+        key = s_goal.tobytes()
+        if key != self._desired_key or self._desired_J is None:
+            cfg = self.config
+            self._desired_J = self.at_pose(estimate_tool_pose(cfg.rig, s_goal, cfg.points_tool))
+            self._desired_key = key
+        return self._desired_J
