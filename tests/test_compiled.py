@@ -448,7 +448,8 @@ def test_null_direction_certifies_the_numpy_null_space():
         assert certified >= 25  # generic configurations are certified
 
 
-@pytest.mark.parametrize("budget", [None, 1e-9])
+# 10 s: no budget pressure on any machine (the default, 0.8 dt, can run out on a loaded one)
+@pytest.mark.parametrize("budget", [10.0, 1e-9])
 def test_compiled_strict_qp_at_a_singularity_and_over_budget_equals_numpy(panda, budget):
     """Where the null direction is not certain, numpy's stages run on the compiled data; a
     stage 1 over its budget skips stage 2 on both paths."""
@@ -462,7 +463,7 @@ def test_compiled_strict_qp_at_a_singularity_and_over_budget_equals_numpy(panda,
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # relaxed bounds, stage1-only
             for k, x in _run_both(setup, a, b, 5, 3, lambda k, s: None):
-                assert x.status == ("stage1-only" if budget else "ok")
+                assert x.status == ("stage1-only" if budget < 1.0 else "ok")
                 if k == 0:  # the null direction is certain except at the singularity
                     assert b.law_step.fn._cert[0] == (q0 is not singular)
 
@@ -475,7 +476,8 @@ def test_relaxed_visibility_notice_comes_once_like_numpy(panda, route):
     s = panda.rig.features(kin.points_world(panda.points_tool))
     size = np.tile([640.0, 480.0, 640.0, 480.0], len(panda.points_tool))
     margin = float(np.minimum(s, size - s).min()) + 5.0  # the nearest border is 5 px too close
-    opts = {"secondary": ["posture"], "priority": "strict", "visibility_margin": margin}
+    opts = {"secondary": ["posture"], "priority": "strict", "visibility_margin": margin,
+            "time_budget": 10.0}  # the notice, not the wall clock, is under test
     counts = []
     for acc in ("numpy", "compiled"):
         c = make_controller(panda, "qp", qp=opts, accelerate=acc)
