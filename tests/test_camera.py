@@ -75,3 +75,94 @@ def test_bad_pose_and_size_raise():
         Camera(K, np.eye(4), 0, 480)
     with pytest.raises(ValueError, match="NaN"):
         Camera(K * np.nan, np.eye(4), 640, 480)
+
+
+LENS = [-0.21, 0.06, 1.2e-3, -8e-4, 0.01]
+
+
+def _opencv_project(cam, pts):
+    camera_T_world = pin.SE3(cam.world_T_camera).inverse()
+    rvec, _ = cv2.Rodrigues(camera_T_world.rotation)
+    ref, _ = cv2.projectPoints(pts, rvec, camera_T_world.translation, cam.K, cam.distortion)
+    return ref.reshape(-1, 2)
+
+
+def test_distorted_projection_matches_opencv(rng):
+    K = np.array([[600.0, 0.0, 330.0], [0.0, 590.0, 250.0], [0.0, 0.0, 1.0]])
+    cam = Camera(K, look_at([1.0, 0.4, 0.9], [0.0, 0.0, 0.2]), 640, 480, LENS)
+    assert cam.has_distortion and cam.distortion.tolist() == LENS
+    pts = rng.normal(scale=0.25, size=(50, 3)) + [0.0, 0.0, 0.2]
+    uv = cam.project(pts).pixels
+    np.testing.assert_allclose(uv, _opencv_project(cam, pts), atol=1e-9)
+    # The lens moves the pixels (by many px off-centre), the pinhole twin does not have it.
+    pinhole = cam.pinhole()
+    assert not pinhole.has_distortion and pinhole.pinhole() is pinhole
+    shift = np.linalg.norm(uv - pinhole.project(pts).pixels, axis=1)
+    assert shift.max() > 5.0
+    np.testing.assert_allclose(pinhole.project(pts).pixels, _opencv_project(pinhole, pts),
+                               atol=1e-9)
+    # The image Jacobian is the pinhole one: the laws work on undistorted pixels.
+    o = np.zeros(3)
+    np.testing.assert_array_equal(cam.point_jacobian(pts[:3], o), pinhole.point_jacobian(pts[:3], o))
+
+
+def test_zero_distortion_is_the_pinhole(rng):
+    K = np.array([[600.0, 0.0, 330.0], [0.0, 590.0, 250.0], [0.0, 0.0, 1.0]])
+    pose = look_at([1.0, 0.4, 0.9], [0.0, 0.0, 0.2])
+    a = Camera(K, pose, 640, 480)
+    b = Camera(K, pose, 640, 480, [0.0] * 5)
+    assert not a.has_distortion and not b.has_distortion
+    np.testing.assert_array_equal(a.distortion, np.zeros(5))
+    pts = rng.normal(scale=0.1, size=(10, 3))
+    np.testing.assert_array_equal(a.project(pts).pixels, b.project(pts).pixels)
+    c = Camera.from_fov(50.0, 640, 480, pose, distortion=LENS)
+    np.testing.assert_array_equal(c.distortion, LENS)
+    np.testing.assert_array_equal(c.with_distortion(None).distortion, np.zeros(5))
+
+
+@pytest.mark.parametrize("bad", [[0.1, 0.2], [0.0] * 4, [0.0] * 8, [[0.0] * 5], [np.nan] * 5, "abc"])
+def test_bad_distortion_raises(bad):
+    with pytest.raises(CameraError, match="distortion"):
+        Camera(np.diag([500.0, 500.0, 1.0]), np.eye(4), 640, 480, bad)
+
+
+def test_undistortion_recovers_pinhole_features(rng):
+    """Distorted tag corners -> stereo_features with the cameras = the pinhole features."""
+    from constrained_servo import StereoRig
+    from constrained_servo.vision import stereo_features, undistort_pixels
+
+    K = np.array([[610.0, 0.0, 322.0], [0.0, 605.0, 241.0], [0.0, 0.0, 1.0]])
+    left = Camera(K, look_at([1.2, 0.35, 1.1], [0.5, 0.0, 0.35]), 640, 480, LENS)
+    right = Camera(K, look_at([1.2, -0.35, 1.1], [0.5, 0.0, 0.35]), 640, 480,
+                   [0.12, -0.03, -5e-4, 6e-4, 0.0])
+    # Four 6 cm squares around the target, their corners in both cameras.
+    h = 0.03
+    square = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    centres = np.array([[0.3, -0.22, 0.3], [0.3, 0.22, 0.3], [0.7, 0.22, 0.4],
+                        [0.7, -0.22, 0.4]])
+    corners = [square @ pin.exp3(rng.normal(0, 0.2, 3)).T + c for c in centres]
+    tags_l = {i: left.project(c).pixels for i, c in enumerate(corners)}
+    tags_r = {i: right.project(c).pixels for i, c in enumerate(corners)}
+    rig = StereoRig(left, right)
+    for cam in (left, right):
+        cam.check_visible(np.concatenate(corners))
+    ids = [0, 1, 2, 3]
+    got = stereo_features(tags_l, tags_r, ids, point="corners", cameras=(left, right))
+    truth = rig.features(np.concatenate(corners))  # the rig's features are pinhole
+    # cv2.undistortImagePoints' 5 fixed-point iterations: well below detection accuracy.
+    np.testing.assert_allclose(got.s, truth, atol=2e-3)
+    centre = stereo_features(tags_l, tags_r, ids, cameras=(left, right))
+    assert centre.valid.all()
+    np.testing.assert_allclose(centre.s, rig.features(centres), atol=2e-3)
+    # Without undistortion the features are off by pixels.
+    raw = stereo_features(tags_l, tags_r, ids, point="corners")
+    assert np.abs(raw.s - truth).max() > 2.0
+    # Against OpenCV's own iterative undistortion, run to convergence.
+    uv = tags_l[0]
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+    ref = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, left.distortion, None, K, criteria=crit)
+    np.testing.assert_allclose(undistort_pixels(uv, left), ref.reshape(-1, 2), atol=2e-3)
+    # Pinhole cameras: the corners pass unchanged.
+    same = stereo_features(tags_l, tags_r, ids, point="corners",
+                           cameras=(left.pinhole(), right.pinhole()))
+    np.testing.assert_array_equal(same.s, raw.s)

@@ -1,8 +1,21 @@
-r"""Pinhole camera with an optical frame: z forward, x right, y down.
+r"""Pinhole camera with an optical frame: z forward, x right, y down, and OpenCV's lens model.
 
 A world point :math:`p` maps to camera coordinates
 :math:`(X, Y, Z) = R^\top (p - c)` with :math:`(R, c)` = ``world_T_camera``,
-and to the pixel :math:`K (X/Z, Y/Z, 1)`.
+to the normalised coordinates :math:`(x, y) = (X/Z, Y/Z)`, through the lens distortion
+(OpenCV's model, coefficients :math:`(k_1, k_2, p_1, p_2, k_3)`, :math:`r^2 = x^2 + y^2`)
+
+.. math::
+    x_d = x (1 + k_1 r^2 + k_2 r^4 + k_3 r^6) + 2 p_1 x y + p_2 (r^2 + 2 x^2) \\
+    y_d = y (1 + k_1 r^2 + k_2 r^4 + k_3 r^6) + p_1 (r^2 + 2 y^2) + 2 p_2 x y
+
+and to the pixel :math:`K (x_d, y_d, 1)`. Zero coefficients (the default) are a pinhole.
+
+Only :meth:`Camera.project` (and what is built on it: :meth:`Camera.visible`,
+:meth:`Camera.check_visible`) sees the lens. The image Jacobian
+(:meth:`Camera.point_jacobian`), the stereo features and the epipolar geometry of
+:class:`~constrained_servo.geometry.stereo.StereoRig` are pinhole: the laws work on undistorted
+pixels, and the vision layer undistorts detected corners before they reach them.
 """
 
 from __future__ import annotations
@@ -18,6 +31,44 @@ from .._checks import as_array, as_points
 from ..exceptions import CameraError, VisibilityError
 
 FloatArray = NDArray[np.float64]
+
+
+#: Number of lens coefficients: OpenCV's (k1, k2, p1, p2, k3).
+DISTORTION_SIZE = 5
+
+
+def as_distortion(value: ArrayLike | None, name: str = "distortion") -> FloatArray:
+    """``value`` as OpenCV's 5 lens coefficients (k1, k2, p1, p2, k3) [-]; None: zeros.
+
+    Raises:
+        CameraError: not a finite sequence of exactly 5 numbers.
+    """
+    if value is None:
+        return np.zeros(DISTORTION_SIZE)
+    try:
+        d = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise CameraError(f"{name} must be {DISTORTION_SIZE} numbers (k1, k2, p1, p2, k3), "
+                          f"got {value!r}") from e
+    if d.shape != (DISTORTION_SIZE,):
+        raise CameraError(f"{name} must be {DISTORTION_SIZE} numbers (k1, k2, p1, p2, k3), "
+                          f"got {d.size} (shape {d.shape})")
+    if not np.all(np.isfinite(d)):
+        raise CameraError(f"{name} must be finite, got {d.tolist()}")
+    return d.copy()
+
+
+def distort_normalized(xy: FloatArray, distortion: FloatArray) -> FloatArray:
+    """OpenCV's lens model on normalised coordinates (m, 2) -> distorted (m, 2) [-]."""
+    k1, k2, p1, p2, k3 = distortion
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xy2 = 2.0 * x * y
+    out = np.empty_like(xy)
+    out[:, 0] = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
+    out[:, 1] = y * radial + p1 * (r2 + 2.0 * y * y) + p2 * xy2
+    return out
 
 
 class Projection(NamedTuple):
@@ -43,25 +94,30 @@ def _as_pose(world_T_camera: ArrayLike | pin.SE3) -> FloatArray:
 
 @dataclass(frozen=True)
 class Camera:
-    """A calibrated pinhole camera fixed in the world.
+    """A calibrated camera fixed in the world: pinhole intrinsics and an optional lens.
 
     Args:
         K: (3, 3) upper-triangular intrinsics [px].
         world_T_camera: Camera pose in the world, 4x4 array or ``pin.SE3``.
         width: Image width [px].
         height: Image height [px].
+        distortion: OpenCV's lens coefficients (k1, k2, p1, p2, k3) [-]; None or zeros: an
+            ideal pinhole (then :meth:`project` does no distortion work at all).
     """
 
     K: FloatArray
     world_T_camera: FloatArray
     width: int
     height: int
+    distortion: FloatArray = field(default_factory=lambda: np.zeros(DISTORTION_SIZE))
+    has_distortion: bool = field(init=False, repr=False, default=False)
     K_inv: FloatArray = field(init=False, repr=False)
     rotation: FloatArray = field(init=False, repr=False)
     center: FloatArray = field(init=False, repr=False)
 
     def __init__(
-        self, K: ArrayLike, world_T_camera: ArrayLike | pin.SE3, width: int, height: int
+        self, K: ArrayLike, world_T_camera: ArrayLike | pin.SE3, width: int, height: int,
+        distortion: ArrayLike | None = None,
     ) -> None:
         K_arr = as_array(K, "K", (3, 3))
         if abs(np.linalg.det(K_arr)) < 1e-12 or K_arr[0, 0] <= 0 or K_arr[1, 1] <= 0:
@@ -71,7 +127,10 @@ class Camera:
         if int(width) <= 0 or int(height) <= 0:
             raise CameraError(f"image size must be positive, got {width}x{height}")
         T = _as_pose(world_T_camera)
+        dist = as_distortion(distortion)
         object.__setattr__(self, "K", K_arr)
+        object.__setattr__(self, "distortion", dist)
+        object.__setattr__(self, "has_distortion", bool(np.any(dist != 0.0)))
         object.__setattr__(self, "world_T_camera", T)
         object.__setattr__(self, "width", int(width))
         object.__setattr__(self, "height", int(height))
@@ -81,14 +140,26 @@ class Camera:
 
     @classmethod
     def from_fov(
-        cls, fov_deg: float, width: int, height: int, world_T_camera: ArrayLike | pin.SE3
+        cls, fov_deg: float, width: int, height: int, world_T_camera: ArrayLike | pin.SE3,
+        distortion: ArrayLike | None = None,
     ) -> Camera:
-        """Build a camera with square pixels and horizontal field of view ``fov_deg`` [deg]."""
+        """Build a camera with square pixels and horizontal field of view ``fov_deg`` [deg]
+        (of the pinhole model, before distortion)."""
         if not 0.0 < fov_deg < 180.0:
             raise CameraError(f"fov_deg must be in (0, 180), got {fov_deg}")
         f = 0.5 * width / np.tan(0.5 * np.radians(fov_deg))
         K = np.array([[f, 0.0, 0.5 * width], [0.0, f, 0.5 * height], [0.0, 0.0, 1.0]])
-        return cls(K, world_T_camera, width, height)
+        return cls(K, world_T_camera, width, height, distortion)
+
+    def pinhole(self) -> Camera:
+        """The same camera without its lens (zero distortion): what the laws model."""
+        if not self.has_distortion:
+            return self
+        return Camera(self.K, self.world_T_camera, self.width, self.height)
+
+    def with_distortion(self, distortion: ArrayLike | None) -> Camera:
+        """The same camera with other lens coefficients (k1, k2, p1, p2, k3) [-]."""
+        return Camera(self.K, self.world_T_camera, self.width, self.height, distortion)
 
     def to_camera(self, points_world: ArrayLike) -> FloatArray:
         """Points in camera coordinates, (m, 3) [m]."""
@@ -96,7 +167,7 @@ class Camera:
         return (p - self.center) @ self.rotation
 
     def project(self, points_world: ArrayLike, check: bool = True) -> Projection:
-        """Project world points to pixels.
+        """Project world points to pixels, through the lens (as ``cv2.projectPoints``).
 
         Args:
             points_world: (m, 3) or (3,) points in the world [m].
@@ -108,6 +179,8 @@ class Camera:
             bad = np.flatnonzero(Z <= 1e-9).tolist()
             raise VisibilityError(f"points {bad} are behind the camera (depths {Z[bad]})")
         xy = pc[:, :2] / Z[:, None]
+        if self.has_distortion:
+            xy = distort_normalized(xy, self.distortion)
         pixels = xy @ self.K[:2, :2].T + self.K[:2, 2]
         return Projection(pixels, Z)
 
@@ -140,7 +213,7 @@ class Camera:
     def point_jacobian(
         self, points_world: ArrayLike, tool_origin: ArrayLike
     ) -> FloatArray:
-        r"""Pixel velocity of tool-fixed points w.r.t. the tool screw, (m, 2, 6).
+        r"""Pixel velocity of tool-fixed points w.r.t. the tool screw, (m, 2, 6), pinhole.
 
         .. math::
             \dot s = \mathrm{diag}(f_x, f_y) \frac{1}{Z}
@@ -149,7 +222,8 @@ class Camera:
 
         with :math:`T = (v, \omega)` in world-aligned axes at the tool origin ``o``.
         A general K (skew, principal point) is handled exactly: the 2x2 block of K
-        multiplies the normalised-coordinate velocity.
+        multiplies the normalised-coordinate velocity. The lens is ignored: this is the
+        Jacobian of the undistorted pixels the laws work on.
         """
         p = as_points(points_world, "points_world")
         o = as_array(tool_origin, "tool_origin", (3,))

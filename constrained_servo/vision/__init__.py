@@ -7,7 +7,14 @@ code runs on a real rig's frames.
 
 from __future__ import annotations
 
-from .features import POINT_KINDS, TagFeatures, quad_centre, stereo_features
+from .features import (
+    POINT_KINDS,
+    TagFeatures,
+    quad_centre,
+    stereo_features,
+    undistort_pixels,
+    undistort_tags,
+)
 from .fundamental import (
     METHODS,
     FundamentalEstimate,
@@ -48,4 +55,6 @@ __all__ = [
     "refine_fundamental",
     "sampson_distances",
     "stereo_features",
+    "undistort_pixels",
+    "undistort_tags",
 ]
