@@ -87,7 +87,7 @@ def dataset(rig, tool_T_board, n=20, noise=0.1, seed=0):
 
 def test_noise_free_stereo_and_hand_eye_exact(rig, tool_T_board):
     W, L, R = dataset(rig, tool_T_board, n=8, noise=0.0)
-    cl = calibrate_camera(L, (640, 480))
+    cl = calibrate_camera(L, (640, 480), fix_distortion=True)
     # OpenCV takes the points as float32: pixels carry ~3e-5 px rounding.
     np.testing.assert_allclose(cl.K, rig.left.K, atol=2e-3)
     assert cl.rms_px < 1e-3
@@ -106,7 +106,8 @@ def test_noise_free_stereo_and_hand_eye_exact(rig, tool_T_board):
 def test_calibrate_rig_recovers_truth(rig, tool_T_board):
     noise = 0.1
     W, L, R = dataset(rig, tool_T_board, n=20, noise=noise, seed=1)
-    cal = calibrate_rig(L, R, W, (640, 480))
+    cal = calibrate_rig(L, R, W, (640, 480), fix_distortion=True)  # the pinhole, as simulated
+    assert not cal.rig().left.has_distortion and not np.any(cal.right.distortion)
     for est, cam, world_T in ((cal.left, rig.left, cal.world_T_left),
                               (cal.right, rig.right, cal.world_T_right)):
         assert abs(est.K[0, 0] / cam.K[0, 0] - 1) < 0.005  # focal length within 0.5 %
@@ -128,10 +129,60 @@ def test_calibrate_rig_recovers_truth(rig, tool_T_board):
     assert rig_est.left.width == 640 and rig_est.right.height == 480
 
 
+LENSES = ([-0.18, 0.05, 8e-4, -6e-4, 0.0], [0.1, -0.04, -5e-4, 7e-4, 0.0])
+
+
+def lens_rig(rig):
+    from constrained_servo import StereoRig
+
+    return StereoRig(rig.left.with_distortion(LENSES[0]), rig.right.with_distortion(LENSES[1]))
+
+
+def lens_error_px(est, true, views):
+    """Largest pixel difference between two lenses (both on the true K) over the rays of the
+    corners a camera saw: where the board was, the lens is measured."""
+    import cv2
+
+    uv = np.concatenate([v.image_points for v in views if v is not None])
+    und = cv2.undistortPoints(uv.reshape(-1, 1, 2), true.K, true.distortion, criteria=(
+        cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)).reshape(-1, 2)
+    pts = np.column_stack([und, np.ones(len(und))])
+    a = Camera(true.K, np.eye(4), true.width, true.height, est.distortion).project(pts).pixels
+    b = Camera(true.K, np.eye(4), true.width, true.height, true.distortion).project(pts).pixels
+    return float(np.abs(a - b).max())
+
+
+@pytest.mark.parametrize("k3", [False, True])
+def test_calibrate_rig_recovers_lens_distortion(rig, tool_T_board, k3):
+    noise = 0.1
+    true = lens_rig(rig)
+    W, L, R = dataset(true, tool_T_board, n=20, noise=noise, seed=11)
+    cal = calibrate_rig(L, R, W, (640, 480), k3=k3)
+    est = cal.rig()
+    for e, t, c, obs in ((est.left, true.left, cal.left, L), (est.right, true.right, cal.right, R)):
+        assert e.has_distortion and (c.distortion[4] != 0.0) == k3
+        # k1 is well determined; k2 (and k3) trade off with it at the image corners, which
+        # the board rarely covers: compare the lenses' effect where the board was seen.
+        assert abs(c.distortion[0] - t.distortion[0]) < 0.03
+        assert lens_error_px(e, t, obs) < 0.5
+        assert abs(e.K[0, 0] / t.K[0, 0] - 1) < 0.005
+        assert np.linalg.norm(e.center - t.center) < 5e-3
+        assert rot_err_deg(e.rotation, t.rotation) < 0.15
+        assert c.rms_px < 1.2 * np.sqrt(2) * noise
+    assert cal.hand_eye_rms_px < 1.2 * np.sqrt(2) * noise
+    # F of the undistorted pixels: the true (pinhole) F.
+    F_true = fundamental_matrix(true.left, true.right)
+    assert min(np.linalg.norm(cal.stereo.F - F_true), np.linalg.norm(cal.stereo.F + F_true)) < 2e-3
+    # Fixing the distortion (a pinhole) on these views: larger residuals, a biased focal length.
+    pin_cal = calibrate_rig(L, R, W, (640, 480), fix_distortion=True)
+    assert pin_cal.hand_eye_rms_px > 1.5 * cal.hand_eye_rms_px
+    assert abs(pin_cal.left.K[0, 0] / true.left.K[0, 0] - 1) > 0.005
+
+
 def test_joint_refinement_beats_per_camera_intrinsics(rig, tool_T_board):
     W, L, R = dataset(rig, tool_T_board, n=20, noise=0.2, seed=3)
-    fixed = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=False)
-    joint = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=True)
+    fixed = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=False, fix_distortion=True)
+    joint = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=True, fix_distortion=True)
     err = lambda c: (np.linalg.norm(c.world_T_left[:3, 3] - rig.left.center)  # noqa: E731
                      + np.linalg.norm(c.world_T_right[:3, 3] - rig.right.center))
     assert err(joint) < err(fixed)

@@ -363,15 +363,49 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
 
 # -- calibrate ------------------------------------------------------------------------
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    """``constrained-servo calibrate``: ChArUco views in the simulated world -> rig TOML."""
+    """``constrained-servo calibrate``: ChArUco views in the simulated world, or a folder of
+    your own image pairs -> rig TOML."""
     check_output_file(args.out, "--out")
     from ..loops.calibration import run_calibration, write_rig_toml
 
+    if args.images is not None:
+        return _calibrate_images(args)
+    for flag in ("--board", "--tool-poses"):
+        if getattr(args, flag[2:].replace("-", "_")) is not None:
+            args.parser.error(f"{flag} needs --images (a folder of your own image pairs)")
+    if args.save_images is not None:
+        check_output_dir(args.save_images, "--save-images")
     setup = load_robot(args.robot)
-    report = run_calibration(setup, views=args.views, seed=args.seed)
+    report = run_calibration(setup, views=args.views, seed=args.seed,
+                             fix_distortion=args.fix_distortion, k3=args.k3,
+                             save_images=args.save_images)
     print(report.table())
     path = write_rig_toml(args.out, report.calibration, report.F_estimated,
                           header=f"robot {setup.name}, {args.views} views, seed {args.seed}")
+    if args.save_images is not None:
+        print(f"calibration views written to {args.save_images}")
+    print(f"rig written to {path}")
+    return 0
+
+
+def _calibrate_images(args: argparse.Namespace) -> int:
+    from ..loops.calibration import write_rig_toml
+    from ..loops.calibration_images import calibrate_from_images
+    from ..vision.calibration import parse_board_spec
+
+    if args.save_images is not None:
+        args.parser.error("--save-images writes the simulated views; it does not go with --images")
+    if args.board is None:
+        args.parser.error("--images needs --board (e.g. charuco:7x5:0.04:0.03:DICT_4X4_50)")
+    board = parse_board_spec(args.board)
+    report = calibrate_from_images(args.images, board, args.tool_poses,
+                                   fix_distortion=args.fix_distortion, k3=args.k3)
+    print(report.table())
+    poses = f", tool poses {args.tool_poses}" if args.tool_poses is not None else ""
+    path = write_rig_toml(args.out, report.calibration, report.F_estimated,
+                          header=f"images {args.images}, board {board.text()}{poses}, "
+                                 f"{len(report.views)} views"
+                                 + ("" if report.hand_eye else "; world frame = left camera"))
     print(f"rig written to {path}")
     return 0
 

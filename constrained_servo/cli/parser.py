@@ -250,12 +250,35 @@ def add_screenshot_parser(sub: Any) -> argparse.ArgumentParser:
 
 def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo calibrate``."""
-    cal = sub.add_parser("calibrate", help="calibrate the stereo rig from rendered ChArUco views",
-                         formatter_class=HelpFormatter)
-    cal.add_argument("--robot", default="panda", help="robot name or TOML path")
+    cal = sub.add_parser(
+        "calibrate", help="calibrate the stereo rig from rendered ChArUco views or your own images",
+        formatter_class=HelpFormatter,
+        description="Calibrate the stereo rig: intrinsics, lens distortion, the pair, and (with "
+                    "tool poses) both cameras in the robot's base frame. Without --images the "
+                    "arm shows a ChArUco board in the simulated world; with --images DIR the "
+                    "views are your own left_NNN.png/right_NNN.png pairs (docs/calibration.md).")
+    cal.add_argument("--robot", default="panda", help="robot name or TOML path (simulated views)")
     cal.add_argument("--out", type=Path, required=True, help="write the calibrated rig (TOML) here")
-    cal.add_argument("--views", type=_positive_int, default=20, help="arm poses showing the board")
+    cal.add_argument("--views", type=_positive_int, default=20,
+                     help="arm poses showing the board (simulated views)")
     cal.add_argument("--seed", type=int, default=0, help="seed of the poses and the sensor noise")
+    cal.add_argument("--images", type=Path, default=None,
+                     help="calibrate from this folder of left_NNN.png/right_NNN.png pairs "
+                          "instead of the simulated world")
+    cal.add_argument("--board", default=None,
+                     help="the board in --images: charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT "
+                          "(squares) or chessboard:COLSxROWS:SQUARE_M (inner corners), e.g. "
+                          "charuco:7x5:0.04:0.03:DICT_4X4_50")
+    cal.add_argument("--tool-poses", type=Path, default=None,
+                     help="JSON or CSV file of the robot's base-to-tool pose (4x4) per view, for "
+                          "the eye-to-hand step (default: the rig in the left camera's frame)")
+    cal.add_argument("--save-images", type=Path, default=None,
+                     help="simulated views: also write them here as an --images folder "
+                          "(with tool_poses.json and board.txt)")
+    cal.add_argument("--fix-distortion", action="store_true",
+                     help="keep the lens distortion at zero (an ideal pinhole)")
+    cal.add_argument("--k3", action="store_true",
+                     help="also estimate the third radial coefficient k3")
     cal.set_defaults(func=cmd_calibrate, parser=cal)
     return cal
 

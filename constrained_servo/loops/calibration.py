@@ -7,7 +7,9 @@ Writes the rig as TOML in the robot file's camera schema (``run --rig FILE`` rea
 :func:`constrained_servo.robot.setup.load_rig`), and, since this is a simulation, compares it with
 the true rig the world rendered with.
 
-The simulated cameras have no lens distortion; the calibration fixes it to zero.
+Lens distortion is estimated (k1, k2, p1, p2; ``fix_distortion`` keeps the pinhole), and the
+world renders through the true rig's lens when it has one. The same calibration runs on a
+folder of your own images with :func:`calibrate_from_images`.
 """
 
 from __future__ import annotations
@@ -33,15 +35,19 @@ from ..geometry.stereo import StereoRig
 from ..vision.calibration import (
     BoardObservation,
     RigCalibration,
+    undistort_observation,
     board_corners_3d,
     board_image,
     board_size_m,
     calibrate_rig,
     detect_board,
     epipolar_rms_px,
-    make_board,
+    parse_board_spec,
 )
-from ..vision.fundamental import estimate_fundamental
+from .calibration_images import estimated_fundamental, save_image_folder
+
+#: The board the simulated calibration shows (a ChArUco spec, see ``docs/calibration.md``).
+SIMULATED_BOARD_SPEC = "charuco:6x4:0.04:0.03:DICT_4X4_50"
 
 FloatArray = NDArray[np.float64]
 
@@ -83,7 +89,7 @@ class CalibrationReport(NamedTuple):
         c = self.calibration
         lines = [
             f"views: {self.views_used} for calibration, {self.views_held_out} held out "
-            f"({self.views_tried} poses tried); distortion fixed to zero",
+            f"({self.views_tried} poses tried); {_lens_text(c)}",
             "",
             "| quantity | left | right |",
             "|---|---:|---:|",
@@ -103,6 +109,13 @@ class CalibrationReport(NamedTuple):
             f"(true F: {self.epipolar_rms_true_px:.3f} px)",
         ]
         return "\n".join(lines)
+
+
+def _lens_text(c: RigCalibration) -> str:
+    if not (np.any(c.left.distortion) or np.any(c.right.distortion)):
+        return "distortion fixed to zero"
+    return ("distortion (k1, k2, p1, p2, k3): left " + _vector(c.left.distortion, ".4g")
+            + ", right " + _vector(c.right.distortion, ".4g"))
 
 
 def camera_errors(estimated: StereoRig, true: StereoRig) -> dict[str, CameraErrors]:
@@ -181,6 +194,9 @@ def run_calibration(
     rig: StereoRig | None = None,
     holdout: float = 0.25,
     noise_std: float = 2.0,
+    fix_distortion: bool = False,
+    k3: bool = False,
+    save_images: str | Path | None = None,
 ) -> CalibrationReport:
     """Calibrate the rig from rendered images of a ChArUco board held by the arm.
 
@@ -192,6 +208,12 @@ def run_calibration(
         holdout: Fraction of the views kept out of the calibration to measure the
             epipolar error (at least one view).
         noise_std: Sensor noise of the rendered images [grey levels].
+        fix_distortion: Keep the lens coefficients at zero (a pinhole); default: estimate
+            k1, k2, p1, p2 (and k3 with ``k3``).
+        k3: Also estimate k3.
+        save_images: Write the calibration views (not the held-out ones) to this folder as
+            ``left_NNN.png``/``right_NNN.png`` with ``tool_poses.json`` and ``board.txt``:
+            the input of :func:`calibrate_from_images`, which then gives the same rig.
 
     Raises:
         InvalidInputError: ``views`` too small or ``holdout`` outside (0, 1).
@@ -210,7 +232,7 @@ def run_calibration(
         ) from e
     true_rig = setup.rig if rig is None else rig
     rng = np.random.default_rng(seed)
-    board = make_board((6, 4), 0.04, 0.03, "4x4_50")
+    board = parse_board_spec(SIMULATED_BOARD_SPEC).board()
     tool_T_plate, plate_T_board = board_plate_pose(setup, board)
     tool_T_board = tool_T_plate.homogeneous @ plate_T_board
     plate = Plate(image=board_image(board, 96), size=board_size_m(board), tool_T_plate=tool_T_plate)
@@ -219,6 +241,7 @@ def run_calibration(
     left_obs: list[BoardObservation | None] = []
     right_obs: list[BoardObservation | None] = []
     tool_poses: list[FloatArray] = []
+    frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]] = []
     world = MujocoWorld(setup, rig=true_rig, options=WorldOptions(noise_std=noise_std, seed=seed),
                         plate=plate)
     try:
@@ -232,6 +255,8 @@ def run_calibration(
             left_obs.append(a)
             right_obs.append(b)
             tool_poses.append(kin.tool_pose().homogeneous.copy())
+            if save_images is not None:
+                frames.append((frame.left, frame.right))
     finally:
         close = getattr(world, "close", None)
         if close is not None:
@@ -244,26 +269,28 @@ def run_calibration(
             f"at least {MIN_VIEWS + 1} are needed, ask for more --views"
         )
     size = (true_rig.left.width, true_rig.left.height)
-    cal = calibrate_rig(left_obs[:-n_out], right_obs[:-n_out], tool_poses[:-n_out], size)
-    pl, pr = [], []
-    for a, b in zip(left_obs[:-n_out], right_obs[:-n_out]):
-        if a is not None and b is not None:
-            _, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
-            pl.append(a.image_points[ia])
-            pr.append(b.image_points[ib])
-    F_est = estimate_fundamental(np.concatenate(pl), np.concatenate(pr))
+    if save_images is not None:
+        save_image_folder(save_images, frames[:-n_out], tool_poses[:-n_out], SIMULATED_BOARD_SPEC)
+    cal = calibrate_rig(left_obs[:-n_out], right_obs[:-n_out], tool_poses[:-n_out], size,
+                        fix_distortion=fix_distortion, k3=k3)
+    F_est = estimated_fundamental(cal, left_obs[:-n_out], right_obs[:-n_out])
     from ..geometry.epipolar import fundamental_matrix
 
     held_l, held_r = left_obs[-n_out:], right_obs[-n_out:]
+    est_l = [undistort_observation(v, cal.left.K, cal.left.distortion) for v in held_l]
+    est_r = [undistort_observation(v, cal.right.K, cal.right.distortion) for v in held_r]
+    true_l = [undistort_observation(v, true_rig.left.K, true_rig.left.distortion) for v in held_l]
+    true_r = [undistort_observation(v, true_rig.right.K, true_rig.right.distortion)
+              for v in held_r]
     return CalibrationReport(
         calibration=cal,
         F_estimated=F_est,
         views_tried=len(poses),
         views_used=n - n_out,
         views_held_out=n_out,
-        epipolar_rms_px=epipolar_rms_px(cal.stereo.F, held_l, held_r),
+        epipolar_rms_px=epipolar_rms_px(cal.stereo.F, est_l, est_r),
         epipolar_rms_true_px=epipolar_rms_px(
-            fundamental_matrix(true_rig.left, true_rig.right), held_l, held_r),
+            fundamental_matrix(true_rig.left, true_rig.right), true_l, true_r),
         errors=camera_errors(cal.rig(), true_rig),
     )
 
@@ -273,8 +300,8 @@ def _matrix(M: FloatArray) -> str:
     return f"[{rows}]"
 
 
-def _vector(v: FloatArray) -> str:
-    return "[" + ", ".join(f"{x:.17g}" for x in np.asarray(v).ravel()) + "]"
+def _vector(v: FloatArray, fmt: str = ".17g") -> str:
+    return "[" + ", ".join(f"{x:{fmt}}" for x in np.asarray(v).ravel()) + "]"
 
 
 def rig_toml(calibration: RigCalibration, F_estimated: FloatArray | None = None,
@@ -285,12 +312,13 @@ def rig_toml(calibration: RigCalibration, F_estimated: FloatArray | None = None,
     out = [f"# {line}" for line in header.splitlines()] if header else []
     out.append("# Stereo rig calibrated from ChArUco views (constrained-servo calibrate).")
     out.append("# Poses in the robot's base frame [m]; rotation columns = camera axes (x right,")
-    out.append("# y down, z forward) in the world. Distortion: none (fixed to zero).")
+    out.append("# y down, z forward) in the world. distortion = OpenCV's [k1, k2, p1, p2, k3];")
+    out.append("# K, F and the laws are those of the undistorted (pinhole) pixels.")
     for name, cam, T in (("left", calibration.left, calibration.world_T_left),
                          ("right", calibration.right, calibration.world_T_right)):
         out += ["", f"[cameras.{name}]", f"width = {w}", f"height = {h}",
-                f"K = {_matrix(cam.K)}", f"position = {_vector(T[:3, 3])}",
-                f"rotation = {_matrix(T[:3, :3])}"]
+                f"K = {_matrix(cam.K)}", f"distortion = {_vector(cam.distortion)}",
+                f"position = {_vector(T[:3, 3])}", f"rotation = {_matrix(T[:3, :3])}"]
     out += ["", "[fundamental]",
             "# [u_l v_l 1] F [u_r v_r 1]^T = 0, unit Frobenius norm (stereoCalibrate).",
             f"F = {_matrix(calibration.stereo.F)}"]
@@ -299,9 +327,10 @@ def rig_toml(calibration: RigCalibration, F_estimated: FloatArray | None = None,
                 f"F_estimated = {_matrix(F_estimated)}"]
     out += ["", "[calibration]",
             f"reprojection_rms_px = {_vector([calibration.left.rms_px, calibration.right.rms_px])}",
-            f"stereo_rms_px = {calibration.stereo.rms_px:.6g}",
-            f"hand_eye_rms_px = {calibration.hand_eye_rms_px:.6g}",
-            f"tool_T_board = {_matrix(calibration.tool_T_board)}"]
+            f"stereo_rms_px = {calibration.stereo.rms_px:.6g}"]
+    if np.all(np.isfinite(calibration.tool_T_board)):  # no tool poses: no eye-to-hand step
+        out += [f"hand_eye_rms_px = {calibration.hand_eye_rms_px:.6g}",
+                f"tool_T_board = {_matrix(calibration.tool_T_board)}"]
     return "\n".join(out) + "\n"
 
 

@@ -208,15 +208,32 @@ def _camera_pose(raw: dict[str, Any], where: str) -> pin.SE3 | FloatArray:
     return look_at(raw["eye"], raw["target"], raw.get("up", (0.0, 0.0, 1.0)))
 
 
+def _distortion(raw: dict[str, Any], where: str) -> FloatArray | None:
+    """The optional ``distortion = [k1, k2, p1, p2, k3]`` of a camera table (OpenCV's order)."""
+    if "distortion" not in raw:
+        return None
+    v = raw["distortion"]
+    ok = isinstance(v, list) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+    if not ok or len(v) != 5 or not np.all(np.isfinite(np.asarray(v, float))):
+        got = f"{len(v)} values" if isinstance(v, list) else repr(v)
+        raise RobotConfigError(
+            f"{where}.distortion: expected 5 finite numbers [k1, k2, p1, p2, k3] "
+            f"(OpenCV's order), got {got}")
+    return np.asarray(v, float)
+
+
 def _camera(raw: dict[str, Any], where: str) -> Camera:
     width = int(_number(raw, "width", 640, where))
     height = int(_number(raw, "height", 480, where))
+    distortion = _distortion(raw, where)
     try:
         pose = _camera_pose(raw, where)
         if "K" in raw:
-            return Camera(np.asarray(raw["K"], float), pose, width, height)
+            return Camera(np.asarray(raw["K"], float), pose, width, height, distortion)
         if "fov_deg" in raw:
-            return Camera.from_fov(_number(raw, "fov_deg", 0.0, where), width, height, pose)
+            return Camera.from_fov(_number(raw, "fov_deg", 0.0, where), width, height, pose,
+                                   distortion)
     except (ValueError, TypeError) as e:
         if isinstance(e, RobotConfigError):
             raise
@@ -383,7 +400,7 @@ def load_rig(path: str | Path) -> StereoRig:
     """A stereo rig from a TOML file with ``[cameras.left]`` and ``[cameras.right]``.
 
     The camera tables take the robot file's schema (``width``, ``height``, ``K`` or
-    ``fov_deg``, and the pose as ``eye``/``target``/``up``, ``position``/``rotation`` or
+    ``fov_deg``, the optional lens ``distortion = [k1, k2, p1, p2, k3]``, and the pose as ``eye``/``target``/``up``, ``position``/``rotation`` or
     ``world_T_camera``), so a robot file is also a rig file; ``constrained-servo
     calibrate`` writes one.
 

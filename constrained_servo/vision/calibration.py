@@ -6,9 +6,12 @@ round), ``calibrateRobotWorldHandEye`` for each camera's pose in the robot's bas
 with the board held by the tool, then one joint least-squares refinement of both camera
 poses and the board-on-tool pose over every corner's reprojection error.
 
-The simulated cameras have no lens distortion: every calibration here fixes the
-distortion coefficients to zero (``CALIB_ZERO_TANGENT_DIST | CALIB_FIX_K1..K3``). A real
-lens needs the distortion model freed and the images undistorted before servoing.
+Lens distortion (OpenCV's model, coefficients (k1, k2, p1, p2, k3)) is estimated by default:
+k1, k2, p1, p2 free, k3 fixed to zero unless asked for (``k3=True``: a third radial term is
+rarely needed below 90 deg of field and trades off with k1, k2 on few views).
+``fix_distortion=True`` keeps all five at zero (``CALIB_ZERO_TANGENT_DIST | CALIB_FIX_K1..K3``),
+the ideal pinhole of the simulated cameras. The stereo pair and the fundamental matrix are
+those of the *undistorted* (pinhole) pixels the laws work on.
 
 Frames: ``world`` is the robot's base frame; the board frame is OpenCV's (origin at the
 board's top-left corner, x along the columns, y along the rows, z into the board).
@@ -16,7 +19,9 @@ board's top-left corner, x along the columns, y along the rows, z into the board
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import cv2
@@ -25,11 +30,11 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from .._checks import as_array
-from ..geometry.camera import Camera
+from ..geometry.camera import Camera, distort_normalized
 from ..exceptions import CalibrationError, InvalidInputError
 from ..geometry.stereo import StereoRig
 from .fundamental import normalise_fundamental
-from .tags import as_grey_image, dictionary
+from .tags import FAMILIES, as_grey_image, dictionary
 
 FloatArray = NDArray[np.float64]
 
@@ -37,6 +42,19 @@ FloatArray = NDArray[np.float64]
 NO_DISTORTION_FLAGS = (
     cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3
 )
+
+
+def distortion_flags(fix_distortion: bool = False, k3: bool = False) -> int:
+    """``calibrateCamera`` flags: all five coefficients fixed to zero, or k1, k2, p1, p2 free
+    (and k3 with ``k3``)."""
+    if fix_distortion:
+        return NO_DISTORTION_FLAGS
+    return 0 if k3 else cv2.CALIB_FIX_K3
+
+
+def _free_coefficients(fix_distortion: bool, k3: bool) -> int:
+    """How many leading coefficients of (k1, k2, p1, p2, k3) are estimated."""
+    return 0 if fix_distortion else (5 if k3 else 4)
 
 #: Fewest board corners for a view to count (OpenCV's planar initialisation needs >= 4;
 #: more keeps single views from dominating with a poorly constrained pose).
@@ -63,6 +81,8 @@ class CameraCalibration(NamedTuple):
     """Reprojection RMS over every corner [px]."""
     camera_T_board: list[FloatArray | None]
     """Per input view, the board pose in the camera (4, 4), None where the view was unused."""
+    distortion: FloatArray = np.zeros(5)
+    """(5,) lens coefficients (k1, k2, p1, p2, k3) [-], zeros when fixed."""
 
 
 class StereoCalibration(NamedTuple):
@@ -99,8 +119,8 @@ class RigCalibration(NamedTuple):
         """The calibrated rig as a :class:`StereoRig` in the robot base frame."""
         w, h = self.image_size
         return StereoRig(
-            Camera(self.left.K, self.world_T_left, w, h),
-            Camera(self.right.K, self.world_T_right, w, h),
+            Camera(self.left.K, self.world_T_left, w, h, self.left.distortion),
+            Camera(self.right.K, self.world_T_right, w, h, self.right.distortion),
         )
 
 
@@ -159,6 +179,139 @@ def detect_board(image: NDArray[np.uint8], board: Any) -> BoardObservation | Non
                             board_corners_3d(board)[ids])
 
 
+#: Board kinds of :func:`parse_board_spec`.
+BOARD_KINDS = ("charuco", "chessboard")
+BOARD_SPEC_SYNTAX = ("charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT (squares, e.g. "
+                     "charuco:7x5:0.04:0.03:DICT_4X4_50) or chessboard:COLSxROWS:SQUARE_M "
+                     "(inner corners, e.g. chessboard:9x6:0.025)")
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A calibration board, from a spec string (:func:`parse_board_spec`).
+
+    Args:
+        kind: ``"charuco"`` or ``"chessboard"``.
+        size: ChArUco: (columns, rows) of squares; chessboard: (columns, rows) of inner
+            corners (OpenCV's ``patternSize``).
+        square_m: Side of a square [m].
+        marker_m: Side of a ChArUco marker [m] (0 for a chessboard).
+        family: ChArUco marker dictionary (a key of
+            :data:`constrained_servo.vision.tags.FAMILIES`, e.g. ``"4x4_50"``).
+    """
+
+    kind: str
+    size: tuple[int, int]
+    square_m: float
+    marker_m: float = 0.0
+    family: str = ""
+
+    def text(self) -> str:
+        """The spec string this board parses from."""
+        dims = f"{self.size[0]}x{self.size[1]}"
+        if self.kind == "chessboard":
+            return f"chessboard:{dims}:{self.square_m:g}"
+        fam = f"DICT_{self.family.upper()}" if self.family[:1].isdigit() else self.family
+        return f"charuco:{dims}:{self.square_m:g}:{self.marker_m:g}:{fam}"
+
+    def board(self) -> Any:
+        """The OpenCV ``CharucoBoard`` (ChArUco only)."""
+        if self.kind != "charuco":
+            raise InvalidInputError(f"a {self.kind} has no ChArUco board object")
+        return _cached_board(self)
+
+    def corners_3d(self) -> FloatArray:
+        """(N, 3) board corners in the board frame [m], indexed by corner id."""
+        if self.kind == "charuco":
+            return board_corners_3d(self.board())
+        cols, rows = self.size
+        g = np.mgrid[0:rows, 0:cols].reshape(2, -1)  # row-major: x along the columns
+        return np.column_stack([g[1], g[0], np.zeros(g.shape[1])]) * self.square_m
+
+    def detect(self, image: NDArray[np.uint8]) -> BoardObservation | None:
+        """The board's corners in one image, None when not found (or too few corners)."""
+        if self.kind == "charuco":
+            return detect_board(image, self.board())
+        return detect_chessboard(image, self)
+
+
+_BOARDS: dict[BoardSpec, Any] = {}
+
+
+def _cached_board(spec: BoardSpec) -> Any:
+    if spec not in _BOARDS:
+        _BOARDS[spec] = make_board(spec.size, spec.square_m, spec.marker_m, spec.family)
+    return _BOARDS[spec]
+
+
+def _family(name: str, spec: str) -> str:
+    key = name[5:] if name.upper().startswith("DICT_") else name
+    for fam in FAMILIES:
+        if fam.lower() == key.lower() or fam.lower() == "tag" + key.lower().replace("apriltag_", ""):
+            return fam
+    raise InvalidInputError(
+        f"board spec {spec!r}: unknown marker dictionary {name!r}; valid: DICT_4X4_50, "
+        f"DICT_5X5_100, ... or {', '.join(list(FAMILIES)[:6])}")
+
+
+def parse_board_spec(spec: str) -> BoardSpec:
+    """Parse a board spec: ``charuco:7x5:0.04:0.03:DICT_4X4_50`` or ``chessboard:9x6:0.025``.
+
+    ChArUco: (columns x rows) of *squares*, square and marker sides [m], marker dictionary
+    (``DICT_4X4_50`` or ``4x4_50``, ``DICT_APRILTAG_36h11`` or ``tag36h11``). Chessboard:
+    (columns x rows) of *inner corners* and the square side [m].
+
+    Raises:
+        InvalidInputError: a spec that does not parse, naming what was expected.
+    """
+    text = str(spec).strip()
+    parts = text.split(":")
+    kind = parts[0].lower()
+    want = {"charuco": 5, "chessboard": 3}
+    if kind not in want or len(parts) != want[kind]:
+        raise InvalidInputError(f"board spec {text!r} does not parse; expected {BOARD_SPEC_SYNTAX}")
+    dims = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", parts[1])
+    if dims is None:
+        raise InvalidInputError(f"board spec {text!r}: dimensions {parts[1]!r} must be COLSxROWS, "
+                                "e.g. 7x5")
+    size = (int(dims.group(1)), int(dims.group(2)))
+    try:
+        lengths = [float(x) for x in parts[2:4 if kind == "charuco" else 3]]
+    except ValueError:
+        raise InvalidInputError(f"board spec {text!r}: lengths must be numbers in metres, e.g. "
+                                "0.04") from None
+    if not all(np.isfinite(v) and v > 0 for v in lengths):
+        raise InvalidInputError(f"board spec {text!r}: lengths must be positive [m]")
+    if kind == "chessboard":
+        if min(size) < 2:
+            raise InvalidInputError(f"board spec {text!r}: a chessboard needs at least 2x2 inner "
+                                    "corners")
+        return BoardSpec("chessboard", size, lengths[0])
+    if min(size) < 2:
+        raise InvalidInputError(f"board spec {text!r}: a ChArUco board needs at least 2x2 squares")
+    if not lengths[1] < lengths[0]:
+        raise InvalidInputError(f"board spec {text!r}: the marker ({lengths[1]} m) must be smaller "
+                                f"than the square ({lengths[0]} m)")
+    return BoardSpec("charuco", size, lengths[0], lengths[1], _family(parts[4], text))
+
+
+def detect_chessboard(image: NDArray[np.uint8], spec: BoardSpec) -> BoardObservation | None:
+    """A chessboard's inner corners (``cv2.findChessboardCornersSB``), None if not found.
+
+    Corner ids are row-major over OpenCV's ``patternSize`` = ``spec.size``. A chessboard has
+    no marker to fix its orientation: OpenCV orders the corners from the image, so a board
+    seen upside down in some views flips its frame there (use odd x even inner corners, keep
+    the board's orientation in the images, or prefer a ChArUco board for the eye-to-hand step).
+    """
+    grey = as_grey_image(image)
+    found, corners = cv2.findChessboardCornersSB(grey, spec.size, cv2.CALIB_CB_ACCURACY)
+    if not found or corners is None:
+        return None
+    uv = np.asarray(corners, np.float64).reshape(-1, 2)
+    ids = np.arange(len(uv), dtype=np.int32)
+    return BoardObservation(ids, uv, spec.corners_3d()[ids])
+
+
 _DETECTORS: dict[int, Any] = {}
 
 
@@ -188,14 +341,17 @@ def _usable(views: Sequence[BoardObservation | None]) -> list[int]:
 
 
 def calibrate_camera(
-    views: Sequence[BoardObservation | None], image_size: tuple[int, int], min_views: int = 4
+    views: Sequence[BoardObservation | None], image_size: tuple[int, int], min_views: int = 4,
+    fix_distortion: bool = False, k3: bool = False,
 ) -> CameraCalibration:
-    """Intrinsics from board views, zero distortion fixed (``cv2.calibrateCamera``).
+    """Intrinsics and lens distortion from board views (``cv2.calibrateCamera``).
 
     Args:
         views: One observation per view (None where the board was not detected).
         image_size: (width, height) [px].
         min_views: Fewest usable views.
+        fix_distortion: Keep all five coefficients at zero (an ideal pinhole).
+        k3: Also estimate k3 (otherwise fixed to zero; k1, k2, p1, p2 are free).
 
     Raises:
         CalibrationError: too few usable views, or OpenCV fails.
@@ -209,19 +365,20 @@ def calibrate_camera(
     obj = [views[i].object_points.astype(np.float32) for i in used]  # type: ignore[union-attr]
     img = [views[i].image_points.astype(np.float32) for i in used]  # type: ignore[union-attr]
     try:
-        rms, K, _, rvecs, tvecs = cv2.calibrateCamera(
+        rms, K, D, rvecs, tvecs = cv2.calibrateCamera(
             obj, img, tuple(int(s) for s in image_size), None, np.zeros(5),
-            flags=NO_DISTORTION_FLAGS,
+            flags=distortion_flags(fix_distortion, k3),
             criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12),
         )
     except cv2.error as e:
         raise CalibrationError(f"OpenCV calibrateCamera failed: {e}") from e
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise CalibrationError(f"calibrateCamera returned invalid intrinsics\n{K}")
+    D = np.asarray(D, np.float64).ravel()[:5]
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.all(np.isfinite(D)):
+        raise CalibrationError(f"calibrateCamera returned invalid intrinsics\n{K}\n{D}")
     poses: list[FloatArray | None] = [None] * len(views)
     for i, r, t in zip(used, rvecs, tvecs):
         poses[i] = _pose(r, t)
-    return CameraCalibration(np.asarray(K, np.float64), float(rms), poses)
+    return CameraCalibration(np.asarray(K, np.float64), float(rms), poses, D.copy())
 
 
 def _common(a: BoardObservation, b: BoardObservation) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -236,8 +393,11 @@ def calibrate_stereo(
     K_left: ArrayLike,
     K_right: ArrayLike,
     min_views: int = 3,
+    distortion_left: ArrayLike | None = None,
+    distortion_right: ArrayLike | None = None,
 ) -> StereoCalibration:
-    """The pair's relative pose and F with the intrinsics fixed (``cv2.stereoCalibrate``).
+    """The pair's relative pose and F with the intrinsics and lenses fixed
+    (``cv2.stereoCalibrate``); F is that of the undistorted (pinhole) pixels.
 
     Raises:
         CalibrationError: too few views seen by both cameras, or OpenCV fails.
@@ -262,10 +422,14 @@ def calibrate_stereo(
         )
     Kl = as_array(K_left, "K_left", (3, 3))
     Kr = as_array(K_right, "K_right", (3, 3))
+    Dl = np.zeros(5) if distortion_left is None else as_array(distortion_left, "distortion_left", (5,))
+    Dr = (np.zeros(5) if distortion_right is None
+          else as_array(distortion_right, "distortion_right", (5,)))
+    lensless = not (np.any(Dl) or np.any(Dr))
     try:
         rms, _, _, _, _, R, T, _, F_cv = cv2.stereoCalibrate(
-            obj, il, ir, Kl, np.zeros(5), Kr, np.zeros(5), tuple(int(s) for s in image_size),
-            flags=cv2.CALIB_FIX_INTRINSIC | NO_DISTORTION_FLAGS,
+            obj, il, ir, Kl, Dl, Kr, Dr, tuple(int(s) for s in image_size),
+            flags=cv2.CALIB_FIX_INTRINSIC | (NO_DISTORTION_FLAGS if lensless else 0),
             criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12),
         )
     except cv2.error as e:
@@ -331,7 +495,9 @@ def refine_rig(
     world_T_cameras: Sequence[FloatArray],
     tool_T_board: FloatArray,
     refine_intrinsics: bool = True,
-) -> tuple[list[FloatArray], list[FloatArray], FloatArray, float]:
+    distortions: Sequence[ArrayLike] | None = None,
+    refine_distortion: int = 0,
+) -> tuple[list[FloatArray], list[FloatArray], FloatArray, float, list[FloatArray]]:
     r"""Jointly refine every camera's pose and the board-on-tool pose by reprojection.
 
     Minimises the pixel errors of every observed corner, predicted through the robot's
@@ -346,9 +512,12 @@ def refine_rig(
         world_T_cameras: Per camera, the initial pose (4, 4) [m].
         tool_T_board: Initial board pose in the tool frame (4, 4) [m].
         refine_intrinsics: Also refine (f_x, f_y, c_x, c_y) of each camera (skew stays 0).
+        distortions: Per camera, the initial lens coefficients (5,) [-] (default zeros).
+        refine_distortion: Refine this many leading coefficients of (k1, k2, p1, p2, k3)
+            of each camera (0: keep them; 4: k1, k2, p1, p2; 5: all), with the intrinsics.
 
     Returns:
-        (world_T_cameras, Ks, tool_T_board, rms_px).
+        (world_T_cameras, Ks, tool_T_board, rms_px, distortions).
     """
     W = [as_array(t, "world_T_tool", (4, 4)) for t in world_T_tool]
     n_cam = len(world_T_cameras)
@@ -357,27 +526,45 @@ def refine_rig(
         raise CalibrationError("no board observation to refine the rig with")
 
     n_k = 4 if refine_intrinsics else 0
+    n_d = int(refine_distortion) if refine_intrinsics else 0
+    if n_d not in (0, 4, 5):
+        raise InvalidInputError(f"refine_distortion must be 0, 4 or 5, got {refine_distortion}")
+    D0 = [np.zeros(5) if distortions is None else as_array(d, "distortions[i]", (5,))
+          for d in (distortions if distortions is not None else [None] * n_cam)]
+    k_start = 6 * n_cam + 6
 
     def intrinsics(x: FloatArray) -> list[FloatArray]:
         if not refine_intrinsics:
             return [np.asarray(K, np.float64) for K in Ks]
-        k = x[6 * n_cam + 6:].reshape(n_cam, 4)
+        k = x[k_start:k_start + 4 * n_cam].reshape(n_cam, 4)
         return [np.array([[a[0], 0.0, a[2]], [0.0, a[1], a[3]], [0.0, 0.0, 1.0]]) for a in k]
+
+    def lenses(x: FloatArray) -> list[FloatArray]:
+        if not n_d:
+            return D0
+        d = x[k_start + 4 * n_cam:].reshape(n_cam, n_d)
+        return [np.concatenate([d[c], D0[c][n_d:]]) for c in range(n_cam)]
 
     def residuals(x: FloatArray) -> FloatArray:
         tb = _from_params(x[6 * n_cam:6 * n_cam + 6])
         cams = [_inv(_from_params(x[6 * c:6 * c + 6])) for c in range(n_cam)]
         Kx = intrinsics(x)
+        Dx = lenses(x)
         out = []
         for c, i, v in obs:
             T = cams[c] @ W[i] @ tb
             p = v.object_points @ T[:3, :3].T + T[:3, 3]
-            uv = p[:, :2] / p[:, 2:3] @ Kx[c][:2, :2].T + Kx[c][:2, 2]
+            xy = p[:, :2] / p[:, 2:3]
+            if np.any(Dx[c]):
+                xy = distort_normalized(xy, Dx[c])
+            uv = xy @ Kx[c][:2, :2].T + Kx[c][:2, 2]
             out.append((uv - v.image_points).ravel())
         return np.concatenate(out)
 
     k0 = [np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]) for K in Ks] if n_k else []
-    x0 = np.concatenate([*(_params(T) for T in world_T_cameras), _params(tool_T_board), *k0])
+    d0 = [D0[c][:n_d] for c in range(n_cam)] if n_d else []
+    x0 = np.concatenate([*(_params(T) for T in world_T_cameras), _params(tool_T_board), *k0,
+                         *d0])
     try:
         sol = least_squares(residuals, x0, method="lm", xtol=1e-12, ftol=1e-12)
     except (ValueError, np.linalg.LinAlgError) as e:
@@ -387,7 +574,8 @@ def refine_rig(
     r = sol.fun.reshape(-1, 2)
     rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
     cams = [_from_params(sol.x[6 * c:6 * c + 6]) for c in range(n_cam)]
-    return cams, intrinsics(sol.x), _from_params(sol.x[6 * n_cam:6 * n_cam + 6]), rms
+    return (cams, intrinsics(sol.x), _from_params(sol.x[6 * n_cam:6 * n_cam + 6]), rms,
+            [d.copy() for d in lenses(sol.x)])
 
 
 def calibrate_rig(
@@ -396,8 +584,10 @@ def calibrate_rig(
     world_T_tool: Sequence[ArrayLike],
     image_size: tuple[int, int],
     refine_intrinsics: bool = True,
+    fix_distortion: bool = False,
+    k3: bool = False,
 ) -> RigCalibration:
-    """Full calibration: intrinsics, stereo pair, both cameras in the robot base frame.
+    """Full calibration: intrinsics, lenses, stereo pair, both cameras in the robot base frame.
 
     Args:
         left_views: Per view, the left camera's board observation (None if not detected).
@@ -405,8 +595,11 @@ def calibrate_rig(
         world_T_tool: Per view, the robot's tool pose in its base frame (4, 4) [m]
             (forward kinematics of the joint encoders).
         image_size: (width, height) [px].
-        refine_intrinsics: Refine the intrinsics in the final joint adjustment (the
-            returned ``left.K``/``right.K``); ``left.rms_px`` stays ``calibrateCamera``'s.
+        refine_intrinsics: Refine the intrinsics (and the free lens coefficients) in the
+            final joint adjustment (the returned ``left.K``/``right.K``, ``.distortion``);
+            ``left.rms_px`` stays ``calibrateCamera``'s.
+        fix_distortion: Keep every lens coefficient at zero (an ideal pinhole).
+        k3: Also estimate k3 (k1, k2, p1, p2 are free unless ``fix_distortion``).
 
     Raises:
         CalibrationError: too few usable views, or an OpenCV routine fails.
@@ -416,19 +609,35 @@ def calibrate_rig(
             f"need one left view, right view and tool pose per view, got {len(left_views)}, "
             f"{len(right_views)}, {len(world_T_tool)}"
         )
-    left = calibrate_camera(left_views, image_size)
-    right = calibrate_camera(right_views, image_size)
-    stereo = calibrate_stereo(left_views, right_views, image_size, left.K, right.K)
+    left = calibrate_camera(left_views, image_size, fix_distortion=fix_distortion, k3=k3)
+    right = calibrate_camera(right_views, image_size, fix_distortion=fix_distortion, k3=k3)
+    stereo = calibrate_stereo(left_views, right_views, image_size, left.K, right.K,
+                              distortion_left=left.distortion, distortion_right=right.distortion)
     world_T_left, tool_T_board = hand_eye(left.camera_T_board, world_T_tool)
     world_T_right, _ = hand_eye(right.camera_T_board, world_T_tool)
-    (world_T_left, world_T_right), (K_left, K_right), tool_T_board, rms = refine_rig(
+    (world_T_left, world_T_right), (K_left, K_right), tool_T_board, rms, (D_l, D_r) = refine_rig(
         [left_views, right_views], [left.K, right.K], world_T_tool,
         [world_T_left, world_T_right], tool_T_board, refine_intrinsics=refine_intrinsics,
+        distortions=[left.distortion, right.distortion],
+        refine_distortion=_free_coefficients(fix_distortion, k3),
     )
     return RigCalibration(
-        left._replace(K=K_left), right._replace(K=K_right), stereo, world_T_left, world_T_right,
-        tool_T_board, rms, (int(image_size[0]), int(image_size[1])),
+        left._replace(K=K_left, distortion=D_l), right._replace(K=K_right, distortion=D_r),
+        stereo, world_T_left, world_T_right, tool_T_board, rms,
+        (int(image_size[0]), int(image_size[1])),
     )
+
+
+def undistort_observation(
+    view: BoardObservation | None, K: ArrayLike, distortion: ArrayLike
+) -> BoardObservation | None:
+    """The observation with its corners moved to the pinhole pixels of the same rays
+    (``cv2.undistortImagePoints``, P = K); as given when ``distortion`` is all zeros."""
+    if view is None or not np.any(np.asarray(distortion)):
+        return view
+    uv = cv2.undistortImagePoints(view.image_points.reshape(-1, 1, 2), as_array(K, "K", (3, 3)),
+                                  as_array(distortion, "distortion", (5,)))
+    return view._replace(image_points=np.asarray(uv, np.float64).reshape(-1, 2))
 
 
 def epipolar_rms_px(
@@ -440,7 +649,8 @@ def epipolar_rms_px(
 
     For each corner seen in both images of a view, the distances of :math:`x_l` to the
     line :math:`F \tilde x_r` and of :math:`x_r` to :math:`F^\top \tilde x_l` (paper
-    convention); use views not used for calibration to measure F's accuracy.
+    convention); use views not used for calibration to measure F's accuracy. F relates
+    pinhole pixels: through a lens, pass :func:`undistort_observation`'s views.
 
     Raises:
         CalibrationError: no corner is seen in both images of any view.
