@@ -309,11 +309,26 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     from constrained_servo.exceptions import RenderError
     from constrained_servo.robot.setup import load_rig
 
+    from constrained_servo.loops.calibration import SIMULATED_BOARD_SPEC
+    from constrained_servo.loops.calibration_images import calibrate_from_images
+
     setup = load_robot("panda")
     try:
-        report = run_calibration(setup, views=10, seed=3)
+        # The simulated cameras are pinholes: with the distortion fixed, today's tolerances.
+        report = run_calibration(setup, views=10, seed=3, fix_distortion=True,
+                                 save_images=tmp_path / "views")
     except RenderError as e:  # only when no offscreen GL at all
         no_gl(e)
+    # The saved calibration views, calibrated as your own images, give the same rig.
+    own = calibrate_from_images(tmp_path / "views", SIMULATED_BOARD_SPEC,
+                                tmp_path / "views" / "tool_poses.json", fix_distortion=True)
+    assert len(own.views) == report.views_used and not own.skipped and own.hand_eye
+    a, b = report.calibration.rig(), own.calibration.rig()
+    for ca, cb in ((a.left, b.left), (a.right, b.right)):
+        np.testing.assert_allclose(cb.K, ca.K, rtol=1e-9)
+        np.testing.assert_allclose(cb.world_T_camera, ca.world_T_camera, atol=1e-9)
+        np.testing.assert_array_equal(cb.distortion, np.zeros(5))
+    np.testing.assert_allclose(own.calibration.stereo.F, report.calibration.stereo.F, atol=1e-9)
     assert report.views_used >= 6 and report.views_held_out >= 1
     for name in ("left", "right"):
         e = report.errors[name]
@@ -325,9 +340,198 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     for F in (report.calibration.stereo.F, report.F_estimated):
         assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 0.01
     out = tmp_path / "rig.toml"
-    assert main(["calibrate", "--robot", "panda", "--out", str(out), "--views", "8", "--seed", "1"]) == 0
+    views = tmp_path / "cli_views"
+    assert main(["calibrate", "--robot", "panda", "--out", str(out), "--views", "8", "--seed", "1",
+                 "--save-images", str(views)]) == 0
     text = capsys.readouterr().out
     assert "held-out epipolar RMS" in text and "camera position error [mm]" in text
     rig = load_rig(out)
+    assert rig.left.has_distortion  # estimated by default (near zero for these pinholes)
     assert np.linalg.norm(rig.left.center - setup.rig.left.center) < 5e-3
     assert read_fundamental(out).shape == (3, 3)
+    # The CLI on the saved folder: the same rig file, but for its header line.
+    out2 = tmp_path / "rig_images.toml"
+    assert main(["calibrate", "--images", str(views), "--board", (views / "board.txt").read_text(),
+                 "--tool-poses", str(views / "tool_poses.json"), "--out", str(out2)]) == 0
+    assert "0 skipped" in capsys.readouterr().out
+    strip = lambda p: [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]  # noqa: E731
+    assert strip(out2) == strip(out)
+
+
+# -- your own images: the folder, the board spec, the tool poses, bad input ------------------
+def _write_views(folder, n, size=(64, 48), value=200):
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for k in range(n):
+        for side in ("left", "right"):
+            cv2.imwrite(str(folder / f"{side}_{k:03d}.png"), np.full(size[::-1], value, np.uint8))
+    return folder
+
+
+def _write_poses_json(path, n):
+    import json
+
+    path.write_text(json.dumps([np.eye(4).tolist()] * n))
+    return path
+
+
+def test_board_spec_parsing():
+    from constrained_servo.vision.calibration import parse_board_spec
+
+    b = parse_board_spec("charuco:7x5:0.04:0.03:DICT_4X4_50")
+    assert (b.kind, b.size, b.square_m, b.marker_m, b.family) == ("charuco", (7, 5), 0.04, 0.03,
+                                                                  "4x4_50")
+    assert parse_board_spec(b.text()) == b
+    assert len(b.corners_3d()) == 6 * 4
+    np.testing.assert_allclose(b.corners_3d(), board_corners_3d(make_board((7, 5), 0.04, 0.03)))
+    assert parse_board_spec("charuco:6x4:0.04:0.03:tag36h11").family == "tag36h11"
+    c = parse_board_spec("chessboard:9x6:0.025")
+    assert (c.kind, c.size, c.square_m) == ("chessboard", (9, 6), 0.025)
+    assert c.corners_3d().shape == (54, 3)
+    np.testing.assert_allclose(c.corners_3d()[10], [0.025, 0.025, 0.0])  # row 1, column 1
+    for bad in ("charuco:7x5:0.04", "circles:4x11:0.02", "chessboard:9by6:0.025",
+                "chessboard:9x6:-1", "charuco:7x5:0.03:0.04:DICT_4X4_50",
+                "charuco:7x5:0.04:0.03:DICT_99X99_1", "chessboard:1x6:0.02"):
+        with pytest.raises(InvalidInputError, match="board spec"):
+            parse_board_spec(bad)
+
+
+@pytest.mark.parametrize("turn", [0.0, np.pi])
+def test_chessboard_detection_on_synthetic_image(rig, turn):
+    """Corners match the truth, in the board's own order even when it is seen upside down."""
+    import cv2
+    from constrained_servo.vision.calibration import parse_board_spec
+    from constrained_servo.vision.synthetic import homography, render_textures
+
+    spec = parse_board_spec("chessboard:8x5:0.03")  # 9 x 6 squares: not 180-deg symmetric
+    px = 40  # texture pixels per square
+    tex = np.full((6 * px, 9 * px), 255, np.uint8)
+    for r in range(6):
+        for c in range(9):
+            if (r + c) % 2 == 0:  # the top-left square is black
+                tex[r * px:(r + 1) * px, c * px:(c + 1) * px] = 0
+    tex = cv2.copyMakeBorder(tex, px, px, px, px, cv2.BORDER_CONSTANT, value=255)
+    cam = rig.left
+    world_T_board = np.eye(4)
+    world_T_board[:3, :3] = cam.rotation @ pin.exp3(np.array([0.3, -0.2, 0.1])) @ pin.exp3(
+        np.array([0.0, 0.0, turn]))
+    sq = spec.square_m
+    centre = np.array([3.5 * sq, 2.0 * sq, 0.0])  # of the inner corners, in the board frame
+    world_T_board[:3, 3] = cam.center + 0.6 * cam.rotation[:, 2] - world_T_board[:3, :3] @ centre
+    outline = np.array([[-2 * sq, -2 * sq, 0], [9 * sq, -2 * sq, 0], [9 * sq, 6 * sq, 0],
+                        [-2 * sq, 6 * sq, 0]])
+    uv = cam.project(outline @ world_T_board[:3, :3].T + world_T_board[:3, 3]).pixels
+    h, w = tex.shape
+    src = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    image = render_textures([(tex, homography(src, uv))], (640, 480), background=128,
+                            blur_sigma=0.6, noise_sigma=1.0, rng=np.random.default_rng(0))
+    obs = spec.detect(image)
+    assert obs is not None and len(obs.ids) == 40
+    truth = cam.project(obs.object_points @ world_T_board[:3, :3].T + world_T_board[:3, 3]).pixels
+    assert np.median(np.linalg.norm(obs.image_points - truth, axis=1)) < 0.2
+    assert spec.detect(np.full((480, 640), 128, np.uint8)) is None
+
+
+def test_tool_pose_files(tmp_path):
+    from constrained_servo.loops.calibration_images import read_tool_poses, write_tool_poses
+
+    T = np.eye(4)
+    T[:3, :3] = pin.exp3(np.array([0.1, 0.2, -0.3]))
+    T[:3, 3] = [0.4, -0.1, 0.5]
+    write_tool_poses(tmp_path / "p.json", [T, np.eye(4)], ["000", "001"])
+    got = read_tool_poses(tmp_path / "p.json", 2)
+    np.testing.assert_array_equal(got[0], T)  # full precision
+    rows = "\n".join(",".join(repr(float(v)) for v in M.ravel()) for M in (T, np.eye(4)))
+    (tmp_path / "p.csv").write_text("m00,m01,m02,m03,m10,m11,m12,m13,m20,m21,m22,m23,m30,m31,m32,m33\n"
+                                    + rows + "\n")
+    np.testing.assert_array_equal(read_tool_poses(tmp_path / "p.csv", 2)[0], T)
+    (tmp_path / "short.csv").write_text(",".join(["1"] * 15) + "\n")
+    (tmp_path / "shape.json").write_text("[[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]]")
+    (tmp_path / "rot.json").write_text("[" + str((2 * np.eye(4)).tolist()) + "]")
+    for name, pattern in (("short.csv", "16 numbers"), ("shape.json", "4x4"),
+                          ("rot.json", "rotation")):
+        with pytest.raises(InvalidInputError, match=pattern):
+            read_tool_poses(tmp_path / name)
+    with pytest.raises(InvalidInputError, match="2 tool poses for 3 views"):
+        read_tool_poses(tmp_path / "p.json", 3)
+
+
+def _bad_folders(tmp_path):
+    """(name, argv tail, expected fragment of the one-line error)."""
+    ok_board = "charuco:6x4:0.04:0.03:DICT_4X4_50"
+    cases = []
+    d = _write_views(tmp_path / "notimage", 2)
+    (d / "left_001.png").write_text("not an image")
+    cases.append((d, ok_board, None, "left_001.png is not an image"))
+    d = _write_views(tmp_path / "sizes", 2)
+    import cv2
+    cv2.imwrite(str(d / "right_001.png"), np.zeros((50, 64), np.uint8))
+    cases.append((d, ok_board, None, "a pair must have one size"))
+    d = _write_views(tmp_path / "counts", 2)
+    (d / "right_001.png").unlink()
+    cases.append((d, ok_board, None, "2 left and 1 right"))
+    d = _write_views(tmp_path / "poses", 3)
+    cases.append((d, ok_board, _write_poses_json(tmp_path / "two.json", 2), "2 tool poses for 3"))
+    (tmp_path / "bad.csv").write_text("1,2,3\n")
+    cases.append((d, ok_board, tmp_path / "bad.csv", "16 numbers"))
+    cases.append((d, "charuco:6x4", None, "does not parse"))
+    cases.append((d, ok_board, None, "no view shows the board"))
+    cases.append((tmp_path / "missing", ok_board, None, "is not a folder"))
+    cases.append((tmp_path / "empty_dir", ok_board, None, "no image pairs"))
+    (tmp_path / "empty_dir").mkdir()
+    return cases
+
+
+def test_cli_calibrate_images_bad_input(tmp_path, capsys):
+    from constrained_servo.cli import main
+
+    for folder, board, poses, fragment in _bad_folders(tmp_path):
+        argv = ["calibrate", "--images", str(folder), "--board", board,
+                "--out", str(tmp_path / "rig.toml")]
+        if poses is not None:
+            argv += ["--tool-poses", str(poses)]
+        assert main(argv) == 2, fragment
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("constrained-servo: error:") and "\n" not in err, err
+        assert fragment in err, (fragment, err)
+        assert not (tmp_path / "rig.toml").exists()
+    # --board and --tool-poses belong to --images.
+    assert main(["calibrate", "--board", "chessboard:9x6:0.02", "--out", str(tmp_path / "r.toml")]) == 2
+    assert "--images" in capsys.readouterr().err
+
+
+def test_distortion_key_in_robot_and_rig_files(tmp_path, capsys, rig):
+    from constrained_servo.cli import main
+    from constrained_servo.exceptions import RobotConfigError
+    from constrained_servo.robot.setup import load_rig, robot_file
+
+    text = robot_file("panda").read_text()
+    assert "[cameras.left]" in text
+    good = text.replace("[cameras.left]", "[cameras.left]\ndistortion = [-0.2, 0.05, 0.001, 0, 0]")
+    (tmp_path / "lens.toml").write_text(good)
+    lens = load_robot(tmp_path / "lens.toml").rig
+    np.testing.assert_array_equal(lens.left.distortion, [-0.2, 0.05, 0.001, 0, 0])
+    assert not lens.right.has_distortion
+    np.testing.assert_array_equal(load_rig(tmp_path / "lens.toml").left.distortion,
+                                  lens.left.distortion)
+    bad = text.replace("[cameras.left]", "[cameras.left]\ndistortion = [-0.2, 0.05, 0.001, 0]")
+    (tmp_path / "bad.toml").write_text(bad)
+    with pytest.raises(RobotConfigError, match=r"cameras\.left\.distortion: expected 5 .* got 4"):
+        load_rig(tmp_path / "bad.toml")
+    assert main(["calibrate", "--robot", str(tmp_path / "bad.toml"),
+                 "--out", str(tmp_path / "rig.toml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cameras.left.distortion" in err and "\n" not in err
+
+
+def test_rig_toml_writes_distortion(rig, tool_T_board, tmp_path):
+    from constrained_servo.loops.calibration import write_rig_toml
+    from constrained_servo.robot.setup import load_rig
+
+    W, L, R = dataset(lens_rig(rig), tool_T_board, n=12, noise=0.1, seed=8)
+    cal = calibrate_rig(L, R, W, (640, 480))
+    loaded = load_rig(write_rig_toml(tmp_path / "rig.toml", cal))
+    np.testing.assert_array_equal(loaded.left.distortion, cal.left.distortion)
+    np.testing.assert_array_equal(loaded.right.distortion, cal.right.distortion)
+    assert loaded.left.has_distortion

@@ -298,18 +298,37 @@ def parse_board_spec(spec: str) -> BoardSpec:
 def detect_chessboard(image: NDArray[np.uint8], spec: BoardSpec) -> BoardObservation | None:
     """A chessboard's inner corners (``cv2.findChessboardCornersSB``), None if not found.
 
-    Corner ids are row-major over OpenCV's ``patternSize`` = ``spec.size``. A chessboard has
-    no marker to fix its orientation: OpenCV orders the corners from the image, so a board
-    seen upside down in some views flips its frame there (use odd x even inner corners, keep
-    the board's orientation in the images, or prefer a ChArUco board for the eye-to-hand step).
+    Corner ids are row-major over OpenCV's ``patternSize`` = ``spec.size``, starting next to
+    the board's black corner square. A chessboard has no marker to fix its orientation: with
+    odd x even inner corners (9x6) its two far corner squares differ in colour and the order
+    is made to start at the black one, so the board frame is the same in every view; with
+    even x even or odd x odd inner corners the board looks the same turned by 180 deg and the
+    order is OpenCV's (keep such a board's orientation in the images, or use a ChArUco board
+    for the eye-to-hand step).
     """
     grey = as_grey_image(image)
     found, corners = cv2.findChessboardCornersSB(grey, spec.size, cv2.CALIB_CB_ACCURACY)
     if not found or corners is None:
         return None
     uv = np.asarray(corners, np.float64).reshape(-1, 2)
+    cols, rows = spec.size
+    if (cols + rows) % 2 == 1 and len(uv) == cols * rows:
+        first = _square_brightness(grey, uv[[0, 1, cols + 1, cols]])
+        last = _square_brightness(grey, uv[[-1, -2, -cols - 2, -cols - 1]])
+        if first > last:  # OpenCV started at the white end: turn the order by 180 deg
+            uv = uv[::-1].copy()
     ids = np.arange(len(uv), dtype=np.int32)
     return BoardObservation(ids, uv, spec.corners_3d()[ids])
+
+
+def _square_brightness(grey: NDArray[np.uint8], quad: FloatArray) -> float:
+    """Mean grey level near the centre of a square given by its four corners [px]."""
+    c = quad.mean(axis=0)
+    pts = c + 0.25 * (quad - c)  # well inside the square, away from its edges
+    h, w = grey.shape
+    vals = [grey[int(np.clip(round(v), 0, h - 1)), int(np.clip(round(u), 0, w - 1))]
+            for u, v in np.vstack([pts, c[None]])]
+    return float(np.mean(vals))
 
 
 _DETECTORS: dict[int, Any] = {}
