@@ -80,9 +80,15 @@ class CameraTiming:
 
 
 class Measurement:
-    """Frames to features: the tracker of the loop (detection, tag ids to control points)."""
+    """Frames to features: the tracker of the loop (detection, tag ids to control points).
 
-    def __init__(self, setup: RobotSetup, detector: str = "opencv") -> None:
+    Corners are undistorted with the lenses of ``rig`` (default ``setup.rig``) before the
+    features are formed, so the laws get pinhole pixels; ``undistort=False`` uses them as
+    detected. Pinhole cameras cost nothing.
+    """
+
+    def __init__(self, setup: RobotSetup, detector: str = "opencv",
+                 rig: StereoRig | None = None, undistort: bool = True) -> None:
         from ..vision import BACKENDS, TagTracker, stereo_features
 
         if detector not in BACKENDS:
@@ -97,6 +103,10 @@ class Measurement:
                 f"robot {setup.name!r} has no [tags] section: the image loop needs to know "
                 "which tag id is which control point"
             )
+        lens_rig = setup.rig if rig is None else rig
+        self.cameras = ((lens_rig.left, lens_rig.right) if undistort and (
+            lens_rig.left.has_distortion or lens_rig.right.has_distortion) else None)
+        """(left, right) cameras whose lenses are undone, or None."""
         self.family = tags.family
         self.ids = list(tags.ids)
         self.trackers = (TagTracker(self.family, backend=detector),
@@ -111,7 +121,7 @@ class Measurement:
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
         left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
-        res = self._assemble(left, right, self.ids)
+        res = self._assemble(left, right, self.ids, cameras=self.cameras)
         return res.s, res.valid
 
 

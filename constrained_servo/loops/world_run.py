@@ -140,7 +140,7 @@ def run_in_world(
 
         trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
                                 settings.timing, on_step=on_step, on_frame=on_frame,
-                                progress=progress, measure=Measurement(setup, settings.detector))
+                                progress=progress, measure=Measurement(setup, settings.detector, rig=rig))
     finally:
         if own:
             world.close()

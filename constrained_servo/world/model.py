@@ -23,7 +23,9 @@ Physics choices (binding for every world built here):
   (``implicitfast``) at the ``physics_dt`` of the TOML's ``[world]`` section. An
   ``armature`` (rotor inertia) is added to every joint.
 
-Cameras: see :func:`camera_parameters` for how K maps to MuJoCo's camera model.
+Cameras: see :func:`camera_parameters` for how K maps to MuJoCo's camera model. The rig given
+here is pinhole; :class:`~constrained_servo.world.MujocoWorld` passes a lens's padded render
+camera (:mod:`constrained_servo.world.lens`).
 """
 
 from __future__ import annotations
@@ -249,6 +251,9 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
     plate.add_to(spec, body)
 
     # -- cameras ------------------------------------------------------------------------------
+    # The offscreen buffer must hold the largest camera image (a lens's padded render).
+    spec.visual.global_.offwidth = max(640, rig.left.width, rig.right.width)
+    spec.visual.global_.offheight = max(480, rig.left.height, rig.right.height)
     for name, cam in zip(CAMERA_NAMES, (rig.left, rig.right)):
         p = camera_parameters(cam)
         c = spec.worldbody.add_camera(name=name, pos=p.pos, quat=p.quat)

@@ -20,6 +20,7 @@ from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldErr
 from ..robot.setup import RobotSetup
 from ..geometry.stereo import StereoRig
 from ._gl import make_renderer, mujoco
+from .lens import LensRemap, lens_remap
 from .model import CAMERA_NAMES, build_spec, tool_parent
 from .plate import Plate, tag_plate
 
@@ -80,7 +81,8 @@ class MujocoWorld:
 
     Args:
         setup: The robot setup (URDF, tool frame, points, ``[world]`` parameters).
-        rig: The true rig the world renders with (default ``setup.rig``).
+        rig: The true rig the world renders with (default ``setup.rig``). A camera with lens
+            distortion is rendered through its lens (:mod:`constrained_servo.world.lens`).
         options: Rendering options.
         plate: The plate on the tool (default :func:`tag_plate` of the setup).
 
@@ -101,7 +103,12 @@ class MujocoWorld:
         self.rig = setup.rig if rig is None else rig
         self.options = WorldOptions() if options is None else options
         self.plate = tag_plate(setup) if plate is None else plate
-        spec = build_spec(setup, self.rig, self.plate, floor=self.options.floor,
+        # Distorting cameras: MuJoCo renders a padded pinhole image, remapped through the lens.
+        self._lenses: list[LensRemap | None] = [lens_remap(c) for c in (self.rig.left, self.rig.right)]
+        self._render_cams = [c if lens is None else lens.render_camera
+                             for c, lens in zip((self.rig.left, self.rig.right), self._lenses)]
+        render_rig = self.rig if not any(self._lenses) else StereoRig(*self._render_cams)
+        spec = build_spec(setup, render_rig, self.plate, floor=self.options.floor,
                           light=self.options.light)
         try:
             self.model = spec.compile()
@@ -118,7 +125,7 @@ class MujocoWorld:
         self._points_tool = np.array(setup.points_tool, float)
         self._rng = np.random.default_rng(self.options.seed)
         self._cam_ids = [self.model.camera(n).id for n in CAMERA_NAMES]
-        sizes = {(c.width, c.height) for c in (self.rig.left, self.rig.right)}
+        sizes = {(c.width, c.height) for c in self._render_cams}
         self._renderers: dict[tuple[int, int], Any] = {
             (w, h): make_renderer(self.model, h, w) for w, h in sorted(sizes)
         }
@@ -213,7 +220,7 @@ class MujocoWorld:
     # -- images -----------------------------------------------------------------------------
     def _render_now(self) -> list[FloatArray | NDArray[np.uint8]]:
         images = []
-        for cam_id, cam in zip(self._cam_ids, (self.rig.left, self.rig.right)):
+        for cam_id, cam in zip(self._cam_ids, self._render_cams):
             r = self._renderers[(cam.width, cam.height)]
             r.update_scene(self.data, camera=cam_id)
             images.append(r.render())
@@ -227,7 +234,9 @@ class MujocoWorld:
         else:
             images, t_mid = self._render_now(), self.time
         out = []
-        for img in images:
+        for img, lens in zip(images, self._lenses):
+            if lens is not None:
+                img = lens.apply(img)
             if opts.noise_std > 0:
                 noisy = img.astype(np.float32) + self._rng.normal(0.0, opts.noise_std, img.shape[:2])[:, :, None]
                 img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
