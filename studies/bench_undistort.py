@@ -14,12 +14,16 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
 import numpy as np
 
 from constrained_servo import Camera
-import cv2
-
-from constrained_servo.vision import stereo_features, undistort_pixels, undistort_tags
+from constrained_servo.vision import (
+    stereo_features,
+    undistort_corners,
+    undistort_pixels,
+    undistort_tags,
+)
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 LENSES = {
@@ -39,13 +43,15 @@ def _tags(rng: np.random.Generator) -> dict[int, np.ndarray]:
 
 
 def _time(fn, repeats: int) -> float:
+    """CPU time per call [us] of this process (best of 5 batches): on a shared machine the
+    wall clock also counts the other processes' turns."""
     fn()
     best = np.inf
-    for _ in range(5):  # best of 5 batches: the machine is shared
-        t0 = time.perf_counter()
+    for _ in range(5):
+        t0 = time.process_time()
         for _ in range(repeats // 5):
             fn()
-        best = min(best, (time.perf_counter() - t0) / (repeats // 5))
+        best = min(best, (time.process_time() - t0) / (repeats // 5))
     return 1e6 * best
 
 
@@ -59,6 +65,9 @@ def bench_timing(repeats: int) -> list[tuple[str, float]]:
     base = _time(lambda: stereo_features(left, right, ids), few)
     zero = _time(lambda: stereo_features(left, right, ids, cameras=pin), few)
     full = _time(lambda: stereo_features(left, right, ids, cameras=lens), few)
+    sl = np.array([left[i] for i in ids])
+    sr = np.array([right[i] for i in ids])
+    inside = _time(lambda: (undistort_corners(sl, lens[0]), undistort_corners(sr, lens[1])), repeats)
     step = _time(lambda: (undistort_tags(left, lens[0], ids), undistort_tags(right, lens[1], ids)),
                  repeats)
     pts = np.concatenate([left[i] for i in ids]).reshape(-1, 1, 2)
@@ -67,8 +76,9 @@ def bench_timing(repeats: int) -> list[tuple[str, float]]:
     return [("stereo_features, no cameras", base),
             ("stereo_features, pinhole cameras (zero distortion: skipped)", zero),
             ("stereo_features, cameras with a lens", full),
-            ("undistortion per frame: undistort_tags, 4 tags x 2 cameras", step),
-            ("of which cv2.undistortImagePoints, 2 calls of 16 points", raw)]
+            ("undistortion in stereo_features per frame (4 tags x 2 cameras)", inside),
+            ("cv2.undistortImagePoints alone, 2 calls of 16 points", raw),
+            ("undistort_tags (dict in, dict out), 4 tags x 2 cameras", step)]
 
 
 def bench_accuracy() -> list[tuple[str, float, float]]:
@@ -92,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=20000, help="timed calls per case")
     args = parser.parse_args(argv)
-    print("time per stereo frame, four tags in each of two cameras (best of 5 batches)\n")
+    print("CPU time per stereo frame, four tags in each of two cameras (best of 5 batches)\n")
     print("| case | time [us] |")
     print("|---|---:|")
     for name, us in bench_timing(args.repeats):

@@ -12,9 +12,10 @@ lens world with the distorted corners fed to the law as they are. Two kinds of g
 
 Prints a Markdown table: final 3-D error [mm], final image error [px] (true pinhole features
 against the goal), and the largest epipolar residual of the measured features over the run
-(pinhole F, [px]).
+(pinhole F, [px]); then the cost of the lens in the world (building the maps, the remap per
+frame; CPU time of this process).
 
-    python studies/lens_loop.py [--steps 500] [--law constrained]
+    python studies/lens_loop.py [--steps 500] [--law constrained] [--frames 20]
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ class ModelGoal:
     def reset(self) -> None:
         self.inner.reset()
 
-    def __call__(self, frame):  # noqa: ANN001, ANN204 -- the loop's measurement protocol
+    def __call__(self, frame):
         s, valid = self.inner(frame)
         if self._goal_next:
             self._goal_next = False
@@ -71,21 +72,21 @@ def epipolar_px(F: np.ndarray, s: np.ndarray) -> np.ndarray:
 class Residuals:
     """Wraps a measurement and records the largest epipolar residual of its features."""
 
-    def __init__(self, inner, F: np.ndarray) -> None:  # noqa: ANN001
+    def __init__(self, inner, F: np.ndarray) -> None:
         self.inner, self.F = inner, F
         self.worst_px = 0.0
 
     def reset(self) -> None:
         self.inner.reset()
 
-    def __call__(self, frame):  # noqa: ANN001, ANN204
+    def __call__(self, frame):
         s, valid = self.inner(frame)
         if np.all(np.isfinite(s)):
             self.worst_px = max(self.worst_px, float(epipolar_px(self.F, s).max()))
         return s, valid
 
 
-def run(setup, rig: StereoRig, undistort: bool, goal: str, steps: int, law: str) -> dict:  # noqa: ANN001
+def run(setup, rig: StereoRig, undistort: bool, goal: str, steps: int, law: str) -> dict:
     """One image-loop run; returns its numbers."""
     believed = dataclasses.replace(setup, rig=rig)
     world = MujocoWorld(setup, rig=rig)
@@ -104,10 +105,30 @@ def run(setup, rig: StereoRig, undistort: bool, goal: str, steps: int, law: str)
             "epi_px": rec.worst_px, "wall_s": wall}
 
 
+def render_cost(setup, frames: int) -> list[tuple[str, float, float]]:
+    """(world, build [s], render per stereo frame [ms]) for the pinhole and the lens rig."""
+    rows = []
+    for name, rig in (("pinhole", setup.rig), ("lens", lens_rig(setup.rig))):
+        t0 = time.process_time()
+        world = MujocoWorld(setup, rig=rig)
+        build = time.process_time() - t0
+        try:
+            world.render()
+            t0 = time.process_time()
+            for _ in range(frames):
+                world.render()
+            per = 1e3 * (time.process_time() - t0) / frames
+        finally:
+            world.close()
+        rows.append((name, build, per))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=500, help="control cycles of 4 ms")
     parser.add_argument("--law", default="constrained", help="control law")
+    parser.add_argument("--frames", type=int, default=20, help="frames timed per world")
     args = parser.parse_args(argv)
     setup = load_robot("panda")
     lens = lens_rig(setup.rig)
@@ -123,6 +144,10 @@ def main(argv: list[str] | None = None) -> int:
             r = run(setup, rig, undistort, goal, args.steps, args.law)
             print(f"| {goal} | {name} | {r['err_mm']:.3f} | {r['err_px']:.3f} | "
                   f"{r['epi_px']:.3f} |", flush=True)
+    print("\n| world | build [s] | render per stereo frame [ms] |")
+    print("|---|---:|---:|")
+    for name, build, per in render_cost(setup, args.frames):
+        print(f"| {name} | {build:.2f} | {per:.1f} |")
     return 0
 
 

@@ -304,13 +304,15 @@ def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
 def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     """Rendered ChArUco views in the MuJoCo world -> calibrated rig within tolerances."""
     pytest.importorskip("constrained_servo.world")
-    from constrained_servo.loops.calibration import read_fundamental, run_calibration
     from constrained_servo.cli import main
     from constrained_servo.exceptions import RenderError
-    from constrained_servo.robot.setup import load_rig
-
-    from constrained_servo.loops.calibration import SIMULATED_BOARD_SPEC
+    from constrained_servo.loops.calibration import (
+        SIMULATED_BOARD_SPEC,
+        read_fundamental,
+        run_calibration,
+    )
     from constrained_servo.loops.calibration_images import calibrate_from_images
+    from constrained_servo.robot.setup import load_rig
 
     setup = load_robot("panda")
     try:
@@ -354,7 +356,7 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     assert main(["calibrate", "--images", str(views), "--board", (views / "board.txt").read_text(),
                  "--tool-poses", str(views / "tool_poses.json"), "--out", str(out2)]) == 0
     assert "0 skipped" in capsys.readouterr().out
-    strip = lambda p: [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]  # noqa: E731
+    strip = lambda p: [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]
     assert strip(out2) == strip(out)
 
 
@@ -401,6 +403,7 @@ def test_board_spec_parsing():
 def test_chessboard_detection_on_synthetic_image(rig, turn):
     """Corners match the truth, in the board's own order even when it is seen upside down."""
     import cv2
+
     from constrained_servo.vision.calibration import parse_board_spec
     from constrained_servo.vision.synthetic import homography, render_textures
 

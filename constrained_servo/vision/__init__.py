@@ -12,6 +12,7 @@ from .features import (
     TagFeatures,
     quad_centre,
     stereo_features,
+    undistort_corners,
     undistort_pixels,
     undistort_tags,
 )
@@ -55,6 +56,7 @@ __all__ = [
     "refine_fundamental",
     "sampson_distances",
     "stereo_features",
+    "undistort_corners",
     "undistort_pixels",
     "undistort_tags",
 ]

@@ -135,8 +135,8 @@ def stereo_features(
         cl = _corner_stack(tags_left, both, "tags_left")
         cr = _corner_stack(tags_right, both, "tags_right")
         if cameras is not None:
-            cl = _undistort_stack(cl, cameras[0])
-            cr = _undistort_stack(cr, cameras[1])
+            cl = undistort_corners(cl, cameras[0])
+            cr = undistort_corners(cr, cameras[1])
         if point == "centre":
             pl, ok_l = _quad_centres(cl)
             pr, ok_r = _quad_centres(cr)
@@ -165,8 +165,10 @@ def _corner_stack(tags: Mapping[int, ArrayLike], ids: Sequence[int], name: str) 
     return c
 
 
-def _undistort_stack(corners: FloatArray, camera: Camera) -> FloatArray:
-    """(n, 4, 2) distorted corners -> pinhole corners [px]; a no-op without distortion."""
+def undistort_corners(corners: FloatArray, camera: Camera) -> FloatArray:
+    """(n, 4, 2) distorted corners -> pinhole corners [px], one ``cv2.undistortImagePoints``
+    call (the hot path of :func:`stereo_features`; input unchecked); a no-op without
+    distortion."""
     if not camera.has_distortion:
         return corners
     out = cv2.undistortImagePoints(corners.reshape(-1, 1, 2), camera.K, camera.distortion)
