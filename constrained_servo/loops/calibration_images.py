@@ -155,18 +155,19 @@ def list_views(folder: str | Path) -> list[tuple[str, Path, Path]]:
 
 
 def _read_image(path: Path) -> NDArray[np.uint8]:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.suffix.lower() in IMAGE_EXTENSIONS \
-        else None
-    if img is None:
+    raw = (cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+           if path.suffix.lower() in IMAGE_EXTENSIONS else None)
+    if raw is None:
         raise InvalidInputError(f"{path} is not an image (OpenCV cannot read it; expected "
                                 f"{', '.join(IMAGE_EXTENSIONS)})")
-    if img.dtype != np.uint8:  # 16-bit images: keep the top 8 bits
-        img = (img >> 8).astype(np.uint8) if img.dtype == np.uint16 else None
-        if img is None:
-            raise InvalidInputError(f"{path}: only 8- and 16-bit images are supported")
+    img = np.asarray(raw)
+    if img.dtype == np.uint16:  # 16-bit images: keep the top 8 bits
+        img = np.right_shift(img.astype(np.uint16), 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InvalidInputError(f"{path}: only 8- and 16-bit images are supported")
     if img.ndim == 3 and img.shape[2] == 4:
         img = img[:, :, :3]
-    return img
+    return img.astype(np.uint8, copy=False)
 
 
 def read_image_folder(folder: str | Path) -> ImageFolder:
@@ -363,7 +364,7 @@ def _stereo_only(left: list[BoardObservation | None], right: list[BoardObservati
     cr = calibrate_camera(right, size, fix_distortion=fix_distortion, k3=k3)
     st = calibrate_stereo(left, right, size, cl.K, cr.K, distortion_left=cl.distortion,
                           distortion_right=cr.distortion)
-    world_T_right = np.linalg.inv(st.right_T_left)
+    world_T_right = np.asarray(np.linalg.inv(st.right_T_left), np.float64)
     return RigCalibration(cl, cr, st, np.eye(4), world_T_right, np.full((4, 4), math.nan),
                           math.nan, (int(size[0]), int(size[1])))
 

@@ -307,7 +307,7 @@ def detect_chessboard(image: NDArray[np.uint8], spec: BoardSpec) -> BoardObserva
     for the eye-to-hand step).
     """
     grey = as_grey_image(image)
-    found, corners = cv2.findChessboardCornersSB(grey, spec.size, cv2.CALIB_CB_ACCURACY)
+    found, corners = cv2.findChessboardCornersSB(grey, spec.size, flags=cv2.CALIB_CB_ACCURACY)
     if not found or corners is None:
         return None
     uv = np.asarray(corners, np.float64).reshape(-1, 2)
@@ -548,8 +548,8 @@ def refine_rig(
     n_d = int(refine_distortion) if refine_intrinsics else 0
     if n_d not in (0, 4, 5):
         raise InvalidInputError(f"refine_distortion must be 0, 4 or 5, got {refine_distortion}")
-    D0 = [np.zeros(5) if distortions is None else as_array(d, "distortions[i]", (5,))
-          for d in (distortions if distortions is not None else [None] * n_cam)]
+    D0 = ([np.zeros(5) for _ in range(n_cam)] if distortions is None
+          else [as_array(d, f"distortions[{c}]", (5,)) for c, d in enumerate(distortions)])
     k_start = 6 * n_cam + 6
 
     def intrinsics(x: FloatArray) -> list[FloatArray]:

@@ -172,7 +172,7 @@ def undistort_corners(corners: FloatArray, camera: Camera) -> FloatArray:
     if not camera.has_distortion:
         return corners
     out = cv2.undistortImagePoints(corners.reshape(-1, 1, 2), camera.K, camera.distortion)
-    return out.reshape(corners.shape)
+    return np.asarray(out, np.float64).reshape(corners.shape)
 
 
 def _quad_centres(c: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
