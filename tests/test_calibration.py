@@ -321,10 +321,22 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
                                  save_images=tmp_path / "views")
     except RenderError as e:  # only when no offscreen GL at all
         no_gl(e)
-    # The saved calibration views, calibrated as your own images, give the same rig.
-    own = calibrate_from_images(tmp_path / "views", SIMULATED_BOARD_SPEC,
-                                tmp_path / "views" / "tool_poses.json", fix_distortion=True)
-    assert len(own.views) == report.views_used and not own.skipped and own.hand_eye
+    # The saved calibration views, calibrated as your own images, give the same rig; a view
+    # without the board (a blank pair, index 900) is skipped and listed.
+    import json
+
+    import cv2
+
+    views = tmp_path / "views"
+    for side in ("left", "right"):
+        cv2.imwrite(str(views / f"{side}_900.png"), np.full((480, 640), 90, np.uint8))
+    doc = json.loads((views / "tool_poses.json").read_text())
+    doc["poses"].append(np.eye(4).tolist())
+    (views / "tool_poses.json").write_text(json.dumps(doc))
+    own = calibrate_from_images(views, SIMULATED_BOARD_SPEC, views / "tool_poses.json",
+                                fix_distortion=True)
+    assert len(own.views) == report.views_used and own.skipped == ["900"] and own.hand_eye
+    assert "skipped (board not found): 900" in own.table()
     a, b = report.calibration.rig(), own.calibration.rig()
     for ca, cb in ((a.left, b.left), (a.right, b.right)):
         np.testing.assert_allclose(cb.K, ca.K, rtol=1e-9)
