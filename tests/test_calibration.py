@@ -343,6 +343,18 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
         np.testing.assert_allclose(cb.world_T_camera, ca.world_T_camera, atol=1e-9)
         np.testing.assert_array_equal(cb.distortion, np.zeros(5))
     np.testing.assert_allclose(own.calibration.stereo.F, report.calibration.stereo.F, atol=1e-9)
+    # Without tool poses: the rig in the left camera's frame, the pair from stereoCalibrate.
+    from constrained_servo.loops.calibration import write_rig_toml
+
+    pair = calibrate_from_images(views, SIMULATED_BOARD_SPEC, fix_distortion=True)
+    assert not pair.hand_eye and "left camera's frame" in pair.table()
+    loaded = load_rig(write_rig_toml(tmp_path / "pair.toml", pair.calibration, pair.F_estimated))
+    np.testing.assert_allclose(loaded.left.world_T_camera, np.eye(4), atol=1e-15)
+    true_rel = np.linalg.inv(setup.rig.left.world_T_camera) @ setup.rig.right.world_T_camera
+    # calibrateCamera alone on 8 views: K within ~0.5 %, the right camera within a few cm
+    # (1.7 cm here); the tool poses' joint refinement is what brings it to a millimetre.
+    assert np.linalg.norm(loaded.right.center - true_rel[:3, 3]) < 0.025
+    assert "tool_T_board" not in (tmp_path / "pair.toml").read_text()
     assert report.views_used >= 6 and report.views_held_out >= 1
     for name in ("left", "right"):
         e = report.errors[name]
