@@ -62,13 +62,15 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
 
 
 def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
-                    detector: str = "opencv") -> tuple[FloatArray, FloatArray]:
+                    detector: str = "opencv",
+                    rig: StereoRig | None = None) -> tuple[FloatArray, FloatArray]:
     """Tag-corner correspondences (N, 2) in both images, over random arm poses near the path.
 
     The arm visits ``views`` configurations between start and goal (plus a seeded
-    perturbation); every tag corner seen in both images is one correspondence.
+    perturbation); every tag corner seen in both images is one correspondence. With ``rig``,
+    the corners are undistorted with its cameras' lenses (pinhole pixels, as F relates).
     """
-    from ..vision import detect_tags
+    from ..vision import detect_tags, undistort_pixels
 
     rng = np.random.default_rng(seed)
     family = setup.tags.family if setup.tags is not None else "tag36h11"
@@ -86,7 +88,10 @@ def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
             right.append(tr[tag_id])
     if not left:
         raise InvalidInputError("no tag was seen in both images during the calibration run")
-    return np.concatenate(left), np.concatenate(right)
+    pl, pr = np.concatenate(left), np.concatenate(right)
+    if rig is not None:
+        pl, pr = undistort_pixels(pl, rig.left), undistort_pixels(pr, rig.right)
+    return pl, pr
 
 
 def run_in_world(
@@ -131,7 +136,7 @@ def run_in_world(
         world = MujocoWorld(setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed))
     try:
         if settings.fundamental == "estimated":
-            rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings))
+            rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings, rig))
         believed = _with_rig(setup, rig)
         controller = make_controller(
             believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **(controller_options or {})
@@ -150,7 +155,8 @@ def run_in_world(
     return trace
 
 
-def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun) -> FloatArray:
+def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun,
+                           rig: StereoRig | None = None) -> FloatArray:
     """F from correspondences alone: the rig file's ``[fundamental] F_estimated`` (written
     by ``calibrate`` from the board corners) when it has one, else the tag corners of a
     short calibration run of ``settings.calibration_views`` poses."""
@@ -165,7 +171,7 @@ def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun) ->
         except RobotConfigError:
             pass  # a rig file without it: estimate here
     pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed,
-                             settings.detector)
+                             settings.detector, rig=rig)
     return estimate_fundamental(pl, pr)
 
 
