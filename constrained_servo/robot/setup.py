@@ -400,7 +400,7 @@ def load_rig(path: str | Path) -> StereoRig:
     """A stereo rig from a TOML file with ``[cameras.left]`` and ``[cameras.right]``.
 
     The camera tables take the robot file's schema (``width``, ``height``, ``K`` or
-    ``fov_deg``, the optional lens ``distortion = [k1, k2, p1, p2, k3]``, and the pose as ``eye``/``target``/``up``, ``position``/``rotation`` or
+    ``fov_deg``, and the pose as ``eye``/``target``/``up``, ``position``/``rotation`` or
     ``world_T_camera``), so a robot file is also a rig file; ``constrained-servo
     calibrate`` writes one.
 
