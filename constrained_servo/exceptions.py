@@ -105,3 +105,12 @@ class CompiledSolveFailed(SolverError):
     """The compiled QP step's solve failed: the cycle is redone by the numpy QP law, whose
     fallback chain (stage 1, closed form, zero) decides the command. Internal: never leaves
     :meth:`StereoServoController.compute`."""
+
+
+class DeviceError(ConstrainedServoError, OSError):
+    """A camera or robot cannot be opened, or its driver failed: a video file or device that
+    does not open, a driver class that cannot be imported or lacks a protocol method."""
+
+
+class LogFormatError(InvalidInputError):
+    """A run log is not a ROS 2 bag of the runtime (missing, unreadable, or without its topics)."""

@@ -1,0 +1,270 @@
+"""``constrained-servo serve`` (the wall-clock runtime) and ``constrained-servo replay LOG``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._paths import check_output_file
+from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
+from ..laws.reference import Law
+
+#: Simulated worlds ``serve --world`` runs in.
+SERVE_WORLDS = ("mujoco-realtime",)
+#: Camera kinds of ``serve --camera KIND:SPEC``.
+CAMERA_KINDS = ("opencv",)
+
+
+def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo serve``."""
+    from .parser import HelpFormatter, _nonnegative, _positive
+
+    p = sub.add_parser(
+        "serve", help="servo in wall-clock time: simulated world, or your cameras and robot",
+        description="Servo in wall-clock time: a detection thread, control at a fixed rate, "
+                    "the feature-age, skew and camera-fault stops.\n\n"
+                    "  serve --world mujoco-realtime --seconds 5\n"
+                    "  serve --camera opencv:0,1 --robot-driver my_arm:Arm\n\n"
+                    "Ctrl-C stops the arm (zero velocity), prints the summary and exits 0. "
+                    "Drivers: docs/runtime.md.", formatter_class=HelpFormatter)
+    p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
+    p.add_argument("--world", default=None,
+                   help=f"simulated world: {', '.join(SERVE_WORLDS)} (MuJoCo physics and "
+                        "rendering in wall-clock time)")
+    p.add_argument("--camera", default=None,
+                   help="opencv:LEFT,RIGHT: two cv2.VideoCapture sources (device indices, video "
+                        "files played at their frame rate, or URLs)")
+    p.add_argument("--camera-driver", default=None, metavar="MODULE:CLASS",
+                   help="your StereoCamera class, constructed with the robot setup")
+    p.add_argument("--robot-driver", default=None, metavar="MODULE:CLASS",
+                   help="your Robot class, constructed with the robot setup")
+    p.add_argument("--goal-images", default=None, metavar="LEFT,RIGHT",
+                   help="goal image files (real cameras; default: the believed rig's projection "
+                        "of the control points at the robot file's goal)")
+    p.add_argument("--seconds", type=_positive, default=None,
+                   help="run this long [s] (default: until Ctrl-C)")
+    p.add_argument("--law", default="constrained", choices=[x.value for x in Law],
+                   help="control law")
+    p.add_argument("--gain", type=_positive, default=2.0, help="task gain [1/s]")
+    p.add_argument("--rate", type=_positive, default=250.0, help="control rate [Hz]")
+    p.add_argument("--camera-rate", type=_positive, default=None,
+                   help="camera frame rate [Hz] (default: 30; a video file's own rate)")
+    p.add_argument("--latency", type=_nonnegative, default=None,
+                   help="simulated cameras: transport latency [s] (default 0.005); real cameras: "
+                        "expected capture-to-features delay [s] (default one camera period)")
+    p.add_argument("--max-feature-age", type=_positive, default=None,
+                   help="oldest features obeyed [s] (default 3 camera periods + the latency)")
+    p.add_argument("--max-skew", type=_positive, default=None,
+                   help="largest |t_left - t_right| of a usable pair [s] (default half a period)")
+    p.add_argument("--no-predict", action="store_true",
+                   help="do not advance the features by the commanded motion since capture")
+    p.add_argument("--rig", type=Path, default=None,
+                   help="the rig the controller believes (TOML from 'calibrate'; default the "
+                        "robot file's)")
+    p.add_argument("--detector", choices=("opencv", "apriltag"), default="opencv",
+                   help="tag detector")
+    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
+                   help="control step compiled to C where possible (auto), numpy or compiled")
+    p.add_argument("--log", type=Path, default=None,
+                   help="record the run as a ROS 2 bag (MCAP) in this new folder")
+    p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
+    p.set_defaults(func=cmd_serve, parser=p)
+    return p
+
+
+def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo replay LOG``."""
+    from .parser import HelpFormatter
+
+    p = sub.add_parser(
+        "replay", help="rerun tracker and controller on a 'serve --log' bag, compare commands",
+        description="Rerun the tag tracker on the logged images and the controller on the "
+                    "logged encoders and clock; compare the recomputed commands with the "
+                    "recorded ones (identical for the recorded settings) and plot both.",
+        formatter_class=HelpFormatter)
+    p.add_argument("log", type=Path, metavar="LOG", help="the bag folder 'serve --log' wrote")
+    p.add_argument("--law", default=None, choices=[x.value for x in Law],
+                   help="replay under another law (default: the recorded one)")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="write the comparison plot (PNG) here (default: LOG_replay.png beside the bag)")
+    p.set_defaults(func=cmd_replay, parser=p)
+    return p
+
+
+def _pair(text: str, flag: str) -> tuple[str, str]:
+    parts = text.split(",")
+    if len(parts) != 2 or not all(x.strip() for x in parts):
+        raise InvalidInputError(f"{flag}: expected LEFT,RIGHT, got {text!r}")
+    return parts[0].strip(), parts[1].strip()
+
+
+def _goal_from_rig(setup: Any) -> np.ndarray:
+    from ..robot.kinematics import KinematicState
+
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    return setup.rig.features(kin.points_world(setup.points_tool))
+
+
+def _check_goal(valid: np.ndarray, what: str) -> None:
+    if not np.all(valid):
+        raise VisibilityError(f"{what} do not show every tag in both cameras (missing points "
+                              f"{np.flatnonzero(~valid).tolist()})")
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """``constrained-servo serve``: everything that can fail is checked before any motion."""
+    from ..loops.image_loop import Measurement
+    from ..loops.simulation import make_controller
+    from ..loops.world_run import _with_rig, believed_rig
+    from ..robot.setup import load_robot
+    from ..runtime import MujocoRealtime, OpenCVStereoCamera, ServoRunner
+    from ..runtime.drivers import load_driver
+    from ..runtime.mujoco_realtime import DEFAULT_LATENCY_S
+    from ..runtime.opencv_camera import read_image_pair
+
+    if args.json is not None:
+        check_output_file(args.json, "--json")
+    if args.world is not None and args.world not in SERVE_WORLDS:
+        raise UnknownNameError(f"--world: unknown world {args.world!r}; valid choices: "
+                               f"{', '.join(SERVE_WORLDS)}")
+    hardware = [f for f, v in (("--camera", args.camera), ("--camera-driver", args.camera_driver),
+                               ("--robot-driver", args.robot_driver)) if v is not None]
+    if args.world is not None and hardware:
+        raise InvalidInputError(f"{', '.join(hardware)}: not with --world {args.world} (the "
+                                "simulated world is both camera and robot)")
+    if args.world is None:
+        if args.robot_driver is None or (args.camera is None) == (args.camera_driver is None):
+            raise InvalidInputError(
+                "serve needs --world mujoco-realtime, or one of --camera opencv:LEFT,RIGHT / "
+                "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS")
+    camera_spec = None
+    if args.camera is not None:
+        kind, sep, spec = args.camera.partition(":")
+        if not sep or kind not in CAMERA_KINDS:
+            raise UnknownNameError(f"--camera: unknown camera {args.camera!r}; valid choices: "
+                                   + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS))
+        camera_spec = _pair(spec, "--camera")
+    goal_images = None if args.goal_images is None else _pair(args.goal_images, "--goal-images")
+    if args.rig is not None and not args.rig.is_file():
+        raise InvalidInputError(f"--rig: no such file: {args.rig}")
+    setup = load_robot(args.robot)
+    believed = _with_rig(setup, believed_rig(setup, args.rig))
+    controller = make_controller(believed, args.law, args.gain, 1.0 / args.rate,
+                                 accelerate=args.accelerate)
+    measure = Measurement(setup, args.detector)
+
+    sim = None
+    camera: Any = None
+    robot: Any = None
+    truth = None
+    try:
+        if args.world is not None:
+            camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
+            transport = DEFAULT_LATENCY_S if args.latency is None else args.latency
+            sim = MujocoRealtime(setup, camera_rate_hz=camera_rate, latency_s=transport)
+            s_goal, valid = measure(sim.render_at(setup.q_goal))
+            _check_goal(valid, "the goal images rendered at the robot file's goal")
+            goal_points = sim.world.points_world()
+            sim.reset(setup.q_start)
+            measure.reset()
+            camera, robot = sim.camera, sim.robot
+            # expected capture-to-features delay: transport, rendering and detection
+            latency = transport + 2.0 / camera_rate
+
+            def truth() -> float:
+                return float(np.linalg.norm(sim.points_world() - goal_points, axis=1).mean())
+        else:
+            robot = load_driver(args.robot_driver, "robot", setup)
+            if camera_spec is not None:
+                camera = OpenCVStereoCamera(*camera_spec)
+                camera_rate = camera.fps if args.camera_rate is None else args.camera_rate
+            else:
+                camera = load_driver(args.camera_driver, "camera", setup)
+                camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
+            latency = args.latency
+            if goal_images is not None:
+                left, right = read_image_pair(*goal_images)
+                s_goal, valid = measure(_GoalFrame(left, right))
+                _check_goal(valid, "the goal images")
+                measure.reset()
+            else:
+                s_goal = _goal_from_rig(believed)
+        recorder = None
+        runner = ServoRunner(controller, camera, robot, s_goal, measure=measure,
+                             camera_rate_hz=camera_rate, latency_s=latency,
+                             max_feature_age=args.max_feature_age, max_skew_s=args.max_skew,
+                             predict=not args.no_predict, truth=truth)
+        if args.log is not None:
+            from ..runtime.log import BagRecorder
+
+            recorder = BagRecorder(args.log, setup.joint_names, s_goal, {
+                "robot": str(args.robot), "law": args.law, "gain": controller.gain,
+                "dt": controller.dt, "accelerate": args.accelerate,
+                "camera_rate_hz": camera_rate, "latency_s": runner.latency_s,
+                "max_feature_age": runner.max_feature_age,
+                "max_skew_s": runner.monitor.max_skew_s, "predict": runner.predict,
+                "detector": args.detector,
+                "rig_file": None if args.rig is None else str(args.rig.resolve()),
+                "source": args.world or args.camera or args.camera_driver,
+            })
+            runner.recorder = recorder
+        source = args.world or args.camera or args.camera_driver
+        print(f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
+              f"control {args.rate:g} Hz, camera {camera_rate:g} Hz ({source}), max feature age "
+              f"{runner.max_feature_age:.3f} s, "
+              + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"), flush=True)
+        try:
+            summary = runner.run(args.seconds)
+        finally:
+            if recorder is not None:
+                recorder.close()
+        if sim is not None:
+            summary.extra.update(physics_max_lag_s=sim.max_lag_s,
+                                 missed_captures=sim.missed_captures)
+    finally:
+        if sim is not None:
+            sim.close()
+    if summary.interrupted:
+        print("interrupted (Ctrl-C): the arm was stopped")
+    print(summary.table())
+    if args.log is not None:
+        print(f"log written to {args.log} ({recorder.counts['/servo/cycle']} cycles, "  # type: ignore[union-attr]
+              f"{recorder.counts['/camera/left/image_raw']} stereo pairs)")  # type: ignore[union-attr]
+    if args.json is not None:
+        data = summary.to_dict()
+        data.update(robot=setup.name, law=args.law, source=source)
+        args.json.write_text(json.dumps(data, indent=2, default=float) + "\n")
+        print(f"summary written to {args.json}")
+    return 0
+
+
+class _GoalFrame:
+    """A stereo frame of goal images for the tracker."""
+
+    def __init__(self, left: Any, right: Any) -> None:
+        self.left, self.right = left, right
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """``constrained-servo replay LOG``."""
+    from ..runtime.log import plot_replay, read_log, replay
+
+    run = read_log(args.log)
+    plot = args.plot if args.plot is not None else args.log.with_name(args.log.name + "_replay.png")
+    check_output_file(plot, "--plot")
+    result = replay(run, law=args.law)
+    plot_replay(result, plot)
+    n = len(result.now)
+    print(f"replay of {args.log}: {n} cycles, {len(run.frames)} stereo pairs; law "
+          f"{result.law} (recorded {result.recorded_law})")
+    print(f"| commands identical | {'yes' if result.identical else 'no'} |")
+    print(f"| max abs difference [rad/s] | {result.max_abs_diff:.3g} |")
+    print(f"| statuses equal | {result.statuses_equal} of {n} |")
+    print(f"| max feature difference [px] | {result.features_max_diff_px:.3g} |")
+    print(f"plot written to {plot}")
+    return 0

@@ -1,0 +1,35 @@
+"""A wall-clock runtime: camera and robot interfaces, the servo loop, its adapters and logs.
+
+* :class:`StereoCamera` and :class:`Robot`: the two protocols a rig implements;
+* :class:`ServoRunner`: detection in its own thread, control at a fixed rate on
+  ``time.monotonic``, the feature-age, skew and camera-fault stops, ``robot.stop()`` at the end;
+* :class:`OpenCVStereoCamera` (two ``cv2.VideoCapture``: devices, files, URLs) and
+  :class:`MujocoRealtime` (the simulated world in wall-clock time, both protocols);
+* :mod:`.log`: runs recorded as ROS 2 bags (MCAP) and replayed offline.
+
+This package sits at the level of :mod:`constrained_servo.loops`; the controller never
+imports it.
+"""
+
+from __future__ import annotations
+
+from .interfaces import JointReading, Robot, StampedStereoFrame, StereoCamera
+from .mujoco_realtime import MujocoRealtime
+from .opencv_camera import OpenCVStereoCamera
+from .runner import CycleRecord, Features, RunSummary, ServoRunner
+from .watchdog import FixedRate, FrameMonitor
+
+__all__ = [
+    "CycleRecord",
+    "Features",
+    "FixedRate",
+    "FrameMonitor",
+    "JointReading",
+    "MujocoRealtime",
+    "OpenCVStereoCamera",
+    "Robot",
+    "RunSummary",
+    "ServoRunner",
+    "StampedStereoFrame",
+    "StereoCamera",
+]

@@ -1,0 +1,510 @@
+r"""The wall-clock servo loop: a detection thread and a fixed-rate control loop.
+
+:class:`ServoRunner` drives a :class:`~constrained_servo.runtime.interfaces.Robot` from the
+images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
+
+* a **detection thread** takes the newest stereo pair, refuses it when its two capture times
+  are too far apart (skew) or its images are not what the rig expects, runs the tag tracker
+  and publishes the features stamped with their capture time. The control loop never waits
+  for it: it reads the last published features;
+* the **control loop** runs on ``time.monotonic`` at the controller's period (sleep, then a
+  short spin to the deadline; deadlines a cycle overran are counted as misses, not caught up
+  in a burst). Each cycle reads the encoders, advances the features by the image motion the
+  commands sent since their capture should have caused (as
+  :func:`~constrained_servo.loops.image_loop.simulate_images` does with ``predict``), and
+  passes their capture time as ``features_stamp`` so that the controller's
+  ``max_feature_age`` turns a frozen camera into its defined stop;
+* persistent skew gives status 'stopped-desync', persistent camera failures
+  'stopped-camera-fault' (zero velocity both);
+* whatever happens (end of the run, Ctrl-C, an exception), the robot gets a zero command and
+  ``robot.stop()`` before :meth:`ServoRunner.run` returns or raises.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..controller.controller import StereoServoController
+from ..exceptions import DeviceError, InvalidInputError, ShapeError
+from ..laws.output import ControlOutput, ControlStatus
+from ..loops.image_loop import _image_motion
+from .interfaces import Robot, StampedStereoFrame, StereoCamera
+from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
+
+FloatArray = NDArray[np.float64]
+Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
+
+#: Features older than this many camera periods (plus the latency) are not obeyed, by default.
+AGE_PERIODS = 3.0
+#: Largest skew of a usable pair, by default, as a fraction of the camera period.
+SKEW_PERIODS = 0.5
+#: GIL switch interval [s] during a run: a thread woken at its deadline waits at most this
+#: long for a thread running Python code (Python's default, 5 ms, is longer than a cycle).
+SWITCH_INTERVAL_S = 2e-4
+
+
+class Features(NamedTuple):
+    """Features published by the detection thread."""
+
+    s: FloatArray
+    """(4m,) features [px], NaN where a point is lost."""
+    valid: NDArray[np.bool_]
+    """(m,) points seen in both images."""
+    stamp: float
+    """Capture time of the pair [s] (the older of its two images)."""
+    seq: int
+    """The pair's sequence number."""
+    detected_at: float
+    """When detection finished [s]."""
+
+
+class CycleRecord(NamedTuple):
+    """What one control cycle saw and did (for a log)."""
+
+    now: float
+    """The cycle's time [s]."""
+    q: FloatArray
+    """Measured joint positions [rad]."""
+    q_time: float
+    """Time of the encoder reading [s]."""
+    qdot: FloatArray
+    """Commanded joint velocities [rad/s]."""
+    s: FloatArray
+    """The held features the cycle used, before prediction [px] (NaN: none)."""
+    valid: NDArray[np.bool_]
+    """Their mask."""
+    seq: int
+    """Sequence number of the pair they come from (-1: none yet)."""
+    stamp: float
+    """Their capture time [s] (NaN: none)."""
+    status: str
+    """The controller's status."""
+
+
+class RunRecorder(Protocol):
+    """Receives the frames the detection used and every cycle (e.g. a ROS 2 bag writer).
+
+    Called from the detection thread and from the control loop: it must not block (queue
+    the work)."""
+
+    def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
+        """A new pair: its features, or None when it was not used (skewed or refused)."""
+
+    def cycle(self, record: CycleRecord) -> None:
+        """One control cycle."""
+
+
+@dataclass
+class RunSummary:
+    """What a run did. Counts are over the whole run."""
+
+    cycles: int
+    """Control cycles run."""
+    misses: int
+    """Deadlines missed (a cycle ended after the next deadline)."""
+    frames: int
+    """New stereo pairs the detection thread saw."""
+    drops: int
+    """Pairs lost: sequence gaps, skewed, refused or failed, plus camera exceptions."""
+    stops: dict[str, int]
+    """Cycles per stopped status ('stopped-stale', 'stopped-desync', ...)."""
+    statuses: dict[str, int]
+    """Cycles per status, every status."""
+    duration_s: float
+    """Wall-clock duration of the control loop [s]."""
+    rate_hz: float
+    """Control rate [Hz]."""
+    max_feature_age_s: float
+    """Oldest features obeyed [s]."""
+    final_error_px: float | None = None
+    """RMS image error of the last features to the goal [px], where points were seen."""
+    final_error_3d_m: float | None = None
+    """Mean 3D distance of the control points to their goal [m], where the truth is known
+    (a simulated world)."""
+    interrupted: bool = False
+    """The run was stopped by Ctrl-C (SIGINT)."""
+    gaps: int = 0
+    skewed: int = 0
+    refused: int = 0
+    camera_errors: int = 0
+    robot_errors: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+    """More measurements (e.g. the world's)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The summary as JSON-ready values."""
+        return asdict(self)
+
+    def rows(self) -> list[tuple[str, str]]:
+        """(name, value) rows of the summary table."""
+        def mm(v: float | None) -> str:
+            return "n/a" if v is None else f"{1e3 * v:.3f}"
+
+        stops = ", ".join(f"{k} {v}" for k, v in sorted(self.stops.items())) or "none"
+        return [
+            ("cycles", f"{self.cycles} in {self.duration_s:.2f} s at {self.rate_hz:g} Hz"),
+            ("deadline misses", str(self.misses)),
+            ("frames", str(self.frames)),
+            ("drops", f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, refused "
+                      f"{self.refused}, camera errors {self.camera_errors})"),
+            ("stops by status", stops),
+            ("robot errors", str(self.robot_errors)),
+            ("final pixel error [px]",
+             "n/a" if self.final_error_px is None else f"{self.final_error_px:.3f}"),
+            ("final 3D error [mm]", mm(self.final_error_3d_m)),
+        ]
+
+    def table(self) -> str:
+        """The summary as a Markdown table."""
+        rows = self.rows()
+        w = max(len(k) for k, _ in rows)
+        lines = [f"| {'':<{w}} | value |", f"|{'-' * (w + 2)}|-------|"]
+        lines += [f"| {k:<{w}} | {v} |" for k, v in rows]
+        return "\n".join(lines)
+
+
+def check_pair(frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[int, int]]) -> None:
+    """Refuse a pair whose images are not (H, W, 3) or (H, W) uint8 of the rig's sizes.
+
+    Raises:
+        ShapeError: naming the camera, what was expected and what came.
+    """
+    # one call for the frame validation: vision.frames.check_frame replaces this body
+    for image, (w, h), name in zip((frame.left, frame.right), sizes, ("left", "right")):
+        arr = np.asarray(image)
+        if arr.dtype != np.uint8 or arr.shape[:2] != (h, w) or arr.ndim not in (2, 3) or (
+                arr.ndim == 3 and arr.shape[2] != 3):
+            raise ShapeError(f"{name} image: expected uint8 of shape ({h}, {w}, 3) or ({h}, {w}),"
+                             f" got {arr.dtype} of shape {arr.shape}")
+
+
+class ServoRunner:
+    """Servo a robot from a stereo camera in wall-clock time.
+
+    Args:
+        controller: The controller; its period ``dt`` [s] is the control period.
+        camera: The stereo camera (started and stopped by :meth:`run`).
+        robot: The robot (``stop()`` at the end of :meth:`run`, whatever happens).
+        s_goal: (4m,) goal features [px].
+        setup: The robot setup, for the default tag tracker (its ``[tags]``).
+        measure: Frame -> (features (4m,) with NaN where lost, (m,) mask); default the tag
+            tracker of :class:`~constrained_servo.loops.image_loop.Measurement`.
+        camera_rate_hz: The camera's frame rate [Hz] (for the default limits).
+        latency_s: Expected delay from capture to published features [s]; None: one camera
+            period.
+        max_feature_age: Oldest features obeyed [s], set on the controller; None: the
+            controller's if it has one, else ``AGE_PERIODS`` camera periods plus the latency.
+        max_skew_s: Largest |t_left - t_right| of a usable pair [s]; None: half a period.
+        desync_after: Skewed pairs in a row that stop the arm ('stopped-desync').
+        fault_after: Failed pairs (or camera exceptions) in a row that stop the arm
+            ('stopped-camera-fault'); also robot exceptions in a row that end the run.
+        predict: Advance the features by the commanded motion since their capture.
+        recorder: Receives frames and cycles (e.g. :class:`~constrained_servo.runtime.log.BagRecorder`).
+        truth: Returns the true 3D error [m] at the end (a simulated world), or None.
+        clock: Monotonic clock [s] (the cameras' and the robot's stamps are on it).
+        sleep: Sleep function [s].
+        spin_s: Spin this long before each deadline [s].
+        poll_s: The detection thread's sleep when no new pair has come [s].
+    """
+
+    def __init__(
+        self,
+        controller: StereoServoController,
+        camera: StereoCamera,
+        robot: Robot,
+        s_goal: ArrayLike,
+        *,
+        setup: Any = None,
+        measure: Measure | None = None,
+        camera_rate_hz: float = 30.0,
+        latency_s: float | None = None,
+        max_feature_age: float | None = None,
+        max_skew_s: float | None = None,
+        desync_after: int = 3,
+        fault_after: int = 5,
+        predict: bool = True,
+        recorder: RunRecorder | None = None,
+        truth: Callable[[], float] | None = None,
+        clock: Clock = time.monotonic,
+        sleep: Sleep = time.sleep,
+        spin_s: float = 0.0005,
+        poll_s: float = 0.002,
+    ) -> None:
+        self.controller = controller
+        self.camera, self.robot = camera, robot
+        m = controller.m
+        goal = np.asarray(s_goal, dtype=float)
+        if goal.shape != (4 * m,) or not np.all(np.isfinite(goal)):
+            raise ShapeError(f"s_goal must be a finite vector of length {4 * m}, got {goal.shape}")
+        self.s_goal = goal
+        if measure is None:
+            if setup is None:
+                raise InvalidInputError("ServoRunner needs a measure function or the robot "
+                                        "setup (for its tag tracker)")
+            from ..loops.image_loop import Measurement
+
+            measure = Measurement(setup)
+        self.measure = measure
+        for name, v in (("camera_rate_hz [Hz]", camera_rate_hz), ("poll_s [s]", poll_s)):
+            if not (math.isfinite(v) and v > 0):
+                raise InvalidInputError(f"{name} must be finite and > 0, got {v}")
+        if latency_s is not None and not (math.isfinite(latency_s) and latency_s >= 0):
+            raise InvalidInputError(f"latency_s [s] must be finite and >= 0, got {latency_s}")
+        self.camera_rate_hz = float(camera_rate_hz)
+        camera_period = 1.0 / self.camera_rate_hz
+        self.latency_s = camera_period if latency_s is None else float(latency_s)
+        if max_feature_age is not None:
+            if not (math.isfinite(max_feature_age) and max_feature_age > 0):
+                raise InvalidInputError(
+                    f"max_feature_age [s] must be finite and > 0, got {max_feature_age}")
+            controller.max_feature_age = float(max_feature_age)
+        elif controller.max_feature_age is None:
+            controller.max_feature_age = AGE_PERIODS * camera_period + self.latency_s
+        self.max_feature_age = float(controller.max_feature_age)
+        self.monitor = FrameMonitor(SKEW_PERIODS * camera_period if max_skew_s is None
+                                    else max_skew_s, desync_after, fault_after)
+        self.fault_after = int(fault_after)
+        self.predict = bool(predict)
+        self.recorder = recorder
+        self.truth = truth
+        self.clock, self.sleep = clock, sleep
+        self.spin_s, self.poll_s = float(spin_s), float(poll_s)
+        self.period = controller.dt
+        self.sizes = ((controller.rig.left.width, controller.rig.left.height),
+                      (controller.rig.right.width, controller.rig.right.height))
+        self._features: Features | None = None  # replaced whole by the detection thread
+        self._increments: deque[tuple[float, FloatArray]] = deque()
+        self._stop = threading.Event()
+        self._nan = np.full(4 * m, np.nan)
+        self._no_mask = np.zeros(m, dtype=bool)
+        self.statuses: Counter[str] = Counter()
+        self.robot_errors = 0
+        self._robot_error_run = 0
+        self._last_used_seq = -1
+        self.last_output: ControlOutput | None = None
+        self.last_features: Features | None = None
+        self.lateness: list[float] = []
+        """Wake-up lateness of each cycle [s] (the control period's jitter)."""
+        self.frame_to_command: list[float] = []
+        """Capture-to-command delay [s] of each pair the first time a command used it."""
+        self.thread_cpu_s: dict[str, float] = {}
+        """CPU time per thread [s] over the run ('control', 'detection')."""
+
+    # -- detection ---------------------------------------------------------------------
+    @property
+    def features(self) -> Features | None:
+        """The features last published by the detection thread."""
+        return self._features
+
+    def detect_once(self) -> bool:
+        """Take the newest pair and publish its features; whether the pair was new."""
+        try:
+            frame = self.camera.latest()
+        except Exception:  # noqa: BLE001 -- a driver may raise anything: a dropped frame
+            self.monitor.error()
+            return False
+        if frame is None or not self.monitor.is_new(int(frame.seq)):
+            return False
+        if not self.monitor.usable(frame.t_left, frame.t_right):
+            self._record_frame(frame, None)
+            return True
+        try:
+            check_pair(frame, self.sizes)
+            s, valid = self.measure(frame)
+        except Exception:  # noqa: BLE001 -- a refused image or a tracker failure: dropped
+            self.monitor.refuse()
+            self._record_frame(frame, None)
+            return True
+        feats = Features(np.asarray(s, dtype=float), np.asarray(valid, dtype=bool),
+                         float(frame.stamp), int(frame.seq), self.clock())
+        self._features = feats
+        self.monitor.good()
+        self._record_frame(frame, feats)
+        return True
+
+    def _record_frame(self, frame: StampedStereoFrame, feats: Features | None) -> None:
+        if self.recorder is not None:
+            self.recorder.frame(frame, feats)
+
+    def _detection_loop(self) -> None:
+        t0 = time.thread_time()
+        try:
+            while not self._stop.is_set():
+                if not self.detect_once():
+                    self.sleep(self.poll_s)
+        finally:
+            self.thread_cpu_s["detection"] = time.thread_time() - t0
+
+    # -- control -----------------------------------------------------------------------
+    def _predicted_motion(self, stamp: float, now: float) -> FloatArray | None:
+        """Image motion [px] the commands since ``stamp`` should have caused by ``now``."""
+        inc = self._increments
+        while len(inc) > 1 and inc[1][0] <= stamp:  # commands superseded before the capture
+            inc.popleft()
+        if not inc:
+            return None
+        total = np.zeros_like(self.s_goal)
+        times = [t for t, _ in inc] + [now]
+        for k, (t, motion) in enumerate(inc):
+            span = min(times[k + 1], now) - max(t, stamp)
+            if span > 0:
+                total += motion * span
+        return total
+
+    def _stop_output(self, q: FloatArray, status: ControlStatus, reason: str) -> ControlOutput:
+        out = self.controller.stale_stop(q, self.s_goal, math.nan)
+        return out._replace(status=status, info={"stop_reason": reason})
+
+    def cycle_output(self, q: FloatArray, feats: Features | None, now: float,
+                     camera_fault: bool = False, desync: bool = False) -> ControlOutput:
+        """The command of a cycle at ``now`` [s] from encoders ``q`` and the held features
+        (what :meth:`control_once` commands; a log's replay calls it with the recorded
+        inputs). Keeps the commanded image motion for the prediction."""
+        monitor = self.monitor
+        if camera_fault:
+            out = self._stop_output(q, ControlStatus.STOPPED_CAMERA_FAULT,
+                                    f"{monitor.fault_after} failed stereo pairs in a row")
+        elif desync:
+            out = self._stop_output(
+                q, ControlStatus.STOPPED_DESYNC,
+                f"{monitor.desync_after} stereo pairs in a row with capture times more than "
+                f"{monitor.max_skew_s:g} s apart")
+        elif feats is None:
+            out = self.controller.compute(q, self._nan, self.s_goal)  # none yet: no points
+        else:
+            s = feats.s
+            if self.predict:
+                motion = self._predicted_motion(feats.stamp, now)
+                if motion is not None:
+                    s = s + motion
+            mask = None if feats.valid.all() else feats.valid
+            out = self.controller.compute(q, s, self.s_goal, mask, features_stamp=feats.stamp,
+                                          now=now)
+        if self.predict:
+            moving = bool(np.any(out.qdot != 0.0))
+            self._increments.append((now, _image_motion(self.controller, out.qdot) if moving
+                                     else np.zeros_like(self.s_goal)))
+        return out
+
+    def control_once(self, now: float) -> ControlOutput | None:
+        """One control cycle at time ``now`` [s]; None when the robot could not be read."""
+        try:
+            reading = self.robot.read()
+            q = np.asarray(reading.q, dtype=float)
+        except Exception as e:  # noqa: BLE001 -- a driver may raise anything
+            self._robot_failed(e)
+            return None
+        feats = self._features
+        out = self.cycle_output(q, feats, now, self.monitor.camera_fault, self.monitor.desync)
+        try:
+            self.robot.command(out.qdot)
+        except Exception as e:  # noqa: BLE001
+            self._robot_failed(e)
+        else:
+            self._robot_error_run = 0
+        if feats is not None and feats.seq != self._last_used_seq:
+            self._last_used_seq = feats.seq
+            self.frame_to_command.append(self.clock() - feats.stamp)
+        self.statuses[out.status.value] += 1
+        self.last_output, self.last_features = out, feats
+        if self.recorder is not None:
+            self.recorder.cycle(CycleRecord(
+                now, q, float(reading.time), out.qdot,
+                self._nan if feats is None else feats.s,
+                self._no_mask if feats is None else feats.valid,
+                -1 if feats is None else feats.seq,
+                math.nan if feats is None else feats.stamp, out.status.value))
+        return out
+
+    def _robot_failed(self, error: Exception) -> None:
+        self.robot_errors += 1
+        self._robot_error_run += 1
+        try:  # a failed read or command: try to hold the arm still
+            self.robot.command(np.zeros(self.controller.kin.nv))
+        except Exception:  # noqa: BLE001 -- already failing; counted above
+            pass
+        if self._robot_error_run >= self.fault_after:
+            raise DeviceError(f"the robot failed {self._robot_error_run} times in a row "
+                              f"(last: {type(error).__name__}: {error})") from error
+
+    # -- the run -----------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Ask a running :meth:`run` to end after its current cycle (thread-safe)."""
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None) -> RunSummary:
+        """Run until ``duration_s`` [s] have passed (None: until :meth:`request_stop` or
+        Ctrl-C). Ctrl-C (KeyboardInterrupt) ends the run normally, ``interrupted`` set.
+
+        Raises:
+            DeviceError: When the robot fails ``fault_after`` times in a row (after the stop).
+        """
+        if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+            raise InvalidInputError(f"duration [s] must be finite and > 0, got {duration_s}")
+        self._stop.clear()
+        rate = FixedRate(self.period, self.clock, self.sleep, self.spin_s)
+        interrupted = False
+        switch = sys.getswitchinterval()
+        detector = threading.Thread(target=self._detection_loop, name="servo-detection",
+                                    daemon=True)
+        cpu0 = time.thread_time()
+        t0 = t_end = self.clock()
+        try:
+            self.camera.start()
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+            detector.start()
+            t0 = self.clock()
+            rate.start(t0)
+            while not self._stop.is_set():
+                tick = rate.wait()
+                if duration_s is not None and tick.now - t0 >= duration_s:
+                    break
+                self.control_once(tick.now)
+                self.lateness.append(tick.lateness)
+                rate.finish()
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            t_end = self.clock()
+            self._stop.set()
+            sys.setswitchinterval(switch)
+            try:
+                self.robot.command(np.zeros(self.controller.kin.nv))
+            except Exception:  # noqa: BLE001 -- stop() below is the one that must happen
+                pass
+            try:
+                self.robot.stop()
+            finally:
+                if detector.is_alive():
+                    detector.join(timeout=5.0)
+                self.thread_cpu_s["control"] = time.thread_time() - cpu0
+                self.camera.stop()
+        return self._summary(rate, t_end - t0, interrupted)
+
+    def _summary(self, rate: FixedRate, duration: float, interrupted: bool) -> RunSummary:
+        mon = self.monitor
+        err_px = None
+        feats = self.last_features
+        if feats is not None and feats.valid.any():
+            d = (feats.s - self.s_goal).reshape(-1, 4)[feats.valid]
+            err_px = float(np.sqrt(np.mean(d ** 2)))
+        statuses = dict(self.statuses)
+        return RunSummary(
+            cycles=rate.cycles, misses=rate.misses, frames=mon.frames, drops=mon.drops,
+            stops={k: v for k, v in statuses.items() if k.startswith("stopped")},
+            statuses=statuses, duration_s=duration, rate_hz=1.0 / self.period,
+            max_feature_age_s=self.max_feature_age, final_error_px=err_px,
+            final_error_3d_m=None if self.truth is None else float(self.truth()),
+            interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, refused=mon.refused,
+            camera_errors=mon.errors, robot_errors=self.robot_errors,
+        )
