@@ -1,0 +1,113 @@
+"""Fake cameras and robots for the runtime tests (also loaded as ``--robot-driver`` classes)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from constrained_servo.runtime import JointReading, StampedStereoFrame
+
+
+class FakeClock:
+    """A clock that only moves when told to (or when slept on)."""
+
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += max(dt, 0.0)
+
+
+class FakeRobot:
+    """A kinematic arm (q += qdot dt at each read) recording every command with its time.
+
+    Constructed with the robot setup, as a ``--robot-driver`` class is.
+    """
+
+    instances: list[FakeRobot] = []
+
+    def __init__(self, setup, clock=time.monotonic, raise_every: int = 0,
+                 interrupt_after: int = 0) -> None:
+        self.q = np.array(setup.q_start, float)
+        self.nv = setup.model.nv
+        self.clock = clock
+        self.raise_every, self.interrupt_after = raise_every, interrupt_after
+        self.qdot = np.zeros(self.nv)
+        self.t_last = None
+        self.commands: list[tuple[float, np.ndarray]] = []
+        self.stopped = 0
+        self.calls = 0
+        self.lock = threading.Lock()
+        FakeRobot.instances.append(self)
+
+    def read(self) -> JointReading:
+        now = self.clock()
+        if self.t_last is not None:
+            self.q = self.q + self.qdot * (now - self.t_last)
+        self.t_last = now
+        return JointReading(self.q.copy(), now)
+
+    def command(self, qdot) -> None:
+        self.calls += 1
+        if self.interrupt_after and self.calls == self.interrupt_after:
+            raise KeyboardInterrupt
+        if self.raise_every and self.calls % self.raise_every == 0:
+            raise RuntimeError("bus error (fake)")
+        self.qdot = np.array(qdot, float)
+        self.commands.append((self.clock(), self.qdot.copy()))
+
+    def stop(self) -> None:
+        self.stopped += 1
+        self.qdot = np.zeros(self.nv)
+        self.commands.append((self.clock(), self.qdot.copy()))
+
+
+class NoMethods:
+    """A class that is not a robot."""
+
+    def __init__(self, setup) -> None:
+        pass
+
+    def read(self):
+        return None
+
+
+class FakeCamera:
+    """Stereo pairs of blank images at ``rate_hz``, stamped on ``clock``; ``freeze()`` stops
+    new pairs; ``raise_every`` makes ``latest()`` raise; ``skew_s`` offsets the right stamp."""
+
+    def __init__(self, setup=None, rate_hz: float = 50.0, clock=time.monotonic,
+                 width: int = 640, height: int = 480, raise_every: int = 0,
+                 skew_s: float = 0.0) -> None:
+        self.rate_hz, self.clock = rate_hz, clock
+        self.image = np.zeros((height, width, 3), np.uint8)
+        self.raise_every, self.skew_s = raise_every, skew_s
+        self.t_start = None
+        self.frozen_at = None
+        self.calls = 0
+        self.stopped = False
+
+    def start(self) -> None:
+        self.t_start = self.clock()
+
+    def freeze(self) -> None:
+        self.frozen_at = self.clock()
+
+    def latest(self):
+        self.calls += 1
+        if self.raise_every and self.calls % self.raise_every == 0:
+            raise OSError("camera timeout (fake)")
+        if self.t_start is None:
+            return None
+        now = self.clock() if self.frozen_at is None else self.frozen_at
+        k = int((now - self.t_start) * self.rate_hz)
+        t = self.t_start + k / self.rate_hz
+        return StampedStereoFrame(self.image, self.image, t, t + self.skew_s, k)
+
+    def stop(self) -> None:
+        self.stopped = True

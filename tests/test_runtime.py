@@ -1,0 +1,395 @@
+"""The wall-clock runtime: its logic on an injected clock, and short runs in wall-clock time.
+
+Timing-dependent tests assert on what the loop decided (statuses, counts, the clock values it
+used), with generous margins, never on how fast the machine was.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import goal_features, no_gl
+from runtime_fakes import FakeCamera, FakeClock, FakeRobot
+
+from constrained_servo import ControlStatus, KinematicState, make_controller
+from constrained_servo.exceptions import DeviceError, InvalidInputError
+from constrained_servo.runtime import (
+    FixedRate,
+    FrameMonitor,
+    MujocoRealtime,
+    OpenCVStereoCamera,
+    Robot,
+    ServoRunner,
+    StampedStereoFrame,
+    StereoCamera,
+)
+
+
+def _features(setup, q):
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(q)
+    return setup.rig.features(kin.points_world(setup.points_tool))
+
+
+@pytest.fixture(scope="module")
+def start_features(panda):
+    return _features(panda, panda.q_start)
+
+
+def _measure(s):
+    valid = np.ones(len(s) // 4, bool)
+    return lambda frame: (s.copy(), valid)
+
+
+# -- logic on an injected clock -----------------------------------------------------------
+def test_fixed_rate_counts_missed_deadlines_and_never_bursts():
+    clock = FakeClock(10.0)
+    rate = FixedRate(0.01, clock, clock.sleep, spin_s=0.0)
+    rate.start()
+    work = [0.002, 0.002, 0.025, 0.002, 0.002]  # the third cycle overruns two deadlines
+    wakes = []
+    for w in work:
+        tick = rate.wait()
+        wakes.append(tick.now)
+        clock.t += w
+        rate.finish()
+    assert rate.cycles == 5 and rate.misses == 2
+    np.testing.assert_allclose(np.diff(wakes), [0.01, 0.01, 0.03, 0.01], atol=1e-9)
+    with pytest.raises(InvalidInputError, match="period"):
+        FixedRate(0.0)
+
+
+def test_frame_monitor_gaps_skew_desync_and_fault():
+    mon = FrameMonitor(max_skew_s=0.005, desync_after=3, fault_after=2)
+    assert mon.is_new(1) and not mon.is_new(1) and mon.is_new(4)  # 2 and 3 never seen
+    assert mon.gaps == 2 and mon.frames == 2
+    for _ in range(2):
+        assert not mon.usable(0.0, 0.006)
+    assert not mon.desync
+    assert not mon.usable(0.0, 0.006) and mon.desync
+    assert mon.usable(0.0, 0.004) and mon.desync  # usable, but not yet published
+    mon.good()
+    assert not mon.desync and mon.skewed == 3
+    mon.error()
+    assert not mon.camera_fault
+    mon.refuse()
+    assert mon.camera_fault and mon.drops == 2 + 3 + 1 + 1
+    mon.good()
+    assert not mon.camera_fault
+    assert not mon.usable(0.0, float("nan"))
+
+
+def _fake_runner(panda, start_features, clock, camera, robot, sleep=None, **kw):
+    ctrl = make_controller(panda, "constrained", 2.0, 0.004, accelerate="numpy")
+    kw.setdefault("max_feature_age", 0.1)
+    return ServoRunner(ctrl, camera, robot, goal_features(panda),
+                       measure=_measure(start_features), camera_rate_hz=50.0, clock=clock,
+                       sleep=sleep or clock.sleep, **kw)
+
+
+def test_watchdog_stale_desync_and_camera_fault_on_injected_clock(panda, start_features):
+    clock = FakeClock()
+    cam = FakeCamera(rate_hz=50.0, clock=clock)
+    robot = FakeRobot(panda, clock=clock)
+    runner = _fake_runner(panda, start_features, clock, cam, robot, desync_after=2,
+                          fault_after=2, predict=False)
+    assert runner.control_once(clock()).status == ControlStatus.STOPPED_NO_POINTS
+    cam.start()
+    assert runner.detect_once() and not runner.detect_once()  # one new pair, then none
+    out = runner.control_once(clock())
+    assert out.status == ControlStatus.OK and np.abs(out.qdot).max() > 1e-3
+    # no new pair for longer than the age limit: the defined stop
+    cam.freeze()
+    clock.t += 0.1005
+    runner.detect_once()
+    out = runner.control_once(clock())
+    assert out.status == ControlStatus.STOPPED_STALE and not out.qdot.any()
+    assert robot.commands[-1][1].tolist() == [0.0] * 7
+    # fresh pairs again, but skewed: not used, then (persisting) a desync
+    cam.frozen_at = None
+    cam.skew_s = 0.02
+    for _ in range(2):
+        clock.t += 0.02
+        runner.detect_once()
+    out = runner.control_once(clock())
+    assert out.status == ControlStatus.STOPPED_DESYNC and not out.qdot.any()
+    assert runner.monitor.skewed == 2
+    cam.skew_s = 0.0
+    clock.t += 0.02
+    runner.detect_once()
+    assert runner.control_once(clock()).status == ControlStatus.OK
+    # a camera that raises, twice in a row: a camera fault until a good pair
+    cam.raise_every = 1
+    runner.detect_once()
+    runner.detect_once()
+    assert runner.control_once(clock()).status == ControlStatus.STOPPED_CAMERA_FAULT
+    cam.raise_every = 0
+    clock.t += 0.02
+    runner.detect_once()
+    assert runner.control_once(clock()).status == ControlStatus.OK
+    assert runner.monitor.errors == 2
+
+
+def test_wrong_image_size_is_refused(panda, start_features):
+    clock = FakeClock()
+    cam = FakeCamera(rate_hz=50.0, clock=clock, width=320, height=240)
+    runner = _fake_runner(panda, start_features, clock, cam, FakeRobot(panda, clock=clock))
+    cam.start()
+    runner.detect_once()
+    assert runner.features is None and runner.monitor.refused == 1
+
+
+def test_prediction_integrates_the_commands_since_capture(panda, start_features):
+    clock = FakeClock()
+    runner = _fake_runner(panda, start_features, clock, FakeCamera(clock=clock),
+                          FakeRobot(panda, clock=clock))
+    a, b = np.full(16, 1.0), np.full(16, 10.0)
+    runner._increments.extend([(0.0, a), (1.0, b)])
+    # capture at 0.5: half of a's interval, then b until now = 2
+    np.testing.assert_allclose(runner._predicted_motion(0.5, 2.0), 0.5 * a + 1.0 * b)
+    # a capture after both commands started: b from the capture on only
+    np.testing.assert_allclose(runner._predicted_motion(1.5, 2.0), 0.5 * b)
+
+
+def test_protocols_are_runtime_checkable(panda):
+    assert isinstance(FakeCamera(), StereoCamera) and isinstance(FakeRobot(panda), Robot)
+
+
+# -- short wall-clock runs without rendering ------------------------------------------------
+def test_frozen_camera_gives_zero_within_age_plus_one_period(panda, start_features):
+    cam = FakeCamera(rate_hz=50.0)
+    robot = FakeRobot(panda)
+    records = []
+
+    class Rec:
+        def frame(self, frame, features):
+            pass
+
+        def cycle(self, r):
+            records.append(r)
+
+    runner = _fake_runner(panda, start_features, time.monotonic, cam, robot, time.sleep,
+                          recorder=Rec())
+    timer = threading.Timer(0.4, cam.freeze)
+    timer.start()
+    summary = runner.run(0.9)
+    timer.join()
+    age = runner.max_feature_age
+    assert summary.cycles > 20 and summary.stops.get("stopped-stale", 0) > 0
+    last_stamp = max(r.stamp for r in records if r.seq >= 0)
+    moving = [r for r in records if r.qdot.any()]
+    assert moving, "the arm never moved before the freeze"
+    # every cycle later than the age limit commanded zero ...
+    assert all(not r.qdot.any() for r in records if r.now - last_stamp > age)
+    # ... and the first of them came within one control period of the limit (plus that
+    # cycle's own wake-up lateness, which the loop measured)
+    k = next(i for i, r in enumerate(records) if r.now - last_stamp > age)
+    assert records[k].now - (last_stamp + age) <= runner.period + runner.lateness[k] + 1e-9
+    assert robot.stopped == 1 and not robot.commands[-1][1].any() and cam.stopped
+
+
+def test_raising_drivers_are_counted_and_the_arm_ends_at_zero(panda, start_features):
+    cam = FakeCamera(rate_hz=50.0, raise_every=3)
+    robot = FakeRobot(panda, raise_every=7)
+    runner = _fake_runner(panda, start_features, time.monotonic, cam, robot, time.sleep)
+    summary = runner.run(0.6)
+    assert summary.camera_errors > 0 and summary.drops >= summary.camera_errors
+    assert summary.robot_errors > 0 and summary.frames > 0
+    assert robot.stopped == 1 and not robot.commands[-1][1].any()
+    # a robot failing on every command ends the run with the project's error, arm stopped
+    bad = FakeRobot(panda, raise_every=1)
+    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), bad,
+                          time.sleep, fault_after=3)
+    with pytest.raises(DeviceError, match="3 times in a row"):
+        runner.run(2.0)
+    assert bad.stopped == 1
+
+
+def test_ctrl_c_stops_the_arm_and_returns_a_summary(panda, start_features):
+    robot = FakeRobot(panda, interrupt_after=30)
+    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot,
+                          time.sleep)
+    summary = runner.run(5.0)
+    assert summary.interrupted and summary.cycles < 40
+    assert robot.stopped == 1 and not robot.commands[-1][1].any()
+
+
+# -- the simulated world in wall-clock time ----------------------------------------------------
+@pytest.fixture(scope="module")
+def served(tmp_path_factory, panda):
+    """One 5 s run of ``serve --world mujoco-realtime`` with a log and a JSON summary."""
+    from constrained_servo.cli.main import main
+    from constrained_servo.exceptions import RenderError
+
+    out = tmp_path_factory.mktemp("serve")
+    try:  # main() reports a missing OpenGL as rc 2: find out first
+        MujocoRealtime(panda).close()
+    except RenderError as e:
+        no_gl(e)
+    rc = main(["serve", "--world", "mujoco-realtime", "--seconds", "5", "--rate", "250",
+                   "--camera-rate", "15", "--gain", "2", "--log", str(out / "bag"),
+                   "--json", str(out / "summary.json")])
+    return rc, out
+
+
+def test_serve_mujoco_realtime_converges_in_5_s(served):
+    rc, out = served
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["final_error_3d_m"] < 3e-3
+    # counts with wide margins: the machine may be loaded
+    assert summary["cycles"] > 0.25 * 5 * 250 and summary["frames"] > 0.25 * 5 * 15
+    assert summary["stops"].get("stopped-desync", 0) == 0
+
+
+def test_log_has_the_topics_and_counts(served):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.rosbag2 import Reader
+
+    from constrained_servo.runtime.log import TOPICS
+
+    _, out = served
+    summary = json.loads((out / "summary.json").read_text())
+    with Reader(out / "bag") as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        types = {c.topic: c.msgtype for c in reader.connections}
+    assert types == TOPICS
+    n = summary["cycles"]
+    for topic in ("/joint_states", "/servo/command", "/servo/features", "/servo/mask",
+                  "/servo/status", "/servo/cycle"):
+        assert counts[topic] == n
+    assert counts["/camera/left/image_raw"] == counts["/camera/right/image_raw"] == summary["frames"]
+    assert counts["/servo/config"] == counts["/servo/goal"] == 1
+    # the mcap library decodes it independently
+    mcap_file = next((out / "bag").glob("*.mcap"))
+    seen: dict[str, int] = {}
+    with open(mcap_file, "rb") as f:
+        for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+            if channel.topic == "/camera/left/image_raw" and seen[channel.topic] == 1:
+                assert (msg.width, msg.height, msg.encoding) == (640, 480, "mono8")
+    assert seen == counts
+
+
+def test_replay_is_identical_and_another_law_differs(served, capsys):
+    from constrained_servo.cli.main import main
+    from constrained_servo.runtime.log import read_log, replay
+
+    _, out = served
+    bag = out / "bag"
+    assert main(["replay", str(bag), "--plot", str(out / "replay.png")]) == 0
+    assert "| commands identical | yes |" in capsys.readouterr().out
+    assert (out / "replay.png").stat().st_size > 1000
+    other = replay(read_log(bag), law="left")
+    assert not other.identical and other.max_abs_diff > 1e-6
+
+
+# -- the OpenCV camera on video files, and the real-rig CLI path --------------------------------
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory, panda):
+    """Two MJPG files of the world's start images, 6 frames at 20 fps."""
+    import cv2
+
+    from constrained_servo.exceptions import RenderError
+    from constrained_servo.world import MujocoWorld
+
+    out = tmp_path_factory.mktemp("videos")
+    try:
+        with MujocoWorld(panda) as w:
+            frame = w.render()
+    except RenderError as e:
+        no_gl(e)
+    paths = []
+    for name, img in (("left", frame.left), ("right", frame.right)):
+        path = out / f"{name}.avi"
+        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (640, 480))
+        for _ in range(6):
+            vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        vw.release()
+        paths.append(str(path))
+    return paths
+
+
+def test_opencv_camera_plays_a_file_at_its_rate_then_stops(videos):
+    cam = OpenCVStereoCamera(*videos)
+    assert cam.fps == pytest.approx(20.0)
+    cam.start()
+    t0 = time.monotonic()
+    frames: dict[int, StampedStereoFrame] = {}
+    while not cam.ended and time.monotonic() - t0 < 10.0:
+        f = cam.latest()
+        if f is not None:
+            frames[f.seq] = f
+        time.sleep(0.005)
+    elapsed = time.monotonic() - t0
+    time.sleep(0.1)  # the right side's last frame
+    last = cam.latest()
+    cam.stop()
+    assert last is not None and last.seq == 6 and last.left.shape == (480, 640, 3)
+    frames[last.seq] = last
+    # paced at 20 fps: frame k stamped at start + k / 20, released no earlier
+    stamps = sorted((s, f.t_left) for s, f in frames.items())
+    np.testing.assert_allclose(np.diff([t for _, t in stamps]),
+                               np.diff([s for s, _ in stamps]) / 20.0, atol=1e-9)
+    assert elapsed >= 0.8 * 5 / 20.0  # played in wall-clock time, not read at once
+    assert last.t_left == last.t_right
+
+
+def test_opencv_camera_that_cannot_open_fails_before_motion(tmp_path):
+    with pytest.raises(DeviceError, match="cannot open the left camera"):
+        OpenCVStereoCamera(str(tmp_path / "missing.avi"), str(tmp_path / "missing.avi"))
+
+
+def test_serve_with_video_files_and_a_robot_driver(videos, tmp_path, capsys):
+    from constrained_servo.cli.main import main
+
+    FakeRobot.instances.clear()
+    rc = main(["serve", "--camera", f"opencv:{videos[0]},{videos[1]}", "--robot-driver",
+               "runtime_fakes:FakeRobot", "--seconds", "0.6", "--json", str(tmp_path / "s.json")])
+    assert rc == 0
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["frames"] >= 3 and summary["final_error_3d_m"] is None
+    robot = FakeRobot.instances[-1]
+    assert robot.stopped == 1 and not robot.commands[-1][1].any()
+    assert "cycles" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["serve", "--world", "gazebo", "--seconds", "1"], "valid choices: mujoco-realtime"),
+    (["serve", "--camera", "usb:0,1", "--robot-driver", "runtime_fakes:FakeRobot"],
+     "valid choices: opencv:LEFT,RIGHT"),
+    (["serve", "--camera", "opencv:/nonexistent/l.avi,/nonexistent/r.avi", "--robot-driver",
+      "runtime_fakes:FakeRobot"], "cannot open the left camera"),
+    (["serve", "--camera", "opencv:0,1", "--robot-driver", "no_such_module_xyz:Arm"],
+     "cannot import module"),
+    (["serve", "--camera", "opencv:0,1", "--robot-driver", "runtime_fakes:NoMethods"],
+     "lacks the robot protocol's method(s) command, stop"),
+    (["serve", "--camera-driver", "runtime_fakes:Missing", "--robot-driver",
+      "runtime_fakes:FakeRobot"], "has no class 'Missing'"),
+    (["serve", "--robot-driver", "runtime_fakes:FakeRobot"], "serve needs --world"),
+    (["serve", "--world", "mujoco-realtime", "--camera", "opencv:0,1"], "not with --world"),
+])
+def test_bad_specs_are_one_line_rc_2_before_motion(argv, message, capsys):
+    from constrained_servo.cli.main import main
+
+    FakeRobot.instances.clear()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert all(r.calls == 0 for r in FakeRobot.instances)  # no command reached a robot
+
+
+def test_replay_of_something_that_is_not_a_bag_is_rc_2(tmp_path, capsys):
+    from constrained_servo.cli.main import main
+
+    junk = tmp_path / "run.mcap"
+    junk.write_text("not a bag")
+    for target in (junk, tmp_path / "missing", tmp_path):
+        assert main(["replay", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("constrained-servo: error: LOG") and len(err.strip().splitlines()) == 1
