@@ -117,3 +117,27 @@ def test_gate_checks_its_arguments(rng):
         MeasurementGate(rig, epipolar_threshold=0.0)
     with pytest.raises(InvalidInputError, match="jump_slack"):
         MeasurementGate(rig, jump_slack=0.5)
+
+
+def test_filter_allows_the_motion_of_a_whole_frame_interval(rng):
+    """Features held between camera frames: the next frame may move by what the commands of
+    every held cycle explain, not one cycle's worth; the noise floor is counted once."""
+    rig, _, s = _scene(rng)
+    Jq = np.full((s.size, 3), 100.0)
+    qdot, dt = np.full(3, 1.0), 0.01  # 2 * 300 * 0.01 = 6 px per cycle, + 1 px floor
+    gate = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
+                           image_margin=None)
+    gate.filter(s)
+    for _ in range(9):  # nine cycles on the same (held) frame
+        assert gate.filter(s, qdot, Jq, dt).valid.all()
+    assert gate.filter(s + 50.0, qdot, Jq, dt).valid.all()  # 10 cycles explain 60 px + 1
+    one = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
+                          image_margin=None)
+    one.filter(s)
+    assert one.filter(s + 50.0, qdot, Jq, dt).dropped == [0, 1, 2, 3, 4, 5]  # one cycle: 7 px
+    still = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
+                            image_margin=None)
+    still.filter(s)
+    for _ in range(9):
+        still.filter(s, np.zeros(3), Jq, dt)
+    assert not still.filter(s + 3.0, np.zeros(3), Jq, dt).valid.any()  # no command: 1 px

@@ -12,7 +12,11 @@ Three tests per control point i, each with its own reason:
   image moves by :math:`J_q \dot q_{k-1} \Delta t`; each feature row r may move by at most
   :math:`\sigma \sum_j |J_{q,rj}|\, |\dot q_{k-1,j}| \Delta t + \delta` (slack
   :math:`\sigma`, floor :math:`\delta` [px] for noise). Without a previous command the
-  velocity limits stand in for :math:`|\dot q_{k-1}|`.
+  velocity limits stand in for :math:`|\dot q_{k-1}|`. A camera slower than the control
+  loop holds its features between frames: a feature exactly equal to its reference is a held
+  one, not a new measurement, and the motion the commands explain keeps accumulating over the
+  held cycles (the floor counted once), so a new frame may move by what the commands of the
+  whole frame interval explain.
 
 :meth:`MeasurementGate.check` is a pure function of its inputs. :meth:`MeasurementGate.filter`
 keeps, per point, the last accepted features and the motion allowed since, so a point that
@@ -217,7 +221,9 @@ class MeasurementGate:
         """:meth:`check` against the last accepted features of each point, then remember.
 
         A rejected point keeps its old reference, and the motion allowed since then
-        accumulates, so one outlier cycle costs one cycle.
+        accumulates, so one outlier cycle costs one cycle. A feature equal to its reference
+        (held between camera frames) keeps it too, accumulating the commanded motion (without
+        the floor), so the next frame is allowed the motion of the whole frame interval.
         """
         s = np.asarray(s, dtype=float)
         if self._ref is None or self._ref.shape != s.shape:
@@ -236,10 +242,13 @@ class MeasurementGate:
                 res = GateResult(valid, reasons)
         bound = self.jump_bound(s.size, qdot_prev, J_q_prev, dt)
         rows = np.repeat(res.valid, 4)
-        self._ref[rows] = s[rows]
-        self._allowed[rows] = 0.0
+        held = rows & (s == self._ref)  # no new measurement of this row since its reference
+        fresh = rows & ~held
+        self._ref[fresh] = s[fresh]
+        self._allowed[fresh] = 0.0
         if bound is not None:
             self._allowed[~rows] += bound[~rows]
+            self._allowed[held] += bound[held] - self.jump_floor  # the floor: once per frame
         self._rejected[res.valid] = 0
         self._rejected[~res.valid] += 1
         return res
