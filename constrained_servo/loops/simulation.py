@@ -212,6 +212,10 @@ def limit_violations(setup: RobotSetup, q: ArrayLike) -> list[LimitViolation]:
             for i in np.flatnonzero((qa < lo) | (qa > hi))]
 
 
+#: The per-cycle columns :class:`TraceRecorder` fills itself, whatever a law's ``info`` says.
+_OWN_COLUMNS = frozenset({"at_limit", "step_time_s", "status"})
+
+
 class TraceRecorder:
     """The preallocated histories of one closed-loop run, and the :class:`Trace` they make.
 
@@ -253,6 +257,8 @@ class TraceRecorder:
         extra["at_limit"].append(out.at_limit.tolist())
         extra["status"].append(str(out.status))
         for key, val in (out.info or {}).items():
+            if key in _OWN_COLUMNS:
+                continue  # the recorder's own column (a QP law's info repeats its status)
             extra.setdefault(key, [None] * k).append(val)
         for key, rows in extra.items():
             if len(rows) == k:
