@@ -87,6 +87,12 @@ class WorldError(ConstrainedServoError, RuntimeError):
     """The simulated world cannot be built or stepped (e.g. a mesh MuJoCo cannot load)."""
 
 
+class LoopAbortedError(ConstrainedServoError, RuntimeError):
+    """A servo loop ended abnormally (its world, controller, tracker or a callback raised).
+    The arm was commanded to zero velocity before the error left the loop; the original
+    exception is chained as ``__cause__``."""
+
+
 class RenderError(WorldError):
     """Offscreen rendering is unavailable (no EGL or OSMesa OpenGL library)."""
 

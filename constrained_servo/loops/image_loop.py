@@ -14,6 +14,19 @@ validity mask. Timing, as on a real rig:
   J_{tool}(q_k) \dot q_k\, dt` (the image Jacobian at the encoders, through the controller's
   own model of the rig), which removes most of the delay from the loop.
 
+Watchdogs, as a real rig needs them (see ``docs/safety.md``):
+
+* every frame is checked (:func:`~constrained_servo.vision.frames.check_frame`: the believed
+  rig's image size, uint8, 1 or 3 channels); a refused frame, a None frame or a driver that
+  raises is a *dropped* frame; after :attr:`CameraTiming.max_dropped_frames` in a row the
+  loop ends with status 'stopped-camera-fault';
+* a frame that repeats the last one byte for byte while the arm was commanded to move, or
+  whose capture time does not advance, is not new
+  (:class:`~constrained_servo.vision.frames.FrameAge`): the features keep their old capture
+  time, which the controller gets as ``features_stamp``; beyond
+  :attr:`CameraTiming.feature_age_limit` it stops the arm ('stopped-stale');
+* whatever ends the loop, its last act on the world is a zero velocity command.
+
 The goal images are rendered at the goal configuration (teach by showing) and detected like
 every other frame. Metrics that need the truth (``final_error_3d_m``) come from the world's
 state at the end; the controller never sees it.
@@ -31,9 +44,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..laws.output import ControlOutput
+from ..laws.output import ControlOutput, ControlStatus
 from ..controller.controller import StereoServoController
-from ..exceptions import InvalidInputError, VisibilityError
+from ..exceptions import (
+    ConstrainedServoError,
+    InvalidInputError,
+    LoopAbortedError,
+    VisibilityError,
+    WorldError,
+)
+from ..vision.frames import FrameAge, check_frame
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from .simulation import Trace, TraceRecorder
@@ -46,6 +66,14 @@ FrameCallback = Callable[[int, Any, FloatArray, NDArray[np.bool_]], None]
 DEFAULT_WORLD_DT = 0.002
 #: Camera rate [Hz] unless given.
 DEFAULT_CAMERA_RATE = 30.0
+#: Camera periods, on top of the latency, that features may age before the controller stops
+#: the arm, unless given: a healthy loop's features are at most latency + one period old
+#: (latency + two after the one repeated frame of a still start), so three periods leave one
+#: lost frame of margin.
+STALE_PERIODS = 3
+#: Dropped frames in a row (refused, None, or the driver raised) after which the loop ends
+#: with status 'stopped-camera-fault', unless given.
+DEFAULT_MAX_DROPPED_FRAMES = 5
 
 
 @dataclass(frozen=True)
@@ -56,17 +84,32 @@ class CameraTiming:
         rate_hz: Camera frame rate [Hz].
         latency_s: Delay from capture to availability [s]; None: one camera period.
         predict: Advance held features with the commanded motion since capture.
+        max_feature_age_s: Oldest features the controller obeys [s], set on a controller
+            that has no ``max_feature_age`` of its own for the run; None:
+            :data:`STALE_PERIODS` camera periods plus the latency (see
+            :attr:`feature_age_limit`).
+        max_dropped_frames: Dropped frames in a row after which the loop ends with status
+            'stopped-camera-fault' (:data:`DEFAULT_MAX_DROPPED_FRAMES`).
     """
 
     rate_hz: float = DEFAULT_CAMERA_RATE
     latency_s: float | None = None
     predict: bool = False
+    max_feature_age_s: float | None = None
+    max_dropped_frames: int = DEFAULT_MAX_DROPPED_FRAMES
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise InvalidInputError(f"camera rate [Hz] must be finite and > 0, got {self.rate_hz}")
         if self.latency_s is not None and not (math.isfinite(self.latency_s) and self.latency_s >= 0):
             raise InvalidInputError(f"latency [s] must be finite and >= 0, got {self.latency_s}")
+        age = self.max_feature_age_s
+        if age is not None and not (math.isfinite(age) and age > 0):
+            raise InvalidInputError(f"max_feature_age_s [s] must be finite and > 0 (or None), got {age}")
+        if not (isinstance(self.max_dropped_frames, int) and self.max_dropped_frames >= 1):
+            raise InvalidInputError(
+                f"max_dropped_frames must be an integer >= 1, got {self.max_dropped_frames!r}"
+            )
 
     @property
     def period(self) -> float:
@@ -77,6 +120,14 @@ class CameraTiming:
     def latency(self) -> float:
         """Latency [s] (one camera period by default)."""
         return self.period if self.latency_s is None else float(self.latency_s)
+
+    @property
+    def feature_age_limit(self) -> float:
+        """Oldest features obeyed [s]: ``max_feature_age_s``, or :data:`STALE_PERIODS`
+        periods plus the latency (133 ms at 30 Hz with the default latency)."""
+        if self.max_feature_age_s is not None:
+            return float(self.max_feature_age_s)
+        return STALE_PERIODS * self.period + self.latency
 
 
 class Measurement:
@@ -115,12 +166,57 @@ class Measurement:
         return res.s, res.valid
 
 
-def _goal_features(world: Any, measure: Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]],
-                   q_goal: FloatArray) -> FloatArray:
+Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
+
+
+def checked_frame(frame: Any, rig: StereoRig) -> tuple[Any, dict[str, NDArray[Any]]]:
+    """The frame with its images checked against the rig, and what a frozen camera repeats.
+
+    A stereo frame (``left``, ``right``) has each image checked by
+    :func:`~constrained_servo.vision.frames.check_frame` against its camera of ``rig`` (the
+    rig the controller believes: the one the images must match); a
+    :class:`~constrained_servo.world.kinematic.FeatureFrame` (features instead of pixels) has
+    its features watched instead; any other frame passes unchecked.
+
+    Returns:
+        The frame (a (H, W, 1) image replaced by its (H, W) view) and, per watched camera
+        name, the array whose exact repetition marks a frame that is not new.
+
+    Raises:
+        InvalidInputError, ShapeError: A None frame, or an image :func:`check_frame` refuses.
+    """
+    if frame is None:
+        raise InvalidInputError("expected a stereo frame, got None (the camera delivered nothing)")
+    if hasattr(frame, "left") or hasattr(frame, "right"):
+        left = check_frame(getattr(frame, "left", None), rig.left.width, rig.left.height, "left")
+        right = check_frame(getattr(frame, "right", None), rig.right.width, rig.right.height,
+                            "right")
+        if (left is not frame.left or right is not frame.right) and hasattr(frame, "_replace"):
+            frame = frame._replace(left=left, right=right)
+        return frame, {"left": left, "right": right}
+    features = getattr(frame, "features", None)
+    if features is not None:
+        return frame, {"features": np.asarray(features)}
+    return frame, {}
+
+
+def _capture_time(world: Any, frame: Any, t: float) -> float:
+    """The frame's capture time on the loop's clock [s]: its ``time_s`` (on the world's clock)
+    shifted by the world's clock offset, so a late or frozen stamp stays late; t without one."""
+    stamp = getattr(frame, "time_s", None)
+    if stamp is None:
+        return t
+    now = getattr(world, "time", None)
+    return t + (float(stamp) - float(now)) if now is not None else float(stamp)
+
+
+def _goal_features(world: Any, measure: Measure, q_goal: FloatArray, rig: StereoRig) -> FloatArray:
     world.reset(q_goal)
     if hasattr(measure, "reset"):
         measure.reset()  # the goal and the start are different scenes for a tracker
-    s_goal, valid = measure(world.render())
+    # a refused goal frame raises: there is nothing to servo to
+    frame, _ = checked_frame(world.render(), rig)
+    s_goal, valid = measure(frame)
     if not valid.all():
         raise VisibilityError(
             f"the goal images do not show every tag in both cameras (missing points "
@@ -140,9 +236,19 @@ def simulate_images(
     on_step: Callable[[int, FloatArray, ControlOutput], None] | None = None,
     on_frame: FrameCallback | None = None,
     progress: bool = False,
-    measure: Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]] | None = None,
+    measure: Measure | None = None,
 ) -> Trace:
     """Servo the world's arm from the images of its cameras.
+
+    Each frame is checked against the controller's rig (:func:`checked_frame`); a refused
+    frame, a None frame or a ``render()`` that raises is dropped, and after
+    ``timing.max_dropped_frames`` in a row the loop commands zero and ends (status
+    'stopped-camera-fault'). The controller gets each frame's capture time as
+    ``features_stamp`` and the simulated time as ``now``; a controller without a
+    ``max_feature_age`` gets ``timing.feature_age_limit`` for the run (restored after), so a
+    frozen camera (frames not new, :class:`~constrained_servo.vision.frames.FrameAge`) stops
+    the arm ('stopped-stale'). Whatever ends the loop, its last act on the world is
+    ``world.command(zeros)``.
 
     Args:
         setup: The robot setup (tags, start, goal).
@@ -151,9 +257,10 @@ def simulate_images(
         steps: Control cycles of ``controller.dt``.
         q_start: Start configuration [rad] (default the setup's).
         q_goal: Configuration at which the goal images are rendered [rad].
-        timing: Camera rate, latency and prediction.
+        timing: Camera rate, latency, prediction and the watchdogs' limits.
         on_step: Called after each cycle with (k, q_measured, output).
-        on_frame: Called with (frame index, the frame, features, mask) when a frame is taken.
+        on_frame: Called with (frame index, the frame, features, mask) when a frame is taken
+            (not for a dropped frame; a repeated frame comes with the last features).
         progress: Show a progress bar (tqdm).
         measure: Frame -> (features (4m,) with NaN where lost, (m,) mask); default the tag
             tracker (:class:`Measurement`). A :class:`KinematicWorld` comes with its own.
@@ -161,9 +268,19 @@ def simulate_images(
     Returns:
         The trace: every key of :func:`~constrained_servo.simulate`'s, with the true
         features (the true rig's projection of the world's points) in ``features``, plus
-        ``world``, ``camera_rate_hz``, ``latency_s``, per frame ``detected`` (the mask) and
+        ``world``, ``camera_rate_hz``, ``latency_s``, per frame ``detected`` (the mask),
         ``frame_time_s`` (capture time [s]), ``frame_wall_s`` (render + detection [s]) and
-        ``detected_fraction``.
+        ``frame_status`` ('new', 'repeated' or 'dropped'), ``frame_faults`` ([index, why]
+        of each dropped frame), ``frames_dropped``, ``frames_repeated``,
+        ``detected_fraction``, ``max_feature_age_s`` and ``max_dropped_frames`` (the limits
+        in force) and ``end_reason`` (None for a run of every step). A camera fault ends the
+        trace early: its last status is 'stopped-camera-fault'.
+
+    Raises:
+        LoopAbortedError: Something other than the package raised inside the loop (a
+            callback, the world); the package's own errors leave as they are. Either way
+            the arm was commanded zero first. KeyboardInterrupt and SystemExit too are
+            re-raised as they are, after the zero command.
     """
     if steps < 1:
         raise InvalidInputError(f"steps must be >= 1, got {steps}")
@@ -173,10 +290,54 @@ def simulate_images(
     qg = setup.q_goal if q_goal is None else kin.check_configuration(q_goal, "goal")
     if measure is None:
         measure = getattr(world, "measure", None) or Measurement(setup)
-    true_rig: StereoRig = world.rig
-    dt = controller.dt
+    own_age = controller.max_feature_age is None
+    failure: BaseException | None = None
+    try:
+        if own_age:
+            controller.max_feature_age = timing.feature_age_limit
+        return _servo(setup, controller, world, steps, qs, qg, timing, on_step, on_frame,
+                      progress, measure)
+    except ConstrainedServoError as e:
+        failure = e
+        e.add_note("the image loop commanded zero velocity before this error left it")
+        raise
+    except Exception as e:
+        failure = e
+        raise LoopAbortedError(
+            f"the image loop was aborted by {type(e).__name__}: {e}; the arm was commanded "
+            "to zero velocity"
+        ) from e
+    except BaseException as e:  # KeyboardInterrupt, SystemExit: kept, so Ctrl-C stays Ctrl-C
+        failure = e
+        raise
+    finally:
+        if own_age:
+            controller.max_feature_age = None
+        _stop(world, setup.model.nv, failure)
 
-    s_goal = _goal_features(world, measure, qg)
+
+def _stop(world: Any, nv: int, failure: BaseException | None) -> None:
+    """The loop's last act: zero joint velocities commanded to the world."""
+    try:
+        world.command(np.zeros(nv))
+    except Exception as e:  # noqa: BLE001 -- reported, never hidden
+        if failure is None:
+            raise WorldError(f"the world refused the zero velocity command that ends the loop: "
+                             f"{type(e).__name__}: {e}") from e
+        failure.add_note(f"the zero velocity command failed too: {type(e).__name__}: {e}")
+
+
+def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, steps: int,
+           qs: FloatArray, qg: FloatArray, timing: CameraTiming,
+           on_step: Callable[[int, FloatArray, ControlOutput], None] | None,
+           on_frame: FrameCallback | None, progress: bool, measure: Measure) -> Trace:
+    """The loop of :func:`simulate_images` (its caller owns the stop and the errors)."""
+    true_rig: StereoRig = world.rig
+    rig = controller.rig  # the frames must be of the cameras the controller was calibrated for
+    dt = controller.dt
+    nv = setup.model.nv
+
+    s_goal = _goal_features(world, measure, qg, rig)
     goal_points = world.points_world()
     goal_tool = world.tool_pose().translation.copy()
     world.reset(qs)
@@ -189,6 +350,18 @@ def simulate_images(
     detected: list[list[bool]] = []
     frame_times: list[float] = []
     frame_wall: list[float] = []
+    frame_status: list[str] = []
+    faults: list[tuple[int, str]] = []
+    freshness = FrameAge(("left", "right", "features"))
+    last: tuple[FloatArray, NDArray[np.bool_]] | None = None  # the last frame's measurement
+    queued_stamp = -math.inf  # capture time of the newest frame sent toward the controller
+    dropped_run = 0
+    # A non-zero command since the last new frame: a repeated image is then a freeze. Not
+    # "since the last frame": after a stale stop a re-stamped frozen image would count as
+    # new again and drive the arm on old features, stop, and drive again.
+    moved = False
+    end_reason: str | None = None
+    n_cycles = steps
 
     pending: deque[tuple[float, float, FloatArray, NDArray[np.bool_]]] = deque()
     increments: deque[tuple[float, FloatArray]] = deque()  # (time, J_q qdot dt) for prediction
@@ -200,22 +373,68 @@ def simulate_images(
         t = k * dt
         # Capture every frame due by now (the world's state is that of time t).
         while next_frame <= t + 1e-12:
-            w0 = time.perf_counter()
-            frame = world.render()
-            s_f, valid = measure(frame)
-            frame_wall.append(time.perf_counter() - w0)
+            index = len(frame_times)
             frame_times.append(t)
-            detected.append(valid.tolist())
-            pending.append((t + timing.latency, t, s_f, valid))
-            if on_frame is not None:
-                on_frame(len(frame_times) - 1, frame, s_f, valid)
             next_frame += timing.period
+            w0 = time.perf_counter()
+            try:
+                raw = world.render()
+            except Exception as e:  # noqa: BLE001 -- whatever a camera driver raises drops its frame
+                fault = f"the camera raised {type(e).__name__}: {e}"
+            else:
+                try:
+                    frame, watched = checked_frame(raw, rig)
+                    fault = None
+                except InvalidInputError as e:
+                    fault = f"refused: {e}"
+            if fault is not None:
+                dropped_run += 1
+                faults.append((index, fault))
+                frame_status.append("dropped")
+                detected.append([False] * m)
+                frame_wall.append(time.perf_counter() - w0)
+                continue
+            dropped_run = 0
+            capture = _capture_time(world, frame, t)
+            fresh = [freshness.observe(name, img, capture, at_rest=not moved)
+                     for name, img in watched.items()]
+            stamp = min((freshness.stamp(name) for name in watched), default=capture)
+            if last is None or any(fresh) or not watched:
+                last = measure(frame)
+            s_f, valid = last
+            frame_wall.append(time.perf_counter() - w0)
+            detected.append(valid.tolist())
+            if stamp > queued_stamp:
+                pending.append((t + timing.latency, stamp, s_f, valid))
+                queued_stamp = stamp
+                moved = False
+                frame_status.append("new")
+            else:
+                frame_status.append("repeated")
+            if on_frame is not None:
+                on_frame(index, frame, s_f, valid)
         while pending and pending[0][0] <= t + 1e-12:
             _, held_capture, held, _ = pending.popleft()
         q = world.q
         pts = world.points_world()
         rec.state(k, q, pts, world.tool_pose().translation, true_rig.features(pts, check=False))
         if k == steps:
+            break
+        if dropped_run >= timing.max_dropped_frames:
+            end_reason = (f"{dropped_run} frames dropped in a row (max_dropped_frames "
+                          f"{timing.max_dropped_frames}); the last: {faults[-1][1]}")
+            out = ControlOutput(np.zeros(nv), np.zeros(6), np.zeros(4 * m),
+                                np.zeros(0, dtype=np.intp), {"stop_reason": end_reason},
+                                ControlStatus.STOPPED_CAMERA_FAULT)
+            rec.output(k, out, 0.0)
+            world.command(out.qdot)
+            world.advance(dt)
+            pts = world.points_world()
+            rec.state(k + 1, world.q, pts, world.tool_pose().translation,
+                      true_rig.features(pts, check=False))
+            if on_step is not None:
+                on_step(k, q, out)
+            n_cycles = k + 1
             break
         s_meas = held
         if timing.predict and np.isfinite(held).any():
@@ -224,11 +443,14 @@ def simulate_images(
             if increments:
                 s_meas = held + np.sum([inc for _, inc in increments], axis=0)
         t0 = time.perf_counter()
-        out = controller.compute(q, s_meas, s_goal)
+        # nothing has arrived yet: no stamp (the controller stops for want of points)
+        stamp_k = None if held_capture == -math.inf else held_capture
+        out = controller.compute(q, s_meas, s_goal, features_stamp=stamp_k, now=t)
         rec.output(k, out, time.perf_counter() - t0)
         if timing.predict:
             increments.append((t, _image_motion(controller, out.qdot) * dt))
         world.command(out.qdot)
+        moved = moved or bool(np.any(out.qdot != 0.0))
         world.advance(dt)
         if on_step is not None:
             on_step(k, q, out)
@@ -245,9 +467,16 @@ def simulate_images(
         detected=detected,
         frame_time_s=frame_times,
         frame_wall_s=frame_wall,
+        frame_status=frame_status,
+        frame_faults=[list(f) for f in faults],
+        frames_dropped=len(faults),
+        frames_repeated=frame_status.count("repeated"),
         detected_fraction=float(det.mean()) if det.size else 0.0,
+        max_feature_age_s=controller.max_feature_age,
+        max_dropped_frames=timing.max_dropped_frames,
+        end_reason=end_reason,
     )
-    return rec.trace(steps, controller, s_goal, goal_tool, goal_points)
+    return rec.trace(n_cycles, controller, s_goal, goal_tool, goal_points)
 
 
 def _image_motion(controller: StereoServoController, qdot: FloatArray) -> FloatArray:

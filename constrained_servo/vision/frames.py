@@ -15,8 +15,10 @@ wall-clock runtime):
   the arm.
 
 A simulated scene rendered without noise does repeat its frames while it is still. A loop
-that knows it commanded no motion since the last frame says so (``at_rest=True``), and a
-repeat is then new. Cost of the repeat test (with :func:`check_frame`), measured on the 2-core
+that knows it commanded no motion since the camera's last *new* frame says so
+(``at_rest=True``), and a repeat is then new. Since the last new frame, not the last frame:
+after a stale stop the arm is still, and a frozen driver's repeats would otherwise count as
+new again and drive the arm on old features. Cost of the repeat test (with :func:`check_frame`), measured on the 2-core
 machine under load: 0.16 ms per 640x480 RGB frame that differs from the last, 0.28 ms per
 repeat (the whole comparison runs), i.e. one copy to bytes and one ``memcmp``; hashing the same
 bytes cost 0.9 ms (crc32) to 4 ms (BLAKE2), ``np.array_equal`` 0.3 ms.
@@ -106,8 +108,9 @@ class FrameAge:
             name: One of :attr:`names`.
             image: The frame's pixels (any numpy array; compared byte for byte).
             capture_time: The frame's capture time [s]; it must exceed the previous frame's.
-            at_rest: Nothing moved in view since the previous frame (the loop commanded zero
-                velocity throughout), so a repeated image is expected and counts as new.
+            at_rest: Nothing moved in view since this camera's last new frame (the loop
+                commanded zero velocity throughout), so a repeated image is expected and
+                counts as new.
 
         Returns:
             True for a new frame (its capture time becomes the camera's :meth:`stamp`).
