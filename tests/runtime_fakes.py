@@ -79,14 +79,16 @@ class NoMethods:
 
 class FakeCamera:
     """Stereo pairs of blank images at ``rate_hz``, stamped on ``clock``; ``freeze()`` stops
-    new pairs; ``raise_every`` makes ``latest()`` raise; ``skew_s`` offsets the right stamp."""
+    new pairs; ``raise_every`` makes ``latest()`` raise; ``skew_s`` offsets the right stamp;
+    ``repeat_images`` hands out the same bytes with new stamps (a frozen driver)."""
 
     def __init__(self, setup=None, rate_hz: float = 50.0, clock=time.monotonic,
                  width: int = 640, height: int = 480, raise_every: int = 0,
-                 skew_s: float = 0.0) -> None:
+                 skew_s: float = 0.0, repeat_images: bool = False) -> None:
         self.rate_hz, self.clock = rate_hz, clock
         self.image = np.zeros((height, width, 3), np.uint8)
         self.raise_every, self.skew_s = raise_every, skew_s
+        self.repeat_images = repeat_images
         self.t_start = None
         self.frozen_at = None
         self.calls = 0
@@ -105,9 +107,13 @@ class FakeCamera:
         if self.t_start is None:
             return None
         now = self.clock() if self.frozen_at is None else self.frozen_at
-        k = int((now - self.t_start) * self.rate_hz)
+        k = int((now - self.t_start) * self.rate_hz + 1e-6)  # not lost to rounding
         t = self.t_start + k / self.rate_hz
-        return StampedStereoFrame(self.image, self.image, t, t + self.skew_s, k)
+        img = self.image
+        if not self.repeat_images:  # each pair's own bytes, as a real sensor's noise gives
+            img = img.copy()
+            img[0, 0, :2] = (k % 256, k // 256 % 256)
+        return StampedStereoFrame(img, img, t, t + self.skew_s, k)
 
     def stop(self) -> None:
         self.stopped = True

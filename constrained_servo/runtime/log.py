@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import LogFormatError, OutputPathError
 from .interfaces import JointReading, StampedStereoFrame
-from .runner import CycleRecord, Features, ServoRunner, check_pair
+from .runner import CycleRecord, Features, ServoRunner
 
 FloatArray = NDArray[np.float64]
 
@@ -405,7 +405,8 @@ def replay(log: RunLog | str | Path, law: str | None = None, accelerate: str | N
 
     The controller is rebuilt from ``/servo/config`` (``law`` replaces the recorded law;
     other settings are the recorded ones), the tracker runs on the logged pairs in order
-    (skewed pairs skipped as in the run), and each cycle gets the recorded encoders, clock,
+    (the pairs the run used; a pair whose tracking raised in the run is skipped, though the
+    tracker had seen it), and each cycle gets the recorded encoders, clock,
     pair and stop condition. With the recorded settings the commands are identical.
     """
     from ..loops.image_loop import Measurement
@@ -430,14 +431,10 @@ def replay(log: RunLog | str | Path, law: str | None = None, accelerate: str | N
     except KeyError as e:
         raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
     feats: dict[int, Features] = {}
-    for frame in run.frames:
-        if frame.skew > runner.monitor.max_skew_s:
+    for frame, used in zip(run.frames, run.frame_used):
+        if not used:  # skewed, repeated or refused in the run: its features were never used
             continue
-        try:
-            check_pair(frame, runner.sizes)
-            s, valid = measure(frame)
-        except Exception:  # noqa: BLE001 -- refused in the run too
-            continue
+        s, valid = measure(frame)
         feats[frame.seq] = Features(np.asarray(s, float), np.asarray(valid, bool), frame.stamp,
                                     frame.seq, math.nan)
     out = np.zeros_like(run.qdot)

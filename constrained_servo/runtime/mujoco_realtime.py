@@ -8,6 +8,11 @@ rendering ends, if later), like a real camera's transfer. :attr:`MujocoRealtime.
 :class:`~constrained_servo.runtime.interfaces.StereoCamera`, :attr:`MujocoRealtime.robot` a
 :class:`~constrained_servo.runtime.interfaces.Robot`; :meth:`MujocoRealtime.points_world`
 gives the truth, for metrics only.
+
+Rendering has no sensor noise, so a still arm would give byte-identical frames, which the
+runtime refuses as a frozen driver's
+(:class:`~constrained_servo.vision.frames.FrameAge`); each frame carries its number in the low
+four bits of its first pixel's red channel instead, a change no tag detector sees.
 """
 
 from __future__ import annotations
@@ -162,6 +167,10 @@ class MujocoRealtime:
                         r.update_scene(self.world.data, camera=cam_id)
                     t_capture = self._t0 + self.world.time
                 images = [r.render() for r in renderers]
+                for img in images:
+                    # the frame number in pixel (0, 0)'s low bits: a still, noise-free scene
+                    # would repeat byte for byte, which the runtime takes for a frozen driver
+                    img[0, 0, 0] = (img[0, 0, 0] & 0xF0) | (self._seq + 1) % 16
                 self.render_s.append(self.clock() - w0)
                 self._sleep_until(t_capture + self.latency_s)
                 self._seq += 1

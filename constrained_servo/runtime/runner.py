@@ -38,6 +38,7 @@ from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, ShapeError
 from ..laws.output import ControlOutput, ControlStatus
 from ..loops.image_loop import _image_motion
+from ..vision.frames import FrameAge, check_frame
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
 from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
 
@@ -115,7 +116,7 @@ class RunSummary:
     frames: int
     """New stereo pairs the detection thread saw."""
     drops: int
-    """Pairs lost: sequence gaps, skewed, refused or failed, plus camera exceptions."""
+    """Pairs lost: sequence gaps, skewed, repeated, refused or failed, plus camera exceptions."""
     stops: dict[str, int]
     """Cycles per stopped status ('stopped-stale', 'stopped-desync', ...)."""
     statuses: dict[str, int]
@@ -135,6 +136,7 @@ class RunSummary:
     """The run was stopped by Ctrl-C (SIGINT)."""
     gaps: int = 0
     skewed: int = 0
+    repeated: int = 0
     refused: int = 0
     camera_errors: int = 0
     robot_errors: int = 0
@@ -155,8 +157,9 @@ class RunSummary:
             ("cycles", f"{self.cycles} in {self.duration_s:.2f} s at {self.rate_hz:g} Hz"),
             ("deadline misses", str(self.misses)),
             ("frames", str(self.frames)),
-            ("drops", f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, refused "
-                      f"{self.refused}, camera errors {self.camera_errors})"),
+            ("drops", f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, repeated "
+                      f"{self.repeated}, refused {self.refused}, camera errors "
+                      f"{self.camera_errors})"),
             ("stops by status", stops),
             ("robot errors", str(self.robot_errors)),
             ("final pixel error [px]",
@@ -173,19 +176,16 @@ class RunSummary:
         return "\n".join(lines)
 
 
-def check_pair(frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[int, int]]) -> None:
-    """Refuse a pair whose images are not (H, W, 3) or (H, W) uint8 of the rig's sizes.
+def check_pair(frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[int, int]]
+               ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """The pair's images, checked against the rig's ((width, height) left, right) sizes.
 
     Raises:
-        ShapeError: naming the camera, what was expected and what came.
+        InvalidInputError, ShapeError: as :func:`~constrained_servo.vision.frames.check_frame`
+            (None, not uint8, wrong channels, not the calibrated size), naming the camera.
     """
-    # one call for the frame validation: vision.frames.check_frame replaces this body
-    for image, (w, h), name in zip((frame.left, frame.right), sizes, ("left", "right")):
-        arr = np.asarray(image)
-        if arr.dtype != np.uint8 or arr.shape[:2] != (h, w) or arr.ndim not in (2, 3) or (
-                arr.ndim == 3 and arr.shape[2] != 3):
-            raise ShapeError(f"{name} image: expected uint8 of shape ({h}, {w}, 3) or ({h}, {w}),"
-                             f" got {arr.dtype} of shape {arr.shape}")
+    (wl, hl), (wr, hr) = sizes
+    return (check_frame(frame.left, wl, hl, "left"), check_frame(frame.right, wr, hr, "right"))
 
 
 class ServoRunner:
@@ -237,7 +237,7 @@ class ServoRunner:
         truth: Callable[[], float] | None = None,
         clock: Clock = time.monotonic,
         sleep: Sleep = time.sleep,
-        spin_s: float = 0.0005,
+        spin_s: float = 0.0002,
         poll_s: float = 0.002,
     ) -> None:
         self.controller = controller
@@ -283,6 +283,9 @@ class ServoRunner:
         self.sizes = ((controller.rig.left.width, controller.rig.left.height),
                       (controller.rig.right.width, controller.rig.right.height))
         self._features: Features | None = None  # replaced whole by the detection thread
+        self.freshness = FrameAge(("left", "right"))
+        """Which pairs are new (:class:`~constrained_servo.vision.frames.FrameAge`)."""
+        self._last_motion = -math.inf  # time of the last cycle that commanded motion
         self._increments: deque[tuple[float, FloatArray]] = deque()
         self._stop = threading.Event()
         self._nan = np.full(4 * m, np.nan)
@@ -319,9 +322,24 @@ class ServoRunner:
             self._record_frame(frame, None)
             return True
         try:
-            check_pair(frame, self.sizes)
+            left, right = check_pair(frame, self.sizes)
+        except InvalidInputError:
+            self.monitor.refuse()
+            self._record_frame(frame, None)
+            return True
+        # a driver handing out its last buffer again (new stamp, same bytes) is a frozen
+        # camera, unless the arm was commanded still since that camera's last new frame
+        moved = self._last_motion
+        fresh = [self.freshness.observe(name, img, t, at_rest=moved < self.freshness.stamp(name))
+                 for name, img, t in (("left", left, frame.t_left),
+                                      ("right", right, frame.t_right))]
+        if not all(fresh):
+            self.monitor.repeat()
+            self._record_frame(frame, None)
+            return True
+        try:
             s, valid = self.measure(frame)
-        except Exception:  # noqa: BLE001 -- a refused image or a tracker failure: dropped
+        except Exception:  # noqa: BLE001 -- a tracker failure: the pair is dropped
             self.monitor.refuse()
             self._record_frame(frame, None)
             return True
@@ -406,6 +424,8 @@ class ServoRunner:
             return None
         feats = self._features
         out = self.cycle_output(q, feats, now, self.monitor.camera_fault, self.monitor.desync)
+        if np.any(out.qdot != 0.0):
+            self._last_motion = now
         try:
             self.robot.command(out.qdot)
         except Exception as e:  # noqa: BLE001
@@ -505,6 +525,7 @@ class ServoRunner:
             statuses=statuses, duration_s=duration, rate_hz=1.0 / self.period,
             max_feature_age_s=self.max_feature_age, final_error_px=err_px,
             final_error_3d_m=None if self.truth is None else float(self.truth()),
-            interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, refused=mon.refused,
+            interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, repeated=mon.repeated,
+            refused=mon.refused,
             camera_errors=mon.errors, robot_errors=self.robot_errors,
         )

@@ -60,7 +60,7 @@ class FixedRate:
     """
 
     def __init__(self, period: float, clock: Clock = time.monotonic, sleep: Sleep = time.sleep,
-                 spin_s: float = 0.0005) -> None:
+                 spin_s: float = 0.0002) -> None:
         self.period = _positive("period [s]", period)
         if not (math.isfinite(spin_s) and spin_s >= 0):
             raise InvalidInputError(f"spin_s [s] must be finite and >= 0, got {spin_s}")
@@ -133,6 +133,9 @@ class FrameMonitor:
         """Pairs not used: capture times further apart than ``max_skew_s``."""
         self.refused = 0
         """Pairs not used: refused by the frame check or failed in the tracker."""
+        self.repeated = 0
+        """Pairs not used: an image repeating that camera's last one byte for byte (a frozen
+        driver; see :class:`~constrained_servo.vision.frames.FrameAge`)."""
         self.errors = 0
         """Exceptions raised by the camera's ``latest()``."""
         self._skewed_run = 0
@@ -141,8 +144,8 @@ class FrameMonitor:
 
     @property
     def drops(self) -> int:
-        """Pairs lost: never seen (gaps), skewed, refused, plus camera errors."""
-        return self.gaps + self.skewed + self.refused + self.errors
+        """Pairs lost: never seen (gaps), skewed, repeated, refused, plus camera errors."""
+        return self.gaps + self.skewed + self.repeated + self.refused + self.errors
 
     @property
     def desync(self) -> bool:
@@ -180,6 +183,11 @@ class FrameMonitor:
         with self._lock:
             self.refused += 1
             self._failed_run += 1
+
+    def repeat(self) -> None:
+        """A pair repeating the last images (not new: the features age, the age limit stops)."""
+        with self._lock:
+            self.repeated += 1
 
     def error(self) -> None:
         """The camera raised instead of returning a pair."""
