@@ -67,6 +67,13 @@ class FakeRobot:
         self.commands.append((self.clock(), self.qdot.copy()))
 
 
+class InterruptingRobot(FakeRobot):
+    """A FakeRobot whose 40th command raises KeyboardInterrupt (what SIGINT raises)."""
+
+    def __init__(self, setup) -> None:
+        super().__init__(setup, interrupt_after=40)
+
+
 class NoMethods:
     """A class that is not a robot."""
 

@@ -383,6 +383,42 @@ def test_serve_with_video_files_and_a_robot_driver(videos, tmp_path, capsys):
     assert "cycles" in capsys.readouterr().out
 
 
+def test_serve_with_a_camera_driver_and_ctrl_c_exits_0(tmp_path, capsys):
+    from constrained_servo.cli.main import main
+
+    FakeRobot.instances.clear()
+    rc = main(["serve", "--camera-driver", "runtime_fakes:FakeCamera", "--robot-driver",
+               "runtime_fakes:InterruptingRobot", "--seconds", "20", "--json",
+               str(tmp_path / "s.json")])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "interrupted (Ctrl-C)" in out and "stopped-no-points" in out  # blank images
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["interrupted"] and summary["cycles"] < 60
+    robot = FakeRobot.instances[-1]
+    assert robot.stopped == 1 and not robot.commands[-1][1].any()
+
+
+def test_log_camera_replays_at_the_recorded_times(served):
+    from constrained_servo.runtime.log import LogCamera
+
+    _, out = served
+    cam = LogCamera(out / "bag")
+    assert cam.latest() is None
+    frames = cam.log.frames
+    cam.start()
+    first = cam.latest()
+    assert first.seq == frames[0].seq
+    time.sleep(frames[3].stamp - frames[0].stamp + 0.05)
+    later = cam.latest()
+    cam.stop()
+    # the recorded spacing, on this run's clock
+    assert later.seq >= frames[3].seq
+    k = next(i for i, f in enumerate(frames) if f.seq == later.seq)
+    assert later.stamp - first.stamp == pytest.approx(frames[k].stamp - frames[0].stamp, abs=1e-9)
+    assert abs(first.stamp - time.monotonic()) < 5.0
+
+
 @pytest.mark.parametrize("argv, message", [
     (["serve", "--world", "gazebo", "--seconds", "1"], "valid choices: mujoco-realtime"),
     (["serve", "--camera", "usb:0,1", "--robot-driver", "runtime_fakes:FakeRobot"],

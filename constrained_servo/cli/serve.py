@@ -118,6 +118,14 @@ def _check_goal(valid: np.ndarray, what: str) -> None:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """``constrained-servo serve``: everything that can fail is checked before any motion."""
+    try:
+        return _serve(args)
+    except KeyboardInterrupt:  # Ctrl-C before the loop started (inside it, run() handles it)
+        print("interrupted (Ctrl-C) before the servo loop started: nothing was commanded")
+        return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
     from ..loops.image_loop import Measurement
     from ..loops.simulation import make_controller
     from ..loops.world_run import _with_rig, believed_rig
