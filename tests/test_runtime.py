@@ -433,6 +433,7 @@ def test_log_camera_replays_at_the_recorded_times(served):
       "runtime_fakes:FakeRobot"], "has no class 'Missing'"),
     (["serve", "--robot-driver", "runtime_fakes:FakeRobot"], "serve needs --world"),
     (["serve", "--world", "mujoco-realtime", "--camera", "opencv:0,1"], "not with --world"),
+    (["serve", "--world", "mujoco-realtime", "--log", "."], "exists; a bag is written"),
 ])
 def test_bad_specs_are_one_line_rc_2_before_motion(argv, message, capsys):
     from constrained_servo.cli.main import main
@@ -442,6 +443,18 @@ def test_bad_specs_are_one_line_rc_2_before_motion(argv, message, capsys):
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
     assert all(r.calls == 0 for r in FakeRobot.instances)  # no command reached a robot
+
+
+def test_help_of_serve_and_replay(capsys):
+    from constrained_servo.cli.main import main
+
+    assert main(["serve", "--help"]) == 0
+    out = capsys.readouterr().out
+    for flag in ("--world", "--seconds", "--log", "--json", "--rate", "--camera-rate", "--camera",
+                 "--robot-driver", "--camera-driver", "--goal-images", "--law", "--rig"):
+        assert flag in out, flag
+    assert main(["replay", "--help"]) == 0
+    assert "LOG" in capsys.readouterr().out
 
 
 def test_replay_of_something_that_is_not_a_bag_is_rc_2(tmp_path, capsys):

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .._paths import check_output_file
-from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
+from ..exceptions import InvalidInputError, OutputPathError, UnknownNameError, VisibilityError
 from ..laws.reference import Law
 
 #: Simulated worlds ``serve --world`` runs in.
@@ -137,6 +137,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     if args.json is not None:
         check_output_file(args.json, "--json")
+    if args.log is not None and args.log.exists():
+        raise OutputPathError(f"--log: {args.log} exists; a bag is written to a new folder")
     if args.world is not None and args.world not in SERVE_WORLDS:
         raise UnknownNameError(f"--world: unknown world {args.world!r}; valid choices: "
                                f"{', '.join(SERVE_WORLDS)}")
