@@ -37,6 +37,7 @@ import os
 import queue
 import threading
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,9 @@ TOPICS: dict[str, str] = {
 }
 """Topic -> message type of a runtime log."""
 IMAGE_ENCODINGS = ("mono8", "rgb8")
+#: Messages queued at most for the writer (about a minute of a 250 Hz run with 30 Hz images):
+#: beyond, new ones are dropped and counted rather than growing the memory without bound.
+MAX_QUEUED = 20_000
 #: Niceness added to the writer thread (serialisation is pure Python and the bag can wait).
 WRITER_NICENESS = 10
 
@@ -166,7 +170,9 @@ class BagRecorder:
                        for t, ty in TOPICS.items()}
         self.counts: dict[str, int] = {t: 0 for t in TOPICS}
         """Messages written per topic."""
-        self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue()
+        self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue(MAX_QUEUED)
+        self.dropped = 0
+        """Frames and cycles not logged: the writer had fallen ``MAX_QUEUED`` behind."""
         t = time.monotonic()
         self._write("/servo/config", t, self._msgs.String(data=json.dumps(config, default=float)))
         self._write("/servo/goal", t, self._msgs.f64(s_goal, "goal features [px]"))
@@ -176,10 +182,16 @@ class BagRecorder:
 
     # -- the recorder protocol (any thread) ---------------------------------------------
     def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
-        self._queue.put(("frame", (frame, features is not None)))
+        self._put(("frame", (frame, features is not None)))
 
     def cycle(self, record: CycleRecord) -> None:
-        self._queue.put(("cycle", record))
+        self._put(("cycle", record))
+
+    def _put(self, item: tuple[str, Any]) -> None:
+        try:
+            self._queue.put_nowait(item)  # never block the caller's thread
+        except queue.Full:
+            self.dropped += 1
 
     # -- the writer thread ------------------------------------------------------------------
     def _write(self, topic: str, t: float, msg: Any) -> None:
@@ -232,11 +244,15 @@ class BagRecorder:
             LogFormatError: If a message could not be written.
         """
         if self._thread.is_alive():
-            self._queue.put(None)
+            self._queue.put(None)  # blocks until there is room: the end of the queue
             self._thread.join()
         self._writer.close()
         if self._error is not None:
             raise LogFormatError(f"--log {self.path}: writing failed: {self._error}")
+        if self.dropped:
+            warnings.warn(f"--log {self.path}: {self.dropped} frames or cycles were not logged "
+                          "(the writer fell behind); a replay of this log is not complete",
+                          RuntimeWarning, stacklevel=2)
 
 
 # -- reading ----------------------------------------------------------------------------

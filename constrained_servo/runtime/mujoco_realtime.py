@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -79,8 +80,8 @@ class MujocoRealtime:
         self._render_error: BaseException | None = None
         self.max_lag_s = 0.0
         """Largest lag of the physics behind the wall clock at a wake-up [s]."""
-        self.render_s: list[float] = []
-        """Wall-clock time of each stereo render [s]."""
+        self.render_s: deque[float] = deque(maxlen=100_000)
+        """Wall-clock time of the last stereo renders [s]."""
         self.missed_captures = 0
         """Capture slots skipped because rendering took longer than a camera period."""
         self.thread_cpu_s: dict[str, float] = {}

@@ -37,7 +37,8 @@ from numpy.typing import ArrayLike, NDArray
 from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, ShapeError
 from ..laws.output import ControlOutput, ControlStatus
-from ..loops.image_loop import _image_motion
+from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
+from ..robot.setup import RobotSetup
 from ..vision.frames import FrameAge, check_frame
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
 from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
@@ -49,6 +50,8 @@ Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
 AGE_PERIODS = 3.0
 #: Largest skew of a usable pair, by default, as a fraction of the camera period.
 SKEW_PERIODS = 0.5
+#: Cycles (and pairs) whose timing a runner keeps for statistics: the last ~hour at 250 Hz.
+HISTORY = 1_000_000
 #: GIL switch interval [s] during a run: a thread woken at its deadline waits at most this
 #: long for a thread running Python code (Python's default, 5 ms, is longer than a cycle).
 SWITCH_INTERVAL_S = 2e-4
@@ -224,7 +227,7 @@ class ServoRunner:
         robot: Robot,
         s_goal: ArrayLike,
         *,
-        setup: Any = None,
+        setup: RobotSetup | None = None,
         measure: Measure | None = None,
         camera_rate_hz: float = 30.0,
         latency_s: float | None = None,
@@ -296,10 +299,10 @@ class ServoRunner:
         self._last_used_seq = -1
         self.last_output: ControlOutput | None = None
         self.last_features: Features | None = None
-        self.lateness: list[float] = []
-        """Wake-up lateness of each cycle [s] (the control period's jitter)."""
-        self.frame_to_command: list[float] = []
-        """Capture-to-command delay [s] of each pair the first time a command used it."""
+        self.lateness: deque[float] = deque(maxlen=HISTORY)
+        """Wake-up lateness of the last cycles [s] (the control period's jitter)."""
+        self.frame_to_command: deque[float] = deque(maxlen=HISTORY)
+        """Capture-to-command delay [s] of the last pairs, the first time a command used each."""
         self.thread_cpu_s: dict[str, float] = {}
         """CPU time per thread [s] over the run ('control', 'detection')."""
 
