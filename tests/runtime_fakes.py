@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import ClassVar
 
 import numpy as np
 
@@ -29,7 +30,7 @@ class FakeRobot:
     Constructed with the robot setup, as a ``--robot-driver`` class is.
     """
 
-    instances: list[FakeRobot] = []
+    instances: ClassVar[list[FakeRobot]] = []
 
     def __init__(self, setup, clock=time.monotonic, raise_every: int = 0,
                  interrupt_after: int = 0) -> None:

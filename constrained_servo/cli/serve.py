@@ -120,8 +120,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """``constrained-servo serve``: everything that can fail is checked before any motion."""
     try:
         return _serve(args)
-    except KeyboardInterrupt:  # Ctrl-C before the loop started (inside it, run() handles it)
-        print("interrupted (Ctrl-C) before the servo loop started: nothing was commanded")
+    except KeyboardInterrupt:  # Ctrl-C outside the loop (inside it, run() handles it)
+        print("interrupted (Ctrl-C) outside the servo loop: nothing was commanded before it, "
+              "and the loop stops the arm when it ends")
         return 0
 
 
@@ -147,11 +148,11 @@ def _serve(args: argparse.Namespace) -> int:
     if args.world is not None and hardware:
         raise InvalidInputError(f"{', '.join(hardware)}: not with --world {args.world} (the "
                                 "simulated world is both camera and robot)")
-    if args.world is None:
-        if args.robot_driver is None or (args.camera is None) == (args.camera_driver is None):
-            raise InvalidInputError(
-                "serve needs --world mujoco-realtime, or one of --camera opencv:LEFT,RIGHT / "
-                "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS")
+    if args.world is None and (
+            args.robot_driver is None or (args.camera is None) == (args.camera_driver is None)):
+        raise InvalidInputError(
+            "serve needs --world mujoco-realtime, or one of --camera opencv:LEFT,RIGHT / "
+            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS")
     camera_spec = None
     if args.camera is not None:
         kind, sep, spec = args.camera.partition(":")

@@ -34,7 +34,7 @@ def load_driver_class(spec: str, kind: str) -> type:
         raise InvalidInputError(f"--{kind}-driver: expected module:Class, got {spec!r}")
     try:
         module = importlib.import_module(module_name)
-    except Exception as e:  # noqa: BLE001 -- any import-time failure of user code
+    except Exception as e:  # any import-time failure of user code
         raise DeviceError(f"--{kind}-driver {spec}: cannot import module {module_name!r} "
                           f"({type(e).__name__}: {e})") from e
     cls = getattr(module, class_name, None)
@@ -55,6 +55,6 @@ def load_driver(spec: str, kind: str, setup: Any) -> Any:
     cls = load_driver_class(spec, kind)
     try:
         return cls(setup)
-    except Exception as e:  # noqa: BLE001 -- the driver's own failure to connect
+    except Exception as e:  # the driver's own failure to connect
         raise DeviceError(f"--{kind}-driver {spec}: {cls.__name__}(setup) failed "
                           f"({type(e).__name__}: {e})") from e

@@ -81,7 +81,7 @@ def _typestore() -> Any:
 
 
 def _ns(t: float) -> int:
-    return int(round(t * 1e9)) if math.isfinite(t) else 0
+    return round(t * 1e9) if math.isfinite(t) else 0
 
 
 class _Messages:
@@ -176,7 +176,7 @@ class BagRecorder:
         t = time.monotonic()
         self._write("/servo/config", t, self._msgs.String(data=json.dumps(config, default=float)))
         self._write("/servo/goal", t, self._msgs.f64(s_goal, "goal features [px]"))
-        self._error: BaseException | None = None
+        self._error: Exception | None = None
         self._thread = threading.Thread(target=self._drain, name="bag-writer", daemon=True)
         self._thread.start()
 
@@ -234,7 +234,7 @@ class BagRecorder:
                     self._write("/servo/features", r.now, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]"))
                     self._write("/servo/mask", r.now, M.u8(r.valid, "point seen in both images"))
                     self._write("/servo/status", r.now, M.String(data=r.status))
-            except BaseException as e:  # noqa: BLE001 -- reported by close()
+            except Exception as e:  # reported by close()
                 self._error = e
 
     def close(self) -> None:
@@ -293,7 +293,7 @@ def _messages(path: Path) -> Iterator[tuple[str, int, Any]]:
                 yield conn.topic, t, store.deserialize_cdr(raw, conn.msgtype)
     except LogFormatError:
         raise
-    except Exception as e:  # noqa: BLE001 -- rosbags' errors for a missing or foreign file
+    except Exception as e:  # rosbags' errors for a missing or foreign file
         raise LogFormatError(f"LOG {path}: not a readable ROS 2 bag ({type(e).__name__}: {e}); "
                              "expected the folder 'serve --log' wrote") from e
 
@@ -407,13 +407,23 @@ class ReplayResult:
 
 
 class _Nothing:
-    """Camera and robot stand-ins of a replay (the replay feeds the cycle directly)."""
+    """Camera and robot stand-ins of a replay (the replay feeds each cycle directly)."""
 
-    def start(self) -> None: ...
-    def latest(self) -> None: return None
-    def stop(self) -> None: ...
-    def read(self) -> JointReading: raise LogFormatError("a replay reads the log, not a robot")
-    def command(self, qdot: Any) -> None: ...
+    def start(self) -> None:
+        """Nothing to start."""
+
+    def latest(self) -> None:
+        """No live frames."""
+
+    def read(self) -> JointReading:
+        """Never called: the replay reads the log."""
+        raise LogFormatError("a replay reads the log, not a robot")
+
+    def command(self, qdot: Any) -> None:
+        """Commands go nowhere."""
+
+    def stop(self) -> None:
+        """Nothing to stop."""
 
 
 def replay(log: RunLog | str | Path, law: str | None = None, accelerate: str | None = None) -> ReplayResult:

@@ -177,7 +177,7 @@ class MujocoRealtime:
                 self._seq += 1
                 self._latest = StampedStereoFrame(images[0], images[1], t_capture, t_capture,
                                                   self._seq)
-                due = int(math.floor((self.clock() - start) / period)) + 1
+                due = math.floor((self.clock() - start) / period) + 1
                 self.missed_captures += max(due - (k + 1), 0)
                 k = max(k + 1, due)
         except BaseException as e:  # noqa: BLE001 -- reported through latest()

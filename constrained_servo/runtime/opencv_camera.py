@@ -54,7 +54,7 @@ class _Side:
                               "index, a readable video file or a stream URL")
         fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.fps = fps if math.isfinite(fps) and fps > 0 else FALLBACK_FPS
-        self.image: NDArray[np.uint8] | None = None
+        self.image: NDArray[Any] | None = None
         self.stamp = math.nan
         self.count = 0
         self.ended = False

@@ -160,9 +160,9 @@ class RunSummary:
             ("cycles", f"{self.cycles} in {self.duration_s:.2f} s at {self.rate_hz:g} Hz"),
             ("deadline misses", str(self.misses)),
             ("frames", str(self.frames)),
-            ("drops", f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, repeated "
-                      f"{self.repeated}, refused {self.refused}, camera errors "
-                      f"{self.camera_errors})"),
+            ("drops", (f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, repeated "
+                       f"{self.repeated}, refused {self.refused}, camera errors "
+                       f"{self.camera_errors})")),
             ("stops by status", stops),
             ("robot errors", str(self.robot_errors)),
             ("final pixel error [px]",
