@@ -232,6 +232,16 @@ def test_raising_drivers_are_counted_and_the_arm_ends_at_zero(panda, start_featu
     assert bad.stopped == 1
 
 
+def test_persistent_skew_is_a_desync_stop(panda, start_features):
+    cam = FakeCamera(rate_hz=50.0, skew_s=0.05)
+    robot = FakeRobot(panda)
+    summary = _fake_runner(panda, start_features, time.monotonic, cam, robot, time.sleep,
+                           desync_after=3).run(0.5)
+    assert summary.skewed >= 3 and summary.stops.get("stopped-desync", 0) > 0
+    assert summary.statuses.get("ok", 0) == 0  # no skewed pair was ever obeyed
+    assert not any(q.any() for _, q in robot.commands)
+
+
 def test_ctrl_c_stops_the_arm_and_returns_a_summary(panda, start_features):
     robot = FakeRobot(panda, interrupt_after=30)
     runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot,
@@ -316,7 +326,8 @@ def test_replay_is_identical_and_another_law_differs(served, capsys):
 # -- the OpenCV camera on video files, and the real-rig CLI path --------------------------------
 @pytest.fixture(scope="module")
 def videos(tmp_path_factory, panda):
-    """Two MJPG files of the world's start images, 6 frames at 20 fps."""
+    """Two MJPG files of the world's start images, 6 frames at 20 fps, and the goal images
+    as PNG files."""
     import cv2
 
     from constrained_servo.exceptions import RenderError
@@ -326,9 +337,13 @@ def videos(tmp_path_factory, panda):
     try:
         with MujocoWorld(panda) as w:
             frame = w.render()
+            w.reset(panda.q_goal)
+            goal = w.render()
     except RenderError as e:
         no_gl(e)
     paths = []
+    for name, img in (("left", goal.left), ("right", goal.right)):
+        cv2.imwrite(str(out / f"goal_{name}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     for name, img in (("left", frame.left), ("right", frame.right)):
         path = out / f"{name}.avi"
         vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (640, 480))
@@ -369,15 +384,23 @@ def test_opencv_camera_that_cannot_open_fails_before_motion(tmp_path):
         OpenCVStereoCamera(str(tmp_path / "missing.avi"), str(tmp_path / "missing.avi"))
 
 
-def test_serve_with_video_files_and_a_robot_driver(videos, tmp_path, capsys):
+@pytest.mark.parametrize("goal_images", [False, True])
+def test_serve_with_video_files_and_a_robot_driver(videos, goal_images, tmp_path, capsys):
+    from pathlib import Path
+
     from constrained_servo.cli.main import main
 
     FakeRobot.instances.clear()
+    folder = Path(videos[0]).parent
+    goal = ["--goal-images", f"{folder / 'goal_left.png'},{folder / 'goal_right.png'}"]
     rc = main(["serve", "--camera", f"opencv:{videos[0]},{videos[1]}", "--robot-driver",
-               "runtime_fakes:FakeRobot", "--seconds", "0.6", "--json", str(tmp_path / "s.json")])
+               "runtime_fakes:FakeRobot", "--seconds", "0.6", "--json", str(tmp_path / "s.json")]
+              + (goal if goal_images else []))
     assert rc == 0
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["frames"] >= 3 and summary["final_error_3d_m"] is None
+    # the tags were found and the law ran toward the goal (rendered, or the rig's projection)
+    assert summary["statuses"].get("ok", 0) > 0 and summary["final_error_px"] > 5.0
     robot = FakeRobot.instances[-1]
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
     assert "cycles" in capsys.readouterr().out
