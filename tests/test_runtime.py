@@ -251,6 +251,21 @@ def test_ctrl_c_stops_the_arm_and_returns_a_summary(panda, start_features):
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
 
 
+def test_sigint_during_a_run_stops_the_arm(panda, start_features):
+    import os
+    import signal
+
+    robot = FakeRobot(panda)
+    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep)
+    # a real SIGINT to this process, as Ctrl-C sends it; the run lasts far longer than 0.4 s
+    timer = threading.Timer(0.4, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    summary = runner.run(30.0)
+    timer.join()
+    assert summary.interrupted and summary.duration_s < 20.0
+    assert robot.stopped == 1 and not robot.commands[-1][1].any()
+
+
 # -- the simulated world in wall-clock time ----------------------------------------------------
 @pytest.fixture(scope="module")
 def served(tmp_path_factory, panda):
