@@ -22,6 +22,7 @@ images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
 
 from __future__ import annotations
 
+import bisect
 import math
 import sys
 import threading
@@ -191,6 +192,49 @@ def check_pair(frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[in
     return (check_frame(frame.left, wl, hl, "left"), check_frame(frame.right, wr, hr, "right"))
 
 
+class MotionIntegral:
+    """The image motion the commands should have caused: the integral over time of
+    J(q_k) J_tool(q_k) qdot_k [px/s], each command in force from its cycle to the next.
+
+    Kept as the running integral at each command time, so that the motion between a capture
+    and now is two interpolations and a difference, whatever the number of cycles between.
+    Commands older than ``horizon`` [s] are forgotten (features that old are not obeyed).
+    """
+
+    def __init__(self, horizon: float) -> None:
+        self.horizon = float(horizon)
+        self._t: deque[float] = deque()
+        self._integral: deque[FloatArray] = deque()
+        self._rate: deque[FloatArray] = deque()
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, t: float, rate: FloatArray) -> None:
+        """The command of time ``t`` [s] moves the features at ``rate`` [px/s] from now on."""
+        if self._t:
+            integral = self._integral[-1] + self._rate[-1] * (t - self._t[-1])
+        else:
+            integral = np.zeros_like(rate)
+        self._t.append(float(t))
+        self._integral.append(integral)
+        self._rate.append(rate)
+        while len(self._t) > 1 and self._t[1] <= t - self.horizon:
+            self._t.popleft()
+            self._integral.popleft()
+            self._rate.popleft()
+
+    def _at(self, t: float) -> FloatArray:
+        k = max(bisect.bisect_right(self._t, t) - 1, 0)  # before the first command: none
+        return self._integral[k] + self._rate[k] * max(t - self._t[k], 0.0)
+
+    def since(self, stamp: float, now: float) -> FloatArray | None:
+        """Image motion [px] between ``stamp`` and ``now`` [s]; None before any command."""
+        if not self._t:
+            return None
+        return self._at(now) - self._at(stamp)
+
+
 class ServoRunner:
     """Servo a robot from a stereo camera in wall-clock time.
 
@@ -289,7 +333,7 @@ class ServoRunner:
         self.freshness = FrameAge(("left", "right"))
         """Which pairs are new (:class:`~constrained_servo.vision.frames.FrameAge`)."""
         self._last_motion = -math.inf  # time of the last cycle that commanded motion
-        self._increments: deque[tuple[float, FloatArray]] = deque()
+        self._motion = MotionIntegral(self.max_feature_age + 2.0 * controller.dt)
         self._stop = threading.Event()
         self._nan = np.full(4 * m, np.nan)
         self._no_mask = np.zeros(m, dtype=bool)
@@ -367,21 +411,6 @@ class ServoRunner:
             self.thread_cpu_s["detection"] = time.thread_time() - t0
 
     # -- control -----------------------------------------------------------------------
-    def _predicted_motion(self, stamp: float, now: float) -> FloatArray | None:
-        """Image motion [px] the commands since ``stamp`` should have caused by ``now``."""
-        inc = self._increments
-        while len(inc) > 1 and inc[1][0] <= stamp:  # commands superseded before the capture
-            inc.popleft()
-        if not inc:
-            return None
-        total = np.zeros_like(self.s_goal)
-        times = [t for t, _ in inc] + [now]
-        for k, (t, motion) in enumerate(inc):
-            span = min(times[k + 1], now) - max(t, stamp)
-            if span > 0:
-                total += motion * span
-        return total
-
     def _stop_output(self, q: FloatArray, status: ControlStatus, reason: str) -> ControlOutput:
         out = self.controller.stale_stop(q, self.s_goal, math.nan)
         return out._replace(status=status, info={"stop_reason": reason})
@@ -404,8 +433,8 @@ class ServoRunner:
             out = self.controller.compute(q, self._nan, self.s_goal)  # none yet: no points
         else:
             s = feats.s
-            if self.predict:
-                motion = self._predicted_motion(feats.stamp, now)
+            if self.predict and now - feats.stamp <= self.max_feature_age:  # else not obeyed
+                motion = self._motion.since(feats.stamp, now)
                 if motion is not None:
                     s = s + motion
             mask = None if feats.valid.all() else feats.valid
@@ -413,8 +442,8 @@ class ServoRunner:
                                           now=now)
         if self.predict:
             moving = bool(np.any(out.qdot != 0.0))
-            self._increments.append((now, _image_motion(self.controller, out.qdot) if moving
-                                     else np.zeros_like(self.s_goal)))
+            self._motion.add(now, _image_motion(self.controller, out.qdot) if moving
+                             else np.zeros_like(self.s_goal))
         return out
 
     def control_once(self, now: float) -> ControlOutput | None:
