@@ -252,6 +252,24 @@ def test_persistent_skew_is_a_desync_stop(panda, start_features):
     assert not any(q.any() for _, q in robot.commands)
 
 
+def test_a_failing_detection_thread_ends_the_run_with_the_arm_stopped(panda, start_features):
+    from constrained_servo.exceptions import LoopAbortedError
+
+    class Broken:
+        def frame(self, frame, features):
+            raise OSError("disk full (fake)")
+
+        def cycle(self, record):
+            pass
+
+    robot = FakeRobot(panda)
+    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot,
+                          time.sleep, recorder=Broken())
+    with pytest.raises(LoopAbortedError, match="disk full"):
+        runner.run(10.0)
+    assert robot.stopped == 1 and not robot.commands[-1][1].any()
+
+
 def test_ctrl_c_stops_the_arm_and_returns_a_summary(panda, start_features):
     robot = FakeRobot(panda, interrupt_after=30)
     runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot,

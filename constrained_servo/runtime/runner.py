@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..controller.controller import StereoServoController
-from ..exceptions import DeviceError, InvalidInputError, ShapeError
+from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError, ShapeError
 from ..laws.output import ControlOutput, ControlStatus
 from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
 from ..robot.setup import RobotSetup
@@ -335,6 +335,7 @@ class ServoRunner:
         self._last_motion = -math.inf  # time of the last cycle that commanded motion
         self._motion = MotionIntegral(self.max_feature_age + 2.0 * controller.dt)
         self._stop = threading.Event()
+        self._detection_error: Exception | None = None
         self._nan = np.full(4 * m, np.nan)
         self._no_mask = np.zeros(m, dtype=bool)
         self.statuses: Counter[str] = Counter()
@@ -407,6 +408,8 @@ class ServoRunner:
             while not self._stop.is_set():
                 if not self.detect_once():
                     self.sleep(self.poll_s)
+        except Exception as e:  # noqa: BLE001 -- e.g. a recorder's: the control loop re-raises
+            self._detection_error = e
         finally:
             self.thread_cpu_s["detection"] = time.thread_time() - t0
 
@@ -500,6 +503,7 @@ class ServoRunner:
 
         Raises:
             DeviceError: When the robot fails ``fault_after`` times in a row (after the stop).
+            LoopAbortedError: When the detection thread failed (after the stop).
         """
         if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
             raise InvalidInputError(f"duration [s] must be finite and > 0, got {duration_s}")
@@ -521,6 +525,10 @@ class ServoRunner:
                 tick = rate.wait()
                 if duration_s is not None and tick.now - t0 >= duration_s:
                     break
+                if self._detection_error is not None:
+                    raise LoopAbortedError(
+                        f"the detection thread failed: {type(self._detection_error).__name__}: "
+                        f"{self._detection_error}") from self._detection_error
                 self.control_once(tick.now)
                 self.lateness.append(tick.lateness)
                 rate.finish()
