@@ -262,6 +262,9 @@ class ServoRunner:
         sleep: Sleep function [s].
         spin_s: Spin this long before each deadline [s].
         poll_s: The detection thread's sleep when no new pair has come [s].
+        warmup_s: Wait up to this long [s] for the first features before the control loop
+            starts (cameras and renderers take a while to deliver their first pair); the
+            run's duration counts from the loop's start. The robot is not commanded meanwhile.
     """
 
     def __init__(
@@ -286,6 +289,7 @@ class ServoRunner:
         sleep: Sleep = time.sleep,
         spin_s: float = 0.0002,
         poll_s: float = 0.002,
+        warmup_s: float = 5.0,
     ) -> None:
         self.controller = controller
         self.camera, self.robot = camera, robot
@@ -305,6 +309,9 @@ class ServoRunner:
         for name, v in (("camera_rate_hz [Hz]", camera_rate_hz), ("poll_s [s]", poll_s)):
             if not (math.isfinite(v) and v > 0):
                 raise InvalidInputError(f"{name} must be finite and > 0, got {v}")
+        if not (math.isfinite(warmup_s) and warmup_s >= 0):
+            raise InvalidInputError(f"warmup_s [s] must be finite and >= 0, got {warmup_s}")
+        self.warmup_s = float(warmup_s)
         if latency_s is not None and not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency_s [s] must be finite and >= 0, got {latency_s}")
         self.camera_rate_hz = float(camera_rate_hz)
@@ -519,6 +526,7 @@ class ServoRunner:
             self.camera.start()
             sys.setswitchinterval(SWITCH_INTERVAL_S)
             detector.start()
+            self._warm_up()
             t0 = self.clock()
             rate.start(t0)
             while not self._stop.is_set():
@@ -550,6 +558,13 @@ class ServoRunner:
                 self.thread_cpu_s["control"] = time.thread_time() - cpu0
                 self.camera.stop()
         return self._summary(rate, t_end - t0, interrupted)
+
+    def _warm_up(self) -> None:
+        """Wait for the first published features (at most ``warmup_s``)."""
+        until = self.clock() + self.warmup_s
+        while (self._features is None and self._detection_error is None
+               and not self._stop.is_set() and self.clock() < until):
+            self.sleep(self.poll_s)
 
     def _summary(self, rate: FixedRate, duration: float, interrupted: bool) -> RunSummary:
         mon = self.monitor
