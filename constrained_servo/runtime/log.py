@@ -234,7 +234,7 @@ class BagRecorder:
                     self._write("/servo/features", r.now, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]"))
                     self._write("/servo/mask", r.now, M.u8(r.valid, "point seen in both images"))
                     self._write("/servo/status", r.now, M.String(data=r.status))
-            except Exception as e:  # reported by close()
+            except Exception as e:  # noqa: BLE001 -- reported by close()
                 self._error = e
 
     def close(self) -> None:

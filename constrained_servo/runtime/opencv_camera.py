@@ -15,7 +15,6 @@ import threading
 import time
 from typing import Any
 
-import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import DeviceError, InvalidInputError

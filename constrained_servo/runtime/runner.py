@@ -4,8 +4,9 @@ r"""The wall-clock servo loop: a detection thread and a fixed-rate control loop.
 images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
 
 * a **detection thread** takes the newest stereo pair, refuses it when its two capture times
-  are too far apart (skew) or its images are not what the rig expects, runs the tag tracker
-  and publishes the features stamped with their capture time. The control loop never waits
+  are too far apart (skew), its images are not what the rig expects or they repeat the last
+  ones byte for byte (a frozen driver), runs the tag tracker and publishes the features
+  stamped with their capture time. The control loop never waits
   for it: it reads the last published features;
 * the **control loop** runs on ``time.monotonic`` at the controller's period (sleep, then a
   short spin to the deadline; deadlines a cycle overran are counted as misses, not caught up
