@@ -214,7 +214,9 @@ def _serve(args: argparse.Namespace) -> int:
             from ..runtime.log import BagRecorder
 
             recorder = BagRecorder(args.log, setup.joint_names, s_goal, {
-                "robot": str(args.robot), "law": args.law, "gain": controller.gain,
+                # a robot file by absolute path, so that a replay elsewhere finds it
+                "robot": str(Path(args.robot).resolve()) if Path(args.robot).is_file()
+                else str(args.robot), "law": args.law, "gain": controller.gain,
                 "dt": controller.dt, "accelerate": args.accelerate,
                 "camera_rate_hz": camera_rate, "latency_s": runner.latency_s,
                 "max_feature_age": runner.max_feature_age,
