@@ -444,6 +444,8 @@ def test_serve_with_video_files_and_a_robot_driver(videos, goal_images, tmp_path
     assert summary["frames"] >= 3 and summary["final_error_3d_m"] is None
     # the tags were found and the law ran toward the goal (rendered, or the rig's projection)
     assert summary["statuses"].get("ok", 0) > 0 and summary["final_error_px"] > 5.0
+    # the files end after 0.25 s: no new frame, and the age limit (0.2 s) stops the arm
+    assert summary["stops"].get("stopped-stale", 0) > 0
     robot = FakeRobot.instances[-1]
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
     assert "cycles" in capsys.readouterr().out
