@@ -487,6 +487,18 @@ def test_log_camera_replays_at_the_recorded_times(served):
     assert abs(first.stamp - time.monotonic()) < 5.0
 
 
+def test_a_failure_after_the_robot_connected_holds_it(videos, tmp_path, capsys):
+    from constrained_servo.cli.main import main
+
+    FakeRobot.instances.clear()
+    rc = main(["serve", "--camera", f"opencv:{videos[0]},{videos[1]}", "--robot-driver",
+               "runtime_fakes:FakeRobot", "--seconds", "1", "--log",
+               str(tmp_path / "missing" / "bag")])
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
+    robot = FakeRobot.instances[-1]
+    assert robot.calls == 0 and robot.stopped == 1
+
+
 @pytest.mark.parametrize("argv, message", [
     (["serve", "--world", "gazebo", "--seconds", "1"], "valid choices: mujoco-realtime"),
     (["serve", "--camera", "usb:0,1", "--robot-driver", "runtime_fakes:FakeRobot"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -132,7 +133,7 @@ def _serve(args: argparse.Namespace) -> int:
     from ..loops.world_run import _with_rig, believed_rig
     from ..robot.setup import load_robot
     from ..runtime import MujocoRealtime, OpenCVStereoCamera, ServoRunner
-    from ..runtime.drivers import load_driver
+    from ..runtime.drivers import load_driver, load_driver_class
     from ..runtime.mujoco_realtime import DEFAULT_LATENCY_S
     from ..runtime.opencv_camera import read_image_pair
 
@@ -170,6 +171,7 @@ def _serve(args: argparse.Namespace) -> int:
     measure = Measurement(setup, args.detector)
 
     sim = None
+    started = False
     camera: Any = None
     robot: Any = None
     truth = None
@@ -190,14 +192,9 @@ def _serve(args: argparse.Namespace) -> int:
             def truth() -> float:
                 return float(np.linalg.norm(sim.points_world() - goal_points, axis=1).mean())
         else:
-            robot = load_driver(args.robot_driver, "robot", setup)
-            if camera_spec is not None:
-                camera = OpenCVStereoCamera(*camera_spec)
-                camera_rate = camera.fps if args.camera_rate is None else args.camera_rate
-            else:
-                camera = load_driver(args.camera_driver, "camera", setup)
-                camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
-            latency = args.latency
+            # every check that needs no device first, the robot last: nothing that can still
+            # fail comes after it is connected
+            load_driver_class(args.robot_driver, "robot")
             if goal_images is not None:
                 left, right = read_image_pair(*goal_images)
                 s_goal, valid = measure(_GoalFrame(left, right))
@@ -205,6 +202,14 @@ def _serve(args: argparse.Namespace) -> int:
                 measure.reset()
             else:
                 s_goal = _goal_from_rig(believed)
+            if camera_spec is not None:
+                camera = OpenCVStereoCamera(*camera_spec)
+                camera_rate = camera.fps if args.camera_rate is None else args.camera_rate
+            else:
+                camera = load_driver(args.camera_driver, "camera", setup)
+                camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
+            latency = args.latency
+            robot = load_driver(args.robot_driver, "robot", setup)
         recorder = None
         runner = ServoRunner(controller, camera, robot, s_goal, measure=measure,
                              camera_rate_hz=camera_rate, latency_s=latency,
@@ -231,6 +236,7 @@ def _serve(args: argparse.Namespace) -> int:
               f"control {args.rate:g} Hz, camera {camera_rate:g} Hz ({source}), max feature age "
               f"{runner.max_feature_age:.3f} s, "
               + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"), flush=True)
+        started = True  # from here on, run() stops the robot and the camera itself
         try:
             summary = runner.run(args.seconds)
         finally:
@@ -240,6 +246,11 @@ def _serve(args: argparse.Namespace) -> int:
             summary.extra.update(physics_max_lag_s=sim.max_lag_s,
                                  missed_captures=sim.missed_captures)
     finally:
+        if not started:  # a failure after a device was opened: release it, hold the arm
+            for device in (robot, camera):
+                if device is not None and sim is None:
+                    with contextlib.suppress(Exception):
+                        device.stop()
         if sim is not None:
             sim.close()
     if summary.interrupted:
