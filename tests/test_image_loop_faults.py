@@ -285,6 +285,22 @@ def test_the_caller_s_age_limit_is_kept(panda):
     assert 0.2 + 0.25 - 1 / 30 <= first * DT <= 0.2 + 0.25 + DT
 
 
+@pytest.mark.parametrize("law, predict", [("constrained", False), ("qp", False),
+                                           ("constrained", True)])
+def test_a_fault_free_run_with_the_gate_gates_nothing(panda, law, predict):
+    """The jump allowance covers the whole frame interval: a new 30 Hz frame moves the
+    features by more than one 2 ms cycle (plus the 5 px floor) explains, and passes."""
+    c = _controller(panda, law, gate=True)
+    tr = simulate_images(panda, c, KinematicWorld(panda, noise_px=0.1, seed=3), 600,
+                         timing=CameraTiming(predict=predict))
+    assert not any(tr.extra.get("gate", []))
+    assert ControlStatus.REDUCED.value not in tr.extra["status"]
+    frames = np.round(np.array(tr.extra["frame_time_s"]) / DT).astype(int)
+    moved = np.abs(np.diff(tr.features[frames], axis=0)).max()
+    assert moved > 2 * c.gate.jump_floor  # what a one-cycle allowance flagged as jumps
+    assert tr.final_error_3d_m < 0.01
+
+
 def test_watchdog_limits_are_checked():
     with pytest.raises(ValueError, match="max_feature_age_s"):
         CameraTiming(max_feature_age_s=0.0)
@@ -292,3 +308,77 @@ def test_watchdog_limits_are_checked():
         CameraTiming(max_dropped_frames=0)
     assert CameraTiming(30.0).feature_age_limit == pytest.approx(4 / 30)
     assert CameraTiming(25.0, 0.06).feature_age_limit == pytest.approx(0.18)
+
+
+# -- the rendered world: a false tag ------------------------------------------------------
+@pytest.fixture(scope="module")
+def mujoco_world(panda):
+    from constrained_servo.exceptions import RenderError
+
+    try:
+        from constrained_servo.world import MujocoWorld
+
+        w = MujocoWorld(panda)
+    except RenderError as e:
+        no_gl(e)
+    yield w
+    w.close()
+
+
+class _FalseTag:
+    """The world with one tag of the left image cut out and pasted ``shift`` px away (white
+    where it was) during [t0, t1): a tracker's wrong match, off the epipolar line."""
+
+    def __init__(self, world, tag_id: int, t0: float, t1: float, shift=(0, -90)) -> None:
+        self.world, self.tag_id, self.t0, self.t1, self.shift = world, tag_id, t0, t1, shift
+        self.pasted = 0
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def render(self):
+        from constrained_servo.vision import detect_tags
+
+        frame = self.world.render()
+        if not self.t0 - 1e-9 <= self.world.time < self.t1 - 1e-9:
+            return frame
+        corners = detect_tags(frame.left, self.world.setup.tags.family)[self.tag_id]
+        (u0, v0) = np.floor(corners.min(axis=0)).astype(int) - 4
+        (u1, v1) = np.ceil(corners.max(axis=0)).astype(int) + 4
+        du, dv = self.shift
+        left = frame.left.copy()
+        patch = left[v0:v1, u0:u1].copy()
+        left[v0:v1, u0:u1] = 255
+        left[v0 + dv:v1 + dv, u0 + du:u1 + du] = patch
+        self.pasted += 1
+        return frame._replace(left=left)
+
+
+def test_a_false_tag_in_one_image_is_gated_and_the_arm_does_not_jump(panda, mujoco_world):
+    t0, t1, latency = 0.2, 0.4, 1 / 30
+    runs = {}
+    for gate in (True, False):
+        world = _FalseTag(mujoco_world, panda.tags.ids[1], t0, t1)
+        c = make_controller(panda, "constrained", gain=3.0, dt=DT, gate=gate)
+        runs[gate] = simulate_images(panda, c, world, 300)
+        assert world.pasted >= 5
+    tr = runs[True]
+    gated = [k for k, g in enumerate(tr.extra["gate"]) if g]
+    k_on = int(np.ceil((t0 + latency) / DT))
+    k_off = int(np.ceil((t1 + latency + 1 / 30) / DT))
+    assert gated and k_on <= gated[0] and gated[-1] <= k_off  # none in the fault-free parts
+    assert len(gated) >= 0.8 * (t1 - t0) / DT
+    for k in gated:
+        assert set(tr.extra["gate"][k]) == {1} and "epipolar outlier" in tr.extra["gate"][k][1]
+        assert tr.extra["status"][k] == ControlStatus.REDUCED.value
+    assert gated == list(range(gated[0], gated[-1] + 1))  # every cycle of the false tag
+    # |qdot| never exceeds its value before the false tag arrived: held, then the law on
+    # the three other points, then on all four again
+    speed = np.linalg.norm(tr.qdot, axis=1)
+    before = speed[gated[0] - 1]
+    assert before > 0.5
+    assert np.all(np.diff(speed[gated[0] - 1 : gated[-1] + 1]) <= 1e-12)
+    assert speed[gated[0]:].max() <= before + 1e-12
+    # without the gate the same images are obeyed: the arm jumps toward the false tag
+    off = np.linalg.norm(runs[False].qdot, axis=1)
+    assert off[gated[0]:].max() > 2.0 * before

@@ -34,6 +34,10 @@ def test_run_in_the_world_writes_the_prescribed_keys(gl, tmp_path, capsys):
     assert d["world"] == "mujoco" and d["camera_rate_hz"] == 50 and d["latency_s"] == 0.04
     assert len(d["detected"]) == len(d["frame_time_s"]) == 31  # t = 0, 0.02, ..., 0.6 s
     assert d["detected_fraction"] == 1.0 and len(d["q"]) == 301 and d["dt"] == 0.002
+    # the watchdogs of the image loop: gate on by default, nothing gated, nothing dropped
+    assert d["gate_on"] is True and not any(d.get("gate", []))
+    assert d["frames_dropped"] == 0 and d["end_reason"] is None
+    assert d["max_feature_age_s"] == pytest.approx(3 * 0.02 + 0.04)
     for key in ("final_error_3d_m", "final_error_px", "converged", "iterations_to_converge",
                 "path_straightness", "joint_limits", "at_limit", "goal_features"):
         assert key in d
@@ -67,6 +71,16 @@ def test_world_options_without_the_world_are_warned_about(capsys):
     assert main(["run", "--law", "left", "--camera-rate", "60", "--steps", "2"]) == 0
     err = capsys.readouterr().err
     assert "--camera-rate: image-loop options, ignored unless --world mujoco" in err
+
+
+def test_no_gate_switches_the_gate_off(gl, tmp_path, capsys):
+    path = tmp_path / "trace.json"
+    assert main(["run", "--world", "mujoco", "--no-gate", "--steps", "40", "--json",
+                 str(path)]) == 0
+    assert "gate off" in capsys.readouterr().out
+    assert json.loads(path.read_text())["gate_on"] is False
+    assert main(["run", "--law", "left", "--no-gate", "--steps", "2"]) == 0
+    assert "--no-gate: image-loop options, ignored unless --world mujoco" in capsys.readouterr().err
 
 
 def test_missing_rig_file_is_one_line_before_work(tmp_path, capsys):

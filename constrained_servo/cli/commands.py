@@ -51,7 +51,8 @@ def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
 #: Image-loop options: (dest, flag); ignored, with a warning, unless --world mujoco.
 WORLD_FLAGS = (("rig", "--rig"), ("camera_rate", "--camera-rate"), ("latency", "--latency"),
                ("predict", "--predict"), ("fundamental", "--fundamental"),
-               ("sensor_noise", "--sensor-noise"), ("detector", "--detector"))
+               ("sensor_noise", "--sensor-noise"), ("detector", "--detector"),
+               ("no_gate", "--no-gate"))
 
 #: QP options: (dest, flag); given with another law they are ignored, with a warning.
 QP_FLAGS = (("backend", "--backend"), ("objective", "--objective"), ("secondary", "--secondary"),
@@ -157,7 +158,8 @@ def world_settings(args: argparse.Namespace) -> Any:
 
     return WorldRun(camera_rate_hz=args.camera_rate, latency_s=args.latency, predict=args.predict,
                     rig_file=args.rig, fundamental=args.fundamental,
-                    noise_std=args.sensor_noise, seed=args.seed, detector=args.detector)
+                    noise_std=args.sensor_noise, seed=args.seed, detector=args.detector,
+                    gate=not args.no_gate)
 
 
 def world_header(args: argparse.Namespace) -> str:
@@ -167,7 +169,7 @@ def world_header(args: argparse.Namespace) -> str:
     return (f"world mujoco: camera {args.camera_rate:g} Hz, latency {latency}, "
             f"{'predicted' if args.predict else 'held'} features, {rig}, F from "
             f"{args.fundamental}, sensor noise {args.sensor_noise:g} grey levels, detector "
-            f"{args.detector}")
+            f"{args.detector}, gate {'off' if args.no_gate else 'on'}")
 
 
 def _controller_options(args: argparse.Namespace, qp: Any) -> dict[str, Any]:

@@ -162,6 +162,11 @@ def _add_world_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--detector", choices=DETECTORS, default="opencv",
                    help="tag detector: OpenCV's cv2.aruco, or the AprilTag library "
                         "(pupil-apriltags: faster and more accurate)")
+    g.add_argument("--no-gate", action="store_true",
+                   help="obey every detected feature: switch off the measurement gate, on by "
+                        "default in the image loop (drops features outside the image, stereo "
+                        "pairs off their epipolar lines by > 3 px, and jumps the commands since "
+                        "the last frame do not explain)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:

@@ -38,6 +38,10 @@ class WorldRun:
     seed: int = 0
     calibration_views: int = 12
     detector: str = "opencv"
+    gate: bool = True
+    """Gate the measured features (:class:`~constrained_servo.controller.gating.MeasurementGate`
+    with its default thresholds): on in image loops, where a tracker can return a tag at a
+    wrong place; the controller's own default (off) is for callers who know their noise."""
 
     def __post_init__(self) -> None:
         if self.fundamental not in FUNDAMENTAL_SOURCES:
@@ -116,7 +120,8 @@ def run_in_world(
         gain: Task gain [1/s] (the setup's unless given).
         dt: Control period [s] (default 2 ms).
         controller_options: More keyword arguments of :func:`make_controller`
-            (``jacobian``, ``posture_gain``, ``qp``, ``accelerate``).
+            (``jacobian``, ``posture_gain``, ``qp``, ``accelerate``; a ``gate`` here
+            overrides ``settings.gate``).
         world: A world to reuse (built from ``setup`` otherwise, and closed at the end).
         progress: Show a progress bar.
         on_step: Called after each cycle with (k, q, output), e.g. a live viewer.
@@ -133,8 +138,9 @@ def run_in_world(
         if settings.fundamental == "estimated":
             rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings))
         believed = _with_rig(setup, rig)
+        options = {"gate": settings.gate, **(controller_options or {})}
         controller = make_controller(
-            believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **(controller_options or {})
+            believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **options
         )
         from .image_loop import Measurement
 
@@ -146,6 +152,7 @@ def run_in_world(
             world.close()
     trace.extra["fundamental"] = settings.fundamental
     trace.extra["detector"] = settings.detector
+    trace.extra["gate_on"] = controller.gate is not None  # "gate" is the per-cycle reasons
     trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
     return trace
 
