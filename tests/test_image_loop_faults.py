@@ -100,7 +100,8 @@ class FakeCamera:
         if kind == "float32":
             return fresh._replace(right=fresh.right.astype(np.float32) / 255)
         if kind == "rgba":
-            rgba = np.concatenate([fresh.left, np.full(fresh.left.shape[:2] + (1,), 255, np.uint8)], 2)
+            alpha = np.full(fresh.left.shape[:2] + (1,), 255, np.uint8)
+            rgba = np.concatenate([fresh.left, alpha], axis=2)
             return fresh._replace(left=rgba)
         raise AssertionError(kind)
 
@@ -142,7 +143,7 @@ def test_a_frozen_camera_stops_the_arm_within_the_age_limit(panda, kind, law):
     assert c.max_feature_age is None  # the loop's limit was for the run only
     status = np.array(tr.extra["status"])
     speed = np.linalg.norm(tr.qdot, axis=1)
-    k_freeze = int(round(t_freeze / DT))
+    k_freeze = round(t_freeze / DT)
     assert speed[k_freeze - 1] > 0.05  # the arm was moving when the camera froze
     assert set(status[:k_freeze]) <= {"ok", "stopped-no-points"}
     k_stop = int(np.ceil((t_freeze + limit + DT) / DT))  # the age limit plus one control period
@@ -157,7 +158,8 @@ def test_a_frozen_camera_stops_the_arm_within_the_age_limit(panda, kind, law):
 @pytest.mark.parametrize("kind, words", [
     ("raise", "the camera raised OSError: USB transfer failed"),
     ("none", "got None"),
-    ("small", "expected a 640x480 uint8 image of shape (480, 640) or (480, 640, 3), got 320x240 px"),
+    ("small", ("expected a 640x480 uint8 image of shape (480, 640) or (480, 640, 3), "
+               "got 320x240 px")),
     ("float32", "right frame: expected a 640x480 uint8 image"),
     ("rgba", "(4 channels)"),
 ])
@@ -174,11 +176,12 @@ def test_a_failing_camera_ends_the_run_with_a_camera_fault(panda, kind, words):
     assert tr.extra["frame_time_s"][first] >= t_fail - 1e-9
     # the loop ended at the capture of the n-th dropped frame, commanding zero
     assert tr.extra["status"][-1] == ControlStatus.STOPPED_CAMERA_FAULT.value
-    assert len(tr.qdot) == int(round(tr.extra["frame_time_s"][-1] / DT)) + 1 < 400
+    assert len(tr.qdot) == round(tr.extra["frame_time_s"][-1] / DT) + 1 < 400
     np.testing.assert_array_equal(tr.qdot[-1], 0.0)
-    assert words in tr.extra["end_reason"] and f"{n} frames dropped in a row" in tr.extra["end_reason"]
+    assert words in tr.extra["end_reason"]
+    assert f"{n} frames dropped in a row" in tr.extra["end_reason"]
     np.testing.assert_array_equal(cam.commands[-1], 0.0)
-    assert np.linalg.norm(cam.commands[int(round(t_fail / DT))]) > 0.05  # moving when it failed
+    assert np.linalg.norm(cam.commands[round(t_fail / DT)]) > 0.05  # moving when it failed
     # before the camera fault, the age limit had already stopped the arm on the last features
     t_last = tr.extra["frame_time_s"][first - 1]  # the last good frame's capture
     k_stale = int(np.ceil((t_last + tr.extra["max_feature_age_s"] + DT) / DT))

@@ -105,7 +105,9 @@ class CameraTiming:
             raise InvalidInputError(f"latency [s] must be finite and >= 0, got {self.latency_s}")
         age = self.max_feature_age_s
         if age is not None and not (math.isfinite(age) and age > 0):
-            raise InvalidInputError(f"max_feature_age_s [s] must be finite and > 0 (or None), got {age}")
+            raise InvalidInputError(
+                f"max_feature_age_s [s] must be finite and > 0 (or None), got {age}"
+            )
         if not (isinstance(self.max_dropped_frames, int) and self.max_dropped_frames >= 1):
             raise InvalidInputError(
                 f"max_dropped_frames must be an integer >= 1, got {self.max_dropped_frames!r}"
@@ -320,7 +322,7 @@ def _stop(world: Any, nv: int, failure: BaseException | None) -> None:
     """The loop's last act: zero joint velocities commanded to the world."""
     try:
         world.command(np.zeros(nv))
-    except Exception as e:  # noqa: BLE001 -- reported, never hidden
+    except Exception as e:  # reported, never hidden
         if failure is None:
             raise WorldError(f"the world refused the zero velocity command that ends the loop: "
                              f"{type(e).__name__}: {e}") from e
@@ -377,14 +379,14 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
             frame_times.append(t)
             next_frame += timing.period
             w0 = time.perf_counter()
+            fault: str | None = None
             try:
                 raw = world.render()
-            except Exception as e:  # noqa: BLE001 -- whatever a camera driver raises drops its frame
+            except Exception as e:  # noqa: BLE001 -- whatever a driver raises drops its frame
                 fault = f"the camera raised {type(e).__name__}: {e}"
             else:
                 try:
                     frame, watched = checked_frame(raw, rig)
-                    fault = None
                 except InvalidInputError as e:
                     fault = f"refused: {e}"
             if fault is not None:

@@ -18,10 +18,12 @@ A simulated scene rendered without noise does repeat its frames while it is stil
 that knows it commanded no motion since the camera's last *new* frame says so
 (``at_rest=True``), and a repeat is then new. Since the last new frame, not the last frame:
 after a stale stop the arm is still, and a frozen driver's repeats would otherwise count as
-new again and drive the arm on old features. Cost of the repeat test (with :func:`check_frame`), measured on the 2-core
-machine under load: 0.16 ms per 640x480 RGB frame that differs from the last, 0.28 ms per
-repeat (the whole comparison runs), i.e. one copy to bytes and one ``memcmp``; hashing the same
-bytes cost 0.9 ms (crc32) to 4 ms (BLAKE2), ``np.array_equal`` 0.3 ms.
+new again and drive the arm on old features.
+
+Cost of the repeat test (with :func:`check_frame`), measured on the 2-core machine under
+load: 0.16 ms per 640x480 RGB frame that differs from the last, 0.28 ms per repeat (the whole
+comparison runs), i.e. one copy to bytes and one ``memcmp``; hashing the same bytes cost
+0.9 ms (crc32) to 4 ms (BLAKE2), ``np.array_equal`` 0.3 ms.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ def check_frame(image: Any, width: int, height: int, name: str = "left") -> NDAr
         InvalidInputError: None, not a numpy array, or a dtype other than uint8.
         ShapeError: Not (H, W), (H, W, 1) or (H, W, 3), or a size other than (width, height).
     """
-    expected = f"a {width}x{height} uint8 image of shape ({height}, {width}) or ({height}, {width}, 3)"
+    expected = (f"a {width}x{height} uint8 image of shape ({height}, {width}) or "
+                f"({height}, {width}, 3)")
     if image is None:
         raise InvalidInputError(f"{name} frame: expected {expected}, got None (no image delivered)")
     if not isinstance(image, np.ndarray):
@@ -116,7 +119,9 @@ class FrameAge:
             True for a new frame (its capture time becomes the camera's :meth:`stamp`).
         """
         if name not in self._stamp:
-            raise InvalidInputError(f"unknown camera {name!r}; valid choices: {', '.join(self.names)}")
+            raise InvalidInputError(
+                f"unknown camera {name!r}; valid choices: {', '.join(self.names)}"
+            )
         t = float(capture_time)
         data = np.ascontiguousarray(image).tobytes()  # the copy that outlives a reused buffer
         advanced = t > self._last_time[name]  # False for NaN too
@@ -137,5 +142,7 @@ class FrameAge:
         if name is None:
             return min(self._stamp.values())
         if name not in self._stamp:
-            raise InvalidInputError(f"unknown camera {name!r}; valid choices: {', '.join(self.names)}")
+            raise InvalidInputError(
+                f"unknown camera {name!r}; valid choices: {', '.join(self.names)}"
+            )
         return self._stamp[name]
