@@ -100,7 +100,8 @@ class FakeCamera:
         if kind == "float32":
             return fresh._replace(right=fresh.right.astype(np.float32) / 255)
         if kind == "rgba":
-            rgba = np.concatenate([fresh.left, np.full(fresh.left.shape[:2] + (1,), 255, np.uint8)], 2)
+            alpha = np.full(fresh.left.shape[:2] + (1,), 255, np.uint8)
+            rgba = np.concatenate([fresh.left, alpha], axis=2)
             return fresh._replace(left=rgba)
         raise AssertionError(kind)
 
@@ -142,7 +143,7 @@ def test_a_frozen_camera_stops_the_arm_within_the_age_limit(panda, kind, law):
     assert c.max_feature_age is None  # the loop's limit was for the run only
     status = np.array(tr.extra["status"])
     speed = np.linalg.norm(tr.qdot, axis=1)
-    k_freeze = int(round(t_freeze / DT))
+    k_freeze = round(t_freeze / DT)
     assert speed[k_freeze - 1] > 0.05  # the arm was moving when the camera froze
     assert set(status[:k_freeze]) <= {"ok", "stopped-no-points"}
     k_stop = int(np.ceil((t_freeze + limit + DT) / DT))  # the age limit plus one control period
@@ -157,7 +158,8 @@ def test_a_frozen_camera_stops_the_arm_within_the_age_limit(panda, kind, law):
 @pytest.mark.parametrize("kind, words", [
     ("raise", "the camera raised OSError: USB transfer failed"),
     ("none", "got None"),
-    ("small", "expected a 640x480 uint8 image of shape (480, 640) or (480, 640, 3), got 320x240 px"),
+    ("small", ("expected a 640x480 uint8 image of shape (480, 640) or (480, 640, 3), "
+               "got 320x240 px")),
     ("float32", "right frame: expected a 640x480 uint8 image"),
     ("rgba", "(4 channels)"),
 ])
@@ -174,11 +176,12 @@ def test_a_failing_camera_ends_the_run_with_a_camera_fault(panda, kind, words):
     assert tr.extra["frame_time_s"][first] >= t_fail - 1e-9
     # the loop ended at the capture of the n-th dropped frame, commanding zero
     assert tr.extra["status"][-1] == ControlStatus.STOPPED_CAMERA_FAULT.value
-    assert len(tr.qdot) == int(round(tr.extra["frame_time_s"][-1] / DT)) + 1 < 400
+    assert len(tr.qdot) == round(tr.extra["frame_time_s"][-1] / DT) + 1 < 400
     np.testing.assert_array_equal(tr.qdot[-1], 0.0)
-    assert words in tr.extra["end_reason"] and f"{n} frames dropped in a row" in tr.extra["end_reason"]
+    assert words in tr.extra["end_reason"]
+    assert f"{n} frames dropped in a row" in tr.extra["end_reason"]
     np.testing.assert_array_equal(cam.commands[-1], 0.0)
-    assert np.linalg.norm(cam.commands[int(round(t_fail / DT))]) > 0.05  # moving when it failed
+    assert np.linalg.norm(cam.commands[round(t_fail / DT)]) > 0.05  # moving when it failed
     # before the camera fault, the age limit had already stopped the arm on the last features
     t_last = tr.extra["frame_time_s"][first - 1]  # the last good frame's capture
     k_stale = int(np.ceil((t_last + tr.extra["max_feature_age_s"] + DT) / DT))
@@ -285,6 +288,22 @@ def test_the_caller_s_age_limit_is_kept(panda):
     assert 0.2 + 0.25 - 1 / 30 <= first * DT <= 0.2 + 0.25 + DT
 
 
+@pytest.mark.parametrize("law, predict", [("constrained", False), ("qp", False),
+                                           ("constrained", True)])
+def test_a_fault_free_run_with_the_gate_gates_nothing(panda, law, predict):
+    """The jump allowance covers the whole frame interval: a new 30 Hz frame moves the
+    features by more than one 2 ms cycle (plus the 5 px floor) explains, and passes."""
+    c = _controller(panda, law, gate=True)
+    tr = simulate_images(panda, c, KinematicWorld(panda, noise_px=0.1, seed=3), 600,
+                         timing=CameraTiming(predict=predict))
+    assert not any(tr.extra.get("gate", []))
+    assert ControlStatus.REDUCED.value not in tr.extra["status"]
+    frames = np.round(np.array(tr.extra["frame_time_s"]) / DT).astype(int)
+    moved = np.abs(np.diff(tr.features[frames], axis=0)).max()
+    assert moved > 2 * c.gate.jump_floor  # what a one-cycle allowance flagged as jumps
+    assert tr.final_error_3d_m < 0.01
+
+
 def test_watchdog_limits_are_checked():
     with pytest.raises(ValueError, match="max_feature_age_s"):
         CameraTiming(max_feature_age_s=0.0)
@@ -292,3 +311,77 @@ def test_watchdog_limits_are_checked():
         CameraTiming(max_dropped_frames=0)
     assert CameraTiming(30.0).feature_age_limit == pytest.approx(4 / 30)
     assert CameraTiming(25.0, 0.06).feature_age_limit == pytest.approx(0.18)
+
+
+# -- the rendered world: a false tag ------------------------------------------------------
+@pytest.fixture(scope="module")
+def mujoco_world(panda):
+    from constrained_servo.exceptions import RenderError
+
+    try:
+        from constrained_servo.world import MujocoWorld
+
+        w = MujocoWorld(panda)
+    except RenderError as e:
+        no_gl(e)
+    yield w
+    w.close()
+
+
+class _FalseTag:
+    """The world with one tag of the left image cut out and pasted ``shift`` px away (white
+    where it was) during [t0, t1): a tracker's wrong match, off the epipolar line."""
+
+    def __init__(self, world, tag_id: int, t0: float, t1: float, shift=(0, -90)) -> None:
+        self.world, self.tag_id, self.t0, self.t1, self.shift = world, tag_id, t0, t1, shift
+        self.pasted = 0
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def render(self):
+        from constrained_servo.vision import detect_tags
+
+        frame = self.world.render()
+        if not self.t0 - 1e-9 <= self.world.time < self.t1 - 1e-9:
+            return frame
+        corners = detect_tags(frame.left, self.world.setup.tags.family)[self.tag_id]
+        (u0, v0) = np.floor(corners.min(axis=0)).astype(int) - 4
+        (u1, v1) = np.ceil(corners.max(axis=0)).astype(int) + 4
+        du, dv = self.shift
+        left = frame.left.copy()
+        patch = left[v0:v1, u0:u1].copy()
+        left[v0:v1, u0:u1] = 255
+        left[v0 + dv:v1 + dv, u0 + du:u1 + du] = patch
+        self.pasted += 1
+        return frame._replace(left=left)
+
+
+def test_a_false_tag_in_one_image_is_gated_and_the_arm_does_not_jump(panda, mujoco_world):
+    t0, t1, latency = 0.2, 0.4, 1 / 30
+    runs = {}
+    for gate in (True, False):
+        world = _FalseTag(mujoco_world, panda.tags.ids[1], t0, t1)
+        c = make_controller(panda, "constrained", gain=3.0, dt=DT, gate=gate)
+        runs[gate] = simulate_images(panda, c, world, 300)
+        assert world.pasted >= 5
+    tr = runs[True]
+    gated = [k for k, g in enumerate(tr.extra["gate"]) if g]
+    k_on = int(np.ceil((t0 + latency) / DT))
+    k_off = int(np.ceil((t1 + latency + 1 / 30) / DT))
+    assert gated and k_on <= gated[0] and gated[-1] <= k_off  # none in the fault-free parts
+    assert len(gated) >= 0.8 * (t1 - t0) / DT
+    for k in gated:
+        assert set(tr.extra["gate"][k]) == {1} and "epipolar outlier" in tr.extra["gate"][k][1]
+        assert tr.extra["status"][k] == ControlStatus.REDUCED.value
+    assert gated == list(range(gated[0], gated[-1] + 1))  # every cycle of the false tag
+    # |qdot| never exceeds its value before the false tag arrived: held, then the law on
+    # the three other points, then on all four again
+    speed = np.linalg.norm(tr.qdot, axis=1)
+    before = speed[gated[0] - 1]
+    assert before > 0.5
+    assert np.all(np.diff(speed[gated[0] - 1 : gated[-1] + 1]) <= 1e-12)
+    assert speed[gated[0]:].max() <= before + 1e-12
+    # without the gate the same images are obeyed: the arm jumps toward the false tag
+    off = np.linalg.norm(runs[False].qdot, axis=1)
+    assert off[gated[0]:].max() > 2.0 * before
