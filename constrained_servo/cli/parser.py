@@ -4,17 +4,24 @@ each setting ``func`` to its ``cmd_<name>(args) -> int`` (:mod:`.commands`)."""
 from __future__ import annotations
 
 import argparse
-import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
-
-import numpy as np
+from typing import Any
 
 from ..laws.reference import Law
 from ..loops.world_run import FUNDAMENTAL_SOURCES
 from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
 from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
+from .options import (
+    ArgumentParser,
+    HelpFormatter,
+    joint_list,
+    nonnegative,
+    number,
+    positive,
+    positive_int,
+    px,
+)
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
 
@@ -27,69 +34,6 @@ LAW_HELP = {
 }
 
 #: What each column of the results table means (printed under it, and in the README).
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line usage errors (the full usage is in ``--help``)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults (except None and off switches) and keeps descriptions as written."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        d = action.default
-        if d is None or d is False or d == "" or d == argparse.SUPPRESS:
-            return action.help or ""
-        return super()._get_help_string(action)
-
-
-# -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
-def _joint_list(text: str) -> np.ndarray:
-    try:
-        q = np.array([float(x) for x in text.split(",")])
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles [rad], got {text!r}") from e
-    if not np.all(np.isfinite(q)):
-        raise argparse.ArgumentTypeError(f"joint angles must be finite, got {text!r}")
-    return q
-
-
-def _number(kind: str, low: float, high: float = math.inf, low_open: bool = False,
-            unit: str = "") -> Callable[[str], float]:
-    """An argparse type: a finite float in [low, high] (or (low, high])."""
-    unit_s = f" [{unit}]" if unit else ""
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
-        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
-        if not ok:
-            rng = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
-            raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
-        return v
-
-    parse.__name__ = kind
-    return parse
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-_px = _number("pixels", 0.0, unit="px")
-_positive = _number("positive", 0.0, low_open=True)
-_nonnegative = _number("non-negative", 0.0)
-
-
 def backend_specs() -> list[str]:
     """The QP backend specs for help texts: ``daqp``, ``qpsolvers[:SOLVER]``, ..."""
     from ..qp.backends import registry
@@ -115,24 +59,24 @@ def _backend(text: str) -> str:
 # -- parsers --------------------------------------------------------------------------
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--steps", type=_positive_int, default=None,
+    p.add_argument("--steps", type=positive_int, default=None,
                    help=f"control cycles (default: {KINEMATIC_STEPS}; {WORLD_STEPS} with --world "
                         "mujoco, i.e. 10 s of 2 ms)")
-    p.add_argument("--dt", type=_positive, default=None,
+    p.add_argument("--dt", type=positive, default=None,
                    help="control period [s] (default: the robot file's; 0.002 with --world mujoco)")
-    p.add_argument("--gain", type=_positive, default=None,
+    p.add_argument("--gain", type=positive, default=None,
                    help="task gain [1/s] (default: the robot file's)")
-    p.add_argument("--start", type=_joint_list, default=None,
+    p.add_argument("--start", type=joint_list, default=None,
                    help="start q, comma-separated [rad] (default: the robot file's)")
-    p.add_argument("--goal", type=_joint_list, default=None,
+    p.add_argument("--goal", type=joint_list, default=None,
                    help="goal q, comma-separated [rad] (default: the robot file's)")
-    p.add_argument("--goal-noise", type=_px, default=0.0, help="Gaussian noise on s* [px]")
-    p.add_argument("--noise", type=_px, default=0.0, help="measurement noise on s [px]")
+    p.add_argument("--goal-noise", type=px, default=0.0, help="Gaussian noise on s* [px]")
+    p.add_argument("--noise", type=px, default=0.0, help="measurement noise on s [px]")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--jacobian", choices=("current", "desired", "estimated"), default="current",
                    help="where the image Jacobian is evaluated: the current pose, the goal pose "
                         "estimated from s*, or a pose re-estimated from the images each cycle")
-    p.add_argument("--posture-gain", type=_nonnegative, default=0.0,
+    p.add_argument("--posture-gain", type=nonnegative, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
     p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
                    help="control step compiled to C where possible (auto), in numpy (the "
@@ -149,15 +93,15 @@ def _add_world_options(p: argparse.ArgumentParser) -> None:
                    help="the rig the controller believes (a TOML from 'calibrate'; default: the "
                         "robot file's, i.e. a perfect calibration); the world renders with the "
                         "robot file's rig")
-    g.add_argument("--camera-rate", type=_positive, default=30.0, help="camera frame rate [Hz]")
-    g.add_argument("--latency", type=_nonnegative, default=None,
+    g.add_argument("--camera-rate", type=positive, default=30.0, help="camera frame rate [Hz]")
+    g.add_argument("--latency", type=nonnegative, default=None,
                    help="delay from capture to the controller [s] (default: one camera period)")
     g.add_argument("--predict", action="store_true",
                    help="advance the held features with the commanded motion since capture")
     g.add_argument("--fundamental", choices=FUNDAMENTAL_SOURCES, default="rig",
                    help="F from the believed rig, or estimated from tag correspondences of a "
                         "short calibration run")
-    g.add_argument("--sensor-noise", type=_nonnegative, default=0.0,
+    g.add_argument("--sensor-noise", type=nonnegative, default=0.0,
                    help="Gaussian noise of the rendered images [grey levels]")
     g.add_argument("--detector", choices=DETECTORS, default="opencv",
                    help="tag detector: OpenCV's cv2.aruco, or the AprilTag library "
@@ -180,13 +124,13 @@ def _add_qp_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--secondary", default="",
                    help=f"comma-separated secondary tasks: {', '.join(task_names())} "
                         "(default: none)")
-    g.add_argument("--visibility-margin", type=_px, default=None,
+    g.add_argument("--visibility-margin", type=px, default=None,
                    help="keep points this far inside both images [px] (default: no visibility rows)")
     g.add_argument("--priority", choices=("strict", "weighted"), default="strict",
                    help="secondary tasks in the primary task's null space, or weighted")
-    g.add_argument("--velocity-scale", type=_number("fraction", 0.0, 1.0, low_open=True),
+    g.add_argument("--velocity-scale", type=number("fraction", 0.0, 1.0, low_open=True),
                    default=1.0, help="fraction of the URDF velocity limits allowed, in (0, 1]")
-    g.add_argument("--limit-margin", type=_nonnegative, default=1e-3,
+    g.add_argument("--limit-margin", type=nonnegative, default=1e-3,
                    help="distance kept from the joint position limits [rad]")
     g.add_argument("--strict", action="store_true",
                    help="raise on solver failure instead of commanding zero velocity")
@@ -246,8 +190,8 @@ def add_screenshot_parser(sub: Any) -> argparse.ArgumentParser:
                           formatter_class=HelpFormatter)
     shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
     shot.add_argument("png", type=Path, help="output PNG")
-    shot.add_argument("--width", type=_positive_int, default=1280, help="window width [px]")
-    shot.add_argument("--height", type=_positive_int, default=800, help="window height [px]")
+    shot.add_argument("--width", type=positive_int, default=1280, help="window width [px]")
+    shot.add_argument("--height", type=positive_int, default=800, help="window height [px]")
     shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
     shot.set_defaults(func=cmd_screenshot, parser=shot)
     return shot
@@ -264,7 +208,7 @@ def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
                     "views are your own left_NNN.png/right_NNN.png pairs (docs/calibration.md).")
     cal.add_argument("--robot", default="panda", help="robot name or TOML path (simulated views)")
     cal.add_argument("--out", type=Path, required=True, help="write the calibrated rig (TOML) here")
-    cal.add_argument("--views", type=_positive_int, default=20,
+    cal.add_argument("--views", type=positive_int, default=20,
                      help="arm poses showing the board (simulated views)")
     cal.add_argument("--seed", type=int, default=0, help="seed of the poses and the sensor noise")
     cal.add_argument("--images", type=Path, default=None,

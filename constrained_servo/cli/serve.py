@@ -22,7 +22,7 @@ CAMERA_KINDS = ("opencv",)
 
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo serve``."""
-    from .parser import HelpFormatter, _nonnegative, _positive
+    from .options import HelpFormatter, nonnegative, positive
 
     p = sub.add_parser(
         "serve", help="servo in wall-clock time: simulated world, or your cameras and robot",
@@ -46,20 +46,20 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--goal-images", default=None, metavar="LEFT,RIGHT",
                    help="goal image files (real cameras; default: the believed rig's projection "
                         "of the control points at the robot file's goal)")
-    p.add_argument("--seconds", type=_positive, default=None,
+    p.add_argument("--seconds", type=positive, default=None,
                    help="run this long [s] (default: until Ctrl-C)")
     p.add_argument("--law", default="constrained", choices=[x.value for x in Law],
                    help="control law")
-    p.add_argument("--gain", type=_positive, default=2.0, help="task gain [1/s]")
-    p.add_argument("--rate", type=_positive, default=250.0, help="control rate [Hz]")
-    p.add_argument("--camera-rate", type=_positive, default=None,
+    p.add_argument("--gain", type=positive, default=2.0, help="task gain [1/s]")
+    p.add_argument("--rate", type=positive, default=250.0, help="control rate [Hz]")
+    p.add_argument("--camera-rate", type=positive, default=None,
                    help="camera frame rate [Hz] (default: 30; a video file's own rate)")
-    p.add_argument("--latency", type=_nonnegative, default=None,
+    p.add_argument("--latency", type=nonnegative, default=None,
                    help="simulated cameras: transport latency [s] (default 0.005); real cameras: "
                         "expected capture-to-features delay [s] (default one camera period)")
-    p.add_argument("--max-feature-age", type=_positive, default=None,
+    p.add_argument("--max-feature-age", type=positive, default=None,
                    help="oldest features obeyed [s] (default 3 camera periods + the latency)")
-    p.add_argument("--max-skew", type=_positive, default=None,
+    p.add_argument("--max-skew", type=positive, default=None,
                    help="largest |t_left - t_right| of a usable pair [s] (default half a period)")
     p.add_argument("--no-predict", action="store_true",
                    help="do not advance the features by the commanded motion since capture")
@@ -79,7 +79,7 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
 
 def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo replay LOG``."""
-    from .parser import HelpFormatter
+    from .options import HelpFormatter
 
     p = sub.add_parser(
         "replay", help="rerun tracker and controller on a 'serve --log' bag, compare commands",

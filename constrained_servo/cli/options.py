@@ -1,0 +1,73 @@
+"""Argument types and the help formatter shared by every subcommand's parser."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from typing import NoReturn
+
+import numpy as np
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (the full usage is in ``--help``)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows defaults (except None and off switches) and keeps descriptions as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        d = action.default
+        if d is None or d is False or d == "" or d == argparse.SUPPRESS:
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+# -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
+def joint_list(text: str) -> np.ndarray:
+    try:
+        q = np.array([float(x) for x in text.split(",")])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles [rad], got {text!r}") from e
+    if not np.all(np.isfinite(q)):
+        raise argparse.ArgumentTypeError(f"joint angles must be finite, got {text!r}")
+    return q
+
+
+def number(kind: str, low: float, high: float = math.inf, low_open: bool = False,
+            unit: str = "") -> Callable[[str], float]:
+    """An argparse type: a finite float in [low, high] (or (low, high])."""
+    unit_s = f" [{unit}]" if unit else ""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
+        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
+        if not ok:
+            rng = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+            raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
+        return v
+
+    parse.__name__ = kind
+    return parse
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+px = number("pixels", 0.0, unit="px")
+positive = number("positive", 0.0, low_open=True)
+nonnegative = number("non-negative", 0.0)
