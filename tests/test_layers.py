@@ -31,7 +31,7 @@ LAYERS: list[set[str]] = [
 FORBIDDEN = {("vision", "world"), ("world", "vision"), ("world", "controller"),
              ("vision", "controller")}
 #: Public re-export shims at the top of the package, and the package itself.
-TOP = {"__init__", "pink", "__main__"}
+TOP = {"__init__", "pink", "control_output", "__main__"}
 
 
 def _group(module: str) -> str:
