@@ -370,3 +370,24 @@ def test_study_script_form_errors_are_one_line(tmp_path):
                        env={**__import__("os").environ, "PYTHONPATH": str(root)})
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--force" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("law", ["constrained", "qp"])
+def test_goal_outside_the_limits_warns_as_the_start_does(capsys, law):
+    from constrained_servo import load_robot
+
+    setup = load_robot("panda")
+    q = setup.q_goal.copy()
+    q[3] = setup.model.lowerPositionLimit[3] - 0.05  # panda_joint4, the points still in view
+    argv = ["run", "--law", law, "--steps", "3", "--goal", ",".join(map(str, q))]
+    assert main(argv) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("constrained-servo: warning: --goal: joint panda_joint4 = ")
+    assert f"{q[3]:.4g} rad is outside its limits" in lines[0] and "cannot reach" in lines[0]
+    start = setup.q_start.copy()
+    start[3] = q[3]
+    assert main(["run", "--law", law, "--steps", "3", "--start", ",".join(map(str, start))]) == 0
+    start_line = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()][0]
+    # the same words up to the action
+    assert start_line.split("; ")[0].replace("--start", "--goal") == lines[0].split("; ")[0]

@@ -123,12 +123,15 @@ def _limit_action(law: str) -> str:
 
 
 def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Sequence[str],
-                              given: bool = True) -> None:
-    """One warning line per joint of the start outside its limits, saying what the laws do.
+                              given: bool = True, goal_given: bool | None = None) -> None:
+    """One warning line per joint of the start, and of the goal, outside its limits, saying
+    what the laws do.
 
     Args:
         given: The start came from ``--start`` (else from the robot file).
+        goal_given: The goal came from ``--goal`` (else from the robot file); None: as ``given``.
     """
+    goal_given = given if goal_given is None else goal_given
     where = "--start" if given else f"start of {setup.name}"
     action = (_limit_action(laws[0]) if len(laws) == 1 else
               "every closed-form law clips the joint velocities so that it can only move back "
@@ -136,6 +139,12 @@ def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Seque
     for v in limit_violations(setup, scenario.q_start):
         warn(f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
              f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}")
+    where = "--goal" if goal_given else f"goal of {setup.name}"
+    who = f"the {laws[0]} law" if len(laws) == 1 else "every law"
+    for v in limit_violations(setup, scenario.q_goal):
+        warn(f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
+             f"[{v.lower:.4g}, {v.upper:.4g}] rad; the arm cannot reach it: {who} stops the "
+             "joint at its limit, short of the goal")
 
 
 def _resolve_world_defaults(args: argparse.Namespace) -> None:
@@ -231,7 +240,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                      args.jacobian, args.world))
     if args.world == "mujoco":
         print(world_header(args))
-    warn_start_outside_limits(setup, scenario, [args.law], args.start is not None)
+    warn_start_outside_limits(setup, scenario, [args.law], args.start is not None,
+                              args.goal is not None)
     viewer = None
     on_step = None
     if args.meshcat:
@@ -287,7 +297,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                      args.jacobian, args.world) + "\n")
     if args.world == "mujoco":
         print(world_header(args) + "\n")
-    warn_start_outside_limits(setup, scenario, laws, args.start is not None)
+    warn_start_outside_limits(setup, scenario, laws, args.start is not None,
+                              args.goal is not None)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if args.world == "mujoco":

@@ -25,6 +25,97 @@ from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 
+#: Keys of a camera table (``[cameras.left]``, ``[cameras.right]``).
+CAMERA_KEYS = ("width", "height", "K", "fov_deg", "distortion", "eye", "target", "up", "position",
+               "rotation", "world_T_camera")
+#: Valid keys of a robot file, per table ("" is the top level). A rig file takes the same
+#: schema (a robot file is a rig file); ``[calibration]`` is free-form (written by calibrate).
+FILE_KEYS: dict[str, tuple[str, ...]] = {
+    "": ("name", "urdf", "model", "points", "tags", "configurations", "control", "world",
+         "cameras", "fundamental", "calibration"),
+    "urdf": ("distribution", "path", "package_dirs"),
+    "model": ("tool_frame", "locked_joints"),
+    "points": ("tool",),
+    "tags": ("family", "ids", "size", "normal", "up", "margin"),
+    "configurations": ("start", "goal", "rest"),
+    "control": ("gain", "dt", "damping"),
+    "world": ("physics_dt", "kp", "kv", "armature"),
+    "cameras": ("left", "right"),
+    "cameras.left": CAMERA_KEYS,
+    "cameras.right": CAMERA_KEYS,
+    "fundamental": ("F", "F_estimated"),
+}
+
+
+def key_line(text: str, table: str, key: str) -> int | None:
+    """The 1-based line of ``key = ...`` in ``[table]`` of a TOML text ("" the top level),
+    or of the header ``[table.key]``; None when not found (e.g. an inline table)."""
+    current = ""
+    header = f"{table}.{key}" if table else key
+    for n, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped.startswith("["):
+            current = stripped.strip("[]").split("#")[0].strip().replace(" ", "")
+            if current == header:
+                return n
+            continue
+        name = stripped.split("=", 1)[0].strip().strip('"').strip("'")
+        if "=" in stripped and current == table and name == key:
+            return n
+    return None
+
+
+def _at(path: Path, text: str | None, table: str, key: str) -> str:
+    """``file, line N: table.key`` (the line when it can be found) for error messages."""
+    line = key_line(text, table, key) if text is not None else None
+    dotted = f"{table}.{key}" if table else key
+    return f"{path}, line {line}: {dotted}" if line is not None else f"{path}: {dotted}"
+
+
+def check_keys(raw: dict[str, Any], path: Path, text: str | None = None) -> None:
+    """Raise on a key that no table of :data:`FILE_KEYS` knows, naming the closest valid key.
+
+    Raises:
+        RobotConfigError: ``file, line N: table.key: unknown key; did you mean `...`?``.
+    """
+    def walk(table: dict[str, Any], name: str) -> None:
+        valid = FILE_KEYS.get(name)
+        if valid is None:
+            return
+        for key, value in table.items():
+            if key not in valid:
+                close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+                hint = f"did you mean `{close[0]}`? " if close else ""
+                where = f"[{name}]" if name else "the top level"
+                raise RobotConfigError(
+                    f"{_at(path, text, name, key)}: unknown key `{key}` in {where}; {hint}"
+                    f"valid keys: {', '.join(valid)}"
+                )
+            sub = f"{name}.{key}" if name else key
+            if isinstance(value, dict):
+                walk(value, sub)
+
+    walk(raw, "")
+
+
+def _rows(value: Any, where: str, width: int, what: str, count: int | None = None) -> FloatArray:
+    """A list of rows of ``width`` numbers (``count`` of them, if given), or an error naming
+    the key, the row and the expected length."""
+    if not isinstance(value, (list, tuple)) or not value:
+        raise RobotConfigError(f"{where}: expected a list of rows of {width} {what}, got {value!r}")
+    if count is not None and len(value) != count:
+        raise RobotConfigError(f"{where}: expected {count} rows of {width} {what}, got {len(value)}")
+    for i, row in enumerate(value):
+        if not isinstance(row, (list, tuple)) or len(row) != width:
+            got = f"{len(row)} numbers" if isinstance(row, (list, tuple)) else repr(row)
+            raise RobotConfigError(
+                f"{where}: row {i + 1} ({row!r}) has {got}, expected {width} {what}"
+            )
+    try:
+        return as_array(value, where, (len(value), width))
+    except ValueError as e:
+        raise RobotConfigError(str(e)) from e
+
 #: Folder holding the robot files shipped with the project (also installed as package data).
 ROBOTS_DIRS = (
     Path(__file__).resolve().parent.parent / "robots",
@@ -78,9 +169,15 @@ def find_distribution_file(distribution: str, relative: str) -> tuple[Path, Path
             if path.is_file():
                 root = Path(str(path)[: -len(relative)])
                 return path, root
+    suffix = Path(relative).suffix
+    names = [str(f).replace("\\", "/") for f in dist.files or () if str(f).endswith(suffix)]
+    tails = {n.split("share/", 1)[-1]: n for n in names}
+    close = difflib.get_close_matches(relative, list(tails), n=3, cutoff=0.6)
+    hint = (f"did you mean {' or '.join(repr(c) for c in close)}? " if close else "")
     raise RobotDataNotFoundError(
         f"{relative!r} not found in the installed distribution {distribution!r} "
-        f"{dist.version}; reinstall it ('pip install --force-reinstall {distribution}')"
+        f"{dist.version}; {hint}check the path, or reinstall it "
+        f"('pip install --force-reinstall {distribution}')"
     )
 
 
@@ -224,6 +321,19 @@ def _camera(raw: dict[str, Any], where: str) -> Camera:
     raise RobotConfigError(f"{where}: give either 'K' or 'fov_deg'")
 
 
+#: Matrix-valued camera keys: (rows, numbers per row, what a row holds).
+_CAMERA_MATRICES = {"K": (3, 3, "numbers (3x3 intrinsics [px])"),
+                    "rotation": (3, 3, "numbers (3x3, columns = camera axes)"),
+                    "world_T_camera": (4, 4, "numbers (4x4 pose [m])")}
+
+
+def _check_camera_rows(raw: dict[str, Any], where: str) -> None:
+    """Malformed rows of the camera's matrices: an error naming the key, row and length."""
+    for key, (count, width, what) in _CAMERA_MATRICES.items():
+        if key in raw:
+            _rows(raw[key], f"{where}.{key}", width, what, count)
+
+
 def _plane_normal(points: FloatArray) -> FloatArray:
     """Unit normal of the best-fit plane through the points, signed so that its z is >= 0."""
     if len(points) < 3:
@@ -305,29 +415,95 @@ def _unknown_frame(path: Path, name: str, model: pin.Model) -> RobotConfigError:
     return RobotConfigError(f"{path}: model.tool_frame: unknown tool frame {name!r}; {hint}")
 
 
-def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
-    """Load a robot setup by name (``robots/NAME.toml``) or TOML path."""
-    path = robot_file(name_or_path)
+def _urdf_model(path: Path, text: str, urdf: dict[str, Any]) -> tuple[Path, tuple[Path, ...], pin.Model]:
+    """The URDF file, its package folders and its full model, or an error naming the key."""
+    if "path" not in urdf:
+        raise RobotConfigError(f"{path}: urdf.path: missing key (the URDF file, relative to the "
+                               "robot file or inside urdf.distribution)")
+    where = _at(path, text, "urdf", "path")
+    if "distribution" in urdf:
+        try:
+            urdf_path, root = find_distribution_file(urdf["distribution"], urdf["path"])
+        except RobotDataNotFoundError as e:
+            raise RobotDataNotFoundError(f"{where}: {e}") from e
+        package_dirs: tuple[Path, ...] = (root,)
+    else:
+        urdf_path = (path.parent / urdf["path"]).resolve()
+        if not urdf_path.is_file():
+            raise RobotDataNotFoundError(
+                f"{where}: URDF file {urdf_path} does not exist (urdf.path = {urdf['path']!r} is "
+                f"relative to the robot file's folder {path.parent.resolve()})"
+            )
+        package_dirs = tuple((path.parent / d).resolve() for d in urdf.get("package_dirs", ["."]))
     try:
-        raw = tomllib.loads(path.read_text())
+        full = pin.buildModelFromUrdf(str(urdf_path))
+    except (ValueError, RuntimeError) as e:
+        first = " ".join(str(e).split()).split(" at line ")[0]
+        raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: {first}") from e
+    return urdf_path, package_dirs, full
+
+
+def resolve_frame(model: pin.Model, name: str, where: str) -> None:
+    """Make ``name`` find the intended frame when several frames of ``model`` share it.
+
+    URDF joints and links make Pinocchio frames of their names; a joint named like a link
+    gives two frames of one name. When they coincide (a joint and its own child link) either
+    serves. Otherwise the link's (BODY) frame is the tool: the other frames of that name are
+    renamed ``NAME@JOINT`` (``@FIXED_JOINT`` ...) in this model, so every lookup by name finds
+    the link. Without a link of that name, the error says which frames clash.
+
+    Raises:
+        RobotConfigError: several non-coinciding frames of that name and none is a link.
+    """
+    ids = [i for i, f in enumerate(model.frames) if f.name == name]
+    if len(ids) < 2:
+        return
+    data = model.createData()
+    q = 0.5 * (np.clip(model.lowerPositionLimit, -3.0, 3.0) + np.clip(model.upperPositionLimit, -3.0, 3.0)) + 0.1
+    pin.framesForwardKinematics(model, data, q)
+    first = data.oMf[ids[0]]
+    if all(np.allclose(data.oMf[i].homogeneous, first.homogeneous, atol=1e-9) for i in ids[1:]):
+        return
+    bodies = [i for i in ids if model.frames[i].type == pin.FrameType.BODY]
+    kinds = ", ".join(f"{model.frames[i].type.name.lower()} frame" for i in ids)
+    if len(bodies) != 1:
+        raise RobotConfigError(
+            f"{where}: {name!r} names {len(ids)} frames of different poses in the URDF ({kinds}) "
+            "and not one link; rename the joint or the link so that the tool frame is unique"
+        )
+    for i in ids:
+        if i != bodies[0]:
+            frame = model.frames[i]
+            frame.name = f"{name}@{frame.type.name}"
+            model.frames[i] = frame
+
+
+def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
+    """Load a robot setup by name (``robots/NAME.toml``) or TOML path.
+
+    Raises:
+        RobotConfigError: an unknown key (with the closest valid one), a missing or invalid
+            URDF, an unknown joint or frame, a malformed row or vector; the message names the
+            file, the key and, where it can, the line.
+        RobotDataNotFoundError: the URDF (or its distribution) does not exist.
+    """
+    path = robot_file(name_or_path)
+    text = path.read_text()
+    try:
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise RobotConfigError(f"{path}: invalid TOML: {e}") from e
+    check_keys(raw, path, text)
     try:
-        urdf = raw["urdf"]
-        if "distribution" in urdf:
-            urdf_path, root = find_distribution_file(urdf["distribution"], urdf["path"])
-            package_dirs: tuple[Path, ...] = (root,)
-        else:
-            urdf_path = (path.parent / urdf["path"]).resolve()
-            if not urdf_path.is_file():
-                raise RobotDataNotFoundError(f"{path}: URDF {urdf_path} does not exist")
-            package_dirs = tuple((path.parent / d).resolve() for d in urdf.get("package_dirs", ["."]))
-        full = pin.buildModelFromUrdf(str(urdf_path))
+        urdf_path, package_dirs, full = _urdf_model(path, text, raw["urdf"])
         locked = tuple(raw.get("model", {}).get("locked_joints", []))
         for n in locked:
             if not full.existJointName(n):
                 names = ", ".join(list(full.names)[1:])
-                raise RobotConfigError(f"{path}: unknown joint {n!r} to lock; joints: {names}")
+                close = difflib.get_close_matches(n, list(full.names)[1:], n=1)
+                hint = f"did you mean {close[0]!r}? " if close else ""
+                raise RobotConfigError(f"{_at(path, text, 'model', 'locked_joints')}: unknown joint "
+                                       f"{n!r} to lock; {hint}joints: {names}")
         model = (
             pin.buildReducedModel(full, [full.getJointId(n) for n in locked], pin.neutral(full))
             if locked
@@ -336,19 +512,16 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         tool_frame = raw["model"]["tool_frame"]
         if not model.existFrame(tool_frame):
             raise _unknown_frame(path, tool_frame, model)
-        try:
-            points = as_array(raw["points"]["tool"], f"{path}: points.tool", (None, 3))
-        except ValueError as e:
-            raise RobotConfigError(str(e)) from e
+        resolve_frame(model, tool_frame, _at(path, text, "model", "tool_frame"))
+        points = _rows(raw["points"]["tool"], _at(path, text, "points", "tool"), 3,
+                       "coordinates [m] (x, y, z in the tool frame)")
         cfg = raw["configurations"]
         q_start = _vector(cfg, "start", model.nq, f"{path}: configurations")
         q_goal = _vector(cfg, "goal", model.nq, f"{path}: configurations")
         q_rest = _vector(cfg, "rest", model.nq, f"{path}: configurations") if "rest" in cfg else (
             0.5 * (model.lowerPositionLimit + model.upperPositionLimit)
         )
-        cams = raw["cameras"]
-        rig = StereoRig(_camera(cams["left"], f"{path}: cameras.left"),
-                        _camera(cams["right"], f"{path}: cameras.right"))
+        rig = _rig(raw, path)
         control = raw.get("control", {})
         tags = _tags(raw.get("tags", {}), points, f"{path}: tags")
         world = _world(raw.get("world", {}), model.nv, f"{path}: world")
@@ -379,6 +552,18 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
     )
 
 
+def _rig(raw: dict[str, Any], path: Path) -> StereoRig:
+    """The ``[cameras.left]`` and ``[cameras.right]`` tables as a rig."""
+    cams = raw["cameras"]
+    missing = [n for n in ("left", "right") if n not in cams]
+    if missing:
+        raise RobotConfigError(f"{path}: missing table(s) {', '.join(f'[cameras.{n}]' for n in missing)}")
+    for name in ("left", "right"):
+        _check_camera_rows(cams[name], f"{path}: cameras.{name}")
+    return StereoRig(_camera(cams["left"], f"{path}: cameras.left"),
+                     _camera(cams["right"], f"{path}: cameras.right"))
+
+
 def load_rig(path: str | Path) -> StereoRig:
     """A stereo rig from a TOML file with ``[cameras.left]`` and ``[cameras.right]``.
 
@@ -397,13 +582,9 @@ def load_rig(path: str | Path) -> StereoRig:
         raw = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise RobotConfigError(f"{p}: invalid TOML: {e}") from e
-    cams = raw.get("cameras", {})
-    missing = [n for n in ("left", "right") if n not in cams]
-    if missing:
-        raise RobotConfigError(f"{p}: missing table(s) {', '.join(f'[cameras.{n}]' for n in missing)}")
+    check_keys(raw, p, p.read_text())
     try:
-        return StereoRig(_camera(cams["left"], f"{p}: cameras.left"),
-                         _camera(cams["right"], f"{p}: cameras.right"))
+        return _rig({"cameras": raw.get("cameras", {})}, p)
     except CameraError as e:
         raise RobotConfigError(f"{p}: {e}") from e
 
