@@ -91,7 +91,8 @@ def test_goal_beyond_a_joint_limit_stops_at_the_bound(setup, backend):
 
 @pytest.mark.parametrize("backend", FAST_BACKENDS)
 def test_start_slightly_outside_a_limit_recovers_with_a_warning(setup, backend):
-    j = 3 if setup.name == "panda" else 2
+    # a joint whose excess keeps the plate in view (a point out of view is lost, as in images)
+    j = 1 if setup.name == "panda" else 2
     q_start = setup.q_start.copy()
     up = setup.model.upperPositionLimit[j]
     q_start[j] = up + 0.02

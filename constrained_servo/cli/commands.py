@@ -257,7 +257,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  _controller_options(args, qp_options(args)),
                                  progress=sys.stderr.isatty(), on_step=on_step)
         else:
-            trace = simulate(scenario, controller, args.steps, on_step=on_step)
+            trace = simulate(scenario, controller, args.steps, on_step=on_step,
+                             goal_in_view=True)
         if viewer is not None:
             viewer.finish()
         print(format_table({args.law: trace}))
@@ -305,7 +306,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         traces, frames = _demo_in_world(args, setup, scenario, laws, out)
         written += frames
     else:
-        traces = {law: simulate(scenario, c, args.steps, record_measured=True)
+        traces = {law: simulate(scenario, c, args.steps, record_measured=True,
+                                goal_in_view=True)
                   for law, c in controllers.items()}
     print(format_table(traces))
     written += list(plot_all(traces, setup.rig, out, setup.joint_names))

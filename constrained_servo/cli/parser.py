@@ -17,6 +17,7 @@ from ..loops.world_run import FUNDAMENTAL_SOURCES
 from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
 from .tables import TABLE_LEGEND
 from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
+from .own_robot import add_check_setup_parser, add_new_robot_parser
 
 LAW_HELP = {
     "left": "left camera only (eq. 2)",
@@ -280,6 +281,7 @@ def add_study_parser(sub: Any) -> argparse.ArgumentParser:
 #: The subcommands, in the order ``--help`` lists them; add yours here.
 SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_run_parser, add_demo_parser, add_screenshot_parser, add_calibrate_parser, add_study_parser,
+    add_new_robot_parser, add_check_setup_parser,
 ]
 
 

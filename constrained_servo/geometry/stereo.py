@@ -158,6 +158,17 @@ class StereoRig:
         uv = as_feature_vector(s, "s").reshape(-1, 2, 2)
         return np.all((uv >= margin) & (uv <= self._sizes[None] - margin), axis=2)
 
+    def in_view(self, points_world: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
+        """(m, 2) mask: is point i in front of camera c and inside its image with ``margin``
+        [px] (the border convention of :meth:`in_images`): what a camera can see at all."""
+        p = as_points(points_world, "points_world")
+        pc = self._camera_coords(p)  # (2, m, 3)
+        front = pc[:, :, 2] > 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = self._pixels(pc)  # (2, m, 2)
+            inside = np.all((uv >= margin) & (uv <= self._sizes[:, None, :] - margin), axis=2)
+        return (front & inside).T
+
     def check_visible(self, points_world: ArrayLike, margin: float = 0.0) -> None:
         """Raise :class:`VisibilityError` unless every point is visible in both images."""
         s = self.features(points_world, check=True)

@@ -1,7 +1,9 @@
 """Closed-loop simulation: a kinematic arm, a perfect stereo rig, optional noise.
 
 The arm integrates the commanded joint velocities exactly (q <- q + qdot dt);
-the rig projects the true control points, plus Gaussian pixel noise.
+the rig projects the true control points, plus Gaussian pixel noise. A point behind a camera
+or outside its image is lost (NaN features, as in a rendered frame): the controller runs on
+the others (status 'reduced') or stops; a goal the cameras do not fully see is an error.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..controller.controller import ControlOutput, StereoServoController
-from ..exceptions import InvalidInputError
+from ..exceptions import InvalidInputError, VisibilityError
 from ..robot.kinematics import KinematicState
 from ..laws.reference import Law
 from .metrics import path_straightness, rms_pixel_error, settling_step
@@ -285,6 +287,37 @@ class TraceRecorder:
 GoalTransform = Callable[[FloatArray], FloatArray]
 
 
+def out_of_view(rig: StereoRig, points_world: FloatArray,
+                margin: float = 0.0) -> dict[str, list[int]]:
+    """The points each camera cannot see (behind it, or outside its image with ``margin``
+    [px]): ``{"left": [...], "right": [...]}``, cameras that see every point left out."""
+    seen = rig.in_view(points_world, margin)
+    return {cam: np.flatnonzero(~seen[:, c]).tolist() for c, cam in enumerate(("left", "right"))
+            if not seen[:, c].all()}
+
+
+def check_in_view(setup: RobotSetup, rig: StereoRig, points_world: FloatArray,
+                  configuration: str) -> None:
+    """Raise unless both cameras see every control point at ``configuration``.
+
+    Raises:
+        VisibilityError: naming the camera, the points (and their tag ids) and the configuration.
+    """
+    missing = out_of_view(rig, points_world)
+    if not missing:
+        return
+    ids = setup.tags.ids if setup.tags is not None else None
+    parts = []
+    for cam, pts in missing.items():
+        tags = f" (tags {', '.join(str(ids[i]) for i in pts)})" if ids is not None else ""
+        parts.append(f"the {cam} camera misses points {pts}{tags}")
+    raise VisibilityError(
+        f"at the {configuration} configuration {' and '.join(parts)} (behind it or outside its "
+        f"image): choose another {configuration} configuration or move the cameras "
+        "('constrained-servo check-setup' shows the views)"
+    )
+
+
 def simulate(
     scenario: Scenario,
     controller: StereoServoController,
@@ -294,8 +327,13 @@ def simulate(
     goal_transform: GoalTransform | None = None,
     stop_joint_step: float | None = None,
     record_measured: bool = False,
+    goal_in_view: bool = False,
 ) -> Trace:
     """Run the closed loop for at most ``steps`` cycles of ``controller.dt``.
+
+    The true rig measures like a camera: a point behind a camera or outside its image is
+    lost (NaN features for it, the controller runs on the others or stops, see the trace's
+    ``status``); the goal features are the geometric projection of the goal configuration.
 
     The random draws are: the goal noise first, then one measurement-noise vector per
     cycle, so a seed fixes the whole run.
@@ -310,6 +348,13 @@ def simulate(
         stop_joint_step: Stop once max |q_{k+1} - q_k| stays below this [rad] for three
             cycles; None runs every step.
         record_measured: Keep the measured (noisy) features in ``extra["measured"]``.
+        goal_in_view: Require both cameras to see every point at the goal, as goal images
+            must (``constrained-servo run`` does); False accepts a goal outside the images
+            (a virtual goal, e.g. to exercise a visibility constraint).
+
+    Raises:
+        VisibilityError: a goal point behind a camera, or with ``goal_in_view`` outside an
+            image, naming the camera, the points and their tags.
 
     Returns:
         The trace; ``extra`` holds per step ``at_limit``, ``step_time_s`` [s] (wall clock
@@ -323,6 +368,8 @@ def simulate(
     kin.update(scenario.q_goal)
     goal_points = kin.points_world(setup.points_tool)
     goal_tool = kin.tool_position.copy()
+    if goal_in_view:
+        check_in_view(setup, rig, goal_points, "goal")
     s_goal = rig.features(goal_points)
     if scenario.goal_noise_px > 0:
         s_goal = s_goal + rng.normal(0.0, scenario.goal_noise_px, s_goal.shape)
@@ -338,11 +385,14 @@ def simulate(
     while True:
         kin.update(q)
         pts = kin.points_world(setup.points_tool)
-        s_true = rig.features(pts)
+        s_true = rig.features(pts, check=False)
         rec.state(k, q, pts, kin.tool_position, s_true)
         if k == steps or quiet >= 3:
             break
         s_meas = s_true + rng.normal(0.0, scenario.noise_px, n4) if scenario.noise_px > 0 else s_true
+        seen = rig.in_view(pts).all(axis=1)
+        if not seen.all():  # lost where a camera cannot see it, as in a rendered frame
+            s_meas = np.where(np.repeat(seen, 4), s_meas, np.nan)
         if record_measured:
             extra.setdefault("measured", []).append(s_meas)
         t0 = time.perf_counter()

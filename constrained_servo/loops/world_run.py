@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import InvalidInputError, UnknownNameError
+from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
 from ..robot.setup import RobotSetup
 from .simulation import Trace, make_controller
@@ -138,9 +138,18 @@ def run_in_world(
         )
         from .image_loop import Measurement
 
-        trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
-                                settings.timing, on_step=on_step, on_frame=on_frame,
-                                progress=progress, measure=Measurement(setup, settings.detector))
+        try:
+            trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
+                                    settings.timing, on_step=on_step, on_frame=on_frame,
+                                    progress=progress,
+                                    measure=Measurement(setup, settings.detector))
+        except VisibilityError as e:
+            if "goal images" not in str(e):
+                raise
+            from .setup_check import goal_views_error
+
+            raise goal_views_error(setup, world, setup.q_goal if q_goal is None else q_goal, e,
+                                   settings.detector) from e
     finally:
         if own:
             world.close()

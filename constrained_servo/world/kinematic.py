@@ -2,7 +2,8 @@
 
 It has the interface of :class:`~constrained_servo.world.MujocoWorld` that
 :func:`~constrained_servo.loops.image_loop.simulate_images` uses, and its "frames" carry the
-true rig's projection of the control points plus Gaussian pixel noise. Camera rate,
+true rig's projection of the control points plus Gaussian pixel noise; a point behind a
+camera or outside its image is lost (NaN), as in a rendered frame. Camera rate,
 latency, hold and prediction can then be studied without rendering (fast sweeps), and
 the loop's timing logic tested on its own.
 """
@@ -96,11 +97,15 @@ class KinematicWorld:
         return self._kin.points_world(self.setup.points_tool)
 
     def render(self) -> FeatureFrame:
-        """The frame of now: projected features plus noise, NaN for hidden points."""
-        s = self.rig.features(self.points_world(), check=False)
+        """The frame of now: projected features plus noise, NaN for hidden points and for
+        points a camera cannot see (behind it or outside its image), as a rendered frame
+        loses them."""
+        pts = self.points_world()
+        s = self.rig.features(pts, check=False)
         if self.noise_px > 0:
             s = s + self._rng.normal(0.0, self.noise_px, s.shape)
-        s[np.repeat(self.hidden, 4)] = np.nan
+        lost = self.hidden | ~self.rig.in_view(pts).all(axis=1)
+        s[np.repeat(lost, 4)] = np.nan
         return FeatureFrame(s, self._time)
 
     def measure(self, frame: FeatureFrame) -> tuple[FloatArray, NDArray[np.bool_]]:

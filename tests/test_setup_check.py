@@ -1,0 +1,186 @@
+"""Bring your own robot: the kinematic world's cameras, check-setup, new-robot."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from constrained_servo import Camera, KinematicState, StereoRig, load_robot
+from constrained_servo.exceptions import VisibilityError
+from constrained_servo.loops.simulation import Scenario, make_controller, out_of_view, simulate
+
+
+def _shifted_left(setup, dcx):
+    """The setup with its left camera's principal point moved by dcx [px]."""
+    cam = setup.rig.left
+    K = cam.K.copy()
+    K[0, 2] += dcx
+    rig = StereoRig(Camera(K, cam.world_T_camera, cam.width, cam.height), setup.rig.right)
+    return dataclasses.replace(setup, rig=rig)
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return load_robot("panda")
+
+
+def test_a_point_outside_an_image_is_lost_in_the_kinematic_run(panda):
+    setup = _shifted_left(panda, -260.0)  # point 2 leaves the left image at the start only
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_start)
+    assert out_of_view(setup.rig, kin.points_world(setup.points_tool)) == {"left": [2]}
+    ctrl = make_controller(setup, "constrained", gain=3.0)
+    tr = simulate(Scenario.from_setup(setup), ctrl, 200, record_measured=True)
+    measured = np.asarray(tr.extra["measured"])
+    assert np.isnan(measured[0, 8:12]).all() and np.isfinite(measured[0, :8]).all()
+    assert tr.extra["status"][0] == "reduced"
+    assert tr.extra["status"][-1] == "ok" and np.isfinite(measured[-1]).all()
+    assert tr.reached  # the point comes back into view on the way
+
+
+def test_every_point_in_view_changes_nothing(panda):
+    ctrl = make_controller(panda, "stereo", gain=3.0)
+    tr = simulate(Scenario.from_setup(panda, noise_px=0.3, seed=4), ctrl, 60, record_measured=True)
+    assert set(tr.extra["status"]) == {"ok"} and np.isfinite(np.asarray(tr.extra["measured"])).all()
+    wide = _shifted_left(panda, 0.0)  # the same rig, rebuilt: the same run to the bit
+    tr2 = simulate(Scenario.from_setup(wide, noise_px=0.3, seed=4),
+                   make_controller(wide, "stereo", gain=3.0), 60)
+    np.testing.assert_array_equal(tr.q, tr2.q)
+
+
+def test_every_point_lost_stops_the_kinematic_run(panda):
+    start = panda.q_start.copy()
+    start[0] += 1.5  # the arm turned away: neither camera sees the plate
+    ctrl = make_controller(panda, "constrained")
+    tr = simulate(Scenario.from_setup(panda, q_start=start), ctrl, 3)
+    assert tr.extra["status"] == ["stopped-no-points"] * 3
+    np.testing.assert_array_equal(tr.q[-1], start)
+
+
+def test_a_goal_out_of_view_is_an_error_naming_camera_points_and_tags(panda):
+    setup = _shifted_left(panda, -700.0)  # the left camera sees nothing of the goal
+    with pytest.raises(VisibilityError, match=r"at the goal configuration the left camera misses "
+                                              r"points \[0, 1, 2, 3\] \(tags 0, 1, 2, 3\)"):
+        simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 2,
+                 goal_in_view=True)
+    # a virtual goal outside the images is accepted without goal_in_view (visibility studies)
+    tr = simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 2)
+    assert tr.extra["status"] == ["stopped-no-points"] * 2
+
+
+def test_kinematic_world_frames_lose_what_a_camera_cannot_see(panda):
+    from constrained_servo.world.kinematic import KinematicWorld
+
+    setup = _shifted_left(panda, -260.0)
+    world = KinematicWorld(setup)
+    s, valid = world.measure(world.render())
+    assert valid.tolist() == [True, True, False, True] and np.isnan(s[8:12]).all()
+    world.reset(setup.q_goal)
+    assert world.measure(world.render())[1].all()
+
+
+# -- check-setup --------------------------------------------------------------------------------
+def _gl_or_skip():
+    pytest.importorskip("mujoco")
+    from conftest import no_gl
+
+    from constrained_servo.world._gl import RenderError
+
+    return RenderError, no_gl
+
+
+def _moved_left_camera(tmp_path, name, dx):
+    """ur5's robot file with the left camera's target moved by dx [m] along y."""
+    from constrained_servo.robot.setup import robot_file
+
+    text = robot_file("ur5").read_text()
+    old = "eye = [1.15, 0.55, 1.10]\ntarget = [0.36, 0.18, 0.42]"
+    assert old in text
+    text = text.replace(old, f"eye = [1.15, 0.55, 1.10]\ntarget = [0.36, {0.18 + dx:.3f}, 0.42]")
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_check_setup_reports_views_conditioning_and_margins(tmp_path, capsys):
+    from constrained_servo.cli import main
+
+    RenderError, no_gl = _gl_or_skip()
+    try:
+        rc = main(["check-setup", "ur5", "--out", str(tmp_path / "frames")])
+    except RenderError as e:
+        no_gl(e)
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    for row in ("| start | left | 4/4 |", "| start | right | 4/4 |", "| goal | left | 4/4 |",
+                "| goal | right | 4/4 |", "cond(J) stereo", "joint-limit margin [rad]"):
+        assert row in out.out, row
+    assert "a run can work" in out.out and out.err == ""
+    names = sorted(p.name for p in (tmp_path / "frames").iterdir())
+    assert names == ["check_goal_left.png", "check_goal_right.png", "check_start_left.png",
+                     "check_start_right.png"]
+
+
+def test_check_setup_names_camera_configuration_and_tags(tmp_path, capsys):
+    from constrained_servo import load_robot
+    from constrained_servo.cli import main
+    from constrained_servo.loops.setup_check import check_setup
+
+    RenderError, no_gl = _gl_or_skip()
+    path = _moved_left_camera(tmp_path, "aside", 0.45)  # the plate leaves the left image
+    setup = load_robot(path)
+    try:
+        report = check_setup(setup)
+    except RenderError as e:
+        no_gl(e)
+    left = [v for v in report.views if v.camera == "left"]
+    right = [v for v in report.views if v.camera == "right"]
+    assert all(v.missing for v in left) and not any(v.missing for v in right)
+    assert all(v.border_margin_px < 0 for v in left) and not report.ok
+    assert main(["check-setup", str(path), "--out", str(tmp_path / "f")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    missing = [ln for ln in err if "not detected" in ln]
+    assert {("start" in ln, "goal" in ln) for ln in missing} == {(True, False), (False, True)}
+    for ln, v in zip(missing, left):
+        assert ln.startswith("constrained-servo: problem: left camera at the ")
+        assert f"tags {', '.join(map(str, v.missing))} not detected" in ln
+    assert all("left camera" in ln for ln in err)
+
+
+def test_check_setup_bad_robot_is_one_line(tmp_path, capsys):
+    from constrained_servo.cli import main
+
+    assert main(["check-setup", "nope", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "valid choices" in err[0]
+
+
+def test_world_goal_error_names_camera_tags_configuration_and_frames(tmp_path):
+    from constrained_servo.loops.world_run import run_in_world
+
+    RenderError, no_gl = _gl_or_skip()
+    setup = load_robot(_moved_left_camera(tmp_path, "aside", 0.45))
+    with pytest.raises(VisibilityError) as err:
+        try:
+            run_in_world(setup, "constrained", 5)
+        except RenderError as e:
+            no_gl(e)
+    msg = str(err.value)
+    assert "at the goal configuration [0.3, -1.7, 1.55" in msg
+    assert "the left camera misses tags" in msg and "right camera" not in msg
+    folder = msg.split("are in ")[1].split(";")[0]
+    from pathlib import Path
+
+    assert sorted(p.name for p in Path(folder).iterdir()) == ["check_goal_left.png",
+                                                              "check_goal_right.png"]
+
+
+def test_kinematic_run_with_the_goal_out_of_view_is_one_line(tmp_path, capsys):
+    from constrained_servo.cli import main
+
+    path = _moved_left_camera(tmp_path, "aside", 0.45)
+    assert main(["run", "--robot", str(path), "--steps", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "at the goal configuration the left camera misses points" in err[0]
