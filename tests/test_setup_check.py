@@ -184,3 +184,87 @@ def test_kinematic_run_with_the_goal_out_of_view_is_one_line(tmp_path, capsys):
     assert main(["run", "--robot", str(path), "--steps", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "at the goal configuration the left camera misses points" in err[0]
+
+
+# -- new-robot ----------------------------------------------------------------------------------
+UR10_START = "0.3322,-0.3843,-0.9581,0.5090,1.5393,1.5699"
+
+
+def _one_line(capsys):
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
+    return lines[0]
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--tool", "tool1"], ["--tool: no frame 'tool1'", "close names: tool0"]),
+    (["--tool", "tool0", "--start", "0,0"], ["--start: expected 6", "shoulder_pan_joint"]),
+    (["--tool", "tool0", "--goal", "0,0,4,0,0,0"],
+     ["--goal: joint elbow_joint = 4 rad is outside its limits"]),
+    (["--tool", "tool0", "--locked", "elbo_joint"], ["--locked: unknown joint 'elbo_joint'",
+                                                      "did you mean 'elbow_joint'?"]),
+    (["--tool", "tool0", "--start", UR10_START, "--goal", "3.4" + UR10_START[6:]],
+     ["no camera placement sees the plate", "start and the goal"]),
+])
+def test_new_robot_bad_input_is_one_line(tmp_path, capsys, extra, words):
+    from constrained_servo.cli import main
+
+    out = tmp_path / "r.toml"
+    assert main(["new-robot", "--erd", "ur10", "--out", str(out), *extra]) == 2
+    line = _one_line(capsys)
+    for w in words:
+        assert w in line, line
+    assert not out.exists()
+
+
+def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
+    from constrained_servo.cli import main
+
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot name='x'><link")
+    assert main(["new-robot", "--urdf", str(bad), "--tool", "x", "--out", str(tmp_path / "r.toml")]) == 2
+    assert "is not a valid URDF: invalid XML" in _one_line(capfd)
+    bad.write_text('<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
+                   'type="revolute"><parent link="a"/><child link="b"/></joint></robot>')
+    assert main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")]) == 2
+    err = capfd.readouterr().err.strip().splitlines()  # the C++ parser's own lines too
+    assert len(err) == 1 and "is not a valid URDF" in err[0] and "does not specify limits" in err[0]
+    assert main(["new-robot", "--erd", "ur11", "--tool", "tool0", "--out", str(tmp_path / "r.toml")]) == 2
+    assert "did you mean ur10" in _one_line(capfd)
+
+
+def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys):
+    import json
+    import tomllib
+
+    from constrained_servo.cli import main
+
+    RenderError, no_gl = _gl_or_skip()
+    out = tmp_path / "ur10.toml"
+    try:
+        rc = main(["new-robot", "--erd", "ur10", "--tool", "tool0", "--out", str(out)])
+    except RenderError as e:
+        no_gl(e)
+    assert rc == 0, capsys.readouterr().err
+    text = out.read_text()
+    raw = tomllib.loads(text)
+    assert raw["urdf"] == {"distribution": "example-robot-data",
+                           "path": "example-robot-data/robots/ur_description/urdf/ur10_robot.urdf"}
+    for section in ("[urdf]", "[model]", "[points]", "[tags]", "[configurations]", "[control]",
+                    "[world]", "[cameras.left]", "[cameras.right]"):
+        head = text.split(section)[0].rstrip().splitlines()
+        body = text.split(section)[1].split("[")[0]
+        assert head[-1].startswith("#") or "#" in body, section  # every section is commented
+    setup = load_robot(out)
+    lo, hi = setup.model.lowerPositionLimit, setup.model.upperPositionLimit
+    assert np.all((setup.q_start > lo) & (setup.q_start < hi))
+    assert np.all((setup.q_goal > lo) & (setup.q_goal < hi))
+    assert not np.allclose(setup.q_start, setup.q_goal)
+    capsys.readouterr()
+    assert main(["check-setup", str(out), "--out", str(tmp_path / "frames")]) == 0
+    trace = tmp_path / "t.json"
+    assert main(["run", "--robot", str(out), "--world", "mujoco", "--steps", "800", "--gain", "5",
+                 "--json", str(trace)]) == 0
+    d = json.loads(trace.read_text())
+    assert d["reached"], (d["final_error_3d_m"], d["final_error_px"])

@@ -138,11 +138,9 @@ def urdf_source(urdf: str | Path | None, erd: str | None, out: Path) -> UrdfSour
 
 def load_urdf(src: UrdfSource, flag: str) -> pin.Model:
     """The URDF's Pinocchio model, or a one-line error naming the flag."""
-    try:
-        return pin.buildModelFromUrdf(str(src.path))
-    except (ValueError, RuntimeError) as e:
-        first = " ".join(str(e).split()).split(" at line ")[0]
-        raise RobotConfigError(f"{flag}: {src.path} is not a valid URDF: {first}") from e
+    from ..robot.setup import build_urdf_model
+
+    return build_urdf_model(src.path, flag)
 
 
 def reduced_model(full: pin.Model, locked: tuple[str, ...]) -> pin.Model:
@@ -442,6 +440,8 @@ def robot_toml(name: str, src: UrdfSource, tool: str, locked: tuple[str, ...],
         eye = cam.center
         target = eye + cam.rotation[:, 2]
         cams.append(f"""[cameras.{cam_name}]
+# The {cam_name} camera: image size [px], horizontal field of view [deg], optical centre
+# (eye) and a point on its axis (target) [m], world up.
 width = {cam.width}
 height = {cam.height}
 fov_deg = {FOV_DEG}
@@ -557,10 +557,12 @@ def new_robot(
                       for q in configs], axis=0)
     pairs = camera_pairs(cands, target)
     if not pairs:
+        what = ("no camera position sees every tag at both" if not cands else
+                f"{len(cands)} camera positions see every tag at both, but no pair of them "
+                "triangulates well at")
         raise RobotConfigError(
-            f"no camera placement sees the plate at both the start and the goal ({len(cands)} "
-            "single cameras did, no pair of them triangulates well): bring start and goal "
-            "closer together, or turn the tool less between them")
+            f"no camera placement sees the plate: {what} the start and the goal; bring start "
+            "and goal closer together, or turn the tool less between them")
     name = out.stem
     joint_names = list(model.names)[1:]
     verified = 0

@@ -415,6 +415,40 @@ def _unknown_frame(path: Path, name: str, model: pin.Model) -> RobotConfigError:
     return RobotConfigError(f"{path}: model.tool_frame: unknown tool frame {name!r}; {hint}")
 
 
+def build_urdf_model(urdf_path: Path, where: str) -> pin.Model:
+    """The Pinocchio model of a URDF, or one error line (the parser's own output, which it
+    prints on the process's stderr, is caught and shortened into the message).
+
+    Raises:
+        RobotConfigError: ``{where}: FILE is not a valid URDF: why``.
+    """
+    import os
+    import tempfile
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(urdf_path).getroot()
+    except ET.ParseError as e:
+        raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: invalid XML ({e})") from e
+    if root.tag != "robot":
+        raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: its root element is "
+                               f"<{root.tag}>, not <robot>")
+    with tempfile.TemporaryFile(mode="w+b") as err:
+        saved = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            return pin.buildModelFromUrdf(str(urdf_path))
+        except (ValueError, RuntimeError) as e:
+            first = " ".join(str(e).split()).split(" at line ")[0]
+            err.seek(0)
+            said = " ".join(err.read().decode(errors="replace").split()).split(" at line ")[0]
+            raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: {first}"
+                                   + (f" ({said})" if said else "")) from e
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
 def _urdf_model(path: Path, text: str, urdf: dict[str, Any]) -> tuple[Path, tuple[Path, ...], pin.Model]:
     """The URDF file, its package folders and its full model, or an error naming the key."""
     if "path" not in urdf:
@@ -435,12 +469,7 @@ def _urdf_model(path: Path, text: str, urdf: dict[str, Any]) -> tuple[Path, tupl
                 f"relative to the robot file's folder {path.parent.resolve()})"
             )
         package_dirs = tuple((path.parent / d).resolve() for d in urdf.get("package_dirs", ["."]))
-    try:
-        full = pin.buildModelFromUrdf(str(urdf_path))
-    except (ValueError, RuntimeError) as e:
-        first = " ".join(str(e).split()).split(" at line ")[0]
-        raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: {first}") from e
-    return urdf_path, package_dirs, full
+    return urdf_path, package_dirs, build_urdf_model(urdf_path, where)
 
 
 def resolve_frame(model: pin.Model, name: str, where: str) -> None:
