@@ -7,6 +7,7 @@ these checks raise :class:`OutputPathError` (one line naming the option) first.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 from .exceptions import OutputPathError
@@ -28,6 +29,16 @@ def _check_creatable(folder: Path, flag: str) -> None:
     if not os.access(base, os.W_OK | os.X_OK):
         what = "folder" if base == folder else f"folder {folder}: its parent"
         raise OutputPathError(f"{flag}: cannot write into {what} {base} (permission denied)")
+    # Permission bits do not tell everything (root, read-only or virtual file systems such
+    # as /proc): try it, with a temporary file removed at once.
+    try:
+        with tempfile.TemporaryFile(dir=base):
+            pass
+    except OSError as e:
+        what = "folder" if base == folder else f"folder {folder}: its parent"
+        raise OutputPathError(
+            f"{flag}: cannot write into {what} {base} ({e.strerror or e})"
+        ) from e
 
 
 def check_output_file(path: str | Path, flag: str) -> Path:

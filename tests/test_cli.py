@@ -391,3 +391,16 @@ def test_goal_outside_the_limits_warns_as_the_start_does(capsys, law):
     start_line = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()][0]
     # the same words up to the action
     assert start_line.split("; ")[0].replace("--start", "--goal") == lines[0].split("; ")[0]
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux /proc")
+@pytest.mark.parametrize("argv, flag", [
+    (["run", "--json", "/proc/nope/t.json"], "--json"),
+    (["run", "--html", "/proc/nope/r.html"], "--html"),
+    (["demo", "--out", "/proc/nope"], "--out"),
+    (["check-setup", "ur5", "--out", "/proc/nope"], "--out"),
+])
+def test_a_location_that_refuses_files_fails_before_any_work(capsys, no_work, argv, flag):
+    # permission bits allow it (as root they always do): the check tries to write
+    assert main(argv) == 2
+    assert "/proc" in _one_line_error(capsys, flag)
