@@ -404,3 +404,32 @@ def test_a_location_that_refuses_files_fails_before_any_work(capsys, no_work, ar
     # permission bits allow it (as root they always do): the check tries to write
     assert main(argv) == 2
     assert "/proc" in _one_line_error(capsys, flag)
+
+
+def test_study_help_lists_all_and_study_all_help_has_no_rst(capsys):
+    _, out, _ = _exit_code(["study", "--help"], capsys)
+    assert re.search(r"^  all\s+every study", out, re.M)
+    rc, out, _ = _exit_code(["study", "all", "--help"], capsys)
+    assert rc == 0 and "--quick" in out and "``" not in out
+
+
+def test_a_quick_suite_index_gives_no_verdicts_and_says_so(tmp_path):
+    from constrained_servo.studies.framework import Claim
+    from constrained_servo.studies.suite import QUICK_VERDICT, write_html, write_index
+
+    folder = tmp_path / "smoothness"
+    folder.mkdir()
+    (folder / "report.md").write_text("# smoothness\n")
+    summaries = {"smoothness": {"study": "smoothness", "mono_more_peaks_than_stereo": True}}
+    claims = [("smoothness", Claim("monocular screws show sharp peaks", "reproduced", "3 peaks"))]
+    for quick in (False, True):
+        text = write_index(tmp_path, summaries, claims, {"smoothness": 1.0}, 1.0,
+                           quick=quick).read_text()
+        page = write_html(tmp_path, summaries, claims, {"smoothness": 1.0}).read_text()
+        claim_rows = [ln for ln in text.splitlines() if "sharp peaks" in ln]
+        if quick:
+            assert "quick run" in text.splitlines()[0].lower() and "no verdict" in text
+            assert "reproduced" not in claim_rows[0] and QUICK_VERDICT in claim_rows[0]
+            assert "reproduced" not in page and "Quick run" in page
+        else:
+            assert "reproduced" in claim_rows[0] and "quick" not in text.lower()

@@ -266,6 +266,7 @@ def add_study_parser(sub: Any) -> argparse.ArgumentParser:
     from ..studies import study_summaries
 
     listing = "\n".join(f"  {k:<24} {v}" for k, v in study_summaries().items())
+    listing += f"\n  {'all':<24} every study into DIR/NAME/, one index.md and one report.html"
     study = sub.add_parser(
         "study", help="run one of the paper's experiments (study --help lists them)",
         usage=f"{PROG} study NAME [options]",

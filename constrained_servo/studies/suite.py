@@ -42,7 +42,7 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
 
 def build_parser() -> StudyParser:
     """Options of ``study all``."""
-    p = StudyParser(prog="constrained-servo study all", description=__doc__,
+    p = StudyParser(prog="constrained-servo study all", description=(__doc__ or "").replace("``", ""),
                     formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("study_output/all"),
                    help="output folder (default study_output/all); a non-empty one needs --force")
@@ -87,10 +87,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     summaries = {n: json.loads((out / n.replace("-", "_") / "summary.json").read_text())
                  for n in names}
     claims = collect_claims(summaries)
-    write_index(out, summaries, claims, timings, clock.elapsed)
+    write_index(out, summaries, claims, timings, clock.elapsed, quick=args.quick)
     write_html(out, summaries, claims, timings)
-    print(f"study all: {len(names)} studies in {clock.elapsed:.0f} s; {out / 'index.md'}, "
-          f"{out / 'report.html'}")
+    print(f"study all{' (quick: no verdicts)' if args.quick else ''}: {len(names)} studies in "
+          f"{clock.elapsed:.0f} s; {out / 'index.md'}, {out / 'report.html'}")
     return 0
 
 
@@ -175,17 +175,30 @@ def _headline(s: dict[str, Any]) -> str:
     return ", ".join(f"{c['verdict']}" for c in s.get("claims", [])) or "-"
 
 
+#: What a quick run says instead of a verdict.
+QUICK_VERDICT = "none (quick run)"
+
+
 def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tuple[str, Claim]],
-                timings: dict[str, float], total: float) -> Path:
-    """``DIR/index.md``."""
+                timings: dict[str, float], total: float, quick: bool = False) -> Path:
+    """``DIR/index.md``; a ``quick`` run (small sizes) says so and gives no verdicts: its
+    numbers are too few to judge a claim by."""
     from .report import md_table
 
-    lines = ["# Studies: every result and the paper's claims", "",
+    title = "# Studies: every result and the paper's claims"
+    banner: list[str] = []
+    if quick:
+        title = "# Studies (quick run): every result and the paper's claims"
+        banner = ["**Quick run** (`study all --quick`): small sizes for tests and smoke runs. "
+                  "Its numbers are too few to judge the paper's claims by, so no verdict is "
+                  "given; run `constrained-servo study all` without `--quick` for them.", ""]
+    lines = [title, "", *banner,
              f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
              + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none") + ".", "",
              "## The paper's claims", "",
              md_table(["study", "claim", "verdict", "evidence"],
-                      [[n, c.claim, c.verdict, c.evidence] for n, c in claims]), "",
+                      [[n, c.claim, QUICK_VERDICT if quick else c.verdict, c.evidence]
+                       for n, c in claims]), "",
              "## Studies", "",
              md_table(["study", "report", "headline", "time [s]"],
                       [[n, f"[{n.replace('-', '_')}/report.md]({n.replace('-', '_')}/report.md)",
