@@ -212,6 +212,21 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
   if (m && a && a.actions.length > 0) {{
     a.pause();
     a.seek(m[1] === "end" ? a.duration : parseFloat(m[1]));
+  }} else if (a && a.playing) {{
+    // The animation started playing while the scene was decoded: start it now, from t = 0,
+    // or the first frame's clock step (the decoding time) jumps it toward the end.
+    a.reset();
+    a.clock.start();
+  }}
+  // When a run ends, meshcat rewinds its actions (time 0) but leaves the final pose shown:
+  // the readout and the paths then show the end, until the animation is played again.
+  var finished = false;
+  if (a && a.mixer) {{
+    a.mixer.addEventListener("finished", function () {{ finished = true; }});
+    ["play", "reset", "seek"].forEach(function (name) {{  // playing again, rewound, scrubbed
+      var own = a[name].bind(a);
+      a[name] = function (x) {{ finished = false; return own(x); }};
+    }});
   }}
   // Follow the animation clock: the time readout and the paths drawn up to now.
   var config = {config};
@@ -222,7 +237,8 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
   }});
   function clock() {{
     if (!a || a.actions.length === 0) return 0;
-    return a.actions.reduce(function (t, x) {{ return Math.max(t, x.time); }}, 0);
+    var t = a.actions.reduce(function (t, x) {{ return Math.max(t, x.time); }}, 0);
+    return finished && !a.playing && t === 0 ? a.duration : t;
   }}
   function follow() {{
     var t = clock();
