@@ -79,7 +79,11 @@ def _coincidence_note(series: Mapping[str, ArrayLike], unit: str) -> str:
 
 def _note(fig: plt.Figure, text: str) -> None:
     if text:
-        fig.text(0.5, 0.005, text, ha="center", va="bottom", fontsize=8, style="italic")
+        import textwrap
+
+        wrapped = textwrap.fill(text, 130)
+        fig.text(0.5, 0.005, wrapped, ha="center", va="bottom", fontsize=8, style="italic")
+        fig.cs_note_height = (wrapped.count("\n") + 1) * 0.14  # [in], kept clear by _save
 
 
 def _epipolar_segments(line: FloatArray, width: float, height: float) -> FloatArray | None:
@@ -167,7 +171,7 @@ def plot_tool_paths(traces: Mapping[str, Trace], path: Path, rig: StereoRig | No
             ax.set_title("in the scene: cameras and robot base")
         else:
             ax.set_title("tool path")
-            ax.legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=8, loc="upper left")  # the scene panel's has the robot base
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]")
@@ -255,6 +259,14 @@ def plot_epipolar_residual(traces: Mapping[str, Trace], rig: StereoRig, path: Pa
     ax.set_ylim(low, max(high, 15 * max(goal, 1e-16)))  # room for the legend above the goal line
     ax.legend(fontsize=8, loc="upper right", ncol=3)
     note = _coincidence_note(series, "px")
+    if first.extra.get("measured") and len(series) > 1:
+        arrs = [np.asarray(v) for v in series.values()]
+        if len({a.shape for a in arrs}) == 1:
+            spread = float(np.max(np.ptp(np.stack(arrs), axis=0)))
+            if spread <= 0.05 * max(float(np.ptp(np.concatenate(arrs))), 1e-300):
+                note = (f"the {len(arrs)} curves coincide (max difference {spread:.2g} px): the "
+                        "points are rigid (h = 0), so this is the residual of the measurement "
+                        "noise alone, drawn with the same seed in every run, whatever the law")
     note = (note + "; " if note else "") + (
         f"true projections of the rigid points: at most {true_max:.1g} px (h = 0 up to rounding)")
     _note(fig, note)
@@ -317,7 +329,8 @@ def plot_all(traces: Mapping[str, Trace], rig: StereoRig, out: Path,
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    bottom = max(0.03, getattr(fig, "cs_note_height", 0.0) / fig.get_figheight() + 0.01)
+    fig.tight_layout(rect=(0, bottom, 1, 1))
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
