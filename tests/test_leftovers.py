@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import re
 
+import numpy as np
 import pytest
 
 from constrained_servo import load_robot
@@ -72,3 +73,43 @@ def test_the_epipolar_plot_says_why_its_curves_coincide(tmp_path, monkeypatch, d
     bare = {k: dataclasses.replace(t, extra={}) for k, t in traces.items()}
     plots.plot_epipolar_residual(bare, setup.rig, tmp_path / "e2.png")
     assert "same seed" not in " ".join(t.get_text() for t in figs[-1].texts)
+
+
+# -- proxsuite called directly ---------------------------------------------------------------
+def _pinned_at_zero(seed):
+    """A feasible QP whose only feasible point is x = 0 (G x <= 0 and -G x <= 0, G invertible),
+    with a large linear cost: ProxQP's default certificate calls some of these infeasible."""
+    from constrained_servo.qp.problem import QPProblem
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 9))
+    A = rng.normal(size=(n, n))
+    q = 10 ** rng.uniform(0, 4) * rng.normal(size=n)
+    G = rng.normal(size=(n, n))
+    return QPProblem(A @ A.T + 1e-3 * np.eye(n), q, G=np.vstack([G, -G]), h=np.zeros(2 * n),
+                     lb=-np.ones(n), ub=np.ones(n))
+
+
+@pytest.mark.parametrize("seed", [10, 52, 82, 85])
+def test_proxsuite_agrees_that_a_single_feasible_point_is_feasible(seed):
+    from constrained_servo import qp
+
+    pytest.importorskip("proxsuite")
+    p = _pinned_at_zero(seed)
+    ref = qp.make_backend("daqp").solve(p.copy())
+    sol = qp.make_backend("proxsuite").solve(p.copy())
+    assert sol.status == "solved"
+    np.testing.assert_allclose(sol.x, ref.x, atol=1e-7)
+    np.testing.assert_allclose(sol.x, 0.0, atol=1e-7)
+
+
+def test_proxsuite_still_reports_an_infeasible_qp():
+    from constrained_servo import qp
+    from constrained_servo.exceptions import InfeasibleProblemError
+    from constrained_servo.qp.problem import QPProblem
+
+    pytest.importorskip("proxsuite")
+    n = 3  # x <= -1 and x >= 1
+    p = QPProblem(np.eye(n), np.ones(n), G=np.vstack([np.eye(n), -np.eye(n)]), h=-np.ones(2 * n))
+    with pytest.raises(InfeasibleProblemError):
+        qp.make_backend("proxsuite").solve(p)

@@ -18,6 +18,8 @@ from .base import QPBackend, QPSolution, SolveBudget, register
 # eps_rel is relative to the data norms; with the unit-mean-stiffness cost it stopped early
 # enough to leave 1e-6 relative screw errors (UR5), so only the absolute tolerance counts.
 DEFAULT_SETTINGS: dict[str, Any] = {"eps_abs": 1e-10, "eps_rel": 0.0, "verbose": False}
+#: Infeasibility-certificate tolerance of the retry after an infeasible report.
+STRICT_INFEASIBILITY_EPS = 1e-12
 #: Inner (semi-smooth Newton) iterations per outer ProxQP iteration.
 PROXQP_MAX_ITER_IN = 10
 
@@ -85,7 +87,33 @@ class ProxsuiteBackend(QPBackend):
         self._qp.solve()
         res = self._qp.results
         status = res.info.status
+        if status == px.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE:
+            retried = self._strict_retry(problem)
+            if retried is not None:
+                return retried
         if status != px.QPSolverOutput.PROXQP_SOLVED:
             self.reset()
             raise self._fail(str(status), status == px.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE)
         return QPSolution(np.array(res.x), "solved", int(res.info.iter))
+
+    def _strict_retry(self, problem: QPProblem) -> QPSolution | None:
+        """Solve again, from scratch, with a strict infeasibility test; None if it fails too.
+
+        ProxQP's default certificate tolerance (``eps_primal_inf`` 1e-4, relative to its
+        early iterates) fires on feasible problems whose feasible set is thin, e.g. a single
+        point (x = 0 pinned by two-sided rows G x <= 0, -G x <= 0 and a large linear cost):
+        daqp and osqp solve those. A problem that really is infeasible fails this solve too
+        and keeps its infeasible report.
+        """
+        px = self._px.proxqp
+        n, k, p, boxed = problem.structure
+        qp = px.dense.QP(n, p, k, boxed)
+        for key, val in {**self._settings, "eps_primal_inf": STRICT_INFEASIBILITY_EPS,
+                         "eps_dual_inf": STRICT_INFEASIBILITY_EPS}.items():
+            setattr(qp.settings, key, val)
+        qp.init(*self._args(problem))
+        qp.solve()
+        if qp.results.info.status != px.QPSolverOutput.PROXQP_SOLVED:
+            return None
+        self.reset()  # the next cycle starts again from the default settings
+        return QPSolution(np.array(qp.results.x), "solved", int(qp.results.info.iter))
