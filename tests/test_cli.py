@@ -388,7 +388,7 @@ def test_goal_outside_the_limits_warns_as_the_start_does(capsys, law):
     start = setup.q_start.copy()
     start[3] = q[3]
     assert main(["run", "--law", law, "--steps", "3", "--start", ",".join(map(str, start))]) == 0
-    start_line = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()][0]
+    start_line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.strip())
     # the same words up to the action
     assert start_line.split("; ")[0].replace("--start", "--goal") == lines[0].split("; ")[0]
 
@@ -408,7 +408,7 @@ def test_a_location_that_refuses_files_fails_before_any_work(capsys, no_work, ar
 
 def test_study_help_lists_all_and_study_all_help_has_no_rst(capsys):
     _, out, _ = _exit_code(["study", "--help"], capsys)
-    assert re.search(r"^  all\s+every study", out, re.M)
+    assert re.search(r"^  all\s+every study", out, re.MULTILINE)
     rc, out, _ = _exit_code(["study", "all", "--help"], capsys)
     assert rc == 0 and "--quick" in out and "``" not in out
 

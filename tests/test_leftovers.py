@@ -46,7 +46,7 @@ def _captured(monkeypatch):
     import matplotlib
 
     matplotlib.use("Agg")
-    import constrained_servo.viz.plots as plots
+    from constrained_servo.viz import plots
 
     figs = []
     real = plots._save
@@ -58,7 +58,7 @@ def test_the_scene_panel_has_a_legend_with_the_robot_base(tmp_path, monkeypatch,
     plots, figs = _captured(monkeypatch)
     setup, traces = demo_traces
     plots.plot_tool_paths(traces, tmp_path / "p.png", setup.rig)
-    scene = [ax for ax in figs[-1].axes if ax.get_title().startswith("in the scene")][0]
+    scene = next(ax for ax in figs[-1].axes if ax.get_title().startswith("in the scene"))
     assert scene.get_legend() is not None
     assert "robot base" in [t.get_text() for t in scene.get_legend().get_texts()]
 

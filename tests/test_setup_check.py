@@ -236,6 +236,7 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
 
 def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys):
     import json
+
     import tomllib
 
     from constrained_servo.cli import main

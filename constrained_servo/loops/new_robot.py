@@ -24,7 +24,12 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from ..exceptions import InvalidInputError, RobotConfigError, RobotDataNotFoundError
+from ..exceptions import (
+    DegenerateRigError,
+    InvalidInputError,
+    RobotConfigError,
+    RobotDataNotFoundError,
+)
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 
@@ -107,7 +112,8 @@ def urdf_source(urdf: str | Path | None, erd: str | None, out: Path) -> UrdfSour
     """
     if (urdf is None) == (erd is None):
         raise InvalidInputError("give exactly one of --urdf PATH and --erd NAME")
-    if erd is not None:
+    if urdf is None:
+        erd = str(erd)
         names = erd_urdfs()
         if erd not in names:
             close = difflib.get_close_matches(erd, list(names), n=4, cutoff=0.5)
@@ -393,7 +399,7 @@ def camera_candidates(model: pin.Model, tool: str, layout: PlateLayout, configs:
         sides = [s[1] for s in scores]
         if margin < WANT_MARGIN_PX or min(sides) < TAG_PX[0] or max(sides) > TAG_PX[1]:
             continue
-        score = min(margin, 120.0) / 120.0 - abs(np.mean(sides) - 45.0) / 45.0
+        score = min(margin, 120.0) / 120.0 - abs(float(np.mean(sides)) - 45.0) / 45.0
         out.append((score, cam))
     out.sort(key=lambda t: -t[0])
     return out
@@ -416,8 +422,8 @@ def camera_pairs(cands: list[tuple[float, Camera]], target: FloatArray,
             left, right = (a, b) if (b.center - a.center) @ a.rotation[:, 0] > 0 else (b, a)
             try:
                 pairs.append((score, StereoRig(left, right)))
-            except Exception:  # noqa: BLE001 -- a degenerate pair is just not a candidate
-                continue
+            except (DegenerateRigError, InvalidInputError):  # a degenerate pair: no candidate
+                pass
     pairs.sort(key=lambda t: -t[0])
     return pairs
 

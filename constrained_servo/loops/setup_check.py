@@ -105,8 +105,8 @@ class SetupReport:
 
     def table(self) -> str:
         """The report as Markdown tables."""
-        lines = ["| configuration | camera | tags seen | border margin [px] | tag size [px] | "
-                 "depth [m] |", "|---|---|---|---|---|---|"]
+        lines = [("| configuration | camera | tags seen | border margin [px] | tag size [px] | "
+                  "depth [m] |"), "|---|---|---|---|---|---|"]
         for v in self.views:
             seen = f"{len(v.detected)}/{len(v.expected)}"
             if v.missing:
@@ -115,8 +115,8 @@ class SetupReport:
                 f"| {v.configuration} | {v.camera} | {seen} | {v.border_margin_px:.1f} | "
                 f"{min(v.tag_sizes_px):.1f} - {max(v.tag_sizes_px):.1f} | "
                 f"{min(v.depths_m):.3f} - {max(v.depths_m):.3f} |")
-        lines += ["", "| configuration | cond(J) stereo | cond(J) left | cond(J) right | "
-                      "joint-limit margin [rad] |", "|---|---|---|---|---|"]
+        lines += ["", ("| configuration | cond(J) stereo | cond(J) left | cond(J) right | "
+                       "joint-limit margin [rad] |"), "|---|---|---|---|---|"]
         for c in self.configurations:
             lines.append(
                 f"| {c.configuration} | {c.condition['stereo']:.3g} | {c.condition['left']:.3g} | "
@@ -134,7 +134,7 @@ def _tag_sizes(setup: RobotSetup, cam: Any, world_T_tool: Any) -> tuple[float, .
 
     R, t = world_T_tool.rotation, world_T_tool.translation
     sizes = []
-    for tag_id, corners in tag_corners(setup).items():
+    for corners in tag_corners(setup).values():  # in the order of setup.tags.ids
         px = cam.project(corners @ R.T + t, check=False).pixels
         sizes.append(float(np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1).mean()))
     return tuple(sizes)

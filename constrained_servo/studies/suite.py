@@ -189,9 +189,9 @@ def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tu
     banner: list[str] = []
     if quick:
         title = "# Studies (quick run): every result and the paper's claims"
-        banner = ["**Quick run** (`study all --quick`): small sizes for tests and smoke runs. "
-                  "Its numbers are too few to judge the paper's claims by, so no verdict is "
-                  "given; run `constrained-servo study all` without `--quick` for them.", ""]
+        banner = [("**Quick run** (`study all --quick`): small sizes for tests and smoke runs. "
+                   "Its numbers are too few to judge the paper's claims by, so no verdict is "
+                   "given; run `constrained-servo study all` without `--quick` for them."), ""]
     lines = [title, "", *banner,
              f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
              + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none") + ".", "",
