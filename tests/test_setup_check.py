@@ -269,3 +269,20 @@ def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys
                  "--json", str(trace)]) == 0
     d = json.loads(trace.read_text())
     assert d["reached"], (d["final_error_3d_m"], d["final_error_px"])
+
+
+def test_help_of_the_own_robot_commands(capsys):
+    from constrained_servo.cli import main
+
+    assert main(["new-robot", "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    for flag in ("--urdf PATH", "--erd NAME", "--tool FRAME", "--out FILE", "--start Q",
+                 "--goal Q", "--locked J,..."):
+        assert flag in out, flag
+    assert main(["check-setup", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "check-setup [-h] [--out DIR] ROBOT" in " ".join(out.split())
+    assert "Exit status 0" in " ".join(out.split())
+    assert main(["--help"]) == 0
+    listing = capsys.readouterr().out
+    assert "new-robot" in listing and "check-setup" in listing

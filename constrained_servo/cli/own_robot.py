@@ -18,6 +18,12 @@ def _joints(text: str) -> Any:
     return _joint_list(text)
 
 
+def _wrap(text: str) -> str:
+    import textwrap
+
+    return textwrap.fill(text, 88)
+
+
 def _names(text: str) -> tuple[str, ...]:
     return tuple(n.strip() for n in text.split(",") if n.strip())
 
@@ -28,16 +34,16 @@ def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "check-setup", help="check that a robot file can work: views, conditioning, limits",
-        description="Render both cameras at the start and goal configurations, detect the tags "
+        description=_wrap("Render both cameras at the start and goal configurations, detect the tags "
                     "and report, per camera: tags seen of those expected, the smallest margin of "
                     "a control point to the image border [px], tag sizes [px], depths [m]; the "
                     "conditioning of the stereo and monocular image Jacobians and the joint-"
                     "limit margins. Writes the annotated frames. Exit status 0 when a run can "
-                    "work, 1 with one line per problem.",
+                    "work, 1 with one line per problem."),
         formatter_class=HelpFormatter,
     )
     p.add_argument("robot", metavar="ROBOT", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="folder for the annotated frames (default: check_setup_output/ROBOT)")
     p.set_defaults(func=cmd_check_setup, parser=p)
     return p
@@ -75,23 +81,23 @@ def add_new_robot_parser(sub: Any) -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "new-robot", help="write a starter robot file for a URDF arm (plate, cameras, start, goal)",
-        description="Write a robot TOML for a URDF arm: a four-tag plate on the tool facing the "
+        description=_wrap("Write a robot TOML for a URDF arm: a four-tag plate on the tool facing the "
                     "cameras, two cameras placed by a search over candidate poses (every tag "
                     "seen at start and goal with a margin, tags of a useful size, a baseline "
                     "that triangulates well), start and goal picked when not given. The file is "
-                    "checked as check-setup checks it before it is kept.",
+                    "checked as check-setup checks it before it is kept."),
         formatter_class=HelpFormatter,
     )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--urdf", type=Path, default=None, help="the URDF file")
+    src.add_argument("--urdf", type=Path, default=None, metavar="PATH", help="the URDF file")
     src.add_argument("--erd", default=None, metavar="NAME",
                      help="an example-robot-data robot by name (ur10, z1, ...)")
     p.add_argument("--tool", required=True, metavar="FRAME", help="the tool frame (link name)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE",
                    help="the robot file to write (.toml)")
-    p.add_argument("--start", type=_joints, default=None,
+    p.add_argument("--start", type=_joints, default=None, metavar="Q",
                    help="start q, comma-separated [rad] (default: picked)")
-    p.add_argument("--goal", type=_joints, default=None,
+    p.add_argument("--goal", type=_joints, default=None, metavar="Q",
                    help="goal q, comma-separated [rad] (default: picked near the start)")
     p.add_argument("--locked", type=_names, default=(), metavar="J,...",
                    help="joints frozen at 0, comma-separated (grippers, fingers)")
