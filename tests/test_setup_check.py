@@ -232,6 +232,10 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
     assert len(err) == 1 and "is not a valid URDF" in err[0] and "does not specify limits" in err[0]
     assert main(["new-robot", "--erd", "ur11", "--tool", "tool0", "--out", str(tmp_path / "r.toml")]) == 2
     assert "did you mean ur10" in _one_line(capfd)
+    bad.write_text('<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
+                   'type="continuous"><parent link="a"/><child link="b"/></joint></robot>')
+    assert main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")]) == 2
+    assert "joints j are continuous" in _one_line(capfd)
 
 
 def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys):

@@ -548,6 +548,13 @@ def new_robot(
     src = urdf_source(urdf, erd, out)
     full = load_urdf(src, "--erd" if erd else "--urdf")
     model = reduced_model(full, tuple(locked))
+    if model.nq != model.nv:
+        odd = [model.names[j] for j in range(1, model.njoints)
+               if model.joints[j].nq != model.joints[j].nv]
+        raise RobotConfigError(
+            f"{'--erd' if erd else '--urdf'}: joints {', '.join(odd)} are continuous or free "
+            "(angles as cos/sin pairs); new-robot takes revolute and prismatic joints with "
+            "limits: give them limits in the URDF, or lock them with --locked")
     check_tool_frame(model, tool)
     check_configuration(model, q_start, "--start")
     check_configuration(model, q_goal, "--goal")
