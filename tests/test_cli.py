@@ -370,3 +370,66 @@ def test_study_script_form_errors_are_one_line(tmp_path):
                        env={**__import__("os").environ, "PYTHONPATH": str(root)})
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--force" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("law", ["constrained", "qp"])
+def test_goal_outside_the_limits_warns_as_the_start_does(capsys, law):
+    from constrained_servo import load_robot
+
+    setup = load_robot("panda")
+    q = setup.q_goal.copy()
+    q[3] = setup.model.lowerPositionLimit[3] - 0.05  # panda_joint4, the points still in view
+    argv = ["run", "--law", law, "--steps", "3", "--goal", ",".join(map(str, q))]
+    assert main(argv) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("constrained-servo: warning: --goal: joint panda_joint4 = ")
+    assert f"{q[3]:.4g} rad is outside its limits" in lines[0] and "cannot reach" in lines[0]
+    start = setup.q_start.copy()
+    start[3] = q[3]
+    assert main(["run", "--law", law, "--steps", "3", "--start", ",".join(map(str, start))]) == 0
+    start_line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.strip())
+    # the same words up to the action
+    assert start_line.split("; ")[0].replace("--start", "--goal") == lines[0].split("; ")[0]
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux /proc")
+@pytest.mark.parametrize("argv, flag", [
+    (["run", "--json", "/proc/nope/t.json"], "--json"),
+    (["run", "--html", "/proc/nope/r.html"], "--html"),
+    (["demo", "--out", "/proc/nope"], "--out"),
+    (["check-setup", "ur5", "--out", "/proc/nope"], "--out"),
+])
+def test_a_location_that_refuses_files_fails_before_any_work(capsys, no_work, argv, flag):
+    # permission bits allow it (as root they always do): the check tries to write
+    assert main(argv) == 2
+    assert "/proc" in _one_line_error(capsys, flag)
+
+
+def test_study_help_lists_all_and_study_all_help_has_no_rst(capsys):
+    _, out, _ = _exit_code(["study", "--help"], capsys)
+    assert re.search(r"^  all\s+every study", out, re.MULTILINE)
+    rc, out, _ = _exit_code(["study", "all", "--help"], capsys)
+    assert rc == 0 and "--quick" in out and "``" not in out
+
+
+def test_a_quick_suite_index_gives_no_verdicts_and_says_so(tmp_path):
+    from constrained_servo.studies.framework import Claim
+    from constrained_servo.studies.suite import QUICK_VERDICT, write_html, write_index
+
+    folder = tmp_path / "smoothness"
+    folder.mkdir()
+    (folder / "report.md").write_text("# smoothness\n")
+    summaries = {"smoothness": {"study": "smoothness", "mono_more_peaks_than_stereo": True}}
+    claims = [("smoothness", Claim("monocular screws show sharp peaks", "reproduced", "3 peaks"))]
+    for quick in (False, True):
+        text = write_index(tmp_path, summaries, claims, {"smoothness": 1.0}, 1.0,
+                           quick=quick).read_text()
+        page = write_html(tmp_path, summaries, claims, {"smoothness": 1.0}).read_text()
+        claim_rows = [ln for ln in text.splitlines() if "sharp peaks" in ln]
+        if quick:
+            assert "quick run" in text.splitlines()[0].lower() and "no verdict" in text
+            assert "reproduced" not in claim_rows[0] and QUICK_VERDICT in claim_rows[0]
+            assert "reproduced" not in page and "Quick run" in page
+        else:
+            assert "reproduced" in claim_rows[0] and "quick" not in text.lower()

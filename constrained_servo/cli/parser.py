@@ -22,6 +22,7 @@ from .options import (
     positive_int,
     px,
 )
+from .own_robot import add_check_setup_parser, add_new_robot_parser
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
 
@@ -237,6 +238,7 @@ def add_study_parser(sub: Any) -> argparse.ArgumentParser:
     from ..studies import study_summaries
 
     listing = "\n".join(f"  {k:<24} {v}" for k, v in study_summaries().items())
+    listing += f"\n  {'all':<24} every study into DIR/NAME/, one index.md and one report.html"
     study = sub.add_parser(
         "study", help="run one of the paper's experiments (study --help lists them)",
         usage=f"{PROG} study NAME [options]",
@@ -252,7 +254,7 @@ def add_study_parser(sub: Any) -> argparse.ArgumentParser:
 #: The subcommands, in the order ``--help`` lists them; add yours here.
 SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_run_parser, add_demo_parser, add_screenshot_parser, add_calibrate_parser, add_study_parser,
-    add_serve_parser, add_replay_parser,
+    add_serve_parser, add_replay_parser, add_new_robot_parser, add_check_setup_parser,
 ]
 
 
