@@ -51,7 +51,9 @@ def fast_vector(value: ArrayLike, n: int, name: str) -> NDArray[np.float64]:
     return arr
 
 
-def as_feature_vector(value: ArrayLike, name: str = "features", per_point: int = 4) -> NDArray[np.float64]:
+def as_feature_vector(
+    value: ArrayLike, name: str = "features", per_point: int = 4
+) -> NDArray[np.float64]:
     """Return a 1-D finite feature vector whose length is a positive multiple of ``per_point``."""
     arr = as_array(value, name, (None,))
     if arr.size == 0 or arr.size % per_point:

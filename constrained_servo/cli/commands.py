@@ -120,7 +120,9 @@ def _scenario(args: argparse.Namespace, setup: RobotSetup) -> Scenario:
 def _limit_action(law: str) -> str:
     if law == Law.QP.value:
         return "the qp law relaxes its bounds so that it moves back toward the limits"
-    return f"the {law} law clips the joint velocities so that it can only move back toward the limits"
+    return (
+        f"the {law} law clips the joint velocities so that it can only move back toward the limits"
+    )
 
 
 def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Sequence[str],
@@ -217,7 +219,9 @@ def one_line_warnings() -> Iterator[None]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # third-party import noise
         # Said once before the run by warn_start_outside_limits.
-        warnings.filterwarnings("ignore", message=r"QP law: joints .* outside their position limits")
+        warnings.filterwarnings(
+            "ignore", message=r"QP law: joints .* outside their position limits"
+        )
         warnings.showwarning = show  # type: ignore[assignment]
         yield
 

@@ -32,7 +32,9 @@ def joint_list(text: str) -> np.ndarray:
     try:
         q = np.array([float(x) for x in text.split(",")])
     except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated joint angles [rad], got {text!r}") from e
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated joint angles [rad], got {text!r}"
+        ) from e
     if not np.all(np.isfinite(q)):
         raise argparse.ArgumentTypeError(f"joint angles must be finite, got {text!r}")
     return q
@@ -50,7 +52,9 @@ def number(kind: str, low: float, high: float = math.inf, low_open: bool = False
             raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
         ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
         if not ok:
-            rng = f"{'>' if low_open else '>='} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+            rng = f"{'>' if low_open else '>='} {low:g}" + (
+                "" if high == math.inf else f" and <= {high:g}"
+            )
             raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
         return v
 

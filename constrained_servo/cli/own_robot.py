@@ -13,9 +13,9 @@ from .common import PROG
 
 
 def _joints(text: str) -> Any:
-    from .parser import _joint_list
+    from .options import joint_list
 
-    return _joint_list(text)
+    return joint_list(text)
 
 
 def _wrap(text: str) -> str:
@@ -30,16 +30,19 @@ def _names(text: str) -> tuple[str, ...]:
 
 def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo check-setup ROBOT [--out DIR]``."""
-    from .parser import HelpFormatter
+    from .options import HelpFormatter
 
     p = sub.add_parser(
-        "check-setup", help="check that a robot file can work: views, conditioning, limits",
-        description=_wrap("Render both cameras at the start and goal configurations, detect the tags "
-                    "and report, per camera: tags seen of those expected, the smallest margin of "
-                    "a control point to the image border [px], tag sizes [px], depths [m]; the "
-                    "conditioning of the stereo and monocular image Jacobians and the joint-"
-                    "limit margins. Writes the annotated frames. Exit status 0 when a run can "
-                    "work, 1 with one line per problem."),
+        "check-setup",
+        help="check that a robot file can work: views, conditioning, limits",
+        description=_wrap(
+            "Render both cameras at the start and goal configurations, detect the tags "
+            "and report, per camera: tags seen of those expected, the smallest margin of "
+            "a control point to the image border [px], tag sizes [px], depths [m]; the "
+            "conditioning of the stereo and monocular image Jacobians and the joint-"
+            "limit margins. Writes the annotated frames. Exit status 0 when a run can "
+            "work, 1 with one line per problem."
+        ),
         formatter_class=HelpFormatter,
     )
     p.add_argument("robot", metavar="ROBOT", help="robot name (robots/NAME.toml) or TOML path")
@@ -77,15 +80,18 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
 
 def add_new_robot_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo new-robot``."""
-    from .parser import HelpFormatter
+    from .options import HelpFormatter
 
     p = sub.add_parser(
-        "new-robot", help="write a starter robot file for a URDF arm (plate, cameras, start, goal)",
-        description=_wrap("Write a robot TOML for a URDF arm: a four-tag plate on the tool facing the "
-                    "cameras, two cameras placed by a search over candidate poses (every tag "
-                    "seen at start and goal with a margin, tags of a useful size, a baseline "
-                    "that triangulates well), start and goal picked when not given. The file is "
-                    "checked as check-setup checks it before it is kept."),
+        "new-robot",
+        help="write a starter robot file for a URDF arm (plate, cameras, start, goal)",
+        description=_wrap(
+            "Write a robot TOML for a URDF arm: a four-tag plate on the tool facing the "
+            "cameras, two cameras placed by a search over candidate poses (every tag "
+            "seen at start and goal with a margin, tags of a useful size, a baseline "
+            "that triangulates well), start and goal picked when not given. The file is "
+            "checked as check-setup checks it before it is kept."
+        ),
         formatter_class=HelpFormatter,
     )
     src = p.add_mutually_exclusive_group(required=True)

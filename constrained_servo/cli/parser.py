@@ -79,9 +79,13 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                         "estimated from s*, or a pose re-estimated from the images each cycle")
     p.add_argument("--posture-gain", type=nonnegative, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
-    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
-                   help="control step compiled to C where possible (auto), in numpy (the "
-                        "readable reference) or compiled only (CasADi codegen; error if unsupported)")
+    p.add_argument(
+        "--accelerate",
+        choices=("numpy", "compiled", "auto"),
+        default="auto",
+        help="control step compiled to C where possible (auto), in numpy (the "
+        "readable reference) or compiled only (CasADi codegen; error if unsupported)",
+    )
 
 
 def _add_world_options(p: argparse.ArgumentParser) -> None:
@@ -125,8 +129,12 @@ def _add_qp_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--secondary", default="",
                    help=f"comma-separated secondary tasks: {', '.join(task_names())} "
                         "(default: none)")
-    g.add_argument("--visibility-margin", type=px, default=None,
-                   help="keep points this far inside both images [px] (default: no visibility rows)")
+    g.add_argument(
+        "--visibility-margin",
+        type=px,
+        default=None,
+        help="keep points this far inside both images [px] (default: no visibility rows)",
+    )
     g.add_argument("--priority", choices=("strict", "weighted"), default="strict",
                    help="secondary tasks in the primary task's null space, or weighted")
     g.add_argument("--velocity-scale", type=number("fraction", 0.0, 1.0, low_open=True),
@@ -140,8 +148,11 @@ def _add_qp_options(p: argparse.ArgumentParser) -> None:
 def _add_view_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("meshcat")
     g.add_argument("--meshcat", action="store_true", help="animate live in meshcat (loopback)")
-    g.add_argument("--no-wait", action="store_true",
-                   help="with --meshcat: stop the viewer when the run ends, without waiting for Enter")
+    g.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="with --meshcat: stop the viewer when the run ends, without waiting for Enter",
+    )
     g.add_argument("--html", type=Path, default=None, help="write a static HTML replay here")
     g.add_argument("--meshcat-url", default=None,
                    help="with --meshcat: use a running meshcat-server (loopback), e.g. "

@@ -90,8 +90,12 @@ def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("log", type=Path, metavar="LOG", help="the bag folder 'serve --log' wrote")
     p.add_argument("--law", default=None, choices=[x.value for x in Law],
                    help="replay under another law (default: the recorded one)")
-    p.add_argument("--plot", type=Path, default=None,
-                   help="write the comparison plot (PNG) here (default: LOG_replay.png beside the bag)")
+    p.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        help="write the comparison plot (PNG) here (default: LOG_replay.png beside the bag)",
+    )
     p.set_defaults(func=cmd_replay, parser=p)
     return p
 

@@ -45,7 +45,8 @@ class GateResult(NamedTuple):
     valid: BoolArray
     """(m,) True for points that may be used this cycle."""
     reasons: dict[int, str]
-    """Point index -> why it was flagged: each failed test named with its numbers, joined by '; '."""
+    """Point index -> why it was flagged: each failed test named with its numbers, joined by
+    '; '."""
 
     @property
     def dropped(self) -> list[int]:
@@ -84,9 +85,11 @@ class MeasurementGate:
     ) -> None:
         self.rig = rig
         self.F = rig.F if F is None else as_array(F, "F", (3, 3))
-        for name, val, ok in (("image_margin [px] must be >= 0", image_margin, lambda v: v >= 0),
-                              ("epipolar_threshold [px] must be > 0", epipolar_threshold, lambda v: v > 0),
-                              ("jump_slack [-] must be >= 1", jump_slack, lambda v: v >= 1)):
+        for name, val, ok in (
+            ("image_margin [px] must be >= 0", image_margin, lambda v: v >= 0),
+            ("epipolar_threshold [px] must be > 0", epipolar_threshold, lambda v: v > 0),
+            ("jump_slack [-] must be >= 1", jump_slack, lambda v: v >= 1),
+        ):
             if val is not None and not (np.isfinite(val) and ok(val)):
                 raise InvalidInputError(f"{name} (finite) or None, got {val}")
         if not (np.isfinite(jump_floor) and jump_floor >= 0):
@@ -97,9 +100,13 @@ class MeasurementGate:
         self.epipolar_threshold = epipolar_threshold
         self.jump_slack = jump_slack
         self.jump_floor = float(jump_floor)
-        self.velocity_limit = None if velocity_limit is None else as_array(velocity_limit, "velocity_limit")
+        self.velocity_limit = (
+            None if velocity_limit is None else as_array(velocity_limit, "velocity_limit")
+        )
         self.reacquire_after = int(reacquire_after)
-        self._sizes = np.array([rig.left.width, rig.left.height, rig.right.width, rig.right.height], float)
+        self._sizes = np.array(
+            [rig.left.width, rig.left.height, rig.right.width, rig.right.height], float
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -143,7 +150,9 @@ class MeasurementGate:
         if self.epipolar_threshold is not None:
             self._epipolar_test(pts, reasons)
         if self.jump_slack is not None and s_prev is not None:
-            self._jump_test(s, np.asarray(s_prev, float), qdot_prev, J_q_prev, dt, allowed_extra, reasons)
+            self._jump_test(
+                s, np.asarray(s_prev, float), qdot_prev, J_q_prev, dt, allowed_extra, reasons
+            )
         valid = np.ones(m, dtype=bool)
         valid[list(reasons)] = False
         return GateResult(valid, reasons)
@@ -172,10 +181,15 @@ class MeasurementGate:
         with np.errstate(divide="ignore", invalid="ignore"):
             d = np.where(norm > 0, np.abs(h) / norm, np.inf)
         for j in np.flatnonzero(~(d <= self.epipolar_threshold)):
-            _add(reasons, int(ok[j]), (
-                f"epipolar outlier: Sampson distance {d[j]:.3g} px > {self.epipolar_threshold:g} px "
-                "(the left and right features are not images of one point)"
-            ))
+            _add(
+                reasons,
+                int(ok[j]),
+                (
+                    f"epipolar outlier: Sampson distance {d[j]:.3g} px > "
+                    f"{self.epipolar_threshold:g} px "
+                    "(the left and right features are not images of one point)"
+                ),
+            )
 
     def _jump_test(self, s, s_prev, qdot_prev, J_q_prev, dt, extra, reasons) -> None:
         if s_prev.shape != s.shape:

@@ -231,7 +231,9 @@ class Camera:
         pc = (p - self.center) @ self.rotation
         Z = pc[:, 2]
         if np.any(Z <= MIN_DEPTH):
-            raise VisibilityError(f"points {np.flatnonzero(Z <= MIN_DEPTH).tolist()} are behind the camera")
+            raise VisibilityError(
+                f"points {np.flatnonzero(Z <= MIN_DEPTH).tolist()} are behind the camera"
+            )
         return _point_jacobian(self.K[:2, :2], self.rotation, pc, p - o)
 
     def look_at_pose(self) -> pin.SE3:

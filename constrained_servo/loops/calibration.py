@@ -93,7 +93,8 @@ class CalibrationReport(NamedTuple):
             "",
             "| quantity | left | right |",
             "|---|---:|---:|",
-            f"| reprojection RMS, calibrateCamera [px] | {c.left.rms_px:.3f} | {c.right.rms_px:.3f} |",
+            f"| reprojection RMS, calibrateCamera [px] | {c.left.rms_px:.3f} "
+            f"| {c.right.rms_px:.3f} |",
             f"| focal length error [%] | {self.errors['left'].focal_pct:.3f} | "
             f"{self.errors['right'].focal_pct:.3f} |",
             f"| principal point error [px] | {self.errors['left'].principal_px:.2f} | "
@@ -126,8 +127,10 @@ def camera_errors(estimated: StereoRig, true: StereoRig) -> dict[str, CameraErro
         focal = 100.0 * float(np.max(np.abs(np.diag(e.K)[:2] / np.diag(t.K)[:2] - 1.0)))
         dR = pin.log3(t.rotation.T @ e.rotation)
         out[name] = CameraErrors(
-            focal, float(np.linalg.norm(e.K[:2, 2] - t.K[:2, 2])),
-            1e3 * float(np.linalg.norm(e.center - t.center)), math.degrees(float(np.linalg.norm(dR))),
+            focal,
+            float(np.linalg.norm(e.K[:2, 2] - t.K[:2, 2])),
+            1e3 * float(np.linalg.norm(e.center - t.center)),
+            math.degrees(float(np.linalg.norm(dR))),
         )
     return out
 

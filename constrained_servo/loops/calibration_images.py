@@ -102,14 +102,21 @@ class ImageCalibrationReport(NamedTuple):
             "",
             "| quantity | left | right |",
             "|---|---:|---:|",
-            f"| reprojection RMS, calibrateCamera [px] | {c.left.rms_px:.3f} | {c.right.rms_px:.3f} |",
-            (f"| focal lengths (f_x, f_y) [px] | {c.left.K[0, 0]:.2f}, {c.left.K[1, 1]:.2f} | "
-             f"{c.right.K[0, 0]:.2f}, {c.right.K[1, 1]:.2f} |"),
-            (f"| principal point [px] | {c.left.K[0, 2]:.2f}, {c.left.K[1, 2]:.2f} | "
-             f"{c.right.K[0, 2]:.2f}, {c.right.K[1, 2]:.2f} |"),
-            "| distortion (k1, k2, p1, p2, k3) | " + " | ".join(
+            f"| reprojection RMS, calibrateCamera [px] | {c.left.rms_px:.3f} "
+            f"| {c.right.rms_px:.3f} |",
+            (
+                f"| focal lengths (f_x, f_y) [px] | {c.left.K[0, 0]:.2f}, {c.left.K[1, 1]:.2f} | "
+                f"{c.right.K[0, 0]:.2f}, {c.right.K[1, 1]:.2f} |"
+            ),
+            (
+                f"| principal point [px] | {c.left.K[0, 2]:.2f}, {c.left.K[1, 2]:.2f} | "
+                f"{c.right.K[0, 2]:.2f}, {c.right.K[1, 2]:.2f} |"
+            ),
+            "| distortion (k1, k2, p1, p2, k3) | "
+            + " | ".join(
                 ", ".join(f"{v:.4g}" for v in d) for d in (c.left.distortion, c.right.distortion)
-            ) + " |",
+            )
+            + " |",
             "",
             f"stereo reprojection RMS (stereoCalibrate): {c.stereo.rms_px:.3f} px",
         ]

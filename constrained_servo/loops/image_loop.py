@@ -101,7 +101,9 @@ class CameraTiming:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise InvalidInputError(f"camera rate [Hz] must be finite and > 0, got {self.rate_hz}")
-        if self.latency_s is not None and not (math.isfinite(self.latency_s) and self.latency_s >= 0):
+        if self.latency_s is not None and not (
+            math.isfinite(self.latency_s) and self.latency_s >= 0
+        ):
             raise InvalidInputError(f"latency [s] must be finite and >= 0, got {self.latency_s}")
         age = self.max_feature_age_s
         if age is not None and not (math.isfinite(age) and age > 0):

@@ -90,7 +90,9 @@ def erd_urdfs() -> dict[str, str]:
     try:
         dist = metadata.distribution(ERD)
     except metadata.PackageNotFoundError as e:
-        raise RobotDataNotFoundError(f"--erd needs {ERD!r}; install it with 'pip install {ERD}'") from e
+        raise RobotDataNotFoundError(
+            f"--erd needs {ERD!r}; install it with 'pip install {ERD}'"
+        ) from e
     out: dict[str, str] = {}
     for f in dist.files or ():
         s = str(f).replace("\\", "/")
@@ -156,7 +158,9 @@ def reduced_model(full: pin.Model, locked: tuple[str, ...]) -> pin.Model:
         if not full.existJointName(n):
             close = difflib.get_close_matches(n, joints, n=1)
             hint = f"did you mean {close[0]!r}? " if close else ""
-            raise RobotConfigError(f"--locked: unknown joint {n!r}; {hint}joints: {', '.join(joints)}")
+            raise RobotConfigError(
+                f"--locked: unknown joint {n!r}; {hint}joints: {', '.join(joints)}"
+            )
     if not locked:
         return full
     return pin.buildReducedModel(full, [full.getJointId(n) for n in locked], pin.neutral(full))
@@ -292,12 +296,16 @@ def pick_goal(model: pin.Model, tool: str, q_start: FloatArray, rng: np.random.G
     return best
 
 
-def estimate_reach(model: pin.Model, tool: str, rng: np.random.Generator, samples: int = 400) -> float:
+def estimate_reach(
+    model: pin.Model, tool: str, rng: np.random.Generator, samples: int = 400
+) -> float:
     """The largest distance of the tool from the base over random configurations [m]."""
     kin = _Kin(model, tool)
     lo, hi = _limits(model)
-    return max(float(np.linalg.norm(kin.pose(lo + (hi - lo) * rng.uniform(size=model.nq)).translation))
-               for _ in range(samples))
+    return max(
+        float(np.linalg.norm(kin.pose(lo + (hi - lo) * rng.uniform(size=model.nq)).translation))
+        for _ in range(samples)
+    )
 
 
 # -- plate ----------------------------------------------------------------------------------
@@ -369,8 +377,15 @@ def _camera_view_score(cam: Camera, corners: FloatArray, normal_w: FloatArray,
     return margin, side
 
 
-def camera_candidates(model: pin.Model, tool: str, layout: PlateLayout, configs: list[FloatArray],
-                      rng: np.random.Generator, reach: float, n: int = 600) -> list[tuple[float, Camera]]:
+def camera_candidates(
+    model: pin.Model,
+    tool: str,
+    layout: PlateLayout,
+    configs: list[FloatArray],
+    rng: np.random.Generator,
+    reach: float,
+    n: int = 600,
+) -> list[tuple[float, Camera]]:
     """Single cameras that see every tag at every configuration, scored (higher is better)."""
     kin = _Kin(model, tool)
     poses = [kin.pose(q) for q in configs]
@@ -415,7 +430,9 @@ def camera_pairs(cands: list[tuple[float, Camera]], target: FloatArray,
         for j in range(i + 1, len(top)):
             (si, a), (sj, b) = top[i], top[j]
             va, vb = a.center - target, b.center - target
-            ang = np.degrees(np.arccos(np.clip(va @ vb / np.linalg.norm(va) / np.linalg.norm(vb), -1, 1)))
+            ang = np.degrees(
+                np.arccos(np.clip(va @ vb / np.linalg.norm(va) / np.linalg.norm(vb), -1, 1))
+            )
             if not 15.0 <= ang <= 50.0:
                 continue
             score = si + sj - abs(ang - WANT_VERGENCE_DEG) / WANT_VERGENCE_DEG
@@ -437,8 +454,12 @@ def robot_toml(name: str, src: UrdfSource, tool: str, locked: tuple[str, ...],
                layout: PlateLayout, q_start: FloatArray, q_goal: FloatArray, rig: StereoRig,
                joint_names: list[str]) -> str:
     """The robot file's text, each section commented."""
-    urdf = (f'distribution = "{src.distribution}"\npath = "{src.relative}"' if src.distribution
-            else f'path = "{src.relative}"\npackage_dirs = [{", ".join(repr(d).replace(chr(39), chr(34)) for d in src.package_dirs)}]')
+    dirs = ", ".join(repr(d).replace(chr(39), chr(34)) for d in src.package_dirs)
+    urdf = (
+        f'distribution = "{src.distribution}"\npath = "{src.relative}"'
+        if src.distribution
+        else f'path = "{src.relative}"\npackage_dirs = [{dirs}]'
+    )
     locked_s = ", ".join(f'"{j}"' for j in locked)
     pts = ",\n".join(f"  {_vec(p, 9)}" for p in layout.points)
     cams = []
@@ -566,8 +587,13 @@ def new_robot(
     configs = [qs, qg, 0.5 * (qs + qg)]
     cands = camera_candidates(model, tool, layout, configs, rng, reach)
     kin = _Kin(model, tool)
-    target = np.mean([(layout.points @ kin.pose(q).rotation.T + kin.pose(q).translation).mean(axis=0)
-                      for q in configs], axis=0)
+    target = np.mean(
+        [
+            (layout.points @ kin.pose(q).rotation.T + kin.pose(q).translation).mean(axis=0)
+            for q in configs
+        ],
+        axis=0,
+    )
     pairs = camera_pairs(cands, target)
     if not pairs:
         what = ("no camera position sees every tag at both" if not cands else

@@ -280,8 +280,13 @@ def check_setup(
     return SetupReport(setup.name, views, checks, problems, frames, time.perf_counter() - t0)
 
 
-def goal_views_error(setup: RobotSetup, world: Any, q_goal: FloatArray, error: Exception | None = None,
-                     detector: str = "opencv") -> VisibilityError:
+def goal_views_error(
+    setup: RobotSetup,
+    world: Any,
+    q_goal: FloatArray,
+    error: Exception | None = None,
+    detector: str = "opencv",
+) -> VisibilityError:
     """The error of a goal whose images miss tags: which camera misses which tags at which
     configuration, and where the annotated goal frames were written (a new temporary folder).
 

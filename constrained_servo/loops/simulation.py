@@ -128,7 +128,10 @@ class Trace:
             "reached_tolerance": {"error_3d_m": REACHED_3D_M, "error_px": REACHED_PX},
             "iterations_to_converge": self.iterations_to_converge,
             "path_straightness": self.path_straightness,
-            "joint_limits": {"lower": self.joint_lower.tolist(), "upper": self.joint_upper.tolist()},
+            "joint_limits": {
+                "lower": self.joint_lower.tolist(),
+                "upper": self.joint_upper.tolist(),
+            },
         }
         d.update({k: _json_ready(vals) for k, vals in self.extra.items()})
         return d
@@ -233,7 +236,9 @@ class TraceRecorder:
             from the first cycle on).
     """
 
-    def __init__(self, setup: RobotSetup, steps: int, defaults: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, setup: RobotSetup, steps: int, defaults: dict[str, Any] | None = None
+    ) -> None:
         m, nv = len(setup.points_tool), setup.model.nv
         self.setup = setup
         self.q = np.empty((steps + 1, setup.model.nq))
@@ -249,7 +254,12 @@ class TraceRecorder:
     def state(self, k: int, q: FloatArray, points: FloatArray, tool_position: FloatArray,
               features: FloatArray) -> None:
         """The state at cycle k: q [rad], control points and tool origin [m], true features [px]."""
-        self.q[k], self.points[k], self.tool[k], self.features[k] = q, points, tool_position, features
+        self.q[k], self.points[k], self.tool[k], self.features[k] = (
+            q,
+            points,
+            tool_position,
+            features,
+        )
 
     def output(self, k: int, out: ControlOutput, step_time: float) -> None:
         """The command of cycle k and the wall time [s] of ``compute``."""
@@ -395,7 +405,9 @@ def simulate(
         rec.state(k, q, pts, kin.tool_position, s_true)
         if k == steps or quiet >= 3:
             break
-        s_meas = s_true + rng.normal(0.0, scenario.noise_px, n4) if scenario.noise_px > 0 else s_true
+        s_meas = (
+            s_true + rng.normal(0.0, scenario.noise_px, n4) if scenario.noise_px > 0 else s_true
+        )
         seen = rig.in_view(pts).all(axis=1)
         if not seen.all():  # lost where a camera cannot see it, as in a rendered frame
             s_meas = np.where(np.repeat(seen, 4), s_meas, np.nan)

@@ -138,7 +138,9 @@ def run_in_world(
     rig = believed_rig(setup, settings.rig_file)
     own = world is None
     if own:
-        world = MujocoWorld(setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed))
+        world = MujocoWorld(
+            setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed)
+        )
     try:
         if settings.fundamental == "estimated":
             rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings, rig))
@@ -231,7 +233,9 @@ def write_frames(
         frame, s = item
         for cam in ("left", "right"):
             img = getattr(frame, cam)
-            ann = annotate_frame(img, cam, rig.F, s_goal, detect_tags(img, family, backend=detector), s)
+            ann = annotate_frame(
+                img, cam, rig.F, s_goal, detect_tags(img, family, backend=detector), s
+            )
             path = out / f"frame_{name}_{cam}.png"
             imageio.imwrite(path, ann)
             written.append(path)

@@ -51,7 +51,8 @@ class VelocityBox(NamedTuple):
     upper: FloatArray
     """(n,) upper bound on qdot [rad/s]."""
     position_lower: NDArray[np.bool_]
-    """Joints whose lower bound comes from the position (or acceleration) limit, not the velocity limit."""
+    """Joints whose lower bound comes from the position (or acceleration) limit, not the
+    velocity limit."""
     position_upper: NDArray[np.bool_]
     """Joints whose upper bound comes from the position (or acceleration) limit."""
 
@@ -197,7 +198,9 @@ def limit_with_secondary(
     t = task.qdot
     n = np.asarray(qdot_null, float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(n > 0.0, (box.upper - t) / n, np.where(n < 0.0, (box.lower - t) / n, np.inf))
+        room = np.where(
+            n > 0.0, (box.upper - t) / n, np.where(n < 0.0, (box.lower - t) / n, np.inf)
+        )
     alpha = float(np.clip(np.minimum.reduce(room), 0.0, 1.0)) if room.size else 0.0
     qdot = np.minimum(np.maximum(t + alpha * n, box.lower), box.upper)  # rounding only
     return LimitedVelocity(qdot, task.at_limit, scale)

@@ -104,7 +104,9 @@ def _rows(value: Any, where: str, width: int, what: str, count: int | None = Non
     if not isinstance(value, (list, tuple)) or not value:
         raise RobotConfigError(f"{where}: expected a list of rows of {width} {what}, got {value!r}")
     if count is not None and len(value) != count:
-        raise RobotConfigError(f"{where}: expected {count} rows of {width} {what}, got {len(value)}")
+        raise RobotConfigError(
+            f"{where}: expected {count} rows of {width} {what}, got {len(value)}"
+        )
     for i, row in enumerate(value):
         if not isinstance(row, (list, tuple)) or len(row) != width:
             got = f"{len(row)} numbers" if isinstance(row, (list, tuple)) else repr(row)
@@ -382,7 +384,9 @@ def _tags(raw: dict[str, Any], points: FloatArray, where: str) -> TagSpec:
         raise RobotConfigError(f"{where}: size must be > 0 and margin >= 0, got {size}, {margin}")
     normal = _unit(raw["normal"], f"{where}.normal") if "normal" in raw else _plane_normal(points)
     if m >= 3 and np.abs((points - points.mean(axis=0)) @ normal).max() > 1e-6:
-        raise RobotConfigError(f"{where}.normal: the control points are not in a plane of this normal")
+        raise RobotConfigError(
+            f"{where}.normal: the control points are not in a plane of this normal"
+        )
     if "up" in raw:
         up = _unit(raw["up"], f"{where}.up")
     else:  # the tool axis closest to the plane, for a stable default
@@ -404,7 +408,9 @@ def _world(raw: dict[str, Any], nv: int, where: str) -> WorldSpec:
         if arr.ndim == 0:
             arr = np.full(nv, float(arr))
         if arr.shape != (nv,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-            raise RobotConfigError(f"{where}.{key}: need a non-negative number or {nv} of them, got {v}")
+            raise RobotConfigError(
+                f"{where}.{key}: need a non-negative number or {nv} of them, got {v}"
+            )
         return arr
 
     dt = float(raw.get("physics_dt", 1e-3))
@@ -446,7 +452,9 @@ def build_urdf_model(urdf_path: Path, where: str) -> pin.Model:
     try:
         root = ET.parse(urdf_path).getroot()
     except ET.ParseError as e:
-        raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: invalid XML ({e})") from e
+        raise RobotConfigError(
+            f"{where}: {urdf_path} is not a valid URDF: invalid XML ({e})"
+        ) from e
     if root.tag != "robot":
         raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: its root element is "
                                f"<{root.tag}>, not <robot>")
@@ -466,7 +474,9 @@ def build_urdf_model(urdf_path: Path, where: str) -> pin.Model:
             os.close(saved)
 
 
-def _urdf_model(path: Path, text: str, urdf: dict[str, Any]) -> tuple[Path, tuple[Path, ...], pin.Model]:
+def _urdf_model(
+    path: Path, text: str, urdf: dict[str, Any]
+) -> tuple[Path, tuple[Path, ...], pin.Model]:
     """The URDF file, its package folders and its full model, or an error naming the key."""
     if "path" not in urdf:
         raise RobotConfigError(f"{path}: urdf.path: missing key (the URDF file, relative to the "
@@ -505,7 +515,14 @@ def resolve_frame(model: pin.Model, name: str, where: str) -> None:
     if len(ids) < 2:
         return
     data = model.createData()
-    q = 0.5 * (np.clip(model.lowerPositionLimit, -3.0, 3.0) + np.clip(model.upperPositionLimit, -3.0, 3.0)) + 0.1
+    q = (
+        0.5
+        * (
+            np.clip(model.lowerPositionLimit, -3.0, 3.0)
+            + np.clip(model.upperPositionLimit, -3.0, 3.0)
+        )
+        + 0.1
+    )
     pin.framesForwardKinematics(model, data, q)
     first = data.oMf[ids[0]]
     if all(np.allclose(data.oMf[i].homogeneous, first.homogeneous, atol=1e-9) for i in ids[1:]):
@@ -548,8 +565,10 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
                 names = ", ".join(list(full.names)[1:])
                 close = difflib.get_close_matches(n, list(full.names)[1:], n=1)
                 hint = f"did you mean {close[0]!r}? " if close else ""
-                raise RobotConfigError(f"{_at(path, text, 'model', 'locked_joints')}: unknown joint "
-                                       f"{n!r} to lock; {hint}joints: {names}")
+                raise RobotConfigError(
+                    f"{_at(path, text, 'model', 'locked_joints')}: unknown joint "
+                    f"{n!r} to lock; {hint}joints: {names}"
+                )
         model = (
             pin.buildReducedModel(full, [full.getJointId(n) for n in locked], pin.neutral(full))
             if locked
@@ -603,7 +622,9 @@ def _rig(raw: dict[str, Any], path: Path) -> StereoRig:
     cams = raw["cameras"]
     missing = [n for n in ("left", "right") if n not in cams]
     if missing:
-        raise RobotConfigError(f"{path}: missing table(s) {', '.join(f'[cameras.{n}]' for n in missing)}")
+        raise RobotConfigError(
+            f"{path}: missing table(s) {', '.join(f'[cameras.{n}]' for n in missing)}"
+        )
     for name in ("left", "right"):
         _check_camera_rows(cams[name], f"{path}: cameras.{name}")
     return StereoRig(_camera(cams["left"], f"{path}: cameras.left"),

@@ -93,7 +93,10 @@ class _Messages:
         self.Time, self.Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
         self.Image, self.JointState = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/JointState"]
         self.F64, self.U8 = T["std_msgs/msg/Float64MultiArray"], T["std_msgs/msg/UInt8MultiArray"]
-        self.Layout, self.Dim = T["std_msgs/msg/MultiArrayLayout"], T["std_msgs/msg/MultiArrayDimension"]
+        self.Layout, self.Dim = (
+            T["std_msgs/msg/MultiArrayLayout"],
+            T["std_msgs/msg/MultiArrayDimension"],
+        )
         self.String = T["std_msgs/msg/String"]
 
     def header(self, t: float, frame_id: str = "") -> Any:
@@ -102,13 +105,21 @@ class _Messages:
 
     def f64(self, data: Any, label: str) -> Any:
         arr = np.ascontiguousarray(data, dtype=np.float64).reshape(-1)
-        return self.F64(layout=self.Layout(dim=[self.Dim(label=label, size=arr.size, stride=arr.size)],
-                                           data_offset=0), data=arr)
+        return self.F64(
+            layout=self.Layout(
+                dim=[self.Dim(label=label, size=arr.size, stride=arr.size)], data_offset=0
+            ),
+            data=arr,
+        )
 
     def u8(self, data: Any, label: str) -> Any:
         arr = np.ascontiguousarray(data, dtype=np.uint8).reshape(-1)
-        return self.U8(layout=self.Layout(dim=[self.Dim(label=label, size=arr.size, stride=arr.size)],
-                                          data_offset=0), data=arr)
+        return self.U8(
+            layout=self.Layout(
+                dim=[self.Dim(label=label, size=arr.size, stride=arr.size)], data_offset=0
+            ),
+            data=arr,
+        )
 
     def image(self, img: NDArray[np.uint8], t: float, frame_id: str, encoding: str) -> Any:
         if encoding == "mono8":
@@ -231,7 +242,9 @@ class BagRecorder:
                     self._write("/servo/cycle", r.now, M.f64(
                         [r.now, r.q_time, r.stamp, r.seq],
                         "now [s], q time [s], features capture time [s], seq"))
-                    self._write("/servo/features", r.now, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]"))
+                    self._write(
+                        "/servo/features", r.now, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]")
+                    )
                     self._write("/servo/mask", r.now, M.u8(r.valid, "point seen in both images"))
                     self._write("/servo/status", r.now, M.String(data=r.status))
             except Exception as e:  # noqa: BLE001 -- reported by close()
@@ -426,7 +439,9 @@ class _Nothing:
         """Nothing to stop."""
 
 
-def replay(log: RunLog | str | Path, law: str | None = None, accelerate: str | None = None) -> ReplayResult:
+def replay(
+    log: RunLog | str | Path, law: str | None = None, accelerate: str | None = None
+) -> ReplayResult:
     """Rerun the tracker and the controller on a log; compare with the recorded commands.
 
     The controller is rebuilt from ``/servo/config`` (``law`` replaces the recorded law;
@@ -445,7 +460,9 @@ def replay(log: RunLog | str | Path, law: str | None = None, accelerate: str | N
     try:
         setup = load_robot(cfg["robot"])
         rig_file = cfg.get("rig_file")
-        believed = _with_rig(setup, believed_rig(setup, None if rig_file is None else Path(rig_file)))
+        believed = _with_rig(
+            setup, believed_rig(setup, None if rig_file is None else Path(rig_file))
+        )
         use_law = cfg["law"] if law is None else law
         controller = make_controller(believed, use_law, cfg["gain"], cfg["dt"],
                                      accelerate=accelerate or cfg.get("accelerate", "auto"),

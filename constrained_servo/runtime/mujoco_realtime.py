@@ -58,7 +58,9 @@ class MujocoRealtime:
                  latency_s: float = DEFAULT_LATENCY_S, rig: Any = None,
                  clock: Clock = time.monotonic, sleep: Sleep = time.sleep) -> None:
         if not (math.isfinite(camera_rate_hz) and camera_rate_hz > 0):
-            raise InvalidInputError(f"camera rate [Hz] must be finite and > 0, got {camera_rate_hz}")
+            raise InvalidInputError(
+                f"camera rate [Hz] must be finite and > 0, got {camera_rate_hz}"
+            )
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency [s] must be finite and >= 0, got {latency_s}")
         from ..world import MujocoWorld

@@ -257,7 +257,8 @@ class ServoRunner:
         fault_after: Failed pairs (or camera exceptions) in a row that stop the arm
             ('stopped-camera-fault'); also robot exceptions in a row that end the run.
         predict: Advance the features by the commanded motion since their capture.
-        recorder: Receives frames and cycles (e.g. :class:`~constrained_servo.runtime.log.BagRecorder`).
+        recorder: Receives frames and cycles (e.g.
+            :class:`~constrained_servo.runtime.log.BagRecorder`).
         truth: Returns the true 3D error [m] at the end (a simulated world), or None.
         clock: Monotonic clock [s] (the cameras' and the robot's stamps are on it).
         sleep: Sleep function [s].

@@ -247,7 +247,9 @@ def _cached_board(spec: BoardSpec) -> Any:
 def _family(name: str, spec: str) -> str:
     key = name[5:] if name.upper().startswith("DICT_") else name
     for fam in FAMILIES:
-        if fam.lower() == key.lower() or fam.lower() == "tag" + key.lower().replace("apriltag_", ""):
+        if fam.lower() == key.lower() or fam.lower() == "tag" + key.lower().replace(
+            "apriltag_", ""
+        ):
             return fam
     raise InvalidInputError(
         f"board spec {spec!r}: unknown marker dictionary {name!r}; valid: DICT_4X4_50, "
@@ -441,7 +443,11 @@ def calibrate_stereo(
         )
     Kl = as_array(K_left, "K_left", (3, 3))
     Kr = as_array(K_right, "K_right", (3, 3))
-    Dl = np.zeros(5) if distortion_left is None else as_array(distortion_left, "distortion_left", (5,))
+    Dl = (
+        np.zeros(5)
+        if distortion_left is None
+        else as_array(distortion_left, "distortion_left", (5,))
+    )
     Dr = (np.zeros(5) if distortion_right is None
           else as_array(distortion_right, "distortion_right", (5,)))
     lensless = not (np.any(Dl) or np.any(Dr))

@@ -1,4 +1,5 @@
-r"""Stereo features from detected tags, in the binding layout :math:`s_i = (u^l_i, v^l_i, u^r_i, v^r_i)`.
+r"""Stereo features from detected tags, in the binding layout
+:math:`s_i = (u^l_i, v^l_i, u^r_i, v^r_i)`.
 
 A tag's point is its centre: the intersection of the diagonals of its detected
 quadrilateral. Under perspective projection the image of the square's centre is exactly

@@ -20,7 +20,9 @@ GOAL = (230, 40, 40)
 EPIPOLAR = (40, 120, 255)
 
 
-def _line_ends(line: FloatArray, width: int, height: int) -> tuple[tuple[int, int], tuple[int, int]] | None:
+def _line_ends(
+    line: FloatArray, width: int, height: int
+) -> tuple[tuple[int, int], tuple[int, int]] | None:
     a, b, c = line
     pts = []
     if abs(b) > 1e-12:

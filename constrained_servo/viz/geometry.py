@@ -60,7 +60,8 @@ def frustum_segments(camera: Camera, depth: float) -> FloatArray:
 
 
 def image_plane_triangles(camera: Camera, depth: float) -> tuple[FloatArray, NDArray[np.int64]]:
-    """Vertices (4, 3) [m] and faces (2, 3) of the image rectangle at ``depth`` [m], camera frame."""
+    """Vertices (4, 3) [m] and faces (2, 3) of the image rectangle at ``depth`` [m], camera
+    frame."""
     corners = back_project(camera, image_corners(camera), depth)
     return corners, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int64)
 
@@ -96,7 +97,8 @@ def grid_segments(lo: ArrayLike, hi: ArrayLike, spacing: float, z: float = 0.0) 
 
 
 def cross_segments(camera: Camera, pixels: ArrayLike, depth: float, half_px: float) -> FloatArray:
-    """Segments (4n, 3) [m] of '+' marks of half-size ``half_px`` [px] at pixels (n, 2), camera frame."""
+    """Segments (4n, 3) [m] of '+' marks of half-size ``half_px`` [px] at pixels (n, 2), camera
+    frame."""
     uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
     offsets = np.array([[-half_px, 0.0], [half_px, 0.0], [0.0, -half_px], [0.0, half_px]])
     ends = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
@@ -104,7 +106,8 @@ def cross_segments(camera: Camera, pixels: ArrayLike, depth: float, half_px: flo
 
 
 def clip_line_to_image(line: ArrayLike, width: float, height: float) -> FloatArray | None:
-    """End points (2, 2) [px] of the image line a u + b v + c = 0 inside [0, w] x [0, h], or None."""
+    """End points (2, 2) [px] of the image line a u + b v + c = 0 inside [0, w] x [0, h], or
+    None."""
     a, b, c = (float(x) for x in np.asarray(line, dtype=np.float64).reshape(3))
     pts: list[tuple[float, float]] = []
     if abs(b) > 1e-12:
@@ -128,12 +131,16 @@ def clip_line_to_image(line: ArrayLike, width: float, height: float) -> FloatArr
     return arr[[i, j]]
 
 
-def epipolar_lines(F: ArrayLike, left_px: ArrayLike, right_px: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    r"""Epipolar lines (a, b, c) of one stereo match, paper convention :math:`\tilde s_l^\top F \tilde s_r = 0`.
+def epipolar_lines(
+    F: ArrayLike, left_px: ArrayLike, right_px: ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    r"""Epipolar lines (a, b, c) of one stereo match, paper convention
+    :math:`\tilde s_l^\top F \tilde s_r = 0`.
 
     Returns:
         (line in the left image, line in the right image): the left line is
-        :math:`F \tilde s_r` (where the left match must lie), the right one :math:`F^\top \tilde s_l`.
+        :math:`F \tilde s_r` (where the left match must lie), the right one
+        :math:`F^\top \tilde s_l`.
     """
     Fm = np.asarray(F, dtype=np.float64).reshape(3, 3)
     sl = np.append(np.asarray(left_px, dtype=np.float64).reshape(2), 1.0)

@@ -1,7 +1,8 @@
 """Live view: animate a closed-loop run in a meshcat server on the loopback interface.
 
 Without ``zmq_url`` the viewer starts its own meshcat server (a subprocess whose ZMQ and
-HTTP/websocket sockets both listen on 127.0.0.1 only, see :mod:`._server`) and kills it in :meth:`LiveViewer.close`; with ``zmq_url`` it connects to a
+HTTP/websocket sockets both listen on 127.0.0.1 only, see :mod:`._server`) and kills it in
+:meth:`LiveViewer.close`; with ``zmq_url`` it connects to a
 running ``meshcat-server`` (also loopback only) and leaves it running.
 """
 

@@ -56,7 +56,9 @@ class Coincidence(NamedTuple):
     """Largest absolute difference of the compared series [their unit]."""
 
 
-def coinciding_pairs(series: Mapping[str, ArrayLike], rtol: float = COINCIDE_RTOL) -> list[Coincidence]:
+def coinciding_pairs(
+    series: Mapping[str, ArrayLike], rtol: float = COINCIDE_RTOL
+) -> list[Coincidence]:
     """Pairs of equal-shaped series whose largest difference is at most ``rtol`` of their range."""
     arrs = {k: np.asarray(v, dtype=np.float64) for k, v in series.items()}
     out = []
@@ -101,7 +103,8 @@ def _epipolar_segments(line: FloatArray, width: float, height: float) -> FloatAr
 
 def plot_image_trajectories(traces: Mapping[str, Trace], rig: StereoRig, path: Path) -> Path:
     r"""Image trajectories of every point in both images, one style per law, with the
-    epipolar lines of the goal points (left: :math:`F \tilde s_r^*`, right: :math:`F^\top \tilde s_l^*`)."""
+    epipolar lines of the goal points (left: :math:`F \tilde s_r^*`, right:
+    :math:`F^\top \tilde s_l^*`)."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.0))
     first = next(iter(traces.values()))
     goal = first.goal_features.reshape(-1, 2, 2)  # (m, camera, uv)
@@ -273,7 +276,9 @@ def plot_epipolar_residual(traces: Mapping[str, Trace], rig: StereoRig, path: Pa
     return _save(fig, path)
 
 
-def plot_joints(traces: Mapping[str, Trace], path: Path, names: Sequence[str] | None = None) -> Path:
+def plot_joints(
+    traces: Mapping[str, Trace], path: Path, names: Sequence[str] | None = None
+) -> Path:
     """Joint angles [rad] over time per law, one panel per joint, the region beyond the
     position limits shaded."""
     first = next(iter(traces.values()))

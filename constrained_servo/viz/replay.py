@@ -90,7 +90,9 @@ def frame_indices(n_samples: int, dt: float, fps: float = REPLAY_FPS) -> tuple[n
     The last sample is always included so the replay ends on the final state.
     """
     if n_samples < 1 or not dt > 0 or not fps > 0:
-        raise InvalidInputError(f"need n_samples >= 1, dt > 0, fps > 0; got {n_samples}, {dt}, {fps}")
+        raise InvalidInputError(
+            f"need n_samples >= 1, dt > 0, fps > 0; got {n_samples}, {dt}, {fps}"
+        )
     stride = max(1, round(1.0 / (dt * fps)))
     idx = np.arange(0, n_samples, stride)
     if idx[-1] != n_samples - 1:

@@ -160,7 +160,9 @@ class SceneBuilder:
         return {name: self.setup.rig.camera(name) for name in CAMERA_NAMES}
 
     # -- robot ------------------------------------------------------------------------
-    def add_robot(self, meshes: str = "compact", visual_model: pin.GeometryModel | None = None) -> None:
+    def add_robot(
+        self, meshes: str = "compact", visual_model: pin.GeometryModel | None = None
+    ) -> None:
         """Load the robot's visual meshes under :data:`ROBOT`.
 
         Args:
@@ -170,7 +172,9 @@ class SceneBuilder:
             visual_model: The visual geometry; default ``setup.load_visual_model()``.
         """
         if meshes not in MESH_MODES:
-            raise InvalidInputError(f"unknown meshes {meshes!r}; valid choices: {', '.join(MESH_MODES)}")
+            raise InvalidInputError(
+                f"unknown meshes {meshes!r}; valid choices: {', '.join(MESH_MODES)}"
+            )
         visual = self.setup.load_visual_model() if visual_model is None else visual_model
         if meshes == "dae":
             from pinocchio.visualize import MeshcatVisualizer
@@ -463,6 +467,7 @@ class SceneBuilder:
         self.vis["/Background"].set_property("bottom_color", [float(x) for x in bottom])
 
     def hide_grid(self) -> None:
-        """Hide meshcat's default grid and axes (they sit at the view target, not the world origin)."""
+        """Hide meshcat's default grid and axes (they sit at the view target, not the world
+        origin)."""
         self.vis["/Grid"].set_property("visible", False)
         self.vis["/Axes"].set_property("visible", False)

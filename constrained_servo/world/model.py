@@ -58,7 +58,8 @@ _PIXEL_PITCH = 1e-5
 
 
 class CameraParameters(NamedTuple):
-    """MuJoCo camera attributes equivalent to a :class:`~constrained_servo.geometry.camera.Camera`."""
+    """MuJoCo camera attributes equivalent to a
+    :class:`~constrained_servo.geometry.camera.Camera`."""
 
     pos: FloatArray
     """(3,) optical centre in the world [m]."""
@@ -124,7 +125,9 @@ def _resolve_mesh(filename: str, urdf_path: Path, package_dirs: tuple[Path, ...]
     )
 
 
-def mujoco_urdf(urdf_path: Path, package_dirs: tuple[Path, ...], locked_joints: tuple[str, ...]) -> str:
+def mujoco_urdf(
+    urdf_path: Path, package_dirs: tuple[Path, ...], locked_joints: tuple[str, ...]
+) -> str:
     """URDF text that MuJoCo's URDF compiler accepts.
 
     Drops ``<visual>``, rewrites collision mesh filenames to absolute paths, makes the locked
@@ -144,7 +147,9 @@ def mujoco_urdf(urdf_path: Path, package_dirs: tuple[Path, ...], locked_joints: 
         for visual in link.findall("visual"):
             link.remove(visual)
         for mesh in link.iter("mesh"):
-            mesh.set("filename", str(_resolve_mesh(mesh.get("filename", ""), urdf_path, package_dirs)))
+            mesh.set(
+                "filename", str(_resolve_mesh(mesh.get("filename", ""), urdf_path, package_dirs))
+            )
     joints = {j.get("name"): j for j in root.iter("joint")}
     for name in locked_joints:
         if name not in joints:
@@ -184,7 +189,7 @@ def tool_parent(setup: RobotSetup) -> tuple[str | None, pin.SE3]:
 
 
 def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = True,
-               light: float = 1.0) -> "mujoco.MjSpec":
+               light: float = 1.0) -> mujoco.MjSpec:
     """The MuJoCo model of the setup as an ``MjSpec``, ready to ``compile()``.
 
     Raises:
@@ -217,7 +222,11 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
 
     # -- lights and floor (visual only) -------------------------------------------------
     light_scale = float(light)
-    for pos, diffuse in (((1.5, 1.0, 2.5), 0.55), ((1.5, -1.0, 2.5), 0.45), ((-0.5, 0.0, 3.0), 0.25)):
+    for pos, diffuse in (
+        ((1.5, 1.0, 2.5), 0.55),
+        ((1.5, -1.0, 2.5), 0.45),
+        ((-0.5, 0.0, 3.0), 0.25),
+    ):
         light = spec.worldbody.add_light(pos=pos, castshadow=False)
         light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
         d = -np.asarray(pos, float)
@@ -240,7 +249,9 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
     else:
         joint = spec.joint(joint_name)
         if joint is None:
-            raise WorldError(f"joint {joint_name!r} of the Pinocchio model is not in the MuJoCo model")
+            raise WorldError(
+                f"joint {joint_name!r} of the Pinocchio model is not in the MuJoCo model"
+            )
         parent = joint.parent
     pos, quat = _se3_pos_quat(joint_T_tool * plate.tool_T_plate)
     body = parent.add_body(name=PLATE_BODY, pos=pos, quat=quat)

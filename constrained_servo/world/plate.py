@@ -76,9 +76,12 @@ class Plate:
         object.__setattr__(self, "size", (w, h))
 
     def corners_plate(self) -> FloatArray:
-        """(4, 3) face corners in the plate frame [m]: top-left, top-right, bottom-right, bottom-left."""
+        """(4, 3) face corners in the plate frame [m]: top-left, top-right, bottom-right,
+        bottom-left."""
         w, h = self.size
-        return np.array([[-w / 2, h / 2, 0], [w / 2, h / 2, 0], [w / 2, -h / 2, 0], [-w / 2, -h / 2, 0]])
+        return np.array(
+            [[-w / 2, h / 2, 0], [w / 2, h / 2, 0], [w / 2, -h / 2, 0], [-w / 2, -h / 2, 0]]
+        )
 
     def to_tool(self, points_plate: Any) -> FloatArray:
         """Points (n, 3) of the plate frame [m] in the tool frame [m]."""
@@ -191,10 +194,11 @@ def tag_plate(setup: RobotSetup, cell_px: int = 16) -> Plate:
     for i in range(len(centres)):
         for j in range(i):
             if np.all(np.abs(centres[i] - centres[j]) < 2 * half_px):
+                fits = (np.abs(local[i, :2] - local[j, :2]).max() * TAG_CELLS
+                        / (TAG_CELLS + 2 * QUIET_CELLS))
                 raise RobotConfigError(
                     f"robot {setup.name!r}: tags {spec.ids[i]} and {spec.ids[j]} (with their quiet "
-                    f"zones) overlap; make [tags].size smaller than "
-                    f"{np.abs(local[i, :2] - local[j, :2]).max() * TAG_CELLS / (TAG_CELLS + 2 * QUIET_CELLS):.4f} m"
+                    f"zones) overlap; make [tags].size smaller than {fits:.4f} m"
                 )
     margin = int(np.ceil(spec.margin_m / texel))
     lo = centres.min(axis=0) - half_px - margin

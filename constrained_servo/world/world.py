@@ -104,7 +104,9 @@ class MujocoWorld:
         self.options = WorldOptions() if options is None else options
         self.plate = tag_plate(setup) if plate is None else plate
         # Distorting cameras: MuJoCo renders a padded pinhole image, remapped through the lens.
-        self._lenses: list[LensRemap | None] = [lens_remap(c) for c in (self.rig.left, self.rig.right)]
+        self._lenses: list[LensRemap | None] = [
+            lens_remap(c) for c in (self.rig.left, self.rig.right)
+        ]
         self._render_cams = [c if lens is None else lens.render_camera
                              for c, lens in zip((self.rig.left, self.rig.right), self._lenses)]
         render_rig = self.rig if not any(self._lenses) else StereoRig(*self._render_cams)
@@ -117,10 +119,16 @@ class MujocoWorld:
         self.data = mujoco.MjData(self.model)
         self.nq, self.nv = setup.model.nq, setup.model.nv
         self._check_joints()
-        self._qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in setup.joint_names])
-        self._dadr = np.array([self.model.jnt_dofadr[self.model.joint(n).id] for n in setup.joint_names])
+        self._qadr = np.array(
+            [self.model.jnt_qposadr[self.model.joint(n).id] for n in setup.joint_names]
+        )
+        self._dadr = np.array(
+            [self.model.jnt_dofadr[self.model.joint(n).id] for n in setup.joint_names]
+        )
         joint_name, joint_T_tool = tool_parent(setup)
-        self._tool_body = 0 if joint_name is None else int(self.model.jnt_bodyid[self.model.joint(joint_name).id])
+        self._tool_body = (
+            0 if joint_name is None else int(self.model.jnt_bodyid[self.model.joint(joint_name).id])
+        )
         self._body_T_tool = joint_T_tool
         self._points_tool = np.array(setup.points_tool, float)
         self._rng = np.random.default_rng(self.options.seed)
@@ -133,7 +141,9 @@ class MujocoWorld:
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
         self._history: deque[FloatArray] | None = None
         if self.options.exposure_s > 0 and self.options.blur_samples > 1:
-            self._history = deque(maxlen=int(np.ceil(self.options.exposure_s / self.physics_dt)) + 1)
+            self._history = deque(
+                maxlen=int(np.ceil(self.options.exposure_s / self.physics_dt)) + 1
+            )
         self.reset(setup.q_start)
 
     # -- state ------------------------------------------------------------------------------
@@ -238,7 +248,10 @@ class MujocoWorld:
             if lens is not None:
                 img = lens.apply(img)
             if opts.noise_std > 0:
-                noisy = img.astype(np.float32) + self._rng.normal(0.0, opts.noise_std, img.shape[:2])[:, :, None]
+                noisy = (
+                    img.astype(np.float32)
+                    + self._rng.normal(0.0, opts.noise_std, img.shape[:2])[:, :, None]
+                )
                 img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
             elif img.dtype != np.uint8:
                 img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
