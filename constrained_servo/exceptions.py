@@ -105,3 +105,7 @@ class CompiledSolveFailed(SolverError):
     """The compiled QP step's solve failed: the cycle is redone by the numpy QP law, whose
     fallback chain (stage 1, closed form, zero) decides the command. Internal: never leaves
     :meth:`StereoServoController.compute`."""
+
+
+class TagDetectionWarning(ConstrainedServoError, UserWarning):
+    """A detected tag was left out of the servo's measurement (seen twice, or decoded weakly)."""

@@ -9,8 +9,9 @@ import sys
 PROG = "constrained-servo"
 #: Worlds a run can take place in.
 WORLDS = ("kinematic", "mujoco")
-#: Tag detectors of the image loop (constrained_servo.vision.BACKENDS, without importing cv2).
-DETECTORS = ("opencv", "apriltag")
+#: Tag detectors of the image loop (constrained_servo.vision.BACKENDS, without importing cv2);
+#: the first is the default: the AprilTag library for the AprilTag families the robots use.
+DETECTORS = ("apriltag", "opencv")
 #: Default control cycles in the kinematic world, and in the MuJoCo world (10 s of 2 ms).
 KINEMATIC_STEPS = 400
 WORLD_STEPS = 5000

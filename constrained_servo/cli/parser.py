@@ -159,9 +159,9 @@ def _add_world_options(p: argparse.ArgumentParser) -> None:
                         "short calibration run")
     g.add_argument("--sensor-noise", type=_nonnegative, default=0.0,
                    help="Gaussian noise of the rendered images [grey levels]")
-    g.add_argument("--detector", choices=DETECTORS, default="opencv",
-                   help="tag detector: OpenCV's cv2.aruco, or the AprilTag library "
-                        "(pupil-apriltags: faster and more accurate)")
+    g.add_argument("--detector", choices=DETECTORS, default=DETECTORS[0],
+                   help="tag detector: the AprilTag library (pupil-apriltags: the more accurate, "
+                        "AprilTag families only), or OpenCV's cv2.aruco (every family)")
 
 
 def _add_qp_options(p: argparse.ArgumentParser) -> None:

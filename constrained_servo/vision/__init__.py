@@ -1,6 +1,6 @@
 """Perception: images -> tag corners, stereo features, fundamental matrix, calibration.
 
-Built on OpenCV (``cv2.aruco``, ``findFundamentalMat``, ``calibrateCamera``, ...). This
+Built on the AprilTag library (``pupil-apriltags``) and OpenCV (``cv2.aruco``, ``findFundamentalMat``, ``calibrateCamera``, ...). This
 layer never imports the simulated world: it sees images and numbers only, so the same
 code runs on a real rig's frames.
 """
@@ -22,8 +22,15 @@ from .tags import (
     BACKENDS,
     DEFAULT_REFINEMENT,
     FAMILIES,
+    FULL_SEARCH,
     REFINEMENTS,
+    TRACKED_SEARCH,
+    AprilTagSettings,
+    DetectionLog,
+    TagDetection,
     as_grey_image,
+    default_backend,
+    detect_all,
     detect_tags,
     dictionary,
 )
@@ -32,13 +39,20 @@ __all__ = [
     "BACKENDS",
     "DEFAULT_REFINEMENT",
     "FAMILIES",
+    "FULL_SEARCH",
     "METHODS",
     "POINT_KINDS",
     "REFINEMENTS",
+    "TRACKED_SEARCH",
+    "AprilTagSettings",
+    "DetectionLog",
     "FundamentalEstimate",
+    "TagDetection",
     "TagFeatures",
     "TagTracker",
     "as_grey_image",
+    "default_backend",
+    "detect_all",
     "detect_tags",
     "dictionary",
     "estimate_fundamental",

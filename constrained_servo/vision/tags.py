@@ -1,4 +1,4 @@
-r"""Fiducial tag detection with OpenCV's ``cv2.aruco`` (AprilTag and ArUco families).
+r"""Fiducial tag detection: the AprilTag library (``pupil-apriltags``) and OpenCV's ``cv2.aruco``.
 
 Pixel convention: pixel centres sit at integer coordinates, as in OpenCV, so that the
 corner returned for a world point lands where :meth:`constrained_servo.geometry.camera.Camera.project`
@@ -7,14 +7,25 @@ puts it (:math:`u = K (X/Z, Y/Z, 1)` in the same continuous pixel frame).
 
 from __future__ import annotations
 
+import atexit
+import warnings
+from collections import Counter
+from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import BackendNotInstalledError, InvalidInputError, ShapeError, UnknownNameError
+from ..exceptions import (
+    BackendNotInstalledError,
+    InvalidInputError,
+    ShapeError,
+    TagDetectionWarning,
+    UnknownNameError,
+)
+from .features import quad_centre
 
 FloatArray = NDArray[np.float64]
 
@@ -53,16 +64,71 @@ DEFAULT_REFINEMENT = "apriltag"
 _CORNER_SHIFT: dict[str, float] = {"apriltag": -0.5}
 
 
-#: Detection backends: OpenCV's ``cv2.aruco`` (every family, the default), or the AprilTag
-#: library itself (``pupil-apriltags``: AprilTag families only; measured on rendered frames
-#: about twice as accurate, 0.04-0.07 px median corner error, and 2-3 times faster).
+#: Detection backends: the AprilTag library itself (``pupil-apriltags``, AprilTag families only:
+#: the default for them, measured about twice as accurate as OpenCV's on rendered frames and with
+#: the better recall on real photographs, see docs/vision.md), and OpenCV's ``cv2.aruco`` (every
+#: family: the default for ArUco families and the alternative for AprilTag ones).
 BACKENDS: tuple[str, ...] = ("opencv", "apriltag")
 #: Families the AprilTag library knows (project name = the library's name).
 APRILTAG_LIBRARY_FAMILIES: tuple[str, ...] = ("tag36h11", "tag25h9", "tag16h5")
-#: The AprilTag library's quad detection runs on an image decimated by this factor; its edge
-#: refinement then works at full resolution (measured: no accuracy lost for tags >= 30 px).
-APRILTAG_DECIMATE = 2.0
 
+
+def _find_apriltag_library() -> Any:
+    try:
+        from pupil_apriltags import Detector
+    except ImportError:
+        return None
+    return Detector
+
+
+#: The AprilTag library's ``Detector`` class, or None where ``pupil-apriltags`` is not installed
+#: (discovered at import; the default backend is then OpenCV's for every family).
+_APRILTAG_DETECTOR_CLASS = _find_apriltag_library()
+
+
+class AprilTagSettings(NamedTuple):
+    """Parameters of the AprilTag library's detector (``pupil_apriltags.Detector``)."""
+
+    quad_decimate: float = 1.0
+    """Quads are found on the image decimated by this factor; decoding and the edge refinement
+    work at full resolution."""
+    refine_edges: bool = True
+    """Fit each quad's edges to the full-resolution gradient."""
+    nthreads: int = 1
+    """Worker threads of the library."""
+
+
+#: Settings of a whole-image search, chosen by measurement (``studies/bench_vision.py``,
+#: docs/vision.md): on the regression photographs (799x533, tags of 20-45 px) decimation 2 found
+#: 29 of 47 tags and decimation 1 found 44; the edge refinement halves the corner error on
+#: rendered frames (median 0.056 against 0.126 px); one thread was faster than two on the shared
+#: 2-core machine.
+FULL_SEARCH = AprilTagSettings(quad_decimate=1.0, refine_edges=True, nthreads=1)
+#: Settings of a tracked search (:class:`~constrained_servo.vision.TagTracker`'s window around
+#: the last frame's tags) when every tag there was at least :data:`TRACKED_DECIMATE_MIN_SIDE`
+#: pixels on a side: decimation 2 found every synthetic tag of 25 px or more and is about 4 times
+#: faster than decimation 1; smaller tags are tracked with :data:`FULL_SEARCH`'s settings.
+TRACKED_SEARCH = AprilTagSettings(quad_decimate=2.0, refine_edges=True, nthreads=1)
+#: Smallest tag side [px] for which a tracked search uses :data:`TRACKED_SEARCH`.
+TRACKED_DECIMATE_MIN_SIDE = 30.0
+
+#: Smallest decision margin of a detection :func:`detect_tags` keeps, per family (default
+#: :data:`DEFAULT_MIN_MARGIN`). Measured with the AprilTag library (docs/vision.md): true
+#: tag36h11 detections had margins of 25.2 or more on the regression photographs and 66 or more
+#: on rendered frames; no false tag36h11 detection was seen (photographs, noise, 1680 tags of
+#: other families), tag25h9 gave one false detection (margin 1.5), tag16h5 gave 245 false
+#: detections on the photographs with margins up to 55.7 against 100 or more for true ones.
+MIN_MARGIN: dict[str, float] = {"tag16h5": 60.0}
+#: Smallest decision margin kept for families not in :data:`MIN_MARGIN`.
+DEFAULT_MIN_MARGIN = 20.0
+
+
+def default_backend(family: str) -> str:
+    """The backend used when none is given: 'apriltag' for the AprilTag library's families
+    (where ``pupil-apriltags`` is installed), 'opencv' otherwise."""
+    if family in APRILTAG_LIBRARY_FAMILIES and _APRILTAG_DETECTOR_CLASS is not None:
+        return "apriltag"
+    return "opencv"
 
 def _choice(table: dict[str, int], name: str, what: str) -> int:
     try:
@@ -126,59 +192,187 @@ def as_grey_image(image: Any) -> NDArray[np.uint8]:
     return grey
 
 
-def detect_tags(
-    image: NDArray[np.uint8], family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
-    backend: str = "opencv",
-) -> dict[int, FloatArray]:
-    """Detect fiducial tags and return their sub-pixel corners.
+class TagDetection(NamedTuple):
+    """One detected tag (see :func:`detect_all`)."""
+
+    id: int
+    """Tag id within its family."""
+    corners: FloatArray
+    """(4, 2) corners [px] in OpenCV's order (clockwise in the image, starting at the tag's
+    top-left corner as drawn by ``generateImageMarker``), pixel centres at integers."""
+    center: FloatArray
+    """(2,) image of the tag's centre [px] (the intersection of the quad's diagonals)."""
+    decision_margin: float | None
+    """The AprilTag library's decoding quality (mean difference of the data bits' intensity from
+    the decoding threshold [grey levels]); None from the OpenCV backend."""
+    hamming: int | None
+    """Bits corrected to decode the id; None from the OpenCV backend."""
+
+
+def _resolve_backend(family: str, backend: str | None) -> str:
+    if backend is None:
+        return default_backend(family)
+    if backend not in BACKENDS:
+        raise UnknownNameError(f"unknown detection backend {backend!r}; valid choices: "
+                               f"{', '.join(BACKENDS)}")
+    return backend
+
+
+def detect_all(
+    image: NDArray[np.uint8], family: str = "tag36h11", backend: str | None = None, *,
+    refinement: str = DEFAULT_REFINEMENT, settings: AprilTagSettings | None = None,
+) -> list[TagDetection]:
+    """Every tag detection in an image, duplicated ids included.
 
     Args:
         image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
         family: Tag family, a key of :data:`FAMILIES` (``"tag36h11"``, ``"4x4_50"``, ...).
-        refinement: Corner refinement, a key of :data:`REFINEMENTS`: ``"apriltag"``
-            (most accurate, ~2-3 ms per tag), ``"subpix"`` (fast: ~2 ms per frame, about
-            0.25 px median error on sharp images), ``"contour"``, ``"none"`` (OpenCV backend).
-        backend: ``"opencv"`` (``cv2.aruco``) or ``"apriltag"`` (the AprilTag library through
-            ``pupil-apriltags``, AprilTag families only: faster and more accurate, see
-            :data:`BACKENDS`); both return the same corners, in the same order and convention.
+        backend: ``"apriltag"`` (the AprilTag library, ``pupil-apriltags``: AprilTag families
+            only), ``"opencv"`` (``cv2.aruco``), or None for :func:`default_backend`. Both give
+            the same corners, in the same order and pixel convention.
+        refinement: Corner refinement of the OpenCV backend, a key of :data:`REFINEMENTS`.
+        settings: The AprilTag library's parameters (default :data:`FULL_SEARCH`).
 
     Returns:
-        Tag id -> (4, 2) corners [px] in OpenCV's order (clockwise in the image, starting at
-        the tag's top-left corner as drawn by ``generateImageMarker``). A tag id seen twice
-        keeps its first detection.
+        The detections in the backend's order.
 
     Raises:
-        UnknownNameError: for an unknown family or refinement.
+        UnknownNameError: for an unknown backend, family or refinement, or a family the
+            chosen backend does not know.
+        BackendNotInstalledError: for backend 'apriltag' without ``pupil-apriltags``.
         InvalidInputError: for an image of the wrong dtype (``ShapeError`` for a wrong shape).
     """
-    if backend not in BACKENDS:
-        raise UnknownNameError(f"unknown detection backend {backend!r}; valid choices: "
-                               f"{', '.join(BACKENDS)}")
+    backend = _resolve_backend(family, backend)
     _choice(REFINEMENTS, refinement, "corner refinement")
-    grey = as_grey_image(image)
     if backend == "apriltag":
-        return _detect_apriltag_library(grey, family)
+        detector = _apriltag_detector(family, settings or FULL_SEARCH)
+        return _detect_apriltag_library(detector, as_grey_image(image))
+    grey = as_grey_image(image)
     if refinement == "apriltag":
         return _detect_apriltag_roi(grey, family)
     corners, ids, _ = _detector(family, refinement).detectMarkers(grey)
-    out: dict[int, FloatArray] = {}
     if ids is None:
-        return out
-    for c, i in zip(corners, ids.ravel()):
-        out.setdefault(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2))
-    return out
+        return []
+    return [_opencv_detection(int(i), np.asarray(c, np.float64).reshape(4, 2))
+            for c, i in zip(corners, ids.ravel())]
+
+
+class Selection(NamedTuple):
+    """The detections :func:`detect_tags` keeps, and the ids it left out."""
+
+    tags: dict[int, FloatArray]
+    """Tag id -> (4, 2) corners [px] of the ids seen once, well enough."""
+    ambiguous: frozenset[int]
+    """Ids detected more than once (above the margin threshold)."""
+    weak: frozenset[int]
+    """Ids of detections left out for a decision margin below the threshold."""
+
+
+def min_margin(family: str) -> float:
+    """The decision margin threshold of a family (:data:`MIN_MARGIN`)."""
+    return MIN_MARGIN.get(family, DEFAULT_MIN_MARGIN)
+
+
+def select_unique(detections: list[TagDetection], threshold: float) -> Selection:
+    """Keep the detections with a decision margin of at least ``threshold`` (or none given),
+    then the ids among them seen exactly once."""
+    weak = {d.id for d in detections if d.decision_margin is not None
+            and d.decision_margin < threshold}
+    kept = [d for d in detections if d.decision_margin is None or d.decision_margin >= threshold]
+    counts = Counter(d.id for d in kept)
+    ambiguous = frozenset(i for i, n in counts.items() if n > 1)
+    tags = {d.id: d.corners for d in kept if d.id not in ambiguous}
+    return Selection(tags, ambiguous, frozenset(weak - set(tags) - ambiguous))
+
+
+@dataclass
+class DetectionLog:
+    """The ids :func:`detect_tags` left out, warned about once per id and run.
+
+    Pass one log to every call of a run (a :class:`~constrained_servo.vision.TagTracker` keeps
+    its own); :meth:`reset` starts a new run.
+    """
+
+    ambiguous: frozenset[int] = frozenset()
+    """Ids left out of the last call as ambiguous (seen more than once)."""
+    weak: frozenset[int] = frozenset()
+    """Ids left out of the last call for a low decision margin."""
+    warned: set[tuple[str, int]] = field(default_factory=set)
+    """(reason, id) pairs already warned about in this run."""
+
+    def reset(self) -> None:
+        """A new run: warn again."""
+        self.ambiguous, self.weak = frozenset(), frozenset()
+        self.warned.clear()
+
+    def record(self, selection: Selection, threshold: float) -> None:
+        """Keep what ``selection`` left out; warn for ids not yet warned about."""
+        self.ambiguous, self.weak = selection.ambiguous, selection.weak
+        for reason, ids in (("ambiguous", selection.ambiguous), ("weak", selection.weak)):
+            for i in sorted(ids):
+                if (reason, i) in self.warned:
+                    continue
+                self.warned.add((reason, i))
+                why = ("is seen more than once in the image (ambiguous)" if reason == "ambiguous"
+                       else f"was detected with a decision margin below {threshold:g}")
+                warnings.warn(f"tag id {i} {why}: left out (warned once per id and run)",
+                              TagDetectionWarning, stacklevel=3)
+
+
+def detect_tags(
+    image: NDArray[np.uint8], family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
+    backend: str | None = None, *, log: DetectionLog | None = None,
+) -> dict[int, FloatArray]:
+    """Detect fiducial tags and return the sub-pixel corners of those seen once, clearly.
+
+    The servo's view of :func:`detect_all`: an id detected more than once in the image is left
+    out (which copy is the control point cannot be told), and so is a detection whose decision
+    margin is below :func:`min_margin` (AprilTag library backend; see :data:`MIN_MARGIN`). Each
+    id left out is warned about (:class:`~constrained_servo.exceptions.TagDetectionWarning`) once
+    per ``log`` (without one: once per call), and ``log`` keeps the ids of the last call.
+
+    Args:
+        image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
+        family: Tag family, a key of :data:`FAMILIES` (``"tag36h11"``, ``"4x4_50"``, ...).
+        refinement: Corner refinement of the OpenCV backend, a key of :data:`REFINEMENTS`:
+            ``"apriltag"`` (most accurate, ~2-3 ms per tag), ``"subpix"`` (fast: ~2 ms per
+            frame, about 0.25 px median error on sharp images), ``"contour"``, ``"none"``.
+        backend: ``"apriltag"``, ``"opencv"`` or None (:func:`default_backend`), see
+            :func:`detect_all`.
+        log: Where the left-out ids go, and which were warned about already.
+
+    Returns:
+        Tag id -> (4, 2) corners [px] in OpenCV's order (clockwise in the image, starting at
+        the tag's top-left corner as drawn by ``generateImageMarker``).
+
+    Raises:
+        UnknownNameError: for an unknown family, refinement or backend.
+        InvalidInputError: for an image of the wrong dtype (``ShapeError`` for a wrong shape).
+    """
+    threshold = min_margin(family)
+    sel = select_unique(detect_all(image, family, backend, refinement=refinement), threshold)
+    (log if log is not None else DetectionLog()).record(sel, threshold)
+    return sel.tags
+
+
+def _opencv_detection(tag: int, corners: FloatArray) -> TagDetection:
+    try:
+        centre = quad_centre(corners)
+    except InvalidInputError:  # a degenerate quad: the mean of its corners
+        centre = corners.mean(axis=0)
+    return TagDetection(tag, corners, centre, None, None)
 
 
 #: Margin of the crop around a tag for the AprilTag edge fit [fraction of its side, px].
 _ROI_MARGIN = (0.25, 3)
 
 
-def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> dict[int, FloatArray]:
+def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> list[TagDetection]:
     # AprilTag's quad fit costs ~0.25 us per pixel of the whole image (~80 ms at 640x480
     # here); ArUco's contour detector finds the tags in ~2 ms. So: find them coarsely,
     # then fit AprilTag's edges in a small crop around each tag only.
     corners, ids, _ = _detector(family, "none").detectMarkers(grey)
-    out: dict[int, FloatArray] = {}
+    out: list[TagDetection] = []
     if ids is None:
         return out
     fine = _detector(family, "apriltag")
@@ -186,8 +380,6 @@ def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> dict[int, Floa
     shift = _CORNER_SHIFT["apriltag"]
     for c, i in zip(corners, ids.ravel()):
         tag = int(i)
-        if tag in out:
-            continue
         c = np.asarray(c, dtype=np.float64).reshape(4, 2)
         side = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
         m = int(np.ceil(_ROI_MARGIN[0] * side)) + _ROI_MARGIN[1]
@@ -197,37 +389,55 @@ def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> dict[int, Floa
         c2, i2, _ = fine.detectMarkers(np.ascontiguousarray(grey[y0:y1, x0:x1]))
         refined = None
         if i2 is not None:
-            for cc, k in zip(c2, i2.ravel()):
-                if int(k) == tag:
-                    refined = np.asarray(cc, np.float64).reshape(4, 2) + [x0 + shift, y0 + shift]
-                    break
+            # the crop may hold another copy of the id: take the quad nearest the coarse one
+            near = [np.asarray(cc, np.float64).reshape(4, 2) + [x0 + shift, y0 + shift]
+                    for cc, k in zip(c2, i2.ravel()) if int(k) == tag]
+            if near:
+                refined = min(near, key=lambda q: float(np.abs(q - c).max()))
         # The edge fit can fail on a crop the coarse pass accepted: keep the coarse corners.
-        out[tag] = refined if refined is not None else c
+        out.append(_opencv_detection(tag, refined if refined is not None else c))
     return out
 
 
 @lru_cache(maxsize=None)
-def _apriltag_detector(family: str) -> Any:
+def _apriltag_detector(family: str, settings: AprilTagSettings) -> Any:
     if family not in APRILTAG_LIBRARY_FAMILIES:
         raise UnknownNameError(
             f"tag family {family!r} is not available with backend 'apriltag'; valid choices: "
             f"{', '.join(APRILTAG_LIBRARY_FAMILIES)} (or backend 'opencv' for every family)"
         )
-    try:
-        from pupil_apriltags import Detector
-    except ImportError as e:
+    if _APRILTAG_DETECTOR_CLASS is None:
         raise BackendNotInstalledError(
             "detection backend 'apriltag' needs the AprilTag library: "
-            "pip install \"constrained-servo[apriltag]\" (pupil-apriltags)"
-        ) from e
-    return Detector(families=family, nthreads=1, quad_decimate=APRILTAG_DECIMATE, refine_edges=1)
+            "pip install pupil-apriltags (a dependency of constrained-servo)"
+        )
+    detector = _APRILTAG_DETECTOR_CLASS(
+        families=family, nthreads=int(settings.nthreads), quad_decimate=float(settings.quad_decimate),
+        refine_edges=int(bool(settings.refine_edges)),
+    )
+    _LIVE_APRILTAG_DETECTORS.append(detector)
+    return detector
 
 
-def _detect_apriltag_library(grey: NDArray[np.uint8], family: str) -> dict[int, FloatArray]:
+#: Every detector made (they are cached and never released before the interpreter exits).
+_LIVE_APRILTAG_DETECTORS: list[Any] = []
+
+
+@atexit.register
+def _forget_apriltag_detectors() -> None:
+    # pupil-apriltags 1.0.4's Detector.__del__ frees the tag families before the detector, whose
+    # destructor then reads them: with several detectors alive, the interpreter's exit crashed
+    # with SIGSEGV in about half the runs here. Leave their memory to the operating system.
+    for detector in _LIVE_APRILTAG_DETECTORS:
+        if hasattr(detector, "tag_detector_ptr"):
+            detector.tag_detector_ptr = None
+
+
+def _detect_apriltag_library(detector: Any, grey: NDArray[np.uint8]) -> list[TagDetection]:
     # The library puts pixel centres at half-integers and lists the corners the other way
     # round, starting two corners later, than cv2.aruco: map both to OpenCV's convention.
-    out: dict[int, FloatArray] = {}
-    for det in _apriltag_detector(family).detect(grey):
-        c = np.roll(np.asarray(det.corners, np.float64)[::-1], 2, axis=0) - 0.5
-        out.setdefault(int(det.tag_id), c)
-    return out
+    return [
+        TagDetection(int(d.tag_id), np.roll(d.corners[::-1], 2, axis=0) - 0.5, d.center - 0.5,
+                     float(d.decision_margin), int(d.hamming))
+        for d in detector.detect(grey)
+    ]
