@@ -82,3 +82,82 @@ def test_lost_tag_and_jump_fall_back_to_a_full_search(frames):
 def test_bad_options():
     with pytest.raises(ValueError, match="margin_px"):
         TagTracker(margin_px=-1.0)
+
+
+def _cover(img, corners, value=255, pad=5):
+    """``img`` with the bounding boxes of ``corners`` (a list of (4, 2)) painted over."""
+    out = img.copy()
+    for c in corners:
+        x0, y0 = np.floor(c.min(axis=0)).astype(int) - pad
+        x1, y1 = np.ceil(c.max(axis=0)).astype(int) + pad
+        out[y0:y1, x0:x1] = value
+    return out
+
+
+@pytest.mark.parametrize("budget", [0.0, 0.01])
+def test_tags_found_again_on_the_frame_an_occlusion_ends(views, budget):
+    """Two of four tags hidden for five frames come back on the first frame they show, with
+    their true corners, whatever the budget of full searches (the window keeps their place)."""
+    tracker = TagTracker(ids=[0, 1, 2, 3], full_every=0, full_budget_s=budget)
+    assert set(tracker(views[0][0])) == {0, 1, 2, 3}
+    for img, truth in views[1:6]:
+        assert set(tracker(_cover(img, [truth[1], truth[2]]))) == {0, 3}
+    img, truth = views[6]
+    back = tracker(img)
+    assert set(back) == {0, 1, 2, 3}
+    for i in (1, 2):
+        assert np.linalg.norm(back[i] - truth[i], axis=1).max() < 0.5
+    if budget == 0.0:
+        assert tracker.full_searches == 1  # found in the window, not by a full search
+
+
+def _moved(img, corners, shift):
+    """``img`` with the tag of ``corners`` cut out and pasted ``shift`` (dx, dy) [px] away."""
+    x0, y0 = np.floor(corners.min(axis=0)).astype(int) - 6
+    x1, y1 = np.ceil(corners.max(axis=0)).astype(int) + 6
+    out = img.copy()
+    patch = img[y0:y1, x0:x1].copy()
+    out[y0:y1, x0:x1] = 128
+    dx, dy = shift
+    out[y0 + dy:y1 + dy, x0 + dx:x1 + dx] = patch
+    return out
+
+
+def test_an_expected_id_absent_from_the_window_is_searched_for_everywhere(views):
+    img0, truth0 = views[0]
+    img1, truth1 = views[1]
+    moved = _moved(img1, truth1[2], (-200, 120))  # out of the window of the last frame
+    want = truth1[2] + [-200, 120]
+    eager = TagTracker(ids=[0, 1, 2, 3], full_every=0, full_budget_s=np.inf)
+    eager(img0)
+    got = eager(moved)
+    assert set(got) == {0, 1, 2, 3} and eager.full_searches == 2
+    assert np.linalg.norm(got[2] - want, axis=1).max() < 0.5
+    # Without budget the window's three tags are all there is; the next frame's window then
+    # still holds tag 2's last place only, and the periodic search finds it.
+    frugal = TagTracker(ids=[0, 1, 2, 3], full_every=3, full_budget_s=0.0)
+    frugal(img0)
+    assert set(frugal(moved)) == {0, 1, 3} and frugal.full_searches == 1
+    assert set(frugal(moved)) == {0, 1, 2, 3} and frugal.full_searches == 2  # frame 3
+
+
+def test_a_tag_shown_twice_is_left_out_with_one_warning_per_run(views):
+    from constrained_servo.exceptions import TagDetectionWarning
+
+    img0, truth0 = views[0]
+    # a copy of tag 1 far from the plate: the window of later frames does not see it
+    x0, y0 = np.floor(truth0[1].min(axis=0)).astype(int) - 6
+    x1, y1 = np.ceil(truth0[1].max(axis=0)).astype(int) + 6
+    twice = img0.copy()
+    twice[20:20 + y1 - y0, 20:20 + x1 - x0] = img0[y0:y1, x0:x1]
+    tracker = TagTracker(ids=[0, 1, 2, 3], full_every=0, full_budget_s=0.0)
+    with pytest.warns(TagDetectionWarning, match="tag id 1 is seen more than once") as rec:
+        for _ in range(4):
+            assert set(tracker(twice)) == {0, 2, 3}
+            assert tracker.ambiguous_ids == {1}
+    assert len([w for w in rec if issubclass(w.category, TagDetectionWarning)]) == 1
+    assert tracker.full_searches == 1  # frames 2-4 were windowed, and still left tag 1 out
+    tracker.reset()
+    with pytest.warns(TagDetectionWarning, match="tag id 1"):
+        tracker(twice)  # a new run warns again
+    assert set(tracker(img0)) == {0, 2, 3}  # the copy is out of view, but the window cannot know

@@ -80,16 +80,21 @@ class CameraTiming:
 
 
 class Measurement:
-    """Frames to features: the tracker of the loop (detection, tag ids to control points)."""
+    """Frames to features: the tracker of the loop (detection, tag ids to control points).
 
-    def __init__(self, setup: RobotSetup, detector: str = "opencv") -> None:
-        from ..vision import BACKENDS, TagTracker, stereo_features
+    Args:
+        setup: The robot setup (its ``[tags]`` section: family and ids).
+        detector: Detection backend, one of :data:`~constrained_servo.vision.BACKENDS`, or None
+            for the family's default (:func:`~constrained_servo.vision.default_backend`).
+    """
 
-        if detector not in BACKENDS:
+    def __init__(self, setup: RobotSetup, detector: str | None = None) -> None:
+        from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
+
+        if detector is not None and detector not in BACKENDS:
             raise InvalidInputError(
                 f"unknown detector {detector!r}; valid choices: {', '.join(BACKENDS)}"
             )
-        self.detector = detector
         self._assemble = stereo_features
         tags = setup.tags
         if tags is None:
@@ -98,10 +103,13 @@ class Measurement:
                 "which tag id is which control point"
             )
         self.family = tags.family
+        self.detector = default_backend(self.family) if detector is None else detector
         self.ids = list(tags.ids)
-        self.trackers = (TagTracker(self.family, backend=detector),
-                         TagTracker(self.family, backend=detector))
+        self.trackers = (TagTracker(self.family, backend=self.detector, ids=self.ids),
+                         TagTracker(self.family, backend=self.detector, ids=self.ids))
         """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
+        self.ambiguous_ids: list[int] = []
+        """Ids left out of the last stereo frame because one image showed them twice."""
 
     def reset(self) -> None:
         """Forget the last frames' tags (a new run, or a jump of the scene)."""
@@ -111,6 +119,7 @@ class Measurement:
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
         left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
+        self.ambiguous_ids = sorted(self.trackers[0].ambiguous_ids | self.trackers[1].ambiguous_ids)
         res = self._assemble(left, right, self.ids)
         return res.s, res.valid
 
@@ -163,6 +172,7 @@ def simulate_images(
         features (the true rig's projection of the world's points) in ``features``, plus
         ``world``, ``camera_rate_hz``, ``latency_s``, per frame ``detected`` (the mask) and
         ``frame_time_s`` (capture time [s]), ``frame_wall_s`` (render + detection [s]) and
+        ``ambiguous_ids`` (ids left out as seen twice in an image, a list per frame), and
         ``detected_fraction``.
     """
     if steps < 1:
@@ -187,6 +197,7 @@ def simulate_images(
     rec = TraceRecorder(setup, steps, defaults={"dropped": []})
     extra = rec.extra
     detected: list[list[bool]] = []
+    ambiguous: list[list[int]] = []
     frame_times: list[float] = []
     frame_wall: list[float] = []
 
@@ -206,6 +217,7 @@ def simulate_images(
             frame_wall.append(time.perf_counter() - w0)
             frame_times.append(t)
             detected.append(valid.tolist())
+            ambiguous.append(list(getattr(measure, "ambiguous_ids", [])))
             pending.append((t + timing.latency, t, s_f, valid))
             if on_frame is not None:
                 on_frame(len(frame_times) - 1, frame, s_f, valid)
@@ -243,6 +255,7 @@ def simulate_images(
         latency_s=timing.latency,
         predict=timing.predict,
         detected=detected,
+        ambiguous_ids=ambiguous,
         frame_time_s=frame_times,
         frame_wall_s=frame_wall,
         detected_fraction=float(det.mean()) if det.size else 0.0,

@@ -37,7 +37,7 @@ class WorldRun:
     noise_std: float = 0.0
     seed: int = 0
     calibration_views: int = 12
-    detector: str = "opencv"
+    detector: str | None = None
 
     def __post_init__(self) -> None:
         if self.fundamental not in FUNDAMENTAL_SOURCES:
@@ -62,7 +62,7 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
 
 
 def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
-                    detector: str = "opencv") -> tuple[FloatArray, FloatArray]:
+                    detector: str | None = None) -> tuple[FloatArray, FloatArray]:
     """Tag-corner correspondences (N, 2) in both images, over random arm poses near the path.
 
     The arm visits ``views`` configurations between start and goal (plus a seeded
@@ -138,14 +138,15 @@ def run_in_world(
         )
         from .image_loop import Measurement
 
+        measure = Measurement(setup, settings.detector)
         trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
                                 settings.timing, on_step=on_step, on_frame=on_frame,
-                                progress=progress, measure=Measurement(setup, settings.detector))
+                                progress=progress, measure=measure)
     finally:
         if own:
             world.close()
     trace.extra["fundamental"] = settings.fundamental
-    trace.extra["detector"] = settings.detector
+    trace.extra["detector"] = measure.detector
     trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
     return trace
 
@@ -194,7 +195,7 @@ class FrameRecorder:
 
 def write_frames(
     recorder: FrameRecorder, rig: StereoRig, s_goal: FloatArray, family: str, out: Path,
-    fps: float, detector: str = "opencv",
+    fps: float, detector: str | None = None,
 ) -> list[Path]:
     """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
     import imageio.v2 as imageio

@@ -2,83 +2,160 @@
 
 A camera watching a tool sees the tags move a few pixels per frame, so searching the
 whole image every frame wastes most of the detector's time (it scales with the pixels it
-scans). :class:`TagTracker` runs :func:`~constrained_servo.vision.detect_tags` in the
-bounding box of the last frame's tags, grown by a margin, and on the whole image when
-that finds fewer tags than the last frame did, every ``full_every`` frames (tags that
-came into view elsewhere), and at the start. The corners are the detector's own (offset
-by the crop's origin), so tracking changes the time, not the measurement.
+scans). :class:`TagTracker` runs the detector in the bounding box of the tags' last known
+corners, grown by a margin, and on the whole image at the start, every ``full_every`` frames,
+and whenever an expected id is absent from the window (a tag came into view elsewhere, or
+the scene jumped), as often as a time budget allows. The window keeps the last corners of an
+expected tag that went missing, so a tag that was occluded is found again on the first frame
+it shows. The corners are the detector's own (offset by the crop's origin), so tracking changes
+the time, not the measurement.
 """
 
 from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError
-from .tags import DEFAULT_REFINEMENT, as_grey_image, detect_tags
+from .tags import (
+    DEFAULT_REFINEMENT,
+    FULL_SEARCH,
+    TRACKED_DECIMATE_MIN_SIDE,
+    TRACKED_SEARCH,
+    AprilTagSettings,
+    DetectionLog,
+    Selection,
+    as_grey_image,
+    default_backend,
+    detect_all,
+    min_margin,
+    select_unique,
+)
 
 FloatArray = NDArray[np.float64]
+
+#: Default time budget of the whole-image searches for missing ids [s per frame, averaged].
+DEFAULT_FULL_BUDGET_S = 0.01
+#: Frames of budget that can be saved up (so a search costing more than one frame's share runs).
+_BUDGET_FRAMES = 30
+#: Crop origins on multiples of this keep the pixel grid of a decimated search (quad_decimate
+#: 2: quads found at half resolution) the same as the whole image's.
+_GRID = 4
 
 
 class TagTracker:
     """Tags of one camera, frame after frame.
 
     Args:
-        family: Tag family (see :func:`detect_tags`).
+        family: Tag family (see :func:`~constrained_servo.vision.detect_tags`).
         refinement: Corner refinement of the OpenCV backend.
-        backend: 'opencv' or 'apriltag' (see :func:`detect_tags`).
+        backend: 'apriltag', 'opencv' or None (the family's default, see
+            :func:`~constrained_servo.vision.default_backend`).
         margin_px: Margin around the last tags' bounding box [px], at least; the margin
             also grows with the tags' size (half the largest side), for fast motion.
-        full_every: Search the whole image every this many frames (0: only when lost).
+        full_every: Search the whole image every this many frames (0: only when ids are missing).
+        ids: The ids expected in view (default: every id seen since the last :meth:`reset`).
+        full_budget_s: Time the whole-image searches for missing expected ids may take, on
+            average per frame [s] (``math.inf``: search whenever one is missing; 0: never for
+            that reason). The first frame, a frame with no tag known and the periodic search
+            are not counted against it.
+
+    Settings of the AprilTag library: :data:`~constrained_servo.vision.TRACKED_SEARCH` in the
+    window when every tag last seen was at least
+    :data:`~constrained_servo.vision.tags.TRACKED_DECIMATE_MIN_SIDE` px on a side,
+    :data:`~constrained_servo.vision.FULL_SEARCH` otherwise and for the whole image.
     """
 
     def __init__(self, family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
-                 backend: str = "opencv", margin_px: float = 40.0, full_every: int = 30) -> None:
+                 backend: str | None = None, margin_px: float = 40.0, full_every: int = 30,
+                 ids: Iterable[int] | None = None,
+                 full_budget_s: float = DEFAULT_FULL_BUDGET_S) -> None:
         if not (np.isfinite(margin_px) and margin_px >= 0) or full_every < 0:
             raise InvalidInputError(
                 f"margin_px must be >= 0 and full_every >= 0, got {margin_px}, {full_every}"
             )
-        self.family, self.refinement, self.backend = family, refinement, backend
+        if math.isnan(full_budget_s) or full_budget_s < 0:
+            raise InvalidInputError(
+                f"full_budget_s must be >= 0 [s per frame] (math.inf: no bound), got {full_budget_s}"
+            )
+        self.backend = default_backend(family) if backend is None else backend
+        self.family, self.refinement = family, refinement
         self.margin_px, self.full_every = float(margin_px), int(full_every)
+        self.ids = None if ids is None else frozenset(int(i) for i in ids)
+        self.full_budget_s = float(full_budget_s)
+        self._threshold = min_margin(family)
+        self.log = DetectionLog()
+        """Ids left out of the last frame (ambiguous, weak) and the warnings of this run."""
+        detect_all(np.zeros((8, 8), np.uint8), family, self.backend, refinement=refinement)
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last detections: the next frame is searched whole."""
-        self._last: dict[int, FloatArray] = {}
+        """Forget the last detections (a new run): the next frame is searched whole."""
+        self._known: dict[int, FloatArray] = {}  # last corners of every id seen in this run
+        self._ambiguous: frozenset[int] = frozenset()  # ids seen twice by the last full search
         self._frames = 0
+        self._credit = _BUDGET_FRAMES * self.full_budget_s
+        self.log.reset()
         self.full_searches = 0
         """Frames searched whole so far."""
 
-    def _detect(self, grey: NDArray[np.uint8]) -> dict[int, FloatArray]:
-        return detect_tags(grey, self.family, self.refinement, self.backend)
+    @property
+    def ambiguous_ids(self) -> frozenset[int]:
+        """Ids left out of the last frame because they were seen more than once."""
+        return self.log.ambiguous
+
+    def _search(self, grey: NDArray[np.uint8], settings: AprilTagSettings) -> Selection:
+        found = detect_all(grey, self.family, self.backend, refinement=self.refinement,
+                           settings=settings)
+        return select_unique(found, self._threshold)
 
     def __call__(self, image: NDArray[np.uint8]) -> dict[int, FloatArray]:
         """Tag id -> (4, 2) corners [px] in this frame (as :func:`detect_tags`)."""
-        grey = as_grey_image(image)
         self._frames += 1
+        self._credit = min(self._credit + self.full_budget_s, _BUDGET_FRAMES * self.full_budget_s)
         periodic = self.full_every > 0 and self._frames % self.full_every == 0
-        tags: dict[int, FloatArray] | None = None
-        if self._last and not periodic:
-            tags = self._in_window(grey)
-            if len(tags) < len(self._last):
-                tags = None  # a tag left the window, or was lost: search everywhere
-        if tags is None:
-            tags = self._detect(grey)
-            self.full_searches += 1
-        self._last = tags
-        return tags
+        sel = None
+        if self._known and not periodic:
+            sel = self._in_window(image)
+            expected = self.ids if self.ids is not None else frozenset(self._known)
+            if not expected <= set(sel.tags):
+                if self._credit > 0:  # an expected id is missing: look everywhere
+                    t0 = time.perf_counter()
+                    sel = self._full(image)
+                    self._credit -= time.perf_counter() - t0
+        else:
+            sel = self._full(image)
+        self._known.update(sel.tags)
+        self.log.record(sel, self._threshold)
+        return sel.tags
 
-    def _in_window(self, grey: NDArray[np.uint8]) -> dict[int, FloatArray]:
-        pts = np.concatenate(list(self._last.values()))
-        side = max(float(np.ptp(c, axis=0).max()) for c in self._last.values())
-        m = max(self.margin_px, 0.5 * side)
-        h, w = grey.shape
+    def _full(self, image: NDArray[np.uint8]) -> Selection:
+        self.full_searches += 1
+        sel = self._search(as_grey_image(image), FULL_SEARCH)
+        self._ambiguous = sel.ambiguous
+        return sel
+
+    def _in_window(self, image: NDArray[np.uint8]) -> Selection:
+        if not (isinstance(image, np.ndarray) and image.ndim in (2, 3)):
+            as_grey_image(image)  # raises, naming what an image must be
+        corners = list(self._known.values())
+        pts = np.concatenate(corners)
+        extent = max(float(np.ptp(c, axis=0).max()) for c in corners)
+        m = max(self.margin_px, 0.5 * extent)
+        h, w = image.shape[:2]
         x0, y0 = max(int(pts[:, 0].min() - m), 0), max(int(pts[:, 1].min() - m), 0)
-        x1, y1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w), min(int(np.ceil(pts[:, 1].max() + m)) + 1, h)
-        # a window origin on a multiple of 4 keeps the pixel grid of a decimated search (the
-        # AprilTag library quad-detects at half resolution) the same as the whole image's
-        x0, y0 = x0 - x0 % 4, y0 - y0 % 4
+        x1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w)
+        y1 = min(int(np.ceil(pts[:, 1].max() + m)) + 1, h)
+        x0, y0 = x0 - x0 % _GRID, y0 - y0 % _GRID
         if x1 - x0 < 8 or y1 - y0 < 8:
-            return {}
-        found = self._detect(np.ascontiguousarray(grey[y0:y1, x0:x1]))
-        return {i: c + [x0, y0] for i, c in found.items()}
+            return Selection({}, frozenset(), frozenset())
+        side = min(float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min()) for c in corners)
+        settings = TRACKED_SEARCH if side >= TRACKED_DECIMATE_MIN_SIDE else FULL_SEARCH
+        sel = self._search(as_grey_image(image[y0:y1, x0:x1]), settings)
+        # An id the last full search saw twice stays out: the window may show one copy only.
+        tags = {i: c + [x0, y0] for i, c in sel.tags.items() if i not in self._ambiguous}
+        return Selection(tags, sel.ambiguous | (self._ambiguous & set(sel.tags)), sel.weak)
