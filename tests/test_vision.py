@@ -421,3 +421,109 @@ def test_apriltag_library_backend_on_rendered_world_frames():
     world.close()
     e = np.concatenate(errors)
     assert np.median(e) <= 0.2 and e.max() < 0.5
+
+
+# --- detect_all: every detection, duplicates included ------------------------------------
+
+#: Ids of the photograph-like scenes: 0 three times, 7 twice, the rest once.
+SCENE_IDS = [0, 0, 0, 5, 7, 7, 11, 12, 13, 14]
+
+
+def _match(detections, truth, tol_px=3.0):
+    """Detections matched to true tags (same id, centres within tol_px): (pairs, unmatched)."""
+    pairs, unmatched, used = [], [], set()
+    for d in detections:
+        near = [k for k, (i, uv) in enumerate(truth) if i == d.id and k not in used
+                and np.linalg.norm(quad_centre(uv) - d.center) < tol_px]
+        if near:
+            used.add(near[0])
+            pairs.append((d, truth[near[0]][1]))
+        else:
+            unmatched.append(d)
+    return pairs, unmatched
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_detect_all_finds_every_tag_of_a_photograph_like_scene(seed):
+    """Projective tags of 24-70 px, defocus, noise, uneven light, JPEG: every tag is found,
+    duplicates included, nothing else, corners within 0.5 px (median within 0.15 px)."""
+    from constrained_servo.vision import TagDetection, detect_all
+    from constrained_servo.vision.synthetic import photo_scene
+
+    scene = photo_scene(np.random.default_rng(seed), SCENE_IDS)
+    found = detect_all(scene.image)
+    assert all(isinstance(d, TagDetection) for d in found)
+    pairs, false = _match(found, scene.tags)
+    assert false == [] and len(pairs) == len(SCENE_IDS)
+    err = np.concatenate([np.linalg.norm(d.corners - uv, axis=1) for d, uv in pairs])
+    assert np.median(err) <= 0.15 and err.max() <= 0.5
+    for d, uv in pairs:
+        assert d.corners.shape == (4, 2) and d.center.shape == (2,)
+        np.testing.assert_allclose(d.center, quad_centre(d.corners), atol=0.05)
+        assert d.decision_margin >= 20.0 and d.hamming in (0, 1, 2)  # bits corrected
+
+
+def test_detect_tags_leaves_out_ids_seen_twice_and_warns_once():
+    from constrained_servo.exceptions import TagDetectionWarning
+    from constrained_servo.vision import DetectionLog, detect_all
+    from constrained_servo.vision.synthetic import photo_scene
+
+    scene = photo_scene(np.random.default_rng(0), SCENE_IDS)
+    assert sorted(d.id for d in detect_all(scene.image)) == sorted(SCENE_IDS)
+    log = DetectionLog()
+    with pytest.warns(TagDetectionWarning) as rec:
+        tags = detect_tags(scene.image, log=log)
+    assert set(tags) == {5, 11, 12, 13, 14}
+    assert log.ambiguous == {0, 7} and log.weak == frozenset()
+    assert sorted(str(w.message).split()[2] for w in rec) == ["0", "7"]
+    assert all("more than once" in str(w.message) for w in rec)
+    for i, uv in scene.tags:
+        if i in tags:
+            assert np.linalg.norm(tags[i] - uv, axis=1).max() < 0.5
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same run (log): no second warning
+        assert set(detect_tags(scene.image, log=log)) == set(tags)
+    log.reset()
+    with pytest.warns(TagDetectionWarning):
+        detect_tags(scene.image, log=log)
+
+
+def test_detect_all_opencv_backend_reports_duplicates_without_quality():
+    from constrained_servo.vision import detect_all
+    from constrained_servo.vision.synthetic import photo_scene
+
+    rng = np.random.default_rng(2)  # a seed where OpenCV finds every tag
+    scene = photo_scene(rng, SCENE_IDS)
+    found = detect_all(scene.image, backend="opencv")
+    pairs, false = _match(found, scene.tags)
+    assert false == [] and len(pairs) == len(SCENE_IDS)
+    assert all(d.decision_margin is None and d.hamming is None for d in found)
+    assert set(detect_tags(scene.image, backend="opencv")) == {5, 11, 12, 13, 14}
+
+
+def test_weak_detections_are_left_out_and_do_not_make_an_id_ambiguous():
+    from constrained_servo.vision import TagDetection
+    from constrained_servo.vision.tags import min_margin, select_unique
+
+    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    t = min_margin("tag36h11")
+    dets = [TagDetection(1, sq, sq.mean(0), t + 30.0, 0),
+            TagDetection(1, sq + 50, sq.mean(0) + 50, t - 5.0, 2),   # a weak second copy
+            TagDetection(2, sq + 90, sq.mean(0) + 90, t - 0.1, 1),   # weak, alone
+            TagDetection(3, sq + 130, sq.mean(0) + 130, None, None)]  # OpenCV: no margin
+    sel = select_unique(dets, t)
+    assert set(sel.tags) == {1, 3} and sel.ambiguous == frozenset() and sel.weak == {2}
+    np.testing.assert_array_equal(sel.tags[1], sq)
+    assert min_margin("tag16h5") > min_margin("tag36h11")
+
+
+def test_default_backend_by_family():
+    from constrained_servo.vision import default_backend, detect_all
+
+    assert default_backend("tag36h11") == "apriltag" and default_backend("tag16h5") == "apriltag"
+    assert default_backend("4x4_50") == "opencv" and default_backend("tag36h10") == "opencv"
+    with pytest.raises(UnknownNameError, match="valid choices: opencv, apriltag"):
+        detect_all(np.zeros((64, 64), np.uint8), backend="zbar")
+    assert detect_all(np.full((64, 64), 128, np.uint8)) == []

@@ -118,3 +118,55 @@ def render_textures(
         gen = rng if rng is not None else np.random.default_rng(0)
         img = img + gen.normal(0.0, float(noise_sigma), img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+class Scene(NamedTuple):
+    """A synthetic photograph of tags and where they are."""
+
+    image: NDArray[np.uint8]
+    """(height, width) uint8 image, JPEG-compressed."""
+    tags: list[tuple[int, FloatArray]]
+    """(tag id, (4, 2) true corners [px] in OpenCV's order), one per tag drawn."""
+
+
+def photo_scene(
+    rng: np.random.Generator, ids: list[int], family: str = "tag36h11",
+    size: tuple[int, int] = (800, 533), side_px: tuple[float, float] = (24.0, 70.0),
+    jpeg_quality: int = 70,
+) -> Scene:
+    """A stand-in for a photograph of printed tags: tags of random size, roll and projective
+    distortion on a textured background, defocus, sensor noise, uneven light, JPEG.
+
+    Args:
+        rng: Random generator (layout, blur, noise, texture).
+        ids: Tag ids to draw, one tag each (repeat an id to draw it several times); at most 12.
+        family: Tag family.
+        size: Image (width, height) [px].
+        side_px: Range of the tags' side [px].
+        jpeg_quality: JPEG quality (0-100) of the compression the image goes through.
+    """
+    cols, rows = 4, 3
+    if len(ids) > cols * rows:
+        raise InvalidInputError(f"at most {cols * rows} tags fit in a scene, got {len(ids)}")
+    width, height = int(size[0]), int(size[1])
+    cells = [(c, r) for r in range(rows) for c in range(cols)]
+    order = rng.permutation(len(cells))
+    textures, tags = [], []
+    square = 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    for tag_id, k in zip(ids, order):
+        c, r = cells[k]
+        a = rng.uniform(0.0, 2.0 * np.pi)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        uv = (rng.uniform(*side_px) * square @ rot.T) * (1.0 + rng.uniform(-0.2, 0.2, (4, 1)))
+        uv += [(c + 0.5) * width / cols, (r + 0.5) * height / rows] + rng.uniform(-20, 20, 2)
+        tex = tag_texture(family, int(tag_id))
+        textures.append((tex.image, homography(tex.corners, uv)))
+        tags.append((int(tag_id), uv))
+    img = render_textures(textures, (width, height), background=140,
+                          blur_sigma=rng.uniform(0.6, 1.2), noise_sigma=3.0, rng=rng)
+    grain = cv2.GaussianBlur(rng.normal(0.0, 25.0, (height, width)).astype(np.float32), (0, 0), 3)
+    yy, xx = np.mgrid[0:height, 0:width]
+    light = 0.55 + 0.5 * (xx / width) * (0.6 + 0.4 * yy / height)
+    lit = np.clip((img + grain * (img > 100)) * light, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", lit, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    return Scene(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), tags)

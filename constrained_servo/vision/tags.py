@@ -105,12 +105,25 @@ class AprilTagSettings(NamedTuple):
 #: 2-core machine.
 FULL_SEARCH = AprilTagSettings(quad_decimate=1.0, refine_edges=True, nthreads=1)
 #: Settings of a tracked search (:class:`~constrained_servo.vision.TagTracker`'s window around
-#: the last frame's tags) when every tag there was at least :data:`TRACKED_DECIMATE_MIN_SIDE`
-#: pixels on a side: decimation 2 found every synthetic tag of 25 px or more and is about 4 times
-#: faster than decimation 1; smaller tags are tracked with :data:`FULL_SEARCH`'s settings.
-TRACKED_SEARCH = AprilTagSettings(quad_decimate=2.0, refine_edges=True, nthreads=1)
-#: Smallest tag side [px] for which a tracked search uses :data:`TRACKED_SEARCH`.
-TRACKED_DECIMATE_MIN_SIDE = 30.0
+#: the last frame's tags): (smallest tag side [px], settings) from the coarsest decimation down;
+#: smaller tags are tracked with :data:`FULL_SEARCH`'s. Measured (``studies/bench_vision.py``,
+#: docs/vision.md) on synthetic tags with blur up to 1.5 px and noise up to 5 grey levels:
+#: decimation 3 found every tag from 35 px a side (42 of 60 at 30 px, with corners up to 4 px
+#: off), decimation 2 every tag from 30 px (56 of 60 at 25 px); each step halves the time.
+TRACKED_SEARCH: tuple[tuple[float, AprilTagSettings], ...] = (
+    (40.0, AprilTagSettings(quad_decimate=3.0, refine_edges=True, nthreads=1)),
+    (30.0, AprilTagSettings(quad_decimate=2.0, refine_edges=True, nthreads=1)),
+)
+
+
+def tracked_settings(side_px: float) -> AprilTagSettings:
+    """The AprilTag library's settings for a tracked search whose smallest tag side is
+    ``side_px`` [px] (:data:`TRACKED_SEARCH`, else :data:`FULL_SEARCH`)."""
+    for min_side, settings in TRACKED_SEARCH:
+        if side_px >= min_side:
+            return settings
+    return FULL_SEARCH
+
 
 #: Smallest decision margin of a detection :func:`detect_tags` keeps, per family (default
 #: :data:`DEFAULT_MIN_MARGIN`). Measured with the AprilTag library (docs/vision.md): true
@@ -437,7 +450,11 @@ def _detect_apriltag_library(detector: Any, grey: NDArray[np.uint8]) -> list[Tag
     # The library puts pixel centres at half-integers and lists the corners the other way
     # round, starting two corners later, than cv2.aruco: map both to OpenCV's convention.
     return [
-        TagDetection(int(d.tag_id), np.roll(d.corners[::-1], 2, axis=0) - 0.5, d.center - 0.5,
+        TagDetection(int(d.tag_id), d.corners[_LIBRARY_TO_OPENCV] - 0.5, d.center - 0.5,
                      float(d.decision_margin), int(d.hamming))
         for d in detector.detect(grey)
     ]
+
+
+#: OpenCV's corner k is the library's corner _LIBRARY_TO_OPENCV[k] (reversed, rolled by two).
+_LIBRARY_TO_OPENCV = np.array([1, 0, 3, 2])

@@ -24,8 +24,6 @@ from ..exceptions import InvalidInputError
 from .tags import (
     DEFAULT_REFINEMENT,
     FULL_SEARCH,
-    TRACKED_DECIMATE_MIN_SIDE,
-    TRACKED_SEARCH,
     AprilTagSettings,
     DetectionLog,
     Selection,
@@ -34,6 +32,7 @@ from .tags import (
     detect_all,
     min_margin,
     select_unique,
+    tracked_settings,
 )
 
 FloatArray = NDArray[np.float64]
@@ -42,9 +41,11 @@ FloatArray = NDArray[np.float64]
 DEFAULT_FULL_BUDGET_S = 0.01
 #: Frames of budget that can be saved up (so a search costing more than one frame's share runs).
 _BUDGET_FRAMES = 30
-#: Crop origins on multiples of this keep the pixel grid of a decimated search (quad_decimate
-#: 2: quads found at half resolution) the same as the whole image's.
-_GRID = 4
+#: Crop origins on multiples of this keep the pixel grid of a decimated search (quad decimation
+#: 2 or 3, and OpenCV's pyramid) the same as the whole image's.
+_GRID = 12
+#: Corner k's neighbour along the quad.
+_NEXT = np.array([1, 2, 3, 0])
 
 
 class TagTracker:
@@ -64,14 +65,13 @@ class TagTracker:
             that reason). The first frame, a frame with no tag known and the periodic search
             are not counted against it.
 
-    Settings of the AprilTag library: :data:`~constrained_servo.vision.TRACKED_SEARCH` in the
-    window when every tag last seen was at least
-    :data:`~constrained_servo.vision.tags.TRACKED_DECIMATE_MIN_SIDE` px on a side,
-    :data:`~constrained_servo.vision.FULL_SEARCH` otherwise and for the whole image.
+    Settings of the AprilTag library: in the window, by the smallest side of the tags last seen
+    (:func:`~constrained_servo.vision.tags.tracked_settings`: quad decimation 3 from 40 px, 2
+    from 30 px, else 1); on the whole image :data:`~constrained_servo.vision.FULL_SEARCH`.
     """
 
     def __init__(self, family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
-                 backend: str | None = None, margin_px: float = 40.0, full_every: int = 30,
+                 backend: str | None = None, margin_px: float = 20.0, full_every: int = 30,
                  ids: Iterable[int] | None = None,
                  full_budget_s: float = DEFAULT_FULL_BUDGET_S) -> None:
         if not (np.isfinite(margin_px) and margin_px >= 0) or full_every < 0:
@@ -144,8 +144,7 @@ class TagTracker:
             as_grey_image(image)  # raises, naming what an image must be
         corners = list(self._known.values())
         pts = np.concatenate(corners)
-        extent = max(float(np.ptp(c, axis=0).max()) for c in corners)
-        m = max(self.margin_px, 0.5 * extent)
+        m = max(self.margin_px, 0.5 * max(float(np.ptp(c, axis=0).max()) for c in corners))
         h, w = image.shape[:2]
         x0, y0 = max(int(pts[:, 0].min() - m), 0), max(int(pts[:, 1].min() - m), 0)
         x1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w)
@@ -153,9 +152,8 @@ class TagTracker:
         x0, y0 = x0 - x0 % _GRID, y0 - y0 % _GRID
         if x1 - x0 < 8 or y1 - y0 < 8:
             return Selection({}, frozenset(), frozenset())
-        side = min(float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min()) for c in corners)
-        settings = TRACKED_SEARCH if side >= TRACKED_DECIMATE_MIN_SIDE else FULL_SEARCH
-        sel = self._search(as_grey_image(image[y0:y1, x0:x1]), settings)
+        side = float(np.sqrt(min(((c[_NEXT] - c) ** 2).sum(axis=1).min() for c in corners)))
+        sel = self._search(as_grey_image(image[y0:y1, x0:x1]), tracked_settings(side))
         # An id the last full search saw twice stays out: the window may show one copy only.
         tags = {i: c + [x0, y0] for i, c in sel.tags.items() if i not in self._ambiguous}
         return Selection(tags, sel.ambiguous | (self._ambiguous & set(sel.tags)), sel.weak)
