@@ -161,3 +161,13 @@ def test_a_tag_shown_twice_is_left_out_with_one_warning_per_run(views):
     with pytest.warns(TagDetectionWarning, match="tag id 1"):
         tracker(twice)  # a new run warns again
     assert set(tracker(img0)) == {0, 2, 3}  # the copy is out of view, but the window cannot know
+
+
+def test_tracked_settings_coarse_for_large_tags_then_finer():
+    from constrained_servo.vision import FULL_SEARCH
+    from constrained_servo.vision.tags import tracked_settings
+
+    assert [s.quad_decimate for s in tracked_settings(60.0)] == [3.0, 2.0, 1.0]
+    assert [s.quad_decimate for s in tracked_settings(31.0)] == [2.0, 1.0]
+    assert tracked_settings(12.0) == (FULL_SEARCH,)
+    assert all(s.refine_edges for s in tracked_settings(60.0))

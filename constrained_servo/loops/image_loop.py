@@ -171,8 +171,8 @@ def simulate_images(
         The trace: every key of :func:`~constrained_servo.simulate`'s, with the true
         features (the true rig's projection of the world's points) in ``features``, plus
         ``world``, ``camera_rate_hz``, ``latency_s``, per frame ``detected`` (the mask) and
-        ``frame_time_s`` (capture time [s]), ``frame_wall_s`` (render + detection [s]) and
-        ``ambiguous_ids`` (ids left out as seen twice in an image, a list per frame), and
+        ``frame_time_s`` (capture time [s]), ``frame_wall_s`` (render + detection [s]),
+        ``ambiguous_ids`` (ids left out as seen twice in an image, a list per frame) and
         ``detected_fraction``.
     """
     if steps < 1:

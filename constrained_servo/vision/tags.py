@@ -108,21 +108,28 @@ FULL_SEARCH = AprilTagSettings(quad_decimate=1.0, refine_edges=True, nthreads=1)
 #: the last frame's tags): (smallest tag side [px], settings) from the coarsest decimation down;
 #: smaller tags are tracked with :data:`FULL_SEARCH`'s. Measured (``studies/bench_vision.py``,
 #: docs/vision.md) on synthetic tags with blur up to 1.5 px and noise up to 5 grey levels:
-#: decimation 3 found every tag from 35 px a side (42 of 60 at 30 px, with corners up to 4 px
-#: off), decimation 2 every tag from 30 px (56 of 60 at 25 px); each step halves the time.
+#: decimation 3 found 148 of 150 tags of 36 px a side and every one from 40 px (135 of 150 at
+#: 32 px, with corners up to 2.5 px off), decimation 2 every tag from 30 px (56 of 60 at 25 px);
+#: each step about halves the time. A window search that misses a tag it expects is repeated
+#: once with the next finer settings (:func:`tracked_settings`).
 TRACKED_SEARCH: tuple[tuple[float, AprilTagSettings], ...] = (
-    (40.0, AprilTagSettings(quad_decimate=3.0, refine_edges=True, nthreads=1)),
+    (36.0, AprilTagSettings(quad_decimate=3.0, refine_edges=True, nthreads=1)),
     (30.0, AprilTagSettings(quad_decimate=2.0, refine_edges=True, nthreads=1)),
 )
 
 
-def tracked_settings(side_px: float) -> AprilTagSettings:
+#: Every tracked setting, coarsest first, ending with the full search's.
+TRACKED_SEARCH_CHAIN: tuple[AprilTagSettings, ...] = (
+    *(settings for _, settings in TRACKED_SEARCH), FULL_SEARCH,
+)
+
+
+def tracked_settings(side_px: float) -> tuple[AprilTagSettings, ...]:
     """The AprilTag library's settings for a tracked search whose smallest tag side is
-    ``side_px`` [px] (:data:`TRACKED_SEARCH`, else :data:`FULL_SEARCH`)."""
-    for min_side, settings in TRACKED_SEARCH:
-        if side_px >= min_side:
-            return settings
-    return FULL_SEARCH
+    ``side_px`` [px], then the finer ones to fall back on (:data:`TRACKED_SEARCH`, ending with
+    :data:`FULL_SEARCH`)."""
+    too_coarse = sum(side_px < min_side for min_side, _ in TRACKED_SEARCH)
+    return TRACKED_SEARCH_CHAIN[too_coarse:]
 
 
 #: Smallest decision margin of a detection :func:`detect_tags` keeps, per family (default

@@ -44,6 +44,8 @@ _BUDGET_FRAMES = 30
 #: Crop origins on multiples of this keep the pixel grid of a decimated search (quad decimation
 #: 2 or 3, and OpenCV's pyramid) the same as the whole image's.
 _GRID = 12
+#: The window's margin is at least this fraction of the largest tag's extent (fast motion).
+_EXTENT_MARGIN = 0.25
 #: Corner k's neighbour along the quad.
 _NEXT = np.array([1, 2, 3, 0])
 
@@ -57,7 +59,7 @@ class TagTracker:
         backend: 'apriltag', 'opencv' or None (the family's default, see
             :func:`~constrained_servo.vision.default_backend`).
         margin_px: Margin around the last tags' bounding box [px], at least; the margin
-            also grows with the tags' size (half the largest side), for fast motion.
+            also grows with the tags' size (a quarter of the largest extent), for fast motion.
         full_every: Search the whole image every this many frames (0: only when ids are missing).
         ids: The ids expected in view (default: every id seen since the last :meth:`reset`).
         full_budget_s: Time the whole-image searches for missing expected ids may take, on
@@ -66,8 +68,9 @@ class TagTracker:
             are not counted against it.
 
     Settings of the AprilTag library: in the window, by the smallest side of the tags last seen
-    (:func:`~constrained_servo.vision.tags.tracked_settings`: quad decimation 3 from 40 px, 2
-    from 30 px, else 1); on the whole image :data:`~constrained_servo.vision.FULL_SEARCH`.
+    (:func:`~constrained_servo.vision.tags.tracked_settings`: quad decimation 3 from 36 px, 2
+    from 30 px, else 1), once more one step finer if an expected tag known to be in the window
+    was missed; on the whole image :data:`~constrained_servo.vision.FULL_SEARCH`.
     """
 
     def __init__(self, family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
@@ -120,8 +123,8 @@ class TagTracker:
         periodic = self.full_every > 0 and self._frames % self.full_every == 0
         sel = None
         if self._known and not periodic:
-            sel = self._in_window(image)
             expected = self.ids if self.ids is not None else frozenset(self._known)
+            sel = self._in_window(image, expected)
             if not expected <= set(sel.tags):
                 if self._credit > 0:  # an expected id is missing: look everywhere
                     t0 = time.perf_counter()
@@ -139,12 +142,13 @@ class TagTracker:
         self._ambiguous = sel.ambiguous
         return sel
 
-    def _in_window(self, image: NDArray[np.uint8]) -> Selection:
+    def _in_window(self, image: NDArray[np.uint8], expected: frozenset[int]) -> Selection:
         if not (isinstance(image, np.ndarray) and image.ndim in (2, 3)):
             as_grey_image(image)  # raises, naming what an image must be
         corners = list(self._known.values())
         pts = np.concatenate(corners)
-        m = max(self.margin_px, 0.5 * max(float(np.ptp(c, axis=0).max()) for c in corners))
+        m = max(self.margin_px,
+                _EXTENT_MARGIN * max(float(np.ptp(c, axis=0).max()) for c in corners))
         h, w = image.shape[:2]
         x0, y0 = max(int(pts[:, 0].min() - m), 0), max(int(pts[:, 1].min() - m), 0)
         x1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w)
@@ -153,7 +157,13 @@ class TagTracker:
         if x1 - x0 < 8 or y1 - y0 < 8:
             return Selection({}, frozenset(), frozenset())
         side = float(np.sqrt(min(((c[_NEXT] - c) ** 2).sum(axis=1).min() for c in corners)))
-        sel = self._search(as_grey_image(image[y0:y1, x0:x1]), tracked_settings(side))
+        crop = as_grey_image(image[y0:y1, x0:x1])
+        chain = tracked_settings(side)
+        sel = self._search(crop, chain[0])
+        # A tag expected where it was may be too small for the coarse decimation: once finer.
+        if self.backend == "apriltag" and len(chain) > 1 and not (
+                expected & self._known.keys()) <= sel.tags.keys():
+            sel = self._search(crop, chain[1])
         # An id the last full search saw twice stays out: the window may show one copy only.
         tags = {i: c + [x0, y0] for i, c in sel.tags.items() if i not in self._ambiguous}
         return Selection(tags, sel.ambiguous | (self._ambiguous & set(sel.tags)), sel.weak)
