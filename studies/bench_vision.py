@@ -249,6 +249,7 @@ def section_margins(data: dict[str, list[Case]], photos: list[Case]) -> None:
                                          (640, 480), interpolation=cv2.INTER_NEAREST), [])
                for k in range(20)]
     others = other_family_cases(rng, 40)
+    n_others = 6 * len(others)
 
     def row(family: str, name: str, cases: list[Case]) -> None:
         true, false = [], []
@@ -264,7 +265,7 @@ def section_margins(data: dict[str, list[Case]], photos: list[Case]) -> None:
         if cases:
             row("tag36h11", name, cases)
     row("tag36h11", "noise images", clutter)
-    row("tag36h11", "tags of other families (1680)", others)
+    row("tag36h11", f"tags of other families ({n_others})", others)
     for family in ("tag25h9", "tag16h5"):
         row(family, "own tags, synthetic", family_cases(np.random.default_rng(1), family, 60))
         blank = [(n, img, []) for n, img, _ in photos] + clutter
@@ -290,12 +291,13 @@ def family_cases(rng: np.random.Generator, family: str, count: int) -> list[Case
 
 
 def other_family_cases(rng: np.random.Generator, per_family: int) -> list[Case]:
-    """Tags of families other than tag36h11, six an image: any tag36h11 detection is false."""
+    """``per_family`` images of six tags of each of seven families other than tag36h11: any
+    tag36h11 detection there is false."""
     sizes = {"tag36h10": 2320, "aruco_mip_36h12": 250, "6x6_1000": 1000, "tag25h9": 35,
              "5x5_1000": 1000, "7x7_1000": 1000, "4x4_1000": 1000}
     out = []
     for family, n_ids in sizes.items():
-        for k in range(per_family // 7 + 1):
+        for k in range(per_family):
             textures = []
             for cx, cy in ((110, 110), (320, 110), (530, 110), (110, 360), (320, 360), (530, 360)):
                 tex = tag_texture(family, int(rng.integers(n_ids)))

@@ -133,11 +133,13 @@ def tracked_settings(side_px: float) -> tuple[AprilTagSettings, ...]:
 
 
 #: Smallest decision margin of a detection :func:`detect_tags` keeps, per family (default
-#: :data:`DEFAULT_MIN_MARGIN`). Measured with the AprilTag library (docs/vision.md): true
-#: tag36h11 detections had margins of 25.2 or more on the regression photographs and 66 or more
-#: on rendered frames; no false tag36h11 detection was seen (photographs, noise, 1680 tags of
-#: other families), tag25h9 gave one false detection (margin 1.5), tag16h5 gave 245 false
-#: detections on the photographs with margins up to 55.7 against 100 or more for true ones.
+#: :data:`DEFAULT_MIN_MARGIN`). Measured with the AprilTag library at :data:`FULL_SEARCH`
+#: (``studies/bench_vision.py``, docs/vision.md): true tag36h11 detections had margins of 25.2
+#: or more on the regression photographs, 31.7 on photograph-like scenes, 117.8 on rendered
+#: frames, and no false tag36h11 detection was seen (photographs, noise images, 1680 tags of
+#: seven other families); tag25h9: none false, true from 46.0; tag16h5: true from 75.9 on
+#: synthetic images, false detections up to 3.2 there and up to 55.7 on the photographs and
+#: noise images (77 of them).
 MIN_MARGIN: dict[str, float] = {"tag16h5": 60.0}
 #: Smallest decision margin kept for families not in :data:`MIN_MARGIN`.
 DEFAULT_MIN_MARGIN = 20.0
