@@ -33,11 +33,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import cv2  # noqa: E402
-import pinocchio as pin  # noqa: E402
+import cv2
+import pinocchio as pin
 
-from constrained_servo import Camera  # noqa: E402
-from constrained_servo.vision import (  # noqa: E402
+from constrained_servo import Camera
+from constrained_servo.vision import (
     FULL_SEARCH,
     REFINEMENTS,
     AprilTagSettings,
@@ -46,13 +46,13 @@ from constrained_servo.vision import (  # noqa: E402
     detect_tags,
     quad_centre,
 )
-from constrained_servo.vision.synthetic import (  # noqa: E402
+from constrained_servo.vision.synthetic import (
     homography,
     photo_scene,
     render_textures,
     tag_texture,
 )
-from constrained_servo.vision.tags import _apriltag_detector  # noqa: E402
+from constrained_servo.vision.tags import _apriltag_detector
 
 CAMERA = Camera.from_fov(45.0, 640, 480, np.eye(4))
 SCENE_IDS = [0, 0, 0, 5, 7, 7, 11, 12, 13, 14]
@@ -172,7 +172,7 @@ def section_settings(data: dict[str, list[Case]]) -> None:
             for refine in (False, True):
                 for threads in (1, 2):
                     st = AprilTagSettings(dec, refine, threads)
-                    r = evaluate(cases, lambda img: detect_all(img, settings=st))
+                    r = evaluate(cases, lambda img, st=st: detect_all(img, settings=st))
                     print(f"| {name} | {dec:g} | {int(refine)} | {threads} | {r['found']}/{r['total']} "
                           f"| {r['false']} | {r['median_px']:.3f} | {r['max_px']:.3f} | {r['ms']:.1f} |")
     print()

@@ -124,7 +124,7 @@ def _moved(img, corners, shift):
 
 
 def test_an_expected_id_absent_from_the_window_is_searched_for_everywhere(views):
-    img0, truth0 = views[0]
+    img0, _ = views[0]
     img1, truth1 = views[1]
     moved = _moved(img1, truth1[2], (-200, 120))  # out of the window of the last frame
     want = truth1[2] + [-200, 120]
@@ -142,6 +142,8 @@ def test_an_expected_id_absent_from_the_window_is_searched_for_everywhere(views)
 
 
 def test_a_tag_shown_twice_is_left_out_with_one_warning_per_run(views):
+    import warnings
+
     from constrained_servo.exceptions import TagDetectionWarning
 
     img0, truth0 = views[0]
@@ -151,11 +153,12 @@ def test_a_tag_shown_twice_is_left_out_with_one_warning_per_run(views):
     twice = img0.copy()
     twice[20:20 + y1 - y0, 20:20 + x1 - x0] = img0[y0:y1, x0:x1]
     tracker = TagTracker(ids=[0, 1, 2, 3], full_every=0, full_budget_s=0.0)
-    with pytest.warns(TagDetectionWarning, match="tag id 1 is seen more than once") as rec:
-        for _ in range(4):
-            assert set(tracker(twice)) == {0, 2, 3}
-            assert tracker.ambiguous_ids == {1}
-    assert len([w for w in rec if issubclass(w.category, TagDetectionWarning)]) == 1
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        results = [(set(tracker(twice)), tracker.ambiguous_ids) for _ in range(4)]
+    assert results == [({0, 2, 3}, {1})] * 4
+    ours = [w for w in rec if issubclass(w.category, TagDetectionWarning)]
+    assert len(ours) == 1 and "tag id 1 is seen more than once" in str(ours[0].message)
     assert tracker.full_searches == 1  # frames 2-4 were windowed, and still left tag 1 out
     tracker.reset()
     with pytest.warns(TagDetectionWarning, match="tag id 1"):

@@ -168,5 +168,5 @@ def photo_scene(
     yy, xx = np.mgrid[0:height, 0:width]
     light = 0.55 + 0.5 * (xx / width) * (0.6 + 0.4 * yy / height)
     lit = np.clip((img + grain * (img > 100)) * light, 0, 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", lit, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    return Scene(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), tags)
+    _, buf = cv2.imencode(".jpg", lit, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    return Scene(np.asarray(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), dtype=np.uint8), tags)

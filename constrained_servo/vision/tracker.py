@@ -125,11 +125,10 @@ class TagTracker:
         if self._known and not periodic:
             expected = self.ids if self.ids is not None else frozenset(self._known)
             sel = self._in_window(image, expected)
-            if not expected <= set(sel.tags):
-                if self._credit > 0:  # an expected id is missing: look everywhere
-                    t0 = time.perf_counter()
-                    sel = self._full(image)
-                    self._credit -= time.perf_counter() - t0
+            if not expected <= sel.tags.keys() and self._credit > 0:
+                t0 = time.perf_counter()  # an expected id is missing: look everywhere
+                sel = self._full(image)
+                self._credit -= time.perf_counter() - t0
         else:
             sel = self._full(image)
         self._known.update(sel.tags)
