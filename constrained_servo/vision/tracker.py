@@ -121,7 +121,6 @@ class TagTracker:
         self._frames += 1
         self._credit = min(self._credit + self.full_budget_s, _BUDGET_FRAMES * self.full_budget_s)
         periodic = self.full_every > 0 and self._frames % self.full_every == 0
-        sel = None
         if self._known and not periodic:
             expected = self.ids if self.ids is not None else frozenset(self._known)
             sel = self._in_window(image, expected)
