@@ -53,7 +53,7 @@ from ..exceptions import (
     WorldError,
 )
 from ..geometry.stereo import StereoRig
-from ..laws.output import ControlOutput, ControlStatus
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from ..vision.frames import FrameAge, check_frame
@@ -140,17 +140,23 @@ class Measurement:
     Corners are undistorted with the lenses of ``rig`` (default ``setup.rig``) before the
     features are formed, so the laws get pinhole pixels; ``undistort=False`` uses them as
     detected. Pinhole cameras cost nothing.
+
+    Args:
+        setup: The robot setup (its ``[tags]`` section: family and ids).
+        detector: Detection backend, one of :data:`~constrained_servo.vision.BACKENDS`, or None
+            for the family's default (:func:`~constrained_servo.vision.default_backend`).
+        rig: The rig whose lenses undistort the corners (default ``setup.rig``).
+        undistort: Undistort the corners before forming the features.
     """
 
-    def __init__(self, setup: RobotSetup, detector: str = "opencv",
+    def __init__(self, setup: RobotSetup, detector: str | None = None,
                  rig: StereoRig | None = None, undistort: bool = True) -> None:
-        from ..vision import BACKENDS, TagTracker, stereo_features
+        from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
 
-        if detector not in BACKENDS:
+        if detector is not None and detector not in BACKENDS:
             raise InvalidInputError(
                 f"unknown detector {detector!r}; valid choices: {', '.join(BACKENDS)}"
             )
-        self.detector = detector
         self._assemble = stereo_features
         tags = setup.tags
         if tags is None:
@@ -163,10 +169,13 @@ class Measurement:
             lens_rig.left.has_distortion or lens_rig.right.has_distortion) else None)
         """(left, right) cameras whose lenses are undone, or None."""
         self.family = tags.family
+        self.detector = default_backend(self.family) if detector is None else detector
         self.ids = list(tags.ids)
-        self.trackers = (TagTracker(self.family, backend=detector),
-                         TagTracker(self.family, backend=detector))
+        self.trackers = (TagTracker(self.family, backend=self.detector, ids=self.ids),
+                         TagTracker(self.family, backend=self.detector, ids=self.ids))
         """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
+        self.ambiguous_ids: list[int] = []
+        """Ids left out of the last stereo frame because one image showed them twice."""
 
     def reset(self) -> None:
         """Forget the last frames' tags (a new run, or a jump of the scene)."""
@@ -176,6 +185,7 @@ class Measurement:
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
         left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
+        self.ambiguous_ids = sorted(self.trackers[0].ambiguous_ids | self.trackers[1].ambiguous_ids)
         res = self._assemble(left, right, self.ids, cameras=self.cameras)
         return res.s, res.valid
 
@@ -286,6 +296,7 @@ def simulate_images(
         ``frame_time_s`` (capture time [s]), ``frame_wall_s`` (render + detection [s]) and
         ``frame_status`` ('new', 'repeated' or 'dropped'), ``frame_faults`` ([index, why]
         of each dropped frame), ``frames_dropped``, ``frames_repeated``,
+        ``ambiguous_ids`` (ids left out as seen twice in an image, a list per frame),
         ``detected_fraction``, ``max_feature_age_s`` and ``max_dropped_frames`` (the limits
         in force) and ``end_reason`` (None for a run of every step). A camera fault ends the
         trace early: its last status is 'stopped-camera-fault'.
@@ -362,6 +373,7 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
     rec = TraceRecorder(setup, steps, defaults={"dropped": []})
     extra = rec.extra
     detected: list[list[bool]] = []
+    ambiguous: list[list[int]] = []
     frame_times: list[float] = []
     frame_wall: list[float] = []
     frame_status: list[str] = []
@@ -406,6 +418,7 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
                 faults.append((index, fault))
                 frame_status.append("dropped")
                 detected.append([False] * m)
+                ambiguous.append([])
                 frame_wall.append(time.perf_counter() - w0)
                 continue
             dropped_run = 0
@@ -418,6 +431,7 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
             s_f, valid = last
             frame_wall.append(time.perf_counter() - w0)
             detected.append(valid.tolist())
+            ambiguous.append(list(getattr(measure, "ambiguous_ids", [])))
             if stamp > queued_stamp:
                 pending.append((t + timing.latency, stamp, s_f, valid))
                 queued_stamp = stamp
@@ -437,9 +451,10 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
         if dropped_run >= timing.max_dropped_frames:
             end_reason = (f"{dropped_run} frames dropped in a row (max_dropped_frames "
                           f"{timing.max_dropped_frames}); the last: {faults[-1][1]}")
-            out = ControlOutput(np.zeros(nv), np.zeros(6), np.zeros(4 * m),
-                                np.zeros(0, dtype=np.intp), {"stop_reason": end_reason},
-                                ControlStatus.STOPPED_CAMERA_FAULT)
+            out = ControlOutput(qdot=np.zeros(nv), screw=np.zeros(6), error=np.zeros(4 * m),
+                                at_limit=np.zeros(0, dtype=np.intp),
+                                info=CycleInfo(stop_reason=end_reason),
+                                status=ControlStatus.STOPPED_CAMERA_FAULT)
             rec.output(k, out, 0.0)
             world.command(out.qdot)
             world.advance(dt)
@@ -479,6 +494,7 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
         latency_s=timing.latency,
         predict=timing.predict,
         detected=detected,
+        ambiguous_ids=ambiguous,
         frame_time_s=frame_times,
         frame_wall_s=frame_wall,
         frame_status=frame_status,

@@ -37,7 +37,7 @@ class WorldRun:
     noise_std: float = 0.0
     seed: int = 0
     calibration_views: int = 12
-    detector: str = "opencv"
+    detector: str | None = None
     gate: bool = True
     """Gate the measured features (:class:`~constrained_servo.controller.gating.MeasurementGate`
     with its default thresholds): on in image loops, where a tracker can return a tag at a
@@ -66,7 +66,7 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
 
 
 def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
-                    detector: str = "opencv",
+                    detector: str | None = None,
                     rig: StereoRig | None = None) -> tuple[FloatArray, FloatArray]:
     """Tag-corner correspondences (N, 2) in both images, over random arm poses near the path.
 
@@ -152,10 +152,10 @@ def run_in_world(
         from .image_loop import Measurement
 
         try:
+            measure = Measurement(setup, settings.detector, rig=rig)
             trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
                                     settings.timing, on_step=on_step, on_frame=on_frame,
-                                    progress=progress,
-                                    measure=Measurement(setup, settings.detector, rig=rig))
+                                    progress=progress, measure=measure)
         except VisibilityError as e:
             if "goal images" not in str(e):
                 raise
@@ -167,7 +167,7 @@ def run_in_world(
         if own:
             world.close()
     trace.extra["fundamental"] = settings.fundamental
-    trace.extra["detector"] = settings.detector
+    trace.extra["detector"] = measure.detector
     trace.extra["gate_on"] = controller.gate is not None  # "gate" is the per-cycle reasons
     trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
     return trace
@@ -218,7 +218,7 @@ class FrameRecorder:
 
 def write_frames(
     recorder: FrameRecorder, rig: StereoRig, s_goal: FloatArray, family: str, out: Path,
-    fps: float, detector: str = "opencv",
+    fps: float, detector: str | None = None,
 ) -> list[Path]:
     """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
     import imageio.v2 as imageio

@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError, ShapeError
-from ..laws.output import ControlOutput, ControlStatus
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
 from ..robot.setup import RobotSetup
 from ..vision.frames import FrameAge, check_frame
@@ -425,7 +425,7 @@ class ServoRunner:
     # -- control -----------------------------------------------------------------------
     def _stop_output(self, q: FloatArray, status: ControlStatus, reason: str) -> ControlOutput:
         out = self.controller.stale_stop(q, self.s_goal, math.nan)
-        return out._replace(status=status, info={"stop_reason": reason})
+        return out._replace(status=status, info=CycleInfo(stop_reason=reason))
 
     def cycle_output(self, q: FloatArray, feats: Features | None, now: float,
                      camera_fault: bool = False, desync: bool = False) -> ControlOutput:
