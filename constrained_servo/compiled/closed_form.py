@@ -42,10 +42,16 @@ from numpy.typing import NDArray
 
 from ..constants import ABSURD_PX, DEGENERATE_GRADIENT_TOL, MIN_DEPTH, SINGULAR_RATIO
 from ..exceptions import SolverError
-from ..geometry.epipolar import gradient_operator
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
-from .codegen import build_shared_library, cache_dir, cholesky_solve, require_compiler
+from .codegen import (
+    Reader,
+    build_shared_library,
+    cache_dir,
+    cholesky_solve,
+    require_compiler,
+)
+from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .symbolic_kinematics import model_digest, tool_kinematics
 
 FloatArray = NDArray[np.float64]
@@ -63,7 +69,6 @@ STATUS = {
     6: "the normal matrix is singular",
     7: "the step is not finite",
 }
-RIG_SIZE = 66
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -109,21 +114,7 @@ class StepLayout(NamedTuple):
 
 
 # -- symbolic pieces ----------------------------------------------------------------------
-class _Reader:
-    def __init__(self, vec: Sym) -> None:
-        self.vec, self.off = vec, 0
-
-    def take(self, size: int) -> Sym:
-        part = self.vec[self.off : self.off + size]
-        self.off += size
-        return part
-
-
-def _row_major(x: Sym, rows: int, cols: int) -> Sym:
-    return ca.reshape(x, cols, rows).T
-
-
-def _finite(x: Sym) -> Sym:
+def finite(x: Sym) -> Sym:
     """1 when every entry is finite (NaN and inf fail |x| < inf)."""
     ok = ca.SX(1.0)
     for k in range(x.numel()):
@@ -131,7 +122,7 @@ def _finite(x: Sym) -> Sym:
     return ok
 
 
-def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Function:
+def point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Function:
     r"""One point's share of [J | e]^T W [J | e] (A 6x6, b 6, e^T W e), its error and flags.
 
     Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig.
@@ -150,14 +141,8 @@ def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functi
     R, o = ca.SX.sym("R", 3, 3), ca.SX.sym("o", 3)
     pt, s, sg, vis = ca.SX.sym("pt", 3), ca.SX.sym("s", 4), ca.SX.sym("sg", 4), ca.SX.sym("vis")
     rig = ca.SX.sym("rig", RIG_SIZE)
-    rd = _Reader(rig)
-    lin = _row_major(rd.take(18), 3, 6)
-    proj_off = rd.take(6)
-    M = [_row_major(rd.take(6), 2, 3) for _ in range(2)]
-    axis = [rd.take(3) for _ in range(2)]
-    centre = [rd.take(2) for _ in range(2)]
-    B = _row_major(rd.take(16), 4, 4)
-    b0 = rd.take(4)
+    rs = rig_symbols(rig)
+    B, b0 = rs.B, rs.b0
     # NaN features mark a lost point (as the controller's mask); inf is an error.
     # A finite feature beyond ABSURD_PX is tracker garbage: lost too, as in the numpy path.
     has_nan, bad_s = ca.SX(0.0), ca.SX(0.0)
@@ -167,20 +152,15 @@ def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functi
                                                     ca.fabs(s[k]) < ca.inf))
         bad_s = ca.logic_or(bad_s, ca.fabs(s[k]) == ca.inf)
     lost = ca.logic_or(vis == 0, has_nan)
-    bad_goal = ca.logic_not(_finite(sg))
+    bad_goal = ca.logic_not(finite(sg))
     s_safe = ca.if_else(lost, sg, s)
     r = R @ pt
     pw = r + o
-    jrows, min_z = [], ca.SX(ca.inf)
-    for c in range(2):
-        h = lin[:, 3 * c : 3 * c + 3].T @ pw + proj_off[3 * c : 3 * c + 3]
-        Z = h[2]
+    seen = project_point(rs, pw)
+    min_z = ca.SX(ca.inf)
+    for Z in seen.depths:
         min_z = ca.fmin(min_z, Z)
-        for k in range(2):
-            d = h[k] / Z - centre[c][k]
-            a = (M[c][k, :].T - d * axis[c]) / Z
-            jrows.append(ca.horzcat(a.T, ca.cross(r, a).T))
-    J = ca.vertcat(*jrows)
+    J = ca.vertcat(*[ca.horzcat(a.T, ca.cross(r, a).T) for a in seen.rates])
     e = s_safe - sg
     if law in (Law.LEFT, Law.RIGHT):
         first = 0 if law is Law.LEFT else 2
@@ -218,7 +198,7 @@ def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functi
     n_relaxed = ca.sum1(h_up < 0) + ca.sum1(h_lo < 0)
     h_up = ca.if_else(h_up < 0, h_up * recovery, h_up)
     h_lo = ca.if_else(h_lo < 0, h_lo * recovery, h_lo)
-    bad_rows = ca.logic_not(ca.logic_and(_finite(jq), _finite(ca.vertcat(h_up, h_lo))))
+    bad_rows = ca.logic_not(ca.logic_and(finite(jq), finite(ca.vertcat(h_up, h_lo))))
     return ca.Function(name, [R, o, pt, s, sg, vis, rig, Jt, vpar], [
         normal, flags, e, jq, jq, s_safe, jq * dt, -jq * dt, h_up, h_lo,
         ca.vertcat(n_relaxed, bad_rows),
@@ -226,7 +206,7 @@ def _point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functi
 
 
 class PointSums(NamedTuple):
-    """The per-point outputs over all points (the C loop of :func:`_per_point`)."""
+    """The per-point outputs over all points (the C loop of :func:`per_point`)."""
 
     normal: Sym
     """Summed normal matrix shares (43, or 79 with the rank block)."""
@@ -246,15 +226,15 @@ class PointSums(NamedTuple):
     """(2,) relaxed row count, non-finite rows."""
 
 
-def _per_point(law: Law, m: int, R: Sym, o: Sym, x: _Reader, p_points: Sym, rig: Sym,
+def per_point(law: Law, m: int, R: Sym, o: Sym, x: Reader, p_points: Sym, rig: Sym,
                stacked: bool = False, Jt: Sym | None = None,
                vpar: Sym | None = None) -> PointSums:
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
 
-    With ``Jt`` and ``vpar`` (see :func:`_point_function`), the image rows too.
+    With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too.
     """
     rows = 0 if Jt is None else int(Jt.shape[1])
-    f = _point_function(law, stacked, rows)
+    f = point_function(law, stacked, rows)
     s = ca.reshape(x.take(4 * m), 4, m)
     sg = ca.reshape(x.take(4 * m), 4, m)
     vis = ca.reshape(x.take(m), 1, m)
@@ -274,13 +254,16 @@ def _per_point(law: Law, m: int, R: Sym, o: Sym, x: _Reader, p_points: Sym, rig:
                      row_flags)
 
 
-def _gain(ee: Sym, g_inf: Sym, span: Sym, slope: Sym) -> Sym:
+def adaptive_gain(ee: Sym, g_inf: Sym, span: Sym, slope: Sym) -> Sym:
     """The adaptive gain of the weighted error norm (a fixed one when span = 0)."""
     x = ca.sqrt(ca.fmax(ee, 0.0))
-    return ca.if_else(span > 0, span * ca.exp(-slope * x / ca.if_else(span > 0, span, 1.0)), 0.0) + g_inf
+    return (
+        ca.if_else(span > 0, span * ca.exp(-slope * x / ca.if_else(span > 0, span, 1.0)), 0.0)
+        + g_inf
+    )
 
 
-def _status(checks: list[Sym]) -> Sym:
+def first_failure(checks: list[Sym]) -> Sym:
     """The code of the first failing check (1-based), 0 if none fails."""
     status = ca.SX(0.0)
     for code in reversed(range(len(checks))):
@@ -294,12 +277,12 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 5)
     q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
     par = ca.SX.sym("par", 6 + 4 * n)
-    rd = _Reader(par)
+    rd = Reader(par)
     g_inf, span, slope, damping, dt, posture_gain = (rd.take(1) for _ in range(6))
     lower, upper, vlim, q_rest = (rd.take(n) for _ in range(4))
     A = ca.reshape(normal[:36], 6, 6)
     b, ee = normal[36:42], normal[42]
-    gain = _gain(ee, g_inf, span, slope)
+    gain = adaptive_gain(ee, g_inf, span, slope)
     x_task, ratio = cholesky_solve(A, b)
     screw = -gain * x_task
     # Task and null-space parts of the damped least squares (joint_mapping's
@@ -321,9 +304,9 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
                       ca.if_else(null < 0, (lo - t) / safe_null, ca.inf))
     alpha = ca.fmin(ca.fmax(ca.mmin(room), 0.0), 1.0)
     clipped = ca.fmin(ca.fmax(t + alpha * null, lo), hi)
-    status = _status([
-        flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
-        ca.logic_not(ratio > SINGULAR_RATIO), ca.logic_not(_finite(clipped)),
+    status = first_failure([
+        flags[0] > 0, flags[1] > 0, ca.logic_not(finite(q)), flags[2] > 0, flags[3] > 0,
+        ca.logic_not(ratio > SINGULAR_RATIO), ca.logic_not(finite(clipped)),
     ])
     ok = status == 0
     qdot_out = ca.if_else(ok, clipped, ca.SX.zeros(n))
@@ -342,27 +325,27 @@ def build_step(law: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
     """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function."""
     layout = StepLayout(m, int(model.nq), int(model.nv))
     x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
-    xr, pr = _Reader(x), _Reader(p)
+    xr, pr = Reader(x), Reader(p)
     q = xr.take(layout.nq)
     rig = pr.take(RIG_SIZE)
     points = pr.take(3 * m)
-    fk = _kinematics(model, frame)
+    fk = step_kinematics(model, frame)
     R, o, Jt = fk(q)
-    normal, flags, e = _per_point(law, m, R, o, xr, points, rig)[:3]
+    normal, flags, e = per_point(law, m, R, o, xr, points, rig)[:3]
     tail = _closed_form_tail(law, layout)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
     return ca.Function(f"cs_step_{law.value}", [x, p], [out])
 
 
-def _kinematics(model: pin.Model, frame: str) -> ca.Function:
+def step_kinematics(model: pin.Model, frame: str) -> ca.Function:
     qs = ca.SX.sym("q", model.nq)
     k = tool_kinematics(model, frame, qs)
     return ca.Function("cs_kinematics", [qs], [k.rotation, k.position, k.jacobian])
 
 
 # -- C generation, compilation, cache ----------------------------------------------------
-class _Entry(NamedTuple):
+class Entry(NamedTuple):
     """One exported entry point: a generated function and where its arguments live in mem."""
 
     name: str
@@ -375,7 +358,7 @@ class _Entry(NamedTuple):
     """Offset of the status inside mem."""
 
 
-def _wrapper(entries: list[_Entry], w_offset: int) -> str:
+def _wrapper(entries: list[Entry], w_offset: int) -> str:
     lines = ["", "/* constrained_servo: one entry point per step on one buffer */"]
     for e in entries:
         f = e.function
@@ -449,20 +432,8 @@ class Library:
             self.functions.append(fn)
 
 
-def rig_parameters(rig: object) -> FloatArray:
-    """The rig block (66) of the parameters: projections, pixel-velocity rows, B, b0."""
-    B, b0 = gradient_operator(rig.F)  # type: ignore[attr-defined]
-    parts = [
-        rig._proj_lin.reshape(-1), rig._proj_off,  # type: ignore[attr-defined]
-        rig._M[0].reshape(-1), rig._M[1].reshape(-1),  # type: ignore[attr-defined]
-        rig._axis[0], rig._axis[1], rig._c[0], rig._c[1],  # type: ignore[attr-defined]
-        B.reshape(-1), b0,
-    ]
-    return np.concatenate([np.ravel(np.asarray(a, dtype=float)) for a in parts])
-
-
 # -- the steps -----------------------------------------------------------------------------
-def _gain_parameters(gain: float, schedule: object | None) -> list[float]:
+def gain_parameters(gain: float, schedule: object | None) -> list[float]:
     """(g_inf, span, slope): a fixed gain, or an :class:`AdaptiveGain`'s."""
     if schedule is None:
         return [float(gain), 0.0, 0.0]
@@ -480,7 +451,7 @@ def _error_class(status: int) -> type[Exception]:
 Reference = Callable[[object, object, object, object], object]
 
 
-class _Step:
+class CompiledStep:
     """Shared input handling of the compiled steps: buffers, shape checks, error mapping.
 
     Values (finite, depth, rank) are checked in C; when C reports a failure, ``reference``
@@ -514,7 +485,11 @@ class _Step:
 
     def _load(self, q: object, s: object, s_goal: object, visible: object) -> None:
         """Copy one cycle's inputs into the buffer (shapes checked here, values in C)."""
-        for value, buf, name in ((s_goal, self._sg, "s_goal"), (s, self._s, "s"), (q, self._q, "q")):
+        for value, buf, name in (
+            (s_goal, self._sg, "s_goal"),
+            (s, self._s, "s"),
+            (q, self._q, "q"),
+        ):
             if type(value) is np.ndarray and value.shape == buf.shape and value.dtype == np.float64:
                 _copyto(buf, value)
             else:
@@ -523,7 +498,9 @@ class _Step:
             if not self._all_visible:
                 self._vis[:] = 1.0
                 self._all_visible = True
-        elif type(visible) is np.ndarray and visible.dtype == np.bool_ and visible.shape == (self.m,):
+        elif (
+            type(visible) is np.ndarray and visible.dtype == np.bool_ and visible.shape == (self.m,)
+        ):
             _copyto(self._vis, visible, casting="unsafe")
             self._all_visible = False
         else:
@@ -534,7 +511,8 @@ class _Step:
                              f"got {vis.dtype} of shape {vis.shape}")
 
     def _raise(self, status: int, q: object, s: object, s_goal: object, visible: object) -> None:
-        """Raise what the numpy path raises for this failure (its message), else the mapped class."""
+        """Raise what the numpy path raises for this failure (its message), else the mapped
+        class."""
         if self.reference is not None:
             self.reference(q, s, s_goal, visible)  # raises with the numpy path's details
         raise _error_class(status)(
@@ -554,10 +532,14 @@ class _Step:
         n = self.layout.n
         if len(dropped) == self.m:
             return ControlOutput(
-                qdot=np.zeros(n), screw=np.zeros(6), error=np.zeros(4 * self.m), at_limit=_NONE,
+                qdot=np.zeros(n),
+                screw=np.zeros(6),
+                error=np.zeros(4 * self.m),
+                at_limit=NO_INDICES,
                 info=CycleInfo(dropped=dropped, stop_reason="no point measured"),
-                status=ControlStatus.STOPPED_NO_POINTS)
-        return ControlOutput(qdot=np.zeros(n), screw=np.zeros(6), error=e, at_limit=_NONE,
+                status=ControlStatus.STOPPED_NO_POINTS,
+            )
+        return ControlOutput(qdot=np.zeros(n), screw=np.zeros(6), error=e, at_limit=NO_INDICES,
                              info=CycleInfo(stop_reason=why, dropped=dropped),
                              status=ControlStatus.STOPPED_UNDERCONSTRAINED)
 
@@ -577,11 +559,11 @@ def _vector(value: object, n: int, name: str) -> FloatArray:
 
 _copyto = np.copyto
 _clock = time.perf_counter
-_NONE = np.zeros(0, dtype=np.intp)
+NO_INDICES = np.zeros(0, dtype=np.intp)
 _OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
 
 
-class CompiledClosedFormStep(_Step):
+class CompiledClosedFormStep(CompiledStep):
     """The closed-form step (left, right, stereo, constrained) as one C call.
 
     Args:
@@ -618,12 +600,12 @@ class CompiledClosedFormStep(_Step):
             f = build_step(law, model, frame, m)
             n_x, n_p = layout.n_x, layout.n_p
             st = n_x + n_p + layout.n_out - 3
-            return [_Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
+            return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
 
         self._setup(law, model, frame, m, layout, build, ("cs_run",), reference)
         self._p[:] = np.concatenate([
             rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
-            _gain_parameters(gain, schedule), [damping, dt, posture_gain],
+            gain_parameters(gain, schedule), [damping, dt, posture_gain],
             lower, upper, velocity_limit, q_rest,
         ])
         n, out = layout.n, self._out
@@ -648,7 +630,7 @@ class CompiledClosedFormStep(_Step):
                     f"{self._what}: the normal matrix is singular; the features constrain "
                     "fewer than 6 DOF of the tool (too few points?)"))
             self._raise(status, q, s, s_goal, visible)
-        at_limit = np.flatnonzero(self._flags) if self._count[0] else _NONE
+        at_limit = np.flatnonzero(self._flags) if self._count[0] else NO_INDICES
         if lost:
             return ControlOutput(qdot=self._qdot.copy(), screw=self._screw.copy(),
                                  error=self._e.copy(), at_limit=at_limit,

@@ -21,6 +21,23 @@ from ..exceptions import BackendNotInstalledError, SolverError
 Sym = Any
 
 
+class Reader:
+    """Consecutive slices of a symbolic vector (a buffer's layout read in order)."""
+
+    def __init__(self, vec: Sym) -> None:
+        self.vec, self.off = vec, 0
+
+    def take(self, size: int) -> Sym:
+        """The next ``size`` entries."""
+        part = self.vec[self.off : self.off + size]
+        self.off += size
+        return part
+
+
+def row_major(x: Sym, rows: int, cols: int) -> Sym:
+    """The (rows, cols) matrix stored row-major in the vector x."""
+    return ca.reshape(x, cols, rows).T
+
 
 def find_compiler() -> str | None:
     """The C compiler to use: $CC, else cc, gcc or clang on PATH."""

@@ -27,6 +27,7 @@ controller redoes the cycle in numpy, whose fallback chain decides the command.
 from __future__ import annotations
 
 import hashlib
+import time
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -35,34 +36,33 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from ..constants import SELF_MOTION_EPS2, SINGULAR_RATIO
-from ..exceptions import CompiledSolveFailed, InfeasibleProblemError, SolverError
+from ..exceptions import CompiledSolveFailed, SolverError
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
+from ..qp.backends.daqp_backend import DaqpWorkspace, failure_error
+from ..qp.law import constraint_violation_error, non_finite_solution_error
 from .closed_form import (
-    _NONE,
-    _REDUCED,
-    RIG_SIZE,
+    NO_INDICES,
+    CompiledStep,
+    Entry,
     Reference,
-    _clock,
-    _copyto,
-    _Entry,
-    _finite,
-    _gain,
-    _gain_parameters,
-    _kinematics,
-    _per_point,
-    _Reader,
-    _row_major,
-    _status,
-    _Step,
-    rig_parameters,
+    adaptive_gain,
+    finite,
+    first_failure,
+    gain_parameters,
+    per_point,
+    step_kinematics,
 )
-from .codegen import cholesky_solve
+from .codegen import Reader, cholesky_solve, row_major
+from .projection import RIG_SIZE, rig_parameters
 from .tasks import TaskInputs, parameter_size, task_gram, task_kinds, task_parameters
 
 FloatArray = NDArray[np.float64]
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
+_clock = time.perf_counter
+_copyto = np.copyto
+_REDUCED = ControlStatus.REDUCED
 #: Size of the visibility block of the parameters: upper bounds (4), lower bound, recovery, dt.
 VISIBILITY_SIZE = 7
 
@@ -169,12 +169,12 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     par = ca.SX.sym("par", 7 + 3 * n)
     tpar = ca.SX.sym("tasks", layout.n_tasks)
     jq_sum, s_sum, row_bad = ca.SX.sym("jq_sum", 4 * n), ca.SX.sym("s_sum", 4), ca.SX.sym("bad")
-    rd = _Reader(par)
+    rd = Reader(par)
     g_inf, span, slope, damping, smd, dt, recovery = (rd.take(1) for _ in range(7))
     q_lo, q_hi, vmax = (rd.take(n) for _ in range(3))
     A0 = ca.reshape(normal[:36], 6, 6)
     b, ee = normal[36:42], normal[42]
-    gain = _gain(ee, g_inf, span, slope)
+    gain = adaptive_gain(ee, g_inf, span, slope)
     JJ = Jt @ Jt.T
     sigma = ca.sum1(ca.sum2(A0 * JJ)) / n
     sigma = ca.if_else(sigma > 0, sigma, 1.0)
@@ -185,7 +185,7 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     f = (Jt.T @ b) * (gain / sigma)
     extra: list[Sym] = []
     if cfg.tasks:
-        inputs = TaskInputs(q, R, Jt, _row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m,
+        inputs = TaskInputs(q, R, Jt, row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m,
                             1.0 / sigma)
         T, t = task_gram(cfg.tasks, tpar, inputs)
         if cfg.strict:
@@ -203,11 +203,11 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     hi = ca.fmax(ca.fmin(hi, vmax), -vmax)
     # With lost points, the visible ones must constrain the 6 DOF (Hadamard ratio of J^T J).
     rank_ratio = cholesky_solve(ca.reshape(normal[43:79], 6, 6), ca.SX.zeros(6))[1]
-    data_ok = ca.logic_and(_finite(H), _finite(f))
+    data_ok = ca.logic_and(finite(H), finite(f))
     for x in extra:
-        data_ok = ca.logic_and(data_ok, _finite(x))
-    status = _status([
-        flags[0] > 0, flags[1] > 0, ca.logic_not(_finite(q)), flags[2] > 0, flags[3] > 0,
+        data_ok = ca.logic_and(data_ok, finite(x))
+    status = first_failure([
+        flags[0] > 0, flags[1] > 0, ca.logic_not(finite(q)), flags[2] > 0, flags[3] > 0,
         ca.logic_and(flags[4] > 0, ca.logic_not(rank_ratio > SINGULAR_RATIO)),
         ca.logic_not(ca.logic_and(data_ok, row_bad == 0)),
     ])
@@ -259,20 +259,22 @@ def _null_direction(H1: Sym, Jt: Sym, JJ: Sym) -> tuple[Sym, Sym]:
 
 
 def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
-                  config: QPConfig = QPConfig()) -> ca.Function:
-    """The QP step's data ``(x, p) -> out`` (see :class:`QPLayout`) as one CasADi function."""
+                  config: QPConfig | None = None) -> ca.Function:
+    """The QP step's data ``(x, p) -> out`` (see :class:`QPLayout`) as one CasADi function
+    (``config`` None: the primary task alone)."""
+    config = QPConfig() if config is None else config
     layout = QPLayout(m, int(model.nq), int(model.nv), config)
     n = layout.n
     x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
-    xr, pr = _Reader(x), _Reader(p)
+    xr, pr = Reader(x), Reader(p)
     q = xr.take(layout.nq)
     rig = pr.take(RIG_SIZE)
     points = pr.take(3 * m)
     par = pr.take(7 + 3 * n)
     vpar = pr.take(VISIBILITY_SIZE) if config.rows else None
     tpar = pr.take(layout.n_tasks)
-    R, o, Jt = _kinematics(model, frame)(q)
-    sums = _per_point(objective, m, R, o, xr, points, rig, stacked=True,
+    R, o, Jt = step_kinematics(model, frame)(q)
+    sums = per_point(objective, m, R, o, xr, points, rig, stacked=True,
                       Jt=Jt if config.rows else None, vpar=vpar)
     if config.rows:
         jq_sum, s_sum, row_bad = sums.jq_sum, sums.s_sum, sums.row_flags[1]
@@ -298,7 +300,7 @@ def _post_output(x: Sym, xf: Sym, viol: Sym, lo: Sym, hi: Sym, Jt: Sym,
         ca.logic_and(xf >= hi - active_tol, hi < vmax),
         ca.logic_and(xf <= lo + active_tol, lo > -vmax),
     )
-    status = _status([ca.logic_not(_finite(x)), viol > feasibility_tol])
+    status = first_failure([ca.logic_not(finite(x)), viol > feasibility_tol])
     ok = status == 0
     return [ca.if_else(ok, xf, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xf, ca.SX.zeros(6)),
             active, ca.sum1(active), status, viol]
@@ -318,15 +320,19 @@ def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int =
         return ca.Function("cs_qppost", [core_x, lo, hi, Jt, vmax],
                            [core(core_x, lo, hi, Jt, vmax, 0.0)])
     # the rows' product in MX: a loop in C, whatever the number of rows
-    x, l, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
+    x, lo_mx, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
     J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
     G, h = ca.MX.sym("G", n * rows), ca.MX.sym("h", rows)
-    xc_mx = ca.fmin(ca.fmax(x, l), u)
+    xc_mx = ca.fmin(ca.fmax(x, lo_mx), u)
     row_viol_mx = ca.mmax(ca.reshape(G, n, rows).T @ xc_mx - h)
-    return ca.Function("cs_qppost", [x, l, u, J, v, G, h], [core(x, l, u, J, v, row_viol_mx)])
+    return ca.Function(
+        "cs_qppost", [x, lo_mx, u, J, v, G, h], [core(x, lo_mx, u, J, v, row_viol_mx)]
+    )
 
 
-def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: int = 0) -> ca.Function:
+def build_strict_post(
+    n: int, feasibility_tol: float, active_tol: float, rows: int = 0
+) -> ca.Function:
     r"""The strict QP's solution check and its second stage along one null direction z.
 
     The stage-1 solution x (daqp's) is checked and clipped as :func:`build_qp_post` does,
@@ -337,12 +343,12 @@ def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: i
     """
     from ..constants import NULL_SPACE_ACTION_TOL
 
-    x, l, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
+    x, lo_mx, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
     J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
     T, t, z = ca.MX.sym("T", n * n), ca.MX.sym("t", n), ca.MX.sym("z", n)
     cert, damping, on = ca.MX.sym("cert"), ca.MX.sym("damping"), ca.MX.sym("on")
     G, h = ca.MX.sym("G", n * rows), ca.MX.sym("h", rows)
-    x1 = ca.fmin(ca.fmax(x, l), u)
+    x1 = ca.fmin(ca.fmax(x, lo_mx), u)
     if rows:  # the rows' products in MX: loops in C, whatever the number of rows
         Gm = ca.reshape(G, n, rows).T
         gx1 = Gm @ x1
@@ -375,22 +381,22 @@ def build_strict_post(n: int, feasibility_tol: float, active_tol: float, rows: i
                  ca.mmax(ca.if_else(sz > 0, -b_lo / safe_z, -ca.inf)))
     hi, lo = ca.fmin(hi, shi_rows), ca.fmax(lo, slo_rows)
     step = ca.fmin(ca.fmax(-c / p, lo), hi)
-    finite = ca.logic_and(ca.logic_and(_finite(ca.vertcat(p, c)), sok_rows), _finite(sT))
+    stage_finite = ca.logic_and(ca.logic_and(finite(ca.vertcat(p, c)), sok_rows), finite(sT))
     use = ca.logic_and(ca.logic_and(sc > 0, son > 0), acts)
-    bad2 = ca.logic_and(ca.logic_and(sc > 0, son > 0), ca.logic_not(finite))
-    step = ca.if_else(ca.logic_and(use, finite), step, 0.0)
+    bad2 = ca.logic_and(ca.logic_and(sc > 0, son > 0), ca.logic_not(stage_finite))
+    step = ca.if_else(ca.logic_and(use, stage_finite), step, 0.0)
     xf = ca.fmin(ca.fmax(sx1 + sz * step, slo), shi)
     out = ca.vertcat(*_post_output(sx, xf, viol, slo, shi, sJ, svmax, active_tol,
                                    feasibility_tol), bad2)
     core = ca.Function("cs_strictpost_core", [sx, slo, shi, sJ, svmax, sT, st, sz, sc, sd, son,
                                               sviol_rows, shi_rows, slo_rows, sok_rows], [out])
-    res = core(x, l, u, J, v, ca.reshape(T, n, n), t, z, cert, damping, on, row_viol, row_hi,
+    res = core(x, lo_mx, u, J, v, ca.reshape(T, n, n), t, z, cert, damping, on, row_viol, row_hi,
                row_lo, rows_ok)
-    inputs = [x, l, u, J, v, T, t, z, cert, damping, on] + ([G, h] if rows else [])
+    inputs = [x, lo_mx, u, J, v, T, t, z, cert, damping, on] + ([G, h] if rows else [])
     return ca.Function("cs_strictpost", inputs, [res])
 
 
-class _QPBase(_Step):
+class _QPBase(CompiledStep):
     """The compiled QP's C calls, buffers and daqp workspace, shared by both priorities.
 
     Args:
@@ -412,8 +418,6 @@ class _QPBase(_Step):
                  gain: float, schedule: object | None = None,
                  reference: Reference | None = None) -> None:
         from ..constants import ACTIVE_TOL, FEASIBILITY_TOL, INFINITY
-        from ..qp.backends.daqp_backend import DEFAULT_SETTINGS, _daqp
-
         config = qp_config(qp)
         if config is None:
             raise SolverError("a secondary task of this QP has no compiled form")
@@ -441,17 +445,17 @@ class _QPBase(_Step):
                 g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
             if n_rows:
                 args += [o + off["G"][0], o + off["h"][0]]
-            entries = [_Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
-                       _Entry("cs_post", g, tuple(args), post, post + 2 * n + 7)]
+            entries = [Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
+                       Entry("cs_post", g, tuple(args), post, post + 2 * n + 7)]
             return entries, post + layout.n_post, {}
 
         self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"), reference,
                     config.tag())
         lim = qp.limits
         par = [rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
-               _gain_parameters(gain, schedule),
+               gain_parameters(gain, schedule),
                [self.options.damping, qp.builder.self_motion_damping, lim.dt, lim.recovery],
-               lim._q_box[0], lim._q_box[1], lim.vmax]
+               lim.position_box[0], lim.position_box[1], lim.vmax]
         if config.rows:
             vis = qp.builder.visibility
             high = vis.high[:4] if vis is not None else np.zeros(4)
@@ -487,10 +491,7 @@ class _QPBase(_Step):
         self._qdot, self._screw = post[:n], post[n : n + 6]
         self._active, self._n_active = post[n + 6 : 2 * n + 6], post[2 * n + 6 : 2 * n + 7]
         self._viol = post[2 * n + 8 : 2 * n + 9]
-        self._daqp = _daqp()
-        self._settings = {**DEFAULT_SETTINGS, **qp.backend.settings}
-        self._model: object = None
-        self._flag = 0
+        self._workspace = DaqpWorkspace(qp.backend.settings)
         self._t0 = 0.0
         self._sense = np.zeros(n + n_rows, dtype=np.int32)
         if n_rows:  # simple bounds first, then the rows' upper sides (their lower sides open)
@@ -523,26 +524,15 @@ class _QPBase(_Step):
             _copyto(self._bu[:n], self._ub)
             _copyto(self._bu[n:], self._h)
             _copyto(self._bl[:n], self._lb)
-        if self._model is None:
-            self._model = model = self._daqp.Model()
-            model.setup(self._H, self._f, self._G, self._bu, self._bl, self._sense)
-            settings = model.settings
-            settings.update(self._settings)
-            model.settings = settings
-        elif k:
-            self._model.update(H=self._H, f=self._f, A=self._G, bupper=self._bu, blower=self._bl)
-        else:
-            self._model.update(H=self._H, f=self._f, bupper=self._bu, blower=self._bl)
-        x, _, flag, _ = self._model.solve()
-        self._flag = flag
-        if flag != 1 and flag != 2:
-            self._model = None  # as the daqp backend: set up again after a failure
+        x, flag, _ = self._workspace.solve(self._H, self._f, self._G, self._bu, self._bl,
+                                           self._sense)
+        if flag != 1 and flag != 2:  # the workspace is set up again at the next solve
             return 10
         _copyto(self._sol, x)
         self._before_post()
         status = self._post(self._ptr)
         if status:
-            self._model = None
+            self._workspace.reset()
         return status
 
     def _before_post(self) -> None:
@@ -563,17 +553,11 @@ class _QPBase(_Step):
 
     def _error(self, status: int) -> SolverError:
         """The error the numpy law's daqp backend and solution check give for this failure."""
-        from ..qp.backends.daqp_backend import EXIT_FLAGS
-
         if status == 1:
-            return SolverError("QP backend 'daqp' returned a non-finite solution")
+            return non_finite_solution_error("daqp")
         if status == 2:
-            return SolverError(
-                f"QP backend 'daqp' returned a point violating its constraints by {self._viol[0]:.3g}"
-            )
-        flag = self._flag
-        kind = InfeasibleProblemError if flag == -1 else SolverError
-        return kind(f"QP backend 'daqp' failed: {EXIT_FLAGS.get(flag, f'exit flag {flag}')}")
+            return constraint_violation_error("daqp", float(self._viol[0]))
+        return failure_error(self._workspace.flag)
 
     def _output(self, qdot: FloatArray, screw: FloatArray, active: Any,
                 info: CycleInfo) -> ControlOutput:
@@ -605,7 +589,7 @@ class CompiledQPStep(_QPBase):
         if stop is not None:
             return stop
         elapsed = self._solved()
-        active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
+        active = np.flatnonzero(self._active) if self._n_active[0] else NO_INDICES
         info = CycleInfo(active_limits=active.tolist(), solve_time_s=elapsed, qp_fallback=False,
                          status=ControlStatus.OK, fallback_cause="",
                          over_budget=elapsed > self.time_budget)
@@ -639,8 +623,8 @@ class CompiledStrictQPStep(_QPBase):
         problem = QPProblem(self._H, self._f, G, self._h if G is not None else None,
                             lb=self._lb, ub=self._ub)
         gram = TaskGram(seg("T").reshape(n, n), seg("t"))
-        self._cycle = CycleQP(problem, JointBounds(self._lb, self._ub, _NONE),
-                              seg("H1").reshape(n, n), 1.0, (), _NONE, self._q, gram)
+        self._cycle = CycleQP(problem, JointBounds(self._lb, self._ub, NO_INDICES),
+                              seg("H1").reshape(n, n), 1.0, (), NO_INDICES, self._q, gram)
         self._cert = seg("cert")
         self._on = self._p[-1:]
         post = self.library.mem[self.layout.n_x + self.layout.n_p + self.layout.n_out :]
@@ -673,10 +657,10 @@ class CompiledStrictQPStep(_QPBase):
             cause = "stage 1 spent the stage's time budget"
         elif self._bad2[0]:
             cause = "stage 2: stage-2 QP data rejected: not finite"
-            self.qp._warn_once("stage2:UnsafeQPDataError",
+            self.qp.warn_once("stage2:UnsafeQPDataError",
                                "QP law: stage 2 failed (stage-2 QP data rejected: not finite); "
                                "commanding the stage-1 solution (the secondary tasks are skipped)")
-        active = np.flatnonzero(self._active) if self._n_active[0] else _NONE
+        active = np.flatnonzero(self._active) if self._n_active[0] else NO_INDICES
         info = CycleInfo(active_limits=active.tolist(), solve_time_s=elapsed,
                          qp_fallback=bool(cause),
                          status=ControlStatus.STAGE1_ONLY if cause else ControlStatus.OK,
@@ -688,7 +672,7 @@ class CompiledStrictQPStep(_QPBase):
         if self._n_relaxed[0] or self._n_vis[0]:  # the notices' state, as _built left it
             cyc = cyc._replace(
                 bounds=cyc.bounds._replace(relaxed=np.flatnonzero(self._relaxed)),
-                visibility_relaxed=np.flatnonzero(self._h < 0) if self._n_vis[0] else _NONE)
+                visibility_relaxed=np.flatnonzero(self._h < 0) if self._n_vis[0] else NO_INDICES)
         res = self.qp.solve_cycle(cyc, _redo_in_numpy, self._stage1)
         qdot = res.qdot
         return self._output(qdot, self._Jt @ qdot, res.at_limit, res.info)

@@ -31,10 +31,23 @@ class FeaturesAndJacobian(NamedTuple):
     depths: FloatArray
 
 
+class PointImages(NamedTuple):
+    """Points seen by both cameras (see :meth:`StereoRig.project_with_rates`)."""
+
+    pixels: FloatArray
+    """(m, 2, 2) pixel (u, v) of each point in the left and right camera [px]."""
+    depths: FloatArray
+    """(m, 2) depth of each point in the left and right camera [m]."""
+    rates: FloatArray
+    """(m, 2, 2, 3) pixel velocity per world displacement of the point [px/m]."""
+
+
 def camera_rows(camera: CameraName | str, m: int) -> NDArray[np.intp]:
     """Indices of one camera's 2m features inside the 4m stereo vector."""
     if camera not in CAMERA_NAMES:
-        raise UnknownNameError(f"unknown camera {camera!r}; valid choices: {', '.join(CAMERA_NAMES)}")
+        raise UnknownNameError(
+            f"unknown camera {camera!r}; valid choices: {', '.join(CAMERA_NAMES)}"
+        )
     offset = 0 if camera == "left" else 2
     base = 4 * np.arange(m)[:, None] + offset + np.arange(2)[None, :]
     return base.reshape(-1)
@@ -60,14 +73,21 @@ class StereoRig:
         self._R = np.stack([left.rotation, right.rotation])  # (2, 3, 3)
         self._C = np.stack([left.center, right.center])  # (2, 3)
         self._K2 = np.stack([left.K[:2, :2], right.K[:2, :2]])  # (2, 2, 2)
-        self._c = np.stack([left.K[:2, 2], right.K[:2, 2]])  # (2, 2)
+        self.principal_points = np.stack([left.K[:2, 2], right.K[:2, 2]])
+        """(2, 2) principal point (c_x, c_y) of the left and right camera [px]."""
         # Projection of both cameras in one product: H = p @ lin + off, (m, 6).
         proj = [cam.K @ np.hstack([cam.rotation.T, (-cam.rotation.T @ cam.center)[:, None]])
                 for cam in (left, right)]
-        self._proj_lin = np.hstack([P[:, :3].T for P in proj])  # (3, 6)
-        self._proj_off = np.concatenate([P[:, 3] for P in proj])  # (6,)
-        self._M = np.stack([cam.K[:2, :2] @ cam.rotation.T[:2] for cam in (left, right)])  # (2,2,3)
-        self._axis = np.stack([left.rotation[:, 2], right.rotation[:, 2]])  # (2, 3)
+        self.projection_rows = np.hstack([P[:, :3].T for P in proj])
+        """(3, 6) linear part of both projections: homogeneous pixels H = p @ rows + offsets."""
+        self.projection_offsets = np.concatenate([P[:, 3] for P in proj])
+        """(6,) constant part of both projections [px]."""
+        self.pixel_rows = np.stack(
+            [cam.K[:2, :2] @ cam.rotation.T[:2] for cam in (left, right)]
+        )
+        """(2, 2, 3) K_2x2 R^T[0:2] per camera: pixel rows of a world displacement [px]."""
+        self.optical_axes = np.stack([left.rotation[:, 2], right.rotation[:, 2]])
+        """(2, 3) optical axis of each camera in the world [-]."""
         self._sizes = np.array([[left.width, left.height], [right.width, right.height]], float)
         self.F  # noqa: B018 -- fail early on a degenerate rig
 
@@ -98,7 +118,9 @@ class StereoRig:
     def camera(self, name: CameraName | str) -> Camera:
         """The camera called ``name`` ('left' or 'right')."""
         if name not in CAMERA_NAMES:
-            raise UnknownNameError(f"unknown camera {name!r}; valid choices: {', '.join(CAMERA_NAMES)}")
+            raise UnknownNameError(
+                f"unknown camera {name!r}; valid choices: {', '.join(CAMERA_NAMES)}"
+            )
         return self.left if name == "left" else self.right
 
     # -- features --------------------------------------------------------------
@@ -119,7 +141,9 @@ class StereoRig:
 
     def _pixels(self, pc: FloatArray) -> FloatArray:
         xy = pc[:, :, :2] / pc[:, :, 2:3]
-        return np.matmul(xy, self._K2.transpose(0, 2, 1)) + self._c[:, None, :]  # (2, m, 2)
+        return (
+            np.matmul(xy, self._K2.transpose(0, 2, 1)) + self.principal_points[:, None, :]
+        )  # (2, m, 2)
 
     def image_jacobian(self, points_world: ArrayLike, tool_origin: ArrayLike) -> FloatArray:
         """Image Jacobian (4m, 6) w.r.t. the tool screw (v, w), world-aligned at ``tool_origin``."""
@@ -127,28 +151,39 @@ class StereoRig:
         o = as_array(tool_origin, "tool_origin", (3,))
         return self.features_and_jacobian(p, o).jacobian
 
-    def features_and_jacobian(
-        self, points_world: FloatArray, tool_origin: FloatArray, check: bool = True
-    ) -> FeaturesAndJacobian:
-        r"""Features and image Jacobian in one vectorised pass (inputs unchecked: hot path).
+    def project_with_rates(self, points_world: FloatArray, check: bool = True) -> PointImages:
+        r"""Pixels, depths and pixel rates of world points in both cameras (inputs unchecked:
+        hot path). The one numpy implementation of the projection and its derivative.
 
         Per camera, with projection rows :math:`K R^\top`, the pixel velocity of a
         world displacement is :math:`(M - d\, r_3^\top)/Z` where
         :math:`M = K_{2\times2} R^\top_{[0:2]}`, d the pixel minus the principal
         point and :math:`r_3` the optical axis: the classic interaction matrix,
         without forming it in the camera frame.
+
+        Raises:
+            VisibilityError: with ``check``, if a point is behind a camera.
         """
-        m = points_world.shape[0]
-        H = (points_world @ self._proj_lin + self._proj_off).reshape(m, 2, 3)
+        H = (points_world @ self.projection_rows + self.projection_offsets).reshape(-1, 2, 3)
         Z = H[:, :, 2]
         if check and not _min(Z, axis=None) > MIN_DEPTH:
             check_depths(Z.T)
         inv_z = 1.0 / Z
         pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
         # (m, 2 cameras, 2 rows, 3): pixel velocity per world displacement of the point
-        A = (self._M - (pix - self._c)[:, :, :, None] * self._axis[:, None, :]) * inv_z[
-            :, :, None, None
-        ]
+        A = (
+            self.pixel_rows
+            - (pix - self.principal_points)[:, :, :, None] * self.optical_axes[:, None, :]
+        ) * inv_z[:, :, None, None]
+        return PointImages(pix, Z, A)
+
+    def features_and_jacobian(
+        self, points_world: FloatArray, tool_origin: FloatArray, check: bool = True
+    ) -> FeaturesAndJacobian:
+        """Features and image Jacobian in one vectorised pass (inputs unchecked: hot path);
+        the pixel rates of :meth:`project_with_rates` times the point's twist map."""
+        m = points_world.shape[0]
+        pix, Z, A = self.project_with_rates(points_world, check)
         # A point moves by [I | -[r]x] T; that 3x6 map is affine in r = p - o.
         W = ((points_world - tool_origin) @ _TWIST_MAP + _TWIST_OFFSET).reshape(m, 3, 6)
         J = np.matmul(A.reshape(m, 4, 3), W)
@@ -170,11 +205,9 @@ class StereoRig:
     def triangulate(self, s: ArrayLike) -> FloatArray:
         """Linear (DLT) triangulation of stereo features into world points (m, 3) [m]."""
         uv = as_feature_vector(s, "s").reshape(-1, 2, 2)
-        projs = []
-        for cam in (self.left, self.right):
-            Rt = cam.rotation.T
-            projs.append(cam.K @ np.hstack([Rt, (-Rt @ cam.center)[:, None]]))
-        Pm = np.stack(projs)  # (2, 3, 4)
+        lin, off = self.projection_rows, self.projection_offsets
+        Pm = np.stack([np.hstack([lin[:, 3 * c : 3 * c + 3].T, off[3 * c : 3 * c + 3, None]])
+                       for c in range(2)])  # (2, 3, 4): K [R^T | -R^T c] per camera
         rows = uv[:, :, :, None] * Pm[None, :, 2:3, :] - Pm[None, :, :2, :]  # (m, 2, 2, 4)
         A = rows.reshape(-1, 4, 4)
         _, _, vt = np.linalg.svd(A)
@@ -186,7 +219,12 @@ class StereoRig:
 # -[r]x = [[0, r3, -r2], [-r3, 0, r1], [r2, -r1, 0]].
 _TWIST_MAP = np.zeros((3, 18))
 for _row, _col, _src, _sign in (
-    (0, 1, 2, 1.0), (0, 2, 1, -1.0), (1, 0, 2, -1.0), (1, 2, 0, 1.0), (2, 0, 1, 1.0), (2, 1, 0, -1.0)
+    (0, 1, 2, 1.0),
+    (0, 2, 1, -1.0),
+    (1, 0, 2, -1.0),
+    (1, 2, 0, 1.0),
+    (2, 0, 1, 1.0),
+    (2, 1, 0, -1.0),
 ):
     _TWIST_MAP[_src, 6 * _row + 3 + _col] = _sign
 _TWIST_OFFSET = np.hstack([np.eye(3), np.zeros((3, 3))]).reshape(-1)

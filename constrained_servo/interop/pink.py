@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_points
 from ..constants import DEGENERATE_GRADIENT_TOL
+from ..controller.law_steps import ACCELERATIONS
 from ..exceptions import (
     BackendNotInstalledError,
     InvalidInputError,
@@ -52,14 +53,14 @@ try:  # absolute import: the PyPI package pin-pink, not this module
     from pink.tasks import Task
 except ImportError as e:
     raise BackendNotInstalledError(
-        'constrained_servo.interop.pink needs pink (PyPI: pin-pink): pip install "constrained-servo[pink]"'
+        "constrained_servo.interop.pink needs pink (PyPI: pin-pink): "
+        'pip install "constrained-servo[pink]"'
     ) from e
 
 FloatArray = NDArray[np.float64]
 
 #: Laws of :class:`StereoServoTask`.
 PINK_LAWS: tuple[str, ...] = ("constrained", "stereo", "left", "right")
-_ACCELERATE: tuple[str, ...] = ("numpy", "compiled", "auto")
 
 
 class ToolImages(NamedTuple):
@@ -83,10 +84,11 @@ class ToolPointsModel:
     Uses the forward kinematics a :class:`pink.Configuration` has already run
     (``computeJointJacobians`` and ``updateFramePlacements``): the frame pose
     ``data.oMf`` and the frame Jacobian read from ``data.J``; nothing is recomputed.
-    In tool coordinates, camera c projects point :math:`t_i` through
-    :math:`\Pi_c\, {}^0T_{tool} \tilde t_i` (one 4x6 product for both cameras), and the
-    point's body velocity is :math:`[I \mid -[t_i]_\times] J_{local}(q)\, \dot q` with a
-    constant left factor, so the Jacobian is three small products per cycle. It equals
+    The points are projected by the rig (:meth:`StereoRig.project_with_rates`, the one
+    numpy projection) at :math:`{}^0T_{tool}\, t_i`; their pixel rates per body-frame
+    displacement are the world rates times :math:`{}^0R_{tool}`, and the point's body
+    velocity is :math:`[I \mid -[t_i]_\times] J_{local}(q)\, \dot q` with a constant left
+    factor, so the Jacobian is a few small products per cycle. It equals
     ``rig.features_and_jacobian(...)`` times the LOCAL_WORLD_ALIGNED tool Jacobian
     (tested).
 
@@ -106,19 +108,13 @@ class ToolPointsModel:
         self.tool_frame = tool_frame
         self.points_tool = t.copy()
         self.m = m = t.shape[0]
-        # Rows of both projection matrices K [R^T | -R^T c], as columns: H = p~ @ proj.
-        proj = np.zeros((4, 6))
-        for c, cam in enumerate((rig.left, rig.right)):
-            Rt = cam.rotation.T
-            proj[:, 3 * c : 3 * c + 3] = (cam.K @ np.hstack([Rt, (-Rt @ cam.center)[:, None]])).T
-        self._proj = proj
-        self._t_h = np.hstack([t, np.ones((m, 1))])
         wt = np.zeros((m, 3, 6))
         wt[:, :, :3] = np.eye(3)
         wt[:, 0, 4], wt[:, 0, 5] = t[:, 2], -t[:, 1]  # -[t]x, row by row
         wt[:, 1, 3], wt[:, 1, 5] = -t[:, 2], t[:, 0]
         wt[:, 2, 3], wt[:, 2, 4] = t[:, 1], -t[:, 0]
-        self._wt = wt.reshape(3 * m, 6)
+        self.twist_rows = wt.reshape(3 * m, 6)
+        """(3m, 6) [I | -[t_i]x] stacked: body velocity of each point per body twist."""
         self._model: pin.Model | None = None
         self._frame_id = -1
         self._key: tuple[object, object] | None = None
@@ -150,19 +146,15 @@ class ToolPointsModel:
         model, data = configuration.model, configuration.data
         fid = self.frame_id(model)
         m = self.m
-        C = data.oMf[fid].homogeneous.T @ self._proj  # (4, 6): both cameras in tool coords
-        H = (self._t_h @ C).reshape(m, 2, 3)
-        Z = H[:, :, 2]
-        inv_z = 1.0 / Z
-        pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
-        Q = C[:3].reshape(3, 2, 3).transpose(1, 2, 0)  # (2 cams, 3 rows, 3): Pi_c R
-        # d pix / d p_tool = (Q[:2] - pix Q[2]) / Z, per point and camera
-        rate = (Q[None, :, :2, :] - pix[:, :, :, None] * Q[None, :, 2:3, :]) * inv_z[
-            :, :, None, None
-        ]
+        pose = data.oMf[fid]
+        R = pose.rotation
+        seen = self.rig.project_with_rates(self.points_tool @ R.T + pose.translation, check=False)
+        # per body-frame displacement of the point: the world rates times world_R_tool
+        rate = np.matmul(seen.rates.reshape(m, 4, 3), R)
         J_local = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
-        WJ = (self._wt @ J_local).reshape(m, 3, -1)
-        images = ToolImages(pix.reshape(-1), Z, rate.reshape(m, 4, 3), WJ, Q[:, 2, :])
+        WJ = (self.twist_rows @ J_local).reshape(m, 3, -1)
+        images = ToolImages(seen.pixels.reshape(-1), seen.depths, rate, WJ,
+                            self.rig.optical_axes @ R)
         self._key, self._images = key, images
         return images
 
@@ -230,9 +222,9 @@ class StereoServoTask(Task):
     ) -> None:
         if law not in PINK_LAWS:
             raise UnknownNameError(f"unknown law {law!r}; valid choices: {', '.join(PINK_LAWS)}")
-        if accelerate not in _ACCELERATE:
+        if accelerate not in ACCELERATIONS:
             raise UnknownNameError(
-                f"unknown accelerate {accelerate!r}; valid choices: {', '.join(_ACCELERATE)}"
+                f"unknown accelerate {accelerate!r}; valid choices: {', '.join(ACCELERATIONS)}"
             )
         self.accelerate = accelerate
         self._fast: _CompiledTask | None = None
@@ -335,7 +327,7 @@ class StereoServoTask(Task):
         fast = self._fast
         if fast is None or fast.n != model.nv:
             try:
-                fast = _CompiledTask(self.law, self.points, self._B, self._b0, model.nv)
+                fast = _CompiledTask(self.law, self.points, model.nv)
             except (BackendNotInstalledError, SolverError):
                 if self.accelerate == "compiled":
                     raise
@@ -588,37 +580,32 @@ __all__ = [
 ]
 
 
-def _build_task_function(law: str, m: int, n: int):  # -> casadi.Function
-    """The task's error and Jacobian as one CasADi SX function (see :class:`_CompiledTask`)."""
+def _build_task_function(law: str, m: int, n: int) -> Any:  # a casadi.Function
+    """The task's error and Jacobian as one CasADi SX function (see :class:`_CompiledTask`),
+    projecting with :func:`constrained_servo.compiled.projection.project_point`."""
     import casadi as ca
 
-    x, p = ca.SX.sym("x", 16 + 6 * n + 8 * m + 1), ca.SX.sym("p", 24 + 22 * m + 20)
+    from ..compiled.codegen import row_major
+    from ..compiled.projection import RIG_SIZE, project_point, rig_symbols
 
-    def rows(vec: ca.SX, off: int, r: int, c: int) -> ca.SX:
-        return ca.reshape(vec[off : off + r * c], c, r).T  # row-major block
-
-    Mh, J_local = rows(x, 0, 4, 4), rows(x, 16, 6, n)
+    x, p = ca.SX.sym("x", 16 + 6 * n + 8 * m + 1), ca.SX.sym("p", RIG_SIZE + 21 * m)
+    Mh, J_local = row_major(x[:16], 4, 4), row_major(x[16 : 16 + 6 * n], 6, n)
     s_meas, s_goal = x[16 + 6 * n : 16 + 6 * n + 4 * m], x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
     flag = x[16 + 6 * n + 8 * m]
-    proj, t_h, wt = rows(p, 0, 4, 6), rows(p, 24, m, 4), rows(p, 24 + 4 * m, 3 * m, 6)
-    B, b0 = rows(p, 24 + 22 * m, 4, 4), p[24 + 22 * m + 16 : 24 + 22 * m + 20].T
-    C = Mh.T @ proj
+    rig = rig_symbols(p[:RIG_SIZE])
+    pts = row_major(p[RIG_SIZE : RIG_SIZE + 3 * m], m, 3)
+    wt = row_major(p[RIG_SIZE + 3 * m :], 3 * m, 6)
+    R, o = Mh[:3, :3], Mh[:3, 3]
     es, Js, min_n2 = [], [], None
     for i in range(m):
-        s_pred, rate = [], []
-        for c in range(2):
-            Cc = C[:, 3 * c : 3 * c + 3]
-            H = t_h[i, :] @ Cc
-            pix = H[0, :2] / H[0, 2]
-            Q = Cc[:3, :].T
-            s_pred.append(pix.T)
-            rate.append((Q[:2, :] - pix.T @ Q[2, :]) / H[0, 2])
-        sp = ca.vertcat(*s_pred)
+        seen = project_point(rig, R @ pts[i, :].T + o)
+        sp = ca.vertcat(*seen.pixels)
         s = flag * s_meas[4 * i : 4 * i + 4] + (1 - flag) * sp
         e = s - s_goal[4 * i : 4 * i + 4]
-        J = ca.vertcat(*rate) @ (wt[3 * i : 3 * i + 3, :] @ J_local)
+        rate = ca.vertcat(*[a.T for a in seen.rates]) @ R  # per body-frame displacement
+        J = rate @ (wt[3 * i : 3 * i + 3, :] @ J_local)
         if law == "constrained":
-            g = (s.T @ B + b0).T
+            g = (s.T @ rig.B).T + rig.b0
             n2 = ca.dot(g, g)
             J = J - g @ (g.T @ J) / n2
             e = e - g * (ca.dot(g, e) / n2)
@@ -636,13 +623,14 @@ def _build_task_function(law: str, m: int, n: int):  # -> casadi.Function
 
 class _CompiledTask:
     """:class:`StereoServoTask`'s error and Jacobian as generated C, called through ctypes
-    (compiled once per law, m and nv by :func:`constrained_servo.compiled.codegen.compile_function`)."""
+    (compiled once per law, m and nv by
+    :func:`constrained_servo.compiled.codegen.compile_function`)."""
 
-    def __init__(self, law: str, points: ToolPointsModel, B: FloatArray, b0: FloatArray,
-                 n: int) -> None:
+    def __init__(self, law: str, points: ToolPointsModel, n: int) -> None:
         import ctypes
 
         from ..compiled.codegen import compile_function
+        from ..compiled.projection import rig_parameters
 
         m = points.m
         f = _build_task_function(law, m, n)
@@ -653,8 +641,8 @@ class _CompiledTask:
         dp = ctypes.POINTER(ctypes.c_double)
         self.n, self.k = n, (2 * m if law in ("left", "right") else 4 * m)
         self._x = np.zeros(16 + 6 * n + 8 * m + 1)
-        self._p = np.concatenate([points._proj.reshape(-1), points._t_h.reshape(-1),
-                                  points._wt.reshape(-1), B.reshape(-1), b0])
+        self._p = np.concatenate([rig_parameters(points.rig), points.points_tool.reshape(-1),
+                                  points.twist_rows.reshape(-1)])
         self._out = np.zeros(self.k * (n + 1) + 1)
         self._iw = np.zeros(max(1, f.sz_iw()), dtype=np.int64)
         self._w = np.zeros(max(1, f.sz_w()))

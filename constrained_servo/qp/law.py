@@ -128,7 +128,9 @@ class QPLaw:
         self._zero = np.zeros(n)
 
     @classmethod
-    def for_controller(cls, controller: Any, options: QPOptions | Mapping[str, Any] | None = None) -> QPLaw:
+    def for_controller(
+        cls, controller: Any, options: QPOptions | Mapping[str, Any] | None = None
+    ) -> QPLaw:
         """The QP law for a :class:`StereoServoController` (its gain, dt, rig, limits, q_rest)."""
         return cls.for_config(controller, controller, options)
 
@@ -224,11 +226,13 @@ class QPLaw:
             backend.reset()
             raise SolverError(f"QP backend {backend.spec!r} raised: {e}") from e
 
-    def _checked(self, x: FloatArray, prob: QPProblem, backend: QPBackend | None = None) -> FloatArray:
+    def _checked(
+        self, x: FloatArray, prob: QPProblem, backend: QPBackend | None = None
+    ) -> FloatArray:
         """x clipped into its bounds, after checking it is finite and feasible to tolerance."""
         spec = (backend or self.backend).spec
         if x.shape != (prob.n,) or not np.isfinite(x.sum()):
-            raise SolverError(f"QP backend {spec!r} returned a non-finite solution")
+            raise non_finite_solution_error(spec)
         viol = 0.0
         if prob.lb is not None:
             xc = np.minimum(np.maximum(x, prob.lb), prob.ub)
@@ -237,9 +241,7 @@ class QPLaw:
         if prob.G is not None and prob.G.shape[0]:
             viol = max(viol, float((prob.G @ x - prob.h).max()))
         if viol > FEASIBILITY_TOL:
-            raise SolverError(
-                f"QP backend {spec!r} returned a point violating its constraints by {viol:.3g}"
-            )
+            raise constraint_violation_error(spec, viol)
         return x
 
     def compute(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray,
@@ -284,7 +286,12 @@ class QPLaw:
         Raises:
             SolverError: with ``on_failure='raise'``, on any failure.
         """
-        if cyc.bounds.relaxed.size or cyc.visibility_relaxed.size or self._relaxed_joints or self._relaxed_rows:
+        if (
+            cyc.bounds.relaxed.size
+            or cyc.visibility_relaxed.size
+            or self._relaxed_joints
+            or self._relaxed_rows
+        ):
             self._warn_relaxed(cyc)
         t0 = time.perf_counter()
         status, cause = "ok", ""
@@ -306,7 +313,7 @@ class QPLaw:
                         if self.options.on_failure == "raise":
                             raise
                         status, cause = "stage1-only", f"stage 2: {err}"
-                        self._warn_once(f"stage2:{type(err).__name__}",
+                        self.warn_once(f"stage2:{type(err).__name__}",
                                         f"QP law: stage 2 failed ({err}); commanding the stage-1 "
                                         "solution (the secondary tasks are skipped)")
         x = self._strict(cyc, x)
@@ -320,7 +327,9 @@ class QPLaw:
         )
         return QPStep(x, active, info)
 
-    def _fall_back(self, cyc: CycleQP, fallback: Fallback | None, err: SolverError) -> tuple[FloatArray, str]:
+    def _fall_back(
+        self, cyc: CycleQP, fallback: Fallback | None, err: SolverError
+    ) -> tuple[FloatArray, str]:
         prob = cyc.problem
         lb, ub = prob.lb, prob.ub
         kind = "data" if isinstance(err, UnsafeQPDataError) else type(err).__name__
@@ -328,14 +337,16 @@ class QPLaw:
             try:
                 v = np.asarray(fallback(), dtype=float)
                 if v.shape == (prob.n,) and np.isfinite(v.sum()):
-                    self._warn_once(f"closed-form:{kind}",
-                                    f"QP law: {err}; commanding the closed-form law clipped to the limits")
+                    self.warn_once(
+                        f"closed-form:{kind}",
+                        f"QP law: {err}; commanding the closed-form law clipped to the limits",
+                    )
                     return np.minimum(np.maximum(v, lb), ub), "closed-form-fallback"
             except CompiledSolveFailed:
                 raise  # a compiled cycle: the numpy law redoes it with its own fallback
             except ConstrainedServoError:
                 pass
-        self._warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
+        self.warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
         zero = self._zero.copy()
         if lb is not None and np.isfinite(lb.sum() + ub.sum()):
             zero = np.minimum(np.maximum(zero, lb), ub)  # a state outside its limits moves back
@@ -351,7 +362,8 @@ class QPLaw:
         box = strict_velocity_box(cyc.q, lim.dt, lim.lower, lim.upper, lim.vmax)
         return np.minimum(np.maximum(x, box.lower), box.upper)
 
-    def _warn_once(self, key: str, message: str) -> None:
+    def warn_once(self, key: str, message: str) -> None:
+        """Warn ``message`` (RuntimeWarning) once per ``key``."""
         if key not in self._warned:
             self._warned.add(key)
             warnings.warn(message, RuntimeWarning, stacklevel=4)
@@ -375,6 +387,19 @@ class QPLaw:
                 "bounds are relaxed toward the images", RuntimeWarning, stacklevel=4,
             )
         self._relaxed_rows = rows
+
+
+def non_finite_solution_error(spec: str) -> SolverError:
+    """The error of a backend ``spec`` whose solution is not finite (or of the wrong shape)."""
+    return SolverError(f"QP backend {spec!r} returned a non-finite solution")
+
+
+def constraint_violation_error(spec: str, violation: float) -> SolverError:
+    """The error of a backend ``spec`` whose solution violates its constraints by
+    ``violation`` [rad/s] (more than the feasibility tolerance)."""
+    return SolverError(
+        f"QP backend {spec!r} returned a point violating its constraints by {violation:.3g}"
+    )
 
 
 def warn_relaxed_joints(joints: tuple[int, ...], before: tuple[int, ...], recovery: float

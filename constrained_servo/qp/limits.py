@@ -110,6 +110,11 @@ class JointLimits:
             else np.broadcast_to(np.asarray(acceleration_limit, float), self.vmax.shape).copy()
         )
 
+    @property
+    def position_box(self) -> FloatArray:
+        """(2, n) position limits less the margin: lower row, then upper row [rad]."""
+        return self._q_box
+
     def bounds(self, q: FloatArray, qdot_prev: FloatArray | None = None) -> JointBounds:
         """Box bounds on qdot at configuration q [rad] (arrays reused by the next call).
 
@@ -149,8 +154,12 @@ class VisibilityLimit:
         recovery: Fraction of an existing violation recovered per period [-], in (0, 1].
     """
 
-    def __init__(self, rig: StereoRig, m: int, margin: float, dt: float, recovery: float = 0.2) -> None:
-        sizes = np.array([rig.left.width, rig.left.height, rig.right.width, rig.right.height], float)
+    def __init__(
+        self, rig: StereoRig, m: int, margin: float, dt: float, recovery: float = 0.2
+    ) -> None:
+        sizes = np.array(
+            [rig.left.width, rig.left.height, rig.right.width, rig.right.height], float
+        )
         if not np.isfinite(margin) or margin < 0 or 2.0 * margin >= sizes.min():
             raise InvalidInputError(
                 f"visibility margin [px] must be >= 0 and below half the image size, got {margin}"
