@@ -38,10 +38,11 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..constants import ABSURD_PX, DEGENERATE_GRADIENT_TOL, MIN_DEPTH, SINGULAR_RATIO
 from ..exceptions import SolverError
+from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
 from .codegen import (
@@ -205,6 +206,21 @@ def point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functio
     ])
 
 
+class ImageRows(NamedTuple):
+    """The per-point loop's joint-space image rows, summed or stacked (see :func:`per_point`)."""
+
+    jq_sum: Sym
+    """(4n,) sum of the joint-space image Jacobian rows (row-major 4 x n)."""
+    s_sum: Sym
+    """(4,) sum of the (goal-filled) features."""
+    G: Sym
+    """(8m n,) visibility rows, row-major (8m, n): upper sides of all features, then lower."""
+    h: Sym
+    """(8m,) their bounds."""
+    row_flags: Sym
+    """(2,) relaxed row count, non-finite rows."""
+
+
 class PointSums(NamedTuple):
     """The per-point outputs over all points (the C loop of :func:`per_point`)."""
 
@@ -214,16 +230,8 @@ class PointSums(NamedTuple):
     """Summed flags (5)."""
     e: Sym
     """(4m,) errors."""
-    jq_sum: Sym | None = None
-    """(4n,) sum of the joint-space image Jacobian rows (row-major 4 x n)."""
-    s_sum: Sym | None = None
-    """(4,) sum of the (goal-filled) features."""
-    G: Sym | None = None
-    """(8m n,) visibility rows, row-major (8m, n): upper sides of all features, then lower."""
-    h: Sym | None = None
-    """(8m,) their bounds."""
-    row_flags: Sym | None = None
-    """(2,) relaxed row count, non-finite rows."""
+    rows: ImageRows | None = None
+    """The image rows, when asked for (``Jt`` given)."""
 
 
 def per_point(law: Law, m: int, R: Sym, o: Sym, x: Reader, p_points: Sym, rig: Sym,
@@ -249,9 +257,9 @@ def per_point(law: Law, m: int, R: Sym, o: Sym, x: Reader, p_points: Sym, rig: S
     if not rows:
         return PointSums(res[0], res[1], ca.vec(res[2]))
     normal, flags, e, jq, jq_sum, s_sum, g_up, g_lo, h_up, h_lo, row_flags = res
-    return PointSums(normal, flags, ca.vec(e), jq_sum, s_sum,
-                     ca.vertcat(ca.vec(g_up), ca.vec(g_lo)), ca.vertcat(ca.vec(h_up), ca.vec(h_lo)),
-                     row_flags)
+    return PointSums(normal, flags, ca.vec(e), ImageRows(
+        jq_sum, s_sum, ca.vertcat(ca.vec(g_up), ca.vec(g_lo)),
+        ca.vertcat(ca.vec(h_up), ca.vec(h_lo)), row_flags))
 
 
 def adaptive_gain(ee: Sym, g_inf: Sym, span: Sym, slope: Sym) -> Sym:
@@ -483,7 +491,7 @@ class CompiledStep:
         self._ptr = self.library.pointer
         self._n_nan = np.zeros(1)
 
-    def _load(self, q: object, s: object, s_goal: object, visible: object) -> None:
+    def _load(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object) -> None:
         """Copy one cycle's inputs into the buffer (shapes checked here, values in C)."""
         for value, buf, name in (
             (s_goal, self._sg, "s_goal"),
@@ -510,7 +518,9 @@ class CompiledStep:
             raise ShapeError(f"visible must be a boolean vector of length {self.m}, "
                              f"got {vis.dtype} of shape {vis.shape}")
 
-    def _raise(self, status: int, q: object, s: object, s_goal: object, visible: object) -> None:
+    def _raise(
+        self, status: int, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
+    ) -> None:
         """Raise what the numpy path raises for this failure (its message), else the mapped
         class."""
         if self.reference is not None:
@@ -544,7 +554,7 @@ class CompiledStep:
                              status=ControlStatus.STOPPED_UNDERCONSTRAINED)
 
 
-def _vector(value: object, n: int, name: str) -> FloatArray:
+def _vector(value: ArrayLike, n: int, name: str) -> FloatArray:
     from .._checks import as_array
     from ..exceptions import ShapeError
 
@@ -587,7 +597,8 @@ class CompiledClosedFormStep(CompiledStep):
 
     kind = "step"
 
-    def __init__(self, law: Law, model: pin.Model, frame: str, rig: object, points_tool: FloatArray,
+    def __init__(self, law: Law, model: pin.Model, frame: str, rig: StereoRig,
+                 points_tool: FloatArray,
                  gain: float, damping: float, dt: float, posture_gain: float, q_rest: FloatArray,
                  lower: FloatArray, upper: FloatArray, velocity_limit: FloatArray,
                  schedule: object | None = None, reference: Reference | None = None) -> None:
@@ -619,7 +630,9 @@ class CompiledClosedFormStep(CompiledStep):
         self._run = self.library.functions[0]
         self._what = f"law {law.value!r}"
 
-    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
+    def step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None
+    ) -> ControlOutput:
         """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
         self._load(q, s, s_goal, visible)
         status = self._run(self._ptr)

@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..constants import SELF_MOTION_EPS2, SINGULAR_RATIO
 from ..exceptions import CompiledSolveFailed, SolverError
@@ -276,8 +276,9 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
     R, o, Jt = step_kinematics(model, frame)(q)
     sums = per_point(objective, m, R, o, xr, points, rig, stacked=True,
                       Jt=Jt if config.rows else None, vpar=vpar)
-    if config.rows:
-        jq_sum, s_sum, row_bad = sums.jq_sum, sums.s_sum, sums.row_flags[1]
+    img = sums.rows
+    if img is not None:  # config.rows
+        jq_sum, s_sum, row_bad = img.jq_sum, img.s_sum, img.row_flags[1]
     else:
         jq_sum, s_sum, row_bad = ca.MX.zeros(4 * n), ca.MX.zeros(4), ca.MX(0.0)
     tail = _qp_tail(objective, layout)(sums.normal, sums.flags, q, Jt, R, par, tpar, jq_sum,
@@ -285,8 +286,8 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
     k = n * n + 3 * n
     head = n + 4 + 6 * n  # relaxed .. Jt
     parts = [tail[:k], sums.e, tail[k : k + head]]
-    if config.visibility:
-        parts += [sums.G, sums.h, sums.row_flags[0]]
+    if config.visibility and img is not None:  # visibility implies the rows
+        parts += [img.G, img.h, img.row_flags[0]]
     parts.append(tail[k + head :])
     return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [ca.vertcat(*parts)])
 
@@ -499,7 +500,9 @@ class _QPBase(CompiledStep):
         else:
             self._bu, self._bl = self._ub, self._lb
 
-    def _built(self, q: object, s: object, s_goal: object, visible: object) -> ControlOutput | None:
+    def _built(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
+    ) -> ControlOutput | None:
         """Load the inputs and run the cost call; the stop or the raise of a failed check."""
         self._load(q, s, s_goal, visible)
         status = self._cost(self._ptr)
@@ -583,7 +586,9 @@ class CompiledQPStep(_QPBase):
         super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
         self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)
 
-    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
+    def step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None
+    ) -> ControlOutput:
         """One cycle: the QP's data (C), daqp, check and clip (C)."""
         stop = self._built(q, s, s_goal, visible)
         if stop is not None:
@@ -643,7 +648,9 @@ class CompiledStrictQPStep(_QPBase):
             raise self._error(status)
         return self._qdot.copy()
 
-    def step(self, q: object, s: object, s_goal: object, visible: object = None) -> ControlOutput:
+    def step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None
+    ) -> ControlOutput:
         """One cycle: both stages' data (C), stage 1 (daqp), check and stage 2 (C)."""
         stop = self._built(q, s, s_goal, visible)
         if stop is not None:

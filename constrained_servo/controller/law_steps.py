@@ -342,11 +342,11 @@ class CompiledClosedForm(_Compiled):
     def __init__(self, config: LawConfig, kin: KinematicState) -> None:
         from ..compiled.closed_form import CompiledClosedFormStep
 
-        use_rest = config.q_rest is not None
+        q_rest = config.q_rest
         self.fn = CompiledClosedFormStep(
             config.law, kin.model, kin.tool_frame, config.rig, config.points_tool, config.gain,
-            config.damping, config.dt, config.posture_gain if use_rest else 0.0,
-            config.q_rest if use_rest else np.zeros(kin.nq), kin.lower, kin.upper,
+            config.damping, config.dt, config.posture_gain if q_rest is not None else 0.0,
+            q_rest if q_rest is not None else np.zeros(kin.nq), kin.lower, kin.upper,
             kin.velocity_limit, config.gain_schedule, _defer,
         )
 

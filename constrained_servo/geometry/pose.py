@@ -40,7 +40,9 @@ def check_triangulation(rig: StereoRig, points_world: FloatArray) -> None:
     parallel, so noise puts the intersection anywhere, even behind the rig), then
     points whose rays meet behind a camera (a wrong stereo pair).
     """
-    depths = np.stack([(points_world - cam.center) @ cam.rotation[:, 2] for cam in (rig.left, rig.right)])
+    depths = np.stack(
+        [(points_world - cam.center) @ cam.rotation[:, 2] for cam in (rig.left, rig.right)]
+    )
     focal = 0.5 * (rig.left.K[0, 0] + rig.left.K[1, 1])
     z = float(np.median(np.abs(depths[0])))
     disparity = focal * rig.baseline / max(z, 1e-12)

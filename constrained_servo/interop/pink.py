@@ -214,7 +214,7 @@ class StereoServoTask(Task):
         tool_frame: str,
         points_tool: ArrayLike,
         law: str = "constrained",
-        cost: float | ArrayLike = 1.0,
+        cost: float | Sequence[float] | FloatArray = 1.0,
         gain: float = 1.0,
         lm_damping: float = 0.0,
         *,
@@ -256,7 +256,7 @@ class StereoServoTask(Task):
         """Name of the frame carrying the points."""
         return self.points.tool_frame
 
-    def _check_cost(self, cost: float | ArrayLike) -> float | FloatArray:
+    def _check_cost(self, cost: float | Sequence[float] | FloatArray) -> float | FloatArray:
         # pink's Task accepts a float or a vector (np.diag of an int would fail).
         if np.ndim(cost) == 0:
             c = as_array(cost, "cost", ())
@@ -399,7 +399,7 @@ class VisibilityBarrier(Barrier):
         tool_frame: str,
         points_tool: ArrayLike,
         margin_px: float,
-        gain: float | ArrayLike = 1.0,
+        gain: float | Sequence[float] | FloatArray = 1.0,
         safe_displacement_gain: float = 0.0,
         min_depth: float = 0.05,
         gain_function: Callable[[float], float] | None = None,

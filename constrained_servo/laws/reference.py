@@ -90,7 +90,7 @@ def constrained_screw(J: ArrayLike, P: ArrayLike, error: ArrayLike, gain: float)
             "J^T P J is singular: the task constrains fewer than 6 DOF (too few points?); "
             "use law 'qp' with secondary tasks for under-constrained tasks"
         )
-    return -g * np.linalg.solve(A, J.T @ (P @ e))
+    return np.asarray(-g * np.linalg.solve(A, J.T @ (P @ e)), dtype=np.float64)
 
 
 class AdaptiveGain:

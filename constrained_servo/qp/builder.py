@@ -172,7 +172,7 @@ class QPBuilder:
         prob = self.problem
         prob.lb, prob.ub = bounds.lower, bounds.upper
         vis_relaxed = _NONE
-        if self.visibility is not None:
+        if self.visibility is not None and Jq is not None:  # Jq is formed with visibility
             vis = self.visibility.rows(Jq, s)
             prob.G, prob.h, vis_relaxed = vis.G, vis.h, vis.relaxed
         return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, kin.q, gram)

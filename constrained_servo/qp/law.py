@@ -189,16 +189,18 @@ class QPLaw:
         return self._solve_with(self.backend, prob)
 
     def _stage2_from(self, cyc: CycleQP, x: FloatArray) -> FloatArray:
-        if self._stage2 is None:
+        H1 = cyc.primary_hessian
+        if self._stage2 is None or H1 is None:  # H1 is kept whenever there is a second stage
             return x
         prob = cyc.problem
-        Z = null_space_basis(cyc.primary_hessian)
+        lb, ub = prob.box()
+        Z = null_space_basis(H1)
         if not Z.shape[1]:
             return x
         tasks = cyc.task_gram if cyc.task_gram is not None else cyc.task_rows
         if Z.shape[1] == 1:  # the usual case (one redundant DOF): exact, no solver
-            z = line_stage(Z[:, 0], x, tasks, prob, self.options.damping)
-            return np.minimum(np.maximum(x + Z[:, 0] * z, prob.lb), prob.ub)
+            step = line_stage(Z[:, 0], x, tasks, prob, self.options.damping)
+            return np.minimum(np.maximum(x + Z[:, 0] * step, lb), ub)
         st = secondary_stage(Z, x, tasks, prob, self.options.damping)
         if not st.acts:
             return x  # the tasks cannot move anything the primary task leaves free
@@ -213,7 +215,7 @@ class QPLaw:
             if stage_is_pinned(st.problem):
                 return x
             raise
-        return np.minimum(np.maximum(x + Z @ z, prob.lb), prob.ub)
+        return np.minimum(np.maximum(x + Z @ z, lb), ub)
 
     def _solve_with(self, backend: QPBackend, prob: QPProblem) -> FloatArray:
         """One backend solve, checked; a failed persistent solver is reset for the next cycle."""
@@ -234,12 +236,13 @@ class QPLaw:
         if x.shape != (prob.n,) or not np.isfinite(x.sum()):
             raise non_finite_solution_error(spec)
         viol = 0.0
-        if prob.lb is not None:
+        if prob.lb is not None and prob.ub is not None:
             xc = np.minimum(np.maximum(x, prob.lb), prob.ub)
             viol = float(np.abs(xc - x).max())
             x = xc
-        if prob.G is not None and prob.G.shape[0]:
-            viol = max(viol, float((prob.G @ x - prob.h).max()))
+        rows = prob.rows()
+        if rows is not None:
+            viol = max(viol, float((rows[0] @ x - rows[1]).max()))
         if viol > FEASIBILITY_TOL:
             raise constraint_violation_error(spec, viol)
         return x
@@ -341,14 +344,16 @@ class QPLaw:
                         f"closed-form:{kind}",
                         f"QP law: {err}; commanding the closed-form law clipped to the limits",
                     )
-                    return np.minimum(np.maximum(v, lb), ub), "closed-form-fallback"
+                    if lb is not None and ub is not None:
+                        v = np.minimum(np.maximum(v, lb), ub)
+                    return v, "closed-form-fallback"
             except CompiledSolveFailed:
                 raise  # a compiled cycle: the numpy law redoes it with its own fallback
             except ConstrainedServoError:
                 pass
         self.warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
         zero = self._zero.copy()
-        if lb is not None and np.isfinite(lb.sum() + ub.sum()):
+        if lb is not None and ub is not None and np.isfinite(lb.sum() + ub.sum()):
             zero = np.minimum(np.maximum(zero, lb), ub)  # a state outside its limits moves back
         return zero, "zero-fallback"
 

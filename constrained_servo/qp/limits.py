@@ -17,7 +17,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
@@ -84,7 +84,7 @@ class JointLimits:
         margin: float = 1e-3,
         velocity_scale: float = 1.0,
         recovery: float = 0.2,
-        acceleration_limit: float | FloatArray | None = None,
+        acceleration_limit: ArrayLike | None = None,
     ) -> None:
         if not np.isfinite(margin) or margin < 0 or np.any(upper - lower <= 2.0 * margin):
             raise InvalidInputError(

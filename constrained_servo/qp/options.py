@@ -91,10 +91,18 @@ class QPOptions:
             raise InvalidInputError(
                 f"visibility_margin [px] must be >= 0 or None, got {self.visibility_margin}"
             )
-        if self.time_budget is not None and not (np.isfinite(self.time_budget) and self.time_budget > 0):
-            raise InvalidInputError(f"time_budget [s] must be positive or None, got {self.time_budget}")
-        if self.max_iter is not None and not (int(self.max_iter) == self.max_iter and self.max_iter >= 1):
-            raise InvalidInputError(f"max_iter must be a positive integer or None, got {self.max_iter}")
+        if self.time_budget is not None and not (
+            np.isfinite(self.time_budget) and self.time_budget > 0
+        ):
+            raise InvalidInputError(
+                f"time_budget [s] must be positive or None, got {self.time_budget}"
+            )
+        if self.max_iter is not None and not (
+            int(self.max_iter) == self.max_iter and self.max_iter >= 1
+        ):
+            raise InvalidInputError(
+                f"max_iter must be a positive integer or None, got {self.max_iter}"
+            )
         if self.acceleration_limit is not None:
             a = np.asarray(self.acceleration_limit, float)
             if a.ndim > 1 or not np.all(np.isfinite(a)) or not np.all(a > 0):

@@ -67,10 +67,13 @@ def secondary_stage(
     q = TZ.T @ x1 - Z.T @ gram.g
     acts = float(np.trace(P)) > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H))
     P.flat[:: k + 1] += damping * max(float(np.trace(P)) / k, 1.0) + 1e-12
-    G_parts, h_parts = [Z, -Z], [stage1.ub - x1, x1 - stage1.lb]
-    if stage1.G is not None and stage1.G.shape[0]:
-        G_parts.append(stage1.G @ Z)
-        h_parts.append(stage1.h - stage1.G @ x1)
+    lb, ub = stage1.box()
+    G_parts, h_parts = [Z, -Z], [ub - x1, x1 - lb]
+    rows1 = stage1.rows()
+    if rows1 is not None:
+        G1, h1 = rows1
+        G_parts.append(G1 @ Z)
+        h_parts.append(h1 - G1 @ x1)
     G = np.vstack(G_parts)
     h = np.maximum(np.concatenate(h_parts), 0.0)  # x1 is feasible up to solver tolerance
     return SecondaryStage(QPProblem(P, q, G, h), Z, acts)
@@ -102,10 +105,13 @@ def line_stage(
     if not p > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H)):
         return 0.0
     p += damping * max(p, 1.0) + 1e-12
-    rows, rhs = [z_dir, -z_dir], [stage1.ub - x1, x1 - stage1.lb]
-    if stage1.G is not None and stage1.G.shape[0]:
-        rows.append(stage1.G @ z_dir)
-        rhs.append(stage1.h - stage1.G @ x1)
+    lb, ub = stage1.box()
+    rows, rhs = [z_dir, -z_dir], [ub - x1, x1 - lb]
+    rows1 = stage1.rows()
+    if rows1 is not None:
+        G1, h1 = rows1
+        rows.append(G1 @ z_dir)
+        rhs.append(h1 - G1 @ x1)
     a, b = np.concatenate(rows), np.maximum(np.concatenate(rhs), 0.0)
     if not np.isfinite(a.sum() + b.sum()):
         raise UnsafeQPDataError("stage-2 QP data rejected: not finite")
@@ -125,9 +131,10 @@ def stage_is_pinned(stage2: QPProblem, tol: float = PINNED_TOL) -> bool:
     (a linear programme, scipy's HiGHS; closed form for one null-space direction).
     Such a stage is feasible, not failed: stage 1 sits on bounds that leave no self-motion.
     """
-    G, h = stage2.G, stage2.h
-    if G is None or not G.shape[0]:
+    rows2 = stage2.rows()
+    if rows2 is None:
         return False
+    G, h = rows2
     k = G.shape[1]
     A = G[h <= tol]
     if A.shape[0] < k + 1:

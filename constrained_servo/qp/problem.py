@@ -22,7 +22,8 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class QPProblem:
-    """One quadratic program. Arrays may be views of a builder's buffers: :meth:`copy` to keep one."""
+    """One quadratic program. Arrays may be views of a builder's buffers: :meth:`copy` to keep
+    one."""
 
     P: FloatArray
     """(n, n) symmetric positive semi-definite cost matrix."""
@@ -58,13 +59,30 @@ class QPProblem:
 
     @property
     def structure(self) -> tuple[int, int, int, bool]:
-        """(n, inequality rows, equality rows, has bounds): what a persistent solver is set up for."""
+        """(n, inequality rows, equality rows, has bounds): what a persistent solver is set up
+        for."""
         return (self.n, self.n_ineq, self.n_eq, self.lb is not None)
 
     def copy(self) -> QPProblem:
         """A deep copy, independent of the builder's buffers."""
-        return QPProblem(*(None if a is None else np.array(a) for a in (
-            self.P, self.q, self.G, self.h, self.A, self.b, self.lb, self.ub)))
+        return QPProblem(np.array(self.P), np.array(self.q), _copied(self.G), _copied(self.h),
+                         _copied(self.A), _copied(self.b), _copied(self.lb), _copied(self.ub))
+
+    def box(self) -> tuple[FloatArray, FloatArray]:
+        """The bounds (lb, ub) on x.
+
+        Raises:
+            ShapeError: the problem has no bounds.
+        """
+        if self.lb is None or self.ub is None:
+            raise ShapeError("this QP has no bounds lb, ub")
+        return self.lb, self.ub
+
+    def rows(self) -> tuple[FloatArray, FloatArray] | None:
+        """The inequality rows (G, h), or None when there is none."""
+        if self.G is None or self.h is None or not self.G.shape[0]:
+            return None
+        return self.G, self.h
 
     def check(self) -> None:
         """Raise unless shapes match, values are finite and lb <= ub."""
@@ -74,14 +92,16 @@ class QPProblem:
         for rows, rhs, name in ((self.G, self.h, "G, h"), (self.A, self.b, "A, b")):
             if (rows is None) != (rhs is None):
                 raise ShapeError(f"{name}: give both or neither")
-            if rows is not None and (rows.ndim != 2 or rows.shape[1] != n or rhs.shape != (rows.shape[0],)):
+            if rows is not None and rhs is not None and (
+                rows.ndim != 2 or rows.shape[1] != n or rhs.shape != (rows.shape[0],)
+            ):
                 raise ShapeError(f"{name}: shapes {rows.shape} and {rhs.shape} do not fit n = {n}")
         if (self.lb is None) != (self.ub is None):
             raise ShapeError("lb, ub: give both or neither")
         for a, name in ((self.P, "P"), (self.q, "q"), (self.G, "G"), (self.A, "A"), (self.b, "b")):
             if a is not None and not np.all(np.isfinite(a)):
                 raise InvalidInputError(f"QP data {name} contains NaN or inf")
-        if self.lb is not None and not np.all(self.lb <= self.ub):
+        if self.lb is not None and self.ub is not None and not np.all(self.lb <= self.ub):
             bad = np.flatnonzero(~(self.lb <= self.ub)).tolist()
             raise InvalidInputError(f"QP bounds have lb > ub for variables {bad}")
 
@@ -92,10 +112,14 @@ class QPProblem:
     def violation(self, x: FloatArray) -> float:
         """Largest constraint violation at x (0 if x is feasible)."""
         v = 0.0
-        if self.G is not None and self.G.shape[0]:
+        if self.G is not None and self.h is not None and self.G.shape[0]:
             v = max(v, float(np.max(self.G @ x - self.h)))
-        if self.A is not None and self.A.shape[0]:
+        if self.A is not None and self.b is not None and self.A.shape[0]:
             v = max(v, float(np.max(np.abs(self.A @ x - self.b))))
-        if self.lb is not None:
+        if self.lb is not None and self.ub is not None:
             v = max(v, float(np.max(self.lb - x)), float(np.max(x - self.ub)))
         return max(v, 0.0)
+
+
+def _copied(a: FloatArray | None) -> FloatArray | None:
+    return None if a is None else np.array(a)

@@ -213,8 +213,8 @@ class ImageCentreTask(SecondaryTask):
 
     @classmethod
     def for_controller(cls, controller: Any, **kwargs: Any) -> ImageCentreTask:
-        l, r = controller.rig.left, controller.rig.right
-        centres = 0.5 * np.array([l.width, l.height, r.width, r.height], float)
+        left, right = controller.rig.left, controller.rig.right
+        centres = 0.5 * np.array([left.width, left.height, right.width, right.height], float)
         return cls(centres, controller.m, **kwargs)
 
 
@@ -248,7 +248,9 @@ class OrientationTask(SecondaryTask):
         return float(np.linalg.norm(self.rotation_error(ctx.kin)))
 
     @classmethod
-    def for_controller(cls, controller: Any, target: ArrayLike | None = None, **kwargs: Any) -> OrientationTask:
+    def for_controller(
+        cls, controller: Any, target: ArrayLike | None = None, **kwargs: Any
+    ) -> OrientationTask:
         """Default target: the tool orientation at the controller's rest posture."""
         if target is None:
             kin = KinematicState(controller.kin.model, controller.kin.tool_frame)

@@ -44,7 +44,9 @@ def study_summaries() -> dict[str, str]:
         line = doc.strip().splitlines()[0] if doc.strip() else ""
         # "Study ``name`` (paper, 5.2): what it does." -> "what it does. (paper, 5.2)"
         m = re.match(r"Study ``[^`]+``\s*(\([^)]*\))?\s*:\s*(.*)", line)
-        out[name] = (m.group(2).rstrip(".") + (f" {m.group(1)}" if m.group(1) else "")) if m else line
+        out[name] = (
+            (m.group(2).rstrip(".") + (f" {m.group(1)}" if m.group(1) else "")) if m else line
+        )
     return out
 
 

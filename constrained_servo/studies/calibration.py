@@ -220,7 +220,7 @@ def tasks(ctx: Context) -> list[CalibrationTask]:
     out = []
     for i, r in enumerate(rigs):
         for ci, (kind, level) in enumerate(conds):
-            for gi, goal in enumerate(GOALS):
+            for goal in GOALS:
                 if kind in ("exact", "fundamental") and goal == "modelled":
                     continue
                 # the same rig error for both goal modes; the same goal noise for every condition
@@ -230,7 +230,9 @@ def tasks(ctx: Context) -> list[CalibrationTask]:
     return out
 
 
-def _group(results: list[CalibrationOutcome], kind: str, level: float, goal: str) -> list[CalibrationOutcome]:
+def _group(
+    results: list[CalibrationOutcome], kind: str, level: float, goal: str
+) -> list[CalibrationOutcome]:
     if kind == "exact":
         return [r for r in results if r.kind == "exact"]
     return sorted((r for r in results if r.kind == kind and r.level == level and r.goal == goal),
@@ -331,12 +333,21 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
         rows = []
         for goal, pts in k["goals"].items():
             for p in pts:
-                rows.append([goal, p["level"]] + [
-                    f"{1e3 * p['laws'][law]['error_3d_m_mean']:.3g} {_ci_mm(p['laws'][law]['error_3d_m_mean_ci95'])}"
-                    for law in LAWS] + [
-                    f"{p['ratio_mono_over_stereo']:.3g} [{p['ratio_mono_over_stereo_ci95'][0]:.3g}, "
-                    f"{p['ratio_mono_over_stereo_ci95'][1]:.3g}]",
-                    f"{p['gj_ratio']:.2g}", f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g}"])
+                rows.append(
+                    [goal, p["level"]]
+                    + [
+                        f"{1e3 * p['laws'][law]['error_3d_m_mean']:.3g} "
+                        f"{_ci_mm(p['laws'][law]['error_3d_m_mean_ci95'])}"
+                        for law in LAWS
+                    ]
+                    + [
+                        f"{p['ratio_mono_over_stereo']:.3g} "
+                        f"[{p['ratio_mono_over_stereo_ci95'][0]:.3g}, "
+                        f"{p['ratio_mono_over_stereo_ci95'][1]:.3g}]",
+                        f"{p['gj_ratio']:.2g}",
+                        f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g}",
+                    ]
+                )
                 for law in ("left", "stereo", "constrained"):
                     if kind == "fundamental" and law == "left":
                         continue
@@ -353,13 +364,25 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
         for goal in k["goals"]:
             rep.text(s["sentences"][f"{kind}/{goal}"])
     xl = {k["label"]: f"{k['label']} [{k['unit']}]" for k in s["kinds"].values()}
-    rep.figure(ci_figures.curves_with_ci(panels, xl, "3-D error at convergence [mm]",
-                                         "3-D error against calibration error", logy=True),
-               "calibration_error_3d.png", "3-D error at convergence against each calibration error")
-    rep.figure(ci_figures.curves_with_ci(gj_panels, xl, "[-]",
-                                         "Where eq. 9 departs from eq. 4", logy=True),
-               "calibration_gj.png", "|G J| / |J| at the start and the mean relative screw difference "
-               "between the constrained and stacked laws")
+    rep.figure(
+        ci_figures.curves_with_ci(
+            panels,
+            xl,
+            "3-D error at convergence [mm]",
+            "3-D error against calibration error",
+            logy=True,
+        ),
+        "calibration_error_3d.png",
+        "3-D error at convergence against each calibration error",
+    )
+    rep.figure(
+        ci_figures.curves_with_ci(
+            gj_panels, xl, "[-]", "Where eq. 9 departs from eq. 4", logy=True
+        ),
+        "calibration_gj.png",
+        "|G J| / |J| at the start and the mean relative screw difference "
+        "between the constrained and stacked laws",
+    )
 
 
 def _ci_mm(ci: list[float]) -> str:
@@ -367,7 +390,8 @@ def _ci_mm(ci: list[float]) -> str:
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """Verdicts: stereo more accurate than mono under miscalibration; laws differ only when G J != 0."""
+    """Verdicts: stereo more accurate than mono under miscalibration; laws differ only when
+    G J != 0."""
     out = []
     for goal, what in (("taught", "goals taught by showing (the paper's setting)"),
                        ("modelled", "goals from a model of the goal (not the paper's setting)")):
@@ -381,12 +405,18 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         below = [w for w in worst if w[2][1] < 1]
         verdict = ("reproduced" if len(above) == len(worst) else
                    "reproduced qualitatively" if not below else "contradicted")
-        out.append(Claim(
-            f"Stereo is more accurate in 3-D than one camera, also with calibration errors: {what}",
-            verdict,
-            f"mono / stereo > 1 with its CI in {len(above)} of {len(worst)} largest-error conditions"
-            + (f"; < 1 in {', '.join(w[0] for w in below)}" if below else "")
-            + "; " + ", ".join(f"{w[0]}: {w[1]:.2f}" for w in worst)))
+        out.append(
+            Claim(
+                "Stereo is more accurate in 3-D than one camera, also with calibration errors: "
+                f"{what}",
+                verdict,
+                f"mono / stereo > 1 with its CI in {len(above)} of {len(worst)} largest-error "
+                "conditions"
+                + (f"; < 1 in {', '.join(w[0] for w in below)}" if below else "")
+                + "; "
+                + ", ".join(f"{w[0]}: {w[1]:.2f}" for w in worst),
+            )
+        )
     ex = s["exact"]
     f = s["kinds"].get("fundamental", {}).get("goals", {}).get("taught", [])
     if f:
@@ -423,11 +453,23 @@ STUDY = declare(
     quick_positions=3,
     options=(
         goal_noise_option(),
-        Option("--f-noise", float, 0.5, "pixel noise on the correspondences F is estimated from [px]",
-               low=0.0, high=20.0),
+        Option(
+            "--f-noise",
+            float,
+            0.5,
+            "pixel noise on the correspondences F is estimated from [px]",
+            low=0.0,
+            high=20.0,
+        ),
         steps_option(60, 40),
-        Option("--trials", int, 0, "at least this many trials: sets the number of positions "
-               "(0: --positions decides)", low=0, high=10**7),
+        Option(
+            "--trials",
+            int,
+            0,
+            "at least this many trials: sets the number of positions (0: --positions decides)",
+            low=0,
+            high=10**7,
+        ),
     ),
     trial=run_calibration,
 )

@@ -6,8 +6,8 @@ joint's goal beyond its limit), the closed-form constrained law (eq. 9, joint li
 by clipping the joint velocities) and the QP law (``law="qp"``, limits as hard
 constraints) are run, each with and without secondary tasks (posture; joint-limit
 avoidance), and, when pink is installed, our stereo task in ``pink.solve_ik`` (daqp,
-pink's configuration and velocity limits: the "pink" column). Outputs the final 3-D error, the joint-limit margin, the iterations to
-converge and the time per control cycle.
+pink's configuration and velocity limits: the "pink" column). Outputs the final 3-D error,
+the joint-limit margin, the iterations to converge and the time per control cycle.
 """
 
 from __future__ import annotations
@@ -42,7 +42,9 @@ class Case(NamedTuple):
     note: str
 
 
-def cases(robot_name: str, joint: int, near: float, beyond: float, start_offset: float) -> list[Case]:
+def cases(
+    robot_name: str, joint: int, near: float, beyond: float, start_offset: float
+) -> list[Case]:
     """Free goal; goal ``near`` [rad] inside joint ``joint``'s upper limit; goal ``beyond``
     [rad] past it; both limit cases start ``start_offset`` [rad] below that goal."""
     setup = robot(robot_name)
@@ -185,7 +187,9 @@ def summarize(ctx: Context, results: list[QPTrialOutcome]) -> dict[str, Any]:
     return s
 
 
-def report(ctx: Context, summary: dict[str, Any], results: list[QPTrialOutcome], rep: Report) -> None:
+def report(
+    ctx: Context, summary: dict[str, Any], results: list[QPTrialOutcome], rep: Report
+) -> None:
     """Tables, figures and sentences."""
     rep.text(
         f"{summary['positions']} rig positions (mono-vs-stereo geometry, seed {summary['seed']}), "
@@ -218,9 +222,15 @@ def report(ctx: Context, summary: dict[str, Any], results: list[QPTrialOutcome],
         "final error per case and law")
     rep.figure(fig, "final_error.png", "Mean final 3-D error per case and law")
     fig = figures.grouped_bars(
-        {case: [c["laws"][n]["median_step_time_ms"] for n in names]
-         for case, c in summary["cases"].items()}, names, "step time [ms]", "time per control cycle",
-        log=False)
+        {
+            case: [c["laws"][n]["median_step_time_ms"] for n in names]
+            for case, c in summary["cases"].items()
+        },
+        names,
+        "step time [ms]",
+        "time per control cycle",
+        log=False,
+    )
     rep.figure(fig, "step_time.png", "Time per control cycle")
     if summary["failures"]:
         rep.heading("Failures")
@@ -248,7 +258,8 @@ def _reading(summary: dict[str, Any]) -> str:
     qp_vs_cf = "closer than" if mm(bey, "qp") < mm(bey, "closed-form") else "farther than"
     return (
         f"Limits inactive: the QP law without secondary tasks "
-        f"{'matches' if abs(mm(free, 'qp') - mm(free, 'closed-form')) < 0.1 else 'differs from'} the closed form "
+        f"{'matches' if abs(mm(free, 'qp') - mm(free, 'closed-form')) < 0.1 else 'differs from'} "
+        "the closed form "
         f"({mm(free, 'qp'):.2g} vs {mm(free, 'closed-form'):.2g} mm, "
         f"{free['qp']['mean_iterations']:.1f} vs {free['closed-form']['mean_iterations']:.1f} "
         f"iterations) at {ms(free, 'qp') / max(ms(free, 'closed-form'), 1e-9):.1f} times the cost "
@@ -256,13 +267,17 @@ def _reading(summary: dict[str, Any]) -> str:
         f"Goal near a limit: closed form {mm(near, 'closed-form'):.2g} mm with joint {jn} ending "
         f"{fm(near, 'closed-form'):.3g} rad from its limit; the QP with the joint-limit task "
         f"ends {mm(near, 'qp + joint-limits'):.2g} mm off with joint {jn} "
-        f"{fm(near, 'qp + joint-limits'):.3g} rad from it ({near['qp + joint-limits']['mean_iterations']:.0f} iterations "
+        f"{fm(near, 'qp + joint-limits'):.3g} rad from it "
+        f"({near['qp + joint-limits']['mean_iterations']:.0f} iterations "
         f"against {near['closed-form']['mean_iterations']:.0f}). "
         f"Goal beyond a limit: clipping stops joint {jn} at its bound and the closed form ends "
-        f"{mm(bey, 'closed-form'):.3g} mm off (it settles there in {bey['closed-form']['converged_fraction']:.0%} of the runs). The plain QP, "
+        f"{mm(bey, 'closed-form'):.3g} mm off (it settles there in "
+        f"{bey['closed-form']['converged_fraction']:.0%} of the runs). The plain QP, "
         f"which solves the task under the bound, ends {mm(bey, 'qp'):.3g} mm off, {qp_vs_cf} the "
-        f"closed form after {summary['steps_max']} cycles ({bey['qp']['mean_iterations']:.0f} iterations on "
-        f"average, settled in {bey['qp']['converged_fraction']:.0%} of the runs); with the joint-limit task it ends "
+        f"closed form after {summary['steps_max']} cycles ({bey['qp']['mean_iterations']:.0f} "
+        "iterations on "
+        f"average, settled in {bey['qp']['converged_fraction']:.0%} of the runs); with the "
+        "joint-limit task it ends "
         f"({mm(bey, 'qp + joint-limits'):.2g} mm, joint {jn} "
         f"{fm(bey, 'qp + joint-limits'):.3g} rad inside its limit, "
         f"{bey['qp + joint-limits']['mean_iterations']:.0f} iterations). QP fallbacks (solver "
@@ -276,7 +291,8 @@ def _reading_pink(c: dict[str, Any]) -> str:
     for case, d in c.items():
         p, q = d["laws"][PINK], d["laws"]["qp"]
         parts.append(
-            f"{case}: {1e3 * p['mean_final_3d_error_m']:.3g} mm (qp {1e3 * q['mean_final_3d_error_m']:.3g}"
+            f"{case}: {1e3 * p['mean_final_3d_error_m']:.3g} mm (qp "
+            f"{1e3 * q['mean_final_3d_error_m']:.3g}"
             f" mm), margin {p['min_joint_limit_margin_rad']:.3g} rad, "
             f"{p['median_step_time_ms']:.2f} ms per cycle"
         )
@@ -288,9 +304,12 @@ def _reading_pink(c: dict[str, Any]) -> str:
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
     b = s["cases"]["goal beyond a limit"]["laws"]
-    return (f"goal beyond a limit: closed-form {1e3 * b['closed-form']['mean_final_3d_error_m']:.2f} mm, "
-            f"qp {1e3 * b['qp']['mean_final_3d_error_m']:.2f} mm, qp + joint-limits "
-            f"{1e3 * b['qp + joint-limits']['mean_final_3d_error_m']:.2f} mm")
+    return (
+        f"goal beyond a limit: closed-form {1e3 * b['closed-form']['mean_final_3d_error_m']:.2f} "
+        "mm, "
+        f"qp {1e3 * b['qp']['mean_final_3d_error_m']:.2f} mm, qp + joint-limits "
+        f"{1e3 * b['qp + joint-limits']['mean_final_3d_error_m']:.2f} mm"
+    )
 
 
 STUDY = declare(

@@ -153,7 +153,9 @@ def tasks(ctx: Context) -> list[PairTask]:
             if v.miscalibrated:
                 rng = np.random.default_rng(ctx.seed_of(i, 777))
                 k = v.miscalibration_scale
-                wrong = perturb_rig(r.rig, k * ctx.miscalibration[0], k * ctx.miscalibration[1], rng)
+                wrong = perturb_rig(
+                    r.rig, k * ctx.miscalibration[0], k * ctx.miscalibration[1], rng
+                )
             runs = tuple(LawRun(law, law, jacobian=v.jacobian, controller_rig=wrong,
                                 correct_goal=v.correct_goal) for law in PAIR)
             noise = ctx.noise if v.noise_px is None else v.noise_px
@@ -230,18 +232,34 @@ def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], re
         f"{stats.cell(base, 'mean_3d_error_constrained_m', 3, 1e3)} mm (constrained). "
         + summary["sentences"]["base"]
     )
-    rep.figure(figures.per_position({"stacked": np.array(base["errors_3d_stacked_m"]),
-                                     "constrained": np.array(base["errors_3d_constrained_m"])},
-                                    "3-D error [m]", "3-D error at convergence (Figure 9)",
-                                    difference=("constrained", "stacked")),
-               "fig9_errors_and_difference.png", "Figure 9: 3-D errors of both laws, and their difference")
+    rep.figure(
+        figures.per_position(
+            {
+                "stacked": np.array(base["errors_3d_stacked_m"]),
+                "constrained": np.array(base["errors_3d_constrained_m"]),
+            },
+            "3-D error [m]",
+            "3-D error at convergence (Figure 9)",
+            difference=("constrained", "stacked"),
+        ),
+        "fig9_errors_and_difference.png",
+        "Figure 9: 3-D errors of both laws, and their difference",
+    )
     ex = next((r for r in results if r.traces), None)
     if ex is not None and ex.traces:
-        rep.figure(figures.screws({"stacked": ex.traces["stereo"].screw,
-                                   "constrained": ex.traces["constrained"].screw},
-                                  ex.traces["stereo"].dt,
-                                  f"screws at rig position {ex.position} (Figure 10)", overlay=True),
-                   "fig10_screws.png", "Figure 10: screws of both laws over one run (superposed)")
+        rep.figure(
+            figures.screws(
+                {
+                    "stacked": ex.traces["stereo"].screw,
+                    "constrained": ex.traces["constrained"].screw,
+                },
+                ex.traces["stereo"].dt,
+                f"screws at rig position {ex.position} (Figure 10)",
+                overlay=True,
+            ),
+            "fig10_screws.png",
+            "Figure 10: screws of both laws over one run (superposed)",
+        )
     rep.heading("Where they really differ")
     rep.text(
         "The conventions note: if the features come from real rigid points seen by the rig the "
@@ -259,11 +277,21 @@ def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], re
                "mean abs diff [m]", "max abs diff [m]", "screw rel. diff", "|G J|/|J|",
                "s* Sampson [px]", "why G J != 0"], rows, 3)
     rep.text(summary["sentences"]["reading"])
-    rep.figure(figures.boxes({k: np.abs(np.array(v["errors_3d_constrained_m"])
-                                        - np.array(v["errors_3d_stacked_m"])) for k, v in t.items()},
-                             "|constrained - stacked| [m]", "difference per variant",
-                             reference=1e-3),
-               "difference_per_variant.png", "Difference of the final 3-D errors per variant (1 mm dashed)")
+    rep.figure(
+        figures.boxes(
+            {
+                k: np.abs(
+                    np.array(v["errors_3d_constrained_m"]) - np.array(v["errors_3d_stacked_m"])
+                )
+                for k, v in t.items()
+            },
+            "|constrained - stacked| [m]",
+            "difference per variant",
+            reference=1e-3,
+        ),
+        "difference_per_variant.png",
+        "Difference of the final 3-D errors per variant (1 mm dashed)",
+    )
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- {k}: {v}" for k, v in summary["failures"].items()))
@@ -293,12 +321,17 @@ def _reading(summary: dict[str, Any]) -> str:
         ),
         (
             f"Miscalibrated rig ({summary['miscalibration']['rotation_deg']:g} deg, "
-            f"{1e3 * summary['miscalibration']['translation_m']:g} mm on the right camera): |G J|/|J| = "
-            f"{mis['mean_gj_ratio']:.2g}, difference {1e3 * mis['mean_abs_difference_m']:.3g} mm on "
+            f"{1e3 * summary['miscalibration']['translation_m']:g} mm on the right camera): |G "
+            "J|/|J| = "
+            f"{mis['mean_gj_ratio']:.2g}, difference {1e3 * mis['mean_abs_difference_m']:.3g} mm "
+            "on "
             f"average (max {1e3 * mis['max_abs_difference_m']:.3g} mm); {gross}: |G J|/|J| = "
-            f"{t[gross]['mean_gj_ratio']:.2g}, difference {1e3 * t[gross]['mean_abs_difference_m']:.3g} mm "
-            f"(max {1e3 * t[gross]['max_abs_difference_m']:.3g} mm). The controller's J is the wrong "
-            f"rig's Jacobian at the true points, consistent with the wrong F; G is taken at the true "
+            f"{t[gross]['mean_gj_ratio']:.2g}, difference "
+            f"{1e3 * t[gross]['mean_abs_difference_m']:.3g} mm "
+            f"(max {1e3 * t[gross]['max_abs_difference_m']:.3g} mm). The controller's J is the "
+            "wrong "
+            "rig's Jacobian at the true points, consistent with the wrong F; G is taken at the "
+            "true "
             f"features, which violate it by a few pixels. (3-D errors: "
             f"{1e3 * mis['mean_3d_error_stacked_m']:.3g} mm stacked, "
             f"{1e3 * t[gross]['mean_3d_error_stacked_m']:.3g} mm grossly miscalibrated, vs "
@@ -318,16 +351,22 @@ def _reading(summary: dict[str, Any]) -> str:
         f"{base['goal_sampson_rms_px']:.2g} -> {cor['goal_sampson_rms_px']:.1g} px): the laws "
         f"differ by {1e3 * cor['mean_abs_difference_m']:.2g} mm (uncorrected "
         f"{1e3 * base['mean_abs_difference_m']:.2g} mm). The correction moves where they "
-        f"converge by {1e3 * abs(cor['mean_3d_error_stacked_m'] - base['mean_3d_error_stacked_m']):.2g} mm (3-D error "
-        f"{1e3 * base['mean_3d_error_stacked_m']:.4g} -> {1e3 * cor['mean_3d_error_stacked_m']:.4g} mm): "
+        "converge by "
+        f"{1e3 * abs(cor['mean_3d_error_stacked_m'] - base['mean_3d_error_stacked_m']):.2g} mm "
+        "(3-D error "
+        f"{1e3 * base['mean_3d_error_stacked_m']:.4g} -> "
+        f"{1e3 * cor['mean_3d_error_stacked_m']:.4g} mm): "
         f"the Sampson step moves s* along G^T, and J^T G^T = (G J)^T = 0, so J^T (s - s*), "
         f"whose zero is the fixed point, does not see it to first order. With the miscalibrated "
         f"rig, correcting the goal onto the wrong manifold gives a difference of "
-        f"{1e3 * mcor['mean_abs_difference_m']:.3g} mm.")
+        f"{1e3 * mcor['mean_abs_difference_m']:.3g} mm."
+    )
     parts.append(
         "Summary: every source of G J != 0 tested here leaves the laws within "
-        f"{1e3 * max(v['max_abs_difference_m'] for v in t.values()):.2g} mm of each other. The third case of the note, an under-constrained task (too "
-        "few points), is the under-constrained study's.")
+        f"{1e3 * max(v['max_abs_difference_m'] for v in t.values()):.2g} mm of each other. The "
+        "third case of the note, an under-constrained task (too "
+        "few points), is the under-constrained study's."
+    )
     return " ".join(parts)
 
 
@@ -338,15 +377,35 @@ def headline(s: dict[str, Any]) -> str:
 
 
 STUDY = declare(
-    __name__, name=NAME, positions=99, quick_positions=3, trial=run_pair,
+    __name__,
+    name=NAME,
+    positions=99,
+    quick_positions=3,
+    trial=run_pair,
     title="Constrained vs stacked stereo servoing (paper, section 5.3)",
     options=(
         noise_option(0.05),
         goal_noise_option(DEFAULT_GOAL_NOISE),
-        Option("--large-noise", float, [0.5, 2.0], "larger measurement noises to compare [px]",
-               low=0.0, high=50.0, nargs="*", quick=[2.0]),
-        Option("--miscalibration", float, (0.5, 0.005), "right-camera extrinsics error of the "
-               "miscalibrated rig: rotation [deg] and translation [m]", low=0.0, high=90.0, nargs=2),
+        Option(
+            "--large-noise",
+            float,
+            [0.5, 2.0],
+            "larger measurement noises to compare [px]",
+            low=0.0,
+            high=50.0,
+            nargs="*",
+            quick=[2.0],
+        ),
+        Option(
+            "--miscalibration",
+            float,
+            (0.5, 0.005),
+            "right-camera extrinsics error of the "
+            "miscalibrated rig: rotation [deg] and translation [m]",
+            low=0.0,
+            high=90.0,
+            nargs=2,  # type: ignore[arg-type]  # Option.nargs says str | None; argparse: int
+        ),
         steps_option(60, 40),
     ),
 )

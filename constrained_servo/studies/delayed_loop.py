@@ -68,7 +68,9 @@ class DelayedRun(NamedTuple):
         if n < 8 or not np.all(np.isfinite(e)) or e.max() > 3 * e[0]:
             return False
         last = e[3 * n // 4:].max()
-        return bool(last < 1e-6 * e[0] or (last < 0.9 * e[n // 4:n // 2].max() and last < 0.25 * e[0]))
+        return bool(
+            last < 1e-6 * e[0] or (last < 0.9 * e[n // 4 : n // 2].max() and last < 0.25 * e[0])
+        )
 
 
 def delayed_servo(setup: RobotSetup, controller: StereoServoController, true_rig: StereoRig,
@@ -114,7 +116,7 @@ def delayed_servo(setup: RobotSetup, controller: StereoServoController, true_rig
         s_true = true_rig.features(pts, check=False)
         e = s_true - s_goal
         if e0 is None:
-            e0 = e / max(np.linalg.norm(e), 1e-12)
+            e0 = e / max(float(np.linalg.norm(e)), 1e-12)
         t_hist.append(t)
         e_hist.append(np.linalg.norm(e))
         e3_hist.append(np.linalg.norm(pts - goal_pts, axis=1).mean())

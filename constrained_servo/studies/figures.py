@@ -33,8 +33,13 @@ def error_histograms(samples: Mapping[str, NDArray[np.float64]],
                 label=f"Maxwell (D={f.maxwell_norm.ks_statistic:.2f})")
         ax.plot(grid, f.chi2_norm.pdf(grid), color=COLORS[1], ls="--",
                 label=f"chi2(3) on |e| (D={f.chi2_norm.ks_statistic:.2f})")
-        ax.plot(grid, f.chi_free_norm.pdf(grid), color=COLORS[2], ls=":",
-                label=f"chi df={f.chi_free_norm.params[0]:.1f} (D={f.chi_free_norm.ks_statistic:.2f})")
+        ax.plot(
+            grid,
+            f.chi_free_norm.pdf(grid),
+            color=COLORS[2],
+            ls=":",
+            label=f"chi df={f.chi_free_norm.params[0]:.1f} (D={f.chi_free_norm.ks_statistic:.2f})",
+        )
         ax.set_title(f"{name}: mean {1e3 * x.mean():.2f} mm")
         ax.set_xlabel("3-D error |e| [m]")
         ax.legend(fontsize=7)
@@ -95,7 +100,9 @@ def image_paths_per_law(traces: Mapping[str, Any], rig: Any, title: str) -> plt.
     fig, axes = plt.subplots(2, len(laws), figsize=(3.6 * len(laws), 6.4), squeeze=False,
                              layout="constrained")
     for c, cam_name in enumerate(("left", "right")):
-        tracks = {k: t.features.reshape(len(t.features), -1, 2, 2)[:, :, c, :] for k, t in traces.items()}
+        tracks = {
+            k: t.features.reshape(len(t.features), -1, 2, 2)[:, :, c, :] for k, t in traces.items()
+        }
         goals = {k: t.goal_features.reshape(-1, 2, 2)[:, c, :] for k, t in traces.items()}
         pts = np.vstack([np.vstack([v.reshape(-1, 2), goals[k]]) for k, v in tracks.items()])
         lo, hi = pts.min(axis=0), pts.max(axis=0)

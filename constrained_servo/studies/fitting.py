@@ -75,12 +75,16 @@ class ErrorFits(NamedTuple):
     def verdict(self) -> str:
         """One sentence: which reading of the paper's claim fits."""
         mx, c2n, cf = self.maxwell_norm, self.chi2_norm, self.chi_free_norm
-        ok = lambda f: "not rejected" if f.accepted else "rejected"
+
+        def ok(f: DistributionFit) -> str:
+            return "not rejected" if f.accepted else "rejected"
+
         return (
             f"Maxwell (chi, 3 DOF) on the norm: {ok(mx)} (D={mx.ks_statistic:.3f}, "
             f"p={mx.ks_pvalue:.2g}; chi2(3) on the squared norm is the same model, same D); "
             f"chi2(3) on the norm itself: {ok(c2n)} (D={c2n.ks_statistic:.3f}, "
-            f"p={c2n.ks_pvalue:.2g}); free-DOF chi: df={cf.params[0]:.2f} (D={cf.ks_statistic:.3f}); "
+            f"p={c2n.ks_pvalue:.2g}); free-DOF chi: df={cf.params[0]:.2f} "
+            f"(D={cf.ks_statistic:.3f}); "
             f"best on the norm: {self.best_on_norm.name}."
         )
 
@@ -92,7 +96,9 @@ class ErrorFits(NamedTuple):
 
 def _fit(name: str, data_name: str, dist: str, x: np.ndarray, **fixed: float) -> DistributionFit:
     d = getattr(stats, dist)
-    c = float(np.sqrt(np.mean(x * x)))  # fit unit-scale data: the optimiser's tolerances are absolute
+    c = float(
+        np.sqrt(np.mean(x * x))
+    )  # fit unit-scale data: the optimiser's tolerances are absolute
     *shapes, loc, scale = (float(p) for p in d.fit(x / c, **fixed))
     params = (*shapes, loc * c, scale * c)
     ks = stats.kstest(x, dist, args=params)

@@ -144,7 +144,7 @@ def _pick(results: list[LatencyOutcome], **kw: Any) -> list[LatencyOutcome]:
 def summarize(ctx: Context, results: list[LatencyOutcome]) -> dict[str, Any]:
     """Per law, rate, latency and predict: means with intervals; per latency the stable gain."""
     rates, lats, glats = _grid(ctx)
-    grid = []
+    grid: list[dict[str, Any]] = []
     for law in LAWS:
         for rate in rates:
             for lat in lats:
@@ -161,14 +161,18 @@ def summarize(ctx: Context, results: list[LatencyOutcome]) -> dict[str, Any]:
                     st.with_ci(cell, "final_error_3d_m",
                                st.mean_ci([r.final_error_3d_m for r in g], seed + 2))
                     grid.append(cell)
-    gains = []
+    gains: list[dict[str, Any]] = []
     for lat in glats:
         for pred in (False, True):
             g = _pick(results, search=True, latency_s=lat, predict=pred)
             cell = {"latency_s": lat, "predict": pred, "rate_hz": ctx.search_rate,
                     "theory_gain": theory_gain(lat, ctx.search_rate),
                     "at_search_cap": float(np.mean([r.stable_gain >= GAIN_RANGE[1] for r in g]))}
-            st.with_ci(cell, "stable_gain", st.mean_ci([r.stable_gain for r in g], ctx.seed + 500 + len(gains)))
+            st.with_ci(
+                cell,
+                "stable_gain",
+                st.mean_ci([r.stable_gain for r in g], ctx.seed + 500 + len(gains)),
+            )
             gains.append(cell)
     s = {"gain": ctx.gain, "dt": ctx.dt, "duration_s": ctx.duration, "noise_px": ctx.noise,
          "search_rate_hz": ctx.search_rate, "gain_range": list(GAIN_RANGE), "grid": grid,
@@ -187,8 +191,12 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
     b = np.array([r.overshoot for r in _pick(results, search=False, law="stereo", rate_hz=rate,
                                              latency_s=slow, predict=False)])
     out["overshoot"] = st.compare_sentence(
-        f"a {1e3 * fast:g} ms latency", f"a {1e3 * slow:g} ms one", st.difference_ci(a, b, ctx.seed),
-        f"overshoot (stereo law, {rate:g} Hz, no prediction)", digits=2).sentence
+        f"a {1e3 * fast:g} ms latency",
+        f"a {1e3 * slow:g} ms one",
+        st.difference_ci(a, b, ctx.seed),
+        f"overshoot (stereo law, {rate:g} Hz, no prediction)",
+        digits=2,
+    ).sentence
     c = np.array([r.overshoot for r in _pick(results, search=False, law="stereo", rate_hz=rate,
                                              latency_s=fast, predict=True)])
     out["predict"] = st.compare_sentence(
@@ -196,7 +204,9 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
         f"overshoot (stereo, {rate:g} Hz, {1e3 * fast:g} ms)", digits=2).sentence
     # where the theory gain nears the search cap, velocity clipping (joint limits over one
     # period) bounds the loop and the linear theory does not apply
-    no_pred = [g for g in s["stable_gain"] if not g["predict"] and g["theory_gain"] < GAIN_RANGE[1] / 2]
+    no_pred = [
+        g for g in s["stable_gain"] if not g["predict"] and g["theory_gain"] < GAIN_RANGE[1] / 2
+    ]
     ratio = [g["stable_gain"] / g["theory_gain"] for g in no_pred]
     out["theory"] = (
         "Largest stable gain over the theory pi / (2 tau), without prediction (latencies whose "
@@ -206,8 +216,14 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
         + (". The measured limit follows the delayed-integrator line within a factor "
            f"{max(max(ratio), 1 / min(ratio)):.2f}." if all(np.isfinite(ratio)) and min(ratio) > 0
            else "."))
-    stereo_l = np.array([r.settling_s for r in _pick(results, search=False, law="left", rate_hz=rate,
-                                                     latency_s=fast, predict=False)])
+    stereo_l = np.array(
+        [
+            r.settling_s
+            for r in _pick(
+                results, search=False, law="left", rate_hz=rate, latency_s=fast, predict=False
+            )
+        ]
+    )
     stereo_s = np.array([r.settling_s for r in _pick(results, search=False, law="stereo",
                                                      rate_hz=rate, latency_s=fast, predict=False)])
     out["laws"] = st.compare_sentence(
@@ -225,10 +241,19 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
         "its start for good; overshoot: the largest excursion past the goal along the initial "
         "image error, over its initial size.")
     rep.heading("Rate and latency at a fixed gain")
-    rows = [[c["law"], c["rate_hz"], 1e3 * c["latency_s"], "yes" if c["predict"] else "no",
-             f"{c['settling_s']:.3g} [{c['settling_s_ci95'][0]:.3g}, {c['settling_s_ci95'][1]:.3g}]",
-             f"{c['overshoot']:.3g} [{c['overshoot_ci95'][0]:.3g}, {c['overshoot_ci95'][1]:.3g}]",
-             f"{1e3 * c['final_error_3d_m']:.3g}", c["converged_fraction"]] for c in s["grid"]]
+    rows = [
+        [
+            c["law"],
+            c["rate_hz"],
+            1e3 * c["latency_s"],
+            "yes" if c["predict"] else "no",
+            f"{c['settling_s']:.3g} [{c['settling_s_ci95'][0]:.3g}, {c['settling_s_ci95'][1]:.3g}]",
+            f"{c['overshoot']:.3g} [{c['overshoot_ci95'][0]:.3g}, {c['overshoot_ci95'][1]:.3g}]",
+            f"{1e3 * c['final_error_3d_m']:.3g}",
+            c["converged_fraction"],
+        ]
+        for c in s["grid"]
+    ]
     rep.table(["law", "rate [Hz]", "latency [ms]", "predict", "settling [s]", "overshoot [-]",
                "final 3-D error [mm]", "settled fraction"], rows, 3)
     rep.text(s["sentences"]["overshoot"] + " " + s["sentences"]["predict"] + " "
@@ -264,11 +289,17 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
         if not g["predict"]:
             series.setdefault("theory g tau = pi/2", []).append(
                 (1e3 * g["latency_s"], g["theory_gain"], g["theory_gain"], g["theory_gain"]))
-    rep.figure(ci_figures.curves_with_ci({"largest stable gain": series},
-                                         {"largest stable gain": "latency [ms]"}, "gain [1/s]",
-                                         f"Stereo law, camera at {s['search_rate_hz']:g} Hz",
-                                         logy=True),
-               "latency_stable_gain.png", "Largest stable gain against latency, measured and theory")
+    rep.figure(
+        ci_figures.curves_with_ci(
+            {"largest stable gain": series},
+            {"largest stable gain": "latency [ms]"},
+            "gain [1/s]",
+            f"Stereo law, camera at {s['search_rate_hz']:g} Hz",
+            logy=True,
+        ),
+        "latency_stable_gain.png",
+        "Largest stable gain against latency, measured and theory",
+    )
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
@@ -299,14 +330,31 @@ STUDY = declare(
     positions=6,
     quick_positions=2,
     options=(
-        Option("--gain", float, 6.0, "task gain at the rate x latency grid [1/s]", low=1e-3, high=1e3),
+        Option(
+            "--gain", float, 6.0, "task gain at the rate x latency grid [1/s]", low=1e-3, high=1e3
+        ),
         Option("--dt", float, 0.005, "control period [s]", low=1e-4, high=0.1),
-        Option("--duration", float, 2.0, "simulated time per run [s]", low=0.05, high=60.0, quick=1.0),
+        Option(
+            "--duration", float, 2.0, "simulated time per run [s]", low=0.05, high=60.0, quick=1.0
+        ),
         Option("--noise", float, 0.0, "pixel noise of each frame [px]", low=0.0, high=20.0),
-        Option("--search-rate", float, 60.0, "camera rate of the stable-gain search [Hz]",
-               low=1.0, high=1000.0),
-        Option("--bisections", int, 7, "bisection steps of the stable-gain search", low=1, high=30,
-               quick=3),
+        Option(
+            "--search-rate",
+            float,
+            60.0,
+            "camera rate of the stable-gain search [Hz]",
+            low=1.0,
+            high=1000.0,
+        ),
+        Option(
+            "--bisections",
+            int,
+            7,
+            "bisection steps of the stable-gain search",
+            low=1,
+            high=30,
+            quick=3,
+        ),
     ),
     trial=run_latency,
 )

@@ -42,8 +42,17 @@ SWEEP = {
 SWEEP_UNITS = {"goal noise": "px", "baseline": "m", "distance": "m"}
 
 
-def _tasks(robot_name: str, geometry: RigGeometry, n: int, seed: int, noise: float, steps: int,
-           laws: Sequence[str], keep_first: bool, tags: dict[str, Any] | None = None) -> list[TrialTask]:
+def _tasks(
+    robot_name: str,
+    geometry: RigGeometry,
+    n: int,
+    seed: int,
+    noise: float,
+    steps: int,
+    laws: Sequence[str],
+    keep_first: bool,
+    tags: dict[str, Any] | None = None,
+) -> list[TrialTask]:
     rigs = generate_rigs(robot(robot_name), n, seed, geometry)
     runs = tuple(LawRun(law, law) for law in laws)
     return [TrialTask(i, robot_name, r.rig, trial_seed(seed, i), runs, goal_noise_px=noise,
@@ -74,8 +83,17 @@ def tasks(ctx: Context) -> list[TrialTask]:
                 geo = dataclasses.replace(geometry, baseline_m=v)
             else:
                 geo = dataclasses.replace(geometry, distance_m=v)
-            out += _tasks(ctx.robot, geo, k, ctx.seed, noise, ctx.steps, ("left", "right", "stereo"),
-                          False, {"param": param, "value": v})
+            out += _tasks(
+                ctx.robot,
+                geo,
+                k,
+                ctx.seed,
+                noise,
+                ctx.steps,
+                ("left", "right", "stereo"),
+                False,
+                {"param": param, "value": v},
+            )
     return out
 
 
@@ -163,10 +181,14 @@ def _sentences(s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[Tr
     mp = s["mono_pooled"]
     out = {}
     r = stats.Interval(mp["ratio_to_stereo"], *mp["ratio_to_stereo_ci95"])
-    out["ratio"] = (stats.compare_sentence("pooled mono", "stereo", r, "3-D error", ratio=True).sentence
-                    + f" The paper's ratio {PAPER_RATIO:.2f} is "
-                    f"{'inside' if r.low <= PAPER_RATIO <= r.high else 'outside'} this interval.")
-    mono2d = np.array([(o.outcomes["left"].rms_2d_px + o.outcomes["right"].rms_2d_px) / 2 for o in ok])
+    out["ratio"] = (
+        stats.compare_sentence("pooled mono", "stereo", r, "3-D error", ratio=True).sentence
+        + f" The paper's ratio {PAPER_RATIO:.2f} is "
+        f"{'inside' if r.low <= PAPER_RATIO <= r.high else 'outside'} this interval."
+    )
+    mono2d = np.array(
+        [(o.outcomes["left"].rms_2d_px + o.outcomes["right"].rms_2d_px) / 2 for o in ok]
+    )
     st2d = np.array([o.outcomes["stereo"].rms_2d_px for o in ok])
     out["2d"] = stats.compare_sentence("stereo", "mono (mean of left and right)",
                                        stats.difference_ci(st2d, mono2d, seed + 300),
@@ -191,7 +213,9 @@ def _sweep_text(sweep: dict[str, list[dict[str, Any]]]) -> str:
         rs = [p["ratio"] for p in pts]
         spans[param] = max(rs) / min(rs)
         a, b = pts[0], pts[-1]
-        excl = not (a["ratio_ci95"][1] >= b["ratio_ci95"][0] and b["ratio_ci95"][1] >= a["ratio_ci95"][0])
+        excl = not (
+            a["ratio_ci95"][1] >= b["ratio_ci95"][0] and b["ratio_ci95"][1] >= a["ratio_ci95"][0]
+        )
         parts.append(f"{param} {a['value']:g} -> {b['value']:g} {SWEEP_UNITS[param]}: ratio "
                      f"{a['ratio']:.2f} -> {b['ratio']:.2f} (range {min(rs):.2f}..{max(rs):.2f}; "
                      f"the end points' intervals {'do not overlap' if excl else 'overlap'})")
@@ -236,13 +260,23 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
                      p["paper_var_3d_error_m2"] if p["paper_var_3d_error_m2"] else "-",
                      stats.cell(p, "mean_2d_error_px")])
     mp = summary["mono_pooled"]
-    rows.append(["mono (left+right pooled)", stats.cell(mp, "mean_3d_error_m"), stats.cell(mp, "var_3d_error_m2"),
-                 PAPER["mono"][0], PAPER["mono"][1], stats.cell(mp, "mean_2d_error_px")])
+    rows.append(
+        [
+            "mono (left+right pooled)",
+            stats.cell(mp, "mean_3d_error_m"),
+            stats.cell(mp, "var_3d_error_m2"),
+            PAPER["mono"][0],
+            PAPER["mono"][1],
+            stats.cell(mp, "mean_2d_error_px"),
+        ]
+    )
     rep.table(["law", "mean 3-D error [m]", "variance [m^2]", "paper mean [m]",
                "paper variance [m^2]", "mean 2-D error [px]"], rows, 3)
-    rep.text(f"**Ratio mono / stereo = {stats.cell(mp, 'ratio_to_stereo')}** (paper {PAPER_RATIO:.2f} = "
-             f"0.0108 / 0.0047), at goal noise {summary['goal_noise_px']:g} px with a "
-             f"{geometry.baseline_m:g} m baseline at {geometry.distance_m:g} m. " + sent["ratio"])
+    rep.text(
+        f"**Ratio mono / stereo = {stats.cell(mp, 'ratio_to_stereo')}** (paper {PAPER_RATIO:.2f} = "
+        f"0.0108 / 0.0047), at goal noise {summary['goal_noise_px']:g} px with a "
+        f"{geometry.baseline_m:g} m baseline at {geometry.distance_m:g} m. " + sent["ratio"]
+    )
     rep.text(sent["2d"] + " " + sent["pair"] + " " + sent["left_right"])
     rep.heading("Fitted distributions", 3)
     frows = []
@@ -288,16 +322,21 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
               [[law, laws[law]["image_straightness_left"], laws[law]["image_straightness_right"],
                 laws[law]["path_straightness"], laws[law]["mean_iterations"],
                 laws[law]["converged_fraction"]] for law in LAWS], 5)
-    st_l, st_r = laws["stereo"]["image_straightness_left"], laws["stereo"]["image_straightness_right"]
+    st_l, st_r = (
+        laws["stereo"]["image_straightness_left"],
+        laws["stereo"]["image_straightness_right"],
+    )
     rep.text(
         "Straightness = chord / length of each point's image path (1 = straight), averaged "
         "over points and positions; 3-D: of the control points' centroid. "
         f"Left law: {laws['left']['image_straightness_left']:.5f} in its own image, "
         f"{laws['left']['image_straightness_right']:.5f} in the other; right law: "
         f"{laws['right']['image_straightness_right']:.5f} in its own, "
-        f"{laws['right']['image_straightness_left']:.5f} in the other; stereo: {st_l:.5f} / {st_r:.5f}. "
+        f"{laws['right']['image_straightness_left']:.5f} in the other; stereo: {st_l:.5f} / "
+        f"{st_r:.5f}. "
         "(Figure 4 of the paper has the Jacobian re-estimated from the images: see the "
-        "smoothness study.)")
+        "smoothness study.)"
+    )
     example = next((r for r in results if r.traces), None)
     if example is not None and example.traces:
         tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
@@ -341,16 +380,34 @@ def headline(s: dict[str, Any]) -> str:
 
 
 STUDY = declare(
-    __name__, name=NAME, title="Mono vs stereo servoing (paper, section 5.2)", positions=99,
-    quick_positions=4, trial=run_trial,
+    __name__,
+    name=NAME,
+    title="Mono vs stereo servoing (paper, section 5.2)",
+    positions=99,
+    quick_positions=4,
+    trial=run_trial,
     options=(
         goal_noise_option(DEFAULT_GOAL_NOISE),
-        Option("--distance", float, DEFAULT_GEOMETRY.distance_m, "rig distance to the workspace [m]",
-               low=0.1, high=10.0),
-        Option("--baseline", float, DEFAULT_GEOMETRY.baseline_m, "rig baseline [m]", low=0.01, high=5.0),
+        Option(
+            "--distance",
+            float,
+            DEFAULT_GEOMETRY.distance_m,
+            "rig distance to the workspace [m]",
+            low=0.1,
+            high=10.0,
+        ),
+        Option(
+            "--baseline", float, DEFAULT_GEOMETRY.baseline_m, "rig baseline [m]", low=0.01, high=5.0
+        ),
         steps_option(60, 40),
-        Option("--sweep-positions", int, 30, "rig positions per sweep point (capped at --positions)",
-               low=1, high=100000),
+        Option(
+            "--sweep-positions",
+            int,
+            30,
+            "rig positions per sweep point (capped at --positions)",
+            low=1,
+            high=100000,
+        ),
         Option("--no-sweep", bool, False, "skip the noise/baseline/distance sweep"),
     ),
 )

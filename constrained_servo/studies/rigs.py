@@ -60,8 +60,10 @@ class RigGeometry:
         return (
             f"distance {self.distance_m:g} m, baseline {self.baseline_m:g} m, azimuth "
             f"{self.azimuth_deg[0]:g}..{self.azimuth_deg[1]:g} deg, elevation "
-            f"{self.elevation_deg[0]:g}..{self.elevation_deg[1]:g} deg, {self.width}x{self.height} px, "
-            f"hfov {self.fov_deg:g} deg (f = {0.5 * self.width / np.tan(np.radians(self.fov_deg) / 2):.0f} px)"
+            f"{self.elevation_deg[0]:g}..{self.elevation_deg[1]:g} deg, {self.width}x{self.height} "
+            "px, "
+            f"hfov {self.fov_deg:g} deg (f = "
+            f"{0.5 * self.width / np.tan(np.radians(self.fov_deg) / 2):.0f} px)"
         )
 
 
@@ -167,7 +169,8 @@ def generate_rigs(setup: RobotSetup, n: int, seed: int, geometry: RigGeometry | 
                 break
         else:
             raise InvalidInputError(
-                f"no valid rig placement for position {i} in {max_tries} draws with {geo.describe()}"
+                f"no valid rig placement for position {i} in {max_tries} draws with "
+                f"{geo.describe()}"
             )
     return out
 

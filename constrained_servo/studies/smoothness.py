@@ -216,7 +216,9 @@ def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
     names = list(LAWS) + ([] if ctx.no_control else [f"{law}{CONTROL}" for law in LAWS])
     ok = [r for r in runs if all(n in r.measures and n in r.flips for n in names)]
     laws = {law: law_measures(ok, law, ctx.seed + 20 * k) for k, law in enumerate(names)}
-    more_peaks = all(laws[m]["mean_peaks"] > laws["stereo"]["mean_peaks"] for m in ("left", "right"))
+    more_peaks = all(
+        laws[m]["mean_peaks"] > laws["stereo"]["mean_peaks"] for m in ("left", "right")
+    )
     s: dict[str, Any] = {
         "noise_px": ctx.noise, "goal_noise_px": ctx.goal_noise, "steps": ctx.steps,
         "adaptive_gain": list(ctx.gain), "jump_fraction": ctx.jump_fraction,
@@ -329,7 +331,8 @@ def _why(summary: dict[str, Any]) -> str:
     if ctl:
         text += (
             "The control runs with the exact Jacobian (same noise draws) separate the two: "
-            f"peaks per run left {ctl['left']['mean_peaks']:.1f} vs {laws['left']['mean_peaks']:.1f} "
+            f"peaks per run left {ctl['left']['mean_peaks']:.1f} vs "
+            f"{laws['left']['mean_peaks']:.1f} "
             f"re-estimated, right {ctl['right']['mean_peaks']:.1f} vs "
             f"{laws['right']['mean_peaks']:.1f}, stereo {ctl['stereo']['mean_peaks']:.1f} vs "
             f"{laws['stereo']['mean_peaks']:.1f} re-estimated. "
@@ -358,21 +361,45 @@ def claims(s: dict[str, Any]) -> list[Claim]:
 
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
-    return ", ".join(f"{law} {stats.cell(s['laws'][law], 'mean_peaks', 2)}" for law in LAWS) + " peaks"
+    return (
+        ", ".join(f"{law} {stats.cell(s['laws'][law], 'mean_peaks', 2)}" for law in LAWS) + " peaks"
+    )
 
 
 STUDY = declare(
-    __name__, name=NAME, positions=30, quick_positions=3, trial=run_smoothness_trial,
+    __name__,
+    name=NAME,
+    positions=30,
+    quick_positions=3,
+    trial=run_smoothness_trial,
     title="Movement smoothness with a re-estimated Jacobian (paper, section 5.2.4)",
     options=(
         noise_option(0.5),
         goal_noise_option(DEFAULT_GOAL_NOISE),
         steps_option(100, 60),
-        Option("--gain", float, (8.0, 2.0, 4.0), "adaptive gain: g(0) [1/s], g(inf) [1/s], "
-               "slope at 0 [1/(s px)]", low=0.0, high=1e3, nargs=3),
-        Option("--jump-fraction", float, 0.25, "a peak is a screw jump above this fraction of "
-               "the run's initial speed", low=0.0, high=100.0),
-        Option("--no-control", bool, False, "skip the control runs with the exact Jacobian (same noise)"),
+        Option(
+            "--gain",
+            float,
+            (8.0, 2.0, 4.0),
+            "adaptive gain: g(0) [1/s], g(inf) [1/s], slope at 0 [1/(s px)]",
+            low=0.0,
+            high=1e3,
+            nargs=3,  # type: ignore[arg-type]  # Option.nargs says str | None; argparse: int
+        ),
+        Option(
+            "--jump-fraction",
+            float,
+            0.25,
+            "a peak is a screw jump above this fraction of the run's initial speed",
+            low=0.0,
+            high=100.0,
+        ),
+        Option(
+            "--no-control",
+            bool,
+            False,
+            "skip the control runs with the exact Jacobian (same noise)",
+        ),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

@@ -21,7 +21,7 @@ import time
 import traceback
 import warnings
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -40,10 +40,11 @@ CONVERGED_PX = 1.0
 
 
 class Episode(NamedTuple):
-    """Where an episode comes from: the run's seed and its index (everything else is drawn)."""
+    """Where an episode comes from: the run's seed and its number (everything else is drawn)."""
 
     seed: int
-    index: int
+    number: int
+    """The episode's index in the run (``index`` would shadow ``tuple.index``)."""
     steps: int
 
 
@@ -58,7 +59,7 @@ def _laws() -> list[str]:
 
 def draw(ep: Episode) -> dict[str, Any]:
     """The episode's parameters, a pure function of (seed, index)."""
-    rng = np.random.default_rng([ep.seed, ep.index])
+    rng = np.random.default_rng([ep.seed, ep.number])
     laws = _laws()
     spec = {
         "robot": ("panda", "ur5")[int(rng.integers(2))],
@@ -92,18 +93,38 @@ def run_episode(ep: Episode) -> dict[str, Any]:
 
     sp = draw(ep)
     rng = sp.pop("rng")
-    res: dict[str, Any] = {**sp, "seed": ep.seed, "index": ep.index, "nan": 0, "vel_cross": 0,
-                           "pos_cross": 0, "foreign": "", "project_error": "", "cycles": 0,
-                           "over_hard": 0, "over_budget": 0, "times": [], "cpu": [], "fallback_cycles": 0,
-                           "zero_fallback_cycles": 0, "gate_fired": False, "growth": None,
-                           "converged": False, "feasible": False, "cause": "", "statuses": {}}
+    res: dict[str, Any] = {
+        **sp,
+        "seed": ep.seed,
+        "index": ep.number,
+        "nan": 0,
+        "vel_cross": 0,
+        "pos_cross": 0,
+        "foreign": "",
+        "project_error": "",
+        "cycles": 0,
+        "over_hard": 0,
+        "over_budget": 0,
+        "times": [],
+        "cpu": [],
+        "fallback_cycles": 0,
+        "zero_fallback_cycles": 0,
+        "gate_fired": False,
+        "growth": None,
+        "converged": False,
+        "feasible": False,
+        "cause": "",
+        "statuses": {},
+    }
     try:
         setup = load_robot(sp["robot"])
         kin = KinematicState(setup.model, setup.tool_frame)
         pts = _points(rng, sp["m"], setup)
         lo, hi = kin.lower, kin.upper
         span = hi - lo
-        q0 = np.clip(setup.q_start + rng.normal(0, 0.15, kin.nq), lo + 0.02 * span, hi - 0.02 * span)
+        q0 = np.clip(
+            setup.q_start + rng.normal(0, 0.15, kin.nq), lo + 0.02 * span, hi - 0.02 * span
+        )
         qg = np.clip(setup.q_goal + rng.normal(0, 0.15, kin.nq), lo + 0.02 * span, hi - 0.02 * span)
         rig = setup.rig
         kin.update(qg)
@@ -163,7 +184,7 @@ def run_episode(ep: Episode) -> dict[str, Any]:
             res["over_budget"] += cpu > budget
             st = str(out.status)
             res["statuses"][st] = res["statuses"].get(st, 0) + 1
-            info = out.info or {}
+            info: Mapping[str, Any] = out.info or {}
             if info.get("qp_fallback"):
                 res["fallback_cycles"] += 1
                 res["zero_fallback_cycles"] += info.get("status") == "zero-fallback"
@@ -239,7 +260,12 @@ def misbehaved(r: dict[str, Any]) -> list[str]:
     if (r["fault"] == "none" and r["law"].startswith("qp:")
             and r["zero_fallback_cycles"] > 0.5 * max(r["cycles"], 1)):
         bad.append("fault-free QP locked at zero")
-    if r["fault"] == "outlier-500" and r["gated"] and r["growth"] is not None and r["growth"] > 0.10:
+    if (
+        r["fault"] == "outlier-500"
+        and r["gated"]
+        and r["growth"] is not None
+        and r["growth"] > 0.10
+    ):
         bad.append(f"|qdot| grew {100 * r['growth']:.0f} % after the outlier")
     return bad
 
@@ -286,8 +312,12 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
               "| largest |qdot| growth after a 500 px outlier, gated | no such episode |",
               f"| episodes raising from the tree (e.g. a pose not estimable) | "
               f"{sum(bool(r['project_error']) for r in results)} |", ""]
-    lines += ["## Convergence of fault-free feasible episodes per law", "",
-              "| law | episodes | converged | rate | causes of the others |", "|---|---|---|---|---|"]
+    lines += [
+        "## Convergence of fault-free feasible episodes per law",
+        "",
+        "| law | episodes | converged | rate | causes of the others |",
+        "|---|---|---|---|---|",
+    ]
     for law in laws:
         ff = [r for r in results if r["law"] == law and r["fault"] == "none" and r["feasible"]]
         if not ff:
@@ -299,12 +329,18 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
                 causes[r["cause"]] += 1
         text = ", ".join(f"{c}: {n}" for c, n in sorted(causes.items(), key=lambda x: -x[1])) or "-"
         lines.append(f"| {law} | {len(ff)} | {conv} | {100 * conv / len(ff):.0f} % | {text} |")
-    lines += ["", "## Cycle time per law", "",
-              "Wall clock (includes the OS descheduling a worker on a shared machine), then the "
-              "thread's CPU time (what the controller itself spent). Over budget: CPU time.", "",
-              "| law | cycles | wall median / p99 / p99.9 / max [ms] | CPU median / p99 / p99.9 / max [ms] "
-              "| over budget | over 1 s |",
-              "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Cycle time per law",
+        "",
+        "Wall clock (includes the OS descheduling a worker on a shared machine), then the "
+        "thread's CPU time (what the controller itself spent). Over budget: CPU time.",
+        "",
+        "| law | cycles | wall median / p99 / p99.9 / max [ms] | CPU median / p99 / p99.9 / max "
+        "[ms] "
+        "| over budget | over 1 s |",
+        "|---|---|---|---|---|---|",
+    ]
     for law in laws:
         rs = [r for r in results if r["law"] == law and len(r["t_all"])]
         if not rs:
@@ -331,8 +367,10 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", f"## Misbehaving episodes ({len(bad)})", ""]
     for r, b in bad[:200]:
-        lines.append(f"- `python studies/soak.py --replay {r['seed']}:{r['index']} --steps {steps}` "
-                     f"({r['law']}, {r['fault']}, {r['robot']}): {'; '.join(b)}")
+        lines.append(
+            f"- `python studies/soak.py --replay {r['seed']}:{r['index']} --steps {steps}` "
+            f"({r['law']}, {r['fault']}, {r['robot']}): {'; '.join(b)}"
+        )
     if not bad:
         lines.append("None.")
     return "\n".join(lines) + "\n"
@@ -350,11 +388,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10_000, help="number of episodes (default 10^4)")
     p.add_argument("--steps", type=int, default=150, help="cycles per episode (default 150)")
     p.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
-    p.add_argument("--out", type=Path, default=Path("soak.md"), help="Markdown report (default soak.md)")
+    p.add_argument(
+        "--out", type=Path, default=Path("soak.md"), help="Markdown report (default soak.md)"
+    )
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler address, or 'local' for a loopback LocalCluster "
                         "(default: the local process pool)")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: cores)")
+    p.add_argument(
+        "--workers", type=int, default=None, help="local worker processes (default: cores)"
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--replay", default=None, metavar="SEED:INDEX",
                    help="run one episode in this process and print what it did")

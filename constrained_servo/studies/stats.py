@@ -156,7 +156,8 @@ def with_ci(d: dict[str, Any], key: str, iv: Interval) -> dict[str, Any]:
 
 
 def cell(d: dict[str, Any], key: str, digits: int = 3, scale: float = 1.0) -> str:
-    """A table cell ``value [low, high]`` from ``d[key]`` and ``d[key + '_ci95']`` (times ``scale``)."""
+    """A table cell ``value [low, high]`` from ``d[key]`` and ``d[key + '_ci95']`` (times
+    ``scale``)."""
     lo, hi = d.get(key + "_ci95") or (None, None)
 
     def f(v: float | None) -> str:
@@ -206,8 +207,14 @@ def compare_sentence(name_a: str, name_b: str, iv: Interval, quantity: str, *, r
     return Verdict(direction, sig, f"{body}: {kind} {num}; {tail}.")
 
 
-def check_level(name: str, value: float, low: float | None = None, high: float | None = None) -> None:
+def check_level(
+    name: str, value: float, low: float | None = None, high: float | None = None
+) -> None:
     """Raise :class:`InvalidInputError` unless low <= value <= high (one line, names the option)."""
-    if not np.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
+    if (
+        not np.isfinite(value)
+        or (low is not None and value < low)
+        or (high is not None and value > high)
+    ):
         rng = f"[{'-inf' if low is None else low:g}, {'inf' if high is None else high:g}]"
         raise InvalidInputError(f"{name} must be in {rng}, got {value}")

@@ -118,7 +118,7 @@ def run_under(task: UnderTask) -> UnderOutcome:
     row = Vt[: int(np.sum(sv > 1e-9 * sv[0]))]
     out: dict[str, LawResult] = {}
     for name, (law, objective, secondary) in LAWS.items():
-        qp = None
+        qp: dict[str, Any] | None = None
         if law == "qp":
             qp = {"objective": objective}
             if secondary:
@@ -222,12 +222,28 @@ def report(ctx: Context, s: dict[str, Any], results: list[UnderOutcome], rep: Re
         f"{s['positions']} rig positions, noiseless, {s['steps_max']} cycles of gain x dt = 0.3. "
         "The first m of the plate's 4 points are the control points. The orientation task's "
         "target is the tool's goal orientation (from a model of the goal, not from the images), "
-        f"gain {s['orientation_gain']:g} /s; posture pulls to the rest posture with a small weight. "
+        f"gain {s['orientation_gain']:g} /s; posture pulls to the rest posture with a small "
+        "weight. "
         f"Converged: points within {s['point_tol_m']:g} m; full pose: and tool rotation within "
-        f"{s['rotation_tol_rad']:g} rad. Means over positions with 95 % bootstrap intervals.")
-    rep.table(["points", "rank J^T J (stacked)", "rank J^T P J (constrained)", "rank J_l^T J_l (one camera)"],
-              [[m, "/".join(map(str, d["rank_stacked"])), "/".join(map(str, d["rank_constrained"])),
-                "/".join(map(str, d["rank_mono"]))] for m, d in s["points"].items()])
+        f"{s['rotation_tol_rad']:g} rad. Means over positions with 95 % bootstrap intervals."
+    )
+    rep.table(
+        [
+            "points",
+            "rank J^T J (stacked)",
+            "rank J^T P J (constrained)",
+            "rank J_l^T J_l (one camera)",
+        ],
+        [
+            [
+                m,
+                "/".join(map(str, d["rank_stacked"])),
+                "/".join(map(str, d["rank_constrained"])),
+                "/".join(map(str, d["rank_mono"])),
+            ]
+            for m, d in s["points"].items()
+        ],
+    )
     for m, d in s["points"].items():
         rep.heading(f"{m} point(s)")
         rows = []
@@ -235,12 +251,19 @@ def report(ctx: Context, s: dict[str, Any], results: list[UnderOutcome], rep: Re
             if L["refused_fraction"] == 1.0:
                 rows.append([name, "refused: " + ", ".join(L["refusals"])] + ["-"] * 5)
                 continue
-            rows.append([name, f"{L['refused_fraction']:.2g}",
-                         f"{L['image_converged_fraction']:.2g} / {L['pose_converged_fraction']:.2g}",
-                         f"{L['error_3d_m']:.2g} [{L['error_3d_m_ci95'][0]:.2g}, {L['error_3d_m_ci95'][1]:.2g}]",
-                         f"{L['rotation_error_rad']:.2g} [{L['rotation_error_rad_ci95'][0]:.2g}, "
-                         f"{L['rotation_error_rad_ci95'][1]:.2g}]",
-                         f"{L['controlled_error']:.2g}", f"{L['free_error']:.2g}"])
+            rows.append(
+                [
+                    name,
+                    f"{L['refused_fraction']:.2g}",
+                    f"{L['image_converged_fraction']:.2g} / {L['pose_converged_fraction']:.2g}",
+                    f"{L['error_3d_m']:.2g} [{L['error_3d_m_ci95'][0]:.2g}, "
+                    f"{L['error_3d_m_ci95'][1]:.2g}]",
+                    f"{L['rotation_error_rad']:.2g} [{L['rotation_error_rad_ci95'][0]:.2g}, "
+                    f"{L['rotation_error_rad_ci95'][1]:.2g}]",
+                    f"{L['controlled_error']:.2g}",
+                    f"{L['free_error']:.2g}",
+                ]
+            )
         rep.table(["law", "refused", "points / full pose converged", "points 3-D error [m]",
                    "tool rotation error [rad]", "controlled DOF error", "free DOF error"], rows, 3)
         rep.text(s["sentences"][m])
@@ -251,23 +274,40 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     p1, p2 = s["points"]["1"], s["points"]["2"]
     qp = "QP constrained + orientation + posture"
     ranks_ok = p1["rank_constrained"] == [3] and p2["rank_constrained"] == [5]
-    filled = p1["laws"][qp]["pose_converged_fraction"] == 1.0 and p2["laws"][qp]["pose_converged_fraction"] == 1.0
-    return [Claim(
-        "With fewer than three points the constrained form shows the task's real dimension, and "
-        "the free DOF can take secondary tasks (section 4)",
-        "reproduced" if ranks_ok and filled else "reproduced qualitatively" if filled else "contradicted",
-        f"rank J^T P J = {p1['rank_constrained']} with 1 point, {p2['rank_constrained']} with 2; "
-        f"full pose reached with orientation + posture in {p1['laws'][qp]['pose_converged_fraction']:.0%} "
-        f"/ {p2['laws'][qp]['pose_converged_fraction']:.0%} of positions (1 / 2 points), rotation "
-        f"error {p2['laws'][qp]['rotation_error_rad']:.2g} rad vs "
-        f"{p2['laws']['QP constrained']['rotation_error_rad']:.2g} rad without them (2 points)")]
+    filled = (
+        p1["laws"][qp]["pose_converged_fraction"] == 1.0
+        and p2["laws"][qp]["pose_converged_fraction"] == 1.0
+    )
+    return [
+        Claim(
+            "With fewer than three points the constrained form shows the task's real dimension, "
+            "and "
+            "the free DOF can take secondary tasks (section 4)",
+            "reproduced"
+            if ranks_ok and filled
+            else "reproduced qualitatively"
+            if filled
+            else "contradicted",
+            f"rank J^T P J = {p1['rank_constrained']} with 1 point, {p2['rank_constrained']} with "
+            "2; "
+            "full pose reached with orientation + posture in "
+            f"{p1['laws'][qp]['pose_converged_fraction']:.0%} "
+            f"/ {p2['laws'][qp]['pose_converged_fraction']:.0%} of positions (1 / 2 points), "
+            "rotation "
+            f"error {p2['laws'][qp]['rotation_error_rad']:.2g} rad vs "
+            f"{p2['laws']['QP constrained']['rotation_error_rad']:.2g} rad without them (2 points)",
+        )
+    ]
 
 
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
     qp = "QP constrained + orientation + posture"
-    return "; ".join(f"{m} pt: rank {'/'.join(map(str, d['rank_stacked']))}, QP+tasks pose "
-                     f"{d['laws'][qp]['pose_converged_fraction']:.0%}" for m, d in s["points"].items())
+    return "; ".join(
+        f"{m} pt: rank {'/'.join(map(str, d['rank_stacked']))}, QP+tasks pose "
+        f"{d['laws'][qp]['pose_converged_fraction']:.0%}"
+        for m, d in s["points"].items()
+    )
 
 
 STUDY = declare(
@@ -278,7 +318,14 @@ STUDY = declare(
     quick_positions=2,
     options=(
         steps_option(200, 120),
-        Option("--orientation-gain", float, 3.0, "gain of the orientation task [1/s]", low=0.0, high=100.0),
+        Option(
+            "--orientation-gain",
+            float,
+            3.0,
+            "gain of the orientation task [1/s]",
+            low=0.0,
+            high=100.0,
+        ),
     ),
     trial=run_under,
 )

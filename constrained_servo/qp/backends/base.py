@@ -21,7 +21,8 @@ class SolveBudget(NamedTuple):
     time_limit: float | None = None
     """Wall-clock limit of one solve [s] (solvers check it between iterations); None: none."""
     max_iter: int | None = None
-    """Iteration cap; None: the backend's own finite default (:attr:`QPBackend.default_max_iter`)."""
+    """Iteration cap; None: the backend's own finite default
+    (:attr:`QPBackend.default_max_iter`)."""
 
 
 class QPSolution(NamedTuple):
@@ -87,7 +88,7 @@ class QPBackend(ABC):
             SolverError: any other failure (iteration limit, numerical trouble).
         """
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 -- optional hook: stateless backends keep this no-op
         """Forget persistent state (warm start, factorisations)."""
 
     @classmethod

@@ -69,7 +69,7 @@ class CasadiBackend(QPBackend):
                 f"CasADi conic plugin {self.solver!r} is not available in this CasADi build "
                 f"(available: {', '.join(have)}); pip install casadi ships osqp and qpoases"
             )
-        self._opts = _merge(DEFAULT_OPTIONS.get(self.solver, {}), {"error_on_fail": False},
+        self._opts = _merge(DEFAULT_OPTIONS.get(self.solver or "", {}), {"error_on_fail": False},
                             self.settings)
         self.reset()
 
@@ -146,4 +146,6 @@ class CasadiBackend(QPBackend):
             raise self._fail(str(status), looks_infeasible(status))
         x = np.asarray(r["x"], dtype=float).reshape(-1)
         self._warm = {"x0": r["x"], "lam_x0": r["lam_x"], "lam_a0": r["lam_a"]}
-        return QPSolution(x, str(stats.get("return_status", "solved")), int(stats.get("iter_count", 0) or 0))
+        return QPSolution(
+            x, str(stats.get("return_status", "solved")), int(stats.get("iter_count", 0) or 0)
+        )

@@ -69,16 +69,16 @@ class OsqpBackend(QPBackend):
         """Copy the problem's values into the persistent arrays (no allocation)."""
         n, k, p, boxed = problem.structure
         nb = n if boxed else 0
-        C, l, u = self._C, self._l, self._u
+        C, lo, u = self._C, self._l, self._u
         if k:
             C[nb:nb + k] = problem.G
             u[nb:nb + k] = problem.h
         if p:
             C[nb + k:] = problem.A
-            l[nb + k:] = problem.b
+            lo[nb + k:] = problem.b
             u[nb + k:] = problem.b
         if boxed:
-            l[:n] = problem.lb
+            lo[:n] = problem.lb
             u[:n] = problem.ub
 
     def _setup(self, problem: QPProblem) -> None:
