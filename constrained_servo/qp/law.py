@@ -128,7 +128,9 @@ class QPLaw:
         self._zero = np.zeros(n)
 
     @classmethod
-    def for_controller(cls, controller: Any, options: QPOptions | Mapping[str, Any] | None = None) -> QPLaw:
+    def for_controller(
+        cls, controller: Any, options: QPOptions | Mapping[str, Any] | None = None
+    ) -> QPLaw:
         """The QP law for a :class:`StereoServoController` (its gain, dt, rig, limits, q_rest)."""
         return cls.for_config(controller, controller, options)
 
@@ -187,16 +189,18 @@ class QPLaw:
         return self._solve_with(self.backend, prob)
 
     def _stage2_from(self, cyc: CycleQP, x: FloatArray) -> FloatArray:
-        if self._stage2 is None:
+        H1 = cyc.primary_hessian
+        if self._stage2 is None or H1 is None:  # H1 is kept whenever there is a second stage
             return x
         prob = cyc.problem
-        Z = null_space_basis(cyc.primary_hessian)
+        lb, ub = prob.box()
+        Z = null_space_basis(H1)
         if not Z.shape[1]:
             return x
         tasks = cyc.task_gram if cyc.task_gram is not None else cyc.task_rows
         if Z.shape[1] == 1:  # the usual case (one redundant DOF): exact, no solver
-            z = line_stage(Z[:, 0], x, tasks, prob, self.options.damping)
-            return np.minimum(np.maximum(x + Z[:, 0] * z, prob.lb), prob.ub)
+            step = line_stage(Z[:, 0], x, tasks, prob, self.options.damping)
+            return np.minimum(np.maximum(x + Z[:, 0] * step, lb), ub)
         st = secondary_stage(Z, x, tasks, prob, self.options.damping)
         if not st.acts:
             return x  # the tasks cannot move anything the primary task leaves free
@@ -211,7 +215,7 @@ class QPLaw:
             if stage_is_pinned(st.problem):
                 return x
             raise
-        return np.minimum(np.maximum(x + Z @ z, prob.lb), prob.ub)
+        return np.minimum(np.maximum(x + Z @ z, lb), ub)
 
     def _solve_with(self, backend: QPBackend, prob: QPProblem) -> FloatArray:
         """One backend solve, checked; a failed persistent solver is reset for the next cycle."""
@@ -224,22 +228,23 @@ class QPLaw:
             backend.reset()
             raise SolverError(f"QP backend {backend.spec!r} raised: {e}") from e
 
-    def _checked(self, x: FloatArray, prob: QPProblem, backend: QPBackend | None = None) -> FloatArray:
+    def _checked(
+        self, x: FloatArray, prob: QPProblem, backend: QPBackend | None = None
+    ) -> FloatArray:
         """x clipped into its bounds, after checking it is finite and feasible to tolerance."""
         spec = (backend or self.backend).spec
         if x.shape != (prob.n,) or not np.isfinite(x.sum()):
-            raise SolverError(f"QP backend {spec!r} returned a non-finite solution")
+            raise non_finite_solution_error(spec)
         viol = 0.0
-        if prob.lb is not None:
+        if prob.lb is not None and prob.ub is not None:
             xc = np.minimum(np.maximum(x, prob.lb), prob.ub)
             viol = float(np.abs(xc - x).max())
             x = xc
-        if prob.G is not None and prob.G.shape[0]:
-            viol = max(viol, float((prob.G @ x - prob.h).max()))
+        rows = prob.rows()
+        if rows is not None:
+            viol = max(viol, float((rows[0] @ x - rows[1]).max()))
         if viol > FEASIBILITY_TOL:
-            raise SolverError(
-                f"QP backend {spec!r} returned a point violating its constraints by {viol:.3g}"
-            )
+            raise constraint_violation_error(spec, viol)
         return x
 
     def compute(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray,
@@ -284,7 +289,12 @@ class QPLaw:
         Raises:
             SolverError: with ``on_failure='raise'``, on any failure.
         """
-        if cyc.bounds.relaxed.size or cyc.visibility_relaxed.size or self._relaxed_joints or self._relaxed_rows:
+        if (
+            cyc.bounds.relaxed.size
+            or cyc.visibility_relaxed.size
+            or self._relaxed_joints
+            or self._relaxed_rows
+        ):
             self._warn_relaxed(cyc)
         t0 = time.perf_counter()
         status, cause = "ok", ""
@@ -306,7 +316,7 @@ class QPLaw:
                         if self.options.on_failure == "raise":
                             raise
                         status, cause = "stage1-only", f"stage 2: {err}"
-                        self._warn_once(f"stage2:{type(err).__name__}",
+                        self.warn_once(f"stage2:{type(err).__name__}",
                                         f"QP law: stage 2 failed ({err}); commanding the stage-1 "
                                         "solution (the secondary tasks are skipped)")
         x = self._strict(cyc, x)
@@ -320,7 +330,9 @@ class QPLaw:
         )
         return QPStep(x, active, info)
 
-    def _fall_back(self, cyc: CycleQP, fallback: Fallback | None, err: SolverError) -> tuple[FloatArray, str]:
+    def _fall_back(
+        self, cyc: CycleQP, fallback: Fallback | None, err: SolverError
+    ) -> tuple[FloatArray, str]:
         prob = cyc.problem
         lb, ub = prob.lb, prob.ub
         kind = "data" if isinstance(err, UnsafeQPDataError) else type(err).__name__
@@ -328,16 +340,20 @@ class QPLaw:
             try:
                 v = np.asarray(fallback(), dtype=float)
                 if v.shape == (prob.n,) and np.isfinite(v.sum()):
-                    self._warn_once(f"closed-form:{kind}",
-                                    f"QP law: {err}; commanding the closed-form law clipped to the limits")
-                    return np.minimum(np.maximum(v, lb), ub), "closed-form-fallback"
+                    self.warn_once(
+                        f"closed-form:{kind}",
+                        f"QP law: {err}; commanding the closed-form law clipped to the limits",
+                    )
+                    if lb is not None and ub is not None:
+                        v = np.minimum(np.maximum(v, lb), ub)
+                    return v, "closed-form-fallback"
             except CompiledSolveFailed:
                 raise  # a compiled cycle: the numpy law redoes it with its own fallback
             except ConstrainedServoError:
                 pass
-        self._warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
+        self.warn_once(f"zero:{kind}", f"QP law: {err}; commanding zero joint velocity")
         zero = self._zero.copy()
-        if lb is not None and np.isfinite(lb.sum() + ub.sum()):
+        if lb is not None and ub is not None and np.isfinite(lb.sum() + ub.sum()):
             zero = np.minimum(np.maximum(zero, lb), ub)  # a state outside its limits moves back
         return zero, "zero-fallback"
 
@@ -351,7 +367,8 @@ class QPLaw:
         box = strict_velocity_box(cyc.q, lim.dt, lim.lower, lim.upper, lim.vmax)
         return np.minimum(np.maximum(x, box.lower), box.upper)
 
-    def _warn_once(self, key: str, message: str) -> None:
+    def warn_once(self, key: str, message: str) -> None:
+        """Warn ``message`` (RuntimeWarning) once per ``key``."""
         if key not in self._warned:
             self._warned.add(key)
             warnings.warn(message, RuntimeWarning, stacklevel=4)
@@ -375,6 +392,19 @@ class QPLaw:
                 "bounds are relaxed toward the images", RuntimeWarning, stacklevel=4,
             )
         self._relaxed_rows = rows
+
+
+def non_finite_solution_error(spec: str) -> SolverError:
+    """The error of a backend ``spec`` whose solution is not finite (or of the wrong shape)."""
+    return SolverError(f"QP backend {spec!r} returned a non-finite solution")
+
+
+def constraint_violation_error(spec: str, violation: float) -> SolverError:
+    """The error of a backend ``spec`` whose solution violates its constraints by
+    ``violation`` [rad/s] (more than the feasibility tolerance)."""
+    return SolverError(
+        f"QP backend {spec!r} returned a point violating its constraints by {violation:.3g}"
+    )
 
 
 def warn_relaxed_joints(joints: tuple[int, ...], before: tuple[int, ...], recovery: float
