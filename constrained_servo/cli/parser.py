@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..controller.law_steps import ACCELERATIONS
 from ..laws.reference import Law
 from ..loops.world_run import FUNDAMENTAL_SOURCES
 from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
@@ -81,7 +82,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
     p.add_argument(
         "--accelerate",
-        choices=("numpy", "compiled", "auto"),
+        choices=ACCELERATIONS,
         default="auto",
         help="control step compiled to C where possible (auto), in numpy (the "
         "readable reference) or compiled only (CasADi codegen; error if unsupported)",

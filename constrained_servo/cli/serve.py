@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from .._paths import check_output_file
+from ..controller.law_steps import ACCELERATIONS
 from ..exceptions import InvalidInputError, OutputPathError, UnknownNameError, VisibilityError
 from ..laws.reference import Law
 
@@ -68,7 +69,7 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
                         "robot file's)")
     p.add_argument("--detector", choices=("opencv", "apriltag"), default="opencv",
                    help="tag detector")
-    p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",
+    p.add_argument("--accelerate", choices=ACCELERATIONS, default="auto",
                    help="control step compiled to C where possible (auto), numpy or compiled")
     p.add_argument("--log", type=Path, default=None,
                    help="record the run as a ROS 2 bag (MCAP) in this new folder")
