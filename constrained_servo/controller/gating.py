@@ -240,7 +240,10 @@ class MeasurementGate:
         the floor), so the next frame is allowed the motion of the whole frame interval.
         """
         s = np.asarray(s, dtype=float)
-        if self._ref is None or self._ref.shape != s.shape:
+        if (
+            self._ref is None or self._allowed is None or self._rejected is None
+            or self._ref.shape != s.shape
+        ):  # (the three are set together)
             res = self.check(s)
             self._ref = s.copy()
             self._allowed = np.zeros_like(s)

@@ -1,8 +1,8 @@
 """Perception: images -> tag corners, stereo features, fundamental matrix, calibration.
 
-Built on the AprilTag library (``pupil-apriltags``) and OpenCV (``cv2.aruco``, ``findFundamentalMat``, ``calibrateCamera``, ...). This
-layer never imports the simulated world: it sees images and numbers only, so the same
-code runs on a real rig's frames.
+Built on the AprilTag library (``pupil-apriltags``) and OpenCV (``cv2.aruco``,
+``findFundamentalMat``, ``calibrateCamera``, ...). This layer never imports the simulated
+world: it sees images and numbers only, so the same code runs on a real rig's frames.
 """
 
 from __future__ import annotations

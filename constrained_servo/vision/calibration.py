@@ -22,7 +22,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -502,7 +502,8 @@ def hand_eye(
 
 
 def _rotvec(R: FloatArray) -> FloatArray:
-    return cv2.Rodrigues(np.asarray(R, np.float64))[0].ravel()
+    rotvec = cv2.Rodrigues(np.asarray(R, np.float64))[0]  # float64 in, float64 out
+    return cast(FloatArray, rotvec.ravel())
 
 
 def _params(T: FloatArray) -> FloatArray:

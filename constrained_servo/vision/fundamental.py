@@ -12,7 +12,7 @@ refinement of the Sampson distances (``scipy.optimize.least_squares``) over rank
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -146,7 +146,7 @@ def _eight_point(left: FloatArray, right: FloatArray) -> FloatArray:
             "correspondences (degenerate configuration: coincident, collinear or coplanar "
             "points without noise)"
         )
-    return Fcv.T
+    return cast(FloatArray, Fcv.T)  # OpenCV returns F as CV_64F
 
 
 def _check_spread(left: FloatArray, right: FloatArray) -> None:
@@ -227,7 +227,7 @@ def estimate_fundamental_with_inliers(
                 f"only {int(inliers.sum())} of {n} correspondences are inliers "
                 f"(threshold {threshold_px} px); at least {MIN_CORRESPONDENCES} are needed"
             )
-        F = Fcv.T
+        F = cast(FloatArray, Fcv.T)  # OpenCV returns F as CV_64F
     if refine:
         F = _eight_point(left[inliers], right[inliers])
         F = refine_fundamental(F, left[inliers], right[inliers])

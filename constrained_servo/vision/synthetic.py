@@ -8,7 +8,7 @@ coordinates (OpenCV's convention, the one :meth:`Camera.project` uses).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -51,7 +51,7 @@ def tag_texture(
     # Outer edges of the black border: pixel pad starts at pad - 0.5 (centres at integers).
     a, b = pad - 0.5, pad + side - 0.5
     corners = np.array([[a, a], [b, a], [b, b], [a, b]])
-    return Texture(img, corners)
+    return Texture(cast(NDArray[np.uint8], img), corners)  # the marker's uint8, padded
 
 
 def homography(src: ArrayLike, dst: ArrayLike) -> FloatArray:
@@ -99,7 +99,9 @@ def render_textures(
         raise InvalidInputError(f"size must be positive and supersample >= 1, got {size}, {k}")
     # Fine pixel x_f covers coarse x_c = (x_f + 0.5) / k - 0.5.
     to_fine = np.array([[k, 0.0, 0.5 * (k - 1)], [0.0, k, 0.5 * (k - 1)], [0.0, 0.0, 1.0]])
-    canvas = np.full((height * k, width * k), float(background), dtype=np.float32)
+    canvas: NDArray[np.floating[Any]] = np.full(
+        (height * k, width * k), float(background), dtype=np.float32
+    )
     for tex, H in textures:
         Hf = to_fine @ as_array(H, "H", (3, 3))
         warped = cv2.warpPerspective(

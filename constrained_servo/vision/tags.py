@@ -1,8 +1,10 @@
-r"""Fiducial tag detection: the AprilTag library (``pupil-apriltags``) and OpenCV's ``cv2.aruco``.
+r"""Fiducial tag detection: the AprilTag library (``pupil-apriltags``) and OpenCV's
+``cv2.aruco``.
 
 Pixel convention: pixel centres sit at integer coordinates, as in OpenCV, so that the
-corner returned for a world point lands where :meth:`constrained_servo.geometry.camera.Camera.project`
-puts it (:math:`u = K (X/Z, Y/Z, 1)` in the same continuous pixel frame).
+corner returned for a world point lands where
+:meth:`constrained_servo.geometry.camera.Camera.project` puts it
+(:math:`u = K (X/Z, Y/Z, 1)` in the same continuous pixel frame).
 """
 
 from __future__ import annotations
@@ -11,8 +13,8 @@ import atexit
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Any, NamedTuple
+from functools import cache, lru_cache
+from typing import Any, NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -211,7 +213,7 @@ def as_grey_image(image: Any) -> NDArray[np.uint8]:
         )
     if grey.shape[0] < 8 or grey.shape[1] < 8:
         raise ShapeError(f"image of shape {image.shape} is too small to hold a tag")
-    return grey
+    return cast(NDArray[np.uint8], grey)  # checked uint8 above, cvtColor keeps it
 
 
 class TagDetection(NamedTuple):
@@ -421,7 +423,7 @@ def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> list[TagDetect
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def _apriltag_detector(family: str, settings: AprilTagSettings) -> Any:
     if family not in APRILTAG_LIBRARY_FAMILIES:
         raise UnknownNameError(
@@ -434,8 +436,8 @@ def _apriltag_detector(family: str, settings: AprilTagSettings) -> Any:
             "pip install pupil-apriltags (a dependency of constrained-servo)"
         )
     detector = _APRILTAG_DETECTOR_CLASS(
-        families=family, nthreads=int(settings.nthreads), quad_decimate=float(settings.quad_decimate),
-        refine_edges=int(bool(settings.refine_edges)),
+        families=family, nthreads=int(settings.nthreads),
+        quad_decimate=float(settings.quad_decimate), refine_edges=int(bool(settings.refine_edges)),
     )
     _LIVE_APRILTAG_DETECTORS.append(detector)
     return detector

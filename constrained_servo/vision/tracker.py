@@ -83,7 +83,8 @@ class TagTracker:
             )
         if math.isnan(full_budget_s) or full_budget_s < 0:
             raise InvalidInputError(
-                f"full_budget_s must be >= 0 [s per frame] (math.inf: no bound), got {full_budget_s}"
+                "full_budget_s must be >= 0 [s per frame] (math.inf: no bound), got "
+                f"{full_budget_s}"
             )
         self.backend = default_backend(family) if backend is None else backend
         self.family, self.refinement = family, refinement
