@@ -85,7 +85,8 @@ def _note(fig: plt.Figure, text: str) -> None:
 
         wrapped = textwrap.fill(text, 130)
         fig.text(0.5, 0.005, wrapped, ha="center", va="bottom", fontsize=8, style="italic")
-        fig.cs_note_height = (wrapped.count("\n") + 1) * 0.14  # [in], kept clear by _save
+        # [in], kept clear by _save (an attribute of ours on the figure, unknown to its type)
+        fig.cs_note_height = (wrapped.count("\n") + 1) * 0.14  # type: ignore[attr-defined]
 
 
 def _epipolar_segments(line: FloatArray, width: float, height: float) -> FloatArray | None:

@@ -10,7 +10,7 @@ the loop's timing logic tested on its own.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import pinocchio as pin
@@ -111,7 +111,8 @@ class KinematicWorld:
     def measure(self, frame: FeatureFrame) -> tuple[FloatArray, NDArray[np.bool_]]:
         """The features of a frame and their (m,) validity mask."""
         s = frame.features
-        return s, ~np.isnan(s).reshape(-1, 4).any(axis=1)
+        valid = ~np.isnan(s).reshape(-1, 4).any(axis=1)
+        return s, cast(NDArray[np.bool_], valid)  # an (m,) array: any over axis 1 of (m, 4)
 
     def close(self) -> None:
         """Nothing to free."""

@@ -222,18 +222,18 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
 
     # -- lights and floor (visual only) -------------------------------------------------
     light_scale = float(light)
-    for pos, diffuse in (
+    for light_pos, diffuse in (
         ((1.5, 1.0, 2.5), 0.55),
         ((1.5, -1.0, 2.5), 0.45),
         ((-0.5, 0.0, 3.0), 0.25),
     ):
-        light = spec.worldbody.add_light(pos=pos, castshadow=False)
-        light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
-        d = -np.asarray(pos, float)
-        light.dir = d / np.linalg.norm(d)
-        light.diffuse = [diffuse * light_scale] * 3
-        light.specular = [0.0] * 3
-        light.ambient = [0.15 * light_scale] * 3
+        lamp = spec.worldbody.add_light(pos=light_pos, castshadow=False)
+        lamp.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+        d = -np.asarray(light_pos, float)
+        lamp.dir = d / np.linalg.norm(d)
+        lamp.diffuse = [diffuse * light_scale] * 3
+        lamp.specular = [0.0] * 3
+        lamp.ambient = [0.15 * light_scale] * 3
     if floor:
         # size[2] is the spacing of the quads MuJoCo draws a plane with: a fine grid costs
         # four times the whole arm on a software rasteriser.

@@ -9,7 +9,7 @@ upright and unmirrored.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -17,7 +17,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from ..exceptions import InvalidInputError, RobotConfigError, UnknownNameError
-from ..robot.setup import RobotSetup
+from ..robot.setup import RobotSetup, TagSpec
 from ._gl import mujoco
 
 FloatArray = NDArray[np.float64]
@@ -126,7 +126,10 @@ def tag_image(family: str, tag_id: int, cell_px: int) -> NDArray[np.uint8]:
     n = dictionary.bytesList.shape[0]
     if not 0 <= tag_id < n:
         raise InvalidInputError(f"tag id {tag_id} out of range for {family}: valid ids 0..{n - 1}")
-    return cv2.aruco.generateImageMarker(dictionary, int(tag_id), TAG_CELLS * cell_px, borderBits=1)
+    marker = cv2.aruco.generateImageMarker(
+        dictionary, int(tag_id), TAG_CELLS * cell_px, borderBits=1
+    )
+    return cast(NDArray[np.uint8], marker)  # OpenCV draws markers as uint8
 
 
 class _TagLayout(NamedTuple):
@@ -136,10 +139,14 @@ class _TagLayout(NamedTuple):
     texel: float  # [m]
 
 
-def _layout(setup: RobotSetup, cell_px: int) -> _TagLayout:
-    spec = setup.tags
-    if spec is None:
+def _tag_spec(setup: RobotSetup) -> TagSpec:
+    if setup.tags is None:
         raise RobotConfigError(f"robot {setup.name!r} has no [tags] section")
+    return setup.tags
+
+
+def _layout(setup: RobotSetup, cell_px: int) -> _TagLayout:
+    spec = _tag_spec(setup)
     if int(cell_px) < 1:
         raise InvalidInputError(f"cell_px must be >= 1, got {cell_px}")
     R = np.column_stack([np.cross(spec.up, spec.normal), spec.up, spec.normal])
@@ -159,10 +166,11 @@ def tag_corners(setup: RobotSetup, cell_px: int = 16) -> dict[int, FloatArray]:
         top-right, bottom-right, bottom-left.
     """
     lay = _layout(setup, cell_px)
-    half = 0.5 * setup.tags.size_m
+    spec = _tag_spec(setup)
+    half = 0.5 * spec.size_m
     x, y = lay.R[:, 0], lay.R[:, 1]
     out = {}
-    for tag_id, c in zip(setup.tags.ids, lay.centres):
+    for tag_id, c in zip(spec.ids, lay.centres):
         centre = lay.centroid + lay.R[:, :2] @ (c * lay.texel)
         out[int(tag_id)] = centre + half * np.array([-x + y, x + y, x - y, -x - y])
     return out
@@ -185,7 +193,7 @@ def tag_plate(setup: RobotSetup, cell_px: int = 16) -> Plate:
     Raises:
         RobotConfigError: If the points are not coplanar, or two tags overlap.
     """
-    spec = setup.tags
+    spec = _tag_spec(setup)
     lay = _layout(setup, cell_px)
     R, centroid, centres, texel = lay
     local = (setup.points_tool - centroid) @ R

@@ -262,6 +262,8 @@ class MujocoWorld:
         """Average sub-frames at evenly spaced instants of the exposure that ends now."""
         opts = self.options
         n = int(opts.blur_samples)
+        if self._history is None:
+            raise WorldError("motion blur needs the state history, which the world did not keep")
         history = list(self._history)
         dt = self.physics_dt
         now = self._get_state()
