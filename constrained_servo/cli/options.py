@@ -20,7 +20,7 @@ class ArgumentParser(argparse.ArgumentParser):
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Shows defaults (except None and off switches) and keeps descriptions as written."""
 
-    def _get_help_string(self, action: argparse.Action) -> str:
+    def _get_help_string(self, action: argparse.Action) -> str | None:  # as argparse types it
         d = action.default
         if d is None or d is False or d == "" or d == argparse.SUPPRESS:
             return action.help or ""

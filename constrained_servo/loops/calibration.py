@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import pinocchio as pin
 import tomllib
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import (
     BackendNotInstalledError,
@@ -303,7 +303,7 @@ def _matrix(M: FloatArray) -> str:
     return f"[{rows}]"
 
 
-def _vector(v: FloatArray, fmt: str = ".17g") -> str:
+def _vector(v: ArrayLike, fmt: str = ".17g") -> str:
     return "[" + ", ".join(f"{x:{fmt}}" for x in np.asarray(v).ravel()) + "]"
 
 

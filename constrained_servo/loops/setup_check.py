@@ -151,7 +151,7 @@ def _border_margin(cam: Any, points: FloatArray) -> float:
 
 def render_views(
     setup: RobotSetup, world: Any, configurations: dict[str, FloatArray], out: Path | None = None,
-    detector: str = "opencv",
+    detector: str | None = "opencv",
 ) -> list[CameraView]:
     """Render and detect both cameras at each configuration; write annotated frames to ``out``.
 
@@ -160,7 +160,7 @@ def render_views(
         world: A :class:`~constrained_servo.world.MujocoWorld` of the setup (reset here).
         configurations: Name -> joint angles [rad].
         out: Folder for ``check_<configuration>_<camera>.png`` (None: no frames).
-        detector: Tag detector backend.
+        detector: Tag detector backend (None: :func:`~constrained_servo.vision.default_backend`).
     """
     from ..vision import detect_tags
     from ..vision.overlay import annotate_frame
@@ -285,7 +285,7 @@ def goal_views_error(
     world: Any,
     q_goal: FloatArray,
     error: Exception | None = None,
-    detector: str = "opencv",
+    detector: str | None = "opencv",
 ) -> VisibilityError:
     """The error of a goal whose images miss tags: which camera misses which tags at which
     configuration, and where the annotated goal frames were written (a new temporary folder).
@@ -295,7 +295,7 @@ def goal_views_error(
         world: Its MuJoCo world (reset to the goal here).
         q_goal: The goal configuration [rad].
         error: The loop's own error, kept when this check finds every tag.
-        detector: Tag detector backend.
+        detector: Tag detector backend (None: :func:`~constrained_servo.vision.default_backend`).
     """
     out = Path(tempfile.mkdtemp(prefix=f"constrained-servo-{setup.name}-goal-"))
     views = render_views(setup, world, {"goal": np.asarray(q_goal, float)}, out, detector)

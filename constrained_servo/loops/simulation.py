@@ -56,7 +56,7 @@ class Trace:
     goal_points_world: FloatArray
     joint_lower: FloatArray
     joint_upper: FloatArray
-    extra: dict[str, list[Any]] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def final_error_3d_m(self) -> float:
@@ -195,7 +195,7 @@ class Scenario:
 class LimitViolation(NamedTuple):
     """A joint outside its position limits."""
 
-    index: int
+    index: int  # type: ignore[assignment]  # the field shadows tuple.index, by design
     """Joint index in q."""
     name: str
     """Joint name."""

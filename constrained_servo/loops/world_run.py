@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from ..geometry.stereo import StereoRig
@@ -241,6 +241,7 @@ def write_frames(
             written.append(path)
     if recorder.movie:
         path = out / "left_camera.gif"
-        imageio.mimsave(path, recorder.movie, duration=1.0 / fps, loop=0)
+        movie = cast(list[ArrayLike], recorder.movie)  # imageio types its frames as a list
+        imageio.mimsave(path, movie, duration=1.0 / fps, loop=0)
         written.append(path)
     return written
