@@ -43,7 +43,9 @@ def time_law(robot: str, law: str, m: int, steps: int, accelerate: str = "numpy"
     times = np.empty(steps)
     for k in range(steps):
         kin.update(q)
-        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(0, 0.05, s_goal.size)
+        s = setup.rig.features(kin.points_world(setup.points_tool)) + rng.normal(
+            0, 0.05, s_goal.size
+        )
         t0 = time.perf_counter()
         out = controller.compute(q, s, s_goal)
         times[k] = time.perf_counter() - t0

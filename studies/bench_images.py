@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> None:
         for d in DETECTORS:
             t = times[d]
             scene = "with floor (default)" if floor else "no floor"
-            print(f"| {scene} | {d} | {_ms(t['render'])} | {_ms(t['detect'])} | {_ms(t['total'])} |")
+            print(
+                f"| {scene} | {d} | {_ms(t['render'])} | {_ms(t['detect'])} | {_ms(t['total'])} |"
+            )
 
     setup = load_robot("panda")
     steps = int(round(args.seconds / 0.002))

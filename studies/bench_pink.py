@@ -124,8 +124,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--laws", nargs="+", default=["constrained", "stereo", "left"],
                    help="task laws (default constrained stereo left)")
     p.add_argument("--solver", default="daqp", help="qpsolvers solver (default daqp)")
-    p.add_argument("--accelerate", nargs="+", default=["numpy", "compiled"],
-                   help="task implementations (default numpy compiled; compiled needs a C compiler)")
+    p.add_argument(
+        "--accelerate",
+        nargs="+",
+        default=["numpy", "compiled"],
+        help="task implementations (default numpy compiled; compiled needs a C compiler)",
+    )
     args = p.parse_args(argv)
     print(run(args.robot, args.steps, args.laws, args.solver, args.accelerate))
     return 0

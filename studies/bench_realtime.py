@@ -24,11 +24,11 @@ after, and the loop spins its whole period on its core (the other cores stay fre
 that is refused (no root) it sleeps until 0.5 ms before each deadline.
 
 Then a pure busy-wait loop on the same core (``--gap-seconds``) measures how often the machine
-itself takes the core away (gaps between successive clock reads). Prints a Markdown table: cycles, misses, misses per 10^4, how late the missed cycles ended
-(median), the steps over the cycle's budget (0.8 of the period: misses the step itself
-causes), the CPU time the hypervisor stole from the loop's core meanwhile (``steal`` in
-/proc/stat: on a virtual machine, the time its vCPU did not run), and the step's median,
-p99, p99.9 and max.
+itself takes the core away (gaps between successive clock reads). Prints a Markdown table:
+cycles, misses, misses per 10^4, how late the missed cycles ended (median), the steps over the
+cycle's budget (0.8 of the period: misses the step itself causes), the CPU time the hypervisor
+stole from the loop's core meanwhile (``steal`` in /proc/stat: on a virtual machine, the time
+its vCPU did not run), and the step's median, p99, p99.9 and max.
 """
 
 from __future__ import annotations

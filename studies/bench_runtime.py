@@ -92,7 +92,10 @@ def table(name: str, res: dict, rate: float) -> str:
     rows = [
         ("cycles", f"{res['cycles']}"),
         ("deadline misses", f"{res['misses']} ({1e4 * res['misses'] / max(n, 1):.0f} per 10^4)"),
-        ("period jitter p50 / p99 / p99.9 / max [ms]", f"{p50:.3f} / {p99:.3f} / {p999:.3f} / {mx:.3f}"),
+        (
+            "period jitter p50 / p99 / p99.9 / max [ms]",
+            f"{p50:.3f} / {p99:.3f} / {p999:.3f} / {mx:.3f}",
+        ),
     ]
     if "f2c" in res:
         f50, f99 = (1e3 * v for v in _pct(res["f2c"], (50, 99)))

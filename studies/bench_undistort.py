@@ -37,8 +37,12 @@ def _tags(rng: np.random.Generator) -> dict[int, np.ndarray]:
     out = {}
     for i, (cx, cy) in enumerate(((200, 160), (440, 160), (440, 330), (200, 330))):
         a = rng.uniform(0, 2 * np.pi)
-        out[i] = np.array([[cx + 45 * np.cos(a + k * np.pi / 2), cy + 45 * np.sin(a + k * np.pi / 2)]
-                           for k in range(4)])
+        out[i] = np.array(
+            [
+                [cx + 45 * np.cos(a + k * np.pi / 2), cy + 45 * np.sin(a + k * np.pi / 2)]
+                for k in range(4)
+            ]
+        )
     return out
 
 
@@ -67,7 +71,9 @@ def bench_timing(repeats: int) -> list[tuple[str, float]]:
     full = _time(lambda: stereo_features(left, right, ids, cameras=lens), few)
     sl = np.array([left[i] for i in ids])
     sr = np.array([right[i] for i in ids])
-    inside = _time(lambda: (undistort_corners(sl, lens[0]), undistort_corners(sr, lens[1])), repeats)
+    inside = _time(
+        lambda: (undistort_corners(sl, lens[0]), undistort_corners(sr, lens[1])), repeats
+    )
     step = _time(lambda: (undistort_tags(left, lens[0], ids), undistort_tags(right, lens[1], ids)),
                  repeats)
     pts = np.concatenate([left[i] for i in ids]).reshape(-1, 1, 2)

@@ -84,8 +84,13 @@ def world_frames(count: int) -> list[tuple[np.ndarray, np.ndarray, dict, dict]] 
     for a in np.linspace(0.0, 1.0, count):
         world.reset((1 - a) * setup.q_start + a * setup.q_goal)
         T = world.tool_pose()
-        truth = [{i: cam.project(c @ T.rotation.T + T.translation).pixels
-                  for i, c in tag_corners(setup).items()} for cam in (setup.rig.left, setup.rig.right)]
+        truth = [
+            {
+                i: cam.project(c @ T.rotation.T + T.translation).pixels
+                for i, c in tag_corners(setup).items()
+            }
+            for cam in (setup.rig.left, setup.rig.right)
+        ]
         f = world.render()
         out.append((f.left, f.right, truth[0], truth[1]))
     world.close()
@@ -110,7 +115,9 @@ def photographs(folder: str | None) -> list[Case]:
     for jpg in sorted(glob.glob(os.path.join(folder, "*.jpg"))):
         ref = jpg[:-4] + ".txt"
         if os.path.exists(ref):
-            cases.append((Path(jpg).name, cv2.imread(jpg, cv2.IMREAD_GRAYSCALE), read_reference(ref)))
+            cases.append(
+                (Path(jpg).name, cv2.imread(jpg, cv2.IMREAD_GRAYSCALE), read_reference(ref))
+            )
     return cases
 
 
@@ -173,8 +180,11 @@ def section_settings(data: dict[str, list[Case]]) -> None:
                 for threads in (1, 2):
                     st = AprilTagSettings(dec, refine, threads)
                     r = evaluate(cases, lambda img, st=st: detect_all(img, settings=st))
-                    print(f"| {name} | {dec:g} | {int(refine)} | {threads} | {r['found']}/{r['total']} "
-                          f"| {r['false']} | {r['median_px']:.3f} | {r['max_px']:.3f} | {r['ms']:.1f} |")
+                    print(
+                        f"| {name} | {dec:g} | {int(refine)} | {threads} "
+                        f"| {r['found']}/{r['total']} | {r['false']} | {r['median_px']:.3f} "
+                        f"| {r['max_px']:.3f} | {r['ms']:.1f} |"
+                    )
     print()
 
 
@@ -202,11 +212,15 @@ def section_full(frame: np.ndarray, repeats: int) -> None:
     print()
 
 
-def tracked_sequence(frames: list | None, count: int) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
+def tracked_sequence(
+    frames: list | None, count: int
+) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
     if frames:
         k = len(frames)
         seq = list(range(k)) + list(range(k - 2, 0, -1))
-        return "rendered Panda plate, start <-> goal", [frames[seq[i % len(seq)]][:2] for i in range(count)]
+        return "rendered Panda plate, start <-> goal", [
+            frames[seq[i % len(seq)]][:2] for i in range(count)
+        ]
     rng = np.random.default_rng(0)
     out = []
     for i in range(count):
@@ -301,8 +315,12 @@ def other_family_cases(rng: np.random.Generator, per_family: int) -> list[Case]:
             textures = []
             for cx, cy in ((110, 110), (320, 110), (530, 110), (110, 360), (320, 360), (530, 360)):
                 tex = tag_texture(family, int(rng.integers(n_ids)))
-                textures.append((tex.image, homography(tex.corners,
-                                                       rotated_square(rng, cx, cy, rng.uniform(35, 100)))))
+                textures.append(
+                    (
+                        tex.image,
+                        homography(tex.corners, rotated_square(rng, cx, cy, rng.uniform(35, 100))),
+                    )
+                )
             img = render_textures(textures, (640, 480), blur_sigma=rng.uniform(0, 1.5),
                                   noise_sigma=rng.uniform(0, 6), rng=rng)
             out.append((f"{family} {k}", img, []))
@@ -324,7 +342,9 @@ def random_tag_corners(rng: np.random.Generator, size: float = 0.06) -> np.ndarr
     square = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
     while True:
         t = rng.normal(0.0, 0.45, 2)
-        R = pin.exp3(np.array([t[0], t[1], 0.0])) @ pin.exp3(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
+        R = pin.exp3(np.array([t[0], t[1], 0.0])) @ pin.exp3(
+            np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+        )
         z = rng.uniform(0.5, 0.9)
         c = np.array([rng.uniform(-0.3, 0.3) * z, rng.uniform(-0.22, 0.22) * z, z])
         uv = CAMERA.project(square @ R.T + c).pixels
@@ -338,8 +358,12 @@ def four_tag_frame(rng: np.random.Generator, shift: float = 0.0) -> np.ndarray:
     for tag_id, (cx, cy) in zip(range(4), ((200, 160), (440, 160), (440, 330), (200, 330))):
         tex = tag_texture("tag36h11", tag_id)
         a = rng.uniform(0, 2 * np.pi)
-        uv = np.array([[cx + shift + 45 * np.cos(a + k * np.pi / 2), cy + 45 * np.sin(a + k * np.pi / 2)]
-                       for k in range(4)])
+        uv = np.array(
+            [
+                [cx + shift + 45 * np.cos(a + k * np.pi / 2), cy + 45 * np.sin(a + k * np.pi / 2)]
+                for k in range(4)
+            ]
+        )
         textures.append((tex.image, homography(tex.corners, uv)))
     grey = render_textures(textures, (640, 480), blur_sigma=0.7, noise_sigma=2.0, rng=rng)
     return np.repeat(grey[:, :, None], 3, axis=2)
@@ -375,7 +399,9 @@ def section_opencv(repeats: int, trials: int) -> None:
         for backend, ref in [("apriltag", "-")] + [("opencv", r) for r in REFINEMENTS]:
             err, signed, missed = [], [], 0
             for img, uv in cases:
-                tags = detect_tags(img, refinement="apriltag" if ref == "-" else ref, backend=backend)
+                tags = detect_tags(
+                    img, refinement="apriltag" if ref == "-" else ref, backend=backend
+                )
                 if 7 not in tags:
                     missed += 1
                     continue
@@ -411,12 +437,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown sections {sorted(unknown)}; valid choices: {', '.join(SECTIONS)}")
     frames = world_frames(40) if only & {"settings", "tracked", "margins", "full"} else None
     photos = photographs(args.photos)
-    data = {"rendered frames (left)": world_cases(frames), "photograph-like scenes": scenes(args.scenes),
-            "photographs": photos}
+    data = {
+        "rendered frames (left)": world_cases(frames),
+        "photograph-like scenes": scenes(args.scenes),
+        "photographs": photos,
+    }
     if "settings" in only:
         section_settings(data)
     if "full" in only:
-        section_full(frames[0][0] if frames else four_tag_frame(np.random.default_rng(0)), args.repeats)
+        section_full(
+            frames[0][0] if frames else four_tag_frame(np.random.default_rng(0)), args.repeats
+        )
     if "tracked" in only:
         section_tracked(frames, args.frames, args.budget)
     if "margins" in only:

@@ -35,7 +35,9 @@ def _time(fn: Callable[[], object], n: int) -> list[float]:
     return out
 
 
-def bench_variant(robot: str, frames: int, floor: bool, offsamples: int | None) -> dict[str, list[float]]:
+def bench_variant(
+    robot: str, frames: int, floor: bool, offsamples: int | None
+) -> dict[str, list[float]]:
     """Per-frame times [s] of the parts of a stereo frame for one rendering variant."""
     setup = load_robot(robot)
     world = MujocoWorld(setup, options=WorldOptions(floor=floor))
@@ -82,7 +84,9 @@ def bench_variant(robot: str, frames: int, floor: bool, offsamples: int | None) 
         "  update + GL draw + read-back x2": _time(draw, frames),
         "detection x2 (CORNER_REFINE_APRILTAG)": _time(detect, frames),
         "render + detection": _time(render_and_detect, frames),
-        "physics per 1 ms": [t / 100 for t in _time(lambda: world.advance(0.1), max(frames // 10, 5))],
+        "physics per 1 ms": [
+            t / 100 for t in _time(lambda: world.advance(0.1), max(frames // 10, 5))
+        ],
     }
     world.close()
     return out

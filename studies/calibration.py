@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``calibration``: same as ``constrained-servo study calibration [options]``; ``--help`` lists the options."""
+"""Study ``calibration``: same as ``constrained-servo study calibration [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``closed-form-vs-qp``: same as ``constrained-servo study closed-form-vs-qp [options]``; ``--help`` lists the options."""
+"""Study ``closed-form-vs-qp``: same as ``constrained-servo study closed-form-vs-qp [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

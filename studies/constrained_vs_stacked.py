@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``constrained-vs-stacked``: same as ``constrained-servo study constrained-vs-stacked [options]``; ``--help`` lists the options."""
+"""Study ``constrained-vs-stacked``: same as
+``constrained-servo study constrained-vs-stacked [options]``; ``--help`` lists the options.
+"""
 
 from _study_script import run
 

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``images``: same as ``constrained-servo study images [options]``; ``--help`` lists the options."""
+"""Study ``images``: same as ``constrained-servo study images [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

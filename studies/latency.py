@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``latency``: same as ``constrained-servo study latency [options]``; ``--help`` lists the options."""
+"""Study ``latency``: same as ``constrained-servo study latency [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

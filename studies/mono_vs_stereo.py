@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``mono-vs-stereo``: same as ``constrained-servo study mono-vs-stereo [options]``; ``--help`` lists the options."""
+"""Study ``mono-vs-stereo``: same as ``constrained-servo study mono-vs-stereo [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``smoothness``: same as ``constrained-servo study smoothness [options]``; ``--help`` lists the options."""
+"""Study ``smoothness``: same as ``constrained-servo study smoothness [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Study ``under-constrained``: same as ``constrained-servo study under-constrained [options]``; ``--help`` lists the options."""
+"""Study ``under-constrained``: same as ``constrained-servo study under-constrained [options]``;
+``--help`` lists the options.
+"""
 
 from _study_script import run
 

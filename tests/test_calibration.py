@@ -193,8 +193,13 @@ def test_epipolar_rms_separates_right_and_wrong_F(rig, tool_T_board):
     _, L, R = dataset(rig, tool_T_board, n=6, noise=0.0, seed=4)
     F_true = fundamental_matrix(rig.left, rig.right)
     assert epipolar_rms_px(F_true, L, R) < 1e-6
-    wrong = Camera(rig.right.K, pin.SE3(pin.exp3(np.array([0.0, 0.02, 0.0])),
-                                       np.zeros(3)).homogeneous @ rig.right.world_T_camera, 640, 480)
+    wrong = Camera(
+        rig.right.K,
+        pin.SE3(pin.exp3(np.array([0.0, 0.02, 0.0])), np.zeros(3)).homogeneous
+        @ rig.right.world_T_camera,
+        640,
+        480,
+    )
     assert epipolar_rms_px(fundamental_matrix(rig.left, wrong), L, R) > 1.0
 
 
@@ -273,9 +278,11 @@ def test_load_rig_pose_schemas(tmp_path, rig):
     from constrained_servo.robot.setup import robot_file
     np.testing.assert_allclose(load_rig(robot_file("panda")).left.K, rig.left.K)
     bad = {
-        "b.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n[cameras.right]\nfov_deg = 45.0\nposition = [0, 0, 1]\n",
+        "b.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n"
+                  "[cameras.right]\nfov_deg = 45.0\nposition = [0, 0, 1]\n",
         "c.toml": "[cameras.left]\nfov_deg = 45.0\n",
-        "d.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\nrotation = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]\n"
+        "d.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n"
+                  "rotation = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]\n"
                   "[cameras.right]\nfov_deg = 45.0\neye = [1, 0, 0]\ntarget = [0, 0, 0]\n",
         "e.toml": "[cameras.left]\nfov_deg = 45.0\n[cameras.right]\nfov_deg = 45.0\n",
         "f.toml": "not = [toml",
@@ -380,7 +387,9 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     assert main(["calibrate", "--images", str(views), "--board", (views / "board.txt").read_text(),
                  "--tool-poses", str(views / "tool_poses.json"), "--out", str(out2)]) == 0
     assert "0 skipped" in capsys.readouterr().out
-    strip = lambda p: [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]
+    def strip(p):
+        return [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]
+
     assert strip(out2) == strip(out)
 
 
@@ -470,8 +479,8 @@ def test_tool_pose_files(tmp_path):
     got = read_tool_poses(tmp_path / "p.json", 2)
     np.testing.assert_array_equal(got[0], T)  # full precision
     rows = "\n".join(",".join(repr(float(v)) for v in M.ravel()) for M in (T, np.eye(4)))
-    (tmp_path / "p.csv").write_text("m00,m01,m02,m03,m10,m11,m12,m13,m20,m21,m22,m23,m30,m31,m32,m33\n"
-                                    + rows + "\n")
+    header = "m00,m01,m02,m03,m10,m11,m12,m13,m20,m21,m22,m23,m30,m31,m32,m33\n"
+    (tmp_path / "p.csv").write_text(header + rows + "\n")
     np.testing.assert_array_equal(read_tool_poses(tmp_path / "p.csv", 2)[0], T)
     (tmp_path / "short.csv").write_text(",".join(["1"] * 15) + "\n")
     (tmp_path / "shape.json").write_text("[[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]]")
@@ -524,7 +533,10 @@ def test_cli_calibrate_images_bad_input(tmp_path, capsys):
         assert fragment in err, (fragment, err)
         assert not (tmp_path / "rig.toml").exists()
     # --board and --tool-poses belong to --images.
-    assert main(["calibrate", "--board", "chessboard:9x6:0.02", "--out", str(tmp_path / "r.toml")]) == 2
+    assert (
+        main(["calibrate", "--board", "chessboard:9x6:0.02", "--out", str(tmp_path / "r.toml")])
+        == 2
+    )
     assert "--images" in capsys.readouterr().err
 
 

@@ -90,7 +90,8 @@ def test_help_of_every_subcommand_exits_0(capsys):
 def test_run_help_shows_defaults_choices_and_backends(capsys):
     _, out, _ = _exit_code(["run", "--help"], capsys)
     text = " ".join(re.sub(r"-\n\s+", "-", out).split())  # undo argparse's line wrapping
-    assert "(default: 400;" in text and "(default: constrained)" in text  # 400 steps, kinematic world
+    # 400 steps, kinematic world
+    assert "(default: 400;" in text and "(default: constrained)" in text
     for law in ("left", "right", "stereo", "constrained", "qp"):
         assert f"  {law} " in out, law
     for backend in ("daqp", "proxsuite", "osqp", "qpsolvers[:SOLVER]", "casadi[:PLUGIN]"):
@@ -159,7 +160,9 @@ def test_unwritable_location_fails_before_any_work(tmp_path, capsys, no_work, mo
     locked = tmp_path / "locked"
     locked.mkdir()
     real = os.access
-    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(locked) else real(p, mode))
+    monkeypatch.setattr(
+        os, "access", lambda p, mode: False if str(p) == str(locked) else real(p, mode)
+    )
     assert main(["run", "--json", str(locked / "t.json")]) == 2
     assert "permission" in _one_line_error(capsys, "--json")
     assert main(["demo", "--out", str(locked / "out")]) == 2

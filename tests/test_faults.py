@@ -135,7 +135,14 @@ def test_measurement_faults_gated(robots, law, fault):
     bad = outs[FAULT_CYCLE]
     assert bad.status in ("reduced", "stage1-only"), (bad.status, bad.info)
     dropped = bad.info["dropped"]
-    point = {"absurd": 0, "outlier-500": 0, "outlier-50": 0, "epipolar": 1, "lost": 1, "off-image": 2}[fault]
+    point = {
+        "absurd": 0,
+        "outlier-500": 0,
+        "outlier-50": 0,
+        "epipolar": 1,
+        "lost": 1,
+        "off-image": 2,
+    }[fault]
     assert dropped == [point]
     if fault not in ("lost", "absurd"):
         assert point in bad.info["gate"]  # the gate fired and says why

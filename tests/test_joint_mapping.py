@@ -72,13 +72,16 @@ def test_limits_strict_to_the_ulp_after_pin_integrate(rng):
 
 
 def test_the_naive_clip_crosses_by_an_ulp():
-    """Independent evidence that the repair is needed: (upper - q) / dt * dt + q can exceed upper."""
+    """Independent evidence that the repair is needed: (upper - q) / dt * dt + q can exceed
+    upper."""
     rng = np.random.default_rng(3)
     crossed = 0
     for _ in range(2000):
         upper, q, dt = rng.uniform(0.5, 3.0), rng.uniform(-3.0, 0.5), rng.uniform(1e-3, 0.05)
         crossed += q + ((upper - q) / dt) * dt > upper
-        box = strict_velocity_box(np.array([q]), dt, np.array([-5.0]), np.array([upper]), np.array([1e9]))
+        box = strict_velocity_box(
+            np.array([q]), dt, np.array([-5.0]), np.array([upper]), np.array([1e9])
+        )
         assert q + box.upper[0] * dt <= upper
     assert crossed > 0
 
@@ -128,7 +131,8 @@ def test_secondary_part_never_leaks_into_the_task(rng):
     np.testing.assert_allclose(J @ null, 0.0, atol=1e-10)
     lower, upper, vmax = -np.ones(7), np.ones(7), np.full(7, 2.0)
     q = np.zeros(7)
-    q[np.argmax(np.abs(null))] = 0.999 * np.sign(null[np.argmax(np.abs(null))])  # the pull hits a bound
+    i = np.argmax(np.abs(null))
+    q[i] = 0.999 * np.sign(null[i])  # the pull hits a bound
     dt = 0.01
     out = limit_with_secondary(q, task, null, dt, lower, upper, vmax)
     assert np.all(np.abs(out.qdot) <= vmax)

@@ -19,7 +19,9 @@ def test_panda_is_a_7dof_arm_with_tcp():
     assert s.points_tool.shape == (4, 3)
     # the four default points are coplanar corners of a square
     d = np.linalg.norm(s.points_tool - s.points_tool[0], axis=1)
-    assert np.allclose(sorted(d)[1], sorted(d)[2]) and np.isclose(sorted(d)[3], np.sqrt(2) * sorted(d)[1])
+    assert np.allclose(sorted(d)[1], sorted(d)[2]) and np.isclose(
+        sorted(d)[3], np.sqrt(2) * sorted(d)[1]
+    )
 
 
 def test_ur5_has_no_redundancy():
@@ -52,7 +54,9 @@ def test_unknown_robot_lists_choices():
 
 def test_unknown_frame_and_joint(tmp_path):
     text = robot_file("panda").read_text()
-    (tmp_path / "a.toml").write_text(text.replace('tool_frame = "panda_hand_tcp"', 'tool_frame = "nope"'))
+    (tmp_path / "a.toml").write_text(
+        text.replace('tool_frame = "panda_hand_tcp"', 'tool_frame = "nope"')
+    )
     with pytest.raises(RobotConfigError, match="unknown tool frame 'nope'"):
         load_robot(tmp_path / "a.toml")
     (tmp_path / "b.toml").write_text(text.replace('"panda_finger_joint1"', '"finger_x"'))
@@ -146,7 +150,8 @@ _ARM = """<robot name="arm">
   <joint name="{j2}" type="revolute"><parent link="l1"/><child link="l2"/>
     <origin xyz="0.3 0 0"/><axis xyz="0 1 0"/>
     <limit lower="-3" upper="3" effort="10" velocity="2"/></joint>
-  <joint name="j3" type="fixed"><parent link="l2"/><child link="{tip}"/><origin xyz="0.2 0 0"/></joint>
+  <joint name="j3" type="fixed"><parent link="l2"/><child link="{tip}"/>
+    <origin xyz="0.2 0 0"/></joint>
 </robot>"""
 
 
@@ -155,7 +160,8 @@ def _arm_file(tmp_path, j2, tip):
     text = robot_file("panda").read_text()
     start = text.index("[urdf]")
     end = text.index("[points]")
-    text = text[:start] + f'[urdf]\npath = "arm.urdf"\n\n[model]\ntool_frame = "{tip}"\n\n' + text[end:]
+    own = f'[urdf]\npath = "arm.urdf"\n\n[model]\ntool_frame = "{tip}"\n\n'
+    text = text[:start] + own + text[end:]
     text = text.replace("start = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]", "start = [0.1, 0.2]")
     text = text.replace("goal  = [0.35, 0.05, -0.2, -1.85, 0.15, 1.95, 0.55]", "goal = [0.2, 0.3]")
     text = text.replace("rest  = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]", "rest = [0.0, 0.0]")
@@ -165,10 +171,12 @@ def _arm_file(tmp_path, j2, tip):
 def test_a_tool_name_shared_by_a_joint_and_a_link_is_the_link(tmp_path):
     from constrained_servo import KinematicState
 
-    setup = load_robot(_arm_file(tmp_path, j2="tip", tip="tip"))  # joint 'tip' 0.2 m before link 'tip'
+    # joint 'tip' 0.2 m before link 'tip'
+    setup = load_robot(_arm_file(tmp_path, j2="tip", tip="tip"))
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(np.zeros(2))
-    np.testing.assert_allclose(kin.tool_position, [0.5, 0.0, 0.3], atol=1e-12)  # the link, not the joint
+    # the link, not the joint
+    np.testing.assert_allclose(kin.tool_position, [0.5, 0.0, 0.3], atol=1e-12)
 
 
 def test_a_tool_name_of_two_joints_is_explained(tmp_path):
@@ -180,7 +188,9 @@ def test_a_tool_name_of_two_joints_is_explained(tmp_path):
     frame = model.frames[model.getFrameId("j3")]
     model.addFrame(pin.Frame("j3", frame.parentJoint, frame.parentFrame,
                              pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.1])), pin.FrameType.OP_FRAME))
-    with pytest.raises(RobotConfigError, match=r"'j3' names 2 frames of different poses.*not one link"):
+    with pytest.raises(
+        RobotConfigError, match=r"'j3' names 2 frames of different poses.*not one link"
+    ):
         resolve_frame(model, "j3", "x.toml: model.tool_frame")
 
 

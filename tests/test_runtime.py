@@ -340,13 +340,17 @@ def test_log_has_the_topics_and_counts(served):
     for topic in ("/joint_states", "/servo/command", "/servo/features", "/servo/mask",
                   "/servo/status", "/servo/cycle"):
         assert counts[topic] == n
-    assert counts["/camera/left/image_raw"] == counts["/camera/right/image_raw"] == summary["frames"]
+    assert (
+        counts["/camera/left/image_raw"] == counts["/camera/right/image_raw"] == summary["frames"]
+    )
     assert counts["/servo/config"] == counts["/servo/goal"] == 1
     # the mcap library decodes it independently
     mcap_file = next((out / "bag").glob("*.mcap"))
     seen: dict[str, int] = {}
     with open(mcap_file, "rb") as f:
-        for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+        for _, channel, _, msg in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
             seen[channel.topic] = seen.get(channel.topic, 0) + 1
             if channel.topic == "/camera/left/image_raw" and seen[channel.topic] == 1:
                 assert (msg.width, msg.height, msg.encoding) == (640, 480, "mono8")
@@ -545,4 +549,6 @@ def test_replay_of_something_that_is_not_a_bag_is_rc_2(tmp_path, capsys):
     for target in (junk, tmp_path / "missing", tmp_path):
         assert main(["replay", str(target)]) == 2
         err = capsys.readouterr().err
-        assert err.startswith("constrained-servo: error: LOG") and len(err.strip().splitlines()) == 1
+        assert (
+            err.startswith("constrained-servo: error: LOG") and len(err.strip().splitlines()) == 1
+        )

@@ -223,18 +223,30 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
 
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='x'><link")
-    assert main(["new-robot", "--urdf", str(bad), "--tool", "x", "--out", str(tmp_path / "r.toml")]) == 2
+    assert (
+        main(["new-robot", "--urdf", str(bad), "--tool", "x", "--out", str(tmp_path / "r.toml")])
+        == 2
+    )
     assert "is not a valid URDF: invalid XML" in _one_line(capfd)
     bad.write_text('<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
                    'type="revolute"><parent link="a"/><child link="b"/></joint></robot>')
-    assert main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")]) == 2
+    assert (
+        main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")])
+        == 2
+    )
     err = capfd.readouterr().err.strip().splitlines()  # the C++ parser's own lines too
     assert len(err) == 1 and "is not a valid URDF" in err[0] and "does not specify limits" in err[0]
-    assert main(["new-robot", "--erd", "ur11", "--tool", "tool0", "--out", str(tmp_path / "r.toml")]) == 2
+    assert (
+        main(["new-robot", "--erd", "ur11", "--tool", "tool0", "--out", str(tmp_path / "r.toml")])
+        == 2
+    )
     assert "did you mean ur10" in _one_line(capfd)
     bad.write_text('<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
                    'type="continuous"><parent link="a"/><child link="b"/></joint></robot>')
-    assert main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")]) == 2
+    assert (
+        main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")])
+        == 2
+    )
     assert "joints j are continuous" in _one_line(capfd)
 
 

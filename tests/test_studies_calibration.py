@@ -60,7 +60,9 @@ def test_believed_rig_has_the_asked_focal_error():
 
 def test_estimated_f_is_close_to_the_true_one_with_many_points():
     rig = generate_rigs(robot("panda"), 1, 0, DEFAULT_GEOMETRY)[0].rig
-    est = believed_rig(rig, "fundamental", 200, np.random.default_rng(1), np.array([0.5, 0, 0.4]), 0.1)
+    est = believed_rig(
+        rig, "fundamental", 200, np.random.default_rng(1), np.array([0.5, 0, 0.4]), 0.1
+    )
     F, Fe = rig.F, est.F
     assert min(np.linalg.norm(F - Fe), np.linalg.norm(F + Fe)) < 0.05
 

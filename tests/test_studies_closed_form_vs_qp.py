@@ -22,7 +22,9 @@ def test_without_active_limits_the_qp_matches_the_closed_form(summary):
     assert laws["closed-form"]["mean_final_3d_error_m"] < 1e-6
     assert laws["qp"]["mean_final_3d_error_m"] == pytest.approx(
         laws["closed-form"]["mean_final_3d_error_m"], rel=1e-2, abs=1e-9)
-    assert laws["qp"]["mean_iterations"] == pytest.approx(laws["closed-form"]["mean_iterations"], abs=1)
+    assert laws["qp"]["mean_iterations"] == pytest.approx(
+        laws["closed-form"]["mean_iterations"], abs=1
+    )
 
 
 def test_a_goal_beyond_a_limit_needs_the_qp_and_its_joint_limit_task(summary):

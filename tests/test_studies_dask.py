@@ -1,4 +1,5 @@
-"""Trials run the same on a Dask cluster (loopback LocalCluster) as serially, and in a process pool."""
+"""Trials run the same on a Dask cluster (loopback LocalCluster) as serially, and in a process
+pool."""
 
 from __future__ import annotations
 
@@ -28,8 +29,13 @@ def test_a_small_study_on_a_local_dask_cluster_matches_the_serial_run(tmp_path):
                                        processes=False, protocol="tcp://",
                                        dashboard_address=None)
     try:
-        assert run_study("mono-vs-stereo",
-                         [*ARGS, "--scheduler", cluster.scheduler_address, "--out", str(dask_out)]) == 0
+        assert (
+            run_study(
+                "mono-vs-stereo",
+                [*ARGS, "--scheduler", cluster.scheduler_address, "--out", str(dask_out)],
+            )
+            == 0
+        )
     finally:
         cluster.close()
     serial, _ = _errors(serial_out)

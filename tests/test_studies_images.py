@@ -17,7 +17,9 @@ pytest.importorskip("mujoco")
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     out = tmp_path_factory.mktemp("images")
-    assert run_study("images", ["--quick", "--out", str(out), "--no-progress", "--workers", "2"]) == 0
+    assert (
+        run_study("images", ["--quick", "--out", str(out), "--no-progress", "--workers", "2"]) == 0
+    )
     return out, json.loads((out / "summary.json").read_text())
 
 
@@ -57,7 +59,9 @@ def test_detected_features_servo_to_millimetres_and_stereo_beats_mono(summary):
 
 def test_dim_light_and_the_apriltag_library_conditions(summary):
     _, s = summary
-    keys = {"dim"} | ({"apriltag"} if __import__("importlib").util.find_spec("pupil_apriltags") else set())
+    keys = {"dim"} | (
+        {"apriltag"} if __import__("importlib").util.find_spec("pupil_apriltags") else set()
+    )
     assert set(s["other_conditions"]) == keys
     for key in keys:
         acc = s["other_conditions"][key]

@@ -31,8 +31,11 @@ LAW_KEYS = {"mean_3d_error_m", "var_3d_error_m2", "errors_3d_m", "mean_2d_error_
 @pytest.fixture(scope="module")
 def small_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("mvs")
-    code = run_study("mono-vs-stereo", ["--positions", "8", "--seed", "3", "--out", str(out),
-                                        "--workers", "1", "--no-progress", "--sweep-positions", "3"])
+    code = run_study(
+        "mono-vs-stereo",
+        ["--positions", "8", "--seed", "3", "--out", str(out), "--workers", "1",
+         "--no-progress", "--sweep-positions", "3"],
+    )
     return code, out, json.loads((out / "summary.json").read_text())
 
 
@@ -45,7 +48,9 @@ def test_summary_has_the_prescribed_keys(small_study):
         assert LAW_KEYS <= set(law)
         assert len(law["errors_3d_m"]) == 8
         assert law["mean_3d_error_m"] == pytest.approx(np.mean(law["errors_3d_m"]), rel=1e-12)
-        assert law["var_3d_error_m2"] == pytest.approx(np.var(law["errors_3d_m"], ddof=1), rel=1e-12)
+        assert law["var_3d_error_m2"] == pytest.approx(
+            np.var(law["errors_3d_m"], ddof=1), rel=1e-12
+        )
     pooled = s["laws"]["left"]["errors_3d_m"] + s["laws"]["right"]["errors_3d_m"]
     assert s["mono_pooled"]["mean_3d_error_m"] == pytest.approx(np.mean(pooled), rel=1e-12)
     assert s["mono_pooled"]["var_3d_error_m2"] == pytest.approx(np.var(pooled, ddof=1), rel=1e-12)
@@ -81,8 +86,13 @@ def test_report_and_figures_are_written(small_study):
     _, out, _ = small_study
     report = (out / "report.md").read_text()
     assert "0.0047" in report and "0.0108" in report  # the paper's numbers beside ours
-    for fig in ("fig4_image_trajectories.png", "fig5_error_2d_densities.png",
-                "fig6_error_3d_histograms.png", "fig7_mono_pooled_vs_stereo.png", "ratio_sweep.png"):
+    for fig in (
+        "fig4_image_trajectories.png",
+        "fig5_error_2d_densities.png",
+        "fig6_error_3d_histograms.png",
+        "fig7_mono_pooled_vs_stereo.png",
+        "ratio_sweep.png",
+    ):
         assert (out / fig).stat().st_size > 1000
         assert f"({fig})" in report
 

@@ -36,7 +36,9 @@ def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
     assert set(s["controls_exact_jacobian"]) == {"left", "right", "stereo"}
     for mono in ("left", "right"):
         assert laws[mono]["mean_peaks"] > laws["stereo"]["mean_peaks"]
-        assert laws[mono]["mean_total_variation_v_m_s"] > laws["stereo"]["mean_total_variation_v_m_s"]
+        assert (
+            laws[mono]["mean_total_variation_v_m_s"] > laws["stereo"]["mean_total_variation_v_m_s"]
+        )
     assert s["mono_more_peaks_than_stereo"] is True
     assert len(laws["left"]["peaks"]) == 4
     assert (out / "fig8_screws.png").stat().st_size > 1000

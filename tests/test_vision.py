@@ -105,8 +105,15 @@ def test_detect_tags_rgb_equals_grey_and_several_tags():
         tex = tag_texture("tag36h11", tag_id)
         a = rng.uniform(0, 2 * np.pi)
         r = 55.0
-        uv = np.array([[centre[0] + r * np.cos(a + k * np.pi / 2), centre[1] + r * np.sin(a + k * np.pi / 2)]
-                       for k in range(4)])
+        uv = np.array(
+            [
+                [
+                    centre[0] + r * np.cos(a + k * np.pi / 2),
+                    centre[1] + r * np.sin(a + k * np.pi / 2),
+                ]
+                for k in range(4)
+            ]
+        )
         textures.append((tex.image, homography(tex.corners, uv)))
         truth[tag_id] = uv
     grey = render_textures(textures, (640, 480), blur_sigma=0.5, noise_sigma=1.0, rng=rng)
@@ -213,11 +220,15 @@ def test_stereo_features_from_rendered_stereo_pair():
         textures = []
         for tid, (x, y) in centres.items():
             tex = tag_texture("tag36h11", tid)
-            corners = np.array([[x - h, y - h, 0.8], [x + h, y - h, 0.8], [x + h, y + h, 0.8], [x - h, y + h, 0.8]])
+            corners = np.array(
+                [[x - h, y - h, 0.8], [x + h, y - h, 0.8], [x + h, y + h, 0.8], [x - h, y + h, 0.8]]
+            )
             uv = cam.project(corners).pixels
             textures.append((tex.image, homography(tex.corners, uv)))
             truth.setdefault(tid, []).append(cam.project([x, y, 0.8]).pixels[0])
-        images.append(render_textures(textures, (640, 480), blur_sigma=0.6, noise_sigma=1.5, rng=rng))
+        images.append(
+            render_textures(textures, (640, 480), blur_sigma=0.6, noise_sigma=1.5, rng=rng)
+        )
     f = stereo_features(detect_tags(images[0]), detect_tags(images[1]), [9, 1, 4, 42])
     assert f.valid.tolist() == [True, True, True, False]
     want = np.concatenate([np.concatenate(truth[t]) for t in (9, 1, 4)])
@@ -457,7 +468,7 @@ def test_detect_all_finds_every_tag_of_a_photograph_like_scene(seed):
     assert false == [] and len(pairs) == len(SCENE_IDS)
     err = np.concatenate([np.linalg.norm(d.corners - uv, axis=1) for d, uv in pairs])
     assert np.median(err) <= 0.15 and err.max() <= 0.5
-    for d, uv in pairs:
+    for d, _uv in pairs:
         assert d.corners.shape == (4, 2) and d.center.shape == (2,)
         np.testing.assert_allclose(d.center, quad_centre(d.corners), atol=0.05)
         assert d.decision_margin >= 20.0 and d.hamming in (0, 1, 2)  # bits corrected

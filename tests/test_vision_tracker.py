@@ -9,7 +9,9 @@ from conftest import no_gl
 from constrained_servo import load_robot
 from constrained_servo.vision import TagTracker, detect_tags
 
-BACKENDS = ["opencv"] + (["apriltag"] if __import__("importlib").util.find_spec("pupil_apriltags") else [])
+BACKENDS = ["opencv"] + (
+    ["apriltag"] if __import__("importlib").util.find_spec("pupil_apriltags") else []
+)
 
 
 @pytest.fixture(scope="module")

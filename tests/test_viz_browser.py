@@ -46,7 +46,9 @@ def _background_per_row(img: np.ndarray) -> np.ndarray:
 def test_replay_renders_in_headless_chromium(chromium, tmp_path):
     setup = load_robot("panda")
     sc = Scenario.from_setup(setup, goal_noise_px=1.0, noise_px=0.1)
-    traces = {law: simulate(sc, make_controller(setup, law), 300) for law in ("left", "constrained")}
+    traces = {
+        law: simulate(sc, make_controller(setup, law), 300) for law in ("left", "constrained")
+    }
     html = write_replay_html(setup, traces, tmp_path / "replay.html")
     t0 = time.monotonic()
     png = screenshot_html(html, tmp_path / "replay.png", width=W, height=H)

@@ -194,8 +194,9 @@ def test_image_trajectories_reproject_to_the_features(setup, traces, replay):
 def test_goal_markers_at_goal_positions(traces, replay):
     goal = next(iter(traces.values())).goal_points_world
     for i, p in enumerate(goal):
-        np.testing.assert_allclose(_transform(replay.window, f"/meshcat/{ROOT}/goal/points/{i}")[:3, 3],
-                                   p, atol=1e-6)
+        np.testing.assert_allclose(
+            _transform(replay.window, f"/meshcat/{ROOT}/goal/points/{i}")[:3, 3], p, atol=1e-6
+        )
 
 
 def test_animation_ends_on_the_final_state(setup, traces, replay):

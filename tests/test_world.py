@@ -76,7 +76,9 @@ def _corner_errors(setup, world, q, method, shift):
         found = _detect(img, method)
         assert sorted(found) == sorted(setup.tags.ids)
         for tag_id, c in found.items():
-            errs.append(c - shift - cam.project(truth[tag_id] @ T.rotation.T + T.translation).pixels)
+            errs.append(
+                c - shift - cam.project(truth[tag_id] @ T.rotation.T + T.translation).pixels
+            )
     return np.concatenate(errs)
 
 
@@ -88,11 +90,15 @@ def test_joints_and_forward_kinematics_match_pinocchio(robot):
     data = setup.model.createData()
     fid = setup.model.getFrameId(setup.tool_frame)
     pin.seed(1)
-    for q in [setup.q_start, setup.q_goal] + [pin.randomConfiguration(setup.model) for _ in range(5)]:
+    for q in [setup.q_start, setup.q_goal] + [
+        pin.randomConfiguration(setup.model) for _ in range(5)
+    ]:
         world.reset(q)
         np.testing.assert_array_equal(world.q, q)
         pin.framesForwardKinematics(setup.model, data, q)
-        np.testing.assert_allclose(world.tool_pose().homogeneous, data.oMf[fid].homogeneous, atol=1e-9)
+        np.testing.assert_allclose(
+            world.tool_pose().homogeneous, data.oMf[fid].homogeneous, atol=1e-9
+        )
         pts = setup.points_tool @ data.oMf[fid].rotation.T + data.oMf[fid].translation
         np.testing.assert_allclose(world.points_world(), pts, atol=1e-9)
     assert world.time == 0.0
@@ -167,7 +173,9 @@ def test_tag_plate_geometry():
         np.testing.assert_allclose((c[0] - c[3]) / spec.size_m, spec.up, atol=1e-12)  # top edge up
     # the plate's face is the points' plane, facing the tags' normal
     np.testing.assert_allclose(plate.tool_T_plate.rotation[:, 2], spec.normal, atol=1e-12)
-    np.testing.assert_allclose((setup.points_tool - plate.tool_T_plate.translation) @ spec.normal, 0, atol=1e-12)
+    np.testing.assert_allclose(
+        (setup.points_tool - plate.tool_T_plate.translation) @ spec.normal, 0, atol=1e-12
+    )
     # Texture convention: a texel's centre maps to the point of the docstring's formula.
     H, W = plate.image.shape
     side_px = round(spec.size_m / plate.size[0] * W)
@@ -180,7 +188,9 @@ def test_tag_plate_geometry():
         from constrained_servo.world import tag_image
 
         np.testing.assert_array_equal(
-            plate.image[r0:r0 + side_px, c0:c0 + side_px], tag_image("tag36h11", tag_id, side_px // 8))
+            plate.image[r0 : r0 + side_px, c0 : c0 + side_px],
+            tag_image("tag36h11", tag_id, side_px // 8),
+        )
 
 
 def test_noise_option_has_the_stated_std():

@@ -63,7 +63,9 @@ def test_calibrated_rig_and_estimated_f_drive_the_loop(gl, tmp_path, capsys):
     from constrained_servo.loops.calibration import read_fundamental
     from constrained_servo.loops.world_run import WorldRun, _estimated_fundamental
 
-    F = _estimated_fundamental(None, load_robot("panda"), WorldRun(rig_file=rig, fundamental="estimated"))
+    F = _estimated_fundamental(
+        None, load_robot("panda"), WorldRun(rig_file=rig, fundamental="estimated")
+    )
     np.testing.assert_array_equal(F, read_fundamental(rig, "F_estimated"))
 
 
