@@ -60,7 +60,11 @@ def test_outside_image_detected(rng):
 
 @pytest.mark.parametrize(
     "K",
-    [np.zeros((3, 3)), np.diag([500.0, 0.0, 1.0]), np.array([[500, 0, 1], [0, 500, 1], [1, 0, 1.0]])],
+    [
+        np.zeros((3, 3)),
+        np.diag([500.0, 0.0, 1.0]),
+        np.array([[500, 0, 1], [0, 500, 1], [1, 0, 1.0]]),
+    ],
 )
 def test_bad_intrinsics_raise(K):
     with pytest.raises(CameraError):
@@ -103,7 +107,9 @@ def test_distorted_projection_matches_opencv(rng):
                                atol=1e-9)
     # The image Jacobian is the pinhole one: the laws work on undistorted pixels.
     o = np.zeros(3)
-    np.testing.assert_array_equal(cam.point_jacobian(pts[:3], o), pinhole.point_jacobian(pts[:3], o))
+    np.testing.assert_array_equal(
+        cam.point_jacobian(pts[:3], o), pinhole.point_jacobian(pts[:3], o)
+    )
 
 
 def test_zero_distortion_is_the_pinhole(rng):
@@ -120,7 +126,9 @@ def test_zero_distortion_is_the_pinhole(rng):
     np.testing.assert_array_equal(c.with_distortion(None).distortion, np.zeros(5))
 
 
-@pytest.mark.parametrize("bad", [[0.1, 0.2], [0.0] * 4, [0.0] * 8, [[0.0] * 5], [np.nan] * 5, "abc"])
+@pytest.mark.parametrize(
+    "bad", [[0.1, 0.2], [0.0] * 4, [0.0] * 8, [[0.0] * 5], [np.nan] * 5, "abc"]
+)
 def test_bad_distortion_raises(bad):
     with pytest.raises(CameraError, match="distortion"):
         Camera(np.diag([500.0, 500.0, 1.0]), np.eye(4), 640, 480, bad)

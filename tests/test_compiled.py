@@ -1,4 +1,5 @@
-"""The compiled control step (constrained_servo.compiled.closed_form) against the numpy reference."""
+"""The compiled control step (constrained_servo.compiled.closed_form) against the numpy
+reference."""
 
 import dataclasses
 import warnings
@@ -18,7 +19,9 @@ from constrained_servo import (
 )
 from constrained_servo.compiled.codegen import find_compiler
 
-pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (apt-get install gcc)")
+pytestmark = pytest.mark.skipif(
+    find_compiler() is None, reason="needs a C compiler (apt-get install gcc)"
+)
 
 
 @pytest.mark.parametrize("law", ["left", "right", "stereo", "constrained"])
@@ -51,7 +54,10 @@ def test_compiled_step_clips_at_limits_like_numpy(panda):
     kin = KinematicState(model, tight.tool_frame)
     kin.update(panda.q_start)
     s = panda.rig.features(kin.points_world(panda.points_tool))
-    x, y = a.compute(panda.q_start, s, goal_features(panda)), b.compute(panda.q_start, s, goal_features(panda))
+    x, y = (
+        a.compute(panda.q_start, s, goal_features(panda)),
+        b.compute(panda.q_start, s, goal_features(panda)),
+    )
     assert 0 in x.at_limit.tolist()
     np.testing.assert_array_equal(y.at_limit, x.at_limit)
     np.testing.assert_allclose(y.qdot, x.qdot, rtol=1e-8)
@@ -234,7 +240,9 @@ def _pair(setup, law, qp, **kw):
 def _assert_same(x, y):
     scale = max(np.abs(x.qdot).max(), 1e-12)
     np.testing.assert_allclose(y.qdot, x.qdot, rtol=1e-8, atol=1e-8 * scale)
-    np.testing.assert_allclose(y.screw, x.screw, rtol=1e-8, atol=1e-8 * max(np.abs(x.screw).max(), 1e-12))
+    np.testing.assert_allclose(
+        y.screw, x.screw, rtol=1e-8, atol=1e-8 * max(np.abs(x.screw).max(), 1e-12)
+    )
     np.testing.assert_array_equal(y.error, x.error)
     np.testing.assert_array_equal(y.at_limit, x.at_limit)
     assert y.status == x.status
@@ -326,7 +334,9 @@ def test_bad_input_raises_the_numpy_exception_and_message(panda, law, qp):
         x, y = _messages(a, *args), _messages(b, *args)
         assert x == y
     assert _messages(b, bad_q, s, sg)[0] is NonFiniteError
-    assert _messages(b, q, s, sg, visible=[1, 0, 1, 1]) == _messages(a, q, s, sg, visible=[1, 0, 1, 1])
+    assert _messages(b, q, s, sg, visible=[1, 0, 1, 1]) == _messages(
+        a, q, s, sg, visible=[1, 0, 1, 1]
+    )
 
 
 def test_point_behind_a_camera_raises_like_numpy(panda):

@@ -41,7 +41,9 @@ def test_projector_properties(rng, m):
 def test_gradient_finite_differences(rng):
     rig = random_rig(rng)
     s = _features(rig, 3, rng)[0] + rng.normal(scale=3.0, size=12)
-    assert_jacobian(lambda x: epipolar_residual(rig.F, x), s, epipolar_gradient(rig.F, s), step=1e-3)
+    assert_jacobian(
+        lambda x: epipolar_residual(rig.F, x), s, epipolar_gradient(rig.F, s), step=1e-3
+    )
 
 
 def test_fundamental_matrix_convention_against_opencv(rng):

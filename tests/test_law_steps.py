@@ -97,7 +97,9 @@ def test_compiled_step_with_lost_points_equals_numpy(panda):
     s_goal = _measure(panda, panda.q_goal)
     s = _measure(panda, panda.q_start)
     s[4:6] = np.nan
-    a = make_controller(panda, "constrained", accelerate="compiled").compute(panda.q_start, s, s_goal)
+    a = make_controller(panda, "constrained", accelerate="compiled").compute(
+        panda.q_start, s, s_goal
+    )
     b = make_controller(panda, "constrained").compute(panda.q_start, s, s_goal)
     np.testing.assert_allclose(a.qdot, b.qdot, rtol=1e-8, atol=1e-12)
     assert a.status == b.status == ControlStatus.REDUCED

@@ -59,7 +59,9 @@ def test_normal_data_passes_the_guard(panda):
     assert unsafe_data(cyc.problem) is None
 
 
-@pytest.mark.parametrize("spec", [b for b in BACKENDS if b.split(":")[-1] in ("osqp", "proxqp", "proxsuite")])
+@pytest.mark.parametrize(
+    "spec", [b for b in BACKENDS if b.split(":")[-1] in ("osqp", "proxqp", "proxsuite")]
+)
 def test_budget_caps_a_hard_solve(panda, spec):
     """Absurd data given to a backend directly (the guard bypassed) stops at the iteration cap."""
     _, cyc = _cycle(panda, QPOptions(backend="daqp"), 1e50)
@@ -182,7 +184,9 @@ def test_failed_persistent_solver_is_reset(panda):
 
 def test_status_is_ok_on_a_normal_cycle(panda):
     _, cyc = _cycle(panda, QPOptions(backend="daqp", secondary=("posture",)))
-    law = make_controller(panda, "qp", qp=QPOptions(backend="daqp", secondary=("posture",))).law_step.qp
+    law = make_controller(
+        panda, "qp", qp=QPOptions(backend="daqp", secondary=("posture",))
+    ).law_step.qp
     step = law.solve_cycle(cyc)
     assert step.info["status"] == "ok" and not step.info["qp_fallback"]
     assert set(STATUSES) >= {step.info["status"]}

@@ -1,4 +1,5 @@
-"""The QP law in closed loop: eq. 9 when nothing is active, limits, failures, visibility, priority."""
+"""The QP law in closed loop: eq. 9 when nothing is active, limits, failures, visibility,
+priority."""
 
 import dataclasses
 import warnings
@@ -83,7 +84,9 @@ def test_goal_beyond_a_joint_limit_stops_at_the_bound(setup, backend):
         tr = simulate(sc, ctrl, steps=150)
     _assert_within_limits(limited, tr.q)
     side = np.sign(setup.q_goal[j] - setup.q_start[j])
-    assert tr.q[-1, j] == pytest.approx(bound - side * 1e-3, abs=1e-6)  # at the bound less the margin
+    assert tr.q[-1, j] == pytest.approx(
+        bound - side * 1e-3, abs=1e-6
+    )  # at the bound less the margin
     assert j in tr.extra["active_limits"][-1]
     assert not any(tr.extra["qp_fallback"])
     assert len(tr.extra["solve_time_s"]) == 150 and min(tr.extra["solve_time_s"]) > 0
@@ -137,7 +140,9 @@ def test_solver_failure_strict_raises_default_stops(panda):
     s, s_goal = features(panda, panda.q_start), goal_features(panda)
     opts = QPOptions(backend="osqp", settings={"max_iter": 1})
     with pytest.raises(SolverError, match="maximum iterations"):
-        make_controller(panda, "qp", qp=opts.with_(on_failure="raise")).compute(panda.q_start, s, s_goal)
+        make_controller(panda, "qp", qp=opts.with_(on_failure="raise")).compute(
+            panda.q_start, s, s_goal
+        )
     ctrl = make_controller(panda, "qp", qp=opts)
     with pytest.warns(RuntimeWarning, match="closed-form law clipped"):
         out = ctrl.compute(panda.q_start, s, s_goal)
@@ -192,9 +197,16 @@ def test_strict_priority_keeps_the_primary_screw(panda, backend, rng):
             assert np.linalg.norm(out.qdot - base.qdot) > 1e-2
             # and it moves the self-motion toward the rest posture
             assert (out.qdot - base.qdot) @ (panda.q_rest - q) > 0.0
-    weighted = make_controller(panda, "qp", qp=QPOptions(backend=backend, secondary=("posture",),
-                                                         priority="weighted", weights={"posture": 1.0}))
-    assert np.linalg.norm(weighted.compute(q, s, s_goal).screw - base.screw) > 1e-3 * np.linalg.norm(base.screw)
+    weighted = make_controller(
+        panda,
+        "qp",
+        qp=QPOptions(
+            backend=backend, secondary=("posture",), priority="weighted", weights={"posture": 1.0}
+        ),
+    )
+    assert np.linalg.norm(
+        weighted.compute(q, s, s_goal).screw - base.screw
+    ) > 1e-3 * np.linalg.norm(base.screw)
 
 
 @pytest.mark.parametrize("priority", ["strict", "weighted"])
@@ -208,9 +220,17 @@ def test_one_point_converges_while_orientation_follows_a_secondary_task(setup, p
     from constrained_servo.qp import OrientationTask
 
     def run(secondary):
-        ctrl = StereoServoController(setup.model, setup.tool_frame, setup.rig, points, law="qp",
-                                     gain=2.0, dt=setup.dt, q_rest=setup.q_rest,
-                                     qp=QPOptions(backend="daqp", secondary=secondary, priority=priority))
+        ctrl = StereoServoController(
+            setup.model,
+            setup.tool_frame,
+            setup.rig,
+            points,
+            law="qp",
+            gain=2.0,
+            dt=setup.dt,
+            q_rest=setup.q_rest,
+            qp=QPOptions(backend="daqp", secondary=secondary, priority=priority),
+        )
         q = setup.q_start.copy()
         for _ in range(250):
             kin.update(q)

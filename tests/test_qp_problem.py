@@ -53,7 +53,9 @@ def test_unconstrained_minimiser_is_the_closed_form_screw(setup, objective, rng)
 
 def test_joint_bounds_keep_the_next_position_inside(panda, rng):
     kin = KinematicState(panda.model, panda.tool_frame)
-    lim = JointLimits(kin.lower, kin.upper, kin.velocity_limit, 0.02, margin=1e-3, velocity_scale=0.5)
+    lim = JointLimits(
+        kin.lower, kin.upper, kin.velocity_limit, 0.02, margin=1e-3, velocity_scale=0.5
+    )
     for _ in range(20):
         q = rng.uniform(kin.lower + 1e-3, kin.upper - 1e-3)
         b = lim.bounds(q)

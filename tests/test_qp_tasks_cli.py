@@ -34,7 +34,12 @@ def test_tasks_drive_their_error_down(setup, rng):
     q_band = q.copy()
     q_band[1] = hi[1] - 0.02 * (hi[1] - lo[1])  # inside the joint-limit band
     tasks = [make_task(name, ctrl) for name in task_names()]
-    assert {type(t) for t in tasks} == {PostureTask, JointLimitTask, ImageCentreTask, OrientationTask}
+    assert {type(t) for t in tasks} == {
+        PostureTask,
+        JointLimitTask,
+        ImageCentreTask,
+        OrientationTask,
+    }
     for task in tasks:
         q0 = q_band if isinstance(task, JointLimitTask) else q
         ctx = _ctx(setup, q0)

@@ -31,7 +31,8 @@ def test_image_jacobian_finite_differences(rng, m):
 
 
 def test_joint_space_jacobian_finite_differences(setup, rng):
-    """J (image) @ J_tool (Pinocchio, LOCAL_WORLD_ALIGNED) against differences through the joints."""
+    """J (image) @ J_tool (Pinocchio, LOCAL_WORLD_ALIGNED) against differences through the
+    joints."""
     from constrained_servo import KinematicState
 
     kin = KinematicState(setup.model, setup.tool_frame)

@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..controller.controller import ControlOutput, StereoServoController
 from ..exceptions import InvalidInputError, VisibilityError
 from ..geometry.stereo import StereoRig
-from ..laws.reference import Law
+from ..laws.reference import AdaptiveGain, Law
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from .metrics import path_straightness, rms_pixel_error, settling_step
@@ -429,7 +429,7 @@ def simulate(
 def make_controller(
     setup: RobotSetup,
     law: str | Law,
-    gain: float | None = None,
+    gain: float | AdaptiveGain | None = None,
     dt: float | None = None,
     jacobian: str = "current",
     posture_gain: float = 0.0,

@@ -404,7 +404,7 @@ STUDY = declare(
             "miscalibrated rig: rotation [deg] and translation [m]",
             low=0.0,
             high=90.0,
-            nargs=2,  # type: ignore[arg-type]  # Option.nargs says str | None; argparse: int
+            nargs=2,
         ),
         steps_option(60, 40),
     ),

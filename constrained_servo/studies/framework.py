@@ -62,7 +62,7 @@ class Option:
     help: str
     low: float | None = None
     high: float | None = None
-    nargs: str | None = None
+    nargs: int | str | None = None
     choices: tuple[Any, ...] | None = None
     quick: Any = None
 
@@ -225,7 +225,9 @@ def build_parser(study: Study) -> StudyParser:
         if o.type is bool:
             p.add_argument(o.flag, action="store_true", help=o.help)
             continue
-        extra = f" (default {o.default}" + (f"; {o.quick} with --quick)" if o.quick is not None else ")")
+        extra = f" (default {o.default}" + (
+            f"; {o.quick} with --quick)" if o.quick is not None else ")"
+        )
         p.add_argument(o.flag, type=o.type, default=None, nargs=o.nargs, choices=o.choices,
                        help=o.help + extra)
     return p
@@ -273,7 +275,9 @@ def check_out_folder(out: Path, force: bool, name: str) -> None:
         with tempfile.TemporaryFile(dir=out):
             pass
     except OSError as e:
-        raise InvalidInputError(f"{name}: output folder {str(out)!r} is not writable ({e.strerror})") from e
+        raise InvalidInputError(
+            f"{name}: output folder {str(out)!r} is not writable ({e.strerror})"
+        ) from e
 
 
 class StudyResult(NamedTuple):
@@ -314,6 +318,9 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     summary["timing_s"] = {"trials": t_trials, "total": clock.elapsed}
     write_json(out / "summary.json", summary)
     line = study.headline(summary)
-    print(f"{study.name}: {line}{'; ' if line else ''}{clock.elapsed:.1f} s; report: {out / 'report.md'}")
+    print(
+        f"{study.name}: {line}{'; ' if line else ''}{clock.elapsed:.1f} s; "
+        f"report: {out / 'report.md'}"
+    )
     return StudyResult(0, summary, out, claims)
 

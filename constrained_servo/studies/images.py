@@ -183,7 +183,8 @@ def tasks(ctx: Context) -> list[ImageTask]:
     out = []
     for i, rig in enumerate(visible_rigs(ctx)):
         def task(condition: str, noise: float, laws: tuple[str, ...], gain: Any,
-                 jacobian: str = "current", key: int = 0, **kw: Any) -> ImageTask:
+                 jacobian: str = "current", key: int = 0, i: int = i, rig: Any = rig,
+                 **kw: Any) -> ImageTask:
             return ImageTask(i, ctx.robot, rig, condition, float(noise), laws, gain, jacobian,
                              steps, ctx.dt, ctx.camera_rate, ctx.seed_of(i, key),
                              keep_traces=(i == 0 and noise == mid
@@ -250,17 +251,28 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
                         mean_3d_error_m=[r.outcomes[law].error_3d_m for r in est])
         smooth[law] = d
     s: dict[str, Any] = {
-        "noise_levels": list(ctx.noise_levels), "default_noise": mid, "gain": ctx.gain,
-        "adaptive_gain": list(ctx.adaptive_gain), "duration_s": ctx.duration, "dt": ctx.dt,
-        "camera_rate_hz": ctx.camera_rate, "tag_margin_px": TAG_MARGIN_PX,
+        "noise_levels": list(ctx.noise_levels),
+        "default_noise": mid,
+        "gain": ctx.gain,
+        "adaptive_gain": list(ctx.adaptive_gain),
+        "duration_s": ctx.duration,
+        "dt": ctx.dt,
+        "camera_rate_hz": ctx.camera_rate,
+        "tag_margin_px": TAG_MARGIN_PX,
         "rig_geometry": {"distance_m": ctx.distance, "baseline_m": ctx.baseline},
         "rig_positions_used": len({r.position for r in results}),
-        "fixed_gain": fixed, "adaptive_gain_results": adaptive, "estimated_jacobian": smooth,
+        "fixed_gain": fixed,
+        "adaptive_gain_results": adaptive,
+        "estimated_jacobian": smooth,
         "other_conditions": others,
-        "paper": {law: {"mean_3d_error_m": m, "var_3d_error_m2": v} for law, (m, v) in PAPER.items()},
-        "paper_ratio_mono_over_stereo": PAPER_RATIO, "paper_ratio_right_over_left": PAPER_RIGHT_LEFT,
-        "failures": {f"{r.condition}/{r.noise_std:g}/{r.position}": r.failures
-                     for r in results if r.failures},
+        "paper": {
+            law: {"mean_3d_error_m": m, "var_3d_error_m2": v} for law, (m, v) in PAPER.items()
+        },
+        "paper_ratio_mono_over_stereo": PAPER_RATIO,
+        "paper_ratio_right_over_left": PAPER_RIGHT_LEFT,
+        "failures": {
+            f"{r.condition}/{r.noise_std:g}/{r.position}": r.failures for r in results if r.failures
+        },
     }
     s["sentences"] = _sentences(s, ctx.seed)
     return s
@@ -278,13 +290,18 @@ def _sentences(s: dict[str, Any], seed: int) -> dict[str, str]:
         a = stats.Interval(acc["ratio_right_over_left"], *acc["ratio_right_over_left_ci95"])
         where = ("adaptive gain" if key == "adaptive" else OTHER_CONDITIONS[key]
                  if key in OTHER_CONDITIONS else f"noise {key} grey levels")
-        out[key] = (f"At {where}: " + stats.compare_sentence(
-            "pooled mono", "stereo", r, "3-D error", ratio=True).sentence
-            + f" The paper's {PAPER_RATIO:.2f} is {'inside' if _inside(r, PAPER_RATIO) else 'outside'} "
-            "the interval. " + stats.compare_sentence(
-                "the right law", "the left law", a, "3-D error", ratio=True).sentence
+        out[key] = (
+            f"At {where}: "
+            + stats.compare_sentence("pooled mono", "stereo", r, "3-D error", ratio=True).sentence
+            + f" The paper's {PAPER_RATIO:.2f} is "
+            f"{'inside' if _inside(r, PAPER_RATIO) else 'outside'} "
+            "the interval. "
+            + stats.compare_sentence(
+                "the right law", "the left law", a, "3-D error", ratio=True
+            ).sentence
             + f" The paper's right / left {PAPER_RIGHT_LEFT:.2f} is "
-            f"{'inside' if _inside(a, PAPER_RIGHT_LEFT) else 'outside'} the interval.")
+            f"{'inside' if _inside(a, PAPER_RIGHT_LEFT) else 'outside'} the interval."
+        )
     out["peaks"] = " ".join(peak_sentences(s["estimated_jacobian"], seed).values())
     return out
 
@@ -349,28 +366,36 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
             series.setdefault(law, []).append(
                 (float(k), 1e3 * p["mean_3d_error_m"], 1e3 * (lo if lo is not None else math.nan),
                  1e3 * (hi if hi is not None else math.nan)))
-    rep.figure(ci_figures.curves_with_ci({"3-D error": series}, {"3-D error": "sensor noise [grey levels]"},
-                                         "mean 3-D error [mm]", "Detected features, fixed gain"),
-               "images_error_vs_noise.png",
-               "Mean 3-D error at convergence against sensor noise per law (95 % intervals)")
+    rep.figure(
+        ci_figures.curves_with_ci(
+            {"3-D error": series},
+            {"3-D error": "sensor noise [grey levels]"},
+            "mean 3-D error [mm]",
+            "Detected features, fixed gain",
+        ),
+        "images_error_vs_noise.png",
+        "Mean 3-D error at convergence against sensor noise per law (95 % intervals)",
+    )
     rep.heading("Smoothness with the pose re-estimated from the detections")
     sm = s["estimated_jacobian"]
     rep.table(["law", "peaks / run", "TV v [m/s]", "3-D error [mm]"],
               [[law, stats.cell(p, "mean_peaks", 2), stats.cell(p, "mean_total_variation_v_m_s"),
                 stats.cell(p, "mean_3d_error_m", 3, 1e3)] for law, p in sm.items()])
-    rep.text(f"Noise {s['default_noise']:g} grey levels, fixed gain, Jacobian from the pose "
-             "estimated from the detected tags every cycle (monocular: planar PnP, stereo: "
-             "triangulation). Screws measured at the camera rate (they change only when a frame "
-             "arrives); a peak is a jump above 0.25 of the initial speed. " + s["sentences"]["peaks"])
+    rep.text(
+        f"Noise {s['default_noise']:g} grey levels, fixed gain, Jacobian from the pose "
+        "estimated from the detected tags every cycle (monocular: planar PnP, stereo: "
+        "triangulation). Screws measured at the camera rate (they change only when a frame "
+        "arrives); a peak is a jump above 0.25 of the initial speed. " + s["sentences"]["peaks"]
+    )
     ex = next((r for r in results if r.traces and r.condition == "estimated"), None)
-    if ex is not None:
+    if ex is not None and ex.traces:
         rep.figure(figures.screws({k: v.screw for k, v in ex.traces.items()}, s["dt"],
                                   f"screws at rig position {ex.position}, pose re-estimated "
                                   "from detections"),
                    "images_screws_estimated.png", "Screws with the pose re-estimated from the "
                    "detected tags (left, right, stereo)")
     ex = next((r for r in results if r.traces and r.condition == "fixed"), None)
-    if ex is not None:
+    if ex is not None and ex.traces:
         rig = next(t.rig for t in tasks(ctx) if t.position == ex.position)
         rep.figure(figures.image_paths_per_law({k: v for k, v in ex.traces.items()
                                                 if k != "constrained"}, rig,
@@ -419,13 +444,20 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                          f"{stats.cell(rv, 'var_ratio_to_stereo')}"))
     sm = s["estimated_jacobian"]
     if all(law in sm and sm[law]["peaks"] for law in SMOOTH_LAWS):
-        sig = [stats.difference_ci(sm[m]["peaks"], sm["stereo"]["peaks"], 7) for m in ("left", "right")]
+        sig = [
+            stats.difference_ci(sm[m]["peaks"], sm["stereo"]["peaks"], 7) for m in ("left", "right")
+        ]
         v = ("reproduced" if all(iv.low > 0 for iv in sig) else
              "reproduced qualitatively" if all(iv.value > 0 for iv in sig) else "contradicted")
-        out.append(Claim("With the pose re-estimated from detected features, monocular screws "
-                         "show sharp peaks, stereo ones do not", v,
-                         ", ".join(f"{law} {stats.cell(sm[law], 'mean_peaks', 2)}" for law in SMOOTH_LAWS)
-                         + " peaks per run"))
+        out.append(
+            Claim(
+                "With the pose re-estimated from detected features, monocular screws "
+                "show sharp peaks, stereo ones do not",
+                v,
+                ", ".join(f"{law} {stats.cell(sm[law], 'mean_peaks', 2)}" for law in SMOOTH_LAWS)
+                + " peaks per run",
+            )
+        )
     return out
 
 

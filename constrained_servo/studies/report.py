@@ -51,7 +51,9 @@ class Report:
         """A paragraph."""
         self.parts.append(text.strip())
 
-    def table(self, header: Sequence[str], rows: Sequence[Sequence[object]], digits: int = 4) -> None:
+    def table(
+        self, header: Sequence[str], rows: Sequence[Sequence[object]], digits: int = 4
+    ) -> None:
         """A table."""
         self.parts.append(md_table(header, rows, digits))
 

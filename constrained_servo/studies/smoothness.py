@@ -384,7 +384,7 @@ STUDY = declare(
             "adaptive gain: g(0) [1/s], g(inf) [1/s], slope at 0 [1/(s px)]",
             low=0.0,
             high=1e3,
-            nargs=3,  # type: ignore[arg-type]  # Option.nargs says str | None; argparse: int
+            nargs=3,
         ),
         Option(
             "--jump-fraction",

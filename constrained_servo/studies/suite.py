@@ -42,8 +42,11 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
 
 def build_parser() -> StudyParser:
     """Options of ``study all``."""
-    p = StudyParser(prog="constrained-servo study all", description=(__doc__ or "").replace("``", ""),
-                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = StudyParser(
+        prog="constrained-servo study all",
+        description=(__doc__ or "").replace("``", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", type=Path, default=Path("study_output/all"),
                    help="output folder (default study_output/all); a non-empty one needs --force")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -104,9 +107,18 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
     mvs = summaries.get("mono-vs-stereo")
     if mvs:
         mp = mvs["mono_pooled"]
-        r, ci, paper = mp.get("ratio_to_stereo", mvs["ratio_mono_over_stereo"]), mp.get("ratio_to_stereo_ci95"), mvs["paper_ratio_mono_over_stereo"]
-        v = ("reproduced" if _in(ci, paper) else
-             "reproduced qualitatively" if ci and ci[0] is not None and ci[0] > 1 else "contradicted")
+        r, ci, paper = (
+            mp.get("ratio_to_stereo", mvs["ratio_mono_over_stereo"]),
+            mp.get("ratio_to_stereo_ci95"),
+            mvs["paper_ratio_mono_over_stereo"],
+        )
+        v = (
+            "reproduced"
+            if _in(ci, paper)
+            else "reproduced qualitatively"
+            if ci and ci[0] is not None and ci[0] > 1
+            else "contradicted"
+        )
         out.append(("mono-vs-stereo", Claim(
             "Stereo is about 2.3 times more accurate in 3-D than one camera (section 5.2.3)", v,
             f"mono / stereo = {r:.2f} (95 % CI {ci[0]:.2f}..{ci[1]:.2f}) against the paper's "
@@ -117,7 +129,10 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
             "reproduced" if st2 > mo2 else "contradicted",
             f"stereo {st2:.3f} px vs mono {mo2:.3f} px")))
         lm, rm = mvs["laws"]["left"]["mean_3d_error_m"], mvs["laws"]["right"]["mean_3d_error_m"]
-        lci, rci = mvs["laws"]["left"].get("mean_3d_error_m_ci95"), mvs["laws"]["right"].get("mean_3d_error_m_ci95")
+        lci, rci = (
+            mvs["laws"]["left"].get("mean_3d_error_m_ci95"),
+            mvs["laws"]["right"].get("mean_3d_error_m_ci95"),
+        )
         overlap = lci and rci and not (lci[1] < rci[0] or rci[1] < lci[0])
         out.append(("mono-vs-stereo", Claim(
             "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m)",
@@ -128,7 +143,9 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
     if sm:
         more = sm.get("mono_more_peaks_than_stereo")
         laws = sm.get("laws", {})
-        ev = ", ".join(f"{k}: {v.get('mean_peaks', float('nan')):.2f} peaks" for k, v in laws.items())
+        ev = ", ".join(
+            f"{k}: {v.get('mean_peaks', float('nan')):.2f} peaks" for k, v in laws.items()
+        )
         out.append(("smoothness", Claim(
             "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
             "stereo ones do not (section 5.2.4)", "reproduced" if more else "contradicted", ev)))
@@ -138,7 +155,9 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
         mx = cvs.get("max_abs_difference_m", float("nan"))
         est = {k: v for k, v in cvs["variants"].items() if k.startswith("estimated J")}
         ev = f"at {cvs['noise_px']:g} px the laws differ by at most {1e3 * mx:.2g} mm"
-        ev += "".join(f"; {k}: max {1e3 * v['max_abs_difference_m']:.2g} mm" for k, v in est.items())
+        ev += "".join(
+            f"; {k}: max {1e3 * v['max_abs_difference_m']:.2g} mm" for k, v in est.items()
+        )
         out.append(("constrained-vs-stacked", Claim(
             "With precise detection (0.05 px) constrained and stacked 3-D results differ by well "
             "under a millimetre (section 5.3)",
@@ -164,7 +183,8 @@ def _headline(s: dict[str, Any]) -> str:
                 f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {s['ratio_mono_over_stereo']:.2f} "
                 f"[{ci[0]:.2f}, {ci[1]:.2f}]")
     if n == "constrained-vs-stacked":
-        return f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm at {s['noise_px']:g} px"
+        return (f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm "
+                f"at {s['noise_px']:g} px")
     if n == "smoothness":
         return "mono more peaks than stereo: " + str(s.get("mono_more_peaks_than_stereo"))
     module = STUDIES.get(str(n))
@@ -234,10 +254,14 @@ def write_html(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tup
         folder = out / n.replace("-", "_")
         md.reset()
         body = md.convert((folder / "report.md").read_text())
-        parts.append(f'<hr/><section id="{html.escape(n)}">{_inline_images(body, folder)}</section>')
-    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
-             "table{border-collapse:collapse;font-size:85%}td,th{border:1px solid #bbb;padding:2px 6px}"
-             "img{max-width:100%}")
+        parts.append(
+            f'<hr/><section id="{html.escape(n)}">{_inline_images(body, folder)}</section>'
+        )
+    style = (
+        "body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
+        "table{border-collapse:collapse;font-size:85%}td,th{border:1px solid #bbb;padding:2px 6px}"
+        "img{max-width:100%}"
+    )
     doc = ("<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>constrained_servo studies"
            f"</title><style>{style}</style></head><body>" + "\n".join(parts) + "</body></html>\n")
     path = out / "report.html"
