@@ -631,7 +631,8 @@ class CompiledClosedFormStep(CompiledStep):
         self._what = f"law {law.value!r}"
 
     def step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None,
+        previous_qdot: object = None,
     ) -> ControlOutput:
         """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
         self._load(q, s, s_goal, visible)

@@ -587,7 +587,8 @@ class CompiledQPStep(_QPBase):
         self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)
 
     def step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None,
+        previous_qdot: object = None,
     ) -> ControlOutput:
         """One cycle: the QP's data (C), daqp, check and clip (C)."""
         stop = self._built(q, s, s_goal, visible)
@@ -649,7 +650,8 @@ class CompiledStrictQPStep(_QPBase):
         return self._qdot.copy()
 
     def step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None,
+        previous_qdot: object = None,
     ) -> ControlOutput:
         """One cycle: both stages' data (C), stage 1 (daqp), check and stage 2 (C)."""
         stop = self._built(q, s, s_goal, visible)

@@ -311,12 +311,13 @@ class _Compiled:
     implementation = "compiled"
     checks_inputs = True
     fn: Any
+    step: Callable[..., ControlOutput]
+    """The generated step itself (see :meth:`_bind`)."""
 
-    def step(self, q: Any, s: Any, s_goal: Any, visible: Any,
-             previous_qdot: FloatArray | None) -> ControlOutput:
-        """One cycle from the raw inputs (the generated step checks them)."""
-        out: ControlOutput = self.fn.step(q, s, s_goal, visible)
-        return out
+    def _bind(self) -> None:
+        # the generated step is called directly: no Python layer between controller and C
+        # (it takes previous_qdot and ignores it: no acceleration limit is compiled)
+        self.step = self.fn.step
 
     def needs_strict_pass(self) -> bool:
         """Only when the generated step flagged its command (a zero limit margin, relaxed rows)."""
@@ -349,6 +350,7 @@ class CompiledClosedForm(_Compiled):
             q_rest if q_rest is not None else np.zeros(kin.nq), kin.lower, kin.upper,
             kin.velocity_limit, config.gain_schedule, _defer,
         )
+        self._bind()
 
 
 class CompiledQP(_Compiled):
@@ -366,6 +368,7 @@ class CompiledQP(_Compiled):
         kind = CompiledStrictQPStep if qp.strict else CompiledQPStep
         self.fn = kind(qp, kin.model, kin.tool_frame, config.rig, config.points_tool,
                        config.gain, config.gain_schedule, _defer)
+        self._bind()
 
     def reset(self) -> None:
         """Nothing of its own: the numpy QP law it shares is reset with the numpy step."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, fields, replace
 from enum import Enum
 from typing import Any, NamedTuple
 
@@ -50,15 +49,8 @@ class ControlStatus(str, Enum):
         return self.value
 
 
-@dataclass(frozen=True, slots=True)
-class CycleInfo(Mapping[str, Any]):
-    """What a cycle reports beyond its command: typed fields, None where not reported.
-
-    Also a read-only mapping of the fields that are set, so ``out.info["dropped"]``,
-    ``out.info.get("status")``, ``"gate" in out.info`` and ``dict(out.info)`` read as
-    before; an unknown key raises :class:`KeyError` naming the valid ones instead of
-    yielding None silently. Build a changed copy with :meth:`replace`.
-    """
+class _CycleFields(NamedTuple):
+    """The fields of :class:`CycleInfo` (a NamedTuple cannot override tuple's protocol)."""
 
     dropped: list[int] | None = None
     """Points not used this cycle (lost, or dropped by the gate)."""
@@ -83,17 +75,51 @@ class CycleInfo(Mapping[str, Any]):
     over_budget: bool | None = None
     """QP: whether the solve exceeded its time budget."""
 
-    def __getitem__(self, key: str) -> Any:
+
+class CycleInfo(_CycleFields):
+    """What a cycle reports beyond its command: typed fields, None where not reported.
+
+    Also read as a mapping of the fields that are set, as ``ControlOutput.info`` always was:
+    ``out.info["dropped"]``, ``out.info.get("status")``, ``"gate" in out.info``,
+    ``dict(out.info)``, ``{**out.info}`` and iteration over its keys work as on a dict; an
+    unknown key raises :class:`KeyError` naming the valid ones instead of yielding None
+    silently. Immutable: build a changed copy with :meth:`replace`. (A NamedTuple, not a
+    frozen dataclass: built every QP cycle, its construction must cost next to nothing.)
+    """
+
+    __slots__ = ()
+
+    def __getitem__(self, key: Any) -> Any:  # type: ignore[override]  # str keys, as a dict
+        if type(key) is int or isinstance(key, slice):
+            return tuple.__getitem__(self, key)
         value = getattr(self, key, None) if key in _INFO_KEYS else _unknown_key(key)
         if value is None:
             raise KeyError(key)
         return value
 
-    def __iter__(self) -> Iterator[str]:
-        return (k for k in _INFO_KEYS if getattr(self, k) is not None)
+    def __iter__(self) -> Iterator[str]:  # type: ignore[override]  # a mapping's keys
+        return (k for k, v in zip(_INFO_KEYS, tuple.__iter__(self)) if v is not None)
 
     def __len__(self) -> int:
-        return sum(getattr(self, k) is not None for k in _INFO_KEYS)
+        return sum(v is not None for v in tuple.__iter__(self))
+
+    def __contains__(self, key: object) -> bool:
+        return key in _INFO_KEYS and getattr(self, str(key)) is not None
+
+    def __getnewargs__(self) -> tuple[Any, ...]:  # pickling sees the values, not the keys
+        return tuple(tuple.__iter__(self))
+
+    def keys(self) -> list[str]:
+        """The fields that are set."""
+        return list(iter(self))
+
+    def values(self) -> list[Any]:
+        """Their values."""
+        return [getattr(self, k) for k in self]
+
+    def items(self) -> list[tuple[str, Any]]:
+        """(field, value) of the fields that are set."""
+        return [(k, getattr(self, k)) for k in self]
 
     def get(self, key: str, default: Any = None) -> Any:
         """The field ``key`` if set, else ``default`` (an unknown key raises KeyError)."""
@@ -102,9 +128,30 @@ class CycleInfo(Mapping[str, Any]):
         value = getattr(self, key)
         return default if value is None else value
 
+    def _asdict(self) -> dict[str, Any]:
+        return dict(zip(_INFO_KEYS, tuple.__iter__(self), strict=True))
+
+    def _replace(self, **changes: Any) -> CycleInfo:
+        return self.replace(**changes)
+
     def replace(self, **changes: Any) -> CycleInfo:
         """A copy with some fields changed (an unknown field raises TypeError)."""
-        return replace(self, **changes)
+        unknown = set(changes) - set(_INFO_KEYS)
+        if unknown:
+            raise TypeError(f"unknown cycle info fields {sorted(unknown)}; valid fields: "
+                            f"{', '.join(_INFO_KEYS)}")
+        values = self._asdict()
+        values.update(changes)
+        return CycleInfo(**values)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, CycleInfo):
+            return tuple.__eq__(self, other)
+        if isinstance(other, Mapping):
+            return dict(self.items()) == dict(other.items())
+        return NotImplemented
+
+    __hash__ = tuple.__hash__
 
 
 def _unknown_key(key: str) -> Any:
@@ -113,7 +160,7 @@ def _unknown_key(key: str) -> Any:
     raise KeyError(f"unknown cycle info key {key!r}{hint} valid keys: {', '.join(_INFO_KEYS)}")
 
 
-_INFO_KEYS: tuple[str, ...] = tuple(f.name for f in fields(CycleInfo))
+_INFO_KEYS: tuple[str, ...] = _CycleFields._fields
 
 
 class ControlOutput(NamedTuple):
