@@ -1,4 +1,8 @@
-"""The README's and the docs pages' Python examples run as written; their links resolve."""
+"""The README's and the docs pages' Python examples run as written; their links resolve.
+
+A ```python block is a runnable example; a ```py block is a sketch for the reader (e.g. a
+wrapper around a vendor's SDK that is not installed here) and is not run.
+"""
 
 import re
 from pathlib import Path

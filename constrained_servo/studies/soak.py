@@ -21,11 +21,13 @@ import time
 import traceback
 import warnings
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from ..laws.output import CycleInfo
 
 NAME = "soak"
 FAULTS: tuple[str, ...] = ("none", "absurd", "outlier-500", "outlier-50", "epipolar", "lost",
@@ -184,7 +186,7 @@ def run_episode(ep: Episode) -> dict[str, Any]:
             res["over_budget"] += cpu > budget
             st = str(out.status)
             res["statuses"][st] = res["statuses"].get(st, 0) + 1
-            info: Mapping[str, Any] = out.info or {}
+            info = out.info if out.info is not None else CycleInfo()
             if info.get("qp_fallback"):
                 res["fallback_cycles"] += 1
                 res["zero_fallback_cycles"] += info.get("status") == "zero-fallback"
