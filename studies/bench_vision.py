@@ -44,10 +44,10 @@ from constrained_servo.vision import (
     TagTracker,
     detect_all,
     detect_tags,
-    quad_centre,
 )
 from constrained_servo.vision.synthetic import (
     homography,
+    match_detections,
     photo_scene,
     render_textures,
     tag_texture,
@@ -136,16 +136,7 @@ def world_cases(frames: list | None) -> list[Case]:
 
 def match(found: list, truth: list[tuple[int, np.ndarray]], tol_px: float = 3.0):
     """(matched (detection, true corners) pairs, false detections, missed true tags)."""
-    used, pairs, false = set(), [], []
-    for d in found:
-        near = [k for k, (i, uv) in enumerate(truth) if i == d.id and k not in used
-                and np.linalg.norm(quad_centre(uv) - d.center) < tol_px]
-        if near:
-            used.add(near[0])
-            pairs.append((d, truth[near[0]][1]))
-        else:
-            false.append(d)
-    return pairs, false, len(truth) - len(used)
+    return tuple(match_detections(found, truth, tol_px))
 
 
 def evaluate(cases: list[Case], detect: Callable[[np.ndarray], list]) -> dict:

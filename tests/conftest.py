@@ -25,6 +25,21 @@ def no_gl(error: Exception) -> None:
     pytest.skip(msg)
 
 
+def panda_world(panda):
+    """The Panda's MuJoCo world for a module-scoped fixture (``yield from``): skipped, or
+    failed under CI, without offscreen rendering; closed after the module."""
+    from constrained_servo.exceptions import RenderError
+
+    try:
+        from constrained_servo.world import MujocoWorld
+
+        w = MujocoWorld(panda)
+    except RenderError as e:
+        no_gl(e)
+    yield w
+    w.close()
+
+
 @pytest.fixture(scope="session", params=ROBOTS)
 def setup(request):
     """Each shipped robot setup."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import no_gl
+from conftest import panda_world
 
 from constrained_servo import ControlStatus, load_robot, make_controller
 from constrained_servo.loops.image_loop import CameraTiming, simulate_images
@@ -80,16 +80,7 @@ def test_invalid_timing():
 # -- the MuJoCo world: rendered images, the tag tracker --------------------------------
 @pytest.fixture(scope="module")
 def world(panda):
-    from constrained_servo.exceptions import RenderError
-
-    try:
-        from constrained_servo.world import MujocoWorld
-
-        w = MujocoWorld(panda)
-    except RenderError as e:
-        no_gl(e)
-    yield w
-    w.close()
+    yield from panda_world(panda)
 
 
 class _Occluded:

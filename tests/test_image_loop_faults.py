@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
-from conftest import no_gl
+from conftest import panda_world
 
 from constrained_servo import ControlStatus, load_robot, make_controller
 from constrained_servo.exceptions import (
@@ -316,16 +316,7 @@ def test_watchdog_limits_are_checked():
 # -- the rendered world: a false tag ------------------------------------------------------
 @pytest.fixture(scope="module")
 def mujoco_world(panda):
-    from constrained_servo.exceptions import RenderError
-
-    try:
-        from constrained_servo.world import MujocoWorld
-
-        w = MujocoWorld(panda)
-    except RenderError as e:
-        no_gl(e)
-    yield w
-    w.close()
+    yield from panda_world(panda)
 
 
 class _FalseTag:

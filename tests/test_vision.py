@@ -28,6 +28,7 @@ from constrained_servo.vision import (
 )
 from constrained_servo.vision.synthetic import (
     homography,
+    match_detections,
     render_textures,
     tag_texture,
 )
@@ -442,16 +443,8 @@ SCENE_IDS = [0, 0, 0, 5, 7, 7, 11, 12, 13, 14]
 
 def _match(detections, truth, tol_px=3.0):
     """Detections matched to true tags (same id, centres within tol_px): (pairs, unmatched)."""
-    pairs, unmatched, used = [], [], set()
-    for d in detections:
-        near = [k for k, (i, uv) in enumerate(truth) if i == d.id and k not in used
-                and np.linalg.norm(quad_centre(uv) - d.center) < tol_px]
-        if near:
-            used.add(near[0])
-            pairs.append((d, truth[near[0]][1]))
-        else:
-            unmatched.append(d)
-    return pairs, unmatched
+    res = match_detections(detections, truth, tol_px)
+    return res.pairs, res.false
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -172,3 +172,35 @@ def photo_scene(
     lit = np.clip((img + grain * (img > 100)) * light, 0, 255).astype(np.uint8)
     _, buf = cv2.imencode(".jpg", lit, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     return Scene(np.asarray(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), dtype=np.uint8), tags)
+
+
+class DetectionMatch(NamedTuple):
+    """Detections matched to a scene's true tags (:func:`match_detections`)."""
+
+    pairs: list[tuple[Any, NDArray[np.float64]]]
+    """(detection, its true corners (4, 2) [px])."""
+    false: list[Any]
+    """Detections that match no true tag: false positives."""
+    missed: int
+    """True tags no detection matched."""
+
+
+def match_detections(found: list[Any], truth: list[tuple[int, NDArray[np.float64]]],
+                     tol_px: float = 3.0) -> DetectionMatch:
+    """Match detections to true tags: the same id and centres within ``tol_px`` [px], each
+    true tag used once (a scene may show an id several times)."""
+    from .features import quad_centre
+
+    used: set[int] = set()
+    pairs: list[tuple[Any, NDArray[np.float64]]] = []
+    false: list[Any] = []
+    for d in found:
+        near = [k for k, (i, uv) in enumerate(truth) if i == d.id and k not in used
+                and np.linalg.norm(quad_centre(uv) - d.center) < tol_px]
+        if near:
+            used.add(near[0])
+            pairs.append((d, truth[near[0]][1]))
+        else:
+            false.append(d)
+    return DetectionMatch(pairs, false, len(truth) - len(used))
+
