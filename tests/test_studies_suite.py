@@ -7,6 +7,7 @@ import pytest
 from constrained_servo import InvalidInputError
 from constrained_servo.studies import run_study
 from constrained_servo.studies.framework import VERDICTS
+from constrained_servo.studies.suite import QUICK_VERDICT
 
 
 def test_study_all_writes_an_index_and_a_self_contained_report(tmp_path):
@@ -19,9 +20,11 @@ def test_study_all_writes_an_index_and_a_self_contained_report(tmp_path):
     assert (out / "under_constrained" / "summary.json").exists()
     assert "data:image/png;base64," in html and 'src="latency_' not in html
     rows = [line for line in index.splitlines() if line.startswith("| ") and "|" in line[2:]]
-    verdicts = [v for v in VERDICTS if any(f"| {v} |" in r for r in rows)]
-    assert verdicts  # every claim row carries one of the verdicts
-    assert "| images |" in index and "not testable" in index
+    claim_rows = [r for r in rows if f"| {QUICK_VERDICT} |" in r]
+    # a quick run computes every claim's evidence but gives no verdict, and says so
+    assert claim_rows and "Quick run" in index
+    assert not [v for v in VERDICTS if any(f"| {v} |" in r for r in rows)]
+    assert "| images |" in index and "`images`" in index  # a claim row, and listed as not run
 
 
 def test_study_all_rejects_bad_input_before_running(tmp_path):
