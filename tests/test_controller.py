@@ -76,7 +76,9 @@ def test_stereo_and_constrained_identical_noiseless_differ_with_noise(panda):
 @pytest.mark.parametrize("jacobian", ["desired", "estimated"])
 def test_other_jacobians_converge(panda, jacobian):
     for law in ("left", "constrained"):
-        tr = simulate(Scenario.from_setup(panda), make_controller(panda, law, 2.0, jacobian=jacobian), 300)
+        tr = simulate(
+            Scenario.from_setup(panda), make_controller(panda, law, 2.0, jacobian=jacobian), 300
+        )
         assert tr.converged and tr.final_error_3d_m < 1e-4
 
 

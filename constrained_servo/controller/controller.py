@@ -66,10 +66,10 @@ class StereoServoController:
         accelerate: 'auto' (the default: compiled where possible, numpy otherwise; a
             missing C compiler gives one warning here), 'numpy' (the readable reference) or
             'compiled' (the whole step from q, kinematics included, generated as C by CasADi
-            and compiled once, see :mod:`constrained_servo.compiled.closed_form`; needs a C compiler and
-            the 'current' Jacobian; for law 'qp' backend 'daqp' and the built-in secondary
-            tasks, visibility rows included). The compiled step runs its own kinematics in C; ``self.kin``
-            is brought to the last q only when read.
+            and compiled once, see :mod:`constrained_servo.compiled.closed_form`; needs a C
+            compiler and the 'current' Jacobian; for law 'qp' backend 'daqp' and the built-in
+            secondary tasks, visibility rows included). The compiled step runs its own
+            kinematics in C; ``self.kin`` is brought to the last q only when read.
         gate: A :class:`~constrained_servo.controller.gating.MeasurementGate` flagging implausible
             features (outside the image, epipolar outliers, unexplained jumps) before the
             law sees them; True for one with default thresholds; None (default): off, since
@@ -78,8 +78,8 @@ class StereoServoController:
             miscalibrated one). Flagged points are dropped like lost ones (``status``
             'reduced', ``info["dropped"]``, reasons in ``info["gate"]``); with too few left
             the command is a safe stop. On a cycle the gate cut, |qdot| never exceeds the
-            previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond :data:`ABSURD_PX` are always
-            treated as lost.
+            previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond
+            :data:`ABSURD_PX` are always treated as lost.
         max_feature_age: Oldest features [s] the controller obeys: a cycle whose
             ``features_stamp`` is older than this at ``now`` is the defined stop
             (``status`` 'stopped-stale'). None (default): no age check. The image loops and
@@ -128,7 +128,12 @@ class StereoServoController:
         for name, val in (("gain [1/s]", nominal), ("dt [s]", dt)):
             if not np.isfinite(val) or val <= 0:
                 raise InvalidInputError(f"{name} must be finite and positive, got {val}")
-        if not np.isfinite(damping) or damping < 0 or not np.isfinite(posture_gain) or posture_gain < 0:
+        if (
+            not np.isfinite(damping)
+            or damping < 0
+            or not np.isfinite(posture_gain)
+            or posture_gain < 0
+        ):
             raise InvalidInputError("damping and posture_gain must be finite and non-negative")
         self.gain = nominal
         """Nominal gain [1/s] (for an adaptive gain, its value for large errors)."""
@@ -145,7 +150,8 @@ class StereoServoController:
             a = np.broadcast_to(np.asarray(acceleration_limit, float), (self.kin.nv,)).copy()
             if not np.all(np.isfinite(a)) or not np.all(a > 0):
                 raise InvalidInputError(
-                    f"acceleration_limit [rad/s^2] must be positive (scalar or per joint), got {acceleration_limit}"
+                    "acceleration_limit [rad/s^2] must be positive (scalar or per joint), "
+                    f"got {acceleration_limit}"
                 )
             self.acceleration_limit = a
         if gate is True:
@@ -153,7 +159,9 @@ class StereoServoController:
         elif gate is False:
             gate = None
         if gate is not None and not isinstance(gate, MeasurementGate):
-            raise InvalidInputError(f"gate must be a MeasurementGate, True, False or None, got {gate!r}")
+            raise InvalidInputError(
+                f"gate must be a MeasurementGate, True, False or None, got {gate!r}"
+            )
         self.gate: MeasurementGate | None = gate
         if max_feature_age is not None and not (
             math.isfinite(max_feature_age) and max_feature_age > 0
@@ -208,7 +216,8 @@ class StereoServoController:
 
     @property
     def law_step(self) -> LawStep:
-        """The law object every cycle dispatches to (see :mod:`constrained_servo.controller.law_steps`)."""
+        """The law object every cycle dispatches to (see
+        :mod:`constrained_servo.controller.law_steps`)."""
         return self._law_step
 
     # -- Jacobians ---------------------------------------------------------------
@@ -325,7 +334,10 @@ class StereoServoController:
         """Run the gate on the measured points; flagged points join the lost ones."""
         kin = self.kin
         raw = s if mask is None else np.where(np.repeat(mask, 4), s, np.nan)
-        res = self.gate.filter(raw, self.previous_qdot, self._gate_Jq, self.dt)
+        gate = self.gate
+        if gate is None:  # only called with a gate
+            raise InvalidInputError("no measurement gate to run")
+        res = gate.filter(raw, self.previous_qdot, self._gate_Jq, self.dt)
         fj = self.rig.features_and_jacobian(kin.points_world(self.points_tool), kin.tool_position,
                                             check=False)
         self._gate_Jq = fj.jacobian @ kin.tool_jacobian  # for the next cycle's jump bound
@@ -383,7 +395,9 @@ class StereoServoController:
             return s, None  # the fast path of a full measurement
         arr = np.asarray(s, dtype=float)
         if arr.shape != (self._n_features,):
-            raise ShapeError(f"s must be a vector of length {self._n_features}, got shape {arr.shape}")
+            raise ShapeError(
+                f"s must be a vector of length {self._n_features}, got shape {arr.shape}"
+            )
         if np.isinf(arr).any():
             raise NonFiniteError(
                 f"s has infinite entries {np.flatnonzero(np.isinf(arr)).tolist()}: a lost point "
