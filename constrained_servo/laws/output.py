@@ -37,6 +37,12 @@ class ControlStatus(str, Enum):
     STOPPED_DESYNC = "stopped-desync"
     """A loop stopped because the two cameras' capture times stayed further apart than its
     skew limit: zero velocity."""
+    STALLED = "stalled"
+    """The law has stopped away from its goal, at a stationary point: the image motion of the
+    commanded screw has stayed negligible against g times the error for a few cycles while
+    the error is above a pixel-level floor (see :mod:`constrained_servo.controller.stall`).
+    A report: the command is the law's own (the arm is at rest). ``info["stall_error_px"]``
+    is the RMS error per coordinate of the law's features [px]."""
     STAGE1_ONLY = "stage1-only"
     """QP: the second (secondary-task) stage failed; the first stage's solution is commanded."""
     CLOSED_FORM_FALLBACK = "closed-form-fallback"
@@ -82,6 +88,9 @@ class CycleInfo(Mapping[str, Any]):
     """QP: why it fell back ('' when it did not)."""
     over_budget: bool | None = None
     """QP: whether the solve exceeded its time budget."""
+    stall_error_px: float | None = None
+    """RMS error per coordinate of the law's features [px] of a stalled law (status
+    'stalled')."""
 
     def __getitem__(self, key: str) -> Any:
         value = getattr(self, key, None) if key in _INFO_KEYS else _unknown_key(key)

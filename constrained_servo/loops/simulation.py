@@ -93,6 +93,25 @@ class Trace:
         return bool(self.final_error_3d_m <= REACHED_3D_M and self.final_error_px <= REACHED_PX)
 
     @property
+    def stalled(self) -> bool:
+        """Whether the run ended with its law stalled at a stationary point away from the goal
+        (the last cycle's status 'stalled', see :mod:`constrained_servo.controller.stall`)."""
+        status = self.extra.get("status", [])
+        return bool(status) and status[-1] == "stalled"
+
+    @property
+    def stall_time_s(self) -> float:
+        """Time [s] from the start at which the final stalled stretch began to be reported
+        (the cycle index times dt); NaN when the run did not end stalled."""
+        status = self.extra.get("status", [])
+        if not self.stalled:
+            return float("nan")
+        k = len(status) - 1
+        while k > 0 and status[k - 1] == "stalled":
+            k -= 1
+        return k * self.dt
+
+    @property
     def iterations_to_converge(self) -> int:
         """Iterations: the control cycle after which every control point stays within 1 % of
         its start-to-final distance of its *final* position (where the run settles, at the
@@ -124,6 +143,8 @@ class Trace:
             "settled": self.settled,
             "reached": self.reached,
             "reached_tolerance": {"error_3d_m": REACHED_3D_M, "error_px": REACHED_PX},
+            "stalled": self.stalled,
+            "stall_time_s": self.stall_time_s if self.stalled else None,
             "iterations_to_converge": self.iterations_to_converge,
             "path_straightness": self.path_straightness,
             "joint_limits": {"lower": self.joint_lower.tolist(), "upper": self.joint_upper.tolist()},
