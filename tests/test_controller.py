@@ -73,7 +73,7 @@ def test_stereo_and_constrained_identical_noiseless_differ_with_noise(panda):
     assert np.abs(a.screw - b.screw).max() > 1e-7
 
 
-@pytest.mark.parametrize("jacobian", ["desired", "estimated"])
+@pytest.mark.parametrize("jacobian", ["desired", "estimated", "mean", "broyden"])
 def test_other_jacobians_converge(panda, jacobian):
     for law in ("left", "constrained"):
         tr = simulate(Scenario.from_setup(panda), make_controller(panda, law, 2.0, jacobian=jacobian), 300)
@@ -172,3 +172,41 @@ def test_a_new_controller_starts_at_rest_under_an_acceleration_limit(panda, law)
                     goal_features(panda))
     assert np.abs(out.qdot).max() > 0.0
     assert np.all(np.abs(out.qdot) <= 2.0 * c.dt * (1 + 1e-12))
+
+
+def test_mean_jacobian_is_the_mean_of_current_and_desired(panda):
+    cur = make_controller(panda, "stereo", jacobian="current", accelerate="numpy")
+    des = make_controller(panda, "stereo", jacobian="desired", accelerate="numpy")
+    mean = make_controller(panda, "stereo", jacobian="mean", accelerate="numpy")
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    s, sg = panda.rig.features(kin.points_world(panda.points_tool)), goal_features(panda)
+    for c in (cur, des, mean):
+        c.kin.update(panda.q_start)
+    Jc, Jd, Jm = (c.image_jacobian(s, sg) for c in (cur, des, mean))
+    assert np.abs(Jc - Jd).max() > 1.0  # start and goal differ
+    np.testing.assert_allclose(Jm, 0.5 * (Jc + Jd), rtol=1e-12)
+
+
+def test_broyden_jacobian_learns_from_the_motion(panda):
+    """From a model with every depth doubled, the online estimate converges and ends nearer
+    the true Jacobian than it started, in the directions the arm moved."""
+    c = make_controller(panda, "stereo", 2.0, jacobian="broyden")
+    c.__init__(panda.model, panda.tool_frame, panda.rig, panda.points_tool, law="stereo",
+               gain=2.0, dt=panda.dt, jacobian="broyden", broyden_depth_factor=2.0)
+    assert c.implementation == "numpy"
+    est = c.law_step.jacobian
+    sc = Scenario.from_setup(panda)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_goal)
+    J_goal = panda.rig.image_jacobian(kin.points_world(panda.points_tool), kin.tool_position)
+    tr = simulate(sc, c, 400)
+    assert tr.reached and est.broyden_updates > 50
+    kin.update(tr.q[-1])
+    J_true = panda.rig.image_jacobian(kin.points_world(panda.points_tool), kin.tool_position)
+    moved = tr.screw[: len(tr.screw) // 2]
+    before = np.linalg.norm((J_goal / 2.0 - J_true) @ moved.T)
+    after = np.linalg.norm((est._broyden_J - J_true) @ moved.T)
+    assert after < 0.3 * before
+    c.reset()
+    assert est.broyden_updates == 0

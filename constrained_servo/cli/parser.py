@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..controller.config import JACOBIAN_MODES
 from ..laws.reference import Law
 from ..loops.world_run import FUNDAMENTAL_SOURCES
 from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
@@ -73,9 +74,11 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal-noise", type=px, default=0.0, help="Gaussian noise on s* [px]")
     p.add_argument("--noise", type=px, default=0.0, help="measurement noise on s [px]")
     p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--jacobian", choices=("current", "desired", "estimated"), default="current",
+    p.add_argument("--jacobian", choices=JACOBIAN_MODES, default="current",
                    help="where the image Jacobian is evaluated: the current pose, the goal pose "
-                        "estimated from s*, or a pose re-estimated from the images each cycle")
+                        "estimated from s*, a pose re-estimated from the images each cycle, "
+                        "the mean of current and goal, or estimated online from the motion "
+                        "(broyden)")
     p.add_argument("--posture-gain", type=nonnegative, default=0.0,
                    help="null-space pull toward the rest posture [1/s] (closed-form laws)")
     p.add_argument("--accelerate", choices=("numpy", "compiled", "auto"), default="auto",

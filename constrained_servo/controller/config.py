@@ -11,7 +11,8 @@ from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain, Law
 
 FloatArray = NDArray[np.float64]
-JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated")
+#: Where the image Jacobian of a law comes from (see :class:`~.jacobians.ImageJacobian`).
+JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated", "mean", "broyden")
 
 
 @dataclass(frozen=True)
@@ -38,9 +39,12 @@ class LawConfig:
     posture_gain: float
     """Gain of the null-space pull [1/s]."""
     jacobian_mode: str = "current"
-    """'current', 'desired' or 'estimated' (see :class:`ImageJacobian`)."""
+    """'current', 'desired', 'estimated', 'mean' or 'broyden' (see :class:`ImageJacobian`)."""
     acceleration_limit: FloatArray | None = None
     """Per-joint acceleration limit [rad/s^2], or None."""
+    broyden_depth_factor: float = 1.5
+    """'broyden': the factor [-] on every depth of the rough starting model (the Jacobian at
+    the goal); 1 starts from the goal Jacobian itself."""
 
     @property
     def m(self) -> int:

@@ -34,9 +34,10 @@ from .config import JACOBIAN_MODES, LawConfig
 from .gating import MeasurementGate
 from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
+from .stall import STALL_FLOOR_PX, StallMonitor
 
 FloatArray = NDArray[np.float64]
-JacobianMode = Literal["current", "desired", "estimated"]
+JacobianMode = Literal["current", "desired", "estimated", "mean", "broyden"]
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
 __all__ = [
     "ACCELERATIONS", "JACOBIAN_MODES", "ControlOutput", "ControlStatus", "StereoServoController",
@@ -55,10 +56,12 @@ class StereoServoController:
         gain: Task gain g [1/s], or an :class:`AdaptiveGain` of the error norm.
         dt: Control period [s], used to keep q inside its limits over one cycle.
         jacobian: 'current' (true depth and pose from the kinematics), 'desired' (at
-            the goal, estimated once per goal from the goal images by triangulation) or
+            the goal, estimated once per goal from the goal images by triangulation),
             'estimated' (re-estimated every cycle from the measured images alone:
             triangulation for stereo laws, planar PnP in the law's camera for monocular
-            ones).
+            ones), 'mean' ((J(s) + J(s*)) / 2) or 'broyden' (estimated online from the
+            measured motion by Broyden's rank-one update, from a rough start: see
+            :class:`~.jacobians.ImageJacobian`).
         damping: Damping lambda of the screw-to-joint least squares [-].
         q_rest: Rest posture [rad] pulled toward in the null space (redundant arms).
         posture_gain: Gain of that null-space pull [1/s]; 0 disables it.
@@ -88,6 +91,14 @@ class StereoServoController:
             |qdot_k - qdot_{k-1}| <= a_max dt for every law (QP: as bounds); None: off. An
             episode starts at rest (:meth:`reset`); position and velocity limits take
             precedence where they conflict.
+        stall_floor_px: RMS error per coordinate of the law's features [px] at or below which
+            a law is at its goal; above it, a commanded screw whose image motion stays below
+            1 % of g times the error for 3 cycles is reported ``status`` 'stalled' (a
+            stationary point of the law, see :mod:`~constrained_servo.controller.stall`),
+            the command unchanged. None: no stall report. With a noisy goal the stereo laws
+            end at a residual of the noise level: set the floor above it.
+        broyden_depth_factor: For jacobian='broyden': the factor on every depth of its rough
+            starting model, the Jacobian at the goal [-] (1: the goal Jacobian itself).
     """
 
     def __init__(
@@ -108,6 +119,8 @@ class StereoServoController:
         gate: MeasurementGate | bool | None = None,
         acceleration_limit: float | ArrayLike | None = None,
         max_feature_age: float | None = None,
+        stall_floor_px: float | None = STALL_FLOOR_PX,
+        broyden_depth_factor: float = 1.5,
     ) -> None:
         self._kin = KinematicState(model, tool_frame)
         self._kin_stale = False
@@ -130,6 +143,9 @@ class StereoServoController:
                 raise InvalidInputError(f"{name} must be finite and positive, got {val}")
         if not np.isfinite(damping) or damping < 0 or not np.isfinite(posture_gain) or posture_gain < 0:
             raise InvalidInputError("damping and posture_gain must be finite and non-negative")
+        if not (math.isfinite(broyden_depth_factor) and broyden_depth_factor > 0):
+            raise InvalidInputError(
+                f"broyden_depth_factor must be finite and positive, got {broyden_depth_factor}")
         self.gain = nominal
         """Nominal gain [1/s] (for an adaptive gain, its value for large errors)."""
         self.dt = float(dt)
@@ -172,8 +188,17 @@ class StereoServoController:
             gain_schedule=self.gain_schedule, dt=self.dt, damping=self.damping,
             q_rest=self.q_rest, posture_gain=self.posture_gain, jacobian_mode=jacobian,
             acceleration_limit=self.acceleration_limit,
+            broyden_depth_factor=float(broyden_depth_factor),
         )
         """The law's frozen configuration (what its step was built from)."""
+        if stall_floor_px is not None and not (
+            math.isfinite(stall_floor_px) and stall_floor_px >= 0
+        ):
+            raise InvalidInputError(
+                f"stall_floor_px [px] must be finite and >= 0 (or None), got {stall_floor_px}"
+            )
+        self.stall = StallMonitor(self.config, stall_floor_px)
+        """Counts the cycles at a stationary point of the law (the 'stalled' report)."""
         self._jacobian = ImageJacobian(self.config)
         self._screw = ClosedFormScrew(self.config)
         steps = make_law_step(self.config, self._kin, accelerate, qp)
@@ -195,6 +220,7 @@ class StereoServoController:
         """Start a new episode: at rest, no gate history, warnings given again."""
         self.previous_qdot = None if self.acceleration_limit is None else np.zeros(self._kin.nv)
         self._gate_Jq = None
+        self.stall.reset()
         if self.gate is not None:
             self.gate.reset()
         self._law_step.reset()
@@ -262,7 +288,7 @@ class StereoServoController:
             if self._law_step.needs_strict_pass():
                 out = self._strictly_limited(out)
             self.previous_qdot = out.qdot
-            return out
+            return self.stall.check(out, self._kin_now)
         try:
             return self.compute_with(self._law_step, q, s, s_goal, visible)
         except CompiledSolveFailed:
@@ -296,7 +322,10 @@ class StereoServoController:
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
         out = self._strictly_limited(out)
         self.previous_qdot = out.qdot
-        return out
+        return self.stall.check(out, self._kin_now)
+
+    def _kin_now(self) -> KinematicState:
+        return self.kin
 
     def stale_stop(self, q: ArrayLike, s_goal: ArrayLike, age: float) -> ControlOutput:
         """The defined stop for features too old to obey: zero velocity, or under an
@@ -317,6 +346,7 @@ class StereoServoController:
                             info=info, status=ControlStatus.STOPPED_STALE)
         out = self._strictly_limited(out)
         self.previous_qdot = out.qdot
+        self.stall.reset()  # an interrupted episode starts its count again
         return out
 
     def _gated(

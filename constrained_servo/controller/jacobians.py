@@ -18,12 +18,24 @@ FloatArray = NDArray[np.float64]
 
 
 class ImageJacobian:
-    """The (4m, 6) image Jacobian of a law's cycle, in the mode its configuration names.
+    r"""The (4m, 6) image Jacobian of a law's cycle, in the mode its configuration names.
 
     'current': true depths and pose from the kinematics; 'desired': at the goal pose,
     estimated once per goal from the goal images by triangulation; 'estimated': at a pose
     re-estimated every cycle from the measured images alone (triangulation for stereo laws,
-    planar PnP in the law's camera for monocular ones).
+    planar PnP in the law's camera for monocular ones); 'mean': (J(s) + J(s*)) / 2, the
+    mean of the 'current' and 'desired' ones (ViSP's MEAN interaction matrix); 'broyden':
+    estimated online from the motion, the paper's weak-calibration premise: started from a
+    rough model (the 'desired' Jacobian with every depth multiplied by
+    ``config.broyden_depth_factor``, i.e. divided by it, since each point's rows scale as
+    1/Z) and corrected every cycle by Broyden's rank-one update from the measured feature
+    change over the last period and the screw commanded then (:meth:`commanded`):
+
+    .. math:: \hat J \leftarrow \hat J + \frac{(\Delta s - \hat J \Delta x)\,
+              \Delta x^\top}{\Delta x^\top \Delta x}, \qquad \Delta x = T_{k-1}\, dt
+
+    (Δx in m and rad: the update's metric mixes them, as uncalibrated servoing does). A
+    cycle with lost points, or after a negligible motion, does not update.
     """
 
     def __init__(self, config: LawConfig) -> None:
@@ -32,6 +44,22 @@ class ImageJacobian:
         self._camera = law.value if law in (Law.LEFT, Law.RIGHT) else None
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
+        self._broyden_J: FloatArray | None = None
+        self._last_s: FloatArray | None = None
+        self._last_dx: FloatArray | None = None
+        self.broyden_updates = 0
+        """Rank-one updates applied since the last :meth:`reset`."""
+
+    def reset(self) -> None:
+        """A new episode: the online estimate starts again from its rough model."""
+        self._broyden_J = self._last_s = self._last_dx = None
+        self.broyden_updates = 0
+
+    def commanded(self, screw: FloatArray, visible: NDArray[np.bool_] | None = None) -> None:
+        """The screw [m/s, rad/s] this cycle commanded (held for one period): what the next
+        cycle's Broyden update divides the feature change by. A no-op in the other modes."""
+        if self.config.jacobian_mode == "broyden":
+            self._last_dx = None if visible is not None else screw * self.config.dt
 
     def __call__(self, kin: KinematicState, s: FloatArray, s_goal: FloatArray,
                  visible: NDArray[np.bool_] | None = None) -> FloatArray:
@@ -56,6 +84,14 @@ class ImageJacobian:
             return self._desired(s_goal)
         if mode == "estimated":
             return self.at_pose(self._estimate_pose(s, visible))
+        if mode == "broyden":
+            return self._broyden(s, s_goal, visible)
+        if mode == "mean":
+            return 0.5 * (self._current(kin, visible) + self._desired(s_goal))
+        return self._current(kin, visible)
+
+    def _current(self, kin: KinematicState, visible: NDArray[np.bool_] | None) -> FloatArray:
+        cfg = self.config
         p = kin.points_world(cfg.points_tool)
         fj = cfg.rig.features_and_jacobian(p, kin.tool_position, check=visible is None)
         if visible is not None and not np.min(fj.depths[:, visible], initial=np.inf) > MIN_DEPTH:
@@ -87,3 +123,19 @@ class ImageJacobian:
             self._desired_J = self.at_pose(estimate_tool_pose(cfg.rig, s_goal, cfg.points_tool))
             self._desired_key = key
         return self._desired_J
+
+    def _broyden(self, s: FloatArray, s_goal: FloatArray,
+                 visible: NDArray[np.bool_] | None) -> FloatArray:
+        J = self._broyden_J
+        if J is None:
+            J = self._desired(s_goal) / self.config.broyden_depth_factor
+        elif visible is None and self._last_s is not None and self._last_dx is not None:
+            dx = self._last_dx
+            n2 = float(dx.dot(dx))
+            if n2 > 1e-24:
+                J = J + np.outer(s - self._last_s - J.dot(dx), dx / n2)
+                self.broyden_updates += 1
+        self._broyden_J = J
+        self._last_s = None if visible is not None else s.copy()
+        self._last_dx = None
+        return J

@@ -238,7 +238,9 @@ class NumpyClosedForm:
                 q, qdot, cfg.dt, kin.lower, kin.upper, kin.velocity_limit, previous_qdot, accel
             )
         status, info = _reduced_info(visible, None)
-        return ControlOutput(qdot=qdot, screw=kin.tool_jacobian @ qdot, error=e,
+        commanded = kin.tool_jacobian @ qdot
+        self.jacobian.commanded(commanded, visible)
+        return ControlOutput(qdot=qdot, screw=commanded, error=e,
                              at_limit=at_limit, info=info, status=status)
 
     def needs_strict_pass(self) -> bool:
@@ -246,7 +248,8 @@ class NumpyClosedForm:
         return True
 
     def reset(self) -> None:
-        """Nothing to reset."""
+        """A new episode (an online Jacobian estimate starts again)."""
+        self.jacobian.reset()
 
 
 class TaskSetup(NamedTuple):
@@ -287,7 +290,9 @@ class NumpyQP:
         fallback = qp_closed_form_fallback(self.config, kin, self.qp, J, e, s, q, previous_qdot)
         res = self.qp.compute(kin, J, e, s, fallback)
         status, info = _reduced_info(visible, res.info)
-        return ControlOutput(qdot=res.qdot, screw=kin.tool_jacobian @ res.qdot, error=e,
+        commanded = kin.tool_jacobian @ res.qdot
+        self.jacobian.commanded(commanded, visible)
+        return ControlOutput(qdot=res.qdot, screw=commanded, error=e,
                              at_limit=res.at_limit, info=info, status=status)
 
     def needs_strict_pass(self) -> bool:
@@ -295,8 +300,9 @@ class NumpyQP:
         return True
 
     def reset(self) -> None:
-        """A new episode for the QP law (warm start, notices)."""
+        """A new episode for the QP law (warm start, notices, an online Jacobian estimate)."""
         self.qp.reset()
+        self.jacobian.reset()
 
 
 def _defer(q: object, s: object, s_goal: object, visible: object) -> None:
