@@ -15,6 +15,9 @@ from ..robot.kinematics import KinematicState
 from .config import LawConfig
 
 FloatArray = NDArray[np.float64]
+#: Broyden: a period whose commanded motion |T dt| is below this [m, rad] does not update
+#: (its feature change is the measurement noise's, not the motion's).
+BROYDEN_MIN_STEP = 1e-4
 
 
 class ImageJacobian:
@@ -35,7 +38,7 @@ class ImageJacobian:
               \Delta x^\top}{\Delta x^\top \Delta x}, \qquad \Delta x = T_{k-1}\, dt
 
     (Δx in m and rad: the update's metric mixes them, as uncalibrated servoing does). A
-    cycle with lost points, or after a negligible motion, does not update.
+    cycle with lost points, or after a motion below :data:`BROYDEN_MIN_STEP`, does not update.
     """
 
     def __init__(self, config: LawConfig) -> None:
@@ -132,7 +135,7 @@ class ImageJacobian:
         elif visible is None and self._last_s is not None and self._last_dx is not None:
             dx = self._last_dx
             n2 = float(dx.dot(dx))
-            if n2 > 1e-24:
+            if n2 > BROYDEN_MIN_STEP ** 2:
                 J = J + np.outer(s - self._last_s - J.dot(dx), dx / n2)
                 self.broyden_updates += 1
         self._broyden_J = J

@@ -24,6 +24,7 @@ STUDIES: dict[str, str] = {
     "latency": "latency",
     "under-constrained": "under_constrained",
     "images": "images",
+    "basins": "basins",
 }
 
 

@@ -37,6 +37,7 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
     "latency": ([], ["--quick"]),
     "under-constrained": ([], ["--quick"]),
     "images": ([], ["--quick", "--positions", "1"]),
+    "basins": (["--pairs", "25"], ["--quick"]),
 }
 
 

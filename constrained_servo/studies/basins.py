@@ -1,0 +1,732 @@
+r"""Study ``basins``: convergence basins of the laws against the size of the tool displacement.
+
+Per displacement level (a rotation of the tool about the rig's mean optical axis, ``rz``;
+about a random axis in the image plane, ``rx``; a translation along the optical axis,
+``tz``; each about or at the control points' centroid at the goal) and per start/goal pair:
+a goal configuration (the robot's goal moved by up to 0.12 rad per joint), the tool pose
+displaced by the level, and the start configuration solved from it by damped least squares
+(Pinocchio); pairs outside the joint limits or with a point outside an image (or behind a
+camera) at the start are drawn again. Every law (left, right, stereo, constrained, qp) with
+every image Jacobian ('current': at s; 'desired': at s*; 'mean': their mean) servos the
+same pair, noiselessly, on the compiled step where it exists. Outcome of a run: *reached*
+the goal (mean 3-D point error <= 5 mm and RMS image error <= 2 px), *stalled* at a
+stationary point of the law (the controller's 'stalled' report, see
+:mod:`~constrained_servo.controller.stall`), *left the image* (a point left an image or
+went behind a camera), *singular* (:class:`~constrained_servo.exceptions.SingularTaskError`
+or 'stopped-underconstrained') or *unsettled* (none of these at the end: still moving, or
+held by a joint bound). Fractions over pairs with 95 % Wilson intervals.
+
+Each stalled monocular run is checked against the global least-squares pose for the same
+s*: a reprojection fit of the tool pose in the law's camera from many starts. A stalled pose
+whose reprojection residual is well above the global fit's is a local minimum of the law;
+one that reprojects s* as well as the global fit is a second solution of the pose (the
+planar ambiguity of four coplanar points).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from ..controller.controller import StereoServoController
+from ..controller.stall import STALL_CYCLES
+from ..exceptions import ConstrainedServoError, InvalidInputError, SingularTaskError
+from ..geometry.stereo import StereoRig
+from ..loops.metrics import rms_pixel_error
+from ..loops.simulation import REACHED_3D_M, REACHED_PX
+from ..robot.setup import RobotSetup
+from . import ci_figures
+from .common import robot
+from .framework import Claim, Context, Option, declare
+from .report import Report
+
+FloatArray = NDArray[np.float64]
+LAWS = ("left", "right", "stereo", "constrained", "qp")
+JACOBIANS = ("current", "desired", "mean")
+OUTCOMES = ("reached", "stalled", "left-image", "singular", "unsettled")
+#: Displacement kinds and the largest magnitude of each ([deg] for rotations, [m] for depth).
+KINDS = {"rz": 180.0, "rx": 180.0, "tz": 0.5}
+KIND_TEXT = {"rz": "rotation about the optical axis [deg]",
+             "rx": "rotation about an axis in the image plane [deg]",
+             "tz": "translation in depth [m]"}
+#: Default levels. On the Panda's default rig (optical axes 45 deg from the tool's axis) a
+#: rotation of 120 deg or more about the optical axis found no admissible pair in 40 draws
+#: (joint limits): such levels are accepted and report the pairs they could draw.
+#: Four levels keep the default run near 5 min on two idle cores (docs/basins.md ran six).
+DEFAULT_LEVELS = ("rz:30", "rz:90", "rx:90", "tz:0.25")
+QUICK_LEVELS = ("rz:30", "rx:90", "tz:0.1")
+#: Goal configurations: the robot's goal moved by up to this per joint [rad].
+GOAL_SPREAD = 0.12
+#: Margin [px] every point keeps to the image borders at the start.
+START_MARGIN_PX = 10.0
+Z_95 = 1.959963984540054
+#: The weakly calibrated controller: its right camera off by this rotation [deg] and shift
+#: [m]; F from noisy correspondences of this deviation [px].
+WEAK_ROTATION_DEG = 2.0
+WEAK_SHIFT_M = 0.02
+WEAK_NOISE_PX = 0.5
+#: ... and the weak runs' Gaussian error on s* [px] (measurement noise: WEAK_NOISE_PX).
+WEAK_GOAL_NOISE_PX = 1.0
+WEAK_LAWS = ("stereo", "constrained")
+WEAK_JACOBIANS = ("current", "desired", "broyden")
+#: The IK follows the displacement in this many stages (each from the last solution).
+IK_STAGES = 8
+
+
+def parse_level(text: str) -> tuple[str, float]:
+    """``'rz:90'`` -> ('rz', 90.0); one-line :class:`InvalidInputError` when unusable."""
+    kind, _, mag = str(text).partition(":")
+    try:
+        value = float(mag)
+    except ValueError:
+        value = math.nan
+    if kind not in KINDS or not (0.0 < value <= KINDS[kind]):
+        raise InvalidInputError(
+            f"basins: --levels: {text!r} is not a displacement level: KIND:MAGNITUDE with KIND "
+            + ", ".join(f"{k} (0, {v:g}]" for k, v in KINDS.items())
+            + " (degrees for rz and rx, metres for tz)")
+    return kind, value
+
+
+def wilson(k: int, n: int) -> tuple[float, float, float]:
+    """Fraction k/n and its 95 % Wilson score interval (NaNs for n = 0)."""
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    p = k / n
+    z2 = Z_95 * Z_95
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = Z_95 * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return p, max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class BasinTask:
+    """One start/goal pair at one displacement level, servoed by every law and Jacobian."""
+
+    level: str
+    pair: int
+    robot: str
+    seed: int
+    laws: tuple[str, ...]
+    jacobians: tuple[str, ...]
+    steps: int
+    dt: float
+    gain: float
+    attempts: int
+    weak: bool = False
+    """The weak-calibration runs instead (miscalibrated model, F from a few correspondences)."""
+
+
+class StallCheck(NamedTuple):
+    """A stalled monocular run against the global least-squares pose for the same s*."""
+
+    stall_rms_px: float
+    """RMS reprojection error of s* at the stalled pose, in the law's camera [px]."""
+    global_rms_px: float
+    """RMS residual of the best pose fit over every start [px]."""
+    pose_distance_m: float
+    """Mean distance of the control points, stalled pose to the global fit [m]."""
+    local_minimum: bool
+    """The fit started next to the stalled pose stays there (a local minimum of the cost)."""
+    verdict: str
+    """'local minimum of the law' or 'second solution of the pose'."""
+
+
+class RunOutcome(NamedTuple):
+    """One law with one Jacobian on one pair."""
+
+    outcome: str
+    error_3d_m: float
+    steps: int
+    check: StallCheck | None
+
+
+class BasinOutcome(NamedTuple):
+    """A pair and its runs (empty when no pair was found within the attempts)."""
+
+    level: str
+    pair: int
+    found: bool
+    attempts: int
+    runs: dict[str, RunOutcome]
+    seconds: float
+    weak: bool = False
+    correspondences: int = 0
+    """Weak runs: correspondences F was estimated from."""
+
+
+def optical_axis(rig: StereoRig) -> FloatArray:
+    """Unit mean of the two cameras' optical axes (world)."""
+    a = rig.left.rotation[:, 2] + rig.right.rotation[:, 2]
+    return a / np.linalg.norm(a)
+
+
+def displacement_axis(kind: str, axis: FloatArray, rng: np.random.Generator) -> FloatArray:
+    """The signed unit direction of one displacement: along or about the optical axis
+    (random sign), or about a random axis in the image plane."""
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    if kind != "rx":
+        return sign * axis
+    v = rng.normal(size=3)
+    u = v - (v @ axis) * axis
+    return u / np.linalg.norm(u)
+
+
+def displaced_pose(pose: pin.SE3, centre: FloatArray, kind: str, magnitude: float,
+                   u: FloatArray) -> pin.SE3:
+    """The tool pose moved by ``magnitude`` ([deg] or [m]) along or about ``u`` (through
+    ``centre`` [m] for rotations)."""
+    if kind == "tz":
+        return pin.SE3(pose.rotation, pose.translation + magnitude * u)
+    R = pin.exp3(math.radians(magnitude) * u)
+    return pin.SE3(R @ pose.rotation, centre + R @ (pose.translation - centre))
+
+
+def solve_ik(setup: RobotSetup, target: pin.SE3, q0: FloatArray, iterations: int = 200,
+             damping: float = 1e-6, tol: float = 1e-8) -> FloatArray | None:
+    """Damped least squares for the tool frame at ``target`` from q0, each iterate clipped to
+    the joint limits; None if the pose error stays above sqrt(tol) ([m], [rad])."""
+    model = setup.model
+    data = model.createData()
+    fid = model.getFrameId(setup.tool_frame)
+    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    q = q0.copy()
+    for _ in range(iterations):
+        pin.framesForwardKinematics(model, data, q)
+        iMd = data.oMf[fid].actInv(target)
+        err = pin.log6(iMd).vector  # in the tool frame
+        if err @ err < tol:
+            return q
+        J = -pin.Jlog6(iMd.inverse()) @ pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
+        v = -J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
+        step = np.clip(v, -0.2, 0.2)  # [rad] per iteration
+        q = np.clip(pin.integrate(model, q, step), lo, hi)
+    return None
+
+
+def draw_pair(setup: RobotSetup, kind: str, magnitude: float, rng: np.random.Generator,
+              attempts: int) -> tuple[FloatArray, FloatArray, int] | None:
+    """(q_start, q_goal, attempts used) of an admissible pair, or None."""
+    model, rig = setup.model, setup.rig
+    data = model.createData()
+    fid = model.getFrameId(setup.tool_frame)
+    axis = optical_axis(rig)
+    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    for k in range(1, attempts + 1):
+        qg = np.clip(setup.q_goal + rng.uniform(-GOAL_SPREAD, GOAL_SPREAD, model.nq), lo, hi)
+        pin.framesForwardKinematics(model, data, qg)
+        goal = pin.SE3(data.oMf[fid])
+        pts = setup.points_tool @ goal.rotation.T + goal.translation
+        if not _visible(rig, pts):
+            continue
+        u = displacement_axis(kind, axis, rng)
+        qs: FloatArray | None = qg
+        for t in np.linspace(0.0, 1.0, IK_STAGES + 1)[1:]:  # continuation along the displacement
+            start = displaced_pose(goal, pts.mean(axis=0), kind, t * magnitude, u)
+            qs = solve_ik(setup, start, qs)
+            if qs is None:
+                break
+        if qs is None or np.any(qs < lo) or np.any(qs > hi):
+            continue
+        if _visible(rig, setup.points_tool @ start.rotation.T + start.translation):
+            return qs, qg, k
+    return None
+
+
+def _visible(rig: StereoRig, pts: FloatArray) -> bool:
+    fj = rig.features_and_jacobian(pts, pts[0], check=False)
+    return bool(np.all(fj.depths > 0.05) and rig.in_images(fj.features, START_MARGIN_PX).all())
+
+
+@functools.lru_cache(maxsize=32)
+def _controller(name: str, law: str, jacobian: str, gain: float, dt: float) -> StereoServoController:
+    setup = robot(name)
+    return StereoServoController(setup.model, setup.tool_frame, setup.rig, setup.points_tool,
+                                 law=law, gain=gain, dt=dt, jacobian=jacobian,
+                                 damping=setup.damping, q_rest=setup.q_rest)
+
+
+def servo_outcome(setup: RobotSetup, ctrl: StereoServoController, q_start: FloatArray,
+                  q_goal: FloatArray, steps: int, goal_noise_px: float = 0.0,
+                  noise_px: float = 0.0, rng: np.random.Generator | None = None,
+                  ) -> tuple[str, float, int, FloatArray]:
+    """Run one law from q_start to q_goal: (outcome, final 3-D error [m], cycles, final q).
+
+    With noise (Gaussian on s* once [px], on s every cycle [px], drawn from ``rng``) every
+    cycle runs (no early stop)."""
+    ctrl.reset()
+    rig, P = setup.rig, setup.points_tool
+    model = setup.model
+    data = model.createData()
+    fid = model.getFrameId(setup.tool_frame)
+
+    def points(q: FloatArray) -> FloatArray:
+        pin.framesForwardKinematics(model, data, q)
+        M = data.oMf[fid]
+        out: FloatArray = P @ M.rotation.T + M.translation
+        return out
+
+    goal_pts = points(q_goal)
+    s_goal = rig.features(goal_pts)
+    noisy = goal_noise_px > 0 or noise_px > 0
+    if noisy:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        s_goal = s_goal + rng.normal(0.0, goal_noise_px, s_goal.shape)
+    q, quiet, status, k = q_start.copy(), 0, "ok", 0
+    outcome = ""
+    for k in range(steps):  # noqa: B007
+        pts = points(q)
+        if not _visible_now(rig, pts):
+            outcome = "left-image"
+            break
+        s = rig.features(pts, check=False)
+        if noise_px > 0:
+            s = s + rng.normal(0.0, noise_px, s.shape)  # type: ignore[union-attr]
+        try:
+            out = ctrl.compute(q, s, s_goal)
+        except SingularTaskError:
+            outcome = "singular"
+            break
+        status = str(out.status)
+        if status == "stopped-underconstrained":
+            outcome = "singular"
+            break
+        q_next = pin.integrate(model, q, out.qdot * ctrl.dt)
+        quiet = quiet + 1 if np.max(np.abs(q_next - q)) < 1e-7 else 0
+        q = q_next
+        if not noisy and (quiet >= 3 + STALL_CYCLES or status == "stalled"):
+            break
+    pts = points(q)
+    err3 = float(np.linalg.norm(pts - goal_pts, axis=1).mean())
+    if not outcome:
+        rms = rms_pixel_error(rig.features(pts, check=False) - s_goal)
+        if err3 <= REACHED_3D_M and rms <= REACHED_PX:
+            outcome = "reached"
+        elif status == "stalled":
+            outcome = "stalled"
+        else:
+            outcome = "unsettled"
+    return outcome, err3, k + 1, q
+
+
+def _visible_now(rig: StereoRig, pts: FloatArray) -> bool:
+    fj = rig.features_and_jacobian(pts, pts[0], check=False)
+    return bool(np.all(fj.depths > 1e-3) and rig.in_images(fj.features).all())
+
+
+def pose_fit_check(setup: RobotSetup, camera: str, q_stall: FloatArray, q_goal: FloatArray,
+                   rng: np.random.Generator, starts: int = 16) -> StallCheck:
+    """The stalled pose against the best reprojection fit of s* in ``camera`` over many starts
+    (the goal pose, the stalled pose and random poses around the goal)."""
+    from scipy.optimize import least_squares
+
+    cam = setup.rig.camera(camera)
+    model = setup.model
+    data = model.createData()
+    fid = model.getFrameId(setup.tool_frame)
+    P = setup.points_tool
+
+    def pose(q: FloatArray) -> pin.SE3:
+        pin.framesForwardKinematics(model, data, q)
+        return pin.SE3(data.oMf[fid])
+
+    goal, stall = pose(q_goal), pose(q_stall)
+    uv_goal = cam.project(P @ goal.rotation.T + goal.translation, check=False).pixels
+
+    def world(x: FloatArray) -> FloatArray:
+        out: FloatArray = P @ pin.exp3(x[:3]).T + x[3:]
+        return out
+
+    def residual(x: FloatArray) -> FloatArray:
+        pc = cam.to_camera(world(x))
+        z = np.maximum(pc[:, 2], 1e-6)
+        uv = (pc[:, :2] / z[:, None]) @ cam.K[:2, :2].T + cam.K[:2, 2]
+        out: FloatArray = (uv - uv_goal).ravel()
+        return out
+
+    def vec(M: pin.SE3) -> FloatArray:
+        return np.concatenate([pin.log3(M.rotation), M.translation])
+
+    x0s = [vec(goal), vec(stall)]
+    for _ in range(starts):
+        R = pin.exp3(rng.normal(size=3) * rng.uniform(0, math.pi) / math.sqrt(3))
+        x0s.append(np.concatenate([pin.log3(R @ goal.rotation),
+                                   goal.translation + rng.uniform(-0.05, 0.05, 3)]))
+    fits = [least_squares(residual, x0, method="lm", xtol=1e-12, ftol=1e-12) for x0 in x0s]
+    best = min(fits, key=lambda f: f.cost)
+    n = P.shape[0] * 2
+    rms = lambda r: float(np.sqrt(np.mean(r * r)))  # noqa: E731
+    x_stall = vec(stall)
+    near = least_squares(residual, x_stall + rng.normal(scale=1e-3, size=6), method="lm",
+                         xtol=1e-12, ftol=1e-12)
+    local = float(np.linalg.norm(world(near.x) - world(x_stall), axis=1).mean()) < 2e-3
+    stall_rms = rms(residual(x_stall))
+    global_rms = float(np.sqrt(2 * best.cost / n))
+    dist = float(np.linalg.norm(world(x_stall) - world(best.x), axis=1).mean())
+    verdict = ("second solution of the pose" if stall_rms <= global_rms + 0.05
+               else "local minimum of the law")
+    return StallCheck(stall_rms, global_rms, dist, local, verdict)
+
+
+def weak_rig(setup: RobotSetup, rng: np.random.Generator) -> tuple[StereoRig, int]:
+    """The rig a weakly calibrated controller believes in: the right camera off by
+    :data:`WEAK_ROTATION_DEG` and :data:`WEAK_SHIFT_M` (its image Jacobian), with F estimated
+    (8-point, then Sampson refinement) from 8-30 random 3-D points in front of both cameras
+    projected by the true rig with :data:`WEAK_NOISE_PX` Gaussian noise."""
+    from ..vision.fundamental import estimate_fundamental
+    from .rigs import perturb_rig
+
+    rig = setup.rig
+    n = int(rng.integers(8, 31))
+    data = setup.model.createData()
+    fid = setup.model.getFrameId(setup.tool_frame)
+    pin.framesForwardKinematics(setup.model, data, setup.q_goal)
+    centre = data.oMf[fid].translation
+    while True:
+        pts = centre + rng.uniform(-0.25, 0.25, (4 * n, 3))
+        fj = rig.features_and_jacobian(pts, centre, check=False)
+        ok = np.all(fj.depths > 0.05, axis=0) & rig.in_images(fj.features).all(axis=1)
+        if ok.sum() >= n:
+            break
+    uv = fj.features.reshape(-1, 4)[ok][:n] + rng.normal(0.0, WEAK_NOISE_PX, (n, 4))
+    F = estimate_fundamental(uv[:, :2], uv[:, 2:], method="8point")
+    return perturb_rig(rig, WEAK_ROTATION_DEG, WEAK_SHIFT_M, rng).with_fundamental(F), n
+
+
+def run_weak(task: BasinTask, setup: RobotSetup, qs: FloatArray, qg: FloatArray,
+             rng: np.random.Generator) -> tuple[dict[str, RunOutcome], int]:
+    """The stacked and constrained laws with a weakly calibrated rig, per weak Jacobian."""
+    rig, n = weak_rig(setup, rng)
+    runs: dict[str, RunOutcome] = {}
+    for law in WEAK_LAWS:
+        for jac in WEAK_JACOBIANS:
+            ctrl = StereoServoController(setup.model, setup.tool_frame, rig, setup.points_tool,
+                                         law=law, gain=task.gain, dt=task.dt, jacobian=jac,
+                                         damping=setup.damping, q_rest=setup.q_rest,
+                                         accelerate="numpy", stall_floor_px=None)
+            noise = np.random.default_rng(task.seed + 1)  # the same draws for every law
+            try:
+                outcome, err3, k, _ = servo_outcome(setup, ctrl, qs, qg, task.steps,
+                                                    WEAK_GOAL_NOISE_PX, WEAK_NOISE_PX, noise)
+            except ConstrainedServoError:
+                outcome, err3, k = "singular", math.nan, 0
+            runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, k, None)
+    return runs, n
+
+
+def run_pair(task: BasinTask) -> BasinOutcome:
+    """Draw the pair of ``task`` and servo it with every law and Jacobian (or, for a weak
+    task, the weakly calibrated stacked and constrained laws)."""
+    t0 = time.perf_counter()
+    setup = robot(task.robot)
+    kind, mag = parse_level(task.level)
+    rng = np.random.default_rng(task.seed)
+    pair = draw_pair(setup, kind, mag, rng, task.attempts)
+    if pair is None:
+        return BasinOutcome(task.level, task.pair, False, task.attempts, {},
+                            time.perf_counter() - t0, task.weak)
+    qs, qg, used = pair
+    if task.weak:
+        runs, n = run_weak(task, setup, qs, qg, rng)
+        return BasinOutcome(task.level, task.pair, True, used, runs, time.perf_counter() - t0,
+                            True, n)
+    runs: dict[str, RunOutcome] = {}
+    for law in task.laws:
+        for jac in task.jacobians:
+            ctrl = _controller(task.robot, law, jac, task.gain, task.dt)
+            try:
+                outcome, err3, n, q_end = servo_outcome(setup, ctrl, qs, qg, task.steps)
+            except ConstrainedServoError:
+                outcome, err3, n, q_end = "singular", math.nan, 0, qs
+            check = None
+            if outcome == "stalled" and law in ("left", "right"):
+                check = pose_fit_check(setup, law, q_end, qg, rng)
+            runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, n, check)
+    return BasinOutcome(task.level, task.pair, True, used, runs, time.perf_counter() - t0)
+
+
+def _levels(ctx: Context) -> list[str]:
+    levels = list(ctx.levels)
+    for lv in levels:
+        parse_level(lv)
+    if len(set(levels)) != len(levels):
+        raise InvalidInputError(f"basins: --levels: repeated level in {levels}")
+    return levels
+
+
+def tasks(ctx: Context) -> list[BasinTask]:
+    """One task per level and pair (every option checked first)."""
+    levels = _levels(ctx)
+    laws, jacs = tuple(ctx.laws), tuple(ctx.jacobians)
+    main = [BasinTask(lv, i, ctx.robot, ctx.seed_of(li, i), laws, jacs, ctx.steps, ctx.dt,
+                      ctx.gain, ctx.attempts)
+            for li, lv in enumerate(levels) for i in range(ctx.pairs)]
+    weak = [BasinTask(lv, i, ctx.robot, ctx.seed_of(li, i), WEAK_LAWS, WEAK_JACOBIANS,
+                      ctx.steps, ctx.dt, ctx.gain, ctx.attempts, True)
+            for li, lv in enumerate(levels) for i in range(ctx.weak_pairs)]
+    return main + weak
+
+
+def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
+    """Outcome fractions with Wilson intervals per level, law and Jacobian; stall checks."""
+    levels = _levels(ctx)
+    weak = [r for r in results if r.weak]
+    results = [r for r in results if not r.weak]
+    cells = []
+    for lv in levels:
+        mine = [r for r in results if r.level == lv and r.found]
+        drawn = [r for r in results if r.level == lv]
+        for law in ctx.laws:
+            for jac in ctx.jacobians:
+                key = f"{law}/{jac}"
+                outs = [r.runs[key] for r in mine if key in r.runs]
+                n = len(outs)
+                cell: dict[str, Any] = {"level": lv, "law": law, "jacobian": jac, "pairs": n,
+                                        "pairs_not_found": len(drawn) - len(mine)}
+                for o in OUTCOMES:
+                    p, lo, hi = wilson(sum(x.outcome == o for x in outs), n)
+                    cell[o] = p
+                    cell[f"{o}_ci95"] = [lo, hi]
+                checks = [x.check for x in outs if x.check is not None]
+                cell["stall_checks"] = len(checks)
+                cell["stall_local_minima"] = sum(c.verdict == "local minimum of the law"
+                                                 for c in checks)
+                cell["stall_second_pose"] = sum(c.verdict == "second solution of the pose"
+                                                for c in checks)
+                if checks:
+                    cell["stall_rms_px_median"] = float(np.median([c.stall_rms_px for c in checks]))
+                    cell["global_rms_px_max"] = float(max(c.global_rms_px for c in checks))
+                    cell["stall_distance_m_median"] = float(
+                        np.median([c.pose_distance_m for c in checks]))
+                reached = [x.error_3d_m for x in outs if x.outcome == "stalled"]
+                cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
+                cells.append(cell)
+    found = [r for r in results if r.found]
+    return {"levels": levels, "laws": list(ctx.laws), "jacobians": list(ctx.jacobians),
+            "pairs_per_level": ctx.pairs, "steps": ctx.steps, "dt": ctx.dt, "gain": ctx.gain,
+            "cells": cells, "pair_seconds_mean": float(np.mean([r.seconds for r in found]))
+            if found else None,
+            "draw_attempts_mean": float(np.mean([r.attempts for r in found])) if found else None,
+            "weak": summarize_weak(ctx, levels, weak)}
+
+
+def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome]) -> dict[str, Any]:
+    """Weak calibration: reached fraction, 3-D error, constrained - stacked, per level and J."""
+    from . import stats as st
+
+    cells = []
+    for li, lv in enumerate(levels):
+        mine = [r for r in results if r.level == lv and r.found]
+        for ji, jac in enumerate(WEAK_JACOBIANS):
+            cell: dict[str, Any] = {"level": lv, "jacobian": jac, "pairs": len(mine)}
+            errs = {}
+            for law in WEAK_LAWS:
+                outs = [r.runs[f"{law}/{jac}"] for r in mine]
+                p, lo, hi = wilson(sum(o.outcome == "reached" for o in outs), len(outs))
+                cell[f"{law}_reached"], cell[f"{law}_reached_ci95"] = p, [lo, hi]
+                errs[law] = np.array([o.error_3d_m for o in outs])
+                st.with_ci(cell, f"{law}_error_3d_m", st.mean_ci(errs[law], ctx.seed + li + ji))
+            st.with_ci(cell, "constrained_minus_stereo_m",
+                       st.difference_ci(errs["constrained"], errs["stereo"], ctx.seed + 7 * li + ji))
+            cells.append(cell)
+    corr = [r.correspondences for r in results if r.found]
+    return {"cells": cells, "rotation_deg": WEAK_ROTATION_DEG, "shift_m": WEAK_SHIFT_M,
+            "noise_px": WEAK_NOISE_PX, "correspondences": [min(corr), max(corr)] if corr else None,
+            "pairs_per_level": ctx.weak_pairs}
+
+
+def weak_sentence(w: dict[str, Any]) -> str:
+    """Whether eq. 9 pays off under weak calibration, from the paired differences."""
+    cells = [c for c in w["cells"] if c["pairs"] > 1]
+    if not cells:
+        return "Too few weak-calibration pairs to compare the laws."
+    better = [c for c in cells if c["constrained_minus_stereo_m_ci95"][1] < 0]
+    worse = [c for c in cells if c["constrained_minus_stereo_m_ci95"][0] > 0]
+    span = ", ".join(f"{c['level']} J {c['jacobian']}: {1e3 * c['constrained_minus_stereo_m']:+.3g} mm"
+                     for c in cells)
+    if better and not worse:
+        verdict = (f"eq. 9 pays off: its final 3-D error is lower than the stacked law's in "
+                   f"{len(better)} of {len(cells)} level x Jacobian cells (interval below 0), "
+                   "and higher in none")
+    elif worse and not better:
+        verdict = (f"eq. 9 does not pay off: its final 3-D error is higher in {len(worse)} of "
+                   f"{len(cells)} cells and lower in none")
+    elif not better and not worse:
+        verdict = "eq. 9 does not measurably pay off: no interval of the difference excludes 0"
+    else:
+        verdict = (f"mixed: eq. 9 is better in {len(better)} and worse in {len(worse)} of "
+                   f"{len(cells)} cells")
+    return f"Constrained - stacked final 3-D error (paired, 95 % bootstrap): {span}. So {verdict}."
+
+
+def _x(level: str) -> float:
+    return parse_level(level)[1]
+
+
+def figure_panels(s: dict[str, Any]) -> dict[str, dict[str, list[tuple[float, float, float, float]]]]:
+    """Panel (kind, Jacobian) -> law -> [(magnitude, reached, low, high)]."""
+    panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+    for c in s["cells"]:
+        kind = c["level"].split(":")[0]
+        if c["pairs"] == 0:
+            continue
+        panel = panels.setdefault(f"{kind}, J {c['jacobian']}", {})
+        panel.setdefault(c["law"], []).append((_x(c["level"]), c["reached"], *c["reached_ci95"]))
+    return panels
+
+
+def _pct(c: dict[str, Any], o: str) -> str:
+    if c["pairs"] == 0:
+        return "-"
+    lo, hi = c[f"{o}_ci95"]
+    return f"{100 * c[o]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def table_rows(s: dict[str, Any]) -> list[list[Any]]:
+    """The Markdown table: one row per level, law and Jacobian."""
+    return [[c["level"], c["law"], c["jacobian"], c["pairs"]] + [_pct(c, o) for o in OUTCOMES]
+            for c in s["cells"]]
+
+
+def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Report) -> None:
+    """The table, the figure and the stall checks."""
+    rep.text(
+        f"{s['pairs_per_level']} start/goal pairs per level (goal: the robot's goal moved by up "
+        f"to {GOAL_SPREAD} rad per joint; start: the tool displaced by the level, solved by "
+        f"damped least squares), noiseless, gain {s['gain']:g} /s, period {s['dt']:g} s, at "
+        f"most {s['steps']} cycles. Levels: rz = rotation about the rig's mean optical axis "
+        "[deg], rx = about a random axis in the image plane [deg], tz = translation in depth "
+        "[m], about the control points' centroid. Percent of pairs with 95 % Wilson intervals.")
+    rep.heading("Outcomes per level, law and Jacobian")
+    rep.table(["level", "law", "J", "pairs"] + [f"{o} [%]" for o in OUTCOMES], table_rows(s))
+    short = [c for c in s["cells"] if c["pairs_not_found"]]
+    if short:
+        rep.text("Levels with fewer pairs than asked (no admissible pair within "
+                 f"{ctx.attempts} draws): " + ", ".join(sorted({
+                     f"{c['level']} ({c['pairs']})" for c in short})) + ".")
+    panels = figure_panels(s)
+    if panels:
+        xl = {k: KIND_TEXT[k.split(",")[0]] for k in panels}
+        rep.figure(ci_figures.curves_with_ci(panels, xl, "reached fraction",
+                                             "Convergence basins: reached fraction per law",
+                                             ncols=len(s["jacobians"])),
+                   "basins_reached.png", "Fraction of pairs reaching the goal against the "
+                   "displacement, per law, one panel per displacement kind and Jacobian "
+                   "(95 % Wilson intervals)")
+    w = s["weak"]
+    if w["cells"] and w["correspondences"]:
+        rep.heading("Weak calibration: a miscalibrated model, F from a few correspondences")
+        rep.text(
+            f"{w['pairs_per_level']} of the pairs per level, with {WEAK_GOAL_NOISE_PX:g} px "
+            f"Gaussian error on s* and {WEAK_NOISE_PX:g} px measurement noise, every cycle run, "
+            "servoed by the stacked (eq. 4) and "
+            f"constrained (eq. 9) laws whose rig has the right camera off by "
+            f"{w['rotation_deg']:g} deg and {1e3 * w['shift_m']:g} mm (the image Jacobian's "
+            f"model) and whose F was estimated from {w['correspondences'][0]}-"
+            f"{w['correspondences'][1]} correspondences with {w['noise_px']:g} px noise; J at "
+            "the current pose of that model, at the goal, or Broyden's online estimate (from "
+            "the goal Jacobian with depths x 1.5). Numpy step.")
+        rep.table(["level", "J", "pairs", "stacked reached [%]", "constrained reached [%]",
+                   "stacked 3-D error [mm]", "constrained 3-D error [mm]",
+                   "constrained - stacked [mm]"],
+                  [[c["level"], c["jacobian"], c["pairs"]]
+                   + [f"{100 * c[f'{law}_reached']:.0f} [{100 * c[f'{law}_reached_ci95'][0]:.0f}, "
+                      f"{100 * c[f'{law}_reached_ci95'][1]:.0f}]" if c["pairs"] else "-"
+                      for law in WEAK_LAWS]
+                   + [_mm(c, "stereo_error_3d_m"), _mm(c, "constrained_error_3d_m"),
+                      _mm(c, "constrained_minus_stereo_m")] for c in w["cells"]])
+        rep.text(weak_sentence(w))
+    rep.heading("Stalled monocular runs against the global pose fit")
+    rep.text(stall_sentence(s))
+    rep.text(f"Mean wall time per pair (all {len(s['laws']) * len(s['jacobians'])} runs): "
+             f"{s['pair_seconds_mean']:.2f} s; mean draws per admissible pair: "
+             f"{s['draw_attempts_mean']:.2f}." if s["pair_seconds_mean"] else "No pair drawn.")
+
+
+def _mm(c: dict[str, Any], key: str) -> str:
+    v, (lo, hi) = c.get(key), c.get(f"{key}_ci95", [None, None])
+    if v is None or not np.isfinite(v):
+        return "-"
+    return f"{1e3 * v:.3g} [{1e3 * lo:.3g}, {1e3 * hi:.3g}]"
+
+
+def stall_sentence(s: dict[str, Any]) -> str:
+    """What the pose fits say about the stalled monocular runs."""
+    cells = [c for c in s["cells"] if c["stall_checks"]]
+    n = sum(c["stall_checks"] for c in cells)
+    if not n:
+        return "No monocular run stalled: nothing to check."
+    local = sum(c["stall_local_minima"] for c in cells)
+    second = sum(c["stall_second_pose"] for c in cells)
+    worst = max(c["global_rms_px_max"] for c in cells)
+    med = float(np.median([c["stall_rms_px_median"] for c in cells]))
+    return (f"{n} stalled monocular runs checked: {local} are local minima of the law (s* "
+            f"reprojected at the stalled pose with a median {med:.2g} px RMS, while the global "
+            f"least-squares pose fits it to at most {worst:.2g} px), {second} are second "
+            "solutions of the pose (the stalled pose reprojects s* as well as the global fit).")
+
+
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """Stereo against mono over the basins (not a claim the paper tested)."""
+    def reached(law: str) -> float:
+        cs = [c for c in s["cells"] if c["law"] == law and c["jacobian"] == "current"
+              and c["pairs"]]
+        return float(np.mean([c["reached"] for c in cs])) if cs else math.nan
+
+    mono = np.nanmean([reached("left"), reached("right")])
+    st = reached("stereo")
+    if not (np.isfinite(mono) and np.isfinite(st)):
+        return [Claim("(implied) two cameras servo more reliably than one", "not testable",
+                      "no current-Jacobian runs of the mono and stereo laws")]
+    verdict = ("reproduced qualitatively" if st > mono else "contradicted" if st < mono
+               else "not testable")
+    return [Claim("(implied) two cameras servo more reliably than one", verdict,
+                  f"reached fraction over the levels, current J: stereo {st:.2f}, mono {mono:.2f}")]
+
+
+def headline(s: dict[str, Any]) -> str:
+    """Printed at the end."""
+    parts = []
+    for law in s["laws"]:
+        cs = [c for c in s["cells"] if c["law"] == law and c["jacobian"] == s["jacobians"][0]
+              and c["pairs"]]
+        if cs:
+            parts.append(f"{law} {np.mean([c['reached'] for c in cs]):.2f}")
+    return f"reached (J {s['jacobians'][0]}, mean over levels): " + ", ".join(parts)
+
+
+STUDY = declare(
+    __name__,
+    name="basins",
+    title="Convergence basins: reached, stalled, lost, singular against the displacement",
+    positions=1,
+    quick_positions=1,
+    options=(
+        Option("--levels", str, list(DEFAULT_LEVELS), "displacement levels KIND:MAGNITUDE (rz, rx "
+               "[deg] up to 180; tz [m] up to 0.5)", nargs="+", quick=list(QUICK_LEVELS)),
+        Option("--pairs", int, 200, "start/goal pairs per level", low=1, high=100000, quick=2),
+        Option("--laws", str, list(LAWS), "laws", nargs="+", choices=LAWS),
+        Option("--jacobians", str, list(JACOBIANS), "image Jacobians", nargs="+",
+               choices=JACOBIANS),
+        Option("--steps", int, 120, "max control cycles per run", low=5, high=100000, quick=60),
+        Option("--dt", float, 0.05, "control period [s]", low=1e-4, high=0.5),
+        Option("--gain", float, 6.0, "task gain [1/s]", low=1e-3, high=1e3),
+        Option("--weak-pairs", int, 20, "pairs per level of the weak-calibration section (0: "
+               "none)", low=0, high=100000, quick=2),
+        Option("--attempts", int, 40, "draws of a pair before a level gives up on it", low=1,
+               high=10000),
+    ),
+    trial=run_pair,
+)
+main, build_parser = STUDY.main, STUDY.parser
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

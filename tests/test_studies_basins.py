@@ -1,0 +1,126 @@
+"""The basins study on tiny sizes: pairs, outcomes, the stall check, option errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from constrained_servo import InvalidInputError, Scenario, make_controller, simulate
+from constrained_servo.studies import STUDIES, run_study
+from constrained_servo.studies import basins as b
+from constrained_servo.studies.common import robot
+from constrained_servo.studies.suite import SIZES
+
+
+def test_wilson_interval():
+    p, lo, hi = b.wilson(0, 20)
+    assert p == 0.0 and lo == 0.0 and 0.1 < hi < 0.2  # 16.1 % for 0 of 20
+    p, lo, hi = b.wilson(10, 20)
+    assert p == 0.5 and lo == pytest.approx(0.299, abs=1e-3) and hi == pytest.approx(0.701, abs=1e-3)
+    assert all(math.isnan(x) for x in b.wilson(0, 0))
+
+
+@pytest.mark.parametrize("bad", ["rz:0", "rz:181", "rx:-5", "tz:0.9", "ry:30", "rz", "tz:x"])
+def test_bad_levels_are_one_line_errors(bad):
+    with pytest.raises(InvalidInputError, match="not a displacement level") as e:
+        b.parse_level(bad)
+    assert "\n" not in str(e.value)
+
+
+def test_option_errors_before_any_trial(tmp_path, monkeypatch):
+    from constrained_servo.studies import framework
+
+    class NoTrials:  # pragma: no cover - must not be used
+        def __init__(self, *a, **k):
+            raise AssertionError("trials started")
+
+    monkeypatch.setattr(framework, "TrialRunner", NoTrials)
+    for argv in (["--levels", "rz:200"], ["--pairs", "0"], ["--laws", "nope"], ["--bogus"],
+                 ["--levels", "rz:30", "rz:30"]):
+        with pytest.raises(InvalidInputError) as e:
+            b.STUDY.main(argv + ["--out", str(tmp_path / "o"), "--no-progress", "--workers", "1"])
+        assert "\n" not in str(e.value)
+
+
+def test_registered_in_the_studies_and_the_suite():
+    assert STUDIES["basins"] == "basins" and "basins" in SIZES
+
+
+@pytest.mark.parametrize("level", ["rz:90", "rx:45", "tz:0.2"])
+def test_a_drawn_pair_is_displaced_by_its_level(level):
+    setup = robot("panda")
+    kind, mag = b.parse_level(level)
+    pair = b.draw_pair(setup, kind, mag, np.random.default_rng(3), 40)
+    assert pair is not None
+    qs, qg, _ = pair
+    data = setup.model.createData()
+    fid = setup.model.getFrameId(setup.tool_frame)
+    poses = []
+    for q in (qs, qg):
+        assert np.all(q >= setup.model.lowerPositionLimit) and np.all(q <= setup.model.upperPositionLimit)
+        pin.framesForwardKinematics(setup.model, data, q)
+        poses.append(pin.SE3(data.oMf[fid]))
+    dR = poses[0].rotation @ poses[1].rotation.T
+    angle = math.degrees(np.linalg.norm(pin.log3(dR)))
+    axis = b.optical_axis(setup.rig)
+    pts = [setup.points_tool @ M.rotation.T + M.translation for M in poses]
+    shift = pts[0].mean(0) - pts[1].mean(0)
+    if kind == "tz":
+        assert angle < 1e-2 and abs(abs(shift @ axis) - mag) < 1e-3
+        assert np.linalg.norm(shift - (shift @ axis) * axis) < 1e-3
+    else:
+        assert angle == pytest.approx(mag, abs=0.05)
+        assert np.linalg.norm(shift) < 1e-3  # about the centroid
+        w = pin.log3(dR) / np.linalg.norm(pin.log3(dR))
+        assert (abs(w @ axis) > 0.999) if kind == "rz" else (abs(w @ axis) < 1e-3)
+
+
+def test_the_seeded_right_camera_stall_is_a_local_minimum_of_the_law():
+    """The world-notes stall: s* reprojected ~0.7 px RMS at the stalled pose while the global
+    pose fit reprojects it exactly: a local minimum of the law, not a second pose."""
+    setup = robot("panda")
+    rng = np.random.default_rng(129)
+    qs = setup.q_start + rng.uniform(-0.12, 0.12, 7)
+    qg = setup.q_goal + rng.uniform(-0.12, 0.12, 7)
+    ctrl = b._controller("panda", "right", "current", 2.0, setup.dt)
+    outcome, err3, _, q_end = b.servo_outcome(setup, ctrl, qs, qg, 600)
+    assert outcome == "stalled" and 0.02 < err3 < 0.04
+    check = b.pose_fit_check(setup, "right", q_end, qg, np.random.default_rng(0))
+    assert check.verdict == "local minimum of the law"
+    assert check.global_rms_px < 1e-3 and 0.3 < check.stall_rms_px < 2.0
+    assert check.local_minimum and check.pose_distance_m > 0.01
+    # the same pair with two cameras reaches the goal
+    stereo = b._controller("panda", "stereo", "current", 2.0, setup.dt)
+    assert b.servo_outcome(setup, stereo, qs, qg, 600)[0] == "reached"
+    tr = simulate(Scenario.from_setup(setup, q_start=qs, q_goal=qg),
+                  make_controller(setup, "right", 2.0), 600, stop_joint_step=1e-9)
+    assert tr.stalled
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("basins")
+    assert run_study("basins", ["--quick", "--out", str(out), "--workers", "1",
+                                "--no-progress"]) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def test_quick_run_writes_table_figure_and_fractions(quick):
+    out, s = quick
+    assert (out / "basins_reached.png").stat().st_size > 1000
+    text = (out / "report.md").read_text()
+    assert "| level | law | J | pairs |" in text and "Wilson" in text
+    cells = s["cells"]
+    assert len(cells) == len(b.QUICK_LEVELS) * len(b.LAWS) * len(b.JACOBIANS)
+    for c in cells:
+        assert c["pairs"] == 2
+        assert sum(c[o] for o in b.OUTCOMES) == pytest.approx(1.0)
+        for o in b.OUTCOMES:
+            lo, hi = c[f"{o}_ci95"]
+            assert lo <= c[o] <= hi
+    small = [c for c in cells if c["level"] == "rz:30"]
+    assert all(c["reached"] == 1.0 for c in small)  # a small displacement: every law reaches
