@@ -17,7 +17,8 @@ off the fast path: the ratio is first estimated with the Jacobian of an earlier 
 small product); only when that estimate is within a factor :data:`STALL_SCREEN` of the
 threshold, or every :data:`STALL_REFRESH` cycles, is the Jacobian formed at the current
 pose. The Jacobian changes little over a few cycles, so the screen only skips cycles whose
-ratio is far above the threshold.
+ratio is far above the threshold; after such a cycle the next few are not tested
+(:data:`STALL_STRIDE`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,10 @@ STALL_FLOOR_PX = 0.25
 #: A cycle whose ratio, estimated with an earlier cycle's Jacobian, exceeds this times
 #: :data:`STALL_RATIO` is not stalled (no fresh Jacobian formed).
 STALL_SCREEN = 10.0
+#: After a cycle clearly not stalled (far above the ratio, at the goal, or not running), the
+#: next ``STALL_STRIDE - 1`` cycles are not tested: a stall is reported a few cycles later at
+#: most, and the fast path pays the test on one cycle in this many.
+STALL_STRIDE = 4
 #: Cycles after which the screen's Jacobian is formed again at the current pose.
 STALL_REFRESH = 100
 
@@ -69,6 +74,7 @@ class StallMonitor:
         self.floor_px = floor_px
         self._J: FloatArray | None = None
         self._age = 0
+        self._skip = 0
         self.count = 0
         """Consecutive cycles below the ratio so far."""
         self.last_ratio = math.nan
@@ -80,6 +86,7 @@ class StallMonitor:
         self.count = 0
         self.last_ratio = math.nan
         self._J = None
+        self._skip = 0
 
     def check(self, out: ControlOutput, kin: Callable[[], KinematicState]) -> ControlOutput:
         """``out``, with status 'stalled' and ``info["stall_error_px"]`` once stalled.
@@ -90,11 +97,14 @@ class StallMonitor:
         """
         if self.floor_px is None:
             return out
+        if self._skip:  # a cycle after a clear "not stalled": screened every few cycles only
+            self._skip -= 1
+            return out
         e = out.error if self._rows is None else out.error[self._rows]
         e2 = float(e.dot(e))
         if (out.status not in _RUNNING or out.at_limit.size
                 or e2 <= self.floor_px * self.floor_px * e.size):
-            self.count = 0
+            self.count, self._skip = 0, STALL_STRIDE - 1
             return out
         cfg = self.config
         e_norm = math.sqrt(e2)
@@ -105,7 +115,7 @@ class StallMonitor:
             w = self._J.dot(out.screw)
             ratio = math.sqrt(w.dot(w)) / (g * e_norm)
             if ratio > STALL_SCREEN * STALL_RATIO:
-                self.count = 0
+                self.count, self._skip = 0, STALL_STRIDE - 1
                 self.last_ratio = ratio
                 return out
         k = kin()

@@ -36,7 +36,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from ..controller.controller import StereoServoController
-from ..controller.stall import STALL_CYCLES
+from ..controller.stall import STALL_CYCLES, STALL_STRIDE
 from ..exceptions import ConstrainedServoError, InvalidInputError, SingularTaskError
 from ..geometry.stereo import StereoRig
 from ..loops.metrics import rms_pixel_error
@@ -301,7 +301,7 @@ def servo_outcome(setup: RobotSetup, ctrl: StereoServoController, q_start: Float
         q_next = pin.integrate(model, q, out.qdot * ctrl.dt)
         quiet = quiet + 1 if np.max(np.abs(q_next - q)) < 1e-7 else 0
         q = q_next
-        if not noisy and (quiet >= 3 + STALL_CYCLES or status == "stalled"):
+        if not noisy and (quiet >= 3 + STALL_CYCLES + STALL_STRIDE or status == "stalled"):
             break
     pts = points(q)
     err3 = float(np.linalg.norm(pts - goal_pts, axis=1).mean())
@@ -718,7 +718,7 @@ STUDY = declare(
         Option("--steps", int, 120, "max control cycles per run", low=5, high=100000, quick=60),
         Option("--dt", float, 0.05, "control period [s]", low=1e-4, high=0.5),
         Option("--gain", float, 6.0, "task gain [1/s]", low=1e-3, high=1e3),
-        Option("--weak-pairs", int, 20, "pairs per level of the weak-calibration section (0: "
+        Option("--weak-pairs", int, 10, "pairs per level of the weak-calibration section (0: "
                "none)", low=0, high=100000, quick=2),
         Option("--attempts", int, 40, "draws of a pair before a level gives up on it", low=1,
                high=10000),
