@@ -21,6 +21,12 @@ s*: a reprojection fit of the tool pose in the law's camera from many starts. A 
 whose reprojection residual is well above the global fit's is a local minimum of the law;
 one that reprojects s* as well as the global fit is a second solution of the pose (the
 planar ambiguity of four coplanar points).
+
+Weak calibration (``--weak-pairs``): some of the pairs again, with 1 px error on s* and 0.5 px
+measurement noise, by the stacked and constrained laws whose rig has one camera off by 2 deg
+and 20 mm and whose F is estimated from 8-30 noisy correspondences, with J from that model
+(current, desired) or estimated online (``jacobian="broyden"``): reached fraction, final 3-D
+error and the paired constrained - stacked difference, with intervals.
 """
 
 from __future__ import annotations
@@ -687,8 +693,18 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                       "no current-Jacobian runs of the mono and stereo laws")]
     verdict = ("reproduced qualitatively" if st > mono else "contradicted" if st < mono
                else "not testable")
-    return [Claim("(implied) two cameras servo more reliably than one", verdict,
-                  f"reached fraction over the levels, current J: stereo {st:.2f}, mono {mono:.2f}")]
+    out = [Claim("(implied) two cameras servo more reliably than one", verdict,
+                 f"reached fraction over the levels, current J: stereo {st:.2f}, mono {mono:.2f}")]
+    cells = [c for c in s.get("weak", {}).get("cells", []) if c["pairs"] > 1]
+    if cells:
+        lower = sum(c["constrained_minus_stereo_m_ci95"][1] < 0 for c in cells)
+        higher = sum(c["constrained_minus_stereo_m_ci95"][0] > 0 for c in cells)
+        v = ("reproduced qualitatively" if lower and not higher else "contradicted"
+             if higher and not lower else "not testable")
+        out.append(Claim("eq. 9 (constrained) beats eq. 4 (stacked) when J and F come from weak "
+                         "calibration", v, f"constrained - stacked 3-D error interval below 0 in "
+                         f"{lower}, above 0 in {higher} of {len(cells)} level x J cells"))
+    return out
 
 
 def headline(s: dict[str, Any]) -> str:
