@@ -20,7 +20,8 @@ def test_wilson_interval():
     p, lo, hi = b.wilson(0, 20)
     assert p == 0.0 and lo == 0.0 and 0.1 < hi < 0.2  # 16.1 % for 0 of 20
     p, lo, hi = b.wilson(10, 20)
-    assert p == 0.5 and lo == pytest.approx(0.299, abs=1e-3) and hi == pytest.approx(0.701, abs=1e-3)
+    assert p == 0.5
+    assert lo == pytest.approx(0.299, abs=1e-3) and hi == pytest.approx(0.701, abs=1e-3)
     assert all(math.isnan(x) for x in b.wilson(0, 0))
 
 
@@ -61,7 +62,8 @@ def test_a_drawn_pair_is_displaced_by_its_level(level):
     fid = setup.model.getFrameId(setup.tool_frame)
     poses = []
     for q in (qs, qg):
-        assert np.all(q >= setup.model.lowerPositionLimit) and np.all(q <= setup.model.upperPositionLimit)
+        assert np.all(q >= setup.model.lowerPositionLimit)
+        assert np.all(q <= setup.model.upperPositionLimit)
         pin.framesForwardKinematics(setup.model, data, q)
         poses.append(pin.SE3(data.oMf[fid]))
     dR = poses[0].rotation @ poses[1].rotation.T

@@ -236,7 +236,7 @@ def draw_pair(setup: RobotSetup, kind: str, magnitude: float, rng: np.random.Gen
         qs: FloatArray | None = qg
         for t in np.linspace(0.0, 1.0, IK_STAGES + 1)[1:]:  # continuation along the displacement
             start = displaced_pose(goal, pts.mean(axis=0), kind, t * magnitude, u)
-            qs = solve_ik(setup, start, qs)
+            qs = solve_ik(setup, start, qs) if qs is not None else None
             if qs is None:
                 break
         if qs is None or np.any(qs < lo) or np.any(qs > hi):
@@ -252,7 +252,8 @@ def _visible(rig: StereoRig, pts: FloatArray) -> bool:
 
 
 @functools.lru_cache(maxsize=32)
-def _controller(name: str, law: str, jacobian: str, gain: float, dt: float) -> StereoServoController:
+def _controller(name: str, law: str, jacobian: str, gain: float,
+                dt: float) -> StereoServoController:
     setup = robot(name)
     return StereoServoController(setup.model, setup.tool_frame, setup.rig, setup.points_tool,
                                  law=law, gain=gain, dt=dt, jacobian=jacobian,
@@ -440,9 +441,9 @@ def run_pair(task: BasinTask) -> BasinOutcome:
                             time.perf_counter() - t0, task.weak)
     qs, qg, used = pair
     if task.weak:
-        runs, n = run_weak(task, setup, qs, qg, rng)
-        return BasinOutcome(task.level, task.pair, True, used, runs, time.perf_counter() - t0,
-                            True, n)
+        weak_runs, n = run_weak(task, setup, qs, qg, rng)
+        return BasinOutcome(task.level, task.pair, True, used, weak_runs,
+                            time.perf_counter() - t0, True, n)
     runs: dict[str, RunOutcome] = {}
     for law in task.laws:
         for jac in task.jacobians:
@@ -540,7 +541,8 @@ def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome])
                 errs[law] = np.array([o.error_3d_m for o in outs])
                 st.with_ci(cell, f"{law}_error_3d_m", st.mean_ci(errs[law], ctx.seed + li + ji))
             st.with_ci(cell, "constrained_minus_stereo_m",
-                       st.difference_ci(errs["constrained"], errs["stereo"], ctx.seed + 7 * li + ji))
+                       st.difference_ci(errs["constrained"], errs["stereo"],
+                                        ctx.seed + 7 * li + ji))
             cells.append(cell)
     corr = [r.correspondences for r in results if r.found]
     return {"cells": cells, "rotation_deg": WEAK_ROTATION_DEG, "shift_m": WEAK_SHIFT_M,
@@ -555,8 +557,9 @@ def weak_sentence(w: dict[str, Any]) -> str:
         return "Too few weak-calibration pairs to compare the laws."
     better = [c for c in cells if c["constrained_minus_stereo_m_ci95"][1] < 0]
     worse = [c for c in cells if c["constrained_minus_stereo_m_ci95"][0] > 0]
-    span = ", ".join(f"{c['level']} J {c['jacobian']}: {1e3 * c['constrained_minus_stereo_m']:+.3g} mm"
-                     for c in cells)
+    span = ", ".join(
+        f"{c['level']} J {c['jacobian']}: {1e3 * c['constrained_minus_stereo_m']:+.3g} mm"
+        for c in cells)
     if better and not worse:
         verdict = (f"eq. 9 pays off: its final 3-D error is lower than the stacked law's in "
                    f"{len(better)} of {len(cells)} level x Jacobian cells (interval below 0), "
@@ -576,9 +579,12 @@ def _x(level: str) -> float:
     return parse_level(level)[1]
 
 
-def figure_panels(s: dict[str, Any]) -> dict[str, dict[str, list[tuple[float, float, float, float]]]]:
+Series = dict[str, list[tuple[float, float, float, float]]]
+
+
+def figure_panels(s: dict[str, Any]) -> dict[str, Series]:
     """Panel (kind, Jacobian) -> law -> [(magnitude, reached, low, high)]."""
-    panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+    panels: dict[str, Series] = {}
     for c in s["cells"]:
         kind = c["level"].split(":")[0]
         if c["pairs"] == 0:
