@@ -67,6 +67,16 @@ def secondary_stage(
     q = TZ.T @ x1 - Z.T @ gram.g
     acts = float(np.trace(P)) > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H))
     P.flat[:: k + 1] += damping * max(float(np.trace(P)) / k, 1.0) + 1e-12
+    G, h = stage_rows(stage1, x1, Z)
+    return SecondaryStage(QPProblem(P, q, G, h), Z, acts)
+
+
+def stage_rows(stage1: QPProblem, x1: FloatArray, Z: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Stage 1's bounds and rows on :math:`x = x_1 + Z z`, as rows on z: ``G z <= h``.
+
+    ``Z`` is (n, k), or (n,) for one direction (then G is a vector of rows, one entry each).
+    h is clipped at 0: x1 is feasible up to the solver's tolerance, so z = 0 always is.
+    """
     lb, ub = stage1.box()
     G_parts, h_parts = [Z, -Z], [ub - x1, x1 - lb]
     rows1 = stage1.rows()
@@ -74,9 +84,8 @@ def secondary_stage(
         G1, h1 = rows1
         G_parts.append(G1 @ Z)
         h_parts.append(h1 - G1 @ x1)
-    G = np.vstack(G_parts)
-    h = np.maximum(np.concatenate(h_parts), 0.0)  # x1 is feasible up to solver tolerance
-    return SecondaryStage(QPProblem(P, q, G, h), Z, acts)
+    G = np.concatenate(G_parts)  # along the rows, whether Z is (n, k) or (n,)
+    return G, np.maximum(np.concatenate(h_parts), 0.0)
 
 
 def line_stage(
@@ -105,14 +114,7 @@ def line_stage(
     if not p > NULL_SPACE_ACTION_TOL * float(np.trace(gram.H)):
         return 0.0
     p += damping * max(p, 1.0) + 1e-12
-    lb, ub = stage1.box()
-    rows, rhs = [z_dir, -z_dir], [ub - x1, x1 - lb]
-    rows1 = stage1.rows()
-    if rows1 is not None:
-        G1, h1 = rows1
-        rows.append(G1 @ z_dir)
-        rhs.append(h1 - G1 @ x1)
-    a, b = np.concatenate(rows), np.maximum(np.concatenate(rhs), 0.0)
+    a, b = stage_rows(stage1, x1, z_dir)
     if not np.isfinite(a.sum() + b.sum()):
         raise UnsafeQPDataError("stage-2 QP data rejected: not finite")
     up, down = a > 0.0, a < 0.0
