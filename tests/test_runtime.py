@@ -426,6 +426,36 @@ def test_opencv_camera_plays_a_file_at_its_rate_then_stops(videos):
     assert last.t_left == last.t_right
 
 
+class _SlowCapture:
+    """A capture whose reads take longer than a frame period (a loaded machine's decoder)."""
+
+    def __init__(self, cap, delay: float) -> None:
+        self.cap, self.delay = cap, delay
+
+    def read(self):
+        time.sleep(self.delay)
+        return self.cap.read()
+
+    def __getattr__(self, name):
+        return getattr(self.cap, name)
+
+
+def test_opencv_camera_pairs_two_files_without_skew_when_one_decodes_slowly(videos):
+    cam = OpenCVStereoCamera(*videos)
+    cam._sides[1].cap = _SlowCapture(cam._sides[1].cap, 2.0 / cam.fps)
+    cam.start()
+    t0 = time.monotonic()
+    seen: list[StampedStereoFrame] = []
+    while not cam.ended and time.monotonic() - t0 < 10.0:
+        f = cam.latest()
+        if f is not None and (not seen or f.seq != seen[-1].seq):
+            seen.append(f)
+        time.sleep(0.002)
+    cam.stop()
+    assert len(seen) >= 3
+    assert all(f.t_left == f.t_right for f in seen)  # frame k of both, never k with k - 1
+
+
 def test_opencv_camera_that_cannot_open_fails_before_motion(tmp_path):
     with pytest.raises(DeviceError, match="cannot open the left camera"):
         OpenCVStereoCamera(str(tmp_path / "missing.avi"), str(tmp_path / "missing.avi"))

@@ -4,7 +4,8 @@ Each side grabs in its own thread and keeps only its newest image, stamped on
 ``time.monotonic`` when the grab returned. ``VideoCapture`` reads a file as fast as asked,
 so a video file is paced here: frame k is released at start + k / fps (the file's own frame
 rate), stamped with that time, as a camera would deliver it; when the file ends no new frame
-comes. Both files of a pair share one start time, so their frames pair without skew.
+comes. Two files are read in lockstep by one thread (frame k of both, published together), so
+their frames pair without skew however slowly a loaded machine decodes them.
 """
 
 from __future__ import annotations
@@ -106,10 +107,38 @@ class OpenCVStereoCamera:
             return
         self._running.set()
         t_start = self.clock()
+        if all(s.is_file for s in self._sides):
+            thread = threading.Thread(target=self._grab_files, args=(t_start,),
+                                      name="opencv-files", daemon=True)
+            for side in self._sides:
+                side.thread = thread
+            thread.start()
+            return
         for side in self._sides:
             side.thread = threading.Thread(target=self._grab, args=(side, t_start),
                                            name=f"opencv-{side.name}", daemon=True)
             side.thread.start()
+
+    def _grab_files(self, t_start: float) -> None:
+        """Frame k of both files, released together at start + k / fps."""
+        import cv2
+
+        left, right = self._sides
+        while self._running.is_set():
+            read = [side.cap.read() for side in self._sides]
+            if not all(ok for ok, _ in read):
+                break  # either file's end: no new pair
+            stamp = t_start + left.count / left.fps
+            remaining = stamp - self.clock()
+            if remaining > 0:
+                self.sleep(remaining)
+            rgb = [cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
+                   for _, img in read]
+            with self._lock:
+                for side, img in zip(self._sides, rgb):
+                    side.image, side.stamp = img, stamp
+                    side.count += 1
+        left.ended = right.ended = True
 
     def _grab(self, side: _Side, t_start: float) -> None:
         import cv2
@@ -151,9 +180,9 @@ class OpenCVStereoCamera:
     def stop(self) -> None:
         """Stop grabbing and release both captures."""
         self._running.clear()
+        for thread in {s.thread for s in self._sides if s.thread is not None}:
+            thread.join(timeout=2.0)
         for side in self._sides:
-            if side.thread is not None:
-                side.thread.join(timeout=2.0)
             side.cap.release()
 
     def __repr__(self) -> str:
