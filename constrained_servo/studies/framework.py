@@ -28,16 +28,23 @@ from ..exceptions import InvalidInputError
 from .common import Stopwatch, default_out, trial_seed, write_json
 from .parallel import TrialRunner
 from .report import Report
-
-VERDICTS = ("reproduced", "reproduced qualitatively", "contradicted", "not testable")
+from .verdicts import VERDICTS as VERDICTS  # re-exported: the verdicts a claim can carry
+from .verdicts import Ruling
 
 
 class Claim(NamedTuple):
-    """One statement of the paper, our verdict and the number behind it."""
+    """One statement of the paper, our verdict, the number behind it and its sample size."""
 
     claim: str
     verdict: str
     evidence: str
+    n: int | None = None
+
+    @classmethod
+    def ruled(cls, claim: str, ruling: Ruling, context: str = "") -> Claim:
+        """A claim judged by a :mod:`~constrained_servo.studies.verdicts` rule."""
+        ev = ruling.evidence + (f"; {context}" if context else "")
+        return cls(claim, ruling.verdict, ev, ruling.n)
 
 
 @dataclass(frozen=True)
@@ -311,7 +318,9 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     claims = study.claims(summary)
     if claims:
         rep.heading("The paper's claims tested here")
-        rep.table(["claim", "verdict", "evidence"], [list(c) for c in claims])
+        rep.table(["claim", "verdict", "evidence", "n"],
+                  [[c.claim, c.verdict, c.evidence, "-" if c.n is None else str(c.n)]
+                   for c in claims])
     rep.text(f"Trials ran on: {where}; {len(tasks)} trials in {t_trials:.1f} s.")
     rep.write()
     summary["claims"] = [c._asdict() for c in claims]

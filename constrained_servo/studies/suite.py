@@ -167,7 +167,7 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
         del paper
     for n, s in summaries.items():
         for c in s.get("claims", []):
-            out.append((n, Claim(c["claim"], c["verdict"], c["evidence"])))
+            out.append((n, Claim(c["claim"], c["verdict"], c["evidence"], c.get("n"))))
     if "images" not in summaries:
         out.append(("images", Claim("Detected features from rendered images: left/right "
                                     "asymmetry, larger monocular variances, pose-flip peaks",
@@ -217,9 +217,9 @@ def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tu
              f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
              + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none") + ".", "",
              "## The paper's claims", "",
-             md_table(["study", "claim", "verdict", "evidence"],
-                      [[n, c.claim, QUICK_VERDICT if quick else c.verdict, c.evidence]
-                       for n, c in claims]), "",
+             md_table(["study", "claim", "verdict", "evidence", "n"],
+                      [[n, c.claim, QUICK_VERDICT if quick else c.verdict, c.evidence,
+                        "-" if c.n is None else str(c.n)] for n, c in claims]), "",
              "## Studies", "",
              md_table(["study", "report", "headline", "time [s]"],
                       [[n, f"[{n.replace('-', '_')}/report.md]({n.replace('-', '_')}/report.md)",

@@ -1,0 +1,254 @@
+r"""Verdict rules that can fail: equivalence bands, two one-sided tests, direction checks.
+
+A claim of the paper is judged from an interval, never from a point estimate, and a wider
+interval never makes a claim easier to pass:
+
+* **A value** (the paper's 2.30 ratio): ``reproduced`` when the whole 95 % interval lies
+  inside an equivalence band declared for the claim (:func:`relative_band`, e.g. ±25 % of
+  2.30); ``reproduced qualitatively`` when it lies outside the band but excludes the null
+  value on the paper's side (e.g. a ratio above 1); ``contradicted`` when it excludes the
+  null on the other side, or (no null) misses the band entirely; otherwise ``not testable``
+  (too wide to decide).
+* **An equality** (constrained = stacked): two one-sided tests (TOST) against a practical
+  margin: ``reproduced`` when both reject at 5 % (the 90 % interval of the mean difference
+  inside ±margin), ``contradicted`` when the 95 % interval lies outside ±margin, otherwise
+  ``not testable``.
+* **A direction** (the right camera worse than the left): ``reproduced qualitatively`` when
+  the interval excludes the null on the claimed side, ``contradicted`` on the other side,
+  ``not testable`` when it contains the null.
+* **A check**: a claim that follows from the setup by construction (2-D error of stereo
+  larger under i.i.d. goal noise) is labelled ``check`` when the interval meets the
+  prediction's band and ``check failed`` when not, with the prediction beside the measurement.
+
+Every rule returns a :class:`Ruling`: the verdict, the sentence behind it and the sample size.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy import stats as sps
+
+from ..exceptions import InvalidInputError
+from .stats import Interval
+
+REPRODUCED = "reproduced"
+QUALITATIVE = "reproduced qualitatively"
+CONTRADICTED = "contradicted"
+NOT_TESTABLE = "not testable"
+CHECK = "check"
+CHECK_FAILED = "check failed"
+#: Every verdict a claim can carry.
+VERDICTS = (REPRODUCED, QUALITATIVE, CONTRADICTED, NOT_TESTABLE, CHECK, CHECK_FAILED)
+#: Fewest units for which a bootstrap interval is printed (fewer: "n too small").
+MIN_BOOTSTRAP_N = 20
+
+
+class Band(NamedTuple):
+    """An equivalence band ``[low, high]`` around a claimed value."""
+
+    low: float
+    high: float
+
+    def contains(self, iv: Interval) -> bool:
+        """Whether the whole interval lies inside the band."""
+        return bool(self.low <= iv.low and iv.high <= self.high)
+
+    def misses(self, iv: Interval) -> bool:
+        """Whether the interval and the band do not meet."""
+        return bool(iv.high < self.low or iv.low > self.high)
+
+    def text(self, digits: int = 3, scale: float = 1.0) -> str:
+        """``[low, high]``."""
+        return f"[{self.low * scale:.{digits}g}, {self.high * scale:.{digits}g}]"
+
+
+class Ruling(NamedTuple):
+    """A verdict, the sentence behind it and the number of units it rests on."""
+
+    verdict: str
+    evidence: str
+    n: int | None = None
+
+
+def relative_band(value: float, fraction: float) -> Band:
+    """``value`` ± ``fraction`` · |value|.
+
+    Raises:
+        InvalidInputError: unless ``fraction`` is positive and finite.
+    """
+    check_band(fraction, "equivalence band")
+    half = abs(value) * fraction
+    return Band(value - half, value + half)
+
+
+def check_band(width: float, name: str = "equivalence band") -> float:
+    """``width`` if it is a positive finite number.
+
+    Raises:
+        InvalidInputError: otherwise (one line, names the option).
+    """
+    if not (isinstance(width, (int, float)) and math.isfinite(width) and width > 0):
+        raise InvalidInputError(f"{name} must be a positive number, got {width!r}")
+    return float(width)
+
+
+def _finite(iv: Interval) -> bool:
+    return bool(np.isfinite(iv.value) and np.isfinite(iv.low) and np.isfinite(iv.high))
+
+
+def _untestable(iv: Interval, n: int | None) -> Ruling | None:
+    if n is not None and n < 2:
+        return Ruling(NOT_TESTABLE, f"n = {n}: no interval", n)
+    if not _finite(iv):
+        return Ruling(NOT_TESTABLE, "no finite interval (n too small or a degenerate sample)", n)
+    return None
+
+
+def _side(iv: Interval, null: float) -> int:
+    """+1 / -1 when the interval excludes ``null`` above / below it, 0 when it contains it."""
+    return 1 if iv.low > null else -1 if iv.high < null else 0
+
+
+def value_verdict(iv: Interval, paper: float, band: Band, *, null: float | None = None,
+                  n: int | None = None, digits: int = 3, scale: float = 1.0,
+                  unit: str = "") -> Ruling:
+    """Judge a measured interval against the paper's value and its equivalence band.
+
+    Args:
+        iv: The measurement and its 95 % interval.
+        paper: The paper's value.
+        band: The equivalence band declared for the claim.
+        null: The value of "no effect" (1 for a ratio, 0 for a difference), if the claim
+            has a direction; the paper's value gives the side.
+        n: Sample size (units: positions, pairs).
+        digits, scale, unit: Formatting of the numbers.
+    """
+    bad = _untestable(iv, n)
+    if bad is not None:
+        return bad
+    u = f" {unit}" if unit else ""
+    ev = (f"measured {iv.text(digits, scale)}{u} against the paper's {paper * scale:.{digits}g}"
+          f"{u}, band {band.text(digits, scale)}")
+    if band.contains(iv):
+        return Ruling(REPRODUCED, ev + ": the interval lies inside the band", n)
+    if null is not None:
+        side, want = _side(iv, null), int(np.sign(paper - null))
+        if side and side == want:
+            return Ruling(QUALITATIVE, ev + f": outside the band, on the paper's side of "
+                          f"{null * scale:g}", n)
+        if side:
+            return Ruling(CONTRADICTED, ev + f": on the other side of {null * scale:g}", n)
+    elif band.misses(iv):
+        return Ruling(CONTRADICTED, ev + ": the interval misses the band", n)
+    return Ruling(NOT_TESTABLE, ev + ": too wide to decide", n)
+
+
+class Equivalence(NamedTuple):
+    """Two one-sided tests of |mean difference| < margin."""
+
+    mean: float
+    p_value: float
+    ci90: tuple[float, float]
+    margin: float
+    n: int
+
+    @property
+    def equivalent(self) -> bool:
+        """Both one-sided tests reject at 5 %."""
+        return bool(self.p_value < 0.05)
+
+
+def tost(differences: ArrayLike, margin: float) -> Equivalence:
+    r"""Two one-sided t-tests of :math:`-m < \mu < m` on paired differences.
+
+    Raises:
+        InvalidInputError: when the margin is not positive.
+    """
+    m = check_band(margin, "equivalence margin")
+    d = np.asarray(differences, dtype=float).ravel()
+    d = d[np.isfinite(d)]
+    n = int(d.size)
+    if n < 2:
+        return Equivalence(float(d.mean()) if n else math.nan, math.nan, (math.nan, math.nan),
+                           m, n)
+    mean = float(d.mean())
+    se = float(d.std(ddof=1) / math.sqrt(n))
+    if se == 0.0:  # a constant sample: the tests are exact
+        p = 0.0 if abs(mean) < m else 1.0
+        return Equivalence(mean, p, (mean, mean), m, n)
+    lower = sps.ttest_1samp(d, -m, alternative="greater").pvalue
+    upper = sps.ttest_1samp(d, m, alternative="less").pvalue
+    t = float(sps.t.ppf(0.95, n - 1))
+    return Equivalence(mean, float(max(lower, upper)), (mean - t * se, mean + t * se), m, n)
+
+
+def equality_verdict(differences: ArrayLike, margin: float, iv95: Interval | None = None, *,
+                     digits: int = 3, scale: float = 1.0, unit: str = "") -> Ruling:
+    """Judge "a = b" from paired differences a - b by TOST against ``margin``.
+
+    ``iv95`` (the 95 % interval of the mean difference, e.g. a bootstrap) decides
+    "contradicted": it lies outside ±margin. Without it the t interval is used.
+    """
+    eq = tost(differences, margin)
+    if eq.n < 2:
+        return Ruling(NOT_TESTABLE, f"n = {eq.n}: no test", eq.n)
+    u = f" {unit}" if unit else ""
+    f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
+    ev = (f"mean difference {f(eq.mean)}{u} (90 % CI {f(eq.ci90[0])}..{f(eq.ci90[1])}), "
+          f"TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}")
+    if eq.equivalent:
+        return Ruling(REPRODUCED, ev + ": equal within the margin", eq.n)
+    if iv95 is None:
+        t = float(sps.t.ppf(0.975, eq.n - 1))
+        half = (eq.ci90[1] - eq.ci90[0]) / 2 / float(sps.t.ppf(0.95, eq.n - 1)) * t
+        iv95 = Interval(eq.mean, eq.mean - half, eq.mean + half)
+    if iv95.low > margin or iv95.high < -margin:
+        return Ruling(CONTRADICTED, ev + ": the 95 % interval lies outside the margin", eq.n)
+    return Ruling(NOT_TESTABLE, ev + ": equivalence not shown, nor a difference beyond it",
+                  eq.n)
+
+
+def direction_verdict(iv: Interval, null: float, expected: int, what: str, *,
+                      n: int | None = None, digits: int = 3, scale: float = 1.0,
+                      unit: str = "") -> Ruling:
+    """Judge a claimed direction: ``expected`` = +1 (above ``null``) or -1 (below)."""
+    if expected not in (1, -1):
+        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+    bad = _untestable(iv, n)
+    if bad is not None:
+        return bad
+    u = f" {unit}" if unit else ""
+    ev = f"{what} {iv.text(digits, scale)}{u}"
+    side = _side(iv, null)
+    if side == expected:
+        return Ruling(QUALITATIVE, ev + f": excludes {null * scale:g} on the claimed side", n)
+    if side:
+        return Ruling(CONTRADICTED, ev + f": excludes {null * scale:g} on the other side", n)
+    return Ruling(NOT_TESTABLE, ev + f": contains {null * scale:g}", n)
+
+
+def check_verdict(iv: Interval, prediction: float, band: Band, why: str, *,
+                  n: int | None = None, digits: int = 3, scale: float = 1.0,
+                  unit: str = "") -> Ruling:
+    """A claim that follows from the setup: the prediction beside the measurement."""
+    bad = _untestable(iv, n)
+    if bad is not None:
+        return Ruling(CHECK_FAILED, bad.evidence, n)
+    u = f" {unit}" if unit else ""
+    ev = (f"predicted {prediction * scale:.{digits}g}{u} ({why}), measured "
+          f"{iv.text(digits, scale)}{u}")
+    if band.misses(iv):
+        return Ruling(CHECK_FAILED, ev + f": misses the band {band.text(digits, scale)}", n)
+    return Ruling(CHECK, ev, n)
+
+
+def interval_or_small(iv: Interval, n: int, digits: int = 3, scale: float = 1.0) -> str:
+    """``v [lo, hi]``, or ``v (n too small)`` below :data:`MIN_BOOTSTRAP_N` units."""
+    v = f"{iv.value * scale:.{digits}g}"
+    if n < MIN_BOOTSTRAP_N:
+        return f"{v} (n = {n}: n too small for an interval)"
+    return f"{v} [{iv.low * scale:.{digits}g}, {iv.high * scale:.{digits}g}]"
