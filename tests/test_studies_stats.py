@@ -55,3 +55,43 @@ def test_degenerate_samples():
     assert stats.mean_ci([]).value != stats.mean_ci([]).value  # NaN
     c = stats.mean_ci(np.ones(10))
     assert c.low == c.high == c.value == 1.0
+
+
+def test_intervals_are_not_clamped_to_contain_the_estimate(monkeypatch):
+    """A bootstrap whose intervals exclude the estimate is reported as it is (the old code
+    widened it to [min(lo, v), max(hi, v)], hiding the failure)."""
+    from types import SimpleNamespace
+
+    calls = []
+
+    def fake(data, statistic, method, **kw):
+        calls.append(method)
+        return SimpleNamespace(confidence_interval=SimpleNamespace(low=5.0, high=6.0))
+
+    monkeypatch.setattr(stats.stats, "bootstrap", fake)
+    iv = stats.mean_ci([1.0, 2.0, 3.0])
+    assert (iv.low, iv.high) == (5.0, 6.0) and not iv.contains_value
+    assert calls == ["BCa", "percentile"] and iv.method == stats.EXCLUDES_ESTIMATE
+    assert "excludes the estimate" in iv.text()
+    d = stats.with_ci({}, "x", iv)
+    assert d["x_ci95"] == [5.0, 6.0] and d["x_ci95_method"] == stats.EXCLUDES_ESTIMATE
+
+
+def test_bca_excluding_the_estimate_falls_back_to_percentile_and_says_so(monkeypatch):
+    from types import SimpleNamespace
+
+    bounds = {"BCa": (5.0, 6.0), "percentile": (1.5, 2.5)}
+
+    def fake(data, statistic, method, **kw):
+        lo, hi = bounds[method]
+        return SimpleNamespace(confidence_interval=SimpleNamespace(low=lo, high=hi))
+
+    monkeypatch.setattr(stats.stats, "bootstrap", fake)
+    iv = stats.mean_ci([1.0, 2.0, 3.0])
+    assert (iv.low, iv.high) == (1.5, 2.5) and iv.method == stats.PERCENTILE_FALLBACK
+    assert "BCa interval excluded" in stats.with_ci({}, "x", iv)["x_ci95_method"]
+
+
+def test_an_ordinary_bca_interval_carries_no_method_note():
+    ok = stats.mean_ci(np.random.default_rng(0).normal(0, 1, 30))
+    assert ok.method == stats.BCA and "x_ci95_method" not in stats.with_ci({}, "x", ok)

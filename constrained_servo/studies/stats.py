@@ -2,9 +2,13 @@ r"""Seeded bootstrap confidence intervals and sentences computed from them.
 
 Every mean, variance and ratio a study reports carries a 95 % interval ``X_ci95 = [low,
 high]`` from :func:`scipy.stats.bootstrap` (BCa, or percentile where BCa is undefined,
-e.g. a constant sample). Sentences comparing two quantities are built from the numbers:
-which way the comparison goes and whether the interval excludes "no difference" (0 for a
-difference, 1 for a ratio).
+e.g. a constant sample, or where the BCa interval does not contain the estimate). Intervals
+are never widened to contain the estimate: a percentile fallback is named in
+``Interval.method`` (and ``X_ci95_method`` in a summary), and a percentile interval that
+still excludes the estimate is reported as it is. Sentences comparing two quantities are
+built from the numbers: which way the comparison goes and whether the interval excludes "no
+difference" (0 for a difference, 1 for a ratio); verdicts on the paper's claims are
+:mod:`~constrained_servo.studies.verdicts`' (equivalence bands, TOST, directions).
 """
 
 from __future__ import annotations
@@ -26,12 +30,28 @@ RESAMPLES = 2000
 LEVEL = 0.95
 
 
+#: How an interval was computed (``Interval.method``).
+BCA = "BCa"
+PERCENTILE = "percentile"
+#: BCa was finite but excluded the estimate: percentile instead.
+PERCENTILE_FALLBACK = "percentile (the BCa interval excluded the estimate)"
+#: Neither interval contains the estimate: the percentile one, as it is.
+EXCLUDES_ESTIMATE = "percentile, excludes the estimate"
+
+
 class Interval(NamedTuple):
-    """A point estimate and its bootstrap interval."""
+    """A point estimate and its bootstrap interval (not clamped to contain the estimate)."""
 
     value: float
     low: float
     high: float
+    method: str = BCA
+    """:data:`BCA`, or which fallback gave the bounds."""
+
+    @property
+    def contains_value(self) -> bool:
+        """Whether ``low <= value <= high``."""
+        return bool(self.low <= self.value <= self.high)
 
     @property
     def ci(self) -> list[float]:
@@ -46,7 +66,8 @@ class Interval(NamedTuple):
         """``v [lo, hi] unit`` with ``digits`` significant digits."""
         u = f" {unit}" if unit else ""
         f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
-        return f"{f(self.value)} (95 % CI {f(self.low)}..{f(self.high)}){u}"
+        how = "" if self.method == BCA else f", {self.method}"
+        return f"{f(self.value)} (95 % CI {f(self.low)}..{f(self.high)}{how}){u}"
 
 
 def _clean(x: ArrayLike) -> FloatArray:
@@ -67,8 +88,9 @@ def bootstrap_ci(samples: Sequence[ArrayLike], statistic: Callable[..., float], 
         resamples: Number of bootstrap resamples.
 
     Returns:
-        The point estimate on the full samples and its interval; NaNs for empty samples,
-        ``[v, v]`` for a single observation.
+        The point estimate on the full samples and its interval (BCa; percentile where BCa
+        fails or excludes the estimate, named in ``method``; never widened to contain the
+        estimate); NaNs for empty samples, ``[v, v]`` for a single observation.
     """
     data = [np.asarray(s, dtype=float).ravel() for s in samples]
     if paired:
@@ -77,12 +99,13 @@ def bootstrap_ci(samples: Sequence[ArrayLike], statistic: Callable[..., float], 
     else:
         data = [d[np.isfinite(d)] for d in data]
     if any(len(d) == 0 for d in data):
-        return Interval(math.nan, math.nan, math.nan)
+        return Interval(math.nan, math.nan, math.nan, "none (empty sample)")
     value = float(statistic(*data))
     if any(len(d) < 2 for d in data) or all(np.ptp(d) == 0 for d in data):
-        return Interval(value, value, value)
+        return Interval(value, value, value, "exact (a constant or single-unit sample)")
 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xB007]))
+    found: dict[str, tuple[float, float]] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # degenerate BCa warns; we fall back below
         for method in ("BCa", "percentile"):
@@ -94,9 +117,18 @@ def bootstrap_ci(samples: Sequence[ArrayLike], statistic: Callable[..., float], 
             except (ValueError, FloatingPointError):
                 continue
             lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
-            if np.isfinite(lo) and np.isfinite(hi):
-                return Interval(value, min(lo, value), max(hi, value))
-    return Interval(value, math.nan, math.nan)
+            if not (np.isfinite(lo) and np.isfinite(hi)):
+                continue
+            found[method] = (lo, hi)
+            if lo <= value <= hi:
+                how = BCA if method == "BCa" else (
+                    PERCENTILE_FALLBACK if "BCa" in found else PERCENTILE)
+                return Interval(value, lo, hi, how)
+    if "percentile" in found:  # no interval contains the estimate: reported as it is
+        return Interval(value, *found["percentile"], EXCLUDES_ESTIMATE)
+    if "BCa" in found:
+        return Interval(value, *found["BCa"], "BCa, excludes the estimate")
+    return Interval(value, math.nan, math.nan, "none (bootstrap failed)")
 
 
 def mean_ci(x: ArrayLike, seed: int = 0) -> Interval:
@@ -149,9 +181,12 @@ def describe(x: ArrayLike, seed: int = 0, prefix: str = "") -> dict[str, Any]:
 
 
 def with_ci(d: dict[str, Any], key: str, iv: Interval) -> dict[str, Any]:
-    """Set ``d[key]`` and ``d[key + '_ci95']``; returns ``d``."""
+    """Set ``d[key]`` and ``d[key + '_ci95']`` (and ``d[key + '_ci95_method']`` when the
+    interval is not BCa's); returns ``d``."""
     d[key] = iv.value
     d[key + "_ci95"] = iv.ci
+    if iv.method != BCA:
+        d[key + "_ci95_method"] = iv.method
     return d
 
 
