@@ -119,3 +119,42 @@ def test_interval_or_small():
     iv = Interval(1.0, 0.5, 1.5)
     assert "n too small" in interval_or_small(iv, 4)
     assert interval_or_small(iv, 20) == "1 [0.5, 1.5]"
+
+
+def test_effect_verdict_needs_an_effect_beyond_the_margin():
+    from constrained_servo.studies.verdicts import effect_verdict
+
+    rng = np.random.default_rng(1)
+    # a consistent 1.6e-7 m gain (the goal correction): "the interval excludes 0" passed it
+    tiny = rng.normal(-1.6e-7, 1e-8, 30)
+    assert effect_verdict(tiny, 1e-4, -1, "corrected - raw").verdict == CONTRADICTED
+    assert effect_verdict(rng.normal(-5e-4, 1e-4, 30), 1e-4, -1, "d").verdict == QUALITATIVE
+    assert effect_verdict(rng.normal(5e-4, 1e-4, 30), 1e-4, -1, "d").verdict == CONTRADICTED
+    assert effect_verdict(rng.normal(-1e-4, 3e-4, 8), 1e-4, -1, "d").verdict == NOT_TESTABLE
+    assert effect_verdict([1.0], 1e-4, -1, "d").verdict == NOT_TESTABLE
+    with pytest.raises(InvalidInputError):
+        effect_verdict(tiny, -1.0, -1, "d")
+    with pytest.raises(InvalidInputError):
+        effect_verdict(tiny, 1e-4, 0, "d")
+
+
+def test_combine_takes_the_least_favourable_verdict_and_the_smallest_n():
+    from constrained_servo.studies.verdicts import Ruling, combine
+
+    r = combine([("a", Ruling(REPRODUCED, "x", 30)), ("b", Ruling(NOT_TESTABLE, "y", 12))])
+    assert r.verdict == NOT_TESTABLE and r.n == 12 and "a: reproduced (x)" in r.evidence
+    assert combine([("a", Ruling(CHECK, "x", 3)), ("b", Ruling(CHECK_FAILED, "y", 3))]).verdict \
+        == CHECK_FAILED
+    assert combine([]).verdict == NOT_TESTABLE
+
+
+def test_proportion_difference_interval():
+    from constrained_servo.studies.verdicts import proportion_difference, wilson
+
+    p, lo, hi = wilson(10, 20)
+    assert p == 0.5 and lo < 0.5 < hi
+    iv = proportion_difference(18, 20, 10, 20)
+    assert iv.value == pytest.approx(0.4) and 0 < iv.low < 0.4 < iv.high < 1
+    same = proportion_difference(10, 20, 10, 20)
+    assert same.low < 0 < same.high
+    assert np.isnan(proportion_difference(0, 0, 1, 2).value)

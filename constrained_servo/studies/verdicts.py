@@ -16,11 +16,16 @@ interval never makes a claim easier to pass:
 * **A direction** (the right camera worse than the left): ``reproduced qualitatively`` when
   the interval excludes the null on the claimed side, ``contradicted`` on the other side,
   ``not testable`` when it contains the null.
+* **An effect** (the goal correction improves the result; eq. 9 beats eq. 4): a benefit
+  must exceed a practical margin (:func:`effect_verdict`): ``reproduced qualitatively`` when
+  the 95 % interval lies beyond it on the claimed side, ``contradicted`` when TOST shows the
+  effect is smaller than the margin or the interval excludes 0 on the other side.
 * **A check**: a claim that follows from the setup by construction (2-D error of stereo
   larger under i.i.d. goal noise) is labelled ``check`` when the interval meets the
   prediction's band and ``check failed`` when not, with the prediction beside the measurement.
 
-Every rule returns a :class:`Ruling`: the verdict, the sentence behind it and the sample size.
+Every rule returns a :class:`Ruling`: the verdict, the sentence behind it and the sample size;
+:func:`combine` makes one verdict (the least favourable) of a claim's several conditions.
 """
 
 from __future__ import annotations
@@ -252,3 +257,80 @@ def interval_or_small(iv: Interval, n: int, digits: int = 3, scale: float = 1.0)
     if n < MIN_BOOTSTRAP_N:
         return f"{v} (n = {n}: n too small for an interval)"
     return f"{v} [{iv.low * scale:.{digits}g}, {iv.high * scale:.{digits}g}]"
+
+
+def effect_verdict(differences: ArrayLike, margin: float, expected: int, what: str,
+                   iv95: Interval | None = None, *, digits: int = 3, scale: float = 1.0,
+                   unit: str = "") -> Ruling:
+    """Judge a claimed effect (a benefit): a mean paired difference beyond ``margin`` on the
+    ``expected`` side (+1: above, -1: below 0).
+
+    ``reproduced qualitatively`` when the 95 % interval (``iv95``, else the t interval) lies
+    beyond the margin on the claimed side; ``contradicted`` when TOST shows the effect is
+    smaller than the margin (equivalence with no effect) or the interval excludes 0 on the
+    other side; otherwise ``not testable``. A tiny but consistent effect (a 3e-6 mm gain)
+    is therefore no benefit.
+    """
+    if expected not in (1, -1):
+        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+    eq = tost(differences, margin)
+    if eq.n < 2:
+        return Ruling(NOT_TESTABLE, f"n = {eq.n}: no test", eq.n)
+    if iv95 is None:
+        t975, t95 = float(sps.t.ppf(0.975, eq.n - 1)), float(sps.t.ppf(0.95, eq.n - 1))
+        half = (eq.ci90[1] - eq.ci90[0]) / 2 / t95 * t975
+        iv95 = Interval(eq.mean, eq.mean - half, eq.mean + half)
+    u = f" {unit}" if unit else ""
+    f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
+    side = "below -" if expected < 0 else "above +"
+    ev = (f"{what}: mean {f(eq.mean)}{u} (95 % CI {f(iv95.low)}..{f(iv95.high)}), claimed "
+          f"{side}{f(margin)}{u}; TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}")
+    if (expected < 0 and iv95.high < -margin) or (expected > 0 and iv95.low > margin):
+        return Ruling(QUALITATIVE, ev + ": an effect beyond the margin, on the claimed side",
+                      eq.n)
+    if eq.equivalent:
+        return Ruling(CONTRADICTED, ev + ": the effect is smaller than the margin (no "
+                      "practical effect)", eq.n)
+    if _side(iv95, 0.0) == -expected:
+        return Ruling(CONTRADICTED, ev + ": the interval excludes 0 on the other side", eq.n)
+    return Ruling(NOT_TESTABLE, ev + ": neither an effect beyond the margin nor its absence "
+                  "is shown", eq.n)
+
+
+#: How strongly a verdict speaks against a claim when several rulings make one verdict.
+_WORST = (CHECK_FAILED, CONTRADICTED, NOT_TESTABLE, QUALITATIVE, CHECK, REPRODUCED)
+
+
+def combine(rulings: list[tuple[str, Ruling]], sep: str = "; ") -> Ruling:
+    """One verdict from several labelled rulings (the conditions of one claim): the least
+    favourable verdict; every condition's evidence, labelled; n the smallest sample size."""
+    if not rulings:
+        return Ruling(NOT_TESTABLE, "no condition to judge", None)
+    verdict = min((r.verdict for _, r in rulings), key=_WORST.index)
+    ns = [r.n for _, r in rulings if r.n is not None]
+    ev = sep.join(f"{label}: {r.verdict} ({r.evidence})" if len(rulings) > 1 else r.evidence
+                  for label, r in rulings)
+    return Ruling(verdict, ev, min(ns) if ns else None)
+
+
+def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float, float]:
+    """A proportion ``k / n`` and its 95 % Wilson score interval (NaNs for n = 0)."""
+    if n <= 0:
+        return math.nan, math.nan, math.nan
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return p, max(0.0, mid - half), min(1.0, mid + half)
+
+
+def proportion_difference(k1: int, n1: int, k2: int, n2: int) -> Interval:
+    """``k1/n1 - k2/n2`` and its 95 % Newcombe (hybrid Wilson score) interval."""
+    p1, l1, u1 = wilson(k1, n1)
+    p2, l2, u2 = wilson(k2, n2)
+    if not (n1 > 0 and n2 > 0):
+        return Interval(math.nan, math.nan, math.nan, "none (empty sample)")
+    d = p1 - p2
+    lo = d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)
+    hi = d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
+    return Interval(d, lo, hi, "Newcombe")
