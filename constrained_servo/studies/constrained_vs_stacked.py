@@ -8,6 +8,11 @@ per-position 3-D errors and their difference (Figure 9) and the screws of one ru
 identical when G J = 0): no noise (control), the desired Jacobian, a miscalibrated rig
 (the controller's right-camera extrinsics off), larger noise, and the goal corrected
 onto the epipolar manifold beforehand (Sampson step, ``correct_goal``).
+
+Verdicts: "constrained = stacked" is an equivalence, two one-sided tests of the mean paired
+difference against ``--margin`` (0.1 mm: "well under a millimetre"); the noiseless control
+is a check (G J = 0 by construction); the goal correction's claimed benefit must exceed the
+same margin (:func:`~constrained_servo.studies.verdicts.effect_verdict`).
 """
 
 from __future__ import annotations
@@ -22,8 +27,17 @@ from numpy.typing import NDArray
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..loops.simulation import Trace
 from . import figures, stats
+from . import verdicts as vd
 from .common import robot
-from .framework import Context, Option, declare, goal_noise_option, noise_option, steps_option
+from .framework import (
+    Claim,
+    Context,
+    Option,
+    declare,
+    goal_noise_option,
+    noise_option,
+    steps_option,
+)
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
@@ -32,6 +46,9 @@ from .trials import LawRun, TrialTask, build_controller, run_trial
 NAME = "constrained-vs-stacked"
 FloatArray = NDArray[np.float64]
 PAIR = ("stereo", "constrained")
+#: Default equivalence margin of "constrained = stacked" [m]: "well under a millimetre" read
+#: as an order of magnitude below it.
+MARGIN_M = 1e-4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +162,7 @@ def run_pair(task: PairTask) -> PairOutcome:
 
 def tasks(ctx: Context) -> list[PairTask]:
     """Every variant at every position (the first variant's position 0 keeps its traces)."""
+    vd.check_band(ctx.margin, f"{NAME}: --margin (equivalence margin)")
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
     out: list[PairTask] = []
     for vi, v in enumerate(variants(ctx.noise, ctx.large_noise)):
@@ -188,11 +206,12 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
                         goal_sampson_rms_px=[r.goal_sampson_px for r in rs])
         row.update({"max_abs_difference_m": float(np.abs(d).max(initial=0.0)),
                     "errors_3d_stacked_m": es.tolist(), "errors_3d_constrained_m": ec.tolist(),
-                    "positions_ok": len(rs)})
+                    "position_ids": [r.position for r in rs], "positions_ok": len(rs)})
         table[v.name] = row
     base = table[vs[0].name]
     s: dict[str, Any] = {
         "noise_px": ctx.noise, "goal_noise_px": ctx.goal_noise, "steps": ctx.steps,
+        "equivalence_margin_m": ctx.margin,
         "miscalibration": {"rotation_deg": ctx.miscalibration[0],
                            "translation_m": ctx.miscalibration[1]},
         "variants": table,
@@ -201,13 +220,73 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
         "rig_geometry": dataclasses.asdict(DEFAULT_GEOMETRY),
         "failures": {f"{r.variant}/{r.position}": r.failures for r in results if r.failures},
     }
-    s["sentences"] = {"base": stats.compare_sentence(
-        "the constrained law", "the stacked law",
-        stats.difference_ci(base["errors_3d_constrained_m"], base["errors_3d_stacked_m"],
-                            ctx.seed + 999),
-        f"3-D error at {ctx.noise:g} px", digits=2, scale=1e3, unit="mm").sentence,
-        "reading": _reading(s)}
+    eq = equality(base, ctx.margin, ctx.seed + 999)
+    s["sentences"] = {"base": f"Constrained - stacked 3-D error at {ctx.noise:g} px: "
+                              f"{eq.evidence} (n = {eq.n}).",
+                      "reading": _reading(s)}
     return s
+
+
+def _differences(row: dict[str, Any]) -> FloatArray:
+    return np.asarray(row["errors_3d_constrained_m"]) - np.asarray(row["errors_3d_stacked_m"])
+
+
+def equality(row: dict[str, Any], margin: float, seed: int = 0) -> vd.Ruling:
+    """"constrained = stacked" for one variant: TOST of the paired differences against
+    ``margin`` [m] (the 95 % bootstrap interval decides "contradicted")."""
+    iv = stats.difference_ci(row["errors_3d_constrained_m"], row["errors_3d_stacked_m"], seed)
+    return vd.equality_verdict(_differences(row), margin, iv, digits=2, scale=1e3, unit="mm")
+
+
+def correction_effect(raw: dict[str, Any], corrected: dict[str, Any], margin: float,
+                      law: str = "constrained", seed: int = 0) -> vd.Ruling:
+    """The goal correction's claimed benefit: the paired (same position, same noise draws)
+    change of ``law``'s final 3-D error, corrected - raw, must lie below -``margin`` [m]."""
+    key = f"errors_3d_{law}_m"
+    a = dict(zip(raw.get("position_ids", range(len(raw[key]))), raw[key]))
+    b = dict(zip(corrected.get("position_ids", range(len(corrected[key]))), corrected[key]))
+    common = sorted(set(a) & set(b))
+    xa, xb = np.array([a[i] for i in common]), np.array([b[i] for i in common])
+    iv = stats.difference_ci(xb, xa, seed) if len(common) > 1 else None
+    return vd.effect_verdict(xb - xa, margin, -1, f"corrected - uncorrected {law} 3-D error",
+                             iv, digits=2, scale=1e3, unit="mm")
+
+
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """Equivalence at precise detection (TOST), the noiseless check, the goal correction."""
+    t, margin, noise = s["variants"], s["equivalence_margin_m"], s["noise_px"]
+    names = list(t)
+    est = f"estimated J, {noise:g} px"
+    conds = [(names[0], equality(t[names[0]], margin, s["seed"] + 999))]
+    if est in t:
+        conds.append((est + " (the paper's Figures 9-10: J from the images)",
+                      equality(t[est], margin, s["seed"] + 998)))
+    out = [Claim.ruled(
+        f"With precise detection ({noise:g} px) constrained and stacked 3-D results differ by "
+        "well under a millimetre (section 5.3)", vd.combine(conds),
+        f"largest single difference {1e3 * t[names[0]]['max_abs_difference_m']:.2g} mm; "
+        f"margin {1e3 * margin:g} mm = a tenth of the paper's millimetre")]
+    nl = t.get("noiseless")
+    if nl and nl["positions_ok"]:
+        iv = stats.Interval(nl["mean_difference_m"], *nl["mean_difference_m_ci95"])
+        out.append(Claim.ruled(
+            "Without noise the two laws are identical (eqs. 10-12: G J = 0)",
+            vd.check_verdict(iv, 0.0, vd.Band(-margin, margin), "G J = 0 by construction: "
+                             "the features come from rigid points seen by the modelled rig",
+                             n=nl["positions_ok"], digits=2, scale=1e3, unit="mm"),
+            f"|G J|/|J| = {nl['mean_gj_ratio']:.1g}"))
+    if "goal corrected" in t:
+        raw, cor = t[names[0]], t["goal corrected"]
+        r = correction_effect(raw, cor, margin, "constrained", s["seed"] + 997)
+        stk = correction_effect(raw, cor, margin, "stacked", s["seed"] + 996)
+        out.append(Claim.ruled(
+            "An a priori correction of s* onto the epipolar manifold improves the result of the "
+            "constrained law (section 4, advantage 2)", r,
+            f"s* Sampson distance {raw['goal_sampson_rms_px']:.2g} -> "
+            f"{cor['goal_sampson_rms_px']:.1g} px; stacked law: {stk.verdict}; the Sampson "
+            "step moves s* along G^T and J^T G^T = 0, so to first order the fixed point does "
+            "not move"))
+    return out
 
 
 def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], rep: Report) -> None:
@@ -407,6 +486,8 @@ STUDY = declare(
             nargs=2,
         ),
         steps_option(60, 40),
+        Option("--margin", float, MARGIN_M, "equivalence margin of constrained = stacked and "
+               "the smallest benefit of the goal correction [m]", high=1.0),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

@@ -150,21 +150,6 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
         out.append(("smoothness", Claim(
             "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
             "stereo ones do not (section 5.2.4)", "reproduced" if more else "contradicted", ev)))
-    cvs = summaries.get("constrained-vs-stacked")
-    if cvs:
-        paper = cvs["variants"].get("paper (noise)", {})
-        mx = cvs.get("max_abs_difference_m", float("nan"))
-        est = {k: v for k, v in cvs["variants"].items() if k.startswith("estimated J")}
-        ev = f"at {cvs['noise_px']:g} px the laws differ by at most {1e3 * mx:.2g} mm"
-        ev += "".join(
-            f"; {k}: max {1e3 * v['max_abs_difference_m']:.2g} mm" for k, v in est.items()
-        )
-        out.append(("constrained-vs-stacked", Claim(
-            "With precise detection (0.05 px) constrained and stacked 3-D results differ by well "
-            "under a millimetre (section 5.3)",
-            "reproduced" if cvs.get("well_under_1mm") and all(
-                v["max_abs_difference_m"] < 1e-3 for v in est.values()) else "contradicted", ev)))
-        del paper
     for n, s in summaries.items():
         for c in s.get("claims", []):
             out.append((n, Claim(c["claim"], c["verdict"], c["evidence"], c.get("n"))))
@@ -183,9 +168,6 @@ def _headline(s: dict[str, Any]) -> str:
         return (f"stereo {1e3 * s['laws']['stereo']['mean_3d_error_m']:.2f} mm, mono "
                 f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {s['ratio_mono_over_stereo']:.2f} "
                 f"[{ci[0]:.2f}, {ci[1]:.2f}]")
-    if n == "constrained-vs-stacked":
-        return (f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm "
-                f"at {s['noise_px']:g} px")
     if n == "smoothness":
         return "mono more peaks than stereo: " + str(s.get("mono_more_peaks_than_stereo"))
     module = STUDIES.get(str(n))
