@@ -80,3 +80,77 @@ def test_output_folder_that_is_a_file_is_refused(tmp_path):
     f.write_text("x")
     with pytest.raises(InvalidInputError, match="is a file"):
         run_study("calibration", ["--quick", "--out", str(f)])
+
+
+def _cond(level, ratio, ci, diff=0.0, diff_ci=(0.0, 0.0), gj=0.0):
+    return {"level": level, "ratio_mono_over_stereo": ratio, "ratio_mono_over_stereo_ci95": ci,
+            "constrained_minus_stacked_abs_m": diff,
+            "constrained_minus_stacked_abs_m_ci95": list(diff_ci), "gj_ratio": gj, "n": 40,
+            "n_pairs": 40}
+
+
+def _crafted(taught_f, modelled=None):
+    exact = _cond(0.0, 2.2, [2.0, 2.4], 1e-13, (0.0, 2e-13), 1e-16)
+    kinds = {"fundamental": {"label": "F", "unit": "N", "goals": {"taught": taught_f}}}
+    if modelled:
+        kinds["focal"] = {"label": "focal", "unit": "%", "goals": {"modelled": modelled,
+                                                                   "taught": modelled}}
+    return {"exact": exact, "kinds": kinds, "equivalence_margin_m": 1e-4}
+
+
+def test_largest_f_error_is_the_fewest_correspondences():
+    """Bug: the largest-error condition of F was N = 200 correspondences, the smallest error."""
+    from constrained_servo.studies.calibration import claims, largest_error
+
+    pts = [_cond(8.0, 2.2, [2.0, 2.4], 8e-4, (6e-4, 1e-3), 0.03),
+           _cond(200.0, 2.2, [2.0, 2.4], 2e-5, (1e-5, 3e-5), 8e-4)]
+    assert largest_error("fundamental", pts)["level"] == 8.0
+    assert largest_error("focal", [_cond(1.0, 1, [1, 1]), _cond(5.0, 1, [1, 1])])["level"] == 5.0
+    cs = claims(_crafted(pts))
+    assert "fundamental 8 N" in cs[0].evidence and "200" not in cs[0].evidence
+    differ = cs[-1]
+    assert "N = 8 " in differ.evidence and differ.verdict == "reproduced qualitatively"
+
+
+def test_taught_goal_claim_is_a_check_not_a_finding():
+    """The taught-goal ratio equals the exact rig's by construction: 'check', never
+    'reproduced' (the old rule), and 'check failed' when it leaves the prediction's band."""
+    from constrained_servo.studies.calibration import claims
+
+    same = [_cond(8.0, 2.2, [2.1, 2.3])]
+    c = claims(_crafted(same))[0]
+    assert c.verdict == "check" and "predicted 2.2" in c.evidence and c.n == 40
+    moved = [_cond(8.0, 4.0, [3.8, 4.2])]
+    assert claims(_crafted(moved))[0].verdict == "check failed"
+
+
+def test_modelled_goal_claim_checks_the_direction_of_every_condition():
+    from constrained_servo.studies.calibration import claims
+
+    f = [_cond(8.0, 2.2, [2.1, 2.3])]
+    above = [_cond(1.0, 1.2, [1.1, 1.4]), _cond(5.0, 1.3, [1.1, 1.6])]
+    below = [_cond(1.0, 1.2, [1.1, 1.4]), _cond(5.0, 0.6, [0.4, 0.8])]
+    assert claims(_crafted(f, above))[1].verdict == "reproduced qualitatively"
+    # the old rule looked at the interval only, not at the largest-error condition's direction
+    assert claims(_crafted(f, below))[1].verdict == "contradicted"
+
+
+def test_a_tiny_law_difference_with_estimated_f_is_not_a_difference():
+    from constrained_servo.studies.calibration import claims
+
+    f = [_cond(8.0, 2.2, [2.1, 2.3], 3e-9, (2e-9, 4e-9), 0.01)]
+    assert claims(_crafted(f))[-1].verdict == "contradicted"  # below the 0.1 mm margin
+
+
+def test_reconciling_sentence_is_computed_from_the_numbers(summary):
+    txt = summary["sentences"]["few_correspondences"]
+    p = summary["kinds"]["fundamental"]["goals"]["taught"][0]
+    assert f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g} mm" in txt and "G J = 0" in txt
+
+
+@pytest.mark.parametrize("margin", ["0", "-0.001"])
+def test_a_margin_that_is_not_positive_fails_before_any_trial(margin, tmp_path):
+    with pytest.raises(InvalidInputError, match="--margin"):
+        run_study("calibration", ["--quick", "--margin", margin, "--out", str(tmp_path / "o"),
+                                  "--no-progress"])
+    assert not (tmp_path / "o" / "summary.json").exists()

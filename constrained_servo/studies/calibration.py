@@ -14,6 +14,13 @@ controller's believed rig, plus noise: the goal comes from a model, so calibrati
 become 3-D errors). Per condition: the 3-D error at convergence per law, mono / stereo,
 |G J| / |J| at the start (0: eq. 9 and eq. 4 coincide) and the difference between the
 constrained and stacked laws.
+
+Verdicts: with a taught goal an image-based law's fixed point is s = s* whatever its
+calibration (and the mono and stacked laws never use F), so "stereo beats mono under
+calibration errors" is a *check* there (prediction: the exact rig's ratio); with a modelled
+goal it is a direction (mono / stereo above 1); "eq. 9 = eq. 4 with the exact rig" is a
+check (G J = 0 by construction) and "they differ with an estimated F" needs the mean
+|constrained - stacked| beyond ``--margin`` (0.1 mm).
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from ..geometry.epipolar import epipolar_gradient_rows
 from ..geometry.stereo import StereoRig
 from . import ci_figures
 from . import stats as st
+from . import verdicts as vd
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
 from .loop import servo
@@ -48,6 +56,21 @@ KINDS: dict[str, tuple[str, str, tuple[float, ...]]] = {
 }
 GOALS = ("taught", "modelled")
 FloatArray = NDArray[np.float64]
+#: Kinds whose error shrinks as the level grows (more correspondences, a better F).
+SHRINKING = ("fundamental",)
+#: Half-width of the taught-goal check's band around the exact rig's ratio [fraction].
+TAUGHT_CHECK_FRACTION = 0.10
+#: Default margin of "constrained = stacked" and of "they differ" [m].
+MARGIN_M = 1e-4
+#: F estimated from at most this many correspondences: "few" (the reconciling sentence).
+FEW_CORRESPONDENCES = 15
+
+
+def largest_error(kind: str, pts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The condition of ``pts`` with the largest calibration error: the largest level, or
+    for F (level = number of correspondences) the smallest."""
+    pick = min if kind in SHRINKING else max
+    return pick(pts, key=lambda p: p["level"])
 
 
 @dataclass(frozen=True)
@@ -211,6 +234,7 @@ def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
 def tasks(ctx: Context) -> list[CalibrationTask]:
     """Every (position, kind, level, goal mode); F estimation only with taught goals
     (its cameras are exact, so a modelled goal is the taught one)."""
+    vd.check_band(ctx.margin, "calibration: --margin (equivalence margin)")
     conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
     if ctx.trials:  # as many positions as --trials needs; the summary reports them
         per_position = sum(1 for kind, _ in conds for goal in GOALS
@@ -255,6 +279,8 @@ def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
     st.with_ci(d, "gj_ratio", st.mean_ci([r.gj_ratio for r in group], seed + 9))
     st.with_ci(d, "screw_rel_diff", st.mean_ci([r.screw_rel_diff for r in group], seed + 10))
     d["failures"] = sum(len(r.failures) for r in group)
+    d["n"] = int(np.sum(np.isfinite(left) & np.isfinite(right) & np.isfinite(stereo)))
+    d["n_pairs"] = int(np.sum(np.isfinite(_errs(group, "constrained")) & np.isfinite(stereo)))
     return d
 
 
@@ -274,9 +300,32 @@ def summarize(ctx: Context, results: list[CalibrationOutcome]) -> dict[str, Any]
                 pts.append(c)
             kinds[kind]["goals"][goal] = pts
     sentences = _sentences(exact, kinds, results, ctx.seed)
-    return {"goal_noise_px": ctx.goal_noise, "f_noise_px": ctx.f_noise, "steps_max": ctx.steps,
-            "rig_geometry": DEFAULT_GEOMETRY.describe(), "exact": exact, "kinds": kinds,
-            "sentences": sentences}
+    s = {"goal_noise_px": ctx.goal_noise, "f_noise_px": ctx.f_noise, "steps_max": ctx.steps,
+         "equivalence_margin_m": ctx.margin, "rig_geometry": DEFAULT_GEOMETRY.describe(),
+         "exact": exact, "kinds": kinds, "sentences": sentences}
+    sentences["few_correspondences"] = few_correspondences_sentence(s)
+    return s
+
+
+def few_correspondences_sentence(s: dict[str, Any]) -> str:
+    """Why the laws differ here by more than the constrained-vs-stacked study's bound."""
+    f = s["kinds"].get("fundamental", {}).get("goals", {}).get("taught", [])
+    few = [p for p in f if p["level"] <= FEW_CORRESPONDENCES] or f[:1]
+    if not few:
+        return ""
+    lv = sorted(p["level"] for p in few)
+    d = [1e3 * p["constrained_minus_stacked_abs_m"] for p in few]
+    g = [p["gj_ratio"] for p in few]
+
+    def span(x: list[float], fmt: str) -> str:
+        return f"{min(x):{fmt}}-{max(x):{fmt}}" if len(x) > 1 else f"{x[0]:{fmt}}"
+
+    return (f"With F estimated from {span(lv, 'g')} correspondences the constrained and stacked "
+            f"laws differ by {span(d, '.2g')} mm on average (|G J|/|J| = {span(g, '.2g')}, "
+            f"exact rig {s['exact']['gj_ratio']:.1g}): the controller's J is the exact cameras' "
+            "Jacobian and is not consistent with the estimated F, so G J != 0; the "
+            "constrained-vs-stacked study's sub-millimetre bound holds with an exact model "
+            "Jacobian, where G J = 0 up to the measurement noise.")
 
 
 def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[CalibrationOutcome],
@@ -284,7 +333,7 @@ def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[Calib
     out: dict[str, str] = {}
     for kind, k in kinds.items():
         for goal, pts in k["goals"].items():
-            top = pts[-1]
+            top = largest_error(kind, pts)
             lv = top["level"]
             grp = _group(results, kind, lv, goal)
             ex = _group(results, "exact", 0.0, "taught")
@@ -363,6 +412,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
                   + ["mono / stereo", "|GJ|/|J|", "|constrained - stacked| [mm]"], rows, 3)
         for goal in k["goals"]:
             rep.text(s["sentences"][f"{kind}/{goal}"])
+        if kind == "fundamental" and s["sentences"].get("few_correspondences"):
+            rep.text(s["sentences"]["few_correspondences"])
     xl = {k["label"]: f"{k['label']} [{k['unit']}]" for k in s["kinds"].values()}
     rep.figure(
         ci_figures.curves_with_ci(
@@ -390,45 +441,59 @@ def _ci_mm(ci: list[float]) -> str:
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """Verdicts: stereo more accurate than mono under miscalibration; laws differ only when
-    G J != 0."""
-    out = []
-    for goal, what in (("taught", "goals taught by showing (the paper's setting)"),
-                       ("modelled", "goals from a model of the goal (not the paper's setting)")):
-        worst = []
-        for kind, k in s["kinds"].items():
+    """Stereo against mono under calibration errors (taught: a check; modelled: a direction);
+    eq. 9 against eq. 4 (exact rig: a check; estimated F: an effect beyond the margin)."""
+    ex, kinds, margin = s["exact"], s["kinds"], s["equivalence_margin_m"]
+
+    def ratio(p: dict[str, Any]) -> st.Interval:
+        return st.Interval(p["ratio_mono_over_stereo"], *p["ratio_mono_over_stereo_ci95"])
+
+    def worst(goal: str) -> list[tuple[str, dict[str, Any]]]:
+        out = []
+        for kind, k in kinds.items():
             if goal in k["goals"]:
-                p = k["goals"][goal][-1]
-                worst.append((f"{kind} {p['level']:g} {k['unit']}", p["ratio_mono_over_stereo"],
-                              p["ratio_mono_over_stereo_ci95"]))
-        above = [w for w in worst if w[2][0] > 1]
-        below = [w for w in worst if w[2][1] < 1]
-        verdict = ("reproduced" if len(above) == len(worst) else
-                   "reproduced qualitatively" if not below else "contradicted")
-        out.append(
-            Claim(
-                "Stereo is more accurate in 3-D than one camera, also with calibration errors: "
-                f"{what}",
-                verdict,
-                f"mono / stereo > 1 with its CI in {len(above)} of {len(worst)} largest-error "
-                "conditions"
-                + (f"; < 1 in {', '.join(w[0] for w in below)}" if below else "")
-                + "; "
-                + ", ".join(f"{w[0]}: {w[1]:.2f}" for w in worst),
-            )
-        )
-    ex = s["exact"]
-    f = s["kinds"].get("fundamental", {}).get("goals", {}).get("taught", [])
+                p = largest_error(kind, k["goals"][goal])
+                out.append((f"{kind} {p['level']:g} {k['unit']}", p))
+        return out
+
+    r0 = ex["ratio_mono_over_stereo"]
+    band = vd.relative_band(r0, TAUGHT_CHECK_FRACTION)
+    taught = vd.combine([(name, vd.check_verdict(
+        ratio(p), r0, band, "the exact rig's ratio", n=p.get("n"), digits=3))
+        for name, p in worst("taught")])
+    modelled = vd.combine([(name, vd.direction_verdict(ratio(p), 1.0, +1, "mono / stereo",
+                                                       n=p.get("n"), digits=3))
+                           for name, p in worst("modelled")])
+    out = [
+        Claim.ruled("Stereo is more accurate in 3-D than one camera, also with calibration "
+                    "errors: goals taught by showing (the paper's setting; a check)", taught,
+                    "with a taught goal an image-based law converges to s = s* whatever its "
+                    "calibration, and the mono and stacked laws never use F: the ratio is the "
+                    f"exact rig's ({ratio(ex).text(3)}) by construction, not a finding"),
+        Claim.ruled("Stereo is more accurate in 3-D than one camera, also with calibration "
+                    "errors: goals from a model of the goal (not the paper's setting)", modelled,
+                    "largest error of each kind"),
+    ]
+    exact_diff = st.Interval(ex["constrained_minus_stacked_abs_m"],
+                             *ex["constrained_minus_stacked_abs_m_ci95"])
+    out.append(Claim.ruled(
+        "Eq. 9 and eq. 4 coincide when the features come from real rigid points seen by the "
+        "modelled rig (G J = 0; a check)",
+        vd.check_verdict(exact_diff, 0.0, vd.Band(0.0, margin), "G J = 0 by construction",
+                         n=ex.get("n_pairs"), digits=2, scale=1e3, unit="mm"),
+        f"mean |constrained - stacked| 3-D error, exact rig; |GJ|/|J| = {ex['gj_ratio']:.2g}"))
+    f = kinds.get("fundamental", {}).get("goals", {}).get("taught", [])
     if f:
-        p = f[0]
-        diff = p["gj_ratio"] > 10 * max(ex["gj_ratio"], 1e-12)
-        out.append(Claim(
-            "Eq. 9 and eq. 4 coincide when the features come from real rigid points (G J = 0); "
-            "they differ only when F or J is not exact",
-            "reproduced" if diff else "contradicted",
-            f"|GJ|/|J| = {ex['gj_ratio']:.2g} with the exact rig, {p['gj_ratio']:.2g} with F from "
-            f"N = {p['level']:g} correspondences; |constrained - stacked| 3-D = "
-            f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g} mm"))
+        p = largest_error("fundamental", f)
+        iv = st.Interval(p["constrained_minus_stacked_abs_m"],
+                         *p["constrained_minus_stacked_abs_m_ci95"])
+        r = vd.direction_verdict(iv, margin, +1, "mean |constrained - stacked| 3-D error",
+                                 n=p.get("n_pairs"), digits=2, scale=1e3, unit="mm")
+        out.append(Claim.ruled(
+            "Eq. 9 and eq. 4 differ when F is not consistent with J (F estimated from few "
+            f"correspondences, beyond {1e3 * margin:g} mm)", r,
+            f"F from N = {p['level']:g} correspondences, |GJ|/|J| = {p['gj_ratio']:.2g} "
+            f"(exact rig {ex['gj_ratio']:.2g})"))
     return out
 
 
@@ -438,7 +503,7 @@ def headline(s: dict[str, Any]) -> str:
     parts = []
     for kind in ("focal", "rotation"):
         if kind in k:
-            p = k[kind]["goals"]["modelled"][-1]
+            p = largest_error(kind, k[kind]["goals"]["modelled"])
             parts.append(f"{kind} {p['level']:g} {k[kind]['unit']} modelled: stereo "
                          f"{1e3 * p['laws']['stereo']['error_3d_m_mean']:.2f} mm, mono/stereo "
                          f"{p['ratio_mono_over_stereo']:.2f}")
@@ -462,6 +527,8 @@ STUDY = declare(
             high=20.0,
         ),
         steps_option(60, 40),
+        Option("--margin", float, MARGIN_M, "margin of 'eq. 9 = eq. 4' and of 'they differ' "
+               "[m]", high=1.0),
         Option(
             "--trials",
             int,

@@ -308,8 +308,10 @@ def combine(rulings: list[tuple[str, Ruling]], sep: str = "; ") -> Ruling:
         return Ruling(NOT_TESTABLE, "no condition to judge", None)
     verdict = min((r.verdict for _, r in rulings), key=_WORST.index)
     ns = [r.n for _, r in rulings if r.n is not None]
-    ev = sep.join(f"{label}: {r.verdict} ({r.evidence})" if len(rulings) > 1 else r.evidence
-                  for label, r in rulings)
+    if len(rulings) == 1:
+        label, r = rulings[0]
+        return Ruling(r.verdict, f"{label}: {r.evidence}" if label else r.evidence, r.n)
+    ev = sep.join(f"{label}: {r.verdict} ({r.evidence})" for label, r in rulings)
     return Ruling(verdict, ev, min(ns) if ns else None)
 
 
