@@ -63,3 +63,50 @@ def test_summary_has_intervals_and_the_gain_falls_with_latency(summary):
     assert no_pred[0]["latency_s"] < no_pred[-1]["latency_s"]
     assert no_pred[-1]["stable_gain"] < no_pred[0]["stable_gain"]
     assert 0.5 < no_pred[-1]["stable_gain"] / no_pred[-1]["theory_gain"] < 1.5
+
+
+def test_a_search_that_ends_at_exp_log_cap_is_at_the_cap():
+    """Bug: 199.99999999999991 (= exp(log(200))) read as below the 200 /s cap."""
+    from constrained_servo.studies.latency import GAIN_RANGE, at_cap, search_resolution
+
+    top = math.exp(math.log(GAIN_RANGE[1]))
+    assert top < GAIN_RANGE[1] and at_cap(top, 7) and at_cap(top, 3)
+    below = math.exp(math.log(GAIN_RANGE[1]) - search_resolution(7))  # one bracket lower
+    assert not at_cap(below, 7) and not at_cap(100.0, 7) and not at_cap(math.nan, 7)
+
+
+def test_the_summary_counts_searches_at_the_cap(summary):
+    pred = [g for g in summary["stable_gain"] if g["predict"]]
+    # a perfect predictor removes the delay: those searches end at the cap
+    assert any(g["at_search_cap"] > 0 and g["censored"] for g in pred)
+    assert all(g["n"] == summary["positions"] for g in summary["stable_gain"])
+
+
+def _gain_summary(gain, ci, at_cap_fraction, latency=0.01):
+    th = theory_gain(latency, 60.0)
+    cell = {"latency_s": latency, "predict": False, "rate_hz": 60.0, "theory_gain": th,
+            "stable_gain": gain * th, "stable_gain_ci95": [ci[0] * th, ci[1] * th], "n": 6,
+            "at_search_cap": at_cap_fraction}
+    cell["censored"] = at_cap_fraction > 0 or ci[1] * th >= 199.9
+    return {"stable_gain": [cell], "theory_band": [0.5, 2.0]}
+
+
+def test_a_censored_interval_gets_no_passing_verdict():
+    """Bug: 1.94 x the theory with the interval reaching the cap was 'reproduced
+    qualitatively' (the old rule looked at the point estimate, 0.5 < 1.94 < 2)."""
+    from constrained_servo.studies.latency import claims
+
+    th = theory_gain(0.01, 60.0)
+    s = _gain_summary(1.94, (1.5, 200.0 / th), 0.5)
+    (c,) = claims(s)
+    assert c.verdict == "not testable" and "censored" in c.evidence and c.n == 6
+    assert "10 ms" in c.claim
+
+
+def test_the_theory_claim_judges_the_whole_interval():
+    from constrained_servo.studies.latency import claims
+
+    assert claims(_gain_summary(0.9, (0.8, 1.1), 0.0))[0].verdict == "reproduced"
+    # the point estimate inside the old factor-2 window, the interval not
+    assert claims(_gain_summary(1.8, (1.2, 2.6), 0.0))[0].verdict == "not testable"
+    assert claims(_gain_summary(3.0, (2.5, 3.5), 0.0, 0.1))[0].verdict == "contradicted"

@@ -8,6 +8,11 @@ for good), the overshoot along the initial image error and the final 3-D error, 
 gain. Then, per latency, the largest gain that still converges (bisection), beside the
 theory line of a delayed integrator :math:`\dot e = -g\, e(t - \tau)`, stable iff
 :math:`g \tau < \pi / 2`, with :math:`\tau` = latency + half a camera period (the hold).
+
+Verdict: per latency, the 95 % interval of measured / theory stable gain must lie inside the
+band :data:`THEORY_BAND` (a factor 2 either way). A search that ends at its upper bound only
+says "at least the cap": an interval that reaches the cap is censored, and gets no verdict
+but ``not testable``.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from ..controller.controller import StereoServoController
 from ..geometry.stereo import StereoRig
 from . import ci_figures
 from . import stats as st
+from . import verdicts as vd
 from .common import robot
 from .delayed_loop import delayed_servo
 from .framework import Claim, Context, Option, declare
@@ -34,6 +40,22 @@ RATES = (15.0, 30.0, 60.0, 120.0)
 LATENCIES = (0.0, 0.025, 0.05, 0.1)
 GAIN_LATENCIES = (0.0, 0.01, 0.025, 0.05, 0.1)
 GAIN_RANGE = (2.0, 200.0)
+#: Measured / theory stable gain within a factor 2: the delayed-integrator line is a
+#: continuous-time model of a sampled loop with a hold and velocity clipping.
+THEORY_BAND = vd.Band(0.5, 2.0)
+
+
+def search_resolution(bisections: int) -> float:
+    """Width in log-gain of the bisection's last bracket [-]."""
+    return (math.log(GAIN_RANGE[1]) - math.log(GAIN_RANGE[0])) / 2 ** bisections
+
+
+def at_cap(gain: float, bisections: int) -> bool:
+    """Whether a searched gain is the search's upper bound, within half the search's
+    resolution (``exp(log(200))`` is 199.99999999999991, not 200)."""
+    if not math.isfinite(gain) or gain <= 0:
+        return False
+    return bool(math.log(GAIN_RANGE[1]) - math.log(gain) < 0.5 * search_resolution(bisections))
 
 
 @dataclass(frozen=True)
@@ -166,16 +188,20 @@ def summarize(ctx: Context, results: list[LatencyOutcome]) -> dict[str, Any]:
         for pred in (False, True):
             g = _pick(results, search=True, latency_s=lat, predict=pred)
             cell = {"latency_s": lat, "predict": pred, "rate_hz": ctx.search_rate,
-                    "theory_gain": theory_gain(lat, ctx.search_rate),
-                    "at_search_cap": float(np.mean([r.stable_gain >= GAIN_RANGE[1] for r in g]))}
+                    "theory_gain": theory_gain(lat, ctx.search_rate), "n": len(g),
+                    "at_search_cap": float(np.mean([at_cap(r.stable_gain, ctx.bisections)
+                                                    for r in g])) if g else math.nan}
             st.with_ci(
                 cell,
                 "stable_gain",
                 st.mean_ci([r.stable_gain for r in g], ctx.seed + 500 + len(gains)),
             )
+            cell["censored"] = bool(cell["at_search_cap"] > 0
+                                    or at_cap(cell["stable_gain_ci95"][1], ctx.bisections))
             gains.append(cell)
     s = {"gain": ctx.gain, "dt": ctx.dt, "duration_s": ctx.duration, "noise_px": ctx.noise,
-         "search_rate_hz": ctx.search_rate, "gain_range": list(GAIN_RANGE), "grid": grid,
+         "search_rate_hz": ctx.search_rate, "gain_range": list(GAIN_RANGE),
+         "bisections": ctx.bisections, "theory_band": list(THEORY_BAND), "grid": grid,
          "stable_gain": gains}
     s["sentences"] = _sentences(s, results, ctx)
     return s
@@ -208,14 +234,18 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
         g for g in s["stable_gain"] if not g["predict"] and g["theory_gain"] < GAIN_RANGE[1] / 2
     ]
     ratio = [g["stable_gain"] / g["theory_gain"] for g in no_pred]
+    free = [x for g, x in zip(no_pred, ratio) if not g.get("censored")]
     out["theory"] = (
         "Largest stable gain over the theory pi / (2 tau), without prediction (latencies whose "
         "theory gain is below half the search cap): "
         + ", ".join(f"{1e3 * g['latency_s']:g} ms: {g['stable_gain']:.3g} / {g['theory_gain']:.3g} "
-                    f"= {x:.2f}" for g, x in zip(no_pred, ratio))
-        + (". The measured limit follows the delayed-integrator line within a factor "
-           f"{max(max(ratio), 1 / min(ratio)):.2f}." if all(np.isfinite(ratio)) and min(ratio) > 0
-           else "."))
+                    f"= {x:.2f}" + (" (censored: the interval reaches the search cap, so the "
+                                    "limit is only known to be at least that)"
+                                    if g.get("censored") else "")
+                    for g, x in zip(no_pred, ratio))
+        + (". Where not censored, the measured limit follows the delayed-integrator line within "
+           f"a factor {max(max(free), 1 / min(free)):.2f}."
+           if free and all(np.isfinite(free)) and min(free) > 0 else "."))
     stereo_l = np.array(
         [
             r.settling_s
@@ -273,10 +303,11 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
                "per camera rate, with and without prediction (stereo law)")
     rep.heading("Largest stable gain")
     rep.table(["latency [ms]", "predict", "largest stable gain [1/s]", "95 % CI",
-               "theory pi/(2 tau) [1/s]", "at the search cap"],
+               "theory pi/(2 tau) [1/s]", "at the search cap", "censored"],
               [[1e3 * g["latency_s"], "yes" if g["predict"] else "no", g["stable_gain"],
                 f"[{g['stable_gain_ci95'][0]:.3g}, {g['stable_gain_ci95'][1]:.3g}]",
-                g["theory_gain"], g["at_search_cap"]] for g in s["stable_gain"]], 3)
+                g["theory_gain"], g["at_search_cap"], "yes" if g.get("censored") else "no"]
+               for g in s["stable_gain"]], 3)
     rep.text(s["sentences"]["theory"] + f" Searched in {GAIN_RANGE[0]:g}..{GAIN_RANGE[1]:g} /s "
              f"at {s['search_rate_hz']:g} Hz over {s['duration_s']:g} s runs; 'stable' = the "
              "largest image error over the last quarter of the run below 0.9 times that over the "
@@ -302,17 +333,35 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
     )
 
 
+CLAIM = "(not a claim of the paper) the loop is a delayed integrator: g tau < pi/2"
+
+
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """The paper's experiments ran at video rate with latency; it makes no latency claim."""
+    """The paper's experiments ran at video rate with latency; it makes no latency claim.
+    One row per latency: measured / theory inside :data:`THEORY_BAND`; censored: not
+    testable."""
     g = [x for x in s["stable_gain"] if not x["predict"] and x["theory_gain"] < GAIN_RANGE[1] / 2]
-    ratio = [x["stable_gain"] / x["theory_gain"] for x in g]
     if not g:
-        return [Claim("(not a claim of the paper) the loop is a delayed integrator: g tau < pi/2",
-                      "not testable", "no latency with a theory gain well inside the search range")]
-    return [Claim("(not a claim of the paper) the loop is a delayed integrator: g tau < pi/2",
-                  "reproduced qualitatively" if all(0.5 < r < 2 for r in ratio) else "contradicted",
-                  "measured / theory stable gain: " + ", ".join(
-                      f"{1e3 * x['latency_s']:g} ms: {r:.2f}" for x, r in zip(g, ratio)))]
+        return [Claim(CLAIM, "not testable",
+                      "no latency with a theory gain well inside the search range")]
+    band = vd.Band(*s.get("theory_band", THEORY_BAND))
+    out = []
+    for x in g:
+        th = x["theory_gain"]
+        iv = st.Interval(x["stable_gain"] / th, *(v / th for v in x["stable_gain_ci95"]))
+        name = f"{CLAIM} ({1e3 * x['latency_s']:g} ms latency)"
+        n = x.get("n")
+        if x.get("censored"):
+            out.append(Claim(name, vd.NOT_TESTABLE,
+                             f"measured / theory {iv.text(3)}, but censored: "
+                             f"{x['at_search_cap']:.0%} of the searches ended at the cap "
+                             f"{GAIN_RANGE[1]:g} /s (theory {th:.3g} /s) and the interval "
+                             "reaches it, so the stable gain is only bounded below", n))
+            continue
+        r = vd.value_verdict(iv, 1.0, band, n=n, reference="the theory's")
+        out.append(Claim.ruled(name, r, f"theory pi / (2 tau) = {th:.3g} /s, measured / "
+                               "theory"))
+    return out
 
 
 def headline(s: dict[str, Any]) -> str:

@@ -120,7 +120,7 @@ def _side(iv: Interval, null: float) -> int:
 
 def value_verdict(iv: Interval, paper: float, band: Band, *, null: float | None = None,
                   n: int | None = None, digits: int = 3, scale: float = 1.0,
-                  unit: str = "") -> Ruling:
+                  unit: str = "", reference: str = "the paper's") -> Ruling:
     """Judge a measured interval against the paper's value and its equivalence band.
 
     Args:
@@ -131,19 +131,20 @@ def value_verdict(iv: Interval, paper: float, band: Band, *, null: float | None 
             has a direction; the paper's value gives the side.
         n: Sample size (units: positions, pairs).
         digits, scale, unit: Formatting of the numbers.
+        reference: Whose value ``paper`` is ("the theory's" for a model's prediction).
     """
     bad = _untestable(iv, n)
     if bad is not None:
         return bad
     u = f" {unit}" if unit else ""
-    ev = (f"measured {iv.text(digits, scale)}{u} against the paper's {paper * scale:.{digits}g}"
-          f"{u}, band {band.text(digits, scale)}")
+    ev = (f"measured {iv.text(digits, scale)}{u} against {reference} "
+          f"{paper * scale:.{digits}g}{u}, band {band.text(digits, scale)}")
     if band.contains(iv):
         return Ruling(REPRODUCED, ev + ": the interval lies inside the band", n)
     if null is not None:
         side, want = _side(iv, null), int(np.sign(paper - null))
         if side and side == want:
-            return Ruling(QUALITATIVE, ev + f": outside the band, on the paper's side of "
+            return Ruling(QUALITATIVE, ev + f": outside the band, on {reference} side of "
                           f"{null * scale:g}", n)
         if side:
             return Ruling(CONTRADICTED, ev + f": on the other side of {null * scale:g}", n)
