@@ -47,3 +47,41 @@ def test_closed_form_laws_refuse_and_the_qp_with_tasks_converges(summary):
         assert free["free_error"] > 10 * free["controlled_error"]
     assert summary["points"]["2"]["rank_stacked"] == [5]
     assert summary["points"]["4"]["laws"]["stacked (eq. 4)"]["pose_converged_fraction"] == 1.0
+
+
+def test_stacked_qp_with_tasks_is_the_control(summary):
+    """The success with secondary tasks is the QP's, not the constrained form's: the stacked
+    objective with the same tasks also reaches the full pose."""
+    from constrained_servo.studies.under_constrained import QP_STACKED_TASKS, claims
+
+    for m in ("1", "2"):
+        assert summary["points"][m]["laws"][QP_STACKED_TASKS]["pose_converged_fraction"] == 1.0
+    ranks_, filled, needs = claims(summary)
+    assert ranks_.verdict == "check" and "rank J^T J (stacked) 3" in ranks_.evidence
+    assert filled.verdict == "reproduced qualitatively" and filled.n == 2
+    # the old verdict credited the constrained form with the QP's success ("reproduced")
+    assert needs.verdict == "contradicted" and needs.n == 2
+
+
+def _crafted(constrained_tasks, stacked_tasks, free, rank=(3, 5)):
+    from constrained_servo.studies.under_constrained import QP_STACKED_TASKS, QP_TASKS
+
+    pts = {}
+    for m, r in zip(("1", "2"), rank):
+        pts[m] = {"rank_constrained": [r], "rank_stacked": [r], "n": len(free), "laws": {
+            QP_TASKS: {"rotation_errors_rad": list(constrained_tasks)},
+            QP_STACKED_TASKS: {"rotation_errors_rad": list(stacked_tasks)},
+            "QP constrained": {"rotation_errors_rad": list(free)}}}
+    return {"points": pts, "seed": 0}
+
+
+def test_an_advantage_of_the_constrained_form_needs_a_gap_beyond_the_tolerance():
+    from constrained_servo.studies.under_constrained import claims
+
+    rng = np.random.default_rng(0)
+    free = rng.uniform(0.1, 0.3, 10)
+    good = rng.uniform(0, 1e-5, 10)
+    assert claims(_crafted(good, good + 1e-7, free))[2].verdict == "contradicted"
+    assert claims(_crafted(good, good + rng.uniform(0.05, 0.1, 10), free))[2].verdict \
+        == "reproduced qualitatively"
+    assert claims(_crafted(good, good, free, rank=(3, 4)))[0].verdict == "check failed"

@@ -10,6 +10,14 @@ lower priority: nothing (the free DOF drift), or an orientation task toward the 
 orientation plus a posture task. Per run: the final image and 3-D errors, the tool's
 position and rotation errors, and the final pose error split into the task's row space
 (controlled DOF) and its null space (free DOF).
+
+"QP stacked + orientation + posture" is the control of the constrained objective with the
+same secondary tasks: the stacked normal matrix J^T J has the same rank as J^T P J (the
+task's dimension is the points', not the constrained form's), so whatever the secondary
+tasks achieve is credited to the constrained form only where it beats this control.
+Verdicts: the ranks are a check (3 DOF per point, 5 for two); "the free DOF take
+secondary tasks" and "that needs the constrained form" are effects on the tool rotation
+error beyond :data:`ROTATION_TOL` (paired over positions).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from ..geometry.stereo import StereoRig, camera_rows
 from ..qp.tasks import OrientationTask
 from ..robot.kinematics import KinematicState
 from . import stats as st
+from . import verdicts as vd
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .framework import Claim, Context, Option, declare, steps_option
 from .loop import servo
@@ -44,7 +53,14 @@ LAWS: dict[str, tuple[str, str | None, bool]] = {
     "QP stacked": ("qp", "stacked", False),
     "QP constrained": ("qp", "constrained", False),
     "QP constrained + orientation + posture": ("qp", "constrained", True),
+    "QP stacked + orientation + posture": ("qp", "stacked", True),
 }
+#: The QP laws with secondary tasks, constrained objective and its stacked control.
+QP_TASKS = "QP constrained + orientation + posture"
+QP_STACKED_TASKS = "QP stacked + orientation + posture"
+#: Rank of the task with m points: 3 DOF for one point, 5 for two (rotation about the line
+#: through them free), 6 from three non-collinear points.
+EXPECTED_RANK = {1: 3, 2: 5, 4: 6}
 #: Converged: points within this of their goal [m] ...
 POINT_TOL = 1e-4
 #: ... and the tool within this of its goal orientation [rad].
@@ -181,7 +197,10 @@ def summarize(ctx: Context, results: list[UnderOutcome]) -> dict[str, Any]:
                              ("tool_position_error_m", "tool_position_m"),
                              ("controlled_error", "controlled"), ("free_error", "free")):
                 st.with_ci(L, k, st.mean_ci([getattr(x, field) for x in rs], seed + 101 * len(k)))
+            L["rotation_errors_rad"] = [x.rotation_rad for x in rs]
+            L["position_ids"] = [r.position for r in g]
             d["laws"][name] = L
+        d["n"] = len(g)
         per[str(m)] = d
     return {"steps_max": ctx.steps, "orientation_gain": ctx.orientation_gain,
             "point_tol_m": POINT_TOL, "rotation_tol_rad": ROTATION_TOL, "points": per,
@@ -269,40 +288,57 @@ def report(ctx: Context, s: dict[str, Any], results: list[UnderOutcome], rep: Re
         rep.text(s["sentences"][m])
 
 
+def _rotation_effect(d: dict[str, Any], a: str, b: str, what: str, seed: int) -> vd.Ruling:
+    """Paired rotation error of law ``a`` minus law ``b`` (same positions), claimed below
+    -:data:`ROTATION_TOL`."""
+    xa = np.asarray(d["laws"][a]["rotation_errors_rad"], dtype=float)
+    xb = np.asarray(d["laws"][b]["rotation_errors_rad"], dtype=float)
+    iv = st.difference_ci(xa, xb, seed) if len(xa) > 1 else None
+    keep = np.isfinite(xa) & np.isfinite(xb)
+    return vd.effect_verdict(xa[keep] - xb[keep], ROTATION_TOL, -1, what, iv, digits=2,
+                             unit="rad")
+
+
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """Section 4: fewer than 3 points leave free DOF that secondary tasks can fill."""
-    p1, p2 = s["points"]["1"], s["points"]["2"]
-    qp = "QP constrained + orientation + posture"
-    ranks_ok = p1["rank_constrained"] == [3] and p2["rank_constrained"] == [5]
-    filled = (
-        p1["laws"][qp]["pose_converged_fraction"] == 1.0
-        and p2["laws"][qp]["pose_converged_fraction"] == 1.0
-    )
+    """Section 4: the ranks (a check), the free DOF filled by secondary tasks, and whether
+    that needs the constrained form (against the stacked QP control)."""
+    pts = {int(m): d for m, d in s["points"].items() if int(m) < 3}
+    if not pts:
+        return []
+    rank_checks = []
+    for m, d in pts.items():
+        rc, rs = d["rank_constrained"], d["rank_stacked"]
+        iv = st.Interval(float(min(rc)), float(min(rc)), float(max(rc)), "range over positions")
+        pred = float(EXPECTED_RANK[m])
+        r = vd.check_verdict(iv, pred, vd.Band(pred, pred), f"{m} point(s): "
+                             f"{EXPECTED_RANK[m]} DOF", n=d.get("n"), digits=2)
+        rank_checks.append((f"{m} point(s), rank J^T P J", r._replace(
+            evidence=r.evidence + f"; rank J^T J (stacked) {'/'.join(map(str, rs))}")))
+    filled = vd.combine([(f"{m} point(s)", _rotation_effect(
+        d, QP_TASKS, "QP constrained", "rotation error with - without the tasks", s["seed"] + m))
+        for m, d in pts.items()])
+    control = vd.combine([(f"{m} point(s)", _rotation_effect(
+        d, QP_TASKS, QP_STACKED_TASKS, "rotation error, constrained - stacked objective",
+        s["seed"] + 10 + m)) for m, d in pts.items()])
     return [
-        Claim(
-            "With fewer than three points the constrained form shows the task's real dimension, "
-            "and "
-            "the free DOF can take secondary tasks (section 4)",
-            "reproduced"
-            if ranks_ok and filled
-            else "reproduced qualitatively"
-            if filled
-            else "contradicted",
-            f"rank J^T P J = {p1['rank_constrained']} with 1 point, {p2['rank_constrained']} with "
-            "2; "
-            "full pose reached with orientation + posture in "
-            f"{p1['laws'][qp]['pose_converged_fraction']:.0%} "
-            f"/ {p2['laws'][qp]['pose_converged_fraction']:.0%} of positions (1 / 2 points), "
-            "rotation "
-            f"error {p2['laws'][qp]['rotation_error_rad']:.2g} rad vs "
-            f"{p2['laws']['QP constrained']['rotation_error_rad']:.2g} rad without them (2 points)",
-        )
+        Claim.ruled("With fewer than three points the task has its real dimension (3 DOF for "
+                    "one point, 5 for two; section 4; a check)", vd.combine(rank_checks),
+                    "the stacked J^T J has the same rank: both forms show the dimension, it is "
+                    "the points', not the constrained form's"),
+        Claim.ruled("The free DOF of an under-constrained task can take complementary tasks "
+                    "(section 4)", filled,
+                    "QP with strict priorities; the orientation target is the tool's goal "
+                    "orientation from a model of the goal, not from the images"),
+        Claim.ruled("Filling the free DOF needs the constrained form (section 4, advantage 1 "
+                    "over eq. 4)", control,
+                    f"control: '{QP_STACKED_TASKS}', the same secondary tasks on the stacked "
+                    "objective; a difference below the rotation tolerance is no advantage"),
     ]
 
 
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
-    qp = "QP constrained + orientation + posture"
+    qp = QP_TASKS
     return "; ".join(
         f"{m} pt: rank {'/'.join(map(str, d['rank_stacked']))}, QP+tasks pose "
         f"{d['laws'][qp]['pose_converged_fraction']:.0%}"
