@@ -36,3 +36,33 @@ def test_study_all_rejects_bad_input_before_running(tmp_path):
         run_study("all", ["--out", str(f)])
     with pytest.raises(InvalidInputError, match="unknown study"):
         run_study("nope", [])
+
+
+def _cvs_and_cal(d_cvs=7.7e-9, d_cal=(8.5e-4, 9e-4)):
+    cvs = {"study": "constrained-vs-stacked", "noise_px": 0.05, "variants": {
+        "paper (noise)": {"max_abs_difference_m": d_cvs, "mean_gj_ratio": 3e-4}},
+        "claims": [{"claim": "c = s", "verdict": "reproduced", "evidence": "TOST", "n": 99}]}
+    f = [{"level": 8.0, "constrained_minus_stacked_abs_m": d_cal[0], "gj_ratio": 0.03},
+         {"level": 15.0, "constrained_minus_stacked_abs_m": d_cal[1], "gj_ratio": 0.02},
+         {"level": 200.0, "constrained_minus_stacked_abs_m": 1e-5, "gj_ratio": 8e-4}]
+    cal = {"study": "calibration", "kinds": {"fundamental": {"goals": {"taught": f}}},
+           "claims": []}
+    return {"constrained-vs-stacked": cvs, "calibration": cal}
+
+
+def test_the_reconciling_sentence_is_computed_from_both_summaries():
+    from constrained_servo.studies.suite import reconcile_sentence
+
+    s = reconcile_sentence(_cvs_and_cal())
+    assert "at most 7.7e-06 mm" in s and "0.85-0.9 mm" in s and "8-15 correspondences" in s
+    assert "exact model Jacobian" in s and "not consistent" in s
+    assert reconcile_sentence({"calibration": _cvs_and_cal()["calibration"]}) == ""
+
+
+def test_constrained_vs_stacked_claims_come_from_its_hook_with_n():
+    from constrained_servo.studies.suite import collect_claims
+
+    rows = [c for n, c in collect_claims(_cvs_and_cal()) if n == "constrained-vs-stacked"]
+    assert [(c.claim, c.n) for c in rows] == [("c = s", 99)]  # no second, hard-coded row
+    images = [c for n, c in collect_claims({}) if n == "images"]
+    assert images[0].n == 0

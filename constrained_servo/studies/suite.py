@@ -1,8 +1,9 @@
 """``constrained-servo study all``: every study into ``DIR/NAME/``, one index and one HTML report.
 
 ``DIR/index.md`` lists the studies, their headline numbers and the paper's claims with our
-verdict (reproduced / reproduced qualitatively / contradicted / not testable) and the
-number behind it, every verdict computed from the summaries. ``DIR/report.html`` is the
+verdict (reproduced / reproduced qualitatively / contradicted / not testable / check), the
+number behind it and its sample size, every verdict computed from the summaries by the
+rules of :mod:`~constrained_servo.studies.verdicts`. ``DIR/report.html`` is the
 same plus every study's report, figures inlined as base64 PNG: one file to open offline.
 """
 
@@ -156,8 +157,38 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
     if "images" not in summaries:
         out.append(("images", Claim("Detected features from rendered images: left/right "
                                     "asymmetry, larger monocular variances, pose-flip peaks",
-                                    "not testable", "the images study was not run")))
+                                    "not testable", "the images study was not run", 0)))
     return out
+
+
+def reconcile_sentence(summaries: dict[str, dict[str, Any]]) -> str:
+    """Why constrained-vs-stacked bounds the law difference far below the millimetre while
+    the calibration study finds tenths of a millimetre with an estimated F (computed from
+    both summaries; empty unless both ran)."""
+    cvs, cal = summaries.get("constrained-vs-stacked"), summaries.get("calibration")
+    if not (cvs and cal):
+        return ""
+    base = next(iter(cvs["variants"].values()))
+    f = cal.get("kinds", {}).get("fundamental", {}).get("goals", {}).get("taught", [])
+    from .calibration import FEW_CORRESPONDENCES
+
+    few = [p for p in f if p["level"] <= FEW_CORRESPONDENCES] or f[:1]
+    if not few:
+        return ""
+
+    def span(x: list[float], fmt: str) -> str:
+        return f"{min(x):{fmt}}-{max(x):{fmt}}" if len(x) > 1 else f"{x[0]:{fmt}}"
+
+    d = [1e3 * p["constrained_minus_stacked_abs_m"] for p in few]
+    g = [p["gj_ratio"] for p in few]
+    lv = [p["level"] for p in few]
+    return (f"Constrained vs stacked: at {cvs['noise_px']:g} px the laws differ by at most "
+            f"{1e3 * base['max_abs_difference_m']:.2g} mm (|G J|/|J| = "
+            f"{base['mean_gj_ratio']:.2g}): that bound holds with an exact model Jacobian, "
+            f"G J = 0 up to the measurement noise. The calibration study's "
+            f"{span(d, '.2g')} mm with F from {span(lv, 'g')} correspondences (|G J|/|J| = "
+            f"{span(g, '.2g')}) is where J, the exact cameras' Jacobian, is not consistent "
+            "with the estimated F.")
 
 
 def _headline(s: dict[str, Any]) -> str:
@@ -177,6 +208,16 @@ def _headline(s: dict[str, Any]) -> str:
             return line
     return ", ".join(f"{c['verdict']}" for c in s.get("claims", [])) or "-"
 
+
+#: How the verdicts are reached (under the claims table).
+VERDICT_RULES = (
+    "Verdicts (constrained_servo.studies.verdicts): *reproduced* needs the whole 95 % interval "
+    "inside the claim's equivalence band around the paper's value (an equality: two one-sided "
+    "tests against a practical margin); *reproduced qualitatively* an interval on the claimed "
+    "side of no effect (or beyond the margin for a benefit); *contradicted* the other side, or "
+    "a benefit smaller than the margin; *not testable* an interval too wide, or censored; "
+    "*check* a claim that holds by construction, with the prediction beside the measurement. "
+    "n: the units (positions, pairs) the verdict rests on.")
 
 #: What a quick run says instead of a verdict.
 QUICK_VERDICT = "none (quick run)"
@@ -202,6 +243,8 @@ def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tu
              md_table(["study", "claim", "verdict", "evidence", "n"],
                       [[n, c.claim, QUICK_VERDICT if quick else c.verdict, c.evidence,
                         "-" if c.n is None else str(c.n)] for n, c in claims]), "",
+             VERDICT_RULES, "",
+             *([reconcile_sentence(summaries), ""] if reconcile_sentence(summaries) else []),
              "## Studies", "",
              md_table(["study", "report", "headline", "time [s]"],
                       [[n, f"[{n.replace('-', '_')}/report.md]({n.replace('-', '_')}/report.md)",
