@@ -126,3 +126,45 @@ def test_quick_run_writes_table_figure_and_fractions(quick):
             assert lo <= c[o] <= hi
     small = [c for c in cells if c["level"] == "rz:30"]
     assert all(c["reached"] == 1.0 for c in small)  # a small displacement: every law reaches
+
+
+def _weak(diff_mm, ci_mm, jac="current", level="rz:30", pairs=10):
+    return {"level": level, "jacobian": jac, "pairs": pairs,
+            "constrained_minus_stereo_m": diff_mm * 1e-3,
+            "constrained_minus_stereo_m_ci95": [ci_mm[0] * 1e-3, ci_mm[1] * 1e-3]}
+
+
+def _basins_summary(reached, weak_cells, pairs=10):
+    cells = [{"law": law, "jacobian": "current", "pairs": pairs, "reached": r, "level": "rz:30"}
+             for law, r in reached.items()]
+    return {"cells": cells, "weak": {"cells": weak_cells, "equivalence_margin_m": 1e-4}}
+
+
+def test_a_micrometre_gain_of_eq_9_is_no_gain():
+    """The old rule counted an interval below 0 as 'eq. 9 pays off' however small the gain
+    (-0.007 mm beside a 1.5 mm error); the margin of 0.1 mm does not."""
+    weak = [_weak(-0.00725, (-0.0166, -0.000917)), _weak(-0.0044, (-0.0224, 0.00675), "current",
+                                                          "rz:90"),
+            _weak(-0.7, (-1.2, -0.178), "broyden"), _weak(-6.1, (-13.9, -2.77), "broyden",
+                                                          "rz:90")]
+    cs = b.claims(_basins_summary({"left": 1.0, "right": 1.0, "stereo": 1.0}, weak))
+    by = {c.claim.rsplit("(J ", 1)[-1].rstrip(")"): c for c in cs[1:]}
+    assert by["current"].verdict == "contradicted" and by["current"].n == 20
+    assert by["broyden"].verdict == "reproduced qualitatively"
+    text = b.weak_sentence(_basins_summary({}, weak)["weak"])
+    assert "no practical effect" in text and "pays off by more than 0.1 mm" in text
+
+
+def test_stereo_against_mono_needs_an_interval_not_a_point_estimate():
+    # the old rule: 0.6 > 0.5, "reproduced qualitatively"
+    c = b.claims(_basins_summary({"left": 0.5, "right": 0.5, "stereo": 0.6}, []))[0]
+    assert c.verdict == "not testable" and c.n == 10 and "Newcombe" in c.evidence
+    c = b.claims(_basins_summary({"left": 0.2, "right": 0.3, "stereo": 0.95}, [], 100))[0]
+    assert c.verdict == "reproduced qualitatively"
+
+
+def test_a_margin_that_is_not_positive_fails_before_any_trial(tmp_path):
+    with pytest.raises(InvalidInputError, match="--margin"):
+        run_study("basins", ["--quick", "--margin", "0", "--out", str(tmp_path / "o"),
+                             "--no-progress"])
+    assert not (tmp_path / "o" / "summary.json").exists()

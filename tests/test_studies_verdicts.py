@@ -158,3 +158,14 @@ def test_proportion_difference_interval():
     same = proportion_difference(10, 20, 10, 20)
     assert same.low < 0 < same.high
     assert np.isnan(proportion_difference(0, 0, 1, 2).value)
+
+
+def test_interval_effect_verdict():
+    from constrained_servo.studies.verdicts import interval_effect_verdict as iev
+
+    assert iev(Interval(-7e-6, -1.7e-5, -9e-7), 1e-4, -1, "d").verdict == CONTRADICTED
+    assert iev(Interval(-7e-4, -1.2e-3, -1.8e-4), 1e-4, -1, "d").verdict == QUALITATIVE
+    assert iev(Interval(2e-4, 1e-5, 4e-4), 1e-4, -1, "d").verdict == CONTRADICTED
+    assert iev(Interval(-1e-4, -8e-4, 1e-5), 1e-4, -1, "d").verdict == NOT_TESTABLE
+    with pytest.raises(InvalidInputError):
+        iev(Interval(0, 0, 0), 0.0, -1, "d")

@@ -49,6 +49,7 @@ from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import REACHED_3D_M, REACHED_PX
 from ..robot.setup import RobotSetup
 from . import ci_figures
+from . import verdicts as vd
 from .common import robot
 from .framework import Claim, Context, Option, declare
 from .report import Report
@@ -103,13 +104,11 @@ def parse_level(text: str) -> tuple[str, float]:
 
 def wilson(k: int, n: int) -> tuple[float, float, float]:
     """Fraction k/n and its 95 % Wilson score interval (NaNs for n = 0)."""
-    if n == 0:
-        return math.nan, math.nan, math.nan
-    p = k / n
-    z2 = Z_95 * Z_95
-    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = Z_95 * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
-    return p, max(0.0, centre - half), min(1.0, centre + half)
+    return vd.wilson(k, n, Z_95)
+
+
+#: Default practical margin of "eq. 9 beats eq. 4" [m]: a gain below it is none.
+MARGIN_M = 1e-4
 
 
 @dataclass(frozen=True)
@@ -470,6 +469,7 @@ def _levels(ctx: Context) -> list[str]:
 
 def tasks(ctx: Context) -> list[BasinTask]:
     """One task per level and pair (every option checked first)."""
+    vd.check_band(ctx.margin, "basins: --margin (practical margin)")
     levels = _levels(ctx)
     laws, jacs = tuple(ctx.laws), tuple(ctx.jacobians)
     main = [BasinTask(lv, i, ctx.robot, ctx.seed_of(li, i), laws, jacs, ctx.steps, ctx.dt,
@@ -545,34 +545,51 @@ def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome])
                                         ctx.seed + 7 * li + ji))
             cells.append(cell)
     corr = [r.correspondences for r in results if r.found]
-    return {"cells": cells, "rotation_deg": WEAK_ROTATION_DEG, "shift_m": WEAK_SHIFT_M,
+    return {"cells": cells, "equivalence_margin_m": ctx.margin,
+            "rotation_deg": WEAK_ROTATION_DEG, "shift_m": WEAK_SHIFT_M,
             "noise_px": WEAK_NOISE_PX, "correspondences": [min(corr), max(corr)] if corr else None,
             "pairs_per_level": ctx.weak_pairs}
 
 
+def _weak_ruling(c: dict[str, Any], margin: float) -> vd.Ruling:
+    iv = vd.Interval(c["constrained_minus_stereo_m"], *c["constrained_minus_stereo_m_ci95"])
+    return vd.interval_effect_verdict(iv, margin, -1, "constrained - stacked", n=c["pairs"],
+                                      digits=3, scale=1e3, unit="mm")
+
+
 def weak_sentence(w: dict[str, Any]) -> str:
-    """Whether eq. 9 pays off under weak calibration, from the paired differences."""
+    """Whether eq. 9 pays off under weak calibration, from the paired differences and the
+    practical margin (a gain below it is none)."""
     cells = [c for c in w["cells"] if c["pairs"] > 1]
     if not cells:
         return "Too few weak-calibration pairs to compare the laws."
-    better = [c for c in cells if c["constrained_minus_stereo_m_ci95"][1] < 0]
+    margin = w.get("equivalence_margin_m", MARGIN_M)
+    rul = [(c, _weak_ruling(c, margin)) for c in cells]
+    better = [c for c, r in rul if r.verdict == vd.QUALITATIVE]
+    none = [c for c, r in rul if r.verdict == vd.CONTRADICTED
+            and c["constrained_minus_stereo_m_ci95"][0] <= 0]
     worse = [c for c in cells if c["constrained_minus_stereo_m_ci95"][0] > 0]
     span = ", ".join(
         f"{c['level']} J {c['jacobian']}: {1e3 * c['constrained_minus_stereo_m']:+.3g} mm"
         for c in cells)
-    if better and not worse:
-        verdict = (f"eq. 9 pays off: its final 3-D error is lower than the stacked law's in "
-                   f"{len(better)} of {len(cells)} level x Jacobian cells (interval below 0), "
-                   "and higher in none")
-    elif worse and not better:
-        verdict = (f"eq. 9 does not pay off: its final 3-D error is higher in {len(worse)} of "
-                   f"{len(cells)} cells and lower in none")
-    elif not better and not worse:
-        verdict = "eq. 9 does not measurably pay off: no interval of the difference excludes 0"
-    else:
-        verdict = (f"mixed: eq. 9 is better in {len(better)} and worse in {len(worse)} of "
-                   f"{len(cells)} cells")
-    return f"Constrained - stacked final 3-D error (paired, 95 % bootstrap): {span}. So {verdict}."
+    m = f"{1e3 * margin:g} mm"
+
+    def where(cs: list[dict[str, Any]]) -> str:
+        js = sorted({c["jacobian"] for c in cs})
+        return f"{len(cs)} of {len(cells)} cells (J {', '.join(js)})"
+
+    parts = []
+    if better:
+        parts.append(f"eq. 9 pays off by more than {m} (interval below -{m}) in {where(better)}")
+    if none:
+        parts.append(f"the difference lies within ±{m} (no practical effect) in {where(none)}")
+    if worse:
+        parts.append(f"eq. 9 is worse (interval above 0) in {where(worse)}")
+    rest = len(cells) - len(better) - len(none) - len(worse)
+    if rest:
+        parts.append(f"{rest} cells are undecided")
+    return (f"Constrained - stacked final 3-D error (paired, 95 % bootstrap): {span}. With a "
+            f"practical margin of {m}: " + "; ".join(parts) + ".")
 
 
 def _x(level: str) -> float:
@@ -685,31 +702,38 @@ def stall_sentence(s: dict[str, Any]) -> str:
             "solutions of the pose (the stalled pose reprojects s* as well as the global fit).")
 
 
-def claims(s: dict[str, Any]) -> list[Claim]:
-    """Stereo against mono over the basins (not a claim the paper tested)."""
-    def reached(law: str) -> float:
-        cs = [c for c in s["cells"] if c["law"] == law and c["jacobian"] == "current"
-              and c["pairs"]]
-        return float(np.mean([c["reached"] for c in cs])) if cs else math.nan
+def _reached_counts(s: dict[str, Any], laws: tuple[str, ...]) -> tuple[int, int]:
+    cs = [c for c in s["cells"] if c["law"] in laws and c["jacobian"] == "current"
+          and c["pairs"]]
+    return (int(round(sum(c["reached"] * c["pairs"] for c in cs))),
+            int(sum(c["pairs"] for c in cs)))
 
-    mono = np.nanmean([reached("left"), reached("right")])
-    st = reached("stereo")
-    if not (np.isfinite(mono) and np.isfinite(st)):
+
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """Stereo against mono over the basins (not a claim the paper tested): the difference of
+    reached fractions by its Newcombe interval; eq. 9 against eq. 4 under weak calibration,
+    per Jacobian, beyond the practical margin."""
+    k_st, n_st = _reached_counts(s, ("stereo",))
+    k_mo, n_mo = _reached_counts(s, ("left", "right"))
+    if not (n_st and n_mo):
         return [Claim("(implied) two cameras servo more reliably than one", "not testable",
-                      "no current-Jacobian runs of the mono and stereo laws")]
-    verdict = ("reproduced qualitatively" if st > mono else "contradicted" if st < mono
-               else "not testable")
-    out = [Claim("(implied) two cameras servo more reliably than one", verdict,
-                 f"reached fraction over the levels, current J: stereo {st:.2f}, mono {mono:.2f}")]
-    cells = [c for c in s.get("weak", {}).get("cells", []) if c["pairs"] > 1]
-    if cells:
-        lower = sum(c["constrained_minus_stereo_m_ci95"][1] < 0 for c in cells)
-        higher = sum(c["constrained_minus_stereo_m_ci95"][0] > 0 for c in cells)
-        v = ("reproduced qualitatively" if lower and not higher else "contradicted"
-             if higher and not lower else "not testable")
-        out.append(Claim("eq. 9 (constrained) beats eq. 4 (stacked) when J and F come from weak "
-                         "calibration", v, f"constrained - stacked 3-D error interval below 0 in "
-                         f"{lower}, above 0 in {higher} of {len(cells)} level x J cells"))
+                      "no current-Jacobian runs of the mono and stereo laws", 0)]
+    iv = vd.proportion_difference(k_st, n_st, k_mo, n_mo)
+    out = [Claim.ruled("(implied) two cameras servo more reliably than one",
+                       vd.direction_verdict(iv, 0.0, +1, "reached fraction stereo - mono",
+                                            n=n_st, digits=2),
+                       f"current J, pooled over the levels: stereo {k_st}/{n_st}, mono (left "
+                       f"and right) {k_mo}/{n_mo}; Newcombe interval")]
+    w = s.get("weak", {})
+    cells = [c for c in w.get("cells", []) if c["pairs"] > 1]
+    margin = w.get("equivalence_margin_m", MARGIN_M)
+    for jac in dict.fromkeys(c["jacobian"] for c in cells):
+        mine = [c for c in cells if c["jacobian"] == jac]
+        r = vd.combine([(c["level"], _weak_ruling(c, margin)) for c in mine])
+        r = r._replace(n=sum(c["pairs"] for c in mine))
+        out.append(Claim.ruled(f"eq. 9 (constrained) beats eq. 4 (stacked) when J and F come "
+                               f"from weak calibration (J {jac})", r,
+                               f"practical margin {1e3 * margin:g} mm; n: pairs over the levels"))
     return out
 
 
@@ -744,6 +768,8 @@ STUDY = declare(
                "none)", low=0, high=100000, quick=2),
         Option("--attempts", int, 40, "draws of a pair before a level gives up on it", low=1,
                high=10000),
+        Option("--margin", float, MARGIN_M, "practical margin of 'eq. 9 beats eq. 4' under "
+               "weak calibration [m]", high=1.0),
     ),
     trial=run_pair,
 )

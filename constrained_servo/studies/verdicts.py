@@ -337,3 +337,29 @@ def proportion_difference(k1: int, n1: int, k2: int, n2: int) -> Interval:
     lo = d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)
     hi = d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
     return Interval(d, lo, hi, "Newcombe")
+
+
+def interval_effect_verdict(iv: Interval, margin: float, expected: int, what: str, *,
+                            n: int | None = None, digits: int = 3, scale: float = 1.0,
+                            unit: str = "") -> Ruling:
+    """:func:`effect_verdict` from a 95 % interval alone (no paired sample at hand):
+    ``reproduced qualitatively`` beyond ``margin`` on the claimed side; ``contradicted``
+    inside ±margin (no practical effect, a stricter test than TOST's 90 % interval) or
+    excluding 0 on the other side; otherwise ``not testable``."""
+    m = check_band(margin, "equivalence margin")
+    if expected not in (1, -1):
+        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+    bad = _untestable(iv, n)
+    if bad is not None:
+        return bad
+    u = f" {unit}" if unit else ""
+    f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
+    ev = f"{what} {iv.text(digits, scale)}{u}, claimed {'below -' if expected < 0 else 'above +'}"
+    ev += f"{f(m)}{u}"
+    if (expected < 0 and iv.high < -m) or (expected > 0 and iv.low > m):
+        return Ruling(QUALITATIVE, ev + ": beyond the margin, on the claimed side", n)
+    if -m < iv.low and iv.high < m:
+        return Ruling(CONTRADICTED, ev + f": inside ±{f(m)}{u}, no practical effect", n)
+    if _side(iv, 0.0) == -expected:
+        return Ruling(CONTRADICTED, ev + ": the interval excludes 0 on the other side", n)
+    return Ruling(NOT_TESTABLE, ev + ": neither shown", n)
