@@ -54,3 +54,33 @@ def test_pink_column_matches_the_qp_without_active_limits(summary):
         laws["qp"]["mean_final_3d_error_m"], rel=1e-2, abs=1e-9)
     assert laws["pink"]["mean_iterations"] == pytest.approx(laws["qp"]["mean_iterations"], abs=1)
     assert laws["pink"]["median_step_time_ms"] > 0
+
+
+def test_qp_equals_closed_form_is_an_equivalence_with_n(summary):
+    from constrained_servo.studies.closed_form_vs_qp import claims
+
+    (c,) = claims(summary)
+    assert c.verdict == "reproduced" and c.n == 2 and "TOST" in c.evidence
+    assert summary["claims"][0]["n"] == 2
+    assert "matches (TOST)" in summary["sentences"]["reading"]
+
+
+def test_the_old_point_rule_passed_a_difference_the_equivalence_does_not():
+    """The reading said 'matches' when the mean errors differed by under 0.1 mm, whatever
+    the spread: two positions 0.09 mm apart in opposite directions are not equivalent."""
+    from constrained_servo.studies.closed_form_vs_qp import claims
+
+    laws = {"qp": {"final_3d_errors_m": [1.09e-3, 0.91e-3], "position_ids": [0, 1]},
+            "closed-form": {"final_3d_errors_m": [1.0e-3, 1.0e-3], "position_ids": [0, 1]}}
+    s = {"cases": {"limits inactive": {"laws": laws}}, "equivalence_margin_m": 1e-4}
+    (c,) = claims(s)
+    assert c.verdict == "not testable"
+
+
+def test_a_margin_that_is_not_positive_fails_before_any_trial(tmp_path):
+    from constrained_servo import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="--margin"):
+        run_study("closed-form-vs-qp", ["--margin", "-1", "--out", str(tmp_path / "o"),
+                                        "--no-progress"])
+    assert not (tmp_path / "o" / "summary.json").exists()

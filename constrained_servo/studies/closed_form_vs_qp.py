@@ -8,6 +8,10 @@ constraints) are run, each with and without secondary tasks (posture; joint-limi
 avoidance), and, when pink is installed, our stereo task in ``pink.solve_ik`` (daqp,
 pink's configuration and velocity limits: the "pink" column). Outputs the final 3-D error,
 the joint-limit margin, the iterations to converge and the time per control cycle.
+
+Verdict (not a claim of the paper): with the limits inactive the QP law solves the closed
+form's task, so "QP = closed form" is an equivalence, two one-sided tests of the paired
+final 3-D errors against ``--margin`` (0.1 mm).
 """
 
 from __future__ import annotations
@@ -21,8 +25,9 @@ from numpy.typing import NDArray
 
 from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures, stats
+from . import verdicts as vd
 from .common import STUDY_GAIN, robot
-from .framework import Context, Option, declare, steps_option
+from .framework import Claim, Context, Option, declare, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -31,6 +36,8 @@ from .trials import LawOutcome, LawRun, TrialTask, outcome_of, run_trial
 
 NAME = "closed-form-vs-qp"
 FloatArray = NDArray[np.float64]
+#: Default equivalence margin of "QP = closed form" [m].
+MARGIN_M = 1e-4
 
 
 class Case(NamedTuple):
@@ -135,6 +142,7 @@ def run_qp_trial(task: TrialTask) -> QPTrialOutcome:
 
 def tasks(ctx: Context) -> list[TrialTask]:
     """Every case at every position (rigs that see the points in every start and goal)."""
+    vd.check_band(ctx.margin, f"{NAME}: --margin (equivalence margin)")
     cs = cases(ctx.robot, ctx.joint - 1, ctx.near, ctx.beyond, 0.45)
     configs = [q for c in cs for q in (c.q_start, c.q_goal)]
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY,
@@ -159,7 +167,8 @@ def summarize(ctx: Context, results: list[QPTrialOutcome]) -> dict[str, Any]:
         rs = [r for r in results if r.case == case.name]
         table[case.name] = {"note": case.note, "laws": {}}
         for li, name in enumerate(names):
-            os_ = [r.outcomes[name] for r in rs if name in r.outcomes]
+            with_name = [r for r in rs if name in r.outcomes]
+            os_ = [r.outcomes[name] for r in with_name]
             if not os_:
                 continue
             d: dict[str, Any] = {}
@@ -176,15 +185,37 @@ def summarize(ctx: Context, results: list[QPTrialOutcome]) -> dict[str, Any]:
                 "qp_fallbacks": int(sum(r.fallbacks.get(name, 0) for r in rs)),
                 "failures": int(sum(name in r.failures for r in rs)),
                 "runs": len(os_),
+                "final_3d_errors_m": [o.error_3d_m for o in os_],
+                "position_ids": [r.position for r in with_name],
             })
             table[case.name]["laws"][name] = d
     s: dict[str, Any] = {
         "backend": ctx.backend, "steps_max": ctx.steps, "joint": ctx.joint, "near_rad": ctx.near,
-        "beyond_rad": ctx.beyond, "cases": table,
+        "beyond_rad": ctx.beyond, "equivalence_margin_m": ctx.margin, "cases": table,
         "failures": {f"{r.case}/{r.position}": r.failures for r in results if r.failures},
     }
     s["sentences"] = {"reading": _reading(s)}
     return s
+
+
+def equality(summary: dict[str, Any], case: str = "limits inactive", a: str = "qp",
+             b: str = "closed-form") -> vd.Ruling:
+    """"law a = law b" in one case: TOST of the paired (same position) final 3-D errors."""
+    laws = summary["cases"][case]["laws"]
+    xa = dict(zip(laws[a]["position_ids"], laws[a]["final_3d_errors_m"]))
+    xb = dict(zip(laws[b]["position_ids"], laws[b]["final_3d_errors_m"]))
+    common = sorted(set(xa) & set(xb))
+    d = np.array([xa[i] for i in common], float) - np.array([xb[i] for i in common], float)
+    return vd.equality_verdict(d, summary["equivalence_margin_m"], digits=2, scale=1e3,
+                               unit="mm")
+
+
+def claims(s: dict[str, Any]) -> list[Claim]:
+    """Not a claim of the paper: the QP law equals the closed form while no limit is active."""
+    return [Claim.ruled("(not a claim of the paper) with the joint limits inactive the QP law "
+                        "equals the closed form (the same task)", equality(s),
+                        f"final 3-D error qp - closed-form, margin "
+                        f"{1e3 * s['equivalence_margin_m']:g} mm")]
 
 
 def report(
@@ -256,10 +287,11 @@ def _reading(summary: dict[str, Any]) -> str:
     fallbacks = ", ".join(f"{case} / {k}: {v['qp_fallbacks']}" for case, d in c.items()
                           for k, v in d["laws"].items() if v["qp_fallbacks"]) or "none"
     qp_vs_cf = "closer than" if mm(bey, "qp") < mm(bey, "closed-form") else "farther than"
+    eq = equality(summary)
+    same = {vd.REPRODUCED: "matches (TOST)", vd.CONTRADICTED: "differs from"}.get(
+        eq.verdict, "is not shown to match")
     return (
-        f"Limits inactive: the QP law without secondary tasks "
-        f"{'matches' if abs(mm(free, 'qp') - mm(free, 'closed-form')) < 0.1 else 'differs from'} "
-        "the closed form "
+        f"Limits inactive: the QP law without secondary tasks {same} the closed form "
         f"({mm(free, 'qp'):.2g} vs {mm(free, 'closed-form'):.2g} mm, "
         f"{free['qp']['mean_iterations']:.1f} vs {free['closed-form']['mean_iterations']:.1f} "
         f"iterations) at {ms(free, 'qp') / max(ms(free, 'closed-form'), 1e-9):.1f} times the cost "
@@ -324,6 +356,8 @@ STUDY = declare(
         Option("--beyond", float, 0.15, "goal distance past the limit [rad]", low=0.0, high=3.0),
         Option("--posture-gain", float, 1.0, "closed-form null-space posture gain [1/s]",
                low=0.0, high=100.0),
+        Option("--margin", float, MARGIN_M, "equivalence margin of QP = closed form [m]",
+               high=1.0),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser
