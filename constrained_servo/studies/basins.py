@@ -587,7 +587,7 @@ def weak_sentence(w: dict[str, Any]) -> str:
         parts.append(f"eq. 9 is worse (interval above 0) in {where(worse)}")
     rest = len(cells) - len(better) - len(none) - len(worse)
     if rest:
-        parts.append(f"{rest} cells are undecided")
+        parts.append(f"{rest} {'cell is' if rest == 1 else 'cells are'} undecided")
     return (f"Constrained - stacked final 3-D error (paired, 95 % bootstrap): {span}. With a "
             f"practical margin of {m}: " + "; ".join(parts) + ".")
 
