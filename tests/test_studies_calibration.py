@@ -154,3 +154,12 @@ def test_a_margin_that_is_not_positive_fails_before_any_trial(margin, tmp_path):
         run_study("calibration", ["--quick", "--margin", margin, "--out", str(tmp_path / "o"),
                                   "--no-progress"])
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_law_difference_sentences_test_equivalence_not_significance(summary):
+    """'The interval excludes 0: significant' called a micrometre gap a difference; the
+    sentence is now TOST against the margin."""
+    for key, text in summary["sentences"].items():
+        if "/" in key:
+            assert "TOST against ±0.1 mm" in text and "significant at 95 % " not in text[
+                text.index("Constrained - stacked"):]

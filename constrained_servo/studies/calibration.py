@@ -299,7 +299,7 @@ def summarize(ctx: Context, results: list[CalibrationOutcome]) -> dict[str, Any]
                 c["level"] = lv
                 pts.append(c)
             kinds[kind]["goals"][goal] = pts
-    sentences = _sentences(exact, kinds, results, ctx.seed)
+    sentences = _sentences(exact, kinds, results, ctx.seed, ctx.margin)
     s = {"goal_noise_px": ctx.goal_noise, "f_noise_px": ctx.f_noise, "steps_max": ctx.steps,
          "equivalence_margin_m": ctx.margin, "rig_geometry": DEFAULT_GEOMETRY.describe(),
          "exact": exact, "kinds": kinds, "sentences": sentences}
@@ -329,7 +329,7 @@ def few_correspondences_sentence(s: dict[str, Any]) -> str:
 
 
 def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[CalibrationOutcome],
-               seed: int) -> dict[str, str]:
+               seed: int, margin: float = MARGIN_M) -> dict[str, str]:
     out: dict[str, str] = {}
     for kind, k in kinds.items():
         for goal, pts in k["goals"].items():
@@ -350,11 +350,11 @@ def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[Calib
             v2 = st.compare_sentence("the miscalibrated stereo law", "the exact one",
                                      st.difference_ci(stereo, base, seed), "3-D error",
                                      scale=1e3, unit="mm")
-            v3 = st.compare_sentence(
-                "the constrained law", "the stacked law",
-                st.difference_ci(_errs(grp, "constrained"), stereo, seed + 1), "3-D error",
-                scale=1e3, unit="mm", digits=2)
-            out[f"{kind}/{goal}"] = f"{name}: {v1.sentence} {v2.sentence} {v3.sentence}"
+            ec = _errs(grp, "constrained")
+            v3 = vd.equality_verdict(ec - stereo, margin, st.difference_ci(ec, stereo, seed + 1),
+                                     digits=2, scale=1e3, unit="mm")
+            out[f"{kind}/{goal}"] = (f"{name}: {v1.sentence} {v2.sentence} Constrained - "
+                                     f"stacked 3-D error: {v3.evidence}.")
             del mono
     return out
 

@@ -343,7 +343,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     g = [x for x in s["stable_gain"] if not x["predict"] and x["theory_gain"] < GAIN_RANGE[1] / 2]
     if not g:
         return [Claim(CLAIM, "not testable",
-                      "no latency with a theory gain well inside the search range")]
+                      "no latency with a theory gain well inside the search range", 0)]
     band = vd.Band(*s.get("theory_band", THEORY_BAND))
     out = []
     for x in g:
