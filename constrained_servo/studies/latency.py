@@ -239,9 +239,9 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
         "Largest stable gain over the theory pi / (2 tau), without prediction (latencies whose "
         "theory gain is below half the search cap): "
         + ", ".join(f"{1e3 * g['latency_s']:g} ms: {g['stable_gain']:.3g} / {g['theory_gain']:.3g} "
-                    f"= {x:.2f}" + (" (censored: the interval reaches the search cap, so the "
-                                    "limit is only known to be at least that)"
-                                    if g.get("censored") else "")
+                    f"= {x:.2f}" + (f" (censored: {g['at_search_cap']:.0%} of the searches "
+                                    "ended at the search cap, so the limit is only known to "
+                                    "be at least that)" if g.get("censored") else "")
                     for g, x in zip(no_pred, ratio))
         + (". Where not censored, the measured limit follows the delayed-integrator line within "
            f"a factor {max(max(free), 1 / min(free)):.2f}."
@@ -352,11 +352,13 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         name = f"{CLAIM} ({1e3 * x['latency_s']:g} ms latency)"
         n = x.get("n")
         if x.get("censored"):
+            reach = (" and the interval reaches it"
+                     if at_cap(x["stable_gain_ci95"][1], int(s.get("bisections", 30))) else "")
             out.append(Claim(name, vd.NOT_TESTABLE,
                              f"measured / theory {iv.text(3)}, but censored: "
                              f"{x['at_search_cap']:.0%} of the searches ended at the cap "
-                             f"{GAIN_RANGE[1]:g} /s (theory {th:.3g} /s) and the interval "
-                             "reaches it, so the stable gain is only bounded below", n))
+                             f"{GAIN_RANGE[1]:g} /s (theory {th:.3g} /s){reach}, so the mean "
+                             "stable gain is only bounded below", n))
             continue
         r = vd.value_verdict(iv, 1.0, band, n=n, reference="the theory's")
         out.append(Claim.ruled(name, r, f"theory pi / (2 tau) = {th:.3g} /s, measured / "
