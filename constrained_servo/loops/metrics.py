@@ -36,6 +36,31 @@ def image_straightness(features: ArrayLike) -> FloatArray:
     return out
 
 
+def path_deviation(path: ArrayLike) -> float:
+    """Largest distance of a polyline (n, d) from the segment joining its ends.
+
+    0 for a straight path; in the path's units (px for an image path).
+    """
+    x = np.asarray(path, dtype=np.float64)
+    a, b = x[0], x[-1]
+    ab = b - a
+    den = float(ab @ ab)
+    t = np.zeros(len(x)) if den < 1e-24 else np.clip((x - a) @ ab / den, 0.0, 1.0)
+    return float(np.linalg.norm(x - (a + t[:, None] * ab), axis=1).max())
+
+
+def image_deviation(features: ArrayLike) -> FloatArray:
+    """:func:`path_deviation` of every point's image trajectory, shape (m, 2) [left, right] [px].
+
+    Args:
+        features: (n, 4m) feature history [px].
+    """
+    f = np.asarray(features, dtype=np.float64)
+    tracks = f.reshape(f.shape[0], f.shape[1] // 4, 2, 2)
+    return np.array([[path_deviation(tracks[:, i, c, :]) for c in range(2)]
+                     for i in range(tracks.shape[1])])
+
+
 def settling_step(values: ArrayLike, fraction: float = 0.01) -> int:
     """First index after which |x_k - x_final| stays below ``fraction`` of |x_0 - x_final|.
 

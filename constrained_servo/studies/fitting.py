@@ -122,3 +122,84 @@ def fit_error_distributions(errors: ArrayLike) -> ErrorFits:
         chi2_norm=_fit("chi2(3) on |e| (paper's wording)", "norm", "chi2", x, f0=3.0, floc=0.0),
         chi_free_norm=_fit("chi (free DOF) on |e|", "norm", "chi", x, floc=0.0),
     )
+
+
+def gamma_shape(x: ArrayLike, axis: int = -1) -> np.ndarray:
+    r"""Maximum-likelihood shape of a gamma law (location 0) fitted to positive ``x``.
+
+    Solves :math:`\log a - \psi(a) = \log \bar x - \overline{\log x}` by Newton's method,
+    vectorised along ``axis`` (a bootstrap statistic). The free-DOF χ of a norm ``e`` is the
+    gamma of ``e²`` with shape df / 2 (the Jacobian of e -> e² does not depend on the
+    parameters, so the MLEs agree): ``chi_df(e) = 2 gamma_shape(e**2)``.
+    """
+    from scipy import special
+
+    a = np.moveaxis(np.asarray(x, dtype=float), axis, -1)
+    s = np.log(a.mean(-1)) - np.log(a).mean(-1)
+    s = np.maximum(s, 1e-12)
+    k = (3.0 - s + np.sqrt((s - 3.0) ** 2 + 24.0 * s)) / (12.0 * s)  # Minka's start
+    for _ in range(8):
+        f = np.log(k) - special.digamma(k) - s
+        k = np.maximum(k - f / (1.0 / k - special.polygamma(1, k)), 1e-6)
+    return k
+
+
+def chi_df(x: ArrayLike, axis: int = -1) -> np.ndarray:
+    """Degrees of freedom of the maximum-likelihood χ (location 0) fitted to norms ``x``."""
+    return 2.0 * gamma_shape(np.asarray(x, dtype=float) ** 2, axis=axis)
+
+
+def _ks_d(x_sorted: np.ndarray, cdf: np.ndarray) -> np.ndarray:
+    n = x_sorted.shape[-1]
+    i = np.arange(1, n + 1)
+    return np.maximum((i / n - cdf).max(-1), (cdf - (i - 1) / n).max(-1))
+
+
+#: The fixed-shape readings of "the norm is χ²₃" a parametric bootstrap can test, with
+#: their scipy law, fixed shape and closed-form maximum-likelihood scale.
+MODELS = {
+    "maxwell": ("maxwell (chi, 3 DOF) on |e|", lambda x: np.sqrt(np.mean(x * x, -1) / 3.0)),
+    "chi2_norm": ("chi2(3) on |e| (paper's wording)", lambda x: np.mean(x, -1) / 3.0),
+}
+
+
+def _cdf(model: str, x: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    if model == "maxwell":
+        return stats.maxwell.cdf(x / scale[..., None])
+    return stats.chi2.cdf(x / scale[..., None], 3)
+
+
+def _draw(model: str, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    if model == "maxwell":
+        return np.sqrt(rng.chisquare(3, shape))
+    return rng.chisquare(3, shape)
+
+
+def parametric_ks(errors: ArrayLike, model: str, resamples: int = 2000,
+                  seed: int = 0) -> tuple[float, float]:
+    """KS statistic of a fixed-shape model with its scale fitted, and its parametric-bootstrap
+    p-value (Lilliefors' test: the scale is refitted on every simulated sample, so the
+    p-value is not optimistic as the plain KS p-value with fitted parameters is).
+
+    Args:
+        errors: Positive error norms.
+        model: ``"maxwell"`` (the isotropic Gaussian model: χ₃ on the norm, σ²χ²₃ on its
+            square) or ``"chi2_norm"`` (a χ²₃ density on the norm itself).
+        resamples: Simulated samples.
+        seed: Their seed.
+
+    Returns:
+        (D, p).
+    """
+    if model not in MODELS:
+        raise InvalidInputError(f"unknown model {model!r}; valid: {', '.join(MODELS)}")
+    x = np.sort(np.asarray(errors, dtype=float))
+    x = x[np.isfinite(x) & (x > 0)]
+    if x.size < 3:
+        raise InvalidInputError(f"need at least 3 positive errors to fit, got {x.size}")
+    fit_scale = MODELS[model][1]
+    d = float(_ks_d(x, _cdf(model, x, np.asarray(fit_scale(x)))))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x1CE]))
+    sim = np.sort(_draw(model, rng, (resamples, x.size)), axis=-1)  # unit scale: D is scale-free
+    db = _ks_d(sim, _cdf(model, sim, fit_scale(sim)))
+    return d, float((1 + np.count_nonzero(db >= d)) / (resamples + 1))

@@ -6,6 +6,7 @@ picklable task and return a small result; the robot is loaded once per process.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -70,6 +71,9 @@ class TrialTask:
         record_measured: Keep the measured features in the traces (``extra["measured"]``).
         q_start: Start configuration [rad] (None: the setup's).
         tags: Free labels carried to the outcome (sweep parameters, variants).
+        goal_error_scale: Factors (left, right) on the goal error of each camera's
+            features: s* = s*_true + factor (s*_noisy - s*_true); (1, 2) doubles the error
+            of the right camera's goal features (a camera with worse detection).
     """
 
     position: int
@@ -86,6 +90,7 @@ class TrialTask:
     record_measured: bool = False
     q_start: FloatArray | None = None
     tags: dict[str, Any] = field(default_factory=dict)
+    goal_error_scale: tuple[float, float] = (1.0, 1.0)
 
 
 class LawOutcome(NamedTuple):
@@ -113,6 +118,10 @@ class LawOutcome(NamedTuple):
     """Smallest distance of any joint to its position limits over the run [rad]."""
     final_limit_margins_rad: FloatArray
     """(n,) distance of each joint to its nearer position limit at the end [rad]."""
+    reached: bool = False
+    """The run ended at its goal (:attr:`~constrained_servo.loops.simulation.Trace.reached`)."""
+    stalled: bool = False
+    """The run ended with its law stalled away from the goal (``Trace.stalled``)."""
 
 
 class TrialOutcome(NamedTuple):
@@ -144,6 +153,8 @@ def outcome_of(trace: Trace, law: str) -> LawOutcome:
         min_limit_margin_rad=float(margin),
         final_limit_margins_rad=np.minimum(trace.q[-1] - trace.joint_lower,
                                            trace.joint_upper - trace.q[-1]),
+        reached=trace.reached,
+        stalled=trace.stalled,
     )
 
 
@@ -158,6 +169,24 @@ def build_controller(task: TrialTask, run: LawRun) -> StereoServoController:
     )
 
 
+def _scaled_goal_error(task: TrialTask, run: LawRun) -> Callable[[FloatArray], FloatArray] | None:
+    """The transform s* -> s*_true + scale (s* - s*_true) of ``task.goal_error_scale``."""
+    if tuple(task.goal_error_scale) == (1.0, 1.0):
+        return None
+    from ..geometry.stereo import camera_rows
+    from ..robot.kinematics import KinematicState
+
+    setup = robot(task.robot)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal if run.q_goal is None else run.q_goal)
+    s_true = task.rig.features(kin.points_world(setup.points_tool))
+    m = len(setup.points_tool)
+    scale = np.ones(4 * m)
+    for cam, factor in zip(("left", "right"), task.goal_error_scale):
+        scale[camera_rows(cam, m)] = factor
+    return lambda s: s_true + scale * (s - s_true)
+
+
 def run_trial(task: TrialTask) -> TrialOutcome:
     """Run every law of ``task``; a law that raises is reported, not fatal."""
     from ..geometry.epipolar import correct_goal
@@ -169,7 +198,12 @@ def run_trial(task: TrialTask) -> TrialOutcome:
     for run in task.runs:
         try:
             ctrl = build_controller(task, run)
-            transform = (lambda s, F=ctrl.F: correct_goal(F, s)) if run.correct_goal else None
+            scaled = _scaled_goal_error(task, run)
+            transform = scaled
+            if run.correct_goal:
+                def transform(s: FloatArray, F: FloatArray = ctrl.F,
+                              g: Callable[[FloatArray], FloatArray] | None = scaled) -> FloatArray:
+                    return correct_goal(F, s if g is None else g(s))
             tr = servo(
                 setup, ctrl, task.steps, q_start=task.q_start, q_goal=run.q_goal, true_rig=task.rig,
                 goal_noise_px=task.goal_noise_px, noise_px=task.noise_px, seed=task.seed,

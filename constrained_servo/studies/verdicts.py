@@ -16,6 +16,11 @@ interval never makes a claim easier to pass:
 * **A direction** (the right camera worse than the left): ``reproduced qualitatively`` when
   the interval excludes the null on the claimed side, ``contradicted`` on the other side,
   ``not testable`` when it contains the null.
+* **A distribution** (the 3-D error norm is χ²₃): :func:`fit_verdict` combines a
+  goodness-of-fit test with the interval of a free shape parameter: ``reproduced`` when the
+  test does not reject *and* the shape's 95 % interval lies inside the band declared around
+  the model's shape; ``contradicted`` when the test rejects or the interval misses the band;
+  otherwise ``not testable`` (not rejected, but too few data to show the shape).
 * **A check**: a claim that follows from the setup by construction (2-D error of stereo
   larger under i.i.d. goal noise) is labelled ``check`` when the interval meets the
   prediction's band and ``check failed`` when not, with the prediction beside the measurement.
@@ -244,6 +249,32 @@ def check_verdict(iv: Interval, prediction: float, band: Band, why: str, *,
     if band.misses(iv):
         return Ruling(CHECK_FAILED, ev + f": misses the band {band.text(digits, scale)}", n)
     return Ruling(CHECK, ev, n)
+
+
+def fit_verdict(p_value: float, shape: Interval, band: Band, model: str, *,
+                n: int | None = None, alpha: float = 0.05, digits: int = 3) -> Ruling:
+    """Judge "the sample follows ``model``" from a goodness-of-fit p-value and the 95 %
+    interval of a free shape parameter (e.g. the degrees of freedom of a free χ, which the
+    model fixes at 3).
+
+    A test that does not reject is not evidence of fit by itself (few data never reject):
+    the model is ``reproduced`` only when, besides, the shape's interval lies inside
+    ``band``.
+    """
+    bad = _untestable(shape, n)
+    if bad is not None or not math.isfinite(p_value):
+        return bad or Ruling(NOT_TESTABLE, "no goodness-of-fit p-value", n)
+    ev = (f"{model}: goodness-of-fit p = {p_value:.2g}; free shape {shape.text(digits)} "
+          f"against the model's band {band.text(digits)}")
+    if p_value < alpha:
+        return Ruling(CONTRADICTED, ev + f": the test rejects the model at {alpha:g}", n)
+    if band.misses(shape):
+        return Ruling(CONTRADICTED, ev + ": the shape's interval misses the band", n)
+    if band.contains(shape):
+        return Ruling(REPRODUCED, ev + ": not rejected, and the shape's interval lies inside "
+                      "the band", n)
+    return Ruling(NOT_TESTABLE, ev + ": not rejected, but the shape's interval is too wide "
+                  "to show the fit", n)
 
 
 def interval_or_small(iv: Interval, n: int, digits: int = 3, scale: float = 1.0) -> str:
