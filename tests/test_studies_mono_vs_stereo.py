@@ -184,3 +184,100 @@ def test_scripts_have_help(script):
     assert r.returncode == 0, r.stderr
     assert "--out" in r.stdout and "--seed" in r.stdout and "--positions" in r.stdout
     assert "--scheduler" in r.stdout
+
+
+# -- the claims: every one with its rule, an interval and n ---------------------------------------
+def _claim(s, start):
+    from constrained_servo.studies.mono_vs_stereo import claims
+
+    return next(c for c in claims(s) if c.claim.startswith(start))
+
+
+def test_summary_carries_every_claim_with_its_sample_size(small_study):
+    _, out, s = small_study
+    cs = {c["claim"]: c for c in s["claims"]}
+    for start in ("Stereo is about 2.3", "2-D error at convergence", "Mean 3-D error left",
+                  "Mean 3-D error right", "Variance of the 3-D error mono",
+                  "The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model",
+                  "The 3-D error norm is chi2(3) (section 5.2.3): the literal",
+                  "The 3-D error is isotropic", "Stereo forces a straight 3-D path",
+                  "The right camera is about twice", "With a worse right camera",
+                  "With the right goal error"):
+        hits = [c for k, c in cs.items() if k.startswith(start)]
+        assert hits, start
+        for c in hits:
+            assert isinstance(c["n"], int) and c["n"] >= 3, c
+    assert "The paper's claims tested here" in (out / "report.md").read_text()
+    assert s["bias"]["positions"] == 8 and s["bias"]["factor"] == 2.0
+
+
+def test_the_2d_check_is_predicted_from_the_setup(small_study):
+    from constrained_servo.studies.mono_vs_stereo import predicted_2d_ratio
+
+    _, _, s = small_study
+    assert predicted_2d_ratio(4) == pytest.approx(np.sqrt(2.5))  # (16-6)/8 over (8-6)/4
+    assert s["rms_2d"]["predicted_ratio"] == pytest.approx(np.sqrt(2.5))
+    c = _claim(s, "2-D error at convergence")
+    assert c.verdict == "check" and "predicted 1.58" in c.evidence
+    bad = json.loads(json.dumps(s))
+    bad["rms_2d"]["ratio_stereo_over_mono_ci95"] = [0.9, 1.1]
+    assert _claim(bad, "2-D error at convergence").verdict == "check failed"
+
+
+def test_the_per_camera_bias_scales_the_right_law_only(small_study):
+    _, _, s = small_study
+    b = s["bias"]
+    assert b["left_biased_over_unbiased"] == pytest.approx(1.0, abs=1e-6)
+    assert b["right_biased_over_unbiased"] == pytest.approx(2.0, rel=0.15)
+    assert 1.0 < b["stereo_biased_over_unbiased"] < 2.0
+    assert _claim(s, "With the right goal error").verdict == "check"
+    bad = json.loads(json.dumps(s))
+    bad["bias"]["right_over_left"], bad["bias"]["right_over_left_ci95"] = 0.6, [0.5, 0.7]
+    assert _claim(bad, "With a worse right camera").verdict == "contradicted"
+
+
+def test_crafted_summaries_contradict_the_value_claims(small_study):
+    _, _, s = small_study
+    bad = json.loads(json.dumps(s))
+    bad["mono_pooled"]["ratio_to_stereo"], bad["mono_pooled"]["ratio_to_stereo_ci95"] = \
+        0.8, [0.7, 0.9]
+    assert _claim(bad, "Stereo is about 2.3").verdict == "contradicted"
+    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [3.5, 4.1]  # inside [2.13, 5.93]
+    assert _claim(bad, "Variance of the 3-D error left").verdict == "reproduced"
+    bad["isotropy"]["stereo"]["eig_ratio_max_min_ci95"] = [1.2, 2.5]
+    assert _claim(bad, "The 3-D error is isotropic, as a chi2(3) model of its norm requires, "
+                       "stereo").verdict == "reproduced"
+    bad["straightness_3d"]["stereo_minus_mono_ci95"] = [-0.02, -0.01]
+    assert _claim(bad, "Stereo forces a straight").verdict == "contradicted"
+    bad["fit_tests"]["stereo"]["model"]["ks_pvalue_parametric"] = 0.001
+    assert _claim(bad, "The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model (norm "
+                       "chi with 3 DOF = Maxwell, squared norm chi2(3)), stereo").verdict \
+        == "contradicted"
+
+
+def test_isotropy_sees_an_elongated_error_and_passes_a_round_one():
+    from constrained_servo.studies.mono_vs_stereo import ISOTROPY_BAND, isotropy
+
+    rng = np.random.default_rng(4)
+    iso = isotropy(rng.normal(size=(400, 3)), 0)
+    assert ISOTROPY_BAND.contains(stats_iv(iso))
+    depth = isotropy(rng.normal(size=(99, 3)) * [1.0, 1.0, 6.0], 0)
+    assert stats_iv(depth).low > ISOTROPY_BAND.high
+    assert depth["principal_axis_to_optical_axis_deg"] < 15
+
+
+def stats_iv(d):
+    from constrained_servo.studies.stats import Interval
+
+    return Interval(d["eig_ratio_max_min"], *d["eig_ratio_max_min_ci95"])
+
+
+def test_outcomes_and_reached_statistics_are_reported(small_study):
+    _, out, s = small_study
+    for law in s["laws"].values():
+        o = law["outcomes"]
+        fr = [o[k] for k in ("reached", "stalled", "settled_elsewhere", "unsettled")]
+        assert sum(fr) == pytest.approx(1.0) and o["n"] == 8
+        assert o["all_runs"]["n"] == 8 and o["reached_runs"]["n"] <= 8
+    report = (out / "report.md").read_text()
+    assert "reached runs [mm]" in report and "settled elsewhere" in report

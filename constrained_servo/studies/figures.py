@@ -127,14 +127,24 @@ def image_paths_per_law(traces: Mapping[str, Any], rig: Any, title: str) -> plt.
     return fig
 
 
-def sweep_plot(sweeps: Mapping[str, Sequence[tuple[float, float]]], units: Mapping[str, str],
+def sweep_plot(sweeps: Mapping[str, Sequence[tuple[float, ...]]], units: Mapping[str, str],
                reference: float, default: Mapping[str, float]) -> plt.Figure:
-    """Ratio mono / stereo against each swept parameter, with the paper's value."""
+    """Ratio mono / stereo against each swept parameter, with the paper's value.
+
+    Each point is ``(x, ratio)`` or ``(x, ratio, low, high)``: with its 95 % interval drawn
+    as an error bar."""
     n = len(sweeps)
     fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.4), squeeze=False)
     for ax, (name, pts) in zip(axes[0], sweeps.items()):
-        x, y = zip(*pts)
-        ax.plot(x, y, "o-", color=COLORS[0])
+        x, y = [p[0] for p in pts], [p[1] for p in pts]
+        if all(len(p) >= 4 for p in pts):
+            lo = np.array([p[2] for p in pts], dtype=float)
+            hi = np.array([p[3] for p in pts], dtype=float)
+            yerr = np.vstack([np.maximum(np.asarray(y) - lo, 0), np.maximum(hi - np.asarray(y), 0)])
+            ax.errorbar(x, y, yerr=yerr, fmt="o-", color=COLORS[0], capsize=3,
+                        label="mono / stereo, 95 % CI")
+        else:
+            ax.plot(x, y, "o-", color=COLORS[0])
         ax.axhline(reference, color="k", ls="--", lw=1, label=f"paper {reference:.2f}")
         ax.axvline(default[name], color="0.6", ls=":", lw=1, label="default")
         ax.set_xlabel(f"{name} [{units[name]}]")

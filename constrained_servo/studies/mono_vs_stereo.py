@@ -17,14 +17,23 @@ from typing import Any
 import numpy as np
 
 from ..loops.metrics import image_straightness
+from ..loops.simulation import REACHED_3D_M, REACHED_PX
 from ..viz.plots import plot_image_trajectories, plot_tool_paths
 from . import figures, stats
 from .common import robot, trial_seed
-from .fitting import fit_error_distributions
+from .fitting import chi_df, fit_error_distributions, gamma_shape, parametric_ks
 from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
 from .report import Report
 from .rigs import RigGeometry, generate_rigs
 from .trials import LawRun, TrialOutcome, TrialTask, run_trial
+from .verdicts import (
+    Band,
+    check_verdict,
+    direction_verdict,
+    fit_verdict,
+    relative_band,
+    value_verdict,
+)
 
 NAME = "mono-vs-stereo"
 LAWS = ("left", "right", "stereo", "constrained")
@@ -40,6 +49,25 @@ SWEEP = {
     "distance": [0.7, 1.0, 1.4, 2.0],
 }
 SWEEP_UNITS = {"goal noise": "px", "baseline": "m", "distance": "m"}
+#: Equivalence band of a ratio of mean errors to stereo's: ±25 % of the paper's ratio.
+MEAN_BAND = 0.25
+def variance_band(paper: float, fraction: float = MEAN_BAND) -> Band:
+    """Band of a ratio of variances: ``paper`` times [(1 - f)^2, (1 + f)^2], the mean's
+    band squared (a variance scales as the square of the error)."""
+    return Band(paper * (1 - fraction) ** 2, paper * (1 + fraction) ** 2)
+
+
+#: Band of the free shape of a fit around the model's (df 3 of a chi; shape 1.5 of the
+#: gamma that is chi2(3) on the norm): ±20 %.
+SHAPE_BAND = 0.2
+#: Isotropy: the largest over the smallest eigenvalue of the error covariance within a
+#: factor 4 (per-axis deviations within a factor 2). Sampling alone spreads the eigenvalues
+#: of 99 isotropic 3-D samples by about a factor 2, so a tighter band could not pass.
+ISOTROPY_BAND = Band(1.0, 4.0)
+#: Band of a check's prediction (a linearisation): ±10 %.
+CHECK_BAND = 0.1
+#: Outcomes of a run, in the order they are decided.
+OUTCOMES = ("reached", "stalled", "settled elsewhere", "unsettled")
 
 
 def _tasks(
@@ -68,11 +96,25 @@ def _sweep_positions(ctx: Context) -> int:
     return 0 if ctx.no_sweep else min(ctx.sweep_positions, ctx.positions)
 
 
+def _bias_positions(ctx: Context) -> int:
+    return 0 if ctx.right_noise_factor == 1.0 else min(ctx.bias_positions, ctx.positions)
+
+
+def _is_main(r: TrialOutcome) -> bool:
+    return "param" not in r.tags and "bias" not in r.tags
+
+
 def tasks(ctx: Context) -> list[TrialTask]:
     """The positions (every law), then the sweep points (left, right, stereo), tagged."""
     geometry = _geometry(ctx)
     out = _tasks(ctx.robot, geometry, ctx.positions, ctx.seed, ctx.goal_noise, ctx.steps, LAWS,
                  keep_first=True)
+    kb = _bias_positions(ctx)
+    if kb:  # the first positions again (same rigs, same s* draws), right goal error scaled
+        bias = _tasks(ctx.robot, geometry, kb, ctx.seed, ctx.goal_noise, ctx.steps,
+                      ("left", "right", "stereo"), False, {"bias": ctx.right_noise_factor})
+        out += [dataclasses.replace(t, goal_error_scale=(1.0, ctx.right_noise_factor))
+                for t in bias]
     k = _sweep_positions(ctx)
     for param, values in (SWEEP.items() if k else ()):
         for v in values:
@@ -120,8 +162,9 @@ def error_statistics(x: np.ndarray, seed: int) -> dict[str, Any]:
 
 def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
     """Per law: errors, means and variances with intervals, fits; the ratio; the sweep."""
-    main_runs = [r for r in results if "param" not in r.tags]
+    main_runs = [r for r in results if _is_main(r)]
     sweep_runs = [r for r in results if "param" in r.tags]
+    bias_runs = [r for r in results if "bias" in r.tags]
     ok = [r for r in main_runs if all(law in r.outcomes for law in LAWS)]
     errors = paired_errors(main_runs, LAWS)
     mono = np.concatenate([errors["left"], errors["right"]])
@@ -140,6 +183,7 @@ def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
                mean_iterations=[x.iterations for x in o],
                converged_fraction=[x.converged for x in o])
         d["fits"] = fit_error_distributions(errors[law]).as_dict()
+        d["outcomes"] = outcome_statistics(o, ctx.seed + 10 * k + 5)
         d["paper_mean_3d_error_m"] = PAPER.get(law, (None, None))[0]
         d["paper_var_3d_error_m2"] = PAPER.get(law, (None, None))[1]
         laws_summary[law] = d
@@ -170,9 +214,207 @@ def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
         "sweep": sweep,
         "sweep_positions": _sweep_positions(ctx) if sweep else 0,
         "failures": {str(r.position): r.failures for r in main_runs if r.failures},
+        "reached_tolerance": {"error_3d_m": REACHED_3D_M, "error_px": REACHED_PX},
+        "bias_positions": _bias_positions(ctx),
     }
+    s.update(claim_statistics(ctx, main_runs, bias_runs, errors))
     s["sentences"] = _sentences(s, errors, ok, ctx.seed)
     return s
+
+
+# -- the statistics behind the claims ---------------------------------------------------------
+def _var_ratio(a: np.ndarray, b: np.ndarray, axis: int = -1) -> Any:
+    return np.var(a, ddof=1, axis=axis) / np.var(b, ddof=1, axis=axis)
+
+
+def _qm_ratio(a: np.ndarray, b: np.ndarray, axis: int = -1) -> Any:
+    return np.sqrt(np.mean(a * a, axis=axis) / np.mean(b * b, axis=axis))
+
+
+def _eig_ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray, axis: int = -1) -> Any:
+    v = np.stack([np.moveaxis(c, axis, -1) for c in (x, y, z)], axis=-2)  # (..., 3, n)
+    v = v - v.mean(-1, keepdims=True)
+    cov = np.einsum("...in,...jn->...ij", v, v) / (v.shape[-1] - 1)
+    ev = np.linalg.eigvalsh(cov)
+    return ev[..., 2] / np.maximum(ev[..., 0], 1e-300)
+
+
+def wilson(k: int, n: int) -> stats.Interval:
+    """Fraction k / n and its 95 % Wilson score interval (NaNs for n = 0)."""
+    if n == 0:
+        return stats.Interval(float("nan"), float("nan"), float("nan"))
+    z = 1.959963984540054
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return stats.Interval(p, max(0.0, centre - half), min(1.0, centre + half))
+
+
+def outcome_of_run(o: Any) -> str:
+    """reached / stalled / settled elsewhere / unsettled, decided in that order."""
+    if o.reached:
+        return "reached"
+    if o.stalled:
+        return "stalled"
+    return "settled elsewhere" if o.converged else "unsettled"
+
+
+def outcome_statistics(outs: Sequence[Any], seed: int) -> dict[str, Any]:
+    """Fractions of each outcome (Wilson intervals) and the 3-D error of all, settled and
+    reached runs (means with intervals, and n)."""
+    n = len(outs)
+    kinds = [outcome_of_run(o) for o in outs]
+    d: dict[str, Any] = {"n": n}
+    for k in OUTCOMES:
+        stats.with_ci(d, k.replace(" ", "_"), wilson(kinds.count(k), n))
+    for j, (name, keep) in enumerate((("all", lambda o: True), ("settled", lambda o: o.converged),
+                                      ("reached", lambda o: o.reached),
+                                      ("stalled", lambda o: o.stalled))):
+        e = [o.error_3d_m for o in outs if keep(o)]
+        r2 = [o.rms_2d_px ** 2 for o in outs if keep(o)]
+        sub: dict[str, Any] = {"n": len(e),
+                               "rms_2d_px": float(np.sqrt(np.mean(r2))) if r2 else None}
+        stats.with_ci(sub, "mean_3d_error_m", stats.mean_ci(e, seed + j))
+        d[f"{name}_runs"] = sub
+    return d
+
+
+def camera_frame_errors(results: Sequence[TrialOutcome], law: str,
+                        rotations: dict[int, np.ndarray]) -> np.ndarray:
+    """(n, 3) final centroid errors of ``law`` in the left camera's frame (z: optical axis)."""
+    return np.array([rotations[r.position].T @ r.outcomes[law].centroid_error_m
+                     for r in results if law in r.outcomes and r.position in rotations])
+
+
+def isotropy(e: np.ndarray, seed: int) -> dict[str, Any]:
+    """Eigenvalues of the covariance of (n, 3) errors, largest / smallest with its interval,
+    and the angle of the principal axis to the optical axis."""
+    d: dict[str, Any] = {"n": len(e)}
+    if len(e) < 4:
+        stats.with_ci(d, "eig_ratio_max_min", stats.Interval(float("nan"), float("nan"),
+                                                             float("nan")))
+        return d
+    w, v = np.linalg.eigh(np.cov(e.T))
+    d["eigenvalues_m2"] = w[::-1].tolist()
+    d["eig_ratio_mid_min"] = float(w[1] / w[0])
+    d["principal_axis_to_optical_axis_deg"] = float(np.degrees(np.arccos(min(1.0, abs(v[2, 2])))))
+    stats.with_ci(d, "eig_ratio_max_min",
+                  stats.bootstrap_ci([e[:, 0], e[:, 1], e[:, 2]], _eig_ratios, seed, paired=True))
+    return d
+
+
+def fit_tests(x: np.ndarray, seed: int) -> dict[str, Any]:
+    """The two readings of "the norm is chi2(3)": parametric-bootstrap KS and the free shape.
+
+    ``model``: the isotropic Gaussian (Maxwell on the norm = chi2(3) on its square), with
+    the df of a free chi; ``literal``: a chi2(3) density on the norm itself (gamma of shape
+    1.5), with the shape of a free gamma.
+    """
+    d: dict[str, Any] = {"n": int(len(x))}
+    if len(x) < 3:
+        return d
+    for key, model, shape, fn in (("model", "maxwell", 3.0, chi_df),
+                                  ("literal", "chi2_norm", 1.5, gamma_shape)):
+        D, p = parametric_ks(x, model, seed=seed)
+        sub: dict[str, Any] = {"ks_statistic": D, "ks_pvalue_parametric": p,
+                               "model_shape": shape}
+        stats.with_ci(sub, "free_shape", stats.bootstrap_ci([x], fn, seed + 1))  # type: ignore[arg-type]
+        d[key] = sub
+    return d
+
+
+def predicted_2d_ratio(points: int, dof: int = 6) -> float:
+    """Stereo over mono RMS image residual at convergence under i.i.d. goal noise.
+
+    Least squares: with k goal coordinates and ``dof`` controlled DOF, the residual is the
+    goal noise projected onto a (k - dof)-dimensional space, E|r|^2 = sigma^2 (k - dof).
+    Per point and image: mono k = 2m over m point-images, stereo k = 4m over 2m; the ratio
+    of root-mean-square residuals is sqrt(((4m - dof) / 2m) / ((2m - dof) / m)).
+    """
+    m = int(points)
+    return float(np.sqrt(((4 * m - dof) / (2 * m)) / ((2 * m - dof) / m)))
+
+
+def claim_statistics(ctx: Context, main_runs: Sequence[TrialOutcome],
+                     bias_runs: Sequence[TrialOutcome], errors: dict[str, np.ndarray]
+                     ) -> dict[str, Any]:
+    """Everything the claims are judged from: ratios to stereo, 2-D check, fits,
+    isotropy, 3-D straightness, per-camera bias."""
+    seed = ctx.seed + 500
+    ok = [r for r in main_runs if all(law in r.outcomes for law in LAWS)]
+    n = len(ok)
+    d: dict[str, Any] = {"paired_positions": n}
+    ratios: dict[str, Any] = {}
+    for k, law in enumerate(("left", "right")):
+        r: dict[str, Any] = {
+            "paper_mean_ratio": PAPER[law][0] / PAPER["stereo"][0],
+            "paper_var_ratio": PAPER[law][1] / PAPER["stereo"][1],
+        }
+        stats.with_ci(r, "mean_ratio", stats.ratio_of_means_ci(errors[law], errors["stereo"],
+                                                               seed + k, paired=True))
+        stats.with_ci(r, "var_ratio", stats.bootstrap_ci([errors[law], errors["stereo"]],
+                                                         _var_ratio, seed + 10 + k, paired=True))
+        ratios[law] = r
+    mono_vs = stats.bootstrap_ci([np.concatenate([errors["left"], errors["right"]]),
+                                  np.concatenate([errors["stereo"], errors["stereo"]])],
+                                 _var_ratio, seed + 12, paired=True)
+    ratios["mono"] = stats.with_ci({"paper_var_ratio": PAPER["mono"][1] / PAPER["stereo"][1]},
+                                   "var_ratio", mono_vs)
+    d["ratios_to_stereo"] = ratios
+    st = np.array([r.outcomes["stereo"].rms_2d_px for r in ok])
+    mono = np.sqrt(np.array([(r.outcomes["left"].rms_2d_px ** 2 + r.outcomes["right"].rms_2d_px
+                              ** 2) / 2 for r in ok]))
+    m = len(robot(ctx.robot).points_tool)
+    d["rms_2d"] = stats.with_ci(
+        {"stereo_px": float(np.sqrt(np.mean(st ** 2))) if n else float("nan"),
+         "mono_px": float(np.sqrt(np.mean(mono ** 2))) if n else float("nan"),
+         "control_points": m, "dof": 6, "predicted_ratio": predicted_2d_ratio(m)},
+        "ratio_stereo_over_mono", stats.bootstrap_ci([st, mono], _qm_ratio, seed + 20,
+                                                     paired=True))
+    samples = {"left": errors["left"], "right": errors["right"], "stereo": errors["stereo"],
+               "mono": np.concatenate([errors["left"], errors["right"]])}
+    d["fit_tests"] = {k: fit_tests(x, seed + 30 + 3 * j) for j, (k, x) in
+                      enumerate(samples.items())}
+    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, _geometry(ctx))
+    rot = {i: p.rig.left.rotation for i, p in enumerate(rigs)}
+    frame = {law: camera_frame_errors(ok, law, rot) for law in ("left", "right", "stereo")}
+    frame["mono"] = np.vstack([frame["left"], frame["right"]])
+    d["isotropy"] = {k: isotropy(e, seed + 50 + j) for j, (k, e) in enumerate(frame.items())}
+    straight = {law: np.array([r.outcomes[law].path_straightness for r in ok]) for law in LAWS}
+    mono_s = (straight["left"] + straight["right"]) / 2
+    sd: dict[str, Any] = {}
+    for j, (law, v) in enumerate(straight.items()):
+        stats.with_ci(sd, law, stats.mean_ci(v, seed + 60 + j))
+    stats.with_ci(sd, "mono", stats.mean_ci(mono_s, seed + 65))
+    d["straightness_3d"] = stats.with_ci(sd, "stereo_minus_mono",
+                                         stats.difference_ci(straight["stereo"], mono_s, seed + 70))
+    stats.with_ci(d, "right_over_left", stats.ratio_of_means_ci(errors["right"], errors["left"],
+                                                                seed + 90, paired=True))
+    d["bias"] = bias_statistics(ctx, ok, bias_runs, seed + 80)
+    return d
+
+
+def bias_statistics(ctx: Context, ok: Sequence[TrialOutcome], bias_runs: Sequence[TrialOutcome],
+                    seed: int) -> dict[str, Any]:
+    """The per-camera bias condition against the same positions without it."""
+    laws = ("left", "right", "stereo")
+    base = {r.position: r for r in ok}
+    pairs = [(base[r.position], r) for r in bias_runs
+             if r.position in base and all(law in r.outcomes for law in laws)]
+    d: dict[str, Any] = {"factor": ctx.right_noise_factor, "positions": len(pairs)}
+    if not pairs:
+        return d
+    e0 = {law: np.array([a.outcomes[law].error_3d_m for a, _ in pairs]) for law in laws}
+    e1 = {law: np.array([b.outcomes[law].error_3d_m for _, b in pairs]) for law in laws}
+    stats.with_ci(d, "right_over_left", stats.ratio_of_means_ci(e1["right"], e1["left"], seed,
+                                                                paired=True))
+    stats.with_ci(d, "right_over_left_unbiased",
+                  stats.ratio_of_means_ci(e0["right"], e0["left"], seed + 1, paired=True))
+    for j, law in enumerate(laws):
+        stats.with_ci(d, f"{law}_biased_over_unbiased",
+                      stats.ratio_of_means_ci(e1[law], e0[law], seed + 2 + j, paired=True))
+    stats.with_ci(d, "mono_over_stereo", ratio_interval(e1, seed + 6))
+    return d
 
 
 def _sentences(s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[TrialOutcome],
@@ -230,7 +472,7 @@ def _sweep_text(sweep: dict[str, list[dict[str, Any]]]) -> str:
 def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], rep: Report) -> None:
     """Tables, figures and sentences."""
     out = ctx.out
-    main_runs = [r for r in results if "param" not in r.tags]
+    main_runs = [r for r in results if _is_main(r)]
     ok = [r for r in main_runs if all(law in r.outcomes for law in LAWS)]
     errors = paired_errors(main_runs, LAWS)
     mono = np.concatenate([errors["left"], errors["right"]])
@@ -278,6 +520,8 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
         f"{geometry.baseline_m:g} m baseline at {geometry.distance_m:g} m. " + sent["ratio"]
     )
     rep.text(sent["2d"] + " " + sent["pair"] + " " + sent["left_right"])
+    _report_outcomes(summary, rep)
+    _report_ratios(summary, rep)
     rep.heading("Fitted distributions", 3)
     frows = []
     for name, f in fits.items():
@@ -296,6 +540,8 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
         "empirically while the isotropic model behind it (Maxwell) is rejected. KS p-values "
         "use parameters fitted on the same data and are optimistic."
     )
+    _report_fit_tests(summary, rep)
+    _report_isotropy(summary, rep)
     rep.figure(figures.error_histograms({k: errors[k] for k in ("left", "right", "stereo")},
                                         fits, "3-D error at convergence (Figure 6)"),
                "fig6_error_3d_histograms.png", "Figure 6: 3-D error histograms with fits")
@@ -316,6 +562,18 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
                for k, v in panels.items()], 3)
     rep.figure(figures.residual_densities(panels, "residual s - s* at convergence (Figure 5)"),
                "fig5_error_2d_densities.png", "Figure 5: 2-D residual densities")
+    r2 = summary["rms_2d"]
+    rep.text(
+        f"Root-mean-square residual over positions: stereo {r2['stereo_px']:.3f} px, mono "
+        f"{r2['mono_px']:.3f} px, ratio {stats.cell(r2, 'ratio_stereo_over_mono')}. Least "
+        f"squares predicts it from the setup: with {r2['control_points']} points and "
+        f"{r2['dof']} controlled DOF the residual is the goal noise projected onto "
+        f"4m - 6 = {4 * r2['control_points'] - r2['dof']} (stereo, over 2m point-images) or "
+        f"2m - 6 = {2 * r2['control_points'] - r2['dof']} (mono, over m) dimensions: ratio "
+        f"{r2['predicted_ratio']:.3f}. The interval "
+        + ("contains" if _iv(r2, "ratio_stereo_over_mono").low <= r2["predicted_ratio"]
+           <= _iv(r2, "ratio_stereo_over_mono").high else "does not contain")
+        + " it: the paper's 2-D observation is a consequence of the setup, a check.")
     rep.heading("Trajectories (Figure 4) and straightness")
     rep.table(["law", "image straightness left", "image straightness right",
                "3-D path straightness", "mean iterations", "converged"],
@@ -337,6 +595,15 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
         "(Figure 4 of the paper has the Jacobian re-estimated from the images: see the "
         "smoothness study.)"
     )
+    s3 = summary["straightness_3d"]
+    rep.text(
+        f"3-D path straightness (Remark 2): stereo {stats.cell(s3, 'stereo', 4)}, mono (mean of "
+        f"left and right per position) {stats.cell(s3, 'mono', 4)}; stereo - mono "
+        f"{stats.cell(s3, 'stereo_minus_mono', 3)}, paired by position. " + (
+            "Stereo's 3-D paths are the straighter." if _iv(s3, "stereo_minus_mono").low > 0
+            else "Monocular 3-D paths are the straighter." if _iv(s3, "stereo_minus_mono").high
+            < 0 else "No difference is shown.") + " Neither is exactly straight: s* is noisy, so "
+        "no 3-D motion makes both image paths straight lines to it.")
     example = next((r for r in results if r.traces), None)
     if example is not None and example.traces:
         tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
@@ -355,20 +622,262 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
             "changed from the default. " + _sweep_text(sweep))
         srows = [[p, x["value"], stats.cell(x, "ratio")] for p, pts in sweep.items() for x in pts]
         rep.table(["parameter", "value", "ratio mono / stereo [95 % CI]"], srows, 3)
-        pts = {p: [(x["value"], x["ratio"]) for x in v] for p, v in sweep.items()}
+        pts = {p: [(x["value"], x["ratio"], *x["ratio_ci95"]) for x in v]
+               for p, v in sweep.items()}
         rep.figure(figures.sweep_plot(pts, SWEEP_UNITS, PAPER_RATIO,
                                       {"goal noise": summary["goal_noise_px"],
                                        "baseline": geometry.baseline_m,
                                        "distance": geometry.distance_m}),
                    "ratio_sweep.png", "Ratio mono / stereo against noise, baseline and distance")
+    _report_bias(summary, rep)
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- position {k}: {v}" for k, v in summary["failures"].items()))
 
 
+def _report_outcomes(summary: dict[str, Any], rep: Report) -> None:
+    laws = summary["laws"]
+    tol = summary["reached_tolerance"]
+    rows = []
+    for law in LAWS:
+        o = laws[law]["outcomes"]
+
+        def sub(k: str, o: dict[str, Any] = o) -> str:
+            r = o[f"{k}_runs"]
+            return f"{stats.cell(r, 'mean_3d_error_m', 3, 1e3)} (n = {r['n']})"
+
+        rows.append([law] + [stats.cell(o, k.replace(" ", "_"), 2) for k in OUTCOMES]
+                    + [sub("all"), sub("settled"), sub("reached")])
+    rep.table(["law", "reached", "stalled", "settled elsewhere", "unsettled",
+               "3-D error, all runs [mm]", "settled runs [mm]", "reached runs [mm]"], rows)
+    settled = {law: laws[law]["outcomes"]["settled_runs"]["n"] for law in LAWS}
+    n = laws["stereo"]["outcomes"]["n"]
+    m, sigma = summary["rms_2d"]["control_points"], summary["goal_noise_px"]
+    ls = {law: sigma * np.sqrt((k - 6) / (k / 2)) for law, k in
+          (("left", 2 * m), ("right", 2 * m), ("stereo", 4 * m))}
+    stalled = [f"{law} {laws[law]['outcomes']['stalled_runs']['rms_2d_px']:.2f} px (least "
+               f"squares {ls[law]:.2f} px)" for law in ("left", "right", "stereo")
+               if laws[law]["outcomes"]["stalled_runs"]["n"]]
+    rep.text(
+        "Outcome of each run (fractions with 95 % Wilson intervals): *reached* = final 3-D "
+        f"error <= {1e3 * tol['error_3d_m']:g} mm and RMS image error to s* (both images) <= "
+        f"{tol['error_px']:g} px; *stalled* = the controller's stall report at the end (the "
+        "law at rest with its image error above the floor); *settled elsewhere* = at rest, "
+        f"but neither; *unsettled* = still moving after {summary['steps_max']} cycles. Settled "
+        "runs per law: " + ", ".join(f"{law} {k} of {n}" for law, k in settled.items())
+        + ". The errors at convergence above are those of all runs; the settled runs are the "
+        "ones at convergence. With noisy goals s* is attainable by no pose (8 coordinates per "
+        "image, 6 DOF), so a law at rest keeps a residual and is reported stalled; the RMS "
+        "image residual of the stalled runs is " + (", ".join(stalled) or "-") + ", against "
+        f"the least-squares residual of {sigma:g} px goal noise in brackets: "
+        + ("these stalls are the least-squares compromise, not local minima. " if stalled and all(
+            laws[law]["outcomes"]["stalled_runs"]["rms_2d_px"] < 1.5 * ls[law]
+            for law in ("left", "right", "stereo") if laws[law]["outcomes"]["stalled_runs"]["n"])
+           else "some stalls leave more than 1.5 times that residual (local minima?). ")
+        + "The reached runs are cut at the tolerance, so their mean is truncated: it is shown, "
+        "not compared.")
+
+
+def _report_ratios(summary: dict[str, Any], rep: Report) -> None:
+    rt = summary["ratios_to_stereo"]
+    rows = []
+    for law in ("left", "right", "mono"):
+        r = rt[law]
+        mean = (stats.cell(summary["mono_pooled"], "ratio_to_stereo") if law == "mono"
+                else stats.cell(r, "mean_ratio"))
+        pm = PAPER_RATIO if law == "mono" else r["paper_mean_ratio"]
+        rows.append([law, mean, f"{pm:.2f}", str(relative_band(pm, MEAN_BAND).text()),
+                     stats.cell(r, "var_ratio"), f"{r['paper_var_ratio']:.2f}",
+                     variance_band(r["paper_var_ratio"]).text()])
+    rep.heading("Against the paper's table, as ratios to stereo", 3)
+    rep.table(["law", "mean / stereo mean", "paper", "band", "variance / stereo variance",
+               "paper", "band"], rows)
+    rep.text(
+        "The paper's means and variances are in metres for its rig and detector; a simulation's "
+        "millimetres scale with the pixel noise, the focal length and the distance, so the "
+        "verdicts judge each law's mean and variance as a ratio to stereo's on the same "
+        "positions (paired bootstrap), which those factors cancel from to first order. Bands: "
+        f"±{100 * MEAN_BAND:.0f} % of the paper's ratio of means; for variances the same band "
+        "squared. (The paper's variances exceed the squares of its means, which a chi-like "
+        "error cannot do: its table may mix variances and deviations. The ratios are judged "
+        "as printed.)")
+
+
+def _report_fit_tests(summary: dict[str, Any], rep: Report) -> None:
+    rows = []
+    for key, ft in summary["fit_tests"].items():
+        for reading, model in (("model", "Maxwell on |e| (= chi2(3) on |e|^2)"),
+                               ("literal", "chi2(3) on |e|")):
+            if reading in ft:
+                f = ft[reading]
+                rows.append([key, model, f"{f['ks_statistic']:.3f}",
+                             f"{f['ks_pvalue_parametric']:.3g}", stats.cell(f, "free_shape"),
+                             f"{f['model_shape']:g}", str(ft["n"])])
+    rep.table(["sample", "model", "KS D", "p (parametric bootstrap)", "free shape [95 % CI]",
+               "model's shape", "n"], rows)
+    mo = summary["fit_tests"].get("stereo", {}).get("model")
+    if mo:
+        rep.text(
+            "The p-values above come from a parametric bootstrap (Lilliefors: the scale is "
+            "refitted on each simulated sample), so unlike the plain KS p-values of the table "
+            "before they are not optimistic. The free shape is the df of a free chi "
+            "(Maxwell: 3) or the shape of a free gamma (chi2(3) on the norm: 1.5), with a "
+            f"bootstrap interval; stereo's chi df {stats.cell(mo, 'free_shape')} "
+            + ("excludes" if _iv(mo, "free_shape").high < 3 or _iv(mo, "free_shape").low > 3
+               else "contains") + " 3.")
+
+
+def _report_isotropy(summary: dict[str, Any], rep: Report) -> None:
+    rows = []
+    for key, iso in summary["isotropy"].items():
+        if "eigenvalues_m2" not in iso:
+            continue
+        ev = ", ".join(f"{1e6 * v:.3g}" for v in iso["eigenvalues_m2"])
+        rows.append([key, ev, stats.cell(iso, "eig_ratio_max_min"),
+                     f"{iso['eig_ratio_mid_min']:.3g}",
+                     f"{iso['principal_axis_to_optical_axis_deg']:.0f}", str(iso["n"])])
+    if not rows:
+        return
+    rep.heading("Isotropy of the 3-D error", 3)
+    rep.table(["sample", "eigenvalues [mm^2]", "largest / smallest", "middle / smallest",
+               "principal axis to optical axis [deg]", "n"], rows)
+    st = summary["isotropy"].get("stereo", {})
+    if "eigenvalues_m2" in st:
+        rep.text(
+            "Eigenvalues of the covariance of the final centroid error, expressed in the left "
+            "camera's frame of each position (z = optical axis), with a bootstrap interval of "
+            f"their spread. Stereo: {stats.cell(st, 'eig_ratio_max_min')}, principal axis "
+            f"{st['principal_axis_to_optical_axis_deg']:.0f} deg from the optical axis: "
+            + ("the error is elongated along the line of sight (depth), so it is not isotropic "
+               "and its norm cannot be Maxwell / chi with 3 DOF. "
+               if _iv(st, "eig_ratio_max_min").low > ISOTROPY_BAND.high else
+               "no anisotropy beyond the band is shown. ")
+            + "Isotropy would need the largest / smallest ratio inside "
+            f"{ISOTROPY_BAND.text()} (per-axis deviations within a factor 2).")
+
+
+def _report_bias(summary: dict[str, Any], rep: Report) -> None:
+    b = summary.get("bias", {})
+    if not b.get("positions"):
+        return
+    f = b["factor"]
+    rep.heading("Per-camera bias: a worse right camera")
+    rep.text(
+        f"The first {b['positions']} positions again, with the same s* draws, but the right "
+        f"image's goal error multiplied by {f:g} (a camera with worse detection: blur, "
+        "specularity). Measurements stay noiseless.")
+    rows = [[law, stats.cell(b, f"{law}_biased_over_unbiased")] for law in ("left", "right",
+                                                                         "stereo")]
+    rep.table(["law", "3-D error with the bias / without"], rows)
+    rep.text(
+        f"Right / left = {stats.cell(b, 'right_over_left')} with the bias, "
+        f"{stats.cell(b, 'right_over_left_unbiased')} without (the paper: "
+        f"{PAPER['right'][0] / PAPER['left'][0]:.2f}); mono / stereo with the bias "
+        f"{stats.cell(b, 'mono_over_stereo')}. A monocular law sees only its own camera, so "
+        f"the left law is unchanged and the right law's error scales by {f:g} (linear error "
+        "propagation); stereo averages both images and grows by less.")
+
+
+def _iv(d: dict[str, Any], key: str) -> stats.Interval:
+    lo, hi = d.get(key + "_ci95") or (float("nan"), float("nan"))
+    nan = float("nan")
+    return stats.Interval(nan if d.get(key) is None else float(d[key]),
+                          nan if lo is None else float(lo), nan if hi is None else float(hi))
+
+
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """None here: ``study all`` reads the paper's section 5.2 claims from the summary."""
-    return []
+    """The section 5.2 claims, each judged from an interval with its sample size."""
+    n = int(s.get("paired_positions", s["positions"]))
+    geo = s["rig_geometry"]
+    rig = (f"{s['goal_noise_px']:g} px goal noise, {geo['baseline_m']:g} m baseline at "
+           f"{geo['distance_m']:g} m; the ratio depends on the rig (see the sweep)")
+    out = [Claim.ruled(
+        "Stereo is about 2.3 times more accurate in 3-D than one camera (section 5.2.3)",
+        value_verdict(_iv(s["mono_pooled"], "ratio_to_stereo"), PAPER_RATIO,
+                      relative_band(PAPER_RATIO, MEAN_BAND), null=1.0, n=n),
+        f"mono / stereo mean 3-D error; band ±{100 * MEAN_BAND:.0f} %; {rig}")]
+    r2 = s["rms_2d"]
+    out.append(Claim.ruled(
+        "2-D error at convergence is larger for stereo than for mono (section 5.2.2)",
+        check_verdict(_iv(r2, "ratio_stereo_over_mono"), r2["predicted_ratio"],
+                      relative_band(r2["predicted_ratio"], CHECK_BAND),
+                      f"least squares under i.i.d. goal noise, {r2['control_points']} points, "
+                      f"{r2['dof']} DOF", n=n),
+        f"stereo / mono root-mean-square image residual ({r2['stereo_px']:.3f} / "
+        f"{r2['mono_px']:.3f} px); follows from the setup, band ±{100 * CHECK_BAND:.0f} %"))
+    rt = s["ratios_to_stereo"]
+    for law in ("left", "right"):
+        out.append(Claim.ruled(
+            f"Mean 3-D error {law} / stereo = {rt[law]['paper_mean_ratio']:.2f} (table of "
+            "section 5.2.3, as a ratio to stereo)",
+            value_verdict(_iv(rt[law], "mean_ratio"), rt[law]["paper_mean_ratio"],
+                          relative_band(rt[law]["paper_mean_ratio"], MEAN_BAND), null=1.0, n=n),
+            f"band ±{100 * MEAN_BAND:.0f} %; ratios, not mm: absolute errors scale with the "
+            "rig and the pixel noise"))
+    for law in ("left", "right", "mono"):
+        pv = rt[law]["paper_var_ratio"]
+        out.append(Claim.ruled(
+            f"Variance of the 3-D error {law} / stereo = {pv:.2f} (tables of section 5.2.3)",
+            value_verdict(_iv(rt[law], "var_ratio"), pv, variance_band(pv), null=1.0,
+                          n=2 * n if law == "mono" else n),
+            f"band: the ±{100 * MEAN_BAND:.0f} % band of a mean, squared"))
+    for key, name in (("mono", "mono (left+right)"), ("stereo", "stereo")):
+        ft = s["fit_tests"][key]
+        if "model" not in ft:
+            continue
+        mo, li = ft["model"], ft["literal"]
+        out.append(Claim.ruled(
+            f"The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model (norm chi with "
+            f"3 DOF = Maxwell, squared norm chi2(3)), {name}",
+            fit_verdict(mo["ks_pvalue_parametric"], _iv(mo, "free_shape"),
+                        relative_band(3.0, SHAPE_BAND), "Maxwell, KS with the scale refitted "
+                        "(parametric bootstrap)", n=ft["n"]),
+            "free shape = df of a free chi"))
+        out.append(Claim.ruled(
+            f"The 3-D error norm is chi2(3) (section 5.2.3): the literal reading, a chi2(3) "
+            f"density on the norm itself, {name}",
+            fit_verdict(li["ks_pvalue_parametric"], _iv(li, "free_shape"),
+                        relative_band(1.5, SHAPE_BAND), "chi2(3) on |e|, KS with the scale "
+                        "refitted (parametric bootstrap)", n=ft["n"]),
+            "free shape = shape of a free gamma (chi2(3) = gamma of shape 1.5)"))
+    for key, name in (("mono", "mono (left+right)"), ("stereo", "stereo")):
+        iso = s["isotropy"][key]
+        out.append(Claim.ruled(
+            f"The 3-D error is isotropic, as a chi2(3) model of its norm requires, {name}",
+            value_verdict(_iv(iso, "eig_ratio_max_min"), 1.0, ISOTROPY_BAND, n=iso["n"]),
+            "largest / smallest eigenvalue of the covariance of the centroid error in the left "
+            "camera's frame; band: per-axis "
+            "deviations within a factor 2" + (
+                f"; principal axis {iso['principal_axis_to_optical_axis_deg']:.0f} deg from the "
+                "optical axis" if "principal_axis_to_optical_axis_deg" in iso else "")))
+    s3 = s["straightness_3d"]
+    out.append(Claim.ruled(
+        "Stereo forces a straight 3-D path, a straight line in one image does not (Remark 2)",
+        direction_verdict(_iv(s3, "stereo_minus_mono"), 0.0, +1,
+                          "3-D path straightness stereo - mono (chord / length)", n=n, digits=3),
+        f"stereo {stats.cell(s3, 'stereo', 4)}, mono {stats.cell(s3, 'mono', 4)}"))
+    b = s.get("bias", {})
+    out.append(Claim.ruled(
+        "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m, section 5.2.3)",
+        direction_verdict(_iv(s, "right_over_left"), 1.0, +1,
+                          "right / left mean 3-D error", n=n),
+        "no per-camera bias in this condition (the paper blames lighting and specularity), so "
+        "a difference can only come from the rig geometry"))
+    if b.get("positions"):
+        f = b["factor"]
+        out.append(Claim.ruled(
+            f"With a worse right camera (goal error x{f:g} in its image), right / left follows "
+            "(the paper's explanation of its asymmetry)",
+            direction_verdict(_iv(b, "right_over_left"), 1.0, +1,
+                              "right / left mean 3-D error", n=b["positions"]),
+            f"same positions without the bias: {stats.cell(b, 'right_over_left_unbiased')}"))
+        out.append(Claim.ruled(
+            f"With the right goal error x{f:g}, the right law's 3-D error grows x{f:g}",
+            check_verdict(_iv(b, "right_biased_over_unbiased"), f, relative_band(f, CHECK_BAND),
+                          "linear propagation of the right image's goal error", n=b["positions"]),
+            f"stereo grows x{stats.cell(b, 'stereo_biased_over_unbiased')}, left "
+            f"x{stats.cell(b, 'left_biased_over_unbiased')}"))
+    return out
 
 
 def headline(s: dict[str, Any]) -> str:
@@ -409,6 +918,22 @@ STUDY = declare(
             high=100000,
         ),
         Option("--no-sweep", bool, False, "skip the noise/baseline/distance sweep"),
+        Option(
+            "--right-noise-factor",
+            float,
+            2.0,
+            "per-camera bias: the right image's goal error times this (1: no bias runs)",
+            low=1.0,
+            high=10.0,
+        ),
+        Option(
+            "--bias-positions",
+            int,
+            30,
+            "rig positions of the per-camera bias runs (capped at --positions)",
+            low=1,
+            high=100000,
+        ),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

@@ -105,41 +105,6 @@ def _in(ci: Sequence[float] | None, x: float) -> bool:
 def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Claim]]:
     """The paper's claims, each with our verdict, from the studies' summaries."""
     out: list[tuple[str, Claim]] = []
-    mvs = summaries.get("mono-vs-stereo")
-    if mvs:
-        mp = mvs["mono_pooled"]
-        r, ci, paper = (
-            mp.get("ratio_to_stereo", mvs["ratio_mono_over_stereo"]),
-            mp.get("ratio_to_stereo_ci95"),
-            mvs["paper_ratio_mono_over_stereo"],
-        )
-        v = (
-            "reproduced"
-            if _in(ci, paper)
-            else "reproduced qualitatively"
-            if ci and ci[0] is not None and ci[0] > 1
-            else "contradicted"
-        )
-        out.append(("mono-vs-stereo", Claim(
-            "Stereo is about 2.3 times more accurate in 3-D than one camera (section 5.2.3)", v,
-            f"mono / stereo = {r:.2f} (95 % CI {ci[0]:.2f}..{ci[1]:.2f}) against the paper's "
-            f"{paper:.2f}; it depends on the rig (see the sweep)")))
-        st2, mo2 = mvs["laws"]["stereo"]["mean_2d_error_px"], mp["mean_2d_error_px"]
-        out.append(("mono-vs-stereo", Claim(
-            "2-D error at convergence is larger for stereo than for mono (section 5.2.2)",
-            "reproduced" if st2 > mo2 else "contradicted",
-            f"stereo {st2:.3f} px vs mono {mo2:.3f} px")))
-        lm, rm = mvs["laws"]["left"]["mean_3d_error_m"], mvs["laws"]["right"]["mean_3d_error_m"]
-        lci, rci = (
-            mvs["laws"]["left"].get("mean_3d_error_m_ci95"),
-            mvs["laws"]["right"].get("mean_3d_error_m_ci95"),
-        )
-        overlap = lci and rci and not (lci[1] < rci[0] or rci[1] < lci[0])
-        out.append(("mono-vs-stereo", Claim(
-            "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m)",
-            "not testable" if overlap else "reproduced qualitatively",
-            f"left {1e3 * lm:.2f} mm, right {1e3 * rm:.2f} mm; the simulation has no per-camera "
-            "bias (lighting, specularity), so a difference can only come from the rig geometry")))
     sm = summaries.get("smoothness")
     if sm:
         more = sm.get("mono_more_peaks_than_stereo")
@@ -177,12 +142,6 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
 
 def _headline(s: dict[str, Any]) -> str:
     n = s.get("study")
-    if n == "mono-vs-stereo":
-        mp = s["mono_pooled"]
-        ci = mp.get("ratio_to_stereo_ci95", [float("nan")] * 2)
-        return (f"stereo {1e3 * s['laws']['stereo']['mean_3d_error_m']:.2f} mm, mono "
-                f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {s['ratio_mono_over_stereo']:.2f} "
-                f"[{ci[0]:.2f}, {ci[1]:.2f}]")
     if n == "constrained-vs-stacked":
         return (f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm "
                 f"at {s['noise_px']:g} px")
