@@ -46,3 +46,25 @@ def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
     report = (out / "report.md").read_text()
     for fig in ("fig4_image_trajectories_desired.png", "fig4_image_trajectories_estimated.png"):
         assert (out / fig).stat().st_size > 1000 and f"({fig})" in report
+    # the claims, each with its n, in the study's own summary (study all collects them)
+    cs = {c["claim"][:40]: c for c in s["claims"]}
+    assert len(s["claims"]) == 3 and all(c["n"] == 4 for c in s["claims"])
+    peaks = next(c for k, c in cs.items() if k.startswith("With the Jacobian re-estimated"))
+    assert peaks["verdict"] in ("reproduced qualitatively", "not testable")
+    assert any(k.startswith("Stereo image trajectories") for k in cs)
+    assert "deviation from straight" in report
+    for law in laws.values():
+        assert len(law["image_deviation_px"]) == 4 and law["image_deviation_left_px"] >= 0
+    _crafted_summaries_contradict(s)
+
+
+def _crafted_summaries_contradict(s):
+    from constrained_servo.studies.smoothness import claims
+
+    bad = json.loads(json.dumps(s))
+    bad["peaks_mono_minus_stereo"], bad["peaks_mono_minus_stereo_ci95"] = -3.0, [-5.0, -1.0]
+    bad["deviation_mono_over_stereo"], bad["deviation_mono_over_stereo_ci95"] = 0.5, [0.4, 0.6]
+    bad["peaks_mono_estimated_minus_exact_ci95"] = [-2.0, -0.5]
+    assert [c.verdict for c in claims(bad)] == ["contradicted"] * 3
+    bad["peaks_mono_minus_stereo_ci95"] = [-1.0, 2.0]
+    assert claims(bad)[0].verdict == "not testable"

@@ -23,7 +23,7 @@ from ..exceptions import ConstrainedServoError
 from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..geometry.stereo import camera_rows
 from ..laws.reference import AdaptiveGain
-from ..loops.metrics import image_straightness
+from ..loops.metrics import image_deviation, image_straightness
 from ..loops.simulation import Trace
 from ..robot.kinematics import KinematicState
 from . import figures, stats
@@ -41,6 +41,7 @@ from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs
 from .trials import LawRun, TrialOutcome, TrialTask, run_trial
+from .verdicts import direction_verdict
 
 NAME = "smoothness"
 LAWS = ("left", "right", "stereo")
@@ -127,6 +128,8 @@ class SmoothnessOutcome(NamedTuple):
     image_straightness: dict[str, FloatArray]
     failures: dict[str, str]
     traces: dict[str, Trace] | None
+    image_deviation: dict[str, FloatArray]
+    """Per law: (m, 2) largest distance of each point's image path from its chord [px]."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +147,7 @@ def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome | TrialOutco
         return run_trial(task.trial)
     res = run_trial(dataclasses.replace(task.trial, keep_traces=True, record_measured=True))
     traces = res.traces or {}
-    meas, p95, flips, err, straight, jumps = {}, {}, {}, {}, {}, {}
+    meas, p95, flips, err, straight, jumps, dev = {}, {}, {}, {}, {}, {}, {}
     failures = dict(res.failures)
     for law, tr in traces.items():
         meas[law] = screw_measures(tr.screw, task.jump_fraction)
@@ -158,8 +161,10 @@ def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome | TrialOutco
             failures[f"{law} pose"] = str(e)
         err[law] = tr.final_error_3d_m
         straight[law] = image_straightness(tr.features)
+        dev[law] = image_deviation(tr.features)
     keep = traces if task.trial.position == 0 else None
-    return SmoothnessOutcome(res.position, meas, p95, flips, jumps, err, straight, failures, keep)
+    return SmoothnessOutcome(res.position, meas, p95, flips, jumps, err, straight, failures, keep,
+                             dev)
 
 
 def tasks(ctx: Context) -> list[SmoothnessTask]:
@@ -198,7 +203,10 @@ def law_measures(outcomes: Sequence[SmoothnessOutcome], law: str, seed: int) -> 
         mean_pose_rotation_p95_deg=[r.pose_rotation_p95_deg[law] for r in outcomes],
         mean_3d_error_m=[r.error_3d_m[law] for r in outcomes],
         image_straightness_left=[r.image_straightness[law][:, 0].mean() for r in outcomes],
-        image_straightness_right=[r.image_straightness[law][:, 1].mean() for r in outcomes])
+        image_straightness_right=[r.image_straightness[law][:, 1].mean() for r in outcomes],
+        image_deviation_left_px=[r.image_deviation[law][:, 0].mean() for r in outcomes],
+        image_deviation_right_px=[r.image_deviation[law][:, 1].mean() for r in outcomes])
+    d["image_deviation_px"] = [float(r.image_deviation[law].mean()) for r in outcomes]
     d["positions_with_flips"] = int(sum(r.flips[law] > 0 for r in outcomes))
     d["flip_jumps_over_v0"] = [j for r in outcomes for j in r.flip_jumps.get(law, [])]
     return d
@@ -233,9 +241,34 @@ def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
         "rig_geometry": dataclasses.asdict(DEFAULT_GEOMETRY),
         "failures": {str(r.position): r.failures for r in runs if r.failures},
     }
+    s.update(claim_statistics(laws, ctx.seed + 900))
     s["sentences"] = peak_sentences(s["laws"], ctx.seed)
     s["sentences"]["why"] = _why(s)
     return s
+
+
+def claim_statistics(laws: dict[str, Any], seed: int) -> dict[str, Any]:
+    """Paired intervals behind the claims: peaks mono - stereo, image deviation mono / stereo
+    (Figure 4), and peaks re-estimated - exact Jacobian (the peaks' cause)."""
+    def mono(key: str, suffix: str = "") -> np.ndarray:
+        return (np.asarray(laws[f"left{suffix}"][key], float)
+                + np.asarray(laws[f"right{suffix}"][key], float)) / 2
+
+    d: dict[str, Any] = {"claim_positions": len(laws["stereo"]["peaks"])}
+    stats.with_ci(d, "peaks_mono_minus_stereo",
+                  stats.difference_ci(mono("peaks"), laws["stereo"]["peaks"], seed))
+    stats.with_ci(d, "deviation_mono_over_stereo",
+                  stats.ratio_of_means_ci(mono("image_deviation_px"),
+                                          laws["stereo"]["image_deviation_px"], seed + 1,
+                                          paired=True))
+    stats.with_ci(d, "deviation_mono_px", stats.mean_ci(mono("image_deviation_px"), seed + 2))
+    if f"left{CONTROL}" in laws:
+        stats.with_ci(d, "peaks_mono_estimated_minus_exact",
+                      stats.difference_ci(mono("peaks"), mono("peaks", CONTROL), seed + 3))
+        stats.with_ci(d, "peaks_mono_exact_minus_stereo_exact",
+                      stats.difference_ci(mono("peaks", CONTROL),
+                                          laws[f"stereo{CONTROL}"]["peaks"], seed + 4))
+    return d
 
 
 def peak_sentences(laws: dict[str, Any], seed: int) -> dict[str, str]:
@@ -307,12 +340,38 @@ def report(ctx: Context, summary: dict[str, Any], results: list[Any], rep: Repor
             "Figure 4: image paths with the Jacobian at the goal (desired J), one column per "
             "law; compare a monocular law in the other camera's image with stereo (S = mean "
             "straightness in that image, 1 = straight)")
-    rep.table(["law", "image straightness left", "image straightness right"],
+    rep.table(["law", "image straightness left", "image straightness right",
+               "deviation from straight, left image [px]", "right image [px]"],
               [[law, stats.cell(p, "image_straightness_left", 5),
-                stats.cell(p, "image_straightness_right", 5)] for law, p in laws.items()])
+                stats.cell(p, "image_straightness_right", 5),
+                stats.cell(p, "image_deviation_left_px"), stats.cell(p, "image_deviation_right_px")]
+               for law, p in laws.items()])
+    rep.text(_figure4_text(summary))
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- position {k}: {v}" for k, v in summary["failures"].items()))
+
+
+def _figure4_text(s: dict[str, Any]) -> str:
+    """Figure 4's deviations, from the numbers."""
+    laws = s["laws"]
+    iv = stats.Interval(s["deviation_mono_over_stereo"], *s["deviation_mono_over_stereo_ci95"])
+    worse = {law: ("left" if laws[law]["image_deviation_left_px"]
+                   > laws[law]["image_deviation_right_px"] else "right") for law in LAWS}
+    return (
+        "Deviation = largest distance of a point's image path from the straight segment joining "
+        "its ends [px], averaged over the points, per image and per position (means over "
+        "positions with 95 % intervals). The paper's Figure 4 (same experiment as its Figure 8, "
+        "Jacobian re-estimated from the images) shows straight stereo paths and monocular ones "
+        "with severe deviations, principally in the left image. Here: monocular deviation "
+        f"{stats.cell(s, 'deviation_mono_px')} px, stereo "
+        f"{laws['stereo']['image_deviation_left_px']:.3g} / "
+        f"{laws['stereo']['image_deviation_right_px']:.3g} px (left / right image); mono / "
+        f"stereo = {iv.text(3)}, paired by position: "
+        + ("monocular paths deviate more" if iv.low > 1 else "stereo paths deviate more"
+           if iv.high < 1 else "no difference is shown")
+        + f". The larger deviation is in the {worse['left']} image for the left law and in the "
+        f"{worse['right']} image for the right law.")
 
 
 def _why(summary: dict[str, Any]) -> str:
@@ -354,9 +413,42 @@ def _why(summary: dict[str, Any]) -> str:
     return text
 
 
+def _iv(d: dict[str, Any], key: str) -> stats.Interval:
+    lo, hi = d.get(key + "_ci95") or (float("nan"), float("nan"))
+    return stats.Interval(float(d.get(key, float("nan"))), float(lo), float(hi))
+
+
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """None here: ``study all`` reads the section 5.2.4 claim from the summary."""
-    return []
+    """The section 5.2.1 and 5.2.4 claims, each from a paired interval with its n."""
+    n = int(s.get("claim_positions", s["positions"]))
+    laws = s["laws"]
+    peaks = ", ".join(f"{law} {stats.cell(laws[law], 'mean_peaks', 2)}" for law in LAWS)
+    out = [Claim.ruled(
+        "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
+        "stereo ones do not (section 5.2.4)",
+        direction_verdict(_iv(s, "peaks_mono_minus_stereo"), 0.0, +1,
+                          "peaks per run, mono (mean of left and right) - stereo", n=n,
+                          digits=2),
+        f"peaks per run: {peaks}")]
+    out.append(Claim.ruled(
+        "Stereo image trajectories are straight, monocular ones deviate (Figure 4, section "
+        "5.2.1)",
+        direction_verdict(_iv(s, "deviation_mono_over_stereo"), 1.0, +1,
+                          "image-path deviation from straight, mono / stereo", n=n),
+        f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
+        f"{laws['stereo']['image_deviation_left_px']:.3g} (left image) / "
+        f"{laws['stereo']['image_deviation_right_px']:.3g} (right) px; re-estimated Jacobian"))
+    if "peaks_mono_estimated_minus_exact" in s:
+        ctl = s["controls_exact_jacobian"]
+        out.append(Claim.ruled(
+            "The monocular peaks come from re-estimating the Jacobian (pose flips), section 5.2.4",
+            direction_verdict(_iv(s, "peaks_mono_estimated_minus_exact"), 0.0, +1,
+                              "monocular peaks per run, re-estimated - exact Jacobian (same "
+                              "noise)", n=n, digits=2),
+            "with the exact Jacobian: mono - stereo "
+            f"{stats.cell(s, 'peaks_mono_exact_minus_stereo_exact', 2)} peaks; exact-J peaks "
+            + ", ".join(f"{law} {ctl[law]['mean_peaks']:.2g}" for law in LAWS)))
+    return out
 
 
 def headline(s: dict[str, Any]) -> str:

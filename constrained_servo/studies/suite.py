@@ -105,16 +105,6 @@ def _in(ci: Sequence[float] | None, x: float) -> bool:
 def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Claim]]:
     """The paper's claims, each with our verdict, from the studies' summaries."""
     out: list[tuple[str, Claim]] = []
-    sm = summaries.get("smoothness")
-    if sm:
-        more = sm.get("mono_more_peaks_than_stereo")
-        laws = sm.get("laws", {})
-        ev = ", ".join(
-            f"{k}: {v.get('mean_peaks', float('nan')):.2f} peaks" for k, v in laws.items()
-        )
-        out.append(("smoothness", Claim(
-            "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
-            "stereo ones do not (section 5.2.4)", "reproduced" if more else "contradicted", ev)))
     cvs = summaries.get("constrained-vs-stacked")
     if cvs:
         paper = cvs["variants"].get("paper (noise)", {})
@@ -145,8 +135,6 @@ def _headline(s: dict[str, Any]) -> str:
     if n == "constrained-vs-stacked":
         return (f"max |constrained - stacked| {1e3 * s['max_abs_difference_m']:.2g} mm "
                 f"at {s['noise_px']:g} px")
-    if n == "smoothness":
-        return "mono more peaks than stereo: " + str(s.get("mono_more_peaks_than_stereo"))
     module = STUDIES.get(str(n))
     if module is not None:  # the study's own headline line
         line = importlib.import_module(f"{__package__}.{module}").STUDY.headline(s)
