@@ -64,7 +64,7 @@ def _crafted_summaries_contradict(s):
     bad = json.loads(json.dumps(s))
     bad["peaks_mono_minus_stereo"], bad["peaks_mono_minus_stereo_ci95"] = -3.0, [-5.0, -1.0]
     bad["deviation_mono_over_stereo"], bad["deviation_mono_over_stereo_ci95"] = 0.5, [0.4, 0.6]
-    bad["peaks_mono_estimated_minus_exact_ci95"] = [-2.0, -0.5]
+    bad["peaks_mono_exact_over_estimated_ci95"] = [0.7, 0.95]  # most peaks stay: not the cause
     assert [c.verdict for c in claims(bad)] == ["contradicted"] * 3
     bad["peaks_mono_minus_stereo_ci95"] = [-1.0, 2.0]
     assert claims(bad)[0].verdict == "not testable"

@@ -602,8 +602,8 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
         f"{stats.cell(s3, 'stereo_minus_mono', 3)}, paired by position. " + (
             "Stereo's 3-D paths are the straighter." if _iv(s3, "stereo_minus_mono").low > 0
             else "Monocular 3-D paths are the straighter." if _iv(s3, "stereo_minus_mono").high
-            < 0 else "No difference is shown.") + " Neither is exactly straight: s* is noisy, so "
-        "no 3-D motion makes both image paths straight lines to it.")
+            < 0 else "No difference is shown.") + " (1 = straight; the image paths of the "
+        "same runs are in the table above.)")
     example = next((r for r in results if r.traces), None)
     if example is not None and example.traces:
         tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
@@ -698,9 +698,18 @@ def _report_ratios(summary: dict[str, Any], rep: Report) -> None:
         "verdicts judge each law's mean and variance as a ratio to stereo's on the same "
         "positions (paired bootstrap), which those factors cancel from to first order. Bands: "
         f"±{100 * MEAN_BAND:.0f} % of the paper's ratio of means; for variances the same band "
-        "squared. (The paper's variances exceed the squares of its means, which a chi-like "
-        "error cannot do: its table may mix variances and deviations. The ratios are judged "
-        "as printed.)")
+        "squared." + _paper_variance_note())
+
+
+def _paper_variance_note() -> str:
+    """Whether the paper's variances exceed its squared means (no chi law with df >= 1 can)."""
+    big = [k for k, (m, v) in PAPER.items() if v > m * m]
+    if not big:
+        return ""
+    return (f" The paper's variance exceeds its squared mean for {', '.join(big)} (e.g. left "
+            f"{PAPER['left'][1]:.2g} m^2 against {PAPER['left'][0] ** 2:.2g} m^2), which no chi "
+            "law with df >= 1 allows (variance / mean^2 <= 0.57): its table may mix variances "
+            "and deviations. The ratios are judged as printed.")
 
 
 def _report_fit_tests(summary: dict[str, Any], rep: Report) -> None:

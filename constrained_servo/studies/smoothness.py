@@ -265,6 +265,9 @@ def claim_statistics(laws: dict[str, Any], seed: int) -> dict[str, Any]:
     if f"left{CONTROL}" in laws:
         stats.with_ci(d, "peaks_mono_estimated_minus_exact",
                       stats.difference_ci(mono("peaks"), mono("peaks", CONTROL), seed + 3))
+        stats.with_ci(d, "peaks_mono_exact_over_estimated",
+                      stats.ratio_of_means_ci(mono("peaks", CONTROL), mono("peaks"), seed + 5,
+                                              paired=True))
         stats.with_ci(d, "peaks_mono_exact_minus_stereo_exact",
                       stats.difference_ci(mono("peaks", CONTROL),
                                           laws[f"stereo{CONTROL}"]["peaks"], seed + 4))
@@ -438,14 +441,17 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
         f"{laws['stereo']['image_deviation_left_px']:.3g} (left image) / "
         f"{laws['stereo']['image_deviation_right_px']:.3g} (right) px; re-estimated Jacobian"))
-    if "peaks_mono_estimated_minus_exact" in s:
+    if "peaks_mono_exact_over_estimated" in s:
         ctl = s["controls_exact_jacobian"]
         out.append(Claim.ruled(
-            "The monocular peaks come from re-estimating the Jacobian (pose flips), section 5.2.4",
-            direction_verdict(_iv(s, "peaks_mono_estimated_minus_exact"), 0.0, +1,
-                              "monocular peaks per run, re-estimated - exact Jacobian (same "
+            "The monocular peaks come from re-estimating the Jacobian (pose flips), section "
+            "5.2.4: the exact Jacobian keeps fewer than half of them",
+            direction_verdict(_iv(s, "peaks_mono_exact_over_estimated"), 0.5, -1,
+                              "monocular peaks per run, exact / re-estimated Jacobian (same "
                               "noise)", n=n, digits=2),
-            "with the exact Jacobian: mono - stereo "
+            "re-estimated - exact "
+            f"{stats.cell(s, 'peaks_mono_estimated_minus_exact', 2)} peaks; with the exact "
+            "Jacobian mono - stereo "
             f"{stats.cell(s, 'peaks_mono_exact_minus_stereo_exact', 2)} peaks; exact-J peaks "
             + ", ".join(f"{law} {ctl[law]['mean_peaks']:.2g}" for law in LAWS)))
     return out
