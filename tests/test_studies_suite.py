@@ -36,3 +36,14 @@ def test_study_all_rejects_bad_input_before_running(tmp_path):
         run_study("all", ["--out", str(f)])
     with pytest.raises(InvalidInputError, match="unknown study"):
         run_study("nope", [])
+
+
+def test_mono_vs_stereo_and_smoothness_claims_come_from_their_summaries():
+    from constrained_servo.studies.suite import _headline, collect_claims
+
+    c = {"claim": "x", "verdict": "check", "evidence": "e", "n": 7}
+    summaries = {"mono-vs-stereo": {"study": "mono-vs-stereo", "claims": [c]},
+                 "smoothness": {"study": "smoothness", "claims": [dict(c, claim="y")]}}
+    got = [(n, k.claim, k.n) for n, k in collect_claims(summaries) if n != "images"]
+    assert got == [("mono-vs-stereo", "x", 7), ("smoothness", "y", 7)]
+    assert _headline({"study": "nope", "claims": [c]}) == "check"

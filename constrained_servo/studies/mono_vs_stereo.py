@@ -3,9 +3,14 @@
 N rig positions around the robot (deterministic from ``--seed``); for each, the robot
 is servoed from S to S* with s* computed with Gaussian pixel error, under the left,
 right, stacked-stereo and constrained laws (all with the Jacobian at the current pose).
-Outputs the paper's table beside ours, fitted error distributions (Figures 6 and 7),
-2-D residual densities (Figure 5), image trajectories (Figure 4), straightness, and a
-sweep of the mono / stereo ratio over noise, baseline and distance.
+Outputs the paper's table beside ours (and as ratios to stereo), the outcome of each run
+(reached / stalled / settled elsewhere / unsettled), fitted error distributions with
+parametric-bootstrap KS tests (Figures 6 and 7), the isotropy of the 3-D error, 2-D residual
+densities (Figure 5) against the least-squares prediction, image trajectories (Figure 4),
+2-D and 3-D straightness (Remark 2), a per-camera bias condition (the right image's goal
+error scaled by ``--right-noise-factor``), and a sweep of the mono / stereo ratio over noise,
+baseline and distance. ``claims(summary)`` judges the section 5.2 claims with the rules of
+:mod:`~constrained_servo.studies.verdicts`, each from an interval with its sample size.
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ coplanar points by OpenCV's IPPE PnP in their camera (a planar pose has two
 near-equivalent solutions and can flip), stereo laws from triangulation plus a rigid
 fit. A variable (adaptive) gain, no filtering. Outputs the screws over time (Figure 8),
 peak counts and total variation per law over many rig positions, how often the pose
-estimate behind the Jacobian is far off (flips), and the image trajectories (Figure 4).
+estimate behind the Jacobian is far off (flips), and the image trajectories (Figure 4) with
+their deviation from straight lines. ``claims(summary)`` judges the section 5.2.1 / 5.2.4
+claims by direction from paired intervals over positions, each with its sample size.
 """
 
 from __future__ import annotations
