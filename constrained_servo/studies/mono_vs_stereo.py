@@ -33,6 +33,7 @@ from .rigs import RigGeometry, generate_rigs
 from .trials import LawRun, TrialOutcome, TrialTask, run_trial
 from .verdicts import (
     Band,
+    Ruling,
     check_verdict,
     direction_verdict,
     fit_verdict,
@@ -340,6 +341,21 @@ def predicted_2d_ratio(points: int, dof: int = 6) -> float:
     return float(np.sqrt(((4 * m - dof) / (2 * m)) / ((2 * m - dof) / m)))
 
 
+def controlled_dof(robot_name: str, rig: Any) -> tuple[int, int]:
+    """Control points m and the rank of one camera's image Jacobian (2m x 6) at the goal:
+    the DOF a law's least squares removes from the goal noise."""
+    from ..geometry.stereo import camera_rows
+    from ..robot.kinematics import KinematicState
+
+    setup = robot(robot_name)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    pts = kin.points_world(setup.points_tool)
+    J = rig.features_and_jacobian(pts, kin.tool_position, check=False).jacobian
+    m = len(setup.points_tool)
+    return m, int(np.linalg.matrix_rank(J[camera_rows("left", m)]))
+
+
 def claim_statistics(ctx: Context, main_runs: Sequence[TrialOutcome],
                      bias_runs: Sequence[TrialOutcome], errors: dict[str, np.ndarray]
                      ) -> dict[str, Any]:
@@ -369,18 +385,18 @@ def claim_statistics(ctx: Context, main_runs: Sequence[TrialOutcome],
     st = np.array([r.outcomes["stereo"].rms_2d_px for r in ok])
     mono = np.sqrt(np.array([(r.outcomes["left"].rms_2d_px ** 2 + r.outcomes["right"].rms_2d_px
                               ** 2) / 2 for r in ok]))
-    m = len(robot(ctx.robot).points_tool)
+    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, _geometry(ctx))
+    m, dof = controlled_dof(ctx.robot, rigs[0].rig)
     d["rms_2d"] = stats.with_ci(
         {"stereo_px": float(np.sqrt(np.mean(st ** 2))) if n else float("nan"),
          "mono_px": float(np.sqrt(np.mean(mono ** 2))) if n else float("nan"),
-         "control_points": m, "dof": 6, "predicted_ratio": predicted_2d_ratio(m)},
+         "control_points": m, "dof": dof, "predicted_ratio": predicted_2d_ratio(m, dof)},
         "ratio_stereo_over_mono", stats.bootstrap_ci([st, mono], _qm_ratio, seed + 20,
                                                      paired=True))
     samples = {"left": errors["left"], "right": errors["right"], "stereo": errors["stereo"],
                "mono": np.concatenate([errors["left"], errors["right"]])}
     d["fit_tests"] = {k: fit_tests(x, seed + 30 + 3 * j) for j, (k, x) in
                       enumerate(samples.items())}
-    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, _geometry(ctx))
     rot = {i: p.rig.left.rotation for i, p in enumerate(rigs)}
     frame = {law: camera_frame_errors(ok, law, rot) for law in ("left", "right", "stereo")}
     frame["mono"] = np.vstack([frame["left"], frame["right"]])
@@ -573,8 +589,9 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
         f"{r2['mono_px']:.3f} px, ratio {stats.cell(r2, 'ratio_stereo_over_mono')}. Least "
         f"squares predicts it from the setup: with {r2['control_points']} points and "
         f"{r2['dof']} controlled DOF the residual is the goal noise projected onto "
-        f"4m - 6 = {4 * r2['control_points'] - r2['dof']} (stereo, over 2m point-images) or "
-        f"2m - 6 = {2 * r2['control_points'] - r2['dof']} (mono, over m) dimensions: ratio "
+        f"4m - {r2['dof']} = {4 * r2['control_points'] - r2['dof']} (stereo, over 2m "
+        f"point-images) or 2m - {r2['dof']} = {2 * r2['control_points'] - r2['dof']} (mono, "
+        "over m) dimensions (the DOF: the rank of one camera's Jacobian at the goal): ratio "
         f"{r2['predicted_ratio']:.3f}. The interval "
         + ("contains" if _iv(r2, "ratio_stereo_over_mono").low <= r2["predicted_ratio"]
            <= _iv(r2, "ratio_stereo_over_mono").high else "does not contain")
@@ -799,6 +816,13 @@ def _iv(d: dict[str, Any], key: str) -> stats.Interval:
                           nan if lo is None else float(lo), nan if hi is None else float(hi))
 
 
+def _isotropy_ruling(iso: dict[str, Any]) -> Ruling:
+    """:func:`value_verdict` of the eigenvalue spread against isotropy's 1 (not a number of
+    the paper: what its chi2(3) model assumes)."""
+    r = value_verdict(_iv(iso, "eig_ratio_max_min"), 1.0, ISOTROPY_BAND, n=iso["n"])
+    return r._replace(evidence=r.evidence.replace("the paper's 1", "isotropy's 1"))
+
+
 def claims(s: dict[str, Any]) -> list[Claim]:
     """The section 5.2 claims, each judged from an interval with its sample size."""
     n = int(s.get("paired_positions", s["positions"]))
@@ -858,7 +882,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         iso = s["isotropy"][key]
         out.append(Claim.ruled(
             f"The 3-D error is isotropic, as a chi2(3) model of its norm requires, {name}",
-            value_verdict(_iv(iso, "eig_ratio_max_min"), 1.0, ISOTROPY_BAND, n=iso["n"]),
+            _isotropy_ruling(iso),
             "largest / smallest eigenvalue of the covariance of the centroid error in the left "
             "camera's frame; band: per-axis "
             "deviations within a factor 2" + (
