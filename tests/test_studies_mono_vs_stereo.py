@@ -281,3 +281,15 @@ def test_outcomes_and_reached_statistics_are_reported(small_study):
         assert o["all_runs"]["n"] == 8 and o["reached_runs"]["n"] <= 8
     report = (out / "report.md").read_text()
     assert "reached runs [mm]" in report and "settled elsewhere" in report
+
+
+def test_the_quick_run_of_study_all_carries_the_claims_with_n(tmp_path):
+    from constrained_servo.studies.suite import SIZES
+
+    out = tmp_path / "q"
+    assert run_study("mono-vs-stereo", ["--out", str(out), "--workers", "1", "--no-progress",
+                                        *SIZES["mono-vs-stereo"][1]]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert len(s["claims"]) == 17
+    assert all(isinstance(c["n"], int) and c["n"] >= 4 for c in s["claims"])
+    assert s["sweep"] == {} and s["bias"]["positions"] == 4
