@@ -66,3 +66,14 @@ def test_constrained_vs_stacked_claims_come_from_its_hook_with_n():
     assert [(c.claim, c.n) for c in rows] == [("c = s", 99)]  # no second, hard-coded row
     images = [c for n, c in collect_claims({}) if n == "images"]
     assert images[0].n == 0
+
+
+def test_mono_vs_stereo_and_smoothness_claims_come_from_their_summaries():
+    from constrained_servo.studies.suite import _headline, collect_claims
+
+    c = {"claim": "x", "verdict": "check", "evidence": "e", "n": 7}
+    summaries = {"mono-vs-stereo": {"study": "mono-vs-stereo", "claims": [c]},
+                 "smoothness": {"study": "smoothness", "claims": [dict(c, claim="y")]}}
+    got = [(n, k.claim, k.n) for n, k in collect_claims(summaries) if n != "images"]
+    assert got == [("mono-vs-stereo", "x", 7), ("smoothness", "y", 7)]
+    assert _headline({"study": "nope", "claims": [c]}) == "check"
