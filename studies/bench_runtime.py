@@ -69,7 +69,7 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
     measure = Measurement(setup)
     with MujocoRealtime(setup, camera_rate_hz=camera_rate) as sim:
         s_goal, _ = measure(sim.render_at(setup.q_goal))
-        goal = sim.world.points_world()
+        goal = sim.points_world()
         sim.reset(setup.q_start)
         measure.reset()
         ctrl = make_controller(setup, "constrained", gain, 1.0 / rate)

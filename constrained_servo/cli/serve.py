@@ -187,7 +187,7 @@ def _serve(args: argparse.Namespace) -> int:
             sim = MujocoRealtime(setup, camera_rate_hz=camera_rate, latency_s=transport)
             s_goal, valid = measure(sim.render_at(setup.q_goal))
             _check_goal(valid, "the goal images rendered at the robot file's goal")
-            goal_points = sim.world.points_world()
+            goal_points = sim.points_world()
             sim.reset(setup.q_start)
             measure.reset()
             camera, robot = sim.camera, sim.robot

@@ -1,13 +1,26 @@
 """The MuJoCo world in wall-clock time: the hardware-in-the-loop stand-in of the runtime.
 
-:class:`MujocoRealtime` runs a :class:`~constrained_servo.world.MujocoWorld` in its own
-thread, its physics (the robot file's step, 1 kHz for the shipped robots) kept on
-``time.monotonic``, and renders both cameras in another thread at the camera rate. A frame
-shows the state at its capture time and becomes available ``latency_s`` after it (or when
-rendering ends, if later), like a real camera's transfer. :attr:`MujocoRealtime.camera` is a
+:class:`MujocoRealtime` runs a :class:`~constrained_servo.world.MujocoWorld` in a process of
+its own (:mod:`.sim_process`, started with ``spawn``): its physics (the robot file's step,
+1 kHz for the shipped robots) kept on ``time.monotonic``, and both cameras rendered at the
+camera rate. A frame shows the state at its capture time and becomes available
+``latency_s`` after it (or when rendering ends, if later), like a real camera's transfer.
+:attr:`MujocoRealtime.camera` is a
 :class:`~constrained_servo.runtime.interfaces.StereoCamera`, :attr:`MujocoRealtime.robot` a
 :class:`~constrained_servo.runtime.interfaces.Robot`; :meth:`MujocoRealtime.points_world`
 gives the truth, for metrics only.
+
+Why a process: the physics loop (Python at 1 kHz), the scene updates and the image copies
+would otherwise share the control loop's interpreter lock, and on two cores that alone made
+a 500 Hz loop miss a third of its deadlines. The control process only reads and writes
+shared memory (:mod:`.shm`, seqlocks: neither side waits for the other): ``read()`` the
+state, ``command()`` the velocities, ``latest()`` the newest stereo pair (copied once per new
+pair). Requests that are not time-critical (reset, goal images, start, stop, statistics) go
+through a pipe.
+
+The simulator process is started with ``spawn``, which imports the main module again in the
+child: a script that builds a :class:`MujocoRealtime` at top level needs the usual
+``if __name__ == "__main__":`` guard (the ``constrained-servo`` command and pytest have it).
 
 Rendering has no sensor noise, so a still arm would give byte-identical frames, which the
 runtime refuses as a frozen driver's
@@ -18,216 +31,347 @@ four bits of its first pixel's red channel instead, a change no tag detector see
 from __future__ import annotations
 
 import math
+import multiprocessing
 import threading
 import time
-from collections import deque
+import weakref
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from multiprocessing.shared_memory import SharedMemory
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..exceptions import InvalidInputError, WorldError
+from .. import exceptions
+from ..exceptions import (
+    ConstrainedServoError,
+    InvalidInputError,
+    NonFiniteError,
+    ShapeError,
+    WorldError,
+)
 from ..robot.setup import RobotSetup
 from .interfaces import JointReading, StampedStereoFrame
+from .shm import Layout
+from .sim_process import MAX_CATCH_UP_STEPS, child_main
 from .watchdog import Clock, Sleep
 
 FloatArray = NDArray[np.float64]
 
+__all__ = ["DEFAULT_LATENCY_S", "DEFAULT_NICE", "MAX_CATCH_UP_STEPS", "MujocoRealtime"]
+
 #: Default transport latency of the simulated cameras [s] (on top of the rendering time).
 DEFAULT_LATENCY_S = 0.005
-#: Physics steps run at most per wake-up: a longer stall is reported as lag, not caught up.
-MAX_CATCH_UP_STEPS = 200
+#: Niceness added to the simulator process: the control process wins a contended core.
+DEFAULT_NICE = 5
+#: Longest wait for the simulator process to build its world [s] (imports included).
+START_TIMEOUT_S = 120.0
+#: Longest wait for any other request [s].
+REQUEST_TIMEOUT_S = 30.0
+
+
+def _raise_from_child(name: str, message: str) -> ConstrainedServoError:
+    """The project's exception the child reported (by class name), else a WorldError."""
+    cls = getattr(exceptions, name, None)
+    if isinstance(cls, type) and issubclass(cls, ConstrainedServoError):
+        return cls(message)
+    return WorldError(f"the simulator process failed: {name}: {message}")
+
+
+def _cleanup(proc: BaseProcess, shm: SharedMemory, conn: Connection) -> None:
+    """End the child (asked, then terminated, then killed) and free the segment."""
+    conn.close()  # the child's recv() ends: it leaves by itself
+    if proc.pid is not None:  # started
+        proc.join(timeout=5.0)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=2.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=2.0)
+    try:
+        shm.close()
+    except BufferError:  # views still alive (at interpreter exit): unlinking is what counts
+        pass
+    try:
+        shm.unlink()
+    except FileNotFoundError:
+        pass
 
 
 class MujocoRealtime:
-    """A simulated arm and stereo rig running in wall-clock time.
+    """A simulated arm and stereo rig running in wall-clock time, in a process of its own.
 
     Args:
         setup: The robot setup (its rig is the rendering rig unless ``rig`` is given).
         camera_rate_hz: Frame rate of both cameras [Hz].
         latency_s: Transport latency from capture to availability [s].
         rig: The true rig to render with (default ``setup.rig``).
-        clock: Monotonic clock [s] of every stamp.
-        sleep: Sleep function [s].
+        clock: Must be ``time.monotonic``: the simulator process stamps on it (the same
+            clock in every process of the machine).
+        sleep: Unused (kept for compatibility): the simulator process sleeps on its own.
+        nice: Niceness added to the simulator process (0: none).
+        render_threads: Threads of Mesa's software rasteriser in the simulator process
+            (``LP_NUM_THREADS``); None: Mesa's default, one per core.
 
     Raises:
-        WorldError, RenderError: As :class:`~constrained_servo.world.MujocoWorld`.
+        WorldError, RenderError: As :class:`~constrained_servo.world.MujocoWorld`, raised
+            here when the simulator process cannot build its world.
     """
 
     def __init__(self, setup: RobotSetup, camera_rate_hz: float = 30.0,
                  latency_s: float = DEFAULT_LATENCY_S, rig: Any = None,
-                 clock: Clock = time.monotonic, sleep: Sleep = time.sleep) -> None:
+                 clock: Clock = time.monotonic, sleep: Sleep = time.sleep, *,
+                 nice: int = DEFAULT_NICE, render_threads: int | None = None) -> None:
         if not (math.isfinite(camera_rate_hz) and camera_rate_hz > 0):
             raise InvalidInputError(
                 f"camera rate [Hz] must be finite and > 0, got {camera_rate_hz}"
             )
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency [s] must be finite and >= 0, got {latency_s}")
-        from ..world import MujocoWorld
-        from ..world.model import CAMERA_NAMES
-
-        self.world = MujocoWorld(setup, rig)
+        if clock is not time.monotonic:
+            raise InvalidInputError("MujocoRealtime stamps on time.monotonic (its simulator "
+                                    "process cannot share another clock)")
+        if render_threads is not None and int(render_threads) < 1:
+            raise InvalidInputError(f"render_threads must be >= 1, got {render_threads}")
         self.setup = setup
+        self.rig = setup.rig if rig is None else rig
         self.camera_rate_hz, self.latency_s = float(camera_rate_hz), float(latency_s)
         self.clock, self.sleep = clock, sleep
-        self._cam_ids = [self.world.model.camera(n).id for n in CAMERA_NAMES]
-        self._lock = threading.Lock()  # guards the world's MjData
-        self._running = threading.Event()
-        self._camera_on = threading.Event()
-        self._physics: threading.Thread | None = None
-        self._render: threading.Thread | None = None
-        self._t0 = 0.0  # clock time of simulated time 0
-        self._latest: StampedStereoFrame | None = None
-        self._seq = 0
-        self._render_error: BaseException | None = None
-        self.max_lag_s = 0.0
-        """Largest lag of the physics behind the wall clock at a wake-up [s]."""
-        self.render_s: deque[float] = deque(maxlen=100_000)
-        """Wall-clock time of the last stereo renders [s]."""
-        self.missed_captures = 0
-        """Capture slots skipped because rendering took longer than a camera period."""
-        self.thread_cpu_s: dict[str, float] = {}
-        """CPU time per thread [s] ('physics', 'render')."""
+        self.nq, self.nv = setup.model.nq, setup.model.nv
+        self.layout = Layout(self.nq, self.nv, len(setup.points_tool),
+                             ((self.rig.left.width, self.rig.left.height),
+                              (self.rig.right.width, self.rig.right.height)))
+        self._shm = SharedMemory(create=True, size=self.layout.nbytes)
+        buf = self._shm.buf
+        assert buf is not None  # an open segment
+        self._state, self._command, self._stats, self._error, self._frames = \
+            self.layout.blocks(buf)
+        ctx = multiprocessing.get_context("spawn")  # MuJoCo/EGL do not survive a fork
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=child_main, name="mujoco-realtime", daemon=True,
+            args=(child_conn, self._shm.name, self.layout, setup, rig, self.camera_rate_hz,
+                  self.latency_s, int(nice), render_threads))
+        # from here on the child and the segment are released however this object ends
+        self._finalizer = weakref.finalize(self, _cleanup, self._proc, self._shm, self._conn)
+        self._rpc_lock = threading.Lock()
+        self._started = self._closed = False
+        self._last_frame: StampedStereoFrame | None = None
+        self._last_stats: dict[str, Any] = {"render_s": [], "cpu_s": {},
+                                            "missed_captures": 0, "max_lag_s": 0.0}
+        try:
+            self._proc.start()
+            child_conn.close()
+            self.physics_dt = float(self._call("__init__", timeout=START_TIMEOUT_S,
+                                               send=False)["physics_dt"])
+        except BaseException:
+            self.close()
+            raise
         self.camera = _RealtimeCamera(self)
         self.robot = _RealtimeRobot(self)
+
+    # -- the pipe ------------------------------------------------------------------------
+    def _call(self, name: str, *args: Any, timeout: float = REQUEST_TIMEOUT_S,
+              send: bool = True) -> Any:
+        """Send request ``name(*args)`` to the child and return its result."""
+        with self._rpc_lock:
+            try:
+                if send:
+                    self._conn.send((name, args))
+                if not self._conn.poll(timeout):
+                    raise WorldError(f"the simulator process did not answer {name!r} within "
+                                     f"{timeout:g} s")
+                kind, payload = self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as e:
+                self._proc.join(timeout=1.0)
+                raise WorldError(f"the simulator process ended (exit code "
+                                 f"{self._proc.exitcode}) during {name!r}"
+                                 + self._child_message()) from e
+        if kind == "error":
+            raise _raise_from_child(*payload)
+        return payload
+
+    def _child_message(self) -> str:
+        msg = self._error.read() if not self._closed else None
+        return "" if msg is None else f": {msg}"
+
+    def check(self) -> None:
+        """Raise if the simulator process failed or ended.
+
+        Raises:
+            WorldError: The child's physics or render thread failed (its message), or the
+                process is gone (its exit code).
+        """
+        msg = self._error.read() if not self._closed else None
+        if msg is not None:
+            raise WorldError(f"the simulator process failed: {msg}")
+        if self._closed:
+            raise WorldError("the simulator was closed")
+        if not self._proc.is_alive():
+            raise WorldError(f"the simulator process ended (exit code {self._proc.exitcode})")
 
     # -- before the start ----------------------------------------------------------------
     def render_at(self, q: ArrayLike) -> Any:
         """Reset the world to ``q`` [rad] and render a frame (the goal images); before start."""
-        if self._running.is_set():
+        from ..world import StereoFrame
+
+        if self._started:
             raise WorldError("render_at() needs a stopped world: call it before start()")
-        self.world.reset(q)
-        return self.world.render()
+        left, right, t = self._call("render_at", np.asarray(q, float))
+        return StereoFrame(left, right, t)
 
     def reset(self, q: ArrayLike) -> None:
         """Joint positions ``q`` [rad], at rest; before start."""
-        if self._running.is_set():
+        if self._started:
             raise WorldError("reset() needs a stopped world: call it before start()")
-        self.world.reset(q)
+        self._call("reset", np.asarray(q, float))
 
     # -- running -------------------------------------------------------------------------
     def start(self) -> None:
         """Start the physics in wall-clock time (idempotent)."""
-        if self._running.is_set():
-            return
-        self._t0 = self.clock() - self.world.time
-        self._running.set()
-        self._physics = threading.Thread(target=self._physics_loop, name="mujoco-physics",
-                                         daemon=True)
-        self._physics.start()
-
-    def _physics_loop(self) -> None:
-        world, dt = self.world, self.world.physics_dt
-        cpu0 = time.thread_time()
-        try:
-            while self._running.is_set():
-                lag = self.clock() - self._t0 - world.time
-                n = min(int(lag / dt), MAX_CATCH_UP_STEPS)
-                if n > 0:
-                    with self._lock:
-                        world.advance(n * dt)
-                self.max_lag_s = max(self.max_lag_s, lag - n * dt)
-                self.sleep(dt)
-        finally:
-            self.thread_cpu_s["physics"] = time.thread_time() - cpu0
+        if not self._started:
+            self._call("start")
+            self._started = True
 
     def start_camera(self) -> None:
         """Start the world (if needed) and the cameras (idempotent)."""
-        self.start()
-        if self._camera_on.is_set():
-            return
-        self._camera_on.set()
-        self._render = threading.Thread(target=self._render_loop, name="mujoco-render",
-                                        daemon=True)
-        self._render.start()
+        self._call("start_camera")
+        self._started = True
 
     def stop_camera(self) -> None:
-        """Stop rendering (the physics runs on)."""
-        self._camera_on.clear()
-        if self._render is not None:
-            self._render.join(timeout=5.0)
-            self._render = None
-
-    def _render_loop(self) -> None:
-        from ..world._gl import make_renderer
-
-        cpu0 = time.thread_time()
-        rig = self.world.rig
-        # renderers of this thread: an OpenGL context is current in one thread
-        renderers = [make_renderer(self.world.model, c.height, c.width)
-                     for c in (rig.left, rig.right)]
-        period = 1.0 / self.camera_rate_hz
-        start = self.clock()
-        k = 0
-        try:
-            while self._camera_on.is_set():
-                self._sleep_until(start + k * period)
-                if not self._camera_on.is_set():
-                    break
-                w0 = self.clock()
-                with self._lock:  # the scene snapshot; rendering itself runs without the lock
-                    for r, cam_id in zip(renderers, self._cam_ids):
-                        r.update_scene(self.world.data, camera=cam_id)
-                    t_capture = self._t0 + self.world.time
-                images = [r.render() for r in renderers]
-                for img in images:
-                    # the frame number in pixel (0, 0)'s low bits: a still, noise-free scene
-                    # would repeat byte for byte, which the runtime takes for a frozen driver
-                    img[0, 0, 0] = (img[0, 0, 0] & 0xF0) | (self._seq + 1) % 16
-                self.render_s.append(self.clock() - w0)
-                self._sleep_until(t_capture + self.latency_s)
-                self._seq += 1
-                self._latest = StampedStereoFrame(images[0], images[1], t_capture, t_capture,
-                                                  self._seq)
-                due = math.floor((self.clock() - start) / period) + 1
-                self.missed_captures += max(due - (k + 1), 0)
-                k = max(k + 1, due)
-        except BaseException as e:  # noqa: BLE001 -- reported through latest()
-            self._render_error = e
-        finally:
-            for r in renderers:
-                r.close()
-            self.thread_cpu_s["render"] = time.thread_time() - cpu0
-
-    def _sleep_until(self, t: float) -> None:
-        remaining = t - self.clock()
-        if remaining > 0:
-            self.sleep(remaining)
+        """Stop rendering (the physics runs on); nothing to do once the child is gone."""
+        if not self._closed and self._proc.is_alive():
+            self._call("stop_camera")
 
     def latest(self) -> StampedStereoFrame | None:
-        """The newest available frame (None before the first)."""
-        if self._render_error is not None:
-            raise WorldError(f"the render thread failed: {self._render_error}")
-        return self._latest
+        """The newest available frame (None before the first); copied once per new pair.
+
+        Raises:
+            WorldError: The simulator process failed or ended.
+        """
+        self.check()
+        if self._frames.newest_seq() == (0 if self._last_frame is None
+                                         else self._last_frame.seq):
+            return self._last_frame
+        got = self._frames.read()
+        if got is None:
+            return None
+        seq, t_left, t_right, left, right = got
+        self._last_frame = StampedStereoFrame(left, right, t_left, t_right, seq)
+        return self._last_frame
 
     def read(self) -> JointReading:
-        """Encoder readings [rad] and the time of the state they show [s]."""
-        with self._lock:
-            return JointReading(self.world.q, self._t0 + self.world.time)
+        """Encoder readings [rad] and the time of the state they show [s].
+
+        Raises:
+            WorldError: The simulator process failed or ended.
+        """
+        self.check()
+        v = self._state.read()
+        return JointReading(v[2:2 + self.nq], float(v[0]))
 
     def command(self, qdot: ArrayLike) -> None:
-        """Joint velocities [rad/s], applied from the next physics step."""
-        with self._lock:
-            self.world.command(qdot)
+        """Joint velocities [rad/s], applied from the simulator's next physics wake-up.
+
+        Raises:
+            ShapeError, NonFiniteError: A wrong velocity vector (nothing is sent).
+            WorldError: The simulator process failed or ended (the command was written).
+        """
+        v = np.asarray(qdot, dtype=float)
+        if v.shape != (self.nv,):
+            raise ShapeError(f"qdot must have shape ({self.nv},), got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise NonFiniteError(f"qdot must be finite, got {v.tolist()}")
+        if not self._closed:
+            self._command.write(v)
+        self.check()
+
+    def hold(self) -> None:
+        """Command zero velocity; never raises (a failed simulator's arm is not moving)."""
+        if not self._closed:
+            self._command.write(np.zeros(self.nv))
+
+    def commanded(self) -> FloatArray:
+        """The velocities last written for the simulator [rad/s] (zero before any)."""
+        if self._closed:
+            return self._last_command
+        return self._command.read()
+
+    _last_command: FloatArray = np.zeros(0)
 
     def points_world(self) -> FloatArray:
-        """The true control points (m, 3) [m] (metrics only)."""
-        with self._lock:
-            return self.world.points_world()
+        """The true control points (m, 3) [m] at the last state (metrics only)."""
+        if self._closed:
+            return self._last_points
+        return self._state.read()[2 + self.nq:].reshape(-1, 3)
+
+    _last_points: FloatArray = np.zeros((0, 3))
 
     @property
     def time(self) -> float:
         """Simulated time [s]."""
-        return self.world.time
+        return float(self._state.read()[1]) if not self._closed else math.nan
 
+    # -- what the simulator measured ---------------------------------------------------------
+    def _live_stat(self, i: int, key: str) -> Any:
+        return self._stats.read()[i] if not self._closed else self._last_stats[key]
+
+    @property
+    def max_lag_s(self) -> float:
+        """Largest lag of the physics behind the wall clock at a wake-up [s]."""
+        return float(self._live_stat(0, "max_lag_s"))
+
+    @property
+    def missed_captures(self) -> int:
+        """Capture slots skipped because rendering took longer than a camera period."""
+        return int(self._live_stat(1, "missed_captures"))
+
+    def statistics(self) -> dict[str, Any]:
+        """The child's render times, CPU per thread and process [s], counters (kept after
+        :meth:`close`)."""
+        if not self._closed and self._proc.is_alive():
+            self._last_stats = self._call("statistics")
+        return self._last_stats
+
+    @property
+    def render_s(self) -> list[float]:
+        """Wall-clock time of the stereo renders [s]."""
+        return list(self.statistics()["render_s"])
+
+    @property
+    def thread_cpu_s(self) -> dict[str, float]:
+        """CPU time [s] of the simulator: 'physics' and 'render' threads, 'sim process'."""
+        return dict(self.statistics()["cpu_s"])
+
+    # -- the end -------------------------------------------------------------------------------
     def close(self) -> None:
-        """Stop the threads and free the world."""
-        self.stop_camera()
-        self._running.clear()
-        if self._physics is not None:
-            self._physics.join(timeout=5.0)
-            self._physics = None
-        self.world.close()
+        """Stop the threads, end the simulator process and free the shared memory
+        (idempotent; also run when this object is collected or the interpreter exits)."""
+        if self._closed:
+            return
+        try:
+            self._last_points = self.points_world()
+            self._last_command = self._command.read()
+            if self._proc.is_alive():
+                self._last_stats = self._call("close", timeout=10.0)
+        except (ConstrainedServoError, ValueError):  # a failed child: ended below anyway
+            pass
+        finally:
+            self._closed = True
+            # the views into the segment go first: a mapping with live views cannot close
+            del self._state, self._command, self._stats, self._error, self._frames
+            self._finalizer()
+
+    def stop(self) -> None:
+        """The same as :meth:`close`."""
+        self.close()
+
+    @property
+    def alive(self) -> bool:
+        """Whether the simulator process is running."""
+        return self._proc.is_alive()
 
     def __enter__(self) -> MujocoRealtime:
         return self
@@ -266,4 +410,4 @@ class _RealtimeRobot:
         self._sim.command(qdot)
 
     def stop(self) -> None:
-        self._sim.command(np.zeros(self._sim.world.nv))
+        self._sim.hold()

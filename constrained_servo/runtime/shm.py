@@ -1,0 +1,208 @@
+"""Lock-free shared memory between a simulator process and the control process.
+
+One :class:`multiprocessing.shared_memory.SharedMemory` segment holds, at fixed offsets
+(:class:`Layout`), everything the two processes exchange at run time:
+
+* :class:`SeqBlock`: float64 values behind a sequence counter (a *seqlock*): the one writer
+  makes the counter odd, writes, makes it even; a reader copies the values and retries when
+  the counter was odd or changed meanwhile. Neither side ever waits for the other, and a
+  writer that dies mid-write (a crashed child) cannot leave a lock held: a reader then sees
+  an odd counter forever and reports it instead of blocking.
+* :class:`FrameSlots`: two stereo slots, each a seqlock over its header and both images.
+  The writer fills the slot not last published, then publishes it, so a reader copying the
+  newest pair (a third of a millisecond for 2 x 640x480x3) almost never has to retry.
+* a message area: the child's last error, as UTF-8 text.
+
+Memory order: the counter and the data are separate numpy stores. x86-64 keeps stores in
+program order and loads in program order, which is all a seqlock needs; a weakly ordered
+CPU (ARM) would need fences that numpy cannot express, and could rarely hand out a torn
+read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..exceptions import WorldError
+
+FloatArray = NDArray[np.float64]
+
+#: Attempts of a seqlock read before it gives up (a writer died mid-write, or never pauses).
+READ_ATTEMPTS = 10_000
+#: Bytes of the error message area.
+MESSAGE_BYTES = 4096
+
+
+def _align(n: int) -> int:
+    return (n + 63) // 64 * 64  # whole cache lines: blocks never share one
+
+
+class SeqBlock:
+    """``n`` float64 values behind a sequence counter, at ``offset`` of ``buf``."""
+
+    def __init__(self, buf: memoryview, offset: int, n: int) -> None:
+        self._seq = np.ndarray((1,), np.int64, buf, offset)
+        self._values = np.ndarray((n,), np.float64, buf, offset + 8)
+
+    @staticmethod
+    def nbytes(n: int) -> int:
+        """Bytes a block of ``n`` values takes."""
+        return _align(8 + 8 * n)
+
+    @property
+    def version(self) -> int:
+        """Writes so far (the counter / 2)."""
+        return int(self._seq[0]) // 2
+
+    def write(self, values: FloatArray) -> None:
+        """Replace the values (one writer only)."""
+        self._seq[0] += 1  # odd: a write in progress
+        self._values[:] = values
+        self._seq[0] += 1  # even: consistent again
+
+    def read(self) -> FloatArray:
+        """A consistent copy of the values.
+
+        Raises:
+            WorldError: When no consistent copy could be taken (the writer died mid-write).
+        """
+        for _ in range(READ_ATTEMPTS):
+            s0 = int(self._seq[0])
+            if s0 % 2 == 0:
+                out = self._values.copy()
+                if int(self._seq[0]) == s0:
+                    return out
+        raise WorldError("shared state stayed mid-write: its writer died or never pauses")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Offsets [bytes] of a simulator segment's blocks, from the sizes of the world."""
+
+    nq: int
+    """Joint positions."""
+    nv: int
+    """Joint velocities."""
+    m: int
+    """Control points."""
+    sizes: tuple[tuple[int, int], tuple[int, int]]
+    """((width, height) left, right) of the images [px]."""
+
+    @property
+    def state_n(self) -> int:
+        """State values: clock time of the state [s], simulated time [s], q, points (m, 3)."""
+        return 2 + self.nq + 3 * self.m
+
+    @property
+    def stats_n(self) -> int:
+        """Statistics: max lag [s], missed captures, physics and render CPU [s]."""
+        return 4
+
+    def _offsets(self) -> list[int]:
+        sizes = [SeqBlock.nbytes(self.state_n), SeqBlock.nbytes(self.nv),
+                 SeqBlock.nbytes(self.stats_n), _align(8 + MESSAGE_BYTES),
+                 FrameSlots.nbytes(self.sizes)]
+        return [int(v) for v in np.concatenate([[0], np.cumsum(sizes)])]
+
+    @property
+    def nbytes(self) -> int:
+        """Size of the segment [bytes]."""
+        return self._offsets()[-1]
+
+    def blocks(self, buf: memoryview) -> tuple[SeqBlock, SeqBlock, SeqBlock, Message,
+                                               FrameSlots]:
+        """(state, command, stats, error message, frames) views of ``buf``."""
+        o = self._offsets()
+        return (SeqBlock(buf, o[0], self.state_n), SeqBlock(buf, o[1], self.nv),
+                SeqBlock(buf, o[2], self.stats_n), Message(buf, o[3]),
+                FrameSlots(buf, o[4], self.sizes))
+
+
+class Message:
+    """A text slot written once (the child's fatal error), read by polling its length."""
+
+    def __init__(self, buf: memoryview, offset: int) -> None:
+        self._len = np.ndarray((1,), np.int64, buf, offset)
+        self._data = np.ndarray((MESSAGE_BYTES,), np.uint8, buf, offset + 8)
+
+    def write(self, text: str) -> None:
+        """Store ``text`` (cut to the area's size), then its length: readers see all or none."""
+        data = text.encode("utf-8", "replace")[:MESSAGE_BYTES]
+        self._data[:len(data)] = np.frombuffer(data, np.uint8)
+        self._len[0] = max(len(data), 1)
+
+    def read(self) -> str | None:
+        """The message, or None when none was written."""
+        n = int(self._len[0])
+        if n <= 0:
+            return None
+        return bytes(self._data[:n]).decode("utf-8", "replace")
+
+
+class FrameSlots:
+    """Two stereo slots (header: seq, t_left, t_right; left and right RGB images) and which
+    one was published last. A zeroed segment has none published."""
+
+    HEADER = 3
+
+    def __init__(self, buf: memoryview, offset: int,
+                 sizes: tuple[tuple[int, int], tuple[int, int]]) -> None:
+        self._latest = np.ndarray((1,), np.int64, buf, offset)  # slot + 1 (0: none yet)
+        offset += 64
+        self._slots = []
+        for _ in range(2):
+            header = SeqBlock(buf, offset, self.HEADER)
+            offset += SeqBlock.nbytes(self.HEADER)
+            images = []
+            for w, h in sizes:
+                images.append(np.ndarray((h, w, 3), np.uint8, buf, offset))
+                offset += _align(h * w * 3)
+            self._slots.append((header, images[0], images[1]))
+
+    @staticmethod
+    def nbytes(sizes: tuple[tuple[int, int], tuple[int, int]]) -> int:
+        """Bytes of the two slots and the index."""
+        one = SeqBlock.nbytes(FrameSlots.HEADER) + sum(_align(h * w * 3) for w, h in sizes)
+        return 64 + 2 * one
+
+    def publish(self, seq: int, t_left: float, t_right: float, left: NDArray[np.uint8],
+                right: NDArray[np.uint8]) -> None:
+        """Write a pair into the slot not last published, then publish it (one writer)."""
+        k = 0 if int(self._latest[0]) == 2 else 1
+        header, img_l, img_r = self._slots[k]
+        header._seq[0] += 1  # odd for the whole slot: header and images
+        header._values[:] = (seq, t_left, t_right)
+        img_l[...] = left
+        img_r[...] = right
+        header._seq[0] += 1
+        self._latest[0] = k + 1
+
+    def newest_seq(self) -> int:
+        """Sequence number of the newest published pair (0: none yet)."""
+        k = int(self._latest[0]) - 1
+        if k < 0:
+            return 0
+        return int(self._slots[k][0].read()[0])
+
+    def read(self) -> tuple[int, float, float, NDArray[np.uint8], NDArray[np.uint8]] | None:
+        """A consistent copy of the newest pair (seq, t_left, t_right, left, right), or None.
+
+        Raises:
+            WorldError: When no consistent copy could be taken.
+        """
+        for _ in range(READ_ATTEMPTS):
+            k = int(self._latest[0]) - 1
+            if k < 0:
+                return None
+            header, img_l, img_r = self._slots[k]
+            s0 = int(header._seq[0])
+            if s0 % 2:
+                continue
+            values = header._values.copy()
+            left, right = img_l.copy(), img_r.copy()
+            if int(header._seq[0]) == s0:
+                return int(values[0]), float(values[1]), float(values[2]), left, right
+        raise WorldError("the shared frame stayed mid-write: its writer died or never pauses")
