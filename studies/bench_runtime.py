@@ -24,6 +24,7 @@ numbers from a shared machine are upper bounds of what the code costs.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -63,22 +64,28 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
     from constrained_servo import load_robot, make_controller
     from constrained_servo.loops.image_loop import Measurement
     from constrained_servo.runtime import MujocoRealtime, ServoRunner
+    from constrained_servo.runtime.detection_process import ProcessMeasure
     from constrained_servo.runtime.mujoco_realtime import DEFAULT_LATENCY_S
 
     setup = load_robot("panda")
     measure = Measurement(setup)
-    with MujocoRealtime(setup, camera_rate_hz=camera_rate) as sim:
+    sizes = ((setup.rig.left.width, setup.rig.left.height),
+             (setup.rig.right.width, setup.rig.right.height))
+    with MujocoRealtime(setup, camera_rate_hz=camera_rate) as sim, \
+            ProcessMeasure(functools.partial(Measurement, setup), sizes) as worker:
         s_goal, _ = measure(sim.render_at(setup.q_goal))
         goal = sim.points_world()
         sim.reset(setup.q_start)
-        measure.reset()
         ctrl = make_controller(setup, "constrained", gain, 1.0 / rate)
         runner = ServoRunner(
-            ctrl, sim.camera, sim.robot, s_goal, measure=measure, camera_rate_hz=camera_rate,
+            ctrl, sim.camera, sim.robot, s_goal, measure=worker, camera_rate_hz=camera_rate,
             latency_s=DEFAULT_LATENCY_S + 2.0 / camera_rate, spin_s=spin,
             truth=lambda: float(np.linalg.norm(sim.points_world() - goal, axis=1).mean()))
+        cpu_parent0 = time.process_time()
         summary = runner.run(seconds)
-    cpu = {**runner.thread_cpu_s, **sim.thread_cpu_s}  # the physics thread's once it ended
+        cpu_parent = time.process_time() - cpu_parent0
+    # the simulator's figures come from its process, sent when it closed
+    cpu = {**runner.thread_cpu_s, **sim.thread_cpu_s, "control process": cpu_parent}
     return {"cycles": summary.cycles, "misses": summary.misses, "late": runner.lateness,
             "f2c": runner.frame_to_command, "summary": summary,
             "cpu": {k: v / summary.duration_s for k, v in cpu.items()},

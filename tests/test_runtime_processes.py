@@ -1,4 +1,4 @@
-"""The runtime's processes: the simulator (MujocoRealtime).
+"""The runtime's processes: the simulator (MujocoRealtime) and the detection worker.
 
 Wall-clock runs use light rates (100 Hz control, 10 Hz cameras) and assert on what the loop
 decided (statuses, commands, errors), never on how fast the machine was.
@@ -6,6 +6,7 @@ decided (statuses, commands, errors), never on how fast the machine was.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import threading
 import time
@@ -19,10 +20,16 @@ from constrained_servo import make_controller
 from constrained_servo.exceptions import DeviceError, RenderError, ShapeError, WorldError
 from constrained_servo.loops.image_loop import Measurement
 from constrained_servo.runtime import MujocoRealtime, ServoRunner
+from constrained_servo.runtime.detection_process import ProcessMeasure
 
 
 def _segment_exists(name: str) -> bool:
     return (Path("/dev/shm") / name.lstrip("/")).exists()
+
+
+def _sizes(setup):
+    return ((setup.rig.left.width, setup.rig.left.height),
+            (setup.rig.right.width, setup.rig.right.height))
 
 
 def _sim(setup, **kw) -> MujocoRealtime:
@@ -111,3 +118,62 @@ def test_a_crash_of_the_simulator_ends_the_run_with_the_projects_error(panda, fr
         assert not sim.commanded().any()  # the last command written is zero
         assert runner.statuses.get("ok", 0) > 0  # it did servo before the crash
     assert not _segment_exists(sim._shm.name)
+
+
+def test_a_frozen_simulated_camera_stops_the_arm(panda, frames):
+    _, goal = frames
+    records = []
+
+    class Rec:
+        def frame(self, frame, features):
+            pass
+
+        def cycle(self, r):
+            records.append(r)
+
+    with _sim(panda, camera_rate_hz=10.0) as sim, \
+            ProcessMeasure(functools.partial(Measurement, panda), _sizes(panda)) as worker:
+        sim.reset(panda.q_start)
+        runner = _runner(panda, sim, worker, goal, recorder=Rec())
+        timer = threading.Timer(2.0, sim.stop_camera)  # no new frame from then on
+        timer.start()
+        summary = runner.run(3.5)
+        timer.join()
+    assert summary.stops.get("stopped-stale", 0) > 0 and summary.frames > 0
+    moving = [r for r in records if r.qdot.any()]
+    assert moving, "the arm never moved before the freeze"
+    last_stamp = max(r.stamp for r in records if r.seq >= 0)
+    assert all(not r.qdot.any() for r in records if r.now - last_stamp > runner.max_feature_age)
+    assert not records[-1].qdot.any() and not sim.commanded().any()
+
+
+def test_the_detection_process_gives_the_in_process_features(panda, frames):
+    pairs, _ = frames
+    local = Measurement(panda)
+    with ProcessMeasure(functools.partial(Measurement, panda), _sizes(panda)) as worker:
+        name, proc = worker._shm.name, worker._proc
+        for f in pairs:  # the same trackers' states, the same order: identical results
+            s_local, v_local = local(f)
+            s, v = worker(f)
+            np.testing.assert_array_equal(s, s_local)
+            np.testing.assert_array_equal(v, v_local)
+        grey = type(pairs[0])(pairs[0].left[..., 1].copy(), pairs[0].right[..., 1].copy(), 0.0)
+        local.reset()
+        worker.reset()
+        np.testing.assert_array_equal(worker(grey)[0], local(grey)[0])
+        with pytest.raises(ShapeError):
+            worker(type(grey)(np.zeros((2000, 2000, 3), np.uint8), grey.right, 0.0))
+        proc.kill()
+        proc.join()
+        with pytest.raises(DeviceError, match="detection process ended"):
+            worker(pairs[0])
+        with pytest.raises(DeviceError):  # and every later pair, without waiting
+            worker(pairs[0])
+    assert not proc.is_alive() and not _segment_exists(name)
+
+
+def test_a_worker_whose_factory_fails_raises_the_projects_error(panda):
+    from constrained_servo.exceptions import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="unknown detector"):
+        ProcessMeasure(functools.partial(Measurement, panda, "nonsense"), _sizes(panda))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,8 @@ from ..laws.reference import Law
 
 #: Simulated worlds ``serve --world`` runs in.
 SERVE_WORLDS = ("mujoco-realtime",)
+#: Where ``serve --detection`` runs the tag tracker.
+DETECTION_MODES = ("process", "thread")
 #: Camera kinds of ``serve --camera KIND:SPEC``.
 CAMERA_KINDS = ("opencv",)
 
@@ -71,6 +74,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
                    help="tag detector")
     p.add_argument("--accelerate", choices=ACCELERATIONS, default="auto",
                    help="control step compiled to C where possible (auto), numpy or compiled")
+    p.add_argument("--detection", choices=DETECTION_MODES, default="process",
+                   help="run the tag tracker in a process of its own (off the control loop's "
+                        "interpreter lock) or in the detection thread")
     p.add_argument("--log", type=Path, default=None,
                    help="record the run as a ROS 2 bag (MCAP) in this new folder")
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
@@ -176,11 +182,21 @@ def _serve(args: argparse.Namespace) -> int:
     measure = Measurement(setup, args.detector)
 
     sim = None
+    worker = None
     started = False
     camera: Any = None
     robot: Any = None
     truth = None
     try:
+        if args.detection == "process":
+            # before any device (a worker that cannot start fails first); a fresh tracker, as
+            # measure is after its reset()
+            from ..runtime.detection_process import ProcessMeasure
+
+            rig = controller.rig
+            worker = ProcessMeasure(functools.partial(Measurement, setup, args.detector),
+                                    ((rig.left.width, rig.left.height),
+                                     (rig.right.width, rig.right.height)))
         if args.world is not None:
             camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             transport = DEFAULT_LATENCY_S if args.latency is None else args.latency
@@ -216,7 +232,8 @@ def _serve(args: argparse.Namespace) -> int:
             latency = args.latency
             robot = load_driver(args.robot_driver, "robot", setup)
         recorder = None
-        runner = ServoRunner(controller, camera, robot, s_goal, measure=measure,
+        runner = ServoRunner(controller, camera, robot, s_goal,
+                             measure=measure if worker is None else worker,
                              camera_rate_hz=camera_rate, latency_s=latency,
                              max_feature_age=args.max_feature_age, max_skew_s=args.max_skew,
                              predict=not args.no_predict, truth=truth)
@@ -258,6 +275,8 @@ def _serve(args: argparse.Namespace) -> int:
                         device.stop()
         if sim is not None:
             sim.close()
+        if worker is not None:
+            worker.close()
     if summary.interrupted:
         print("interrupted (Ctrl-C): the arm was stopped")
     print(summary.table())
