@@ -59,7 +59,7 @@ def empty_loop(seconds: float, rate: float, spin: float) -> dict:
 
 
 def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
-                 gain: float) -> dict:
+                 gain: float, priority: int | None = None) -> dict:
     """ServoRunner on MujocoRealtime from the robot file's start to its goal."""
     from constrained_servo import load_robot, make_controller
     from constrained_servo.loops.image_loop import Measurement
@@ -80,6 +80,7 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
         runner = ServoRunner(
             ctrl, sim.camera, sim.robot, s_goal, measure=worker, camera_rate_hz=camera_rate,
             latency_s=DEFAULT_LATENCY_S + 2.0 / camera_rate, spin_s=spin,
+            realtime_priority=priority,
             truth=lambda: float(np.linalg.norm(sim.points_world() - goal, axis=1).mean()))
         cpu_parent0 = time.process_time()
         summary = runner.run(seconds)
@@ -89,7 +90,8 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
     return {"cycles": summary.cycles, "misses": summary.misses, "late": runner.lateness,
             "f2c": runner.frame_to_command, "summary": summary,
             "cpu": {k: v / summary.duration_s for k, v in cpu.items()},
-            "render": sim.render_s, "lag": sim.max_lag_s, "implementation": ctrl.implementation}
+            "render": sim.render_s, "lag": sim.max_lag_s, "implementation": ctrl.implementation,
+            "scheduling": runner.scheduling}
 
 
 def table(name: str, res: dict, rate: float) -> str:
@@ -116,6 +118,7 @@ def table(name: str, res: dict, rate: float) -> str:
             ("final 3D error [mm]", f"{1e3 * s.final_error_3d_m:.3f}"),
             ("physics max lag [ms]", f"{1e3 * res['lag']:.1f}"),
             ("control step", res["implementation"]),
+            ("control thread's scheduler", res["scheduling"]),
         ]
     rows.append(("CPU per thread [% of one core]",
                  ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(res["cpu"].items()))))
@@ -133,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera rate [Hz]")
     p.add_argument("--spin", type=float, default=2e-4, help="spin before each deadline [s]")
     p.add_argument("--gain", type=float, default=2.0, help="task gain [1/s]")
+    p.add_argument("--priority", type=int, default=None,
+                   help="SCHED_FIFO priority of the runtime's control thread (default: the "
+                        "normal scheduler)")
     args = p.parse_args(argv)
     try:
         import constrained_servo  # noqa: F401
@@ -140,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     load0 = os.getloadavg()
     empty = empty_loop(args.seconds, args.rate, args.spin)
-    run = runtime_loop(args.seconds, args.rate, args.camera_rate, args.spin, args.gain)
+    run = runtime_loop(args.seconds, args.rate, args.camera_rate, args.spin, args.gain,
+                       args.priority)
     load1 = os.getloadavg()
     print(table("empty loop", empty, args.rate))
     print()

@@ -77,6 +77,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--detection", choices=DETECTION_MODES, default="process",
                    help="run the tag tracker in a process of its own (off the control loop's "
                         "interpreter lock) or in the detection thread")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority 1-99 of the control thread (needs root or "
+                        "CAP_SYS_NICE; refused, the normal scheduler and a note in the summary)")
     p.add_argument("--log", type=Path, default=None,
                    help="record the run as a ROS 2 bag (MCAP) in this new folder")
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
@@ -236,7 +239,8 @@ def _serve(args: argparse.Namespace) -> int:
                              measure=measure if worker is None else worker,
                              camera_rate_hz=camera_rate, latency_s=latency,
                              max_feature_age=args.max_feature_age, max_skew_s=args.max_skew,
-                             predict=not args.no_predict, truth=truth)
+                             predict=not args.no_predict, truth=truth,
+                             realtime_priority=args.rt_priority)
         if args.log is not None:
             from ..runtime.log import BagRecorder
 

@@ -42,6 +42,7 @@ from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
 from ..robot.setup import RobotSetup
 from ..vision.frames import FrameAge, check_frame
+from .hygiene import LoopHygiene
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
 from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
 
@@ -267,6 +268,12 @@ class ServoRunner:
         warmup_s: Wait up to this long [s] for the first features before the control loop
             starts (cameras and renderers take a while to deliver their first pair); the
             run's duration counts from the loop's start. The robot is not commanded meanwhile.
+        realtime_priority: SCHED_FIFO priority of the control thread during the loop (needs
+            root or CAP_SYS_NICE; refused, the normal scheduler, said in
+            :attr:`scheduling`); None: the normal scheduler
+            (:class:`~constrained_servo.runtime.hygiene.LoopHygiene`).
+        manage_gc: Freeze the garbage collector's objects and collect only in the control
+            loop's slack during the run.
     """
 
     def __init__(
@@ -292,6 +299,8 @@ class ServoRunner:
         spin_s: float = 0.0002,
         poll_s: float = 0.002,
         warmup_s: float = 5.0,
+        realtime_priority: int | None = None,
+        manage_gc: bool = True,
     ) -> None:
         self.controller = controller
         self.camera, self.robot = camera, robot
@@ -314,6 +323,13 @@ class ServoRunner:
         if not (math.isfinite(warmup_s) and warmup_s >= 0):
             raise InvalidInputError(f"warmup_s [s] must be finite and >= 0, got {warmup_s}")
         self.warmup_s = float(warmup_s)
+        if realtime_priority is not None and not 1 <= int(realtime_priority) <= 99:
+            raise InvalidInputError(
+                f"realtime_priority must be 1-99 (SCHED_FIFO), got {realtime_priority}")
+        self.realtime_priority = realtime_priority
+        self.manage_gc = bool(manage_gc)
+        self.scheduling = "normal"
+        """The control thread's scheduler in the last run (or why SCHED_FIFO was refused)."""
         if latency_s is not None and not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency_s [s] must be finite and >= 0, got {latency_s}")
         self.camera_rate_hz = float(camera_rate_hz)
@@ -518,6 +534,7 @@ class ServoRunner:
             raise InvalidInputError(f"duration [s] must be finite and > 0, got {duration_s}")
         self._stop.clear()
         rate = FixedRate(self.period, self.clock, self.sleep, self.spin_s)
+        hygiene = LoopHygiene(self.realtime_priority, self.manage_gc)
         interrupted = False
         switch = sys.getswitchinterval()
         detector = threading.Thread(target=self._detection_loop, name="servo-detection",
@@ -529,19 +546,23 @@ class ServoRunner:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
             detector.start()
             self._warm_up()
-            t0 = self.clock()
-            rate.start(t0)
-            while not self._stop.is_set():
-                tick = rate.wait()
-                if duration_s is not None and tick.now - t0 >= duration_s:
-                    break
-                if self._detection_error is not None:
-                    raise LoopAbortedError(
-                        f"the detection thread failed: {type(self._detection_error).__name__}: "
-                        f"{self._detection_error}") from self._detection_error
-                self.control_once(tick.now)
-                self.lateness.append(tick.lateness)
-                rate.finish()
+            with hygiene:
+                self.scheduling = hygiene.scheduling
+                t0 = self.clock()
+                rate.start(t0)
+                while not self._stop.is_set():
+                    tick = rate.wait()
+                    if duration_s is not None and tick.now - t0 >= duration_s:
+                        break
+                    if self._detection_error is not None:
+                        raise LoopAbortedError(
+                            f"the detection thread failed: "
+                            f"{type(self._detection_error).__name__}: "
+                            f"{self._detection_error}") from self._detection_error
+                    self.control_once(tick.now)
+                    self.lateness.append(tick.lateness)
+                    rate.finish()
+                    hygiene.collect(rate.cycles, rate.deadline - self.clock())  # type: ignore[operator]
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -585,4 +606,5 @@ class ServoRunner:
             interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, repeated=mon.repeated,
             refused=mon.refused,
             camera_errors=mon.errors, robot_errors=self.robot_errors,
+            extra={"scheduling": self.scheduling},
         )
