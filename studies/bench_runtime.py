@@ -9,16 +9,22 @@ Two loops of ``--seconds`` each, on this machine, one after the other:
   (other processes, the scheduler, a virtual machine's host);
 * **runtime**: :class:`~constrained_servo.runtime.ServoRunner` (Panda, constrained law, the
   compiled step where available, prediction on) on
-  :class:`~constrained_servo.runtime.MujocoRealtime` (1 kHz physics thread, rendering both
-  640x480 cameras at ``--camera-rate`` in its own thread), the detection thread running the
-  tag tracker.
+  :class:`~constrained_servo.runtime.MujocoRealtime` (its own process: 1 kHz physics, both
+  640x480 cameras rendered at ``--camera-rate``), the tag tracker in a
+  :class:`~constrained_servo.runtime.detection_process.ProcessMeasure` worker process; the
+  control thread on the normal scheduler, or SCHED_FIFO with ``--priority N``.
 
 Prints a Markdown table per loop: cycles, deadline misses (per 10^4 deadlines), the control
 period's jitter (wake-up lateness after the deadline, p50/p99/p99.9/max), and for the
 runtime the frame-to-command latency (capture to the first command that used the pair,
-p50/p99), frames and drops, the final 3D error, and CPU time per thread as a share of the
-run's wall-clock time. Then ``uptime``'s load average, which says how busy the machine was:
-numbers from a shared machine are upper bounds of what the code costs.
+p50/p99: it includes the simulated camera's rendering and transport), the
+arrival-to-command latency (from when the detection thread took the pair), the tracker's
+time per pair, frames and drops, the final 3D error, and CPU time per thread and per
+process as a share of the run's wall-clock time. Then issue 18's targets, each met or not:
+jitter p99 <= 1 ms, misses <= the empty loop's + 1 per 10^4, and arrival-to-command median
+<= the tracker's median + 2 control periods (the camera's own capture-to-delivery time is
+the camera's, not the runtime's). Last ``uptime``'s load average, which says how busy the
+machine was: numbers from a shared machine are upper bounds of what the code costs.
 """
 
 from __future__ import annotations
@@ -60,7 +66,8 @@ def empty_loop(seconds: float, rate: float, spin: float) -> dict:
 
 def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
                  gain: float, priority: int | None = None) -> dict:
-    """ServoRunner on MujocoRealtime from the robot file's start to its goal."""
+    """ServoRunner on MujocoRealtime (its own process) from the robot file's start to its
+    goal."""
     from constrained_servo import load_robot, make_controller
     from constrained_servo.loops.image_loop import Measurement
     from constrained_servo.runtime import MujocoRealtime, ServoRunner
@@ -89,6 +96,7 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
     cpu = {**runner.thread_cpu_s, **sim.thread_cpu_s, "control process": cpu_parent}
     return {"cycles": summary.cycles, "misses": summary.misses, "late": runner.lateness,
             "f2c": runner.frame_to_command, "summary": summary,
+            "detection": runner.detection_s, "a2c": runner.arrival_to_command,
             "cpu": {k: v / summary.duration_s for k, v in cpu.items()},
             "render": sim.render_s, "lag": sim.max_lag_s, "implementation": ctrl.implementation,
             "scheduling": runner.scheduling}
@@ -112,6 +120,10 @@ def table(name: str, res: dict, rate: float) -> str:
         r50, r99 = (1e3 * v for v in _pct(res["render"], (50, 99)))
         rows += [
             ("frame-to-command latency p50 / p99 [ms]", f"{f50:.1f} / {f99:.1f}"),
+            ("arrival-to-command latency p50 / p99 [ms]",
+             "{:.1f} / {:.1f}".format(*(1e3 * v for v in _pct(res["a2c"], (50, 99))))),
+            ("detection (tracker) p50 / p99 [ms]",
+             "{:.1f} / {:.1f}".format(*(1e3 * v for v in _pct(res["detection"], (50, 99))))),
             ("frames / drops", f"{s.frames} / {s.drops}"),
             ("stereo render p50 / p99 [ms]", f"{r50:.1f} / {r99:.1f}"),
             ("stops", ", ".join(f"{k} {v}" for k, v in sorted(s.stops.items())) or "none"),
@@ -120,12 +132,28 @@ def table(name: str, res: dict, rate: float) -> str:
             ("control step", res["implementation"]),
             ("control thread's scheduler", res["scheduling"]),
         ]
-    rows.append(("CPU per thread [% of one core]",
+    rows.append(("CPU per thread and process [% of one core]",
                  ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(res["cpu"].items()))))
     w = max(len(k) for k, _ in rows)
     lines = [f"**{name}** ({rate:g} Hz)", "", f"| {'':<{w}} | value |", f"|{'-' * (w + 2)}|---|"]
     lines += [f"| {k:<{w}} | {v} |" for k, v in rows]
     return "\n".join(lines)
+
+
+def targets(empty: dict, run: dict, rate: float) -> list[tuple[str, str, bool]]:
+    """Issue 18's targets: (target, measured, met)."""
+    period_ms = 1e3 / rate
+    p99 = 1e3 * _pct(run["late"], (99,))[0]
+    per = [1e4 * r["misses"] / max(r["cycles"] + r["misses"], 1) for r in (empty, run)]
+    f50 = 1e3 * _pct(run["a2c"], (50,))[0]  # the camera's own delivery time left out
+    d50 = 1e3 * _pct(run["detection"], (50,))[0]
+    return [
+        ("jitter p99 <= 1 ms", f"{p99:.3f} ms", p99 <= 1.0),
+        ("misses <= empty loop's + 1 per 10^4",
+         f"{per[1]:.1f} vs {per[0]:.1f} + 1 per 10^4", per[1] <= per[0] + 1.0),
+        ("arrival-to-command p50 <= detection p50 + 2 periods",
+         f"{f50:.1f} ms vs {d50:.1f} + {2 * period_ms:.1f} ms", f50 <= d50 + 2 * period_ms),
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     print(table("empty loop", empty, args.rate))
     print()
     print(table(f"runtime on MujocoRealtime, camera {args.camera_rate:g} Hz", run, args.rate))
+    print()
+    print("| target (issue 18) | measured | met |\n|---|---|---|")
+    for name, value, ok in targets(empty, run, args.rate):
+        print(f"| {name} | {value} | {'yes' if ok else 'no'} |")
     print()
     print(f"{os.cpu_count()} cores; 1-min load average {load0[0]:.2f} before, {load1[0]:.2f} "
           "after (other users' work included)")

@@ -134,6 +134,23 @@ def test_watchdog_stale_desync_and_camera_fault_on_injected_clock(panda, start_f
     assert runner.monitor.errors == 2
 
 
+def test_latencies_are_measured_from_capture_and_from_arrival(panda, start_features):
+    clock = FakeClock()
+    cam = FakeCamera(rate_hz=50.0, clock=clock)
+    runner = _fake_runner(panda, start_features, clock, cam, FakeRobot(panda, clock=clock))
+    cam.start()
+    clock.t += 0.015  # the pair of the start arrives 15 ms after its capture
+    assert runner.detect_once()
+    clock.t += 0.003  # the next cycle
+    runner.control_once(clock())
+    stamp = runner.features.stamp
+    assert runner.frame_to_command[-1] == pytest.approx(clock() - stamp)
+    assert runner.arrival_to_command[-1] == pytest.approx(0.003)
+    assert runner.detection_s[-1] == 0.0  # the injected clock did not move during it
+    runner.control_once(clock())  # the same pair again: counted once
+    assert len(runner.frame_to_command) == len(runner.arrival_to_command) == 1
+
+
 def test_wrong_image_size_is_refused(panda, start_features):
     clock = FakeClock()
     cam = FakeCamera(rate_hz=50.0, clock=clock, width=320, height=240)

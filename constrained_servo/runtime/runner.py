@@ -73,6 +73,8 @@ class Features(NamedTuple):
     """The pair's sequence number."""
     detected_at: float
     """When detection finished [s]."""
+    received_at: float = math.nan
+    """When the detection thread took the pair from the camera [s] (its arrival)."""
 
 
 class CycleRecord(NamedTuple):
@@ -373,6 +375,11 @@ class ServoRunner:
         """Wake-up lateness of the last cycles [s] (the control period's jitter)."""
         self.frame_to_command: deque[float] = deque(maxlen=HISTORY)
         """Capture-to-command delay [s] of the last pairs, the first time a command used each."""
+        self.arrival_to_command: deque[float] = deque(maxlen=HISTORY)
+        """Arrival-to-command delay [s] of the same pairs: from when the detection thread took
+        the pair (the camera's own capture-to-delivery time left out) to that command."""
+        self.detection_s: deque[float] = deque(maxlen=HISTORY)
+        """Wall-clock time [s] the tracker took on each pair it published."""
         self.thread_cpu_s: dict[str, float] = {}
         """CPU time per thread [s] over the run ('control', 'detection')."""
 
@@ -384,6 +391,7 @@ class ServoRunner:
 
     def detect_once(self) -> bool:
         """Take the newest pair and publish its features; whether the pair was new."""
+        received = self.clock()
         try:
             frame = self.camera.latest()
         except Exception:  # noqa: BLE001 -- a driver may raise anything: a dropped frame
@@ -410,14 +418,17 @@ class ServoRunner:
             self.monitor.repeat()
             self._record_frame(frame, None)
             return True
+        started = self.clock()
         try:
             s, valid = self.measure(frame)
         except Exception:  # noqa: BLE001 -- a tracker failure: the pair is dropped
             self.monitor.refuse()
             self._record_frame(frame, None)
             return True
+        done = self.clock()
+        self.detection_s.append(done - started)
         feats = Features(np.asarray(s, dtype=float), np.asarray(valid, dtype=bool),
-                         float(frame.stamp), int(frame.seq), self.clock())
+                         float(frame.stamp), int(frame.seq), done, received)
         self._features = feats
         self.monitor.good()
         self._record_frame(frame, feats)
@@ -494,7 +505,9 @@ class ServoRunner:
             self._robot_error_run = 0
         if feats is not None and feats.seq != self._last_used_seq:
             self._last_used_seq = feats.seq
-            self.frame_to_command.append(self.clock() - feats.stamp)
+            sent = self.clock()
+            self.frame_to_command.append(sent - feats.stamp)
+            self.arrival_to_command.append(sent - feats.received_at)
         self.statuses[out.status.value] += 1
         self.last_output, self.last_features = out, feats
         if self.recorder is not None:
