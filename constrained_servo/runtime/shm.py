@@ -3,11 +3,11 @@
 One :class:`multiprocessing.shared_memory.SharedMemory` segment holds, at fixed offsets
 (:class:`Layout`), everything the two processes exchange at run time:
 
-* :class:`SeqBlock`: float64 values behind a sequence counter (a *seqlock*): the one writer
-  makes the counter odd, writes, makes it even; a reader copies the values and retries when
-  the counter was odd or changed meanwhile. Neither side ever waits for the other, and a
-  writer that dies mid-write (a crashed child) cannot leave a lock held: a reader then sees
-  an odd counter forever and reports it instead of blocking.
+* :class:`SeqBlock`: float64 values behind sequence counters (a *seqlock*): the one writer
+  makes a counter odd, writes, makes it even; a reader copies the values and retries when
+  the counter was odd or changed meanwhile. There are two copies written in turn, so a
+  writer preempted (or dead) mid-write leaves the previous values readable: neither side
+  ever waits for the other, and a crashed child cannot leave a lock held.
 * :class:`FrameSlots`: two stereo slots, each a seqlock over its header and both images.
   The writer fills the slot not last published, then publishes it, so a reader copying the
   newest pair (a third of a millisecond for 2 x 640x480x3) almost never has to retry.
@@ -41,41 +41,57 @@ def _align(n: int) -> int:
 
 
 class SeqBlock:
-    """``n`` float64 values behind a sequence counter, at ``offset`` of ``buf``."""
+    """``n`` float64 values behind sequence counters, at ``offset`` of ``buf``.
+
+    Two copies, written in turn, and the index of the last one completed: while the writer
+    fills one (and it may be preempted mid-write for a whole scheduler slice on a loaded
+    machine, or die there), the other holds the previous values, consistent, so a reader
+    never has to spin waiting for the writer.
+    """
 
     def __init__(self, buf: memoryview, offset: int, n: int) -> None:
-        self._seq = np.ndarray((1,), np.int64, buf, offset)
-        self._values = np.ndarray((n,), np.float64, buf, offset + 8)
+        self._latest = np.ndarray((1,), np.int64, buf, offset)  # copy last completed
+        copy = _align(8 + 8 * n)
+        self._copies = [(np.ndarray((1,), np.int64, buf, offset + 64 + k * copy),
+                         np.ndarray((n,), np.float64, buf, offset + 64 + k * copy + 8))
+                        for k in (0, 1)]
 
     @staticmethod
     def nbytes(n: int) -> int:
         """Bytes a block of ``n`` values takes."""
-        return _align(8 + 8 * n)
+        return 64 + 2 * _align(8 + 8 * n)
 
     @property
     def version(self) -> int:
-        """Writes so far (the counter / 2)."""
-        return int(self._seq[0]) // 2
+        """Writes completed so far (0: never written)."""
+        return sum(int(seq[0]) for seq, _ in self._copies) // 2
 
     def write(self, values: FloatArray) -> None:
         """Replace the values (one writer only)."""
-        self._seq[0] += 1  # odd: a write in progress
-        self._values[:] = values
-        self._seq[0] += 1  # even: consistent again
+        k = 1 - int(self._latest[0])
+        seq, data = self._copies[k]
+        seq[0] += 1  # odd: a write in progress
+        data[:] = values
+        seq[0] += 1  # even: consistent again
+        self._latest[0] = k
 
     def read(self) -> FloatArray:
-        """A consistent copy of the values.
+        """A consistent copy of the newest values (the previous ones while a write runs).
 
         Raises:
-            WorldError: When no consistent copy could be taken (the writer died mid-write).
+            WorldError: When no consistent copy could be taken (cannot happen unless the
+                writer completes writes faster than one copy of the values takes).
         """
         for _ in range(READ_ATTEMPTS):
-            s0 = int(self._seq[0])
-            if s0 % 2 == 0:
-                out = self._values.copy()
-                if int(self._seq[0]) == s0:
-                    return out
-        raise WorldError("shared state stayed mid-write: its writer died or never pauses")
+            k = int(self._latest[0])
+            for j in (k, 1 - k):
+                seq, data = self._copies[j]
+                s0 = int(seq[0])
+                if s0 % 2 == 0:
+                    out = data.copy()
+                    if int(seq[0]) == s0:
+                        return out
+        raise WorldError("no consistent copy of the shared state: its writer never pauses")
 
 
 @dataclass(frozen=True)
@@ -142,6 +158,14 @@ class Message:
         return bytes(self._data[:n]).decode("utf-8", "replace")
 
 
+class _Header:
+    """A frame slot's header: a sequence counter and its values."""
+
+    def __init__(self, buf: memoryview, offset: int, n: int) -> None:
+        self._seq = np.ndarray((1,), np.int64, buf, offset)
+        self._values = np.ndarray((n,), np.float64, buf, offset + 8)
+
+
 class FrameSlots:
     """Two stereo slots (header: seq, t_left, t_right; left and right RGB images) and which
     one was published last. A zeroed segment has none published."""
@@ -154,8 +178,8 @@ class FrameSlots:
         offset += 64
         self._slots = []
         for _ in range(2):
-            header = SeqBlock(buf, offset, self.HEADER)
-            offset += SeqBlock.nbytes(self.HEADER)
+            header = _Header(buf, offset, self.HEADER)
+            offset += _align(8 + 8 * self.HEADER)
             images = []
             for w, h in sizes:
                 images.append(np.ndarray((h, w, 3), np.uint8, buf, offset))
@@ -165,7 +189,7 @@ class FrameSlots:
     @staticmethod
     def nbytes(sizes: tuple[tuple[int, int], tuple[int, int]]) -> int:
         """Bytes of the two slots and the index."""
-        one = SeqBlock.nbytes(FrameSlots.HEADER) + sum(_align(h * w * 3) for w, h in sizes)
+        one = _align(8 + 8 * FrameSlots.HEADER) + sum(_align(h * w * 3) for w, h in sizes)
         return 64 + 2 * one
 
     def publish(self, seq: int, t_left: float, t_right: float, left: NDArray[np.uint8],
@@ -185,7 +209,8 @@ class FrameSlots:
         k = int(self._latest[0]) - 1
         if k < 0:
             return 0
-        return int(self._slots[k][0].read()[0])
+        header = self._slots[k][0]
+        return int(header._values[0])  # a single aligned 8-byte load: never torn
 
     def read(self) -> tuple[int, float, float, NDArray[np.uint8], NDArray[np.uint8]] | None:
         """A consistent copy of the newest pair (seq, t_left, t_right, left, right), or None.
