@@ -35,6 +35,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,24 +45,28 @@ def _pct(x: list[float] | np.ndarray, qs: tuple[float, ...]) -> list[float]:
     return [float(np.percentile(a, q)) if a.size else float("nan") for q in qs]
 
 
-def empty_loop(seconds: float, rate: float, spin: float) -> dict:
-    """The fixed-rate loop with no work: misses and lateness of the machine itself."""
+def empty_loop(seconds: float, rate: float, spin: float, priority: int | None = None) -> dict:
+    """The fixed-rate loop with no work, on the runtime's scheduler and collector settings:
+    the misses and lateness of the machine itself."""
     from constrained_servo.runtime import FixedRate
+    from constrained_servo.runtime.hygiene import LoopHygiene
 
     fr = FixedRate(1.0 / rate, spin_s=spin)
     late: list[float] = []
-    cpu0 = time.thread_time()
-    t0 = time.monotonic()
-    fr.start(t0)
-    while True:
-        tick = fr.wait()
-        if tick.now - t0 >= seconds:
-            break
-        late.append(tick.lateness)
-        fr.finish()
-    wall = time.monotonic() - t0
+    with LoopHygiene(priority) as hygiene:
+        cpu0 = time.thread_time()
+        t0 = time.monotonic()
+        fr.start(t0)
+        while True:
+            tick = fr.wait()
+            if tick.now - t0 >= seconds:
+                break
+            late.append(tick.lateness)
+            fr.finish()
+        wall = time.monotonic() - t0
+        cpu = (time.thread_time() - cpu0) / wall
     return {"cycles": fr.cycles, "misses": fr.misses, "late": late,
-            "cpu": {"control": (time.thread_time() - cpu0) / wall}}
+            "cpu": {"control": cpu}, "scheduling": hygiene.scheduling}
 
 
 def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
@@ -102,41 +107,47 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
             "scheduling": runner.scheduling}
 
 
-def table(name: str, res: dict, rate: float) -> str:
+def rows(res: dict) -> dict[str, str]:
+    """The table's rows of one loop (name -> value)."""
     n = res["cycles"] + res["misses"]
     p50, p99, p999 = (1e3 * v for v in _pct(res["late"], (50, 99, 99.9)))
     mx = 1e3 * max(res["late"], default=float("nan"))
-    rows = [
-        ("cycles", f"{res['cycles']}"),
-        ("deadline misses", f"{res['misses']} ({1e4 * res['misses'] / max(n, 1):.0f} per 10^4)"),
-        (
-            "period jitter p50 / p99 / p99.9 / max [ms]",
-            f"{p50:.3f} / {p99:.3f} / {p999:.3f} / {mx:.3f}",
-        ),
-    ]
+    out = {
+        "control thread's scheduler": res["scheduling"],
+        "cycles": f"{res['cycles']}",
+        "deadline misses (per 10^4)": f"{res['misses']} ({1e4 * res['misses'] / max(n, 1):.0f})",
+        "period jitter p50 / p99 / p99.9 / max [ms]":
+            f"{p50:.3f} / {p99:.3f} / {p999:.3f} / {mx:.2f}",
+    }
     if "f2c" in res:
-        f50, f99 = (1e3 * v for v in _pct(res["f2c"], (50, 99)))
+        def pair(x: Any, fmt: str = "{:.1f} / {:.1f}") -> str:
+            return fmt.format(*(1e3 * v for v in _pct(x, (50, 99))))
+
         s = res["summary"]
-        r50, r99 = (1e3 * v for v in _pct(res["render"], (50, 99)))
-        rows += [
-            ("frame-to-command latency p50 / p99 [ms]", f"{f50:.1f} / {f99:.1f}"),
-            ("arrival-to-command latency p50 / p99 [ms]",
-             "{:.1f} / {:.1f}".format(*(1e3 * v for v in _pct(res["a2c"], (50, 99))))),
-            ("detection (tracker) p50 / p99 [ms]",
-             "{:.1f} / {:.1f}".format(*(1e3 * v for v in _pct(res["detection"], (50, 99))))),
-            ("frames / drops", f"{s.frames} / {s.drops}"),
-            ("stereo render p50 / p99 [ms]", f"{r50:.1f} / {r99:.1f}"),
-            ("stops", ", ".join(f"{k} {v}" for k, v in sorted(s.stops.items())) or "none"),
-            ("final 3D error [mm]", f"{1e3 * s.final_error_3d_m:.3f}"),
-            ("physics max lag [ms]", f"{1e3 * res['lag']:.1f}"),
-            ("control step", res["implementation"]),
-            ("control thread's scheduler", res["scheduling"]),
-        ]
-    rows.append(("CPU per thread and process [% of one core]",
-                 ", ".join(f"{k} {100 * v:.0f}" for k, v in sorted(res["cpu"].items()))))
-    w = max(len(k) for k, _ in rows)
-    lines = [f"**{name}** ({rate:g} Hz)", "", f"| {'':<{w}} | value |", f"|{'-' * (w + 2)}|---|"]
-    lines += [f"| {k:<{w}} | {v} |" for k, v in rows]
+        out.update({
+            "frame-to-command latency p50 / p99 [ms]": pair(res["f2c"]),
+            "arrival-to-command latency p50 / p99 [ms]": pair(res["a2c"]),
+            "detection (tracker) p50 / p99 [ms]": pair(res["detection"]),
+            "stereo render p50 / p99 [ms]": pair(res["render"]),
+            "frames / drops": f"{s.frames} / {s.drops}",
+            "stops [cycles]": ", ".join(f"{k} {v}" for k, v in sorted(s.stops.items()))
+            or "none",
+            "final 3D error [mm]": f"{1e3 * s.final_error_3d_m:.3f}",
+            "physics max lag [ms]": f"{1e3 * res['lag']:.1f}",
+            "control step": res["implementation"],
+        })
+    out["CPU per thread and process [% of one core]"] = ", ".join(
+        f"{k} {100 * v:.0f}" for k, v in sorted(res["cpu"].items()))
+    return out
+
+
+def table(columns: list[tuple[str, dict]], rate: float) -> str:
+    """One Markdown table, a column per loop."""
+    cols = [(name, rows(res)) for name, res in columns]
+    names = list(dict.fromkeys(k for _, r in cols for k in r))
+    lines = [f"| {rate:g} Hz | " + " | ".join(n for n, _ in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    lines += [f"| {k} | " + " | ".join(r.get(k, "") for _, r in cols) + " |" for k in names]
     return "\n".join(lines)
 
 
@@ -164,26 +175,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera rate [Hz]")
     p.add_argument("--spin", type=float, default=2e-4, help="spin before each deadline [s]")
     p.add_argument("--gain", type=float, default=2.0, help="task gain [1/s]")
-    p.add_argument("--priority", type=int, default=None,
-                   help="SCHED_FIFO priority of the runtime's control thread (default: the "
-                        "normal scheduler)")
+    p.add_argument("--priority", type=int, default=50,
+                   help="also run both loops with the control thread on SCHED_FIFO at this "
+                        "priority (0: the normal scheduler only)")
     args = p.parse_args(argv)
     try:
         import constrained_servo  # noqa: F401
     except ModuleNotFoundError:
         sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     load0 = os.getloadavg()
-    empty = empty_loop(args.seconds, args.rate, args.spin)
-    run = runtime_loop(args.seconds, args.rate, args.camera_rate, args.spin, args.gain,
-                       args.priority)
+    columns: list[tuple[str, dict]] = []
+    verdicts: list[tuple[str, list[tuple[str, str, bool]]]] = []
+    for priority in [None] + ([args.priority] if args.priority else []):
+        which = "normal" if priority is None else f"SCHED_FIFO {priority}"
+        empty = empty_loop(args.seconds, args.rate, args.spin, priority)
+        run = runtime_loop(args.seconds, args.rate, args.camera_rate, args.spin, args.gain,
+                           priority)
+        columns += [(f"empty loop ({which})", empty), (f"runtime ({which})", run)]
+        verdicts.append((which, targets(empty, run, args.rate)))
     load1 = os.getloadavg()
-    print(table("empty loop", empty, args.rate))
+    print(f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
+          f"{args.camera_rate:g} Hz**")
     print()
-    print(table(f"runtime on MujocoRealtime, camera {args.camera_rate:g} Hz", run, args.rate))
+    print(table(columns, args.rate))
     print()
-    print("| target (issue 18) | measured | met |\n|---|---|---|")
-    for name, value, ok in targets(empty, run, args.rate):
-        print(f"| {name} | {value} | {'yes' if ok else 'no'} |")
+    print("| target (issue 18) | scheduler | measured | met |\n|---|---|---|---|")
+    for which, ts in verdicts:
+        for name, value, ok in ts:
+            print(f"| {name} | {which} | {value} | {'yes' if ok else 'no'} |")
     print()
     print(f"{os.cpu_count()} cores; 1-min load average {load0[0]:.2f} before, {load1[0]:.2f} "
           "after (other users' work included)")

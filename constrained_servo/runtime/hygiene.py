@@ -13,7 +13,10 @@ optionally the real-time scheduler.
   a core as soon as it wakes, whatever the other processes of the machine. It needs root or
   CAP_SYS_NICE; refused, the loop runs on the normal scheduler and :attr:`scheduling` says
   why. The kernel's real-time throttling is left as it is (a runaway thread cannot take a
-  core for more than its share).
+  core for more than its share). The runner gives its detection thread SCHED_FIFO one
+  priority below (:func:`set_fifo`): the control thread needs the interpreter lock too, and
+  a normal thread preempted by another process while it holds the lock would keep the
+  real-time thread waiting for that process's whole time slice (priority inversion).
 """
 
 from __future__ import annotations
@@ -27,6 +30,20 @@ GC_EVERY = 50
 GC_FULL_EVERY = 5000
 #: Collect only when at least this long remains before the next deadline [s].
 GC_SLACK_S = 1e-3
+
+
+def set_fifo(priority: int) -> tuple[str, tuple[int, int] | None]:
+    """SCHED_FIFO at ``priority`` for the calling thread: (what it runs on, the previous
+    (policy, priority) to restore, or None when refused)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "normal (SCHED_FIFO not available on this platform)", None
+    try:
+        # pid 0: the calling thread only (Linux schedules threads one by one)
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as e:
+        return f"normal (SCHED_FIFO {priority} refused: {e})", None
+    return f"SCHED_FIFO {priority}", old
 
 
 class LoopHygiene:
@@ -59,18 +76,7 @@ class LoopHygiene:
         return self
 
     def _set_fifo(self, priority: int) -> None:
-        if not hasattr(os, "sched_setscheduler"):
-            self.scheduling = "normal (SCHED_FIFO not available on this platform)"
-            return
-        try:
-            # pid 0: the calling thread only (Linux schedules threads one by one)
-            old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, ValueError) as e:
-            self.scheduling = f"normal (SCHED_FIFO {priority} refused: {e})"
-            return
-        self._old_sched = old
-        self.scheduling = f"SCHED_FIFO {priority}"
+        self.scheduling, self._old_sched = set_fifo(priority)
 
     def collect(self, cycle: int, slack_s: float) -> None:
         """In the loop, after cycle number ``cycle``, ``slack_s`` [s] before the next deadline:

@@ -42,7 +42,7 @@ from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
 from ..robot.setup import RobotSetup
 from ..vision.frames import FrameAge, check_frame
-from .hygiene import LoopHygiene
+from .hygiene import LoopHygiene, set_fifo
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
 from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
 
@@ -332,6 +332,8 @@ class ServoRunner:
         self.manage_gc = bool(manage_gc)
         self.scheduling = "normal"
         """The control thread's scheduler in the last run (or why SCHED_FIFO was refused)."""
+        self.detection_scheduling = "normal"
+        """The detection thread's (SCHED_FIFO one below the control thread's, if any)."""
         if latency_s is not None and not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency_s [s] must be finite and >= 0, got {latency_s}")
         self.camera_rate_hz = float(camera_rate_hz)
@@ -440,6 +442,10 @@ class ServoRunner:
 
     def _detection_loop(self) -> None:
         t0 = time.thread_time()
+        if self.realtime_priority is not None:
+            # just below the control thread: preempted by another process while it holds
+            # the interpreter lock, it would hold up the real-time control thread
+            self.detection_scheduling = set_fifo(max(int(self.realtime_priority) - 1, 1))[0]
         try:
             while not self._stop.is_set():
                 if not self.detect_once():
@@ -619,5 +625,6 @@ class ServoRunner:
             interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, repeated=mon.repeated,
             refused=mon.refused,
             camera_errors=mon.errors, robot_errors=self.robot_errors,
-            extra={"scheduling": self.scheduling},
+            extra={"scheduling": self.scheduling,
+                   "detection_scheduling": self.detection_scheduling},
         )
