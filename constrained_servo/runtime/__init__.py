@@ -3,8 +3,10 @@
 * :class:`StereoCamera` and :class:`Robot`: the two protocols a rig implements;
 * :class:`ServoRunner`: detection in its own thread, control at a fixed rate on
   ``time.monotonic``, the feature-age, skew and camera-fault stops, ``robot.stop()`` at the end;
+* :class:`ProcessMeasure`: the tag tracker in a worker process, off the control loop's GIL;
 * :class:`OpenCVStereoCamera` (two ``cv2.VideoCapture``: devices, files, URLs) and
-  :class:`MujocoRealtime` (the simulated world in wall-clock time, both protocols);
+  :class:`MujocoRealtime` (the simulated world in wall-clock time, in a process of its own,
+  both protocols);
 * :mod:`.log`: runs recorded as ROS 2 bags (MCAP) and replayed offline.
 
 This package sits at the level of :mod:`constrained_servo.loops`; the controller never
@@ -13,6 +15,7 @@ imports it.
 
 from __future__ import annotations
 
+from .detection_process import ProcessMeasure
 from .interfaces import JointReading, Robot, StampedStereoFrame, StereoCamera
 from .mujoco_realtime import MujocoRealtime
 from .opencv_camera import OpenCVStereoCamera
@@ -27,6 +30,7 @@ __all__ = [
     "JointReading",
     "MujocoRealtime",
     "OpenCVStereoCamera",
+    "ProcessMeasure",
     "Robot",
     "RunSummary",
     "ServoRunner",

@@ -159,6 +159,8 @@ class MujocoRealtime:
         self._rpc_lock = threading.Lock()
         self._started = self._closed = False
         self._last_frame: StampedStereoFrame | None = None
+        self._last_points: FloatArray = np.zeros((len(setup.points_tool), 3))
+        self._last_command: FloatArray = np.zeros(self.nv)  # kept for after close()
         self._last_stats: dict[str, Any] = {"render_s": [], "cpu_s": {},
                                             "missed_captures": 0, "max_lag_s": 0.0}
         try:
@@ -184,7 +186,7 @@ class MujocoRealtime:
                     raise WorldError(f"the simulator process did not answer {name!r} within "
                                      f"{timeout:g} s")
                 kind, payload = self._conn.recv()
-            except (EOFError, OSError, BrokenPipeError) as e:
+            except (EOFError, OSError) as e:  # the child is gone (a broken pipe included)
                 self._proc.join(timeout=1.0)
                 raise WorldError(f"the simulator process ended (exit code "
                                  f"{self._proc.exitcode}) during {name!r}"
@@ -299,15 +301,11 @@ class MujocoRealtime:
             return self._last_command
         return self._command.read()
 
-    _last_command: FloatArray = np.zeros(0)
-
     def points_world(self) -> FloatArray:
         """The true control points (m, 3) [m] at the last state (metrics only)."""
         if self._closed:
             return self._last_points
         return self._state.read()[2 + self.nq:].reshape(-1, 3)
-
-    _last_points: FloatArray = np.zeros((0, 3))
 
     @property
     def time(self) -> float:

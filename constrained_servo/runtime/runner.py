@@ -5,8 +5,9 @@ images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
 
 * a **detection thread** takes the newest stereo pair, refuses it when its two capture times
   are too far apart (skew), its images are not what the rig expects or they repeat the last
-  ones byte for byte (a frozen driver), runs the tag tracker and publishes the features
-  stamped with their capture time. The control loop never waits
+  ones byte for byte (a frozen driver), runs the tag tracker (in the thread, or handed to a
+  worker process: :class:`~constrained_servo.runtime.detection_process.ProcessMeasure`) and
+  publishes the features stamped with their capture time. The control loop never waits
   for it: it reads the last published features;
 * the **control loop** runs on ``time.monotonic`` at the controller's period (sleep, then a
   short spin to the deadline; deadlines a cycle overran are counted as misses, not caught up
