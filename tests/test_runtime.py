@@ -134,6 +134,23 @@ def test_watchdog_stale_desync_and_camera_fault_on_injected_clock(panda, start_f
     assert runner.monitor.errors == 2
 
 
+def test_latencies_are_measured_from_capture_and_from_arrival(panda, start_features):
+    clock = FakeClock()
+    cam = FakeCamera(rate_hz=50.0, clock=clock)
+    runner = _fake_runner(panda, start_features, clock, cam, FakeRobot(panda, clock=clock))
+    cam.start()
+    clock.t += 0.015  # the pair of the start arrives 15 ms after its capture
+    assert runner.detect_once()
+    clock.t += 0.003  # the next cycle
+    runner.control_once(clock())
+    stamp = runner.features.stamp
+    assert runner.frame_to_command[-1] == pytest.approx(clock() - stamp)
+    assert runner.arrival_to_command[-1] == pytest.approx(0.003)
+    assert runner.detection_s[-1] == 0.0  # the injected clock did not move during it
+    runner.control_once(clock())  # the same pair again: counted once
+    assert len(runner.frame_to_command) == len(runner.arrival_to_command) == 1
+
+
 def test_wrong_image_size_is_refused(panda, start_features):
     clock = FakeClock()
     cam = FakeCamera(rate_hz=50.0, clock=clock, width=320, height=240)
@@ -186,6 +203,36 @@ def test_prediction_integrates_the_commands_since_capture():
         short.add(0.01 * k, a)
     assert len(short) <= 12
     np.testing.assert_allclose(short.since(9.95, 10.0), 0.05 * a)
+
+
+def test_loop_hygiene_restores_the_collector_and_the_scheduler():
+    import gc
+    import os
+
+    from constrained_servo.runtime.hygiene import GC_EVERY, LoopHygiene
+
+    enabled = gc.isenabled()
+    policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
+    with LoopHygiene(priority=10) as h:
+        assert not gc.isenabled()
+        # granted (root, CAP_SYS_NICE) or refused with the reason: never an exception
+        assert h.scheduling == "SCHED_FIFO 10" or h.scheduling.startswith("normal (")
+        h.collect(GC_EVERY, slack_s=0.0)  # no room: no collection
+        h.collect(GC_EVERY - 1, slack_s=1.0)  # not its turn
+        assert h.collections == 0
+        h.collect(GC_EVERY, slack_s=1.0)
+        assert h.collections == 1
+    assert gc.isenabled() == enabled
+    if policy is not None:
+        assert os.sched_getscheduler(0) == policy
+
+
+def test_realtime_priority_is_checked(panda, start_features):
+    clock = FakeClock()
+    for bad in (0, 100):
+        with pytest.raises(InvalidInputError, match="realtime_priority"):
+            _fake_runner(panda, start_features, clock, FakeCamera(clock=clock),
+                         FakeRobot(panda, clock=clock), realtime_priority=bad)
 
 
 def test_protocols_are_runtime_checkable(panda):

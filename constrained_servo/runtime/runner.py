@@ -5,8 +5,9 @@ images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
 
 * a **detection thread** takes the newest stereo pair, refuses it when its two capture times
   are too far apart (skew), its images are not what the rig expects or they repeat the last
-  ones byte for byte (a frozen driver), runs the tag tracker and publishes the features
-  stamped with their capture time. The control loop never waits
+  ones byte for byte (a frozen driver), runs the tag tracker (in the thread, or handed to a
+  worker process: :class:`~constrained_servo.runtime.detection_process.ProcessMeasure`) and
+  publishes the features stamped with their capture time. The control loop never waits
   for it: it reads the last published features;
 * the **control loop** runs on ``time.monotonic`` at the controller's period (sleep, then a
   short spin to the deadline; deadlines a cycle overran are counted as misses, not caught up
@@ -42,6 +43,7 @@ from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
 from ..robot.setup import RobotSetup
 from ..vision.frames import FrameAge, check_frame
+from .hygiene import LoopHygiene, set_fifo
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
 from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
 
@@ -72,6 +74,8 @@ class Features(NamedTuple):
     """The pair's sequence number."""
     detected_at: float
     """When detection finished [s]."""
+    received_at: float = math.nan
+    """When the detection thread took the pair from the camera [s] (its arrival)."""
 
 
 class CycleRecord(NamedTuple):
@@ -267,6 +271,12 @@ class ServoRunner:
         warmup_s: Wait up to this long [s] for the first features before the control loop
             starts (cameras and renderers take a while to deliver their first pair); the
             run's duration counts from the loop's start. The robot is not commanded meanwhile.
+        realtime_priority: SCHED_FIFO priority of the control thread during the loop (needs
+            root or CAP_SYS_NICE; refused, the normal scheduler, said in
+            :attr:`scheduling`); None: the normal scheduler
+            (:class:`~constrained_servo.runtime.hygiene.LoopHygiene`).
+        manage_gc: Freeze the garbage collector's objects and collect only in the control
+            loop's slack during the run.
     """
 
     def __init__(
@@ -292,6 +302,8 @@ class ServoRunner:
         spin_s: float = 0.0002,
         poll_s: float = 0.002,
         warmup_s: float = 5.0,
+        realtime_priority: int | None = None,
+        manage_gc: bool = True,
     ) -> None:
         self.controller = controller
         self.camera, self.robot = camera, robot
@@ -314,6 +326,15 @@ class ServoRunner:
         if not (math.isfinite(warmup_s) and warmup_s >= 0):
             raise InvalidInputError(f"warmup_s [s] must be finite and >= 0, got {warmup_s}")
         self.warmup_s = float(warmup_s)
+        if realtime_priority is not None and not 1 <= int(realtime_priority) <= 99:
+            raise InvalidInputError(
+                f"realtime_priority must be 1-99 (SCHED_FIFO), got {realtime_priority}")
+        self.realtime_priority = realtime_priority
+        self.manage_gc = bool(manage_gc)
+        self.scheduling = "normal"
+        """The control thread's scheduler in the last run (or why SCHED_FIFO was refused)."""
+        self.detection_scheduling = "normal"
+        """The detection thread's (SCHED_FIFO one below the control thread's, if any)."""
         if latency_s is not None and not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency_s [s] must be finite and >= 0, got {latency_s}")
         self.camera_rate_hz = float(camera_rate_hz)
@@ -357,6 +378,11 @@ class ServoRunner:
         """Wake-up lateness of the last cycles [s] (the control period's jitter)."""
         self.frame_to_command: deque[float] = deque(maxlen=HISTORY)
         """Capture-to-command delay [s] of the last pairs, the first time a command used each."""
+        self.arrival_to_command: deque[float] = deque(maxlen=HISTORY)
+        """Arrival-to-command delay [s] of the same pairs: from when the detection thread took
+        the pair (the camera's own capture-to-delivery time left out) to that command."""
+        self.detection_s: deque[float] = deque(maxlen=HISTORY)
+        """Wall-clock time [s] the tracker took on each pair it published."""
         self.thread_cpu_s: dict[str, float] = {}
         """CPU time per thread [s] over the run ('control', 'detection')."""
 
@@ -368,6 +394,7 @@ class ServoRunner:
 
     def detect_once(self) -> bool:
         """Take the newest pair and publish its features; whether the pair was new."""
+        received = self.clock()
         try:
             frame = self.camera.latest()
         except Exception:  # noqa: BLE001 -- a driver may raise anything: a dropped frame
@@ -394,14 +421,17 @@ class ServoRunner:
             self.monitor.repeat()
             self._record_frame(frame, None)
             return True
+        started = self.clock()
         try:
             s, valid = self.measure(frame)
         except Exception:  # noqa: BLE001 -- a tracker failure: the pair is dropped
             self.monitor.refuse()
             self._record_frame(frame, None)
             return True
+        done = self.clock()
+        self.detection_s.append(done - started)
         feats = Features(np.asarray(s, dtype=float), np.asarray(valid, dtype=bool),
-                         float(frame.stamp), int(frame.seq), self.clock())
+                         float(frame.stamp), int(frame.seq), done, received)
         self._features = feats
         self.monitor.good()
         self._record_frame(frame, feats)
@@ -413,6 +443,10 @@ class ServoRunner:
 
     def _detection_loop(self) -> None:
         t0 = time.thread_time()
+        if self.realtime_priority is not None:
+            # just below the control thread: preempted by another process while it holds
+            # the interpreter lock, it would hold up the real-time control thread
+            self.detection_scheduling = set_fifo(max(int(self.realtime_priority) - 1, 1))[0]
         try:
             while not self._stop.is_set():
                 if not self.detect_once():
@@ -478,7 +512,9 @@ class ServoRunner:
             self._robot_error_run = 0
         if feats is not None and feats.seq != self._last_used_seq:
             self._last_used_seq = feats.seq
-            self.frame_to_command.append(self.clock() - feats.stamp)
+            sent = self.clock()
+            self.frame_to_command.append(sent - feats.stamp)
+            self.arrival_to_command.append(sent - feats.received_at)
         self.statuses[out.status.value] += 1
         self.last_output, self.last_features = out, feats
         if self.recorder is not None:
@@ -518,6 +554,7 @@ class ServoRunner:
             raise InvalidInputError(f"duration [s] must be finite and > 0, got {duration_s}")
         self._stop.clear()
         rate = FixedRate(self.period, self.clock, self.sleep, self.spin_s)
+        hygiene = LoopHygiene(self.realtime_priority, self.manage_gc)
         interrupted = False
         switch = sys.getswitchinterval()
         detector = threading.Thread(target=self._detection_loop, name="servo-detection",
@@ -529,19 +566,23 @@ class ServoRunner:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
             detector.start()
             self._warm_up()
-            t0 = self.clock()
-            rate.start(t0)
-            while not self._stop.is_set():
-                tick = rate.wait()
-                if duration_s is not None and tick.now - t0 >= duration_s:
-                    break
-                if self._detection_error is not None:
-                    raise LoopAbortedError(
-                        f"the detection thread failed: {type(self._detection_error).__name__}: "
-                        f"{self._detection_error}") from self._detection_error
-                self.control_once(tick.now)
-                self.lateness.append(tick.lateness)
-                rate.finish()
+            with hygiene:
+                self.scheduling = hygiene.scheduling
+                t0 = self.clock()
+                rate.start(t0)
+                while not self._stop.is_set():
+                    tick = rate.wait()
+                    if duration_s is not None and tick.now - t0 >= duration_s:
+                        break
+                    if self._detection_error is not None:
+                        raise LoopAbortedError(
+                            f"the detection thread failed: "
+                            f"{type(self._detection_error).__name__}: "
+                            f"{self._detection_error}") from self._detection_error
+                    self.control_once(tick.now)
+                    self.lateness.append(tick.lateness)
+                    rate.finish()
+                    hygiene.collect(rate.cycles, rate.deadline - self.clock())  # type: ignore[operator]
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -585,4 +626,6 @@ class ServoRunner:
             interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, repeated=mon.repeated,
             refused=mon.refused,
             camera_errors=mon.errors, robot_errors=self.robot_errors,
+            extra={"scheduling": self.scheduling,
+                   "detection_scheduling": self.detection_scheduling},
         )
