@@ -617,11 +617,18 @@ def condition_summary(rs: Sequence[ImageOutcome], laws: Sequence[str], seed: int
     return d
 
 
+def _mean_chi(k: int) -> float:
+    """E[sqrt(X)] for X ~ chi-squared with k degrees of freedom."""
+    return math.sqrt(2.0) * math.exp(math.lgamma((k + 1) / 2) - math.lgamma(k / 2))
+
+
 def predicted_2d_ratio(m: int) -> float:
-    """Stereo over mono RMS image error under i.i.d. error on s*, each law at the
-    least-squares point of its own error: the residual keeps (4m - 6) / 4m of the error's
-    energy in both images, (2m - 6) / 2m in one."""
-    return math.sqrt((4 * m - 6) / (4 * m)) / math.sqrt((2 * m - 6) / (2 * m))
+    """Mean RMS image error of stereo over that of one camera under i.i.d. Gaussian error on
+    s*, each law at the least-squares pose of its own error (6 degrees of freedom): the
+    residual keeps 4m - 6 of stereo's 4m coordinates' error over 2m point-camera distances,
+    2m - 6 of one camera's 2m over m; the mean of each RMS is that of a chi distribution
+    (1.74 for m = 4)."""
+    return (_mean_chi(4 * m - 6) / math.sqrt(2 * m)) / (_mean_chi(2 * m - 6) / math.sqrt(m))
 
 
 def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
@@ -670,8 +677,20 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
             f"{r.condition}/{r.position}/{r.replicate}": r.failures for r in results if r.failures
         },
     }
+    s["runs"] = [{"condition": r.condition, "position": r.position, "replicate": r.replicate,
+                  "law": law, **o._asdict()} for r in results for law, o in r.outcomes.items()]
     s["sentences"] = _sentences(s)
     return s
+
+
+def outcomes_from_runs(runs: Sequence[dict[str, Any]]) -> list[ImageOutcome]:
+    """The trial results back from ``summary.json``'s ``runs`` (to summarize them again)."""
+    tasks_: dict[tuple[str, int, int], dict[str, RunOutcome]] = {}
+    for d in runs:
+        key = (str(d["condition"]), int(d["position"]), int(d["replicate"]))
+        tasks_.setdefault(key, {})[str(d["law"])] = RunOutcome(
+            **{f: d[f] for f in RunOutcome._fields})
+    return [ImageOutcome(p, j, c, o, {}, None) for (c, p, j), o in tasks_.items()]
 
 
 def _iv(d: dict[str, Any], key: str) -> stats.Interval:
@@ -784,7 +803,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
     rep.text(" ".join(s["sentences"].values()) + f" Paper: mono / stereo {PAPER_RATIO:.2f}, "
              f"right / left {PAPER_RIGHT_LEFT:.2f}; predicted 2-D stereo / mono under the "
              f"paper's error model {s['predicted_2d_ratio_stereo_over_mono']:.2f} (least squares "
-             "with 6 degrees of freedom on 16 coordinates against 8).")
+             "with 6 degrees of freedom on 16 coordinates against 8: the residuals are chi "
+             "distributed with 10 and 2 degrees of freedom).")
     rep.heading("Outlier positions")
     rows = [[_name(key), law, o["position"], f"{1e3 * o['error_3d_m']:.3g}",
              f"{o['robust_z']:.1f}"]
