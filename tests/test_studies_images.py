@@ -43,6 +43,14 @@ def test_quick_design_and_the_apriltag_library_default(summary):
     assert set(s["conditions"]) == {"detected", "paper"}
     assert set(s["extras"]) == {"estimated"}
     assert s["goal_noise_px"] == 1.0 and s["trial_cpu_s"] > 0
+    line = STUDY.headline(s)
+    assert "mono / stereo" in line and "settled left" in line and "n too small" in line
+    # every run is kept in summary.json and summarizes again to the same numbers
+    again = condition_summary(
+        [r for r in img.outcomes_from_runs(s["runs"]) if r.condition == "detected"],
+        MAIN_LAWS, s["seed"] + 1000)
+    assert again["ratio_mono_over_stereo"] == pytest.approx(
+        s["conditions"]["detected"]["ratio_mono_over_stereo"], rel=1e-12)
     for key in ("detected", "paper"):
         acc = s["conditions"][key]
         assert acc["positions"] == 3 and acc["runs"] == 3

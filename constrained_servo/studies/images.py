@@ -27,6 +27,7 @@ listed, and the ratios are given with and without them.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -35,7 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import ConstrainedServoError, LoopAbortedError
+from ..exceptions import ConstrainedServoError, InvalidInputError, LoopAbortedError
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain
 from ..loops.metrics import rms_pixel_error
@@ -391,6 +392,9 @@ def visible_rigs(ctx: Context) -> list[StereoRig]:
 
 def tasks(ctx: Context) -> list[ImageTask]:
     """Both main conditions at every position and seed; the extras at the first positions."""
+    if ctx.detector == "apriltag" and importlib.util.find_spec("pupil_apriltags") is None:
+        raise InvalidInputError("images: --detector apriltag needs the AprilTag library "
+                                "(pip install pupil-apriltags), or use --detector opencv")
     steps = int(round(ctx.duration / ctx.dt))
     out = []
     base = dict(robot=ctx.robot, noise_std=float(ctx.noise), goal_noise_px=0.0, gain=ctx.gain,
@@ -967,9 +971,10 @@ def headline(s: dict[str, Any]) -> str:
     n = acc["positions"]
     settled = ", ".join(f"{law} {100 * p['settled_fraction']:.0f} %"
                         for law, p in acc["laws"].items())
+    pap = s["conditions"]["paper"]
     return (f"{n} positions x {s['seeds_per_position']} seeds: mono / stereo "
             f"{cell(acc, 'ratio_mono_over_stereo', n)} (paper model "
-            f"{cell(s['conditions']['paper'], 'ratio_mono_over_stereo', n)}), right / left "
+            f"{cell(pap, 'ratio_mono_over_stereo', pap['positions'])}), right / left "
             f"{cell(acc, 'ratio_right_over_left', n)}; settled {settled}; outlier positions "
             f"{acc.get('outlier_positions', [])}")
 
