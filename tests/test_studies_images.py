@@ -214,3 +214,40 @@ def test_default_design_is_thirty_positions_by_three_seeds(tmp_path):
     args = parse_options(STUDY, ["--out", str(tmp_path / "x")])
     ctx = Context(STUDY, args, args.out)
     assert ctx.positions >= 30 and ctx.seeds >= 3 and ctx.detector == "apriltag"
+
+
+class _Zeros:
+    ambiguous_ids: list[int] = []
+
+    def reset(self):
+        pass
+
+    def __call__(self, frame):
+        return np.zeros(16), np.ones(4, bool)
+
+
+def test_the_paper_error_model_is_one_seeded_error_on_s_star_only():
+    a, b, c = (img._GoalError(_Zeros(), 1.0, seed) for seed in (5, 5, 6))
+    ga, gb, gc = a(None)[0], b(None)[0], c(None)[0]
+    assert np.array_equal(ga, gb) and not np.array_equal(ga, gc)  # same seed, same s* error
+    assert np.array_equal(a.goal, ga) and 0.5 < np.std(ga) < 1.6
+    assert not a(None)[0].any()  # the measured features after the goal get no error
+    assert a.fractions == [1.0]
+    z = img._GoalError(_Zeros(), 0.0, 5)
+    assert not z(None)[0].any()
+
+
+def test_grey_noise_is_seeded_gaussian_on_the_grey_image():
+    class World:
+        def render(self):
+            from constrained_servo.world.world import StereoFrame
+
+            rgb = np.full((120, 160, 3), 100, np.uint8)
+            return StereoFrame(rgb, rgb.copy(), 0.0)
+
+    f1, f2 = (img._GreyNoise(World(), 2.0, 3).render() for _ in range(2))
+    assert f1.left.shape == (120, 160) and f1.left.dtype == np.uint8
+    assert np.array_equal(f1.left, f2.left) and not np.array_equal(f1.left, f1.right)
+    d = f1.left.astype(float) - 100
+    assert abs(d.mean()) < 0.1 and 1.8 < d.std() < 2.2
+    assert np.array_equal(img._GreyNoise(World(), 0.0, 3).render().left, np.full((120, 160), 100))

@@ -230,7 +230,8 @@ def measurement(setup: Any, detector: str) -> Any:
 
 
 class _GoalError:
-    """The loop's measurement, with seeded Gaussian error on its first result (the goal)."""
+    """The loop's measurement, with seeded Gaussian error on its first result (the goal); the
+    same seed gives the same error (every law of a task gets the same s* error)."""
 
     def __init__(self, inner: Any, std: float, seed: int) -> None:
         self.inner = inner
@@ -302,8 +303,8 @@ def run_law(task: ImageTask, setup: Any, believed: Any, world: Any, law: str,
 
     ctrl = make_controller(believed, law, gain=_gain(task.gain), dt=task.dt,
                            jacobian=task.jacobian)
-    measure = _GoalError(measurement(setup, task.detector), task.goal_noise_px,
-                         task.seed + 7919 * (1 + LAWS.index(law)))
+    # the same error on s* for every law of the task: one s*, as in the paper
+    measure = _GoalError(measurement(setup, task.detector), task.goal_noise_px, task.seed)
     watch = _Watch(world, task.dt, task.settle_speed, task.settle_window,
                    stop=not task.keep_traces)
     trace = None
