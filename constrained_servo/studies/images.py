@@ -937,11 +937,16 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                                "0.0074 m), with detected features", ruling,
                                "the rendering has no per-camera lighting bias; a difference "
                                "comes from the rig geometry"))
+    for key, acc in s["conditions"].items():
+        if "var_ratio_mono_over_stereo" not in acc:
+            continue
+        n = acc["positions"]
         v = _iv(acc, "var_ratio_mono_over_stereo")
         ruling = _small(n, f"variance mono / stereo {v.value:.3g}") or direction_verdict(
             v, 1.0, 1, "variance mono / stereo", n=n)
         out.append(Claim.ruled(f"Monocular variances are several times stereo's (paper: mono "
-                               f"{PAPER['mono'][1] / PAPER['stereo'][1]:.1f}x)", ruling))
+                               f"{PAPER['mono'][1] / PAPER['stereo'][1]:.1f}x; "
+                               f"{CONDITIONS[key]})", ruling))
     pap = s["conditions"]["paper"]
     if "ratio_2d_stereo_over_mono" in pap:
         n = pap["positions"]
