@@ -162,6 +162,9 @@ def test_positions_are_the_bootstrap_units_and_twenty_give_an_interval():
     assert d["positions"] == 24 and d["runs"] == 72
     lo, hi = d["ratio_mono_over_stereo_ci95"]
     assert lo < d["ratio_mono_over_stereo"] < hi and 2.2 < d["ratio_mono_over_stereo"] < 2.8
+    x = np.array([1.0, 2.0, 4.0, 7.0])
+    assert img._var_of(x, x * x, np.ones(4)) == pytest.approx(np.var(x, ddof=1))
+    assert np.isnan(img._var_of(np.array([3.0]), np.array([9.0]), np.array([1.0])))  # one run
     c = clusters({0: [1.0, 2.0], 2: [4.0]}, [0, 1, 2])  # position 1 has no run
     assert c.nruns.tolist() == [2.0, 0.0, 1.0] and c.s1.tolist() == [3.0, 0.0, 4.0]
     assert c.s2.tolist() == [5.0, 0.0, 16.0]

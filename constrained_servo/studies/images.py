@@ -465,9 +465,12 @@ def _mean_of(s1: Any, c: Any, axis: int = -1) -> Any:
 
 
 def _var_of(s1: Any, s2: Any, c: Any, axis: int = -1) -> Any:
+    """Sample variance (ddof 1) of the runs from their per-position sums; NaN below 2 runs."""
     n = np.sum(c, axis=axis)
-    m = np.sum(s1, axis=axis) / n
-    return (np.sum(s2, axis=axis) / n - m * m) * n / np.maximum(n - 1, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m = np.sum(s1, axis=axis) / n
+        v = np.maximum(np.sum(s2, axis=axis) / n - m * m, 0.0) * n / np.maximum(n - 1, 1)
+    return np.where(n >= 2, v, np.nan)
 
 
 def _cluster_ci(arrays: Sequence[FloatArray], statistic: Callable[..., Any], n: int,
