@@ -147,11 +147,16 @@ class Measurement:
             for the family's default (:func:`~constrained_servo.vision.default_backend`).
         rig: The rig whose lenses undistort the corners (default ``setup.rig``).
         undistort: Undistort the corners before forming the features.
+        full_budget_s: Time budget of a tracker's whole-image search [s per frame] (None: the
+            tracker's default; ``math.inf``: no bound, so the detections depend on the images
+            only and not on the machine's load, as a study's reproducibility needs).
     """
 
     def __init__(self, setup: RobotSetup, detector: str | None = None,
-                 rig: StereoRig | None = None, undistort: bool = True) -> None:
+                 rig: StereoRig | None = None, undistort: bool = True,
+                 full_budget_s: float | None = None) -> None:
         from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
+        from ..vision.tracker import DEFAULT_FULL_BUDGET_S
 
         if detector is not None and detector not in BACKENDS:
             raise InvalidInputError(
@@ -171,8 +176,9 @@ class Measurement:
         self.family = tags.family
         self.detector = default_backend(self.family) if detector is None else detector
         self.ids = list(tags.ids)
-        self.trackers = (TagTracker(self.family, backend=self.detector, ids=self.ids),
-                         TagTracker(self.family, backend=self.detector, ids=self.ids))
+        budget = DEFAULT_FULL_BUDGET_S if full_budget_s is None else full_budget_s
+        self.trackers = tuple(TagTracker(self.family, backend=self.detector, ids=self.ids,
+                                         full_budget_s=budget) for _ in range(2))
         """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
         self.ambiguous_ids: list[int] = []
         """Ids left out of the last stereo frame because one image showed them twice."""

@@ -30,7 +30,6 @@ import threading
 import weakref
 from collections.abc import Callable
 from multiprocessing.connection import Connection
-from multiprocessing.process import BaseProcess
 from multiprocessing.shared_memory import SharedMemory
 from typing import Any, NamedTuple
 
@@ -39,6 +38,7 @@ from numpy.typing import NDArray
 
 from .. import exceptions
 from ..exceptions import ConstrainedServoError, DeviceError, ShapeError
+from .shm import end_child
 
 FloatArray = NDArray[np.float64]
 Sizes = tuple[tuple[int, int], tuple[int, int]]
@@ -105,30 +105,6 @@ def _worker_main(conn: Connection, shm_name: str, sizes: Sizes,
         shm.close()
 
 
-def _cleanup(proc: BaseProcess, shm: SharedMemory, conn: Connection) -> None:
-    """Ask the worker to end, then terminate it; free the segment."""
-    try:
-        conn.send(None)
-    except (OSError, ValueError):
-        pass
-    conn.close()
-    if proc.pid is not None:
-        proc.join(timeout=5.0)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=2.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(timeout=2.0)
-    try:
-        shm.close()
-    except BufferError:
-        pass
-    try:
-        shm.unlink()
-    except FileNotFoundError:
-        pass
-
 
 class ProcessMeasure:
     """A measure function (frame -> (s, valid)) running in a worker process.
@@ -156,7 +132,8 @@ class ProcessMeasure:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_worker_main, name="servo-detection-worker",
                                  args=(child, self._shm.name, sizes, factory), daemon=True)
-        self._finalizer = weakref.finalize(self, _cleanup, self._proc, self._shm, self._conn)
+        self._finalizer = weakref.finalize(self, end_child, self._proc, self._shm, self._conn,
+                                           True)
         self._lock = threading.Lock()  # one request in flight
         self._rid = 0
         self._broken: str | None = None

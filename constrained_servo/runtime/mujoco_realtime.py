@@ -35,8 +35,6 @@ import multiprocessing
 import threading
 import time
 import weakref
-from multiprocessing.connection import Connection
-from multiprocessing.process import BaseProcess
 from multiprocessing.shared_memory import SharedMemory
 from typing import Any
 
@@ -53,7 +51,7 @@ from ..exceptions import (
 )
 from ..robot.setup import RobotSetup
 from .interfaces import JointReading, StampedStereoFrame
-from .shm import Layout
+from .shm import Layout, end_child
 from .sim_process import MAX_CATCH_UP_STEPS, child_main
 from .watchdog import Clock, Sleep
 
@@ -78,26 +76,6 @@ def _raise_from_child(name: str, message: str) -> ConstrainedServoError:
         return cls(message)
     return WorldError(f"the simulator process failed: {name}: {message}")
 
-
-def _cleanup(proc: BaseProcess, shm: SharedMemory, conn: Connection) -> None:
-    """End the child (asked, then terminated, then killed) and free the segment."""
-    conn.close()  # the child's recv() ends: it leaves by itself
-    if proc.pid is not None:  # started
-        proc.join(timeout=5.0)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=2.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(timeout=2.0)
-    try:
-        shm.close()
-    except BufferError:  # views still alive (at interpreter exit): unlinking is what counts
-        pass
-    try:
-        shm.unlink()
-    except FileNotFoundError:
-        pass
 
 
 class MujocoRealtime:
@@ -155,7 +133,7 @@ class MujocoRealtime:
             args=(child_conn, self._shm.name, self.layout, setup, rig, self.camera_rate_hz,
                   self.latency_s, int(nice), render_threads))
         # from here on the child and the segment are released however this object ends
-        self._finalizer = weakref.finalize(self, _cleanup, self._proc, self._shm, self._conn)
+        self._finalizer = weakref.finalize(self, end_child, self._proc, self._shm, self._conn)
         self._rpc_lock = threading.Lock()
         self._started = self._closed = False
         self._last_frame: StampedStereoFrame | None = None

@@ -22,6 +22,9 @@ read.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
 from numpy.typing import NDArray
@@ -231,3 +234,37 @@ class FrameSlots:
             if int(header._seq[0]) == s0:
                 return int(values[0]), float(values[1]), float(values[2]), left, right
         raise WorldError("the shared frame stayed mid-write: its writer died or never pauses")
+
+
+def end_child(proc: BaseProcess, shm: SharedMemory, conn: Connection,
+              goodbye: bool = False) -> None:
+    """End a child process (asked, then terminated, then killed) and free its segment.
+
+    Args:
+        proc: The child (not started: only the segment is freed).
+        shm: Its shared segment, unlinked here.
+        conn: Its pipe, closed here (a child blocked in ``recv()`` then leaves by itself).
+        goodbye: Send ``None`` first, for a child that waits for messages between tasks.
+    """
+    if goodbye:
+        try:
+            conn.send(None)
+        except (OSError, ValueError):
+            pass
+    conn.close()
+    if proc.pid is not None:
+        proc.join(timeout=5.0)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=2.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=2.0)
+    try:
+        shm.close()
+    except BufferError:  # views still alive (at interpreter exit): unlinking is what counts
+        pass
+    try:
+        shm.unlink()
+    except FileNotFoundError:
+        pass

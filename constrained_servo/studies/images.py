@@ -220,13 +220,8 @@ def measurement(setup: Any, detector: str) -> Any:
     """The loop's tag tracker, with no time budget on its whole-image searches: the detections
     then depend on the images only, not on how loaded the machine is."""
     from ..loops.image_loop import Measurement
-    from ..vision import TagTracker
 
-    m = Measurement(setup, detector)
-    left, right = (TagTracker(m.family, backend=m.detector, ids=m.ids, full_budget_s=math.inf)
-                   for _ in range(2))
-    m.trackers = (left, right)
-    return m
+    return Measurement(setup, detector, full_budget_s=math.inf)
 
 
 class _GoalError:
