@@ -163,3 +163,19 @@ def test_law_difference_sentences_test_equivalence_not_significance(summary):
         if "/" in key:
             assert "TOST against ±0.1 mm" in text and "significant at 95 % " not in text[
                 text.index("Constrained - stacked"):]
+
+
+def test_every_condition_says_how_its_runs_ended(summary):
+    from constrained_servo.loops.simulation import REACHED_3D_M
+    from constrained_servo.studies.trials import OUTCOMES
+
+    conds = [p for k in summary["kinds"].values() for pts in k["goals"].values() for p in pts]
+    for p in [summary["exact"], *conds]:
+        for law in p["laws"].values():
+            o = law["outcomes"]
+            assert o["n"] == law["n"]
+            assert sum(o[k.replace(" ", "_")] for k in OUTCOMES) == pytest.approx(1.0)
+            r = o["reached_runs"]
+            assert r["n"] == round(o["reached"] * o["n"])
+            if r["n"]:  # the reached runs' statistics are of runs within the tolerance
+                assert r["mean_3d_error_m"] <= REACHED_3D_M

@@ -122,3 +122,18 @@ def test_a_margin_that_is_not_positive_fails_before_any_trial(margin, tmp_path):
         run_study("constrained-vs-stacked", ["--margin", margin, "--out", str(tmp_path / "o"),
                                              "--no-progress", "--workers", "1"])
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_every_variant_says_how_its_runs_ended(summary):
+    from constrained_servo.loops.simulation import REACHED_3D_M
+    from constrained_servo.studies.trials import OUTCOMES
+
+    for v in summary["variants"].values():
+        for law, errors in (("stereo", v["errors_3d_stacked_m"]),
+                            ("constrained", v["errors_3d_constrained_m"])):
+            o = v["outcomes"][law]
+            assert o["n"] == len(errors) == v["positions_ok"]
+            assert sum(o[k.replace(" ", "_")] for k in OUTCOMES) == pytest.approx(1.0)
+            assert o["all_runs"]["mean_3d_error_m"] == pytest.approx(np.mean(errors))
+            if o["reached_runs"]["n"]:
+                assert o["reached_runs"]["mean_3d_error_m"] <= REACHED_3D_M

@@ -35,6 +35,7 @@ from ..exceptions import ConstrainedServoError
 from ..geometry.camera import Camera
 from ..geometry.epipolar import epipolar_gradient_rows
 from ..geometry.stereo import StereoRig
+from ..loops.simulation import REACHED_3D_M, REACHED_PX
 from . import ci_figures
 from . import stats as st
 from . import verdicts as vd
@@ -44,6 +45,7 @@ from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
+from .trials import outcome_cell, outcome_fractions, outcome_of_run
 
 LAWS = ("left", "right", "stereo", "constrained")
 #: Kind -> (label, unit, default levels).
@@ -103,6 +105,8 @@ class CalibrationOutcome(NamedTuple):
     gj_ratio: float
     screw_rel_diff: float
     failures: dict[str, str]
+    outcome: dict[str, str] | None = None
+    """How each law's run ended (:data:`~constrained_servo.studies.trials.OUTCOMES`)."""
 
 
 def _camera_with_K(cam: Camera, K: FloatArray) -> Camera:
@@ -197,6 +201,7 @@ def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
     offset = (wrong.features(goal_pts, check=False) - task.rig.features(goal_pts, check=False)
               if task.goal == "modelled" else np.zeros(4 * len(goal_pts)))
     errors: dict[str, float] = {}
+    ends: dict[str, str] = {}
     failures: dict[str, str] = {}
     screws: dict[str, FloatArray] = {}
     gj = float("nan")
@@ -211,6 +216,7 @@ def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
             failures[law] = f"{type(e).__name__}: {e}"
             continue
         errors[law] = tr.final_error_3d_m
+        ends[law] = outcome_of_run(tr)
         screws[law] = tr.screw
         if law == "constrained":
             gj = gj_ratio(ctrl, tr.q[0], tr.features[0], tr.goal_features)
@@ -221,7 +227,7 @@ def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
         rel = float(np.mean(np.linalg.norm(a[:n] - b[:n], axis=1)
                             / np.maximum(np.linalg.norm(a[:n], axis=1), 1e-12)))
     return CalibrationOutcome(task.position, task.kind, task.level, task.goal, errors, gj, rel,
-                              failures)
+                              failures, ends)
 
 
 def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
@@ -271,6 +277,10 @@ def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
     d: dict[str, Any] = {"laws": {}}
     for j, law in enumerate(LAWS):
         d["laws"][law] = st.describe(_errs(group, law), seed + j, prefix="error_3d_m_")
+        ran = [r for r in group if law in r.error_3d_m and r.outcome]
+        d["laws"][law]["outcomes"] = outcome_fractions(
+            [(r.outcome or {})[law] for r in ran], [r.error_3d_m[law] for r in ran],
+            seed + 20 + j)
     left, right, stereo = (_errs(group, k) for k in ("left", "right", "stereo"))
     st.with_ci(d, "ratio_mono_over_stereo", st.bootstrap_ci(
         [left, right, stereo], st.mono_ratio, seed + 7, paired=True))
@@ -410,6 +420,18 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
                     (p["level"], p["screw_rel_diff"], *p["screw_rel_diff_ci95"]))
         rep.table(["goal", f"level [{k['unit']}]"] + [f"{law} [mm]" for law in LAWS]
                   + ["mono / stereo", "|GJ|/|J|", "|constrained - stacked| [mm]"], rows, 3)
+        ends = [[goal, p["level"], *(outcome_cell(p["laws"][law]["outcomes"]) for law in LAWS)]
+                for goal, pts in k["goals"].items() for p in pts
+                if all("outcomes" in p["laws"][law] for law in LAWS)]
+        if ends:
+            rep.table(["goal", f"level [{k['unit']}]"]
+                      + [f"{law}: reached / stalled / settled elsewhere / unsettled"
+                         for law in LAWS], ends)
+            rep.text(f"How each run ended (reached: final 3-D error <= {1e3 * REACHED_3D_M:g} "
+                     f"mm and RMS image error <= {REACHED_PX:g} px; stalled: the controller's "
+                     "stall report; settled elsewhere: at rest, neither; unsettled: still "
+                     "moving at the cap), with the reached runs' mean 3-D error; the errors "
+                     "above are those of all runs.")
         for goal in k["goals"]:
             rep.text(s["sentences"][f"{kind}/{goal}"])
         if kind == "fundamental" and s["sentences"].get("few_correspondences"):

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
-from ..loops.simulation import Trace
+from ..loops.simulation import REACHED_3D_M, REACHED_PX, Trace
 from . import figures, stats
 from . import verdicts as vd
 from .common import robot
@@ -41,7 +41,15 @@ from .framework import (
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
-from .trials import LawRun, TrialTask, build_controller, run_trial
+from .trials import (
+    LawRun,
+    TrialTask,
+    build_controller,
+    outcome_cell,
+    outcome_fractions,
+    outcome_of_run,
+    run_trial,
+)
 
 NAME = "constrained-vs-stacked"
 FloatArray = NDArray[np.float64]
@@ -119,6 +127,8 @@ class PairOutcome(NamedTuple):
     """RMS Sampson distance of s* to the controller's epipolar manifold [px]."""
     failures: dict[str, str]
     traces: dict[str, Trace] | None
+    outcome: dict[str, str] | None = None
+    """How each law's run ended (:data:`~constrained_servo.studies.trials.OUTCOMES`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +167,8 @@ def run_pair(task: PairTask) -> PairOutcome:
     keep = traces if task.trial.keep_traces else None
     for tr in traces.values():
         tr.extra.pop("measured", None)
-    return PairOutcome(res.position, task.variant, err, rel, gj, samp, res.failures, keep)
+    ends = {k: outcome_of_run(o) for k, o in res.outcomes.items()}
+    return PairOutcome(res.position, task.variant, err, rel, gj, samp, res.failures, keep, ends)
 
 
 def tasks(ctx: Context) -> list[PairTask]:
@@ -204,6 +215,10 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
                         mean_screw_rel_difference=[r.screw_rel_diff for r in rs],
                         mean_gj_ratio=[r.gj_ratio for r in rs],
                         goal_sampson_rms_px=[r.goal_sampson_px for r in rs])
+        row["outcomes"] = {
+            law: outcome_fractions([(r.outcome or {}).get(law, "unsettled") for r in rs],
+                                   es if law == "stereo" else ec, ctx.seed + 10 * k + 7)
+            for law in PAIR}
         row.update({"max_abs_difference_m": float(np.abs(d).max(initial=0.0)),
                     "errors_3d_stacked_m": es.tolist(), "errors_3d_constrained_m": ec.tolist(),
                     "position_ids": [r.position for r in rs], "positions_ok": len(rs)})
@@ -356,6 +371,16 @@ def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], re
                "mean abs diff [m]", "max abs diff [m]", "screw rel. diff", "|G J|/|J|",
                "s* Sampson [px]", "why G J != 0"], rows, 3)
     rep.text(summary["sentences"]["reading"])
+    if all("outcomes" in v for v in t.values()):
+        rep.table(["variant", *(f"{law}: reached / stalled / settled elsewhere / unsettled"
+                                for law in ("stacked", "constrained"))],
+                  [[name, *(outcome_cell(v["outcomes"][law]) for law in PAIR)]
+                   for name, v in t.items()])
+        rep.text(f"How each run ended (reached: final 3-D error <= {1e3 * REACHED_3D_M:g} mm "
+                 f"and RMS image error <= {REACHED_PX:g} px; stalled: the controller's stall "
+                 "report; settled elsewhere: at rest, "
+                 "neither; unsettled: still moving at the cap), with the mean 3-D error of the "
+                 "reached runs beside it; the errors above are those of all runs.")
     rep.figure(
         figures.boxes(
             {

@@ -30,7 +30,15 @@ from .fitting import chi_df, fit_error_distributions, gamma_shape, parametric_ks
 from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
 from .report import Report
 from .rigs import RigGeometry, generate_rigs
-from .trials import LawRun, TrialOutcome, TrialTask, run_trial
+from .trials import (
+    OUTCOMES,
+    LawRun,
+    TrialOutcome,
+    TrialTask,
+    outcome_of_run,
+    proportion,
+    run_trial,
+)
 from .verdicts import (
     Band,
     Ruling,
@@ -73,7 +81,6 @@ ISOTROPY_BAND = Band(1.0, 4.0)
 #: Band of a check's prediction (a linearisation): ±10 %.
 CHECK_BAND = 0.1
 #: Outcomes of a run, in the order they are decided.
-OUTCOMES = ("reached", "stalled", "settled elsewhere", "unsettled")
 
 
 def _tasks(
@@ -245,26 +252,6 @@ def _eig_ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray, axis: int = -1) -> 
     return ev[..., 2] / np.maximum(ev[..., 0], 1e-300)
 
 
-def wilson(k: int, n: int) -> stats.Interval:
-    """Fraction k / n and its 95 % Wilson score interval (NaNs for n = 0)."""
-    if n == 0:
-        return stats.Interval(float("nan"), float("nan"), float("nan"))
-    z = 1.959963984540054
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return stats.Interval(p, max(0.0, centre - half), min(1.0, centre + half))
-
-
-def outcome_of_run(o: Any) -> str:
-    """reached / stalled / settled elsewhere / unsettled, decided in that order."""
-    if o.reached:
-        return "reached"
-    if o.stalled:
-        return "stalled"
-    return "settled elsewhere" if o.converged else "unsettled"
-
-
 def outcome_statistics(outs: Sequence[Any], seed: int) -> dict[str, Any]:
     """Fractions of each outcome (Wilson intervals) and the 3-D error of all, settled and
     reached runs (means with intervals, and n)."""
@@ -272,7 +259,7 @@ def outcome_statistics(outs: Sequence[Any], seed: int) -> dict[str, Any]:
     kinds = [outcome_of_run(o) for o in outs]
     d: dict[str, Any] = {"n": n}
     for k in OUTCOMES:
-        stats.with_ci(d, k.replace(" ", "_"), wilson(kinds.count(k), n))
+        stats.with_ci(d, k.replace(" ", "_"), proportion(kinds.count(k), n))
     for j, (name, keep) in enumerate((("all", lambda o: True), ("settled", lambda o: o.converged),
                                       ("reached", lambda o: o.reached),
                                       ("stalled", lambda o: o.stalled))):

@@ -19,8 +19,10 @@ from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain
 from ..loops.metrics import image_straightness
 from ..loops.simulation import Trace
+from . import stats
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .loop import final_image_residual, servo
+from .verdicts import wilson
 
 FloatArray = NDArray[np.float64]
 
@@ -91,6 +93,50 @@ class TrialTask:
     q_start: FloatArray | None = None
     tags: dict[str, Any] = field(default_factory=dict)
     goal_error_scale: tuple[float, float] = (1.0, 1.0)
+
+
+#: How a run ended, decided in this order (:func:`outcome_of_run`).
+OUTCOMES = ("reached", "stalled", "settled elsewhere", "unsettled")
+
+
+def outcome_of_run(o: Any) -> str:
+    """reached / stalled / settled elsewhere / unsettled, decided in that order, of anything
+    with ``reached``, ``stalled`` and ``converged`` (a :class:`LawOutcome`, a
+    :class:`~constrained_servo.loops.simulation.Trace`)."""
+    if o.reached:
+        return "reached"
+    if o.stalled:
+        return "stalled"
+    return "settled elsewhere" if o.converged else "unsettled"
+
+
+def proportion(k: int, n: int) -> stats.Interval:
+    """Fraction k / n and its 95 % Wilson score interval (NaNs for n = 0)."""
+    return stats.Interval(*wilson(k, n))
+
+
+def outcome_fractions(kinds: list[str], errors_m: Any, seed: int) -> dict[str, Any]:
+    """Fraction of each outcome in ``kinds`` (Wilson intervals) and the mean 3-D error [m] of
+    all runs beside that of the reached runs (intervals, n): the statistics of runs that got
+    there, apart from those that stopped elsewhere."""
+    e = np.asarray(errors_m, dtype=float)
+    n = len(kinds)
+    d: dict[str, Any] = {"n": n}
+    for k in OUTCOMES:
+        stats.with_ci(d, k.replace(" ", "_"), proportion(kinds.count(k), n))
+    reached = np.array([k == "reached" for k in kinds], dtype=bool)
+    for j, (name, keep) in enumerate((("all", np.ones(n, dtype=bool)), ("reached", reached))):
+        sub: dict[str, Any] = {"n": int(keep.sum())}
+        stats.with_ci(sub, "mean_3d_error_m", stats.mean_ci(e[keep], seed + j))
+        d[f"{name}_runs"] = sub
+    return d
+
+
+def outcome_cell(d: dict[str, Any]) -> str:
+    """``reached / stalled / elsewhere / unsettled`` in %, then the reached runs' mean error."""
+    pct = " / ".join(f"{100 * d[k.replace(' ', '_')]:.0f}" for k in OUTCOMES)
+    r = d["reached_runs"]
+    return f"{pct} %; reached {stats.cell(r, 'mean_3d_error_m', 3, 1e3)} mm (n = {r['n']})"
 
 
 class LawOutcome(NamedTuple):

@@ -1,0 +1,48 @@
+"""How a run ended, and the statistics of the reached runs beside those of all runs."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from constrained_servo.studies.trials import (
+    OUTCOMES,
+    outcome_cell,
+    outcome_fractions,
+    outcome_of_run,
+    proportion,
+)
+
+
+@pytest.mark.parametrize(("reached", "stalled", "converged", "kind"), [
+    (True, True, True, "reached"),  # at the goal, whatever else is said
+    (False, True, True, "stalled"),
+    (False, False, True, "settled elsewhere"),
+    (False, False, False, "unsettled"),
+])
+def test_outcome_of_run_decides_in_order(reached, stalled, converged, kind):
+    run = SimpleNamespace(reached=reached, stalled=stalled, converged=converged)
+    assert outcome_of_run(run) == kind
+
+
+def test_outcome_fractions_keep_the_reached_runs_apart():
+    kinds = ["reached", "reached", "stalled", "unsettled", "reached"]
+    errors = [0.001, 0.003, 0.030, 0.050, 0.002]
+    d = outcome_fractions(kinds, errors, seed=0)
+    assert d["n"] == 5 and d["reached"] == pytest.approx(0.6) and d["stalled"] == 0.2
+    assert d["settled_elsewhere"] == 0.0 and d["unsettled"] == pytest.approx(0.2)
+    assert sum(d[k.replace(" ", "_")] for k in OUTCOMES) == pytest.approx(1.0)
+    assert d["all_runs"]["mean_3d_error_m"] == pytest.approx(np.mean(errors))
+    assert d["reached_runs"]["mean_3d_error_m"] == pytest.approx(0.002)
+    assert d["reached_runs"]["n"] == 3
+    lo, hi = d["reached_ci95"]
+    assert 0.0 < lo < 0.6 < hi < 1.0  # a Wilson interval, not a clamp at the estimate
+    assert outcome_cell(d).startswith("60 / 20 / 0 / 20 %; reached 2 [")
+
+
+def test_proportion_is_the_wilson_interval():
+    iv = proportion(10, 20)  # textbook: 0.5 (0.299, 0.701)
+    assert iv.value == 0.5 and iv.low == pytest.approx(0.2993, abs=1e-4)
+    assert iv.high == pytest.approx(0.7007, abs=1e-4)
