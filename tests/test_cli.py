@@ -423,7 +423,9 @@ def test_a_quick_suite_index_gives_no_verdicts_and_says_so(tmp_path):
     folder = tmp_path / "smoothness"
     folder.mkdir()
     (folder / "report.md").write_text("# smoothness\n")
-    summaries = {"smoothness": {"study": "smoothness", "mono_more_peaks_than_stereo": True}}
+    laws = {law: {"mean_peaks": 3.0, "mean_peaks_ci95": [2.0, 4.0]}
+            for law in ("left", "right", "stereo")}
+    summaries = {"smoothness": {"study": "smoothness", "laws": laws}}
     claims = [("smoothness", Claim("monocular screws show sharp peaks", "reproduced", "3 peaks"))]
     for quick in (False, True):
         text = write_index(tmp_path, summaries, claims, {"smoothness": 1.0}, 1.0,

@@ -186,7 +186,7 @@ def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tu
              md_table(["study", "claim", "verdict", "evidence", "n"],
                       [[n, c.claim, QUICK_VERDICT if quick else c.verdict, c.evidence,
                         "-" if c.n is None else str(c.n)] for n, c in claims]), "",
-             VERDICT_RULES, "",
+             *([] if quick else [VERDICT_RULES, ""]),
              *([reconcile_sentence(summaries), ""] if reconcile_sentence(summaries) else []),
              "## Studies", "",
              md_table(["study", "report", "headline", "time [s]"],
