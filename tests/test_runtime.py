@@ -330,14 +330,20 @@ def test_sigint_during_a_run_stops_the_arm(panda, start_features):
     import os
     import signal
 
-    robot = FakeRobot(panda)
+    class CtrlCRobot(FakeRobot):
+        """Sends this process a real SIGINT, as a terminal's Ctrl-C does, at its 50th command
+        (tied to the loop, not to a wall-clock timer that a loaded machine could outrun)."""
+
+        def command(self, qdot) -> None:
+            super().command(qdot)
+            if self.calls == 50:
+                os.kill(os.getpid(), signal.SIGINT)
+
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    robot = CtrlCRobot(panda)
     runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep)
-    # a real SIGINT to this process, as Ctrl-C sends it; the run lasts far longer than 0.4 s
-    timer = threading.Timer(0.4, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
     summary = runner.run(30.0)
-    timer.join()
-    assert summary.interrupted and summary.duration_s < 20.0
+    assert summary.interrupted and summary.duration_s < 20.0 and summary.cycles < 60
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
 
 
