@@ -36,6 +36,9 @@ def test_a_goal_beyond_a_limit_needs_the_qp_and_its_joint_limit_task(summary):
     for law in laws.values():
         assert law["min_joint_limit_margin_rad"] >= -1e-9  # nobody leaves the limits
         assert law["median_step_time_ms"] > 0
+    # the closed form stuck at the bound is not at its goal; the QP with the limit task is
+    assert laws["closed-form"]["outcomes"]["reached"] < 1.0
+    assert laws["qp + joint-limits"]["outcomes"]["reached"] == 1.0
 
 
 def test_every_case_and_law_is_reported(summary):

@@ -32,7 +32,16 @@ from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
 from .rigs import generate_rigs
-from .trials import LawOutcome, LawRun, TrialTask, outcome_of, run_trial
+from .trials import (
+    LawOutcome,
+    LawRun,
+    TrialTask,
+    outcome_cell,
+    outcome_fractions,
+    outcome_of,
+    outcome_of_run,
+    run_trial,
+)
 
 NAME = "closed-form-vs-qp"
 FloatArray = NDArray[np.float64]
@@ -187,6 +196,9 @@ def summarize(ctx: Context, results: list[QPTrialOutcome]) -> dict[str, Any]:
                 "runs": len(os_),
                 "final_3d_errors_m": [o.error_3d_m for o in os_],
                 "position_ids": [r.position for r in with_name],
+                "outcomes": outcome_fractions([outcome_of_run(o) for o in os_],
+                                              [o.error_3d_m for o in os_],
+                                              ctx.seed + 100 * ci + 10 * li + 5),
             })
             table[case.name]["laws"][name] = d
     s: dict[str, Any] = {
@@ -239,12 +251,14 @@ def report(
         rep.text(c["note"] + ".")
         rep.table(["law", "mean final 3-D error [m]", "max [m]", "min limit margin [rad]",
                    f"final margin joint {summary['joint']} [rad]", "mean iterations", "settled",
-                   "step time [ms]", "QP fallbacks"],
+                   "step time [ms]", "QP fallbacks",
+                   "reached / stalled / settled elsewhere / unsettled"],
                   [[k, stats.cell(v, "mean_final_3d_error_m"), v["max_final_3d_error_m"],
                     v["min_joint_limit_margin_rad"],
                     stats.cell(v, "mean_final_margin_driven_joint_rad"),
                     stats.cell(v, "mean_iterations"), stats.cell(v, "converged_fraction"),
-                    v["median_step_time_ms"], v["qp_fallbacks"]] for k, v in c["laws"].items()], 3)
+                    v["median_step_time_ms"], v["qp_fallbacks"], outcome_cell(v["outcomes"])]
+                   for k, v in c["laws"].items()], 3)
     rep.text(summary["sentences"]["reading"])
     names = list(next(iter(summary["cases"].values()))["laws"])
     fig = figures.grouped_bars(
