@@ -125,3 +125,16 @@ class FakeCamera:
 
     def stop(self) -> None:
         self.stopped = True
+
+
+class CycleRecorder:
+    """A run recorder that keeps the control cycles' records (and ignores the frames)."""
+
+    def __init__(self) -> None:
+        self.records: list = []
+
+    def frame(self, frame, features) -> None:
+        pass
+
+    def cycle(self, record) -> None:
+        self.records.append(record)

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 from conftest import goal_features, no_gl
-from runtime_fakes import FakeCamera, FakeClock, FakeRobot
+from runtime_fakes import CycleRecorder, FakeCamera, FakeClock, FakeRobot
 
 from constrained_servo import ControlStatus, KinematicState, make_controller
 from constrained_servo.exceptions import DeviceError, InvalidInputError
@@ -243,17 +243,11 @@ def test_protocols_are_runtime_checkable(panda):
 def test_frozen_camera_gives_zero_within_age_plus_one_period(panda, start_features):
     cam = FakeCamera(rate_hz=50.0)
     robot = FakeRobot(panda)
-    records = []
-
-    class Rec:
-        def frame(self, frame, features):
-            pass
-
-        def cycle(self, r):
-            records.append(r)
+    rec = CycleRecorder()
+    records = rec.records
 
     runner = _fake_runner(panda, start_features, time.monotonic, cam, robot, time.sleep,
-                          recorder=Rec())
+                          recorder=rec)
     timer = threading.Timer(0.4, cam.freeze)
     timer.start()
     summary = runner.run(0.9)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import no_gl
+from runtime_fakes import CycleRecorder
 
 from constrained_servo import make_controller
 from constrained_servo.exceptions import DeviceError, RenderError, ShapeError, WorldError
@@ -122,19 +123,13 @@ def test_a_crash_of_the_simulator_ends_the_run_with_the_projects_error(panda, fr
 
 def test_a_frozen_simulated_camera_stops_the_arm(panda, frames):
     _, goal = frames
-    records = []
-
-    class Rec:
-        def frame(self, frame, features):
-            pass
-
-        def cycle(self, r):
-            records.append(r)
+    rec = CycleRecorder()
+    records = rec.records
 
     with _sim(panda, camera_rate_hz=10.0) as sim, \
             ProcessMeasure(functools.partial(Measurement, panda), _sizes(panda)) as worker:
         sim.reset(panda.q_start)
-        runner = _runner(panda, sim, worker, goal, recorder=Rec())
+        runner = _runner(panda, sim, worker, goal, recorder=rec)
         timer = threading.Timer(2.0, sim.stop_camera)  # no new frame from then on
         timer.start()
         summary = runner.run(3.5)
