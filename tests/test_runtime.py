@@ -333,10 +333,15 @@ def test_sigint_during_a_run_stops_the_arm(panda, start_features):
             if self.calls == 50:
                 os.kill(os.getpid(), signal.SIGINT)
 
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     robot = CtrlCRobot(panda)
     runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep)
-    summary = runner.run(30.0)
+    # a shell starts background jobs with SIGINT ignored, and Python keeps that: give this
+    # test the handler an interactive Ctrl-C meets
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        summary = runner.run(30.0)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert summary.interrupted and summary.duration_s < 20.0 and summary.cycles < 60
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
 

@@ -238,7 +238,8 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
   function clock() {{
     if (!a || a.actions.length === 0) return 0;
     var t = a.actions.reduce(function (t, x) {{ return Math.max(t, x.time); }}, 0);
-    return finished && !a.playing && t === 0 ? a.duration : t;
+    // at its end, whether meshcat rewound the actions to 0 or left them on the last frame
+    return finished && !a.playing ? a.duration : t;
   }}
   function follow() {{
     var t = clock();
