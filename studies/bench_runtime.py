@@ -70,7 +70,8 @@ def empty_loop(seconds: float, rate: float, spin: float, priority: int | None = 
 
 
 def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
-                 gain: float, priority: int | None = None) -> dict:
+                 gain: float, priority: int | None = None, sim_nice: int | None = None,
+                 render_threads: int | None = None) -> dict:
     """ServoRunner on MujocoRealtime (its own process) from the robot file's start to its
     goal."""
     from constrained_servo import load_robot, make_controller
@@ -83,7 +84,11 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
     measure = Measurement(setup)
     sizes = ((setup.rig.left.width, setup.rig.left.height),
              (setup.rig.right.width, setup.rig.right.height))
-    with MujocoRealtime(setup, camera_rate_hz=camera_rate) as sim, \
+    from constrained_servo.runtime.mujoco_realtime import DEFAULT_NICE
+
+    nice = DEFAULT_NICE if sim_nice is None else sim_nice
+    with MujocoRealtime(setup, camera_rate_hz=camera_rate, nice=nice,
+                        render_threads=render_threads) as sim, \
             ProcessMeasure(functools.partial(Measurement, setup), sizes) as worker:
         s_goal, _ = measure(sim.render_at(setup.q_goal))
         goal = sim.points_world()
@@ -178,6 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--priority", type=int, default=50,
                    help="also run both loops with the control thread on SCHED_FIFO at this "
                         "priority (0: the normal scheduler only)")
+    p.add_argument("--sim-nice", type=int, default=None,
+                   help="niceness added to the simulator process; None: MujocoRealtime's")
+    p.add_argument("--render-threads", type=int, default=None,
+                   help="threads of Mesa's software rasteriser in the simulator; None: "
+                        "one per core")
     args = p.parse_args(argv)
     try:
         import constrained_servo  # noqa: F401
@@ -190,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         which = "normal" if priority is None else f"SCHED_FIFO {priority}"
         empty = empty_loop(args.seconds, args.rate, args.spin, priority)
         run = runtime_loop(args.seconds, args.rate, args.camera_rate, args.spin, args.gain,
-                           priority)
+                           priority, args.sim_nice, args.render_threads)
         columns += [(f"empty loop ({which})", empty), (f"runtime ({which})", run)]
         verdicts.append((which, targets(empty, run, args.rate)))
     load1 = os.getloadavg()
