@@ -118,6 +118,11 @@ def _untestable(iv: Interval, n: int | None) -> Ruling | None:
     return None
 
 
+def _check_direction(expected: int) -> None:
+    if expected not in (1, -1):
+        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+
+
 def _side(iv: Interval, null: float) -> int:
     """+1 / -1 when the interval excludes ``null`` above / below it, 0 when it contains it."""
     return 1 if iv.low > null else -1 if iv.high < null else 0
@@ -227,8 +232,7 @@ def direction_verdict(iv: Interval, null: float, expected: int, what: str, *,
                       n: int | None = None, digits: int = 3, scale: float = 1.0,
                       unit: str = "") -> Ruling:
     """Judge a claimed direction: ``expected`` = +1 (above ``null``) or -1 (below)."""
-    if expected not in (1, -1):
-        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+    _check_direction(expected)
     bad = _untestable(iv, n)
     if bad is not None:
         return bad
@@ -303,8 +307,7 @@ def effect_verdict(differences: ArrayLike, margin: float, expected: int, what: s
     other side; otherwise ``not testable``. A tiny but consistent effect (a 3e-6 mm gain)
     is therefore no benefit.
     """
-    if expected not in (1, -1):
-        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+    _check_direction(expected)
     eq = tost(differences, margin)
     if eq.n < 2:
         return Ruling(NOT_TESTABLE, f"n = {eq.n}: no test", eq.n)
@@ -378,8 +381,7 @@ def interval_effect_verdict(iv: Interval, margin: float, expected: int, what: st
     inside ±margin (no practical effect, a stricter test than TOST's 90 % interval) or
     excluding 0 on the other side; otherwise ``not testable``."""
     m = check_band(margin, "equivalence margin")
-    if expected not in (1, -1):
-        raise InvalidInputError(f"expected direction must be +1 or -1, got {expected!r}")
+    _check_direction(expected)
     bad = _untestable(iv, n)
     if bad is not None:
         return bad
