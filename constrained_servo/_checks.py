@@ -73,4 +73,3 @@ def as_points(value: ArrayLike, name: str = "points") -> NDArray[np.float64]:
     if arr.shape[0] == 0:
         raise ShapeError(f"{name} must hold at least one point, got none")
     return arr
-

@@ -36,9 +36,7 @@ def _check_creatable(folder: Path, flag: str) -> None:
             pass
     except OSError as e:
         what = "folder" if base == folder else f"folder {folder}: its parent"
-        raise OutputPathError(
-            f"{flag}: cannot write into {what} {base} ({e.strerror or e})"
-        ) from e
+        raise OutputPathError(f"{flag}: cannot write into {what} {base} ({e.strerror or e})") from e
 
 
 def check_output_file(path: str | Path, flag: str) -> Path:

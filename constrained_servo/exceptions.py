@@ -120,5 +120,7 @@ class DeviceError(ConstrainedServoError, OSError):
 
 class LogFormatError(InvalidInputError):
     """A run log is not a ROS 2 bag of the runtime (missing, unreadable, or without its topics)."""
+
+
 class TagDetectionWarning(ConstrainedServoError, UserWarning):
     """A detected tag was left out of the servo's measurement (seen twice, or decoded weakly)."""

@@ -60,10 +60,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--robot", default="panda")
     parser.add_argument("--steps", type=int, default=5000, help="timed steps per case")
     parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50, 200, 500])
-    parser.add_argument("--laws", nargs="+", default=["constrained", "stereo", "left"],
-                        help="closed-form laws, or qp:BACKEND for the full step with the QP law")
-    parser.add_argument("--accelerate", nargs="+", default=["numpy", "compiled"],
-                        choices=["numpy", "compiled"], help="implementations to time")
+    parser.add_argument(
+        "--laws",
+        nargs="+",
+        default=["constrained", "stereo", "left"],
+        help="closed-form laws, or qp:BACKEND for the full step with the QP law",
+    )
+    parser.add_argument(
+        "--accelerate",
+        nargs="+",
+        default=["numpy", "compiled"],
+        choices=["numpy", "compiled"],
+        help="implementations to time",
+    )
     args = parser.parse_args(argv)
     rows = []
     cases = [(law, m, acc) for m in args.points for law in args.laws for acc in args.accelerate]

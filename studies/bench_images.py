@@ -56,10 +56,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated run length [s]")
     args = parser.parse_args(argv)
 
-    print(f"\nOne stereo frame (2 x 640x480), Panda, {args.frames} frames along the path "
-          "(tags tracked):\n")
-    print("| scene | detector | render median [ms] | render p99 [ms] | detect both + features "
-          "median [ms] | p99 [ms] | total median [ms] | total p99 [ms] |")
+    print(
+        f"\nOne stereo frame (2 x 640x480), Panda, {args.frames} frames along the path "
+        "(tags tracked):\n"
+    )
+    print(
+        "| scene | detector | render median [ms] | render p99 [ms] | detect both + features "
+        "median [ms] | p99 [ms] | total median [ms] | total p99 [ms] |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for floor in (True, False):
         times = frame_times(args.frames, floor)
@@ -72,8 +76,10 @@ def main(argv: list[str] | None = None) -> None:
 
     setup = load_robot("panda")
     steps = int(round(args.seconds / 0.002))
-    print(f"\nImage-in-the-loop run, {args.seconds:g} s simulated ({steps} cycles of 2 ms, "
-          "30 Hz camera, constrained law):\n")
+    print(
+        f"\nImage-in-the-loop run, {args.seconds:g} s simulated ({steps} cycles of 2 ms, "
+        "30 Hz camera, constrained law):\n"
+    )
     print("| detector | wall [s] | wall / simulated | final 3D error [mm] |")
     print("|---|---|---|---|")
     for d in DETECTORS:

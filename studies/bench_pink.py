@@ -47,8 +47,13 @@ def _time(fn: Callable[[int], object], n: int) -> np.ndarray:
     return ts * 1e6
 
 
-def run(robot: str, steps: int, laws: Sequence[str], solver: str,
-        accelerations: Sequence[str] = ("numpy", "compiled")) -> str:
+def run(
+    robot: str,
+    steps: int,
+    laws: Sequence[str],
+    solver: str,
+    accelerations: Sequence[str] = ("numpy", "compiled"),
+) -> str:
     """The Markdown table."""
     import pink
 
@@ -83,20 +88,39 @@ def run(robot: str, steps: int, laws: Sequence[str], solver: str,
     tasks = {}
     for law in laws:
         for accelerate in accelerations:
-            task = StereoServoTask(setup.rig, setup.tool_frame, setup.points_tool, law=law,
-                                   gain=ctrl.gain * ctrl.dt, accelerate=accelerate)
+            task = StereoServoTask(
+                setup.rig,
+                setup.tool_frame,
+                setup.points_tool,
+                law=law,
+                gain=ctrl.gain * ctrl.dt,
+                accelerate=accelerate,
+            )
             task.set_target(s_goal)
             tasks[law, accelerate] = task
-            rows.append((f"StereoServoTask '{law}' ({accelerate}): error + Jacobian",
-                         _time(error_and_jacobian(task), steps)))
-    frame = pink.FrameTask(setup.tool_frame, position_cost=1.0, orientation_cost=1.0,
-                           gain=ctrl.gain * ctrl.dt)
+            rows.append(
+                (
+                    f"StereoServoTask '{law}' ({accelerate}): error + Jacobian",
+                    _time(error_and_jacobian(task), steps),
+                )
+            )
+    frame = pink.FrameTask(
+        setup.tool_frame, position_cost=1.0, orientation_cost=1.0, gain=ctrl.gain * ctrl.dt
+    )
     frame.set_target(goal_pose)
-    rows.append(("pink FrameTask: error + Jacobian",
-                 _time(lambda k: (frame.compute_error(confs[k % n]),
-                                  frame.compute_jacobian(confs[k % n])), steps)))
-    solved = [(f"StereoServoTask 'constrained' ({a})", tasks.get(("constrained", a)))
-              for a in accelerations]
+    rows.append(
+        (
+            "pink FrameTask: error + Jacobian",
+            _time(
+                lambda k: (frame.compute_error(confs[k % n]), frame.compute_jacobian(confs[k % n])),
+                steps,
+            ),
+        )
+    )
+    solved = [
+        (f"StereoServoTask 'constrained' ({a})", tasks.get(("constrained", a)))
+        for a in accelerations
+    ]
     for name, task in (*solved, ("pink FrameTask", frame)):
         if task is None:
             continue
@@ -109,20 +133,29 @@ def run(robot: str, steps: int, laws: Sequence[str], solver: str,
             return pink.solve_ik(c, [task], ctrl.dt, solver=solver)
 
         rows.append((f"solve_ik ({solver}, limits) with {name}", _time(solve, steps)))
-    lines = [f"{setup.name}, m = {len(setup.points_tool)}, {steps} states", "",
-             "| step | median [us] | p99 [us] |", "|---|---:|---:|"]
+    lines = [
+        f"{setup.name}, m = {len(setup.points_tool)}, {steps} states",
+        "",
+        "| step | median [us] | p99 [us] |",
+        "|---|---:|---:|",
+    ]
     lines += [f"| {name} | {np.median(t):.1f} | {np.percentile(t, 99):.1f} |" for name, t in rows]
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit status."""
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--robot", default="panda", help="robot name or TOML path (default panda)")
     p.add_argument("--steps", type=int, default=3000, help="states timed (default 3000)")
-    p.add_argument("--laws", nargs="+", default=["constrained", "stereo", "left"],
-                   help="task laws (default constrained stereo left)")
+    p.add_argument(
+        "--laws",
+        nargs="+",
+        default=["constrained", "stereo", "left"],
+        help="task laws (default constrained stereo left)",
+    )
     p.add_argument("--solver", default="daqp", help="qpsolvers solver (default daqp)")
     p.add_argument(
         "--accelerate",

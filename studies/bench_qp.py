@@ -54,8 +54,13 @@ def _time(fn: Callable[[int], object], n: int) -> np.ndarray:
     return ts * 1e6
 
 
-def run(robot: str, steps: int, backends: Sequence[str], visibility: float | None,
-        secondary: Sequence[str]) -> str:
+def run(
+    robot: str,
+    steps: int,
+    backends: Sequence[str],
+    visibility: float | None,
+    secondary: Sequence[str],
+) -> str:
     """The Markdown table."""
     setup = load_robot(robot)
     states = _states(setup, 300)
@@ -89,10 +94,12 @@ def run(robot: str, steps: int, backends: Sequence[str], visibility: float | Non
             warnings.simplefilter("ignore")
             ts = _time(qp, steps)
         rows.append((f"QP `{spec}`", ts))
-    head = (f"{robot}, m = {len(setup.points_tool)}, joint limits on"
-            + (f", visibility {visibility:g} px" if visibility is not None else "")
-            + (f", secondary {','.join(secondary)}" if secondary else "")
-            + f", {steps} steps\n\n")
+    head = (
+        f"{robot}, m = {len(setup.points_tool)}, joint limits on"
+        + (f", visibility {visibility:g} px" if visibility is not None else "")
+        + (f", secondary {','.join(secondary)}" if secondary else "")
+        + f", {steps} steps\n\n"
+    )
     lines = ["| law / backend | median [us] | p99 [us] |", "|---|---:|---:|"]
     lines += [f"| {name} | {np.median(t):.1f} | {np.percentile(t, 99):.1f} |" for name, t in rows]
     return head + "\n".join(lines)
@@ -103,8 +110,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--robot", default="panda", help="robot name (default panda)")
     p.add_argument("--steps", type=int, default=3000, help="timed steps per backend")
-    p.add_argument("--backends", default=None,
-                   help="comma-separated backend specs (default: every installed one)")
+    p.add_argument(
+        "--backends",
+        default=None,
+        help="comma-separated backend specs (default: every installed one)",
+    )
     p.add_argument("--visibility-margin", type=float, default=None, help="visibility margin [px]")
     p.add_argument("--secondary", default="", help="comma-separated secondary tasks")
     args = p.parse_args(argv)

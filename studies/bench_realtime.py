@@ -97,8 +97,9 @@ def steal_seconds(cpu: int) -> float:
     return 0.0
 
 
-def _soak_loop(cycle, q, seconds: float, rate: float, spin: float, law: str,
-               implementation: str) -> dict:
+def _soak_loop(
+    cycle, q, seconds: float, rate: float, spin: float, law: str, implementation: str
+) -> dict:
     clock, sleep = time.perf_counter, time.sleep
     period = 1.0 / rate
     n = int(seconds * rate)
@@ -129,9 +130,16 @@ def _soak_loop(cycle, q, seconds: float, rate: float, spin: float, law: str,
         gc.enable()
         gc.unfreeze()
     stolen = steal_seconds(cpu) - stolen
-    return {"law": law, "implementation": implementation, "steps": steps,
-            "misses": int(late.sum()), "cycles": n, "lateness": lateness[late],
-            "over_budget": int((steps > BUDGET_FRACTION * period).sum()), "steal": stolen}
+    return {
+        "law": law,
+        "implementation": implementation,
+        "steps": steps,
+        "misses": int(late.sum()),
+        "cycles": n,
+        "lateness": lateness[late],
+        "over_budget": int((steps > BUDGET_FRACTION * period).sum()),
+        "steal": stolen,
+    }
 
 
 def real_time_scheduling(priority: str, cpu: int | None = None) -> tuple[bool, str]:
@@ -191,8 +199,11 @@ class RealTimeThrottling:
             return self
         self.off = self.saved == "-1"
         if self.enabled or self.off:
-            self.text = "real-time throttling off" if self.off else \
-                f"real-time throttling on ({self.saved} us per s)"
+            self.text = (
+                "real-time throttling off"
+                if self.off
+                else f"real-time throttling on ({self.saved} us per s)"
+            )
             return self
         try:
             with open(RT_RUNTIME, "w") as f:
@@ -214,22 +225,43 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="soak length per law [s]")
     parser.add_argument("--rate", type=float, default=1000.0, help="loop rate [Hz]")
-    parser.add_argument("--spin", type=float, default=None,
-                        help="busy-wait before each deadline [s]; default: the whole period "
-                             "with real-time throttling off, else 0.5 ms")
-    parser.add_argument("--laws", nargs="+", default=["none", "constrained", "qp", "qp+posture"],
-                        help="laws to run; 'none' is the empty loop (the machine's own misses), "
-                             "'qp+posture' the QP law with a posture task in strict priority")
-    parser.add_argument("--priority", choices=("fifo", "normal"), default="fifo",
-                        help="real-time scheduler (SCHED_FIFO, one core) or the normal one")
-    parser.add_argument("--cpu", type=int, default=None,
-                        help="core to pin the loop to (default: the last one)")
-    parser.add_argument("--gap-seconds", type=float, default=20.0,
-                        help="length of the pure busy-wait pass that measures the machine's "
-                             "own gaps [s]; 0: skip it")
-    parser.add_argument("--rt-throttling", choices=("off", "on"), default="off",
-                        help="turn the kernel's real-time throttling off for the run (root; "
-                             "restored after) so that the loop may busy-wait its whole period")
+    parser.add_argument(
+        "--spin",
+        type=float,
+        default=None,
+        help="busy-wait before each deadline [s]; default: the whole period "
+        "with real-time throttling off, else 0.5 ms",
+    )
+    parser.add_argument(
+        "--laws",
+        nargs="+",
+        default=["none", "constrained", "qp", "qp+posture"],
+        help="laws to run; 'none' is the empty loop (the machine's own misses), "
+        "'qp+posture' the QP law with a posture task in strict priority",
+    )
+    parser.add_argument(
+        "--priority",
+        choices=("fifo", "normal"),
+        default="fifo",
+        help="real-time scheduler (SCHED_FIFO, one core) or the normal one",
+    )
+    parser.add_argument(
+        "--cpu", type=int, default=None, help="core to pin the loop to (default: the last one)"
+    )
+    parser.add_argument(
+        "--gap-seconds",
+        type=float,
+        default=20.0,
+        help="length of the pure busy-wait pass that measures the machine's "
+        "own gaps [s]; 0: skip it",
+    )
+    parser.add_argument(
+        "--rt-throttling",
+        choices=("off", "on"),
+        default="off",
+        help="turn the kernel's real-time throttling off for the run (root; "
+        "restored after) so that the loop may busy-wait its whole period",
+    )
     args = parser.parse_args(argv)
     fifo, sched = real_time_scheduling(args.priority, args.cpu)
     with RealTimeThrottling(args.rt_throttling == "on") as throttling:
@@ -238,32 +270,42 @@ def main(argv: list[str] | None = None) -> None:
             spin = 1.0 / args.rate if (fifo and throttling.off) else 5e-4
         rows = [soak(law, args.seconds, args.rate, spin) for law in args.laws]
         gaps = machine_gaps(args.gap_seconds) if args.gap_seconds > 0 else None
-    print(f"\nReal-time soak, Panda, m = 4, {args.rate:g} Hz, {args.seconds:g} s per law "
-          f"(gc.freeze() after warm-up, gc.disable() in the loop; {sched}; {throttling.text}; "
-          f"busy-wait {1e3 * spin:g} ms before each deadline):\n")
-    print("| law | implementation | cycles | deadline misses | per 10^4 | misses late by, median "
-          "[ms] | steps over budget | host steal [ms] | step median [us] | p99 [us] | p99.9 [us] "
-          "| max [us] |")
+    print(
+        f"\nReal-time soak, Panda, m = 4, {args.rate:g} Hz, {args.seconds:g} s per law "
+        f"(gc.freeze() after warm-up, gc.disable() in the loop; {sched}; {throttling.text}; "
+        f"busy-wait {1e3 * spin:g} ms before each deadline):\n"
+    )
+    print(
+        "| law | implementation | cycles | deadline misses | per 10^4 | misses late by, median "
+        "[ms] | steps over budget | host steal [ms] | step median [us] | p99 [us] | p99.9 [us] "
+        "| max [us] |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         t = r["steps"] * 1e6
         late = f"{1e3 * np.median(r['lateness']):.2f}" if r["misses"] else "-"
-        print(f"| {r['law']} | {r['implementation']} | {r['cycles']} | {r['misses']} | "
-              f"{1e4 * r['misses'] / r['cycles']:.2f} | {late} | {r['over_budget']} | "
-              f"{1e3 * r['steal']:.0f} | "
-              f"{np.median(t):.1f} | {np.percentile(t, 99):.1f} | {np.percentile(t, 99.9):.1f} | "
-              f"{t.max():.1f} |")
-    print(f"\nA step over budget takes more than {BUDGET_FRACTION:g} of the period; the other "
-          "misses are cycles whose step fitted but whose slot the machine took (see 'none'). "
-          "Host steal: CPU time the hypervisor gave to others while the loop ran on its core "
-          "(/proc/stat).")
+        print(
+            f"| {r['law']} | {r['implementation']} | {r['cycles']} | {r['misses']} | "
+            f"{1e4 * r['misses'] / r['cycles']:.2f} | {late} | {r['over_budget']} | "
+            f"{1e3 * r['steal']:.0f} | "
+            f"{np.median(t):.1f} | {np.percentile(t, 99):.1f} | {np.percentile(t, 99.9):.1f} | "
+            f"{t.max():.1f} |"
+        )
+    print(
+        f"\nA step over budget takes more than {BUDGET_FRACTION:g} of the period; the other "
+        "misses are cycles whose step fitted but whose slot the machine took (see 'none'). "
+        "Host steal: CPU time the hypervisor gave to others while the loop ran on its core "
+        "(/proc/stat)."
+    )
     if gaps is not None:
         longest = f"{1e3 * gaps.max():.2f} ms" if gaps.size else "-"
         long_gaps = int((gaps > 1e-3).sum())
-        print(f"\nThe machine itself: a pure busy-wait loop on the same core for "
-              f"{args.gap_seconds:g} s lost the core {gaps.size} time{'s' * (gaps.size != 1)} "
-              f"for more than 0.2 ms, {long_gaps} time{'s' * (long_gaps != 1)} for more than "
-              f"1 ms (longest {longest}).")
+        print(
+            f"\nThe machine itself: a pure busy-wait loop on the same core for "
+            f"{args.gap_seconds:g} s lost the core {gaps.size} time{'s' * (gaps.size != 1)} "
+            f"for more than 0.2 ms, {long_gaps} time{'s' * (long_gaps != 1)} for more than "
+            f"1 ms (longest {longest})."
+        )
 
 
 if __name__ == "__main__":

@@ -65,13 +65,25 @@ def empty_loop(seconds: float, rate: float, spin: float, priority: int | None = 
             fr.finish()
         wall = time.monotonic() - t0
         cpu = (time.thread_time() - cpu0) / wall
-    return {"cycles": fr.cycles, "misses": fr.misses, "late": late,
-            "cpu": {"control": cpu}, "scheduling": hygiene.scheduling}
+    return {
+        "cycles": fr.cycles,
+        "misses": fr.misses,
+        "late": late,
+        "cpu": {"control": cpu},
+        "scheduling": hygiene.scheduling,
+    }
 
 
-def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
-                 gain: float, priority: int | None = None, sim_nice: int | None = None,
-                 render_threads: int | None = None) -> dict:
+def runtime_loop(
+    seconds: float,
+    rate: float,
+    camera_rate: float,
+    spin: float,
+    gain: float,
+    priority: int | None = None,
+    sim_nice: int | None = None,
+    render_threads: int | None = None,
+) -> dict:
     """ServoRunner on MujocoRealtime (its own process) from the robot file's start to its
     goal."""
     from constrained_servo import load_robot, make_controller
@@ -82,34 +94,54 @@ def runtime_loop(seconds: float, rate: float, camera_rate: float, spin: float,
 
     setup = load_robot("panda")
     measure = Measurement(setup)
-    sizes = ((setup.rig.left.width, setup.rig.left.height),
-             (setup.rig.right.width, setup.rig.right.height))
+    sizes = (
+        (setup.rig.left.width, setup.rig.left.height),
+        (setup.rig.right.width, setup.rig.right.height),
+    )
     from constrained_servo.runtime.mujoco_realtime import DEFAULT_NICE
 
     nice = DEFAULT_NICE if sim_nice is None else sim_nice
-    with MujocoRealtime(setup, camera_rate_hz=camera_rate, nice=nice,
-                        render_threads=render_threads) as sim, \
-            ProcessMeasure(functools.partial(Measurement, setup), sizes) as worker:
+    with (
+        MujocoRealtime(
+            setup, camera_rate_hz=camera_rate, nice=nice, render_threads=render_threads
+        ) as sim,
+        ProcessMeasure(functools.partial(Measurement, setup), sizes) as worker,
+    ):
         s_goal, _ = measure(sim.render_at(setup.q_goal))
         goal = sim.points_world()
         sim.reset(setup.q_start)
         ctrl = make_controller(setup, "constrained", gain, 1.0 / rate)
         runner = ServoRunner(
-            ctrl, sim.camera, sim.robot, s_goal, measure=worker, camera_rate_hz=camera_rate,
-            latency_s=DEFAULT_LATENCY_S + 2.0 / camera_rate, spin_s=spin,
+            ctrl,
+            sim.camera,
+            sim.robot,
+            s_goal,
+            measure=worker,
+            camera_rate_hz=camera_rate,
+            latency_s=DEFAULT_LATENCY_S + 2.0 / camera_rate,
+            spin_s=spin,
             realtime_priority=priority,
-            truth=lambda: float(np.linalg.norm(sim.points_world() - goal, axis=1).mean()))
+            truth=lambda: float(np.linalg.norm(sim.points_world() - goal, axis=1).mean()),
+        )
         cpu_parent0 = time.process_time()
         summary = runner.run(seconds)
         cpu_parent = time.process_time() - cpu_parent0
     # the simulator's figures come from its process, sent when it closed
     cpu = {**runner.thread_cpu_s, **sim.thread_cpu_s, "control process": cpu_parent}
-    return {"cycles": summary.cycles, "misses": summary.misses, "late": runner.lateness,
-            "f2c": runner.frame_to_command, "summary": summary,
-            "detection": runner.detection_s, "a2c": runner.arrival_to_command,
-            "cpu": {k: v / summary.duration_s for k, v in cpu.items()},
-            "render": sim.render_s, "lag": sim.max_lag_s, "implementation": ctrl.implementation,
-            "scheduling": runner.scheduling}
+    return {
+        "cycles": summary.cycles,
+        "misses": summary.misses,
+        "late": runner.lateness,
+        "f2c": runner.frame_to_command,
+        "summary": summary,
+        "detection": runner.detection_s,
+        "a2c": runner.arrival_to_command,
+        "cpu": {k: v / summary.duration_s for k, v in cpu.items()},
+        "render": sim.render_s,
+        "lag": sim.max_lag_s,
+        "implementation": ctrl.implementation,
+        "scheduling": runner.scheduling,
+    }
 
 
 def rows(res: dict) -> dict[str, str]:
@@ -121,28 +153,33 @@ def rows(res: dict) -> dict[str, str]:
         "control thread's scheduler": res["scheduling"],
         "cycles": f"{res['cycles']}",
         "deadline misses (per 10^4)": f"{res['misses']} ({1e4 * res['misses'] / max(n, 1):.0f})",
-        "period jitter p50 / p99 / p99.9 / max [ms]":
-            f"{p50:.3f} / {p99:.3f} / {p999:.3f} / {mx:.2f}",
+        "period jitter p50 / p99 / p99.9 / max [ms]": (
+            f"{p50:.3f} / {p99:.3f} / {p999:.3f} / {mx:.2f}"
+        ),
     }
     if "f2c" in res:
+
         def pair(x: Any, fmt: str = "{:.1f} / {:.1f}") -> str:
             return fmt.format(*(1e3 * v for v in _pct(x, (50, 99))))
 
         s = res["summary"]
-        out.update({
-            "frame-to-command latency p50 / p99 [ms]": pair(res["f2c"]),
-            "arrival-to-command latency p50 / p99 [ms]": pair(res["a2c"]),
-            "detection (tracker) p50 / p99 [ms]": pair(res["detection"]),
-            "stereo render p50 / p99 [ms]": pair(res["render"]),
-            "frames / drops": f"{s.frames} / {s.drops}",
-            "stops [cycles]": ", ".join(f"{k} {v}" for k, v in sorted(s.stops.items()))
-            or "none",
-            "final 3D error [mm]": f"{1e3 * s.final_error_3d_m:.3f}",
-            "physics max lag [ms]": f"{1e3 * res['lag']:.1f}",
-            "control step": res["implementation"],
-        })
+        out.update(
+            {
+                "frame-to-command latency p50 / p99 [ms]": pair(res["f2c"]),
+                "arrival-to-command latency p50 / p99 [ms]": pair(res["a2c"]),
+                "detection (tracker) p50 / p99 [ms]": pair(res["detection"]),
+                "stereo render p50 / p99 [ms]": pair(res["render"]),
+                "frames / drops": f"{s.frames} / {s.drops}",
+                "stops [cycles]": ", ".join(f"{k} {v}" for k, v in sorted(s.stops.items()))
+                or "none",
+                "final 3D error [mm]": f"{1e3 * s.final_error_3d_m:.3f}",
+                "physics max lag [ms]": f"{1e3 * res['lag']:.1f}",
+                "control step": res["implementation"],
+            }
+        )
     out["CPU per thread and process [% of one core]"] = ", ".join(
-        f"{k} {100 * v:.0f}" for k, v in sorted(res["cpu"].items()))
+        f"{k} {100 * v:.0f}" for k, v in sorted(res["cpu"].items())
+    )
     return out
 
 
@@ -150,8 +187,10 @@ def table(columns: list[tuple[str, dict]], rate: float) -> str:
     """One Markdown table, a column per loop."""
     cols = [(name, rows(res)) for name, res in columns]
     names = list(dict.fromkeys(k for _, r in cols for k in r))
-    lines = [f"| {rate:g} Hz | " + " | ".join(n for n, _ in cols) + " |",
-             "|---|" + "---|" * len(cols)]
+    lines = [
+        f"| {rate:g} Hz | " + " | ".join(n for n, _ in cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
     lines += [f"| {k} | " + " | ".join(r.get(k, "") for _, r in cols) + " |" for k in names]
     return "\n".join(lines)
 
@@ -165,29 +204,47 @@ def targets(empty: dict, run: dict, rate: float) -> list[tuple[str, str, bool]]:
     d50 = 1e3 * _pct(run["detection"], (50,))[0]
     return [
         ("jitter p99 <= 1 ms", f"{p99:.3f} ms", p99 <= 1.0),
-        ("misses <= empty loop's + 1 per 10^4",
-         f"{per[1]:.1f} vs {per[0]:.1f} + 1 per 10^4", per[1] <= per[0] + 1.0),
-        ("arrival-to-command p50 <= detection p50 + 2 periods",
-         f"{f50:.1f} ms vs {d50:.1f} + {2 * period_ms:.1f} ms", f50 <= d50 + 2 * period_ms),
+        (
+            "misses <= empty loop's + 1 per 10^4",
+            f"{per[1]:.1f} vs {per[0]:.1f} + 1 per 10^4",
+            per[1] <= per[0] + 1.0,
+        ),
+        (
+            "arrival-to-command p50 <= detection p50 + 2 periods",
+            f"{f50:.1f} ms vs {d50:.1f} + {2 * period_ms:.1f} ms",
+            f50 <= d50 + 2 * period_ms,
+        ),
     ]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--seconds", type=float, default=10.0, help="duration of each loop [s]")
     p.add_argument("--rate", type=float, default=500.0, help="control rate [Hz]")
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera rate [Hz]")
     p.add_argument("--spin", type=float, default=2e-4, help="spin before each deadline [s]")
     p.add_argument("--gain", type=float, default=2.0, help="task gain [1/s]")
-    p.add_argument("--priority", type=int, default=50,
-                   help="also run both loops with the control thread on SCHED_FIFO at this "
-                        "priority (0: the normal scheduler only)")
-    p.add_argument("--sim-nice", type=int, default=None,
-                   help="niceness added to the simulator process; None: MujocoRealtime's")
-    p.add_argument("--render-threads", type=int, default=None,
-                   help="threads of Mesa's software rasteriser in the simulator; None: "
-                        "one per core")
+    p.add_argument(
+        "--priority",
+        type=int,
+        default=50,
+        help="also run both loops with the control thread on SCHED_FIFO at this "
+        "priority (0: the normal scheduler only)",
+    )
+    p.add_argument(
+        "--sim-nice",
+        type=int,
+        default=None,
+        help="niceness added to the simulator process; None: MujocoRealtime's",
+    )
+    p.add_argument(
+        "--render-threads",
+        type=int,
+        default=None,
+        help="threads of Mesa's software rasteriser in the simulator; None: one per core",
+    )
     args = p.parse_args(argv)
     try:
         import constrained_servo  # noqa: F401
@@ -199,13 +256,23 @@ def main(argv: list[str] | None = None) -> int:
     for priority in [None] + ([args.priority] if args.priority else []):
         which = "normal" if priority is None else f"SCHED_FIFO {priority}"
         empty = empty_loop(args.seconds, args.rate, args.spin, priority)
-        run = runtime_loop(args.seconds, args.rate, args.camera_rate, args.spin, args.gain,
-                           priority, args.sim_nice, args.render_threads)
+        run = runtime_loop(
+            args.seconds,
+            args.rate,
+            args.camera_rate,
+            args.spin,
+            args.gain,
+            priority,
+            args.sim_nice,
+            args.render_threads,
+        )
         columns += [(f"empty loop ({which})", empty), (f"runtime ({which})", run)]
         verdicts.append((which, targets(empty, run, args.rate)))
     load1 = os.getloadavg()
-    print(f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
-          f"{args.camera_rate:g} Hz**")
+    print(
+        f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
+        f"{args.camera_rate:g} Hz**"
+    )
     print()
     print(table(columns, args.rate))
     print()
@@ -214,8 +281,10 @@ def main(argv: list[str] | None = None) -> int:
         for name, value, ok in ts:
             print(f"| {name} | {which} | {value} | {'yes' if ok else 'no'} |")
     print()
-    print(f"{os.cpu_count()} cores; 1-min load average {load0[0]:.2f} before, {load1[0]:.2f} "
-          "after (other users' work included)")
+    print(
+        f"{os.cpu_count()} cores; 1-min load average {load0[0]:.2f} before, {load1[0]:.2f} "
+        "after (other users' work included)"
+    )
     return 0
 
 

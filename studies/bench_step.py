@@ -58,8 +58,10 @@ QP_VARIANTS = (
     ("qp + posture, weighted", {"secondary": ["posture"], "priority": "weighted"}),
     ("qp + posture, strict", {"secondary": ["posture"], "priority": "strict"}),
     ("qp + visibility rows", {"visibility_margin": 10.0}),
-    ("qp + posture, weighted + visibility rows",
-     {"secondary": ["posture"], "priority": "weighted", "visibility_margin": 10.0}),
+    (
+        "qp + posture, weighted + visibility rows",
+        {"secondary": ["posture"], "priority": "weighted", "visibility_margin": 10.0},
+    ),
 )
 
 
@@ -123,8 +125,10 @@ def main(argv: list[str] | None = None) -> None:
     for (name, m), t in times.items():
         t = np.concatenate(t) / 1e3
         med = float(np.median(t))
-        print(f"| {name} | {m or '-'} | {med:.1f} | {np.percentile(t, 99):.1f} | "
-              f"{med / (pink_med / 1e3):.2f} |")
+        print(
+            f"| {name} | {m or '-'} | {med:.1f} | {np.percentile(t, 99):.1f} | "
+            f"{med / (pink_med / 1e3):.2f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -74,17 +74,25 @@ def bench_timing(repeats: int) -> list[tuple[str, float]]:
     inside = _time(
         lambda: (undistort_corners(sl, lens[0]), undistort_corners(sr, lens[1])), repeats
     )
-    step = _time(lambda: (undistort_tags(left, lens[0], ids), undistort_tags(right, lens[1], ids)),
-                 repeats)
+    step = _time(
+        lambda: (undistort_tags(left, lens[0], ids), undistort_tags(right, lens[1], ids)), repeats
+    )
     pts = np.concatenate([left[i] for i in ids]).reshape(-1, 1, 2)
-    raw = _time(lambda: (cv2.undistortImagePoints(pts, K, lens[0].distortion),
-                         cv2.undistortImagePoints(pts, K, lens[1].distortion)), repeats)
-    return [("stereo_features, no cameras", base),
-            ("stereo_features, pinhole cameras (zero distortion: skipped)", zero),
-            ("stereo_features, cameras with a lens", full),
-            ("undistortion in stereo_features per frame (4 tags x 2 cameras)", inside),
-            ("cv2.undistortImagePoints alone, 2 calls of 16 points", raw),
-            ("undistort_tags (dict in, dict out), 4 tags x 2 cameras", step)]
+    raw = _time(
+        lambda: (
+            cv2.undistortImagePoints(pts, K, lens[0].distortion),
+            cv2.undistortImagePoints(pts, K, lens[1].distortion),
+        ),
+        repeats,
+    )
+    return [
+        ("stereo_features, no cameras", base),
+        ("stereo_features, pinhole cameras (zero distortion: skipped)", zero),
+        ("stereo_features, cameras with a lens", full),
+        ("undistortion in stereo_features per frame (4 tags x 2 cameras)", inside),
+        ("cv2.undistortImagePoints alone, 2 calls of 16 points", raw),
+        ("undistort_tags (dict in, dict out), 4 tags x 2 cameras", step),
+    ]
 
 
 def bench_accuracy() -> list[tuple[str, float, float]]:
@@ -113,8 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|")
     for name, us in bench_timing(args.repeats):
         print(f"| {name} | {us:.1f} |")
-    print("\nundistortImagePoints (5 iterations) against the exact pinhole pixel, "
-          "points over the whole 640x480 image (f = 600 px)\n")
+    print(
+        "\nundistortImagePoints (5 iterations) against the exact pinhole pixel, "
+        "points over the whole 640x480 image (f = 600 px)\n"
+    )
     print("| lens (k1, k2, ...) | median [px] | max [px] |")
     print("|---|---:|---:|")
     for name, med, mx in bench_accuracy():

@@ -67,6 +67,7 @@ def stats_ms(times: list[float]) -> tuple[float, float]:
 
 # -- data -------------------------------------------------------------------------------------
 
+
 def world_frames(count: int) -> list[tuple[np.ndarray, np.ndarray, dict, dict]] | None:
     """(left RGB, right RGB, true corners left, right) of the Panda moving start -> goal."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -128,11 +129,14 @@ def scenes(count: int) -> list[Case]:
 def world_cases(frames: list | None) -> list[Case]:
     if not frames:
         return []
-    return [(f"frame {k}", cv2.cvtColor(f[0], cv2.COLOR_RGB2GRAY), sorted(f[2].items()))
-            for k, f in enumerate(frames)]
+    return [
+        (f"frame {k}", cv2.cvtColor(f[0], cv2.COLOR_RGB2GRAY), sorted(f[2].items()))
+        for k, f in enumerate(frames)
+    ]
 
 
 # -- evaluation -------------------------------------------------------------------------------
+
 
 def match(found: list, truth: list[tuple[int, np.ndarray]], tol_px: float = 3.0):
     """(matched (detection, true corners) pairs, false detections, missed true tags)."""
@@ -152,16 +156,26 @@ def evaluate(cases: list[Case], detect: Callable[[np.ndarray], list]) -> dict:
         n_false += len(false)
         errors += [np.linalg.norm(d.corners - uv, axis=1) for d, uv in pairs]
     e = np.concatenate(errors) if errors else np.full(1, np.nan)
-    return {"found": found, "total": total, "false": n_false, "median_px": float(np.median(e)),
-            "max_px": float(e.max()), "ms": stats_ms(times)[0]}
+    return {
+        "found": found,
+        "total": total,
+        "false": n_false,
+        "median_px": float(np.median(e)),
+        "max_px": float(e.max()),
+        "ms": stats_ms(times)[0],
+    }
 
 
 def section_settings(data: dict[str, list[Case]]) -> None:
     print("## AprilTag library settings (recall, false detections, corner error, time)\n")
-    print("Photographs: corner error against the library's reference file (its own output at "
-          "quad_decimate 1 without edge refinement), not against a truth.\n")
-    print("| data | quad_decimate | refine_edges | nthreads | found | false | median err [px] "
-          "| max err [px] | median [ms/image] |")
+    print(
+        "Photographs: corner error against the library's reference file (its own output at "
+        "quad_decimate 1 without edge refinement), not against a truth.\n"
+    )
+    print(
+        "| data | quad_decimate | refine_edges | nthreads | found | false | median err [px] "
+        "| max err [px] | median [ms/image] |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, cases in data.items():
         if not cases:
@@ -185,12 +199,16 @@ def section_full(frame: np.ndarray, repeats: int) -> None:
     print("|---|---|---:|---:|")
     grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
     lib = _apriltag_detector("tag36h11", FULL_SEARCH)
-    st = (f"decimate {FULL_SEARCH.quad_decimate:g}, refine {int(FULL_SEARCH.refine_edges)}, "
-          f"{FULL_SEARCH.nthreads} thread")
-    calls = (("pupil_apriltags Detector.detect (grey)", lambda: lib.detect(grey)),
-             ("detect_all (grey)", lambda: detect_all(grey)),
-             ("detect_all (RGB)", lambda: detect_all(frame)),
-             ("detect_tags (RGB)", lambda: detect_tags(frame)))
+    st = (
+        f"decimate {FULL_SEARCH.quad_decimate:g}, refine {int(FULL_SEARCH.refine_edges)}, "
+        f"{FULL_SEARCH.nthreads} thread"
+    )
+    calls = (
+        ("pupil_apriltags Detector.detect (grey)", lambda: lib.detect(grey)),
+        ("detect_all (grey)", lambda: detect_all(grey)),
+        ("detect_all (RGB)", lambda: detect_all(frame)),
+        ("detect_tags (RGB)", lambda: detect_tags(frame)),
+    )
     times: dict[str, list[float]] = {name: [] for name, _ in calls}
     for _ in range(repeats):  # interleaved: the same load on every call
         for name, f in calls:
@@ -223,12 +241,16 @@ def tracked_sequence(
 def section_tracked(frames: list | None, count: int, budget: float) -> None:
     name, seq = tracked_sequence(frames, count)
     print(f"## Tracked stereo pair (two TagTrackers, default backend), {name}, {count} frames\n")
-    print("| full_every | median wall [ms] | p99 wall [ms] | median CPU [ms] | p99 CPU [ms] "
-          "| full searches | tags found |")
+    print(
+        "| full_every | median wall [ms] | p99 wall [ms] | median CPU [ms] | p99 CPU [ms] "
+        "| full searches | tags found |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for every in (0, 30):
-        pair = (TagTracker(full_every=every, full_budget_s=budget),
-                TagTracker(full_every=every, full_budget_s=budget))
+        pair = (
+            TagTracker(full_every=every, full_budget_s=budget),
+            TagTracker(full_every=every, full_budget_s=budget),
+        )
         pair[0](seq[0][0])
         pair[1](seq[0][1])
         wall, cpu, found = [], [], []
@@ -239,20 +261,32 @@ def section_tracked(frames: list | None, count: int, budget: float) -> None:
             wall.append(time.perf_counter() - t0)
             found.append(len(a) + len(b))
         (wm, wp), (cm, cp) = stats_ms(wall), stats_ms(cpu)
-        print(f"| {every} | {wm:.2f} | {wp:.2f} | {cm:.2f} | {cp:.2f} | "
-              f"{pair[0].full_searches + pair[1].full_searches} | {np.mean(found):.2f} of 8 |")
+        print(
+            f"| {every} | {wm:.2f} | {wp:.2f} | {cm:.2f} | {cp:.2f} | "
+            f"{pair[0].full_searches + pair[1].full_searches} | {np.mean(found):.2f} of 8 |"
+        )
     print(f"\nload average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
 
 
 def section_margins(data: dict[str, list[Case]], photos: list[Case]) -> None:
     print("## Decision margins (AprilTag library, full-search settings)\n")
-    print("| family | data | true: n | true: min | true: p5 | true: median | false: n "
-          "| false: max |")
+    print(
+        "| family | data | true: n | true: min | true: p5 | true: median | false: n | false: max |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     rng = np.random.default_rng(0)
-    clutter = [(f"noise {k}", cv2.resize((rng.random((48, 64)) * 255).astype(np.uint8),
-                                         (640, 480), interpolation=cv2.INTER_NEAREST), [])
-               for k in range(20)]
+    clutter = [
+        (
+            f"noise {k}",
+            cv2.resize(
+                (rng.random((48, 64)) * 255).astype(np.uint8),
+                (640, 480),
+                interpolation=cv2.INTER_NEAREST,
+            ),
+            [],
+        )
+        for k in range(20)
+    ]
     others = other_family_cases(rng, 40)
     n_others = 6 * len(others)
 
@@ -263,8 +297,10 @@ def section_margins(data: dict[str, list[Case]], photos: list[Case]) -> None:
             true += [d.decision_margin for d, _ in pairs]
             false += [d.decision_margin for d in fl]
         t = np.asarray(true) if true else np.full(1, np.nan)
-        print(f"| {family} | {name} | {len(true)} | {t.min():.1f} | {np.percentile(t, 5):.1f} | "
-              f"{np.median(t):.1f} | {len(false)} | {max(false) if false else float('nan'):.1f} |")
+        print(
+            f"| {family} | {name} | {len(true)} | {t.min():.1f} | {np.percentile(t, 5):.1f} | "
+            f"{np.median(t):.1f} | {len(false)} | {max(false) if false else float('nan'):.1f} |"
+        )
 
     for name, cases in data.items():
         if cases:
@@ -283,14 +319,20 @@ def family_cases(rng: np.random.Generator, family: str, count: int) -> list[Case
     out = []
     for k in range(count):
         textures, truth = [], []
-        for tid, (cx, cy) in zip(rng.choice(n_ids, 4, replace=False),
-                                 ((160, 120), (480, 120), (160, 360), (480, 360))):
+        for tid, (cx, cy) in zip(
+            rng.choice(n_ids, 4, replace=False), ((160, 120), (480, 120), (160, 360), (480, 360))
+        ):
             tex = tag_texture(family, int(tid))
             uv = rotated_square(rng, cx, cy, rng.uniform(25, 70))
             textures.append((tex.image, homography(tex.corners, uv)))
             truth.append((int(tid), uv))
-        img = render_textures(textures, (640, 480), blur_sigma=rng.uniform(0, 1.5),
-                              noise_sigma=rng.uniform(0, 6), rng=rng)
+        img = render_textures(
+            textures,
+            (640, 480),
+            blur_sigma=rng.uniform(0, 1.5),
+            noise_sigma=rng.uniform(0, 6),
+            rng=rng,
+        )
         out.append((f"{family} {k}", img, truth))
     return out
 
@@ -298,8 +340,15 @@ def family_cases(rng: np.random.Generator, family: str, count: int) -> list[Case
 def other_family_cases(rng: np.random.Generator, per_family: int) -> list[Case]:
     """``per_family`` images of six tags of each of seven families other than tag36h11: any
     tag36h11 detection there is false."""
-    sizes = {"tag36h10": 2320, "aruco_mip_36h12": 250, "6x6_1000": 1000, "tag25h9": 35,
-             "5x5_1000": 1000, "7x7_1000": 1000, "4x4_1000": 1000}
+    sizes = {
+        "tag36h10": 2320,
+        "aruco_mip_36h12": 250,
+        "6x6_1000": 1000,
+        "tag25h9": 35,
+        "5x5_1000": 1000,
+        "7x7_1000": 1000,
+        "4x4_1000": 1000,
+    }
     out = []
     for family, n_ids in sizes.items():
         for k in range(per_family):
@@ -312,8 +361,13 @@ def other_family_cases(rng: np.random.Generator, per_family: int) -> list[Case]:
                         homography(tex.corners, rotated_square(rng, cx, cy, rng.uniform(35, 100))),
                     )
                 )
-            img = render_textures(textures, (640, 480), blur_sigma=rng.uniform(0, 1.5),
-                                  noise_sigma=rng.uniform(0, 6), rng=rng)
+            img = render_textures(
+                textures,
+                (640, 480),
+                blur_sigma=rng.uniform(0, 1.5),
+                noise_sigma=rng.uniform(0, 6),
+                rng=rng,
+            )
             out.append((f"{family} {k}", img, []))
     return out
 
@@ -321,11 +375,13 @@ def other_family_cases(rng: np.random.Generator, per_family: int) -> list[Case]:
 def rotated_square(rng: np.random.Generator, cx: float, cy: float, side: float) -> np.ndarray:
     a = rng.uniform(0, 2 * np.pi)
     r = side / np.sqrt(2)
-    return np.array([[cx + r * np.cos(a + q * np.pi / 2), cy + r * np.sin(a + q * np.pi / 2)]
-                     for q in range(4)])
+    return np.array(
+        [[cx + r * np.cos(a + q * np.pi / 2), cy + r * np.sin(a + q * np.pi / 2)] for q in range(4)]
+    )
 
 
 # -- OpenCV's refinements (the earlier benchmark) ---------------------------------------------
+
 
 def random_tag_corners(rng: np.random.Generator, size: float = 0.06) -> np.ndarray:
     """Image corners of a tag of side ``size`` [m], random pose facing the camera."""
@@ -374,10 +430,14 @@ def section_opencv(repeats: int, trials: int) -> None:
             times.append(time.perf_counter() - t0)
         med, p99 = stats_ms(times)
         print(f"| {ref} | {med:.2f} | {p99:.2f} | {len(tags)} |")
-    print(f"\ncorner error against the truth, {trials} random views of a 6 cm tag at 0.5-0.9 m "
-          "(f = 773 px)\n")
-    print("| backend / refinement | median [px] | p95 [px] | max [px] | mean du [px] "
-          "| mean dv [px] | missed |")
+    print(
+        f"\ncorner error against the truth, {trials} random views of a 6 cm tag at 0.5-0.9 m "
+        "(f = 773 px)\n"
+    )
+    print(
+        "| backend / refinement | median [px] | p95 [px] | max [px] | mean du [px] "
+        "| mean dv [px] | missed |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
     tex = tag_texture("tag36h11", 7)
     for blur, noise in ((0.0, 0.0), (0.7, 2.0), (1.5, 4.0)):
@@ -385,8 +445,18 @@ def section_opencv(repeats: int, trials: int) -> None:
         cases = []
         for _ in range(trials):
             uv = random_tag_corners(rng)
-            cases.append((render_textures([(tex.image, homography(tex.corners, uv))], (640, 480),
-                                          blur_sigma=blur, noise_sigma=noise, rng=rng), uv))
+            cases.append(
+                (
+                    render_textures(
+                        [(tex.image, homography(tex.corners, uv))],
+                        (640, 480),
+                        blur_sigma=blur,
+                        noise_sigma=noise,
+                        rng=rng,
+                    ),
+                    uv,
+                )
+            )
         for backend, ref in [("apriltag", "-")] + [("opencv", r) for r in REFINEMENTS]:
             err, signed, missed = [], [], 0
             for img, uv in cases:
@@ -399,11 +469,15 @@ def section_opencv(repeats: int, trials: int) -> None:
                 err.append(np.linalg.norm(tags[7] - uv, axis=1))
                 signed.append(tags[7] - uv)
             e, bias = np.concatenate(err), np.concatenate(signed).mean(axis=0)
-            print(f"| {backend} / {ref} (blur {blur} px, noise {noise}) | {np.median(e):.3f} | "
-                  f"{np.percentile(e, 95):.3f} | {e.max():.3f} | {bias[0]:+.3f} | {bias[1]:+.3f} "
-                  f"| {missed} |")
-    print("\nOpenCV's 'apriltag' refinement includes the -0.5 px shift to the pixel-centre "
-          "convention.\n")
+            print(
+                f"| {backend} / {ref} (blur {blur} px, noise {noise}) | {np.median(e):.3f} | "
+                f"{np.percentile(e, 95):.3f} | {e.max():.3f} | {bias[0]:+.3f} | {bias[1]:+.3f} "
+                f"| {missed} |"
+            )
+    print(
+        "\nOpenCV's 'apriltag' refinement includes the -0.5 px shift to the pixel-centre "
+        "convention.\n"
+    )
 
 
 SECTIONS = ("settings", "full", "tracked", "margins", "opencv")
@@ -411,16 +485,24 @@ SECTIONS = ("settings", "full", "tracked", "margins", "opencv")
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--photos", default=None,
-                        help="folder of JPEGs with the AprilTag library's reference files")
+    parser.add_argument(
+        "--photos", default=None, help="folder of JPEGs with the AprilTag library's reference files"
+    )
     parser.add_argument("--frames", type=int, default=300, help="frames of the tracked section")
     parser.add_argument("--repeats", type=int, default=200, help="calls of the full section")
     parser.add_argument("--trials", type=int, default=60, help="random views (opencv section)")
     parser.add_argument("--scenes", type=int, default=12, help="photograph-like scenes")
-    parser.add_argument("--budget", type=float, default=0.01,
-                        help="TagTracker full_budget_s of the tracked section [s per frame]")
-    parser.add_argument("--only", default=",".join(SECTIONS),
-                        help="comma-separated sections: " + ", ".join(SECTIONS))
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=0.01,
+        help="TagTracker full_budget_s of the tracked section [s per frame]",
+    )
+    parser.add_argument(
+        "--only",
+        default=",".join(SECTIONS),
+        help="comma-separated sections: " + ", ".join(SECTIONS),
+    )
     args = parser.parse_args(argv)
     only = set(args.only.split(","))
     unknown = only - set(SECTIONS)

@@ -45,8 +45,10 @@ def bench_variant(
         world.model.vis.quality.offsamples = offsamples
         for r in world._renderers.values():
             r.close()
-        world._renderers = {(c.width, c.height): make_renderer(world.model, c.height, c.width)
-                            for c in (world.rig.left, world.rig.right)}
+        world._renderers = {
+            (c.width, c.height): make_renderer(world.model, c.height, c.width)
+            for c in (world.rig.left, world.rig.right)
+        }
     world.reset(setup.q_start)
     renderer = next(iter(world._renderers.values()))
     cams = world._cam_ids
@@ -102,8 +104,10 @@ def main(argv: list[str] | None = None) -> None:
         ("no floor", False, None),
         ("floor, 4x multisampling (MuJoCo's default)", True, 4),
     ]
-    print(f"MUJOCO_GL={BACKEND}, GL renderer: see `eglinfo`; mujoco {mujoco.__version__}; "
-          f"{args.frames} frames of 2 x 640x480\n")
+    print(
+        f"MUJOCO_GL={BACKEND}, GL renderer: see `eglinfo`; mujoco {mujoco.__version__}; "
+        f"{args.frames} frames of 2 x 640x480\n"
+    )
     print("| variant | measure | median [ms] | p99 [ms] |")
     print("|---|---|---|---|")
     for name, floor, ms in variants:

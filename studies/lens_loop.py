@@ -101,8 +101,12 @@ def run(setup, rig: StereoRig, undistort: bool, goal: str, steps: int, law: str)
         wall = time.perf_counter() - t0
     finally:
         world.close()
-    return {"err_mm": 1e3 * tr.final_error_3d_m, "err_px": tr.final_error_px,
-            "epi_px": rec.worst_px, "wall_s": wall}
+    return {
+        "err_mm": 1e3 * tr.final_error_3d_m,
+        "err_px": tr.final_error_px,
+        "epi_px": rec.worst_px,
+        "wall_s": wall,
+    }
 
 
 def render_cost(setup, frames: int) -> list[tuple[str, float, float]]:
@@ -132,18 +136,27 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup = load_robot("panda")
     lens = lens_rig(setup.rig)
-    cases = [("pinhole world", setup.rig, True), ("lens, undistorted", lens, True),
-             ("lens, not undistorted", lens, False)]
-    print(f"law {args.law}, {args.steps} cycles of 4 ms, 30 Hz camera; lenses left {LENS_LEFT}, "
-          f"right {LENS_RIGHT}\n")
-    print("| goal | world and measurement | 3-D error [mm] | image error [px] | "
-          "max epipolar residual [px] |")
+    cases = [
+        ("pinhole world", setup.rig, True),
+        ("lens, undistorted", lens, True),
+        ("lens, not undistorted", lens, False),
+    ]
+    print(
+        f"law {args.law}, {args.steps} cycles of 4 ms, 30 Hz camera; lenses left {LENS_LEFT}, "
+        f"right {LENS_RIGHT}\n"
+    )
+    print(
+        "| goal | world and measurement | 3-D error [mm] | image error [px] | "
+        "max epipolar residual [px] |"
+    )
     print("|---|---|---:|---:|---:|")
     for goal in ("taught", "model"):
         for name, rig, undistort in cases:
             r = run(setup, rig, undistort, goal, args.steps, args.law)
-            print(f"| {goal} | {name} | {r['err_mm']:.3f} | {r['err_px']:.3f} | "
-                  f"{r['epi_px']:.3f} |", flush=True)
+            print(
+                f"| {goal} | {name} | {r['err_mm']:.3f} | {r['err_px']:.3f} | {r['epi_px']:.3f} |",
+                flush=True,
+            )
     print("\n| world | build [s] | render per stereo frame [ms] |")
     print("|---|---:|---:|")
     for name, build, per in render_cost(setup, args.frames):

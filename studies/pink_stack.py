@@ -35,20 +35,27 @@ from constrained_servo.qp import QPOptions
 
 def build_parser() -> argparse.ArgumentParser:
     """Options of the script."""
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--robot", default="panda", help="robot name or TOML path (default panda)")
     p.add_argument("--steps", type=int, default=400, help="control cycles (default 400)")
     p.add_argument("--gain", type=float, default=None, help="task gain g [1/s] (default: setup's)")
     p.add_argument("--goal-noise", type=float, default=1.0, help="goal noise [px] (default 1)")
     p.add_argument("--noise", type=float, default=0.1, help="measurement noise [px] (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--posture-cost", type=float, default=1e-2,
-                   help="pink PostureTask cost [cost/rad] (default 1e-2)")
-    p.add_argument("--margin", type=float, default=10.0,
-                   help="visibility barrier margin [px] (default 10)")
-    p.add_argument("--barrier-gain", type=float, default=5.0,
-                   help="visibility barrier gain [1/s] (default 5)")
+    p.add_argument(
+        "--posture-cost",
+        type=float,
+        default=1e-2,
+        help="pink PostureTask cost [cost/rad] (default 1e-2)",
+    )
+    p.add_argument(
+        "--margin", type=float, default=10.0, help="visibility barrier margin [px] (default 10)"
+    )
+    p.add_argument(
+        "--barrier-gain", type=float, default=5.0, help="visibility barrier gain [1/s] (default 5)"
+    )
     p.add_argument("--solver", default="daqp", help="qpsolvers solver (default daqp)")
     p.add_argument("--html", type=Path, default=None, help="write the meshcat replay here")
     return p
@@ -63,16 +70,20 @@ def pink_controllers(setup, gain: float, args: argparse.Namespace) -> dict[str, 
 
     posture = pink.tasks.PostureTask(cost=args.posture_cost)
     posture.set_target(setup.q_rest)
-    barrier = VisibilityBarrier(setup.rig, setup.tool_frame, setup.points_tool, args.margin,
-                                gain=args.barrier_gain)
+    barrier = VisibilityBarrier(
+        setup.rig, setup.tool_frame, setup.points_tool, args.margin, gain=args.barrier_gain
+    )
     common = (setup.model, setup.tool_frame, setup.rig, setup.points_tool, gain, setup.dt)
     return {
         "pink stack": PinkServoController(
-            *common, tasks=[posture],
+            *common,
+            tasks=[posture],
             limits=[ConfigurationLimit(setup.model), VelocityLimit(setup.model)],
-            barriers=[barrier], solver=args.solver, name="pink stack"),
-        "pink task": PinkServoController(*common, limits=[], solver=args.solver,
-                                         name="pink task"),
+            barriers=[barrier],
+            solver=args.solver,
+            name="pink stack",
+        ),
+        "pink task": PinkServoController(*common, limits=[], solver=args.solver, name="pink task"),
     }
 
 
@@ -84,8 +95,11 @@ def markdown_table(traces: dict[str, Trace]) -> str:
     head = list(rows[0])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        lines.append("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v)
-                                       for v in r.values()) + " |")
+        lines.append(
+            "| "
+            + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r.values())
+            + " |"
+        )
     return "\n".join(lines)
 
 
@@ -94,22 +108,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup = load_robot(args.robot)
     gain = setup.gain if args.gain is None else args.gain
-    scenario = Scenario.from_setup(setup, goal_noise_px=args.goal_noise, noise_px=args.noise,
-                                   seed=args.seed)
+    scenario = Scenario.from_setup(
+        setup, goal_noise_px=args.goal_noise, noise_px=args.noise, seed=args.seed
+    )
     # The replay's robot follows the last run: the pink stack.
     pinks = pink_controllers(setup, gain, args)
     controllers: dict[str, object] = {
         "closed-form constrained": make_controller(setup, "constrained", gain),
-        "qp": make_controller(setup, "qp", gain, qp=QPOptions(
-            backend="daqp", secondary=("posture",), visibility_margin=args.margin)),
+        "qp": make_controller(
+            setup,
+            "qp",
+            gain,
+            qp=QPOptions(backend="daqp", secondary=("posture",), visibility_margin=args.margin),
+        ),
         "pink task": pinks["pink task"],
         "pink stack": pinks["pink stack"],
     }
-    traces = {name: simulate(scenario, ctrl, args.steps)  # type: ignore[arg-type]
-              for name, ctrl in controllers.items()}
-    print(f"robot {setup.name}: goal noise {args.goal_noise} px, measurement noise "
-          f"{args.noise} px, {args.steps} steps of {setup.dt} s, gain {gain} 1/s "
-          f"(pink task gain {gain * setup.dt:g} per step)\n")
+    traces = {
+        name: simulate(scenario, ctrl, args.steps)  # type: ignore[arg-type]
+        for name, ctrl in controllers.items()
+    }
+    print(
+        f"robot {setup.name}: goal noise {args.goal_noise} px, measurement noise "
+        f"{args.noise} px, {args.steps} steps of {setup.dt} s, gain {gain} 1/s "
+        f"(pink task gain {gain * setup.dt:g} per step)\n"
+    )
     print(markdown_table(traces))
     if args.html is not None:
         from constrained_servo.viz import write_replay_html

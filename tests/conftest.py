@@ -65,9 +65,13 @@ def random_rig(rng: np.random.Generator, target=(0.0, 0.0, 0.0)) -> StereoRig:
         eye = np.asarray(target) + rng.uniform(0.8, 1.5) * direction
         up = rng.normal(size=3)
         f = rng.uniform(400, 900)
-        K = np.array([[f, rng.uniform(-2, 2), rng.uniform(280, 360)],
-                      [0.0, f * rng.uniform(0.95, 1.05), rng.uniform(200, 280)],
-                      [0.0, 0.0, 1.0]])
+        K = np.array(
+            [
+                [f, rng.uniform(-2, 2), rng.uniform(280, 360)],
+                [0.0, f * rng.uniform(0.95, 1.05), rng.uniform(200, 280)],
+                [0.0, 0.0, 1.0],
+            ]
+        )
         cams.append(Camera(K, look_at(eye, target, up), 640, 480))
     return StereoRig(*cams)
 

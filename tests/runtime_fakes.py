@@ -32,8 +32,9 @@ class FakeRobot:
 
     instances: ClassVar[list[FakeRobot]] = []
 
-    def __init__(self, setup, clock=time.monotonic, raise_every: int = 0,
-                 interrupt_after: int = 0) -> None:
+    def __init__(
+        self, setup, clock=time.monotonic, raise_every: int = 0, interrupt_after: int = 0
+    ) -> None:
         self.q = np.array(setup.q_start, float)
         self.nv = setup.model.nv
         self.clock = clock
@@ -90,9 +91,17 @@ class FakeCamera:
     new pairs; ``raise_every`` makes ``latest()`` raise; ``skew_s`` offsets the right stamp;
     ``repeat_images`` hands out the same bytes with new stamps (a frozen driver)."""
 
-    def __init__(self, setup=None, rate_hz: float = 50.0, clock=time.monotonic,
-                 width: int = 640, height: int = 480, raise_every: int = 0,
-                 skew_s: float = 0.0, repeat_images: bool = False) -> None:
+    def __init__(
+        self,
+        setup=None,
+        rate_hz: float = 50.0,
+        clock=time.monotonic,
+        width: int = 640,
+        height: int = 480,
+        raise_every: int = 0,
+        skew_s: float = 0.0,
+        repeat_images: bool = False,
+    ) -> None:
         self.rate_hz, self.clock = rate_hz, clock
         self.image = np.zeros((height, width, 3), np.uint8)
         self.raise_every, self.skew_s = raise_every, skew_s

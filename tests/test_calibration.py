@@ -58,8 +58,9 @@ def tool_poses(rng, rig, tool_T_board, n, target=(0.5, 0.0, 0.35)):
     for _ in range(n):
         world_T_board = np.eye(4)
         world_T_board[:3, :3] = base @ pin.exp3(rng.normal(0.0, 0.35, 3))
-        world_T_board[:3, 3] = (target + rng.normal(0.0, 0.08, 3)
-                                - world_T_board[:3, :3] @ [0.5 * BW, 0.5 * BH, 0.0])
+        world_T_board[:3, 3] = (
+            target + rng.normal(0.0, 0.08, 3) - world_T_board[:3, :3] @ [0.5 * BW, 0.5 * BH, 0.0]
+        )
         out.append(world_T_board @ np.linalg.inv(tool_T_board))
     return out
 
@@ -73,8 +74,11 @@ def observe(rng, cam: Camera, world_T_tool, tool_T_board, noise):
     view = pw.mean(axis=0) - cam.center
     if wb[:3, 2] @ view / np.linalg.norm(view) < 0.3 or ok.sum() < 8:
         return None
-    return BoardObservation(np.flatnonzero(ok).astype(np.int32),
-                            pr.pixels[ok] + rng.normal(0.0, noise, (ok.sum(), 2)), CORNERS[ok])
+    return BoardObservation(
+        np.flatnonzero(ok).astype(np.int32),
+        pr.pixels[ok] + rng.normal(0.0, noise, (ok.sum(), 2)),
+        CORNERS[ok],
+    )
 
 
 def dataset(rig, tool_T_board, n=20, noise=0.1, seed=0):
@@ -108,8 +112,10 @@ def test_calibrate_rig_recovers_truth(rig, tool_T_board):
     W, L, R = dataset(rig, tool_T_board, n=20, noise=noise, seed=1)
     cal = calibrate_rig(L, R, W, (640, 480), fix_distortion=True)  # the pinhole, as simulated
     assert not cal.rig().left.has_distortion and not np.any(cal.right.distortion)
-    for est, cam, world_T in ((cal.left, rig.left, cal.world_T_left),
-                              (cal.right, rig.right, cal.world_T_right)):
+    for est, cam, world_T in (
+        (cal.left, rig.left, cal.world_T_left),
+        (cal.right, rig.right, cal.world_T_right),
+    ):
         assert abs(est.K[0, 0] / cam.K[0, 0] - 1) < 0.005  # focal length within 0.5 %
         assert abs(est.K[1, 1] / cam.K[1, 1] - 1) < 0.005
         assert np.linalg.norm(est.K[:2, 2] - cam.K[:2, 2]) < 1.5  # principal point [px]
@@ -144,8 +150,12 @@ def lens_error_px(est, true, views):
     import cv2
 
     uv = np.concatenate([v.image_points for v in views if v is not None])
-    und = cv2.undistortPoints(uv.reshape(-1, 1, 2), true.K, true.distortion, criteria=(
-        cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)).reshape(-1, 2)
+    und = cv2.undistortPoints(
+        uv.reshape(-1, 1, 2),
+        true.K,
+        true.distortion,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14),
+    ).reshape(-1, 2)
     pts = np.column_stack([und, np.ones(len(und))])
     a = Camera(true.K, np.eye(4), true.width, true.height, est.distortion).project(pts).pixels
     b = Camera(true.K, np.eye(4), true.width, true.height, true.distortion).project(pts).pixels
@@ -183,8 +193,12 @@ def test_joint_refinement_beats_per_camera_intrinsics(rig, tool_T_board):
     W, L, R = dataset(rig, tool_T_board, n=20, noise=0.2, seed=3)
     fixed = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=False, fix_distortion=True)
     joint = calibrate_rig(L, R, W, (640, 480), refine_intrinsics=True, fix_distortion=True)
-    err = lambda c: (np.linalg.norm(c.world_T_left[:3, 3] - rig.left.center)  # noqa: E731
-                     + np.linalg.norm(c.world_T_right[:3, 3] - rig.right.center))
+
+    def err(c):
+        return np.linalg.norm(c.world_T_left[:3, 3] - rig.left.center) + np.linalg.norm(
+            c.world_T_right[:3, 3] - rig.right.center
+        )
+
     assert err(joint) < err(fixed)
     assert joint.hand_eye_rms_px <= fixed.hand_eye_rms_px
 
@@ -230,8 +244,14 @@ def test_detect_board_on_synthetic_image(rig, tool_T_board):
     for world_T_tool in tool_poses(rng, rig, tool_T_board, 3):
         wb = world_T_tool @ tool_T_board
         uv = rig.left.project(outline @ wb[:3, :3].T + wb[:3, 3]).pixels
-        image = render_textures([(img_board, homography(tex_corners, uv))], (640, 480),
-                                background=90, blur_sigma=0.6, noise_sigma=1.5, rng=rng)
+        image = render_textures(
+            [(img_board, homography(tex_corners, uv))],
+            (640, 480),
+            background=90,
+            blur_sigma=0.6,
+            noise_sigma=1.5,
+            rng=rng,
+        )
         obs = detect_board(np.repeat(image[:, :, None], 3, axis=2), BOARD)
         assert obs is not None and len(obs.ids) >= 0.8 * len(CORNERS)
         np.testing.assert_allclose(obs.object_points, CORNERS[obs.ids])
@@ -247,8 +267,9 @@ def test_rig_toml_round_trip(rig, tool_T_board, tmp_path):
 
     W, L, R = dataset(rig, tool_T_board, n=12, noise=0.1, seed=7)
     cal = calibrate_rig(L, R, W, (640, 480))
-    path = write_rig_toml(tmp_path / "out" / "rig.toml", cal, F_estimated=-cal.stereo.F,
-                          header="test rig")
+    path = write_rig_toml(
+        tmp_path / "out" / "rig.toml", cal, F_estimated=-cal.stereo.F, header="test rig"
+    )
     loaded = load_rig(path)
     est = cal.rig()
     for a, b in ((loaded.left, est.left), (loaded.right, est.right)):
@@ -264,8 +285,10 @@ def test_load_rig_pose_schemas(tmp_path, rig):
     from constrained_servo.robot.setup import load_rig
 
     T = rig.left.world_T_camera
+
     def fmt(M):
         return "[" + ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in M) + "]"
+
     text = (
         f"[cameras.left]\nfov_deg = 45.0\nworld_T_camera = {fmt(T)}\n"
         "[cameras.right]\nfov_deg = 45.0\neye = [1.20, -0.35, 1.10]\ntarget = [0.5, 0.0, 0.35]\n"
@@ -276,14 +299,15 @@ def test_load_rig_pose_schemas(tmp_path, rig):
     np.testing.assert_allclose(loaded.right.world_T_camera, rig.right.world_T_camera, atol=1e-12)
     # The robot file itself is a rig file.
     from constrained_servo.robot.setup import robot_file
+
     np.testing.assert_allclose(load_rig(robot_file("panda")).left.K, rig.left.K)
     bad = {
         "b.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n"
-                  "[cameras.right]\nfov_deg = 45.0\nposition = [0, 0, 1]\n",
+        "[cameras.right]\nfov_deg = 45.0\nposition = [0, 0, 1]\n",
         "c.toml": "[cameras.left]\nfov_deg = 45.0\n",
         "d.toml": "[cameras.left]\nfov_deg = 45.0\nposition = [0, 0, 1]\n"
-                  "rotation = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]\n"
-                  "[cameras.right]\nfov_deg = 45.0\neye = [1, 0, 0]\ntarget = [0, 0, 0]\n",
+        "rotation = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]\n"
+        "[cameras.right]\nfov_deg = 45.0\neye = [1, 0, 0]\ntarget = [0, 0, 0]\n",
         "e.toml": "[cameras.left]\nfov_deg = 45.0\n[cameras.right]\nfov_deg = 45.0\n",
         "f.toml": "not = [toml",
     }
@@ -295,10 +319,13 @@ def test_load_rig_pose_schemas(tmp_path, rig):
         load_rig(tmp_path / "missing.toml")
 
 
-@pytest.mark.parametrize("argv", [
-    ["calibrate", "--views", "3"],
-    ["calibrate", "--robot", "no_such_robot"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["calibrate", "--views", "3"],
+        ["calibrate", "--robot", "no_such_robot"],
+    ],
+)
 def test_cli_calibrate_bad_input(argv, tmp_path, capsys):
     from constrained_servo.cli import main
 
@@ -324,8 +351,9 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     setup = load_robot("panda")
     try:
         # The simulated cameras are pinholes: with the distortion fixed, today's tolerances.
-        report = run_calibration(setup, views=10, seed=3, fix_distortion=True,
-                                 save_images=tmp_path / "views")
+        report = run_calibration(
+            setup, views=10, seed=3, fix_distortion=True, save_images=tmp_path / "views"
+        )
     except RenderError as e:  # only when no offscreen GL at all
         no_gl(e)
     # The saved calibration views, calibrated as your own images, give the same rig; a view
@@ -340,8 +368,9 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     doc = json.loads((views / "tool_poses.json").read_text())
     doc["poses"].append(np.eye(4).tolist())
     (views / "tool_poses.json").write_text(json.dumps(doc))
-    own = calibrate_from_images(views, SIMULATED_BOARD_SPEC, views / "tool_poses.json",
-                                fix_distortion=True)
+    own = calibrate_from_images(
+        views, SIMULATED_BOARD_SPEC, views / "tool_poses.json", fix_distortion=True
+    )
     assert len(own.views) == report.views_used and own.skipped == ["900"] and own.hand_eye
     assert "skipped (board not found): 900" in own.table()
     a, b = report.calibration.rig(), own.calibration.rig()
@@ -374,8 +403,24 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
         assert min(np.linalg.norm(F - F_true), np.linalg.norm(F + F_true)) < 0.01
     out = tmp_path / "rig.toml"
     views = tmp_path / "cli_views"
-    assert main(["calibrate", "--robot", "panda", "--out", str(out), "--views", "8", "--seed", "1",
-                 "--save-images", str(views)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--robot",
+                "panda",
+                "--out",
+                str(out),
+                "--views",
+                "8",
+                "--seed",
+                "1",
+                "--save-images",
+                str(views),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "held-out epipolar RMS" in text and "camera position error [mm]" in text
     rig = load_rig(out)
@@ -384,9 +429,24 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     assert read_fundamental(out).shape == (3, 3)
     # The CLI on the saved folder: the same rig file, but for its header line.
     out2 = tmp_path / "rig_images.toml"
-    assert main(["calibrate", "--images", str(views), "--board", (views / "board.txt").read_text(),
-                 "--tool-poses", str(views / "tool_poses.json"), "--out", str(out2)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--images",
+                str(views),
+                "--board",
+                (views / "board.txt").read_text(),
+                "--tool-poses",
+                str(views / "tool_poses.json"),
+                "--out",
+                str(out2),
+            ]
+        )
+        == 0
+    )
     assert "0 skipped" in capsys.readouterr().out
+
     def strip(p):
         return [ln for ln in p.read_text().splitlines() if not ln.startswith("# ")]
 
@@ -415,8 +475,13 @@ def test_board_spec_parsing():
     from constrained_servo.vision.calibration import parse_board_spec
 
     b = parse_board_spec("charuco:7x5:0.04:0.03:DICT_4X4_50")
-    assert (b.kind, b.size, b.square_m, b.marker_m, b.family) == ("charuco", (7, 5), 0.04, 0.03,
-                                                                  "4x4_50")
+    assert (b.kind, b.size, b.square_m, b.marker_m, b.family) == (
+        "charuco",
+        (7, 5),
+        0.04,
+        0.03,
+        "4x4_50",
+    )
     assert parse_board_spec(b.text()) == b
     assert len(b.corners_3d()) == 6 * 4
     np.testing.assert_allclose(b.corners_3d(), board_corners_3d(make_board((7, 5), 0.04, 0.03)))
@@ -425,9 +490,15 @@ def test_board_spec_parsing():
     assert (c.kind, c.size, c.square_m) == ("chessboard", (9, 6), 0.025)
     assert c.corners_3d().shape == (54, 3)
     np.testing.assert_allclose(c.corners_3d()[10], [0.025, 0.025, 0.0])  # row 1, column 1
-    for bad in ("charuco:7x5:0.04", "circles:4x11:0.02", "chessboard:9by6:0.025",
-                "chessboard:9x6:-1", "charuco:7x5:0.03:0.04:DICT_4X4_50",
-                "charuco:7x5:0.04:0.03:DICT_99X99_1", "chessboard:1x6:0.02"):
+    for bad in (
+        "charuco:7x5:0.04",
+        "circles:4x11:0.02",
+        "chessboard:9by6:0.025",
+        "chessboard:9x6:-1",
+        "charuco:7x5:0.03:0.04:DICT_4X4_50",
+        "charuco:7x5:0.04:0.03:DICT_99X99_1",
+        "chessboard:1x6:0.02",
+    ):
         with pytest.raises(InvalidInputError, match="board spec"):
             parse_board_spec(bad)
 
@@ -446,22 +517,30 @@ def test_chessboard_detection_on_synthetic_image(rig, turn):
     for r in range(6):
         for c in range(9):
             if (r + c) % 2 == 0:  # the top-left square is black
-                tex[r * px:(r + 1) * px, c * px:(c + 1) * px] = 0
+                tex[r * px : (r + 1) * px, c * px : (c + 1) * px] = 0
     tex = cv2.copyMakeBorder(tex, px, px, px, px, cv2.BORDER_CONSTANT, value=255)
     cam = rig.left
     world_T_board = np.eye(4)
-    world_T_board[:3, :3] = cam.rotation @ pin.exp3(np.array([0.3, -0.2, 0.1])) @ pin.exp3(
-        np.array([0.0, 0.0, turn]))
+    world_T_board[:3, :3] = (
+        cam.rotation @ pin.exp3(np.array([0.3, -0.2, 0.1])) @ pin.exp3(np.array([0.0, 0.0, turn]))
+    )
     sq = spec.square_m
     centre = np.array([3.5 * sq, 2.0 * sq, 0.0])  # of the inner corners, in the board frame
     world_T_board[:3, 3] = cam.center + 0.6 * cam.rotation[:, 2] - world_T_board[:3, :3] @ centre
-    outline = np.array([[-2 * sq, -2 * sq, 0], [9 * sq, -2 * sq, 0], [9 * sq, 6 * sq, 0],
-                        [-2 * sq, 6 * sq, 0]])
+    outline = np.array(
+        [[-2 * sq, -2 * sq, 0], [9 * sq, -2 * sq, 0], [9 * sq, 6 * sq, 0], [-2 * sq, 6 * sq, 0]]
+    )
     uv = cam.project(outline @ world_T_board[:3, :3].T + world_T_board[:3, 3]).pixels
     h, w = tex.shape
     src = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-    image = render_textures([(tex, homography(src, uv))], (640, 480), background=128,
-                            blur_sigma=0.6, noise_sigma=1.0, rng=np.random.default_rng(0))
+    image = render_textures(
+        [(tex, homography(src, uv))],
+        (640, 480),
+        background=128,
+        blur_sigma=0.6,
+        noise_sigma=1.0,
+        rng=np.random.default_rng(0),
+    )
     obs = spec.detect(image)
     assert obs is not None and len(obs.ids) == 40
     truth = cam.project(obs.object_points @ world_T_board[:3, :3].T + world_T_board[:3, 3]).pixels
@@ -485,8 +564,11 @@ def test_tool_pose_files(tmp_path):
     (tmp_path / "short.csv").write_text(",".join(["1"] * 15) + "\n")
     (tmp_path / "shape.json").write_text("[[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]]")
     (tmp_path / "rot.json").write_text("[" + str((2 * np.eye(4)).tolist()) + "]")
-    for name, pattern in (("short.csv", "16 numbers"), ("shape.json", "4x4"),
-                          ("rot.json", "rotation")):
+    for name, pattern in (
+        ("short.csv", "16 numbers"),
+        ("shape.json", "4x4"),
+        ("rot.json", "rotation"),
+    ):
         with pytest.raises(InvalidInputError, match=pattern):
             read_tool_poses(tmp_path / name)
     with pytest.raises(InvalidInputError, match="2 tool poses for 3 views"):
@@ -502,6 +584,7 @@ def _bad_folders(tmp_path):
     cases.append((d, ok_board, None, "left_001.png is not an image"))
     d = _write_views(tmp_path / "sizes", 2)
     import cv2
+
     cv2.imwrite(str(d / "right_001.png"), np.zeros((50, 64), np.uint8))
     cases.append((d, ok_board, None, "a pair must have one size"))
     d = _write_views(tmp_path / "counts", 2)
@@ -523,8 +606,15 @@ def test_cli_calibrate_images_bad_input(tmp_path, capsys):
     from constrained_servo.cli import main
 
     for folder, board, poses, fragment in _bad_folders(tmp_path):
-        argv = ["calibrate", "--images", str(folder), "--board", board,
-                "--out", str(tmp_path / "rig.toml")]
+        argv = [
+            "calibrate",
+            "--images",
+            str(folder),
+            "--board",
+            board,
+            "--out",
+            str(tmp_path / "rig.toml"),
+        ]
         if poses is not None:
             argv += ["--tool-poses", str(poses)]
         assert main(argv) == 2, fragment
@@ -552,14 +642,25 @@ def test_distortion_key_in_robot_and_rig_files(tmp_path, capsys, rig):
     lens = load_robot(tmp_path / "lens.toml").rig
     np.testing.assert_array_equal(lens.left.distortion, [-0.2, 0.05, 0.001, 0, 0])
     assert not lens.right.has_distortion
-    np.testing.assert_array_equal(load_rig(tmp_path / "lens.toml").left.distortion,
-                                  lens.left.distortion)
+    np.testing.assert_array_equal(
+        load_rig(tmp_path / "lens.toml").left.distortion, lens.left.distortion
+    )
     bad = text.replace("[cameras.left]", "[cameras.left]\ndistortion = [-0.2, 0.05, 0.001, 0]")
     (tmp_path / "bad.toml").write_text(bad)
     with pytest.raises(RobotConfigError, match=r"cameras\.left\.distortion: expected 5 .* got 4"):
         load_rig(tmp_path / "bad.toml")
-    assert main(["calibrate", "--robot", str(tmp_path / "bad.toml"),
-                 "--out", str(tmp_path / "rig.toml")]) == 2
+    assert (
+        main(
+            [
+                "calibrate",
+                "--robot",
+                str(tmp_path / "bad.toml"),
+                "--out",
+                str(tmp_path / "rig.toml"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert "cameras.left.distortion" in err and "\n" not in err
 

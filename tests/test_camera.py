@@ -103,8 +103,9 @@ def test_distorted_projection_matches_opencv(rng):
     assert not pinhole.has_distortion and pinhole.pinhole() is pinhole
     shift = np.linalg.norm(uv - pinhole.project(pts).pixels, axis=1)
     assert shift.max() > 5.0
-    np.testing.assert_allclose(pinhole.project(pts).pixels, _opencv_project(pinhole, pts),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        pinhole.project(pts).pixels, _opencv_project(pinhole, pts), atol=1e-9
+    )
     # The image Jacobian is the pinhole one: the laws work on undistorted pixels.
     o = np.zeros(3)
     np.testing.assert_array_equal(
@@ -141,13 +142,13 @@ def test_undistortion_recovers_pinhole_features(rng):
 
     K = np.array([[610.0, 0.0, 322.0], [0.0, 605.0, 241.0], [0.0, 0.0, 1.0]])
     left = Camera(K, look_at([1.2, 0.35, 1.1], [0.5, 0.0, 0.35]), 640, 480, LENS)
-    right = Camera(K, look_at([1.2, -0.35, 1.1], [0.5, 0.0, 0.35]), 640, 480,
-                   [0.12, -0.03, -5e-4, 6e-4, 0.0])
+    right = Camera(
+        K, look_at([1.2, -0.35, 1.1], [0.5, 0.0, 0.35]), 640, 480, [0.12, -0.03, -5e-4, 6e-4, 0.0]
+    )
     # Four 6 cm squares around the target, their corners in both cameras.
     h = 0.03
     square = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
-    centres = np.array([[0.3, -0.22, 0.3], [0.3, 0.22, 0.3], [0.7, 0.22, 0.4],
-                        [0.7, -0.22, 0.4]])
+    centres = np.array([[0.3, -0.22, 0.3], [0.3, 0.22, 0.3], [0.7, 0.22, 0.4], [0.7, -0.22, 0.4]])
     corners = [square @ pin.exp3(rng.normal(0, 0.2, 3)).T + c for c in centres]
     tags_l = {i: left.project(c).pixels for i, c in enumerate(corners)}
     tags_r = {i: right.project(c).pixels for i, c in enumerate(corners)}
@@ -171,6 +172,7 @@ def test_undistortion_recovers_pinhole_features(rng):
     ref = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, left.distortion, None, K, criteria=crit)
     np.testing.assert_allclose(undistort_pixels(uv, left), ref.reshape(-1, 2), atol=2e-3)
     # Pinhole cameras: the corners pass unchanged.
-    same = stereo_features(tags_l, tags_r, ids, point="corners",
-                           cameras=(left.pinhole(), right.pinhole()))
+    same = stereo_features(
+        tags_l, tags_r, ids, point="corners", cameras=(left.pinhole(), right.pinhole())
+    )
     np.testing.assert_array_equal(same.s, raw.s)

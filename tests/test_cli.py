@@ -7,8 +7,20 @@ import pytest
 from constrained_servo.cli import main
 
 TRACE_KEYS = {
-    "robot", "law", "dt", "gain", "q", "qdot", "screw", "features", "goal_features",
-    "tool_position", "goal_tool_position", "final_error_3d_m", "final_error_px", "converged",
+    "robot",
+    "law",
+    "dt",
+    "gain",
+    "q",
+    "qdot",
+    "screw",
+    "features",
+    "goal_features",
+    "tool_position",
+    "goal_tool_position",
+    "final_error_3d_m",
+    "final_error_px",
+    "converged",
     "joint_limits",
 }
 
@@ -17,8 +29,24 @@ TRACE_KEYS = {
 def test_run_writes_the_json_trace(tmp_path, robot):
     out = tmp_path / "t.json"
     steps = 120
-    assert main(["run", "--robot", robot, "--law", "constrained", "--steps", str(steps),
-                 "--gain", "3", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--robot",
+                robot,
+                "--law",
+                "constrained",
+                "--steps",
+                str(steps),
+                "--gain",
+                "3",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     d = json.loads(out.read_text())
     assert TRACE_KEYS <= set(d)
     n = 7 if robot == "panda" else 6
@@ -34,9 +62,34 @@ def test_run_writes_the_json_trace(tmp_path, robot):
 def test_run_options_reach_the_simulation(tmp_path):
     out = tmp_path / "t.json"
     start = "0.1,-0.3,0.0,-2.2,0.0,2.0,0.785"
-    assert main(["run", "--law", "left", "--steps", "5", "--dt", "0.01", "--gain", "0.5",
-                 "--start", start, "--goal-noise", "1", "--noise", "0.5", "--seed", "7",
-                 "--jacobian", "desired", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--law",
+                "left",
+                "--steps",
+                "5",
+                "--dt",
+                "0.01",
+                "--gain",
+                "0.5",
+                "--start",
+                start,
+                "--goal-noise",
+                "1",
+                "--noise",
+                "0.5",
+                "--seed",
+                "7",
+                "--jacobian",
+                "desired",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     d = json.loads(out.read_text())
     assert d["law"] == "left" and d["dt"] == 0.01 and d["gain"] == 0.5
     np.testing.assert_allclose(d["q"][0], [float(x) for x in start.split(",")])
@@ -55,8 +108,14 @@ def test_demo_prints_table_and_writes_plots(tmp_path, capsys):
     text = capsys.readouterr().out
     for law in ("left", "right", "stereo", "constrained"):
         assert f"| {law} |" in text
-    for name in ("image_trajectories", "tool_paths", "screws", "errors", "epipolar_residual",
-                 "joints"):
+    for name in (
+        "image_trajectories",
+        "tool_paths",
+        "screws",
+        "errors",
+        "epipolar_residual",
+        "joints",
+    ):
         assert (out / f"{name}.png").stat().st_size > 10_000
     listed = text.split("output folder:")[1]
     written = sorted(p.name for p in out.iterdir())
@@ -81,8 +140,13 @@ def test_version(capsys):
 
 
 def test_help_of_every_subcommand_exits_0(capsys):
-    for argv in (["--help"], ["run", "--help"], ["demo", "--help"], ["screenshot", "--help"],
-                 ["study", "--help"]):
+    for argv in (
+        ["--help"],
+        ["run", "--help"],
+        ["demo", "--help"],
+        ["screenshot", "--help"],
+        ["study", "--help"],
+    ):
         rc, out, _ = _exit_code(argv, capsys)
         assert rc == 0 and "usage:" in out, argv
 
@@ -145,8 +209,12 @@ def test_path_checks_fail_before_any_work(tmp_path, capsys, no_work, sub):
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     cases = {
-        "run": [("--json", folder), ("--html", folder), ("--json", a_file / "sub" / "t.json"),
-                ("--html", a_file / "r.html")],
+        "run": [
+            ("--json", folder),
+            ("--html", folder),
+            ("--json", a_file / "sub" / "t.json"),
+            ("--html", a_file / "r.html"),
+        ],
         "demo": [("--out", a_file), ("--out", a_file / "sub")],
     }[sub]
     for flag, path in cases:
@@ -176,14 +244,17 @@ def test_screenshot_checks_its_paths_first(tmp_path, capsys):
     _one_line_error(capsys, "PNG")
 
 
-@pytest.mark.parametrize("argv, flag", [
-    (["run", "--noise", "-1"], "--noise"),
-    (["run", "--goal-noise", "nan"], "--goal-noise"),
-    (["run", "--steps", "0"], "--steps"),
-    (["run", "--dt", "-0.1"], "--dt"),
-    (["run", "--law", "qp", "--backend", "nope"], "--backend"),
-    (["run", "--law", "nope"], "--law"),
-])
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["run", "--noise", "-1"], "--noise"),
+        (["run", "--goal-noise", "nan"], "--goal-noise"),
+        (["run", "--steps", "0"], "--steps"),
+        (["run", "--dt", "-0.1"], "--dt"),
+        (["run", "--law", "qp", "--backend", "nope"], "--backend"),
+        (["run", "--law", "nope"], "--law"),
+    ],
+)
 def test_bad_options_are_one_line_usage_errors(capsys, no_work, argv, flag):
     rc, _, err = _exit_code(argv, capsys)
     assert rc == 2
@@ -222,21 +293,33 @@ def test_robot_file_errors_name_file_and_key(tmp_path, capsys, no_work):
 
 
 def test_options_of_another_law_are_warned_about(capsys):
-    assert main(["run", "--law", "left", "--backend", "daqp", "--secondary", "posture",
-                 "--steps", "2"]) == 0
+    assert (
+        main(
+            ["run", "--law", "left", "--backend", "daqp", "--secondary", "posture", "--steps", "2"]
+        )
+        == 0
+    )
     warnings = [ln for ln in capsys.readouterr().err.splitlines() if "warning" in ln]
     assert len(warnings) == 1
     assert "--backend" in warnings[0] and "--secondary" in warnings[0] and "--law qp" in warnings[0]
-    assert main(["run", "--law", "qp", "--backend", "daqp", "--posture-gain", "1",
-                 "--steps", "2"]) == 0
+    assert (
+        main(["run", "--law", "qp", "--backend", "daqp", "--posture-gain", "1", "--steps", "2"])
+        == 0
+    )
     assert "--posture-gain" in capsys.readouterr().err
 
 
 def test_run_prints_a_header(capsys):
     assert main(["run", "--law", "stereo", "--steps", "3", "--noise", "0.5"]) == 0
     head = capsys.readouterr().out.splitlines()[0]
-    for word in ("robot panda;", "law stereo;", "rig", "baseline", "measurement noise 0.5 px",
-                 "3 steps of 0.02 s"):
+    for word in (
+        "robot panda;",
+        "law stereo;",
+        "rig",
+        "baseline",
+        "measurement noise 0.5 px",
+        "3 steps of 0.02 s",
+    ):
         assert word in head, (word, head)
 
 
@@ -263,8 +346,10 @@ def test_settled_is_not_reached(tmp_path, capsys):
     from constrained_servo.loops.simulation import REACHED_3D_M, REACHED_PX
 
     out = tmp_path / "left.json"
-    assert main(["run", "--law", "left", "--steps", "300", "--goal-noise", "1", "--json",
-                 str(out)]) == 0
+    assert (
+        main(["run", "--law", "left", "--steps", "300", "--goal-noise", "1", "--json", str(out)])
+        == 0
+    )
     d = json.loads(out.read_text())
     assert d["settled"] and d["converged"] == d["settled"]
     assert d["final_error_3d_m"] > REACHED_3D_M and not d["reached"]
@@ -274,8 +359,10 @@ def test_settled_is_not_reached(tmp_path, capsys):
     for column in ("iterations", "settled", "reached"):
         assert f"\n{column} " in text  # the legend under the table
     out2 = tmp_path / "stereo.json"
-    assert main(["run", "--law", "stereo", "--steps", "300", "--goal-noise", "1", "--json",
-                 str(out2)]) == 0
+    assert (
+        main(["run", "--law", "stereo", "--steps", "300", "--goal-noise", "1", "--json", str(out2)])
+        == 0
+    )
     d2 = json.loads(out2.read_text())
     assert d2["settled"] and d2["reached"] and d2["final_error_3d_m"] <= REACHED_3D_M
 
@@ -308,8 +395,9 @@ def test_live_viewer_table_before_prompt_and_no_wait(monkeypatch, capsys, no_wai
     printed = []
     monkeypatch.setattr(viz, "LiveViewer", _FakeViewer)
     real_hold = _FakeViewer.hold
-    monkeypatch.setattr(_FakeViewer, "hold",
-                        lambda self: (printed.append(capsys.readouterr().out), real_hold(self)))
+    monkeypatch.setattr(
+        _FakeViewer, "hold", lambda self: (printed.append(capsys.readouterr().out), real_hold(self))
+    )
     argv = ["run", "--steps", "3", "--meshcat"] + (["--no-wait"] if no_wait else [])
     assert main(argv) == 0
     if no_wait:
@@ -368,9 +456,13 @@ def test_study_script_form_errors_are_one_line(tmp_path):
     out = tmp_path / "previous"
     out.mkdir()
     (out / "summary.json").write_text("{}")
-    r = subprocess.run([sys.executable, str(root / "studies" / "smoothness.py"), "--out", str(out)],
-                       capture_output=True, text=True, cwd=tmp_path,
-                       env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    r = subprocess.run(
+        [sys.executable, str(root / "studies" / "smoothness.py"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env={**__import__("os").environ, "PYTHONPATH": str(root)},
+    )
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--force" in r.stderr, r.stderr
 
@@ -397,12 +489,15 @@ def test_goal_outside_the_limits_warns_as_the_start_does(capsys, law):
 
 
 @pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux /proc")
-@pytest.mark.parametrize("argv, flag", [
-    (["run", "--json", "/proc/nope/t.json"], "--json"),
-    (["run", "--html", "/proc/nope/r.html"], "--html"),
-    (["demo", "--out", "/proc/nope"], "--out"),
-    (["check-setup", "ur5", "--out", "/proc/nope"], "--out"),
-])
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["run", "--json", "/proc/nope/t.json"], "--json"),
+        (["run", "--html", "/proc/nope/r.html"], "--html"),
+        (["demo", "--out", "/proc/nope"], "--out"),
+        (["check-setup", "ur5", "--out", "/proc/nope"], "--out"),
+    ],
+)
 def test_a_location_that_refuses_files_fails_before_any_work(capsys, no_work, argv, flag):
     # permission bits allow it (as root they always do): the check tries to write
     assert main(argv) == 2
@@ -423,13 +518,16 @@ def test_a_quick_suite_index_gives_no_verdicts_and_says_so(tmp_path):
     folder = tmp_path / "smoothness"
     folder.mkdir()
     (folder / "report.md").write_text("# smoothness\n")
-    laws = {law: {"mean_peaks": 3.0, "mean_peaks_ci95": [2.0, 4.0]}
-            for law in ("left", "right", "stereo")}
+    laws = {
+        law: {"mean_peaks": 3.0, "mean_peaks_ci95": [2.0, 4.0]}
+        for law in ("left", "right", "stereo")
+    }
     summaries = {"smoothness": {"study": "smoothness", "laws": laws}}
     claims = [("smoothness", Claim("monocular screws show sharp peaks", "reproduced", "3 peaks"))]
     for quick in (False, True):
-        text = write_index(tmp_path, summaries, claims, {"smoothness": 1.0}, 1.0,
-                           quick=quick).read_text()
+        text = write_index(
+            tmp_path, summaries, claims, {"smoothness": 1.0}, 1.0, quick=quick
+        ).read_text()
         page = write_html(tmp_path, summaries, claims, {"smoothness": 1.0}).read_text()
         claim_rows = [ln for ln in text.splitlines() if "sharp peaks" in ln]
         if quick:

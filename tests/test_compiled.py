@@ -139,18 +139,28 @@ def test_log3_matches_pinocchio():
     rng = np.random.default_rng(3)
     axes = rng.normal(size=(60, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    angles = np.concatenate([rng.uniform(0, np.pi, 20), np.pi - rng.uniform(0, 2 * NEAR_PI, 20),
-                             rng.uniform(0, 1e-5, 10), [0.0] * 5, [np.pi] * 5])
+    angles = np.concatenate(
+        [
+            rng.uniform(0, np.pi, 20),
+            np.pi - rng.uniform(0, 2 * NEAR_PI, 20),
+            rng.uniform(0, 1e-5, 10),
+            [0.0] * 5,
+            [np.pi] * 5,
+        ]
+    )
     for a, theta in zip(axes, angles):
         Rm = pin.exp3(a * theta)
         np.testing.assert_allclose(np.array(f(Rm)).ravel(), pin.log3(Rm), atol=1e-12)
 
 
 QP_TASK_CASES = [
-    ("weighted", ("posture",), None), ("weighted", ("joint-limits",), None),
-    ("weighted", ("image-centre",), None), ("weighted", ("orientation",), None),
+    ("weighted", ("posture",), None),
+    ("weighted", ("joint-limits",), None),
+    ("weighted", ("image-centre",), None),
+    ("weighted", ("orientation",), None),
     ("weighted", ("posture", "image-centre", "orientation", "joint-limits"), 30.0),
-    ("strict", ("posture",), None), ("strict", ("orientation", "posture"), None),
+    ("strict", ("posture",), None),
+    ("strict", ("orientation", "posture"), None),
     ("strict", ("posture", "image-centre", "joint-limits"), 30.0),
     ("strict", (), 30.0),
 ]
@@ -176,12 +186,24 @@ def test_compiled_visibility_rows_bind_like_numpy(panda, priority):
     kin = KinematicState(panda.model, panda.tool_frame)
     kin.update(panda.q_start)
     s = panda.rig.features(kin.points_world(panda.points_tool))
-    sizes = np.tile([panda.rig.left.width, panda.rig.left.height,
-                     panda.rig.right.width, panda.rig.right.height], len(panda.points_tool))
+    sizes = np.tile(
+        [
+            panda.rig.left.width,
+            panda.rig.left.height,
+            panda.rig.right.width,
+            panda.rig.right.height,
+        ],
+        len(panda.points_tool),
+    )
     room = np.minimum(s, sizes - s).min()  # the closest feature's distance to its border [px]
     sg = goal_features(panda)
-    free = make_controller(panda, "qp", gain=20.0, accelerate="numpy",
-                           qp={"secondary": ["posture"], "priority": priority})
+    free = make_controller(
+        panda,
+        "qp",
+        gain=20.0,
+        accelerate="numpy",
+        qp={"secondary": ["posture"], "priority": priority},
+    )
     opts = {"secondary": ["posture"], "priority": priority, "visibility_margin": room - 0.05}
     a, b = _pair(panda, "qp", opts, gain=20.0)
     x, y = a.compute(panda.q_start, s, sg), b.compute(panda.q_start, s, sg)
@@ -199,6 +221,7 @@ def test_compiled_strict_qp_falls_back_like_numpy(panda):
     kin.update(panda.q_start)
     s = panda.rig.features(kin.points_world(panda.points_tool))
     sg = goal_features(panda)
+
     def broken(*args):
         raise SolverError("injected failure")
 
@@ -221,8 +244,12 @@ def test_compiled_strict_qp_falls_back_like_numpy(panda):
 
 # -- the numpy path against the compiled path, every law, robot and mode ---------------------
 CASES = [
-    ("left", {}), ("right", {}), ("stereo", {}), ("constrained", {}),
-    ("qp", {"objective": "constrained"}), ("qp", {"objective": "stacked"}),
+    ("left", {}),
+    ("right", {}),
+    ("stereo", {}),
+    ("constrained", {}),
+    ("qp", {"objective": "constrained"}),
+    ("qp", {"objective": "stacked"}),
 ]
 
 
@@ -314,10 +341,14 @@ def _messages(c, *args, **kw):
     return None
 
 
-@pytest.mark.parametrize(("law", "qp"), [
-    ("constrained", {}), ("qp", {}),
-    ("qp", {"secondary": ["posture", "orientation"], "visibility_margin": 10.0}),
-])
+@pytest.mark.parametrize(
+    ("law", "qp"),
+    [
+        ("constrained", {}),
+        ("qp", {}),
+        ("qp", {"secondary": ["posture", "orientation"], "visibility_margin": 10.0}),
+    ],
+)
 def test_bad_input_raises_the_numpy_exception_and_message(panda, law, qp):
     a, b = _pair(panda, law, qp)
     sg = goal_features(panda)
@@ -329,8 +360,14 @@ def test_bad_input_raises_the_numpy_exception_and_message(panda, law, qp):
     bad_q[2] = np.nan
     bad_goal[3] = np.inf
     bad_s[5] = np.inf
-    for args in [(bad_q, s, sg), (q, s, bad_goal), (q, bad_s, sg), (q[:3], s, sg),
-                 (q, s[:5], sg), (list(q), list(s), list(sg))]:
+    for args in [
+        (bad_q, s, sg),
+        (q, s, bad_goal),
+        (q, bad_s, sg),
+        (q[:3], s, sg),
+        (q, s[:5], sg),
+        (list(q), list(s), list(sg)),
+    ]:
         x, y = _messages(a, *args), _messages(b, *args)
         assert x == y
     assert _messages(b, bad_q, s, sg)[0] is NonFiniteError
@@ -347,8 +384,10 @@ def test_point_behind_a_camera_raises_like_numpy(panda):
     kin.update(panda.q_start)
     tool = kin.tool_position
     K = panda.rig.left.K
-    rig = StereoRig(Camera(K, look_at(tool + [0.0, 0.0, 0.5], tool, (1.0, 0.0, 0.0)), 640, 480),
-                    Camera(K, look_at(tool + [0.3, 0.0, 0.0], tool + [1.0, 0.0, 0.0]), 640, 480))
+    rig = StereoRig(
+        Camera(K, look_at(tool + [0.0, 0.0, 0.5], tool, (1.0, 0.0, 0.0)), 640, 480),
+        Camera(K, look_at(tool + [0.3, 0.0, 0.0], tool + [1.0, 0.0, 0.0]), 640, 480),
+    )
     setup = dataclasses.replace(panda, rig=rig)
     a, b = _pair(setup, "stereo", {})
     s = np.full(16, 100.0)
@@ -370,13 +409,23 @@ def test_artefacts_are_reused_by_a_process_without_a_compiler(panda, tmp_path):
         "c = make_controller(s, 'constrained', accelerate='{acc}');"
         "print(find_compiler(), c.implementation)"
     )
-    first = subprocess.run([sys.executable, "-c", script.format(acc="compiled")], env=env,
-                           capture_output=True, text=True, check=True)
+    first = subprocess.run(
+        [sys.executable, "-c", script.format(acc="compiled")],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert first.stdout.split()[-1] == "compiled"
     assert list(tmp_path.glob("cs_step_constrained_4_*.so"))
     no_cc = {**env, "PATH": str(tmp_path / "empty"), "CC": ""}
-    second = subprocess.run([sys.executable, "-c", script.format(acc="compiled")], env=no_cc,
-                            capture_output=True, text=True, check=True)
+    second = subprocess.run(
+        [sys.executable, "-c", script.format(acc="compiled")],
+        env=no_cc,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert second.stdout.split() == ["None", "compiled"]
 
 
@@ -486,8 +535,12 @@ def test_relaxed_visibility_notice_comes_once_like_numpy(panda, route):
     s = panda.rig.features(kin.points_world(panda.points_tool))
     size = np.tile([640.0, 480.0, 640.0, 480.0], len(panda.points_tool))
     margin = float(np.minimum(s, size - s).min()) + 5.0  # the nearest border is 5 px too close
-    opts = {"secondary": ["posture"], "priority": "strict", "visibility_margin": margin,
-            "time_budget": 10.0}  # the notice, not the wall clock, is under test
+    opts = {
+        "secondary": ["posture"],
+        "priority": "strict",
+        "visibility_margin": margin,
+        "time_budget": 10.0,
+    }  # the notice, not the wall clock, is under test
     counts = []
     for acc in ("numpy", "compiled"):
         c = make_controller(panda, "qp", qp=opts, accelerate=acc)

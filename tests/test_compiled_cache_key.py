@@ -15,11 +15,14 @@ def test_key_is_the_installed_package_and_stable():
     assert generator_version() == generator_version(PACKAGE_ROOT)
 
 
-@pytest.mark.parametrize("path, old, new", [
-    ("constants.py", "NULL_SPACE_TOL = 1e-8", "NULL_SPACE_TOL = 2e-8"),
-    ("constants.py", "ABSURD_PX = 1e6", "ABSURD_PX = 1e7"),
-    ("qp/law.py", "", "\n# a comment is a change too\n"),
-])
+@pytest.mark.parametrize(
+    "path, old, new",
+    [
+        ("constants.py", "NULL_SPACE_TOL = 1e-8", "NULL_SPACE_TOL = 2e-8"),
+        ("constants.py", "ABSURD_PX = 1e6", "ABSURD_PX = 1e7"),
+        ("qp/law.py", "", "\n# a comment is a change too\n"),
+    ],
+)
 def test_changing_a_baked_in_source_changes_the_key(tmp_path, path, old, new):
     copy = tmp_path / "constrained_servo"
     shutil.copytree(PACKAGE_ROOT, copy, ignore=shutil.ignore_patterns("__pycache__"))

@@ -170,8 +170,9 @@ def test_a_new_controller_starts_at_rest_under_an_acceleration_limit(panda, law)
     c = make_controller(panda, law, gain=5.0, acceleration_limit=2.0)
     kin = KinematicState(panda.model, panda.tool_frame)
     kin.update(panda.q_start)
-    out = c.compute(panda.q_start, panda.rig.features(kin.points_world(panda.points_tool)),
-                    goal_features(panda))
+    out = c.compute(
+        panda.q_start, panda.rig.features(kin.points_world(panda.points_tool)), goal_features(panda)
+    )
     assert np.abs(out.qdot).max() > 0.0
     assert np.all(np.abs(out.qdot) <= 2.0 * c.dt * (1 + 1e-12))
 
@@ -194,8 +195,17 @@ def test_broyden_jacobian_learns_from_the_motion(panda):
     """From a model with every depth doubled, the online estimate converges and ends nearer
     the true Jacobian than it started, in the directions the arm moved."""
     c = make_controller(panda, "stereo", 2.0, jacobian="broyden")
-    c.__init__(panda.model, panda.tool_frame, panda.rig, panda.points_tool, law="stereo",
-               gain=2.0, dt=panda.dt, jacobian="broyden", broyden_depth_factor=2.0)
+    c.__init__(
+        panda.model,
+        panda.tool_frame,
+        panda.rig,
+        panda.points_tool,
+        law="stereo",
+        gain=2.0,
+        dt=panda.dt,
+        jacobian="broyden",
+        broyden_depth_factor=2.0,
+    )
     assert c.implementation == "numpy"
     est = c.law_step.jacobian
     sc = Scenario.from_setup(panda)

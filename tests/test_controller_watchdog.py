@@ -31,8 +31,9 @@ def test_fresh_features_obeyed_stale_ones_stop(panda, law, accelerate):
 
 def test_stale_stop_under_acceleration_limit_is_fastest_allowed(panda):
     a_max = 5.0
-    ctrl = make_controller(panda, "constrained", accelerate="numpy", max_feature_age=0.1,
-                           acceleration_limit=a_max)
+    ctrl = make_controller(
+        panda, "constrained", accelerate="numpy", max_feature_age=0.1, acceleration_limit=a_max
+    )
     s, s_goal = _features(panda, panda.q_start), goal_features(panda)
     q = panda.q_start.copy()
     for k in range(30):  # speed up from rest

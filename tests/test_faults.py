@@ -36,8 +36,11 @@ HARD_CYCLE_S = 1.0
 TEST_BUDGET_S = 0.5
 FAULT_CYCLE = 3
 CLOSED_FORM = ("left", "right", "stereo", "constrained")
-QP_BACKENDS = [b for b in ("daqp", "osqp", "proxsuite", "qpsolvers:proxqp", "qpsolvers:osqp",
-                           "casadi:osqp") if b in BACKENDS]
+QP_BACKENDS = [
+    b
+    for b in ("daqp", "osqp", "proxsuite", "qpsolvers:proxqp", "qpsolvers:osqp", "casadi:osqp")
+    if b in BACKENDS
+]
 LAWS = [*CLOSED_FORM, *(f"qp:{b}" for b in QP_BACKENDS)]
 
 
@@ -104,6 +107,7 @@ def _outlier(px):
     def fault(s):
         s[0] += px  # left u of point 0
         return s
+
     return fault
 
 
@@ -122,8 +126,14 @@ def _off_image(s):
     return s
 
 
-FAULTS = {"absurd": _absurd, "outlier-500": _outlier(500.0), "outlier-50": _outlier(50.0),
-          "epipolar": _epipolar, "lost": _lost, "off-image": _off_image}
+FAULTS = {
+    "absurd": _absurd,
+    "outlier-500": _outlier(500.0),
+    "outlier-50": _outlier(50.0),
+    "epipolar": _epipolar,
+    "lost": _lost,
+    "off-image": _off_image,
+}
 
 
 @pytest.mark.parametrize("law", LAWS)
@@ -212,8 +222,16 @@ def test_point_behind_a_camera_is_not_obeyed_in_any_jacobian_mode(robots, law):
         if mode == "estimated" and law in ("left", "right"):
             continue  # monocular pose needs its own camera's view: covered by PnP checks
         kw = {"qp": QPOptions(backend="daqp")} if law.startswith("qp") else {}
-        ctrl = StereoServoController(setup.model, setup.tool_frame, rig, setup.points_tool,
-                                     law=law.split(":")[0], jacobian=mode, dt=setup.dt, **kw)
+        ctrl = StereoServoController(
+            setup.model,
+            setup.tool_frame,
+            rig,
+            setup.points_tool,
+            law=law.split(":")[0],
+            jacobian=mode,
+            dt=setup.dt,
+            **kw,
+        )
         with pytest.raises((VisibilityError, PoseEstimationError)) as err:
             ctrl.compute(q, s, s_goal)
         assert "behind" in str(err.value)
@@ -233,8 +251,15 @@ def test_tiny_baseline_names_the_baseline(robots, law):
     s = rig.features(kin.points_world(setup.points_tool))
     rng = np.random.default_rng(1)
     kw = {"qp": QPOptions(backend="daqp")} if law.startswith("qp") else {}
-    ctrl = StereoServoController(setup.model, setup.tool_frame, rig, setup.points_tool,
-                                 law=law.split(":")[0], jacobian="estimated", **kw)
+    ctrl = StereoServoController(
+        setup.model,
+        setup.tool_frame,
+        rig,
+        setup.points_tool,
+        law=law.split(":")[0],
+        jacobian="estimated",
+        **kw,
+    )
     with pytest.raises(PoseEstimationError, match="baseline") as err:
         ctrl.compute(setup.q_start, s + rng.normal(0, 0.1, s.size), s_goal)
     assert "behind" not in str(err.value)
@@ -258,15 +283,18 @@ def test_fault_free_qp_never_locks_at_zero(robots, backend):
         ctrl = _controller(setup, f"qp:{backend}")
         outs = _run(ctrl, setup, None, steps=8)
         assert not any(o.info["qp_fallback"] for o in outs), (
-            name, [(o.info["status"], o.info["fallback_cause"]) for o in outs])
+            name,
+            [(o.info["status"], o.info["fallback_cause"]) for o in outs],
+        )
         assert all(np.abs(o.qdot).max() > 1e-4 for o in outs)
 
 
 @pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_solver_failure_falls_back_to_the_closed_form(robots, backend):
     setup = robots["panda"]
-    ctrl = make_controller(setup, "qp", qp=QPOptions(backend=backend, max_iter=1,
-                                                     time_budget=TEST_BUDGET_S))
+    ctrl = make_controller(
+        setup, "qp", qp=QPOptions(backend=backend, max_iter=1, time_budget=TEST_BUDGET_S)
+    )
     outs = _run(ctrl, setup, None, steps=3)
     for o in outs:  # an active-set solver may finish in one iteration: then it is just ok
         assert o.status in ("ok", "closed-form-fallback")
@@ -289,8 +317,13 @@ def test_posture_does_not_leak_into_the_task(robots, accelerate):
     # q_rest far beyond joint 3's upper bound: the posture pull pins that joint at its bound
     rest = q_goal.copy()
     rest[3] = kin.upper[3] + 1.0
-    ctrl = make_controller(dataclasses.replace(setup, q_rest=rest), "constrained",
-                           posture_gain=5.0, gain=2.0, accelerate=accelerate)
+    ctrl = make_controller(
+        dataclasses.replace(setup, q_rest=rest),
+        "constrained",
+        posture_gain=5.0,
+        gain=2.0,
+        accelerate=accelerate,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for _ in range(150):

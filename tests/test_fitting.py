@@ -47,8 +47,9 @@ def test_fit_verdict_reproduces_a_maxwell_sample_and_contradicts_an_anisotropic_
     r = _judge(np.linalg.norm(e, axis=1))
     assert r.verdict == CONTRADICTED and r.n == 400
     # a chi2(3) density on the norm (the paper's literal wording) is not Maxwell
-    assert _judge(stats.chi2.rvs(3, scale=0.002, size=400, random_state=rng)).verdict \
-        == CONTRADICTED
+    assert (
+        _judge(stats.chi2.rvs(3, scale=0.002, size=400, random_state=rng)).verdict == CONTRADICTED
+    )
     # a few Maxwell draws: not rejected, but not shown either
     assert _judge(stats.maxwell.rvs(size=6, random_state=rng)).verdict == NOT_TESTABLE
 
@@ -64,8 +65,10 @@ def test_fit_verdict_rules():
 
 
 def test_parametric_ks_has_its_level_and_power():
-    ps = [parametric_ks(stats.maxwell.rvs(size=60, random_state=RNG), "maxwell", 300, i)[1]
-          for i in range(60)]
+    ps = [
+        parametric_ks(stats.maxwell.rvs(size=60, random_state=RNG), "maxwell", 300, i)[1]
+        for i in range(60)
+    ]
     assert 0.0 <= np.mean(np.array(ps) < 0.05) <= 0.15  # about 5 % under the null
     x = stats.chi2.rvs(3, size=200, random_state=RNG)
     assert parametric_ks(x, "chi2_norm", 500)[1] > 0.01

@@ -28,14 +28,17 @@ def test_a_frame_of_another_size_is_refused_naming_both_sizes(rng):
         check_frame(_image(rng, (640, 480, 3)), 640, 480, "right")
 
 
-@pytest.mark.parametrize("bad, error, words", [
-    (None, InvalidInputError, "got None"),
-    ([[0, 1], [2, 3]], InvalidInputError, "got list"),
-    (np.zeros((480, 640, 3), np.float32), InvalidInputError, "got dtype float32"),
-    (np.zeros((480, 640, 3), np.uint16), InvalidInputError, "got dtype uint16"),
-    (np.zeros((480, 640, 4), np.uint8), ShapeError, r"shape \(480, 640, 4\) \(4 channels\)"),
-    (np.zeros((2, 480, 640, 3), np.uint8), ShapeError, "4 dimensions"),
-])
+@pytest.mark.parametrize(
+    "bad, error, words",
+    [
+        (None, InvalidInputError, "got None"),
+        ([[0, 1], [2, 3]], InvalidInputError, "got list"),
+        (np.zeros((480, 640, 3), np.float32), InvalidInputError, "got dtype float32"),
+        (np.zeros((480, 640, 3), np.uint16), InvalidInputError, "got dtype uint16"),
+        (np.zeros((480, 640, 4), np.uint8), ShapeError, r"shape \(480, 640, 4\) \(4 channels\)"),
+        (np.zeros((2, 480, 640, 3), np.uint8), ShapeError, "4 dimensions"),
+    ],
+)
 def test_malformed_frames_are_refused_with_what_was_expected(bad, error, words):
     with pytest.raises(error, match=words) as info:
         check_frame(bad, 640, 480)

@@ -87,8 +87,9 @@ def test_filter_compares_with_the_last_good_value(rng):
     rig, pts, s = _scene(rng)
     Jq = np.ones((s.size, 3))
     qdot, dt = np.full(3, 0.1), 0.01  # bound 2 * 0.3 * 0.01 + 1 = 1.006 px per row
-    gate = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
-                           image_margin=None)
+    gate = MeasurementGate(
+        rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None, image_margin=None
+    )
     assert gate.filter(s).valid.all()
     glitch = s.copy()
     glitch[0] += 300.0
@@ -101,8 +102,9 @@ def test_filter_compares_with_the_last_good_value(rng):
 
 def test_filter_reacquires_a_real_fast_motion(rng):
     rig, _, s = _scene(rng)
-    gate = MeasurementGate(rig, jump_floor=0.0, epipolar_threshold=None, image_margin=None,
-                           reacquire_after=3)
+    gate = MeasurementGate(
+        rig, jump_floor=0.0, epipolar_threshold=None, image_margin=None, reacquire_after=3
+    )
     Jq, qdot = np.zeros((s.size, 2)), np.zeros(2)  # the command explains no motion at all
     gate.filter(s)
     moved = s + 40.0
@@ -125,18 +127,21 @@ def test_filter_allows_the_motion_of_a_whole_frame_interval(rng):
     rig, _, s = _scene(rng)
     Jq = np.full((s.size, 3), 100.0)
     qdot, dt = np.full(3, 1.0), 0.01  # 2 * 300 * 0.01 = 6 px per cycle, + 1 px floor
-    gate = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
-                           image_margin=None)
+    gate = MeasurementGate(
+        rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None, image_margin=None
+    )
     gate.filter(s)
     for _ in range(9):  # nine cycles on the same (held) frame
         assert gate.filter(s, qdot, Jq, dt).valid.all()
     assert gate.filter(s + 50.0, qdot, Jq, dt).valid.all()  # 10 cycles explain 60 px + 1
-    one = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
-                          image_margin=None)
+    one = MeasurementGate(
+        rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None, image_margin=None
+    )
     one.filter(s)
     assert one.filter(s + 50.0, qdot, Jq, dt).dropped == [0, 1, 2, 3, 4, 5]  # one cycle: 7 px
-    still = MeasurementGate(rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None,
-                            image_margin=None)
+    still = MeasurementGate(
+        rig, jump_slack=2.0, jump_floor=1.0, epipolar_threshold=None, image_margin=None
+    )
     still.filter(s)
     for _ in range(9):
         still.filter(s, np.zeros(3), Jq, dt)

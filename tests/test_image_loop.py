@@ -47,8 +47,9 @@ def test_prediction_removes_the_overshoot_of_a_late_camera(panda):
     runs = {}
     for predict in (False, True):
         c = make_controller(panda, "stereo", gain=8.0, dt=0.002)
-        runs[predict] = simulate_images(panda, c, KinematicWorld(panda), 1500,
-                                        timing=CameraTiming(30.0, 0.1, predict))
+        runs[predict] = simulate_images(
+            panda, c, KinematicWorld(panda), 1500, timing=CameraTiming(30.0, 0.1, predict)
+        )
     assert _overshoot(runs[False]) > 0.1
     assert _overshoot(runs[True]) < 0.01
     assert runs[True].final_error_3d_m < 1e-6

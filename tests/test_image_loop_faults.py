@@ -107,8 +107,10 @@ class FakeCamera:
 
     def measure(self, frame: Frame):
         m = len(self.world.setup.points_tool)
-        cols = [np.frombuffer(img.reshape(-1)[: 16 * m].tobytes(), np.float64).reshape(m, 2)
-                for img in (frame.left, frame.right)]
+        cols = [
+            np.frombuffer(img.reshape(-1)[: 16 * m].tobytes(), np.float64).reshape(m, 2)
+            for img in (frame.left, frame.right)
+        ]
         s = np.hstack(cols).ravel()
         return s, ~np.isnan(s).reshape(-1, 4).any(axis=1)
 
@@ -118,7 +120,7 @@ def _controller(setup, law="constrained", **kw):
 
 
 def _after(t0: float):
-    return lambda kind: (lambda t: kind if t >= t0 - 1e-9 else None)
+    return lambda kind: lambda t: kind if t >= t0 - 1e-9 else None
 
 
 def test_the_fake_camera_servoes_like_the_kinematic_world(panda):
@@ -155,14 +157,19 @@ def test_a_frozen_camera_stops_the_arm_within_the_age_limit(panda, kind, law):
     np.testing.assert_array_equal(cam.commands[-1], 0.0)
 
 
-@pytest.mark.parametrize("kind, words", [
-    ("raise", "the camera raised OSError: USB transfer failed"),
-    ("none", "got None"),
-    ("small", ("expected a 640x480 uint8 image of shape (480, 640) or (480, 640, 3), "
-               "got 320x240 px")),
-    ("float32", "right frame: expected a 640x480 uint8 image"),
-    ("rgba", "(4 channels)"),
-])
+@pytest.mark.parametrize(
+    "kind, words",
+    [
+        ("raise", "the camera raised OSError: USB transfer failed"),
+        ("none", "got None"),
+        (
+            "small",
+            ("expected a 640x480 uint8 image of shape (480, 640) or (480, 640, 3), got 320x240 px"),
+        ),
+        ("float32", "right frame: expected a 640x480 uint8 image"),
+        ("rgba", "(4 channels)"),
+    ],
+)
 def test_a_failing_camera_ends_the_run_with_a_camera_fault(panda, kind, words):
     t_fail = 0.3
     cam = FakeCamera(panda, _after(t_fail)(kind))
@@ -229,11 +236,14 @@ class _Boom(RuntimeError):
     pass
 
 
-@pytest.mark.parametrize("raised, expected", [
-    (_Boom("viewer crashed"), LoopAbortedError),
-    (KeyboardInterrupt(), KeyboardInterrupt),
-    (NonFiniteError("a package error"), NonFiniteError),
-])
+@pytest.mark.parametrize(
+    "raised, expected",
+    [
+        (_Boom("viewer crashed"), LoopAbortedError),
+        (KeyboardInterrupt(), KeyboardInterrupt),
+        (NonFiniteError("a package error"), NonFiniteError),
+    ],
+)
 def test_an_abnormal_end_commands_zero_last_and_raises(panda, raised, expected):
     cam = FakeCamera(panda)
     c = _controller(panda)
@@ -282,20 +292,31 @@ def test_the_caller_s_age_limit_is_kept(panda):
     first = status.index(ControlStatus.STOPPED_STALE.value)
     assert 0.2 + 0.5 - 1 / 30 <= first * DT <= 0.2 + 0.5 + DT
     # and the timing's own limit, when the controller has none
-    tr = simulate_images(panda, _controller(panda), FakeCamera(panda, _after(0.2)("freeze")), 500,
-                         timing=CameraTiming(max_feature_age_s=0.25))
+    tr = simulate_images(
+        panda,
+        _controller(panda),
+        FakeCamera(panda, _after(0.2)("freeze")),
+        500,
+        timing=CameraTiming(max_feature_age_s=0.25),
+    )
     first = tr.extra["status"].index(ControlStatus.STOPPED_STALE.value)
     assert 0.2 + 0.25 - 1 / 30 <= first * DT <= 0.2 + 0.25 + DT
 
 
-@pytest.mark.parametrize("law, predict", [("constrained", False), ("qp", False),
-                                           ("constrained", True)])
+@pytest.mark.parametrize(
+    "law, predict", [("constrained", False), ("qp", False), ("constrained", True)]
+)
 def test_a_fault_free_run_with_the_gate_gates_nothing(panda, law, predict):
     """The jump allowance covers the whole frame interval: a new 30 Hz frame moves the
     features by more than one 2 ms cycle (plus the 5 px floor) explains, and passes."""
     c = _controller(panda, law, gate=True)
-    tr = simulate_images(panda, c, KinematicWorld(panda, noise_px=0.1, seed=3), 600,
-                         timing=CameraTiming(predict=predict))
+    tr = simulate_images(
+        panda,
+        c,
+        KinematicWorld(panda, noise_px=0.1, seed=3),
+        600,
+        timing=CameraTiming(predict=predict),
+    )
     assert not any(tr.extra.get("gate", []))
     assert ControlStatus.REDUCED.value not in tr.extra["status"]
     frames = np.round(np.array(tr.extra["frame_time_s"]) / DT).astype(int)
@@ -343,7 +364,7 @@ class _FalseTag:
         left = frame.left.copy()
         patch = left[v0:v1, u0:u1].copy()
         left[v0:v1, u0:u1] = 255
-        left[v0 + dv:v1 + dv, u0 + du:u1 + du] = patch
+        left[v0 + dv : v1 + dv, u0 + du : u1 + du] = patch
         self.pasted += 1
         return frame._replace(left=left)
 
@@ -372,7 +393,7 @@ def test_a_false_tag_in_one_image_is_gated_and_the_arm_does_not_jump(panda, mujo
     before = speed[gated[0] - 1]
     assert before > 0.5
     assert np.all(np.diff(speed[gated[0] - 1 : gated[-1] + 1]) <= 1e-12)
-    assert speed[gated[0]:].max() <= before + 1e-12
+    assert speed[gated[0] :].max() <= before + 1e-12
     # without the gate the same images are obeyed: the arm jumps toward the false tag
     off = np.linalg.norm(runs[False].qdot, axis=1)
-    assert off[gated[0]:].max() > 2.0 * before
+    assert off[gated[0] :].max() > 2.0 * before

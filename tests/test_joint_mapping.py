@@ -116,8 +116,9 @@ def test_acceleration_limit_bounds_the_step(rng):
 
 def test_acceleration_limit_yields_to_a_position_bound():
     q, prev = np.array([0.999]), np.array([1.0])
-    out = limit_joint_velocity(q, np.array([1.0]), 0.01, np.array([-1.0]), np.array([1.0]),
-                               np.array([2.0]), prev, 1.0)
+    out = limit_joint_velocity(
+        q, np.array([1.0]), 0.01, np.array([-1.0]), np.array([1.0]), np.array([2.0]), prev, 1.0
+    )
     assert q[0] + out.qdot[0] * 0.01 <= 1.0  # stops at the bound, harder than a_max allows
     assert out.at_limit.tolist() == [0]
 

@@ -135,9 +135,17 @@ def test_law_step_stands_alone(panda, law):
     from constrained_servo.controller.law_steps import make_law_step
 
     ctrl = make_controller(panda, law, accelerate="numpy")
-    config = LawConfig(law=ctrl.law, rig=panda.rig, points_tool=panda.points_tool,
-                       gain=ctrl.gain, gain_schedule=None, dt=ctrl.dt, damping=ctrl.damping,
-                       q_rest=panda.q_rest, posture_gain=0.0)
+    config = LawConfig(
+        law=ctrl.law,
+        rig=panda.rig,
+        points_tool=panda.points_tool,
+        gain=ctrl.gain,
+        gain_schedule=None,
+        dt=ctrl.dt,
+        damping=ctrl.damping,
+        q_rest=panda.q_rest,
+        posture_gain=0.0,
+    )
     kin = KinematicState(panda.model, panda.tool_frame)
     steps = make_law_step(config, kin, "numpy", None)
     assert steps.step is steps.numpy and not steps.step.checks_inputs

@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "constrained_servo"
 
 #: Layers, lowest first. A module may import its own layer and those below.
 LAYERS: list[set[str]] = [
-    {"exceptions", "_checks", "_paths", "constants", "linalg"},
+    {"exceptions", "_checks", "_paths", "constants", "linalg", "toml_io"},
     {"geometry"},
     {"robot"},
     {"laws"},
@@ -28,8 +28,12 @@ LAYERS: list[set[str]] = [
     {"cli"},
 ]
 #: Imports forbidden inside a layer (or across layers that the order alone would allow).
-FORBIDDEN = {("vision", "world"), ("world", "vision"), ("world", "controller"),
-             ("vision", "controller")}
+FORBIDDEN = {
+    ("vision", "world"),
+    ("world", "vision"),
+    ("world", "controller"),
+    ("vision", "controller"),
+}
 #: Public re-export shims at the top of the package, and the package itself.
 TOP = {"__init__", "pink", "control_output", "__main__"}
 
@@ -56,7 +60,8 @@ def _module_name(path: Path) -> str:
 def _is_type_checking(node: ast.If) -> bool:
     t = node.test
     return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
-        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING"
+    )
 
 
 def _imports(path: Path) -> set[str]:
@@ -113,8 +118,9 @@ def test_no_upward_import() -> None:
             elif g_to == "__init__" or g_to in TOP:
                 continue
             elif _layer(g_to) > _layer(g_from) or (g_from, g_to) in FORBIDDEN:
-                bad.append(f"{module} (layer {_layer(g_from)}) imports {target} "
-                           f"(layer {_layer(g_to)})")
+                bad.append(
+                    f"{module} (layer {_layer(g_from)}) imports {target} (layer {_layer(g_to)})"
+                )
     assert not bad, "upward or forbidden imports:\n" + "\n".join(sorted(bad))
 
 
@@ -140,7 +146,7 @@ def test_no_import_cycle() -> None:
         stack.append(m)
         for t in edges.get(m, ()):
             if state.get(t) == 1:
-                cycles.append(stack[stack.index(t):] + [t])
+                cycles.append(stack[stack.index(t) :] + [t])
             elif t not in state:
                 dfs(t)
         stack.pop()
@@ -162,8 +168,10 @@ def test_nothing_imports_studies_or_cli() -> None:
 def test_checker_sees_an_upward_import(tmp_path: Path) -> None:
     """The walker itself: a function-level upward import is found, a TYPE_CHECKING one not."""
     f = tmp_path / "mod.py"
-    f.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .a import X\n"
-                 "def g():\n    from ..studies import run\n")
+    f.write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .a import X\n"
+        "def g():\n    from ..studies import run\n"
+    )
     global PACKAGE
     saved, PACKAGE = PACKAGE, tmp_path.parent
     try:

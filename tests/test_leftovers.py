@@ -23,9 +23,15 @@ def test_a_replay_that_played_to_the_end_reads_its_end(tmp_path):
     tr = simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 20)
     replay = build_replay(setup, {"constrained": tr}, meshes=None)
     page = tmp_path / "replay.html"
-    page.write_text(scene_html(replay.window, "t", replay.legend,
-                               progressive=[p._asdict() for p in replay.progressive],
-                               duration=replay.duration))
+    page.write_text(
+        scene_html(
+            replay.window,
+            "t",
+            replay.legend,
+            progressive=[p._asdict() for p in replay.progressive],
+            duration=replay.duration,
+        )
+    )
     # played (no #t=), for much longer than its 0.4 s: meshcat rewinds its actions at the end
     dom = page_dom(page, at=None, settle_ms=3000)
     readout = re.search(r'<div id="cs-time"[^>]*>([^<]*)</div>', dom).group(1)
@@ -37,9 +43,10 @@ def demo_traces():
     """The demo's kinematic scenario: every closed-form law, noise 0.1 px, goal noise 1 px."""
     setup = load_robot("panda")
     sc = Scenario.from_setup(setup, goal_noise_px=1.0, noise_px=0.1)
-    return setup, {law: simulate(sc, make_controller(setup, law, gain=3.0), 150,
-                                 record_measured=True)
-                   for law in ("left", "right", "stereo", "constrained")}
+    return setup, {
+        law: simulate(sc, make_controller(setup, law, gain=3.0), 150, record_measured=True)
+        for law in ("left", "right", "stereo", "constrained")
+    }
 
 
 def _captured(monkeypatch):
@@ -86,8 +93,14 @@ def _pinned_at_zero(seed):
     A = rng.normal(size=(n, n))
     q = 10 ** rng.uniform(0, 4) * rng.normal(size=n)
     G = rng.normal(size=(n, n))
-    return QPProblem(A @ A.T + 1e-3 * np.eye(n), q, G=np.vstack([G, -G]), h=np.zeros(2 * n),
-                     lb=-np.ones(n), ub=np.ones(n))
+    return QPProblem(
+        A @ A.T + 1e-3 * np.eye(n),
+        q,
+        G=np.vstack([G, -G]),
+        h=np.zeros(2 * n),
+        lb=-np.ones(n),
+        ub=np.ones(n),
+    )
 
 
 @pytest.mark.parametrize("seed", [10, 52, 82, 85])

@@ -53,10 +53,12 @@ def test_lens_remap_maps_rays_where_project_puts_them(lens_setup):
     uv, pts = uv[inside], pts[inside]
     iu, iv = np.floor(uv).astype(int), np.floor(uv).astype(int)
     fu, fv = uv[:, 0] - iu[:, 0], uv[:, 1] - iv[:, 1]
+
     def interp(m):
         a, b = m[iv[:, 1], iu[:, 0]], m[iv[:, 1], iu[:, 0] + 1]
         c, d = m[iv[:, 1] + 1, iu[:, 0]], m[iv[:, 1] + 1, iu[:, 0] + 1]
         return (1 - fv) * ((1 - fu) * a + fu * b) + fv * ((1 - fu) * c + fu * d)
+
     src = np.column_stack([interp(lens.map_x), interp(lens.map_y)])
     np.testing.assert_allclose(src, r.project(pts).pixels, atol=0.02)
 
@@ -77,8 +79,9 @@ def test_rendered_through_the_lens_and_undistorted(lens_setup):
     raw, _ = Measurement(lens_setup, undistort=False)(frame)
     assert valid.all()
     pinhole = rig.features(pts)
-    distorted = np.concatenate([rig.left.project(pts).pixels, rig.right.project(pts).pixels],
-                               axis=1).reshape(-1)
+    distorted = np.concatenate(
+        [rig.left.project(pts).pixels, rig.right.project(pts).pixels], axis=1
+    ).reshape(-1)
     assert np.abs(pinhole - distorted).max() > 2.0  # the lens matters here
     assert np.abs(s - pinhole).max() < 0.4  # detector accuracy (~0.2 px on pinhole renders)
     assert np.abs(raw - distorted).max() < 0.4
@@ -100,7 +103,8 @@ def test_calibration_recovers_the_lens(lens_setup):
     assert report.epipolar_rms_true_px < 0.2  # the rendering's lens is the model's
     fixed = run_calibration(lens_setup, views=10, seed=3, fix_distortion=True)
     assert max(fixed.errors[n].position_mm for n in ("left", "right")) > 3 * max(
-        report.errors[n].position_mm for n in ("left", "right"))
+        report.errors[n].position_mm for n in ("left", "right")
+    )
 
 
 class _ModelGoal:

@@ -66,7 +66,8 @@ def _q_near_start(setup, rng):
 def test_tool_points_match_the_rig_and_the_world_aligned_jacobian(setup, rng):
     q = _q_near_start(setup, rng)
     img = ToolPointsModel(setup.rig, setup.tool_frame, setup.points_tool).evaluate(
-        _configuration(setup, q))
+        _configuration(setup, q)
+    )
     fj, J_tool = _truth(setup, q)
     m = len(setup.points_tool)
     J = np.matmul(img.pixel_rate, img.point_jacobian).reshape(4 * m, -1)
@@ -117,8 +118,13 @@ def test_constrained_task_is_eq9_weighting_at_the_measurement(setup, rng):
     stereo = StereoServoTask(setup.rig, setup.tool_frame, setup.points_tool, law="stereo")
     stereo.set_target(s_goal)
     with pytest.raises(AssertionError, match="Jacobian mismatch"):
-        assert_jacobian(weighted_features, q0, stereo.compute_jacobian(conf), rtol=1e-6,
-                        retract=_retract(setup.model))
+        assert_jacobian(
+            weighted_features,
+            q0,
+            stereo.compute_jacobian(conf),
+            rtol=1e-6,
+            retract=_retract(setup.model),
+        )
 
 
 def test_predicted_features_satisfy_eq12(panda, rng):
@@ -150,8 +156,9 @@ def test_cache_follows_the_configuration_and_the_measurement(panda, rng):
 
 def test_barrier_values_and_jacobian(setup, rng):
     margin, z_min = 12.0, 0.2
-    barrier = VisibilityBarrier(setup.rig, setup.tool_frame, setup.points_tool, margin,
-                                min_depth=z_min)
+    barrier = VisibilityBarrier(
+        setup.rig, setup.tool_frame, setup.points_tool, margin, min_depth=z_min
+    )
     q0 = _q_near_start(setup, rng)
     m = len(setup.points_tool)
     assert barrier.dim == 10 * m
@@ -169,15 +176,26 @@ def test_barrier_values_and_jacobian(setup, rng):
     for c, cam in enumerate((setup.rig.left, setup.rig.right)):
         proj = cam.project(kin.points_world(setup.points_tool))
         u, v = proj.pixels.T
-        ref = np.column_stack([u - margin, cam.width - margin - u, v - margin,
-                               cam.height - margin - v, proj.depths - z_min])
+        ref = np.column_stack(
+            [
+                u - margin,
+                cam.width - margin - u,
+                v - margin,
+                cam.height - margin - v,
+                proj.depths - z_min,
+            ]
+        )
         np.testing.assert_allclose(hv[:, c], ref, atol=1e-9)
 
 
 def _border_distance(setup, q):
     s = _truth(setup, q)[0].features.reshape(-1, 2, 2)
-    size = np.array([[setup.rig.left.width, setup.rig.left.height],
-                     [setup.rig.right.width, setup.rig.right.height]])
+    size = np.array(
+        [
+            [setup.rig.left.width, setup.rig.left.height],
+            [setup.rig.right.width, setup.rig.right.height],
+        ]
+    )
     return float(np.minimum(s, size - s).min())
 
 
@@ -231,12 +249,12 @@ def test_first_step_agrees_with_our_qp_law(setup):
     fj, J_tool = _truth(setup, setup.q_start)
     ours = ctrl.compute(setup.q_start, fj.features, s_goal)
     assert ours.info["active_limits"] == [] and not ours.info["qp_fallback"]
-    task = StereoServoTask(setup.rig, setup.tool_frame, setup.points_tool,
-                           gain=ctrl.gain * ctrl.dt)
+    task = StereoServoTask(setup.rig, setup.tool_frame, setup.points_tool, gain=ctrl.gain * ctrl.dt)
     task.set_target(s_goal)
     task.set_measurement(fj.features)
-    v = pink.solve_ik(_configuration(setup, setup.q_start), [task], ctrl.dt, solver="daqp",
-                      limits=[])
+    v = pink.solve_ik(
+        _configuration(setup, setup.q_start), [task], ctrl.dt, solver="daqp", limits=[]
+    )
     screw = J_tool @ v
     assert np.linalg.norm(screw - ours.screw) <= 1e-6 * np.linalg.norm(ours.screw)
     assert np.linalg.norm(v - ours.qdot) <= 1e-6 * np.linalg.norm(ours.qdot)
@@ -244,14 +262,21 @@ def test_first_step_agrees_with_our_qp_law(setup):
 
 def test_pink_controller_reaches_the_goal_like_the_closed_form(panda):
     sc = Scenario.from_setup(panda)
-    tr = simulate(sc, PinkServoController(panda.model, panda.tool_frame, panda.rig,
-                                          panda.points_tool, panda.gain, panda.dt), 400)
+    tr = simulate(
+        sc,
+        PinkServoController(
+            panda.model, panda.tool_frame, panda.rig, panda.points_tool, panda.gain, panda.dt
+        ),
+        400,
+    )
     ref = simulate(sc, make_controller(panda, "constrained"), 400)
     assert tr.law == "pink" and tr.converged
     # Same first-order decay exp(-g t) as the closed form: e^-8 of the start after 8 s.
     assert tr.final_error_3d_m == pytest.approx(ref.final_error_3d_m, rel=1e-2)
-    assert tr.final_error_3d_m < 1e-3 * np.linalg.norm(
-        tr.points_world[0] - tr.goal_points_world, axis=1).mean()
+    assert (
+        tr.final_error_3d_m
+        < 1e-3 * np.linalg.norm(tr.points_world[0] - tr.goal_points_world, axis=1).mean()
+    )
     assert abs(tr.iterations_to_converge - ref.iterations_to_converge) <= 2
     np.testing.assert_allclose(tr.features[-1], ref.features[-1], atol=1e-3)
 
@@ -277,8 +302,9 @@ def test_bad_input_raises_project_errors(panda):
     with pytest.raises(InvalidInputError, match=r"\[0, 1\]"):
         StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, gain=2.0)
     with pytest.raises(ShapeError):
-        StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, law="left",
-                        cost=np.ones(16))
+        StereoServoTask(
+            panda.rig, panda.tool_frame, panda.points_tool, law="left", cost=np.ones(16)
+        )
     other = StereoServoTask(panda.rig, "no_such_frame", panda.points_tool)
     other.set_target(_goal(panda))
     with pytest.raises(RobotConfigError, match="no_such_frame.*panda_hand_tcp"):
@@ -293,8 +319,14 @@ def test_bad_input_raises_project_errors(panda):
 
 
 def test_task_with_vector_cost_in_pinks_objective(panda):
-    task = StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, law="left",
-                           cost=np.full(8, 2.0), lm_damping=1e-3)
+    task = StereoServoTask(
+        panda.rig,
+        panda.tool_frame,
+        panda.points_tool,
+        law="left",
+        cost=np.full(8, 2.0),
+        lm_damping=1e-3,
+    )
     task.set_target(_goal(panda))
     conf = _configuration(panda, panda.q_start)
     H, c = task.compute_qp_objective(conf)
@@ -336,7 +368,11 @@ def test_pink_stack_script_runs_briefly(tmp_path, capsys):
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| ")]
     assert [r.split(" | ")[0][2:] for r in rows[1:]] == [
-        "closed-form constrained", "qp", "pink task", "pink stack"]
+        "closed-form constrained",
+        "qp",
+        "pink task",
+        "pink stack",
+    ]
     assert "iterations" in rows[0] and "median step [us]" in rows[0]
     assert html.stat().st_size > 100_000 and "pink stack" in html.read_text()
 
@@ -348,8 +384,9 @@ def test_compiled_task_matches_numpy(panda, law, rng):
     if find_compiler() is None:
         pytest.skip("needs a C compiler (apt-get install gcc)")
     ref = StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, law=law)
-    fast = StereoServoTask(panda.rig, panda.tool_frame, panda.points_tool, law=law,
-                           accelerate="compiled")
+    fast = StereoServoTask(
+        panda.rig, panda.tool_frame, panda.points_tool, law=law, accelerate="compiled"
+    )
     s_goal = _goal(panda)
     for task in (ref, fast):
         task.set_target(s_goal)

@@ -32,9 +32,13 @@ def test_sampson_distance_matches_the_distance_to_the_manifold(panda, rng):
     F = panda.rig.F
     s = panda.rig.features(np.array([[0.5, 0.05, 0.3]])) + rng.normal(scale=0.8, size=4)
     d = sampson_distance(F, s)[0]
-    res = minimize(lambda x: x @ x, np.zeros(4), method="SLSQP",
-                   constraints={"type": "eq", "fun": lambda x: epipolar_residual(F, s + x)},
-                   options={"ftol": 1e-14})
+    res = minimize(
+        lambda x: x @ x,
+        np.zeros(4),
+        method="SLSQP",
+        constraints={"type": "eq", "fun": lambda x: epipolar_residual(F, s + x)},
+        options={"ftol": 1e-14},
+    )
     assert res.success
     assert d == pytest.approx(np.sqrt(res.fun), rel=1e-3)
     assert d > 0.05  # the noise moved the point off the manifold
@@ -52,11 +56,19 @@ def test_epipolar_segments_lie_on_the_line():
 
 def test_plot_all_writes_every_figure(panda, tmp_path):
     sc = Scenario.from_setup(panda, goal_noise_px=1.0, noise_px=0.1)
-    traces = {law: simulate(sc, make_controller(panda, law), 40, record_measured=True)
-              for law in ("left", "constrained")}
+    traces = {
+        law: simulate(sc, make_controller(panda, law), 40, record_measured=True)
+        for law in ("left", "constrained")
+    }
     paths = plot_all(traces, panda.rig, tmp_path, panda.joint_names)
     names = {p.stem for p in paths}
-    assert names == {"image_trajectories", "tool_paths", "screws", "errors", "epipolar_residual",
-                     "joints"}
+    assert names == {
+        "image_trajectories",
+        "tool_paths",
+        "screws",
+        "errors",
+        "epipolar_residual",
+        "joints",
+    }
     for p in paths:
         assert p.stat().st_size > 10_000

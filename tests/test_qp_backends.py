@@ -58,21 +58,36 @@ def test_backend_matches_brute_force_and_reuses_its_solver(backend, rng):
     p = _random_qp(rng, n=4, k=3)  # new structure: a new setup
     assert np.allclose(solver.solve(p).x, _brute_force(p), atol=1e-6)
     p = QPProblem(p.P, p.q, lb=p.lb, ub=p.ub)  # bounds only
-    assert np.allclose(solver.solve(p).x, _brute_force(QPProblem(
-        p.P, p.q, np.zeros((0, 4)), np.zeros(0), lb=p.lb, ub=p.ub)), atol=1e-6)
+    assert np.allclose(
+        solver.solve(p).x,
+        _brute_force(QPProblem(p.P, p.q, np.zeros((0, 4)), np.zeros(0), lb=p.lb, ub=p.ub)),
+        atol=1e-6,
+    )
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_infeasible_problem_raises(backend):
-    p = QPProblem(np.eye(2), np.zeros(2), G=np.array([[1.0, 0.0]]), h=np.array([-1.0]),
-                  lb=np.zeros(2), ub=np.ones(2))
+    p = QPProblem(
+        np.eye(2),
+        np.zeros(2),
+        G=np.array([[1.0, 0.0]]),
+        h=np.array([-1.0]),
+        lb=np.zeros(2),
+        ub=np.ones(2),
+    )
     with pytest.raises(SolverError):
         make_backend(backend).solve(p)
 
 
 def test_direct_backends_name_infeasibility():
-    p = QPProblem(np.eye(2), np.zeros(2), G=np.array([[1.0, 0.0]]), h=np.array([-1.0]),
-                  lb=np.zeros(2), ub=np.ones(2))
+    p = QPProblem(
+        np.eye(2),
+        np.zeros(2),
+        G=np.array([[1.0, 0.0]]),
+        h=np.array([-1.0]),
+        lb=np.zeros(2),
+        ub=np.ones(2),
+    )
     for backend in ("daqp", "osqp", "proxsuite"):
         if backend in BACKENDS:
             with pytest.raises(InfeasibleProblemError):

@@ -103,8 +103,11 @@ def test_pinned_stage_detection_against_sampling(rng):
             assert not pinned
         elif not pinned:  # sampling may miss a thin cone: check with a tiny LP of our own
             from scipy.optimize import linprog
-            best = max(-linprog(-d, A_ub=A, b_ub=np.zeros(len(A)), bounds=[(-1, 1)] * k).fun
-                       for d in np.vstack([np.eye(k), -np.eye(k)]))
+
+            best = max(
+                -linprog(-d, A_ub=A, b_ub=np.zeros(len(A)), bounds=[(-1, 1)] * k).fun
+                for d in np.vstack([np.eye(k), -np.eye(k)])
+            )
             assert best > 1e-9
 
 
@@ -199,8 +202,9 @@ def test_ur5_elbow_singularity_is_not_a_failure():
     q = ur5.q_start.copy()
     q[2] = 0.0
     for spec in [b for b in ("proxsuite", "qpsolvers:proxqp", "daqp") if b in BACKENDS]:
-        ctrl = make_controller(ur5, "qp", qp=QPOptions(backend=spec, secondary=("posture",)),
-                               posture_gain=0.5)
+        ctrl = make_controller(
+            ur5, "qp", qp=QPOptions(backend=spec, secondary=("posture",)), posture_gain=0.5
+        )
         s = features(ur5, q)
         out = ctrl.compute(q, s, goal_features(ur5))
         assert out.info["status"] == "ok", (spec, out.info)
@@ -242,8 +246,15 @@ def test_line_stage_is_the_solved_second_stage(panda):
     rng = np.random.default_rng(4)
     backend = make_backend("daqp")
     clipped = 0
-    cycles = [_cycle(panda, QPOptions(backend="daqp", secondary=("posture", "joint-limits"),
-                                      visibility_margin=margin)) for margin in (None, 20.0)]
+    cycles = [
+        _cycle(
+            panda,
+            QPOptions(
+                backend="daqp", secondary=("posture", "joint-limits"), visibility_margin=margin
+            ),
+        )
+        for margin in (None, 20.0)
+    ]
     for trial in range(40):
         ctrl, cyc = cycles[trial % 2]
         x1 = ctrl.law_step.qp._stage1(cyc)

@@ -34,8 +34,9 @@ def _run_against_eq9(setup, backend, steps):
         assert out.info["active_limits"] == [] and not out.info["qp_fallback"]
         assert np.all(np.abs(out.qdot) < kin.velocity_limit)  # no bound active
         J = ctrl.image_jacobian(s, s_goal)
-        ref = constrained_screw(J, epipolar_projector(epipolar_gradient(setup.rig.F, s)),
-                                s - s_goal, ctrl.gain)
+        ref = constrained_screw(
+            J, epipolar_projector(epipolar_gradient(setup.rig.F, s)), s - s_goal, ctrl.gain
+        )
         worst = max(worst, np.linalg.norm(out.screw - ref) / np.linalg.norm(ref))
         screws.append(out.screw)
         q = kin.integrate(q, out.qdot, ctrl.dt)
@@ -108,7 +109,7 @@ def test_start_slightly_outside_a_limit_recovers_with_a_warning(setup, backend):
     assert np.all(tr.q[:, j] <= q_start[j] + 1e-12)
     inside = np.flatnonzero(tr.q[:, j] <= up)
     assert inside.size and inside[0] < 30
-    _assert_within_limits(setup, tr.q[inside[0]:])
+    _assert_within_limits(setup, tr.q[inside[0] :])
     others = np.delete(np.arange(setup.model.nq), j)
     assert np.all(tr.q[:, others] <= setup.model.upperPositionLimit[others])
 
@@ -118,8 +119,11 @@ def _infeasible_case(panda):
     s = features(panda, panda.q_start)
     size = np.tile([640.0, 480.0, 640.0, 480.0], len(panda.points_tool))
     margin = float(np.minimum(s, size - s).min()) + 5.0  # the nearest border is 5 px too close
-    return s, goal_features(panda), QPOptions(backend="daqp", visibility_margin=margin,
-                                              velocity_scale=1e-9)
+    return (
+        s,
+        goal_features(panda),
+        QPOptions(backend="daqp", visibility_margin=margin, velocity_scale=1e-9),
+    )
 
 
 def test_infeasible_qp_strict_raises_default_stops(panda):
@@ -173,8 +177,9 @@ def test_visibility_constraint_keeps_points_inside(panda):
     free = simulate(sc, make_controller(panda, "qp", gain=2.0, qp=QPOptions(backend="daqp")), 150)
     u_free = free.features.reshape(len(free.features), -1, 4)[:, :, 0]
     assert u_free.max() > 640  # the plain law carries the point out of the left image
-    ctrl = make_controller(panda, "qp", gain=2.0,
-                           qp=QPOptions(backend="daqp", visibility_margin=10.0))
+    ctrl = make_controller(
+        panda, "qp", gain=2.0, qp=QPOptions(backend="daqp", visibility_margin=10.0)
+    )
     tr = simulate(sc, ctrl, 150)
     f = tr.features.reshape(len(tr.features), -1, 2)
     size = np.array([640.0, 480.0])
@@ -189,8 +194,9 @@ def test_strict_priority_keeps_the_primary_screw(panda, backend, rng):
     s = features(panda, q)
     base = make_controller(panda, "qp", qp=QPOptions(backend=backend)).compute(q, s, s_goal)
     for task in ("posture", "joint-limits"):
-        ctrl = make_controller(panda, "qp", qp=QPOptions(backend=backend, secondary=(task,),
-                                                         priority="strict"))
+        ctrl = make_controller(
+            panda, "qp", qp=QPOptions(backend=backend, secondary=(task,), priority="strict")
+        )
         out = ctrl.compute(q, s, s_goal)
         assert np.linalg.norm(out.screw - base.screw) <= 1e-6 * np.linalg.norm(base.screw)
         if task == "posture":
@@ -234,8 +240,11 @@ def test_one_point_converges_while_orientation_follows_a_secondary_task(setup, p
         q = setup.q_start.copy()
         for _ in range(250):
             kin.update(q)
-            q = kin.integrate(q, ctrl.compute(q, setup.rig.features(kin.points_world(points)),
-                                              s_goal).qdot, setup.dt)
+            q = kin.integrate(
+                q,
+                ctrl.compute(q, setup.rig.features(kin.points_world(points)), s_goal).qdot,
+                setup.dt,
+            )
         kin.update(q)
         err_px = np.abs(setup.rig.features(kin.points_world(points)) - s_goal).max()
         err_rot = np.linalg.norm(OrientationTask(R_goal).rotation_error(kin))

@@ -99,8 +99,14 @@ def test_visibility_rows_match_the_linearised_images(panda, rng):
 
 
 def test_problem_check_and_violation():
-    p = QPProblem(np.eye(2), np.zeros(2), G=np.array([[1.0, 0.0]]), h=np.array([1.0]),
-                  lb=-np.ones(2), ub=np.ones(2))
+    p = QPProblem(
+        np.eye(2),
+        np.zeros(2),
+        G=np.array([[1.0, 0.0]]),
+        h=np.array([1.0]),
+        lb=-np.ones(2),
+        ub=np.ones(2),
+    )
     p.check()
     assert p.violation(np.array([0.5, 0.5])) == 0.0
     assert p.violation(np.array([1.5, 0.0])) == pytest.approx(0.5)
@@ -111,8 +117,14 @@ def test_problem_check_and_violation():
 
 
 def test_options_from_the_cli_dict_and_errors():
-    o = QPOptions.parse({"backend": "daqp", "objective": "stacked",
-                         "secondary": ["posture", "joint-limits"], "visibility_margin": None})
+    o = QPOptions.parse(
+        {
+            "backend": "daqp",
+            "objective": "stacked",
+            "secondary": ["posture", "joint-limits"],
+            "visibility_margin": None,
+        }
+    )
     assert o.backend == "daqp" and o.objective == "stacked"
     assert o.secondary == ("posture", "joint-limits") and o.visibility_margin is None
     assert QPOptions(secondary="posture,orientation").secondary == ("posture", "orientation")

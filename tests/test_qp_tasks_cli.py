@@ -60,9 +60,27 @@ def test_joint_limit_task_is_silent_away_from_the_limits(panda):
 
 def test_cli_run_qp_writes_active_limits_and_solve_times(tmp_path, capsys):
     out = tmp_path / "trace.json"
-    rc = main(["run", "--robot", "panda", "--law", "qp", "--backend", "daqp", "--steps", "25",
-               "--objective", "constrained", "--secondary", "posture,joint-limits",
-               "--visibility-margin", "5", "--json", str(out)])
+    rc = main(
+        [
+            "run",
+            "--robot",
+            "panda",
+            "--law",
+            "qp",
+            "--backend",
+            "daqp",
+            "--steps",
+            "25",
+            "--objective",
+            "constrained",
+            "--secondary",
+            "posture,joint-limits",
+            "--visibility-margin",
+            "5",
+            "--json",
+            str(out),
+        ]
+    )
     assert rc == 0
     d = json.loads(out.read_text())
     assert d["law"] == "qp"
@@ -73,8 +91,10 @@ def test_cli_run_qp_writes_active_limits_and_solve_times(tmp_path, capsys):
 
 @pytest.mark.parametrize("backend", ["qpsolvers:daqp", "casadi", "osqp"])
 def test_cli_backend_specs(tmp_path, backend):
-    assert main(["run", "--law", "qp", "--backend", backend, "--steps", "3",
-                 "--objective", "stacked"]) == 0
+    assert (
+        main(["run", "--law", "qp", "--backend", backend, "--steps", "3", "--objective", "stacked"])
+        == 0
+    )
 
 
 def test_cli_unknown_backend_is_an_error(capsys):

@@ -12,8 +12,11 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
-BLOCKS = [(p, code) for p in PAGES
-          for code in re.findall(r"```python\n(.*?)```", p.read_text(), flags=re.S)]
+BLOCKS = [
+    (p, code)
+    for p in PAGES
+    for code in re.findall(r"```python\n(.*?)```", p.read_text(), flags=re.S)
+]
 
 
 def test_readme_has_examples():
@@ -21,8 +24,9 @@ def test_readme_has_examples():
     assert len(BLOCKS) >= 2
 
 
-@pytest.mark.parametrize("page, code", BLOCKS,
-                         ids=[f"{p.stem}-{i}" for i, (p, _) in enumerate(BLOCKS)])
+@pytest.mark.parametrize(
+    "page, code", BLOCKS, ids=[f"{p.stem}-{i}" for i, (p, _) in enumerate(BLOCKS)]
+)
 def test_example_runs(page, code, capsys):
     exec(compile(code, str(page), "exec"), {})
     out = capsys.readouterr().out

@@ -81,12 +81,15 @@ def _write(tmp_path, text, name="x.toml"):
     return path
 
 
-@pytest.mark.parametrize("old, new, table, wanted", [
-    ('tool_frame = "panda_hand_tcp"', 'tol_frame = "panda_hand_tcp"', "[model]", "tool_frame"),
-    ("fov_deg = 45.0\neye = [1.20", "fov_dg = 45.0\neye = [1.20", "[cameras.right]", "fov_deg"),
-    ('name = "panda"', 'nmae = "panda"', "the top level", "name"),
-    ("physics_dt = 0.001", "physic_dt = 0.001", "[world]", "physics_dt"),
-])
+@pytest.mark.parametrize(
+    "old, new, table, wanted",
+    [
+        ('tool_frame = "panda_hand_tcp"', 'tol_frame = "panda_hand_tcp"', "[model]", "tool_frame"),
+        ("fov_deg = 45.0\neye = [1.20", "fov_dg = 45.0\neye = [1.20", "[cameras.right]", "fov_deg"),
+        ('name = "panda"', 'nmae = "panda"', "the top level", "name"),
+        ("physics_dt = 0.001", "physic_dt = 0.001", "[world]", "physics_dt"),
+    ],
+)
 def test_unknown_key_names_the_closest_valid_key_and_line(tmp_path, old, new, table, wanted):
     text = robot_file("panda").read_text()
     assert old in text
@@ -105,8 +108,10 @@ def test_camera_keys_include_distortion():
 
 
 def test_unknown_key_in_a_rig_file(tmp_path):
-    rig = "[cameras.left]\nfov_deg = 45.0\neye = [1, 0, 1]\ntarget = [0, 0, 0]\n" \
-          "[cameras.right]\nfov_deg = 45.0\neye = [1, 0.3, 1]\ntraget = [0, 0, 0]\n"
+    rig = (
+        "[cameras.left]\nfov_deg = 45.0\neye = [1, 0, 1]\ntarget = [0, 0, 0]\n"
+        "[cameras.right]\nfov_deg = 45.0\neye = [1, 0.3, 1]\ntraget = [0, 0, 0]\n"
+    )
     with pytest.raises(RobotConfigError, match=r"line 8: cameras.right.traget.*`target`"):
         load_rig(_write(tmp_path, rig, "rig.toml"))
 
@@ -114,7 +119,8 @@ def test_unknown_key_in_a_rig_file(tmp_path):
 def test_missing_urdf_names_the_file_and_the_key(tmp_path):
     text = robot_file("panda").read_text()
     local = text.replace('distribution = "example-robot-data"\n', "").replace(
-        'path = "example-robot-data/robots/panda_description/urdf/panda.urdf"', 'path = "arm.urdf"')
+        'path = "example-robot-data/robots/panda_description/urdf/panda.urdf"', 'path = "arm.urdf"'
+    )
     with pytest.raises(RobotDataNotFoundError) as err:
         load_robot(_write(tmp_path, local))
     msg = str(err.value)
@@ -127,14 +133,26 @@ def test_missing_urdf_names_the_file_and_the_key(tmp_path):
         load_robot(_write(tmp_path, local))
 
 
-@pytest.mark.parametrize("old, new, pattern", [
-    ("[0.085,  0.04375, -0.02625],", "[0.085,  0.04375],",
-     r"points.tool: row 2 \(\[0.085, 0.04375\]\) has 2 numbers, expected 3"),
-    ("fov_deg = 45.0\neye = [1.20", "K = [[500, 0, 320], [0, 500], [0, 0, 1]]\neye = [1.20",
-     r"cameras.right.K: row 2 \(\[0, 500\]\) has 2 numbers, expected 3"),
-    ("fov_deg = 45.0\neye = [1.20", "K = [[500, 0, 320], [0, 0, 1]]\neye = [1.20",
-     r"cameras.right.K: expected 3 rows of 3 numbers.*got 2"),
-])
+@pytest.mark.parametrize(
+    "old, new, pattern",
+    [
+        (
+            "[0.085,  0.04375, -0.02625],",
+            "[0.085,  0.04375],",
+            r"points.tool: row 2 \(\[0.085, 0.04375\]\) has 2 numbers, expected 3",
+        ),
+        (
+            "fov_deg = 45.0\neye = [1.20",
+            "K = [[500, 0, 320], [0, 500], [0, 0, 1]]\neye = [1.20",
+            r"cameras.right.K: row 2 \(\[0, 500\]\) has 2 numbers, expected 3",
+        ),
+        (
+            "fov_deg = 45.0\neye = [1.20",
+            "K = [[500, 0, 320], [0, 0, 1]]\neye = [1.20",
+            r"cameras.right.K: expected 3 rows of 3 numbers.*got 2",
+        ),
+    ],
+)
 def test_malformed_row_names_key_row_and_length(tmp_path, old, new, pattern):
     text = robot_file("panda").read_text()
     assert old in text
@@ -186,8 +204,15 @@ def test_a_tool_name_of_two_joints_is_explained(tmp_path):
 
     model = pin.buildModelFromUrdf(_arm_urdf(tmp_path))
     frame = model.frames[model.getFrameId("j3")]
-    model.addFrame(pin.Frame("j3", frame.parentJoint, frame.parentFrame,
-                             pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.1])), pin.FrameType.OP_FRAME))
+    model.addFrame(
+        pin.Frame(
+            "j3",
+            frame.parentJoint,
+            frame.parentFrame,
+            pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.1])),
+            pin.FrameType.OP_FRAME,
+        )
+    )
     with pytest.raises(
         RobotConfigError, match=r"'j3' names 2 frames of different poses.*not one link"
     ):

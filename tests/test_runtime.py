@@ -86,17 +86,26 @@ def test_frame_monitor_gaps_skew_desync_and_fault():
 def _fake_runner(panda, start_features, clock, camera, robot, sleep=None, **kw):
     ctrl = make_controller(panda, "constrained", 2.0, 0.004, accelerate="numpy")
     kw.setdefault("max_feature_age", 0.1)
-    return ServoRunner(ctrl, camera, robot, goal_features(panda),
-                       measure=_measure(start_features), camera_rate_hz=50.0, clock=clock,
-                       sleep=sleep or clock.sleep, **kw)
+    return ServoRunner(
+        ctrl,
+        camera,
+        robot,
+        goal_features(panda),
+        measure=_measure(start_features),
+        camera_rate_hz=50.0,
+        clock=clock,
+        sleep=sleep or clock.sleep,
+        **kw,
+    )
 
 
 def test_watchdog_stale_desync_and_camera_fault_on_injected_clock(panda, start_features):
     clock = FakeClock()
     cam = FakeCamera(rate_hz=50.0, clock=clock)
     robot = FakeRobot(panda, clock=clock)
-    runner = _fake_runner(panda, start_features, clock, cam, robot, desync_after=2,
-                          fault_after=2, predict=False)
+    runner = _fake_runner(
+        panda, start_features, clock, cam, robot, desync_after=2, fault_after=2, predict=False
+    )
     assert runner.control_once(clock()).status == ControlStatus.STOPPED_NO_POINTS
     cam.start()
     assert runner.detect_once() and not runner.detect_once()  # one new pair, then none
@@ -163,8 +172,9 @@ def test_wrong_image_size_is_refused(panda, start_features):
 def test_a_driver_repeating_its_buffer_is_a_frozen_camera(panda, start_features):
     clock = FakeClock()
     cam = FakeCamera(rate_hz=50.0, clock=clock, repeat_images=True)
-    runner = _fake_runner(panda, start_features, clock, cam, FakeRobot(panda, clock=clock),
-                          predict=False)
+    runner = _fake_runner(
+        panda, start_features, clock, cam, FakeRobot(panda, clock=clock), predict=False
+    )
     cam.start()
     assert runner.detect_once()
     clock.t += 0.02  # never commanded to move yet: a repeat is what a still scene looks like
@@ -231,8 +241,14 @@ def test_realtime_priority_is_checked(panda, start_features):
     clock = FakeClock()
     for bad in (0, 100):
         with pytest.raises(InvalidInputError, match="realtime_priority"):
-            _fake_runner(panda, start_features, clock, FakeCamera(clock=clock),
-                         FakeRobot(panda, clock=clock), realtime_priority=bad)
+            _fake_runner(
+                panda,
+                start_features,
+                clock,
+                FakeCamera(clock=clock),
+                FakeRobot(panda, clock=clock),
+                realtime_priority=bad,
+            )
 
 
 def test_protocols_are_runtime_checkable(panda):
@@ -246,8 +262,9 @@ def test_frozen_camera_gives_zero_within_age_plus_one_period(panda, start_featur
     rec = CycleRecorder()
     records = rec.records
 
-    runner = _fake_runner(panda, start_features, time.monotonic, cam, robot, time.sleep,
-                          recorder=rec)
+    runner = _fake_runner(
+        panda, start_features, time.monotonic, cam, robot, time.sleep, recorder=rec
+    )
     timer = threading.Timer(0.4, cam.freeze)
     timer.start()
     summary = runner.run(0.9)
@@ -276,8 +293,9 @@ def test_raising_drivers_are_counted_and_the_arm_ends_at_zero(panda, start_featu
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
     # a robot failing on every command ends the run with the project's error, arm stopped
     bad = FakeRobot(panda, raise_every=1)
-    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), bad,
-                          time.sleep, fault_after=3)
+    runner = _fake_runner(
+        panda, start_features, time.monotonic, FakeCamera(), bad, time.sleep, fault_after=3
+    )
     with pytest.raises(DeviceError, match="3 times in a row"):
         runner.run(2.0)
     assert bad.stopped == 1
@@ -286,8 +304,9 @@ def test_raising_drivers_are_counted_and_the_arm_ends_at_zero(panda, start_featu
 def test_persistent_skew_is_a_desync_stop(panda, start_features):
     cam = FakeCamera(rate_hz=50.0, skew_s=0.05)
     robot = FakeRobot(panda)
-    summary = _fake_runner(panda, start_features, time.monotonic, cam, robot, time.sleep,
-                           desync_after=3).run(0.5)
+    summary = _fake_runner(
+        panda, start_features, time.monotonic, cam, robot, time.sleep, desync_after=3
+    ).run(0.5)
     assert summary.skewed >= 3 and summary.stops.get("stopped-desync", 0) > 0
     assert summary.statuses.get("ok", 0) == 0  # no skewed pair was ever obeyed
     assert not any(q.any() for _, q in robot.commands)
@@ -304,8 +323,9 @@ def test_a_failing_detection_thread_ends_the_run_with_the_arm_stopped(panda, sta
             pass
 
     robot = FakeRobot(panda)
-    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot,
-                          time.sleep, recorder=Broken())
+    runner = _fake_runner(
+        panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep, recorder=Broken()
+    )
     with pytest.raises(LoopAbortedError, match="disk full"):
         runner.run(10.0)
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
@@ -313,8 +333,7 @@ def test_a_failing_detection_thread_ends_the_run_with_the_arm_stopped(panda, sta
 
 def test_ctrl_c_stops_the_arm_and_returns_a_summary(panda, start_features):
     robot = FakeRobot(panda, interrupt_after=30)
-    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot,
-                          time.sleep)
+    runner = _fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep)
     summary = runner.run(5.0)
     assert summary.interrupted and summary.cycles < 40
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
@@ -359,9 +378,25 @@ def served(tmp_path_factory, panda):
     except RenderError as e:
         no_gl(e)
     # light rates: the test must converge on a machine shared with other work
-    rc = main(["serve", "--world", "mujoco-realtime", "--seconds", "5", "--rate", "100",
-               "--camera-rate", "10", "--gain", "2.5", "--log", str(out / "bag"),
-               "--json", str(out / "summary.json")])
+    rc = main(
+        [
+            "serve",
+            "--world",
+            "mujoco-realtime",
+            "--seconds",
+            "5",
+            "--rate",
+            "100",
+            "--camera-rate",
+            "10",
+            "--gain",
+            "2.5",
+            "--log",
+            str(out / "bag"),
+            "--json",
+            str(out / "summary.json"),
+        ]
+    )
     return rc, out
 
 
@@ -389,8 +424,14 @@ def test_log_has_the_topics_and_counts(served):
         types = {c.topic: c.msgtype for c in reader.connections}
     assert types == TOPICS
     n = summary["cycles"]
-    for topic in ("/joint_states", "/servo/command", "/servo/features", "/servo/mask",
-                  "/servo/status", "/servo/cycle"):
+    for topic in (
+        "/joint_states",
+        "/servo/command",
+        "/servo/features",
+        "/servo/mask",
+        "/servo/status",
+        "/servo/cycle",
+    ):
         assert counts[topic] == n
     assert (
         counts["/camera/left/image_raw"] == counts["/camera/right/image_raw"] == summary["frames"]
@@ -472,8 +513,9 @@ def test_opencv_camera_plays_a_file_at_its_rate_then_stops(videos):
     frames[last.seq] = last
     # paced at 20 fps: frame k stamped at start + k / 20, released no earlier
     stamps = sorted((s, f.t_left) for s, f in frames.items())
-    np.testing.assert_allclose(np.diff([t for _, t in stamps]),
-                               np.diff([s for s, _ in stamps]) / 20.0, atol=1e-9)
+    np.testing.assert_allclose(
+        np.diff([t for _, t in stamps]), np.diff([s for s, _ in stamps]) / 20.0, atol=1e-9
+    )
     assert elapsed >= 0.8 * 5 / 20.0  # played in wall-clock time, not read at once
     assert last.t_left == last.t_right
 
@@ -522,9 +564,20 @@ def test_serve_with_video_files_and_a_robot_driver(videos, goal_images, tmp_path
     FakeRobot.instances.clear()
     folder = Path(videos[0]).parent
     goal = ["--goal-images", f"{folder / 'goal_left.png'},{folder / 'goal_right.png'}"]
-    rc = main(["serve", "--camera", f"opencv:{videos[0]},{videos[1]}", "--robot-driver",
-               "runtime_fakes:FakeRobot", "--seconds", "0.6", "--json", str(tmp_path / "s.json")]
-              + (goal if goal_images else []))
+    rc = main(
+        [
+            "serve",
+            "--camera",
+            f"opencv:{videos[0]},{videos[1]}",
+            "--robot-driver",
+            "runtime_fakes:FakeRobot",
+            "--seconds",
+            "0.6",
+            "--json",
+            str(tmp_path / "s.json"),
+        ]
+        + (goal if goal_images else [])
+    )
     assert rc == 0
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["frames"] >= 3 and summary["final_error_3d_m"] is None
@@ -541,9 +594,19 @@ def test_serve_with_a_camera_driver_and_ctrl_c_exits_0(tmp_path, capsys):
     from constrained_servo.cli.main import main
 
     FakeRobot.instances.clear()
-    rc = main(["serve", "--camera-driver", "runtime_fakes:FakeCamera", "--robot-driver",
-               "runtime_fakes:InterruptingRobot", "--seconds", "20", "--json",
-               str(tmp_path / "s.json")])
+    rc = main(
+        [
+            "serve",
+            "--camera-driver",
+            "runtime_fakes:FakeCamera",
+            "--robot-driver",
+            "runtime_fakes:InterruptingRobot",
+            "--seconds",
+            "20",
+            "--json",
+            str(tmp_path / "s.json"),
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "interrupted (Ctrl-C)" in out and "stopped-no-points" in out  # blank images
@@ -577,30 +640,65 @@ def test_a_failure_after_the_robot_connected_holds_it(videos, tmp_path, capsys):
     from constrained_servo.cli.main import main
 
     FakeRobot.instances.clear()
-    rc = main(["serve", "--camera", f"opencv:{videos[0]},{videos[1]}", "--robot-driver",
-               "runtime_fakes:FakeRobot", "--seconds", "1", "--log",
-               str(tmp_path / "missing" / "bag")])
+    rc = main(
+        [
+            "serve",
+            "--camera",
+            f"opencv:{videos[0]},{videos[1]}",
+            "--robot-driver",
+            "runtime_fakes:FakeRobot",
+            "--seconds",
+            "1",
+            "--log",
+            str(tmp_path / "missing" / "bag"),
+        ]
+    )
     assert rc == 2 and "does not exist" in capsys.readouterr().err
     robot = FakeRobot.instances[-1]
     assert robot.calls == 0 and robot.stopped == 1
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["serve", "--world", "gazebo", "--seconds", "1"], "valid choices: mujoco-realtime"),
-    (["serve", "--camera", "usb:0,1", "--robot-driver", "runtime_fakes:FakeRobot"],
-     "valid choices: opencv:LEFT,RIGHT"),
-    (["serve", "--camera", "opencv:/nonexistent/l.avi,/nonexistent/r.avi", "--robot-driver",
-      "runtime_fakes:FakeRobot"], "cannot open the left camera"),
-    (["serve", "--camera", "opencv:0,1", "--robot-driver", "no_such_module_xyz:Arm"],
-     "cannot import module"),
-    (["serve", "--camera", "opencv:0,1", "--robot-driver", "runtime_fakes:NoMethods"],
-     "lacks the robot protocol's method(s) command, stop"),
-    (["serve", "--camera-driver", "runtime_fakes:Missing", "--robot-driver",
-      "runtime_fakes:FakeRobot"], "has no class 'Missing'"),
-    (["serve", "--robot-driver", "runtime_fakes:FakeRobot"], "serve needs --world"),
-    (["serve", "--world", "mujoco-realtime", "--camera", "opencv:0,1"], "not with --world"),
-    (["serve", "--world", "mujoco-realtime", "--log", "."], "exists; a bag is written"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["serve", "--world", "gazebo", "--seconds", "1"], "valid choices: mujoco-realtime"),
+        (
+            ["serve", "--camera", "usb:0,1", "--robot-driver", "runtime_fakes:FakeRobot"],
+            "valid choices: opencv:LEFT,RIGHT",
+        ),
+        (
+            [
+                "serve",
+                "--camera",
+                "opencv:/nonexistent/l.avi,/nonexistent/r.avi",
+                "--robot-driver",
+                "runtime_fakes:FakeRobot",
+            ],
+            "cannot open the left camera",
+        ),
+        (
+            ["serve", "--camera", "opencv:0,1", "--robot-driver", "no_such_module_xyz:Arm"],
+            "cannot import module",
+        ),
+        (
+            ["serve", "--camera", "opencv:0,1", "--robot-driver", "runtime_fakes:NoMethods"],
+            "lacks the robot protocol's method(s) command, stop",
+        ),
+        (
+            [
+                "serve",
+                "--camera-driver",
+                "runtime_fakes:Missing",
+                "--robot-driver",
+                "runtime_fakes:FakeRobot",
+            ],
+            "has no class 'Missing'",
+        ),
+        (["serve", "--robot-driver", "runtime_fakes:FakeRobot"], "serve needs --world"),
+        (["serve", "--world", "mujoco-realtime", "--camera", "opencv:0,1"], "not with --world"),
+        (["serve", "--world", "mujoco-realtime", "--log", "."], "exists; a bag is written"),
+    ],
+)
 def test_bad_specs_are_one_line_rc_2_before_motion(argv, message, capsys):
     from constrained_servo.cli.main import main
 
@@ -616,8 +714,20 @@ def test_help_of_serve_and_replay(capsys):
 
     assert main(["serve", "--help"]) == 0
     out = capsys.readouterr().out
-    for flag in ("--world", "--seconds", "--log", "--json", "--rate", "--camera-rate", "--camera",
-                 "--robot-driver", "--camera-driver", "--goal-images", "--law", "--rig"):
+    for flag in (
+        "--world",
+        "--seconds",
+        "--log",
+        "--json",
+        "--rate",
+        "--camera-rate",
+        "--camera",
+        "--robot-driver",
+        "--camera-driver",
+        "--goal-images",
+        "--law",
+        "--rig",
+    ):
         assert flag in out, flag
     assert main(["replay", "--help"]) == 0
     assert "LOG" in capsys.readouterr().out

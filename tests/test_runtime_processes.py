@@ -29,8 +29,10 @@ def _segment_exists(name: str) -> bool:
 
 
 def _sizes(setup):
-    return ((setup.rig.left.width, setup.rig.left.height),
-            (setup.rig.right.width, setup.rig.right.height))
+    return (
+        (setup.rig.left.width, setup.rig.left.height),
+        (setup.rig.right.width, setup.rig.right.height),
+    )
 
 
 def _sim(setup, **kw) -> MujocoRealtime:
@@ -94,8 +96,16 @@ def test_a_failing_physics_thread_is_a_world_error(panda):
 
 def _runner(panda, sim, measure, goal, **kw):
     ctrl = make_controller(panda, "constrained", 2.5, 0.01, accelerate="numpy")
-    return ServoRunner(ctrl, sim.camera, sim.robot, goal, measure=measure, camera_rate_hz=10.0,
-                       latency_s=0.005 + 0.2, **kw)
+    return ServoRunner(
+        ctrl,
+        sim.camera,
+        sim.robot,
+        goal,
+        measure=measure,
+        camera_rate_hz=10.0,
+        latency_s=0.005 + 0.2,
+        **kw,
+    )
 
 
 def test_a_crash_of_the_simulator_ends_the_run_with_the_projects_error(panda, frames):
@@ -126,8 +136,10 @@ def test_a_frozen_simulated_camera_stops_the_arm(panda, frames):
     rec = CycleRecorder()
     records = rec.records
 
-    with _sim(panda, camera_rate_hz=10.0) as sim, \
-            ProcessMeasure(functools.partial(Measurement, panda), _sizes(panda)) as worker:
+    with (
+        _sim(panda, camera_rate_hz=10.0) as sim,
+        ProcessMeasure(functools.partial(Measurement, panda), _sizes(panda)) as worker,
+    ):
         sim.reset(panda.q_start)
         runner = _runner(panda, sim, worker, goal, recorder=rec)
         timer = threading.Timer(2.0, sim.stop_camera)  # no new frame from then on
@@ -191,7 +203,7 @@ def test_a_writer_stopped_mid_write_leaves_the_previous_values_readable():
     assert block.version == 2  # the unfinished write does not count
 
 
-_ORPHAN = '''
+_ORPHAN = """
 import functools, os, signal, sys, time
 from constrained_servo import load_robot
 from constrained_servo.loops.image_loop import Measurement
@@ -207,7 +219,7 @@ if __name__ == "__main__":
     if sys.argv[1] == "kill":
         os.kill(os.getpid(), signal.SIGKILL)
     # else: the interpreter exits with both still open
-'''
+"""
 
 
 @pytest.mark.parametrize("how", ["exit", "kill"])
@@ -220,8 +232,9 @@ def test_the_children_end_with_their_parent(tmp_path, how, panda):
     script = tmp_path / "orphan.py"
     script.write_text(_ORPHAN)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    out = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True,
-                         env=env, timeout=300).stdout.split()
+    out = subprocess.run(
+        [sys.executable, str(script), how], capture_output=True, text=True, env=env, timeout=300
+    ).stdout.split()
     assert len(out) == 4, out
     pids, names = [int(p) for p in out[:2]], out[2:]
 

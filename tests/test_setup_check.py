@@ -45,8 +45,11 @@ def test_every_point_in_view_changes_nothing(panda):
     tr = simulate(Scenario.from_setup(panda, noise_px=0.3, seed=4), ctrl, 60, record_measured=True)
     assert set(tr.extra["status"]) == {"ok"} and np.isfinite(np.asarray(tr.extra["measured"])).all()
     wide = _shifted_left(panda, 0.0)  # the same rig, rebuilt: the same run to the bit
-    tr2 = simulate(Scenario.from_setup(wide, noise_px=0.3, seed=4),
-                   make_controller(wide, "stereo", gain=3.0), 60)
+    tr2 = simulate(
+        Scenario.from_setup(wide, noise_px=0.3, seed=4),
+        make_controller(wide, "stereo", gain=3.0),
+        60,
+    )
     np.testing.assert_array_equal(tr.q, tr2.q)
 
 
@@ -61,10 +64,14 @@ def test_every_point_lost_stops_the_kinematic_run(panda):
 
 def test_a_goal_out_of_view_is_an_error_naming_camera_points_and_tags(panda):
     setup = _shifted_left(panda, -700.0)  # the left camera sees nothing of the goal
-    with pytest.raises(VisibilityError, match=r"at the goal configuration the left camera misses "
-                                              r"points \[0, 1, 2, 3\] \(tags 0, 1, 2, 3\)"):
-        simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 2,
-                 goal_in_view=True)
+    with pytest.raises(
+        VisibilityError,
+        match=r"at the goal configuration the left camera misses "
+        r"points \[0, 1, 2, 3\] \(tags 0, 1, 2, 3\)",
+    ):
+        simulate(
+            Scenario.from_setup(setup), make_controller(setup, "constrained"), 2, goal_in_view=True
+        )
     # a virtual goal outside the images is accepted without goal_in_view (visibility studies)
     tr = simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 2)
     assert tr.extra["status"] == ["stopped-no-points"] * 2
@@ -114,13 +121,23 @@ def test_check_setup_reports_views_conditioning_and_margins(tmp_path, capsys):
         no_gl(e)
     out = capsys.readouterr()
     assert rc == 0, out.err
-    for row in ("| start | left | 4/4 |", "| start | right | 4/4 |", "| goal | left | 4/4 |",
-                "| goal | right | 4/4 |", "cond(J) stereo", "joint-limit margin [rad]"):
+    for row in (
+        "| start | left | 4/4 |",
+        "| start | right | 4/4 |",
+        "| goal | left | 4/4 |",
+        "| goal | right | 4/4 |",
+        "cond(J) stereo",
+        "joint-limit margin [rad]",
+    ):
         assert row in out.out, row
     assert "a run can work" in out.out and out.err == ""
     names = sorted(p.name for p in (tmp_path / "frames").iterdir())
-    assert names == ["check_goal_left.png", "check_goal_right.png", "check_start_left.png",
-                     "check_start_right.png"]
+    assert names == [
+        "check_goal_left.png",
+        "check_goal_right.png",
+        "check_start_left.png",
+        "check_start_right.png",
+    ]
 
 
 def test_check_setup_names_camera_configuration_and_tags(tmp_path, capsys):
@@ -173,8 +190,10 @@ def test_world_goal_error_names_camera_tags_configuration_and_frames(tmp_path):
     folder = msg.split("are in ")[1].split(";")[0]
     from pathlib import Path
 
-    assert sorted(p.name for p in Path(folder).iterdir()) == ["check_goal_left.png",
-                                                              "check_goal_right.png"]
+    assert sorted(p.name for p in Path(folder).iterdir()) == [
+        "check_goal_left.png",
+        "check_goal_right.png",
+    ]
 
 
 def test_kinematic_run_with_the_goal_out_of_view_is_one_line(tmp_path, capsys):
@@ -197,16 +216,25 @@ def _one_line(capsys):
     return lines[0]
 
 
-@pytest.mark.parametrize("extra, words", [
-    (["--tool", "tool1"], ["--tool: no frame 'tool1'", "close names: tool0"]),
-    (["--tool", "tool0", "--start", "0,0"], ["--start: expected 6", "shoulder_pan_joint"]),
-    (["--tool", "tool0", "--goal", "0,0,4,0,0,0"],
-     ["--goal: joint elbow_joint = 4 rad is outside its limits"]),
-    (["--tool", "tool0", "--locked", "elbo_joint"], ["--locked: unknown joint 'elbo_joint'",
-                                                      "did you mean 'elbow_joint'?"]),
-    (["--tool", "tool0", "--start", UR10_START, "--goal", "3.4" + UR10_START[6:]],
-     ["no camera placement sees the plate", "start and the goal"]),
-])
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--tool", "tool1"], ["--tool: no frame 'tool1'", "close names: tool0"]),
+        (["--tool", "tool0", "--start", "0,0"], ["--start: expected 6", "shoulder_pan_joint"]),
+        (
+            ["--tool", "tool0", "--goal", "0,0,4,0,0,0"],
+            ["--goal: joint elbow_joint = 4 rad is outside its limits"],
+        ),
+        (
+            ["--tool", "tool0", "--locked", "elbo_joint"],
+            ["--locked: unknown joint 'elbo_joint'", "did you mean 'elbow_joint'?"],
+        ),
+        (
+            ["--tool", "tool0", "--start", UR10_START, "--goal", "3.4" + UR10_START[6:]],
+            ["no camera placement sees the plate", "start and the goal"],
+        ),
+    ],
+)
 def test_new_robot_bad_input_is_one_line(tmp_path, capsys, extra, words):
     from constrained_servo.cli import main
 
@@ -228,8 +256,10 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
         == 2
     )
     assert "is not a valid URDF: invalid XML" in _one_line(capfd)
-    bad.write_text('<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
-                   'type="revolute"><parent link="a"/><child link="b"/></joint></robot>')
+    bad.write_text(
+        '<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
+        'type="revolute"><parent link="a"/><child link="b"/></joint></robot>'
+    )
     assert (
         main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")])
         == 2
@@ -241,8 +271,10 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
         == 2
     )
     assert "did you mean ur10" in _one_line(capfd)
-    bad.write_text('<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
-                   'type="continuous"><parent link="a"/><child link="b"/></joint></robot>')
+    bad.write_text(
+        '<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
+        'type="continuous"><parent link="a"/><child link="b"/></joint></robot>'
+    )
     assert (
         main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")])
         == 2
@@ -266,10 +298,21 @@ def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys
     assert rc == 0, capsys.readouterr().err
     text = out.read_text()
     raw = tomllib.loads(text)
-    assert raw["urdf"] == {"distribution": "example-robot-data",
-                           "path": "example-robot-data/robots/ur_description/urdf/ur10_robot.urdf"}
-    for section in ("[urdf]", "[model]", "[points]", "[tags]", "[configurations]", "[control]",
-                    "[world]", "[cameras.left]", "[cameras.right]"):
+    assert raw["urdf"] == {
+        "distribution": "example-robot-data",
+        "path": "example-robot-data/robots/ur_description/urdf/ur10_robot.urdf",
+    }
+    for section in (
+        "[urdf]",
+        "[model]",
+        "[points]",
+        "[tags]",
+        "[configurations]",
+        "[control]",
+        "[world]",
+        "[cameras.left]",
+        "[cameras.right]",
+    ):
         head = text.split(section)[0].rstrip().splitlines()
         body = text.split(section)[1].split("[")[0]
         assert head[-1].startswith("#") or "#" in body, section  # every section is commented
@@ -281,8 +324,24 @@ def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys
     capsys.readouterr()
     assert main(["check-setup", str(out), "--out", str(tmp_path / "frames")]) == 0
     trace = tmp_path / "t.json"
-    assert main(["run", "--robot", str(out), "--world", "mujoco", "--steps", "800", "--gain", "5",
-                 "--json", str(trace)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--robot",
+                str(out),
+                "--world",
+                "mujoco",
+                "--steps",
+                "800",
+                "--gain",
+                "5",
+                "--json",
+                str(trace),
+            ]
+        )
+        == 0
+    )
     d = json.loads(trace.read_text())
     assert d["reached"], (d["final_error_3d_m"], d["final_error_px"])
 
@@ -292,8 +351,15 @@ def test_help_of_the_own_robot_commands(capsys):
 
     assert main(["new-robot", "--help"]) == 0
     out = " ".join(capsys.readouterr().out.split())
-    for flag in ("--urdf PATH", "--erd NAME", "--tool FRAME", "--out FILE", "--start Q",
-                 "--goal Q", "--locked J,..."):
+    for flag in (
+        "--urdf PATH",
+        "--erd NAME",
+        "--tool FRAME",
+        "--out FILE",
+        "--start Q",
+        "--goal Q",
+        "--locked J,...",
+    ):
         assert flag in out, flag
     assert main(["check-setup", "--help"]) == 0
     out = capsys.readouterr().out

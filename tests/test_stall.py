@@ -22,8 +22,9 @@ def _stalling_pair(panda):
 @pytest.mark.parametrize("accelerate", ["numpy", "compiled"])
 def test_right_law_stalls_and_is_reported_stereo_reaches(panda, accelerate):
     sc = _stalling_pair(panda)
-    right = simulate(sc, make_controller(panda, "right", 2.0, accelerate=accelerate), 600,
-                     stop_joint_step=1e-9)
+    right = simulate(
+        sc, make_controller(panda, "right", 2.0, accelerate=accelerate), 600, stop_joint_step=1e-9
+    )
     assert 0.02 < right.final_error_3d_m < 0.04  # a stationary point, ~3 cm from the goal
     assert np.abs(right.screw[-1]).max() < 1e-6
     assert right.stalled and right.extra["status"][-1] == "stalled"
@@ -32,8 +33,9 @@ def test_right_law_stalls_and_is_reported_stereo_reaches(panda, accelerate):
     assert 0.25 < err < 2.0  # about a pixel per coordinate left in its own image
     d = right.to_dict()
     assert d["stalled"] is True and d["stall_time_s"] == pytest.approx(right.stall_time_s)
-    stereo = simulate(sc, make_controller(panda, "stereo", 2.0, accelerate=accelerate), 600,
-                      stop_joint_step=1e-9)
+    stereo = simulate(
+        sc, make_controller(panda, "stereo", 2.0, accelerate=accelerate), 600, stop_joint_step=1e-9
+    )
     assert stereo.reached and stereo.final_error_3d_m < 1e-4
     assert not stereo.stalled and "stalled" not in stereo.extra["status"]
     assert np.isnan(stereo.stall_time_s) and stereo.to_dict()["stall_time_s"] is None
@@ -61,8 +63,9 @@ def test_stalled_status_counts_consecutive_cycles_and_resets(panda):
     """Fed the stalled state over and over: reported from the STALL_CYCLES-th cycle on; a
     reset starts the count again; a bad floor is refused."""
     sc = _stalling_pair(panda)
-    tr = simulate(sc, make_controller(panda, "right", 2.0, accelerate="numpy"), 600,
-                  stop_joint_step=1e-9)
+    tr = simulate(
+        sc, make_controller(panda, "right", 2.0, accelerate="numpy"), 600, stop_joint_step=1e-9
+    )
     q = tr.q[-1]
     kin = KinematicState(panda.model, panda.tool_frame)
     kin.update(q)
@@ -70,7 +73,8 @@ def test_stalled_status_counts_consecutive_cycles_and_resets(panda):
     c = make_controller(panda, "right", 2.0)
     outs = [c.compute(q, s, tr.goal_features) for _ in range(STALL_CYCLES + 1)]
     assert [o.status for o in outs] == [ControlStatus.OK] * (STALL_CYCLES - 1) + [
-        ControlStatus.STALLED] * 2
+        ControlStatus.STALLED
+    ] * 2
     assert outs[-1].info["stall_error_px"] > 0.25 and outs[0].info is None
     c.reset()
     assert c.compute(q, s, tr.goal_features).status == "ok"
@@ -78,4 +82,5 @@ def test_stalled_status_counts_consecutive_cycles_and_resets(panda):
 
     with pytest.raises(InvalidInputError, match="stall_floor_px"):
         make_controller(panda, "right").__class__(
-            panda.model, panda.tool_frame, panda.rig, panda.points_tool, stall_floor_px=-1.0)
+            panda.model, panda.tool_frame, panda.rig, panda.points_tool, stall_floor_px=-1.0
+        )

@@ -40,8 +40,13 @@ def test_option_errors_before_any_trial(tmp_path, monkeypatch):
             raise AssertionError("trials started")
 
     monkeypatch.setattr(framework, "TrialRunner", NoTrials)
-    for argv in (["--levels", "rz:200"], ["--pairs", "0"], ["--laws", "nope"], ["--bogus"],
-                 ["--levels", "rz:30", "rz:30"]):
+    for argv in (
+        ["--levels", "rz:200"],
+        ["--pairs", "0"],
+        ["--laws", "nope"],
+        ["--bogus"],
+        ["--levels", "rz:30", "rz:30"],
+    ):
         with pytest.raises(InvalidInputError) as e:
             b.STUDY.main(argv + ["--out", str(tmp_path / "o"), "--no-progress", "--workers", "1"])
         assert "\n" not in str(e.value)
@@ -98,16 +103,21 @@ def test_the_seeded_right_camera_stall_is_a_local_minimum_of_the_law():
     # the same pair with two cameras reaches the goal
     stereo = b._controller("panda", "stereo", "current", 2.0, setup.dt)
     assert b.servo_outcome(setup, stereo, qs, qg, 600)[0] == "reached"
-    tr = simulate(Scenario.from_setup(setup, q_start=qs, q_goal=qg),
-                  make_controller(setup, "right", 2.0), 600, stop_joint_step=1e-9)
+    tr = simulate(
+        Scenario.from_setup(setup, q_start=qs, q_goal=qg),
+        make_controller(setup, "right", 2.0),
+        600,
+        stop_joint_step=1e-9,
+    )
     assert tr.stalled
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("basins")
-    assert run_study("basins", ["--quick", "--out", str(out), "--workers", "1",
-                                "--no-progress"]) == 0
+    assert (
+        run_study("basins", ["--quick", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    )
     return out, json.loads((out / "summary.json").read_text())
 
 
@@ -129,24 +139,32 @@ def test_quick_run_writes_table_figure_and_fractions(quick):
 
 
 def _weak(diff_mm, ci_mm, jac="current", level="rz:30", pairs=10):
-    return {"level": level, "jacobian": jac, "pairs": pairs,
-            "constrained_minus_stereo_m": diff_mm * 1e-3,
-            "constrained_minus_stereo_m_ci95": [ci_mm[0] * 1e-3, ci_mm[1] * 1e-3]}
+    return {
+        "level": level,
+        "jacobian": jac,
+        "pairs": pairs,
+        "constrained_minus_stereo_m": diff_mm * 1e-3,
+        "constrained_minus_stereo_m_ci95": [ci_mm[0] * 1e-3, ci_mm[1] * 1e-3],
+    }
 
 
 def _basins_summary(reached, weak_cells, pairs=10):
-    cells = [{"law": law, "jacobian": "current", "pairs": pairs, "reached": r, "level": "rz:30"}
-             for law, r in reached.items()]
+    cells = [
+        {"law": law, "jacobian": "current", "pairs": pairs, "reached": r, "level": "rz:30"}
+        for law, r in reached.items()
+    ]
     return {"cells": cells, "weak": {"cells": weak_cells, "equivalence_margin_m": 1e-4}}
 
 
 def test_a_micrometre_gain_of_eq_9_is_no_gain():
     """The old rule counted an interval below 0 as 'eq. 9 pays off' however small the gain
     (-0.007 mm beside a 1.5 mm error); the margin of 0.1 mm does not."""
-    weak = [_weak(-0.00725, (-0.0166, -0.000917)), _weak(-0.0044, (-0.0224, 0.00675), "current",
-                                                          "rz:90"),
-            _weak(-0.7, (-1.2, -0.178), "broyden"), _weak(-6.1, (-13.9, -2.77), "broyden",
-                                                          "rz:90")]
+    weak = [
+        _weak(-0.00725, (-0.0166, -0.000917)),
+        _weak(-0.0044, (-0.0224, 0.00675), "current", "rz:90"),
+        _weak(-0.7, (-1.2, -0.178), "broyden"),
+        _weak(-6.1, (-13.9, -2.77), "broyden", "rz:90"),
+    ]
     cs = b.claims(_basins_summary({"left": 1.0, "right": 1.0, "stereo": 1.0}, weak))
     by = {c.claim.rsplit("(J ", 1)[-1].rstrip(")"): c for c in cs[1:]}
     assert by["current"].verdict == "contradicted" and by["current"].n == 20
@@ -165,6 +183,7 @@ def test_stereo_against_mono_needs_an_interval_not_a_point_estimate():
 
 def test_a_margin_that_is_not_positive_fails_before_any_trial(tmp_path):
     with pytest.raises(InvalidInputError, match="--margin"):
-        run_study("basins", ["--quick", "--margin", "0", "--out", str(tmp_path / "o"),
-                             "--no-progress"])
+        run_study(
+            "basins", ["--quick", "--margin", "0", "--out", str(tmp_path / "o"), "--no-progress"]
+        )
     assert not (tmp_path / "o" / "summary.json").exists()

@@ -18,8 +18,13 @@ from constrained_servo.studies.rigs import generate_rigs
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     out = tmp_path_factory.mktemp("cal")
-    assert run_study("calibration", ["--quick", "--out", str(out),
-                                     "--workers", "1", "--no-progress", "--force"]) == 0
+    assert (
+        run_study(
+            "calibration",
+            ["--quick", "--out", str(out), "--workers", "1", "--no-progress", "--force"],
+        )
+        == 0
+    )
     return json.loads((out / "summary.json").read_text())
 
 
@@ -67,8 +72,16 @@ def test_estimated_f_is_close_to_the_true_one_with_many_points():
     assert min(np.linalg.norm(F - Fe), np.linalg.norm(F + Fe)) < 0.05
 
 
-@pytest.mark.parametrize("argv", [["--steps", "0"], ["--goal-noise", "-1"], ["--steps", "x"],
-                                  ["--positions", "0"], ["--workers", "0"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--steps", "0"],
+        ["--goal-noise", "-1"],
+        ["--steps", "x"],
+        ["--positions", "0"],
+        ["--workers", "0"],
+    ],
+)
 def test_bad_options_fail_before_any_trial(argv, tmp_path):
     with pytest.raises(InvalidInputError):
         run_study("calibration", [*argv, "--out", str(tmp_path / "o"), "--no-progress"])
@@ -83,18 +96,27 @@ def test_output_folder_that_is_a_file_is_refused(tmp_path):
 
 
 def _cond(level, ratio, ci, diff=0.0, diff_ci=(0.0, 0.0), gj=0.0):
-    return {"level": level, "ratio_mono_over_stereo": ratio, "ratio_mono_over_stereo_ci95": ci,
-            "constrained_minus_stacked_abs_m": diff,
-            "constrained_minus_stacked_abs_m_ci95": list(diff_ci), "gj_ratio": gj, "n": 40,
-            "n_pairs": 40}
+    return {
+        "level": level,
+        "ratio_mono_over_stereo": ratio,
+        "ratio_mono_over_stereo_ci95": ci,
+        "constrained_minus_stacked_abs_m": diff,
+        "constrained_minus_stacked_abs_m_ci95": list(diff_ci),
+        "gj_ratio": gj,
+        "n": 40,
+        "n_pairs": 40,
+    }
 
 
 def _crafted(taught_f, modelled=None):
     exact = _cond(0.0, 2.2, [2.0, 2.4], 1e-13, (0.0, 2e-13), 1e-16)
     kinds = {"fundamental": {"label": "F", "unit": "N", "goals": {"taught": taught_f}}}
     if modelled:
-        kinds["focal"] = {"label": "focal", "unit": "%", "goals": {"modelled": modelled,
-                                                                   "taught": modelled}}
+        kinds["focal"] = {
+            "label": "focal",
+            "unit": "%",
+            "goals": {"modelled": modelled, "taught": modelled},
+        }
     return {"exact": exact, "kinds": kinds, "equivalence_margin_m": 1e-4}
 
 
@@ -102,8 +124,10 @@ def test_largest_f_error_is_the_fewest_correspondences():
     """Bug: the largest-error condition of F was N = 200 correspondences, the smallest error."""
     from constrained_servo.studies.calibration import claims, largest_error
 
-    pts = [_cond(8.0, 2.2, [2.0, 2.4], 8e-4, (6e-4, 1e-3), 0.03),
-           _cond(200.0, 2.2, [2.0, 2.4], 2e-5, (1e-5, 3e-5), 8e-4)]
+    pts = [
+        _cond(8.0, 2.2, [2.0, 2.4], 8e-4, (6e-4, 1e-3), 0.03),
+        _cond(200.0, 2.2, [2.0, 2.4], 2e-5, (1e-5, 3e-5), 8e-4),
+    ]
     assert largest_error("fundamental", pts)["level"] == 8.0
     assert largest_error("focal", [_cond(1.0, 1, [1, 1]), _cond(5.0, 1, [1, 1])])["level"] == 5.0
     cs = claims(_crafted(pts))
@@ -151,8 +175,10 @@ def test_reconciling_sentence_is_computed_from_the_numbers(summary):
 @pytest.mark.parametrize("margin", ["0", "-0.001"])
 def test_a_margin_that_is_not_positive_fails_before_any_trial(margin, tmp_path):
     with pytest.raises(InvalidInputError, match="--margin"):
-        run_study("calibration", ["--quick", "--margin", margin, "--out", str(tmp_path / "o"),
-                                  "--no-progress"])
+        run_study(
+            "calibration",
+            ["--quick", "--margin", margin, "--out", str(tmp_path / "o"), "--no-progress"],
+        )
     assert not (tmp_path / "o" / "summary.json").exists()
 
 
@@ -161,8 +187,10 @@ def test_law_difference_sentences_test_equivalence_not_significance(summary):
     sentence is now TOST against the margin."""
     for key, text in summary["sentences"].items():
         if "/" in key:
-            assert "TOST against ±0.1 mm" in text and "significant at 95 % " not in text[
-                text.index("Constrained - stacked"):]
+            assert (
+                "TOST against ±0.1 mm" in text
+                and "significant at 95 % " not in text[text.index("Constrained - stacked") :]
+            )
 
 
 def test_every_condition_says_how_its_runs_ended(summary):

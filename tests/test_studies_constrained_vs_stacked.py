@@ -13,9 +13,25 @@ from constrained_servo.studies import run_study
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     out = tmp_path_factory.mktemp("cvs")
-    assert run_study("constrained-vs-stacked",
-                     ["--positions", "3", "--steps", "40", "--large-noise", "2", "--out", str(out),
-                      "--workers", "1", "--no-progress"]) == 0
+    assert (
+        run_study(
+            "constrained-vs-stacked",
+            [
+                "--positions",
+                "3",
+                "--steps",
+                "40",
+                "--large-noise",
+                "2",
+                "--out",
+                str(out),
+                "--workers",
+                "1",
+                "--no-progress",
+            ],
+        )
+        == 0
+    )
     return json.loads((out / "summary.json").read_text())
 
 
@@ -61,11 +77,17 @@ def test_claims_are_ruled_with_their_sample_size(summary):
 
 def _variant(stacked, constrained, **extra):
     d = np.asarray(constrained) - np.asarray(stacked)
-    row = {"errors_3d_stacked_m": list(stacked), "errors_3d_constrained_m": list(constrained),
-           "position_ids": list(range(len(stacked))), "positions_ok": len(stacked),
-           "max_abs_difference_m": float(np.abs(d).max()), "mean_difference_m": float(d.mean()),
-           "mean_difference_m_ci95": [float(d.min()), float(d.max())], "mean_gj_ratio": 0.0,
-           "goal_sampson_rms_px": 1.0}
+    row = {
+        "errors_3d_stacked_m": list(stacked),
+        "errors_3d_constrained_m": list(constrained),
+        "position_ids": list(range(len(stacked))),
+        "positions_ok": len(stacked),
+        "max_abs_difference_m": float(np.abs(d).max()),
+        "mean_difference_m": float(d.mean()),
+        "mean_difference_m_ci95": [float(d.min()), float(d.max())],
+        "mean_gj_ratio": 0.0,
+        "goal_sampson_rms_px": 1.0,
+    }
     row.update(extra)
     return row
 
@@ -119,8 +141,10 @@ def test_a_margin_that_is_not_positive_fails_before_any_trial(margin, tmp_path):
     from constrained_servo import InvalidInputError
 
     with pytest.raises(InvalidInputError, match="--margin"):
-        run_study("constrained-vs-stacked", ["--margin", margin, "--out", str(tmp_path / "o"),
-                                             "--no-progress", "--workers", "1"])
+        run_study(
+            "constrained-vs-stacked",
+            ["--margin", margin, "--out", str(tmp_path / "o"), "--no-progress", "--workers", "1"],
+        )
     assert not (tmp_path / "o" / "summary.json").exists()
 
 
@@ -129,8 +153,10 @@ def test_every_variant_says_how_its_runs_ended(summary):
     from constrained_servo.studies.trials import OUTCOMES
 
     for v in summary["variants"].values():
-        for law, errors in (("stereo", v["errors_3d_stacked_m"]),
-                            ("constrained", v["errors_3d_constrained_m"])):
+        for law, errors in (
+            ("stereo", v["errors_3d_stacked_m"]),
+            ("constrained", v["errors_3d_constrained_m"]),
+        ):
             o = v["outcomes"][law]
             assert o["n"] == len(errors) == v["positions_ok"]
             assert sum(o[k.replace(" ", "_")] for k in OUTCOMES) == pytest.approx(1.0)

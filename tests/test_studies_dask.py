@@ -25,9 +25,14 @@ def _errors(out):
 def test_a_small_study_on_a_local_dask_cluster_matches_the_serial_run(tmp_path):
     serial_out, dask_out = tmp_path / "serial", tmp_path / "dask"
     assert run_study("mono-vs-stereo", [*ARGS, "--workers", "1", "--out", str(serial_out)]) == 0
-    cluster = distributed.LocalCluster(host="127.0.0.1", n_workers=1, threads_per_worker=2,
-                                       processes=False, protocol="tcp://",
-                                       dashboard_address=None)
+    cluster = distributed.LocalCluster(
+        host="127.0.0.1",
+        n_workers=1,
+        threads_per_worker=2,
+        processes=False,
+        protocol="tcp://",
+        dashboard_address=None,
+    )
     try:
         assert (
             run_study(
@@ -58,12 +63,22 @@ def test_the_calibration_sweep_gives_the_same_numbers_on_dask_as_in_the_local_po
     args = ["--quick", "--positions", "2", "--steps", "30", "--seed", "5", "--no-progress"]
     pool_out, dask_out = tmp_path / "pool", tmp_path / "dask"
     assert run_study("calibration", [*args, "--workers", "2", "--out", str(pool_out)]) == 0
-    cluster = distributed.LocalCluster(host="127.0.0.1", n_workers=1, threads_per_worker=2,
-                                       processes=False, protocol="tcp://",
-                                       dashboard_address=None)
+    cluster = distributed.LocalCluster(
+        host="127.0.0.1",
+        n_workers=1,
+        threads_per_worker=2,
+        processes=False,
+        protocol="tcp://",
+        dashboard_address=None,
+    )
     try:
-        assert run_study("calibration", [*args, "--scheduler", cluster.scheduler_address,
-                                         "--out", str(dask_out)]) == 0
+        assert (
+            run_study(
+                "calibration",
+                [*args, "--scheduler", cluster.scheduler_address, "--out", str(dask_out)],
+            )
+            == 0
+        )
     finally:
         cluster.close()
     pool = json.loads((pool_out / "summary.json").read_text())

@@ -48,9 +48,12 @@ def test_quick_design_and_the_apriltag_library_default(summary):
     # every run is kept in summary.json and summarizes again to the same numbers
     again = condition_summary(
         [r for r in img.outcomes_from_runs(s["runs"]) if r.condition == "detected"],
-        MAIN_LAWS, s["seed"] + 1000)
+        MAIN_LAWS,
+        s["seed"] + 1000,
+    )
     assert again["ratio_mono_over_stereo"] == pytest.approx(
-        s["conditions"]["detected"]["ratio_mono_over_stereo"], rel=1e-12)
+        s["conditions"]["detected"]["ratio_mono_over_stereo"], rel=1e-12
+    )
     for key in ("detected", "paper"):
         acc = s["conditions"][key]
         assert acc["positions"] == 3 and acc["runs"] == 3
@@ -79,7 +82,8 @@ def test_detected_features_servo_to_millimetres_and_the_paper_model_is_worse(sum
     for law in MAIN_LAWS:  # detection at 2 grey levels: well under a centimetre, above zero
         assert 0 < det[law]["mean_3d_error_m"] < 5e-3, law
         assert det[law]["mean_3d_error_m"] == pytest.approx(
-            np.mean(det[law]["errors_3d_m"]), rel=1e-12)
+            np.mean(det[law]["errors_3d_m"]), rel=1e-12
+        )
         # 1 px on s* costs far more than detection noise: the paper's error model
         assert pap[law]["mean_3d_error_m"] > 2 * det[law]["mean_3d_error_m"], law
     # reached-run statistics beside the all-run ones: a reached run is within 5 mm
@@ -126,11 +130,20 @@ def test_outliers_listed_and_the_ratio_without_them(summary):
 def test_report_has_the_figures_and_tables(summary):
     out, _ = summary
     report = (out / "report.md").read_text()
-    for fig in ("images_errors_per_position.png", "images_screws_estimated.png",
-                "images_paths.png"):
+    for fig in (
+        "images_errors_per_position.png",
+        "images_screws_estimated.png",
+        "images_paths.png",
+    ):
         assert (out / fig).stat().st_size > 1000 and f"({fig})" in report
-    for head in ("## Outcomes per law", "reached [%]", "stalled [%]", "unsettled [%]",
-                 "mean 3-D error, reached [mm]", "mono / stereo without outliers"):
+    for head in (
+        "## Outcomes per law",
+        "reached [%]",
+        "stalled [%]",
+        "unsettled [%]",
+        "mean 3-D error, reached [mm]",
+        "mono / stereo without outliers",
+    ):
         assert head in report
 
 
@@ -144,8 +157,9 @@ def test_outlier_rule():
 
 
 def _outcome(err, outcome="reached", px=0.1):
-    return img.RunOutcome(err, px, outcome, outcome != "unsettled", 1.0, outcome == "stalled",
-                          None, 1.0, 0, 0.0)
+    return img.RunOutcome(
+        err, px, outcome, outcome != "unsettled", 1.0, outcome == "stalled", None, 1.0, 0, 0.0
+    )
 
 
 def test_positions_are_the_bootstrap_units_and_twenty_give_an_interval():
@@ -155,9 +169,16 @@ def test_positions_are_the_bootstrap_units_and_twenty_give_an_interval():
         base = rng.uniform(0.5, 1.5)
         for j in range(3):
             e = {"left": 2e-3 * base, "right": 3e-3 * base, "stereo": 1e-3 * base}
-            rs.append(img.ImageOutcome(i, j, "detected", {
-                law: _outcome(v * (1 + 0.05 * rng.standard_normal())) for law, v in e.items()},
-                {}, None))
+            rs.append(
+                img.ImageOutcome(
+                    i,
+                    j,
+                    "detected",
+                    {law: _outcome(v * (1 + 0.05 * rng.standard_normal())) for law, v in e.items()},
+                    {},
+                    None,
+                )
+            )
     d = condition_summary(rs, MAIN_LAWS, 0)
     assert d["positions"] == 24 and d["runs"] == 72
     lo, hi = d["ratio_mono_over_stereo_ci95"]
@@ -169,7 +190,8 @@ def test_positions_are_the_bootstrap_units_and_twenty_give_an_interval():
     assert c.nruns.tolist() == [2.0, 0.0, 1.0] and c.s1.tolist() == [3.0, 0.0, 4.0]
     assert c.s2.tolist() == [5.0, 0.0, 16.0]
     assert d["laws"]["left"]["mean_3d_error_m"] == pytest.approx(
-        np.mean([r.outcomes["left"].error_3d_m for r in rs]))
+        np.mean([r.outcomes["left"].error_3d_m for r in rs])
+    )
     # 19 positions: no interval
     d19 = condition_summary([r for r in rs if r.position < 19], MAIN_LAWS, 0)
     assert d19["ratio_mono_over_stereo_ci95"] is None
@@ -177,9 +199,21 @@ def test_positions_are_the_bootstrap_units_and_twenty_give_an_interval():
 
 
 def test_reached_and_all_runs_differ_when_some_runs_do_not_reach():
-    rs = [img.ImageOutcome(i, 0, "detected", {
-        "left": _outcome(1e-3 if i % 2 else 8e-3, "reached" if i % 2 else "settled away"),
-        "right": _outcome(1e-3), "stereo": _outcome(5e-4)}, {}, None) for i in range(4)]
+    rs = [
+        img.ImageOutcome(
+            i,
+            0,
+            "detected",
+            {
+                "left": _outcome(1e-3 if i % 2 else 8e-3, "reached" if i % 2 else "settled away"),
+                "right": _outcome(1e-3),
+                "stereo": _outcome(5e-4),
+            },
+            {},
+            None,
+        )
+        for i in range(4)
+    ]
     d = condition_summary(rs, MAIN_LAWS, 0)
     left = d["laws"]["left"]
     assert left["mean_3d_error_m"] == pytest.approx(4.5e-3)
@@ -187,9 +221,18 @@ def test_reached_and_all_runs_differ_when_some_runs_do_not_reach():
     assert left["reached_runs"] == 2 and left["outcomes"]["settled away"] == 0.5
 
 
-@pytest.mark.parametrize("argv", [["--seeds", "0"], ["--noise", "-1"], ["--goal-noise", "60"],
-                                  ["--detector", "sift"], ["--extras", "bogus"],
-                                  ["--settle-speed", "0"], ["--duration", "100"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--seeds", "0"],
+        ["--noise", "-1"],
+        ["--goal-noise", "60"],
+        ["--detector", "sift"],
+        ["--extras", "bogus"],
+        ["--settle-speed", "0"],
+        ["--duration", "100"],
+    ],
+)
 def test_an_option_out_of_range_is_one_line_before_any_trial(argv, tmp_path):
     with pytest.raises(InvalidInputError) as e:
         run_study("images", [*argv, "--out", str(tmp_path / "x"), "--workers", "1"])

@@ -23,8 +23,16 @@ def rig():
 
 def _run(rig, gain, latency, predict=False, rate=60.0, duration=1.5):
     s = robot("panda")
-    c = StereoServoController(s.model, s.tool_frame, rig, s.points_tool, law="stereo", gain=gain,
-                              dt=0.005, damping=s.damping)
+    c = StereoServoController(
+        s.model,
+        s.tool_frame,
+        rig,
+        s.points_tool,
+        law="stereo",
+        gain=gain,
+        dt=0.005,
+        damping=s.damping,
+    )
     return delayed_servo(s, c, rig, duration, rate, latency, predict)
 
 
@@ -50,8 +58,9 @@ def test_latency_adds_overshoot(rig):
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     out = tmp_path_factory.mktemp("lat")
-    assert run_study("latency", ["--quick", "--out", str(out), "--workers", "1",
-                                 "--no-progress"]) == 0
+    assert (
+        run_study("latency", ["--quick", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    )
     return json.loads((out / "summary.json").read_text())
 
 
@@ -84,9 +93,16 @@ def test_the_summary_counts_searches_at_the_cap(summary):
 
 def _gain_summary(gain, ci, at_cap_fraction, latency=0.01):
     th = theory_gain(latency, 60.0)
-    cell = {"latency_s": latency, "predict": False, "rate_hz": 60.0, "theory_gain": th,
-            "stable_gain": gain * th, "stable_gain_ci95": [ci[0] * th, ci[1] * th], "n": 6,
-            "at_search_cap": at_cap_fraction}
+    cell = {
+        "latency_s": latency,
+        "predict": False,
+        "rate_hz": 60.0,
+        "theory_gain": th,
+        "stable_gain": gain * th,
+        "stable_gain_ci95": [ci[0] * th, ci[1] * th],
+        "n": 6,
+        "at_search_cap": at_cap_fraction,
+    }
     cell["censored"] = at_cap_fraction > 0 or ci[1] * th >= 199.9
     return {"stable_gain": [cell], "theory_band": [0.5, 2.0]}
 

@@ -33,8 +33,19 @@ def small_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("mvs")
     code = run_study(
         "mono-vs-stereo",
-        ["--positions", "8", "--seed", "3", "--out", str(out), "--workers", "1",
-         "--no-progress", "--sweep-positions", "3"],
+        [
+            "--positions",
+            "8",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--no-progress",
+            "--sweep-positions",
+            "3",
+        ],
     )
     return code, out, json.loads((out / "summary.json").read_text())
 
@@ -63,7 +74,8 @@ def test_stereo_beats_each_camera_in_3d_but_not_in_2d(small_study):
     assert laws["stereo"]["mean_3d_error_m"] < laws["right"]["mean_3d_error_m"]
     assert laws["stereo"]["mean_2d_error_px"] > s["mono_pooled"]["mean_2d_error_px"]
     assert s["ratio_mono_over_stereo"] == pytest.approx(
-        s["mono_pooled"]["mean_3d_error_m"] / laws["stereo"]["mean_3d_error_m"])
+        s["mono_pooled"]["mean_3d_error_m"] / laws["stereo"]["mean_3d_error_m"]
+    )
     assert 1.0 < s["ratio_mono_over_stereo"] < 10.0
     # 1 px of goal noise at 1 m: millimetres, not microns nor decimetres.
     assert 1e-3 < laws["stereo"]["mean_3d_error_m"] < 2e-2
@@ -71,8 +83,12 @@ def test_stereo_beats_each_camera_in_3d_but_not_in_2d(small_study):
 
 def test_noiseless_measurements_make_constrained_and_stacked_identical(small_study):
     _, _, s = small_study
-    np.testing.assert_allclose(s["laws"]["constrained"]["errors_3d_m"],
-                               s["laws"]["stereo"]["errors_3d_m"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        s["laws"]["constrained"]["errors_3d_m"],
+        s["laws"]["stereo"]["errors_3d_m"],
+        rtol=1e-9,
+        atol=1e-12,
+    )
 
 
 def test_sweep_ratio_grows_with_the_baseline(small_study):
@@ -130,8 +146,15 @@ def test_perturbed_rig_moves_only_the_right_camera_by_the_requested_amount(panda
 def test_study_loop_reproduces_simulate(panda):
     sc = Scenario.from_setup(panda, goal_noise_px=1.0, noise_px=0.3, seed=5)
     ref = simulate(sc, make_controller(panda, "constrained", 5.0, 0.05), 30)
-    tr = servo(panda, make_controller(panda, "constrained", 5.0, 0.05), 30,
-               goal_noise_px=1.0, noise_px=0.3, seed=5, stop_joint_step=None)
+    tr = servo(
+        panda,
+        make_controller(panda, "constrained", 5.0, 0.05),
+        30,
+        goal_noise_px=1.0,
+        noise_px=0.3,
+        seed=5,
+        stop_joint_step=None,
+    )
     np.testing.assert_array_equal(tr.q, ref.q)
     np.testing.assert_array_equal(tr.screw, ref.screw)
     assert len(tr.extra["step_time_s"]) == 30
@@ -179,8 +202,13 @@ def test_unknown_study_lists_the_valid_names():
 
 @pytest.mark.parametrize("script", sorted(STUDIES.values()))
 def test_scripts_have_help(script):
-    r = subprocess.run([sys.executable, str(REPO / "studies" / f"{script}.py"), "--help"],
-                       check=False, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, str(REPO / "studies" / f"{script}.py"), "--help"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     assert "--out" in r.stdout and "--seed" in r.stdout and "--positions" in r.stdout
     assert "--scheduler" in r.stdout
@@ -196,13 +224,20 @@ def _claim(s, start):
 def test_summary_carries_every_claim_with_its_sample_size(small_study):
     _, out, s = small_study
     cs = {c["claim"]: c for c in s["claims"]}
-    for start in ("Stereo is about 2.3", "2-D error at convergence", "Mean 3-D error left",
-                  "Mean 3-D error right", "Variance of the 3-D error mono",
-                  "The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model",
-                  "The 3-D error norm is chi2(3) (section 5.2.3): the literal",
-                  "The 3-D error is isotropic", "Stereo forces a straight 3-D path",
-                  "The right camera is about twice", "With a worse right camera",
-                  "With the right goal error"):
+    for start in (
+        "Stereo is about 2.3",
+        "2-D error at convergence",
+        "Mean 3-D error left",
+        "Mean 3-D error right",
+        "Variance of the 3-D error mono",
+        "The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model",
+        "The 3-D error norm is chi2(3) (section 5.2.3): the literal",
+        "The 3-D error is isotropic",
+        "Stereo forces a straight 3-D path",
+        "The right camera is about twice",
+        "With a worse right camera",
+        "With the right goal error",
+    ):
         hits = [c for k, c in cs.items() if k.startswith(start)]
         assert hits, start
         for c in hits:
@@ -239,20 +274,31 @@ def test_the_per_camera_bias_scales_the_right_law_only(small_study):
 def test_crafted_summaries_contradict_the_value_claims(small_study):
     _, _, s = small_study
     bad = json.loads(json.dumps(s))
-    bad["mono_pooled"]["ratio_to_stereo"], bad["mono_pooled"]["ratio_to_stereo_ci95"] = \
-        0.8, [0.7, 0.9]
+    bad["mono_pooled"]["ratio_to_stereo"], bad["mono_pooled"]["ratio_to_stereo_ci95"] = (
+        0.8,
+        [0.7, 0.9],
+    )
     assert _claim(bad, "Stereo is about 2.3").verdict == "contradicted"
     bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [3.5, 4.1]  # inside [2.13, 5.93]
     assert _claim(bad, "Variance of the 3-D error left").verdict == "reproduced"
     bad["isotropy"]["stereo"]["eig_ratio_max_min_ci95"] = [1.2, 2.5]
-    assert _claim(bad, "The 3-D error is isotropic, as a chi2(3) model of its norm requires, "
-                       "stereo").verdict == "reproduced"
+    assert (
+        _claim(
+            bad, "The 3-D error is isotropic, as a chi2(3) model of its norm requires, stereo"
+        ).verdict
+        == "reproduced"
+    )
     bad["straightness_3d"]["stereo_minus_mono_ci95"] = [-0.02, -0.01]
     assert _claim(bad, "Stereo forces a straight").verdict == "contradicted"
     bad["fit_tests"]["stereo"]["model"]["ks_pvalue_parametric"] = 0.001
-    assert _claim(bad, "The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model (norm "
-                       "chi with 3 DOF = Maxwell, squared norm chi2(3)), stereo").verdict \
+    assert (
+        _claim(
+            bad,
+            "The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model (norm "
+            "chi with 3 DOF = Maxwell, squared norm chi2(3)), stereo",
+        ).verdict
         == "contradicted"
+    )
 
 
 def test_isotropy_sees_an_elongated_error_and_passes_a_round_one():
@@ -287,8 +333,13 @@ def test_the_quick_run_of_study_all_carries_the_claims_with_n(tmp_path):
     from constrained_servo.studies.suite import SIZES
 
     out = tmp_path / "q"
-    assert run_study("mono-vs-stereo", ["--out", str(out), "--workers", "1", "--no-progress",
-                                        *SIZES["mono-vs-stereo"][1]]) == 0
+    assert (
+        run_study(
+            "mono-vs-stereo",
+            ["--out", str(out), "--workers", "1", "--no-progress", *SIZES["mono-vs-stereo"][1]],
+        )
+        == 0
+    )
     s = json.loads((out / "summary.json").read_text())
     assert len(s["claims"]) == 17
     assert all(isinstance(c["n"], int) and c["n"] >= 4 for c in s["claims"])

@@ -28,8 +28,25 @@ def test_peaks_count_jumps_above_the_fraction_of_the_initial_speed():
 def test_monocular_reestimated_screws_have_more_peaks(tmp_path):
     out = tmp_path / "sm"
     # Four rig positions: with three, one rig where stereo triangulation jitters decides alone.
-    assert run_study("smoothness", ["--positions", "4", "--steps", "60", "--out", str(out),
-                                    "--workers", "1", "--no-progress", "--seed", "1"]) == 0
+    assert (
+        run_study(
+            "smoothness",
+            [
+                "--positions",
+                "4",
+                "--steps",
+                "60",
+                "--out",
+                str(out),
+                "--workers",
+                "1",
+                "--no-progress",
+                "--seed",
+                "1",
+            ],
+        )
+        == 0
+    )
     s = json.loads((out / "summary.json").read_text())
     laws = s["laws"]
     assert set(laws) == {"left", "right", "stereo"}

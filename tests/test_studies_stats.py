@@ -25,8 +25,9 @@ def test_fewer_samples_give_a_wider_interval():
 
 def test_interval_covers_the_true_mean_about_95_percent_of_the_time():
     rng = np.random.default_rng(5)
-    hits = sum(stats.mean_ci(rng.exponential(1.0, 40), seed=k).excludes(1.0) is False
-               for k in range(60))
+    hits = sum(
+        stats.mean_ci(rng.exponential(1.0, 40), seed=k).excludes(1.0) is False for k in range(60)
+    )
     assert 50 <= hits <= 60  # binomial(60, 0.95): 57 expected; BCa on a skewed law
 
 
@@ -44,8 +45,9 @@ def test_sentence_flips_with_the_numbers():
     hi = stats.compare_sentence("A", "B", stats.difference_ci(b, a), "error")
     assert lo.direction == -1 and hi.direction == 1 and lo.significant and hi.significant
     assert "smaller" in lo.sentence and "larger" in hi.sentence and "excludes 0" in lo.sentence
-    same = stats.compare_sentence("A", "B", stats.difference_ci(a, a + rng.normal(0, 0.1, 50)),
-                                  "error")
+    same = stats.compare_sentence(
+        "A", "B", stats.difference_ci(a, a + rng.normal(0, 0.1, 50)), "error"
+    )
     assert not same.significant and "includes 0" in same.sentence
     r = stats.compare_sentence("A", "B", stats.ratio_of_means_ci(b, a), "error", ratio=True)
     assert r.significant and "excludes 1" in r.sentence

@@ -12,8 +12,23 @@ from constrained_servo.studies.suite import QUICK_VERDICT
 
 def test_study_all_writes_an_index_and_a_self_contained_report(tmp_path):
     out = tmp_path / "all"
-    assert run_study("all", ["--quick", "--out", str(out), "--no-progress", "--workers", "1",
-                             "--only", "under-constrained", "latency"]) == 0
+    assert (
+        run_study(
+            "all",
+            [
+                "--quick",
+                "--out",
+                str(out),
+                "--no-progress",
+                "--workers",
+                "1",
+                "--only",
+                "under-constrained",
+                "latency",
+            ],
+        )
+        == 0
+    )
     index = (out / "index.md").read_text()
     html = (out / "report.html").read_text()
     assert (out / "latency" / "summary.json").exists()
@@ -39,14 +54,18 @@ def test_study_all_rejects_bad_input_before_running(tmp_path):
 
 
 def _cvs_and_cal(d_cvs=7.7e-9, d_cal=(8.5e-4, 9e-4)):
-    cvs = {"study": "constrained-vs-stacked", "noise_px": 0.05, "variants": {
-        "paper (noise)": {"max_abs_difference_m": d_cvs, "mean_gj_ratio": 3e-4}},
-        "claims": [{"claim": "c = s", "verdict": "reproduced", "evidence": "TOST", "n": 99}]}
-    f = [{"level": 8.0, "constrained_minus_stacked_abs_m": d_cal[0], "gj_ratio": 0.03},
-         {"level": 15.0, "constrained_minus_stacked_abs_m": d_cal[1], "gj_ratio": 0.02},
-         {"level": 200.0, "constrained_minus_stacked_abs_m": 1e-5, "gj_ratio": 8e-4}]
-    cal = {"study": "calibration", "kinds": {"fundamental": {"goals": {"taught": f}}},
-           "claims": []}
+    cvs = {
+        "study": "constrained-vs-stacked",
+        "noise_px": 0.05,
+        "variants": {"paper (noise)": {"max_abs_difference_m": d_cvs, "mean_gj_ratio": 3e-4}},
+        "claims": [{"claim": "c = s", "verdict": "reproduced", "evidence": "TOST", "n": 99}],
+    }
+    f = [
+        {"level": 8.0, "constrained_minus_stacked_abs_m": d_cal[0], "gj_ratio": 0.03},
+        {"level": 15.0, "constrained_minus_stacked_abs_m": d_cal[1], "gj_ratio": 0.02},
+        {"level": 200.0, "constrained_minus_stacked_abs_m": 1e-5, "gj_ratio": 8e-4},
+    ]
+    cal = {"study": "calibration", "kinds": {"fundamental": {"goals": {"taught": f}}}, "claims": []}
     return {"constrained-vs-stacked": cvs, "calibration": cal}
 
 
@@ -72,8 +91,10 @@ def test_mono_vs_stereo_and_smoothness_claims_come_from_their_summaries():
     from constrained_servo.studies.suite import _headline, collect_claims
 
     c = {"claim": "x", "verdict": "check", "evidence": "e", "n": 7}
-    summaries = {"mono-vs-stereo": {"study": "mono-vs-stereo", "claims": [c]},
-                 "smoothness": {"study": "smoothness", "claims": [dict(c, claim="y")]}}
+    summaries = {
+        "mono-vs-stereo": {"study": "mono-vs-stereo", "claims": [c]},
+        "smoothness": {"study": "smoothness", "claims": [dict(c, claim="y")]},
+    }
     got = [(n, k.claim, k.n) for n, k in collect_claims(summaries) if n != "images"]
     assert got == [("mono-vs-stereo", "x", 7), ("smoothness", "y", 7)]
     assert _headline({"study": "nope", "claims": [c]}) == "check"

@@ -16,12 +16,15 @@ from constrained_servo.studies.trials import (
 )
 
 
-@pytest.mark.parametrize(("reached", "stalled", "converged", "kind"), [
-    (True, True, True, "reached"),  # at the goal, whatever else is said
-    (False, True, True, "stalled"),
-    (False, False, True, "settled elsewhere"),
-    (False, False, False, "unsettled"),
-])
+@pytest.mark.parametrize(
+    ("reached", "stalled", "converged", "kind"),
+    [
+        (True, True, True, "reached"),  # at the goal, whatever else is said
+        (False, True, True, "stalled"),
+        (False, False, True, "settled elsewhere"),
+        (False, False, False, "unsettled"),
+    ],
+)
 def test_outcome_of_run_decides_in_order(reached, stalled, converged, kind):
     run = SimpleNamespace(reached=reached, stalled=stalled, converged=converged)
     assert outcome_of_run(run) == kind

@@ -20,8 +20,12 @@ QP = "QP constrained + orientation + posture"
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     out = tmp_path_factory.mktemp("uc")
-    assert run_study("under-constrained", ["--quick", "--out", str(out), "--workers", "1",
-                                           "--no-progress"]) == 0
+    assert (
+        run_study(
+            "under-constrained", ["--quick", "--out", str(out), "--workers", "1", "--no-progress"]
+        )
+        == 0
+    )
     return json.loads((out / "summary.json").read_text())
 
 
@@ -68,10 +72,16 @@ def _crafted(constrained_tasks, stacked_tasks, free, rank=(3, 5)):
 
     pts = {}
     for m, r in zip(("1", "2"), rank):
-        pts[m] = {"rank_constrained": [r], "rank_stacked": [r], "n": len(free), "laws": {
-            QP_TASKS: {"rotation_errors_rad": list(constrained_tasks)},
-            QP_STACKED_TASKS: {"rotation_errors_rad": list(stacked_tasks)},
-            "QP constrained": {"rotation_errors_rad": list(free)}}}
+        pts[m] = {
+            "rank_constrained": [r],
+            "rank_stacked": [r],
+            "n": len(free),
+            "laws": {
+                QP_TASKS: {"rotation_errors_rad": list(constrained_tasks)},
+                QP_STACKED_TASKS: {"rotation_errors_rad": list(stacked_tasks)},
+                "QP constrained": {"rotation_errors_rad": list(free)},
+            },
+        }
     return {"points": pts, "seed": 0}
 
 
@@ -82,6 +92,8 @@ def test_an_advantage_of_the_constrained_form_needs_a_gap_beyond_the_tolerance()
     free = rng.uniform(0.1, 0.3, 10)
     good = rng.uniform(0, 1e-5, 10)
     assert claims(_crafted(good, good + 1e-7, free))[2].verdict == "contradicted"
-    assert claims(_crafted(good, good + rng.uniform(0.05, 0.1, 10), free))[2].verdict \
+    assert (
+        claims(_crafted(good, good + rng.uniform(0.05, 0.1, 10), free))[2].verdict
         == "reproduced qualitatively"
+    )
     assert claims(_crafted(good, good, free, rank=(3, 4)))[0].verdict == "check failed"

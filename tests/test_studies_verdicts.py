@@ -36,13 +36,16 @@ def test_relative_band_and_bad_widths():
             relative_band(2.3, bad)
 
 
-@pytest.mark.parametrize(("iv", "verdict"), [
-    (Interval(2.2, 2.0, 2.5), REPRODUCED),          # inside the band
-    (Interval(2.2, 0.7, 9.0), NOT_TESTABLE),        # contains the paper's value, far too wide
-    (Interval(4.0, 3.5, 4.6), QUALITATIVE),         # above the band, above 1
-    (Interval(0.8, 0.7, 0.9), CONTRADICTED),        # below 1
-    (Interval(1.2, 0.9, 1.5), NOT_TESTABLE),        # contains 1
-])
+@pytest.mark.parametrize(
+    ("iv", "verdict"),
+    [
+        (Interval(2.2, 2.0, 2.5), REPRODUCED),  # inside the band
+        (Interval(2.2, 0.7, 9.0), NOT_TESTABLE),  # contains the paper's value, far too wide
+        (Interval(4.0, 3.5, 4.6), QUALITATIVE),  # above the band, above 1
+        (Interval(0.8, 0.7, 0.9), CONTRADICTED),  # below 1
+        (Interval(1.2, 0.9, 1.5), NOT_TESTABLE),  # contains 1
+    ],
+)
 def test_value_verdict_with_a_direction(iv, verdict):
     r = value_verdict(iv, 2.30, BAND, null=1.0, n=30)
     assert r.verdict == verdict and r.n == 30
@@ -50,8 +53,7 @@ def test_value_verdict_with_a_direction(iv, verdict):
 
 def test_a_wider_interval_never_passes_more_easily():
     # the old rule ("paper value inside the CI") passed the [0.747, 1.96e6] interval
-    assert value_verdict(Interval(3.0, 0.747, 1.96e6), 2.30, BAND, null=1.0).verdict \
-        == NOT_TESTABLE
+    assert value_verdict(Interval(3.0, 0.747, 1.96e6), 2.30, BAND, null=1.0).verdict == NOT_TESTABLE
     order = [REPRODUCED, QUALITATIVE, NOT_TESTABLE]
     last = 0
     for half in np.linspace(0.05, 5.0, 50):  # the same estimate, ever less precise
@@ -106,8 +108,9 @@ def test_direction_verdict_checks_the_direction():
 def test_check_verdict_names_the_prediction():
     r = check_verdict(Interval(1.59, 1.55, 1.63), 1.58, Band(1.5, 1.66), "least squares")
     assert r.verdict == CHECK and "predicted 1.58" in r.evidence and "1.59" in r.evidence
-    assert check_verdict(Interval(2.0, 1.9, 2.1), 1.58, Band(1.5, 1.66), "ls").verdict \
-        == CHECK_FAILED
+    assert (
+        check_verdict(Interval(2.0, 1.9, 2.1), 1.58, Band(1.5, 1.66), "ls").verdict == CHECK_FAILED
+    )
 
 
 def test_claim_from_a_ruling_keeps_its_sample_size():
@@ -143,8 +146,10 @@ def test_combine_takes_the_least_favourable_verdict_and_the_smallest_n():
 
     r = combine([("a", Ruling(REPRODUCED, "x", 30)), ("b", Ruling(NOT_TESTABLE, "y", 12))])
     assert r.verdict == NOT_TESTABLE and r.n == 12 and "a: reproduced (x)" in r.evidence
-    assert combine([("a", Ruling(CHECK, "x", 3)), ("b", Ruling(CHECK_FAILED, "y", 3))]).verdict \
+    assert (
+        combine([("a", Ruling(CHECK, "x", 3)), ("b", Ruling(CHECK_FAILED, "y", 3))]).verdict
         == CHECK_FAILED
+    )
     assert combine([]).verdict == NOT_TESTABLE
 
 

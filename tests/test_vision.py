@@ -56,12 +56,18 @@ def tag_view(rng, camera=CAMERA, size=0.06, distance=(0.5, 0.9)):
 def render_tag(rng, tag_id=7, family="tag36h11", blur=0.7, noise=2.0, **kw):
     tex = tag_texture(family, tag_id)
     uv = tag_view(rng, **kw)
-    img = render_textures([(tex.image, homography(tex.corners, uv))], (640, 480),
-                          blur_sigma=blur, noise_sigma=noise, rng=rng)
+    img = render_textures(
+        [(tex.image, homography(tex.corners, uv))],
+        (640, 480),
+        blur_sigma=blur,
+        noise_sigma=noise,
+        rng=rng,
+    )
     return img, uv
 
 
 # --- detect_tags ---------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("blur,noise", [(0.0, 0.0), (0.7, 2.0), (1.2, 4.0)])
 def test_detect_tags_corner_accuracy(blur, noise):
@@ -164,6 +170,7 @@ def test_detect_tags_bad_input():
 
 # --- stereo features -----------------------------------------------------------------------
 
+
 def test_quad_centre_is_projected_centre():
     h = 0.05
     square = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
@@ -239,6 +246,7 @@ def test_stereo_features_from_rendered_stereo_pair():
 
 
 # --- fundamental matrix --------------------------------------------------------------------
+
 
 def correspondences(rng, n=50, outliers=10, noise=0.5):
     rig = random_rig(rng)
@@ -370,6 +378,7 @@ def test_detect_tags_on_rendered_world_frames():
 
 # --- the AprilTag library backend -----------------------------------------------------------
 
+
 @pytest.mark.parametrize("blur,noise", [(0.0, 0.0), (0.7, 2.0)])
 def test_apriltag_library_backend_matches_opencv_order_and_accuracy(blur, noise):
     """Same corners, order and pixel convention as the OpenCV backend, at least as accurate."""
@@ -385,7 +394,8 @@ def test_apriltag_library_backend_matches_opencv_order_and_accuracy(blur, noise)
         d = lib[7] - uv
         # The order is OpenCV's: every other cyclic or mirrored order is much further off.
         orders = [np.roll(uv, k, axis=0) for k in range(1, 4)] + [
-            np.roll(uv[::-1], k, axis=0) for k in range(4)]
+            np.roll(uv[::-1], k, axis=0) for k in range(4)
+        ]
         assert all(np.abs(lib[7] - o).max() > 5 * np.abs(d).max() for o in orders)
         # Below 20 px across (here a tag seen almost edge-on, 16 px across, that quad
         # decimation 1 finds and 2 missed) the corners are not held to a pixel.
@@ -513,10 +523,12 @@ def test_weak_detections_are_left_out_and_do_not_make_an_id_ambiguous():
 
     sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
     t = min_margin("tag36h11")
-    dets = [TagDetection(1, sq, sq.mean(0), t + 30.0, 0),
-            TagDetection(1, sq + 50, sq.mean(0) + 50, t - 5.0, 2),   # a weak second copy
-            TagDetection(2, sq + 90, sq.mean(0) + 90, t - 0.1, 1),   # weak, alone
-            TagDetection(3, sq + 130, sq.mean(0) + 130, None, None)]  # OpenCV: no margin
+    dets = [
+        TagDetection(1, sq, sq.mean(0), t + 30.0, 0),
+        TagDetection(1, sq + 50, sq.mean(0) + 50, t - 5.0, 2),  # a weak second copy
+        TagDetection(2, sq + 90, sq.mean(0) + 90, t - 0.1, 1),  # weak, alone
+        TagDetection(3, sq + 130, sq.mean(0) + 130, None, None),
+    ]  # OpenCV: no margin
     sel = select_unique(dets, t)
     assert set(sel.tags) == {1, 3} and sel.ambiguous == frozenset() and sel.weak == {2}
     np.testing.assert_array_equal(sel.tags[1], sq)

@@ -31,8 +31,10 @@ def views():
     for a in np.linspace(0.0, 0.3, 20):
         world.reset((1 - a) * setup.q_start + a * setup.q_goal)
         T = world.tool_pose()
-        truth = {i: setup.rig.left.project(c @ T.rotation.T + T.translation).pixels
-                 for i, c in tag_corners(setup).items()}
+        truth = {
+            i: setup.rig.left.project(c @ T.rotation.T + T.translation).pixels
+            for i, c in tag_corners(setup).items()
+        }
         out.append((world.render().left, truth))
     world.close()
     return out
@@ -121,7 +123,7 @@ def _moved(img, corners, shift):
     patch = img[y0:y1, x0:x1].copy()
     out[y0:y1, x0:x1] = 128
     dx, dy = shift
-    out[y0 + dy:y1 + dy, x0 + dx:x1 + dx] = patch
+    out[y0 + dy : y1 + dy, x0 + dx : x1 + dx] = patch
     return out
 
 
@@ -153,7 +155,7 @@ def test_a_tag_shown_twice_is_left_out_with_one_warning_per_run(views):
     x0, y0 = np.floor(truth0[1].min(axis=0)).astype(int) - 6
     x1, y1 = np.ceil(truth0[1].max(axis=0)).astype(int) + 6
     twice = img0.copy()
-    twice[20:20 + y1 - y0, 20:20 + x1 - x0] = img0[y0:y1, x0:x1]
+    twice[20 : 20 + y1 - y0, 20 : 20 + x1 - x0] = img0[y0:y1, x0:x1]
     tracker = TagTracker(ids=[0, 1, 2, 3], full_every=0, full_budget_s=0.0)
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")

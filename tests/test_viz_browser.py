@@ -30,8 +30,10 @@ W, H = 960, 600
 def chromium() -> str:
     exe = find_chromium()
     if exe is None:
-        msg = ("headless Chromium not found: install it with 'sudo apt-get install -y chromium' "
-               "(Debian/Ubuntu) or set CONSTRAINED_SERVO_CHROMIUM to a Chromium executable")
+        msg = (
+            "headless Chromium not found: install it with 'sudo apt-get install -y chromium' "
+            "(Debian/Ubuntu) or set CONSTRAINED_SERVO_CHROMIUM to a Chromium executable"
+        )
         if os.environ.get("CONSTRAINED_SERVO_REQUIRE_BROWSER"):
             pytest.fail(msg + " (required: CONSTRAINED_SERVO_REQUIRE_BROWSER is set)")
         pytest.skip(msg)
@@ -71,18 +73,19 @@ def test_replay_renders_in_headless_chromium(chromium, tmp_path):
     assert np.all(np.isfinite(px)) and np.all((px > 0) & (px < [W, H]))
     bg = _background_per_row(img)
     differs = np.abs(img.astype(float) - bg[:, None, :]).max(axis=2) > 25
-    hits = [differs[int(v) - 6:int(v) + 7, int(u) - 6:int(u) + 7].mean() for u, v in px]
+    hits = [differs[int(v) - 6 : int(v) + 7, int(u) - 6 : int(u) + 7].mean() for u, v in px]
     assert np.mean(hits) > 0.6, f"robot pixels missing at its joints: {np.round(hits, 2)}"
     lo, hi = px.min(axis=0) - 40, px.max(axis=0) + 40
     outside = differs.copy()
-    outside[int(max(lo[1], 0)):int(hi[1]), int(max(lo[0], 0)):int(hi[0])] = False
+    outside[int(max(lo[1], 0)) : int(hi[1]), int(max(lo[0], 0)) : int(hi[0])] = False
     assert differs.mean() > outside.mean()  # the scene is concentrated around the robot
 
     # The law colours appear around the control points (spheres, paths).
-    pts = view_pixels(replay.eye, replay.target, traces["left"].points_world[-1], W, H,
-                      VIEW_FOV_DEG)
+    pts = view_pixels(
+        replay.eye, replay.target, traces["left"].points_world[-1], W, H, VIEW_FOV_DEG
+    )
     (u0, v0), (u1, v1) = pts.min(axis=0) - 30, pts.max(axis=0) + 30
-    region = img[int(v0):int(v1), int(u0):int(u1)].astype(float)
+    region = img[int(v0) : int(v1), int(u0) : int(u1)].astype(float)
     for law in traces:
         c = LAW_COLORS[law]
         rgb = np.array([(c >> 16) & 255, (c >> 8) & 255, c & 255], float)

@@ -151,8 +151,10 @@ def test_expected_nodes_exist(setup, replay):
     visual = setup.load_visual_model()
     expected = {f"/meshcat/{ROBOT}/visuals/{g.name}" for g in visual.geometryObjects}
     for cam in ("left", "right"):
-        expected |= {f"/meshcat/{camera_path(cam)}/{n}" for n in ("frustum", "image_plane", "goal",
-                                                                   "epipolar")}
+        expected |= {
+            f"/meshcat/{camera_path(cam)}/{n}"
+            for n in ("frustum", "image_plane", "goal", "epipolar")
+        }
         for law in LAWS:
             expected.add(f"/meshcat/{image_law_path(cam, law)}/trajectory")
             expected |= {f"/meshcat/{image_law_path(cam, law)}/points/{i}" for i in range(m)}
@@ -288,15 +290,21 @@ def test_progressive_paths_cover_every_path(setup, traces, replay):
         tool = spec[f"/meshcat/{law_path(law)}/tool_path"]
         assert (tool.base, tool.per_step, tool.total) == (1, 1, n)
         assert _positions(replay.window, tool.path).shape[0] == tool.total
-        for path in (f"/meshcat/{law_path(law)}/point_paths",
-                     f"/meshcat/{image_law_path('left', law)}/trajectory"):
+        for path in (
+            f"/meshcat/{law_path(law)}/point_paths",
+            f"/meshcat/{image_law_path('left', law)}/trajectory",
+        ):
             p = spec[path]
             assert p.dt == tr.dt and p.per_step == 2 * m and p.base == 0
             assert _positions(replay.window, path).shape[0] == p.total
     assert replay.duration == pytest.approx((len(traces["constrained"].q) - 1) * 0.02)
-    page = scene_html(replay.window, "t", replay.legend,
-                      progressive=[p._asdict() for p in replay.progressive],
-                      duration=replay.duration)
+    page = scene_html(
+        replay.window,
+        "t",
+        replay.legend,
+        progressive=[p._asdict() for p in replay.progressive],
+        duration=replay.duration,
+    )
     assert 'id="cs-time"' in page and "setDrawRange" in page
 
 
@@ -305,8 +313,10 @@ def test_default_view_frames_the_tool_workspace(setup, traces, replay):
     spread covers a good part of the view (not a few pixels)."""
     pts = np.vstack([tr.points_world.reshape(-1, 3) for tr in traces.values()])
     goal = next(iter(traces.values())).goal_points_world
-    centre = 0.5 * (np.minimum(pts.min(axis=0), goal.min(axis=0))
-                    + np.maximum(pts.max(axis=0), goal.max(axis=0)))
+    centre = 0.5 * (
+        np.minimum(pts.min(axis=0), goal.min(axis=0))
+        + np.maximum(pts.max(axis=0), goal.max(axis=0))
+    )
     np.testing.assert_allclose(replay.target, centre, atol=1e-9)
     px = geo.view_pixels(replay.eye, replay.target, pts, 1280, 800, VIEW_FOV_DEG)
     assert np.all(np.isfinite(px))

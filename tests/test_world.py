@@ -45,8 +45,10 @@ def _make_world(setup, **kw):
 def robot(request):
     """A setup and its world whose rig has fx != fy and principal points off the centre."""
     setup = load_robot(request.param)
-    rig = StereoRig(_off_centre(setup.rig.left, 1.08, 23.3, -17.6),
-                    _off_centre(setup.rig.right, 0.93, -31.7, 12.2))
+    rig = StereoRig(
+        _off_centre(setup.rig.left, 1.08, 23.3, -17.6),
+        _off_centre(setup.rig.right, 0.93, -31.7, 12.2),
+    )
     world = _make_world(setup, rig=rig)
     yield setup, world
     world.close()
@@ -273,9 +275,12 @@ def test_urdf_with_a_missing_mesh_names_the_file(tmp_path):
     meshes = tmp_path / "meshes"
     meshes.mkdir()
     (meshes / "junk.stl").write_text("not an STL file")
-    urdf.write_text(text.replace(
-        "package://example-robot-data/robots/ur_description/meshes/ur5/collision/wrist3.stl",
-        str(meshes / "junk.stl")))
+    urdf.write_text(
+        text.replace(
+            "package://example-robot-data/robots/ur_description/meshes/ur5/collision/wrist3.stl",
+            str(meshes / "junk.stl"),
+        )
+    )
     with pytest.raises(ConstrainedServoError, match="junk.stl"):
         MujocoWorld(broken)
     shutil.rmtree(meshes)

@@ -26,9 +26,28 @@ def gl():
 
 def test_run_in_the_world_writes_the_prescribed_keys(gl, tmp_path, capsys):
     path = tmp_path / "trace.json"
-    assert main(["run", "--world", "mujoco", "--law", "stereo", "--steps", "300",
-                 "--camera-rate", "50", "--latency", "0.04", "--gain", "3",
-                 "--json", str(path)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--world",
+                "mujoco",
+                "--law",
+                "stereo",
+                "--steps",
+                "300",
+                "--camera-rate",
+                "50",
+                "--latency",
+                "0.04",
+                "--gain",
+                "3",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
     assert "world mujoco: camera 50 Hz, latency 0.04 s" in capsys.readouterr().out
     d = json.loads(path.read_text())
     assert d["world"] == "mujoco" and d["camera_rate_hz"] == 50 and d["latency_s"] == 0.04
@@ -38,8 +57,16 @@ def test_run_in_the_world_writes_the_prescribed_keys(gl, tmp_path, capsys):
     assert d["gate_on"] is True and not any(d.get("gate", []))
     assert d["frames_dropped"] == 0 and d["end_reason"] is None
     assert d["max_feature_age_s"] == pytest.approx(3 * 0.02 + 0.04)
-    for key in ("final_error_3d_m", "final_error_px", "converged", "iterations_to_converge",
-                "path_straightness", "joint_limits", "at_limit", "goal_features"):
+    for key in (
+        "final_error_3d_m",
+        "final_error_px",
+        "converged",
+        "iterations_to_converge",
+        "path_straightness",
+        "joint_limits",
+        "at_limit",
+        "goal_features",
+    ):
         assert key in d
     start = np.linalg.norm(np.subtract(d["tool_position"][0], d["goal_tool_position"]))
     end = np.linalg.norm(np.subtract(d["tool_position"][-1], d["goal_tool_position"]))
@@ -48,13 +75,33 @@ def test_run_in_the_world_writes_the_prescribed_keys(gl, tmp_path, capsys):
 
 def test_calibrated_rig_and_estimated_f_drive_the_loop(gl, tmp_path, capsys):
     rig = tmp_path / "rig.toml"
-    assert main(["calibrate", "--robot", "panda", "--out", str(rig), "--views", "8",
-                 "--seed", "2"]) == 0
+    assert (
+        main(["calibrate", "--robot", "panda", "--out", str(rig), "--views", "8", "--seed", "2"])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "focal length error [%]" in out and rig.is_file()
     path = tmp_path / "t.json"
-    assert main(["run", "--world", "mujoco", "--rig", str(rig), "--fundamental", "estimated",
-                 "--steps", "600", "--gain", "3", "--json", str(path)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--world",
+                "mujoco",
+                "--rig",
+                str(rig),
+                "--fundamental",
+                "estimated",
+                "--steps",
+                "600",
+                "--gain",
+                "3",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
     d = json.loads(path.read_text())
     assert d["fundamental"] == "estimated" and d["rig_file"] == str(rig)
     assert d["final_error_3d_m"] < 0.01
@@ -77,8 +124,9 @@ def test_world_options_without_the_world_are_warned_about(capsys):
 
 def test_no_gate_switches_the_gate_off(gl, tmp_path, capsys):
     path = tmp_path / "trace.json"
-    assert main(["run", "--world", "mujoco", "--no-gate", "--steps", "40", "--json",
-                 str(path)]) == 0
+    assert (
+        main(["run", "--world", "mujoco", "--no-gate", "--steps", "40", "--json", str(path)]) == 0
+    )
     assert "gate off" in capsys.readouterr().out
     assert json.loads(path.read_text())["gate_on"] is False
     assert main(["run", "--law", "left", "--no-gate", "--steps", "2"]) == 0
@@ -93,11 +141,17 @@ def test_missing_rig_file_is_one_line_before_work(tmp_path, capsys):
 
 def test_demo_in_the_world_writes_frames_and_a_movie(gl, tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--world", "mujoco", "--steps", "150", "--no-html",
-                 "--out", str(out)]) == 0
+    assert (
+        main(["demo", "--world", "mujoco", "--steps", "150", "--no-html", "--out", str(out)]) == 0
+    )
     listed = capsys.readouterr().out
-    for name in ("frame_start_left.png", "frame_end_right.png", "left_camera.gif",
-                 "comparison.md", "trace_constrained.json"):
+    for name in (
+        "frame_start_left.png",
+        "frame_end_right.png",
+        "left_camera.gif",
+        "comparison.md",
+        "trace_constrained.json",
+    ):
         assert (out / name).is_file() and name in listed
     import imageio.v2 as imageio
 
@@ -120,7 +174,23 @@ def test_epipolar_line_ends_lie_on_the_line():
 def test_apriltag_library_detector_drives_the_loop(gl, tmp_path):
     pytest.importorskip("pupil_apriltags")
     path = tmp_path / "t.json"
-    assert main(["run", "--world", "mujoco", "--detector", "apriltag", "--steps", "400",
-                 "--gain", "3", "--json", str(path)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--world",
+                "mujoco",
+                "--detector",
+                "apriltag",
+                "--steps",
+                "400",
+                "--gain",
+                "3",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
     d = json.loads(path.read_text())
     assert d["detector"] == "apriltag" and d["detected_fraction"] == 1.0

@@ -4,6 +4,7 @@ Each subcommand is one ``add_<name>_parser(sub)`` function that builds its parse
 ``func`` to its ``cmd_<name>(args) -> int``; :func:`main` turns every project error into
 one line on stderr and exit status 2 (argparse's own usage errors exit 2 too).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,16 +50,28 @@ def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
 
 
 #: Image-loop options: (dest, flag); ignored, with a warning, unless --world mujoco.
-WORLD_FLAGS = (("rig", "--rig"), ("camera_rate", "--camera-rate"), ("latency", "--latency"),
-               ("predict", "--predict"), ("fundamental", "--fundamental"),
-               ("sensor_noise", "--sensor-noise"), ("detector", "--detector"),
-               ("no_gate", "--no-gate"))
+WORLD_FLAGS = (
+    ("rig", "--rig"),
+    ("camera_rate", "--camera-rate"),
+    ("latency", "--latency"),
+    ("predict", "--predict"),
+    ("fundamental", "--fundamental"),
+    ("sensor_noise", "--sensor-noise"),
+    ("detector", "--detector"),
+    ("no_gate", "--no-gate"),
+)
 
 #: QP options: (dest, flag); given with another law they are ignored, with a warning.
-QP_FLAGS = (("backend", "--backend"), ("objective", "--objective"), ("secondary", "--secondary"),
-            ("visibility_margin", "--visibility-margin"), ("priority", "--priority"),
-            ("velocity_scale", "--velocity-scale"), ("limit_margin", "--limit-margin"),
-            ("strict", "--strict"))
+QP_FLAGS = (
+    ("backend", "--backend"),
+    ("objective", "--objective"),
+    ("secondary", "--secondary"),
+    ("visibility_margin", "--visibility-margin"),
+    ("priority", "--priority"),
+    ("velocity_scale", "--velocity-scale"),
+    ("limit_margin", "--limit-margin"),
+    ("strict", "--strict"),
+)
 
 
 def ignored_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[str]:
@@ -87,14 +100,22 @@ def ignored_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -
         if flags:
             out.append(f"{', '.join(flags)}: image-loop options, ignored unless --world mujoco")
     else:
-        flags = [flag for dest, flag in (("noise", "--noise"), ("goal_noise", "--goal-noise"))
-                 if given(dest)]
+        flags = [
+            flag
+            for dest, flag in (("noise", "--noise"), ("goal_noise", "--goal-noise"))
+            if given(dest)
+        ]
         if flags:
-            out.append(f"{', '.join(flags)}: kinematic-world noise, ignored with --world mujoco "
-                       "(the images carry their own; see --sensor-noise)")
+            out.append(
+                f"{', '.join(flags)}: kinematic-world noise, ignored with --world mujoco "
+                "(the images carry their own; see --sensor-noise)"
+            )
     if not getattr(args, "meshcat", False):
-        flags = [flag for dest, flag in (("meshcat_url", "--meshcat-url"), ("no_wait", "--no-wait"))
-                 if given(dest)]
+        flags = [
+            flag
+            for dest, flag in (("meshcat_url", "--meshcat-url"), ("no_wait", "--no-wait"))
+            if given(dest)
+        ]
         if flags:
             out.append(f"{', '.join(flags)}: ignored without --meshcat")
     return out
@@ -112,7 +133,11 @@ def _scenario(args: argparse.Namespace, setup: RobotSetup) -> Scenario:
     _check_joint_option(args.start, "--start", setup)
     _check_joint_option(args.goal, "--goal", setup)
     return Scenario.from_setup(
-        setup, args.start, args.goal, goal_noise_px=args.goal_noise, noise_px=args.noise,
+        setup,
+        args.start,
+        args.goal,
+        goal_noise_px=args.goal_noise,
+        noise_px=args.noise,
         seed=args.seed,
     )
 
@@ -125,8 +150,13 @@ def _limit_action(law: str) -> str:
     )
 
 
-def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Sequence[str],
-                              given: bool = True, goal_given: bool | None = None) -> None:
+def warn_start_outside_limits(
+    setup: RobotSetup,
+    scenario: Scenario,
+    laws: Sequence[str],
+    given: bool = True,
+    goal_given: bool | None = None,
+) -> None:
     """One warning line per joint of the start, and of the goal, outside its limits, saying
     what the laws do.
 
@@ -136,18 +166,25 @@ def warn_start_outside_limits(setup: RobotSetup, scenario: Scenario, laws: Seque
     """
     goal_given = given if goal_given is None else goal_given
     where = "--start" if given else f"start of {setup.name}"
-    action = (_limit_action(laws[0]) if len(laws) == 1 else
-              "every closed-form law clips the joint velocities so that it can only move back "
-              "toward the limits")
+    action = (
+        _limit_action(laws[0])
+        if len(laws) == 1
+        else "every closed-form law clips the joint velocities so that it can only move back "
+        "toward the limits"
+    )
     for v in limit_violations(setup, scenario.q_start):
-        warn(f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
-             f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}")
+        warn(
+            f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
+            f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}"
+        )
     where = "--goal" if goal_given else f"goal of {setup.name}"
     who = f"the {laws[0]} law" if len(laws) == 1 else "every law"
     for v in limit_violations(setup, scenario.q_goal):
-        warn(f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
-             f"[{v.lower:.4g}, {v.upper:.4g}] rad; the arm cannot reach it: {who} stops the "
-             "joint at its limit, short of the goal")
+        warn(
+            f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
+            f"[{v.lower:.4g}, {v.upper:.4g}] rad; the arm cannot reach it: {who} stops the "
+            "joint at its limit, short of the goal"
+        )
 
 
 def _resolve_world_defaults(args: argparse.Namespace) -> None:
@@ -167,35 +204,57 @@ def world_settings(args: argparse.Namespace) -> Any:
     """The image-loop settings of the command line."""
     from ..loops.world_run import WorldRun
 
-    return WorldRun(camera_rate_hz=args.camera_rate, latency_s=args.latency, predict=args.predict,
-                    rig_file=args.rig, fundamental=args.fundamental,
-                    noise_std=args.sensor_noise, seed=args.seed, detector=args.detector,
-                    gate=not args.no_gate)
+    return WorldRun(
+        camera_rate_hz=args.camera_rate,
+        latency_s=args.latency,
+        predict=args.predict,
+        rig_file=args.rig,
+        fundamental=args.fundamental,
+        noise_std=args.sensor_noise,
+        seed=args.seed,
+        detector=args.detector,
+        gate=not args.no_gate,
+    )
 
 
 def world_header(args: argparse.Namespace) -> str:
     """The image-loop line of the run header."""
     latency = f"{args.latency:g} s" if args.latency is not None else "one camera period"
     rig = f"believed rig {args.rig}" if args.rig is not None else "believed rig = true rig"
-    return (f"world mujoco: camera {args.camera_rate:g} Hz, latency {latency}, "
-            f"{'predicted' if args.predict else 'held'} features, {rig}, F from "
-            f"{args.fundamental}, sensor noise {args.sensor_noise:g} grey levels, detector "
-            f"{args.detector}, gate {'off' if args.no_gate else 'on'}")
+    return (
+        f"world mujoco: camera {args.camera_rate:g} Hz, latency {latency}, "
+        f"{'predicted' if args.predict else 'held'} features, {rig}, F from "
+        f"{args.fundamental}, sensor noise {args.sensor_noise:g} grey levels, detector "
+        f"{args.detector}, gate {'off' if args.no_gate else 'on'}"
+    )
 
 
 def _controller_options(args: argparse.Namespace, qp: Any) -> dict[str, Any]:
-    return {"jacobian": args.jacobian, "posture_gain": args.posture_gain, "qp": qp,
-            "accelerate": args.accelerate}
+    return {
+        "jacobian": args.jacobian,
+        "posture_gain": args.posture_gain,
+        "qp": qp,
+        "accelerate": args.accelerate,
+    }
 
 
-def run_header(setup: RobotSetup, scenario: Scenario, law: str, steps: int, dt: float,
-               gain: float, jacobian: str, world: str = "kinematic") -> str:
+def run_header(
+    setup: RobotSetup,
+    scenario: Scenario,
+    law: str,
+    steps: int,
+    dt: float,
+    gain: float,
+    jacobian: str,
+    world: str = "kinematic",
+) -> str:
     """The line printed before a run: robot, law, rig, noise, steps."""
     rig = setup.rig
     baseline = float(np.linalg.norm(rig.left.center - rig.right.center))
     noise = (
         f"goal noise {scenario.goal_noise_px:g} px, measurement noise {scenario.noise_px:g} px"
-        if world == "kinematic" else "features detected in the rendered images"
+        if world == "kinematic"
+        else "features detected in the rendered images"
     )
     return (
         f"robot {setup.name}; {'laws' if ',' in law else 'law'} {law}; rig: 2 cameras "
@@ -239,15 +298,32 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = _scenario(args, setup)
     _resolve_world_defaults(args)
     controller = make_controller(
-        setup, args.law, args.gain, args.dt, args.jacobian, args.posture_gain, qp_options(args),
+        setup,
+        args.law,
+        args.gain,
+        args.dt,
+        args.jacobian,
+        args.posture_gain,
+        qp_options(args),
         accelerate=args.accelerate,
     )
-    print(run_header(setup, scenario, args.law, args.steps, controller.dt, controller.gain,
-                     args.jacobian, args.world))
+    print(
+        run_header(
+            setup,
+            scenario,
+            args.law,
+            args.steps,
+            controller.dt,
+            controller.gain,
+            args.jacobian,
+            args.world,
+        )
+    )
     if args.world == "mujoco":
         print(world_header(args))
-    warn_start_outside_limits(setup, scenario, [args.law], args.start is not None,
-                              args.goal is not None)
+    warn_start_outside_limits(
+        setup, scenario, [args.law], args.start is not None, args.goal is not None
+    )
     viewer = None
     on_step = None
     if args.meshcat:
@@ -258,13 +334,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         on_step = viewer.on_step
     try:
         if args.world == "mujoco":
-            trace = run_in_world(setup, args.law, args.steps, world_settings(args),
-                                 scenario.q_start, scenario.q_goal, args.gain, args.dt,
-                                 _controller_options(args, qp_options(args)),
-                                 progress=sys.stderr.isatty(), on_step=on_step)
+            trace = run_in_world(
+                setup,
+                args.law,
+                args.steps,
+                world_settings(args),
+                scenario.q_start,
+                scenario.q_goal,
+                args.gain,
+                args.dt,
+                _controller_options(args, qp_options(args)),
+                progress=sys.stderr.isatty(),
+                on_step=on_step,
+            )
         else:
-            trace = simulate(scenario, controller, args.steps, on_step=on_step,
-                             goal_in_view=True)
+            trace = simulate(scenario, controller, args.steps, on_step=on_step, goal_in_view=True)
         if viewer is not None:
             viewer.finish()
         print(format_table({args.law: trace}))
@@ -296,25 +380,45 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for line in ignored_options(args, args.parser):
         warn(line)
     laws = [law.value for law in CLOSED_FORM_LAWS]
-    controllers = {law: make_controller(setup, law, args.gain, args.dt, args.jacobian,
-                                        args.posture_gain, accelerate=args.accelerate)
-                   for law in laws}
+    controllers = {
+        law: make_controller(
+            setup,
+            law,
+            args.gain,
+            args.dt,
+            args.jacobian,
+            args.posture_gain,
+            accelerate=args.accelerate,
+        )
+        for law in laws
+    }
     first = controllers[laws[0]]
-    print(run_header(setup, scenario, ", ".join(laws), args.steps, first.dt, first.gain,
-                     args.jacobian, args.world) + "\n")
+    print(
+        run_header(
+            setup,
+            scenario,
+            ", ".join(laws),
+            args.steps,
+            first.dt,
+            first.gain,
+            args.jacobian,
+            args.world,
+        )
+        + "\n"
+    )
     if args.world == "mujoco":
         print(world_header(args) + "\n")
-    warn_start_outside_limits(setup, scenario, laws, args.start is not None,
-                              args.goal is not None)
+    warn_start_outside_limits(setup, scenario, laws, args.start is not None, args.goal is not None)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if args.world == "mujoco":
         traces, frames = _demo_in_world(args, setup, scenario, laws, out)
         written += frames
     else:
-        traces = {law: simulate(scenario, c, args.steps, record_measured=True,
-                                goal_in_view=True)
-                  for law, c in controllers.items()}
+        traces = {
+            law: simulate(scenario, c, args.steps, record_measured=True, goal_in_view=True)
+            for law, c in controllers.items()
+        }
     print(format_table(traces))
     written += list(plot_all(traces, setup.rig, out, setup.joint_names))
     comparison = out / "comparison.md"
@@ -337,8 +441,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _demo_in_world(args: argparse.Namespace, setup: RobotSetup, scenario: Scenario,
-                   laws: Sequence[str], out: Path) -> tuple[dict[str, Trace], list[Path]]:
+def _demo_in_world(
+    args: argparse.Namespace, setup: RobotSetup, scenario: Scenario, laws: Sequence[str], out: Path
+) -> tuple[dict[str, Trace], list[Path]]:
     """Every law servoed from the rendered images of one world; frames of the last law."""
     from ..loops.world_run import FrameRecorder, believed_rig, write_frames
     from ..world import MujocoWorld, WorldOptions
@@ -349,14 +454,30 @@ def _demo_in_world(args: argparse.Namespace, setup: RobotSetup, scenario: Scenar
     with MujocoWorld(setup, options=WorldOptions(noise_std=args.sensor_noise, seed=args.seed)) as w:
         for law in laws:
             traces[law] = run_in_world(
-                setup, law, args.steps, settings, scenario.q_start, scenario.q_goal, args.gain,
-                args.dt, _controller_options(args, None), world=w,
-                progress=sys.stderr.isatty(), on_frame=recorder if law == laws[-1] else None,
+                setup,
+                law,
+                args.steps,
+                settings,
+                scenario.q_start,
+                scenario.q_goal,
+                args.gain,
+                args.dt,
+                _controller_options(args, None),
+                world=w,
+                progress=sys.stderr.isatty(),
+                on_frame=recorder if law == laws[-1] else None,
             )
     rig = believed_rig(setup, args.rig)
     family = setup.tags.family if setup.tags is not None else "tag36h11"
-    frames = write_frames(recorder, rig, traces[laws[-1]].goal_features, family, out,
-                          fps=args.camera_rate / recorder.every, detector=args.detector)
+    frames = write_frames(
+        recorder,
+        rig,
+        traces[laws[-1]].goal_features,
+        family,
+        out,
+        fps=args.camera_rate / recorder.every,
+        detector=args.detector,
+    )
     return traces, frames
 
 
@@ -395,12 +516,21 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.save_images is not None:
         check_output_dir(args.save_images, "--save-images")
     setup = load_robot(args.robot)
-    report = run_calibration(setup, views=args.views, seed=args.seed,
-                             fix_distortion=args.fix_distortion, k3=args.k3,
-                             save_images=args.save_images)
+    report = run_calibration(
+        setup,
+        views=args.views,
+        seed=args.seed,
+        fix_distortion=args.fix_distortion,
+        k3=args.k3,
+        save_images=args.save_images,
+    )
     print(report.table())
-    path = write_rig_toml(args.out, report.calibration, report.F_estimated,
-                          header=f"robot {setup.name}, {args.views} views, seed {args.seed}")
+    path = write_rig_toml(
+        args.out,
+        report.calibration,
+        report.F_estimated,
+        header=f"robot {setup.name}, {args.views} views, seed {args.seed}",
+    )
     if args.save_images is not None:
         print(f"calibration views written to {args.save_images}")
     print(f"rig written to {path}")
@@ -417,14 +547,18 @@ def _calibrate_images(args: argparse.Namespace) -> int:
     if args.board is None:
         args.parser.error("--images needs --board (e.g. charuco:7x5:0.04:0.03:DICT_4X4_50)")
     board = parse_board_spec(args.board)
-    report = calibrate_from_images(args.images, board, args.tool_poses,
-                                   fix_distortion=args.fix_distortion, k3=args.k3)
+    report = calibrate_from_images(
+        args.images, board, args.tool_poses, fix_distortion=args.fix_distortion, k3=args.k3
+    )
     print(report.table())
     poses = f", tool poses {args.tool_poses}" if args.tool_poses is not None else ""
-    path = write_rig_toml(args.out, report.calibration, report.F_estimated,
-                          header=f"images {args.images}, board {board.text()}{poses}, "
-                                 f"{len(report.views)} views"
-                                 + ("" if report.hand_eye else "; world frame = left camera"))
+    path = write_rig_toml(
+        args.out,
+        report.calibration,
+        report.F_estimated,
+        header=f"images {args.images}, board {board.text()}{poses}, "
+        f"{len(report.views)} views" + ("" if report.hand_eye else "; world frame = left camera"),
+    )
     print(f"rig written to {path}")
     return 0
 
@@ -437,4 +571,3 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.name is None:
         args.parser.error(f"a study NAME is required; valid choices: {', '.join(STUDIES)}")
     return run_study(args.name, args.args)
-

@@ -16,7 +16,7 @@ WORLD_STEPS = 5000
 
 #: One line per law for ``--help``.
 
+
 def warn(message: str) -> None:
     """One warning line on stderr."""
     print(f"{PROG}: warning: {' '.join(message.split())}", file=sys.stderr)
-

@@ -16,8 +16,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        args.given_flags = {a.split("=", 1)[0] for a in (sys.argv[1:] if argv is None else argv)
-                            if a.startswith("-")}
+        args.given_flags = {
+            a.split("=", 1)[0]
+            for a in (sys.argv[1:] if argv is None else argv)
+            if a.startswith("-")
+        }
     except SystemExit as e:  # --help, --version (0) and usage errors (2): a status, not an exit
         return e.code if isinstance(e.code, int) else 2
     try:

@@ -29,6 +29,7 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
 
 # -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
 def joint_list(text: str) -> np.ndarray:
+    """A comma-separated list of joint values [rad] (argparse type)."""
     try:
         q = np.array([float(x) for x in text.split(",")])
     except ValueError as e:
@@ -40,8 +41,9 @@ def joint_list(text: str) -> np.ndarray:
     return q
 
 
-def number(kind: str, low: float, high: float = math.inf, low_open: bool = False,
-            unit: str = "") -> Callable[[str], float]:
+def number(
+    kind: str, low: float, high: float = math.inf, low_open: bool = False, unit: str = ""
+) -> Callable[[str], float]:
     """An argparse type: a finite float in [low, high] (or (low, high])."""
     unit_s = f" [{unit}]" if unit else ""
 
@@ -63,6 +65,7 @@ def number(kind: str, low: float, high: float = math.inf, low_open: bool = False
 
 
 def positive_int(text: str) -> int:
+    """An integer >= 1 (argparse type)."""
     try:
         v = int(text)
     except ValueError as e:

@@ -46,8 +46,13 @@ def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
         formatter_class=HelpFormatter,
     )
     p.add_argument("robot", metavar="ROBOT", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="folder for the annotated frames (default: check_setup_output/ROBOT)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder for the annotated frames (default: check_setup_output/ROBOT)",
+    )
     p.set_defaults(func=cmd_check_setup, parser=p)
     return p
 
@@ -62,9 +67,11 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
 
     setup = load_robot(args.robot)
     report = check_setup(setup, out)
-    print(f"robot {setup.name}: {len(setup.points_tool)} control points, tags "
-          f"{', '.join(map(str, setup.tags.ids)) if setup.tags else '-'}; checked in "
-          f"{report.elapsed_s:.1f} s\n")
+    print(
+        f"robot {setup.name}: {len(setup.points_tool)} control points, tags "
+        f"{', '.join(map(str, setup.tags.ids)) if setup.tags else '-'}; checked in "
+        f"{report.elapsed_s:.1f} s\n"
+    )
     print(report.table())
     print(f"\nframes (detections green, expected points red) in {out.resolve()}:")
     for f in report.frames:
@@ -96,17 +103,37 @@ def add_new_robot_parser(sub: Any) -> argparse.ArgumentParser:
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--urdf", type=Path, default=None, metavar="PATH", help="the URDF file")
-    src.add_argument("--erd", default=None, metavar="NAME",
-                     help="an example-robot-data robot by name (ur10, z1, ...)")
+    src.add_argument(
+        "--erd",
+        default=None,
+        metavar="NAME",
+        help="an example-robot-data robot by name (ur10, z1, ...)",
+    )
     p.add_argument("--tool", required=True, metavar="FRAME", help="the tool frame (link name)")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE",
-                   help="the robot file to write (.toml)")
-    p.add_argument("--start", type=_joints, default=None, metavar="Q",
-                   help="start q, comma-separated [rad] (default: picked)")
-    p.add_argument("--goal", type=_joints, default=None, metavar="Q",
-                   help="goal q, comma-separated [rad] (default: picked near the start)")
-    p.add_argument("--locked", type=_names, default=(), metavar="J,...",
-                   help="joints frozen at 0, comma-separated (grippers, fingers)")
+    p.add_argument(
+        "--out", type=Path, required=True, metavar="FILE", help="the robot file to write (.toml)"
+    )
+    p.add_argument(
+        "--start",
+        type=_joints,
+        default=None,
+        metavar="Q",
+        help="start q, comma-separated [rad] (default: picked)",
+    )
+    p.add_argument(
+        "--goal",
+        type=_joints,
+        default=None,
+        metavar="Q",
+        help="goal q, comma-separated [rad] (default: picked near the start)",
+    )
+    p.add_argument(
+        "--locked",
+        type=_names,
+        default=(),
+        metavar="J,...",
+        help="joints frozen at 0, comma-separated (grippers, fingers)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the searches")
     p.set_defaults(func=cmd_new_robot, parser=p)
     return p
@@ -119,13 +146,23 @@ def cmd_new_robot(args: argparse.Namespace) -> int:
     check_output_file(args.out, "--out")
     from ..loops.new_robot import new_robot
 
-    r = new_robot(args.out, args.tool, urdf=args.urdf, erd=args.erd, q_start=args.start,
-                  q_goal=args.goal, locked=args.locked, seed=args.seed)
+    r = new_robot(
+        args.out,
+        args.tool,
+        urdf=args.urdf,
+        erd=args.erd,
+        q_start=args.start,
+        q_goal=args.goal,
+        locked=args.locked,
+        seed=args.seed,
+    )
     fmt = ", ".join
     print(f"robot file written to {r.path} in {r.elapsed_s:.1f} s")
     print(f"  start [rad]: {fmt(f'{x:.4f}' for x in r.q_start)}")
     print(f"  goal  [rad]: {fmt(f'{x:.4f}' for x in r.q_goal)}")
-    print(f"  cameras: baseline {r.rig.baseline:.3f} m, {r.candidates} placements met the "
-          f"geometric requirements, {r.verified} rendered and checked")
+    print(
+        f"  cameras: baseline {r.rig.baseline:.3f} m, {r.candidates} placements met the "
+        f"geometric requirements, {r.verified} rendered and checked"
+    )
     print(f"next: {PROG} check-setup {r.path}   then   {PROG} run --robot {r.path} --world mujoco")
     return 0

@@ -29,59 +29,122 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     from .options import HelpFormatter, nonnegative, positive
 
     p = sub.add_parser(
-        "serve", help="servo in wall-clock time: simulated world, or your cameras and robot",
+        "serve",
+        help="servo in wall-clock time: simulated world, or your cameras and robot",
         description="Servo in wall-clock time: a detection thread, control at a fixed rate, "
-                    "the feature-age, skew and camera-fault stops.\n\n"
-                    "  serve --world mujoco-realtime --seconds 5\n"
-                    "  serve --camera opencv:0,1 --robot-driver my_arm:Arm\n\n"
-                    "Ctrl-C stops the arm (zero velocity), prints the summary and exits 0. "
-                    "Drivers: docs/runtime.md.", formatter_class=HelpFormatter)
+        "the feature-age, skew and camera-fault stops.\n\n"
+        "  serve --world mujoco-realtime --seconds 5\n"
+        "  serve --camera opencv:0,1 --robot-driver my_arm:Arm\n\n"
+        "Ctrl-C stops the arm (zero velocity), prints the summary and exits 0. "
+        "Drivers: docs/runtime.md.",
+        formatter_class=HelpFormatter,
+    )
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
-    p.add_argument("--world", default=None,
-                   help=f"simulated world: {', '.join(SERVE_WORLDS)} (MuJoCo physics and "
-                        "rendering in wall-clock time)")
-    p.add_argument("--camera", default=None,
-                   help="opencv:LEFT,RIGHT: two cv2.VideoCapture sources (device indices, video "
-                        "files played at their frame rate, or URLs)")
-    p.add_argument("--camera-driver", default=None, metavar="MODULE:CLASS",
-                   help="your StereoCamera class, constructed with the robot setup")
-    p.add_argument("--robot-driver", default=None, metavar="MODULE:CLASS",
-                   help="your Robot class, constructed with the robot setup")
-    p.add_argument("--goal-images", default=None, metavar="LEFT,RIGHT",
-                   help="goal image files (real cameras; default: the believed rig's projection "
-                        "of the control points at the robot file's goal)")
-    p.add_argument("--seconds", type=positive, default=None,
-                   help="run this long [s] (default: until Ctrl-C)")
-    p.add_argument("--law", default="constrained", choices=[x.value for x in Law],
-                   help="control law")
+    p.add_argument(
+        "--world",
+        default=None,
+        help=f"simulated world: {', '.join(SERVE_WORLDS)} (MuJoCo physics and "
+        "rendering in wall-clock time)",
+    )
+    p.add_argument(
+        "--camera",
+        default=None,
+        help="opencv:LEFT,RIGHT: two cv2.VideoCapture sources (device indices, video "
+        "files played at their frame rate, or URLs)",
+    )
+    p.add_argument(
+        "--camera-driver",
+        default=None,
+        metavar="MODULE:CLASS",
+        help="your StereoCamera class, constructed with the robot setup",
+    )
+    p.add_argument(
+        "--robot-driver",
+        default=None,
+        metavar="MODULE:CLASS",
+        help="your Robot class, constructed with the robot setup",
+    )
+    p.add_argument(
+        "--goal-images",
+        default=None,
+        metavar="LEFT,RIGHT",
+        help="goal image files (real cameras; default: the believed rig's projection "
+        "of the control points at the robot file's goal)",
+    )
+    p.add_argument(
+        "--seconds", type=positive, default=None, help="run this long [s] (default: until Ctrl-C)"
+    )
+    p.add_argument(
+        "--law", default="constrained", choices=[x.value for x in Law], help="control law"
+    )
     p.add_argument("--gain", type=positive, default=2.0, help="task gain [1/s]")
     p.add_argument("--rate", type=positive, default=250.0, help="control rate [Hz]")
-    p.add_argument("--camera-rate", type=positive, default=None,
-                   help="camera frame rate [Hz] (default: 30; a video file's own rate)")
-    p.add_argument("--latency", type=nonnegative, default=None,
-                   help="simulated cameras: transport latency [s] (default 0.005); real cameras: "
-                        "expected capture-to-features delay [s] (default one camera period)")
-    p.add_argument("--max-feature-age", type=positive, default=None,
-                   help="oldest features obeyed [s] (default 3 camera periods + the latency)")
-    p.add_argument("--max-skew", type=positive, default=None,
-                   help="largest |t_left - t_right| of a usable pair [s] (default half a period)")
-    p.add_argument("--no-predict", action="store_true",
-                   help="do not advance the features by the commanded motion since capture")
-    p.add_argument("--rig", type=Path, default=None,
-                   help="the rig the controller believes (TOML from 'calibrate'; default the "
-                        "robot file's)")
-    p.add_argument("--detector", choices=("opencv", "apriltag"), default="opencv",
-                   help="tag detector")
-    p.add_argument("--accelerate", choices=ACCELERATIONS, default="auto",
-                   help="control step compiled to C where possible (auto), numpy or compiled")
-    p.add_argument("--detection", choices=DETECTION_MODES, default="process",
-                   help="run the tag tracker in a process of its own (off the control loop's "
-                        "interpreter lock) or in the detection thread")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="SCHED_FIFO priority 1-99 of the control thread (needs root or "
-                        "CAP_SYS_NICE; refused, the normal scheduler and a note in the summary)")
-    p.add_argument("--log", type=Path, default=None,
-                   help="record the run as a ROS 2 bag (MCAP) in this new folder")
+    p.add_argument(
+        "--camera-rate",
+        type=positive,
+        default=None,
+        help="camera frame rate [Hz] (default: 30; a video file's own rate)",
+    )
+    p.add_argument(
+        "--latency",
+        type=nonnegative,
+        default=None,
+        help="simulated cameras: transport latency [s] (default 0.005); real cameras: "
+        "expected capture-to-features delay [s] (default one camera period)",
+    )
+    p.add_argument(
+        "--max-feature-age",
+        type=positive,
+        default=None,
+        help="oldest features obeyed [s] (default 3 camera periods + the latency)",
+    )
+    p.add_argument(
+        "--max-skew",
+        type=positive,
+        default=None,
+        help="largest |t_left - t_right| of a usable pair [s] (default half a period)",
+    )
+    p.add_argument(
+        "--no-predict",
+        action="store_true",
+        help="do not advance the features by the commanded motion since capture",
+    )
+    p.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        help="the rig the controller believes (TOML from 'calibrate'; default the robot file's)",
+    )
+    p.add_argument(
+        "--detector", choices=("opencv", "apriltag"), default="opencv", help="tag detector"
+    )
+    p.add_argument(
+        "--accelerate",
+        choices=ACCELERATIONS,
+        default="auto",
+        help="control step compiled to C where possible (auto), numpy or compiled",
+    )
+    p.add_argument(
+        "--detection",
+        choices=DETECTION_MODES,
+        default="process",
+        help="run the tag tracker in a process of its own (off the control loop's "
+        "interpreter lock) or in the detection thread",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        metavar="N",
+        help="SCHED_FIFO priority 1-99 of the control thread (needs root or "
+        "CAP_SYS_NICE; refused, the normal scheduler and a note in the summary)",
+    )
+    p.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="record the run as a ROS 2 bag (MCAP) in this new folder",
+    )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
     p.set_defaults(func=cmd_serve, parser=p)
     return p
@@ -92,14 +155,20 @@ def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     from .options import HelpFormatter
 
     p = sub.add_parser(
-        "replay", help="rerun tracker and controller on a 'serve --log' bag, compare commands",
+        "replay",
+        help="rerun tracker and controller on a 'serve --log' bag, compare commands",
         description="Rerun the tag tracker on the logged images and the controller on the "
-                    "logged encoders and clock; compare the recomputed commands with the "
-                    "recorded ones (identical for the recorded settings) and plot both.",
-        formatter_class=HelpFormatter)
+        "logged encoders and clock; compare the recomputed commands with the "
+        "recorded ones (identical for the recorded settings) and plot both.",
+        formatter_class=HelpFormatter,
+    )
     p.add_argument("log", type=Path, metavar="LOG", help="the bag folder 'serve --log' wrote")
-    p.add_argument("--law", default=None, choices=[x.value for x in Law],
-                   help="replay under another law (default: the recorded one)")
+    p.add_argument(
+        "--law",
+        default=None,
+        choices=[x.value for x in Law],
+        help="replay under another law (default: the recorded one)",
+    )
     p.add_argument(
         "--plot",
         type=Path,
@@ -127,8 +196,10 @@ def _goal_from_rig(setup: Any) -> np.ndarray:
 
 def _check_goal(valid: np.ndarray, what: str) -> None:
     if not np.all(valid):
-        raise VisibilityError(f"{what} do not show every tag in both cameras (missing points "
-                              f"{np.flatnonzero(~valid).tolist()})")
+        raise VisibilityError(
+            f"{what} do not show every tag in both cameras (missing points "
+            f"{np.flatnonzero(~valid).tolist()})"
+        )
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -136,8 +207,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         return _serve(args)
     except KeyboardInterrupt:  # Ctrl-C outside the loop (inside it, run() handles it)
-        print("interrupted (Ctrl-C) outside the servo loop: nothing was commanded before it, "
-              "and the loop stops the arm when it ends")
+        print(
+            "interrupted (Ctrl-C) outside the servo loop: nothing was commanded before it, "
+            "and the loop stops the arm when it ends"
+        )
         return 0
 
 
@@ -156,32 +229,47 @@ def _serve(args: argparse.Namespace) -> int:
     if args.log is not None and args.log.exists():
         raise OutputPathError(f"--log: {args.log} exists; a bag is written to a new folder")
     if args.world is not None and args.world not in SERVE_WORLDS:
-        raise UnknownNameError(f"--world: unknown world {args.world!r}; valid choices: "
-                               f"{', '.join(SERVE_WORLDS)}")
-    hardware = [f for f, v in (("--camera", args.camera), ("--camera-driver", args.camera_driver),
-                               ("--robot-driver", args.robot_driver)) if v is not None]
+        raise UnknownNameError(
+            f"--world: unknown world {args.world!r}; valid choices: {', '.join(SERVE_WORLDS)}"
+        )
+    hardware = [
+        f
+        for f, v in (
+            ("--camera", args.camera),
+            ("--camera-driver", args.camera_driver),
+            ("--robot-driver", args.robot_driver),
+        )
+        if v is not None
+    ]
     if args.world is not None and hardware:
-        raise InvalidInputError(f"{', '.join(hardware)}: not with --world {args.world} (the "
-                                "simulated world is both camera and robot)")
+        raise InvalidInputError(
+            f"{', '.join(hardware)}: not with --world {args.world} (the "
+            "simulated world is both camera and robot)"
+        )
     if args.world is None and (
-            args.robot_driver is None or (args.camera is None) == (args.camera_driver is None)):
+        args.robot_driver is None or (args.camera is None) == (args.camera_driver is None)
+    ):
         raise InvalidInputError(
             "serve needs --world mujoco-realtime, or one of --camera opencv:LEFT,RIGHT / "
-            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS")
+            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS"
+        )
     camera_spec = None
     if args.camera is not None:
         kind, sep, spec = args.camera.partition(":")
         if not sep or kind not in CAMERA_KINDS:
-            raise UnknownNameError(f"--camera: unknown camera {args.camera!r}; valid choices: "
-                                   + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS))
+            raise UnknownNameError(
+                f"--camera: unknown camera {args.camera!r}; valid choices: "
+                + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS)
+            )
         camera_spec = _pair(spec, "--camera")
     goal_images = None if args.goal_images is None else _pair(args.goal_images, "--goal-images")
     if args.rig is not None and not args.rig.is_file():
         raise InvalidInputError(f"--rig: no such file: {args.rig}")
     setup = load_robot(args.robot)
     believed = _with_rig(setup, believed_rig(setup, args.rig))
-    controller = make_controller(believed, args.law, args.gain, 1.0 / args.rate,
-                                 accelerate=args.accelerate)
+    controller = make_controller(
+        believed, args.law, args.gain, 1.0 / args.rate, accelerate=args.accelerate
+    )
     measure = Measurement(setup, args.detector)
 
     sim = None
@@ -197,9 +285,10 @@ def _serve(args: argparse.Namespace) -> int:
             from ..runtime.detection_process import ProcessMeasure
 
             rig = controller.rig
-            worker = ProcessMeasure(functools.partial(Measurement, setup, args.detector),
-                                    ((rig.left.width, rig.left.height),
-                                     (rig.right.width, rig.right.height)))
+            worker = ProcessMeasure(
+                functools.partial(Measurement, setup, args.detector),
+                ((rig.left.width, rig.left.height), (rig.right.width, rig.right.height)),
+            )
         if args.world is not None:
             camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             transport = DEFAULT_LATENCY_S if args.latency is None else args.latency
@@ -235,33 +324,55 @@ def _serve(args: argparse.Namespace) -> int:
             latency = args.latency
             robot = load_driver(args.robot_driver, "robot", setup)
         recorder = None
-        runner = ServoRunner(controller, camera, robot, s_goal,
-                             measure=measure if worker is None else worker,
-                             camera_rate_hz=camera_rate, latency_s=latency,
-                             max_feature_age=args.max_feature_age, max_skew_s=args.max_skew,
-                             predict=not args.no_predict, truth=truth,
-                             realtime_priority=args.rt_priority)
+        runner = ServoRunner(
+            controller,
+            camera,
+            robot,
+            s_goal,
+            measure=measure if worker is None else worker,
+            camera_rate_hz=camera_rate,
+            latency_s=latency,
+            max_feature_age=args.max_feature_age,
+            max_skew_s=args.max_skew,
+            predict=not args.no_predict,
+            truth=truth,
+            realtime_priority=args.rt_priority,
+        )
         if args.log is not None:
             from ..runtime.log import BagRecorder
 
-            recorder = BagRecorder(args.log, setup.joint_names, s_goal, {
-                # a robot file by absolute path, so that a replay elsewhere finds it
-                "robot": str(Path(args.robot).resolve()) if Path(args.robot).is_file()
-                else str(args.robot), "law": args.law, "gain": controller.gain,
-                "dt": controller.dt, "accelerate": args.accelerate,
-                "camera_rate_hz": camera_rate, "latency_s": runner.latency_s,
-                "max_feature_age": runner.max_feature_age,
-                "max_skew_s": runner.monitor.max_skew_s, "predict": runner.predict,
-                "detector": args.detector,
-                "rig_file": None if args.rig is None else str(args.rig.resolve()),
-                "source": args.world or args.camera or args.camera_driver,
-            })
+            recorder = BagRecorder(
+                args.log,
+                setup.joint_names,
+                s_goal,
+                {
+                    # a robot file by absolute path, so that a replay elsewhere finds it
+                    "robot": str(Path(args.robot).resolve())
+                    if Path(args.robot).is_file()
+                    else str(args.robot),
+                    "law": args.law,
+                    "gain": controller.gain,
+                    "dt": controller.dt,
+                    "accelerate": args.accelerate,
+                    "camera_rate_hz": camera_rate,
+                    "latency_s": runner.latency_s,
+                    "max_feature_age": runner.max_feature_age,
+                    "max_skew_s": runner.monitor.max_skew_s,
+                    "predict": runner.predict,
+                    "detector": args.detector,
+                    "rig_file": None if args.rig is None else str(args.rig.resolve()),
+                    "source": args.world or args.camera or args.camera_driver,
+                },
+            )
             runner.recorder = recorder
         source = args.world or args.camera or args.camera_driver
-        print(f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
-              f"control {args.rate:g} Hz, camera {camera_rate:g} Hz ({source}), max feature age "
-              f"{runner.max_feature_age:.3f} s, "
-              + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"), flush=True)
+        print(
+            f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
+            f"control {args.rate:g} Hz, camera {camera_rate:g} Hz ({source}), max feature age "
+            f"{runner.max_feature_age:.3f} s, "
+            + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"),
+            flush=True,
+        )
         started = True  # from here on, run() stops the robot and the camera itself
         try:
             summary = runner.run(args.seconds)
@@ -269,8 +380,9 @@ def _serve(args: argparse.Namespace) -> int:
             if recorder is not None:
                 recorder.close()
         if sim is not None:
-            summary.extra.update(physics_max_lag_s=sim.max_lag_s,
-                                 missed_captures=sim.missed_captures)
+            summary.extra.update(
+                physics_max_lag_s=sim.max_lag_s, missed_captures=sim.missed_captures
+            )
     finally:
         if not started:  # a failure after a device was opened: release it, hold the arm
             for device in (robot, camera):
@@ -284,9 +396,12 @@ def _serve(args: argparse.Namespace) -> int:
     if summary.interrupted:
         print("interrupted (Ctrl-C): the arm was stopped")
     print(summary.table())
-    if args.log is not None:
-        print(f"log written to {args.log} ({recorder.counts['/servo/cycle']} cycles, "  # type: ignore[union-attr]
-              f"{recorder.counts['/camera/left/image_raw']} stereo pairs)")  # type: ignore[union-attr]
+    if args.log is not None and recorder is not None:
+        counts = recorder.counts
+        print(
+            f"log written to {args.log} ({counts['/servo/cycle']} cycles, "
+            f"{counts['/camera/left/image_raw']} stereo pairs)"
+        )
     if args.json is not None:
         data = summary.to_dict()
         data.update(robot=setup.name, law=args.law, source=source)
@@ -312,8 +427,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     result = replay(run, law=args.law)
     plot_replay(result, plot)
     n = len(result.now)
-    print(f"replay of {args.log}: {n} cycles, {len(run.frames)} stereo pairs; law "
-          f"{result.law} (recorded {result.recorded_law})")
+    print(
+        f"replay of {args.log}: {n} cycles, {len(run.frames)} stereo pairs; law "
+        f"{result.law} (recorded {result.recorded_law})"
+    )
     print(f"| commands identical | {'yes' if result.identical else 'no'} |")
     print(f"| max abs difference [rad/s] | {result.max_abs_diff:.3g} |")
     print(f"| statuses equal | {result.statuses_equal} of {n} |")

@@ -13,15 +13,15 @@ from ..loops.simulation import (
 
 COLUMNS = {
     "iterations": "control cycles until every control point stays within 1 % of its "
-                  "start-to-final distance of its final position (where it settles, at the goal "
-                  "or not)",
+    "start-to-final distance of its final position (where it settles, at the goal "
+    "or not)",
     "settled": "the points' net speed over the last tenth of the run is below 1 mm/s (at the "
-               "goal or not; the trace's 'converged' is the same)",
+    "goal or not; the trace's 'converged' is the same)",
     "reached": f"final 3D error <= {1e3 * REACHED_3D_M:g} mm and final pixel error <= "
-               f"{REACHED_PX:g} px",
+    f"{REACHED_PX:g} px",
     "final 3D error": "mean distance of the control points to their goal positions",
     "final pixel error": "RMS image distance to the goal features (with their noise) over the "
-                         "points and both images",
+    "points and both images",
     "path straightness": "chord / length of the control points' centroid path (1 = straight)",
 }
 
@@ -40,20 +40,21 @@ def table_legend(width: int = 88) -> str:
 TABLE_LEGEND = table_legend()
 
 
-
 def comparison_rows(traces: dict[str, Trace]) -> list[dict[str, Any]]:
     """One row of comparison measures per law (columns explained by :data:`TABLE_LEGEND`)."""
     rows = []
     for name, tr in traces.items():
-        rows.append({
-            "law": name,
-            "iterations": tr.iterations_to_converge,
-            "settled": tr.settled,
-            "reached": tr.reached,
-            "final 3D error [mm]": 1e3 * tr.final_error_3d_m,
-            "final pixel error [px]": tr.final_error_px,
-            "path straightness": tr.path_straightness,
-        })
+        rows.append(
+            {
+                "law": name,
+                "iterations": tr.iterations_to_converge,
+                "settled": tr.settled,
+                "reached": tr.reached,
+                "final 3D error [mm]": 1e3 * tr.final_error_3d_m,
+                "final pixel error [px]": tr.final_error_px,
+                "path straightness": tr.path_straightness,
+            }
+        )
     return rows
 
 

@@ -149,8 +149,9 @@ def point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functio
     has_nan, bad_s = ca.SX(0.0), ca.SX(0.0)
     for k in range(4):
         has_nan = ca.logic_or(has_nan, ca.logic_not(ca.fabs(s[k]) <= ca.inf))
-        has_nan = ca.logic_or(has_nan, ca.logic_and(ca.fabs(s[k]) >= ABSURD_PX,
-                                                    ca.fabs(s[k]) < ca.inf))
+        has_nan = ca.logic_or(
+            has_nan, ca.logic_and(ca.fabs(s[k]) >= ABSURD_PX, ca.fabs(s[k]) < ca.inf)
+        )
         bad_s = ca.logic_or(bad_s, ca.fabs(s[k]) == ca.inf)
     lost = ca.logic_or(vis == 0, has_nan)
     bad_goal = ca.logic_not(finite(sg))
@@ -200,10 +201,23 @@ def point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functio
     h_up = ca.if_else(h_up < 0, h_up * recovery, h_up)
     h_lo = ca.if_else(h_lo < 0, h_lo * recovery, h_lo)
     bad_rows = ca.logic_not(ca.logic_and(finite(jq), finite(ca.vertcat(h_up, h_lo))))
-    return ca.Function(name, [R, o, pt, s, sg, vis, rig, Jt, vpar], [
-        normal, flags, e, jq, jq, s_safe, jq * dt, -jq * dt, h_up, h_lo,
-        ca.vertcat(n_relaxed, bad_rows),
-    ])
+    return ca.Function(
+        name,
+        [R, o, pt, s, sg, vis, rig, Jt, vpar],
+        [
+            normal,
+            flags,
+            e,
+            jq,
+            jq,
+            s_safe,
+            jq * dt,
+            -jq * dt,
+            h_up,
+            h_lo,
+            ca.vertcat(n_relaxed, bad_rows),
+        ],
+    )
 
 
 class ImageRows(NamedTuple):
@@ -234,9 +248,18 @@ class PointSums(NamedTuple):
     """The image rows, when asked for (``Jt`` given)."""
 
 
-def per_point(law: Law, m: int, R: Sym, o: Sym, x: Reader, p_points: Sym, rig: Sym,
-               stacked: bool = False, Jt: Sym | None = None,
-               vpar: Sym | None = None) -> PointSums:
+def per_point(
+    law: Law,
+    m: int,
+    R: Sym,
+    o: Sym,
+    x: Reader,
+    p_points: Sym,
+    rig: Sym,
+    stacked: bool = False,
+    Jt: Sym | None = None,
+    vpar: Sym | None = None,
+) -> PointSums:
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
 
     With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too.
@@ -257,9 +280,18 @@ def per_point(law: Law, m: int, R: Sym, o: Sym, x: Reader, p_points: Sym, rig: S
     if not rows:
         return PointSums(res[0], res[1], ca.vec(res[2]))
     normal, flags, e, jq, jq_sum, s_sum, g_up, g_lo, h_up, h_lo, row_flags = res
-    return PointSums(normal, flags, ca.vec(e), ImageRows(
-        jq_sum, s_sum, ca.vertcat(ca.vec(g_up), ca.vec(g_lo)),
-        ca.vertcat(ca.vec(h_up), ca.vec(h_lo)), row_flags))
+    return PointSums(
+        normal,
+        flags,
+        ca.vec(e),
+        ImageRows(
+            jq_sum,
+            s_sum,
+            ca.vertcat(ca.vec(g_up), ca.vec(g_lo)),
+            ca.vertcat(ca.vec(h_up), ca.vec(h_lo)),
+            row_flags,
+        ),
+    )
 
 
 def adaptive_gain(ee: Sym, g_inf: Sym, span: Sym, slope: Sym) -> Sym:
@@ -308,14 +340,22 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     t = ca.fmin(ca.fmax(v, lo), hi)
     at_limit = ca.fabs(t - v) > 0
     safe_null = ca.if_else(null == 0, 1.0, null)
-    room = ca.if_else(null > 0, (hi - t) / safe_null,
-                      ca.if_else(null < 0, (lo - t) / safe_null, ca.inf))
+    room = ca.if_else(
+        null > 0, (hi - t) / safe_null, ca.if_else(null < 0, (lo - t) / safe_null, ca.inf)
+    )
     alpha = ca.fmin(ca.fmax(ca.mmin(room), 0.0), 1.0)
     clipped = ca.fmin(ca.fmax(t + alpha * null, lo), hi)
-    status = first_failure([
-        flags[0] > 0, flags[1] > 0, ca.logic_not(finite(q)), flags[2] > 0, flags[3] > 0,
-        ca.logic_not(ratio > SINGULAR_RATIO), ca.logic_not(finite(clipped)),
-    ])
+    status = first_failure(
+        [
+            flags[0] > 0,
+            flags[1] > 0,
+            ca.logic_not(finite(q)),
+            flags[2] > 0,
+            flags[3] > 0,
+            ca.logic_not(ratio > SINGULAR_RATIO),
+            ca.logic_not(finite(clipped)),
+        ]
+    )
     ok = status == 0
     qdot_out = ca.if_else(ok, clipped, ca.SX.zeros(n))
     screw_out = ca.if_else(ok, Jt @ clipped, ca.SX.zeros(6))
@@ -324,8 +364,9 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     nxt = q + qdot_out * dt
     inexact = ca.logic_or(ca.mmax(nxt - upper) > 0, ca.mmax(lower - nxt) > 0)
     inexact = ca.logic_or(inexact, ca.mmax(ca.fabs(qdot_out) - vlim) > 0)
-    out = ca.vertcat(qdot_out, screw_out, at_limit, ca.sum1(at_limit), inexact, status, ratio,
-                     flags[4])
+    out = ca.vertcat(
+        qdot_out, screw_out, at_limit, ca.sum1(at_limit), inexact, status, ratio, flags[4]
+    )
     return ca.Function(f"cs_tail_{law.value}", [normal, flags, q, Jt, par], [out])
 
 
@@ -347,6 +388,7 @@ def build_step(law: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
 
 
 def step_kinematics(model: pin.Model, frame: str) -> ca.Function:
+    """The tool kinematics of ``frame`` as a CasADi function of q (for tests and tools)."""
     qs = ca.SX.sym("q", model.nq)
     k = tool_kinematics(model, frame, qs)
     return ca.Function("cs_kinematics", [qs], [k.rotation, k.position, k.jacobian])
@@ -445,15 +487,22 @@ def gain_parameters(gain: float, schedule: object | None) -> list[float]:
     """(g_inf, span, slope): a fixed gain, or an :class:`AdaptiveGain`'s."""
     if schedule is None:
         return [float(gain), 0.0, 0.0]
-    return [schedule.at_infinity, schedule.at_zero - schedule.at_infinity,  # type: ignore[attr-defined]
-            schedule.slope_at_zero]  # type: ignore[attr-defined]
+    g_inf = float(schedule.at_infinity)  # type: ignore[attr-defined]
+    span = float(schedule.at_zero) - g_inf  # type: ignore[attr-defined]
+    return [g_inf, span, float(schedule.slope_at_zero)]  # type: ignore[attr-defined]
 
 
 def _error_class(status: int) -> type[Exception]:
     from ..exceptions import DegenerateRigError, NonFiniteError, SingularTaskError, VisibilityError
 
-    return {1: NonFiniteError, 2: NonFiniteError, 3: NonFiniteError, 4: VisibilityError,
-            5: DegenerateRigError, 6: SingularTaskError}.get(status, SolverError)
+    return {
+        1: NonFiniteError,
+        2: NonFiniteError,
+        3: NonFiniteError,
+        4: VisibilityError,
+        5: DegenerateRigError,
+        6: SingularTaskError,
+    }.get(status, SolverError)
 
 
 Reference = Callable[[object, object, object, object], object]
@@ -469,8 +518,18 @@ class CompiledStep:
     kind: str
     implementation = "compiled"
 
-    def _setup(self, law: Law, model: pin.Model, frame: str, m: int, layout, build,
-               entries: tuple[str, ...], reference: Reference | None, variant: str = "") -> None:
+    def _setup(
+        self,
+        law: Law,
+        model: pin.Model,
+        frame: str,
+        m: int,
+        layout,
+        build,
+        entries: tuple[str, ...],
+        reference: Reference | None,
+        variant: str = "",
+    ) -> None:
         """Load (or build and cache) the library; ``variant`` names a compile-time option set."""
         self.law, self.m, self.layout, self.reference = law, m, layout, reference
         kind = f"{self.kind}{variant}"
@@ -515,8 +574,10 @@ class CompiledStep:
             from ..exceptions import ShapeError
 
             vis = np.asarray(visible)
-            raise ShapeError(f"visible must be a boolean vector of length {self.m}, "
-                             f"got {vis.dtype} of shape {vis.shape}")
+            raise ShapeError(
+                f"visible must be a boolean vector of length {self.m}, "
+                f"got {vis.dtype} of shape {vis.shape}"
+            )
 
     def _raise(
         self, status: int, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
@@ -549,9 +610,14 @@ class CompiledStep:
                 info=CycleInfo(dropped=dropped, stop_reason="no point measured"),
                 status=ControlStatus.STOPPED_NO_POINTS,
             )
-        return ControlOutput(qdot=np.zeros(n), screw=np.zeros(6), error=e, at_limit=NO_INDICES,
-                             info=CycleInfo(stop_reason=why, dropped=dropped),
-                             status=ControlStatus.STOPPED_UNDERCONSTRAINED)
+        return ControlOutput(
+            qdot=np.zeros(n),
+            screw=np.zeros(6),
+            error=e,
+            at_limit=NO_INDICES,
+            info=CycleInfo(stop_reason=why, dropped=dropped),
+            status=ControlStatus.STOPPED_UNDERCONSTRAINED,
+        )
 
 
 def _vector(value: ArrayLike, n: int, name: str) -> FloatArray:
@@ -597,11 +663,24 @@ class CompiledClosedFormStep(CompiledStep):
 
     kind = "step"
 
-    def __init__(self, law: Law, model: pin.Model, frame: str, rig: StereoRig,
-                 points_tool: FloatArray,
-                 gain: float, damping: float, dt: float, posture_gain: float, q_rest: FloatArray,
-                 lower: FloatArray, upper: FloatArray, velocity_limit: FloatArray,
-                 schedule: object | None = None, reference: Reference | None = None) -> None:
+    def __init__(
+        self,
+        law: Law,
+        model: pin.Model,
+        frame: str,
+        rig: StereoRig,
+        points_tool: FloatArray,
+        gain: float,
+        damping: float,
+        dt: float,
+        posture_gain: float,
+        q_rest: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+        velocity_limit: FloatArray,
+        schedule: object | None = None,
+        reference: Reference | None = None,
+    ) -> None:
         if law not in (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED):
             raise SolverError(f"law {law.value!r} has no compiled closed form")
         m = int(points_tool.shape[0])
@@ -614,11 +693,18 @@ class CompiledClosedFormStep(CompiledStep):
             return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
 
         self._setup(law, model, frame, m, layout, build, ("cs_run",), reference)
-        self._p[:] = np.concatenate([
-            rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
-            gain_parameters(gain, schedule), [damping, dt, posture_gain],
-            lower, upper, velocity_limit, q_rest,
-        ])
+        self._p[:] = np.concatenate(
+            [
+                rig_parameters(rig),
+                np.asarray(points_tool, float).reshape(-1),
+                gain_parameters(gain, schedule),
+                [damping, dt, posture_gain],
+                lower,
+                upper,
+                velocity_limit,
+                q_rest,
+            ]
+        )
         n, out = layout.n, self._out
         self._qdot, self._screw = out[:n], out[n : n + 6]
         self._e = out[n + 6 : n + 6 + 4 * m]
@@ -631,7 +717,11 @@ class CompiledClosedFormStep(CompiledStep):
         self._what = f"law {law.value!r}"
 
     def step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None,
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: object = None,
         previous_qdot: object = None,
     ) -> ControlOutput:
         """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
@@ -640,14 +730,29 @@ class CompiledClosedFormStep(CompiledStep):
         lost = self._lost[0]
         if status:
             if status == 6 and lost:
-                return self._stopped(self._e.copy(), (
-                    f"{self._what}: the normal matrix is singular; the features constrain "
-                    "fewer than 6 DOF of the tool (too few points?)"))
+                return self._stopped(
+                    self._e.copy(),
+                    (
+                        f"{self._what}: the normal matrix is singular; the features constrain "
+                        "fewer than 6 DOF of the tool (too few points?)"
+                    ),
+                )
             self._raise(status, q, s, s_goal, visible)
         at_limit = np.flatnonzero(self._flags) if self._count[0] else NO_INDICES
         if lost:
-            return ControlOutput(qdot=self._qdot.copy(), screw=self._screw.copy(),
-                                 error=self._e.copy(), at_limit=at_limit,
-                                 info=CycleInfo(dropped=self._dropped()), status=_REDUCED)
-        return ControlOutput(qdot=self._qdot.copy(), screw=self._screw.copy(),
-                             error=self._e.copy(), at_limit=at_limit, info=None, status=_OK)
+            return ControlOutput(
+                qdot=self._qdot.copy(),
+                screw=self._screw.copy(),
+                error=self._e.copy(),
+                at_limit=at_limit,
+                info=CycleInfo(dropped=self._dropped()),
+                status=_REDUCED,
+            )
+        return ControlOutput(
+            qdot=self._qdot.copy(),
+            screw=self._screw.copy(),
+            error=self._e.copy(),
+            at_limit=at_limit,
+            info=None,
+            status=_OK,
+        )

@@ -35,11 +35,16 @@ def rig_parameters(rig: StereoRig) -> FloatArray:
     :func:`rig_symbols` reads it."""
     B, b0 = gradient_operator(rig.F)
     parts = [
-        rig.projection_rows.reshape(-1), rig.projection_offsets,
-        rig.pixel_rows[0].reshape(-1), rig.pixel_rows[1].reshape(-1),
-        rig.optical_axes[0], rig.optical_axes[1],
-        rig.principal_points[0], rig.principal_points[1],
-        B.reshape(-1), b0,
+        rig.projection_rows.reshape(-1),
+        rig.projection_offsets,
+        rig.pixel_rows[0].reshape(-1),
+        rig.pixel_rows[1].reshape(-1),
+        rig.optical_axes[0],
+        rig.optical_axes[1],
+        rig.principal_points[0],
+        rig.principal_points[1],
+        B.reshape(-1),
+        b0,
     ]
     return np.concatenate([np.ravel(np.asarray(a, dtype=float)) for a in parts])
 

@@ -133,8 +133,19 @@ class QPLayout(NamedTuple):
     def segments(self) -> list[tuple[str, int]]:
         """The cost call's output, in order."""
         n, m = self.n, self.m
-        seg = [("H", n * n), ("f", n), ("lb", n), ("ub", n), ("e", 4 * m), ("relaxed", n),
-               ("n_relaxed", 1), ("status", 1), ("sigma", 1), ("lost", 1), ("Jt", 6 * n)]
+        seg = [
+            ("H", n * n),
+            ("f", n),
+            ("lb", n),
+            ("ub", n),
+            ("e", 4 * m),
+            ("relaxed", n),
+            ("n_relaxed", 1),
+            ("status", 1),
+            ("sigma", 1),
+            ("lost", 1),
+            ("Jt", 6 * n),
+        ]
         if self.config.visibility:
             seg += [("G", 8 * m * n), ("h", 8 * m), ("n_vis_relaxed", 1)]
         if self.config.strict:
@@ -185,8 +196,9 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     f = (Jt.T @ b) * (gain / sigma)
     extra: list[Sym] = []
     if cfg.tasks:
-        inputs = TaskInputs(q, R, Jt, row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m,
-                            1.0 / sigma)
+        inputs = TaskInputs(
+            q, R, Jt, row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m, 1.0 / sigma
+        )
         T, t = task_gram(cfg.tasks, tpar, inputs)
         if cfg.strict:
             H1 = Jt.T @ (A0 / sigma) @ Jt
@@ -206,15 +218,25 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
     data_ok = ca.logic_and(finite(H), finite(f))
     for x in extra:
         data_ok = ca.logic_and(data_ok, finite(x))
-    status = first_failure([
-        flags[0] > 0, flags[1] > 0, ca.logic_not(finite(q)), flags[2] > 0, flags[3] > 0,
-        ca.logic_and(flags[4] > 0, ca.logic_not(rank_ratio > SINGULAR_RATIO)),
-        ca.logic_not(ca.logic_and(data_ok, row_bad == 0)),
-    ])
-    out = ca.vertcat(ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, flags[4],
-                     ca.vec(Jt), *extra)
-    return ca.Function(f"cs_qptail_{objective.value}", [normal, flags, q, Jt, R, par, tpar,
-                                                         jq_sum, s_sum, row_bad], [out])
+    status = first_failure(
+        [
+            flags[0] > 0,
+            flags[1] > 0,
+            ca.logic_not(finite(q)),
+            flags[2] > 0,
+            flags[3] > 0,
+            ca.logic_and(flags[4] > 0, ca.logic_not(rank_ratio > SINGULAR_RATIO)),
+            ca.logic_not(ca.logic_and(data_ok, row_bad == 0)),
+        ]
+    )
+    out = ca.vertcat(
+        ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, flags[4], ca.vec(Jt), *extra
+    )
+    return ca.Function(
+        f"cs_qptail_{objective.value}",
+        [normal, flags, q, Jt, R, par, tpar, jq_sum, s_sum, row_bad],
+        [out],
+    )
 
 
 def _positive_definite(A: Sym) -> Sym:
@@ -258,8 +280,9 @@ def _null_direction(H1: Sym, Jt: Sym, JJ: Sym) -> tuple[Sym, Sym]:
     return z, ca.logic_and(cert, best > 0)
 
 
-def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
-                  config: QPConfig | None = None) -> ca.Function:
+def build_qp_cost(
+    objective: Law, model: pin.Model, frame: str, m: int, config: QPConfig | None = None
+) -> ca.Function:
     """The QP step's data ``(x, p) -> out`` (see :class:`QPLayout`) as one CasADi function
     (``config`` None: the primary task alone)."""
     config = QPConfig() if config is None else config
@@ -274,15 +297,17 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
     vpar = pr.take(VISIBILITY_SIZE) if config.rows else None
     tpar = pr.take(layout.n_tasks)
     R, o, Jt = step_kinematics(model, frame)(q)
-    sums = per_point(objective, m, R, o, xr, points, rig, stacked=True,
-                      Jt=Jt if config.rows else None, vpar=vpar)
+    sums = per_point(
+        objective, m, R, o, xr, points, rig, stacked=True, Jt=Jt if config.rows else None, vpar=vpar
+    )
     img = sums.rows
     if img is not None:  # config.rows
         jq_sum, s_sum, row_bad = img.jq_sum, img.s_sum, img.row_flags[1]
     else:
         jq_sum, s_sum, row_bad = ca.MX.zeros(4 * n), ca.MX.zeros(4), ca.MX(0.0)
-    tail = _qp_tail(objective, layout)(sums.normal, sums.flags, q, Jt, R, par, tpar, jq_sum,
-                                       s_sum, row_bad)
+    tail = _qp_tail(objective, layout)(
+        sums.normal, sums.flags, q, Jt, R, par, tpar, jq_sum, s_sum, row_bad
+    )
     k = n * n + 3 * n
     head = n + 4 + 6 * n  # relaxed .. Jt
     parts = [tail[:k], sums.e, tail[k : k + head]]
@@ -292,8 +317,17 @@ def build_qp_cost(objective: Law, model: pin.Model, frame: str, m: int,
     return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [ca.vertcat(*parts)])
 
 
-def _post_output(x: Sym, xf: Sym, viol: Sym, lo: Sym, hi: Sym, Jt: Sym,
-                 vmax: Sym, active_tol: float, feasibility_tol: float) -> list[Sym]:
+def _post_output(
+    x: Sym,
+    xf: Sym,
+    viol: Sym,
+    lo: Sym,
+    hi: Sym,
+    Jt: Sym,
+    vmax: Sym,
+    active_tol: float,
+    feasibility_tol: float,
+) -> list[Sym]:
     """The solution check's output for the solver's x and the command xf: qdot, screw (zero
     when the check fails), active position bounds and their count, status, violation."""
     n = x.numel()
@@ -303,8 +337,14 @@ def _post_output(x: Sym, xf: Sym, viol: Sym, lo: Sym, hi: Sym, Jt: Sym,
     )
     status = first_failure([ca.logic_not(finite(x)), viol > feasibility_tol])
     ok = status == 0
-    return [ca.if_else(ok, xf, ca.SX.zeros(n)), ca.if_else(ok, Jt @ xf, ca.SX.zeros(6)),
-            active, ca.sum1(active), status, viol]
+    return [
+        ca.if_else(ok, xf, ca.SX.zeros(n)),
+        ca.if_else(ok, Jt @ xf, ca.SX.zeros(6)),
+        active,
+        ca.sum1(active),
+        status,
+        viol,
+    ]
 
 
 def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int = 0) -> ca.Function:
@@ -314,12 +354,12 @@ def build_qp_post(n: int, feasibility_tol: float, active_tol: float, rows: int =
     Jt, vmax, row_viol = ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n), ca.SX.sym("row_viol")
     xc = ca.fmin(ca.fmax(core_x, lo), hi)
     viol = ca.fmax(ca.mmax(ca.fabs(xc - core_x)), row_viol)
-    out = ca.vertcat(*_post_output(core_x, xc, viol, lo, hi, Jt, vmax, active_tol,
-                                   feasibility_tol))
+    out = ca.vertcat(*_post_output(core_x, xc, viol, lo, hi, Jt, vmax, active_tol, feasibility_tol))
     core = ca.Function("cs_qppost_core", [core_x, lo, hi, Jt, vmax, row_viol], [out])
     if not rows:
-        return ca.Function("cs_qppost", [core_x, lo, hi, Jt, vmax],
-                           [core(core_x, lo, hi, Jt, vmax, 0.0)])
+        return ca.Function(
+            "cs_qppost", [core_x, lo, hi, Jt, vmax], [core(core_x, lo, hi, Jt, vmax, 0.0)]
+        )
     # the rows' product in MX: a loop in C, whatever the number of rows
     x, lo_mx, u = ca.MX.sym("x", n), ca.MX.sym("lb", n), ca.MX.sym("ub", n)
     J, v = ca.MX.sym("J", 6, n), ca.MX.sym("vmax", n)
@@ -363,8 +403,13 @@ def build_strict_post(
         row_viol, row_hi, row_lo, rows_ok = ca.MX(-ca.inf), ca.MX(ca.inf), ca.MX(-ca.inf), ca.MX(1)
 
     sx, slo, shi = ca.SX.sym("x", n), ca.SX.sym("lb", n), ca.SX.sym("ub", n)
-    sJ, svmax, sT, st, sz = (ca.SX.sym("J", 6, n), ca.SX.sym("vmax", n), ca.SX.sym("T", n, n),
-                             ca.SX.sym("t", n), ca.SX.sym("z", n))
+    sJ, svmax, sT, st, sz = (
+        ca.SX.sym("J", 6, n),
+        ca.SX.sym("vmax", n),
+        ca.SX.sym("T", n, n),
+        ca.SX.sym("t", n),
+        ca.SX.sym("z", n),
+    )
     sc, sd, son = ca.SX.sym("cert"), ca.SX.sym("damping"), ca.SX.sym("on")
     sviol_rows, shi_rows, slo_rows, sok_rows = (ca.SX.sym(k) for k in ("rv", "rh", "rl", "rok"))
     sx1 = ca.fmin(ca.fmax(sx, slo), shi)
@@ -376,10 +421,14 @@ def build_strict_post(
     p = p_raw + sd * ca.fmax(p_raw, 1.0) + 1e-12
     b_up, b_lo = ca.fmax(shi - sx1, 0.0), ca.fmax(sx1 - slo, 0.0)
     safe_z = ca.if_else(sz == 0, 1.0, sz)
-    hi = ca.fmin(ca.mmin(ca.if_else(sz > 0, b_up / safe_z, ca.inf)),
-                 ca.mmin(ca.if_else(sz < 0, -b_lo / safe_z, ca.inf)))
-    lo = ca.fmax(ca.mmax(ca.if_else(sz < 0, b_up / safe_z, -ca.inf)),
-                 ca.mmax(ca.if_else(sz > 0, -b_lo / safe_z, -ca.inf)))
+    hi = ca.fmin(
+        ca.mmin(ca.if_else(sz > 0, b_up / safe_z, ca.inf)),
+        ca.mmin(ca.if_else(sz < 0, -b_lo / safe_z, ca.inf)),
+    )
+    lo = ca.fmax(
+        ca.mmax(ca.if_else(sz < 0, b_up / safe_z, -ca.inf)),
+        ca.mmax(ca.if_else(sz > 0, -b_lo / safe_z, -ca.inf)),
+    )
     hi, lo = ca.fmin(hi, shi_rows), ca.fmax(lo, slo_rows)
     step = ca.fmin(ca.fmax(-c / p, lo), hi)
     stage_finite = ca.logic_and(ca.logic_and(finite(ca.vertcat(p, c)), sok_rows), finite(sT))
@@ -387,12 +436,47 @@ def build_strict_post(
     bad2 = ca.logic_and(ca.logic_and(sc > 0, son > 0), ca.logic_not(stage_finite))
     step = ca.if_else(ca.logic_and(use, stage_finite), step, 0.0)
     xf = ca.fmin(ca.fmax(sx1 + sz * step, slo), shi)
-    out = ca.vertcat(*_post_output(sx, xf, viol, slo, shi, sJ, svmax, active_tol,
-                                   feasibility_tol), bad2)
-    core = ca.Function("cs_strictpost_core", [sx, slo, shi, sJ, svmax, sT, st, sz, sc, sd, son,
-                                              sviol_rows, shi_rows, slo_rows, sok_rows], [out])
-    res = core(x, lo_mx, u, J, v, ca.reshape(T, n, n), t, z, cert, damping, on, row_viol, row_hi,
-               row_lo, rows_ok)
+    out = ca.vertcat(
+        *_post_output(sx, xf, viol, slo, shi, sJ, svmax, active_tol, feasibility_tol), bad2
+    )
+    core = ca.Function(
+        "cs_strictpost_core",
+        [
+            sx,
+            slo,
+            shi,
+            sJ,
+            svmax,
+            sT,
+            st,
+            sz,
+            sc,
+            sd,
+            son,
+            sviol_rows,
+            shi_rows,
+            slo_rows,
+            sok_rows,
+        ],
+        [out],
+    )
+    res = core(
+        x,
+        lo_mx,
+        u,
+        J,
+        v,
+        ca.reshape(T, n, n),
+        t,
+        z,
+        cert,
+        damping,
+        on,
+        row_viol,
+        row_hi,
+        row_lo,
+        rows_ok,
+    )
     inputs = [x, lo_mx, u, J, v, T, t, z, cert, damping, on] + ([G, h] if rows else [])
     return ca.Function("cs_strictpost", inputs, [res])
 
@@ -415,10 +499,19 @@ class _QPBase(CompiledStep):
 
     kind = "qp"
 
-    def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
-                 gain: float, schedule: object | None = None,
-                 reference: Reference | None = None) -> None:
+    def __init__(
+        self,
+        qp: Any,
+        model: pin.Model,
+        frame: str,
+        rig: Any,
+        points_tool: FloatArray,
+        gain: float,
+        schedule: object | None = None,
+        reference: Reference | None = None,
+    ) -> None:
         from ..constants import ACTIVE_TOL, FEASIBILITY_TOL, INFINITY
+
         config = qp_config(qp)
         if config is None:
             raise SolverError("a secondary task of this QP has no compiled form")
@@ -435,8 +528,13 @@ class _QPBase(CompiledStep):
             n_x, n_p = layout.n_x, layout.n_p
             o = n_x + n_p
             post = o + layout.n_out
-            args = [n_x - n, o + off["lb"][0], o + off["ub"][0], o + off["Jt"][0],
-                    n_x + layout.vmax]
+            args = [
+                n_x - n,
+                o + off["lb"][0],
+                o + off["ub"][0],
+                o + off["Jt"][0],
+                n_x + layout.vmax,
+            ]
             if config.strict:
                 g = build_strict_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
                 damping = n_x + RIG_SIZE + 3 * m + 3
@@ -446,22 +544,44 @@ class _QPBase(CompiledStep):
                 g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
             if n_rows:
                 args += [o + off["G"][0], o + off["h"][0]]
-            entries = [Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
-                       Entry("cs_post", g, tuple(args), post, post + 2 * n + 7)]
+            entries = [
+                Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
+                Entry("cs_post", g, tuple(args), post, post + 2 * n + 7),
+            ]
             return entries, post + layout.n_post, {}
 
-        self._setup(objective, model, frame, m, layout, build, ("cs_cost", "cs_post"), reference,
-                    config.tag())
+        self._setup(
+            objective,
+            model,
+            frame,
+            m,
+            layout,
+            build,
+            ("cs_cost", "cs_post"),
+            reference,
+            config.tag(),
+        )
         lim = qp.limits
-        par = [rig_parameters(rig), np.asarray(points_tool, float).reshape(-1),
-               gain_parameters(gain, schedule),
-               [self.options.damping, qp.builder.self_motion_damping, lim.dt, lim.recovery],
-               lim.position_box[0], lim.position_box[1], lim.vmax]
+        par = [
+            rig_parameters(rig),
+            np.asarray(points_tool, float).reshape(-1),
+            gain_parameters(gain, schedule),
+            [self.options.damping, qp.builder.self_motion_damping, lim.dt, lim.recovery],
+            lim.position_box[0],
+            lim.position_box[1],
+            lim.vmax,
+        ]
         if config.rows:
             vis = qp.builder.visibility
             high = vis.high[:4] if vis is not None else np.zeros(4)
-            par.append([*high, vis.margin if vis is not None else 0.0,
-                        vis.recovery if vis is not None else 1.0, lim.dt])
+            par.append(
+                [
+                    *high,
+                    vis.margin if vis is not None else 0.0,
+                    vis.recovery if vis is not None else 1.0,
+                    lim.dt,
+                ]
+            )
         par.append([v for t in qp.tasks for v in task_parameters(t)])
         if config.strict:
             par.append([1.0])  # the second stage's switch
@@ -508,8 +628,9 @@ class _QPBase(CompiledStep):
         status = self._cost(self._ptr)
         if status:
             if status == 6:
-                return self._stopped(self._e.copy(),
-                                     "the visible points constrain fewer than 6 DOF of the tool")
+                return self._stopped(
+                    self._e.copy(), "the visible points constrain fewer than 6 DOF of the tool"
+                )
             if status == 7:  # QP data not finite: the numpy law's zero fallback decides
                 raise CompiledSolveFailed("the compiled QP data is not finite")
             self._raise(status, q, s, s_goal, visible)
@@ -527,8 +648,9 @@ class _QPBase(CompiledStep):
             _copyto(self._bu[:n], self._ub)
             _copyto(self._bu[n:], self._h)
             _copyto(self._bl[:n], self._lb)
-        x, flag, _ = self._workspace.solve(self._H, self._f, self._G, self._bu, self._bl,
-                                           self._sense)
+        x, flag, _ = self._workspace.solve(
+            self._H, self._f, self._G, self._bu, self._bl, self._sense
+        )
         if flag != 1 and flag != 2:  # the workspace is set up again at the next solve
             return 10
         _copyto(self._sol, x)
@@ -562,15 +684,17 @@ class _QPBase(CompiledStep):
             return constraint_violation_error("daqp", float(self._viol[0]))
         return failure_error(self._workspace.flag)
 
-    def _output(self, qdot: FloatArray, screw: FloatArray, active: Any,
-                info: CycleInfo) -> ControlOutput:
+    def _output(
+        self, qdot: FloatArray, screw: FloatArray, active: Any, info: CycleInfo
+    ) -> ControlOutput:
         status = info.status or ControlStatus.OK
         if self._lost[0]:
             info = info.replace(dropped=self._dropped())
             if status is ControlStatus.OK:
                 status = _REDUCED
-        return ControlOutput(qdot=qdot, screw=screw, error=self._e.copy(), at_limit=active,
-                             info=info, status=status)
+        return ControlOutput(
+            qdot=qdot, screw=screw, error=self._e.copy(), at_limit=active, info=info, status=status
+        )
 
 
 class CompiledQPStep(_QPBase):
@@ -578,16 +702,28 @@ class CompiledQPStep(_QPBase):
     daqp's own workspace solves it (warm-started), a second C call checks and clips the
     solution and forms the screw. Arguments: as :class:`_QPBase`."""
 
-    def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
-                 gain: float, schedule: object | None = None,
-                 reference: Reference | None = None) -> None:
+    def __init__(
+        self,
+        qp: Any,
+        model: pin.Model,
+        frame: str,
+        rig: Any,
+        points_tool: FloatArray,
+        gain: float,
+        schedule: object | None = None,
+        reference: Reference | None = None,
+    ) -> None:
         from ..constants import TIME_BUDGET_FRACTION
 
         super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
         self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)
 
     def step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None,
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: object = None,
         previous_qdot: object = None,
     ) -> ControlOutput:
         """One cycle: the QP's data (C), daqp, check and clip (C)."""
@@ -596,9 +732,14 @@ class CompiledQPStep(_QPBase):
             return stop
         elapsed = self._solved()
         active = np.flatnonzero(self._active) if self._n_active[0] else NO_INDICES
-        info = CycleInfo(active_limits=active.tolist(), solve_time_s=elapsed, qp_fallback=False,
-                         status=ControlStatus.OK, fallback_cause="",
-                         over_budget=elapsed > self.time_budget)
+        info = CycleInfo(
+            active_limits=active.tolist(),
+            solve_time_s=elapsed,
+            qp_fallback=False,
+            status=ControlStatus.OK,
+            fallback_cause="",
+            over_budget=elapsed > self.time_budget,
+        )
         return self._output(self._qdot.copy(), self._screw.copy(), active, info)
 
 
@@ -615,9 +756,17 @@ class CompiledStrictQPStep(_QPBase):
     :class:`_QPBase`.
     """
 
-    def __init__(self, qp: Any, model: pin.Model, frame: str, rig: Any, points_tool: FloatArray,
-                 gain: float, schedule: object | None = None,
-                 reference: Reference | None = None) -> None:
+    def __init__(
+        self,
+        qp: Any,
+        model: pin.Model,
+        frame: str,
+        rig: Any,
+        points_tool: FloatArray,
+        gain: float,
+        schedule: object | None = None,
+        reference: Reference | None = None,
+    ) -> None:
         from ..qp.builder import CycleQP
         from ..qp.limits import JointBounds
         from ..qp.problem import QPProblem
@@ -626,11 +775,20 @@ class CompiledStrictQPStep(_QPBase):
         super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
         n, seg = self.layout.n, self._seg
         G = self._G if self._G.shape[0] else None
-        problem = QPProblem(self._H, self._f, G, self._h if G is not None else None,
-                            lb=self._lb, ub=self._ub)
+        problem = QPProblem(
+            self._H, self._f, G, self._h if G is not None else None, lb=self._lb, ub=self._ub
+        )
         gram = TaskGram(seg("T").reshape(n, n), seg("t"))
-        self._cycle = CycleQP(problem, JointBounds(self._lb, self._ub, NO_INDICES),
-                              seg("H1").reshape(n, n), 1.0, (), NO_INDICES, self._q, gram)
+        self._cycle = CycleQP(
+            problem,
+            JointBounds(self._lb, self._ub, NO_INDICES),
+            seg("H1").reshape(n, n),
+            1.0,
+            (),
+            NO_INDICES,
+            self._q,
+            gram,
+        )
         self._cert = seg("cert")
         self._on = self._p[-1:]
         post = self.library.mem[self.layout.n_x + self.layout.n_p + self.layout.n_out :]
@@ -650,7 +808,11 @@ class CompiledStrictQPStep(_QPBase):
         return self._qdot.copy()
 
     def step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object = None,
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: object = None,
         previous_qdot: object = None,
     ) -> ControlOutput:
         """One cycle: both stages' data (C), stage 1 (daqp), check and stage 2 (C)."""
@@ -666,14 +828,20 @@ class CompiledStrictQPStep(_QPBase):
             cause = "stage 1 spent the stage's time budget"
         elif self._bad2[0]:
             cause = "stage 2: stage-2 QP data rejected: not finite"
-            self.qp.warn_once("stage2:UnsafeQPDataError",
-                               "QP law: stage 2 failed (stage-2 QP data rejected: not finite); "
-                               "commanding the stage-1 solution (the secondary tasks are skipped)")
+            self.qp.warn_once(
+                "stage2:UnsafeQPDataError",
+                "QP law: stage 2 failed (stage-2 QP data rejected: not finite); "
+                "commanding the stage-1 solution (the secondary tasks are skipped)",
+            )
         active = np.flatnonzero(self._active) if self._n_active[0] else NO_INDICES
-        info = CycleInfo(active_limits=active.tolist(), solve_time_s=elapsed,
-                         qp_fallback=bool(cause),
-                         status=ControlStatus.STAGE1_ONLY if cause else ControlStatus.OK,
-                         fallback_cause=cause, over_budget=elapsed > self.qp.time_budget)
+        info = CycleInfo(
+            active_limits=active.tolist(),
+            solve_time_s=elapsed,
+            qp_fallback=bool(cause),
+            status=ControlStatus.STAGE1_ONLY if cause else ControlStatus.OK,
+            fallback_cause=cause,
+            over_budget=elapsed > self.qp.time_budget,
+        )
         return self._output(self._qdot.copy(), self._screw.copy(), active, info)
 
     def _numpy_stages(self) -> ControlOutput:
@@ -681,7 +849,8 @@ class CompiledStrictQPStep(_QPBase):
         if self._n_relaxed[0] or self._n_vis[0]:  # the notices' state, as _built left it
             cyc = cyc._replace(
                 bounds=cyc.bounds._replace(relaxed=np.flatnonzero(self._relaxed)),
-                visibility_relaxed=np.flatnonzero(self._h < 0) if self._n_vis[0] else NO_INDICES)
+                visibility_relaxed=np.flatnonzero(self._h < 0) if self._n_vis[0] else NO_INDICES,
+            )
         res = self.qp.solve_cycle(cyc, _redo_in_numpy, self._stage1)
         qdot = res.qdot
         return self._output(qdot, self._Jt @ qdot, res.at_limit, res.info)

@@ -39,7 +39,6 @@ SUPPORTED_JOINTS: tuple[str, ...] = REVOLUTE + UNBOUNDED + PRISMATIC
 Sym = Any
 
 
-
 class ToolKinematics(NamedTuple):
     """Symbolic tool pose and Jacobian."""
 
@@ -132,8 +131,13 @@ def kinematics_function(model: pin.Model, frame: str | int) -> ca.Function:
     """``fk(q) -> (R (3x3), p (3), J (6 x nv))`` as a CasADi function."""
     q = ca.SX.sym("q", model.nq)
     k = tool_kinematics(model, frame, q)
-    return ca.Function("tool_kinematics", [q], [k.rotation, k.position, k.jacobian],
-                       ["q"], ["rotation", "position", "jacobian"])
+    return ca.Function(
+        "tool_kinematics",
+        [q],
+        [k.rotation, k.position, k.jacobian],
+        ["q"],
+        ["rotation", "position", "jacobian"],
+    )
 
 
 def model_digest(model: pin.Model, frame: str | int) -> str:

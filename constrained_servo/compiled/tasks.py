@@ -31,7 +31,9 @@ Sym = Any
 
 #: The task classes with a compiled form, by kind.
 COMPILED_TASKS: dict[type[SecondaryTask], str] = {
-    PostureTask: "posture", JointLimitTask: "joint-limits", ImageCentreTask: "image-centre",
+    PostureTask: "posture",
+    JointLimitTask: "joint-limits",
+    ImageCentreTask: "image-centre",
     OrientationTask: "orientation",
 }
 #: Below this angle [rad] the log map uses theta / sin(theta) = 1 + theta^2 / 6.
@@ -53,8 +55,7 @@ def task_kinds(tasks: tuple[SecondaryTask, ...]) -> tuple[str, ...] | None:
 
 def parameter_size(kind: str, n: int) -> int:
     """How many parameters a task of ``kind`` takes on an arm with n joints."""
-    return {"posture": 2 + n, "joint-limits": 2 + 3 * n, "image-centre": 6,
-            "orientation": 11}[kind]
+    return {"posture": 2 + n, "joint-limits": 2 + 3 * n, "image-centre": 6, "orientation": 11}[kind]
 
 
 def task_parameters(task: SecondaryTask) -> list[float]:
@@ -83,8 +84,14 @@ def log3(R: Sym) -> Sym:
     c = ca.fmin(ca.fmax((tr - 1.0) / 2.0, -1.0), 1.0)
     theta = ca.acos(c)
     w = ca.vertcat(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
-    t = ca.if_else(theta > SMALL_ANGLE, theta / ca.sin(ca.fmax(theta, SMALL_ANGLE)),
-                   1.0 + theta * theta / 6.0) / 2.0
+    t = (
+        ca.if_else(
+            theta > SMALL_ANGLE,
+            theta / ca.sin(ca.fmax(theta, SMALL_ANGLE)),
+            1.0 + theta * theta / 6.0,
+        )
+        / 2.0
+    )
     regular = t * w
     beta = theta * theta / (1.0 - c)
     near = []

@@ -40,7 +40,11 @@ FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated", "mean", "broyden"]
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
 __all__ = [
-    "ACCELERATIONS", "JACOBIAN_MODES", "ControlOutput", "ControlStatus", "StereoServoController",
+    "ACCELERATIONS",
+    "JACOBIAN_MODES",
+    "ControlOutput",
+    "ControlStatus",
+    "StereoServoController",
 ]
 
 
@@ -150,15 +154,14 @@ class StereoServoController:
             raise InvalidInputError("damping and posture_gain must be finite and non-negative")
         if not (math.isfinite(broyden_depth_factor) and broyden_depth_factor > 0):
             raise InvalidInputError(
-                f"broyden_depth_factor must be finite and positive, got {broyden_depth_factor}")
+                f"broyden_depth_factor must be finite and positive, got {broyden_depth_factor}"
+            )
         self.gain = nominal
         """Nominal gain [1/s] (for an adaptive gain, its value for large errors)."""
         self.dt = float(dt)
         self.damping = float(damping)
         self.posture_gain = float(posture_gain)
-        self.q_rest = (
-            self.kin.check_configuration(q_rest, "q_rest") if q_rest is not None else None
-        )
+        self.q_rest = self.kin.check_configuration(q_rest, "q_rest") if q_rest is not None else None
         self.F = rig.F
         self.acceleration_limit: FloatArray | None = None
         """Per-joint acceleration limit [rad/s^2], or None."""
@@ -192,9 +195,16 @@ class StereoServoController:
         zero with an acceleration limit (at rest), None without."""
         self._gate_Jq: FloatArray | None = None
         self.config = LawConfig(
-            law=self.law, rig=rig, points_tool=self.points_tool, gain=self.gain,
-            gain_schedule=self.gain_schedule, dt=self.dt, damping=self.damping,
-            q_rest=self.q_rest, posture_gain=self.posture_gain, jacobian_mode=jacobian,
+            law=self.law,
+            rig=rig,
+            points_tool=self.points_tool,
+            gain=self.gain,
+            gain_schedule=self.gain_schedule,
+            dt=self.dt,
+            damping=self.damping,
+            q_rest=self.q_rest,
+            posture_gain=self.posture_gain,
+            jacobian_mode=jacobian,
             acceleration_limit=self.acceleration_limit,
             broyden_depth_factor=float(broyden_depth_factor),
         )
@@ -256,8 +266,14 @@ class StereoServoController:
 
     # -- the cycle ----------------------------------------------------------------
     def compute(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: ArrayLike | None = None,
-        *, features_stamp: float | None = None, now: float | None = None,
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: ArrayLike | None = None,
+        *,
+        features_stamp: float | None = None,
+        now: float | None = None,
     ) -> ControlOutput:
         """One control cycle.
 
@@ -304,7 +320,11 @@ class StereoServoController:
             return self.compute_with(self._numpy_step, q, s, s_goal, visible)
 
     def compute_with(
-        self, law_step: LawStep, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike,
+        self,
+        law_step: LawStep,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
         visible: ArrayLike | None = None,
     ) -> ControlOutput:
         """:meth:`compute` with a given law object taking checked inputs (the numpy path)."""
@@ -318,10 +338,14 @@ class StereoServoController:
             info = CycleInfo(dropped=list(range(self.m)), stop_reason="no point measured")
             if gated:
                 info = info.replace(gate=gated, stop_reason="the gate dropped every measured point")
-            out = ControlOutput(qdot=np.zeros(self.kin.nv), screw=np.zeros(6),
-                                error=np.zeros(self._n_features),
-                                at_limit=np.zeros(0, dtype=np.intp), info=info,
-                                status=ControlStatus.STOPPED_NO_POINTS)
+            out = ControlOutput(
+                qdot=np.zeros(self.kin.nv),
+                screw=np.zeros(6),
+                error=np.zeros(self._n_features),
+                at_limit=np.zeros(0, dtype=np.intp),
+                info=info,
+                status=ControlStatus.STOPPED_NO_POINTS,
+            )
         else:
             out = law_step.step(self.kin.q, s, s_goal, mask, self.previous_qdot)
             if gated:
@@ -346,13 +370,23 @@ class StereoServoController:
         prev, a = self.previous_qdot, self.acceleration_limit
         if a is not None and prev is not None:  # each joint slows as fast as allowed
             qdot = np.sign(prev) * np.maximum(np.abs(prev) - a * self.dt, 0.0)
-            qdot = limit_joint_velocity(kin.q, qdot, self.dt, kin.lower, kin.upper,
-                                        kin.velocity_limit).qdot
-        info = CycleInfo(feature_age_s=float(age), stop_reason=(
-            f"features are {age:.3f} s old, older than max_feature_age {self.max_feature_age} s"))
-        out = ControlOutput(qdot=qdot, screw=kin.tool_jacobian @ qdot,
-                            error=np.zeros(self._n_features), at_limit=np.zeros(0, dtype=np.intp),
-                            info=info, status=ControlStatus.STOPPED_STALE)
+            qdot = limit_joint_velocity(
+                kin.q, qdot, self.dt, kin.lower, kin.upper, kin.velocity_limit
+            ).qdot
+        info = CycleInfo(
+            feature_age_s=float(age),
+            stop_reason=(
+                f"features are {age:.3f} s old, older than max_feature_age {self.max_feature_age} s"
+            ),
+        )
+        out = ControlOutput(
+            qdot=qdot,
+            screw=kin.tool_jacobian @ qdot,
+            error=np.zeros(self._n_features),
+            at_limit=np.zeros(0, dtype=np.intp),
+            info=info,
+            status=ControlStatus.STOPPED_STALE,
+        )
         out = self._strictly_limited(out)
         self.previous_qdot = out.qdot
         self.stall.reset()  # an interrupted episode starts its count again
@@ -368,8 +402,9 @@ class StereoServoController:
         if gate is None:  # only called with a gate
             raise InvalidInputError("no measurement gate to run")
         res = gate.filter(raw, self.previous_qdot, self._gate_Jq, self.dt)
-        fj = self.rig.features_and_jacobian(kin.points_world(self.points_tool), kin.tool_position,
-                                            check=False)
+        fj = self.rig.features_and_jacobian(
+            kin.points_world(self.points_tool), kin.tool_position, check=False
+        )
         self._gate_Jq = fj.jacobian @ kin.tool_jacobian  # for the next cycle's jump bound
         lost = set() if mask is None else set(np.flatnonzero(~mask).tolist())
         gated = {i: why for i, why in res.reasons.items() if i not in lost}
@@ -388,8 +423,11 @@ class StereoServoController:
         if not n > n_prev:
             return out
         qdot = out.qdot * (n_prev / n)
-        return out._replace(qdot=qdot, screw=self.kin.tool_jacobian @ qdot,
-                            info=(out.info or CycleInfo()).replace(gate_hold=n_prev / n))
+        return out._replace(
+            qdot=qdot,
+            screw=self.kin.tool_jacobian @ qdot,
+            info=(out.info or CycleInfo()).replace(gate_hold=n_prev / n),
+        )
 
     def _strictly_limited(self, out: ControlOutput) -> ControlOutput:
         """The command inside every limit exactly (ulps of a compiled step, a stop under an
@@ -397,8 +435,16 @@ class StereoServoController:
         kin = self.kin
         if self._exactly_within(kin.q, out.qdot):
             return out
-        lim = limit_joint_velocity(kin.q, out.qdot, self.dt, kin.lower, kin.upper,
-                                   kin.velocity_limit, self.previous_qdot, self.acceleration_limit)
+        lim = limit_joint_velocity(
+            kin.q,
+            out.qdot,
+            self.dt,
+            kin.lower,
+            kin.upper,
+            kin.velocity_limit,
+            self.previous_qdot,
+            self.acceleration_limit,
+        )
         if np.array_equal(lim.qdot, out.qdot):
             return out
         return out._replace(qdot=lim.qdot, screw=kin.tool_jacobian @ lim.qdot)
@@ -411,16 +457,22 @@ class StereoServoController:
             return False
         if self.acceleration_limit is None or self.previous_qdot is None:
             return True
-        return bool(np.logical_and.reduce(
-            np.abs(qdot - self.previous_qdot) <= self.acceleration_limit * self.dt))
+        return bool(
+            np.logical_and.reduce(
+                np.abs(qdot - self.previous_qdot) <= self.acceleration_limit * self.dt
+            )
+        )
 
     def _measured(
         self, s: ArrayLike, visible: ArrayLike | None, s_goal: FloatArray
     ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
         """Finite features and the mask of measured points (None: all of them)."""
         if visible is None and (
-            type(s) is np.ndarray and s.dtype == np.float64 and s.shape == (self._n_features,)
-            and math.isfinite(np.add.reduce(s)) and np.maximum.reduce(np.abs(s)) < ABSURD_PX
+            type(s) is np.ndarray
+            and s.dtype == np.float64
+            and s.shape == (self._n_features,)
+            and math.isfinite(np.add.reduce(s))
+            and np.maximum.reduce(np.abs(s)) < ABSURD_PX
         ):
             return s, None  # the fast path of a full measurement
         arr = np.asarray(s, dtype=float)
@@ -440,8 +492,10 @@ class StereoServoController:
         if visible is not None:
             vis = np.asarray(visible)
             if vis.shape != (self.m,) or vis.dtype != np.bool_:
-                raise ShapeError(f"visible must be a boolean vector of length {self.m}, "
-                                 f"got {vis.dtype} of shape {vis.shape}")
+                raise ShapeError(
+                    f"visible must be a boolean vector of length {self.m}, "
+                    f"got {vis.dtype} of shape {vis.shape}"
+                )
             mask &= vis
         if mask.all():
             return arr, None

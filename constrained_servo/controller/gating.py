@@ -165,10 +165,14 @@ class MeasurementGate:
         for i in np.flatnonzero(~lost & np.any(out > self.image_margin, axis=1)):
             c = int(np.argmax(out[i]))
             cam = CAMERA_NAMES[c // 2]
-            _add(reasons, int(i), (
-                f"outside the {cam} image by {out[i, c]:.3g} px (more than the "
-                f"{self.image_margin:g} px margin)"
-            ))
+            _add(
+                reasons,
+                int(i),
+                (
+                    f"outside the {cam} image by {out[i, c]:.3g} px (more than the "
+                    f"{self.image_margin:g} px margin)"
+                ),
+            )
 
     def _epipolar_test(self, pts: FloatArray, reasons: dict[int, str]) -> None:
         ok = np.flatnonzero(np.all(np.isfinite(pts), axis=1) & (np.abs(pts).max(axis=1) < 1e12))
@@ -205,10 +209,14 @@ class MeasurementGate:
         for i in np.flatnonzero(np.any(per_point > 0, axis=1)):
             r = int(np.nanargmax(per_point[i]))
             moved = abs(s[4 * i + r] - s_prev[4 * i + r])
-            _add(reasons, int(i), (
-                f"jump: moved {moved:.3g} px in one cycle, the last command explains at most "
-                f"{bound[4 * i + r]:.3g} px"
-            ))
+            _add(
+                reasons,
+                int(i),
+                (
+                    f"jump: moved {moved:.3g} px in one cycle, the last command explains at most "
+                    f"{bound[4 * i + r]:.3g} px"
+                ),
+            )
 
     def jump_bound(self, size: int, qdot_prev, J_q_prev, dt) -> FloatArray | None:
         """Per-row motion bound (4m,) [px] for one period, or None if it cannot be formed."""
@@ -241,7 +249,9 @@ class MeasurementGate:
         """
         s = np.asarray(s, dtype=float)
         if (
-            self._ref is None or self._allowed is None or self._rejected is None
+            self._ref is None
+            or self._allowed is None
+            or self._rejected is None
             or self._ref.shape != s.shape
         ):  # (the three are set together)
             res = self.check(s)

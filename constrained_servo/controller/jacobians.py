@@ -64,8 +64,13 @@ class ImageJacobian:
         if self.config.jacobian_mode == "broyden":
             self._last_dx = None if visible is not None else screw * self.config.dt
 
-    def __call__(self, kin: KinematicState, s: FloatArray, s_goal: FloatArray,
-                 visible: NDArray[np.bool_] | None = None) -> FloatArray:
+    def __call__(
+        self,
+        kin: KinematicState,
+        s: FloatArray,
+        s_goal: FloatArray,
+        visible: NDArray[np.bool_] | None = None,
+    ) -> FloatArray:
         """The Jacobian at this cycle (``kin`` updated at q).
 
         Args:
@@ -127,15 +132,16 @@ class ImageJacobian:
             self._desired_key = key
         return self._desired_J
 
-    def _broyden(self, s: FloatArray, s_goal: FloatArray,
-                 visible: NDArray[np.bool_] | None) -> FloatArray:
+    def _broyden(
+        self, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
+    ) -> FloatArray:
         J = self._broyden_J
         if J is None:
             J = self._desired(s_goal) / self.config.broyden_depth_factor
         elif visible is None and self._last_s is not None and self._last_dx is not None:
             dx = self._last_dx
             n2 = float(dx.dot(dx))
-            if n2 > BROYDEN_MIN_STEP ** 2:
+            if n2 > BROYDEN_MIN_STEP**2:
                 J = J + np.outer(s - self._last_s - J.dot(dx), dx / n2)
                 self.broyden_updates += 1
         self._broyden_J = J

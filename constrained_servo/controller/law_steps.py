@@ -75,8 +75,9 @@ class LawStep(Protocol):
     checks_inputs: bool
     """True: ``step`` takes the raw inputs and runs its own kinematics (see the module)."""
 
-    def step(self, q: Any, s: Any, s_goal: Any, visible: Any,
-             previous_qdot: FloatArray | None) -> ControlOutput:
+    def step(
+        self, q: Any, s: Any, s_goal: Any, visible: Any, previous_qdot: FloatArray | None
+    ) -> ControlOutput:
         """Joint velocities for this cycle (see the module docstring for the arguments)."""
         ...
 
@@ -97,13 +98,15 @@ class LawSteps(NamedTuple):
     numpy: LawStep
 
 
-def stopped(nv: int, e: FloatArray, status: ControlStatus, why: str,
-            visible: BoolArray | None) -> ControlOutput:
+def stopped(
+    nv: int, e: FloatArray, status: ControlStatus, why: str, visible: BoolArray | None
+) -> ControlOutput:
     """The defined safe command: zero joint velocity, with the reason in the output."""
     dropped = None if visible is None else np.flatnonzero(~visible).tolist()
     info = CycleInfo(stop_reason=why, dropped=dropped)
-    return ControlOutput(qdot=np.zeros(nv), screw=np.zeros(6), error=e, at_limit=_NONE,
-                         info=info, status=status)
+    return ControlOutput(
+        qdot=np.zeros(nv), screw=np.zeros(6), error=e, at_limit=_NONE, info=info, status=status
+    )
 
 
 def masked_rows(J: FloatArray, e: FloatArray, visible: BoolArray) -> tuple[FloatArray, FloatArray]:
@@ -115,8 +118,13 @@ def masked_rows(J: FloatArray, e: FloatArray, visible: BoolArray) -> tuple[Float
     return J, e
 
 
-def task_rows(jacobian: ImageJacobian, kin: KinematicState, s: FloatArray, s_goal: FloatArray,
-              visible: BoolArray | None) -> tuple[FloatArray, FloatArray] | ControlOutput:
+def task_rows(
+    jacobian: ImageJacobian,
+    kin: KinematicState,
+    s: FloatArray,
+    s_goal: FloatArray,
+    visible: BoolArray | None,
+) -> tuple[FloatArray, FloatArray] | ControlOutput:
     """The cycle's image Jacobian and error (lost points' rows zeroed), or the safe stop
     when the pose the Jacobian needs cannot be estimated from the visible points."""
     e = s - s_goal
@@ -140,9 +148,9 @@ def constrains_six_dof(J: FloatArray) -> bool:
     return bool(np.linalg.det(A) / np.prod(d) > SINGULAR_RATIO)
 
 
-def _reduced_info(visible: BoolArray | None, info: CycleInfo | None) -> tuple[
-    ControlStatus, CycleInfo | None
-]:
+def _reduced_info(
+    visible: BoolArray | None, info: CycleInfo | None
+) -> tuple[ControlStatus, CycleInfo | None]:
     status = ControlStatus.OK if info is None or info.status is None else info.status
     if visible is None:
         return status, info
@@ -178,9 +186,16 @@ class ClosedFormScrew:
         return screw_from_normal_matrix(M, gain, f"law {cfg.law.value!r}")
 
 
-def qp_closed_form_fallback(config: LawConfig, kin: KinematicState, qp: Any, J: FloatArray,
-                            e: FloatArray, s: FloatArray, q: FloatArray,
-                            previous_qdot: FloatArray | None) -> Callable[[], FloatArray]:
+def qp_closed_form_fallback(
+    config: LawConfig,
+    kin: KinematicState,
+    qp: Any,
+    J: FloatArray,
+    e: FloatArray,
+    s: FloatArray,
+    q: FloatArray,
+    previous_qdot: FloatArray | None,
+) -> Callable[[], FloatArray]:
     """The QP law's stand-in when its solve fails: the closed form of its objective (eq. 9 or
     eq. 4) at this cycle's data, mapped to the joints and limited strictly."""
 
@@ -191,9 +206,16 @@ def qp_closed_form_fallback(config: LawConfig, kin: KinematicState, qp: Any, J: 
             gain = config.gain_schedule(float(np.sqrt(max(M[6, 6], 0.0))))
         screw = screw_from_normal_matrix(M, gain, "QP fallback (closed form)")
         qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, config.damping)
-        return limit_joint_velocity(q, qdot, config.dt, kin.lower, kin.upper,
-                                    kin.velocity_limit, previous_qdot,
-                                    config.acceleration_limit).qdot
+        return limit_joint_velocity(
+            q,
+            qdot,
+            config.dt,
+            kin.lower,
+            kin.upper,
+            kin.velocity_limit,
+            previous_qdot,
+            config.acceleration_limit,
+        ).qdot
 
     return closed_form
 
@@ -209,8 +231,14 @@ class NumpyClosedForm:
         self.jacobian = ImageJacobian(config)
         self.screw = ClosedFormScrew(config)
 
-    def step(self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: BoolArray | None,
-             previous_qdot: FloatArray | None) -> ControlOutput:
+    def step(
+        self,
+        q: FloatArray,
+        s: FloatArray,
+        s_goal: FloatArray,
+        visible: BoolArray | None,
+        previous_qdot: FloatArray | None,
+    ) -> ControlOutput:
         """One cycle of the closed-form law, damped least squares to the joints, limits."""
         cfg, kin = self.config, self.kin
         task = task_rows(self.jacobian, kin, s, s_goal, visible)
@@ -229,8 +257,15 @@ class NumpyClosedForm:
             task_q, null = screw_to_joint_velocity_parts(kin.tool_jacobian, screw, cfg.damping, z)
             # the posture is scaled to fit, never clipped per joint: no leak into the task
             qdot, at_limit, _ = limit_with_secondary(
-                q, task_q, null, cfg.dt, kin.lower, kin.upper, kin.velocity_limit,
-                previous_qdot, accel,
+                q,
+                task_q,
+                null,
+                cfg.dt,
+                kin.lower,
+                kin.upper,
+                kin.velocity_limit,
+                previous_qdot,
+                accel,
             )
         else:
             qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, cfg.damping)
@@ -240,8 +275,9 @@ class NumpyClosedForm:
         status, info = _reduced_info(visible, None)
         commanded = kin.tool_jacobian @ qdot
         self.jacobian.commanded(commanded, visible)
-        return ControlOutput(qdot=qdot, screw=commanded, error=e,
-                             at_limit=at_limit, info=info, status=status)
+        return ControlOutput(
+            qdot=qdot, screw=commanded, error=e, at_limit=at_limit, info=info, status=status
+        )
 
     def needs_strict_pass(self) -> bool:
         """Always: the exact check is cheap next to a numpy cycle."""
@@ -275,8 +311,14 @@ class NumpyQP:
         setup = TaskSetup(kin, config.rig, config.m, config.q_rest)
         self.qp = QPLaw.for_config(config, setup, options)
 
-    def step(self, q: FloatArray, s: FloatArray, s_goal: FloatArray, visible: BoolArray | None,
-             previous_qdot: FloatArray | None) -> ControlOutput:
+    def step(
+        self,
+        q: FloatArray,
+        s: FloatArray,
+        s_goal: FloatArray,
+        visible: BoolArray | None,
+        previous_qdot: FloatArray | None,
+    ) -> ControlOutput:
         """One cycle of the QP law."""
         kin = self.kin
         task = task_rows(self.jacobian, kin, s, s_goal, visible)
@@ -284,16 +326,22 @@ class NumpyQP:
             return task
         J, e = task
         if visible is not None and not constrains_six_dof(J):
-            return stopped(kin.nv, e, ControlStatus.STOPPED_UNDERCONSTRAINED,
-                           "the visible points constrain fewer than 6 DOF of the tool", visible)
+            return stopped(
+                kin.nv,
+                e,
+                ControlStatus.STOPPED_UNDERCONSTRAINED,
+                "the visible points constrain fewer than 6 DOF of the tool",
+                visible,
+            )
         self.qp.previous_qdot = previous_qdot
         fallback = qp_closed_form_fallback(self.config, kin, self.qp, J, e, s, q, previous_qdot)
         res = self.qp.compute(kin, J, e, s, fallback)
         status, info = _reduced_info(visible, res.info)
         commanded = kin.tool_jacobian @ res.qdot
         self.jacobian.commanded(commanded, visible)
-        return ControlOutput(qdot=res.qdot, screw=commanded, error=e,
-                             at_limit=res.at_limit, info=info, status=status)
+        return ControlOutput(
+            qdot=res.qdot, screw=commanded, error=e, at_limit=res.at_limit, info=info, status=status
+        )
 
     def needs_strict_pass(self) -> bool:
         """Always: the exact check is cheap next to a numpy cycle."""
@@ -351,10 +399,21 @@ class CompiledClosedForm(_Compiled):
 
         q_rest = config.q_rest
         self.fn = CompiledClosedFormStep(
-            config.law, kin.model, kin.tool_frame, config.rig, config.points_tool, config.gain,
-            config.damping, config.dt, config.posture_gain if q_rest is not None else 0.0,
-            q_rest if q_rest is not None else np.zeros(kin.nq), kin.lower, kin.upper,
-            kin.velocity_limit, config.gain_schedule, _defer,
+            config.law,
+            kin.model,
+            kin.tool_frame,
+            config.rig,
+            config.points_tool,
+            config.gain,
+            config.damping,
+            config.dt,
+            config.posture_gain if q_rest is not None else 0.0,
+            q_rest if q_rest is not None else np.zeros(kin.nq),
+            kin.lower,
+            kin.upper,
+            kin.velocity_limit,
+            config.gain_schedule,
+            _defer,
         )
         self._bind()
 
@@ -372,16 +431,25 @@ class CompiledQP(_Compiled):
         qp = numpy_qp.qp
         self.qp = qp  # the numpy QP law: options, and the cycle redone when the solve fails
         kind = CompiledStrictQPStep if qp.strict else CompiledQPStep
-        self.fn = kind(qp, kin.model, kin.tool_frame, config.rig, config.points_tool,
-                       config.gain, config.gain_schedule, _defer)
+        self.fn = kind(
+            qp,
+            kin.model,
+            kin.tool_frame,
+            config.rig,
+            config.points_tool,
+            config.gain,
+            config.gain_schedule,
+            _defer,
+        )
         self._bind()
 
     def reset(self) -> None:
         """Nothing of its own: the numpy QP law it shares is reset with the numpy step."""
 
 
-def make_law_step(config: LawConfig, kin: KinematicState, accelerate: str,
-                  qp_options: Any) -> LawSteps:
+def make_law_step(
+    config: LawConfig, kin: KinematicState, accelerate: str, qp_options: Any
+) -> LawSteps:
     """The law objects for a configuration: chosen once, at construction.
 
     Args:
@@ -414,7 +482,9 @@ def make_law_step(config: LawConfig, kin: KinematicState, accelerate: str,
         warnings.warn(
             "no C compiler found (cc, gcc, clang or $CC): the control law runs in numpy, "
             "several times slower; install one (e.g. 'apt-get install gcc') or pass "
-            "accelerate='numpy' to choose numpy explicitly", RuntimeWarning, stacklevel=3,
+            "accelerate='numpy' to choose numpy explicitly",
+            RuntimeWarning,
+            stacklevel=3,
         )
         return LawSteps(numpy_step, numpy_step)
     if isinstance(numpy_step, NumpyQP):

@@ -102,8 +102,11 @@ class StallMonitor:
             return out
         e = out.error if self._rows is None else out.error[self._rows]
         e2 = float(e.dot(e))
-        if (out.status not in _RUNNING or out.at_limit.size
-                or e2 <= self.floor_px * self.floor_px * e.size):
+        if (
+            out.status not in _RUNNING
+            or out.at_limit.size
+            or e2 <= self.floor_px * self.floor_px * e.size
+        ):
             self.count, self._skip = 0, STALL_STRIDE - 1
             return out
         cfg = self.config
@@ -119,8 +122,9 @@ class StallMonitor:
                 self.last_ratio = ratio
                 return out
         k = kin()
-        J = cfg.rig.features_and_jacobian(k.points_world(cfg.points_tool), k.tool_position,
-                                          check=False).jacobian
+        J = cfg.rig.features_and_jacobian(
+            k.points_world(cfg.points_tool), k.tool_position, check=False
+        ).jacobian
         if dropped:
             J = J.copy()
             J.reshape(cfg.m, 4, 6)[dropped] = 0.0
@@ -136,6 +140,9 @@ class StallMonitor:
         if self.count < STALL_CYCLES:
             return out
         rms = math.sqrt(e2 / e.size)
-        info = CycleInfo(stall_error_px=rms) if out.info is None else out.info.replace(
-            stall_error_px=rms)
+        info = (
+            CycleInfo(stall_error_px=rms)
+            if out.info is None
+            else out.info.replace(stall_error_px=rms)
+        )
         return out._replace(status=ControlStatus.STALLED, info=info)

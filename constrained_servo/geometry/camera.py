@@ -49,11 +49,14 @@ def as_distortion(value: ArrayLike | None, name: str = "distortion") -> FloatArr
     try:
         d = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise CameraError(f"{name} must be {DISTORTION_SIZE} numbers (k1, k2, p1, p2, k3), "
-                          f"got {value!r}") from e
+        raise CameraError(
+            f"{name} must be {DISTORTION_SIZE} numbers (k1, k2, p1, p2, k3), got {value!r}"
+        ) from e
     if d.shape != (DISTORTION_SIZE,):
-        raise CameraError(f"{name} must be {DISTORTION_SIZE} numbers (k1, k2, p1, p2, k3), "
-                          f"got {d.size} (shape {d.shape})")
+        raise CameraError(
+            f"{name} must be {DISTORTION_SIZE} numbers (k1, k2, p1, p2, k3), "
+            f"got {d.size} (shape {d.shape})"
+        )
     if not np.all(np.isfinite(d)):
         raise CameraError(f"{name} must be finite, got {d.tolist()}")
     return d.copy()
@@ -117,7 +120,11 @@ class Camera:
     center: FloatArray = field(init=False, repr=False)
 
     def __init__(
-        self, K: ArrayLike, world_T_camera: ArrayLike | pin.SE3, width: int, height: int,
+        self,
+        K: ArrayLike,
+        world_T_camera: ArrayLike | pin.SE3,
+        width: int,
+        height: int,
         distortion: ArrayLike | None = None,
     ) -> None:
         K_arr = as_array(K, "K", (3, 3))
@@ -141,7 +148,11 @@ class Camera:
 
     @classmethod
     def from_fov(
-        cls, fov_deg: float, width: int, height: int, world_T_camera: ArrayLike | pin.SE3,
+        cls,
+        fov_deg: float,
+        width: int,
+        height: int,
+        world_T_camera: ArrayLike | pin.SE3,
         distortion: ArrayLike | None = None,
     ) -> Camera:
         """Build a camera with square pixels and horizontal field of view ``fov_deg`` [deg]
@@ -211,9 +222,7 @@ class Camera:
                 f"{proj.pixels[bad].round(1).tolist()}"
             )
 
-    def point_jacobian(
-        self, points_world: ArrayLike, tool_origin: ArrayLike
-    ) -> FloatArray:
+    def point_jacobian(self, points_world: ArrayLike, tool_origin: ArrayLike) -> FloatArray:
         r"""Pixel velocity of tool-fixed points w.r.t. the tool screw, (m, 2, 6), pinhole.
 
         .. math::

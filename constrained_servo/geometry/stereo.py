@@ -76,15 +76,15 @@ class StereoRig:
         self.principal_points = np.stack([left.K[:2, 2], right.K[:2, 2]])
         """(2, 2) principal point (c_x, c_y) of the left and right camera [px]."""
         # Projection of both cameras in one product: H = p @ lin + off, (m, 6).
-        proj = [cam.K @ np.hstack([cam.rotation.T, (-cam.rotation.T @ cam.center)[:, None]])
-                for cam in (left, right)]
+        proj = [
+            cam.K @ np.hstack([cam.rotation.T, (-cam.rotation.T @ cam.center)[:, None]])
+            for cam in (left, right)
+        ]
         self.projection_rows = np.hstack([P[:, :3].T for P in proj])
         """(3, 6) linear part of both projections: homogeneous pixels H = p @ rows + offsets."""
         self.projection_offsets = np.concatenate([P[:, 3] for P in proj])
         """(6,) constant part of both projections [px]."""
-        self.pixel_rows = np.stack(
-            [cam.K[:2, :2] @ cam.rotation.T[:2] for cam in (left, right)]
-        )
+        self.pixel_rows = np.stack([cam.K[:2, :2] @ cam.rotation.T[:2] for cam in (left, right)])
         """(2, 2, 3) K_2x2 R^T[0:2] per camera: pixel rows of a world displacement [px]."""
         self.optical_axes = np.stack([left.rotation[:, 2], right.rotation[:, 2]])
         """(2, 3) optical axis of each camera in the world [-]."""
@@ -217,8 +217,12 @@ class StereoRig:
         """Linear (DLT) triangulation of stereo features into world points (m, 3) [m]."""
         uv = as_feature_vector(s, "s").reshape(-1, 2, 2)
         lin, off = self.projection_rows, self.projection_offsets
-        Pm = np.stack([np.hstack([lin[:, 3 * c : 3 * c + 3].T, off[3 * c : 3 * c + 3, None]])
-                       for c in range(2)])  # (2, 3, 4): K [R^T | -R^T c] per camera
+        Pm = np.stack(
+            [
+                np.hstack([lin[:, 3 * c : 3 * c + 3].T, off[3 * c : 3 * c + 3, None]])
+                for c in range(2)
+            ]
+        )  # (2, 3, 4): K [R^T | -R^T c] per camera
         rows = uv[:, :, :, None] * Pm[None, :, 2:3, :] - Pm[None, :, :2, :]  # (m, 2, 2, 4)
         A = rows.reshape(-1, 4, 4)
         _, _, vt = np.linalg.svd(A)

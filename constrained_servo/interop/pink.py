@@ -153,8 +153,9 @@ class ToolPointsModel:
         rate = np.matmul(seen.rates.reshape(m, 4, 3), R)
         J_local = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
         WJ = (self.twist_rows @ J_local).reshape(m, 3, -1)
-        images = ToolImages(seen.pixels.reshape(-1), seen.depths, rate, WJ,
-                            self.rig.optical_axes @ R)
+        images = ToolImages(
+            seen.pixels.reshape(-1), seen.depths, rate, WJ, self.rig.optical_axes @ R
+        )
         self._key, self._images = key, images
         return images
 
@@ -237,8 +238,7 @@ class StereoServoTask(Task):
         lm = float(lm_damping)
         if not (np.isfinite(lm) and lm >= 0.0):
             raise InvalidInputError(f"lm_damping must be finite and >= 0, got {lm_damping}")
-        super().__init__(cost=self._check_cost(cost), gain=_check_gain(gain, "gain"),
-                         lm_damping=lm)
+        super().__init__(cost=self._check_cost(cost), gain=_check_gain(gain, "gain"), lm_damping=lm)
         self._B, self._b0 = gradient_operator(rig.F)
         self._aug = np.empty((m, 4, 4))  # [d pix / d p | e] per point, projected in place
         self.s_goal: FloatArray | None = None
@@ -294,8 +294,12 @@ class StereoServoTask(Task):
                 "StereoServoTask has no target: call set_target(s_goal) with the goal features"
             )
         c = self._cache
-        if (c is not None and c[0] is configuration.q and c[1] is configuration.data
-                and c[2] == self._version):
+        if (
+            c is not None
+            and c[0] is configuration.q
+            and c[1] is configuration.data
+            and c[2] == self._version
+        ):
             return c[3], c[4]
         if self.accelerate != "numpy":
             fast = self._compiled(configuration.model)
@@ -405,8 +409,11 @@ class VisibilityBarrier(Barrier):
         gain_function: Callable[[float], float] | None = None,
     ) -> None:
         self.points = ToolPointsModel(rig, tool_frame, points_tool)
-        for name, v in (("margin_px", margin_px), ("min_depth", min_depth),
-                        ("safe_displacement_gain", safe_displacement_gain)):
+        for name, v in (
+            ("margin_px", margin_px),
+            ("min_depth", min_depth),
+            ("safe_displacement_gain", safe_displacement_gain),
+        ):
             if not (np.isfinite(v) and v >= 0.0):
                 raise InvalidInputError(f"{name} must be finite and >= 0, got {v}")
         m = self.points.m
@@ -417,12 +424,18 @@ class VisibilityBarrier(Barrier):
         gains = as_array(gains, "gain", (dim,))
         if np.any(gains < 0.0):
             raise InvalidInputError(f"gain [1/s] must be >= 0, got {gain}")
-        super().__init__(dim, gain=gains, gain_function=gain_function,
-                         safe_displacement_gain=float(safe_displacement_gain))
+        super().__init__(
+            dim,
+            gain=gains,
+            gain_function=gain_function,
+            safe_displacement_gain=float(safe_displacement_gain),
+        )
         self.margin_px = float(margin_px)
         self.min_depth = float(min_depth)
-        sizes = np.array([[rig.left.width, rig.left.height], [rig.right.width, rig.right.height]],
-                         dtype=np.float64)
+        sizes = np.array(
+            [[rig.left.width, rig.left.height], [rig.right.width, rig.right.height]],
+            dtype=np.float64,
+        )
         self._upper = sizes - self.margin_px  # (2 cams, 2)
 
     def compute_barrier(self, configuration: pink.Configuration) -> FloatArray:
@@ -511,9 +524,14 @@ class PinkServoController:
             raise InvalidInputError(f"dt [s] must be finite and > 0, got {dt}")
         self.dt = dt
         self.gain = float(gain)
-        self.task = StereoServoTask(rig, tool_frame, points_tool, law=law,
-                                    gain=_check_gain(self.gain * dt, "gain * dt"),
-                                    accelerate=accelerate)
+        self.task = StereoServoTask(
+            rig,
+            tool_frame,
+            points_tool,
+            law=law,
+            gain=_check_gain(self.gain * dt, "gain * dt"),
+            accelerate=accelerate,
+        )
         self.task.points.frame_id(model)  # fail early on an unknown frame
         self.tasks: list[Task] = [self.task, *tasks]
         self.limits = None if limits is None else list(limits)
@@ -538,19 +556,32 @@ class PinkServoController:
         self.task.set_target(s_goal)
         t0 = time.perf_counter()
         try:
-            v = pink.solve_ik(conf, self.tasks, self.dt, solver=self.solver,
-                              damping=self.damping, limits=self.limits, barriers=self.barriers,
-                              safety_break=self.safety_break)
+            v = pink.solve_ik(
+                conf,
+                self.tasks,
+                self.dt,
+                solver=self.solver,
+                damping=self.damping,
+                limits=self.limits,
+                barriers=self.barriers,
+                safety_break=self.safety_break,
+            )
         except NoSolutionFound as e:
             raise SolverError(f"pink found no solution with solver {self.solver!r}: {e}") from e
         except NotWithinConfigurationLimits as e:
             raise InvalidInputError(f"pink: the configuration is outside its limits: {e}") from e
         solve = time.perf_counter() - t0
-        J_tool = pin.getFrameJacobian(conf.model, conf.data, self._frame_id,
-                                      pin.LOCAL_WORLD_ALIGNED)
+        J_tool = pin.getFrameJacobian(
+            conf.model, conf.data, self._frame_id, pin.LOCAL_WORLD_ALIGNED
+        )
         error = self.task.s_measured - self.task.s_goal  # type: ignore[operator]
-        return ControlOutput(qdot=v, screw=J_tool @ v, error=error, at_limit=self._at_limit(v),
-                             info=CycleInfo(solve_time_s=solve))
+        return ControlOutput(
+            qdot=v,
+            screw=J_tool @ v,
+            error=error,
+            at_limit=self._at_limit(v),
+            info=CycleInfo(solve_time_s=solve),
+        )
 
     def _at_limit(self, v: FloatArray) -> NDArray[np.intp]:
         """Joints held by an active configuration-limit row this cycle."""
@@ -641,25 +672,35 @@ class _CompiledTask:
         dp = ctypes.POINTER(ctypes.c_double)
         self.n, self.k = n, (2 * m if law in ("left", "right") else 4 * m)
         self._x = np.zeros(16 + 6 * n + 8 * m + 1)
-        self._p = np.concatenate([rig_parameters(points.rig), points.points_tool.reshape(-1),
-                                  points.twist_rows.reshape(-1)])
+        self._p = np.concatenate(
+            [
+                rig_parameters(points.rig),
+                points.points_tool.reshape(-1),
+                points.twist_rows.reshape(-1),
+            ]
+        )
         self._out = np.zeros(self.k * (n + 1) + 1)
         self._iw = np.zeros(max(1, f.sz_iw()), dtype=np.int64)
         self._w = np.zeros(max(1, f.sz_w()))
-        self._args = (dp * max(2, f.sz_arg()))(self._x.ctypes.data_as(dp),
-                                                self._p.ctypes.data_as(dp))
+        self._args = (dp * max(2, f.sz_arg()))(
+            self._x.ctypes.data_as(dp), self._p.ctypes.data_as(dp)
+        )
         self._res = (dp * max(1, f.sz_res()))(self._out.ctypes.data_as(dp))
-        self._ptrs = (ctypes.cast(self._args, ctypes.c_void_p),
-                      ctypes.cast(self._res, ctypes.c_void_p),
-                      self._iw.ctypes.data, self._w.ctypes.data)
+        self._ptrs = (
+            ctypes.cast(self._args, ctypes.c_void_p),
+            ctypes.cast(self._res, ctypes.c_void_p),
+            self._iw.ctypes.data,
+            self._w.ctypes.data,
+        )
         x = self._x
         self.pose, self.jacobian = x[0:16], x[16 : 16 + 6 * n]
         self.s_meas = x[16 + 6 * n : 16 + 6 * n + 4 * m]
         self.s_goal = x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
         self.flag = x[16 + 6 * n + 8 * m :]
 
-    def __call__(self, homogeneous: FloatArray, J_local: FloatArray) -> tuple[FloatArray,
-                                                                              FloatArray, float]:
+    def __call__(
+        self, homogeneous: FloatArray, J_local: FloatArray
+    ) -> tuple[FloatArray, FloatArray, float]:
         """(e, J, smallest squared epipolar gradient norm) from the tool pose and Jacobian."""
         np.copyto(self.pose, homogeneous.reshape(-1))
         np.copyto(self.jacobian, J_local.reshape(-1))

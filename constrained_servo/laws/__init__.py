@@ -19,6 +19,13 @@ from .reference import (
 )
 
 __all__ = [
-    "CLOSED_FORM_LAWS", "AdaptiveGain", "ControlOutput", "ControlStatus", "CycleInfo", "Law",
-    "constrained_screw", "monocular_screw", "stacked_screw",
+    "CLOSED_FORM_LAWS",
+    "AdaptiveGain",
+    "ControlOutput",
+    "ControlStatus",
+    "CycleInfo",
+    "Law",
+    "constrained_screw",
+    "monocular_screw",
+    "stacked_screw",
 ]

@@ -32,7 +32,6 @@ _min = np.minimum.reduce
 _prod = np.multiply.reduce
 
 
-
 def stacked_normal_matrix(Je: FloatArray) -> FloatArray:
     """[J | e]^T [J | e]."""
     return Je.T @ Je

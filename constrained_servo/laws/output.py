@@ -147,8 +147,10 @@ class CycleInfo(_CycleFields):
         """A copy with some fields changed (an unknown field raises TypeError)."""
         unknown = set(changes) - set(_INFO_KEYS)
         if unknown:
-            raise TypeError(f"unknown cycle info fields {sorted(unknown)}; valid fields: "
-                            f"{', '.join(_INFO_KEYS)}")
+            raise TypeError(
+                f"unknown cycle info fields {sorted(unknown)}; valid fields: "
+                f"{', '.join(_INFO_KEYS)}"
+            )
         values = self._asdict()
         values.update(changes)
         return CycleInfo(**values)

@@ -20,9 +20,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
-import tomllib
 from numpy.typing import ArrayLike, NDArray
 
+from .. import toml_io as tomllib
 from ..exceptions import (
     BackendNotInstalledError,
     CalibrationError,
@@ -115,8 +115,12 @@ class CalibrationReport(NamedTuple):
 def _lens_text(c: RigCalibration) -> str:
     if not (np.any(c.left.distortion) or np.any(c.right.distortion)):
         return "distortion fixed to zero"
-    return ("distortion (k1, k2, p1, p2, k3): left " + _vector(c.left.distortion, ".4g")
-            + ", right " + _vector(c.right.distortion, ".4g"))
+    return (
+        "distortion (k1, k2, p1, p2, k3): left "
+        + _vector(c.left.distortion, ".4g")
+        + ", right "
+        + _vector(c.right.distortion, ".4g")
+    )
 
 
 def camera_errors(estimated: StereoRig, true: StereoRig) -> dict[str, CameraErrors]:
@@ -161,7 +165,11 @@ def board_plate_pose(setup: RobotSetup, board: Any) -> tuple[pin.SE3, FloatArray
 
 
 def _candidate_poses(
-    setup: RobotSetup, rig: StereoRig, tool_T_board: FloatArray, board: Any, count: int,
+    setup: RobotSetup,
+    rig: StereoRig,
+    tool_T_board: FloatArray,
+    board: Any,
+    count: int,
     rng: np.random.Generator,
 ) -> list[FloatArray]:
     # Random joint perturbations around start and goal, kept when the nominal rig would
@@ -245,8 +253,9 @@ def run_calibration(
     right_obs: list[BoardObservation | None] = []
     tool_poses: list[FloatArray] = []
     frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]] = []
-    world = MujocoWorld(setup, rig=true_rig, options=WorldOptions(noise_std=noise_std, seed=seed),
-                        plate=plate)
+    world = MujocoWorld(
+        setup, rig=true_rig, options=WorldOptions(noise_std=noise_std, seed=seed), plate=plate
+    )
     try:
         for q in poses:
             world.reset(q)
@@ -274,8 +283,14 @@ def run_calibration(
     size = (true_rig.left.width, true_rig.left.height)
     if save_images is not None:
         save_image_folder(save_images, frames[:-n_out], tool_poses[:-n_out], SIMULATED_BOARD_SPEC)
-    cal = calibrate_rig(left_obs[:-n_out], right_obs[:-n_out], tool_poses[:-n_out], size,
-                        fix_distortion=fix_distortion, k3=k3)
+    cal = calibrate_rig(
+        left_obs[:-n_out],
+        right_obs[:-n_out],
+        tool_poses[:-n_out],
+        size,
+        fix_distortion=fix_distortion,
+        k3=k3,
+    )
     F_est = estimated_fundamental(cal, left_obs[:-n_out], right_obs[:-n_out])
     from ..geometry.epipolar import fundamental_matrix
 
@@ -283,8 +298,7 @@ def run_calibration(
     est_l = [undistort_observation(v, cal.left.K, cal.left.distortion) for v in held_l]
     est_r = [undistort_observation(v, cal.right.K, cal.right.distortion) for v in held_r]
     true_l = [undistort_observation(v, true_rig.left.K, true_rig.left.distortion) for v in held_l]
-    true_r = [undistort_observation(v, true_rig.right.K, true_rig.right.distortion)
-              for v in held_r]
+    true_r = [undistort_observation(v, true_rig.right.K, true_rig.right.distortion) for v in held_r]
     return CalibrationReport(
         calibration=cal,
         F_estimated=F_est,
@@ -293,7 +307,8 @@ def run_calibration(
         views_held_out=n_out,
         epipolar_rms_px=epipolar_rms_px(cal.stereo.F, est_l, est_r),
         epipolar_rms_true_px=epipolar_rms_px(
-            fundamental_matrix(true_rig.left, true_rig.right), true_l, true_r),
+            fundamental_matrix(true_rig.left, true_rig.right), true_l, true_r
+        ),
         errors=camera_errors(cal.rig(), true_rig),
     )
 
@@ -307,8 +322,9 @@ def _vector(v: ArrayLike, fmt: str = ".17g") -> str:
     return "[" + ", ".join(f"{x:{fmt}}" for x in np.asarray(v).ravel()) + "]"
 
 
-def rig_toml(calibration: RigCalibration, F_estimated: FloatArray | None = None,
-             header: str = "") -> str:
+def rig_toml(
+    calibration: RigCalibration, F_estimated: FloatArray | None = None, header: str = ""
+) -> str:
     """The calibrated rig as TOML: ``[cameras.left]``/``[cameras.right]`` (robot schema,
     explicit pose) and ``[fundamental]`` (F from stereoCalibrate, paper convention)."""
     w, h = calibration.image_size
@@ -317,28 +333,51 @@ def rig_toml(calibration: RigCalibration, F_estimated: FloatArray | None = None,
     out.append("# Poses in the robot's base frame [m]; rotation columns = camera axes (x right,")
     out.append("# y down, z forward) in the world. distortion = OpenCV's [k1, k2, p1, p2, k3];")
     out.append("# K, F and the laws are those of the undistorted (pinhole) pixels.")
-    for name, cam, T in (("left", calibration.left, calibration.world_T_left),
-                         ("right", calibration.right, calibration.world_T_right)):
-        out += ["", f"[cameras.{name}]", f"width = {w}", f"height = {h}",
-                f"K = {_matrix(cam.K)}", f"distortion = {_vector(cam.distortion)}",
-                f"position = {_vector(T[:3, 3])}", f"rotation = {_matrix(T[:3, :3])}"]
-    out += ["", "[fundamental]",
-            "# [u_l v_l 1] F [u_r v_r 1]^T = 0, unit Frobenius norm (stereoCalibrate).",
-            f"F = {_matrix(calibration.stereo.F)}"]
+    for name, cam, T in (
+        ("left", calibration.left, calibration.world_T_left),
+        ("right", calibration.right, calibration.world_T_right),
+    ):
+        out += [
+            "",
+            f"[cameras.{name}]",
+            f"width = {w}",
+            f"height = {h}",
+            f"K = {_matrix(cam.K)}",
+            f"distortion = {_vector(cam.distortion)}",
+            f"position = {_vector(T[:3, 3])}",
+            f"rotation = {_matrix(T[:3, :3])}",
+        ]
+    out += [
+        "",
+        "[fundamental]",
+        "# [u_l v_l 1] F [u_r v_r 1]^T = 0, unit Frobenius norm (stereoCalibrate).",
+        f"F = {_matrix(calibration.stereo.F)}",
+    ]
     if F_estimated is not None:
-        out += ["# From the corner correspondences alone (estimate_fundamental).",
-                f"F_estimated = {_matrix(F_estimated)}"]
-    out += ["", "[calibration]",
-            f"reprojection_rms_px = {_vector([calibration.left.rms_px, calibration.right.rms_px])}",
-            f"stereo_rms_px = {calibration.stereo.rms_px:.6g}"]
+        out += [
+            "# From the corner correspondences alone (estimate_fundamental).",
+            f"F_estimated = {_matrix(F_estimated)}",
+        ]
+    out += [
+        "",
+        "[calibration]",
+        f"reprojection_rms_px = {_vector([calibration.left.rms_px, calibration.right.rms_px])}",
+        f"stereo_rms_px = {calibration.stereo.rms_px:.6g}",
+    ]
     if np.all(np.isfinite(calibration.tool_T_board)):  # no tool poses: no eye-to-hand step
-        out += [f"hand_eye_rms_px = {calibration.hand_eye_rms_px:.6g}",
-                f"tool_T_board = {_matrix(calibration.tool_T_board)}"]
+        out += [
+            f"hand_eye_rms_px = {calibration.hand_eye_rms_px:.6g}",
+            f"tool_T_board = {_matrix(calibration.tool_T_board)}",
+        ]
     return "\n".join(out) + "\n"
 
 
-def write_rig_toml(path: str | Path, calibration: RigCalibration,
-                   F_estimated: FloatArray | None = None, header: str = "") -> Path:
+def write_rig_toml(
+    path: str | Path,
+    calibration: RigCalibration,
+    F_estimated: FloatArray | None = None,
+    header: str = "",
+) -> Path:
     """Write :func:`rig_toml` to ``path`` (folders created); returns the path."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)

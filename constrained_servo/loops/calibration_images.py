@@ -89,8 +89,11 @@ class ImageCalibrationReport(NamedTuple):
     def table(self) -> str:
         """The report as text."""
         c = self.calibration
-        frame = ("the robot's base frame (eye-to-hand through the tool poses)" if self.hand_eye
-                 else "the left camera's frame (no tool poses)")
+        frame = (
+            "the robot's base frame (eye-to-hand through the tool poses)"
+            if self.hand_eye
+            else "the left camera's frame (no tool poses)"
+        )
         lines = [
             f"views: {len(self.views)} used, {len(self.skipped)} skipped (board not found)"
             + (f": {', '.join(self.skipped)}" if self.skipped else ""),
@@ -121,8 +124,9 @@ class ImageCalibrationReport(NamedTuple):
             f"stereo reprojection RMS (stereoCalibrate): {c.stereo.rms_px:.3f} px",
         ]
         if self.hand_eye:
-            lines.append(f"hand-eye reprojection RMS (through the tool poses): "
-                         f"{c.hand_eye_rms_px:.3f} px")
+            lines.append(
+                f"hand-eye reprojection RMS (through the tool poses): {c.hand_eye_rms_px:.3f} px"
+            )
         return "\n".join(lines)
 
 
@@ -144,29 +148,37 @@ def list_views(folder: str | Path) -> list[tuple[str, Path, Path]]:
             continue
         side, index = m.group(1), m.group(2)
         if index in found[side]:
-            raise InvalidInputError(f"{d}: two {side} images of view {index}: "
-                                    f"{found[side][index].name} and {f.name}")
+            raise InvalidInputError(
+                f"{d}: two {side} images of view {index}: {found[side][index].name} and {f.name}"
+            )
         found[side][index] = f
     n_l, n_r = len(found["left"]), len(found["right"])
     if n_l == 0 and n_r == 0:
         raise InvalidInputError(f"{d}: no image pairs named left_NNN.png / right_NNN.png")
     if n_l != n_r:
-        raise InvalidInputError(f"{d}: {n_l} left and {n_r} right images; need one right_NNN "
-                                "per left_NNN")
+        raise InvalidInputError(
+            f"{d}: {n_l} left and {n_r} right images; need one right_NNN per left_NNN"
+        )
     unmatched = sorted(set(found["left"]) ^ set(found["right"]))
     if unmatched:
-        raise InvalidInputError(f"{d}: views without both a left and a right image: "
-                                f"{', '.join(unmatched)}")
+        raise InvalidInputError(
+            f"{d}: views without both a left and a right image: {', '.join(unmatched)}"
+        )
     order = sorted(found["left"], key=lambda i: (int(i), i))
     return [(i, found["left"][i], found["right"][i]) for i in order]
 
 
 def _read_image(path: Path) -> NDArray[np.uint8]:
-    raw = (cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-           if path.suffix.lower() in IMAGE_EXTENSIONS else None)
+    raw = (
+        cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if path.suffix.lower() in IMAGE_EXTENSIONS
+        else None
+    )
     if raw is None:
-        raise InvalidInputError(f"{path} is not an image (OpenCV cannot read it; expected "
-                                f"{', '.join(IMAGE_EXTENSIONS)})")
+        raise InvalidInputError(
+            f"{path} is not an image (OpenCV cannot read it; expected "
+            f"{', '.join(IMAGE_EXTENSIONS)})"
+        )
     img = np.asarray(raw)
     if img.dtype == np.uint16:  # 16-bit images: keep the top 8 bits
         img = np.right_shift(img.astype(np.uint16), 8).astype(np.uint8)
@@ -191,13 +203,17 @@ def read_image_folder(folder: str | Path) -> ImageFolder:
         a, b = _read_image(fl), _read_image(fr)
         sa, sb = (a.shape[1], a.shape[0]), (b.shape[1], b.shape[0])
         if sa != sb:
-            raise InvalidInputError(f"view {index}: {fl.name} is {sa[0]}x{sa[1]} but {fr.name} is "
-                                    f"{sb[0]}x{sb[1]}; a pair must have one size")
+            raise InvalidInputError(
+                f"view {index}: {fl.name} is {sa[0]}x{sa[1]} but {fr.name} is "
+                f"{sb[0]}x{sb[1]}; a pair must have one size"
+            )
         if size is None:
             size = sa
         elif sa != size:
-            raise InvalidInputError(f"view {index}: {fl.name} is {sa[0]}x{sa[1]}, the first view "
-                                    f"is {size[0]}x{size[1]}; every image must have one size")
+            raise InvalidInputError(
+                f"view {index}: {fl.name} is {sa[0]}x{sa[1]}, the first view "
+                f"is {size[0]}x{size[1]}; every image must have one size"
+            )
         left.append(a)
         right.append(b)
     if size is None:
@@ -214,8 +230,9 @@ def _pose_matrix(value: object, where: str) -> FloatArray:
     if T.shape == (16,):
         T = T.reshape(4, 4)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InvalidInputError(f"{where}: expected a finite 4x4 matrix (or 16 numbers), got "
-                                f"shape {T.shape}")
+        raise InvalidInputError(
+            f"{where}: expected a finite 4x4 matrix (or 16 numbers), got shape {T.shape}"
+        )
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
         raise InvalidInputError(f"{where}: the rotation block is not a rotation matrix")
@@ -250,8 +267,9 @@ def read_tool_poses(path: str | Path, count: int | None = None) -> list[FloatArr
             raise InvalidInputError(f"{p}: invalid JSON: {e}") from e
         if isinstance(raw, dict):
             if "poses" not in raw:
-                raise InvalidInputError(f"{p}: expected a list of 4x4 matrices or "
-                                        "{\"poses\": [...]}")
+                raise InvalidInputError(
+                    f'{p}: expected a list of 4x4 matrices or {{"poses": [...]}}'
+                )
             raw = raw["poses"]
         if not isinstance(raw, list):
             raise InvalidInputError(f"{p}: expected a list of 4x4 matrices")
@@ -268,14 +286,18 @@ def read_tool_poses(path: str | Path, count: int | None = None) -> list[FloatArr
                 raise InvalidInputError(f"{p}: row {k + 1} is not 16 numbers: {r}") from None
         for k, r in enumerate(rows):
             if len(r) != 16:
-                raise InvalidInputError(f"{p}: each row must hold 16 numbers (a 4x4 matrix row "
-                                        f"by row), row {k + 1} has {len(r)}")
+                raise InvalidInputError(
+                    f"{p}: each row must hold 16 numbers (a 4x4 matrix row "
+                    f"by row), row {k + 1} has {len(r)}"
+                )
     else:
         raise InvalidInputError(f"--tool-poses: {p} must be a .json or .csv file")
     poses = [_pose_matrix(r, f"{p}: pose {k}") for k, r in enumerate(rows)]
     if count is not None and len(poses) != count:
-        raise InvalidInputError(f"{p}: {len(poses)} tool poses for {count} views; need one per "
-                                "view, in the order of the view indices")
+        raise InvalidInputError(
+            f"{p}: {len(poses)} tool poses for {count} views; need one per "
+            "view, in the order of the view indices"
+        )
     return poses
 
 
@@ -291,8 +313,12 @@ def write_tool_poses(path: str | Path, poses: list[FloatArray], names: list[str]
     return p
 
 
-def save_image_folder(folder: str | Path, frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]],
-                      poses: list[FloatArray], board_spec: str) -> Path:
+def save_image_folder(
+    folder: str | Path,
+    frames: list[tuple[NDArray[np.uint8], NDArray[np.uint8]]],
+    poses: list[FloatArray],
+    board_spec: str,
+) -> Path:
     """Write views as a calibration folder: ``left_NNN.png``/``right_NNN.png`` (RGB frames,
     lossless), ``tool_poses.json`` and ``board.txt`` (the board spec)."""
     d = Path(folder)
@@ -353,8 +379,10 @@ def calibrate_from_images(
         if poses is not None:
             kept_poses.append(poses[k])
     if not used:
-        raise CalibrationError(f"{folder}: no view shows the board {spec.text()} (in "
-                               f"{len(images.names)} views); check --board")
+        raise CalibrationError(
+            f"{folder}: no view shows the board {spec.text()} (in "
+            f"{len(images.names)} views); check --board"
+        )
     size = images.image_size
     if poses is not None:
         cal = calibrate_rig(left, right, kept_poses, size, fix_distortion=fix_distortion, k3=k3)
@@ -364,20 +392,35 @@ def calibrate_from_images(
     return ImageCalibrationReport(cal, F_est, used, skipped, one_sided, poses is not None)
 
 
-def _stereo_only(left: list[BoardObservation | None], right: list[BoardObservation | None],
-                 size: tuple[int, int], fix_distortion: bool, k3: bool) -> RigCalibration:
+def _stereo_only(
+    left: list[BoardObservation | None],
+    right: list[BoardObservation | None],
+    size: tuple[int, int],
+    fix_distortion: bool,
+    k3: bool,
+) -> RigCalibration:
     """Intrinsics, lenses and the pair, the left camera at the origin (no tool poses)."""
     cl = calibrate_camera(left, size, fix_distortion=fix_distortion, k3=k3)
     cr = calibrate_camera(right, size, fix_distortion=fix_distortion, k3=k3)
-    st = calibrate_stereo(left, right, size, cl.K, cr.K, distortion_left=cl.distortion,
-                          distortion_right=cr.distortion)
+    st = calibrate_stereo(
+        left, right, size, cl.K, cr.K, distortion_left=cl.distortion, distortion_right=cr.distortion
+    )
     world_T_right = np.asarray(np.linalg.inv(st.right_T_left), np.float64)
-    return RigCalibration(cl, cr, st, np.eye(4), world_T_right, np.full((4, 4), math.nan),
-                          math.nan, (int(size[0]), int(size[1])))
+    return RigCalibration(
+        cl,
+        cr,
+        st,
+        np.eye(4),
+        world_T_right,
+        np.full((4, 4), math.nan),
+        math.nan,
+        (int(size[0]), int(size[1])),
+    )
 
 
-def estimated_fundamental(cal: RigCalibration, left: list[BoardObservation | None],
-                           right: list[BoardObservation | None]) -> FloatArray:
+def estimated_fundamental(
+    cal: RigCalibration, left: list[BoardObservation | None], right: list[BoardObservation | None]
+) -> FloatArray:
     """F from the corner correspondences alone, undistorted with the calibrated lenses."""
     pl, pr = [], []
     for a, b in zip(left, right):
@@ -389,8 +432,9 @@ def estimated_fundamental(cal: RigCalibration, left: list[BoardObservation | Non
             pr.append(b.image_points[ib])
     pts = sum(len(p) for p in pl)
     if pts < 8:
-        raise CalibrationError(f"only {pts} board corners are seen in both cameras; at least 8 "
-                               "are needed for F")
+        raise CalibrationError(
+            f"only {pts} board corners are seen in both cameras; at least 8 are needed for F"
+        )
     return estimate_fundamental(np.concatenate(pl), np.concatenate(pr))
 
 

@@ -152,9 +152,14 @@ class Measurement:
             only and not on the machine's load, as a study's reproducibility needs).
     """
 
-    def __init__(self, setup: RobotSetup, detector: str | None = None,
-                 rig: StereoRig | None = None, undistort: bool = True,
-                 full_budget_s: float | None = None) -> None:
+    def __init__(
+        self,
+        setup: RobotSetup,
+        detector: str | None = None,
+        rig: StereoRig | None = None,
+        undistort: bool = True,
+        full_budget_s: float | None = None,
+    ) -> None:
         from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
         from ..vision.tracker import DEFAULT_FULL_BUDGET_S
 
@@ -170,15 +175,20 @@ class Measurement:
                 "which tag id is which control point"
             )
         lens_rig = setup.rig if rig is None else rig
-        self.cameras = ((lens_rig.left, lens_rig.right) if undistort and (
-            lens_rig.left.has_distortion or lens_rig.right.has_distortion) else None)
+        self.cameras = (
+            (lens_rig.left, lens_rig.right)
+            if undistort and (lens_rig.left.has_distortion or lens_rig.right.has_distortion)
+            else None
+        )
         """(left, right) cameras whose lenses are undone, or None."""
         self.family = tags.family
         self.detector = default_backend(self.family) if detector is None else detector
         self.ids = list(tags.ids)
         budget = DEFAULT_FULL_BUDGET_S if full_budget_s is None else full_budget_s
-        self.trackers = tuple(TagTracker(self.family, backend=self.detector, ids=self.ids,
-                                         full_budget_s=budget) for _ in range(2))
+        self.trackers = tuple(
+            TagTracker(self.family, backend=self.detector, ids=self.ids, full_budget_s=budget)
+            for _ in range(2)
+        )
         """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
         self.ambiguous_ids: list[int] = []
         """Ids left out of the last stereo frame because one image showed them twice."""
@@ -219,8 +229,9 @@ def checked_frame(frame: Any, rig: StereoRig) -> tuple[Any, dict[str, NDArray[An
         raise InvalidInputError("expected a stereo frame, got None (the camera delivered nothing)")
     if hasattr(frame, "left") or hasattr(frame, "right"):
         left = check_frame(getattr(frame, "left", None), rig.left.width, rig.left.height, "left")
-        right = check_frame(getattr(frame, "right", None), rig.right.width, rig.right.height,
-                            "right")
+        right = check_frame(
+            getattr(frame, "right", None), rig.right.width, rig.right.height, "right"
+        )
         if (left is not frame.left or right is not frame.right) and hasattr(frame, "_replace"):
             frame = frame._replace(left=left, right=right)
         return frame, {"left": left, "right": right}
@@ -326,8 +337,9 @@ def simulate_images(
     try:
         if own_age:
             controller.max_feature_age = timing.feature_age_limit
-        return _servo(setup, controller, world, steps, qs, qg, timing, on_step, on_frame,
-                      progress, measure)
+        return _servo(
+            setup, controller, world, steps, qs, qg, timing, on_step, on_frame, progress, measure
+        )
     except ConstrainedServoError as e:
         failure = e
         e.add_note("the image loop commanded zero velocity before this error left it")
@@ -353,15 +365,26 @@ def _stop(world: Any, nv: int, failure: BaseException | None) -> None:
         world.command(np.zeros(nv))
     except Exception as e:  # reported, never hidden
         if failure is None:
-            raise WorldError(f"the world refused the zero velocity command that ends the loop: "
-                             f"{type(e).__name__}: {e}") from e
+            raise WorldError(
+                f"the world refused the zero velocity command that ends the loop: "
+                f"{type(e).__name__}: {e}"
+            ) from e
         failure.add_note(f"the zero velocity command failed too: {type(e).__name__}: {e}")
 
 
-def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, steps: int,
-           qs: FloatArray, qg: FloatArray, timing: CameraTiming,
-           on_step: Callable[[int, FloatArray, ControlOutput], None] | None,
-           on_frame: FrameCallback | None, progress: bool, measure: Measure) -> Trace:
+def _servo(
+    setup: RobotSetup,
+    controller: StereoServoController,
+    world: Any,
+    steps: int,
+    qs: FloatArray,
+    qg: FloatArray,
+    timing: CameraTiming,
+    on_step: Callable[[int, FloatArray, ControlOutput], None] | None,
+    on_frame: FrameCallback | None,
+    progress: bool,
+    measure: Measure,
+) -> Trace:
     """The loop of :func:`simulate_images` (its caller owns the stop and the errors)."""
     true_rig: StereoRig = world.rig
     rig = controller.rig  # the frames must be of the cameras the controller was calibrated for
@@ -429,8 +452,10 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
                 continue
             dropped_run = 0
             capture = _capture_time(world, frame, t)
-            fresh = [freshness.observe(name, img, capture, at_rest=not moved)
-                     for name, img in watched.items()]
+            fresh = [
+                freshness.observe(name, img, capture, at_rest=not moved)
+                for name, img in watched.items()
+            ]
             stamp = min((freshness.stamp(name) for name in watched), default=capture)
             if last is None or any(fresh) or not watched:
                 last = measure(frame)
@@ -455,18 +480,29 @@ def _servo(setup: RobotSetup, controller: StereoServoController, world: Any, ste
         if k == steps:
             break
         if dropped_run >= timing.max_dropped_frames:
-            end_reason = (f"{dropped_run} frames dropped in a row (max_dropped_frames "
-                          f"{timing.max_dropped_frames}); the last: {faults[-1][1]}")
-            out = ControlOutput(qdot=np.zeros(nv), screw=np.zeros(6), error=np.zeros(4 * m),
-                                at_limit=np.zeros(0, dtype=np.intp),
-                                info=CycleInfo(stop_reason=end_reason),
-                                status=ControlStatus.STOPPED_CAMERA_FAULT)
+            end_reason = (
+                f"{dropped_run} frames dropped in a row (max_dropped_frames "
+                f"{timing.max_dropped_frames}); the last: {faults[-1][1]}"
+            )
+            out = ControlOutput(
+                qdot=np.zeros(nv),
+                screw=np.zeros(6),
+                error=np.zeros(4 * m),
+                at_limit=np.zeros(0, dtype=np.intp),
+                info=CycleInfo(stop_reason=end_reason),
+                status=ControlStatus.STOPPED_CAMERA_FAULT,
+            )
             rec.output(k, out, 0.0)
             world.command(out.qdot)
             world.advance(dt)
             pts = world.points_world()
-            rec.state(k + 1, world.q, pts, world.tool_pose().translation,
-                      true_rig.features(pts, check=False))
+            rec.state(
+                k + 1,
+                world.q,
+                pts,
+                world.tool_pose().translation,
+                true_rig.features(pts, check=False),
+            )
             if on_step is not None:
                 on_step(k, q, out)
             n_cycles = k + 1

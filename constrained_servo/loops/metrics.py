@@ -57,8 +57,9 @@ def image_deviation(features: ArrayLike) -> FloatArray:
     """
     f = np.asarray(features, dtype=np.float64)
     tracks = f.reshape(f.shape[0], f.shape[1] // 4, 2, 2)
-    return np.array([[path_deviation(tracks[:, i, c, :]) for c in range(2)]
-                     for i in range(tracks.shape[1])])
+    return np.array(
+        [[path_deviation(tracks[:, i, c, :]) for c in range(2)] for i in range(tracks.shape[1])]
+    )
 
 
 def settling_step(values: ArrayLike, fraction: float = 0.01) -> int:

@@ -122,7 +122,8 @@ def urdf_source(urdf: str | Path | None, erd: str | None, out: Path) -> UrdfSour
             hint = f"did you mean {', '.join(close)}? " if close else ""
             raise RobotDataNotFoundError(
                 f"--erd: no robot {erd!r} in {ERD}; {hint}{len(names)} URDFs, e.g. "
-                f"{', '.join(sorted(n for n in names if not n.endswith('_robot'))[:12])}")
+                f"{', '.join(sorted(n for n in names if not n.endswith('_robot'))[:12])}"
+            )
         from ..robot.setup import find_distribution_file
 
         rel = names[erd]
@@ -172,8 +173,11 @@ def check_tool_frame(model: pin.Model, name: str) -> None:
         return
     frames = [f.name for f in model.frames if f.name != "universe"]
     close = difflib.get_close_matches(name, frames, n=4, cutoff=0.4)
-    hint = (f"close names: {', '.join(close)}" if close else
-            f"the last frames: {', '.join(frames[-8:])}")
+    hint = (
+        f"close names: {', '.join(close)}"
+        if close
+        else f"the last frames: {', '.join(frames[-8:])}"
+    )
     raise RobotConfigError(f"--tool: no frame {name!r} in the URDF; {hint}")
 
 
@@ -208,14 +212,18 @@ def check_configuration(model: pin.Model, q: FloatArray | None, flag: str) -> No
         return
     names = list(model.names)[1:]
     if q.shape != (model.nq,):
-        raise InvalidInputError(f"{flag}: expected {model.nq} comma-separated joint angles [rad] "
-                                f"({', '.join(names)}), got {q.size}")
+        raise InvalidInputError(
+            f"{flag}: expected {model.nq} comma-separated joint angles [rad] "
+            f"({', '.join(names)}), got {q.size}"
+        )
     lo, hi = model.lowerPositionLimit, model.upperPositionLimit
     bad = np.flatnonzero((q < lo) | (q > hi))
     if bad.size:
         i = int(bad[0])
-        raise InvalidInputError(f"{flag}: joint {names[i]} = {q[i]:.4g} rad is outside its limits "
-                                f"[{lo[i]:.4g}, {hi[i]:.4g}] rad")
+        raise InvalidInputError(
+            f"{flag}: joint {names[i]} = {q[i]:.4g} rad is outside its limits "
+            f"[{lo[i]:.4g}, {hi[i]:.4g}] rad"
+        )
 
 
 def _outward_axis(model: pin.Model, tool: str) -> FloatArray:
@@ -240,8 +248,9 @@ def _view_direction(p: FloatArray) -> FloatArray:
     return d / np.linalg.norm(d)
 
 
-def pick_start(model: pin.Model, tool: str, rng: np.random.Generator, reach: float,
-               samples: int = 3000) -> FloatArray:
+def pick_start(
+    model: pin.Model, tool: str, rng: np.random.Generator, reach: float, samples: int = 3000
+) -> FloatArray:
     """A start with the tool in front of the base at mid height, looking out and up, well
     conditioned and away from the joint limits."""
     kin = _Kin(model, tool)
@@ -265,12 +274,19 @@ def pick_start(model: pin.Model, tool: str, rng: np.random.Generator, reach: flo
     if best is None:
         raise RobotConfigError(
             "no start configuration with the tool in front of the base, facing out and up, was "
-            "found; give one with --start")
+            "found; give one with --start"
+        )
     return best
 
 
-def pick_goal(model: pin.Model, tool: str, q_start: FloatArray, rng: np.random.Generator,
-              reach: float, tries: int = 400) -> FloatArray:
+def pick_goal(
+    model: pin.Model,
+    tool: str,
+    q_start: FloatArray,
+    rng: np.random.Generator,
+    reach: float,
+    tries: int = 400,
+) -> FloatArray:
     """A goal near the start: the tool moved by about 0.1 reach and turned by under 20 deg,
     well conditioned, inside the limits with a margin."""
     kin = _Kin(model, tool)
@@ -323,8 +339,9 @@ class PlateLayout:
     """Tag side [m]."""
 
 
-def plate_layout(model: pin.Model, tool: str, q_start: FloatArray, q_goal: FloatArray,
-                 reach: float) -> PlateLayout:
+def plate_layout(
+    model: pin.Model, tool: str, q_start: FloatArray, q_goal: FloatArray, reach: float
+) -> PlateLayout:
     """A plate facing the cameras' side at the start and goal, in front of the tool."""
     kin = _Kin(model, tool)
     Ts, Tg = kin.pose(q_start), kin.pose(q_goal)
@@ -360,8 +377,9 @@ def _tag_corners_world(layout: PlateLayout, T: pin.SE3) -> FloatArray:
     return c @ T.rotation.T + T.translation
 
 
-def _camera_view_score(cam: Camera, corners: FloatArray, normal_w: FloatArray,
-                       size: float) -> tuple[float, float]:
+def _camera_view_score(
+    cam: Camera, corners: FloatArray, normal_w: FloatArray, size: float
+) -> tuple[float, float]:
     """(margin [px], tag side [px]) of one camera at one configuration; -inf when unseen."""
     pts = corners.reshape(-1, 3)
     proj = cam.project(pts, check=False)
@@ -371,8 +389,16 @@ def _camera_view_score(cam: Camera, corners: FloatArray, normal_w: FloatArray,
     if normal_w @ (to_cam / np.linalg.norm(to_cam)) < np.cos(np.radians(55.0)):
         return -np.inf, 0.0
     uv = proj.pixels
-    margin = float(np.min([uv[:, 0].min(), cam.width - uv[:, 0].max(), uv[:, 1].min(),
-                           cam.height - uv[:, 1].max()]))
+    margin = float(
+        np.min(
+            [
+                uv[:, 0].min(),
+                cam.width - uv[:, 0].max(),
+                uv[:, 1].min(),
+                cam.height - uv[:, 1].max(),
+            ]
+        )
+    )
     side = float(cam.K[0, 0] * size / proj.depths.max())
     return margin, side
 
@@ -420,8 +446,9 @@ def camera_candidates(
     return out
 
 
-def camera_pairs(cands: list[tuple[float, Camera]], target: FloatArray,
-                 limit: int = 60) -> list[tuple[float, StereoRig]]:
+def camera_pairs(
+    cands: list[tuple[float, Camera]], target: FloatArray, limit: int = 60
+) -> list[tuple[float, StereoRig]]:
     """Pairs of candidates with a vergence that triangulates well, best first; the left camera
     is the one whose image x axis points toward the other."""
     top = cands[:limit]
@@ -450,9 +477,17 @@ def _vec(v: Any, digits: int = 4) -> str:
     return "[" + ", ".join(f"{float(x):.{digits}f}" for x in np.asarray(v).ravel()) + "]"
 
 
-def robot_toml(name: str, src: UrdfSource, tool: str, locked: tuple[str, ...],
-               layout: PlateLayout, q_start: FloatArray, q_goal: FloatArray, rig: StereoRig,
-               joint_names: list[str]) -> str:
+def robot_toml(
+    name: str,
+    src: UrdfSource,
+    tool: str,
+    locked: tuple[str, ...],
+    layout: PlateLayout,
+    q_start: FloatArray,
+    q_goal: FloatArray,
+    rig: StereoRig,
+    joint_names: list[str],
+) -> str:
     """The robot file's text, each section commented."""
     dirs = ", ".join(repr(d).replace(chr(39), chr(34)) for d in src.package_dirs)
     urdf = (
@@ -509,7 +544,7 @@ margin = 0.01  # plate border beyond the tags' white quiet zones [m]
 
 [configurations]
 # Joint angles [rad], in the order of the URDF's joints:
-# {', '.join(joint_names)}.
+# {", ".join(joint_names)}.
 start = {_vec(q_start, 6)}
 goal = {_vec(q_goal, 6)}
 rest = {_vec(q_start, 6)}
@@ -570,12 +605,16 @@ def new_robot(
     full = load_urdf(src, "--erd" if erd else "--urdf")
     model = reduced_model(full, tuple(locked))
     if model.nq != model.nv:
-        odd = [model.names[j] for j in range(1, model.njoints)
-               if model.joints[j].nq != model.joints[j].nv]
+        odd = [
+            model.names[j]
+            for j in range(1, model.njoints)
+            if model.joints[j].nq != model.joints[j].nv
+        ]
         raise RobotConfigError(
             f"{'--erd' if erd else '--urdf'}: joints {', '.join(odd)} are continuous or free "
             "(angles as cos/sin pairs); new-robot takes revolute and prismatic joints with "
-            "limits: give them limits in the URDF, or lock them with --locked")
+            "limits: give them limits in the URDF, or lock them with --locked"
+        )
     check_tool_frame(model, tool)
     check_configuration(model, q_start, "--start")
     check_configuration(model, q_goal, "--goal")
@@ -596,12 +635,16 @@ def new_robot(
     )
     pairs = camera_pairs(cands, target)
     if not pairs:
-        what = ("no camera position sees every tag at both" if not cands else
-                f"{len(cands)} camera positions see every tag at both, but no pair of them "
-                "triangulates well at")
+        what = (
+            "no camera position sees every tag at both"
+            if not cands
+            else f"{len(cands)} camera positions see every tag at both, but no pair of them "
+            "triangulates well at"
+        )
         raise RobotConfigError(
             f"no camera placement sees the plate: {what} the start and the goal; bring start "
-            "and goal closer together, or turn the tool less between them")
+            "and goal closer together, or turn the tool less between them"
+        )
     name = out.stem
     joint_names = list(model.names)[1:]
     verified = 0
@@ -622,9 +665,11 @@ def new_robot(
         raise RobotConfigError(
             f"no camera placement sees every tag in the rendered images at start and goal "
             f"({verified} placements rendered; the arm may hide the plate): choose another "
-            "--start/--goal or tool frame")
-    return NewRobot(out, chosen[1], qs, qg, chosen[0], len(pairs), verified,
-                    time.perf_counter() - t0)
+            "--start/--goal or tool frame"
+        )
+    return NewRobot(
+        out, chosen[1], qs, qg, chosen[0], len(pairs), verified, time.perf_counter() - t0
+    )
 
 
 def _passes(path: Path) -> bool:

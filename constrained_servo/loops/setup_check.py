@@ -105,8 +105,13 @@ class SetupReport:
 
     def table(self) -> str:
         """The report as Markdown tables."""
-        lines = [("| configuration | camera | tags seen | border margin [px] | tag size [px] | "
-                  "depth [m] |"), "|---|---|---|---|---|---|"]
+        lines = [
+            (
+                "| configuration | camera | tags seen | border margin [px] | tag size [px] | "
+                "depth [m] |"
+            ),
+            "|---|---|---|---|---|---|",
+        ]
         for v in self.views:
             seen = f"{len(v.detected)}/{len(v.expected)}"
             if v.missing:
@@ -114,13 +119,21 @@ class SetupReport:
             lines.append(
                 f"| {v.configuration} | {v.camera} | {seen} | {v.border_margin_px:.1f} | "
                 f"{min(v.tag_sizes_px):.1f} - {max(v.tag_sizes_px):.1f} | "
-                f"{min(v.depths_m):.3f} - {max(v.depths_m):.3f} |")
-        lines += ["", ("| configuration | cond(J) stereo | cond(J) left | cond(J) right | "
-                       "joint-limit margin [rad] |"), "|---|---|---|---|---|"]
+                f"{min(v.depths_m):.3f} - {max(v.depths_m):.3f} |"
+            )
+        lines += [
+            "",
+            (
+                "| configuration | cond(J) stereo | cond(J) left | cond(J) right | "
+                "joint-limit margin [rad] |"
+            ),
+            "|---|---|---|---|---|",
+        ]
         for c in self.configurations:
             lines.append(
                 f"| {c.configuration} | {c.condition['stereo']:.3g} | {c.condition['left']:.3g} | "
-                f"{c.condition['right']:.3g} | {c.joint_margin:.3f} ({c.joint}) |")
+                f"{c.condition['right']:.3g} | {c.joint_margin:.3f} ({c.joint}) |"
+            )
         return "\n".join(lines)
 
 
@@ -145,12 +158,16 @@ def _border_margin(cam: Any, points: FloatArray) -> float:
     if np.any(proj.depths <= 1e-9):
         return float("-inf")
     uv = proj.pixels
-    return float(np.min(np.concatenate([uv[:, 0], cam.width - uv[:, 0], uv[:, 1],
-                                        cam.height - uv[:, 1]])))
+    return float(
+        np.min(np.concatenate([uv[:, 0], cam.width - uv[:, 0], uv[:, 1], cam.height - uv[:, 1]]))
+    )
 
 
 def render_views(
-    setup: RobotSetup, world: Any, configurations: dict[str, FloatArray], out: Path | None = None,
+    setup: RobotSetup,
+    world: Any,
+    configurations: dict[str, FloatArray],
+    out: Path | None = None,
     detector: str | None = "opencv",
 ) -> list[CameraView]:
     """Render and detect both cameras at each configuration; write annotated frames to ``out``.
@@ -188,36 +205,47 @@ def render_views(
                 path = out / f"check_{name}_{cam_name}.png"
                 seen = {i: c for i, c in found.items() if i in ids}
                 imageio.imwrite(path, annotate_frame(img, cam_name, rig.F, s, seen))
-            views.append(CameraView(
-                configuration=name, camera=cam_name, expected=ids,
-                detected=tuple(i for i in ids if i in found),
-                border_margin_px=_border_margin(cam, pts),
-                tag_sizes_px=_tag_sizes(setup, cam, kin.tool_pose()),
-                depths_m=tuple(float(z) for z in cam.project(pts, check=False).depths),
-                frame=path,
-            ))
+            views.append(
+                CameraView(
+                    configuration=name,
+                    camera=cam_name,
+                    expected=ids,
+                    detected=tuple(i for i in ids if i in found),
+                    border_margin_px=_border_margin(cam, pts),
+                    tag_sizes_px=_tag_sizes(setup, cam, kin.tool_pose()),
+                    depths_m=tuple(float(z) for z in cam.project(pts, check=False).depths),
+                    frame=path,
+                )
+            )
     return views
 
 
-def view_problems(views: list[CameraView], min_border_px: float = MIN_BORDER_PX,
-                  min_tag_px: float = MIN_TAG_PX) -> list[str]:
+def view_problems(
+    views: list[CameraView], min_border_px: float = MIN_BORDER_PX, min_tag_px: float = MIN_TAG_PX
+) -> list[str]:
     """One line per camera view that would stop or degrade a run."""
     problems = []
     for v in views:
         where = f"{v.camera} camera at the {v.configuration} configuration"
         if v.missing:
-            problems.append(f"{where}: tags {', '.join(map(str, v.missing))} not detected "
-                            f"(expected {', '.join(map(str, v.expected))})")
+            problems.append(
+                f"{where}: tags {', '.join(map(str, v.missing))} not detected "
+                f"(expected {', '.join(map(str, v.expected))})"
+            )
         if v.border_margin_px == float("-inf"):
             problems.append(f"{where}: control points behind the camera")
         elif v.border_margin_px < min_border_px:
-            problems.append(f"{where}: a control point is {v.border_margin_px:.1f} px from the "
-                            f"image border (want >= {min_border_px:g} px)")
+            problems.append(
+                f"{where}: a control point is {v.border_margin_px:.1f} px from the "
+                f"image border (want >= {min_border_px:g} px)"
+            )
         small = [i for i, size in zip(v.expected, v.tag_sizes_px) if size < min_tag_px]
         if small:
-            problems.append(f"{where}: tags {', '.join(map(str, small))} are under "
-                            f"{min_tag_px:g} px wide (smallest "
-                            f"{min(v.tag_sizes_px):.1f} px): move the camera closer")
+            problems.append(
+                f"{where}: tags {', '.join(map(str, small))} are under "
+                f"{min_tag_px:g} px wide (smallest "
+                f"{min(v.tag_sizes_px):.1f} px): move the camera closer"
+            )
     return problems
 
 
@@ -243,8 +271,10 @@ def check_setup(
         WorldError, RenderError: the MuJoCo world cannot be built or rendered.
     """
     t0 = time.perf_counter()
-    configs = {"start": setup.q_start if q_start is None else np.asarray(q_start, float),
-               "goal": setup.q_goal if q_goal is None else np.asarray(q_goal, float)}
+    configs = {
+        "start": setup.q_start if q_start is None else np.asarray(q_start, float),
+        "goal": setup.q_goal if q_goal is None else np.asarray(q_goal, float),
+    }
     own = world is None
     if own:
         from ..world import MujocoWorld
@@ -265,17 +295,24 @@ def check_setup(
         kin.update(q)
         pts = kin.points_world(setup.points_tool)
         J = world.rig.features_and_jacobian(pts, kin.tool_position, check=False).jacobian
-        cond = {"stereo": _condition(J), "left": _condition(J[camera_rows("left", m)]),
-                "right": _condition(J[camera_rows("right", m)])}
+        cond = {
+            "stereo": _condition(J),
+            "left": _condition(J[camera_rows("left", m)]),
+            "right": _condition(J[camera_rows("right", m)]),
+        }
         margins = np.minimum(q - lo, hi - q)
         j = int(np.argmin(margins))
         checks.append(ConfigurationCheck(name, q.copy(), cond, float(margins[j]), names[j]))
         if not cond["stereo"] <= MAX_CONDITION:
-            problems.append(f"{name} configuration: the stereo image Jacobian is near singular "
-                            f"(condition number {cond['stereo']:.3g} > {MAX_CONDITION:g})")
+            problems.append(
+                f"{name} configuration: the stereo image Jacobian is near singular "
+                f"(condition number {cond['stereo']:.3g} > {MAX_CONDITION:g})"
+            )
         for i in np.flatnonzero(margins < 0):
-            problems.append(f"{name} configuration: joint {names[i]} = {q[i]:.4g} rad is outside "
-                            f"its limits [{lo[i]:.4g}, {hi[i]:.4g}] rad")
+            problems.append(
+                f"{name} configuration: joint {names[i]} = {q[i]:.4g} rad is outside "
+                f"its limits [{lo[i]:.4g}, {hi[i]:.4g}] rad"
+            )
     frames = [v.frame for v in views if v.frame is not None]
     return SetupReport(setup.name, views, checks, problems, frames, time.perf_counter() - t0)
 

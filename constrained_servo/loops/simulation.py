@@ -233,9 +233,12 @@ def limit_violations(setup: RobotSetup, q: ArrayLike) -> list[LimitViolation]:
     qa = np.asarray(q, dtype=np.float64)
     lo, hi = setup.model.lowerPositionLimit, setup.model.upperPositionLimit
     names = setup.joint_names
-    return [LimitViolation(int(i), names[i] if i < len(names) else str(i), float(qa[i]),
-                           float(lo[i]), float(hi[i]))
-            for i in np.flatnonzero((qa < lo) | (qa > hi))]
+    return [
+        LimitViolation(
+            int(i), names[i] if i < len(names) else str(i), float(qa[i]), float(lo[i]), float(hi[i])
+        )
+        for i in np.flatnonzero((qa < lo) | (qa > hi))
+    ]
 
 
 #: The per-cycle columns :class:`TraceRecorder` fills itself, whatever a law's ``info`` says.
@@ -272,8 +275,14 @@ class TraceRecorder:
         self.extra: dict[str, Any] = {"at_limit": [], "step_time_s": [], "status": []}
         self.extra.update({key: [] for key in self.defaults})
 
-    def state(self, k: int, q: FloatArray, points: FloatArray, tool_position: FloatArray,
-              features: FloatArray) -> None:
+    def state(
+        self,
+        k: int,
+        q: FloatArray,
+        points: FloatArray,
+        tool_position: FloatArray,
+        features: FloatArray,
+    ) -> None:
         """The state at cycle k: q [rad], control points and tool origin [m], true features [px]."""
         self.q[k], self.points[k], self.tool[k], self.features[k] = (
             q,
@@ -297,8 +306,14 @@ class TraceRecorder:
             if len(rows) == k:
                 rows.append(self.defaults.get(key))
 
-    def trace(self, k: int, controller: StereoServoController, s_goal: FloatArray,
-              goal_tool: FloatArray, goal_points: FloatArray) -> Trace:
+    def trace(
+        self,
+        k: int,
+        controller: StereoServoController,
+        s_goal: FloatArray,
+        goal_tool: FloatArray,
+        goal_points: FloatArray,
+    ) -> Trace:
         """The trace of the first k cycles (k + 1 states)."""
         setup = self.setup
         return Trace(
@@ -324,17 +339,22 @@ class TraceRecorder:
 GoalTransform = Callable[[FloatArray], FloatArray]
 
 
-def out_of_view(rig: StereoRig, points_world: FloatArray,
-                margin: float = 0.0) -> dict[str, list[int]]:
+def out_of_view(
+    rig: StereoRig, points_world: FloatArray, margin: float = 0.0
+) -> dict[str, list[int]]:
     """The points each camera cannot see (behind it, or outside its image with ``margin``
     [px]): ``{"left": [...], "right": [...]}``, cameras that see every point left out."""
     seen = rig.in_view(points_world, margin)
-    return {cam: np.flatnonzero(~seen[:, c]).tolist() for c, cam in enumerate(("left", "right"))
-            if not seen[:, c].all()}
+    return {
+        cam: np.flatnonzero(~seen[:, c]).tolist()
+        for c, cam in enumerate(("left", "right"))
+        if not seen[:, c].all()
+    }
 
 
-def check_in_view(setup: RobotSetup, rig: StereoRig, points_world: FloatArray,
-                  configuration: str) -> None:
+def check_in_view(
+    setup: RobotSetup, rig: StereoRig, points_world: FloatArray, configuration: str
+) -> None:
     """Raise unless both cameras see every control point at ``configuration``.
 
     Raises:

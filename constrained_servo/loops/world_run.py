@@ -65,9 +65,14 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
     return load_rig(rig_file)
 
 
-def correspondences(world: Any, setup: RobotSetup, views: int, seed: int,
-                    detector: str | None = None,
-                    rig: StereoRig | None = None) -> tuple[FloatArray, FloatArray]:
+def correspondences(
+    world: Any,
+    setup: RobotSetup,
+    views: int,
+    seed: int,
+    detector: str | None = None,
+    rig: StereoRig | None = None,
+) -> tuple[FloatArray, FloatArray]:
     """Tag-corner correspondences (N, 2) in both images, over random arm poses near the path.
 
     The arm visits ``views`` configurations between start and goal (plus a seeded
@@ -153,16 +158,27 @@ def run_in_world(
 
         try:
             measure = Measurement(setup, settings.detector, rig=rig)
-            trace = simulate_images(setup, controller, world, steps, q_start, q_goal,
-                                    settings.timing, on_step=on_step, on_frame=on_frame,
-                                    progress=progress, measure=measure)
+            trace = simulate_images(
+                setup,
+                controller,
+                world,
+                steps,
+                q_start,
+                q_goal,
+                settings.timing,
+                on_step=on_step,
+                on_frame=on_frame,
+                progress=progress,
+                measure=measure,
+            )
         except VisibilityError as e:
             if "goal images" not in str(e):
                 raise
             from .setup_check import goal_views_error
 
-            raise goal_views_error(setup, world, setup.q_goal if q_goal is None else q_goal, e,
-                                   settings.detector) from e
+            raise goal_views_error(
+                setup, world, setup.q_goal if q_goal is None else q_goal, e, settings.detector
+            ) from e
     finally:
         if own:
             world.close()
@@ -173,8 +189,9 @@ def run_in_world(
     return trace
 
 
-def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun,
-                           rig: StereoRig | None = None) -> FloatArray:
+def _estimated_fundamental(
+    world: Any, setup: RobotSetup, settings: WorldRun, rig: StereoRig | None = None
+) -> FloatArray:
     """F from correspondences alone: the rig file's ``[fundamental] F_estimated`` (written
     by ``calibrate`` from the board corners) when it has one, else the tag corners of a
     short calibration run of ``settings.calibration_views`` poses."""
@@ -188,8 +205,9 @@ def _estimated_fundamental(world: Any, setup: RobotSetup, settings: WorldRun,
             return read_fundamental(settings.rig_file, "F_estimated")
         except RobotConfigError:
             pass  # a rig file without it: estimate here
-    pl, pr = correspondences(world, setup, settings.calibration_views, settings.seed,
-                             settings.detector, rig=rig)
+    pl, pr = correspondences(
+        world, setup, settings.calibration_views, settings.seed, settings.detector, rig=rig
+    )
     return estimate_fundamental(pl, pr)
 
 
@@ -217,8 +235,13 @@ class FrameRecorder:
 
 
 def write_frames(
-    recorder: FrameRecorder, rig: StereoRig, s_goal: FloatArray, family: str, out: Path,
-    fps: float, detector: str | None = None,
+    recorder: FrameRecorder,
+    rig: StereoRig,
+    s_goal: FloatArray,
+    family: str,
+    out: Path,
+    fps: float,
+    detector: str | None = None,
 ) -> list[Path]:
     """PNG frames (start and end, both cameras, annotated) and a GIF of the left camera."""
     import imageio.v2 as imageio

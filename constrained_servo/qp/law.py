@@ -48,8 +48,10 @@ def unsafe_data(prob: QPProblem, limit: float = DATA_SCALE_LIMIT) -> str | None:
         if not np.isfinite(big):
             return f"{name} contains NaN or inf"
         if big > limit:
-            return (f"{name} reaches {big:.3g}, beyond {limit:.0e} (absurdly scaled: a feature "
-                    "far outside any image, or a degenerate Jacobian)")
+            return (
+                f"{name} reaches {big:.3g}, beyond {limit:.0e} (absurdly scaled: a feature "
+                "far outside any image, or a degenerate Jacobian)"
+            )
     return None
 
 
@@ -98,8 +100,16 @@ class QPLaw:
         n = len(lower)
         self.gain = gain
         self.dt = float(dt)
-        self.limits = JointLimits(lower, upper, velocity_limit, dt, opts.limit_margin,
-                                  opts.velocity_scale, opts.recovery, opts.acceleration_limit)
+        self.limits = JointLimits(
+            lower,
+            upper,
+            velocity_limit,
+            dt,
+            opts.limit_margin,
+            opts.velocity_scale,
+            opts.recovery,
+            opts.acceleration_limit,
+        )
         vis = None
         if opts.visibility_margin is not None:
             vis = VisibilityLimit(rig, m, opts.visibility_margin, dt, opts.recovery)
@@ -109,8 +119,17 @@ class QPLaw:
                 t.weight = float(opts.weights[t.name])
         self.tasks = tasks
         self.strict = opts.priority == "strict" and bool(tasks)
-        self.builder = QPBuilder(F, m, n, opts.objective, self.limits, vis, tasks,
-                                 weighted=not self.strict, damping=opts.damping)
+        self.builder = QPBuilder(
+            F,
+            m,
+            n,
+            opts.objective,
+            self.limits,
+            vis,
+            tasks,
+            weighted=not self.strict,
+            damping=opts.damping,
+        )
         self.time_budget = float(opts.time_budget or TIME_BUDGET_FRACTION * self.dt)
         """Wall-clock budget of one cycle's solve [s]."""
         self.stage_budget = self.time_budget / (2.0 if self.strict else 1.0)
@@ -135,8 +154,9 @@ class QPLaw:
         return cls.for_config(controller, controller, options)
 
     @classmethod
-    def for_config(cls, config: Any, setup: Any,
-                   options: QPOptions | Mapping[str, Any] | None = None) -> QPLaw:
+    def for_config(
+        cls, config: Any, setup: Any, options: QPOptions | Mapping[str, Any] | None = None
+    ) -> QPLaw:
         """The QP law for a law configuration.
 
         Args:
@@ -156,9 +176,18 @@ class QPLaw:
             raise InvalidInputError(f"the QP law needs nq == nv, got nq={kin.nq}, nv={kin.nv}")
         tasks = [make_task(t, setup) for t in opts.secondary]
         schedule = getattr(config, "gain_schedule", None)
-        return cls(config.F, config.rig, config.m, kin.lower.copy(), kin.upper.copy(),
-                   kin.velocity_limit.copy(), config.dt,
-                   schedule if schedule is not None else config.gain, tasks, opts)
+        return cls(
+            config.F,
+            config.rig,
+            config.m,
+            kin.lower.copy(),
+            kin.upper.copy(),
+            kin.velocity_limit.copy(),
+            config.dt,
+            schedule if schedule is not None else config.gain,
+            tasks,
+            opts,
+        )
 
     def build(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray) -> CycleQP:
         """The QP of this cycle (no solver involved): inspect it, or hand it to a backend."""
@@ -247,8 +276,14 @@ class QPLaw:
             raise constraint_violation_error(spec, viol)
         return x
 
-    def compute(self, kin: KinematicState, J: FloatArray, e: FloatArray, s: FloatArray,
-                fallback: Fallback | None = None) -> QPStep:
+    def compute(
+        self,
+        kin: KinematicState,
+        J: FloatArray,
+        e: FloatArray,
+        s: FloatArray,
+        fallback: Fallback | None = None,
+    ) -> QPStep:
         """One cycle: joint velocities [rad/s] for kinematics kin, image Jacobian J, error e,
         features s (``fallback``: see :meth:`solve_cycle`)."""
         return self.solve_cycle(self.build(kin, J, e, s), fallback)
@@ -267,8 +302,12 @@ class QPLaw:
         if self._stage2 is not None:
             self._stage2.reset()
 
-    def solve_cycle(self, cyc: CycleQP, fallback: Fallback | None = None,
-                    stage1: Callable[[CycleQP], FloatArray] | None = None) -> QPStep:
+    def solve_cycle(
+        self,
+        cyc: CycleQP,
+        fallback: Fallback | None = None,
+        stage1: Callable[[CycleQP], FloatArray] | None = None,
+    ) -> QPStep:
         """Solve a built cycle safely within the time budget, falling back when it fails.
 
         The fallback chain: if only stage 2 fails (or the budget is spent by stage 1), the
@@ -316,16 +355,21 @@ class QPLaw:
                         if self.options.on_failure == "raise":
                             raise
                         status, cause = "stage1-only", f"stage 2: {err}"
-                        self.warn_once(f"stage2:{type(err).__name__}",
-                                        f"QP law: stage 2 failed ({err}); commanding the stage-1 "
-                                        "solution (the secondary tasks are skipped)")
+                        self.warn_once(
+                            f"stage2:{type(err).__name__}",
+                            f"QP law: stage 2 failed ({err}); commanding the stage-1 "
+                            "solution (the secondary tasks are skipped)",
+                        )
         x = self._strict(cyc, x)
         solve_time = time.perf_counter() - t0
         self.previous_qdot = x.copy()
         active = cyc.bounds.at_position_bound(x, self.limits.vmax, ACTIVE_TOL)
         info = CycleInfo(
-            active_limits=active.tolist(), solve_time_s=solve_time, qp_fallback=status != "ok",
-            status=ControlStatus(status), fallback_cause=cause,
+            active_limits=active.tolist(),
+            solve_time_s=solve_time,
+            qp_fallback=status != "ok",
+            status=ControlStatus(status),
+            fallback_cause=cause,
             over_budget=solve_time > self.time_budget,
         )
         return QPStep(x, active, info)
@@ -384,12 +428,15 @@ class QPLaw:
     def warn_relaxed(self, joints: tuple[int, ...], rows: bool) -> None:
         """Warn once per change that joints (outside their limits) or visibility rows (points
         outside their margin) have relaxed bounds; remembers the sets for the next cycle."""
-        self._relaxed_joints = warn_relaxed_joints(joints, self._relaxed_joints,
-                                                   self.options.recovery)
+        self._relaxed_joints = warn_relaxed_joints(
+            joints, self._relaxed_joints, self.options.recovery
+        )
         if rows and not self._relaxed_rows:
             warnings.warn(
                 "QP law: control points are outside the visibility margin; the visibility "
-                "bounds are relaxed toward the images", RuntimeWarning, stacklevel=4,
+                "bounds are relaxed toward the images",
+                RuntimeWarning,
+                stacklevel=4,
             )
         self._relaxed_rows = rows
 
@@ -407,14 +454,17 @@ def constraint_violation_error(spec: str, violation: float) -> SolverError:
     )
 
 
-def warn_relaxed_joints(joints: tuple[int, ...], before: tuple[int, ...], recovery: float
-                        ) -> tuple[int, ...]:
+def warn_relaxed_joints(
+    joints: tuple[int, ...], before: tuple[int, ...], recovery: float
+) -> tuple[int, ...]:
     """Warn (once per change of the set) that joints outside their limits have relaxed bounds;
     returns the set to remember."""
     if joints and joints != before:
         warnings.warn(
             f"QP law: joints {list(joints)} are outside their position limits (less the "
             f"margin); their bounds are relaxed to recover {recovery:g} of the "
-            "excess per period", RuntimeWarning, stacklevel=5,
+            "excess per period",
+            RuntimeWarning,
+            stacklevel=5,
         )
     return joints

@@ -106,7 +106,8 @@ class JointLimits:
         self._v_hi = np.stack([self.vmax, self.vmax])
         self._box = np.empty_like(self._q_box)
         self.acceleration_limit = (
-            None if acceleration_limit is None
+            None
+            if acceleration_limit is None
             else np.broadcast_to(np.asarray(acceleration_limit, float), self.vmax.shape).copy()
         )
 

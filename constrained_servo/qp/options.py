@@ -68,9 +68,11 @@ class QPOptions:
     acceleration_limit: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        for name, value, choices in (("objective", self.objective, OBJECTIVES),
-                                     ("priority", self.priority, PRIORITIES),
-                                     ("on_failure", self.on_failure, ON_FAILURE)):
+        for name, value, choices in (
+            ("objective", self.objective, OBJECTIVES),
+            ("priority", self.priority, PRIORITIES),
+            ("on_failure", self.on_failure, ON_FAILURE),
+        ):
             if value not in choices:
                 raise UnknownNameError(
                     f"unknown QP {name} {value!r}; valid choices: {', '.join(choices)}"
@@ -110,8 +112,9 @@ class QPOptions:
                     f"acceleration_limit [rad/s^2] must be positive (scalar or per joint) or None, "
                     f"got {self.acceleration_limit}"
                 )
-            object.__setattr__(self, "acceleration_limit",
-                               float(a) if a.ndim == 0 else tuple(a.tolist()))
+            object.__setattr__(
+                self, "acceleration_limit", float(a) if a.ndim == 0 else tuple(a.tolist())
+            )
         if not np.isfinite(self.damping) or self.damping < 0:
             raise InvalidInputError(f"damping [-] must be finite and >= 0, got {self.damping}")
 

@@ -35,7 +35,6 @@ def null_space_basis(H: FloatArray, tol: float = NULL_SPACE_TOL) -> FloatArray:
     return V[:, w <= tol * max(float(w[-1]), 0.0)]
 
 
-
 class SecondaryStage(NamedTuple):
     """The second-stage QP over z and its null-space basis."""
 
@@ -123,7 +122,6 @@ def line_stage(
     return min(max(-c / p, lo), hi)
 
 
-
 def stage_is_pinned(stage2: QPProblem, tol: float = PINNED_TOL) -> bool:
     r"""Whether z = 0 is the only feasible point of a second stage (rows G z <= h, h >= 0).
 
@@ -149,6 +147,11 @@ def stage_is_pinned(stage2: QPProblem, tol: float = PINNED_TOL) -> bool:
         return False
     from scipy.optimize import linprog
 
-    res = linprog(np.zeros(A.shape[0]), A_eq=A.T / scale, b_eq=np.zeros(k),
-                  bounds=[(1.0, None)] * A.shape[0], method="highs")
+    res = linprog(
+        np.zeros(A.shape[0]),
+        A_eq=A.T / scale,
+        b_eq=np.zeros(k),
+        bounds=[(1.0, None)] * A.shape[0],
+        method="highs",
+    )
     return bool(res.status == 0)

@@ -65,8 +65,16 @@ class QPProblem:
 
     def copy(self) -> QPProblem:
         """A deep copy, independent of the builder's buffers."""
-        return QPProblem(np.array(self.P), np.array(self.q), _copied(self.G), _copied(self.h),
-                         _copied(self.A), _copied(self.b), _copied(self.lb), _copied(self.ub))
+        return QPProblem(
+            np.array(self.P),
+            np.array(self.q),
+            _copied(self.G),
+            _copied(self.h),
+            _copied(self.A),
+            _copied(self.b),
+            _copied(self.lb),
+            _copied(self.ub),
+        )
 
     def box(self) -> tuple[FloatArray, FloatArray]:
         """The bounds (lb, ub) on x.
@@ -92,8 +100,10 @@ class QPProblem:
         for rows, rhs, name in ((self.G, self.h, "G, h"), (self.A, self.b, "A, b")):
             if (rows is None) != (rhs is None):
                 raise ShapeError(f"{name}: give both or neither")
-            if rows is not None and rhs is not None and (
-                rows.ndim != 2 or rows.shape[1] != n or rhs.shape != (rows.shape[0],)
+            if (
+                rows is not None
+                and rhs is not None
+                and (rows.ndim != 2 or rows.shape[1] != n or rhs.shape != (rows.shape[0],))
             ):
                 raise ShapeError(f"{name}: shapes {rows.shape} and {rhs.shape} do not fit n = {n}")
         if (self.lb is None) != (self.ub is None):

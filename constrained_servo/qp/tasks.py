@@ -148,7 +148,11 @@ class JointLimitTask(SecondaryTask):
     name = "joint-limits"
 
     def __init__(
-        self, lower: ArrayLike, upper: ArrayLike, band: float = 0.1, weight: float = 1e-2,
+        self,
+        lower: ArrayLike,
+        upper: ArrayLike,
+        band: float = 0.1,
+        weight: float = 1e-2,
         gain: float = 1.0,
     ) -> None:
         super().__init__(weight, gain)

@@ -22,7 +22,16 @@ from .setup import (
 )
 
 __all__ = [
-    "ROBOTS_DIRS", "KinematicState", "RobotSetup", "TagSpec", "WorldSpec", "available_robots",
-    "find_distribution_file", "limit_joint_velocity", "load_rig", "load_robot", "robot_file",
+    "ROBOTS_DIRS",
+    "KinematicState",
+    "RobotSetup",
+    "TagSpec",
+    "WorldSpec",
+    "available_robots",
+    "find_distribution_file",
+    "limit_joint_velocity",
+    "load_rig",
+    "load_robot",
+    "robot_file",
     "screw_to_joint_velocity",
 ]

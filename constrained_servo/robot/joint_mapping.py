@@ -81,15 +81,20 @@ def _repair_upper(
     return hi
 
 
-def exactly_within(q: FloatArray, qdot: FloatArray, dt: float, lower: FloatArray,
-                   upper: FloatArray, velocity_limit: FloatArray) -> bool:
+def exactly_within(
+    q: FloatArray,
+    qdot: FloatArray,
+    dt: float,
+    lower: FloatArray,
+    upper: FloatArray,
+    velocity_limit: FloatArray,
+) -> bool:
     """Whether qdot keeps |qdot| <= velocity_limit and lower <= q + qdot dt <= upper in
     floating point, with the sum ``pin.integrate`` forms: the test the box of
     :func:`strict_velocity_box` passes by construction, without building it."""
     all_ = np.logical_and.reduce
     nxt = q + qdot * dt
-    return bool(all_(np.abs(qdot) <= velocity_limit) and all_(nxt <= upper)
-                and all_(nxt >= lower))
+    return bool(all_(np.abs(qdot) <= velocity_limit) and all_(nxt <= upper) and all_(nxt >= lower))
 
 
 def strict_velocity_box(

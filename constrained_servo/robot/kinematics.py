@@ -59,9 +59,7 @@ class KinematicState:
         self.velocity_limit: FloatArray = np.array(self.model.velocityLimit)
         """Joint velocity limits [rad/s or m/s]."""
         if not np.all(self.velocity_limit > 0):
-            raise RobotConfigError(
-                f"velocity limits must be positive, got {self.velocity_limit}"
-            )
+            raise RobotConfigError(f"velocity limits must be positive, got {self.velocity_limit}")
 
     def check_configuration(self, q: ArrayLike, name: str = "q") -> FloatArray:
         """q as a finite array of length nq, or a clear error."""

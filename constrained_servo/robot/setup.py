@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-import tomllib
 from numpy.typing import NDArray
 
+from .. import toml_io as tomllib
 from .._checks import as_array
 from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
 from ..geometry.camera import Camera, look_at
@@ -26,13 +26,35 @@ from ..geometry.stereo import StereoRig
 FloatArray = NDArray[np.float64]
 
 #: Keys of a camera table (``[cameras.left]``, ``[cameras.right]``).
-CAMERA_KEYS = ("width", "height", "K", "fov_deg", "distortion", "eye", "target", "up", "position",
-               "rotation", "world_T_camera")
+CAMERA_KEYS = (
+    "width",
+    "height",
+    "K",
+    "fov_deg",
+    "distortion",
+    "eye",
+    "target",
+    "up",
+    "position",
+    "rotation",
+    "world_T_camera",
+)
 #: Valid keys of a robot file, per table ("" is the top level). A rig file takes the same
 #: schema (a robot file is a rig file); ``[calibration]`` is free-form (written by calibrate).
 FILE_KEYS: dict[str, tuple[str, ...]] = {
-    "": ("name", "urdf", "model", "points", "tags", "configurations", "control", "world",
-         "cameras", "fundamental", "calibration"),
+    "": (
+        "name",
+        "urdf",
+        "model",
+        "points",
+        "tags",
+        "configurations",
+        "control",
+        "world",
+        "cameras",
+        "fundamental",
+        "calibration",
+    ),
     "urdf": ("distribution", "path", "package_dirs"),
     "model": ("tool_frame", "locked_joints"),
     "points": ("tool",),
@@ -78,6 +100,7 @@ def check_keys(raw: dict[str, Any], path: Path, text: str | None = None) -> None
     Raises:
         RobotConfigError: ``file, line N: table.key: unknown key; did you mean `...`?``.
     """
+
     def walk(table: dict[str, Any], name: str) -> None:
         valid = FILE_KEYS.get(name)
         if valid is None:
@@ -117,6 +140,7 @@ def _rows(value: Any, where: str, width: int, what: str, count: int | None = Non
         return as_array(value, where, (len(value), width))
     except ValueError as e:
         raise RobotConfigError(str(e)) from e
+
 
 #: Folder holding the robot files shipped with the project (also installed as package data).
 ROBOTS_DIRS = (
@@ -175,7 +199,7 @@ def find_distribution_file(distribution: str, relative: str) -> tuple[Path, Path
     names = [str(f).replace("\\", "/") for f in dist.files or () if str(f).endswith(suffix)]
     tails = {n.split("share/", 1)[-1]: n for n in names}
     close = difflib.get_close_matches(relative, list(tails), n=3, cutoff=0.6)
-    hint = (f"did you mean {' or '.join(repr(c) for c in close)}? " if close else "")
+    hint = f"did you mean {' or '.join(repr(c) for c in close)}? " if close else ""
     raise RobotDataNotFoundError(
         f"{relative!r} not found in the installed distribution {distribution!r} "
         f"{dist.version}; {hint}check the path, or reinstall it "
@@ -313,12 +337,14 @@ def _distortion(raw: dict[str, Any], where: str) -> FloatArray | None:
         return None
     v = raw["distortion"]
     ok = isinstance(v, list) and all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+    )
     if not ok or len(v) != 5 or not np.all(np.isfinite(np.asarray(v, float))):
         got = f"{len(v)} values" if isinstance(v, list) else repr(v)
         raise RobotConfigError(
             f"{where}.distortion: expected 5 finite numbers [k1, k2, p1, p2, k3] "
-            f"(OpenCV's order), got {got}")
+            f"(OpenCV's order), got {got}"
+        )
     return np.asarray(v, float)
 
 
@@ -331,8 +357,9 @@ def _camera(raw: dict[str, Any], where: str) -> Camera:
         if "K" in raw:
             return Camera(np.asarray(raw["K"], float), pose, width, height, distortion)
         if "fov_deg" in raw:
-            return Camera.from_fov(_number(raw, "fov_deg", 0.0, where), width, height, pose,
-                                   distortion)
+            return Camera.from_fov(
+                _number(raw, "fov_deg", 0.0, where), width, height, pose, distortion
+            )
     except (ValueError, TypeError) as e:
         if isinstance(e, RobotConfigError):
             raise
@@ -341,9 +368,11 @@ def _camera(raw: dict[str, Any], where: str) -> Camera:
 
 
 #: Matrix-valued camera keys: (rows, numbers per row, what a row holds).
-_CAMERA_MATRICES = {"K": (3, 3, "numbers (3x3 intrinsics [px])"),
-                    "rotation": (3, 3, "numbers (3x3, columns = camera axes)"),
-                    "world_T_camera": (4, 4, "numbers (4x4 pose [m])")}
+_CAMERA_MATRICES = {
+    "K": (3, 3, "numbers (3x3 intrinsics [px])"),
+    "rotation": (3, 3, "numbers (3x3, columns = camera axes)"),
+    "world_T_camera": (4, 4, "numbers (4x4 pose [m])"),
+}
 
 
 def _check_camera_rows(raw: dict[str, Any], where: str) -> None:
@@ -396,8 +425,12 @@ def _tags(raw: dict[str, Any], points: FloatArray, where: str) -> TagSpec:
     if np.linalg.norm(up) < 1e-6:
         raise RobotConfigError(f"{where}.up: must not be parallel to the normal")
     return TagSpec(
-        family=str(raw.get("family", "tag36h11")), ids=ids, size_m=size,
-        normal=normal, up=up / np.linalg.norm(up), margin_m=margin,
+        family=str(raw.get("family", "tag36h11")),
+        ids=ids,
+        size_m=size,
+        normal=normal,
+        up=up / np.linalg.norm(up),
+        margin_m=margin,
     )
 
 
@@ -417,7 +450,9 @@ def _world(raw: dict[str, Any], nv: int, where: str) -> WorldSpec:
     if not 0.0 < dt <= 0.01:
         raise RobotConfigError(f"{where}.physics_dt: must be in (0, 0.01] s, got {dt}")
     return WorldSpec(
-        physics_dt=dt, kp=gain("kp", 4000.0), kv=gain("kv", 200.0),
+        physics_dt=dt,
+        kp=gain("kp", 4000.0),
+        kv=gain("kv", 200.0),
         armature=float(raw.get("armature", 0.1)),
     )
 
@@ -456,8 +491,10 @@ def build_urdf_model(urdf_path: Path, where: str) -> pin.Model:
             f"{where}: {urdf_path} is not a valid URDF: invalid XML ({e})"
         ) from e
     if root.tag != "robot":
-        raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: its root element is "
-                               f"<{root.tag}>, not <robot>")
+        raise RobotConfigError(
+            f"{where}: {urdf_path} is not a valid URDF: its root element is "
+            f"<{root.tag}>, not <robot>"
+        )
     with tempfile.TemporaryFile(mode="w+b") as err:
         saved = os.dup(2)
         os.dup2(err.fileno(), 2)
@@ -467,8 +504,10 @@ def build_urdf_model(urdf_path: Path, where: str) -> pin.Model:
             first = " ".join(str(e).split()).split(" at line ")[0]
             err.seek(0)
             said = " ".join(err.read().decode(errors="replace").split()).split(" at line ")[0]
-            raise RobotConfigError(f"{where}: {urdf_path} is not a valid URDF: {first}"
-                                   + (f" ({said})" if said else "")) from e
+            raise RobotConfigError(
+                f"{where}: {urdf_path} is not a valid URDF: {first}"
+                + (f" ({said})" if said else "")
+            ) from e
         finally:
             os.dup2(saved, 2)
             os.close(saved)
@@ -479,8 +518,10 @@ def _urdf_model(
 ) -> tuple[Path, tuple[Path, ...], pin.Model]:
     """The URDF file, its package folders and its full model, or an error naming the key."""
     if "path" not in urdf:
-        raise RobotConfigError(f"{path}: urdf.path: missing key (the URDF file, relative to the "
-                               "robot file or inside urdf.distribution)")
+        raise RobotConfigError(
+            f"{path}: urdf.path: missing key (the URDF file, relative to the "
+            "robot file or inside urdf.distribution)"
+        )
     where = _at(path, text, "urdf", "path")
     if "distribution" in urdf:
         try:
@@ -578,13 +619,19 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         if not model.existFrame(tool_frame):
             raise _unknown_frame(path, tool_frame, model)
         resolve_frame(model, tool_frame, _at(path, text, "model", "tool_frame"))
-        points = _rows(raw["points"]["tool"], _at(path, text, "points", "tool"), 3,
-                       "coordinates [m] (x, y, z in the tool frame)")
+        points = _rows(
+            raw["points"]["tool"],
+            _at(path, text, "points", "tool"),
+            3,
+            "coordinates [m] (x, y, z in the tool frame)",
+        )
         cfg = raw["configurations"]
         q_start = _vector(cfg, "start", model.nq, f"{path}: configurations")
         q_goal = _vector(cfg, "goal", model.nq, f"{path}: configurations")
-        q_rest = _vector(cfg, "rest", model.nq, f"{path}: configurations") if "rest" in cfg else (
-            0.5 * (model.lowerPositionLimit + model.upperPositionLimit)
+        q_rest = (
+            _vector(cfg, "rest", model.nq, f"{path}: configurations")
+            if "rest" in cfg
+            else (0.5 * (model.lowerPositionLimit + model.upperPositionLimit))
         )
         rig = _rig(raw, path)
         control = raw.get("control", {})
@@ -627,8 +674,10 @@ def _rig(raw: dict[str, Any], path: Path) -> StereoRig:
         )
     for name in ("left", "right"):
         _check_camera_rows(cams[name], f"{path}: cameras.{name}")
-    return StereoRig(_camera(cams["left"], f"{path}: cameras.left"),
-                     _camera(cams["right"], f"{path}: cameras.right"))
+    return StereoRig(
+        _camera(cams["left"], f"{path}: cameras.left"),
+        _camera(cams["right"], f"{path}: cameras.right"),
+    )
 
 
 def load_rig(path: str | Path) -> StereoRig:
@@ -654,4 +703,3 @@ def load_rig(path: str | Path) -> StereoRig:
         return _rig({"cameras": raw.get("cameras", {})}, p)
     except CameraError as e:
         raise RobotConfigError(f"{p}: {e}") from e
-

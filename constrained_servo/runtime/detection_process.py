@@ -58,8 +58,7 @@ def _capacity(sizes: Sizes) -> tuple[int, int]:
     return tuple(w * h * 3 for w, h in sizes)  # type: ignore[return-value]
 
 
-def _worker_main(conn: Connection, shm_name: str, sizes: Sizes,
-                 factory: Callable[[], Any]) -> None:
+def _worker_main(conn: Connection, shm_name: str, sizes: Sizes, factory: Callable[[], Any]) -> None:
     """The worker: build the measure, then answer ``(id, shapes)`` requests until EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when this ends
     shm = SharedMemory(name=shm_name)
@@ -105,7 +104,6 @@ def _worker_main(conn: Connection, shm_name: str, sizes: Sizes,
         shm.close()
 
 
-
 class ProcessMeasure:
     """A measure function (frame -> (s, valid)) running in a worker process.
 
@@ -120,8 +118,9 @@ class ProcessMeasure:
         DeviceError: The worker did not start.
     """
 
-    def __init__(self, factory: Callable[[], Any], sizes: Sizes,
-                 timeout_s: float = MEASURE_TIMEOUT_S) -> None:
+    def __init__(
+        self, factory: Callable[[], Any], sizes: Sizes, timeout_s: float = MEASURE_TIMEOUT_S
+    ) -> None:
         self.sizes = sizes
         self.timeout_s = float(timeout_s)
         self._cap = _capacity(sizes)
@@ -130,10 +129,13 @@ class ProcessMeasure:
         self._right = np.ndarray((self._cap[1],), np.uint8, self._shm.buf, self._cap[0])
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker_main, name="servo-detection-worker",
-                                 args=(child, self._shm.name, sizes, factory), daemon=True)
-        self._finalizer = weakref.finalize(self, end_child, self._proc, self._shm, self._conn,
-                                           True)
+        self._proc = ctx.Process(
+            target=_worker_main,
+            name="servo-detection-worker",
+            args=(child, self._shm.name, sizes, factory),
+            daemon=True,
+        )
+        self._finalizer = weakref.finalize(self, end_child, self._proc, self._shm, self._conn, True)
         self._lock = threading.Lock()  # one request in flight
         self._rid = 0
         self._broken: str | None = None
@@ -155,8 +157,7 @@ class ProcessMeasure:
             while True:
                 if not self._conn.poll(timeout):
                     # an answer may still come: it is recognised by its id and skipped
-                    raise DeviceError(f"the detection process did not answer within "
-                                      f"{timeout:g} s")
+                    raise DeviceError(f"the detection process did not answer within {timeout:g} s")
                 rid, kind, payload = self._conn.recv()
                 if rid == self._rid:
                     break
@@ -169,8 +170,7 @@ class ProcessMeasure:
             cls = getattr(exceptions, name, None)
             if isinstance(cls, type) and issubclass(cls, ConstrainedServoError):
                 raise cls(message)
-            raise DeviceError(f"the tracker failed in the detection process: {name}: "
-                              f"{message}")
+            raise DeviceError(f"the tracker failed in the detection process: {name}: {message}")
         return payload
 
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
@@ -182,13 +182,17 @@ class ProcessMeasure:
         """
         with self._lock:
             shapes = []
-            for img, buf, cap in ((frame.left, self._left, self._cap[0]),
-                                  (frame.right, self._right, self._cap[1])):
+            for img, buf, cap in (
+                (frame.left, self._left, self._cap[0]),
+                (frame.right, self._right, self._cap[1]),
+            ):
                 img = np.ascontiguousarray(img)
                 if img.dtype != np.uint8 or img.size > cap:
-                    raise ShapeError(f"image of dtype {img.dtype} and shape {img.shape} does "
-                                     f"not fit the rig's {self.sizes}")
-                buf[:img.size] = img.reshape(-1)
+                    raise ShapeError(
+                        f"image of dtype {img.dtype} and shape {img.shape} does "
+                        f"not fit the rig's {self.sizes}"
+                    )
+                buf[: img.size] = img.reshape(-1)
                 shapes.append(img.shape)
             s, valid = self._request("measure", tuple(shapes), self.timeout_s)
         return s, valid

@@ -27,26 +27,32 @@ def load_driver_class(spec: str, kind: str) -> type:
         kind: 'robot' or 'camera'.
     """
     if kind not in PROTOCOL_METHODS:
-        raise InvalidInputError(f"unknown driver kind {kind!r}; valid choices: "
-                                f"{', '.join(PROTOCOL_METHODS)}")
+        raise InvalidInputError(
+            f"unknown driver kind {kind!r}; valid choices: {', '.join(PROTOCOL_METHODS)}"
+        )
     module_name, sep, class_name = spec.partition(":")
     if not sep or not module_name or not class_name:
         raise InvalidInputError(f"--{kind}-driver: expected module:Class, got {spec!r}")
     try:
         module = importlib.import_module(module_name)
     except Exception as e:  # any import-time failure of user code
-        raise DeviceError(f"--{kind}-driver {spec}: cannot import module {module_name!r} "
-                          f"({type(e).__name__}: {e})") from e
+        raise DeviceError(
+            f"--{kind}-driver {spec}: cannot import module {module_name!r} "
+            f"({type(e).__name__}: {e})"
+        ) from e
     cls = getattr(module, class_name, None)
     if not isinstance(cls, type):
-        raise DeviceError(f"--{kind}-driver {spec}: module {module_name!r} has no class "
-                          f"{class_name!r}")
+        raise DeviceError(
+            f"--{kind}-driver {spec}: module {module_name!r} has no class {class_name!r}"
+        )
     methods = PROTOCOL_METHODS[kind]
     missing = [m for m in methods if not callable(getattr(cls, m, None))]
     if missing:
-        raise DeviceError(f"--{kind}-driver {spec}: class {class_name} lacks the {kind} "
-                          f"protocol's method(s) {', '.join(missing)} (needs "
-                          f"{', '.join(methods)})")
+        raise DeviceError(
+            f"--{kind}-driver {spec}: class {class_name} lacks the {kind} "
+            f"protocol's method(s) {', '.join(missing)} (needs "
+            f"{', '.join(methods)})"
+        )
     return cls
 
 
@@ -56,5 +62,6 @@ def load_driver(spec: str, kind: str, setup: Any) -> Any:
     try:
         return cls(setup)
     except Exception as e:  # the driver's own failure to connect
-        raise DeviceError(f"--{kind}-driver {spec}: {cls.__name__}(setup) failed "
-                          f"({type(e).__name__}: {e})") from e
+        raise DeviceError(
+            f"--{kind}-driver {spec}: {cls.__name__}(setup) failed ({type(e).__name__}: {e})"
+        ) from e

@@ -130,14 +130,24 @@ class _Messages:
             img = np.repeat(img[:, :, None], 3, axis=2)
         img = np.ascontiguousarray(img, dtype=np.uint8)
         h, w = img.shape[:2]
-        return self.Image(header=self.header(t, frame_id), height=h, width=w, encoding=encoding,
-                          is_bigendian=0, step=img.strides[0], data=img.reshape(-1))
+        return self.Image(
+            header=self.header(t, frame_id),
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=img.strides[0],
+            data=img.reshape(-1),
+        )
 
     def joints(self, t: float, names: list[str], position: Any = (), velocity: Any = ()) -> Any:
-        return self.JointState(header=self.header(t), name=list(names),
-                               position=np.asarray(position, np.float64),
-                               velocity=np.asarray(velocity, np.float64),
-                               effort=np.zeros(0, np.float64))
+        return self.JointState(
+            header=self.header(t),
+            name=list(names),
+            position=np.asarray(position, np.float64),
+            velocity=np.asarray(velocity, np.float64),
+            effort=np.zeros(0, np.float64),
+        )
 
 
 class BagRecorder:
@@ -160,13 +170,21 @@ class BagRecorder:
         OutputPathError: When ``path`` exists or cannot be created.
     """
 
-    def __init__(self, path: str | Path, joint_names: list[str], s_goal: Any,
-                 config: dict[str, Any], image_encoding: str = "mono8") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        joint_names: list[str],
+        s_goal: Any,
+        config: dict[str, Any],
+        image_encoding: str = "mono8",
+    ) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         if image_encoding not in IMAGE_ENCODINGS:
-            raise LogFormatError(f"unknown image encoding {image_encoding!r}; valid choices: "
-                                 f"{', '.join(IMAGE_ENCODINGS)}")
+            raise LogFormatError(
+                f"unknown image encoding {image_encoding!r}; valid choices: "
+                f"{', '.join(IMAGE_ENCODINGS)}"
+            )
         self.path = Path(path)
         if self.path.exists():
             raise OutputPathError(f"--log: {self.path} exists; a bag is written to a new folder")
@@ -177,8 +195,10 @@ class BagRecorder:
         self._msgs = _Messages(_typestore())
         self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
-        self._conns = {t: self._writer.add_connection(t, ty, typestore=self._msgs.store)
-                       for t, ty in TOPICS.items()}
+        self._conns = {
+            t: self._writer.add_connection(t, ty, typestore=self._msgs.store)
+            for t, ty in TOPICS.items()
+        }
         self.counts: dict[str, int] = {t: 0 for t in TOPICS}
         """Messages written per topic."""
         self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue(MAX_QUEUED)
@@ -226,22 +246,42 @@ class BagRecorder:
             try:
                 if kind == "frame":
                     frame, used = payload
-                    self._write("/camera/left/image_raw", frame.t_left,
-                                M.image(frame.left, frame.t_left, "left", self.encoding))
-                    self._write("/camera/right/image_raw", frame.t_right,
-                                M.image(frame.right, frame.t_right, "right", self.encoding))
-                    self._write("/servo/frame", frame.stamp, M.f64(
-                        [frame.seq, frame.t_left, frame.t_right, 1.0 if used else 0.0],
-                        "seq, t_left [s], t_right [s], used"))
+                    self._write(
+                        "/camera/left/image_raw",
+                        frame.t_left,
+                        M.image(frame.left, frame.t_left, "left", self.encoding),
+                    )
+                    self._write(
+                        "/camera/right/image_raw",
+                        frame.t_right,
+                        M.image(frame.right, frame.t_right, "right", self.encoding),
+                    )
+                    self._write(
+                        "/servo/frame",
+                        frame.stamp,
+                        M.f64(
+                            [frame.seq, frame.t_left, frame.t_right, 1.0 if used else 0.0],
+                            "seq, t_left [s], t_right [s], used",
+                        ),
+                    )
                 else:
                     r: CycleRecord = payload
-                    self._write("/joint_states", r.q_time, M.joints(r.q_time, self.joint_names,
-                                                                    position=r.q))
-                    self._write("/servo/command", r.now, M.joints(r.now, self.joint_names,
-                                                                  velocity=r.qdot))
-                    self._write("/servo/cycle", r.now, M.f64(
-                        [r.now, r.q_time, r.stamp, r.seq],
-                        "now [s], q time [s], features capture time [s], seq"))
+                    self._write(
+                        "/joint_states",
+                        r.q_time,
+                        M.joints(r.q_time, self.joint_names, position=r.q),
+                    )
+                    self._write(
+                        "/servo/command", r.now, M.joints(r.now, self.joint_names, velocity=r.qdot)
+                    )
+                    self._write(
+                        "/servo/cycle",
+                        r.now,
+                        M.f64(
+                            [r.now, r.q_time, r.stamp, r.seq],
+                            "now [s], q time [s], features capture time [s], seq",
+                        ),
+                    )
                     self._write(
                         "/servo/features", r.now, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]")
                     )
@@ -263,9 +303,12 @@ class BagRecorder:
         if self._error is not None:
             raise LogFormatError(f"--log {self.path}: writing failed: {self._error}")
         if self.dropped:
-            warnings.warn(f"--log {self.path}: {self.dropped} frames or cycles were not logged "
-                          "(the writer fell behind); a replay of this log is not complete",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"--log {self.path}: {self.dropped} frames or cycles were not logged "
+                "(the writer fell behind); a replay of this log is not complete",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
 
 # -- reading ----------------------------------------------------------------------------
@@ -307,8 +350,10 @@ def _messages(path: Path) -> Iterator[tuple[str, int, Any]]:
     except LogFormatError:
         raise
     except Exception as e:  # rosbags' errors for a missing or foreign file
-        raise LogFormatError(f"LOG {path}: not a readable ROS 2 bag ({type(e).__name__}: {e}); "
-                             "expected the folder 'serve --log' wrote") from e
+        raise LogFormatError(
+            f"LOG {path}: not a readable ROS 2 bag ({type(e).__name__}: {e}); "
+            "expected the folder 'serve --log' wrote"
+        ) from e
 
 
 def read_log(path: str | Path) -> RunLog:
@@ -327,16 +372,23 @@ def read_log(path: str | Path) -> RunLog:
         if topic in by_topic:
             by_topic[topic].append(msg)
     if not by_topic["/servo/config"] or not by_topic["/servo/goal"]:
-        raise LogFormatError(f"LOG {p}: a ROS 2 bag, but not a runtime log (no /servo/config "
-                             "or /servo/goal); topics: " + ", ".join(sorted(counts)) or "none")
+        raise LogFormatError(
+            f"LOG {p}: a ROS 2 bag, but not a runtime log (no /servo/config "
+            "or /servo/goal); topics: "
+            + ", ".join(sorted(counts))
+            or "none"
+        )
 
     def image(msg: Any) -> NDArray[np.uint8]:
         shape = (msg.height, msg.width) if msg.encoding == "mono8" else (msg.height, msg.width, 3)
         return np.asarray(msg.data, np.uint8).reshape(shape)
 
     frames, used = [], []
-    for l_msg, r_msg, f_msg in zip(by_topic["/camera/left/image_raw"],
-                                   by_topic["/camera/right/image_raw"], by_topic["/servo/frame"]):
+    for l_msg, r_msg, f_msg in zip(
+        by_topic["/camera/left/image_raw"],
+        by_topic["/camera/right/image_raw"],
+        by_topic["/servo/frame"],
+    ):
         seq, t_l, t_r, u = (float(x) for x in f_msg.data)
         frames.append(StampedStereoFrame(image(l_msg), image(r_msg), t_l, t_r, int(seq)))
         used.append(u > 0.5)
@@ -344,14 +396,21 @@ def read_log(path: str | Path) -> RunLog:
     goal = np.asarray(by_topic["/servo/goal"][0].data, float)
     n = len(cyc)
     return RunLog(
-        path=p, config=json.loads(by_topic["/servo/config"][0].data), s_goal=goal,
-        frames=frames, frame_used=used, now=cyc[:, 0], q_time=cyc[:, 1], stamp=cyc[:, 2],
+        path=p,
+        config=json.loads(by_topic["/servo/config"][0].data),
+        s_goal=goal,
+        frames=frames,
+        frame_used=used,
+        now=cyc[:, 0],
+        q_time=cyc[:, 1],
+        stamp=cyc[:, 2],
         seq=cyc[:, 3].astype(np.int64),
         q=np.array([m.position for m in by_topic["/joint_states"]], float).reshape(n, -1),
         qdot=np.array([m.velocity for m in by_topic["/servo/command"]], float).reshape(n, -1),
         features=np.array([m.data for m in by_topic["/servo/features"]], float).reshape(n, -1),
         mask=np.array([m.data for m in by_topic["/servo/mask"]], bool).reshape(n, -1),
-        status=[m.data for m in by_topic["/servo/status"]], counts=counts,
+        status=[m.data for m in by_topic["/servo/status"]],
+        counts=counts,
     )
 
 
@@ -464,13 +523,26 @@ def replay(
             setup, believed_rig(setup, None if rig_file is None else Path(rig_file))
         )
         use_law = cfg["law"] if law is None else law
-        controller = make_controller(believed, use_law, cfg["gain"], cfg["dt"],
-                                     accelerate=accelerate or cfg.get("accelerate", "auto"),
-                                     max_feature_age=cfg["max_feature_age"])
+        controller = make_controller(
+            believed,
+            use_law,
+            cfg["gain"],
+            cfg["dt"],
+            accelerate=accelerate or cfg.get("accelerate", "auto"),
+            max_feature_age=cfg["max_feature_age"],
+        )
         measure = Measurement(setup, cfg.get("detector", "opencv"))
-        runner = ServoRunner(controller, _Nothing(), _Nothing(), run.s_goal, measure=measure,  # type: ignore[arg-type]
-                             camera_rate_hz=cfg["camera_rate_hz"], latency_s=cfg["latency_s"],
-                             max_skew_s=cfg["max_skew_s"], predict=cfg["predict"])
+        runner = ServoRunner(
+            controller,
+            _Nothing(),
+            _Nothing(),
+            run.s_goal,
+            measure=measure,  # type: ignore[arg-type]
+            camera_rate_hz=cfg["camera_rate_hz"],
+            latency_s=cfg["latency_s"],
+            max_skew_s=cfg["max_skew_s"],
+            predict=cfg["predict"],
+        )
     except KeyError as e:
         raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
     feats: dict[int, Features] = {}
@@ -478,8 +550,9 @@ def replay(
         if not used:  # skewed, repeated or refused in the run: its features were never used
             continue
         s, valid = measure(frame)
-        feats[frame.seq] = Features(np.asarray(s, float), np.asarray(valid, bool), frame.stamp,
-                                    frame.seq, math.nan)
+        feats[frame.seq] = Features(
+            np.asarray(s, float), np.asarray(valid, bool), frame.stamp, frame.seq, math.nan
+        )
     out = np.zeros_like(run.qdot)
     statuses_equal = 0
     fdiff = 0.0
@@ -492,8 +565,13 @@ def replay(
             d = np.abs(f.s - run.features[k])
             if np.any(np.isfinite(d)):
                 fdiff = max(fdiff, float(np.nanmax(d)))
-        res = runner.cycle_output(run.q[k], f, float(run.now[k]),
-                                  status == "stopped-camera-fault", status == "stopped-desync")
+        res = runner.cycle_output(
+            run.q[k],
+            f,
+            float(run.now[k]),
+            status == "stopped-camera-fault",
+            status == "stopped-desync",
+        )
         out[k] = res.qdot
         statuses_equal += res.status.value == status
     return ReplayResult(run.now, run.qdot, out, fdiff, statuses_equal, use_law, cfg["law"])
@@ -509,11 +587,12 @@ def plot_replay(result: ReplayResult, path: str | Path) -> Path:
     t = result.now - (result.now[0] if len(result.now) else 0.0)
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for j in range(result.recorded.shape[1]):
-        line, = ax1.plot(t, result.recorded[:, j], lw=1.5, label=f"joint {j + 1}")
+        (line,) = ax1.plot(t, result.recorded[:, j], lw=1.5, label=f"joint {j + 1}")
         ax1.plot(t, result.recomputed[:, j], "--", color=line.get_color(), lw=1.0)
     ax1.set_ylabel("qdot [rad/s]")
-    ax1.set_title(f"recorded (solid, law {result.recorded_law}) vs recomputed (dashed, law "
-                  f"{result.law})")
+    ax1.set_title(
+        f"recorded (solid, law {result.recorded_law}) vs recomputed (dashed, law {result.law})"
+    )
     ax1.legend(fontsize=7, ncol=4)
     ax2.plot(t, np.abs(result.recomputed - result.recorded).max(axis=1) if len(t) else t)
     ax2.set_ylabel("max |difference| [rad/s]")

@@ -77,7 +77,6 @@ def _raise_from_child(name: str, message: str) -> ConstrainedServoError:
     return WorldError(f"the simulator process failed: {name}: {message}")
 
 
-
 class MujocoRealtime:
     """A simulated arm and stereo rig running in wall-clock time, in a process of its own.
 
@@ -98,10 +97,18 @@ class MujocoRealtime:
             here when the simulator process cannot build its world.
     """
 
-    def __init__(self, setup: RobotSetup, camera_rate_hz: float = 30.0,
-                 latency_s: float = DEFAULT_LATENCY_S, rig: Any = None,
-                 clock: Clock = time.monotonic, sleep: Sleep = time.sleep, *,
-                 nice: int = DEFAULT_NICE, render_threads: int | None = None) -> None:
+    def __init__(
+        self,
+        setup: RobotSetup,
+        camera_rate_hz: float = 30.0,
+        latency_s: float = DEFAULT_LATENCY_S,
+        rig: Any = None,
+        clock: Clock = time.monotonic,
+        sleep: Sleep = time.sleep,
+        *,
+        nice: int = DEFAULT_NICE,
+        render_threads: int | None = None,
+    ) -> None:
         if not (math.isfinite(camera_rate_hz) and camera_rate_hz > 0):
             raise InvalidInputError(
                 f"camera rate [Hz] must be finite and > 0, got {camera_rate_hz}"
@@ -109,8 +116,10 @@ class MujocoRealtime:
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise InvalidInputError(f"latency [s] must be finite and >= 0, got {latency_s}")
         if clock is not time.monotonic:
-            raise InvalidInputError("MujocoRealtime stamps on time.monotonic (its simulator "
-                                    "process cannot share another clock)")
+            raise InvalidInputError(
+                "MujocoRealtime stamps on time.monotonic (its simulator "
+                "process cannot share another clock)"
+            )
         if render_threads is not None and int(render_threads) < 1:
             raise InvalidInputError(f"render_threads must be >= 1, got {render_threads}")
         self.setup = setup
@@ -118,20 +127,37 @@ class MujocoRealtime:
         self.camera_rate_hz, self.latency_s = float(camera_rate_hz), float(latency_s)
         self.clock, self.sleep = clock, sleep
         self.nq, self.nv = setup.model.nq, setup.model.nv
-        self.layout = Layout(self.nq, self.nv, len(setup.points_tool),
-                             ((self.rig.left.width, self.rig.left.height),
-                              (self.rig.right.width, self.rig.right.height)))
+        self.layout = Layout(
+            self.nq,
+            self.nv,
+            len(setup.points_tool),
+            (
+                (self.rig.left.width, self.rig.left.height),
+                (self.rig.right.width, self.rig.right.height),
+            ),
+        )
         self._shm = SharedMemory(create=True, size=self.layout.nbytes)
         buf = self._shm.buf
         assert buf is not None  # an open segment
-        self._state, self._command, self._stats, self._error, self._frames = \
-            self.layout.blocks(buf)
+        self._state, self._command, self._stats, self._error, self._frames = self.layout.blocks(buf)
         ctx = multiprocessing.get_context("spawn")  # MuJoCo/EGL do not survive a fork
         self._conn, child_conn = ctx.Pipe()
         self._proc = ctx.Process(
-            target=child_main, name="mujoco-realtime", daemon=True,
-            args=(child_conn, self._shm.name, self.layout, setup, rig, self.camera_rate_hz,
-                  self.latency_s, int(nice), render_threads))
+            target=child_main,
+            name="mujoco-realtime",
+            daemon=True,
+            args=(
+                child_conn,
+                self._shm.name,
+                self.layout,
+                setup,
+                rig,
+                self.camera_rate_hz,
+                self.latency_s,
+                int(nice),
+                render_threads,
+            ),
+        )
         # from here on the child and the segment are released however this object ends
         self._finalizer = weakref.finalize(self, end_child, self._proc, self._shm, self._conn)
         self._rpc_lock = threading.Lock()
@@ -139,13 +165,18 @@ class MujocoRealtime:
         self._last_frame: StampedStereoFrame | None = None
         self._last_points: FloatArray = np.zeros((len(setup.points_tool), 3))
         self._last_command: FloatArray = np.zeros(self.nv)  # kept for after close()
-        self._last_stats: dict[str, Any] = {"render_s": [], "cpu_s": {},
-                                            "missed_captures": 0, "max_lag_s": 0.0}
+        self._last_stats: dict[str, Any] = {
+            "render_s": [],
+            "cpu_s": {},
+            "missed_captures": 0,
+            "max_lag_s": 0.0,
+        }
         try:
             self._proc.start()
             child_conn.close()
-            self.physics_dt = float(self._call("__init__", timeout=START_TIMEOUT_S,
-                                               send=False)["physics_dt"])
+            self.physics_dt = float(
+                self._call("__init__", timeout=START_TIMEOUT_S, send=False)["physics_dt"]
+            )
         except BaseException:
             self.close()
             raise
@@ -153,22 +184,25 @@ class MujocoRealtime:
         self.robot = _RealtimeRobot(self)
 
     # -- the pipe ------------------------------------------------------------------------
-    def _call(self, name: str, *args: Any, timeout: float = REQUEST_TIMEOUT_S,
-              send: bool = True) -> Any:
+    def _call(
+        self, name: str, *args: Any, timeout: float = REQUEST_TIMEOUT_S, send: bool = True
+    ) -> Any:
         """Send request ``name(*args)`` to the child and return its result."""
         with self._rpc_lock:
             try:
                 if send:
                     self._conn.send((name, args))
                 if not self._conn.poll(timeout):
-                    raise WorldError(f"the simulator process did not answer {name!r} within "
-                                     f"{timeout:g} s")
+                    raise WorldError(
+                        f"the simulator process did not answer {name!r} within {timeout:g} s"
+                    )
                 kind, payload = self._conn.recv()
             except (EOFError, OSError) as e:  # the child is gone (a broken pipe included)
                 self._proc.join(timeout=1.0)
-                raise WorldError(f"the simulator process ended (exit code "
-                                 f"{self._proc.exitcode}) during {name!r}"
-                                 + self._child_message()) from e
+                raise WorldError(
+                    f"the simulator process ended (exit code "
+                    f"{self._proc.exitcode}) during {name!r}" + self._child_message()
+                ) from e
         if kind == "error":
             raise _raise_from_child(*payload)
         return payload
@@ -232,8 +266,7 @@ class MujocoRealtime:
             WorldError: The simulator process failed or ended.
         """
         self.check()
-        if self._frames.newest_seq() == (0 if self._last_frame is None
-                                         else self._last_frame.seq):
+        if self._frames.newest_seq() == (0 if self._last_frame is None else self._last_frame.seq):
             return self._last_frame
         got = self._frames.read()
         if got is None:
@@ -250,7 +283,7 @@ class MujocoRealtime:
         """
         self.check()
         v = self._state.read()
-        return JointReading(v[2:2 + self.nq], float(v[0]))
+        return JointReading(v[2 : 2 + self.nq], float(v[0]))
 
     def command(self, qdot: ArrayLike) -> None:
         """Joint velocities [rad/s], applied from the simulator's next physics wake-up.
@@ -283,7 +316,7 @@ class MujocoRealtime:
         """The true control points (m, 3) [m] at the last state (metrics only)."""
         if self._closed:
             return self._last_points
-        return self._state.read()[2 + self.nq:].reshape(-1, 3)
+        return self._state.read()[2 + self.nq :].reshape(-1, 3)
 
     @property
     def time(self) -> float:

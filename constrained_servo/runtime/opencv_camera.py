@@ -34,8 +34,9 @@ def parse_source(text: str | int) -> int | str:
         return text
     s = str(text).strip()
     if not s:
-        raise InvalidInputError("a camera source must be a device index, a video file or a URL, "
-                                "got an empty string")
+        raise InvalidInputError(
+            "a camera source must be a device index, a video file or a URL, got an empty string"
+        )
     return int(s) if s.isdigit() else s
 
 
@@ -50,8 +51,10 @@ class _Side:
         self.cap = cv2.VideoCapture(source)
         if not self.cap.isOpened():
             self.cap.release()
-            raise DeviceError(f"cannot open the {name} camera {source!r}: expected a device "
-                              "index, a readable video file or a stream URL")
+            raise DeviceError(
+                f"cannot open the {name} camera {source!r}: expected a device "
+                "index, a readable video file or a stream URL"
+            )
         fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.fps = fps if math.isfinite(fps) and fps > 0 else FALLBACK_FPS
         self.image: NDArray[Any] | None = None
@@ -78,8 +81,13 @@ class OpenCVStereoCamera:
         DeviceError: When a source cannot be opened (at construction, before any motion).
     """
 
-    def __init__(self, left: int | str, right: int | str, clock: Clock = time.monotonic,
-                 sleep: Sleep = time.sleep) -> None:
+    def __init__(
+        self,
+        left: int | str,
+        right: int | str,
+        clock: Clock = time.monotonic,
+        sleep: Sleep = time.sleep,
+    ) -> None:
         self.clock, self.sleep = clock, sleep
         first = _Side("left", parse_source(left))
         try:
@@ -108,15 +116,17 @@ class OpenCVStereoCamera:
         self._running.set()
         t_start = self.clock()
         if all(s.is_file for s in self._sides):
-            thread = threading.Thread(target=self._grab_files, args=(t_start,),
-                                      name="opencv-files", daemon=True)
+            thread = threading.Thread(
+                target=self._grab_files, args=(t_start,), name="opencv-files", daemon=True
+            )
             for side in self._sides:
                 side.thread = thread
             thread.start()
             return
         for side in self._sides:
-            side.thread = threading.Thread(target=self._grab, args=(side, t_start),
-                                           name=f"opencv-{side.name}", daemon=True)
+            side.thread = threading.Thread(
+                target=self._grab, args=(side, t_start), name=f"opencv-{side.name}", daemon=True
+            )
             side.thread.start()
 
     def _grab_files(self, t_start: float) -> None:
@@ -132,8 +142,9 @@ class OpenCVStereoCamera:
             remaining = stamp - self.clock()
             if remaining > 0:
                 self.sleep(remaining)
-            rgb = [cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
-                   for _, img in read]
+            rgb = [
+                cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img for _, img in read
+            ]
             with self._lock:
                 for side, img in zip(self._sides, rgb):
                     side.image, side.stamp = img, stamp
@@ -174,8 +185,7 @@ class OpenCVStereoCamera:
         with self._lock:
             if left.image is None or right.image is None:
                 return None
-            return StampedStereoFrame(left.image, right.image, left.stamp, right.stamp,
-                                      left.count)
+            return StampedStereoFrame(left.image, right.image, left.stamp, right.stamp, left.count)
 
     def stop(self) -> None:
         """Stop grabbing and release both captures."""

@@ -158,6 +158,7 @@ class RunSummary:
 
     def rows(self) -> list[tuple[str, str]]:
         """(name, value) rows of the summary table."""
+
         def mm(v: float | None) -> str:
             return "n/a" if v is None else f"{1e3 * v:.3f}"
 
@@ -166,13 +167,20 @@ class RunSummary:
             ("cycles", f"{self.cycles} in {self.duration_s:.2f} s at {self.rate_hz:g} Hz"),
             ("deadline misses", str(self.misses)),
             ("frames", str(self.frames)),
-            ("drops", (f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, repeated "
-                       f"{self.repeated}, refused {self.refused}, camera errors "
-                       f"{self.camera_errors})")),
+            (
+                "drops",
+                (
+                    f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, repeated "
+                    f"{self.repeated}, refused {self.refused}, camera errors "
+                    f"{self.camera_errors})"
+                ),
+            ),
             ("stops by status", stops),
             ("robot errors", str(self.robot_errors)),
-            ("final pixel error [px]",
-             "n/a" if self.final_error_px is None else f"{self.final_error_px:.3f}"),
+            (
+                "final pixel error [px]",
+                "n/a" if self.final_error_px is None else f"{self.final_error_px:.3f}",
+            ),
             ("final 3D error [mm]", mm(self.final_error_3d_m)),
         ]
 
@@ -185,8 +193,9 @@ class RunSummary:
         return "\n".join(lines)
 
 
-def check_pair(frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[int, int]]
-               ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+def check_pair(
+    frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[int, int]]
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
     """The pair's images, checked against the rig's ((width, height) left, right) sizes.
 
     Raises:
@@ -314,8 +323,9 @@ class ServoRunner:
         self.s_goal = goal
         if measure is None:
             if setup is None:
-                raise InvalidInputError("ServoRunner needs a measure function or the robot "
-                                        "setup (for its tag tracker)")
+                raise InvalidInputError(
+                    "ServoRunner needs a measure function or the robot setup (for its tag tracker)"
+                )
             from ..loops.image_loop import Measurement
 
             measure = Measurement(setup)
@@ -328,7 +338,8 @@ class ServoRunner:
         self.warmup_s = float(warmup_s)
         if realtime_priority is not None and not 1 <= int(realtime_priority) <= 99:
             raise InvalidInputError(
-                f"realtime_priority must be 1-99 (SCHED_FIFO), got {realtime_priority}")
+                f"realtime_priority must be 1-99 (SCHED_FIFO), got {realtime_priority}"
+            )
         self.realtime_priority = realtime_priority
         self.manage_gc = bool(manage_gc)
         self.scheduling = "normal"
@@ -343,13 +354,17 @@ class ServoRunner:
         if max_feature_age is not None:
             if not (math.isfinite(max_feature_age) and max_feature_age > 0):
                 raise InvalidInputError(
-                    f"max_feature_age [s] must be finite and > 0, got {max_feature_age}")
+                    f"max_feature_age [s] must be finite and > 0, got {max_feature_age}"
+                )
             controller.max_feature_age = float(max_feature_age)
         elif controller.max_feature_age is None:
             controller.max_feature_age = AGE_PERIODS * camera_period + self.latency_s
         self.max_feature_age = float(controller.max_feature_age)
-        self.monitor = FrameMonitor(SKEW_PERIODS * camera_period if max_skew_s is None
-                                    else max_skew_s, desync_after, fault_after)
+        self.monitor = FrameMonitor(
+            SKEW_PERIODS * camera_period if max_skew_s is None else max_skew_s,
+            desync_after,
+            fault_after,
+        )
         self.fault_after = int(fault_after)
         self.predict = bool(predict)
         self.recorder = recorder
@@ -357,8 +372,10 @@ class ServoRunner:
         self.clock, self.sleep = clock, sleep
         self.spin_s, self.poll_s = float(spin_s), float(poll_s)
         self.period = controller.dt
-        self.sizes = ((controller.rig.left.width, controller.rig.left.height),
-                      (controller.rig.right.width, controller.rig.right.height))
+        self.sizes = (
+            (controller.rig.left.width, controller.rig.left.height),
+            (controller.rig.right.width, controller.rig.right.height),
+        )
         self._features: Features | None = None  # replaced whole by the detection thread
         self.freshness = FrameAge(("left", "right"))
         """Which pairs are new (:class:`~constrained_servo.vision.frames.FrameAge`)."""
@@ -414,9 +431,10 @@ class ServoRunner:
         # a driver handing out its last buffer again (new stamp, same bytes) is a frozen
         # camera, unless the arm was commanded still since that camera's last new frame
         moved = self._last_motion
-        fresh = [self.freshness.observe(name, img, t, at_rest=moved < self.freshness.stamp(name))
-                 for name, img, t in (("left", left, frame.t_left),
-                                      ("right", right, frame.t_right))]
+        fresh = [
+            self.freshness.observe(name, img, t, at_rest=moved < self.freshness.stamp(name))
+            for name, img, t in (("left", left, frame.t_left), ("right", right, frame.t_right))
+        ]
         if not all(fresh):
             self.monitor.repeat()
             self._record_frame(frame, None)
@@ -430,8 +448,14 @@ class ServoRunner:
             return True
         done = self.clock()
         self.detection_s.append(done - started)
-        feats = Features(np.asarray(s, dtype=float), np.asarray(valid, dtype=bool),
-                         float(frame.stamp), int(frame.seq), done, received)
+        feats = Features(
+            np.asarray(s, dtype=float),
+            np.asarray(valid, dtype=bool),
+            float(frame.stamp),
+            int(frame.seq),
+            done,
+            received,
+        )
         self._features = feats
         self.monitor.good()
         self._record_frame(frame, feats)
@@ -461,20 +485,31 @@ class ServoRunner:
         out = self.controller.stale_stop(q, self.s_goal, math.nan)
         return out._replace(status=status, info=CycleInfo(stop_reason=reason))
 
-    def cycle_output(self, q: FloatArray, feats: Features | None, now: float,
-                     camera_fault: bool = False, desync: bool = False) -> ControlOutput:
+    def cycle_output(
+        self,
+        q: FloatArray,
+        feats: Features | None,
+        now: float,
+        camera_fault: bool = False,
+        desync: bool = False,
+    ) -> ControlOutput:
         """The command of a cycle at ``now`` [s] from encoders ``q`` and the held features
         (what :meth:`control_once` commands; a log's replay calls it with the recorded
         inputs). Keeps the commanded image motion for the prediction."""
         monitor = self.monitor
         if camera_fault:
-            out = self._stop_output(q, ControlStatus.STOPPED_CAMERA_FAULT,
-                                    f"{monitor.fault_after} failed stereo pairs in a row")
+            out = self._stop_output(
+                q,
+                ControlStatus.STOPPED_CAMERA_FAULT,
+                f"{monitor.fault_after} failed stereo pairs in a row",
+            )
         elif desync:
             out = self._stop_output(
-                q, ControlStatus.STOPPED_DESYNC,
+                q,
+                ControlStatus.STOPPED_DESYNC,
                 f"{monitor.desync_after} stereo pairs in a row with capture times more than "
-                f"{monitor.max_skew_s:g} s apart")
+                f"{monitor.max_skew_s:g} s apart",
+            )
         elif feats is None:
             out = self.controller.compute(q, self._nan, self.s_goal)  # none yet: no points
         else:
@@ -484,12 +519,15 @@ class ServoRunner:
                 if motion is not None:
                     s = s + motion
             mask = None if feats.valid.all() else feats.valid
-            out = self.controller.compute(q, s, self.s_goal, mask, features_stamp=feats.stamp,
-                                          now=now)
+            out = self.controller.compute(
+                q, s, self.s_goal, mask, features_stamp=feats.stamp, now=now
+            )
         if self.predict:
             moving = bool(np.any(out.qdot != 0.0))
-            self._motion.add(now, _image_motion(self.controller, out.qdot) if moving
-                             else np.zeros_like(self.s_goal))
+            self._motion.add(
+                now,
+                _image_motion(self.controller, out.qdot) if moving else np.zeros_like(self.s_goal),
+            )
         return out
 
     def control_once(self, now: float) -> ControlOutput | None:
@@ -518,12 +556,19 @@ class ServoRunner:
         self.statuses[out.status.value] += 1
         self.last_output, self.last_features = out, feats
         if self.recorder is not None:
-            self.recorder.cycle(CycleRecord(
-                now, q, float(reading.time), out.qdot,
-                self._nan if feats is None else feats.s,
-                self._no_mask if feats is None else feats.valid,
-                -1 if feats is None else feats.seq,
-                math.nan if feats is None else feats.stamp, out.status.value))
+            self.recorder.cycle(
+                CycleRecord(
+                    now,
+                    q,
+                    float(reading.time),
+                    out.qdot,
+                    self._nan if feats is None else feats.s,
+                    self._no_mask if feats is None else feats.valid,
+                    -1 if feats is None else feats.seq,
+                    math.nan if feats is None else feats.stamp,
+                    out.status.value,
+                )
+            )
         return out
 
     def _robot_failed(self, error: Exception) -> None:
@@ -534,8 +579,10 @@ class ServoRunner:
         except Exception:  # noqa: BLE001 -- already failing; counted above
             pass
         if self._robot_error_run >= self.fault_after:
-            raise DeviceError(f"the robot failed {self._robot_error_run} times in a row "
-                              f"(last: {type(error).__name__}: {error})") from error
+            raise DeviceError(
+                f"the robot failed {self._robot_error_run} times in a row "
+                f"(last: {type(error).__name__}: {error})"
+            ) from error
 
     # -- the run -----------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -557,8 +604,9 @@ class ServoRunner:
         hygiene = LoopHygiene(self.realtime_priority, self.manage_gc)
         interrupted = False
         switch = sys.getswitchinterval()
-        detector = threading.Thread(target=self._detection_loop, name="servo-detection",
-                                    daemon=True)
+        detector = threading.Thread(
+            target=self._detection_loop, name="servo-detection", daemon=True
+        )
         cpu0 = time.thread_time()
         t0 = t_end = self.clock()
         try:
@@ -578,7 +626,8 @@ class ServoRunner:
                         raise LoopAbortedError(
                             f"the detection thread failed: "
                             f"{type(self._detection_error).__name__}: "
-                            f"{self._detection_error}") from self._detection_error
+                            f"{self._detection_error}"
+                        ) from self._detection_error
                     self.control_once(tick.now)
                     self.lateness.append(tick.lateness)
                     rate.finish()
@@ -605,8 +654,12 @@ class ServoRunner:
     def _warm_up(self) -> None:
         """Wait for the first published features (at most ``warmup_s``)."""
         until = self.clock() + self.warmup_s
-        while (self._features is None and self._detection_error is None
-               and not self._stop.is_set() and self.clock() < until):
+        while (
+            self._features is None
+            and self._detection_error is None
+            and not self._stop.is_set()
+            and self.clock() < until
+        ):
             self.sleep(self.poll_s)
 
     def _summary(self, rate: FixedRate, duration: float, interrupted: bool) -> RunSummary:
@@ -615,17 +668,29 @@ class ServoRunner:
         feats = self.last_features
         if feats is not None and feats.valid.any():
             d = (feats.s - self.s_goal).reshape(-1, 4)[feats.valid]
-            err_px = float(np.sqrt(np.mean(d ** 2)))
+            err_px = float(np.sqrt(np.mean(d**2)))
         statuses = dict(self.statuses)
         return RunSummary(
-            cycles=rate.cycles, misses=rate.misses, frames=mon.frames, drops=mon.drops,
+            cycles=rate.cycles,
+            misses=rate.misses,
+            frames=mon.frames,
+            drops=mon.drops,
             stops={k: v for k, v in statuses.items() if k.startswith("stopped")},
-            statuses=statuses, duration_s=duration, rate_hz=1.0 / self.period,
-            max_feature_age_s=self.max_feature_age, final_error_px=err_px,
+            statuses=statuses,
+            duration_s=duration,
+            rate_hz=1.0 / self.period,
+            max_feature_age_s=self.max_feature_age,
+            final_error_px=err_px,
             final_error_3d_m=None if self.truth is None else float(self.truth()),
-            interrupted=interrupted, gaps=mon.gaps, skewed=mon.skewed, repeated=mon.repeated,
+            interrupted=interrupted,
+            gaps=mon.gaps,
+            skewed=mon.skewed,
+            repeated=mon.repeated,
             refused=mon.refused,
-            camera_errors=mon.errors, robot_errors=self.robot_errors,
-            extra={"scheduling": self.scheduling,
-                   "detection_scheduling": self.detection_scheduling},
+            camera_errors=mon.errors,
+            robot_errors=self.robot_errors,
+            extra={
+                "scheduling": self.scheduling,
+                "detection_scheduling": self.detection_scheduling,
+            },
         )

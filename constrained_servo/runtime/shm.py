@@ -55,9 +55,13 @@ class SeqBlock:
     def __init__(self, buf: memoryview, offset: int, n: int) -> None:
         self._latest = np.ndarray((1,), np.int64, buf, offset)  # copy last completed
         copy = _align(8 + 8 * n)
-        self._copies = [(np.ndarray((1,), np.int64, buf, offset + 64 + k * copy),
-                         np.ndarray((n,), np.float64, buf, offset + 64 + k * copy + 8))
-                        for k in (0, 1)]
+        self._copies = [
+            (
+                np.ndarray((1,), np.int64, buf, offset + 64 + k * copy),
+                np.ndarray((n,), np.float64, buf, offset + 64 + k * copy + 8),
+            )
+            for k in (0, 1)
+        ]
 
     @staticmethod
     def nbytes(n: int) -> int:
@@ -121,9 +125,13 @@ class Layout:
         return 4
 
     def _offsets(self) -> list[int]:
-        sizes = [SeqBlock.nbytes(self.state_n), SeqBlock.nbytes(self.nv),
-                 SeqBlock.nbytes(self.stats_n), _align(8 + MESSAGE_BYTES),
-                 FrameSlots.nbytes(self.sizes)]
+        sizes = [
+            SeqBlock.nbytes(self.state_n),
+            SeqBlock.nbytes(self.nv),
+            SeqBlock.nbytes(self.stats_n),
+            _align(8 + MESSAGE_BYTES),
+            FrameSlots.nbytes(self.sizes),
+        ]
         return [int(v) for v in np.concatenate([[0], np.cumsum(sizes)])]
 
     @property
@@ -131,13 +139,16 @@ class Layout:
         """Size of the segment [bytes]."""
         return self._offsets()[-1]
 
-    def blocks(self, buf: memoryview) -> tuple[SeqBlock, SeqBlock, SeqBlock, Message,
-                                               FrameSlots]:
+    def blocks(self, buf: memoryview) -> tuple[SeqBlock, SeqBlock, SeqBlock, Message, FrameSlots]:
         """(state, command, stats, error message, frames) views of ``buf``."""
         o = self._offsets()
-        return (SeqBlock(buf, o[0], self.state_n), SeqBlock(buf, o[1], self.nv),
-                SeqBlock(buf, o[2], self.stats_n), Message(buf, o[3]),
-                FrameSlots(buf, o[4], self.sizes))
+        return (
+            SeqBlock(buf, o[0], self.state_n),
+            SeqBlock(buf, o[1], self.nv),
+            SeqBlock(buf, o[2], self.stats_n),
+            Message(buf, o[3]),
+            FrameSlots(buf, o[4], self.sizes),
+        )
 
 
 class Message:
@@ -150,7 +161,7 @@ class Message:
     def write(self, text: str) -> None:
         """Store ``text`` (cut to the area's size), then its length: readers see all or none."""
         data = text.encode("utf-8", "replace")[:MESSAGE_BYTES]
-        self._data[:len(data)] = np.frombuffer(data, np.uint8)
+        self._data[: len(data)] = np.frombuffer(data, np.uint8)
         self._len[0] = max(len(data), 1)
 
     def read(self) -> str | None:
@@ -175,8 +186,9 @@ class FrameSlots:
 
     HEADER = 3
 
-    def __init__(self, buf: memoryview, offset: int,
-                 sizes: tuple[tuple[int, int], tuple[int, int]]) -> None:
+    def __init__(
+        self, buf: memoryview, offset: int, sizes: tuple[tuple[int, int], tuple[int, int]]
+    ) -> None:
         self._latest = np.ndarray((1,), np.int64, buf, offset)  # slot + 1 (0: none yet)
         offset += 64
         self._slots = []
@@ -195,8 +207,14 @@ class FrameSlots:
         one = _align(8 + 8 * FrameSlots.HEADER) + sum(_align(h * w * 3) for w, h in sizes)
         return 64 + 2 * one
 
-    def publish(self, seq: int, t_left: float, t_right: float, left: NDArray[np.uint8],
-                right: NDArray[np.uint8]) -> None:
+    def publish(
+        self,
+        seq: int,
+        t_left: float,
+        t_right: float,
+        left: NDArray[np.uint8],
+        right: NDArray[np.uint8],
+    ) -> None:
         """Write a pair into the slot not last published, then publish it (one writer)."""
         k = 0 if int(self._latest[0]) == 2 else 1
         header, img_l, img_r = self._slots[k]
@@ -236,8 +254,9 @@ class FrameSlots:
         raise WorldError("the shared frame stayed mid-write: its writer died or never pauses")
 
 
-def end_child(proc: BaseProcess, shm: SharedMemory, conn: Connection,
-              goodbye: bool = False) -> None:
+def end_child(
+    proc: BaseProcess, shm: SharedMemory, conn: Connection, goodbye: bool = False
+) -> None:
     """End a child process (asked, then terminated, then killed) and free its segment.
 
     Args:

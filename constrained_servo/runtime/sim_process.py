@@ -46,8 +46,9 @@ def describe(error: BaseException) -> tuple[str, str]:
 class SimCore:
     """The world, its physics and render threads, and the shared blocks they write."""
 
-    def __init__(self, world: Any, layout: Layout, buf: memoryview, camera_rate_hz: float,
-                 latency_s: float) -> None:
+    def __init__(
+        self, world: Any, layout: Layout, buf: memoryview, camera_rate_hz: float, latency_s: float
+    ) -> None:
         from ..world.model import CAMERA_NAMES
 
         self.world = world
@@ -89,8 +90,9 @@ class SimCore:
         self._t0 = time.monotonic() - self.world.time
         self._cpu_at_start = time.process_time()
         self._running.set()
-        self._physics = threading.Thread(target=self._guarded, args=(self._physics_loop,),
-                                         name="mujoco-physics", daemon=True)
+        self._physics = threading.Thread(
+            target=self._guarded, args=(self._physics_loop,), name="mujoco-physics", daemon=True
+        )
         self._physics.start()
 
     def start_camera(self) -> None:
@@ -99,8 +101,9 @@ class SimCore:
         if self._camera_on.is_set():
             return
         self._camera_on.set()
-        self._render = threading.Thread(target=self._guarded, args=(self._render_loop,),
-                                        name="mujoco-render", daemon=True)
+        self._render = threading.Thread(
+            target=self._guarded, args=(self._render_loop,), name="mujoco-render", daemon=True
+        )
         self._render.start()
 
     def stop_camera(self) -> None:
@@ -115,8 +118,12 @@ class SimCore:
         cpu = dict(self.cpu_s)
         if self._cpu_at_start is not None:  # every thread of the process, Mesa's included
             cpu["sim process"] = time.process_time() - self._cpu_at_start
-        return {"render_s": list(self.render_s), "cpu_s": cpu,
-                "missed_captures": self.missed_captures, "max_lag_s": self.max_lag_s}
+        return {
+            "render_s": list(self.render_s),
+            "cpu_s": cpu,
+            "missed_captures": self.missed_captures,
+            "max_lag_s": self.max_lag_s,
+        }
 
     def crash(self, how: str) -> None:
         """Test hook: fail the physics thread ('raise') or end the process ('exit')."""
@@ -148,8 +155,9 @@ class SimCore:
 
     def _publish_state(self) -> None:
         w = self.world
-        self.state.write(np.concatenate((
-            [self._t0 + w.time, w.time], w.q, w.points_world().ravel())))
+        self.state.write(
+            np.concatenate(([self._t0 + w.time, w.time], w.q, w.points_world().ravel()))
+        )
 
     def _physics_loop(self) -> None:
         world, dt = self.world, self.world.physics_dt
@@ -172,8 +180,16 @@ class SimCore:
                         self._publish_state()
                 self.max_lag_s = max(self.max_lag_s, lag - n * dt)
                 self.cpu_s["physics"] = time.thread_time() - cpu0
-                self.stats.write(np.array([self.max_lag_s, self.missed_captures,
-                                           self.cpu_s["physics"], self.cpu_s["render"]]))
+                self.stats.write(
+                    np.array(
+                        [
+                            self.max_lag_s,
+                            self.missed_captures,
+                            self.cpu_s["physics"],
+                            self.cpu_s["render"],
+                        ]
+                    )
+                )
                 time.sleep(dt)
         finally:
             self.cpu_s["physics"] = time.thread_time() - cpu0
@@ -184,8 +200,9 @@ class SimCore:
         cpu0 = time.thread_time()
         rig = self.world.rig
         # renderers of this thread: an OpenGL context is current in one thread
-        renderers = [make_renderer(self.world.model, c.height, c.width)
-                     for c in (rig.left, rig.right)]
+        renderers = [
+            make_renderer(self.world.model, c.height, c.width) for c in (rig.left, rig.right)
+        ]
         period = 1.0 / self.camera_rate_hz
         start = time.monotonic()
         k = 0
@@ -224,9 +241,17 @@ def _sleep_until(t: float) -> None:
         time.sleep(remaining)
 
 
-def child_main(conn: Connection, shm_name: str, layout: Layout, setup: Any, rig: Any,
-               camera_rate_hz: float, latency_s: float, nice: int,
-               render_threads: int | None) -> None:
+def child_main(
+    conn: Connection,
+    shm_name: str,
+    layout: Layout,
+    setup: Any,
+    rig: Any,
+    camera_rate_hz: float,
+    latency_s: float,
+    nice: int,
+    render_threads: int | None,
+) -> None:
     """The simulator process: build the world, then serve the parent's requests.
 
     Args:

@@ -59,8 +59,13 @@ class FixedRate:
         spin_s: Spin this long before each deadline [s] (0: sleep only).
     """
 
-    def __init__(self, period: float, clock: Clock = time.monotonic, sleep: Sleep = time.sleep,
-                 spin_s: float = 0.0002) -> None:
+    def __init__(
+        self,
+        period: float,
+        clock: Clock = time.monotonic,
+        sleep: Sleep = time.sleep,
+        spin_s: float = 0.0002,
+    ) -> None:
         self.period = _positive("period [s]", period)
         if not (math.isfinite(spin_s) and spin_s >= 0):
             raise InvalidInputError(f"spin_s [s] must be finite and >= 0, got {spin_s}")

@@ -60,9 +60,11 @@ JACOBIANS = ("current", "desired", "mean")
 OUTCOMES = ("reached", "stalled", "left-image", "singular", "unsettled")
 #: Displacement kinds and the largest magnitude of each ([deg] for rotations, [m] for depth).
 KINDS = {"rz": 180.0, "rx": 180.0, "tz": 0.5}
-KIND_TEXT = {"rz": "rotation about the optical axis [deg]",
-             "rx": "rotation about an axis in the image plane [deg]",
-             "tz": "translation in depth [m]"}
+KIND_TEXT = {
+    "rz": "rotation about the optical axis [deg]",
+    "rx": "rotation about an axis in the image plane [deg]",
+    "tz": "translation in depth [m]",
+}
 #: Default levels. On the Panda's default rig (optical axes 45 deg from the tool's axis) a
 #: rotation of 120 deg or more about the optical axis found no admissible pair in 40 draws
 #: (joint limits): such levels are accepted and report the pairs they could draw.
@@ -98,7 +100,8 @@ def parse_level(text: str) -> tuple[str, float]:
         raise InvalidInputError(
             f"basins: --levels: {text!r} is not a displacement level: KIND:MAGNITUDE with KIND "
             + ", ".join(f"{k} (0, {v:g}]" for k, v in KINDS.items())
-            + " (degrees for rz and rx, metres for tz)")
+            + " (degrees for rz and rx, metres for tz)"
+        )
     return kind, value
 
 
@@ -184,8 +187,9 @@ def displacement_axis(kind: str, axis: FloatArray, rng: np.random.Generator) -> 
     return u / np.linalg.norm(u)
 
 
-def displaced_pose(pose: pin.SE3, centre: FloatArray, kind: str, magnitude: float,
-                   u: FloatArray) -> pin.SE3:
+def displaced_pose(
+    pose: pin.SE3, centre: FloatArray, kind: str, magnitude: float, u: FloatArray
+) -> pin.SE3:
     """The tool pose moved by ``magnitude`` ([deg] or [m]) along or about ``u`` (through
     ``centre`` [m] for rotations)."""
     if kind == "tz":
@@ -194,8 +198,14 @@ def displaced_pose(pose: pin.SE3, centre: FloatArray, kind: str, magnitude: floa
     return pin.SE3(R @ pose.rotation, centre + R @ (pose.translation - centre))
 
 
-def solve_ik(setup: RobotSetup, target: pin.SE3, q0: FloatArray, iterations: int = 200,
-             damping: float = 1e-6, tol: float = 1e-8) -> FloatArray | None:
+def solve_ik(
+    setup: RobotSetup,
+    target: pin.SE3,
+    q0: FloatArray,
+    iterations: int = 200,
+    damping: float = 1e-6,
+    tol: float = 1e-8,
+) -> FloatArray | None:
     """Damped least squares for the tool frame at ``target`` from q0, each iterate clipped to
     the joint limits; None if the pose error stays above sqrt(tol) ([m], [rad])."""
     model = setup.model
@@ -216,8 +226,9 @@ def solve_ik(setup: RobotSetup, target: pin.SE3, q0: FloatArray, iterations: int
     return None
 
 
-def draw_pair(setup: RobotSetup, kind: str, magnitude: float, rng: np.random.Generator,
-              attempts: int) -> tuple[FloatArray, FloatArray, int] | None:
+def draw_pair(
+    setup: RobotSetup, kind: str, magnitude: float, rng: np.random.Generator, attempts: int
+) -> tuple[FloatArray, FloatArray, int] | None:
     """(q_start, q_goal, attempts used) of an admissible pair, or None."""
     model, rig = setup.model, setup.rig
     data = model.createData()
@@ -251,18 +262,34 @@ def _visible(rig: StereoRig, pts: FloatArray) -> bool:
 
 
 @functools.lru_cache(maxsize=32)
-def _controller(name: str, law: str, jacobian: str, gain: float,
-                dt: float) -> StereoServoController:
+def _controller(
+    name: str, law: str, jacobian: str, gain: float, dt: float
+) -> StereoServoController:
     setup = robot(name)
-    return StereoServoController(setup.model, setup.tool_frame, setup.rig, setup.points_tool,
-                                 law=law, gain=gain, dt=dt, jacobian=jacobian,
-                                 damping=setup.damping, q_rest=setup.q_rest)
+    return StereoServoController(
+        setup.model,
+        setup.tool_frame,
+        setup.rig,
+        setup.points_tool,
+        law=law,
+        gain=gain,
+        dt=dt,
+        jacobian=jacobian,
+        damping=setup.damping,
+        q_rest=setup.q_rest,
+    )
 
 
-def servo_outcome(setup: RobotSetup, ctrl: StereoServoController, q_start: FloatArray,
-                  q_goal: FloatArray, steps: int, goal_noise_px: float = 0.0,
-                  noise_px: float = 0.0, rng: np.random.Generator | None = None,
-                  ) -> tuple[str, float, int, FloatArray]:
+def servo_outcome(
+    setup: RobotSetup,
+    ctrl: StereoServoController,
+    q_start: FloatArray,
+    q_goal: FloatArray,
+    steps: int,
+    goal_noise_px: float = 0.0,
+    noise_px: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> tuple[str, float, int, FloatArray]:
     """Run one law from q_start to q_goal: (outcome, final 3-D error [m], cycles, final q).
 
     With noise (Gaussian on s* once [px], on s every cycle [px], drawn from ``rng``) every
@@ -327,8 +354,14 @@ def _visible_now(rig: StereoRig, pts: FloatArray) -> bool:
     return bool(np.all(fj.depths > 1e-3) and rig.in_images(fj.features).all())
 
 
-def pose_fit_check(setup: RobotSetup, camera: str, q_stall: FloatArray, q_goal: FloatArray,
-                   rng: np.random.Generator, starts: int = 16) -> StallCheck:
+def pose_fit_check(
+    setup: RobotSetup,
+    camera: str,
+    q_stall: FloatArray,
+    q_goal: FloatArray,
+    rng: np.random.Generator,
+    starts: int = 16,
+) -> StallCheck:
     """The stalled pose against the best reprojection fit of s* in ``camera`` over many starts
     (the goal pose, the stalled pose and random poses around the goal)."""
     from scipy.optimize import least_squares
@@ -363,21 +396,28 @@ def pose_fit_check(setup: RobotSetup, camera: str, q_stall: FloatArray, q_goal: 
     x0s = [vec(goal), vec(stall)]
     for _ in range(starts):
         R = pin.exp3(rng.normal(size=3) * rng.uniform(0, math.pi) / math.sqrt(3))
-        x0s.append(np.concatenate([pin.log3(R @ goal.rotation),
-                                   goal.translation + rng.uniform(-0.05, 0.05, 3)]))
+        x0s.append(
+            np.concatenate(
+                [pin.log3(R @ goal.rotation), goal.translation + rng.uniform(-0.05, 0.05, 3)]
+            )
+        )
     fits = [least_squares(residual, x0, method="lm", xtol=1e-12, ftol=1e-12) for x0 in x0s]
     best = min(fits, key=lambda f: f.cost)
     n = P.shape[0] * 2
     rms = lambda r: float(np.sqrt(np.mean(r * r)))  # noqa: E731
     x_stall = vec(stall)
-    near = least_squares(residual, x_stall + rng.normal(scale=1e-3, size=6), method="lm",
-                         xtol=1e-12, ftol=1e-12)
+    near = least_squares(
+        residual, x_stall + rng.normal(scale=1e-3, size=6), method="lm", xtol=1e-12, ftol=1e-12
+    )
     local = float(np.linalg.norm(world(near.x) - world(x_stall), axis=1).mean()) < 2e-3
     stall_rms = rms(residual(x_stall))
     global_rms = float(np.sqrt(2 * best.cost / n))
     dist = float(np.linalg.norm(world(x_stall) - world(best.x), axis=1).mean())
-    verdict = ("second solution of the pose" if stall_rms <= global_rms + 0.05
-               else "local minimum of the law")
+    verdict = (
+        "second solution of the pose"
+        if stall_rms <= global_rms + 0.05
+        else "local minimum of the law"
+    )
     return StallCheck(stall_rms, global_rms, dist, local, verdict)
 
 
@@ -406,21 +446,33 @@ def weak_rig(setup: RobotSetup, rng: np.random.Generator) -> tuple[StereoRig, in
     return perturb_rig(rig, WEAK_ROTATION_DEG, WEAK_SHIFT_M, rng).with_fundamental(F), n
 
 
-def run_weak(task: BasinTask, setup: RobotSetup, qs: FloatArray, qg: FloatArray,
-             rng: np.random.Generator) -> tuple[dict[str, RunOutcome], int]:
+def run_weak(
+    task: BasinTask, setup: RobotSetup, qs: FloatArray, qg: FloatArray, rng: np.random.Generator
+) -> tuple[dict[str, RunOutcome], int]:
     """The stacked and constrained laws with a weakly calibrated rig, per weak Jacobian."""
     rig, n = weak_rig(setup, rng)
     runs: dict[str, RunOutcome] = {}
     for law in WEAK_LAWS:
         for jac in WEAK_JACOBIANS:
-            ctrl = StereoServoController(setup.model, setup.tool_frame, rig, setup.points_tool,
-                                         law=law, gain=task.gain, dt=task.dt, jacobian=jac,
-                                         damping=setup.damping, q_rest=setup.q_rest,
-                                         accelerate="numpy", stall_floor_px=None)
+            ctrl = StereoServoController(
+                setup.model,
+                setup.tool_frame,
+                rig,
+                setup.points_tool,
+                law=law,
+                gain=task.gain,
+                dt=task.dt,
+                jacobian=jac,
+                damping=setup.damping,
+                q_rest=setup.q_rest,
+                accelerate="numpy",
+                stall_floor_px=None,
+            )
             noise = np.random.default_rng(task.seed + 1)  # the same draws for every law
             try:
-                outcome, err3, k, _ = servo_outcome(setup, ctrl, qs, qg, task.steps,
-                                                    WEAK_GOAL_NOISE_PX, WEAK_NOISE_PX, noise)
+                outcome, err3, k, _ = servo_outcome(
+                    setup, ctrl, qs, qg, task.steps, WEAK_GOAL_NOISE_PX, WEAK_NOISE_PX, noise
+                )
             except ConstrainedServoError:
                 outcome, err3, k = "singular", math.nan, 0
             runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, k, None)
@@ -436,13 +488,15 @@ def run_pair(task: BasinTask) -> BasinOutcome:
     rng = np.random.default_rng(task.seed)
     pair = draw_pair(setup, kind, mag, rng, task.attempts)
     if pair is None:
-        return BasinOutcome(task.level, task.pair, False, task.attempts, {},
-                            time.perf_counter() - t0, task.weak)
+        return BasinOutcome(
+            task.level, task.pair, False, task.attempts, {}, time.perf_counter() - t0, task.weak
+        )
     qs, qg, used = pair
     if task.weak:
         weak_runs, n = run_weak(task, setup, qs, qg, rng)
-        return BasinOutcome(task.level, task.pair, True, used, weak_runs,
-                            time.perf_counter() - t0, True, n)
+        return BasinOutcome(
+            task.level, task.pair, True, used, weak_runs, time.perf_counter() - t0, True, n
+        )
     runs: dict[str, RunOutcome] = {}
     for law in task.laws:
         for jac in task.jacobians:
@@ -472,12 +526,39 @@ def tasks(ctx: Context) -> list[BasinTask]:
     vd.check_band(ctx.margin, "basins: --margin (practical margin)")
     levels = _levels(ctx)
     laws, jacs = tuple(ctx.laws), tuple(ctx.jacobians)
-    main = [BasinTask(lv, i, ctx.robot, ctx.seed_of(li, i), laws, jacs, ctx.steps, ctx.dt,
-                      ctx.gain, ctx.attempts)
-            for li, lv in enumerate(levels) for i in range(ctx.pairs)]
-    weak = [BasinTask(lv, i, ctx.robot, ctx.seed_of(li, i), WEAK_LAWS, WEAK_JACOBIANS,
-                      ctx.steps, ctx.dt, ctx.gain, ctx.attempts, True)
-            for li, lv in enumerate(levels) for i in range(ctx.weak_pairs)]
+    main = [
+        BasinTask(
+            lv,
+            i,
+            ctx.robot,
+            ctx.seed_of(li, i),
+            laws,
+            jacs,
+            ctx.steps,
+            ctx.dt,
+            ctx.gain,
+            ctx.attempts,
+        )
+        for li, lv in enumerate(levels)
+        for i in range(ctx.pairs)
+    ]
+    weak = [
+        BasinTask(
+            lv,
+            i,
+            ctx.robot,
+            ctx.seed_of(li, i),
+            WEAK_LAWS,
+            WEAK_JACOBIANS,
+            ctx.steps,
+            ctx.dt,
+            ctx.gain,
+            ctx.attempts,
+            True,
+        )
+        for li, lv in enumerate(levels)
+        for i in range(ctx.weak_pairs)
+    ]
     return main + weak
 
 
@@ -495,33 +576,48 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
                 key = f"{law}/{jac}"
                 outs = [r.runs[key] for r in mine if key in r.runs]
                 n = len(outs)
-                cell: dict[str, Any] = {"level": lv, "law": law, "jacobian": jac, "pairs": n,
-                                        "pairs_not_found": len(drawn) - len(mine)}
+                cell: dict[str, Any] = {
+                    "level": lv,
+                    "law": law,
+                    "jacobian": jac,
+                    "pairs": n,
+                    "pairs_not_found": len(drawn) - len(mine),
+                }
                 for o in OUTCOMES:
                     p, lo, hi = wilson(sum(x.outcome == o for x in outs), n)
                     cell[o] = p
                     cell[f"{o}_ci95"] = [lo, hi]
                 checks = [x.check for x in outs if x.check is not None]
                 cell["stall_checks"] = len(checks)
-                cell["stall_local_minima"] = sum(c.verdict == "local minimum of the law"
-                                                 for c in checks)
-                cell["stall_second_pose"] = sum(c.verdict == "second solution of the pose"
-                                                for c in checks)
+                cell["stall_local_minima"] = sum(
+                    c.verdict == "local minimum of the law" for c in checks
+                )
+                cell["stall_second_pose"] = sum(
+                    c.verdict == "second solution of the pose" for c in checks
+                )
                 if checks:
                     cell["stall_rms_px_median"] = float(np.median([c.stall_rms_px for c in checks]))
                     cell["global_rms_px_max"] = float(max(c.global_rms_px for c in checks))
                     cell["stall_distance_m_median"] = float(
-                        np.median([c.pose_distance_m for c in checks]))
+                        np.median([c.pose_distance_m for c in checks])
+                    )
                 reached = [x.error_3d_m for x in outs if x.outcome == "stalled"]
                 cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
                 cells.append(cell)
     found = [r for r in results if r.found]
-    return {"levels": levels, "laws": list(ctx.laws), "jacobians": list(ctx.jacobians),
-            "pairs_per_level": ctx.pairs, "steps": ctx.steps, "dt": ctx.dt, "gain": ctx.gain,
-            "cells": cells, "pair_seconds_mean": float(np.mean([r.seconds for r in found]))
-            if found else None,
-            "draw_attempts_mean": float(np.mean([r.attempts for r in found])) if found else None,
-            "weak": summarize_weak(ctx, levels, weak)}
+    return {
+        "levels": levels,
+        "laws": list(ctx.laws),
+        "jacobians": list(ctx.jacobians),
+        "pairs_per_level": ctx.pairs,
+        "steps": ctx.steps,
+        "dt": ctx.dt,
+        "gain": ctx.gain,
+        "cells": cells,
+        "pair_seconds_mean": float(np.mean([r.seconds for r in found])) if found else None,
+        "draw_attempts_mean": float(np.mean([r.attempts for r in found])) if found else None,
+        "weak": summarize_weak(ctx, levels, weak),
+    }
 
 
 def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome]) -> dict[str, Any]:
@@ -540,21 +636,29 @@ def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome])
                 cell[f"{law}_reached"], cell[f"{law}_reached_ci95"] = p, [lo, hi]
                 errs[law] = np.array([o.error_3d_m for o in outs])
                 st.with_ci(cell, f"{law}_error_3d_m", st.mean_ci(errs[law], ctx.seed + li + ji))
-            st.with_ci(cell, "constrained_minus_stereo_m",
-                       st.difference_ci(errs["constrained"], errs["stereo"],
-                                        ctx.seed + 7 * li + ji))
+            st.with_ci(
+                cell,
+                "constrained_minus_stereo_m",
+                st.difference_ci(errs["constrained"], errs["stereo"], ctx.seed + 7 * li + ji),
+            )
             cells.append(cell)
     corr = [r.correspondences for r in results if r.found]
-    return {"cells": cells, "equivalence_margin_m": ctx.margin,
-            "rotation_deg": WEAK_ROTATION_DEG, "shift_m": WEAK_SHIFT_M,
-            "noise_px": WEAK_NOISE_PX, "correspondences": [min(corr), max(corr)] if corr else None,
-            "pairs_per_level": ctx.weak_pairs}
+    return {
+        "cells": cells,
+        "equivalence_margin_m": ctx.margin,
+        "rotation_deg": WEAK_ROTATION_DEG,
+        "shift_m": WEAK_SHIFT_M,
+        "noise_px": WEAK_NOISE_PX,
+        "correspondences": [min(corr), max(corr)] if corr else None,
+        "pairs_per_level": ctx.weak_pairs,
+    }
 
 
 def _weak_ruling(c: dict[str, Any], margin: float) -> vd.Ruling:
     iv = vd.Interval(c["constrained_minus_stereo_m"], *c["constrained_minus_stereo_m_ci95"])
-    return vd.interval_effect_verdict(iv, margin, -1, "constrained - stacked", n=c["pairs"],
-                                      digits=3, scale=1e3, unit="mm")
+    return vd.interval_effect_verdict(
+        iv, margin, -1, "constrained - stacked", n=c["pairs"], digits=3, scale=1e3, unit="mm"
+    )
 
 
 def weak_sentence(w: dict[str, Any]) -> str:
@@ -566,12 +670,16 @@ def weak_sentence(w: dict[str, Any]) -> str:
     margin = w.get("equivalence_margin_m", MARGIN_M)
     rul = [(c, _weak_ruling(c, margin)) for c in cells]
     better = [c for c, r in rul if r.verdict == vd.QUALITATIVE]
-    none = [c for c, r in rul if r.verdict == vd.CONTRADICTED
-            and c["constrained_minus_stereo_m_ci95"][0] <= 0]
+    none = [
+        c
+        for c, r in rul
+        if r.verdict == vd.CONTRADICTED and c["constrained_minus_stereo_m_ci95"][0] <= 0
+    ]
     worse = [c for c in cells if c["constrained_minus_stereo_m_ci95"][0] > 0]
     span = ", ".join(
         f"{c['level']} J {c['jacobian']}: {1e3 * c['constrained_minus_stereo_m']:+.3g} mm"
-        for c in cells)
+        for c in cells
+    )
     m = f"{1e3 * margin:g} mm"
 
     def where(cs: list[dict[str, Any]]) -> str:
@@ -588,8 +696,10 @@ def weak_sentence(w: dict[str, Any]) -> str:
     rest = len(cells) - len(better) - len(none) - len(worse)
     if rest:
         parts.append(f"{rest} {'cell is' if rest == 1 else 'cells are'} undecided")
-    return (f"Constrained - stacked final 3-D error (paired, 95 % bootstrap): {span}. With a "
-            f"practical margin of {m}: " + "; ".join(parts) + ".")
+    return (
+        f"Constrained - stacked final 3-D error (paired, 95 % bootstrap): {span}. With a "
+        f"practical margin of {m}: " + "; ".join(parts) + "."
+    )
 
 
 def _x(level: str) -> float:
@@ -607,7 +717,10 @@ def figure_panels(s: dict[str, Any]) -> dict[str, Series]:
         if c["pairs"] == 0:
             continue
         panel = panels.setdefault(f"{kind}, J {c['jacobian']}", {})
-        panel.setdefault(c["law"], []).append((_x(c["level"]), c["reached"], *c["reached_ci95"]))
+        low, high = c["reached_ci95"]
+        panel.setdefault(c["law"], []).append(
+            (_x(c["level"]), float(c["reached"]), float(low), float(high))
+        )
     return panels
 
 
@@ -620,8 +733,10 @@ def _pct(c: dict[str, Any], o: str) -> str:
 
 def table_rows(s: dict[str, Any]) -> list[list[Any]]:
     """The Markdown table: one row per level, law and Jacobian."""
-    return [[c["level"], c["law"], c["jacobian"], c["pairs"]] + [_pct(c, o) for o in OUTCOMES]
-            for c in s["cells"]]
+    return [
+        [c["level"], c["law"], c["jacobian"], c["pairs"]] + [_pct(c, o) for o in OUTCOMES]
+        for c in s["cells"]
+    ]
 
 
 def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Report) -> None:
@@ -632,23 +747,34 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
         f"damped least squares), noiseless, gain {s['gain']:g} /s, period {s['dt']:g} s, at "
         f"most {s['steps']} cycles. Levels: rz = rotation about the rig's mean optical axis "
         "[deg], rx = about a random axis in the image plane [deg], tz = translation in depth "
-        "[m], about the control points' centroid. Percent of pairs with 95 % Wilson intervals.")
+        "[m], about the control points' centroid. Percent of pairs with 95 % Wilson intervals."
+    )
     rep.heading("Outcomes per level, law and Jacobian")
     rep.table(["level", "law", "J", "pairs"] + [f"{o} [%]" for o in OUTCOMES], table_rows(s))
     short = [c for c in s["cells"] if c["pairs_not_found"]]
     if short:
-        rep.text("Levels with fewer pairs than asked (no admissible pair within "
-                 f"{ctx.attempts} draws): " + ", ".join(sorted({
-                     f"{c['level']} ({c['pairs']})" for c in short})) + ".")
+        rep.text(
+            "Levels with fewer pairs than asked (no admissible pair within "
+            f"{ctx.attempts} draws): "
+            + ", ".join(sorted({f"{c['level']} ({c['pairs']})" for c in short}))
+            + "."
+        )
     panels = figure_panels(s)
     if panels:
         xl = {k: KIND_TEXT[k.split(",")[0]] for k in panels}
-        rep.figure(ci_figures.curves_with_ci(panels, xl, "reached fraction",
-                                             "Convergence basins: reached fraction per law",
-                                             ncols=len(s["jacobians"])),
-                   "basins_reached.png", "Fraction of pairs reaching the goal against the "
-                   "displacement, per law, one panel per displacement kind and Jacobian "
-                   "(95 % Wilson intervals)")
+        rep.figure(
+            ci_figures.curves_with_ci(
+                panels,
+                xl,
+                "reached fraction",
+                "Convergence basins: reached fraction per law",
+                ncols=len(s["jacobians"]),
+            ),
+            "basins_reached.png",
+            "Fraction of pairs reaching the goal against the "
+            "displacement, per law, one panel per displacement kind and Jacobian "
+            "(95 % Wilson intervals)",
+        )
     w = s["weak"]
     if w["cells"] and w["correspondences"]:
         rep.heading("Weak calibration: a miscalibrated model, F from a few correspondences")
@@ -661,22 +787,46 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
             f"model) and whose F was estimated from {w['correspondences'][0]}-"
             f"{w['correspondences'][1]} correspondences with {w['noise_px']:g} px noise; J at "
             "the current pose of that model, at the goal, or Broyden's online estimate (from "
-            "the goal Jacobian with depths x 1.5). Numpy step.")
-        rep.table(["level", "J", "pairs", "stacked reached [%]", "constrained reached [%]",
-                   "stacked 3-D error [mm]", "constrained 3-D error [mm]",
-                   "constrained - stacked [mm]"],
-                  [[c["level"], c["jacobian"], c["pairs"]]
-                   + [f"{100 * c[f'{law}_reached']:.0f} [{100 * c[f'{law}_reached_ci95'][0]:.0f}, "
-                      f"{100 * c[f'{law}_reached_ci95'][1]:.0f}]" if c["pairs"] else "-"
-                      for law in WEAK_LAWS]
-                   + [_mm(c, "stereo_error_3d_m"), _mm(c, "constrained_error_3d_m"),
-                      _mm(c, "constrained_minus_stereo_m")] for c in w["cells"]])
+            "the goal Jacobian with depths x 1.5). Numpy step."
+        )
+        rep.table(
+            [
+                "level",
+                "J",
+                "pairs",
+                "stacked reached [%]",
+                "constrained reached [%]",
+                "stacked 3-D error [mm]",
+                "constrained 3-D error [mm]",
+                "constrained - stacked [mm]",
+            ],
+            [
+                [c["level"], c["jacobian"], c["pairs"]]
+                + [
+                    f"{100 * c[f'{law}_reached']:.0f} [{100 * c[f'{law}_reached_ci95'][0]:.0f}, "
+                    f"{100 * c[f'{law}_reached_ci95'][1]:.0f}]"
+                    if c["pairs"]
+                    else "-"
+                    for law in WEAK_LAWS
+                ]
+                + [
+                    _mm(c, "stereo_error_3d_m"),
+                    _mm(c, "constrained_error_3d_m"),
+                    _mm(c, "constrained_minus_stereo_m"),
+                ]
+                for c in w["cells"]
+            ],
+        )
         rep.text(weak_sentence(w))
     rep.heading("Stalled monocular runs against the global pose fit")
     rep.text(stall_sentence(s))
-    rep.text(f"Mean wall time per pair (all {len(s['laws']) * len(s['jacobians'])} runs): "
-             f"{s['pair_seconds_mean']:.2f} s; mean draws per admissible pair: "
-             f"{s['draw_attempts_mean']:.2f}." if s["pair_seconds_mean"] else "No pair drawn.")
+    rep.text(
+        f"Mean wall time per pair (all {len(s['laws']) * len(s['jacobians'])} runs): "
+        f"{s['pair_seconds_mean']:.2f} s; mean draws per admissible pair: "
+        f"{s['draw_attempts_mean']:.2f}."
+        if s["pair_seconds_mean"]
+        else "No pair drawn."
+    )
 
 
 def _mm(c: dict[str, Any], key: str) -> str:
@@ -696,17 +846,20 @@ def stall_sentence(s: dict[str, Any]) -> str:
     second = sum(c["stall_second_pose"] for c in cells)
     worst = max(c["global_rms_px_max"] for c in cells)
     med = float(np.median([c["stall_rms_px_median"] for c in cells]))
-    return (f"{n} stalled monocular runs checked: {local} are local minima of the law (s* "
-            f"reprojected at the stalled pose with a median {med:.2g} px RMS, while the global "
-            f"least-squares pose fits it to at most {worst:.2g} px), {second} are second "
-            "solutions of the pose (the stalled pose reprojects s* as well as the global fit).")
+    return (
+        f"{n} stalled monocular runs checked: {local} are local minima of the law (s* "
+        f"reprojected at the stalled pose with a median {med:.2g} px RMS, while the global "
+        f"least-squares pose fits it to at most {worst:.2g} px), {second} are second "
+        "solutions of the pose (the stalled pose reprojects s* as well as the global fit)."
+    )
 
 
 def _reached_counts(s: dict[str, Any], laws: tuple[str, ...]) -> tuple[int, int]:
-    cs = [c for c in s["cells"] if c["law"] in laws and c["jacobian"] == "current"
-          and c["pairs"]]
-    return (int(round(sum(c["reached"] * c["pairs"] for c in cs))),
-            int(sum(c["pairs"] for c in cs)))
+    cs = [c for c in s["cells"] if c["law"] in laws and c["jacobian"] == "current" and c["pairs"]]
+    return (
+        int(round(sum(c["reached"] * c["pairs"] for c in cs))),
+        int(sum(c["pairs"] for c in cs)),
+    )
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
@@ -716,14 +869,23 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     k_st, n_st = _reached_counts(s, ("stereo",))
     k_mo, n_mo = _reached_counts(s, ("left", "right"))
     if not (n_st and n_mo):
-        return [Claim("(implied) two cameras servo more reliably than one", "not testable",
-                      "no current-Jacobian runs of the mono and stereo laws", 0)]
+        return [
+            Claim(
+                "(implied) two cameras servo more reliably than one",
+                "not testable",
+                "no current-Jacobian runs of the mono and stereo laws",
+                0,
+            )
+        ]
     iv = vd.proportion_difference(k_st, n_st, k_mo, n_mo)
-    out = [Claim.ruled("(implied) two cameras servo more reliably than one",
-                       vd.direction_verdict(iv, 0.0, +1, "reached fraction stereo - mono",
-                                            n=n_st, digits=2),
-                       f"current J, pooled over the levels: stereo {k_st}/{n_st}, mono (left "
-                       f"and right) {k_mo}/{n_mo}; Newcombe interval")]
+    out = [
+        Claim.ruled(
+            "(implied) two cameras servo more reliably than one",
+            vd.direction_verdict(iv, 0.0, +1, "reached fraction stereo - mono", n=n_st, digits=2),
+            f"current J, pooled over the levels: stereo {k_st}/{n_st}, mono (left "
+            f"and right) {k_mo}/{n_mo}; Newcombe interval",
+        )
+    ]
     w = s.get("weak", {})
     cells = [c for c in w.get("cells", []) if c["pairs"] > 1]
     margin = w.get("equivalence_margin_m", MARGIN_M)
@@ -731,9 +893,14 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         mine = [c for c in cells if c["jacobian"] == jac]
         r = vd.combine([(c["level"], _weak_ruling(c, margin)) for c in mine])
         r = r._replace(n=sum(c["pairs"] for c in mine))
-        out.append(Claim.ruled(f"eq. 9 (constrained) beats eq. 4 (stacked) when J and F come "
-                               f"from weak calibration (J {jac})", r,
-                               f"practical margin {1e3 * margin:g} mm; n: pairs over the levels"))
+        out.append(
+            Claim.ruled(
+                f"eq. 9 (constrained) beats eq. 4 (stacked) when J and F come "
+                f"from weak calibration (J {jac})",
+                r,
+                f"practical margin {1e3 * margin:g} mm; n: pairs over the levels",
+            )
+        )
     return out
 
 
@@ -741,8 +908,11 @@ def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
     parts = []
     for law in s["laws"]:
-        cs = [c for c in s["cells"] if c["law"] == law and c["jacobian"] == s["jacobians"][0]
-              and c["pairs"]]
+        cs = [
+            c
+            for c in s["cells"]
+            if c["law"] == law and c["jacobian"] == s["jacobians"][0] and c["pairs"]
+        ]
         if cs:
             parts.append(f"{law} {np.mean([c['reached'] for c in cs]):.2f}")
     return f"reached (J {s['jacobians'][0]}, mean over levels): " + ", ".join(parts)
@@ -755,21 +925,46 @@ STUDY = declare(
     positions=1,
     quick_positions=1,
     options=(
-        Option("--levels", str, list(DEFAULT_LEVELS), "displacement levels KIND:MAGNITUDE (rz, rx "
-               "[deg] up to 180; tz [m] up to 0.5)", nargs="+", quick=list(QUICK_LEVELS)),
+        Option(
+            "--levels",
+            str,
+            list(DEFAULT_LEVELS),
+            "displacement levels KIND:MAGNITUDE (rz, rx [deg] up to 180; tz [m] up to 0.5)",
+            nargs="+",
+            quick=list(QUICK_LEVELS),
+        ),
         Option("--pairs", int, 200, "start/goal pairs per level", low=1, high=100000, quick=2),
         Option("--laws", str, list(LAWS), "laws", nargs="+", choices=LAWS),
-        Option("--jacobians", str, list(JACOBIANS), "image Jacobians", nargs="+",
-               choices=JACOBIANS),
+        Option(
+            "--jacobians", str, list(JACOBIANS), "image Jacobians", nargs="+", choices=JACOBIANS
+        ),
         Option("--steps", int, 120, "max control cycles per run", low=5, high=100000, quick=60),
         Option("--dt", float, 0.05, "control period [s]", low=1e-4, high=0.5),
         Option("--gain", float, 6.0, "task gain [1/s]", low=1e-3, high=1e3),
-        Option("--weak-pairs", int, 10, "pairs per level of the weak-calibration section (0: "
-               "none)", low=0, high=100000, quick=2),
-        Option("--attempts", int, 40, "draws of a pair before a level gives up on it", low=1,
-               high=10000),
-        Option("--margin", float, MARGIN_M, "practical margin of 'eq. 9 beats eq. 4' under "
-               "weak calibration [m]", high=1.0),
+        Option(
+            "--weak-pairs",
+            int,
+            10,
+            "pairs per level of the weak-calibration section (0: none)",
+            low=0,
+            high=100000,
+            quick=2,
+        ),
+        Option(
+            "--attempts",
+            int,
+            40,
+            "draws of a pair before a level gives up on it",
+            low=1,
+            high=10000,
+        ),
+        Option(
+            "--margin",
+            float,
+            MARGIN_M,
+            "practical margin of 'eq. 9 beats eq. 4' under weak calibration [m]",
+            high=1.0,
+        ),
     ),
     trial=run_pair,
 )

@@ -125,8 +125,14 @@ def _estimate_fundamental(left: FloatArray, right: FloatArray) -> FloatArray:
     return np.asarray(estimate_fundamental(left, right, method="lmeds"), float)
 
 
-def believed_rig(true: StereoRig, kind: str, level: float, rng: np.random.Generator,
-                 workspace: FloatArray, f_noise_px: float) -> StereoRig:
+def believed_rig(
+    true: StereoRig,
+    kind: str,
+    level: float,
+    rng: np.random.Generator,
+    workspace: FloatArray,
+    f_noise_px: float,
+) -> StereoRig:
     """The rig the controller believes in for one calibration error.
 
     Args:
@@ -198,8 +204,11 @@ def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
     kin.update(setup.q_start)
     centre = 0.5 * (goal_pts.mean(0) + kin.points_world(setup.points_tool).mean(0))
     wrong = believed_rig(task.rig, task.kind, task.level, rng, centre, task.f_noise_px)
-    offset = (wrong.features(goal_pts, check=False) - task.rig.features(goal_pts, check=False)
-              if task.goal == "modelled" else np.zeros(4 * len(goal_pts)))
+    offset = (
+        wrong.features(goal_pts, check=False) - task.rig.features(goal_pts, check=False)
+        if task.goal == "modelled"
+        else np.zeros(4 * len(goal_pts))
+    )
     errors: dict[str, float] = {}
     ends: dict[str, str] = {}
     failures: dict[str, str] = {}
@@ -208,10 +217,25 @@ def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
     for law in LAWS:
         try:
             ctrl = StereoServoController(
-                setup.model, setup.tool_frame, wrong, setup.points_tool, law=law,
-                gain=STUDY_GAIN, dt=STUDY_DT, damping=setup.damping, q_rest=setup.q_rest)
-            tr = servo(setup, ctrl, task.steps, true_rig=task.rig, goal_noise_px=task.goal_noise_px,
-                       seed=task.seed, goal_transform=lambda s: s + offset)
+                setup.model,
+                setup.tool_frame,
+                wrong,
+                setup.points_tool,
+                law=law,
+                gain=STUDY_GAIN,
+                dt=STUDY_DT,
+                damping=setup.damping,
+                q_rest=setup.q_rest,
+            )
+            tr = servo(
+                setup,
+                ctrl,
+                task.steps,
+                true_rig=task.rig,
+                goal_noise_px=task.goal_noise_px,
+                seed=task.seed,
+                goal_transform=lambda s: s + offset,
+            )
         except ConstrainedServoError as e:
             failures[law] = f"{type(e).__name__}: {e}"
             continue
@@ -224,10 +248,15 @@ def run_calibration(task: CalibrationTask) -> CalibrationOutcome:
     if "stereo" in screws and "constrained" in screws:
         a, b = screws["stereo"], screws["constrained"]
         n = min(len(a), len(b))
-        rel = float(np.mean(np.linalg.norm(a[:n] - b[:n], axis=1)
-                            / np.maximum(np.linalg.norm(a[:n], axis=1), 1e-12)))
-    return CalibrationOutcome(task.position, task.kind, task.level, task.goal, errors, gj, rel,
-                              failures, ends)
+        rel = float(
+            np.mean(
+                np.linalg.norm(a[:n] - b[:n], axis=1)
+                / np.maximum(np.linalg.norm(a[:n], axis=1), 1e-12)
+            )
+        )
+    return CalibrationOutcome(
+        task.position, task.kind, task.level, task.goal, errors, gj, rel, failures, ends
+    )
 
 
 def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
@@ -243,8 +272,12 @@ def tasks(ctx: Context) -> list[CalibrationTask]:
     vd.check_band(ctx.margin, "calibration: --margin (equivalence margin)")
     conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
     if ctx.trials:  # as many positions as --trials needs; the summary reports them
-        per_position = sum(1 for kind, _ in conds for goal in GOALS
-                           if not (kind in ("exact", "fundamental") and goal == "modelled"))
+        per_position = sum(
+            1
+            for kind, _ in conds
+            for goal in GOALS
+            if not (kind in ("exact", "fundamental") and goal == "modelled")
+        )
         ctx.args.positions = -(-ctx.trials // per_position)
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
     out = []
@@ -254,9 +287,21 @@ def tasks(ctx: Context) -> list[CalibrationTask]:
                 if kind in ("exact", "fundamental") and goal == "modelled":
                     continue
                 # the same rig error for both goal modes; the same goal noise for every condition
-                out.append(CalibrationTask(i, ctx.robot, r.rig, kind, level, goal,
-                                           ctx.seed_of(i), ctx.seed_of(i, ci),
-                                           ctx.goal_noise, ctx.f_noise, ctx.steps))
+                out.append(
+                    CalibrationTask(
+                        i,
+                        ctx.robot,
+                        r.rig,
+                        kind,
+                        level,
+                        goal,
+                        ctx.seed_of(i),
+                        ctx.seed_of(i, ci),
+                        ctx.goal_noise,
+                        ctx.f_noise,
+                        ctx.steps,
+                    )
+                )
     return out
 
 
@@ -265,8 +310,10 @@ def _group(
 ) -> list[CalibrationOutcome]:
     if kind == "exact":
         return [r for r in results if r.kind == "exact"]
-    return sorted((r for r in results if r.kind == kind and r.level == level and r.goal == goal),
-                  key=lambda r: r.position)
+    return sorted(
+        (r for r in results if r.kind == kind and r.level == level and r.goal == goal),
+        key=lambda r: r.position,
+    )
 
 
 def _errs(group: list[CalibrationOutcome], law: str) -> FloatArray:
@@ -279,11 +326,14 @@ def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
         d["laws"][law] = st.describe(_errs(group, law), seed + j, prefix="error_3d_m_")
         ran = [r for r in group if law in r.error_3d_m and r.outcome]
         d["laws"][law]["outcomes"] = outcome_fractions(
-            [(r.outcome or {})[law] for r in ran], [r.error_3d_m[law] for r in ran],
-            seed + 20 + j)
+            [(r.outcome or {})[law] for r in ran], [r.error_3d_m[law] for r in ran], seed + 20 + j
+        )
     left, right, stereo = (_errs(group, k) for k in ("left", "right", "stereo"))
-    st.with_ci(d, "ratio_mono_over_stereo", st.bootstrap_ci(
-        [left, right, stereo], st.mono_ratio, seed + 7, paired=True))
+    st.with_ci(
+        d,
+        "ratio_mono_over_stereo",
+        st.bootstrap_ci([left, right, stereo], st.mono_ratio, seed + 7, paired=True),
+    )
     diff = np.abs(_errs(group, "constrained") - stereo)
     st.with_ci(d, "constrained_minus_stacked_abs_m", st.mean_ci(diff, seed + 8))
     st.with_ci(d, "gj_ratio", st.mean_ci([r.gj_ratio for r in group], seed + 9))
@@ -310,9 +360,16 @@ def summarize(ctx: Context, results: list[CalibrationOutcome]) -> dict[str, Any]
                 pts.append(c)
             kinds[kind]["goals"][goal] = pts
     sentences = _sentences(exact, kinds, results, ctx.seed, ctx.margin)
-    s = {"goal_noise_px": ctx.goal_noise, "f_noise_px": ctx.f_noise, "steps_max": ctx.steps,
-         "equivalence_margin_m": ctx.margin, "rig_geometry": DEFAULT_GEOMETRY.describe(),
-         "exact": exact, "kinds": kinds, "sentences": sentences}
+    s = {
+        "goal_noise_px": ctx.goal_noise,
+        "f_noise_px": ctx.f_noise,
+        "steps_max": ctx.steps,
+        "equivalence_margin_m": ctx.margin,
+        "rig_geometry": DEFAULT_GEOMETRY.describe(),
+        "exact": exact,
+        "kinds": kinds,
+        "sentences": sentences,
+    }
     sentences["few_correspondences"] = few_correspondences_sentence(s)
     return s
 
@@ -330,16 +387,23 @@ def few_correspondences_sentence(s: dict[str, Any]) -> str:
     def span(x: list[float], fmt: str) -> str:
         return f"{min(x):{fmt}}-{max(x):{fmt}}" if len(x) > 1 else f"{x[0]:{fmt}}"
 
-    return (f"With F estimated from {span(lv, 'g')} correspondences the constrained and stacked "
-            f"laws differ by {span(d, '.2g')} mm on average (|G J|/|J| = {span(g, '.2g')}, "
-            f"exact rig {s['exact']['gj_ratio']:.1g}): the controller's J is the exact cameras' "
-            "Jacobian and is not consistent with the estimated F, so G J != 0; the "
-            "constrained-vs-stacked study's sub-millimetre bound holds with an exact model "
-            "Jacobian, where G J = 0 up to the measurement noise.")
+    return (
+        f"With F estimated from {span(lv, 'g')} correspondences the constrained and stacked "
+        f"laws differ by {span(d, '.2g')} mm on average (|G J|/|J| = {span(g, '.2g')}, "
+        f"exact rig {s['exact']['gj_ratio']:.1g}): the controller's J is the exact cameras' "
+        "Jacobian and is not consistent with the estimated F, so G J != 0; the "
+        "constrained-vs-stacked study's sub-millimetre bound holds with an exact model "
+        "Jacobian, where G J = 0 up to the measurement noise."
+    )
 
 
-def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[CalibrationOutcome],
-               seed: int, margin: float = MARGIN_M) -> dict[str, str]:
+def _sentences(
+    exact: dict[str, Any],
+    kinds: dict[str, Any],
+    results: list[CalibrationOutcome],
+    seed: int,
+    margin: float = MARGIN_M,
+) -> dict[str, str]:
     out: dict[str, str] = {}
     for kind, k in kinds.items():
         for goal, pts in k["goals"].items():
@@ -350,21 +414,40 @@ def _sentences(exact: dict[str, Any], kinds: dict[str, Any], results: list[Calib
             stereo = _errs(grp, "stereo")
             mono = (_errs(grp, "left") + _errs(grp, "right")) / 2
             name = f"{k['label']} {lv:g} {k['unit']}, {goal} goal"
-            v1 = st.compare_sentence("stereo", "mono (mean of left and right)",
-                                     st.Interval(1 / top["ratio_mono_over_stereo"],
-                                                 1 / top["ratio_mono_over_stereo_ci95"][1],
-                                                 1 / top["ratio_mono_over_stereo_ci95"][0]),
-                                     "3-D error", ratio=True)
+            v1 = st.compare_sentence(
+                "stereo",
+                "mono (mean of left and right)",
+                st.Interval(
+                    1 / top["ratio_mono_over_stereo"],
+                    1 / top["ratio_mono_over_stereo_ci95"][1],
+                    1 / top["ratio_mono_over_stereo_ci95"][0],
+                ),
+                "3-D error",
+                ratio=True,
+            )
             ex_by_pos = {r.position: r.error_3d_m.get("stereo", np.nan) for r in ex}
             base = np.array([ex_by_pos.get(r.position, np.nan) for r in grp])
-            v2 = st.compare_sentence("the miscalibrated stereo law", "the exact one",
-                                     st.difference_ci(stereo, base, seed), "3-D error",
-                                     scale=1e3, unit="mm")
+            v2 = st.compare_sentence(
+                "the miscalibrated stereo law",
+                "the exact one",
+                st.difference_ci(stereo, base, seed),
+                "3-D error",
+                scale=1e3,
+                unit="mm",
+            )
             ec = _errs(grp, "constrained")
-            v3 = vd.equality_verdict(ec - stereo, margin, st.difference_ci(ec, stereo, seed + 1),
-                                     digits=2, scale=1e3, unit="mm")
-            out[f"{kind}/{goal}"] = (f"{name}: {v1.sentence} {v2.sentence} Constrained - "
-                                     f"stacked 3-D error: {v3.evidence}.")
+            v3 = vd.equality_verdict(
+                ec - stereo,
+                margin,
+                st.difference_ci(ec, stereo, seed + 1),
+                digits=2,
+                scale=1e3,
+                unit="mm",
+            )
+            out[f"{kind}/{goal}"] = (
+                f"{name}: {v1.sentence} {v2.sentence} Constrained - "
+                f"stacked 3-D error: {v3.evidence}."
+            )
             del mono
     return out
 
@@ -376,15 +459,27 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
         f"{s['goal_noise_px']:g} px; correspondences for F with {s['f_noise_px']:g} px noise in "
         f"a 0.3 m cube around the workspace. Each cell: mean over positions with its 95 % "
         "bootstrap interval. *Taught* goal: s* is what the true cameras saw at the goal; "
-        "*modelled* goal: s* is the goal projected through the controller's (wrong) rig.")
+        "*modelled* goal: s* is the goal projected through the controller's (wrong) rig."
+    )
     ex = s["exact"]
     rep.heading("Exact rig (control)")
-    rep.table(["law", "mean 3-D error [mm]", "95 % CI [mm]"],
-              [[law, 1e3 * ex["laws"][law]["error_3d_m_mean"],
-                _ci_mm(ex["laws"][law]["error_3d_m_mean_ci95"])] for law in LAWS], 3)
-    rep.text(f"|G J| / |J| = {ex['gj_ratio']:.2g}; constrained - stacked |delta| = "
-             f"{1e3 * ex['constrained_minus_stacked_abs_m']:.2g} mm (noiseless measurements, exact "
-             "rig: the laws coincide).")
+    rep.table(
+        ["law", "mean 3-D error [mm]", "95 % CI [mm]"],
+        [
+            [
+                law,
+                1e3 * ex["laws"][law]["error_3d_m_mean"],
+                _ci_mm(ex["laws"][law]["error_3d_m_mean_ci95"]),
+            ]
+            for law in LAWS
+        ],
+        3,
+    )
+    rep.text(
+        f"|G J| / |J| = {ex['gj_ratio']:.2g}; constrained - stacked |delta| = "
+        f"{1e3 * ex['constrained_minus_stacked_abs_m']:.2g} mm (noiseless measurements, exact "
+        "rig: the laws coincide)."
+    )
     panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
     gj_panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
     for kind, k in s["kinds"].items():
@@ -412,26 +507,45 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
                         continue
                     L = p["laws"][law]
                     panels.setdefault(k["label"], {}).setdefault(f"{law}, {goal}", []).append(
-                        (p["level"], 1e3 * L["error_3d_m_mean"], 1e3 * L["error_3d_m_mean_ci95"][0],
-                         1e3 * L["error_3d_m_mean_ci95"][1]))
+                        (
+                            p["level"],
+                            1e3 * L["error_3d_m_mean"],
+                            1e3 * L["error_3d_m_mean_ci95"][0],
+                            1e3 * L["error_3d_m_mean_ci95"][1],
+                        )
+                    )
                 gj_panels.setdefault(k["label"], {}).setdefault(f"|GJ|/|J|, {goal}", []).append(
-                    (p["level"], p["gj_ratio"], *p["gj_ratio_ci95"]))
+                    (p["level"], p["gj_ratio"], *p["gj_ratio_ci95"])
+                )
                 gj_panels[k["label"]].setdefault(f"|c - s| / |s| screw, {goal}", []).append(
-                    (p["level"], p["screw_rel_diff"], *p["screw_rel_diff_ci95"]))
-        rep.table(["goal", f"level [{k['unit']}]"] + [f"{law} [mm]" for law in LAWS]
-                  + ["mono / stereo", "|GJ|/|J|", "|constrained - stacked| [mm]"], rows, 3)
-        ends = [[goal, p["level"], *(outcome_cell(p["laws"][law]["outcomes"]) for law in LAWS)]
-                for goal, pts in k["goals"].items() for p in pts
-                if all("outcomes" in p["laws"][law] for law in LAWS)]
+                    (p["level"], p["screw_rel_diff"], *p["screw_rel_diff_ci95"])
+                )
+        rep.table(
+            ["goal", f"level [{k['unit']}]"]
+            + [f"{law} [mm]" for law in LAWS]
+            + ["mono / stereo", "|GJ|/|J|", "|constrained - stacked| [mm]"],
+            rows,
+            3,
+        )
+        ends = [
+            [goal, p["level"], *(outcome_cell(p["laws"][law]["outcomes"]) for law in LAWS)]
+            for goal, pts in k["goals"].items()
+            for p in pts
+            if all("outcomes" in p["laws"][law] for law in LAWS)
+        ]
         if ends:
-            rep.table(["goal", f"level [{k['unit']}]"]
-                      + [f"{law}: reached / stalled / settled elsewhere / unsettled"
-                         for law in LAWS], ends)
-            rep.text(f"How each run ended (reached: final 3-D error <= {1e3 * REACHED_3D_M:g} "
-                     f"mm and RMS image error <= {REACHED_PX:g} px; stalled: the controller's "
-                     "stall report; settled elsewhere: at rest, neither; unsettled: still "
-                     "moving at the cap), with the reached runs' mean 3-D error; the errors "
-                     "above are those of all runs.")
+            rep.table(
+                ["goal", f"level [{k['unit']}]"]
+                + [f"{law}: reached / stalled / settled elsewhere / unsettled" for law in LAWS],
+                ends,
+            )
+            rep.text(
+                f"How each run ended (reached: final 3-D error <= {1e3 * REACHED_3D_M:g} "
+                f"mm and RMS image error <= {REACHED_PX:g} px; stalled: the controller's "
+                "stall report; settled elsewhere: at rest, neither; unsettled: still "
+                "moving at the cap), with the reached runs' mean 3-D error; the errors "
+                "above are those of all runs."
+            )
         for goal in k["goals"]:
             rep.text(s["sentences"][f"{kind}/{goal}"])
         if kind == "fundamental" and s["sentences"].get("few_correspondences"):
@@ -480,42 +594,84 @@ def claims(s: dict[str, Any]) -> list[Claim]:
 
     r0 = ex["ratio_mono_over_stereo"]
     band = vd.relative_band(r0, TAUGHT_CHECK_FRACTION)
-    taught = vd.combine([(name, vd.check_verdict(
-        ratio(p), r0, band, "the exact rig's ratio", n=p.get("n"), digits=3))
-        for name, p in worst("taught")])
-    modelled = vd.combine([(name, vd.direction_verdict(ratio(p), 1.0, +1, "mono / stereo",
-                                                       n=p.get("n"), digits=3))
-                           for name, p in worst("modelled")])
+    taught = vd.combine(
+        [
+            (
+                name,
+                vd.check_verdict(
+                    ratio(p), r0, band, "the exact rig's ratio", n=p.get("n"), digits=3
+                ),
+            )
+            for name, p in worst("taught")
+        ]
+    )
+    modelled = vd.combine(
+        [
+            (name, vd.direction_verdict(ratio(p), 1.0, +1, "mono / stereo", n=p.get("n"), digits=3))
+            for name, p in worst("modelled")
+        ]
+    )
     out = [
-        Claim.ruled("Stereo is more accurate in 3-D than one camera, also with calibration "
-                    "errors: goals taught by showing (the paper's setting; a check)", taught,
-                    "with a taught goal an image-based law converges to s = s* whatever its "
-                    "calibration, and the mono and stacked laws never use F: the ratio is the "
-                    f"exact rig's ({ratio(ex).text(3)}) by construction, not a finding"),
-        Claim.ruled("Stereo is more accurate in 3-D than one camera, also with calibration "
-                    "errors: goals from a model of the goal (not the paper's setting)", modelled,
-                    "largest error of each kind"),
+        Claim.ruled(
+            "Stereo is more accurate in 3-D than one camera, also with calibration "
+            "errors: goals taught by showing (the paper's setting; a check)",
+            taught,
+            "with a taught goal an image-based law converges to s = s* whatever its "
+            "calibration, and the mono and stacked laws never use F: the ratio is the "
+            f"exact rig's ({ratio(ex).text(3)}) by construction, not a finding",
+        ),
+        Claim.ruled(
+            "Stereo is more accurate in 3-D than one camera, also with calibration "
+            "errors: goals from a model of the goal (not the paper's setting)",
+            modelled,
+            "largest error of each kind",
+        ),
     ]
-    exact_diff = st.Interval(ex["constrained_minus_stacked_abs_m"],
-                             *ex["constrained_minus_stacked_abs_m_ci95"])
-    out.append(Claim.ruled(
-        "Eq. 9 and eq. 4 coincide when the features come from real rigid points seen by the "
-        "modelled rig (G J = 0; a check)",
-        vd.check_verdict(exact_diff, 0.0, vd.Band(0.0, margin), "G J = 0 by construction",
-                         n=ex.get("n_pairs"), digits=2, scale=1e3, unit="mm"),
-        f"mean |constrained - stacked| 3-D error, exact rig; |GJ|/|J| = {ex['gj_ratio']:.2g}"))
+    exact_diff = st.Interval(
+        ex["constrained_minus_stacked_abs_m"], *ex["constrained_minus_stacked_abs_m_ci95"]
+    )
+    out.append(
+        Claim.ruled(
+            "Eq. 9 and eq. 4 coincide when the features come from real rigid points seen by the "
+            "modelled rig (G J = 0; a check)",
+            vd.check_verdict(
+                exact_diff,
+                0.0,
+                vd.Band(0.0, margin),
+                "G J = 0 by construction",
+                n=ex.get("n_pairs"),
+                digits=2,
+                scale=1e3,
+                unit="mm",
+            ),
+            f"mean |constrained - stacked| 3-D error, exact rig; |GJ|/|J| = {ex['gj_ratio']:.2g}",
+        )
+    )
     f = kinds.get("fundamental", {}).get("goals", {}).get("taught", [])
     if f:
         p = largest_error("fundamental", f)
-        iv = st.Interval(p["constrained_minus_stacked_abs_m"],
-                         *p["constrained_minus_stacked_abs_m_ci95"])
-        r = vd.direction_verdict(iv, margin, +1, "mean |constrained - stacked| 3-D error",
-                                 n=p.get("n_pairs"), digits=2, scale=1e3, unit="mm")
-        out.append(Claim.ruled(
-            "Eq. 9 and eq. 4 differ when F is not consistent with J (F estimated from few "
-            f"correspondences, beyond {1e3 * margin:g} mm)", r,
-            f"F from N = {p['level']:g} correspondences, |GJ|/|J| = {p['gj_ratio']:.2g} "
-            f"(exact rig {ex['gj_ratio']:.2g})"))
+        iv = st.Interval(
+            p["constrained_minus_stacked_abs_m"], *p["constrained_minus_stacked_abs_m_ci95"]
+        )
+        r = vd.direction_verdict(
+            iv,
+            margin,
+            +1,
+            "mean |constrained - stacked| 3-D error",
+            n=p.get("n_pairs"),
+            digits=2,
+            scale=1e3,
+            unit="mm",
+        )
+        out.append(
+            Claim.ruled(
+                "Eq. 9 and eq. 4 differ when F is not consistent with J (F estimated from few "
+                f"correspondences, beyond {1e3 * margin:g} mm)",
+                r,
+                f"F from N = {p['level']:g} correspondences, |GJ|/|J| = {p['gj_ratio']:.2g} "
+                f"(exact rig {ex['gj_ratio']:.2g})",
+            )
+        )
     return out
 
 
@@ -526,9 +682,11 @@ def headline(s: dict[str, Any]) -> str:
     for kind in ("focal", "rotation"):
         if kind in k:
             p = largest_error(kind, k[kind]["goals"]["modelled"])
-            parts.append(f"{kind} {p['level']:g} {k[kind]['unit']} modelled: stereo "
-                         f"{1e3 * p['laws']['stereo']['error_3d_m_mean']:.2f} mm, mono/stereo "
-                         f"{p['ratio_mono_over_stereo']:.2f}")
+            parts.append(
+                f"{kind} {p['level']:g} {k[kind]['unit']} modelled: stereo "
+                f"{1e3 * p['laws']['stereo']['error_3d_m_mean']:.2f} mm, mono/stereo "
+                f"{p['ratio_mono_over_stereo']:.2f}"
+            )
     return "; ".join(parts)
 
 
@@ -549,8 +707,13 @@ STUDY = declare(
             high=20.0,
         ),
         steps_option(60, 40),
-        Option("--margin", float, MARGIN_M, "margin of 'eq. 9 = eq. 4' and of 'they differ' "
-               "[m]", high=1.0),
+        Option(
+            "--margin",
+            float,
+            MARGIN_M,
+            "margin of 'eq. 9 = eq. 4' and of 'they differ' [m]",
+            high=1.0,
+        ),
         Option(
             "--trials",
             int,

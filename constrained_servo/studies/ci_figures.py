@@ -14,9 +14,15 @@ COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 DASHES = ["-", "--", ":", "-."]
 
 
-def curves_with_ci(panels: Mapping[str, Mapping[str, Sequence[tuple[float, float, float, float]]]],
-                   xlabels: Mapping[str, str], ylabel: str, title: str, *, logy: bool = False,
-                   ncols: int = 3) -> plt.Figure:
+def curves_with_ci(
+    panels: Mapping[str, Mapping[str, Sequence[tuple[float, float, float, float]]]],
+    xlabels: Mapping[str, str],
+    ylabel: str,
+    title: str,
+    *,
+    logy: bool = False,
+    ncols: int = 3,
+) -> plt.Figure:
     """One panel per key; per series a line through (x, value) with [low, high] error bars.
 
     Args:
@@ -37,9 +43,17 @@ def curves_with_ci(panels: Mapping[str, Mapping[str, Sequence[tuple[float, float
                 continue
             a = np.array(pts, dtype=float)
             err = np.vstack([a[:, 1] - a[:, 2], a[:, 3] - a[:, 1]])
-            ax.errorbar(a[:, 0], a[:, 1], yerr=np.clip(np.nan_to_num(err), 0, None),
-                        color=COLORS[j % len(COLORS)], ls=DASHES[j % len(DASHES)], marker="o",
-                        ms=3, capsize=2, label=label)
+            ax.errorbar(
+                a[:, 0],
+                a[:, 1],
+                yerr=np.clip(np.nan_to_num(err), 0, None),
+                color=COLORS[j % len(COLORS)],
+                ls=DASHES[j % len(DASHES)],
+                marker="o",
+                ms=3,
+                capsize=2,
+                label=label,
+            )
         ax.set_title(name)
         ax.set_xlabel(xlabels.get(name, ""))
         ax.set_ylabel(ylabel)

@@ -74,11 +74,19 @@ def cases(
     qs = with_joint(setup.q_start, hi - near - start_offset)
     return [
         Case("limits inactive", setup.q_start, setup.q_goal, "the setup's start and goal"),
-        Case("goal near a limit", qs, with_joint(setup.q_goal, hi - near),
-             f"joint {joint + 1} goal {near:g} rad inside its upper limit {hi:g} rad"),
-        Case("goal beyond a limit", qs, with_joint(setup.q_goal, hi + beyond),
-             f"joint {joint + 1} goal {beyond:g} rad past its upper limit: the goal images "
-             "come from a configuration the arm may not take"),
+        Case(
+            "goal near a limit",
+            qs,
+            with_joint(setup.q_goal, hi - near),
+            f"joint {joint + 1} goal {near:g} rad inside its upper limit {hi:g} rad",
+        ),
+        Case(
+            "goal beyond a limit",
+            qs,
+            with_joint(setup.q_goal, hi + beyond),
+            f"joint {joint + 1} goal {beyond:g} rad past its upper limit: the goal images "
+            "come from a configuration the arm may not take",
+        ),
     ]
 
 
@@ -86,8 +94,12 @@ def law_runs(backend: str, posture_gain: float) -> list[LawRun]:
     """The laws compared (QP options as the CLI gives them)."""
 
     def qp(secondary: list[str]) -> dict[str, Any]:
-        return {"backend": backend, "objective": "constrained", "secondary": secondary,
-                "visibility_margin": None}
+        return {
+            "backend": backend,
+            "objective": "constrained",
+            "secondary": secondary,
+            "visibility_margin": None,
+        }
 
     return [
         LawRun("closed-form", "constrained"),
@@ -127,10 +139,26 @@ def run_pink(task: TrialTask, q_goal: FloatArray | None) -> LawOutcome:
     from ..interop.pink import PinkServoController
 
     setup = robot(task.robot)
-    ctrl = PinkServoController(setup.model, setup.tool_frame, task.rig, setup.points_tool,
-                               STUDY_GAIN, task.dt, solver="daqp", name=PINK)
-    tr = servo(setup, ctrl, task.steps, q_start=task.q_start, q_goal=q_goal,  # type: ignore[arg-type]
-               true_rig=task.rig, seed=task.seed, stop_joint_step=1e-7)
+    ctrl = PinkServoController(
+        setup.model,
+        setup.tool_frame,
+        task.rig,
+        setup.points_tool,
+        STUDY_GAIN,
+        task.dt,
+        solver="daqp",
+        name=PINK,
+    )
+    tr = servo(
+        setup,
+        ctrl,  # type: ignore[arg-type]
+        task.steps,
+        q_start=task.q_start,
+        q_goal=q_goal,
+        true_rig=task.rig,
+        seed=task.seed,
+        stop_joint_step=1e-7,
+    )
     return outcome_of(tr, "constrained")
 
 
@@ -154,15 +182,26 @@ def tasks(ctx: Context) -> list[TrialTask]:
     vd.check_band(ctx.margin, f"{NAME}: --margin (equivalence margin)")
     cs = cases(ctx.robot, ctx.joint - 1, ctx.near, ctx.beyond, 0.45)
     configs = [q for c in cs for q in (c.q_start, c.q_goal)]
-    rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY,
-                         configurations=configs)
+    rigs = generate_rigs(
+        robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY, configurations=configs
+    )
     runs = law_runs(ctx.backend, ctx.posture_gain)
     out = []
     for case in cs:
         case_runs = tuple(dataclasses.replace(r, q_goal=case.q_goal) for r in runs)
-        out += [TrialTask(i, ctx.robot, r.rig, ctx.seed_of(i), case_runs, steps=ctx.steps,
-                          q_start=case.q_start, tags={"case": case.name})
-                for i, r in enumerate(rigs)]
+        out += [
+            TrialTask(
+                i,
+                ctx.robot,
+                r.rig,
+                ctx.seed_of(i),
+                case_runs,
+                steps=ctx.steps,
+                q_start=case.q_start,
+                tags={"case": case.name},
+            )
+            for i, r in enumerate(rigs)
+        ]
     return out
 
 
@@ -181,53 +220,74 @@ def summarize(ctx: Context, results: list[QPTrialOutcome]) -> dict[str, Any]:
             if not os_:
                 continue
             d: dict[str, Any] = {}
-            stats.put_means(d, ctx.seed + 100 * ci + 10 * li,
-                            mean_final_3d_error_m=[o.error_3d_m for o in os_],
-                            mean_final_margin_driven_joint_rad=[
-                                o.final_limit_margins_rad[ctx.joint - 1] for o in os_],
-                            mean_iterations=[o.iterations for o in os_],
-                            converged_fraction=[o.converged for o in os_])
-            d.update({
-                "max_final_3d_error_m": float(np.max([o.error_3d_m for o in os_])),
-                "min_joint_limit_margin_rad": float(np.min([o.min_limit_margin_rad for o in os_])),
-                "median_step_time_ms": float(1e3 * np.median([o.mean_step_time_s for o in os_])),
-                "qp_fallbacks": int(sum(r.fallbacks.get(name, 0) for r in rs)),
-                "failures": int(sum(name in r.failures for r in rs)),
-                "runs": len(os_),
-                "final_3d_errors_m": [o.error_3d_m for o in os_],
-                "position_ids": [r.position for r in with_name],
-                "outcomes": outcome_fractions([outcome_of_run(o) for o in os_],
-                                              [o.error_3d_m for o in os_],
-                                              ctx.seed + 100 * ci + 10 * li + 5),
-            })
+            stats.put_means(
+                d,
+                ctx.seed + 100 * ci + 10 * li,
+                mean_final_3d_error_m=[o.error_3d_m for o in os_],
+                mean_final_margin_driven_joint_rad=[
+                    o.final_limit_margins_rad[ctx.joint - 1] for o in os_
+                ],
+                mean_iterations=[o.iterations for o in os_],
+                converged_fraction=[o.converged for o in os_],
+            )
+            d.update(
+                {
+                    "max_final_3d_error_m": float(np.max([o.error_3d_m for o in os_])),
+                    "min_joint_limit_margin_rad": float(
+                        np.min([o.min_limit_margin_rad for o in os_])
+                    ),
+                    "median_step_time_ms": float(
+                        1e3 * np.median([o.mean_step_time_s for o in os_])
+                    ),
+                    "qp_fallbacks": int(sum(r.fallbacks.get(name, 0) for r in rs)),
+                    "failures": int(sum(name in r.failures for r in rs)),
+                    "runs": len(os_),
+                    "final_3d_errors_m": [o.error_3d_m for o in os_],
+                    "position_ids": [r.position for r in with_name],
+                    "outcomes": outcome_fractions(
+                        [outcome_of_run(o) for o in os_],
+                        [o.error_3d_m for o in os_],
+                        ctx.seed + 100 * ci + 10 * li + 5,
+                    ),
+                }
+            )
             table[case.name]["laws"][name] = d
     s: dict[str, Any] = {
-        "backend": ctx.backend, "steps_max": ctx.steps, "joint": ctx.joint, "near_rad": ctx.near,
-        "beyond_rad": ctx.beyond, "equivalence_margin_m": ctx.margin, "cases": table,
+        "backend": ctx.backend,
+        "steps_max": ctx.steps,
+        "joint": ctx.joint,
+        "near_rad": ctx.near,
+        "beyond_rad": ctx.beyond,
+        "equivalence_margin_m": ctx.margin,
+        "cases": table,
         "failures": {f"{r.case}/{r.position}": r.failures for r in results if r.failures},
     }
     s["sentences"] = {"reading": _reading(s)}
     return s
 
 
-def equality(summary: dict[str, Any], case: str = "limits inactive", a: str = "qp",
-             b: str = "closed-form") -> vd.Ruling:
-    """"law a = law b" in one case: TOST of the paired (same position) final 3-D errors."""
+def equality(
+    summary: dict[str, Any], case: str = "limits inactive", a: str = "qp", b: str = "closed-form"
+) -> vd.Ruling:
+    """The claim "law a = law b" in one case: TOST of the paired final 3-D errors."""
     laws = summary["cases"][case]["laws"]
     xa = dict(zip(laws[a]["position_ids"], laws[a]["final_3d_errors_m"]))
     xb = dict(zip(laws[b]["position_ids"], laws[b]["final_3d_errors_m"]))
     common = sorted(set(xa) & set(xb))
     d = np.array([xa[i] for i in common], float) - np.array([xb[i] for i in common], float)
-    return vd.equality_verdict(d, summary["equivalence_margin_m"], digits=2, scale=1e3,
-                               unit="mm")
+    return vd.equality_verdict(d, summary["equivalence_margin_m"], digits=2, scale=1e3, unit="mm")
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
     """Not a claim of the paper: the QP law equals the closed form while no limit is active."""
-    return [Claim.ruled("(not a claim of the paper) with the joint limits inactive the QP law "
-                        "equals the closed form (the same task)", equality(s),
-                        f"final 3-D error qp - closed-form, margin "
-                        f"{1e3 * s['equivalence_margin_m']:g} mm")]
+    return [
+        Claim.ruled(
+            "(not a claim of the paper) with the joint limits inactive the QP law "
+            "equals the closed form (the same task)",
+            equality(s),
+            f"final 3-D error qp - closed-form, margin {1e3 * s['equivalence_margin_m']:g} mm",
+        )
+    ]
 
 
 def report(
@@ -249,22 +309,47 @@ def report(
     for case, c in summary["cases"].items():
         rep.heading(f"{case}", 3)
         rep.text(c["note"] + ".")
-        rep.table(["law", "mean final 3-D error [m]", "max [m]", "min limit margin [rad]",
-                   f"final margin joint {summary['joint']} [rad]", "mean iterations", "settled",
-                   "step time [ms]", "QP fallbacks",
-                   "reached / stalled / settled elsewhere / unsettled"],
-                  [[k, stats.cell(v, "mean_final_3d_error_m"), v["max_final_3d_error_m"],
+        rep.table(
+            [
+                "law",
+                "mean final 3-D error [m]",
+                "max [m]",
+                "min limit margin [rad]",
+                f"final margin joint {summary['joint']} [rad]",
+                "mean iterations",
+                "settled",
+                "step time [ms]",
+                "QP fallbacks",
+                "reached / stalled / settled elsewhere / unsettled",
+            ],
+            [
+                [
+                    k,
+                    stats.cell(v, "mean_final_3d_error_m"),
+                    v["max_final_3d_error_m"],
                     v["min_joint_limit_margin_rad"],
                     stats.cell(v, "mean_final_margin_driven_joint_rad"),
-                    stats.cell(v, "mean_iterations"), stats.cell(v, "converged_fraction"),
-                    v["median_step_time_ms"], v["qp_fallbacks"], outcome_cell(v["outcomes"])]
-                   for k, v in c["laws"].items()], 3)
+                    stats.cell(v, "mean_iterations"),
+                    stats.cell(v, "converged_fraction"),
+                    v["median_step_time_ms"],
+                    v["qp_fallbacks"],
+                    outcome_cell(v["outcomes"]),
+                ]
+                for k, v in c["laws"].items()
+            ],
+            3,
+        )
     rep.text(summary["sentences"]["reading"])
     names = list(next(iter(summary["cases"].values()))["laws"])
     fig = figures.grouped_bars(
-        {case: [c["laws"][n]["mean_final_3d_error_m"] for n in names]
-         for case, c in summary["cases"].items()}, names, "mean final 3-D error [m]",
-        "final error per case and law")
+        {
+            case: [c["laws"][n]["mean_final_3d_error_m"] for n in names]
+            for case, c in summary["cases"].items()
+        },
+        names,
+        "mean final 3-D error [m]",
+        "final error per case and law",
+    )
     rep.figure(fig, "final_error.png", "Mean final 3-D error per case and law")
     fig = figures.grouped_bars(
         {
@@ -285,8 +370,9 @@ def report(
 def _reading(summary: dict[str, Any]) -> str:
     """What the tables say, with their numbers."""
     c = summary["cases"]
-    free, near, bey = (c[k]["laws"] for k in ("limits inactive", "goal near a limit",
-                                               "goal beyond a limit"))
+    free, near, bey = (
+        c[k]["laws"] for k in ("limits inactive", "goal near a limit", "goal beyond a limit")
+    )
     jn = summary["joint"]
 
     def mm(d: dict[str, Any], k: str) -> float:
@@ -298,12 +384,20 @@ def _reading(summary: dict[str, Any]) -> str:
     def fm(d: dict[str, Any], k: str) -> float:
         return d[k]["mean_final_margin_driven_joint_rad"]
 
-    fallbacks = ", ".join(f"{case} / {k}: {v['qp_fallbacks']}" for case, d in c.items()
-                          for k, v in d["laws"].items() if v["qp_fallbacks"]) or "none"
+    fallbacks = (
+        ", ".join(
+            f"{case} / {k}: {v['qp_fallbacks']}"
+            for case, d in c.items()
+            for k, v in d["laws"].items()
+            if v["qp_fallbacks"]
+        )
+        or "none"
+    )
     qp_vs_cf = "closer than" if mm(bey, "qp") < mm(bey, "closed-form") else "farther than"
     eq = equality(summary)
     same = {vd.REPRODUCED: "matches (TOST)", vd.CONTRADICTED: "differs from"}.get(
-        eq.verdict, "is not shown to match")
+        eq.verdict, "is not shown to match"
+    )
     return (
         f"Limits inactive: the QP law without secondary tasks {same} the closed form "
         f"({mm(free, 'qp'):.2g} vs {mm(free, 'closed-form'):.2g} mm, "
@@ -342,9 +436,11 @@ def _reading_pink(c: dict[str, Any]) -> str:
             f" mm), margin {p['min_joint_limit_margin_rad']:.3g} rad, "
             f"{p['median_step_time_ms']:.2f} ms per cycle"
         )
-    return (" Pink (our task in pink.solve_ik, pink's limits): " + "; ".join(parts) + ". "
-            "Pink's configuration limit lets a joint close half its remaining distance to a "
-            "bound per cycle, so it approaches a bound geometrically instead of stopping at it.")
+    return (
+        " Pink (our task in pink.solve_ik, pink's limits): " + "; ".join(parts) + ". "
+        "Pink's configuration limit lets a joint close half its remaining distance to a "
+        "bound per cycle, so it approaches a bound geometrically instead of stopping at it."
+    )
 
 
 def headline(s: dict[str, Any]) -> str:
@@ -359,19 +455,34 @@ def headline(s: dict[str, Any]) -> str:
 
 
 STUDY = declare(
-    __name__, name=NAME, positions=10, quick_positions=2, trial=run_qp_trial,
+    __name__,
+    name=NAME,
+    positions=10,
+    quick_positions=2,
+    trial=run_qp_trial,
     title="Closed-form constrained law vs QP law",
     options=(
         Option("--backend", str, "osqp", "QP backend"),
         steps_option(300, 150),
-        Option("--joint", int, 7, "joint (1-based) driven to its upper limit (7: the wrist)",
-               low=1, high=100),
+        Option(
+            "--joint",
+            int,
+            7,
+            "joint (1-based) driven to its upper limit (7: the wrist)",
+            low=1,
+            high=100,
+        ),
         Option("--near", float, 0.03, "goal distance inside the limit [rad]", low=0.0, high=3.0),
         Option("--beyond", float, 0.15, "goal distance past the limit [rad]", low=0.0, high=3.0),
-        Option("--posture-gain", float, 1.0, "closed-form null-space posture gain [1/s]",
-               low=0.0, high=100.0),
-        Option("--margin", float, MARGIN_M, "equivalence margin of QP = closed form [m]",
-               high=1.0),
+        Option(
+            "--posture-gain",
+            float,
+            1.0,
+            "closed-form null-space posture gain [1/s]",
+            low=0.0,
+            high=100.0,
+        ),
+        Option("--margin", float, MARGIN_M, "equivalence margin of QP = closed form [m]", high=1.0),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

@@ -92,23 +92,43 @@ def variants(noise: float, large: Sequence[float], gross: float = 4.0) -> list[V
     out = [
         Variant("paper (noise)", why="G taken at noisy s: G J = O(noise)"),
         Variant("noiseless", noise_px=0.0, why="G J = 0 exactly: identical laws (control)"),
-        Variant("desired J", jacobian="desired",
-                why="J evaluated at the (noisy, inconsistent) goal, G at the current s"),
-        Variant("miscalibrated rig", miscalibrated=True,
-                why="F and J of the wrong rig: true features violate the assumed constraint"),
-        Variant(f"miscalibrated x{gross:g}", miscalibrated=True,
-                why=f"the same, with a {gross:g} times larger extrinsics error"),
+        Variant(
+            "desired J",
+            jacobian="desired",
+            why="J evaluated at the (noisy, inconsistent) goal, G at the current s",
+        ),
+        Variant(
+            "miscalibrated rig",
+            miscalibrated=True,
+            why="F and J of the wrong rig: true features violate the assumed constraint",
+        ),
+        Variant(
+            f"miscalibrated x{gross:g}",
+            miscalibrated=True,
+            why=f"the same, with a {gross:g} times larger extrinsics error",
+        ),
     ]
     out += [Variant(f"noise {v:g} px", noise_px=v, why="G J grows with the noise") for v in large]
     # the paper's Figures 9-10 condition: J re-estimated every cycle from the measured images
-    out += [Variant(f"estimated J, {v:g} px", noise_px=v, jacobian="estimated",
-                    why="depths triangulated from the noisy images every cycle")
-            for v in dict.fromkeys((noise, 0.05, 0.5))]
     out += [
-        Variant("goal corrected", correct_goal=True,
-                why="s* moved onto h = 0 first; G J still O(noise)"),
-        Variant("miscalibrated, goal corrected", miscalibrated=True, correct_goal=True,
-                why="goal consistent with the wrong F; features are not"),
+        Variant(
+            f"estimated J, {v:g} px",
+            noise_px=v,
+            jacobian="estimated",
+            why="depths triangulated from the noisy images every cycle",
+        )
+        for v in dict.fromkeys((noise, 0.05, 0.5))
+    ]
+    out += [
+        Variant(
+            "goal corrected", correct_goal=True, why="s* moved onto h = 0 first; G J still O(noise)"
+        ),
+        Variant(
+            "miscalibrated, goal corrected",
+            miscalibrated=True,
+            correct_goal=True,
+            why="goal consistent with the wrong F; features are not",
+        ),
     ]
     return out
 
@@ -149,8 +169,12 @@ def run_pair(task: PairTask) -> PairOutcome:
     if all(k in traces for k in PAIR):
         a, b = traces["stereo"].screw, traces["constrained"].screw
         n = min(len(a), len(b))
-        rel = float(np.mean(np.linalg.norm(a[:n] - b[:n], axis=1)
-                            / np.maximum(np.linalg.norm(a[:n], axis=1), 1e-12)))
+        rel = float(
+            np.mean(
+                np.linalg.norm(a[:n] - b[:n], axis=1)
+                / np.maximum(np.linalg.norm(a[:n], axis=1), 1e-12)
+            )
+        )
         ctrl = build_controller(task.trial, task.trial.runs[0])
         tr = traces["stereo"]
         ctrl.kin.update(tr.q[0])
@@ -185,12 +209,24 @@ def tasks(ctx: Context) -> list[PairTask]:
                 wrong = perturb_rig(
                     r.rig, k * ctx.miscalibration[0], k * ctx.miscalibration[1], rng
                 )
-            runs = tuple(LawRun(law, law, jacobian=v.jacobian, controller_rig=wrong,
-                                correct_goal=v.correct_goal) for law in PAIR)
+            runs = tuple(
+                LawRun(
+                    law, law, jacobian=v.jacobian, controller_rig=wrong, correct_goal=v.correct_goal
+                )
+                for law in PAIR
+            )
             noise = ctx.noise if v.noise_px is None else v.noise_px
-            trial = TrialTask(i, ctx.robot, r.rig, ctx.seed_of(i), runs,
-                              goal_noise_px=ctx.goal_noise, noise_px=noise, steps=ctx.steps,
-                              keep_traces=(vi == 0 and i == 0))
+            trial = TrialTask(
+                i,
+                ctx.robot,
+                r.rig,
+                ctx.seed_of(i),
+                runs,
+                goal_noise_px=ctx.goal_noise,
+                noise_px=noise,
+                steps=ctx.steps,
+                keep_traces=(vi == 0 and i == 0),
+            )
             out.append(PairTask(trial, v.name, v.jacobian))
     return out
 
@@ -206,29 +242,50 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
         d = ec - es
         row: dict[str, Any] = {
             "noise_px": ctx.noise if v.noise_px is None else v.noise_px,
-            "jacobian": v.jacobian, "miscalibrated": v.miscalibrated,
-            "goal_corrected": v.correct_goal, "why": v.why,
+            "jacobian": v.jacobian,
+            "miscalibrated": v.miscalibrated,
+            "goal_corrected": v.correct_goal,
+            "why": v.why,
         }
-        stats.put_means(row, ctx.seed + 10 * k,
-                        mean_3d_error_stacked_m=es, mean_3d_error_constrained_m=ec,
-                        mean_abs_difference_m=np.abs(d), mean_difference_m=d,
-                        mean_screw_rel_difference=[r.screw_rel_diff for r in rs],
-                        mean_gj_ratio=[r.gj_ratio for r in rs],
-                        goal_sampson_rms_px=[r.goal_sampson_px for r in rs])
+        stats.put_means(
+            row,
+            ctx.seed + 10 * k,
+            mean_3d_error_stacked_m=es,
+            mean_3d_error_constrained_m=ec,
+            mean_abs_difference_m=np.abs(d),
+            mean_difference_m=d,
+            mean_screw_rel_difference=[r.screw_rel_diff for r in rs],
+            mean_gj_ratio=[r.gj_ratio for r in rs],
+            goal_sampson_rms_px=[r.goal_sampson_px for r in rs],
+        )
         row["outcomes"] = {
-            law: outcome_fractions([(r.outcome or {}).get(law, "unsettled") for r in rs],
-                                   es if law == "stereo" else ec, ctx.seed + 10 * k + 7)
-            for law in PAIR}
-        row.update({"max_abs_difference_m": float(np.abs(d).max(initial=0.0)),
-                    "errors_3d_stacked_m": es.tolist(), "errors_3d_constrained_m": ec.tolist(),
-                    "position_ids": [r.position for r in rs], "positions_ok": len(rs)})
+            law: outcome_fractions(
+                [(r.outcome or {}).get(law, "unsettled") for r in rs],
+                es if law == "stereo" else ec,
+                ctx.seed + 10 * k + 7,
+            )
+            for law in PAIR
+        }
+        row.update(
+            {
+                "max_abs_difference_m": float(np.abs(d).max(initial=0.0)),
+                "errors_3d_stacked_m": es.tolist(),
+                "errors_3d_constrained_m": ec.tolist(),
+                "position_ids": [r.position for r in rs],
+                "positions_ok": len(rs),
+            }
+        )
         table[v.name] = row
     base = table[vs[0].name]
     s: dict[str, Any] = {
-        "noise_px": ctx.noise, "goal_noise_px": ctx.goal_noise, "steps": ctx.steps,
+        "noise_px": ctx.noise,
+        "goal_noise_px": ctx.goal_noise,
+        "steps": ctx.steps,
         "equivalence_margin_m": ctx.margin,
-        "miscalibration": {"rotation_deg": ctx.miscalibration[0],
-                           "translation_m": ctx.miscalibration[1]},
+        "miscalibration": {
+            "rotation_deg": ctx.miscalibration[0],
+            "translation_m": ctx.miscalibration[1],
+        },
         "variants": table,
         "max_abs_difference_m": base["max_abs_difference_m"],
         "well_under_1mm": bool(base["max_abs_difference_m"] < 1e-4),
@@ -236,9 +293,10 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
         "failures": {f"{r.variant}/{r.position}": r.failures for r in results if r.failures},
     }
     eq = equality(base, ctx.margin, ctx.seed + 999)
-    s["sentences"] = {"base": f"Constrained - stacked 3-D error at {ctx.noise:g} px: "
-                              f"{eq.evidence} (n = {eq.n}).",
-                      "reading": _reading(s)}
+    s["sentences"] = {
+        "base": f"Constrained - stacked 3-D error at {ctx.noise:g} px: {eq.evidence} (n = {eq.n}).",
+        "reading": _reading(s),
+    }
     return s
 
 
@@ -247,14 +305,19 @@ def _differences(row: dict[str, Any]) -> FloatArray:
 
 
 def equality(row: dict[str, Any], margin: float, seed: int = 0) -> vd.Ruling:
-    """"constrained = stacked" for one variant: TOST of the paired differences against
+    """The claim "constrained = stacked" for one variant: TOST of the paired differences against
     ``margin`` [m] (the 95 % bootstrap interval decides "contradicted")."""
     iv = stats.difference_ci(row["errors_3d_constrained_m"], row["errors_3d_stacked_m"], seed)
     return vd.equality_verdict(_differences(row), margin, iv, digits=2, scale=1e3, unit="mm")
 
 
-def correction_effect(raw: dict[str, Any], corrected: dict[str, Any], margin: float,
-                      law: str = "constrained", seed: int = 0) -> vd.Ruling:
+def correction_effect(
+    raw: dict[str, Any],
+    corrected: dict[str, Any],
+    margin: float,
+    law: str = "constrained",
+    seed: int = 0,
+) -> vd.Ruling:
     """The goal correction's claimed benefit: the paired (same position, same noise draws)
     change of ``law``'s final 3-D error, corrected - raw, must lie below -``margin`` [m]."""
     key = f"errors_3d_{law}_m"
@@ -263,8 +326,16 @@ def correction_effect(raw: dict[str, Any], corrected: dict[str, Any], margin: fl
     common = sorted(set(a) & set(b))
     xa, xb = np.array([a[i] for i in common]), np.array([b[i] for i in common])
     iv = stats.difference_ci(xb, xa, seed) if len(common) > 1 else None
-    return vd.effect_verdict(xb - xa, margin, -1, f"corrected - uncorrected {law} 3-D error",
-                             iv, digits=2, scale=1e3, unit="mm")
+    return vd.effect_verdict(
+        xb - xa,
+        margin,
+        -1,
+        f"corrected - uncorrected {law} 3-D error",
+        iv,
+        digits=2,
+        scale=1e3,
+        unit="mm",
+    )
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
@@ -274,33 +345,57 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     est = f"estimated J, {noise:g} px"
     conds = [(names[0], equality(t[names[0]], margin, s["seed"] + 999))]
     if est in t:
-        conds.append((est + " (the paper's Figures 9-10: J from the images)",
-                      equality(t[est], margin, s["seed"] + 998)))
-    out = [Claim.ruled(
-        f"With precise detection ({noise:g} px) constrained and stacked 3-D results differ by "
-        "well under a millimetre (section 5.3)", vd.combine(conds),
-        f"largest single difference {1e3 * t[names[0]]['max_abs_difference_m']:.2g} mm; "
-        f"margin {1e3 * margin:g} mm = a tenth of the paper's millimetre")]
+        conds.append(
+            (
+                est + " (the paper's Figures 9-10: J from the images)",
+                equality(t[est], margin, s["seed"] + 998),
+            )
+        )
+    out = [
+        Claim.ruled(
+            f"With precise detection ({noise:g} px) constrained and stacked 3-D results differ by "
+            "well under a millimetre (section 5.3)",
+            vd.combine(conds),
+            f"largest single difference {1e3 * t[names[0]]['max_abs_difference_m']:.2g} mm; "
+            f"margin {1e3 * margin:g} mm = a tenth of the paper's millimetre",
+        )
+    ]
     nl = t.get("noiseless")
     if nl and nl["positions_ok"]:
         iv = stats.Interval(nl["mean_difference_m"], *nl["mean_difference_m_ci95"])
-        out.append(Claim.ruled(
-            "Without noise the two laws are identical (eqs. 10-12: G J = 0)",
-            vd.check_verdict(iv, 0.0, vd.Band(-margin, margin), "G J = 0 by construction: "
-                             "the features come from rigid points seen by the modelled rig",
-                             n=nl["positions_ok"], digits=2, scale=1e3, unit="mm"),
-            f"|G J|/|J| = {nl['mean_gj_ratio']:.1g}"))
+        out.append(
+            Claim.ruled(
+                "Without noise the two laws are identical (eqs. 10-12: G J = 0)",
+                vd.check_verdict(
+                    iv,
+                    0.0,
+                    vd.Band(-margin, margin),
+                    "G J = 0 by construction: "
+                    "the features come from rigid points seen by the modelled rig",
+                    n=nl["positions_ok"],
+                    digits=2,
+                    scale=1e3,
+                    unit="mm",
+                ),
+                f"|G J|/|J| = {nl['mean_gj_ratio']:.1g}",
+            )
+        )
     if "goal corrected" in t:
         raw, cor = t[names[0]], t["goal corrected"]
         r = correction_effect(raw, cor, margin, "constrained", s["seed"] + 997)
         stk = correction_effect(raw, cor, margin, "stacked", s["seed"] + 996)
-        out.append(Claim.ruled(
-            "An a priori correction of s* onto the epipolar manifold improves the result of the "
-            "constrained law (section 4, advantage 2)", r,
-            f"s* Sampson distance {raw['goal_sampson_rms_px']:.2g} -> "
-            f"{cor['goal_sampson_rms_px']:.1g} px; stacked law: {stk.verdict}; the Sampson "
-            "step moves s* along G^T and J^T G^T = 0, so to first order the fixed point does "
-            "not move"))
+        out.append(
+            Claim.ruled(
+                "An a priori correction of s* onto the epipolar manifold improves the result of "
+                "the "
+                "constrained law (section 4, advantage 2)",
+                r,
+                f"s* Sampson distance {raw['goal_sampson_rms_px']:.2g} -> "
+                f"{cor['goal_sampson_rms_px']:.1g} px; stacked law: {stk.verdict}; the Sampson "
+                "step moves s* along G^T and J^T G^T = 0, so to first order the fixed point does "
+                "not move",
+            )
+        )
     return out
 
 
@@ -362,25 +457,56 @@ def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], re
         "(unit-normalised gradient rows, at the start) measures that, the Sampson column how "
         "far s* is from the controller's epipolar manifold."
     )
-    rows = [[name, v["noise_px"], stats.cell(v, "mean_3d_error_stacked_m"),
-             stats.cell(v, "mean_3d_error_constrained_m"), stats.cell(v, "mean_abs_difference_m"),
-             v["max_abs_difference_m"], stats.cell(v, "mean_screw_rel_difference"),
-             stats.cell(v, "mean_gj_ratio", 2), stats.cell(v, "goal_sampson_rms_px", 2), v["why"]]
-            for name, v in t.items()]
-    rep.table(["variant", "noise [px]", "stacked 3-D err [m]", "constrained 3-D err [m]",
-               "mean abs diff [m]", "max abs diff [m]", "screw rel. diff", "|G J|/|J|",
-               "s* Sampson [px]", "why G J != 0"], rows, 3)
+    rows = [
+        [
+            name,
+            v["noise_px"],
+            stats.cell(v, "mean_3d_error_stacked_m"),
+            stats.cell(v, "mean_3d_error_constrained_m"),
+            stats.cell(v, "mean_abs_difference_m"),
+            v["max_abs_difference_m"],
+            stats.cell(v, "mean_screw_rel_difference"),
+            stats.cell(v, "mean_gj_ratio", 2),
+            stats.cell(v, "goal_sampson_rms_px", 2),
+            v["why"],
+        ]
+        for name, v in t.items()
+    ]
+    rep.table(
+        [
+            "variant",
+            "noise [px]",
+            "stacked 3-D err [m]",
+            "constrained 3-D err [m]",
+            "mean abs diff [m]",
+            "max abs diff [m]",
+            "screw rel. diff",
+            "|G J|/|J|",
+            "s* Sampson [px]",
+            "why G J != 0",
+        ],
+        rows,
+        3,
+    )
     rep.text(summary["sentences"]["reading"])
     if all("outcomes" in v for v in t.values()):
-        rep.table(["variant", *(f"{law}: reached / stalled / settled elsewhere / unsettled"
-                                for law in ("stacked", "constrained"))],
-                  [[name, *(outcome_cell(v["outcomes"][law]) for law in PAIR)]
-                   for name, v in t.items()])
-        rep.text(f"How each run ended (reached: final 3-D error <= {1e3 * REACHED_3D_M:g} mm "
-                 f"and RMS image error <= {REACHED_PX:g} px; stalled: the controller's stall "
-                 "report; settled elsewhere: at rest, "
-                 "neither; unsettled: still moving at the cap), with the mean 3-D error of the "
-                 "reached runs beside it; the errors above are those of all runs.")
+        rep.table(
+            [
+                "variant",
+                *(
+                    f"{law}: reached / stalled / settled elsewhere / unsettled"
+                    for law in ("stacked", "constrained")
+                ),
+            ],
+            [[name, *(outcome_cell(v["outcomes"][law]) for law in PAIR)] for name, v in t.items()],
+        )
+        rep.text(
+            f"How each run ended (reached: final 3-D error <= {1e3 * REACHED_3D_M:g} mm "
+            f"and RMS image error <= {REACHED_PX:g} px; stalled: the controller's stall "
+            "report; settled elsewhere: at rest, "
+            "neither; unsettled: still moving at the cap), with the mean 3-D error of the "
+            "reached runs beside it; the errors above are those of all runs."
+        )
     rep.figure(
         figures.boxes(
             {
@@ -445,10 +571,12 @@ def _reading(summary: dict[str, Any]) -> str:
     prev = base
     for n in big:
         grows = t[n]["mean_abs_difference_m"] > prev["mean_abs_difference_m"]
-        parts.append(f"{n}: difference {1e3 * t[n]['mean_abs_difference_m']:.3g} mm on average "
-                     f"(max {1e3 * t[n]['max_abs_difference_m']:.3g} mm), |G J|/|J| = "
-                     f"{t[n]['mean_gj_ratio']:.2g}: the difference "
-                     f"{'grows' if grows else 'does not grow'} with the noise.")
+        parts.append(
+            f"{n}: difference {1e3 * t[n]['mean_abs_difference_m']:.3g} mm on average "
+            f"(max {1e3 * t[n]['max_abs_difference_m']:.3g} mm), |G J|/|J| = "
+            f"{t[n]['mean_gj_ratio']:.2g}: the difference "
+            f"{'grows' if grows else 'does not grow'} with the noise."
+        )
         prev = t[n]
     parts.append(
         f"Goal corrected onto h = 0 (Sampson distance of s* "
@@ -476,8 +604,10 @@ def _reading(summary: dict[str, Any]) -> str:
 
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
-    return (f"at {s['noise_px']:g} px the laws differ by at most "
-            f"{1e3 * s['max_abs_difference_m']:.2g} mm")
+    return (
+        f"at {s['noise_px']:g} px the laws differ by at most "
+        f"{1e3 * s['max_abs_difference_m']:.2g} mm"
+    )
 
 
 STUDY = declare(
@@ -511,8 +641,14 @@ STUDY = declare(
             nargs=2,
         ),
         steps_option(60, 40),
-        Option("--margin", float, MARGIN_M, "equivalence margin of constrained = stacked and "
-               "the smallest benefit of the goal correction [m]", high=1.0),
+        Option(
+            "--margin",
+            float,
+            MARGIN_M,
+            "equivalence margin of constrained = stacked and "
+            "the smallest benefit of the goal correction [m]",
+            high=1.0,
+        ),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

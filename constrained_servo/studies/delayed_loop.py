@@ -67,15 +67,23 @@ class DelayedRun(NamedTuple):
         n = len(e)
         if n < 8 or not np.all(np.isfinite(e)) or e.max() > 3 * e[0]:
             return False
-        last = e[3 * n // 4:].max()
+        last = e[3 * n // 4 :].max()
         return bool(
             last < 1e-6 * e[0] or (last < 0.9 * e[n // 4 : n // 2].max() and last < 0.25 * e[0])
         )
 
 
-def delayed_servo(setup: RobotSetup, controller: StereoServoController, true_rig: StereoRig,
-                  duration_s: float, rate_hz: float, latency_s: float, predict: bool = False,
-                  noise_px: float = 0.0, seed: int = 0) -> DelayedRun:
+def delayed_servo(
+    setup: RobotSetup,
+    controller: StereoServoController,
+    true_rig: StereoRig,
+    duration_s: float,
+    rate_hz: float,
+    latency_s: float,
+    predict: bool = False,
+    noise_px: float = 0.0,
+    seed: int = 0,
+) -> DelayedRun:
     """Servo from ``setup.q_start`` to the images at ``setup.q_goal`` through a late camera.
 
     Args:
@@ -92,7 +100,8 @@ def delayed_servo(setup: RobotSetup, controller: StereoServoController, true_rig
     if not (rate_hz > 0 and latency_s >= 0 and duration_s > 0):
         raise InvalidInputError(
             f"rate [Hz] must be > 0, latency [s] >= 0 and duration [s] > 0, got "
-            f"{rate_hz}, {latency_s}, {duration_s}")
+            f"{rate_hz}, {latency_s}, {duration_s}"
+        )
     rng = np.random.default_rng(seed)
     dt = controller.dt
     steps = int(round(duration_s / dt))
@@ -141,7 +150,8 @@ def delayed_servo(setup: RobotSetup, controller: StereoServoController, true_rig
         if predict:
             ck = controller.kin
             fj = controller.rig.features_and_jacobian(
-                ck.points_world(controller.points_tool), ck.tool_position, check=False)
+                ck.points_world(controller.points_tool), ck.tool_position, check=False
+            )
             increments.append((t, fj.jacobian @ (ck.tool_jacobian @ out.qdot) * dt))
         q = q + out.qdot * dt
         if np.linalg.norm(e) > 1e5:  # diverged far out of the images: stop early

@@ -18,8 +18,9 @@ from .fitting import ErrorFits
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
 
-def error_histograms(samples: Mapping[str, NDArray[np.float64]],
-                     fits: Mapping[str, ErrorFits], title: str) -> plt.Figure:
+def error_histograms(
+    samples: Mapping[str, NDArray[np.float64]], fits: Mapping[str, ErrorFits], title: str
+) -> plt.Figure:
     """Per sample: histogram of |e| [m] with Maxwell and chi2(3)-on-norm fits (top),
     histogram of |e|^2 [m^2] with the chi2(3) fit (bottom)."""
     n = len(samples)
@@ -29,10 +30,19 @@ def error_histograms(samples: Mapping[str, NDArray[np.float64]],
         ax = axes[0, j]
         ax.hist(x, bins="auto", density=True, color="0.8", edgecolor="0.5")
         grid = np.linspace(0.0, x.max() * 1.1, 300)
-        ax.plot(grid, f.maxwell_norm.pdf(grid), color=COLORS[0],
-                label=f"Maxwell (D={f.maxwell_norm.ks_statistic:.2f})")
-        ax.plot(grid, f.chi2_norm.pdf(grid), color=COLORS[1], ls="--",
-                label=f"chi2(3) on |e| (D={f.chi2_norm.ks_statistic:.2f})")
+        ax.plot(
+            grid,
+            f.maxwell_norm.pdf(grid),
+            color=COLORS[0],
+            label=f"Maxwell (D={f.maxwell_norm.ks_statistic:.2f})",
+        )
+        ax.plot(
+            grid,
+            f.chi2_norm.pdf(grid),
+            color=COLORS[1],
+            ls="--",
+            label=f"chi2(3) on |e| (D={f.chi2_norm.ks_statistic:.2f})",
+        )
         ax.plot(
             grid,
             f.chi_free_norm.pdf(grid),
@@ -47,8 +57,12 @@ def error_histograms(samples: Mapping[str, NDArray[np.float64]],
         x2 = x * x
         ax.hist(x2, bins="auto", density=True, color="0.8", edgecolor="0.5")
         grid2 = np.linspace(1e-12, x2.max() * 1.1, 300)
-        ax.plot(grid2, f.chi2_squared.pdf(grid2), color=COLORS[3],
-                label=f"chi2(3) (D={f.chi2_squared.ks_statistic:.2f})")
+        ax.plot(
+            grid2,
+            f.chi2_squared.pdf(grid2),
+            color=COLORS[3],
+            label=f"chi2(3) (D={f.chi2_squared.ks_statistic:.2f})",
+        )
         ax.set_xlabel("squared error |e|^2 [m^2]")
         ax.legend(fontsize=7)
     axes[0, 0].set_ylabel("density [1/m]")
@@ -63,13 +77,22 @@ def residual_densities(panels: Mapping[str, NDArray[np.float64]], title: str) ->
     Every panel has the same axis limits and colour scale (densities [1/px^2]), the density
     fills the whole panel (levels start at 0) and the samples are drawn on top."""
     n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(3.3 * n + 1.0, 3.9), squeeze=False,
-                             sharex=True, sharey=True, layout="constrained")
+    fig, axes = plt.subplots(
+        1,
+        n,
+        figsize=(3.3 * n + 1.0, 3.9),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+        layout="constrained",
+    )
     lim = max(float(np.percentile(np.abs(v), 99.5)) for v in panels.values()) * 1.1
     g = np.linspace(-lim, lim, 120)
     X, Y = np.meshgrid(g, g)
-    dens = {name: stats.gaussian_kde(r.T)(np.vstack([X.ravel(), Y.ravel()])).reshape(X.shape)
-            for name, r in panels.items()}
+    dens = {
+        name: stats.gaussian_kde(r.T)(np.vstack([X.ravel(), Y.ravel()])).reshape(X.shape)
+        for name, r in panels.items()
+    }
     top = max(float(d.max()) for d in dens.values())
     levels = np.linspace(0.0, top, 13)
     cs = None
@@ -97,8 +120,9 @@ def image_paths_per_law(traces: Mapping[str, Any], rig: Any, title: str) -> plt.
     from ..loops.metrics import image_straightness
 
     laws = list(traces)
-    fig, axes = plt.subplots(2, len(laws), figsize=(3.6 * len(laws), 6.4), squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(
+        2, len(laws), figsize=(3.6 * len(laws), 6.4), squeeze=False, layout="constrained"
+    )
     for c, cam_name in enumerate(("left", "right")):
         tracks = {
             k: t.features.reshape(len(t.features), -1, 2, 2)[:, :, c, :] for k, t in traces.items()
@@ -127,8 +151,12 @@ def image_paths_per_law(traces: Mapping[str, Any], rig: Any, title: str) -> plt.
     return fig
 
 
-def sweep_plot(sweeps: Mapping[str, Sequence[tuple[float, ...]]], units: Mapping[str, str],
-               reference: float, default: Mapping[str, float]) -> plt.Figure:
+def sweep_plot(
+    sweeps: Mapping[str, Sequence[tuple[float, ...]]],
+    units: Mapping[str, str],
+    reference: float,
+    default: Mapping[str, float],
+) -> plt.Figure:
     """Ratio mono / stereo against each swept parameter, with the paper's value.
 
     Each point is ``(x, ratio)`` or ``(x, ratio, low, high)``: with its 95 % interval drawn
@@ -141,8 +169,15 @@ def sweep_plot(sweeps: Mapping[str, Sequence[tuple[float, ...]]], units: Mapping
             lo = np.array([p[2] for p in pts], dtype=float)
             hi = np.array([p[3] for p in pts], dtype=float)
             yerr = np.vstack([np.maximum(np.asarray(y) - lo, 0), np.maximum(hi - np.asarray(y), 0)])
-            ax.errorbar(x, y, yerr=yerr, fmt="o-", color=COLORS[0], capsize=3,
-                        label="mono / stereo, 95 % CI")
+            ax.errorbar(
+                x,
+                y,
+                yerr=yerr,
+                fmt="o-",
+                color=COLORS[0],
+                capsize=3,
+                label="mono / stereo, 95 % CI",
+            )
         else:
             ax.plot(x, y, "o-", color=COLORS[0])
         ax.axhline(reference, color="k", ls="--", lw=1, label=f"paper {reference:.2f}")
@@ -154,14 +189,25 @@ def sweep_plot(sweeps: Mapping[str, Sequence[tuple[float, ...]]], units: Mapping
     return fig
 
 
-def per_position(values: Mapping[str, NDArray[np.float64]], ylabel: str, title: str,
-                 difference: tuple[str, str] | None = None) -> plt.Figure:
+def per_position(
+    values: Mapping[str, NDArray[np.float64]],
+    ylabel: str,
+    title: str,
+    difference: tuple[str, str] | None = None,
+) -> plt.Figure:
     """Per-position values per law; optionally their difference in a second panel (Fig. 9)."""
     ncols = 2 if difference else 1
     fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 3.6), squeeze=False)
     for j, (name, v) in enumerate(values.items()):
-        axes[0, 0].plot(np.arange(len(v)), v, "o-" if len(v) < 40 else "-", ms=3,
-                        color=COLORS[j % len(COLORS)], label=name, lw=1)
+        axes[0, 0].plot(
+            np.arange(len(v)),
+            v,
+            "o-" if len(v) < 40 else "-",
+            ms=3,
+            color=COLORS[j % len(COLORS)],
+            label=name,
+            lw=1,
+        )
     axes[0, 0].set_xlabel("rig position")
     axes[0, 0].set_ylabel(ylabel)
     axes[0, 0].legend(fontsize=8)
@@ -177,8 +223,9 @@ def per_position(values: Mapping[str, NDArray[np.float64]], ylabel: str, title: 
     return fig
 
 
-def screws(series: Mapping[str, NDArray[np.float64]], dt: float, title: str,
-           overlay: bool = False) -> plt.Figure:
+def screws(
+    series: Mapping[str, NDArray[np.float64]], dt: float, title: str, overlay: bool = False
+) -> plt.Figure:
     """Translational [m/s] and rotational [deg/s] screw over time (Figures 8 and 10).
 
     With ``overlay`` every series goes on the same two panels (solid / dashed).
@@ -191,10 +238,22 @@ def screws(series: Mapping[str, NDArray[np.float64]], dt: float, title: str,
         ls = ("-", "--", ":", "-.")[r % 4] if overlay else "-"
         for k, lab in enumerate("xyz"):
             pre = f"{name} " if overlay else ""
-            axes[row, 0].plot(t, T[:, k], ls=ls, color=COLORS[k], lw=1.1,
-                              label=f"{pre}v{lab}" if overlay or r == 0 else None)
-            axes[row, 1].plot(t, np.degrees(T[:, 3 + k]), ls=ls, color=COLORS[k], lw=1.1,
-                              label=f"{pre}w{lab}" if overlay or r == 0 else None)
+            axes[row, 0].plot(
+                t,
+                T[:, k],
+                ls=ls,
+                color=COLORS[k],
+                lw=1.1,
+                label=f"{pre}v{lab}" if overlay or r == 0 else None,
+            )
+            axes[row, 1].plot(
+                t,
+                np.degrees(T[:, 3 + k]),
+                ls=ls,
+                color=COLORS[k],
+                lw=1.1,
+                label=f"{pre}w{lab}" if overlay or r == 0 else None,
+            )
         if not overlay:
             axes[row, 0].set_ylabel(f"{name}\n[m/s]")
             axes[row, 1].set_ylabel("[deg/s]")
@@ -209,8 +268,13 @@ def screws(series: Mapping[str, NDArray[np.float64]], dt: float, title: str,
     return fig
 
 
-def boxes(samples: Mapping[str, NDArray[np.float64]], ylabel: str, title: str,
-          reference: float | None = None, log: bool = True) -> plt.Figure:
+def boxes(
+    samples: Mapping[str, NDArray[np.float64]],
+    ylabel: str,
+    title: str,
+    reference: float | None = None,
+    log: bool = True,
+) -> plt.Figure:
     """One box per sample (e.g. |difference| per variant), optional reference line."""
     fig, ax = plt.subplots(figsize=(1.6 * len(samples) + 2, 4))
     data = [np.maximum(v, 1e-12) if log else v for v in samples.values()]
@@ -227,15 +291,25 @@ def boxes(samples: Mapping[str, NDArray[np.float64]], ylabel: str, title: str,
     return fig
 
 
-def grouped_bars(groups: Mapping[str, Sequence[float]], labels: Sequence[str], ylabel: str,
-                 title: str, log: bool = True) -> plt.Figure:
+def grouped_bars(
+    groups: Mapping[str, Sequence[float]],
+    labels: Sequence[str],
+    ylabel: str,
+    title: str,
+    log: bool = True,
+) -> plt.Figure:
     """One group of bars per key of ``groups``, one bar per label."""
     fig, ax = plt.subplots(figsize=(2.6 * len(groups) + 2.5, 4))
     width = 0.8 / len(labels)
     for j, lab in enumerate(labels):
         vals = [max(float(v[j]), 1e-12) if log else float(v[j]) for v in groups.values()]
-        ax.bar(np.arange(len(groups)) + (j - (len(labels) - 1) / 2) * width, vals, width,
-               label=lab, color=COLORS[j % len(COLORS)])
+        ax.bar(
+            np.arange(len(groups)) + (j - (len(labels) - 1) / 2) * width,
+            vals,
+            width,
+            label=lab,
+            color=COLORS[j % len(COLORS)],
+        )
     ax.set_xticks(range(len(groups)), list(groups))
     if log:
         ax.set_yscale("log")

@@ -52,10 +52,16 @@ class DistributionFit(NamedTuple):
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready."""
-        return {"name": self.name, "data": self.data, "dist": self.dist,
-                "params": list(self.params), "ks_statistic": self.ks_statistic,
-                "ks_pvalue": self.ks_pvalue, "log_likelihood": self.log_likelihood,
-                "accepted": self.accepted}
+        return {
+            "name": self.name,
+            "data": self.data,
+            "dist": self.dist,
+            "params": list(self.params),
+            "ks_statistic": self.ks_statistic,
+            "ks_pvalue": self.ks_pvalue,
+            "log_likelihood": self.log_likelihood,
+            "accepted": self.accepted,
+        }
 
 
 class ErrorFits(NamedTuple):
@@ -69,8 +75,9 @@ class ErrorFits(NamedTuple):
     @property
     def best_on_norm(self) -> DistributionFit:
         """The fit of the norm itself with the smallest KS statistic."""
-        return min((self.maxwell_norm, self.chi2_norm, self.chi_free_norm),
-                   key=lambda f: f.ks_statistic)
+        return min(
+            (self.maxwell_norm, self.chi2_norm, self.chi_free_norm), key=lambda f: f.ks_statistic
+        )
 
     def verdict(self) -> str:
         """One sentence: which reading of the paper's claim fits."""
@@ -91,7 +98,8 @@ class ErrorFits(NamedTuple):
     def as_dict(self) -> dict[str, object]:
         """JSON-ready."""
         return {k: getattr(self, k).as_dict() for k in self._fields} | {
-            "best_on_norm": self.best_on_norm.name}
+            "best_on_norm": self.best_on_norm.name
+        }
 
 
 def _fit(name: str, data_name: str, dist: str, x: np.ndarray, **fixed: float) -> DistributionFit:
@@ -175,8 +183,9 @@ def _draw(model: str, rng: np.random.Generator, shape: tuple[int, int]) -> np.nd
     return rng.chisquare(3, shape)
 
 
-def parametric_ks(errors: ArrayLike, model: str, resamples: int = 2000,
-                  seed: int = 0) -> tuple[float, float]:
+def parametric_ks(
+    errors: ArrayLike, model: str, resamples: int = 2000, seed: int = 0
+) -> tuple[float, float]:
     """KS statistic of a fixed-shape model with its scale fitted, and its parametric-bootstrap
     p-value (Lilliefors' test: the scale is refitted on every simulated sample, so the
     p-value is not optimistic as the plain KS p-value with fitted parameters is).

@@ -91,8 +91,9 @@ def noise_option(default: float) -> Option:
 
 def steps_option(default: int, quick: int) -> Option:
     """``--steps``: the (maximum) control cycles per run."""
-    return Option("--steps", int, default, "max control cycles per run", low=1, high=100000,
-                  quick=quick)
+    return Option(
+        "--steps", int, default, "max control cycles per run", low=1, high=100000, quick=quick
+    )
 
 
 @dataclass
@@ -209,23 +210,43 @@ class StudyParser(argparse.ArgumentParser):
 
 def build_parser(study: Study) -> StudyParser:
     """The study's parser: common options, then its own."""
-    p = StudyParser(prog=f"constrained-servo study {study.name}", description=study.description,
-                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = StudyParser(
+        prog=f"constrained-servo study {study.name}",
+        description=study.description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     folder = default_out(study.name)
-    p.add_argument("--out", type=Path, default=folder,
-                   help=f"output folder (default {folder}); a non-empty one needs --force")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=folder,
+        help=f"output folder (default {folder}); a non-empty one needs --force",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of rigs and noise (default 0)")
-    p.add_argument("--positions", type=int, default=None,
-                   help=f"number of rig positions (default {study.positions}; "
-                        f"{study.quick_positions} with --quick)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="Dask scheduler address (tcp://host:port), or 'local' for a loopback "
-                        "LocalCluster; default: a local process pool")
-    p.add_argument("--workers", type=int, default=None,
-                   help="local worker processes (default: all cores; 1 = serial)")
+    p.add_argument(
+        "--positions",
+        type=int,
+        default=None,
+        help=f"number of rig positions (default {study.positions}; "
+        f"{study.quick_positions} with --quick)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Dask scheduler address (tcp://host:port), or 'local' for a loopback "
+        "LocalCluster; default: a local process pool",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="local worker processes (default: all cores; 1 = serial)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.add_argument("--force", action="store_true",
-                   help="overwrite the files of a non-empty --out folder")
+    p.add_argument(
+        "--force", action="store_true", help="overwrite the files of a non-empty --out folder"
+    )
     p.add_argument("--quick", action="store_true", help="small sizes (tests, smoke runs)")
     p.add_argument("--robot", default="panda", help="robot name or TOML path (default panda)")
     for o in study.options:
@@ -235,8 +256,9 @@ def build_parser(study: Study) -> StudyParser:
         extra = f" (default {o.default}" + (
             f"; {o.quick} with --quick)" if o.quick is not None else ")"
         )
-        p.add_argument(o.flag, type=o.type, default=None, nargs=o.nargs, choices=o.choices,
-                       help=o.help + extra)
+        p.add_argument(
+            o.flag, type=o.type, default=None, nargs=o.nargs, choices=o.choices, help=o.help + extra
+        )
     return p
 
 
@@ -259,7 +281,7 @@ def parse_options(study: Study, argv: Sequence[str] | None) -> argparse.Namespac
         if v is None:
             v = o.quick if (args.quick and o.quick is not None) else o.default
             setattr(args, o.dest, v)
-        for x in (v if isinstance(v, (list, tuple)) else [v]):
+        for x in v if isinstance(v, (list, tuple)) else [v]:
             if isinstance(x, (int, float)) and not isinstance(x, bool):
                 _check(f"{study.name}: {o.flag}", x, o.low, o.high)
     check_out_folder(args.out, args.force, study.name)
@@ -308,8 +330,13 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
         results = run.map(study.trial, tasks, desc=f"{study.name}: trials")
         where = run.description
     t_trials = clock.elapsed
-    summary: dict[str, Any] = {"study": study.name, "seed": ctx.seed, "positions": ctx.positions,
-                               "robot": ctx.robot, "quick": bool(args.quick)}
+    summary: dict[str, Any] = {
+        "study": study.name,
+        "seed": ctx.seed,
+        "positions": ctx.positions,
+        "robot": ctx.robot,
+        "quick": bool(args.quick),
+    }
     summary.update(study.summarize(ctx, results))
     summary["executor"] = where
     summary["trials"] = len(tasks)
@@ -318,9 +345,10 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     claims = study.claims(summary)
     if claims:
         rep.heading("The paper's claims tested here")
-        rep.table(["claim", "verdict", "evidence", "n"],
-                  [[c.claim, c.verdict, c.evidence, "-" if c.n is None else str(c.n)]
-                   for c in claims])
+        rep.table(
+            ["claim", "verdict", "evidence", "n"],
+            [[c.claim, c.verdict, c.evidence, "-" if c.n is None else str(c.n)] for c in claims],
+        )
     rep.text(f"Trials ran on: {where}; {len(tasks)} trials in {t_trials:.1f} s.")
     rep.write()
     summary["claims"] = [c._asdict() for c in claims]
@@ -332,4 +360,3 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
         f"report: {out / 'report.md'}"
     )
     return StudyResult(0, summary, out, claims)
-

@@ -77,15 +77,19 @@ DIM_LIGHT = 0.25
 #: Sensor noise of the 'noisy' extra [grey levels].
 HIGH_NOISE = 6.0
 #: Main conditions: key -> what the report calls them.
-CONDITIONS = {"detected": "detected features",
-              "paper": "paper's error model (detected s* + Gaussian error)"}
+CONDITIONS = {
+    "detected": "detected features",
+    "paper": "paper's error model (detected s* + Gaussian error)",
+}
 #: Extra conditions at the first ``--extra-positions`` positions: key -> description.
-EXTRAS = {"constrained": "constrained law, detected features",
-          "opencv": "OpenCV's detector (cv2.aruco, AprilTag refinement)",
-          "estimated": "pose re-estimated from the detections every cycle",
-          "noisy": f"sensor noise {HIGH_NOISE:g} grey levels",
-          "adaptive": "adaptive gain shared by the laws",
-          "dim": f"dim light ({DIM_LIGHT:g} of the default)"}
+EXTRAS = {
+    "constrained": "constrained law, detected features",
+    "opencv": "OpenCV's detector (cv2.aruco, AprilTag refinement)",
+    "estimated": "pose re-estimated from the detections every cycle",
+    "noisy": f"sensor noise {HIGH_NOISE:g} grey levels",
+    "adaptive": "adaptive gain shared by the laws",
+    "dim": f"dim light ({DIM_LIGHT:g} of the default)",
+}
 #: Outcome of a run, in the order they are decided.
 OUTCOMES = ("reached", "stalled", "settled away", "unsettled")
 #: Tags must stay this far inside both images at start and goal [px] (tags are ~50 px wide).
@@ -286,26 +290,32 @@ def own_features(law: str, m: int) -> NDArray[np.intp]:
     idx = np.arange(4 * m).reshape(m, 4)
     if law in MONO:
         off = 0 if law == "left" else 2
-        return idx[:, off:off + 2].ravel()
+        return idx[:, off : off + 2].ravel()
     return idx.ravel()
 
 
-def run_law(task: ImageTask, setup: Any, believed: Any, world: Any, law: str,
-            goal_points: FloatArray) -> tuple[RunOutcome, Any]:
+def run_law(
+    task: ImageTask, setup: Any, believed: Any, world: Any, law: str, goal_points: FloatArray
+) -> tuple[RunOutcome, Any]:
     """One law until it settles or the cap; its outcome and (``keep_traces``) its trace."""
     from ..loops.image_loop import CameraTiming, simulate_images
     from ..loops.simulation import make_controller
 
-    ctrl = make_controller(believed, law, gain=_gain(task.gain), dt=task.dt,
-                           jacobian=task.jacobian)
+    ctrl = make_controller(believed, law, gain=_gain(task.gain), dt=task.dt, jacobian=task.jacobian)
     # the same error on s* for every law of the task: one s*, as in the paper
     measure = _GoalError(measurement(setup, task.detector), task.goal_noise_px, task.seed)
-    watch = _Watch(world, task.dt, task.settle_speed, task.settle_window,
-                   stop=not task.keep_traces)
+    watch = _Watch(world, task.dt, task.settle_speed, task.settle_window, stop=not task.keep_traces)
     trace = None
     try:
-        trace = simulate_images(setup, ctrl, world, task.steps, timing=CameraTiming(task.rate_hz),
-                                measure=measure, on_step=watch)
+        trace = simulate_images(
+            setup,
+            ctrl,
+            world,
+            task.steps,
+            timing=CameraTiming(task.rate_hz),
+            measure=measure,
+            on_step=watch,
+        )
     except LoopAbortedError as e:
         if not isinstance(e.__cause__, _Settled):
             raise
@@ -323,19 +333,35 @@ def run_law(task: ImageTask, setup: Any, believed: Any, world: Any, law: str,
     err3 = float(np.linalg.norm(pts - goal_points, axis=1).mean())
     reached = bool(err3 <= REACHED_3D_M and rms_pixel_error(s_true - measure.goal) <= REACHED_PX)
     settled = watch.settled_at is not None
-    outcome = ("reached" if reached else "stalled" if stalled else
-               "settled away" if settled else "unsettled")
+    outcome = (
+        "reached"
+        if reached
+        else "stalled"
+        if stalled
+        else "settled away"
+        if settled
+        else "unsettled"
+    )
     screws = np.array(watch.screw[:n])
     # the screw only changes when a frame arrives: measure it at the camera rate
     # and from the first command (no features before the first frame arrives)
     per_frame = max(1, round(1.0 / (task.rate_hz * task.dt)))
     moving = np.flatnonzero(np.linalg.norm(screws, axis=1) > 0)
-    screw = screws[moving[0]::per_frame] if len(moving) else screws[:1]
+    screw = screws[moving[0] :: per_frame] if len(moving) else screws[:1]
     sm = screw_measures(screw, 0.25)
     frac = float(np.mean(measure.fractions)) if measure.fractions else 0.0
-    return RunOutcome(err3, rms_pixel_error((s_true - measure.goal)[idx]), outcome, settled,
-                      n * task.dt, stalled, stall_k * task.dt if stalled else None, frac,
-                      sm.peaks, sm.total_variation_v), trace
+    return RunOutcome(
+        err3,
+        rms_pixel_error((s_true - measure.goal)[idx]),
+        outcome,
+        settled,
+        n * task.dt,
+        stalled,
+        stall_k * task.dt if stalled else None,
+        frac,
+        sm.peaks,
+        sm.total_variation_v,
+    ), trace
 
 
 def run_images(task: ImageTask) -> ImageOutcome:
@@ -363,8 +389,15 @@ def run_images(task: ImageTask) -> ImageOutcome:
                 traces[law] = tr
     finally:
         inner.close()
-    return ImageOutcome(task.position, task.replicate, task.condition, outcomes, failures,
-                        traces if task.keep_traces else None, time.process_time() - cpu)
+    return ImageOutcome(
+        task.position,
+        task.replicate,
+        task.condition,
+        outcomes,
+        failures,
+        traces if task.keep_traces else None,
+        time.process_time() - cpu,
+    )
 
 
 def visible_rigs(ctx: Context) -> list[StereoRig]:
@@ -378,8 +411,9 @@ def visible_rigs(ctx: Context) -> list[StereoRig]:
         pts.append(kin.points_world(setup.points_tool))
     out = []
     for cand in generate_rigs(setup, 4 * ctx.positions, ctx.seed, geo):
-        if all(cand.rig.in_images(cand.rig.features(p, check=False), TAG_MARGIN_PX).all()
-               for p in pts):
+        if all(
+            cand.rig.in_images(cand.rig.features(p, check=False), TAG_MARGIN_PX).all() for p in pts
+        ):
             out.append(cand.rig)
         if len(out) == ctx.positions:
             break
@@ -389,21 +423,42 @@ def visible_rigs(ctx: Context) -> list[StereoRig]:
 def tasks(ctx: Context) -> list[ImageTask]:
     """Both main conditions at every position and seed; the extras at the first positions."""
     if ctx.detector == "apriltag" and importlib.util.find_spec("pupil_apriltags") is None:
-        raise InvalidInputError("images: --detector apriltag needs the AprilTag library "
-                                "(pip install pupil-apriltags), or use --detector opencv")
+        raise InvalidInputError(
+            "images: --detector apriltag needs the AprilTag library "
+            "(pip install pupil-apriltags), or use --detector opencv"
+        )
     steps = int(round(ctx.duration / ctx.dt))
     out = []
-    base = dict(robot=ctx.robot, noise_std=float(ctx.noise), goal_noise_px=0.0, gain=ctx.gain,
-                jacobian="current", steps=steps, dt=ctx.dt, rate_hz=ctx.camera_rate,
-                settle_speed=1e-3 * ctx.settle_speed, settle_window=ctx.settle_window,
-                detector=ctx.detector)
+    base = dict(
+        robot=ctx.robot,
+        noise_std=float(ctx.noise),
+        goal_noise_px=0.0,
+        gain=ctx.gain,
+        jacobian="current",
+        steps=steps,
+        dt=ctx.dt,
+        rate_hz=ctx.camera_rate,
+        settle_speed=1e-3 * ctx.settle_speed,
+        settle_window=ctx.settle_window,
+        detector=ctx.detector,
+    )
     extras = _extras(ctx)
     for i, rig in enumerate(visible_rigs(ctx)):
-        def task(condition: str, key: int, laws: tuple[str, ...], j: int = 0, i: int = i,
-                 rig: StereoRig = rig, **kw: Any) -> ImageTask:
+
+        def task(
+            condition: str,
+            key: int,
+            laws: tuple[str, ...],
+            j: int = 0,
+            i: int = i,
+            rig: StereoRig = rig,
+            **kw: Any,
+        ) -> ImageTask:
             fields = {**base, **kw}
-            return ImageTask(i, j, rig=rig, condition=condition, laws=laws,
-                             seed=ctx.seed_of(i, key, j), **fields)
+            return ImageTask(
+                i, j, rig=rig, condition=condition, laws=laws, seed=ctx.seed_of(i, key, j), **fields
+            )
+
         for j in range(ctx.seeds):
             out.append(task("detected", 0, MAIN_LAWS, j, keep_traces=(i == 0 and j == 0)))
         for j in range(ctx.paper_seeds):
@@ -432,6 +487,7 @@ def _extras(ctx: Context) -> list[str]:
 
 # -- statistics over positions (clusters of runs) -------------------------------------------
 
+
 class Clusters(NamedTuple):
     """Per rig position (rows) the sum, sum of squares and count of a law's run values."""
 
@@ -450,9 +506,12 @@ class Clusters(NamedTuple):
 def clusters(values: dict[int, list[float]], positions: Sequence[int]) -> Clusters:
     """:class:`Clusters` of ``values`` (position -> run values) over ``positions``."""
     rows = [np.asarray(values.get(p, []), float) for p in positions]
-    return Clusters(list(positions), np.array([r.sum() for r in rows]),
-                    np.array([(r * r).sum() for r in rows]),
-                    np.array([float(len(r)) for r in rows]))
+    return Clusters(
+        list(positions),
+        np.array([r.sum() for r in rows]),
+        np.array([(r * r).sum() for r in rows]),
+        np.array([float(len(r)) for r in rows]),
+    )
 
 
 def _mean_of(s1: Any, c: Any, axis: int = -1) -> Any:
@@ -468,8 +527,9 @@ def _var_of(s1: Any, s2: Any, c: Any, axis: int = -1) -> Any:
     return np.where(n >= 2, v, np.nan)
 
 
-def _cluster_ci(arrays: Sequence[FloatArray], statistic: Callable[..., Any], n: int,
-                seed: int) -> stats.Interval:
+def _cluster_ci(
+    arrays: Sequence[FloatArray], statistic: Callable[..., Any], n: int, seed: int
+) -> stats.Interval:
     """The statistic over all runs and its interval by resampling positions (paired rows);
     no interval (NaN bounds) below :data:`MIN_BOOTSTRAP_N` positions."""
     value = float(statistic(*arrays))
@@ -481,8 +541,7 @@ def _cluster_ci(arrays: Sequence[FloatArray], statistic: Callable[..., Any], n: 
 
 def _put(d: dict[str, Any], key: str, iv: stats.Interval) -> None:
     d[key] = iv.value
-    d[key + "_ci95"] = ([iv.low, iv.high] if np.isfinite(iv.low) and np.isfinite(iv.high)
-                        else None)
+    d[key + "_ci95"] = [iv.low, iv.high] if np.isfinite(iv.low) and np.isfinite(iv.high) else None
 
 
 def outliers(means: FloatArray, k: float = OUTLIER_MADS) -> tuple[NDArray[np.bool_], FloatArray]:
@@ -509,15 +568,24 @@ def _var_ratio(a1: Any, a2: Any, ac: Any, b1: Any, b2: Any, bc: Any, axis: int =
     return _var_of(a1, a2, ac, axis) / np.maximum(_var_of(b1, b2, bc, axis), 1e-300)
 
 
-def _mono_var_ratio(l1: Any, l2: Any, lc: Any, r1: Any, r2: Any, rc: Any, s1: Any, s2: Any,
-                    sc: Any, axis: int = -1) -> Any:
-    pooled = _var_of(np.concatenate([l1, r1], axis=axis), np.concatenate([l2, r2], axis=axis),
-                     np.concatenate([lc, rc], axis=axis), axis)
+def _mono_var_ratio(
+    l1: Any, l2: Any, lc: Any, r1: Any, r2: Any, rc: Any, s1: Any, s2: Any, sc: Any, axis: int = -1
+) -> Any:
+    pooled = _var_of(
+        np.concatenate([l1, r1], axis=axis),
+        np.concatenate([l2, r2], axis=axis),
+        np.concatenate([lc, rc], axis=axis),
+        axis,
+    )
     return pooled / np.maximum(_var_of(s1, s2, sc, axis), 1e-300)
 
 
-def _values(rs: Sequence[ImageOutcome], law: str, field: str,
-            keep: Callable[[RunOutcome], bool] = lambda o: True) -> dict[int, list[float]]:
+def _values(
+    rs: Sequence[ImageOutcome],
+    law: str,
+    field: str,
+    keep: Callable[[RunOutcome], bool] = lambda o: True,
+) -> dict[int, list[float]]:
     out: dict[int, list[float]] = {}
     for r in rs:
         o = r.outcomes.get(law)
@@ -532,22 +600,31 @@ def condition_summary(rs: Sequence[ImageOutcome], laws: Sequence[str], seed: int
     positions = sorted({r.position for r in rs if all(law in r.outcomes for law in laws)})
     rs = [r for r in rs if r.position in positions]
     n = len(positions)
-    d: dict[str, Any] = {"positions": n, "runs": len(rs), "units": "rig positions",
-                         "position_ids": positions, "laws": {}}
+    d: dict[str, Any] = {
+        "positions": n,
+        "runs": len(rs),
+        "units": "rig positions",
+        "position_ids": positions,
+        "laws": {},
+    }
     cl: dict[str, Clusters] = {}
     cl_reached: dict[str, Clusters] = {}
     for k, law in enumerate(laws):
         runs = [r.outcomes[law] for r in rs]
         e: dict[str, Any] = {"runs": len(runs)}
-        e["outcomes"] = {o: float(np.mean([x.outcome == o for x in runs])) if runs else math.nan
-                         for o in OUTCOMES}
+        e["outcomes"] = {
+            o: float(np.mean([x.outcome == o for x in runs])) if runs else math.nan
+            for o in OUTCOMES
+        }
         e["settled_fraction"] = float(np.mean([x.settled for x in runs])) if runs else math.nan
         e["mean_duration_s"] = float(np.mean([x.duration_s for x in runs])) if runs else math.nan
-        e["detected_fraction"] = (float(np.mean([x.detected_fraction for x in runs]))
-                                  if runs else math.nan)
+        e["detected_fraction"] = (
+            float(np.mean([x.detected_fraction for x in runs])) if runs else math.nan
+        )
         c = cl[law] = clusters(_values(rs, law, "error_3d_m"), positions)
         cr = cl_reached[law] = clusters(
-            _values(rs, law, "error_3d_m", lambda o: o.outcome == "reached"), positions)
+            _values(rs, law, "error_3d_m", lambda o: o.outcome == "reached"), positions
+        )
         s = seed + 10 * k
         _put(e, "mean_3d_error_m", _cluster_ci([c.s1, c.nruns], _mean_of, n, s))
         _put(e, "var_3d_error_m2", _cluster_ci([c.s1, c.s2, c.nruns], _var_of, n, s + 1))
@@ -557,8 +634,11 @@ def condition_summary(rs: Sequence[ImageOutcome], laws: Sequence[str], seed: int
         e["reached_positions"] = nr
         keep = cr.nruns > 0
         if nr:
-            _put(e, "reached_mean_3d_error_m",
-                 _cluster_ci([cr.s1[keep], cr.nruns[keep]], _mean_of, nr, s + 2))
+            _put(
+                e,
+                "reached_mean_3d_error_m",
+                _cluster_ci([cr.s1[keep], cr.nruns[keep]], _mean_of, nr, s + 2),
+            )
         cpx = clusters(_values(rs, law, "error_px"), positions)
         _put(e, "mean_error_px", _cluster_ci([cpx.s1, cpx.nruns], _mean_of, n, s + 3))
         cpk = clusters(_values(rs, law, "peaks"), positions)
@@ -566,57 +646,126 @@ def condition_summary(rs: Sequence[ImageOutcome], laws: Sequence[str], seed: int
         tv = clusters(_values(rs, law, "total_variation_v"), positions)
         _put(e, "mean_total_variation_v_m_s", _cluster_ci([tv.s1, tv.nruns], _mean_of, n, s + 5))
         flag, z = outliers(c.means)
-        e["outliers"] = [{"position": positions[i], "error_3d_m": float(c.means[i]),
-                          "robust_z": float(z[i])} for i in np.flatnonzero(flag)]
+        e["outliers"] = [
+            {"position": positions[i], "error_3d_m": float(c.means[i]), "robust_z": float(z[i])}
+            for i in np.flatnonzero(flag)
+        ]
         d["laws"][law] = e
     if not n or not all(law in laws for law in MAIN_LAWS):
         return d
     peaks = {law: clusters(_values(rs, law, "peaks"), positions) for law in MAIN_LAWS}
     for k, law in enumerate(MONO):
         a, b = peaks[law], peaks["stereo"]
-        _put(d["laws"][law], "peaks_minus_stereo", _cluster_ci(
-            [a.s1, a.nruns, b.s1, b.nruns],
-            lambda w, x, y, z, axis=-1: _mean_of(w, x, axis) - _mean_of(y, z, axis), n,
-            seed + 90 + k))
+        _put(
+            d["laws"][law],
+            "peaks_minus_stereo",
+            _cluster_ci(
+                [a.s1, a.nruns, b.s1, b.nruns],
+                lambda w, x, y, z, axis=-1: _mean_of(w, x, axis) - _mean_of(y, z, axis),
+                n,
+                seed + 90 + k,
+            ),
+        )
     lft, rgt, st = cl["left"], cl["right"], cl["stereo"]
-    _put(d, "ratio_mono_over_stereo", _cluster_ci(
-        [lft.s1, lft.nruns, rgt.s1, rgt.nruns, st.s1, st.nruns], _ratio_mono, n, seed + 100))
-    _put(d, "ratio_right_over_left",
-         _cluster_ci([rgt.s1, rgt.nruns, lft.s1, lft.nruns], _ratio, n, seed + 101))
+    _put(
+        d,
+        "ratio_mono_over_stereo",
+        _cluster_ci(
+            [lft.s1, lft.nruns, rgt.s1, rgt.nruns, st.s1, st.nruns], _ratio_mono, n, seed + 100
+        ),
+    )
+    _put(
+        d,
+        "ratio_right_over_left",
+        _cluster_ci([rgt.s1, rgt.nruns, lft.s1, lft.nruns], _ratio, n, seed + 101),
+    )
     for law in MONO:
         mo = cl[law]
-        _put(d["laws"][law], "var_ratio_to_stereo", _cluster_ci(
-            [mo.s1, mo.s2, mo.nruns, st.s1, st.s2, st.nruns], _var_ratio, n, seed + 102))
-    _put(d, "var_ratio_mono_over_stereo", _cluster_ci(
-        [lft.s1, lft.s2, lft.nruns, rgt.s1, rgt.s2, rgt.nruns, st.s1, st.s2, st.nruns],
-        _mono_var_ratio, n, seed + 103))
+        _put(
+            d["laws"][law],
+            "var_ratio_to_stereo",
+            _cluster_ci(
+                [mo.s1, mo.s2, mo.nruns, st.s1, st.s2, st.nruns], _var_ratio, n, seed + 102
+            ),
+        )
+    _put(
+        d,
+        "var_ratio_mono_over_stereo",
+        _cluster_ci(
+            [lft.s1, lft.s2, lft.nruns, rgt.s1, rgt.s2, rgt.nruns, st.s1, st.s2, st.nruns],
+            _mono_var_ratio,
+            n,
+            seed + 103,
+        ),
+    )
     both = [cl_reached[law].nruns > 0 for law in MAIN_LAWS]
     keep = np.logical_and.reduce(both)
     nr = int(np.count_nonzero(keep))
     d["reached_ratio_positions"] = nr
     if nr:
         lr, rr, sr = (cl_reached[law] for law in MAIN_LAWS)
-        _put(d, "reached_ratio_mono_over_stereo", _cluster_ci(
-            [lr.s1[keep], lr.nruns[keep], rr.s1[keep], rr.nruns[keep], sr.s1[keep],
-             sr.nruns[keep]], _ratio_mono, nr, seed + 104))
+        _put(
+            d,
+            "reached_ratio_mono_over_stereo",
+            _cluster_ci(
+                [
+                    lr.s1[keep],
+                    lr.nruns[keep],
+                    rr.s1[keep],
+                    rr.nruns[keep],
+                    sr.s1[keep],
+                    sr.nruns[keep],
+                ],
+                _ratio_mono,
+                nr,
+                seed + 104,
+            ),
+        )
     flagged = sorted({o["position"] for law in MAIN_LAWS for o in d["laws"][law]["outliers"]})
     d["outlier_positions"] = flagged
     keep = np.array([p not in flagged for p in positions])
     nk = int(np.count_nonzero(keep))
     d["positions_without_outliers"] = nk
     if nk:
-        _put(d, "ratio_mono_over_stereo_without_outliers", _cluster_ci(
-            [lft.s1[keep], lft.nruns[keep], rgt.s1[keep], rgt.nruns[keep], st.s1[keep],
-             st.nruns[keep]], _ratio_mono, nk, seed + 105))
-        _put(d, "ratio_right_over_left_without_outliers", _cluster_ci(
-            [rgt.s1[keep], rgt.nruns[keep], lft.s1[keep], lft.nruns[keep]], _ratio, nk,
-            seed + 106))
+        _put(
+            d,
+            "ratio_mono_over_stereo_without_outliers",
+            _cluster_ci(
+                [
+                    lft.s1[keep],
+                    lft.nruns[keep],
+                    rgt.s1[keep],
+                    rgt.nruns[keep],
+                    st.s1[keep],
+                    st.nruns[keep],
+                ],
+                _ratio_mono,
+                nk,
+                seed + 105,
+            ),
+        )
+        _put(
+            d,
+            "ratio_right_over_left_without_outliers",
+            _cluster_ci(
+                [rgt.s1[keep], rgt.nruns[keep], lft.s1[keep], lft.nruns[keep]],
+                _ratio,
+                nk,
+                seed + 106,
+            ),
+        )
     pix = {law: clusters(_values(rs, law, "error_px"), positions) for law in MAIN_LAWS}
     pl, pr, ps = pix["left"], pix["right"], pix["stereo"]
-    _put(d, "ratio_2d_stereo_over_mono", _cluster_ci(
-        [ps.s1, ps.nruns, pl.s1, pl.nruns, pr.s1, pr.nruns],
-        lambda a, b, c, e, f, g, axis=-1: 1.0 / _ratio_mono(c, e, f, g, a, b, axis), n,
-        seed + 107))
+    _put(
+        d,
+        "ratio_2d_stereo_over_mono",
+        _cluster_ci(
+            [ps.s1, ps.nruns, pl.s1, pl.nruns, pr.s1, pr.nruns],
+            lambda a, b, c, e, f, g, axis=-1: 1.0 / _ratio_mono(c, e, f, g, a, b, axis),
+            n,
+            seed + 107,
+        ),
+    )
     return d
 
 
@@ -639,8 +788,10 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
     by: dict[str, list[ImageOutcome]] = {}
     for r in results:
         by.setdefault(r.condition, []).append(r)
-    main = {key: condition_summary(by.get(key, []), MAIN_LAWS, ctx.seed + 1000 * (k + 1))
-            for k, key in enumerate(CONDITIONS)}
+    main = {
+        key: condition_summary(by.get(key, []), MAIN_LAWS, ctx.seed + 1000 * (k + 1))
+        for k, key in enumerate(CONDITIONS)
+    }
     extras: dict[str, Any] = {}
     for k, key in enumerate(_extras(ctx)):
         laws = ("constrained",) if key == "constrained" else MAIN_LAWS
@@ -652,8 +803,9 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
         "seeds_per_position": ctx.seeds,
         "paper_seeds_per_position": ctx.paper_seeds,
         "trial_cpu_s": float(sum(r.cpu_s for r in results)),
-        "trial_cpu_s_per_condition": {key: float(sum(r.cpu_s for r in rs))
-                                      for key, rs in by.items()},
+        "trial_cpu_s_per_condition": {
+            key: float(sum(r.cpu_s for r in rs)) for key, rs in by.items()
+        },
         "extra_positions": min(ctx.extra_positions, ctx.positions),
         "detector": ctx.detector,
         "gain": ctx.gain,
@@ -667,7 +819,7 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
         "rig_positions_used": len({r.position for r in results}),
         "min_bootstrap_n": MIN_BOOTSTRAP_N,
         "outlier_rule": f"> {OUTLIER_MADS:g} scaled MADs (1.4826 MAD) from the median of the "
-                        "per-position mean errors",
+        "per-position mean errors",
         "conditions": main,
         "extras": extras,
         "predicted_2d_ratio_stereo_over_mono": predicted_2d_ratio(m),
@@ -680,8 +832,17 @@ def summarize(ctx: Context, results: list[ImageOutcome]) -> dict[str, Any]:
             f"{r.condition}/{r.position}/{r.replicate}": r.failures for r in results if r.failures
         },
     }
-    s["runs"] = [{"condition": r.condition, "position": r.position, "replicate": r.replicate,
-                  "law": law, **o._asdict()} for r in results for law, o in r.outcomes.items()]
+    s["runs"] = [
+        {
+            "condition": r.condition,
+            "position": r.position,
+            "replicate": r.replicate,
+            "law": law,
+            **o._asdict(),
+        }
+        for r in results
+        for law, o in r.outcomes.items()
+    ]
     s["sentences"] = _sentences(s)
     return s
 
@@ -692,7 +853,8 @@ def outcomes_from_runs(runs: Sequence[dict[str, Any]]) -> list[ImageOutcome]:
     for d in runs:
         key = (str(d["condition"]), int(d["position"]), int(d["replicate"]))
         tasks_.setdefault(key, {})[str(d["law"])] = RunOutcome(
-            **{f: d[f] for f in RunOutcome._fields})
+            **{f: d[f] for f in RunOutcome._fields}
+        )
     return [ImageOutcome(p, j, c, o, {}, None) for (c, p, j), o in tasks_.items()]
 
 
@@ -722,20 +884,28 @@ def _sentences(s: dict[str, Any]) -> dict[str, str]:
             continue
         n = acc["positions"]
         r = _iv(acc, "ratio_mono_over_stereo")
-        text = (f"{CONDITIONS[key][0].upper()}{CONDITIONS[key][1:]}: pooled mono / stereo 3-D "
-                f"error {cell(acc, 'ratio_mono_over_stereo', n)} over {n} positions "
-                f"({acc['runs']} runs)")
+        text = (
+            f"{CONDITIONS[key][0].upper()}{CONDITIONS[key][1:]}: pooled mono / stereo 3-D "
+            f"error {cell(acc, 'ratio_mono_over_stereo', n)} over {n} positions "
+            f"({acc['runs']} runs)"
+        )
         if n >= MIN_BOOTSTRAP_N and np.isfinite(r.low):
-            text += (f"; the paper's {PAPER_RATIO:.2f} is "
-                     f"{'inside' if r.low <= PAPER_RATIO <= r.high else 'outside'} the interval")
+            text += (
+                f"; the paper's {PAPER_RATIO:.2f} is "
+                f"{'inside' if r.low <= PAPER_RATIO <= r.high else 'outside'} the interval"
+            )
         k = acc.get("positions_without_outliers", n)
         if acc.get("outlier_positions"):
-            text += (f"; without the outlier positions {acc['outlier_positions']}: "
-                     f"{cell(acc, 'ratio_mono_over_stereo_without_outliers', k)}")
+            text += (
+                f"; without the outlier positions {acc['outlier_positions']}: "
+                f"{cell(acc, 'ratio_mono_over_stereo_without_outliers', k)}"
+            )
         else:
             text += "; no outlier position"
-        text += (f". Right / left {cell(acc, 'ratio_right_over_left', n)} (the paper's "
-                 f"{PAPER_RIGHT_LEFT:.2f}).")
+        text += (
+            f". Right / left {cell(acc, 'ratio_right_over_left', n)} (the paper's "
+            f"{PAPER_RIGHT_LEFT:.2f})."
+        )
         out[key] = text
     return out
 
@@ -765,58 +935,120 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
         f"{s['paper_seeds_per_position']} seed(s) per position. Extras at the first "
         f"{s['extra_positions']} positions, one seed. Trial CPU time {s['trial_cpu_s']:.0f} s "
         "(summed over the tasks, rendering threads included; on two idle cores the trials take "
-        "about half of it).")
+        "about half of it)."
+    )
     rep.heading("Outcomes per law")
     rows = []
     for key, acc in _all_conditions(s):
         for law, p in acc["laws"].items():
             o = p["outcomes"]
-            rows.append([_name(key), law, p["runs"], f"{100 * p['settled_fraction']:.0f}",
-                         *(f"{100 * o[x]:.0f}" for x in OUTCOMES),
-                         f"{p['mean_duration_s']:.2f}", f"{p['detected_fraction']:.3f}"])
-    rep.table(["condition", "law", "runs", "settled [%]", *(f"{x} [%]" for x in OUTCOMES),
-               "mean run [s]", "tags detected"], rows, 3)
+            rows.append(
+                [
+                    _name(key),
+                    law,
+                    p["runs"],
+                    f"{100 * p['settled_fraction']:.0f}",
+                    *(f"{100 * o[x]:.0f}" for x in OUTCOMES),
+                    f"{p['mean_duration_s']:.2f}",
+                    f"{p['detected_fraction']:.3f}",
+                ]
+            )
+    rep.table(
+        [
+            "condition",
+            "law",
+            "runs",
+            "settled [%]",
+            *(f"{x} [%]" for x in OUTCOMES),
+            "mean run [s]",
+            "tags detected",
+        ],
+        rows,
+        3,
+    )
     rep.heading("3-D error at convergence: all runs and reached runs")
     rows = []
     for key, acc in _all_conditions(s):
         n = acc["positions"]
         for law, p in acc["laws"].items():
-            rows.append([_name(key), law, n, cell(p, "mean_3d_error_m", n, 3, 1e3),
-                         cell(p, "var_3d_error_m2", n, 3, 1e6), p["reached_runs"],
-                         cell(p, "reached_mean_3d_error_m", p["reached_positions"], 3, 1e3),
-                         cell(p, "mean_error_px", n, 3)])
-    rep.table(["condition", "law", "positions", "mean 3-D error, all runs [mm]",
-               "variance, all runs [mm^2]", "reached runs", "mean 3-D error, reached [mm]",
-               "2-D error, own camera(s) [px]"], rows, 3)
+            rows.append(
+                [
+                    _name(key),
+                    law,
+                    n,
+                    cell(p, "mean_3d_error_m", n, 3, 1e3),
+                    cell(p, "var_3d_error_m2", n, 3, 1e6),
+                    p["reached_runs"],
+                    cell(p, "reached_mean_3d_error_m", p["reached_positions"], 3, 1e3),
+                    cell(p, "mean_error_px", n, 3),
+                ]
+            )
+    rep.table(
+        [
+            "condition",
+            "law",
+            "positions",
+            "mean 3-D error, all runs [mm]",
+            "variance, all runs [mm^2]",
+            "reached runs",
+            "mean 3-D error, reached [mm]",
+            "2-D error, own camera(s) [px]",
+        ],
+        rows,
+        3,
+    )
     rep.heading("Ratios")
     rows = []
     for key, acc in _all_conditions(s):
         if "ratio_mono_over_stereo" not in acc:
             continue
         n, k = acc["positions"], acc.get("positions_without_outliers", acc["positions"])
-        rows.append([_name(key), n, cell(acc, "ratio_mono_over_stereo", n),
-                     cell(acc, "reached_ratio_mono_over_stereo", acc["reached_ratio_positions"]),
-                     cell(acc, "ratio_mono_over_stereo_without_outliers", k),
-                     cell(acc, "ratio_right_over_left", n),
-                     cell(acc, "var_ratio_mono_over_stereo", n),
-                     cell(acc, "ratio_2d_stereo_over_mono", n)])
-    rep.table(["condition", "positions", "mono / stereo", "mono / stereo, reached runs",
-               "mono / stereo without outliers", "right / left", "variance mono / stereo",
-               "2-D stereo / mono"], rows, 3)
-    rep.text(" ".join(s["sentences"].values()) + f" Paper: mono / stereo {PAPER_RATIO:.2f}, "
-             f"right / left {PAPER_RIGHT_LEFT:.2f}; predicted 2-D stereo / mono under the "
-             f"paper's error model {s['predicted_2d_ratio_stereo_over_mono']:.2f} (least squares "
-             "with 6 degrees of freedom on 16 coordinates against 8: the residuals are chi "
-             "distributed with 10 and 2 degrees of freedom).")
+        rows.append(
+            [
+                _name(key),
+                n,
+                cell(acc, "ratio_mono_over_stereo", n),
+                cell(acc, "reached_ratio_mono_over_stereo", acc["reached_ratio_positions"]),
+                cell(acc, "ratio_mono_over_stereo_without_outliers", k),
+                cell(acc, "ratio_right_over_left", n),
+                cell(acc, "var_ratio_mono_over_stereo", n),
+                cell(acc, "ratio_2d_stereo_over_mono", n),
+            ]
+        )
+    rep.table(
+        [
+            "condition",
+            "positions",
+            "mono / stereo",
+            "mono / stereo, reached runs",
+            "mono / stereo without outliers",
+            "right / left",
+            "variance mono / stereo",
+            "2-D stereo / mono",
+        ],
+        rows,
+        3,
+    )
+    rep.text(
+        " ".join(s["sentences"].values()) + f" Paper: mono / stereo {PAPER_RATIO:.2f}, "
+        f"right / left {PAPER_RIGHT_LEFT:.2f}; predicted 2-D stereo / mono under the "
+        f"paper's error model {s['predicted_2d_ratio_stereo_over_mono']:.2f} (least squares "
+        "with 6 degrees of freedom on 16 coordinates against 8: the residuals are chi "
+        "distributed with 10 and 2 degrees of freedom)."
+    )
     rep.heading("Outlier positions")
-    rows = [[_name(key), law, o["position"], f"{1e3 * o['error_3d_m']:.3g}",
-             f"{o['robust_z']:.1f}"]
-            for key, acc in _all_conditions(s) for law, p in acc["laws"].items()
-            for o in p["outliers"]]
-    rep.text(f"A position is an outlier for a law when its mean 3-D error (over its seeds) is "
-             f"more than {OUTLIER_MADS:g} scaled MADs (1.4826 MAD) from the median over the "
-             "positions; the ratios without outliers drop every position flagged for left, "
-             "right or stereo.")
+    rows = [
+        [_name(key), law, o["position"], f"{1e3 * o['error_3d_m']:.3g}", f"{o['robust_z']:.1f}"]
+        for key, acc in _all_conditions(s)
+        for law, p in acc["laws"].items()
+        for o in p["outliers"]
+    ]
+    rep.text(
+        f"A position is an outlier for a law when its mean 3-D error (over its seeds) is "
+        f"more than {OUTLIER_MADS:g} scaled MADs (1.4826 MAD) from the median over the "
+        "positions; the ratios without outliers drop every position flagged for left, "
+        "right or stereo."
+    )
     if rows:
         rep.table(["condition", "law", "position", "3-D error [mm]", "robust z"], rows, 3)
     else:
@@ -826,40 +1058,78 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
     n = det["positions"]
     for law in ("left", "right", "stereo"):
         p = det["laws"].get(law, {})
-        vrows.append([law, cell(p, "var_3d_error_m2", n, 3, 1e6), 1e6 * PAPER[law][1],
-                      cell(p, "var_ratio_to_stereo", n) if law != "stereo" else "1",
-                      f"{PAPER[law][1] / PAPER['stereo'][1]:.3g}"])
-    rep.table(["law", "variance, detected [mm^2]", "paper [mm^2]", "variance / stereo's",
-               "paper: variance / stereo's"], vrows, 3)
+        vrows.append(
+            [
+                law,
+                cell(p, "var_3d_error_m2", n, 3, 1e6),
+                1e6 * PAPER[law][1],
+                cell(p, "var_ratio_to_stereo", n) if law != "stereo" else "1",
+                f"{PAPER[law][1] / PAPER['stereo'][1]:.3g}",
+            ]
+        )
+    rep.table(
+        [
+            "law",
+            "variance, detected [mm^2]",
+            "paper [mm^2]",
+            "variance / stereo's",
+            "paper: variance / stereo's",
+        ],
+        vrows,
+        3,
+    )
     if "estimated" in s["extras"]:
         sm = s["extras"]["estimated"]
         rep.heading("Smoothness with the pose re-estimated from the detections")
         n = sm["positions"]
-        rep.table(["law", "peaks / run", "TV v [m/s]", "3-D error [mm]"],
-                  [[law, cell(p, "mean_peaks", n, 2), cell(p, "mean_total_variation_v_m_s", n),
-                    cell(p, "mean_3d_error_m", n, 3, 1e3)] for law, p in sm["laws"].items()])
-        rep.text("Jacobian from the pose estimated from the detected tags every cycle "
-                 "(monocular: planar PnP, stereo: triangulation); screws measured at the camera "
-                 "rate; a peak is a jump above 0.25 of the initial speed.")
+        rep.table(
+            ["law", "peaks / run", "TV v [m/s]", "3-D error [mm]"],
+            [
+                [
+                    law,
+                    cell(p, "mean_peaks", n, 2),
+                    cell(p, "mean_total_variation_v_m_s", n),
+                    cell(p, "mean_3d_error_m", n, 3, 1e3),
+                ]
+                for law, p in sm["laws"].items()
+            ],
+        )
+        rep.text(
+            "Jacobian from the pose estimated from the detected tags every cycle "
+            "(monocular: planar PnP, stereo: triangulation); screws measured at the camera "
+            "rate; a peak is a jump above 0.25 of the initial speed."
+        )
     positions = det.get("position_ids", [])
     if positions and all(law in det["laws"] for law in MAIN_LAWS):
-        rep.figure(_per_position_figure(det, s), "images_errors_per_position.png",
-                   "Mean 3-D error per rig position and law (detected features; outliers "
-                   "circled)")
+        rep.figure(
+            _per_position_figure(det, s),
+            "images_errors_per_position.png",
+            "Mean 3-D error per rig position and law (detected features; outliers circled)",
+        )
     ex = next((r for r in results if r.traces and r.condition == "estimated"), None)
     if ex is not None and ex.traces:
-        rep.figure(figures.screws({k: v.screw for k, v in ex.traces.items()}, s["dt"],
-                                  f"screws at rig position {ex.position}, pose re-estimated "
-                                  "from detections"),
-                   "images_screws_estimated.png", "Screws with the pose re-estimated from the "
-                   "detected tags (left, right, stereo), run to the cap")
+        rep.figure(
+            figures.screws(
+                {k: v.screw for k, v in ex.traces.items()},
+                s["dt"],
+                f"screws at rig position {ex.position}, pose re-estimated from detections",
+            ),
+            "images_screws_estimated.png",
+            "Screws with the pose re-estimated from the "
+            "detected tags (left, right, stereo), run to the cap",
+        )
     ex = next((r for r in results if r.traces and r.condition == "detected"), None)
     if ex is not None and ex.traces:
         rig = next(t.rig for t in tasks(ctx) if t.position == ex.position)
-        rep.figure(figures.image_paths_per_law(dict(ex.traces), rig,
-                                               f"image paths at rig position {ex.position}, "
-                                               "detected features"),
-                   "images_paths.png", "Image paths of the tags (true projections) per law")
+        rep.figure(
+            figures.image_paths_per_law(
+                dict(ex.traces),
+                rig,
+                f"image paths at rig position {ex.position}, detected features",
+            ),
+            "images_paths.png",
+            "Image paths of the tags (true projections) per law",
+        )
     if s["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- {k}: {v}" for k, v in s["failures"].items()))
@@ -894,8 +1164,11 @@ def _name(key: str) -> str:
 
 def _small(n: int, what: str) -> Ruling | None:
     if n < MIN_BOOTSTRAP_N:
-        return Ruling(NOT_TESTABLE, f"{what}: n = {n} positions, n too small for an interval "
-                      f"(at least {MIN_BOOTSTRAP_N})", n)
+        return Ruling(
+            NOT_TESTABLE,
+            f"{what}: n = {n} positions, n too small for an interval (at least {MIN_BOOTSTRAP_N})",
+            n,
+        )
     return None
 
 
@@ -903,8 +1176,13 @@ def _both(rulings: Sequence[Ruling]) -> Ruling:
     """Both monocular laws: reproduced qualitatively only if both are, contradicted if one is."""
     ev = "; ".join(r.evidence for r in rulings)
     verdicts = {r.verdict for r in rulings}
-    v = (CONTRADICTED if CONTRADICTED in verdicts else QUALITATIVE if verdicts == {QUALITATIVE}
-         else NOT_TESTABLE)
+    v = (
+        CONTRADICTED
+        if CONTRADICTED in verdicts
+        else QUALITATIVE
+        if verdicts == {QUALITATIVE}
+        else NOT_TESTABLE
+    )
     return Ruling(v, ev, rulings[0].n)
 
 
@@ -918,54 +1196,102 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         n = acc["positions"]
         r = _iv(acc, "ratio_mono_over_stereo")
         ruling = _small(n, f"mono / stereo {r.value:.3g}") or value_verdict(
-            r, PAPER_RATIO, band, null=1.0, n=n)
+            r, PAPER_RATIO, band, null=1.0, n=n
+        )
         k = acc.get("positions_without_outliers", n)
-        more = (f"{acc['runs']} runs; without the outlier positions "
-                f"{acc.get('outlier_positions', [])}: "
-                f"{cell(acc, 'ratio_mono_over_stereo_without_outliers', k)}")
-        out.append(Claim.ruled(f"Stereo is about 2.3 times more accurate in 3-D than one camera "
-                               f"({CONDITIONS[key]})", ruling, more))
+        more = (
+            f"{acc['runs']} runs; without the outlier positions "
+            f"{acc.get('outlier_positions', [])}: "
+            f"{cell(acc, 'ratio_mono_over_stereo_without_outliers', k)}"
+        )
+        out.append(
+            Claim.ruled(
+                f"Stereo is about 2.3 times more accurate in 3-D than one camera "
+                f"({CONDITIONS[key]})",
+                ruling,
+                more,
+            )
+        )
     acc = s["conditions"]["detected"]
     n = acc["positions"]
     if "ratio_right_over_left" in acc:
         a = _iv(acc, "ratio_right_over_left")
         ruling = _small(n, f"right / left {a.value:.3g}") or direction_verdict(
-            a, 1.0, 1, "right / left", n=n)
-        out.append(Claim.ruled("The right camera is worse than the left (paper 0.0142 vs "
-                               "0.0074 m), with detected features", ruling,
-                               "the rendering has no per-camera lighting bias; a difference "
-                               "comes from the rig geometry"))
+            a, 1.0, 1, "right / left", n=n
+        )
+        out.append(
+            Claim.ruled(
+                "The right camera is worse than the left (paper 0.0142 vs "
+                "0.0074 m), with detected features",
+                ruling,
+                "the rendering has no per-camera lighting bias; a difference "
+                "comes from the rig geometry",
+            )
+        )
     for key, acc in s["conditions"].items():
         if "var_ratio_mono_over_stereo" not in acc:
             continue
         n = acc["positions"]
         v = _iv(acc, "var_ratio_mono_over_stereo")
         ruling = _small(n, f"variance mono / stereo {v.value:.3g}") or direction_verdict(
-            v, 1.0, 1, "variance mono / stereo", n=n)
-        out.append(Claim.ruled(f"Monocular variances are several times stereo's (paper: mono "
-                               f"{PAPER['mono'][1] / PAPER['stereo'][1]:.1f}x; "
-                               f"{CONDITIONS[key]})", ruling))
+            v, 1.0, 1, "variance mono / stereo", n=n
+        )
+        out.append(
+            Claim.ruled(
+                f"Monocular variances are several times stereo's (paper: mono "
+                f"{PAPER['mono'][1] / PAPER['stereo'][1]:.1f}x; "
+                f"{CONDITIONS[key]})",
+                ruling,
+            )
+        )
     pap = s["conditions"]["paper"]
     if "ratio_2d_stereo_over_mono" in pap:
         n = pap["positions"]
         pred = s["predicted_2d_ratio_stereo_over_mono"]
         iv = _iv(pap, "ratio_2d_stereo_over_mono")
         small = _small(n, f"2-D stereo / mono {iv.value:.3g}")
-        ruling = (Ruling(NOT_TESTABLE, small.evidence, n) if small else check_verdict(
-            iv, pred, relative_band(pred, CHECK_BAND), "least squares on s* with i.i.d. error",
-            n=n))
-        out.append(Claim.ruled("Under the paper's error model the 2-D error at convergence is "
-                               "larger for stereo than for one camera", ruling))
+        ruling = (
+            Ruling(NOT_TESTABLE, small.evidence, n)
+            if small
+            else check_verdict(
+                iv,
+                pred,
+                relative_band(pred, CHECK_BAND),
+                "least squares on s* with i.i.d. error",
+                n=n,
+            )
+        )
+        out.append(
+            Claim.ruled(
+                "Under the paper's error model the 2-D error at convergence is "
+                "larger for stereo than for one camera",
+                ruling,
+            )
+        )
     sm = s["extras"].get("estimated")
     if sm and all(law in sm["laws"] for law in SMOOTH_LAWS):
         n = sm["positions"]
         peaks = {law: sm["laws"][law].get("mean_peaks", math.nan) for law in SMOOTH_LAWS}
         ev = ", ".join(f"{law} {v:.2f}" for law, v in peaks.items()) + " peaks per run"
-        ruling = _small(n, ev) or _both([direction_verdict(
-            _iv(sm["laws"][law], "peaks_minus_stereo"), 0.0, 1,
-            f"{law} peaks - stereo's", n=n) for law in MONO])
-        out.append(Claim.ruled("With the pose re-estimated from detected features, monocular "
-                               "screws show sharp peaks, stereo ones do not", ruling))
+        ruling = _small(n, ev) or _both(
+            [
+                direction_verdict(
+                    _iv(sm["laws"][law], "peaks_minus_stereo"),
+                    0.0,
+                    1,
+                    f"{law} peaks - stereo's",
+                    n=n,
+                )
+                for law in MONO
+            ]
+        )
+        out.append(
+            Claim.ruled(
+                "With the pose re-estimated from detected features, monocular "
+                "screws show sharp peaks, stereo ones do not",
+                ruling,
+            )
+        )
     return out
 
 
@@ -973,50 +1299,123 @@ def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
     acc = s["conditions"]["detected"]
     n = acc["positions"]
-    settled = ", ".join(f"{law} {100 * p['settled_fraction']:.0f} %"
-                        for law, p in acc["laws"].items())
+    settled = ", ".join(
+        f"{law} {100 * p['settled_fraction']:.0f} %" for law, p in acc["laws"].items()
+    )
     pap = s["conditions"]["paper"]
-    return (f"{n} positions x {s['seeds_per_position']} seeds: mono / stereo "
-            f"{cell(acc, 'ratio_mono_over_stereo', n)} (paper model "
-            f"{cell(pap, 'ratio_mono_over_stereo', pap['positions'])}), right / left "
-            f"{cell(acc, 'ratio_right_over_left', n)}; settled {settled}; outlier positions "
-            f"{acc.get('outlier_positions', [])}")
+    return (
+        f"{n} positions x {s['seeds_per_position']} seeds: mono / stereo "
+        f"{cell(acc, 'ratio_mono_over_stereo', n)} (paper model "
+        f"{cell(pap, 'ratio_mono_over_stereo', pap['positions'])}), right / left "
+        f"{cell(acc, 'ratio_right_over_left', n)}; settled {settled}; outlier positions "
+        f"{acc.get('outlier_positions', [])}"
+    )
 
 
 STUDY = declare(
-    __name__, name=NAME, positions=30, quick_positions=3, trial=run_images,
+    __name__,
+    name=NAME,
+    positions=30,
+    quick_positions=3,
+    trial=run_images,
     title="Mono vs stereo from rendered images: detected tags, the paper's error model, outliers",
     options=(
-        Option("--seeds", int, 3, "seeds of the sensor noise per rig position", low=1, high=100,
-               quick=1),
-        Option("--paper-seeds", int, 1, "seeds of the sensor noise and the goal error per rig "
-               "position under the paper's error model", low=1, high=100),
+        Option(
+            "--seeds",
+            int,
+            3,
+            "seeds of the sensor noise per rig position",
+            low=1,
+            high=100,
+            quick=1,
+        ),
+        Option(
+            "--paper-seeds",
+            int,
+            1,
+            "seeds of the sensor noise and the goal error per rig "
+            "position under the paper's error model",
+            low=1,
+            high=100,
+        ),
         Option("--noise", float, 2.0, "sensor noise [grey levels]", low=0.0, high=100.0),
-        Option("--goal-noise", float, 1.0, "the paper's error model: Gaussian error on the "
-               "detected s* [px]", low=0.0, high=50.0),
-        Option("--detector", str, "apriltag", "tag detector (apriltag: the AprilTag library)",
-               choices=BACKENDS),
-        Option("--extras", str, ["constrained", "opencv", "estimated"], "extra conditions at the "
-               "first --extra-positions positions, one seed (none: 'none')", nargs="+",
-               choices=(*EXTRAS, "none"), quick=["estimated"]),
-        Option("--extra-positions", int, 6, "rig positions of the extra conditions", low=0,
-               high=1000, quick=1),
+        Option(
+            "--goal-noise",
+            float,
+            1.0,
+            "the paper's error model: Gaussian error on the detected s* [px]",
+            low=0.0,
+            high=50.0,
+        ),
+        Option(
+            "--detector",
+            str,
+            "apriltag",
+            "tag detector (apriltag: the AprilTag library)",
+            choices=BACKENDS,
+        ),
+        Option(
+            "--extras",
+            str,
+            ["constrained", "opencv", "estimated"],
+            "extra conditions at the first --extra-positions positions, one seed (none: 'none')",
+            nargs="+",
+            choices=(*EXTRAS, "none"),
+            quick=["estimated"],
+        ),
+        Option(
+            "--extra-positions",
+            int,
+            6,
+            "rig positions of the extra conditions",
+            low=0,
+            high=1000,
+            quick=1,
+        ),
         Option("--gain", float, 6.0, "fixed gain [1/s]", low=1e-3, high=100.0),
-        Option("--adaptive-gain", float, (15.0, 5.0, 5.0), "adaptive gain shared by the laws "
-               "(extra 'adaptive'): g(0) [1/s], g(inf) [1/s], slope at 0 [1/(s px)]", low=1e-3,
-               high=1e3, nargs=3),
-        Option("--duration", float, 2.0, "cap on the simulated time per run [s]", low=0.05,
-               high=60.0, quick=1.2),
-        Option("--settle-speed", float, 1.0, "settled below this net speed of every control "
-               "point [mm/s]", low=1e-3, high=1000.0),
-        Option("--settle-window", float, 0.3, "window of the settling speed [s]", low=0.01,
-               high=10.0),
+        Option(
+            "--adaptive-gain",
+            float,
+            (15.0, 5.0, 5.0),
+            "adaptive gain shared by the laws "
+            "(extra 'adaptive'): g(0) [1/s], g(inf) [1/s], slope at 0 [1/(s px)]",
+            low=1e-3,
+            high=1e3,
+            nargs=3,
+        ),
+        Option(
+            "--duration",
+            float,
+            2.0,
+            "cap on the simulated time per run [s]",
+            low=0.05,
+            high=60.0,
+            quick=1.2,
+        ),
+        Option(
+            "--settle-speed",
+            float,
+            1.0,
+            "settled below this net speed of every control point [mm/s]",
+            low=1e-3,
+            high=1000.0,
+        ),
+        Option(
+            "--settle-window", float, 0.3, "window of the settling speed [s]", low=0.01, high=10.0
+        ),
         Option("--dt", float, 0.004, "control period [s]", low=1e-4, high=0.05),
         Option("--camera-rate", float, 30.0, "camera rate [Hz]", low=1.0, high=1000.0),
-        Option("--distance", float, DEFAULT_GEOMETRY.distance_m, "rig distance [m] (tags are "
-               "~50 px at 1 m: much beyond 1.2 m they may not be detected)", low=0.3, high=3.0),
-        Option("--baseline", float, DEFAULT_GEOMETRY.baseline_m, "rig baseline [m]", low=0.01,
-               high=2.0),
+        Option(
+            "--distance",
+            float,
+            DEFAULT_GEOMETRY.distance_m,
+            "rig distance [m] (tags are ~50 px at 1 m: much beyond 1.2 m they may not be detected)",
+            low=0.3,
+            high=3.0,
+        ),
+        Option(
+            "--baseline", float, DEFAULT_GEOMETRY.baseline_m, "rig baseline [m]", low=0.01, high=2.0
+        ),
     ),
 )
 main, build_parser = STUDY.main, STUDY.parser

@@ -47,7 +47,7 @@ THEORY_BAND = vd.Band(0.5, 2.0)
 
 def search_resolution(bisections: int) -> float:
     """Width in log-gain of the bisection's last bracket [-]."""
-    return (math.log(GAIN_RANGE[1]) - math.log(GAIN_RANGE[0])) / 2 ** bisections
+    return (math.log(GAIN_RANGE[1]) - math.log(GAIN_RANGE[0])) / 2**bisections
 
 
 def at_cap(gain: float, bisections: int) -> bool:
@@ -95,19 +95,46 @@ class LatencyOutcome(NamedTuple):
 
 def _run(task: LatencyTask, gain: float) -> Any:
     setup = robot(task.robot)
-    ctrl = StereoServoController(setup.model, setup.tool_frame, task.rig, setup.points_tool,
-                                 law=task.law, gain=gain, dt=task.dt, damping=setup.damping,
-                                 q_rest=setup.q_rest)
-    return delayed_servo(setup, ctrl, task.rig, task.duration_s, task.rate_hz, task.latency_s,
-                         task.predict, task.noise_px, task.seed)
+    ctrl = StereoServoController(
+        setup.model,
+        setup.tool_frame,
+        task.rig,
+        setup.points_tool,
+        law=task.law,
+        gain=gain,
+        dt=task.dt,
+        damping=setup.damping,
+        q_rest=setup.q_rest,
+    )
+    return delayed_servo(
+        setup,
+        ctrl,
+        task.rig,
+        task.duration_s,
+        task.rate_hz,
+        task.latency_s,
+        task.predict,
+        task.noise_px,
+        task.seed,
+    )
 
 
 def run_latency(task: LatencyTask) -> LatencyOutcome:
     """One run at the task's gain, or the largest stable gain by bisection in log-gain."""
     if not task.search:
         r = _run(task, task.gain)
-        return LatencyOutcome(task.position, task.law, task.rate_hz, task.latency_s, task.predict,
-                              False, r.settling_time(), r.overshoot, r.final_error_3d_m, math.nan)
+        return LatencyOutcome(
+            task.position,
+            task.law,
+            task.rate_hz,
+            task.latency_s,
+            task.predict,
+            False,
+            r.settling_time(),
+            r.overshoot,
+            r.final_error_3d_m,
+            math.nan,
+        )
     lo, hi = math.log(GAIN_RANGE[0]), math.log(GAIN_RANGE[1])
     if _run(task, math.exp(hi)).stable():
         best = math.exp(hi)
@@ -121,8 +148,18 @@ def run_latency(task: LatencyTask) -> LatencyOutcome:
             else:
                 hi = mid
         best = math.exp(lo)
-    return LatencyOutcome(task.position, task.law, task.rate_hz, task.latency_s, task.predict,
-                          True, math.nan, math.nan, math.nan, best)
+    return LatencyOutcome(
+        task.position,
+        task.law,
+        task.rate_hz,
+        task.latency_s,
+        task.predict,
+        True,
+        math.nan,
+        math.nan,
+        math.nan,
+        best,
+    )
 
 
 def _grid(ctx: Context) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
@@ -142,13 +179,44 @@ def tasks(ctx: Context) -> list[LatencyTask]:
             for lat in lats:
                 for pred in (False, True):
                     for law in LAWS:
-                        out.append(LatencyTask(i, ctx.robot, r.rig, law, rate, lat, pred, ctx.gain,
-                                               ctx.dt, ctx.duration, False, 0, ctx.noise, seed))
+                        out.append(
+                            LatencyTask(
+                                i,
+                                ctx.robot,
+                                r.rig,
+                                law,
+                                rate,
+                                lat,
+                                pred,
+                                ctx.gain,
+                                ctx.dt,
+                                ctx.duration,
+                                False,
+                                0,
+                                ctx.noise,
+                                seed,
+                            )
+                        )
         for lat in glats:
             for pred in (False, True):
-                out.append(LatencyTask(i, ctx.robot, r.rig, "stereo", ctx.search_rate, lat, pred,
-                                       ctx.gain, ctx.dt, ctx.duration, True, ctx.bisections,
-                                       ctx.noise, seed))
+                out.append(
+                    LatencyTask(
+                        i,
+                        ctx.robot,
+                        r.rig,
+                        "stereo",
+                        ctx.search_rate,
+                        lat,
+                        pred,
+                        ctx.gain,
+                        ctx.dt,
+                        ctx.duration,
+                        True,
+                        ctx.bisections,
+                        ctx.noise,
+                        seed,
+                    )
+                )
     return out
 
 
@@ -159,8 +227,10 @@ def theory_gain(latency_s: float, rate_hz: float) -> float:
 
 
 def _pick(results: list[LatencyOutcome], **kw: Any) -> list[LatencyOutcome]:
-    return sorted((r for r in results if all(getattr(r, k) == v for k, v in kw.items())),
-                  key=lambda r: r.position)
+    return sorted(
+        (r for r in results if all(getattr(r, k) == v for k, v in kw.items())),
+        key=lambda r: r.position,
+    )
 
 
 def summarize(ctx: Context, results: list[LatencyOutcome]) -> dict[str, Any]:
@@ -171,38 +241,61 @@ def summarize(ctx: Context, results: list[LatencyOutcome]) -> dict[str, Any]:
         for rate in rates:
             for lat in lats:
                 for pred in (False, True):
-                    g = _pick(results, search=False, law=law, rate_hz=rate, latency_s=lat,
-                              predict=pred)
+                    g = _pick(
+                        results, search=False, law=law, rate_hz=rate, latency_s=lat, predict=pred
+                    )
                     seed = ctx.seed + len(grid)
-                    cell: dict[str, Any] = {"law": law, "rate_hz": rate, "latency_s": lat,
-                                            "predict": pred}
+                    cell: dict[str, Any] = {
+                        "law": law,
+                        "rate_hz": rate,
+                        "latency_s": lat,
+                        "predict": pred,
+                    }
                     settle = np.array([r.settling_s for r in g])
                     cell["converged_fraction"] = float(np.mean(np.isfinite(settle)))
                     st.with_ci(cell, "settling_s", st.mean_ci(settle[np.isfinite(settle)], seed))
                     st.with_ci(cell, "overshoot", st.mean_ci([r.overshoot for r in g], seed + 1))
-                    st.with_ci(cell, "final_error_3d_m",
-                               st.mean_ci([r.final_error_3d_m for r in g], seed + 2))
+                    st.with_ci(
+                        cell,
+                        "final_error_3d_m",
+                        st.mean_ci([r.final_error_3d_m for r in g], seed + 2),
+                    )
                     grid.append(cell)
     gains: list[dict[str, Any]] = []
     for lat in glats:
         for pred in (False, True):
             g = _pick(results, search=True, latency_s=lat, predict=pred)
-            cell = {"latency_s": lat, "predict": pred, "rate_hz": ctx.search_rate,
-                    "theory_gain": theory_gain(lat, ctx.search_rate), "n": len(g),
-                    "at_search_cap": float(np.mean([at_cap(r.stable_gain, ctx.bisections)
-                                                    for r in g])) if g else math.nan}
+            cell = {
+                "latency_s": lat,
+                "predict": pred,
+                "rate_hz": ctx.search_rate,
+                "theory_gain": theory_gain(lat, ctx.search_rate),
+                "n": len(g),
+                "at_search_cap": float(np.mean([at_cap(r.stable_gain, ctx.bisections) for r in g]))
+                if g
+                else math.nan,
+            }
             st.with_ci(
                 cell,
                 "stable_gain",
                 st.mean_ci([r.stable_gain for r in g], ctx.seed + 500 + len(gains)),
             )
-            cell["censored"] = bool(cell["at_search_cap"] > 0
-                                    or at_cap(cell["stable_gain_ci95"][1], ctx.bisections))
+            cell["censored"] = bool(
+                cell["at_search_cap"] > 0 or at_cap(cell["stable_gain_ci95"][1], ctx.bisections)
+            )
             gains.append(cell)
-    s = {"gain": ctx.gain, "dt": ctx.dt, "duration_s": ctx.duration, "noise_px": ctx.noise,
-         "search_rate_hz": ctx.search_rate, "gain_range": list(GAIN_RANGE),
-         "bisections": ctx.bisections, "theory_band": list(THEORY_BAND), "grid": grid,
-         "stable_gain": gains}
+    s = {
+        "gain": ctx.gain,
+        "dt": ctx.dt,
+        "duration_s": ctx.duration,
+        "noise_px": ctx.noise,
+        "search_rate_hz": ctx.search_rate,
+        "gain_range": list(GAIN_RANGE),
+        "bisections": ctx.bisections,
+        "theory_band": list(THEORY_BAND),
+        "grid": grid,
+        "stable_gain": gains,
+    }
     s["sentences"] = _sentences(s, results, ctx)
     return s
 
@@ -212,10 +305,22 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
     out = {}
     slow, fast = lats[0], lats[-1]
     rate = rates[-1]
-    a = np.array([r.overshoot for r in _pick(results, search=False, law="stereo", rate_hz=rate,
-                                             latency_s=fast, predict=False)])
-    b = np.array([r.overshoot for r in _pick(results, search=False, law="stereo", rate_hz=rate,
-                                             latency_s=slow, predict=False)])
+    a = np.array(
+        [
+            r.overshoot
+            for r in _pick(
+                results, search=False, law="stereo", rate_hz=rate, latency_s=fast, predict=False
+            )
+        ]
+    )
+    b = np.array(
+        [
+            r.overshoot
+            for r in _pick(
+                results, search=False, law="stereo", rate_hz=rate, latency_s=slow, predict=False
+            )
+        ]
+    )
     out["overshoot"] = st.compare_sentence(
         f"a {1e3 * fast:g} ms latency",
         f"a {1e3 * slow:g} ms one",
@@ -223,11 +328,21 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
         f"overshoot (stereo law, {rate:g} Hz, no prediction)",
         digits=2,
     ).sentence
-    c = np.array([r.overshoot for r in _pick(results, search=False, law="stereo", rate_hz=rate,
-                                             latency_s=fast, predict=True)])
+    c = np.array(
+        [
+            r.overshoot
+            for r in _pick(
+                results, search=False, law="stereo", rate_hz=rate, latency_s=fast, predict=True
+            )
+        ]
+    )
     out["predict"] = st.compare_sentence(
-        "the predicted loop", "the unpredicted one", st.difference_ci(c, a, ctx.seed + 1),
-        f"overshoot (stereo, {rate:g} Hz, {1e3 * fast:g} ms)", digits=2).sentence
+        "the predicted loop",
+        "the unpredicted one",
+        st.difference_ci(c, a, ctx.seed + 1),
+        f"overshoot (stereo, {rate:g} Hz, {1e3 * fast:g} ms)",
+        digits=2,
+    ).sentence
     # where the theory gain nears the search cap, velocity clipping (joint limits over one
     # period) bounds the loop and the linear theory does not apply
     no_pred = [
@@ -238,14 +353,25 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
     out["theory"] = (
         "Largest stable gain over the theory pi / (2 tau), without prediction (latencies whose "
         "theory gain is below half the search cap): "
-        + ", ".join(f"{1e3 * g['latency_s']:g} ms: {g['stable_gain']:.3g} / {g['theory_gain']:.3g} "
-                    f"= {x:.2f}" + (f" (censored: {g['at_search_cap']:.0%} of the searches "
-                                    "ended at the search cap, so the limit is only known to "
-                                    "be at least that)" if g.get("censored") else "")
-                    for g, x in zip(no_pred, ratio))
-        + (". Where not censored, the measured limit follows the delayed-integrator line within "
-           f"a factor {max(max(free), 1 / min(free)):.2f}."
-           if free and all(np.isfinite(free)) and min(free) > 0 else "."))
+        + ", ".join(
+            f"{1e3 * g['latency_s']:g} ms: {g['stable_gain']:.3g} / {g['theory_gain']:.3g} "
+            f"= {x:.2f}"
+            + (
+                f" (censored: {g['at_search_cap']:.0%} of the searches "
+                "ended at the search cap, so the limit is only known to "
+                "be at least that)"
+                if g.get("censored")
+                else ""
+            )
+            for g, x in zip(no_pred, ratio)
+        )
+        + (
+            ". Where not censored, the measured limit follows the delayed-integrator line within "
+            f"a factor {max(max(free), 1 / min(free)):.2f}."
+            if free and all(np.isfinite(free)) and min(free) > 0
+            else "."
+        )
+    )
     stereo_l = np.array(
         [
             r.settling_s
@@ -254,11 +380,21 @@ def _sentences(s: dict[str, Any], results: list[LatencyOutcome], ctx: Context) -
             )
         ]
     )
-    stereo_s = np.array([r.settling_s for r in _pick(results, search=False, law="stereo",
-                                                     rate_hz=rate, latency_s=fast, predict=False)])
+    stereo_s = np.array(
+        [
+            r.settling_s
+            for r in _pick(
+                results, search=False, law="stereo", rate_hz=rate, latency_s=fast, predict=False
+            )
+        ]
+    )
     out["laws"] = st.compare_sentence(
-        "the stereo law", "the left law", st.difference_ci(stereo_s, stereo_l, ctx.seed + 2),
-        f"settling time ({rate:g} Hz, {1e3 * fast:g} ms)", unit="s").sentence
+        "the stereo law",
+        "the left law",
+        st.difference_ci(stereo_s, stereo_l, ctx.seed + 2),
+        f"settling time ({rate:g} Hz, {1e3 * fast:g} ms)",
+        unit="s",
+    ).sentence
     return out
 
 
@@ -269,7 +405,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
         f"gain {s['gain']:g} /s, {s['duration_s']:g} s per run, pixel noise {s['noise_px']:g} px. "
         "Means over positions with 95 % bootstrap intervals. Settling: 3-D error below 2 % of "
         "its start for good; overshoot: the largest excursion past the goal along the initial "
-        "image error, over its initial size.")
+        "image error, over its initial size."
+    )
     rep.heading("Rate and latency at a fixed gain")
     rows = [
         [
@@ -284,42 +421,87 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
         ]
         for c in s["grid"]
     ]
-    rep.table(["law", "rate [Hz]", "latency [ms]", "predict", "settling [s]", "overshoot [-]",
-               "final 3-D error [mm]", "settled fraction"], rows, 3)
-    rep.text(s["sentences"]["overshoot"] + " " + s["sentences"]["predict"] + " "
-             + s["sentences"]["laws"])
+    rep.table(
+        [
+            "law",
+            "rate [Hz]",
+            "latency [ms]",
+            "predict",
+            "settling [s]",
+            "overshoot [-]",
+            "final 3-D error [mm]",
+            "settled fraction",
+        ],
+        rows,
+        3,
+    )
+    rep.text(
+        s["sentences"]["overshoot"] + " " + s["sentences"]["predict"] + " " + s["sentences"]["laws"]
+    )
     panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
     for c in s["grid"]:
         if c["law"] != "stereo":
             continue
         key = f"{c['rate_hz']:g} Hz" + (", predict" if c["predict"] else "")
         panels.setdefault("settling time [s]", {}).setdefault(key, []).append(
-            (1e3 * c["latency_s"], c["settling_s"], *c["settling_s_ci95"]))
+            (1e3 * c["latency_s"], c["settling_s"], *c["settling_s_ci95"])
+        )
         panels.setdefault("overshoot [-]", {}).setdefault(key, []).append(
-            (1e3 * c["latency_s"], c["overshoot"], *c["overshoot_ci95"]))
-    rep.figure(ci_figures.curves_with_ci(panels, {k: "latency [ms]" for k in panels}, "",
-                                         f"Stereo law at gain {s['gain']:g} /s", ncols=2),
-               "latency_settling_overshoot.png", "Settling time and overshoot against latency "
-               "per camera rate, with and without prediction (stereo law)")
+            (1e3 * c["latency_s"], c["overshoot"], *c["overshoot_ci95"])
+        )
+    rep.figure(
+        ci_figures.curves_with_ci(
+            panels,
+            {k: "latency [ms]" for k in panels},
+            "",
+            f"Stereo law at gain {s['gain']:g} /s",
+            ncols=2,
+        ),
+        "latency_settling_overshoot.png",
+        "Settling time and overshoot against latency "
+        "per camera rate, with and without prediction (stereo law)",
+    )
     rep.heading("Largest stable gain")
-    rep.table(["latency [ms]", "predict", "largest stable gain [1/s]", "95 % CI",
-               "theory pi/(2 tau) [1/s]", "at the search cap", "censored"],
-              [[1e3 * g["latency_s"], "yes" if g["predict"] else "no", g["stable_gain"],
+    rep.table(
+        [
+            "latency [ms]",
+            "predict",
+            "largest stable gain [1/s]",
+            "95 % CI",
+            "theory pi/(2 tau) [1/s]",
+            "at the search cap",
+            "censored",
+        ],
+        [
+            [
+                1e3 * g["latency_s"],
+                "yes" if g["predict"] else "no",
+                g["stable_gain"],
                 f"[{g['stable_gain_ci95'][0]:.3g}, {g['stable_gain_ci95'][1]:.3g}]",
-                g["theory_gain"], g["at_search_cap"], "yes" if g.get("censored") else "no"]
-               for g in s["stable_gain"]], 3)
-    rep.text(s["sentences"]["theory"] + f" Searched in {GAIN_RANGE[0]:g}..{GAIN_RANGE[1]:g} /s "
-             f"at {s['search_rate_hz']:g} Hz over {s['duration_s']:g} s runs; 'stable' = the "
-             "largest image error over the last quarter of the run below 0.9 times that over the "
-             "second quarter and below a quarter of the initial one, never above 3 times it.")
+                g["theory_gain"],
+                g["at_search_cap"],
+                "yes" if g.get("censored") else "no",
+            ]
+            for g in s["stable_gain"]
+        ],
+        3,
+    )
+    rep.text(
+        s["sentences"]["theory"] + f" Searched in {GAIN_RANGE[0]:g}..{GAIN_RANGE[1]:g} /s "
+        f"at {s['search_rate_hz']:g} Hz over {s['duration_s']:g} s runs; 'stable' = the "
+        "largest image error over the last quarter of the run below 0.9 times that over the "
+        "second quarter and below a quarter of the initial one, never above 3 times it."
+    )
     series: dict[str, list[tuple[float, float, float, float]]] = {}
     for g in s["stable_gain"]:
         key = "measured, predict" if g["predict"] else "measured"
-        series.setdefault(key, []).append((1e3 * g["latency_s"], g["stable_gain"],
-                                           *g["stable_gain_ci95"]))
+        series.setdefault(key, []).append(
+            (1e3 * g["latency_s"], g["stable_gain"], *g["stable_gain_ci95"])
+        )
         if not g["predict"]:
             series.setdefault("theory g tau = pi/2", []).append(
-                (1e3 * g["latency_s"], g["theory_gain"], g["theory_gain"], g["theory_gain"]))
+                (1e3 * g["latency_s"], g["theory_gain"], g["theory_gain"], g["theory_gain"])
+            )
     rep.figure(
         ci_figures.curves_with_ci(
             {"largest stable gain": series},
@@ -342,8 +524,14 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     testable."""
     g = [x for x in s["stable_gain"] if not x["predict"] and x["theory_gain"] < GAIN_RANGE[1] / 2]
     if not g:
-        return [Claim(CLAIM, "not testable",
-                      "no latency with a theory gain well inside the search range", 0)]
+        return [
+            Claim(
+                CLAIM,
+                "not testable",
+                "no latency with a theory gain well inside the search range",
+                0,
+            )
+        ]
     band = vd.Band(*s.get("theory_band", THEORY_BAND))
     out = []
     for x in g:
@@ -352,26 +540,37 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         name = f"{CLAIM} ({1e3 * x['latency_s']:g} ms latency)"
         n = x.get("n")
         if x.get("censored"):
-            reach = (" and the interval reaches it"
-                     if at_cap(x["stable_gain_ci95"][1], int(s.get("bisections", 30))) else "")
-            out.append(Claim(name, vd.NOT_TESTABLE,
-                             f"measured / theory {iv.text(3)}, but censored: "
-                             f"{x['at_search_cap']:.0%} of the searches ended at the cap "
-                             f"{GAIN_RANGE[1]:g} /s (theory {th:.3g} /s){reach}, so the mean "
-                             "stable gain is only bounded below", n))
+            reach = (
+                " and the interval reaches it"
+                if at_cap(x["stable_gain_ci95"][1], int(s.get("bisections", 30)))
+                else ""
+            )
+            out.append(
+                Claim(
+                    name,
+                    vd.NOT_TESTABLE,
+                    f"measured / theory {iv.text(3)}, but censored: "
+                    f"{x['at_search_cap']:.0%} of the searches ended at the cap "
+                    f"{GAIN_RANGE[1]:g} /s (theory {th:.3g} /s){reach}, so the mean "
+                    "stable gain is only bounded below",
+                    n,
+                )
+            )
             continue
         r = vd.value_verdict(iv, 1.0, band, n=n, reference="the theory's")
-        out.append(Claim.ruled(name, r, f"theory pi / (2 tau) = {th:.3g} /s, measured / "
-                               "theory"))
+        out.append(Claim.ruled(name, r, f"theory pi / (2 tau) = {th:.3g} /s, measured / theory"))
     return out
 
 
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
     g = s["stable_gain"]
-    return "; ".join(f"{1e3 * x['latency_s']:g} ms{' +pred' if x['predict'] else ''}: gmax "
-                     f"{x['stable_gain']:.3g} (theory {x['theory_gain']:.3g})" for x in g
-                     if not x["predict"] or x["latency_s"] == g[-1]["latency_s"])
+    return "; ".join(
+        f"{1e3 * x['latency_s']:g} ms{' +pred' if x['predict'] else ''}: gmax "
+        f"{x['stable_gain']:.3g} (theory {x['theory_gain']:.3g})"
+        for x in g
+        if not x["predict"] or x["latency_s"] == g[-1]["latency_s"]
+    )
 
 
 STUDY = declare(

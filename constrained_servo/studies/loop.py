@@ -57,8 +57,12 @@ def servo(
         true_rig,
     )
     return simulate(
-        scenario, controller, steps, goal_transform=goal_transform,
-        stop_joint_step=stop_joint_step, record_measured=record_measured,
+        scenario,
+        controller,
+        steps,
+        goal_transform=goal_transform,
+        stop_joint_step=stop_joint_step,
+        record_measured=record_measured,
     )
 
 

@@ -52,8 +52,12 @@ from .verdicts import (
 NAME = "mono-vs-stereo"
 LAWS = ("left", "right", "stereo", "constrained")
 #: Paper, section 5.2.3: mean [m] and variance [m^2] of the 3-D error at convergence.
-PAPER = {"left": (0.0074, 1.1e-4), "right": (0.0142, 3.6e-4), "stereo": (0.0047, 2.9e-5),
-         "mono": (0.0108, 2.5e-4)}
+PAPER = {
+    "left": (0.0074, 1.1e-4),
+    "right": (0.0142, 3.6e-4),
+    "stereo": (0.0047, 2.9e-5),
+    "mono": (0.0108, 2.5e-4),
+}
 PAPER_RATIO = PAPER["mono"][0] / PAPER["stereo"][0]
 DEFAULT_GOAL_NOISE = 1.0
 DEFAULT_GEOMETRY = RigGeometry(distance_m=1.0, baseline_m=0.15)
@@ -65,6 +69,8 @@ SWEEP = {
 SWEEP_UNITS = {"goal noise": "px", "baseline": "m", "distance": "m"}
 #: Equivalence band of a ratio of mean errors to stereo's: ±25 % of the paper's ratio.
 MEAN_BAND = 0.25
+
+
 def variance_band(paper: float, fraction: float = MEAN_BAND) -> Band:
     """Band of a ratio of variances: ``paper`` times [(1 - f)^2, (1 + f)^2], the mean's
     band squared (a variance scales as the square of the error)."""
@@ -96,9 +102,20 @@ def _tasks(
 ) -> list[TrialTask]:
     rigs = generate_rigs(robot(robot_name), n, seed, geometry)
     runs = tuple(LawRun(law, law) for law in laws)
-    return [TrialTask(i, robot_name, r.rig, trial_seed(seed, i), runs, goal_noise_px=noise,
-                      steps=steps, keep_traces=keep_first and i == 0, tags=dict(tags or {}))
-            for i, r in enumerate(rigs)]
+    return [
+        TrialTask(
+            i,
+            robot_name,
+            r.rig,
+            trial_seed(seed, i),
+            runs,
+            goal_noise_px=noise,
+            steps=steps,
+            keep_traces=keep_first and i == 0,
+            tags=dict(tags or {}),
+        )
+        for i, r in enumerate(rigs)
+    ]
 
 
 def _geometry(ctx: Context) -> RigGeometry:
@@ -120,16 +137,34 @@ def _is_main(r: TrialOutcome) -> bool:
 def tasks(ctx: Context) -> list[TrialTask]:
     """The positions (every law), then the sweep points (left, right, stereo), tagged."""
     geometry = _geometry(ctx)
-    out = _tasks(ctx.robot, geometry, ctx.positions, ctx.seed, ctx.goal_noise, ctx.steps, LAWS,
-                 keep_first=True)
+    out = _tasks(
+        ctx.robot,
+        geometry,
+        ctx.positions,
+        ctx.seed,
+        ctx.goal_noise,
+        ctx.steps,
+        LAWS,
+        keep_first=True,
+    )
     kb = _bias_positions(ctx)
     if kb:  # the first positions again (same rigs, same s* draws), right goal error scaled
-        bias = _tasks(ctx.robot, geometry, kb, ctx.seed, ctx.goal_noise, ctx.steps,
-                      ("left", "right", "stereo"), False, {"bias": ctx.right_noise_factor})
-        out += [dataclasses.replace(t, goal_error_scale=(1.0, ctx.right_noise_factor))
-                for t in bias]
+        bias = _tasks(
+            ctx.robot,
+            geometry,
+            kb,
+            ctx.seed,
+            ctx.goal_noise,
+            ctx.steps,
+            ("left", "right", "stereo"),
+            False,
+            {"bias": ctx.right_noise_factor},
+        )
+        out += [
+            dataclasses.replace(t, goal_error_scale=(1.0, ctx.right_noise_factor)) for t in bias
+        ]
     k = _sweep_positions(ctx)
-    for param, values in (SWEEP.items() if k else ()):
+    for param, values in SWEEP.items() if k else ():
         for v in values:
             geo, noise = geometry, ctx.goal_noise
             if param == "goal noise":
@@ -161,8 +196,9 @@ def paired_errors(results: Sequence[TrialOutcome], laws: Sequence[str]) -> dict[
 def ratio_interval(errors: dict[str, np.ndarray], seed: int) -> stats.Interval:
     """Pooled mono over stereo 3-D error, paired by rig position."""
     # left, right and stereo of one position share its rig and s*
-    return stats.bootstrap_ci([errors["left"], errors["right"], errors["stereo"]],
-                              stats.mono_ratio, seed, paired=True)
+    return stats.bootstrap_ci(
+        [errors["left"], errors["right"], errors["stereo"]], stats.mono_ratio, seed, paired=True
+    )
 
 
 def error_statistics(x: np.ndarray, seed: int) -> dict[str, Any]:
@@ -186,15 +222,19 @@ def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
     for k, law in enumerate(LAWS):
         o = [r.outcomes[law] for r in ok]
         d = error_statistics(errors[law], ctx.seed + 10 * k + 1)
-        d["errors_3d_m"] = [r.outcomes[law].error_3d_m if law in r.outcomes else None
-                            for r in main_runs]
-        stats.put_means(d, ctx.seed + 10 * k + 3,
-               mean_2d_error_px=[x.rms_2d_px for x in o],
-               path_straightness=[x.path_straightness for x in o],
-               image_straightness_left=[x.image_straightness[:, 0].mean() for x in o],
-               image_straightness_right=[x.image_straightness[:, 1].mean() for x in o],
-               mean_iterations=[x.iterations for x in o],
-               converged_fraction=[x.converged for x in o])
+        d["errors_3d_m"] = [
+            r.outcomes[law].error_3d_m if law in r.outcomes else None for r in main_runs
+        ]
+        stats.put_means(
+            d,
+            ctx.seed + 10 * k + 3,
+            mean_2d_error_px=[x.rms_2d_px for x in o],
+            path_straightness=[x.path_straightness for x in o],
+            image_straightness_left=[x.image_straightness[:, 0].mean() for x in o],
+            image_straightness_right=[x.image_straightness[:, 1].mean() for x in o],
+            mean_iterations=[x.iterations for x in o],
+            converged_fraction=[x.converged for x in o],
+        )
         d["fits"] = fit_error_distributions(errors[law]).as_dict()
         d["outcomes"] = outcome_statistics(o, ctx.seed + 10 * k + 5)
         d["paper_mean_3d_error_m"] = PAPER.get(law, (None, None))[0]
@@ -202,8 +242,11 @@ def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
         laws_summary[law] = d
     pooled = error_statistics(mono, ctx.seed + 100)
     stats.with_ci(pooled, "ratio_to_stereo", ratio)
-    stats.put_means(pooled, ctx.seed + 102, mean_2d_error_px=[
-        r.outcomes[c].rms_2d_px for r in ok for c in ("left", "right")])
+    stats.put_means(
+        pooled,
+        ctx.seed + 102,
+        mean_2d_error_px=[r.outcomes[c].rms_2d_px for r in ok for c in ("left", "right")],
+    )
     pooled["fits"] = fit_error_distributions(mono).as_dict()
     pooled["paper_mean_3d_error_m"], pooled["paper_var_3d_error_m2"] = PAPER["mono"]
     sweep: dict[str, list[dict[str, Any]]] = {}
@@ -211,10 +254,10 @@ def summarize(ctx: Context, results: list[TrialOutcome]) -> dict[str, Any]:
         for j, v in enumerate(values):
             group = [r for r in sweep_runs if r.tags["param"] == param and r.tags["value"] == v]
             if group:
-                iv = ratio_interval(paired_errors(group, ("left", "right", "stereo")),
-                                    ctx.seed + 200 + j)
-                sweep.setdefault(param, []).append(
-                    stats.with_ci({"value": v}, "ratio", iv))
+                iv = ratio_interval(
+                    paired_errors(group, ("left", "right", "stereo")), ctx.seed + 200 + j
+                )
+                sweep.setdefault(param, []).append(stats.with_ci({"value": v}, "ratio", iv))
     s: dict[str, Any] = {
         "goal_noise_px": ctx.goal_noise,
         "laws": laws_summary,
@@ -260,23 +303,36 @@ def outcome_statistics(outs: Sequence[Any], seed: int) -> dict[str, Any]:
     d: dict[str, Any] = {"n": n}
     for k in OUTCOMES:
         stats.with_ci(d, k.replace(" ", "_"), proportion(kinds.count(k), n))
-    for j, (name, keep) in enumerate((("all", lambda o: True), ("settled", lambda o: o.converged),
-                                      ("reached", lambda o: o.reached),
-                                      ("stalled", lambda o: o.stalled))):
+    for j, (name, keep) in enumerate(
+        (
+            ("all", lambda o: True),
+            ("settled", lambda o: o.converged),
+            ("reached", lambda o: o.reached),
+            ("stalled", lambda o: o.stalled),
+        )
+    ):
         e = [o.error_3d_m for o in outs if keep(o)]
-        r2 = [o.rms_2d_px ** 2 for o in outs if keep(o)]
-        sub: dict[str, Any] = {"n": len(e),
-                               "rms_2d_px": float(np.sqrt(np.mean(r2))) if r2 else None}
+        r2 = [o.rms_2d_px**2 for o in outs if keep(o)]
+        sub: dict[str, Any] = {
+            "n": len(e),
+            "rms_2d_px": float(np.sqrt(np.mean(r2))) if r2 else None,
+        }
         stats.with_ci(sub, "mean_3d_error_m", stats.mean_ci(e, seed + j))
         d[f"{name}_runs"] = sub
     return d
 
 
-def camera_frame_errors(results: Sequence[TrialOutcome], law: str,
-                        rotations: dict[int, np.ndarray]) -> np.ndarray:
+def camera_frame_errors(
+    results: Sequence[TrialOutcome], law: str, rotations: dict[int, np.ndarray]
+) -> np.ndarray:
     """(n, 3) final centroid errors of ``law`` in the left camera's frame (z: optical axis)."""
-    return np.array([rotations[r.position].T @ r.outcomes[law].centroid_error_m
-                     for r in results if law in r.outcomes and r.position in rotations])
+    return np.array(
+        [
+            rotations[r.position].T @ r.outcomes[law].centroid_error_m
+            for r in results
+            if law in r.outcomes and r.position in rotations
+        ]
+    )
 
 
 def isotropy(e: np.ndarray, seed: int) -> dict[str, Any]:
@@ -284,15 +340,19 @@ def isotropy(e: np.ndarray, seed: int) -> dict[str, Any]:
     and the angle of the principal axis to the optical axis."""
     d: dict[str, Any] = {"n": len(e)}
     if len(e) < 4:
-        stats.with_ci(d, "eig_ratio_max_min", stats.Interval(float("nan"), float("nan"),
-                                                             float("nan")))
+        stats.with_ci(
+            d, "eig_ratio_max_min", stats.Interval(float("nan"), float("nan"), float("nan"))
+        )
         return d
     w, v = np.linalg.eigh(np.cov(e.T))
     d["eigenvalues_m2"] = w[::-1].tolist()
     d["eig_ratio_mid_min"] = float(w[1] / w[0])
     d["principal_axis_to_optical_axis_deg"] = float(np.degrees(np.arccos(min(1.0, abs(v[2, 2])))))
-    stats.with_ci(d, "eig_ratio_max_min",
-                  stats.bootstrap_ci([e[:, 0], e[:, 1], e[:, 2]], _eig_ratios, seed, paired=True))
+    stats.with_ci(
+        d,
+        "eig_ratio_max_min",
+        stats.bootstrap_ci([e[:, 0], e[:, 1], e[:, 2]], _eig_ratios, seed, paired=True),
+    )
     return d
 
 
@@ -306,11 +366,12 @@ def fit_tests(x: np.ndarray, seed: int) -> dict[str, Any]:
     d: dict[str, Any] = {"n": int(len(x))}
     if len(x) < 3:
         return d
-    for key, model, shape, fn in (("model", "maxwell", 3.0, chi_df),
-                                  ("literal", "chi2_norm", 1.5, gamma_shape)):
+    for key, model, shape, fn in (
+        ("model", "maxwell", 3.0, chi_df),
+        ("literal", "chi2_norm", 1.5, gamma_shape),
+    ):
         D, p = parametric_ks(x, model, seed=seed)
-        sub: dict[str, Any] = {"ks_statistic": D, "ks_pvalue_parametric": p,
-                               "model_shape": shape}
+        sub: dict[str, Any] = {"ks_statistic": D, "ks_pvalue_parametric": p, "model_shape": shape}
         stats.with_ci(sub, "free_shape", stats.bootstrap_ci([x], fn, seed + 1))  # type: ignore[arg-type]
         d[key] = sub
     return d
@@ -343,9 +404,12 @@ def controlled_dof(robot_name: str, rig: Any) -> tuple[int, int]:
     return m, int(np.linalg.matrix_rank(J[camera_rows("left", m)]))
 
 
-def claim_statistics(ctx: Context, main_runs: Sequence[TrialOutcome],
-                     bias_runs: Sequence[TrialOutcome], errors: dict[str, np.ndarray]
-                     ) -> dict[str, Any]:
+def claim_statistics(
+    ctx: Context,
+    main_runs: Sequence[TrialOutcome],
+    bias_runs: Sequence[TrialOutcome],
+    errors: dict[str, np.ndarray],
+) -> dict[str, Any]:
     """Everything the claims are judged from: ratios to stereo, 2-D check, fits,
     isotropy, 3-D straightness, per-camera bias."""
     seed = ctx.seed + 500
@@ -358,32 +422,63 @@ def claim_statistics(ctx: Context, main_runs: Sequence[TrialOutcome],
             "paper_mean_ratio": PAPER[law][0] / PAPER["stereo"][0],
             "paper_var_ratio": PAPER[law][1] / PAPER["stereo"][1],
         }
-        stats.with_ci(r, "mean_ratio", stats.ratio_of_means_ci(errors[law], errors["stereo"],
-                                                               seed + k, paired=True))
-        stats.with_ci(r, "var_ratio", stats.bootstrap_ci([errors[law], errors["stereo"]],
-                                                         _var_ratio, seed + 10 + k, paired=True))
+        stats.with_ci(
+            r,
+            "mean_ratio",
+            stats.ratio_of_means_ci(errors[law], errors["stereo"], seed + k, paired=True),
+        )
+        stats.with_ci(
+            r,
+            "var_ratio",
+            stats.bootstrap_ci(
+                [errors[law], errors["stereo"]], _var_ratio, seed + 10 + k, paired=True
+            ),
+        )
         ratios[law] = r
-    mono_vs = stats.bootstrap_ci([np.concatenate([errors["left"], errors["right"]]),
-                                  np.concatenate([errors["stereo"], errors["stereo"]])],
-                                 _var_ratio, seed + 12, paired=True)
-    ratios["mono"] = stats.with_ci({"paper_var_ratio": PAPER["mono"][1] / PAPER["stereo"][1]},
-                                   "var_ratio", mono_vs)
+    mono_vs = stats.bootstrap_ci(
+        [
+            np.concatenate([errors["left"], errors["right"]]),
+            np.concatenate([errors["stereo"], errors["stereo"]]),
+        ],
+        _var_ratio,
+        seed + 12,
+        paired=True,
+    )
+    ratios["mono"] = stats.with_ci(
+        {"paper_var_ratio": PAPER["mono"][1] / PAPER["stereo"][1]}, "var_ratio", mono_vs
+    )
     d["ratios_to_stereo"] = ratios
     st = np.array([r.outcomes["stereo"].rms_2d_px for r in ok])
-    mono = np.sqrt(np.array([(r.outcomes["left"].rms_2d_px ** 2 + r.outcomes["right"].rms_2d_px
-                              ** 2) / 2 for r in ok]))
+    mono = np.sqrt(
+        np.array(
+            [
+                (r.outcomes["left"].rms_2d_px ** 2 + r.outcomes["right"].rms_2d_px ** 2) / 2
+                for r in ok
+            ]
+        )
+    )
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, _geometry(ctx))
     m, dof = controlled_dof(ctx.robot, rigs[0].rig)
     d["rms_2d"] = stats.with_ci(
-        {"stereo_px": float(np.sqrt(np.mean(st ** 2))) if n else float("nan"),
-         "mono_px": float(np.sqrt(np.mean(mono ** 2))) if n else float("nan"),
-         "control_points": m, "dof": dof, "predicted_ratio": predicted_2d_ratio(m, dof)},
-        "ratio_stereo_over_mono", stats.bootstrap_ci([st, mono], _qm_ratio, seed + 20,
-                                                     paired=True))
-    samples = {"left": errors["left"], "right": errors["right"], "stereo": errors["stereo"],
-               "mono": np.concatenate([errors["left"], errors["right"]])}
-    d["fit_tests"] = {k: fit_tests(x, seed + 30 + 3 * j) for j, (k, x) in
-                      enumerate(samples.items())}
+        {
+            "stereo_px": float(np.sqrt(np.mean(st**2))) if n else float("nan"),
+            "mono_px": float(np.sqrt(np.mean(mono**2))) if n else float("nan"),
+            "control_points": m,
+            "dof": dof,
+            "predicted_ratio": predicted_2d_ratio(m, dof),
+        },
+        "ratio_stereo_over_mono",
+        stats.bootstrap_ci([st, mono], _qm_ratio, seed + 20, paired=True),
+    )
+    samples = {
+        "left": errors["left"],
+        "right": errors["right"],
+        "stereo": errors["stereo"],
+        "mono": np.concatenate([errors["left"], errors["right"]]),
+    }
+    d["fit_tests"] = {
+        k: fit_tests(x, seed + 30 + 3 * j) for j, (k, x) in enumerate(samples.items())
+    }
     rot = {i: p.rig.left.rotation for i, p in enumerate(rigs)}
     frame = {law: camera_frame_errors(ok, law, rot) for law in ("left", "right", "stereo")}
     frame["mono"] = np.vstack([frame["left"], frame["right"]])
@@ -394,39 +489,55 @@ def claim_statistics(ctx: Context, main_runs: Sequence[TrialOutcome],
     for j, (law, v) in enumerate(straight.items()):
         stats.with_ci(sd, law, stats.mean_ci(v, seed + 60 + j))
     stats.with_ci(sd, "mono", stats.mean_ci(mono_s, seed + 65))
-    d["straightness_3d"] = stats.with_ci(sd, "stereo_minus_mono",
-                                         stats.difference_ci(straight["stereo"], mono_s, seed + 70))
-    stats.with_ci(d, "right_over_left", stats.ratio_of_means_ci(errors["right"], errors["left"],
-                                                                seed + 90, paired=True))
+    d["straightness_3d"] = stats.with_ci(
+        sd, "stereo_minus_mono", stats.difference_ci(straight["stereo"], mono_s, seed + 70)
+    )
+    stats.with_ci(
+        d,
+        "right_over_left",
+        stats.ratio_of_means_ci(errors["right"], errors["left"], seed + 90, paired=True),
+    )
     d["bias"] = bias_statistics(ctx, ok, bias_runs, seed + 80)
     return d
 
 
-def bias_statistics(ctx: Context, ok: Sequence[TrialOutcome], bias_runs: Sequence[TrialOutcome],
-                    seed: int) -> dict[str, Any]:
+def bias_statistics(
+    ctx: Context, ok: Sequence[TrialOutcome], bias_runs: Sequence[TrialOutcome], seed: int
+) -> dict[str, Any]:
     """The per-camera bias condition against the same positions without it."""
     laws = ("left", "right", "stereo")
     base = {r.position: r for r in ok}
-    pairs = [(base[r.position], r) for r in bias_runs
-             if r.position in base and all(law in r.outcomes for law in laws)]
+    pairs = [
+        (base[r.position], r)
+        for r in bias_runs
+        if r.position in base and all(law in r.outcomes for law in laws)
+    ]
     d: dict[str, Any] = {"factor": ctx.right_noise_factor, "positions": len(pairs)}
     if not pairs:
         return d
     e0 = {law: np.array([a.outcomes[law].error_3d_m for a, _ in pairs]) for law in laws}
     e1 = {law: np.array([b.outcomes[law].error_3d_m for _, b in pairs]) for law in laws}
-    stats.with_ci(d, "right_over_left", stats.ratio_of_means_ci(e1["right"], e1["left"], seed,
-                                                                paired=True))
-    stats.with_ci(d, "right_over_left_unbiased",
-                  stats.ratio_of_means_ci(e0["right"], e0["left"], seed + 1, paired=True))
+    stats.with_ci(
+        d, "right_over_left", stats.ratio_of_means_ci(e1["right"], e1["left"], seed, paired=True)
+    )
+    stats.with_ci(
+        d,
+        "right_over_left_unbiased",
+        stats.ratio_of_means_ci(e0["right"], e0["left"], seed + 1, paired=True),
+    )
     for j, law in enumerate(laws):
-        stats.with_ci(d, f"{law}_biased_over_unbiased",
-                      stats.ratio_of_means_ci(e1[law], e0[law], seed + 2 + j, paired=True))
+        stats.with_ci(
+            d,
+            f"{law}_biased_over_unbiased",
+            stats.ratio_of_means_ci(e1[law], e0[law], seed + 2 + j, paired=True),
+        )
     stats.with_ci(d, "mono_over_stereo", ratio_interval(e1, seed + 6))
     return d
 
 
-def _sentences(s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[TrialOutcome],
-               seed: int) -> dict[str, str]:
+def _sentences(
+    s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[TrialOutcome], seed: int
+) -> dict[str, str]:
     """Every comparison of the report, computed from the numbers."""
     mp = s["mono_pooled"]
     out = {}
@@ -440,19 +551,29 @@ def _sentences(s: dict[str, Any], errors: dict[str, np.ndarray], ok: Sequence[Tr
         [(o.outcomes["left"].rms_2d_px + o.outcomes["right"].rms_2d_px) / 2 for o in ok]
     )
     st2d = np.array([o.outcomes["stereo"].rms_2d_px for o in ok])
-    out["2d"] = stats.compare_sentence("stereo", "mono (mean of left and right)",
-                                       stats.difference_ci(st2d, mono2d, seed + 300),
-                                       "2-D error at convergence", unit="px").sentence
+    out["2d"] = stats.compare_sentence(
+        "stereo",
+        "mono (mean of left and right)",
+        stats.difference_ci(st2d, mono2d, seed + 300),
+        "2-D error at convergence",
+        unit="px",
+    ).sentence
     diff = np.abs(errors["constrained"] - errors["stereo"])
-    out["pair"] = (f"Stacked and constrained final 3-D errors differ by at most "
-                   f"{diff.max(initial=0.0):.2g} m over {len(diff)} positions (noiseless "
-                   "measurements: G J = 0 makes the laws identical up to rounding).")
+    out["pair"] = (
+        f"Stacked and constrained final 3-D errors differ by at most "
+        f"{diff.max(initial=0.0):.2g} m over {len(diff)} positions (noiseless "
+        "measurements: G J = 0 makes the laws identical up to rounding)."
+    )
     out["left_right"] = stats.compare_sentence(
-        "the right law", "the left law",
+        "the right law",
+        "the left law",
         stats.ratio_of_means_ci(errors["right"], errors["left"], seed + 301, paired=True),
-        "3-D error", ratio=True).sentence + (
+        "3-D error",
+        ratio=True,
+    ).sentence + (
         f" (paper: right / left = {PAPER['right'][0] / PAPER['left'][0]:.2f}; this simulation "
-        "has no per-camera bias, so a difference can only come from the rig geometry.)")
+        "has no per-camera bias, so a difference can only come from the rig geometry.)"
+    )
     return out
 
 
@@ -466,15 +587,19 @@ def _sweep_text(sweep: dict[str, list[dict[str, Any]]]) -> str:
         excl = not (
             a["ratio_ci95"][1] >= b["ratio_ci95"][0] and b["ratio_ci95"][1] >= a["ratio_ci95"][0]
         )
-        parts.append(f"{param} {a['value']:g} -> {b['value']:g} {SWEEP_UNITS[param]}: ratio "
-                     f"{a['ratio']:.2f} -> {b['ratio']:.2f} (range {min(rs):.2f}..{max(rs):.2f}; "
-                     f"the end points' intervals {'do not overlap' if excl else 'overlap'})")
+        parts.append(
+            f"{param} {a['value']:g} -> {b['value']:g} {SWEEP_UNITS[param]}: ratio "
+            f"{a['ratio']:.2f} -> {b['ratio']:.2f} (range {min(rs):.2f}..{max(rs):.2f}; "
+            f"the end points' intervals {'do not overlap' if excl else 'overlap'})"
+        )
     if not spans:
         return ""
     top = max(spans, key=spans.get)  # type: ignore[arg-type]
     low = min(spans, key=spans.get)  # type: ignore[arg-type]
-    return ("; ".join(parts) + f". The ratio depends most on the {top} (max / min "
-            f"{spans[top]:.2f}) and least on the {low} ({spans[low]:.2f}).")
+    return (
+        "; ".join(parts) + f". The ratio depends most on the {top} (max / min "
+        f"{spans[top]:.2f}) and least on the {low} ({spans[low]:.2f})."
+    )
 
 
 def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], rep: Report) -> None:
@@ -505,10 +630,16 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
     rows = []
     for law in ("left", "right", "stereo", "constrained"):
         p = laws[law]
-        rows.append([law, stats.cell(p, "mean_3d_error_m"), stats.cell(p, "var_3d_error_m2"),
-                     p["paper_mean_3d_error_m"] if p["paper_mean_3d_error_m"] else "-",
-                     p["paper_var_3d_error_m2"] if p["paper_var_3d_error_m2"] else "-",
-                     stats.cell(p, "mean_2d_error_px")])
+        rows.append(
+            [
+                law,
+                stats.cell(p, "mean_3d_error_m"),
+                stats.cell(p, "var_3d_error_m2"),
+                p["paper_mean_3d_error_m"] if p["paper_mean_3d_error_m"] else "-",
+                p["paper_var_3d_error_m2"] if p["paper_var_3d_error_m2"] else "-",
+                stats.cell(p, "mean_2d_error_px"),
+            ]
+        )
     mp = summary["mono_pooled"]
     rows.append(
         [
@@ -520,8 +651,18 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
             stats.cell(mp, "mean_2d_error_px"),
         ]
     )
-    rep.table(["law", "mean 3-D error [m]", "variance [m^2]", "paper mean [m]",
-               "paper variance [m^2]", "mean 2-D error [px]"], rows, 3)
+    rep.table(
+        [
+            "law",
+            "mean 3-D error [m]",
+            "variance [m^2]",
+            "paper mean [m]",
+            "paper variance [m^2]",
+            "mean 2-D error [px]",
+        ],
+        rows,
+        3,
+    )
     rep.text(
         f"**Ratio mono / stereo = {stats.cell(mp, 'ratio_to_stereo')}** (paper {PAPER_RATIO:.2f} = "
         f"0.0108 / 0.0047), at goal noise {summary['goal_noise_px']:g} px with a "
@@ -534,14 +675,24 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
     frows = []
     for name, f in fits.items():
         for fit in (f.maxwell_norm, f.chi2_squared, f.chi2_norm, f.chi_free_norm):
-            frows.append([name, fit.name, ", ".join(f"{v:.3g}" for v in fit.params),
-                          fit.ks_statistic, fit.ks_pvalue, "yes" if fit.accepted else "no"])
-    rep.table(["sample", "fit", "params (shape, loc, scale)", "KS D", "KS p", "not rejected"],
-              frows, 3)
+            frows.append(
+                [
+                    name,
+                    fit.name,
+                    ", ".join(f"{v:.3g}" for v in fit.params),
+                    fit.ks_statistic,
+                    fit.ks_pvalue,
+                    "yes" if fit.accepted else "no",
+                ]
+            )
+    rep.table(
+        ["sample", "fit", "params (shape, loc, scale)", "KS D", "KS p", "not rejected"], frows, 3
+    )
     rep.text(
-        "Which fits: " + " ".join(f"*{n}*: {f.verdict()}" for n, f in fits.items()) +
-        " The norm of an isotropic 3-D Gaussian error is Maxwell (chi, 3 DOF) and its square is "
-        "sigma^2 chi2(3), so the paper's \"chi2(3)\" for the norm is, strictly, the law of the "
+        "Which fits: "
+        + " ".join(f"*{n}*: {f.verdict()}" for n, f in fits.items())
+        + " The norm of an isotropic 3-D Gaussian error is Maxwell (chi, 3 DOF) and its square is "
+        'sigma^2 chi2(3), so the paper\'s "chi2(3)" for the norm is, strictly, the law of the '
         "squared norm. The free-DOF chi measures anisotropy: when one direction of the error "
         "dominates (e.g. depth), the effective DOF falls from 3 toward 1. With such errors a "
         "chi2(3) density on the norm itself (a gamma of shape 1.5) can fit the sample "
@@ -550,26 +701,60 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
     )
     _report_fit_tests(summary, rep)
     _report_isotropy(summary, rep)
-    rep.figure(figures.error_histograms({k: errors[k] for k in ("left", "right", "stereo")},
-                                        fits, "3-D error at convergence (Figure 6)"),
-               "fig6_error_3d_histograms.png", "Figure 6: 3-D error histograms with fits")
-    rep.figure(figures.error_histograms({"mono (left+right)": mono, "stereo": errors["stereo"]},
-                                        fits, "pooled mono vs stereo (Figure 7)"),
-               "fig7_mono_pooled_vs_stereo.png", "Figure 7: pooled mono vs stereo")
-    rep.figure(figures.per_position({k: errors[k] for k in ("left", "right", "stereo")},
-                                    "3-D error [m]", "3-D error per rig position"),
-               "error_3d_per_position.png", "3-D error per rig position")
+    rep.figure(
+        figures.error_histograms(
+            {k: errors[k] for k in ("left", "right", "stereo")},
+            fits,
+            "3-D error at convergence (Figure 6)",
+        ),
+        "fig6_error_3d_histograms.png",
+        "Figure 6: 3-D error histograms with fits",
+    )
+    rep.figure(
+        figures.error_histograms(
+            {"mono (left+right)": mono, "stereo": errors["stereo"]},
+            fits,
+            "pooled mono vs stereo (Figure 7)",
+        ),
+        "fig7_mono_pooled_vs_stereo.png",
+        "Figure 7: pooled mono vs stereo",
+    )
+    rep.figure(
+        figures.per_position(
+            {k: errors[k] for k in ("left", "right", "stereo")},
+            "3-D error [m]",
+            "3-D error per rig position",
+        ),
+        "error_3d_per_position.png",
+        "3-D error per rig position",
+    )
     rep.heading("2-D error at convergence (Figure 5)")
-    panels = {"left image (left law)": residuals["left"],
-              "right image (right law)": residuals["right"],
-              "mono pooled": np.vstack([residuals["left"], residuals["right"]]),
-              "stereo (both images)": residuals["stereo"]}
-    rep.table(["sample", "RMS [px]", "mean du [px]", "mean dv [px]", "std du [px]", "std dv [px]"],
-              [[k, float(np.sqrt(np.mean(np.sum(v * v, 1)))), float(v[:, 0].mean()),
-                float(v[:, 1].mean()), float(v[:, 0].std()), float(v[:, 1].std())]
-               for k, v in panels.items()], 3)
-    rep.figure(figures.residual_densities(panels, "residual s - s* at convergence (Figure 5)"),
-               "fig5_error_2d_densities.png", "Figure 5: 2-D residual densities")
+    panels = {
+        "left image (left law)": residuals["left"],
+        "right image (right law)": residuals["right"],
+        "mono pooled": np.vstack([residuals["left"], residuals["right"]]),
+        "stereo (both images)": residuals["stereo"],
+    }
+    rep.table(
+        ["sample", "RMS [px]", "mean du [px]", "mean dv [px]", "std du [px]", "std dv [px]"],
+        [
+            [
+                k,
+                float(np.sqrt(np.mean(np.sum(v * v, 1)))),
+                float(v[:, 0].mean()),
+                float(v[:, 1].mean()),
+                float(v[:, 0].std()),
+                float(v[:, 1].std()),
+            ]
+            for k, v in panels.items()
+        ],
+        3,
+    )
+    rep.figure(
+        figures.residual_densities(panels, "residual s - s* at convergence (Figure 5)"),
+        "fig5_error_2d_densities.png",
+        "Figure 5: 2-D residual densities",
+    )
     r2 = summary["rms_2d"]
     rep.text(
         f"Root-mean-square residual over positions: stereo {r2['stereo_px']:.3f} px, mono "
@@ -580,15 +765,38 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
         f"point-images) or 2m - {r2['dof']} = {2 * r2['control_points'] - r2['dof']} (mono, "
         "over m) dimensions (the DOF: the rank of one camera's Jacobian at the goal): ratio "
         f"{r2['predicted_ratio']:.3f}. The interval "
-        + ("contains" if _iv(r2, "ratio_stereo_over_mono").low <= r2["predicted_ratio"]
-           <= _iv(r2, "ratio_stereo_over_mono").high else "does not contain")
-        + " it: the paper's 2-D observation is a consequence of the setup, a check.")
+        + (
+            "contains"
+            if _iv(r2, "ratio_stereo_over_mono").low
+            <= r2["predicted_ratio"]
+            <= _iv(r2, "ratio_stereo_over_mono").high
+            else "does not contain"
+        )
+        + " it: the paper's 2-D observation is a consequence of the setup, a check."
+    )
     rep.heading("Trajectories (Figure 4) and straightness")
-    rep.table(["law", "image straightness left", "image straightness right",
-               "3-D path straightness", "mean iterations", "converged"],
-              [[law, laws[law]["image_straightness_left"], laws[law]["image_straightness_right"],
-                laws[law]["path_straightness"], laws[law]["mean_iterations"],
-                laws[law]["converged_fraction"]] for law in LAWS], 5)
+    rep.table(
+        [
+            "law",
+            "image straightness left",
+            "image straightness right",
+            "3-D path straightness",
+            "mean iterations",
+            "converged",
+        ],
+        [
+            [
+                law,
+                laws[law]["image_straightness_left"],
+                laws[law]["image_straightness_right"],
+                laws[law]["path_straightness"],
+                laws[law]["mean_iterations"],
+                laws[law]["converged_fraction"],
+            ]
+            for law in LAWS
+        ],
+        5,
+    )
     st_l, st_r = (
         laws["stereo"]["image_straightness_left"],
         laws["stereo"]["image_straightness_right"],
@@ -608,36 +816,56 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
     rep.text(
         f"3-D path straightness (Remark 2): stereo {stats.cell(s3, 'stereo', 4)}, mono (mean of "
         f"left and right per position) {stats.cell(s3, 'mono', 4)}; stereo - mono "
-        f"{stats.cell(s3, 'stereo_minus_mono', 3)}, paired by position. " + (
-            "Stereo's 3-D paths are the straighter." if _iv(s3, "stereo_minus_mono").low > 0
-            else "Monocular 3-D paths are the straighter." if _iv(s3, "stereo_minus_mono").high
-            < 0 else "No difference is shown.") + " (1 = straight; the image paths of the "
-        "same runs are in the table above.)")
+        f"{stats.cell(s3, 'stereo_minus_mono', 3)}, paired by position. "
+        + (
+            "Stereo's 3-D paths are the straighter."
+            if _iv(s3, "stereo_minus_mono").low > 0
+            else "Monocular 3-D paths are the straighter."
+            if _iv(s3, "stereo_minus_mono").high < 0
+            else "No difference is shown."
+        )
+        + " (1 = straight; the image paths of the "
+        "same runs are in the table above.)"
+    )
     example = next((r for r in results if r.traces), None)
     if example is not None and example.traces:
-        tr = {f"{law} (S={image_straightness(t.features).mean():.4f})": t
-              for law, t in example.traces.items() if law != "constrained"}
+        tr = {
+            f"{law} (S={image_straightness(t.features).mean():.4f})": t
+            for law, t in example.traces.items()
+            if law != "constrained"
+        }
         rig = next(t.rig for t in tasks(ctx) if t.position == example.position)
-        path = plot_image_trajectories(tr, rig,
-                                       out / "fig4_image_trajectories.png")
-        rep.link(path, f"Figure 4: image trajectories at rig position {example.position} "
-                 "(S = mean image straightness)")
+        path = plot_image_trajectories(tr, rig, out / "fig4_image_trajectories.png")
+        rep.link(
+            path,
+            f"Figure 4: image trajectories at rig position {example.position} "
+            "(S = mean image straightness)",
+        )
         path = plot_tool_paths(dict(example.traces), out / "tool_paths.png")
         rep.link(path, f"3-D paths of the tool at rig position {example.position}")
     if sweep:
         rep.heading("How the ratio moves: noise, baseline, distance")
         rep.text(
             f"Each point: {summary['sweep_positions']} rig positions (same seed), one parameter "
-            "changed from the default. " + _sweep_text(sweep))
+            "changed from the default. " + _sweep_text(sweep)
+        )
         srows = [[p, x["value"], stats.cell(x, "ratio")] for p, pts in sweep.items() for x in pts]
         rep.table(["parameter", "value", "ratio mono / stereo [95 % CI]"], srows, 3)
-        pts = {p: [(x["value"], x["ratio"], *x["ratio_ci95"]) for x in v]
-               for p, v in sweep.items()}
-        rep.figure(figures.sweep_plot(pts, SWEEP_UNITS, PAPER_RATIO,
-                                      {"goal noise": summary["goal_noise_px"],
-                                       "baseline": geometry.baseline_m,
-                                       "distance": geometry.distance_m}),
-                   "ratio_sweep.png", "Ratio mono / stereo against noise, baseline and distance")
+        pts = {p: [(x["value"], x["ratio"], *x["ratio_ci95"]) for x in v] for p, v in sweep.items()}
+        rep.figure(
+            figures.sweep_plot(
+                pts,
+                SWEEP_UNITS,
+                PAPER_RATIO,
+                {
+                    "goal noise": summary["goal_noise_px"],
+                    "baseline": geometry.baseline_m,
+                    "distance": geometry.distance_m,
+                },
+            ),
+            "ratio_sweep.png",
+            "Ratio mono / stereo against noise, baseline and distance",
+        )
     _report_bias(summary, rep)
     if summary["failures"]:
         rep.heading("Failures")
@@ -655,36 +883,63 @@ def _report_outcomes(summary: dict[str, Any], rep: Report) -> None:
             r = o[f"{k}_runs"]
             return f"{stats.cell(r, 'mean_3d_error_m', 3, 1e3)} (n = {r['n']})"
 
-        rows.append([law] + [stats.cell(o, k.replace(" ", "_"), 2) for k in OUTCOMES]
-                    + [sub("all"), sub("settled"), sub("reached")])
-    rep.table(["law", "reached", "stalled", "settled elsewhere", "unsettled",
-               "3-D error, all runs [mm]", "settled runs [mm]", "reached runs [mm]"], rows)
+        rows.append(
+            [law]
+            + [stats.cell(o, k.replace(" ", "_"), 2) for k in OUTCOMES]
+            + [sub("all"), sub("settled"), sub("reached")]
+        )
+    rep.table(
+        [
+            "law",
+            "reached",
+            "stalled",
+            "settled elsewhere",
+            "unsettled",
+            "3-D error, all runs [mm]",
+            "settled runs [mm]",
+            "reached runs [mm]",
+        ],
+        rows,
+    )
     settled = {law: laws[law]["outcomes"]["settled_runs"]["n"] for law in LAWS}
     n = laws["stereo"]["outcomes"]["n"]
     m, sigma = summary["rms_2d"]["control_points"], summary["goal_noise_px"]
-    ls = {law: sigma * np.sqrt((k - 6) / (k / 2)) for law, k in
-          (("left", 2 * m), ("right", 2 * m), ("stereo", 4 * m))}
-    stalled = [f"{law} {laws[law]['outcomes']['stalled_runs']['rms_2d_px']:.2f} px (least "
-               f"squares {ls[law]:.2f} px)" for law in ("left", "right", "stereo")
-               if laws[law]["outcomes"]["stalled_runs"]["n"]]
+    ls = {
+        law: sigma * np.sqrt((k - 6) / (k / 2))
+        for law, k in (("left", 2 * m), ("right", 2 * m), ("stereo", 4 * m))
+    }
+    stalled = [
+        f"{law} {laws[law]['outcomes']['stalled_runs']['rms_2d_px']:.2f} px (least "
+        f"squares {ls[law]:.2f} px)"
+        for law in ("left", "right", "stereo")
+        if laws[law]["outcomes"]["stalled_runs"]["n"]
+    ]
     rep.text(
         "Outcome of each run (fractions with 95 % Wilson intervals): *reached* = final 3-D "
         f"error <= {1e3 * tol['error_3d_m']:g} mm and RMS image error to s* (both images) <= "
         f"{tol['error_px']:g} px; *stalled* = the controller's stall report at the end (the "
         "law at rest with its image error above the floor); *settled elsewhere* = at rest, "
         f"but neither; *unsettled* = still moving after {summary['steps_max']} cycles. Settled "
-        "runs per law: " + ", ".join(f"{law} {k} of {n}" for law, k in settled.items())
+        "runs per law: "
+        + ", ".join(f"{law} {k} of {n}" for law, k in settled.items())
         + ". The errors at convergence above are those of all runs; the settled runs are the "
         "ones at convergence. With noisy goals s* is attainable by no pose (8 coordinates per "
         "image, 6 DOF), so a law at rest keeps a residual and is reported stalled; the RMS "
         "image residual of the stalled runs is " + (", ".join(stalled) or "-") + ", against "
         f"the least-squares residual of {sigma:g} px goal noise in brackets: "
-        + ("these stalls are the least-squares compromise, not local minima. " if stalled and all(
-            laws[law]["outcomes"]["stalled_runs"]["rms_2d_px"] < 1.5 * ls[law]
-            for law in ("left", "right", "stereo") if laws[law]["outcomes"]["stalled_runs"]["n"])
-           else "some stalls leave more than 1.5 times that residual (local minima?). ")
+        + (
+            "these stalls are the least-squares compromise, not local minima. "
+            if stalled
+            and all(
+                laws[law]["outcomes"]["stalled_runs"]["rms_2d_px"] < 1.5 * ls[law]
+                for law in ("left", "right", "stereo")
+                if laws[law]["outcomes"]["stalled_runs"]["n"]
+            )
+            else "some stalls leave more than 1.5 times that residual (local minima?). "
+        )
         + "The reached runs are cut at the tolerance, so their mean is truncated: it is shown, "
-        "not compared.")
+        "not compared."
+    )
 
 
 def _report_ratios(summary: dict[str, Any], rep: Report) -> None:
@@ -692,22 +947,44 @@ def _report_ratios(summary: dict[str, Any], rep: Report) -> None:
     rows = []
     for law in ("left", "right", "mono"):
         r = rt[law]
-        mean = (stats.cell(summary["mono_pooled"], "ratio_to_stereo") if law == "mono"
-                else stats.cell(r, "mean_ratio"))
+        mean = (
+            stats.cell(summary["mono_pooled"], "ratio_to_stereo")
+            if law == "mono"
+            else stats.cell(r, "mean_ratio")
+        )
         pm = PAPER_RATIO if law == "mono" else r["paper_mean_ratio"]
-        rows.append([law, mean, f"{pm:.2f}", str(relative_band(pm, MEAN_BAND).text()),
-                     stats.cell(r, "var_ratio"), f"{r['paper_var_ratio']:.2f}",
-                     variance_band(r["paper_var_ratio"]).text()])
+        rows.append(
+            [
+                law,
+                mean,
+                f"{pm:.2f}",
+                str(relative_band(pm, MEAN_BAND).text()),
+                stats.cell(r, "var_ratio"),
+                f"{r['paper_var_ratio']:.2f}",
+                variance_band(r["paper_var_ratio"]).text(),
+            ]
+        )
     rep.heading("Against the paper's table, as ratios to stereo", 3)
-    rep.table(["law", "mean / stereo mean", "paper", "band", "variance / stereo variance",
-               "paper", "band"], rows)
+    rep.table(
+        [
+            "law",
+            "mean / stereo mean",
+            "paper",
+            "band",
+            "variance / stereo variance",
+            "paper",
+            "band",
+        ],
+        rows,
+    )
     rep.text(
         "The paper's means and variances are in metres for its rig and detector; a simulation's "
         "millimetres scale with the pixel noise, the focal length and the distance, so the "
         "verdicts judge each law's mean and variance as a ratio to stereo's on the same "
         "positions (paired bootstrap), which those factors cancel from to first order. Bands: "
         f"±{100 * MEAN_BAND:.0f} % of the paper's ratio of means; for variances the same band "
-        "squared." + _paper_variance_note())
+        "squared." + _paper_variance_note()
+    )
 
 
 def _paper_variance_note() -> str:
@@ -715,24 +992,46 @@ def _paper_variance_note() -> str:
     big = [k for k, (m, v) in PAPER.items() if v > m * m]
     if not big:
         return ""
-    return (f" The paper's variance exceeds its squared mean for {', '.join(big)} (e.g. left "
-            f"{PAPER['left'][1]:.2g} m^2 against {PAPER['left'][0] ** 2:.2g} m^2), which no chi "
-            "law with df >= 1 allows (variance / mean^2 <= 0.57): its table may mix variances "
-            "and deviations. The ratios are judged as printed.")
+    return (
+        f" The paper's variance exceeds its squared mean for {', '.join(big)} (e.g. left "
+        f"{PAPER['left'][1]:.2g} m^2 against {PAPER['left'][0] ** 2:.2g} m^2), which no chi "
+        "law with df >= 1 allows (variance / mean^2 <= 0.57): its table may mix variances "
+        "and deviations. The ratios are judged as printed."
+    )
 
 
 def _report_fit_tests(summary: dict[str, Any], rep: Report) -> None:
     rows = []
     for key, ft in summary["fit_tests"].items():
-        for reading, model in (("model", "Maxwell on |e| (= chi2(3) on |e|^2)"),
-                               ("literal", "chi2(3) on |e|")):
+        for reading, model in (
+            ("model", "Maxwell on |e| (= chi2(3) on |e|^2)"),
+            ("literal", "chi2(3) on |e|"),
+        ):
             if reading in ft:
                 f = ft[reading]
-                rows.append([key, model, f"{f['ks_statistic']:.3f}",
-                             f"{f['ks_pvalue_parametric']:.3g}", stats.cell(f, "free_shape"),
-                             f"{f['model_shape']:g}", str(ft["n"])])
-    rep.table(["sample", "model", "KS D", "p (parametric bootstrap)", "free shape [95 % CI]",
-               "model's shape", "n"], rows)
+                rows.append(
+                    [
+                        key,
+                        model,
+                        f"{f['ks_statistic']:.3f}",
+                        f"{f['ks_pvalue_parametric']:.3g}",
+                        stats.cell(f, "free_shape"),
+                        f"{f['model_shape']:g}",
+                        str(ft["n"]),
+                    ]
+                )
+    rep.table(
+        [
+            "sample",
+            "model",
+            "KS D",
+            "p (parametric bootstrap)",
+            "free shape [95 % CI]",
+            "model's shape",
+            "n",
+        ],
+        rows,
+    )
     mo = summary["fit_tests"].get("stereo", {}).get("model")
     if mo:
         rep.text(
@@ -741,8 +1040,13 @@ def _report_fit_tests(summary: dict[str, Any], rep: Report) -> None:
             "before they are not optimistic. The free shape is the df of a free chi "
             "(Maxwell: 3) or the shape of a free gamma (chi2(3) on the norm: 1.5), with a "
             f"bootstrap interval; stereo's chi df {stats.cell(mo, 'free_shape')} "
-            + ("excludes" if _iv(mo, "free_shape").high < 3 or _iv(mo, "free_shape").low > 3
-               else "contains") + " 3.")
+            + (
+                "excludes"
+                if _iv(mo, "free_shape").high < 3 or _iv(mo, "free_shape").low > 3
+                else "contains"
+            )
+            + " 3."
+        )
 
 
 def _report_isotropy(summary: dict[str, Any], rep: Report) -> None:
@@ -751,14 +1055,30 @@ def _report_isotropy(summary: dict[str, Any], rep: Report) -> None:
         if "eigenvalues_m2" not in iso:
             continue
         ev = ", ".join(f"{1e6 * v:.3g}" for v in iso["eigenvalues_m2"])
-        rows.append([key, ev, stats.cell(iso, "eig_ratio_max_min"),
-                     f"{iso['eig_ratio_mid_min']:.3g}",
-                     f"{iso['principal_axis_to_optical_axis_deg']:.0f}", str(iso["n"])])
+        rows.append(
+            [
+                key,
+                ev,
+                stats.cell(iso, "eig_ratio_max_min"),
+                f"{iso['eig_ratio_mid_min']:.3g}",
+                f"{iso['principal_axis_to_optical_axis_deg']:.0f}",
+                str(iso["n"]),
+            ]
+        )
     if not rows:
         return
     rep.heading("Isotropy of the 3-D error", 3)
-    rep.table(["sample", "eigenvalues [mm^2]", "largest / smallest", "middle / smallest",
-               "principal axis to optical axis [deg]", "n"], rows)
+    rep.table(
+        [
+            "sample",
+            "eigenvalues [mm^2]",
+            "largest / smallest",
+            "middle / smallest",
+            "principal axis to optical axis [deg]",
+            "n",
+        ],
+        rows,
+    )
     st = summary["isotropy"].get("stereo", {})
     if "eigenvalues_m2" in st:
         rep.text(
@@ -766,12 +1086,15 @@ def _report_isotropy(summary: dict[str, Any], rep: Report) -> None:
             "camera's frame of each position (z = optical axis), with a bootstrap interval of "
             f"their spread. Stereo: {stats.cell(st, 'eig_ratio_max_min')}, principal axis "
             f"{st['principal_axis_to_optical_axis_deg']:.0f} deg from the optical axis: "
-            + ("the error is elongated along the line of sight (depth), so it is not isotropic "
-               "and its norm cannot be Maxwell / chi with 3 DOF. "
-               if _iv(st, "eig_ratio_max_min").low > ISOTROPY_BAND.high else
-               "no anisotropy beyond the band is shown. ")
+            + (
+                "the error is elongated along the line of sight (depth), so it is not isotropic "
+                "and its norm cannot be Maxwell / chi with 3 DOF. "
+                if _iv(st, "eig_ratio_max_min").low > ISOTROPY_BAND.high
+                else "no anisotropy beyond the band is shown. "
+            )
             + "Isotropy would need the largest / smallest ratio inside "
-            f"{ISOTROPY_BAND.text()} (per-axis deviations within a factor 2).")
+            f"{ISOTROPY_BAND.text()} (per-axis deviations within a factor 2)."
+        )
 
 
 def _report_bias(summary: dict[str, Any], rep: Report) -> None:
@@ -783,9 +1106,11 @@ def _report_bias(summary: dict[str, Any], rep: Report) -> None:
     rep.text(
         f"The first {b['positions']} positions again, with the same s* draws, but the right "
         f"image's goal error multiplied by {f:g} (a camera with worse detection: blur, "
-        "specularity). Measurements stay noiseless.")
-    rows = [[law, stats.cell(b, f"{law}_biased_over_unbiased")] for law in ("left", "right",
-                                                                         "stereo")]
+        "specularity). Measurements stay noiseless."
+    )
+    rows = [
+        [law, stats.cell(b, f"{law}_biased_over_unbiased")] for law in ("left", "right", "stereo")
+    ]
     rep.table(["law", "3-D error with the bias / without"], rows)
     rep.text(
         f"Right / left = {stats.cell(b, 'right_over_left')} with the bias, "
@@ -793,14 +1118,18 @@ def _report_bias(summary: dict[str, Any], rep: Report) -> None:
         f"{PAPER['right'][0] / PAPER['left'][0]:.2f}); mono / stereo with the bias "
         f"{stats.cell(b, 'mono_over_stereo')}. A monocular law sees only its own camera, so "
         f"the left law is unchanged and the right law's error scales by {f:g} (linear error "
-        "propagation); stereo averages both images and grows by less.")
+        "propagation); stereo averages both images and grows by less."
+    )
 
 
 def _iv(d: dict[str, Any], key: str) -> stats.Interval:
     lo, hi = d.get(key + "_ci95") or (float("nan"), float("nan"))
     nan = float("nan")
-    return stats.Interval(nan if d.get(key) is None else float(d[key]),
-                          nan if lo is None else float(lo), nan if hi is None else float(hi))
+    return stats.Interval(
+        nan if d.get(key) is None else float(d[key]),
+        nan if lo is None else float(lo),
+        nan if hi is None else float(hi),
+    )
 
 
 def _isotropy_ruling(iso: dict[str, Any]) -> Ruling:
@@ -814,103 +1143,190 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     """The section 5.2 claims, each judged from an interval with its sample size."""
     n = int(s.get("paired_positions", s["positions"]))
     geo = s["rig_geometry"]
-    rig = (f"{s['goal_noise_px']:g} px goal noise, {geo['baseline_m']:g} m baseline at "
-           f"{geo['distance_m']:g} m; the ratio depends on the rig (see the sweep)")
-    out = [Claim.ruled(
-        "Stereo is about 2.3 times more accurate in 3-D than one camera (section 5.2.3)",
-        value_verdict(_iv(s["mono_pooled"], "ratio_to_stereo"), PAPER_RATIO,
-                      relative_band(PAPER_RATIO, MEAN_BAND), null=1.0, n=n),
-        f"mono / stereo mean 3-D error; band ±{100 * MEAN_BAND:.0f} %; {rig}")]
+    rig = (
+        f"{s['goal_noise_px']:g} px goal noise, {geo['baseline_m']:g} m baseline at "
+        f"{geo['distance_m']:g} m; the ratio depends on the rig (see the sweep)"
+    )
+    out = [
+        Claim.ruled(
+            "Stereo is about 2.3 times more accurate in 3-D than one camera (section 5.2.3)",
+            value_verdict(
+                _iv(s["mono_pooled"], "ratio_to_stereo"),
+                PAPER_RATIO,
+                relative_band(PAPER_RATIO, MEAN_BAND),
+                null=1.0,
+                n=n,
+            ),
+            f"mono / stereo mean 3-D error; band ±{100 * MEAN_BAND:.0f} %; {rig}",
+        )
+    ]
     r2 = s["rms_2d"]
-    out.append(Claim.ruled(
-        "2-D error at convergence is larger for stereo than for mono (section 5.2.2)",
-        check_verdict(_iv(r2, "ratio_stereo_over_mono"), r2["predicted_ratio"],
-                      relative_band(r2["predicted_ratio"], CHECK_BAND),
-                      f"least squares under i.i.d. goal noise, {r2['control_points']} points, "
-                      f"{r2['dof']} DOF", n=n),
-        f"stereo / mono root-mean-square image residual ({r2['stereo_px']:.3f} / "
-        f"{r2['mono_px']:.3f} px); follows from the setup, band ±{100 * CHECK_BAND:.0f} %"))
+    out.append(
+        Claim.ruled(
+            "2-D error at convergence is larger for stereo than for mono (section 5.2.2)",
+            check_verdict(
+                _iv(r2, "ratio_stereo_over_mono"),
+                r2["predicted_ratio"],
+                relative_band(r2["predicted_ratio"], CHECK_BAND),
+                f"least squares under i.i.d. goal noise, {r2['control_points']} points, "
+                f"{r2['dof']} DOF",
+                n=n,
+            ),
+            f"stereo / mono root-mean-square image residual ({r2['stereo_px']:.3f} / "
+            f"{r2['mono_px']:.3f} px); follows from the setup, band ±{100 * CHECK_BAND:.0f} %",
+        )
+    )
     rt = s["ratios_to_stereo"]
     for law in ("left", "right"):
-        out.append(Claim.ruled(
-            f"Mean 3-D error {law} / stereo = {rt[law]['paper_mean_ratio']:.2f} (table of "
-            "section 5.2.3, as a ratio to stereo)",
-            value_verdict(_iv(rt[law], "mean_ratio"), rt[law]["paper_mean_ratio"],
-                          relative_band(rt[law]["paper_mean_ratio"], MEAN_BAND), null=1.0, n=n),
-            f"band ±{100 * MEAN_BAND:.0f} %; ratios, not mm: absolute errors scale with the "
-            "rig and the pixel noise"))
+        out.append(
+            Claim.ruled(
+                f"Mean 3-D error {law} / stereo = {rt[law]['paper_mean_ratio']:.2f} (table of "
+                "section 5.2.3, as a ratio to stereo)",
+                value_verdict(
+                    _iv(rt[law], "mean_ratio"),
+                    rt[law]["paper_mean_ratio"],
+                    relative_band(rt[law]["paper_mean_ratio"], MEAN_BAND),
+                    null=1.0,
+                    n=n,
+                ),
+                f"band ±{100 * MEAN_BAND:.0f} %; ratios, not mm: absolute errors scale with the "
+                "rig and the pixel noise",
+            )
+        )
     for law in ("left", "right", "mono"):
         pv = rt[law]["paper_var_ratio"]
-        out.append(Claim.ruled(
-            f"Variance of the 3-D error {law} / stereo = {pv:.2f} (tables of section 5.2.3)",
-            value_verdict(_iv(rt[law], "var_ratio"), pv, variance_band(pv), null=1.0,
-                          n=2 * n if law == "mono" else n),
-            f"band: the ±{100 * MEAN_BAND:.0f} % band of a mean, squared"))
+        out.append(
+            Claim.ruled(
+                f"Variance of the 3-D error {law} / stereo = {pv:.2f} (tables of section 5.2.3)",
+                value_verdict(
+                    _iv(rt[law], "var_ratio"),
+                    pv,
+                    variance_band(pv),
+                    null=1.0,
+                    n=2 * n if law == "mono" else n,
+                ),
+                f"band: the ±{100 * MEAN_BAND:.0f} % band of a mean, squared",
+            )
+        )
     for key, name in (("mono", "mono (left+right)"), ("stereo", "stereo")):
         ft = s["fit_tests"][key]
         if "model" not in ft:
             continue
         mo, li = ft["model"], ft["literal"]
-        out.append(Claim.ruled(
-            f"The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model (norm chi with "
-            f"3 DOF = Maxwell, squared norm chi2(3)), {name}",
-            fit_verdict(mo["ks_pvalue_parametric"], _iv(mo, "free_shape"),
-                        relative_band(3.0, SHAPE_BAND), "Maxwell, KS with the scale refitted "
-                        "(parametric bootstrap)", n=ft["n"]),
-            "free shape = df of a free chi"))
-        out.append(Claim.ruled(
-            f"The 3-D error norm is chi2(3) (section 5.2.3): the literal reading, a chi2(3) "
-            f"density on the norm itself, {name}",
-            fit_verdict(li["ks_pvalue_parametric"], _iv(li, "free_shape"),
-                        relative_band(1.5, SHAPE_BAND), "chi2(3) on |e|, KS with the scale "
-                        "refitted (parametric bootstrap)", n=ft["n"]),
-            "free shape = shape of a free gamma (chi2(3) = gamma of shape 1.5)"))
+        out.append(
+            Claim.ruled(
+                f"The 3-D error norm is chi2(3) (section 5.2.3): the Gaussian model (norm chi with "
+                f"3 DOF = Maxwell, squared norm chi2(3)), {name}",
+                fit_verdict(
+                    mo["ks_pvalue_parametric"],
+                    _iv(mo, "free_shape"),
+                    relative_band(3.0, SHAPE_BAND),
+                    "Maxwell, KS with the scale refitted (parametric bootstrap)",
+                    n=ft["n"],
+                ),
+                "free shape = df of a free chi",
+            )
+        )
+        out.append(
+            Claim.ruled(
+                f"The 3-D error norm is chi2(3) (section 5.2.3): the literal reading, a chi2(3) "
+                f"density on the norm itself, {name}",
+                fit_verdict(
+                    li["ks_pvalue_parametric"],
+                    _iv(li, "free_shape"),
+                    relative_band(1.5, SHAPE_BAND),
+                    "chi2(3) on |e|, KS with the scale refitted (parametric bootstrap)",
+                    n=ft["n"],
+                ),
+                "free shape = shape of a free gamma (chi2(3) = gamma of shape 1.5)",
+            )
+        )
     for key, name in (("mono", "mono (left+right)"), ("stereo", "stereo")):
         iso = s["isotropy"][key]
-        out.append(Claim.ruled(
-            f"The 3-D error is isotropic, as a chi2(3) model of its norm requires, {name}",
-            _isotropy_ruling(iso),
-            "largest / smallest eigenvalue of the covariance of the centroid error in the left "
-            "camera's frame; band: per-axis "
-            "deviations within a factor 2" + (
-                f"; principal axis {iso['principal_axis_to_optical_axis_deg']:.0f} deg from the "
-                "optical axis" if "principal_axis_to_optical_axis_deg" in iso else "")))
+        out.append(
+            Claim.ruled(
+                f"The 3-D error is isotropic, as a chi2(3) model of its norm requires, {name}",
+                _isotropy_ruling(iso),
+                "largest / smallest eigenvalue of the covariance of the centroid error in the left "
+                "camera's frame; band: per-axis "
+                "deviations within a factor 2"
+                + (
+                    f"; principal axis {iso['principal_axis_to_optical_axis_deg']:.0f} deg from "
+                    "the "
+                    "optical axis"
+                    if "principal_axis_to_optical_axis_deg" in iso
+                    else ""
+                ),
+            )
+        )
     s3 = s["straightness_3d"]
-    out.append(Claim.ruled(
-        "Stereo forces a straight 3-D path, a straight line in one image does not (Remark 2)",
-        direction_verdict(_iv(s3, "stereo_minus_mono"), 0.0, +1,
-                          "3-D path straightness stereo - mono (chord / length)", n=n, digits=3),
-        f"stereo {stats.cell(s3, 'stereo', 4)}, mono {stats.cell(s3, 'mono', 4)}"))
+    out.append(
+        Claim.ruled(
+            "Stereo forces a straight 3-D path, a straight line in one image does not (Remark 2)",
+            direction_verdict(
+                _iv(s3, "stereo_minus_mono"),
+                0.0,
+                +1,
+                "3-D path straightness stereo - mono (chord / length)",
+                n=n,
+                digits=3,
+            ),
+            f"stereo {stats.cell(s3, 'stereo', 4)}, mono {stats.cell(s3, 'mono', 4)}",
+        )
+    )
     b = s.get("bias", {})
-    out.append(Claim.ruled(
-        "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m, section 5.2.3)",
-        direction_verdict(_iv(s, "right_over_left"), 1.0, +1,
-                          "right / left mean 3-D error", n=n),
-        "no per-camera bias in this condition (the paper blames lighting and specularity), so "
-        "a difference can only come from the rig geometry"))
+    out.append(
+        Claim.ruled(
+            "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m, "
+            "section 5.2.3)",
+            direction_verdict(
+                _iv(s, "right_over_left"), 1.0, +1, "right / left mean 3-D error", n=n
+            ),
+            "no per-camera bias in this condition (the paper blames lighting and specularity), so "
+            "a difference can only come from the rig geometry",
+        )
+    )
     if b.get("positions"):
         f = b["factor"]
-        out.append(Claim.ruled(
-            f"With a worse right camera (goal error x{f:g} in its image), right / left follows "
-            "(the paper's explanation of its asymmetry)",
-            direction_verdict(_iv(b, "right_over_left"), 1.0, +1,
-                              "right / left mean 3-D error", n=b["positions"]),
-            f"same positions without the bias: {stats.cell(b, 'right_over_left_unbiased')}"))
-        out.append(Claim.ruled(
-            f"With the right goal error x{f:g}, the right law's 3-D error grows x{f:g}",
-            check_verdict(_iv(b, "right_biased_over_unbiased"), f, relative_band(f, CHECK_BAND),
-                          "linear propagation of the right image's goal error", n=b["positions"]),
-            f"stereo grows x{stats.cell(b, 'stereo_biased_over_unbiased')}, left "
-            f"x{stats.cell(b, 'left_biased_over_unbiased')}"))
+        out.append(
+            Claim.ruled(
+                f"With a worse right camera (goal error x{f:g} in its image), right / left follows "
+                "(the paper's explanation of its asymmetry)",
+                direction_verdict(
+                    _iv(b, "right_over_left"),
+                    1.0,
+                    +1,
+                    "right / left mean 3-D error",
+                    n=b["positions"],
+                ),
+                f"same positions without the bias: {stats.cell(b, 'right_over_left_unbiased')}",
+            )
+        )
+        out.append(
+            Claim.ruled(
+                f"With the right goal error x{f:g}, the right law's 3-D error grows x{f:g}",
+                check_verdict(
+                    _iv(b, "right_biased_over_unbiased"),
+                    f,
+                    relative_band(f, CHECK_BAND),
+                    "linear propagation of the right image's goal error",
+                    n=b["positions"],
+                ),
+                f"stereo grows x{stats.cell(b, 'stereo_biased_over_unbiased')}, left "
+                f"x{stats.cell(b, 'left_biased_over_unbiased')}",
+            )
+        )
     return out
 
 
 def headline(s: dict[str, Any]) -> str:
     """Printed at the end."""
     mp = s["mono_pooled"]
-    return (f"stereo {1e3 * s['laws']['stereo']['mean_3d_error_m']:.2f} mm, mono pooled "
-            f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {stats.cell(mp, 'ratio_to_stereo')} "
-            f"(paper {PAPER_RATIO:.2f})")
+    return (
+        f"stereo {1e3 * s['laws']['stereo']['mean_3d_error_m']:.2f} mm, mono pooled "
+        f"{1e3 * mp['mean_3d_error_m']:.2f} mm, ratio {stats.cell(mp, 'ratio_to_stereo')} "
+        f"(paper {PAPER_RATIO:.2f})"
+    )
 
 
 STUDY = declare(

@@ -44,8 +44,9 @@ class TrialRunner:
         progress: Show a tqdm progress bar over trials (on stderr).
     """
 
-    def __init__(self, scheduler: str | None = None, workers: int | None = None,
-                 progress: bool = True) -> None:
+    def __init__(
+        self, scheduler: str | None = None, workers: int | None = None, progress: bool = True
+    ) -> None:
         if workers is not None and workers < 1:
             raise InvalidInputError(f"workers must be >= 1, got {workers}")
         self.scheduler = scheduler
@@ -69,8 +70,12 @@ class TrialRunner:
             from distributed import Client, LocalCluster
 
             if self.scheduler == "local":
-                self._cluster = LocalCluster(host="127.0.0.1", n_workers=self.workers,
-                                             threads_per_worker=1, dashboard_address=None)
+                self._cluster = LocalCluster(
+                    host="127.0.0.1",
+                    n_workers=self.workers,
+                    threads_per_worker=1,
+                    dashboard_address=None,
+                )
                 self._client = Client(self._cluster)
             else:
                 self._client = Client(self.scheduler)
@@ -100,8 +105,9 @@ class TrialRunner:
 
     def map(self, fn: Callable[[T], R], tasks: Sequence[T], desc: str = "trials") -> list[R]:
         """``[fn(t) for t in tasks]``, in order, run where this runner runs things."""
-        bar = tqdm(total=len(tasks), desc=desc, unit="trial", disable=not self.progress,
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=len(tasks), desc=desc, unit="trial", disable=not self.progress, dynamic_ncols=True
+        )
         try:
             if self._client is not None:
                 from distributed import as_completed as dask_completed

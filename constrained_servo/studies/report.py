@@ -22,6 +22,7 @@ def fmt(v: object, digits: int = 4) -> str:
 
 def md_table(header: Sequence[str], rows: Sequence[Sequence[object]], digits: int = 4) -> str:
     """A GitHub-flavoured Markdown table."""
+
     def cell(c: object) -> str:
         return fmt(c, digits).replace("|", "\\|")
 

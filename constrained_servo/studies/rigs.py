@@ -90,14 +90,20 @@ class WorkspaceView(NamedTuple):
     """(3,) centroid of ``points`` [m]."""
 
 
-def workspace_view(setup: RobotSetup, q_start: FloatArray | None = None,
-                   q_goal: FloatArray | None = None,
-                   configurations: Sequence[FloatArray] = ()) -> WorkspaceView:
+def workspace_view(
+    setup: RobotSetup,
+    q_start: FloatArray | None = None,
+    q_goal: FloatArray | None = None,
+    configurations: Sequence[FloatArray] = (),
+) -> WorkspaceView:
     """Control points and plate normals at the start, the goal and ``configurations`` [rad]."""
     kin = KinematicState(setup.model, setup.tool_frame)
     pts, normals = [], []
-    for q in (setup.q_start if q_start is None else q_start,
-              setup.q_goal if q_goal is None else q_goal, *configurations):
+    for q in (
+        setup.q_start if q_start is None else q_start,
+        setup.q_goal if q_goal is None else q_goal,
+        *configurations,
+    ):
         kin.update(q)
         pts.append(kin.points_world(setup.points_tool))
         normals.append(kin.tool_rotation[:, 2].copy())
@@ -105,8 +111,14 @@ def workspace_view(setup: RobotSetup, q_start: FloatArray | None = None,
     return WorkspaceView(p, np.array(normals), p.mean(axis=0))
 
 
-def rig_at(target: FloatArray, distance_m: float, baseline_m: float, azimuth_deg: float,
-           elevation_deg: float, geometry: RigGeometry) -> StereoRig:
+def rig_at(
+    target: FloatArray,
+    distance_m: float,
+    baseline_m: float,
+    azimuth_deg: float,
+    elevation_deg: float,
+    geometry: RigGeometry,
+) -> StereoRig:
     """A verging rig centred ``distance_m`` from ``target`` in the given direction.
 
     The left camera is the one on the image-left side of the rig (its x axis points
@@ -121,8 +133,14 @@ def rig_at(target: FloatArray, distance_m: float, baseline_m: float, azimuth_deg
     cams = []
     for sign in (-0.5, 0.5):
         eye = centre + sign * baseline_m * right
-        cams.append(Camera.from_fov(geometry.fov_deg, geometry.width, geometry.height,
-                                    look_at(eye, target, (0.0, 0.0, 1.0))))
+        cams.append(
+            Camera.from_fov(
+                geometry.fov_deg,
+                geometry.width,
+                geometry.height,
+                look_at(eye, target, (0.0, 0.0, 1.0)),
+            )
+        )
     return StereoRig(cams[0], cams[1])
 
 
@@ -133,15 +151,20 @@ def placement_ok(rig: StereoRig, view: WorkspaceView, geometry: RigGeometry) -> 
             return False
         for k, n in enumerate(view.normals):
             m = len(view.points) // len(view.normals)
-            sight = view.points[k * m:(k + 1) * m].mean(axis=0) - cam.center
+            sight = view.points[k * m : (k + 1) * m].mean(axis=0) - cam.center
             if abs(n @ sight) / np.linalg.norm(sight) < geometry.min_plate_cos:
                 return False
     return True
 
 
-def generate_rigs(setup: RobotSetup, n: int, seed: int, geometry: RigGeometry | None = None,
-                  max_tries: int = 200,
-                  configurations: Sequence[FloatArray] = ()) -> list[RigPlacement]:
+def generate_rigs(
+    setup: RobotSetup,
+    n: int,
+    seed: int,
+    geometry: RigGeometry | None = None,
+    max_tries: int = 200,
+    configurations: Sequence[FloatArray] = (),
+) -> list[RigPlacement]:
     """``n`` rig positions around ``setup``'s robot, the same for the same ``seed``.
 
     The points must be visible at the start, the goal and any extra ``configurations``
@@ -180,8 +203,9 @@ def with_rig(setup: RobotSetup, rig: StereoRig) -> RobotSetup:
     return dataclasses.replace(setup, rig=rig)
 
 
-def perturb_rig(rig: StereoRig, rotation_deg: float, translation_m: float,
-                rng: np.random.Generator) -> StereoRig:
+def perturb_rig(
+    rig: StereoRig, rotation_deg: float, translation_m: float, rng: np.random.Generator
+) -> StereoRig:
     """The rig as a miscalibrated controller believes it: the right camera's extrinsics
     off by a random rotation of ``rotation_deg`` [deg] and a random shift of
     ``translation_m`` [m] (directions uniform); the left camera exact."""

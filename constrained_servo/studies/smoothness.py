@@ -83,8 +83,13 @@ def screw_measures(screw: FloatArray, jump_fraction: float) -> ScrewMeasures:
     v0 = max(float(np.linalg.norm(screw[0, :3])), 1e-12)
     w0 = max(float(np.linalg.norm(screw[0, 3:])), 1e-12)
     peaks = int(np.count_nonzero((dv > jump_fraction * v0) | (dw > jump_fraction * w0)))
-    return ScrewMeasures(peaks, float(dv.sum()), float(dw.sum()),
-                         float(dv.max(initial=0.0)), float(dw.max(initial=0.0)))
+    return ScrewMeasures(
+        peaks,
+        float(dv.sum()),
+        float(dw.sum()),
+        float(dv.max(initial=0.0)),
+        float(dw.max(initial=0.0)),
+    )
 
 
 class PoseErrors(NamedTuple):
@@ -165,8 +170,9 @@ def run_smoothness_trial(task: SmoothnessTask) -> SmoothnessOutcome | TrialOutco
         straight[law] = image_straightness(tr.features)
         dev[law] = image_deviation(tr.features)
     keep = traces if task.trial.position == 0 else None
-    return SmoothnessOutcome(res.position, meas, p95, flips, jumps, err, straight, failures, keep,
-                             dev)
+    return SmoothnessOutcome(
+        res.position, meas, p95, flips, jumps, err, straight, failures, keep, dev
+    )
 
 
 def tasks(ctx: Context) -> list[SmoothnessTask]:
@@ -177,16 +183,30 @@ def tasks(ctx: Context) -> list[SmoothnessTask]:
     runs = tuple(LawRun(law, law, jacobian="estimated", gain=gain) for law in LAWS)
     if not ctx.no_control:
         runs += tuple(LawRun(f"{law}{CONTROL}", law, jacobian="current", gain=gain) for law in LAWS)
-    out = [SmoothnessTask(TrialTask(i, ctx.robot, r.rig, ctx.seed_of(i), runs,
-                                    goal_noise_px=ctx.goal_noise, noise_px=ctx.noise,
-                                    steps=ctx.steps, stop_early=False), ctx.jump_fraction)
-           for i, r in enumerate(rigs)]
+    out = [
+        SmoothnessTask(
+            TrialTask(
+                i,
+                ctx.robot,
+                r.rig,
+                ctx.seed_of(i),
+                runs,
+                goal_noise_px=ctx.goal_noise,
+                noise_px=ctx.noise,
+                steps=ctx.steps,
+                stop_early=False,
+            ),
+            ctx.jump_fraction,
+        )
+        for i, r in enumerate(rigs)
+    ]
     # Figure 4: the same laws at position 0 with the Jacobian at the goal (the paper's
     # classical setting), where a monocular law's image paths curve; noiseless measurements
     # so that the straightness measures the shape, not the jitter.
     desired_runs = tuple(LawRun(f"{law}{DESIRED}", law, jacobian="desired") for law in LAWS)
-    fig4 = dataclasses.replace(out[0].trial, runs=desired_runs, keep_traces=True, noise_px=0.0,
-                               record_measured=False)
+    fig4 = dataclasses.replace(
+        out[0].trial, runs=desired_runs, keep_traces=True, noise_px=0.0, record_measured=False
+    )
     return out + [SmoothnessTask(fig4, ctx.jump_fraction, figure4=True)]
 
 
@@ -195,7 +215,8 @@ def law_measures(outcomes: Sequence[SmoothnessOutcome], law: str, seed: int) -> 
     ms = [r.measures[law] for r in outcomes]
     d: dict[str, Any] = {"peaks": [m.peaks for m in ms]}
     stats.put_means(
-        d, seed,
+        d,
+        seed,
         mean_peaks=[m.peaks for m in ms],
         mean_total_variation_v_m_s=[m.total_variation_v for m in ms],
         mean_total_variation_w_deg_s=[np.degrees(m.total_variation_w) for m in ms],
@@ -207,7 +228,8 @@ def law_measures(outcomes: Sequence[SmoothnessOutcome], law: str, seed: int) -> 
         image_straightness_left=[r.image_straightness[law][:, 0].mean() for r in outcomes],
         image_straightness_right=[r.image_straightness[law][:, 1].mean() for r in outcomes],
         image_deviation_left_px=[r.image_deviation[law][:, 0].mean() for r in outcomes],
-        image_deviation_right_px=[r.image_deviation[law][:, 1].mean() for r in outcomes])
+        image_deviation_right_px=[r.image_deviation[law][:, 1].mean() for r in outcomes],
+    )
     d["image_deviation_px"] = [float(r.image_deviation[law].mean()) for r in outcomes]
     d["positions_with_flips"] = int(sum(r.flips[law] > 0 for r in outcomes))
     d["flip_jumps_over_v0"] = [j for r in outcomes for j in r.flip_jumps.get(law, [])]
@@ -230,16 +252,25 @@ def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
         laws[m]["mean_peaks"] > laws["stereo"]["mean_peaks"] for m in ("left", "right")
     )
     s: dict[str, Any] = {
-        "noise_px": ctx.noise, "goal_noise_px": ctx.goal_noise, "steps": ctx.steps,
-        "adaptive_gain": list(ctx.gain), "jump_fraction": ctx.jump_fraction,
-        "flip_threshold_deg": FLIP_DEG, "dt": STUDY_DT,
+        "noise_px": ctx.noise,
+        "goal_noise_px": ctx.goal_noise,
+        "steps": ctx.steps,
+        "adaptive_gain": list(ctx.gain),
+        "jump_fraction": ctx.jump_fraction,
+        "flip_threshold_deg": FLIP_DEG,
+        "dt": STUDY_DT,
         "laws": {k: v for k, v in laws.items() if k in LAWS},
-        "controls_exact_jacobian": {k.replace(CONTROL, ""): v for k, v in laws.items()
-                                    if k not in LAWS},
+        "controls_exact_jacobian": {
+            k.replace(CONTROL, ""): v for k, v in laws.items() if k not in LAWS
+        },
         "mono_more_peaks_than_stereo": bool(more_peaks),
-        "positions_mono_more_peaks": int(sum(
-            min(r.measures["left"].peaks, r.measures["right"].peaks) > r.measures["stereo"].peaks
-            for r in ok)),
+        "positions_mono_more_peaks": int(
+            sum(
+                min(r.measures["left"].peaks, r.measures["right"].peaks)
+                > r.measures["stereo"].peaks
+                for r in ok
+            )
+        ),
         "rig_geometry": dataclasses.asdict(DEFAULT_GEOMETRY),
         "failures": {str(r.position): r.failures for r in runs if r.failures},
     }
@@ -252,27 +283,45 @@ def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
 def claim_statistics(laws: dict[str, Any], seed: int) -> dict[str, Any]:
     """Paired intervals behind the claims: peaks mono - stereo, image deviation mono / stereo
     (Figure 4), and peaks re-estimated - exact Jacobian (the peaks' cause)."""
+
     def mono(key: str, suffix: str = "") -> np.ndarray:
-        return (np.asarray(laws[f"left{suffix}"][key], float)
-                + np.asarray(laws[f"right{suffix}"][key], float)) / 2
+        return (
+            np.asarray(laws[f"left{suffix}"][key], float)
+            + np.asarray(laws[f"right{suffix}"][key], float)
+        ) / 2
 
     d: dict[str, Any] = {"claim_positions": len(laws["stereo"]["peaks"])}
-    stats.with_ci(d, "peaks_mono_minus_stereo",
-                  stats.difference_ci(mono("peaks"), laws["stereo"]["peaks"], seed))
-    stats.with_ci(d, "deviation_mono_over_stereo",
-                  stats.ratio_of_means_ci(mono("image_deviation_px"),
-                                          laws["stereo"]["image_deviation_px"], seed + 1,
-                                          paired=True))
+    stats.with_ci(
+        d,
+        "peaks_mono_minus_stereo",
+        stats.difference_ci(mono("peaks"), laws["stereo"]["peaks"], seed),
+    )
+    stats.with_ci(
+        d,
+        "deviation_mono_over_stereo",
+        stats.ratio_of_means_ci(
+            mono("image_deviation_px"), laws["stereo"]["image_deviation_px"], seed + 1, paired=True
+        ),
+    )
     stats.with_ci(d, "deviation_mono_px", stats.mean_ci(mono("image_deviation_px"), seed + 2))
     if f"left{CONTROL}" in laws:
-        stats.with_ci(d, "peaks_mono_estimated_minus_exact",
-                      stats.difference_ci(mono("peaks"), mono("peaks", CONTROL), seed + 3))
-        stats.with_ci(d, "peaks_mono_exact_over_estimated",
-                      stats.ratio_of_means_ci(mono("peaks", CONTROL), mono("peaks"), seed + 5,
-                                              paired=True))
-        stats.with_ci(d, "peaks_mono_exact_minus_stereo_exact",
-                      stats.difference_ci(mono("peaks", CONTROL),
-                                          laws[f"stereo{CONTROL}"]["peaks"], seed + 4))
+        stats.with_ci(
+            d,
+            "peaks_mono_estimated_minus_exact",
+            stats.difference_ci(mono("peaks"), mono("peaks", CONTROL), seed + 3),
+        )
+        stats.with_ci(
+            d,
+            "peaks_mono_exact_over_estimated",
+            stats.ratio_of_means_ci(mono("peaks", CONTROL), mono("peaks"), seed + 5, paired=True),
+        )
+        stats.with_ci(
+            d,
+            "peaks_mono_exact_minus_stereo_exact",
+            stats.difference_ci(
+                mono("peaks", CONTROL), laws[f"stereo{CONTROL}"]["peaks"], seed + 4
+            ),
+        )
     return d
 
 
@@ -282,8 +331,9 @@ def peak_sentences(laws: dict[str, Any], seed: int) -> dict[str, str]:
     for k, mono in enumerate(("left", "right")):
         if mono in laws and "stereo" in laws:
             iv = stats.difference_ci(laws[mono]["peaks"], laws["stereo"]["peaks"], seed + 700 + k)
-            out[mono] = stats.compare_sentence(f"the {mono} law", "stereo", iv,
-                                               "peaks per run", digits=2).sentence
+            out[mono] = stats.compare_sentence(
+                f"the {mono} law", "stereo", iv, "peaks per run", digits=2
+            ).sentence
     return out
 
 
@@ -307,50 +357,102 @@ def report(ctx: Context, summary: dict[str, Any], results: list[Any], rep: Repor
         "with 95 % bootstrap intervals."
     )
     rep.table(
-        ["law", "mean peaks / run", "mean TV v [m/s]", "mean TV w [deg/s]",
-         "mean max jump v [m/s]", "mean max jump w [deg/s]", "pose rot. err p95 [deg]",
-         "flips / run", "runs with flips", "mean 3-D error [m]"],
-        [[law] + [stats.cell(p, k) for k in (
-            "mean_peaks", "mean_total_variation_v_m_s", "mean_total_variation_w_deg_s",
-            "mean_max_jump_v_m_s", "mean_max_jump_w_deg_s", "mean_pose_rotation_p95_deg",
-            "mean_flips")] + [p["positions_with_flips"], stats.cell(p, "mean_3d_error_m")]
-         for law, p in laws.items()], 3)
+        [
+            "law",
+            "mean peaks / run",
+            "mean TV v [m/s]",
+            "mean TV w [deg/s]",
+            "mean max jump v [m/s]",
+            "mean max jump w [deg/s]",
+            "pose rot. err p95 [deg]",
+            "flips / run",
+            "runs with flips",
+            "mean 3-D error [m]",
+        ],
+        [
+            [law]
+            + [
+                stats.cell(p, k)
+                for k in (
+                    "mean_peaks",
+                    "mean_total_variation_v_m_s",
+                    "mean_total_variation_w_deg_s",
+                    "mean_max_jump_v_m_s",
+                    "mean_max_jump_w_deg_s",
+                    "mean_pose_rotation_p95_deg",
+                    "mean_flips",
+                )
+            ]
+            + [p["positions_with_flips"], stats.cell(p, "mean_3d_error_m")]
+            for law, p in laws.items()
+        ],
+        3,
+    )
     verdict = "more" if summary["mono_more_peaks_than_stereo"] else "NOT more"
     rep.text(
         f"Monocular re-estimated screws show {verdict} peaks than stereo ones on average; at "
         f"{summary['positions_mono_more_peaks']} of {summary['positions']} positions both "
-        f"monocular laws have more peaks than stereo. " + " ".join(
-            summary["sentences"][k] for k in ("left", "right") if k in summary["sentences"]))
+        f"monocular laws have more peaks than stereo. "
+        + " ".join(summary["sentences"][k] for k in ("left", "right") if k in summary["sentences"])
+    )
     rep.text(summary["sentences"]["why"])
     example = next((r for r in runs if r.traces), None)
     if example is not None and example.traces:
-        rep.figure(figures.screws({k: v.screw for k, v in example.traces.items()},
-                                  summary["dt"], f"screws at rig position {example.position} "
-                                  "(Figure 8): left, right, stereo"),
-                   "fig8_screws.png", "Figure 8: kinematic screws, re-estimated Jacobian")
+        rep.figure(
+            figures.screws(
+                {k: v.screw for k, v in example.traces.items()},
+                summary["dt"],
+                f"screws at rig position {example.position} (Figure 8): left, right, stereo",
+            ),
+            "fig8_screws.png",
+            "Figure 8: kinematic screws, re-estimated Jacobian",
+        )
         rig = all_tasks[example.position].trial.rig
         estimated = {law: t for law, t in example.traces.items() if law in LAWS}
-        rep.figure(figures.image_paths_per_law(
-            estimated, rig, f"image paths at rig position {example.position}, Jacobian "
-            "re-estimated from the images"),
+        rep.figure(
+            figures.image_paths_per_law(
+                estimated,
+                rig,
+                f"image paths at rig position {example.position}, Jacobian "
+                "re-estimated from the images",
+            ),
             "fig4_image_trajectories_estimated.png",
-            "Image paths with the re-estimated Jacobian (S = mean straightness in that image)")
+            "Image paths with the re-estimated Jacobian (S = mean straightness in that image)",
+        )
     if fig4 is not None and fig4.traces:
         rig = all_tasks[fig4.position].trial.rig
         desired = {k.replace(DESIRED, ""): t for k, t in fig4.traces.items()}
-        rep.figure(figures.image_paths_per_law(
-            desired, rig, f"image paths at rig position {fig4.position}, Jacobian at the goal, "
-            "noiseless measurements (Figure 4)"),
+        rep.figure(
+            figures.image_paths_per_law(
+                desired,
+                rig,
+                f"image paths at rig position {fig4.position}, Jacobian at the goal, "
+                "noiseless measurements (Figure 4)",
+            ),
             "fig4_image_trajectories_desired.png",
             "Figure 4: image paths with the Jacobian at the goal (desired J), one column per "
             "law; compare a monocular law in the other camera's image with stereo (S = mean "
-            "straightness in that image, 1 = straight)")
-    rep.table(["law", "image straightness left", "image straightness right",
-               "deviation from straight, left image [px]", "right image [px]"],
-              [[law, stats.cell(p, "image_straightness_left", 5),
+            "straightness in that image, 1 = straight)",
+        )
+    rep.table(
+        [
+            "law",
+            "image straightness left",
+            "image straightness right",
+            "deviation from straight, left image [px]",
+            "right image [px]",
+        ],
+        [
+            [
+                law,
+                stats.cell(p, "image_straightness_left", 5),
                 stats.cell(p, "image_straightness_right", 5),
-                stats.cell(p, "image_deviation_left_px"), stats.cell(p, "image_deviation_right_px")]
-               for law, p in laws.items()])
+                stats.cell(p, "image_deviation_left_px"),
+                stats.cell(p, "image_deviation_right_px"),
+            ]
+            for law, p in laws.items()
+        ],
+    )
     rep.text(_figure4_text(summary))
     if summary["failures"]:
         rep.heading("Failures")
@@ -361,8 +463,14 @@ def _figure4_text(s: dict[str, Any]) -> str:
     """Figure 4's deviations, from the numbers."""
     laws = s["laws"]
     iv = stats.Interval(s["deviation_mono_over_stereo"], *s["deviation_mono_over_stereo_ci95"])
-    worse = {law: ("left" if laws[law]["image_deviation_left_px"]
-                   > laws[law]["image_deviation_right_px"] else "right") for law in LAWS}
+    worse = {
+        law: (
+            "left"
+            if laws[law]["image_deviation_left_px"] > laws[law]["image_deviation_right_px"]
+            else "right"
+        )
+        for law in LAWS
+    }
     return (
         "Deviation = largest distance of a point's image path from the straight segment joining "
         "its ends [px], averaged over the points, per image and per position (means over "
@@ -373,10 +481,16 @@ def _figure4_text(s: dict[str, Any]) -> str:
         f"{laws['stereo']['image_deviation_left_px']:.3g} / "
         f"{laws['stereo']['image_deviation_right_px']:.3g} px (left / right image); mono / "
         f"stereo = {iv.text(3)}, paired by position: "
-        + ("monocular paths deviate more" if iv.low > 1 else "stereo paths deviate more"
-           if iv.high < 1 else "no difference is shown")
+        + (
+            "monocular paths deviate more"
+            if iv.low > 1
+            else "stereo paths deviate more"
+            if iv.high < 1
+            else "no difference is shown"
+        )
         + f". The larger deviation is in the {worse['left']} image for the left law and in the "
-        f"{worse['right']} image for the right law.")
+        f"{worse['right']} image for the right law."
+    )
 
 
 def _why(summary: dict[str, Any]) -> str:
@@ -405,15 +519,18 @@ def _why(summary: dict[str, Any]) -> str:
         mono_ctl = ctl["left"]["mean_peaks"] + ctl["right"]["mean_peaks"]
         if mono_est > 0:
             kept = mono_ctl / mono_est
-            text += (f"The exact Jacobian keeps {100 * kept:.0f} % of the monocular peaks, so "
-                     + ("most of the monocular roughness is mechanism (1), noise propagation. "
-                        if kept >= 0.5 else "most of the monocular roughness comes from the "
-                        "re-estimation, mechanism (2). "))
+            text += f"The exact Jacobian keeps {100 * kept:.0f} % of the monocular peaks, so " + (
+                "most of the monocular roughness is mechanism (1), noise propagation. "
+                if kept >= 0.5
+                else "most of the monocular roughness comes from the re-estimation, mechanism (2). "
+            )
     fj = laws["left"]["flip_jumps_over_v0"] + laws["right"]["flip_jumps_over_v0"]
     if fj:
-        text += (f"The translational screw jump into a flip cycle was {np.median(fj):.2f} of the "
-                 f"initial speed (median over {len(fj)} flips, max {max(fj):.2f}), against the "
-                 f"peak threshold {summary['jump_fraction']:g}. ")
+        text += (
+            f"The translational screw jump into a flip cycle was {np.median(fj):.2f} of the "
+            f"initial speed (median over {len(fj)} flips, max {max(fj):.2f}), against the "
+            f"peak threshold {summary['jump_fraction']:g}. "
+        )
     text += "The paper attributes its sharp peaks to (2)."
     return text
 
@@ -428,34 +545,58 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     n = int(s.get("claim_positions", s["positions"]))
     laws = s["laws"]
     peaks = ", ".join(f"{law} {stats.cell(laws[law], 'mean_peaks', 2)}" for law in LAWS)
-    out = [Claim.ruled(
-        "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
-        "stereo ones do not (section 5.2.4)",
-        direction_verdict(_iv(s, "peaks_mono_minus_stereo"), 0.0, +1,
-                          "peaks per run, mono (mean of left and right) - stereo", n=n,
-                          digits=2),
-        f"peaks per run: {peaks}")]
-    out.append(Claim.ruled(
-        "Stereo image trajectories are straight, monocular ones deviate (Figure 4, section "
-        "5.2.1)",
-        direction_verdict(_iv(s, "deviation_mono_over_stereo"), 1.0, +1,
-                          "image-path deviation from straight, mono / stereo", n=n),
-        f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
-        f"{laws['stereo']['image_deviation_left_px']:.3g} (left image) / "
-        f"{laws['stereo']['image_deviation_right_px']:.3g} (right) px; re-estimated Jacobian"))
+    out = [
+        Claim.ruled(
+            "With the Jacobian re-estimated from the images, monocular screws show sharp peaks, "
+            "stereo ones do not (section 5.2.4)",
+            direction_verdict(
+                _iv(s, "peaks_mono_minus_stereo"),
+                0.0,
+                +1,
+                "peaks per run, mono (mean of left and right) - stereo",
+                n=n,
+                digits=2,
+            ),
+            f"peaks per run: {peaks}",
+        )
+    ]
+    out.append(
+        Claim.ruled(
+            "Stereo image trajectories are straight, monocular ones deviate (Figure 4, section "
+            "5.2.1)",
+            direction_verdict(
+                _iv(s, "deviation_mono_over_stereo"),
+                1.0,
+                +1,
+                "image-path deviation from straight, mono / stereo",
+                n=n,
+            ),
+            f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
+            f"{laws['stereo']['image_deviation_left_px']:.3g} (left image) / "
+            f"{laws['stereo']['image_deviation_right_px']:.3g} (right) px; re-estimated Jacobian",
+        )
+    )
     if "peaks_mono_exact_over_estimated" in s:
         ctl = s["controls_exact_jacobian"]
-        out.append(Claim.ruled(
-            "The monocular peaks come from re-estimating the Jacobian (pose flips), section "
-            "5.2.4: the exact Jacobian keeps fewer than half of them",
-            direction_verdict(_iv(s, "peaks_mono_exact_over_estimated"), 0.5, -1,
-                              "monocular peaks per run, exact / re-estimated Jacobian (same "
-                              "noise)", n=n, digits=2),
-            "re-estimated - exact "
-            f"{stats.cell(s, 'peaks_mono_estimated_minus_exact', 2)} peaks; with the exact "
-            "Jacobian mono - stereo "
-            f"{stats.cell(s, 'peaks_mono_exact_minus_stereo_exact', 2)} peaks; exact-J peaks "
-            + ", ".join(f"{law} {ctl[law]['mean_peaks']:.2g}" for law in LAWS)))
+        out.append(
+            Claim.ruled(
+                "The monocular peaks come from re-estimating the Jacobian (pose flips), section "
+                "5.2.4: the exact Jacobian keeps fewer than half of them",
+                direction_verdict(
+                    _iv(s, "peaks_mono_exact_over_estimated"),
+                    0.5,
+                    -1,
+                    "monocular peaks per run, exact / re-estimated Jacobian (same noise)",
+                    n=n,
+                    digits=2,
+                ),
+                "re-estimated - exact "
+                f"{stats.cell(s, 'peaks_mono_estimated_minus_exact', 2)} peaks; with the exact "
+                "Jacobian mono - stereo "
+                f"{stats.cell(s, 'peaks_mono_exact_minus_stereo_exact', 2)} peaks; exact-J peaks "
+                + ", ".join(f"{law} {ctl[law]['mean_peaks']:.2g}" for law in LAWS),
+            )
+        )
     return out
 
 

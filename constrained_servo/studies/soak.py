@@ -30,11 +30,24 @@ import numpy as np
 from ..laws.output import CycleInfo
 
 NAME = "soak"
-FAULTS: tuple[str, ...] = ("none", "absurd", "outlier-500", "outlier-50", "epipolar", "lost",
-                           "off-image")
+FAULTS: tuple[str, ...] = (
+    "none",
+    "absurd",
+    "outlier-500",
+    "outlier-50",
+    "epipolar",
+    "lost",
+    "off-image",
+)
 CLOSED_FORM: tuple[str, ...] = ("left", "right", "stereo", "constrained")
-QP_SPECS: tuple[str, ...] = ("daqp", "osqp", "proxsuite", "qpsolvers:proxqp", "qpsolvers:osqp",
-                             "casadi:osqp")
+QP_SPECS: tuple[str, ...] = (
+    "daqp",
+    "osqp",
+    "proxsuite",
+    "qpsolvers:proxqp",
+    "qpsolvers:osqp",
+    "casadi:osqp",
+)
 #: The hard bound of one cycle [s].
 HARD_CYCLE_S = 1.0
 #: A converged episode ends with an RMS image error below this [px].
@@ -145,9 +158,18 @@ def run_episode(ep: Episode) -> dict[str, Any]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ctrl = StereoServoController(
-                setup.model, setup.tool_frame, rig, pts, law=law.split(":")[0], gain=sp["gain"],
-                dt=sp["dt"], damping=setup.damping, q_rest=setup.q_rest,
-                gate=sp["gated"], **kw)
+                setup.model,
+                setup.tool_frame,
+                rig,
+                pts,
+                law=law.split(":")[0],
+                gain=sp["gain"],
+                dt=sp["dt"],
+                damping=setup.damping,
+                q_rest=setup.q_rest,
+                gate=sp["gated"],
+                **kw,
+            )
         budget = getattr(getattr(ctrl.law_step, "qp", None), "time_budget", sp["dt"])
         q = q0.copy()
         prev_norm = None
@@ -259,8 +281,11 @@ def misbehaved(r: dict[str, Any]) -> list[str]:
         bad.append("foreign exception " + r["foreign"][:80])
     if r["over_hard"]:
         bad.append(f"cycle over {HARD_CYCLE_S:g} s")
-    if (r["fault"] == "none" and r["law"].startswith("qp:")
-            and r["zero_fallback_cycles"] > 0.5 * max(r["cycles"], 1)):
+    if (
+        r["fault"] == "none"
+        and r["law"].startswith("qp:")
+        and r["zero_fallback_cycles"] > 0.5 * max(r["cycles"], 1)
+    ):
         bad.append("fault-free QP locked at zero")
     if (
         r["fault"] == "outlier-500"
@@ -280,8 +305,12 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
         cells[(r["law"], r["fault"])].append(r)
     times = np.concatenate([r["t_all"] for r in results if len(r["t_all"])]).astype(float)
     cpu = np.concatenate([r["c_all"] for r in results if len(r["c_all"])]).astype(float)
-    lines = [f"# Soak: {len(results)} episodes x up to {steps} cycles", "",
-             f"{where}; {seconds:.0f} s wall clock; {times.size} cycles.", ""]
+    lines = [
+        f"# Soak: {len(results)} episodes x up to {steps} cycles",
+        "",
+        f"{where}; {seconds:.0f} s wall clock; {times.size} cycles.",
+        "",
+    ]
     bad = [(r, misbehaved(r)) for r in results]
     bad = [(r, b) for r, b in bad if b]
     nan = sum(r["nan"] for r in results)
@@ -291,29 +320,38 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
     over_b = sum(r["over_budget"] for r in results)
     ff_qp = [r for r in results if r["fault"] == "none" and r["law"].startswith("qp:")]
     locked = sum(r["zero_fallback_cycles"] > 0.5 * max(r["cycles"], 1) for r in ff_qp)
-    growth = [r["growth"] for r in results if r["fault"] == "outlier-500" and r["gated"]
-              and r["growth"] is not None]
-    lines += ["## Acceptance", "",
-              "| figure | value |", "|---|---|",
-              f"| NaN commands | {nan} |",
-              f"| position or velocity limit crossings (strict) | {cross} |",
-              f"| exceptions from outside the project's tree | {foreign} |",
-              f"| cycles over {HARD_CYCLE_S:g} s | {over} |",
-              f"| cycles whose CPU time exceeds the QP time budget (0.8 dt) or dt | {over_b} |",
-              f"| wall cycle time median / p99 / p99.9 / max [ms] | {1e3 * np.median(times):.3g} / "
-              f"{1e3 * np.quantile(times, 0.99):.3g} / {1e3 * np.quantile(times, 0.999):.3g} / "
-              f"{1e3 * times.max():.3g} |",
-              f"| CPU cycle time median / p99 / p99.9 / max [ms] | {1e3 * np.median(cpu):.3g} / "
-              f"{1e3 * np.quantile(cpu, 0.99):.3g} / {1e3 * np.quantile(cpu, 0.999):.3g} / "
-              f"{1e3 * cpu.max():.3g} |",
-              f"| fault-free QP episodes locked at zero by fallbacks | {locked} of {len(ff_qp)} |",
-              f"| fault-free QP episodes with any fallback cycle | "
-              f"{sum(r['fallback_cycles'] > 0 for r in ff_qp)} of {len(ff_qp)} |",
-              f"| largest |qdot| growth after a 500 px outlier, gated [%] | "
-              f"{100 * max(growth):.2g} (over {len(growth)} episodes) |" if growth else
-              "| largest |qdot| growth after a 500 px outlier, gated | no such episode |",
-              f"| episodes raising from the tree (e.g. a pose not estimable) | "
-              f"{sum(bool(r['project_error']) for r in results)} |", ""]
+    growth = [
+        r["growth"]
+        for r in results
+        if r["fault"] == "outlier-500" and r["gated"] and r["growth"] is not None
+    ]
+    lines += [
+        "## Acceptance",
+        "",
+        "| figure | value |",
+        "|---|---|",
+        f"| NaN commands | {nan} |",
+        f"| position or velocity limit crossings (strict) | {cross} |",
+        f"| exceptions from outside the project's tree | {foreign} |",
+        f"| cycles over {HARD_CYCLE_S:g} s | {over} |",
+        f"| cycles whose CPU time exceeds the QP time budget (0.8 dt) or dt | {over_b} |",
+        f"| wall cycle time median / p99 / p99.9 / max [ms] | {1e3 * np.median(times):.3g} / "
+        f"{1e3 * np.quantile(times, 0.99):.3g} / {1e3 * np.quantile(times, 0.999):.3g} / "
+        f"{1e3 * times.max():.3g} |",
+        f"| CPU cycle time median / p99 / p99.9 / max [ms] | {1e3 * np.median(cpu):.3g} / "
+        f"{1e3 * np.quantile(cpu, 0.99):.3g} / {1e3 * np.quantile(cpu, 0.999):.3g} / "
+        f"{1e3 * cpu.max():.3g} |",
+        f"| fault-free QP episodes locked at zero by fallbacks | {locked} of {len(ff_qp)} |",
+        f"| fault-free QP episodes with any fallback cycle | "
+        f"{sum(r['fallback_cycles'] > 0 for r in ff_qp)} of {len(ff_qp)} |",
+        f"| largest |qdot| growth after a 500 px outlier, gated [%] | "
+        f"{100 * max(growth):.2g} (over {len(growth)} episodes) |"
+        if growth
+        else "| largest |qdot| growth after a 500 px outlier, gated | no such episode |",
+        f"| episodes raising from the tree (e.g. a pose not estimable) | "
+        f"{sum(bool(r['project_error']) for r in results)} |",
+        "",
+    ]
     lines += [
         "## Convergence of fault-free feasible episodes per law",
         "",
@@ -349,11 +387,19 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
             continue
         t = np.concatenate([r["t_all"] for r in rs]).astype(float) * 1e3
         c = np.concatenate([r["c_all"] for r in rs]).astype(float) * 1e3
-        lines.append(f"| {law} | {t.size} | {_q(t)} | {_q(c)} | "
-                     f"{sum(r['over_budget'] for r in rs)} | {sum(r['over_hard'] for r in rs)} |")
-    lines += ["", "## Per law x fault", "",
-              "Cells: episodes / misbehaving / gate fired (gated episodes) / converged.", "",
-              "| law | " + " | ".join(FAULTS) + " |", "|---|" + "---|" * len(FAULTS)]
+        lines.append(
+            f"| {law} | {t.size} | {_q(t)} | {_q(c)} | "
+            f"{sum(r['over_budget'] for r in rs)} | {sum(r['over_hard'] for r in rs)} |"
+        )
+    lines += [
+        "",
+        "## Per law x fault",
+        "",
+        "Cells: episodes / misbehaving / gate fired (gated episodes) / converged.",
+        "",
+        "| law | " + " | ".join(FAULTS) + " |",
+        "|---|" + "---|" * len(FAULTS),
+    ]
     for law in laws:
         row = [law]
         for f in FAULTS:
@@ -379,29 +425,41 @@ def report(results: list[dict[str, Any]], where: str, seconds: float, steps: int
 
 
 def _q(t: np.ndarray) -> str:
-    return " / ".join(f"{v:.3g}" for v in (np.median(t), np.quantile(t, 0.99),
-                                           np.quantile(t, 0.999), t.max()))
+    return " / ".join(
+        f"{v:.3g}" for v in (np.median(t), np.quantile(t, 0.99), np.quantile(t, 0.999), t.max())
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of the study."""
-    p = argparse.ArgumentParser(prog="studies/soak.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="studies/soak.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--episodes", type=int, default=10_000, help="number of episodes (default 10^4)")
     p.add_argument("--steps", type=int, default=150, help="cycles per episode (default 150)")
     p.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
     p.add_argument(
         "--out", type=Path, default=Path("soak.md"), help="Markdown report (default soak.md)"
     )
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="Dask scheduler address, or 'local' for a loopback LocalCluster "
-                        "(default: the local process pool)")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Dask scheduler address, or 'local' for a loopback LocalCluster "
+        "(default: the local process pool)",
+    )
     p.add_argument(
         "--workers", type=int, default=None, help="local worker processes (default: cores)"
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.add_argument("--replay", default=None, metavar="SEED:INDEX",
-                   help="run one episode in this process and print what it did")
+    p.add_argument(
+        "--replay",
+        default=None,
+        metavar="SEED:INDEX",
+        help="run one episode in this process and print what it did",
+    )
     return p
 
 

@@ -75,8 +75,13 @@ def _clean(x: ArrayLike) -> FloatArray:
     return a[np.isfinite(a)]
 
 
-def bootstrap_ci(samples: Sequence[ArrayLike], statistic: Callable[..., float], seed: int = 0,
-                 paired: bool = False, resamples: int = RESAMPLES) -> Interval:  # noqa: D417
+def bootstrap_ci(
+    samples: Sequence[ArrayLike],
+    statistic: Callable[..., float],
+    seed: int = 0,
+    paired: bool = False,
+    resamples: int = RESAMPLES,
+) -> Interval:  # noqa: D417
     """Statistic of ``samples`` and its 95 % bootstrap interval (seeded: same seed, same bounds).
 
     Args:
@@ -110,10 +115,16 @@ def bootstrap_ci(samples: Sequence[ArrayLike], statistic: Callable[..., float], 
         warnings.simplefilter("ignore")  # degenerate BCa warns; we fall back below
         for method in ("BCa", "percentile"):
             try:
-                res = stats.bootstrap(tuple(data), statistic,
-                                      n_resamples=resamples, confidence_level=LEVEL,
-                                      method=method, paired=paired, vectorized=True,
-                                      random_state=rng)
+                res = stats.bootstrap(
+                    tuple(data),
+                    statistic,
+                    n_resamples=resamples,
+                    confidence_level=LEVEL,
+                    method=method,
+                    paired=paired,
+                    vectorized=True,
+                    random_state=rng,
+                )
             except (ValueError, FloatingPointError):
                 continue
             lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
@@ -121,8 +132,11 @@ def bootstrap_ci(samples: Sequence[ArrayLike], statistic: Callable[..., float], 
                 continue
             found[method] = (lo, hi)
             if lo <= value <= hi:
-                how = BCA if method == "BCa" else (
-                    PERCENTILE_FALLBACK if "BCa" in found else PERCENTILE)
+                how = (
+                    BCA
+                    if method == "BCa"
+                    else (PERCENTILE_FALLBACK if "BCa" in found else PERCENTILE)
+                )
                 return Interval(value, lo, hi, how)
     if "percentile" in found:  # no interval contains the estimate: reported as it is
         return Interval(value, *found["percentile"], EXCLUDES_ESTIMATE)
@@ -163,21 +177,28 @@ def var_ci(x: ArrayLike, seed: int = 0) -> Interval:
 
 def ratio_of_means_ci(a: ArrayLike, b: ArrayLike, seed: int = 0, paired: bool = False) -> Interval:
     """mean(a) / mean(b) and its interval (``paired``: a[i], b[i] from the same unit)."""
-    return bootstrap_ci([np.asarray(a, float).ravel(), np.asarray(b, float).ravel()],
-                        _ratio, seed, paired=paired)
+    return bootstrap_ci(
+        [np.asarray(a, float).ravel(), np.asarray(b, float).ravel()], _ratio, seed, paired=paired
+    )
 
 
 def difference_ci(a: ArrayLike, b: ArrayLike, seed: int = 0, paired: bool = True) -> Interval:
     """mean(a) - mean(b) and its interval (paired by default: same positions)."""
-    return bootstrap_ci([np.asarray(a, float).ravel(), np.asarray(b, float).ravel()],
-                        _diff, seed, paired=paired)
+    return bootstrap_ci(
+        [np.asarray(a, float).ravel(), np.asarray(b, float).ravel()], _diff, seed, paired=paired
+    )
 
 
 def describe(x: ArrayLike, seed: int = 0, prefix: str = "") -> dict[str, Any]:
     """``{prefix}mean``, ``{prefix}mean_ci95``, ``{prefix}var``, ``{prefix}var_ci95``, ``n``."""
     m, v = mean_ci(x, seed), var_ci(x, seed + 1)
-    return {f"{prefix}mean": m.value, f"{prefix}mean_ci95": m.ci,
-            f"{prefix}var": v.value, f"{prefix}var_ci95": v.ci, "n": int(len(_clean(x)))}
+    return {
+        f"{prefix}mean": m.value,
+        f"{prefix}mean_ci95": m.ci,
+        f"{prefix}var": v.value,
+        f"{prefix}var_ci95": v.ci,
+        "n": int(len(_clean(x))),
+    }
 
 
 def with_ci(d: dict[str, Any], key: str, iv: Interval) -> dict[str, Any]:
@@ -218,8 +239,17 @@ class Verdict(NamedTuple):
     sentence: str
 
 
-def compare_sentence(name_a: str, name_b: str, iv: Interval, quantity: str, *, ratio: bool = False,
-                     digits: int = 3, scale: float = 1.0, unit: str = "") -> Verdict:
+def compare_sentence(
+    name_a: str,
+    name_b: str,
+    iv: Interval,
+    quantity: str,
+    *,
+    ratio: bool = False,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+) -> Verdict:
     """A sentence on ``iv`` = difference a - b (or ratio a / b with ``ratio``).
 
     Example: "The 3-D error of stereo is smaller than that of mono: ratio 0.43 (95 % CI
@@ -233,12 +263,18 @@ def compare_sentence(name_a: str, name_b: str, iv: Interval, quantity: str, *, r
     word = {1: "larger", -1: "smaller", 0: "equal"}[direction]
     sig = bool(np.isfinite(iv.low) and iv.excludes(null))
     kind = "ratio" if ratio else "difference"
-    body = (f"the {quantity} of {name_a} is {word} than that of {name_b}" if direction else
-            f"the {quantity} of {name_a} and of {name_b} are equal")
+    body = (
+        f"the {quantity} of {name_a} is {word} than that of {name_b}"
+        if direction
+        else f"the {quantity} of {name_a} and of {name_b} are equal"
+    )
     body = body[0].upper() + body[1:]
     num = iv.text(digits, 1.0 if ratio else scale, "" if ratio else unit)
-    tail = (f"the interval excludes {null:g}: the difference is significant at 95 %" if sig else
-            f"the interval includes {null:g}: no difference is shown at 95 %")
+    tail = (
+        f"the interval excludes {null:g}: the difference is significant at 95 %"
+        if sig
+        else f"the interval includes {null:g}: no difference is shown at 95 %"
+    )
     return Verdict(direction, sig, f"{body}: {kind} {num}; {tail}.")
 
 

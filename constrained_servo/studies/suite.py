@@ -28,11 +28,15 @@ from .framework import Claim, StudyParser
 #: Sizes of ``study all`` (default and ``--quick``) for the studies whose own defaults are
 #: larger than the 10-minute budget of the whole suite on two cores allows.
 SIZES: dict[str, tuple[list[str], list[str]]] = {
-    "mono-vs-stereo": (["--sweep-positions", "20"],
-                       ["--positions", "4", "--no-sweep", "--steps", "40"]),
+    "mono-vs-stereo": (
+        ["--sweep-positions", "20"],
+        ["--positions", "4", "--no-sweep", "--steps", "40"],
+    ),
     "smoothness": (["--positions", "30"], ["--positions", "3", "--steps", "60"]),
-    "constrained-vs-stacked": (["--positions", "30"],
-                               ["--positions", "3", "--steps", "40", "--large-noise", "2"]),
+    "constrained-vs-stacked": (
+        ["--positions", "30"],
+        ["--positions", "3", "--steps", "40", "--large-noise", "2"],
+    ),
     "closed-form-vs-qp": ([], ["--steps", "150"]),
     "calibration": ([], ["--quick"]),
     "latency": ([], ["--quick"]),
@@ -49,16 +53,25 @@ def build_parser() -> StudyParser:
         description=(__doc__ or "").replace("``", ""),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--out", type=Path, default=Path("study_output/all"),
-                   help="output folder (default study_output/all); a non-empty one needs --force")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("study_output/all"),
+        help="output folder (default study_output/all); a non-empty one needs --force",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.add_argument("--quick", action="store_true", help="small sizes (tests, smoke runs)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.add_argument("--workers", type=int, default=None, help="local worker processes")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler address")
-    p.add_argument("--only", nargs="+", default=None, metavar="NAME",
-                   help="run only these studies (default all)")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="run only these studies (default all)",
+    )
     return p
 
 
@@ -69,8 +82,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.only:
         bad = [n for n in args.only if n not in SIZES]
         if bad:
-            raise InvalidInputError(f"study all: unknown study {bad[0]!r}; valid choices: "
-                                    f"{', '.join(SIZES)}")
+            raise InvalidInputError(
+                f"study all: unknown study {bad[0]!r}; valid choices: {', '.join(SIZES)}"
+            )
         names = [n for n in names if n in args.only]
     if args.workers is not None and args.workers < 1:
         raise InvalidInputError(f"study all: --workers must be >= 1, got {args.workers}")
@@ -89,13 +103,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         t = Stopwatch()
         run_study(n, own + SIZES[n][1 if args.quick else 0])
         timings[n] = t.elapsed
-    summaries = {n: json.loads((out / n.replace("-", "_") / "summary.json").read_text())
-                 for n in names}
+    summaries = {
+        n: json.loads((out / n.replace("-", "_") / "summary.json").read_text()) for n in names
+    }
     claims = collect_claims(summaries)
     write_index(out, summaries, claims, timings, clock.elapsed, quick=args.quick)
     write_html(out, summaries, claims, timings)
-    print(f"study all{' (quick: no verdicts)' if args.quick else ''}: {len(names)} studies in "
-          f"{clock.elapsed:.0f} s; {out / 'index.md'}, {out / 'report.html'}")
+    print(
+        f"study all{' (quick: no verdicts)' if args.quick else ''}: {len(names)} studies in "
+        f"{clock.elapsed:.0f} s; {out / 'index.md'}, {out / 'report.html'}"
+    )
     return 0
 
 
@@ -106,9 +123,18 @@ def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Clai
         for c in s.get("claims", []):
             out.append((n, Claim(c["claim"], c["verdict"], c["evidence"], c.get("n"))))
     if "images" not in summaries:
-        out.append(("images", Claim("Detected features from rendered images: left/right "
-                                    "asymmetry, larger monocular variances, pose-flip peaks",
-                                    "not testable", "the images study was not run", 0)))
+        out.append(
+            (
+                "images",
+                Claim(
+                    "Detected features from rendered images: left/right "
+                    "asymmetry, larger monocular variances, pose-flip peaks",
+                    "not testable",
+                    "the images study was not run",
+                    0,
+                ),
+            )
+        )
     return out
 
 
@@ -133,13 +159,15 @@ def reconcile_sentence(summaries: dict[str, dict[str, Any]]) -> str:
     d = [1e3 * p["constrained_minus_stacked_abs_m"] for p in few]
     g = [p["gj_ratio"] for p in few]
     lv = [p["level"] for p in few]
-    return (f"Constrained vs stacked: at {cvs['noise_px']:g} px the laws differ by at most "
-            f"{1e3 * base['max_abs_difference_m']:.2g} mm (|G J|/|J| = "
-            f"{base['mean_gj_ratio']:.2g}): that bound holds with an exact model Jacobian, "
-            f"G J = 0 up to the measurement noise. The calibration study's "
-            f"{span(d, '.2g')} mm with F from {span(lv, 'g')} correspondences (|G J|/|J| = "
-            f"{span(g, '.2g')}) is where J, the exact cameras' Jacobian, is not consistent "
-            "with the estimated F.")
+    return (
+        f"Constrained vs stacked: at {cvs['noise_px']:g} px the laws differ by at most "
+        f"{1e3 * base['max_abs_difference_m']:.2g} mm (|G J|/|J| = "
+        f"{base['mean_gj_ratio']:.2g}): that bound holds with an exact model Jacobian, "
+        f"G J = 0 up to the measurement noise. The calibration study's "
+        f"{span(d, '.2g')} mm with F from {span(lv, 'g')} correspondences (|G J|/|J| = "
+        f"{span(g, '.2g')}) is where J, the exact cameras' Jacobian, is not consistent "
+        "with the estimated F."
+    )
 
 
 def _headline(s: dict[str, Any]) -> str:
@@ -160,14 +188,21 @@ VERDICT_RULES = (
     "side of no effect (or beyond the margin for a benefit); *contradicted* the other side, or "
     "a benefit smaller than the margin; *not testable* an interval too wide, or censored; "
     "*check* a claim that holds by construction, with the prediction beside the measurement. "
-    "n: the units (positions, pairs) the verdict rests on.")
+    "n: the units (positions, pairs) the verdict rests on."
+)
 
 #: What a quick run says instead of a verdict.
 QUICK_VERDICT = "none (quick run)"
 
 
-def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tuple[str, Claim]],
-                timings: dict[str, float], total: float, quick: bool = False) -> Path:
+def write_index(
+    out: Path,
+    summaries: dict[str, dict[str, Any]],
+    claims: list[tuple[str, Claim]],
+    timings: dict[str, float],
+    total: float,
+    quick: bool = False,
+) -> Path:
     """``DIR/index.md``; a ``quick`` run (small sizes) says so and gives no verdicts: its
     numbers are too few to judge a claim by."""
     from .report import md_table
@@ -176,23 +211,55 @@ def write_index(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tu
     banner: list[str] = []
     if quick:
         title = "# Studies (quick run): every result and the paper's claims"
-        banner = [("**Quick run** (`study all --quick`): small sizes for tests and smoke runs. "
-                   "Its numbers are too few to judge the paper's claims by, so no verdict is "
-                   "given; run `constrained-servo study all` without `--quick` for them."), ""]
-    lines = [title, "", *banner,
-             f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
-             + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none") + ".", "",
-             "## The paper's claims", "",
-             md_table(["study", "claim", "verdict", "evidence", "n"],
-                      [[n, c.claim, QUICK_VERDICT if quick else c.verdict, c.evidence,
-                        "-" if c.n is None else str(c.n)] for n, c in claims]), "",
-             *([] if quick else [VERDICT_RULES, ""]),
-             *([reconcile_sentence(summaries), ""] if reconcile_sentence(summaries) else []),
-             "## Studies", "",
-             md_table(["study", "report", "headline", "time [s]"],
-                      [[n, f"[{n.replace('-', '_')}/report.md]({n.replace('-', '_')}/report.md)",
-                        _headline(s), f"{timings.get(n, float('nan')):.0f}"]
-                       for n, s in summaries.items()])]
+        banner = [
+            (
+                "**Quick run** (`study all --quick`): small sizes for tests and smoke runs. "
+                "Its numbers are too few to judge the paper's claims by, so no verdict is "
+                "given; run `constrained-servo study all` without `--quick` for them."
+            ),
+            "",
+        ]
+    lines = [
+        title,
+        "",
+        *banner,
+        f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
+        + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none")
+        + ".",
+        "",
+        "## The paper's claims",
+        "",
+        md_table(
+            ["study", "claim", "verdict", "evidence", "n"],
+            [
+                [
+                    n,
+                    c.claim,
+                    QUICK_VERDICT if quick else c.verdict,
+                    c.evidence,
+                    "-" if c.n is None else str(c.n),
+                ]
+                for n, c in claims
+            ],
+        ),
+        "",
+        *([] if quick else [VERDICT_RULES, ""]),
+        *([reconcile_sentence(summaries), ""] if reconcile_sentence(summaries) else []),
+        "## Studies",
+        "",
+        md_table(
+            ["study", "report", "headline", "time [s]"],
+            [
+                [
+                    n,
+                    f"[{n.replace('-', '_')}/report.md]({n.replace('-', '_')}/report.md)",
+                    _headline(s),
+                    f"{timings.get(n, float('nan')):.0f}",
+                ]
+                for n, s in summaries.items()
+            ],
+        ),
+    ]
     path = out / "index.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -212,8 +279,12 @@ def _inline_images(body: str, folder: Path) -> str:
     return _IMG.sub(sub, body)
 
 
-def write_html(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tuple[str, Claim]],
-               timings: dict[str, float]) -> Path:
+def write_html(
+    out: Path,
+    summaries: dict[str, dict[str, Any]],
+    claims: list[tuple[str, Claim]],
+    timings: dict[str, float],
+) -> Path:
     """``DIR/report.html``: self-contained (figures inlined), index first, then every report."""
     import markdown
 
@@ -231,8 +302,10 @@ def write_html(out: Path, summaries: dict[str, dict[str, Any]], claims: list[tup
         "table{border-collapse:collapse;font-size:85%}td,th{border:1px solid #bbb;padding:2px 6px}"
         "img{max-width:100%}"
     )
-    doc = ("<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>constrained_servo studies"
-           f"</title><style>{style}</style></head><body>" + "\n".join(parts) + "</body></html>\n")
+    doc = (
+        '<!DOCTYPE html><html><head><meta charset="utf-8"><title>constrained_servo studies'
+        f"</title><style>{style}</style></head><body>" + "\n".join(parts) + "</body></html>\n"
+    )
     path = out / "report.html"
     path.write_text(doc)
     return path

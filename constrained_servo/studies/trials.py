@@ -197,8 +197,9 @@ def outcome_of(trace: Trace, law: str) -> LawOutcome:
         steps_run=len(trace.screw),
         mean_step_time_s=float(np.mean(times)) if len(times) else float("nan"),
         min_limit_margin_rad=float(margin),
-        final_limit_margins_rad=np.minimum(trace.q[-1] - trace.joint_lower,
-                                           trace.joint_upper - trace.q[-1]),
+        final_limit_margins_rad=np.minimum(
+            trace.q[-1] - trace.joint_lower, trace.joint_upper - trace.q[-1]
+        ),
         reached=trace.reached,
         stalled=trace.stalled,
     )
@@ -208,10 +209,18 @@ def build_controller(task: TrialTask, run: LawRun) -> StereoServoController:
     """The controller of one law of a trial."""
     setup = robot(task.robot)
     return StereoServoController(
-        setup.model, setup.tool_frame, run.controller_rig or task.rig, setup.points_tool,
-        law=run.law, gain=STUDY_GAIN if run.gain is None else run.gain, dt=task.dt,
-        jacobian=run.jacobian, damping=setup.damping, q_rest=setup.q_rest,
-        posture_gain=run.posture_gain, qp=run.qp,
+        setup.model,
+        setup.tool_frame,
+        run.controller_rig or task.rig,
+        setup.points_tool,
+        law=run.law,
+        gain=STUDY_GAIN if run.gain is None else run.gain,
+        dt=task.dt,
+        jacobian=run.jacobian,
+        damping=setup.damping,
+        q_rest=setup.q_rest,
+        posture_gain=run.posture_gain,
+        qp=run.qp,
     )
 
 
@@ -247,13 +256,26 @@ def run_trial(task: TrialTask) -> TrialOutcome:
             scaled = _scaled_goal_error(task, run)
             transform = scaled
             if run.correct_goal:
-                def transform(s: FloatArray, F: FloatArray = ctrl.F,
-                              g: Callable[[FloatArray], FloatArray] | None = scaled) -> FloatArray:
+
+                def transform(
+                    s: FloatArray,
+                    F: FloatArray = ctrl.F,
+                    g: Callable[[FloatArray], FloatArray] | None = scaled,
+                ) -> FloatArray:
                     return correct_goal(F, s if g is None else g(s))
+
             tr = servo(
-                setup, ctrl, task.steps, q_start=task.q_start, q_goal=run.q_goal, true_rig=task.rig,
-                goal_noise_px=task.goal_noise_px, noise_px=task.noise_px, seed=task.seed,
-                goal_transform=transform, record_measured=task.record_measured,
+                setup,
+                ctrl,
+                task.steps,
+                q_start=task.q_start,
+                q_goal=run.q_goal,
+                true_rig=task.rig,
+                goal_noise_px=task.goal_noise_px,
+                noise_px=task.noise_px,
+                seed=task.seed,
+                goal_transform=transform,
+                record_measured=task.record_measured,
                 stop_joint_step=1e-7 if task.stop_early and task.noise_px == 0 else None,
             )
         except ConstrainedServoError as e:
@@ -262,5 +284,6 @@ def run_trial(task: TrialTask) -> TrialOutcome:
         outcomes[run.name] = outcome_of(tr, run.law)
         if task.keep_traces:
             traces[run.name] = tr
-    return TrialOutcome(task.position, outcomes, failures, traces if task.keep_traces else None,
-                        task.tags)
+    return TrialOutcome(
+        task.position, outcomes, failures, traces if task.keep_traces else None, task.tags
+    )

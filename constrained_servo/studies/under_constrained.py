@@ -141,9 +141,18 @@ def run_under(task: UnderTask) -> UnderOutcome:
                 qp["secondary"] = (OrientationTask(R_goal, gain=task.orientation_gain), "posture")
                 qp["weights"] = {"orientation": 1.0, "posture": 1e-4}
         try:
-            ctrl = StereoServoController(setup.model, setup.tool_frame, task.rig, setup.points_tool,
-                                         law=law, gain=STUDY_GAIN, dt=STUDY_DT,
-                                         damping=setup.damping, q_rest=setup.q_rest, qp=qp)
+            ctrl = StereoServoController(
+                setup.model,
+                setup.tool_frame,
+                task.rig,
+                setup.points_tool,
+                law=law,
+                gain=STUDY_GAIN,
+                dt=STUDY_DT,
+                damping=setup.damping,
+                q_rest=setup.q_rest,
+                qp=qp,
+            )
             tr = servo(setup, ctrl, task.steps, true_rig=task.rig)
         except ConstrainedServoError as e:
             nan = float("nan")
@@ -154,17 +163,26 @@ def run_under(task: UnderTask) -> UnderOutcome:
         dr = pin.log3(kin.tool_rotation @ R_goal.T)
         delta = np.concatenate([dp, dr])
         ctl = row.T @ (row @ delta)
-        out[name] = LawResult("", tr.final_error_px, tr.final_error_3d_m, float(np.linalg.norm(dp)),
-                              float(np.linalg.norm(dr)), float(np.linalg.norm(ctl)),
-                              float(np.linalg.norm(delta - ctl)))
+        out[name] = LawResult(
+            "",
+            tr.final_error_px,
+            tr.final_error_3d_m,
+            float(np.linalg.norm(dp)),
+            float(np.linalg.norm(dr)),
+            float(np.linalg.norm(ctl)),
+            float(np.linalg.norm(delta - ctl)),
+        )
     return UnderOutcome(task.position, task.points, r_s, r_c, r_m, out)
 
 
 def tasks(ctx: Context) -> list[UnderTask]:
     """One task per rig position and number of points."""
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
-    return [UnderTask(i, ctx.robot, r.rig, m, ctx.steps, ctx.orientation_gain)
-            for i, r in enumerate(rigs) for m in POINTS]
+    return [
+        UnderTask(i, ctx.robot, r.rig, m, ctx.steps, ctx.orientation_gain)
+        for i, r in enumerate(rigs)
+        for m in POINTS
+    ]
 
 
 def _converged(r: LawResult) -> bool:
@@ -183,7 +201,9 @@ def summarize(ctx: Context, results: list[UnderOutcome]) -> dict[str, Any]:
         d: dict[str, Any] = {
             "rank_stacked": sorted({r.rank_stacked for r in g}),
             "rank_constrained": sorted({r.rank_constrained for r in g}),
-            "rank_mono": sorted({r.rank_mono for r in g}), "laws": {}}
+            "rank_mono": sorted({r.rank_mono for r in g}),
+            "laws": {},
+        }
         for j, name in enumerate(LAWS):
             rs = [r.laws[name] for r in g]
             seed = ctx.seed + 37 * m + j
@@ -193,18 +213,27 @@ def summarize(ctx: Context, results: list[UnderOutcome]) -> dict[str, Any]:
                 "image_converged_fraction": float(np.mean([_image_converged(x) for x in rs])),
                 "pose_converged_fraction": float(np.mean([_converged(x) for x in rs])),
             }
-            for k, field in (("error_3d_m", "error_3d_m"), ("rotation_error_rad", "rotation_rad"),
-                             ("tool_position_error_m", "tool_position_m"),
-                             ("controlled_error", "controlled"), ("free_error", "free")):
+            for k, field in (
+                ("error_3d_m", "error_3d_m"),
+                ("rotation_error_rad", "rotation_rad"),
+                ("tool_position_error_m", "tool_position_m"),
+                ("controlled_error", "controlled"),
+                ("free_error", "free"),
+            ):
                 st.with_ci(L, k, st.mean_ci([getattr(x, field) for x in rs], seed + 101 * len(k)))
             L["rotation_errors_rad"] = [x.rotation_rad for x in rs]
             L["position_ids"] = [r.position for r in g]
             d["laws"][name] = L
         d["n"] = len(g)
         per[str(m)] = d
-    return {"steps_max": ctx.steps, "orientation_gain": ctx.orientation_gain,
-            "point_tol_m": POINT_TOL, "rotation_tol_rad": ROTATION_TOL, "points": per,
-            "sentences": _sentences(per)}
+    return {
+        "steps_max": ctx.steps,
+        "orientation_gain": ctx.orientation_gain,
+        "point_tol_m": POINT_TOL,
+        "rotation_tol_rad": ROTATION_TOL,
+        "points": per,
+        "sentences": _sentences(per),
+    }
 
 
 def _sentences(per: dict[str, Any]) -> dict[str, str]:
@@ -215,20 +244,31 @@ def _sentences(per: dict[str, Any]) -> dict[str, str]:
         img = [n for n, L in laws.items() if L["image_converged_fraction"] == 1.0]
         pose = [n for n, L in laws.items() if L["pose_converged_fraction"] == 1.0]
         drift = [n for n in img if n not in pose]
-        parts = [f"With {m} point(s) the stacked normal matrix has rank "
-                 f"{'/'.join(map(str, d['rank_stacked']))}, the constrained one "
-                 f"{'/'.join(map(str, d['rank_constrained']))}, one camera's "
-                 f"{'/'.join(map(str, d['rank_mono']))} (of 6)."]
-        parts.append(("Refused at every position (singular task): " + ", ".join(refused) + ".")
-                     if refused else "No law refused.")
+        parts = [
+            f"With {m} point(s) the stacked normal matrix has rank "
+            f"{'/'.join(map(str, d['rank_stacked']))}, the constrained one "
+            f"{'/'.join(map(str, d['rank_constrained']))}, one camera's "
+            f"{'/'.join(map(str, d['rank_mono']))} (of 6)."
+        ]
+        parts.append(
+            ("Refused at every position (singular task): " + ", ".join(refused) + ".")
+            if refused
+            else "No law refused."
+        )
         if img:
             parts.append("The points reach their goal under: " + ", ".join(img) + ".")
         if drift:
-            parts.append("Of these, the free DOF are left where they drift (tool rotation error "
-                         + ", ".join(f"{n}: {laws[n]['rotation_error_rad']:.3g} rad" for n in drift)
-                         + "; its pose error is all in the task's null space: "
-                         + ", ".join(f"{laws[n]['controlled_error']:.2g} controlled vs "
-                                     f"{laws[n]['free_error']:.2g} free" for n in drift) + ").")
+            parts.append(
+                "Of these, the free DOF are left where they drift (tool rotation error "
+                + ", ".join(f"{n}: {laws[n]['rotation_error_rad']:.3g} rad" for n in drift)
+                + "; its pose error is all in the task's null space: "
+                + ", ".join(
+                    f"{laws[n]['controlled_error']:.2g} controlled vs "
+                    f"{laws[n]['free_error']:.2g} free"
+                    for n in drift
+                )
+                + ")."
+            )
         if pose:
             parts.append("The full pose converges under: " + ", ".join(pose) + ".")
         out[m] = " ".join(parts)
@@ -283,8 +323,19 @@ def report(ctx: Context, s: dict[str, Any], results: list[UnderOutcome], rep: Re
                     f"{L['free_error']:.2g}",
                 ]
             )
-        rep.table(["law", "refused", "points / full pose converged", "points 3-D error [m]",
-                   "tool rotation error [rad]", "controlled DOF error", "free DOF error"], rows, 3)
+        rep.table(
+            [
+                "law",
+                "refused",
+                "points / full pose converged",
+                "points 3-D error [m]",
+                "tool rotation error [rad]",
+                "controlled DOF error",
+                "free DOF error",
+            ],
+            rows,
+            3,
+        )
         rep.text(s["sentences"][m])
 
 
@@ -295,8 +346,7 @@ def _rotation_effect(d: dict[str, Any], a: str, b: str, what: str, seed: int) ->
     xb = np.asarray(d["laws"][b]["rotation_errors_rad"], dtype=float)
     iv = st.difference_ci(xa, xb, seed) if len(xa) > 1 else None
     keep = np.isfinite(xa) & np.isfinite(xb)
-    return vd.effect_verdict(xa[keep] - xb[keep], ROTATION_TOL, -1, what, iv, digits=2,
-                             unit="rad")
+    return vd.effect_verdict(xa[keep] - xb[keep], ROTATION_TOL, -1, what, iv, digits=2, unit="rad")
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
@@ -310,29 +360,72 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         rc, rs = d["rank_constrained"], d["rank_stacked"]
         iv = st.Interval(float(min(rc)), float(min(rc)), float(max(rc)), "range over positions")
         pred = float(EXPECTED_RANK[m])
-        r = vd.check_verdict(iv, pred, vd.Band(pred, pred), f"{m} point(s): "
-                             f"{EXPECTED_RANK[m]} DOF", n=d.get("n"), digits=2)
-        rank_checks.append((f"{m} point(s), rank J^T P J", r._replace(
-            evidence=r.evidence + f"; rank J^T J (stacked) {'/'.join(map(str, rs))}")))
-    filled = vd.combine([(f"{m} point(s)", _rotation_effect(
-        d, QP_TASKS, "QP constrained", "rotation error with - without the tasks", s["seed"] + m))
-        for m, d in pts.items()])
-    control = vd.combine([(f"{m} point(s)", _rotation_effect(
-        d, QP_TASKS, QP_STACKED_TASKS, "rotation error, constrained - stacked objective",
-        s["seed"] + 10 + m)) for m, d in pts.items()])
+        r = vd.check_verdict(
+            iv,
+            pred,
+            vd.Band(pred, pred),
+            f"{m} point(s): {EXPECTED_RANK[m]} DOF",
+            n=d.get("n"),
+            digits=2,
+        )
+        rank_checks.append(
+            (
+                f"{m} point(s), rank J^T P J",
+                r._replace(
+                    evidence=r.evidence + f"; rank J^T J (stacked) {'/'.join(map(str, rs))}"
+                ),
+            )
+        )
+    filled = vd.combine(
+        [
+            (
+                f"{m} point(s)",
+                _rotation_effect(
+                    d,
+                    QP_TASKS,
+                    "QP constrained",
+                    "rotation error with - without the tasks",
+                    s["seed"] + m,
+                ),
+            )
+            for m, d in pts.items()
+        ]
+    )
+    control = vd.combine(
+        [
+            (
+                f"{m} point(s)",
+                _rotation_effect(
+                    d,
+                    QP_TASKS,
+                    QP_STACKED_TASKS,
+                    "rotation error, constrained - stacked objective",
+                    s["seed"] + 10 + m,
+                ),
+            )
+            for m, d in pts.items()
+        ]
+    )
     return [
-        Claim.ruled("With fewer than three points the task has its real dimension (3 DOF for "
-                    "one point, 5 for two; section 4; a check)", vd.combine(rank_checks),
-                    "the stacked J^T J has the same rank: both forms show the dimension, it is "
-                    "the points', not the constrained form's"),
-        Claim.ruled("The free DOF of an under-constrained task can take complementary tasks "
-                    "(section 4)", filled,
-                    "QP with strict priorities; the orientation target is the tool's goal "
-                    "orientation from a model of the goal, not from the images"),
-        Claim.ruled("Filling the free DOF needs the constrained form (section 4, advantage 1 "
-                    "over eq. 4)", control,
-                    f"control: '{QP_STACKED_TASKS}', the same secondary tasks on the stacked "
-                    "objective; a difference below the rotation tolerance is no advantage"),
+        Claim.ruled(
+            "With fewer than three points the task has its real dimension (3 DOF for "
+            "one point, 5 for two; section 4; a check)",
+            vd.combine(rank_checks),
+            "the stacked J^T J has the same rank: both forms show the dimension, it is "
+            "the points', not the constrained form's",
+        ),
+        Claim.ruled(
+            "The free DOF of an under-constrained task can take complementary tasks (section 4)",
+            filled,
+            "QP with strict priorities; the orientation target is the tool's goal "
+            "orientation from a model of the goal, not from the images",
+        ),
+        Claim.ruled(
+            "Filling the free DOF needs the constrained form (section 4, advantage 1 over eq. 4)",
+            control,
+            f"control: '{QP_STACKED_TASKS}', the same secondary tasks on the stacked "
+            "objective; a difference below the rotation tolerance is no advantage",
+        ),
     ]
 
 

@@ -128,9 +128,18 @@ def _side(iv: Interval, null: float) -> int:
     return 1 if iv.low > null else -1 if iv.high < null else 0
 
 
-def value_verdict(iv: Interval, paper: float, band: Band, *, null: float | None = None,
-                  n: int | None = None, digits: int = 3, scale: float = 1.0,
-                  unit: str = "", reference: str = "the paper's") -> Ruling:
+def value_verdict(
+    iv: Interval,
+    paper: float,
+    band: Band,
+    *,
+    null: float | None = None,
+    n: int | None = None,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+    reference: str = "the paper's",
+) -> Ruling:
     """Judge a measured interval against the paper's value and its equivalence band.
 
     Args:
@@ -147,15 +156,18 @@ def value_verdict(iv: Interval, paper: float, band: Band, *, null: float | None 
     if bad is not None:
         return bad
     u = f" {unit}" if unit else ""
-    ev = (f"measured {iv.text(digits, scale)}{u} against {reference} "
-          f"{paper * scale:.{digits}g}{u}, band {band.text(digits, scale)}")
+    ev = (
+        f"measured {iv.text(digits, scale)}{u} against {reference} "
+        f"{paper * scale:.{digits}g}{u}, band {band.text(digits, scale)}"
+    )
     if band.contains(iv):
         return Ruling(REPRODUCED, ev + ": the interval lies inside the band", n)
     if null is not None:
         side, want = _side(iv, null), int(np.sign(paper - null))
         if side and side == want:
-            return Ruling(QUALITATIVE, ev + f": outside the band, on {reference} side of "
-                          f"{null * scale:g}", n)
+            return Ruling(
+                QUALITATIVE, ev + f": outside the band, on {reference} side of {null * scale:g}", n
+            )
         if side:
             return Ruling(CONTRADICTED, ev + f": on the other side of {null * scale:g}", n)
     elif band.misses(iv):
@@ -189,8 +201,7 @@ def tost(differences: ArrayLike, margin: float) -> Equivalence:
     d = d[np.isfinite(d)]
     n = int(d.size)
     if n < 2:
-        return Equivalence(float(d.mean()) if n else math.nan, math.nan, (math.nan, math.nan),
-                           m, n)
+        return Equivalence(float(d.mean()) if n else math.nan, math.nan, (math.nan, math.nan), m, n)
     mean = float(d.mean())
     se = float(d.std(ddof=1) / math.sqrt(n))
     if se == 0.0:  # a constant sample: the tests are exact
@@ -202,8 +213,15 @@ def tost(differences: ArrayLike, margin: float) -> Equivalence:
     return Equivalence(mean, float(max(lower, upper)), (mean - t * se, mean + t * se), m, n)
 
 
-def equality_verdict(differences: ArrayLike, margin: float, iv95: Interval | None = None, *,
-                     digits: int = 3, scale: float = 1.0, unit: str = "") -> Ruling:
+def equality_verdict(
+    differences: ArrayLike,
+    margin: float,
+    iv95: Interval | None = None,
+    *,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+) -> Ruling:
     """Judge "a = b" from paired differences a - b by TOST against ``margin``.
 
     ``iv95`` (the 95 % interval of the mean difference, e.g. a bootstrap) decides
@@ -214,8 +232,10 @@ def equality_verdict(differences: ArrayLike, margin: float, iv95: Interval | Non
         return Ruling(NOT_TESTABLE, f"n = {eq.n}: no test", eq.n)
     u = f" {unit}" if unit else ""
     f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
-    ev = (f"mean difference {f(eq.mean)}{u} (90 % CI {f(eq.ci90[0])}..{f(eq.ci90[1])}), "
-          f"TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}")
+    ev = (
+        f"mean difference {f(eq.mean)}{u} (90 % CI {f(eq.ci90[0])}..{f(eq.ci90[1])}), "
+        f"TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}"
+    )
     if eq.equivalent:
         return Ruling(REPRODUCED, ev + ": equal within the margin", eq.n)
     if iv95 is None:
@@ -224,13 +244,20 @@ def equality_verdict(differences: ArrayLike, margin: float, iv95: Interval | Non
         iv95 = Interval(eq.mean, eq.mean - half, eq.mean + half)
     if iv95.low > margin or iv95.high < -margin:
         return Ruling(CONTRADICTED, ev + ": the 95 % interval lies outside the margin", eq.n)
-    return Ruling(NOT_TESTABLE, ev + ": equivalence not shown, nor a difference beyond it",
-                  eq.n)
+    return Ruling(NOT_TESTABLE, ev + ": equivalence not shown, nor a difference beyond it", eq.n)
 
 
-def direction_verdict(iv: Interval, null: float, expected: int, what: str, *,
-                      n: int | None = None, digits: int = 3, scale: float = 1.0,
-                      unit: str = "") -> Ruling:
+def direction_verdict(
+    iv: Interval,
+    null: float,
+    expected: int,
+    what: str,
+    *,
+    n: int | None = None,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+) -> Ruling:
     """Judge a claimed direction: ``expected`` = +1 (above ``null``) or -1 (below)."""
     _check_direction(expected)
     bad = _untestable(iv, n)
@@ -246,23 +273,41 @@ def direction_verdict(iv: Interval, null: float, expected: int, what: str, *,
     return Ruling(NOT_TESTABLE, ev + f": contains {null * scale:g}", n)
 
 
-def check_verdict(iv: Interval, prediction: float, band: Band, why: str, *,
-                  n: int | None = None, digits: int = 3, scale: float = 1.0,
-                  unit: str = "") -> Ruling:
+def check_verdict(
+    iv: Interval,
+    prediction: float,
+    band: Band,
+    why: str,
+    *,
+    n: int | None = None,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+) -> Ruling:
     """A claim that follows from the setup: the prediction beside the measurement."""
     bad = _untestable(iv, n)
     if bad is not None:
         return Ruling(CHECK_FAILED, bad.evidence, n)
     u = f" {unit}" if unit else ""
-    ev = (f"predicted {prediction * scale:.{digits}g}{u} ({why}), measured "
-          f"{iv.text(digits, scale)}{u}")
+    ev = (
+        f"predicted {prediction * scale:.{digits}g}{u} ({why}), measured "
+        f"{iv.text(digits, scale)}{u}"
+    )
     if band.misses(iv):
         return Ruling(CHECK_FAILED, ev + f": misses the band {band.text(digits, scale)}", n)
     return Ruling(CHECK, ev, n)
 
 
-def fit_verdict(p_value: float, shape: Interval, band: Band, model: str, *,
-                n: int | None = None, alpha: float = 0.05, digits: int = 3) -> Ruling:
+def fit_verdict(
+    p_value: float,
+    shape: Interval,
+    band: Band,
+    model: str,
+    *,
+    n: int | None = None,
+    alpha: float = 0.05,
+    digits: int = 3,
+) -> Ruling:
     """Judge "the sample follows ``model``" from a goodness-of-fit p-value and the 95 %
     interval of a free shape parameter (e.g. the degrees of freedom of a free χ, which the
     model fixes at 3).
@@ -274,17 +319,21 @@ def fit_verdict(p_value: float, shape: Interval, band: Band, model: str, *,
     bad = _untestable(shape, n)
     if bad is not None or not math.isfinite(p_value):
         return bad or Ruling(NOT_TESTABLE, "no goodness-of-fit p-value", n)
-    ev = (f"{model}: goodness-of-fit p = {p_value:.2g}; free shape {shape.text(digits)} "
-          f"against the model's band {band.text(digits)}")
+    ev = (
+        f"{model}: goodness-of-fit p = {p_value:.2g}; free shape {shape.text(digits)} "
+        f"against the model's band {band.text(digits)}"
+    )
     if p_value < alpha:
         return Ruling(CONTRADICTED, ev + f": the test rejects the model at {alpha:g}", n)
     if band.misses(shape):
         return Ruling(CONTRADICTED, ev + ": the shape's interval misses the band", n)
     if band.contains(shape):
-        return Ruling(REPRODUCED, ev + ": not rejected, and the shape's interval lies inside "
-                      "the band", n)
-    return Ruling(NOT_TESTABLE, ev + ": not rejected, but the shape's interval is too wide "
-                  "to show the fit", n)
+        return Ruling(
+            REPRODUCED, ev + ": not rejected, and the shape's interval lies inside the band", n
+        )
+    return Ruling(
+        NOT_TESTABLE, ev + ": not rejected, but the shape's interval is too wide to show the fit", n
+    )
 
 
 def interval_or_small(iv: Interval, n: int, digits: int = 3, scale: float = 1.0) -> str:
@@ -295,9 +344,17 @@ def interval_or_small(iv: Interval, n: int, digits: int = 3, scale: float = 1.0)
     return f"{v} [{iv.low * scale:.{digits}g}, {iv.high * scale:.{digits}g}]"
 
 
-def effect_verdict(differences: ArrayLike, margin: float, expected: int, what: str,
-                   iv95: Interval | None = None, *, digits: int = 3, scale: float = 1.0,
-                   unit: str = "") -> Ruling:
+def effect_verdict(
+    differences: ArrayLike,
+    margin: float,
+    expected: int,
+    what: str,
+    iv95: Interval | None = None,
+    *,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+) -> Ruling:
     """Judge a claimed effect (a benefit): a mean paired difference beyond ``margin`` on the
     ``expected`` side (+1: above, -1: below 0).
 
@@ -318,18 +375,21 @@ def effect_verdict(differences: ArrayLike, margin: float, expected: int, what: s
     u = f" {unit}" if unit else ""
     f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
     side = "below -" if expected < 0 else "above +"
-    ev = (f"{what}: mean {f(eq.mean)}{u} (95 % CI {f(iv95.low)}..{f(iv95.high)}), claimed "
-          f"{side}{f(margin)}{u}; TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}")
+    ev = (
+        f"{what}: mean {f(eq.mean)}{u} (95 % CI {f(iv95.low)}..{f(iv95.high)}), claimed "
+        f"{side}{f(margin)}{u}; TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}"
+    )
     if (expected < 0 and iv95.high < -margin) or (expected > 0 and iv95.low > margin):
-        return Ruling(QUALITATIVE, ev + ": an effect beyond the margin, on the claimed side",
-                      eq.n)
+        return Ruling(QUALITATIVE, ev + ": an effect beyond the margin, on the claimed side", eq.n)
     if eq.equivalent:
-        return Ruling(CONTRADICTED, ev + ": the effect is smaller than the margin (no "
-                      "practical effect)", eq.n)
+        return Ruling(
+            CONTRADICTED, ev + ": the effect is smaller than the margin (no practical effect)", eq.n
+        )
     if _side(iv95, 0.0) == -expected:
         return Ruling(CONTRADICTED, ev + ": the interval excludes 0 on the other side", eq.n)
-    return Ruling(NOT_TESTABLE, ev + ": neither an effect beyond the margin nor its absence "
-                  "is shown", eq.n)
+    return Ruling(
+        NOT_TESTABLE, ev + ": neither an effect beyond the margin nor its absence is shown", eq.n
+    )
 
 
 #: How strongly a verdict speaks against a claim when several rulings make one verdict.
@@ -373,9 +433,17 @@ def proportion_difference(k1: int, n1: int, k2: int, n2: int) -> Interval:
     return Interval(d, lo, hi, "Newcombe")
 
 
-def interval_effect_verdict(iv: Interval, margin: float, expected: int, what: str, *,
-                            n: int | None = None, digits: int = 3, scale: float = 1.0,
-                            unit: str = "") -> Ruling:
+def interval_effect_verdict(
+    iv: Interval,
+    margin: float,
+    expected: int,
+    what: str,
+    *,
+    n: int | None = None,
+    digits: int = 3,
+    scale: float = 1.0,
+    unit: str = "",
+) -> Ruling:
     """:func:`effect_verdict` from a 95 % interval alone (no paired sample at hand):
     ``reproduced qualitatively`` beyond ``margin`` on the claimed side; ``contradicted``
     inside ±margin (no practical effect, a stricter test than TOST's 90 % interval) or

@@ -56,6 +56,7 @@ def _free_coefficients(fix_distortion: bool, k3: bool) -> int:
     """How many leading coefficients of (k1, k2, p1, p2, k3) are estimated."""
     return 0 if fix_distortion else (5 if k3 else 4)
 
+
 #: Fewest board corners for a view to count (OpenCV's planar initialisation needs >= 4;
 #: more keeps single views from dominating with a poorly constrained pose).
 MIN_CORNERS = 8
@@ -142,8 +143,9 @@ def make_board(
         raise InvalidInputError(f"need 0 < marker_m < square_m, got {marker_m}, {square_m}")
     if min(squares) < 2:
         raise InvalidInputError(f"a ChArUco board needs at least 2x2 squares, got {squares}")
-    return cv2.aruco.CharucoBoard(tuple(int(s) for s in squares), square_m, marker_m,
-                                  dictionary(family))
+    return cv2.aruco.CharucoBoard(
+        tuple(int(s) for s in squares), square_m, marker_m, dictionary(family)
+    )
 
 
 def board_size_m(board: Any) -> tuple[float, float]:
@@ -155,8 +157,9 @@ def board_size_m(board: Any) -> tuple[float, float]:
 def board_image(board: Any, pixels_per_square: int = 64) -> NDArray[np.uint8]:
     """The board drawn by ``board.generateImage``, no margin: its corners are the board's."""
     cols, rows = board.getChessboardSize()
-    return board.generateImage((cols * pixels_per_square, rows * pixels_per_square),
-                               marginSize=0, borderBits=1)
+    return board.generateImage(
+        (cols * pixels_per_square, rows * pixels_per_square), marginSize=0, borderBits=1
+    )
 
 
 def board_corners_3d(board: Any) -> FloatArray:
@@ -175,15 +178,18 @@ def detect_board(image: NDArray[np.uint8], board: Any) -> BoardObservation | Non
     if ids is None or len(ids) < MIN_CORNERS:
         return None
     ids = ids.ravel().astype(np.int32)
-    return BoardObservation(ids, np.asarray(corners, np.float64).reshape(-1, 2),
-                            board_corners_3d(board)[ids])
+    return BoardObservation(
+        ids, np.asarray(corners, np.float64).reshape(-1, 2), board_corners_3d(board)[ids]
+    )
 
 
 #: Board kinds of :func:`parse_board_spec`.
 BOARD_KINDS = ("charuco", "chessboard")
-BOARD_SPEC_SYNTAX = ("charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT (squares, e.g. "
-                     "charuco:7x5:0.04:0.03:DICT_4X4_50) or chessboard:COLSxROWS:SQUARE_M "
-                     "(inner corners, e.g. chessboard:9x6:0.025)")
+BOARD_SPEC_SYNTAX = (
+    "charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT (squares, e.g. "
+    "charuco:7x5:0.04:0.03:DICT_4X4_50) or chessboard:COLSxROWS:SQUARE_M "
+    "(inner corners, e.g. chessboard:9x6:0.025)"
+)
 
 
 @dataclass(frozen=True)
@@ -253,7 +259,8 @@ def _family(name: str, spec: str) -> str:
             return fam
     raise InvalidInputError(
         f"board spec {spec!r}: unknown marker dictionary {name!r}; valid: DICT_4X4_50, "
-        f"DICT_5X5_100, ... or {', '.join(list(FAMILIES)[:6])}")
+        f"DICT_5X5_100, ... or {', '.join(list(FAMILIES)[:6])}"
+    )
 
 
 def parse_board_spec(spec: str) -> BoardSpec:
@@ -274,26 +281,31 @@ def parse_board_spec(spec: str) -> BoardSpec:
         raise InvalidInputError(f"board spec {text!r} does not parse; expected {BOARD_SPEC_SYNTAX}")
     dims = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", parts[1])
     if dims is None:
-        raise InvalidInputError(f"board spec {text!r}: dimensions {parts[1]!r} must be COLSxROWS, "
-                                "e.g. 7x5")
+        raise InvalidInputError(
+            f"board spec {text!r}: dimensions {parts[1]!r} must be COLSxROWS, e.g. 7x5"
+        )
     size = (int(dims.group(1)), int(dims.group(2)))
     try:
-        lengths = [float(x) for x in parts[2:4 if kind == "charuco" else 3]]
+        lengths = [float(x) for x in parts[2 : 4 if kind == "charuco" else 3]]
     except ValueError:
-        raise InvalidInputError(f"board spec {text!r}: lengths must be numbers in metres, e.g. "
-                                "0.04") from None
+        raise InvalidInputError(
+            f"board spec {text!r}: lengths must be numbers in metres, e.g. 0.04"
+        ) from None
     if not all(np.isfinite(v) and v > 0 for v in lengths):
         raise InvalidInputError(f"board spec {text!r}: lengths must be positive [m]")
     if kind == "chessboard":
         if min(size) < 2:
-            raise InvalidInputError(f"board spec {text!r}: a chessboard needs at least 2x2 inner "
-                                    "corners")
+            raise InvalidInputError(
+                f"board spec {text!r}: a chessboard needs at least 2x2 inner corners"
+            )
         return BoardSpec("chessboard", size, lengths[0])
     if min(size) < 2:
         raise InvalidInputError(f"board spec {text!r}: a ChArUco board needs at least 2x2 squares")
     if not lengths[1] < lengths[0]:
-        raise InvalidInputError(f"board spec {text!r}: the marker ({lengths[1]} m) must be smaller "
-                                f"than the square ({lengths[0]} m)")
+        raise InvalidInputError(
+            f"board spec {text!r}: the marker ({lengths[1]} m) must be smaller "
+            f"than the square ({lengths[0]} m)"
+        )
     return BoardSpec("charuco", size, lengths[0], lengths[1], _family(parts[4], text))
 
 
@@ -328,8 +340,10 @@ def _square_brightness(grey: NDArray[np.uint8], quad: FloatArray) -> float:
     c = quad.mean(axis=0)
     pts = c + 0.25 * (quad - c)  # well inside the square, away from its edges
     h, w = grey.shape
-    vals = [grey[int(np.clip(round(v), 0, h - 1)), int(np.clip(round(u), 0, w - 1))]
-            for u, v in np.vstack([pts, c[None]])]
+    vals = [
+        grey[int(np.clip(round(v), 0, h - 1)), int(np.clip(round(u), 0, w - 1))]
+        for u, v in np.vstack([pts, c[None]])
+    ]
     return float(np.mean(vals))
 
 
@@ -362,8 +376,11 @@ def _usable(views: Sequence[BoardObservation | None]) -> list[int]:
 
 
 def calibrate_camera(
-    views: Sequence[BoardObservation | None], image_size: tuple[int, int], min_views: int = 4,
-    fix_distortion: bool = False, k3: bool = False,
+    views: Sequence[BoardObservation | None],
+    image_size: tuple[int, int],
+    min_views: int = 4,
+    fix_distortion: bool = False,
+    k3: bool = False,
 ) -> CameraCalibration:
     """Intrinsics and lens distortion from board views (``cv2.calibrateCamera``).
 
@@ -387,7 +404,11 @@ def calibrate_camera(
     img = [views[i].image_points.astype(np.float32) for i in used]  # type: ignore[union-attr]
     try:
         rms, K, D, rvecs, tvecs = cv2.calibrateCamera(
-            obj, img, tuple(int(s) for s in image_size), None, np.zeros(5),
+            obj,
+            img,
+            tuple(int(s) for s in image_size),
+            None,
+            np.zeros(5),
             flags=distortion_flags(fix_distortion, k3),
             criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12),
         )
@@ -448,12 +469,22 @@ def calibrate_stereo(
         if distortion_left is None
         else as_array(distortion_left, "distortion_left", (5,))
     )
-    Dr = (np.zeros(5) if distortion_right is None
-          else as_array(distortion_right, "distortion_right", (5,)))
+    Dr = (
+        np.zeros(5)
+        if distortion_right is None
+        else as_array(distortion_right, "distortion_right", (5,))
+    )
     lensless = not (np.any(Dl) or np.any(Dr))
     try:
         rms, _, _, _, _, R, T, _, F_cv = cv2.stereoCalibrate(
-            obj, il, ir, Kl, Dl, Kr, Dr, tuple(int(s) for s in image_size),
+            obj,
+            il,
+            ir,
+            Kl,
+            Dl,
+            Kr,
+            Dr,
+            tuple(int(s) for s in image_size),
             flags=cv2.CALIB_FIX_INTRINSIC | (NO_DISTORTION_FLAGS if lensless else 0),
             criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12),
         )
@@ -463,8 +494,9 @@ def calibrate_stereo(
     right_T_left[:3, :3] = R
     right_T_left[:3, 3] = np.asarray(T).ravel()
     # OpenCV: x_r^T F x_l = 0; the paper's F is the transpose.
-    return StereoCalibration(right_T_left, normalise_fundamental(np.asarray(F_cv).T), float(rms),
-                             len(obj))
+    return StereoCalibration(
+        right_T_left, normalise_fundamental(np.asarray(F_cv).T), float(rms), len(obj)
+    )
 
 
 def hand_eye(
@@ -483,14 +515,19 @@ def hand_eye(
     Raises:
         CalibrationError: fewer than 3 views, or OpenCV fails.
     """
-    pairs = [(c, as_array(t, "world_T_tool", (4, 4))) for c, t in zip(camera_T_board, world_T_tool)
-             if c is not None]
+    pairs = [
+        (c, as_array(t, "world_T_tool", (4, 4)))
+        for c, t in zip(camera_T_board, world_T_tool)
+        if c is not None
+    ]
     if len(pairs) < 3:
         raise CalibrationError(f"hand-eye calibration needs at least 3 views, got {len(pairs)}")
     try:
         R_a, t_a, R_b, t_b = cv2.calibrateRobotWorldHandEye(
-            [c[:3, :3] for c, _ in pairs], [c[:3, 3:4] for c, _ in pairs],
-            [w[:3, :3] for _, w in pairs], [w[:3, 3:4] for _, w in pairs],
+            [c[:3, :3] for c, _ in pairs],
+            [c[:3, 3:4] for c, _ in pairs],
+            [w[:3, :3] for _, w in pairs],
+            [w[:3, 3:4] for _, w in pairs],
         )
     except cv2.error as e:
         raise CalibrationError(f"OpenCV calibrateRobotWorldHandEye failed: {e}") from e
@@ -555,25 +592,28 @@ def refine_rig(
     n_d = int(refine_distortion) if refine_intrinsics else 0
     if n_d not in (0, 4, 5):
         raise InvalidInputError(f"refine_distortion must be 0, 4 or 5, got {refine_distortion}")
-    D0 = ([np.zeros(5) for _ in range(n_cam)] if distortions is None
-          else [as_array(d, f"distortions[{c}]", (5,)) for c, d in enumerate(distortions)])
+    D0 = (
+        [np.zeros(5) for _ in range(n_cam)]
+        if distortions is None
+        else [as_array(d, f"distortions[{c}]", (5,)) for c, d in enumerate(distortions)]
+    )
     k_start = 6 * n_cam + 6
 
     def intrinsics(x: FloatArray) -> list[FloatArray]:
         if not refine_intrinsics:
             return [np.asarray(K, np.float64) for K in Ks]
-        k = x[k_start:k_start + 4 * n_cam].reshape(n_cam, 4)
+        k = x[k_start : k_start + 4 * n_cam].reshape(n_cam, 4)
         return [np.array([[a[0], 0.0, a[2]], [0.0, a[1], a[3]], [0.0, 0.0, 1.0]]) for a in k]
 
     def lenses(x: FloatArray) -> list[FloatArray]:
         if not n_d:
             return D0
-        d = x[k_start + 4 * n_cam:].reshape(n_cam, n_d)
+        d = x[k_start + 4 * n_cam :].reshape(n_cam, n_d)
         return [np.concatenate([d[c], D0[c][n_d:]]) for c in range(n_cam)]
 
     def residuals(x: FloatArray) -> FloatArray:
-        tb = _from_params(x[6 * n_cam:6 * n_cam + 6])
-        cams = [_inv(_from_params(x[6 * c:6 * c + 6])) for c in range(n_cam)]
+        tb = _from_params(x[6 * n_cam : 6 * n_cam + 6])
+        cams = [_inv(_from_params(x[6 * c : 6 * c + 6])) for c in range(n_cam)]
         Kx = intrinsics(x)
         Dx = lenses(x)
         out = []
@@ -589,8 +629,7 @@ def refine_rig(
 
     k0 = [np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]) for K in Ks] if n_k else []
     d0 = [D0[c][:n_d] for c in range(n_cam)] if n_d else []
-    x0 = np.concatenate([*(_params(T) for T in world_T_cameras), _params(tool_T_board), *k0,
-                         *d0])
+    x0 = np.concatenate([*(_params(T) for T in world_T_cameras), _params(tool_T_board), *k0, *d0])
     try:
         sol = least_squares(residuals, x0, method="lm", xtol=1e-12, ftol=1e-12)
     except (ValueError, np.linalg.LinAlgError) as e:
@@ -599,9 +638,14 @@ def refine_rig(
         raise CalibrationError("rig refinement diverged (non-finite parameters)")
     r = sol.fun.reshape(-1, 2)
     rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-    cams = [_from_params(sol.x[6 * c:6 * c + 6]) for c in range(n_cam)]
-    return (cams, intrinsics(sol.x), _from_params(sol.x[6 * n_cam:6 * n_cam + 6]), rms,
-            [d.copy() for d in lenses(sol.x)])
+    cams = [_from_params(sol.x[6 * c : 6 * c + 6]) for c in range(n_cam)]
+    return (
+        cams,
+        intrinsics(sol.x),
+        _from_params(sol.x[6 * n_cam : 6 * n_cam + 6]),
+        rms,
+        [d.copy() for d in lenses(sol.x)],
+    )
 
 
 def calibrate_rig(
@@ -637,19 +681,35 @@ def calibrate_rig(
         )
     left = calibrate_camera(left_views, image_size, fix_distortion=fix_distortion, k3=k3)
     right = calibrate_camera(right_views, image_size, fix_distortion=fix_distortion, k3=k3)
-    stereo = calibrate_stereo(left_views, right_views, image_size, left.K, right.K,
-                              distortion_left=left.distortion, distortion_right=right.distortion)
+    stereo = calibrate_stereo(
+        left_views,
+        right_views,
+        image_size,
+        left.K,
+        right.K,
+        distortion_left=left.distortion,
+        distortion_right=right.distortion,
+    )
     world_T_left, tool_T_board = hand_eye(left.camera_T_board, world_T_tool)
     world_T_right, _ = hand_eye(right.camera_T_board, world_T_tool)
     (world_T_left, world_T_right), (K_left, K_right), tool_T_board, rms, (D_l, D_r) = refine_rig(
-        [left_views, right_views], [left.K, right.K], world_T_tool,
-        [world_T_left, world_T_right], tool_T_board, refine_intrinsics=refine_intrinsics,
+        [left_views, right_views],
+        [left.K, right.K],
+        world_T_tool,
+        [world_T_left, world_T_right],
+        tool_T_board,
+        refine_intrinsics=refine_intrinsics,
         distortions=[left.distortion, right.distortion],
         refine_distortion=_free_coefficients(fix_distortion, k3),
     )
     return RigCalibration(
-        left._replace(K=K_left, distortion=D_l), right._replace(K=K_right, distortion=D_r),
-        stereo, world_T_left, world_T_right, tool_T_board, rms,
+        left._replace(K=K_left, distortion=D_l),
+        right._replace(K=K_right, distortion=D_r),
+        stereo,
+        world_T_left,
+        world_T_right,
+        tool_T_board,
+        rms,
         (int(image_size[0]), int(image_size[1])),
     )
 
@@ -661,8 +721,11 @@ def undistort_observation(
     (``cv2.undistortImagePoints``, P = K); as given when ``distortion`` is all zeros."""
     if view is None or not np.any(np.asarray(distortion)):
         return view
-    uv = cv2.undistortImagePoints(view.image_points.reshape(-1, 1, 2), as_array(K, "K", (3, 3)),
-                                  as_array(distortion, "distortion", (5,)))
+    uv = cv2.undistortImagePoints(
+        view.image_points.reshape(-1, 1, 2),
+        as_array(K, "K", (3, 3)),
+        as_array(distortion, "distortion", (5,)),
+    )
     return view._replace(image_points=np.asarray(uv, np.float64).reshape(-1, 2))
 
 

@@ -56,8 +56,9 @@ def check_frame(image: Any, width: int, height: int, name: str = "left") -> NDAr
         InvalidInputError: None, not a numpy array, or a dtype other than uint8.
         ShapeError: Not (H, W), (H, W, 1) or (H, W, 3), or a size other than (width, height).
     """
-    expected = (f"a {width}x{height} uint8 image of shape ({height}, {width}) or "
-                f"({height}, {width}, 3)")
+    expected = (
+        f"a {width}x{height} uint8 image of shape ({height}, {width}) or ({height}, {width}, 3)"
+    )
     if image is None:
         raise InvalidInputError(f"{name} frame: expected {expected}, got None (no image delivered)")
     if not isinstance(image, np.ndarray):

@@ -125,7 +125,10 @@ def refine_fundamental(F: ArrayLike, pixels_left: ArrayLike, pixels_right: Array
     U0, V0, theta = _rank2(F0)
     x0 = np.array([0.0] * 6 + [theta])
     sol = least_squares(
-        lambda x: _sampson(_compose(U0, V0, x), left, right), x0, method="lm", xtol=1e-12,
+        lambda x: _sampson(_compose(U0, V0, x), left, right),
+        x0,
+        method="lm",
+        xtol=1e-12,
         ftol=1e-12,
     )
     F1 = normalise_fundamental(_compose(U0, V0, sol.x))

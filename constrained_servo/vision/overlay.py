@@ -69,8 +69,9 @@ def annotate_frame(
             cv2.line(out, ends[0], ends[1], EPIPOLAR, 1, cv2.LINE_AA)
         cv2.drawMarker(out, (round(p_own[0]), round(p_own[1])), GOAL, cv2.MARKER_CROSS, 12, 2)
     for quad in (corners or {}).values():
-        cv2.polylines(out, [np.round(quad).astype(np.int32).reshape(-1, 1, 2)], True, DETECTED, 1,
-                      cv2.LINE_AA)
+        cv2.polylines(
+            out, [np.round(quad).astype(np.int32).reshape(-1, 1, 2)], True, DETECTED, 1, cv2.LINE_AA
+        )
     if features is not None:
         f = np.asarray(features, float).reshape(-1, 2, 2)[:, own]
         for u, v in f[np.isfinite(f).all(axis=1)]:

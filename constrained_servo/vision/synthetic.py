@@ -31,9 +31,7 @@ class Texture(NamedTuple):
     OpenCV's order: top-left, top-right, bottom-right, bottom-left)."""
 
 
-def tag_texture(
-    family: str, tag_id: int, cell_px: int = 32, quiet_cells: int = 2
-) -> Texture:
+def tag_texture(family: str, tag_id: int, cell_px: int = 32, quiet_cells: int = 2) -> Texture:
     """A tag drawn by ``cv2.aruco.generateImageMarker`` with a white quiet zone.
 
     Args:
@@ -105,12 +103,20 @@ def render_textures(
     for tex, H in textures:
         Hf = to_fine @ as_array(H, "H", (3, 3))
         warped = cv2.warpPerspective(
-            tex.astype(np.float32), Hf, (width * k, height * k), flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+            tex.astype(np.float32),
+            Hf,
+            (width * k, height * k),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
         )
         mask = cv2.warpPerspective(
-            np.ones(tex.shape, np.float32), Hf, (width * k, height * k), flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+            np.ones(tex.shape, np.float32),
+            Hf,
+            (width * k, height * k),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
         )
         canvas = canvas * (1.0 - mask) + warped
     img = cv2.resize(canvas, (width, height), interpolation=cv2.INTER_AREA) if k > 1 else canvas
@@ -132,8 +138,11 @@ class Scene(NamedTuple):
 
 
 def photo_scene(
-    rng: np.random.Generator, ids: list[int], family: str = "tag36h11",
-    size: tuple[int, int] = (800, 533), side_px: tuple[float, float] = (24.0, 70.0),
+    rng: np.random.Generator,
+    ids: list[int],
+    family: str = "tag36h11",
+    size: tuple[int, int] = (800, 533),
+    side_px: tuple[float, float] = (24.0, 70.0),
     jpeg_quality: int = 70,
 ) -> Scene:
     """A stand-in for a photograph of printed tags: tags of random size, roll and projective
@@ -164,8 +173,14 @@ def photo_scene(
         tex = tag_texture(family, int(tag_id))
         textures.append((tex.image, homography(tex.corners, uv)))
         tags.append((int(tag_id), uv))
-    img = render_textures(textures, (width, height), background=140,
-                          blur_sigma=rng.uniform(0.6, 1.2), noise_sigma=3.0, rng=rng)
+    img = render_textures(
+        textures,
+        (width, height),
+        background=140,
+        blur_sigma=rng.uniform(0.6, 1.2),
+        noise_sigma=3.0,
+        rng=rng,
+    )
     grain = cv2.GaussianBlur(rng.normal(0.0, 25.0, (height, width)).astype(np.float32), (0, 0), 3)
     yy, xx = np.mgrid[0:height, 0:width]
     light = 0.55 + 0.5 * (xx / width) * (0.6 + 0.4 * yy / height)
@@ -185,8 +200,9 @@ class DetectionMatch(NamedTuple):
     """True tags no detection matched."""
 
 
-def match_detections(found: list[Any], truth: list[tuple[int, NDArray[np.float64]]],
-                     tol_px: float = 3.0) -> DetectionMatch:
+def match_detections(
+    found: list[Any], truth: list[tuple[int, NDArray[np.float64]]], tol_px: float = 3.0
+) -> DetectionMatch:
     """Match detections to true tags: the same id and centres within ``tol_px`` [px], each
     true tag used once (a scene may show an id several times)."""
     from .features import quad_centre
@@ -195,12 +211,14 @@ def match_detections(found: list[Any], truth: list[tuple[int, NDArray[np.float64
     pairs: list[tuple[Any, NDArray[np.float64]]] = []
     false: list[Any] = []
     for d in found:
-        near = [k for k, (i, uv) in enumerate(truth) if i == d.id and k not in used
-                and np.linalg.norm(quad_centre(uv) - d.center) < tol_px]
+        near = [
+            k
+            for k, (i, uv) in enumerate(truth)
+            if i == d.id and k not in used and np.linalg.norm(quad_centre(uv) - d.center) < tol_px
+        ]
         if near:
             used.add(near[0])
             pairs.append((d, truth[near[0]][1]))
         else:
             false.append(d)
     return DetectionMatch(pairs, false, len(truth) - len(used))
-

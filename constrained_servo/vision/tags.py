@@ -122,7 +122,8 @@ TRACKED_SEARCH: tuple[tuple[float, AprilTagSettings], ...] = (
 
 #: Every tracked setting, coarsest first, ending with the full search's.
 TRACKED_SEARCH_CHAIN: tuple[AprilTagSettings, ...] = (
-    *(settings for _, settings in TRACKED_SEARCH), FULL_SEARCH,
+    *(settings for _, settings in TRACKED_SEARCH),
+    FULL_SEARCH,
 )
 
 
@@ -153,6 +154,7 @@ def default_backend(family: str) -> str:
     if family in APRILTAG_LIBRARY_FAMILIES and _APRILTAG_DETECTOR_CLASS is not None:
         return "apriltag"
     return "opencv"
+
 
 def _choice(table: dict[str, int], name: str, what: str) -> int:
     try:
@@ -208,9 +210,7 @@ def as_grey_image(image: Any) -> NDArray[np.uint8]:
     elif image.ndim == 2:
         grey = np.ascontiguousarray(image)
     else:
-        raise ShapeError(
-            f"image must have shape (H, W) grey or (H, W, 3) RGB, got {image.shape}"
-        )
+        raise ShapeError(f"image must have shape (H, W) grey or (H, W, 3) RGB, got {image.shape}")
     if grey.shape[0] < 8 or grey.shape[1] < 8:
         raise ShapeError(f"image of shape {image.shape} is too small to hold a tag")
     return cast(NDArray[np.uint8], grey)  # checked uint8 above, cvtColor keeps it
@@ -237,14 +237,19 @@ def _resolve_backend(family: str, backend: str | None) -> str:
     if backend is None:
         return default_backend(family)
     if backend not in BACKENDS:
-        raise UnknownNameError(f"unknown detection backend {backend!r}; valid choices: "
-                               f"{', '.join(BACKENDS)}")
+        raise UnknownNameError(
+            f"unknown detection backend {backend!r}; valid choices: {', '.join(BACKENDS)}"
+        )
     return backend
 
 
 def detect_all(
-    image: NDArray[np.uint8], family: str = "tag36h11", backend: str | None = None, *,
-    refinement: str = DEFAULT_REFINEMENT, settings: AprilTagSettings | None = None,
+    image: NDArray[np.uint8],
+    family: str = "tag36h11",
+    backend: str | None = None,
+    *,
+    refinement: str = DEFAULT_REFINEMENT,
+    settings: AprilTagSettings | None = None,
 ) -> list[TagDetection]:
     """Every tag detection in an image, duplicated ids included.
 
@@ -277,8 +282,10 @@ def detect_all(
     corners, ids, _ = _detector(family, refinement).detectMarkers(grey)
     if ids is None:
         return []
-    return [_opencv_detection(int(i), np.asarray(c, np.float64).reshape(4, 2))
-            for c, i in zip(corners, ids.ravel())]
+    return [
+        _opencv_detection(int(i), np.asarray(c, np.float64).reshape(4, 2))
+        for c, i in zip(corners, ids.ravel())
+    ]
 
 
 class Selection(NamedTuple):
@@ -300,8 +307,9 @@ def min_margin(family: str) -> float:
 def select_unique(detections: list[TagDetection], threshold: float) -> Selection:
     """Keep the detections with a decision margin of at least ``threshold`` (or none given),
     then the ids among them seen exactly once."""
-    weak = {d.id for d in detections if d.decision_margin is not None
-            and d.decision_margin < threshold}
+    weak = {
+        d.id for d in detections if d.decision_margin is not None and d.decision_margin < threshold
+    }
     kept = [d for d in detections if d.decision_margin is None or d.decision_margin >= threshold]
     counts = Counter(d.id for d in kept)
     ambiguous = frozenset(i for i, n in counts.items() if n > 1)
@@ -337,15 +345,25 @@ class DetectionLog:
                 if (reason, i) in self.warned:
                     continue
                 self.warned.add((reason, i))
-                why = ("is seen more than once in the image (ambiguous)" if reason == "ambiguous"
-                       else f"was detected with a decision margin below {threshold:g}")
-                warnings.warn(f"tag id {i} {why}: left out (warned once per id and run)",
-                              TagDetectionWarning, stacklevel=3)
+                why = (
+                    "is seen more than once in the image (ambiguous)"
+                    if reason == "ambiguous"
+                    else f"was detected with a decision margin below {threshold:g}"
+                )
+                warnings.warn(
+                    f"tag id {i} {why}: left out (warned once per id and run)",
+                    TagDetectionWarning,
+                    stacklevel=3,
+                )
 
 
 def detect_tags(
-    image: NDArray[np.uint8], family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
-    backend: str | None = None, *, log: DetectionLog | None = None,
+    image: NDArray[np.uint8],
+    family: str = "tag36h11",
+    refinement: str = DEFAULT_REFINEMENT,
+    backend: str | None = None,
+    *,
+    log: DetectionLog | None = None,
 ) -> dict[int, FloatArray]:
     """Detect fiducial tags and return the sub-pixel corners of those seen once, clearly.
 
@@ -414,8 +432,11 @@ def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> list[TagDetect
         refined = None
         if i2 is not None:
             # the crop may hold another copy of the id: take the quad nearest the coarse one
-            near = [np.asarray(cc, np.float64).reshape(4, 2) + [x0 + shift, y0 + shift]
-                    for cc, k in zip(c2, i2.ravel()) if int(k) == tag]
+            near = [
+                np.asarray(cc, np.float64).reshape(4, 2) + [x0 + shift, y0 + shift]
+                for cc, k in zip(c2, i2.ravel())
+                if int(k) == tag
+            ]
             if near:
                 refined = min(near, key=lambda q: float(np.abs(q - c).max()))
         # The edge fit can fail on a crop the coarse pass accepted: keep the coarse corners.
@@ -436,8 +457,10 @@ def _apriltag_detector(family: str, settings: AprilTagSettings) -> Any:
             "pip install pupil-apriltags (a dependency of constrained-servo)"
         )
     detector = _APRILTAG_DETECTOR_CLASS(
-        families=family, nthreads=int(settings.nthreads),
-        quad_decimate=float(settings.quad_decimate), refine_edges=int(bool(settings.refine_edges)),
+        families=family,
+        nthreads=int(settings.nthreads),
+        quad_decimate=float(settings.quad_decimate),
+        refine_edges=int(bool(settings.refine_edges)),
     )
     _LIVE_APRILTAG_DETECTORS.append(detector)
     return detector
@@ -461,8 +484,13 @@ def _detect_apriltag_library(detector: Any, grey: NDArray[np.uint8]) -> list[Tag
     # The library puts pixel centres at half-integers and lists the corners the other way
     # round, starting two corners later, than cv2.aruco: map both to OpenCV's convention.
     return [
-        TagDetection(int(d.tag_id), d.corners[_LIBRARY_TO_OPENCV] - 0.5, d.center - 0.5,
-                     float(d.decision_margin), int(d.hamming))
+        TagDetection(
+            int(d.tag_id),
+            d.corners[_LIBRARY_TO_OPENCV] - 0.5,
+            d.center - 0.5,
+            float(d.decision_margin),
+            int(d.hamming),
+        )
         for d in detector.detect(grey)
     ]
 

@@ -73,10 +73,16 @@ class TagTracker:
     was missed; on the whole image :data:`~constrained_servo.vision.FULL_SEARCH`.
     """
 
-    def __init__(self, family: str = "tag36h11", refinement: str = DEFAULT_REFINEMENT,
-                 backend: str | None = None, margin_px: float = 20.0, full_every: int = 30,
-                 ids: Iterable[int] | None = None,
-                 full_budget_s: float = DEFAULT_FULL_BUDGET_S) -> None:
+    def __init__(
+        self,
+        family: str = "tag36h11",
+        refinement: str = DEFAULT_REFINEMENT,
+        backend: str | None = None,
+        margin_px: float = 20.0,
+        full_every: int = 30,
+        ids: Iterable[int] | None = None,
+        full_budget_s: float = DEFAULT_FULL_BUDGET_S,
+    ) -> None:
         if not (np.isfinite(margin_px) and margin_px >= 0) or full_every < 0:
             raise InvalidInputError(
                 f"margin_px must be >= 0 and full_every >= 0, got {margin_px}, {full_every}"
@@ -113,8 +119,9 @@ class TagTracker:
         return self.log.ambiguous
 
     def _search(self, grey: NDArray[np.uint8], settings: AprilTagSettings) -> Selection:
-        found = detect_all(grey, self.family, self.backend, refinement=self.refinement,
-                           settings=settings)
+        found = detect_all(
+            grey, self.family, self.backend, refinement=self.refinement, settings=settings
+        )
         return select_unique(found, self._threshold)
 
     def __call__(self, image: NDArray[np.uint8]) -> dict[int, FloatArray]:
@@ -146,8 +153,9 @@ class TagTracker:
             as_grey_image(image)  # raises, naming what an image must be
         corners = list(self._known.values())
         pts = np.concatenate(corners)
-        m = max(self.margin_px,
-                _EXTENT_MARGIN * max(float(np.ptp(c, axis=0).max()) for c in corners))
+        m = max(
+            self.margin_px, _EXTENT_MARGIN * max(float(np.ptp(c, axis=0).max()) for c in corners)
+        )
         h, w = image.shape[:2]
         x0, y0 = max(int(pts[:, 0].min() - m), 0), max(int(pts[:, 1].min() - m), 0)
         x1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w)
@@ -160,8 +168,11 @@ class TagTracker:
         chain = tracked_settings(side)
         sel = self._search(crop, chain[0])
         # A tag expected where it was may be too small for the coarse decimation: once finer.
-        if self.backend == "apriltag" and len(chain) > 1 and not (
-                expected & self._known.keys()) <= sel.tags.keys():
+        if (
+            self.backend == "apriltag"
+            and len(chain) > 1
+            and not (expected & self._known.keys()) <= sel.tags.keys()
+        ):
             sel = self._search(crop, chain[1])
         # An id the last full search saw twice stays out: the window may show one copy only.
         tags = {i: c + [x0, y0] for i, c in sel.tags.items() if i not in self._ambiguous}

@@ -165,9 +165,7 @@ def scene_html(
             top left) follows the animation clock.
     """
     js = viewer_js_path().read_text(encoding="utf-8")
-    payload = ",\n".join(
-        '"' + base64.b64encode(m).decode("ascii") + '"' for m in window.messages()
-    )
+    payload = ",\n".join('"' + base64.b64encode(m).decode("ascii") + '"' for m in window.messages())
     config = json.dumps({"progressive": [dict(p) for p in progressive], "duration": duration})
     # The commands are decoded synchronously (meshcat's own page uses fetch() of data: URLs,
     # which runs asynchronously and in arbitrary order).
@@ -190,7 +188,7 @@ body {{ margin: 0; }}
 <body>
 <div id="meshcat-pane"></div>
 <div id="cs-overlay">{overlay_html}</div>
-<div id="cs-time"{'' if duration is not None else ' hidden'}></div>
+<div id="cs-time"{"" if duration is not None else " hidden"}></div>
 <script>
 {js}
 </script>

@@ -61,7 +61,9 @@ def start_loopback_server(timeout_s: float = 30.0) -> tuple[subprocess.Popen[byt
     """
     proc = subprocess.Popen(
         [sys.executable, "-u", "-m", "constrained_servo.viz._server"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     if proc.stdout is None:  # cannot happen with stdout=PIPE; keeps type checkers honest
         _kill(proc)

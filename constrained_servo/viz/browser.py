@@ -141,11 +141,18 @@ def page_dom(
     if exe is None:
         raise BackendNotInstalledError(f"no Chromium executable found; {INSTALL_HINT}")
     with tempfile.TemporaryDirectory(prefix="cs-chromium-") as profile:
-        cmd = [exe, *BASE_FLAGS, f"--user-data-dir={profile}", "--window-size=640,400",
-               f"--virtual-time-budget={int(settle_ms)}", "--dump-dom",
-               src.as_uri() + ("" if at is None else f"#t={_fragment_time(at)}")]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                start_new_session=True)
+        cmd = [
+            exe,
+            *BASE_FLAGS,
+            f"--user-data-dir={profile}",
+            "--window-size=640,400",
+            f"--virtual-time-budget={int(settle_ms)}",
+            "--dump-dom",
+            src.as_uri() + ("" if at is None else f"#t={_fragment_time(at)}"),
+        ]
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+        )
         try:
             out, err = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired as e:

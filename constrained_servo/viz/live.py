@@ -173,7 +173,10 @@ class LiveViewer:
         self.scene.set_transforms(self._transforms(len(self.q) - 1))
         if redraw:
             self.scene.draw_law_paths(
-                LIVE_LAW, self.color, np.array(self.points), np.array(self.tools),
+                LIVE_LAW,
+                self.color,
+                np.array(self.points),
+                np.array(self.tools),
                 np.array(self.features),
             )
 
@@ -247,7 +250,9 @@ class LiveViewer:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None,
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
         self.close()

@@ -42,9 +42,14 @@ def _style(j: int, n_samples: int, offset: bool = True) -> dict[str, Any]:
     """Colour, dash and sparse markers of the j-th superposed curve (markers staggered)."""
     every = max(1, n_samples // MARKS_PER_CURVE)
     start = (j * every // 4) % every if offset else 0
-    return {"color": COLORS[j % len(COLORS)], "linestyle": DASHES[j % len(DASHES)],
-            "marker": MARKERS[j % len(MARKERS)], "markevery": (start, every), "ms": 4.5,
-            "markerfacecolor": "none"}
+    return {
+        "color": COLORS[j % len(COLORS)],
+        "linestyle": DASHES[j % len(DASHES)],
+        "marker": MARKERS[j % len(MARKERS)],
+        "markevery": (start, every),
+        "ms": 4.5,
+        "markerfacecolor": "none",
+    }
 
 
 class Coincidence(NamedTuple):
@@ -75,8 +80,9 @@ def coinciding_pairs(
 
 def _coincidence_note(series: Mapping[str, ArrayLike], unit: str) -> str:
     pairs = coinciding_pairs(series)
-    return "; ".join(f"{p.a} and {p.b} coincide (max difference {p.max_difference:.2g} {unit})"
-                     for p in pairs)
+    return "; ".join(
+        f"{p.a} and {p.b} coincide (max difference {p.max_difference:.2g} {unit})" for p in pairs
+    )
 
 
 def _note(fig: plt.Figure, text: str) -> None:
@@ -116,8 +122,14 @@ def plot_image_trajectories(traces: Mapping[str, Trace], rig: StereoRig, path: P
             line = F @ hom_other if c == 0 else F.T @ hom_other
             seg = _epipolar_segments(line, cam.width, cam.height)
             if seg is not None:
-                ax.plot(seg[:, 0], seg[:, 1], color="0.6", lw=0.8, zorder=0,
-                        label="epipolar lines of the goal" if i == 0 else None)
+                ax.plot(
+                    seg[:, 0],
+                    seg[:, 1],
+                    color="0.6",
+                    lw=0.8,
+                    zorder=0,
+                    label="epipolar lines of the goal" if i == 0 else None,
+                )
         for j, (name, tr) in enumerate(traces.items()):
             f = tr.features.reshape(len(tr.features), -1, 2, 2)[:, :, c, :]
             style = _style(j, len(f))
@@ -268,11 +280,14 @@ def plot_epipolar_residual(traces: Mapping[str, Trace], rig: StereoRig, path: Pa
         if len({a.shape for a in arrs}) == 1:
             spread = float(np.max(np.ptp(np.stack(arrs), axis=0)))
             if spread <= 0.05 * max(float(np.ptp(np.concatenate(arrs))), 1e-300):
-                note = (f"the {len(arrs)} curves coincide (max difference {spread:.2g} px): the "
-                        "points are rigid (h = 0), so this is the residual of the measurement "
-                        "noise alone, drawn with the same seed in every run, whatever the law")
+                note = (
+                    f"the {len(arrs)} curves coincide (max difference {spread:.2g} px): the "
+                    "points are rigid (h = 0), so this is the residual of the measurement "
+                    "noise alone, drawn with the same seed in every run, whatever the law"
+                )
     note = (note + "; " if note else "") + (
-        f"true projections of the rigid points: at most {true_max:.1g} px (h = 0 up to rounding)")
+        f"true projections of the rigid points: at most {true_max:.1g} px (h = 0 up to rounding)"
+    )
     _note(fig, note)
     return _save(fig, path)
 
@@ -286,8 +301,9 @@ def plot_joints(
     n = first.q.shape[1]
     cols = 2 if n > 3 else 1
     rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.6 * cols, 2.0 * rows + 0.6), squeeze=False,
-                             sharex=True)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(5.6 * cols, 2.0 * rows + 0.6), squeeze=False, sharex=True
+    )
     for k in range(n):
         ax = axes[k % rows, k // rows]
         lo, hi = float(first.joint_lower[k]), float(first.joint_upper[k])
@@ -320,8 +336,9 @@ def plot_joints(
     return _save(fig, path)
 
 
-def plot_all(traces: Mapping[str, Trace], rig: StereoRig, out: Path,
-             joint_names: Sequence[str] | None = None) -> Sequence[Path]:
+def plot_all(
+    traces: Mapping[str, Trace], rig: StereoRig, out: Path, joint_names: Sequence[str] | None = None
+) -> Sequence[Path]:
     """The standard figures of a comparison, written into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     return [

@@ -69,8 +69,9 @@ def progressive_paths(traces: Mapping[str, Trace]) -> list[ProgressivePath]:
     for name, tr in traces.items():
         n, m = tr.points_world.shape[:2]
         out.append(ProgressivePath(f"/meshcat/{law_path(name)}/tool_path", tr.dt, 1, 1, n))
-        seg = ProgressivePath(f"/meshcat/{law_path(name)}/point_paths", tr.dt, 0, 2 * m,
-                              2 * m * (n - 1))
+        seg = ProgressivePath(
+            f"/meshcat/{law_path(name)}/point_paths", tr.dt, 0, 2 * m, 2 * m * (n - 1)
+        )
         out.append(seg)
         for cam in ("left", "right"):
             out.append(seg._replace(path=f"/meshcat/{image_law_path(cam, name)}/trajectory"))
@@ -148,8 +149,9 @@ def build_replay(
         scene.add_law(name, colors[name], tr.points_world, tr.tool_position, tr.features)
     main = traces[law]
     scene.set_transforms(scene.robot_transforms(main.q[0]))
-    workspace = np.vstack([first.goal_points_world,
-                           *(tr.points_world.reshape(-1, 3) for tr in traces.values())])
+    workspace = np.vstack(
+        [first.goal_points_world, *(tr.points_world.reshape(-1, 3) for tr in traces.values())]
+    )
     eye, target = scene.set_view(workspace=workspace)
     scene.set_background()
     scene.hide_grid()
@@ -167,8 +169,15 @@ def build_replay(
                 fv[path].set_transform(T)
     vis.set_animation(anim, play=True, repetitions=1)
     duration = float((n - 1) * main.dt)
-    return Replay(window, legend_html(traces, colors, law), eye, target, law,
-                  progressive_paths(traces), duration)
+    return Replay(
+        window,
+        legend_html(traces, colors, law),
+        eye,
+        target,
+        law,
+        progressive_paths(traces),
+        duration,
+    )
 
 
 def write_replay_html(
@@ -200,8 +209,12 @@ def write_replay_html(
     replay = build_replay(setup, traces, image_depth=image_depth, fps=fps, meshes=meshes)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    page = scene_html(replay.window, f"constrained_servo: {setup.name}", replay.legend,
-                      progressive=[p._asdict() for p in replay.progressive],
-                      duration=replay.duration)
+    page = scene_html(
+        replay.window,
+        f"constrained_servo: {setup.name}",
+        replay.legend,
+        progressive=[p._asdict() for p in replay.progressive],
+        duration=replay.duration,
+    )
     out.write_text(page, encoding="utf-8")
     return out

@@ -222,8 +222,9 @@ class SceneBuilder:
             verts, faces = geo.image_plane_triangles(cam, self.depths[name])
             node["image_plane"].set_object(
                 mg.TriangularMeshGeometry(verts, faces),
-                mg.MeshBasicMaterial(color=IMAGE_PLANE_COLOR, opacity=0.55, transparent=True,
-                                     side=2),
+                mg.MeshBasicMaterial(
+                    color=IMAGE_PLANE_COLOR, opacity=0.55, transparent=True, side=2
+                ),
             )
 
     # -- goal -------------------------------------------------------------------------
@@ -433,8 +434,12 @@ class SceneBuilder:
 
     def _frusta_points(self) -> FloatArray:
         """End points of both frusta [m], world."""
-        return np.vstack([geo.to_world(cam, geo.frustum_segments(cam, self.depths[name]))
-                          for name, cam in self.cameras.items()])
+        return np.vstack(
+            [
+                geo.to_world(cam, geo.frustum_segments(cam, self.depths[name]))
+                for name, cam in self.cameras.items()
+            ]
+        )
 
     def _framing_points(self) -> FloatArray:
         """World points the default view without a workspace must show [m]: robot, frusta."""
@@ -448,15 +453,18 @@ class SceneBuilder:
         lo = np.minimum(pts.min(axis=0), 0.0) - 2 * spacing
         hi = np.maximum(pts.max(axis=0), 0.0) + 2 * spacing
         self.vis[f"{ROOT}/world/floor"].set_object(
-            mg.LineSegments(_points(geo.grid_segments(lo, hi, spacing)),
-                            mg.LineBasicMaterial(color=FLOOR_COLOR))
+            mg.LineSegments(
+                _points(geo.grid_segments(lo, hi, spacing)), mg.LineBasicMaterial(color=FLOOR_COLOR)
+            )
         )
         for k, (name, color) in enumerate((("x", 0xD62728), ("y", 0x2CA02C), ("z", 0x1F4FD6))):
             end = np.zeros(3)
             end[k] = axis_length
             self.vis[f"{ROOT}/world/axes/{name}"].set_object(
-                mg.LineSegments(_points(np.array([np.zeros(3), end])),
-                                mg.LineBasicMaterial(color=color, linewidth=3))
+                mg.LineSegments(
+                    _points(np.array([np.zeros(3), end])),
+                    mg.LineBasicMaterial(color=color, linewidth=3),
+                )
             )
 
     def set_background(

@@ -46,8 +46,9 @@ class KinematicWorld:
 
     name = "kinematic"
 
-    def __init__(self, setup: RobotSetup, rig: StereoRig | None = None, noise_px: float = 0.0,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, setup: RobotSetup, rig: StereoRig | None = None, noise_px: float = 0.0, seed: int = 0
+    ) -> None:
         if not (np.isfinite(noise_px) and noise_px >= 0):
             raise InvalidInputError(f"noise [px] must be finite and >= 0, got {noise_px}")
         self.setup = setup

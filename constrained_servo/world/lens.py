@@ -48,14 +48,21 @@ class LensRemap:
     def apply(self, image: NDArray) -> NDArray:
         """The distorted (H, W, ...) image from the render camera's image (same dtype)."""
         src = image if image.dtype in (np.uint8, np.float32) else image.astype(np.float32)
-        return cv2.remap(src, self.map_x, self.map_y, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return cv2.remap(
+            src,
+            self.map_x,
+            self.map_y,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
 
 
 def _undistort_grid(camera: Camera, uv: FloatArray) -> FloatArray:
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
-    out = cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.distortion, None, camera.K,
-                              criteria=crit)
+    out = cv2.undistortPoints(
+        uv.reshape(-1, 1, 2), camera.K, camera.distortion, None, camera.K, criteria=crit
+    )
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 
@@ -67,17 +74,25 @@ def lens_remap(camera: Camera) -> LensRemap | None:
     # The rays of the image border bound the pinhole area the render must cover.
     u = np.arange(W, dtype=np.float64)
     v = np.arange(H, dtype=np.float64)
-    border = np.concatenate([
-        np.column_stack([u, np.full(W, -0.5)]), np.column_stack([u, np.full(W, H - 0.5)]),
-        np.column_stack([np.full(H, -0.5), v]), np.column_stack([np.full(H, W - 0.5), v]),
-    ])
+    border = np.concatenate(
+        [
+            np.column_stack([u, np.full(W, -0.5)]),
+            np.column_stack([u, np.full(W, H - 0.5)]),
+            np.column_stack([np.full(H, -0.5), v]),
+            np.column_stack([np.full(H, W - 0.5), v]),
+        ]
+    )
     rim = _undistort_grid(camera, border)
     rim = rim[np.all(np.isfinite(rim), axis=1)]
     cap_x, cap_y = int(MAX_PAD_FRACTION * W), int(MAX_PAD_FRACTION * H)
-    pad_x = min(cap_x, max(0, math.ceil(max(-rim[:, 0].min() - 0.5,
-                                            rim[:, 0].max() - (W - 0.5)))) + PAD_MARGIN)
-    pad_y = min(cap_y, max(0, math.ceil(max(-rim[:, 1].min() - 0.5,
-                                            rim[:, 1].max() - (H - 0.5)))) + PAD_MARGIN)
+    pad_x = min(
+        cap_x,
+        max(0, math.ceil(max(-rim[:, 0].min() - 0.5, rim[:, 0].max() - (W - 0.5)))) + PAD_MARGIN,
+    )
+    pad_y = min(
+        cap_y,
+        max(0, math.ceil(max(-rim[:, 1].min() - 0.5, rim[:, 1].max() - (H - 0.5)))) + PAD_MARGIN,
+    )
     K = camera.K.copy()
     K[0, 2] += pad_x
     K[1, 2] += pad_y

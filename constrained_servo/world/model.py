@@ -110,10 +110,10 @@ def camera_parameters(camera: Camera) -> CameraParameters:
 
 def _resolve_mesh(filename: str, urdf_path: Path, package_dirs: tuple[Path, ...]) -> Path:
     if filename.startswith("package://"):
-        rel = filename[len("package://"):]
+        rel = filename[len("package://") :]
         candidates = [Path(d) / rel for d in package_dirs]
     elif filename.startswith("file://"):
-        candidates = [Path(filename[len("file://"):])]
+        candidates = [Path(filename[len("file://") :])]
     else:
         candidates = [urdf_path.parent / filename]
     for c in candidates:
@@ -121,7 +121,8 @@ def _resolve_mesh(filename: str, urdf_path: Path, package_dirs: tuple[Path, ...]
             return c.resolve()
     raise RobotDataNotFoundError(
         f"{urdf_path}: mesh {filename!r} not found (looked for "
-        + ", ".join(str(c) for c in candidates) + ")"
+        + ", ".join(str(c) for c in candidates)
+        + ")"
     )
 
 
@@ -164,10 +165,18 @@ def mujoco_urdf(
     for old in root.findall("mujoco"):
         root.remove(old)
     extension = ET.SubElement(root, "mujoco")
-    ET.SubElement(extension, "compiler", {
-        "discardvisual": "false", "strippath": "false", "fusestatic": "false",
-        "balanceinertia": "true", "boundmass": "1e-4", "boundinertia": "1e-8",
-    })
+    ET.SubElement(
+        extension,
+        "compiler",
+        {
+            "discardvisual": "false",
+            "strippath": "false",
+            "fusestatic": "false",
+            "balanceinertia": "true",
+            "boundmass": "1e-4",
+            "boundinertia": "1e-8",
+        },
+    )
     return ET.tostring(root, encoding="unicode")
 
 
@@ -188,8 +197,9 @@ def tool_parent(setup: RobotSetup) -> tuple[str | None, pin.SE3]:
     return (model.names[joint] if joint > 0 else None), pin.SE3(frame.placement)
 
 
-def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = True,
-               light: float = 1.0) -> mujoco.MjSpec:
+def build_spec(
+    setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = True, light: float = 1.0
+) -> mujoco.MjSpec:
     """The MuJoCo model of the setup as an ``MjSpec``, ready to ``compile()``.
 
     Raises:
@@ -238,8 +248,12 @@ def build_spec(setup: RobotSetup, rig: StereoRig, plate: Plate, floor: bool = Tr
         # size[2] is the spacing of the quads MuJoCo draws a plane with: a fine grid costs
         # four times the whole arm on a software rasteriser.
         spec.worldbody.add_geom(
-            name="cs_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 1.0],
-            rgba=[0.45, 0.47, 0.5, 1.0], contype=0, conaffinity=0,
+            name="cs_floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[2.0, 2.0, 1.0],
+            rgba=[0.45, 0.47, 0.5, 1.0],
+            contype=0,
+            conaffinity=0,
         )
 
     # -- the plate on the tool -------------------------------------------------------------

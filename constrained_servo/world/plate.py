@@ -95,11 +95,13 @@ class Plate:
         H, W = img.shape[:2]
         name = body.name
         # MuJoCo's texture row 0 is texture coordinate t = 0 (bottom of the quad below).
-        tex = spec.add_texture(name=f"{name}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                               width=W, height=H, nchannel=3)
+        tex = spec.add_texture(
+            name=f"{name}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=W, height=H, nchannel=3
+        )
         tex.data = np.ascontiguousarray(img[::-1]).tobytes()
-        mat = spec.add_material(name=f"{name}_mat", rgba=[1, 1, 1, 1], specular=0.0, shininess=0.0,
-                                reflectance=0.0)
+        mat = spec.add_material(
+            name=f"{name}_mat", rgba=[1, 1, 1, 1], specular=0.0, shininess=0.0, reflectance=0.0
+        )
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}_tex"
         w, h = self.size
         mesh = spec.add_mesh(name=f"{name}_face")
@@ -108,12 +110,26 @@ class Plate:
         mesh.userface = [0, 1, 2, 0, 2, 3]
         mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
         mesh.smoothnormal = False
-        body.add_geom(name=f"{name}_face", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{name}_face",
-                      material=f"{name}_mat", contype=0, conaffinity=0, mass=0.0)
+        body.add_geom(
+            name=f"{name}_face",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=f"{name}_face",
+            material=f"{name}_mat",
+            contype=0,
+            conaffinity=0,
+            mass=0.0,
+        )
         # The back sits a hair behind the face so the two never fight for the same depth.
-        body.add_geom(name=f"{name}_back", type=mujoco.mjtGeom.mjGEOM_BOX,
-                      size=[w / 2, h / 2, THICKNESS / 2], pos=[0, 0, -THICKNESS / 2 - 2e-4],
-                      rgba=[0.2, 0.2, 0.22, 1], contype=0, conaffinity=0, mass=0.0)
+        body.add_geom(
+            name=f"{name}_back",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[w / 2, h / 2, THICKNESS / 2],
+            pos=[0, 0, -THICKNESS / 2 - 2e-4],
+            rgba=[0.2, 0.2, 0.22, 1],
+            contype=0,
+            conaffinity=0,
+            mass=0.0,
+        )
 
 
 def tag_image(family: str, tag_id: int, cell_px: int) -> NDArray[np.uint8]:
@@ -202,8 +218,11 @@ def tag_plate(setup: RobotSetup, cell_px: int = 16) -> Plate:
     for i in range(len(centres)):
         for j in range(i):
             if np.all(np.abs(centres[i] - centres[j]) < 2 * half_px):
-                fits = (np.abs(local[i, :2] - local[j, :2]).max() * TAG_CELLS
-                        / (TAG_CELLS + 2 * QUIET_CELLS))
+                fits = (
+                    np.abs(local[i, :2] - local[j, :2]).max()
+                    * TAG_CELLS
+                    / (TAG_CELLS + 2 * QUIET_CELLS)
+                )
                 raise RobotConfigError(
                     f"robot {setup.name!r}: tags {spec.ids[i]} and {spec.ids[j]} (with their quiet "
                     f"zones) overlap; make [tags].size smaller than {fits:.4f} m"
@@ -217,7 +236,7 @@ def tag_plate(setup: RobotSetup, cell_px: int = 16) -> Plate:
     for tag_id, c in zip(spec.ids, centres):
         col0 = int(c[0] - lo[0]) - side // 2
         row0 = int(hi[1] - c[1]) - side // 2
-        image[row0:row0 + side, col0:col0 + side] = tag_image(spec.family, tag_id, cell_px)
+        image[row0 : row0 + side, col0 : col0 + side] = tag_image(spec.family, tag_id, cell_px)
     # The plate frame sits at the image centre, (lo + hi) / 2 on the centroid's grid.
     offset = 0.5 * (lo + hi) * texel
     tool_T_plate = pin.SE3(R, centroid + R[:, :2] @ offset)

@@ -107,11 +107,14 @@ class MujocoWorld:
         self._lenses: list[LensRemap | None] = [
             lens_remap(c) for c in (self.rig.left, self.rig.right)
         ]
-        self._render_cams = [c if lens is None else lens.render_camera
-                             for c, lens in zip((self.rig.left, self.rig.right), self._lenses)]
+        self._render_cams = [
+            c if lens is None else lens.render_camera
+            for c, lens in zip((self.rig.left, self.rig.right), self._lenses)
+        ]
         render_rig = self.rig if not any(self._lenses) else StereoRig(*self._render_cams)
-        spec = build_spec(setup, render_rig, self.plate, floor=self.options.floor,
-                          light=self.options.light)
+        spec = build_spec(
+            setup, render_rig, self.plate, floor=self.options.floor, light=self.options.light
+        )
         try:
             self.model = spec.compile()
         except Exception as e:  # noqa: BLE001 -- MuJoCo reports mesh and model errors alike
@@ -277,8 +280,11 @@ class MujocoWorld:
                 mujoco.mj_kinematics(self.model, self.data)
                 mujoco.mj_camlight(self.model, self.data)
                 imgs = self._render_now()
-                acc = [i.astype(np.float32) for i in imgs] if not acc else [
-                    a + i for a, i in zip(acc, imgs)]
+                acc = (
+                    [i.astype(np.float32) for i in imgs]
+                    if not acc
+                    else [a + i for a, i in zip(acc, imgs)]
+                )
         finally:
             mujoco.mj_setState(self.model, self.data, now, self._state_spec)
             mujoco.mj_forward(self.model, self.data)

@@ -21,8 +21,17 @@ from .proxsuite_backend import PROXQP_MAX_ITER_IN
 PLUGINS = ("osqp", "qpoases", "proxqp", "daqp", "qrqp", "highs", "hpipm")
 
 DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000,
-                      "polishing": False}, "warm_start_primal": True, "warm_start_dual": True},
+    "osqp": {
+        "osqp": {
+            "verbose": False,
+            "eps_abs": 1e-10,
+            "eps_rel": 1e-10,
+            "max_iter": 20000,
+            "polishing": False,
+        },
+        "warm_start_primal": True,
+        "warm_start_dual": True,
+    },
     "qpoases": {"printLevel": "none", "sparse": False, "schur": False},
     "proxqp": {"proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0}},
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
@@ -59,8 +68,12 @@ class CasadiBackend(QPBackend):
     name = "casadi"
     default_solver = "osqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
-                 budget: SolveBudget | None = None) -> None:
+    def __init__(
+        self,
+        solver: str | None = None,
+        settings: Mapping[str, Any] | None = None,
+        budget: SolveBudget | None = None,
+    ) -> None:
         super().__init__(solver, settings, budget)
         self._ca = _casadi()
         if not self._has(self.solver):
@@ -69,8 +82,9 @@ class CasadiBackend(QPBackend):
                 f"CasADi conic plugin {self.solver!r} is not available in this CasADi build "
                 f"(available: {', '.join(have)}); pip install casadi ships osqp and qpoases"
             )
-        self._opts = _merge(DEFAULT_OPTIONS.get(self.solver or "", {}), {"error_on_fail": False},
-                            self.settings)
+        self._opts = _merge(
+            DEFAULT_OPTIONS.get(self.solver or "", {}), {"error_on_fail": False}, self.settings
+        )
         self.reset()
 
     def budget_settings(self) -> dict[str, Any]:
@@ -134,8 +148,16 @@ class CasadiBackend(QPBackend):
         if boxed:
             self._lx[:], self._ux[:] = problem.lb, problem.ub
         try:
-            r = self._fn(h=problem.P, g=problem.q, a=self._C, lba=self._lc, uba=self._uc,
-                         lbx=self._lx, ubx=self._ux, **self._warm)
+            r = self._fn(
+                h=problem.P,
+                g=problem.q,
+                a=self._C,
+                lba=self._lc,
+                uba=self._uc,
+                lbx=self._lx,
+                ubx=self._ux,
+                **self._warm,
+            )
         except RuntimeError as e:
             self._warm = {}
             raise SolverError(f"QP backend {self.spec!r} raised: {e}") from e

@@ -17,8 +17,16 @@ from ...exceptions import BackendNotInstalledError, InfeasibleProblemError, Solv
 from ..problem import QPProblem
 from .base import QPBackend, QPSolution, SolveBudget, register
 
-EXIT_FLAGS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling",
-              -3: "unbounded", -4: "iteration limit", -5: "non-convex", -6: "overdetermined start"}
+EXIT_FLAGS = {
+    1: "optimal",
+    2: "soft optimal",
+    -1: "infeasible",
+    -2: "cycling",
+    -3: "unbounded",
+    -4: "iteration limit",
+    -5: "non-convex",
+    -6: "overdetermined start",
+}
 DEFAULT_SETTINGS: dict[str, Any] = {"primal_tol": 1e-9}
 FloatArray = NDArray[np.float64]
 #: The exit flags of a usable solution.
@@ -74,8 +82,15 @@ class DaqpWorkspace:
         """Forget the workspace: the next solve sets it up again."""
         self.model = None
 
-    def solve(self, H: FloatArray, f: FloatArray, A: FloatArray, bupper: FloatArray,
-              blower: FloatArray, sense: NDArray[np.int32]) -> tuple[Any, int, Any]:
+    def solve(
+        self,
+        H: FloatArray,
+        f: FloatArray,
+        A: FloatArray,
+        bupper: FloatArray,
+        blower: FloatArray,
+        sense: NDArray[np.int32],
+    ) -> tuple[Any, int, Any]:
         """(x, exit flag, info) of min 1/2 x^T H x + f^T x on the rows; a failed solve (flag
         not in :data:`SOLVED_FLAGS`) resets the workspace."""
         model = self.model
@@ -102,8 +117,12 @@ class DaqpBackend(QPBackend):
 
     name = "daqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
-                 budget: SolveBudget | None = None) -> None:
+    def __init__(
+        self,
+        solver: str | None = None,
+        settings: Mapping[str, Any] | None = None,
+        budget: SolveBudget | None = None,
+    ) -> None:
         super().__init__(solver, settings, budget)
         self._workspace = DaqpWorkspace(self.settings)
         self.reset()
@@ -130,10 +149,10 @@ class DaqpBackend(QPBackend):
             self._lo[:n], self._hi[:n] = problem.lb, problem.ub
         if k:
             self._C[:k] = problem.G
-            self._hi[nb:nb + k] = problem.h
+            self._hi[nb : nb + k] = problem.h
         if p:
             self._C[k:] = problem.A
-            self._lo[nb + k:] = self._hi[nb + k:] = problem.b
+            self._lo[nb + k :] = self._hi[nb + k :] = problem.b
 
     def solve(self, problem: QPProblem) -> QPSolution:
         n, k, p, boxed = problem.structure
@@ -143,12 +162,13 @@ class DaqpBackend(QPBackend):
             self._lo = np.full(nb + k + p, -INFINITY)
             self._hi = np.full(nb + k + p, INFINITY)
             self._sense = np.zeros(nb + k + p, dtype=np.int32)
-            self._sense[nb + k:] = 5  # equality rows
+            self._sense[nb + k :] = 5  # equality rows
             self._workspace.reset()
             self._structure = problem.structure
         self._fill(problem)
-        x, flag, info = self._workspace.solve(problem.P, problem.q, self._C, self._hi, self._lo,
-                                              self._sense)
+        x, flag, info = self._workspace.solve(
+            problem.P, problem.q, self._C, self._hi, self._lo, self._sense
+        )
         if flag not in SOLVED_FLAGS:
             self.reset()
             raise failure_error(flag, self.spec)

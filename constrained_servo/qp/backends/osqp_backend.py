@@ -19,8 +19,12 @@ from ..problem import QPProblem
 from .base import QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 
 DEFAULT_SETTINGS: dict[str, Any] = {
-    "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000, "polishing": False,
-    "verbose": False, "warm_starting": True,
+    "eps_abs": 1e-10,
+    "eps_rel": 1e-10,
+    "max_iter": 20000,
+    "polishing": False,
+    "verbose": False,
+    "warm_starting": True,
 }
 
 
@@ -42,8 +46,12 @@ class OsqpBackend(QPBackend):
 
     default_max_iter = 20000  # first-order: many cheap iterations; the time limit binds first
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
-                 budget: SolveBudget | None = None) -> None:
+    def __init__(
+        self,
+        solver: str | None = None,
+        settings: Mapping[str, Any] | None = None,
+        budget: SolveBudget | None = None,
+    ) -> None:
         super().__init__(solver, settings, budget)
         self._osqp = _osqp()
         self._kwargs = {**DEFAULT_SETTINGS, **self.settings}
@@ -71,12 +79,12 @@ class OsqpBackend(QPBackend):
         nb = n if boxed else 0
         C, lo, u = self._C, self._l, self._u
         if k:
-            C[nb:nb + k] = problem.G
-            u[nb:nb + k] = problem.h
+            C[nb : nb + k] = problem.G
+            u[nb : nb + k] = problem.h
         if p:
-            C[nb + k:] = problem.A
-            lo[nb + k:] = problem.b
-            u[nb + k:] = problem.b
+            C[nb + k :] = problem.A
+            lo[nb + k :] = problem.b
+            u[nb + k :] = problem.b
         if boxed:
             lo[:n] = problem.lb
             u[:n] = problem.ub

@@ -41,8 +41,12 @@ class ProxsuiteBackend(QPBackend):
     name = "proxsuite"
     default_max_iter = 100
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
-                 budget: SolveBudget | None = None) -> None:
+    def __init__(
+        self,
+        solver: str | None = None,
+        settings: Mapping[str, Any] | None = None,
+        budget: SolveBudget | None = None,
+    ) -> None:
         super().__init__(solver, settings, budget)
         self._px = _proxsuite()
         self._settings = {**DEFAULT_SETTINGS, **self.settings}
@@ -108,8 +112,11 @@ class ProxsuiteBackend(QPBackend):
         px = self._px.proxqp
         n, k, p, boxed = problem.structure
         qp = px.dense.QP(n, p, k, boxed)
-        for key, val in {**self._settings, "eps_primal_inf": STRICT_INFEASIBILITY_EPS,
-                         "eps_dual_inf": STRICT_INFEASIBILITY_EPS}.items():
+        for key, val in {
+            **self._settings,
+            "eps_primal_inf": STRICT_INFEASIBILITY_EPS,
+            "eps_dual_inf": STRICT_INFEASIBILITY_EPS,
+        }.items():
             setattr(qp.settings, key, val)
         qp.init(*self._args(problem))
         qp.solve()

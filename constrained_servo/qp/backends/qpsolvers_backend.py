@@ -14,8 +14,13 @@ from .base import QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 
 #: Accurate defaults per solver (the control law needs about 1e-9 on the screw).
 DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
-    "osqp": {"eps_abs": 1e-13, "eps_rel": 1e-10, "max_iter": 20000, "polishing": False,
-             "verbose": False},
+    "osqp": {
+        "eps_abs": 1e-13,
+        "eps_rel": 1e-10,
+        "max_iter": 20000,
+        "polishing": False,
+        "verbose": False,
+    },
     "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
@@ -48,8 +53,12 @@ class QpsolversBackend(QPBackend):
     name = "qpsolvers"
     default_solver = "osqp"
 
-    def __init__(self, solver: str | None = None, settings: Mapping[str, Any] | None = None,
-                 budget: SolveBudget | None = None) -> None:
+    def __init__(
+        self,
+        solver: str | None = None,
+        settings: Mapping[str, Any] | None = None,
+        budget: SolveBudget | None = None,
+    ) -> None:
         self._qps = _qpsolvers()
         super().__init__(solver, settings, budget)
         known = _known_solvers(self._qps)
@@ -68,8 +77,10 @@ class QpsolversBackend(QPBackend):
     def budget_settings(self) -> dict[str, Any]:
         t, it = float(self.budget.time_limit or 0.0), self.max_iter
         per_solver: dict[str, dict[str, Any]] = {
-            "osqp": {"max_iter": 20000 if self.budget.max_iter is None else it,
-                     **({"time_limit": t} if t else {})},
+            "osqp": {
+                "max_iter": 20000 if self.budget.max_iter is None else it,
+                **({"time_limit": t} if t else {}),
+            },
             "proxqp": {"max_iter": it},  # its one-call API takes no inner cap
             "daqp": {"iter_limit": it, **({"time_limit": t} if t else {})},
             "clarabel": {"max_iter": it, **({"time_limit": t} if t else {})},
@@ -88,8 +99,14 @@ class QpsolversBackend(QPBackend):
     def solve(self, problem: QPProblem) -> QPSolution:
         qps = self._qps
         prob = qps.Problem(
-            problem.P, problem.q, _empty_to_none(problem.G), _empty_to_none(problem.h),
-            _empty_to_none(problem.A), _empty_to_none(problem.b), problem.lb, problem.ub,
+            problem.P,
+            problem.q,
+            _empty_to_none(problem.G),
+            _empty_to_none(problem.h),
+            _empty_to_none(problem.A),
+            _empty_to_none(problem.b),
+            problem.lb,
+            problem.ub,
         )
         try:
             with warnings.catch_warnings():  # its per-call dense-to-sparse conversion notes
