@@ -262,8 +262,8 @@ def test_detect_board_on_synthetic_image(rig, tool_T_board):
 
 
 def test_rig_toml_round_trip(rig, tool_T_board, tmp_path):
-    from constrained_servo.loops.calibration import read_fundamental, write_rig_toml
     from constrained_servo.robot.setup import load_rig
+    from constrained_servo.setup.calibration import read_fundamental, write_rig_toml
 
     W, L, R = dataset(rig, tool_T_board, n=12, noise=0.1, seed=7)
     cal = calibrate_rig(L, R, W, (640, 480))
@@ -340,13 +340,13 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
     pytest.importorskip("constrained_servo.world")
     from constrained_servo.cli import main
     from constrained_servo.exceptions import RenderError
-    from constrained_servo.loops.calibration import (
+    from constrained_servo.robot.setup import load_rig
+    from constrained_servo.setup.calibration import (
         SIMULATED_BOARD_SPEC,
         read_fundamental,
         run_calibration,
     )
-    from constrained_servo.loops.calibration_images import calibrate_from_images
-    from constrained_servo.robot.setup import load_rig
+    from constrained_servo.setup.calibration_images import calibrate_from_images
 
     setup = load_robot("panda")
     try:
@@ -380,7 +380,7 @@ def test_calibrate_end_to_end_in_the_world(tmp_path, capsys):
         np.testing.assert_array_equal(cb.distortion, np.zeros(5))
     np.testing.assert_allclose(own.calibration.stereo.F, report.calibration.stereo.F, atol=1e-9)
     # Without tool poses: the rig in the left camera's frame, the pair from stereoCalibrate.
-    from constrained_servo.loops.calibration import write_rig_toml
+    from constrained_servo.setup.calibration import write_rig_toml
 
     pair = calibrate_from_images(views, SIMULATED_BOARD_SPEC, fix_distortion=True)
     assert not pair.hand_eye and "left camera's frame" in pair.table()
@@ -549,7 +549,7 @@ def test_chessboard_detection_on_synthetic_image(rig, turn):
 
 
 def test_tool_pose_files(tmp_path):
-    from constrained_servo.loops.calibration_images import read_tool_poses, write_tool_poses
+    from constrained_servo.setup.calibration_images import read_tool_poses, write_tool_poses
 
     T = np.eye(4)
     T[:3, :3] = pin.exp3(np.array([0.1, 0.2, -0.3]))
@@ -666,8 +666,8 @@ def test_distortion_key_in_robot_and_rig_files(tmp_path, capsys, rig):
 
 
 def test_rig_toml_writes_distortion(rig, tool_T_board, tmp_path):
-    from constrained_servo.loops.calibration import write_rig_toml
     from constrained_servo.robot.setup import load_rig
+    from constrained_servo.setup.calibration import write_rig_toml
 
     W, L, R = dataset(lens_rig(rig), tool_T_board, n=12, noise=0.1, seed=8)
     cal = calibrate_rig(L, R, W, (640, 480))

@@ -22,6 +22,7 @@ LAYERS: list[set[str]] = [
     {"compiled"},
     {"controller"},
     {"vision", "world"},
+    {"setup"},
     {"loops", "runtime"},
     {"viz", "interop"},
     {"studies"},

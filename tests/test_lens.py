@@ -88,7 +88,7 @@ def test_rendered_through_the_lens_and_undistorted(lens_setup):
 
 
 def test_calibration_recovers_the_lens(lens_setup):
-    from constrained_servo.loops.calibration import run_calibration
+    from constrained_servo.setup.calibration import run_calibration
 
     try:
         report = run_calibration(lens_setup, views=10, seed=3)

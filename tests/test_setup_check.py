@@ -143,7 +143,7 @@ def test_check_setup_reports_views_conditioning_and_margins(tmp_path, capsys):
 def test_check_setup_names_camera_configuration_and_tags(tmp_path, capsys):
     from constrained_servo import load_robot
     from constrained_servo.cli import main
-    from constrained_servo.loops.setup_check import check_setup
+    from constrained_servo.setup.setup_check import check_setup
 
     RenderError, no_gl = _gl_or_skip()
     path = _moved_left_camera(tmp_path, "aside", 0.45)  # the plate leaves the left image

@@ -107,8 +107,8 @@ def test_calibrated_rig_and_estimated_f_drive_the_loop(gl, tmp_path, capsys):
     assert d["final_error_3d_m"] < 0.01
     # the rig file's F from correspondences is the one used (no world needed to get it)
     from constrained_servo import load_robot
-    from constrained_servo.loops.calibration import read_fundamental
     from constrained_servo.loops.world_run import WorldRun, _estimated_fundamental
+    from constrained_servo.setup.calibration import read_fundamental
 
     F = _estimated_fundamental(
         None, load_robot("panda"), WorldRun(rig_file=rig, fundamental="estimated")

@@ -506,7 +506,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     """``constrained-servo calibrate``: ChArUco views in the simulated world, or a folder of
     your own image pairs -> rig TOML."""
     check_output_file(args.out, "--out")
-    from ..loops.calibration import run_calibration, write_rig_toml
+    from ..setup.calibration import run_calibration, write_rig_toml
 
     if args.images is not None:
         return _calibrate_images(args)
@@ -538,8 +538,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _calibrate_images(args: argparse.Namespace) -> int:
-    from ..loops.calibration import write_rig_toml
-    from ..loops.calibration_images import calibrate_from_images
+    from ..setup.calibration import write_rig_toml
+    from ..setup.calibration_images import calibrate_from_images
     from ..vision.calibration import parse_board_spec
 
     if args.save_images is not None:

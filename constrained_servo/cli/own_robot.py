@@ -63,7 +63,7 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
 
     out = args.out if args.out is not None else Path("check_setup_output") / Path(args.robot).stem
     check_output_dir(out, "--out")
-    from ..loops.setup_check import check_setup
+    from ..setup.setup_check import check_setup
 
     setup = load_robot(args.robot)
     report = check_setup(setup, out)
@@ -144,7 +144,7 @@ def cmd_new_robot(args: argparse.Namespace) -> int:
     if args.out.suffix != ".toml":
         raise InvalidInputError(f"--out: the robot file must end in .toml, got {args.out}")
     check_output_file(args.out, "--out")
-    from ..loops.new_robot import new_robot
+    from ..setup.new_robot import new_robot
 
     r = new_robot(
         args.out,

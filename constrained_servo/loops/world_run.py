@@ -174,7 +174,7 @@ def run_in_world(
         except VisibilityError as e:
             if "goal images" not in str(e):
                 raise
-            from .setup_check import goal_views_error
+            from ..setup.setup_check import goal_views_error
 
             raise goal_views_error(
                 setup, world, setup.q_goal if q_goal is None else q_goal, e, settings.detector
@@ -199,7 +199,7 @@ def _estimated_fundamental(
     from ..vision import estimate_fundamental
 
     if settings.rig_file is not None:
-        from .calibration import read_fundamental
+        from ..setup.calibration import read_fundamental
 
         try:
             return read_fundamental(settings.rig_file, "F_estimated")

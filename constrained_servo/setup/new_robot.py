@@ -6,7 +6,7 @@ cameras and places the two cameras by a search over candidate poses: every tag s
 and goal with a margin to the image border, tag images of a useful size, the plate facing both
 cameras, and a baseline that triangulates well (the angle between the two lines of sight near
 30 deg). The best candidates are then rendered in the MuJoCo world and checked with
-:func:`~constrained_servo.loops.setup_check.check_setup`; the first that passes is written.
+:func:`~constrained_servo.setup.setup_check.check_setup`; the first that passes is written.
 """
 
 from __future__ import annotations
