@@ -1,13 +1,107 @@
-"""Input checks shared by the public functions (raise, never assert)."""
+"""Input checks shared by the public functions (raise, never assert).
+
+Scalars: :func:`finite`, :func:`positive`, :func:`non_negative`, :func:`in_range`,
+:func:`positive_int` return the checked value as a Python number or raise ``error``
+(:class:`~constrained_servo.exceptions.InvalidInputError` unless told otherwise) with a message
+naming the value and what was expected: ``gain [1/s] must be finite and > 0, got -1``.
+Arrays: :func:`as_array`, :func:`fast_vector`, :func:`as_feature_vector`, :func:`as_points`.
+"""
 
 from __future__ import annotations
 
 import math
+import numbers
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .exceptions import NonFiniteError, ShapeError
+from .exceptions import InvalidInputError, NonFiniteError, ShapeError
+
+
+def is_number(value: Any) -> bool:
+    """Whether ``value`` is a real number (Python or numpy), a bool not counted."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def interval(
+    low: float | None, high: float | None, low_open: bool = False, high_open: bool = False
+) -> str:
+    """A range in words: ``> 0``, ``>= 0``, ``<= 1``, ``in (0, 0.01]``; "" for no bound."""
+
+    def num(x: float) -> str:
+        return str(int(x)) if x == int(x) and abs(x) < 1e16 else f"{x:g}"
+
+    if low is not None and high is not None:
+        return f"in {'(' if low_open else '['}{num(low)}, {num(high)}{')' if high_open else ']'}"
+    if low is not None:
+        return f"{'>' if low_open else '>='} {num(low)}"
+    if high is not None:
+        return f"{'<' if high_open else '<='} {num(high)}"
+    return ""
+
+
+def in_range(
+    value: Any,
+    name: str,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    error: type[Exception] = InvalidInputError,
+) -> float:
+    """``value`` as a float, finite and inside the range, or ``error`` naming ``name``.
+
+    Args:
+        value: The number to check (a bool is not a number).
+        name: What it is, with its unit, for the message (``"dt [s]"``).
+        low: Lower bound, or None.
+        high: Upper bound, or None.
+        low_open: Whether ``low`` itself is excluded.
+        high_open: Whether ``high`` itself is excluded.
+        error: The exception class raised.
+
+    Raises:
+        error: ``NAME must be finite and RANGE, got VALUE``.
+    """
+    rng = interval(low, high, low_open, high_open)
+    want = f"finite and {rng}" if rng else "finite"
+    if not is_number(value):
+        raise error(f"{name} must be a number ({want}), got {value!r}")
+    v = float(value)
+    ok = math.isfinite(v)
+    if ok and low is not None:
+        ok = v > low if low_open else v >= low
+    if ok and high is not None:
+        ok = v < high if high_open else v <= high
+    if not ok:
+        raise error(f"{name} must be {want}, got {value!r}")
+    return v
+
+
+def finite(value: Any, name: str, error: type[Exception] = InvalidInputError) -> float:
+    """``value`` as a finite float, or ``error``: ``NAME must be finite, got VALUE``."""
+    return in_range(value, name, error=error)
+
+
+def positive(value: Any, name: str, error: type[Exception] = InvalidInputError) -> float:
+    """``value`` as a finite float > 0, or ``error``: ``NAME must be finite and > 0, got V``."""
+    return in_range(value, name, 0.0, low_open=True, error=error)
+
+
+def non_negative(value: Any, name: str, error: type[Exception] = InvalidInputError) -> float:
+    """``value`` as a finite float >= 0, or ``error``: ``NAME must be finite and >= 0, got V``."""
+    return in_range(value, name, 0.0, error=error)
+
+
+def positive_int(value: Any, name: str, error: type[Exception] = InvalidInputError) -> int:
+    """``value`` as an int >= 1 (an integral float is not one), or ``error`` naming it."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise error(f"{name} must be a positive integer, got {value!r}")
+    if value < 1:
+        raise error(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
 
 
 def as_array(

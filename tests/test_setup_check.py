@@ -285,9 +285,8 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
 def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys):
     import json
 
-    import tomllib
-
     from constrained_servo.cli import main
+    from constrained_servo.toml_io import loads
 
     RenderError, no_gl = _gl_or_skip()
     out = tmp_path / "ur10.toml"
@@ -297,7 +296,7 @@ def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys
         no_gl(e)
     assert rc == 0, capsys.readouterr().err
     text = out.read_text()
-    raw = tomllib.loads(text)
+    raw = loads(text)
     assert raw["urdf"] == {
         "distribution": "example-robot-data",
         "path": "example-robot-data/robots/ur_description/urdf/ur10_robot.urdf",

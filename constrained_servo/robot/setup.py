@@ -8,6 +8,7 @@ URDFs and meshes under its install prefix, with no Python module), found through
 from __future__ import annotations
 
 import difflib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -17,129 +18,71 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .. import toml_io as tomllib
-from .._checks import as_array
+from .. import toml_io
+from .._checks import as_array, in_range, non_negative, positive
 from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
+from ..toml_io import Table, at, key_line
+from .schema import ROBOT_SCHEMA
+
+__all__ = [
+    "CAMERA_KEYS",
+    "FILE_KEYS",
+    "ROBOTS_DIRS",
+    "RobotSetup",
+    "TagSpec",
+    "WorldSpec",
+    "available_robots",
+    "build_urdf_model",
+    "check_keys",
+    "find_distribution_file",
+    "key_line",
+    "load_rig",
+    "load_robot",
+    "resolve_frame",
+    "robot_file",
+]
+
+
+def _camera_table() -> Table:
+    cameras = ROBOT_SCHEMA.keys["cameras"]
+    assert isinstance(cameras, Table)
+    left = cameras.keys["left"]
+    assert isinstance(left, Table)
+    return left
+
 
 FloatArray = NDArray[np.float64]
 
 #: Keys of a camera table (``[cameras.left]``, ``[cameras.right]``).
-CAMERA_KEYS = (
-    "width",
-    "height",
-    "K",
-    "fov_deg",
-    "distortion",
-    "eye",
-    "target",
-    "up",
-    "position",
-    "rotation",
-    "world_T_camera",
-)
-#: Valid keys of a robot file, per table ("" is the top level). A rig file takes the same
-#: schema (a robot file is a rig file); ``[calibration]`` is free-form (written by calibrate).
-FILE_KEYS: dict[str, tuple[str, ...]] = {
-    "": (
-        "name",
-        "urdf",
-        "model",
-        "points",
-        "tags",
-        "configurations",
-        "control",
-        "world",
-        "cameras",
-        "fundamental",
-        "calibration",
-    ),
-    "urdf": ("distribution", "path", "package_dirs"),
-    "model": ("tool_frame", "locked_joints"),
-    "points": ("tool",),
-    "tags": ("family", "ids", "size", "normal", "up", "margin"),
-    "configurations": ("start", "goal", "rest"),
-    "control": ("gain", "dt", "damping"),
-    "world": ("physics_dt", "kp", "kv", "armature"),
-    "cameras": ("left", "right"),
-    "cameras.left": CAMERA_KEYS,
-    "cameras.right": CAMERA_KEYS,
-    "fundamental": ("F", "F_estimated"),
-}
+CAMERA_KEYS = tuple(_camera_table().keys)
+#: Valid keys of a robot file, per table ("" is the top level), from :data:`ROBOT_SCHEMA`. A rig
+#: file takes the same schema (a robot file is a rig file); ``[calibration]`` and ``[target]``
+#: are free-form here (written by calibrate; checked by the target's own parser).
+FILE_KEYS: dict[str, tuple[str, ...]] = {}
 
 
-def key_line(text: str, table: str, key: str) -> int | None:
-    """The 1-based line of ``key = ...`` in ``[table]`` of a TOML text ("" the top level),
-    or of the header ``[table.key]``; None when not found (e.g. an inline table)."""
-    current = ""
-    header = f"{table}.{key}" if table else key
-    for n, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped.startswith("["):
-            current = stripped.strip("[]").split("#")[0].strip().replace(" ", "")
-            if current == header:
-                return n
-            continue
-        name = stripped.split("=", 1)[0].strip().strip('"').strip("'")
-        if "=" in stripped and current == table and name == key:
-            return n
-    return None
+def _file_keys(table: Table, name: str) -> None:
+    FILE_KEYS[name] = tuple(table.keys)
+    for key, sub in table.keys.items():
+        if isinstance(sub, Table) and not sub.free:
+            _file_keys(sub, f"{name}.{key}" if name else key)
 
 
-def _at(path: Path, text: str | None, table: str, key: str) -> str:
-    """``file, line N: table.key`` (the line when it can be found) for error messages."""
-    line = key_line(text, table, key) if text is not None else None
-    dotted = f"{table}.{key}" if table else key
-    return f"{path}, line {line}: {dotted}" if line is not None else f"{path}: {dotted}"
+_file_keys(ROBOT_SCHEMA, "")
 
 
 def check_keys(raw: dict[str, Any], path: Path, text: str | None = None) -> None:
-    """Raise on a key that no table of :data:`FILE_KEYS` knows, naming the closest valid key.
+    """Check a parsed robot or rig file against :data:`ROBOT_SCHEMA` (the keys given: no key
+    is required here): an unknown key names the closest valid one, a wrong type or range says
+    what was expected.
 
     Raises:
-        RobotConfigError: ``file, line N: table.key: unknown key; did you mean `...`?``.
+        RobotConfigError: ``file, line N: table.key: unknown key; did you mean `...`?``, or
+            ``file, line N: table.key: expected ..., got ...``.
     """
-
-    def walk(table: dict[str, Any], name: str) -> None:
-        valid = FILE_KEYS.get(name)
-        if valid is None:
-            return
-        for key, value in table.items():
-            if key not in valid:
-                close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
-                hint = f"did you mean `{close[0]}`? " if close else ""
-                where = f"[{name}]" if name else "the top level"
-                raise RobotConfigError(
-                    f"{_at(path, text, name, key)}: unknown key `{key}` in {where}; {hint}"
-                    f"valid keys: {', '.join(valid)}"
-                )
-            sub = f"{name}.{key}" if name else key
-            if isinstance(value, dict):
-                walk(value, sub)
-
-    walk(raw, "")
-
-
-def _rows(value: Any, where: str, width: int, what: str, count: int | None = None) -> FloatArray:
-    """A list of rows of ``width`` numbers (``count`` of them, if given), or an error naming
-    the key, the row and the expected length."""
-    if not isinstance(value, (list, tuple)) or not value:
-        raise RobotConfigError(f"{where}: expected a list of rows of {width} {what}, got {value!r}")
-    if count is not None and len(value) != count:
-        raise RobotConfigError(
-            f"{where}: expected {count} rows of {width} {what}, got {len(value)}"
-        )
-    for i, row in enumerate(value):
-        if not isinstance(row, (list, tuple)) or len(row) != width:
-            got = f"{len(row)} numbers" if isinstance(row, (list, tuple)) else repr(row)
-            raise RobotConfigError(
-                f"{where}: row {i + 1} ({row!r}) has {got}, expected {width} {what}"
-            )
-    try:
-        return as_array(value, where, (len(value), width))
-    except ValueError as e:
-        raise RobotConfigError(str(e)) from e
+    toml_io.check(raw, ROBOT_SCHEMA, path, text, error=RobotConfigError, required=False)
 
 
 #: Folder holding the robot files shipped with the project (also installed as package data).
@@ -290,38 +233,32 @@ class RobotSetup:
         return visual_reduced
 
 
-def _vector(raw: dict[str, Any], key: str, n: int, where: str) -> FloatArray:
-    """``raw[key]`` as a vector of length n; ``where`` ("file: table") prefixes errors once."""
-    if key not in raw:
-        raise RobotConfigError(f"{where}: missing key {key!r}")
-    try:
-        return as_array(raw[key], f"{where}.{key}", (n,))
-    except ValueError as e:
-        raise RobotConfigError(str(e)) from e
-
-
-def _number(raw: dict[str, Any], key: str, default: float, where: str) -> float:
-    """``raw[key]`` (or ``default``) as a float, or an error naming the file and key."""
-    v = raw.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise RobotConfigError(f"{where}.{key}: expected a number, got {v!r}")
-    return float(v)
+def _vector(value: Any, n: int, where: str, what: str) -> FloatArray:
+    """A schema-checked list of numbers as a vector of length n, or an error naming the key
+    (``where``: ``file, line N: table.key``) and what the n numbers are."""
+    if len(value) != n:
+        raise RobotConfigError(
+            f"{where}: expected {n} {what}, got {len(value)}: {toml_io.show(value)}"
+        )
+    return np.asarray(value, dtype=np.float64)
 
 
 def _camera_pose(raw: dict[str, Any], where: str) -> pin.SE3 | FloatArray:
-    # Explicit pose (a calibration's output) or look-at (a hand-written rig).
+    # Explicit pose (a calibration's output) or look-at (a hand-written rig); the schema has
+    # checked the shapes and that every number is finite.
     if "world_T_camera" in raw:
-        try:
-            return as_array(raw["world_T_camera"], f"{where}.world_T_camera", (4, 4))
-        except ValueError as e:
-            raise RobotConfigError(f"{where}.world_T_camera: {e}") from e
+        return as_array(raw["world_T_camera"], f"{where}.world_T_camera", (4, 4))
     if "position" in raw or "rotation" in raw:
-        try:
-            T = np.eye(4)
-            T[:3, :3] = as_array(raw["rotation"], f"{where}.rotation", (3, 3))
-            T[:3, 3] = as_array(raw["position"], f"{where}.position", (3,))
-        except (KeyError, ValueError) as e:
-            raise RobotConfigError(f"{where}: give both 'position' and 'rotation' ({e})") from e
+        if "position" not in raw or "rotation" not in raw:
+            given, other = (
+                ("position", "rotation") if "position" in raw else ("rotation", "position")
+            )
+            raise RobotConfigError(
+                f"{where}: give both 'position' and 'rotation' ({given} without {other})"
+            )
+        T = np.eye(4)
+        T[:3, :3] = as_array(raw["rotation"], f"{where}.rotation", (3, 3))
+        T[:3, 3] = as_array(raw["position"], f"{where}.position", (3,))
         return T
     if "eye" not in raw or "target" not in raw:
         raise RobotConfigError(
@@ -331,55 +268,22 @@ def _camera_pose(raw: dict[str, Any], where: str) -> pin.SE3 | FloatArray:
     return look_at(raw["eye"], raw["target"], raw.get("up", (0.0, 0.0, 1.0)))
 
 
-def _distortion(raw: dict[str, Any], where: str) -> FloatArray | None:
-    """The optional ``distortion = [k1, k2, p1, p2, k3]`` of a camera table (OpenCV's order)."""
-    if "distortion" not in raw:
-        return None
-    v = raw["distortion"]
-    ok = isinstance(v, list) and all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
-    )
-    if not ok or len(v) != 5 or not np.all(np.isfinite(np.asarray(v, float))):
-        got = f"{len(v)} values" if isinstance(v, list) else repr(v)
-        raise RobotConfigError(
-            f"{where}.distortion: expected 5 finite numbers [k1, k2, p1, p2, k3] "
-            f"(OpenCV's order), got {got}"
-        )
-    return np.asarray(v, float)
-
-
 def _camera(raw: dict[str, Any], where: str) -> Camera:
-    width = int(_number(raw, "width", 640, where))
-    height = int(_number(raw, "height", 480, where))
-    distortion = _distortion(raw, where)
+    """A camera from its schema-checked table (``where``: ``file: cameras.left``)."""
+    width = int(raw.get("width", 640))
+    height = int(raw.get("height", 480))
+    distortion = np.asarray(raw["distortion"], float) if "distortion" in raw else None
     try:
         pose = _camera_pose(raw, where)
         if "K" in raw:
             return Camera(np.asarray(raw["K"], float), pose, width, height, distortion)
         if "fov_deg" in raw:
-            return Camera.from_fov(
-                _number(raw, "fov_deg", 0.0, where), width, height, pose, distortion
-            )
+            return Camera.from_fov(float(raw["fov_deg"]), width, height, pose, distortion)
     except (ValueError, TypeError) as e:
         if isinstance(e, RobotConfigError):
             raise
         raise RobotConfigError(f"{where}: {' '.join(str(e).split())}") from e
     raise RobotConfigError(f"{where}: give either 'K' or 'fov_deg'")
-
-
-#: Matrix-valued camera keys: (rows, numbers per row, what a row holds).
-_CAMERA_MATRICES = {
-    "K": (3, 3, "numbers (3x3 intrinsics [px])"),
-    "rotation": (3, 3, "numbers (3x3, columns = camera axes)"),
-    "world_T_camera": (4, 4, "numbers (4x4 pose [m])"),
-}
-
-
-def _check_camera_rows(raw: dict[str, Any], where: str) -> None:
-    """Malformed rows of the camera's matrices: an error naming the key, row and length."""
-    for key, (count, width, what) in _CAMERA_MATRICES.items():
-        if key in raw:
-            _rows(raw[key], f"{where}.{key}", width, what, count)
 
 
 def _plane_normal(points: FloatArray) -> FloatArray:
@@ -392,38 +296,37 @@ def _plane_normal(points: FloatArray) -> FloatArray:
 
 
 def _unit(raw: Any, where: str) -> FloatArray:
-    try:
-        v = as_array(raw, where, (3,))
-    except ValueError as e:
-        raise RobotConfigError(f"{where}: {e}") from e
+    v = as_array(raw, where, (3,))
     n = np.linalg.norm(v)
     if n < 1e-9:
         raise RobotConfigError(f"{where}: must be a non-zero vector, got {v.tolist()}")
     return v / n
 
 
-def _tags(raw: dict[str, Any], points: FloatArray, where: str) -> TagSpec:
+def _tags(raw: dict[str, Any], points: FloatArray, loc: Callable[[str], str]) -> TagSpec:
+    """The ``[tags]`` table (schema-checked) for the control points; ``loc(key)`` says where."""
     m = len(points)
     ids = tuple(int(i) for i in raw.get("ids", range(m)))
-    if len(ids) != m or len(set(ids)) != m or min(ids, default=0) < 0:
-        raise RobotConfigError(f"{where}.ids: need {m} distinct non-negative ids, got {list(ids)}")
-    size = float(raw.get("size", 0.04))
-    margin = float(raw.get("margin", 0.01))
-    if not (size > 0.0 and np.isfinite(size)) or not (margin >= 0.0 and np.isfinite(margin)):
-        raise RobotConfigError(f"{where}: size must be > 0 and margin >= 0, got {size}, {margin}")
-    normal = _unit(raw["normal"], f"{where}.normal") if "normal" in raw else _plane_normal(points)
+    if len(ids) != m:
+        raise RobotConfigError(
+            f"{loc('ids')}: expected {m} distinct ids >= 0 (one per control point), got "
+            f"{len(ids)}: {list(ids)}"
+        )
+    size = positive(raw.get("size", 0.04), f"{loc('size')} [m]", RobotConfigError)
+    margin = non_negative(raw.get("margin", 0.01), f"{loc('margin')} [m]", RobotConfigError)
+    normal = _unit(raw["normal"], loc("normal")) if "normal" in raw else _plane_normal(points)
     if m >= 3 and np.abs((points - points.mean(axis=0)) @ normal).max() > 1e-6:
         raise RobotConfigError(
-            f"{where}.normal: the control points are not in a plane of this normal"
+            f"{loc('normal')}: the control points are not in a plane of this normal"
         )
     if "up" in raw:
-        up = _unit(raw["up"], f"{where}.up")
+        up = _unit(raw["up"], loc("up"))
     else:  # the tool axis closest to the plane, for a stable default
         axes = np.eye(3)
         up = axes[int(np.argmin(np.abs(axes @ normal)))]
     up = up - (up @ normal) * normal
     if np.linalg.norm(up) < 1e-6:
-        raise RobotConfigError(f"{where}.up: must not be parallel to the normal")
+        raise RobotConfigError(f"{loc('up')}: must not be parallel to the normal")
     return TagSpec(
         family=str(raw.get("family", "tag36h11")),
         ids=ids,
@@ -434,26 +337,27 @@ def _tags(raw: dict[str, Any], points: FloatArray, where: str) -> TagSpec:
     )
 
 
-def _world(raw: dict[str, Any], nv: int, where: str) -> WorldSpec:
-    def gain(key: str, default: float) -> FloatArray | float:
-        v = raw.get(key, default)
-        arr = np.asarray(v, dtype=float)
-        if arr.ndim == 0:
-            arr = np.full(nv, float(arr))
-        if arr.shape != (nv,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
-            raise RobotConfigError(
-                f"{where}.{key}: need a non-negative number or {nv} of them, got {v}"
-            )
-        return arr
+def _world(raw: dict[str, Any], nv: int, loc: Callable[[str], str]) -> WorldSpec:
+    """The ``[world]`` table (schema-checked: types and ranges) for a model of nv joints."""
 
-    dt = float(raw.get("physics_dt", 1e-3))
-    if not 0.0 < dt <= 0.01:
-        raise RobotConfigError(f"{where}.physics_dt: must be in (0, 0.01] s, got {dt}")
+    def gain(key: str, default: float) -> FloatArray:
+        v = raw.get(key, default)
+        if isinstance(v, list):
+            return _vector(v, nv, loc(key), "gains (one per joint, or one number for all)")
+        return np.full(nv, non_negative(v, loc(key), RobotConfigError))
+
     return WorldSpec(
-        physics_dt=dt,
+        physics_dt=in_range(
+            raw.get("physics_dt", 1e-3),
+            f"{loc('physics_dt')} [s]",
+            0.0,
+            0.01,
+            low_open=True,
+            error=RobotConfigError,
+        ),
         kp=gain("kp", 4000.0),
         kv=gain("kv", 200.0),
-        armature=float(raw.get("armature", 0.1)),
+        armature=non_negative(raw.get("armature", 0.1), loc("armature"), RobotConfigError),
     )
 
 
@@ -516,13 +420,8 @@ def build_urdf_model(urdf_path: Path, where: str) -> pin.Model:
 def _urdf_model(
     path: Path, text: str, urdf: dict[str, Any]
 ) -> tuple[Path, tuple[Path, ...], pin.Model]:
-    """The URDF file, its package folders and its full model, or an error naming the key."""
-    if "path" not in urdf:
-        raise RobotConfigError(
-            f"{path}: urdf.path: missing key (the URDF file, relative to the "
-            "robot file or inside urdf.distribution)"
-        )
-    where = _at(path, text, "urdf", "path")
+    """The URDF file, its package folders and its full model (``urdf`` schema-checked)."""
+    where = at(path, text, "urdf", "path")
     if "distribution" in urdf:
         try:
             urdf_path, root = find_distribution_file(urdf["distribution"], urdf["path"])
@@ -585,66 +484,59 @@ def resolve_frame(model: pin.Model, name: str, where: str) -> None:
 def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
     """Load a robot setup by name (``robots/NAME.toml``) or TOML path.
 
+    The file is read once and checked against :data:`~constrained_servo.robot.schema.ROBOT_SCHEMA`
+    (keys, types, ranges) before anything is built; then what needs the model (lengths per
+    joint, joint and frame names, the tags' plane).
+
     Raises:
-        RobotConfigError: an unknown key (with the closest valid one), a missing or invalid
-            URDF, an unknown joint or frame, a malformed row or vector; the message names the
-            file, the key and, where it can, the line.
+        RobotConfigError: an unknown key (with the closest valid one), a missing key, a wrong
+            type or range, a missing or invalid URDF, an unknown joint or frame, a vector of the
+            wrong length; one line naming the file, the key and, where it can, the line.
         RobotDataNotFoundError: the URDF (or its distribution) does not exist.
     """
     path = robot_file(name_or_path)
-    text = path.read_text()
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise RobotConfigError(f"{path}: invalid TOML: {e}") from e
-    check_keys(raw, path, text)
-    try:
-        urdf_path, package_dirs, full = _urdf_model(path, text, raw["urdf"])
-        locked = tuple(raw.get("model", {}).get("locked_joints", []))
-        for n in locked:
-            if not full.existJointName(n):
-                names = ", ".join(list(full.names)[1:])
-                close = difflib.get_close_matches(n, list(full.names)[1:], n=1)
-                hint = f"did you mean {close[0]!r}? " if close else ""
-                raise RobotConfigError(
-                    f"{_at(path, text, 'model', 'locked_joints')}: unknown joint "
-                    f"{n!r} to lock; {hint}joints: {names}"
-                )
-        model = (
-            pin.buildReducedModel(full, [full.getJointId(n) for n in locked], pin.neutral(full))
-            if locked
-            else full
-        )
-        tool_frame = raw["model"]["tool_frame"]
-        if not model.existFrame(tool_frame):
-            raise _unknown_frame(path, tool_frame, model)
-        resolve_frame(model, tool_frame, _at(path, text, "model", "tool_frame"))
-        points = _rows(
-            raw["points"]["tool"],
-            _at(path, text, "points", "tool"),
-            3,
-            "coordinates [m] (x, y, z in the tool frame)",
-        )
-        cfg = raw["configurations"]
-        q_start = _vector(cfg, "start", model.nq, f"{path}: configurations")
-        q_goal = _vector(cfg, "goal", model.nq, f"{path}: configurations")
-        q_rest = (
-            _vector(cfg, "rest", model.nq, f"{path}: configurations")
-            if "rest" in cfg
-            else (0.5 * (model.lowerPositionLimit + model.upperPositionLimit))
-        )
-        rig = _rig(raw, path)
-        control = raw.get("control", {})
-        tags = _tags(raw.get("tags", {}), points, f"{path}: tags")
-        world = _world(raw.get("world", {}), model.nv, f"{path}: world")
-        where = f"{path}: control"
-        gain = _number(control, "gain", 1.0, where)
-        dt = _number(control, "dt", 0.01, where)
-        damping = _number(control, "damping", 1e-3, where)
-    except KeyError as e:
-        raise RobotConfigError(f"{path}: missing key {e}") from e
+    raw, text = toml_io.read(path, ROBOT_SCHEMA, error=RobotConfigError, what="robot file")
+
+    def loc(table: str) -> Callable[[str], str]:
+        return lambda key: at(path, text, table, key)
+
+    urdf_path, package_dirs, full = _urdf_model(path, text, raw["urdf"])
+    locked = tuple(raw["model"].get("locked_joints", []))
+    for n in locked:
+        if not full.existJointName(n):
+            names = ", ".join(list(full.names)[1:])
+            close = difflib.get_close_matches(n, list(full.names)[1:], n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise RobotConfigError(
+                f"{at(path, text, 'model', 'locked_joints')}: unknown joint "
+                f"{n!r} to lock; {hint}joints: {names}"
+            )
+    model = (
+        pin.buildReducedModel(full, [full.getJointId(n) for n in locked], pin.neutral(full))
+        if locked
+        else full
+    )
+    tool_frame = raw["model"]["tool_frame"]
+    if not model.existFrame(tool_frame):
+        raise _unknown_frame(path, tool_frame, model)
+    resolve_frame(model, tool_frame, at(path, text, "model", "tool_frame"))
+    points = np.asarray(raw["points"]["tool"], dtype=np.float64)
+    cfg = raw["configurations"]
+    joints = "joint angles [rad] (one per joint of the model)"
+    at_cfg = loc("configurations")
+    q_start = _vector(cfg["start"], model.nq, at_cfg("start"), joints)
+    q_goal = _vector(cfg["goal"], model.nq, at_cfg("goal"), joints)
+    q_rest = (
+        _vector(cfg["rest"], model.nq, at_cfg("rest"), joints)
+        if "rest" in cfg
+        else (0.5 * (model.lowerPositionLimit + model.upperPositionLimit))
+    )
+    rig = _rig(raw, path)
+    tags = _tags(raw.get("tags", {}), points, loc("tags"))
+    world = _world(raw.get("world", {}), model.nv, loc("world"))
+    control = raw.get("control", {})
     return RobotSetup(
-        name=str(raw.get("name", path.stem)),
+        name=raw.get("name", path.stem),
         urdf_path=urdf_path,
         package_dirs=package_dirs,
         model=model,
@@ -654,9 +546,9 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         q_goal=q_goal,
         q_rest=q_rest,
         rig=rig,
-        gain=gain,
-        dt=dt,
-        damping=damping,
+        gain=float(control.get("gain", 1.0)),
+        dt=float(control.get("dt", 0.01)),
+        damping=float(control.get("damping", 1e-3)),
         locked_joints=locked,
         raw=raw,
         tags=tags,
@@ -665,19 +557,20 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
 
 
 def _rig(raw: dict[str, Any], path: Path) -> StereoRig:
-    """The ``[cameras.left]`` and ``[cameras.right]`` tables as a rig."""
-    cams = raw["cameras"]
+    """The ``[cameras.left]`` and ``[cameras.right]`` tables (schema-checked) as a rig."""
+    cams = raw.get("cameras", {})
     missing = [n for n in ("left", "right") if n not in cams]
     if missing:
         raise RobotConfigError(
             f"{path}: missing table(s) {', '.join(f'[cameras.{n}]' for n in missing)}"
         )
-    for name in ("left", "right"):
-        _check_camera_rows(cams[name], f"{path}: cameras.{name}")
-    return StereoRig(
-        _camera(cams["left"], f"{path}: cameras.left"),
-        _camera(cams["right"], f"{path}: cameras.right"),
-    )
+    try:
+        return StereoRig(
+            _camera(cams["left"], f"{path}: cameras.left"),
+            _camera(cams["right"], f"{path}: cameras.right"),
+        )
+    except CameraError as e:
+        raise RobotConfigError(f"{path}: {e}") from e
 
 
 def load_rig(path: str | Path) -> StereoRig:
@@ -686,20 +579,13 @@ def load_rig(path: str | Path) -> StereoRig:
     The camera tables take the robot file's schema (``width``, ``height``, ``K`` or
     ``fov_deg``, and the pose as ``eye``/``target``/``up``, ``position``/``rotation`` or
     ``world_T_camera``), so a robot file is also a rig file; ``constrained-servo
-    calibrate`` writes one.
+    calibrate`` writes one. The file is read once; what it holds besides the cameras is
+    checked against the same schema, without requiring the robot's tables.
 
     Raises:
-        RobotConfigError: a missing file or key, invalid TOML or an invalid camera.
+        RobotConfigError: a missing file or key, invalid TOML, a wrong type or range, or an
+            invalid camera.
     """
     p = Path(path)
-    if not p.is_file():
-        raise RobotConfigError(f"rig file {p} does not exist")
-    try:
-        raw = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise RobotConfigError(f"{p}: invalid TOML: {e}") from e
-    check_keys(raw, p, p.read_text())
-    try:
-        return _rig({"cameras": raw.get("cameras", {})}, p)
-    except CameraError as e:
-        raise RobotConfigError(f"{p}: {e}") from e
+    raw, _ = toml_io.read(p, ROBOT_SCHEMA, error=RobotConfigError, required=False, what="rig file")
+    return _rig(raw, p)

@@ -22,7 +22,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from .. import toml_io as tomllib
+from .. import toml_io
+from .._checks import in_range, positive_int
 from ..exceptions import (
     BackendNotInstalledError,
     CalibrationError,
@@ -31,7 +32,9 @@ from ..exceptions import (
 )
 from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
+from ..robot.schema import ROBOT_SCHEMA
 from ..robot.setup import RobotSetup
+from ..toml_io import Section
 from ..vision.calibration import (
     BoardObservation,
     RigCalibration,
@@ -112,14 +115,19 @@ class CalibrationReport(NamedTuple):
         return "\n".join(lines)
 
 
+def _numbers(v: ArrayLike, fmt: str) -> str:
+    """Numbers for a report line (not a file: the files are written by toml_io)."""
+    return "[" + ", ".join(f"{x:{fmt}}" for x in np.asarray(v).ravel()) + "]"
+
+
 def _lens_text(c: RigCalibration) -> str:
     if not (np.any(c.left.distortion) or np.any(c.right.distortion)):
         return "distortion fixed to zero"
     return (
         "distortion (k1, k2, p1, p2, k3): left "
-        + _vector(c.left.distortion, ".4g")
+        + _numbers(c.left.distortion, ".4g")
         + ", right "
-        + _vector(c.right.distortion, ".4g")
+        + _numbers(c.right.distortion, ".4g")
     )
 
 
@@ -231,10 +239,9 @@ def run_calibration(
         CalibrationError: too few views with the board detected, or OpenCV fails.
         RenderError: no offscreen OpenGL (from the world).
     """
-    if int(views) < MIN_VIEWS + 1:
+    if positive_int(views, "views") < MIN_VIEWS + 1:
         raise InvalidInputError(f"views must be at least {MIN_VIEWS + 1}, got {views}")
-    if not 0.0 < holdout < 1.0:
-        raise InvalidInputError(f"holdout must be in (0, 1), got {holdout}")
+    in_range(holdout, "holdout", 0.0, 1.0, low_open=True, high_open=True)
     try:
         from ..world import MujocoWorld, Plate, WorldOptions
     except ImportError as e:
@@ -313,63 +320,59 @@ def run_calibration(
     )
 
 
-def _matrix(M: FloatArray) -> str:
-    rows = ", ".join("[" + ", ".join(f"{v:.17g}" for v in row) + "]" for row in np.asarray(M))
-    return f"[{rows}]"
-
-
-def _vector(v: ArrayLike, fmt: str = ".17g") -> str:
-    return "[" + ", ".join(f"{x:{fmt}}" for x in np.asarray(v).ravel()) + "]"
-
-
 def rig_toml(
     calibration: RigCalibration, F_estimated: FloatArray | None = None, header: str = ""
 ) -> str:
     """The calibrated rig as TOML: ``[cameras.left]``/``[cameras.right]`` (robot schema,
-    explicit pose) and ``[fundamental]`` (F from stereoCalibrate, paper convention)."""
+    explicit pose) and ``[fundamental]`` (F from stereoCalibrate, paper convention); numbers
+    in full precision (the shortest repr that reads back the same float)."""
     w, h = calibration.image_size
-    out = [f"# {line}" for line in header.splitlines()] if header else []
-    out.append("# Stereo rig calibrated from ChArUco views (constrained-servo calibrate).")
-    out.append("# Poses in the robot's base frame [m]; rotation columns = camera axes (x right,")
-    out.append("# y down, z forward) in the world. distortion = OpenCV's [k1, k2, p1, p2, k3];")
-    out.append("# K, F and the laws are those of the undistorted (pinhole) pixels.")
+    sections = []
     for name, cam, T in (
         ("left", calibration.left, calibration.world_T_left),
         ("right", calibration.right, calibration.world_T_right),
     ):
-        out += [
-            "",
-            f"[cameras.{name}]",
-            f"width = {w}",
-            f"height = {h}",
-            f"K = {_matrix(cam.K)}",
-            f"distortion = {_vector(cam.distortion)}",
-            f"position = {_vector(T[:3, 3])}",
-            f"rotation = {_matrix(T[:3, :3])}",
-        ]
-    out += [
-        "",
-        "[fundamental]",
-        "# [u_l v_l 1] F [u_r v_r 1]^T = 0, unit Frobenius norm (stereoCalibrate).",
-        f"F = {_matrix(calibration.stereo.F)}",
-    ]
+        sections.append(
+            Section(
+                f"cameras.{name}",
+                {
+                    "width": w,
+                    "height": h,
+                    "K": cam.K,
+                    "distortion": cam.distortion,
+                    "position": T[:3, 3],
+                    "rotation": T[:3, :3],
+                },
+            )
+        )
+    fundamental: dict[str, Any] = {"F": calibration.stereo.F}
+    notes = {}
     if F_estimated is not None:
-        out += [
-            "# From the corner correspondences alone (estimate_fundamental).",
-            f"F_estimated = {_matrix(F_estimated)}",
-        ]
-    out += [
-        "",
-        "[calibration]",
-        f"reprojection_rms_px = {_vector([calibration.left.rms_px, calibration.right.rms_px])}",
-        f"stereo_rms_px = {calibration.stereo.rms_px:.6g}",
-    ]
+        fundamental["F_estimated"] = F_estimated
+        notes["F_estimated"] = "from the corner correspondences alone (estimate_fundamental)"
+    sections.append(
+        Section(
+            "fundamental",
+            fundamental,
+            "[u_l v_l 1] F [u_r v_r 1]^T = 0, unit Frobenius norm (stereoCalibrate).",
+            notes,
+        )
+    )
+    residuals: dict[str, Any] = {
+        "reprojection_rms_px": [calibration.left.rms_px, calibration.right.rms_px],
+        "stereo_rms_px": calibration.stereo.rms_px,
+    }
     if np.all(np.isfinite(calibration.tool_T_board)):  # no tool poses: no eye-to-hand step
-        out += [
-            f"hand_eye_rms_px = {calibration.hand_eye_rms_px:.6g}",
-            f"tool_T_board = {_matrix(calibration.tool_T_board)}",
-        ]
-    return "\n".join(out) + "\n"
+        residuals["hand_eye_rms_px"] = calibration.hand_eye_rms_px
+        residuals["tool_T_board"] = calibration.tool_T_board
+    sections.append(Section("calibration", residuals))
+    lines = header.splitlines() + [
+        "Stereo rig calibrated from ChArUco views (constrained-servo calibrate).",
+        "Poses in the robot's base frame [m]; rotation columns = camera axes (x right,",
+        "y down, z forward) in the world. distortion = OpenCV's [k1, k2, p1, p2, k3];",
+        "K, F and the laws are those of the undistorted (pinhole) pixels.",
+    ]
+    return toml_io.dumps(sections, "\n".join(lines))
 
 
 def write_rig_toml(
@@ -388,17 +391,15 @@ def write_rig_toml(
 def read_fundamental(path: str | Path, key: str = "F") -> FloatArray:
     """The ``[fundamental]`` matrix ``key`` ("F" or "F_estimated") of a rig file.
 
+    The file is checked against the robot file's schema (a rig file is one, without the
+    robot's required tables), so a malformed matrix is an error naming its line.
+
     Raises:
-        RobotConfigError: a missing file, table or key.
+        RobotConfigError: a missing file, table or key, or a malformed matrix.
     """
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-        F = np.asarray(raw["fundamental"][key], dtype=np.float64)
-    except FileNotFoundError as e:
-        raise RobotConfigError(f"rig file {p} does not exist") from e
-    except (KeyError, tomllib.TOMLDecodeError) as e:
-        raise RobotConfigError(f"{p}: no [fundamental] {key} ({e})") from e
-    if F.shape != (3, 3) or not np.all(np.isfinite(F)):
-        raise RobotConfigError(f"{p}: [fundamental] {key} must be a finite 3x3 matrix")
-    return F
+    raw, _ = toml_io.read(p, ROBOT_SCHEMA, error=RobotConfigError, required=False, what="rig file")
+    F = raw.get("fundamental", {}).get(key)
+    if F is None:
+        raise RobotConfigError(f"{p}: no [fundamental] {key} (calibrate writes it)")
+    return np.asarray(F, dtype=np.float64)

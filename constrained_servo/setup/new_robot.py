@@ -24,6 +24,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from .. import toml_io
 from ..exceptions import (
     DegenerateRigError,
     InvalidInputError,
@@ -32,6 +33,7 @@ from ..exceptions import (
 )
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
+from ..toml_io import Section
 
 FloatArray = NDArray[np.float64]
 
@@ -473,8 +475,9 @@ def camera_pairs(
 
 
 # -- the file -------------------------------------------------------------------------------
-def _vec(v: Any, digits: int = 4) -> str:
-    return "[" + ", ".join(f"{float(x):.{digits}f}" for x in np.asarray(v).ravel()) + "]"
+def _rounded(v: Any, digits: int) -> list[Any]:
+    """A vector or matrix rounded to ``digits`` decimals, for a file a person reads."""
+    return list(np.round(np.asarray(v, dtype=float), digits).tolist())
 
 
 def robot_toml(
@@ -488,85 +491,113 @@ def robot_toml(
     rig: StereoRig,
     joint_names: list[str],
 ) -> str:
-    """The robot file's text, each section commented."""
-    dirs = ", ".join(repr(d).replace(chr(39), chr(34)) for d in src.package_dirs)
-    urdf = (
-        f'distribution = "{src.distribution}"\npath = "{src.relative}"'
+    """The robot file's text, each section commented (written by :func:`toml_io.dumps`)."""
+    urdf: dict[str, Any] = (
+        {"distribution": src.distribution, "path": src.relative}
         if src.distribution
-        else f'path = "{src.relative}"\npackage_dirs = [{dirs}]'
+        else {"path": src.relative, "package_dirs": list(src.package_dirs)}
     )
-    locked_s = ", ".join(f'"{j}"' for j in locked)
-    pts = ",\n".join(f"  {_vec(p, 9)}" for p in layout.points)
-    cams = []
+    sections = [
+        Section("", {"name": name}),
+        Section(
+            "urdf",
+            urdf,
+            "The arm's URDF: inside an installed distribution (found through importlib.metadata),"
+            " or a\npath relative to this file with the folders that package:// URIs resolve "
+            "against.",
+        ),
+        Section(
+            "model",
+            {"locked_joints": list(locked), "tool_frame": tool},
+            "Joints frozen at 0 (grippers, fingers) and the frame the plate is fixed to.",
+        ),
+        Section(
+            "points",
+            {"tool": _rounded(layout.points, 9)},
+            "Four coplanar control points [m] in the tool frame: the centres of the plate's "
+            "tags, on a\nsquare in front of the tool, facing the cameras at the start and goal.",
+        ),
+        Section(
+            "tags",
+            {
+                "family": "tag36h11",
+                "ids": [0, 1, 2, 3],
+                "size": layout.size,
+                "normal": _rounded(layout.normal, 6),
+                "up": _rounded(layout.up, 6),
+                "margin": 0.01,
+            },
+            "One AprilTag per control point (tag ids[i] centred on point i), printed on the "
+            "plate the\nsimulated world renders and the tracker reads back by id.",
+            {
+                "size": "side of the black square [m]",
+                "normal": "tool-frame normal of the tagged face (towards the cameras)",
+                "up": "tool-frame direction of each tag image's top edge",
+                "margin": "plate border beyond the tags' white quiet zones [m]",
+            },
+        ),
+        Section(
+            "configurations",
+            {
+                "start": _rounded(q_start, 6),
+                "goal": _rounded(q_goal, 6),
+                "rest": _rounded(q_start, 6),
+            },
+            f"Joint angles [rad], in the order of the URDF's joints:\n{', '.join(joint_names)}.",
+        ),
+        Section(
+            "control",
+            {"gain": 1.0, "dt": 0.02, "damping": 1e-3},
+            notes={
+                "gain": "task gain [1/s]",
+                "dt": "control period of the kinematic world [s]",
+                "damping": "damped least squares, tool screw -> joints",
+            },
+        ),
+        Section(
+            "world",
+            {"physics_dt": 0.001, "kp": 4000.0, "kv": 200.0, "armature": 0.1},
+            "The simulated plant: physics step and the joint servo\n"
+            "tau = kp (q_ref - q) + kv (qdot_cmd - qdot), q_ref the integrated velocity command.",
+            {
+                "physics_dt": "[s]",
+                "kp": "[N m/rad]",
+                "kv": "[N m s/rad]",
+                "armature": "rotor inertia added to each joint [kg m^2]",
+            },
+        ),
+    ]
     for cam_name, cam in (("left", rig.left), ("right", rig.right)):
         eye = cam.center
-        target = eye + cam.rotation[:, 2]
-        cams.append(f"""[cameras.{cam_name}]
-# The {cam_name} camera: image size [px], horizontal field of view [deg], optical centre
-# (eye) and a point on its axis (target) [m], world up.
-width = {cam.width}
-height = {cam.height}
-fov_deg = {FOV_DEG}
-eye = {_vec(eye)}
-target = {_vec(target)}
-up = [0.0, 0.0, 1.0]
-""")
-    return f"""# {name}: a starter robot file written by 'constrained-servo new-robot'.
-# Check it with 'constrained-servo check-setup {name}.toml'; edit any section, then check again.
-name = "{name}"
-
-[urdf]
-# The arm's URDF: inside an installed distribution (found through importlib.metadata), or a
-# path relative to this file with the folders that package:// URIs resolve against.
-{urdf}
-
-[model]
-# Joints frozen at 0 (grippers, fingers) and the frame the plate is fixed to.
-locked_joints = [{locked_s}]
-tool_frame = "{tool}"
-
-[points]
-# Four coplanar control points [m] in the tool frame: the centres of the plate's tags, on a
-# square in front of the tool, facing the cameras at the start and goal.
-tool = [
-{pts},
-]
-
-[tags]
-# One AprilTag per control point (tag ids[i] centred on point i), printed on the plate the
-# simulated world renders and the tracker reads back by id.
-family = "tag36h11"
-ids = [0, 1, 2, 3]
-size = {layout.size}  # side of the black square [m]
-normal = {_vec(layout.normal, 6)}  # tool-frame normal of the tagged face (towards the cameras)
-up = {_vec(layout.up, 6)}  # tool-frame direction of each tag image's top edge
-margin = 0.01  # plate border beyond the tags' white quiet zones [m]
-
-[configurations]
-# Joint angles [rad], in the order of the URDF's joints:
-# {", ".join(joint_names)}.
-start = {_vec(q_start, 6)}
-goal = {_vec(q_goal, 6)}
-rest = {_vec(q_start, 6)}
-
-[control]
-gain = 1.0      # task gain [1/s]
-dt = 0.02       # control period of the kinematic world [s]
-damping = 1e-3  # damped least squares, tool screw -> joints
-
-[world]
-# The simulated plant: physics step and the joint servo
-# tau = kp (q_ref - q) + kv (qdot_cmd - qdot), q_ref the integrated velocity command.
-physics_dt = 0.001  # [s]
-kp = 4000.0         # [N m/rad]
-kv = 200.0          # [N m s/rad]
-armature = 0.1      # rotor inertia added to each joint [kg m^2]
-
-# The fixed stereo rig, placed by new-robot: both cameras see every tag at the start and goal
-# with a margin, the tags {TAG_PX[0]:g}-{TAG_PX[1]:g} px wide, the lines of sight about
-# {WANT_VERGENCE_DEG:g} deg apart. Pose: eye + target (+ up) in the robot's base frame [m].
-{cams[0]}
-{cams[1]}"""
+        rig_note = (
+            "The fixed stereo rig, placed by new-robot: both cameras see every tag at the start "
+            f"and goal\nwith a margin, the tags {TAG_PX[0]:g}-{TAG_PX[1]:g} px wide, the lines "
+            f"of sight about {WANT_VERGENCE_DEG:g} deg apart.\n"
+            if cam_name == "left"
+            else ""
+        )
+        sections.append(
+            Section(
+                f"cameras.{cam_name}",
+                {
+                    "width": cam.width,
+                    "height": cam.height,
+                    "fov_deg": FOV_DEG,
+                    "eye": _rounded(eye, 4),
+                    "target": _rounded(eye + cam.rotation[:, 2], 4),
+                    "up": [0.0, 0.0, 1.0],
+                },
+                f"{rig_note}The {cam_name} camera: image size [px], horizontal field of view "
+                "[deg], optical centre\n(eye) and a point on its axis (target) in the robot's "
+                "base frame [m], world up.",
+            )
+        )
+    header = (
+        f"{name}: a starter robot file written by 'constrained-servo new-robot'.\n"
+        f"Check it with 'constrained-servo check-setup {name}.toml'; edit any section, then "
+        "check again."
+    )
+    return toml_io.dumps(sections, header)
 
 
 def new_robot(
