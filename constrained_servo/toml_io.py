@@ -155,12 +155,15 @@ class Key:
         extra = "; ".join(s for s in (self.form, f"one per {self.per}" if self.per else "") if s)
         return f"{text} ({extra})" if extra else text
 
+    def wanted(self) -> str:
+        """:meth:`expected` with the unit, as an error message says it."""
+        return self.expected() + (f" [{self.unit}]" if self.unit else "")
+
     def check(self, value: Any, where: str, error: type[Exception]) -> None:
         """Raise ``error`` (``WHERE: expected ..., got ...``) unless ``value`` fits this key."""
-        unit = f" [{self.unit}]" if self.unit else ""
 
         def fail(got: str | None = None) -> None:
-            raise error(f"{where}: expected {self.expected()}{unit}, got {got or show(value)}")
+            raise error(f"{where}: expected {self.wanted()}, got {got or show(value)}")
 
         if self.kind == "string":
             if not isinstance(value, str) or not value.strip():
@@ -336,7 +339,7 @@ def check(
             else:
                 if isinstance(value, dict):
                     raise error(
-                        f"{at(path, text, name, key)}: expected {sub.expected()}, got a table"
+                        f"{at(path, text, name, key)}: expected {sub.wanted()}, got a table"
                     )
                 sub.check(value, at(path, text, name, key), error)
         if not required:
@@ -344,7 +347,7 @@ def check(
         for key, sub in spec.keys.items():
             if sub.required and key not in table:
                 dotted = f"{name}.{key}" if name else key
-                what = "table" if isinstance(sub, Table) else f"key ({sub.expected()})"
+                what = "table" if isinstance(sub, Table) else f"key ({sub.wanted()})"
                 raise error(f"{path}: {dotted}: missing {what}: {sub.doc}")
 
     walk(raw, schema, "")

@@ -124,7 +124,10 @@ def test_missing_urdf_names_the_file_and_the_key(tmp_path):
     with pytest.raises(RobotDataNotFoundError) as err:
         load_robot(_write(tmp_path, local))
     msg = str(err.value)
-    assert "urdf.path" in msg and str(tmp_path / "arm.urdf") in msg and "x.toml, line 5" in msg
+    line = local.splitlines().index('path = "arm.urdf"') + 1
+    assert (
+        "urdf.path" in msg and str(tmp_path / "arm.urdf") in msg and f"x.toml, line {line}:" in msg
+    )
     typo = text.replace("panda.urdf", "pnda.urdf")
     with pytest.raises(RobotDataNotFoundError, match=r"urdf.path.*did you mean .*/panda.urdf'"):
         load_robot(_write(tmp_path, typo))

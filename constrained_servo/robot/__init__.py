@@ -1,6 +1,7 @@
 """The robot layer: setups as data, the kinematic state, the screw-to-joint mapping.
 
 * :mod:`.setup`: :class:`RobotSetup` read from ``robots/*.toml`` (URDF, tool, points, rig).
+* :mod:`.schema`: the robot file's keys, types and ranges, checked as the file is read.
 * :mod:`.kinematics`: :class:`KinematicState`, one object around ``pin.Model``/``pin.Data``.
 * :mod:`.joint_mapping`: damped least squares screw to q̇, joint-limit clipping.
 

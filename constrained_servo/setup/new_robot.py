@@ -28,6 +28,7 @@ from .. import toml_io
 from ..exceptions import (
     DegenerateRigError,
     InvalidInputError,
+    NonFiniteError,
     RobotConfigError,
     RobotDataNotFoundError,
 )
@@ -213,6 +214,8 @@ def check_configuration(model: pin.Model, q: FloatArray | None, flag: str) -> No
     if q is None:
         return
     names = list(model.names)[1:]
+    if not np.all(np.isfinite(q)):
+        raise NonFiniteError(f"{flag}: joint angles [rad] must be finite, got {q.tolist()}")
     if q.shape != (model.nq,):
         raise InvalidInputError(
             f"{flag}: expected {model.nq} comma-separated joint angles [rad] "
