@@ -274,7 +274,10 @@ def test_robot_file_errors_name_file_and_key(tmp_path, capsys, no_work):
     bad = tmp_path / "x.toml"
     bad.write_text(text.replace("gain = 1.0", 'gain = "abc"'))
     assert main(["run", "--robot", str(bad)]) == 2
-    line = _one_line_error(capsys, "x.toml: control.gain: expected a number, got 'abc'")
+    at = text.splitlines().index("gain = 1.0      # [1/s]") + 1
+    line = _one_line_error(
+        capsys, f'x.toml, line {at}: control.gain: expected a number in (0, 100] [1/s], got "abc"'
+    )
     assert line.count("x.toml") == 1
     bad.write_text(text.replace('tool_frame = "panda_hand_tcp"', 'tool_frame = "panda_hnd"'))
     assert main(["run", "--robot", str(bad)]) == 2
