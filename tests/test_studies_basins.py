@@ -136,6 +136,36 @@ def test_quick_run_writes_table_figure_and_fractions(quick):
             assert lo <= c[o] <= hi
     small = [c for c in cells if c["level"] == "rz:30"]
     assert all(c["reached"] == 1.0 for c in small)  # a small displacement: every law reaches
+    for c in cells:  # every monocular run that ended stalled or unsettled was checked
+        for outcome, pre in b.CHECKED_OUTCOMES.items():
+            k = c[outcome] * c["pairs"] if c["law"] in ("left", "right") else 0
+            assert c[f"{pre}_checks"] == round(k)
+            assert c[f"{pre}_fit_stays"] <= c[f"{pre}_checks"]
+    paired = s["paired_reached"]
+    assert len(paired) == len(b.QUICK_LEVELS) * len(b.JACOBIANS) * 2
+    assert all(
+        sum(r[k] for k in ("both", "stereo_only", "mono_only", "neither")) == 2 for r in paired
+    )
+
+
+def test_the_basins_figure_names_its_wilson_intervals(quick, monkeypatch):
+    from types import SimpleNamespace
+
+    from constrained_servo.studies import ci_figures
+    from constrained_servo.studies.report import Report
+
+    seen = {}
+    real = ci_figures.curves_with_ci
+
+    def spy(*a, **k):
+        fig = real(*a, **k)
+        seen["title"] = fig._suptitle.get_text()
+        return fig
+
+    monkeypatch.setattr(ci_figures, "curves_with_ci", spy)
+    out, s = quick
+    b.report(SimpleNamespace(attempts=40), s, [], Report(out, "t"))
+    assert "Wilson" in seen["title"] and "bootstrap" not in seen["title"]
 
 
 def _weak(diff_mm, ci_mm, jac="current", level="rz:30", pairs=10):
@@ -149,11 +179,34 @@ def _weak(diff_mm, ci_mm, jac="current", level="rz:30", pairs=10):
 
 
 def _basins_summary(reached, weak_cells, pairs=10):
+    """Per-law reached fractions on the same pairs; each monocular law's runs paired with
+    stereo's so that the discordant pairs are as few as the fractions allow."""
     cells = [
         {"law": law, "jacobian": "current", "pairs": pairs, "reached": r, "level": "rz:30"}
         for law, r in reached.items()
     ]
-    return {"cells": cells, "weak": {"cells": weak_cells, "equivalence_margin_m": 1e-4}}
+    paired = []
+    if "stereo" in reached:
+        ks = round(reached["stereo"] * pairs)
+        for mono in ("left", "right"):
+            km = round(reached.get(mono, 0.0) * pairs)
+            both = min(ks, km)
+            paired.append(
+                {
+                    "level": "rz:30",
+                    "jacobian": "current",
+                    "mono": mono,
+                    "both": both,
+                    "stereo_only": ks - both,
+                    "mono_only": km - both,
+                    "neither": pairs - ks - km + both,
+                }
+            )
+    return {
+        "cells": cells,
+        "paired_reached": paired,
+        "weak": {"cells": weak_cells, "equivalence_margin_m": 1e-4},
+    }
 
 
 def test_a_micrometre_gain_of_eq_9_is_no_gain():
@@ -176,9 +229,92 @@ def test_a_micrometre_gain_of_eq_9_is_no_gain():
 def test_stereo_against_mono_needs_an_interval_not_a_point_estimate():
     # the old rule: 0.6 > 0.5, "reproduced qualitatively"
     c = b.claims(_basins_summary({"left": 0.5, "right": 0.5, "stereo": 0.6}, []))[0]
-    assert c.verdict == "not testable" and c.n == 10 and "Newcombe" in c.evidence
+    assert c.verdict == "not testable" and c.n == 10 and "Newcombe paired" in c.evidence
+    assert "McNemar exact p" in c.evidence
     c = b.claims(_basins_summary({"left": 0.2, "right": 0.3, "stereo": 0.95}, [], 100))[0]
-    assert c.verdict == "reproduced qualitatively"
+    assert c.verdict == "reproduced qualitatively" and c.n == 100
+
+
+def test_stereo_against_mono_is_paired_and_needs_the_margin():
+    """800 pairs (four levels of 200), stereo 612, each camera 600 of them, the same pairs:
+    the paired interval 0.015 [0.006, 0.024] excludes 0 where the independent Newcombe
+    interval (the old rule's) does not; it lies inside the 0.05 margin: no practical
+    difference, though McNemar rejects."""
+    from constrained_servo.studies import verdicts as vd
+
+    s = _basins_summary({"left": 0.75, "right": 0.75, "stereo": 0.765}, [], 800)
+    c = b.claims(s)[0]
+    assert c.verdict == "contradicted" and c.n == 800 and "no practical difference" in c.evidence
+    assert (
+        "12 stereo only and 0 left only" in c.evidence and "McNemar exact p = 0.00049" in c.evidence
+    )
+    paired = vd.paired_proportion_difference(600, 12, 0, 188)
+    independent = vd.proportion_difference(612, 800, 600, 800)
+    assert 0 < paired.low and paired.high < b.REACHED_MARGIN
+    assert independent.low < 0 < independent.high
+    assert b.claims({"cells": [], "weak": {}})[0].verdict == "not testable"
+
+
+def test_paired_reached_tables_count_the_same_pairs():
+    from types import SimpleNamespace
+
+    def run(outcome):
+        return b.RunOutcome(outcome, 0.0, 1, None)
+
+    outs = [
+        b.BasinOutcome(
+            "rz:30",
+            i,
+            True,
+            1,
+            {"stereo/current": run(st), "left/current": run(le), "right/current": run("reached")},
+            0.1,
+        )
+        for i, (st, le) in enumerate(
+            [("reached", "reached"), ("reached", "stalled"), ("stalled", "reached")]
+            + [("reached", "stalled")] * 2
+            + [("unsettled", "stalled")]
+        )
+    ]
+    ctx = SimpleNamespace(levels=["rz:30"], jacobians=["current"])
+    rows = {r["mono"]: r for r in b.paired_reached(ctx, outs)}
+    assert (rows["left"]["both"], rows["left"]["stereo_only"]) == (1, 3)
+    assert (rows["left"]["mono_only"], rows["left"]["neither"]) == (1, 1)
+    assert (rows["right"]["both"], rows["right"]["mono_only"]) == (4, 2)
+
+
+def test_the_end_pose_classification_can_fail():
+    """The old rule called every stall a local minimum of the law: a stall needs > 0.25 px
+    RMS, a second solution <= the global fit + 0.05 px. A pose that is no stationary point
+    (a pair's start) is not a minimum; the goal pose itself reprojects s* exactly."""
+    setup = robot("panda")
+    rng = np.random.default_rng(129)
+    qs = setup.q_start + rng.uniform(-0.12, 0.12, 7)
+    qg = setup.q_goal + rng.uniform(-0.12, 0.12, 7)
+    start = b.pose_fit_check(setup, "right", qs, qg, np.random.default_rng(0))
+    assert start.stall_rms_px > 1.0 and not start.local_minimum
+    assert start.verdict == b.NOT_MINIMUM  # the old rule: "local minimum of the law"
+    goal = b.pose_fit_check(setup, "right", qg, qg, np.random.default_rng(0))
+    assert goal.verdict == b.SECOND_POSE and goal.local_minimum
+    assert b.classify_end_pose(0.7, 1e-4, True) == b.LOCAL_MINIMUM
+    assert b.classify_end_pose(0.7, 1e-4, False) == b.NOT_MINIMUM
+    assert b.classify_end_pose(0.03, 1e-4, False) == b.SECOND_POSE
+
+
+def test_the_pose_checks_are_counted_with_the_nearby_fit():
+    checks = [
+        b.StallCheck(0.7, 0.0, 0.02, True, b.LOCAL_MINIMUM),
+        b.StallCheck(0.9, 0.0, 0.03, False, b.NOT_MINIMUM),
+        b.StallCheck(0.01, 0.0, 0.04, True, b.SECOND_POSE),
+    ]
+    d = b.check_counts(checks, "unsettled")
+    assert d["unsettled_checks"] == 3 and d["unsettled_fit_stays"] == 2
+    assert (d["unsettled_local_minima"], d["unsettled_not_minimum"]) == (1, 1)
+    assert d["unsettled_second_pose"] == 1
+    cell = {"stall_checks": 0, **d, "unsettled_global_rms_px_max": 0.0}
+    text = b.stall_sentence({"cells": [cell]})
+    assert "3 monocular runs ended unsettled: 1 second solutions" in text
+    assert "the nearby fit stayed in 2 of 3" in text and "No monocular run ended stalled" in text
 
 
 def test_a_margin_that_is_not_positive_fails_before_any_trial(tmp_path):

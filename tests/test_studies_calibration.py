@@ -152,11 +152,30 @@ def test_modelled_goal_claim_checks_the_direction_of_every_condition():
     from constrained_servo.studies.calibration import claims
 
     f = [_cond(8.0, 2.2, [2.1, 2.3])]
-    above = [_cond(1.0, 1.2, [1.1, 1.4]), _cond(5.0, 1.3, [1.1, 1.6])]
-    below = [_cond(1.0, 1.2, [1.1, 1.4]), _cond(5.0, 0.6, [0.4, 0.8])]
+    above = [_cond(1.0, 1.2, [1.15, 1.4]), _cond(5.0, 1.3, [1.2, 1.6])]
+    below = [_cond(1.0, 1.2, [1.15, 1.4]), _cond(5.0, 0.6, [0.4, 0.8])]
     assert claims(_crafted(f, above))[1].verdict == "reproduced qualitatively"
     # the old rule looked at the interval only, not at the largest-error condition's direction
     assert claims(_crafted(f, below))[1].verdict == "contradicted"
+    # a ratio above 1 by less than the practical margin is no advantage (the old rule:
+    # "reproduced qualitatively", the interval excluded 1)
+    tiny = [_cond(1.0, 1.2, [1.15, 1.4]), _cond(5.0, 1.05, [1.02, 1.08])]
+    assert claims(_crafted(f, tiny))[1].verdict == "contradicted"
+    edge = [_cond(1.0, 1.2, [1.15, 1.4]), _cond(5.0, 1.3, [1.05, 1.6])]
+    assert claims(_crafted(f, edge))[1].verdict == "not testable"
+
+
+def test_the_error_figure_plots_the_law_a_right_camera_error_moves():
+    """The figure plotted the left law only, for errors of the right camera (which leave the
+    left law untouched): both monocular laws now, stereo and constrained."""
+    from constrained_servo.studies.calibration import KINDS, figure_laws
+
+    for kind, (label, _, _) in KINDS.items():
+        laws = figure_laws(kind)
+        assert {"stereo", "constrained"} <= set(laws)
+        if label.startswith("right-camera"):
+            assert "right" in laws and "left" in laws
+    assert "left" not in figure_laws("fundamental") and "right" not in figure_laws("fundamental")
 
 
 def test_a_tiny_law_difference_with_estimated_f_is_not_a_difference():

@@ -253,7 +253,15 @@ def test_the_2d_check_is_predicted_from_the_setup(small_study):
     assert predicted_2d_ratio(4) == pytest.approx(np.sqrt(2.5))  # (16-6)/8 over (8-6)/4
     assert s["rms_2d"]["predicted_ratio"] == pytest.approx(np.sqrt(2.5))
     c = _claim(s, "2-D error at convergence")
-    assert c.verdict == "check" and "predicted 1.58" in c.evidence
+    assert "predicted 1.58" in c.evidence
+    lo, hi = s["rms_2d"]["ratio_stereo_over_mono_ci95"]
+    # 8 positions: the interval is wider than the ±10 % band, and a check needs it inside
+    assert c.verdict == ("check" if 1.58 * 0.9 <= lo and hi <= 1.58 * 1.1 else "check failed")
+    good = json.loads(json.dumps(s))
+    good["rms_2d"]["ratio_stereo_over_mono_ci95"] = [1.5, 1.7]
+    assert _claim(good, "2-D error at convergence").verdict == "check"
+    good["rms_2d"]["ratio_stereo_over_mono_ci95"] = [1.5, 1.8]  # meets the band, not inside
+    assert _claim(good, "2-D error at convergence").verdict == "check failed"
     bad = json.loads(json.dumps(s))
     bad["rms_2d"]["ratio_stereo_over_mono_ci95"] = [0.9, 1.1]
     assert _claim(bad, "2-D error at convergence").verdict == "check failed"
@@ -344,3 +352,47 @@ def test_the_quick_run_of_study_all_carries_the_claims_with_n(tmp_path):
     assert len(s["claims"]) == 17
     assert all(isinstance(c["n"], int) and c["n"] >= 4 for c in s["claims"])
     assert s["sweep"] == {} and s["bias"]["positions"] == 4
+
+
+def _position_errors(seed, n=99):
+    """3-D errors of n positions: stereo, and the two cameras sharing a per-position factor
+    (a position hard for one camera is hard for the other), independent of stereo's."""
+    rng = np.random.default_rng(seed)
+    st = rng.gamma(9.0, 0.001, n)
+    hard = rng.gamma(4.0, 0.005, n)
+    left = hard * rng.normal(1.0, 0.05, n)
+    right = 1.3 * hard * rng.normal(1.0, 0.05, n)
+    return {"left": left, "right": right, "stereo": st}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_mono_variance_ratio_resamples_the_positions(seed):
+    """The old bootstrap resampled 198 rows (left and right pooled, stereo duplicated): an
+    interval too narrow for 99 positions ([3.62, 7.40] where resampling the positions gives
+    [3.56, 9.04]). The positions' own percentile bootstrap agrees with the new interval."""
+    from constrained_servo.studies import mono_vs_stereo as m
+    from constrained_servo.studies import stats as st
+
+    e = _position_errors(seed)
+    new = m.mono_variance_ratio_ci(e, seed)
+    rows = st.bootstrap_ci(
+        [np.concatenate([e["left"], e["right"]]), np.concatenate([e["stereo"], e["stereo"]])],
+        m._var_ratio,
+        seed,
+        paired=True,
+    )
+    assert np.log(rows.high / rows.low) < 0.85 * np.log(new.high / new.low)  # too narrow
+    rng = np.random.default_rng(seed + 100)
+    vals = []
+    for _ in range(2000):
+        i = rng.integers(0, 99, 99)
+        pooled = np.concatenate([e["left"][i], e["right"][i]])
+        vals.append(np.var(pooled, ddof=1) / np.var(e["stereo"][i], ddof=1))
+    lo, hi = np.percentile(vals, [2.5, 97.5])
+    assert new.low == pytest.approx(lo, rel=0.15) and new.high == pytest.approx(hi, rel=0.15)
+
+
+def test_the_mono_variance_claim_rests_on_the_positions(small_study):
+    _, _, s = small_study
+    c = _claim(s, "Variance of the 3-D error mono")
+    assert c.n == s["paired_positions"] == 8  # not 2 n: the pooled rows are not units

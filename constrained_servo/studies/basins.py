@@ -16,11 +16,16 @@ went behind a camera), *singular* (:class:`~constrained_servo.exceptions.Singula
 or 'stopped-underconstrained') or *unsettled* (none of these at the end: still moving, or
 held by a joint bound). Fractions over pairs with 95 % Wilson intervals.
 
-Each stalled monocular run is checked against the global least-squares pose for the same
-s*: a reprojection fit of the tool pose in the law's camera from many starts. A stalled pose
-whose reprojection residual is well above the global fit's is a local minimum of the law;
-one that reprojects s* as well as the global fit is a second solution of the pose (the
-planar ambiguity of four coplanar points).
+Each monocular run that ends stalled or unsettled is checked against the global
+least-squares pose for the same s*: a reprojection fit of the tool pose in the law's camera
+from many starts, and one from next to the end pose. An end pose that reprojects s* as well
+as the global fit (within :data:`SECOND_POSE_TOL_PX`) is a second solution of the pose (the
+planar ambiguity of four coplanar points); one whose residual is above it and which the
+nearby fit does not leave is a local minimum of the law; one the nearby fit leaves is not a
+minimum of the reprojection cost (a saddle, a joint bound, or still moving). The stall
+monitor only reports a stall above its floor (0.25 px RMS, well above the tolerance), so
+a stalled run is never a second solution by construction: second solutions end at rest
+below the floor, as *unsettled* runs, which is why those are checked too.
 
 Weak calibration (``--weak-pairs``): some of the pairs again, with 1 px error on s* and 0.5 px
 measurement noise, by the stacked and constrained laws whose rig has one camera off by 2 deg
@@ -87,6 +92,22 @@ WEAK_LAWS = ("stereo", "constrained")
 WEAK_JACOBIANS = ("current", "desired", "broyden")
 #: The IK follows the displacement in this many stages (each from the last solution).
 IK_STAGES = 8
+#: An end pose reprojecting s* within this of the global fit's RMS residual is a second
+#: solution of the pose [px] (below the stall monitor's 0.25 px floor).
+SECOND_POSE_TOL_PX = 0.05
+#: The fit started next to the end pose stays within this of it: a local minimum [m].
+LOCAL_FIT_M = 2e-3
+#: The pose checks' verdicts.
+SECOND_POSE = "second solution of the pose"
+LOCAL_MINIMUM = "local minimum of the law"
+NOT_MINIMUM = "not a minimum of the reprojection cost"
+STALL_VERDICTS = (SECOND_POSE, LOCAL_MINIMUM, NOT_MINIMUM)
+#: Monocular outcomes whose end pose is checked against the global pose fit, and the
+#: summary keys' prefix of each.
+CHECKED_OUTCOMES = {"stalled": "stall", "unsettled": "unsettled"}
+#: Practical margin of "two cameras servo more reliably than one": a difference of
+#: reached fractions below 0.05 (5 pairs in 100) is no difference.
+REACHED_MARGIN = 0.05
 
 
 def parse_level(text: str) -> tuple[str, float]:
@@ -144,7 +165,16 @@ class StallCheck(NamedTuple):
     local_minimum: bool
     """The fit started next to the stalled pose stays there (a local minimum of the cost)."""
     verdict: str
-    """'local minimum of the law' or 'second solution of the pose'."""
+    """One of :data:`STALL_VERDICTS` (:func:`classify_end_pose`)."""
+
+
+def classify_end_pose(stall_rms_px: float, global_rms_px: float, stays: bool) -> str:
+    """:data:`SECOND_POSE` when the end pose reprojects s* as well as the global fit (within
+    :data:`SECOND_POSE_TOL_PX`), else :data:`LOCAL_MINIMUM` when the fit started next to it
+    stays there (``stays``), else :data:`NOT_MINIMUM`."""
+    if stall_rms_px <= global_rms_px + SECOND_POSE_TOL_PX:
+        return SECOND_POSE
+    return LOCAL_MINIMUM if stays else NOT_MINIMUM
 
 
 class RunOutcome(NamedTuple):
@@ -409,16 +439,13 @@ def pose_fit_check(
     near = least_squares(
         residual, x_stall + rng.normal(scale=1e-3, size=6), method="lm", xtol=1e-12, ftol=1e-12
     )
-    local = float(np.linalg.norm(world(near.x) - world(x_stall), axis=1).mean()) < 2e-3
+    local = float(np.linalg.norm(world(near.x) - world(x_stall), axis=1).mean()) < LOCAL_FIT_M
     stall_rms = rms(residual(x_stall))
     global_rms = float(np.sqrt(2 * best.cost / n))
     dist = float(np.linalg.norm(world(x_stall) - world(best.x), axis=1).mean())
-    verdict = (
-        "second solution of the pose"
-        if stall_rms <= global_rms + 0.05
-        else "local minimum of the law"
+    return StallCheck(
+        stall_rms, global_rms, dist, local, classify_end_pose(stall_rms, global_rms, local)
     )
-    return StallCheck(stall_rms, global_rms, dist, local, verdict)
 
 
 def weak_rig(setup: RobotSetup, rng: np.random.Generator) -> tuple[StereoRig, int]:
@@ -506,7 +533,7 @@ def run_pair(task: BasinTask) -> BasinOutcome:
             except ConstrainedServoError:
                 outcome, err3, n, q_end = "singular", math.nan, 0, qs
             check = None
-            if outcome == "stalled" and law in ("left", "right"):
+            if outcome in CHECKED_OUTCOMES and law in ("left", "right"):
                 check = pose_fit_check(setup, law, q_end, qg, rng)
             runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, n, check)
     return BasinOutcome(task.level, task.pair, True, used, runs, time.perf_counter() - t0)
@@ -587,20 +614,9 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
                     p, lo, hi = wilson(sum(x.outcome == o for x in outs), n)
                     cell[o] = p
                     cell[f"{o}_ci95"] = [lo, hi]
-                checks = [x.check for x in outs if x.check is not None]
-                cell["stall_checks"] = len(checks)
-                cell["stall_local_minima"] = sum(
-                    c.verdict == "local minimum of the law" for c in checks
-                )
-                cell["stall_second_pose"] = sum(
-                    c.verdict == "second solution of the pose" for c in checks
-                )
-                if checks:
-                    cell["stall_rms_px_median"] = float(np.median([c.stall_rms_px for c in checks]))
-                    cell["global_rms_px_max"] = float(max(c.global_rms_px for c in checks))
-                    cell["stall_distance_m_median"] = float(
-                        np.median([c.pose_distance_m for c in checks])
-                    )
+                for outcome, pre in CHECKED_OUTCOMES.items():
+                    checks = [x.check for x in outs if x.check is not None and x.outcome == outcome]
+                    cell.update(check_counts(checks, pre))
                 reached = [x.error_3d_m for x in outs if x.outcome == "stalled"]
                 cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
                 cells.append(cell)
@@ -614,10 +630,55 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
         "dt": ctx.dt,
         "gain": ctx.gain,
         "cells": cells,
+        "paired_reached": paired_reached(ctx, results),
         "pair_seconds_mean": float(np.mean([r.seconds for r in found])) if found else None,
         "draw_attempts_mean": float(np.mean([r.attempts for r in found])) if found else None,
         "weak": summarize_weak(ctx, levels, weak),
     }
+
+
+def check_counts(checks: list[StallCheck], prefix: str) -> dict[str, Any]:
+    """The pose checks of one outcome, counted: ``{prefix}_checks``, ``_local_minima``,
+    ``_second_pose``, ``_not_minimum``, ``_fit_stays`` (the nearby fit stayed at the end
+    pose, whatever the verdict) and, when any, the medians of the residuals and distances."""
+    d: dict[str, Any] = {
+        f"{prefix}_checks": len(checks),
+        f"{prefix}_local_minima": sum(c.verdict == LOCAL_MINIMUM for c in checks),
+        f"{prefix}_second_pose": sum(c.verdict == SECOND_POSE for c in checks),
+        f"{prefix}_not_minimum": sum(c.verdict == NOT_MINIMUM for c in checks),
+        f"{prefix}_fit_stays": sum(bool(c.local_minimum) for c in checks),
+    }
+    if checks:
+        d[f"{prefix}_rms_px_median"] = float(np.median([c.stall_rms_px for c in checks]))
+        d[f"{prefix}_global_rms_px_max"] = float(max(c.global_rms_px for c in checks))
+        d[f"{prefix}_distance_m_median"] = float(np.median([c.pose_distance_m for c in checks]))
+    return d
+
+
+def paired_reached(ctx: Context, results: list[BasinOutcome]) -> list[dict[str, Any]]:
+    """Stereo against each monocular law on the same pairs: per level and Jacobian, the
+    paired 2 x 2 table of reached (both, stereo only, mono only, neither)."""
+    out = []
+    for lv in _levels(ctx):
+        mine = [r for r in results if r.level == lv and r.found]
+        for jac in ctx.jacobians:
+            for mono in ("left", "right"):
+                ks, km = f"stereo/{jac}", f"{mono}/{jac}"
+                both = [r for r in mine if ks in r.runs and km in r.runs]
+                st = [r.runs[ks].outcome == "reached" for r in both]
+                mo = [r.runs[km].outcome == "reached" for r in both]
+                out.append(
+                    {
+                        "level": lv,
+                        "jacobian": jac,
+                        "mono": mono,
+                        "both": sum(a and b for a, b in zip(st, mo)),
+                        "stereo_only": sum(a and not b for a, b in zip(st, mo)),
+                        "mono_only": sum(b and not a for a, b in zip(st, mo)),
+                        "neither": sum(not (a or b) for a, b in zip(st, mo)),
+                    }
+                )
+    return out
 
 
 def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome]) -> dict[str, Any]:
@@ -769,6 +830,7 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
                 "reached fraction",
                 "Convergence basins: reached fraction per law",
                 ncols=len(s["jacobians"]),
+                interval="Wilson interval",
             ),
             "basins_reached.png",
             "Fraction of pairs reaching the goal against the "
@@ -837,53 +899,97 @@ def _mm(c: dict[str, Any], key: str) -> str:
 
 
 def stall_sentence(s: dict[str, Any]) -> str:
-    """What the pose fits say about the stalled monocular runs."""
-    cells = [c for c in s["cells"] if c["stall_checks"]]
-    n = sum(c["stall_checks"] for c in cells)
-    if not n:
-        return "No monocular run stalled: nothing to check."
-    local = sum(c["stall_local_minima"] for c in cells)
-    second = sum(c["stall_second_pose"] for c in cells)
-    worst = max(c["global_rms_px_max"] for c in cells)
-    med = float(np.median([c["stall_rms_px_median"] for c in cells]))
-    return (
-        f"{n} stalled monocular runs checked: {local} are local minima of the law (s* "
-        f"reprojected at the stalled pose with a median {med:.2g} px RMS, while the global "
-        f"least-squares pose fits it to at most {worst:.2g} px), {second} are second "
-        "solutions of the pose (the stalled pose reprojects s* as well as the global fit)."
+    """What the pose fits say about the monocular runs that ended stalled or unsettled."""
+    parts = []
+    for outcome, pre in CHECKED_OUTCOMES.items():
+        cells = [c for c in s["cells"] if c.get(f"{pre}_checks")]
+        n = sum(c[f"{pre}_checks"] for c in cells)
+        if not n:
+            parts.append(f"No monocular run ended {outcome}.")
+            continue
+
+        def total(key: str, cells: list[dict[str, Any]] = cells, pre: str = pre) -> int:
+            return int(sum(c.get(f"{pre}_{key}", 0) for c in cells))
+
+        worst = max(c[f"{pre}_global_rms_px_max"] for c in cells)
+        med = float(np.median([c[f"{pre}_rms_px_median"] for c in cells]))
+        parts.append(
+            f"{n} monocular runs ended {outcome}: {total('second_pose')} second solutions of "
+            f"the pose (s* reprojected within {SECOND_POSE_TOL_PX:g} px of the global fit), "
+            f"{total('local_minima')} local minima of the law (above it, and a fit started "
+            f"next to the end pose stays within {1e3 * LOCAL_FIT_M:g} mm), "
+            f"{total('not_minimum')} not a minimum of the reprojection cost (the nearby fit "
+            f"leaves); the nearby fit stayed in {total('fit_stays')} of {n}. Median end-pose "
+            f"residual {med:.2g} px RMS; the global least-squares pose fits s* to at most "
+            f"{worst:.2g} px."
+        )
+    parts.append(
+        "A stall is reported only above the monitor's 0.25 px floor, so a stalled run cannot "
+        "be a second solution; second solutions end at rest below it, among the unsettled."
     )
+    return " ".join(parts)
 
 
-def _reached_counts(s: dict[str, Any], laws: tuple[str, ...]) -> tuple[int, int]:
-    cs = [c for c in s["cells"] if c["law"] in laws and c["jacobian"] == "current" and c["pairs"]]
-    return (
-        int(round(sum(c["reached"] * c["pairs"] for c in cs))),
-        int(sum(c["pairs"] for c in cs)),
-    )
+def paired_ruling(s: dict[str, Any], jacobian: str = "current") -> tuple[vd.Ruling, str]:
+    """Stereo against each monocular law on the same pairs, pooled over the levels: the
+    paired difference of reached fractions (Newcombe's method 10) against
+    :data:`REACHED_MARGIN`, one ruling per camera, combined; and the McNemar sentence."""
+    rows = [r for r in s.get("paired_reached", []) if r["jacobian"] == jacobian]
+    rulings, said = [], []
+    for mono in ("left", "right"):
+        mine = [r for r in rows if r["mono"] == mono]
+        t = {k: int(sum(r[k] for r in mine)) for k in ("both", "stereo_only", "mono_only")}
+        t["neither"] = int(sum(r["neither"] for r in mine))
+        n = sum(t.values())
+        if not n:
+            continue
+        iv = vd.paired_proportion_difference(
+            t["both"], t["stereo_only"], t["mono_only"], t["neither"]
+        )
+        p = vd.mcnemar(t["stereo_only"], t["mono_only"])
+        rulings.append(
+            (
+                f"stereo - {mono}",
+                vd.direction_verdict(
+                    iv,
+                    0.0,
+                    +1,
+                    "reached fraction",
+                    margin=REACHED_MARGIN,
+                    n=n,
+                    digits=2,
+                ),
+            )
+        )
+        said.append(
+            f"{mono}: {t['both'] + t['stereo_only']}/{n} stereo against "
+            f"{t['both'] + t['mono_only']}/{n}, discordant {t['stereo_only']} stereo only and "
+            f"{t['mono_only']} {mono} only, McNemar exact p = {p:.2g}"
+        )
+    return vd.combine(rulings), "; ".join(said)
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """Stereo against mono over the basins (not a claim the paper tested): the difference of
-    reached fractions by its Newcombe interval; eq. 9 against eq. 4 under weak calibration,
+    """Stereo against mono over the basins (not a claim the paper tested): the paired
+    difference of reached fractions (the same pairs, Newcombe's paired interval and
+    McNemar's test) beyond a practical margin; eq. 9 against eq. 4 under weak calibration,
     per Jacobian, beyond the practical margin."""
-    k_st, n_st = _reached_counts(s, ("stereo",))
-    k_mo, n_mo = _reached_counts(s, ("left", "right"))
-    if not (n_st and n_mo):
+    ruling, said = paired_ruling(s)
+    if ruling.n is None:
         return [
             Claim(
                 "(implied) two cameras servo more reliably than one",
                 "not testable",
-                "no current-Jacobian runs of the mono and stereo laws",
+                "no current-Jacobian runs of the mono and stereo laws on the same pairs",
                 0,
             )
         ]
-    iv = vd.proportion_difference(k_st, n_st, k_mo, n_mo)
     out = [
         Claim.ruled(
             "(implied) two cameras servo more reliably than one",
-            vd.direction_verdict(iv, 0.0, +1, "reached fraction stereo - mono", n=n_st, digits=2),
-            f"current J, pooled over the levels: stereo {k_st}/{n_st}, mono (left "
-            f"and right) {k_mo}/{n_mo}; Newcombe interval",
+            ruling,
+            f"current J, paired by start/goal pair, pooled over the levels: {said}; Newcombe "
+            f"paired interval (method 10); practical margin {REACHED_MARGIN:g}",
         )
     ]
     w = s.get("weak", {})

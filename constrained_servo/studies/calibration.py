@@ -66,6 +66,9 @@ TAUGHT_CHECK_FRACTION = 0.10
 MARGIN_M = 1e-4
 #: F estimated from at most this many correspondences: "few" (the reconciling sentence).
 FEW_CORRESPONDENCES = 15
+#: Practical margin of "stereo is more accurate than one camera": mono / stereo within
+#: 1 ± 0.1 is no difference.
+RATIO_MARGIN = 0.1
 
 
 def largest_error(kind: str, pts: list[dict[str, Any]]) -> dict[str, Any]:
@@ -452,6 +455,15 @@ def _sentences(
     return out
 
 
+def figure_laws(kind: str) -> tuple[str, ...]:
+    """The laws the 3-D error figure plots for a kind of calibration error: both monocular
+    laws (an error of the right camera moves the right law, not the left), stereo and
+    constrained; for an estimated F only stereo and constrained (no monocular law uses F)."""
+    if kind == "fundamental":
+        return ("stereo", "constrained")
+    return ("left", "right", "stereo", "constrained")
+
+
 def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], rep: Report) -> None:
     """Tables per kind, the figures and the computed sentences."""
     rep.text(
@@ -502,9 +514,7 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
                         f"{1e3 * p['constrained_minus_stacked_abs_m']:.2g}",
                     ]
                 )
-                for law in ("left", "stereo", "constrained"):
-                    if kind == "fundamental" and law == "left":
-                        continue
+                for law in figure_laws(kind):
                     L = p["laws"][law]
                     panels.setdefault(k["label"], {}).setdefault(f"{law}, {goal}", []).append(
                         (
@@ -607,7 +617,12 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     )
     modelled = vd.combine(
         [
-            (name, vd.direction_verdict(ratio(p), 1.0, +1, "mono / stereo", n=p.get("n"), digits=3))
+            (
+                name,
+                vd.direction_verdict(
+                    ratio(p), 1.0, +1, "mono / stereo", margin=RATIO_MARGIN, n=p.get("n"), digits=3
+                ),
+            )
             for name, p in worst("modelled")
         ]
     )
@@ -655,9 +670,10 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         )
         r = vd.direction_verdict(
             iv,
-            margin,
+            0.0,
             +1,
             "mean |constrained - stacked| 3-D error",
+            margin=margin,
             n=p.get("n_pairs"),
             digits=2,
             scale=1e3,

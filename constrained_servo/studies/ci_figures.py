@@ -1,4 +1,4 @@
-"""Figures of statistics with their bootstrap intervals (matplotlib, headless)."""
+"""Figures of statistics with their 95 % intervals (matplotlib, headless)."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ def curves_with_ci(
     *,
     logy: bool = False,
     ncols: int = 3,
+    interval: str = "bootstrap CI",
 ) -> plt.Figure:
     """One panel per key; per series a line through (x, value) with [low, high] error bars.
 
@@ -32,6 +33,7 @@ def curves_with_ci(
         title: Figure title.
         logy: Logarithmic y axis.
         ncols: Panels per row.
+        interval: What the bars are, named in the title ("bootstrap CI", "Wilson interval").
     """
     n = len(panels)
     cols = min(ncols, n)
@@ -63,5 +65,5 @@ def curves_with_ci(
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
-    fig.suptitle(title + " (bars: 95 % bootstrap CI)")
+    fig.suptitle(f"{title} (bars: 95 % {interval})")
     return fig

@@ -102,6 +102,12 @@ MAD_SCALE = 1.4826
 RATIO_BAND = 0.25
 #: Equivalence band of the predicted 2-D ratio under the paper's error model.
 CHECK_BAND = 0.25
+#: Practical margin of "the right camera is worse": a ratio within 1 ± 0.1 is no difference.
+CAMERA_RATIO_MARGIN = 0.1
+#: Practical margin of "several times stereo's variance": the ratio must exceed 1 + 1 = 2.
+SEVERAL_MARGIN = 1.0
+#: Practical margin of "mono shows peaks, stereo does not" [peaks per run].
+PEAKS_MARGIN = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1217,7 +1223,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
     if "ratio_right_over_left" in acc:
         a = _iv(acc, "ratio_right_over_left")
         ruling = _small(n, f"right / left {a.value:.3g}") or direction_verdict(
-            a, 1.0, 1, "right / left", n=n
+            a, 1.0, 1, "right / left", margin=CAMERA_RATIO_MARGIN, n=n
         )
         out.append(
             Claim.ruled(
@@ -1234,7 +1240,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         n = acc["positions"]
         v = _iv(acc, "var_ratio_mono_over_stereo")
         ruling = _small(n, f"variance mono / stereo {v.value:.3g}") or direction_verdict(
-            v, 1.0, 1, "variance mono / stereo", n=n
+            v, 1.0, 1, "variance mono / stereo", margin=SEVERAL_MARGIN, n=n
         )
         out.append(
             Claim.ruled(
@@ -1280,6 +1286,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     0.0,
                     1,
                     f"{law} peaks - stereo's",
+                    margin=PEAKS_MARGIN,
                     n=n,
                 )
                 for law in MONO

@@ -86,6 +86,12 @@ SHAPE_BAND = 0.2
 ISOTROPY_BAND = Band(1.0, 4.0)
 #: Band of a check's prediction (a linearisation): ±10 %.
 CHECK_BAND = 0.1
+#: Practical margin of "the right camera is worse than the left": a ratio of mean errors
+#: within 1 ± 0.1 is no difference (the paper's ratio is 1.92).
+CAMERA_RATIO_MARGIN = 0.1
+#: Practical margin of "stereo forces a straighter 3-D path": a difference of chord / length
+#: below 0.01 (1 % of the path) is no difference.
+STRAIGHTNESS_MARGIN = 0.01
 #: Outcomes of a run, in the order they are decided.
 
 
@@ -287,6 +293,23 @@ def _qm_ratio(a: np.ndarray, b: np.ndarray, axis: int = -1) -> Any:
     return np.sqrt(np.mean(a * a, axis=axis) / np.mean(b * b, axis=axis))
 
 
+def _mono_var_ratio(left: np.ndarray, right: np.ndarray, stereo: np.ndarray, axis: int = -1) -> Any:
+    """Variance of the pooled monocular errors (left and right of each position) over the
+    variance of stereo's, with the positions as the units (a resample draws a position's
+    three runs together)."""
+    pooled = np.concatenate([left, right], axis=axis)
+    return np.var(pooled, ddof=1, axis=axis) / np.var(stereo, ddof=1, axis=axis)
+
+
+def mono_variance_ratio_ci(errors: dict[str, np.ndarray], seed: int) -> stats.Interval:
+    """Variance of the pooled monocular 3-D errors over stereo's and its interval: the
+    bootstrap resamples the positions (each with its left, right and stereo runs), n =
+    positions, not the 2n pooled rows (stereo duplicated against them, as before)."""
+    return stats.bootstrap_ci(
+        [errors["left"], errors["right"], errors["stereo"]], _mono_var_ratio, seed, paired=True
+    )
+
+
 def _eig_ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray, axis: int = -1) -> Any:
     v = np.stack([np.moveaxis(c, axis, -1) for c in (x, y, z)], axis=-2)  # (..., 3, n)
     v = v - v.mean(-1, keepdims=True)
@@ -435,15 +458,7 @@ def claim_statistics(
             ),
         )
         ratios[law] = r
-    mono_vs = stats.bootstrap_ci(
-        [
-            np.concatenate([errors["left"], errors["right"]]),
-            np.concatenate([errors["stereo"], errors["stereo"]]),
-        ],
-        _var_ratio,
-        seed + 12,
-        paired=True,
-    )
+    mono_vs = mono_variance_ratio_ci(errors, seed + 12)
     ratios["mono"] = stats.with_ci(
         {"paper_var_ratio": PAPER["mono"][1] / PAPER["stereo"][1]}, "var_ratio", mono_vs
     )
@@ -1203,7 +1218,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     pv,
                     variance_band(pv),
                     null=1.0,
-                    n=2 * n if law == "mono" else n,
+                    n=n,
                 ),
                 f"band: the ±{100 * MEAN_BAND:.0f} % band of a mean, squared",
             )
@@ -1268,6 +1283,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 0.0,
                 +1,
                 "3-D path straightness stereo - mono (chord / length)",
+                margin=STRAIGHTNESS_MARGIN,
                 n=n,
                 digits=3,
             ),
@@ -1280,7 +1296,12 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             "The right camera is about twice as bad as the left (0.0142 vs 0.0074 m, "
             "section 5.2.3)",
             direction_verdict(
-                _iv(s, "right_over_left"), 1.0, +1, "right / left mean 3-D error", n=n
+                _iv(s, "right_over_left"),
+                1.0,
+                +1,
+                "right / left mean 3-D error",
+                margin=CAMERA_RATIO_MARGIN,
+                n=n,
             ),
             "no per-camera bias in this condition (the paper blames lighting and specularity), so "
             "a difference can only come from the rig geometry",
@@ -1297,6 +1318,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     1.0,
                     +1,
                     "right / left mean 3-D error",
+                    margin=CAMERA_RATIO_MARGIN,
                     n=b["positions"],
                 ),
                 f"same positions without the bias: {stats.cell(b, 'right_over_left_unbiased')}",

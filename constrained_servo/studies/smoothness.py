@@ -54,6 +54,12 @@ FLIP_DEG = 20.0
 CONTROL = " (exact J)"
 #: Suffix of the Figure 4 runs (Jacobian at the goal, position 0).
 DESIRED = " (desired J)"
+#: Practical margin of "mono shows peaks, stereo does not" [peaks per run]: fewer than one
+#: extra peak every two runs is no visible difference.
+PEAKS_MARGIN = 0.5
+#: Practical margin of a ratio's direction (image-path deviation mono / stereo; exact /
+#: re-estimated peaks against 0.5): within ± 0.1 of the null is no difference.
+RATIO_MARGIN = 0.1
 
 
 class ScrewMeasures(NamedTuple):
@@ -554,6 +560,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 0.0,
                 +1,
                 "peaks per run, mono (mean of left and right) - stereo",
+                margin=PEAKS_MARGIN,
                 n=n,
                 digits=2,
             ),
@@ -569,6 +576,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 1.0,
                 +1,
                 "image-path deviation from straight, mono / stereo",
+                margin=RATIO_MARGIN,
                 n=n,
             ),
             f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
@@ -587,6 +595,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     0.5,
                     -1,
                     "monocular peaks per run, exact / re-estimated Jacobian (same noise)",
+                    margin=RATIO_MARGIN,
                     n=n,
                     digits=2,
                 ),

@@ -1,7 +1,8 @@
 """``constrained-servo study all``: every study into ``DIR/NAME/``, one index and one HTML report.
 
 ``DIR/index.md`` lists the studies, their headline numbers and the paper's claims with our
-verdict (reproduced / reproduced qualitatively / contradicted / not testable / check), the
+verdict (one of :data:`~constrained_servo.studies.verdicts.VERDICTS`: reproduced, reproduced
+qualitatively, magnitude contradicted, contradicted, not testable, check, check failed), the
 number behind it and its sample size, every verdict computed from the summaries by the
 rules of :mod:`~constrained_servo.studies.verdicts`. ``DIR/report.html`` is the
 same plus every study's report, figures inlined as base64 PNG: one file to open offline.
@@ -184,11 +185,13 @@ def _headline(s: dict[str, Any]) -> str:
 VERDICT_RULES = (
     "Verdicts (constrained_servo.studies.verdicts): *reproduced* needs the whole 95 % interval "
     "inside the claim's equivalence band around the paper's value (an equality: two one-sided "
-    "tests against a practical margin); *reproduced qualitatively* an interval on the claimed "
-    "side of no effect (or beyond the margin for a benefit); *contradicted* the other side, or "
-    "a benefit smaller than the margin; *not testable* an interval too wide, or censored; "
-    "*check* a claim that holds by construction, with the prediction beside the measurement. "
-    "n: the units (positions, pairs) the verdict rests on."
+    "tests against a practical margin); *magnitude contradicted* an interval that misses the "
+    "band on the paper's side of no effect; *reproduced qualitatively* an interval that meets "
+    "the band without lying inside it, on the paper's side, or (a direction or a benefit) "
+    "beyond the claim's practical margin; *contradicted* the other side of no effect, or a "
+    "difference inside the margin; *not testable* an interval too wide, or censored; *check* "
+    "a claim that holds by construction, the whole interval inside the prediction's band "
+    "(*check failed* otherwise). n: the units (positions, pairs) the verdict rests on."
 )
 
 #: What a quick run says instead of a verdict.

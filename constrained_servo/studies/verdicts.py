@@ -5,17 +5,21 @@ interval never makes a claim easier to pass:
 
 * **A value** (the paper's 2.30 ratio): ``reproduced`` when the whole 95 % interval lies
   inside an equivalence band declared for the claim (:func:`relative_band`, e.g. ±25 % of
-  2.30); ``reproduced qualitatively`` when it lies outside the band but excludes the null
-  value on the paper's side (e.g. a ratio above 1); ``contradicted`` when it excludes the
-  null on the other side, or (no null) misses the band entirely; otherwise ``not testable``
-  (too wide to decide).
+  2.30); ``magnitude contradicted`` when it misses the band entirely but excludes the null
+  value on the paper's side (the direction holds, the paper's size does not);
+  ``reproduced qualitatively`` when it meets the band without lying inside it and excludes
+  the null on the paper's side (e.g. a ratio above 1); ``contradicted`` when it excludes
+  the null on the other side, or (no null) misses the band entirely; otherwise
+  ``not testable`` (too wide to decide).
 * **An equality** (constrained = stacked): two one-sided tests (TOST) against a practical
   margin: ``reproduced`` when both reject at 5 % (the 90 % interval of the mean difference
   inside ±margin), ``contradicted`` when the 95 % interval lies outside ±margin, otherwise
   ``not testable``.
-* **A direction** (the right camera worse than the left): ``reproduced qualitatively`` when
-  the interval excludes the null on the claimed side, ``contradicted`` on the other side,
-  ``not testable`` when it contains the null.
+* **A direction** (the right camera worse than the left): every claim declares a practical
+  margin (a difference smaller than it is none): ``reproduced qualitatively`` when the
+  interval lies beyond null ± margin on the claimed side, ``contradicted`` when it excludes
+  the null on the other side or lies inside null ± margin (no practical difference),
+  otherwise ``not testable``.
 * **An effect** (the goal correction improves the result; eq. 9 beats eq. 4): a benefit
   must exceed a practical margin (:func:`effect_verdict`): ``reproduced qualitatively`` when
   the 95 % interval lies beyond it on the claimed side, ``contradicted`` when TOST shows the
@@ -26,8 +30,13 @@ interval never makes a claim easier to pass:
   the model's shape; ``contradicted`` when the test rejects or the interval misses the band;
   otherwise ``not testable`` (not rejected, but too few data to show the shape).
 * **A check**: a claim that follows from the setup by construction (2-D error of stereo
-  larger under i.i.d. goal noise) is labelled ``check`` when the interval meets the
-  prediction's band and ``check failed`` when not, with the prediction beside the measurement.
+  larger under i.i.d. goal noise) is labelled ``check`` when the whole interval lies inside
+  the prediction's band and ``check failed`` when not (a wider interval never passes more
+  easily), with the prediction beside the measurement.
+* **A proportion**: :func:`wilson` (a Wilson score interval, clipped to [0, 1] and containing
+  its estimate); two proportions from independent samples by :func:`proportion_difference`
+  (Newcombe's hybrid score), from paired runs (the same start/goal pairs) by
+  :func:`paired_proportion_difference` (Newcombe's method 10) and :func:`mcnemar` (exact).
 
 Every rule returns a :class:`Ruling`: the verdict, the sentence behind it and the sample size;
 :func:`combine` makes one verdict (the least favourable) of a claim's several conditions.
@@ -48,11 +57,21 @@ from .stats import Interval
 REPRODUCED = "reproduced"
 QUALITATIVE = "reproduced qualitatively"
 CONTRADICTED = "contradicted"
+#: The interval misses the paper's band, on the paper's side of no effect.
+MAGNITUDE_CONTRADICTED = "magnitude contradicted"
 NOT_TESTABLE = "not testable"
 CHECK = "check"
 CHECK_FAILED = "check failed"
 #: Every verdict a claim can carry.
-VERDICTS = (REPRODUCED, QUALITATIVE, CONTRADICTED, NOT_TESTABLE, CHECK, CHECK_FAILED)
+VERDICTS = (
+    REPRODUCED,
+    QUALITATIVE,
+    MAGNITUDE_CONTRADICTED,
+    CONTRADICTED,
+    NOT_TESTABLE,
+    CHECK,
+    CHECK_FAILED,
+)
 #: Fewest units for which a bootstrap interval is printed (fewer: "n too small").
 MIN_BOOTSTRAP_N = 20
 
@@ -165,8 +184,16 @@ def value_verdict(
     if null is not None:
         side, want = _side(iv, null), int(np.sign(paper - null))
         if side and side == want:
+            if band.misses(iv):
+                return Ruling(
+                    MAGNITUDE_CONTRADICTED,
+                    ev + f": misses the band, on {reference} side of {null * scale:g}",
+                    n,
+                )
             return Ruling(
-                QUALITATIVE, ev + f": outside the band, on {reference} side of {null * scale:g}", n
+                QUALITATIVE,
+                ev + f": not inside the band, on {reference} side of {null * scale:g}",
+                n,
             )
         if side:
             return Ruling(CONTRADICTED, ev + f": on the other side of {null * scale:g}", n)
@@ -253,24 +280,46 @@ def direction_verdict(
     expected: int,
     what: str,
     *,
+    margin: float,
     n: int | None = None,
     digits: int = 3,
     scale: float = 1.0,
     unit: str = "",
 ) -> Ruling:
-    """Judge a claimed direction: ``expected`` = +1 (above ``null``) or -1 (below)."""
+    """Judge a claimed direction: ``expected`` = +1 (above ``null``) or -1 (below), by more
+    than the claim's practical ``margin`` (in the interval's units; a difference smaller
+    than it is none).
+
+    ``reproduced qualitatively`` when the 95 % interval lies beyond ``null`` ± ``margin``
+    on the claimed side; ``contradicted`` when it excludes ``null`` on the other side, or
+    lies inside ``null`` ± ``margin`` (no practical difference); otherwise ``not testable``.
+    A consistent but tiny difference (0.17 [0.017, 0.55] peaks per run against a margin of
+    1) is therefore no direction shown.
+
+    Raises:
+        InvalidInputError: unless ``margin`` is positive and finite and ``expected`` ±1.
+    """
+    m = check_band(margin, "practical margin")
     _check_direction(expected)
     bad = _untestable(iv, n)
     if bad is not None:
         return bad
     u = f" {unit}" if unit else ""
-    ev = f"{what} {iv.text(digits, scale)}{u}"
-    side = _side(iv, null)
-    if side == expected:
-        return Ruling(QUALITATIVE, ev + f": excludes {null * scale:g} on the claimed side", n)
-    if side:
-        return Ruling(CONTRADICTED, ev + f": excludes {null * scale:g} on the other side", n)
-    return Ruling(NOT_TESTABLE, ev + f": contains {null * scale:g}", n)
+    f = lambda v: f"{v * scale:.{digits}g}"  # noqa: E731
+    ev = (
+        f"{what} {iv.text(digits, scale)}{u}, claimed {'above' if expected > 0 else 'below'} "
+        f"{f(null + expected * m)}{u} ({f(null)} {'+' if expected > 0 else '-'} the margin "
+        f"{f(m)}{u})"
+    )
+    if (expected > 0 and iv.low > null + m) or (expected < 0 and iv.high < null - m):
+        return Ruling(QUALITATIVE, ev + ": beyond the margin, on the claimed side", n)
+    if _side(iv, null) == -expected:
+        return Ruling(CONTRADICTED, ev + f": excludes {f(null)} on the other side", n)
+    if null - m < iv.low and iv.high < null + m:
+        return Ruling(
+            CONTRADICTED, ev + f": inside {f(null)} ± {f(m)}{u}, no practical difference", n
+        )
+    return Ruling(NOT_TESTABLE, ev + ": neither a difference beyond the margin nor its absence", n)
 
 
 def check_verdict(
@@ -293,9 +342,12 @@ def check_verdict(
         f"predicted {prediction * scale:.{digits}g}{u} ({why}), measured "
         f"{iv.text(digits, scale)}{u}"
     )
-    if band.misses(iv):
-        return Ruling(CHECK_FAILED, ev + f": misses the band {band.text(digits, scale)}", n)
-    return Ruling(CHECK, ev, n)
+    if not band.contains(iv):
+        how = "misses" if band.misses(iv) else "is not inside"
+        return Ruling(
+            CHECK_FAILED, ev + f": the interval {how} the band {band.text(digits, scale)}", n
+        )
+    return Ruling(CHECK, ev + f", inside the band {band.text(digits, scale)}", n)
 
 
 def fit_verdict(
@@ -393,7 +445,15 @@ def effect_verdict(
 
 
 #: How strongly a verdict speaks against a claim when several rulings make one verdict.
-_WORST = (CHECK_FAILED, CONTRADICTED, NOT_TESTABLE, QUALITATIVE, CHECK, REPRODUCED)
+_WORST = (
+    CHECK_FAILED,
+    CONTRADICTED,
+    MAGNITUDE_CONTRADICTED,
+    NOT_TESTABLE,
+    QUALITATIVE,
+    CHECK,
+    REPRODUCED,
+)
 
 
 def combine(rulings: list[tuple[str, Ruling]], sep: str = "; ") -> Ruling:
@@ -411,14 +471,25 @@ def combine(rulings: list[tuple[str, Ruling]], sep: str = "; ") -> Ruling:
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float, float]:
-    """A proportion ``k / n`` and its 95 % Wilson score interval (NaNs for n = 0)."""
+    """A proportion ``k / n`` and its 95 % Wilson score interval (NaNs for n = 0).
+
+    The bounds lie in [0, 1] and contain the estimate: exactly 0 at k = 0 and 1 at k = n
+    (rounding would give 1.4e-17 and 0.9999999999999999, excluding the estimate).
+
+    Raises:
+        InvalidInputError: unless 0 <= k <= n.
+    """
     if n <= 0:
         return math.nan, math.nan, math.nan
+    if not 0 <= k <= n:
+        raise InvalidInputError(f"wilson: k must be in [0, n = {n}], got {k}")
     p = k / n
     den = 1 + z * z / n
     mid = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return p, max(0.0, mid - half), min(1.0, mid + half)
+    lo = 0.0 if k == 0 else min(p, max(0.0, mid - half))
+    hi = 1.0 if k == n else max(p, min(1.0, mid + half))
+    return p, lo, hi
 
 
 def proportion_difference(k1: int, n1: int, k2: int, n2: int) -> Interval:
@@ -431,6 +502,57 @@ def proportion_difference(k1: int, n1: int, k2: int, n2: int) -> Interval:
     lo = d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2)
     hi = d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
     return Interval(d, lo, hi, "Newcombe")
+
+
+def paired_proportion_difference(
+    both: int, first_only: int, second_only: int, neither: int
+) -> Interval:
+    """``p1 - p2`` of two proportions measured on the same units (the same start/goal pairs)
+    and its 95 % interval by Newcombe's method 10 (1998: square-and-add of the two Wilson
+    intervals with the correlation of the paired estimates, continuity-corrected).
+
+    Args:
+        both: Units with a success under both conditions.
+        first_only: Success under the first only.
+        second_only: Success under the second only.
+        neither: Success under neither.
+
+    Raises:
+        InvalidInputError: when a count is negative.
+    """
+    cells = (both, first_only, second_only, neither)
+    if any(int(c) != c or c < 0 for c in cells):
+        raise InvalidInputError(f"paired counts must be non-negative integers, got {cells}")
+    a, b, c, d = (int(x) for x in cells)
+    n = a + b + c + d
+    if n == 0:
+        return Interval(math.nan, math.nan, math.nan, "none (empty sample)")
+    p1, l1, u1 = wilson(a + b, n)
+    p2, l2, u2 = wilson(a + c, n)
+    margins = (a + b) * (c + d) * (a + c) * (b + d)
+    cross = a * d - b * c
+    corrected = cross - n / 2 if cross > n / 2 else (0.0 if cross >= 0 else cross)
+    phi = corrected / math.sqrt(margins) if margins > 0 else 0.0
+    dl1, du1, dl2, du2 = p1 - l1, u1 - p1, p2 - l2, u2 - p2
+    delta = p1 - p2
+    lo = delta - math.sqrt(max(0.0, dl1 * dl1 - 2 * phi * dl1 * du2 + du2 * du2))
+    hi = delta + math.sqrt(max(0.0, du1 * du1 - 2 * phi * du1 * dl2 + dl2 * dl2))
+    return Interval(delta, max(-1.0, lo), min(1.0, hi), "Newcombe paired (method 10)")
+
+
+def mcnemar(first_only: int, second_only: int) -> float:
+    """Two-sided p-value of McNemar's exact test (the discordant units: a binomial test of
+    ``first_only`` out of ``first_only + second_only`` at 1/2); 1 with no discordant unit.
+
+    Raises:
+        InvalidInputError: when a count is negative.
+    """
+    if first_only < 0 or second_only < 0:
+        raise InvalidInputError(
+            f"McNemar: discordant counts must be non-negative, got {first_only}, {second_only}"
+        )
+    k, m = int(first_only), int(first_only) + int(second_only)
+    return 1.0 if m == 0 else float(sps.binomtest(k, m, 0.5).pvalue)
 
 
 def interval_effect_verdict(
