@@ -136,10 +136,10 @@ def test_quick_run_writes_table_figure_and_fractions(quick):
             assert lo <= c[o] <= hi
     small = [c for c in cells if c["level"] == "rz:30"]
     assert all(c["reached"] == 1.0 for c in small)  # a small displacement: every law reaches
-    for c in cells:  # every monocular run that ended stalled or unsettled was checked
+    for c in cells:  # every stalled monocular run was checked, unsettled ones at rest
         for outcome, pre in b.CHECKED_OUTCOMES.items():
-            k = c[outcome] * c["pairs"] if c["law"] in ("left", "right") else 0
-            assert c[f"{pre}_checks"] == round(k)
+            k = round(c[outcome] * c["pairs"]) if c["law"] in ("left", "right") else 0
+            assert c[f"{pre}_checks"] == k if outcome == "stalled" else c[f"{pre}_checks"] <= k
             assert c[f"{pre}_fit_stays"] <= c[f"{pre}_checks"]
     paired = s["paired_reached"]
     assert len(paired) == len(b.QUICK_LEVELS) * len(b.JACOBIANS) * 2
@@ -313,7 +313,7 @@ def test_the_pose_checks_are_counted_with_the_nearby_fit():
     assert d["unsettled_second_pose"] == 1
     cell = {"stall_checks": 0, **d, "unsettled_global_rms_px_max": 0.0}
     text = b.stall_sentence({"cells": [cell]})
-    assert "3 monocular runs ended unsettled: 1 second solutions" in text
+    assert "3 monocular runs ended unsettled at rest: 1 second solutions" in text
     assert "the nearby fit stayed in 2 of 3" in text and "No monocular run ended stalled" in text
 
 

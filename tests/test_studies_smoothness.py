@@ -85,3 +85,11 @@ def _crafted_summaries_contradict(s):
     assert [c.verdict for c in claims(bad)] == ["contradicted"] * 3
     bad["peaks_mono_minus_stereo_ci95"] = [-1.0, 2.0]
     assert claims(bad)[0].verdict == "not testable"
+    # the 0.05 px rerun (issue 26): 0.17 [0.017, 0.55] excluded 0 and read "reproduced";
+    # against the declared margin of 0.5 peaks per run it is not shown, inside it none
+    bad["peaks_mono_minus_stereo"], bad["peaks_mono_minus_stereo_ci95"] = 0.17, [0.017, 0.55]
+    assert claims(bad)[0].verdict == "not testable"
+    bad["peaks_mono_minus_stereo_ci95"] = [0.017, 0.4]
+    assert claims(bad)[0].verdict == "contradicted"
+    bad["peaks_mono_minus_stereo"], bad["peaks_mono_minus_stereo_ci95"] = 2.0, [0.8, 3.1]
+    assert claims(bad)[0].verdict == "reproduced qualitatively"

@@ -98,3 +98,10 @@ def test_mono_vs_stereo_and_smoothness_claims_come_from_their_summaries():
     got = [(n, k.claim, k.n) for n, k in collect_claims(summaries) if n != "images"]
     assert got == [("mono-vs-stereo", "x", 7), ("smoothness", "y", 7)]
     assert _headline({"study": "nope", "claims": [c]}) == "check"
+
+
+def test_the_verdict_rules_under_the_index_name_every_verdict():
+    from constrained_servo.studies.suite import VERDICT_RULES
+
+    assert all(f"*{v}*" in VERDICT_RULES for v in VERDICTS)
+    assert "magnitude contradicted" in VERDICTS

@@ -49,3 +49,17 @@ def test_proportion_is_the_wilson_interval():
     iv = proportion(10, 20)  # textbook: 0.5 (0.299, 0.701)
     assert iv.value == 0.5 and iv.low == pytest.approx(0.2993, abs=1e-4)
     assert iv.high == pytest.approx(0.7007, abs=1e-4)
+
+
+def test_outcome_fractions_at_the_extremes_contain_their_estimate():
+    """All runs reached (or none): the old Wilson bounds 1.39e-17 and 0.9999999999999999
+    excluded the estimate in about 200 ``*_ci95`` entries of ``study all``."""
+    for n in range(1, 120):
+        none, every = proportion(0, n), proportion(n, n)
+        assert none.low == 0.0 and none.contains_value
+        assert every.high == 1.0 and every.contains_value
+    d = outcome_fractions(["reached"] * 99, [0.001] * 99, seed=0)
+    for k in OUTCOMES:
+        key = k.replace(" ", "_")
+        lo, hi = d[f"{key}_ci95"]
+        assert 0.0 <= lo <= d[key] <= hi <= 1.0

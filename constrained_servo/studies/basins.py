@@ -16,7 +16,7 @@ went behind a camera), *singular* (:class:`~constrained_servo.exceptions.Singula
 or 'stopped-underconstrained') or *unsettled* (none of these at the end: still moving, or
 held by a joint bound). Fractions over pairs with 95 % Wilson intervals.
 
-Each monocular run that ends stalled or unsettled is checked against the global
+Each monocular run that ends stalled or unsettled at rest is checked against the global
 least-squares pose for the same s*: a reprojection fit of the tool pose in the law's camera
 from many starts, and one from next to the end pose. An end pose that reprojects s* as well
 as the global fit (within :data:`SECOND_POSE_TOL_PX`) is a second solution of the pose (the
@@ -25,7 +25,8 @@ nearby fit does not leave is a local minimum of the law; one the nearby fit leav
 minimum of the reprojection cost (a saddle, a joint bound, or still moving). The stall
 monitor only reports a stall above its floor (0.25 px RMS, well above the tolerance), so
 a stalled run is never a second solution by construction: second solutions end at rest
-below the floor, as *unsettled* runs, which is why those are checked too.
+below the floor, as *unsettled* runs at rest, which is why those are checked too (a pose
+fit costs about a second: runs still moving at the cycle cap are not checked).
 
 Weak calibration (``--weak-pairs``): some of the pairs again, with 1 px error on s* and 0.5 px
 measurement noise, by the stacked and constrained laws whose rig has one camera off by 2 deg
@@ -102,7 +103,8 @@ SECOND_POSE = "second solution of the pose"
 LOCAL_MINIMUM = "local minimum of the law"
 NOT_MINIMUM = "not a minimum of the reprojection cost"
 STALL_VERDICTS = (SECOND_POSE, LOCAL_MINIMUM, NOT_MINIMUM)
-#: Monocular outcomes whose end pose is checked against the global pose fit, and the
+#: Monocular outcomes whose end pose is checked against the global pose fit (unsettled runs
+#: only when they ended at rest, before the cycle cap: a second solution does), and the
 #: summary keys' prefix of each.
 CHECKED_OUTCOMES = {"stalled": "stall", "unsettled": "unsettled"}
 #: Practical margin of "two cameras servo more reliably than one": a difference of
@@ -533,7 +535,10 @@ def run_pair(task: BasinTask) -> BasinOutcome:
             except ConstrainedServoError:
                 outcome, err3, n, q_end = "singular", math.nan, 0, qs
             check = None
-            if outcome in CHECKED_OUTCOMES and law in ("left", "right"):
+            at_rest = n < task.steps  # stopped early: quiet, or the stall report
+            if law in ("left", "right") and (
+                outcome == "stalled" or (outcome == "unsettled" and at_rest)
+            ):
                 check = pose_fit_check(setup, law, q_end, qg, rng)
             runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, n, check)
     return BasinOutcome(task.level, task.pair, True, used, runs, time.perf_counter() - t0)
@@ -899,13 +904,14 @@ def _mm(c: dict[str, Any], key: str) -> str:
 
 
 def stall_sentence(s: dict[str, Any]) -> str:
-    """What the pose fits say about the monocular runs that ended stalled or unsettled."""
+    """What the pose fits say about the monocular runs that ended stalled or unsettled at
+    rest."""
     parts = []
     for outcome, pre in CHECKED_OUTCOMES.items():
         cells = [c for c in s["cells"] if c.get(f"{pre}_checks")]
         n = sum(c[f"{pre}_checks"] for c in cells)
         if not n:
-            parts.append(f"No monocular run ended {outcome}.")
+            parts.append(f"No monocular run ended {outcome}{' at rest' * (pre != 'stall')}.")
             continue
 
         def total(key: str, cells: list[dict[str, Any]] = cells, pre: str = pre) -> int:
@@ -914,7 +920,8 @@ def stall_sentence(s: dict[str, Any]) -> str:
         worst = max(c[f"{pre}_global_rms_px_max"] for c in cells)
         med = float(np.median([c[f"{pre}_rms_px_median"] for c in cells]))
         parts.append(
-            f"{n} monocular runs ended {outcome}: {total('second_pose')} second solutions of "
+            f"{n} monocular runs ended {outcome}{' at rest' * (pre != 'stall')}: "
+            f"{total('second_pose')} second solutions of "
             f"the pose (s* reprojected within {SECOND_POSE_TOL_PX:g} px of the global fit), "
             f"{total('local_minima')} local minima of the law (above it, and a fit started "
             f"next to the end pose stays within {1e3 * LOCAL_FIT_M:g} mm), "
