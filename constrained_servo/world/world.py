@@ -19,10 +19,12 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldError
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
+from ..robot.target import TargetMotion, TargetSpec, static_motion
 from ._gl import make_renderer, mujoco
 from .lens import LensRemap, lens_remap
 from .model import CAMERA_NAMES, build_spec, tool_parent
 from .plate import Plate, tag_plate
+from .target import TARGET_BODY, add_target, mocap_pose
 
 FloatArray = NDArray[np.float64]
 
@@ -85,6 +87,10 @@ class MujocoWorld:
             distortion is rendered through its lens (:mod:`constrained_servo.world.lens`).
         options: Rendering options.
         plate: The plate on the tool (default :func:`tag_plate` of the setup).
+        target: A tagged target to place in the scene (a mocap body, see
+            :mod:`constrained_servo.world.target`), or None.
+        motion: How the target moves (default: it stays at ``target.world_T_target``); its
+            ``start`` is the pose at time 0.
 
     Raises:
         WorldError: If MuJoCo cannot build the model.
@@ -98,11 +104,17 @@ class MujocoWorld:
         rig: StereoRig | None = None,
         options: WorldOptions | None = None,
         plate: Plate | None = None,
+        target: TargetSpec | None = None,
+        motion: TargetMotion | None = None,
     ) -> None:
         self.setup = setup
         self.rig = setup.rig if rig is None else rig
         self.options = WorldOptions() if options is None else options
         self.plate = tag_plate(setup) if plate is None else plate
+        self.target = target
+        self.motion: TargetMotion | None = None
+        if target is not None:
+            self.motion = static_motion(target.world_T_target) if motion is None else motion
         # Distorting cameras: MuJoCo renders a padded pinhole image, remapped through the lens.
         self._lenses: list[LensRemap | None] = [
             lens_remap(c) for c in (self.rig.left, self.rig.right)
@@ -115,11 +127,16 @@ class MujocoWorld:
         spec = build_spec(
             setup, render_rig, self.plate, floor=self.options.floor, light=self.options.light
         )
+        if target is not None:
+            add_target(spec, target)
         try:
             self.model = spec.compile()
         except Exception as e:  # noqa: BLE001 -- MuJoCo reports mesh and model errors alike
             raise WorldError(f"MuJoCo cannot compile the model of {setup.name!r}: {e}") from e
         self.data = mujoco.MjData(self.model)
+        self._mocap = (
+            -1 if target is None else int(self.model.body_mocapid[self.model.body(TARGET_BODY).id])
+        )
         self.nq, self.nv = setup.model.nq, setup.model.nv
         self._check_joints()
         self._qadr = np.array(
@@ -168,6 +185,7 @@ class MujocoWorld:
         self.data.act[:] = q
         self._qdot_cmd = np.zeros(self.nv)
         self.data.ctrl[:] = 0.0
+        self._place_target()
         mujoco.mj_forward(self.model, self.data)
         if self._history is not None:
             self._history.clear()
@@ -192,7 +210,9 @@ class MujocoWorld:
         else:  # motion blur needs the states of the last exposure
             for _ in range(n):
                 mujoco.mj_step(self.model, self.data)
+                self._place_target()
                 self._history.append(self._get_state())
+        self._place_target()
         # mj_step leaves poses of the step's start: bring them to the new joint positions.
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
@@ -229,6 +249,24 @@ class MujocoWorld:
         """The true control points in the world (m, 3) [m] (metrics only)."""
         T = self.tool_pose()
         return self._points_tool @ T.rotation.T + T.translation
+
+    def target_pose(self, time_s: float | None = None) -> FloatArray:
+        """The true world_T_target (4, 4) [m] now (or at ``time_s`` [s]); metrics only.
+
+        Raises:
+            WorldError: the world has no target.
+        """
+        if self.motion is None:
+            raise WorldError("this world has no target (pass target= to MujocoWorld)")
+        return self.motion.pose_at(self.time if time_s is None else float(time_s))
+
+    def _place_target(self) -> None:
+        """Move the target's mocap body to its pose at the world's time."""
+        if self._mocap < 0 or self.motion is None:
+            return
+        pos, quat = mocap_pose(self.motion.pose_at(self.time))
+        self.data.mocap_pos[self._mocap] = pos
+        self.data.mocap_quat[self._mocap] = quat
 
     # -- images -----------------------------------------------------------------------------
     def _render_now(self) -> list[FloatArray | NDArray[np.uint8]]:
@@ -277,6 +315,7 @@ class MujocoWorld:
                 back = int(round(opts.exposure_s * (n - k - 0.5) / n / dt))
                 state = history[max(len(history) - 1 - back, 0)]
                 mujoco.mj_setState(self.model, self.data, state, self._state_spec)
+                self._place_target()
                 mujoco.mj_kinematics(self.model, self.data)
                 mujoco.mj_camlight(self.model, self.data)
                 imgs = self._render_now()
@@ -287,6 +326,7 @@ class MujocoWorld:
                 )
         finally:
             mujoco.mj_setState(self.model, self.data, now, self._state_spec)
+            self._place_target()
             mujoco.mj_forward(self.model, self.data)
         return [a / n for a in acc], self.time - 0.5 * opts.exposure_s
 

@@ -1,0 +1,212 @@
+r"""The target's pose from one stereo frame's tag detections.
+
+The target's tags come from the same detector call as the tool's (pass the per-camera
+``{id: corners}`` of :func:`~constrained_servo.vision.detect_tags` or
+:class:`~constrained_servo.vision.TagTracker`, or the list of
+:func:`~constrained_servo.vision.detect_all`). For every target tag seen in both images:
+
+1. the corners are undistorted to pinhole pixels (cameras with a lens only);
+2. each corner pair is corrected onto the epipolar constraint :math:`\tilde s_l^\top F \tilde
+   s_r = 0` (the optimal, Hartley-Sturm correction): ``correction="opencv"`` calls
+   ``cv2.correctMatches`` (OpenCV's F is the transpose of the project's), ``"fast"`` is
+   Lindstrom's two-iteration solution of the same problem (*Triangulation made easy*, CVPR
+   2010), vectorised, which agrees with OpenCV to below 1e-6 px (tested) at a small fraction of
+   its time; ``"none"`` skips it;
+3. the corrected rays are intersected (midpoint of the closest points: exact for corrected
+   pairs);
+4. a rigid fit (Kabsch) to the corners' known positions in the object frame gives
+   world_T_target.
+
+Fewer than three tags seen in both images (a pose from one tag's four coplanar corners would be
+ill-conditioned), or points that triangulate behind a camera, give the "not seen" result.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Literal, NamedTuple
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..constants import MIN_DEPTH
+from ..exceptions import UnknownNameError
+from ..geometry.stereo import StereoRig
+from ..robot.target import TargetSpec
+from .features import undistort_corners
+from .tags import TagDetection
+
+FloatArray = NDArray[np.float64]
+Correction = Literal["fast", "opencv", "none"]
+CORRECTIONS: tuple[Correction, ...] = ("fast", "opencv", "none")
+#: Fewest of the target's tags, seen in both images, that give a pose.
+MIN_TAGS = 3
+
+Detections = Mapping[int, ArrayLike] | Sequence[TagDetection]
+
+
+class TargetPose(NamedTuple):
+    """The target's pose from one stereo frame."""
+
+    seen: bool
+    """True when a pose was estimated."""
+    world_T_target: FloatArray
+    """(4, 4) pose of the object frame in the world [m]; NaN when not seen."""
+    tags_used: int
+    """Target tags seen in both images (and used when ``seen``)."""
+    rms_m: float
+    """RMS distance of the triangulated corners to the fitted model [m]; NaN when not seen."""
+
+
+def _not_seen(tags: int) -> TargetPose:
+    return TargetPose(False, np.full((4, 4), np.nan), tags, float("nan"))
+
+
+def _as_mapping(detections: Detections) -> Mapping[int, ArrayLike]:
+    """``{id: corners}``; from a list of detections, the ids seen exactly once."""
+    if isinstance(detections, Mapping):
+        return detections
+    counts: dict[int, int] = {}
+    for d in detections:
+        counts[d.id] = counts.get(d.id, 0) + 1
+    return {d.id: d.corners for d in detections if counts[d.id] == 1}
+
+
+def correct_matches_fast(
+    F: FloatArray, left: FloatArray, right: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    r"""Optimal correction of pixel pairs onto :math:`\tilde l^\top F \tilde r = 0` (project
+    convention), Lindstrom's ``niter2``; (n, 2) [px] in, (n, 2) [px] out."""
+    E2 = F[:2, :2]
+    Fr = right @ F[:, :2].T + F[:, 2]  # F x_r, (n, 3)
+    n = Fr[:, :2]  # S F x_r
+    nr = left @ E2 + F[2, :2]  # S F^T x_l
+    c = (left * n).sum(axis=1) + Fr[:, 2]  # x_l^T F x_r
+    a = (n * (nr @ E2.T)).sum(axis=1)
+    b = 0.5 * ((n * n).sum(axis=1) + (nr * nr).sum(axis=1))
+    d = np.sqrt(np.maximum(b * b - a * c, 0.0))
+    lam = c / (b + d)
+    n2 = n - (lam[:, None] * nr) @ E2.T
+    nr2 = nr - (lam[:, None] * n) @ E2
+    lam2 = (lam * 2.0 * d / ((n2 * n2).sum(axis=1) + (nr2 * nr2).sum(axis=1)))[:, None]
+    return left - lam2 * n2, right - lam2 * nr2
+
+
+class TargetEstimator:
+    """world_T_target from stereo tag detections, frame after frame.
+
+    Args:
+        spec: The target (its ids, tag size and tag poses in the object frame).
+        rig: The believed rig (its cameras' K, lenses and poses, and F).
+        correction: ``"fast"`` (default), ``"opencv"`` or ``"none"`` (see the module).
+    """
+
+    def __init__(self, spec: TargetSpec, rig: StereoRig, correction: Correction = "fast") -> None:
+        if correction not in CORRECTIONS:
+            raise UnknownNameError(
+                f"unknown epipolar correction {correction!r}; valid choices: "
+                f"{', '.join(CORRECTIONS)}"
+            )
+        self.spec, self.rig, self.correction = spec, rig, correction
+        self.ids = tuple(int(i) for i in spec.ids)
+        corners = spec.tag_corners()
+        self._model = {i: corners[i] for i in self.ids}
+        self._all = np.concatenate([corners[i] for i in self.ids])
+        self._F = np.ascontiguousarray(rig.F)
+        self._F_cv = np.ascontiguousarray(rig.F.T)  # OpenCV: x_r^T F_cv x_l = 0
+        cams = (rig.left, rig.right)
+        # Ray direction of a pixel (u, v, 1) in the world: R K^-1 (u, v, 1).
+        self._ray = [c.rotation @ c.K_inv for c in cams]
+        self._centres = [c.center for c in cams]
+        self._baseline = cams[1].center - cams[0].center
+        self._distorted = rig.left.has_distortion or rig.right.has_distortion
+
+    def __call__(self, tags_left: Detections, tags_right: Detections) -> TargetPose:
+        """The target's pose from the left and right detections of one frame."""
+        left, right = _as_mapping(tags_left), _as_mapping(tags_right)
+        both = [i for i in self.ids if i in left and i in right]
+        if len(both) < MIN_TAGS:
+            return _not_seen(len(both))
+        try:
+            ql = np.concatenate([left[i] for i in both], dtype=np.float64)
+            qr = np.concatenate([right[i] for i in both], dtype=np.float64)
+        except (TypeError, ValueError):
+            return _not_seen(len(both))
+        if ql.shape != (4 * len(both), 2) or qr.shape != ql.shape:
+            return _not_seen(len(both))
+        if not np.isfinite(np.add.reduce(ql, axis=None) + np.add.reduce(qr, axis=None)):
+            return _not_seen(len(both))
+        cl: FloatArray = ql
+        cr: FloatArray = qr
+        if self._distorted:
+            cl = undistort_corners(ql.reshape(-1, 4, 2), self.rig.left).reshape(-1, 2)
+            cr = undistort_corners(qr.reshape(-1, 4, 2), self.rig.right).reshape(-1, 2)
+        if self.correction == "fast":
+            cl, cr = correct_matches_fast(self._F, cl, cr)
+        elif self.correction == "opencv":
+            nl, nr = cv2.correctMatches(self._F_cv, cl[None], cr[None])
+            cl, cr = (
+                np.asarray(nl, np.float64).reshape(-1, 2),
+                np.asarray(nr, np.float64).reshape(-1, 2),
+            )
+        pts, ok = self.triangulate(cl, cr)
+        if not ok:
+            return _not_seen(len(both))
+        model = (
+            self._all
+            if len(both) == len(self.ids)
+            else np.concatenate([self._model[i] for i in both])
+        )
+        T, rms = kabsch(pts, model)
+        return TargetPose(True, T, len(both), rms)
+
+    def triangulate(self, left: FloatArray, right: FloatArray) -> tuple[FloatArray, bool]:
+        """Midpoints of the closest points of the rays of pixel pairs (n, 2) [px]: (n, 3) [m]
+        and whether every point is in front of both cameras."""
+        Ml, Mr = self._ray
+        dl = left @ Ml[:, :2].T + Ml[:, 2]
+        dr = right @ Mr[:, :2].T + Mr[:, 2]
+        w = self._baseline
+        a = (dl * dl).sum(axis=1)
+        b = (dl * dr).sum(axis=1)
+        c = (dr * dr).sum(axis=1)
+        e, f = dl @ w, dr @ w
+        den = a * c - b * b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ll = (c * e - b * f) / den
+            lr = (b * e - a * f) / den
+        # Depth along the optical axis is the ray parameter (the ray's z in the camera is 1).
+        ok = bool(np.all(ll > MIN_DEPTH) and np.all(lr > MIN_DEPTH))
+        pts = 0.5 * (self._centres[0] + ll[:, None] * dl + self._centres[1] + lr[:, None] * dr)
+        return pts, ok
+
+
+def kabsch(points_world: FloatArray, points_model: FloatArray) -> tuple[FloatArray, float]:
+    """world_T_model (4, 4) minimising the squared distances, and the RMS residual [m]."""
+    n = len(points_world)
+    ca, cb = points_world.sum(axis=0) / n, points_model.sum(axis=0) / n
+    A, B = points_world - ca, points_model - cb
+    U, _, Vt = np.linalg.svd(B.T @ A)
+    R = Vt.T @ U.T
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0.0:
+        Vt[2] = -Vt[2]  # a reflection: flip the weakest axis
+        R = Vt.T @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = ca - R @ cb
+    r = B @ R.T - A
+    return T, math.sqrt(float((r * r).sum()) / n)
+
+
+def estimate_target_pose(
+    spec: TargetSpec,
+    rig: StereoRig,
+    tags_left: Detections,
+    tags_right: Detections,
+    correction: Correction = "fast",
+) -> TargetPose:
+    """One-shot :class:`TargetEstimator` (build the estimator once in a loop)."""
+    return TargetEstimator(spec, rig, correction)(tags_left, tags_right)
