@@ -11,15 +11,25 @@ The goal is a placement of the tool relative to the target, ``tool_in_target`` =
   :meth:`~constrained_servo.geometry.stereo.StereoRig.project_with_rates` [px/m].
 
 The twist comes from :class:`PoseFilter`, a constant-velocity (alpha-beta) filter on the
-measured pose. For measurement noise :math:`\sigma` on a pose coordinate and frame period
-:math:`T`, its steady-state velocity noise is (Kalata 1984)
+measured pose (chosen over a filter on the features: 6 states instead of 4m, and the rate then
+follows from the rig's Jacobian). For measurement noise :math:`\sigma` on a pose coordinate and
+frame period :math:`T`, its steady-state velocity noise is (Kalata 1984)
 
 .. math:: \sigma_v = \frac{\sigma}{T}\sqrt{\frac{2\beta^2}{\alpha(4 - 2\alpha - \beta)}},
 
-and its error dynamics :math:`[[1-\alpha, (1-\alpha)T], [-\beta/T, 1-\beta]]` decay as
-:math:`\sqrt{1-\alpha}` per frame (complex poles, :math:`\beta = \alpha^2/(2-\alpha)`). The
-default :data:`DEFAULT_ALPHA` was chosen by measurement (``tests/test_target_goal.py``: a
-target on a line at 30 mm/s, 0.2 px noise, 50 Hz).
+and, s* being locally linear in the pose, the same factor maps the noise :math:`\sigma_{s^*}`
+of s* computed from single frames to the noise of the rate [px/s]. Its error dynamics
+:math:`[[1-\alpha, (1-\alpha)T], [-\beta/T, 1-\beta]]` have complex poles of modulus
+:math:`\sqrt{1-\alpha}` (critically damped, :math:`\beta = \alpha^2/(2-\alpha)`), so the
+two-point start's error (about :math:`\sqrt2\,\sigma_{s^*}/T`) decays as
+:math:`(1-\alpha)^{k/2}` after k frames.
+
+Tuning, measured (``tests/test_target_goal.py``: the Panda's default target on a line at
+30 mm/s, 0.2 px corner noise, 50 Hz; true rate 16.9 px/s RMS, single-frame s* noise 0.22 px):
+RMS rate error after 0.5 s of 0.77 / 0.31 / 0.46 / 0.94 / 1.59 / 2.37 px/s for alpha = 0.1 /
+0.15 / 0.2 / 0.3 / 0.4 / 0.5 (predicted steady state 0.13 / 0.25 / 0.41 / 0.82 / 1.40 / 2.18:
+below 0.2 the start has not settled in 0.5 s). :data:`DEFAULT_ALPHA` = 0.2 settles in 18
+frames and filters s* to 0.09 px.
 """
 
 from __future__ import annotations
@@ -38,7 +48,7 @@ FloatArray = NDArray[np.float64]
 GoalMode = Literal["live", "once"]
 GOAL_MODES: tuple[GoalMode, ...] = ("live", "once")
 #: Position gain of the pose filter [-] (by measurement, see the module docstring).
-DEFAULT_ALPHA = 0.3
+DEFAULT_ALPHA = 0.2
 
 
 def critical_beta(alpha: float) -> float:

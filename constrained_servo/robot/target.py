@@ -252,14 +252,17 @@ def load_target(path: str | Path, tool_ids: ArrayLike = ()) -> TargetSpec:
     return spec
 
 
-def _numbers(text: str, n: int | tuple[int, ...], what: str, forms: str) -> list[float]:
-    counts = (n,) if isinstance(n, int) else n
+def _numbers(text: str, n: int, what: str, forms: str, spec: str | None = None) -> list[float]:
+    """``n`` finite comma-separated numbers of ``text``, or an error naming ``spec`` (default
+    ``text``) and the valid forms."""
     try:
         values = [float(x) for x in text.split(",")]
     except ValueError:
         values = []
-    if len(values) not in counts or not all(math.isfinite(v) for v in values):
-        raise InvalidInputError(f"{what} {text!r} does not parse; valid forms: {forms}")
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise InvalidInputError(
+            f"{what} {text if spec is None else spec!r} does not parse; valid forms: {forms}"
+        )
     return values
 
 
@@ -338,9 +341,9 @@ def parse_motion(text: str, start: ArrayLike | None = None) -> TargetMotion:
             f"target motion {text!r} does not parse; valid forms: {MOTION_FORMS}"
         )
     if kind == "line":
-        v = _numbers(rest, 3, "target motion", MOTION_FORMS)
+        v = _numbers(rest, 3, "target motion", MOTION_FORMS, text)
         return TargetMotion("line", velocity=np.array(v), start=T0)
-    r, period = _numbers(rest, 2, "target motion", MOTION_FORMS)
+    r, period = _numbers(rest, 2, "target motion", MOTION_FORMS, text)
     if not (r > 0 and period > 0):
         raise InvalidInputError(
             f"target motion {text!r}: radius and period must be > 0; valid forms: {MOTION_FORMS}"

@@ -18,7 +18,8 @@ The target's tags come from the same detector call as the tool's (pass the per-c
    world_T_target.
 
 Fewer than three tags seen in both images (a pose from one tag's four coplanar corners would be
-ill-conditioned), or points that triangulate behind a camera, give the "not seen" result.
+ill-conditioned), points that triangulate behind a camera, or a fit whose RMS residual exceeds
+``max_rms_m`` (the corners do not have the target's shape) give the "not seen" result.
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ Correction = Literal["fast", "opencv", "none"]
 CORRECTIONS: tuple[Correction, ...] = ("fast", "opencv", "none")
 #: Fewest of the target's tags, seen in both images, that give a pose.
 MIN_TAGS = 3
+#: Default bound on the rigid fit's RMS residual [m] (0.2 px of noise gives about 0.2 mm).
+DEFAULT_MAX_RMS_M = 0.005
 
 Detections = Mapping[int, ArrayLike] | Sequence[TagDetection]
 
@@ -57,7 +60,8 @@ class TargetPose(NamedTuple):
     tags_used: int
     """Target tags seen in both images (and used when ``seen``)."""
     rms_m: float
-    """RMS distance of the triangulated corners to the fitted model [m]; NaN when not seen."""
+    """RMS distance of the triangulated corners to the fitted model [m]; NaN when there was no
+    fit (too few tags, points behind a camera), the residual when it exceeded the bound."""
 
 
 def _not_seen(tags: int) -> TargetPose:
@@ -101,15 +105,24 @@ class TargetEstimator:
         spec: The target (its ids, tag size and tag poses in the object frame).
         rig: The believed rig (its cameras' K, lenses and poses, and F).
         correction: ``"fast"`` (default), ``"opencv"`` or ``"none"`` (see the module).
+        max_rms_m: A fit whose RMS residual exceeds this [m] is "not seen" (mismatched tags, a
+            wrong rig): the corners are not the target's shape.
     """
 
-    def __init__(self, spec: TargetSpec, rig: StereoRig, correction: Correction = "fast") -> None:
+    def __init__(
+        self,
+        spec: TargetSpec,
+        rig: StereoRig,
+        correction: Correction = "fast",
+        max_rms_m: float = DEFAULT_MAX_RMS_M,
+    ) -> None:
         if correction not in CORRECTIONS:
             raise UnknownNameError(
                 f"unknown epipolar correction {correction!r}; valid choices: "
                 f"{', '.join(CORRECTIONS)}"
             )
         self.spec, self.rig, self.correction = spec, rig, correction
+        self.max_rms_m = float(max_rms_m)
         self.ids = tuple(int(i) for i in spec.ids)
         corners = spec.tag_corners()
         self._model = {i: corners[i] for i in self.ids}
@@ -160,6 +173,8 @@ class TargetEstimator:
             else np.concatenate([self._model[i] for i in both])
         )
         T, rms = kabsch(pts, model)
+        if not rms <= self.max_rms_m:
+            return TargetPose(False, np.full((4, 4), np.nan), len(both), rms)
         return TargetPose(True, T, len(both), rms)
 
     def triangulate(self, left: FloatArray, right: FloatArray) -> tuple[FloatArray, bool]:
