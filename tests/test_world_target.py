@@ -121,3 +121,31 @@ def test_kinematic_world_frames_carry_the_target_tags(panda):
     )
     with pytest.raises(InvalidInputError, match="no target"):
         plain.target_pose()
+
+
+def test_motion_blur_renders_the_moving_target_over_the_exposure(panda):
+    """With an exposure, each sub-frame shows the target where its motion had it; after the
+    render the target is back at its pose of now."""
+    from constrained_servo.world import MujocoWorld, WorldOptions
+
+    spec = load_target(ROBOTS_DIR / "panda_target.toml", panda.tags.ids)
+    motion = parse_motion("line:0.0,0.2,0.0", spec.world_T_target)
+    try:
+        world = MujocoWorld(
+            panda, options=WorldOptions(exposure_s=0.02, blur_samples=2), target=spec, motion=motion
+        )
+    except RenderError as e:
+        no_gl(e)
+    try:
+        world.advance(0.1)
+        frame = world.render()
+        assert frame.time_s == pytest.approx(world.time - 0.01)
+        body = world.model.body("cs_target").id
+        np.testing.assert_allclose(world.data.xpos[body], world.target_pose()[:3, 3], atol=1e-9)
+        out = TargetEstimator(spec, panda.rig)(detect_tags(frame.left), detect_tags(frame.right))
+        assert out.seen
+        # The blurred image shows the target at the middle of the exposure, 2 mm behind now.
+        p, _ = _errors(out.world_T_target, world.target_pose(frame.time_s))
+        assert p < 0.5 < _errors(out.world_T_target, world.target_pose())[0]
+    finally:
+        world.close()

@@ -87,7 +87,9 @@ def goal_features_and_rate(
     (world-aligned at the target's origin)."""
     P = goal_points(world_T_target, tool_in_target, points_tool)
     pix, _, A = rig.project_with_rates(P, check=False)
-    Pdot = twist[:3] + np.cross(twist[3:], P - world_T_target[:3, 3])
+    wx, wy, wz = twist[3:].tolist()
+    skew_t = np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])  # [w]x^T
+    Pdot = (P - world_T_target[:3, 3]) @ skew_t + twist[:3]  # v + w x (P - o)
     rate = np.einsum("mcrk,mk->mcr", A, Pdot)
     return pix.reshape(-1), rate.reshape(-1)
 

@@ -134,6 +134,7 @@ class TargetEstimator:
         self._ray = [c.rotation @ c.K_inv for c in cams]
         self._centres = [c.center for c in cams]
         self._baseline = cams[1].center - cams[0].center
+        self._centre_sum = cams[0].center + cams[1].center
         self._distorted = rig.left.has_distortion or rig.right.has_distortion
 
     def __call__(self, tags_left: Detections, tags_right: Detections) -> TargetPose:
@@ -181,20 +182,20 @@ class TargetEstimator:
         """Midpoints of the closest points of the rays of pixel pairs (n, 2) [px]: (n, 3) [m]
         and whether every point is in front of both cameras."""
         Ml, Mr = self._ray
-        dl = left @ Ml[:, :2].T + Ml[:, 2]
-        dr = right @ Mr[:, :2].T + Mr[:, 2]
+        dl = Ml[:, :2] @ left.T + Ml[:, 2:3]  # (3, n) ray directions
+        dr = Mr[:, :2] @ right.T + Mr[:, 2:3]
         w = self._baseline
-        a = (dl * dl).sum(axis=1)
-        b = (dl * dr).sum(axis=1)
-        c = (dr * dr).sum(axis=1)
-        e, f = dl @ w, dr @ w
+        a = (dl * dl).sum(axis=0)
+        b = (dl * dr).sum(axis=0)
+        c = (dr * dr).sum(axis=0)
+        e, f = w @ dl, w @ dr
         den = a * c - b * b
         with np.errstate(divide="ignore", invalid="ignore"):
             ll = (c * e - b * f) / den
             lr = (b * e - a * f) / den
         # Depth along the optical axis is the ray parameter (the ray's z in the camera is 1).
-        ok = bool(np.all(ll > MIN_DEPTH) and np.all(lr > MIN_DEPTH))
-        pts = 0.5 * (self._centres[0] + ll[:, None] * dl + self._centres[1] + lr[:, None] * dr)
+        ok = bool(ll.min() > MIN_DEPTH and lr.min() > MIN_DEPTH)  # False for NaN too
+        pts = 0.5 * ((dl * ll + dr * lr).T + self._centre_sum)
         return pts, ok
 
 
