@@ -19,6 +19,7 @@ from constrained_servo.geometry.target_goal import (
     critical_beta,
     goal_features,
     goal_features_and_rate,
+    taught_tool_in_target,
     velocity_noise_gain,
 )
 from constrained_servo.robot.target import load_target, parse_motion, pose_matrix
@@ -178,3 +179,21 @@ def test_filter_tuning_on_a_line_at_30_mm_s_under_noise(panda_target, capsys):
     assert rms < 0.05 * np.mean(true_rms)
     # Filtering also smooths s*: below the single-frame noise.
     assert s_rms < sigma_s
+
+
+def test_a_taught_placement_is_the_tool_relative_to_the_target(panda_target):
+    """Teach by showing: the tool at the robot file's goal, the target at its pose, seen by
+    the rig: the taught placement is the file's tool_in_target, and gives the same s*."""
+    from constrained_servo import KinematicState
+
+    setup, spec = panda_target
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    s_tool = setup.rig.features(kin.points_world(setup.points_tool))
+    placement = taught_tool_in_target(setup.rig, s_tool, setup.points_tool, spec.world_T_target)
+    np.testing.assert_allclose(placement, spec.tool_in_target, atol=2e-6)
+    frame = KinematicWorld(setup, noise_px=0.2, seed=4, target=spec).render()
+    seen = TargetEstimator(spec, setup.rig)(*frame.target_tags)
+    taught = taught_tool_in_target(setup.rig, s_tool, setup.points_tool, seen.world_T_target)
+    s_goal = goal_features(setup.rig, seen.world_T_target, taught, setup.points_tool)
+    np.testing.assert_allclose(s_goal, s_tool, atol=1e-6)  # the placement is relative

@@ -42,6 +42,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError, UnknownNameError
+from .pose import estimate_tool_pose
 from .stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
@@ -92,6 +93,26 @@ def goal_features_and_rate(
     Pdot = (P - world_T_target[:3, 3]) @ skew_t + twist[:3]  # v + w x (P - o)
     rate = np.einsum("mcrk,mk->mcr", A, Pdot)
     return pix.reshape(-1), rate.reshape(-1)
+
+
+def taught_tool_in_target(
+    rig: StereoRig, s_tool: ArrayLike, points_tool: ArrayLike, world_T_target: ArrayLike
+) -> FloatArray:
+    """The goal placement target_T_tool (4, 4) [m] as the rig sees it when taught by showing:
+    the tool's pose from its stereo features ``s_tool`` (4m,) [px] (triangulation and a rigid
+    fit) relative to the target's measured pose.
+
+    Raises:
+        PoseEstimationError: the tool's features do not give a pose (see
+            :func:`~constrained_servo.geometry.pose.estimate_tool_pose`).
+    """
+    world_T_tool = estimate_tool_pose(rig, s_tool, points_tool).homogeneous
+    W = np.asarray(world_T_target, float)
+    inv = np.eye(4)
+    inv[:3, :3] = W[:3, :3].T
+    inv[:3, 3] = -W[:3, :3].T @ W[:3, 3]
+    out: FloatArray = inv @ world_T_tool
+    return out
 
 
 class FilteredPose(NamedTuple):
