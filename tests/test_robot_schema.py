@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +134,7 @@ def _run(tmp_path: Path, key: tuple[str, ...], new: Any, capsys: Any) -> tuple[i
 
 def test_the_sweep_covers_every_key_and_kind():
     cases = _all_mutations()
-    assert len({c[0] for c in cases}) == 34  # every value of panda.toml
+    assert len({c[0] for c in cases}) == 40  # every value of panda.toml ([target] included)
     assert len(cases) > 300
 
 
@@ -158,7 +159,10 @@ def test_a_seeded_sweep_of_60_mutations_gives_one_line_and_rc_2(tmp_path, capsys
                 rc == 2
                 and len(lines) == 1
                 and lines[0].startswith("constrained-servo: error: ")
-                and BLAMES.get((*key, kind), ".".join(key)) + ":" in lines[0]
+                # the key, or one row of it (``target.tags[0]:``)
+                and re.search(
+                    re.escape(BLAMES.get((*key, kind), ".".join(key))) + r"(\[\d+\])?:", lines[0]
+                )
             )
         if not ok:
             bad.append(f"{'.'.join(key)} = {new!r} ({kind}): rc {rc}, stderr {err!r}")
@@ -188,11 +192,12 @@ def test_the_mutations_issue_24_found(tmp_path, capsys, key, new, expected):
         load_robot(tmp_path / "mutated.toml")
 
 
-def test_a_valid_target_table_passes_unchecked(tmp_path):
-    text = robot_file("panda").read_text() + '\n[target]\nanything = "the target parser checks"\n'
+def test_the_target_table_is_checked_by_its_parser(tmp_path):
+    assert load_robot("panda").target is not None  # the shipped default target
+    text = robot_file("panda").read_text().replace("[target]\n", '[target]\nanything = "x"\n')
     (tmp_path / "t.toml").write_text(text)
-    setup = load_robot(tmp_path / "t.toml")
-    assert setup.raw["target"] == {"anything": "the target parser checks"}
+    with pytest.raises(RobotConfigError, match=r"t.toml: target.anything: unknown key"):
+        load_robot(tmp_path / "t.toml")
 
 
 def test_a_missing_required_key_is_named(tmp_path):

@@ -133,8 +133,8 @@ def test_load_target_errors_name_the_file(tmp_path):
     f.write_text("[target\n")
     with pytest.raises(RobotConfigError, match="invalid TOML"):
         load_target(f)
-    g = ROBOTS_DIR / "panda_target.toml"
-    with pytest.raises(RobotConfigError, match=r"panda_target\.toml: target\.ids"):
+    g = ROBOTS_DIR / "panda.toml"
+    with pytest.raises(RobotConfigError, match=r"panda\.toml: target\.ids"):
         load_target(g, tool_ids=(10,))
 
 
@@ -210,7 +210,7 @@ def test_rig_error_out_of_range_or_malformed(bad):
 @pytest.mark.parametrize("robot", ["panda", "ur5"])
 def test_default_target_is_seen_by_both_cameras_and_its_goal_is_the_robot_files(robot):
     setup = load_robot(robot)
-    spec = load_target(ROBOTS_DIR / f"{robot}_target.toml", setup.tags.ids)
+    spec = load_target(ROBOTS_DIR / f"{robot}.toml", setup.tags.ids)
     assert not set(spec.ids) & set(setup.tags.ids)
     W = spec.world_T_target
     corners = spec.corner_points() @ W[:3, :3].T + W[:3, 3]

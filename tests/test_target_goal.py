@@ -33,7 +33,7 @@ DT = 0.02  # frame period [s] (50 Hz)
 @pytest.fixture(scope="module")
 def panda_target():
     setup = load_robot("panda")
-    return setup, load_target(ROBOTS_DIR / "panda_target.toml", setup.tags.ids)
+    return setup, load_target(ROBOTS_DIR / "panda.toml", setup.tags.ids)
 
 
 def _moving(W0):

@@ -30,7 +30,7 @@ NOISE_PX = 0.2
 
 def _setup(robot: str):
     setup = load_robot(robot)
-    return setup, load_target(ROBOTS_DIR / f"{robot}_target.toml", setup.tags.ids)
+    return setup, load_target(ROBOTS_DIR / f"{robot}.toml", setup.tags.ids)
 
 
 def _corners(rig: StereoRig, spec, W=None):

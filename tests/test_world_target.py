@@ -38,7 +38,7 @@ def _world(setup, spec, motion=None):
 @pytest.mark.parametrize("robot", ["panda", "ur5"])
 def test_rendered_target_is_detected_with_the_tool_and_its_pose_recovered(robot, capsys):
     setup = load_robot(robot)
-    spec = load_target(ROBOTS_DIR / f"{robot}_target.toml", setup.tags.ids)
+    spec = load_target(ROBOTS_DIR / f"{robot}.toml", setup.tags.ids)
     world = _world(setup, spec)
     try:
         est = TargetEstimator(spec, setup.rig)
@@ -60,7 +60,7 @@ def test_rendered_target_is_detected_with_the_tool_and_its_pose_recovered(robot,
 
 
 def test_the_target_moves_with_its_motion_during_a_run(panda):
-    spec = load_target(ROBOTS_DIR / "panda_target.toml", panda.tags.ids)
+    spec = load_target(ROBOTS_DIR / "panda.toml", panda.tags.ids)
     motion = parse_motion("line:0.0,0.1,0.0", spec.world_T_target)
     world = _world(panda, spec, motion)
     try:
@@ -91,7 +91,7 @@ def test_the_target_moves_with_its_motion_during_a_run(panda):
 
 
 def test_kinematic_world_frames_carry_the_target_tags(panda):
-    spec = load_target(ROBOTS_DIR / "panda_target.toml", panda.tags.ids)
+    spec = load_target(ROBOTS_DIR / "panda.toml", panda.tags.ids)
     motion = parse_motion("circle:0.05,2.0", spec.world_T_target)
     world = KinematicWorld(panda, noise_px=0.2, seed=3, target=spec, motion=motion)
     plain = KinematicWorld(panda, noise_px=0.2, seed=3)
@@ -128,7 +128,7 @@ def test_motion_blur_renders_the_moving_target_over_the_exposure(panda):
     render the target is back at its pose of now."""
     from constrained_servo.world import MujocoWorld, WorldOptions
 
-    spec = load_target(ROBOTS_DIR / "panda_target.toml", panda.tags.ids)
+    spec = load_target(ROBOTS_DIR / "panda.toml", panda.tags.ids)
     motion = parse_motion("line:0.0,0.2,0.0", spec.world_T_target)
     try:
         world = MujocoWorld(

@@ -25,6 +25,7 @@ from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 from ..toml_io import Table, at, key_line
 from .schema import ROBOT_SCHEMA
+from .target import TargetSpec, parse_target
 
 __all__ = [
     "CAMERA_KEYS",
@@ -213,6 +214,8 @@ class RobotSetup:
     raw: dict[str, Any] = field(repr=False)
     tags: TagSpec | None = None
     world: WorldSpec = field(default_factory=WorldSpec)
+    target: TargetSpec | None = None
+    """The object to servo to (``[target]``), or None."""
 
     @property
     def joint_names(self) -> list[str]:
@@ -534,6 +537,11 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
     rig = _rig(raw, path)
     tags = _tags(raw.get("tags", {}), points, loc("tags"))
     world = _world(raw.get("world", {}), model.nv, loc("world"))
+    target = (
+        parse_target(raw["target"], f"{path}: target", tags.ids if tags is not None else ())
+        if "target" in raw
+        else None
+    )
     control = raw.get("control", {})
     return RobotSetup(
         name=raw.get("name", path.stem),
@@ -553,6 +561,7 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
         raw=raw,
         tags=tags,
         world=world,
+        target=target,
     )
 
 

@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import toml_io as tomllib
 from ..exceptions import InvalidInputError, RobotConfigError
+from .schema import TAG_FAMILIES
 
 FloatArray = NDArray[np.float64]
 
@@ -185,8 +186,13 @@ def parse_target(raw: dict[str, Any], where: str, tool_ids: ArrayLike = ()) -> T
             f"{where}.ids: ids {overlap} are the tool's (tool ids {sorted(tool)}); use others"
         )
     size = raw.get("size")
-    if isinstance(size, bool) or not isinstance(size, (int, float)) or not 0 < size < math.inf:
-        raise RobotConfigError(f"{where}.size: expected a tag side > 0 [m], got {size!r}")
+    if isinstance(size, bool) or not isinstance(size, (int, float)) or not 0 < size <= 1.0:
+        raise RobotConfigError(f"{where}.size: expected a tag side in (0, 1] [m], got {size!r}")
+    family = raw.get("family", "tag36h11")
+    if family not in TAG_FAMILIES:
+        raise RobotConfigError(
+            f"{where}.family: expected one of {', '.join(TAG_FAMILIES)}, got {family!r}"
+        )
     tags = raw.get("tags")
     if not isinstance(tags, list) or len(tags) != len(ids):
         n = len(tags) if isinstance(tags, list) else repr(tags)
@@ -217,7 +223,7 @@ def parse_target(raw: dict[str, Any], where: str, tool_ids: ArrayLike = ()) -> T
             raise RobotConfigError(f"{where}.taught: expected a file path, got {raw['taught']!r}")
         taught = Path(raw["taught"])
     return TargetSpec(
-        family=str(raw.get("family", "tag36h11")),
+        family=str(family),
         ids=ids,
         size_m=float(size),
         tag_poses=tag_poses,
