@@ -22,6 +22,7 @@ LAYERS: list[set[str]] = [
     {"compiled"},
     {"controller"},
     {"vision", "world"},
+    {"servo"},
     {"loops", "runtime"},
     {"viz", "interop"},
     {"studies"},
@@ -33,6 +34,7 @@ FORBIDDEN = {
     ("world", "vision"),
     ("world", "controller"),
     ("vision", "controller"),
+    ("servo", "world"),
 }
 #: Public re-export shims at the top of the package, and the package itself.
 TOP = {"__init__", "pink", "control_output", "__main__"}

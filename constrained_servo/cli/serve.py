@@ -217,7 +217,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     from ..loops.image_loop import Measurement
     from ..loops.simulation import make_controller
-    from ..loops.world_run import _with_rig, believed_rig
+    from ..loops.world_run import believed_rig, with_rig
     from ..robot.setup import load_robot
     from ..runtime import MujocoRealtime, OpenCVStereoCamera, ServoRunner
     from ..runtime.drivers import load_driver, load_driver_class
@@ -266,7 +266,7 @@ def _serve(args: argparse.Namespace) -> int:
     if args.rig is not None and not args.rig.is_file():
         raise InvalidInputError(f"--rig: no such file: {args.rig}")
     setup = load_robot(args.robot)
-    believed = _with_rig(setup, believed_rig(setup, args.rig))
+    believed = with_rig(setup, believed_rig(setup, args.rig))
     controller = make_controller(
         believed, args.law, args.gain, 1.0 / args.rate, accelerate=args.accelerate
     )

@@ -14,14 +14,18 @@ validity mask. Timing, as on a real rig:
   J_{tool}(q_k) \dot q_k\, dt` (the image Jacobian at the encoders, through the controller's
   own model of the rig), which removes most of the delay from the loop.
 
-Watchdogs, as a real rig needs them (see ``docs/safety.md``):
+Watchdogs, as a real rig needs them (see ``docs/safety.md``), are those of the servo cycle
+(:class:`~constrained_servo.servo.ServoCycle`, the very object the wall-clock runtime
+drives), with the limits of :class:`CameraTiming` (the cycle's
+:class:`~constrained_servo.servo.ServoPolicy`):
 
 * every frame is checked (:func:`~constrained_servo.vision.frames.check_frame`: the believed
-  rig's image size, uint8, 1 or 3 channels); a refused frame, a None frame or a driver that
-  raises is a *dropped* frame; after :attr:`CameraTiming.max_dropped_frames` in a row the
-  loop ends with status 'stopped-camera-fault';
-* a frame that repeats the last one byte for byte while the arm was commanded to move, or
-  whose capture time does not advance, is not new
+  rig's image size, uint8, 1 or 3 channels); a refused frame, a None frame, a driver that
+  raises or a tracker that raises is a *dropped* frame; after
+  :attr:`CameraTiming.max_dropped_frames` in a row the loop ends with status
+  'stopped-camera-fault';
+* a frame that repeats the last one byte for byte while a non-zero command was in force
+  since that camera's last new frame, or whose capture time does not advance, is not new
   (:class:`~constrained_servo.vision.frames.FrameAge`): the features keep their old capture
   time, which the controller gets as ``features_stamp``; beyond
   :attr:`CameraTiming.feature_age_limit` it stops the arm ('stopped-stale');
@@ -34,12 +38,10 @@ state at the end; the controller never sees it.
 
 from __future__ import annotations
 
-import math
 import time
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,85 +55,42 @@ from ..exceptions import (
     WorldError,
 )
 from ..geometry.stereo import StereoRig
-from ..laws.output import ControlOutput, ControlStatus, CycleInfo
+from ..laws.output import ControlOutput, ControlStatus
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..vision.frames import FrameAge, check_frame
+from ..servo import FrameStatus, Intake, Measure, ServoCycle, ServoPolicy, checked_frame
+from ..servo.policy import AGE_PERIODS, DEFAULT_CAMERA_RATE, DEFAULT_MAX_DROPPED_FRAMES
 from .simulation import Trace, TraceRecorder
+
+if TYPE_CHECKING:
+    from ..runtime.interfaces import World
+
+__all__ = [
+    "DEFAULT_CAMERA_RATE",
+    "DEFAULT_MAX_DROPPED_FRAMES",
+    "DEFAULT_WORLD_DT",
+    "STALE_PERIODS",
+    "CameraTiming",
+    "FrameLog",
+    "Measure",
+    "Measurement",
+    "checked_frame",
+    "simulate_images",
+]
 
 FloatArray = NDArray[np.float64]
 FrameCallback = Callable[[int, Any, FloatArray, NDArray[np.bool_]], None]
 
 #: Control period [s] of image-in-the-loop runs unless given.
 DEFAULT_WORLD_DT = 0.002
-#: Camera rate [Hz] unless given.
-DEFAULT_CAMERA_RATE = 30.0
 #: Camera periods, on top of the latency, that features may age before the controller stops
-#: the arm, unless given: a healthy loop's features are at most latency + one period old
-#: (latency + two after the one repeated frame of a still start), so three periods leave one
-#: lost frame of margin.
-STALE_PERIODS = 3
-#: Dropped frames in a row (refused, None, or the driver raised) after which the loop ends
-#: with status 'stopped-camera-fault', unless given.
-DEFAULT_MAX_DROPPED_FRAMES = 5
+#: the arm, unless given (:data:`constrained_servo.servo.policy.AGE_PERIODS`).
+STALE_PERIODS = AGE_PERIODS
 
-
-@dataclass(frozen=True)
-class CameraTiming:
-    """When frames are taken and when the controller gets them.
-
-    Args:
-        rate_hz: Camera frame rate [Hz].
-        latency_s: Delay from capture to availability [s]; None: one camera period.
-        predict: Advance held features with the commanded motion since capture.
-        max_feature_age_s: Oldest features the controller obeys [s], set on a controller
-            that has no ``max_feature_age`` of its own for the run; None:
-            :data:`STALE_PERIODS` camera periods plus the latency (see
-            :attr:`feature_age_limit`).
-        max_dropped_frames: Dropped frames in a row after which the loop ends with status
-            'stopped-camera-fault' (:data:`DEFAULT_MAX_DROPPED_FRAMES`).
-    """
-
-    rate_hz: float = DEFAULT_CAMERA_RATE
-    latency_s: float | None = None
-    predict: bool = False
-    max_feature_age_s: float | None = None
-    max_dropped_frames: int = DEFAULT_MAX_DROPPED_FRAMES
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise InvalidInputError(f"camera rate [Hz] must be finite and > 0, got {self.rate_hz}")
-        if self.latency_s is not None and not (
-            math.isfinite(self.latency_s) and self.latency_s >= 0
-        ):
-            raise InvalidInputError(f"latency [s] must be finite and >= 0, got {self.latency_s}")
-        age = self.max_feature_age_s
-        if age is not None and not (math.isfinite(age) and age > 0):
-            raise InvalidInputError(
-                f"max_feature_age_s [s] must be finite and > 0 (or None), got {age}"
-            )
-        if not (isinstance(self.max_dropped_frames, int) and self.max_dropped_frames >= 1):
-            raise InvalidInputError(
-                f"max_dropped_frames must be an integer >= 1, got {self.max_dropped_frames!r}"
-            )
-
-    @property
-    def period(self) -> float:
-        """Camera period [s]."""
-        return 1.0 / self.rate_hz
-
-    @property
-    def latency(self) -> float:
-        """Latency [s] (one camera period by default)."""
-        return self.period if self.latency_s is None else float(self.latency_s)
-
-    @property
-    def feature_age_limit(self) -> float:
-        """Oldest features obeyed [s]: ``max_feature_age_s``, or :data:`STALE_PERIODS`
-        periods plus the latency (133 ms at 30 Hz with the default latency)."""
-        if self.max_feature_age_s is not None:
-            return float(self.max_feature_age_s)
-        return STALE_PERIODS * self.period + self.latency
+#: When frames are taken and when the controller gets them: the servo cycle's limits
+#: (:class:`~constrained_servo.servo.ServoPolicy`: ``rate_hz``, ``latency_s``, ``predict``,
+#: ``max_feature_age_s``, ``max_dropped_frames``, ...), under the image loop's name.
+CameraTiming = ServoPolicy
 
 
 class Measurement:
@@ -206,42 +165,7 @@ class Measurement:
         return res.s, res.valid
 
 
-Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
-
-
-def checked_frame(frame: Any, rig: StereoRig) -> tuple[Any, dict[str, NDArray[Any]]]:
-    """The frame with its images checked against the rig, and what a frozen camera repeats.
-
-    A stereo frame (``left``, ``right``) has each image checked by
-    :func:`~constrained_servo.vision.frames.check_frame` against its camera of ``rig`` (the
-    rig the controller believes: the one the images must match); a
-    :class:`~constrained_servo.world.kinematic.FeatureFrame` (features instead of pixels) has
-    its features watched instead; any other frame passes unchecked.
-
-    Returns:
-        The frame (a (H, W, 1) image replaced by its (H, W) view) and, per watched camera
-        name, the array whose exact repetition marks a frame that is not new.
-
-    Raises:
-        InvalidInputError, ShapeError: A None frame, or an image :func:`check_frame` refuses.
-    """
-    if frame is None:
-        raise InvalidInputError("expected a stereo frame, got None (the camera delivered nothing)")
-    if hasattr(frame, "left") or hasattr(frame, "right"):
-        left = check_frame(getattr(frame, "left", None), rig.left.width, rig.left.height, "left")
-        right = check_frame(
-            getattr(frame, "right", None), rig.right.width, rig.right.height, "right"
-        )
-        if (left is not frame.left or right is not frame.right) and hasattr(frame, "_replace"):
-            frame = frame._replace(left=left, right=right)
-        return frame, {"left": left, "right": right}
-    features = getattr(frame, "features", None)
-    if features is not None:
-        return frame, {"features": np.asarray(features)}
-    return frame, {}
-
-
-def _capture_time(world: Any, frame: Any, t: float) -> float:
+def _capture_time(world: World, frame: Any, t: float) -> float:
     """The frame's capture time on the loop's clock [s]: its ``time_s`` (on the world's clock)
     shifted by the world's clock offset, so a late or frozen stamp stays late; t without one."""
     stamp = getattr(frame, "time_s", None)
@@ -251,7 +175,9 @@ def _capture_time(world: Any, frame: Any, t: float) -> float:
     return t + (float(stamp) - float(now)) if now is not None else float(stamp)
 
 
-def _goal_features(world: Any, measure: Measure, q_goal: FloatArray, rig: StereoRig) -> FloatArray:
+def _goal_features(
+    world: World, measure: Measure, q_goal: FloatArray, rig: StereoRig
+) -> FloatArray:
     world.reset(q_goal)
     if hasattr(measure, "reset"):
         measure.reset()  # the goal and the start are different scenes for a tracker
@@ -266,10 +192,71 @@ def _goal_features(world: Any, measure: Measure, q_goal: FloatArray, rig: Stereo
     return s_goal
 
 
+@dataclass
+class FrameLog:
+    """The image loop's record of its frames, one entry per captured frame (the trace's
+    frame keys, see :meth:`extra`).
+
+    Args:
+        m: Number of control points.
+    """
+
+    m: int
+    time_s: list[float] = field(default_factory=list)
+    """Capture time of each frame [s] (``frame_time_s``)."""
+    wall_s: list[float] = field(default_factory=list)
+    """Render and intake (checks, tracker) of each frame, wall clock [s] (``frame_wall_s``)."""
+    status: list[str] = field(default_factory=list)
+    """'new', 'repeated', 'skewed' or 'dropped' (``frame_status``)."""
+    detected: list[list[bool]] = field(default_factory=list)
+    """The (m,) mask of each frame; a repeated frame's is its last features' (``detected``)."""
+    ambiguous_ids: list[list[int]] = field(default_factory=list)
+    """Ids left out as seen twice in an image, per frame (``ambiguous_ids``)."""
+    faults: list[tuple[int, str]] = field(default_factory=list)
+    """(frame index, why) of each dropped frame (``frame_faults``)."""
+
+    def __len__(self) -> int:
+        return len(self.time_s)
+
+    def add(
+        self,
+        t: float,
+        intake: Intake,
+        wall: float,
+        valid: NDArray[np.bool_] | None,
+        ambiguous: list[int],
+    ) -> None:
+        """One frame captured at ``t`` [s]: what the cycle's intake did with it."""
+        status = intake.status
+        self.time_s.append(t)
+        self.wall_s.append(wall)
+        self.status.append(status.value)
+        used = status in (FrameStatus.NEW, FrameStatus.REPEATED) and valid is not None
+        self.detected.append(valid.tolist() if used and valid is not None else [False] * self.m)
+        self.ambiguous_ids.append(ambiguous if used else [])
+        if status is FrameStatus.DROPPED:
+            self.faults.append((len(self.time_s) - 1, intake.why or ""))
+
+    def extra(self) -> dict[str, Any]:
+        """The frame keys of the trace (``Trace.extra``), JSON-ready."""
+        det = np.asarray(self.detected, bool)
+        return {
+            "detected": self.detected,
+            "ambiguous_ids": self.ambiguous_ids,
+            "frame_time_s": self.time_s,
+            "frame_wall_s": self.wall_s,
+            "frame_status": self.status,
+            "frame_faults": [list(f) for f in self.faults],
+            "frames_dropped": len(self.faults),
+            "frames_repeated": self.status.count(FrameStatus.REPEATED.value),
+            "detected_fraction": float(det.mean()) if det.size else 0.0,
+        }
+
+
 def simulate_images(
     setup: RobotSetup,
     controller: StereoServoController,
-    world: Any,
+    world: World,
     steps: int,
     q_start: ArrayLike | None = None,
     q_goal: ArrayLike | None = None,
@@ -281,20 +268,24 @@ def simulate_images(
 ) -> Trace:
     """Servo the world's arm from the images of its cameras.
 
+    The loop drives a :class:`~constrained_servo.servo.ServoCycle` on the simulated clock:
+    each frame is taken at its capture (checks, freshness, tracker), its features are held
+    from ``timing.latency`` later, and each control cycle commands what the cycle decides.
     Each frame is checked against the controller's rig (:func:`checked_frame`); a refused
-    frame, a None frame or a ``render()`` that raises is dropped, and after
+    frame, a None frame, a ``render()`` or a tracker that raises is dropped, and after
     ``timing.max_dropped_frames`` in a row the loop commands zero and ends (status
     'stopped-camera-fault'). The controller gets each frame's capture time as
-    ``features_stamp`` and the simulated time as ``now``; a controller without a
-    ``max_feature_age`` gets ``timing.feature_age_limit`` for the run (restored after), so a
-    frozen camera (frames not new, :class:`~constrained_servo.vision.frames.FrameAge`) stops
-    the arm ('stopped-stale'). Whatever ends the loop, its last act on the world is
-    ``world.command(zeros)``.
+    ``features_stamp`` and the simulated time as ``now``; its ``max_feature_age`` for the
+    run is ``timing.max_feature_age_s`` when given, else its own, else
+    ``timing.feature_age_limit`` (restored after), so a frozen camera (frames not new,
+    :class:`~constrained_servo.vision.frames.FrameAge`) stops the arm ('stopped-stale').
+    Whatever ends the loop, its last act on the world is ``world.command(zeros)``.
 
     Args:
         setup: The robot setup (tags, start, goal).
         controller: A controller for ``setup``'s model, built with the rig it believes.
-        world: The plant and renderer (a :class:`~constrained_servo.world.MujocoWorld`).
+        world: The plant and renderer (a :class:`~constrained_servo.world.MujocoWorld`, or
+            anything of the :class:`~constrained_servo.runtime.interfaces.World` protocol).
         steps: Control cycles of ``controller.dt``.
         q_start: Start configuration [rad] (default the setup's).
         q_goal: Configuration at which the goal images are rendered [rad].
@@ -309,14 +300,15 @@ def simulate_images(
     Returns:
         The trace: every key of :func:`~constrained_servo.simulate`'s, with the true
         features (the true rig's projection of the world's points) in ``features``, plus
-        ``world``, ``camera_rate_hz``, ``latency_s``, per frame ``detected`` (the mask),
-        ``frame_time_s`` (capture time [s]), ``frame_wall_s`` (render + detection [s]) and
-        ``frame_status`` ('new', 'repeated' or 'dropped'), ``frame_faults`` ([index, why]
-        of each dropped frame), ``frames_dropped``, ``frames_repeated``,
-        ``ambiguous_ids`` (ids left out as seen twice in an image, a list per frame),
-        ``detected_fraction``, ``max_feature_age_s`` and ``max_dropped_frames`` (the limits
-        in force) and ``end_reason`` (None for a run of every step). A camera fault ends the
-        trace early: its last status is 'stopped-camera-fault'.
+        ``world``, ``camera_rate_hz``, ``latency_s``, the frame keys of :class:`FrameLog`
+        (per frame ``detected`` (the mask), ``frame_time_s`` (capture time [s]),
+        ``frame_wall_s`` (render + intake [s]) and ``frame_status`` ('new', 'repeated' or
+        'dropped'), ``frame_faults`` ([index, why] of each dropped frame),
+        ``frames_dropped``, ``frames_repeated``, ``ambiguous_ids`` (ids left out as seen
+        twice in an image, a list per frame), ``detected_fraction``),
+        ``max_feature_age_s`` and ``max_dropped_frames`` (the limits in force) and
+        ``end_reason`` (None for a run of every step). A camera fault ends the trace early:
+        its last status is 'stopped-camera-fault'.
 
     Raises:
         LoopAbortedError: Something other than the package raised inside the loop (a
@@ -332,11 +324,8 @@ def simulate_images(
     qg = setup.q_goal if q_goal is None else kin.check_configuration(q_goal, "goal")
     if measure is None:
         measure = getattr(world, "measure", None) or Measurement(setup)
-    own_age = controller.max_feature_age is None
     failure: BaseException | None = None
     try:
-        if own_age:
-            controller.max_feature_age = timing.feature_age_limit
         return _servo(
             setup, controller, world, steps, qs, qg, timing, on_step, on_frame, progress, measure
         )
@@ -354,12 +343,10 @@ def simulate_images(
         failure = e
         raise
     finally:
-        if own_age:
-            controller.max_feature_age = None
         _stop(world, setup.model.nv, failure)
 
 
-def _stop(world: Any, nv: int, failure: BaseException | None) -> None:
+def _stop(world: World, nv: int, failure: BaseException | None) -> None:
     """The loop's last act: zero joint velocities commanded to the world."""
     try:
         world.command(np.zeros(nv))
@@ -375,7 +362,7 @@ def _stop(world: Any, nv: int, failure: BaseException | None) -> None:
 def _servo(
     setup: RobotSetup,
     controller: StereoServoController,
-    world: Any,
+    world: World,
     steps: int,
     qs: FloatArray,
     qg: FloatArray,
@@ -386,12 +373,43 @@ def _servo(
     measure: Measure,
 ) -> Trace:
     """The loop of :func:`simulate_images` (its caller owns the stop and the errors)."""
-    true_rig: StereoRig = world.rig
-    rig = controller.rig  # the frames must be of the cameras the controller was calibrated for
-    dt = controller.dt
-    nv = setup.model.nv
+    s_goal = _goal_features(world, measure, qg, controller.rig)
+    cycle = ServoCycle(controller, s_goal, measure, timing, timer=time.perf_counter)
+    try:
+        return _drive(setup, cycle, world, steps, qs, timing, on_step, on_frame, progress)
+    finally:
+        cycle.release()
 
-    s_goal = _goal_features(world, measure, qg, rig)
+
+def _take_frame(cycle: ServoCycle, world: World, t: float, latency: float) -> tuple[Intake, float]:
+    """Render the frame of time ``t`` [s] and hand it to the cycle (held from
+    ``t + latency``); what the intake did, and the wall time of render and intake [s]."""
+    w0 = time.perf_counter()
+    try:
+        raw = world.render()
+    except Exception as e:  # noqa: BLE001 -- whatever a driver raises drops its frame
+        intake = cycle.drop(f"the camera raised {type(e).__name__}: {e}")
+    else:
+        c = _capture_time(world, raw, t)
+        intake = cycle.take(raw, t, capture=(c, c), available_at=t + latency)
+    return intake, time.perf_counter() - w0
+
+
+def _drive(
+    setup: RobotSetup,
+    cycle: ServoCycle,
+    world: World,
+    steps: int,
+    qs: FloatArray,
+    timing: CameraTiming,
+    on_step: Callable[[int, FloatArray, ControlOutput], None] | None,
+    on_frame: FrameCallback | None,
+    progress: bool,
+) -> Trace:
+    """The simulated clock around the cycle: frames due, encoders, commands, the world."""
+    controller, measure = cycle.controller, cycle.measure
+    true_rig: StereoRig = world.rig
+    dt = controller.dt
     goal_points = world.points_world()
     goal_tool = world.tool_pose().translation.copy()
     world.reset(qs)
@@ -400,101 +418,39 @@ def _servo(
 
     m = len(setup.points_tool)
     rec = TraceRecorder(setup, steps, defaults={"dropped": []})
-    extra = rec.extra
-    detected: list[list[bool]] = []
-    ambiguous: list[list[int]] = []
-    frame_times: list[float] = []
-    frame_wall: list[float] = []
-    frame_status: list[str] = []
-    faults: list[tuple[int, str]] = []
-    freshness = FrameAge(("left", "right", "features"))
-    last: tuple[FloatArray, NDArray[np.bool_]] | None = None  # the last frame's measurement
-    queued_stamp = -math.inf  # capture time of the newest frame sent toward the controller
-    dropped_run = 0
-    # A non-zero command since the last new frame: a repeated image is then a freeze. Not
-    # "since the last frame": after a stale stop a re-stamped frozen image would count as
-    # new again and drive the arm on old features, stop, and drive again.
-    moved = False
+    log = FrameLog(m)
+    last_valid: NDArray[np.bool_] | None = None  # the last tracked frame's mask
+    last_s: FloatArray = np.full(4 * m, np.nan)
     end_reason: str | None = None
     n_cycles = steps
-
-    pending: deque[tuple[float, float, FloatArray, NDArray[np.bool_]]] = deque()
-    increments: deque[tuple[float, FloatArray]] = deque()  # (time, J_q qdot dt) for prediction
-    held: FloatArray = np.full(4 * m, np.nan)
-    held_capture = -math.inf
     next_frame = 0.0
     bar = _progress(steps, progress)
     for k in range(steps + 1):
         t = k * dt
         # Capture every frame due by now (the world's state is that of time t).
         while next_frame <= t + 1e-12:
-            index = len(frame_times)
-            frame_times.append(t)
+            index = len(log)
             next_frame += timing.period
-            w0 = time.perf_counter()
-            fault: str | None = None
-            try:
-                raw = world.render()
-            except Exception as e:  # noqa: BLE001 -- whatever a driver raises drops its frame
-                fault = f"the camera raised {type(e).__name__}: {e}"
-            else:
-                try:
-                    frame, watched = checked_frame(raw, rig)
-                except InvalidInputError as e:
-                    fault = f"refused: {e}"
-            if fault is not None:
-                dropped_run += 1
-                faults.append((index, fault))
-                frame_status.append("dropped")
-                detected.append([False] * m)
-                ambiguous.append([])
-                frame_wall.append(time.perf_counter() - w0)
-                continue
-            dropped_run = 0
-            capture = _capture_time(world, frame, t)
-            fresh = [
-                freshness.observe(name, img, capture, at_rest=not moved)
-                for name, img in watched.items()
-            ]
-            stamp = min((freshness.stamp(name) for name in watched), default=capture)
-            if last is None or any(fresh) or not watched:
-                last = measure(frame)
-            s_f, valid = last
-            frame_wall.append(time.perf_counter() - w0)
-            detected.append(valid.tolist())
-            ambiguous.append(list(getattr(measure, "ambiguous_ids", [])))
-            if stamp > queued_stamp:
-                pending.append((t + timing.latency, stamp, s_f, valid))
-                queued_stamp = stamp
-                moved = False
-                frame_status.append("new")
-            else:
-                frame_status.append("repeated")
-            if on_frame is not None:
-                on_frame(index, frame, s_f, valid)
-        while pending and pending[0][0] <= t + 1e-12:
-            _, held_capture, held, _ = pending.popleft()
+            intake, wall = _take_frame(cycle, world, t, timing.latency)
+            if intake.features is not None:
+                last_s, last_valid = intake.features.s, intake.features.valid
+            used = intake.status in (FrameStatus.NEW, FrameStatus.REPEATED)
+            ambiguous = list(getattr(measure, "ambiguous_ids", [])) if used else []
+            log.add(t, intake, wall, last_valid, ambiguous)
+            if used and on_frame is not None and last_valid is not None:
+                on_frame(index, intake.frame, last_s, last_valid)
         q = world.q
         pts = world.points_world()
         rec.state(k, q, pts, world.tool_pose().translation, true_rig.features(pts, check=False))
         if k == steps:
             break
-        if dropped_run >= timing.max_dropped_frames:
-            end_reason = (
-                f"{dropped_run} frames dropped in a row (max_dropped_frames "
-                f"{timing.max_dropped_frames}); the last: {faults[-1][1]}"
-            )
-            out = ControlOutput(
-                qdot=np.zeros(nv),
-                screw=np.zeros(6),
-                error=np.zeros(4 * m),
-                at_limit=np.zeros(0, dtype=np.intp),
-                info=CycleInfo(stop_reason=end_reason),
-                status=ControlStatus.STOPPED_CAMERA_FAULT,
-            )
-            rec.output(k, out, 0.0)
-            world.command(out.qdot)
-            world.advance(dt)
+        t0 = time.perf_counter()
+        out = cycle.command(q, t)
+        rec.output(k, out, time.perf_counter() - t0)
+        world.command(out.qdot)
+        world.advance(dt)
+        if out.status is ControlStatus.STOPPED_CAMERA_FAULT:  # the loop ends on it
+            end_reason = out.info.stop_reason if out.info is not None else None
             pts = world.points_world()
             rec.state(
                 k + 1,
@@ -507,57 +463,23 @@ def _servo(
                 on_step(k, q, out)
             n_cycles = k + 1
             break
-        s_meas = held
-        if timing.predict and np.isfinite(held).any():
-            while increments and increments[0][0] < held_capture - 1e-12:
-                increments.popleft()
-            if increments:
-                s_meas = held + np.sum([inc for _, inc in increments], axis=0)
-        t0 = time.perf_counter()
-        # nothing has arrived yet: no stamp (the controller stops for want of points)
-        stamp_k = None if held_capture == -math.inf else held_capture
-        out = controller.compute(q, s_meas, s_goal, features_stamp=stamp_k, now=t)
-        rec.output(k, out, time.perf_counter() - t0)
-        if timing.predict:
-            increments.append((t, _image_motion(controller, out.qdot) * dt))
-        world.command(out.qdot)
-        moved = moved or bool(np.any(out.qdot != 0.0))
-        world.advance(dt)
         if on_step is not None:
             on_step(k, q, out)
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
-    det = np.asarray(detected, bool)
-    extra.update(
+    rec.extra.update(
         world=getattr(world, "name", "mujoco"),
         camera_rate_hz=timing.rate_hz,
         latency_s=timing.latency,
         predict=timing.predict,
-        detected=detected,
-        ambiguous_ids=ambiguous,
-        frame_time_s=frame_times,
-        frame_wall_s=frame_wall,
-        frame_status=frame_status,
-        frame_faults=[list(f) for f in faults],
-        frames_dropped=len(faults),
-        frames_repeated=frame_status.count("repeated"),
-        detected_fraction=float(det.mean()) if det.size else 0.0,
+        **log.extra(),
         max_feature_age_s=controller.max_feature_age,
         max_dropped_frames=timing.max_dropped_frames,
         end_reason=end_reason,
     )
-    return rec.trace(n_cycles, controller, s_goal, goal_tool, goal_points)
-
-
-def _image_motion(controller: StereoServoController, qdot: FloatArray) -> FloatArray:
-    """ds/dt [px/s] that qdot causes, by the controller's model at its last kinematics."""
-    kin = controller.kin
-    fj = controller.rig.features_and_jacobian(
-        kin.points_world(controller.points_tool), kin.tool_position, check=False
-    )
-    return fj.jacobian @ (kin.tool_jacobian @ qdot)
+    return rec.trace(n_cycles, controller, cycle.s_goal, goal_tool, goal_points)
 
 
 def _progress(steps: int, show: bool) -> Any:

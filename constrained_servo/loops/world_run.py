@@ -149,7 +149,7 @@ def run_in_world(
     try:
         if settings.fundamental == "estimated":
             rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings, rig))
-        believed = _with_rig(setup, rig)
+        believed = with_rig(setup, rig)
         options = {"gate": settings.gate, **(controller_options or {})}
         controller = make_controller(
             believed, law, gain, DEFAULT_WORLD_DT if dt is None else dt, **options
@@ -211,7 +211,8 @@ def _estimated_fundamental(
     return estimate_fundamental(pl, pr)
 
 
-def _with_rig(setup: RobotSetup, rig: StereoRig) -> RobotSetup:
+def with_rig(setup: RobotSetup, rig: StereoRig) -> RobotSetup:
+    """The setup with ``rig`` in place of its own (the rig a controller believes)."""
     import dataclasses
 
     return dataclasses.replace(setup, rig=rig)

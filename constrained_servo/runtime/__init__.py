@@ -1,8 +1,10 @@
 """A wall-clock runtime: camera and robot interfaces, the servo loop, its adapters and logs.
 
-* :class:`StereoCamera` and :class:`Robot`: the two protocols a rig implements;
+* :class:`StereoCamera` and :class:`Robot`: the two protocols a rig implements (and
+  :class:`World`, the one a simulated world implements for the image loop);
 * :class:`ServoRunner`: detection in its own thread, control at a fixed rate on
-  ``time.monotonic``, the feature-age, skew and camera-fault stops, ``robot.stop()`` at the end;
+  ``time.monotonic``, both driving one :class:`~constrained_servo.servo.ServoCycle` (the
+  feature-age, skew and camera-fault stops), ``robot.stop()`` at the end;
 * :class:`ProcessMeasure`: the tag tracker in a worker process, off the control loop's GIL;
 * :class:`OpenCVStereoCamera` (two ``cv2.VideoCapture``: devices, files, URLs) and
   :class:`MujocoRealtime` (the simulated world in wall-clock time, in a process of its own,
@@ -16,7 +18,7 @@ imports it.
 from __future__ import annotations
 
 from .detection_process import ProcessMeasure
-from .interfaces import JointReading, Robot, StampedStereoFrame, StereoCamera
+from .interfaces import JointReading, Robot, StampedStereoFrame, StereoCamera, World
 from .mujoco_realtime import MujocoRealtime
 from .opencv_camera import OpenCVStereoCamera
 from .runner import CycleRecord, Features, RunSummary, ServoRunner
@@ -36,4 +38,5 @@ __all__ = [
     "ServoRunner",
     "StampedStereoFrame",
     "StereoCamera",
+    "World",
 ]

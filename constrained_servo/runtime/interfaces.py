@@ -1,16 +1,23 @@
-"""What the runtime needs from a stereo camera and from a robot: two small protocols.
+"""What the runtime needs from a stereo camera and from a robot, and what the simulated image
+loop needs from a world: three small protocols.
 
-Every time here is on ``time.monotonic()`` [s]: the capture times of the images, the time of
-an encoder reading and the control loop's own clock, so that the age of the features and
-the prediction from their capture time compare like with like.
+Every time of the camera and robot protocols is on ``time.monotonic()`` [s]: the capture
+times of the images, the time of an encoder reading and the control loop's own clock, so
+that the age of the features and the prediction from their capture time compare like with
+like.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:
+    import pinocchio as pin
+
+    from ..geometry.stereo import StereoRig
 
 FloatArray = NDArray[np.float64]
 
@@ -79,6 +86,49 @@ class Robot(Protocol):
 
     def stop(self) -> None:
         """Command zero velocity (the arm holds where it is)."""
+
+
+@runtime_checkable
+class World(Protocol):
+    """The plant and the image source of the simulated image loop
+    (:func:`~constrained_servo.loops.image_loop.simulate_images`): a
+    :class:`~constrained_servo.world.MujocoWorld`, a
+    :class:`~constrained_servo.world.kinematic.KinematicWorld`, or a test's fake.
+
+    The loop reads only its encoders (:attr:`q`) and its frames (:meth:`render`); the true
+    points, tool pose and rig give the trace its truth. A world may also have a ``measure``
+    (frame -> features, mask: the tracker of its frames) and a ``name``.
+    """
+
+    rig: StereoRig
+    """The true rig (the cameras that render the frames)."""
+
+    def reset(self, q: ArrayLike) -> None:
+        """Joint positions [rad], zero command, time 0."""
+
+    def command(self, qdot: ArrayLike) -> None:
+        """Joint velocities (nv,) [rad/s], held until the next command."""
+
+    def advance(self, duration: float) -> None:
+        """Advance the simulation by ``duration`` [s]."""
+
+    def render(self) -> Any:
+        """The stereo frame of now (``left``/``right`` images, or ``features``), with its
+        capture time ``time_s`` [s] on the world's clock."""
+
+    @property
+    def q(self) -> FloatArray:
+        """Joint encoders [rad]."""
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+
+    def points_world(self) -> FloatArray:
+        """True control points in the world, (m, 3) [m]."""
+
+    def tool_pose(self) -> pin.SE3:
+        """True world_T_tool."""
 
 
 #: Method names each protocol needs (what a ``--robot-driver``/``--camera-driver`` class is

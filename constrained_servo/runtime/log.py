@@ -511,7 +511,7 @@ def replay(
     """
     from ..loops.image_loop import Measurement
     from ..loops.simulation import make_controller
-    from ..loops.world_run import _with_rig, believed_rig
+    from ..loops.world_run import believed_rig, with_rig
     from ..robot.setup import load_robot
 
     run = log if isinstance(log, RunLog) else read_log(log)
@@ -519,7 +519,7 @@ def replay(
     try:
         setup = load_robot(cfg["robot"])
         rig_file = cfg.get("rig_file")
-        believed = _with_rig(
+        believed = with_rig(
             setup, believed_rig(setup, None if rig_file is None else Path(rig_file))
         )
         use_law = cfg["law"] if law is None else law

@@ -1,21 +1,24 @@
 r"""The wall-clock servo loop: a detection thread and a fixed-rate control loop.
 
 :class:`ServoRunner` drives a :class:`~constrained_servo.runtime.interfaces.Robot` from the
-images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
+images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera` through one
+:class:`~constrained_servo.servo.ServoCycle` (the object the simulated image loop drives
+too), which holds every check, watchdog and prediction; the runner owns the threads, the
+clock and the devices:
 
-* a **detection thread** takes the newest stereo pair, refuses it when its two capture times
-  are too far apart (skew), its images are not what the rig expects or they repeat the last
-  ones byte for byte (a frozen driver), runs the tag tracker (in the thread, or handed to a
-  worker process: :class:`~constrained_servo.runtime.detection_process.ProcessMeasure`) and
-  publishes the features stamped with their capture time. The control loop never waits
-  for it: it reads the last published features;
+* a **detection thread** takes the newest stereo pair and hands it to the cycle's intake
+  (:meth:`~constrained_servo.servo.ServoCycle.take`: skew, frame checks, a frozen driver's
+  repeated bytes, the tag tracker, in the thread or handed to a worker process:
+  :class:`~constrained_servo.runtime.detection_process.ProcessMeasure`), which publishes
+  the features stamped with their capture time. The control loop never waits for it: it
+  reads the last published features;
 * the **control loop** runs on ``time.monotonic`` at the controller's period (sleep, then a
   short spin to the deadline; deadlines a cycle overran are counted as misses, not caught up
-  in a burst). Each cycle reads the encoders, advances the features by the image motion the
-  commands sent since their capture should have caused (as
-  :func:`~constrained_servo.loops.image_loop.simulate_images` does with ``predict``), and
-  passes their capture time as ``features_stamp`` so that the controller's
-  ``max_feature_age`` turns a frozen camera into its defined stop;
+  in a burst). Each cycle reads the encoders and commands what the cycle decides
+  (:meth:`~constrained_servo.servo.ServoCycle.command`: the held features advanced by the
+  image motion the commands since their capture should have caused, their capture time as
+  ``features_stamp`` so that the controller's ``max_feature_age`` turns a frozen camera
+  into its defined stop);
 * persistent skew gives status 'stopped-desync', persistent camera failures
   'stopped-camera-fault' (zero velocity both);
 * whatever happens (end of the run, Ctrl-C, an exception), the robot gets a zero command and
@@ -24,7 +27,6 @@ images of a :class:`~constrained_servo.runtime.interfaces.StereoCamera`:
 
 from __future__ import annotations
 
-import bisect
 import math
 import sys
 import threading
@@ -38,44 +40,45 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..controller.controller import StereoServoController
-from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError, ShapeError
-from ..laws.output import ControlOutput, ControlStatus, CycleInfo
-from ..loops.image_loop import _image_motion  # the prediction of simulate_images, shared
+from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError
+from ..laws.output import ControlOutput
 from ..robot.setup import RobotSetup
-from ..vision.frames import FrameAge, check_frame
+from ..servo import (
+    Features,
+    FrameStatus,
+    Measure,
+    MotionIntegral,
+    ServoCycle,
+    ServoPolicy,
+)
+from ..servo.policy import AGE_PERIODS, SKEW_PERIODS
+from ..vision.frames import check_frame
 from .hygiene import LoopHygiene, set_fifo
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
-from .watchdog import Clock, FixedRate, FrameMonitor, Sleep
+from .watchdog import Clock, FixedRate, Sleep
+
+__all__ = [
+    "AGE_PERIODS",
+    "HISTORY",
+    "SKEW_PERIODS",
+    "SWITCH_INTERVAL_S",
+    "CycleRecord",
+    "Features",
+    "Measure",
+    "MotionIntegral",
+    "RunRecorder",
+    "RunSummary",
+    "ServoRunner",
+    "check_pair",
+]
 
 FloatArray = NDArray[np.float64]
-Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
 
-#: Features older than this many camera periods (plus the latency) are not obeyed, by default.
-AGE_PERIODS = 3.0
-#: Largest skew of a usable pair, by default, as a fraction of the camera period.
-SKEW_PERIODS = 0.5
 #: Cycles (and pairs) whose timing a runner keeps for statistics: the last ~hour at 250 Hz.
 HISTORY = 1_000_000
 #: GIL switch interval [s] during a run: a thread woken at its deadline waits at most this
 #: long for a thread running Python code (Python's default, 5 ms, is longer than a cycle).
 SWITCH_INTERVAL_S = 2e-4
-
-
-class Features(NamedTuple):
-    """Features published by the detection thread."""
-
-    s: FloatArray
-    """(4m,) features [px], NaN where a point is lost."""
-    valid: NDArray[np.bool_]
-    """(m,) points seen in both images."""
-    stamp: float
-    """Capture time of the pair [s] (the older of its two images)."""
-    seq: int
-    """The pair's sequence number."""
-    detected_at: float
-    """When detection finished [s]."""
-    received_at: float = math.nan
-    """When the detection thread took the pair from the camera [s] (its arrival)."""
 
 
 class CycleRecord(NamedTuple):
@@ -206,49 +209,6 @@ def check_pair(
     return (check_frame(frame.left, wl, hl, "left"), check_frame(frame.right, wr, hr, "right"))
 
 
-class MotionIntegral:
-    """The image motion the commands should have caused: the integral over time of
-    J(q_k) J_tool(q_k) qdot_k [px/s], each command in force from its cycle to the next.
-
-    Kept as the running integral at each command time, so that the motion between a capture
-    and now is two interpolations and a difference, whatever the number of cycles between.
-    Commands older than ``horizon`` [s] are forgotten (features that old are not obeyed).
-    """
-
-    def __init__(self, horizon: float) -> None:
-        self.horizon = float(horizon)
-        self._t: deque[float] = deque()
-        self._integral: deque[FloatArray] = deque()
-        self._rate: deque[FloatArray] = deque()
-
-    def __len__(self) -> int:
-        return len(self._t)
-
-    def add(self, t: float, rate: FloatArray) -> None:
-        """The command of time ``t`` [s] moves the features at ``rate`` [px/s] from now on."""
-        if self._t:
-            integral = self._integral[-1] + self._rate[-1] * (t - self._t[-1])
-        else:
-            integral = np.zeros_like(rate)
-        self._t.append(float(t))
-        self._integral.append(integral)
-        self._rate.append(rate)
-        while len(self._t) > 1 and self._t[1] <= t - self.horizon:
-            self._t.popleft()
-            self._integral.popleft()
-            self._rate.popleft()
-
-    def _at(self, t: float) -> FloatArray:
-        k = max(bisect.bisect_right(self._t, t) - 1, 0)  # before the first command: none
-        return self._integral[k] + self._rate[k] * max(t - self._t[k], 0.0)
-
-    def since(self, stamp: float, now: float) -> FloatArray | None:
-        """Image motion [px] between ``stamp`` and ``now`` [s]; None before any command."""
-        if not self._t:
-            return None
-        return self._at(now) - self._at(stamp)
-
-
 class ServoRunner:
     """Servo a robot from a stereo camera in wall-clock time.
 
@@ -316,11 +276,6 @@ class ServoRunner:
     ) -> None:
         self.controller = controller
         self.camera, self.robot = camera, robot
-        m = controller.m
-        goal = np.asarray(s_goal, dtype=float)
-        if goal.shape != (4 * m,) or not np.all(np.isfinite(goal)):
-            raise ShapeError(f"s_goal must be a finite vector of length {4 * m}, got {goal.shape}")
-        self.s_goal = goal
         if measure is None:
             if setup is None:
                 raise InvalidInputError(
@@ -346,27 +301,27 @@ class ServoRunner:
         """The control thread's scheduler in the last run (or why SCHED_FIFO was refused)."""
         self.detection_scheduling = "normal"
         """The detection thread's (SCHED_FIFO one below the control thread's, if any)."""
-        if latency_s is not None and not (math.isfinite(latency_s) and latency_s >= 0):
-            raise InvalidInputError(f"latency_s [s] must be finite and >= 0, got {latency_s}")
-        self.camera_rate_hz = float(camera_rate_hz)
-        camera_period = 1.0 / self.camera_rate_hz
-        self.latency_s = camera_period if latency_s is None else float(latency_s)
-        if max_feature_age is not None:
-            if not (math.isfinite(max_feature_age) and max_feature_age > 0):
-                raise InvalidInputError(
-                    f"max_feature_age [s] must be finite and > 0, got {max_feature_age}"
-                )
-            controller.max_feature_age = float(max_feature_age)
-        elif controller.max_feature_age is None:
-            controller.max_feature_age = AGE_PERIODS * camera_period + self.latency_s
-        self.max_feature_age = float(controller.max_feature_age)
-        self.monitor = FrameMonitor(
-            SKEW_PERIODS * camera_period if max_skew_s is None else max_skew_s,
-            desync_after,
-            fault_after,
+        self.policy = ServoPolicy(
+            rate_hz=float(camera_rate_hz),
+            latency_s=latency_s,
+            predict=bool(predict),
+            max_feature_age_s=max_feature_age,
+            max_dropped_frames=fault_after,
+            max_skew_s=max_skew_s,
+            desync_after=desync_after,
         )
+        """The cycle's limits (built from the keyword arguments)."""
+        self.cycle = ServoCycle(controller, s_goal, measure, self.policy, timer=clock)
+        """The servo cycle both threads drive: every check, watchdog and prediction."""
+        self.s_goal = self.cycle.s_goal
+        self.camera_rate_hz = self.policy.rate_hz
+        self.latency_s = self.policy.latency
+        self.max_feature_age = self.cycle.max_feature_age
+        self.monitor = self.cycle.monitor
+        self.freshness = self.cycle.freshness
+        """Which pairs are new (:class:`~constrained_servo.vision.frames.FrameAge`)."""
         self.fault_after = int(fault_after)
-        self.predict = bool(predict)
+        self.predict = self.policy.predict
         self.recorder = recorder
         self.truth = truth
         self.clock, self.sleep = clock, sleep
@@ -376,13 +331,9 @@ class ServoRunner:
             (controller.rig.left.width, controller.rig.left.height),
             (controller.rig.right.width, controller.rig.right.height),
         )
-        self._features: Features | None = None  # replaced whole by the detection thread
-        self.freshness = FrameAge(("left", "right"))
-        """Which pairs are new (:class:`~constrained_servo.vision.frames.FrameAge`)."""
-        self._last_motion = -math.inf  # time of the last cycle that commanded motion
-        self._motion = MotionIntegral(self.max_feature_age + 2.0 * controller.dt)
         self._stop = threading.Event()
         self._detection_error: Exception | None = None
+        m = controller.m
         self._nan = np.full(4 * m, np.nan)
         self._no_mask = np.zeros(m, dtype=bool)
         self.statuses: Counter[str] = Counter()
@@ -407,63 +358,27 @@ class ServoRunner:
     @property
     def features(self) -> Features | None:
         """The features last published by the detection thread."""
-        return self._features
+        return self.cycle.features
 
     def detect_once(self) -> bool:
-        """Take the newest pair and publish its features; whether the pair was new."""
+        """Take the newest pair and hand it to the cycle; whether the pair was new."""
         received = self.clock()
         try:
             frame = self.camera.latest()
-        except Exception:  # noqa: BLE001 -- a driver may raise anything: a dropped frame
-            self.monitor.error()
+        except Exception as e:  # noqa: BLE001 -- a driver may raise anything: a dropped frame
+            self.cycle.drop(f"the camera raised {type(e).__name__}: {e}")
             return False
-        if frame is None or not self.monitor.is_new(int(frame.seq)):
+        if frame is None:  # nothing captured yet
             return False
-        if not self.monitor.usable(frame.t_left, frame.t_right):
-            self._record_frame(frame, None)
-            return True
-        try:
-            left, right = check_pair(frame, self.sizes)
-        except InvalidInputError:
-            self.monitor.refuse()
-            self._record_frame(frame, None)
-            return True
-        # a driver handing out its last buffer again (new stamp, same bytes) is a frozen
-        # camera, unless the arm was commanded still since that camera's last new frame
-        moved = self._last_motion
-        fresh = [
-            self.freshness.observe(name, img, t, at_rest=moved < self.freshness.stamp(name))
-            for name, img, t in (("left", left, frame.t_left), ("right", right, frame.t_right))
-        ]
-        if not all(fresh):
-            self.monitor.repeat()
-            self._record_frame(frame, None)
-            return True
-        started = self.clock()
-        try:
-            s, valid = self.measure(frame)
-        except Exception:  # noqa: BLE001 -- a tracker failure: the pair is dropped
-            self.monitor.refuse()
-            self._record_frame(frame, None)
-            return True
-        done = self.clock()
-        self.detection_s.append(done - started)
-        feats = Features(
-            np.asarray(s, dtype=float),
-            np.asarray(valid, dtype=bool),
-            float(frame.stamp),
-            int(frame.seq),
-            done,
-            received,
-        )
-        self._features = feats
-        self.monitor.good()
-        self._record_frame(frame, feats)
-        return True
-
-    def _record_frame(self, frame: StampedStereoFrame, feats: Features | None) -> None:
+        intake = self.cycle.take(frame, received)
+        if intake.status is FrameStatus.NOT_NEW:
+            return False
+        feats = intake.features
+        if feats is not None:
+            self.detection_s.append(intake.detection_s)
         if self.recorder is not None:
             self.recorder.frame(frame, feats)
+        return True
 
     def _detection_loop(self) -> None:
         t0 = time.thread_time()
@@ -481,10 +396,6 @@ class ServoRunner:
             self.thread_cpu_s["detection"] = time.thread_time() - t0
 
     # -- control -----------------------------------------------------------------------
-    def _stop_output(self, q: FloatArray, status: ControlStatus, reason: str) -> ControlOutput:
-        out = self.controller.stale_stop(q, self.s_goal, math.nan)
-        return out._replace(status=status, info=CycleInfo(stop_reason=reason))
-
     def cycle_output(
         self,
         q: FloatArray,
@@ -495,40 +406,8 @@ class ServoRunner:
     ) -> ControlOutput:
         """The command of a cycle at ``now`` [s] from encoders ``q`` and the held features
         (what :meth:`control_once` commands; a log's replay calls it with the recorded
-        inputs). Keeps the commanded image motion for the prediction."""
-        monitor = self.monitor
-        if camera_fault:
-            out = self._stop_output(
-                q,
-                ControlStatus.STOPPED_CAMERA_FAULT,
-                f"{monitor.fault_after} failed stereo pairs in a row",
-            )
-        elif desync:
-            out = self._stop_output(
-                q,
-                ControlStatus.STOPPED_DESYNC,
-                f"{monitor.desync_after} stereo pairs in a row with capture times more than "
-                f"{monitor.max_skew_s:g} s apart",
-            )
-        elif feats is None:
-            out = self.controller.compute(q, self._nan, self.s_goal)  # none yet: no points
-        else:
-            s = feats.s
-            if self.predict and now - feats.stamp <= self.max_feature_age:  # else not obeyed
-                motion = self._motion.since(feats.stamp, now)
-                if motion is not None:
-                    s = s + motion
-            mask = None if feats.valid.all() else feats.valid
-            out = self.controller.compute(
-                q, s, self.s_goal, mask, features_stamp=feats.stamp, now=now
-            )
-        if self.predict:
-            moving = bool(np.any(out.qdot != 0.0))
-            self._motion.add(
-                now,
-                _image_motion(self.controller, out.qdot) if moving else np.zeros_like(self.s_goal),
-            )
-        return out
+        inputs): :meth:`~constrained_servo.servo.ServoCycle.output`."""
+        return self.cycle.output(q, feats, now, camera_fault, desync)
 
     def control_once(self, now: float) -> ControlOutput | None:
         """One control cycle at time ``now`` [s]; None when the robot could not be read."""
@@ -538,10 +417,8 @@ class ServoRunner:
         except Exception as e:  # noqa: BLE001 -- a driver may raise anything
             self._robot_failed(e)
             return None
-        feats = self._features
-        out = self.cycle_output(q, feats, now, self.monitor.camera_fault, self.monitor.desync)
-        if np.any(out.qdot != 0.0):
-            self._last_motion = now
+        out = self.cycle.command(q, now)
+        feats = self.cycle.used
         try:
             self.robot.command(out.qdot)
         except Exception as e:  # noqa: BLE001
@@ -655,7 +532,7 @@ class ServoRunner:
         """Wait for the first published features (at most ``warmup_s``)."""
         until = self.clock() + self.warmup_s
         while (
-            self._features is None
+            self.cycle.features is None
             and self._detection_error is None
             and not self._stop.is_set()
             and self.clock() < until

@@ -1,0 +1,44 @@
+"""The servo cycle: everything between a stereo frame and a command, written once.
+
+* :class:`ServoCycle`: frame checks and freshness, the tracker call, the feature-age,
+  camera-fault and desync watchdogs, the prediction from the capture time and the
+  controller call (driven by :func:`~constrained_servo.loops.image_loop.simulate_images` and
+  by :class:`~constrained_servo.runtime.ServoRunner`);
+* :class:`ServoPolicy`: its limits, one frozen record with one set of defaults;
+* :class:`MotionIntegral`, :class:`MotionLog`, :func:`image_motion`: what the commands since
+  a capture did (:mod:`.prediction`);
+* :class:`FrameMonitor`: the stream's counters and stop decisions (:mod:`.monitor`).
+
+This package sits above :mod:`constrained_servo.vision` and below the loops and the runtime;
+it imports no world.
+"""
+
+from __future__ import annotations
+
+from .cycle import (
+    NO_FRAME,
+    Features,
+    FrameStatus,
+    Intake,
+    Measure,
+    ServoCycle,
+    checked_frame,
+)
+from .monitor import FrameMonitor
+from .policy import ServoPolicy
+from .prediction import MotionIntegral, MotionLog, image_motion
+
+__all__ = [
+    "NO_FRAME",
+    "Features",
+    "FrameMonitor",
+    "FrameStatus",
+    "Intake",
+    "Measure",
+    "MotionIntegral",
+    "MotionLog",
+    "ServoCycle",
+    "ServoPolicy",
+    "checked_frame",
+    "image_motion",
+]
