@@ -165,14 +165,21 @@ class Measurement:
         return res.s, res.valid
 
 
-def _capture_time(world: World, frame: Any, t: float) -> float:
-    """The frame's capture time on the loop's clock [s]: its ``time_s`` (on the world's clock)
-    shifted by the world's clock offset, so a late or frozen stamp stays late; t without one."""
-    stamp = getattr(frame, "time_s", None)
-    if stamp is None:
-        return t
+def _capture_times(world: World, frame: Any, t: float) -> tuple[float, float]:
+    """The frame's (left, right) capture times on the loop's clock [s]: its ``t_left`` and
+    ``t_right`` (a pair stamped per camera) or its ``time_s``, on the world's clock, shifted
+    by the world's clock offset, so a late, frozen or skewed stamp stays so; t without one."""
     now = getattr(world, "time", None)
-    return t + (float(stamp) - float(now)) if now is not None else float(stamp)
+
+    def shifted(stamp: Any) -> float:
+        if stamp is None:
+            return t
+        return t + (float(stamp) - float(now)) if now is not None else float(stamp)
+
+    if hasattr(frame, "t_left") or hasattr(frame, "t_right"):
+        return shifted(getattr(frame, "t_left", None)), shifted(getattr(frame, "t_right", None))
+    c = shifted(getattr(frame, "time_s", None))
+    return c, c
 
 
 def _goal_features(
@@ -390,8 +397,8 @@ def _take_frame(cycle: ServoCycle, world: World, t: float, latency: float) -> tu
     except Exception as e:  # noqa: BLE001 -- whatever a driver raises drops its frame
         intake = cycle.drop(f"the camera raised {type(e).__name__}: {e}")
     else:
-        c = _capture_time(world, raw, t)
-        intake = cycle.take(raw, t, capture=(c, c), available_at=t + latency)
+        capture = _capture_times(world, raw, t)
+        intake = cycle.take(raw, t, capture=capture, available_at=t + latency)
     return intake, time.perf_counter() - w0
 
 
