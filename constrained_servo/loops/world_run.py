@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -20,6 +20,9 @@ from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
 from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
 from .simulation import Trace, make_controller
+
+if TYPE_CHECKING:
+    from ..runtime.interfaces import World
 
 FloatArray = NDArray[np.float64]
 FUNDAMENTAL_SOURCES: tuple[str, ...] = ("rig", "estimated")
@@ -66,7 +69,7 @@ def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
 
 
 def correspondences(
-    world: Any,
+    world: World,
     setup: RobotSetup,
     views: int,
     seed: int,
@@ -113,7 +116,7 @@ def run_in_world(
     gain: float | None = None,
     dt: float | None = None,
     controller_options: dict[str, Any] | None = None,
-    world: Any = None,
+    world: World | None = None,
     progress: bool = False,
     on_step: Any = None,
     on_frame: Any = None,
@@ -141,11 +144,12 @@ def run_in_world(
 
     settings = settings or WorldRun()
     rig = believed_rig(setup, settings.rig_file)
-    own = world is None
-    if own:
-        world = MujocoWorld(
+    own: MujocoWorld | None = None  # a world built here, closed here
+    if world is None:
+        own = MujocoWorld(
             setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed)
         )
+        world = own
     try:
         if settings.fundamental == "estimated":
             rig = rig.with_fundamental(_estimated_fundamental(world, setup, settings, rig))
@@ -180,8 +184,8 @@ def run_in_world(
                 setup, world, setup.q_goal if q_goal is None else q_goal, e, settings.detector
             ) from e
     finally:
-        if own:
-            world.close()
+        if own is not None:
+            own.close()
     trace.extra["fundamental"] = settings.fundamental
     trace.extra["detector"] = measure.detector
     trace.extra["gate_on"] = controller.gate is not None  # "gate" is the per-cycle reasons
@@ -190,7 +194,7 @@ def run_in_world(
 
 
 def _estimated_fundamental(
-    world: Any, setup: RobotSetup, settings: WorldRun, rig: StereoRig | None = None
+    world: World, setup: RobotSetup, settings: WorldRun, rig: StereoRig | None = None
 ) -> FloatArray:
     """F from correspondences alone: the rig file's ``[fundamental] F_estimated`` (written
     by ``calibrate`` from the board corners) when it has one, else the tag corners of a
