@@ -455,7 +455,7 @@ def simulate(
         if record_measured:
             extra.setdefault("measured", []).append(s_meas)
         t0 = time.perf_counter()
-        out = controller.compute(q, s_meas, s_goal)
+        out = controller.compute(q, s_meas, s_goal, now=k * controller.dt)  # the loop's clock
         rec.output(k, out, time.perf_counter() - t0)
         q_next = kin.integrate(q, out.qdot, controller.dt)
         if stop_joint_step is not None:

@@ -342,7 +342,7 @@ class ServoCycle:
             out = self.controller.compute(
                 q, s, self.s_goal, mask, features_stamp=feats.stamp, now=now
             )
-        moving = bool(np.any(out.qdot != 0.0))
+        moving = bool(out.qdot.any())
         self._moves.record(now, moving)
         if self.policy.predict:
             rate = image_motion(self.controller, out.qdot) if moving else np.zeros_like(self._nan)
