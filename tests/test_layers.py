@@ -181,3 +181,36 @@ def test_checker_sees_an_upward_import(tmp_path: Path) -> None:
     finally:
         PACKAGE = saved
     assert found == {"studies"}
+
+
+def _private_imports(path: Path) -> set[tuple[str, str]]:
+    """(module, name) of each private name (one leading underscore) ``path`` imports."""
+    tree = ast.parse(path.read_text())
+    here = _module_name(path).split(".")
+    package = here if path.name == "__init__.py" else here[:-1]
+    out: set[tuple[str, str]] = set()
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        if node.level:
+            base = package[: len(package) - (node.level - 1)]
+            target = ".".join(base + (node.module.split(".") if node.module else []))
+        elif node.module and node.module.startswith("constrained_servo."):
+            target = node.module.split(".", 1)[1]
+        else:
+            continue
+        for a in node.names:
+            if a.name.startswith("_") and not a.name.startswith("__"):
+                out.add((target, a.name))
+    return out
+
+
+def test_no_private_name_crosses_a_package():
+    """A private name of a subpackage (``loops.image_loop._image_motion``) stays inside it."""
+    bad = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        group = _group(_module_name(path))
+        for target, name in _private_imports(path):
+            if _group(target) != group:
+                bad.append(f"{_module_name(path)} imports {target}.{name}")
+    assert not bad, "private names imported across packages:\n" + "\n".join(bad)

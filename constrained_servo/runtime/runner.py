@@ -52,7 +52,6 @@ from ..servo import (
     ServoPolicy,
 )
 from ..servo.policy import AGE_PERIODS, SKEW_PERIODS
-from ..vision.frames import check_frame
 from .hygiene import LoopHygiene, set_fifo
 from .interfaces import Robot, StampedStereoFrame, StereoCamera
 from .watchdog import Clock, FixedRate, Sleep
@@ -69,7 +68,6 @@ __all__ = [
     "RunRecorder",
     "RunSummary",
     "ServoRunner",
-    "check_pair",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -194,19 +192,6 @@ class RunSummary:
         lines = [f"| {'':<{w}} | value |", f"|{'-' * (w + 2)}|-------|"]
         lines += [f"| {k:<{w}} | {v} |" for k, v in rows]
         return "\n".join(lines)
-
-
-def check_pair(
-    frame: StampedStereoFrame, sizes: tuple[tuple[int, int], tuple[int, int]]
-) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-    """The pair's images, checked against the rig's ((width, height) left, right) sizes.
-
-    Raises:
-        InvalidInputError, ShapeError: as :func:`~constrained_servo.vision.frames.check_frame`
-            (None, not uint8, wrong channels, not the calibrated size), naming the camera.
-    """
-    (wl, hl), (wr, hr) = sizes
-    return (check_frame(frame.left, wl, hl, "left"), check_frame(frame.right, wr, hr, "right"))
 
 
 class ServoRunner:
