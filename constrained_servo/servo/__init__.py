@@ -16,7 +16,6 @@ it imports no world.
 from __future__ import annotations
 
 from .cycle import (
-    NO_FRAME,
     Features,
     FrameStatus,
     Intake,
@@ -29,7 +28,6 @@ from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
 
 __all__ = [
-    "NO_FRAME",
     "Features",
     "FrameMonitor",
     "FrameStatus",

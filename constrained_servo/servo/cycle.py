@@ -302,9 +302,11 @@ class ServoCycle:
         self.used = feats
         return self.output(q, feats, now, self.monitor.camera_fault, self.monitor.desync)
 
-    def step(self, frame: Any, q: ArrayLike, now: float) -> ControlOutput:
-        """:meth:`take` (unless ``frame`` is :data:`NO_FRAME`) then :meth:`command`, at ``now``."""
-        if frame is not NO_FRAME:
+    def step(self, frame: Any | None, q: ArrayLike, now: float) -> ControlOutput:
+        """One cycle of a one-thread driver at ``now`` [s]: :meth:`take` the frame (None: no
+        frame this cycle; a capture that delivered nothing is ``take(None, ...)`` or
+        :meth:`drop`), then :meth:`command` from encoders ``q`` [rad]."""
+        if frame is not None:
             self.take(frame, now)
         return self.command(q, now)
 
@@ -370,14 +372,3 @@ class ServoCycle:
     def release(self) -> None:
         """Give the controller back the ``max_feature_age`` it had before the cycle."""
         self.controller.max_feature_age = self._previous_age
-
-
-class _NoFrame:
-    """The marker of a cycle without a frame (:meth:`ServoCycle.step`)."""
-
-    def __repr__(self) -> str:
-        return "NO_FRAME"
-
-
-#: Pass to :meth:`ServoCycle.step` on a cycle that took no frame (None is a dropped frame).
-NO_FRAME: Any = _NoFrame()

@@ -359,3 +359,29 @@ def test_the_motion_log_answers_moved_over_an_interval():
     assert not log.moved(2.0, 3.0)
     log.record(4.0, False)  # [1, 2) ended more than the horizon ago: forgotten, so "moved"
     assert log.moved(1.5, 4.0) and not log.moved(2.5, 4.0)
+
+
+def test_step_is_take_then_command(panda):
+    """One-thread use: step(frame, q, now) commands what take() then command() command."""
+    outs = {}
+    for way in ("step", "take+command"):
+        plant = Plant(panda)
+        cycle = ServoCycle(_controller(panda), _goal(panda), plant.measure, ServoPolicy(RATE, 0.0))
+        got = []
+        for k in range(40):
+            t = k * DT
+            frame = plant.capture(t) if k % 5 == 0 else None
+            if way == "step":
+                out = cycle.step(frame, plant.q, t)
+            else:
+                if frame is not None:
+                    cycle.take(frame, t)
+                out = cycle.command(plant.q, t)
+            plant.q = plant.q + out.qdot * DT
+            got.append(out)
+        outs[way] = got
+    assert [o.status for o in outs["step"]] == [o.status for o in outs["take+command"]]
+    np.testing.assert_array_equal(
+        [o.qdot for o in outs["step"]], [o.qdot for o in outs["take+command"]]
+    )
+    assert outs["step"][-1].status == ControlStatus.OK and outs["step"][-1].qdot.any()
