@@ -58,7 +58,15 @@ from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, ControlStatus
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ..servo import FrameStatus, Intake, Measure, ServoCycle, ServoPolicy, checked_frame
+from ..servo import (
+    FrameStatus,
+    Intake,
+    Measure,
+    Measurement,
+    ServoCycle,
+    ServoPolicy,
+    checked_frame,
+)
 from ..servo.policy import AGE_PERIODS, DEFAULT_CAMERA_RATE, DEFAULT_MAX_DROPPED_FRAMES
 from .simulation import Trace, TraceRecorder
 
@@ -91,78 +99,6 @@ STALE_PERIODS = AGE_PERIODS
 #: (:class:`~constrained_servo.servo.ServoPolicy`: ``rate_hz``, ``latency_s``, ``predict``,
 #: ``max_feature_age_s``, ``max_dropped_frames``, ...), under the image loop's name.
 CameraTiming = ServoPolicy
-
-
-class Measurement:
-    """Frames to features: the tracker of the loop (detection, tag ids to control points).
-
-    Corners are undistorted with the lenses of ``rig`` (default ``setup.rig``) before the
-    features are formed, so the laws get pinhole pixels; ``undistort=False`` uses them as
-    detected. Pinhole cameras cost nothing.
-
-    Args:
-        setup: The robot setup (its ``[tags]`` section: family and ids).
-        detector: Detection backend, one of :data:`~constrained_servo.vision.BACKENDS`, or None
-            for the family's default (:func:`~constrained_servo.vision.default_backend`).
-        rig: The rig whose lenses undistort the corners (default ``setup.rig``).
-        undistort: Undistort the corners before forming the features.
-        full_budget_s: Time budget of a tracker's whole-image search [s per frame] (None: the
-            tracker's default; ``math.inf``: no bound, so the detections depend on the images
-            only and not on the machine's load, as a study's reproducibility needs).
-    """
-
-    def __init__(
-        self,
-        setup: RobotSetup,
-        detector: str | None = None,
-        rig: StereoRig | None = None,
-        undistort: bool = True,
-        full_budget_s: float | None = None,
-    ) -> None:
-        from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
-        from ..vision.tracker import DEFAULT_FULL_BUDGET_S
-
-        if detector is not None and detector not in BACKENDS:
-            raise InvalidInputError(
-                f"unknown detector {detector!r}; valid choices: {', '.join(BACKENDS)}"
-            )
-        self._assemble = stereo_features
-        tags = setup.tags
-        if tags is None:
-            raise InvalidInputError(
-                f"robot {setup.name!r} has no [tags] section: the image loop needs to know "
-                "which tag id is which control point"
-            )
-        lens_rig = setup.rig if rig is None else rig
-        self.cameras = (
-            (lens_rig.left, lens_rig.right)
-            if undistort and (lens_rig.left.has_distortion or lens_rig.right.has_distortion)
-            else None
-        )
-        """(left, right) cameras whose lenses are undone, or None."""
-        self.family = tags.family
-        self.detector = default_backend(self.family) if detector is None else detector
-        self.ids = list(tags.ids)
-        budget = DEFAULT_FULL_BUDGET_S if full_budget_s is None else full_budget_s
-        self.trackers = tuple(
-            TagTracker(self.family, backend=self.detector, ids=self.ids, full_budget_s=budget)
-            for _ in range(2)
-        )
-        """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
-        self.ambiguous_ids: list[int] = []
-        """Ids left out of the last stereo frame because one image showed them twice."""
-
-    def reset(self) -> None:
-        """Forget the last frames' tags (a new run, or a jump of the scene)."""
-        for t in self.trackers:
-            t.reset()
-
-    def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
-        left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
-        self.ambiguous_ids = sorted(self.trackers[0].ambiguous_ids | self.trackers[1].ambiguous_ids)
-        res = self._assemble(left, right, self.ids, cameras=self.cameras)
-        return res.s, res.valid
 
 
 def _capture_times(world: World, frame: Any, t: float) -> tuple[float, float]:

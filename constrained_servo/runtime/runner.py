@@ -204,7 +204,7 @@ class ServoRunner:
         s_goal: (4m,) goal features [px].
         setup: The robot setup, for the default tag tracker (its ``[tags]``).
         measure: Frame -> (features (4m,) with NaN where lost, (m,) mask); default the tag
-            tracker of :class:`~constrained_servo.loops.image_loop.Measurement`.
+            tracker of :class:`~constrained_servo.servo.Measurement`.
         camera_rate_hz: The camera's frame rate [Hz] (for the default limits).
         latency_s: Expected delay from capture to published features [s]; None: one camera
             period.
@@ -266,7 +266,7 @@ class ServoRunner:
                 raise InvalidInputError(
                     "ServoRunner needs a measure function or the robot setup (for its tag tracker)"
                 )
-            from ..loops.image_loop import Measurement
+            from ..servo import Measurement
 
             measure = Measurement(setup)
         self.measure = measure

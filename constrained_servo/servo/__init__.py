@@ -7,7 +7,8 @@
 * :class:`ServoPolicy`: its limits, one frozen record with one set of defaults;
 * :class:`MotionIntegral`, :class:`MotionLog`, :func:`image_motion`: what the commands since
   a capture did (:mod:`.prediction`);
-* :class:`FrameMonitor`: the stream's counters and stop decisions (:mod:`.monitor`).
+* :class:`FrameMonitor`: the stream's counters and stop decisions (:mod:`.monitor`);
+* :class:`Measurement`: the default tracker (tag detection, ids to control points).
 
 This package sits above :mod:`constrained_servo.vision` and below the loops and the runtime;
 it imports no world.
@@ -23,6 +24,7 @@ from .cycle import (
     ServoCycle,
     checked_frame,
 )
+from .measurement import Measurement
 from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
@@ -33,6 +35,7 @@ __all__ = [
     "FrameStatus",
     "Intake",
     "Measure",
+    "Measurement",
     "MotionIntegral",
     "MotionLog",
     "ServoCycle",
