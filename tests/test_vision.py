@@ -477,6 +477,53 @@ def test_detect_all_finds_every_tag_of_a_photograph_like_scene(seed):
         assert d.decision_margin >= 20.0 and d.hamming in (0, 1, 2)  # bits corrected
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_refinement_after_the_search_equals_the_librarys_refinement_in_it(seed):
+    """The default search (refine_after_search) finds the quads unrefined and refines each in a
+    crop: the same tags, corners within 0.05 px of the library's refinement on the whole image
+    (measured: 0.006 px at most on these scenes), moved from the unrefined fit."""
+    from constrained_servo.vision import FULL_SEARCH, detect_all
+    from constrained_servo.vision.synthetic import photo_scene
+
+    assert FULL_SEARCH.refine_edges and FULL_SEARCH.refine_after_search
+    scene = photo_scene(np.random.default_rng(seed), SCENE_IDS)
+    after = detect_all(scene.image)
+    inside = detect_all(scene.image, settings=FULL_SEARCH._replace(refine_after_search=False))
+    plain = detect_all(scene.image, settings=FULL_SEARCH._replace(refine_edges=False))
+    assert len(after) == len(inside) == len(plain) == len(SCENE_IDS)
+    moved = []
+    for d in inside:
+        twin = min(after, key=lambda a: float(np.linalg.norm(a.center - d.center)))
+        assert twin.id == d.id
+        np.testing.assert_allclose(twin.corners, d.corners, atol=0.05)
+        fit = min(plain, key=lambda a: float(np.linalg.norm(a.center - d.center)))
+        moved.append(np.linalg.norm(twin.corners - fit.corners, axis=1).max())
+    assert 0.01 < max(moved) <= 0.82  # refined, by a sub-pixel move
+
+
+def test_refine_found_keeps_what_it_cannot_refine():
+    """A detection whose refined crop moves a corner by more than REFINE_MAX_MOVE_PX, or holds
+    no tag of its id, is returned as given; the others are refined, in the given order."""
+    from constrained_servo.vision import FULL_SEARCH, TagDetection, detect_all
+    from constrained_servo.vision.synthetic import photo_scene
+    from constrained_servo.vision.tags import REFINE_MAX_MOVE_PX, as_grey_image, refine_found
+
+    scene = photo_scene(np.random.default_rng(1), SCENE_IDS)
+    grey = as_grey_image(scene.image)
+    plain = detect_all(grey, settings=FULL_SEARCH._replace(refine_edges=False))
+    off = plain[0]._replace(corners=plain[0].corners + [2.0, 1.0])  # 2.2 px from its tag
+    alien = plain[1]._replace(id=99)  # no tag 99 in the crop
+    given = [off, alien, *plain[2:]]
+    out = refine_found(grey, given)
+    assert [d.id for d in out] == [d.id for d in given]
+    assert out[0] is off and out[1] is alien
+    assert REFINE_MAX_MOVE_PX < 2.2
+    for d, g in zip(out[2:], given[2:]):
+        assert isinstance(d, TagDetection) and d is not g
+        assert 0.0 < np.linalg.norm(d.corners - g.corners, axis=1).max() <= REFINE_MAX_MOVE_PX
+    assert refine_found(grey, []) == []
+
+
 def test_detect_tags_leaves_out_ids_seen_twice_and_warns_once():
     from constrained_servo.exceptions import TagDetectionWarning
     from constrained_servo.vision import DetectionLog, detect_all

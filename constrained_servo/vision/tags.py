@@ -98,14 +98,25 @@ class AprilTagSettings(NamedTuple):
     """Fit each quad's edges to the full-resolution gradient."""
     nthreads: int = 1
     """Worker threads of the library."""
+    refine_after_search: bool = False
+    """With ``refine_edges``: search without the edge refinement, then refine each tag found in
+    a crop around it (:func:`refine_found`). The library refines a quad's edges before decoding
+    it, and on real photographs that loses tags the unrefined search decodes (2 of the 46 that
+    it finds in the regression photographs, docs/vision.md); refining afterwards keeps them
+    (with their unrefined corners where the refinement loses them) and refines the others as
+    before."""
 
 
 #: Settings of a whole-image search, chosen by measurement (``studies/bench_vision.py``,
 #: docs/vision.md): on the regression photographs (799x533, tags of 20-45 px) decimation 2 found
-#: 29 of 47 tags and decimation 1 found 44; the edge refinement halves the corner error on
-#: rendered frames (median 0.056 against 0.126 px); one thread was faster than two on the shared
-#: 2-core machine.
-FULL_SEARCH = AprilTagSettings(quad_decimate=1.0, refine_edges=True, nthreads=1)
+#: 29 of 47 tags and decimation 1 found 46 without the edge refinement; the edge refinement halves
+#: the corner error on rendered frames (median 0.056 against 0.126 px) but, done by the library
+#: before decoding, lost 2 of those 46 (and put a third 2.35 px off), so it is done after the search
+#: (``refine_after_search``: 46 of 47 found, about 4 % more time on a rendered 640x480 frame);
+#: one thread was faster than two on the shared 2-core machine.
+FULL_SEARCH = AprilTagSettings(
+    quad_decimate=1.0, refine_edges=True, nthreads=1, refine_after_search=True
+)
 #: Settings of a tracked search (:class:`~constrained_servo.vision.TagTracker`'s window around
 #: the last frame's tags): (smallest tag side [px], settings) from the coarsest decimation down;
 #: smaller tags are tracked with :data:`FULL_SEARCH`'s. Measured (``studies/bench_vision.py``,
@@ -137,7 +148,7 @@ def tracked_settings(side_px: float) -> tuple[AprilTagSettings, ...]:
 
 #: Smallest decision margin of a detection :func:`detect_tags` keeps, per family (default
 #: :data:`DEFAULT_MIN_MARGIN`). Measured with the AprilTag library at :data:`FULL_SEARCH`
-#: (``studies/bench_vision.py``, docs/vision.md): true tag36h11 detections had margins of 25.2
+#: (``studies/bench_vision.py``, docs/vision.md): true tag36h11 detections had margins of 24.5
 #: or more on the regression photographs, 31.7 on photograph-like scenes, 117.8 on rendered
 #: frames, and no false tag36h11 detection was seen (photographs, noise images, 1680 tags of
 #: seven other families); tag25h9: none false, true from 46.0; tag16h5: true from 75.9 on
@@ -274,8 +285,7 @@ def detect_all(
     backend = _resolve_backend(family, backend)
     _choice(REFINEMENTS, refinement, "corner refinement")
     if backend == "apriltag":
-        detector = _apriltag_detector(family, settings or FULL_SEARCH)
-        return _detect_apriltag_library(detector, as_grey_image(image))
+        return _detect_apriltag(as_grey_image(image), family, settings or FULL_SEARCH)
     grey = as_grey_image(image)
     if refinement == "apriltag":
         return _detect_apriltag_roi(grey, family)
@@ -444,8 +454,15 @@ def _detect_apriltag_roi(grey: NDArray[np.uint8], family: str) -> list[TagDetect
     return out
 
 
-@cache
 def _apriltag_detector(family: str, settings: AprilTagSettings) -> Any:
+    """The library's detector at ``settings`` (one per family and library parameters)."""
+    return _library_detector(
+        family, float(settings.quad_decimate), bool(settings.refine_edges), int(settings.nthreads)
+    )
+
+
+@cache
+def _library_detector(family: str, quad_decimate: float, refine_edges: bool, nthreads: int) -> Any:
     if family not in APRILTAG_LIBRARY_FAMILIES:
         raise UnknownNameError(
             f"tag family {family!r} is not available with backend 'apriltag'; valid choices: "
@@ -458,9 +475,9 @@ def _apriltag_detector(family: str, settings: AprilTagSettings) -> Any:
         )
     detector = _APRILTAG_DETECTOR_CLASS(
         families=family,
-        nthreads=int(settings.nthreads),
-        quad_decimate=float(settings.quad_decimate),
-        refine_edges=int(bool(settings.refine_edges)),
+        nthreads=nthreads,
+        quad_decimate=quad_decimate,
+        refine_edges=int(refine_edges),
     )
     _LIVE_APRILTAG_DETECTORS.append(detector)
     return detector
@@ -497,3 +514,82 @@ def _detect_apriltag_library(detector: Any, grey: NDArray[np.uint8]) -> list[Tag
 
 #: OpenCV's corner k is the library's corner _LIBRARY_TO_OPENCV[k] (reversed, rolled by two).
 _LIBRARY_TO_OPENCV = np.array([1, 0, 3, 2])
+
+
+#: Largest move [px] of a corner by the edge refinement after the search (:func:`refine_found`)
+#: that is kept. Measured (docs/vision.md): of 324 tags refined (160 of rendered frames, 120 of
+#: photograph-like scenes, 44 of the regression photographs) the refinement moved no corner by
+#: more than 0.82 px on 323, and one by 2.30 px: a tag of the photographs seen almost edge-on,
+#: whose corners are so acute that a small shift of an edge slides them far along the other.
+#: The library's refinement searches each edge within quad_decimate + 1 px of the quad's.
+REFINE_MAX_MOVE_PX = 1.5
+#: Margin of the crop around a tag found, for its edge refinement [fraction of its extent, px].
+_REFINE_MARGIN = (0.25, 6)
+#: Crop origins on multiples of the library's threshold tiles (4 px at quad_decimate 1) keep its
+#: local thresholds the same as the whole image's.
+_REFINE_GRID = 4
+
+
+def _detect_apriltag(
+    grey: NDArray[np.uint8], family: str, settings: AprilTagSettings
+) -> list[TagDetection]:
+    if not (settings.refine_edges and settings.refine_after_search):
+        return _detect_apriltag_library(_apriltag_detector(family, settings), grey)
+    found = _detect_apriltag_library(
+        _apriltag_detector(family, settings._replace(refine_edges=False)), grey
+    )
+    return refine_found(grey, found, family, settings)
+
+
+def refine_found(
+    grey: NDArray[np.uint8],
+    found: list[TagDetection],
+    family: str = "tag36h11",
+    settings: AprilTagSettings | None = None,
+) -> list[TagDetection]:
+    """Refine the edges of tags found without the edge refinement, each in a crop around it.
+
+    The AprilTag library is run with ``settings`` (edge refinement on) on a crop around each
+    detection (its corners' bounding box grown by a quarter of its extent, at least 6 px); the
+    crop's detection of the same id nearest the one found replaces it. Where the crop yields
+    none (the refined quad no longer decodes) or moves a corner by more than
+    :data:`REFINE_MAX_MOVE_PX`, the detection found is kept as it is. Measured against a
+    whole-image search with the refinement (rendered frames, photograph-like scenes): corners
+    within 0.044 px of it (median 2e-5 px).
+
+    Args:
+        grey: (H, W) uint8 grey image the detections were found in.
+        found: Detections of the AprilTag library in ``grey`` (corners in OpenCV's order and
+            pixel convention, as :func:`detect_all` returns them).
+        family: Their tag family (an AprilTag library family).
+        settings: The library's settings of the refined search (default :data:`FULL_SEARCH`;
+            ``refine_edges`` is taken as on, ``refine_after_search`` is not used).
+
+    Returns:
+        One detection per detection found, in the same order.
+    """
+    if not found:
+        return []
+    detector = _apriltag_detector(family, (settings or FULL_SEARCH)._replace(refine_edges=True))
+    height, width = grey.shape
+    out: list[TagDetection] = []
+    for d in found:
+        c = d.corners
+        m = max(_REFINE_MARGIN[0] * float(np.ptp(c, axis=0).max()), _REFINE_MARGIN[1])
+        x0, y0 = max(int(c[:, 0].min() - m), 0), max(int(c[:, 1].min() - m), 0)
+        x0, y0 = x0 - x0 % _REFINE_GRID, y0 - y0 % _REFINE_GRID
+        x1 = min(int(np.ceil(c[:, 0].max() + m)) + 1, width)
+        y1 = min(int(np.ceil(c[:, 1].max() + m)) + 1, height)
+        best, best_move = d, REFINE_MAX_MOVE_PX
+        for r in _detect_apriltag_library(detector, np.ascontiguousarray(grey[y0:y1, x0:x1])):
+            if r.id != d.id:
+                continue
+            corners = r.corners + [x0, y0]
+            move = float(np.linalg.norm(corners - c, axis=1).max())
+            if move <= best_move:
+                best = TagDetection(
+                    r.id, corners, r.center + [x0, y0], r.decision_margin, r.hamming
+                )
+                best_move = move
+        out.append(best)
+    return out

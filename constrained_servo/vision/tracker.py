@@ -70,7 +70,9 @@ class TagTracker:
     Settings of the AprilTag library: in the window, by the smallest side of the tags last seen
     (:func:`~constrained_servo.vision.tags.tracked_settings`: quad decimation 3 from 36 px, 2
     from 30 px, else 1), once more one step finer if an expected tag known to be in the window
-    was missed; on the whole image :data:`~constrained_servo.vision.FULL_SEARCH`.
+    was missed; on the whole image :data:`~constrained_servo.vision.FULL_SEARCH` (quads found
+    without the edge refinement, each refined afterwards in a crop around it, as
+    :func:`~constrained_servo.vision.detect_all` does by default).
     """
 
     def __init__(
