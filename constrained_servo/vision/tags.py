@@ -152,8 +152,8 @@ def tracked_settings(side_px: float) -> tuple[AprilTagSettings, ...]:
 #: or more on the regression photographs, 31.7 on photograph-like scenes, 117.8 on rendered
 #: frames, and no false tag36h11 detection was seen (photographs, noise images, 1680 tags of
 #: seven other families); tag25h9: none false, true from 46.0; tag16h5: true from 75.9 on
-#: synthetic images, false detections up to 3.2 there and up to 55.7 on the photographs and
-#: noise images (77 of them).
+#: synthetic images, false detections up to 2.8 there and up to 49.6 on the photographs and
+#: noise images (83 of them; 55.7 with the library's refinement in the search).
 MIN_MARGIN: dict[str, float] = {"tag16h5": 60.0}
 #: Smallest decision margin kept for families not in :data:`MIN_MARGIN`.
 DEFAULT_MIN_MARGIN = 20.0
