@@ -25,14 +25,6 @@ parameters, outputs, work): Python calls it through ctypes with a cached pointer
 
 from __future__ import annotations
 
-import ctypes
-import hashlib
-import json
-import os
-import tempfile
-import time
-from collections.abc import Callable
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -40,53 +32,34 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ..constants import ABSURD_PX, DEGENERATE_GRADIENT_TOL, MIN_DEPTH, SINGULAR_RATIO
-from ..exceptions import SolverError
+from ..constants import ABSURD_PX, MIN_DEPTH, SINGULAR_RATIO
+from ..exceptions import SolverError, UnknownNameError
 from ..geometry.stereo import StereoRig
+from ..laws.base import ClosedFormLaw
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
-from ..laws.reference import Law
-from .codegen import (
-    Reader,
-    build_shared_library,
-    cache_dir,
-    cholesky_solve,
-    require_compiler,
-)
+from ..laws.registry import get_law
+from .build import Entry
+from .codegen import Reader, cholesky_solve
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
-from .symbolic_kinematics import model_digest, tool_kinematics
+from .step import NO_INDICES, STATUS, CompiledStep, Reference, c_name
+from .symbolic_kinematics import tool_kinematics
+
+__all__ = [
+    "STATUS",
+    "CompiledClosedFormStep",
+    "StepLayout",
+    "build_step",
+    "per_point",
+    "point_function",
+    "step_kinematics",
+]
 
 FloatArray = NDArray[np.float64]
+_OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
-
-#: Status codes of the generated step, in the order the numpy path checks.
-STATUS = {
-    0: "ok",
-    1: "s_goal is not finite",
-    2: "s has infinite entries",
-    3: "q is not finite",
-    4: "a point is behind a camera",
-    5: "the epipolar gradient vanishes",
-    6: "the normal matrix is singular",
-    7: "the step is not finite",
-}
-PACKAGE_ROOT = Path(__file__).resolve().parent.parent
-
-
-def generator_version(root: Path = PACKAGE_ROOT) -> str:
-    """Hash of every source file of the package and of CasADi's version.
-
-    The generated C bakes in constants from many modules (checks, tolerances, layouts):
-    hashing them all is the only key that cannot go stale when one of them changes.
-    """
-    h = hashlib.sha256(getattr(ca, "__version__", "").encode())
-    for path in sorted(root.rglob("*.py")):
-        h.update(path.relative_to(root).as_posix().encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()[:12]
-
-
-_VERSION = generator_version()
+#: A law as the graphs take it: a registered law, its name or its :class:`~.reference.Law`.
+LawLike = ClosedFormLaw | str
 
 
 # -- layouts -------------------------------------------------------------------------------
@@ -123,8 +96,10 @@ def finite(x: Sym) -> Sym:
     return ok
 
 
-def point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Function:
+def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Function:
     r"""One point's share of [J | e]^T W [J | e] (A 6x6, b 6, e^T W e), its error and flags.
+
+    The share is the law's own (:meth:`~constrained_servo.laws.base.ClosedFormLaw.point_share`).
 
     Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig.
     Flags: goal not finite, s infinite, behind a camera (measured points), vanishing
@@ -164,33 +139,20 @@ def point_function(law: Law, stacked: bool = False, rows: int = 0) -> ca.Functio
         min_z = ca.fmin(min_z, Z)
     J = ca.vertcat(*[ca.horzcat(a.T, ca.cross(r, a).T) for a in seen.rates])
     e = s_safe - sg
-    if law in (Law.LEFT, Law.RIGHT):
-        first = 0 if law is Law.LEFT else 2
-        Jc, ec = J[first : first + 2, :], e[first : first + 2]
-        A, b, ee = Jc.T @ Jc, Jc.T @ ec, ca.dot(ec, ec)
-        bad_grad = ca.SX(0.0)
-    else:
-        A, b, ee = J.T @ J, J.T @ e, ca.dot(e, e)
-        bad_grad = ca.SX(0.0)
-        if law is Law.CONSTRAINED:
-            g = (s_safe.T @ B).T + b0
-            g2 = ca.dot(g, g)
-            bad_grad = ca.logic_not(g2 > DEGENERATE_GRADIENT_TOL**2)
-            g2 = ca.if_else(bad_grad, 1.0, g2)
-            n_i = J.T @ g
-            ge = ca.dot(g, e)
-            A = A - (n_i @ n_i.T) / g2
-            b = b - n_i * (ge / g2)
-            ee = ee - ge * ge / g2
+    A, b, ee, bad_grad = get_law(law).point_share(J, e, s_safe, B, b0)
     keep = ca.logic_not(lost)
-    share = ca.vertcat(ca.vec(A), b, ee)
+    share: Sym = ca.vertcat(ca.vec(A), b, ee)
     if stacked:
         share = ca.vertcat(share, ca.vec(J.T @ J))
     normal = ca.if_else(keep, share, ca.SX.zeros(share.numel(), 1))
     flags = ca.vertcat(
         bad_goal, bad_s, ca.logic_and(keep, ca.logic_not(min_z > MIN_DEPTH)), bad_grad, lost
     )
-    name = f"cs_point_{law.value}" + ("_rank" if stacked else "") + (f"_rows{rows}" if rows else "")
+    name = (
+        f"cs_point_{c_name(get_law(law))}"
+        + ("_rank" if stacked else "")
+        + (f"_rows{rows}" if rows else "")
+    )
     if not rows:
         return ca.Function(name, [R, o, pt, s, sg, vis, rig], [normal, flags, e])
     Jt, vpar = ca.SX.sym("Jt", 6, rows), ca.SX.sym("vpar", 7)
@@ -249,7 +211,7 @@ class PointSums(NamedTuple):
 
 
 def per_point(
-    law: Law,
+    law: LawLike,
     m: int,
     R: Sym,
     o: Sym,
@@ -311,7 +273,7 @@ def first_failure(checks: list[Sym]) -> Sym:
     return status
 
 
-def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
+def _closed_form_tail(law: ClosedFormLaw, layout: StepLayout) -> ca.Function:
     """Normal matrix, kinematics and parameters -> the closed-form step's output."""
     n, nq = layout.n, layout.nq
     normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 5)
@@ -367,11 +329,12 @@ def _closed_form_tail(law: Law, layout: StepLayout) -> ca.Function:
     out = ca.vertcat(
         qdot_out, screw_out, at_limit, ca.sum1(at_limit), inexact, status, ratio, flags[4]
     )
-    return ca.Function(f"cs_tail_{law.value}", [normal, flags, q, Jt, par], [out])
+    return ca.Function(f"cs_tail_{c_name(law)}", [normal, flags, q, Jt, par], [out])
 
 
-def build_step(law: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
+def build_step(law: LawLike, model: pin.Model, frame: str, m: int) -> ca.Function:
     """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function."""
+    law = get_law(law)
     layout = StepLayout(m, int(model.nq), int(model.nv))
     x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
     xr, pr = Reader(x), Reader(p)
@@ -384,7 +347,7 @@ def build_step(law: Law, model: pin.Model, frame: str, m: int) -> ca.Function:
     tail = _closed_form_tail(law, layout)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
-    return ca.Function(f"cs_step_{law.value}", [x, p], [out])
+    return ca.Function(f"cs_step_{c_name(law)}", [x, p], [out])
 
 
 def step_kinematics(model: pin.Model, frame: str) -> ca.Function:
@@ -392,94 +355,6 @@ def step_kinematics(model: pin.Model, frame: str) -> ca.Function:
     qs = ca.SX.sym("q", model.nq)
     k = tool_kinematics(model, frame, qs)
     return ca.Function("cs_kinematics", [qs], [k.rotation, k.position, k.jacobian])
-
-
-# -- C generation, compilation, cache ----------------------------------------------------
-class Entry(NamedTuple):
-    """One exported entry point: a generated function and where its arguments live in mem."""
-
-    name: str
-    function: ca.Function
-    args: tuple[int, ...]
-    """Offsets (in doubles) of each input inside mem."""
-    out: int
-    """Offset of the (single) output inside mem."""
-    status: int
-    """Offset of the status inside mem."""
-
-
-def _wrapper(entries: list[Entry], w_offset: int) -> str:
-    lines = ["", "/* constrained_servo: one entry point per step on one buffer */"]
-    for e in entries:
-        f = e.function
-        lines += [
-            f"int {e.name}(casadi_real* mem) {{",
-            f"  const casadi_real* arg[{max(1, f.sz_arg())}];",
-            f"  casadi_real* res[{max(1, f.sz_res())}];",
-            f"  casadi_int iw[{max(1, f.sz_iw())}];",
-        ]
-        lines += [f"  arg[{i}] = mem + {off};" for i, off in enumerate(e.args)]
-        lines += [
-            f"  res[0] = mem + {e.out};",
-            f"  if ({f.name()}(arg, res, iw, mem + {w_offset}, 0)) return -1;",
-            f"  return (int) mem[{e.status}];",
-            "}",
-        ]
-    return "\n".join(lines) + "\n"
-
-
-def _compile(name: str, build, cache_key: str) -> tuple[Path, dict]:
-    """The cached library for ``cache_key``, building it with ``build()`` when missing.
-
-    ``build()`` returns (entries, n_mem_without_work, extra metadata).
-    """
-    folder = cache_dir()
-    lib = folder / f"{name}_{cache_key}.so"
-    meta_file = lib.with_suffix(".json")
-    if lib.exists() and meta_file.exists():
-        return lib, json.loads(meta_file.read_text())
-    require_compiler()
-    entries, n_mem, meta = build()
-    sz_w = max(max(1, e.function.sz_w()) for e in entries)
-    with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        for e in entries:
-            cg.add(e.function)
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            cg.generate()
-        finally:
-            os.chdir(cwd)
-        code = (Path(tmp) / f"{name}.c").read_text() + _wrapper(entries, n_mem)
-    build_shared_library(code, lib)
-    meta = {**meta, "n_mem": n_mem + sz_w}
-    tmp_meta = meta_file.with_suffix(f".{os.getpid()}.jsontmp")
-    tmp_meta.write_text(json.dumps(meta))
-    os.replace(tmp_meta, meta_file)
-    return lib, meta
-
-
-def cache_key(kind: str, law: Law, m: int, model: pin.Model, frame: str) -> str:
-    """The cache key of a compiled step: (kind, law, m, model digest, generator version)."""
-    text = f"{kind} {law.value} {m} {model_digest(model, frame)} {_VERSION}"
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-class Library:
-    """A loaded step library: its buffer ``mem`` and its entry points as ctypes functions."""
-
-    def __init__(self, path: Path, meta: dict, entries: tuple[str, ...]) -> None:
-        self.path = path
-        self._lib = ctypes.CDLL(str(path))
-        self.mem = np.zeros(int(meta["n_mem"]))
-        self.pointer = ctypes.c_void_p(self.mem.ctypes.data)
-        self.functions = []
-        for name in entries:
-            fn = getattr(self._lib, name)
-            fn.argtypes = [ctypes.c_void_p]
-            fn.restype = ctypes.c_int
-            self.functions.append(fn)
 
 
 # -- the steps -----------------------------------------------------------------------------
@@ -492,158 +367,11 @@ def gain_parameters(gain: float, schedule: object | None) -> list[float]:
     return [g_inf, span, float(schedule.slope_at_zero)]  # type: ignore[attr-defined]
 
 
-def _error_class(status: int) -> type[Exception]:
-    from ..exceptions import DegenerateRigError, NonFiniteError, SingularTaskError, VisibilityError
-
-    return {
-        1: NonFiniteError,
-        2: NonFiniteError,
-        3: NonFiniteError,
-        4: VisibilityError,
-        5: DegenerateRigError,
-        6: SingularTaskError,
-    }.get(status, SolverError)
-
-
-Reference = Callable[[object, object, object, object], object]
-
-
-class CompiledStep:
-    """Shared input handling of the compiled steps: buffers, shape checks, error mapping.
-
-    Values (finite, depth, rank) are checked in C; when C reports a failure, ``reference``
-    (the numpy path) runs on the same inputs to raise its exception with its message.
-    """
-
-    kind: str
-    implementation = "compiled"
-
-    def _setup(
-        self,
-        law: Law,
-        model: pin.Model,
-        frame: str,
-        m: int,
-        layout,
-        build,
-        entries: tuple[str, ...],
-        reference: Reference | None,
-        variant: str = "",
-    ) -> None:
-        """Load (or build and cache) the library; ``variant`` names a compile-time option set."""
-        self.law, self.m, self.layout, self.reference = law, m, layout, reference
-        kind = f"{self.kind}{variant}"
-        key = cache_key(kind, law, m, model, frame)
-        path, meta = _compile(f"cs_{kind}_{law.value}_{m}", build, key)
-        self.library = Library(path, meta, entries)
-        mem = self.library.mem
-        nq = layout.nq
-        x = mem[: layout.n_x]
-        self._q, self._s = x[:nq], x[nq : nq + 4 * m]
-        self._sg, self._vis = x[nq + 4 * m : nq + 8 * m], x[nq + 8 * m : nq + 9 * m]
-        self._vis[:] = 1.0
-        self._all_visible = True
-        self.last_q = self._q
-        """The q of the last cycle (a view of the buffer)."""
-        self._p = mem[layout.n_x : layout.n_x + layout.n_p]
-        self._out = mem[layout.n_x + layout.n_p : layout.n_x + layout.n_p + layout.n_out]
-        self._ptr = self.library.pointer
-        self._n_nan = np.zeros(1)
-
-    def _load(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object) -> None:
-        """Copy one cycle's inputs into the buffer (shapes checked here, values in C)."""
-        for value, buf, name in (
-            (s_goal, self._sg, "s_goal"),
-            (s, self._s, "s"),
-            (q, self._q, "q"),
-        ):
-            if type(value) is np.ndarray and value.shape == buf.shape and value.dtype == np.float64:
-                _copyto(buf, value)
-            else:
-                _copyto(buf, _vector(value, buf.size, name))
-        if visible is None:
-            if not self._all_visible:
-                self._vis[:] = 1.0
-                self._all_visible = True
-        elif (
-            type(visible) is np.ndarray and visible.dtype == np.bool_ and visible.shape == (self.m,)
-        ):
-            _copyto(self._vis, visible, casting="unsafe")
-            self._all_visible = False
-        else:
-            from ..exceptions import ShapeError
-
-            vis = np.asarray(visible)
-            raise ShapeError(
-                f"visible must be a boolean vector of length {self.m}, "
-                f"got {vis.dtype} of shape {vis.shape}"
-            )
-
-    def _raise(
-        self, status: int, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
-    ) -> None:
-        """Raise what the numpy path raises for this failure (its message), else the mapped
-        class."""
-        if self.reference is not None:
-            self.reference(q, s, s_goal, visible)  # raises with the numpy path's details
-        raise _error_class(status)(
-            f"law {self.law.value!r}: compiled step failed: {STATUS.get(status, status)}"
-        )
-
-    def _dropped(self) -> list[int]:
-        vis = self._vis.copy()
-        with np.errstate(invalid="ignore"):
-            bad = np.isnan(self._s) | (np.abs(self._s) >= ABSURD_PX)
-        vis[bad.reshape(-1, 4).any(axis=1)] = 0.0
-        return np.flatnonzero(vis == 0.0).tolist()
-
-    def _stopped(self, e: FloatArray, why: str | None) -> ControlOutput:
-        """Zero velocity when the measured points constrain fewer than 6 DOF, or none is left."""
-        dropped = self._dropped()
-        n = self.layout.n
-        if len(dropped) == self.m:
-            return ControlOutput(
-                qdot=np.zeros(n),
-                screw=np.zeros(6),
-                error=np.zeros(4 * self.m),
-                at_limit=NO_INDICES,
-                info=CycleInfo(dropped=dropped, stop_reason="no point measured"),
-                status=ControlStatus.STOPPED_NO_POINTS,
-            )
-        return ControlOutput(
-            qdot=np.zeros(n),
-            screw=np.zeros(6),
-            error=e,
-            at_limit=NO_INDICES,
-            info=CycleInfo(stop_reason=why, dropped=dropped),
-            status=ControlStatus.STOPPED_UNDERCONSTRAINED,
-        )
-
-
-def _vector(value: ArrayLike, n: int, name: str) -> FloatArray:
-    from .._checks import as_array
-    from ..exceptions import ShapeError
-
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        arr = as_array(value, name)  # raises the numpy path's message
-    if arr.shape != (n,):
-        raise ShapeError(f"{name} must be a vector of length {n}, got shape {arr.shape}")
-    return arr
-
-
-_copyto = np.copyto
-_clock = time.perf_counter
-NO_INDICES = np.zeros(0, dtype=np.intp)
-_OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
-
-
 class CompiledClosedFormStep(CompiledStep):
-    """The closed-form step (left, right, stereo, constrained) as one C call.
+    """A closed-form step (left, right, stereo, constrained or a registered law) as one C call.
 
     Args:
-        law: The closed-form law.
+        law: The closed-form law (a registered law, or its name).
         model: The Pinocchio model (its kinematics are generated from it).
         frame: The tool frame.
         rig: The :class:`StereoRig`.
@@ -662,10 +390,11 @@ class CompiledClosedFormStep(CompiledStep):
     """
 
     kind = "step"
+    graph_module = "compiled.closed_form"
 
     def __init__(
         self,
-        law: Law,
+        law: LawLike,
         model: pin.Model,
         frame: str,
         rig: StereoRig,
@@ -681,18 +410,20 @@ class CompiledClosedFormStep(CompiledStep):
         schedule: object | None = None,
         reference: Reference | None = None,
     ) -> None:
-        if law not in (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED):
-            raise SolverError(f"law {law.value!r} has no compiled closed form")
+        try:
+            closed_form = get_law(law)
+        except UnknownNameError as e:
+            raise SolverError(f"law {law!r} has no compiled closed form: {e}") from e
         m = int(points_tool.shape[0])
         layout = StepLayout(m, int(model.nq), int(model.nv))
 
         def build():
-            f = build_step(law, model, frame, m)
+            f = build_step(closed_form, model, frame, m)
             n_x, n_p = layout.n_x, layout.n_p
             st = n_x + n_p + layout.n_out - 3
             return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
 
-        self._setup(law, model, frame, m, layout, build, ("cs_run",), reference)
+        self._setup(closed_form, model, frame, m, layout, build, ("cs_run",), reference)
         self._p[:] = np.concatenate(
             [
                 rig_parameters(rig),
@@ -714,7 +445,7 @@ class CompiledClosedFormStep(CompiledStep):
         """1 when the command needs the controller's exact limit pass (a view of the buffer)."""
         self._lost = out[-1:]
         self._run = self.library.functions[0]
-        self._what = f"law {law.value!r}"
+        self._what = f"law {closed_form.name!r}"
 
     def step(
         self,

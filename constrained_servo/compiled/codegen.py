@@ -1,21 +1,29 @@
-r"""C code generation helpers: the compiler, the cache folder, a symbolic SPD solve.
+r"""Symbolic helpers of the graphs: a buffer reader, row-major views, a symbolic SPD solve.
 
-The compiled control steps themselves are in :mod:`constrained_servo.compiled.closed_form`.
+The compiler, the cache and the ctypes loading are in :mod:`constrained_servo.compiled.build`
+(re-exported here: :func:`find_compiler`, :func:`require_compiler`, :func:`cache_dir`,
+:func:`build_shared_library`); the graphs in :mod:`.closed_form`, :mod:`.qp`,
+:mod:`.pink_task`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
 
-from ..exceptions import BackendNotInstalledError, SolverError
+from .build import build_shared_library, cache_dir, find_compiler, require_compiler
+
+__all__ = [
+    "Reader",
+    "Sym",
+    "build_shared_library",
+    "cache_dir",
+    "cholesky_solve",
+    "find_compiler",
+    "require_compiler",
+    "row_major",
+]
 
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
@@ -37,70 +45,6 @@ class Reader:
 def row_major(x: Sym, rows: int, cols: int) -> Sym:
     """The (rows, cols) matrix stored row-major in the vector x."""
     return ca.reshape(x, cols, rows).T
-
-
-def find_compiler() -> str | None:
-    """The C compiler to use: $CC, else cc, gcc or clang on PATH."""
-    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
-
-
-def cache_dir() -> Path:
-    """Where compiled laws are kept ($CONSTRAINED_SERVO_CACHE or the user cache)."""
-    root = os.environ.get("CONSTRAINED_SERVO_CACHE")
-    if root:
-        return Path(root)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "constrained_servo"
-
-
-def require_compiler() -> str:
-    """The C compiler, or a clear error saying how to get one."""
-    compiler = find_compiler()
-    if compiler is None:
-        raise BackendNotInstalledError(
-            "the compiled control law needs a C compiler: install one "
-            "(e.g. 'apt-get install gcc') or use accelerate='numpy'"
-        )
-    return compiler
-
-
-def build_shared_library(code: str, lib: Path) -> Path:
-    """Compile C source ``code`` into the shared library ``lib`` (atomically: parallel
-    workers may build the same library)."""
-    compiler = require_compiler()
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    c_file = lib.with_suffix(f".{os.getpid()}.c")
-    c_file.write_text(code)
-    tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
-    cmd = [compiler, "-O2", "-shared", "-fPIC", "-o", str(tmp_lib), str(c_file)]
-    try:
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
-    except subprocess.CalledProcessError as e:
-        raise SolverError(f"compiling the control law failed: {e.stderr.strip()[:500]}") from e
-    finally:
-        c_file.unlink(missing_ok=True)
-    os.replace(tmp_lib, lib)
-    return lib
-
-
-def compile_function(f: ca.Function) -> Path:
-    """Generate C for one CasADi function and compile it into the cache (reused when the
-    generated source is the same)."""
-    require_compiler()
-    with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            f.generate(f"{f.name()}.c")
-        finally:
-            os.chdir(cwd)
-        code = (Path(tmp) / f"{f.name()}.c").read_text()
-    digest = hashlib.sha256(code.encode()).hexdigest()[:16]
-    lib = cache_dir() / f"{f.name()}_{digest}.so"
-    return lib if lib.exists() else build_shared_library(code, lib)
 
 
 def cholesky_solve(A: Sym, b: Sym) -> tuple[Sym, Sym]:

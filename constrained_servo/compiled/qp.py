@@ -37,15 +37,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..constants import SELF_MOTION_EPS2, SINGULAR_RATIO
 from ..exceptions import CompiledSolveFailed, SolverError
+from ..laws.base import ClosedFormLaw
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
-from ..laws.reference import Law
+from ..laws.registry import get_law
 from ..qp.backends.daqp_backend import DaqpWorkspace, failure_error
 from ..qp.law import constraint_violation_error, non_finite_solution_error
+from .build import Entry
 from .closed_form import (
-    NO_INDICES,
-    CompiledStep,
-    Entry,
-    Reference,
+    LawLike,
     adaptive_gain,
     finite,
     first_failure,
@@ -55,6 +54,7 @@ from .closed_form import (
 )
 from .codegen import Reader, cholesky_solve, row_major
 from .projection import RIG_SIZE, rig_parameters
+from .step import NO_INDICES, CompiledStep, Reference, c_name
 from .tasks import TaskInputs, parameter_size, task_gram, task_kinds, task_parameters
 
 FloatArray = NDArray[np.float64]
@@ -172,7 +172,7 @@ class QPLayout(NamedTuple):
         return 2 * self.n + 9 + (1 if self.config.strict else 0)
 
 
-def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
+def _qp_tail(objective: ClosedFormLaw, layout: QPLayout) -> ca.Function:
     """Normal matrix, kinematics, sums and parameters -> the QP data (see :class:`QPLayout`)."""
     n, nq, cfg = layout.n, layout.nq, layout.config
     normal, flags = ca.SX.sym("normal", 79), ca.SX.sym("flags", 5)
@@ -233,7 +233,7 @@ def _qp_tail(objective: Law, layout: QPLayout) -> ca.Function:
         ca.vec(H), f, lo, hi, relaxed, ca.sum1(relaxed), status, sigma, flags[4], ca.vec(Jt), *extra
     )
     return ca.Function(
-        f"cs_qptail_{objective.value}",
+        f"cs_qptail_{c_name(objective)}",
         [normal, flags, q, Jt, R, par, tpar, jq_sum, s_sum, row_bad],
         [out],
     )
@@ -281,11 +281,12 @@ def _null_direction(H1: Sym, Jt: Sym, JJ: Sym) -> tuple[Sym, Sym]:
 
 
 def build_qp_cost(
-    objective: Law, model: pin.Model, frame: str, m: int, config: QPConfig | None = None
+    objective: LawLike, model: pin.Model, frame: str, m: int, config: QPConfig | None = None
 ) -> ca.Function:
     """The QP step's data ``(x, p) -> out`` (see :class:`QPLayout`) as one CasADi function
     (``config`` None: the primary task alone)."""
     config = QPConfig() if config is None else config
+    objective = get_law(objective)
     layout = QPLayout(m, int(model.nq), int(model.nv), config)
     n = layout.n
     x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
@@ -314,7 +315,7 @@ def build_qp_cost(
     if config.visibility and img is not None:  # visibility implies the rows
         parts += [img.G, img.h, img.row_flags[0]]
     parts.append(tail[k + head :])
-    return ca.Function(f"cs_qpcost_{objective.value}", [x, p], [ca.vertcat(*parts)])
+    return ca.Function(f"cs_qpcost_{c_name(objective)}", [x, p], [ca.vertcat(*parts)])
 
 
 def _post_output(
@@ -498,6 +499,7 @@ class _QPBase(CompiledStep):
     """
 
     kind = "qp"
+    graph_module = "compiled.qp"
 
     def __init__(
         self,
@@ -515,7 +517,8 @@ class _QPBase(CompiledStep):
         config = qp_config(qp)
         if config is None:
             raise SolverError("a secondary task of this QP has no compiled form")
-        objective = Law.CONSTRAINED if qp.builder.constrained else Law.STEREO
+        # the QP's objective: the closed form its builder poses (eq. 9 or eq. 4)
+        objective = get_law("constrained" if qp.builder.constrained else "stereo")
         self.qp, self.options = qp, qp.options
         m, n = int(points_tool.shape[0]), int(model.nv)
         layout = QPLayout(m, int(model.nq), n, config)

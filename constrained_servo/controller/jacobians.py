@@ -10,7 +10,7 @@ from ..constants import MIN_DEPTH
 from ..exceptions import PoseEstimationError, ShapeError
 from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..geometry.stereo import camera_rows, check_depths
-from ..laws.reference import Law
+from ..laws.registry import camera_of
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
 
@@ -43,8 +43,7 @@ class ImageJacobian:
 
     def __init__(self, config: LawConfig) -> None:
         self.config = config
-        law = config.law
-        self._camera = law.value if law in (Law.LEFT, Law.RIGHT) else None
+        self._camera = camera_of(config.law)  # a monocular law's pose: in its camera
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
         self._broyden_J: FloatArray | None = None

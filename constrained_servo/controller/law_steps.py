@@ -20,8 +20,9 @@ caller runs the numpy step on the same inputs, whose exception carries the detai
 A lost point weighs zero: its rows of the image Jacobian and of the error are zeroed, which
 for the constrained law also removes its projector term (:math:`n_i = J_i^\top g_i = 0`).
 
-Adding a law, or a compiled variant of one, means adding a class here and a line in
-:func:`make_law_step`.
+The closed-form steps take their law from :mod:`constrained_servo.laws.registry` (a new
+law is one module there, no class here); :func:`make_law_step` is the one place that
+tells the QP law from the closed forms.
 """
 
 from __future__ import annotations
@@ -42,14 +43,10 @@ from ..exceptions import (
     UnknownNameError,
 )
 from ..geometry.epipolar import gradient_operator
-from ..geometry.stereo import camera_rows
-from ..laws.fused import (
-    constrained_normal_matrix,
-    screw_from_normal_matrix,
-    stacked_normal_matrix,
-)
+from ..laws.base import screw_from_normal_matrix
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
+from ..laws.registry import get_law
 from ..robot.joint_mapping import (
     limit_joint_velocity,
     limit_with_secondary,
@@ -160,30 +157,29 @@ def _reduced_info(
 
 
 class ClosedFormScrew:
-    """The screw of a closed-form law (eq. 2, 4 or 9) from the fused normal matrix."""
+    """The screw of a closed-form law (eq. 2, 4, 9 or a registered one) from its fused
+    normal matrix (:meth:`~constrained_servo.laws.base.ClosedFormLaw.normal_matrix`); for
+    a law with no closed form (the QP law), the stacked one's (eq. 4)."""
 
     def __init__(self, config: LawConfig) -> None:
         self.config = config
+        self.law = get_law(config.law, default="stereo")
         self._grad_B, self._grad_b0 = gradient_operator(config.F)
         self._Je = np.empty((4 * config.m, 7))  # [J | e], reused every cycle
-        law = config.law
-        self._rows = camera_rows(law.value, config.m) if law in (Law.LEFT, Law.RIGHT) else None
+        self._rows = self.law.rows(config.m)
+        self._what = f"law {self.law.name!r}"
 
     def __call__(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
         """Screw for image Jacobian J, error e [px], measured features s [px]."""
         cfg, Je = self.config, self._Je
         Je[:, :6] = J
         Je[:, 6] = e
-        if cfg.law is Law.CONSTRAINED:
-            M = constrained_normal_matrix(Je, s, self._grad_B, self._grad_b0)
-        elif self._rows is not None:
-            M = stacked_normal_matrix(Je[self._rows])
-        else:
-            M = stacked_normal_matrix(Je)
+        rows = self._rows
+        M = self.law.normal_matrix(Je if rows is None else Je[rows], s, self._grad_B, self._grad_b0)
         gain = cfg.gain
         if cfg.gain_schedule is not None:
             gain = cfg.gain_schedule(float(np.sqrt(M[6, 6])))  # M[6, 6] = |W^1/2 e|^2
-        return screw_from_normal_matrix(M, gain, f"law {cfg.law.value!r}")
+        return screw_from_normal_matrix(M, gain, self._what)
 
 
 def qp_closed_form_fallback(
@@ -399,7 +395,7 @@ class CompiledClosedForm(_Compiled):
 
         q_rest = config.q_rest
         self.fn = CompiledClosedFormStep(
-            config.law,
+            get_law(config.law),
             kin.model,
             kin.tool_frame,
             config.rig,

@@ -29,9 +29,8 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from ..geometry.stereo import camera_rows
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
-from ..laws.reference import Law
+from ..laws.registry import rows_of
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
 
@@ -69,8 +68,7 @@ class StallMonitor:
 
     def __init__(self, config: LawConfig, floor_px: float | None = STALL_FLOOR_PX) -> None:
         self.config = config
-        law = config.law
-        self._rows = camera_rows(law.value, config.m) if law in (Law.LEFT, Law.RIGHT) else None
+        self._rows = rows_of(config.law, config.m)  # the law's features (None: all)
         self.floor_px = floor_px
         self._J: FloatArray | None = None
         self._age = 0

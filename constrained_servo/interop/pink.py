@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -41,9 +41,13 @@ from ..exceptions import (
     TargetNotSetError,
     UnknownNameError,
 )
-from ..geometry.epipolar import check_gradient_rank, gradient_operator
-from ..geometry.stereo import StereoRig, camera_rows
+from ..geometry.epipolar import gradient_operator
+from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, CycleInfo
+from ..laws.registry import LAWS, get_law
+
+if TYPE_CHECKING:
+    from ..compiled.pink_task import CompiledTask
 
 try:  # absolute import: the PyPI package pin-pink, not this module
     import pink
@@ -59,7 +63,8 @@ except ImportError as e:
 
 FloatArray = NDArray[np.float64]
 
-#: Laws of :class:`StereoServoTask`.
+#: The built-in laws of :class:`StereoServoTask` (any law registered in
+#: :mod:`constrained_servo.laws.registry` is taken too).
 PINK_LAWS: tuple[str, ...] = ("constrained", "stereo", "left", "right")
 
 
@@ -176,6 +181,8 @@ class StereoServoTask(Task):
     * ``"stereo"``: :math:`e = s - s^*` (4m) and :math:`J = J_s J_{tool}`, with
       :math:`J_s` the image Jacobian w.r.t. the tool screw (eq. 4's task).
     * ``"left"`` / ``"right"``: the 2m rows of one camera (eq. 2).
+    * a registered law: its rows weighed by :math:`W^{1/2}`
+      (:meth:`~constrained_servo.laws.base.ClosedFormLaw.weigh`).
     * ``"constrained"``: :math:`e = P (s - s^*)` and :math:`J = P J_s J_{tool}`, with the
       epipolar projector :math:`P = I - G^\top (G G^\top)^{-1} G` taken at the measured
       features (eq. 9's weighting). P is symmetric and idempotent, so
@@ -221,20 +228,23 @@ class StereoServoTask(Task):
         *,
         accelerate: str = "auto",
     ) -> None:
-        if law not in PINK_LAWS:
-            raise UnknownNameError(f"unknown law {law!r}; valid choices: {', '.join(PINK_LAWS)}")
+        try:
+            self.closed_form = get_law(law)
+            """The task's law (from :mod:`constrained_servo.laws.registry`)."""
+        except UnknownNameError as e:
+            raise UnknownNameError(f"unknown law {law!r}; valid choices: {', '.join(LAWS)}") from e
         if accelerate not in ACCELERATIONS:
             raise UnknownNameError(
                 f"unknown accelerate {accelerate!r}; valid choices: {', '.join(ACCELERATIONS)}"
             )
         self.accelerate = accelerate
-        self._fast: _CompiledTask | None = None
+        self._fast: CompiledTask | None = None
         self._fast_version = -1
         self.law = law
         self.points = ToolPointsModel(rig, tool_frame, points_tool)
         m = self.points.m
-        self.rows = camera_rows(law, m) if law in ("left", "right") else None
-        self.dim = 2 * m if self.rows is not None else 4 * m
+        self.rows = self.closed_form.rows(m)
+        self.dim = self.closed_form.size(m)
         lm = float(lm_damping)
         if not (np.isfinite(lm) and lm >= 0.0):
             raise InvalidInputError(f"lm_damping must be finite and >= 0, got {lm_damping}")
@@ -314,12 +324,7 @@ class StereoServoTask(Task):
         aug = self._aug
         aug[:, :, :3] = img.pixel_rate
         np.subtract(s.reshape(m, 4), self.s_goal.reshape(m, 4), out=aug[:, :, 3])
-        if self.law == "constrained":
-            g = s.reshape(m, 4) @ self._B + self._b0
-            norms2 = np.add.reduce(g * g, axis=1)
-            if not np.minimum.reduce(norms2) > DEGENERATE_GRADIENT_TOL**2:
-                check_gradient_rank(g)  # raises DegenerateRigError naming the points
-            aug -= (g / norms2[:, None])[:, :, None] * np.matmul(g[:, None, :], aug)
+        aug = self.closed_form.weigh(aug, s, self._B, self._b0)  # W^1/2 per point
         J = np.matmul(aug[:, :, :3], img.point_jacobian).reshape(4 * m, -1)
         e = aug[:, :, 3].reshape(-1)
         if self.rows is not None:
@@ -327,11 +332,16 @@ class StereoServoTask(Task):
         self._cache = (configuration.q, configuration.data, self._version, e, J)
         return e, J
 
-    def _compiled(self, model: pin.Model) -> _CompiledTask | None:
+    def _compiled(self, model: pin.Model) -> CompiledTask | None:
         fast = self._fast
         if fast is None or fast.n != model.nv:
             try:
-                fast = _CompiledTask(self.law, self.points, model.nv)
+                from ..compiled.pink_task import CompiledTask
+
+                pts = self.points
+                fast = CompiledTask(
+                    self.closed_form, pts.rig, pts.points_tool, pts.twist_rows, model.nv
+                )
             except (BackendNotInstalledError, SolverError):
                 if self.accelerate == "compiled":
                     raise
@@ -341,7 +351,7 @@ class StereoServoTask(Task):
         return fast
 
     def _evaluate_compiled(
-        self, fast: _CompiledTask, configuration: pink.Configuration
+        self, fast: CompiledTask, configuration: pink.Configuration
     ) -> tuple[FloatArray, FloatArray, float]:
         if self._fast_version != self._version:
             np.copyto(fast.s_goal, self.s_goal)  # type: ignore[arg-type]
@@ -609,102 +619,3 @@ __all__ = [
     "ToolPointsModel",
     "VisibilityBarrier",
 ]
-
-
-def _build_task_function(law: str, m: int, n: int) -> Any:  # a casadi.Function
-    """The task's error and Jacobian as one CasADi SX function (see :class:`_CompiledTask`),
-    projecting with :func:`constrained_servo.compiled.projection.project_point`."""
-    import casadi as ca
-
-    from ..compiled.codegen import row_major
-    from ..compiled.projection import RIG_SIZE, project_point, rig_symbols
-
-    x, p = ca.SX.sym("x", 16 + 6 * n + 8 * m + 1), ca.SX.sym("p", RIG_SIZE + 21 * m)
-    Mh, J_local = row_major(x[:16], 4, 4), row_major(x[16 : 16 + 6 * n], 6, n)
-    s_meas, s_goal = x[16 + 6 * n : 16 + 6 * n + 4 * m], x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
-    flag = x[16 + 6 * n + 8 * m]
-    rig = rig_symbols(p[:RIG_SIZE])
-    pts = row_major(p[RIG_SIZE : RIG_SIZE + 3 * m], m, 3)
-    wt = row_major(p[RIG_SIZE + 3 * m :], 3 * m, 6)
-    R, o = Mh[:3, :3], Mh[:3, 3]
-    es, Js, min_n2 = [], [], None
-    for i in range(m):
-        seen = project_point(rig, R @ pts[i, :].T + o)
-        sp = ca.vertcat(*seen.pixels)
-        s = flag * s_meas[4 * i : 4 * i + 4] + (1 - flag) * sp
-        e = s - s_goal[4 * i : 4 * i + 4]
-        rate = ca.vertcat(*[a.T for a in seen.rates]) @ R  # per body-frame displacement
-        J = rate @ (wt[3 * i : 3 * i + 3, :] @ J_local)
-        if law == "constrained":
-            g = (s.T @ rig.B).T + rig.b0
-            n2 = ca.dot(g, g)
-            J = J - g @ (g.T @ J) / n2
-            e = e - g * (ca.dot(g, e) / n2)
-            min_n2 = n2 if min_n2 is None else ca.fmin(min_n2, n2)
-        es.append(e)
-        Js.append(J)
-    e_all, J_all = ca.vertcat(*es), ca.vertcat(*Js)
-    if law in ("left", "right"):
-        sel = camera_rows(law, m).tolist()
-        e_all, J_all = e_all[sel], J_all[sel, :]
-    k = e_all.shape[0]
-    out = ca.vertcat(e_all, ca.reshape(J_all.T, k * n, 1), 1.0 if min_n2 is None else min_n2)
-    return ca.Function(f"cs_pink_task_{law}_{m}_{n}", [x, p], [out])
-
-
-class _CompiledTask:
-    """:class:`StereoServoTask`'s error and Jacobian as generated C, called through ctypes
-    (compiled once per law, m and nv by
-    :func:`constrained_servo.compiled.codegen.compile_function`)."""
-
-    def __init__(self, law: str, points: ToolPointsModel, n: int) -> None:
-        import ctypes
-
-        from ..compiled.codegen import compile_function
-        from ..compiled.projection import rig_parameters
-
-        m = points.m
-        f = _build_task_function(law, m, n)
-        self._lib = ctypes.CDLL(str(compile_function(f)))
-        self._fn = getattr(self._lib, f.name())
-        self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
-        self._fn.restype = ctypes.c_int
-        dp = ctypes.POINTER(ctypes.c_double)
-        self.n, self.k = n, (2 * m if law in ("left", "right") else 4 * m)
-        self._x = np.zeros(16 + 6 * n + 8 * m + 1)
-        self._p = np.concatenate(
-            [
-                rig_parameters(points.rig),
-                points.points_tool.reshape(-1),
-                points.twist_rows.reshape(-1),
-            ]
-        )
-        self._out = np.zeros(self.k * (n + 1) + 1)
-        self._iw = np.zeros(max(1, f.sz_iw()), dtype=np.int64)
-        self._w = np.zeros(max(1, f.sz_w()))
-        self._args = (dp * max(2, f.sz_arg()))(
-            self._x.ctypes.data_as(dp), self._p.ctypes.data_as(dp)
-        )
-        self._res = (dp * max(1, f.sz_res()))(self._out.ctypes.data_as(dp))
-        self._ptrs = (
-            ctypes.cast(self._args, ctypes.c_void_p),
-            ctypes.cast(self._res, ctypes.c_void_p),
-            self._iw.ctypes.data,
-            self._w.ctypes.data,
-        )
-        x = self._x
-        self.pose, self.jacobian = x[0:16], x[16 : 16 + 6 * n]
-        self.s_meas = x[16 + 6 * n : 16 + 6 * n + 4 * m]
-        self.s_goal = x[16 + 6 * n + 4 * m : 16 + 6 * n + 8 * m]
-        self.flag = x[16 + 6 * n + 8 * m :]
-
-    def __call__(
-        self, homogeneous: FloatArray, J_local: FloatArray
-    ) -> tuple[FloatArray, FloatArray, float]:
-        """(e, J, smallest squared epipolar gradient norm) from the tool pose and Jacobian."""
-        np.copyto(self.pose, homogeneous.reshape(-1))
-        np.copyto(self.jacobian, J_local.reshape(-1))
-        if self._fn(*self._ptrs, 0) != 0:
-            raise SolverError("the compiled pink task reported an evaluation error")
-        out, k = self._out, self.k
-        return out[:k].copy(), out[k:-1].reshape(k, self.n).copy(), float(out[-1])

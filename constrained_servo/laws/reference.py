@@ -6,8 +6,10 @@ All three are least-squares solutions of :math:`W (J T + g e) \approx 0`:
 - stacked stereo (eq. 4): :math:`T = -g J^+ e`;
 - constrained (eq. 9): :math:`T = -g (J^\top P J)^{-1} J^\top P e`.
 
-The controller uses a fused, allocation-light version of the same algebra
-(:mod:`constrained_servo.laws.fused`); tests compare both.
+Each law is one module (:mod:`.monocular`, :mod:`.stereo`, :mod:`.constrained`) holding
+its reference function (re-exported here), its fused, allocation-light normal equations
+and its CasADi graph; tests compare the reference and the fused forms. :class:`Law` names
+the laws; a law registered in :mod:`.registry` under a new name is a :class:`Law` too.
 """
 
 from __future__ import annotations
@@ -15,16 +17,30 @@ from __future__ import annotations
 from enum import Enum
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from .._checks import as_array
-from ..exceptions import InvalidInputError, SingularTaskError, UnknownNameError
+from ..exceptions import InvalidInputError, UnknownNameError
+from .constrained import constrained_screw
+from .monocular import monocular_screw
+from .stereo import stacked_screw
+
+__all__ = [
+    "CLOSED_FORM_LAWS",
+    "AdaptiveGain",
+    "Law",
+    "constrained_screw",
+    "monocular_screw",
+    "stacked_screw",
+]
 
 FloatArray = NDArray[np.float64]
 
 
 class Law(str, Enum):
-    """Names of the control laws."""
+    """Names of the control laws: the built-in ones as members, and any closed-form law
+    registered later (:func:`~.registry.register`), which ``Law(name)`` and
+    :meth:`parse` return as a member of its own (as :class:`enum.Flag` makes its
+    combinations), so a registered law goes wherever a built-in one does."""
 
     LEFT = "left"
     RIGHT = "right"
@@ -38,59 +54,27 @@ class Law(str, Enum):
         try:
             return cls(name)
         except ValueError as e:
-            choices = ", ".join(x.value for x in cls)
+            from .registry import LAWS
+
+            builtin = [x.value for x in cls]
+            names = builtin + [n for n in LAWS if n not in builtin]
+            choices = ", ".join(names)
             raise UnknownNameError(f"unknown law {name!r}; valid choices: {choices}") from e
+
+    @classmethod
+    def _missing_(cls, value: object) -> Law | None:
+        """A registered law with no member of its own: a member made (once) for it."""
+        from .registry import LAWS
+
+        if not isinstance(value, str) or value not in LAWS:
+            return None
+        member = str.__new__(cls, value)
+        member._name_ = value.upper().replace("-", "_")
+        member._value_ = value
+        return cls._value2member_map_.setdefault(value, member)  # type: ignore[return-value]
 
 
 CLOSED_FORM_LAWS = (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED)
-
-
-def _check(J: ArrayLike, error: ArrayLike, gain: float) -> tuple[FloatArray, FloatArray, float]:
-    J = as_array(J, "J", (None, 6))
-    e = as_array(error, "error", (J.shape[0],))
-    g = float(gain)
-    if not np.isfinite(g) or g <= 0.0:
-        raise InvalidInputError(f"gain [1/s] must be finite and positive, got {gain}")
-    return J, e, g
-
-
-def stacked_screw(J: ArrayLike, error: ArrayLike, gain: float) -> FloatArray:
-    r"""Stacked stereo law (eq. 4), :math:`T = -g J^+ e`.
-
-    Args:
-        J: (k, 6) image Jacobian [px/m, px/rad].
-        error: (k,) feature error s - s* [px].
-        gain: g [1/s].
-
-    Returns:
-        The screw (v [m/s], w [rad/s]), world-aligned at the tool origin.
-    """
-    J, e, g = _check(J, error, gain)
-    screw: FloatArray = -g * (np.linalg.pinv(J) @ e)
-    return screw
-
-
-def monocular_screw(J_c: ArrayLike, error_c: ArrayLike, gain: float) -> FloatArray:
-    """Monocular law (eq. 2): the stacked law on one camera's 2m rows."""
-    return stacked_screw(J_c, error_c, gain)
-
-
-def constrained_screw(J: ArrayLike, P: ArrayLike, error: ArrayLike, gain: float) -> FloatArray:
-    r"""Epipolar-constrained law (eq. 9), :math:`T = -g (J^\top P J)^{-1} J^\top P e`.
-
-    Raises:
-        SingularTaskError: if :math:`J^\top P J` is singular (an under-constrained
-            task: too few points); use the QP law with secondary tasks then.
-    """
-    J, e, g = _check(J, error, gain)
-    P = as_array(P, "P", (J.shape[0], J.shape[0]))
-    A = J.T @ P @ J
-    if np.linalg.matrix_rank(A, tol=1e-10 * max(1.0, np.abs(A).max())) < 6:
-        raise SingularTaskError(
-            "J^T P J is singular: the task constrains fewer than 6 DOF (too few points?); "
-            "use law 'qp' with secondary tasks for under-constrained tasks"
-        )
-    return np.asarray(-g * np.linalg.solve(A, J.T @ (P @ e)), dtype=np.float64)
 
 
 class AdaptiveGain:
