@@ -26,6 +26,7 @@ import ctypes
 import functools
 import hashlib
 import json
+import marshal
 import os
 import shutil
 import subprocess
@@ -170,6 +171,8 @@ def package_sources(modules: Iterable[str | Path], root: Path = PACKAGE_ROOT) ->
         if isinstance(mod, Path):
             todo.append((mod, None))
             continue
+        if mod.startswith(CODE_TOKEN):  # a class with no source file: hashed by its code
+            continue
         parts = mod.split(".") if mod else []
         path = _module_file(parts, root)
         if path is None:
@@ -192,6 +195,10 @@ def package_sources(modules: Iterable[str | Path], root: Path = PACKAGE_ROOT) ->
 def source_digest(modules: Iterable[str | Path], root: Path = PACKAGE_ROOT) -> str:
     """Hash of :func:`package_sources` (their paths and bytes)."""
     h = hashlib.sha256()
+    modules = tuple(modules)
+    for mod in modules:
+        if isinstance(mod, str) and mod.startswith(CODE_TOKEN):
+            h.update(mod.encode() + b"\0")
     for path in package_sources(modules, root):
         name = path.relative_to(root).as_posix() if path.is_relative_to(root) else path.name
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
@@ -203,15 +210,36 @@ def _cached_digest(modules: tuple[str | Path, ...]) -> str:
     return source_digest(modules)
 
 
+#: How :func:`module_source` names a class defined with no source file (``exec``, a shell).
+CODE_TOKEN = "<code>"
+
+
+def _code_digest(cls: type) -> str:
+    """Hash of the bytecode of a class's own methods and those of its bases outside the
+    package (a class defined in ``exec`` or a shell has no file to hash)."""
+    h = hashlib.sha256()
+    for klass in cls.__mro__:
+        if klass.__module__.split(".")[0] in (PACKAGE, "builtins") and klass is not cls:
+            continue
+        for name, value in sorted(vars(klass).items()):
+            code = getattr(getattr(value, "__func__", value), "__code__", None)
+            h.update(name.encode())
+            if code is not None:
+                h.update(marshal.dumps(code))
+    return h.hexdigest()[:16]
+
+
 def module_source(obj: object) -> str | Path:
-    """Where the class of ``obj`` is defined: its package-relative module name, or the path
-    of its file when it is defined outside the package."""
-    module = type(obj).__module__
+    """Where the class of ``obj`` is defined: its package-relative module name, the path of
+    its file when it is defined outside the package, or a token with the hash of its
+    bytecode when it has no file."""
+    cls = type(obj)
+    module = cls.__module__
     if module.split(".")[0] == PACKAGE:
         return module.split(".", 1)[1] if "." in module else ""
     file = getattr(sys.modules.get(module), "__file__", None)
-    if file is None:  # defined interactively: no source to hash, never reused
-        return Path(os.devnull)
+    if file is None or not Path(file).is_file():
+        return f"{CODE_TOKEN}{cls.__qualname__}:{_code_digest(cls)}"
     return Path(file).resolve()
 
 

@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from ..exceptions import ConstrainedServoError, InvalidInputError, LoopAbortedError
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain
+from ..laws.registry import rows_of
 from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import REACHED_3D_M, REACHED_PX
 from ..robot.kinematics import KinematicState
@@ -287,11 +288,8 @@ def _gain(g: float | tuple[float, float, float]) -> float | AdaptiveGain:
 
 def own_features(law: str, m: int) -> NDArray[np.intp]:
     """Indices of a law's camera(s) in the (4m,) feature vector (m points of (ul, vl, ur, vr))."""
-    idx = np.arange(4 * m).reshape(m, 4)
-    if law in MONO:
-        off = 0 if law == "left" else 2
-        return idx[:, off : off + 2].ravel()
-    return idx.ravel()
+    rows = rows_of(law, m)
+    return np.arange(4 * m) if rows is None else rows
 
 
 def run_law(

@@ -67,12 +67,12 @@ def servo(
 
 
 def servoed_rows(law: str, m: int) -> NDArray[np.intp]:
-    """Indices of the features a law servoes: one camera's 2m for 'left'/'right', else all 4m."""
-    from ..geometry.stereo import camera_rows
+    """Indices of the features a law servoes (its registered rows: one camera's 2m for
+    'left'/'right'), else all 4m."""
+    from ..laws.registry import rows_of
 
-    if law in ("left", "right"):
-        return camera_rows(law, m)
-    return np.arange(4 * m)
+    rows = rows_of(law, m)
+    return np.arange(4 * m) if rows is None else rows
 
 
 def final_image_residual(trace: Trace, law: str | None = None) -> FloatArray:

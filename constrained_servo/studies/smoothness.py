@@ -25,6 +25,7 @@ from ..exceptions import ConstrainedServoError
 from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..geometry.stereo import camera_rows
 from ..laws.reference import AdaptiveGain
+from ..laws.registry import camera_of
 from ..loops.metrics import image_deviation, image_straightness
 from ..loops.simulation import Trace
 from ..robot.kinematics import KinematicState
@@ -111,9 +112,10 @@ def pose_errors(trace: Trace, law: str, task: TrialTask) -> PoseErrors:
     errs = []
     for q, s in zip(trace.q, trace.extra["measured"]):
         kin.update(q)
-        if law in ("left", "right"):
-            uv = s[camera_rows(law, m)].reshape(-1, 2)
-            est = estimate_tool_pose_monocular(task.rig.camera(law), uv, setup.points_tool)
+        camera = camera_of(law)  # a monocular law's estimator: PnP in its camera
+        if camera is not None:
+            uv = s[camera_rows(camera, m)].reshape(-1, 2)
+            est = estimate_tool_pose_monocular(task.rig.camera(camera), uv, setup.points_tool)
         else:
             est = estimate_tool_pose(task.rig, s, setup.points_tool)
         R = est.rotation.T @ kin.tool_rotation

@@ -182,7 +182,7 @@ class TrialOutcome(NamedTuple):
 
 def outcome_of(trace: Trace, law: str) -> LawOutcome:
     """The measures of a finished run."""
-    res = final_image_residual(trace, law if law in ("left", "right") else "stereo")
+    res = final_image_residual(trace, law)  # in the law's own rows (all 4m for a label)
     margin = np.minimum(trace.q - trace.joint_lower, trace.joint_upper - trace.q).min()
     times = trace.extra.get("step_time_s", [])
     return LawOutcome(
