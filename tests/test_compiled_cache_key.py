@@ -154,7 +154,8 @@ def test_key_covers_casadi_version_and_compiler(monkeypatch, tmp_path):
     assert cache_key("step x", CLOSED_FORM) == key
     assert cache_key("step y", CLOSED_FORM) != key
     monkeypatch.setattr(build.ca, "__version__", "0.0.0-not-this-one", raising=False)
-    assert cache_key("step x", CLOSED_FORM) != key
+    other = cache_key("step x", CLOSED_FORM)
+    assert other.split("-")[0] != key.split("-")[0] and other.split("-")[1] == key.split("-")[1]
     monkeypatch.undo()
     assert cache_key("step x", CLOSED_FORM) == key
     fake = tmp_path / "fakecc"
@@ -163,8 +164,37 @@ def test_key_covers_casadi_version_and_compiler(monkeypatch, tmp_path):
     monkeypatch.setenv("CC", str(fake))
     identity = build.compiler_identity()
     assert identity.startswith(str(fake)) and "fakecc 9.9" in identity
-    assert cache_key("step x", CLOSED_FORM) != key
+    other = cache_key("step x", CLOSED_FORM)
+    assert other.split("-")[0] == key.split("-")[0] and other.split("-")[1] != key.split("-")[1]
     monkeypatch.delenv("CC")
     real = build.find_compiler()
     if real is not None:
         assert real in build.compiler_identity() and os.path.isabs(real)
+
+
+@pytest.mark.skipif(build.find_compiler() is None, reason="no C compiler")
+def test_a_process_without_a_compiler_loads_a_build_of_the_same_sources(monkeypatch, tmp_path):
+    import casadi as ca
+
+    from constrained_servo.exceptions import BackendNotInstalledError
+
+    monkeypatch.setenv("CONSTRAINED_SERVO_CACHE", str(tmp_path))
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("cs_tiny", [x], [ca.vertcat(x[0] * x[1], 0.0)])
+    built = []
+
+    def make():
+        built.append(1)
+        return [build.Entry("cs_tiny_run", f, (0,), 2, 3)], 4, {"what": "tiny"}
+
+    path, meta = build.compile_library("cs_tiny", make, "aaaa-1111")
+    assert built == [1] and meta["what"] == "tiny" and meta["n_mem"] >= 4
+    lib = build.Library(path, meta, ("cs_tiny_run",))
+    lib.mem[:2] = [3.0, 4.0]
+    assert lib.functions[0](lib.pointer) == 0 and lib.mem[2] == 12.0
+    assert build.compile_library("cs_tiny", make, "aaaa-1111")[0] == path and built == [1]
+    monkeypatch.setattr(build, "find_compiler", lambda: None)
+    assert build.compile_library("cs_tiny", make, "aaaa-2222")[0] == path  # same sources
+    with pytest.raises(BackendNotInstalledError, match="C compiler"):
+        build.compile_library("cs_tiny", make, "bbbb-2222")  # other sources: must build
+    assert built == [1]

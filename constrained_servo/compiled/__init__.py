@@ -1,10 +1,21 @@
 """The compiled step: the whole cycle from q to q̇ generated as C by CasADi, cached, one call.
 
-* :mod:`.codegen`: C compiler discovery, shared-library build, the cache and its key.
-* :mod:`.symbolic_kinematics`: the tool kinematics of a ``pin.Model`` as CasADi graphs.
-* :mod:`.closed_form`: the closed-form laws' step (:class:`CompiledClosedFormStep`).
+The builder, apart from the graphs:
+
+* :mod:`.build`: C generation, the compiler, the cache and its key (the graph's and the
+  law's sources, CasADi's version, the compiler's identity), loading with ctypes.
+* :mod:`.step`: the compiled steps' shared buffer handling and error mapping.
+
+The graphs, all built through :mod:`.build`:
+
+* :mod:`.closed_form`: a closed-form law's step (:class:`CompiledClosedFormStep`), its
+  per-point share taken from the law's module (:mod:`constrained_servo.laws`).
 * :mod:`.qp`, :mod:`.tasks`: the QP law's cycle around daqp's workspace, the tasks' graphs.
+* :mod:`.pink_task`: pink's :class:`~constrained_servo.interop.pink.StereoServoTask`.
+* :mod:`.symbolic_kinematics`, :mod:`.projection`, :mod:`.codegen`: the tool kinematics of a
+  ``pin.Model``, the rig's projection and symbolic helpers shared by the graphs.
 
 Sits above :mod:`constrained_servo.qp` (it builds the same problems) and below the
-controller. A compiled form of a new law or QP task goes here.
+controller. A new closed-form law needs nothing here (its module gives its graph); a
+compiled form of a new QP task goes in :mod:`.tasks`.
 """

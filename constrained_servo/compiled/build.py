@@ -244,17 +244,17 @@ def module_source(obj: object) -> str | Path:
 
 
 def cache_key(what: str, modules: Iterable[str | Path]) -> str:
-    """The cache key of a library: ``what`` it is (kind, law, sizes, model digest), the
-    sources its graphs depend on, CasADi's version and the compiler's identity."""
-    text = "\n".join(
-        [
-            what,
-            _cached_digest(tuple(modules)),
-            getattr(ca, "__version__", ""),
-            compiler_identity(),
-        ]
-    )
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    """The cache key of a library, ``"<sources>-<compiler>"``: the first part hashes
+    ``what`` it is (kind, law, sizes, model digest), the sources its graphs depend on and
+    CasADi's version, the second the compiler's identity.
+
+    A process with no compiler loads a library of the same first part built by any
+    compiler (see :func:`compile_library`).
+    """
+    text = "\n".join([what, _cached_digest(tuple(modules)), getattr(ca, "__version__", "")])
+    sources = hashlib.sha256(text.encode()).hexdigest()[:16]
+    compiler = hashlib.sha256(compiler_identity().encode()).hexdigest()[:8]
+    return f"{sources}-{compiler}"
 
 
 # -- C generation, compilation, loading -------------------------------------------------------
@@ -300,11 +300,21 @@ def compile_library(name: str, build: Callable[[], Built], key: str) -> tuple[Pa
     """The cached library ``name`` for ``key``, building it with ``build()`` when missing.
 
     Its metadata (``n_mem``: the buffer's size, work area included) is kept beside it.
+    Without a C compiler, the newest library of the same sources (the key's first part,
+    see :func:`cache_key`) is loaded, whichever compiler built it.
     """
     lib = cache_dir() / f"{name}_{key}.so"
     meta_file = lib.with_suffix(".json")
     if lib.exists() and meta_file.exists():
         return lib, json.loads(meta_file.read_text())
+    if find_compiler() is None:
+        sources = key.split("-")[0]
+        built = [
+            p for p in cache_dir().glob(f"{name}_{sources}-*.so") if p.with_suffix(".json").exists()
+        ]
+        if built:
+            found = max(built, key=lambda p: p.stat().st_mtime)
+            return found, json.loads(found.with_suffix(".json").read_text())
     require_compiler()
     entries, n_mem, meta = build()
     sz_w = max(max(1, e.function.sz_w()) for e in entries)

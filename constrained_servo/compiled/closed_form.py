@@ -6,21 +6,23 @@ CasADi graph and compiles it once:
 - the tool pose and Jacobian from the ``pin.Model`` itself
   (:mod:`constrained_servo.compiled.symbolic_kinematics`), so Pinocchio is not called;
 - per point, with CasADi's ``map`` (a loop in C, so the code size does not grow with m):
-  the image Jacobian rows, the epipolar weighting and the point's share of the 7x7 normal
-  matrix :math:`[J \mid e]^\top W [J \mid e]` (see :mod:`constrained_servo.laws.fused`);
+  the image Jacobian rows and the point's share of the 7x7 normal matrix
+  :math:`[J \mid e]^\top W [J \mid e]`, the law's own
+  (:meth:`~constrained_servo.laws.base.ClosedFormLaw.point_share`, in the law's module);
   a lost point (``visible[i]`` false or a NaN in its features) weighs zero;
-- the law (eq. 2/4/9, Cholesky with the Hadamard-ratio rank test), the damped joint
+- the solve (Cholesky with the Hadamard-ratio rank test), the damped joint
   mapping with the posture term, the joint-limit clipping (the QP law's step, built on
   the same per-point loop, is in :mod:`constrained_servo.compiled.qp`);
 - every input check the numpy path makes, as a status code (:data:`STATUS`); Python maps a
   non-zero status to the project exception the numpy path raises, with its message.
 
 The rig, the points, the gains and the limits are parameters, so one library serves every
-rig of a given (law, m, model). Libraries are cached on disk per (law, m, model digest,
-generator version) in :func:`constrained_servo.compiled.codegen.cache_dir`: a second process loads
-them without building a graph or calling the compiler. Each library exports one entry
-point per step, ``int cs_run(double *mem)``, working on one preallocated buffer (inputs,
-parameters, outputs, work): Python calls it through ctypes with a cached pointer.
+rig of a given (law, m, model). Libraries are built and cached by
+:mod:`constrained_servo.compiled.build` per (law, m, model digest) and the sources this
+module and the law's depend on: a second process loads them without building a graph or
+calling the compiler. Each library exports one entry point per step,
+``int cs_run(double *mem)``, working on one preallocated buffer (inputs, parameters,
+outputs, work): Python calls it through ctypes with a cached pointer.
 """
 
 from __future__ import annotations

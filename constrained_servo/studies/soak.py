@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..laws.output import CycleInfo
+from ..laws.registry import camera_of
 
 NAME = "soak"
 FAULTS: tuple[str, ...] = (
@@ -263,7 +264,7 @@ def _cause(res: dict[str, Any], sp: dict[str, Any], at_limit_tail: int, stopped:
         return "joint limit"
     if sp["law"].startswith("qp:") and sp["posture"] and sp["priority"] == "weighted":
         return "weighted task"
-    if sp["law"] in ("left", "right"):
+    if camera_of(sp["law"]) is not None:  # a law reading one camera alone
         return "monocular (other image not a task)"
     if not res["feasible"]:
         return "infeasible start/goal"
