@@ -198,3 +198,13 @@ def test_a_process_without_a_compiler_loads_a_build_of_the_same_sources(monkeypa
     with pytest.raises(BackendNotInstalledError, match="C compiler"):
         build.compile_library("cs_tiny", make, "bbbb-2222")  # other sources: must build
     assert built == [1]
+
+
+def test_the_import_scan_finds_every_import_a_full_parse_finds():
+    import ast
+
+    for path in sorted(PACKAGE_ROOT.rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        full = {ast.dump(n) for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))}
+        fast = {ast.dump(n) for n in build._import_nodes(path)}
+        assert full <= fast, f"{path}: {sorted(full - fast)[:3]}"

@@ -28,6 +28,7 @@ import hashlib
 import json
 import marshal
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -125,16 +126,35 @@ def _module_file(parts: list[str], root: Path) -> Path | None:
     return None
 
 
+#: An import statement at any indentation (a parenthesised name list may span lines).
+_IMPORT = re.compile(
+    r"^[ \t]*(from[ \t]+[\w.]+[ \t]+import[ \t]+(?:\([^)]*\)|[^\n]*)|import[ \t]+[^\n]*)",
+    re.MULTILINE,
+)
+
+
+def _import_nodes(path: Path) -> list[ast.stmt]:
+    """The import statements of a file (found by a pattern, each parsed alone: much faster
+    than parsing the file; an import quoted in a docstring only adds a dependency)."""
+    nodes: list[ast.stmt] = []
+    for match in _IMPORT.finditer(path.read_text()):
+        try:
+            text = "\n".join(line.split("#")[0] for line in match.group(1).splitlines())
+            nodes.extend(ast.parse(text.strip()).body)
+        except SyntaxError:  # e.g. "import" starting a line of prose
+            continue
+    return nodes
+
+
 def _imported_modules(path: Path, parts: list[str] | None, root: Path) -> set[tuple[str, ...]]:
     """Package-relative modules ``path`` imports (any depth, function-level ones too);
     ``parts`` is its own module path (None: a file outside the package). ``from a import
     b`` counts the submodule a.b where there is one, else the module a."""
-    tree = ast.parse(path.read_text())
     package: list[str] = []
     if parts is not None:
         package = parts if path.name == "__init__.py" else parts[:-1]
     out: set[tuple[str, ...]] = set()
-    for node in ast.walk(tree):
+    for node in _import_nodes(path):
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 if parts is None:
