@@ -181,8 +181,6 @@ class StereoServoTask(Task):
     * ``"stereo"``: :math:`e = s - s^*` (4m) and :math:`J = J_s J_{tool}`, with
       :math:`J_s` the image Jacobian w.r.t. the tool screw (eq. 4's task).
     * ``"left"`` / ``"right"``: the 2m rows of one camera (eq. 2).
-    * a registered law: its rows weighed by :math:`W^{1/2}`
-      (:meth:`~constrained_servo.laws.base.ClosedFormLaw.weigh`).
     * ``"constrained"``: :math:`e = P (s - s^*)` and :math:`J = P J_s J_{tool}`, with the
       epipolar projector :math:`P = I - G^\top (G G^\top)^{-1} G` taken at the measured
       features (eq. 9's weighting). P is symmetric and idempotent, so
@@ -193,6 +191,8 @@ class StereoServoTask(Task):
       cycle's weight, frozen at the measurement: J is the derivative of :math:`P(s(q)
       - s^*)` with P held fixed (eq. 9 does not differentiate P either). P is block
       diagonal (4x4 blocks :math:`I - g_i g_i^\top / \|g_i\|^2`), applied per point.
+    * any other law registered in :mod:`constrained_servo.laws.registry`: its rows
+      weighed by :math:`W^{1/2}` (:meth:`~constrained_servo.laws.base.ClosedFormLaw.weigh`).
 
     Features are always the full stereo vector (4m) [px], laid out
     :math:`s_i = (u^l_i, v^l_i, u^r_i, v^r_i)`. Until :meth:`set_measurement` is called
@@ -206,7 +206,7 @@ class StereoServoTask(Task):
         rig: The calibrated stereo rig.
         tool_frame: Name of the frame carrying the points.
         points_tool: (m, 3) control points in the tool frame [m].
-        law: 'constrained', 'stereo', 'left' or 'right'.
+        law: 'constrained', 'stereo', 'left', 'right' or another registered law's name.
         cost: Weight of a pixel of error [cost]/[px], scalar or one per error row.
         gain: Pink's task gain :math:`\alpha \in [0, 1]` per ``solve_ik`` call
             (:math:`\alpha = g\, \mathrm{d}t` for our gain g [1/s]).
