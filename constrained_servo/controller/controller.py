@@ -84,7 +84,7 @@ class StereoServoController:
             controller cannot know (a gate tuned for one rig drops every point of a
             miscalibrated one). Flagged points are dropped like lost ones (``status``
             'reduced', ``info["dropped"]``, reasons in ``info["gate"]``); with too few left
-            the command is a safe stop. On a cycle the gate cut, |qdot| never exceeds the
+            the command is a safe stop. On a cycle the gate cut, ``|qdot|`` never exceeds the
             previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond
             :data:`ABSURD_PX` are always treated as lost.
         max_feature_age: Oldest features [s] the controller obeys: a cycle whose
@@ -92,7 +92,7 @@ class StereoServoController:
             (``status`` 'stopped-stale'). None (default): no age check. The image loops and
             the runtime set it (a few camera periods plus the latency).
         acceleration_limit: Per-joint acceleration limit [rad/s^2] (scalar or (nv,)), as
-            |qdot_k - qdot_{k-1}| <= a_max dt for every law (QP: as bounds); None: off. An
+            ``|qdot_k - qdot_{k-1}| <= a_max dt`` for every law (QP: as bounds); None: off. An
             episode starts at rest (:meth:`reset`); position and velocity limits take
             precedence where they conflict.
         stall_floor_px: RMS error per coordinate of the law's features [px] at or below which

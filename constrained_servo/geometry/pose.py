@@ -17,7 +17,7 @@ FloatArray = NDArray[np.float64]
 
 
 def fit_rigid_transform(points_world: ArrayLike, points_tool: ArrayLike) -> pin.SE3:
-    """world_T_tool minimising sum |world_T_tool * p_tool - p_world|^2 (Kabsch, via scipy)."""
+    """world_T_tool minimising ``sum |world_T_tool * p_tool - p_world|^2`` (Kabsch, via scipy)."""
     a = as_array(points_world, "points_world", (None, 3))
     b = as_array(points_tool, "points_tool", (a.shape[0], 3))
     if a.shape[0] < 3:

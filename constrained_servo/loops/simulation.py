@@ -402,7 +402,7 @@ def simulate(
         on_step: Called after each cycle with (k, q_next, output), e.g. a live viewer.
         goal_transform: Applied once to the (noisy) goal features before the loop, e.g.
             :func:`~constrained_servo.correct_goal`; the trace keeps the transformed goal.
-        stop_joint_step: Stop once max |q_{k+1} - q_k| stays below this [rad] for three
+        stop_joint_step: Stop once ``max |q_{k+1} - q_k|`` stays below this [rad] for three
             cycles; None runs every step.
         record_measured: Keep the measured (noisy) features in ``extra["measured"]``.
         goal_in_view: Require both cameras to see every point at the goal, as goal images

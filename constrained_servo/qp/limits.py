@@ -71,7 +71,7 @@ class JointLimits:
         velocity_scale: Fraction of the URDF velocity limits allowed [-], in (0, 1].
         recovery: Fraction of an existing violation recovered per period [-], in (0, 1].
         acceleration_limit: Acceleration limit [rad/s^2], scalar or (n,); None: off. The
-            bounds then also keep |qdot - qdot_prev| <= a_max dt where the position and
+            bounds then also keep ``|qdot - qdot_prev| <= a_max dt`` where the position and
             velocity bounds allow it (they take precedence).
     """
 

@@ -42,12 +42,12 @@ class QPOptions:
             :class:`InfeasibleProblemError`).
         settings: Solver settings passed to the backend (they override the budget's).
         time_budget: Wall-clock budget of one cycle's solve [s] (both stages together);
-            None: :data:`TIME_BUDGET_FRACTION` of the control period. Solvers with a time
-            limit get it; every solver gets an iteration cap. A solve that fails or runs
-            out falls back (see :class:`~constrained_servo.qp.QPLaw`).
+            None: :data:`~constrained_servo.constants.TIME_BUDGET_FRACTION` of the control
+            period. Solvers with a time limit get it; every solver gets an iteration cap. A
+            solve that fails or runs out falls back (see :class:`~constrained_servo.qp.QPLaw`).
         max_iter: Iteration cap of one solve; None: the backend's own finite default.
         acceleration_limit: Per-joint acceleration limit [rad/s^2] (scalar or one per
-            joint), as bounds |qdot - qdot_prev| <= a_max dt; None: off. Position and
+            joint), as bounds ``|qdot - qdot_prev| <= a_max dt``; None: off. Position and
             velocity bounds take precedence where they conflict.
     """
 

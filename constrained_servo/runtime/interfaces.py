@@ -36,7 +36,7 @@ class StampedStereoFrame(NamedTuple):
 
     @property
     def skew(self) -> float:
-        """|t_left - t_right| [s]."""
+        """``|t_left - t_right|`` [s]."""
         return abs(self.t_left - self.t_right)
 
 

@@ -265,7 +265,7 @@ class ServoRunner:
             period.
         max_feature_age: Oldest features obeyed [s], set on the controller; None: the
             controller's if it has one, else ``AGE_PERIODS`` camera periods plus the latency.
-        max_skew_s: Largest |t_left - t_right| of a usable pair [s]; None: half a period.
+        max_skew_s: Largest ``|t_left - t_right|`` of a usable pair [s]; None: half a period.
         desync_after: Skewed pairs in a row that stop the arm ('stopped-desync').
         fault_after: Failed pairs (or camera exceptions) in a row that stop the arm
             ('stopped-camera-fault'); also robot exceptions in a row that end the run.

@@ -111,7 +111,7 @@ class FrameMonitor:
     """The health of the camera stream: skew, gaps, failures, and the loop's stop decisions.
 
     Args:
-        max_skew_s: Largest |t_left - t_right| [s] of a usable pair.
+        max_skew_s: Largest ``|t_left - t_right|`` [s] of a usable pair.
         desync_after: Skewed pairs in a row that make a desync (status 'stopped-desync').
         fault_after: Failed or refused pairs (an exception of the camera or the tracker, an
             image of the wrong size) in a row that make a camera fault

@@ -58,7 +58,7 @@ def undistort_pixels(pixels: ArrayLike, camera: Camera) -> FloatArray:
     """Distorted image pixels (n, 2) -> the pinhole pixels of the same rays (n, 2) [px].
 
     ``cv2.undistortImagePoints`` with the camera's K and lens (its default 5 fixed-point
-    iterations: below 1e-3 px inside a 640x480 image for |k1| <= 0.2; see
+    iterations: below 1e-3 px inside a 640x480 image for ``|k1| <= 0.2``; see
     ``studies/bench_undistort.py``). A camera without distortion returns the pixels as given.
     """
     uv = as_array(pixels, "pixels", (None, 2))
