@@ -49,6 +49,32 @@ autodoc_default_options = {
     "undoc-members": True,
 }
 autodoc_typehints = "signature"
+# signatures name the package's type aliases, not what they expand to (numpy's ArrayLike
+# is a union of eight private protocols)
+autodoc_type_aliases = {
+    name: name
+    for name in (
+        "ArrayLike",
+        "NDArray",
+        "FloatArray",
+        "IntArray",
+        "BoolArray",
+        "CameraName",
+        "Clock",
+        "Fallback",
+        "FrameCallback",
+        "GoalTransform",
+        "JacobianMode",
+        "Measure",
+        "PointKind",
+        "Reference",
+        "Series",
+        "Sizes",
+        "Sleep",
+        "StepCallback",
+        "Transforms",
+    )
+}
 autodoc_preserve_defaults = True
 autoclass_content = "class"
 add_module_names = False

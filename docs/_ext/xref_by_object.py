@@ -204,8 +204,27 @@ def _missing_reference(
     return make_refnode(app.builder, node["refdoc"], entry.docname, entry.node_id, contnode, name)
 
 
+_ALIAS_REPR = re.compile(r"TypeAliasForwardRef\('([A-Za-z_][A-Za-z0-9_.]*)'\)")
+
+
+def _alias_names(
+    app: Sphinx,
+    what: str,
+    name: str,
+    obj: Any,
+    options: Any,
+    signature: str | None,
+    return_annotation: str | None,
+) -> tuple[str | None, str | None]:
+    """``TypeAliasForwardRef('FloatArray') | None`` (a Sphinx 9 quirk) as ``FloatArray | None``."""
+    return tuple(  # type: ignore[return-value]
+        _ALIAS_REPR.sub(r"\1", text) if text else text for text in (signature, return_annotation)
+    )
+
+
 def setup(app: Sphinx) -> dict[str, Any]:
     """Sphinx entry point."""
+    app.connect("autodoc-process-signature", _alias_names)
     # after the Python domain's own resolver of builtins (priority 900)
     app.connect("missing-reference", _missing_reference, priority=950)
     return {"parallel_read_safe": True, "parallel_write_safe": True}
