@@ -27,6 +27,8 @@ from docutils import nodes
 from sphinx import addnodes
 from sphinx.application import Sphinx
 from sphinx.environment import BuildEnvironment
+from sphinx.errors import PycodeError
+from sphinx.pycode import ModuleAnalyzer
 from sphinx.util.nodes import make_refnode
 
 _MISSING = object()
@@ -92,11 +94,16 @@ def _instance_attribute(cls: type, name: str) -> bool:
         annotations.update(getattr(klass, "__annotations__", {}))
     if name in annotations or name in getattr(cls, "__slots__", ()):
         return True
+    return re.search(rf"\bself\.{re.escape(name)}\s*[:=]", _class_source(cls)) is not None
+
+
+@functools.cache
+def _class_source(cls: type) -> str:
+    """A class's source text ('' when there is none); inspect.getsource parses the module."""
     try:
-        source = inspect.getsource(cls)
+        return inspect.getsource(cls)
     except (OSError, TypeError):
-        return False
-    return re.search(rf"\bself\.{re.escape(name)}\s*[:=]", source) is not None
+        return ""
 
 
 def _key(obj: Any) -> Any:
@@ -125,6 +132,14 @@ def _documented(env: BuildEnvironment) -> dict[Any, str]:
     return table
 
 
+def _defining_module(package: str, attr: str, obj: Any) -> str | None:
+    """The submodule of ``package`` that holds ``obj`` as ``attr`` (a re-exported constant)."""
+    for module_name, module in sorted(sys.modules.items()):
+        if module_name.startswith(package + ".") and getattr(module, attr, _MISSING) is obj:
+            return module_name
+    return None
+
+
 def _object_scopes(dotted: str) -> list[str]:
     """Where the object a documented name stands for was written: its class and module."""
     scopes: list[str] = []
@@ -139,6 +154,10 @@ def _object_scopes(dotted: str) -> list[str]:
                 scopes.append(module)
         elif inspect.ismodule(obj):
             scopes.append(obj.__name__)
+        elif i == len(parts) > 1 and obj is not _MISSING:  # a constant: where it is written
+            module = _defining_module(".".join(parts[:-1]), parts[-1], obj)
+            if module:
+                scopes.append(module)
     return scopes
 
 
@@ -222,8 +241,32 @@ def _alias_names(
     )
 
 
+def _source_comment_docs(
+    app: Sphinx, what: str, name: str, obj: Any, options: Any, lines: list[str]
+) -> None:
+    """A re-exported constant's ``#:`` comment, read in the module that defines it.
+
+    autodoc reads ``#:`` comments only in the module it documents (``constrained_servo.vision``),
+    while the constant is written in a submodule (``constrained_servo.vision.tags``); without
+    this, a ``dict`` constant would show ``dict``'s own docstring.
+    """
+    if what != "data" or "." not in name:
+        return
+    package, attr = name.rsplit(".", 1)
+    module_name = _defining_module(package, attr, obj)
+    if module_name is None:
+        return
+    try:
+        comment = ModuleAnalyzer.for_module(module_name).find_attr_docs().get(("", attr))
+    except PycodeError:
+        return
+    if comment:
+        lines[:] = [*comment]
+
+
 def setup(app: Sphinx) -> dict[str, Any]:
     """Sphinx entry point."""
+    app.connect("autodoc-process-docstring", _source_comment_docs, priority=400)
     app.connect("autodoc-process-signature", _alias_names)
     # after the Python domain's own resolver of builtins (priority 900)
     app.connect("missing-reference", _missing_reference, priority=950)
