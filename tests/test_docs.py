@@ -26,7 +26,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _build(tmp_path: Path, body: str) -> subprocess.CompletedProcess[str]:
+def _build(tmp_path: Path, body: str, markdown: bool = False) -> subprocess.CompletedProcess[str]:
     src = tmp_path / "src"
     src.mkdir()
     (src / "conf.py").write_text(
@@ -34,7 +34,10 @@ def _build(tmp_path: Path, body: str) -> subprocess.CompletedProcess[str]:
         f"_site = runpy.run_path({str(CONF)!r})\n"
         "globals().update({k: v for k, v in _site.items() if not k.startswith('__')})\n"
     )
-    (src / "index.rst").write_text("Probe\n=====\n\n" + body)
+    if markdown:
+        (src / "index.md").write_text("# Probe\n\n" + body)
+    else:
+        (src / "index.rst").write_text("Probe\n=====\n\n" + body)
     return subprocess.run(
         [
             sys.executable,
@@ -86,3 +89,27 @@ def test_names_that_exist_without_a_page_build_cleanly(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stdout + result.stderr
     page = (tmp_path / "html" / "index.html").read_text()
     assert "TaskGram" in page and "TIME_BUDGET_FRACTION" in page
+
+
+def test_guide_links_outside_the_site_become_text_and_missing_files_fail(tmp_path: Path) -> None:
+    # the throw-away project's root is tmp_path (src/ is its docs/)
+    (tmp_path / "README.md").write_text("# Readme\n")
+    result = _build(
+        tmp_path,
+        "See [lost points](../README.md#quick-start) and [gone](../NO_SUCH_PAGE.md).\n",
+        markdown=True,
+    )
+    output = result.stdout + result.stderr
+    assert result.returncode != 0, output
+    assert "NO_SUCH_PAGE" in output and "README" not in output, output
+    ok = tmp_path / "ok"
+    ok.mkdir()
+    (ok / "README.md").write_text("# Readme\n")
+    result = _build(ok, "See [lost points](../README.md#quick-start).\n", markdown=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    page = (ok / "html" / "index.html").read_text()
+    assert (
+        'lost points (<code class="docutils literal notranslate"><span class="pre">README.md'
+        in page
+    )
+    assert "README.html" not in page

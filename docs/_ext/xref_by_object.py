@@ -21,6 +21,7 @@ import importlib
 import inspect
 import re
 import sys
+from pathlib import Path
 from typing import Any
 
 from docutils import nodes
@@ -29,6 +30,7 @@ from sphinx.application import Sphinx
 from sphinx.environment import BuildEnvironment
 from sphinx.errors import PycodeError
 from sphinx.pycode import ModuleAnalyzer
+from sphinx.transforms.post_transforms import SphinxPostTransform
 from sphinx.util.nodes import make_refnode
 
 _MISSING = object()
@@ -264,8 +266,40 @@ def _source_comment_docs(
         lines[:] = [*comment]
 
 
+class OutsideLinks(SphinxPostTransform):
+    """A guide's link to a Markdown file of the repository outside docs/ (``../README.md``)
+    as text: the link's words and the file's path from the repository's root in code, e.g.
+    "lost points (``README.md``)". The site has no page for such a file and links to no
+    hosting service. (A link to any other file, ``../robots/panda.toml``, is myst's download
+    link: the file is copied into the site.) A link to a file that does not exist still
+    fails the build (myst: "Unknown source document").
+    """
+
+    default_priority = 8  # before myst's resolver (9), which would warn
+
+    def run(self, **kwargs: Any) -> None:
+        srcdir = Path(self.env.srcdir).resolve()
+        root = srcdir.parent
+        for node in list(self.document.findall(addnodes.pending_xref)):
+            if node.get("reftype") != "myst" or node.get("refdomain") != "doc":
+                continue
+            target = Path(str(node.get("reftarget", "")))
+            path = (target if target.is_absolute() else srcdir / target).resolve()
+            if path.suffix != ".md":
+                path = path.with_name(path.name + ".md")
+            if not path.is_file() or path.is_relative_to(srcdir) or not path.is_relative_to(root):
+                continue
+            relative = path.relative_to(root).as_posix()
+            words = node.astext().strip()
+            replacement: list[nodes.Node] = [nodes.literal(relative, relative)]
+            if words and words != relative:
+                replacement = [nodes.Text(f"{words} ("), *replacement, nodes.Text(")")]
+            node.replace_self(replacement)
+
+
 def setup(app: Sphinx) -> dict[str, Any]:
     """Sphinx entry point."""
+    app.add_post_transform(OutsideLinks)
     app.connect("autodoc-process-docstring", _source_comment_docs, priority=400)
     app.connect("autodoc-process-signature", _alias_names)
     # after the Python domain's own resolver of builtins (priority 900)
