@@ -60,7 +60,7 @@ class ServoPolicy:
         max_dropped_frames: Failed frames in a row (refused by the frame check, None, the
             camera or the tracker raised) after which the cycle commands the stop
             'stopped-camera-fault' until a frame is used again.
-        max_skew_s: Largest |t_left - t_right| of a usable pair [s]; None:
+        max_skew_s: Largest ``|t_left - t_right|`` of a usable pair [s]; None:
             :data:`SKEW_PERIODS` of a camera period.
         desync_after: Skewed pairs in a row after which the cycle commands the stop
             'stopped-desync' until a pair is used again.
