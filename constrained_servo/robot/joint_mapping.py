@@ -88,13 +88,51 @@ def exactly_within(
     lower: FloatArray,
     upper: FloatArray,
     velocity_limit: FloatArray,
+    qdot_prev: FloatArray | None = None,
+    acceleration_limit: FloatArray | float | None = None,
 ) -> bool:
     """Whether qdot keeps |qdot| <= velocity_limit and lower <= q + qdot dt <= upper in
-    floating point, with the sum ``pin.integrate`` forms: the test the box of
+    floating point, with the sum ``pin.integrate`` forms (and, with an acceleration limit
+    and a previous command, |qdot - qdot_prev| <= a_max dt): the test the box of
     :func:`strict_velocity_box` passes by construction, without building it."""
     all_ = np.logical_and.reduce
     nxt = q + qdot * dt
-    return bool(all_(np.abs(qdot) <= velocity_limit) and all_(nxt <= upper) and all_(nxt >= lower))
+    if not (all_(np.abs(qdot) <= velocity_limit) and all_(nxt <= upper) and all_(nxt >= lower)):
+        return False
+    if acceleration_limit is None or qdot_prev is None:
+        return True
+    return bool(all_(np.abs(qdot - qdot_prev) <= np.multiply(acceleration_limit, dt)))
+
+
+def strictly_limited(
+    q: FloatArray,
+    qdot: FloatArray,
+    dt: float,
+    lower: FloatArray,
+    upper: FloatArray,
+    velocity_limit: FloatArray,
+    qdot_prev: FloatArray | None = None,
+    acceleration_limit: FloatArray | float | None = None,
+) -> FloatArray:
+    """The exact-limit pass of a command: ``qdot`` itself (the same object) when it keeps every
+    limit exactly in floating point (:func:`exactly_within`), else the command
+    :func:`limit_joint_velocity` makes of it, which does (the ulps of a compiled step, a stop
+    under an acceleration limit). A q stepped by the result never leaves a limit by an ulp.
+
+    Args:
+        q: (n,) configuration [rad].
+        qdot: (n,) command [rad/s].
+        dt: Period [s].
+        lower, upper: (n,) position limits [rad].
+        velocity_limit: (n,) velocity limits [rad/s].
+        qdot_prev: (n,) previous command [rad/s] (acceleration limit).
+        acceleration_limit: [rad/s^2], scalar or (n,); None: off.
+    """
+    limits = (dt, lower, upper, velocity_limit, qdot_prev, acceleration_limit)
+    if exactly_within(q, qdot, *limits):
+        return qdot
+    limited = limit_joint_velocity(q, qdot, *limits).qdot
+    return qdot if np.array_equal(limited, qdot) else limited
 
 
 def strict_velocity_box(
