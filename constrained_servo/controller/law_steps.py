@@ -58,6 +58,7 @@ from ..robot.joint_mapping import (
 )
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
+from .fallback import WithFallback
 from .jacobians import ImageJacobian
 
 FloatArray = NDArray[np.float64]
@@ -488,8 +489,8 @@ def make_law_step(
         )
         return LawSteps(numpy_step, numpy_step)
     if isinstance(numpy_step, NumpyQP):
-        return LawSteps(CompiledQP(config, kin, numpy_step), numpy_step)
-    return LawSteps(CompiledClosedForm(config, kin), numpy_step)
+        return LawSteps(WithFallback(CompiledQP(config, kin, numpy_step), numpy_step), numpy_step)
+    return LawSteps(WithFallback(CompiledClosedForm(config, kin), numpy_step), numpy_step)
 
 
 def _not_compilable(config: LawConfig, kin: KinematicState, numpy_step: Any) -> str:
