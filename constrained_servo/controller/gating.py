@@ -25,18 +25,27 @@ was an outlier for a few cycles is compared with its last good value, not with t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
-from ..exceptions import InvalidInputError, ShapeError
-from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
+from ..constants import ABSURD_PX
+from ..exceptions import InvalidInputError, NonFiniteError, ShapeError
+from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual, gradient_operator
 from ..geometry.stereo import CAMERA_NAMES, StereoRig
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+#: A joint-space image Jacobian (4m, n) [px/rad], or a callable computing it when needed.
+JointJacobian = ArrayLike | Callable[[], FloatArray | None] | None
+#: Largest feature [px] the vectorised pass tests (the epipolar test's domain, see ``check``).
+_FAST_RANGE = 1e12
+#: Relative margin of the vectorised epipolar pre-test: it may only flag more than ``check``.
+_EPIPOLAR_MARGIN = 1e-9
 
 
 class GateResult(NamedTuple):
@@ -107,6 +116,16 @@ class MeasurementGate:
         self._sizes = np.array(
             [rig.left.width, rig.left.height, rig.right.width, rig.right.height], float
         )
+        self._centre = self._sizes / 2.0
+        self._reach = None if image_margin is None else self._centre + float(image_margin)
+        # h_i = (z_i . (z_i S)) / 2 with z_i = (s_i, 1) and S symmetric: the epipolar residual
+        # and (first four entries of z_i S) its gradient, in one product (see _fast_filter)
+        B, b0 = gradient_operator(self.F)
+        self._S = np.zeros((5, 5))
+        self._S[:4, :4], self._S[:4, 4], self._S[4, :4] = B, b0, b0
+        self._S[4, 4] = 2.0 * self.F[2, 2]
+        k = 0.0 if epipolar_threshold is None else float(epipolar_threshold)
+        self._epi_k2 = 4.0 * k * k * (1.0 - _EPIPOLAR_MARGIN)
         self.reset()
 
     def reset(self) -> None:
@@ -114,6 +133,12 @@ class MeasurementGate:
         self._ref: FloatArray | None = None
         self._allowed: FloatArray | None = None
         self._rejected: NDArray[np.intp] | None = None
+        self._ref_ok: BoolArray | None = None
+        """(m,) True where a point's reference is features the tests accepted."""
+        self._all_ok = False
+        self._z: FloatArray | None = None
+        self._all_valid: BoolArray | None = None
+        self._abs_J: tuple[object, FloatArray] | None = None
 
     # -- the pure test ---------------------------------------------------------------
     def check(
@@ -222,25 +247,38 @@ class MeasurementGate:
         """Per-row motion bound (4m,) [px] for one period, or None if it cannot be formed."""
         if J_q_prev is None or dt is None:
             return None
-        Jq = np.asarray(J_q_prev, float)
         speed = None if qdot_prev is None else np.abs(np.asarray(qdot_prev, float))
         if speed is None:
             if self.velocity_limit is None:
                 return None
             speed = self.velocity_limit
-        if Jq.shape != (size, speed.size):
-            raise ShapeError(f"J_q_prev must have shape ({size}, {speed.size}), got {Jq.shape}")
-        return self.jump_slack * (np.abs(Jq) @ speed) * float(dt) + self.jump_floor
+        cached = self._abs_J
+        if cached is not None and cached[0] is J_q_prev:
+            abs_J = cached[1]  # the same (read-only) Jacobian as the last cycle's
+        else:
+            Jq = np.asarray(J_q_prev, float)
+            if Jq.shape != (size, speed.size):
+                raise ShapeError(f"J_q_prev must have shape ({size}, {speed.size}), got {Jq.shape}")
+            abs_J = np.abs(Jq)
+            if Jq is J_q_prev and Jq.base is None and not Jq.flags.writeable:  # immutable
+                self._abs_J = (J_q_prev, abs_J)
+        if abs_J.shape != (size, speed.size):
+            raise ShapeError(f"J_q_prev must have shape ({size}, {speed.size}), got {abs_J.shape}")
+        return self.jump_slack * (abs_J @ speed) * float(dt) + self.jump_floor
 
     # -- the stateful filter -----------------------------------------------------------
     def filter(
         self,
         s: ArrayLike,
         qdot_prev: ArrayLike | None = None,
-        J_q_prev: ArrayLike | None = None,
+        J_q_prev: JointJacobian = None,
         dt: float | None = None,
     ) -> GateResult:
         """:meth:`check` against the last accepted features of each point, then remember.
+
+        ``J_q_prev`` may be a callable returning it (or None): it is then called only on
+        cycles that need the jump bound. When every point passes, the tests run as a few
+        whole-array operations (no per-point Python).
 
         A rejected point keeps its old reference, and the motion allowed since then
         accumulates, so one outlier cycle costs one cycle. A feature equal to its reference
@@ -248,16 +286,24 @@ class MeasurementGate:
         the floor), so the next frame is allowed the motion of the whole frame interval.
         """
         s = np.asarray(s, dtype=float)
+        ref = self._ref
+        if ref is not None and ref.shape == s.shape:
+            fast = self._fast_filter(s, ref, qdot_prev, J_q_prev, dt)
+            if fast is not None:
+                return fast
+        J_q_prev = _resolved(J_q_prev)
         if (
             self._ref is None
             or self._allowed is None
             or self._rejected is None
+            or self._ref_ok is None
             or self._ref.shape != s.shape
-        ):  # (the three are set together)
+        ):  # (the four are set together)
             res = self.check(s)
             self._ref = s.copy()
             self._allowed = np.zeros_like(s)
             self._rejected = np.zeros(s.size // 4, dtype=np.intp)
+            self._ref_ok = res.valid.copy()
         else:
             res = self.check(s, self._ref, qdot_prev, J_q_prev, dt, self._allowed)
             jumped = [i for i, why in res.reasons.items() if why.startswith("jump")]  # only a jump
@@ -278,7 +324,209 @@ class MeasurementGate:
             self._allowed[held] += bound[held] - self.jump_floor  # the floor: once per frame
         self._rejected[res.valid] = 0
         self._rejected[~res.valid] += 1
+        self._ref_ok[res.valid] = True
+        self._all_ok = bool(self._ref_ok.all())
         return res
+
+    def _fast_filter(
+        self,
+        s: FloatArray,
+        ref: FloatArray,
+        qdot_prev: ArrayLike | None,
+        J_q_prev: JointJacobian,
+        dt: float | None,
+        checked: bool = False,
+    ) -> GateResult | None:
+        r""":meth:`filter` when every point passes, in a few whole-array operations; None when
+        a point may fail (then :meth:`filter` runs the tests that name the reasons).
+
+        Each test here flags a superset of what :meth:`check` flags, so a pass is exact: the
+        image test as in ``check``; the epipolar test as :math:`h_i^2 \ge k^2 \|\nabla
+        h_i\|^2` less a relative margin of 1e-9 for rounding; the jump test as a move
+        beyond the floor plus the allowance (the bound is at least the floor), so the jump
+        bound (and J_q_prev, which may be a callable) is formed only when a row is held.
+        Features equal to references the tests accepted pass without the image and epipolar
+        tests (they are pure functions of the features). ``checked``: the caller knows every
+        feature finite and below 1e12 px. The ``valid`` returned is read-only.
+        """
+        allowed, rejected, ok = self._allowed, self._rejected, self._ref_ok
+        if allowed is None or rejected is None or ok is None or s.ndim != 1:
+            return None
+        if not checked and not np.maximum.reduce(np.abs(s)) < _FAST_RANGE:
+            return None  # lost (NaN propagates through the maximum) or absurd points
+        m = s.size // 4
+        held = s == ref
+        all_held = bool(np.logical_and.reduce(held))
+        if not (all_held and self._all_ok):
+            pts = s.reshape(m, 4)
+            reach = self._reach
+            if reach is not None and np.logical_or.reduce(
+                np.abs(pts - self._centre) > reach, axis=None
+            ):
+                return None
+            if self.epipolar_threshold is not None:
+                z = self._z
+                if z is None or z.shape[0] != m:
+                    z = self._z = np.ones((m, 5))
+                z[:, :4] = pts
+                zS = z @ self._S
+                h2 = np.einsum("ij,ij->i", z, zS)  # 2 h_i
+                g = zS[:, :4]
+                if np.logical_or.reduce(h2 * h2 >= self._epi_k2 * np.einsum("ij,ij->i", g, g)):
+                    return None
+            if self.jump_slack is not None and np.logical_or.reduce(
+                np.abs(s - ref) > allowed + self.jump_floor
+            ):
+                return None
+            np.copyto(ref, s)  # the fresh rows; held rows are equal
+        if all_held or np.logical_or.reduce(held):
+            bound = self.jump_bound(s.size, qdot_prev, _resolved(J_q_prev), dt)
+            if bound is None:
+                allowed[~held] = 0.0
+            elif all_held:
+                np.add(allowed, bound - self.jump_floor, out=allowed)
+            else:
+                np.copyto(allowed, np.where(held, allowed + (bound - self.jump_floor), 0.0))
+        else:
+            allowed.fill(0.0)
+        rejected.fill(0)
+        if not self._all_ok:
+            ok.fill(True)
+            self._all_ok = True
+        valid = self._all_valid
+        if valid is None or valid.size != m:
+            valid = self._all_valid = np.ones(m, dtype=bool)
+            valid.flags.writeable = False
+        return GateResult(valid, {})
+
+
+class Gated(NamedTuple):
+    """What the gate lets through to the law this cycle."""
+
+    s: ArrayLike
+    """The features as given (lost and flagged points are masked by ``visible``)."""
+    visible: BoolArray | ArrayLike | None
+    """(m,) the points the law may use (None: all); the input mask when nothing is flagged."""
+    reasons: dict[int, str]
+    """Measured points the gate flagged -> why (empty: none); lost points are not listed."""
+
+
+class GateFilter:
+    """The controller's gate: a :class:`MeasurementGate` on the raw features, and its hold.
+
+    Each cycle, :meth:`__call__` runs the gate's :meth:`~MeasurementGate.filter` on the
+    measured points (lost ones, NaN, ``visible`` False or beyond :data:`ABSURD_PX`, are NaN to
+    the gate) and masks the points it flags; :meth:`hold` then reports them in the law's
+    output and, on a cycle the gate cut, keeps |qdot| at most the previous cycle's.
+
+    Args:
+        gate: The measurement gate (its thresholds, its per-point history).
+        m: Number of control points.
+        dt: Control period [s] (the jump bound's period).
+    """
+
+    def __init__(self, gate: MeasurementGate, m: int, dt: float) -> None:
+        self.gate, self.m, self.dt = gate, int(m), float(dt)
+        self._n = 4 * self.m
+
+    def reset(self) -> None:
+        """A new episode: the gate forgets its references."""
+        self.gate.reset()
+
+    def __call__(
+        self,
+        s: ArrayLike,
+        visible: ArrayLike | None,
+        previous_qdot: FloatArray | None,
+        J_q_prev: JointJacobian,
+    ) -> Gated:
+        """Gate one cycle's raw features.
+
+        Args:
+            s: (4m,) measured features [px] (NaN: lost).
+            visible: (m,) boolean mask of measured points, or None.
+            previous_qdot: The command applied since the last cycle [rad/s], or None.
+            J_q_prev: The joint-space image Jacobian (4m, n) at the last cycle's q [px/rad],
+                or a callable computing it only when the jump bound needs it, or None.
+
+        Raises:
+            ShapeError, NonFiniteError: as the law would (a wrong length, an infinite pixel).
+        """
+        n = self._n
+        if visible is None and (
+            type(s) is np.ndarray
+            and s.dtype == np.float64
+            and s.shape == (n,)
+            and np.maximum.reduce(np.abs(s)) < ABSURD_PX  # False for a NaN or an inf too
+        ):
+            raw, lost = s, None  # every point measured
+            ref = self.gate._ref
+            res = None
+            if ref is not None and ref.shape == s.shape:
+                res = self.gate._fast_filter(s, ref, previous_qdot, J_q_prev, self.dt, True)
+            if res is None:
+                res = self.gate.filter(raw, previous_qdot, J_q_prev, self.dt)
+        else:
+            raw, lost = self._raw(s, visible)
+            res = self.gate.filter(raw, previous_qdot, J_q_prev, self.dt)
+        if not res.reasons:
+            return Gated(s, visible, {})
+        if lost is None:
+            return Gated(s, res.valid, dict(res.reasons))
+        gated = {i: why for i, why in res.reasons.items() if not lost[i]}
+        if not gated:
+            return Gated(s, visible, {})
+        return Gated(s, res.valid & ~lost, gated)
+
+    def _raw(self, s: ArrayLike, visible: ArrayLike | None) -> tuple[FloatArray, BoolArray]:
+        """The features with lost points NaN, and the (m,) mask of lost points."""
+        arr = np.array(s, dtype=float)
+        if arr.shape != (self._n,):
+            raise ShapeError(f"s must be a vector of length {self._n}, got shape {arr.shape}")
+        if np.isinf(arr).any():
+            raise NonFiniteError(
+                f"s has infinite entries {np.flatnonzero(np.isinf(arr)).tolist()}: a lost point "
+                "is marked by NaN (or visible=False), an infinite pixel is garbage"
+            )
+        with np.errstate(invalid="ignore"):
+            arr[np.abs(arr) >= ABSURD_PX] = np.nan  # garbage from a tracker: lost
+        lost = np.isnan(arr).reshape(self.m, 4).any(axis=1)
+        if visible is not None:
+            vis = np.asarray(visible)
+            if vis.shape != (self.m,) or vis.dtype != np.bool_:
+                raise ShapeError(
+                    f"visible must be a boolean vector of length {self.m}, "
+                    f"got {vis.dtype} of shape {vis.shape}"
+                )
+            lost |= ~vis
+        arr[np.repeat(lost, 4)] = np.nan
+        return arr, lost
+
+    def hold(
+        self, out: ControlOutput, previous_qdot: FloatArray | None, reasons: dict[int, str]
+    ) -> ControlOutput:
+        """The law's output on a cycle the gate cut (``reasons`` not empty): the reasons in
+        ``info["gate"]``, and |qdot| at most the previous cycle's (scaled, direction kept;
+        ``info["gate_hold"]`` the factor), so neither a glitch nor the changed balance of a
+        reduced point set can speed the arm up. Unchanged when nothing was flagged."""
+        if not reasons:
+            return out
+        info = (out.info or CycleInfo()).replace(gate=reasons)
+        if out.status is ControlStatus.STOPPED_NO_POINTS:
+            info = info.replace(stop_reason="the gate dropped every measured point")
+        out = out._replace(info=info)
+        if previous_qdot is None:
+            return out
+        n, n_prev = float(np.linalg.norm(out.qdot)), float(np.linalg.norm(previous_qdot))
+        if not n > n_prev:
+            return out
+        f = n_prev / n
+        return out._replace(qdot=out.qdot * f, screw=out.screw * f, info=info.replace(gate_hold=f))
+
+
+def _resolved(J: JointJacobian) -> ArrayLike | None:
+    """A joint-space image Jacobian given as an array, or as a callable computing it."""
+    return J() if callable(J) else J
 
 
 def _add(reasons: dict[int, str], i: int, text: str) -> None:
