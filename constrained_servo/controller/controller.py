@@ -7,7 +7,6 @@ the measured features and the goal features.
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Any, Literal
 
@@ -16,22 +15,15 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
-from ..constants import ABSURD_PX
-from ..exceptions import (
-    CompiledSolveFailed,
-    InvalidInputError,
-    NonFiniteError,
-    ShapeError,
-    SolverError,
-    UnknownNameError,
-)
+from ..exceptions import InvalidInputError, ShapeError
 from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import AdaptiveGain, Law
-from ..robot.joint_mapping import exactly_within, limit_joint_velocity
+from ..robot.joint_mapping import strictly_limited
 from ..robot.kinematics import KinematicState
-from .config import JACOBIAN_MODES, LawConfig
-from .gating import MeasurementGate
+from .config import JACOBIAN_MODES, ControllerConfig, LawConfig
+from .fallback import RawInputs
+from .gating import GateFilter, MeasurementGate
 from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
 from .stall import STALL_FLOOR_PX, StallMonitor
@@ -43,6 +35,7 @@ __all__ = [
     "ACCELERATIONS",
     "JACOBIAN_MODES",
     "ControlOutput",
+    "ControllerConfig",
     "ControlStatus",
     "StereoServoController",
 ]
@@ -103,6 +96,14 @@ class StereoServoController:
             end at a residual of the noise level: set the floor above it.
         broyden_depth_factor: For jacobian='broyden': the factor on every depth of its rough
             starting model, the Jacobian at the goal [-] (1: the goal Jacobian itself).
+        config: All of the above tuning values as one :class:`ControllerConfig` (frozen,
+            validated when built), instead of the keyword arguments; the controller builds
+            one from them when not given (``self.settings``). A keyword passed beside it is
+            rejected.
+
+    Raises:
+        InvalidInputError: a bad tuning value, naming the :class:`ControllerConfig` field and
+            what was expected (:class:`UnknownNameError` for a name).
     """
 
     def __init__(
@@ -125,7 +126,33 @@ class StereoServoController:
         max_feature_age: float | None = None,
         stall_floor_px: float | None = STALL_FLOOR_PX,
         broyden_depth_factor: float = 1.5,
+        *,
+        config: ControllerConfig | None = None,
     ) -> None:
+        given = dict(
+            law=law,
+            gain=gain,
+            dt=dt,
+            jacobian=jacobian,
+            damping=damping,
+            q_rest=q_rest,
+            posture_gain=posture_gain,
+            qp=qp,
+            accelerate=accelerate,
+            gate=gate,
+            acceleration_limit=acceleration_limit,
+            max_feature_age=max_feature_age,
+            stall_floor_px=stall_floor_px,
+            broyden_depth_factor=broyden_depth_factor,
+        )
+        if config is None:
+            config = ControllerConfig(**given)  # type: ignore[arg-type]
+        elif not isinstance(config, ControllerConfig):
+            raise InvalidInputError(f"config must be a ControllerConfig, got {config!r}")
+        else:
+            _no_keywords_beside(config, given)
+        self.settings: ControllerConfig = config
+        """The controller's frozen, validated configuration."""
         self._kin = KinematicState(model, tool_frame)
         self._kin_stale = False
         self.rig = rig
@@ -134,66 +161,42 @@ class StereoServoController:
         if self.m == 0:
             raise ShapeError("points_tool must hold at least one point")
         self._n_features = 4 * self.m
-        self.law = Law.parse(law)
-        if jacobian not in JACOBIAN_MODES:
-            raise UnknownNameError(
-                f"unknown jacobian mode {jacobian!r}; valid choices: {', '.join(JACOBIAN_MODES)}"
-            )
-        self.jacobian_mode = jacobian
-        self.gain_schedule = gain if isinstance(gain, AdaptiveGain) else None
-        nominal = gain.at_infinity if isinstance(gain, AdaptiveGain) else float(gain)
-        for name, val in (("gain [1/s]", nominal), ("dt [s]", dt)):
-            if not np.isfinite(val) or val <= 0:
-                raise InvalidInputError(f"{name} must be finite and positive, got {val}")
-        if (
-            not np.isfinite(damping)
-            or damping < 0
-            or not np.isfinite(posture_gain)
-            or posture_gain < 0
-        ):
-            raise InvalidInputError("damping and posture_gain must be finite and non-negative")
-        if not (math.isfinite(broyden_depth_factor) and broyden_depth_factor > 0):
-            raise InvalidInputError(
-                f"broyden_depth_factor must be finite and positive, got {broyden_depth_factor}"
-            )
-        self.gain = nominal
+        nv = self._kin.nv
+        self.law: Law = config.law  # type: ignore[assignment]
+        self.jacobian_mode = config.jacobian
+        self.gain_schedule = config.gain if isinstance(config.gain, AdaptiveGain) else None
+        self.gain = (
+            config.gain.at_infinity if isinstance(config.gain, AdaptiveGain) else config.gain
+        )
         """Nominal gain [1/s] (for an adaptive gain, its value for large errors)."""
-        self.dt = float(dt)
-        self.damping = float(damping)
-        self.posture_gain = float(posture_gain)
-        self.q_rest = self.kin.check_configuration(q_rest, "q_rest") if q_rest is not None else None
+        self.dt, self.damping, self.posture_gain = config.dt, config.damping, config.posture_gain
+        self.q_rest = (
+            None
+            if config.q_rest is None
+            else self._kin.check_configuration(config.q_rest, "q_rest")
+        )
         self.F = rig.F
         self.acceleration_limit: FloatArray | None = None
         """Per-joint acceleration limit [rad/s^2], or None."""
-        if acceleration_limit is not None:
-            a = np.broadcast_to(np.asarray(acceleration_limit, float), (self.kin.nv,)).copy()
-            if not np.all(np.isfinite(a)) or not np.all(a > 0):
-                raise InvalidInputError(
-                    "acceleration_limit [rad/s^2] must be positive (scalar or per joint), "
-                    f"got {acceleration_limit}"
+        if config.acceleration_limit is not None:
+            a = np.asarray(config.acceleration_limit)
+            if a.ndim and a.shape != (nv,):
+                raise ShapeError(
+                    f"acceleration_limit [rad/s^2] must be a scalar or a vector of length {nv}, "
+                    f"got shape {a.shape}"
                 )
-            self.acceleration_limit = a
-        if gate is True:
-            gate = MeasurementGate(rig, velocity_limit=self.kin.velocity_limit)
-        elif gate is False:
-            gate = None
-        if gate is not None and not isinstance(gate, MeasurementGate):
-            raise InvalidInputError(
-                f"gate must be a MeasurementGate, True, False or None, got {gate!r}"
-            )
-        self.gate: MeasurementGate | None = gate
-        if max_feature_age is not None and not (
-            math.isfinite(max_feature_age) and max_feature_age > 0
-        ):
-            raise InvalidInputError(
-                f"max_feature_age [s] must be finite and positive (or None), got {max_feature_age}"
-            )
-        self.max_feature_age = None if max_feature_age is None else float(max_feature_age)
+            self.acceleration_limit = np.broadcast_to(a, (nv,)).copy()
+        self.max_feature_age = config.max_feature_age
         """Oldest features obeyed [s], or None (no age check)."""
+        gate_ = config.gate
+        if gate_ is True:
+            gate_ = MeasurementGate(rig, velocity_limit=self._kin.velocity_limit)
+        self.gate: MeasurementGate | None = gate_ or None
+        self._gate = None if self.gate is None else GateFilter(self.gate, self.m, self.dt)
+        self._gate_kin = None if self.gate is None else KinematicState(model, tool_frame)
         self.previous_qdot: FloatArray | None = None
         """The last command [rad/s] (acceleration limit, jump gate); at the start of an episode
         zero with an acceleration limit (at rest), None without."""
-        self._gate_Jq: FloatArray | None = None
         self.config = LawConfig(
             law=self.law,
             rig=rig,
@@ -204,26 +207,21 @@ class StereoServoController:
             damping=self.damping,
             q_rest=self.q_rest,
             posture_gain=self.posture_gain,
-            jacobian_mode=jacobian,
+            jacobian_mode=config.jacobian,
             acceleration_limit=self.acceleration_limit,
-            broyden_depth_factor=float(broyden_depth_factor),
+            broyden_depth_factor=config.broyden_depth_factor,
         )
         """The law's frozen configuration (what its step was built from)."""
-        if stall_floor_px is not None and not (
-            math.isfinite(stall_floor_px) and stall_floor_px >= 0
-        ):
-            raise InvalidInputError(
-                f"stall_floor_px [px] must be finite and >= 0 (or None), got {stall_floor_px}"
-            )
-        self.stall = StallMonitor(self.config, stall_floor_px)
+        self.stall = StallMonitor(self.config, config.stall_floor_px)
         """Counts the cycles at a stationary point of the law (the 'stalled' report)."""
-        self._jacobian = ImageJacobian(self.config)
-        self._screw = ClosedFormScrew(self.config)
-        steps = make_law_step(self.config, self._kin, accelerate, qp)
+        steps = make_law_step(self.config, self._kin, config.accelerate, config.qp)
         self._law_step: LawStep = steps.step
         self._numpy_step: LawStep = steps.numpy
-        # A compiled law checks the raw inputs itself and needs no Pinocchio update.
-        self._raw_step = self._law_step.step if self._law_step.checks_inputs else None
+        # the one step every cycle runs: raw inputs, its own checks (and fallback to numpy)
+        self._step: Any = steps.step if steps.step.checks_inputs else RawInputs(steps.step)
+        self._lazy_kin = steps.step.implementation == "compiled"
+        self._jacobian: ImageJacobian | None = None
+        self._screw: ClosedFormScrew | None = None
         self.reset()
 
     @property
@@ -231,19 +229,18 @@ class StereoServoController:
         """The arm's kinematics at the last cycle's q (updated lazily after a compiled cycle)."""
         if self._kin_stale:
             self._kin_stale = False
-            self._kin.update(self._law_step.last_q.copy())  # type: ignore[attr-defined]
+            self._kin.update(self._step.last_q.copy())
         return self._kin
 
     def reset(self) -> None:
         """Start a new episode: at rest, no gate history, warnings given again."""
         self.previous_qdot = None if self.acceleration_limit is None else np.zeros(self._kin.nv)
-        self._gate_Jq = None
+        self._gate_q: FloatArray | None = None
+        self._gate_Jq: tuple[FloatArray, FloatArray] | None = None
         self.stall.reset()
-        if self.gate is not None:
-            self.gate.reset()
-        self._law_step.reset()
-        if self._numpy_step is not self._law_step:
-            self._numpy_step.reset()
+        if self._gate is not None:
+            self._gate.reset()
+        self._step.reset()
 
     @property
     def implementation(self) -> str:
@@ -261,7 +258,10 @@ class StereoServoController:
         self, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None = None
     ) -> FloatArray:
         """Image Jacobian (4m, 6) for this cycle (after :meth:`KinematicState.update`), in
-        the controller's Jacobian mode (see :class:`~.jacobians.ImageJacobian`)."""
+        the controller's Jacobian mode (see :class:`~.jacobians.ImageJacobian`; its own
+        instance, so an online estimate of the law is not disturbed)."""
+        if self._jacobian is None:
+            self._jacobian = ImageJacobian(self.config)
         return self._jacobian(self.kin, s, s_goal, visible)
 
     # -- the cycle ----------------------------------------------------------------
@@ -286,7 +286,8 @@ class StereoServoController:
                 with the NaN entries of ``s``.
             features_stamp: Capture time of the images ``s`` comes from [s], on the clock of
                 ``now``; None: not stamped (no age check).
-            now: The cycle's time [s]; None: ``time.monotonic()``.
+            now: The cycle's time [s]; None: ``time.monotonic()`` (for outside callers: the
+                project's loops always pass it).
 
         Returns:
             The joint velocities and the screw, inside the joint limits. With lost points
@@ -301,60 +302,17 @@ class StereoServoController:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too
                 return self.stale_stop(q, s_goal, age)
-        if self._raw_step is not None and self.gate is None:
-            # the compiled fast path: the generated step checks the inputs (lost and absurd
-            # points included), runs the kinematics, the law and the limits, and flags a
-            # command the exact limit test of :meth:`_strictly_limited` must see
-            try:
-                out = self._raw_step(q, s, s_goal, visible, self.previous_qdot)
-            except CompiledSolveFailed:
-                return self.compute_with(self._numpy_step, q, s, s_goal, visible)
-            self._kin_stale = True
-            if self._law_step.needs_strict_pass():
-                out = self._strictly_limited(out)
-            self.previous_qdot = out.qdot
-            return self.stall.check(out, self._kin_now)
-        try:
-            return self.compute_with(self._law_step, q, s, s_goal, visible)
-        except CompiledSolveFailed:
-            return self.compute_with(self._numpy_step, q, s, s_goal, visible)
-
-    def compute_with(
-        self,
-        law_step: LawStep,
-        q: ArrayLike,
-        s: ArrayLike,
-        s_goal: ArrayLike,
-        visible: ArrayLike | None = None,
-    ) -> ControlOutput:
-        """:meth:`compute` with a given law object taking checked inputs (the numpy path)."""
-        s_goal = fast_vector(s_goal, self._n_features, "s_goal")
-        s, mask = self._measured(s, visible, s_goal)
-        self.kin.update(q)
-        gated: dict[int, str] = {}
-        if self.gate is not None:
-            s, mask, gated = self._gated(s, mask, s_goal)
-        if mask is not None and not mask.any():
-            info = CycleInfo(dropped=list(range(self.m)), stop_reason="no point measured")
-            if gated:
-                info = info.replace(gate=gated, stop_reason="the gate dropped every measured point")
-            out = ControlOutput(
-                qdot=np.zeros(self.kin.nv),
-                screw=np.zeros(6),
-                error=np.zeros(self._n_features),
-                at_limit=np.zeros(0, dtype=np.intp),
-                info=info,
-                status=ControlStatus.STOPPED_NO_POINTS,
-            )
-        else:
-            out = law_step.step(self.kin.q, s, s_goal, mask, self.previous_qdot)
-            if gated:
-                info = CycleInfo(gate=gated) if out.info is None else out.info.replace(gate=gated)
-                out = self._held(out._replace(info=info))
-        if not math.isfinite(np.add.reduce(out.qdot)):
-            raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
-        out = self._strictly_limited(out)
-        self.previous_qdot = out.qdot
+        prev, gate = self.previous_qdot, self._gate
+        if gate is not None:  # flagged points join the lost ones
+            s, visible, gated = gate(s, visible, prev, self._gate_jacobian)
+        # the law: raw inputs checked, kinematics, limits; a failed compiled cycle redone in
+        # numpy inside the step (:mod:`.fallback`)
+        out = self._step.step(q, s, s_goal, visible, prev)
+        self._kin_stale = self._lazy_kin
+        if gate is not None:
+            self._gate_q = np.array(q, dtype=float)  # the next cycle's jump bound is formed here
+            out = gate.hold(out, prev, gated)
+        out = self._within_limits(out, self._step.needs_strict_pass())
         return self.stall.check(out, self._kin_now)
 
     def _kin_now(self) -> KinematicState:
@@ -363,16 +321,13 @@ class StereoServoController:
     def stale_stop(self, q: ArrayLike, s_goal: ArrayLike, age: float) -> ControlOutput:
         """The defined stop for features too old to obey: zero velocity, or under an
         acceleration limit the fastest stop it allows; ``status`` 'stopped-stale'."""
-        s_goal = fast_vector(s_goal, self._n_features, "s_goal")
+        fast_vector(s_goal, self._n_features, "s_goal")
         kin = self.kin
         kin.update(q)
         qdot = np.zeros(kin.nv)
         prev, a = self.previous_qdot, self.acceleration_limit
         if a is not None and prev is not None:  # each joint slows as fast as allowed
             qdot = np.sign(prev) * np.maximum(np.abs(prev) - a * self.dt, 0.0)
-            qdot = limit_joint_velocity(
-                kin.q, qdot, self.dt, kin.lower, kin.upper, kin.velocity_limit
-            ).qdot
         info = CycleInfo(
             feature_age_s=float(age),
             stop_reason=(
@@ -387,121 +342,68 @@ class StereoServoController:
             info=info,
             status=ControlStatus.STOPPED_STALE,
         )
-        out = self._strictly_limited(out)
-        self.previous_qdot = out.qdot
         self.stall.reset()  # an interrupted episode starts its count again
+        return self._within_limits(out, True)
+
+    def _within_limits(self, out: ControlOutput, strict: bool) -> ControlOutput:
+        """The command inside every limit exactly (:func:`strictly_limited`: the ulps of a
+        compiled step, a held or stopping command), remembered as the previous one."""
+        if strict:
+            kin = self.kin
+            qdot = strictly_limited(
+                kin.q,
+                out.qdot,
+                self.dt,
+                kin.lower,
+                kin.upper,
+                kin.velocity_limit,
+                self.previous_qdot,
+                self.acceleration_limit,
+            )
+            if qdot is not out.qdot:
+                out = out._replace(qdot=qdot, screw=kin.tool_jacobian @ qdot)
+        self.previous_qdot = out.qdot
         return out
 
-    def _gated(
-        self, s: FloatArray, mask: NDArray[np.bool_] | None, s_goal: FloatArray
-    ) -> tuple[FloatArray, NDArray[np.bool_] | None, dict[int, str]]:
-        """Run the gate on the measured points; flagged points join the lost ones."""
-        kin = self.kin
-        raw = s if mask is None else np.where(np.repeat(mask, 4), s, np.nan)
-        gate = self.gate
-        if gate is None:  # only called with a gate
-            raise InvalidInputError("no measurement gate to run")
-        res = gate.filter(raw, self.previous_qdot, self._gate_Jq, self.dt)
+    def _gate_jacobian(self) -> FloatArray | None:
+        """J_image J_tool (4m, n) [px/rad] at the last gated cycle's q, for the jump bound
+        (computed only when the gate asks; None at the start of an episode)."""
+        q, kin = self._gate_q, self._gate_kin
+        if q is None or kin is None:
+            return None
+        cached = self._gate_Jq
+        if cached is not None and np.logical_and.reduce(cached[0] == q):
+            return cached[1]  # the same q as the last time (an arm at rest)
+        kin.update(q)
         fj = self.rig.features_and_jacobian(
             kin.points_world(self.points_tool), kin.tool_position, check=False
         )
-        self._gate_Jq = fj.jacobian @ kin.tool_jacobian  # for the next cycle's jump bound
-        lost = set() if mask is None else set(np.flatnonzero(~mask).tolist())
-        gated = {i: why for i, why in res.reasons.items() if i not in lost}
-        if not gated:
-            return s, mask, {}
-        keep = res.valid if mask is None else (mask & res.valid)
-        return np.where(np.repeat(keep, 4), s, s_goal), keep, gated
-
-    def _held(self, out: ControlOutput) -> ControlOutput:
-        """On a cycle the gate cut, |qdot| may not exceed the previous cycle's: a glitch, or the
-        changed balance of a reduced point set, cannot speed the arm up (scaled, direction kept)."""
-        prev = self.previous_qdot
-        if prev is None:
-            return out
-        n, n_prev = float(np.linalg.norm(out.qdot)), float(np.linalg.norm(prev))
-        if not n > n_prev:
-            return out
-        qdot = out.qdot * (n_prev / n)
-        return out._replace(
-            qdot=qdot,
-            screw=self.kin.tool_jacobian @ qdot,
-            info=(out.info or CycleInfo()).replace(gate_hold=n_prev / n),
-        )
-
-    def _strictly_limited(self, out: ControlOutput) -> ControlOutput:
-        """The command inside every limit exactly (ulps of a compiled step, a stop under an
-        acceleration limit); a no-op for a command the law already limited."""
-        kin = self.kin
-        if self._exactly_within(kin.q, out.qdot):
-            return out
-        lim = limit_joint_velocity(
-            kin.q,
-            out.qdot,
-            self.dt,
-            kin.lower,
-            kin.upper,
-            kin.velocity_limit,
-            self.previous_qdot,
-            self.acceleration_limit,
-        )
-        if np.array_equal(lim.qdot, out.qdot):
-            return out
-        return out._replace(qdot=lim.qdot, screw=kin.tool_jacobian @ lim.qdot)
-
-    def _exactly_within(self, q: FloatArray, qdot: FloatArray) -> bool:
-        """Whether qdot keeps every limit in floating point as :func:`strict_velocity_box`
-        defines them (|qdot|, q + qdot dt as ``pin.integrate`` sums it, the acceleration)."""
-        kin = self._kin
-        if not exactly_within(q, qdot, self.dt, kin.lower, kin.upper, kin.velocity_limit):
-            return False
-        if self.acceleration_limit is None or self.previous_qdot is None:
-            return True
-        return bool(
-            np.logical_and.reduce(
-                np.abs(qdot - self.previous_qdot) <= self.acceleration_limit * self.dt
-            )
-        )
-
-    def _measured(
-        self, s: ArrayLike, visible: ArrayLike | None, s_goal: FloatArray
-    ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
-        """Finite features and the mask of measured points (None: all of them)."""
-        if visible is None and (
-            type(s) is np.ndarray
-            and s.dtype == np.float64
-            and s.shape == (self._n_features,)
-            and math.isfinite(np.add.reduce(s))
-            and np.maximum.reduce(np.abs(s)) < ABSURD_PX
-        ):
-            return s, None  # the fast path of a full measurement
-        arr = np.asarray(s, dtype=float)
-        if arr.shape != (self._n_features,):
-            raise ShapeError(
-                f"s must be a vector of length {self._n_features}, got shape {arr.shape}"
-            )
-        if np.isinf(arr).any():
-            raise NonFiniteError(
-                f"s has infinite entries {np.flatnonzero(np.isinf(arr)).tolist()}: a lost point "
-                "is marked by NaN (or visible=False), an infinite pixel is garbage"
-            )
-        with np.errstate(invalid="ignore"):
-            absurd = np.abs(arr) >= ABSURD_PX  # garbage from a tracker: treated as lost
-        arr = np.where(absurd, np.nan, arr)
-        mask = ~np.isnan(arr).reshape(self.m, 4).any(axis=1)
-        if visible is not None:
-            vis = np.asarray(visible)
-            if vis.shape != (self.m,) or vis.dtype != np.bool_:
-                raise ShapeError(
-                    f"visible must be a boolean vector of length {self.m}, "
-                    f"got {vis.dtype} of shape {vis.shape}"
-                )
-            mask &= vis
-        if mask.all():
-            return arr, None
-        filled = np.where(np.repeat(mask, 4), arr, s_goal)
-        return filled, mask
+        Jq: FloatArray = fj.jacobian @ kin.tool_jacobian
+        Jq.flags.writeable = False  # the gate may keep |Jq| while this one is reused
+        self._gate_Jq = (q, Jq)
+        return Jq
 
     def closed_form_screw(self, J: FloatArray, e: FloatArray, s: FloatArray) -> FloatArray:
         """Screw of the closed-form law for image Jacobian J, error e, measured features s."""
+        if self._screw is None:
+            self._screw = ClosedFormScrew(self.config)
         return self._screw(J, e, s)
+
+
+def _no_keywords_beside(config: ControllerConfig, given: dict[str, Any]) -> None:
+    """Raise if a tuning keyword was passed beside ``config=`` (one source of truth)."""
+    defaults = ControllerConfig()
+    for name, value in given.items():
+        default = getattr(defaults, name)
+        if name == "law":
+            default = Law.CONSTRAINED
+        same = value is default or (
+            isinstance(value, (str, float, int, Law))
+            and type(value) is type(default)
+            and value == default
+        )
+        if not same:
+            raise InvalidInputError(
+                f"pass the controller's settings either as config= or as keyword arguments, "
+                f"not both: got config= and {name}={value!r}"
+            )
