@@ -128,6 +128,8 @@ class RawInputs:
         self.numpy.reset()
 
     def __getattr__(self, name: str) -> Any:
+        if name == "numpy":  # not set yet (a copy being built)
+            raise AttributeError(name)
         return getattr(self.numpy, name)  # the numpy step's own parts (jacobian, qp, ...)
 
 
@@ -174,8 +176,9 @@ class WithFallback:
 
     @property
     def last_q(self) -> FloatArray:
-        """The q of the last cycle (the compiled step loads it before it runs)."""
-        q: FloatArray = self.compiled.last_q
+        """The q of the last cycle (the compiled step's buffer, or where the numpy twin ran
+        its kinematics)."""
+        q: FloatArray = self.numpy.kin.q if self._fell_back else self.compiled.last_q
         return q
 
     def reset(self) -> None:
@@ -185,4 +188,6 @@ class WithFallback:
         self.numpy.reset()
 
     def __getattr__(self, name: str) -> Any:
+        if name in ("compiled", "numpy"):  # not set yet (a copy being built)
+            raise AttributeError(name)
         return getattr(self.compiled, name)  # the compiled step's own parts (fn, qp, ...)
