@@ -245,8 +245,8 @@ class MeasurementGate:
 
     def jump_bound(self, size: int, qdot_prev, J_q_prev, dt) -> FloatArray | None:
         """Per-row motion bound (4m,) [px] for one period, or None if it cannot be formed."""
-        if J_q_prev is None or dt is None:
-            return None
+        if J_q_prev is None or dt is None or self.jump_slack is None:
+            return None  # (no jump test: no bound, and nothing accumulates)
         speed = None if qdot_prev is None else np.abs(np.asarray(qdot_prev, float))
         if speed is None:
             if self.velocity_limit is None:
