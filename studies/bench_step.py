@@ -4,8 +4,11 @@ Run: ``python studies/bench_step.py [--rounds R] [--steps N] [--points 4 16 50 2
 Times, on the Panda, pink's step (FrameTask + PostureTask, daqp; ``configuration.update``
 included, the forward kinematics it needs) against our controller's full ``compute``:
 the numpy closed-form constrained law, the compiled one and the compiled QP law (daqp,
-joint position and velocity limits) for each m; then, at the first m, the QP law with a
-posture task (weighted and strict priority) and with visibility rows, numpy and compiled.
+joint position and velocity limits) for each m, the compiled ones also with the measurement
+gate on (``gate=True``, the default of the image loops and of ``serve``); then, at the first
+m, the QP law with a posture task (weighted and strict priority) and with visibility rows,
+numpy and compiled; and a replayed servo run (q and the features change every cycle, a
+camera at a third of the loop rate holds each frame for two cycles), gate off and on.
 Each round times every case once, ``--steps`` calls each, so that a load change on the
 machine hits all cases alike. Prints a Markdown table of the median and p99 [us], and
 each median relative to pink's.
@@ -65,12 +68,14 @@ QP_VARIANTS = (
 )
 
 
-def controller_case(setup, m: int, law: str, accelerate: str, qp: dict | None = None):
+def controller_case(
+    setup, m: int, law: str, accelerate: str, qp: dict | None = None, gate: bool = False
+):
     """A closure running one ``controller.compute`` with m points, and its implementation."""
     setup = dataclasses.replace(setup, points_tool=grid_points(m))
     if law == "qp":
         qp = {"backend": "daqp", **(qp or {})}
-    c = make_controller(setup, law, qp=qp, accelerate=accelerate)
+    c = make_controller(setup, law, qp=qp, accelerate=accelerate, gate=gate)
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(setup.q_goal)
     s_goal = setup.rig.features(kin.points_world(setup.points_tool))
@@ -80,7 +85,38 @@ def controller_case(setup, m: int, law: str, accelerate: str, qp: dict | None = 
     s += np.random.default_rng(0).normal(0, 0.05, s.size)
 
     def step() -> None:
-        c.compute(q, s, s_goal)
+        c.compute(q, s, s_goal, now=0.0)
+
+    return step, c.implementation
+
+
+def replay_case(setup, m: int, law: str, gate: bool, cycles: int = 90):
+    """A closure replaying a servo run (q and features change; each camera frame is held for
+    two cycles), back and forth so that the motion never jumps; and the implementation."""
+    setup = dataclasses.replace(setup, points_tool=grid_points(m))
+    qp = {"backend": "daqp"} if law == "qp" else None
+    run = make_controller(setup, law, qp=qp, accelerate="compiled")
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    s_goal = setup.rig.features(kin.points_world(setup.points_tool))
+    rng = np.random.default_rng(1)
+    q, s, seq = setup.q_start.copy(), None, []
+    for k in range(cycles):
+        kin.update(q)
+        if k % 3 == 0 or s is None:
+            s = setup.rig.features(kin.points_world(setup.points_tool))
+            s = s + rng.normal(0, 0.05, s.size)
+        seq.append((q.copy(), s.copy()))
+        q = kin.integrate(q, run.compute(q, s, s_goal, now=k * setup.dt).qdot, setup.dt)
+    seq += seq[-2:0:-1]  # and back
+    c = make_controller(setup, law, qp=qp, accelerate="compiled", gate=gate)
+    state = {"k": 0}
+
+    def step() -> None:
+        k = state["k"]
+        qk, sk = seq[k]
+        c.compute(qk, sk, s_goal, now=k * setup.dt)
+        state["k"] = (k + 1) % len(seq)
 
     return step, c.implementation
 
@@ -105,13 +141,24 @@ def main(argv: list[str] | None = None) -> None:
     setup = load_robot("panda")
     cases = {("pink FrameTask+PostureTask, daqp", 0): pink_case(setup)}
     for m in args.points:
-        for law, acc in (("constrained", "numpy"), ("constrained", "compiled"), ("qp", "compiled")):
-            fn, impl = controller_case(setup, m, law, acc)
-            cases[(f"{law}, {impl}", m)] = fn
+        for law, acc, gate in (
+            ("constrained", "numpy", False),
+            ("constrained", "compiled", False),
+            ("constrained", "compiled", True),
+            ("qp", "compiled", False),
+            ("qp", "compiled", True),
+        ):
+            fn, impl = controller_case(setup, m, law, acc, gate=gate)
+            cases[(f"{law}, {impl}{', gate on' if gate else ''}", m)] = fn
+    m0 = args.points[0]
     for name, opts in QP_VARIANTS:
         for acc in ("numpy", "compiled"):
-            fn, impl = controller_case(setup, args.points[0], "qp", acc, opts)
-            cases[(f"{name}, {impl}", args.points[0])] = fn
+            fn, impl = controller_case(setup, m0, "qp", acc, opts)
+            cases[(f"{name}, {impl}", m0)] = fn
+    for law in ("constrained", "qp"):
+        for gate in (False, True):
+            fn, impl = replay_case(setup, m0, law, gate)
+            cases[(f"{law}, {impl}, replayed run, gate {'on' if gate else 'off'}", m0)] = fn
     for fn in cases.values():  # warm-up
         timed(fn, 200)
     times: dict = {k: [] for k in cases}
