@@ -18,11 +18,11 @@ OPTIONS = [
 ]
 
 
-def _sequence(rng, rig, pts, n=300):
+def _sequence(rng, rig, pts, n=300, hold=3):
     """Features of points moving slowly, with held frames, noise, and every kind of fault."""
     out, s = [], rig.features(pts)
     for k in range(n):
-        if k % 3:
+        if k % hold:
             feats = s.copy()  # a held frame (most cycles)
         else:
             pts = pts + rng.normal(0.0, 2e-4, pts.shape)
@@ -42,8 +42,9 @@ def _sequence(rng, rig, pts, n=300):
     return out
 
 
+@pytest.mark.parametrize("hold", [3, 13])  # 13: longer than the allowance may wait
 @pytest.mark.parametrize("options", OPTIONS)
-def test_the_fast_pass_is_exact(rng, options):
+def test_the_fast_pass_is_exact(rng, options, hold):
     rig = random_rig(rng)
     pts = rng.uniform(-0.08, 0.08, size=(5, 3))
     fast, full = MeasurementGate(rig, **options), MeasurementGate(rig, **options)
@@ -59,15 +60,24 @@ def test_the_fast_pass_is_exact(rng, options):
 
     fast._fast_filter = counting
     Jq = rng.normal(0.0, 300.0, (20, 6))
-    for k, s in enumerate(_sequence(rng, rig, pts)):
+    for k, s in enumerate(_sequence(rng, rig, pts, hold=hold)):
         qdot = None if k % 50 == 0 else rng.normal(0.0, 0.05, 6)
         jac = (lambda: Jq) if k % 2 else Jq  # as an array or computed when needed
         a = fast.filter(s, qdot, jac, 0.01)
         b = full.filter(s, qdot, Jq, 0.01)
         np.testing.assert_array_equal(a.valid, b.valid)
         assert a.reasons == b.reasons, k
-        for name in ("_ref", "_allowed", "_rejected", "_ref_ok"):
-            np.testing.assert_array_equal(getattr(fast, name), getattr(full, name), err_msg=name)
+        if k % 7 == 0:  # the allowance of held frames may wait: the same once added
+            fast._settle()
+            for name in ("_ref", "_allowed", "_rejected", "_ref_ok"):
+                np.testing.assert_array_equal(
+                    getattr(fast, name), getattr(full, name), err_msg=name
+                )
+        else:
+            for name in ("_ref", "_rejected", "_ref_ok"):
+                np.testing.assert_array_equal(
+                    getattr(fast, name), getattr(full, name), err_msg=name
+                )
     assert served > 150  # the fast pass served most cycles
 
 
@@ -87,8 +97,15 @@ def test_the_jacobian_is_formed_only_when_needed(rng):
     for k in range(5):  # a new frame each cycle, within the noise floor: no bound needed
         gate.filter(s + 0.1 * (k + 1), qdot, jac, 0.01)
     assert not calls
-    gate.filter(s + 0.5, qdot, jac, 0.01)  # a held frame: the allowance grows by the bound
-    assert len(calls) == 1
+    for _ in range(3):  # a held frame: its allowance waits until a test needs it
+        gate.filter(s + 0.5, qdot, jac, 0.01)
+    assert not calls
+    gate.filter(s + 0.6, qdot, jac, 0.01)  # a new frame within the floor: none needed
+    assert not calls and not gate._pending
+    for _ in range(3):
+        gate.filter(s + 0.6, qdot, jac, 0.01)
+    gate.filter(s + 9.0, qdot, jac, 0.01)  # beyond the floor: the held cycles' bounds added
+    assert len(calls) == 4
 
 
 def _filter(rng, m=4):

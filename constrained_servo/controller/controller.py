@@ -8,6 +8,8 @@ the measured features and the goal features.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -304,7 +306,7 @@ class StereoServoController:
                 return self.stale_stop(q, s_goal, age)
         prev, gate = self.previous_qdot, self._gate
         if gate is not None:  # flagged points join the lost ones
-            s, visible, gated = gate(s, visible, prev, self._gate_jacobian)
+            s, visible, gated = gate(s, visible, prev, self._gate_jacobian())
         # the law: raw inputs checked, kinematics, limits; a failed compiled cycle redone in
         # numpy inside the step (:mod:`.fallback`)
         out = self._step.step(q, s, s_goal, visible, prev)
@@ -365,15 +367,19 @@ class StereoServoController:
         self.previous_qdot = out.qdot
         return out
 
-    def _gate_jacobian(self) -> FloatArray | None:
-        """J_image J_tool (4m, n) [px/rad] at the last gated cycle's q, for the jump bound
-        (computed only when the gate asks; None at the start of an episode)."""
-        q, kin = self._gate_q, self._gate_kin
-        if q is None or kin is None:
-            return None
-        cached = self._gate_Jq
+    def _gate_jacobian(self) -> Callable[[], FloatArray] | None:
+        """J_image J_tool (4m, n) [px/rad] at the last gated cycle's q, for the jump bound, as
+        a callable the gate calls only when it needs it (None at the start of an episode)."""
+        q = self._gate_q
+        return None if q is None else partial(self._jacobian_at, q)
+
+    def _jacobian_at(self, q: FloatArray) -> FloatArray:
+        """J_image J_tool at q (read-only; the last one is kept for an arm at rest)."""
+        cached, kin = self._gate_Jq, self._gate_kin
         if cached is not None and np.logical_and.reduce(cached[0] == q):
-            return cached[1]  # the same q as the last time (an arm at rest)
+            return cached[1]
+        if kin is None:  # only called with a gate
+            raise InvalidInputError("no measurement gate to form the jump bound for")
         kin.update(q)
         fj = self.rig.features_and_jacobian(
             kin.points_world(self.points_tool), kin.tool_position, check=False

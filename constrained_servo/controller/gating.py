@@ -46,6 +46,8 @@ JointJacobian = ArrayLike | Callable[[], FloatArray | None] | None
 _FAST_RANGE = 1e12
 #: Relative margin of the vectorised epipolar pre-test: it may only flag more than ``check``.
 _EPIPOLAR_MARGIN = 1e-9
+#: Most held cycles whose allowance waits (a callable J_q_prev); beyond, one is added per cycle.
+_MAX_PENDING = 8
 
 
 class GateResult(NamedTuple):
@@ -139,6 +141,8 @@ class MeasurementGate:
         self._z: FloatArray | None = None
         self._all_valid: BoolArray | None = None
         self._abs_J: tuple[object, FloatArray] | None = None
+        self._pending: list[tuple[JointJacobian, FloatArray | None, float | None]] = []
+        """Cycles on a held frame whose allowance is not added yet (see :meth:`_settle`)."""
 
     # -- the pure test ---------------------------------------------------------------
     def check(
@@ -276,9 +280,10 @@ class MeasurementGate:
     ) -> GateResult:
         """:meth:`check` against the last accepted features of each point, then remember.
 
-        ``J_q_prev`` may be a callable returning it (or None): it is then called only on
-        cycles that need the jump bound. When every point passes, the tests run as a few
-        whole-array operations (no per-point Python).
+        ``J_q_prev`` may be a callable returning it (or None): it is then called only when a
+        jump bound is needed, possibly on a later cycle, so it must return the Jacobian of
+        its own cycle whenever called (bind the cycle's q). When every point passes, the tests
+        run as a few whole-array operations (no per-point Python).
 
         A rejected point keeps its old reference, and the motion allowed since then
         accumulates, so one outlier cycle costs one cycle. A feature equal to its reference
@@ -291,6 +296,7 @@ class MeasurementGate:
             fast = self._fast_filter(s, ref, qdot_prev, J_q_prev, dt)
             if fast is not None:
                 return fast
+        self._settle()
         J_q_prev = _resolved(J_q_prev)
         if (
             self._ref is None
@@ -342,12 +348,15 @@ class MeasurementGate:
 
         Each test here flags a superset of what :meth:`check` flags, so a pass is exact: the
         image test as in ``check``; the epipolar test as :math:`h_i^2 \ge k^2 \|\nabla
-        h_i\|^2` less a relative margin of 1e-9 for rounding; the jump test as a move
-        beyond the floor plus the allowance (the bound is at least the floor), so the jump
-        bound (and J_q_prev, which may be a callable) is formed only when a row is held.
+        h_i\|^2` less a relative margin of 1e-9 for rounding; the jump test first as a move
+        beyond the floor plus the allowance (the bound is at least the floor), and only when
+        a row moved that far, or is held, with the jump bound (and J_q_prev, which may be a
+        callable, formed then), as ``check`` does.
         Features equal to references the tests accepted pass without the image and epipolar
-        tests (they are pure functions of the features). ``checked``: the caller knows every
-        feature finite and below 1e12 px. The ``valid`` returned is read-only.
+        tests (they are pure functions of the features), and with a callable J_q_prev their
+        allowance waits (:meth:`_settle`) until a test needs it: a new frame that moved less
+        than the floor needs none. ``checked``: the caller knows every feature finite and
+        below 1e12 px. The ``valid`` returned is read-only.
         """
         allowed, rejected, ok = self._allowed, self._rejected, self._ref_ok
         if allowed is None or rejected is None or ok is None or s.ndim != 1:
@@ -357,47 +366,86 @@ class MeasurementGate:
         m = s.size // 4
         held = s == ref
         all_held = bool(np.logical_and.reduce(held))
-        if not (all_held and self._all_ok):
-            pts = s.reshape(m, 4)
-            reach = self._reach
-            if reach is not None and np.logical_or.reduce(
-                np.abs(pts - self._centre) > reach, axis=None
-            ):
+        if all_held and self._all_ok:  # a held frame of accepted features: it passes again
+            if self.jump_slack is not None and J_q_prev is not None and dt is not None:
+                if callable(J_q_prev):  # its allowance can wait until a test needs it
+                    prev = None if qdot_prev is None else np.array(qdot_prev, dtype=float)
+                    self._pending.append((J_q_prev, prev, dt))
+                    if len(self._pending) > _MAX_PENDING:
+                        self._settle(1)  # a long hold: one cycle's allowance per cycle
+                else:
+                    self._settle()
+                    now_bound = self.jump_bound(s.size, qdot_prev, J_q_prev, dt)
+                    if now_bound is not None:
+                        np.add(allowed, now_bound - self.jump_floor, out=allowed)
+            rejected.fill(0)
+            return GateResult(self._valid_all(m), {})
+        pts = s.reshape(m, 4)
+        reach = self._reach
+        if reach is not None and np.logical_or.reduce(
+            np.abs(pts - self._centre) > reach, axis=None
+        ):
+            return None
+        if self.epipolar_threshold is not None:
+            z = self._z
+            if z is None or z.shape[0] != m:
+                z = self._z = np.ones((m, 5))
+            z[:, :4] = pts
+            zS = z @ self._S
+            h2 = np.einsum("ij,ij->i", z, zS)  # 2 h_i
+            g = zS[:, :4]
+            if np.logical_or.reduce(h2 * h2 >= self._epi_k2 * np.einsum("ij,ij->i", g, g)):
                 return None
-            if self.epipolar_threshold is not None:
-                z = self._z
-                if z is None or z.shape[0] != m:
-                    z = self._z = np.ones((m, 5))
-                z[:, :4] = pts
-                zS = z @ self._S
-                h2 = np.einsum("ij,ij->i", z, zS)  # 2 h_i
-                g = zS[:, :4]
-                if np.logical_or.reduce(h2 * h2 >= self._epi_k2 * np.einsum("ij,ij->i", g, g)):
-                    return None
-            if self.jump_slack is not None and np.logical_or.reduce(
-                np.abs(s - ref) > allowed + self.jump_floor
-            ):
-                return None
-            np.copyto(ref, s)  # the fresh rows; held rows are equal
+        bound: FloatArray | None = None
+        formed = False
+        if self.jump_slack is not None:
+            moved = np.abs(s - ref)
+            if np.logical_or.reduce(moved > allowed + self.jump_floor):  # maybe a jump
+                self._settle()
+                bound = self.jump_bound(s.size, qdot_prev, _resolved(J_q_prev), dt)
+                formed = True
+                if bound is not None and np.logical_or.reduce(moved > bound + allowed):
+                    return None  # a jump: check names it
+        np.copyto(ref, s)  # the fresh rows; held rows are equal
         if all_held or np.logical_or.reduce(held):
-            bound = self.jump_bound(s.size, qdot_prev, _resolved(J_q_prev), dt)
+            if not formed:
+                self._settle()
+                bound = self.jump_bound(s.size, qdot_prev, _resolved(J_q_prev), dt)
             if bound is None:
                 allowed[~held] = 0.0
             elif all_held:
                 np.add(allowed, bound - self.jump_floor, out=allowed)
             else:
                 np.copyto(allowed, np.where(held, allowed + (bound - self.jump_floor), 0.0))
-        else:
+        else:  # a new frame of every point: the allowance (and what was pending) restarts
+            self._pending.clear()
             allowed.fill(0.0)
         rejected.fill(0)
         if not self._all_ok:
             ok.fill(True)
             self._all_ok = True
+        return GateResult(self._valid_all(m), {})
+
+    def _valid_all(self, m: int) -> BoolArray:
         valid = self._all_valid
         if valid is None or valid.size != m:
             valid = self._all_valid = np.ones(m, dtype=bool)
             valid.flags.writeable = False
-        return GateResult(valid, {})
+        return valid
+
+    def _settle(self, count: int | None = None) -> None:
+        """Add the allowance of the pending held cycles (the oldest ``count``; None: all), in
+        order, as :meth:`filter` would have on each: the same sums, whenever this runs."""
+        pending, allowed = self._pending, self._allowed
+        if not pending or allowed is None:
+            pending.clear()
+            return
+        n = len(pending) if count is None else min(count, len(pending))
+        for J, qdot, dt in pending[:n]:
+            bound = self.jump_bound(allowed.size, qdot, _resolved(J), dt)
+            if bound is not None:
+                np.add(allowed, bound - self.jump_floor, out=allowed)
+        del pending[:n]
 
 
 class Gated(NamedTuple):
