@@ -7,8 +7,9 @@ import pytest
 from conftest import goal_features
 
 from constrained_servo import InvalidInputError, StereoServoController, UnknownNameError
-from constrained_servo.controller.config import ControllerConfig
+from constrained_servo.controller.config import ACCELERATE_MODES, ControllerConfig
 from constrained_servo.controller.gating import MeasurementGate
+from constrained_servo.controller.law_steps import ACCELERATIONS
 from constrained_servo.controller.stall import STALL_FLOOR_PX
 from constrained_servo.laws.reference import AdaptiveGain, Law
 
@@ -70,6 +71,7 @@ def test_frozen_normalised_and_replace_checks_again():
     sched = AdaptiveGain(4.0, 1.0, 2.0)
     assert ControllerConfig(gain=sched).gain is sched
     assert ControllerConfig().stall_floor_px == STALL_FLOOR_PX
+    assert ACCELERATE_MODES == ACCELERATIONS  # repeated in config (law_steps imports it)
 
 
 def test_config_and_keywords_build_the_same_controller(panda):

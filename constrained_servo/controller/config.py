@@ -21,6 +21,9 @@ from .gating import MeasurementGate
 FloatArray = NDArray[np.float64]
 #: Where the image Jacobian of a law comes from (see :class:`~.jacobians.ImageJacobian`).
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated", "mean", "broyden")
+#: Values of ``accelerate``: :data:`~.law_steps.ACCELERATIONS` (law_steps imports this module,
+#: so the tuple is repeated here; a test keeps the two equal).
+ACCELERATE_MODES: tuple[str, ...] = ("numpy", "compiled", "auto")
 #: The default stall floor [px]: :data:`~.stall.STALL_FLOOR_PX` (stall imports this module, so
 #: the value is repeated here; a test keeps the two equal).
 DEFAULT_STALL_FLOOR_PX = 0.25
@@ -125,8 +128,6 @@ class ControllerConfig:
     """jacobian='broyden': the factor [-] on every depth of the rough starting model."""
 
     def __post_init__(self) -> None:
-        from .law_steps import ACCELERATIONS  # law_steps imports this module
-
         put = object.__setattr__
         try:
             put(self, "law", Law.parse(self.law))
@@ -138,7 +139,7 @@ class ControllerConfig:
         else:
             put(self, "gain", _finite_at_least("gain", gain, 0.0, True, " [1/s]"))
         put(self, "dt", _finite_at_least("dt", self.dt, 0.0, True, " [s]"))
-        for name, choices in (("jacobian", JACOBIAN_MODES), ("accelerate", ACCELERATIONS)):
+        for name, choices in (("jacobian", JACOBIAN_MODES), ("accelerate", ACCELERATE_MODES)):
             value = getattr(self, name)
             if not isinstance(value, str) or value not in choices:
                 raise UnknownNameError(
