@@ -81,7 +81,7 @@ class StereoServoController:
             'reduced', ``info["dropped"]``, reasons in ``info["gate"]``); with too few left
             the command is a safe stop. On a cycle the gate cut, ``|qdot|`` never exceeds the
             previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond
-            :data:`ABSURD_PX` are always treated as lost.
+            :data:`~constrained_servo.constants.ABSURD_PX` are always treated as lost.
         max_feature_age: Oldest features [s] the controller obeys: a cycle whose
             ``features_stamp`` is older than this at ``now`` is the defined stop
             (``status`` 'stopped-stale'). None (default): no age check. The image loops and

@@ -41,9 +41,16 @@ _WORD = re.compile(r"~?[A-Za-z_][A-Za-z0-9_.]*")
 _QUOTED = re.compile(r"'[^']*'?|\"[^\"]*\"?")
 
 
+#: The package's import aliases (``import pinocchio as pin``), for names only annotations use.
+_IMPORT_ALIASES = {"pin.": "pinocchio", "np.": "numpy", "ca.": "casadi"}
+
+
 @functools.cache
 def lookup(dotted: str) -> Any:
     """The object a dotted path names (module prefix imported, the rest by getattr), or _MISSING."""
+    for short, module in _IMPORT_ALIASES.items():  # ``pin.SE3`` in a TYPE_CHECKING annotation
+        if dotted.startswith(short):
+            dotted = module + dotted[len(short) - 1 :]
     parts = dotted.split(".")
     for i in range(len(parts), 0, -1):
         obj: Any = _module(".".join(parts[:i]))
