@@ -170,6 +170,20 @@ def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
         help="replay under another law (default: the recorded one)",
     )
     p.add_argument(
+        "--robot",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="replay against this robot file (default: the copy embedded in the log)",
+    )
+    p.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="replay against this rig file, e.g. a new calibration (default: the log's)",
+    )
+    p.add_argument(
         "--plot",
         type=Path,
         default=None,
@@ -339,7 +353,7 @@ def _serve(args: argparse.Namespace) -> int:
             realtime_priority=args.rt_priority,
         )
         if args.log is not None:
-            from ..runtime.log import BagRecorder
+            from ..runtime.log import BagRecorder, embedded_files
 
             recorder = BagRecorder(
                 args.log,
@@ -362,7 +376,11 @@ def _serve(args: argparse.Namespace) -> int:
                     "detector": args.detector,
                     "rig_file": None if args.rig is None else str(args.rig.resolve()),
                     "source": args.world or args.camera or args.camera_driver,
+                    # the files themselves, so that a replay runs anywhere
+                    "embedded": embedded_files(args.robot, args.rig, setup.urdf_path),
                 },
+                setup=setup,
+                rig=controller.rig,
             )
             runner.recorder = recorder
         source = args.world or args.camera or args.camera_driver
@@ -418,21 +436,29 @@ class _GoalFrame:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    """``constrained-servo replay LOG``."""
+    """``constrained-servo replay LOG [--robot FILE] [--rig FILE]``."""
     from ..runtime.log import plot_replay, read_log, replay
+    from .common import warn
 
+    for flag, f in (("--robot", args.robot), ("--rig", args.rig)):
+        if f is not None and not f.is_file():
+            raise InvalidInputError(f"{flag}: no such file: {f}")
     run = read_log(args.log)
     plot = args.plot if args.plot is not None else args.log.with_name(args.log.name + "_replay.png")
     check_output_file(plot, "--plot")
-    result = replay(run, law=args.law)
+    result = replay(run, law=args.law, robot=args.robot, rig=args.rig)
+    for line in result.warnings:
+        warn(line)
     plot_replay(result, plot)
     n = len(result.now)
     print(
         f"replay of {args.log}: {n} cycles, {len(run.frames)} stereo pairs; law "
-        f"{result.law} (recorded {result.recorded_law})"
+        f"{result.law} (recorded {result.recorded_law}); robot {result.files['robot']}, "
+        f"rig {result.files['rig']}"
     )
     print(f"| commands identical | {'yes' if result.identical else 'no'} |")
     print(f"| max abs difference [rad/s] | {result.max_abs_diff:.3g} |")
+    print(f"| RMS difference [rad/s] | {result.rms_diff:.3g} |")
     print(f"| statuses equal | {result.statuses_equal} of {n} |")
     print(f"| max feature difference [px] | {result.features_max_diff_px:.3g} |")
     print(f"plot written to {plot}")

@@ -1,29 +1,13 @@
 """Runs recorded as ROS 2 bags (MCAP storage, written by ``rosbags``), read back and replayed.
 
-Topics (every stamp on ``time.monotonic`` of the run, as ``builtin_interfaces/Time``; the
-bag's log times are the same instants in nanoseconds):
-
-=========================  ===============================  ===================================
-topic                      type                             content
-=========================  ===============================  ===================================
-/camera/left/image_raw     sensor_msgs/msg/Image            each pair the detection took, stamped
-/camera/right/image_raw    sensor_msgs/msg/Image            at capture; mono8 (what the tracker
-                                                            sees) unless rgb8 was asked for
-/servo/frame               std_msgs/msg/Float64MultiArray   per pair: seq, t_left, t_right [s],
-                                                            used (1) or dropped (0)
-/joint_states              sensor_msgs/msg/JointState       per cycle: measured q [rad], stamped
-                                                            at the reading
-/servo/command             sensor_msgs/msg/JointState       per cycle: commanded qdot [rad/s]
-                                                            (velocity), stamped at the cycle
-/servo/cycle               std_msgs/msg/Float64MultiArray   per cycle: now, q time, features'
-                                                            capture time [s], their pair's seq
-/servo/features            std_msgs/msg/Float64MultiArray   per cycle: held features (4m) [px],
-                                                            before prediction, NaN where lost
-/servo/mask                std_msgs/msg/UInt8MultiArray     per cycle: (m,) points seen
-/servo/status              std_msgs/msg/String              per cycle: the controller's status
-/servo/goal                std_msgs/msg/Float64MultiArray   once: goal features s* [px]
-/servo/config              std_msgs/msg/String              once: JSON of the run's settings
-=========================  ===============================  ===================================
+The topics, their types and frames: :data:`~constrained_servo.runtime.bag_messages.TOPICS`
+and docs/ros.md. Stamps and log times are wall-clock (``time.time_ns()``), mapped from the
+``time.monotonic`` clock the runtime runs on by one offset taken when the bag is opened
+(``clock.wall_minus_monotonic_ns`` in ``/servo/config``); the payloads of ``/servo/frame`` and
+``/servo/cycle`` keep the monotonic times [s] bit for bit, which is what :func:`replay` uses.
+Per topic the stamps strictly increase. The bag embeds the robot file, the rig file, the URDF
+(on ``/robot_description``) with their sha256, the package version and the command line, so
+that :func:`replay` runs anywhere.
 
 :func:`replay` reruns the tracker on the logged images and the controller on the logged
 encoders and clock, and compares the recomputed commands with the recorded ones.
@@ -31,13 +15,17 @@ encoders and clock, and compares the recomputed commands with the recorded ones.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import queue
+import sys
+import tempfile
 import threading
 import time
 import warnings
+import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,115 +34,137 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import LogFormatError, OutputPathError
+from ..exceptions import LogFormatError, OutputPathError, RobotConfigError
+from .bag_messages import SIDES, TOPICS, Messages, optical_frame, qos_profiles, typestore
 from .interfaces import JointReading, StampedStereoFrame
 from .runner import CycleRecord, Features, ServoRunner
 
 FloatArray = NDArray[np.float64]
 
-TOPICS: dict[str, str] = {
-    "/camera/left/image_raw": "sensor_msgs/msg/Image",
-    "/camera/right/image_raw": "sensor_msgs/msg/Image",
-    "/servo/frame": "std_msgs/msg/Float64MultiArray",
-    "/joint_states": "sensor_msgs/msg/JointState",
-    "/servo/command": "sensor_msgs/msg/JointState",
-    "/servo/cycle": "std_msgs/msg/Float64MultiArray",
-    "/servo/features": "std_msgs/msg/Float64MultiArray",
-    "/servo/mask": "std_msgs/msg/UInt8MultiArray",
-    "/servo/status": "std_msgs/msg/String",
-    "/servo/goal": "std_msgs/msg/Float64MultiArray",
-    "/servo/config": "std_msgs/msg/String",
-}
-"""Topic -> message type of a runtime log."""
+__all__ = [
+    "TOPICS",
+    "BagRecorder",
+    "LogCamera",
+    "ReplayResult",
+    "RunLog",
+    "embedded_files",
+    "plot_replay",
+    "read_log",
+    "replay",
+    "write_humble_metadata",
+]
+
 IMAGE_ENCODINGS = ("mono8", "rgb8")
 #: Messages queued at most for the writer (about a minute of a 250 Hz run with 30 Hz images):
 #: beyond, new ones are dropped and counted rather than growing the memory without bound.
 MAX_QUEUED = 20_000
 #: Niceness added to the writer thread (serialisation is pure Python and the bag can wait).
 WRITER_NICENESS = 10
+#: Version of the embedded configuration in ``/servo/config`` (absent: an older log).
+EMBED_VERSION = 1
+#: rosbag2 metadata version of the ``metadata.yaml`` written: Humble's (read by every later
+#: distribution too).
+METADATA_VERSION = 5
 
 
-def _typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _ns(t: float) -> int:
     return round(t * 1e9) if math.isfinite(t) else 0
 
 
-class _Messages:
-    """Builders of the log's messages from one typestore."""
+def embedded_files(robot: str | Path, rig: Path | None, urdf_path: Path) -> dict[str, Any]:
+    """The ``embedded`` entry of ``/servo/config``: the robot file, the rig file (None) and
+    the URDF's path and sha256 (its text goes on ``/robot_description``), the package
+    version and the command line.
 
-    def __init__(self, store: Any) -> None:
-        self.store = store
-        T = store.types
-        self.Time, self.Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-        self.Image, self.JointState = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/JointState"]
-        self.F64, self.U8 = T["std_msgs/msg/Float64MultiArray"], T["std_msgs/msg/UInt8MultiArray"]
-        self.Layout, self.Dim = (
-            T["std_msgs/msg/MultiArrayLayout"],
-            T["std_msgs/msg/MultiArrayDimension"],
-        )
-        self.String = T["std_msgs/msg/String"]
+    Args:
+        robot: The robot name or TOML path (as ``--robot`` gave it).
+        rig: The rig file (``--rig``), or None.
+        urdf_path: The robot's URDF file.
+    """
+    from .. import __version__
+    from ..robot.setup import robot_file
 
-    def header(self, t: float, frame_id: str = "") -> Any:
-        ns = _ns(t)
-        return self.Header(stamp=self.Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=frame_id)
+    def entry(p: Path) -> dict[str, Any]:
+        text = p.read_text()
+        return {"path": str(p.resolve()), "text": text, "sha256": _sha256(text)}
 
-    def f64(self, data: Any, label: str) -> Any:
-        arr = np.ascontiguousarray(data, dtype=np.float64).reshape(-1)
-        return self.F64(
-            layout=self.Layout(
-                dim=[self.Dim(label=label, size=arr.size, stride=arr.size)], data_offset=0
-            ),
-            data=arr,
-        )
+    urdf = Path(urdf_path)
+    return {
+        "version": EMBED_VERSION,
+        "robot": entry(robot_file(robot)),
+        "rig": None if rig is None else entry(Path(rig)),
+        "urdf": {"path": str(urdf.resolve()), "sha256": _sha256(urdf.read_text())},
+        "package_version": __version__,
+        "command_line": list(sys.argv),
+    }
 
-    def u8(self, data: Any, label: str) -> Any:
-        arr = np.ascontiguousarray(data, dtype=np.uint8).reshape(-1)
-        return self.U8(
-            layout=self.Layout(
-                dim=[self.Dim(label=label, size=arr.size, stride=arr.size)], data_offset=0
-            ),
-            data=arr,
-        )
 
-    def image(self, img: NDArray[np.uint8], t: float, frame_id: str, encoding: str) -> Any:
-        if encoding == "mono8":
-            from ..vision import as_grey_image
+class _Frames:
+    """The robot's tf tree: link -> parent link from the URDF, poses from Pinocchio.
 
-            img = as_grey_image(img)
-        elif img.ndim == 2:  # rgb8 asked for, grey given
-            img = np.repeat(img[:, :, None], 3, axis=2)
-        img = np.ascontiguousarray(img, dtype=np.uint8)
-        h, w = img.shape[:2]
-        return self.Image(
-            header=self.header(t, frame_id),
-            height=h,
-            width=w,
-            encoding=encoding,
-            is_bigendian=0,
-            step=img.strides[0],
-            data=img.reshape(-1),
-        )
+    Links behind fixed (or locked) joints are static (``/tf_static``); the children of
+    moving joints and the tool frame go on ``/tf`` each cycle.
+    """
 
-    def joints(self, t: float, names: list[str], position: Any = (), velocity: Any = ()) -> Any:
-        return self.JointState(
-            header=self.header(t),
-            name=list(names),
-            position=np.asarray(position, np.float64),
-            velocity=np.asarray(velocity, np.float64),
-            effort=np.zeros(0, np.float64),
-        )
+    def __init__(self, setup: Any, urdf_text: str) -> None:
+        import pinocchio as pin
+
+        self.pin = pin
+        self.model = setup.model
+        self.data = self.model.createData()
+        root = ET.fromstring(urdf_text)
+        parent: dict[str, str] = {}
+        moving: set[str] = set()
+        locked = set(setup.locked_joints)
+        for j in root.iter("joint"):
+            p, c = j.find("parent"), j.find("child")
+            if p is None or c is None:
+                continue
+            parent[c.get("link", "")] = p.get("link", "")
+            if j.get("type", "fixed") != "fixed" and j.get("name") not in locked:
+                moving.add(c.get("link", ""))
+        links = [x.get("name", "") for x in root.iter("link")]
+        roots = [x for x in links if x not in parent]
+        self.base = roots[0] if roots else "world"
+        ids = {f.name: i for i, f in enumerate(self.model.frames)}
+        self.ids = ids
+        self.tool = setup.tool_frame
+        known = [x for x in links if x in ids and x in parent and parent[x] in ids]
+        self.static = [(parent[x], x) for x in known if x not in moving and x != self.tool]
+        self.dynamic = [(parent[x], x) for x in known if x in moving and x != self.tool]
+        if self.tool in parent and parent[self.tool] in ids:
+            self.dynamic.append((parent[self.tool], self.tool))
+        else:  # not a URDF link: the tool's pose in the base itself
+            self.dynamic.append((self.base, self.tool))
+
+    def poses(self, q: FloatArray, pairs: list[tuple[str, str]]) -> list[tuple[str, str, Any]]:
+        pin = self.pin
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, float))
+        oMf = self.data.oMf
+        out = []
+        for p, c in pairs:
+            M = oMf[self.ids[p]].actInv(oMf[self.ids[c]]) if p in self.ids else oMf[self.ids[c]]
+            out.append((p, c, M.homogeneous))
+        return out
 
 
 class BagRecorder:
     """A :class:`~constrained_servo.runtime.runner.RunRecorder` writing a ROS 2 bag (MCAP).
 
     The runner's threads only queue; one writer thread serialises and writes, so a slow
-    disk delays the log, not the control loop. :meth:`close` writes what is queued.
+    disk delays the log, not the control loop. :meth:`close` writes what is queued, then a
+    ``metadata.yaml`` of rosbag2 version 5 (Humble's; :func:`write_humble_metadata`).
+
+    With ``setup``, the bag has what the ROS tools show: per camera ``CameraInfo`` and the
+    detections and goals as ``foxglove_msgs/ImageAnnotations`` beside the images (frame:
+    the camera's optical frame), ``/tf_static`` (the cameras in the robot's base frame, the
+    links behind fixed joints), ``/tf`` per cycle (the links moved by the measured q and
+    the tool frame) and ``/robot_description``. The MCAP chunks are zstd-compressed
+    (docs/ros.md: measured against PNG and lz4).
 
     Args:
         path: The bag folder to create (must not exist).
@@ -162,12 +172,17 @@ class BagRecorder:
         s_goal: The goal features [px] (``/servo/goal``).
         config: The run's settings (``/servo/config``, JSON); :func:`replay` needs ``robot``,
             ``law``, ``gain``, ``dt``, ``camera_rate_hz``, ``latency_s``, ``max_feature_age``,
-            ``max_skew_s``, ``predict`` and ``detector`` from it.
+            ``max_skew_s``, ``predict`` and ``detector`` from it, and ``embedded``
+            (:func:`embedded_files`) to run where the files are not. The recorder adds
+            ``clock`` (the wall-clock mapping).
         image_encoding: 'mono8' (the grey image the tracker sees; a third of the size) or
             'rgb8'.
+        setup: The robot (its URDF, model, tool frame; its rig unless ``rig``).
+        rig: The rig the controller believes (CameraInfo, camera frames, annotations).
 
     Raises:
         OutputPathError: When ``path`` exists or cannot be created.
+        LogFormatError: An unknown image encoding.
     """
 
     def __init__(
@@ -177,8 +192,11 @@ class BagRecorder:
         s_goal: Any,
         config: dict[str, Any],
         image_encoding: str = "mono8",
+        *,
+        setup: Any = None,
+        rig: Any = None,
     ) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         if image_encoding not in IMAGE_ENCODINGS:
             raise LogFormatError(
@@ -192,28 +210,60 @@ class BagRecorder:
             raise OutputPathError(f"--log: the folder {self.path.parent} does not exist")
         self.joint_names = list(joint_names)
         self.encoding = image_encoding
-        self._msgs = _Messages(_typestore())
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.s_goal = np.asarray(s_goal, float).reshape(-1)
+        self.rig = rig if rig is not None or setup is None else setup.rig
+        self.urdf_text = None if setup is None else Path(setup.urdf_path).read_text()
+        self._frames = None if setup is None else _Frames(setup, self.urdf_text or "")
+        # the one mapping of the run's monotonic clock onto the wall clock
+        self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
+        self._msgs = Messages(typestore())
+        # version 8: the channels' QoS in the integer form Humble parses (9 writes names)
+        self._writer = Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
+        self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
         self._conns = {
-            t: self._writer.add_connection(t, ty, typestore=self._msgs.store)
+            t: self._writer.add_connection(
+                t, ty, typestore=self._msgs.store, offered_qos_profiles=qos_profiles(t)
+            )
             for t, ty in TOPICS.items()
         }
         self.counts: dict[str, int] = {t: 0 for t in TOPICS}
         """Messages written per topic."""
+        self.restamped: dict[str, int] = {t: 0 for t in TOPICS}
+        """Messages whose stamp was moved 1 ns past the topic's previous one."""
+        self._last: dict[str, int] = {t: -1 for t in TOPICS}
         self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue(MAX_QUEUED)
         self.dropped = 0
         """Frames and cycles not logged: the writer had fallen ``MAX_QUEUED`` behind."""
-        t = time.monotonic()
-        self._write("/servo/config", t, self._msgs.String(data=json.dumps(config, default=float)))
-        self._write("/servo/goal", t, self._msgs.f64(s_goal, "goal features [px]"))
+        config = dict(config)
+        config["clock"] = {
+            "wall_minus_monotonic_ns": self.wall_minus_monotonic_ns,
+            "stamps": "wall clock: time.time_ns() = monotonic [ns] + wall_minus_monotonic_ns",
+        }
+        M = self._msgs
+        t = self.wall(time.monotonic())
+        self._write("/servo/config", t, M.String(data=json.dumps(config, default=float)))
+        self._write("/servo/goal", t, M.f64(s_goal, "goal features [px]"))
+        if self.urdf_text is not None:
+            self._write("/robot_description", t, M.String(data=self.urdf_text))
+        if self._frames is not None and setup is not None:
+            fr = self._frames
+            static = [M.transform(t, p, c, T) for p, c, T in fr.poses(setup.q_start, fr.static)]
+            for side in SIDES:
+                cam = getattr(self.rig, side)
+                static.append(M.transform(t, fr.base, optical_frame(side), cam.world_T_camera))
+            self._write("/tf_static", t, M.tf(static))
         self._error: Exception | None = None
         self._thread = threading.Thread(target=self._drain, name="bag-writer", daemon=True)
         self._thread.start()
 
+    def wall(self, t: float) -> int:
+        """A monotonic time [s] on the wall clock [ns] (0 for a non-finite time)."""
+        return _ns(t) + self.wall_minus_monotonic_ns if math.isfinite(t) else 0
+
     # -- the recorder protocol (any thread) ---------------------------------------------
     def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
-        self._put(("frame", (frame, features is not None)))
+        self._put(("frame", (frame, features)))
 
     def cycle(self, record: CycleRecord) -> None:
         self._put(("cycle", record))
@@ -225,13 +275,77 @@ class BagRecorder:
             self.dropped += 1
 
     # -- the writer thread ------------------------------------------------------------------
-    def _write(self, topic: str, t: float, msg: Any) -> None:
+    def _write(self, topic: str, ns: int, msg: Any) -> None:
+        if ns <= self._last[topic]:  # strictly increasing per topic
+            ns = self._last[topic] + 1
+            self.restamped[topic] += 1
+            if hasattr(msg, "header"):
+                msg.header.stamp = self._msgs.time(ns)
+        self._last[topic] = ns
         data = self._msgs.store.serialize_cdr(msg, TOPICS[topic])
-        self._writer.write(self._conns[topic], _ns(t), data)
+        self._writer.write(self._conns[topic], ns, data)
         self.counts[topic] += 1
 
-    def _drain(self) -> None:
+    def _write_frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
         M = self._msgs
+        m = self.s_goal.size // 4
+        goal = self.s_goal.reshape(m, 4)
+        seen = None if features is None else np.asarray(features.s, float).reshape(m, 4)
+        for k, (side, img, t) in enumerate(
+            (("left", frame.left, frame.t_left), ("right", frame.right, frame.t_right))
+        ):
+            ns = self.wall(t)
+            fid = optical_frame(side)
+            self._write(f"/camera/{side}/image_raw", ns, M.image(img, ns, fid, self.encoding))
+            if self.rig is not None:
+                cam = getattr(self.rig, side)
+                self._write(f"/camera/{side}/camera_info", ns, M.camera_info(cam, ns, fid))
+                self._write(
+                    f"/camera/{side}/annotations",
+                    ns,
+                    M.annotations(
+                        ns,
+                        cam,
+                        goal[:, 2 * k : 2 * k + 2],
+                        None if seen is None else seen[:, 2 * k : 2 * k + 2],
+                    ),
+                )
+        self._write(
+            "/servo/frame",
+            self.wall(frame.stamp),
+            M.f64(
+                [frame.seq, frame.t_left, frame.t_right, 0.0 if features is None else 1.0],
+                "seq, t_left [s], t_right [s], used (monotonic clock)",
+            ),
+        )
+
+    def _write_cycle(self, r: CycleRecord) -> None:
+        M = self._msgs
+        ns = self.wall(r.now)
+        # stamped at the cycle, as ros2_control's joint_state_broadcaster stamps its update
+        # (a reading may repeat between cycles; its own time is in /servo/cycle)
+        self._write("/joint_states", ns, M.joints(ns, self.joint_names, position=r.q))
+        self._write("/servo/command", ns, M.joints(ns, self.joint_names, velocity=r.qdot))
+        self._write(
+            "/servo/cycle",
+            ns,
+            M.f64(
+                [r.now, r.q_time, r.stamp, r.seq],
+                "now [s], q time [s], features capture time [s], seq (monotonic clock)",
+            ),
+        )
+        self._write("/servo/features", ns, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]"))
+        self._write("/servo/mask", ns, M.u8(r.valid, "point seen in both images"))
+        self._write("/servo/status", ns, M.String(data=r.status))
+        if self._frames is not None and np.all(np.isfinite(r.q)):
+            fr = self._frames
+            self._write(
+                "/tf",
+                ns,
+                M.tf([M.transform(ns, p, c, T) for p, c, T in fr.poses(r.q, fr.dynamic)]),
+            )
+
+    def _drain(self) -> None:
         try:  # Linux: nice this thread only, so that the control and detection threads come first
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
         except (AttributeError, OSError):
@@ -245,53 +359,14 @@ class BagRecorder:
             kind, payload = item
             try:
                 if kind == "frame":
-                    frame, used = payload
-                    self._write(
-                        "/camera/left/image_raw",
-                        frame.t_left,
-                        M.image(frame.left, frame.t_left, "left", self.encoding),
-                    )
-                    self._write(
-                        "/camera/right/image_raw",
-                        frame.t_right,
-                        M.image(frame.right, frame.t_right, "right", self.encoding),
-                    )
-                    self._write(
-                        "/servo/frame",
-                        frame.stamp,
-                        M.f64(
-                            [frame.seq, frame.t_left, frame.t_right, 1.0 if used else 0.0],
-                            "seq, t_left [s], t_right [s], used",
-                        ),
-                    )
+                    self._write_frame(*payload)
                 else:
-                    r: CycleRecord = payload
-                    self._write(
-                        "/joint_states",
-                        r.q_time,
-                        M.joints(r.q_time, self.joint_names, position=r.q),
-                    )
-                    self._write(
-                        "/servo/command", r.now, M.joints(r.now, self.joint_names, velocity=r.qdot)
-                    )
-                    self._write(
-                        "/servo/cycle",
-                        r.now,
-                        M.f64(
-                            [r.now, r.q_time, r.stamp, r.seq],
-                            "now [s], q time [s], features capture time [s], seq",
-                        ),
-                    )
-                    self._write(
-                        "/servo/features", r.now, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]")
-                    )
-                    self._write("/servo/mask", r.now, M.u8(r.valid, "point seen in both images"))
-                    self._write("/servo/status", r.now, M.String(data=r.status))
+                    self._write_cycle(payload)
             except Exception as e:  # noqa: BLE001 -- reported by close()
                 self._error = e
 
     def close(self) -> None:
-        """Write what is queued and close the bag.
+        """Write what is queued, close the bag and write its Humble ``metadata.yaml``.
 
         Raises:
             LogFormatError: If a message could not be written.
@@ -300,6 +375,7 @@ class BagRecorder:
             self._queue.put(None)  # blocks until there is room: the end of the queue
             self._thread.join()
         self._writer.close()
+        write_humble_metadata(self.path)
         if self._error is not None:
             raise LogFormatError(f"--log {self.path}: writing failed: {self._error}")
         if self.dropped:
@@ -309,6 +385,93 @@ class BagRecorder:
                 RuntimeWarning,
                 stacklevel=2,
             )
+
+
+def _qos_humble(profiles: Any) -> str:
+    """QoS profiles as the YAML text Humble's ``Rosbag2QoS`` parses (integer enums)."""
+    from io import StringIO
+
+    from ruamel.yaml import YAML
+
+    if isinstance(profiles, str):  # already the text form (version < 9)
+        return profiles
+    names = {
+        "history": {"system_default": 0, "keep_last": 1, "keep_all": 2},
+        "reliability": {"system_default": 0, "reliable": 1, "best_effort": 2},
+        "durability": {"system_default": 0, "transient_local": 1, "volatile": 2},
+        "liveliness": {"system_default": 0, "automatic": 1, "manual_by_topic": 3},
+    }
+    out = []
+    for p in profiles or []:
+        d = dict(p)
+        for k, m in names.items():
+            if isinstance(d.get(k), str):
+                d[k] = m[d[k]]
+        out.append(d)
+    if not out:
+        return ""
+    s = StringIO()
+    YAML(typ="safe").dump(out, s)
+    return s.getvalue().strip()
+
+
+def write_humble_metadata(bag: str | Path) -> Path:
+    """Rewrite a bag's ``metadata.yaml`` as rosbag2 version 5, the version ROS 2 Humble
+    writes and reads (every later distribution reads it too).
+
+    Only the fields Humble's ``rosbag2_storage`` decoder reads: ``version``,
+    ``storage_identifier``, ``duration``, ``starting_time``, ``message_count``,
+    ``topics_with_message_count`` (name, type, serialization_format and
+    ``offered_qos_profiles`` as YAML text with integer enums), ``compression_format``,
+    ``compression_mode``, ``relative_file_paths`` and ``files``.
+    """
+    from ruamel.yaml import YAML
+
+    path = Path(bag) / "metadata.yaml"
+    yaml = YAML(typ="safe")
+    info = yaml.load(path.read_text())["rosbag2_bagfile_information"]
+    v5 = {
+        "version": METADATA_VERSION,
+        "storage_identifier": info["storage_identifier"],
+        "duration": {"nanoseconds": int(info["duration"]["nanoseconds"])},
+        "starting_time": {
+            "nanoseconds_since_epoch": int(info["starting_time"]["nanoseconds_since_epoch"])
+        },
+        "message_count": int(info["message_count"]),
+        "topics_with_message_count": [
+            {
+                "topic_metadata": {
+                    "name": t["topic_metadata"]["name"],
+                    "type": t["topic_metadata"]["type"],
+                    "serialization_format": t["topic_metadata"]["serialization_format"],
+                    "offered_qos_profiles": _qos_humble(
+                        t["topic_metadata"].get("offered_qos_profiles", "")
+                    ),
+                },
+                "message_count": int(t["message_count"]),
+            }
+            for t in info["topics_with_message_count"]
+        ],
+        "compression_format": info.get("compression_format", "") or "",
+        "compression_mode": info.get("compression_mode", "") or "",
+        "relative_file_paths": list(info["relative_file_paths"]),
+        "files": [
+            {
+                "path": f["path"],
+                "starting_time": {
+                    "nanoseconds_since_epoch": int(f["starting_time"]["nanoseconds_since_epoch"])
+                },
+                "duration": {"nanoseconds": int(f["duration"]["nanoseconds"])},
+                "message_count": int(f["message_count"]),
+            }
+            for f in info.get("files", [])
+        ],
+    }
+    out = YAML()
+    out.default_flow_style = False
+    with path.open("w") as fh:
+        out.dump({"rosbag2_bagfile_information": v5}, fh)
+    return path
 
 
 # -- reading ----------------------------------------------------------------------------
@@ -337,12 +500,20 @@ class RunLog:
     status: list[str]
     counts: dict[str, int] = field(default_factory=dict)
     """Messages per topic."""
+    urdf_text: str | None = None
+    """The URDF on ``/robot_description`` (None: an older log)."""
+
+    @property
+    def embedded(self) -> dict[str, Any] | None:
+        """The embedded robot and rig files (:func:`embedded_files`); None: an older log."""
+        e = self.config.get("embedded")
+        return e if isinstance(e, dict) else None
 
 
 def _messages(path: Path) -> Iterator[tuple[str, int, Any]]:
     from rosbags.rosbag2 import Reader
 
-    store = _typestore()
+    store = typestore()
     try:
         with Reader(path) as reader:
             for conn, t, raw in reader.messages():
@@ -411,6 +582,9 @@ def read_log(path: str | Path) -> RunLog:
         mask=np.array([m.data for m in by_topic["/servo/mask"]], bool).reshape(n, -1),
         status=[m.data for m in by_topic["/servo/status"]],
         counts=counts,
+        urdf_text=by_topic["/robot_description"][0].data
+        if by_topic["/robot_description"]
+        else None,
     )
 
 
@@ -466,6 +640,16 @@ class ReplayResult:
     """Cycles whose recomputed status equals the recorded one."""
     law: str
     recorded_law: str
+    files: dict[str, str] = field(default_factory=dict)
+    """What the replay ran against: 'robot', 'rig', 'urdf' -> 'embedded' or a path."""
+    warnings: list[str] = field(default_factory=list)
+    """One line each: files on disk that differ from the embedded copies, an older log."""
+
+    @property
+    def rms_diff(self) -> float:
+        """RMS of recomputed - recorded over every cycle and joint [rad/s]."""
+        d = self.recomputed - self.recorded
+        return float(np.sqrt(np.mean(d**2))) if d.size else 0.0
 
     @property
     def max_abs_diff(self) -> float:
@@ -498,53 +682,147 @@ class _Nothing:
         """Nothing to stop."""
 
 
+def _differs(label: str, path: str, sha: str) -> str | None:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError:
+        return None  # not on this machine: nothing to compare
+    if _sha256(text) == sha:
+        return None
+    return (
+        f"{label} {p} differs from the copy embedded in the log (sha256 {sha[:12]}...); "
+        "replaying the embedded copy"
+    )
+
+
+def _replay_files(
+    run: RunLog, robot: str | Path | None, rig: str | Path | None, tmp: Path
+) -> tuple[Any, Any, dict[str, str], list[str]]:
+    """The setup and the believed rig a replay runs against, what they came from, warnings.
+
+    Raises:
+        LogFormatError: An older log whose robot file cannot be loaded here (one line).
+    """
+    import tomlkit
+
+    from ..loops.world_run import _with_rig
+    from ..robot.setup import load_rig, load_robot
+
+    cfg, emb = run.config, run.embedded
+    notes: list[str] = []
+    files: dict[str, str] = {}
+    if robot is not None:
+        setup = load_robot(robot)
+        files["robot"] = files["urdf"] = str(robot)
+    elif emb is not None:
+        if run.urdf_text is None:
+            raise LogFormatError(f"LOG {run.path}: the embedded configuration has no URDF")
+        (tmp / "robot.urdf").write_text(run.urdf_text)
+        doc = tomlkit.parse(emb["robot"]["text"])
+        doc["urdf"] = {"path": "robot.urdf"}  # the embedded URDF, not the file it came from
+        (tmp / "robot.toml").write_text(tomlkit.dumps(doc))
+        setup = load_robot(tmp / "robot.toml")
+        files["robot"] = files["urdf"] = "embedded"
+        for label, e in (("robot file", emb["robot"]), ("URDF", emb["urdf"])):
+            note = _differs(label, e["path"], e["sha256"])
+            if note is not None:
+                notes.append(note + (" (--robot FILE replays against it)"))
+    else:
+        try:
+            setup = load_robot(cfg["robot"])
+        except RobotConfigError as e:
+            raise LogFormatError(
+                f"LOG {run.path}: written by an older version without the embedded robot "
+                f"file, and its robot file cannot be loaded here ({e}); give --robot FILE"
+            ) from e
+        files["robot"] = files["urdf"] = str(cfg["robot"])
+        notes.append(
+            f"LOG {run.path}: written by an older version without the embedded robot file; "
+            f"replaying against {cfg['robot']} as it is on disk now"
+        )
+    if rig is not None:
+        rig_obj = load_rig(rig)
+        files["rig"] = str(rig)
+    elif emb is not None and emb.get("rig") is not None:
+        (tmp / "rig.toml").write_text(emb["rig"]["text"])
+        rig_obj = load_rig(tmp / "rig.toml")
+        files["rig"] = "embedded"
+        note = _differs("rig file", emb["rig"]["path"], emb["rig"]["sha256"])
+        if note is not None:
+            notes.append(note + " (--rig FILE replays against it)")
+    elif emb is None and cfg.get("rig_file"):
+        try:
+            rig_obj = load_rig(cfg["rig_file"])
+        except RobotConfigError as e:
+            raise LogFormatError(
+                f"LOG {run.path}: written by an older version without the embedded rig "
+                f"file, and its rig file cannot be loaded here ({e}); give --rig FILE"
+            ) from e
+        files["rig"] = str(cfg["rig_file"])
+    else:
+        rig_obj = setup.rig
+        files["rig"] = "the robot file's"
+    return setup, _with_rig(setup, rig_obj), files, notes
+
+
 def replay(
-    log: RunLog | str | Path, law: str | None = None, accelerate: str | None = None
+    log: RunLog | str | Path,
+    law: str | None = None,
+    accelerate: str | None = None,
+    robot: str | Path | None = None,
+    rig: str | Path | None = None,
 ) -> ReplayResult:
     """Rerun the tracker and the controller on a log; compare with the recorded commands.
 
     The controller is rebuilt from ``/servo/config`` (``law`` replaces the recorded law;
-    other settings are the recorded ones), the tracker runs on the logged pairs in order
-    (the pairs the run used; a pair whose tracking raised in the run is skipped, though the
-    tracker had seen it), and each cycle gets the recorded encoders, clock,
-    pair and stop condition. With the recorded settings the commands are identical.
+    other settings are the recorded ones) and from the robot file, rig file and URDF the
+    log embeds (``robot`` / ``rig``: other files instead, e.g. a new calibration on an old
+    log). The tracker runs on the logged pairs in order (the pairs the run used; a pair
+    whose tracking raised in the run is skipped, though the tracker had seen it), and each
+    cycle gets the recorded encoders, clock, pair and stop condition. With the recorded
+    settings and files the commands are identical.
+
+    Raises:
+        LogFormatError: ``/servo/config`` lacks a setting, or an older log's robot file
+            cannot be loaded (one line saying why).
     """
     from ..loops.image_loop import Measurement
     from ..loops.simulation import make_controller
-    from ..loops.world_run import _with_rig, believed_rig
-    from ..robot.setup import load_robot
 
     run = log if isinstance(log, RunLog) else read_log(log)
     cfg = run.config
-    try:
-        setup = load_robot(cfg["robot"])
-        rig_file = cfg.get("rig_file")
-        believed = _with_rig(
-            setup, believed_rig(setup, None if rig_file is None else Path(rig_file))
+    with tempfile.TemporaryDirectory(prefix="replay-") as tmp:
+        setup, believed, files, notes = _replay_files(run, robot, rig, Path(tmp))
+        try:
+            use_law = cfg["law"] if law is None else law
+            controller = make_controller(
+                believed,
+                use_law,
+                cfg["gain"],
+                cfg["dt"],
+                accelerate=accelerate or cfg.get("accelerate", "auto"),
+                max_feature_age=cfg["max_feature_age"],
+            )
+            measure = Measurement(setup, cfg.get("detector", "opencv"))
+            runner = ServoRunner(
+                controller,
+                _Nothing(),
+                _Nothing(),
+                run.s_goal,
+                measure=measure,  # type: ignore[arg-type]
+                camera_rate_hz=cfg["camera_rate_hz"],
+                latency_s=cfg["latency_s"],
+                max_skew_s=cfg["max_skew_s"],
+                predict=cfg["predict"],
+            )
+        except KeyError as e:
+            raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
+    if run.q.shape[1:] != (setup.model.nq,):
+        raise LogFormatError(
+            f"LOG {run.path}: its joint states have {run.q.shape[1]} joints, the robot "
+            f"{setup.name} has {setup.model.nq}"
         )
-        use_law = cfg["law"] if law is None else law
-        controller = make_controller(
-            believed,
-            use_law,
-            cfg["gain"],
-            cfg["dt"],
-            accelerate=accelerate or cfg.get("accelerate", "auto"),
-            max_feature_age=cfg["max_feature_age"],
-        )
-        measure = Measurement(setup, cfg.get("detector", "opencv"))
-        runner = ServoRunner(
-            controller,
-            _Nothing(),
-            _Nothing(),
-            run.s_goal,
-            measure=measure,  # type: ignore[arg-type]
-            camera_rate_hz=cfg["camera_rate_hz"],
-            latency_s=cfg["latency_s"],
-            max_skew_s=cfg["max_skew_s"],
-            predict=cfg["predict"],
-        )
-    except KeyError as e:
-        raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
     feats: dict[int, Features] = {}
     for frame, used in zip(run.frames, run.frame_used):
         if not used:  # skewed, repeated or refused in the run: its features were never used
@@ -574,7 +852,9 @@ def replay(
         )
         out[k] = res.qdot
         statuses_equal += res.status.value == status
-    return ReplayResult(run.now, run.qdot, out, fdiff, statuses_equal, use_law, cfg["law"])
+    return ReplayResult(
+        run.now, run.qdot, out, fdiff, statuses_equal, use_law, cfg["law"], files, notes
+    )
 
 
 def plot_replay(result: ReplayResult, path: str | Path) -> Path:
