@@ -492,3 +492,35 @@ def test_replay_of_something_that_is_not_a_bag_is_one_line_rc_2(what, tmp_path, 
     assert main(["replay", *argv]) == 2
     err = capsys.readouterr().err
     assert err.startswith("constrained-servo: error: ") and len(err.strip().splitlines()) == 1
+
+
+def test_repeated_readings_and_stamps_still_give_strictly_increasing_stamps(tmp_path):
+    """A driver repeating its reading (same q, same time: 168 of 1159 joint states shared a
+    stamp when they were stamped at the reading) and two pairs captured at the same instant."""
+    from constrained_servo.robot.setup import load_robot
+    from constrained_servo.runtime import CycleRecord, Features, StampedStereoFrame
+    from constrained_servo.runtime.log import BagRecorder
+
+    setup = load_robot("panda")
+    m = len(setup.points_tool)
+    rec = BagRecorder(tmp_path / "bag", setup.joint_names, np.zeros(4 * m), {}, setup=setup)
+    s, valid = np.full(4 * m, 300.0), np.ones(m, bool)
+    img = np.zeros((480, 640), np.uint8)
+    t0 = time.monotonic()
+    for k in range(6):  # the reading changes every third cycle only
+        q_time = t0 + (k // 3) * 0.012
+        rec.cycle(
+            CycleRecord(t0 + 0.004 * k, setup.q_start, q_time, np.zeros(7), s, valid, 0, t0, "ok")
+        )
+    for seq in (1, 2):  # the same capture time twice
+        rec.frame(StampedStereoFrame(img, img, t0, t0, seq), Features(s, valid, t0, seq, t0))
+    rec.close()
+    assert rec.restamped["/joint_states"] == 0 and rec.restamped["/camera/left/image_raw"] == 1
+    stamps: dict[str, list[int]] = {}
+    for topic, _, t, msg in _messages_rosbags(tmp_path / "bag", "ROS2_JAZZY"):
+        stamps.setdefault(topic, []).append(t)
+        if hasattr(msg, "header"):
+            assert _stamp_ns(msg) == t
+    assert len(stamps["/joint_states"]) == 6 and len(stamps["/camera/left/image_raw"]) == 2
+    for topic, ts in stamps.items():
+        assert all(b > a for a, b in zip(ts, ts[1:])), topic
