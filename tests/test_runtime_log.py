@@ -524,3 +524,42 @@ def test_repeated_readings_and_stamps_still_give_strictly_increasing_stamps(tmp_
     assert len(stamps["/joint_states"]) == 6 and len(stamps["/camera/left/image_raw"]) == 2
     for topic, ts in stamps.items():
         assert all(b > a for a, b in zip(ts, ts[1:])), topic
+
+
+@pytest.mark.parametrize("robot", ["panda", "ur5"])
+def test_tf_tree_of_each_shipped_robot_reaches_the_base(robot, tmp_path):
+    import xml.etree.ElementTree as ET
+
+    from constrained_servo.robot.kinematics import KinematicState
+    from constrained_servo.robot.setup import load_robot
+    from constrained_servo.runtime import CycleRecord
+    from constrained_servo.runtime.log import BagRecorder
+
+    setup = load_robot(robot)
+    m = len(setup.points_tool)
+    rec = BagRecorder(tmp_path / "bag", setup.joint_names, np.zeros(4 * m), {}, setup=setup)
+    rng = np.random.default_rng(7)
+    q = setup.q_goal + rng.normal(scale=0.1, size=setup.model.nq)
+    t = time.monotonic()
+    s, valid = np.full(4 * m, np.nan), np.zeros(m, bool)
+    rec.cycle(CycleRecord(t, q, t, np.zeros(setup.model.nv), s, valid, -1, np.nan, "ok"))
+    rec.close()
+    static, first, q0 = _transforms(tmp_path / "bag")
+    np.testing.assert_array_equal(q0, q)
+    tree = {**static, **first}
+    urdf = ET.fromstring(Path(setup.urdf_path).read_text())
+    children = {j.find("child").get("link") for j in urdf.findall("joint")}
+    (base,) = [x.get("name") for x in urdf.findall("link") if x.get("name") not in children]
+    for child in tree:
+        _in_base(tree, child, base)
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(q)
+    np.testing.assert_allclose(
+        _in_base(tree, setup.tool_frame, base), kin.tool_pose().homogeneous, atol=1e-9
+    )
+    for side in ("left", "right"):
+        np.testing.assert_allclose(
+            _in_base(tree, optical_frame(side), base),
+            getattr(setup.rig, side).world_T_camera,
+            atol=1e-9,
+        )

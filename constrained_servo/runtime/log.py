@@ -29,7 +29,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,6 +38,10 @@ from ..exceptions import LogFormatError, OutputPathError, RobotConfigError
 from .bag_messages import SIDES, TOPICS, Messages, optical_frame, qos_profiles, typestore
 from .interfaces import JointReading, StampedStereoFrame
 from .runner import CycleRecord, Features, ServoRunner
+
+if TYPE_CHECKING:
+    from ..geometry.stereo import StereoRig
+    from ..robot.setup import RobotSetup
 
 FloatArray = NDArray[np.float64]
 
@@ -110,7 +114,7 @@ class _Frames:
     moving joints and the tool frame go on ``/tf`` each cycle.
     """
 
-    def __init__(self, setup: Any, urdf_text: str) -> None:
+    def __init__(self, setup: RobotSetup, urdf_text: str) -> None:
         import pinocchio as pin
 
         self.pin = pin
@@ -120,23 +124,28 @@ class _Frames:
         parent: dict[str, str] = {}
         moving: set[str] = set()
         locked = set(setup.locked_joints)
-        for j in root.iter("joint"):
+        for j in root.findall("joint"):
             p, c = j.find("parent"), j.find("child")
             if p is None or c is None:
                 continue
             parent[c.get("link", "")] = p.get("link", "")
             if j.get("type", "fixed") != "fixed" and j.get("name") not in locked:
                 moving.add(c.get("link", ""))
-        links = [x.get("name", "") for x in root.iter("link")]
+        links = [x.get("name", "") for x in root.findall("link")]
         roots = [x for x in links if x not in parent]
         self.base = roots[0] if roots else "world"
         ids = {f.name: i for i, f in enumerate(self.model.frames)}
         self.ids = ids
         self.tool = setup.tool_frame
-        known = [x for x in links if x in ids and x in parent and parent[x] in ids]
+        # a root link Pinocchio has no frame for (e.g. 'world') is its universe: the base
+        known = [
+            x
+            for x in links
+            if x in ids and x in parent and (parent[x] in ids or parent[x] == self.base)
+        ]
         self.static = [(parent[x], x) for x in known if x not in moving and x != self.tool]
         self.dynamic = [(parent[x], x) for x in known if x in moving and x != self.tool]
-        if self.tool in parent and parent[self.tool] in ids:
+        if self.tool in known:
             self.dynamic.append((parent[self.tool], self.tool))
         else:  # not a URDF link: the tool's pose in the base itself
             self.dynamic.append((self.base, self.tool))
@@ -193,8 +202,8 @@ class BagRecorder:
         config: dict[str, Any],
         image_encoding: str = "mono8",
         *,
-        setup: Any = None,
-        rig: Any = None,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
     ) -> None:
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
