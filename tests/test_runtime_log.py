@@ -62,8 +62,19 @@ def served(tmp_path_factory):
         no_gl(e)
     files = out / "files"
     files.mkdir()
+    # the robot file with a URDF of its own beside it (both gone in the replay-anywhere test)
+    panda = load_robot("panda")
+    urdf = files / "my_panda.urdf"
+    urdf.write_text(Path(panda.urdf_path).read_text())
+    text = robot_file("panda").read_text()
+    old = text[text.index("[urdf]") : text.index("[model]")]
     robot = files / "my_panda.toml"
-    robot.write_text(robot_file("panda").read_text())
+    robot.write_text(
+        text.replace(
+            old,
+            f'[urdf]\npath = "my_panda.urdf"\npackage_dirs = ["{panda.package_dirs[0]}"]\n\n',
+        )
+    )
     rig = files / "calibration.toml"
     rig.write_text(RIG_TEXT)
     argv = [
@@ -91,7 +102,15 @@ def served(tmp_path_factory):
     rc = main(argv)
     t1 = time.time_ns()
     assert rc == 0
-    return {"out": out, "bag": out / "bag", "robot": robot, "rig": rig, "t0": t0, "t1": t1}
+    return {
+        "out": out,
+        "bag": out / "bag",
+        "robot": robot,
+        "urdf": urdf,
+        "rig": rig,
+        "t0": t0,
+        "t1": t1,
+    }
 
 
 def _messages_rosbags(bag: Path, distribution: str):
@@ -363,15 +382,16 @@ def test_replay_runs_from_the_embedded_copies_elsewhere(served, tmp_path, capsys
     bag = tmp_path / "moved" / "run"
     bag.parent.mkdir()
     shutil.copytree(served["bag"], bag)
-    gone = served["robot"].with_suffix(".gone")
-    served["robot"].rename(gone)
-    rig_gone = served["rig"].with_suffix(".gone")
-    served["rig"].rename(rig_gone)
+    hidden = [
+        (served[k], served[k].with_name(served[k].name + ".gone")) for k in ("robot", "urdf", "rig")
+    ]
+    for path, gone in hidden:
+        path.rename(gone)
     try:
         assert main(["replay", str(bag)]) == 0
     finally:
-        gone.rename(served["robot"])
-        rig_gone.rename(served["rig"])
+        for path, gone in hidden:
+            gone.rename(path)
     cap = capsys.readouterr()
     assert "| commands identical | yes |" in cap.out
     assert "robot embedded, rig embedded" in cap.out
@@ -563,3 +583,18 @@ def test_tf_tree_of_each_shipped_robot_reaches_the_base(robot, tmp_path):
             getattr(setup.rig, side).world_T_camera,
             atol=1e-9,
         )
+
+
+def test_a_urdf_on_disk_that_differs_is_named(served, tmp_path, capsys):
+    from constrained_servo.cli.main import main
+
+    original = served["urdf"].read_text()
+    served["urdf"].write_text(original + "\n<!-- edited -->\n")
+    try:
+        assert main(["replay", str(served["bag"]), "--plot", str(tmp_path / "p.png")]) == 0
+    finally:
+        served["urdf"].write_text(original)
+    cap = capsys.readouterr()
+    assert "| commands identical | yes |" in cap.out
+    lines = [x for x in cap.err.splitlines() if "warning" in x]
+    assert len(lines) == 1 and f"URDF {served['urdf']} differs" in lines[0]
