@@ -7,7 +7,8 @@
 * :class:`OpenCVStereoCamera` (two ``cv2.VideoCapture``: devices, files, URLs) and
   :class:`MujocoRealtime` (the simulated world in wall-clock time, in a process of its own,
   both protocols);
-* :mod:`.log`: runs recorded as ROS 2 bags (MCAP) and replayed offline.
+* :mod:`.log`: runs recorded as ROS 2 bags (MCAP) that ROS tools open (messages and topics:
+  :mod:`.bag_messages`), and replayed offline from the files they embed.
 
 This package sits at the level of :mod:`constrained_servo.loops`; the controller never
 imports it.
