@@ -25,6 +25,7 @@ STUDIES: dict[str, str] = {
     "under-constrained": "under_constrained",
     "images": "images",
     "basins": "basins",
+    "rotations": "rotations",
 }
 
 

@@ -44,6 +44,7 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
     "under-constrained": ([], ["--quick"]),
     "images": ([], ["--quick", "--positions", "1"]),
     "basins": (["--pairs", "25"], ["--quick"]),
+    "rotations": ([], ["--quick"]),
 }
 
 
