@@ -716,7 +716,9 @@ def retreat_ruling(
         unit="mm",
     )
     none = vd.equality_verdict(b, margin, digits=3, scale=1e3, unit="mm")
-    return vd.combine([(f"{what} retreats more", more), ("stereo does not retreat", none)])
+    return vd.combine(
+        [(f"{what} retreats more", more), ("stereo does not retreat (its retreat - 0)", none)]
+    )
 
 
 def claims(s: dict[str, Any]) -> list[Claim]:
@@ -939,6 +941,7 @@ def report(ctx: Context, s: dict[str, Any], results: list[PairOutcome], rep: Rep
             if r["level_deg"] >= LARGE_LEVEL_DEG
         ],
     )
+    rep.text(top_level_sentence(s))
     reached = figure_panels(s, "reached")
     if reached:
         xl = {k: "rotation [deg]" for k in reached}
@@ -962,13 +965,15 @@ def report(ctx: Context, s: dict[str, Any], results: list[PairOutcome], rep: Rep
                 {k: "rotation [deg]" for k in retreat},
                 "mean retreat [mm]",
                 "Retreat along the left camera's line of sight",
+                logy=True,
                 ncols=len(retreat),
                 interval="bootstrap CI",
             ),
             "rotations_retreat.png",
             "Mean retreat of the plate centre away from the left camera along its line of "
-            f"sight [mm] (runs stop at {RETREAT_STOP_M:g} m) against the rotation, per law "
-            "and Jacobian, one panel per axis (95 % bootstrap intervals)",
+            f"sight [mm, log scale; a mean of 0 is not drawn] (runs stop at {RETREAT_STOP_M:g} "
+            "m) against the rotation, per law and Jacobian, one panel per axis (95 % bootstrap "
+            "intervals)",
         )
     idn = s["identities"]
     if idn.get("constrained_minus_stacked_max_abs_m") is not None:
@@ -986,6 +991,31 @@ def report(ctx: Context, s: dict[str, Any], results: list[PairOutcome], rep: Rep
         )
     if s["pair_seconds_mean"]:
         rep.text(f"Mean wall time per pair (every law): {s['pair_seconds_mean']:.2f} s.")
+
+
+def top_level_sentence(s: dict[str, Any]) -> str:
+    """The reached fractions and mean retreats at the largest level, per axis (computed)."""
+    top = max(s["levels_deg"])
+    parts = []
+    for axis in s["axes"]:
+        cs = [c for c in s["cells"] if c["axis"] == axis and c["level_deg"] == top and c["pairs"]]
+        if not cs:
+            continue
+        best = max(cs, key=lambda c: (c["law"] in STEREO_LAWS, c["reached"]))
+        mono = [c for c in cs if c["law"] in MONO_LAWS]
+        best_mono = max(mono, key=lambda c: c["reached"]) if mono else None
+        text = (
+            f"{AXIS_TEXT[axis]}: {best['law']} reached {round(best['reached'] * best['pairs'])}"
+            f"/{best['pairs']} (mean retreat {1e3 * best['retreat_m']:.3g} mm)"
+        )
+        if best_mono is not None:
+            text += (
+                f", the best monocular run {law_key(best_mono['law'], best_mono['jacobian'])} "
+                f"{round(best_mono['reached'] * best_mono['pairs'])}/{best_mono['pairs']} "
+                f"(mean retreat {1e3 * best_mono['retreat_m']:.3g} mm)"
+            )
+        parts.append(text)
+    return (f"At {top:g} deg, " + "; ".join(parts) + ".") if parts else ""
 
 
 STUDY = declare(
