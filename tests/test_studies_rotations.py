@@ -297,3 +297,24 @@ def test_a_run_with_a_wrong_jacobian_is_refused():
     pose = r.goal_pose(setup)
     with pytest.raises(InvalidInputError):
         r.servo_free(setup.rig, setup.points_tool, "stereo", "mean", pose, pose, 5, 3.0, 0.05)
+
+
+def test_measurement_noise_separates_the_estimated_jacobian_from_the_current_one():
+    setup = robot("panda")
+    pair = r.draw_pair(setup, "optical", 60.0, np.random.default_rng(8), 50)
+    assert pair is not None
+    args = (setup.rig, setup.points_tool)
+    run = lambda law, jac, noise: r.servo_free(  # noqa: E731
+        *args, law, jac, pair.start, pair.goal, 60, 6.0, 0.05, noise, 11
+    )
+    exact, pnp = run("left", "current", 0.0), run("left", "estimated", 0.0)
+    assert exact.outcome == pnp.outcome and exact.cycles == pnp.cycles  # PnP: the true pose
+    assert pnp.error_3d_m == pytest.approx(exact.error_3d_m, abs=1e-9)
+    assert exact.outcome == "reached" and exact.cycles < 60  # stopped early, at the goal
+    cur, est = run("left", "current", 0.5), run("left", "estimated", 0.5)
+    assert cur.cycles == est.cycles == 60  # with noise every cycle runs
+    assert abs(cur.error_3d_m - est.error_3d_m) > 1e-6
+    assert run("left", "current", 0.5) == cur  # the draws come from the seed
+    st, co = run("stereo", "current", 0.5), run("constrained", "current", 0.5)
+    assert st.outcome == co.outcome == "reached"
+    assert abs(st.error_3d_m - co.error_3d_m) > 1e-9  # G J != 0 under noise

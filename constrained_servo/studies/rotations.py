@@ -20,11 +20,12 @@ camera's optical axis; ``normal``: the plate's normal at the goal; ``image``: a 
 in the left image plane), then perturbed by a small random rotation (up to
 :data:`PERTURB_DEG`) and shift (up to :data:`PERTURB_M` per axis); a pair whose start leaves
 an image (with a :data:`MARGIN_PX` margin) is drawn again. Every law servos the same pair,
-noiselessly: the monocular laws (left, right; eq. 2) with each image Jacobian of the
-controller (``'current'``: at the true pose; ``'desired'``: at the goal; ``'mean'``: their
-mean; ``'estimated'``: at the pose re-estimated every cycle from the law's own image, planar
+noiselessly by default (``--noise``: Gaussian measurement noise on s every cycle): the
+monocular laws (left, right; eq. 2) with each image Jacobian of the controller
+(``'current'``: at the true pose; ``'desired'``: at the goal; ``'mean'``: their mean;
+``'estimated'``: at the pose re-estimated every cycle from the law's own image, planar
 PnP), against the stacked (eq. 4) and constrained (eq. 9) stereo laws with the current
-Jacobian (identical here, noiseless: P J = J).
+Jacobian (identical without noise: P J = J).
 
 Outcome of a run: *reached* (final mean 3-D point error <= 5 mm), *stalled* (at rest
 elsewhere: |T dt| below :data:`REST_STEP`), *retreated* (the plate centre more than
@@ -63,7 +64,7 @@ from . import ci_figures
 from . import stats as st
 from . import verdicts as vd
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare
+from .framework import Claim, Context, Option, declare, noise_option
 from .report import Report
 
 FloatArray = NDArray[np.float64]
@@ -306,9 +307,13 @@ def servo_free(
     steps: int,
     gain: float,
     dt: float,
+    noise_px: float = 0.0,
+    seed: int = 0,
 ) -> RunOutcome:
     """Servo the free-flying tool from ``start`` to ``goal`` with one law and image Jacobian,
-    at most ``steps`` cycles of ``dt`` [s] with gain ``gain`` [1/s].
+    at most ``steps`` cycles of ``dt`` [s] with gain ``gain`` [1/s]; with ``noise_px`` > 0,
+    Gaussian measurement noise [px] on s every cycle (drawn from ``seed``: the same draws for
+    every law), which the law, eq. 9's P and the pose estimate see (no early stop then).
 
     The Jacobian modes are the controller's
     (:class:`~constrained_servo.controller.jacobians.ImageJacobian`): 'current' at the true
@@ -322,6 +327,7 @@ def servo_free(
     cfg = LawConfig(L, rig, points_tool, gain, None, dt, 0.0, None, 0.0, jacobian)
     at_pose = ImageJacobian(cfg).at_pose
     operator = gradient_operator(rig.F)
+    m = len(points_tool)
     goal_pts = world_points(goal, points_tool)
     s_goal = rig.features(goal_pts)
     J_goal = at_pose(goal)
@@ -331,6 +337,7 @@ def servo_free(
     c0 = world_points(start, points_tool).mean(axis=0)
     sight = [(c0 - c.center) / np.linalg.norm(c0 - c.center) for c in (rig.left, rig.right)]
     own = sight[1] if L is Law.RIGHT else sight[0]
+    noise = np.random.default_rng(seed) if noise_px > 0 else None
     pose, retreat, retreat_own, outcome, k = start, 0.0, 0.0, "", 0
     for k in range(1, steps + 1):  # noqa: B007
         pts = world_points(pose, points_tool)
@@ -339,7 +346,7 @@ def servo_free(
         if not (fj.depths[cams].min() > MIN_DEPTH and (uv >= 0).all() and (uv <= sizes).all()):
             outcome = "left-image"
             break
-        s = fj.features
+        s = fj.features if noise is None else fj.features + noise.normal(0.0, noise_px, 4 * m)
         try:
             if jacobian == "current":
                 J = fj.jacobian
@@ -348,7 +355,7 @@ def servo_free(
             elif jacobian == "mean":
                 J = 0.5 * (fj.jacobian + J_goal)
             else:
-                uv_own = s[camera_rows(L.value, len(points_tool))].reshape(-1, 2)
+                uv_own = s[camera_rows(L.value, m)].reshape(-1, 2)
                 J = at_pose(estimate_tool_pose_monocular(cam, uv_own, points_tool))
             T = screw(L, J, s - s_goal, s, operator, gain)
         except ConstrainedServoError:
@@ -363,12 +370,12 @@ def servo_free(
         retreat = max(retreat, float((c - c0) @ sight[0]))
         retreat_own = max(retreat_own, float((c - c0) @ own))
         err = float(np.linalg.norm(now - goal_pts, axis=1).mean())
-        if err <= DONE_M:
+        if err <= DONE_M and noise is None:
             break
         if retreat > RETREAT_STOP_M:
             outcome = "retreated"
             break
-        if float(np.linalg.norm(T)) * dt < REST_STEP:
+        if float(np.linalg.norm(T)) * dt < REST_STEP and noise is None:
             outcome = "stalled"
             break
     err = float(np.linalg.norm(world_points(pose, points_tool) - goal_pts, axis=1).mean())
@@ -396,6 +403,7 @@ class RotationTask:
     gain: float
     dt: float
     attempts: int
+    noise_px: float = 0.0
 
 
 class PairOutcome(NamedTuple):
@@ -440,6 +448,8 @@ def run_pair(task: RotationTask) -> PairOutcome:
             task.steps,
             task.gain,
             task.dt,
+            task.noise_px,
+            task.seed + 1,
         )
     return PairOutcome(
         task.axis,
@@ -483,6 +493,7 @@ def tasks(ctx: Context) -> list[RotationTask]:
             ctx.gain,
             ctx.dt,
             ctx.attempts,
+            ctx.noise,
         )
         for ai, axis in enumerate(axes)
         for li, lv in enumerate(levels)
@@ -614,6 +625,7 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
         "steps": ctx.steps,
         "gain": ctx.gain,
         "dt": ctx.dt,
+        "noise_px": ctx.noise,
         "reached_3d_m": REACHED_3D_M,
         "retreat_stop_m": RETREAT_STOP_M,
         "margin": ctx.margin,
@@ -870,9 +882,14 @@ def report(ctx: Context, s: dict[str, Any], results: list[PairOutcome], rep: Rep
         f"through the plate centre, then by up to {PERTURB_DEG:g} deg and "
         f"{1e3 * PERTURB_M:g} mm at random; every point in both images (margin "
         f"{MARGIN_PX:g} px) at start and goal. {s['pairs_large']} pairs per axis and level at "
-        f"and above {LARGE_LEVEL_DEG:g} deg, {s['pairs_small']} below. Noiseless, gain "
-        f"{s['gain']:g} /s, period {s['dt']:g} s, at most {s['steps']} cycles. Reached: final "
-        f"mean 3-D point error <= {1e3 * REACHED_3D_M:g} mm; retreated: the plate centre "
+        f"and above {LARGE_LEVEL_DEG:g} deg, {s['pairs_small']} below. "
+        + (
+            f"Measurement noise {s['noise_px']:g} px on s every cycle (every cycle run), "
+            if s["noise_px"] > 0
+            else "Noiseless, "
+        )
+        + f"gain {s['gain']:g} /s, period {s['dt']:g} s, at most {s['steps']} cycles. Reached: "
+        f"final mean 3-D point error <= {1e3 * REACHED_3D_M:g} mm; retreated: the plate centre "
         f"{RETREAT_STOP_M:g} m behind its start along the left camera's line of sight (the run "
         "stops: Chaumette's retreat to infinity). Retreat: the largest such motion [mm]. "
         "Percentages with 95 % Wilson intervals, means with 95 % bootstrap intervals."
@@ -983,11 +1000,16 @@ def report(ctx: Context, s: dict[str, Any], results: list[PairOutcome], rep: Rep
             if idn.get(f"{m}_estimated_as_current_fraction") is not None
         )
         rep.text(
-            "By construction (noiseless, exact rig): the constrained law's runs equal the "
-            "stacked law's (P J = J); largest difference of final 3-D errors "
+            (
+                "By construction (noiseless, exact rig): the constrained law's runs equal the "
+                "stacked law's (P J = J)"
+                if s["noise_px"] == 0
+                else f"With {s['noise_px']:g} px of measurement noise (G J != 0)"
+            )
+            + "; largest difference of their final 3-D errors "
             f"{idn['constrained_minus_stacked_max_abs_m']:.2g} m. The re-estimated Jacobian "
-            "is the current one when planar PnP of exact pixels returns the true pose: "
-            f"runs with the same outcome and final error: {est or '-'}."
+            "is the current one when planar PnP returns the true pose (exact pixels): "
+            f"runs with the same outcome and final error (within 1 um): {est or '-'}."
         )
     if s["pair_seconds_mean"]:
         rep.text(f"Mean wall time per pair (every law): {s['pair_seconds_mean']:.2f} s.")
@@ -1062,6 +1084,7 @@ STUDY = declare(
         Option("--steps", int, 100, "max control cycles per run", low=5, high=100000, quick=80),
         Option("--gain", float, STUDY_GAIN, "task gain [1/s]", low=1e-3, high=1e3),
         Option("--dt", float, STUDY_DT, "control period [s]", low=1e-4, high=0.5),
+        noise_option(0.0),
         Option(
             "--attempts", int, 200, "draws of a pair before a level gives up", low=1, high=10000
         ),
