@@ -510,7 +510,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     if args.images is not None:
         return _calibrate_images(args)
-    for flag in ("--board", "--tool-poses"):
+    for flag in ("--board", "--tool-poses", "--intrinsics"):
         if getattr(args, flag[2:].replace("-", "_")) is not None:
             args.parser.error(f"{flag} needs --images (a folder of your own image pairs)")
     if args.save_images is not None:
@@ -547,11 +547,26 @@ def _calibrate_images(args: argparse.Namespace) -> int:
     if args.board is None:
         args.parser.error("--images needs --board (e.g. charuco:7x5:0.04:0.03:DICT_4X4_50)")
     board = parse_board_spec(args.board)
+    intrinsics = None
+    if args.intrinsics is not None:
+        from .desk import split_intrinsics
+
+        for flag in ("--fix-distortion", "--k3"):
+            if getattr(args, flag[2:].replace("-", "_")):
+                args.parser.error(f"{flag} estimates the lens; --intrinsics keeps it fixed")
+        intrinsics = split_intrinsics(args.intrinsics)
     report = calibrate_from_images(
-        args.images, board, args.tool_poses, fix_distortion=args.fix_distortion, k3=args.k3
+        args.images,
+        board,
+        args.tool_poses,
+        fix_distortion=args.fix_distortion,
+        k3=args.k3,
+        intrinsics=intrinsics,
     )
     print(report.table())
     poses = f", tool poses {args.tool_poses}" if args.tool_poses is not None else ""
+    if intrinsics is not None:
+        poses += f", intrinsics fixed from {intrinsics[0]} and {intrinsics[1]}"
     path = write_rig_toml(
         args.out,
         report.calibration,

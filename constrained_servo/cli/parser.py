@@ -14,6 +14,7 @@ from ..laws.reference import Law
 from ..loops.world_run import FUNDAMENTAL_SOURCES
 from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
 from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
+from .desk import add_export_rig_parser, add_print_parser
 from .options import (
     ArgumentParser,
     HelpFormatter,
@@ -364,6 +365,13 @@ def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
     cal.add_argument(
         "--k3", action="store_true", help="also estimate the third radial coefficient k3"
     )
+    cal.add_argument(
+        "--intrinsics",
+        default=None,
+        metavar="LEFT,RIGHT",
+        help="with --images: keep these intrinsics fixed (camera_info YAML or OpenCV "
+        "FileStorage YAML/XML per camera), solve the pair and the eye-to-hand pose only",
+    )
     cal.set_defaults(func=cmd_calibrate, parser=cal)
     return cal
 
@@ -398,6 +406,8 @@ SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_replay_parser,
     add_new_robot_parser,
     add_check_setup_parser,
+    add_print_parser,
+    add_export_rig_parser,
 ]
 
 

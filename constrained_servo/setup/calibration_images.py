@@ -37,16 +37,21 @@ from numpy.typing import NDArray
 
 from ..exceptions import CalibrationError, InvalidInputError
 from ..vision.calibration import (
+    MIN_CORNERS,
     BoardObservation,
     BoardSpec,
+    CameraCalibration,
     RigCalibration,
     calibrate_camera,
     calibrate_rig,
     calibrate_stereo,
+    hand_eye,
     parse_board_spec,
+    refine_rig,
     undistort_observation,
 )
 from ..vision.fundamental import estimate_fundamental
+from .rig_files import Intrinsics, read_intrinsics
 
 FloatArray = NDArray[np.float64]
 
@@ -85,6 +90,8 @@ class ImageCalibrationReport(NamedTuple):
     """Indices of the views where only one camera found the board (used for that camera)."""
     hand_eye: bool
     """True when the rig is in the robot's base frame (tool poses given)."""
+    intrinsics: tuple[Path, Path] | None = None
+    """The intrinsics files kept fixed (``--intrinsics``), or None when estimated."""
 
     def table(self) -> str:
         """The report as text."""
@@ -100,13 +107,18 @@ class ImageCalibrationReport(NamedTuple):
         ]
         if self.one_sided:
             lines.append(f"board found in one camera only: {', '.join(self.one_sided)}")
+        source = "calibrateCamera"
+        if self.intrinsics is not None:
+            lines.append(
+                f"intrinsics kept fixed, from {self.intrinsics[0]} and {self.intrinsics[1]}"
+            )
+            source = "solvePnP, fixed intrinsics"
         lines += [
             f"rig in {frame}",
             "",
             "| quantity | left | right |",
             "|---|---:|---:|",
-            f"| reprojection RMS, calibrateCamera [px] | {c.left.rms_px:.3f} "
-            f"| {c.right.rms_px:.3f} |",
+            f"| reprojection RMS, {source} [px] | {c.left.rms_px:.3f} | {c.right.rms_px:.3f} |",
             (
                 f"| focal lengths (f_x, f_y) [px] | {c.left.K[0, 0]:.2f}, {c.left.K[1, 1]:.2f} | "
                 f"{c.right.K[0, 0]:.2f}, {c.right.K[1, 1]:.2f} |"
@@ -341,6 +353,7 @@ def calibrate_from_images(
     tool_poses: str | Path | None = None,
     fix_distortion: bool = False,
     k3: bool = False,
+    intrinsics: tuple[str | Path | Intrinsics, str | Path | Intrinsics] | None = None,
 ) -> ImageCalibrationReport:
     """Calibrate the rig from a folder of left/right images of a board.
 
@@ -351,15 +364,30 @@ def calibrate_from_images(
             step, the rig is in the left camera's frame.
         fix_distortion: Keep the lens coefficients at zero.
         k3: Also estimate k3.
+        intrinsics: The (left, right) intrinsics, files (:func:`~.rig_files.read_intrinsics`:
+            camera_info YAML or OpenCV FileStorage) or read already: kept fixed, only the
+            pair and (with tool poses) the cameras in the base frame are solved for;
+            ``fix_distortion`` and ``k3`` do not apply.
 
     Raises:
-        InvalidInputError: bad input (before any detection).
+        InvalidInputError: bad input (before any detection), an intrinsics file that does
+            not read or is for another image size than the folder's.
         CalibrationError: no view shows the board, too few views, or OpenCV fails.
     """
     spec = board if isinstance(board, BoardSpec) else parse_board_spec(board)
+    fixed = None
+    if intrinsics is not None:
+        if len(intrinsics) != 2:
+            raise InvalidInputError(
+                f"--intrinsics: expected two files (left, right), got {len(intrinsics)}"
+            )
+        fixed = tuple(i if isinstance(i, Intrinsics) else read_intrinsics(i) for i in intrinsics)
     views = list_views(folder)
     poses = None if tool_poses is None else read_tool_poses(tool_poses, len(views))
     images = read_image_folder(folder)
+    if fixed is not None:
+        for intr in fixed:
+            intr.check_size(images.image_size)
     left: list[BoardObservation | None] = []
     right: list[BoardObservation | None] = []
     used: list[str] = []
@@ -384,12 +412,111 @@ def calibrate_from_images(
             f"{len(images.names)} views); check --board"
         )
     size = images.image_size
-    if poses is not None:
+    if fixed is not None:
+        cal = calibrate_rig_fixed_intrinsics(
+            left, right, kept_poses if poses is not None else None, size, fixed[0], fixed[1]
+        )
+    elif poses is not None:
         cal = calibrate_rig(left, right, kept_poses, size, fix_distortion=fix_distortion, k3=k3)
     else:
         cal = _stereo_only(left, right, size, fix_distortion, k3)
     F_est = estimated_fundamental(cal, left, right)
-    return ImageCalibrationReport(cal, F_est, used, skipped, one_sided, poses is not None)
+    files = None if fixed is None else (fixed[0].path, fixed[1].path)
+    return ImageCalibrationReport(cal, F_est, used, skipped, one_sided, poses is not None, files)
+
+
+def board_poses(
+    views: list[BoardObservation | None], K: FloatArray, distortion: FloatArray
+) -> CameraCalibration:
+    """The board's pose in each view through known intrinsics (``cv2.solvePnP``).
+
+    Returns:
+        A :class:`CameraCalibration` holding ``K`` and ``distortion`` as given, the RMS of
+        every corner's reprojection error [px] and the per-view poses (None where unused).
+
+    Raises:
+        CalibrationError: fewer than 4 views with enough corners, or OpenCV fails.
+    """
+    poses: list[FloatArray | None] = [None] * len(views)
+    errors = []
+    for i, v in enumerate(views):
+        if v is None or len(v.ids) < MIN_CORNERS:
+            continue
+        obj = v.object_points.astype(np.float64)
+        img = v.image_points.astype(np.float64)
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, K, distortion, flags=cv2.SOLVEPNP_ITERATIVE)
+            if ok:
+                rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, distortion, rvec, tvec)
+        except cv2.error as e:
+            raise CalibrationError(f"OpenCV solvePnP failed: {e}") from e
+        if not ok:
+            continue
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = np.ravel(tvec)
+        poses[i] = T
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, distortion)
+        errors.append(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))
+    if sum(p is not None for p in poses) < 4:
+        raise CalibrationError(
+            f"only {sum(p is not None for p in poses)} views with at least {MIN_CORNERS} board "
+            "corners; at least 4 are needed"
+        )
+    rms = float(np.sqrt(np.mean(np.concatenate(errors))))
+    return CameraCalibration(np.asarray(K, np.float64).copy(), rms, poses, distortion.copy())
+
+
+def calibrate_rig_fixed_intrinsics(
+    left_views: list[BoardObservation | None],
+    right_views: list[BoardObservation | None],
+    world_T_tool: list[FloatArray] | None,
+    image_size: tuple[int, int],
+    left: Intrinsics,
+    right: Intrinsics,
+) -> RigCalibration:
+    """The rig with both cameras' intrinsics and lenses kept as given.
+
+    The pair from ``cv2.stereoCalibrate`` with ``CALIB_FIX_INTRINSIC``; with tool poses,
+    each camera in the base frame by the eye-to-hand closed form on ``solvePnP`` board poses,
+    then the joint refinement of the camera poses and the board-on-tool pose only
+    (:func:`~constrained_servo.vision.calibration.refine_rig` with the intrinsics fixed).
+    Without tool poses the rig is in the left camera's frame.
+
+    Raises:
+        CalibrationError: too few usable views, or an OpenCV routine fails.
+    """
+    for intr in (left, right):
+        intr.check_size(image_size)
+    cl = board_poses(left_views, left.K, left.distortion)
+    cr = board_poses(right_views, right.K, right.distortion)
+    st = calibrate_stereo(
+        left_views,
+        right_views,
+        image_size,
+        left.K,
+        right.K,
+        distortion_left=left.distortion,
+        distortion_right=right.distortion,
+    )
+    size = (int(image_size[0]), int(image_size[1]))
+    if world_T_tool is None:
+        world_T_right = np.asarray(np.linalg.inv(st.right_T_left), np.float64)
+        return RigCalibration(
+            cl, cr, st, np.eye(4), world_T_right, np.full((4, 4), math.nan), math.nan, size
+        )
+    world_T_left, tool_T_board = hand_eye(cl.camera_T_board, world_T_tool)
+    world_T_right, _ = hand_eye(cr.camera_T_board, world_T_tool)
+    (world_T_left, world_T_right), _, tool_T_board, rms, _ = refine_rig(
+        [left_views, right_views],
+        [left.K, right.K],
+        world_T_tool,
+        [world_T_left, world_T_right],
+        tool_T_board,
+        refine_intrinsics=False,
+        distortions=[left.distortion, right.distortion],
+    )
+    return RigCalibration(cl, cr, st, world_T_left, world_T_right, tool_T_board, rms, size)
 
 
 def _stereo_only(
@@ -444,7 +571,9 @@ __all__ = [
     "TOOL_POSES_FILE",
     "ImageCalibrationReport",
     "ImageFolder",
+    "board_poses",
     "calibrate_from_images",
+    "calibrate_rig_fixed_intrinsics",
     "estimated_fundamental",
     "list_views",
     "read_image_folder",
