@@ -130,7 +130,10 @@ def test_board_pdf_true_size(tmp_path, spec, paper):
 def test_print_bad_input_before_work(tmp_path, capsys):
     out = tmp_path / "x.pdf"
     cases = [
-        (["print", "board", "--board", "charuco:7x5:0.04", "--out", str(out)], "board spec"),
+        (
+            ["print", "board", "--board", "charuco:7x5:0.04", "--out", str(out)],
+            "--board: board spec",
+        ),
         (["print", "board", "--board", "chessboard:9x6:0.05", "--out", str(out)], "--paper"),
         (
             [

@@ -74,7 +74,10 @@ def cmd_print(args: argparse.Namespace) -> int:
     if args.what == "board":
         from ..vision.calibration import parse_board_spec
 
-        spec = parse_board_spec(args.board)
+        try:
+            spec = parse_board_spec(args.board)
+        except InvalidInputError as e:
+            raise InvalidInputError(f"--board: {e}") from None
         layout = printing.write_board_pdf(spec, args.out, args.paper)
         what = f"board {spec.text()}"
     else:

@@ -55,7 +55,7 @@ SCALE_BAR_HEIGHT_MM = 3.0
 NOTES_MM = 42.0
 #: Room above it for the title [mm].
 TITLE_MM = 10.0
-#: Points per millimetre (PDF text sizes are in points).
+#: Millimetres per inch (matplotlib figure sizes are in inches).
 _MM_PER_INCH = 25.4
 
 
@@ -200,8 +200,10 @@ def _save(fig: Any, out: Path) -> None:
     fig.savefig(out, format="pdf", metadata={"Creator": "constrained-servo print"})
 
 
-def _vec(v: FloatArray) -> str:
-    return "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
+def _vec(v: FloatArray, digits: int = 3) -> str:
+    """``(+0.600, +0.000, -0.800)``: no negative zeros."""
+    r = np.round(np.asarray(v, float), digits) + 0.0
+    return "(" + ", ".join(f"{x:+.{digits}f}" for x in r) + ")"
 
 
 # -- the plate -------------------------------------------------------------------------------
@@ -324,7 +326,7 @@ def write_plate_pdf(setup: RobotSetup, out: str | Path, paper: str = "a4") -> Pr
             "plate frame (left): origin at the plate's centre, x to the right, y up, z out of "
             "the page (towards the cameras)",
             f"mount it in the tool frame {setup.tool_frame!r}: plate centre at "
-            f"{_vec(1e3 * T.translation)} mm,",
+            f"{_vec(1e3 * T.translation, 1)} mm,",
             f"  plate x = tool {_vec(T.rotation[:, 0])}, y = tool {_vec(T.rotation[:, 1])}, "
             f"z = tool {_vec(T.rotation[:, 2])}",
             f"tag ids[i] is centred on control point i; glue it flat (black square "
