@@ -154,7 +154,21 @@ def test_cli_export_rig(tmp_path, capsys):
     assert "--frame-id world" in (tmp_path / "w" / TF_FILE).read_text()
     loaded = load_rig(rig_file)
     np.testing.assert_array_equal(read_intrinsics(tmp_path / "w" / "left.yaml").K, loaded.left.K)
-    capsys.readouterr()
+    assert "warning" not in capsys.readouterr().err
+    # A rig in the left camera's frame (calibrated without tool poses): said in one warning.
+    pair = StereoRig(
+        Camera(setup.rig.left.K, np.eye(4), 640, 480),
+        Camera(
+            setup.rig.right.K,
+            np.linalg.inv(setup.rig.left.world_T_camera) @ setup.rig.right.world_T_camera,
+            640,
+            480,
+        ),
+    )
+    (tmp_path / "pair.toml").write_text(_rig_file_text(pair))
+    assert main(["export-rig", str(tmp_path / "pair.toml"), "--out", str(tmp_path / "p")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "left camera's frame" in err[0]
     assert main(["export-rig", str(tmp_path / "none.toml"), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "none.toml" in err[0] and not (tmp_path / "x").exists()

@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .._paths import check_output_dir, check_output_file
 from ..exceptions import InvalidInputError
 
@@ -154,6 +156,13 @@ def cmd_export_rig(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out")
     rig = load_rig(path)
     base = args.base_frame or _base_frame(path) or "base_link"
+    if np.allclose(rig.left.world_T_camera, np.eye(4), atol=1e-12):
+        from .common import warn
+
+        warn(
+            f"{path}: the left camera is at the origin (a rig calibrated without tool poses is "
+            f"in the left camera's frame); the transforms take {base!r} to be that frame"
+        )
     files = export_rig(rig, args.out, base)
     print(f"rig {path} exported to {Path(args.out)} (cameras in {base!r}):")
     for f in (*files.camera_info.values(), files.urdf, files.static_transforms):
