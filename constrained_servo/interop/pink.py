@@ -553,8 +553,18 @@ class PinkServoController:
         self.configuration = pink.Configuration(model, model.createData(), pin.neutral(model))
         self._frame_id = self.task.points.frame_id(model)
 
-    def compute(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike) -> ControlOutput:
+    def compute(
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        *,
+        now: float | None = None,
+    ) -> ControlOutput:
         """One cycle: joint velocities [rad/s] from the measured and goal features [px].
+
+        ``now`` [s], the cycle's time that the project's loops pass to every controller, is
+        accepted and unused: this controller has no feature-age check.
 
         Raises:
             SolverError: if the QP solver finds no solution.
