@@ -31,6 +31,7 @@ from ..laws.reference import AdaptiveGain, Law
 from ..robot.joint_mapping import exactly_within, limit_joint_velocity
 from ..robot.kinematics import KinematicState
 from .config import JACOBIAN_MODES, LawConfig
+from .feedforward import feedforward_goal, with_true_error
 from .gating import MeasurementGate
 from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
@@ -274,6 +275,7 @@ class StereoServoController:
         *,
         features_stamp: float | None = None,
         now: float | None = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
         """One control cycle.
 
@@ -287,6 +289,9 @@ class StereoServoController:
             features_stamp: Capture time of the images ``s`` comes from [s], on the clock of
                 ``now``; None: not stamped (no age check).
             now: The cycle's time [s]; None: ``time.monotonic()``.
+            s_goal_rate: (4m,) the goal's image velocity [px/s], fed forward (added to
+                g (s* - s) before the projector, the QP's reference rate; see
+                :mod:`~constrained_servo.controller.feedforward`); ``error`` stays s - s*.
 
         Returns:
             The joint velocities and the screw, inside the joint limits. With lost points
@@ -297,6 +302,10 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
+        if s_goal_rate is not None:  # feed-forward: the law sees s* + rate / g
+            shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
+            out = self.compute(q, s, shifted, visible, features_stamp=features_stamp, now=now)
+            return with_true_error(out, s, shift, visible)
         if self.max_feature_age is not None and features_stamp is not None:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too

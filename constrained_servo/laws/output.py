@@ -36,6 +36,10 @@ class ControlStatus(str, Enum):
     STOPPED_DESYNC = "stopped-desync"
     """A loop stopped because the two cameras' capture times stayed further apart than its
     skew limit: zero velocity."""
+    STOPPED_TARGET_LOST = "stopped-target-lost"
+    """A loop servoing to a target stopped because the target was not seen (too few of its
+    tags for a pose) for longer than the feature-age limit, or not yet seen: zero velocity;
+    the servo resumes once the target is seen again."""
     STALLED = "stalled"
     """The law has stopped away from its goal, at a stationary point: the image motion of the
     commanded screw has stayed negligible against g times the error for a few cycles while

@@ -55,9 +55,11 @@ from ..exceptions import (
     WorldError,
 )
 from ..geometry.stereo import StereoRig
+from ..geometry.target_goal import goal_points as target_goal_points
 from ..laws.output import ControlOutput, ControlStatus
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
+from ..robot.target import pose_vector
 from ..servo import (
     FrameStatus,
     Intake,
@@ -65,7 +67,9 @@ from ..servo import (
     Measurement,
     ServoCycle,
     ServoPolicy,
+    TargetGoalSource,
     checked_frame,
+    frame_target_tags,
 )
 from ..servo.policy import AGE_PERIODS, DEFAULT_CAMERA_RATE, DEFAULT_MAX_DROPPED_FRAMES
 from .simulation import Trace, TraceRecorder
@@ -208,6 +212,7 @@ def simulate_images(
     on_frame: FrameCallback | None = None,
     progress: bool = False,
     measure: Measure | None = None,
+    goal_source: TargetGoalSource | None = None,
 ) -> Trace:
     """Servo the world's arm from the images of its cameras.
 
@@ -239,6 +244,16 @@ def simulate_images(
         progress: Show a progress bar (tqdm).
         measure: Frame -> (features (4m,) with NaN where lost, (m,) mask); default the tag
             tracker (:class:`Measurement`). A :class:`KinematicWorld` comes with its own.
+        goal_source: Servo to a target the cameras see
+            (:class:`~constrained_servo.servo.TargetGoalSource`; the world must hold that
+            target and give its truth as ``target_pose(t)``): s* from every frame's
+            detections of the target instead of goal images rendered at ``q_goal``
+            (``q_goal`` then only fixes the points of ``final_error_3d_m``). The trace gets
+            ``target_pose`` (its true placement at the start, ``[x, y, z, rx, ry, rz]``),
+            per state ``target_error_3d_m`` (mean distance of the control points to their
+            places relative to the true target [m]), ``target_position`` (its true origin
+            [m]) and per cycle ``target_goal_features`` (the s* commanded, None when
+            stopped), ``final_target_error_3d_m`` and ``target_goal``.
 
     Returns:
         The trace: every key of :func:`~constrained_servo.simulate`'s, with the true
@@ -254,6 +269,8 @@ def simulate_images(
         its last status is 'stopped-camera-fault'.
 
     Raises:
+        VisibilityError: with ``goal_source``, the target gives no pose at the start (too
+            few of its tags in both images), before any motion.
         LoopAbortedError: Something other than the package raised inside the loop (a
             callback, the world); the package's own errors leave as they are. Either way
             the arm was commanded zero first. KeyboardInterrupt and SystemExit too are
@@ -270,7 +287,18 @@ def simulate_images(
     failure: BaseException | None = None
     try:
         return _servo(
-            setup, controller, world, steps, qs, qg, timing, on_step, on_frame, progress, measure
+            setup,
+            controller,
+            world,
+            steps,
+            qs,
+            qg,
+            timing,
+            on_step,
+            on_frame,
+            progress,
+            measure,
+            goal_source,
         )
     except ConstrainedServoError as e:
         failure = e
@@ -314,14 +342,45 @@ def _servo(
     on_frame: FrameCallback | None,
     progress: bool,
     measure: Measure,
+    goal_source: TargetGoalSource | None = None,
 ) -> Trace:
     """The loop of :func:`simulate_images` (its caller owns the stop and the errors)."""
-    s_goal = _goal_features(world, measure, qg, controller.rig)
-    cycle = ServoCycle(controller, s_goal, measure, timing, timer=time.perf_counter)
+    s_goal: FloatArray | None = None
+    if goal_source is None:
+        s_goal = _goal_features(world, measure, qg, controller.rig)
+    else:
+        _check_target_seen(world, measure, goal_source, qs, controller.rig)
+        world.reset(qg)  # the robot file's goal: the points of final_error_3d_m
+    cycle = ServoCycle(
+        controller, s_goal, measure, timing, timer=time.perf_counter, goal_source=goal_source
+    )
     try:
         return _drive(setup, cycle, world, steps, qs, timing, on_step, on_frame, progress)
     finally:
         cycle.release()
+
+
+def _check_target_seen(
+    world: World, measure: Measure, source: TargetGoalSource, qs: FloatArray, rig: StereoRig
+) -> None:
+    """Raise unless the target gives a pose in the start frame (before any motion)."""
+    world.reset(qs)
+    if hasattr(measure, "reset"):
+        measure.reset()
+    frame, _ = checked_frame(world.render(), rig)
+    measure(frame)
+    tags = frame_target_tags(frame, measure)
+    pose = None if tags is None else source.estimator(tags[0], tags[1])
+    if pose is None or not pose.seen:
+        ids = set(source.spec.ids)
+        seen = [sorted(ids & set(tags[c])) if tags is not None else [] for c in (0, 1)]
+        where = source.spec.source or "the target"
+        raise VisibilityError(
+            f"{where}: the cameras do not see the target at the start (left camera sees its "
+            f"tags {seen[0]}, right {seen[1]}; a pose needs at least three in both images): "
+            "move it (--target-pose) or the start"
+        )
+    source.reset()
 
 
 def _take_frame(cycle: ServoCycle, world: World, t: float, latency: float) -> tuple[Intake, float]:
@@ -361,6 +420,8 @@ def _drive(
 
     m = len(setup.points_tool)
     rec = TraceRecorder(setup, steps, defaults={"dropped": []})
+    source = cycle.goal_source
+    truth = None if source is None else _TargetTruth(world, source, steps)
     log = FrameLog(m)
     last_valid: NDArray[np.bool_] | None = None  # the last tracked frame's mask
     last_s: FloatArray = np.full(4 * m, np.nan)
@@ -385,11 +446,15 @@ def _drive(
         q = world.q
         pts = world.points_world()
         rec.state(k, q, pts, world.tool_pose().translation, true_rig.features(pts, check=False))
+        if truth is not None:
+            truth.state(pts)
         if k == steps:
             break
         t0 = time.perf_counter()
         out = cycle.command(q, t)
         rec.output(k, out, time.perf_counter() - t0)
+        if truth is not None:
+            truth.goal(cycle.goal_used)
         world.command(out.qdot)
         world.advance(dt)
         if out.status is ControlStatus.STOPPED_CAMERA_FAULT:  # the loop ends on it
@@ -402,6 +467,8 @@ def _drive(
                 world.tool_pose().translation,
                 true_rig.features(pts, check=False),
             )
+            if truth is not None:
+                truth.state(pts)
             if on_step is not None:
                 on_step(k, q, out)
             n_cycles = k + 1
@@ -422,7 +489,43 @@ def _drive(
         max_dropped_frames=timing.max_dropped_frames,
         end_reason=end_reason,
     )
+    if truth is not None:
+        rec.extra.update(truth.extra())
     return rec.trace(n_cycles, controller, cycle.s_goal, goal_tool, goal_points)
+
+
+class _TargetTruth:
+    """The true target during a run (metrics only: the cycle never sees it)."""
+
+    def __init__(self, world: World, source: TargetGoalSource, steps: int) -> None:
+        self.source = source
+        self._pose = getattr(world, "target_pose")  # noqa: B009 -- not in the World protocol
+        self.start: FloatArray = np.asarray(self._pose(), dtype=np.float64)
+        self.errors: list[float] = []
+        self.positions: list[list[float]] = []
+        self.goals: list[list[float] | None] = []
+
+    def state(self, pts: FloatArray) -> None:
+        T: FloatArray = np.asarray(self._pose(), dtype=np.float64)
+        goal = self.source.goal
+        P = target_goal_points(T, goal.tool_in_target, goal.points_tool)
+        self.errors.append(float(np.linalg.norm(pts - P, axis=1).mean()))
+        self.positions.append(T[:3, 3].tolist())
+
+    def goal(self, s_goal: FloatArray | None) -> None:
+        self.goals.append(None if s_goal is None else s_goal.tolist())
+
+    def extra(self) -> dict[str, Any]:
+        return {
+            "target_pose": pose_vector(self.start).tolist(),
+            "target_error_3d_m": self.errors,
+            "final_target_error_3d_m": self.errors[-1],
+            "target_position": self.positions,
+            "target_goal_features": self.goals,
+            "target_goal": self.source.mode,
+            "target_feedforward": self.source.feedforward,
+            "target_source": self.source.spec.source,
+        }
 
 
 def _progress(steps: int, show: bool) -> Any:

@@ -8,7 +8,8 @@
 * :class:`MotionIntegral`, :class:`MotionLog`, :func:`image_motion`: what the commands since
   a capture did (:mod:`.prediction`);
 * :class:`FrameMonitor`: the stream's counters and stop decisions (:mod:`.monitor`);
-* :class:`Measurement`: the default tracker (tag detection, ids to control points).
+* :class:`Measurement`: the default tracker (tag detection, ids to control points);
+* :class:`TargetGoalSource`: goals from a target the cameras see (:mod:`.target`).
 
 This package sits above :mod:`constrained_servo.vision` and below the loops and the runtime;
 it imports no world.
@@ -28,11 +29,13 @@ from .measurement import Measurement
 from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
+from .target import GoalState, TargetGoalSource, frame_target_tags
 
 __all__ = [
     "Features",
     "FrameMonitor",
     "FrameStatus",
+    "GoalState",
     "Intake",
     "Measure",
     "Measurement",
@@ -40,6 +43,8 @@ __all__ = [
     "MotionLog",
     "ServoCycle",
     "ServoPolicy",
+    "TargetGoalSource",
     "checked_frame",
+    "frame_target_tags",
     "image_motion",
 ]

@@ -48,12 +48,24 @@ from ..vision.frames import FrameAge, check_frame
 from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
+from .target import GoalState, TargetGoalSource
 
 FloatArray = NDArray[np.float64]
 #: Frame -> (features (4m,) [px] with NaN where lost, (m,) mask of points seen in both images).
 Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
 #: Slack of the "available by now" comparisons of a simulated clock [s].
 TIME_EPS = 1e-12
+#: Statuses of a command that stopped the arm (its goal is not reported as used).
+_STOPS = frozenset(
+    {
+        ControlStatus.STOPPED_UNDERCONSTRAINED,
+        ControlStatus.STOPPED_NO_POINTS,
+        ControlStatus.STOPPED_STALE,
+        ControlStatus.STOPPED_CAMERA_FAULT,
+        ControlStatus.STOPPED_DESYNC,
+        ControlStatus.STOPPED_TARGET_LOST,
+    }
+)
 
 
 class Features(NamedTuple):
@@ -71,6 +83,8 @@ class Features(NamedTuple):
     """When detection finished [s]."""
     received_at: float = math.nan
     """When the intake took the pair (its arrival) [s]."""
+    goal: GoalState | None = None
+    """The goal of this frame, with a target goal source (else None)."""
 
 
 class FrameStatus(str, Enum):
@@ -148,32 +162,46 @@ class ServoCycle:
             ``dt`` [s] the control period. Its ``max_feature_age`` becomes the cycle's age
             limit: the policy's ``max_feature_age_s`` when given, else the controller's own,
             else :attr:`ServoPolicy.feature_age_limit` (:meth:`release` restores it).
-        s_goal: (4m,) goal features [px].
+        s_goal: (4m,) goal features [px]; None with a ``goal_source``.
         measure: The tracker: frame -> (features (4m,) with NaN where lost, (m,) mask).
         policy: The limits (frame rate, latency, age, faults, desync, prediction).
         timer: Clock [s] that times the tracker (``Features.detected_at``); None: the
             intake's ``now``.
+        goal_source: Goals from a target the cameras see
+            (:class:`~constrained_servo.servo.target.TargetGoalSource`): each new frame's
+            detections of the target update s* (and its rate, fed forward), published with
+            the frame's features; the prediction to the command time predicts s* too. A
+            target not seen for longer than the feature-age limit, or never yet, stops the
+            arm ('stopped-target-lost') until it is seen again.
 
     Raises:
         ShapeError: ``s_goal`` is not a finite vector of length 4m.
+        InvalidInputError: neither ``s_goal`` nor ``goal_source``.
     """
 
     def __init__(
         self,
         controller: StereoServoController,
-        s_goal: ArrayLike,
+        s_goal: ArrayLike | None,
         measure: Measure,
         policy: ServoPolicy | None = None,
         *,
         timer: Callable[[], float] | None = None,
+        goal_source: TargetGoalSource | None = None,
     ) -> None:
         self.controller = controller
         self.policy = policy = policy or ServoPolicy()
         m = controller.m
-        goal = np.asarray(s_goal, dtype=float)
+        if s_goal is None and goal_source is None:
+            raise InvalidInputError("the servo cycle needs s_goal or a goal_source")
+        goal = np.zeros(4 * m) if s_goal is None else np.asarray(s_goal, dtype=float)
         if goal.shape != (4 * m,) or not np.all(np.isfinite(goal)):
             raise ShapeError(f"s_goal must be a finite vector of length {4 * m}, got {goal.shape}")
         self.s_goal = goal
+        """The goal [px]: fixed, or with a goal source the last one commanded (zeros before)."""
+        self.goal_source = goal_source
+        self.goal_used: FloatArray | None = None
+        """With a goal source, the s* of the last command [px] (None: the arm was stopped)."""
         self.measure = measure
         self.timer = timer
         self._previous_age = controller.max_feature_age
@@ -265,8 +293,11 @@ class ServoCycle:
             self.monitor.repeat()
             return Intake(FrameStatus.REPEATED, frame=frame)
         started = float(now) if self.timer is None else self.timer()
+        goal: GoalState | None = None
         try:
             s, valid = self.measure(frame)
+            if self.goal_source is not None:
+                goal = self.goal_source.observe_frame(frame, self.measure, stamp)
         except Exception as e:  # noqa: BLE001 -- a tracker failure: the frame is dropped
             return self._refused(f"the tracker raised {type(e).__name__}: {e}")
         done = float(now) if self.timer is None else self.timer()
@@ -277,6 +308,7 @@ class ServoCycle:
             int(seq),
             done,
             float(now),
+            goal,
         )
         self._published = stamp
         self.monitor.good()
@@ -334,16 +366,38 @@ class ServoCycle:
             )
         elif feats is None:  # nothing yet: no points (no stamp, no age)
             out = self.controller.compute(q, self._nan, self.s_goal, now=now)
+        elif self.goal_source is not None and (lost := self._target_lost(feats, now)):
+            out = self.stop(q, now, ControlStatus.STOPPED_TARGET_LOST, lost)
         else:
             s = feats.s
-            if self.policy.predict and now - feats.stamp <= self.max_feature_age:
+            predicted = self.policy.predict and now - feats.stamp <= self.max_feature_age
+            if predicted:
                 motion = self._motion.since(feats.stamp, now)  # else not obeyed: no need
                 if motion is not None:
                     s = s + motion
             mask = None if feats.valid.all() else feats.valid
-            out = self.controller.compute(
-                q, s, self.s_goal, mask, features_stamp=feats.stamp, now=now
-            )
+            goal, rate = self.s_goal, None
+            if feats.goal is not None:  # s* of the same frame, predicted as s is
+                goal, rate = feats.goal.at(now if predicted else feats.stamp)
+                if not feats.goal.feedforward:
+                    rate = None
+            if not math.isfinite(np.add.reduce(goal)) or (
+                rate is not None and not math.isfinite(np.add.reduce(rate))
+            ):  # a goal projected behind a camera: never passed on
+                out = self.stop(
+                    q,
+                    now,
+                    ControlStatus.STOPPED_TARGET_LOST,
+                    "the goal from the target is not finite (the target left the rig's view)",
+                )
+            else:
+                self.s_goal = goal
+                out = self.controller.compute(
+                    q, s, goal, mask, features_stamp=feats.stamp, now=now, s_goal_rate=rate
+                )
+        if self.goal_source is not None:
+            running = out.status not in _STOPS
+            self.goal_used = self.s_goal if running else None
         moving = bool(out.qdot.any())
         self._moves.record(now, moving)
         if self.policy.predict:
@@ -362,6 +416,19 @@ class ServoCycle:
             )
         out = self.controller.compute(q, self._nan, self.s_goal, features_stamp=-math.inf, now=now)
         return out._replace(status=status, info=CycleInfo(stop_reason=reason))
+
+    def _target_lost(self, feats: Features, now: float) -> str | None:
+        """Why the target's goal cannot be used at ``now`` [s], or None."""
+        goal = feats.goal
+        if goal is None or not goal.valid:
+            return "the target has not been seen yet (too few of its tags for a pose)"
+        age = now - goal.last_seen
+        if not age <= self.max_feature_age:
+            return (
+                f"the target was last seen {age:.3f} s ago, longer than the feature-age limit "
+                f"{self.max_feature_age:g} s (too few of its tags for a pose)"
+            )
+        return None
 
     def _fault_reason(self) -> str:
         mon = self.monitor

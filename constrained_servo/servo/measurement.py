@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,10 @@ class Measurement:
         full_budget_s: Time budget of a tracker's whole-image search [s per frame] (None: the
             tracker's default; ``math.inf``: no bound, so the detections depend on the images
             only and not on the machine's load, as a study's reproducibility needs).
+        target_ids: The ids of a target's tags, found in the same detector call as the tool's
+            (:attr:`last_tags` keeps them per camera for the target's pose).
+        target_family: The target's tag family, when it is not the tool's (then the target
+            needs a detector call of its own per image).
     """
 
     def __init__(
@@ -39,6 +44,8 @@ class Measurement:
         rig: StereoRig | None = None,
         undistort: bool = True,
         full_budget_s: float | None = None,
+        target_ids: Iterable[int] = (),
+        target_family: str | None = None,
     ) -> None:
         from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
         from ..vision.tracker import DEFAULT_FULL_BUDGET_S
@@ -65,22 +72,41 @@ class Measurement:
         self.detector = default_backend(self.family) if detector is None else detector
         self.ids = list(tags.ids)
         budget = DEFAULT_FULL_BUDGET_S if full_budget_s is None else full_budget_s
+        self.target_ids = [int(i) for i in target_ids]
+        """The target's tag ids (none without a target)."""
+        same = target_family is None or target_family == self.family
+        tracked = self.ids + self.target_ids if same else self.ids
         self.trackers = tuple(
-            TagTracker(self.family, backend=self.detector, ids=self.ids, full_budget_s=budget)
+            TagTracker(self.family, backend=self.detector, ids=tracked, full_budget_s=budget)
             for _ in range(2)
         )
         """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
+        self.target_trackers: tuple[Any, ...] = ()
+        """A target of another family: its own tracker per camera (else empty)."""
+        if self.target_ids and not same:
+            fam = str(target_family)
+            self.target_trackers = tuple(
+                TagTracker(fam, backend=default_backend(fam), ids=self.target_ids) for _ in range(2)
+            )
+        self.last_tags: tuple[dict[int, FloatArray], dict[int, FloatArray]] | None = None
+        """The last frame's detections per camera (left, right), ``{id: (4, 2) corners [px]}``,
+        the target's included; None before a frame."""
         self.ambiguous_ids: list[int] = []
         """Ids left out of the last stereo frame because one image showed them twice."""
 
     def reset(self) -> None:
         """Forget the last frames' tags (a new run, or a jump of the scene)."""
-        for t in self.trackers:
+        for t in self.trackers + self.target_trackers:
             t.reset()
+        self.last_tags = None
 
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
         left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
         self.ambiguous_ids = sorted(self.trackers[0].ambiguous_ids | self.trackers[1].ambiguous_ids)
+        if self.target_trackers:
+            left = {**left, **self.target_trackers[0](frame.left)}
+            right = {**right, **self.target_trackers[1](frame.right)}
+        self.last_tags = (left, right)
         res = self._assemble(left, right, self.ids, cameras=self.cameras)
         return res.s, res.valid

@@ -1,0 +1,99 @@
+r"""Feed-forward of the goal's image velocity, without touching the laws or their compiled code.
+
+A moving goal :math:`s^*(t)` with rate :math:`\dot s^*` [px/s] needs the reference
+:math:`\dot s = -g\,e + \dot s^*` (:math:`e = s - s^*`) instead of :math:`-g\,e`: then
+:math:`\dot e = -g\,e` and the tool does not lag by :math:`\dot s^*/g`. Every closed-form law
+:math:`T = -g\,P\,\hat L^+ e` (and the QP's reference :math:`-g\,e`) is linear in the error, so
+the feed-forward enters exactly by handing the law the *shifted* error
+
+.. math:: e_{ff} = e - \dot s^*/g \quad\Longleftrightarrow\quad s^*_{ff} = s^* + \dot s^*/g,
+
+since :math:`-g\,\hat L^+ (e - \dot s^*/g) = -g\,\hat L^+ e + \hat L^+ \dot s^*`: the rate is added
+to :math:`g(s^* - s)` before the projector P, and the QP's reference rate is
+:math:`-g\,e + \dot s^*`. With an :class:`~constrained_servo.laws.reference.AdaptiveGain` the
+shift uses the gain at the *true* error's norm while the law evaluates its gain at the shifted
+error's norm, so the feed-forward is scaled by :math:`g(\|e_{ff}\|)/g(\|e\|)` (exact for a
+fixed gain, within the schedule's variation otherwise).
+
+The law's reported ``error`` is then :math:`e_{ff}`; :func:`with_true_error` restores
+:math:`s - s^*` (zero for lost points, as the laws report them). The stall monitor runs inside
+the law's cycle on the shifted error, consistently with the commanded screw (a law tracking a
+moving goal has :math:`\|J T\| \approx g\,\|e_{ff}\|`), so the feed-forward cannot make it
+report a stall.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .._checks import fast_vector
+from ..laws.output import ControlOutput
+
+if TYPE_CHECKING:
+    from .controller import StereoServoController
+
+FloatArray = NDArray[np.float64]
+
+
+def _lost(s: FloatArray, visible: ArrayLike | None, m: int) -> NDArray[np.bool_]:
+    """(4m,) entries of lost points (a NaN coordinate, or False in ``visible``)."""
+    lost = np.isnan(s).reshape(m, 4).any(axis=1)
+    if visible is not None:
+        vis = np.asarray(visible)
+        if vis.shape == (m,):
+            lost = lost | ~vis.astype(bool)
+    return np.repeat(lost, 4)
+
+
+def feedforward_goal(
+    controller: StereoServoController,
+    s: ArrayLike,
+    s_goal: ArrayLike,
+    visible: ArrayLike | None,
+    s_goal_rate: ArrayLike,
+) -> tuple[FloatArray, FloatArray]:
+    r"""The shifted goal :math:`s^* + \dot s^*/g` [px] and the shift :math:`\dot s^*/g` [px].
+
+    Args:
+        controller: The controller (its gain, or its gain schedule at the true error's norm).
+        s: (4m,) measured features [px] (NaN where lost).
+        s_goal: (4m,) goal features [px].
+        visible: Optional (m,) mask of the points measured.
+        s_goal_rate: (4m,) the goal's image velocity [px/s].
+
+    Raises:
+        ShapeError, NonFiniteError: a wrong length, or a non-finite rate.
+    """
+    n = 4 * controller.m
+    goal = fast_vector(s_goal, n, "s_goal")
+    rate = fast_vector(s_goal_rate, n, "s_goal_rate [px/s]")
+    g = controller.gain
+    schedule = controller.gain_schedule
+    if schedule is not None:
+        sv = np.asarray(s, dtype=float)
+        if sv.shape == goal.shape:
+            e = np.where(_lost(sv, visible, controller.m), 0.0, sv - goal)
+            g = schedule(float(np.linalg.norm(e)))
+    shift = rate / g
+    return goal + shift, shift
+
+
+def with_true_error(
+    out: ControlOutput, s: ArrayLike, shift: FloatArray, visible: ArrayLike | None = None
+) -> ControlOutput:
+    """``out`` with ``error`` = s - s* (the law reported s - s* - shift), zero for lost points
+    and for a cycle that reports no error (a stop)."""
+    if not out.error.any():
+        return out
+    sv = np.asarray(s, dtype=float)
+    m = out.error.size // 4
+    lost = _lost(sv, visible, m) if sv.shape == out.error.shape else np.zeros(out.error.size, bool)
+    dropped = out.info.dropped if out.info is not None else None
+    if dropped:  # lost or cut by the gate: they weigh zero
+        lost = lost.copy()
+        lost.reshape(m, 4)[dropped] = True
+    error = np.where(lost, 0.0, out.error + shift)
+    return out._replace(error=error)
