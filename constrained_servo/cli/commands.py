@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
@@ -19,6 +20,7 @@ import numpy as np
 
 from .._paths import check_output_dir, check_output_file
 from ..exceptions import InvalidInputError
+from ..geometry.perturb import apply_rig_error
 from ..laws.reference import CLOSED_FORM_LAWS, Law
 from ..loops.simulation import (
     Scenario,
@@ -27,10 +29,18 @@ from ..loops.simulation import (
     make_controller,
     simulate,
 )
-from ..loops.world_run import run_in_world
+from ..loops.world_run import run_in_world, run_kinematic_target, with_rig
 from ..robot.setup import RobotSetup, load_robot
 from .common import KINEMATIC_STEPS, WORLD_STEPS, warn
 from .tables import TABLE_LEGEND, format_table, markdown_table
+from .target import (
+    TargetChoice,
+    describe_rig_error,
+    no_feedforward_ignored,
+    parse_rig_error_option,
+    parse_target_options,
+    target_header,
+)
 
 
 def qp_options(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -285,6 +295,18 @@ def one_line_warnings() -> Iterator[None]:
         yield
 
 
+def _target_kwargs(choice: TargetChoice | None) -> dict[str, Any]:
+    """The target keywords of :func:`run_in_world`."""
+    if choice is None:
+        return {}
+    return {
+        "target": choice.spec,
+        "motion": choice.motion,
+        "target_goal": choice.mode,
+        "feedforward": choice.feedforward,
+    }
+
+
 # -- run ------------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace) -> int:
     """``constrained-servo run``."""
@@ -297,8 +319,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     _resolve_world_defaults(args)
+    choice = parse_target_options(args, setup)  # every spec checked before anything moves
+    rig_error = parse_rig_error_option(args)
+    if choice is not None and no_feedforward_ignored(args):
+        warn("--no-feedforward: ignored with --target-goal once (its goal has no rate)")
+    if choice is not None and args.world == "kinematic" and args.goal_noise:
+        warn("--goal-noise: ignored with --target (s* comes from the target's noisy tags)")
+    believed = (
+        setup if rig_error is None else with_rig(setup, apply_rig_error(setup.rig, rig_error))
+    )
     controller = make_controller(
-        setup,
+        believed,
         args.law,
         args.gain,
         args.dt,
@@ -321,6 +352,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     if args.world == "mujoco":
         print(world_header(args))
+    if choice is not None:
+        print(target_header(choice, rig_error))
+    elif rig_error is not None:
+        print(f"believed rig off by {describe_rig_error(rig_error)}; the world's rig is true")
     warn_start_outside_limits(
         setup, scenario, [args.law], args.start is not None, args.goal is not None
     )
@@ -334,11 +369,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         on_step = viewer.on_step
     try:
         if args.world == "mujoco":
+            settings = dataclasses.replace(world_settings(args), rig_error=rig_error)
             trace = run_in_world(
                 setup,
                 args.law,
                 args.steps,
-                world_settings(args),
+                settings,
                 scenario.q_start,
                 scenario.q_goal,
                 args.gain,
@@ -346,12 +382,39 @@ def cmd_run(args: argparse.Namespace) -> int:
                 _controller_options(args, qp_options(args)),
                 progress=sys.stderr.isatty(),
                 on_step=on_step,
+                **_target_kwargs(choice),
+            )
+        elif choice is not None:
+            trace = run_kinematic_target(
+                setup,
+                controller,
+                args.steps,
+                choice.spec,
+                choice.motion,
+                choice.mode,  # type: ignore[arg-type]
+                choice.feedforward,
+                scenario.q_start,
+                scenario.q_goal,
+                args.noise,
+                args.seed,
+                on_step=on_step,
+                rig_error=rig_error,
             )
         else:
+            if rig_error is not None:  # the world projects with the true rig
+                scenario = dataclasses.replace(scenario, true_rig=setup.rig)
             trace = simulate(scenario, controller, args.steps, on_step=on_step, goal_in_view=True)
+        if rig_error is not None:
+            trace.extra["rig_error"] = list(rig_error)
         if viewer is not None:
             viewer.finish()
         print(format_table({args.law: trace}))
+        if choice is not None:
+            err = float(trace.extra["final_target_error_3d_m"])
+            print(
+                f"final target error {1000 * err:.4g} mm (the control points to their places "
+                f"relative to the true target; the table's 3D error is to the robot file's goal)"
+            )
         if args.json is not None:
             trace.write_json(args.json)
             print(f"trace written to {args.json}")

@@ -27,6 +27,7 @@ from .options import (
 from .own_robot import add_check_setup_parser, add_new_robot_parser
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
+from .target import add_target_options
 
 LAW_HELP = {
     "left": "left camera only (eq. 2)",
@@ -262,6 +263,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
         help="control law (see the list above)",
     )
     run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
+    add_target_options(run)
     _add_qp_options(run)
     _add_view_options(run)
     run.set_defaults(func=cmd_run, parser=run)

@@ -16,10 +16,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
+from ..geometry.perturb import RigError, apply_rig_error
 from ..geometry.stereo import StereoRig
+from ..geometry.target_goal import GoalMode
 from ..robot.setup import RobotSetup
+from ..robot.target import TargetMotion, TargetSpec
+from ..servo import TargetGoalSource
+from ..servo.target import fit_bound
 from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
 from .simulation import Trace, make_controller
+
+if TYPE_CHECKING:
+    from ..controller.controller import StereoServoController
 
 if TYPE_CHECKING:
     from ..runtime.interfaces import World
@@ -45,6 +53,9 @@ class WorldRun:
     """Gate the measured features (:class:`~constrained_servo.controller.gating.MeasurementGate`
     with its default thresholds): on in image loops, where a tracker can return a tag at a
     wrong place; the controller's own default (off) is for callers who know their noise."""
+    rig_error: RigError | None = None
+    """Perturb the believed rig's extrinsics (``--rig-error``,
+    :func:`~constrained_servo.geometry.perturb.apply_rig_error`); the world's stay true."""
 
     def __post_init__(self) -> None:
         if self.fundamental not in FUNDAMENTAL_SOURCES:
@@ -59,13 +70,18 @@ class WorldRun:
         return CameraTiming(self.camera_rate_hz, self.latency_s, self.predict)
 
 
-def believed_rig(setup: RobotSetup, rig_file: Path | None) -> StereoRig:
-    """The rig the controller believes: from ``rig_file`` (a calibration), or the setup's."""
+def believed_rig(
+    setup: RobotSetup, rig_file: Path | None, rig_error: RigError | None = None
+) -> StereoRig:
+    """The rig the controller believes: from ``rig_file`` (a calibration), or the setup's,
+    perturbed by ``rig_error`` when given."""
     if rig_file is None:
-        return setup.rig
-    from ..robot.setup import load_rig
+        rig = setup.rig
+    else:
+        from ..robot.setup import load_rig
 
-    return load_rig(rig_file)
+        rig = load_rig(rig_file)
+    return rig if rig_error is None else apply_rig_error(rig, rig_error)
 
 
 def correspondences(
@@ -120,6 +136,10 @@ def run_in_world(
     progress: bool = False,
     on_step: Any = None,
     on_frame: Any = None,
+    target: TargetSpec | None = None,
+    motion: TargetMotion | None = None,
+    target_goal: GoalMode = "live",
+    feedforward: bool = True,
 ) -> Trace:
     """Servo ``setup``'s arm in the MuJoCo world from its rendered images.
 
@@ -139,15 +159,25 @@ def run_in_world(
         progress: Show a progress bar.
         on_step: Called after each cycle with (k, q, output), e.g. a live viewer.
         on_frame: Called with each frame (see :func:`simulate_images`).
+        target: Servo to this target (placed in the world, moved by ``motion``) instead of
+            the goal images of ``q_goal``: s* from its tags in every frame
+            (:class:`~constrained_servo.servo.TargetGoalSource`); a ``world`` given must
+            hold it.
+        motion: How the target moves (default: it stays put).
+        target_goal: ``"live"`` (s* from every frame) or ``"once"`` (from the first).
+        feedforward: Feed the goal's image velocity forward (``live``).
     """
     from ..world import MujocoWorld, WorldOptions
 
     settings = settings or WorldRun()
-    rig = believed_rig(setup, settings.rig_file)
+    rig = believed_rig(setup, settings.rig_file, settings.rig_error)
     own: MujocoWorld | None = None  # a world built here, closed here
     if world is None:
         own = MujocoWorld(
-            setup, options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed)
+            setup,
+            options=WorldOptions(noise_std=settings.noise_std, seed=settings.seed),
+            target=target,
+            motion=motion,
         )
         world = own
     try:
@@ -160,8 +190,24 @@ def run_in_world(
         )
         from .image_loop import Measurement
 
+        source = None
+        if target is not None:
+            source = TargetGoalSource(
+                target,
+                rig,
+                setup.points_tool,
+                mode=target_goal,
+                feedforward=feedforward,
+                max_rms_m=fit_bound(settings.rig_error),
+            )
         try:
-            measure = Measurement(setup, settings.detector, rig=rig)
+            measure = Measurement(
+                setup,
+                settings.detector,
+                rig=rig,
+                target_ids=() if target is None else target.ids,
+                target_family=None if target is None else target.family,
+            )
             trace = simulate_images(
                 setup,
                 controller,
@@ -174,6 +220,7 @@ def run_in_world(
                 on_frame=on_frame,
                 progress=progress,
                 measure=measure,
+                goal_source=source,
             )
         except VisibilityError as e:
             if "goal images" not in str(e):
@@ -190,7 +237,57 @@ def run_in_world(
     trace.extra["detector"] = measure.detector
     trace.extra["gate_on"] = controller.gate is not None  # "gate" is the per-cycle reasons
     trace.extra["rig_file"] = None if settings.rig_file is None else str(settings.rig_file)
+    trace.extra["rig_error"] = None if settings.rig_error is None else list(settings.rig_error)
     return trace
+
+
+def run_kinematic_target(
+    setup: RobotSetup,
+    controller: StereoServoController,
+    steps: int,
+    target: TargetSpec,
+    motion: TargetMotion | None = None,
+    target_goal: GoalMode = "live",
+    feedforward: bool = True,
+    q_start: FloatArray | None = None,
+    q_goal: FloatArray | None = None,
+    noise_px: float = 0.0,
+    seed: int = 0,
+    on_step: Any = None,
+    rig_error: RigError | None = None,
+) -> Trace:
+    """Servo to a target in the kinematic world: exact projections plus noise, a frame every
+    control cycle with no latency (as :func:`~constrained_servo.simulate`), through the image
+    loop and its servo cycle (the goal from the target's tags in every frame).
+
+    The world projects with ``setup.rig`` (the truth); the controller's rig is the one it
+    believes (e.g. perturbed by ``--rig-error``, given as ``rig_error`` so that the target's
+    fit tolerates the distortion it causes: :func:`~constrained_servo.servo.target.fit_bound`),
+    and so is the goal's.
+    """
+    from ..world.kinematic import KinematicWorld
+
+    world = KinematicWorld(setup, noise_px=noise_px, seed=seed, target=target, motion=motion)
+    source = TargetGoalSource(
+        target,
+        controller.rig,
+        setup.points_tool,
+        mode=target_goal,
+        feedforward=feedforward,
+        max_rms_m=fit_bound(rig_error),
+    )
+    timing = CameraTiming(rate_hz=1.0 / controller.dt, latency_s=0.0)
+    return simulate_images(
+        setup,
+        controller,
+        world,
+        steps,
+        q_start,
+        q_goal,
+        timing,
+        on_step=on_step,
+        goal_source=source,
+    )
 
 
 def _estimated_fundamental(

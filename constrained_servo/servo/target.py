@@ -24,10 +24,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError
+from ..geometry.perturb import RigError
 from ..geometry.stereo import StereoRig
 from ..geometry.target_goal import GoalMode, TargetGoal
 from ..robot.target import TargetSpec
-from ..vision.target import TargetEstimator, TargetPose
+from ..vision.target import DEFAULT_MAX_RMS_M, TargetEstimator, TargetPose
 
 FloatArray = NDArray[np.float64]
 TagPair = tuple[Any, Any]
@@ -78,6 +79,26 @@ def frame_target_tags(frame: Any, measure: Any) -> TagPair | None:
     return None if tags is None else (tags[0], tags[1])
 
 
+#: The rigid fit's residual bound grows with a believed rig's error: [m per deg], [m per mm].
+#: Measured (the shipped targets at their start views, 3 seeds): 2-6 mm of residual per degree
+#: with 10 mm per degree of shift; the bound keeps a factor of about 2.5 over that.
+FIT_BOUND_PER_DEG = 0.008
+FIT_BOUND_PER_MM = 0.0004
+
+
+def fit_bound(rig_error: RigError | None) -> float:
+    """The target's fit-residual bound [m] for a believed rig off by ``rig_error``: the
+    estimator's default (:data:`~constrained_servo.vision.target.DEFAULT_MAX_RMS_M`) plus what
+    the miscalibration alone leaves (a wrong rig distorts the triangulated corners)."""
+    if rig_error is None:
+        return DEFAULT_MAX_RMS_M
+    return (
+        DEFAULT_MAX_RMS_M
+        + FIT_BOUND_PER_DEG * rig_error.rotation_deg
+        + FIT_BOUND_PER_MM * rig_error.translation_mm
+    )
+
+
 class TargetGoalSource:
     """s* from the target's pose, frame after frame (see the module).
 
@@ -88,6 +109,8 @@ class TargetGoalSource:
         tool_in_target: (4, 4) goal placement target_T_tool [m]; None: ``spec.tool_in_target``.
         mode: ``"live"`` or ``"once"``.
         feedforward: Feed the goal's image velocity forward (``live`` only).
+        max_rms_m: The pose fit's residual bound [m] (:func:`fit_bound` for a rig known to be
+            off).
 
     Raises:
         InvalidInputError: the target has no ``tool_in_target`` (a taught goal needs its
@@ -102,6 +125,7 @@ class TargetGoalSource:
         tool_in_target: ArrayLike | None = None,
         mode: GoalMode = "live",
         feedforward: bool = True,
+        max_rms_m: float = DEFAULT_MAX_RMS_M,
     ) -> None:
         placement = spec.tool_in_target if tool_in_target is None else tool_in_target
         if placement is None:
@@ -110,7 +134,7 @@ class TargetGoalSource:
                 "servoing to it needs tool_in_target (a pose) in this version"
             )
         self.spec = spec
-        self.estimator = TargetEstimator(spec, rig)
+        self.estimator = TargetEstimator(spec, rig, max_rms_m=max_rms_m)
         self.goal = TargetGoal(rig, points_tool, placement, mode)
         self.mode = mode
         self.feedforward = bool(feedforward) and mode == "live"
