@@ -197,3 +197,15 @@ def test_rig_error_perturbs_the_believed_rig_only(tmp_path: Path, capsys: Any) -
         ["run", "--target", "--rig-error", "1,10", "--steps", "60", "--json", str(b)], capsys
     )
     assert rc == 0 and _trace(b)["rig_error"] == [1.0, 10.0, 0]
+
+
+def test_serve_refuses_a_bad_target_before_any_device(tmp_path: Path, capsys: Any) -> None:
+    path = _target_file(tmp_path, ids=[0, 11, 12, 13, 14, 15])
+    rc, _, err = _run(["serve", "--world", "mujoco-realtime", "--target", str(path)], capsys)
+    assert rc == 2 and "ids [0] are the tool's" in err and len(err.strip().splitlines()) == 1
+    rc, _, err = _run(
+        ["serve", "--world", "mujoco-realtime", "--target", "--target-pose", "1,2"], capsys
+    )
+    assert rc == 2 and "--target-pose" in err
+    rc, _, err = _run(["serve", "--world", "mujoco-realtime", "--rig-error", "11,0"], capsys)
+    assert rc == 2 and "--rig-error" in err

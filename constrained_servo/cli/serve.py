@@ -15,6 +15,7 @@ from .._paths import check_output_file
 from ..controller.law_steps import ACCELERATIONS
 from ..exceptions import InvalidInputError, OutputPathError, UnknownNameError, VisibilityError
 from ..laws.reference import Law
+from .target import parse_rig_error_option, parse_target_options, target_header
 
 #: Simulated worlds ``serve --world`` runs in.
 SERVE_WORLDS = ("mujoco-realtime",)
@@ -146,6 +147,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="record the run as a ROS 2 bag (MCAP) in this new folder",
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
+    from .target import add_target_options
+
+    add_target_options(p, moving=False)
     p.set_defaults(func=cmd_serve, parser=p)
     return p
 
@@ -266,11 +270,34 @@ def _serve(args: argparse.Namespace) -> int:
     if args.rig is not None and not args.rig.is_file():
         raise InvalidInputError(f"--rig: no such file: {args.rig}")
     setup = load_robot(args.robot)
-    believed = with_rig(setup, believed_rig(setup, args.rig))
+    choice = parse_target_options(args, setup)  # every target spec checked first
+    rig_error = parse_rig_error_option(args)
+    believed = with_rig(setup, believed_rig(setup, args.rig, rig_error))
     controller = make_controller(
         believed, args.law, args.gain, 1.0 / args.rate, accelerate=args.accelerate
     )
-    measure = Measurement(setup, args.detector)
+    target = None if choice is None else choice.spec
+    source = None
+    if choice is not None:
+        from ..servo import TargetGoalSource
+        from ..servo.target import fit_bound
+
+        source = TargetGoalSource(
+            choice.spec,
+            controller.rig,
+            setup.points_tool,
+            mode=choice.mode,  # type: ignore[arg-type]
+            feedforward=choice.feedforward,
+            max_rms_m=fit_bound(rig_error),
+        )
+    make_measure = functools.partial(
+        Measurement,
+        setup,
+        args.detector,
+        target_ids=() if target is None else target.ids,
+        target_family=None if target is None else target.family,
+    )
+    measure = make_measure()
 
     sim = None
     worker = None
@@ -286,16 +313,23 @@ def _serve(args: argparse.Namespace) -> int:
 
             rig = controller.rig
             worker = ProcessMeasure(
-                functools.partial(Measurement, setup, args.detector),
+                make_measure,
                 ((rig.left.width, rig.left.height), (rig.right.width, rig.right.height)),
             )
         if args.world is not None:
             camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             transport = DEFAULT_LATENCY_S if args.latency is None else args.latency
-            sim = MujocoRealtime(setup, camera_rate_hz=camera_rate, latency_s=transport)
-            s_goal, valid = measure(sim.render_at(setup.q_goal))
-            _check_goal(valid, "the goal images rendered at the robot file's goal")
-            goal_points = sim.points_world()
+            sim = MujocoRealtime(
+                setup, camera_rate_hz=camera_rate, latency_s=transport, target=target
+            )
+            if source is None:
+                s_goal, valid = measure(sim.render_at(setup.q_goal))
+                _check_goal(valid, "the goal images rendered at the robot file's goal")
+                goal_points = sim.points_world()
+            else:
+                _check_target_seen(source, measure, sim.render_at(setup.q_start))
+                s_goal = None
+                goal_points = _target_goal_points(source)
             sim.reset(setup.q_start)
             measure.reset()
             camera, robot = sim.camera, sim.robot
@@ -308,7 +342,13 @@ def _serve(args: argparse.Namespace) -> int:
             # every check that needs no device first, the robot last: nothing that can still
             # fail comes after it is connected
             load_driver_class(args.robot_driver, "robot")
-            if goal_images is not None:
+            if source is not None:
+                if goal_images is not None:
+                    raise InvalidInputError(
+                        "--goal-images: not with --target (the goal comes from the target)"
+                    )
+                s_goal = None
+            elif goal_images is not None:
                 left, right = read_image_pair(*goal_images)
                 s_goal, valid = measure(_GoalFrame(left, right))
                 _check_goal(valid, "the goal images")
@@ -337,6 +377,7 @@ def _serve(args: argparse.Namespace) -> int:
             predict=not args.no_predict,
             truth=truth,
             realtime_priority=args.rt_priority,
+            goal_source=source,
         )
         if args.log is not None:
             from ..runtime.log import BagRecorder
@@ -344,7 +385,7 @@ def _serve(args: argparse.Namespace) -> int:
             recorder = BagRecorder(
                 args.log,
                 setup.joint_names,
-                s_goal,
+                runner.s_goal,
                 {
                     # a robot file by absolute path, so that a replay elsewhere finds it
                     "robot": str(Path(args.robot).resolve())
@@ -373,6 +414,8 @@ def _serve(args: argparse.Namespace) -> int:
             + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"),
             flush=True,
         )
+        if choice is not None:
+            print(target_header(choice, rig_error), flush=True)
         started = True  # from here on, run() stops the robot and the camera itself
         try:
             summary = runner.run(args.seconds)
@@ -408,6 +451,31 @@ def _serve(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(data, indent=2, default=float) + "\n")
         print(f"summary written to {args.json}")
     return 0
+
+
+def _check_target_seen(source: Any, measure: Any, frame: Any) -> None:
+    """Raise unless the target gives a pose in ``frame`` (the start), before any motion."""
+    from ..servo import frame_target_tags
+
+    measure(frame)
+    tags = frame_target_tags(frame, measure)
+    pose = None if tags is None else source.estimator(tags[0], tags[1])
+    if pose is None or not pose.seen:
+        ids = set(source.spec.ids)
+        seen = [sorted(ids & set(tags[c])) if tags is not None else [] for c in (0, 1)]
+        raise VisibilityError(
+            f"{source.spec.source or 'the target'}: the cameras do not see the target at the "
+            f"start (left camera sees its tags {seen[0]}, right {seen[1]}; a pose needs at "
+            "least three in both images)"
+        )
+
+
+def _target_goal_points(source: Any) -> np.ndarray:
+    """Where the control points belong relative to the (static) target [m]."""
+    from ..geometry.target_goal import goal_points
+
+    goal = source.goal
+    return goal_points(source.spec.world_T_target, goal.tool_in_target, goal.points_tool)
 
 
 class _GoalFrame:

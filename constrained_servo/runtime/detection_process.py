@@ -76,6 +76,7 @@ def _worker_main(conn: Connection, shm_name: str, sizes: Sizes, factory: Callabl
             conn.send((0, "error", (type(e).__name__, str(e))))
             return
         conn.send((0, "ok", None))
+        want_tags = bool(getattr(measure, "target_ids", None))
         while True:
             try:
                 request = conn.recv()
@@ -95,7 +96,9 @@ def _worker_main(conn: Connection, shm_name: str, sizes: Sizes, factory: Callabl
                     right = np.ndarray(shape_r, np.uint8, shm.buf, cap_l)
                     s, valid = measure(_Frame(left, right))
                     del left, right  # no view of the segment outlives the request
-                    result = (np.asarray(s, dtype=float), np.asarray(valid, dtype=bool))
+                    # a target's tags go back too (only with a target: nothing more otherwise)
+                    tags = getattr(measure, "last_tags", None) if want_tags else None
+                    result = (np.asarray(s, dtype=float), np.asarray(valid, dtype=bool), tags)
             except BaseException as e:  # noqa: BLE001
                 conn.send((rid, "error", (type(e).__name__, str(e))))
             else:
@@ -123,6 +126,9 @@ class ProcessMeasure:
     ) -> None:
         self.sizes = sizes
         self.timeout_s = float(timeout_s)
+        self.last_tags: Any = None
+        """The worker's measure's ``last_tags`` of the last pair (the detections per camera,
+        a target's included; see :class:`~constrained_servo.servo.Measurement`), or None."""
         self._cap = _capacity(sizes)
         self._shm = SharedMemory(create=True, size=sum(self._cap))
         self._left = np.ndarray((self._cap[0],), np.uint8, self._shm.buf, 0)
@@ -194,7 +200,7 @@ class ProcessMeasure:
                     )
                 buf[: img.size] = img.reshape(-1)
                 shapes.append(img.shape)
-            s, valid = self._request("measure", tuple(shapes), self.timeout_s)
+            s, valid, self.last_tags = self._request("measure", tuple(shapes), self.timeout_s)
         return s, valid
 
     def reset(self) -> None:

@@ -50,6 +50,7 @@ from ..exceptions import (
     WorldError,
 )
 from ..robot.setup import RobotSetup
+from ..robot.target import TargetSpec
 from .interfaces import JointReading, StampedStereoFrame
 from .shm import Layout, end_child
 from .sim_process import MAX_CATCH_UP_STEPS, child_main
@@ -91,6 +92,8 @@ class MujocoRealtime:
         nice: Niceness added to the simulator process (0: none).
         render_threads: Threads of Mesa's software rasteriser in the simulator process
             (``LP_NUM_THREADS``); None: Mesa's default, one per core.
+        target: A tagged target placed in the world at its ``world_T_target`` (built in the
+            simulator process with the world), or None.
 
     Raises:
         WorldError, RenderError: As :class:`~constrained_servo.world.MujocoWorld`, raised
@@ -108,6 +111,7 @@ class MujocoRealtime:
         *,
         nice: int = DEFAULT_NICE,
         render_threads: int | None = None,
+        target: TargetSpec | None = None,
     ) -> None:
         if not (math.isfinite(camera_rate_hz) and camera_rate_hz > 0):
             raise InvalidInputError(
@@ -123,6 +127,8 @@ class MujocoRealtime:
         if render_threads is not None and int(render_threads) < 1:
             raise InvalidInputError(f"render_threads must be >= 1, got {render_threads}")
         self.setup = setup
+        self.target = target
+        """The target in the world (None: none)."""
         self.rig = setup.rig if rig is None else rig
         self.camera_rate_hz, self.latency_s = float(camera_rate_hz), float(latency_s)
         self.clock, self.sleep = clock, sleep
@@ -156,6 +162,7 @@ class MujocoRealtime:
                 self.latency_s,
                 int(nice),
                 render_threads,
+                target,
             ),
         )
         # from here on the child and the segment are released however this object ends

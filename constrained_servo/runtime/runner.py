@@ -50,6 +50,7 @@ from ..servo import (
     MotionIntegral,
     ServoCycle,
     ServoPolicy,
+    TargetGoalSource,
 )
 from ..servo.policy import AGE_PERIODS, SKEW_PERIODS
 from .hygiene import LoopHygiene, set_fifo
@@ -201,7 +202,7 @@ class ServoRunner:
         controller: The controller; its period ``dt`` [s] is the control period.
         camera: The stereo camera (started and stopped by :meth:`run`).
         robot: The robot (``stop()`` at the end of :meth:`run`, whatever happens).
-        s_goal: (4m,) goal features [px].
+        s_goal: (4m,) goal features [px]; None with a ``goal_source``.
         setup: The robot setup, for the default tag tracker (its ``[tags]``).
         measure: Frame -> (features (4m,) with NaN where lost, (m,) mask); default the tag
             tracker of :class:`~constrained_servo.servo.Measurement`.
@@ -231,6 +232,9 @@ class ServoRunner:
             (:class:`~constrained_servo.runtime.hygiene.LoopHygiene`).
         manage_gc: Freeze the garbage collector's objects and collect only in the control
             loop's slack during the run.
+        goal_source: Goals from a target the cameras see, from the same frames
+            (:class:`~constrained_servo.servo.TargetGoalSource`; see
+            :class:`~constrained_servo.servo.ServoCycle`).
     """
 
     def __init__(
@@ -238,7 +242,7 @@ class ServoRunner:
         controller: StereoServoController,
         camera: StereoCamera,
         robot: Robot,
-        s_goal: ArrayLike,
+        s_goal: ArrayLike | None,
         *,
         setup: RobotSetup | None = None,
         measure: Measure | None = None,
@@ -258,6 +262,7 @@ class ServoRunner:
         warmup_s: float = 5.0,
         realtime_priority: int | None = None,
         manage_gc: bool = True,
+        goal_source: TargetGoalSource | None = None,
     ) -> None:
         self.controller = controller
         self.camera, self.robot = camera, robot
@@ -296,7 +301,9 @@ class ServoRunner:
             desync_after=desync_after,
         )
         """The cycle's limits (built from the keyword arguments)."""
-        self.cycle = ServoCycle(controller, s_goal, measure, self.policy, timer=clock)
+        self.cycle = ServoCycle(
+            controller, s_goal, measure, self.policy, timer=clock, goal_source=goal_source
+        )
         """The servo cycle both threads drive: every check, watchdog and prediction."""
         self.s_goal = self.cycle.s_goal
         self.camera_rate_hz = self.policy.rate_hz
@@ -529,7 +536,7 @@ class ServoRunner:
         err_px = None
         feats = self.last_features
         if feats is not None and feats.valid.any():
-            d = (feats.s - self.s_goal).reshape(-1, 4)[feats.valid]
+            d = (feats.s - self.cycle.s_goal).reshape(-1, 4)[feats.valid]  # a target's: the last
             err_px = float(np.sqrt(np.mean(d**2)))
         statuses = dict(self.statuses)
         return RunSummary(

@@ -251,6 +251,7 @@ def child_main(
     latency_s: float,
     nice: int,
     render_threads: int | None,
+    target: Any = None,
 ) -> None:
     """The simulator process: build the world, then serve the parent's requests.
 
@@ -264,6 +265,8 @@ def child_main(
         nice: Niceness added to this process (the control process keeps the priority).
         render_threads: Threads of Mesa's software rasteriser (``LP_NUM_THREADS``), None:
             Mesa's default (one per core).
+        target: A tagged target the world places (a
+            :class:`~constrained_servo.robot.target.TargetSpec`), or None.
     """
     # Ctrl-C reaches the whole process group: the parent decides when this process ends
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -282,7 +285,9 @@ def child_main(
 
             buf = shm.buf
             assert buf is not None  # an open segment
-            core = SimCore(MujocoWorld(setup, rig), layout, buf, camera_rate_hz, latency_s)
+            core = SimCore(
+                MujocoWorld(setup, rig, target=target), layout, buf, camera_rate_hz, latency_s
+            )
         except BaseException as e:  # noqa: BLE001 -- sent to the parent, raised there
             conn.send(("error", describe(e)))
             return

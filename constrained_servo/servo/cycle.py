@@ -418,7 +418,10 @@ class ServoCycle:
         return out._replace(status=status, info=CycleInfo(stop_reason=reason))
 
     def _target_lost(self, feats: Features, now: float) -> str | None:
-        """Why the target's goal cannot be used at ``now`` [s], or None."""
+        """Why the target's goal cannot be used at ``now`` [s], or None. Features too old to
+        obey are the controller's stop ('stopped-stale'), whatever the target did."""
+        if not now - feats.stamp <= self.max_feature_age:
+            return None
         goal = feats.goal
         if goal is None or not goal.valid:
             return "the target has not been seen yet (too few of its tags for a pose)"

@@ -4,6 +4,7 @@ features, the target lost and found again, never a NaN command; the one detector
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -190,3 +191,101 @@ def test_measurement_finds_the_target_in_the_same_detector_call(panda, monkeypat
     err = np.linalg.norm(state.pose.world_T_target[:3, 3] - panda.target.world_T_target[:3, 3])
     assert err < 1e-3
     assert math.isfinite(state.last_seen)
+
+
+class _Pair(NamedTuple):
+    features: np.ndarray
+    time_s: float
+    target_tags: tuple
+    t_left: float
+    t_right: float
+    seq: int
+
+
+class _Camera:
+    def __init__(self, world: KinematicWorld) -> None:
+        self.world, self.pair, self.seq = world, None, 0
+
+    def capture(self, t: float) -> None:
+        f = self.world.render()
+        self.seq += 1
+        self.pair = _Pair(f.features, t, f.target_tags, t, t, self.seq)
+
+    def start(self) -> None:
+        pass
+
+    def latest(self):  # type: ignore[no-untyped-def]
+        return self.pair
+
+    def stop(self) -> None:
+        pass
+
+
+class _Robot:
+    def __init__(self, world: KinematicWorld, clock) -> None:  # type: ignore[no-untyped-def]
+        self.world, self.clock = world, clock
+
+    def read(self):  # type: ignore[no-untyped-def]
+        from constrained_servo.runtime import JointReading
+
+        return JointReading(self.world.q, self.clock())
+
+    def command(self, qdot) -> None:  # type: ignore[no-untyped-def]
+        self.world.command(qdot)
+
+    def stop(self) -> None:
+        self.world.command(np.zeros(self.world.setup.model.nv))
+
+
+def test_runtime_and_image_loop_servo_to_a_moving_target_alike(panda) -> None:  # type: ignore[no-untyped-def]
+    """ServoRunner (stepped on a fake clock) and simulate_images drive the same cycle with the
+    same goal source: the same commands, cycle for cycle, from the same frames."""
+    from runtime_fakes import FakeClock
+
+    from constrained_servo.runtime import ServoRunner
+
+    dt, rate, steps = 0.01, 25.0, 150
+    target = panda.target
+    motion = parse_motion("circle:0.03,4", target.world_T_target)
+
+    def controller():  # type: ignore[no-untyped-def]
+        return make_controller(panda, "constrained", gain=3.0, dt=dt, accelerate="numpy")
+
+    def source():  # type: ignore[no-untyped-def]
+        return TargetGoalSource(target, panda.rig, panda.points_tool)
+
+    world = KinematicWorld(panda, target=target, motion=motion)
+    trace = simulate_images(
+        panda, controller(), world, steps, timing=CameraTiming(rate, 0.0), goal_source=source()
+    )
+    plant = KinematicWorld(panda, target=target, motion=motion)
+    plant.reset(panda.q_start)
+    clock = FakeClock(0.0)
+    camera = _Camera(plant)
+    runner = ServoRunner(
+        controller(),
+        camera,
+        _Robot(plant, clock),
+        None,
+        measure=plant.measure,
+        camera_rate_hz=rate,
+        latency_s=0.0,
+        predict=False,
+        clock=clock,
+        sleep=clock.sleep,
+        goal_source=source(),
+    )
+    next_frame, outputs = 0.0, []
+    for k in range(steps):
+        t = k * dt
+        clock.t = t
+        while next_frame <= t + 1e-12:
+            next_frame += 1.0 / rate
+            camera.capture(t)
+            runner.detect_once()
+        outputs.append(runner.control_once(t))
+        plant.advance(dt)
+    assert [str(o.status) for o in outputs] == trace.extra["status"]
+    np.testing.assert_allclose(np.array([o.qdot for o in outputs]), trace.qdot, atol=1e-12)
+    assert trace.extra["status"][-1] == "ok"
+    np.testing.assert_allclose(runner.cycle.s_goal, trace.goal_features, atol=1e-9)
