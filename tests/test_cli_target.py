@@ -9,9 +9,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+import umsgpack
 
 from constrained_servo import load_robot
 from constrained_servo.cli import main
+from constrained_servo.exceptions import InvalidInputError
+from constrained_servo.loops.simulation import Trace
+from constrained_servo.viz.plots import plot_target_tracks
+from constrained_servo.viz.replay import build_replay
+from constrained_servo.viz.scene import TARGET_NODE
 
 #: The Panda's default target, as a file of its own (the robot file's [target]).
 TAGS = [
@@ -209,3 +215,51 @@ def test_serve_refuses_a_bad_target_before_any_device(tmp_path: Path, capsys: An
     assert rc == 2 and "--target-pose" in err
     rc, _, err = _run(["serve", "--world", "mujoco-realtime", "--rig-error", "11,0"], capsys)
     assert rc == 2 and "--rig-error" in err
+
+
+def test_target_plot_and_replay_show_the_target(tmp_path: Path, capsys: Any) -> None:
+    png, html, trace = tmp_path / "t.png", tmp_path / "r.html", tmp_path / "t.json"
+    argv = ["run", "--target", "--target-motion", "circle:0.04,6", "--steps", "40"]
+    rc, out, _ = _run(
+        [*argv, "--target-plot", str(png), "--html", str(html), "--json", str(trace)], capsys
+    )
+    assert rc == 0 and png.stat().st_size > 10_000 and html.is_file()
+    d = _trace(trace)
+    track = np.asarray(d["target_track"])
+    assert track.shape == (41, 6)
+    np.testing.assert_allclose(track[0], d["target_pose"])
+    assert np.linalg.norm(track[-1, :3] - track[0, :3]) > 0.01  # it moved on its circle
+    # the replay's scene has the part, moved frame by frame
+    setup = load_robot("panda")
+    fields = {k: d[k] for k in ("robot", "law", "dt", "gain")}
+    arrays = {
+        k: np.asarray(d[k])
+        for k in (
+            "q",
+            "qdot",
+            "screw",
+            "features",
+            "goal_features",
+            "tool_position",
+            "goal_tool_position",
+        )
+    }
+    m = len(setup.points_tool)
+    tr = Trace(
+        **fields,
+        **arrays,
+        points_world=np.zeros((41, m, 3)),
+        goal_points_world=np.zeros((m, 3)),
+        joint_lower=setup.model.lowerPositionLimit,
+        joint_upper=setup.model.upperPositionLimit,
+        extra={"target_track": d["target_track"], "target_box": d["target_box"]},
+    )
+    replay = build_replay(setup, {"constrained": tr}, meshes=None)
+    assert f"/meshcat/{TARGET_NODE}/part" in set(replay.window.paths())
+    anim = umsgpack.unpackb(replay.window.animation)
+    clip = next(a["clip"] for a in anim["animations"] if a["path"] == f"/meshcat/{TARGET_NODE}")
+    pos = next(k for k in clip["tracks"] if k["name"] == ".position")
+    np.testing.assert_allclose(pos["keys"][0]["value"], track[0, :3], atol=1e-6)
+    np.testing.assert_allclose(pos["keys"][-1]["value"], track[-1, :3], atol=1e-6)
+    with pytest.raises(InvalidInputError, match="no target"):
+        plot_target_tracks(Trace(**{**tr.__dict__, "extra": {}}), setup.rig, png)

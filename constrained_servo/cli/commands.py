@@ -314,6 +314,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         check_output_file(args.json, "--json")
     if args.html is not None:
         check_output_file(args.html, "--html")
+    if args.target_plot is not None:
+        check_output_file(args.target_plot, "--target-plot")
     for line in ignored_options(args, args.parser):
         warn(line)
     setup = load_robot(args.robot)
@@ -418,6 +420,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.json is not None:
             trace.write_json(args.json)
             print(f"trace written to {args.json}")
+        if args.target_plot is not None:
+            from ..viz.plots import plot_target_tracks
+
+            plot_target_tracks(trace, setup.rig, args.target_plot)
+            print(f"target plot written to {args.target_plot}")
         if args.html is not None:
             from ..viz import write_replay_html
 

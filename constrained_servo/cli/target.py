@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from pathlib import Path
 from typing import Any, NamedTuple
 
 from ..exceptions import InvalidInputError, RobotConfigError
@@ -29,6 +30,7 @@ TARGET_FLAGS = (
     ("target_motion", "--target-motion"),
     ("target_goal", "--target-goal"),
     ("no_feedforward", "--no-feedforward"),
+    ("target_plot", "--target-plot"),
 )
 
 
@@ -68,6 +70,15 @@ def add_target_options(p: argparse.ArgumentParser, moving: bool = True) -> None:
         action="store_true",
         help="do not feed the goal's image velocity forward (live goals)",
     )
+    if moving:
+        g.add_argument(
+            "--target-plot",
+            type=Path,
+            default=None,
+            metavar="PNG",
+            help="with --target: plot the target's and the tool's tracks in 3-D and in both "
+            "images here",
+        )
     p.add_argument(
         "--rig-error",
         default=None,

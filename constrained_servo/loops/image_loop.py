@@ -251,9 +251,11 @@ def simulate_images(
             (``q_goal`` then only fixes the points of ``final_error_3d_m``). The trace gets
             ``target_pose`` (its true placement at the start, ``[x, y, z, rx, ry, rz]``),
             per state ``target_error_3d_m`` (mean distance of the control points to their
-            places relative to the true target [m]), ``target_position`` (its true origin
-            [m]) and per cycle ``target_goal_features`` (the s* commanded, None when
-            stopped), ``final_target_error_3d_m`` and ``target_goal``.
+            places relative to the true target [m]), ``target_track`` (its true pose
+            ``[x, y, z, rx, ry, rz]``), per cycle ``target_goal_features`` (the s*
+            commanded, None when stopped), and ``final_target_error_3d_m``,
+            ``target_goal``, ``target_feedforward``, ``target_box`` (the part's box in its
+            frame, ``size`` and ``center`` [m], for the replay).
 
     Returns:
         The trace: every key of :func:`~constrained_servo.simulate`'s, with the true
@@ -502,15 +504,21 @@ class _TargetTruth:
         self._pose = getattr(world, "target_pose")  # noqa: B009 -- not in the World protocol
         self.start: FloatArray = np.asarray(self._pose(), dtype=np.float64)
         self.errors: list[float] = []
-        self.positions: list[list[float]] = []
+        self.track: list[list[float]] = []
         self.goals: list[list[float] | None] = []
+        corners = source.spec.corner_points()  # the part's box, in the object frame
+        half = 0.5 * source.spec.size_m * 1.25  # the tags' quiet zones
+        lo = corners.min(axis=0) - half
+        hi = corners.max(axis=0) + half
+        lo[2], hi[2] = corners[:, 2].min() - 0.02, corners[:, 2].max()
+        self.box = {"size": (hi - lo).tolist(), "center": (0.5 * (lo + hi)).tolist()}
 
     def state(self, pts: FloatArray) -> None:
         T: FloatArray = np.asarray(self._pose(), dtype=np.float64)
         goal = self.source.goal
         P = target_goal_points(T, goal.tool_in_target, goal.points_tool)
         self.errors.append(float(np.linalg.norm(pts - P, axis=1).mean()))
-        self.positions.append(T[:3, 3].tolist())
+        self.track.append(pose_vector(T).tolist())
 
     def goal(self, s_goal: FloatArray | None) -> None:
         self.goals.append(None if s_goal is None else s_goal.tolist())
@@ -520,7 +528,8 @@ class _TargetTruth:
             "target_pose": pose_vector(self.start).tolist(),
             "target_error_3d_m": self.errors,
             "final_target_error_3d_m": self.errors[-1],
-            "target_position": self.positions,
+            "target_track": self.track,
+            "target_box": self.box,
             "target_goal_features": self.goals,
             "target_goal": self.source.mode,
             "target_feedforward": self.source.feedforward,

@@ -351,6 +351,68 @@ def plot_all(
     ]
 
 
+def plot_target_tracks(trace: Trace, rig: StereoRig, path: Path) -> Path:
+    """A run to a target (``run --target``): the target's and the tool's tracks in 3-D, and in
+    both images the tool's features against the goal s* the target gave each cycle.
+
+    Raises:
+        InvalidInputError: the trace has no target (no ``target_track``).
+    """
+    from ..exceptions import InvalidInputError
+
+    if "target_track" not in trace.extra:
+        raise InvalidInputError("the trace has no target (a run with --target records one)")
+    target = np.asarray(trace.extra["target_track"], float)[:, :3]
+    m4 = trace.features.shape[1]
+    goals = np.array(
+        [np.full(m4, np.nan) if g is None else g for g in trace.extra["target_goal_features"]],
+        float,
+    ).reshape(-1, m4 // 4, 2, 2)
+    feats = trace.features.reshape(len(trace.features), -1, 2, 2)
+    fig = plt.figure(figsize=(17, 5.2))
+    ax = fig.add_subplot(1, 3, 1, projection="3d")
+    tool = trace.tool_position
+    ax.plot(*tool.T, color=COLORS[0], lw=1.3, label="tool origin")
+    ax.plot(*target.T, color=COLORS[1], lw=1.3, label="target origin")
+    ax.scatter(*tool[0], color="0.3", label="start")
+    ax.scatter(*target[0], color=COLORS[1], marker="s", s=30, label="target at the start")
+    ax.set_title("3-D: the tool and the target")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend(fontsize=8, loc="upper left")
+    for c, cam in enumerate((rig.left, rig.right)):
+        ax = fig.add_subplot(1, 3, c + 2)
+        for i in range(feats.shape[1]):
+            ax.plot(
+                feats[:, i, c, 0],
+                feats[:, i, c, 1],
+                color=COLORS[0],
+                lw=1.2,
+                label="tool's points" if i == 0 else None,
+            )
+            ax.plot(
+                goals[:, i, c, 0],
+                goals[:, i, c, 1],
+                color=COLORS[1],
+                lw=1.0,
+                ls="--",
+                label="goal s* from the target" if i == 0 else None,
+            )
+        ax.plot(feats[0, :, c, 0], feats[0, :, c, 1], "o", color="0.3", ms=4)
+        ax.set_xlim(0, cam.width)
+        ax.set_ylim(cam.height, 0)
+        ax.set_aspect("equal")
+        ax.set_title(f"{'left' if c == 0 else 'right'} image (o start)")
+        ax.set_xlabel("u [px]")
+        ax.set_ylabel("v [px]")
+        ax.legend(fontsize=8, loc="best")
+    err = trace.extra.get("final_target_error_3d_m")
+    if err is not None:
+        _note(fig, f"final error to the target's placement {1000 * float(err):.3g} mm")
+    return _save(fig, path)
+
+
 def _save(fig: plt.Figure, path: Path) -> Path:
     bottom = max(0.03, getattr(fig, "cs_note_height", 0.0) / fig.get_figheight() + 0.01)
     fig.tight_layout(rect=(0, bottom, 1, 1))

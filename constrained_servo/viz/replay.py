@@ -13,9 +13,11 @@ from numpy.typing import NDArray
 from ..exceptions import InvalidInputError
 from ..loops.simulation import Trace
 from ..robot.setup import RobotSetup
+from ..robot.target import pose_matrix
 from ._meshcat import Animation, RecordingWindow, meshcat, scene_html
 from .scene import (
     GOAL_COLOR,
+    TARGET_NODE,
     SceneBuilder,
     css_color,
     image_law_path,
@@ -148,6 +150,10 @@ def build_replay(
     for name, tr in traces.items():
         scene.add_law(name, colors[name], tr.points_world, tr.tool_position, tr.features)
     main = traces[law]
+    track = main.extra.get("target_track")  # a run to a target: its part, moving
+    if track is not None:
+        box = main.extra["target_box"]
+        scene.add_target(box["size"], box["center"])
     scene.set_transforms(scene.robot_transforms(main.q[0]))
     workspace = np.vstack(
         [first.goal_points_world, *(tr.points_world.reshape(-1, 3) for tr in traces.values())]
@@ -161,6 +167,8 @@ def build_replay(
     anim = Animation(default_framerate=anim_fps)
     for frame, k in enumerate(idx):
         transforms = scene.robot_transforms(main.q[min(k, len(main.q) - 1)])
+        if track is not None:
+            transforms[TARGET_NODE] = pose_matrix(track[min(k, len(track) - 1)])
         for name, tr in traces.items():
             j = min(k, len(tr.q) - 1)
             transforms.update(scene.law_transforms(name, tr.points_world[j], tr.features[j]))

@@ -48,6 +48,9 @@ LAW_COLORS: dict[str, int] = {
 }
 EXTRA_COLORS = (0x8C564B, 0xE377C2, 0x17BECF, 0xBCBD22, 0x7F7F7F)
 GOAL_COLOR = 0x111111
+#: A target's part in the replay, and its node (its transform: the target's pose).
+TARGET_COLOR = 0xD08A2E
+TARGET_NODE = f"{ROOT}/target"
 CAMERA_COLORS: dict[str, int] = {"left": 0x0B3D91, "right": 0x7A1F9E}
 IMAGE_PLANE_COLOR = 0xF4F4F0
 #: Vertical field of view of meshcat's default view camera [deg].
@@ -258,6 +261,18 @@ class SceneBuilder:
             )
         if epipolar_point is not None:
             self.add_epipolar_lines(s[int(epipolar_point), 0], s[int(epipolar_point), 1])
+
+    def add_target(self, size: ArrayLike, center: ArrayLike) -> str:
+        """A target's part: a box of ``size`` [m] centred at ``center`` [m] of its frame, under
+        the node :data:`TARGET_NODE` (whose transform is the target's pose); returns it."""
+        node = self.vis[TARGET_NODE]
+        box = node["part"]
+        box.set_object(
+            mg.Box(np.asarray(size, dtype=np.float64).tolist()),
+            mg.MeshLambertMaterial(color=TARGET_COLOR),
+        )
+        box.set_transform(_translation(center))
+        return TARGET_NODE
 
     def add_epipolar_lines(self, left_px: ArrayLike, right_px: ArrayLike) -> None:
         """On each image plane, the epipolar line of the other camera's pixel [px]."""
