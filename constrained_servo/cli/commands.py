@@ -323,6 +323,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     _resolve_world_defaults(args)
     choice = parse_target_options(args, setup)  # every spec checked before anything moves
     rig_error = parse_rig_error_option(args)
+    gated = args.world == "mujoco" and not args.no_gate and args.fundamental == "rig"
+    if rig_error is not None and gated:
+        warn(
+            "--rig-error: the measurement gate tests the pairs against the believed rig's F, "
+            "which the error moves too (1 deg already refuses every pair): add --fundamental "
+            "estimated (F from the images) or --no-gate"
+        )
     if choice is not None and no_feedforward_ignored(args):
         warn("--no-feedforward: ignored with --target-goal once (its goal has no rate)")
     if choice is not None and args.world == "kinematic" and args.goal_noise:
