@@ -25,6 +25,7 @@ from ..robot.joint_mapping import strictly_limited
 from ..robot.kinematics import KinematicState
 from .config import JACOBIAN_MODES, ControllerConfig, LawConfig
 from .fallback import RawInputs
+from .feedforward import feedforward_goal, with_true_error
 from .gating import GateFilter, MeasurementGate
 from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
@@ -276,6 +277,7 @@ class StereoServoController:
         *,
         features_stamp: float | None = None,
         now: float | None = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
         """One control cycle.
 
@@ -290,6 +292,9 @@ class StereoServoController:
                 ``now``; None: not stamped (no age check).
             now: The cycle's time [s]; None: ``time.monotonic()`` (for outside callers: the
                 project's loops always pass it).
+            s_goal_rate: (4m,) the goal's image velocity [px/s], fed forward (added to
+                g (s* - s) before the projector, the QP's reference rate; see
+                :mod:`~constrained_servo.controller.feedforward`); ``error`` stays s - s*.
 
         Returns:
             The joint velocities and the screw, inside the joint limits. With lost points
@@ -300,6 +305,10 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
+        if s_goal_rate is not None:  # feed-forward: the law sees s* + rate / g
+            shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
+            out = self.compute(q, s, shifted, visible, features_stamp=features_stamp, now=now)
+            return with_true_error(out, s, shift, visible)
         if self.max_feature_age is not None and features_stamp is not None:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too
