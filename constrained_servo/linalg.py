@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.linalg import lapack
 
+from ._types import FloatArray
 from .constants import SINGULAR_RATIO
 from .exceptions import SingularTaskError
 
-FloatArray = NDArray[np.float64]
 _dposv = lapack.dposv
 _prod = np.multiply.reduce
 

@@ -38,8 +38,9 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..constants import ABSURD_PX, DEGENERATE_GRADIENT_TOL, MIN_DEPTH, SINGULAR_RATIO
 from ..exceptions import SolverError
 from ..geometry.stereo import StereoRig
@@ -55,7 +56,6 @@ from .codegen import (
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .symbolic_kinematics import model_digest, tool_kinematics
 
-FloatArray = NDArray[np.float64]
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
 

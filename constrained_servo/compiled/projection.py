@@ -15,13 +15,12 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..geometry.epipolar import gradient_operator
 from ..geometry.stereo import StereoRig
 from .codegen import Reader, row_major
 
-FloatArray = NDArray[np.float64]
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
 

@@ -33,8 +33,9 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..constants import SELF_MOTION_EPS2, SINGULAR_RATIO
 from ..exceptions import CompiledSolveFailed, SolverError
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
@@ -57,7 +58,6 @@ from .codegen import Reader, cholesky_solve, row_major
 from .projection import RIG_SIZE, rig_parameters
 from .tasks import TaskInputs, parameter_size, task_gram, task_kinds, task_parameters
 
-FloatArray = NDArray[np.float64]
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
 _clock = time.perf_counter

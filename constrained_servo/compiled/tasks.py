@@ -21,11 +21,9 @@ from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
-from numpy.typing import NDArray
 
 from ..qp.tasks import ImageCentreTask, JointLimitTask, OrientationTask, PostureTask, SecondaryTask
 
-FloatArray = NDArray[np.float64]
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
 

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-from numpy.typing import NDArray
-
+from .._types import FloatArray
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain, Law
 
-FloatArray = NDArray[np.float64]
 #: Where the image Jacobian of a law comes from (see :class:`~.jacobians.ImageJacobian`).
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated", "mean", "broyden")
 

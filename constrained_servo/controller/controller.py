@@ -16,6 +16,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
+from .._types import FloatArray
 from ..constants import ABSURD_PX
 from ..exceptions import (
     CompiledSolveFailed,
@@ -36,7 +37,6 @@ from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
 from .stall import STALL_FLOOR_PX, StallMonitor
 
-FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated", "mean", "broyden"]
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
 __all__ = [

@@ -31,12 +31,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
+from .._types import BoolArray, FloatArray
 from ..exceptions import InvalidInputError, ShapeError
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..geometry.stereo import CAMERA_NAMES, StereoRig
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 
 class GateResult(NamedTuple):

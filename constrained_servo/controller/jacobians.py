@@ -6,6 +6,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import PoseEstimationError, ShapeError
 from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
@@ -14,7 +15,6 @@ from ..laws.reference import Law
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
 
-FloatArray = NDArray[np.float64]
 #: Broyden: a period whose commanded motion |T dt| is below this [m, rad] does not update
 #: (its feature change is the measurement noise's, not the motion's).
 BROYDEN_MIN_STEP = 1e-4

@@ -31,8 +31,8 @@ from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import BoolArray, FloatArray
 from ..constants import SINGULAR_RATIO
 from ..exceptions import (
     CompiledSolveFailed,
@@ -60,8 +60,6 @@ from ..robot.kinematics import KinematicState
 from .config import LawConfig
 from .jacobians import ImageJacobian
 
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 #: Values of the controller's ``accelerate`` argument.
 ACCELERATIONS: tuple[str, ...] = ("numpy", "compiled", "auto")
 _NONE = np.zeros(0, dtype=np.intp)

@@ -27,15 +27,13 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..geometry.stereo import camera_rows
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import Law
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
-
-FloatArray = NDArray[np.float64]
 
 #: ||J T|| / (g ||e||) below which a cycle counts toward a stall [-].
 STALL_RATIO = 1e-2

@@ -28,11 +28,9 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_points
+from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import CameraError, VisibilityError
-
-FloatArray = NDArray[np.float64]
-
 
 #: Number of lens coefficients: OpenCV's (k1, k2, p1, p2, k3).
 DISTORTION_SIZE = 5

@@ -14,16 +14,15 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .._checks import as_array, as_feature_vector
+from .._types import FloatArray
 from ..constants import DEGENERATE_GRADIENT_TOL
 from ..exceptions import DegenerateRigError, NonFiniteError, ShapeError
 
 if TYPE_CHECKING:
     from .camera import Camera
-
-FloatArray = NDArray[np.float64]
 
 
 def skew(v: ArrayLike) -> FloatArray:

@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import PoseEstimationError, ShapeError
 from .camera import Camera
 from .stereo import StereoRig
-
-FloatArray = NDArray[np.float64]
 
 
 def fit_rigid_transform(points_world: ArrayLike, points_tool: ArrayLike) -> pin.SE3:

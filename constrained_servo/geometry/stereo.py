@@ -13,12 +13,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_feature_vector, as_points
+from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from .camera import Camera
 from .epipolar import fundamental_matrix
 
-FloatArray = NDArray[np.float64]
 CameraName = Literal["left", "right"]
 CAMERA_NAMES: tuple[CameraName, ...] = ("left", "right")
 

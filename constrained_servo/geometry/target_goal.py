@@ -39,13 +39,13 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError
 from .pose import estimate_tool_pose
 from .stereo import StereoRig
 
-FloatArray = NDArray[np.float64]
 GoalMode = Literal["live", "once"]
 GOAL_MODES: tuple[GoalMode, ...] = ("live", "once")
 #: Position gain of the pose filter [-] (by measurement, see the module docstring).

@@ -30,6 +30,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, as_points
+from .._types import FloatArray
 from ..constants import DEGENERATE_GRADIENT_TOL
 from ..controller.law_steps import ACCELERATIONS
 from ..exceptions import (
@@ -57,7 +58,6 @@ except ImportError as e:
         'pip install "constrained-servo[pink]"'
     ) from e
 
-FloatArray = NDArray[np.float64]
 
 #: Laws of :class:`StereoServoTask`.
 PINK_LAWS: tuple[str, ...] = ("constrained", "stereo", "left", "right")

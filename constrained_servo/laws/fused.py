@@ -17,14 +17,12 @@ matrix and its last column the right-hand side.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.linalg import lapack
 
+from .._types import FloatArray
 from ..constants import DEGENERATE_GRADIENT_TOL
 from ..geometry.epipolar import check_gradient_rank
 from ..linalg import solve_spd
-
-FloatArray = NDArray[np.float64]
 
 _dposv = lapack.dposv
 _sum = np.add.reduce

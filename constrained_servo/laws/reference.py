@@ -15,12 +15,11 @@ from __future__ import annotations
 from enum import Enum
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, SingularTaskError, UnknownNameError
-
-FloatArray = NDArray[np.float64]
 
 
 class Law(str, Enum):

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import (
     ConstrainedServoError,
@@ -86,7 +87,6 @@ __all__ = [
     "simulate_images",
 ]
 
-FloatArray = NDArray[np.float64]
 FrameCallback = Callable[[int, Any, FloatArray, NDArray[np.bool_]], None]
 
 #: Control period [s] of image-in-the-loop runs unless given.

@@ -16,8 +16,9 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..controller.controller import ControlOutput, StereoServoController
 from ..exceptions import InvalidInputError, VisibilityError
 from ..geometry.stereo import StereoRig
@@ -26,7 +27,6 @@ from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from .metrics import path_straightness, rms_pixel_error, settling_step
 
-FloatArray = NDArray[np.float64]
 StepCallback = Callable[[int, FloatArray, ControlOutput], None]
 
 #: Net speed of the control points [m/s] over the last tenth of a run below which it has settled.

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
@@ -24,7 +25,6 @@ from .simulation import Trace, make_controller
 if TYPE_CHECKING:
     from ..runtime.interfaces import World
 
-FloatArray = NDArray[np.float64]
 FUNDAMENTAL_SOURCES: tuple[str, ...] = ("rig", "estimated")
 
 

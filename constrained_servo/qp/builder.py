@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..constants import SELF_MOTION_EPS2
 from ..geometry.epipolar import gradient_operator
 from ..laws.fused import constrained_normal_matrix, stacked_normal_matrix
@@ -35,8 +36,6 @@ from ..robot.kinematics import KinematicState
 from .limits import JointBounds, JointLimits, VisibilityLimit
 from .problem import QPProblem
 from .tasks import SecondaryTask, TaskContext, TaskGram, TaskRows, task_gram
-
-FloatArray = NDArray[np.float64]
 
 
 class CycleQP(NamedTuple):

@@ -10,6 +10,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..constants import ACTIVE_TOL, DATA_SCALE_LIMIT, FEASIBILITY_TOL, TIME_BUDGET_FRACTION
 from ..exceptions import (
     CompiledSolveFailed,
@@ -29,8 +30,6 @@ from .options import QPOptions
 from .priority import line_stage, null_space_basis, secondary_stage, stage_is_pinned
 from .problem import QPProblem
 from .tasks import SecondaryTask, make_task
-
-FloatArray = NDArray[np.float64]
 
 #: What a cycle reports in ``info["status"]``.
 STATUSES: tuple[str, ...] = ("ok", "stage1-only", "closed-form-fallback", "zero-fallback")

@@ -19,10 +19,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
 
-FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 

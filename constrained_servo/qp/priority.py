@@ -19,14 +19,12 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..constants import NULL_SPACE_ACTION_TOL, NULL_SPACE_TOL, PINNED_TOL
 from ..exceptions import UnsafeQPDataError
 from .problem import QPProblem
 from .tasks import TaskGram, TaskRows, task_gram
-
-FloatArray = NDArray[np.float64]
 
 
 def null_space_basis(H: FloatArray, tol: float = NULL_SPACE_TOL) -> FloatArray:

@@ -13,11 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, ShapeError
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass

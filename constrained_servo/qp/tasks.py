@@ -15,13 +15,12 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError
 from ..robot.kinematics import KinematicState
-
-FloatArray = NDArray[np.float64]
 
 
 class TaskRows(NamedTuple):

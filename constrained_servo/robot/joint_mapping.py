@@ -16,9 +16,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..linalg import solve_spd
-
-FloatArray = NDArray[np.float64]
 
 
 def screw_to_joint_velocity(

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .._checks import as_array, fast_vector
+from .._types import FloatArray
 from ..exceptions import RobotConfigError
-
-FloatArray = NDArray[np.float64]
 
 
 class KinematicState:

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
 from .. import toml_io
 from .._checks import as_array, in_range, non_negative, positive
+from .._types import FloatArray
 from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
@@ -53,8 +53,6 @@ def _camera_table() -> Table:
     assert isinstance(left, Table)
     return left
 
-
-FloatArray = NDArray[np.float64]
 
 #: Keys of a camera table (``[cameras.left]``, ``[cameras.right]``).
 CAMERA_KEYS = tuple(_camera_table().keys)

@@ -33,13 +33,12 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .. import toml_io as tomllib
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, RobotConfigError
 from .schema import TAG_FAMILIES
-
-FloatArray = NDArray[np.float64]
 
 #: Keys of a ``[target]`` table.
 TARGET_KEYS = ("family", "ids", "size", "tags", "pose", "tool_in_target", "taught")

@@ -37,10 +37,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import exceptions
+from .._types import FloatArray
 from ..exceptions import ConstrainedServoError, DeviceError, ShapeError
 from .shm import end_child
 
-FloatArray = NDArray[np.float64]
 Sizes = tuple[tuple[int, int], tuple[int, int]]
 
 #: Longest wait for the worker to import and build its measure [s].

@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
+
 if TYPE_CHECKING:
     import pinocchio as pin
 
     from ..geometry.stereo import StereoRig
-
-FloatArray = NDArray[np.float64]
 
 
 class StampedStereoFrame(NamedTuple):

@@ -46,11 +46,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import LogFormatError, OutputPathError
 from .interfaces import JointReading, StampedStereoFrame
 from .runner import CycleRecord, Features, ServoRunner
-
-FloatArray = NDArray[np.float64]
 
 TOPICS: dict[str, str] = {
     "/camera/left/image_raw": "sensor_msgs/msg/Image",

@@ -39,9 +39,10 @@ from multiprocessing.shared_memory import SharedMemory
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .. import exceptions
+from .._types import FloatArray
 from ..exceptions import (
     ConstrainedServoError,
     InvalidInputError,
@@ -54,8 +55,6 @@ from .interfaces import JointReading, StampedStereoFrame
 from .shm import Layout, end_child
 from .sim_process import MAX_CATCH_UP_STEPS, child_main
 from .watchdog import Clock, Sleep
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["DEFAULT_LATENCY_S", "DEFAULT_NICE", "MAX_CATCH_UP_STEPS", "MujocoRealtime"]
 

@@ -39,6 +39,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError
 from ..laws.output import ControlOutput
@@ -70,7 +71,6 @@ __all__ = [
     "ServoRunner",
 ]
 
-FloatArray = NDArray[np.float64]
 
 #: Cycles (and pairs) whose timing a runner keeps for statistics: the last ~hour at 250 Hz.
 HISTORY = 1_000_000

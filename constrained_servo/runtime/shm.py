@@ -29,9 +29,8 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import WorldError
-
-FloatArray = NDArray[np.float64]
 
 #: Attempts of a seqlock read before it gives up (a writer died mid-write, or never pauses).
 READ_ATTEMPTS = 10_000

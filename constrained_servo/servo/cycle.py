@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError, ShapeError
 from ..geometry.stereo import StereoRig
@@ -49,7 +50,6 @@ from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
 
-FloatArray = NDArray[np.float64]
 #: Frame -> (features (4m,) [px] with NaN where lost, (m,) mask of points seen in both images).
 Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
 #: Slack of the "available by now" comparisons of a simulated clock [s].

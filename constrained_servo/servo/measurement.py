@@ -7,11 +7,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 
 class Measurement:

@@ -18,12 +18,11 @@ from collections import deque
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+
+from .._types import FloatArray
 
 if TYPE_CHECKING:
     from ..controller.controller import StereoServoController
-
-FloatArray = NDArray[np.float64]
 
 
 def image_motion(controller: StereoServoController, qdot: FloatArray) -> FloatArray:

@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import toml_io
 from .._checks import in_range, positive_int
+from .._types import FloatArray
 from ..exceptions import (
     BackendNotInstalledError,
     CalibrationError,
@@ -52,7 +53,6 @@ from .calibration_images import estimated_fundamental, save_image_folder
 #: The board the simulated calibration shows (a ChArUco spec, see ``docs/calibration.md``).
 SIMULATED_BOARD_SPEC = "charuco:6x4:0.04:0.03:DICT_4X4_50"
 
-FloatArray = NDArray[np.float64]
 
 #: Fewest views the driver accepts (calibrateCamera needs several tilted views).
 MIN_VIEWS = 6

@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import CalibrationError, InvalidInputError
 from ..vision.calibration import (
     BoardObservation,
@@ -47,8 +48,6 @@ from ..vision.calibration import (
     undistort_observation,
 )
 from ..vision.fundamental import estimate_fundamental
-
-FloatArray = NDArray[np.float64]
 
 #: Image file extensions a view may use.
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

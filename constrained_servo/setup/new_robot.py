@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
 from .. import toml_io
+from .._types import FloatArray
 from ..exceptions import (
     DegenerateRigError,
     InvalidInputError,
@@ -35,8 +35,6 @@ from ..exceptions import (
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 from ..toml_io import Section
-
-FloatArray = NDArray[np.float64]
 
 ERD = "example-robot-data"
 #: Image size [px] and horizontal field of view [deg] of the placed cameras.

@@ -18,14 +18,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import VisibilityError
 from ..geometry.stereo import camera_rows
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 #: A control point closer than this to an image border [px] is a problem: a small motion,
 #: or the tracker's crop, loses it.

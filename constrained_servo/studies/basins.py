@@ -45,8 +45,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..controller.stall import STALL_CYCLES, STALL_STRIDE
 from ..exceptions import ConstrainedServoError, InvalidInputError, SingularTaskError
@@ -60,7 +60,6 @@ from .common import robot
 from .framework import Claim, Context, Option, declare
 from .report import Report
 
-FloatArray = NDArray[np.float64]
 LAWS = ("left", "right", "stereo", "constrained", "qp")
 JACOBIANS = ("current", "desired", "mean")
 OUTCOMES = ("reached", "stalled", "left-image", "singular", "unsettled")

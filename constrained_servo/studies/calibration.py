@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import ConstrainedServoError
 from ..geometry.camera import Camera
 from ..geometry.epipolar import epipolar_gradient_rows
@@ -57,7 +57,6 @@ KINDS: dict[str, tuple[str, str, tuple[float, ...]]] = {
     "fundamental": ("F estimated from N correspondences", "N", (8.0, 15.0, 30.0, 60.0, 200.0)),
 }
 GOALS = ("taught", "modelled")
-FloatArray = NDArray[np.float64]
 #: Kinds whose error shrinks as the level grows (more correspondences, a better F).
 SHRINKING = ("fundamental",)
 #: Half-width of the taught-goal check's band around the exact rig's ratio [fraction].

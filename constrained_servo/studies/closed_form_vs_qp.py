@@ -21,8 +21,8 @@ import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures, stats
 from . import verdicts as vd
@@ -44,7 +44,6 @@ from .trials import (
 )
 
 NAME = "closed-form-vs-qp"
-FloatArray = NDArray[np.float64]
 #: Default equivalence margin of "QP = closed form" [m].
 MARGIN_M = 1e-4
 

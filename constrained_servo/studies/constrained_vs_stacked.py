@@ -22,8 +22,8 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..loops.simulation import REACHED_3D_M, REACHED_PX, Trace
 from . import figures, stats
@@ -52,7 +52,6 @@ from .trials import (
 )
 
 NAME = "constrained-vs-stacked"
-FloatArray = NDArray[np.float64]
 PAIR = ("stereo", "constrained")
 #: Default equivalence margin of "constrained = stacked" [m]: "well under a millimetre" read
 #: as an order of magnitude below it.

@@ -16,15 +16,13 @@ from collections import deque
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 
 class DelayedRun(NamedTuple):

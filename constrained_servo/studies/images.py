@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import ConstrainedServoError, InvalidInputError, LoopAbortedError
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain
@@ -61,8 +62,6 @@ from .verdicts import (
     relative_band,
     value_verdict,
 )
-
-FloatArray = NDArray[np.float64]
 
 NAME = "images"
 LAWS = ("left", "right", "stereo", "constrained")

@@ -6,12 +6,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..geometry.stereo import StereoRig
 from ..loops.simulation import GoalTransform, Scenario, Trace, simulate
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 
 def servo(

@@ -15,16 +15,14 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from .._types import FloatArray
 from ..exceptions import ConstrainedServoError
 from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..geometry.stereo import camera_rows
@@ -47,7 +48,6 @@ from .verdicts import direction_verdict
 
 NAME = "smoothness"
 LAWS = ("left", "right", "stereo")
-FloatArray = NDArray[np.float64]
 #: A pose estimate whose rotation is this far from the truth counts as a flip [deg].
 FLIP_DEG = 20.0
 #: Suffix of the control runs (exact Jacobian from the kinematics, same noise).

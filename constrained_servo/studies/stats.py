@@ -19,12 +19,12 @@ from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy import stats
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 
-FloatArray = NDArray[np.float64]
 #: Bootstrap resamples unless given (enough for stable 95 % bounds at study sizes).
 RESAMPLES = 2000
 LEVEL = 0.95

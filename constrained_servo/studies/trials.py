@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import ConstrainedServoError
 from ..geometry.stereo import StereoRig
@@ -23,8 +23,6 @@ from . import stats
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .loop import final_image_residual, servo
 from .verdicts import wilson
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

@@ -30,13 +30,12 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..exceptions import CalibrationError, InvalidInputError
 from ..geometry.camera import Camera, distort_normalized
 from ..geometry.stereo import StereoRig
 from .fundamental import normalise_fundamental
 from .tags import FAMILIES, as_grey_image, dictionary
-
-FloatArray = NDArray[np.float64]
 
 #: Zero distortion, kept fixed (the simulated cameras are ideal pinholes).
 NO_DISTORTION_FLAGS = (

@@ -24,10 +24,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, ShapeError, UnknownNameError
 from ..geometry.camera import Camera
 
-FloatArray = NDArray[np.float64]
 PointKind = Literal["centre", "corners"]
 POINT_KINDS: tuple[PointKind, ...] = ("centre", "corners")
 

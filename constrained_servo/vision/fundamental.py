@@ -21,9 +21,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..exceptions import DegenerateRigError, InvalidInputError, ShapeError, UnknownNameError
-
-FloatArray = NDArray[np.float64]
 
 #: Robust estimators: name -> OpenCV method flag.
 METHODS: dict[str, int] = {

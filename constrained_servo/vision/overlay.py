@@ -12,7 +12,7 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from .._types import FloatArray
 
 #: Colours (RGB) of the overlays.
 DETECTED = (0, 200, 0)

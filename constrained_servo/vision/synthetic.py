@@ -15,10 +15,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from .tags import dictionary
-
-FloatArray = NDArray[np.float64]
 
 
 class Texture(NamedTuple):

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import (
     BackendNotInstalledError,
     InvalidInputError,
@@ -28,8 +29,6 @@ from ..exceptions import (
     UnknownNameError,
 )
 from .features import quad_centre
-
-FloatArray = NDArray[np.float64]
 
 #: Project name -> OpenCV predefined dictionary constant.
 FAMILIES: dict[str, int] = {

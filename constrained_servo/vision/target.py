@@ -30,8 +30,9 @@ from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import UnknownNameError
 from ..geometry.stereo import StereoRig
@@ -39,7 +40,6 @@ from ..robot.target import TargetSpec
 from .features import undistort_corners
 from .tags import TagDetection
 
-FloatArray = NDArray[np.float64]
 Correction = Literal["fast", "opencv", "none"]
 CORRECTIONS: tuple[Correction, ...] = ("fast", "opencv", "none")
 #: Fewest of the target's tags, seen in both images, that give a pose.

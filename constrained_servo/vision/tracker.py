@@ -20,6 +20,7 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from .tags import (
     DEFAULT_REFINEMENT,
@@ -34,8 +35,6 @@ from .tags import (
     select_unique,
     tracked_settings,
 )
-
-FloatArray = NDArray[np.float64]
 
 #: Default time budget of the whole-image searches for missing ids [s per frame, averaged].
 DEFAULT_FULL_BUDGET_S = 0.01

@@ -9,10 +9,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.camera import Camera
-
-FloatArray = NDArray[np.float64]
 
 
 def check_depth(depth: float) -> float:

@@ -20,8 +20,8 @@ from typing import Any
 from urllib.parse import urlparse
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, ViewerError
 from ..loops.simulation import Scenario
 from ..robot.kinematics import KinematicState
@@ -30,8 +30,6 @@ from ._meshcat import Animation, meshcat
 from ._server import start_loopback_server
 from .replay import frame_indices
 from .scene import ROOT, SceneBuilder, law_colors
-
-FloatArray = NDArray[np.float64]
 
 #: Host names accepted for the meshcat server: the loopback interface only.
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")

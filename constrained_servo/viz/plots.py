@@ -18,14 +18,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..geometry.stereo import StereoRig
 from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import Trace
-
-FloatArray = NDArray[np.float64]
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 #: Dash patterns and markers of superposed laws, in turn.

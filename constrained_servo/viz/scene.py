@@ -23,8 +23,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.camera import Camera
 from ..geometry.stereo import CAMERA_NAMES
@@ -33,7 +34,6 @@ from ..robot.setup import RobotSetup
 from . import geometry as geo
 from ._meshcat import meshcat, mg, mtf
 
-FloatArray = NDArray[np.float64]
 Transforms = dict[str, FloatArray]
 
 ROOT = "constrained_servo"

@@ -20,13 +20,12 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import fast_vector
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from ..robot.target import TargetMotion, TargetSpec, static_motion
-
-FloatArray = NDArray[np.float64]
 
 
 class FeatureFrame(NamedTuple):

@@ -20,9 +20,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..geometry.camera import Camera
-
-FloatArray = NDArray[np.float64]
 
 #: Extra render pixels beyond the farthest ray, for the bilinear interpolation [px].
 PAD_MARGIN = 2

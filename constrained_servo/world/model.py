@@ -36,16 +36,14 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import RobotConfigError, RobotDataNotFoundError, WorldError
 from ..geometry.camera import Camera
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
 from ._gl import mujoco
 from .plate import Plate
-
-FloatArray = NDArray[np.float64]
 
 #: Names of the MuJoCo elements the world adds.
 PLATE_BODY = "cs_plate"

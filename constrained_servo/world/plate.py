@@ -16,11 +16,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, RobotConfigError, UnknownNameError
 from ..robot.setup import RobotSetup, TagSpec
 from ._gl import mujoco
-
-FloatArray = NDArray[np.float64]
 
 #: OpenCV dictionaries of the tag families the plate can print.
 TAG_DICTIONARIES = {"tag36h11": cv2.aruco.DICT_APRILTAG_36h11}

@@ -12,13 +12,12 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..robot.target import TargetSpec
 from ._gl import mujoco
 from .plate import QUIET_CELLS, TAG_CELLS, THICKNESS, Plate, tag_image
-
-FloatArray = NDArray[np.float64]
 
 #: Name of the target's mocap body.
 TARGET_BODY = "cs_target"

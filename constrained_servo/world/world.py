@@ -16,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldError
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
@@ -25,8 +26,6 @@ from .lens import LensRemap, lens_remap
 from .model import CAMERA_NAMES, build_spec, tool_parent
 from .plate import Plate, tag_plate
 from .target import TARGET_BODY, add_target, mocap_pose
-
-FloatArray = NDArray[np.float64]
 
 
 class StereoFrame(NamedTuple):

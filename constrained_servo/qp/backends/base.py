@@ -6,13 +6,9 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar, NamedTuple
 
-import numpy as np
-from numpy.typing import NDArray
-
+from ..._types import FloatArray
 from ...exceptions import InfeasibleProblemError, SolverError
 from ..problem import QPProblem
-
-FloatArray = NDArray[np.float64]
 
 
 class SolveBudget(NamedTuple):

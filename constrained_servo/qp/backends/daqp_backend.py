@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..._types import FloatArray
 from ...constants import INFINITY
 from ...exceptions import BackendNotInstalledError, InfeasibleProblemError, SolverError
 from ..problem import QPProblem
@@ -28,7 +29,6 @@ EXIT_FLAGS = {
     -6: "overdetermined start",
 }
 DEFAULT_SETTINGS: dict[str, Any] = {"primal_tol": 1e-9}
-FloatArray = NDArray[np.float64]
 #: The exit flags of a usable solution.
 SOLVED_FLAGS = (1, 2)
 
