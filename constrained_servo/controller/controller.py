@@ -402,10 +402,7 @@ class StereoServoController:
         if gate is None:  # only called with a gate
             raise InvalidInputError("no measurement gate to run")
         res = gate.filter(raw, self.previous_qdot, self._gate_Jq, self.dt)
-        fj = self.rig.features_and_jacobian(
-            kin.points_world(self.points_tool), kin.tool_position, check=False
-        )
-        self._gate_Jq = fj.jacobian @ kin.tool_jacobian  # for the next cycle's jump bound
+        self._gate_Jq = kin.joint_image_jacobian(self.rig, self.points_tool)  # next jump bound
         lost = set() if mask is None else set(np.flatnonzero(~mask).tolist())
         gated = {i: why for i, why in res.reasons.items() if i not in lost}
         if not gated:

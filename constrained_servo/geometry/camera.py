@@ -188,10 +188,7 @@ class Camera:
         if check and np.any(Z <= MIN_DEPTH):
             bad = np.flatnonzero(Z <= MIN_DEPTH).tolist()
             raise VisibilityError(f"points {bad} are behind the camera (depths {Z[bad]})")
-        xy = pc[:, :2] / Z[:, None]
-        if self.has_distortion:
-            xy = distort_normalized(xy, self.distortion)
-        pixels = xy @ self.K[:2, :2].T + self.K[:2, 2]
+        pixels = pinhole_pixels(pc, self.K, self.distortion if self.has_distortion else None)
         return Projection(pixels, Z)
 
     def in_image(self, pixels: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
@@ -241,29 +238,89 @@ class Camera:
             raise VisibilityError(
                 f"points {np.flatnonzero(Z <= MIN_DEPTH).tolist()} are behind the camera"
             )
-        return _point_jacobian(self.K[:2, :2], self.rotation, pc, p - o)
+        return _point_jacobian(self.K, self.rotation, pc, p - o)
 
     def look_at_pose(self) -> pin.SE3:
         """The pose as ``pin.SE3``."""
         return pin.SE3(self.world_T_camera)
 
 
-def _point_jacobian(K2: FloatArray, R: FloatArray, pc: FloatArray, r: FloatArray) -> FloatArray:
-    """Unchecked core of :meth:`Camera.point_jacobian`; r = p - o in world axes."""
-    Z = pc[:, 2]
-    inv_z = 1.0 / Z
-    m = pc.shape[0]
-    # d(x, y)/d(p_cam) = (1/Z) [[1, 0, -x], [0, 1, -y]]
-    L = np.zeros((m, 2, 3))
-    L[:, 0, 0] = inv_z
-    L[:, 1, 1] = inv_z
-    L[:, :, 2] = -pc[:, :2] * (inv_z * inv_z)[:, None]
-    A = np.einsum("ij,mjk,lk->mil", K2, L, R)  # (m, 2, 3): pixel / world displacement
-    out = np.empty((m, 2, 6))
-    out[:, :, :3] = A
-    # Row i of A (-[r]x) is r x a_i, since a . (e_k x r) = e_k . (r x a).
-    out[:, :, 3:] = np.cross(r[:, None, :], A)
+def pinhole_pixels(
+    points_camera: FloatArray, K: FloatArray, distortion: FloatArray | None = None
+) -> FloatArray:
+    """Pixels (..., m, 2) [px] of camera-frame points (..., m, 3) [m]: the one numpy pinhole.
+
+    ``K (x_d, y_d, 1)`` with ``(x, y) = (X/Z, Y/Z)`` through the lens when ``distortion``
+    (OpenCV's 5 coefficients, for (m, 3) points) is given. ``K`` is (3, 3), or stacked
+    (c, 3, 3) for points (c, m, 3) of c cameras. Inputs unchecked (hot path): depths at or
+    below zero give meaningless (or inf/NaN) pixels.
+    """
+    xy = points_camera[..., :2] / points_camera[..., 2:3]
+    if distortion is not None:
+        xy = distort_normalized(xy, distortion)
+    return np.matmul(xy, np.swapaxes(K[..., :2, :2], -1, -2)) + K[..., None, :2, 2]
+
+
+def pixel_rates(
+    pixels: FloatArray,
+    depths: FloatArray,
+    pixel_rows: FloatArray,
+    principal_points: FloatArray,
+    optical_axes: FloatArray,
+) -> FloatArray:
+    r"""Pixel velocity per world displacement of the point, (..., 2, 3) [px/m], pinhole.
+
+    :math:`(M - d\, r_3^\top)/Z` with :math:`M = K_{2\times2} R^\top_{[0:2]}`
+    (``pixel_rows``, (..., 2, 3)), d the pixel (``pixels``, (..., 2)) minus the principal
+    point (``principal_points``, (..., 2)), :math:`r_3` the optical axis in the world
+    (``optical_axes``, (..., 3)) and Z the depth (``depths``, (...)): the classic interaction
+    matrix, without forming it in the camera frame. Leading axes broadcast (points, cameras).
+    """
+    d = pixels - principal_points
+    return (pixel_rows - d[..., :, None] * optical_axes[..., None, :]) * (1.0 / depths)[
+        ..., None, None
+    ]
+
+
+def point_twist_map(offsets: FloatArray) -> FloatArray:
+    r"""The map :math:`[I_3 \mid -[r]_\times]`, (m, 3, 6): velocity of a point at offset
+    r (``offsets``, (m, 3) [m]) from the tool origin per tool screw (v, w).
+
+    The 3x6 map is affine in r: built as one product, ``r @ _TWIST_MAP + _TWIST_OFFSET``.
+    """
+    m = offsets.shape[0]
+    out: FloatArray = (offsets @ _TWIST_MAP + _TWIST_OFFSET).reshape(m, 3, 6)
     return out
+
+
+def screw_jacobian(rates: FloatArray, offsets: FloatArray) -> FloatArray:
+    """Image Jacobian per point w.r.t. the tool screw (v, w), (m, k, 6): pixel ``rates``
+    (m, k, 3) [px/m] (k = 2 rows per camera) times :func:`point_twist_map` of the points'
+    ``offsets`` (m, 3) [m] from the tool origin."""
+    out: FloatArray = np.matmul(rates, point_twist_map(offsets))
+    return out
+
+
+def _point_jacobian(K: FloatArray, R: FloatArray, pc: FloatArray, r: FloatArray) -> FloatArray:
+    """Unchecked core of :meth:`Camera.point_jacobian`; r = p - o in world axes."""
+    pixels = pinhole_pixels(pc, K)
+    rates = pixel_rates(pixels, pc[:, 2], K[:2, :2] @ R.T[:2], K[:2, 2], R[:, 2])
+    return screw_jacobian(rates, r)
+
+
+# vec([I | -[r]x]) = r @ _TWIST_MAP + _TWIST_OFFSET (row-major 3x6), with
+# -[r]x = [[0, r3, -r2], [-r3, 0, r1], [r2, -r1, 0]].
+_TWIST_MAP = np.zeros((3, 18))
+for _row, _col, _src, _sign in (
+    (0, 1, 2, 1.0),
+    (0, 2, 1, -1.0),
+    (1, 0, 2, -1.0),
+    (1, 2, 0, 1.0),
+    (2, 0, 1, 1.0),
+    (2, 1, 0, -1.0),
+):
+    _TWIST_MAP[_src, 6 * _row + 3 + _col] = _sign
+_TWIST_OFFSET = np.hstack([np.eye(3), np.zeros((3, 3))]).reshape(-1)
 
 
 def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> pin.SE3:

@@ -16,7 +16,7 @@ from .._checks import as_array, as_feature_vector, as_points
 from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
-from .camera import Camera
+from .camera import Camera, pinhole_pixels, pixel_rates, screw_jacobian
 from .epipolar import fundamental_matrix
 
 CameraName = Literal["left", "right"]
@@ -72,7 +72,7 @@ class StereoRig:
         # Stacked per-camera data so one vectorised pass serves both cameras.
         self._R = np.stack([left.rotation, right.rotation])  # (2, 3, 3)
         self._C = np.stack([left.center, right.center])  # (2, 3)
-        self._K2 = np.stack([left.K[:2, :2], right.K[:2, :2]])  # (2, 2, 2)
+        self._K = np.stack([left.K, right.K])  # (2, 3, 3)
         self.principal_points = np.stack([left.K[:2, 2], right.K[:2, 2]])
         """(2, 2) principal point (c_x, c_y) of the left and right camera [px]."""
         # Projection of both cameras in one product: H = p @ lin + off, (m, 6).
@@ -140,10 +140,7 @@ class StereoRig:
         return self._pixels(pc).transpose(1, 0, 2).reshape(-1)
 
     def _pixels(self, pc: FloatArray) -> FloatArray:
-        xy = pc[:, :, :2] / pc[:, :, 2:3]
-        return (
-            np.matmul(xy, self._K2.transpose(0, 2, 1)) + self.principal_points[:, None, :]
-        )  # (2, m, 2)
+        return pinhole_pixels(pc, self._K)  # (2, m, 2)
 
     def image_jacobian(self, points_world: ArrayLike, tool_origin: ArrayLike) -> FloatArray:
         """Image Jacobian (4m, 6) w.r.t. the tool screw (v, w), world-aligned at ``tool_origin``."""
@@ -168,13 +165,9 @@ class StereoRig:
         Z = H[:, :, 2]
         if check and not _min(Z, axis=None) > MIN_DEPTH:
             check_depths(Z.T)
-        inv_z = 1.0 / Z
-        pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
+        pix = H[:, :, :2] * (1.0 / Z)[:, :, None]  # (m, 2, 2)
         # (m, 2 cameras, 2 rows, 3): pixel velocity per world displacement of the point
-        A = (
-            self.pixel_rows
-            - (pix - self.principal_points)[:, :, :, None] * self.optical_axes[:, None, :]
-        ) * inv_z[:, :, None, None]
+        A = pixel_rates(pix, Z, self.pixel_rows, self.principal_points, self.optical_axes)
         return PointImages(pix, Z, A)
 
     def features_and_jacobian(
@@ -184,9 +177,8 @@ class StereoRig:
         the pixel rates of :meth:`project_with_rates` times the point's twist map."""
         m = points_world.shape[0]
         pix, Z, A = self.project_with_rates(points_world, check)
-        # A point moves by [I | -[r]x] T; that 3x6 map is affine in r = p - o.
-        W = ((points_world - tool_origin) @ _TWIST_MAP + _TWIST_OFFSET).reshape(m, 3, 6)
-        J = np.matmul(A.reshape(m, 4, 3), W)
+        # A point moves by [I | -[r]x] T with r = p - o.
+        J = screw_jacobian(A.reshape(m, 4, 3), points_world - tool_origin)
         return FeaturesAndJacobian(pix.reshape(-1), J.reshape(-1, 6), Z.T)
 
     def in_images(self, s: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
@@ -230,19 +222,6 @@ class StereoRig:
         return X[:, :3] / X[:, 3:4]
 
 
-# vec([I | -[r]x]) = r @ _TWIST_MAP + _TWIST_OFFSET (row-major 3x6), with
-# -[r]x = [[0, r3, -r2], [-r3, 0, r1], [r2, -r1, 0]].
-_TWIST_MAP = np.zeros((3, 18))
-for _row, _col, _src, _sign in (
-    (0, 1, 2, 1.0),
-    (0, 2, 1, -1.0),
-    (1, 0, 2, -1.0),
-    (1, 2, 0, 1.0),
-    (2, 0, 1, 1.0),
-    (2, 1, 0, -1.0),
-):
-    _TWIST_MAP[_src, 6 * _row + 3 + _col] = _sign
-_TWIST_OFFSET = np.hstack([np.eye(3), np.zeros((3, 3))]).reshape(-1)
 _min = np.minimum.reduce
 
 

@@ -42,6 +42,7 @@ from ..exceptions import (
     TargetNotSetError,
     UnknownNameError,
 )
+from ..geometry.camera import point_twist_map
 from ..geometry.epipolar import check_gradient_rank, gradient_operator
 from ..geometry.stereo import StereoRig, camera_rows
 from ..laws.output import ControlOutput, CycleInfo
@@ -108,12 +109,7 @@ class ToolPointsModel:
         self.tool_frame = tool_frame
         self.points_tool = t.copy()
         self.m = m = t.shape[0]
-        wt = np.zeros((m, 3, 6))
-        wt[:, :, :3] = np.eye(3)
-        wt[:, 0, 4], wt[:, 0, 5] = t[:, 2], -t[:, 1]  # -[t]x, row by row
-        wt[:, 1, 3], wt[:, 1, 5] = -t[:, 2], t[:, 0]
-        wt[:, 2, 3], wt[:, 2, 4] = t[:, 1], -t[:, 0]
-        self.twist_rows = wt.reshape(3 * m, 6)
+        self.twist_rows = point_twist_map(t).reshape(3 * m, 6)
         """(3m, 6) [I | -[t_i]x] stacked: body velocity of each point per body twist."""
         self._model: pin.Model | None = None
         self._frame_id = -1

@@ -6,6 +6,8 @@ and are reused by everything that needs them in that cycle.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
@@ -13,6 +15,9 @@ from numpy.typing import ArrayLike
 from .._checks import as_array, fast_vector
 from .._types import FloatArray
 from ..exceptions import RobotConfigError
+
+if TYPE_CHECKING:
+    from ..geometry.stereo import FeaturesAndJacobian, StereoRig
 
 
 class KinematicState:
@@ -83,6 +88,35 @@ class KinematicState:
     def points_world(self, points_tool: FloatArray) -> FloatArray:
         """Tool-fixed points (m, 3) expressed in the world at the last update [m]."""
         return points_tool @ self.tool_rotation.T + self.tool_position
+
+    def image_jacobian(
+        self, rig: StereoRig, points_tool: FloatArray, check: bool = False
+    ) -> FeaturesAndJacobian:
+        """Features (4m,) [px] and image Jacobian (4m, 6) w.r.t. the tool screw (v, w),
+        world-aligned at the tool origin, of tool-fixed points at the last update.
+
+        Args:
+            rig: The stereo rig the points are seen by.
+            points_tool: (m, 3) points in the tool frame [m] (unchecked: hot path).
+            check: Raise :class:`~constrained_servo.exceptions.VisibilityError` for a point
+                behind a camera.
+        """
+        return rig.features_and_jacobian(self.points_world(points_tool), self.tool_position, check)
+
+    def joint_image_jacobian(self, rig: StereoRig, points_tool: FloatArray) -> FloatArray:
+        """The joint-space image Jacobian J(s) J_tool(q), (4m, nv) [px/rad], at the last
+        update: the one place that product is formed (see :meth:`image_jacobian`)."""
+        out: FloatArray = self.image_jacobian(rig, points_tool).jacobian @ self.tool_jacobian
+        return out
+
+    def image_motion(self, rig: StereoRig, points_tool: FloatArray, qdot: FloatArray) -> FloatArray:
+        """ds/dt = J(s) (J_tool(q) qdot) (4m,) [px/s] of a joint velocity ``qdot``
+        [rad/s] at the last update (the tool screw first: cheaper than
+        :meth:`joint_image_jacobian` times qdot)."""
+        out: FloatArray = self.image_jacobian(rig, points_tool).jacobian @ (
+            self.tool_jacobian @ qdot
+        )
+        return out
 
     def integrate(self, q: FloatArray, qdot: FloatArray, dt: float) -> FloatArray:
         """q advanced by qdot over dt [s] on the configuration manifold."""

@@ -28,11 +28,7 @@ if TYPE_CHECKING:
 def image_motion(controller: StereoServoController, qdot: FloatArray) -> FloatArray:
     """ds/dt [px/s] that ``qdot`` [rad/s] causes, by the controller's model at its last
     kinematics (the rig it believes, its control points)."""
-    kin = controller.kin
-    fj = controller.rig.features_and_jacobian(
-        kin.points_world(controller.points_tool), kin.tool_position, check=False
-    )
-    return fj.jacobian @ (kin.tool_jacobian @ qdot)
+    return controller.kin.image_motion(controller.rig, controller.points_tool, qdot)
 
 
 class MotionIntegral:

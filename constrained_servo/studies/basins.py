@@ -50,6 +50,7 @@ from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..controller.stall import STALL_CYCLES, STALL_STRIDE
 from ..exceptions import ConstrainedServoError, InvalidInputError, SingularTaskError
+from ..geometry.camera import pinhole_pixels
 from ..geometry.stereo import StereoRig
 from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import REACHED_3D_M, REACHED_PX
@@ -416,8 +417,8 @@ def pose_fit_check(
 
     def residual(x: FloatArray) -> FloatArray:
         pc = cam.to_camera(world(x))
-        z = np.maximum(pc[:, 2], 1e-6)
-        uv = (pc[:, :2] / z[:, None]) @ cam.K[:2, :2].T + cam.K[:2, 2]
+        pc[:, 2] = np.maximum(pc[:, 2], 1e-6)
+        uv = pinhole_pixels(pc, cam.K)
         out: FloatArray = (uv - uv_goal).ravel()
         return out
 

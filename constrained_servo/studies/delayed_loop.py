@@ -146,11 +146,8 @@ def delayed_servo(
                 s_meas = held + np.sum([inc for _, inc in increments], axis=0)
         out = controller.compute(q, s_meas, s_goal)
         if predict:
-            ck = controller.kin
-            fj = controller.rig.features_and_jacobian(
-                ck.points_world(controller.points_tool), ck.tool_position, check=False
-            )
-            increments.append((t, fj.jacobian @ (ck.tool_jacobian @ out.qdot) * dt))
+            ds = controller.kin.image_motion(controller.rig, controller.points_tool, out.qdot)
+            increments.append((t, ds * dt))
         q = q + out.qdot * dt
         if np.linalg.norm(e) > 1e5:  # diverged far out of the images: stop early
             break

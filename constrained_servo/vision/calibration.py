@@ -32,7 +32,7 @@ from scipy.optimize import least_squares
 from .._checks import as_array
 from .._types import FloatArray
 from ..exceptions import CalibrationError, InvalidInputError
-from ..geometry.camera import Camera, distort_normalized
+from ..geometry.camera import Camera, pinhole_pixels
 from ..geometry.stereo import StereoRig
 from .fundamental import normalise_fundamental
 from .tags import FAMILIES, as_grey_image, dictionary
@@ -619,10 +619,7 @@ def refine_rig(
         for c, i, v in obs:
             T = cams[c] @ W[i] @ tb
             p = v.object_points @ T[:3, :3].T + T[:3, 3]
-            xy = p[:, :2] / p[:, 2:3]
-            if np.any(Dx[c]):
-                xy = distort_normalized(xy, Dx[c])
-            uv = xy @ Kx[c][:2, :2].T + Kx[c][:2, 2]
+            uv = pinhole_pixels(p, Kx[c], Dx[c] if np.any(Dx[c]) else None)
             out.append((uv - v.image_points).ravel())
         return np.concatenate(out)
 

@@ -11,7 +11,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._types import FloatArray
 from ..exceptions import InvalidInputError
-from ..geometry.camera import Camera
+from ..geometry.camera import Camera, pinhole_pixels
 
 
 def check_depth(depth: float) -> float:
@@ -168,9 +168,10 @@ def view_pixels(
     r /= np.linalg.norm(r)
     u = np.cross(r, f)
     p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3) - e
-    x, y, z = p @ r, p @ u, p @ f
+    pc = p @ np.column_stack([r, -u, f])  # optical frame: x right, y down, z forward
     focal = 0.5 * height / np.tan(0.5 * np.radians(fov_deg))
+    K = np.array([[focal, 0.0, 0.5 * width], [0.0, focal, 0.5 * height], [0.0, 0.0, 1.0]])
     with np.errstate(divide="ignore", invalid="ignore"):
-        px = np.column_stack([0.5 * width + focal * x / z, 0.5 * height - focal * y / z])
-    px[z <= 1e-9] = np.nan
+        px = pinhole_pixels(pc, K)
+    px[pc[:, 2] <= 1e-9] = np.nan
     return px
