@@ -54,6 +54,12 @@ class ControlStatus(str, Enum):
     def __str__(self) -> str:
         return self.value
 
+    @property
+    def is_stop(self) -> bool:
+        """Whether the cycle stopped the arm for a reason of its own (a ``stopped-*`` status:
+        under-constrained, no points, stale features, camera fault, desync)."""
+        return self.value.startswith("stopped-")
+
 
 class _CycleFields(NamedTuple):
     """The fields of :class:`CycleInfo` (a NamedTuple cannot override tuple's protocol)."""

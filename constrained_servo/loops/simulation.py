@@ -22,6 +22,7 @@ from .._types import FloatArray
 from ..controller.controller import ControlOutput, StereoServoController
 from ..exceptions import InvalidInputError, VisibilityError
 from ..geometry.stereo import StereoRig
+from ..laws.output import ControlStatus
 from ..laws.reference import AdaptiveGain, Law
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
@@ -99,7 +100,7 @@ class Trace:
         """Whether the run ended with its law stalled at a stationary point away from the goal
         (the last cycle's status 'stalled', see :mod:`constrained_servo.controller.stall`)."""
         status = self.extra.get("status", [])
-        return bool(status) and status[-1] == "stalled"
+        return bool(status) and status[-1] == ControlStatus.STALLED
 
     @property
     def stall_time_s(self) -> float:
@@ -109,7 +110,7 @@ class Trace:
         if not self.stalled:
             return float("nan")
         k = len(status) - 1
-        while k > 0 and status[k - 1] == "stalled":
+        while k > 0 and status[k - 1] == ControlStatus.STALLED:
             k -= 1
         return k * self.dt
 

@@ -32,7 +32,12 @@ from .problem import QPProblem
 from .tasks import SecondaryTask, make_task
 
 #: What a cycle reports in ``info["status"]``.
-STATUSES: tuple[str, ...] = ("ok", "stage1-only", "closed-form-fallback", "zero-fallback")
+STATUSES: tuple[ControlStatus, ...] = (
+    ControlStatus.OK,
+    ControlStatus.STAGE1_ONLY,
+    ControlStatus.CLOSED_FORM_FALLBACK,
+    ControlStatus.ZERO_FALLBACK,
+)
 
 Fallback = Callable[[], FloatArray]
 
@@ -335,7 +340,7 @@ class QPLaw:
         ):
             self._warn_relaxed(cyc)
         t0 = time.perf_counter()
-        status, cause = "ok", ""
+        status, cause = ControlStatus.OK, ""
         try:
             x = (stage1 or self._stage1)(cyc)
         except SolverError as err:
@@ -346,14 +351,15 @@ class QPLaw:
         else:
             if self._stage2 is not None:
                 if time.perf_counter() - t0 > self.stage_budget:
-                    status, cause = "stage1-only", "stage 1 spent the stage's time budget"
+                    status = ControlStatus.STAGE1_ONLY
+                    cause = "stage 1 spent the stage's time budget"
                 else:
                     try:
                         x = self._stage2_from(cyc, x)
                     except SolverError as err:
                         if self.options.on_failure == "raise":
                             raise
-                        status, cause = "stage1-only", f"stage 2: {err}"
+                        status, cause = ControlStatus.STAGE1_ONLY, f"stage 2: {err}"
                         self.warn_once(
                             f"stage2:{type(err).__name__}",
                             f"QP law: stage 2 failed ({err}); commanding the stage-1 "
@@ -366,8 +372,8 @@ class QPLaw:
         info = CycleInfo(
             active_limits=active.tolist(),
             solve_time_s=solve_time,
-            qp_fallback=status != "ok",
-            status=ControlStatus(status),
+            qp_fallback=status is not ControlStatus.OK,
+            status=status,
             fallback_cause=cause,
             over_budget=solve_time > self.time_budget,
         )
@@ -375,7 +381,7 @@ class QPLaw:
 
     def _fall_back(
         self, cyc: CycleQP, fallback: Fallback | None, err: SolverError
-    ) -> tuple[FloatArray, str]:
+    ) -> tuple[FloatArray, ControlStatus]:
         prob = cyc.problem
         lb, ub = prob.lb, prob.ub
         kind = "data" if isinstance(err, UnsafeQPDataError) else type(err).__name__
@@ -389,7 +395,7 @@ class QPLaw:
                     )
                     if lb is not None and ub is not None:
                         v = np.minimum(np.maximum(v, lb), ub)
-                    return v, "closed-form-fallback"
+                    return v, ControlStatus.CLOSED_FORM_FALLBACK
             except CompiledSolveFailed:
                 raise  # a compiled cycle: the numpy law redoes it with its own fallback
             except ConstrainedServoError:
@@ -398,7 +404,7 @@ class QPLaw:
         zero = self._zero.copy()
         if lb is not None and ub is not None and np.isfinite(lb.sum() + ub.sum()):
             zero = np.minimum(np.maximum(zero, lb), ub)  # a state outside its limits moves back
-        return zero, "zero-fallback"
+        return zero, ControlStatus.ZERO_FALLBACK
 
     def _strict(self, cyc: CycleQP, x: FloatArray) -> FloatArray:
         """x inside the URDF limits exactly in floating point (the QP's margin aside)."""

@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 
 from .._types import FloatArray
 from ..exceptions import LogFormatError, OutputPathError
+from ..laws.output import ControlStatus
 from .interfaces import JointReading, StampedStereoFrame
 from .runner import CycleRecord, Features, ServoRunner
 
@@ -568,8 +569,8 @@ def replay(
             run.q[k],
             f,
             float(run.now[k]),
-            status == "stopped-camera-fault",
-            status == "stopped-desync",
+            status == ControlStatus.STOPPED_CAMERA_FAULT,
+            status == ControlStatus.STOPPED_DESYNC,
         )
         out[k] = res.qdot
         statuses_equal += res.status.value == status

@@ -42,7 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError
-from ..laws.output import ControlOutput
+from ..laws.output import ControlOutput, ControlStatus
 from ..robot.setup import RobotSetup
 from ..servo import (
     Features,
@@ -537,7 +537,7 @@ class ServoRunner:
             misses=rate.misses,
             frames=mon.frames,
             drops=mon.drops,
-            stops={k: v for k, v in statuses.items() if k.startswith("stopped")},
+            stops={k: v for k, v in statuses.items() if ControlStatus(k).is_stop},
             statuses=statuses,
             duration_s=duration,
             rate_hz=1.0 / self.period,

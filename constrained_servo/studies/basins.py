@@ -52,6 +52,7 @@ from ..controller.stall import STALL_CYCLES, STALL_STRIDE
 from ..exceptions import ConstrainedServoError, InvalidInputError, SingularTaskError
 from ..geometry.camera import pinhole_pixels
 from ..geometry.stereo import StereoRig
+from ..laws.output import ControlStatus
 from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import REACHED_3D_M, REACHED_PX
 from ..robot.setup import RobotSetup
@@ -344,7 +345,7 @@ def servo_outcome(
     if noisy:
         rng = rng if rng is not None else np.random.default_rng(0)
         s_goal = s_goal + rng.normal(0.0, goal_noise_px, s_goal.shape)
-    q, quiet, status, k = q_start.copy(), 0, "ok", 0
+    q, quiet, status, k = q_start.copy(), 0, ControlStatus.OK, 0
     outcome = ""
     for k in range(steps):  # noqa: B007
         pts = points(q)
@@ -359,14 +360,15 @@ def servo_outcome(
         except SingularTaskError:
             outcome = "singular"
             break
-        status = str(out.status)
-        if status == "stopped-underconstrained":
+        status = out.status
+        if status is ControlStatus.STOPPED_UNDERCONSTRAINED:
             outcome = "singular"
             break
         q_next = pin.integrate(model, q, out.qdot * ctrl.dt)
         quiet = quiet + 1 if np.max(np.abs(q_next - q)) < 1e-7 else 0
         q = q_next
-        if not noisy and (quiet >= 3 + STALL_CYCLES + STALL_STRIDE or status == "stalled"):
+        stalled = status is ControlStatus.STALLED
+        if not noisy and (quiet >= 3 + STALL_CYCLES + STALL_STRIDE or stalled):
             break
     pts = points(q)
     err3 = float(np.linalg.norm(pts - goal_pts, axis=1).mean())
@@ -374,7 +376,7 @@ def servo_outcome(
         rms = rms_pixel_error(rig.features(pts, check=False) - s_goal)
         if err3 <= REACHED_3D_M and rms <= REACHED_PX:
             outcome = "reached"
-        elif status == "stalled":
+        elif status is ControlStatus.STALLED:
             outcome = "stalled"
         else:
             outcome = "unsettled"

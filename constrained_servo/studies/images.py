@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from .._types import FloatArray
 from ..exceptions import ConstrainedServoError, InvalidInputError, LoopAbortedError
 from ..geometry.stereo import StereoRig
+from ..laws.output import ControlStatus
 from ..laws.reference import AdaptiveGain
 from ..loops.metrics import rms_pixel_error
 from ..loops.simulation import REACHED_3D_M, REACHED_PX
@@ -331,9 +332,9 @@ def run_law(
     idx = own_features(law, len(pts))
     s_true = world.rig.features(pts, check=False)
     status = watch.status[:n]
-    stalled = status[-1] == "stalled"
+    stalled = status[-1] == ControlStatus.STALLED
     stall_k = n - 1
-    while stalled and stall_k > 0 and status[stall_k - 1] == "stalled":
+    while stalled and stall_k > 0 and status[stall_k - 1] == ControlStatus.STALLED:
         stall_k -= 1
     err3 = float(np.linalg.norm(pts - goal_points, axis=1).mean())
     reached = bool(err3 <= REACHED_3D_M and rms_pixel_error(s_true - measure.goal) <= REACHED_PX)

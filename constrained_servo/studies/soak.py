@@ -27,7 +27,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..laws.output import CycleInfo
+from ..laws.output import ControlStatus, CycleInfo
 
 NAME = "soak"
 FAULTS: tuple[str, ...] = (
@@ -211,10 +211,10 @@ def run_episode(ep: Episode) -> dict[str, Any]:
             info = out.info if out.info is not None else CycleInfo()
             if info.get("qp_fallback"):
                 res["fallback_cycles"] += 1
-                res["zero_fallback_cycles"] += info.get("status") == "zero-fallback"
+                res["zero_fallback_cycles"] += info.get("status") == ControlStatus.ZERO_FALLBACK
             if "gate" in info:
                 res["gate_fired"] = True
-            if st.startswith("stopped"):
+            if out.status.is_stop:
                 stopped += 1
             qd = out.qdot
             if not np.all(np.isfinite(qd)):
