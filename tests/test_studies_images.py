@@ -205,7 +205,7 @@ def test_reached_and_all_runs_differ_when_some_runs_do_not_reach():
             0,
             "detected",
             {
-                "left": _outcome(1e-3 if i % 2 else 8e-3, "reached" if i % 2 else "settled away"),
+                "left": _outcome(1e-3 if i % 2 else 8e-3, "reached" if i % 2 else "settled elsewhere"),
                 "right": _outcome(1e-3),
                 "stereo": _outcome(5e-4),
             },
@@ -218,7 +218,7 @@ def test_reached_and_all_runs_differ_when_some_runs_do_not_reach():
     left = d["laws"]["left"]
     assert left["mean_3d_error_m"] == pytest.approx(4.5e-3)
     assert left["reached_mean_3d_error_m"] == pytest.approx(1e-3)
-    assert left["reached_runs"] == 2 and left["outcomes"]["settled away"] == 0.5
+    assert left["reached_runs"] == 2 and left["outcomes"]["settled elsewhere"] == 0.5
 
 
 @pytest.mark.parametrize(

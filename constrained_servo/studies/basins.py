@@ -60,11 +60,18 @@ from . import ci_figures
 from . import verdicts as vd
 from .common import robot
 from .framework import Claim, Context, Option, declare
+from .outcomes import Outcome
 from .report import Report
 
 LAWS = ("left", "right", "stereo", "constrained", "qp")
 JACOBIANS = ("current", "desired", "mean")
-OUTCOMES = ("reached", "stalled", "left-image", "singular", "unsettled")
+OUTCOMES = (
+    Outcome.REACHED,
+    Outcome.STALLED,
+    Outcome.LEFT_IMAGE,
+    Outcome.SINGULAR,
+    Outcome.UNSETTLED,
+)
 #: Displacement kinds and the largest magnitude of each ([deg] for rotations, [m] for depth).
 KINDS = {"rz": 180.0, "rx": 180.0, "tz": 0.5}
 KIND_TEXT = {
@@ -107,7 +114,7 @@ STALL_VERDICTS = (SECOND_POSE, LOCAL_MINIMUM, NOT_MINIMUM)
 #: Monocular outcomes whose end pose is checked against the global pose fit (unsettled runs
 #: only when they ended at rest, before the cycle cap: a second solution does), and the
 #: summary keys' prefix of each.
-CHECKED_OUTCOMES = {"stalled": "stall", "unsettled": "unsettled"}
+CHECKED_OUTCOMES = {Outcome.STALLED: "stall", Outcome.UNSETTLED: "unsettled"}
 #: Practical margin of "two cameras servo more reliably than one": a difference of
 #: reached fractions below 0.05 (5 pairs in 100) is no difference.
 REACHED_MARGIN = 0.05
@@ -183,7 +190,7 @@ def classify_end_pose(stall_rms_px: float, global_rms_px: float, stays: bool) ->
 class RunOutcome(NamedTuple):
     """One law with one Jacobian on one pair."""
 
-    outcome: str
+    outcome: Outcome
     error_3d_m: float
     steps: int
     check: StallCheck | None
@@ -322,7 +329,7 @@ def servo_outcome(
     goal_noise_px: float = 0.0,
     noise_px: float = 0.0,
     rng: np.random.Generator | None = None,
-) -> tuple[str, float, int, FloatArray]:
+) -> tuple[Outcome, float, int, FloatArray]:
     """Run one law from q_start to q_goal: (outcome, final 3-D error [m], cycles, final q).
 
     With noise (Gaussian on s* once [px], on s every cycle [px], drawn from ``rng``) every
@@ -346,11 +353,11 @@ def servo_outcome(
         rng = rng if rng is not None else np.random.default_rng(0)
         s_goal = s_goal + rng.normal(0.0, goal_noise_px, s_goal.shape)
     q, quiet, status, k = q_start.copy(), 0, ControlStatus.OK, 0
-    outcome = ""
+    outcome: Outcome | None = None
     for k in range(steps):  # noqa: B007
         pts = points(q)
         if not _visible_now(rig, pts):
-            outcome = "left-image"
+            outcome = Outcome.LEFT_IMAGE
             break
         s = rig.features(pts, check=False)
         if noise_px > 0:
@@ -358,11 +365,11 @@ def servo_outcome(
         try:
             out = ctrl.compute(q, s, s_goal)
         except SingularTaskError:
-            outcome = "singular"
+            outcome = Outcome.SINGULAR
             break
         status = out.status
         if status is ControlStatus.STOPPED_UNDERCONSTRAINED:
-            outcome = "singular"
+            outcome = Outcome.SINGULAR
             break
         q_next = pin.integrate(model, q, out.qdot * ctrl.dt)
         quiet = quiet + 1 if np.max(np.abs(q_next - q)) < 1e-7 else 0
@@ -372,14 +379,14 @@ def servo_outcome(
             break
     pts = points(q)
     err3 = float(np.linalg.norm(pts - goal_pts, axis=1).mean())
-    if not outcome:
+    if outcome is None:
         rms = rms_pixel_error(rig.features(pts, check=False) - s_goal)
         if err3 <= REACHED_3D_M and rms <= REACHED_PX:
-            outcome = "reached"
+            outcome = Outcome.REACHED
         elif status is ControlStatus.STALLED:
-            outcome = "stalled"
+            outcome = Outcome.STALLED
         else:
-            outcome = "unsettled"
+            outcome = Outcome.UNSETTLED
     return outcome, err3, k + 1, q
 
 
@@ -505,7 +512,7 @@ def run_weak(
                     setup, ctrl, qs, qg, task.steps, WEAK_GOAL_NOISE_PX, WEAK_NOISE_PX, noise
                 )
             except ConstrainedServoError:
-                outcome, err3, k = "singular", math.nan, 0
+                outcome, err3, k = Outcome.SINGULAR, math.nan, 0
             runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, k, None)
     return runs, n
 
@@ -535,11 +542,11 @@ def run_pair(task: BasinTask) -> BasinOutcome:
             try:
                 outcome, err3, n, q_end = servo_outcome(setup, ctrl, qs, qg, task.steps)
             except ConstrainedServoError:
-                outcome, err3, n, q_end = "singular", math.nan, 0, qs
+                outcome, err3, n, q_end = Outcome.SINGULAR, math.nan, 0, qs
             check = None
             at_rest = n < task.steps  # stopped early: quiet, or the stall report
             if law in ("left", "right") and (
-                outcome == "stalled" or (outcome == "unsettled" and at_rest)
+                outcome == Outcome.STALLED or (outcome == Outcome.UNSETTLED and at_rest)
             ):
                 check = pose_fit_check(setup, law, q_end, qg, rng)
             runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, n, check)
@@ -624,7 +631,7 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
                 for outcome, pre in CHECKED_OUTCOMES.items():
                     checks = [x.check for x in outs if x.check is not None and x.outcome == outcome]
                     cell.update(check_counts(checks, pre))
-                reached = [x.error_3d_m for x in outs if x.outcome == "stalled"]
+                reached = [x.error_3d_m for x in outs if x.outcome == Outcome.STALLED]
                 cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
                 cells.append(cell)
     found = [r for r in results if r.found]
@@ -672,8 +679,8 @@ def paired_reached(ctx: Context, results: list[BasinOutcome]) -> list[dict[str, 
             for mono in ("left", "right"):
                 ks, km = f"stereo/{jac}", f"{mono}/{jac}"
                 both = [r for r in mine if ks in r.runs and km in r.runs]
-                st = [r.runs[ks].outcome == "reached" for r in both]
-                mo = [r.runs[km].outcome == "reached" for r in both]
+                st = [r.runs[ks].outcome == Outcome.REACHED for r in both]
+                mo = [r.runs[km].outcome == Outcome.REACHED for r in both]
                 out.append(
                     {
                         "level": lv,
@@ -700,7 +707,7 @@ def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome])
             errs = {}
             for law in WEAK_LAWS:
                 outs = [r.runs[f"{law}/{jac}"] for r in mine]
-                p, lo, hi = wilson(sum(o.outcome == "reached" for o in outs), len(outs))
+                p, lo, hi = wilson(sum(o.outcome == Outcome.REACHED for o in outs), len(outs))
                 cell[f"{law}_reached"], cell[f"{law}_reached_ci95"] = p, [lo, hi]
                 errs[law] = np.array([o.error_3d_m for o in outs])
                 st.with_ci(cell, f"{law}_error_3d_m", st.mean_ci(errs[law], ctx.seed + li + ji))

@@ -39,6 +39,7 @@ from .framework import (
     steps_option,
 )
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
+from .outcomes import Outcome
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
 from .trials import (
@@ -146,7 +147,7 @@ class PairOutcome(NamedTuple):
     """RMS Sampson distance of s* to the controller's epipolar manifold [px]."""
     failures: dict[str, str]
     traces: dict[str, Trace] | None
-    outcome: dict[str, str] | None = None
+    outcome: dict[str, Outcome] | None = None
     """How each law's run ended (:data:`~constrained_servo.studies.trials.OUTCOMES`)."""
 
 
@@ -259,7 +260,7 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
         )
         row["outcomes"] = {
             law: outcome_fractions(
-                [(r.outcome or {}).get(law, "unsettled") for r in rs],
+                [(r.outcome or {}).get(law, Outcome.UNSETTLED) for r in rs],
                 es if law == "stereo" else ec,
                 ctx.seed + 10 * k + 7,
             )

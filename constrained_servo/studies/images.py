@@ -9,7 +9,7 @@ that see every tag with a margin at start and goal) times ``--seeds`` seeds of t
 noise (Gaussian grey levels on every pixel). Every run lasts until it settles (the control
 points' net speed over ``--settle-window`` below ``--settle-speed``) or the cap
 ``--duration``; each run is classified reached (at the goal: <= 5 mm and <= 2 px), stalled
-(the controller's 'stalled' report), settled away (settled elsewhere) or unsettled (moving at
+(the controller's 'stalled' report), settled elsewhere or unsettled (moving at
 the cap).
 
 Conditions: **detected** (the features as detected) and **paper** (the paper's error model:
@@ -49,6 +49,7 @@ from . import figures, stats
 from .common import robot
 from .framework import Claim, Context, Option, declare
 from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO
+from .outcomes import SETTLING_OUTCOMES, Outcome, classify
 from .report import Report
 from .rigs import generate_rigs, with_rig
 from .smoothness import screw_measures
@@ -90,8 +91,8 @@ EXTRAS = {
     "adaptive": "adaptive gain shared by the laws",
     "dim": f"dim light ({DIM_LIGHT:g} of the default)",
 }
-#: Outcome of a run, in the order they are decided.
-OUTCOMES = ("reached", "stalled", "settled away", "unsettled")
+#: Outcome of a run, in the order they are decided (:func:`~.outcomes.classify`).
+OUTCOMES = SETTLING_OUTCOMES
 #: Tags must stay this far inside both images at start and goal [px] (tags are ~50 px wide).
 TAG_MARGIN_PX = 40.0
 #: A position is an outlier when its mean error is this many scaled MADs from the median.
@@ -339,15 +340,7 @@ def run_law(
     err3 = float(np.linalg.norm(pts - goal_points, axis=1).mean())
     reached = bool(err3 <= REACHED_3D_M and rms_pixel_error(s_true - measure.goal) <= REACHED_PX)
     settled = watch.settled_at is not None
-    outcome = (
-        "reached"
-        if reached
-        else "stalled"
-        if stalled
-        else "settled away"
-        if settled
-        else "unsettled"
-    )
+    outcome = classify(reached, bool(stalled), settled)
     screws = np.array(watch.screw[:n])
     # the screw only changes when a frame arrives: measure it at the camera rate
     # and from the first command (no features before the first frame arrives)
@@ -629,7 +622,7 @@ def condition_summary(rs: Sequence[ImageOutcome], laws: Sequence[str], seed: int
         )
         c = cl[law] = clusters(_values(rs, law, "error_3d_m"), positions)
         cr = cl_reached[law] = clusters(
-            _values(rs, law, "error_3d_m", lambda o: o.outcome == "reached"), positions
+            _values(rs, law, "error_3d_m", lambda o: o.outcome == Outcome.REACHED), positions
         )
         s = seed + 10 * k
         _put(e, "mean_3d_error_m", _cluster_ci([c.s1, c.nruns], _mean_of, n, s))
@@ -933,7 +926,7 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
         f"point over {s['settle']['window_s']:g} s below {s['settle']['speed_mm_s']:g} mm/s) or "
         f"{s['duration_cap_s']:g} s; its errors are those at that moment. Outcome: reached "
         f"(<= {1e3 * REACHED_3D_M:g} mm and <= {REACHED_PX:g} px), stalled (the controller's "
-        f"report), settled away, unsettled (moving at the cap). Intervals: 95 % bootstrap "
+        f"report), settled elsewhere, unsettled (moving at the cap). Intervals: 95 % bootstrap "
         f"(BCa) over rig positions, each position carrying all its runs (its seeds share the "
         f"rig and the goal: they are correlated, so runs are not resampled); none for fewer "
         f"than {MIN_BOOTSTRAP_N} positions ('n too small'). The paper's error model: the "

@@ -906,10 +906,7 @@ def _report_outcomes(summary: dict[str, Any], rep: Report) -> None:
     rep.table(
         [
             "law",
-            "reached",
-            "stalled",
-            "settled elsewhere",
-            "unsettled",
+            *(str(k) for k in OUTCOMES),
             "3-D error, all runs [mm]",
             "settled runs [mm]",
             "reached runs [mm]",

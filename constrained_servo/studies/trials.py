@@ -22,6 +22,7 @@ from ..loops.simulation import Trace
 from . import stats
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .loop import final_image_residual, servo
+from .outcomes import SETTLING_OUTCOMES, Outcome, classify
 from .verdicts import wilson
 
 
@@ -94,18 +95,14 @@ class TrialTask:
 
 
 #: How a run ended, decided in this order (:func:`outcome_of_run`).
-OUTCOMES = ("reached", "stalled", "settled elsewhere", "unsettled")
+OUTCOMES = SETTLING_OUTCOMES
 
 
-def outcome_of_run(o: Any) -> str:
+def outcome_of_run(o: Any) -> Outcome:
     """reached / stalled / settled elsewhere / unsettled, decided in that order, of anything
     with ``reached``, ``stalled`` and ``converged`` (a :class:`LawOutcome`, a
     :class:`~constrained_servo.loops.simulation.Trace`)."""
-    if o.reached:
-        return "reached"
-    if o.stalled:
-        return "stalled"
-    return "settled elsewhere" if o.converged else "unsettled"
+    return classify(bool(o.reached), bool(o.stalled), bool(o.converged))
 
 
 def proportion(k: int, n: int) -> stats.Interval:
