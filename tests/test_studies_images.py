@@ -205,7 +205,9 @@ def test_reached_and_all_runs_differ_when_some_runs_do_not_reach():
             0,
             "detected",
             {
-                "left": _outcome(1e-3 if i % 2 else 8e-3, "reached" if i % 2 else "settled elsewhere"),
+                "left": _outcome(
+                    1e-3 if i % 2 else 8e-3, "reached" if i % 2 else "settled elsewhere"
+                ),
                 "right": _outcome(1e-3),
                 "stereo": _outcome(5e-4),
             },
