@@ -9,6 +9,9 @@ from typing import NoReturn
 
 import numpy as np
 
+from .. import _checks
+from .._checks import in_range
+
 
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line usage errors (the full usage is in ``--help``)."""
@@ -52,13 +55,9 @@ def number(
             v = float(text)
         except ValueError as e:
             raise argparse.ArgumentTypeError(f"expected a number{unit_s}, got {text!r}") from e
-        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
-        if not ok:
-            rng = f"{'>' if low_open else '>='} {low:g}" + (
-                "" if high == math.inf else f" and <= {high:g}"
-            )
-            raise argparse.ArgumentTypeError(f"must be finite and {rng}{unit_s}, got {text}")
-        return v
+        top = None if high == math.inf else high
+        name = f"the value{unit_s}"
+        return in_range(v, name, low, top, low_open=low_open, error=argparse.ArgumentTypeError)
 
     parse.__name__ = kind
     return parse
@@ -70,9 +69,7 @@ def positive_int(text: str) -> int:
         v = int(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
+    return _checks.positive_int(v, "the value", error=argparse.ArgumentTypeError)
 
 
 px = number("pixels", 0.0, unit="px")

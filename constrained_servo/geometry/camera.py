@@ -27,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from .._checks import as_array, as_points
+from .._checks import as_array, as_points, in_range, positive_int
 from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..exceptions import CameraError, VisibilityError
@@ -130,8 +130,8 @@ class Camera:
             raise CameraError(f"K must be invertible with positive focal lengths, got\n{K_arr}")
         if not np.allclose(K_arr[2], [0.0, 0.0, 1.0]) or K_arr[1, 0] != 0 or K_arr[2, 0] != 0:
             raise CameraError(f"K must be upper triangular with last row [0, 0, 1], got\n{K_arr}")
-        if int(width) <= 0 or int(height) <= 0:
-            raise CameraError(f"image size must be positive, got {width}x{height}")
+        positive_int(width, "image size: width [px]", error=CameraError)
+        positive_int(height, "image size: height [px]", error=CameraError)
         T = _as_pose(world_T_camera)
         dist = as_distortion(distortion)
         object.__setattr__(self, "K", K_arr)
@@ -155,8 +155,9 @@ class Camera:
     ) -> Camera:
         """Build a camera with square pixels and horizontal field of view ``fov_deg`` [deg]
         (of the pinhole model, before distortion)."""
-        if not 0.0 < fov_deg < 180.0:
-            raise CameraError(f"fov_deg must be in (0, 180), got {fov_deg}")
+        in_range(
+            fov_deg, "fov_deg [deg]", 0.0, 180.0, low_open=True, high_open=True, error=CameraError
+        )
         f = 0.5 * width / np.tan(0.5 * np.radians(fov_deg))
         K = np.array([[f, 0.0, 0.5 * width], [0.0, f, 0.5 * height], [0.0, 0.0, 1.0]])
         return cls(K, world_T_camera, width, height, distortion)

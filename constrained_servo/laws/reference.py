@@ -17,7 +17,7 @@ from enum import Enum
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_array
+from .._checks import as_array, positive
 from .._types import FloatArray
 from ..exceptions import InvalidInputError, SingularTaskError, UnknownNameError
 
@@ -47,10 +47,7 @@ CLOSED_FORM_LAWS = (Law.LEFT, Law.RIGHT, Law.STEREO, Law.CONSTRAINED)
 def _check(J: ArrayLike, error: ArrayLike, gain: float) -> tuple[FloatArray, FloatArray, float]:
     J = as_array(J, "J", (None, 6))
     e = as_array(error, "error", (J.shape[0],))
-    g = float(gain)
-    if not np.isfinite(g) or g <= 0.0:
-        raise InvalidInputError(f"gain [1/s] must be finite and positive, got {gain}")
-    return J, e, g
+    return J, e, positive(gain, "gain [1/s]")
 
 
 def stacked_screw(J: ArrayLike, error: ArrayLike, gain: float) -> FloatArray:
@@ -108,15 +105,14 @@ class AdaptiveGain:
     """
 
     def __init__(self, at_zero: float, at_infinity: float, slope_at_zero: float) -> None:
-        vals = np.array([at_zero, at_infinity, slope_at_zero], dtype=float)
-        if not np.all(np.isfinite(vals)) or np.any(vals <= 0) or at_zero < at_infinity:
+        self.at_zero = positive(at_zero, "AdaptiveGain at_zero [1/s]")
+        self.at_infinity = positive(at_infinity, "AdaptiveGain at_infinity [1/s]")
+        self.slope_at_zero = positive(slope_at_zero, "AdaptiveGain slope_at_zero [1/(s px)]")
+        if self.at_zero < self.at_infinity:
             raise InvalidInputError(
-                "AdaptiveGain needs finite positive values with at_zero >= at_infinity, got "
-                f"at_zero={at_zero}, at_infinity={at_infinity}, slope_at_zero={slope_at_zero}"
+                f"AdaptiveGain needs at_zero >= at_infinity, got at_zero={at_zero}, "
+                f"at_infinity={at_infinity}"
             )
-        self.at_zero = float(at_zero)
-        self.at_infinity = float(at_infinity)
-        self.slope_at_zero = float(slope_at_zero)
 
     def __call__(self, error_norm: float) -> float:
         """Gain [1/s] for an error of norm ``error_norm`` [px]."""

@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._checks import in_range, non_negative, positive
 from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
@@ -54,9 +55,7 @@ class InequalityRows(NamedTuple):
 
 
 def _check_recovery(recovery: float) -> float:
-    if not np.isfinite(recovery) or not 0.0 < recovery <= 1.0:
-        raise InvalidInputError(f"recovery [-] must be in (0, 1], got {recovery}")
-    return float(recovery)
+    return in_range(recovery, "recovery [-]", 0.0, 1.0, low_open=True)
 
 
 class JointLimits:
@@ -86,16 +85,15 @@ class JointLimits:
         recovery: float = 0.2,
         acceleration_limit: ArrayLike | None = None,
     ) -> None:
-        if not np.isfinite(margin) or margin < 0 or np.any(upper - lower <= 2.0 * margin):
+        non_negative(margin, "limit margin [rad]")
+        if np.any(upper - lower <= 2.0 * margin):
             raise InvalidInputError(
-                f"limit margin [rad] must be >= 0 and below half of every joint range, got {margin}"
+                f"limit margin [rad] must be below half of every joint range, got {margin}"
             )
-        if not np.isfinite(velocity_scale) or not 0.0 < velocity_scale <= 1.0:
-            raise InvalidInputError(f"velocity_scale [-] must be in (0, 1], got {velocity_scale}")
+        in_range(velocity_scale, "velocity_scale [-]", 0.0, 1.0, low_open=True)
         if np.any(~(velocity_limit > 0)):
             raise InvalidInputError(f"velocity limits must be positive, got {velocity_limit}")
-        if not np.isfinite(dt) or dt <= 0:
-            raise InvalidInputError(f"dt [s] must be finite and positive, got {dt}")
+        positive(dt, "dt [s]")
         self.lower = np.asarray(lower, float).copy()
         self.upper = np.asarray(upper, float).copy()
         self.dt = float(dt)
@@ -161,9 +159,10 @@ class VisibilityLimit:
         sizes = np.array(
             [rig.left.width, rig.left.height, rig.right.width, rig.right.height], float
         )
-        if not np.isfinite(margin) or margin < 0 or 2.0 * margin >= sizes.min():
+        non_negative(margin, "visibility margin [px]")
+        if 2.0 * margin >= sizes.min():
             raise InvalidInputError(
-                f"visibility margin [px] must be >= 0 and below half the image size, got {margin}"
+                f"visibility margin [px] must be below half the image size, got {margin}"
             )
         self.margin = float(margin)
         self.dt = float(dt)

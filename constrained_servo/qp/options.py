@@ -8,6 +8,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .._checks import non_negative, positive, positive_int
 from ..exceptions import InvalidInputError, UnknownNameError
 from .tasks import SecondaryTask
 
@@ -87,24 +88,12 @@ class QPOptions:
             else:
                 flat.append(item)
         object.__setattr__(self, "secondary", tuple(flat))
-        if self.visibility_margin is not None and not (
-            np.isfinite(self.visibility_margin) and self.visibility_margin >= 0
-        ):
-            raise InvalidInputError(
-                f"visibility_margin [px] must be >= 0 or None, got {self.visibility_margin}"
-            )
-        if self.time_budget is not None and not (
-            np.isfinite(self.time_budget) and self.time_budget > 0
-        ):
-            raise InvalidInputError(
-                f"time_budget [s] must be positive or None, got {self.time_budget}"
-            )
-        if self.max_iter is not None and not (
-            int(self.max_iter) == self.max_iter and self.max_iter >= 1
-        ):
-            raise InvalidInputError(
-                f"max_iter must be a positive integer or None, got {self.max_iter}"
-            )
+        if self.visibility_margin is not None:
+            non_negative(self.visibility_margin, "visibility_margin [px] (or None)")
+        if self.time_budget is not None:
+            positive(self.time_budget, "time_budget [s] (or None)")
+        if self.max_iter is not None:
+            positive_int(self.max_iter, "max_iter (or None)")
         if self.acceleration_limit is not None:
             a = np.asarray(self.acceleration_limit, float)
             if a.ndim > 1 or not np.all(np.isfinite(a)) or not np.all(a > 0):
@@ -115,8 +104,7 @@ class QPOptions:
             object.__setattr__(
                 self, "acceleration_limit", float(a) if a.ndim == 0 else tuple(a.tolist())
             )
-        if not np.isfinite(self.damping) or self.damping < 0:
-            raise InvalidInputError(f"damping [-] must be finite and >= 0, got {self.damping}")
+        non_negative(self.damping, "damping [-]")
 
     @classmethod
     def parse(cls, value: QPOptions | Mapping[str, Any] | None) -> QPOptions:

@@ -17,7 +17,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
 
-from .._checks import as_array
+from .._checks import as_array, in_range, positive
 from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError
 from ..robot.kinematics import KinematicState
@@ -65,12 +65,6 @@ class TaskContext:
     """Normalisation of pixel costs, the same as the primary task's [rad^2/px^2]."""
 
 
-def _positive(name: str, value: float) -> float:
-    if not np.isfinite(value) or value <= 0:
-        raise InvalidInputError(f"{name} must be finite and positive, got {value}")
-    return float(value)
-
-
 class SecondaryTask(ABC):
     """A secondary task: a name, a weight and its rows at each cycle."""
 
@@ -78,8 +72,8 @@ class SecondaryTask(ABC):
     needs_image_jacobian: ClassVar[bool] = False
 
     def __init__(self, weight: float = 1e-2, gain: float = 1.0) -> None:
-        self.weight = _positive("task weight [-]", weight)
-        self.gain = _positive("task gain [1/s]", gain)
+        self.weight = positive(weight, "task weight [-]")
+        self.gain = positive(gain, "task gain [1/s]")
 
     @abstractmethod
     def rows(self, ctx: TaskContext) -> TaskRows:
@@ -157,8 +151,9 @@ class JointLimitTask(SecondaryTask):
         super().__init__(weight, gain)
         lo = as_array(lower, "lower", (None,))
         hi = as_array(upper, "upper", (lo.size,))
-        if not 0.0 < band < 0.5 or np.any(hi <= lo):
-            raise InvalidInputError(f"band [-] must be in (0, 0.5) and lower < upper, got {band}")
+        in_range(band, "band [-]", 0.0, 0.5, low_open=True, high_open=True)
+        if np.any(hi <= lo):
+            raise InvalidInputError(f"lower must be below upper in every joint, got {lo}, {hi}")
         self.width = band * (hi - lo)
         self.low_edge = lo + self.width
         self.high_edge = hi - self.width

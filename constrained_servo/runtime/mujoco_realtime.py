@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .. import exceptions
+from .._checks import non_negative, positive, positive_int
 from .._types import FloatArray
 from ..exceptions import (
     ConstrainedServoError,
@@ -108,19 +109,15 @@ class MujocoRealtime:
         nice: int = DEFAULT_NICE,
         render_threads: int | None = None,
     ) -> None:
-        if not (math.isfinite(camera_rate_hz) and camera_rate_hz > 0):
-            raise InvalidInputError(
-                f"camera rate [Hz] must be finite and > 0, got {camera_rate_hz}"
-            )
-        if not (math.isfinite(latency_s) and latency_s >= 0):
-            raise InvalidInputError(f"latency [s] must be finite and >= 0, got {latency_s}")
+        positive(camera_rate_hz, "camera rate [Hz]")
+        non_negative(latency_s, "latency [s]")
         if clock is not time.monotonic:
             raise InvalidInputError(
                 "MujocoRealtime stamps on time.monotonic (its simulator "
                 "process cannot share another clock)"
             )
-        if render_threads is not None and int(render_threads) < 1:
-            raise InvalidInputError(f"render_threads must be >= 1, got {render_threads}")
+        if render_threads is not None:
+            positive_int(render_threads, "render_threads")
         self.setup = setup
         self.rig = setup.rig if rig is None else rig
         self.camera_rate_hz, self.latency_s = float(camera_rate_hz), float(latency_s)

@@ -8,11 +8,11 @@ so tests drive them with an injected one.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from typing import NamedTuple
 
+from .._checks import non_negative, positive
 from ..exceptions import InvalidInputError
 from ..servo.monitor import FrameMonitor
 
@@ -20,12 +20,6 @@ __all__ = ["Clock", "FixedRate", "FrameMonitor", "Sleep", "Tick"]
 
 Clock = Callable[[], float]
 Sleep = Callable[[float], None]
-
-
-def _positive(name: str, value: float) -> float:
-    if not (math.isfinite(value) and value > 0):
-        raise InvalidInputError(f"{name} must be finite and > 0, got {value}")
-    return float(value)
 
 
 class Tick(NamedTuple):
@@ -67,10 +61,9 @@ class FixedRate:
         sleep: Sleep = time.sleep,
         spin_s: float = 0.0002,
     ) -> None:
-        self.period = _positive("period [s]", period)
-        if not (math.isfinite(spin_s) and spin_s >= 0):
-            raise InvalidInputError(f"spin_s [s] must be finite and >= 0, got {spin_s}")
-        self.clock, self.sleep, self.spin_s = clock, sleep, float(spin_s)
+        self.period = positive(period, "period [s]")
+        self.clock, self.sleep = clock, sleep
+        self.spin_s = non_negative(spin_s, "spin_s [s]")
         self.deadline: float | None = None
         self.misses = 0
         """Deadlines skipped because a cycle ended after them."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._checks import positive
 from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.camera import Camera, pinhole_pixels
@@ -16,10 +17,7 @@ from ..geometry.camera import Camera, pinhole_pixels
 
 def check_depth(depth: float) -> float:
     """``depth`` [m] as a float, or :class:`InvalidInputError` unless finite and > 0."""
-    d = float(depth)
-    if not np.isfinite(d) or d <= 0.0:
-        raise InvalidInputError(f"image-plane depth [m] must be finite and > 0, got {depth}")
-    return d
+    return positive(float(depth), "image-plane depth [m]")
 
 
 def back_project(camera: Camera, pixels: ArrayLike, depth: float) -> FloatArray:

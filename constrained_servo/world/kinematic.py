@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from .._checks import fast_vector
+from .._checks import fast_vector, non_negative
 from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
@@ -62,8 +62,7 @@ class KinematicWorld:
         target: TargetSpec | None = None,
         motion: TargetMotion | None = None,
     ) -> None:
-        if not (np.isfinite(noise_px) and noise_px >= 0):
-            raise InvalidInputError(f"noise [px] must be finite and >= 0, got {noise_px}")
+        non_negative(noise_px, "noise [px]")
         self.setup = setup
         self.rig = rig if rig is not None else setup.rig
         self.noise_px = float(noise_px)

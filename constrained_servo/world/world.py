@@ -16,8 +16,9 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from .._checks import non_negative, positive, positive_int
 from .._types import FloatArray
-from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldError
+from ..exceptions import NonFiniteError, ShapeError, WorldError
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
 from ..robot.target import TargetMotion, TargetSpec, static_motion
@@ -67,14 +68,10 @@ class WorldOptions:
     light: float = 1.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.light) and self.light > 0):
-            raise InvalidInputError(f"light must be a positive factor, got {self.light}")
-        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise InvalidInputError(f"noise_std must be >= 0, got {self.noise_std}")
-        if not (np.isfinite(self.exposure_s) and self.exposure_s >= 0):
-            raise InvalidInputError(f"exposure_s must be >= 0 [s], got {self.exposure_s}")
-        if int(self.blur_samples) < 1:
-            raise InvalidInputError(f"blur_samples must be >= 1, got {self.blur_samples}")
+        positive(self.light, "light [-] (a brightness factor)")
+        non_negative(self.noise_std, "noise_std [grey levels]")
+        non_negative(self.exposure_s, "exposure_s [s]")
+        positive_int(self.blur_samples, "blur_samples")
 
 
 class MujocoWorld:
@@ -199,9 +196,7 @@ class MujocoWorld:
 
     def advance(self, duration: float) -> None:
         """Advance the physics by ``duration`` [s], rounded to whole physics steps."""
-        duration = float(duration)
-        if not np.isfinite(duration) or duration < 0:
-            raise InvalidInputError(f"duration must be finite and >= 0 [s], got {duration}")
+        duration = non_negative(float(duration), "duration [s]")
         n = int(round(duration / self.model.opt.timestep))
         if self._history is None:
             if n:
