@@ -264,7 +264,7 @@ def pinhole_pixels(
 
 def pixel_rates(
     pixels: FloatArray,
-    depths: FloatArray,
+    inv_depths: FloatArray,
     pixel_rows: FloatArray,
     principal_points: FloatArray,
     optical_axes: FloatArray,
@@ -274,13 +274,15 @@ def pixel_rates(
     :math:`(M - d\, r_3^\top)/Z` with :math:`M = K_{2\times2} R^\top_{[0:2]}`
     (``pixel_rows``, (..., 2, 3)), d the pixel (``pixels``, (..., 2)) minus the principal
     point (``principal_points``, (..., 2)), :math:`r_3` the optical axis in the world
-    (``optical_axes``, (..., 3)) and Z the depth (``depths``, (...)): the classic interaction
-    matrix, without forming it in the camera frame. Leading axes broadcast (points, cameras).
+    (``optical_axes``, (..., 3)) and Z the depth (``inv_depths`` = 1/Z, (...) [1/m], as the
+    pixels were computed with it): the classic interaction matrix, without forming it in the
+    camera frame. Leading axes broadcast (points, cameras).
     """
     d = pixels - principal_points
-    return (pixel_rows - d[..., :, None] * optical_axes[..., None, :]) * (1.0 / depths)[
+    out: FloatArray = (pixel_rows - d[..., :, None] * optical_axes[..., None, :]) * inv_depths[
         ..., None, None
     ]
+    return out
 
 
 def point_twist_map(offsets: FloatArray) -> FloatArray:
@@ -305,7 +307,7 @@ def screw_jacobian(rates: FloatArray, offsets: FloatArray) -> FloatArray:
 def _point_jacobian(K: FloatArray, R: FloatArray, pc: FloatArray, r: FloatArray) -> FloatArray:
     """Unchecked core of :meth:`Camera.point_jacobian`; r = p - o in world axes."""
     pixels = pinhole_pixels(pc, K)
-    rates = pixel_rates(pixels, pc[:, 2], K[:2, :2] @ R.T[:2], K[:2, 2], R[:, 2])
+    rates = pixel_rates(pixels, 1.0 / pc[:, 2], K[:2, :2] @ R.T[:2], K[:2, 2], R[:, 2])
     return screw_jacobian(rates, r)
 
 

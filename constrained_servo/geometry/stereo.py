@@ -165,9 +165,10 @@ class StereoRig:
         Z = H[:, :, 2]
         if check and not _min(Z, axis=None) > MIN_DEPTH:
             check_depths(Z.T)
-        pix = H[:, :, :2] * (1.0 / Z)[:, :, None]  # (m, 2, 2)
+        inv_z = 1.0 / Z
+        pix = H[:, :, :2] * inv_z[:, :, None]  # (m, 2, 2)
         # (m, 2 cameras, 2 rows, 3): pixel velocity per world displacement of the point
-        A = pixel_rates(pix, Z, self.pixel_rows, self.principal_points, self.optical_axes)
+        A = pixel_rates(pix, inv_z, self.pixel_rows, self.principal_points, self.optical_axes)
         return PointImages(pix, Z, A)
 
     def features_and_jacobian(
