@@ -291,8 +291,7 @@ def check_setup(
     names = setup.joint_names
     for name, q in configs.items():
         kin.update(q)
-        pts = kin.points_world(setup.points_tool)
-        J = world.rig.features_and_jacobian(pts, kin.tool_position, check=False).jacobian
+        J = kin.image_jacobian(world.rig, setup.points_tool).jacobian
         cond = {
             "stereo": _condition(J),
             "left": _condition(J[camera_rows("left", m)]),

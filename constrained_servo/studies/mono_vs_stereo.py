@@ -421,8 +421,7 @@ def controlled_dof(robot_name: str, rig: Any) -> tuple[int, int]:
     setup = robot(robot_name)
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(setup.q_goal)
-    pts = kin.points_world(setup.points_tool)
-    J = rig.features_and_jacobian(pts, kin.tool_position, check=False).jacobian
+    J = kin.image_jacobian(rig, setup.points_tool).jacobian
     m = len(setup.points_tool)
     return m, int(np.linalg.matrix_rank(J[camera_rows("left", m)]))
 

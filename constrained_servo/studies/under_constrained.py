@@ -113,7 +113,7 @@ def ranks(setup: Any, rig: StereoRig, q: np.ndarray) -> tuple[int, int, int, np.
     """Ranks of J^T J, J^T P J and one camera's J_c^T J_c at ``q``, and J (4m x 6)."""
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(q)
-    fj = rig.features_and_jacobian(kin.points_world(setup.points_tool), kin.tool_position)
+    fj = kin.image_jacobian(rig, setup.points_tool, check=True)
     J = fj.jacobian
     P = epipolar_projector(epipolar_gradient(rig.F, fj.features))
     m = len(setup.points_tool)
