@@ -176,3 +176,52 @@ def test_undistortion_recovers_pinhole_features(rng):
         tags_l, tags_r, ids, point="corners", cameras=(left.pinhole(), right.pinhole())
     )
     np.testing.assert_array_equal(same.s, raw.s)
+
+
+def test_pinhole_pixels_is_the_projection_of_every_layer(rng):
+    from constrained_servo.geometry.camera import pinhole_pixels
+    from constrained_servo.geometry.stereo import StereoRig
+
+    cam = _camera(rng)
+    pts = rng.normal(scale=0.1, size=(7, 3)) + [0.0, 0.0, 0.2]
+    pc = cam.to_camera(pts)
+    by_hand = pc[:, :2] / pc[:, 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
+    np.testing.assert_allclose(pinhole_pixels(pc, cam.K), by_hand, rtol=0, atol=1e-12)
+    assert np.array_equal(pinhole_pixels(pc, cam.K), cam.project(pts).pixels)
+    lens = cam.with_distortion([0.1, -0.05, 0.001, 0.002, 0.01])
+    assert np.array_equal(pinhole_pixels(pc, cam.K, lens.distortion), lens.project(pts).pixels)
+    other = Camera(cam.K, look_at([1.1, -0.3, 0.8], [0.0, 0.0, 0.2]), 640, 480)
+    rig = StereoRig(cam, other)
+    stacked = pinhole_pixels(np.stack([pc, other.to_camera(pts)]), np.stack([cam.K, other.K]))
+    np.testing.assert_array_equal(
+        stacked.transpose(1, 0, 2).reshape(-1), rig.features(pts)
+    )  # (2, m, 2) -> the stereo feature order
+
+
+def test_point_twist_map_moves_points_rigidly(rng):
+    from constrained_servo.geometry.camera import point_twist_map
+
+    r = rng.normal(size=(5, 3))
+    twist = rng.normal(size=6)
+    velocity = point_twist_map(r) @ twist
+    np.testing.assert_allclose(velocity, twist[:3] + np.cross(twist[3:], r), atol=1e-15)
+
+
+def test_joint_image_jacobian_matches_finite_differences(panda, rng):
+    from constrained_servo.robot.kinematics import KinematicState
+
+    kin = KinematicState(panda.model, panda.tool_frame)
+    q = panda.q_goal + rng.normal(scale=0.05, size=panda.model.nq)
+    qdot = rng.normal(scale=0.2, size=panda.model.nv)
+    kin.update(q)
+    Jq = kin.joint_image_jacobian(panda.rig, panda.points_tool)
+    assert Jq.shape == (4 * len(panda.points_tool), panda.model.nv)
+    np.testing.assert_allclose(
+        kin.image_motion(panda.rig, panda.points_tool, qdot), Jq @ qdot, rtol=1e-12, atol=1e-9
+    )
+    h = 1e-6
+    s = [panda.rig.features(kin.points_world(panda.points_tool))]
+    for sign in (1.0, -1.0):
+        kin.update(pin.integrate(panda.model, q, sign * h * qdot))
+        s.append(panda.rig.features(kin.points_world(panda.points_tool)))
+    np.testing.assert_allclose((s[1] - s[2]) / (2 * h), Jq @ qdot, rtol=1e-5, atol=1e-4)

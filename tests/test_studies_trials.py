@@ -63,3 +63,22 @@ def test_outcome_fractions_at_the_extremes_contain_their_estimate():
         key = k.replace(" ", "_")
         lo, hi = d[f"{key}_ci95"]
         assert 0.0 <= lo <= d[key] <= hi <= 1.0
+
+
+def test_one_outcome_vocabulary_and_stop_statuses():
+    import json
+
+    from constrained_servo.laws.output import ControlStatus
+    from constrained_servo.studies import basins, images
+    from constrained_servo.studies.outcomes import Outcome, classify
+
+    assert OUTCOMES == images.OUTCOMES  # the images study says "settled elsewhere" too
+    assert set(basins.OUTCOMES) - set(OUTCOMES) == {Outcome.LEFT_IMAGE, Outcome.SINGULAR}
+    assert classify(False, False, True) == "settled elsewhere" == Outcome.SETTLED_ELSEWHERE
+    assert json.dumps({Outcome.SETTLED_ELSEWHERE: Outcome.REACHED}) == (
+        '{"settled elsewhere": "reached"}'
+    )
+    assert Outcome.SETTLED_ELSEWHERE.key == "settled_elsewhere"
+    stops = {s for s in ControlStatus if s.is_stop}
+    assert stops == {s for s in ControlStatus if s.value.startswith("stopped-")}
+    assert ControlStatus.STOPPED_DESYNC in stops and not ControlStatus.STALLED.is_stop
