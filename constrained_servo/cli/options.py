@@ -9,8 +9,8 @@ from typing import NoReturn
 
 import numpy as np
 
-from .. import _checks
 from .._checks import in_range
+from .._checks import positive_int as checked_positive_int
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -69,7 +69,7 @@ def positive_int(text: str) -> int:
         v = int(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from e
-    return _checks.positive_int(v, "the value", error=argparse.ArgumentTypeError)
+    return checked_positive_int(v, "the value", error=argparse.ArgumentTypeError)
 
 
 px = number("pixels", 0.0, unit="px")
