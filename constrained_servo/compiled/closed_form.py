@@ -32,8 +32,9 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..constants import ABSURD_PX, MIN_DEPTH, SINGULAR_RATIO
 from ..exceptions import SolverError, UnknownNameError
 from ..geometry.stereo import StereoRig
@@ -56,7 +57,6 @@ __all__ = [
     "step_kinematics",
 ]
 
-FloatArray = NDArray[np.float64]
 _OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any

@@ -20,8 +20,8 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import SolverError
 from ..geometry.stereo import StereoRig
 from ..laws.base import ClosedFormLaw, Sym
@@ -29,8 +29,6 @@ from .build import Entry, load_library, module_source
 from .codegen import row_major
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .step import c_name
-
-FloatArray = NDArray[np.float64]
 
 
 def task_function(law: ClosedFormLaw, m: int, n: int) -> ca.Function:

@@ -16,16 +16,15 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..constants import ABSURD_PX
 from ..exceptions import SolverError
 from ..laws.base import ClosedFormLaw
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from .build import Built, load_library, module_source
 from .symbolic_kinematics import model_digest
-
-FloatArray = NDArray[np.float64]
 
 #: Status codes of the generated steps, in the order the numpy path checks.
 STATUS = {

@@ -11,14 +11,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain, Law
 from .gating import MeasurementGate
 
-FloatArray = NDArray[np.float64]
 #: Where the image Jacobian of a law comes from (see :class:`~.jacobians.ImageJacobian`).
 JACOBIAN_MODES: tuple[str, ...] = ("current", "desired", "estimated", "mean", "broyden")
 #: Values of ``accelerate``: :data:`~.law_steps.ACCELERATIONS` (law_steps imports this module,

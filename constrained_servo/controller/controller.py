@@ -17,6 +17,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, ShapeError
 from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
@@ -31,7 +32,6 @@ from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
 from .stall import STALL_FLOOR_PX, StallMonitor
 
-FloatArray = NDArray[np.float64]
 JacobianMode = Literal["current", "desired", "estimated", "mean", "broyden"]
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
 __all__ = [
@@ -390,10 +390,7 @@ class StereoServoController:
         if kin is None:  # only called with a gate
             raise InvalidInputError("no measurement gate to form the jump bound for")
         kin.update(q)
-        fj = self.rig.features_and_jacobian(
-            kin.points_world(self.points_tool), kin.tool_position, check=False
-        )
-        Jq: FloatArray = fj.jacobian @ kin.tool_jacobian
+        Jq = kin.joint_image_jacobian(self.rig, self.points_tool)
         Jq.flags.writeable = False  # the gate may keep |Jq| while this one is reused
         self._gate_Jq = (q, Jq)
         return Jq

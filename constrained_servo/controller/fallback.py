@@ -16,15 +16,14 @@ import math
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .._checks import fast_vector
+from .._types import BoolArray, FloatArray
 from ..constants import ABSURD_PX
 from ..exceptions import CompiledSolveFailed, NonFiniteError, ShapeError, SolverError
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 _NONE = np.zeros(0, dtype=np.intp)
 
 

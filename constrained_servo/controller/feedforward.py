@@ -30,12 +30,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import fast_vector
+from .._types import FloatArray
 from ..laws.output import ControlOutput
 
 if TYPE_CHECKING:
     from .controller import StereoServoController
-
-FloatArray = NDArray[np.float64]
 
 
 def _lost(s: FloatArray, visible: ArrayLike | None, m: int) -> NDArray[np.bool_]:

@@ -32,14 +32,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
+from .._types import BoolArray, FloatArray
 from ..constants import ABSURD_PX
 from ..exceptions import InvalidInputError, NonFiniteError, ShapeError
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual, gradient_operator
 from ..geometry.stereo import CAMERA_NAMES, StereoRig
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 #: A joint-space image Jacobian (4m, n) [px/rad], or a callable computing it when needed.
 JointJacobian = ArrayLike | Callable[[], FloatArray | None] | None
 #: Largest feature [px] the vectorised pass tests (the epipolar test's domain, see ``check``).

@@ -27,14 +27,12 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.registry import rows_of
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
-
-FloatArray = NDArray[np.float64]
 
 #: ||J T|| / (g ||e||) below which a cycle counts toward a stall [-].
 STALL_RATIO = 1e-2

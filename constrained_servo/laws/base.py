@@ -31,11 +31,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._checks import as_array
-from ..exceptions import InvalidInputError
+from .._checks import as_array, positive
+from .._types import FloatArray
 from ..linalg import solve_spd
 
-FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 #: A CasADi SX expression (casadi is imported only where a graph is built).
 Sym = Any
@@ -57,9 +56,7 @@ def check_screw_inputs(
     """(J, e, g) of a reference law checked: J (k, 6), e (k,), g finite and positive [1/s]."""
     J = as_array(J, "J", (None, 6))
     e = as_array(error, "error", (J.shape[0],))
-    g = float(gain)
-    if not np.isfinite(g) or g <= 0.0:
-        raise InvalidInputError(f"gain [1/s] must be finite and positive, got {gain}")
+    g = positive(gain, "gain [1/s]")
     return J, e, g
 
 

@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from .._types import FloatArray
 
 
 class ControlStatus(str, Enum):
@@ -57,6 +57,12 @@ class ControlStatus(str, Enum):
 
     def __str__(self) -> str:
         return self.value
+
+    @property
+    def is_stop(self) -> bool:
+        """Whether the cycle stopped the arm for a reason of its own (a ``stopped-*`` status:
+        under-constrained, no points, stale features, camera fault, desync)."""
+        return self.value.startswith("stopped-")
 
 
 class _CycleFields(NamedTuple):

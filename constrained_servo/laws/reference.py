@@ -17,8 +17,8 @@ from __future__ import annotations
 from enum import Enum
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._checks import positive
 from ..exceptions import InvalidInputError, UnknownNameError
 from .constrained import constrained_screw
 from .monocular import monocular_screw
@@ -32,8 +32,6 @@ __all__ = [
     "monocular_screw",
     "stacked_screw",
 ]
-
-FloatArray = NDArray[np.float64]
 
 
 class Law(str, Enum):
@@ -93,15 +91,14 @@ class AdaptiveGain:
     """
 
     def __init__(self, at_zero: float, at_infinity: float, slope_at_zero: float) -> None:
-        vals = np.array([at_zero, at_infinity, slope_at_zero], dtype=float)
-        if not np.all(np.isfinite(vals)) or np.any(vals <= 0) or at_zero < at_infinity:
+        self.at_zero = positive(at_zero, "AdaptiveGain at_zero [1/s]")
+        self.at_infinity = positive(at_infinity, "AdaptiveGain at_infinity [1/s]")
+        self.slope_at_zero = positive(slope_at_zero, "AdaptiveGain slope_at_zero [1/(s px)]")
+        if self.at_zero < self.at_infinity:
             raise InvalidInputError(
-                "AdaptiveGain needs finite positive values with at_zero >= at_infinity, got "
-                f"at_zero={at_zero}, at_infinity={at_infinity}, slope_at_zero={slope_at_zero}"
+                f"AdaptiveGain needs at_zero >= at_infinity, got at_zero={at_zero}, "
+                f"at_infinity={at_infinity}"
             )
-        self.at_zero = float(at_zero)
-        self.at_infinity = float(at_infinity)
-        self.slope_at_zero = float(slope_at_zero)
 
     def __call__(self, error_norm: float) -> float:
         """Gain [1/s] for an error of norm ``error_norm`` [px]."""

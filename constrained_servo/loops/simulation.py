@@ -16,17 +16,18 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..controller.controller import ControlOutput, StereoServoController
 from ..exceptions import InvalidInputError, VisibilityError
 from ..geometry.stereo import StereoRig
+from ..laws.output import ControlStatus
 from ..laws.reference import AdaptiveGain, Law
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from .metrics import path_straightness, rms_pixel_error, settling_step
 
-FloatArray = NDArray[np.float64]
 StepCallback = Callable[[int, FloatArray, ControlOutput], None]
 
 #: Net speed of the control points [m/s] over the last tenth of a run below which it has settled.
@@ -99,7 +100,7 @@ class Trace:
         """Whether the run ended with its law stalled at a stationary point away from the goal
         (the last cycle's status 'stalled', see :mod:`constrained_servo.controller.stall`)."""
         status = self.extra.get("status", [])
-        return bool(status) and status[-1] == "stalled"
+        return bool(status) and status[-1] == ControlStatus.STALLED
 
     @property
     def stall_time_s(self) -> float:
@@ -109,7 +110,7 @@ class Trace:
         if not self.stalled:
             return float("nan")
         k = len(status) - 1
-        while k > 0 and status[k - 1] == "stalled":
+        while k > 0 and status[k - 1] == ControlStatus.STALLED:
             k -= 1
         return k * self.dt
 

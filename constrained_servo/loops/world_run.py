@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from ..geometry.perturb import RigError, apply_rig_error
 from ..geometry.stereo import StereoRig
@@ -32,7 +33,6 @@ if TYPE_CHECKING:
 if TYPE_CHECKING:
     from ..runtime.interfaces import World
 
-FloatArray = NDArray[np.float64]
 FUNDAMENTAL_SOURCES: tuple[str, ...] = ("rig", "estimated")
 
 

@@ -19,9 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..geometry.camera import Camera, distort_normalized
-
-FloatArray = NDArray[np.float64]
 
 SIDES = ("left", "right")
 

@@ -34,7 +34,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import LogFormatError, OutputPathError, RobotConfigError
+from ..laws.output import ControlStatus
 from .bag_messages import SIDES, TOPICS, Messages, optical_frame, qos_profiles, typestore
 from .interfaces import JointReading, StampedStereoFrame
 from .runner import CycleRecord, Features, ServoRunner
@@ -43,7 +45,6 @@ if TYPE_CHECKING:
     from ..geometry.stereo import StereoRig
     from ..robot.setup import RobotSetup
 
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "TOPICS",
@@ -856,8 +857,8 @@ def replay(
             run.q[k],
             f,
             float(run.now[k]),
-            status == "stopped-camera-fault",
-            status == "stopped-desync",
+            status == ControlStatus.STOPPED_CAMERA_FAULT,
+            status == ControlStatus.STOPPED_DESYNC,
         )
         out[k] = res.qdot
         statuses_equal += res.status.value == status

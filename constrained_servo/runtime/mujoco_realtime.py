@@ -39,9 +39,11 @@ from multiprocessing.shared_memory import SharedMemory
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .. import exceptions
+from .._checks import non_negative, positive, positive_int
+from .._types import FloatArray
 from ..exceptions import (
     ConstrainedServoError,
     InvalidInputError,
@@ -55,8 +57,6 @@ from .interfaces import JointReading, StampedStereoFrame
 from .shm import Layout, end_child
 from .sim_process import MAX_CATCH_UP_STEPS, child_main
 from .watchdog import Clock, Sleep
-
-FloatArray = NDArray[np.float64]
 
 __all__ = ["DEFAULT_LATENCY_S", "DEFAULT_NICE", "MAX_CATCH_UP_STEPS", "MujocoRealtime"]
 
@@ -113,19 +113,15 @@ class MujocoRealtime:
         render_threads: int | None = None,
         target: TargetSpec | None = None,
     ) -> None:
-        if not (math.isfinite(camera_rate_hz) and camera_rate_hz > 0):
-            raise InvalidInputError(
-                f"camera rate [Hz] must be finite and > 0, got {camera_rate_hz}"
-            )
-        if not (math.isfinite(latency_s) and latency_s >= 0):
-            raise InvalidInputError(f"latency [s] must be finite and >= 0, got {latency_s}")
+        positive(camera_rate_hz, "camera rate [Hz]")
+        non_negative(latency_s, "latency [s]")
         if clock is not time.monotonic:
             raise InvalidInputError(
                 "MujocoRealtime stamps on time.monotonic (its simulator "
                 "process cannot share another clock)"
             )
-        if render_threads is not None and int(render_threads) < 1:
-            raise InvalidInputError(f"render_threads must be >= 1, got {render_threads}")
+        if render_threads is not None:
+            positive_int(render_threads, "render_threads")
         self.setup = setup
         self.target = target
         """The target in the world (None: none)."""

@@ -39,9 +39,10 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError
-from ..laws.output import ControlOutput
+from ..laws.output import ControlOutput, ControlStatus
 from ..robot.setup import RobotSetup
 from ..servo import (
     Features,
@@ -71,7 +72,6 @@ __all__ = [
     "ServoRunner",
 ]
 
-FloatArray = NDArray[np.float64]
 
 #: Cycles (and pairs) whose timing a runner keeps for statistics: the last ~hour at 250 Hz.
 HISTORY = 1_000_000
@@ -544,7 +544,7 @@ class ServoRunner:
             misses=rate.misses,
             frames=mon.frames,
             drops=mon.drops,
-            stops={k: v for k, v in statuses.items() if k.startswith("stopped")},
+            stops={k: v for k, v in statuses.items() if ControlStatus(k).is_stop},
             statuses=statuses,
             duration_s=duration,
             rate_hz=1.0 / self.period,

@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError, ShapeError
 from ..geometry.stereo import StereoRig
@@ -50,7 +51,6 @@ from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
 from .target import GoalState, TargetGoalSource
 
-FloatArray = NDArray[np.float64]
 #: Frame -> (features (4m,) [px] with NaN where lost, (m,) mask of points seen in both images).
 Measure = Callable[[Any], tuple[FloatArray, NDArray[np.bool_]]]
 #: Slack of the "available by now" comparisons of a simulated clock [s].

@@ -18,22 +18,17 @@ from collections import deque
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+
+from .._types import FloatArray
 
 if TYPE_CHECKING:
     from ..controller.controller import StereoServoController
-
-FloatArray = NDArray[np.float64]
 
 
 def image_motion(controller: StereoServoController, qdot: FloatArray) -> FloatArray:
     """ds/dt [px/s] that ``qdot`` [rad/s] causes, by the controller's model at its last
     kinematics (the rig it believes, its control points)."""
-    kin = controller.kin
-    fj = controller.rig.features_and_jacobian(
-        kin.points_world(controller.points_tool), kin.tool_position, check=False
-    )
-    return fj.jacobian @ (kin.tool_jacobian @ qdot)
+    return controller.kin.image_motion(controller.rig, controller.points_tool, qdot)
 
 
 class MotionIntegral:

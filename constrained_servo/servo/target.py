@@ -21,8 +21,9 @@ import math
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.perturb import RigError
 from ..geometry.stereo import StereoRig
@@ -30,7 +31,6 @@ from ..geometry.target_goal import GoalMode, TargetGoal
 from ..robot.target import TargetSpec
 from ..vision.target import DEFAULT_MAX_RMS_M, TargetEstimator, TargetPose
 
-FloatArray = NDArray[np.float64]
 TagPair = tuple[Any, Any]
 
 

@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import CalibrationError, InvalidInputError
 from ..vision.calibration import (
     MIN_CORNERS,
@@ -52,8 +53,6 @@ from ..vision.calibration import (
 )
 from ..vision.fundamental import estimate_fundamental
 from .rig_files import Intrinsics, read_intrinsics
-
-FloatArray = NDArray[np.float64]
 
 #: Image file extensions a view may use.
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -30,12 +30,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError
 from ..robot.setup import RobotSetup
 from ..vision.calibration import BoardSpec, parse_board_spec
 from ..vision.tags import dictionary
-
-FloatArray = NDArray[np.float64]
 
 #: Paper sizes (width, height) in portrait [mm].
 PAPERS: dict[str, tuple[float, float]] = {

@@ -34,13 +34,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.camera import Camera
 from ..geometry.stereo import StereoRig
-
-FloatArray = NDArray[np.float64]
 
 #: File suffixes :func:`read_intrinsics` reads.
 INTRINSICS_SUFFIXES = (".yaml", ".yml", ".xml", ".json")

@@ -18,14 +18,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..exceptions import VisibilityError
 from ..geometry.stereo import camera_rows
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 #: A control point closer than this to an image border [px] is a problem: a small motion,
 #: or the tracker's crop, loses it.
@@ -293,8 +291,7 @@ def check_setup(
     names = setup.joint_names
     for name, q in configs.items():
         kin.update(q)
-        pts = kin.points_world(setup.points_tool)
-        J = world.rig.features_and_jacobian(pts, kin.tool_position, check=False).jacobian
+        J = kin.image_jacobian(world.rig, setup.points_tool).jacobian
         cond = {
             "stereo": _condition(J),
             "left": _condition(J[camera_rows("left", m)]),

@@ -22,8 +22,8 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..geometry.epipolar import epipolar_gradient_rows, epipolar_residual
 from ..loops.simulation import REACHED_3D_M, REACHED_PX, Trace
 from . import figures, stats
@@ -39,6 +39,7 @@ from .framework import (
     steps_option,
 )
 from .mono_vs_stereo import DEFAULT_GEOMETRY, DEFAULT_GOAL_NOISE
+from .outcomes import Outcome
 from .report import Report
 from .rigs import generate_rigs, perturb_rig
 from .trials import (
@@ -52,7 +53,6 @@ from .trials import (
 )
 
 NAME = "constrained-vs-stacked"
-FloatArray = NDArray[np.float64]
 PAIR = ("stereo", "constrained")
 #: Default equivalence margin of "constrained = stacked" [m]: "well under a millimetre" read
 #: as an order of magnitude below it.
@@ -147,7 +147,7 @@ class PairOutcome(NamedTuple):
     """RMS Sampson distance of s* to the controller's epipolar manifold [px]."""
     failures: dict[str, str]
     traces: dict[str, Trace] | None
-    outcome: dict[str, str] | None = None
+    outcome: dict[str, Outcome] | None = None
     """How each law's run ended (:data:`~constrained_servo.studies.trials.OUTCOMES`)."""
 
 
@@ -260,7 +260,7 @@ def summarize(ctx: Context, results: list[PairOutcome]) -> dict[str, Any]:
         )
         row["outcomes"] = {
             law: outcome_fractions(
-                [(r.outcome or {}).get(law, "unsettled") for r in rs],
+                [(r.outcome or {}).get(law, Outcome.UNSETTLED) for r in rs],
                 es if law == "stereo" else ec,
                 ctx.seed + 10 * k + 7,
             )

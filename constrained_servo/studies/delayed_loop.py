@@ -16,15 +16,13 @@ from collections import deque
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-
-FloatArray = NDArray[np.float64]
 
 
 class DelayedRun(NamedTuple):
@@ -148,11 +146,8 @@ def delayed_servo(
                 s_meas = held + np.sum([inc for _, inc in increments], axis=0)
         out = controller.compute(q, s_meas, s_goal)
         if predict:
-            ck = controller.kin
-            fj = controller.rig.features_and_jacobian(
-                ck.points_world(controller.points_tool), ck.tool_position, check=False
-            )
-            increments.append((t, fj.jacobian @ (ck.tool_jacobian @ out.qdot) * dt))
+            ds = controller.kin.image_motion(controller.rig, controller.points_tool, out.qdot)
+            increments.append((t, ds * dt))
         q = q + out.qdot * dt
         if np.linalg.norm(e) > 1e5:  # diverged far out of the images: stop early
             break

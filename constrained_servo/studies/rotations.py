@@ -47,8 +47,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..constants import MIN_DEPTH
 from ..controller.config import LawConfig
 from ..controller.jacobians import ImageJacobian
@@ -66,8 +66,6 @@ from . import verdicts as vd
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .framework import Claim, Context, Option, declare, noise_option
 from .report import Report
-
-FloatArray = NDArray[np.float64]
 
 #: Rotation axes through the plate centre.
 AXES = ("optical", "normal", "image")

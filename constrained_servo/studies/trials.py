@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import ConstrainedServoError
 from ..geometry.stereo import StereoRig
@@ -22,9 +22,8 @@ from ..loops.simulation import Trace
 from . import stats
 from .common import STUDY_DT, STUDY_GAIN, robot
 from .loop import final_image_residual, servo
+from .outcomes import SETTLING_OUTCOMES, Outcome, classify
 from .verdicts import wilson
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -96,18 +95,14 @@ class TrialTask:
 
 
 #: How a run ended, decided in this order (:func:`outcome_of_run`).
-OUTCOMES = ("reached", "stalled", "settled elsewhere", "unsettled")
+OUTCOMES = SETTLING_OUTCOMES
 
 
-def outcome_of_run(o: Any) -> str:
+def outcome_of_run(o: Any) -> Outcome:
     """reached / stalled / settled elsewhere / unsettled, decided in that order, of anything
     with ``reached``, ``stalled`` and ``converged`` (a :class:`LawOutcome`, a
     :class:`~constrained_servo.loops.simulation.Trace`)."""
-    if o.reached:
-        return "reached"
-    if o.stalled:
-        return "stalled"
-    return "settled elsewhere" if o.converged else "unsettled"
+    return classify(bool(o.reached), bool(o.stalled), bool(o.converged))
 
 
 def proportion(k: int, n: int) -> stats.Interval:

@@ -9,18 +9,15 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._checks import positive
+from .._types import FloatArray
 from ..exceptions import InvalidInputError
-from ..geometry.camera import Camera
-
-FloatArray = NDArray[np.float64]
+from ..geometry.camera import Camera, pinhole_pixels
 
 
 def check_depth(depth: float) -> float:
     """``depth`` [m] as a float, or :class:`InvalidInputError` unless finite and > 0."""
-    d = float(depth)
-    if not np.isfinite(d) or d <= 0.0:
-        raise InvalidInputError(f"image-plane depth [m] must be finite and > 0, got {depth}")
-    return d
+    return positive(float(depth), "image-plane depth [m]")
 
 
 def back_project(camera: Camera, pixels: ArrayLike, depth: float) -> FloatArray:
@@ -169,9 +166,10 @@ def view_pixels(
     r /= np.linalg.norm(r)
     u = np.cross(r, f)
     p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3) - e
-    x, y, z = p @ r, p @ u, p @ f
+    pc = p @ np.column_stack([r, -u, f])  # optical frame: x right, y down, z forward
     focal = 0.5 * height / np.tan(0.5 * np.radians(fov_deg))
+    K = np.array([[focal, 0.0, 0.5 * width], [0.0, focal, 0.5 * height], [0.0, 0.0, 1.0]])
     with np.errstate(divide="ignore", invalid="ignore"):
-        px = np.column_stack([0.5 * width + focal * x / z, 0.5 * height - focal * y / z])
-    px[z <= 1e-9] = np.nan
+        px = pinhole_pixels(pc, K)
+    px[pc[:, 2] <= 1e-9] = np.nan
     return px
