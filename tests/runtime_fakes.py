@@ -76,6 +76,37 @@ class InterruptingRobot(FakeRobot):
         super().__init__(setup, interrupt_after=40)
 
 
+class TupleRobot(FakeRobot):
+    """A FakeRobot whose ``read()`` returns a plain ``(q, time)`` tuple, as users write it."""
+
+    def read(self):
+        q, t = super().read()
+        return (q.tolist(), t)
+
+
+class WrongShapeRobot(FakeRobot):
+    """A robot whose ``read()`` returns three joints."""
+
+    def read(self):
+        return (np.zeros(3), time.monotonic())
+
+
+class WallClockRobot(FakeRobot):
+    """A robot whose ``read()`` stamps on ``time.time()`` (not the monotonic clock)."""
+
+    def read(self):
+        return JointReading(self.q.copy(), time.time())
+
+
+class NaNRobot(FakeRobot):
+    """A robot whose ``read()`` returns a NaN joint."""
+
+    def read(self):
+        q = self.q.copy()
+        q[2] = np.nan
+        return JointReading(q, time.monotonic())
+
+
 class NoMethods:
     """A class that is not a robot."""
 

@@ -20,6 +20,7 @@ from constrained_servo.exceptions import DeviceError, InvalidInputError
 from constrained_servo.runtime import (
     FixedRate,
     FrameMonitor,
+    JointReading,
     MujocoRealtime,
     OpenCVStereoCamera,
     Robot,
@@ -695,6 +696,23 @@ def test_a_failure_after_the_robot_connected_holds_it(videos, tmp_path, capsys):
             "has no class 'Missing'",
         ),
         (["serve", "--robot-driver", "runtime_fakes:FakeRobot"], "serve needs --world"),
+        *[
+            (
+                [
+                    "serve",
+                    "--camera-driver",
+                    "runtime_fakes:FakeCamera",
+                    "--robot-driver",
+                    f"runtime_fakes:{cls}",
+                ],
+                message,
+            )
+            for cls, message in (
+                ("WrongShapeRobot", "WrongShapeRobot: read() returned q of shape (3,)"),
+                ("NaNRobot", "NaNRobot: read() returned a non-finite q"),
+                ("WallClockRobot", "on time.monotonic()"),
+            )
+        ],
         (["serve", "--world", "mujoco-realtime", "--camera", "opencv:0,1"], "not with --world"),
         (["serve", "--world", "mujoco-realtime", "--log", "."], "exists; a bag is written"),
     ],
@@ -744,3 +762,134 @@ def test_replay_of_something_that_is_not_a_bag_is_rc_2(tmp_path, capsys):
         assert (
             err.startswith("constrained-servo: error: LOG") and len(err.strip().splitlines()) == 1
         )
+
+
+# -- drivers as users write them, and watched ----------------------------------------------
+def test_a_plain_tuple_reading_is_a_reading(panda, start_features):
+    from runtime_fakes import TupleRobot
+
+    from constrained_servo.runtime import as_reading
+    from constrained_servo.runtime.drivers import check_reading
+
+    clock = FakeClock()
+    cam = FakeCamera(rate_hz=50.0, clock=clock)
+    robot = TupleRobot(panda, clock=clock)
+    reading = check_reading(robot, "runtime_fakes:TupleRobot", 7, clock=clock)
+    assert reading.q.shape == (7,) and reading.time == clock()
+    runner = _fake_runner(panda, start_features, clock, cam, robot, predict=False)
+    cam.start()
+    runner.detect_once()
+    out = runner.control_once(clock())
+    assert out is not None and out.status == ControlStatus.OK and runner.robot_errors == 0
+    with pytest.raises(InvalidInputError, match="JointReading or a"):
+        as_reading(3.0)
+
+
+def test_a_driver_module_in_the_current_folder_is_found(tmp_path, monkeypatch):
+    from constrained_servo.runtime.drivers import load_driver_class
+
+    (tmp_path / "my_arm_live_test.py").write_text(
+        "class Arm:\n    def read(self): pass\n    def command(self, qdot): pass\n"
+        "    def stop(self): pass\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("sys.path", [p for p in __import__("sys").path if p not in ("", ".")])
+    assert load_driver_class("my_arm_live_test:Arm", "robot").__name__ == "Arm"
+
+
+class _FrozenTimeRobot(FakeRobot):
+    """Its reading's time stops advancing after ``freeze_after`` reads (q keeps moving)."""
+
+    def __init__(self, setup, clock, freeze_after):
+        super().__init__(setup, clock=clock)
+        self.freeze_after, self.reads = freeze_after, 0
+
+    def read(self):
+        r = super().read()
+        self.reads += 1
+        if self.reads > self.freeze_after:
+            return JointReading(r.q, self.frozen)
+        self.frozen = r.time
+        return r
+
+
+class _JumpingRobot(FakeRobot):
+    """One joint's reading jumps by 0.5 rad after ``jump_after`` reads."""
+
+    def __init__(self, setup, clock, jump_after):
+        super().__init__(setup, clock=clock)
+        self.jump_after, self.reads = jump_after, 0
+
+    def read(self):
+        r = super().read()
+        self.reads += 1
+        if self.reads > self.jump_after:
+            q = r.q.copy()
+            q[3] += 0.5
+            return JointReading(q, r.time)
+        return r
+
+
+@pytest.mark.parametrize("fault", ["stale", "jump"])
+def test_stale_and_jumping_readings_stop_the_arm(panda, start_features, fault):
+    clock = FakeClock()
+    cam = FakeCamera(rate_hz=50.0, clock=clock)
+    if fault == "stale":
+        robot = _FrozenTimeRobot(panda, clock, freeze_after=20)
+        status = ControlStatus.STOPPED_ROBOT_STALE
+    else:
+        robot = _JumpingRobot(panda, clock, jump_after=20)
+        status = ControlStatus.STOPPED_ROBOT_JUMP
+    runner = _fake_runner(panda, start_features, clock, cam, robot, max_feature_age=10.0)
+    cam.start()
+    got = []
+    for _ in range(200):  # 0.8 s at 250 Hz
+        runner.detect_once()
+        got.append(runner.control_once(clock()))
+        clock.t += 0.004
+    statuses = [o.status for o in got]
+    assert statuses[:20] == [ControlStatus.OK] * 20
+    first = statuses.index(status)
+    if fault == "stale":  # the time stopped at read 20: stale once 0.2 s old (50 cycles)
+        assert 19 + 50 <= first <= 19 + 52
+        assert "s old (limit 0.2 s)" in got[first].info.stop_reason
+    else:
+        assert first == 20
+        assert got[first].info.stop_reason.startswith("joint 4 moved 0.5")
+    assert set(statuses[first:]) == {status}
+    assert all(not o.qdot.any() for o in got[first:])
+    assert not robot.commands[-1][1].any()
+
+
+def test_summary_shows_misses_captures_refusals_and_suggests_rt_priority(panda):
+    from constrained_servo.runtime import RunSummary
+
+    s = RunSummary(
+        cycles=1000,
+        misses=79,
+        frames=150,
+        drops=4,
+        stops={"stopped-stale": 3},
+        statuses={"ok": 997, "stopped-stale": 3},
+        duration_s=4.0,
+        rate_hz=250.0,
+        max_feature_age_s=0.1,
+        refused=2,
+        extra={"missed_captures": 21, "scheduling": "normal"},
+    )
+    rows = dict(s.rows())
+    assert rows["deadline misses"] == "79 (7.90 %)"
+    assert rows["missed captures"] == "21" and rows["refused frames"] == "2"
+    assert rows["dropped frames"].startswith("4 (") and rows["stops by status"] == "stopped-stale 3"
+    advice = s.advice()
+    assert advice is not None and "7.9 %" in advice and "--rt-priority" in advice
+    assert "CAP_SYS_NICE" in advice and "rtprio" in advice
+    data = json.loads(json.dumps(s.to_dict()))
+    assert data["miss_percent"] == pytest.approx(7.9) and data["missed_captures"] == 21
+    assert data["refused"] == 2 and data["stops"] == {"stopped-stale": 3}
+    s.misses = 10  # 1 %: no advice; none either under SCHED_FIFO
+    assert s.advice() is None
+    s.misses, s.extra["scheduling"] = 79, "SCHED_FIFO 80"
+    assert s.advice() is None
+    s.extra.pop("missed_captures")
+    assert dict(s.rows())["missed captures"] == "n/a" and s.to_dict()["missed_captures"] is None

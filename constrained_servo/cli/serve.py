@@ -234,7 +234,7 @@ def _serve(args: argparse.Namespace) -> int:
     from ..loops.world_run import believed_rig, with_rig
     from ..robot.setup import load_robot
     from ..runtime import MujocoRealtime, OpenCVStereoCamera, ServoRunner
-    from ..runtime.drivers import load_driver, load_driver_class
+    from ..runtime.drivers import check_reading, load_driver, load_driver_class
     from ..runtime.mujoco_realtime import DEFAULT_LATENCY_S
     from ..runtime.opencv_camera import read_image_pair
 
@@ -337,6 +337,7 @@ def _serve(args: argparse.Namespace) -> int:
                 camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             latency = args.latency
             robot = load_driver(args.robot_driver, "robot", setup)
+            check_reading(robot, args.robot_driver, setup.model.nq)
         recorder = None
         runner = ServoRunner(
             controller,
@@ -414,6 +415,9 @@ def _serve(args: argparse.Namespace) -> int:
     if summary.interrupted:
         print("interrupted (Ctrl-C): the arm was stopped")
     print(summary.table())
+    advice = summary.advice()
+    if advice is not None:
+        print(advice)
     if args.log is not None and recorder is not None:
         counts = recorder.counts
         print(

@@ -36,6 +36,15 @@ class ControlStatus(str, Enum):
     STOPPED_DESYNC = "stopped-desync"
     """A loop stopped because the two cameras' capture times stayed further apart than its
     skew limit: zero velocity."""
+    STOPPED_ROBOT_STALE = "stopped-robot-stale"
+    """A loop stopped because the robot's joint reading was older than its limit, or its time
+    went back: zero velocity until a fresh reading."""
+    STOPPED_ROBOT_JUMP = "stopped-robot-jump"
+    """A loop stopped because a joint's reading moved more than its velocity limit allows
+    since the last reading: zero velocity for the rest of the run."""
+    STOPPED_NO_RESPONSE = "stopped-no-response"
+    """A loop stopped because the images did not move while the commands should have moved
+    the features by several pixels: zero velocity for the rest of the run."""
     STALLED = "stalled"
     """The law has stopped away from its goal, at a stationary point: the image motion of the
     commanded screw has stayed negligible against g times the error for a few cycles while

@@ -19,7 +19,14 @@ imports it.
 from __future__ import annotations
 
 from .detection_process import ProcessMeasure
-from .interfaces import JointReading, Robot, StampedStereoFrame, StereoCamera, World
+from .interfaces import (
+    JointReading,
+    Robot,
+    StampedStereoFrame,
+    StereoCamera,
+    World,
+    as_reading,
+)
 from .mujoco_realtime import MujocoRealtime
 from .opencv_camera import OpenCVStereoCamera
 from .runner import CycleRecord, Features, RunSummary, ServoRunner
@@ -31,6 +38,7 @@ __all__ = [
     "FixedRate",
     "FrameMonitor",
     "JointReading",
+    "as_reading",
     "MujocoRealtime",
     "OpenCVStereoCamera",
     "ProcessMeasure",

@@ -56,6 +56,40 @@ class JointReading(NamedTuple):
     """Time of the reading [s] (time.monotonic)."""
 
 
+def as_reading(value: Any) -> JointReading:
+    """A driver's ``read()`` result as a :class:`JointReading`: a ``JointReading``, or any
+    ``(q, time)`` pair (a tuple, a list, a NamedTuple of another name), or an object with
+    ``q`` and ``time`` attributes; q as a float array, time as a float. The one place a
+    reading is normalised.
+
+    Raises:
+        ShapeError: Not a pair, or a q that is not a vector of numbers.
+    """
+    from ..exceptions import ShapeError
+
+    if isinstance(value, JointReading):
+        q, t = value
+    elif hasattr(value, "q") and hasattr(value, "time"):
+        q, t = value.q, value.time
+    else:
+        try:
+            q, t = value
+        except (TypeError, ValueError) as e:
+            raise ShapeError(
+                f"read() must return a JointReading or a (q, time) pair, got {type(value).__name__}"
+            ) from e
+    try:
+        qa = np.asarray(q, dtype=float)
+        tf = float(t)
+    except (TypeError, ValueError) as e:
+        raise ShapeError(
+            f"read() must return (q, time) with q a vector [rad] and time a number [s]: {e}"
+        ) from e
+    if qa.ndim != 1:
+        raise ShapeError(f"read(): q must be a vector (nq,) [rad], got shape {qa.shape}")
+    return JointReading(qa, tf)
+
+
 @runtime_checkable
 class StereoCamera(Protocol):
     """Two synchronised (or nearly) cameras delivering stamped pairs.
@@ -78,8 +112,9 @@ class StereoCamera(Protocol):
 class Robot(Protocol):
     """A velocity-controlled arm with joint encoders."""
 
-    def read(self) -> JointReading:
-        """Measured joint positions [rad] and their time [s]."""
+    def read(self) -> JointReading | tuple[ArrayLike, float]:
+        """Measured joint positions [rad] and their time [s] on ``time.monotonic()``: a
+        :class:`JointReading` or any ``(q, time)`` pair (:func:`as_reading`)."""
 
     def command(self, qdot: ArrayLike) -> None:
         """Command joint velocities (nv,) [rad/s], held until the next command."""

@@ -35,6 +35,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import LogFormatError, OutputPathError, RobotConfigError
+from ..laws.output import ControlStatus
+from ..servo.readings import Stop
 from .bag_messages import SIDES, TOPICS, Messages, optical_frame, qos_profiles, typestore
 from .interfaces import JointReading, StampedStereoFrame
 from .runner import CycleRecord, Features, ServoRunner
@@ -66,6 +68,12 @@ MAX_QUEUED = 20_000
 WRITER_NICENESS = 10
 #: Version of the embedded configuration in ``/servo/config`` (absent: an older log).
 EMBED_VERSION = 1
+#: Statuses of the reading and response watch, replayed as recorded.
+WATCH_STOPS = (
+    ControlStatus.STOPPED_ROBOT_STALE.value,
+    ControlStatus.STOPPED_ROBOT_JUMP.value,
+    ControlStatus.STOPPED_NO_RESPONSE.value,
+)
 #: rosbag2 metadata version of the ``metadata.yaml`` written: Humble's (read by every later
 #: distribution too).
 METADATA_VERSION = 5
@@ -858,6 +866,8 @@ def replay(
             float(run.now[k]),
             status == "stopped-camera-fault",
             status == "stopped-desync",
+            # the reading and response stops, as recorded (their inputs are not replayed)
+            Stop(ControlStatus(status), "recorded") if status in WATCH_STOPS else None,
         )
         out[k] = res.qdot
         statuses_equal += res.status.value == status

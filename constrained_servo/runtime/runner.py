@@ -52,13 +52,15 @@ from ..servo import (
     ServoPolicy,
 )
 from ..servo.policy import AGE_PERIODS, SKEW_PERIODS
+from ..servo.readings import Stop
 from .hygiene import LoopHygiene, set_fifo
-from .interfaces import Robot, StampedStereoFrame, StereoCamera
+from .interfaces import Robot, StampedStereoFrame, StereoCamera, as_reading
 from .watchdog import Clock, FixedRate, Sleep
 
 __all__ = [
     "AGE_PERIODS",
     "HISTORY",
+    "MISS_ADVICE_PERCENT",
     "SKEW_PERIODS",
     "SWITCH_INTERVAL_S",
     "CycleRecord",
@@ -77,6 +79,8 @@ HISTORY = 1_000_000
 #: GIL switch interval [s] during a run: a thread woken at its deadline waits at most this
 #: long for a thread running Python code (Python's default, 5 ms, is longer than a cycle).
 SWITCH_INTERVAL_S = 2e-4
+#: Deadlines missed [%] above which the summary suggests ``--rt-priority``.
+MISS_ADVICE_PERCENT = 1.0
 
 
 class CycleRecord(NamedTuple):
@@ -153,9 +157,39 @@ class RunSummary:
     extra: dict[str, Any] = field(default_factory=dict)
     """More measurements (e.g. the world's)."""
 
+    @property
+    def miss_percent(self) -> float:
+        """Deadlines missed, in percent of the cycles run [%] (0 without cycles)."""
+        return 100.0 * self.misses / self.cycles if self.cycles else 0.0
+
+    @property
+    def missed_captures(self) -> int | None:
+        """Frames the world or camera reports it failed to capture on time (``extra``'s
+        ``missed_captures``); None when it reports none."""
+        v = self.extra.get("missed_captures")
+        return None if v is None else int(v)
+
+    def advice(self) -> str | None:
+        """One line suggesting ``--rt-priority`` when more than
+        :data:`MISS_ADVICE_PERCENT` % of the deadlines were missed under the normal
+        scheduler; None otherwise."""
+        if self.miss_percent <= MISS_ADVICE_PERCENT:
+            return None
+        if str(self.extra.get("scheduling", "normal")).startswith("SCHED_FIFO"):
+            return None
+        return (
+            f"note: {self.miss_percent:.1f} % of the deadlines were missed; "
+            "--rt-priority 80 runs the control thread under SCHED_FIFO (needs root, "
+            "CAP_SYS_NICE (setcap cap_sys_nice+ep on the interpreter) or an rtprio limit "
+            "in /etc/security/limits.conf, e.g. '@realtime - rtprio 99')"
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        """The summary as JSON-ready values."""
-        return asdict(self)
+        """The summary as JSON-ready values: the fields, and the table's derived ones
+        (``miss_percent``, ``missed_captures``)."""
+        data = asdict(self)
+        data.update(miss_percent=self.miss_percent, missed_captures=self.missed_captures)
+        return data
 
     def rows(self) -> list[tuple[str, str]]:
         """(name, value) rows of the summary table."""
@@ -166,16 +200,21 @@ class RunSummary:
         stops = ", ".join(f"{k} {v}" for k, v in sorted(self.stops.items())) or "none"
         return [
             ("cycles", f"{self.cycles} in {self.duration_s:.2f} s at {self.rate_hz:g} Hz"),
-            ("deadline misses", str(self.misses)),
+            ("deadline misses", f"{self.misses} ({self.miss_percent:.2f} %)"),
             ("frames", str(self.frames)),
             (
-                "drops",
+                "missed captures",
+                "n/a" if self.missed_captures is None else str(self.missed_captures),
+            ),
+            (
+                "dropped frames",
                 (
                     f"{self.drops} (gaps {self.gaps}, skewed {self.skewed}, repeated "
                     f"{self.repeated}, refused {self.refused}, camera errors "
                     f"{self.camera_errors})"
                 ),
             ),
+            ("refused frames", str(self.refused)),
             ("stops by status", stops),
             ("robot errors", str(self.robot_errors)),
             (
@@ -388,21 +427,22 @@ class ServoRunner:
         now: float,
         camera_fault: bool = False,
         desync: bool = False,
+        stop: Stop | None = None,
     ) -> ControlOutput:
         """The command of a cycle at ``now`` [s] from encoders ``q`` and the held features
         (what :meth:`control_once` commands; a log's replay calls it with the recorded
         inputs): :meth:`~constrained_servo.servo.ServoCycle.output`."""
-        return self.cycle.output(q, feats, now, camera_fault, desync)
+        return self.cycle.output(q, feats, now, camera_fault, desync, stop)
 
     def control_once(self, now: float) -> ControlOutput | None:
         """One control cycle at time ``now`` [s]; None when the robot could not be read."""
         try:
-            reading = self.robot.read()
-            q = np.asarray(reading.q, dtype=float)
+            reading = as_reading(self.robot.read())
+            q = reading.q
         except Exception as e:  # noqa: BLE001 -- a driver may raise anything
             self._robot_failed(e)
             return None
-        out = self.cycle.command(q, now)
+        out = self.cycle.command(q, now, reading.time)
         feats = self.cycle.used
         try:
             self.robot.command(out.qdot)

@@ -48,6 +48,7 @@ from ..vision.frames import FrameAge, check_frame
 from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
+from .readings import ReadingMonitor, ResponseMonitor, Stop
 
 FloatArray = NDArray[np.float64]
 #: Frame -> (features (4m,) [px] with NaN where lost, (m,) mask of points seen in both images).
@@ -198,6 +199,21 @@ class ServoCycle:
         self._nan = np.full(4 * m, np.nan)
         self._moves = MotionLog(self.max_feature_age + 1.0)
         self._motion = MotionIntegral(self.max_feature_age + 2.0 * controller.dt)
+        self.readings = ReadingMonitor(
+            getattr(controller.kin, "velocity_limit", None),
+            policy.max_reading_age_s,
+            policy.jump_margin_rad,
+        )
+        """The encoder watch ('stopped-robot-stale', 'stopped-robot-jump')."""
+        self.response: ResponseMonitor | None = None
+        """The image response check ('stopped-no-response'); None when disabled."""
+        if policy.response_window_s is not None:
+            self.response = ResponseMonitor(
+                policy.response_window_s,
+                policy.response_min_px,
+                policy.response_ratio,
+                policy.response_window_s + self.max_feature_age + 1.0,
+            )
 
     # -- intake ---------------------------------------------------------------------------
     @property
@@ -292,15 +308,19 @@ class ServoCycle:
         return Intake(FrameStatus.DROPPED, why=why)
 
     # -- command --------------------------------------------------------------------------
-    def command(self, q: ArrayLike, now: float) -> ControlOutput:
-        """The command of the cycle at ``now`` [s] from encoders ``q`` [rad] and the held
-        features (the newest available), under the camera-fault and desync watchdogs."""
+    def command(self, q: ArrayLike, now: float, q_time: float | None = None) -> ControlOutput:
+        """The command of the cycle at ``now`` [s] from encoders ``q`` [rad] read at
+        ``q_time`` [s] (None: now) and the held features (the newest available), under the
+        camera-fault, desync, reading and response watchdogs."""
         pending = self._pending
         while pending and pending[0][0] <= now + TIME_EPS:
             self._features = pending.popleft()[1]
         feats = self._features
         self.used = feats
-        return self.output(q, feats, now, self.monitor.camera_fault, self.monitor.desync)
+        stop = self.readings.check(q, now if q_time is None else q_time, now)
+        if stop is None and self.response is not None:
+            stop = self.response.stopped
+        return self.output(q, feats, now, self.monitor.camera_fault, self.monitor.desync, stop)
 
     def step(self, frame: Any | None, q: ArrayLike, now: float) -> ControlOutput:
         """One cycle of a one-thread driver at ``now`` [s]: :meth:`take` the frame (None: no
@@ -317,10 +337,12 @@ class ServoCycle:
         now: float,
         camera_fault: bool = False,
         desync: bool = False,
+        stop: Stop | None = None,
     ) -> ControlOutput:
         """The command at ``now`` [s] from encoders ``q`` and the given held features and
         stop conditions (what :meth:`command` commands; a log's replay calls it with the
-        recorded inputs). Keeps the commanded motion for the prediction and the freeze test."""
+        recorded inputs; ``stop``: a reading or response stop). Keeps the commanded motion
+        for the prediction, the freeze test and the response check."""
         if camera_fault:
             out = self.stop(q, now, ControlStatus.STOPPED_CAMERA_FAULT, self._fault_reason())
         elif desync:
@@ -332,6 +354,8 @@ class ServoCycle:
                 f"{mon.desync_after} stereo pairs in a row with capture times more than "
                 f"{mon.max_skew_s:g} s apart",
             )
+        elif stop is not None:
+            out = self.stop(q, now, stop.status, stop.reason)
         elif feats is None:  # nothing yet: no points (no stamp, no age)
             out = self.controller.compute(q, self._nan, self.s_goal, now=now)
         else:
@@ -349,6 +373,10 @@ class ServoCycle:
         if self.policy.predict:
             rate = image_motion(self.controller, out.qdot) if moving else np.zeros_like(self._nan)
             self._motion.add(now, rate)
+        if self.response is not None:
+            self.response.commanded(now, out.qdot)
+            if feats is not None and stop is None:
+                self.response.observe(feats, self.controller)  # a stop: from the next cycle
         return out
 
     def stop(self, q: ArrayLike, now: float, status: ControlStatus, reason: str) -> ControlOutput:

@@ -29,6 +29,19 @@ DEFAULT_MAX_DROPPED_FRAMES = 5
 SKEW_PERIODS = 0.5
 #: Skewed pairs in a row that make a desync (status 'stopped-desync'), unless given.
 DEFAULT_DESYNC_AFTER = 3
+#: Oldest joint reading obeyed [s], unless given ('stopped-robot-stale'): a driver's reading
+#: is a few ms old; 0.2 s is a robot whose time stopped.
+DEFAULT_MAX_READING_AGE_S = 0.2
+#: Joint motion allowed between two readings on top of the velocity limit's [rad], unless
+#: given ('stopped-robot-jump').
+DEFAULT_JUMP_MARGIN_RAD = 0.05
+#: Window of the response check [s], unless given ('stopped-no-response').
+DEFAULT_RESPONSE_WINDOW_S = 0.5
+#: Predicted RMS image motion over the window [px] below which the response check decides
+#: nothing, unless given.
+DEFAULT_RESPONSE_MIN_PX = 8.0
+#: Fraction of the predicted motion the images must show, unless given.
+DEFAULT_RESPONSE_RATIO = 0.25
 
 
 def _whole(name: str, value: object) -> int:
@@ -64,6 +77,18 @@ class ServoPolicy:
             :data:`SKEW_PERIODS` of a camera period.
         desync_after: Skewed pairs in a row after which the cycle commands the stop
             'stopped-desync' until a pair is used again.
+        max_reading_age_s: Oldest joint reading obeyed [s]: older, or a time that goes
+            back, commands the stop 'stopped-robot-stale' until a fresh reading
+            (:class:`~constrained_servo.servo.readings.ReadingMonitor`).
+        jump_margin_rad: A joint moving more than its velocity limit allows between two
+            readings plus this [rad] stops the arm for the run ('stopped-robot-jump').
+        response_window_s: Window of the response check [s]
+            (:class:`~constrained_servo.servo.readings.ResponseMonitor`:
+            'stopped-no-response'); None: no response check.
+        response_min_px: Predicted RMS image motion over the window [px] below which the
+            response check decides nothing.
+        response_ratio: Fraction of the predicted image motion the measured features must
+            show, in (0, 1).
 
     Raises:
         InvalidInputError: A value out of its range, naming the field.
@@ -76,6 +101,11 @@ class ServoPolicy:
     max_dropped_frames: int = DEFAULT_MAX_DROPPED_FRAMES
     max_skew_s: float | None = None
     desync_after: int = DEFAULT_DESYNC_AFTER
+    max_reading_age_s: float = DEFAULT_MAX_READING_AGE_S
+    jump_margin_rad: float = DEFAULT_JUMP_MARGIN_RAD
+    response_window_s: float | None = DEFAULT_RESPONSE_WINDOW_S
+    response_min_px: float = DEFAULT_RESPONSE_MIN_PX
+    response_ratio: float = DEFAULT_RESPONSE_RATIO
 
     def __post_init__(self) -> None:
         r = self.rate_hz
@@ -95,6 +125,16 @@ class ServoPolicy:
         _positive_or_none("max_skew_s [s]", self.max_skew_s)
         _whole("max_dropped_frames", self.max_dropped_frames)
         _whole("desync_after", self.desync_after)
+        _positive_or_none("max_reading_age_s [s]", self.max_reading_age_s)
+        _positive_or_none("jump_margin_rad [rad]", self.jump_margin_rad)
+        _positive_or_none("response_window_s [s]", self.response_window_s)
+        _positive_or_none("response_min_px [px]", self.response_min_px)
+        for name in ("max_reading_age_s", "jump_margin_rad", "response_min_px"):
+            if getattr(self, name) is None:
+                raise InvalidInputError(f"{name} must be finite and > 0, got None")
+        r = self.response_ratio
+        if not (isinstance(r, (int, float)) and 0 < r < 1):
+            raise InvalidInputError(f"response_ratio must be in (0, 1), got {r!r}")
 
     @property
     def period(self) -> float:
