@@ -326,12 +326,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     viewer = None
     on_step = None
+    on_frame = None
+    live = start_live(args, setup, scenario.q_goal)  # before meshcat: a port in use fails first
     if args.meshcat:
         from ..viz import LiveViewer
 
         viewer = LiveViewer(setup, scenario, zmq_url=args.meshcat_url, dt=controller.dt)
         print(f"meshcat: {viewer.url}", flush=True)
         on_step = viewer.on_step
+    if live is not None:
+        from ..runtime.live import LiveRun
+
+        stream = LiveRun(live, controller.dt, realtime=viewer is None)
+        on_step = _both(on_step, stream.on_step)
+        on_frame = stream.on_frame
     try:
         if args.world == "mujoco":
             trace = run_in_world(
@@ -346,6 +354,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 _controller_options(args, qp_options(args)),
                 progress=sys.stderr.isatty(),
                 on_step=on_step,
+                on_frame=on_frame,
             )
         else:
             trace = simulate(scenario, controller, args.steps, on_step=on_step, goal_in_view=True)
@@ -366,7 +375,40 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         if viewer is not None:
             viewer.close()
+        if live is not None:
+            live.close()
     return 0
+
+
+def _both(first: Any, second: Any) -> Any:
+    """One on_step callback calling ``first`` (if any) then ``second``."""
+    if first is None:
+        return second
+
+    def both(k: int, q: Any, out: Any) -> None:
+        first(k, q, out)
+        second(k, q, out)
+
+    return both
+
+
+def start_live(args: argparse.Namespace, setup: Any, q_goal: Any) -> Any:
+    """The Foxglove live view of ``--live`` (None without it), its URL printed.
+
+    Raises:
+        ViewerError: The port is in use (one line, before any motion).
+    """
+    if not getattr(args, "live", False):
+        return None
+    from ..robot.kinematics import KinematicState
+    from ..runtime.live import LiveView
+
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(q_goal)
+    s_goal = setup.rig.features(kin.points_world(setup.points_tool), check=False)
+    view = LiveView(setup.joint_names, s_goal, setup=setup, port=args.live_port)
+    print(f"live view: {view.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
+    return view
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

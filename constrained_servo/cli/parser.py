@@ -243,6 +243,23 @@ def _add_view_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_live_options(p: argparse.ArgumentParser) -> None:
+    """``--live`` and ``--live-port``: the Foxglove live view (``run``, ``serve``)."""
+    g = p.add_argument_group("live view (Foxglove)")
+    g.add_argument(
+        "--live",
+        action="store_true",
+        help="stream the run to Foxglove (WebSocket on 127.0.0.1; the bag's topics)",
+    )
+    g.add_argument(
+        "--live-port",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="with --live: the WebSocket port on 127.0.0.1",
+    )
+
+
 def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo run``."""
     laws = "\n".join(f"  {k:<12} {v}" for k, v in LAW_HELP.items())
@@ -255,6 +272,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     )
     _add_run_options(run)
     _add_world_options(run)
+    add_live_options(run)
     run.add_argument(
         "--law",
         default="constrained",

@@ -146,6 +146,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="record the run as a ROS 2 bag (MCAP) in this new folder",
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
+    from .parser import add_live_options
+
+    add_live_options(p)
     p.set_defaults(func=cmd_serve, parser=p)
     return p
 
@@ -285,6 +288,14 @@ def _serve(args: argparse.Namespace) -> int:
         believed, args.law, args.gain, 1.0 / args.rate, accelerate=args.accelerate
     )
     measure = Measurement(setup, args.detector)
+    live = None
+    if args.live:  # before any device: a port in use fails first
+        from ..runtime.live import LiveView
+
+        goal = _goal_from_rig(believed)  # the served goal replaces it below
+        live = LiveView(
+            setup.joint_names, goal, setup=setup, rig=controller.rig, port=args.live_port
+        )
 
     sim = None
     worker = None
@@ -384,6 +395,16 @@ def _serve(args: argparse.Namespace) -> int:
                 rig=controller.rig,
             )
             runner.recorder = recorder
+        if live is not None:
+            from ..runtime.live import RecorderTee
+
+            live.s_goal = np.asarray(s_goal, float).reshape(-1)
+            runner.recorder = RecorderTee(recorder, live)
+            print(
+                f"live view: {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+                f"{live.app_url()})",
+                flush=True,
+            )
         source = args.world or args.camera or args.camera_driver
         print(
             f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
@@ -402,6 +423,8 @@ def _serve(args: argparse.Namespace) -> int:
             summary.extra.update(
                 physics_max_lag_s=sim.max_lag_s, missed_captures=sim.missed_captures
             )
+        if live is not None:
+            summary.extra.update(live_dropped=live.dropped)
     finally:
         if not started:  # a failure after a device was opened: release it, hold the arm
             for device in (robot, camera):
@@ -412,6 +435,13 @@ def _serve(args: argparse.Namespace) -> int:
             sim.close()
         if worker is not None:
             worker.close()
+        if live is not None:
+            live.close()
+            if live.dropped or live.error is not None:
+                summary_note = f"live view: {live.dropped} frames or cycles not sent" + (
+                    "" if live.error is None else f"; it failed: {live.error}"
+                )
+                print(summary_note)
     if summary.interrupted:
         print("interrupted (Ctrl-C): the arm was stopped")
     print(summary.table())

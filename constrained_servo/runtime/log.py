@@ -53,6 +53,7 @@ __all__ = [
     "LogCamera",
     "ReplayResult",
     "RunLog",
+    "RunTopics",
     "embedded_files",
     "plot_replay",
     "read_log",
@@ -169,7 +170,149 @@ class _Frames:
         return out
 
 
-class BagRecorder:
+class RunTopics:
+    """The messages of a run on the log's topics (:data:`TOPICS`), built once for the bag
+    (:class:`BagRecorder`) and the live view (:class:`~constrained_servo.runtime.live.LiveView`).
+
+    Args:
+        joint_names: Names of the joints (JointState ``name``).
+        s_goal: The goal features [px] (``/servo/goal``, the goals drawn on the images).
+        image_encoding: 'mono8' or 'rgb8'.
+        setup: The robot (its URDF, model, tool frame; its rig unless ``rig``); None: no
+            tf, CameraInfo, annotations or robot description.
+        rig: The rig the controller believes.
+
+    Raises:
+        LogFormatError: An unknown image encoding.
+    """
+
+    def __init__(
+        self,
+        joint_names: list[str],
+        s_goal: Any,
+        image_encoding: str = "mono8",
+        *,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
+    ) -> None:
+        if image_encoding not in IMAGE_ENCODINGS:
+            raise LogFormatError(
+                f"unknown image encoding {image_encoding!r}; valid choices: "
+                f"{', '.join(IMAGE_ENCODINGS)}"
+            )
+        self.joint_names = list(joint_names)
+        self.encoding = image_encoding
+        self.s_goal = np.asarray(s_goal, float).reshape(-1)
+        self.setup = setup
+        self.rig = rig if rig is not None or setup is None else setup.rig
+        self.urdf_text = None if setup is None else Path(setup.urdf_path).read_text()
+        self._frames = None if setup is None else _Frames(setup, self.urdf_text or "")
+        # the one mapping of the run's monotonic clock onto the wall clock
+        self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
+        self._msgs = Messages(typestore())
+
+    def wall(self, t: float) -> int:
+        """A monotonic time [s] on the wall clock [ns] (0 for a non-finite time)."""
+        return _ns(t) + self.wall_minus_monotonic_ns if math.isfinite(t) else 0
+
+    def latched_messages(self, t: int) -> list[tuple[str, int, Any]]:
+        """(topic, stamp [ns], message) of the topics sent once: the goal, the robot
+        description and ``/tf_static`` (not ``/servo/config``)."""
+        M = self._msgs
+        out: list[tuple[str, int, Any]] = [
+            ("/servo/goal", t, M.f64(self.s_goal, "goal features [px]"))
+        ]
+        if self.urdf_text is not None:
+            out.append(("/robot_description", t, M.String(data=self.urdf_text)))
+        if self._frames is not None and self.setup is not None and self.rig is not None:
+            fr = self._frames
+            q0 = self.setup.q_start
+            static = [M.transform(t, p, c, T) for p, c, T in fr.poses(q0, fr.static)]
+            for side in SIDES:
+                cam = getattr(self.rig, side)
+                static.append(M.transform(t, fr.base, optical_frame(side), cam.world_T_camera))
+            out.append(("/tf_static", t, M.tf(static)))
+        return out
+
+    def frame_messages(
+        self, frame: StampedStereoFrame, features: Features | None
+    ) -> list[tuple[str, int, Any]]:
+        """(topic, stamp [ns], message) of one stereo pair: per camera its image,
+        CameraInfo and annotations (the goals, and the detections when ``features``), and
+        ``/servo/frame``."""
+        M = self._msgs
+        out: list[tuple[str, int, Any]] = []
+        m = self.s_goal.size // 4
+        goal = self.s_goal.reshape(m, 4)
+        seen = None if features is None else np.asarray(features.s, float).reshape(m, 4)
+        for k, (side, img, t) in enumerate(
+            (("left", frame.left, frame.t_left), ("right", frame.right, frame.t_right))
+        ):
+            ns = self.wall(t)
+            fid = optical_frame(side)
+            out.append((f"/camera/{side}/image_raw", ns, M.image(img, ns, fid, self.encoding)))
+            if self.rig is not None:
+                cam = getattr(self.rig, side)
+                out.append((f"/camera/{side}/camera_info", ns, M.camera_info(cam, ns, fid)))
+                out.append(
+                    (
+                        f"/camera/{side}/annotations",
+                        ns,
+                        M.annotations(
+                            ns,
+                            cam,
+                            goal[:, 2 * k : 2 * k + 2],
+                            None if seen is None else seen[:, 2 * k : 2 * k + 2],
+                        ),
+                    )
+                )
+        out.append(
+            (
+                "/servo/frame",
+                self.wall(frame.stamp),
+                M.f64(
+                    [frame.seq, frame.t_left, frame.t_right, 0.0 if features is None else 1.0],
+                    "seq, t_left [s], t_right [s], used (monotonic clock)",
+                ),
+            )
+        )
+        return out
+
+    def cycle_messages(self, r: CycleRecord) -> list[tuple[str, int, Any]]:
+        """(topic, stamp [ns], message) of one control cycle: the joint states, the
+        command, ``/servo/cycle``, the features, their mask, the status and ``/tf``."""
+        M = self._msgs
+        ns = self.wall(r.now)
+        # stamped at the cycle, as ros2_control's joint_state_broadcaster stamps its update
+        # (a reading may repeat between cycles; its own time is in /servo/cycle)
+        out: list[tuple[str, int, Any]] = [
+            ("/joint_states", ns, M.joints(ns, self.joint_names, position=r.q)),
+            ("/servo/command", ns, M.joints(ns, self.joint_names, velocity=r.qdot)),
+            (
+                "/servo/cycle",
+                ns,
+                M.f64(
+                    [r.now, r.q_time, r.stamp, r.seq],
+                    "now [s], q time [s], features capture time [s], seq (monotonic clock)",
+                ),
+            ),
+            ("/servo/features", ns, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]")),
+            ("/servo/mask", ns, M.u8(r.valid, "point seen in both images")),
+            ("/servo/status", ns, M.String(data=r.status)),
+        ]
+        if self._frames is not None and np.all(np.isfinite(r.q)):
+            fr = self._frames
+            out.append(
+                (
+                    "/tf",
+                    ns,
+                    M.tf([M.transform(ns, p, c, T) for p, c, T in fr.poses(r.q, fr.dynamic)]),
+                )
+            )
+        return out
+
+
+class BagRecorder(RunTopics):
     """A :class:`~constrained_servo.runtime.runner.RunRecorder` writing a ROS 2 bag (MCAP).
 
     The runner's threads only queue; one writer thread serialises and writes, so a slow
@@ -215,25 +358,12 @@ class BagRecorder:
     ) -> None:
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-        if image_encoding not in IMAGE_ENCODINGS:
-            raise LogFormatError(
-                f"unknown image encoding {image_encoding!r}; valid choices: "
-                f"{', '.join(IMAGE_ENCODINGS)}"
-            )
+        super().__init__(joint_names, s_goal, image_encoding, setup=setup, rig=rig)
         self.path = Path(path)
         if self.path.exists():
             raise OutputPathError(f"--log: {self.path} exists; a bag is written to a new folder")
         if not self.path.parent.is_dir():
             raise OutputPathError(f"--log: the folder {self.path.parent} does not exist")
-        self.joint_names = list(joint_names)
-        self.encoding = image_encoding
-        self.s_goal = np.asarray(s_goal, float).reshape(-1)
-        self.rig = rig if rig is not None or setup is None else setup.rig
-        self.urdf_text = None if setup is None else Path(setup.urdf_path).read_text()
-        self._frames = None if setup is None else _Frames(setup, self.urdf_text or "")
-        # the one mapping of the run's monotonic clock onto the wall clock
-        self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
-        self._msgs = Messages(typestore())
         # version 8: the channels' QoS in the integer form Humble parses (9 writes names)
         self._writer = Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
         self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
@@ -257,26 +387,13 @@ class BagRecorder:
             "wall_minus_monotonic_ns": self.wall_minus_monotonic_ns,
             "stamps": "wall clock: time.time_ns() = monotonic [ns] + wall_minus_monotonic_ns",
         }
-        M = self._msgs
         t = self.wall(time.monotonic())
-        self._write("/servo/config", t, M.String(data=json.dumps(config, default=float)))
-        self._write("/servo/goal", t, M.f64(s_goal, "goal features [px]"))
-        if self.urdf_text is not None:
-            self._write("/robot_description", t, M.String(data=self.urdf_text))
-        if self._frames is not None and setup is not None:
-            fr = self._frames
-            static = [M.transform(t, p, c, T) for p, c, T in fr.poses(setup.q_start, fr.static)]
-            for side in SIDES:
-                cam = getattr(self.rig, side)
-                static.append(M.transform(t, fr.base, optical_frame(side), cam.world_T_camera))
-            self._write("/tf_static", t, M.tf(static))
+        self._write("/servo/config", t, self._msgs.String(data=json.dumps(config, default=float)))
+        for topic, ns, msg in self.latched_messages(t):
+            self._write(topic, ns, msg)
         self._error: Exception | None = None
         self._thread = threading.Thread(target=self._drain, name="bag-writer", daemon=True)
         self._thread.start()
-
-    def wall(self, t: float) -> int:
-        """A monotonic time [s] on the wall clock [ns] (0 for a non-finite time)."""
-        return _ns(t) + self.wall_minus_monotonic_ns if math.isfinite(t) else 0
 
     # -- the recorder protocol (any thread) ---------------------------------------------
     def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
@@ -304,63 +421,12 @@ class BagRecorder:
         self.counts[topic] += 1
 
     def _write_frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
-        M = self._msgs
-        m = self.s_goal.size // 4
-        goal = self.s_goal.reshape(m, 4)
-        seen = None if features is None else np.asarray(features.s, float).reshape(m, 4)
-        for k, (side, img, t) in enumerate(
-            (("left", frame.left, frame.t_left), ("right", frame.right, frame.t_right))
-        ):
-            ns = self.wall(t)
-            fid = optical_frame(side)
-            self._write(f"/camera/{side}/image_raw", ns, M.image(img, ns, fid, self.encoding))
-            if self.rig is not None:
-                cam = getattr(self.rig, side)
-                self._write(f"/camera/{side}/camera_info", ns, M.camera_info(cam, ns, fid))
-                self._write(
-                    f"/camera/{side}/annotations",
-                    ns,
-                    M.annotations(
-                        ns,
-                        cam,
-                        goal[:, 2 * k : 2 * k + 2],
-                        None if seen is None else seen[:, 2 * k : 2 * k + 2],
-                    ),
-                )
-        self._write(
-            "/servo/frame",
-            self.wall(frame.stamp),
-            M.f64(
-                [frame.seq, frame.t_left, frame.t_right, 0.0 if features is None else 1.0],
-                "seq, t_left [s], t_right [s], used (monotonic clock)",
-            ),
-        )
+        for topic, ns, msg in self.frame_messages(frame, features):
+            self._write(topic, ns, msg)
 
     def _write_cycle(self, r: CycleRecord) -> None:
-        M = self._msgs
-        ns = self.wall(r.now)
-        # stamped at the cycle, as ros2_control's joint_state_broadcaster stamps its update
-        # (a reading may repeat between cycles; its own time is in /servo/cycle)
-        self._write("/joint_states", ns, M.joints(ns, self.joint_names, position=r.q))
-        self._write("/servo/command", ns, M.joints(ns, self.joint_names, velocity=r.qdot))
-        self._write(
-            "/servo/cycle",
-            ns,
-            M.f64(
-                [r.now, r.q_time, r.stamp, r.seq],
-                "now [s], q time [s], features capture time [s], seq (monotonic clock)",
-            ),
-        )
-        self._write("/servo/features", ns, M.f64(r.s, "(u_l, v_l, u_r, v_r) per point [px]"))
-        self._write("/servo/mask", ns, M.u8(r.valid, "point seen in both images"))
-        self._write("/servo/status", ns, M.String(data=r.status))
-        if self._frames is not None and np.all(np.isfinite(r.q)):
-            fr = self._frames
-            self._write(
-                "/tf",
-                ns,
-                M.tf([M.transform(ns, p, c, T) for p, c, T in fr.poses(r.q, fr.dynamic)]),
-            )
+        for topic, ns, msg in self.cycle_messages(r):
+            self._write(topic, ns, msg)
 
     def _drain(self) -> None:
         try:  # Linux: nice this thread only, so that the control and detection threads come first

@@ -1,0 +1,299 @@
+"""A live view of a run: the log's topics streamed to Foxglove over its WebSocket protocol.
+
+:class:`LiveView` is a :class:`~constrained_servo.runtime.runner.RunRecorder` serving the
+run on ``ws://127.0.0.1:PORT`` with ``foxglove-sdk`` (its WebSocket server, the Foxglove
+WebSocket protocol). The channels are the bag's topics with the bag's types
+(:data:`~constrained_servo.runtime.bag_messages.TOPICS`): ROS 2 messages, CDR-encoded by the
+same typestore and built by the same code as the bag's
+(:class:`~constrained_servo.runtime.log.RunTopics`), advertised with their ``ros2msg``
+definitions, which Foxglove decodes natively. So the live view and the bag show the same
+things in the same panels (images with the detections and goals drawn, joint states, tf,
+status), and no second set of message builders has to agree with the first.
+
+The control loop and the detection thread only queue (never block: a full queue drops the
+item and counts it); one publisher thread, niced like the bag writer, serialises and sends,
+and only what a client subscribed to. Cycles are sent at most ``cycle_rate_hz`` (a viewer
+needs no 250 Hz), and at once when the status changes. The topics a ROS user gets
+"latched" (``/tf_static``, ``/robot_description``, ``/servo/goal``) are sent again every
+second, so that a client connecting late sees them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..exceptions import BackendNotInstalledError, ViewerError
+from .bag_messages import LATCHED, TOPICS
+from .interfaces import StampedStereoFrame
+from .log import WRITER_NICENESS, RunTopics
+from .runner import CycleRecord, Features
+
+if TYPE_CHECKING:
+    from ..geometry.stereo import StereoRig
+    from ..robot.setup import RobotSetup
+
+__all__ = [
+    "DEFAULT_LIVE_PORT",
+    "LIVE_HOST",
+    "LiveRun",
+    "LiveView",
+    "RecorderTee",
+    "simulated_cycle",
+]
+
+#: Port of the live view unless given (Foxglove's default).
+DEFAULT_LIVE_PORT = 8765
+#: The live view listens on the loopback interface only.
+LIVE_HOST = "127.0.0.1"
+#: Frames and cycles queued at most for the publisher; beyond, new ones are dropped.
+MAX_LIVE_QUEUED = 256
+#: Cycles sent per second at most (and every change of status).
+DEFAULT_CYCLE_RATE_HZ = 30.0
+#: Period of the latched topics' repetition [s].
+LATCHED_EVERY_S = 1.0
+#: Topics the live view serves: the log's, except the run's configuration.
+LIVE_TOPICS = tuple(t for t in TOPICS if t != "/servo/config")
+
+
+class LiveView(RunTopics):
+    """Stream a run to Foxglove on ``ws://127.0.0.1:PORT`` (see the module's docstring).
+
+    Args:
+        joint_names: Names of the joints.
+        s_goal: The goal features [px].
+        setup: The robot (tf, CameraInfo, annotations, robot description); None: none.
+        rig: The rig the controller believes (default the setup's).
+        port: TCP port (0: any free port; :attr:`port` says which).
+        cycle_rate_hz: Cycles sent per second at most [Hz].
+        max_queued: Frames and cycles queued at most (more are dropped and counted).
+        image_encoding: 'mono8' or 'rgb8'.
+
+    Raises:
+        BackendNotInstalledError: ``foxglove-sdk`` is not installed.
+        ViewerError: The port cannot be bound (in use, or not allowed): one line.
+    """
+
+    def __init__(
+        self,
+        joint_names: list[str],
+        s_goal: Any,
+        *,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
+        port: int = DEFAULT_LIVE_PORT,
+        cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ,
+        max_queued: int = MAX_LIVE_QUEUED,
+        image_encoding: str = "mono8",
+    ) -> None:
+        try:
+            import foxglove
+        except ImportError as e:  # pragma: no cover -- a dependency of the package
+            raise BackendNotInstalledError(
+                "--live needs foxglove-sdk: pip install foxglove-sdk"
+            ) from e
+        if not (isinstance(port, int) and 0 <= port <= 65535):
+            raise ViewerError(f"--live-port must be a TCP port 0-65535, got {port!r}")
+        if not (math.isfinite(cycle_rate_hz) and cycle_rate_hz > 0):
+            raise ViewerError(f"cycle_rate_hz [Hz] must be finite and > 0, got {cycle_rate_hz}")
+        super().__init__(joint_names, s_goal, image_encoding, setup=setup, rig=rig)
+        self._context = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(
+                name="constrained-servo", host=LIVE_HOST, port=port, context=self._context
+            )
+        except RuntimeError as e:  # FoxgloveError: e.g. the address is in use
+            raise ViewerError(
+                f"--live-port {port}: cannot serve the live view on {LIVE_HOST}:{port} ({e})"
+            ) from e
+        self.port: int = int(self._server.port)
+        """The port served."""
+        store = self._msgs.store
+        self._channels = {
+            topic: foxglove.Channel(
+                topic,
+                message_encoding="cdr",
+                schema=foxglove.Schema(
+                    name=TOPICS[topic],
+                    encoding="ros2msg",
+                    data=store.generate_msgdef(TOPICS[topic], ros_version=2)[0].encode(),
+                ),
+                context=self._context,
+            )
+            for topic in LIVE_TOPICS
+        }
+        self._period = 1.0 / float(cycle_rate_hz)
+        self._last_cycle = -math.inf
+        self._last_status: str | None = None
+        self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue(int(max_queued))
+        self.dropped = 0
+        """Frames and cycles not sent: the publisher had fallen ``max_queued`` behind."""
+        self.taken = 0
+        """Frames and cycles the publisher took off the queue (sent to the subscribers)."""
+        self.sent: dict[str, int] = {t: 0 for t in LIVE_TOPICS}
+        """Messages sent per topic (to at least one subscribed client)."""
+        self.error: Exception | None = None
+        """What stopped the publisher, if anything did (the run goes on without a view)."""
+        t = self.wall(time.monotonic())
+        self._latched = [
+            (topic, bytes(store.serialize_cdr(msg, TOPICS[topic])))
+            for topic, _, msg in self.latched_messages(t)
+            if topic in LATCHED
+        ]
+        self._latched_at = -math.inf
+        self._thread = threading.Thread(target=self._publish, name="live-view", daemon=True)
+        self._thread.start()
+
+    @property
+    def url(self) -> str:
+        """The WebSocket URL (Foxglove: Open connection, Foxglove WebSocket)."""
+        return f"ws://{LIVE_HOST}:{self.port}"
+
+    def app_url(self) -> str:
+        """A Foxglove app link that opens the live view."""
+        return str(self._server.app_url() or self.url)
+
+    # -- the recorder protocol (any thread; never blocks) ---------------------------------
+    def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
+        """A new pair (queued)."""
+        self._put(("frame", (frame, features)))
+
+    def cycle(self, record: CycleRecord) -> None:
+        """A control cycle (queued at most ``cycle_rate_hz``, and on a change of status)."""
+        if record.now - self._last_cycle < self._period and record.status == self._last_status:
+            return
+        self._last_cycle, self._last_status = record.now, record.status
+        self._put(("cycle", record))
+
+    def _put(self, item: tuple[str, Any]) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    # -- the publisher thread -------------------------------------------------------------
+    def _send(self, topic: str, ns: int, msg: Any) -> None:
+        ch = self._channels.get(topic)
+        if ch is None or not ch.has_sinks():
+            return  # nobody watches it: not even serialised
+        ch.log(bytes(self._msgs.store.serialize_cdr(msg, TOPICS[topic])), log_time=max(ns, 0))
+        self.sent[topic] += 1
+
+    def _send_latched(self) -> None:
+        now = time.monotonic()
+        if now - self._latched_at < LATCHED_EVERY_S:
+            return
+        self._latched_at = now
+        ns = time.time_ns()
+        for topic, data in self._latched:
+            ch = self._channels[topic]
+            if ch.has_sinks():
+                ch.log(data, log_time=ns)
+                self.sent[topic] += 1
+
+    def _publish(self) -> None:
+        try:  # nice this thread only: the control and detection threads come first
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
+        except (AttributeError, OSError):
+            pass
+        while True:
+            try:
+                item = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                item = ("idle", None)
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # keep draining: close() must not wait on a full queue
+            kind, payload = item
+            try:
+                self._send_latched()
+                if kind != "idle":
+                    self.taken += 1
+                if kind == "frame":
+                    for topic, ns, msg in self.frame_messages(*payload):
+                        self._send(topic, ns, msg)
+                elif kind == "cycle":
+                    for topic, ns, msg in self.cycle_messages(payload):
+                        self._send(topic, ns, msg)
+            except Exception as e:  # noqa: BLE001 -- the view fails, never the run
+                self.error = e
+
+    def close(self) -> None:
+        """Send what is queued, then stop the server."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join(timeout=10.0)
+        self._server.stop()
+
+
+class RecorderTee:
+    """Several :class:`~constrained_servo.runtime.runner.RunRecorder` as one (e.g. the bag
+    and the live view)."""
+
+    def __init__(self, *recorders: Any) -> None:
+        self.recorders = [r for r in recorders if r is not None]
+
+    def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
+        for r in self.recorders:
+            r.frame(frame, features)
+
+    def cycle(self, record: CycleRecord) -> None:
+        for r in self.recorders:
+            r.cycle(record)
+
+
+def simulated_cycle(
+    now: float, q: Any, qdot: Any, status: str, s: Any = None, valid: Any = None
+) -> CycleRecord:
+    """A :class:`~constrained_servo.runtime.runner.CycleRecord` of a simulated run's cycle
+    (``run --live``): time ``now`` [s] on the monotonic clock, the reading of now."""
+    q = np.asarray(q, dtype=float)
+    s = np.full(0, np.nan) if s is None else np.asarray(s, dtype=float)
+    valid = np.zeros(s.size // 4, bool) if valid is None else np.asarray(valid, bool)
+    return CycleRecord(now, q, now, np.asarray(qdot, dtype=float), s, valid, -1, now, status)
+
+
+class LiveRun:
+    """``run --live``: a simulated run's cycles (and its frames, in a rendered world)
+    streamed to a :class:`LiveView`, on the monotonic clock from the run's start.
+
+    Args:
+        view: The live view.
+        dt: Control period [s].
+        realtime: Sleep so that the run goes at the control rate (off when another viewer,
+            meshcat, paces it already).
+    """
+
+    def __init__(self, view: LiveView, dt: float, realtime: bool = True) -> None:
+        self.view = view
+        self.dt = float(dt)
+        self.realtime = bool(realtime)
+        self.t0 = time.monotonic()
+        self._k = 0
+
+    def on_step(self, k: int, q: Any, output: Any) -> None:
+        """After cycle ``k``: its encoders [rad], command and status."""
+        self._k = k
+        now = self.t0 + k * self.dt
+        self.view.cycle(simulated_cycle(now, q, output.qdot, str(output.status)))
+        if self.realtime:
+            delay = now + self.dt - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def on_frame(self, index: int, frame: Any, s: Any, valid: Any) -> None:
+        """A frame taken (a rendered one has ``left``/``right`` images)."""
+        left, right = getattr(frame, "left", None), getattr(frame, "right", None)
+        if left is None or right is None:
+            return  # a frame of features: nothing to show
+        t = self.t0 + self._k * self.dt
+        seq = index + 1
+        feats = Features(np.asarray(s, float), np.asarray(valid, bool), t, seq, t, t)
+        self.view.frame(StampedStereoFrame(left, right, t, t, seq), feats)
