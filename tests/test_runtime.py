@@ -865,7 +865,7 @@ def test_summary_shows_misses_captures_refusals_and_suggests_rt_priority(panda):
     from constrained_servo.runtime import RunSummary
 
     s = RunSummary(
-        cycles=1000,
+        cycles=921,  # and 79 deadlines skipped: 7.9 % of 1000
         misses=79,
         frames=150,
         drops=4,
@@ -887,9 +887,9 @@ def test_summary_shows_misses_captures_refusals_and_suggests_rt_priority(panda):
     data = json.loads(json.dumps(s.to_dict()))
     assert data["miss_percent"] == pytest.approx(7.9) and data["missed_captures"] == 21
     assert data["refused"] == 2 and data["stops"] == {"stopped-stale": 3}
-    s.misses = 10  # 1 %: no advice; none either under SCHED_FIFO
+    s.cycles, s.misses = 990, 10  # 1 %: no advice; none either under SCHED_FIFO
     assert s.advice() is None
-    s.misses, s.extra["scheduling"] = 79, "SCHED_FIFO 80"
+    s.cycles, s.misses, s.extra["scheduling"] = 921, 79, "SCHED_FIFO 80"
     assert s.advice() is None
     s.extra.pop("missed_captures")
     assert dict(s.rows())["missed captures"] == "n/a" and s.to_dict()["missed_captures"] is None

@@ -78,3 +78,20 @@ def positive_int(text: str) -> int:
 px = number("pixels", 0.0, unit="px")
 positive = number("positive", 0.0, low_open=True)
 nonnegative = number("non-negative", 0.0)
+
+
+def add_live_options(p: argparse.ArgumentParser) -> None:
+    """``--live`` and ``--live-port``: the Foxglove live view (``run``, ``serve``)."""
+    g = p.add_argument_group("live view (Foxglove)")
+    g.add_argument(
+        "--live",
+        action="store_true",
+        help="stream the run to Foxglove (WebSocket on 127.0.0.1; the bag's topics)",
+    )
+    g.add_argument(
+        "--live-port",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="with --live: the WebSocket port on 127.0.0.1",
+    )

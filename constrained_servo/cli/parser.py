@@ -17,6 +17,7 @@ from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
 from .options import (
     ArgumentParser,
     HelpFormatter,
+    add_live_options,
     joint_list,
     nonnegative,
     number,
@@ -240,23 +241,6 @@ def _add_view_options(p: argparse.ArgumentParser) -> None:
         "--meshcat-url",
         default=None,
         help="with --meshcat: use a running meshcat-server (loopback), e.g. tcp://127.0.0.1:6000",
-    )
-
-
-def add_live_options(p: argparse.ArgumentParser) -> None:
-    """``--live`` and ``--live-port``: the Foxglove live view (``run``, ``serve``)."""
-    g = p.add_argument_group("live view (Foxglove)")
-    g.add_argument(
-        "--live",
-        action="store_true",
-        help="stream the run to Foxglove (WebSocket on 127.0.0.1; the bag's topics)",
-    )
-    g.add_argument(
-        "--live-port",
-        type=int,
-        default=8765,
-        metavar="PORT",
-        help="with --live: the WebSocket port on 127.0.0.1",
     )
 
 

@@ -146,7 +146,7 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="record the run as a ROS 2 bag (MCAP) in this new folder",
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
-    from .parser import add_live_options
+    from .options import add_live_options
 
     add_live_options(p)
     p.set_defaults(func=cmd_serve, parser=p)

@@ -159,8 +159,9 @@ class RunSummary:
 
     @property
     def miss_percent(self) -> float:
-        """Deadlines missed, in percent of the cycles run [%] (0 without cycles)."""
-        return 100.0 * self.misses / self.cycles if self.cycles else 0.0
+        """Deadlines missed, in percent of the deadlines (those run and those skipped) [%]."""
+        deadlines = self.cycles + self.misses
+        return 100.0 * self.misses / deadlines if deadlines else 0.0
 
     @property
     def missed_captures(self) -> int | None:

@@ -8,6 +8,8 @@
 * :class:`MotionIntegral`, :class:`MotionLog`, :func:`image_motion`: what the commands since
   a capture did (:mod:`.prediction`);
 * :class:`FrameMonitor`: the stream's counters and stop decisions (:mod:`.monitor`);
+* :class:`ReadingMonitor`, :class:`ResponseMonitor`: stale or jumping encoder readings, and
+  images that do not follow the commanded motion (:mod:`.readings`);
 * :class:`Measurement`: the default tracker (tag detection, ids to control points).
 
 This package sits above :mod:`constrained_servo.vision` and below the loops and the runtime;
@@ -28,6 +30,7 @@ from .measurement import Measurement
 from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
+from .readings import ReadingMonitor, ResponseMonitor
 
 __all__ = [
     "Features",
@@ -38,6 +41,8 @@ __all__ = [
     "Measurement",
     "MotionIntegral",
     "MotionLog",
+    "ReadingMonitor",
+    "ResponseMonitor",
     "ServoCycle",
     "ServoPolicy",
     "checked_frame",
