@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -83,9 +85,11 @@ def runtime_loop(
     priority: int | None = None,
     sim_nice: int | None = None,
     render_threads: int | None = None,
+    live: bool = False,
 ) -> dict:
     """ServoRunner on MujocoRealtime (its own process) from the robot file's start to its
-    goal."""
+    goal; with ``live``, streaming to a Foxglove live view with a client subscribed to
+    every channel (:func:`_live_client`)."""
     from constrained_servo import load_robot, make_controller
     from constrained_servo.loops.image_loop import Measurement
     from constrained_servo.runtime import MujocoRealtime, ServoRunner
@@ -123,9 +127,21 @@ def runtime_loop(
             realtime_priority=priority,
             truth=lambda: float(np.linalg.norm(sim.points_world() - goal, axis=1).mean()),
         )
+        view = client = None
+        if live:
+            from constrained_servo.runtime.live import LiveView
+
+            view = LiveView(setup.joint_names, s_goal, setup=setup, port=0)
+            runner.recorder = view
+            client = _live_client(view.url)
         cpu_parent0 = time.process_time()
         summary = runner.run(seconds)
         cpu_parent = time.process_time() - cpu_parent0
+        if view is not None and client is not None:
+            view.close()
+            client.join(timeout=5.0)
+            summary.extra["live_dropped"] = view.dropped
+            summary.extra["live_sent"] = sum(view.sent.values())
     # the simulator's figures come from its process, sent when it closed
     cpu = {**runner.thread_cpu_s, **sim.thread_cpu_s, "control process": cpu_parent}
     return {
@@ -142,6 +158,36 @@ def runtime_loop(
         "implementation": ctrl.implementation,
         "scheduling": runner.scheduling,
     }
+
+
+def _live_client(url: str) -> threading.Thread:
+    """A WebSocket client (``websockets``) subscribed to every channel of the live view at
+    ``url``, reading until the server closes: what Foxglove does."""
+    import asyncio
+
+    import websockets
+
+    async def watch() -> None:
+        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
+            subscribed = 0
+            try:
+                async for msg in ws:
+                    if isinstance(msg, str):
+                        chans = json.loads(msg).get("channels", [])
+                        if chans:
+                            subs = [
+                                {"id": subscribed + i + 1, "channelId": c["id"]}
+                                for i, c in enumerate(chans)
+                            ]
+                            subscribed += len(subs)
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            except websockets.ConnectionClosed:
+                pass
+
+    thread = threading.Thread(target=lambda: asyncio.run(watch()), daemon=True)
+    thread.start()
+    time.sleep(0.5)  # connected and subscribed before the run
+    return thread
 
 
 def rows(res: dict) -> dict[str, str]:
@@ -245,6 +291,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="threads of Mesa's software rasteriser in the simulator; None: one per core",
     )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="also run the runtime (normal scheduler) streaming to a Foxglove live view "
+        "with a client subscribed to every channel, side by side",
+    )
     args = p.parse_args(argv)
     try:
         import constrained_servo  # noqa: F401
@@ -268,6 +320,25 @@ def main(argv: list[str] | None = None) -> int:
         )
         columns += [(f"empty loop ({which})", empty), (f"runtime ({which})", run)]
         verdicts.append((which, targets(empty, run, args.rate)))
+        if args.live and priority is None:
+            with_live = runtime_loop(
+                args.seconds,
+                args.rate,
+                args.camera_rate,
+                args.spin,
+                args.gain,
+                priority,
+                args.sim_nice,
+                args.render_threads,
+                live=True,
+            )
+            columns.append((f"runtime + --live ({which})", with_live))
+            extra = with_live["summary"].extra
+            print(
+                f"live view: {extra['live_sent']} messages sent, {extra['live_dropped']} "
+                "frames or cycles dropped",
+                file=sys.stderr,
+            )
     load1 = os.getloadavg()
     print(
         f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
