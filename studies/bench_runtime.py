@@ -31,10 +31,9 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
+import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -139,7 +138,7 @@ def runtime_loop(
         cpu_parent = time.process_time() - cpu_parent0
         if view is not None and client is not None:
             view.close()
-            client.join(timeout=5.0)
+            client.wait(timeout=10.0)
             summary.extra["live_dropped"] = view.dropped
             summary.extra["live_sent"] = sum(view.sent.values())
     # the simulator's figures come from its process, sent when it closed
@@ -160,34 +159,35 @@ def runtime_loop(
     }
 
 
-def _live_client(url: str) -> threading.Thread:
-    """A WebSocket client (``websockets``) subscribed to every channel of the live view at
-    ``url``, reading until the server closes: what Foxglove does."""
-    import asyncio
+#: The live view's client: subscribes to every channel and reads until the server closes.
+_CLIENT = """
+import asyncio, json, sys
+import websockets
 
-    import websockets
+async def watch(url):
+    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+        n = 0
+        try:
+            async for msg in ws:
+                if isinstance(msg, str):
+                    chans = json.loads(msg).get("channels", [])
+                    subs = [{"id": n + i + 1, "channelId": c["id"]} for i, c in enumerate(chans)]
+                    n += len(subs)
+                    if subs:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        except websockets.ConnectionClosed:
+            pass
 
-    async def watch() -> None:
-        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
-            subscribed = 0
-            try:
-                async for msg in ws:
-                    if isinstance(msg, str):
-                        chans = json.loads(msg).get("channels", [])
-                        if chans:
-                            subs = [
-                                {"id": subscribed + i + 1, "channelId": c["id"]}
-                                for i, c in enumerate(chans)
-                            ]
-                            subscribed += len(subs)
-                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-            except websockets.ConnectionClosed:
-                pass
+asyncio.run(watch(sys.argv[1]))
+"""
 
-    thread = threading.Thread(target=lambda: asyncio.run(watch()), daemon=True)
-    thread.start()
-    time.sleep(0.5)  # connected and subscribed before the run
-    return thread
+
+def _live_client(url: str) -> subprocess.Popen[bytes]:
+    """A WebSocket client (``websockets``) in a process of its own, as Foxglove is,
+    subscribed to every channel of the live view at ``url``."""
+    proc = subprocess.Popen([sys.executable, "-c", _CLIENT, url])
+    time.sleep(1.0)  # connected and subscribed before the run
+    return proc
 
 
 def rows(res: dict) -> dict[str, str]:
