@@ -18,6 +18,7 @@ from .desk import add_export_rig_parser, add_print_parser
 from .options import (
     ArgumentParser,
     HelpFormatter,
+    add_live_options,
     joint_list,
     nonnegative,
     number,
@@ -257,6 +258,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     )
     _add_run_options(run)
     _add_world_options(run)
+    add_live_options(run)
     run.add_argument(
         "--law",
         default="constrained",

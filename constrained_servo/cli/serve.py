@@ -147,9 +147,11 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="record the run as a ROS 2 bag (MCAP) in this new folder",
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
+    from .options import add_live_options
     from .target import add_target_options
 
     add_target_options(p, moving=False)
+    add_live_options(p)
     p.set_defaults(func=cmd_serve, parser=p)
     return p
 
@@ -238,7 +240,7 @@ def _serve(args: argparse.Namespace) -> int:
     from ..loops.world_run import believed_rig, with_rig
     from ..robot.setup import load_robot
     from ..runtime import MujocoRealtime, OpenCVStereoCamera, ServoRunner
-    from ..runtime.drivers import load_driver, load_driver_class
+    from ..runtime.drivers import check_reading, load_driver, load_driver_class
     from ..runtime.mujoco_realtime import DEFAULT_LATENCY_S
     from ..runtime.opencv_camera import read_image_pair
 
@@ -312,6 +314,14 @@ def _serve(args: argparse.Namespace) -> int:
         target_family=None if target is None else target.family,
     )
     measure = make_measure()
+    live = None
+    if args.live:  # before any device: a port in use fails first
+        from ..runtime.live import LiveView
+
+        goal = _goal_from_rig(believed)  # the served goal replaces it below
+        live = LiveView(
+            setup.joint_names, goal, setup=setup, rig=controller.rig, port=args.live_port
+        )
 
     sim = None
     worker = None
@@ -377,6 +387,7 @@ def _serve(args: argparse.Namespace) -> int:
                 camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             latency = args.latency
             robot = load_driver(args.robot_driver, "robot", setup)
+            check_reading(robot, args.robot_driver, setup.model.nq)
         recorder = None
         runner = ServoRunner(
             controller,
@@ -424,6 +435,17 @@ def _serve(args: argparse.Namespace) -> int:
                 rig=controller.rig,
             )
             runner.recorder = recorder
+        if live is not None:
+            from ..runtime.live import RecorderTee
+
+            if s_goal is not None:  # a target's goal changes every frame: the cycle has it
+                live.s_goal = np.asarray(s_goal, float).reshape(-1)
+            runner.recorder = RecorderTee(recorder, live)
+            print(
+                f"live view: {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+                f"{live.app_url()})",
+                flush=True,
+            )
         source = args.world or args.camera or args.camera_driver
         print(
             f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
@@ -444,6 +466,8 @@ def _serve(args: argparse.Namespace) -> int:
             summary.extra.update(
                 physics_max_lag_s=sim.max_lag_s, missed_captures=sim.missed_captures
             )
+        if live is not None:
+            summary.extra.update(live_dropped=live.dropped)
     finally:
         if not started:  # a failure after a device was opened: release it, hold the arm
             for device in (robot, camera):
@@ -454,9 +478,19 @@ def _serve(args: argparse.Namespace) -> int:
             sim.close()
         if worker is not None:
             worker.close()
+        if live is not None:
+            live.close()
+            if live.dropped or live.error is not None:
+                summary_note = f"live view: {live.dropped} frames or cycles not sent" + (
+                    "" if live.error is None else f"; it failed: {live.error}"
+                )
+                print(summary_note)
     if summary.interrupted:
         print("interrupted (Ctrl-C): the arm was stopped")
     print(summary.table())
+    advice = summary.advice()
+    if advice is not None:
+        print(advice)
     if args.log is not None and recorder is not None:
         counts = recorder.counts
         print(

@@ -8,6 +8,8 @@
 * :class:`MotionIntegral`, :class:`MotionLog`, :func:`image_motion`: what the commands since
   a capture did (:mod:`.prediction`);
 * :class:`FrameMonitor`: the stream's counters and stop decisions (:mod:`.monitor`);
+* :class:`ReadingMonitor`, :class:`ResponseMonitor`: stale or jumping encoder readings, and
+  images that do not follow the commanded motion (:mod:`.readings`);
 * :class:`Measurement`: the default tracker (tag detection, ids to control points);
 * :class:`TargetGoalSource`: goals from a target the cameras see (:mod:`.target`).
 
@@ -29,6 +31,7 @@ from .measurement import Measurement
 from .monitor import FrameMonitor
 from .policy import ServoPolicy
 from .prediction import MotionIntegral, MotionLog, image_motion
+from .readings import ReadingMonitor, ResponseMonitor
 from .target import GoalState, TargetGoalSource, frame_target_tags
 
 __all__ = [
@@ -41,6 +44,8 @@ __all__ = [
     "Measurement",
     "MotionIntegral",
     "MotionLog",
+    "ReadingMonitor",
+    "ResponseMonitor",
     "ServoCycle",
     "ServoPolicy",
     "TargetGoalSource",
