@@ -24,7 +24,7 @@ of s* computed from single frames to the noise of the rate [px/s]. Its error dyn
 two-point start's error (about :math:`\sqrt2\,\sigma_{s^*}/T`) decays as
 :math:`(1-\alpha)^{k/2}` after k frames.
 
-Tuning, measured (``tests/test_target_goal.py``: the Panda's default target on a line at
+Tuning, measured (``tests/geometry/test_target_goal.py``: the Panda's default target on a line at
 30 mm/s, 0.2 px corner noise, 50 Hz; true rate 16.9 px/s RMS, single-frame s* noise 0.22 px):
 RMS rate error after 0.5 s of 0.77 / 0.31 / 0.46 / 0.94 / 1.59 / 2.37 px/s for alpha = 0.1 /
 0.15 / 0.2 / 0.3 / 0.4 / 0.5 (predicted steady state 0.13 / 0.25 / 0.41 / 0.82 / 1.40 / 2.18:

@@ -17,7 +17,7 @@ from constrained_servo.vision import detect_tags
 from constrained_servo.vision.target import TargetEstimator
 from constrained_servo.world.kinematic import KinematicWorld
 
-ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
+ROBOTS_DIR = Path(__file__).resolve().parents[2] / "robots"
 
 
 def _errors(T, W):

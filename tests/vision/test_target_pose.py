@@ -24,7 +24,7 @@ from constrained_servo.vision.target import (
     kabsch,
 )
 
-ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
+ROBOTS_DIR = Path(__file__).resolve().parents[2] / "robots"
 NOISE_PX = 0.2
 
 

@@ -165,7 +165,7 @@ def test_print_bad_input_before_work(tmp_path, capsys):
 
 def test_plate_too_large_for_the_paper(tmp_path, capsys):
     # The Panda's plate scaled 1.5 times: 277 mm across, more than A4 gives; A3 takes it.
-    text = (Path(__file__).resolve().parent.parent / "robots" / "panda.toml").read_text()
+    text = (Path(__file__).resolve().parents[2] / "robots" / "panda.toml").read_text()
     text = text.replace("0.04375", "0.065625").replace("0.02625", "0.039375")
     text = text.replace("[0.085,", "[0.0675,").replace("[0.155,", "[0.1725,")
     text = text.replace("size = 0.056", "size = 0.084")

@@ -26,7 +26,7 @@ from constrained_servo.robot.target import load_target, parse_motion, pose_matri
 from constrained_servo.vision.target import TargetEstimator, TargetPose
 from constrained_servo.world.kinematic import KinematicWorld
 
-ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
+ROBOTS_DIR = Path(__file__).resolve().parents[2] / "robots"
 DT = 0.02  # frame period [s] (50 Hz)
 
 

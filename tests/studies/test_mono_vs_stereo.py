@@ -24,7 +24,7 @@ from constrained_servo.studies.rigs import (
     workspace_view,
 )
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 LAW_KEYS = {"mean_3d_error_m", "var_3d_error_m2", "errors_3d_m", "mean_2d_error_px"}
 
 

@@ -455,7 +455,7 @@ def test_study_script_form_errors_are_one_line(tmp_path):
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     out = tmp_path / "previous"
     out.mkdir()
     (out / "summary.json").write_text("{}")

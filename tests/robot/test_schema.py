@@ -24,7 +24,7 @@ from constrained_servo.robot.schema import ROBOT_SCHEMA, TAG_FAMILIES, schema_ma
 from constrained_servo.robot.setup import load_robot, robot_file
 from constrained_servo.toml_io import Section
 
-DOC = Path(__file__).resolve().parent.parent / "docs" / "robots.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "robots.md"
 
 
 @functools.cache

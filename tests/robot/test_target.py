@@ -24,7 +24,7 @@ from constrained_servo.robot.target import (
     pose_vector,
 )
 
-ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
+ROBOTS_DIR = Path(__file__).resolve().parents[2] / "robots"
 TOOL_IDS = (0, 1, 2, 3)
 
 

@@ -355,7 +355,7 @@ def _script(name):
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parent.parent / "studies" / f"{name}.py"
+    path = Path(__file__).resolve().parents[2] / "studies" / f"{name}.py"
     spec = importlib.util.spec_from_file_location(f"_study_{name}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

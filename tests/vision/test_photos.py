@@ -39,7 +39,7 @@ def photos_folder() -> Path:
     named = os.environ.get(PHOTOS_ENV)
     if named:
         return Path(named)
-    return Path(__file__).resolve().parents[1].parent / "shared" / "data" / "apriltag-photos"
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "apriltag-photos"
 
 
 def read_reference(path: Path) -> list[tuple[int, np.ndarray]]:

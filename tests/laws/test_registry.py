@@ -20,7 +20,7 @@ from constrained_servo.laws.base import ClosedFormLaw, screw_from_normal_matrix
 from constrained_servo.laws.registry import camera_of, rows_of, unregister
 from constrained_servo.loops.simulation import Scenario
 
-DOC = Path(__file__).resolve().parent.parent / "docs" / "laws.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "laws.md"
 NAME = "weighted-stereo"
 
 
