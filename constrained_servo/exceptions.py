@@ -32,6 +32,11 @@ class VisibilityError(InvalidInputError):
     """A point is behind a camera or outside its image."""
 
 
+class UnreachableGoalError(InvalidInputError):
+    """A goal configuration outside the joint limits, or whose control points a camera cannot
+    see: refused before any work (``--allow-unreachable`` runs it anyway, with a warning)."""
+
+
 class DegenerateRigError(ConstrainedServoError, ArithmeticError):
     """The stereo geometry is degenerate: F undefined or G rank deficient."""
 

@@ -471,24 +471,29 @@ def test_study_script_form_errors_are_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("law", ["constrained", "qp"])
-def test_goal_outside_the_limits_warns_as_the_start_does(capsys, law):
+def test_goal_outside_the_limits_is_an_error_unless_allowed(capsys, law):
     from constrained_servo import load_robot
 
     setup = load_robot("panda")
     q = setup.q_goal.copy()
     q[3] = setup.model.lowerPositionLimit[3] - 0.05  # panda_joint4, the points still in view
     argv = ["run", "--law", law, "--steps", "3", "--goal", ",".join(map(str, q))]
-    assert main(argv) == 0
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        "constrained-servo: error: --goal: joint panda_joint4"
+    )
+    assert main([*argv, "--allow-unreachable"]) == 0
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(lines) == 1, lines
     assert lines[0].startswith("constrained-servo: warning: --goal: joint panda_joint4 = ")
-    assert f"{q[3]:.4g} rad is outside its limits" in lines[0] and "cannot reach" in lines[0]
+    assert f"{q[3]:.4g} rad is outside its limits" in lines[0] and "0.05 rad below" in lines[0]
     start = setup.q_start.copy()
     start[3] = q[3]
     assert main(["run", "--law", law, "--steps", "3", "--start", ",".join(map(str, start))]) == 0
     start_line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.strip())
-    # the same words up to the action
-    assert start_line.split("; ")[0].replace("--start", "--goal") == lines[0].split("; ")[0]
+    # the same words up to the bounds
+    assert start_line.split(" rad;")[0].replace("--start", "--goal") == lines[0].split(" rad,")[0]
 
 
 @pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux /proc")

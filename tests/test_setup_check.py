@@ -201,8 +201,11 @@ def test_kinematic_run_with_the_goal_out_of_view_is_one_line(tmp_path, capsys):
 
     path = _moved_left_camera(tmp_path, "aside", 0.45)
     assert main(["run", "--robot", str(path), "--steps", "3"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "at the goal configuration the left camera misses points" in err[0]
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and "the left camera cannot see control points" in err[0], err
+    assert "right camera" not in err[0] and "the goal is unreachable" in err[0]
+    assert captured.out == ""  # refused before the run's header
 
 
 # -- new-robot ----------------------------------------------------------------------------------

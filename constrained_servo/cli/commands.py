@@ -157,14 +157,13 @@ def warn_start_outside_limits(
     given: bool = True,
     goal_given: bool | None = None,
 ) -> None:
-    """One warning line per joint of the start, and of the goal, outside its limits, saying
-    what the laws do.
+    """One warning line per joint of the start outside its limits, saying what the laws do
+    (a goal outside them is :func:`check_goal`'s: an error, or a warning when allowed).
 
     Args:
         given: The start came from ``--start`` (else from the robot file).
-        goal_given: The goal came from ``--goal`` (else from the robot file); None: as ``given``.
+        goal_given: Unused (kept for callers of the earlier signature).
     """
-    goal_given = given if goal_given is None else goal_given
     where = "--start" if given else f"start of {setup.name}"
     action = (
         _limit_action(laws[0])
@@ -177,14 +176,21 @@ def warn_start_outside_limits(
             f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
             f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}"
         )
-    where = "--goal" if goal_given else f"goal of {setup.name}"
-    who = f"the {laws[0]} law" if len(laws) == 1 else "every law"
-    for v in limit_violations(setup, scenario.q_goal):
-        warn(
-            f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
-            f"[{v.lower:.4g}, {v.upper:.4g}] rad; the arm cannot reach it: {who} stops the "
-            "joint at its limit, short of the goal"
-        )
+
+
+def check_goal(
+    args: argparse.Namespace, setup: RobotSetup, q_goal: np.ndarray, rig: Any = None
+) -> None:
+    """The unreachable-goal rule (:func:`~constrained_servo.setup.reachable.check_goal_reachable`)
+    for a command's goal: an error before any output, or warnings with ``--allow-unreachable``."""
+    from ..setup.reachable import check_goal_reachable
+
+    given = getattr(args, "goal", None) is not None
+    where = "--goal" if given else f"goal of {setup.name}"
+    for line in check_goal_reachable(
+        setup, q_goal, rig, allow=getattr(args, "allow_unreachable", False), where=where
+    ):
+        warn(line)
 
 
 def _resolve_world_defaults(args: argparse.Namespace) -> None:
@@ -292,11 +298,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         check_output_file(args.json, "--json")
     if args.html is not None:
         check_output_file(args.html, "--html")
-    for line in ignored_options(args, args.parser):
-        warn(line)
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     _resolve_world_defaults(args)
+    check_goal(args, setup, scenario.q_goal)
+    for line in ignored_options(args, args.parser):
+        warn(line)
     controller = make_controller(
         setup,
         args.law,
@@ -377,6 +384,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     _resolve_world_defaults(args)
+    check_goal(args, setup, scenario.q_goal)
     for line in ignored_options(args, args.parser):
         warn(line)
     laws = [law.value for law in CLOSED_FORM_LAWS]

@@ -27,6 +27,17 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
         return super()._get_help_string(action)
 
 
+def add_allow_unreachable(p: argparse.ArgumentParser) -> None:
+    """``--allow-unreachable``: the one switch of the unreachable-goal rule
+    (:func:`~constrained_servo.setup.reachable.check_goal_reachable`)."""
+    p.add_argument(
+        "--allow-unreachable",
+        action="store_true",
+        help="keep a goal outside the joint limits or out of a camera's view (a study of "
+        "the limits), with a warning; otherwise it is an error before any work",
+    )
+
+
 # -- option types: errors name the flag (argparse adds "argument --flag:") ---------------
 def joint_list(text: str) -> np.ndarray:
     """A comma-separated list of joint values [rad] (argparse type)."""

@@ -30,7 +30,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo check-setup ROBOT [--out DIR]``."""
-    from .options import HelpFormatter
+    from .options import HelpFormatter, add_allow_unreachable
 
     p = sub.add_parser(
         "check-setup",
@@ -53,6 +53,7 @@ def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="DIR",
         help="folder for the annotated frames (default: check_setup_output/ROBOT)",
     )
+    add_allow_unreachable(p)
     p.set_defaults(func=cmd_check_setup, parser=p)
     return p
 
@@ -66,6 +67,9 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
     from ..setup.setup_check import check_setup
 
     setup = load_robot(args.robot)
+    from .commands import check_goal
+
+    check_goal(args, setup, setup.q_goal)
     report = check_setup(setup, out)
     print(
         f"robot {setup.name}: {len(setup.points_tool)} control points, tags "
@@ -87,7 +91,7 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
 
 def add_new_robot_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo new-robot``."""
-    from .options import HelpFormatter
+    from .options import HelpFormatter, add_allow_unreachable
 
     p = sub.add_parser(
         "new-robot",
@@ -135,6 +139,7 @@ def add_new_robot_parser(sub: Any) -> argparse.ArgumentParser:
         help="joints frozen at 0, comma-separated (grippers, fingers)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the searches")
+    add_allow_unreachable(p)
     p.set_defaults(func=cmd_new_robot, parser=p)
     return p
 
@@ -155,6 +160,7 @@ def cmd_new_robot(args: argparse.Namespace) -> int:
         q_goal=args.goal,
         locked=args.locked,
         seed=args.seed,
+        allow_unreachable=args.allow_unreachable,
     )
     fmt = ", ".join
     print(f"robot file written to {r.path} in {r.elapsed_s:.1f} s")

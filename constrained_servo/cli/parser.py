@@ -17,6 +17,7 @@ from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
 from .options import (
     ArgumentParser,
     HelpFormatter,
+    add_allow_unreachable,
     joint_list,
     nonnegative,
     number,
@@ -91,6 +92,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="goal q, comma-separated [rad] (default: the robot file's)",
     )
+    add_allow_unreachable(p)
     p.add_argument("--goal-noise", type=px, default=0.0, help="Gaussian noise on s* [px]")
     p.add_argument("--noise", type=px, default=0.0, help="measurement noise on s [px]")
     p.add_argument("--seed", type=int, default=0, help="random seed")

@@ -26,7 +26,7 @@ CAMERA_KINDS = ("opencv",)
 
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo serve``."""
-    from .options import HelpFormatter, nonnegative, positive
+    from .options import HelpFormatter, add_allow_unreachable, nonnegative, positive
 
     p = sub.add_parser(
         "serve",
@@ -146,6 +146,7 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="record the run as a ROS 2 bag (MCAP) in this new folder",
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
+    add_allow_unreachable(p)
     p.set_defaults(func=cmd_serve, parser=p)
     return p
 
@@ -281,6 +282,10 @@ def _serve(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--rig: no such file: {args.rig}")
     setup = load_robot(args.robot)
     believed = with_rig(setup, believed_rig(setup, args.rig))
+    if goal_images is None:  # the goal is the robot file's configuration: the one rule
+        from .commands import check_goal
+
+        check_goal(args, setup, setup.q_goal, setup.rig if args.world else believed.rig)
     controller = make_controller(
         believed, args.law, args.gain, 1.0 / args.rate, accelerate=args.accelerate
     )

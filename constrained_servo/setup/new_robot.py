@@ -15,6 +15,7 @@ import difflib
 import os
 import re
 import time
+import warnings
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -209,8 +210,10 @@ def _limits(model: pin.Model) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def check_configuration(model: pin.Model, q: FloatArray | None, flag: str) -> None:
-    """Raise unless q has nq finite entries inside the joint limits."""
+def check_configuration(
+    model: pin.Model, q: FloatArray | None, flag: str, limits: bool = True
+) -> None:
+    """Raise unless q has nq finite entries (inside the joint limits with ``limits``)."""
     if q is None:
         return
     names = list(model.names)[1:]
@@ -223,7 +226,7 @@ def check_configuration(model: pin.Model, q: FloatArray | None, flag: str) -> No
         )
     lo, hi = model.lowerPositionLimit, model.upperPositionLimit
     bad = np.flatnonzero((q < lo) | (q > hi))
-    if bad.size:
+    if limits and bad.size:
         i = int(bad[0])
         raise InvalidInputError(
             f"{flag}: joint {names[i]} = {q[i]:.4g} rad is outside its limits "
@@ -613,6 +616,7 @@ def new_robot(
     locked: tuple[str, ...] = (),
     seed: int = 0,
     verify: bool = True,
+    allow_unreachable: bool = False,
 ) -> NewRobot:
     """Write a starter robot file for a URDF arm at ``out`` (see the module's docstring).
 
@@ -627,11 +631,14 @@ def new_robot(
         seed: Seed of the searches.
         verify: Render and check the candidates (:func:`check_setup`); False writes the
             geometrically best pair unchecked.
+        allow_unreachable: Keep a ``q_goal`` outside the joint limits, with a warning
+            (:func:`~constrained_servo.setup.reachable.check_goal_reachable`).
 
     Raises:
         RobotConfigError: an invalid URDF, an unknown tool frame or joint, no camera placement
             that sees the plate at start and goal.
-        InvalidInputError: a start or goal of the wrong length or outside the limits.
+        InvalidInputError: a start or goal of the wrong length or outside the limits
+            (:class:`~constrained_servo.exceptions.UnreachableGoalError` for the goal).
     """
     t0 = time.perf_counter()
     out = Path(out)
@@ -651,7 +658,12 @@ def new_robot(
         )
     check_tool_frame(model, tool)
     check_configuration(model, q_start, "--start")
-    check_configuration(model, q_goal, "--goal")
+    check_configuration(model, q_goal, "--goal", limits=False)
+    if q_goal is not None:
+        from .reachable import check_goal_reachable
+
+        for line in check_goal_reachable(model, q_goal, allow=allow_unreachable):
+            warnings.warn(line, stacklevel=2)
     rng = np.random.default_rng(seed)
     reach = estimate_reach(model, tool, rng)
     qs = pick_start(model, tool, rng, reach) if q_start is None else np.asarray(q_start, float)
