@@ -238,10 +238,11 @@ def test_unwritable_location_fails_before_any_work(tmp_path, capsys, no_work, mo
 
 
 def test_screenshot_checks_its_paths_first(tmp_path, capsys):
-    assert main(["screenshot", str(tmp_path / "missing.html"), str(tmp_path / "x.png")]) == 2
+    html = str(tmp_path / "missing.html")
+    assert main(["screenshot", html, "--out", str(tmp_path / "x.png")]) == 2
     _one_line_error(capsys, "missing.html")
-    assert main(["screenshot", str(tmp_path / "missing.html"), str(tmp_path)]) == 2
-    _one_line_error(capsys, "PNG")
+    assert main(["screenshot", html, "--out", str(tmp_path)]) == 2
+    _one_line_error(capsys, "--out")
 
 
 @pytest.mark.parametrize(

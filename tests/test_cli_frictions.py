@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 from pathlib import Path
 
@@ -116,3 +117,122 @@ def test_allow_unreachable_keeps_todays_behaviour_with_a_warning(tmp_path, capsy
     assert warning.startswith("constrained-servo: warning: goal of ur5: joint shoulder_pan")
     assert "kept as asked (--allow-unreachable)" in warning
     assert "| constrained |" in out.out  # it ran: the same pose a turn down is reached
+
+
+# -- the smaller frictions -----------------------------------------------------------------
+def _subparsers() -> dict[str, argparse.ArgumentParser]:
+    from constrained_servo.cli.parser import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(sub.choices)
+
+
+#: Options whose values are a fixed set, wherever they appear.
+ENUMERATED = {
+    "law",
+    "detector",
+    "world",
+    "jacobian",
+    "accelerate",
+    "detection",
+    "objective",
+    "priority",
+    "fundamental",
+}
+
+
+def test_every_option_with_a_fixed_set_of_values_shows_its_choices_in_the_usage():
+    subs = _subparsers()
+    with_choices: set[str] = set()
+    for parser in subs.values():
+        with_choices |= {a.dest for a in parser._actions if a.choices is not None}
+    assert ENUMERATED <= with_choices
+    checked = 0
+    for name, parser in subs.items():
+        usage = parser.format_usage()
+        for a in parser._actions:
+            if not a.option_strings:
+                continue
+            if a.dest in ENUMERATED or a.dest in with_choices:
+                assert a.choices is not None, f"{name} {a.option_strings[0]} has no choices"
+                assert "{" + ",".join(map(str, a.choices)) + "}" in usage.replace("\n", "")
+                checked += 1
+            # a help text that enumerates values "a|b" belongs to an option with choices
+            # (QP backends are specs with a solver suffix, checked by their type)
+            if a.choices is None and a.dest != "backend" and a.help:
+                assert " | " not in a.help and "valid choices" not in a.help, (name, a.dest)
+    assert checked >= 19
+    assert subs["serve"]._option_string_actions["--world"].choices == ("mujoco-realtime",)
+
+
+def test_run_and_serve_share_their_defaults():
+    subs = _subparsers()
+    run, serve = subs["run"], subs["serve"]
+    for dest in ("detector", "gain"):
+        assert run.get_default(dest) == serve.get_default(dest), dest
+    assert run.get_default("detector") == "apriltag" and run.get_default("gain") is None
+    help_text = serve.format_help()
+    assert "task gain [1/s] (default: the robot file's)" in " ".join(help_text.split())
+
+
+def test_no_help_text_carries_rest_markup(capsys):
+    import re
+
+    from constrained_servo._text import strip_roles
+
+    assert strip_roles("see :mod:`~constrained_servo.studies.verdicts` and ``x``") == (
+        "see verdicts and x"
+    )
+    assert strip_roles(":func:`a.b <c>` :class:`pkg.Cls`") == "a.b pkg.Cls"
+    markup = re.compile(r":[a-z]+:`|``")
+    from constrained_servo.studies import STUDIES
+
+    for name in [*_subparsers(), *(f"study {n}" for n in [*STUDIES, "all"])]:
+        assert main([*name.split(), "--help"]) == 0
+        out = capsys.readouterr().out
+        assert not markup.search(out), (name, markup.search(out))
+    assert main(["study", "all", "--help"]) == 0
+    assert "one of VERDICTS: reproduced" in " ".join(capsys.readouterr().out.split())
+
+
+def test_screenshot_takes_out_and_the_positional_png_with_a_warning(tmp_path, capsys):
+    html = str(tmp_path / "missing.html")
+    assert main(["screenshot", html, "--out", str(tmp_path / "a.png")]) == 2
+    assert _one_error(capsys).endswith(f"HTML: no such file: {html}")
+    assert main(["screenshot", html, str(tmp_path / "a.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "deprecated: use screenshot HTML --out PNG" in err[0]
+    assert "no such file" in err[1]
+    assert main(["screenshot", html]) == 2
+    assert "--out PNG" in _one_error(capsys)
+    assert main(["screenshot", html, "b.png", "--out", "c.png"]) == 2
+    assert "give the output PNG once" in _one_error(capsys)
+
+
+def test_the_readme_names_the_study_folder_that_is_the_default():
+    from constrained_servo.studies.suite import build_parser
+
+    default = build_parser().get_default("out")
+    readme = (ROOT / "README.md").read_text()
+    assert f"study all --out {default}" in readme and "studies_output" not in readme
+
+
+def test_rendered_frames_carry_a_legend():
+    from constrained_servo.vision.overlay import LEGEND, annotate_frame
+
+    setup = load_robot("panda")
+    from constrained_servo.robot.kinematics import KinematicState
+
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    s = setup.rig.features(kin.points_world(setup.points_tool))
+    img = np.full((480, 640, 3), 90, np.uint8)
+    quad = {0: np.array([[300.0, 300.0], [340, 300], [340, 340], [300, 340]])}
+    plain = annotate_frame(img, "left", setup.rig.F, s, quad, s)
+    legend = annotate_frame(img, "left", setup.rig.F, s, quad, s, legend=True)
+    corner = legend[:60, :200].astype(int)
+    assert (corner.mean(axis=2) > 150).mean() > 0.5  # the light box
+    for _, colour, _ in LEGEND:  # each marker's colour is in the box
+        assert np.any(np.all(np.abs(corner - np.array(colour)) < 30, axis=2)), colour
+    assert np.array_equal(plain[100:], legend[100:])  # nothing else moved

@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "constrained_servo"
 
 #: Layers, lowest first. A module may import its own layer and those below.
 LAYERS: list[set[str]] = [
-    {"exceptions", "_checks", "_paths", "constants", "linalg", "toml_io"},
+    {"exceptions", "_checks", "_paths", "_text", "constants", "linalg", "toml_io"},
     {"geometry"},
     {"robot"},
     {"laws"},

@@ -661,7 +661,7 @@ def test_a_failure_after_the_robot_connected_holds_it(videos, tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["serve", "--world", "gazebo", "--seconds", "1"], "valid choices: mujoco-realtime"),
+        (["serve", "--world", "gazebo", "--seconds", "1"], "invalid choice: 'gazebo'"),
         (
             ["serve", "--camera", "usb:0,1", "--robot-driver", "runtime_fakes:FakeRobot"],
             "valid choices: opencv:LEFT,RIGHT",

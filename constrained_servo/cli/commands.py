@@ -491,8 +491,16 @@ def _demo_in_world(
 
 # -- screenshot -----------------------------------------------------------------------
 def cmd_screenshot(args: argparse.Namespace) -> int:
-    """``constrained-servo screenshot HTML PNG``: the replay rendered by headless Chromium."""
-    check_output_file(args.png, "PNG")
+    """``constrained-servo screenshot HTML --out PNG``: the replay rendered by headless
+    Chromium (the positional PNG of earlier versions still works, with a warning)."""
+    if args.png is not None and args.out is not None:
+        args.parser.error("give the output PNG once: --out PNG (the positional PNG is deprecated)")
+    if args.png is not None:
+        warn("screenshot HTML PNG is deprecated: use screenshot HTML --out PNG, as every command")
+        args.out = args.png
+    if args.out is None:
+        args.parser.error("the output PNG is required: --out PNG")
+    check_output_file(args.out, "--out")
     if not args.html.is_file():
         raise InvalidInputError(f"HTML: no such file: {args.html}")
     if args.at != "end":
@@ -504,7 +512,7 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
         at = "end"
     from ..viz import screenshot_html
 
-    png = screenshot_html(args.html, args.png, width=args.width, height=args.height, at=at)
+    png = screenshot_html(args.html, args.out, width=args.width, height=args.height, at=at)
     print(f"screenshot written to {png}")
     return 0
 
@@ -537,10 +545,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         args.out,
         report.calibration,
         report.F_estimated,
-        header=f"robot {setup.name}, {args.views} views, seed {args.seed}",
+        header=f"robot {setup.name}, {args.views} views ({report.views_used} calibrated, "
+        f"{report.views_held_out} held out), seed {args.seed}",
     )
     if args.save_images is not None:
-        print(f"calibration views written to {args.save_images}")
+        print(
+            f"{report.views_used} calibration views written to {args.save_images} (the "
+            f"{report.views_held_out} held-out views that measured the calibration are not "
+            "saved: calibrating from the folder gives the same rig)"
+        )
     print(f"rig written to {path}")
     return 0
 

@@ -9,6 +9,8 @@ from typing import NoReturn
 
 import numpy as np
 
+from .._text import PlainHelpMixin
+
 
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line usage errors (the full usage is in ``--help``)."""
@@ -17,8 +19,11 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults (except None and off switches) and keeps descriptions as written."""
+class HelpFormatter(
+    PlainHelpMixin, argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter
+):
+    """Shows defaults (except None and off switches), keeps descriptions as written, without
+    reST markup (:func:`~constrained_servo._text.strip_roles`)."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:  # as argparse types it
         d = action.default

@@ -13,7 +13,16 @@ from ..controller.law_steps import ACCELERATIONS
 from ..laws.reference import Law
 from ..loops.world_run import FUNDAMENTAL_SOURCES
 from .commands import cmd_calibrate, cmd_demo, cmd_run, cmd_screenshot, cmd_study
-from .common import DETECTORS, KINEMATIC_STEPS, PROG, WORLD_STEPS, WORLDS
+from .common import (
+    DEFAULT_DETECTOR,
+    DEFAULT_GAIN,
+    DETECTORS,
+    GAIN_HELP,
+    KINEMATIC_STEPS,
+    PROG,
+    WORLD_STEPS,
+    WORLDS,
+)
 from .options import (
     ArgumentParser,
     HelpFormatter,
@@ -77,9 +86,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="control period [s] (default: the robot file's; 0.002 with --world mujoco)",
     )
-    p.add_argument(
-        "--gain", type=positive, default=None, help="task gain [1/s] (default: the robot file's)"
-    )
+    p.add_argument("--gain", type=positive, default=DEFAULT_GAIN, help=GAIN_HELP)
     p.add_argument(
         "--start",
         type=joint_list,
@@ -166,7 +173,7 @@ def _add_world_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--detector",
         choices=DETECTORS,
-        default=DETECTORS[0],
+        default=DEFAULT_DETECTOR,
         help="tag detector: the AprilTag library (pupil-apriltags: the more accurate, "
         "AprilTag families only), or OpenCV's cv2.aruco (every family)",
     )
@@ -302,7 +309,10 @@ def add_screenshot_parser(sub: Any) -> argparse.ArgumentParser:
         formatter_class=HelpFormatter,
     )
     shot.add_argument("html", type=Path, help="the replay HTML (from run --html or demo)")
-    shot.add_argument("png", type=Path, help="output PNG")
+    shot.add_argument(
+        "png", type=Path, nargs="?", default=None, help="output PNG (deprecated: use --out)"
+    )
+    shot.add_argument("--out", type=Path, default=None, metavar="PNG", help="output PNG")
     shot.add_argument("--width", type=positive_int, default=1280, help="window width [px]")
     shot.add_argument("--height", type=positive_int, default=800, help="window height [px]")
     shot.add_argument("--at", default="end", help="replay time [s] to show, or 'end'")
@@ -327,7 +337,8 @@ def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
         "--views",
         type=positive_int,
         default=20,
-        help="arm poses showing the board (simulated views)",
+        help="arm poses showing the board (simulated views); a quarter of them (at least "
+        "one) are held out of the calibration to measure it, the rest calibrate",
     )
     cal.add_argument("--seed", type=int, default=0, help="seed of the poses and the sensor noise")
     cal.add_argument(

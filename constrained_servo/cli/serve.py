@@ -26,6 +26,7 @@ CAMERA_KINDS = ("opencv",)
 
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo serve``."""
+    from .common import DEFAULT_DETECTOR, DEFAULT_GAIN, DETECTORS, GAIN_HELP
     from .options import HelpFormatter, add_allow_unreachable, nonnegative, positive
 
     p = sub.add_parser(
@@ -42,9 +43,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
     p.add_argument(
         "--world",
+        choices=SERVE_WORLDS,
         default=None,
-        help=f"simulated world: {', '.join(SERVE_WORLDS)} (MuJoCo physics and "
-        "rendering in wall-clock time)",
+        help="simulated world (MuJoCo physics and rendering in wall-clock time)",
     )
     p.add_argument(
         "--camera",
@@ -77,7 +78,7 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--law", default="constrained", choices=[x.value for x in Law], help="control law"
     )
-    p.add_argument("--gain", type=positive, default=2.0, help="task gain [1/s]")
+    p.add_argument("--gain", type=positive, default=DEFAULT_GAIN, help=GAIN_HELP)
     p.add_argument("--rate", type=positive, default=250.0, help="control rate [Hz]")
     p.add_argument(
         "--camera-rate",
@@ -116,7 +117,10 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="the rig the controller believes (TOML from 'calibrate'; default the robot file's)",
     )
     p.add_argument(
-        "--detector", choices=("opencv", "apriltag"), default="opencv", help="tag detector"
+        "--detector",
+        choices=DETECTORS,
+        default=DEFAULT_DETECTOR,
+        help="tag detector (the same default as run's)",
     )
     p.add_argument(
         "--accelerate",

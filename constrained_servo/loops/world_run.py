@@ -262,7 +262,7 @@ def write_frames(
         for cam in ("left", "right"):
             img = getattr(frame, cam)
             ann = annotate_frame(
-                img, cam, rig.F, s_goal, detect_tags(img, family, backend=detector), s
+                img, cam, rig.F, s_goal, detect_tags(img, family, backend=detector), s, legend=True
             )
             path = out / f"frame_{name}_{cam}.png"
             imageio.imwrite(path, ann)

@@ -204,7 +204,10 @@ def render_views(
                 out.mkdir(parents=True, exist_ok=True)
                 path = out / f"check_{name}_{cam_name}.png"
                 seen = {i: c for i, c in found.items() if i in ids}
-                imageio.imwrite(path, annotate_frame(img, cam_name, rig.F, s, seen))
+                ann = annotate_frame(
+                    img, cam_name, rig.F, s, seen, legend=True, goal_label="expected point"
+                )
+                imageio.imwrite(path, ann)
             views.append(
                 CameraView(
                     configuration=name,

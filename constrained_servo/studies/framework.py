@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from .._paths import check_output_dir
+from .._text import PlainRawDescriptionHelpFormatter
 from ..exceptions import InvalidInputError
 from .common import Stopwatch, default_out, trial_seed, write_json
 from .parallel import TrialRunner
@@ -213,7 +214,7 @@ def build_parser(study: Study) -> StudyParser:
     p = StudyParser(
         prog=f"constrained-servo study {study.name}",
         description=study.description,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=PlainRawDescriptionHelpFormatter,
     )
     folder = default_out(study.name)
     p.add_argument(

@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .._text import PlainRawDescriptionHelpFormatter
 from ..laws.output import CycleInfo
 from ..laws.registry import camera_of
 
@@ -436,7 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="studies/soak.py",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=PlainRawDescriptionHelpFormatter,
     )
     p.add_argument("--episodes", type=int, default=10_000, help="number of episodes (default 10^4)")
     p.add_argument("--steps", type=int, default=150, help="cycles per episode (default 150)")

@@ -10,7 +10,6 @@ same plus every study's report, figures inlined as base64 PNG: one file to open 
 
 from __future__ import annotations
 
-import argparse
 import base64
 import html
 import importlib
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .._paths import check_output_dir
+from .._text import PlainRawDescriptionHelpFormatter
 from ..exceptions import InvalidInputError
 from . import STUDIES, run_study
 from .common import Stopwatch
@@ -52,7 +52,7 @@ def build_parser() -> StudyParser:
     p = StudyParser(
         prog="constrained-servo study all",
         description=(__doc__ or "").replace("``", ""),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=PlainRawDescriptionHelpFormatter,
     )
     p.add_argument(
         "--out",

@@ -36,6 +36,42 @@ def _line_ends(
     return (round(x0), round(y0)), (round(x1), round(y1))
 
 
+#: The legend's rows: (marker, colour, text).
+LEGEND = (
+    ("cross", GOAL, "goal point"),
+    ("line", EPIPOLAR, "epipolar line of the other image's goal point"),
+    ("box", DETECTED, "detected tag"),
+    ("dot", DETECTED, "measured point"),
+)
+
+
+def draw_legend(
+    out: NDArray[np.uint8], rows: tuple[tuple[str, tuple[int, int, int], str], ...] = LEGEND
+) -> None:
+    """Draw the markers' legend in the top-left corner of ``out`` (in place), on a light box."""
+    import cv2
+
+    font, scale, thick, pad, row_h = cv2.FONT_HERSHEY_SIMPLEX, 0.38, 1, 5, 15
+    width = max(cv2.getTextSize(t, font, scale, thick)[0][0] for _, _, t in rows) + 30 + 2 * pad
+    height = row_h * len(rows) + 2 * pad
+    h, w = out.shape[:2]
+    width, height = min(width, w), min(height, h)
+    box = out[:height, :width].astype(np.float64)
+    out[:height, :width] = (0.25 * box + 0.75 * 255).astype(np.uint8)
+    for k, (marker, colour, text) in enumerate(rows):
+        y = pad + row_h * k + row_h // 2
+        x = pad + 10
+        if marker == "cross":
+            cv2.drawMarker(out, (x, y), colour, cv2.MARKER_CROSS, 10, 2)
+        elif marker == "line":
+            cv2.line(out, (x - 8, y), (x + 8, y), colour, 1, cv2.LINE_AA)
+        elif marker == "box":
+            cv2.rectangle(out, (x - 5, y - 5), (x + 5, y + 5), colour, 1, cv2.LINE_AA)
+        else:
+            cv2.circle(out, (x, y), 3, colour, -1, cv2.LINE_AA)
+        cv2.putText(out, text, (x + 15, y + 4), font, scale, (20, 20, 20), thick, cv2.LINE_AA)
+
+
 def annotate_frame(
     image: NDArray[np.uint8],
     camera: str,
@@ -43,6 +79,8 @@ def annotate_frame(
     goal: FloatArray,
     corners: Mapping[int, FloatArray] | None = None,
     features: FloatArray | None = None,
+    legend: bool = False,
+    goal_label: str = "goal point",
 ) -> NDArray[np.uint8]:
     """A copy of one camera's RGB frame with the overlays drawn.
 
@@ -54,6 +92,8 @@ def annotate_frame(
             the other image's goal points in blue.
         corners: Detected tag corners (id -> (4, 2) [px]), drawn as green quadrilaterals.
         features: (4m,) measured features [px] (NaN where lost), drawn as green dots.
+        legend: Also draw the markers' legend (:data:`LEGEND`) in the top-left corner.
+        goal_label: The legend's words for the red crosses (e.g. ``expected point``).
     """
     import cv2
 
@@ -76,4 +116,11 @@ def annotate_frame(
         f = np.asarray(features, float).reshape(-1, 2, 2)[:, own]
         for u, v in f[np.isfinite(f).all(axis=1)]:
             cv2.circle(out, (round(u), round(v)), 3, DETECTED, -1, cv2.LINE_AA)
+    if legend:
+        rows = tuple(
+            (m, c, goal_label if m == "cross" else t)
+            for m, c, t in LEGEND
+            if (m != "dot" or features is not None) and (m != "box" or corners)
+        )
+        draw_legend(out, rows)
     return out
