@@ -30,6 +30,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo check-setup ROBOT [--out DIR]``."""
+    from .common import DEFAULT_DETECTOR, DETECTORS
     from .options import HelpFormatter, add_allow_unreachable
 
     p = sub.add_parser(
@@ -53,6 +54,36 @@ def add_check_setup_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="DIR",
         help="folder for the annotated frames (default: check_setup_output/ROBOT)",
     )
+    real = p.add_argument_group(
+        "real cameras, no arm (the tool's pose is estimated from the frames)"
+    )
+    src = real.add_mutually_exclusive_group()
+    src.add_argument(
+        "--images",
+        default=None,
+        metavar="LEFT,RIGHT",
+        help="check one pair of real frames (image files) instead of rendered views: tags "
+        "seen, their reprojection through the believed rig, the pair's epipolar residual",
+    )
+    src.add_argument(
+        "--camera",
+        default=None,
+        metavar="opencv:LEFT,RIGHT",
+        help="the same on one pair grabbed from two cv2.VideoCapture sources (device "
+        "indices, video files or URLs)",
+    )
+    real.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        help="the rig to believe (a TOML from 'calibrate'; default the robot file's)",
+    )
+    real.add_argument(
+        "--detector",
+        choices=DETECTORS,
+        default=DEFAULT_DETECTOR,
+        help="tag detector for the real frames",
+    )
     add_allow_unreachable(p)
     p.set_defaults(func=cmd_check_setup, parser=p)
     return p
@@ -64,6 +95,10 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
 
     out = args.out if args.out is not None else Path("check_setup_output") / Path(args.robot).stem
     check_output_dir(out, "--out")
+    if args.images is not None or args.camera is not None:
+        return _check_real_frames(args, out)
+    if args.rig is not None or "--detector" in getattr(args, "given_flags", set()):
+        args.parser.error("--rig and --detector go with --images or --camera (real frames)")
     from ..setup.setup_check import check_setup
 
     setup = load_robot(args.robot)
@@ -82,6 +117,72 @@ def cmd_check_setup(args: argparse.Namespace) -> int:
         print(f"  {f.name}")
     if report.ok:
         print("\nno problem found: a run can work")
+        return 0
+    sys.stdout.flush()
+    for line in report.problems:
+        print(f"{PROG}: problem: {line}", file=sys.stderr)
+    return 1
+
+
+def grab_pair(spec: str, flag: str = "--camera", timeout_s: float = 5.0) -> tuple[Any, Any]:
+    """One stereo pair from ``opencv:LEFT,RIGHT`` (devices, video files or URLs).
+
+    Raises:
+        DeviceError: a source that does not open, or no pair within ``timeout_s`` [s].
+        UnknownNameError: a camera kind other than ``opencv``.
+    """
+    import time
+
+    from ..exceptions import DeviceError
+    from ..runtime import OpenCVStereoCamera
+    from .serve import parse_camera_spec
+
+    camera = OpenCVStereoCamera(*parse_camera_spec(spec, flag))
+    camera.start()
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            frame = camera.latest()
+            if frame is not None:
+                return frame.left, frame.right
+            time.sleep(0.01)
+    finally:
+        camera.stop()
+    raise DeviceError(f"{flag}: no stereo pair from {spec!r} within {timeout_s:g} s")
+
+
+def _check_real_frames(args: argparse.Namespace, out: Path) -> int:
+    """``check-setup ROBOT --images L,R | --camera opencv:L,R``: real frames, no arm."""
+    from ..loops.world_run import believed_rig, with_rig
+    from ..robot.setup import load_robot
+    from ..runtime.opencv_camera import read_image_pair
+    from ..setup.frames_check import check_frames
+    from .serve import _pair
+
+    if args.rig is not None and not args.rig.is_file():
+        raise InvalidInputError(f"--rig: no such file: {args.rig}")
+    pair = None if args.images is None else _pair(args.images, "--images")
+    setup = load_robot(args.robot)
+    setup = with_rig(setup, believed_rig(setup, args.rig))
+    if pair is not None:
+        left, right = read_image_pair(*pair, what="image (--images)")
+        source = f"images {pair[0]}, {pair[1]}"
+    else:
+        left, right = grab_pair(args.camera)
+        source = f"camera {args.camera}"
+    report = check_frames(setup, left, right, out, args.detector)
+    rig = f"rig {args.rig}" if args.rig is not None else "the robot file's rig"
+    print(
+        f"robot {setup.name}: tags {', '.join(map(str, setup.tags.ids)) if setup.tags else '-'}; "
+        f"{source}, through {rig}, no arm (the plate's pose estimated from the frames); "
+        f"checked in {report.elapsed_s:.1f} s\n"
+    )
+    print(report.table())
+    print(f"\nframes (detections green, reprojected tag centres red) in {out.resolve()}:")
+    for f in report.frames:
+        print(f"  {f.name}")
+    if report.ok:
+        print("\nno problem found: these cameras see the plate as the rig believes")
         return 0
     sys.stdout.flush()
     for line in report.problems:

@@ -27,7 +27,7 @@ CAMERA_KINDS = ("opencv",)
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo serve``."""
     from .common import DEFAULT_DETECTOR, DEFAULT_GAIN, DETECTORS, GAIN_HELP
-    from .options import HelpFormatter, add_allow_unreachable, nonnegative, positive
+    from .options import HelpFormatter, add_allow_unreachable, joint_list, nonnegative, positive
 
     p = sub.add_parser(
         "serve",
@@ -150,6 +150,24 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="record the run as a ROS 2 bag (MCAP) in this new folder",
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
+    dry = p.add_argument_group("cameras without an arm")
+    dry.add_argument(
+        "--dry-run",
+        "--no-robot",
+        dest="dry_run",
+        action="store_true",
+        help="with --camera or --camera-driver and no --robot-driver: detect, compute the "
+        "command the law would send and the gate's verdict, print them about twice a second "
+        "(and log them with --log); nothing is commanded, a stand-in robot holds --start",
+    )
+    dry.add_argument(
+        "--start",
+        type=joint_list,
+        default=None,
+        metavar="Q",
+        help="with --dry-run: the configuration the stand-in robot holds, comma-separated "
+        "[rad] (default: the robot file's start)",
+    )
     add_allow_unreachable(p)
     p.set_defaults(func=cmd_serve, parser=p)
     return p
@@ -203,6 +221,21 @@ def _pair(text: str, flag: str) -> tuple[str, str]:
     if len(parts) != 2 or not all(x.strip() for x in parts):
         raise InvalidInputError(f"{flag}: expected LEFT,RIGHT, got {text!r}")
     return parts[0].strip(), parts[1].strip()
+
+
+def parse_camera_spec(text: str, flag: str = "--camera") -> tuple[str, str]:
+    """``opencv:LEFT,RIGHT`` -> (LEFT, RIGHT).
+
+    Raises:
+        UnknownNameError: another camera kind; InvalidInputError: not two sources.
+    """
+    kind, sep, spec = text.partition(":")
+    if not sep or kind not in CAMERA_KINDS:
+        raise UnknownNameError(
+            f"{flag}: unknown camera {text!r}; valid choices: "
+            + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS)
+        )
+    return _pair(spec, flag)
 
 
 def _goal_from_rig(setup: Any) -> np.ndarray:
@@ -265,27 +298,45 @@ def _serve(args: argparse.Namespace) -> int:
             f"{', '.join(hardware)}: not with --world {args.world} (the "
             "simulated world is both camera and robot)"
         )
-    if args.world is None and (
+    if args.dry_run:
+        if args.world is not None:
+            raise InvalidInputError(
+                f"--dry-run: not with --world {args.world} (a dry run checks real cameras; the "
+                "simulated world has no arm to spare)"
+            )
+        if args.robot_driver is not None:
+            raise InvalidInputError(
+                "--dry-run commands nothing: not with --robot-driver (a stand-in robot holds "
+                "--start)"
+            )
+        if (args.camera is None) == (args.camera_driver is None):
+            raise InvalidInputError(
+                "--dry-run needs one of --camera opencv:LEFT,RIGHT / --camera-driver MODULE:CLASS"
+            )
+    elif args.start is not None:
+        raise InvalidInputError("--start goes with --dry-run (a real robot reports its own q)")
+    elif args.world is None and (
         args.robot_driver is None or (args.camera is None) == (args.camera_driver is None)
     ):
         raise InvalidInputError(
             "serve needs --world mujoco-realtime, or one of --camera opencv:LEFT,RIGHT / "
-            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS"
+            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS (or "
+            "--dry-run: the cameras without an arm)"
         )
-    camera_spec = None
-    if args.camera is not None:
-        kind, sep, spec = args.camera.partition(":")
-        if not sep or kind not in CAMERA_KINDS:
-            raise UnknownNameError(
-                f"--camera: unknown camera {args.camera!r}; valid choices: "
-                + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS)
-            )
-        camera_spec = _pair(spec, "--camera")
+    camera_spec = None if args.camera is None else parse_camera_spec(args.camera)
     goal_images = None if args.goal_images is None else _pair(args.goal_images, "--goal-images")
     if args.rig is not None and not args.rig.is_file():
         raise InvalidInputError(f"--rig: no such file: {args.rig}")
     setup = load_robot(args.robot)
     believed = with_rig(setup, believed_rig(setup, args.rig))
+    q_held = setup.q_start
+    if args.start is not None:
+        if args.start.shape != (setup.model.nq,):
+            raise InvalidInputError(
+                f"--start: expected {setup.model.nq} comma-separated joint angles [rad] for "
+                f"{setup.name}, got {args.start.size}"
+            )
+        q_held = args.start
     if goal_images is None:  # the goal is the robot file's configuration: the one rule
         from .commands import check_goal
 
@@ -330,7 +381,8 @@ def _serve(args: argparse.Namespace) -> int:
         else:
             # every check that needs no device first, the robot last: nothing that can still
             # fail comes after it is connected
-            load_driver_class(args.robot_driver, "robot")
+            if not args.dry_run:
+                load_driver_class(args.robot_driver, "robot")
             if goal_images is not None:
                 left, right = read_image_pair(*goal_images)
                 s_goal, valid = measure(_GoalFrame(left, right))
@@ -345,7 +397,12 @@ def _serve(args: argparse.Namespace) -> int:
                 camera = load_driver(args.camera_driver, "camera", setup)
                 camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             latency = args.latency
-            robot = load_driver(args.robot_driver, "robot", setup)
+            if args.dry_run:
+                from ..runtime.dry_run import HeldRobot
+
+                robot = HeldRobot(q_held)
+            else:
+                robot = load_driver(args.robot_driver, "robot", setup)
         recorder = None
         runner = ServoRunner(
             controller,
@@ -357,7 +414,7 @@ def _serve(args: argparse.Namespace) -> int:
             latency_s=latency,
             max_feature_age=args.max_feature_age,
             max_skew_s=args.max_skew,
-            predict=not args.no_predict,
+            predict=not (args.no_predict or args.dry_run),  # a held arm: no motion to predict
             truth=truth,
             realtime_priority=args.rt_priority,
         )
@@ -393,17 +450,33 @@ def _serve(args: argparse.Namespace) -> int:
             )
             runner.recorder = recorder
         source = args.world or args.camera or args.camera_driver
+        reporter = None
+        if args.dry_run:
+            from ..runtime.dry_run import DryRunReporter, hold_still
+
+            ids = tuple(setup.tags.ids) if setup.tags is not None else tuple(range(controller.m))
+            reporter = DryRunReporter(runner, robot, controller.rig, ids)
+            hold_still(runner)
         print(
-            f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
+            (
+                "serve (dry run: nothing is commanded, the stand-in robot holds q): "
+                if reporter
+                else "serve: "
+            )
+            + f"robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
             f"control {args.rate:g} Hz, camera {camera_rate:g} Hz ({source}), max feature age "
             f"{runner.max_feature_age:.3f} s, "
             + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"),
             flush=True,
         )
         started = True  # from here on, run() stops the robot and the camera itself
+        if reporter is not None:
+            reporter.start()
         try:
             summary = runner.run(args.seconds)
         finally:
+            if reporter is not None:
+                reporter.stop()
             if recorder is not None:
                 recorder.close()
         if sim is not None:
@@ -421,8 +494,17 @@ def _serve(args: argparse.Namespace) -> int:
         if worker is not None:
             worker.close()
     if summary.interrupted:
-        print("interrupted (Ctrl-C): the arm was stopped")
+        print(
+            "interrupted (Ctrl-C): "
+            + ("end of the dry run" if args.dry_run else "the arm was stopped")
+        )
     print(summary.table())
+    if args.dry_run:
+        held = robot
+        print(
+            f"dry run: nothing was commanded; the law computed {held.commands} commands "
+            f"(largest |qdot| {held.largest_speed:.4f} rad/s) for the held configuration"
+        )
     if args.log is not None and recorder is not None:
         counts = recorder.counts
         print(
@@ -431,7 +513,7 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if args.json is not None:
         data = summary.to_dict()
-        data.update(robot=setup.name, law=args.law, source=source)
+        data.update(robot=setup.name, law=args.law, source=source, dry_run=bool(args.dry_run))
         args.json.write_text(json.dumps(data, indent=2, default=float) + "\n")
         print(f"summary written to {args.json}")
     return 0

@@ -28,6 +28,17 @@ FALLBACK_FPS = 30.0
 MAX_FAILED_GRABS = 30
 
 
+def quiet_opencv() -> None:
+    """Keep OpenCV's own warnings (``can't open camera by index``, ``findDecoder``) off
+    stderr: a source that does not open is one error line, this module's own."""
+    import cv2
+
+    try:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    except AttributeError:  # an OpenCV build without the logging utilities
+        pass
+
+
 def parse_source(text: str | int) -> int | str:
     """A device index (a whole number) or a path/URL."""
     if isinstance(text, int):
@@ -48,6 +59,7 @@ class _Side:
 
         self.name, self.source = name, source
         self.is_file = isinstance(source, str) and os.path.isfile(source)
+        quiet_opencv()
         self.cap = cv2.VideoCapture(source)
         if not self.cap.isOpened():
             self.cap.release()
@@ -199,18 +211,19 @@ class OpenCVStereoCamera:
         return "OpenCVStereoCamera(" + ", ".join(repr(s.source) for s in self._sides) + ")"
 
 
-def read_image_pair(left: str, right: str) -> tuple[Any, Any]:
-    """Two RGB images read from files (the goal images of a real rig).
+def read_image_pair(left: str, right: str, what: str = "goal image") -> tuple[Any, Any]:
+    """Two RGB images read from files (the goal images of a real rig, or ``what``).
 
     Raises:
         DeviceError: When a file cannot be read as an image.
     """
     import cv2
 
+    quiet_opencv()
     out = []
     for name, path in (("left", left), ("right", right)):
         img = cv2.imread(path, cv2.IMREAD_COLOR)
         if img is None:
-            raise DeviceError(f"cannot read the {name} goal image {path!r}: expected an image file")
+            raise DeviceError(f"cannot read the {name} {what} {path!r}: expected an image file")
         out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     return out[0], out[1]
