@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import no_gl
 
 from constrained_servo.cli import main
 from constrained_servo.robot.setup import load_robot, robot_file
-
-from conftest import no_gl
 
 
 @pytest.fixture(scope="module")

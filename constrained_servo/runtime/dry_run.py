@@ -62,10 +62,11 @@ class HeldRobot:
 
 
 def hold_still(runner: Any) -> None:
-    """Tell ``runner``'s servo cycle that the arm never moves (a dry run's is held): an
-    unchanged image is then a still scene, not a frozen camera, and no commanded motion is
-    predicted into the features. (Reaches into the cycle's motion log: the servo cycle has no
-    option for an arm that ignores its commands.)"""
+    """Tell ``runner``'s servo cycle that the arm never moves (a dry run's is held).
+
+    An unchanged image is then a still scene, not a frozen camera. This reaches into the
+    cycle's motion log: the servo cycle has no option for an arm that ignores its commands.
+    """
     moves = runner.cycle._moves
     record = moves.record
 
