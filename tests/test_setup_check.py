@@ -156,8 +156,16 @@ def test_check_setup_names_camera_configuration_and_tags(tmp_path, capsys):
     right = [v for v in report.views if v.camera == "right"]
     assert all(v.missing for v in left) and not any(v.missing for v in right)
     assert all(v.border_margin_px < 0 for v in left) and not report.ok
-    assert main(["check-setup", str(path), "--out", str(tmp_path / "f")]) == 1
+    # the goal out of the left camera's view: the goal rule, an error before any rendering
+    assert main(["check-setup", str(path), "--out", str(tmp_path / "f")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "goal of ur5: the left camera cannot see control points" in line
+    assert not (tmp_path / "f").exists()
+    argv = ["check-setup", str(path), "--out", str(tmp_path / "f"), "--allow-unreachable"]
+    assert main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
+    assert "kept as asked (--allow-unreachable)" in err[0]
+    err = err[1:]
     missing = [ln for ln in err if "not detected" in ln]
     assert {("start" in ln, "goal" in ln) for ln in missing} == {(True, False), (False, True)}
     for ln, v in zip(missing, left):
@@ -365,7 +373,11 @@ def test_help_of_the_own_robot_commands(capsys):
         assert flag in out, flag
     assert main(["check-setup", "--help"]) == 0
     out = capsys.readouterr().out
-    assert "check-setup [-h] [--out DIR] ROBOT" in " ".join(out.split())
+    usage = " ".join(out.split())
+    assert (
+        "check-setup [-h] [--out DIR] [--images LEFT,RIGHT | --camera opencv:LEFT,RIGHT]" in usage
+    )
+    assert "[--allow-unreachable] ROBOT" in usage
     assert "Exit status 0" in " ".join(out.split())
     assert main(["--help"]) == 0
     listing = capsys.readouterr().out
