@@ -23,6 +23,7 @@ from .common import (
     WORLD_STEPS,
     WORLDS,
 )
+from .desk import add_export_rig_parser, add_print_parser
 from .options import (
     ArgumentParser,
     HelpFormatter,
@@ -37,6 +38,7 @@ from .options import (
 from .own_robot import add_check_setup_parser, add_new_robot_parser
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
+from .target import add_target_options
 
 LAW_HELP = {
     "left": "left camera only (eq. 2)",
@@ -271,6 +273,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
         help="control law (see the list above)",
     )
     run.add_argument("--json", type=Path, default=None, help="write the trace as JSON here")
+    add_target_options(run)
     _add_qp_options(run)
     _add_view_options(run)
     run.set_defaults(func=cmd_run, parser=run)
@@ -377,6 +380,13 @@ def add_calibrate_parser(sub: Any) -> argparse.ArgumentParser:
     cal.add_argument(
         "--k3", action="store_true", help="also estimate the third radial coefficient k3"
     )
+    cal.add_argument(
+        "--intrinsics",
+        default=None,
+        metavar="LEFT,RIGHT",
+        help="with --images: keep these intrinsics fixed (camera_info YAML or OpenCV "
+        "FileStorage YAML/XML per camera), solve the pair and the eye-to-hand pose only",
+    )
     cal.set_defaults(func=cmd_calibrate, parser=cal)
     return cal
 
@@ -411,6 +421,8 @@ SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_replay_parser,
     add_new_robot_parser,
     add_check_setup_parser,
+    add_print_parser,
+    add_export_rig_parser,
 ]
 
 
