@@ -236,3 +236,28 @@ def test_rendered_frames_carry_a_legend():
     for _, colour, _ in LEGEND:  # each marker's colour is in the box
         assert np.any(np.all(np.abs(corner - np.array(colour)) < 30, axis=2)), colour
     assert np.array_equal(plain[100:], legend[100:])  # nothing else moved
+
+
+def test_calibrate_says_which_views_it_held_out(tmp_path, capsys):
+    pytest.importorskip("mujoco")
+    from conftest import no_gl
+
+    from constrained_servo.exceptions import RenderError
+
+    views = tmp_path / "views"
+    argv = ["calibrate", "--views", "12", "--out", str(tmp_path / "rig.toml")]
+    try:
+        rc = main([*argv, "--save-images", str(views), "--fix-distortion"])
+    except RenderError as e:  # pragma: no cover - machines without offscreen GL
+        no_gl(e)
+    out = capsys.readouterr()
+    if rc == 2 and "OpenGL" in out.err:
+        no_gl(RuntimeError(out.err))
+    assert rc == 0, out.err
+    saved = len(list(views.glob("left_*.png")))
+    line = next(ln for ln in out.out.splitlines() if "calibration views written" in ln)
+    held = int(line.split("(the ")[1].split(" held-out")[0])
+    assert line.startswith(f"{saved} calibration views written to {views}")
+    assert held >= 1 and f"views: {saved} for calibration, {held} held out" in out.out
+    header = (tmp_path / "rig.toml").read_text().splitlines()[0]
+    assert f"({saved} calibrated, {held} held out)" in header
