@@ -179,3 +179,21 @@ def test_held_robot_and_the_gate_verdict():
     assert verdict.startswith("drops point 2 (") and "epipolar" in verdict
     s3 = np.full_like(s, np.nan)
     assert gate_verdict(gate, s3) == "no point to test"
+
+
+def test_dry_run_with_a_camera_driver_and_no_tags_in_view(tmp_path, capsys):
+    argv = ["serve", "--camera-driver", "runtime_fakes:FakeCamera", "--dry-run"]
+    argv += ["--seconds", "1.2", "--detection", "thread", "--json", str(tmp_path / "s.json")]
+    start = load_robot("panda").q_start + 0.05
+    assert main([*argv, "--start", ",".join(map(str, start))]) == 0
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if ln.startswith("dry run ")]
+    assert lines and all("commanded: nothing" in ln for ln in lines)
+    blank = "tags left 0/4 (missing 0, 1, 2, 3), right 0/4 (missing 0, 1, 2, 3)"
+    assert any(blank in ln and "gate no point to test" in ln for ln in lines), lines
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["dry_run"] is True and "ok" not in summary["statuses"]
+    assert main([*argv, "--start", "0,0"]) == 2
+    assert "--start: expected 7" in capsys.readouterr().err
+    assert main(["serve", "--world", "mujoco-realtime", "--start", "0,0,0,0,0,0,0"]) == 2
+    assert "--start goes with --dry-run" in capsys.readouterr().err

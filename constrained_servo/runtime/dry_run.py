@@ -132,8 +132,10 @@ class DryRunReporter:
         pts = s.reshape(m, 4)
         tags = []
         for name, cols in (("left", slice(0, 2)), ("right", slice(2, 4))):
-            seen = [self.ids[i] for i in range(m) if np.isfinite(pts[i, cols]).all()]
-            tags.append(f"{name} {len(seen)}/{m}" + (f" {seen}" if len(seen) < m else ""))
+            gone = [str(self.ids[i]) for i in range(m) if not np.isfinite(pts[i, cols]).all()]
+            tags.append(
+                f"{name} {m - len(gone)}/{m}" + (f" (missing {', '.join(gone)})" if gone else "")
+            )
         e = s - np.asarray(self.runner.s_goal, dtype=float)
         e = e[np.isfinite(e)]
         err = f"{float(np.sqrt(np.mean(e**2))):.2f} px RMS to the goal" if e.size else "-"
@@ -147,10 +149,14 @@ class DryRunReporter:
                 f"{qdot[j]:+.4f} rad/s)"
             )
             status = str(getattr(out.status, "value", out.status))
-        centre = np.nanmean(pts, axis=0) if np.isfinite(pts).any() else np.full(4, np.nan)
+        both = np.isfinite(pts).all(axis=1)
+        if both.any():
+            c = pts[both].mean(axis=0)
+            centre = f"L ({c[0]:.1f}, {c[1]:.1f}) R ({c[2]:.1f}, {c[3]:.1f}) px"
+        else:
+            centre = "-"
         return (
-            f"dry run {t:5.1f} s | tags {', '.join(tags)} | features centre L "
-            f"({centre[0]:.1f}, {centre[1]:.1f}) R ({centre[2]:.1f}, {centre[3]:.1f}) px | "
+            f"dry run {t:5.1f} s | tags {', '.join(tags)} | features centre {centre} | "
             f"error {err} | would command {cmd} | status {status} | gate "
             f"{gate_verdict(self.gate, s)} | commanded: nothing"
         )
