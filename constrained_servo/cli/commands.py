@@ -167,14 +167,13 @@ def warn_start_outside_limits(
     given: bool = True,
     goal_given: bool | None = None,
 ) -> None:
-    """One warning line per joint of the start, and of the goal, outside its limits, saying
-    what the laws do.
+    """One warning line per joint of the start outside its limits, saying what the laws do
+    (a goal outside them is :func:`check_goal`'s: an error, or a warning when allowed).
 
     Args:
         given: The start came from ``--start`` (else from the robot file).
-        goal_given: The goal came from ``--goal`` (else from the robot file); None: as ``given``.
+        goal_given: Unused (kept for callers of the earlier signature).
     """
-    goal_given = given if goal_given is None else goal_given
     where = "--start" if given else f"start of {setup.name}"
     action = (
         _limit_action(laws[0])
@@ -187,14 +186,21 @@ def warn_start_outside_limits(
             f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
             f"[{v.lower:.4g}, {v.upper:.4g}] rad; {action}"
         )
-    where = "--goal" if goal_given else f"goal of {setup.name}"
-    who = f"the {laws[0]} law" if len(laws) == 1 else "every law"
-    for v in limit_violations(setup, scenario.q_goal):
-        warn(
-            f"{where}: joint {v.name} = {v.value:.4g} rad is outside its limits "
-            f"[{v.lower:.4g}, {v.upper:.4g}] rad; the arm cannot reach it: {who} stops the "
-            "joint at its limit, short of the goal"
-        )
+
+
+def check_goal(
+    args: argparse.Namespace, setup: RobotSetup, q_goal: np.ndarray, rig: Any = None
+) -> None:
+    """The unreachable-goal rule (:func:`~constrained_servo.setup.reachable.check_goal_reachable`)
+    for a command's goal: an error before any output, or warnings with ``--allow-unreachable``."""
+    from ..setup.reachable import check_goal_reachable
+
+    given = getattr(args, "goal", None) is not None
+    where = "--goal" if given else f"goal of {setup.name}"
+    for line in check_goal_reachable(
+        setup, q_goal, rig, allow=getattr(args, "allow_unreachable", False), where=where
+    ):
+        warn(line)
 
 
 def _resolve_world_defaults(args: argparse.Namespace) -> None:
@@ -316,13 +322,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         check_output_file(args.html, "--html")
     if args.target_plot is not None:
         check_output_file(args.target_plot, "--target-plot")
-    for line in ignored_options(args, args.parser):
-        warn(line)
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     _resolve_world_defaults(args)
     choice = parse_target_options(args, setup)  # every spec checked before anything moves
     rig_error = parse_rig_error_option(args)
+    if choice is None:  # a goal configuration (a target's goal comes from its tags)
+        check_goal(args, setup, scenario.q_goal)
+    for line in ignored_options(args, args.parser):
+        warn(line)
     gated = args.world == "mujoco" and not args.no_gate and args.fundamental == "rig"
     if rig_error is not None and gated:
         warn(
@@ -496,6 +504,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     setup = load_robot(args.robot)
     scenario = _scenario(args, setup)
     _resolve_world_defaults(args)
+    check_goal(args, setup, scenario.q_goal)
     for line in ignored_options(args, args.parser):
         warn(line)
     laws = [law.value for law in CLOSED_FORM_LAWS]
@@ -602,8 +611,16 @@ def _demo_in_world(
 
 # -- screenshot -----------------------------------------------------------------------
 def cmd_screenshot(args: argparse.Namespace) -> int:
-    """``constrained-servo screenshot HTML PNG``: the replay rendered by headless Chromium."""
-    check_output_file(args.png, "PNG")
+    """``constrained-servo screenshot HTML --out PNG``: the replay rendered by headless
+    Chromium (the positional PNG of earlier versions still works, with a warning)."""
+    if args.png is not None and args.out is not None:
+        args.parser.error("give the output PNG once: --out PNG (the positional PNG is deprecated)")
+    if args.png is not None:
+        warn("screenshot HTML PNG is deprecated: use screenshot HTML --out PNG, as every command")
+        args.out = args.png
+    if args.out is None:
+        args.parser.error("the output PNG is required: --out PNG")
+    check_output_file(args.out, "--out")
     if not args.html.is_file():
         raise InvalidInputError(f"HTML: no such file: {args.html}")
     if args.at != "end":
@@ -615,7 +632,7 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
         at = "end"
     from ..viz import screenshot_html
 
-    png = screenshot_html(args.html, args.png, width=args.width, height=args.height, at=at)
+    png = screenshot_html(args.html, args.out, width=args.width, height=args.height, at=at)
     print(f"screenshot written to {png}")
     return 0
 
@@ -648,10 +665,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         args.out,
         report.calibration,
         report.F_estimated,
-        header=f"robot {setup.name}, {args.views} views, seed {args.seed}",
+        header=f"robot {setup.name}, {args.views} views ({report.views_used} calibrated, "
+        f"{report.views_held_out} held out), seed {args.seed}",
     )
     if args.save_images is not None:
-        print(f"calibration views written to {args.save_images}")
+        print(
+            f"{report.views_used} calibration views written to {args.save_images} (the "
+            f"{report.views_held_out} held-out views that measured the calibration are not "
+            "saved: calibrating from the folder gives the same rig)"
+        )
     print(f"rig written to {path}")
     return 0
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from .._checks import in_range
 from .._checks import positive_int as checked_positive_int
+from .._text import PlainHelpMixin
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -20,14 +21,28 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults (except None and off switches) and keeps descriptions as written."""
+class HelpFormatter(
+    PlainHelpMixin, argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter
+):
+    """Shows defaults (except None and off switches), keeps descriptions as written, without
+    reST markup (:func:`~constrained_servo._text.strip_roles`)."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:  # as argparse types it
         d = action.default
         if d is None or d is False or d == "" or d == argparse.SUPPRESS:
             return action.help or ""
         return super()._get_help_string(action)
+
+
+def add_allow_unreachable(p: argparse.ArgumentParser) -> None:
+    """``--allow-unreachable``: the one switch of the unreachable-goal rule
+    (:func:`~constrained_servo.setup.reachable.check_goal_reachable`)."""
+    p.add_argument(
+        "--allow-unreachable",
+        action="store_true",
+        help="keep a goal outside the joint limits or out of a camera's view (a study of "
+        "the limits), with a warning; otherwise it is an error before any work",
+    )
 
 
 # -- option types: errors name the flag (argparse adds "argument --flag:") ---------------

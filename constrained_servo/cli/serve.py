@@ -27,7 +27,8 @@ CAMERA_KINDS = ("opencv",)
 
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     """``constrained-servo serve``."""
-    from .options import HelpFormatter, nonnegative, positive
+    from .common import DEFAULT_DETECTOR, DEFAULT_GAIN, DETECTORS, GAIN_HELP
+    from .options import HelpFormatter, add_allow_unreachable, joint_list, nonnegative, positive
 
     p = sub.add_parser(
         "serve",
@@ -43,9 +44,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
     p.add_argument(
         "--world",
+        choices=SERVE_WORLDS,
         default=None,
-        help=f"simulated world: {', '.join(SERVE_WORLDS)} (MuJoCo physics and "
-        "rendering in wall-clock time)",
+        help="simulated world (MuJoCo physics and rendering in wall-clock time)",
     )
     p.add_argument(
         "--camera",
@@ -78,7 +79,7 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--law", default="constrained", choices=[x.value for x in Law], help="control law"
     )
-    p.add_argument("--gain", type=positive, default=2.0, help="task gain [1/s]")
+    p.add_argument("--gain", type=positive, default=DEFAULT_GAIN, help=GAIN_HELP)
     p.add_argument("--rate", type=positive, default=250.0, help="control rate [Hz]")
     p.add_argument(
         "--camera-rate",
@@ -117,7 +118,10 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         help="the rig the controller believes (TOML from 'calibrate'; default the robot file's)",
     )
     p.add_argument(
-        "--detector", choices=("opencv", "apriltag"), default="opencv", help="tag detector"
+        "--detector",
+        choices=DETECTORS,
+        default=DEFAULT_DETECTOR,
+        help="tag detector (the same default as run's)",
     )
     p.add_argument(
         "--accelerate",
@@ -148,6 +152,26 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--json", type=Path, default=None, help="write the summary as JSON here")
     from .options import add_live_options
+
+    dry = p.add_argument_group("cameras without an arm")
+    dry.add_argument(
+        "--dry-run",
+        "--no-robot",
+        dest="dry_run",
+        action="store_true",
+        help="with --camera or --camera-driver and no --robot-driver: detect, compute the "
+        "command the law would send and the gate's verdict, print them about twice a second "
+        "(and log them with --log); nothing is commanded, a stand-in robot holds --start",
+    )
+    dry.add_argument(
+        "--start",
+        type=joint_list,
+        default=None,
+        metavar="Q",
+        help="with --dry-run: the configuration the stand-in robot holds, comma-separated "
+        "[rad] (default: the robot file's start)",
+    )
+    add_allow_unreachable(p)
     from .target import add_target_options
 
     add_target_options(p, moving=False)
@@ -204,6 +228,21 @@ def _pair(text: str, flag: str) -> tuple[str, str]:
     if len(parts) != 2 or not all(x.strip() for x in parts):
         raise InvalidInputError(f"{flag}: expected LEFT,RIGHT, got {text!r}")
     return parts[0].strip(), parts[1].strip()
+
+
+def parse_camera_spec(text: str, flag: str = "--camera") -> tuple[str, str]:
+    """``opencv:LEFT,RIGHT`` -> (LEFT, RIGHT).
+
+    Raises:
+        UnknownNameError: another camera kind; InvalidInputError: not two sources.
+    """
+    kind, sep, spec = text.partition(":")
+    if not sep or kind not in CAMERA_KINDS:
+        raise UnknownNameError(
+            f"{flag}: unknown camera {text!r}; valid choices: "
+            + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS)
+        )
+    return _pair(spec, flag)
 
 
 def _goal_from_rig(setup: Any) -> np.ndarray:
@@ -266,22 +305,32 @@ def _serve(args: argparse.Namespace) -> int:
             f"{', '.join(hardware)}: not with --world {args.world} (the "
             "simulated world is both camera and robot)"
         )
-    if args.world is None and (
+    if args.dry_run:
+        if args.world is not None:
+            raise InvalidInputError(
+                f"--dry-run: not with --world {args.world} (a dry run checks real cameras; the "
+                "simulated world has no arm to spare)"
+            )
+        if args.robot_driver is not None:
+            raise InvalidInputError(
+                "--dry-run commands nothing: not with --robot-driver (a stand-in robot holds "
+                "--start)"
+            )
+        if (args.camera is None) == (args.camera_driver is None):
+            raise InvalidInputError(
+                "--dry-run needs one of --camera opencv:LEFT,RIGHT / --camera-driver MODULE:CLASS"
+            )
+    elif args.start is not None:
+        raise InvalidInputError("--start goes with --dry-run (a real robot reports its own q)")
+    elif args.world is None and (
         args.robot_driver is None or (args.camera is None) == (args.camera_driver is None)
     ):
         raise InvalidInputError(
             "serve needs --world mujoco-realtime, or one of --camera opencv:LEFT,RIGHT / "
-            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS"
+            "--camera-driver MODULE:CLASS together with --robot-driver MODULE:CLASS (or "
+            "--dry-run: the cameras without an arm)"
         )
-    camera_spec = None
-    if args.camera is not None:
-        kind, sep, spec = args.camera.partition(":")
-        if not sep or kind not in CAMERA_KINDS:
-            raise UnknownNameError(
-                f"--camera: unknown camera {args.camera!r}; valid choices: "
-                + ", ".join(f"{k}:LEFT,RIGHT" for k in CAMERA_KINDS)
-            )
-        camera_spec = _pair(spec, "--camera")
+    camera_spec = None if args.camera is None else parse_camera_spec(args.camera)
     goal_images = None if args.goal_images is None else _pair(args.goal_images, "--goal-images")
     if args.rig is not None and not args.rig.is_file():
         raise InvalidInputError(f"--rig: no such file: {args.rig}")
@@ -289,6 +338,18 @@ def _serve(args: argparse.Namespace) -> int:
     choice = parse_target_options(args, setup)  # every target spec checked first
     rig_error = parse_rig_error_option(args)
     believed = with_rig(setup, believed_rig(setup, args.rig, rig_error))
+    q_held = setup.q_start
+    if args.start is not None:
+        if args.start.shape != (setup.model.nq,):
+            raise InvalidInputError(
+                f"--start: expected {setup.model.nq} comma-separated joint angles [rad] for "
+                f"{setup.name}, got {args.start.size}"
+            )
+        q_held = args.start
+    if goal_images is None and choice is None:  # the robot file's goal configuration
+        from .commands import check_goal
+
+        check_goal(args, setup, setup.q_goal, setup.rig if args.world else believed.rig)
     controller = make_controller(
         believed, args.law, args.gain, 1.0 / args.rate, accelerate=args.accelerate
     )
@@ -365,7 +426,8 @@ def _serve(args: argparse.Namespace) -> int:
         else:
             # every check that needs no device first, the robot last: nothing that can still
             # fail comes after it is connected
-            load_driver_class(args.robot_driver, "robot")
+            if not args.dry_run:
+                load_driver_class(args.robot_driver, "robot")
             if source is not None:
                 if goal_images is not None:
                     raise InvalidInputError(
@@ -386,8 +448,13 @@ def _serve(args: argparse.Namespace) -> int:
                 camera = load_driver(args.camera_driver, "camera", setup)
                 camera_rate = 30.0 if args.camera_rate is None else args.camera_rate
             latency = args.latency
-            robot = load_driver(args.robot_driver, "robot", setup)
-            check_reading(robot, args.robot_driver, setup.model.nq)
+            if args.dry_run:
+                from ..runtime.dry_run import HeldRobot
+
+                robot = HeldRobot(q_held)
+            else:
+                robot = load_driver(args.robot_driver, "robot", setup)
+                check_reading(robot, args.robot_driver, setup.model.nq)
         recorder = None
         runner = ServoRunner(
             controller,
@@ -399,7 +466,7 @@ def _serve(args: argparse.Namespace) -> int:
             latency_s=latency,
             max_feature_age=args.max_feature_age,
             max_skew_s=args.max_skew,
-            predict=not args.no_predict,
+            predict=not (args.no_predict or args.dry_run),  # a held arm: no motion to predict
             truth=truth,
             realtime_priority=args.rt_priority,
             goal_source=source,
@@ -447,8 +514,20 @@ def _serve(args: argparse.Namespace) -> int:
                 flush=True,
             )
         source = args.world or args.camera or args.camera_driver
+        reporter = None
+        if args.dry_run:
+            from ..runtime.dry_run import DryRunReporter, hold_still
+
+            ids = tuple(setup.tags.ids) if setup.tags is not None else tuple(range(controller.m))
+            reporter = DryRunReporter(runner, robot, controller.rig, ids)
+            hold_still(runner)
         print(
-            f"serve: robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
+            (
+                "serve (dry run: nothing is commanded, the stand-in robot holds q): "
+                if reporter
+                else "serve: "
+            )
+            + f"robot {setup.name}, law {args.law}, gain {controller.gain:g} 1/s, "
             f"control {args.rate:g} Hz, camera {camera_rate:g} Hz ({source}), max feature age "
             f"{runner.max_feature_age:.3f} s, "
             + (f"{args.seconds:g} s" if args.seconds else "until Ctrl-C"),
@@ -457,9 +536,13 @@ def _serve(args: argparse.Namespace) -> int:
         if choice is not None:
             print(target_header(choice, rig_error), flush=True)
         started = True  # from here on, run() stops the robot and the camera itself
+        if reporter is not None:
+            reporter.start()
         try:
             summary = runner.run(args.seconds)
         finally:
+            if reporter is not None:
+                reporter.stop()
             if recorder is not None:
                 recorder.close()
         if sim is not None:
@@ -486,11 +569,20 @@ def _serve(args: argparse.Namespace) -> int:
                 )
                 print(summary_note)
     if summary.interrupted:
-        print("interrupted (Ctrl-C): the arm was stopped")
+        print(
+            "interrupted (Ctrl-C): "
+            + ("end of the dry run" if args.dry_run else "the arm was stopped")
+        )
     print(summary.table())
     advice = summary.advice()
     if advice is not None:
         print(advice)
+    if args.dry_run:
+        held = robot
+        print(
+            f"dry run: nothing was commanded; the law computed {held.commands} commands "
+            f"(largest |qdot| {held.largest_speed:.4f} rad/s) for the held configuration"
+        )
     if args.log is not None and recorder is not None:
         counts = recorder.counts
         print(
@@ -499,7 +591,7 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if args.json is not None:
         data = summary.to_dict()
-        data.update(robot=setup.name, law=args.law, source=source)
+        data.update(robot=setup.name, law=args.law, source=source, dry_run=bool(args.dry_run))
         args.json.write_text(json.dumps(data, indent=2, default=float) + "\n")
         print(f"summary written to {args.json}")
     return 0
