@@ -15,7 +15,7 @@ from constrained_servo.exceptions import UnreachableGoalError
 from constrained_servo.robot.setup import load_robot
 from constrained_servo.setup.reachable import check_goal_reachable, goal_problems
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 # -- one rule for unreachable goals -----------------------------------------------------
