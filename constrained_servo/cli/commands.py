@@ -122,9 +122,9 @@ def ignored_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -
 
 
 def _check_joint_option(value: np.ndarray | None, flag: str, setup: RobotSetup) -> None:
-    if value is not None and value.shape != (setup.model.nq,):
+    if value is not None and value.shape != (setup.model.nv,):
         raise InvalidInputError(
-            f"{flag}: expected {setup.model.nq} comma-separated joint angles [rad] for "
+            f"{flag}: expected {setup.model.nv} comma-separated joint angles [rad] for "
             f"{setup.name} ({setup.joint_names[0]} .. {setup.joint_names[-1]}), got {value.size}"
         )
 
@@ -132,10 +132,11 @@ def _check_joint_option(value: np.ndarray | None, flag: str, setup: RobotSetup) 
 def _scenario(args: argparse.Namespace, setup: RobotSetup) -> Scenario:
     _check_joint_option(args.start, "--start", setup)
     _check_joint_option(args.goal, "--goal", setup)
+    # angles on the command line (nv), configurations (nq) from here on
     return Scenario.from_setup(
         setup,
-        args.start,
-        args.goal,
+        None if args.start is None else setup.configuration(args.start),
+        None if args.goal is None else setup.configuration(args.goal),
         goal_noise_px=args.goal_noise,
         noise_px=args.noise,
         seed=args.seed,

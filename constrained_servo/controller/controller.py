@@ -353,7 +353,7 @@ class StereoServoController:
         if strict:
             kin = self.kin
             qdot = strictly_limited(
-                kin.q,
+                kin.coordinates(kin.q),
                 out.qdot,
                 self.dt,
                 kin.lower,

@@ -204,7 +204,7 @@ def qp_closed_form_fallback(
         screw = screw_from_normal_matrix(M, gain, "QP fallback (closed form)")
         qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, config.damping)
         return limit_joint_velocity(
-            q,
+            kin.coordinates(q),
             qdot,
             config.dt,
             kin.lower,
@@ -250,11 +250,11 @@ class NumpyClosedForm:
             return stopped(kin.nv, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
         accel = cfg.acceleration_limit
         if cfg.q_rest is not None and cfg.posture_gain > 0.0:
-            z = -cfg.posture_gain * (q - cfg.q_rest)
+            z = cfg.posture_gain * kin.difference(q, cfg.q_rest)
             task_q, null = screw_to_joint_velocity_parts(kin.tool_jacobian, screw, cfg.damping, z)
             # the posture is scaled to fit, never clipped per joint: no leak into the task
             qdot, at_limit, _ = limit_with_secondary(
-                q,
+                kin.coordinates(q),
                 task_q,
                 null,
                 cfg.dt,
@@ -267,7 +267,14 @@ class NumpyClosedForm:
         else:
             qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, cfg.damping)
             qdot, at_limit, _ = limit_joint_velocity(
-                q, qdot, cfg.dt, kin.lower, kin.upper, kin.velocity_limit, previous_qdot, accel
+                kin.coordinates(q),
+                qdot,
+                cfg.dt,
+                kin.lower,
+                kin.upper,
+                kin.velocity_limit,
+                previous_qdot,
+                accel,
             )
         status, info = _reduced_info(visible, None)
         commanded = kin.tool_jacobian @ qdot

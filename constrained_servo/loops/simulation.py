@@ -22,6 +22,7 @@ from ..controller.controller import ControlOutput, StereoServoController
 from ..exceptions import InvalidInputError, VisibilityError
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain, Law
+from ..robot.joints import velocity_position_limits
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
 from .metrics import path_straightness, rms_pixel_error, settling_step
@@ -229,9 +230,10 @@ class LimitViolation(NamedTuple):
 
 
 def limit_violations(setup: RobotSetup, q: ArrayLike) -> list[LimitViolation]:
-    """The joints of ``q`` [rad] outside the model's position limits."""
-    qa = np.asarray(q, dtype=np.float64)
-    lo, hi = setup.model.lowerPositionLimit, setup.model.upperPositionLimit
+    """The joints of the configuration ``q`` (nq,) [rad] outside the model's position limits
+    (per velocity index: a continuous joint has none)."""
+    qa = setup.angles(np.asarray(q, dtype=np.float64))
+    lo, hi = velocity_position_limits(setup.model)
     names = setup.joint_names
     return [
         LimitViolation(

@@ -17,6 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from ..geometry.stereo import StereoRig
+from ..robot.joints import velocity_position_limits
 from ..robot.setup import RobotSetup
 from .image_loop import DEFAULT_WORLD_DT, CameraTiming, simulate_images
 from .simulation import Trace, make_controller
@@ -89,9 +90,10 @@ def correspondences(
     left: list[FloatArray] = []
     right: list[FloatArray] = []
     for a in np.linspace(0.0, 1.0, views):
-        q = (1 - a) * setup.q_start + a * setup.q_goal + rng.normal(scale=0.05, size=setup.model.nq)
-        q = np.clip(q, setup.model.lowerPositionLimit, setup.model.upperPositionLimit)
-        world.reset(q)
+        qs, qg = setup.angles(setup.q_start), setup.angles(setup.q_goal)
+        q = (1 - a) * qs + a * qg + rng.normal(scale=0.05, size=setup.model.nv)
+        q = np.clip(q, *velocity_position_limits(setup.model))
+        world.reset(setup.configuration(q))
         frame = world.render()
         tl = detect_tags(frame.left, family, backend=detector)
         tr = detect_tags(frame.right, family, backend=detector)

@@ -55,7 +55,8 @@ class CycleQP(NamedTuple):
     visibility_relaxed: NDArray[np.intp]
     """Visibility rows relaxed because a point is already outside its margin."""
     q: FloatArray | None = None
-    """(n,) the configuration [rad] the bounds were built at (strict final clipping)."""
+    """(nv,) the joint coordinates [rad] the bounds were built at (strict final clipping;
+    :meth:`~constrained_servo.robot.kinematics.KinematicState.coordinates`)."""
     task_gram: TaskGram | None = None
     """The secondary tasks' Gram form (strict priority: the second stage's cost)."""
 
@@ -168,14 +169,15 @@ class QPBuilder:
             if self.weighted:
                 P += gram.H
                 q -= gram.g
-        bounds = self.limits.bounds(kin.q, qdot_prev)
+        q_lim = kin.coordinates(kin.q)  # per velocity index (a continuous joint's angle)
+        bounds = self.limits.bounds(q_lim, qdot_prev)
         prob = self.problem
         prob.lb, prob.ub = bounds.lower, bounds.upper
         vis_relaxed = _NONE
         if self.visibility is not None and Jq is not None:  # Jq is formed with visibility
             vis = self.visibility.rows(Jq, s)
             prob.G, prob.h, vis_relaxed = vis.G, vis.h, vis.relaxed
-        return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, kin.q, gram)
+        return CycleQP(prob, bounds, H1, sigma, rows, vis_relaxed, q_lim, gram)
 
 
 _NONE = np.zeros(0, dtype=np.intp)

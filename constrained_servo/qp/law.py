@@ -14,7 +14,6 @@ from ..constants import ACTIVE_TOL, DATA_SCALE_LIMIT, FEASIBILITY_TOL, TIME_BUDG
 from ..exceptions import (
     CompiledSolveFailed,
     ConstrainedServoError,
-    InvalidInputError,
     SolverError,
     UnsafeQPDataError,
 )
@@ -172,8 +171,6 @@ class QPLaw:
         if opts.acceleration_limit is None and accel is not None:
             opts = opts.with_(acceleration_limit=accel)
         kin: KinematicState = setup.kin
-        if kin.nq != kin.nv:
-            raise InvalidInputError(f"the QP law needs nq == nv, got nq={kin.nq}, nv={kin.nv}")
         tasks = [make_task(t, setup) for t in opts.secondary]
         schedule = getattr(config, "gain_schedule", None)
         return cls(

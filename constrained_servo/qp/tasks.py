@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array
 from ..exceptions import InvalidInputError, UnknownNameError
+from ..robot.joints import configuration_of, middle_angles
 from ..robot.kinematics import KinematicState
 
 FloatArray = NDArray[np.float64]
@@ -103,29 +104,41 @@ class PostureTask(SecondaryTask):
     r"""Pull toward a rest configuration: :math:`\dot q = -k (q - q_{rest})`.
 
     Args:
-        q_rest: (n,) rest configuration [rad].
+        q_rest: (nq,) rest configuration [rad].
         weight: Weight [-].
         gain: k [1/s].
+        nv: Number of velocities when it differs from q_rest's length (continuous joints:
+            the error is ``pin.difference``); None: nq == nv.
     """
 
     name = "posture"
 
-    def __init__(self, q_rest: ArrayLike, weight: float = 1e-2, gain: float = 1.0) -> None:
+    def __init__(
+        self, q_rest: ArrayLike, weight: float = 1e-2, gain: float = 1.0, nv: int | None = None
+    ) -> None:
         super().__init__(weight, gain)
         self.q_rest = as_array(q_rest, "q_rest", (None,))
-        self._A = np.eye(self.q_rest.size)
-        self._b = np.empty(self.q_rest.size)
+        n = self.q_rest.size if nv is None else int(nv)
+        self._A = np.eye(n)
+        self._b = np.empty(n)
 
     def rows(self, ctx: TaskContext) -> TaskRows:
-        np.subtract(self.q_rest, ctx.kin.q, out=self._b)
+        kin = ctx.kin
+        if kin.continuous:  # the shortest way round a continuous joint, nv entries
+            self._b[:] = kin.difference(kin.q, self.q_rest)
+        else:
+            np.subtract(self.q_rest, kin.q, out=self._b)
         self._b *= self.gain
         return TaskRows(self._A, self._b)
 
     @classmethod
     def for_controller(cls, controller: Any, **kwargs: Any) -> PostureTask:
+        kin = controller.kin
         q_rest = controller.q_rest
         if q_rest is None:
-            q_rest = 0.5 * (controller.kin.lower + controller.kin.upper)
+            q_rest = configuration_of(kin.model, middle_angles(kin.model))
+        if kin.continuous:
+            kwargs.setdefault("nv", kin.nv)
         return cls(q_rest, **kwargs)
 
 
@@ -160,9 +173,10 @@ class JointLimitTask(SecondaryTask):
         hi = as_array(upper, "upper", (lo.size,))
         if not 0.0 < band < 0.5 or np.any(hi <= lo):
             raise InvalidInputError(f"band [-] must be in (0, 0.5) and lower < upper, got {band}")
-        self.width = band * (hi - lo)
-        self.low_edge = lo + self.width
-        self.high_edge = hi - self.width
+        limited = np.isfinite(hi - lo)  # a continuous joint (±inf) has no band
+        self.width = np.where(limited, band * (hi - lo), 1.0)
+        self.low_edge = np.where(limited, lo + self.width, -np.inf)
+        self.high_edge = np.where(limited, hi - self.width, np.inf)
         self._A = np.zeros((lo.size, lo.size))
         self._diag = self._A.reshape(-1)[:: lo.size + 1]
 
@@ -171,13 +185,13 @@ class JointLimitTask(SecondaryTask):
         return np.maximum(q - self.high_edge, 0.0) - np.maximum(self.low_edge - q, 0.0)
 
     def rows(self, ctx: TaskContext) -> TaskRows:
-        p = self.penetration(ctx.kin.q)
+        p = self.penetration(ctx.kin.coordinates(ctx.kin.q))
         a = np.abs(p) / self.width
         self._diag[:] = a
         return TaskRows(self._A, -self.gain * a * p)
 
     def error(self, ctx: TaskContext) -> float:
-        return float(np.linalg.norm(self.penetration(ctx.kin.q)))
+        return float(np.linalg.norm(self.penetration(ctx.kin.coordinates(ctx.kin.q))))
 
     @classmethod
     def for_controller(cls, controller: Any, **kwargs: Any) -> JointLimitTask:

@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
 from ..exceptions import RobotConfigError
+from .joints import angles_of, has_continuous, velocity_position_limits
 
 FloatArray = NDArray[np.float64]
 
@@ -33,6 +34,9 @@ class KinematicState:
         self.tool_frame = tool_frame
         self.frame_id = model.getFrameId(tool_frame)
         self._nq = int(model.nq)
+        self.continuous = has_continuous(model)
+        """Whether a joint has nq != nv (a continuous joint's (cos, sin)): limits and
+        commands then work per velocity index, through :meth:`coordinates`."""
         self.refresh_limits()
         self.q = pin.neutral(model)
         self.tool_jacobian: FloatArray = np.zeros((6, model.nv))
@@ -52,10 +56,13 @@ class KinematicState:
 
     def refresh_limits(self) -> None:
         """Re-read the joint limits from the model (call after changing them on the model)."""
-        self.lower: FloatArray = np.array(self.model.lowerPositionLimit)
-        """Lower joint position limits [rad or m]."""
-        self.upper: FloatArray = np.array(self.model.upperPositionLimit)
-        """Upper joint position limits [rad or m]."""
+        lower, upper = velocity_position_limits(self.model)
+        self.lower: FloatArray = lower
+        """Lower joint position limits (nv,) per velocity index [rad or m] (-inf on a
+        continuous joint; the model's own limits when nq == nv)."""
+        self.upper: FloatArray = upper
+        """Upper joint position limits (nv,) per velocity index [rad or m] (+inf on a
+        continuous joint)."""
         self.velocity_limit: FloatArray = np.array(self.model.velocityLimit)
         """Joint velocity limits [rad/s or m/s]."""
         if not np.all(self.velocity_limit > 0):
@@ -64,6 +71,19 @@ class KinematicState:
     def check_configuration(self, q: ArrayLike, name: str = "q") -> FloatArray:
         """q as a finite array of length nq, or a clear error."""
         return as_array(q, name, (self.nq,))
+
+    def coordinates(self, q: FloatArray) -> FloatArray:
+        """The joint coordinates (nv,) the limits :attr:`lower` and :attr:`upper` bound, at
+        the configuration q (nq,): q itself when nq == nv (the same object), else a
+        continuous joint's angle (see :func:`~constrained_servo.robot.joints.angles_of`)."""
+        return angles_of(self.model, q) if self.continuous else q
+
+    def difference(self, q0: FloatArray, q1: FloatArray) -> FloatArray:
+        """The velocity (nv,) that moves q0 to q1 in unit time: ``q1 - q0`` when nq == nv,
+        else ``pin.difference`` (the shortest way round a continuous joint)."""
+        if self.continuous:
+            return np.asarray(pin.difference(self.model, q0, q1))
+        return np.asarray(q1, float) - q0
 
     def update(self, q: ArrayLike) -> None:
         """Run forward kinematics and the tool Jacobian at ``q`` (once per cycle)."""

@@ -24,6 +24,7 @@ from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 from ..toml_io import Table, at, key_line
+from .joints import angles_of, configuration_of, middle_angles
 from .schema import ROBOT_SCHEMA
 from .target import TargetSpec, parse_target
 
@@ -204,8 +205,11 @@ class RobotSetup:
     tool_frame: str
     points_tool: FloatArray
     q_start: FloatArray
+    """Start configuration (nq,): Pinocchio's (a continuous joint as (cos, sin))."""
     q_goal: FloatArray
+    """Goal configuration (nq,)."""
     q_rest: FloatArray
+    """Rest configuration (nq,)."""
     rig: StereoRig
     gain: float
     dt: float
@@ -216,6 +220,16 @@ class RobotSetup:
     world: WorldSpec = field(default_factory=WorldSpec)
     target: TargetSpec | None = None
     """The object to servo to (``[target]``), or None."""
+
+    def angles(self, q: FloatArray) -> FloatArray:
+        """The joint angles (nv,) [rad] of a configuration (nq,): what the robot file and the
+        command line give (q itself when nq == nv)."""
+        return angles_of(self.model, q)
+
+    def configuration(self, angles: FloatArray) -> FloatArray:
+        """The configuration (nq,) of joint angles (nv,) [rad] (the inverse of
+        :meth:`angles`)."""
+        return configuration_of(self.model, angles)
 
     @property
     def joint_names(self) -> list[str]:
@@ -527,12 +541,15 @@ def load_robot(name_or_path: str | Path = "panda") -> RobotSetup:
     cfg = raw["configurations"]
     joints = "joint angles [rad] (one per joint of the model)"
     at_cfg = loc("configurations")
-    q_start = _vector(cfg["start"], model.nq, at_cfg("start"), joints)
-    q_goal = _vector(cfg["goal"], model.nq, at_cfg("goal"), joints)
-    q_rest = (
-        _vector(cfg["rest"], model.nq, at_cfg("rest"), joints)
+    # angles in the file (nv: one per joint), Pinocchio configurations (nq) here: a
+    # continuous joint's angle becomes its (cos, sin)
+    q_start = configuration_of(model, _vector(cfg["start"], model.nv, at_cfg("start"), joints))
+    q_goal = configuration_of(model, _vector(cfg["goal"], model.nv, at_cfg("goal"), joints))
+    q_rest = configuration_of(
+        model,
+        _vector(cfg["rest"], model.nv, at_cfg("rest"), joints)
         if "rest" in cfg
-        else (0.5 * (model.lowerPositionLimit + model.upperPositionLimit))
+        else middle_angles(model),
     )
     rig = _rig(raw, path)
     tags = _tags(raw.get("tags", {}), points, loc("tags"))

@@ -183,14 +183,14 @@ def _candidate_poses(
     # Random joint perturbations around start and goal, kept when the nominal rig would
     # see the whole board, tilted by less than 60 deg, in both cameras.
     kin = KinematicState(setup.model, setup.tool_frame)
-    lo, hi = setup.model.lowerPositionLimit, setup.model.upperPositionLimit
+    lo, hi = kin.lower, kin.upper  # per velocity index (a continuous joint: ±inf)
     corners = board_corners_3d(board)
     out: list[FloatArray] = []
     for k in range(60 * count):
         if len(out) == count:
             break
         q0 = setup.q_start if k % 2 == 0 else setup.q_goal
-        q = np.clip(q0 + rng.normal(0.0, 0.25, q0.shape), lo, hi)
+        q = setup.configuration(np.clip(setup.angles(q0) + rng.normal(0.0, 0.25, kin.nv), lo, hi))
         kin.update(q)
         wb = kin.tool_pose().homogeneous @ tool_T_board
         pts = corners @ wb[:3, :3].T + wb[:3, 3]

@@ -34,6 +34,7 @@ from ..exceptions import (
 )
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
+from ..robot.joints import configuration_of, velocity_position_limits
 from ..toml_io import Section
 
 FloatArray = NDArray[np.float64]
@@ -186,42 +187,49 @@ def check_tool_frame(model: pin.Model, name: str) -> None:
 
 # -- start and goal -------------------------------------------------------------------------
 class _Kin:
-    """Forward kinematics of the tool frame."""
+    """Forward kinematics of the tool frame at joint angles (nv,) [rad] (a continuous joint's
+    angle turned into its (cos, sin) configuration)."""
 
     def __init__(self, model: pin.Model, tool: str) -> None:
         self.model, self.data = model, model.createData()
         self.fid = model.getFrameId(tool)
 
     def pose(self, q: FloatArray) -> pin.SE3:
-        pin.framesForwardKinematics(self.model, self.data, q)
+        pin.framesForwardKinematics(self.model, self.data, configuration_of(self.model, q))
         return self.data.oMf[self.fid].copy()
 
     def sigma_min(self, q: FloatArray) -> float:
-        J = pin.computeFrameJacobian(self.model, self.data, q, self.fid, pin.LOCAL_WORLD_ALIGNED)
+        J = pin.computeFrameJacobian(
+            self.model,
+            self.data,
+            configuration_of(self.model, q),
+            self.fid,
+            pin.LOCAL_WORLD_ALIGNED,
+        )
         J = J[:, : self.model.nv].copy()
         J[3:] *= 0.2  # rotation [rad] weighed like 0.2 m
         return float(np.linalg.svd(J, compute_uv=False)[min(5, J.shape[1] - 1)])
 
 
 def _limits(model: pin.Model) -> tuple[FloatArray, FloatArray]:
-    lo = np.maximum(model.lowerPositionLimit, -np.pi)
-    hi = np.minimum(model.upperPositionLimit, np.pi)
-    return lo, hi
+    lo, hi = velocity_position_limits(model)  # ±inf on a continuous joint
+    return np.maximum(lo, -np.pi), np.minimum(hi, np.pi)
 
 
 def check_configuration(model: pin.Model, q: FloatArray | None, flag: str) -> None:
-    """Raise unless q has nq finite entries inside the joint limits."""
+    """Raise unless the joint angles q have nv finite entries inside the joint limits (a
+    continuous joint has none)."""
     if q is None:
         return
     names = list(model.names)[1:]
     if not np.all(np.isfinite(q)):
         raise NonFiniteError(f"{flag}: joint angles [rad] must be finite, got {q.tolist()}")
-    if q.shape != (model.nq,):
+    if q.shape != (model.nv,):
         raise InvalidInputError(
-            f"{flag}: expected {model.nq} comma-separated joint angles [rad] "
+            f"{flag}: expected {model.nv} comma-separated joint angles [rad] "
             f"({', '.join(names)}), got {q.size}"
         )
-    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    lo, hi = velocity_position_limits(model)
     bad = np.flatnonzero((q < lo) | (q > hi))
     if bad.size:
         i = int(bad[0])
@@ -264,7 +272,7 @@ def pick_start(
     span = hi - lo
     best, best_score = None, -np.inf
     for _ in range(samples):
-        q = lo + span * rng.uniform(0.15, 0.85, size=model.nq)
+        q = lo + span * rng.uniform(0.15, 0.85, size=model.nv)
         T = kin.pose(q)
         p = T.translation
         r = float(np.hypot(p[0], p[1]))
@@ -295,13 +303,14 @@ def pick_goal(
     """A goal near the start: the tool moved by about 0.1 reach and turned by under 20 deg,
     well conditioned, inside the limits with a margin."""
     kin = _Kin(model, tool)
-    lo, hi = model.lowerPositionLimit + 0.1, model.upperPositionLimit - 0.1
+    lo, hi = velocity_position_limits(model)
+    lo, hi = lo + 0.1, hi - 0.1
     Ts = kin.pose(q_start)
     s0 = kin.sigma_min(q_start)
     want = 0.1 * reach
     best, best_cost = None, np.inf
     for _ in range(tries):
-        q = q_start + rng.uniform(-0.3, 0.3, size=model.nq)
+        q = q_start + rng.uniform(-0.3, 0.3, size=model.nv)
         if np.any(q < lo) or np.any(q > hi):
             continue
         Tg = kin.pose(q)
@@ -324,7 +333,7 @@ def estimate_reach(
     kin = _Kin(model, tool)
     lo, hi = _limits(model)
     return max(
-        float(np.linalg.norm(kin.pose(lo + (hi - lo) * rng.uniform(size=model.nq)).translation))
+        float(np.linalg.norm(kin.pose(lo + (hi - lo) * rng.uniform(size=model.nv)).translation))
         for _ in range(samples)
     )
 
@@ -638,16 +647,16 @@ def new_robot(
     src = urdf_source(urdf, erd, out)
     full = load_urdf(src, "--erd" if erd else "--urdf")
     model = reduced_model(full, tuple(locked))
-    if model.nq != model.nv:
-        odd = [
-            model.names[j]
-            for j in range(1, model.njoints)
-            if model.joints[j].nq != model.joints[j].nv
-        ]
+    odd = [
+        model.names[j]
+        for j in range(1, model.njoints)
+        if (model.joints[j].nq, model.joints[j].nv) not in ((1, 1), (2, 1))
+    ]
+    if odd:  # a continuous joint is (2, 1); a free or spherical joint is no arm's
         raise RobotConfigError(
-            f"{'--erd' if erd else '--urdf'}: joints {', '.join(odd)} are continuous or free "
-            "(angles as cos/sin pairs); new-robot takes revolute and prismatic joints with "
-            "limits: give them limits in the URDF, or lock them with --locked"
+            f"{'--erd' if erd else '--urdf'}: joints {', '.join(odd)} are free, planar or "
+            "spherical; new-robot takes revolute, continuous and prismatic joints: lock them "
+            "with --locked"
         )
     check_tool_frame(model, tool)
     check_configuration(model, q_start, "--start")

@@ -288,7 +288,7 @@ def check_setup(
     problems = view_problems(views)
     checks = []
     kin = KinematicState(setup.model, setup.tool_frame)
-    lo, hi = setup.model.lowerPositionLimit, setup.model.upperPositionLimit
+    lo, hi = kin.lower, kin.upper  # per velocity index (a continuous joint: ±inf)
     m = len(setup.points_tool)
     names = setup.joint_names
     for name, q in configs.items():
@@ -300,9 +300,10 @@ def check_setup(
             "left": _condition(J[camera_rows("left", m)]),
             "right": _condition(J[camera_rows("right", m)]),
         }
-        margins = np.minimum(q - lo, hi - q)
+        qa = kin.coordinates(q)
+        margins = np.minimum(qa - lo, hi - qa)
         j = int(np.argmin(margins))
-        checks.append(ConfigurationCheck(name, q.copy(), cond, float(margins[j]), names[j]))
+        checks.append(ConfigurationCheck(name, qa.copy(), cond, float(margins[j]), names[j]))
         if not cond["stereo"] <= MAX_CONDITION:
             problems.append(
                 f"{name} configuration: the stereo image Jacobian is near singular "

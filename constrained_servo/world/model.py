@@ -43,6 +43,7 @@ from ..geometry.camera import Camera
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
 from ._gl import mujoco
+from .dae import dae_as_stl
 from .plate import Plate
 
 FloatArray = NDArray[np.float64]
@@ -148,9 +149,10 @@ def mujoco_urdf(
         for visual in link.findall("visual"):
             link.remove(visual)
         for mesh in link.iter("mesh"):
-            mesh.set(
-                "filename", str(_resolve_mesh(mesh.get("filename", ""), urdf_path, package_dirs))
-            )
+            found = _resolve_mesh(mesh.get("filename", ""), urdf_path, package_dirs)
+            if found.suffix.lower() == ".dae":  # MuJoCo decodes no COLLADA
+                found = dae_as_stl(found)
+            mesh.set("filename", str(found))
     joints = {j.get("name"): j for j in root.iter("joint")}
     for name in locked_joints:
         if name not in joints:
@@ -298,7 +300,9 @@ def build_spec(
         joint.armature = world.armature
         pos_act = spec.add_actuator(name=f"{name}_ref", target=name)
         pos_act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        pos_act.set_to_intvelocity(kp=float(kp[j]), kv=0.0, inheritrange=1.0)
+        # a continuous joint is a hinge without range: its reference is not bounded either
+        limited = setup.model.joints[setup.model.getJointId(name)].nq == 1
+        pos_act.set_to_intvelocity(kp=float(kp[j]), kv=0.0, inheritrange=1.0 if limited else 0.0)
         vel_act = spec.add_actuator(name=f"{name}_vel", target=name)
         vel_act.trntype = mujoco.mjtTrn.mjTRN_JOINT
         vel_act.set_to_velocity(kv=float(kv[j]))

@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import InvalidInputError, NonFiniteError, ShapeError, WorldError
 from ..geometry.stereo import StereoRig
+from ..robot.joints import angles_of, configuration_of
 from ..robot.setup import RobotSetup
 from ..robot.target import TargetMotion, TargetSpec, static_motion
 from ._gl import make_renderer, mujoco
@@ -170,7 +171,8 @@ class MujocoWorld:
     def _check_joints(self) -> None:
         names = self.setup.joint_names
         mj_names = [self.model.joint(j).name for j in range(self.model.njnt)]
-        if mj_names != names or self.model.nq != self.nq or self.model.nv != self.nv:
+        # MuJoCo's hinge holds a continuous joint's angle (nq = 1), Pinocchio its (cos, sin)
+        if mj_names != names or self.model.nv != self.nv or self.model.nq != self.nv:
             raise WorldError(
                 f"MuJoCo joints {mj_names} (nq={self.model.nq}) differ from Pinocchio's {names} "
                 f"(nq={self.nq})"
@@ -178,7 +180,7 @@ class MujocoWorld:
 
     def reset(self, q: ArrayLike) -> None:
         """Joint positions ``q`` [rad], zero velocities, servo references at q, time 0."""
-        q = self._vector(q, self.nq, "q")
+        q = angles_of(self.setup.model, self._vector(q, self.nq, "q"))
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._qadr] = q
         # The integrated-velocity actuators' activations are the position references.
@@ -221,8 +223,9 @@ class MujocoWorld:
 
     @property
     def q(self) -> FloatArray:
-        """Joint encoder readings (nq,) [rad] (a copy)."""
-        return self.data.qpos[self._qadr].copy()
+        """Joint encoder readings (nq,) [rad] (a copy; a continuous joint's hinge angle as
+        Pinocchio's (cos, sin))."""
+        return configuration_of(self.setup.model, self.data.qpos[self._qadr].copy())
 
     @property
     def qdot(self) -> FloatArray:
