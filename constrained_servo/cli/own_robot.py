@@ -166,3 +166,39 @@ def cmd_new_robot(args: argparse.Namespace) -> int:
     )
     print(f"next: {PROG} check-setup {r.path}   then   {PROG} run --robot {r.path} --world mujoco")
     return 0
+
+
+def add_frames_parser(sub: Any) -> argparse.ArgumentParser:
+    """``constrained-servo frames URDF``."""
+    from .options import HelpFormatter
+
+    p = sub.add_parser(
+        "frames",
+        help="list a URDF's links, joints and frames with their parents (tool frames)",
+        description=_wrap(
+            "List every frame Pinocchio makes of a URDF: its links, its joints (with their "
+            "kind: revolute, continuous, prismatic), its fixed joints and extra frames, each "
+            "with its parent frame. Any of them can be new-robot's --tool."
+        ),
+        formatter_class=HelpFormatter,
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("urdf", nargs="?", type=Path, default=None, help="the URDF file")
+    src.add_argument(
+        "--erd", default=None, metavar="NAME", help="an example-robot-data robot by name"
+    )
+    p.set_defaults(func=cmd_frames, parser=p)
+    return p
+
+
+def cmd_frames(args: argparse.Namespace) -> int:
+    """``constrained-servo frames``."""
+    from ..setup.frames import format_frames, urdf_frames
+
+    path = args.urdf
+    if path is None:
+        from ..setup.new_robot import urdf_source
+
+        path = urdf_source(None, args.erd, Path.cwd() / "robot.toml").path
+    print(format_frames(urdf_frames(path)))
+    return 0

@@ -24,7 +24,7 @@ from .options import (
     positive_int,
     px,
 )
-from .own_robot import add_check_setup_parser, add_new_robot_parser
+from .own_robot import add_check_setup_parser, add_frames_parser, add_new_robot_parser
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
 
@@ -398,6 +398,7 @@ SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_replay_parser,
     add_new_robot_parser,
     add_check_setup_parser,
+    add_frames_parser,
 ]
 
 

@@ -59,7 +59,8 @@ class UrdfSource:
     path: Path
     """The URDF file."""
     distribution: str | None
-    """``example-robot-data`` for a robot by name, else None."""
+    """The installed distribution that holds the URDF (``example-robot-data`` for a robot
+    by name, or the one a ``--urdf`` file lies in), else None."""
     relative: str
     """``urdf.path``: inside the distribution, or relative to the robot file's folder."""
     package_dirs: tuple[str, ...]
@@ -139,14 +140,49 @@ def urdf_source(urdf: str | Path | None, erd: str | None, out: Path) -> UrdfSour
     p = p.resolve()
     folder = out.parent.resolve()
     roots: list[str] = []
+    absolute_roots: list[Path] = []
     for pkg in sorted(set(re.findall(r"package://([^/\"']+)/", p.read_text(errors="replace")))):
         for parent in p.parents:
             if (parent / pkg).is_dir():
                 rel_root = os.path.relpath(parent, folder)
                 if rel_root not in roots:
                     roots.append(rel_root)
+                    absolute_roots.append(parent)
                 break
+    installed = installed_source(p, absolute_roots[0] if len(absolute_roots) == 1 else None)
+    if installed is not None:
+        return installed
     return UrdfSource(p, None, os.path.relpath(p, folder), tuple(roots) or (".",))
+
+
+def installed_source(path: Path, package_root: Path | None) -> UrdfSource | None:
+    """The URDF at ``path`` as a file of the installed distribution that holds it (its name
+    and the path inside it, from ``package_root`` when its ``package://`` URIs have one), or
+    None when no installed distribution lists it: a robot file then names the distribution,
+    never a path into a virtual environment."""
+    import sys
+
+    from ..robot.setup import find_distribution_file
+
+    for entry in sys.path:
+        try:
+            site = Path(entry).resolve()
+            inside = path.relative_to(site).as_posix()
+        except (OSError, ValueError):
+            continue
+        for dist in metadata.distributions(path=[str(site)]):
+            files = {str(f).replace("\\", "/") for f in dist.files or ()}
+            if inside not in files:
+                continue
+            name = dist.metadata["Name"]
+            rel = path.relative_to(package_root).as_posix() if package_root else inside
+            try:
+                found, _ = find_distribution_file(name, rel)
+            except RobotDataNotFoundError:
+                continue
+            if found == path:
+                return UrdfSource(path, name, rel, ())
+    return None
 
 
 def load_urdf(src: UrdfSource, flag: str) -> pin.Model:
@@ -175,14 +211,15 @@ def check_tool_frame(model: pin.Model, name: str) -> None:
     """Raise unless ``name`` is a frame of ``model``, listing close names."""
     if model.existFrame(name):
         return
-    frames = [f.name for f in model.frames if f.name != "universe"]
-    close = difflib.get_close_matches(name, frames, n=4, cutoff=0.4)
-    hint = (
-        f"close names: {', '.join(close)}"
-        if close
-        else f"the last frames: {', '.join(frames[-8:])}"
+    from .frames import closest_frames, end_frames
+
+    close = closest_frames(name, model)
+    ends = end_frames(model)
+    raise RobotConfigError(
+        f"--tool: no frame {name!r} in the URDF; the closest of its {model.nframes - 1} "
+        f"links, joints and frames: {', '.join(close)}; the ends of its chains: "
+        f"{', '.join(ends)} ('constrained-servo frames URDF' lists them all)"
     )
-    raise RobotConfigError(f"--tool: no frame {name!r} in the URDF; {hint}")
 
 
 # -- start and goal -------------------------------------------------------------------------
