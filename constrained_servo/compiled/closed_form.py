@@ -40,11 +40,12 @@ from ..geometry.stereo import StereoRig
 from ..laws.base import ClosedFormLaw
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.registry import get_law
+from ..robot.joints import angles_of
 from .build import Entry
 from .codegen import Reader, cholesky_solve
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .step import NO_INDICES, STATUS, CompiledStep, Reference, c_name
-from .symbolic_kinematics import tool_kinematics
+from .symbolic_kinematics import joint_coordinates, tool_kinematics, wrapped_difference
 
 __all__ = [
     "STATUS",
@@ -275,8 +276,12 @@ def first_failure(checks: list[Sym]) -> Sym:
     return status
 
 
-def _closed_form_tail(law: ClosedFormLaw, layout: StepLayout) -> ca.Function:
-    """Normal matrix, kinematics and parameters -> the closed-form step's output."""
+def _closed_form_tail(
+    law: ClosedFormLaw, layout: StepLayout, model: pin.Model | None = None
+) -> ca.Function:
+    """Normal matrix, kinematics and parameters -> the closed-form step's output (``model``
+    for a model with continuous joints: the limits and the rest posture then bound its joint
+    coordinates, per velocity index)."""
     n, nq = layout.n, layout.nq
     normal, flags = ca.SX.sym("normal", 43), ca.SX.sym("flags", 5)
     q, Jt = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n)
@@ -293,14 +298,19 @@ def _closed_form_tail(law: ClosedFormLaw, layout: StepLayout) -> ca.Function:
     # screw_to_joint_velocity_parts), limited as limit_with_secondary: the task part scaled
     # into the velocity limits and clipped to the position bounds, the posture part then
     # scaled (never clipped per joint, which would leak it into the task) to fit.
-    z = -posture_gain * (q - q_rest)
+    if model is not None and nq != n:  # a continuous joint's angle, its posture wrapped
+        qc = joint_coordinates(model, q)
+        z = -posture_gain * wrapped_difference(model, qc, q_rest)
+    else:
+        qc = q
+        z = -posture_gain * (q - q_rest)
     D = Jt @ Jt.T + damping * damping * ca.SX.eye(6)
     both = Jt.T @ cholesky_solve(D, ca.horzcat(screw, Jt @ z))[0]  # one factorisation
     task, null = both[:, 0], z - both[:, 1]
     worst = ca.mmax(ca.fabs(task) / vlim)
     v = task * ca.if_else(worst > 1, 1 / ca.if_else(worst > 1, worst, 1.0), 1)
-    lo = ca.fmax(ca.fmin(lower - q, 0) / dt, -vlim)
-    hi = ca.fmin(ca.fmax(upper - q, 0) / dt, vlim)
+    lo = ca.fmax(ca.fmin(lower - qc, 0) / dt, -vlim)
+    hi = ca.fmin(ca.fmax(upper - qc, 0) / dt, vlim)
     t = ca.fmin(ca.fmax(v, lo), hi)
     at_limit = ca.fabs(t - v) > 0
     safe_null = ca.if_else(null == 0, 1.0, null)
@@ -325,7 +335,7 @@ def _closed_form_tail(law: ClosedFormLaw, layout: StepLayout) -> ca.Function:
     screw_out = ca.if_else(ok, Jt @ clipped, ca.SX.zeros(6))
     # Rounding can leave q + qdot dt an ulp past a bound (or q starts outside): flag the
     # command for the exact limit pass of the controller, which then runs in numpy.
-    nxt = q + qdot_out * dt
+    nxt = qc + qdot_out * dt
     inexact = ca.logic_or(ca.mmax(nxt - upper) > 0, ca.mmax(lower - nxt) > 0)
     inexact = ca.logic_or(inexact, ca.mmax(ca.fabs(qdot_out) - vlim) > 0)
     out = ca.vertcat(
@@ -346,7 +356,7 @@ def build_step(law: LawLike, model: pin.Model, frame: str, m: int) -> ca.Functio
     fk = step_kinematics(model, frame)
     R, o, Jt = fk(q)
     normal, flags, e = per_point(law, m, R, o, xr, points, rig)[:3]
-    tail = _closed_form_tail(law, layout)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
+    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
     return ca.Function(f"cs_step_{c_name(law)}", [x, p], [out])
@@ -382,9 +392,9 @@ class CompiledClosedFormStep(CompiledStep):
         damping: Damping of the joint mapping [-].
         dt: Control period [s].
         posture_gain: Null-space posture gain [1/s] (0: none).
-        q_rest: Rest posture [rad].
-        lower: Lower joint limits [rad].
-        upper: Upper joint limits [rad].
+        q_rest: Rest posture (nq,) [rad].
+        lower: Lower joint limits (nv,) per velocity index [rad] (-inf: continuous).
+        upper: Upper joint limits (nv,) per velocity index [rad] (+inf: continuous).
         velocity_limit: Joint velocity limits [rad/s].
         schedule: An :class:`AdaptiveGain`, or None.
         reference: A callable (q, s, s_goal, visible) running the numpy step, called only
@@ -435,7 +445,7 @@ class CompiledClosedFormStep(CompiledStep):
                 lower,
                 upper,
                 velocity_limit,
-                q_rest,
+                angles_of(model, q_rest),  # per velocity index (nv)
             ]
         )
         n, out = layout.n, self._out

@@ -127,6 +127,47 @@ def tool_kinematics(model: pin.Model, frame: str | int, q: Sym) -> ToolKinematic
     return ToolKinematics(R_tool, p_tool, J)
 
 
+def joint_coordinates(model: pin.Model, q: Sym) -> Sym:
+    """The joint coordinates (nv,) the position limits bound, of the symbolic configuration q
+    (nq,): q itself when nq == nv; else a one-dof joint's q and a continuous joint's angle
+    ``atan2(sin, cos)`` (the angle :func:`~constrained_servo.robot.joints.angles_of` gives).
+
+    Raises:
+        UnknownNameError: a joint with nq != nv that is not continuous (RUBX, RUBY, RUBZ).
+    """
+    if model.nq == model.nv:
+        return q
+    parts = []
+    for j in range(1, model.njoints):
+        joint = model.joints[j]
+        if joint.nq == joint.nv:
+            parts.extend(q[joint.idx_q + k] for k in range(joint.nq))
+        elif joint.shortname() in UNBOUNDED:
+            parts.append(ca.atan2(q[joint.idx_q + 1], q[joint.idx_q]))
+        else:
+            raise UnknownNameError(
+                f"joint {model.names[j]!r} has type {joint.shortname()!r} (nq={joint.nq}, "
+                f"nv={joint.nv}); compiled limits take one-dof and continuous joints: "
+                f"{', '.join(SUPPORTED_JOINTS)}"
+            )
+    return ca.vertcat(*parts)
+
+
+def wrapped_difference(model: pin.Model, a: Sym, b: Sym) -> Sym:
+    """``a - b`` per velocity index (joint coordinates), a continuous joint's entry wrapped
+    into [-pi, pi] (the shortest way round, as ``pin.difference``); ``a - b`` when nq == nv."""
+    d = a - b
+    if model.nq == model.nv:
+        return d
+    entries = [d[k] for k in range(model.nv)]
+    for j in range(1, model.njoints):
+        joint = model.joints[j]
+        if joint.nq != joint.nv:
+            k = joint.idx_v
+            entries[k] = ca.atan2(ca.sin(entries[k]), ca.cos(entries[k]))
+    return ca.vertcat(*entries)
+
+
 def kinematics_function(model: pin.Model, frame: str | int) -> ca.Function:
     """``fk(q) -> (R (3x3), p (3), J (6 x nv))`` as a CasADi function."""
     q = ca.SX.sym("q", model.nq)

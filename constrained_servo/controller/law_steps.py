@@ -53,6 +53,7 @@ from ..robot.joint_mapping import (
     screw_to_joint_velocity,
     screw_to_joint_velocity_parts,
 )
+from ..robot.joints import configuration_of
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
 from .fallback import WithFallback
@@ -412,7 +413,7 @@ class CompiledClosedForm(_Compiled):
             config.damping,
             config.dt,
             config.posture_gain if q_rest is not None else 0.0,
-            q_rest if q_rest is not None else np.zeros(kin.nq),
+            q_rest if q_rest is not None else configuration_of(kin.model, np.zeros(kin.nv)),
             kin.lower,
             kin.upper,
             kin.velocity_limit,
@@ -476,7 +477,7 @@ def make_law_step(
     if why:
         if accelerate == "compiled":
             raise InvalidInputError(
-                f"accelerate='compiled' supports jacobian='current', nq == nv, and for law 'qp' "
+                f"accelerate='compiled' supports jacobian='current', and for law 'qp' nq == nv, "
                 f"backend 'daqp' and the built-in secondary tasks: {why}"
             )
         return LawSteps(numpy_step, numpy_step)
@@ -500,8 +501,8 @@ def _not_compilable(config: LawConfig, kin: KinematicState, numpy_step: Any) -> 
     """Why the compiled step cannot serve this configuration ('' when it can)."""
     if config.jacobian_mode != "current":
         return f"got jacobian={config.jacobian_mode!r}"
-    if kin.nq != kin.nv:
-        return f"got nq={kin.nq}, nv={kin.nv}"
+    if kin.nq != kin.nv and isinstance(numpy_step, NumpyQP):
+        return f"got nq={kin.nq}, nv={kin.nv} for law 'qp'"
     if config.acceleration_limit is not None:
         return "got an acceleration limit"
     if isinstance(numpy_step, NumpyQP):
