@@ -1,6 +1,7 @@
 """Benchmark one control step against pink's ``solve_ik``, in one process, interleaved rounds.
 
-Run: ``python studies/bench_step.py [--rounds R] [--steps N] [--points 4 16 50 200 500]``.
+Run: ``python studies/bench_step.py [--rounds R] [--steps N] [--points 4 16 50 200 500]
+[--robot panda kinova.toml]`` (continuous joints: a Kinova file beside the Panda).
 Times, on the Panda, pink's step (FrameTask + PostureTask, daqp; ``configuration.update``
 included, the forward kinematics it needs) against our controller's full ``compute``:
 the numpy closed-form constrained law, the compiled one and the compiled QP law (daqp,
@@ -132,15 +133,14 @@ def timed(fn, steps: int) -> np.ndarray:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
-    parser.add_argument("--steps", type=int, default=500, help="calls per case and round")
-    parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50, 200, 500])
-    args = parser.parse_args(argv)
-    setup = load_robot("panda")
-    cases = {("pink FrameTask+PostureTask, daqp", 0): pink_case(setup)}
-    for m in args.points:
+def robot_cases(setup, points: list[int]) -> dict:
+    """The timed cases of one robot, keyed (robot: step, m); pink's step on models with
+    nq == nv only (the reference of the table)."""
+    r = setup.name
+    cases = {}
+    if setup.model.nq == setup.model.nv:
+        cases[(f"{r}: pink FrameTask+PostureTask, daqp", 0)] = pink_case(setup)
+    for m in points:
         for law, acc, gate in (
             ("constrained", "numpy", False),
             ("constrained", "compiled", False),
@@ -149,16 +149,38 @@ def main(argv: list[str] | None = None) -> None:
             ("qp", "compiled", True),
         ):
             fn, impl = controller_case(setup, m, law, acc, gate=gate)
-            cases[(f"{law}, {impl}{', gate on' if gate else ''}", m)] = fn
-    m0 = args.points[0]
+            cases[(f"{r}: {law}, {impl}{', gate on' if gate else ''}", m)] = fn
+    m0 = points[0]
     for name, opts in QP_VARIANTS:
         for acc in ("numpy", "compiled"):
             fn, impl = controller_case(setup, m0, "qp", acc, opts)
-            cases[(f"{name}, {impl}", m0)] = fn
+            cases[(f"{r}: {name}, {impl}", m0)] = fn
     for law in ("constrained", "qp"):
         for gate in (False, True):
             fn, impl = replay_case(setup, m0, law, gate)
-            cases[(f"{law}, {impl}, replayed run, gate {'on' if gate else 'off'}", m0)] = fn
+            cases[(f"{r}: {law}, {impl}, replayed run, gate {'on' if gate else 'off'}", m0)] = fn
+    return cases
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
+    parser.add_argument("--steps", type=int, default=500, help="calls per case and round")
+    parser.add_argument("--points", type=int, nargs="+", default=[4, 16, 50, 200, 500])
+    parser.add_argument(
+        "--robot",
+        nargs="+",
+        default=["panda"],
+        help="robot names or files, timed in the same interleaved rounds (the Panda's pink "
+        "step is the reference of the last column)",
+    )
+    args = parser.parse_args(argv)
+    setups = [load_robot(r) for r in args.robot]
+    if setups[0].model.nq != setups[0].model.nv:
+        setups.insert(0, load_robot("panda"))  # pink's reference needs nq == nv
+    cases: dict = {}
+    for setup in setups:
+        cases.update(robot_cases(setup, args.points))
     for fn in cases.values():  # warm-up
         timed(fn, 200)
     times: dict = {k: [] for k in cases}
@@ -166,7 +188,8 @@ def main(argv: list[str] | None = None) -> None:
         for key, fn in cases.items():
             times[key].append(timed(fn, args.steps))
     pink_med = float(np.median(np.concatenate(times[next(iter(cases))])))
-    print(f"\nOne step on the Panda, {args.rounds} interleaved rounds x {args.steps} calls:\n")
+    robots = ", ".join(s.name for s in setups)
+    print(f"\nOne step on {robots}, {args.rounds} interleaved rounds x {args.steps} calls:\n")
     print("| step | points m | median [us] | p99 [us] | median / pink's |")
     print("|---|---|---|---|---|")
     for (name, m), t in times.items():

@@ -291,3 +291,35 @@ def test_collada_meshes_become_stl() -> None:
     assert 0.05 < np.ptp(tris.reshape(-1, 3), axis=0).max() < 0.5  # a base of a few cm [m]
     stl = dae_as_stl(dae)
     assert stl.stat().st_size == 84 + 50 * len(tris)
+
+
+@pytest.mark.parametrize(
+    "qp",
+    [
+        {"backend": "daqp"},
+        {"backend": "daqp", "secondary": ["posture", "joint-limits"], "priority": "weighted"},
+        {"backend": "daqp", "secondary": ["posture"], "priority": "strict"},
+    ],
+)
+def test_compiled_qp_matches_numpy_on_the_kinova(kinova_file: Path, qp: dict) -> None:
+    from constrained_servo.compiled.codegen import find_compiler
+
+    if find_compiler() is None:
+        pytest.skip("no C compiler")
+    setup = load_robot(kinova_file)
+    numpy_c = make_controller(setup, "qp", accelerate="numpy", qp=qp)
+    fast = make_controller(setup, "qp", accelerate="compiled", qp=qp)
+    assert "compiled" in fast.implementation
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    s_goal = setup.rig.features(kin.points_world(setup.points_tool))
+    rng = np.random.default_rng(2)
+    for _ in range(8):
+        a = setup.angles(setup.q_start) + rng.uniform(-0.1, 0.1, 6)
+        a[3] += rng.choice([0.0, 2 * np.pi])
+        q = setup.configuration(a)
+        kin.update(q)
+        s = setup.rig.features(kin.points_world(setup.points_tool))
+        ref = numpy_c.compute(q, s, s_goal)
+        out = fast.compute(q, s, s_goal)
+        np.testing.assert_allclose(out.qdot, ref.qdot, atol=1e-6)

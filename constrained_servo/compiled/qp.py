@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from functools import partial
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -55,6 +56,7 @@ from .closed_form import (
 from .codegen import Reader, cholesky_solve, row_major
 from .projection import RIG_SIZE, rig_parameters
 from .step import NO_INDICES, CompiledStep, Reference, c_name
+from .symbolic_kinematics import joint_coordinates, wrapped_difference
 from .tasks import TaskInputs, parameter_size, task_gram, task_kinds, task_parameters
 
 FloatArray = NDArray[np.float64]
@@ -172,8 +174,11 @@ class QPLayout(NamedTuple):
         return 2 * self.n + 9 + (1 if self.config.strict else 0)
 
 
-def _qp_tail(objective: ClosedFormLaw, layout: QPLayout) -> ca.Function:
-    """Normal matrix, kinematics, sums and parameters -> the QP data (see :class:`QPLayout`)."""
+def _qp_tail(
+    objective: ClosedFormLaw, layout: QPLayout, model: pin.Model | None = None
+) -> ca.Function:
+    """Normal matrix, kinematics, sums and parameters -> the QP data (see :class:`QPLayout`;
+    ``model`` for continuous joints: the bounds and tasks then read its joint coordinates)."""
     n, nq, cfg = layout.n, layout.nq, layout.config
     normal, flags = ca.SX.sym("normal", 79), ca.SX.sym("flags", 5)
     q, Jt, R = ca.SX.sym("q", nq), ca.SX.sym("J", 6, n), ca.SX.sym("R", 3, 3)
@@ -195,9 +200,17 @@ def _qp_tail(objective: ClosedFormLaw, layout: QPLayout) -> ca.Function:
     H = Jt.T @ A @ Jt + (damping + smd) * ca.SX.eye(n)
     f = (Jt.T @ b) * (gain / sigma)
     extra: list[Sym] = []
+    continuous = model is not None and nq != n
+    qc = joint_coordinates(model, q) if continuous else q  # per velocity index
     if cfg.tasks:
         inputs = TaskInputs(
-            q, R, Jt, row_major(jq_sum, 4, n) / layout.m, s_sum / layout.m, 1.0 / sigma
+            qc,
+            R,
+            Jt,
+            row_major(jq_sum, 4, n) / layout.m,
+            s_sum / layout.m,
+            1.0 / sigma,
+            partial(wrapped_difference, model) if continuous else None,
         )
         T, t = task_gram(cfg.tasks, tpar, inputs)
         if cfg.strict:
@@ -206,7 +219,7 @@ def _qp_tail(objective: ClosedFormLaw, layout: QPLayout) -> ca.Function:
             extra = [ca.vec(H1), ca.vec(T), t, z, cert]
         else:
             H, f = H + T, f - t
-    lo, hi = (q_lo - q) / dt, (q_hi - q) / dt
+    lo, hi = (q_lo - qc) / dt, (q_hi - qc) / dt
     out_lo, out_hi = lo > 0, hi < 0
     lo = ca.if_else(out_lo, lo * recovery, lo)
     hi = ca.if_else(out_hi, hi * recovery, hi)
@@ -306,7 +319,7 @@ def build_qp_cost(
         jq_sum, s_sum, row_bad = img.jq_sum, img.s_sum, img.row_flags[1]
     else:
         jq_sum, s_sum, row_bad = ca.MX.zeros(4 * n), ca.MX.zeros(4), ca.MX(0.0)
-    tail = _qp_tail(objective, layout)(
+    tail = _qp_tail(objective, layout, model)(
         sums.normal, sums.flags, q, Jt, R, par, tpar, jq_sum, s_sum, row_bad
     )
     k = n * n + 3 * n

@@ -17,6 +17,7 @@ controller then runs the numpy QP.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -62,7 +63,7 @@ def task_parameters(task: SecondaryTask) -> list[float]:
     """A task's parameter block: weight, gain, then its own numbers."""
     head = [float(task.weight), float(task.gain)]
     if isinstance(task, PostureTask):
-        return head + task.q_rest.tolist()
+        return head + task.rest_coordinates.tolist()
     if isinstance(task, JointLimitTask):
         return head + task.low_edge.tolist() + task.high_edge.tolist() + task.width.tolist()
     if isinstance(task, ImageCentreTask):
@@ -105,7 +106,8 @@ class TaskInputs(NamedTuple):
     """What a symbolic task may read in one cycle."""
 
     q: Sym
-    """(n,) configuration [rad]."""
+    """(n,) joint coordinates [rad] (the configuration when nq == nv; a continuous joint's
+    angle otherwise)."""
     rotation: Sym
     """(3, 3) tool rotation world_R_tool."""
     Jt: Sym
@@ -116,6 +118,8 @@ class TaskInputs(NamedTuple):
     """(4,) mean over the points of the features (lost points: their goal) [px]."""
     pixel_weight: Sym
     """1 / sigma, the primary cost's normalisation [rad^2/px^2]."""
+    difference: Callable[[Sym, Sym], Sym] | None = None
+    """(a, b) -> a - b of joint coordinates with continuous joints wrapped; None: a - b."""
 
 
 def task_gram(kinds: tuple[str, ...], par: Sym, inputs: TaskInputs) -> tuple[Sym, Sym]:
@@ -138,7 +142,8 @@ def _rows(kind: str, gain: Sym, own: Sym, x: TaskInputs) -> tuple[Sym, Sym]:
     """One task's rows A qdot ~ b (as its class in :mod:`constrained_servo.qp.tasks`)."""
     n = x.q.numel()
     if kind == "posture":
-        return ca.SX.eye(n), gain * (own - x.q)
+        err = own - x.q if x.difference is None else x.difference(own, x.q)
+        return ca.SX.eye(n), gain * err
     if kind == "joint-limits":
         low, high, width = own[:n], own[n : 2 * n], own[2 * n :]
         p = ca.fmax(x.q - high, 0.0) - ca.fmax(low - x.q, 0.0)

@@ -477,7 +477,7 @@ def make_law_step(
     if why:
         if accelerate == "compiled":
             raise InvalidInputError(
-                f"accelerate='compiled' supports jacobian='current', and for law 'qp' nq == nv, "
+                f"accelerate='compiled' supports jacobian='current', and for law 'qp' "
                 f"backend 'daqp' and the built-in secondary tasks: {why}"
             )
         return LawSteps(numpy_step, numpy_step)
@@ -501,8 +501,6 @@ def _not_compilable(config: LawConfig, kin: KinematicState, numpy_step: Any) -> 
     """Why the compiled step cannot serve this configuration ('' when it can)."""
     if config.jacobian_mode != "current":
         return f"got jacobian={config.jacobian_mode!r}"
-    if kin.nq != kin.nv and isinstance(numpy_step, NumpyQP):
-        return f"got nq={kin.nq}, nv={kin.nv} for law 'qp'"
     if config.acceleration_limit is not None:
         return "got an acceleration limit"
     if isinstance(numpy_step, NumpyQP):

@@ -119,6 +119,9 @@ class PostureTask(SecondaryTask):
         super().__init__(weight, gain)
         self.q_rest = as_array(q_rest, "q_rest", (None,))
         n = self.q_rest.size if nv is None else int(nv)
+        self.rest_coordinates: FloatArray = self.q_rest
+        """The rest posture per velocity index [rad] (q_rest itself when nq == nv; a
+        continuous joint's angle otherwise: what the compiled task reads)."""
         self._A = np.eye(n)
         self._b = np.empty(n)
 
@@ -137,9 +140,11 @@ class PostureTask(SecondaryTask):
         q_rest = controller.q_rest
         if q_rest is None:
             q_rest = configuration_of(kin.model, middle_angles(kin.model))
-        if kin.continuous:
-            kwargs.setdefault("nv", kin.nv)
-        return cls(q_rest, **kwargs)
+        if not kin.continuous:
+            return cls(q_rest, **kwargs)
+        task = cls(q_rest, nv=kin.nv, **kwargs)
+        task.rest_coordinates = kin.coordinates(task.q_rest)
+        return task
 
 
 class JointLimitTask(SecondaryTask):
@@ -151,7 +156,7 @@ class JointLimitTask(SecondaryTask):
     zero cost away from the limits, a weight that grows quadratically toward them.
 
     Args:
-        lower: (n,) lower limits [rad].
+        lower: (n,) lower limits [rad] (-inf with +inf: a continuous joint, no band).
         upper: (n,) upper limits [rad].
         band: Band width as a fraction of the range [-], in (0, 0.5).
         weight: Weight [-].
@@ -169,8 +174,12 @@ class JointLimitTask(SecondaryTask):
         gain: float = 1.0,
     ) -> None:
         super().__init__(weight, gain)
-        lo = as_array(lower, "lower", (None,))
-        hi = as_array(upper, "upper", (lo.size,))
+        # a continuous joint's limits are -inf and +inf: finite, or that pair
+        lo_in, hi_in = np.asarray(lower, float), np.asarray(upper, float)
+        unlimited = (lo_in == -np.inf) & (hi_in == np.inf) if lo_in.shape == hi_in.shape else 0
+        lo = as_array(np.where(unlimited, 0.0, lo_in), "lower", (None,))
+        hi = as_array(np.where(unlimited, 1.0, hi_in), "upper", (lo.size,))
+        lo, hi = np.where(unlimited, -np.inf, lo), np.where(unlimited, np.inf, hi)
         if not 0.0 < band < 0.5 or np.any(hi <= lo):
             raise InvalidInputError(f"band [-] must be in (0, 0.5) and lower < upper, got {band}")
         limited = np.isfinite(hi - lo)  # a continuous joint (±inf) has no band
