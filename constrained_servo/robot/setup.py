@@ -24,7 +24,7 @@ from ..exceptions import CameraError, RobotConfigError, RobotDataNotFoundError
 from ..geometry.camera import Camera, look_at
 from ..geometry.stereo import StereoRig
 from ..toml_io import Table, at, key_line
-from .joints import angles_of, configuration_of, middle_angles
+from .joints import angles_of, configuration_of, middle_angles, velocity_position_limits
 from .schema import ROBOT_SCHEMA
 from .target import TargetSpec, parse_target
 
@@ -472,14 +472,8 @@ def resolve_frame(model: pin.Model, name: str, where: str) -> None:
     if len(ids) < 2:
         return
     data = model.createData()
-    q = (
-        0.5
-        * (
-            np.clip(model.lowerPositionLimit, -3.0, 3.0)
-            + np.clip(model.upperPositionLimit, -3.0, 3.0)
-        )
-        + 0.1
-    )
+    lo, hi = velocity_position_limits(model)  # per velocity index: ±inf on a continuous joint
+    q = configuration_of(model, 0.5 * (np.clip(lo, -3.0, 3.0) + np.clip(hi, -3.0, 3.0)) + 0.1)
     pin.framesForwardKinematics(model, data, q)
     first = data.oMf[ids[0]]
     if all(np.allclose(data.oMf[i].homogeneous, first.homogeneous, atol=1e-9) for i in ids[1:]):
