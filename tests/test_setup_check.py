@@ -219,7 +219,10 @@ def _one_line(capsys):
 @pytest.mark.parametrize(
     "extra, words",
     [
-        (["--tool", "tool1"], ["--tool: no frame 'tool1'", "close names: tool0"]),
+        (
+            ["--tool", "tool1"],
+            ["--tool: no frame 'tool1'", "links, joints and frames: tool0,", "frames URDF"],
+        ),
         (["--tool", "tool0", "--start", "0,0"], ["--start: expected 6", "shoulder_pan_joint"]),
         (
             ["--tool", "tool0", "--goal", "0,0,4,0,0,0"],
@@ -271,15 +274,16 @@ def test_new_robot_unparsable_urdf_and_unknown_name(tmp_path, capfd):
         == 2
     )
     assert "did you mean ur10" in _one_line(capfd)
-    bad.write_text(
+    bad.write_text(  # continuous joints are an arm's (tests/test_continuous_joints.py), a
+        # floating one is not
         '<robot name="x"><link name="a"/><link name="b"/><joint name="j" '
-        'type="continuous"><parent link="a"/><child link="b"/></joint></robot>'
+        'type="floating"><parent link="a"/><child link="b"/></joint></robot>'
     )
     assert (
         main(["new-robot", "--urdf", str(bad), "--tool", "b", "--out", str(tmp_path / "r.toml")])
         == 2
     )
-    assert "joints j are continuous" in _one_line(capfd)
+    assert "joints j are free, planar or spherical" in _one_line(capfd)
 
 
 def test_new_robot_ur10_passes_check_setup_and_reaches_the_goal(tmp_path, capsys):
