@@ -137,7 +137,7 @@ def joint_coordinates(model: pin.Model, q: Sym) -> Sym:
     """
     if model.nq == model.nv:
         return q
-    parts = []
+    parts: list[Sym] = []
     for j in range(1, model.njoints):
         joint = model.joints[j]
         if joint.nq == joint.nv:

@@ -223,6 +223,9 @@ class BagRecorder:
         self.rig = rig if rig is not None or setup is None else setup.rig
         self.urdf_text = None if setup is None else Path(setup.urdf_path).read_text()
         self._frames = None if setup is None else _Frames(setup, self.urdf_text or "")
+        # /joint_states holds one angle per joint, as ROS does (a continuous joint's angle,
+        # not Pinocchio's (cos, sin)); replay turns them back into configurations
+        self._angles = (lambda q: q) if setup is None else setup.angles
         # the one mapping of the run's monotonic clock onto the wall clock
         self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
         self._msgs = Messages(typestore())
@@ -333,7 +336,8 @@ class BagRecorder:
         ns = self.wall(r.now)
         # stamped at the cycle, as ros2_control's joint_state_broadcaster stamps its update
         # (a reading may repeat between cycles; its own time is in /servo/cycle)
-        self._write("/joint_states", ns, M.joints(ns, self.joint_names, position=r.q))
+        position = self._angles(np.asarray(r.q, float))
+        self._write("/joint_states", ns, M.joints(ns, self.joint_names, position=position))
         self._write("/servo/command", ns, M.joints(ns, self.joint_names, velocity=r.qdot))
         self._write(
             "/servo/cycle",
@@ -497,7 +501,8 @@ class RunLog:
     now: FloatArray
     """(n,) cycle times [s]."""
     q: FloatArray
-    """(n, nq) measured joint positions [rad]."""
+    """(n, nv) measured joint angles [rad] (/joint_states: one per joint; a continuous
+    joint's angle, not its (cos, sin))."""
     q_time: FloatArray
     qdot: FloatArray
     """(n, nv) commanded joint velocities [rad/s]."""
@@ -827,10 +832,13 @@ def replay(
             )
         except KeyError as e:
             raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
-    if run.q.shape[1:] != (setup.model.nq,):
+    run_q = run.q
+    if setup.model.nq != setup.model.nv and run_q.shape[1:] == (setup.model.nv,):
+        run_q = np.array([setup.configuration(a) for a in run_q])  # angles -> (cos, sin)
+    if run_q.shape[1:] != (setup.model.nq,):
         raise LogFormatError(
             f"LOG {run.path}: its joint states have {run.q.shape[1]} joints, the robot "
-            f"{setup.name} has {setup.model.nq}"
+            f"{setup.name} has {setup.model.nv}"
         )
     feats: dict[int, Features] = {}
     for frame, used in zip(run.frames, run.frame_used):
@@ -853,7 +861,7 @@ def replay(
             if np.any(np.isfinite(d)):
                 fdiff = max(fdiff, float(np.nanmax(d)))
         res = runner.cycle_output(
-            run.q[k],
+            run_q[k],
             f,
             float(run.now[k]),
             status == "stopped-camera-fault",
