@@ -323,3 +323,24 @@ def test_compiled_qp_matches_numpy_on_the_kinova(kinova_file: Path, qp: dict) ->
         ref = numpy_c.compute(q, s, s_goal)
         out = fast.compute(q, s, s_goal)
         np.testing.assert_allclose(out.qdot, ref.qdot, atol=1e-6)
+
+
+def test_bag_joint_states_hold_one_angle_per_joint(kinova_file: Path, tmp_path: Path) -> None:
+    import time
+
+    from constrained_servo.runtime import CycleRecord
+    from constrained_servo.runtime.log import BagRecorder, read_log
+
+    setup = load_robot(kinova_file)
+    m = len(setup.points_tool)
+    rec = BagRecorder(tmp_path / "bag", setup.joint_names, np.zeros(4 * m), {}, setup=setup)
+    a = setup.angles(setup.q_goal) + np.array([0.0, 0.0, 0.0, 2.9, 0.0, -2.9])
+    q = setup.configuration(a)
+    t = time.monotonic()
+    s, valid = np.full(4 * m, np.nan), np.zeros(m, bool)
+    rec.cycle(CycleRecord(t, q, t, np.zeros(6), s, valid, -1, np.nan, "ok"))
+    rec.close()
+    run = read_log(tmp_path / "bag")
+    assert run.q.shape == (1, 6)  # ROS angles, one per joint name
+    np.testing.assert_allclose(run.q[0], angles_of(setup.model, q), atol=1e-15)
+    np.testing.assert_allclose(setup.configuration(run.q[0]), q, atol=1e-15)
