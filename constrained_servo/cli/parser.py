@@ -36,7 +36,7 @@ from .options import (
     positive_int,
     px,
 )
-from .own_robot import add_check_setup_parser, add_new_robot_parser
+from .own_robot import add_check_setup_parser, add_frames_parser, add_new_robot_parser
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
 from .target import add_target_options
@@ -425,6 +425,7 @@ SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_check_setup_parser,
     add_print_parser,
     add_export_rig_parser,
+    add_frames_parser,
 ]
 
 

@@ -53,6 +53,7 @@ from ..robot.joint_mapping import (
     screw_to_joint_velocity,
     screw_to_joint_velocity_parts,
 )
+from ..robot.joints import configuration_of
 from ..robot.kinematics import KinematicState
 from .config import LawConfig
 from .fallback import WithFallback
@@ -202,7 +203,7 @@ def qp_closed_form_fallback(
         screw = screw_from_normal_matrix(M, gain, "QP fallback (closed form)")
         qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, config.damping)
         return limit_joint_velocity(
-            q,
+            kin.coordinates(q),
             qdot,
             config.dt,
             kin.lower,
@@ -248,11 +249,11 @@ class NumpyClosedForm:
             return stopped(kin.nv, e, ControlStatus.STOPPED_UNDERCONSTRAINED, str(err), visible)
         accel = cfg.acceleration_limit
         if cfg.q_rest is not None and cfg.posture_gain > 0.0:
-            z = -cfg.posture_gain * (q - cfg.q_rest)
+            z = cfg.posture_gain * kin.difference(q, cfg.q_rest)
             task_q, null = screw_to_joint_velocity_parts(kin.tool_jacobian, screw, cfg.damping, z)
             # the posture is scaled to fit, never clipped per joint: no leak into the task
             qdot, at_limit, _ = limit_with_secondary(
-                q,
+                kin.coordinates(q),
                 task_q,
                 null,
                 cfg.dt,
@@ -265,7 +266,14 @@ class NumpyClosedForm:
         else:
             qdot = screw_to_joint_velocity(kin.tool_jacobian, screw, cfg.damping)
             qdot, at_limit, _ = limit_joint_velocity(
-                q, qdot, cfg.dt, kin.lower, kin.upper, kin.velocity_limit, previous_qdot, accel
+                kin.coordinates(q),
+                qdot,
+                cfg.dt,
+                kin.lower,
+                kin.upper,
+                kin.velocity_limit,
+                previous_qdot,
+                accel,
             )
         status, info = _reduced_info(visible, None)
         commanded = kin.tool_jacobian @ qdot
@@ -403,7 +411,7 @@ class CompiledClosedForm(_Compiled):
             config.damping,
             config.dt,
             config.posture_gain if q_rest is not None else 0.0,
-            q_rest if q_rest is not None else np.zeros(kin.nq),
+            q_rest if q_rest is not None else configuration_of(kin.model, np.zeros(kin.nv)),
             kin.lower,
             kin.upper,
             kin.velocity_limit,
@@ -467,7 +475,7 @@ def make_law_step(
     if why:
         if accelerate == "compiled":
             raise InvalidInputError(
-                f"accelerate='compiled' supports jacobian='current', nq == nv, and for law 'qp' "
+                f"accelerate='compiled' supports jacobian='current', and for law 'qp' "
                 f"backend 'daqp' and the built-in secondary tasks: {why}"
             )
         return LawSteps(numpy_step, numpy_step)
@@ -491,8 +499,6 @@ def _not_compilable(config: LawConfig, kin: KinematicState, numpy_step: Any) -> 
     """Why the compiled step cannot serve this configuration ('' when it can)."""
     if config.jacobian_mode != "current":
         return f"got jacobian={config.jacobian_mode!r}"
-    if kin.nq != kin.nv:
-        return f"got nq={kin.nq}, nv={kin.nv}"
     if config.acceleration_limit is not None:
         return "got an acceleration limit"
     if isinstance(numpy_step, NumpyQP):

@@ -20,6 +20,7 @@ from ..exceptions import InvalidInputError, UnknownNameError, VisibilityError
 from ..geometry.perturb import RigError, apply_rig_error
 from ..geometry.stereo import StereoRig
 from ..geometry.target_goal import GoalMode
+from ..robot.joints import velocity_position_limits
 from ..robot.setup import RobotSetup
 from ..robot.target import TargetMotion, TargetSpec
 from ..servo import TargetGoalSource
@@ -105,9 +106,10 @@ def correspondences(
     left: list[FloatArray] = []
     right: list[FloatArray] = []
     for a in np.linspace(0.0, 1.0, views):
-        q = (1 - a) * setup.q_start + a * setup.q_goal + rng.normal(scale=0.05, size=setup.model.nq)
-        q = np.clip(q, setup.model.lowerPositionLimit, setup.model.upperPositionLimit)
-        world.reset(q)
+        qs, qg = setup.angles(setup.q_start), setup.angles(setup.q_goal)
+        q = (1 - a) * qs + a * qg + rng.normal(scale=0.05, size=setup.model.nv)
+        q = np.clip(q, *velocity_position_limits(setup.model))
+        world.reset(setup.configuration(q))
         frame = world.render()
         tl = detect_tags(frame.left, family, backend=detector)
         tr = detect_tags(frame.right, family, backend=detector)

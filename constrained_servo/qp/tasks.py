@@ -17,9 +17,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
 
-from .._checks import as_array, in_range, positive
+from .._checks import as_array, positive
 from .._types import FloatArray
 from ..exceptions import InvalidInputError, UnknownNameError
+from ..robot.joints import configuration_of, middle_angles
 from ..robot.kinematics import KinematicState
 
 
@@ -96,30 +97,47 @@ class PostureTask(SecondaryTask):
     r"""Pull toward a rest configuration: :math:`\dot q = -k (q - q_{rest})`.
 
     Args:
-        q_rest: (n,) rest configuration [rad].
+        q_rest: (nq,) rest configuration [rad].
         weight: Weight [-].
         gain: k [1/s].
+        nv: Number of velocities when it differs from q_rest's length (continuous joints:
+            the error is ``pin.difference``); None: nq == nv.
     """
 
     name = "posture"
 
-    def __init__(self, q_rest: ArrayLike, weight: float = 1e-2, gain: float = 1.0) -> None:
+    def __init__(
+        self, q_rest: ArrayLike, weight: float = 1e-2, gain: float = 1.0, nv: int | None = None
+    ) -> None:
         super().__init__(weight, gain)
         self.q_rest = as_array(q_rest, "q_rest", (None,))
-        self._A = np.eye(self.q_rest.size)
-        self._b = np.empty(self.q_rest.size)
+        n = self.q_rest.size if nv is None else int(nv)
+        self.rest_coordinates: FloatArray = self.q_rest
+        """The rest posture per velocity index [rad] (q_rest itself when nq == nv; a
+        continuous joint's angle otherwise: what the compiled task reads)."""
+        self._A = np.eye(n)
+        self._b = np.empty(n)
 
     def rows(self, ctx: TaskContext) -> TaskRows:
-        np.subtract(self.q_rest, ctx.kin.q, out=self._b)
+        kin = ctx.kin
+        if kin.continuous:  # the shortest way round a continuous joint, nv entries
+            self._b[:] = kin.difference(kin.q, self.q_rest)
+        else:
+            np.subtract(self.q_rest, kin.q, out=self._b)
         self._b *= self.gain
         return TaskRows(self._A, self._b)
 
     @classmethod
     def for_controller(cls, controller: Any, **kwargs: Any) -> PostureTask:
+        kin = controller.kin
         q_rest = controller.q_rest
         if q_rest is None:
-            q_rest = 0.5 * (controller.kin.lower + controller.kin.upper)
-        return cls(q_rest, **kwargs)
+            q_rest = configuration_of(kin.model, middle_angles(kin.model))
+        if not kin.continuous:
+            return cls(q_rest, **kwargs)
+        task = cls(q_rest, nv=kin.nv, **kwargs)
+        task.rest_coordinates = kin.coordinates(task.q_rest)
+        return task
 
 
 class JointLimitTask(SecondaryTask):
@@ -131,7 +149,7 @@ class JointLimitTask(SecondaryTask):
     zero cost away from the limits, a weight that grows quadratically toward them.
 
     Args:
-        lower: (n,) lower limits [rad].
+        lower: (n,) lower limits [rad] (-inf with +inf: a continuous joint, no band).
         upper: (n,) upper limits [rad].
         band: Band width as a fraction of the range [-], in (0, 0.5).
         weight: Weight [-].
@@ -149,14 +167,18 @@ class JointLimitTask(SecondaryTask):
         gain: float = 1.0,
     ) -> None:
         super().__init__(weight, gain)
-        lo = as_array(lower, "lower", (None,))
-        hi = as_array(upper, "upper", (lo.size,))
-        in_range(band, "band [-]", 0.0, 0.5, low_open=True, high_open=True)
-        if np.any(hi <= lo):
-            raise InvalidInputError(f"lower must be below upper in every joint, got {lo}, {hi}")
-        self.width = band * (hi - lo)
-        self.low_edge = lo + self.width
-        self.high_edge = hi - self.width
+        # a continuous joint's limits are -inf and +inf: finite, or that pair
+        lo_in, hi_in = np.asarray(lower, float), np.asarray(upper, float)
+        unlimited = (lo_in == -np.inf) & (hi_in == np.inf) if lo_in.shape == hi_in.shape else 0
+        lo = as_array(np.where(unlimited, 0.0, lo_in), "lower", (None,))
+        hi = as_array(np.where(unlimited, 1.0, hi_in), "upper", (lo.size,))
+        lo, hi = np.where(unlimited, -np.inf, lo), np.where(unlimited, np.inf, hi)
+        if not 0.0 < band < 0.5 or np.any(hi <= lo):
+            raise InvalidInputError(f"band [-] must be in (0, 0.5) and lower < upper, got {band}")
+        limited = np.isfinite(hi - lo)  # a continuous joint (±inf) has no band
+        self.width = np.where(limited, band * (hi - lo), 1.0)
+        self.low_edge = np.where(limited, lo + self.width, -np.inf)
+        self.high_edge = np.where(limited, hi - self.width, np.inf)
         self._A = np.zeros((lo.size, lo.size))
         self._diag = self._A.reshape(-1)[:: lo.size + 1]
 
@@ -165,13 +187,13 @@ class JointLimitTask(SecondaryTask):
         return np.maximum(q - self.high_edge, 0.0) - np.maximum(self.low_edge - q, 0.0)
 
     def rows(self, ctx: TaskContext) -> TaskRows:
-        p = self.penetration(ctx.kin.q)
+        p = self.penetration(ctx.kin.coordinates(ctx.kin.q))
         a = np.abs(p) / self.width
         self._diag[:] = a
         return TaskRows(self._A, -self.gain * a * p)
 
     def error(self, ctx: TaskContext) -> float:
-        return float(np.linalg.norm(self.penetration(ctx.kin.q)))
+        return float(np.linalg.norm(self.penetration(ctx.kin.coordinates(ctx.kin.q))))
 
     @classmethod
     def for_controller(cls, controller: Any, **kwargs: Any) -> JointLimitTask:
