@@ -226,3 +226,209 @@ def test_every_condition_says_how_its_runs_ended(summary):
             assert r["n"] == round(o["reached"] * o["n"])
             if r["n"]:  # the reached runs' statistics are of runs within the tolerance
                 assert r["mean_3d_error_m"] <= REACHED_3D_M
+
+
+# -- the paper's goal pipeline, the baseline, taught basins --------------------------------
+
+
+def _goal_points():
+    from constrained_servo.robot.kinematics import KinematicState
+
+    setup = robot("panda")
+    kin = KinematicState(setup.model, setup.tool_frame)
+    kin.update(setup.q_goal)
+    return kin.points_world(setup.points_tool)
+
+
+def test_the_reconstructed_goal_is_the_true_goal_for_an_exact_rig():
+    from constrained_servo.studies.calibration_pipeline import (
+        BASELINES_M,
+        reconstructed_goal,
+        rig_with_baseline,
+    )
+
+    X = _goal_points()
+    for pl in generate_rigs(robot("panda"), 3, 0, DEFAULT_GEOMETRY):
+        for b in BASELINES_M:
+            rig = rig_with_baseline(pl, b, DEFAULT_GEOMETRY)
+            assert np.isclose(rig.baseline, b)
+            s = rig.features(X)
+            assert np.max(np.abs(reconstructed_goal(rig, s) - s)) < 1e-9
+
+
+def test_a_wrong_rig_reconstructs_a_goal_other_than_the_direct_one():
+    """Projected back through the same wrong rig, the triangulated goal lands nearer the true
+    images than the direct goal (the true points through the wrong rig), and on them for a
+    shift along the baseline (the rays still meet)."""
+    from constrained_servo.geometry.camera import Camera
+    from constrained_servo.geometry.stereo import StereoRig
+    from constrained_servo.studies.calibration_pipeline import goal_map, right_camera_error
+
+    X = _goal_points()
+    rig = generate_rigs(robot("panda"), 1, 0, DEFAULT_GEOMETRY)[0].rig
+    s = rig.features(X)
+    for seed in range(4):
+        for kind, level in (("translation", 10.0), ("rotation", 1.0), ("focal", 5.0)):
+            wrong = right_camera_error(rig, kind, level, np.random.default_rng(seed))
+            assert np.allclose(wrong.left.world_T_camera, rig.left.world_T_camera)
+            rec = goal_map(rig, wrong, X, "reconstructed")(s)
+            direct = goal_map(rig, wrong, X, "direct")(s)
+            assert np.linalg.norm(rec - s) < np.linalg.norm(direct - s)
+    wrong = right_camera_error(rig, "translation", 10.0, np.random.default_rng(3))
+    assert np.isclose(np.linalg.norm(wrong.right.center - rig.right.center), 0.01)
+    T = rig.right.world_T_camera.copy()
+    T[:3, 3] += 0.01 * (rig.right.center - rig.left.center) / rig.baseline
+    along = StereoRig(rig.left, Camera(rig.right.K, T, rig.right.width, rig.right.height))
+    assert np.max(np.abs(goal_map(rig, along, X, "reconstructed")(s) - s)) < 1e-6
+    assert np.max(np.abs(goal_map(rig, along, X, "direct")(s) - s)) > 1.0
+    focal = right_camera_error(rig, "focal", 5.0, np.random.default_rng(0))
+    assert np.isclose(abs(focal.right.K[0, 0] / rig.right.K[0, 0] - 1), 0.05)
+    assert np.array_equal(focal.left.K, rig.left.K)
+
+
+def test_the_depth_error_of_a_shift_is_amplified_by_z_over_b():
+    """A right-camera shift delta along the baseline moves the triangulated goal by
+    delta Z / b along the line of sight (first order; exact for a shift in the epipolar
+    plane); random directions match the first-order prediction on average within
+    ZB_TOLERANCE, and the error times b is the same at every baseline."""
+    from constrained_servo.geometry.camera import Camera
+    from constrained_servo.geometry.stereo import StereoRig
+    from constrained_servo.studies.calibration_pipeline import (
+        BASELINES_M,
+        ZB_TOLERANCE,
+        goal_depth_error,
+        rig_with_baseline,
+    )
+    from constrained_servo.studies.rigs import perturb_rig
+
+    X = _goal_points()
+    pl = generate_rigs(robot("panda"), 1, 0, DEFAULT_GEOMETRY)[0]
+    scaled = []
+    for b in BASELINES_M:
+        rig = rig_with_baseline(pl, b, DEFAULT_GEOMETRY)
+        x = (rig.right.center - rig.left.center) / b
+        T = rig.right.world_T_camera.copy()
+        T[:3, 3] += 0.01 * x
+        wrong = StereoRig(rig.left, Camera(rig.right.K, T, rig.right.width, rig.right.height))
+        e = goal_depth_error(rig, wrong, X, "translation")
+        Z = np.linalg.norm(X - 0.5 * (rig.left.center + rig.right.center), axis=1).mean()
+        assert abs(e.along_sight_m / (0.01 * Z / b) - 1) < ZB_TOLERANCE
+        assert abs(e.along_sight_m / e.predicted_m - 1) < 1e-6
+        scaled.append(e.along_sight_m * b)
+        rand = [
+            goal_depth_error(
+                rig, perturb_rig(rig, 0.0, 0.01, np.random.default_rng(k)), X, "translation"
+            )
+            for k in range(20)
+        ]
+        got = np.mean([abs(r.along_sight_m) for r in rand])
+        pred = np.mean([abs(r.predicted_m) for r in rand])
+        assert abs(got / pred - 1) < ZB_TOLERANCE
+    assert np.ptp(scaled) < ZB_TOLERANCE * np.mean(scaled)
+
+
+def _pipe_cond(goal, ratio, ci):
+    return {
+        "goal": goal,
+        "baseline_m": 0.15,
+        "level": 10.0,
+        "ratio_perturbed_over_stereo": ratio,
+        "ratio_perturbed_over_stereo_ci95": list(ci),
+        "n": 12,
+    }
+
+
+def _pipeline(ratio, ci):
+    return {
+        "default_baseline_m": 0.15,
+        "kinds": {
+            "translation": {
+                "unit": "mm",
+                "levels": [3.0, 10.0],
+                "conditions": [_pipe_cond(g, ratio, ci) for g in ("direct", "reconstructed")],
+            }
+        },
+    }
+
+
+def test_less_strict_calibration_is_contradicted_when_stereo_is_worse_than_the_perturbed_camera():
+    from constrained_servo.studies.calibration import claims
+    from constrained_servo.studies.calibration_pipeline import RATIO_MARGIN, less_strict_ruling
+
+    worse = _pipeline(0.5, (0.4, 0.6))  # stereo twice the perturbed camera's error
+    assert less_strict_ruling(worse, "reconstructed", RATIO_MARGIN).verdict == "contradicted"
+    # inside 1 +- the margin: no practical advantage either
+    same = _pipeline(1.02, (0.95, 1.08))
+    assert less_strict_ruling(same, "reconstructed", RATIO_MARGIN).verdict == "contradicted"
+    better = _pipeline(2.0, (1.6, 2.4))
+    assert less_strict_ruling(better, "reconstructed", RATIO_MARGIN).verdict == (
+        "reproduced qualitatively"
+    )
+    # the ruling the summary stores is the claim's
+    s = _crafted([_cond(8.0, 2.2, [2.1, 2.3])])
+    s.update(
+        pipeline=worse,
+        ratio_margin=RATIO_MARGIN,
+        less_strict_calibration={
+            g: dict(less_strict_ruling(worse, g, RATIO_MARGIN)._asdict())
+            for g in ("direct", "reconstructed")
+        },
+    )
+    new = [c for c in claims(s) if "less strict" in c.claim]
+    assert len(new) == 2 and all(c.verdict == "contradicted" for c in new)
+
+
+def test_the_summary_has_the_pipeline_baselines_basins_and_verdicts(summary):
+    p = summary["pipeline"]
+    assert {"0.15", "0.6"} <= set(p["exact"]) and p["baselines_m"] == [0.15, 0.6]
+    assert set(p["kinds"]) == {"rotation", "translation", "focal"}
+    for k in p["kinds"].values():
+        goals = {(c["goal"], c["baseline_m"]) for c in k["conditions"]}
+        assert goals == {(g, b) for g in ("direct", "reconstructed") for b in (0.15, 0.6)}
+        for c in k["conditions"]:
+            for key in ("ratio_perturbed_over_stereo", "ratio_other_over_stereo"):
+                lo, hi = c[key + "_ci95"]
+                assert lo <= c[key] <= hi
+            assert set(c["laws"]) == {"left", "right", "stereo"}
+    t = p["kinds"]["translation"]["conditions"]
+    assert all(c["goal_depth_predicted_abs_m"] > 0 for c in t)
+    # the wider rig, the smaller the goal's depth error (Z / b)
+    d = {c["baseline_m"]: c["goal_depth_along_sight_abs_m"] for c in t if c["goal"] == "direct"}
+    assert d[0.6] < 0.5 * d[0.15]
+    b = summary["basins"]
+    assert list(b["kinds"]) == ["exact", "rotation", "translation", "focal"]
+    for d in b["kinds"].values():
+        for law in d["laws"].values():
+            lo, hi = law["reached_ci95"]
+            assert lo <= law["reached"] <= hi and 0 <= lo and hi <= 1
+            assert 0 < law["straightness"] <= 1
+    assert set(summary["less_strict_calibration"]) == {"direct", "reconstructed"}
+    assert summary["ratio_margin"] == 0.1
+    assert "Z / b" in summary["sentences"]["z_over_b"]
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--rotation-levels", "1,x"], "--rotation-levels"),
+        (["--translation-levels", ""], "does not parse"),
+        (["--focal-levels", "0"], "outside"),
+        (["--baselines", "0.15,-0.3"], "--baselines"),
+        (["--baselines", "0"], "--baselines"),
+        (["--ratio-margin", "0"], "--ratio-margin"),
+        (["--ratio-margin", "-0.1"], "--ratio-margin"),
+    ],
+)
+def test_bad_pipeline_options_fail_before_any_trial(argv, match, tmp_path):
+    with pytest.raises(InvalidInputError, match=match):
+        run_study("calibration", [*argv, "--quick", "--out", str(tmp_path / "o"), "--no-progress"])
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_bad_pipeline_options_exit_2_with_one_line(tmp_path, capsys):
+    from constrained_servo.cli import main
+
+    rc = main(["study", "calibration", "--baselines", "0", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "--baselines" in err and not (tmp_path / "o" / "summary.json").exists()

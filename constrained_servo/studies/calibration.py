@@ -36,6 +36,7 @@ from ..geometry.camera import Camera
 from ..geometry.epipolar import epipolar_gradient_rows
 from ..geometry.stereo import StereoRig
 from ..loops.simulation import REACHED_3D_M, REACHED_PX
+from . import calibration_pipeline as cp
 from . import ci_figures
 from . import stats as st
 from . import verdicts as vd
@@ -269,10 +270,12 @@ def _levels(ctx: Context) -> dict[str, tuple[float, ...]]:
     return lv
 
 
-def tasks(ctx: Context) -> list[CalibrationTask]:
+def tasks(ctx: Context) -> list[Any]:
     """Every (position, kind, level, goal mode); F estimation only with taught goals
     (its cameras are exact, so a modelled goal is the taught one)."""
     vd.check_band(ctx.margin, "calibration: --margin (equivalence margin)")
+    vd.check_band(ctx.ratio_margin, "calibration: --ratio-margin (practical margin)")
+    pipe_levels, baselines = pipeline_levels(ctx), pipeline_baselines(ctx)
     conds = [("exact", 0.0)] + [(k, v) for k, lv in _levels(ctx).items() for v in lv]
     if ctx.trials:  # as many positions as --trials needs; the summary reports them
         per_position = sum(
@@ -283,7 +286,7 @@ def tasks(ctx: Context) -> list[CalibrationTask]:
         )
         ctx.args.positions = -(-ctx.trials // per_position)
     rigs = generate_rigs(robot(ctx.robot), ctx.positions, ctx.seed, DEFAULT_GEOMETRY)
-    out = []
+    out: list[Any] = []
     for i, r in enumerate(rigs):
         for ci, (kind, level) in enumerate(conds):
             for goal in GOALS:
@@ -305,7 +308,92 @@ def tasks(ctx: Context) -> list[CalibrationTask]:
                         ctx.steps,
                     )
                 )
+    return out + pipeline_tasks(ctx, pipe_levels, baselines) + basin_tasks(ctx, pipe_levels)
+
+
+def pipeline_levels(ctx: Context) -> dict[str, tuple[float, ...]]:
+    """The pipeline part's levels per kind, from ``--rotation-levels`` etc. (checked)."""
+    out = {}
+    for kind, (_, unit, _, high) in cp.PIPELINE_KINDS.items():
+        flag = f"--{kind}-levels"
+        out[kind] = cp.parse_list(getattr(ctx, f"{kind}_levels"), flag, unit, high)
     return out
+
+
+def pipeline_baselines(ctx: Context) -> tuple[float, ...]:
+    """``--baselines`` (checked), with the default rig's baseline always among them."""
+    b = cp.parse_list(ctx.baselines, "--baselines", "m", cp.MAX_BASELINE_M)
+    return tuple(sorted({*b, DEFAULT_GEOMETRY.baseline_m}))
+
+
+def pipeline_tasks(
+    ctx: Context, levels: dict[str, tuple[float, ...]], baselines: tuple[float, ...]
+) -> list[cp.PipelineTask]:
+    """Per position and baseline: the exact rig, then every (kind, level, goal mode); the
+    same right-camera error for both goal modes and every baseline, the same goal noise for
+    every condition of a position."""
+    n = ctx.pipeline_positions
+    if n <= 0:
+        return []
+    placements = generate_rigs(robot(ctx.robot), n, ctx.seed, DEFAULT_GEOMETRY)
+    conds = [("exact", 0.0, "taught")] + [
+        (k, v, g) for k, lv in levels.items() for v in lv for g in cp.GOAL_MODES
+    ]
+    out = []
+    for i, pl in enumerate(placements):
+        for b in baselines:
+            rig = cp.rig_with_baseline(pl, b, DEFAULT_GEOMETRY)
+            for ci, (kind, level, goal) in enumerate(conds):
+                out.append(
+                    cp.PipelineTask(
+                        i,
+                        ctx.robot,
+                        rig,
+                        b,
+                        kind,
+                        level,
+                        goal,
+                        ctx.seed_of(7, i),
+                        ctx.seed_of(7, i, (ci + 1) // 2),
+                        ctx.goal_noise,
+                        ctx.steps,
+                    )
+                )
+    return out
+
+
+def basin_tasks(ctx: Context, levels: dict[str, tuple[float, ...]]) -> list[cp.BasinCalTask]:
+    """Per start/goal pair (default rig of position 0): the exact rig and the largest level of
+    every kind, a taught goal."""
+    n = ctx.basin_pairs
+    if n <= 0:
+        return []
+    rig = generate_rigs(robot(ctx.robot), 1, ctx.seed, DEFAULT_GEOMETRY)[0].rig
+    conds = [("exact", 0.0)] + [(k, max(lv)) for k, lv in levels.items()]
+    return [
+        cp.BasinCalTask(
+            j,
+            ctx.robot,
+            rig,
+            kind,
+            level,
+            ctx.seed_of(8, j),
+            ctx.seed_of(8, j, ki),
+            cp.BASIN_GOAL_NOISE_PX,
+            cp.BASIN_STEPS,
+        )
+        for j in range(n)
+        for ki, (kind, level) in enumerate(conds)
+    ]
+
+
+def run_trial(task: Any) -> Any:
+    """Dispatch: :func:`run_calibration`, the pipeline part or the taught basins."""
+    if isinstance(task, cp.PipelineTask):
+        return cp.run_pipeline(task)
+    if isinstance(task, cp.BasinCalTask):
+        return cp.run_basin(task)
+    return run_calibration(task)
 
 
 def _group(
@@ -347,8 +435,13 @@ def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
     return d
 
 
-def summarize(ctx: Context, results: list[CalibrationOutcome]) -> dict[str, Any]:
-    """Per kind, goal mode and level: per-law error statistics, ratios, G J, law difference."""
+def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
+    """Per kind, goal mode and level: per-law error statistics, ratios, G J, law difference;
+    the pipeline part (``pipeline``), the taught basins (``basins``) and the "less strict
+    calibration" verdicts (``less_strict_calibration``)."""
+    pipe = [r for r in results if isinstance(r, cp.PipelineOutcome)]
+    basin = [r for r in results if isinstance(r, cp.BasinCalOutcome)]
+    results = [r for r in results if isinstance(r, CalibrationOutcome)]
     exact = _condition(_group(results, "exact", 0.0, "taught"), ctx.seed)
     kinds: dict[str, Any] = {}
     for ki, (kind, levels) in enumerate(_levels(ctx).items()):
@@ -374,6 +467,24 @@ def summarize(ctx: Context, results: list[CalibrationOutcome]) -> dict[str, Any]
         "sentences": sentences,
     }
     sentences["few_correspondences"] = few_correspondences_sentence(s)
+    if pipe:
+        p = cp.summarize_pipeline(
+            pipe,
+            pipeline_levels(ctx),
+            pipeline_baselines(ctx),
+            DEFAULT_GEOMETRY.baseline_m,
+            ctx.seed + 5000,
+        )
+        p["positions"] = ctx.pipeline_positions
+        s["pipeline"] = p
+        s["ratio_margin"] = ctx.ratio_margin
+        s["less_strict_calibration"] = {
+            goal: dict(cp.less_strict_ruling(p, goal, ctx.ratio_margin)._asdict())
+            for goal in cp.GOAL_MODES
+        }
+        sentences["z_over_b"] = cp.zb_sentence(p)
+    if basin:
+        s["basins"] = cp.summarize_basins(basin, ctx.seed + 6000)
     return s
 
 
@@ -464,7 +575,7 @@ def figure_laws(kind: str) -> tuple[str, ...]:
     return ("left", "right", "stereo", "constrained")
 
 
-def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], rep: Report) -> None:
+def report(ctx: Context, s: dict[str, Any], results: list[Any], rep: Report) -> None:
     """Tables per kind, the figures and the computed sentences."""
     rep.text(
         f"{s['positions']} rig positions ({s['rig_geometry']}); goal noise "
@@ -580,6 +691,167 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
         "|G J| / |J| at the start and the mean relative screw difference "
         "between the constrained and stacked laws",
     )
+    report_pipeline(s, rep)
+
+
+def report_pipeline(s: dict[str, Any], rep: Report) -> None:
+    """The pipeline part: per kind, level, baseline and goal mode the three laws, both ratios
+    and the goal's errors; the Z/b sentence, the verdicts, the basins and two figures."""
+    p = s.get("pipeline")
+    if p:
+        rep.heading("The paper's goal pipeline: s* reconstructed by the believed rig")
+        rep.text(
+            f"{p['positions']} rig positions; the believed rig's {p['perturbed_camera']} "
+            f"camera is wrong, the {p['other_camera']} one exact; rigs of baseline "
+            f"{', '.join(f'{b:g}' for b in p['baselines_m'])} m placed symmetrically about "
+            "the default's centre (same viewpoint and aim point). *reconstructed*: s* = the "
+            "goal triangulated with the believed rig from the true goal images (plus the goal "
+            "noise), projected through the believed rig (the paper's pipeline, its ref. [6]); "
+            "*direct*: the true goal points projected through the believed rig. perturbed / "
+            "stereo and other / stereo: ratios of mean 3-D errors (paired bootstrap)."
+        )
+        rep.table(
+            ["baseline [m]", "left [mm]", "right [mm]", "stereo [mm]"],
+            [
+                [b, *(_law_mm(c, law) for law in cp.PIPELINE_LAWS)]
+                for b, c in ((float(b), c) for b, c in p["exact"].items())
+            ],
+        )
+        rep.text("Exact rig (taught goal) per baseline.")
+        rows = []
+        panels: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+        for kind, k in p["kinds"].items():
+            for c in k["conditions"]:
+                pred = c["goal_depth_predicted_abs_m"]
+                rows.append(
+                    [
+                        kind,
+                        f"{c['level']:g} {k['unit']}",
+                        c["baseline_m"],
+                        c["goal"],
+                        *(_law_mm(c, law) for law in cp.PIPELINE_LAWS),
+                        _ratio_cell(c, "ratio_perturbed_over_stereo"),
+                        _ratio_cell(c, "ratio_other_over_stereo"),
+                        f"{c['goal_shift_px']:.3g}",
+                        f"{1e3 * c['goal_depth_along_sight_abs_m']:.3g}",
+                        "-" if pred is None else f"{1e3 * pred:.3g}",
+                    ]
+                )
+                if c["level"] == max(k["levels"]):
+                    for law in cp.PIPELINE_LAWS:
+                        L = c["laws"][law]
+                        panels.setdefault(
+                            f"{k['label']} {c['level']:g} {k['unit']}", {}
+                        ).setdefault(f"{law}, {c['goal']}", []).append(
+                            (
+                                c["baseline_m"],
+                                1e3 * L["error_3d_m_mean"],
+                                1e3 * L["error_3d_m_mean_ci95"][0],
+                                1e3 * L["error_3d_m_mean_ci95"][1],
+                            )
+                        )
+        rep.table(
+            [
+                "kind",
+                "level",
+                "baseline [m]",
+                "goal",
+                "left (other) [mm]",
+                "right (perturbed) [mm]",
+                "stereo [mm]",
+                "perturbed / stereo",
+                "other / stereo",
+                "s* - true images RMS [px]",
+                "goal depth error [mm]",
+                "first order [mm]",
+            ],
+            rows,
+        )
+        if s["sentences"].get("z_over_b"):
+            rep.text(s["sentences"]["z_over_b"])
+        for goal, r in s.get("less_strict_calibration", {}).items():
+            rep.text(
+                f"'Less strict calibration' ({goal} goal, margin +-{s['ratio_margin']:g}): "
+                f"**{r['verdict']}**: {r['evidence']}."
+            )
+        rep.figure(
+            ci_figures.curves_with_ci(
+                panels,
+                {k: "baseline [m]" for k in panels},
+                "3-D error at convergence [mm]",
+                "3-D error against the baseline, largest calibration error",
+                logy=True,
+            ),
+            "calibration_baseline.png",
+            "3-D error of each law against the baseline, direct and reconstructed goals",
+        )
+    b = s.get("basins")
+    if b:
+        rep.heading(f"Taught-goal basins under calibration error ({b['level']})")
+        rows = []
+        bp: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
+        names = list(b["kinds"])
+        for x, (kind, d) in enumerate(b["kinds"].items()):
+            row: list[Any] = [kind, f"{d['level']:g}", d["pairs"]]
+            for law in cp.PIPELINE_LAWS:
+                L = d["laws"][law]
+                row.append(
+                    f"{L['reached']:.2f} [{L['reached_ci95'][0]:.2f}, {L['reached_ci95'][1]:.2f}]"
+                    f"; {L['straightness']:.3f}; {1e3 * L['error_3d_m']:.3g} mm"
+                )
+                bp.setdefault("reached fraction", {}).setdefault(law, []).append(
+                    (float(x), L["reached"], L["reached_ci95"][0], L["reached_ci95"][1])
+                )
+                bp.setdefault("path straightness", {}).setdefault(law, []).append(
+                    (float(x), L["straightness"], *_pair(L["straightness_ci95"]))
+                )
+            if "reached_stereo_minus_perturbed" in d:
+                lo, hi = d["reached_stereo_minus_perturbed_ci95"]
+                row.append(
+                    f"{d['reached_stereo_minus_perturbed']:+.2f} [{lo:+.2f}, {hi:+.2f}], "
+                    f"McNemar p = {d['mcnemar_p']:.2g}"
+                )
+            else:
+                row.append("-")
+            rows.append(row)
+        rep.table(
+            ["error", "level", "pairs"]
+            + [f"{law}: reached [Wilson]; straightness; final error" for law in cp.PIPELINE_LAWS]
+            + ["reached: stereo - perturbed (paired)"],
+            rows,
+        )
+        rep.text(
+            "Start/goal pairs drawn as in the basins study (the same pairs for every error); "
+            "taught goal (s* = the true goal images, noiseless: reached is converged); "
+            "straightness: chord over path length of each control point's 3-D path, averaged "
+            "(1: straight)."
+        )
+        xl = "0 = " + ", ".join(f"{i}: {n}" for i, n in enumerate(names))[3:]
+        rep.figure(
+            ci_figures.curves_with_ci(
+                bp,
+                {k: f"calibration error ({xl})" for k in bp},
+                "[-]",
+                "Taught-goal basins under calibration error",
+                interval="Wilson interval / bootstrap CI",
+            ),
+            "calibration_basins.png",
+            "Reached fraction (Wilson) and path straightness (bootstrap) per calibration error",
+        )
+
+
+def _pair(ci: list[float]) -> tuple[float, float]:
+    return float(ci[0]), float(ci[1])
+
+
+def _law_mm(c: dict[str, Any], law: str) -> str:
+    L = c["laws"][law]
+    return f"{1e3 * L['error_3d_m_mean']:.3g} {_ci_mm(L['error_3d_m_mean_ci95'])}"
+
+
+def _ratio_cell(c: dict[str, Any], key: str) -> str:
+    lo, hi = c[key + "_ci95"]
+    return f"{c[key]:.3g} [{lo:.3g}, {hi:.3g}]"
 
 
 def _ci_mm(ci: list[float]) -> str:
@@ -688,6 +960,21 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"(exact rig {ex['gj_ratio']:.2g})",
             )
         )
+    for goal, text in (
+        ("reconstructed", "s* reconstructed by the believed rig, the paper's pipeline"),
+        ("direct", "s* from a 3-D model of the goal"),
+    ):
+        r = s.get("less_strict_calibration", {}).get(goal)
+        if r:
+            out.append(
+                Claim.ruled(
+                    "Stereo requires less strict camera calibration than one camera "
+                    f"(introduction): {text}, against the perturbed camera's law",
+                    vd.Ruling(**r),
+                    f"largest error of each kind, baseline {s['pipeline']['default_baseline_m']:g}"
+                    f" m, margin +-{s['ratio_margin']:g}",
+                )
+            )
     return out
 
 
@@ -731,6 +1018,50 @@ STUDY = declare(
             high=1.0,
         ),
         Option(
+            "--ratio-margin",
+            float,
+            cp.RATIO_MARGIN,
+            "practical margin of 'stereo needs less strict calibration': perturbed mono / "
+            "stereo within 1 +- this is no difference [-]",
+            high=10.0,
+        ),
+        *(
+            Option(
+                f"--{kind}-levels",
+                str,
+                ",".join(f"{v:g}" for v in lv),
+                f"pipeline part: {label} levels, comma-separated [{unit}]",
+                quick=f"{max(lv):g}",
+            )
+            for kind, (label, unit, lv, _) in cp.PIPELINE_KINDS.items()
+        ),
+        Option(
+            "--baselines",
+            str,
+            ",".join(f"{b:g}" for b in cp.BASELINES_M),
+            "pipeline part: rig baselines, comma-separated (the default rig's "
+            f"{DEFAULT_GEOMETRY.baseline_m:g} m always included) [m]",
+            quick="0.15,0.6",
+        ),
+        Option(
+            "--pipeline-positions",
+            int,
+            12,
+            "pipeline part: rig positions (0 skips the part)",
+            low=0,
+            high=10000,
+            quick=2,
+        ),
+        Option(
+            "--basin-pairs",
+            int,
+            10,
+            "taught basins under calibration error: start/goal pairs (0 skips them)",
+            low=0,
+            high=10000,
+            quick=2,
+        ),
+        Option(
             "--trials",
             int,
             0,
@@ -739,7 +1070,7 @@ STUDY = declare(
             high=10**7,
         ),
     ),
-    trial=run_calibration,
+    trial=run_trial,
 )
 main, build_parser = STUDY.main, STUDY.parser
 
