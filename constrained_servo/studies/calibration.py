@@ -15,6 +15,12 @@ become 3-D errors). Per condition: the 3-D error at convergence per law, mono / 
 |G J| / |J| at the start (0: eq. 9 and eq. 4 coincide) and the difference between the
 constrained and stacked laws.
 
+A second part (:mod:`~constrained_servo.studies.calibration_pipeline`) gives s* as the
+paper computes it, through a stereo reconstruction with the believed rig, beside the direct
+goal, compares stereo with the perturbed and the exact camera's monocular laws, sweeps the
+baseline (the Z/b amplification) and runs taught-goal basins under calibration error; the
+introduction's "less strict calibration" claim is judged there (``--ratio-margin``).
+
 Verdicts: with a taught goal an image-based law's fixed point is s = s* whatever its
 calibration (and the mono and stacked laws never use F), so "stereo beats mono under
 calibration errors" is a *check* there (prediction: the exact rig's ratio); with a modelled
@@ -67,6 +73,13 @@ TAUGHT_CHECK_FRACTION = 0.10
 MARGIN_M = 1e-4
 #: F estimated from at most this many correspondences: "few" (the reconciling sentence).
 FEW_CORRESPONDENCES = 15
+#: Where the target-relative case (tool and target seen through the same cameras) is tested.
+TARGET_RELATIVE_NOTE = (
+    "Here the goal is fixed in the world (taught, direct or reconstructed s*). The "
+    "target-relative case, where tool and target are seen through the same cameras "
+    "(endpoint closed-loop positioning, Hager 1997), is issue 25's (servoing to an object "
+    "the cameras see), which judges the same introduction claim with a target-relative goal."
+)
 #: Practical margin of "stereo is more accurate than one camera": mono / stereo within
 #: 1 ± 0.1 is no difference.
 RATIO_MARGIN = 0.1
@@ -774,6 +787,7 @@ def report_pipeline(s: dict[str, Any], rep: Report) -> None:
                 f"'Less strict calibration' ({goal} goal, margin +-{s['ratio_margin']:g}): "
                 f"**{r['verdict']}**: {r['evidence']}."
             )
+        rep.text(TARGET_RELATIVE_NOTE)
         rep.figure(
             ci_figures.curves_with_ci(
                 panels,
