@@ -86,3 +86,4 @@ def test_the_calibration_sweep_gives_the_same_numbers_on_dask_as_in_the_local_po
     assert on_dask["executor"].startswith("Dask cluster at tcp://127.0.0.1")
     assert pool["executor"].startswith("local process pool")
     assert on_dask["kinds"] == pool["kinds"] and on_dask["exact"] == pool["exact"]
+    assert on_dask["pipeline"] == pool["pipeline"] and on_dask["basins"] == pool["basins"]

@@ -1004,6 +1004,8 @@ def headline(s: dict[str, Any]) -> str:
                 f"{1e3 * p['laws']['stereo']['error_3d_m_mean']:.2f} mm, mono/stereo "
                 f"{p['ratio_mono_over_stereo']:.2f}"
             )
+    for goal, r in s.get("less_strict_calibration", {}).items():
+        parts.append(f"less strict calibration ({goal} goal): {r['verdict']}")
     return "; ".join(parts)
 
 
