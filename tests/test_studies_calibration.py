@@ -396,7 +396,16 @@ def test_the_summary_has_the_pipeline_baselines_basins_and_verdicts(summary):
     d = {c["baseline_m"]: c["goal_depth_along_sight_abs_m"] for c in t if c["goal"] == "direct"}
     assert d[0.6] < 0.5 * d[0.15]
     b = summary["basins"]
-    assert list(b["kinds"]) == ["exact", "rotation", "translation", "focal"]
+    assert list(b["kinds"]) == [
+        "exact",
+        "rotation 1",
+        "rotation 10",
+        "translation 10",
+        "translation 100",
+        "focal 5",
+        "focal 50",
+    ]
+    assert [d["stress"] for d in b["kinds"].values()] == [False] + [False, True] * 3
     for d in b["kinds"].values():
         for law in d["laws"].values():
             lo, hi = law["reached_ci95"]

@@ -376,13 +376,21 @@ def pipeline_tasks(
 
 
 def basin_tasks(ctx: Context, levels: dict[str, tuple[float, ...]]) -> list[cp.BasinCalTask]:
-    """Per start/goal pair (default rig of position 0): the exact rig and the largest level of
-    every kind, a taught goal."""
+    """Per start/goal pair (default rig of position 0): the exact rig, every level of every
+    kind and its stress level, a taught goal."""
     n = ctx.basin_pairs
     if n <= 0:
         return []
     rig = generate_rigs(robot(ctx.robot), 1, ctx.seed, DEFAULT_GEOMETRY)[0].rig
-    conds = [("exact", 0.0)] + [(k, max(lv)) for k, lv in levels.items()]
+    conds = [("exact", 0.0)] + [
+        (k, v)
+        for k, lv in levels.items()
+        for v in (
+            *lv,
+            min(cp.BASIN_STRESS_FACTOR * max(lv), cp.PIPELINE_KINDS[k][3]),
+        )
+    ]
+    conds = list(dict.fromkeys(conds))
     return [
         cp.BasinCalTask(
             j,
@@ -805,8 +813,12 @@ def report_pipeline(s: dict[str, Any], rep: Report) -> None:
         rows = []
         bp: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
         names = list(b["kinds"])
-        for x, (kind, d) in enumerate(b["kinds"].items()):
-            row: list[Any] = [kind, f"{d['level']:g}", d["pairs"]]
+        for x, d in enumerate(b["kinds"].values()):
+            row: list[Any] = [
+                d["kind"] + (" (stress)" if d["stress"] else ""),
+                f"{d['level']:g}",
+                d["pairs"],
+            ]
             for law in cp.PIPELINE_LAWS:
                 L = d["laws"][law]
                 row.append(
@@ -1071,7 +1083,7 @@ STUDY = declare(
         Option(
             "--basin-pairs",
             int,
-            10,
+            20,
             "taught basins under calibration error: start/goal pairs (0 skips them)",
             low=0,
             high=10000,

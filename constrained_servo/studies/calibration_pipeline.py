@@ -17,7 +17,8 @@ along the baseline moves the triangulated depth by delta Z / b to first order.
 
 Basins under calibration error: start/goal pairs drawn as in the basins study
 (:func:`~constrained_servo.studies.basins.draw_pair`), a taught goal (s* = the true goal
-images plus noise), the believed rig off by the largest level of each kind; per law the
+images), the believed rig off by each level of each kind and by a stress level
+(:data:`BASIN_STRESS_FACTOR` times the largest, capped at the kind's maximum); per law the
 fraction of runs that reached the goal (Wilson interval; noiseless, so reaching is
 converging), the path's straightness (chord over path length of each control point's 3-D
 path, averaged) and the final 3-D error.
@@ -68,6 +69,9 @@ RATIO_MARGIN = 0.1
 #: Basins: the displacement of the start from the goal (a basins-study level) and the cap.
 BASIN_LEVEL = ("rz", 90.0)
 BASIN_STEPS = 150
+#: Basins also run each kind at this multiple of its largest level (capped at the kind's
+#: valid maximum): where a taught goal's convergence could break.
+BASIN_STRESS_FACTOR = 10.0
 #: Basins run noiselessly (as the basins study): "reached" is then convergence, not accuracy.
 BASIN_GOAL_NOISE_PX = 0.0
 BASIN_ATTEMPTS = 60
@@ -474,17 +478,20 @@ def condition(
 
 
 def summarize_basins(results: Sequence[BasinCalOutcome], seed: int) -> dict[str, Any]:
-    """Per kind (exact first): per law reached fraction (Wilson), outcome counts, mean
-    straightness and final error (bootstrap); stereo against the perturbed camera's law
-    (paired difference of reached fractions and McNemar's p)."""
+    """Per condition, keyed ``exact`` or ``"KIND LEVEL"`` (in task order): per law reached
+    fraction (Wilson), outcome counts, mean straightness and final error (bootstrap); stereo
+    against the perturbed camera's law (paired difference of reached fractions, McNemar)."""
     out: dict[str, Any] = {"level": f"{BASIN_LEVEL[0]}:{BASIN_LEVEL[1]:g}", "kinds": {}}
-    kinds = list(dict.fromkeys(r.kind for r in results))
-    for ki, kind in enumerate(kinds):
-        rs = sorted((r for r in results if r.kind == kind and r.drawn), key=lambda r: r.pair)
+    conds = list(dict.fromkeys((r.kind, r.level) for r in results))
+    for ki, (kind, level) in enumerate(conds):
+        mine = [r for r in results if r.kind == kind and r.level == level]
+        rs = sorted((r for r in mine if r.drawn), key=lambda r: r.pair)
         d: dict[str, Any] = {
-            "level": rs[0].level if rs else 0.0,
+            "kind": kind,
+            "level": level,
+            "stress": kind != "exact" and level > max(PIPELINE_KINDS[kind][2]),
             "pairs": len(rs),
-            "undrawn": sum(1 for r in results if r.kind == kind and not r.drawn),
+            "undrawn": len(mine) - len(rs),
             "laws": {},
         }
         for j, law in enumerate(PIPELINE_LAWS):
@@ -515,7 +522,7 @@ def summarize_basins(results: Sequence[BasinCalOutcome], seed: int) -> dict[str,
             )
             st.with_ci(d, "reached_stereo_minus_perturbed", iv)
             d["mcnemar_p"] = vd.mcnemar(s_only, m_only)
-        out["kinds"][kind] = d
+        out["kinds"]["exact" if kind == "exact" else f"{kind} {level:g}"] = d
     return out
 
 
