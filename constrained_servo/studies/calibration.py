@@ -812,9 +812,9 @@ def report_pipeline(s: dict[str, Any], rep: Report) -> None:
         rep.heading(f"Taught-goal basins under calibration error ({b['level']})")
         rows = []
         bp: dict[str, dict[str, list[tuple[float, float, float, float]]]] = {}
-        names = list(b["kinds"])
         for x, d in enumerate(b["kinds"].values()):
             row: list[Any] = [
+                x,
                 d["kind"] + (" (stress)" if d["stress"] else ""),
                 f"{d['level']:g}",
                 d["pairs"],
@@ -841,7 +841,7 @@ def report_pipeline(s: dict[str, Any], rep: Report) -> None:
                 row.append("-")
             rows.append(row)
         rep.table(
-            ["error", "level", "pairs"]
+            ["#", "error", "level", "pairs"]
             + [f"{law}: reached [Wilson]; straightness; final error" for law in cp.PIPELINE_LAWS]
             + ["reached: stereo - perturbed (paired)"],
             rows,
@@ -852,11 +852,10 @@ def report_pipeline(s: dict[str, Any], rep: Report) -> None:
             "straightness: chord over path length of each control point's 3-D path, averaged "
             "(1: straight)."
         )
-        xl = "0 = " + ", ".join(f"{i}: {n}" for i, n in enumerate(names))[3:]
         rep.figure(
             ci_figures.curves_with_ci(
                 bp,
-                {k: f"calibration error ({xl})" for k in bp},
+                {k: "calibration error (# in the table)" for k in bp},
                 "[-]",
                 "Taught-goal basins under calibration error",
                 interval="Wilson interval / bootstrap CI",
