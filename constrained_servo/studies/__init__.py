@@ -26,6 +26,7 @@ STUDIES: dict[str, str] = {
     "images": "images",
     "basins": "basins",
     "rotations": "rotations",
+    "target": "target",
 }
 
 

@@ -45,6 +45,7 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
     "images": ([], ["--quick", "--positions", "1"]),
     "basins": (["--pairs", "25"], ["--quick"]),
     "rotations": ([], ["--quick"]),
+    "target": ([], ["--quick"]),
 }
 
 
