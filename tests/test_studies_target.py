@@ -82,6 +82,8 @@ def test_scaled_goal_puts_the_centroid_over_the_part():
 def test_focal_rig_scales_the_focal_lengths_only():
     rig = robot("panda").rig
     r = t.focal_rig(rig, 5.0)
+    signs = {round(t.focal_rig(rig, 5.0, k).left.K[0, 0] / rig.left.K[0, 0], 9) for k in range(8)}
+    assert signs == {0.95, 1.05}
     assert r.left.K[0, 0] == pytest.approx(1.05 * rig.left.K[0, 0])
     assert r.right.K[1, 1] == pytest.approx(1.05 * rig.right.K[1, 1])
     assert r.left.K[0, 2] == rig.left.K[0, 2]

@@ -29,6 +29,7 @@ from .own_robot import add_check_setup_parser, add_new_robot_parser
 from .serve import add_replay_parser, add_serve_parser
 from .tables import TABLE_LEGEND
 from .target import add_target_options
+from .teach import add_teach_parser
 
 LAW_HELP = {
     "left": "left camera only (eq. 2)",
@@ -410,6 +411,7 @@ SUBCOMMANDS: list[Callable[[Any], argparse.ArgumentParser]] = [
     add_check_setup_parser,
     add_print_parser,
     add_export_rig_parser,
+    add_teach_parser,
 ]
 
 

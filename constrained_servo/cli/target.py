@@ -133,10 +133,12 @@ def parse_target_options(args: argparse.Namespace, setup: RobotSetup) -> TargetC
     else:
         spec = load_target(target, tool_ids)
     if spec.tool_in_target is None:
-        raise RobotConfigError(
-            f"{spec.source}: the goal is a taught file ({spec.taught}); run --target needs "
-            "tool_in_target (a pose) in this version"
-        )
+        if spec.taught is None:
+            raise RobotConfigError(f"{spec.source}: the target has no goal")
+        from ..robot.taught import load_taught_goal
+
+        placement = load_taught_goal(spec.taught, setup.name, setup.rig, spec.ids)
+        spec = dataclasses.replace(spec, tool_in_target=placement)
     pose_text = getattr(args, "target_pose", None)
     if pose_text is not None:
         try:

@@ -13,7 +13,8 @@ cycle, :func:`~constrained_servo.loops.world_run.run_kinematic_target`'s path):
 * **calibration**: the believed rig off by an extrinsic error (``--extrinsic`` levels
   ``ROT_DEG:TRANS_MM``, each camera turned and moved at random,
   :func:`~constrained_servo.geometry.perturb.apply_rig_error`) or a focal-length error
-  (``--focal`` levels [%], both cameras' fx and fy scaled by 1 + level), ``--draws`` random
+  (``--focal`` levels [%], each camera's fx and fy scaled by 1 ± level, the sign drawn per
+  camera), ``--draws`` random
   draws each, while the world's cameras stay true. Two encodings of the same goal: the
   **fixed goal** (goal images taught with the true cameras: the projection of the tool at its
   desired placement, today's behaviour) and the **target-relative** goal (s* from the
@@ -152,15 +153,17 @@ def parse_numbers(text: str, flag: str, low: float, high: float, unit: str) -> l
     return vals
 
 
-def focal_rig(rig: StereoRig, percent: float) -> StereoRig:
-    """The rig with both cameras' focal lengths (fx, fy) scaled by 1 + ``percent`` / 100."""
+def focal_rig(rig: StereoRig, percent: float, seed: int | None = None) -> StereoRig:
+    """The rig with each camera's focal lengths (fx, fy) scaled by 1 + ``percent`` / 100
+    (``seed`` None), or by 1 ± ``percent`` / 100 with each camera's sign drawn from ``seed``."""
     if percent == 0.0:
         return rig
+    signs = [1.0, 1.0] if seed is None else np.random.default_rng(seed).choice([-1.0, 1.0], 2)
     cams = []
-    for c in (rig.left, rig.right):
+    for c, sign in zip((rig.left, rig.right), signs, strict=True):
         K = np.array(c.K, float)
-        K[0, 0] *= 1 + percent / 100
-        K[1, 1] *= 1 + percent / 100
+        K[0, 0] *= 1 + sign * percent / 100
+        K[1, 1] *= 1 + sign * percent / 100
         cams.append(Camera(K, c.world_T_camera, c.width, c.height, c.distortion))
     return StereoRig(cams[0], cams[1])
 
@@ -265,7 +268,7 @@ def _last_status(trace: Trace) -> str:
 def _believed(setup: RobotSetup, task: TargetTask) -> StereoRig:
     rot, mm = task.extrinsic
     rig = apply_rig_error(setup.rig, RigError(rot, mm, task.seed)) if rot or mm else setup.rig
-    return focal_rig(rig, task.focal_pct)
+    return focal_rig(rig, task.focal_pct, task.seed)
 
 
 def run_task(task: TargetTask) -> TargetOutcome:
