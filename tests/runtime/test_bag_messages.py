@@ -1,4 +1,5 @@
-"""The bag's message builders: distorted image pixels, the Foxglove definitions' types."""
+"""The bag's message builders: distorted image pixels, the Foxglove definitions' types, camera
+info, frame names and QoS."""
 
 from __future__ import annotations
 
@@ -7,7 +8,11 @@ import numpy as np
 from constrained_servo.runtime.bag_messages import (
     DISTRIBUTIONS,
     FOXGLOVE_MSGS,
+    LATCHED,
+    SIDES,
     image_pixels,
+    optical_frame,
+    qos_profiles,
     typestore,
 )
 
@@ -36,3 +41,36 @@ def test_foxglove_definitions_register_in_both_typestores():
         msg = Ann(circles=[], points=[], labels=[])
         raw = store.serialize_cdr(msg, "foxglove_msgs/msg/ImageAnnotations")
         assert store.deserialize_cdr(raw, "foxglove_msgs/msg/ImageAnnotations") == msg
+
+
+def test_camera_info_of_a_camera_has_its_k_size_and_distortion_in_both_distributions():
+    from constrained_servo.geometry.camera import Camera
+    from constrained_servo.runtime.bag_messages import Messages
+
+    K = np.array([[600.0, 0.5, 321.0], [0.0, 610.0, 239.0], [0.0, 0.0, 1.0]])
+    cam = Camera(K, np.eye(4), 800, 600, [-0.2, 0.05, 0.001, -0.002, 0.01])
+    for d in DISTRIBUTIONS:
+        store = typestore(d)
+        msg = Messages(store).camera_info(cam, 1_700_000_000_123_456_789, optical_frame("left"))
+        kind = "sensor_msgs/msg/CameraInfo"
+        back = store.deserialize_cdr(store.serialize_cdr(msg, kind), kind)
+        assert (back.width, back.height) == (800, 600) and back.distortion_model == "plumb_bob"
+        np.testing.assert_array_equal(back.k.reshape(3, 3), K)
+        np.testing.assert_array_equal(back.d, [-0.2, 0.05, 0.001, -0.002, 0.01])
+        np.testing.assert_array_equal(back.p.reshape(3, 4), np.hstack([K, np.zeros((3, 1))]))
+        assert back.header.frame_id == "left_camera_optical_frame"
+        assert (back.header.stamp.sec, back.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+
+
+def test_optical_frames_and_the_qos_of_latched_and_streamed_topics():
+    from rosbags.interfaces import QosDurability
+
+    assert [optical_frame(s) for s in SIDES] == [
+        "left_camera_optical_frame",
+        "right_camera_optical_frame",
+    ]
+    for topic in LATCHED:
+        (q,) = qos_profiles(topic)
+        assert q.durability == QosDurability.TRANSIENT_LOCAL and q.depth == 1
+    (q,) = qos_profiles("/joint_states")
+    assert q.durability == QosDurability.VOLATILE and q.depth == 10
