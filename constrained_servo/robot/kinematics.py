@@ -6,8 +6,6 @@ and are reused by everything that needs them in that cycle.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike
@@ -15,10 +13,8 @@ from numpy.typing import ArrayLike
 from .._checks import as_array, fast_vector
 from .._types import FloatArray
 from ..exceptions import RobotConfigError
+from ..geometry.stereo import FeaturesAndJacobian, StereoRig
 from .joints import angles_of, has_continuous, velocity_position_limits
-
-if TYPE_CHECKING:
-    from ..geometry.stereo import FeaturesAndJacobian, StereoRig
 
 
 class KinematicState:
