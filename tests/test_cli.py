@@ -514,9 +514,9 @@ def test_study_help_lists_all_and_study_all_help_has_no_rst(capsys):
     assert rc == 0 and "--quick" in out and "``" not in out
 
 
-def test_a_quick_suite_index_gives_no_verdicts_and_says_so(tmp_path):
+def test_a_quick_suite_index_marks_its_verdicts_quick_and_says_so(tmp_path):
     from constrained_servo.studies.framework import Claim
-    from constrained_servo.studies.suite import QUICK_VERDICT, write_html, write_index
+    from constrained_servo.studies.suite import write_html, write_index
 
     folder = tmp_path / "smoothness"
     folder.mkdir()
@@ -526,16 +526,22 @@ def test_a_quick_suite_index_gives_no_verdicts_and_says_so(tmp_path):
         for law in ("left", "right", "stereo")
     }
     summaries = {"smoothness": {"study": "smoothness", "laws": laws}}
-    claims = [("smoothness", Claim("monocular screws show sharp peaks", "reproduced", "3 peaks"))]
+    claims = [
+        ("smoothness", Claim("monocular screws show sharp peaks", "reproduced", "3 peaks", 30)),
+        ("smoothness", Claim("stereo paths are straight", "reproduced", "few", 3)),
+    ]
     for quick in (False, True):
         text = write_index(
             tmp_path, summaries, claims, {"smoothness": 1.0}, 1.0, quick=quick
         ).read_text()
-        page = write_html(tmp_path, summaries, claims, {"smoothness": 1.0}).read_text()
-        claim_rows = [ln for ln in text.splitlines() if "sharp peaks" in ln]
+        page = write_html(tmp_path, summaries, claims, {"smoothness": 1.0}, quick=quick).read_text()
+        peaks = next(ln for ln in text.splitlines() if "sharp peaks" in ln)
+        few = next(ln for ln in text.splitlines() if "are straight" in ln)
         if quick:
-            assert "quick run" in text.splitlines()[0].lower() and "no verdict" in text
-            assert "reproduced" not in claim_rows[0] and QUICK_VERDICT in claim_rows[0]
-            assert "reproduced" not in page and "Quick run" in page
+            assert "quick run" in text.splitlines()[0].lower() and "n too small" in text
+            assert "| reproduced (quick) | 30 |" in peaks
+            assert "| not testable (quick) | 3 |" in few and "n too small" in few
+            assert "reproduced (quick)" in page and "Quick run" in page
         else:
-            assert "reproduced" in claim_rows[0] and "quick" not in text.lower()
+            assert "| reproduced | 30 |" in peaks and "| reproduced | 3 |" in few
+            assert "quick" not in text.lower()

@@ -7,7 +7,7 @@ import pytest
 from constrained_servo import InvalidInputError
 from constrained_servo.studies import run_study
 from constrained_servo.studies.framework import VERDICTS
-from constrained_servo.studies.suite import QUICK_VERDICT
+from constrained_servo.studies.verdicts import NOT_RUN
 
 
 def test_study_all_writes_an_index_and_a_self_contained_report(tmp_path):
@@ -35,11 +35,15 @@ def test_study_all_writes_an_index_and_a_self_contained_report(tmp_path):
     assert (out / "under_constrained" / "summary.json").exists()
     assert "data:image/png;base64," in html and 'src="latency_' not in html
     rows = [line for line in index.splitlines() if line.startswith("| ") and "|" in line[2:]]
-    claim_rows = [r for r in rows if f"| {QUICK_VERDICT} |" in r]
-    # a quick run computes every claim's evidence but gives no verdict, and says so
-    assert claim_rows and "Quick run" in index
-    assert not [v for v in VERDICTS if any(f"| {v} |" in r for r in rows)]
-    assert "| images |" in index and "`images`" in index  # a claim row, and listed as not run
+    claim_rows = [r for r in rows if "(quick) |" in r]
+    # a quick run judges, marks every verdict quick, and says so at the top
+    assert claim_rows and "Quick run" in index.splitlines()[2]
+    assert all(any(f"| {v} (quick) |" in r for v in VERDICTS) for r in claim_rows)
+    latency = [r for r in claim_rows if r.startswith("| latency |")]
+    assert latency and all(int(r.split(" | ")[6]) >= 1 for r in latency)  # with its n
+    # images: a row, listed as not run, and "not run" is not "not testable"
+    assert f"| {NOT_RUN} |" in next(r for r in rows if r.startswith("| images |"))
+    assert "`images`" in index
 
 
 def test_study_all_rejects_bad_input_before_running(tmp_path):
@@ -84,7 +88,7 @@ def test_constrained_vs_stacked_claims_come_from_its_hook_with_n():
     rows = [c for n, c in collect_claims(_cvs_and_cal()) if n == "constrained-vs-stacked"]
     assert [(c.claim, c.n) for c in rows] == [("c = s", 99)]  # no second, hard-coded row
     images = [c for n, c in collect_claims({}) if n == "images"]
-    assert images[0].n == 0
+    assert images[0].verdict == NOT_RUN and images[0].n is None
 
 
 def test_mono_vs_stereo_and_smoothness_claims_come_from_their_summaries():

@@ -57,7 +57,7 @@ from ..robot.setup import RobotSetup
 from . import ci_figures
 from . import verdicts as vd
 from .common import robot
-from .framework import Claim, Context, Option, declare
+from .framework import OWN, Claim, Context, Option, declare
 from .report import Report
 
 FloatArray = NDArray[np.float64]
@@ -989,6 +989,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "not testable",
                 "no current-Jacobian runs of the mono and stereo laws on the same pairs",
                 0,
+                section="1 (implied)",
+                figure="basins_reached.png",
             )
         ]
     out = [
@@ -997,6 +999,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             ruling,
             f"current J, paired by start/goal pair, pooled over the levels: {said}; Newcombe "
             f"paired interval (method 10); practical margin {REACHED_MARGIN:g}",
+            section="1 (implied)",
+            figure="basins_reached.png",
         )
     ]
     w = s.get("weak", {})
@@ -1012,6 +1016,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"from weak calibration (J {jac})",
                 r,
                 f"practical margin {1e3 * margin:g} mm; n: pairs over the levels",
+                kind=OWN,
+                section="eqs. 4, 9",
+                figure="basins_reached.png",
             )
         )
     return out

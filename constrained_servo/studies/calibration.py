@@ -40,7 +40,16 @@ from . import ci_figures
 from . import stats as st
 from . import verdicts as vd
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
+from .framework import (
+    CHECK_KIND,
+    OWN,
+    Claim,
+    Context,
+    Option,
+    declare,
+    goal_noise_option,
+    steps_option,
+)
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -634,12 +643,20 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             "with a taught goal an image-based law converges to s = s* whatever its "
             "calibration, and the mono and stacked laws never use F: the ratio is the "
             f"exact rig's ({ratio(ex).text(3)}) by construction, not a finding",
+            kind=CHECK_KIND,
+            section="1 (less strict calibration)",
+            figure="calibration_error_3d.png",
+            why="a taught goal: an image-based law converges to s = s* whatever its "
+            "calibration; the ratio is the exact rig's",
         ),
         Claim.ruled(
             "Stereo is more accurate in 3-D than one camera, also with calibration "
             "errors: goals from a model of the goal (not the paper's setting)",
             modelled,
             "largest error of each kind",
+            kind=OWN,
+            section="1 (less strict calibration)",
+            figure="calibration_error_3d.png",
         ),
     ]
     exact_diff = st.Interval(
@@ -660,6 +677,10 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 unit="mm",
             ),
             f"mean |constrained - stacked| 3-D error, exact rig; |GJ|/|J| = {ex['gj_ratio']:.2g}",
+            kind=CHECK_KIND,
+            section="eqs. 4, 9",
+            figure="calibration_gj.png",
+            why="G J = 0 by construction with the exact rig",
         )
     )
     f = kinds.get("fundamental", {}).get("goals", {}).get("taught", [])
@@ -686,6 +707,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 r,
                 f"F from N = {p['level']:g} correspondences, |GJ|/|J| = {p['gj_ratio']:.2g} "
                 f"(exact rig {ex['gj_ratio']:.2g})",
+                kind=OWN,
+                section="eqs. 4, 9",
+                figure="calibration_gj.png",
             )
         )
     return out

@@ -27,7 +27,7 @@ from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures, stats
 from . import verdicts as vd
 from .common import STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare, steps_option
+from .framework import OWN, Claim, Context, Option, declare, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -286,6 +286,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             "equals the closed form (the same task)",
             equality(s),
             f"final 3-D error qp - closed-form, margin {1e3 * s['equivalence_margin_m']:g} mm",
+            kind=OWN,
+            figure="final_error.png",
         )
     ]
 

@@ -30,6 +30,7 @@ from . import figures, stats
 from . import verdicts as vd
 from .common import robot
 from .framework import (
+    CHECK_KIND,
     Claim,
     Context,
     Option,
@@ -358,6 +359,12 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             vd.combine(conds),
             f"largest single difference {1e3 * t[names[0]]['max_abs_difference_m']:.2g} mm; "
             f"margin {1e3 * margin:g} mm = a tenth of the paper's millimetre",
+            kind=CHECK_KIND,
+            section="5.3, Fig. 9",
+            paper="< 1 mm",
+            figure="fig9_errors_and_difference.png",
+            why="with the exact F, G J = 0 up to the noise (|G J|/|J| ~ 3e-6): eq. 9 and "
+            "eq. 4 have the same fixed point, so the TOST cannot fail",
         )
     ]
     nl = t.get("noiseless")
@@ -378,6 +385,11 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     unit="mm",
                 ),
                 f"|G J|/|J| = {nl['mean_gj_ratio']:.1g}",
+                kind=CHECK_KIND,
+                section="eqs. 10-12",
+                paper="0",
+                figure="difference_per_variant.png",
+                why="G J = 0: rigid points seen by the modelled rig",
             )
         )
     if "goal corrected" in t:
@@ -394,6 +406,13 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"{cor['goal_sampson_rms_px']:.1g} px; stacked law: {stk.verdict}; the Sampson "
                 "step moves s* along G^T and J^T G^T = 0, so to first order the fixed point does "
                 "not move",
+                kind=CHECK_KIND,
+                section="4 (advantage 2)",
+                paper="improves (no number)",
+                figure="difference_per_variant.png",
+                holds=(vd.CONTRADICTED,),
+                why="J^T G^T = 0: the Sampson step moves s* along G^T, which the law does "
+                "not see (no practical effect is the identity holding)",
             )
         )
     return out

@@ -16,6 +16,7 @@ and ``main, build_parser = STUDY.main, STUDY.parser``.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -28,23 +29,150 @@ from ..exceptions import InvalidInputError
 from .common import Stopwatch, default_out, trial_seed, write_json
 from .parallel import TrialRunner
 from .report import Report
+from .verdicts import CHECK, CHECK_FAILED, MIN_BOOTSTRAP_N, NOT_TESTABLE, REPRODUCED, Ruling
 from .verdicts import VERDICTS as VERDICTS  # re-exported: the verdicts a claim can carry
-from .verdicts import Ruling
+
+#: The kinds of row: a claim of the paper, a check that follows from the setup (an
+#: identity or a derivation makes it so), a result that is the project's own.
+PAPER, CHECK_KIND, OWN = "paper", "check", "own"
+KINDS = (PAPER, CHECK_KIND, OWN)
 
 
 class Claim(NamedTuple):
-    """One statement of the paper, our verdict, the number behind it and its sample size."""
+    """One row of the results: a statement, our verdict, the number behind it, its n.
+
+    Attributes:
+        claim: The statement.
+        verdict: One of :data:`VERDICTS` (or ``not run``, set by the suite).
+        evidence: The sentence behind the verdict.
+        n: The units (positions, pairs) it rests on.
+        kind: :data:`PAPER`, :data:`CHECK_KIND` or :data:`OWN`.
+        section: The paper's section (``5.2.3``, ``Remark 2``, ``Fig. 4``).
+        paper: The paper's number as text, with its own sampling interval where the paper
+            gives the spread (empty: the paper gives no number).
+        value, low, high: The measured value and its 95 % interval (the rule's units).
+        reference: The value the rule judged against (the paper's, the prediction).
+        band_low, band_high: The band around ``reference`` (None: one-sided).
+        scale: Factor from the rule's units to the displayed ones.
+        unit: The displayed unit.
+        figure: The figure that supports it (a file name in the study's folder).
+        why: For a check, the identity or derivation that makes it so.
+        quick: Judged in a ``--quick`` run.
+    """
 
     claim: str
     verdict: str
     evidence: str
     n: int | None = None
+    kind: str = PAPER
+    section: str = ""
+    paper: str = ""
+    value: float | None = None
+    low: float | None = None
+    high: float | None = None
+    reference: float | None = None
+    band_low: float | None = None
+    band_high: float | None = None
+    scale: float = 1.0
+    unit: str = ""
+    figure: str = ""
+    why: str = ""
+    quick: bool = False
 
     @classmethod
-    def ruled(cls, claim: str, ruling: Ruling, context: str = "") -> Claim:
-        """A claim judged by a :mod:`~constrained_servo.studies.verdicts` rule."""
+    def ruled(
+        cls,
+        claim: str,
+        ruling: Ruling,
+        context: str = "",
+        *,
+        kind: str = PAPER,
+        section: str = "",
+        paper: str = "",
+        figure: str = "",
+        why: str = "",
+        holds: tuple[str, ...] = (REPRODUCED, CHECK),
+    ) -> Claim:
+        """A claim judged by a :mod:`~constrained_servo.studies.verdicts` rule.
+
+        Args:
+            claim: The statement.
+            ruling: The rule's verdict, evidence, n and interval.
+            context: Appended to the evidence.
+            kind: :data:`PAPER`, :data:`CHECK_KIND` or :data:`OWN`.
+            section: The paper's section.
+            paper: The paper's number (text).
+            figure: The supporting figure's file name.
+            why: A check's identity.
+            holds: For a check, the rule's verdicts that mean the identity holds (the
+                a-priori correction's "no practical effect" is ``contradicted``): they
+                become ``check``; ``not testable`` stays; any other is ``check failed``.
+
+        Raises:
+            InvalidInputError: an unknown ``kind``.
+        """
+        if kind not in KINDS:
+            raise InvalidInputError(f"claim kind must be one of {KINDS}, got {kind!r}")
         ev = ruling.evidence + (f"; {context}" if context else "")
-        return cls(claim, ruling.verdict, ev, ruling.n)
+        verdict = ruling.verdict
+        if kind == CHECK_KIND and verdict != NOT_TESTABLE:
+            verdict = CHECK if verdict in holds else CHECK_FAILED
+        iv, band = ruling.measured, ruling.band
+        return cls(
+            claim,
+            verdict,
+            ev,
+            ruling.n,
+            kind=kind,
+            section=section,
+            paper=paper,
+            value=None if iv is None else _num(iv.value),
+            low=None if iv is None else _num(iv.low),
+            high=None if iv is None else _num(iv.high),
+            reference=_num(ruling.reference),
+            band_low=None if band is None else _num(band.low),
+            band_high=None if band is None else _num(band.high),
+            scale=ruling.scale,
+            unit=ruling.unit,
+            figure=figure,
+            why=why,
+        )
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Claim:
+        """A claim from its ``summary.json`` form (older summaries: the first four fields)."""
+        return cls(**{k: d[k] for k in cls._fields if k in d})
+
+    @property
+    def numeric(self) -> bool:
+        """Whether it has a finite measured interval."""
+        v = (self.value, self.low, self.high)
+        return all(x is not None and math.isfinite(x) for x in v)
+
+    def measured_text(self, digits: int = 3) -> str:
+        """``v [lo, hi] unit`` in the displayed units, or ``-``."""
+        if not self.numeric:
+            return "-"
+        f = lambda x: f"{float(x) * self.scale:.{digits}g}"  # noqa: E731
+        u = f" {self.unit}" if self.unit else ""
+        return f"{f(self.value)} [{f(self.low)}, {f(self.high)}]{u}"
+
+    def judged_quick(self) -> Claim:
+        """This claim as a ``--quick`` run gives it: marked quick, and ``not testable``
+        (n too small) below :data:`~constrained_servo.studies.verdicts.MIN_BOOTSTRAP_N`
+        units, where its interval is no basis for a verdict."""
+        if self.n is not None and self.n < MIN_BOOTSTRAP_N and self.verdict != NOT_TESTABLE:
+            return self._replace(
+                verdict=NOT_TESTABLE,
+                evidence=f"quick run, n = {self.n}: n too small (fewer than "
+                f"{MIN_BOOTSTRAP_N}; the rule alone would say {self.verdict!r}): " + self.evidence,
+                quick=True,
+            )
+        return self._replace(quick=True)
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 @dataclass(frozen=True)
@@ -343,11 +471,25 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     rep = Report(out, study.title)
     study.report(ctx, summary, results, rep)
     claims = study.claims(summary)
+    if args.quick:
+        claims = [c.judged_quick() for c in claims]
     if claims:
-        rep.heading("The paper's claims tested here")
+        rep.heading("Claims, checks and own results tested here")
         rep.table(
-            ["claim", "verdict", "evidence", "n"],
-            [[c.claim, c.verdict, c.evidence, "-" if c.n is None else str(c.n)] for c in claims],
+            ["kind", "claim", "section", "paper", "measured", "verdict", "evidence", "n"],
+            [
+                [
+                    c.kind,
+                    c.claim,
+                    c.section or "-",
+                    c.paper or "-",
+                    c.measured_text(),
+                    c.verdict + (" (quick)" if c.quick else ""),
+                    c.evidence,
+                    "-" if c.n is None else str(c.n),
+                ]
+                for c in claims
+            ],
         )
     rep.text(f"Trials ran on: {where}; {len(tasks)} trials in {t_trials:.1f} s.")
     rep.write()

@@ -46,8 +46,8 @@ from ..robot.kinematics import KinematicState
 from ..vision import BACKENDS
 from . import figures, stats
 from .common import robot
-from .framework import Claim, Context, Option, declare
-from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO
+from .framework import CHECK_KIND, Claim, Context, Option, declare
+from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO, paper_ratio_text
 from .report import Report
 from .rigs import generate_rigs, with_rig
 from .smoothness import screw_measures
@@ -1214,6 +1214,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"({CONDITIONS[key]})",
                 ruling,
                 more,
+                section="5.2.3",
+                paper=paper_ratio_text("mono"),
+                figure="images_errors_per_position.png",
             )
         )
     acc = s["conditions"]["detected"]
@@ -1230,6 +1233,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 ruling,
                 "the rendering has no per-camera lighting bias; a difference "
                 "comes from the rig geometry",
+                section="5.2.3",
+                paper=paper_ratio_text("right", "left"),
+                figure="images_errors_per_position.png",
             )
         )
     for key, acc in s["conditions"].items():
@@ -1246,6 +1252,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"{PAPER['mono'][1] / PAPER['stereo'][1]:.1f}x; "
                 f"{CONDITIONS[key]})",
                 ruling,
+                section="5.2.3",
+                paper=f"{PAPER['mono'][1] / PAPER['stereo'][1]:.2f}",
+                figure="images_errors_per_position.png",
             )
         )
     pap = s["conditions"]["paper"]
@@ -1270,6 +1279,10 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "Under the paper's error model the 2-D error at convergence is "
                 "larger for stereo than for one camera",
                 ruling,
+                kind=CHECK_KIND,
+                section="5.2.2",
+                why="least squares on s* with i.i.d. error: more equations per DOF, a larger "
+                "residual, by the predicted ratio",
             )
         )
     sm = s["extras"].get("estimated")
@@ -1295,6 +1308,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "With the pose re-estimated from detected features, monocular "
                 "screws show sharp peaks, stereo ones do not",
                 ruling,
+                section="5.2.4",
+                paper="peaks (no number)",
+                figure="images_screws_estimated.png",
             )
         )
     return out

@@ -30,7 +30,7 @@ from . import stats as st
 from . import verdicts as vd
 from .common import robot
 from .delayed_loop import delayed_servo
-from .framework import Claim, Context, Option, declare
+from .framework import OWN, Claim, Context, Option, declare
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
 from .rigs import generate_rigs
@@ -530,6 +530,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "not testable",
                 "no latency with a theory gain well inside the search range",
                 0,
+                kind=OWN,
+                figure="latency_stable_gain.png",
             )
         ]
     band = vd.Band(*s.get("theory_band", THEORY_BAND))
@@ -554,11 +556,21 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     f"{GAIN_RANGE[1]:g} /s (theory {th:.3g} /s){reach}, so the mean "
                     "stable gain is only bounded below",
                     n,
+                    kind=OWN,
+                    figure="latency_stable_gain.png",
                 )
             )
             continue
         r = vd.value_verdict(iv, 1.0, band, n=n, reference="the theory's")
-        out.append(Claim.ruled(name, r, f"theory pi / (2 tau) = {th:.3g} /s, measured / theory"))
+        out.append(
+            Claim.ruled(
+                name,
+                r,
+                f"theory pi / (2 tau) = {th:.3g} /s, measured / theory",
+                kind=OWN,
+                figure="latency_stable_gain.png",
+            )
+        )
     return out
 
 

@@ -16,6 +16,7 @@ baseline and distance. ``claims(summary)`` judges the section 5.2 claims with th
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -27,7 +28,7 @@ from ..viz.plots import plot_image_trajectories, plot_tool_paths
 from . import figures, stats
 from .common import robot, trial_seed
 from .fitting import chi_df, fit_error_distributions, gamma_shape, parametric_ks
-from .framework import Claim, Context, Option, declare, goal_noise_option, steps_option
+from .framework import CHECK_KIND, Claim, Context, Option, declare, goal_noise_option, steps_option
 from .report import Report
 from .rigs import RigGeometry, generate_rigs
 from .trials import (
@@ -40,6 +41,7 @@ from .trials import (
     run_trial,
 )
 from .verdicts import (
+    QUALITATIVE,
     Band,
     Ruling,
     check_verdict,
@@ -69,6 +71,24 @@ SWEEP = {
 SWEEP_UNITS = {"goal noise": "px", "baseline": "m", "distance": "m"}
 #: Equivalence band of a ratio of mean errors to stereo's: ±25 % of the paper's ratio.
 MEAN_BAND = 0.25
+
+
+#: Runs per law behind the paper's means and variances (section 5.2.3; mono pools both
+#: cameras' runs).
+PAPER_RUNS = {"left": 99, "right": 99, "stereo": 99, "mono": 198}
+
+
+def paper_ratio_text(num: str, den: str = "stereo") -> str:
+    """The paper's ratio of mean 3-D errors ``num`` / ``den`` with its own 95 % sampling
+    interval: the delta method on the log ratio from the means and variances the paper
+    reports over :data:`PAPER_RUNS` runs (``2.30 [1.69, 3.12]`` for mono / stereo)."""
+    (m1, v1), (m2, v2) = PAPER[num], PAPER[den]
+    se = math.sqrt(v1 / m1**2 / PAPER_RUNS[num] + v2 / m2**2 / PAPER_RUNS[den])
+    r = m1 / m2
+    return (
+        f"{r:.2f} [{r * math.exp(-1.96 * se):.2f}, {r * math.exp(1.96 * se):.2f}] "
+        f"(its means and sd, {PAPER_RUNS[num]} / {PAPER_RUNS[den]} runs)"
+    )
 
 
 def variance_band(paper: float, fraction: float = MEAN_BAND) -> Band:
@@ -1173,6 +1193,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 n=n,
             ),
             f"mono / stereo mean 3-D error; band ±{100 * MEAN_BAND:.0f} %; {rig}",
+            section="5.2.3",
+            paper=paper_ratio_text("mono"),
+            figure="fig7_mono_pooled_vs_stereo.png",
         )
     ]
     r2 = s["rms_2d"]
@@ -1189,6 +1212,11 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             ),
             f"stereo / mono root-mean-square image residual ({r2['stereo_px']:.3f} / "
             f"{r2['mono_px']:.3f} px); follows from the setup, band ±{100 * CHECK_BAND:.0f} %",
+            kind=CHECK_KIND,
+            section="5.2.2",
+            figure="fig5_error_2d_densities.png",
+            why="least squares: with i.i.d. goal noise the residual of a fit with more "
+            "equations per DOF is larger, by the predicted ratio",
         )
     )
     rt = s["ratios_to_stereo"]
@@ -1206,21 +1234,36 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 ),
                 f"band ±{100 * MEAN_BAND:.0f} %; ratios, not mm: absolute errors scale with the "
                 "rig and the pixel noise",
+                section="5.2.3",
+                paper=paper_ratio_text(law),
+                figure="fig6_error_3d_histograms.png",
             )
         )
     for law in ("left", "right", "mono"):
         pv = rt[law]["paper_var_ratio"]
+        mean = rt[law].get("mean_ratio", s["mono_pooled"].get("ratio_to_stereo", math.nan))
+        pred = float(mean) ** 2
+        ok = math.isfinite(pred) and pred > 0
         out.append(
             Claim.ruled(
-                f"Variance of the 3-D error {law} / stereo = {pv:.2f} (tables of section 5.2.3)",
-                value_verdict(
+                f"Variance of the 3-D error {law} / stereo = {pv:.2f} (tables of section "
+                "5.2.3): about the squared mean ratio",
+                check_verdict(
                     _iv(rt[law], "var_ratio"),
-                    pv,
-                    variance_band(pv),
-                    null=1.0,
+                    pred if ok else math.nan,
+                    variance_band(pred) if ok else Band(math.nan, math.nan),
+                    f"the measured mean ratio {mean:.3g}, squared",
                     n=n,
                 ),
-                f"band: the ±{100 * MEAN_BAND:.0f} % band of a mean, squared",
+                f"band: the ±{100 * MEAN_BAND:.0f} % band of a mean, squared; the paper's "
+                f"{pv:.2f} against its squared mean ratio "
+                f"{(PAPER[law][0] / PAPER['stereo'][0]) ** 2:.2f}",
+                kind=CHECK_KIND,
+                section="5.2.3",
+                paper=f"{pv:.2f}",
+                figure="fig6_error_3d_histograms.png",
+                why="errors of one shape scaled by the mean ratio: the variance ratio is "
+                "the mean ratio squared, no independent information",
             )
         )
     for key, name in (("mono", "mono (left+right)"), ("stereo", "stereo")):
@@ -1240,6 +1283,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     n=ft["n"],
                 ),
                 "free shape = df of a free chi",
+                section="5.2.3",
+                paper="chi2(3)",
+                figure="fig6_error_3d_histograms.png",
             )
         )
         out.append(
@@ -1254,6 +1300,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     n=ft["n"],
                 ),
                 "free shape = shape of a free gamma (chi2(3) = gamma of shape 1.5)",
+                section="5.2.3",
+                paper="chi2(3)",
+                figure="fig6_error_3d_histograms.png",
             )
         )
     for key, name in (("mono", "mono (left+right)"), ("stereo", "stereo")):
@@ -1272,6 +1321,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     if "principal_axis_to_optical_axis_deg" in iso
                     else ""
                 ),
+                section="5.2.3 (implied)",
+                paper="isotropic",
+                figure="fig6_error_3d_histograms.png",
             )
         )
     s3 = s["straightness_3d"]
@@ -1288,6 +1340,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 digits=3,
             ),
             f"stereo {stats.cell(s3, 'stereo', 4)}, mono {stats.cell(s3, 'mono', 4)}",
+            section="Remark 2",
+            paper="straight (no number)",
+            figure="tool_paths.png",
         )
     )
     b = s.get("bias", {})
@@ -1305,6 +1360,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             ),
             "no per-camera bias in this condition (the paper blames lighting and specularity), so "
             "a difference can only come from the rig geometry",
+            section="5.2.3",
+            paper=paper_ratio_text("right", "left"),
+            figure="fig6_error_3d_histograms.png",
         )
     )
     if b.get("positions"):
@@ -1322,6 +1380,11 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     n=b["positions"],
                 ),
                 f"same positions without the bias: {stats.cell(b, 'right_over_left_unbiased')}",
+                kind=CHECK_KIND,
+                section="5.2.3",
+                holds=(QUALITATIVE,),
+                why="linear propagation: a goal error x f in the right image makes the right "
+                "law's 3-D error x f, the left law's unchanged",
             )
         )
         out.append(
@@ -1336,6 +1399,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 ),
                 f"stereo grows x{stats.cell(b, 'stereo_biased_over_unbiased')}, left "
                 f"x{stats.cell(b, 'left_biased_over_unbiased')}",
+                kind=CHECK_KIND,
+                section="5.2.3",
+                why="linear propagation of the right image's goal error",
             )
         )
     return out

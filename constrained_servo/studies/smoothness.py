@@ -567,6 +567,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 digits=2,
             ),
             f"peaks per run: {peaks}",
+            section="5.2.4",
+            paper="peaks (no number)",
+            figure="fig8_screws.png",
         )
     ]
     out.append(
@@ -584,6 +587,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
             f"{laws['stereo']['image_deviation_left_px']:.3g} (left image) / "
             f"{laws['stereo']['image_deviation_right_px']:.3g} (right) px; re-estimated Jacobian",
+            section="5.2.1, Fig. 4",
+            paper="straight (no number)",
+            figure="fig4_image_trajectories_estimated.png",
         )
     )
     if "peaks_mono_exact_over_estimated" in s:
@@ -606,6 +612,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "Jacobian mono - stereo "
                 f"{stats.cell(s, 'peaks_mono_exact_minus_stereo_exact', 2)} peaks; exact-J peaks "
                 + ", ".join(f"{law} {ctl[law]['mean_peaks']:.2g}" for law in LAWS),
+                section="5.2.4",
+                paper="pose flips (no number)",
+                figure="fig8_screws.png",
             )
         )
     return out

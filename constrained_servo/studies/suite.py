@@ -1,21 +1,26 @@
 """``constrained-servo study all``: every study into ``DIR/NAME/``, one index and one HTML report.
 
-``DIR/index.md`` lists the studies, their headline numbers and the paper's claims with our
-verdict (one of :data:`~constrained_servo.studies.verdicts.VERDICTS`: reproduced, reproduced
-qualitatively, magnitude contradicted, contradicted, not testable, check, check failed), the
-number behind it and its sample size, every verdict computed from the summaries by the
-rules of :mod:`~constrained_servo.studies.verdicts`. ``DIR/report.html`` is the
-same plus every study's report, figures inlined as base64 PNG: one file to open offline.
+``DIR/index.md`` starts with a scoreboard (rows per verdict), then three tables: the paper's
+claims (with the paper's section and number), the checks that follow from the setup (with
+the identity that makes them so), and the project's own results. Each row gives the
+measured value with its 95 % interval, the verdict (one of
+:data:`~constrained_servo.studies.verdicts.VERDICTS`: reproduced, reproduced qualitatively,
+magnitude contradicted, contradicted, not testable, check, check failed; or *not run*), the
+evidence and n, every verdict computed from the summaries by the rules of
+:mod:`~constrained_servo.studies.verdicts`. ``DIR/report.html`` leads with the same
+scoreboard, a forest plot and the three tables (badges, thumbnails), then every study's
+report, figures inlined as base64 PNG: one file to open offline.
+
+``--quick`` runs every study at small sizes (the ``QUICK`` sizes below) and still judges:
+each verdict is marked quick with its n, and a row resting on fewer than 20 units says
+"n too small" (not testable) instead.
 """
 
 from __future__ import annotations
 
 import argparse
-import base64
-import html
 import importlib
 import json
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +30,7 @@ from ..exceptions import InvalidInputError
 from . import STUDIES, run_study
 from .common import Stopwatch
 from .framework import Claim, StudyParser
+from .verdicts import MIN_BOOTSTRAP_N, NOT_RUN, STATES
 
 #: Sizes of ``study all`` (default and ``--quick``) for the studies whose own defaults are
 #: larger than the 10-minute budget of the whole suite on two cores allows.
@@ -47,11 +53,43 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
 }
 
 
+#: What each study's ``--quick`` size leaves out (said at the start of a quick run and in
+#: ``--help``).
+QUICK_LEAVES_OUT: dict[str, str] = {
+    "mono-vs-stereo": "the baseline / distance / noise sweep; 4 positions, 40 cycles",
+    "smoothness": "3 positions, 60 cycles",
+    "constrained-vs-stacked": "3 positions, 40 cycles, 2 px large noise",
+    "closed-form-vs-qp": "150 cycles per run",
+    "calibration": "fewer levels and positions",
+    "latency": "fewer latencies and searches",
+    "under-constrained": "fewer positions",
+    "images": "1 rendered position",
+    "basins": "fewer pairs per level",
+}
+
+
+def quick_plan(names: Sequence[str]) -> str:
+    """What ``study all --quick`` runs and what it leaves out, one line per study."""
+    lines = [
+        f"study all --quick: {len(names)} studies at small sizes; a verdict on fewer than "
+        f"{MIN_BOOTSTRAP_N} units reads 'not testable (n too small)'."
+    ]
+    for n in names:
+        flags = " ".join(SIZES.get(n, ([], []))[1]) or "its defaults"
+        lines.append(f"  {n}: {flags} (leaves out: {QUICK_LEAVES_OUT.get(n, 'nothing named')})")
+    not_run = [n for n in STUDIES if n not in names]
+    if not_run:
+        lines.append(f"  not run: {', '.join(not_run)}")
+    return "\n".join(lines)
+
+
 def build_parser() -> StudyParser:
     """Options of ``study all``."""
     p = StudyParser(
         prog="constrained-servo study all",
-        description=(__doc__ or "").replace("``", ""),
+        description=(__doc__ or "").replace("``", "")
+        + "\n"
+        + quick_plan([n for n in STUDIES if n in SIZES]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
@@ -66,6 +104,12 @@ def build_parser() -> StudyParser:
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.add_argument("--workers", type=int, default=None, help="local worker processes")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler address")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: rebuild index.md and report.html from the summaries in --out "
+        "(a missing or corrupt summary.json is named as not run)",
+    )
     p.add_argument(
         "--only",
         nargs="+",
@@ -89,11 +133,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = [n for n in names if n in args.only]
     if args.workers is not None and args.workers < 1:
         raise InvalidInputError(f"study all: --workers must be >= 1, got {args.workers}")
+    if args.report_only:
+        return rebuild(Path(args.out), names)
     out = check_output_dir(args.out, "study all: --out", force=args.force)
     for n in names:  # fail before any trial runs
         check_output_dir(out / n.replace("-", "_"), f"study all: {n}", force=args.force)
     clock = Stopwatch()
     timings: dict[str, float] = {}
+    if args.quick:
+        print(quick_plan(names), flush=True)
     for n in names:
         sub = out / n.replace("-", "_")
         own = ["--out", str(sub), "--seed", str(args.seed)]
@@ -104,38 +152,121 @@ def main(argv: Sequence[str] | None = None) -> int:
         t = Stopwatch()
         run_study(n, own + SIZES[n][1 if args.quick else 0])
         timings[n] = t.elapsed
-    summaries = {
-        n: json.loads((out / n.replace("-", "_") / "summary.json").read_text()) for n in names
-    }
-    claims = collect_claims(summaries)
+    summaries, unreadable = load_summaries(out, names)
+    claims = collect_claims(summaries, unreadable)
     write_index(out, summaries, claims, timings, clock.elapsed, quick=args.quick)
-    write_html(out, summaries, claims, timings)
+    write_html(out, summaries, claims, timings, quick=args.quick)
+    board = ", ".join(f"{v} {k}" for v, k in verdict_counts(claims).items() if k)
     print(
-        f"study all{' (quick: no verdicts)' if args.quick else ''}: {len(names)} studies in "
-        f"{clock.elapsed:.0f} s; {out / 'index.md'}, {out / 'report.html'}"
+        f"study all{' (quick: verdicts marked quick)' if args.quick else ''}: {len(names)} "
+        f"studies in {clock.elapsed:.0f} s; {board}; {out / 'index.md'}, {out / 'report.html'}"
     )
     return 0
 
 
-def collect_claims(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, Claim]]:
-    """The paper's claims, each with our verdict, from the studies' summaries."""
+def rebuild(out: Path, names: Sequence[str]) -> int:
+    """``--report-only``: ``index.md`` and ``report.html`` from the summaries already in
+    ``out`` (a study folder absent altogether is not run; one without a readable
+    ``summary.json`` is not run, unreadable)."""
+    if not out.is_dir():
+        raise InvalidInputError(f"study all: --out {str(out)!r} is not a folder of results")
+    present = [n for n in names if (out / n.replace("-", "_")).is_dir()]
+    summaries, unreadable = load_summaries(out, present)
+    quick = any(bool(s.get("quick")) for s in summaries.values())
+    timings = {}
+    for n, s in summaries.items():
+        t = s.get("timing_s", {})
+        timings[n] = float(t.get("total", float("nan"))) if isinstance(t, dict) else float("nan")
+    claims = collect_claims(summaries, unreadable)
+    total = sum(v for v in timings.values() if v == v)
+    write_index(out, summaries, claims, timings, total, quick=quick)
+    write_html(out, summaries, claims, timings, quick=quick)
+    print(f"study all --report-only: {out / 'index.md'}, {out / 'report.html'}")
+    return 0
+
+
+def load_summaries(
+    out: Path, names: Sequence[str]
+) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """Each study's ``summary.json`` under ``out``, and the reason for each one that could
+    not be read (missing, corrupt, not an object): never an exception."""
+    good: dict[str, dict[str, Any]] = {}
+    bad: dict[str, str] = {}
+    for n in names:
+        path = out / n.replace("-", "_") / "summary.json"
+        try:
+            s = json.loads(path.read_text())
+        except FileNotFoundError:
+            bad[n] = f"no {path.name} in {path.parent.name}/"
+            continue
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            bad[n] = f"corrupt {path.name}: {str(e).splitlines()[0][:120]}"
+            continue
+        if not isinstance(s, dict) or not isinstance(s.get("claims", []), list):
+            bad[n] = f"{path.name} is not a study summary (an object with a list of claims)"
+            continue
+        good[n] = s
+    return good, bad
+
+
+def _claim(d: object) -> Claim | None:
+    if not isinstance(d, dict) or not all(k in d for k in ("claim", "verdict", "evidence")):
+        return None
+    try:
+        return Claim.from_json(d)
+    except TypeError:
+        return None
+
+
+def collect_claims(
+    summaries: dict[str, dict[str, Any]], unreadable: dict[str, str] | None = None
+) -> list[tuple[str, Claim]]:
+    """Every row (paper claims, checks, own results), each with our verdict, from the
+    studies' summaries; a study whose summary is unreadable is one row "not run
+    (unreadable: reason)", the images study when it did not run one row "not run"."""
     out: list[tuple[str, Claim]] = []
     for n, s in summaries.items():
-        for c in s.get("claims", []):
-            out.append((n, Claim(c["claim"], c["verdict"], c["evidence"], c.get("n"))))
-    if "images" not in summaries:
+        rows = [_claim(c) for c in s.get("claims", [])]
+        if s.get("quick"):  # a quick run's rows, as its rules judge them (idempotent)
+            rows = [c if c is None else c.judged_quick() for c in rows]
+        out += [(n, c) for c in rows if c is not None]
+        if any(c is None for c in rows):
+            out.append(
+                (
+                    n,
+                    Claim(
+                        f"the {n} study's claims",
+                        NOT_RUN,
+                        "not run (unreadable: a claim without claim/verdict/evidence)",
+                        None,
+                    ),
+                )
+            )
+    for n, why in (unreadable or {}).items():
+        out.append(
+            (n, Claim(f"the {n} study's claims", NOT_RUN, f"not run (unreadable: {why})", None))
+        )
+    if "images" not in summaries and "images" not in (unreadable or {}):
         out.append(
             (
                 "images",
                 Claim(
                     "Detected features from rendered images: left/right "
                     "asymmetry, larger monocular variances, pose-flip peaks",
-                    "not testable",
-                    "the images study was not run",
-                    0,
+                    NOT_RUN,
+                    "not run: the images study was not part of this run",
+                    None,
                 ),
             )
         )
+    return out
+
+
+def verdict_counts(claims: Sequence[tuple[str, Claim]]) -> dict[str, int]:
+    """Rows per state (every verdict and "not run", zeros kept), in :data:`STATES` order."""
+    out = dict.fromkeys(STATES, 0)
+    for _, c in claims:
+        out[c.verdict] = out.get(c.verdict, 0) + 1
     return out
 
 
@@ -143,6 +274,13 @@ def reconcile_sentence(summaries: dict[str, dict[str, Any]]) -> str:
     """Why constrained-vs-stacked bounds the law difference far below the millimetre while
     the calibration study finds tenths of a millimetre with an estimated F (computed from
     both summaries; empty unless both ran)."""
+    try:
+        return _reconcile(summaries)
+    except (KeyError, TypeError, ValueError, IndexError, StopIteration):  # an old summary
+        return ""
+
+
+def _reconcile(summaries: dict[str, dict[str, Any]]) -> str:
     cvs, cal = summaries.get("constrained-vs-stacked"), summaries.get("calibration")
     if not (cvs and cal):
         return ""
@@ -175,7 +313,10 @@ def _headline(s: dict[str, Any]) -> str:
     n = s.get("study")
     module = STUDIES.get(str(n))
     if module is not None:  # the study's own headline line
-        line = importlib.import_module(f"{__package__}.{module}").STUDY.headline(s)
+        try:
+            line = importlib.import_module(f"{__package__}.{module}").STUDY.headline(s)
+        except (KeyError, TypeError, ValueError, IndexError) as e:  # an old or partial summary
+            return f"- (no headline: the summary lacks {e})"
         if line:
             return line
     return ", ".join(f"{c['verdict']}" for c in s.get("claims", [])) or "-"
@@ -191,11 +332,44 @@ VERDICT_RULES = (
     "beyond the claim's practical margin; *contradicted* the other side of no effect, or a "
     "difference inside the margin; *not testable* an interval too wide, or censored; *check* "
     "a claim that holds by construction, the whole interval inside the prediction's band "
-    "(*check failed* otherwise). n: the units (positions, pairs) the verdict rests on."
+    "(*check failed* otherwise). *not run*: no verdict, the study did not run or its "
+    "summary is unreadable. n: the units (positions, pairs) the verdict rests on."
 )
 
-#: What a quick run says instead of a verdict.
-QUICK_VERDICT = "none (quick run)"
+#: The three tables of the index and the report: kind -> heading.
+KIND_TABLES = {
+    "paper": "The paper's claims",
+    "check": "Checks that follow from the setup",
+    "own": "The project's own results",
+}
+
+
+def _verdict_cell(c: Claim) -> str:
+    return c.verdict + (" (quick)" if c.quick else "")
+
+
+def _rows_md(kind: str, claims: Sequence[tuple[str, Claim]]) -> str:
+    from .report import md_table
+
+    head = ["study", "claim", "section", "paper's number", "measured [95 % CI]", "verdict", "n"]
+    head += ["identity"] if kind == "check" else []
+    head += ["figure", "evidence"]
+    rows = []
+    for n, c in claims:
+        folder = n.replace("-", "_")
+        r = [n, c.claim, c.section or "-", c.paper or "-", c.measured_text(), _verdict_cell(c)]
+        r += ["-" if c.n is None else str(c.n)]
+        r += [c.why or "-"] if kind == "check" else []
+        r += [f"[{c.figure}]({folder}/{c.figure})" if c.figure else "-", c.evidence]
+        rows.append(r)
+    return md_table(head, rows) if rows else "none"
+
+
+def scoreboard_md(claims: Sequence[tuple[str, Claim]]) -> str:
+    """The scoreboard of ``index.md``: one row per state, its count."""
+    from .report import md_table
+
+    return md_table(["verdict", "rows"], [[v, str(k)] for v, k in verdict_counts(claims).items()])
 
 
 def write_index(
@@ -206,10 +380,12 @@ def write_index(
     total: float,
     quick: bool = False,
 ) -> Path:
-    """``DIR/index.md``; a ``quick`` run (small sizes) says so and gives no verdicts: its
-    numbers are too few to judge a claim by."""
+    """``DIR/index.md``: the scoreboard, then one table per kind of row; a ``quick`` run
+    says so at the top, and its verdicts are marked quick."""
     from .report import md_table
 
+    if quick:
+        claims = [(n, c.judged_quick()) for n, c in claims]
     title = "# Studies: every result and the paper's claims"
     banner: list[str] = []
     if quick:
@@ -217,37 +393,33 @@ def write_index(
         banner = [
             (
                 "**Quick run** (`study all --quick`): small sizes for tests and smoke runs. "
-                "Its numbers are too few to judge the paper's claims by, so no verdict is "
-                "given; run `constrained-servo study all` without `--quick` for them."
+                "Every verdict is marked *(quick)* with its n; a row on fewer than "
+                f"{MIN_BOOTSTRAP_N} units is *not testable* (n too small). Run "
+                "`constrained-servo study all` without `--quick` for the full sizes."
             ),
             "",
         ]
+    not_run = [k for k in STUDIES if k not in summaries]
     lines = [
         title,
         "",
         *banner,
         f"Ran {len(summaries)} studies in {total:.0f} s. Not run: "
-        + (", ".join(f"`{k}`" for k in STUDIES if k not in summaries) or "none")
+        + (", ".join(f"`{k}`" for k in not_run) or "none")
         + ".",
         "",
-        "## The paper's claims",
+        "## Scoreboard",
         "",
-        md_table(
-            ["study", "claim", "verdict", "evidence", "n"],
-            [
-                [
-                    n,
-                    c.claim,
-                    QUICK_VERDICT if quick else c.verdict,
-                    c.evidence,
-                    "-" if c.n is None else str(c.n),
-                ]
-                for n, c in claims
-            ],
-        ),
+        scoreboard_md(claims),
         "",
-        *([] if quick else [VERDICT_RULES, ""]),
-        *([reconcile_sentence(summaries), ""] if reconcile_sentence(summaries) else []),
+    ]
+    for kind, heading in KIND_TABLES.items():
+        mine = [(n, c) for n, c in claims if c.kind == kind]
+        lines += [f"## {heading}", "", _rows_md(kind, mine), ""]
+    lines += [VERDICT_RULES, ""]
+    rs = reconcile_sentence(summaries)
+    lines += [rs, ""] if rs else []
+    lines += [
         "## Studies",
         "",
         md_table(
@@ -268,50 +440,29 @@ def write_index(
     return path
 
 
-_IMG = re.compile(r'<img alt="([^"]*)" src="([^"]+)"\s*/?>')
-
-
-def _inline_images(body: str, folder: Path) -> str:
-    def sub(m: re.Match[str]) -> str:
-        p = folder / m.group(2)
-        if not p.is_file():
-            return m.group(0)
-        data = base64.b64encode(p.read_bytes()).decode("ascii")
-        return f'<img alt="{m.group(1)}" src="data:image/png;base64,{data}"/>'
-
-    return _IMG.sub(sub, body)
-
-
 def write_html(
     out: Path,
     summaries: dict[str, dict[str, Any]],
     claims: list[tuple[str, Claim]],
     timings: dict[str, float],
+    quick: bool = False,
 ) -> Path:
-    """``DIR/report.html``: self-contained (figures inlined), index first, then every report."""
-    import markdown
+    """``DIR/report.html``: self-contained, the verdicts first (see
+    :mod:`~constrained_servo.studies.results_html`), then every study's report."""
+    from . import results_html
 
-    md = markdown.Markdown(extensions=["tables"])
-    parts = [md.convert((out / "index.md").read_text())]
-    for n in summaries:
-        folder = out / n.replace("-", "_")
-        md.reset()
-        body = md.convert((folder / "report.md").read_text())
-        parts.append(
-            f'<hr/><section id="{html.escape(n)}">{_inline_images(body, folder)}</section>'
-        )
-    style = (
-        "body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
-        "table{border-collapse:collapse;font-size:85%}td,th{border:1px solid #bbb;padding:2px 6px}"
-        "img{max-width:100%}"
+    if quick:
+        claims = [(n, c.judged_quick()) for n, c in claims]
+    rows = [(n, _headline(s), f"{timings.get(n, float('nan')):.0f}") for n, s in summaries.items()]
+    not_run = [k for k in STUDIES if k not in summaries]
+    pre = [
+        f"{len(summaries)} studies. Not run: {', '.join(not_run) or 'none'}.",
+        reconcile_sentence(summaries),
+    ]
+    title = "constrained_servo studies" + (" (quick run)" if quick else "")
+    return results_html.write_html(
+        out, summaries, claims, rows, title=title, preamble=pre, rules=VERDICT_RULES, quick=quick
     )
-    doc = (
-        '<!DOCTYPE html><html><head><meta charset="utf-8"><title>constrained_servo studies'
-        f"</title><style>{style}</style></head><body>" + "\n".join(parts) + "</body></html>\n"
-    )
-    path = out / "report.html"
-    path.write_text(doc)
-    return path
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -38,7 +38,7 @@ from ..robot.kinematics import KinematicState
 from . import stats as st
 from . import verdicts as vd
 from .common import STUDY_DT, STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare, steps_option
+from .framework import CHECK_KIND, Claim, Context, Option, declare, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -413,18 +413,28 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             vd.combine(rank_checks),
             "the stacked J^T J has the same rank: both forms show the dimension, it is "
             "the points', not the constrained form's",
+            kind=CHECK_KIND,
+            section="4",
+            paper="3 / 5 DOF",
+            why="rank J^T P J = rank J^T J = the points' DOF (P J = J)",
         ),
         Claim.ruled(
             "The free DOF of an under-constrained task can take complementary tasks (section 4)",
             filled,
             "QP with strict priorities; the orientation target is the tool's goal "
             "orientation from a model of the goal, not from the images",
+            section="4",
         ),
         Claim.ruled(
             "Filling the free DOF needs the constrained form (section 4, advantage 1 over eq. 4)",
             control,
             f"control: '{QP_STACKED_TASKS}', the same secondary tasks on the stacked "
             "objective; a difference below the rotation tolerance is no advantage",
+            kind=CHECK_KIND,
+            section="4 (advantage 1)",
+            holds=(vd.CONTRADICTED,),
+            why="P J = J gives J^T P J = J^T J: the constrained and stacked objectives "
+            "leave the same free DOF, so no difference is the identity holding",
         ),
     ]
 

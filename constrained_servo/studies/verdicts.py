@@ -72,6 +72,11 @@ VERDICTS = (
     CHECK,
     CHECK_FAILED,
 )
+#: Not a verdict: the state of a row whose study did not run (or whose summary is
+#: unreadable), kept apart from "not testable" (ran, too wide to decide).
+NOT_RUN = "not run"
+#: Every state a row of ``study all`` can show: a verdict, or not run.
+STATES = (*VERDICTS, NOT_RUN)
 #: Fewest units for which a bootstrap interval is printed (fewer: "n too small").
 MIN_BOOTSTRAP_N = 20
 
@@ -96,11 +101,28 @@ class Band(NamedTuple):
 
 
 class Ruling(NamedTuple):
-    """A verdict, the sentence behind it and the number of units it rests on."""
+    """A verdict, the sentence behind it and the number of units it rests on.
+
+    Attributes:
+        verdict: One of :data:`VERDICTS`.
+        evidence: The sentence behind it.
+        n: The units (positions, pairs) it rests on.
+        measured: The interval the rule judged (None: no interval).
+        reference: The value it was judged against (the paper's, the prediction, the
+            margin's edge).
+        band: The band around ``reference`` (None: a one-sided rule).
+        scale: Factor from the interval's units to the displayed ones (1e3: m to mm).
+        unit: The displayed unit.
+    """
 
     verdict: str
     evidence: str
     n: int | None = None
+    measured: Interval | None = None
+    reference: float | None = None
+    band: Band | None = None
+    scale: float = 1.0
+    unit: str = ""
 
 
 def relative_band(value: float, fraction: float) -> Band:
@@ -174,6 +196,22 @@ def value_verdict(
     bad = _untestable(iv, n)
     if bad is not None:
         return bad
+    return _value_ruling(iv, paper, band, null, n, digits, scale, unit, reference)._replace(
+        measured=iv, reference=paper, band=band, scale=scale, unit=unit
+    )
+
+
+def _value_ruling(
+    iv: Interval,
+    paper: float,
+    band: Band,
+    null: float | None,
+    n: int | None,
+    digits: int,
+    scale: float,
+    unit: str,
+    reference: str,
+) -> Ruling:
     u = f" {unit}" if unit else ""
     ev = (
         f"measured {iv.text(digits, scale)}{u} against {reference} "
@@ -263,15 +301,21 @@ def equality_verdict(
         f"mean difference {f(eq.mean)}{u} (90 % CI {f(eq.ci90[0])}..{f(eq.ci90[1])}), "
         f"TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}"
     )
-    if eq.equivalent:
-        return Ruling(REPRODUCED, ev + ": equal within the margin", eq.n)
     if iv95 is None:
         t = float(sps.t.ppf(0.975, eq.n - 1))
-        half = (eq.ci90[1] - eq.ci90[0]) / 2 / float(sps.t.ppf(0.95, eq.n - 1)) * t
+        t95 = float(sps.t.ppf(0.95, eq.n - 1))
+        half = (eq.ci90[1] - eq.ci90[0]) / 2 / t95 * t if math.isfinite(eq.ci90[0]) else math.nan
         iv95 = Interval(eq.mean, eq.mean - half, eq.mean + half)
+    band = Band(-margin, margin)
+    if eq.equivalent:
+        return Ruling(
+            REPRODUCED, ev + ": equal within the margin", eq.n, iv95, 0.0, band, scale, unit
+        )
     if iv95.low > margin or iv95.high < -margin:
-        return Ruling(CONTRADICTED, ev + ": the 95 % interval lies outside the margin", eq.n)
-    return Ruling(NOT_TESTABLE, ev + ": equivalence not shown, nor a difference beyond it", eq.n)
+        verdict, why = CONTRADICTED, ": the 95 % interval lies outside the margin"
+    else:
+        verdict, why = NOT_TESTABLE, ": equivalence not shown, nor a difference beyond it"
+    return Ruling(verdict, ev + why, eq.n, iv95, 0.0, band, scale, unit)
 
 
 def direction_verdict(
@@ -311,15 +355,16 @@ def direction_verdict(
         f"{f(null + expected * m)}{u} ({f(null)} {'+' if expected > 0 else '-'} the margin "
         f"{f(m)}{u})"
     )
+    edge = null + expected * m
     if (expected > 0 and iv.low > null + m) or (expected < 0 and iv.high < null - m):
-        return Ruling(QUALITATIVE, ev + ": beyond the margin, on the claimed side", n)
-    if _side(iv, null) == -expected:
-        return Ruling(CONTRADICTED, ev + f": excludes {f(null)} on the other side", n)
-    if null - m < iv.low and iv.high < null + m:
-        return Ruling(
-            CONTRADICTED, ev + f": inside {f(null)} ± {f(m)}{u}, no practical difference", n
-        )
-    return Ruling(NOT_TESTABLE, ev + ": neither a difference beyond the margin nor its absence", n)
+        verdict, why = QUALITATIVE, ": beyond the margin, on the claimed side"
+    elif _side(iv, null) == -expected:
+        verdict, why = CONTRADICTED, f": excludes {f(null)} on the other side"
+    elif null - m < iv.low and iv.high < null + m:
+        verdict, why = CONTRADICTED, f": inside {f(null)} ± {f(m)}{u}, no practical difference"
+    else:
+        verdict, why = NOT_TESTABLE, ": neither a difference beyond the margin nor its absence"
+    return Ruling(verdict, ev + why, n, iv, edge, None, scale, unit)
 
 
 def check_verdict(
@@ -345,9 +390,25 @@ def check_verdict(
     if not band.contains(iv):
         how = "misses" if band.misses(iv) else "is not inside"
         return Ruling(
-            CHECK_FAILED, ev + f": the interval {how} the band {band.text(digits, scale)}", n
+            CHECK_FAILED,
+            ev + f": the interval {how} the band {band.text(digits, scale)}",
+            n,
+            iv,
+            prediction,
+            band,
+            scale,
+            unit,
         )
-    return Ruling(CHECK, ev + f", inside the band {band.text(digits, scale)}", n)
+    return Ruling(
+        CHECK,
+        ev + f", inside the band {band.text(digits, scale)}",
+        n,
+        iv,
+        prediction,
+        band,
+        scale,
+        unit,
+    )
 
 
 def fit_verdict(
@@ -376,16 +437,18 @@ def fit_verdict(
         f"against the model's band {band.text(digits)}"
     )
     if p_value < alpha:
-        return Ruling(CONTRADICTED, ev + f": the test rejects the model at {alpha:g}", n)
-    if band.misses(shape):
-        return Ruling(CONTRADICTED, ev + ": the shape's interval misses the band", n)
-    if band.contains(shape):
-        return Ruling(
-            REPRODUCED, ev + ": not rejected, and the shape's interval lies inside the band", n
+        verdict, why = CONTRADICTED, f": the test rejects the model at {alpha:g}"
+    elif band.misses(shape):
+        verdict, why = CONTRADICTED, ": the shape's interval misses the band"
+    elif band.contains(shape):
+        verdict, why = REPRODUCED, ": not rejected, and the shape's interval lies inside the band"
+    else:
+        verdict, why = (
+            NOT_TESTABLE,
+            ": not rejected, but the shape's interval is too wide to show the fit",
         )
-    return Ruling(
-        NOT_TESTABLE, ev + ": not rejected, but the shape's interval is too wide to show the fit", n
-    )
+    centre = (band.low + band.high) / 2
+    return Ruling(verdict, ev + why, n, shape, centre, band)
 
 
 def interval_or_small(iv: Interval, n: int, digits: int = 3, scale: float = 1.0) -> str:
@@ -432,16 +495,17 @@ def effect_verdict(
         f"{side}{f(margin)}{u}; TOST against ±{f(margin)}{u}: p = {eq.p_value:.2g}"
     )
     if (expected < 0 and iv95.high < -margin) or (expected > 0 and iv95.low > margin):
-        return Ruling(QUALITATIVE, ev + ": an effect beyond the margin, on the claimed side", eq.n)
-    if eq.equivalent:
-        return Ruling(
-            CONTRADICTED, ev + ": the effect is smaller than the margin (no practical effect)", eq.n
+        verdict, why = QUALITATIVE, ": an effect beyond the margin, on the claimed side"
+    elif eq.equivalent:
+        verdict, why = CONTRADICTED, ": the effect is smaller than the margin (no practical effect)"
+    elif _side(iv95, 0.0) == -expected:
+        verdict, why = CONTRADICTED, ": the interval excludes 0 on the other side"
+    else:
+        verdict, why = (
+            NOT_TESTABLE,
+            ": neither an effect beyond the margin nor its absence is shown",
         )
-    if _side(iv95, 0.0) == -expected:
-        return Ruling(CONTRADICTED, ev + ": the interval excludes 0 on the other side", eq.n)
-    return Ruling(
-        NOT_TESTABLE, ev + ": neither an effect beyond the margin nor its absence is shown", eq.n
-    )
+    return Ruling(verdict, ev + why, eq.n, iv95, expected * margin, None, scale, unit)
 
 
 #: How strongly a verdict speaks against a claim when several rulings make one verdict.
@@ -465,9 +529,10 @@ def combine(rulings: list[tuple[str, Ruling]], sep: str = "; ") -> Ruling:
     ns = [r.n for _, r in rulings if r.n is not None]
     if len(rulings) == 1:
         label, r = rulings[0]
-        return Ruling(r.verdict, f"{label}: {r.evidence}" if label else r.evidence, r.n)
+        return r._replace(evidence=f"{label}: {r.evidence}" if label else r.evidence)
     ev = sep.join(f"{label}: {r.verdict} ({r.evidence})" for label, r in rulings)
-    return Ruling(verdict, ev, min(ns) if ns else None)
+    decisive = next(r for _, r in rulings if r.verdict == verdict)  # its interval is shown
+    return decisive._replace(evidence=ev, n=min(ns) if ns else None, verdict=verdict)
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float, float]:
@@ -580,9 +645,11 @@ def interval_effect_verdict(
     ev = f"{what} {iv.text(digits, scale)}{u}, claimed {'below -' if expected < 0 else 'above +'}"
     ev += f"{f(m)}{u}"
     if (expected < 0 and iv.high < -m) or (expected > 0 and iv.low > m):
-        return Ruling(QUALITATIVE, ev + ": beyond the margin, on the claimed side", n)
-    if -m < iv.low and iv.high < m:
-        return Ruling(CONTRADICTED, ev + f": inside ±{f(m)}{u}, no practical effect", n)
-    if _side(iv, 0.0) == -expected:
-        return Ruling(CONTRADICTED, ev + ": the interval excludes 0 on the other side", n)
-    return Ruling(NOT_TESTABLE, ev + ": neither shown", n)
+        verdict, why = QUALITATIVE, ": beyond the margin, on the claimed side"
+    elif -m < iv.low and iv.high < m:
+        verdict, why = CONTRADICTED, f": inside ±{f(m)}{u}, no practical effect"
+    elif _side(iv, 0.0) == -expected:
+        verdict, why = CONTRADICTED, ": the interval excludes 0 on the other side"
+    else:
+        verdict, why = NOT_TESTABLE, ": neither shown"
+    return Ruling(verdict, ev + why, n, iv, expected * m, None, scale, unit)
