@@ -247,3 +247,97 @@ def test_a_real_browser_shows_the_badges_counts_links_and_images(results, chromi
     assert got["images"] >= 3 and got["broken"] == []
     assert "serif" in got["font"] and not got["font"].startswith("serif")
     assert 0 <= got["load_ms"] < 2000
+
+
+# --- figures: units for reading, overlaid curves told apart, titles, legends -----------
+
+
+def test_figure_6_is_in_mm_and_mm2_without_tiny_ticks():
+    from constrained_servo.studies import figures
+    from constrained_servo.studies.fitting import fit_error_distributions
+
+    rng = np.random.default_rng(3)
+    x = np.linalg.norm(rng.normal(0, 3e-3, (80, 3)), axis=1)  # metres, a few mm
+    fig = figures.error_histograms({"stereo": x}, {"stereo": fit_error_distributions(x)}, "t")
+    fig.canvas.draw()
+    top, bottom = fig.axes[0], fig.axes[1]
+    assert top.get_xlabel() == "3-D error |e| [mm]" and "[mm^2]" in bottom.get_xlabel()
+    assert top.get_xlim()[1] > 1.0  # mm, not 0.00x m
+    ticks = [t.get_text() for t in bottom.get_xticklabels()]
+    assert ticks and all(len(t) <= 6 for t in ticks), ticks  # no "0.00000025"
+    plt.close(fig)
+
+
+def test_figure_9_tells_the_overlaid_curves_apart():
+    from constrained_servo.studies import figures
+
+    a = np.linspace(1e-3, 2e-3, 10)
+    fig = figures.per_position(
+        {"stacked": a, "constrained": a + 1e-9},
+        "3-D error [mm]",
+        "t",
+        ("constrained", "stacked"),
+        scale=1e3,
+        diff_unit="mm",
+    )
+    left, right = fig.axes
+    st, co = left.get_lines()
+    assert st.get_linestyle() != co.get_linestyle() and co.get_markerfacecolor() == "none"
+    assert [t.get_text() for t in left.get_legend().get_texts()] == ["stacked", "constrained"]
+    assert right.get_legend() is not None and "[mm]" in right.get_ylabel()
+    assert np.allclose(right.get_lines()[-1].get_ydata(), 1e-6)  # mm
+    plt.close(fig)
+
+
+def test_the_demo_plots_have_titles_and_frames(tmp_path):
+    from constrained_servo.loops.simulation import Trace
+    from constrained_servo.viz import plots
+
+    n = 5
+    tr = Trace(
+        "r",
+        "stereo",
+        0.1,
+        1.0,
+        np.zeros((n, 2)),
+        np.zeros((n, 2)),
+        np.ones((n, 6)),
+        np.ones((n, 8)),
+        np.ones(8),
+        np.ones((n, 3)),
+        np.ones(3),
+        np.ones((n, 4, 3)),
+        np.ones((4, 3)),
+        np.zeros(2),
+        np.ones(2),
+    )
+    seen = {}
+    orig = plots._save
+
+    def spy(fig, path):
+        seen[path.name] = fig._suptitle.get_text() if fig._suptitle else ""
+        return orig(fig, path)
+
+    plots._save = spy
+    try:
+        plots.plot_screws({"stereo": tr}, tmp_path / "screws.png")
+        plots.plot_errors({"stereo": tr}, tmp_path / "errors.png")
+        plots.plot_tool_paths({"stereo": tr}, tmp_path / "tool_paths.png")
+    finally:
+        plots._save = orig
+    assert "LOCAL_WORLD_ALIGNED at the tool origin" in seen["screws.png"]
+    assert "world frame" in seen["tool_paths.png"] and "world frame" in seen["errors.png"]
+
+
+def test_rendered_frames_carry_a_legend():
+    from constrained_servo.vision.overlay import annotate_frame
+
+    img = np.full((240, 320, 3), 90, np.uint8)
+    F = np.array([[0, 0, 0], [0, 0, -1], [0, 1, 0.0]])
+    goal = np.array([200, 200, 190, 200, 250, 220, 240, 220.0])
+    plain = annotate_frame(img, "left", F, goal, legend=False)
+    marked = annotate_frame(img, "left", F, goal)
+    box = marked[2:40, 2:120].astype(int)
+    assert (plain[2:40, 2:120] == 90).all() and box.mean() > 150  # a light box with text
+    assert (box < 60).any()  # dark text on it
+    assert (marked[150:, 150:] == plain[150:, 150:]).all()  # the rest of the frame untouched

@@ -446,12 +446,17 @@ def report(ctx: Context, summary: dict[str, Any], results: list[PairOutcome], re
                 "stacked": np.array(base["errors_3d_stacked_m"]),
                 "constrained": np.array(base["errors_3d_constrained_m"]),
             },
-            "3-D error [m]",
+            "3-D error [mm]",
             "3-D error at convergence (Figure 9)",
             difference=("constrained", "stacked"),
+            scale=1e3,
+            diff_unit="mm",
         ),
         "fig9_errors_and_difference.png",
-        "Figure 9: 3-D errors of both laws, and their difference",
+        "Figure 9: 3-D errors of both laws per rig position (left; stacked solid with filled "
+        "circles, constrained dashed with hollow squares: they overlay) and their difference "
+        "(right). Look at the right panel's scale: a difference far below the millimetre is "
+        "the paper's result",
     )
     ex = next((r for r in results if r.traces), None)
     if ex is not None and ex.traces:

@@ -21,52 +21,54 @@ COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 def error_histograms(
     samples: Mapping[str, NDArray[np.float64]], fits: Mapping[str, ErrorFits], title: str
 ) -> plt.Figure:
-    """Per sample: histogram of |e| [m] with Maxwell and chi2(3)-on-norm fits (top),
-    histogram of |e|^2 [m^2] with the chi2(3) fit (bottom)."""
+    """Per sample: histogram of |e| [mm] with Maxwell and chi2(3)-on-norm fits (top),
+    histogram of |e|^2 [mm^2] with the chi2(3) fit (bottom). The samples and fits are in
+    metres; the axes are scaled for reading (mm, mm^2: no 1e-7 tick labels)."""
     n = len(samples)
-    fig, axes = plt.subplots(2, n, figsize=(3.6 * n, 6.2), squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(3.8 * n, 6.4), squeeze=False)
+    mm, mm2 = 1e3, 1e6
     for j, (name, x) in enumerate(samples.items()):
         f = fits[name]
         ax = axes[0, j]
-        ax.hist(x, bins="auto", density=True, color="0.8", edgecolor="0.5")
+        ax.hist(mm * x, bins="auto", density=True, color="0.8", edgecolor="0.5", label="runs")
         grid = np.linspace(0.0, x.max() * 1.1, 300)
         ax.plot(
-            grid,
-            f.maxwell_norm.pdf(grid),
+            mm * grid,
+            f.maxwell_norm.pdf(grid) / mm,
             color=COLORS[0],
             label=f"Maxwell (D={f.maxwell_norm.ks_statistic:.2f})",
         )
         ax.plot(
-            grid,
-            f.chi2_norm.pdf(grid),
+            mm * grid,
+            f.chi2_norm.pdf(grid) / mm,
             color=COLORS[1],
             ls="--",
             label=f"chi2(3) on |e| (D={f.chi2_norm.ks_statistic:.2f})",
         )
         ax.plot(
-            grid,
-            f.chi_free_norm.pdf(grid),
+            mm * grid,
+            f.chi_free_norm.pdf(grid) / mm,
             color=COLORS[2],
             ls=":",
             label=f"chi df={f.chi_free_norm.params[0]:.1f} (D={f.chi_free_norm.ks_statistic:.2f})",
         )
-        ax.set_title(f"{name}: mean {1e3 * x.mean():.2f} mm")
-        ax.set_xlabel("3-D error |e| [m]")
+        ax.set_title(f"{name}: mean {mm * x.mean():.2f} mm", fontsize=10)
+        ax.set_xlabel("3-D error |e| [mm]")
         ax.legend(fontsize=7)
         ax = axes[1, j]
         x2 = x * x
-        ax.hist(x2, bins="auto", density=True, color="0.8", edgecolor="0.5")
+        ax.hist(mm2 * x2, bins="auto", density=True, color="0.8", edgecolor="0.5", label="runs")
         grid2 = np.linspace(1e-12, x2.max() * 1.1, 300)
         ax.plot(
-            grid2,
-            f.chi2_squared.pdf(grid2),
+            mm2 * grid2,
+            f.chi2_squared.pdf(grid2) / mm2,
             color=COLORS[3],
             label=f"chi2(3) (D={f.chi2_squared.ks_statistic:.2f})",
         )
-        ax.set_xlabel("squared error |e|^2 [m^2]")
+        ax.set_xlabel("squared error |e|^2 [mm^2]")
         ax.legend(fontsize=7)
-    axes[0, 0].set_ylabel("density [1/m]")
-    axes[1, 0].set_ylabel("density [1/m^2]")
+    axes[0, 0].set_ylabel("density [1/mm]")
+    axes[1, 0].set_ylabel("density [1/mm^2]")
     fig.suptitle(title)
     return fig
 
@@ -194,32 +196,56 @@ def per_position(
     ylabel: str,
     title: str,
     difference: tuple[str, str] | None = None,
+    scale: float = 1.0,
+    diff_unit: str = "m",
 ) -> plt.Figure:
-    """Per-position values per law; optionally their difference in a second panel (Fig. 9)."""
+    """Per-position values per law, each series its own line style and hollow markers so
+    that coinciding curves stay visible; optionally their difference in a second panel
+    (Fig. 9), where curves that overlay each other are told apart.
+
+    Args:
+        values: Series per law (in SI units).
+        ylabel: The left panel's axis label (with the displayed unit).
+        title: The left panel's title.
+        difference: ``(a, b)``: plot ``a - b`` in a second panel.
+        scale: Factor from the series' units to the displayed ones (1e3: m to mm).
+        diff_unit: The displayed unit of the difference.
+    """
     ncols = 2 if difference else 1
-    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 3.8), squeeze=False)
+    styles = (("-", "o", 2.2), ("--", "s", 1.2), (":", "^", 1.0), ("-.", "D", 1.0))
     for j, (name, v) in enumerate(values.items()):
+        ls, mk, lw = styles[j % len(styles)]
         axes[0, 0].plot(
             np.arange(len(v)),
-            v,
-            "o-" if len(v) < 40 else "-",
-            ms=3,
+            scale * np.asarray(v),
+            ls=ls,
+            marker=mk if len(v) < 40 else None,
+            ms=6 - 1.5 * (j % 3),
+            mfc="none" if j else None,
             color=COLORS[j % len(COLORS)],
             label=name,
-            lw=1,
+            lw=lw,
         )
     axes[0, 0].set_xlabel("rig position")
     axes[0, 0].set_ylabel(ylabel)
-    axes[0, 0].legend(fontsize=8)
-    axes[0, 0].set_title(title)
+    axes[0, 0].legend(fontsize=8, title="law" if difference else None, title_fontsize=8)
+    axes[0, 0].set_title(title, fontsize=10)
     if difference:
         a, b = difference
-        d = values[a] - values[b]
-        axes[0, 1].plot(np.arange(len(d)), d, color="k", lw=1)
-        axes[0, 1].set_xlabel("rig position")
-        axes[0, 1].set_ylabel(f"{a} - {b} [m]")
-        axes[0, 1].set_title("difference")
-        axes[0, 1].ticklabel_format(axis="y", style="sci", scilimits=(-3, 3))
+        d = scale * (values[a] - values[b])
+        ax = axes[0, 1]
+        ax.axhline(0.0, color="0.6", lw=0.8)
+        ax.plot(np.arange(len(d)), d, "o-", color="k", ms=3, lw=1, label=f"{a} - {b}")
+        ax.set_xlabel("rig position")
+        ax.set_ylabel(f"{a} - {b} [{diff_unit}]")
+        ax.set_title(
+            f"difference (the curves on the left overlay: max |d| = {np.abs(d).max():.2g} "
+            f"{diff_unit})",
+            fontsize=9,
+        )
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-3, 3))
+        ax.legend(fontsize=8)
     return fig
 
 

@@ -743,7 +743,9 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
             "3-D error at convergence (Figure 6)",
         ),
         "fig6_error_3d_histograms.png",
-        "Figure 6: 3-D error histograms with fits",
+        "Figure 6: 3-D error at convergence per law, |e| in mm (top) and |e|^2 in mm^2 "
+        "(bottom), with the fitted Maxwell, chi2(3)-on-|e| and free-chi densities. Look at "
+        "the spread of each law (the x scale) and at which curve follows the histogram",
     )
     rep.figure(
         figures.error_histograms(
@@ -752,16 +754,19 @@ def report(ctx: Context, summary: dict[str, Any], results: list[TrialOutcome], r
             "pooled mono vs stereo (Figure 7)",
         ),
         "fig7_mono_pooled_vs_stereo.png",
-        "Figure 7: pooled mono vs stereo",
+        "Figure 7: pooled mono (left and right runs) against stereo, in mm and mm^2. Look "
+        "at the mean in each title: their ratio is the paper's 2.3",
     )
     rep.figure(
         figures.per_position(
             {k: errors[k] for k in ("left", "right", "stereo")},
-            "3-D error [m]",
+            "3-D error [mm]",
             "3-D error per rig position",
+            scale=1e3,
         ),
         "error_3d_per_position.png",
-        "3-D error per rig position",
+        "3-D error per rig position, one line per law: look for positions where stereo is "
+        "not the lowest",
     )
     rep.heading("2-D error at convergence (Figure 5)")
     panels = {

@@ -92,7 +92,7 @@ white-space:nowrap;font-size:.82rem;font-weight:600}
 .board{display:flex;flex-wrap:wrap;gap:.5rem;margin:.5rem 0}
 .board div{border:1px solid var(--rule);border-radius:.4rem;padding:.35rem .6rem;min-width:9rem}
 .board .count{font-size:1.5rem;font-weight:700;display:block}
-.key{font-size:.85rem}.key td{border:0;padding:.15rem .4rem}
+.key{font-size:.85rem;width:auto}.key td{border:0;padding:.15rem .4rem}
 img{max-width:100%}img.thumb{width:120px;border:1px solid var(--rule)}
 details summary{cursor:pointer;color:#444;font-size:.8rem}
 .quick{background:#fff6d5;border:1px solid #E69F00;padding:.5rem .8rem;border-radius:.3rem}
@@ -137,19 +137,35 @@ def _png(data: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
 
-def thumbnail(path: Path, width: int = 240) -> bytes | None:
-    """A small PNG of a figure (None: missing or unreadable)."""
+def thumbnail(path: Path, width: int = 200) -> bytes | None:
+    """A small palette PNG of a figure (None: missing or unreadable)."""
     try:
         from PIL import Image
 
         with Image.open(path) as src:
             im = src.convert("RGB")
         h = max(1, round(im.height * width / im.width))
+        small = im.resize((width, h), Image.Resampling.LANCZOS).quantize(64)
         buf = io.BytesIO()
-        im.resize((width, h), Image.Resampling.LANCZOS).save(buf, "PNG", optimize=True)
+        small.save(buf, "PNG", optimize=True)
         return buf.getvalue()
     except (OSError, ValueError):
         return None
+
+
+def compact_png(data: bytes) -> bytes:
+    """A figure re-encoded as a 256-colour palette PNG when that is smaller (matplotlib
+    plots have few colours: about a third of the size), else unchanged."""
+    try:
+        from PIL import Image
+
+        with Image.open(io.BytesIO(data)) as src:
+            im = src.convert("RGB")
+        buf = io.BytesIO()
+        im.quantize(256).save(buf, "PNG", optimize=True)
+    except (OSError, ValueError):
+        return data
+    return buf.getvalue() if buf.tell() < len(data) else data
 
 
 def forest_figure(claims: Sequence[tuple[str, Claim]]) -> tuple[bytes, int] | None:
@@ -191,7 +207,7 @@ def forest_figure(claims: Sequence[tuple[str, Claim]]) -> tuple[bytes, int] | No
     fig, axes = plt.subplots(
         len(panels),
         1,
-        figsize=(11, 0.32 * sum(heights) + 1.6),
+        figsize=(13, 0.3 * sum(heights) + 1.8),
         gridspec_kw={"height_ratios": heights},
         squeeze=False,
     )
@@ -224,19 +240,20 @@ def forest_figure(claims: Sequence[tuple[str, Claim]]) -> tuple[bytes, int] | No
             v = min(max(c.value / k, lo), hi)
             ax.plot(v, y, "o", color=b.background, mec="black", ms=6, zorder=3)
             ax.plot(c.reference / k, y, "D", color="black", ms=4, zorder=4)
-            text = c.claim if len(c.claim) <= 70 else c.claim[:67] + "..."
+            text = c.claim if len(c.claim) <= 80 else c.claim[:77] + "..."
             labels.append(f"{st}: {text}")
-        ax.set_yticks(range(len(rows) - 1, -1, -1), labels, fontsize=7)
+        ax.set_yticks(range(len(rows) - 1, -1, -1), labels, fontsize=8)
         ax.set_ylim(-0.8, len(rows) - 0.2)
         ax.grid(axis="x", color="0.9")
         if name == "ratio":
             ax.set_xscale("log")
             ax.set_xlabel("measured value and 95 % interval (log axis: ratios, shapes)")
             ax.set_title("Ratios and positive quantities", fontsize=10, loc="left")
-        else:
+        else:  # linear within ±1 margin, logarithmic beyond: outliers do not hide the band
+            ax.set_xscale("symlog", linthresh=1.0)
             for x in (-1, 0, 1):
                 ax.axvline(x, color="0.5", lw=0.7, ls=":" if x else "-")
-            ax.set_xlabel("difference / its practical margin (band: ±1 margin)")
+            ax.set_xlabel("difference / its practical margin (band: ±1 margin; log beyond ±1)")
             ax.set_title("Differences, in units of their margin", fontsize=10, loc="left")
     used = list(dict.fromkeys(c.verdict for _, c in ratio + diff))
     handles: list[Artist] = [
@@ -254,7 +271,7 @@ def forest_figure(claims: Sequence[tuple[str, Claim]]) -> tuple[bytes, int] | No
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
     plt.close(fig)
-    return buf.getvalue(), len(ratio) + len(diff)
+    return compact_png(buf.getvalue()), len(ratio) + len(diff)
 
 
 #: Forest plot: intervals are drawn to at most this factor (ratios) or this many margins
@@ -275,7 +292,7 @@ def _study_body(study: str, body: str, folder: Path) -> str:
         p = folder / html.unescape(src)
         if not p.is_file():
             return f'<p class="missing">figure {html.escape(src)} missing</p>'
-        data = _png(p.read_bytes())
+        data = _png(compact_png(p.read_bytes()))
         return f'<figure id="{figure_anchor(study, src)}"><img alt="{alt}" src="{data}"/></figure>'
 
     body = _IMG.sub(img, body)

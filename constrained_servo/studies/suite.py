@@ -153,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_study(n, own + SIZES[n][1 if args.quick else 0])
         timings[n] = t.elapsed
     summaries, unreadable = load_summaries(out, names)
-    claims = collect_claims(summaries, unreadable)
+    claims = collect_claims(summaries, unreadable, list(SIZES))
     write_index(out, summaries, claims, timings, clock.elapsed, quick=args.quick)
     write_html(out, summaries, claims, timings, quick=args.quick)
     board = ", ".join(f"{v} {k}" for v, k in verdict_counts(claims).items() if k)
@@ -177,7 +177,7 @@ def rebuild(out: Path, names: Sequence[str]) -> int:
     for n, s in summaries.items():
         t = s.get("timing_s", {})
         timings[n] = float(t.get("total", float("nan"))) if isinstance(t, dict) else float("nan")
-    claims = collect_claims(summaries, unreadable)
+    claims = collect_claims(summaries, unreadable, list(SIZES))
     total = sum(v for v in timings.values() if v == v)
     write_index(out, summaries, claims, timings, total, quick=quick)
     write_html(out, summaries, claims, timings, quick=quick)
@@ -219,11 +219,14 @@ def _claim(d: object) -> Claim | None:
 
 
 def collect_claims(
-    summaries: dict[str, dict[str, Any]], unreadable: dict[str, str] | None = None
+    summaries: dict[str, dict[str, Any]],
+    unreadable: dict[str, str] | None = None,
+    expected: Sequence[str] = (),
 ) -> list[tuple[str, Claim]]:
     """Every row (paper claims, checks, own results), each with our verdict, from the
     studies' summaries; a study whose summary is unreadable is one row "not run
-    (unreadable: reason)", the images study when it did not run one row "not run"."""
+    (unreadable: reason)", a study of ``expected`` (and the images study) that did not run
+    one row "not run"."""
     out: list[tuple[str, Claim]] = []
     for n, s in summaries.items():
         rows = [_claim(c) for c in s.get("claims", [])]
@@ -246,6 +249,11 @@ def collect_claims(
         out.append(
             (n, Claim(f"the {n} study's claims", NOT_RUN, f"not run (unreadable: {why})", None))
         )
+    for n in expected:
+        if n != "images" and n not in summaries and n not in (unreadable or {}):
+            out.append(
+                (n, Claim(f"the {n} study's claims", NOT_RUN, "not run: not part of this run"))
+            )
     if "images" not in summaries and "images" not in (unreadable or {}):
         out.append(
             (

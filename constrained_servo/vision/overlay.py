@@ -43,6 +43,7 @@ def annotate_frame(
     goal: FloatArray,
     corners: Mapping[int, FloatArray] | None = None,
     features: FloatArray | None = None,
+    legend: bool = True,
 ) -> NDArray[np.uint8]:
     """A copy of one camera's RGB frame with the overlays drawn.
 
@@ -54,6 +55,7 @@ def annotate_frame(
             the other image's goal points in blue.
         corners: Detected tag corners (id -> (4, 2) [px]), drawn as green quadrilaterals.
         features: (4m,) measured features [px] (NaN where lost), drawn as green dots.
+        legend: Draw a legend box (top left): the camera, and what each mark means.
     """
     import cv2
 
@@ -76,4 +78,43 @@ def annotate_frame(
         f = np.asarray(features, float).reshape(-1, 2, 2)[:, own]
         for u, v in f[np.isfinite(f).all(axis=1)]:
             cv2.circle(out, (round(u), round(v)), 3, DETECTED, -1, cv2.LINE_AA)
+    if legend:
+        draw_legend(out, camera, corners is not None, features is not None)
     return out
+
+
+def draw_legend(
+    image: NDArray[np.uint8], camera: str, corners: bool = True, features: bool = True
+) -> NDArray[np.uint8]:
+    """Draw, in place, a legend box at the top left of an annotated frame: which camera,
+    and the marks :func:`annotate_frame` draws (only those present). Returns ``image``."""
+    import cv2
+
+    rows: list[tuple[str, str]] = [("cross", "goal s* (red cross)")]
+    rows.append(("line", "epipolar line of the other image's goal"))
+    if corners:
+        rows.append(("quad", "detected tag corners"))
+    if features:
+        rows.append(("dot", "measured feature"))
+    h, w = image.shape[:2]
+    scale = max(0.35, min(0.5, w / 1600))
+    lh = int(round(34 * scale)) + 4
+    bw = min(w - 4, int(round(560 * scale)) + 40)
+    bh = lh * (len(rows) + 1) + 6
+    box = image[2 : 2 + bh, 2 : 2 + bw]
+    box[:] = (0.35 * box + 0.65 * 255).astype(np.uint8)  # a light box, the frame behind it
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(image, f"{camera} camera", (8, lh), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, (kind, text) in enumerate(rows, start=2):
+        y = lh * i
+        c = (14, y - lh // 3)
+        if kind == "cross":
+            cv2.drawMarker(image, c, GOAL, cv2.MARKER_CROSS, 10, 2)
+        elif kind == "line":
+            cv2.line(image, (6, c[1]), (24, c[1]), EPIPOLAR, 2, cv2.LINE_AA)
+        elif kind == "quad":
+            cv2.rectangle(image, (8, c[1] - 5), (20, c[1] + 5), DETECTED, 1, cv2.LINE_AA)
+        else:
+            cv2.circle(image, c, 3, DETECTED, -1, cv2.LINE_AA)
+        cv2.putText(image, text, (32, y), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return image

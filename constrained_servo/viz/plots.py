@@ -144,6 +144,10 @@ def plot_image_trajectories(traces: Mapping[str, Trace], rig: StereoRig, path: P
         ax.set_xlabel("u [px]")
         ax.set_ylabel("v [px]")
     axes[0].legend(loc="best", fontsize=8)
+    fig.suptitle(
+        "Image trajectories of every control point, one style per law (each camera's pixel "
+        "frame, v down); grey: the goal's epipolar lines"
+    )
     _note(fig, _coincidence_note({k: t.features for k, t in traces.items()}, "px"))
     return _save(fig, path)
 
@@ -191,6 +195,7 @@ def plot_tool_paths(traces: Mapping[str, Trace], path: Path, rig: StereoRig | No
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]")
+    fig.suptitle("Tool origin path per law, in the world frame (the robot base at the origin)")
     _note(fig, _coincidence_note({k: t.tool_position for k, t in traces.items()}, "m"))
     return _save(fig, path)
 
@@ -210,6 +215,12 @@ def plot_screws(traces: Mapping[str, Trace], path: Path) -> Path:
     axes[0, 1].legend(fontsize=7, ncol=3)
     axes[-1, 0].set_xlabel("time [s]")
     axes[-1, 1].set_xlabel("time [s]")
+    axes[0, 0].set_title("linear velocity v of the tool origin", fontsize=9)
+    axes[0, 1].set_title("angular velocity w", fontsize=9)
+    fig.suptitle(
+        "Commanded tool screw per law, in LOCAL_WORLD_ALIGNED at the tool origin "
+        "(world axes, tool origin)"
+    )
     return _save(fig, path)
 
 
@@ -231,6 +242,9 @@ def plot_errors(traces: Mapping[str, Trace], path: Path) -> Path:
         ax.set_xlabel("time [s]")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=8)
+    axes[0].set_title("RMS image error to the goal (both images)", fontsize=9)
+    axes[1].set_title("mean 3-D distance of the control points to their goal", fontsize=9)
+    fig.suptitle("Convergence per law (log scale; 3-D distances in the world frame)")
     _note(fig, _coincidence_note(e2s, "px"))
     return _save(fig, path)
 
