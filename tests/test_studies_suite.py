@@ -109,3 +109,30 @@ def test_the_verdict_rules_under_the_index_name_every_verdict():
 
     assert all(f"*{v}*" in VERDICT_RULES for v in VERDICTS)
     assert "magnitude contradicted" in VERDICTS
+
+
+def test_a_failing_study_is_named_not_run_and_the_others_still_run(tmp_path, monkeypatch):
+    import json
+
+    from constrained_servo.studies import suite
+
+    ran = []
+
+    def fake(name, argv):
+        ran.append(name)
+        if name == "latency":
+            raise TypeError("compute() got an unexpected keyword argument 'now'")
+        out = tmp_path / "all" / name.replace("-", "_")
+        out.mkdir(parents=True, exist_ok=True)
+        claim = {"claim": "ranks", "verdict": "check", "evidence": "e", "n": 30, "kind": "check"}
+        (out / "summary.json").write_text(json.dumps({"study": name, "claims": [claim]}))
+        (out / "report.md").write_text("# u\n")
+        return 0
+
+    monkeypatch.setattr(suite, "run_study", fake)
+    argv = ["--out", str(tmp_path / "all"), "--only", "latency", "under-constrained"]
+    assert suite.main(argv + ["--no-progress"]) == 1
+    assert ran == ["latency", "under-constrained"]
+    index = (tmp_path / "all" / "index.md").read_text()
+    assert "not run (failed: TypeError: compute() got an unexpected keyword" in index
+    assert "| under-constrained | ranks |" in index

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -33,38 +34,40 @@ from .framework import Claim, StudyParser
 from .verdicts import MIN_BOOTSTRAP_N, NOT_RUN, STATES
 
 #: Sizes of ``study all`` (default and ``--quick``) for the studies whose own defaults are
-#: larger than the 10-minute budget of the whole suite on two cores allows.
+#: larger than the 10-minute budget of the whole suite on two cores allows. The quick sizes
+#: give n >= 20 (a verdict) where a unit is cheap (mono-vs-stereo, constrained-vs-stacked:
+#: 20 positions; basins: 7 pairs x 3 levels) and the smallest run elsewhere.
 SIZES: dict[str, tuple[list[str], list[str]]] = {
     "mono-vs-stereo": (
         ["--sweep-positions", "20"],
-        ["--positions", "4", "--no-sweep", "--steps", "40"],
+        ["--positions", "20", "--no-sweep", "--steps", "40"],
     ),
     "smoothness": (["--positions", "30"], ["--positions", "3", "--steps", "60"]),
     "constrained-vs-stacked": (
         ["--positions", "30"],
-        ["--positions", "3", "--steps", "40", "--large-noise", "2"],
+        ["--positions", "20", "--steps", "40", "--large-noise", "2"],
     ),
     "closed-form-vs-qp": ([], ["--steps", "150"]),
     "calibration": ([], ["--quick"]),
     "latency": ([], ["--quick"]),
-    "under-constrained": ([], ["--quick"]),
+    "under-constrained": ([], ["--quick", "--positions", "1", "--steps", "60"]),
     "images": ([], ["--quick", "--positions", "1"]),
-    "basins": (["--pairs", "25"], ["--quick"]),
+    "basins": (["--pairs", "25"], ["--quick", "--pairs", "7"]),
 }
 
-
-#: What each study's ``--quick`` size leaves out (said at the start of a quick run and in
-#: ``--help``).
+#: What each study's ``--quick`` size leaves out against ``study all`` at its defaults
+#: (said at the start of a quick run and in ``--help``).
 QUICK_LEAVES_OUT: dict[str, str] = {
-    "mono-vs-stereo": "the baseline / distance / noise sweep; 4 positions, 40 cycles",
-    "smoothness": "3 positions, 60 cycles",
-    "constrained-vs-stacked": "3 positions, 40 cycles, 2 px large noise",
-    "closed-form-vs-qp": "150 cycles per run",
-    "calibration": "fewer levels and positions",
-    "latency": "fewer latencies and searches",
-    "under-constrained": "fewer positions",
-    "images": "1 rendered position",
-    "basins": "fewer pairs per level",
+    "mono-vs-stereo": "the baseline / distance / goal-noise sweep, 79 of the 99 positions, "
+    "cycles beyond 40",
+    "smoothness": "27 of the 30 positions (its rows: n too small), cycles beyond 60",
+    "constrained-vs-stacked": "10 of the 30 positions, cycles beyond 40; large noise 2 px only",
+    "closed-form-vs-qp": "cycles beyond 150",
+    "calibration": "37 of the 40 positions and most error levels (its rows: n too small)",
+    "latency": "4 of the 6 positions and most latencies (its rows: n too small)",
+    "under-constrained": "9 of the 10 positions, cycles beyond 60 (its rows: n too small)",
+    "images": "29 of the 30 rendered positions and the extra conditions (n too small)",
+    "basins": "18 of the 25 pairs per level and most levels",
 }
 
 
@@ -87,7 +90,7 @@ def build_parser() -> StudyParser:
     """Options of ``study all``."""
     p = StudyParser(
         prog="constrained-servo study all",
-        description=(__doc__ or "").replace("``", "")
+        description=re.sub(r":\w+:`~?(?:[\w.]+\.)?(\w+)`", r"\1", (__doc__ or "").replace("``", ""))
         + "\n"
         + quick_plan([n for n in STUDIES if n in SIZES]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -140,6 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_output_dir(out / n.replace("-", "_"), f"study all: {n}", force=args.force)
     clock = Stopwatch()
     timings: dict[str, float] = {}
+    failed: dict[str, str] = {}
     if args.quick:
         print(quick_plan(names), flush=True)
     for n in names:
@@ -150,9 +154,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         own += ["--workers", str(args.workers)] if args.workers else []
         own += ["--scheduler", args.scheduler] if args.scheduler else []
         t = Stopwatch()
-        run_study(n, own + SIZES[n][1 if args.quick else 0])
+        try:
+            run_study(n, own + SIZES[n][1 if args.quick else 0])
+        except InvalidInputError:
+            raise
+        except Exception as e:  # one study's failure is named in the report, the rest run
+            failed[n] = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+            print(f"study all: {n} failed ({failed[n]}); continuing", flush=True)
         timings[n] = t.elapsed
-    summaries, unreadable = load_summaries(out, names)
+    summaries, unreadable = load_summaries(out, [n for n in names if n not in failed])
+    unreadable.update({n: f"failed: {why}" for n, why in failed.items()})
     claims = collect_claims(summaries, unreadable, list(SIZES))
     write_index(out, summaries, claims, timings, clock.elapsed, quick=args.quick)
     write_html(out, summaries, claims, timings, quick=args.quick)
@@ -160,8 +171,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"study all{' (quick: verdicts marked quick)' if args.quick else ''}: {len(names)} "
         f"studies in {clock.elapsed:.0f} s; {board}; {out / 'index.md'}, {out / 'report.html'}"
+        + (f"; FAILED: {', '.join(failed)}" if failed else "")
     )
-    return 0
+    return 1 if failed else 0
 
 
 def rebuild(out: Path, names: Sequence[str]) -> int:
@@ -246,9 +258,8 @@ def collect_claims(
                 )
             )
     for n, why in (unreadable or {}).items():
-        out.append(
-            (n, Claim(f"the {n} study's claims", NOT_RUN, f"not run (unreadable: {why})", None))
-        )
+        text = why if why.startswith("failed: ") else f"unreadable: {why}"
+        out.append((n, Claim(f"the {n} study's claims", NOT_RUN, f"not run ({text})", None)))
     for n in expected:
         if n != "images" and n not in summaries and n not in (unreadable or {}):
             out.append(
