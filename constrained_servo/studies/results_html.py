@@ -100,7 +100,7 @@ figure{margin:1rem 0}figcaption{font-style:italic;font-size:.9rem}
 nav a{margin-right:1rem}
 @media print{body{max-width:none;padding:0;font-size:10pt}nav,details{display:none}
 .badge,.board div{-webkit-print-color-adjust:exact;print-color-adjust:exact}
-section.study{break-before:page}tr,img,figure{break-inside:avoid}a{color:inherit;text-decoration:none}}
+section.study{break-before:page}tr,img,figure{break-inside:avoid}h1,h2,h3{break-after:avoid}a{color:inherit;text-decoration:none}}
 """
 
 
