@@ -29,7 +29,15 @@ from ..exceptions import InvalidInputError
 from .common import Stopwatch, default_out, trial_seed, write_json
 from .parallel import TrialRunner
 from .report import Report
-from .verdicts import CHECK, CHECK_FAILED, MIN_BOOTSTRAP_N, NOT_TESTABLE, REPRODUCED, Ruling
+from .verdicts import (
+    CHECK,
+    CHECK_FAILED,
+    MIN_BOOTSTRAP_N,
+    NOT_RUN,
+    NOT_TESTABLE,
+    REPRODUCED,
+    Ruling,
+)
 from .verdicts import VERDICTS as VERDICTS  # re-exported: the verdicts a claim can carry
 
 #: The kinds of row: a claim of the paper, a check that follows from the setup (an
@@ -160,7 +168,10 @@ class Claim(NamedTuple):
     def judged_quick(self) -> Claim:
         """This claim as a ``--quick`` run gives it: marked quick, and ``not testable``
         (n too small) below :data:`~constrained_servo.studies.verdicts.MIN_BOOTSTRAP_N`
-        units, where its interval is no basis for a verdict."""
+        units, where its interval is no basis for a verdict. A row that did not run stays
+        as it is."""
+        if self.verdict == NOT_RUN:
+            return self
         if self.n is not None and self.n < MIN_BOOTSTRAP_N and self.verdict != NOT_TESTABLE:
             return self._replace(
                 verdict=NOT_TESTABLE,

@@ -269,7 +269,7 @@ def forest_figure(claims: Sequence[tuple[str, Claim]]) -> tuple[bytes, int] | No
     fig.suptitle("Every numeric row: the measured interval against the value it was judged by")
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
+    fig.savefig(buf, format="png", dpi=80, bbox_inches="tight")
     plt.close(fig)
     return compact_png(buf.getvalue()), len(ratio) + len(diff)
 

@@ -40,14 +40,14 @@ from .verdicts import MIN_BOOTSTRAP_N, NOT_RUN, STATES
 SIZES: dict[str, tuple[list[str], list[str]]] = {
     "mono-vs-stereo": (
         ["--sweep-positions", "20"],
-        ["--positions", "20", "--no-sweep", "--steps", "40"],
+        ["--quick", "--positions", "20", "--no-sweep", "--steps", "40"],
     ),
-    "smoothness": (["--positions", "30"], ["--positions", "3", "--steps", "60"]),
+    "smoothness": (["--positions", "30"], ["--quick", "--positions", "3", "--steps", "60"]),
     "constrained-vs-stacked": (
         ["--positions", "30"],
-        ["--positions", "20", "--steps", "40", "--large-noise", "2"],
+        ["--quick", "--positions", "20", "--steps", "40", "--large-noise", "2"],
     ),
-    "closed-form-vs-qp": ([], ["--steps", "150"]),
+    "closed-form-vs-qp": ([], ["--quick", "--positions", "10", "--steps", "150"]),
     "calibration": ([], ["--quick"]),
     "latency": ([], ["--quick"]),
     "under-constrained": ([], ["--quick", "--positions", "1", "--steps", "60"]),
@@ -165,6 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     summaries, unreadable = load_summaries(out, [n for n in names if n not in failed])
     unreadable.update({n: f"failed: {why}" for n, why in failed.items()})
     claims = collect_claims(summaries, unreadable, list(SIZES))
+    if args.quick:  # every row of a quick suite, whatever its study's own flag says
+        claims = [(n, c.judged_quick()) for n, c in claims]
     write_index(out, summaries, claims, timings, clock.elapsed, quick=args.quick)
     write_html(out, summaries, claims, timings, quick=args.quick)
     board = ", ".join(f"{v} {k}" for v, k in verdict_counts(claims).items() if k)
@@ -190,6 +192,8 @@ def rebuild(out: Path, names: Sequence[str]) -> int:
         t = s.get("timing_s", {})
         timings[n] = float(t.get("total", float("nan"))) if isinstance(t, dict) else float("nan")
     claims = collect_claims(summaries, unreadable, list(SIZES))
+    if quick:
+        claims = [(n, c.judged_quick()) for n, c in claims]
     total = sum(v for v in timings.values() if v == v)
     write_index(out, summaries, claims, timings, total, quick=quick)
     write_html(out, summaries, claims, timings, quick=quick)
