@@ -70,7 +70,8 @@ def test_claims_are_ruled_with_their_sample_size(summary):
     cs = claims(summary)
     assert len(cs) == 3
     assert all(c.verdict in VERDICTS and c.n == 3 for c in cs)
-    assert cs[0].verdict == "reproduced" and "TOST" in cs[0].evidence
+    # true by construction with the exact F: a check, never "reproduced"
+    assert cs[0].verdict == "check" and cs[0].kind == "check" and "TOST" in cs[0].evidence
     assert cs[1].verdict == "check" and "predicted 0" in cs[1].evidence
     assert summary["claims"][0]["n"] == 3
 
@@ -108,7 +109,7 @@ def test_a_tiny_consistent_gap_is_equivalence_not_a_difference():
     ec = es + rng.normal(3e-9, 1e-9, 30)  # 3e-6 mm
     # the old sentence called this gap significant
     assert compare_sentence("c", "s", difference_ci(ec, es), "e").significant
-    assert claims(_summary(_variant(es, ec)))[0].verdict == "reproduced"
+    assert claims(_summary(_variant(es, ec)))[0].verdict == "check"
 
 
 def test_a_small_maximum_is_not_enough_for_equivalence():
@@ -131,9 +132,11 @@ def test_the_goal_correction_needs_a_benefit_beyond_the_margin():
     raw = _variant(es, es)
     tiny = _variant(es - 1.6e-7, es - rng.normal(1.6e-7, 1e-8, 20), goal_sampson_rms_px=0.0)
     c = claims(_summary(raw, tiny))[-1]
-    assert "a priori correction" in c.claim and c.verdict == "contradicted" and c.n == 20
+    # J^T G^T = 0: no practical effect is the identity holding, a check (not "contradicted")
+    assert "a priori correction" in c.claim and c.verdict == "check" and c.n == 20
+    assert "J^T G^T = 0" in c.why and "smaller than the margin" in c.evidence
     big = _variant(es - 1e-3, es - rng.normal(1e-3, 1e-4, 20), goal_sampson_rms_px=0.0)
-    assert claims(_summary(raw, big))[-1].verdict == "reproduced qualitatively"
+    assert claims(_summary(raw, big))[-1].verdict == "check failed"
 
 
 @pytest.mark.parametrize("margin", ["0", "-1e-4"])

@@ -276,7 +276,9 @@ def test_the_per_camera_bias_scales_the_right_law_only(small_study):
     assert _claim(s, "With the right goal error").verdict == "check"
     bad = json.loads(json.dumps(s))
     bad["bias"]["right_over_left"], bad["bias"]["right_over_left_ci95"] = 0.6, [0.5, 0.7]
-    assert _claim(bad, "With a worse right camera").verdict == "contradicted"
+    # linear propagation makes it so: a check, failed when right / left does not follow
+    assert _claim(s, "With a worse right camera").kind == "check"
+    assert _claim(bad, "With a worse right camera").verdict == "check failed"
 
 
 def test_crafted_summaries_contradict_the_value_claims(small_study):
@@ -287,8 +289,13 @@ def test_crafted_summaries_contradict_the_value_claims(small_study):
         [0.7, 0.9],
     )
     assert _claim(bad, "Stereo is about 2.3").verdict == "contradicted"
-    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [3.5, 4.1]  # inside [2.13, 5.93]
-    assert _claim(bad, "Variance of the 3-D error left").verdict == "reproduced"
+    # the variance ratio is checked against the squared mean ratio (no independent claim)
+    m = bad["ratios_to_stereo"]["left"]["mean_ratio"] ** 2
+    bad["ratios_to_stereo"]["left"]["var_ratio"] = m
+    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [0.9 * m, 1.1 * m]
+    assert _claim(bad, "Variance of the 3-D error left").verdict == "check"
+    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [2.0 * m, 2.2 * m]
+    assert _claim(bad, "Variance of the 3-D error left").verdict == "check failed"
     bad["isotropy"]["stereo"]["eig_ratio_max_min_ci95"] = [1.2, 2.5]
     assert (
         _claim(

@@ -64,7 +64,8 @@ def test_stacked_qp_with_tasks_is_the_control(summary):
     assert ranks_.verdict == "check" and "rank J^T J (stacked) 3" in ranks_.evidence
     assert filled.verdict == "reproduced qualitatively" and filled.n == 2
     # the old verdict credited the constrained form with the QP's success ("reproduced")
-    assert needs.verdict == "contradicted" and needs.n == 2
+    # ... and no advantage of the constrained form is the identity P J = J holding: a check
+    assert needs.verdict == "check" and needs.kind == "check" and needs.n == 2
 
 
 def _crafted(constrained_tasks, stacked_tasks, free, rank=(3, 5)):
@@ -91,9 +92,9 @@ def test_an_advantage_of_the_constrained_form_needs_a_gap_beyond_the_tolerance()
     rng = np.random.default_rng(0)
     free = rng.uniform(0.1, 0.3, 10)
     good = rng.uniform(0, 1e-5, 10)
-    assert claims(_crafted(good, good + 1e-7, free))[2].verdict == "contradicted"
+    # P J = J: no advantage is the identity holding (a check); an advantage fails it
+    assert claims(_crafted(good, good + 1e-7, free))[2].verdict == "check"
     assert (
-        claims(_crafted(good, good + rng.uniform(0.05, 0.1, 10), free))[2].verdict
-        == "reproduced qualitatively"
+        claims(_crafted(good, good + rng.uniform(0.05, 0.1, 10), free))[2].verdict == "check failed"
     )
     assert claims(_crafted(good, good, free, rank=(3, 4)))[0].verdict == "check failed"
