@@ -242,7 +242,7 @@ def test_summary_carries_every_claim_with_its_sample_size(small_study):
         assert hits, start
         for c in hits:
             assert isinstance(c["n"], int) and c["n"] >= 3, c
-    assert "The paper's claims tested here" in (out / "report.md").read_text()
+    assert "Claims, checks and own results tested here" in (out / "report.md").read_text()
     assert s["bias"]["positions"] == 8 and s["bias"]["factor"] == 2.0
 
 
@@ -357,8 +357,9 @@ def test_the_quick_run_of_study_all_carries_the_claims_with_n(tmp_path):
     )
     s = json.loads((out / "summary.json").read_text())
     assert len(s["claims"]) == 17
-    assert all(isinstance(c["n"], int) and c["n"] >= 4 for c in s["claims"])
-    assert s["sweep"] == {} and s["bias"]["positions"] == 4
+    # 20 positions: enough for the quick suite to judge (n >= 20, not "n too small")
+    assert all(isinstance(c["n"], int) and c["n"] >= 20 for c in s["claims"])
+    assert s["sweep"] == {} and s["bias"]["positions"] == 20 and s["quick"]
 
 
 def _position_errors(seed, n=99):
