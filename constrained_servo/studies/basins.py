@@ -840,7 +840,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
             "basins_reached.png",
             "Fraction of pairs reaching the goal against the "
             "displacement, per law, one panel per displacement kind and Jacobian "
-            "(95 % Wilson intervals)",
+            "(95 % Wilson intervals). Look at where each law's curve falls below 1 and "
+            "whether stereo's stays above the monocular ones",
         )
     w = s["weak"]
     if w["cells"] and w["correspondences"]:

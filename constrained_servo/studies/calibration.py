@@ -579,7 +579,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
             logy=True,
         ),
         "calibration_error_3d.png",
-        "3-D error at convergence against each calibration error",
+        "3-D error at convergence against each calibration error, per law. Look at how "
+        "fast each law's error grows with the error level, and where stereo crosses mono",
     )
     rep.figure(
         ci_figures.curves_with_ci(
@@ -587,7 +588,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[CalibrationOutcome], r
         ),
         "calibration_gj.png",
         "|G J| / |J| at the start and the mean relative screw difference "
-        "between the constrained and stacked laws",
+        "between the constrained and stacked laws: the laws differ only where |G J| / |J| "
+        "leaves zero (an F not consistent with J)",
     )
 
 

@@ -352,7 +352,12 @@ def report(
         "mean final 3-D error [m]",
         "final error per case and law",
     )
-    rep.figure(fig, "final_error.png", "Mean final 3-D error per case and law")
+    rep.figure(
+        fig,
+        "final_error.png",
+        "Mean final 3-D error per case and law: with no limit active the QP and the "
+        "closed form should give the same bar",
+    )
     fig = figures.grouped_bars(
         {
             case: [c["laws"][n]["median_step_time_ms"] for n in names]
@@ -363,7 +368,11 @@ def report(
         "time per control cycle",
         log=False,
     )
-    rep.figure(fig, "step_time.png", "Time per control cycle")
+    rep.figure(
+        fig,
+        "step_time.png",
+        "Time per control cycle per law: look at the QP's cost against the closed form's",
+    )
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- {k}: {v}" for k, v in summary["failures"].items()))

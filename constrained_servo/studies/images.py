@@ -1108,7 +1108,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
         rep.figure(
             _per_position_figure(det, s),
             "images_errors_per_position.png",
-            "Mean 3-D error per rig position and law (detected features; outliers circled)",
+            "Mean 3-D error per rig position and law (detected features; outliers circled): "
+            "look for positions where stereo is not the lowest",
         )
     ex = next((r for r in results if r.traces and r.condition == "estimated"), None)
     if ex is not None and ex.traces:
@@ -1120,7 +1121,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
             ),
             "images_screws_estimated.png",
             "Screws with the pose re-estimated from the "
-            "detected tags (left, right, stereo), run to the cap",
+            "detected tags (left, right, stereo), run to the cap: look for monocular spikes "
+            "(pose flips) that stereo lacks",
         )
     ex = next((r for r in results if r.traces and r.condition == "detected"), None)
     if ex is not None and ex.traces:

@@ -459,7 +459,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
         ),
         "latency_settling_overshoot.png",
         "Settling time and overshoot against latency "
-        "per camera rate, with and without prediction (stereo law)",
+        "per camera rate, with and without prediction (stereo law): look at how both grow "
+        "with latency and how much prediction takes back",
     )
     rep.heading("Largest stable gain")
     rep.table(
@@ -511,7 +512,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[LatencyOutcome], rep: 
             logy=True,
         ),
         "latency_stable_gain.png",
-        "Largest stable gain against latency, measured and theory",
+        "Largest stable gain against latency, measured (points, 95 % intervals) and the "
+        "theory pi / (2 tau) (line): look at whether the points follow the line",
     )
 
 

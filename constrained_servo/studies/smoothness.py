@@ -413,7 +413,8 @@ def report(ctx: Context, summary: dict[str, Any], results: list[Any], rep: Repor
                 f"screws at rig position {example.position} (Figure 8): left, right, stereo",
             ),
             "fig8_screws.png",
-            "Figure 8: kinematic screws, re-estimated Jacobian",
+            "Figure 8: kinematic screws with the re-estimated Jacobian, one row per law. Look "
+            "for sharp isolated spikes in the monocular rows that the stereo row lacks",
         )
         rig = all_tasks[example.position].trial.rig
         estimated = {law: t for law, t in example.traces.items() if law in LAWS}
