@@ -59,7 +59,7 @@ from ..robot.setup import RobotSetup
 from . import ci_figures
 from . import verdicts as vd
 from .common import robot
-from .framework import Claim, Context, Option, declare
+from .framework import OWN, Claim, Context, Option, declare
 from .outcomes import Outcome
 from .report import Report
 
@@ -849,7 +849,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
             "basins_reached.png",
             "Fraction of pairs reaching the goal against the "
             "displacement, per law, one panel per displacement kind and Jacobian "
-            "(95 % Wilson intervals)",
+            "(95 % Wilson intervals). Look at where each law's curve falls below 1 and "
+            "whether stereo's stays above the monocular ones",
         )
     w = s["weak"]
     if w["cells"] and w["correspondences"]:
@@ -998,6 +999,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "not testable",
                 "no current-Jacobian runs of the mono and stereo laws on the same pairs",
                 0,
+                section="1 (implied)",
+                figure="basins_reached.png",
             )
         ]
     out = [
@@ -1006,6 +1009,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             ruling,
             f"current J, paired by start/goal pair, pooled over the levels: {said}; Newcombe "
             f"paired interval (method 10); practical margin {REACHED_MARGIN:g}",
+            section="1 (implied)",
+            figure="basins_reached.png",
         )
     ]
     w = s.get("weak", {})
@@ -1021,6 +1026,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"from weak calibration (J {jac})",
                 r,
                 f"practical margin {1e3 * margin:g} mm; n: pairs over the levels",
+                kind=OWN,
+                section="eqs. 4, 9",
+                figure="basins_reached.png",
             )
         )
     return out

@@ -27,7 +27,7 @@ from ..exceptions import BackendNotInstalledError, ConstrainedServoError
 from . import figures, stats
 from . import verdicts as vd
 from .common import STUDY_GAIN, robot
-from .framework import Claim, Context, Option, declare, steps_option
+from .framework import OWN, Claim, Context, Option, declare, steps_option
 from .loop import servo
 from .mono_vs_stereo import DEFAULT_GEOMETRY
 from .report import Report
@@ -285,6 +285,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             "equals the closed form (the same task)",
             equality(s),
             f"final 3-D error qp - closed-form, margin {1e3 * s['equivalence_margin_m']:g} mm",
+            kind=OWN,
+            figure="final_error.png",
         )
     ]
 
@@ -349,7 +351,12 @@ def report(
         "mean final 3-D error [m]",
         "final error per case and law",
     )
-    rep.figure(fig, "final_error.png", "Mean final 3-D error per case and law")
+    rep.figure(
+        fig,
+        "final_error.png",
+        "Mean final 3-D error per case and law: with no limit active the QP and the "
+        "closed form should give the same bar",
+    )
     fig = figures.grouped_bars(
         {
             case: [c["laws"][n]["median_step_time_ms"] for n in names]
@@ -360,7 +367,11 @@ def report(
         "time per control cycle",
         log=False,
     )
-    rep.figure(fig, "step_time.png", "Time per control cycle")
+    rep.figure(
+        fig,
+        "step_time.png",
+        "Time per control cycle per law: look at the QP's cost against the closed form's",
+    )
     if summary["failures"]:
         rep.heading("Failures")
         rep.text("\n".join(f"- {k}: {v}" for k, v in summary["failures"].items()))

@@ -48,8 +48,8 @@ from ..robot.kinematics import KinematicState
 from ..vision import BACKENDS
 from . import figures, stats
 from .common import robot
-from .framework import Claim, Context, Option, declare
-from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO
+from .framework import CHECK_KIND, Claim, Context, Option, declare
+from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO, paper_ratio_text
 from .outcomes import SETTLING_OUTCOMES, Outcome, classify
 from .report import Report
 from .rigs import generate_rigs, with_rig
@@ -1101,7 +1101,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
         rep.figure(
             _per_position_figure(det, s),
             "images_errors_per_position.png",
-            "Mean 3-D error per rig position and law (detected features; outliers circled)",
+            "Mean 3-D error per rig position and law (detected features; outliers circled): "
+            "look for positions where stereo is not the lowest",
         )
     ex = next((r for r in results if r.traces and r.condition == "estimated"), None)
     if ex is not None and ex.traces:
@@ -1113,7 +1114,8 @@ def report(ctx: Context, s: dict[str, Any], results: list[ImageOutcome], rep: Re
             ),
             "images_screws_estimated.png",
             "Screws with the pose re-estimated from the "
-            "detected tags (left, right, stereo), run to the cap",
+            "detected tags (left, right, stereo), run to the cap: look for monocular spikes "
+            "(pose flips) that stereo lacks",
         )
     ex = next((r for r in results if r.traces and r.condition == "detected"), None)
     if ex is not None and ex.traces:
@@ -1207,6 +1209,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"({CONDITIONS[key]})",
                 ruling,
                 more,
+                section="5.2.3",
+                paper=paper_ratio_text("mono"),
+                figure="images_errors_per_position.png",
             )
         )
     acc = s["conditions"]["detected"]
@@ -1223,6 +1228,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 ruling,
                 "the rendering has no per-camera lighting bias; a difference "
                 "comes from the rig geometry",
+                section="5.2.3",
+                paper=paper_ratio_text("right", "left"),
+                figure="images_errors_per_position.png",
             )
         )
     for key, acc in s["conditions"].items():
@@ -1239,6 +1247,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"{PAPER['mono'][1] / PAPER['stereo'][1]:.1f}x; "
                 f"{CONDITIONS[key]})",
                 ruling,
+                section="5.2.3",
+                paper=f"{PAPER['mono'][1] / PAPER['stereo'][1]:.2f}",
+                figure="images_errors_per_position.png",
             )
         )
     pap = s["conditions"]["paper"]
@@ -1263,6 +1274,10 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "Under the paper's error model the 2-D error at convergence is "
                 "larger for stereo than for one camera",
                 ruling,
+                kind=CHECK_KIND,
+                section="5.2.2",
+                why="least squares on s* with i.i.d. error: more equations per DOF, a larger "
+                "residual, by the predicted ratio",
             )
         )
     sm = s["extras"].get("estimated")
@@ -1288,6 +1303,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "With the pose re-estimated from detected features, monocular "
                 "screws show sharp peaks, stereo ones do not",
                 ruling,
+                section="5.2.4",
+                paper="peaks (no number)",
+                figure="images_screws_estimated.png",
             )
         )
     return out

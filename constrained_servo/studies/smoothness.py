@@ -413,7 +413,8 @@ def report(ctx: Context, summary: dict[str, Any], results: list[Any], rep: Repor
                 f"screws at rig position {example.position} (Figure 8): left, right, stereo",
             ),
             "fig8_screws.png",
-            "Figure 8: kinematic screws, re-estimated Jacobian",
+            "Figure 8: kinematic screws with the re-estimated Jacobian, one row per law. Look "
+            "for sharp isolated spikes in the monocular rows that the stereo row lacks",
         )
         rig = all_tasks[example.position].trial.rig
         estimated = {law: t for law, t in example.traces.items() if law in LAWS}
@@ -567,6 +568,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 digits=2,
             ),
             f"peaks per run: {peaks}",
+            section="5.2.4",
+            paper="peaks (no number)",
+            figure="fig8_screws.png",
         )
     ]
     out.append(
@@ -584,6 +588,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             f"mono {stats.cell(s, 'deviation_mono_px')} px, stereo "
             f"{laws['stereo']['image_deviation_left_px']:.3g} (left image) / "
             f"{laws['stereo']['image_deviation_right_px']:.3g} (right) px; re-estimated Jacobian",
+            section="5.2.1, Fig. 4",
+            paper="straight (no number)",
+            figure="fig4_image_trajectories_estimated.png",
         )
     )
     if "peaks_mono_exact_over_estimated" in s:
@@ -606,6 +613,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "Jacobian mono - stereo "
                 f"{stats.cell(s, 'peaks_mono_exact_minus_stereo_exact', 2)} peaks; exact-J peaks "
                 + ", ".join(f"{law} {ctl[law]['mean_peaks']:.2g}" for law in LAWS),
+                section="5.2.4",
+                paper="pose flips (no number)",
+                figure="fig8_screws.png",
             )
         )
     return out

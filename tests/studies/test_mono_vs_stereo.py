@@ -242,7 +242,7 @@ def test_summary_carries_every_claim_with_its_sample_size(small_study):
         assert hits, start
         for c in hits:
             assert isinstance(c["n"], int) and c["n"] >= 3, c
-    assert "The paper's claims tested here" in (out / "report.md").read_text()
+    assert "Claims, checks and own results tested here" in (out / "report.md").read_text()
     assert s["bias"]["positions"] == 8 and s["bias"]["factor"] == 2.0
 
 
@@ -276,7 +276,9 @@ def test_the_per_camera_bias_scales_the_right_law_only(small_study):
     assert _claim(s, "With the right goal error").verdict == "check"
     bad = json.loads(json.dumps(s))
     bad["bias"]["right_over_left"], bad["bias"]["right_over_left_ci95"] = 0.6, [0.5, 0.7]
-    assert _claim(bad, "With a worse right camera").verdict == "contradicted"
+    # linear propagation makes it so: a check, failed when right / left does not follow
+    assert _claim(s, "With a worse right camera").kind == "check"
+    assert _claim(bad, "With a worse right camera").verdict == "check failed"
 
 
 def test_crafted_summaries_contradict_the_value_claims(small_study):
@@ -287,8 +289,13 @@ def test_crafted_summaries_contradict_the_value_claims(small_study):
         [0.7, 0.9],
     )
     assert _claim(bad, "Stereo is about 2.3").verdict == "contradicted"
-    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [3.5, 4.1]  # inside [2.13, 5.93]
-    assert _claim(bad, "Variance of the 3-D error left").verdict == "reproduced"
+    # the variance ratio is checked against the squared mean ratio (no independent claim)
+    m = bad["ratios_to_stereo"]["left"]["mean_ratio"] ** 2
+    bad["ratios_to_stereo"]["left"]["var_ratio"] = m
+    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [0.9 * m, 1.1 * m]
+    assert _claim(bad, "Variance of the 3-D error left").verdict == "check"
+    bad["ratios_to_stereo"]["left"]["var_ratio_ci95"] = [2.0 * m, 2.2 * m]
+    assert _claim(bad, "Variance of the 3-D error left").verdict == "check failed"
     bad["isotropy"]["stereo"]["eig_ratio_max_min_ci95"] = [1.2, 2.5]
     assert (
         _claim(
@@ -350,8 +357,9 @@ def test_the_quick_run_of_study_all_carries_the_claims_with_n(tmp_path):
     )
     s = json.loads((out / "summary.json").read_text())
     assert len(s["claims"]) == 17
-    assert all(isinstance(c["n"], int) and c["n"] >= 4 for c in s["claims"])
-    assert s["sweep"] == {} and s["bias"]["positions"] == 4
+    # 20 positions: enough for the quick suite to judge (n >= 20, not "n too small")
+    assert all(isinstance(c["n"], int) and c["n"] >= 20 for c in s["claims"])
+    assert s["sweep"] == {} and s["bias"]["positions"] == 20 and s["quick"]
 
 
 def _position_errors(seed, n=99):
