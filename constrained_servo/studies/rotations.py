@@ -761,6 +761,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                     f"{claim1}, monocular J {jac}",
                     vd.combine(rulings),
                     f"paired by start/goal pair; practical margin {s['margin']:g}",
+                    section="1 (introduction)",
+                    paper="stereo avoids the 180 deg singularity",
+                    figure="rotations_reached.png",
                 )
             )
     large = [
@@ -805,6 +808,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             f"retreat: the plate centre's largest motion away from the left camera along "
             f"its line of sight; runs stop at {RETREAT_STOP_M:g} m (a censored lower bound); "
             f"practical margin {1e3 * s['retreat_margin_m']:g} mm",
+            section="1 (introduction)",
+            paper="no retreat with stereo",
+            figure="rotations_retreat.png",
         )
     )
     return out

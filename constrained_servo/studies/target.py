@@ -62,7 +62,7 @@ from ..servo import TargetGoalSource
 from . import stats as st
 from . import verdicts as vd
 from .common import robot
-from .framework import Claim, Context, Option, declare
+from .framework import OWN, Claim, Context, Option, declare
 from .report import Report
 
 FloatArray = NDArray[np.float64]
@@ -734,6 +734,9 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "a stereo rig requires less strict calibration (introduction): the fixed goal "
                 "taught through the true cameras is reached despite rig errors",
                 calibration_ruling(s),
+                section="1 (introduction)",
+                paper="less strict calibration",
+                figure="calibration.png",
             )
         )
         out.append(
@@ -741,6 +744,8 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "endpoint closed loop (Hager 1997): calibration errors cancel as the goal "
                 "approaches the target seen through the same cameras",
                 endpoint_ruling(s),
+                kind=OWN,
+                figure="calibration.png",
             )
         )
     if "static" in s:
@@ -748,6 +753,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             Claim.ruled(
                 "a goal recomputed every frame (live) is as good as one fixed at the first (once)",
                 live_once_ruling(s),
+                kind=OWN,
             )
         )
     if "moving" in s:
@@ -755,6 +761,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             Claim.ruled(
                 "a target moving at v lags by v/g; feed-forward removes most of it",
                 lag_ruling(s),
+                kind=OWN,
             )
         )
     for law in [k for k in s.get("epipolar", {}) if k in EPIPOLAR_LAWS]:
@@ -763,6 +770,7 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 "correcting s* onto the epipolar constraint (section 4) helps when s* is noisy "
                 f"every frame ({LAW_TEXT[law]})",
                 epipolar_ruling(s, law),
+                section="4",
             )
         )
     return out
