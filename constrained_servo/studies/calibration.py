@@ -1082,7 +1082,7 @@ STUDY = declare(
                 f"--{kind}-levels",
                 str,
                 ",".join(f"{v:g}" for v in lv),
-                f"pipeline part: {label} levels, comma-separated [{unit}]",
+                f"pipeline part: {label} levels, comma-separated [{unit.replace('%', '%%')}]",
                 quick=f"{max(lv):g}",
             )
             for kind, (label, unit, lv, _) in cp.PIPELINE_KINDS.items()

@@ -78,7 +78,7 @@ def test_compiled_errors(panda):
 
 
 def test_compiled_degenerate_rig_raises():
-    from test_epipolar import degenerate_features, degenerate_rig
+    from degenerate_rigs import degenerate_features, degenerate_rig
 
     rig = degenerate_rig()
     from constrained_servo import load_robot
