@@ -20,7 +20,9 @@ def test_a_replay_that_played_to_the_end_reads_its_end(tmp_path):
     from constrained_servo.viz.browser import page_dom
 
     setup = load_robot("panda")
-    tr = simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 20)
+    # 5 steps (0.1 s): headless Chromium's virtual time issues animation frames only while it
+    # spends real time, a few hundred virtual ms of them, so a longer run may stop mid-play
+    tr = simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), 5)
     replay = build_replay(setup, {"constrained": tr}, meshes=None)
     page = tmp_path / "replay.html"
     page.write_text(
@@ -32,7 +34,7 @@ def test_a_replay_that_played_to_the_end_reads_its_end(tmp_path):
             duration=replay.duration,
         )
     )
-    # played (no #t=), for much longer than its 0.4 s: meshcat rewinds its actions at the end
+    # played (no #t=), for much longer than its 0.1 s: meshcat rewinds its actions at the end
     dom = page_dom(page, at=None, settle_ms=3000)
     readout = re.search(r'<div id="cs-time"[^>]*>([^<]*)</div>', dom).group(1)
     assert readout == f"t = {replay.duration:.2f} s / {replay.duration:.2f} s", readout

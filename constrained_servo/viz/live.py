@@ -26,9 +26,9 @@ from ..exceptions import InvalidInputError, ViewerError
 from ..loops.simulation import Scenario
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
-from ._meshcat import Animation, meshcat
+from ._meshcat import meshcat
 from ._server import start_loopback_server
-from .replay import frame_indices
+from .replay import frame_indices, sample_animation
 from .scene import ROOT, SceneBuilder, law_colors
 
 #: Host names accepted for the meshcat server: the loopback interface only.
@@ -203,10 +203,9 @@ class LiveViewer:
         if self._closed:
             return
         self._show(redraw=True)
-        idx, fps = frame_indices(len(self.q), self.dt)
-        anim = Animation(default_framerate=fps)
-        for frame, k in enumerate(idx):
-            with anim.at_frame(self.vis, frame) as fv:
+        anim = sample_animation(self.dt)
+        for k in frame_indices(len(self.q), self.dt):
+            with anim.at_frame(self.vis, int(k)) as fv:
                 for path, T in self._transforms(int(k)).items():
                     fv[path].set_transform(T)
         self.vis.set_animation(anim, play=False, repetitions=1)

@@ -87,10 +87,13 @@ def primary_law(traces: Mapping[str, Trace]) -> str:
     return "constrained" if "constrained" in traces else list(traces)[-1]
 
 
-def frame_indices(n_samples: int, dt: float, fps: float = REPLAY_FPS) -> tuple[np.ndarray, float]:
-    """Sample indices of a run of ``n_samples`` samples every ``dt`` [s], and the replay fps [1/s].
+def frame_indices(n_samples: int, dt: float, fps: float = REPLAY_FPS) -> np.ndarray:
+    """Indices of the samples a replay of about ``fps`` [1/s] shows, of a run of ``n_samples``
+    samples every ``dt`` [s].
 
-    The last sample is always included so the replay ends on the final state.
+    The last sample is always included so the replay ends on the final state. Key them at their
+    sample times (:func:`sample_animation`), not at a uniform frame rate: the last step may be
+    shorter than the others.
     """
     if n_samples < 1 or not dt > 0 or not fps > 0:
         raise InvalidInputError(
@@ -100,7 +103,12 @@ def frame_indices(n_samples: int, dt: float, fps: float = REPLAY_FPS) -> tuple[n
     idx = np.arange(0, n_samples, stride)
     if idx[-1] != n_samples - 1:
         idx = np.append(idx, n_samples - 1)
-    return idx, 1.0 / (dt * stride)
+    return idx
+
+
+def sample_animation(dt: float) -> Animation:
+    """A meshcat animation whose frame ``k`` is the run's sample ``k``, at ``k dt`` [s]."""
+    return Animation(default_framerate=1.0 / dt)
 
 
 def legend_html(traces: Mapping[str, Trace], colors: Mapping[str, int], robot_law: str) -> str:
@@ -163,16 +171,15 @@ def build_replay(
     scene.hide_grid()
 
     n = max(len(tr.q) for tr in traces.values())
-    idx, anim_fps = frame_indices(n, main.dt, fps)
-    anim = Animation(default_framerate=anim_fps)
-    for frame, k in enumerate(idx):
+    anim = sample_animation(main.dt)
+    for k in frame_indices(n, main.dt, fps):
         transforms = scene.robot_transforms(main.q[min(k, len(main.q) - 1)])
         if track is not None:
             transforms[TARGET_NODE] = pose_matrix(track[min(k, len(track) - 1)])
         for name, tr in traces.items():
             j = min(k, len(tr.q) - 1)
             transforms.update(scene.law_transforms(name, tr.points_world[j], tr.features[j]))
-        with anim.at_frame(vis, frame) as fv:
+        with anim.at_frame(vis, int(k)) as fv:
             for path, T in transforms.items():
                 fv[path].set_transform(T)
     vis.set_animation(anim, play=True, repetitions=1)

@@ -132,9 +132,25 @@ def test_law_colors_are_distinct():
 
 
 def test_frame_indices_keep_the_last_sample():
-    idx, fps = frame_indices(401, 0.02, 25.0)
+    idx = frame_indices(401, 0.02, 25.0)
     assert idx[0] == 0 and idx[-1] == 400 and np.all(np.diff(idx) == 2)
-    assert fps == pytest.approx(25.0)
+    assert list(frame_indices(6, 0.02, 25.0)) == [0, 2, 4, 5]
+
+
+@pytest.mark.parametrize("steps", [5, 20])
+def test_replay_keys_each_frame_at_its_sample_time(steps):
+    """A run of 5 steps at 25 fps shows samples 0, 2, 4, 5: the last one is 0.02 s after the
+    one before, so its keyframe must sit at 0.10 s, not at a uniform 3 frames / 25 fps."""
+    setup = load_robot("panda")
+    tr = simulate(Scenario.from_setup(setup), make_controller(setup, "constrained"), steps)
+    replay = build_replay(setup, {"constrained": tr}, meshes=None)
+    clips = _decode(replay.window.animation)["animations"]
+    assert clips
+    for clip in clips:
+        c = clip["clip"]
+        times = [key["time"] / c["fps"] for key in c["tracks"][0]["keys"]]
+        assert times[-1] == pytest.approx(replay.duration)
+        assert times[-2] == pytest.approx(replay.duration - 0.02 * (1 + (steps % 2 == 0)))
 
 
 def test_primary_law():
