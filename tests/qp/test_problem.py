@@ -150,10 +150,11 @@ def test_unknown_task_and_backend_names(panda):
         make_backend("daqp:fast")
 
 
-def test_missing_backend_says_what_to_install(monkeypatch):
-    monkeypatch.setitem(sys.modules, "casadi", None)  # import casadi -> ImportError
-    with pytest.raises(BackendNotInstalledError, match="pip install casadi"):
-        make_backend("casadi")
-    monkeypatch.setitem(sys.modules, "daqp", None)
-    with pytest.raises(BackendNotInstalledError, match="pip install daqp"):
-        make_backend("daqp")
+@pytest.mark.parametrize("name", ["casadi", "daqp", "osqp", "proxsuite", "qpsolvers"])
+def test_missing_backend_says_what_to_install(monkeypatch, name):
+    from constrained_servo.qp.backends import registry
+
+    monkeypatch.setitem(sys.modules, name, None)  # import NAME -> ImportError
+    with pytest.raises(BackendNotInstalledError, match=f"pip install {name}$"):
+        make_backend(name)
+    assert registry()[name].variants() == []

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar, NamedTuple
 
 from ..._types import FloatArray
-from ...exceptions import InfeasibleProblemError, SolverError
+from ...exceptions import BackendNotInstalledError, InfeasibleProblemError, SolverError
 from ..problem import QPProblem
 
 
@@ -47,6 +48,8 @@ class QPBackend(ABC):
     """
 
     name: ClassVar[str]
+    package: ClassVar[str | None] = None
+    """The Python package the backend needs, imported when it is used (None: none)."""
     default_solver: ClassVar[str | None] = None
     default_max_iter: ClassVar[int] = 1000
     """Iteration cap when the budget gives none (always finite: no solve may run unbounded)."""
@@ -88,8 +91,27 @@ class QPBackend(ABC):
         """Forget persistent state (warm start, factorisations)."""
 
     @classmethod
+    def load(cls) -> Any:
+        """The backend's package (None if it needs none).
+
+        Raises:
+            BackendNotInstalledError: the package is missing (the message says what to
+                pip install).
+        """
+        return None if cls.package is None else import_package(cls.name, cls.package)
+
+    @classmethod
     def variants(cls) -> list[str]:
         """Full specs of this backend usable here (empty if its package is missing)."""
+        try:
+            package = cls.load()
+        except BackendNotInstalledError:
+            return []
+        return cls._variants(package)
+
+    @classmethod
+    def _variants(cls, package: Any) -> list[str]:
+        """The specs usable with the loaded package (backends with sub-solvers list them)."""
         return [cls.name]
 
     def _fail(self, status: str, infeasible: bool) -> SolverError:
@@ -109,6 +131,20 @@ def register(cls: type[QPBackend]) -> type[QPBackend]:
 def registry() -> Mapping[str, type[QPBackend]]:
     """Registered backends by name."""
     return _REGISTRY
+
+
+def import_package(backend: str, module: str) -> Any:
+    """Import the package ``module`` that QP backend ``backend`` needs.
+
+    Raises:
+        BackendNotInstalledError: it is missing; the message says what to pip install.
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise BackendNotInstalledError(
+            f"QP backend {backend!r} needs the {module} package: pip install {module}"
+        ) from e
 
 
 def looks_infeasible(status: object) -> bool:

@@ -39,16 +39,6 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
 }
 
 
-def _casadi() -> Any:
-    try:
-        import casadi
-    except ImportError as e:
-        raise BackendNotInstalledError(
-            "QP backend 'casadi' needs the casadi package: pip install casadi"
-        ) from e
-    return casadi
-
-
 def _merge(*dicts: Mapping[str, Any]) -> dict[str, Any]:
     """Merge option dicts, one level deep for nested solver options (``{"osqp": {...}}``)."""
     out: dict[str, Any] = {}
@@ -66,6 +56,7 @@ class CasadiBackend(QPBackend):
     """Backend ``casadi[:PLUGIN]`` (default plugin osqp)."""
 
     name = "casadi"
+    package = "casadi"
     default_solver = "osqp"
 
     def __init__(
@@ -75,7 +66,7 @@ class CasadiBackend(QPBackend):
         budget: SolveBudget | None = None,
     ) -> None:
         super().__init__(solver, settings, budget)
-        self._ca = _casadi()
+        self._ca = self.load()
         if not self._has(self.solver):
             have = [p for p in PLUGINS if self._has(p)]
             raise BackendNotInstalledError(
@@ -106,11 +97,7 @@ class CasadiBackend(QPBackend):
             return False
 
     @classmethod
-    def variants(cls) -> list[str]:
-        try:
-            ca = _casadi()
-        except BackendNotInstalledError:
-            return []
+    def _variants(cls, ca: Any) -> list[str]:
         return [f"{cls.name}:{p}" for p in ("osqp", "qpoases") if ca.has_conic(p)]
 
     def reset(self) -> None:

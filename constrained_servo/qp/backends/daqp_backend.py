@@ -14,9 +14,9 @@ from numpy.typing import NDArray
 
 from ..._types import FloatArray
 from ...constants import INFINITY
-from ...exceptions import BackendNotInstalledError, InfeasibleProblemError, SolverError
+from ...exceptions import InfeasibleProblemError, SolverError
 from ..problem import QPProblem
-from .base import QPBackend, QPSolution, SolveBudget, register
+from .base import QPBackend, QPSolution, SolveBudget, import_package, register
 
 EXIT_FLAGS = {
     1: "optimal",
@@ -31,21 +31,6 @@ EXIT_FLAGS = {
 DEFAULT_SETTINGS: dict[str, Any] = {"primal_tol": 1e-9}
 #: The exit flags of a usable solution.
 SOLVED_FLAGS = (1, 2)
-
-
-def load_daqp() -> Any:
-    """The daqp module.
-
-    Raises:
-        BackendNotInstalledError: daqp is not installed (the message says how to get it).
-    """
-    try:
-        import daqp
-    except ImportError as e:
-        raise BackendNotInstalledError(
-            "QP backend 'daqp' needs the daqp package: pip install daqp"
-        ) from e
-    return daqp
 
 
 def exit_message(flag: int) -> str:
@@ -72,7 +57,7 @@ class DaqpWorkspace:
     """
 
     def __init__(self, settings: Mapping[str, Any] | None = None) -> None:
-        self._daqp = load_daqp()
+        self._daqp = import_package("daqp", "daqp")
         self.settings = {**DEFAULT_SETTINGS, **(settings or {})}
         self.model: Any = None
         self.flag = 0
@@ -116,6 +101,7 @@ class DaqpBackend(QPBackend):
     """Backend ``daqp``: DAQP's own Python API, persistent workspace."""
 
     name = "daqp"
+    package = "daqp"
 
     def __init__(
         self,
@@ -126,14 +112,6 @@ class DaqpBackend(QPBackend):
         super().__init__(solver, settings, budget)
         self._workspace = DaqpWorkspace(self.settings)
         self.reset()
-
-    @classmethod
-    def variants(cls) -> list[str]:
-        try:
-            load_daqp()
-        except BackendNotInstalledError:
-            return []
-        return [cls.name]
 
     def budget_settings(self) -> dict[str, Any]:
         return {"iter_limit": self.max_iter, "time_limit": float(self.budget.time_limit or 0.0)}

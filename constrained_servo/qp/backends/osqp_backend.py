@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 from ...constants import INFINITY
-from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
 from .base import QPBackend, QPSolution, SolveBudget, looks_infeasible, register
 
@@ -28,21 +27,12 @@ DEFAULT_SETTINGS: dict[str, Any] = {
 }
 
 
-def _osqp() -> Any:
-    try:
-        import osqp
-    except ImportError as e:
-        raise BackendNotInstalledError(
-            "QP backend 'osqp' needs the osqp package: pip install osqp"
-        ) from e
-    return osqp
-
-
 @register
 class OsqpBackend(QPBackend):
     """Backend ``osqp``: OSQP's own Python API, persistent solver."""
 
     name = "osqp"
+    package = "osqp"
 
     default_max_iter = 20000  # first-order: many cheap iterations; the time limit binds first
 
@@ -53,17 +43,9 @@ class OsqpBackend(QPBackend):
         budget: SolveBudget | None = None,
     ) -> None:
         super().__init__(solver, settings, budget)
-        self._osqp = _osqp()
+        self._osqp = self.load()
         self._kwargs = {**DEFAULT_SETTINGS, **self.settings}
         self.reset()
-
-    @classmethod
-    def variants(cls) -> list[str]:
-        try:
-            _osqp()
-        except BackendNotInstalledError:
-            return []
-        return [cls.name]
 
     def budget_settings(self) -> dict[str, Any]:
         t = self.budget.time_limit

@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from ...exceptions import BackendNotInstalledError
 from ..problem import QPProblem
 from .base import QPBackend, QPSolution, SolveBudget, register
 
@@ -24,21 +23,12 @@ STRICT_INFEASIBILITY_EPS = 1e-12
 PROXQP_MAX_ITER_IN = 10
 
 
-def _proxsuite() -> Any:
-    try:
-        import proxsuite
-    except ImportError as e:
-        raise BackendNotInstalledError(
-            "QP backend 'proxsuite' needs the proxsuite package: pip install proxsuite"
-        ) from e
-    return proxsuite
-
-
 @register
 class ProxsuiteBackend(QPBackend):
     """Backend ``proxsuite``: ``proxsuite.proxqp.dense.QP`` kept between cycles."""
 
     name = "proxsuite"
+    package = "proxsuite"
     default_max_iter = 100
 
     def __init__(
@@ -48,17 +38,9 @@ class ProxsuiteBackend(QPBackend):
         budget: SolveBudget | None = None,
     ) -> None:
         super().__init__(solver, settings, budget)
-        self._px = _proxsuite()
+        self._px = self.load()
         self._settings = {**DEFAULT_SETTINGS, **self.settings}
         self.reset()
-
-    @classmethod
-    def variants(cls) -> list[str]:
-        try:
-            _proxsuite()
-        except BackendNotInstalledError:
-            return []
-        return [cls.name]
 
     def budget_settings(self) -> dict[str, Any]:
         # ProxQP has no time limit: cap the outer and the inner iterations (the inner loop,

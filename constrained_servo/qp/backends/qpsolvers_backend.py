@@ -27,16 +27,6 @@ DEFAULT_SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 
-def _qpsolvers() -> Any:
-    try:
-        import qpsolvers
-    except ImportError as e:
-        raise BackendNotInstalledError(
-            "QP backend 'qpsolvers' needs the qpsolvers package: pip install qpsolvers"
-        ) from e
-    return qpsolvers
-
-
 def _known_solvers(qpsolvers: Any) -> list[str]:
     suffix = "_solve_problem"
     return sorted(n[: -len(suffix)] for n in dir(qpsolvers.solvers) if n.endswith(suffix))
@@ -51,6 +41,7 @@ class QpsolversBackend(QPBackend):
     """Backend ``qpsolvers[:SOLVER]`` (default solver osqp)."""
 
     name = "qpsolvers"
+    package = "qpsolvers"
     default_solver = "osqp"
 
     def __init__(
@@ -59,7 +50,7 @@ class QpsolversBackend(QPBackend):
         settings: Mapping[str, Any] | None = None,
         budget: SolveBudget | None = None,
     ) -> None:
-        self._qps = _qpsolvers()
+        self._qps = self.load()
         super().__init__(solver, settings, budget)
         known = _known_solvers(self._qps)
         if self.solver not in known:
@@ -89,11 +80,7 @@ class QpsolversBackend(QPBackend):
         return per_solver.get(str(self.solver), {})
 
     @classmethod
-    def variants(cls) -> list[str]:
-        try:
-            qps = _qpsolvers()
-        except BackendNotInstalledError:
-            return []
+    def _variants(cls, qps: Any) -> list[str]:
         return [f"{cls.name}:{s}" for s in qps.available_solvers]
 
     def solve(self, problem: QPProblem) -> QPSolution:
