@@ -27,6 +27,7 @@ STUDIES: dict[str, str] = {
     "basins": "basins",
     "rotations": "rotations",
     "target": "target",
+    "error-model": "error_model",
 }
 
 

@@ -287,6 +287,9 @@ class Study:
         report: ``report(ctx, summary, results, rep)`` adds tables, figures and sentences.
         claims: ``claims(summary) -> list[Claim]`` for ``study all``.
         headline: ``headline(summary) -> str``, the line printed at the end.
+        refine: ``refine(ctx, results) -> list`` of more tasks, built from the first
+            batch's results (a parameter fitted on them, then tested on new trials); they
+            run on the same pool and their results follow the first batch's. None: one batch.
     """
 
     name: str
@@ -301,6 +304,7 @@ class Study:
     report: Callable[[Context, dict[str, Any], list[Any], Report], None]
     claims: Callable[[dict[str, Any]], list[Claim]] = field(default=lambda s: [])
     headline: Callable[[dict[str, Any]], str] = field(default=lambda s: "")
+    refine: Callable[[Context, list[Any]], list[Any]] | None = None
 
     @property
     def module(self) -> str:
@@ -317,7 +321,7 @@ class Study:
 
 
 #: The functions :func:`declare` takes from a study module, by name.
-HOOKS = ("tasks", "summarize", "report", "claims", "headline")
+HOOKS = ("tasks", "summarize", "report", "claims", "headline", "refine")
 
 
 def declare(module: str, **fields: Any) -> Study:
@@ -468,6 +472,10 @@ def execute(study: Study, argv: Sequence[str] | None = None) -> StudyResult:
     tasks = study.tasks(ctx)
     with TrialRunner(args.scheduler, args.workers, not args.no_progress) as run:
         results = run.map(study.trial, tasks, desc=f"{study.name}: trials")
+        if study.refine is not None:
+            more = study.refine(ctx, results)
+            tasks = [*tasks, *more]
+            results = [*results, *run.map(study.trial, more, desc=f"{study.name}: stage 2")]
         where = run.description
     t_trials = clock.elapsed
     summary: dict[str, Any] = {

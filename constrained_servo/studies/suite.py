@@ -54,6 +54,7 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
     "basins": (["--pairs", "25"], ["--quick", "--pairs", "7"]),
     "rotations": ([], ["--quick"]),
     "target": ([], ["--quick"]),
+    "error-model": ([], ["--quick"]),
 }
 
 #: What each study's ``--quick`` size leaves out against ``study all`` at its defaults
@@ -69,6 +70,8 @@ QUICK_LEAVES_OUT: dict[str, str] = {
     "under-constrained": "9 of the 10 positions, cycles beyond 60 (its rows: n too small)",
     "images": "29 of the 30 rendered positions and the extra conditions (n too small)",
     "basins": "18 of the 25 pairs per level and most levels",
+    "error-model": "93 of the 99 fit positions and 91 of the 99 prediction positions "
+    "(n too small), cycles beyond 40",
 }
 
 

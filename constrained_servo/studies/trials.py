@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from .._types import FloatArray
 from ..controller.controller import StereoServoController
-from ..exceptions import ConstrainedServoError
+from ..exceptions import ConstrainedServoError, InvalidInputError
 from ..geometry.stereo import StereoRig
 from ..laws.reference import AdaptiveGain
 from ..loops.metrics import image_straightness
@@ -53,6 +53,17 @@ class LawRun:
     q_goal: FloatArray | None = None
 
 
+class GoalErrorModel(Protocol):
+    """A model of the error of s*
+    (:class:`~constrained_servo.studies.error_model.ImageErrorModel`)."""
+
+    def draw(
+        self, rig: StereoRig, points_world: FloatArray, rng: np.random.Generator
+    ) -> FloatArray:
+        """(4m,) error [px] of the goal features of ``points_world`` (m, 3) [m]."""
+        ...
+
+
 @dataclass(frozen=True)
 class TrialTask:
     """A trial: one rig, one goal-noise draw, several laws.
@@ -75,6 +86,9 @@ class TrialTask:
         goal_error_scale: Factors (left, right) on the goal error of each camera's
             features: s* = s*_true + factor (s*_noisy - s*_true); (1, 2) doubles the error
             of the right camera's goal features (a camera with worse detection).
+        goal_error_model: Draws the whole error of s* instead of ``goal_noise_px`` (which
+            must then be 0): s* = s*_true + ``model.draw(rig, goal points, rng)``, one draw
+            from the task's seed, the same for every law.
     """
 
     position: int
@@ -92,6 +106,14 @@ class TrialTask:
     q_start: FloatArray | None = None
     tags: dict[str, Any] = field(default_factory=dict)
     goal_error_scale: tuple[float, float] = (1.0, 1.0)
+    goal_error_model: GoalErrorModel | None = None
+
+    def __post_init__(self) -> None:
+        if self.goal_error_model is not None and self.goal_noise_px:
+            raise InvalidInputError(
+                "a trial takes goal_noise_px or a goal_error_model, not both; got "
+                f"goal_noise_px={self.goal_noise_px}"
+            )
 
 
 #: How a run ended, decided in this order (:func:`outcome_of_run`).
@@ -220,8 +242,9 @@ def build_controller(task: TrialTask, run: LawRun) -> StereoServoController:
 
 
 def _scaled_goal_error(task: TrialTask, run: LawRun) -> Callable[[FloatArray], FloatArray] | None:
-    """The transform s* -> s*_true + scale (s* - s*_true) of ``task.goal_error_scale``."""
-    if tuple(task.goal_error_scale) == (1.0, 1.0):
+    """The transform s* -> s*_true + scale (s* - s*_true) of ``task.goal_error_scale``, or
+    s* -> s*_true + the model's draw of ``task.goal_error_model``."""
+    if tuple(task.goal_error_scale) == (1.0, 1.0) and task.goal_error_model is None:
         return None
     from ..geometry.stereo import camera_rows
     from ..robot.kinematics import KinematicState
@@ -229,7 +252,13 @@ def _scaled_goal_error(task: TrialTask, run: LawRun) -> Callable[[FloatArray], F
     setup = robot(task.robot)
     kin = KinematicState(setup.model, setup.tool_frame)
     kin.update(setup.q_goal if run.q_goal is None else run.q_goal)
-    s_true = task.rig.features(kin.points_world(setup.points_tool))
+    points = kin.points_world(setup.points_tool)
+    s_true = task.rig.features(points)
+    if task.goal_error_model is not None:
+        s_goal = s_true + task.goal_error_model.draw(
+            task.rig, points, np.random.default_rng(task.seed)
+        )
+        return lambda s: s_goal
     m = len(setup.points_tool)
     scale = np.ones(4 * m)
     for cam, factor in zip(("left", "right"), task.goal_error_scale):
