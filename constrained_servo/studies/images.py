@@ -49,7 +49,13 @@ from ..vision import BACKENDS
 from . import figures, stats
 from .common import robot
 from .framework import CHECK_KIND, Claim, Context, Option, declare
-from .mono_vs_stereo import DEFAULT_GEOMETRY, PAPER, PAPER_RATIO, paper_ratio_text
+from .mono_vs_stereo import (
+    DEFAULT_GEOMETRY,
+    PAPER,
+    PAPER_RATIO,
+    paper_ratio_band,
+    paper_ratio_text,
+)
 from .outcomes import SETTLING_OUTCOMES, Outcome, classify
 from .report import Report
 from .rigs import generate_rigs, with_rig
@@ -100,8 +106,6 @@ TAG_MARGIN_PX = 40.0
 OUTLIER_MADS = 3.0
 #: MAD to a normal standard deviation.
 MAD_SCALE = 1.4826
-#: Equivalence band of the mono / stereo ratio: the paper's 2.30 +- 25 %.
-RATIO_BAND = 0.25
 #: Equivalence band of the predicted 2-D ratio under the paper's error model.
 CHECK_BAND = 0.25
 #: Practical margin of "the right camera is worse": a ratio within 1 ± 0.1 is no difference.
@@ -1188,7 +1192,7 @@ def _both(rulings: Sequence[Ruling]) -> Ruling:
 def claims(s: dict[str, Any]) -> list[Claim]:
     """The image-based claims of section 5.2."""
     out = []
-    band = relative_band(PAPER_RATIO, RATIO_BAND)
+    band = paper_ratio_band("mono")
     for key, acc in s["conditions"].items():
         if "ratio_mono_over_stereo" not in acc:
             continue

@@ -69,7 +69,9 @@ SWEEP = {
     "distance": [0.7, 1.0, 1.4, 2.0],
 }
 SWEEP_UNITS = {"goal noise": "px", "baseline": "m", "distance": "m"}
-#: Equivalence band of a ratio of mean errors to stereo's: ±25 % of the paper's ratio.
+#: Relative band of a mean ratio whose squared value predicts a variance ratio (a check:
+#: :func:`variance_band`). The paper's own ratios are judged against their sampling
+#: interval (:func:`paper_ratio_band`).
 MEAN_BAND = 0.25
 
 
@@ -78,15 +80,31 @@ MEAN_BAND = 0.25
 PAPER_RUNS = {"left": 99, "right": 99, "stereo": 99, "mono": 198}
 
 
-def paper_ratio_text(num: str, den: str = "stereo") -> str:
+def paper_ratio_interval(num: str, den: str = "stereo") -> stats.Interval:
     """The paper's ratio of mean 3-D errors ``num`` / ``den`` with its own 95 % sampling
     interval: the delta method on the log ratio from the means and variances the paper
-    reports over :data:`PAPER_RUNS` runs (``2.30 [1.69, 3.12]`` for mono / stereo)."""
+    reports over :data:`PAPER_RUNS` runs (2.30 [1.69, 3.12] for mono / stereo)."""
     (m1, v1), (m2, v2) = PAPER[num], PAPER[den]
     se = math.sqrt(v1 / m1**2 / PAPER_RUNS[num] + v2 / m2**2 / PAPER_RUNS[den])
     r = m1 / m2
+    return stats.Interval(
+        r, r * math.exp(-1.96 * se), r * math.exp(1.96 * se), "delta method (the paper's sd)"
+    )
+
+
+def paper_ratio_band(num: str, den: str = "stereo") -> Band:
+    """The band of a claim on the paper's ratio ``num`` / ``den``: its own sampling interval
+    (:func:`paper_ratio_interval`). A measurement inside it is the paper's number within the
+    paper's own sampling error."""
+    iv = paper_ratio_interval(num, den)
+    return Band(iv.low, iv.high)
+
+
+def paper_ratio_text(num: str, den: str = "stereo") -> str:
+    """:func:`paper_ratio_interval` as text: ``2.30 [1.69, 3.12] (its means and sd, ...)``."""
+    iv = paper_ratio_interval(num, den)
     return (
-        f"{r:.2f} [{r * math.exp(-1.96 * se):.2f}, {r * math.exp(1.96 * se):.2f}] "
+        f"{iv.value:.2f} [{iv.low:.2f}, {iv.high:.2f}] "
         f"(its means and sd, {PAPER_RUNS[num]} / {PAPER_RUNS[den]} runs)"
     )
 
@@ -994,7 +1012,7 @@ def _report_ratios(summary: dict[str, Any], rep: Report) -> None:
                 law,
                 mean,
                 f"{pm:.2f}",
-                str(relative_band(pm, MEAN_BAND).text()),
+                paper_ratio_band(law).text(),
                 stats.cell(r, "var_ratio"),
                 f"{r['paper_var_ratio']:.2f}",
                 variance_band(r["paper_var_ratio"]).text(),
@@ -1018,7 +1036,8 @@ def _report_ratios(summary: dict[str, Any], rep: Report) -> None:
         "millimetres scale with the pixel noise, the focal length and the distance, so the "
         "verdicts judge each law's mean and variance as a ratio to stereo's on the same "
         "positions (paired bootstrap), which those factors cancel from to first order. Bands: "
-        f"±{100 * MEAN_BAND:.0f} % of the paper's ratio of means; for variances the same band "
+        "the paper's own 95 % sampling interval of its ratio of means (the delta method on its "
+        f"means and variances); for variances ±{100 * MEAN_BAND:.0f} % of the mean ratio, "
         "squared." + _paper_variance_note()
     )
 
@@ -1189,11 +1208,11 @@ def claims(s: dict[str, Any]) -> list[Claim]:
             value_verdict(
                 _iv(s["mono_pooled"], "ratio_to_stereo"),
                 PAPER_RATIO,
-                relative_band(PAPER_RATIO, MEAN_BAND),
+                paper_ratio_band("mono"),
                 null=1.0,
                 n=n,
             ),
-            f"mono / stereo mean 3-D error; band ±{100 * MEAN_BAND:.0f} %; {rig}",
+            f"mono / stereo mean 3-D error; band: the paper's sampling interval; {rig}",
             section="5.2.3",
             paper=paper_ratio_text("mono"),
             figure="fig7_mono_pooled_vs_stereo.png",
@@ -1229,12 +1248,12 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 value_verdict(
                     _iv(rt[law], "mean_ratio"),
                     rt[law]["paper_mean_ratio"],
-                    relative_band(rt[law]["paper_mean_ratio"], MEAN_BAND),
+                    paper_ratio_band(law),
                     null=1.0,
                     n=n,
                 ),
-                f"band ±{100 * MEAN_BAND:.0f} %; ratios, not mm: absolute errors scale with the "
-                "rig and the pixel noise",
+                "band: the paper's sampling interval; ratios, not mm: absolute errors scale "
+                "with the rig and the pixel noise",
                 section="5.2.3",
                 paper=paper_ratio_text(law),
                 figure="fig6_error_3d_histograms.png",
