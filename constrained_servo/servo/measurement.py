@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,6 +12,9 @@ from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.stereo import StereoRig
 from ..robot.setup import RobotSetup
+
+if TYPE_CHECKING:
+    from ..vision.target import TargetTagTracker
 
 
 class Measurement:
@@ -33,7 +36,7 @@ class Measurement:
         target_ids: The ids of a target's tags, found in the same detector call as the tool's
             (:attr:`last_tags` keeps them per camera for the target's pose).
         target_family: The target's tag family, when it is not the tool's (then the target
-            needs a detector call of its own per image).
+            needs detector calls of its own when its tags are lost).
     """
 
     def __init__(
@@ -47,6 +50,7 @@ class Measurement:
         target_family: str | None = None,
     ) -> None:
         from ..vision import BACKENDS, TagTracker, default_backend, stereo_features
+        from ..vision.target import DEFAULT_DETECT_BUDGET_S, TargetTagTracker
         from ..vision.tracker import DEFAULT_FULL_BUDGET_S
 
         if detector is not None and detector not in BACKENDS:
@@ -74,18 +78,33 @@ class Measurement:
         self.target_ids = [int(i) for i in target_ids]
         """The target's tag ids (none without a target)."""
         same = target_family is None or target_family == self.family
-        tracked = self.ids + self.target_ids if same else self.ids
+        self._target_same_family = same
         self.trackers = tuple(
-            TagTracker(self.family, backend=self.detector, ids=tracked, full_budget_s=budget)
+            TagTracker(
+                self.family,
+                backend=self.detector,
+                ids=self.ids,
+                full_budget_s=budget,
+                window_ids=self.ids if self.target_ids else None,
+            )
             for _ in range(2)
         )
-        """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right)."""
-        self.target_trackers: tuple[Any, ...] = ()
-        """A target of another family: its own tracker per camera (else empty)."""
-        if self.target_ids and not same:
-            fam = str(target_family)
-            self.target_trackers = tuple(
-                TagTracker(fam, backend=default_backend(fam), ids=self.target_ids) for _ in range(2)
+        """One :class:`~constrained_servo.vision.TagTracker` per camera (left, right): the
+        tool's tags, in a window around them (a target's tags when the detector call sees
+        them)."""
+        self.target_tracker: TargetTagTracker | None = None
+        """The target's tags in both images (None without a target): those the trackers'
+        detector call found, the others found again by an edge fit at their predicted places,
+        detected only when lost (:class:`~constrained_servo.vision.target.TargetTagTracker`)."""
+        if self.target_ids:
+            fam = self.family if same else str(target_family)
+            self.target_tracker = TargetTagTracker(
+                self.target_ids,
+                fam,
+                backend=self.detector if same else default_backend(fam),
+                detect_budget_s=(
+                    DEFAULT_DETECT_BUDGET_S if full_budget_s is None else full_budget_s
+                ),
             )
         self.last_tags: tuple[dict[int, FloatArray], dict[int, FloatArray]] | None = None
         """The last frame's detections per camera (left, right), ``{id: (4, 2) corners [px]}``,
@@ -95,17 +114,20 @@ class Measurement:
 
     def reset(self) -> None:
         """Forget the last frames' tags (a new run, or a jump of the scene)."""
-        for t in self.trackers + self.target_trackers:
+        for t in self.trackers:
             t.reset()
+        if self.target_tracker is not None:
+            self.target_tracker.reset()
         self.last_tags = None
 
     def __call__(self, frame: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
         """Features (4m,) [px] (NaN where lost) and the (m,) mask of points seen in both images."""
         left, right = self.trackers[0](frame.left), self.trackers[1](frame.right)
         self.ambiguous_ids = sorted(self.trackers[0].ambiguous_ids | self.trackers[1].ambiguous_ids)
-        if self.target_trackers:
-            left = {**left, **self.target_trackers[0](frame.left)}
-            right = {**right, **self.target_trackers[1](frame.right)}
+        if self.target_tracker is not None:
+            found = (left, right) if self._target_same_family else None
+            tl, tr = self.target_tracker(frame.left, frame.right, found)
+            left, right = {**left, **tl}, {**right, **tr}
         self.last_tags = (left, right)
         res = self._assemble(left, right, self.ids, cameras=self.cameras)
         return res.s, res.valid

@@ -12,13 +12,14 @@ from __future__ import annotations
 import atexit
 import warnings
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
 from typing import Any, NamedTuple, cast
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .._types import FloatArray
 from ..exceptions import (
@@ -591,4 +592,194 @@ def refine_found(
                 )
                 best_move = move
         out.append(best)
+    return out
+
+
+class RefinedQuads(NamedTuple):
+    """The result of :func:`refine_quads`."""
+
+    corners: FloatArray
+    """(k, 4, 2) refined corners [px] (OpenCV's order and pixel convention); where ``ok`` is
+    False, the predicted ones."""
+    ok: NDArray[np.bool_]
+    """(k,) the tag's four edges were found (contrast, straightness, within the search range)."""
+
+
+#: Edge samples per side of a quad in :func:`refine_quads` (at (1 + j) / (n + 1) of its length).
+EDGE_SAMPLES = 8
+#: Step along the edge normal of :func:`refine_quads`'s profiles [px].
+_PROFILE_STEP = 0.5
+#: Smallest grey-level rise across an edge (over 2 px) for an edge sample to count [grey levels].
+MIN_EDGE_CONTRAST = 20.0
+#: Largest move of a corner from its prediction, beyond the tag's mean move [px] (per axis).
+MAX_SHAPE_CHANGE_PX = 0.75
+#: Largest RMS distance of an edge's samples from its fitted line [px].
+MAX_EDGE_RMS_PX = 0.5
+
+
+def _edge_pass(
+    grey: Any, quads: FloatArray, search_px: float, min_good: int
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """One pass of :func:`refine_quads` in a float32 grey crop (quads (k, 4, 2) in crop
+    pixels): each side's edge within ``search_px`` of it, the corners where the fitted lines
+    meet, and which quads passed the checks."""
+    ax, ay = quads[..., 0], quads[..., 1]  # (k, 4)
+    tx, ty = ax[:, _NEXT_CORNER] - ax, ay[:, _NEXT_CORNER] - ay
+    inv = 1.0 / np.sqrt(tx * tx + ty * ty)
+    # outward normal: (ty, -tx) for a clockwise quad in the image (y down), flipped otherwise
+    area = (ax * ay[:, _NEXT_CORNER] - ay * ax[:, _NEXT_CORNER]).sum(axis=1, keepdims=True)
+    sgn = np.where(area >= 0.0, inv, -inv)
+    nx, ny = ty * sgn, -tx * sgn
+    f = _EDGE_FRACTIONS
+    steps = int(round(search_px / _PROFILE_STEP)) + 2  # 2 more each side for the gradient
+    d = _PROFILE_STEP * np.arange(-steps, steps + 1)
+    bx = ax[..., None] + tx[..., None] * f  # (k, 4, S) samples on the sides
+    by = ay[..., None] + ty[..., None] * f
+    # profiles along the normals, the profile's step first: (L, k * 4 * S)
+    nxs = np.broadcast_to(nx[..., None], bx.shape).reshape(1, -1)
+    nys = np.broadcast_to(ny[..., None], by.shape).reshape(1, -1)
+    dc = d[:, None]
+    mx = (bx.reshape(1, -1) + dc * nxs).astype(np.float32)
+    my = (by.reshape(1, -1) + dc * nys).astype(np.float32)
+    v = cv2.remap(grey, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    g = v[4:] - v[:-4]  # the rise outward over 2 px, at d[2:-2]
+    good = g.max(axis=0) >= MIN_EDGE_CONTRAST
+    w = np.maximum(g, 0.0)
+    w *= w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = (d[2:-2].astype(np.float32) @ w) / w.sum(axis=0)  # along the normal [px]
+    good &= np.abs(off) < search_px
+    off = np.where(good, off, 0.0).reshape(bx.shape)
+    good = good.reshape(bx.shape)
+    px, py = bx + off * nx[..., None], by + off * ny[..., None]
+    cnt = good.sum(axis=2)  # (k, 4)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = (px * good).sum(axis=2) / cnt
+        cy = (py * good).sum(axis=2) / cnt
+        rx, ry = (px - cx[..., None]) * good, (py - cy[..., None]) * good
+        sxx, syy, sxy = (rx * rx).sum(axis=2), (ry * ry).sum(axis=2), (rx * ry).sum(axis=2)
+        # the line's direction (principal axis) and the samples' RMS distance from it
+        theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+        ux, uy = np.cos(theta), np.sin(theta)
+        half = 0.5 * (sxx - syy)
+        spread = 0.5 * (sxx + syy) - np.sqrt(half * half + sxy * sxy)
+        rms2 = spread / cnt
+        # corner j: where the line of side j-1 meets the line of side j
+        pcx, pcy, pux, puy = (
+            cx[:, _PREV_EDGE],
+            cy[:, _PREV_EDGE],
+            ux[:, _PREV_EDGE],
+            uy[:, _PREV_EDGE],
+        )
+        s = ((cx - pcx) * uy - (cy - pcy) * ux) / (pux * uy - puy * ux)
+        corners = np.stack([pcx + s * pux, pcy + s * puy], axis=2)
+    ok = (
+        (cnt >= min_good).all(axis=1)
+        & (rms2 <= MAX_EDGE_RMS_PX**2).all(axis=1)
+        & (np.abs(corners - quads) <= search_px + 1.0).all(axis=(1, 2))
+    )
+    return corners, ok
+
+
+#: Where the samples sit along each side [fraction of its length].
+_EDGE_FRACTIONS = (1.0 + np.arange(EDGE_SAMPLES)) / (EDGE_SAMPLES + 1.0)
+#: Corner k's neighbour along the quad, and the edge ending at corner k.
+_NEXT_CORNER = np.array([1, 2, 3, 0])
+_PREV_EDGE = np.array([3, 0, 1, 2])
+
+
+def refine_quads(
+    image: NDArray[np.uint8], quads: ArrayLike, search_px: float = 2.0
+) -> RefinedQuads:
+    """Tags' outer corners found again near predicted ones, without a detector: an edge fit.
+
+    For each side of each predicted quad, :data:`EDGE_SAMPLES` grey-level profiles across the
+    side (within ``search_px`` of it, 0.5 px steps, bilinear) give the position of the
+    dark-to-light rise outward (the tag's black border against its white margin: the
+    squared-gradient weighted mean, as the AprilTag library's edge refinement takes it); a line
+    through each side's positions, and the corners where adjacent lines meet. A second pass
+    searches 1.5 px around the first one's lines. A quad is refined (``ok``) when at least
+    ``EDGE_SAMPLES - 2`` samples of every side rise by :data:`MIN_EDGE_CONTRAST` grey levels in
+    the first pass and all of them in the second (a side partly covered fails), no corner
+    moves by more than :data:`MAX_SHAPE_CHANGE_PX` beyond the tag's mean move (a tag moves
+    nearly rigidly from one frame to the next; a corner cut off by something in front does not),
+    their RMS distance from the line is at most :data:`MAX_EDGE_RMS_PX`, no corner moves by
+    more than ``search_px + 1`` px and no sample falls outside the image; otherwise the tag is
+    to be detected again.
+
+    Use it to track tags whose identity is known from a detection a few frames before (the
+    decoding is what costs); see :class:`~constrained_servo.vision.target.TargetTagTracker`.
+
+    Args:
+        image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
+        quads: (k, 4, 2) predicted corners [px], OpenCV's order (any consistent winding).
+        search_px: How far from the predicted sides the edges may be [px].
+
+    Returns:
+        :class:`RefinedQuads`.
+    """
+    return refine_quads_in([image], [quads], search_px)[0]
+
+
+def refine_quads_in(
+    images: Sequence[NDArray[np.uint8]], quads: Sequence[ArrayLike], search_px: float = 2.0
+) -> list[RefinedQuads]:
+    """:func:`refine_quads` in several images at once (e.g. a stereo pair: one pass over the
+    quads of both, their crops side by side); ``quads[i]`` are image i's."""
+    qs = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
+    if len(qs) != len(images):
+        raise InvalidInputError(
+            f"refine_quads_in: {len(images)} images but {len(qs)} sets of quads"
+        )
+    boxes: list[tuple[int, int, int, int, int, int]] = []
+    shift: list[tuple[int, int]] = []
+    m = search_px + 4.0
+    x_at = 0
+    for image, q in zip(images, qs):
+        if len(q) and not np.isfinite(q).all():
+            raise InvalidInputError("refine_quads: the predicted corners must be finite")
+        h, w = image.shape[:2]
+        if len(q):
+            x0, y0 = max(int(q[..., 0].min() - m), 0), max(int(q[..., 1].min() - m), 0)
+            x1 = min(int(np.ceil(q[..., 0].max() + m)) + 1, w)
+            y1 = min(int(np.ceil(q[..., 1].max() + m)) + 1, h)
+        else:
+            x0 = y0 = x1 = y1 = 0
+        boxes.append((x0, y0, max(x1 - x0, 0), max(y1 - y0, 0), w, h))
+        shift.append((x_at - x0, -y0))
+        x_at += max(x1 - x0, 0) + 1
+    height = max(b[3] for b in boxes)
+    if height < 2 or x_at < 3:
+        return [RefinedQuads(q, np.zeros(len(q), bool)) for q in qs]
+    canvas = np.zeros((height, x_at), np.float32)
+    for image, (x0, y0, cw, ch, _, _), (sx, _) in zip(images, boxes, shift):
+        if cw and ch:
+            crop: Any = image[y0 : y0 + ch, x0 : x0 + cw]
+            if crop.ndim == 3:
+                crop = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY)
+            canvas[:ch, sx + x0 : sx + x0 + cw] = crop
+    offsets = np.concatenate(
+        [np.broadcast_to(np.asarray(sh, np.float64), (len(q), 1, 2)) for q, sh in zip(qs, shift)]
+    )
+    allq = np.concatenate(qs)
+    local = allq + offsets
+    first, ok1 = _edge_pass(canvas, local, search_px, EDGE_SAMPLES - 2)
+    # every sample of the second pass must rise: a side partly covered fails
+    second, ok2 = _edge_pass(canvas, np.where(ok1[:, None, None], first, local), 1.5, EDGE_SAMPLES)
+    ok = ok1 & ok2 & (np.abs(second - local) <= search_px + 1.0).all(axis=(1, 2))
+    # a sample outside the image (a crop's padding): not an edge of the tag
+    lim = np.concatenate([np.tile([b[4], b[5]], (len(q), 1)) for q, b in zip(qs, boxes)])
+    inside = (allq.min(axis=1) >= search_px + 2.0).all(axis=1) & (
+        allq.max(axis=1) <= lim - 1.0 - (search_px + 2.0)
+    ).all(axis=1)
+    # a tag moves nearly rigidly between frames: a corner that moved apart from the others
+    # (a side cut off by something in front of the tag) is not the tag's
+    move = second - local
+    ok &= (np.abs(move - move.mean(axis=1, keepdims=True)) <= MAX_SHAPE_CHANGE_PX).all(axis=(1, 2))
+    ok &= inside
+    refined = np.where(ok[:, None, None], second - offsets, allq)
+    out, at = [], 0
+    for q in qs:
+        out.append(RefinedQuads(refined[at : at + len(q)], ok[at : at + len(q)]))
+        at += len(q)
     return out

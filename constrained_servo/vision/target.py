@@ -25,16 +25,17 @@ ill-conditioned), points that triangulate behind a camera, or a fit whose RMS re
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Mapping, Sequence
 from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from .._types import FloatArray
 from ..constants import MIN_DEPTH
-from ..exceptions import UnknownNameError
+from ..exceptions import InvalidInputError, UnknownNameError
 from ..geometry.stereo import StereoRig
 from ..robot.target import TargetSpec
 from .features import undistort_corners
@@ -226,3 +227,172 @@ def estimate_target_pose(
 ) -> TargetPose:
     """One-shot :class:`TargetEstimator` (build the estimator once in a loop)."""
     return TargetEstimator(spec, rig, correction)(tags_left, tags_right)
+
+
+#: Default time budget of :class:`TargetTagTracker`'s detections of lost tags [s per frame,
+#: averaged; at most 30 frames of it saved up].
+DEFAULT_DETECT_BUDGET_S = 0.002
+_DETECT_BUDGET_FRAMES = 30
+#: Margin of the window a lost target tag is detected in, around the target's last corners
+#: [px], at least (and a quarter of the tags' largest extent).
+DETECT_MARGIN_PX = 20.0
+
+TagDict = dict[int, FloatArray]
+
+
+class TargetTagTracker:
+    r"""The target's tags in both images, frame after frame, at a fraction of a detection's cost.
+
+    A target's tags are small and sit away from the tool's, so detecting them costs a
+    fine-grained search over a second region of each image. They also barely move between
+    frames, and their identity is known once they have been decoded. So, per camera:
+
+    1. the target's tags that the frame's shared detector call found (``found``: the tool's
+       tracker, which sees them whenever its window or its periodic whole-image search covers
+       them) are taken as they are;
+    2. every other tag seen before is found again by an edge fit at its predicted corners (the
+       last ones, moved at the last frame-to-frame velocity):
+       :func:`~constrained_servo.vision.tags.refine_quads_in`, one pass over both images;
+    3. tags still missing (never seen, lost, occluded) are detected in a window around the
+       target's last corners (the whole image when none is known), within a time budget.
+
+    The corners are in the detector's order and pixel convention. Measured against the true
+    corners on rendered frames: the edge fit's within 0.017 px median, 0.15 px at most, the
+    AprilTag library's 0.038 / 0.23 px (docs/target.md).
+
+    Args:
+        ids: The target's tag ids.
+        family: Their tag family.
+        backend: The detection backend for step 3 (None: the family's default).
+        search_px: How far the edges may be from the predicted corners [px] (step 2).
+        detect_budget_s: Time step 3 may take on average per frame [s] (``math.inf``: every
+            frame a tag is missing, so the result depends on the images only).
+    """
+
+    def __init__(
+        self,
+        ids: Sequence[int],
+        family: str = "tag36h11",
+        backend: str | None = None,
+        search_px: float = 2.0,
+        detect_budget_s: float = DEFAULT_DETECT_BUDGET_S,
+    ) -> None:
+        from .tags import default_backend
+
+        if not (math.isfinite(search_px) and search_px > 0):
+            raise InvalidInputError(f"search_px must be finite and > 0 [px], got {search_px}")
+        if math.isnan(detect_budget_s) or detect_budget_s < 0:
+            raise InvalidInputError(
+                f"detect_budget_s must be >= 0 [s per frame] (math.inf: no bound), got "
+                f"{detect_budget_s}"
+            )
+        self.ids = tuple(int(i) for i in ids)
+        self.family = family
+        self.backend = default_backend(family) if backend is None else backend
+        self.search_px = float(search_px)
+        self.detect_budget_s = float(detect_budget_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the tags (a new run)."""
+        self._last: tuple[TagDict, TagDict] = ({}, {})  # last corners of every tag seen
+        self._prev: tuple[TagDict, TagDict] = ({}, {})  # the frame before, where seen in both
+        self._credit = _DETECT_BUDGET_FRAMES * self.detect_budget_s
+        self.refined = 0
+        """Tags found by the edge fit so far (both images)."""
+        self.detections = 0
+        """Detector calls of step 3 so far."""
+        self._seen: tuple[frozenset[int], frozenset[int]] = (frozenset(), frozenset())
+
+    def __call__(
+        self,
+        left: NDArray[np.uint8],
+        right: NDArray[np.uint8],
+        found: tuple[Mapping[int, FloatArray], Mapping[int, FloatArray]] | None = None,
+    ) -> tuple[TagDict, TagDict]:
+        """The target's ``{id: (4, 2) corners [px]}`` in the left and right images."""
+        from .tags import refine_quads_in
+
+        images = (left, right)
+        budget = _DETECT_BUDGET_FRAMES * self.detect_budget_s
+        self._credit = min(self._credit + self.detect_budget_s, budget)
+        out: tuple[TagDict, TagDict] = ({}, {})
+        tracked: list[list[int]] = [[], []]
+        preds: list[list[FloatArray]] = [[], []]
+        for c in (0, 1):
+            given = found[c] if found is not None else {}
+            last, prev = self._last[c], self._prev[c]
+            for i in self.ids:
+                if i in given:
+                    out[c][i] = np.asarray(given[i], dtype=np.float64)
+                elif i in last:
+                    q = last[i]
+                    p = prev.get(i)
+                    tracked[c].append(i)
+                    preds[c].append(q if p is None else 2.0 * q - p)
+        if tracked[0] or tracked[1]:
+            res = refine_quads_in(
+                images, [np.asarray(p).reshape(-1, 4, 2) for p in preds], self.search_px
+            )
+            for c in (0, 1):
+                for i, q, ok in zip(tracked[c], res[c].corners, res[c].ok):
+                    if ok:
+                        out[c][i] = q
+                        self.refined += 1
+        for c in (0, 1):
+            missing = [i for i in self.ids if i not in out[c]]
+            if missing and self._credit > 0:
+                t0 = time.perf_counter()
+                out[c].update(self._detect(images[c], self._last[c], missing))
+                self._credit -= time.perf_counter() - t0
+            seen = out[c]
+            last, prev = self._last[c], self._prev[c]
+            for i in self.ids:
+                if i in seen:
+                    if i in last and i in self._seen[c]:
+                        prev[i] = last[i]
+                    else:
+                        prev.pop(i, None)
+                    last[i] = seen[i]
+                else:
+                    prev.pop(i, None)  # lost: predicted where it was last, at rest
+        self._seen = (frozenset(out[0]), frozenset(out[1]))
+        return out
+
+    def _detect(self, image: NDArray[np.uint8], last: TagDict, missing: list[int]) -> TagDict:
+        """The missing tags detected in the window around the target's last corners (the
+        whole image when none is known)."""
+        from .tags import (
+            FULL_SEARCH,
+            as_grey_image,
+            detect_all,
+            min_margin,
+            select_unique,
+            tracked_settings,
+        )
+
+        self.detections += 1
+        h, w = image.shape[:2]
+        x0 = y0 = 0
+        crop = image
+        settings = FULL_SEARCH
+        if last:
+            pts = np.concatenate(list(last.values()))
+            extent = max(float(np.ptp(c, axis=0).max()) for c in last.values())
+            m = max(DETECT_MARGIN_PX, 0.25 * extent)
+            x0, y0 = max(int(pts[:, 0].min() - m), 0), max(int(pts[:, 1].min() - m), 0)
+            x0, y0 = x0 - x0 % 12, y0 - y0 % 12  # the decimated pixel grid of the whole image
+            x1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w)
+            y1 = min(int(np.ceil(pts[:, 1].max() + m)) + 1, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return {}
+            crop = image[y0:y1, x0:x1]
+            side = min(
+                float(np.sqrt(((c[[1, 2, 3, 0]] - c) ** 2).sum(axis=1).min()))
+                for c in last.values()
+            )
+            settings = tracked_settings(side)[0] if self.backend == "apriltag" else FULL_SEARCH
+        found = detect_all(as_grey_image(crop), self.family, self.backend, settings=settings)
+        tags = select_unique(found, min_margin(self.family)).tags
+        off = np.array([x0, y0], dtype=np.float64)
+        return {i: tags[i] + off for i in missing if i in tags}

@@ -65,6 +65,9 @@ class TagTracker:
             average per frame [s] (``math.inf``: search whenever one is missing; 0: never for
             that reason). The first frame, a frame with no tag known and the periodic search
             are not counted against it.
+        window_ids: The ids whose last corners make the window (default: every id seen; e.g.
+            the tool's only, when another tracker follows a target's tags elsewhere in the
+            image: :class:`~constrained_servo.vision.target.TargetTagTracker`).
 
     Settings of the AprilTag library: in the window, by the smallest side of the tags last seen
     (:func:`~constrained_servo.vision.tags.tracked_settings`: quad decimation 3 from 36 px, 2
@@ -83,6 +86,7 @@ class TagTracker:
         full_every: int = 30,
         ids: Iterable[int] | None = None,
         full_budget_s: float = DEFAULT_FULL_BUDGET_S,
+        window_ids: Iterable[int] | None = None,
     ) -> None:
         if not (np.isfinite(margin_px) and margin_px >= 0) or full_every < 0:
             raise InvalidInputError(
@@ -98,6 +102,7 @@ class TagTracker:
         self.margin_px, self.full_every = float(margin_px), int(full_every)
         self.ids = None if ids is None else frozenset(int(i) for i in ids)
         self.full_budget_s = float(full_budget_s)
+        self.window_ids = None if window_ids is None else frozenset(int(i) for i in window_ids)
         self._threshold = min_margin(family)
         self.log = DetectionLog()
         """Ids left out of the last frame (ambiguous, weak) and the warnings of this run."""
@@ -139,7 +144,10 @@ class TagTracker:
                 self._credit -= time.perf_counter() - t0
         else:
             sel = self._full(image)
-        self._known.update(sel.tags)
+        if self.window_ids is None:
+            self._known.update(sel.tags)
+        else:
+            self._known.update((i, c) for i, c in sel.tags.items() if i in self.window_ids)
         self.log.record(sel, self._threshold)
         return sel.tags
 

@@ -1,0 +1,162 @@
+"""The target's tags tracked by an edge fit (vision.tags.refine_quads and
+vision.target.TargetTagTracker): as accurate as a detection on rendered frames, lost when the
+tags are gone, found again."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from constrained_servo import load_robot
+from constrained_servo.exceptions import InvalidInputError
+from constrained_servo.robot.target import parse_motion
+from constrained_servo.servo.measurement import Measurement
+from constrained_servo.vision import detect_tags
+from constrained_servo.vision.tags import refine_quads, refine_quads_in
+from constrained_servo.vision.target import TargetEstimator, TargetTagTracker
+
+
+@pytest.fixture(scope="module")
+def panda() -> Any:
+    return load_robot("panda")
+
+
+@pytest.fixture(scope="module")
+def views(panda: Any) -> list[Any]:
+    """Rendered pairs along the Panda's path, the default target in view."""
+    from constrained_servo.world import MujocoWorld
+
+    world = MujocoWorld(panda, target=panda.target)
+    out = []
+    for a in np.linspace(0.0, 1.0, 4):
+        world.reset((1 - a) * panda.q_start + a * panda.q_goal)
+        out.append(world.render())
+    world.close()
+    return out
+
+
+def _true_corners(setup: Any, camera: Any, T: np.ndarray) -> np.ndarray:
+    corners = setup.target.tag_corners()
+    return np.stack(
+        [camera.project(corners[i] @ T[:3, :3].T + T[:3, 3]).pixels for i in setup.target.ids]
+    )
+
+
+def test_the_edge_fit_finds_the_true_corners_from_predictions_a_pixel_off(panda, views):
+    rng = np.random.default_rng(3)
+    T = panda.target.world_T_target
+    edge, lib = [], []
+    for frame in views:
+        for cam, img in ((panda.rig.left, frame.left), (panda.rig.right, frame.right)):
+            truth = _true_corners(panda, cam, T)
+            # a tag moved by up to 1 px since its last corners, its shape barely changed
+            pred = truth + rng.uniform(-1.0, 1.0, (len(truth), 1, 2))
+            pred += rng.normal(0.0, 0.1, truth.shape)
+            r = refine_quads(img, pred)
+            assert r.ok.all()
+            edge.append(np.linalg.norm(r.corners - truth, axis=2).ravel())
+            found = detect_tags(img)
+            lib.append(
+                np.linalg.norm(
+                    np.stack([found[i] for i in panda.target.ids]) - truth, axis=2
+                ).ravel()
+            )
+    edge_px, lib_px = np.concatenate(edge), np.concatenate(lib)
+    # measured (distance per corner): edge fit median 0.041 px, max 0.136 px; the AprilTag
+    # library 0.061 / 0.256 px
+    assert np.median(edge_px) < 0.05 and edge_px.max() < 0.3
+    assert np.median(edge_px) <= np.median(lib_px)
+
+
+def test_the_edge_fit_refuses_where_there_is_no_tag(panda, views):
+    frame = views[0]
+    truth = _true_corners(panda, panda.rig.left, panda.target.world_T_target)
+    # 8 px off (beyond the 2 px search), a quad in an empty part of the image, one at the border
+    far = truth[:2] + [8.0, 0.0]
+    empty = np.array([[[5.0, 5.0], [40.0, 5.0], [40.0, 40.0], [5.0, 40.0]]]) + [300.0, 0.0]
+    edge = np.array([[[-10.0, 100.0], [20.0, 100.0], [20.0, 130.0], [-10.0, 130.0]]])
+    r = refine_quads(frame.left, np.concatenate([far, empty, edge]))
+    assert not r.ok.any()
+    np.testing.assert_array_equal(r.corners[:2], far)  # not refined: the prediction back
+    # both images in one pass: the same result as one by one
+    pair = refine_quads_in([frame.left, frame.right], [truth, truth[:3]])
+    np.testing.assert_allclose(pair[0].corners, refine_quads(frame.left, truth).corners, atol=1e-9)
+    assert pair[1].corners.shape == (3, 4, 2)
+    with pytest.raises(InvalidInputError, match="finite"):
+        refine_quads(frame.left, np.full((1, 4, 2), np.nan))
+    with pytest.raises(InvalidInputError, match="search_px"):
+        TargetTagTracker([10, 11, 12], search_px=0.0)
+
+
+def test_the_tracked_pose_of_a_moving_target_matches_the_full_frame_one(panda):
+    """A target moving at 50 mm/s, 30 Hz frames: the pose from the edge-fit tracking (and the
+    shared detector call) against the pose from a whole-image detection of every frame, for
+    0.8 s (then the tool's plate starts to cover a tag: both paths are off there, by 1-5 px on
+    that tag's corner)."""
+    from constrained_servo.world import MujocoWorld
+
+    target = panda.target
+    motion = parse_motion("line:-0.04,0.03,0.0", target.world_T_target)
+    world = MujocoWorld(panda, target=target, motion=motion)
+    world.reset(panda.q_start)
+    fast = Measurement(panda, target_ids=target.ids, full_budget_s=np.inf)
+    estimate = TargetEstimator(target, panda.rig)
+    d_pos, d_ang, e_fast, e_full = [], [], [], []
+    for _ in range(24):
+        frame = world.render()
+        fast(frame)
+        assert fast.last_tags is not None
+        p_fast = estimate(*fast.last_tags)
+        p_full = estimate(detect_tags(frame.left), detect_tags(frame.right))
+        assert p_fast.seen and p_full.seen
+        A, B = p_fast.world_T_target, p_full.world_T_target
+        truth = world.target_pose()
+        d_pos.append(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
+        d_ang.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        e_fast.append(np.linalg.norm(A[:3, 3] - truth[:3, 3]))
+        e_full.append(np.linalg.norm(B[:3, 3] - truth[:3, 3]))
+        world.advance(1.0 / 30.0)
+    world.close()
+    tracker = fast.target_tracker
+    assert tracker is not None
+    # the edge fit carried the target between the tool tracker's whole-image searches
+    assert tracker.refined > 18 * 2 * len(target.ids)
+    assert tracker.detections == 0
+    # measured: within 0.047 mm and 0.033 deg of the full-frame pose; mean distance to the truth
+    # 0.014 mm (tracked) and 0.024 mm (full frame)
+    assert max(d_pos) < 1e-4 and max(d_ang) < 0.05
+    assert np.mean(e_fast) < 1.5 * np.mean(e_full) + 2e-5
+
+
+def test_a_hidden_target_is_lost_then_found_again(panda):
+    from constrained_servo.world import MujocoWorld
+
+    target = panda.target
+    with_target = MujocoWorld(panda, target=target)
+    without = MujocoWorld(panda)
+    for w in (with_target, without):
+        w.reset(panda.q_start)
+    shown, hidden = with_target.render(), without.render()
+    with_target.close()
+    without.close()
+    tracker = TargetTagTracker(target.ids, target.family, detect_budget_s=np.inf)
+    left, right = tracker(shown.left, shown.right)  # nothing known: a whole-image detection
+    assert set(left) == set(right) == set(target.ids)
+    assert tracker.detections == 2
+    left, right = tracker(shown.left, shown.right)  # tracked: no detector call
+    assert set(left) == set(target.ids) and tracker.detections == 2
+    assert tracker.refined == 2 * len(target.ids)
+    left, right = tracker(hidden.left, hidden.right)  # gone: the edge fit and the window fail
+    assert left == {} and right == {}
+    assert tracker.detections == 4
+    left, right = tracker(shown.left, shown.right)  # back: detected in the window
+    assert set(left) == set(right) == set(target.ids)
+    reference = {i: c for i, c in detect_tags(shown.left).items() if i in target.ids}
+    for i in target.ids:
+        np.testing.assert_allclose(left[i], reference[i], atol=0.3)  # window vs whole image
+    # a budget of zero never detects: the lost target stays lost
+    frugal = TargetTagTracker(target.ids, target.family, detect_budget_s=0.0)
+    assert frugal(shown.left, shown.right) == ({}, {}) and frugal.detections == 0
