@@ -215,14 +215,15 @@ def _as_pose(measurement: Any) -> FloatArray | None:
     None for "not seen"."""
     if measurement is None:
         return None
-    if isinstance(measurement, pin.SE3):
-        return np.asarray(measurement.homogeneous)
-    if hasattr(measurement, "world_T_target"):
+    pose = getattr(measurement, "world_T_target", None)
+    if pose is not None:
         if not getattr(measurement, "seen", True):
             return None
-        measurement = measurement.world_T_target
+        measurement = pose
+    elif isinstance(measurement, pin.SE3):
+        return np.asarray(measurement.homogeneous)
     T = np.asarray(measurement, float)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
+    if T.shape != (4, 4) or not math.isfinite(np.add.reduce(T, axis=None)):
         return None
     return T
 
@@ -258,6 +259,12 @@ class TargetGoal:
         self.tool_in_target = np.array(tool_in_target, float)
         self.filter = PoseFilter(alpha)
         self._m4 = 4 * len(self.points_tool)
+        # the hot path (:meth:`_features`): the control points in the target frame, and the
+        # rig's projection rows
+        T = self.tool_in_target
+        self._in_target = self.points_tool @ T[:3, :3].T + T[:3, 3]
+        self._rows = np.ascontiguousarray(rig.projection_rows)
+        self._offsets = np.ascontiguousarray(rig.projection_offsets)
         self.reset()
 
     def reset(self) -> None:
@@ -266,7 +273,18 @@ class TargetGoal:
         self._fixed: FloatArray | None = None
 
     def _features(self, T: FloatArray, twist: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return goal_features_and_rate(self.rig, T, self.tool_in_target, self.points_tool, twist)
+        """:func:`goal_features_and_rate` with what does not change precomputed (the same
+        numbers, tested): the goal points' offsets from the target's origin, their pixels and
+        the pixel rates of the points' velocities v + w x r through the projection rows."""
+        rel = self._in_target @ T[:3, :3].T  # (m, 3) goal points from the target's origin
+        H = ((rel + T[:3, 3]) @ self._rows + self._offsets).reshape(-1, 2, 3)
+        inv_z = 1.0 / H[:, :, 2:3]
+        pix = H[:, :, :2] * inv_z
+        wx, wy, wz = twist[3:].tolist()
+        skew_t = np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])  # [w]x^T
+        Hdot = ((rel @ skew_t + twist[:3]) @ self._rows).reshape(-1, 2, 3)
+        rate = (Hdot[:, :, :2] - pix * Hdot[:, :, 2:3]) * inv_z
+        return pix.reshape(-1), rate.reshape(-1)
 
     def goal_at(self, time_s: float) -> GoalUpdate:
         """The goal extrapolated to ``time_s`` [s] at constant velocity (e.g. to the command

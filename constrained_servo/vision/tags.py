@@ -617,68 +617,50 @@ MAX_SHAPE_CHANGE_PX = 0.75
 MAX_EDGE_RMS_PX = 0.5
 
 
-def _edge_pass(
-    grey: Any, quads: FloatArray, search_px: float, min_good: int
-) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """One pass of :func:`refine_quads` in a float32 grey crop (quads (k, 4, 2) in crop
-    pixels): each side's edge within ``search_px`` of it, the corners where the fitted lines
-    meet, and which quads passed the checks."""
-    ax, ay = quads[..., 0], quads[..., 1]  # (k, 4)
-    tx, ty = ax[:, _NEXT_CORNER] - ax, ay[:, _NEXT_CORNER] - ay
-    inv = 1.0 / np.sqrt(tx * tx + ty * ty)
-    # outward normal: (ty, -tx) for a clockwise quad in the image (y down), flipped otherwise
-    area = (ax * ay[:, _NEXT_CORNER] - ay * ax[:, _NEXT_CORNER]).sum(axis=1, keepdims=True)
-    sgn = np.where(area >= 0.0, inv, -inv)
-    nx, ny = ty * sgn, -tx * sgn
-    f = _EDGE_FRACTIONS
+def _edge_pass(grey: Any, quads: FloatArray, search_px: float) -> tuple[FloatArray, Any]:
+    """:func:`refine_quads` in a float32 grey canvas (NaN outside the images): quads (k, 4, 2)
+    in canvas pixels in, the corners where the sides' fitted lines meet and which quads passed
+    the checks out. Points are complex numbers x + iy."""
+    k = len(quads)
+    z = np.ascontiguousarray(quads).view(np.complex128)[..., 0]  # (k, 4)
+    t = z[:, _NEXT_CORNER] - z  # the sides
+    n = t / np.abs(t) * -1j  # outward for OpenCV's (clockwise) order ...
+    flip = (z.conj() * t).imag.sum(axis=1) < 0.0  # ... else flipped
+    n[flip] = -n[flip]
+    base = (z[..., None] + t[..., None] * _EDGE_FRACTIONS).ravel()  # (N,) samples on the sides
+    nn = np.repeat(n.ravel(), EDGE_SAMPLES)
     steps = int(round(search_px / _PROFILE_STEP)) + 2  # 2 more each side for the gradient
     d = _PROFILE_STEP * np.arange(-steps, steps + 1)
-    bx = ax[..., None] + tx[..., None] * f  # (k, 4, S) samples on the sides
-    by = ay[..., None] + ty[..., None] * f
-    # profiles along the normals, the profile's step first: (L, k * 4 * S)
-    nxs = np.broadcast_to(nx[..., None], bx.shape).reshape(1, -1)
-    nys = np.broadcast_to(ny[..., None], by.shape).reshape(1, -1)
-    dc = d[:, None]
-    mx = (bx.reshape(1, -1) + dc * nxs).astype(np.float32)
-    my = (by.reshape(1, -1) + dc * nys).astype(np.float32)
-    v = cv2.remap(grey, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    pos = base + d[:, None] * nn  # (L, N) the profiles across the sides
+    v = cv2.remap(grey, pos.real.astype(np.float32), pos.imag.astype(np.float32), cv2.INTER_LINEAR)
     g = v[4:] - v[:-4]  # the rise outward over 2 px, at d[2:-2]
-    good = g.max(axis=0) >= MIN_EDGE_CONTRAST
+    good = g.min(axis=0) > -np.inf  # no NaN: inside the image
+    good &= g.max(axis=0) >= MIN_EDGE_CONTRAST
     w = np.maximum(g, 0.0)
     w *= w
     with np.errstate(invalid="ignore", divide="ignore"):
         off = (d[2:-2].astype(np.float32) @ w) / w.sum(axis=0)  # along the normal [px]
     good &= np.abs(off) < search_px
-    off = np.where(good, off, 0.0).reshape(bx.shape)
-    good = good.reshape(bx.shape)
-    px, py = bx + off * nx[..., None], by + off * ny[..., None]
-    cnt = good.sum(axis=2)  # (k, 4)
+    pts = (base + np.where(good, off, 0.0) * nn).reshape(4 * k, EDGE_SAMPLES)
+    c = pts.mean(axis=1)
+    r = pts - c[:, None]
+    r2 = (r * r).sum(axis=1)  # (sxx - syy) + 2i sxy: twice the principal angle
     with np.errstate(invalid="ignore", divide="ignore"):
-        cx = (px * good).sum(axis=2) / cnt
-        cy = (py * good).sum(axis=2) / cnt
-        rx, ry = (px - cx[..., None]) * good, (py - cy[..., None]) * good
-        sxx, syy, sxy = (rx * rx).sum(axis=2), (ry * ry).sum(axis=2), (rx * ry).sum(axis=2)
-        # the line's direction (principal axis) and the samples' RMS distance from it
-        theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-        ux, uy = np.cos(theta), np.sin(theta)
-        half = 0.5 * (sxx - syy)
-        spread = 0.5 * (sxx + syy) - np.sqrt(half * half + sxy * sxy)
-        rms2 = spread / cnt
-        # corner j: where the line of side j-1 meets the line of side j
-        pcx, pcy, pux, puy = (
-            cx[:, _PREV_EDGE],
-            cy[:, _PREV_EDGE],
-            ux[:, _PREV_EDGE],
-            uy[:, _PREV_EDGE],
-        )
-        s = ((cx - pcx) * uy - (cy - pcy) * ux) / (pux * uy - puy * ux)
-        corners = np.stack([pcx + s * pux, pcy + s * puy], axis=2)
+        u = np.sqrt(r2 / np.abs(r2))  # the lines' directions
+        # the squared RMS distance of the samples from the line: the scatter's smaller eigenvalue
+        rms2 = (0.5 / EDGE_SAMPLES) * ((r.real**2 + r.imag**2).sum(axis=1) - np.abs(r2))
+        c, u = c.reshape(k, 4), u.reshape(k, 4)
+        cp, up = c[:, _PREV_EDGE], u[:, _PREV_EDGE]  # corner j: side j-1 meets side j
+        cu = u.conj()
+        corners = cp + ((cu * (c - cp)).imag / (cu * up).imag) * up
+    move = corners - z
     ok = (
-        (cnt >= min_good).all(axis=1)
-        & (rms2 <= MAX_EDGE_RMS_PX**2).all(axis=1)
-        & (np.abs(corners - quads) <= search_px + 1.0).all(axis=(1, 2))
+        good.reshape(k, 4 * EDGE_SAMPLES).all(axis=1)
+        & (rms2.reshape(k, 4) <= MAX_EDGE_RMS_PX**2).all(axis=1)
+        & (np.abs(move) <= search_px + 1.0).all(axis=1)
+        & (np.abs(move - move.mean(axis=1, keepdims=True)) <= MAX_SHAPE_CHANGE_PX).all(axis=1)
     )
-    return corners, ok
+    return np.stack([corners.real, corners.imag], axis=2), ok
 
 
 #: Where the samples sit along each side [fraction of its length].
@@ -697,15 +679,15 @@ def refine_quads(
     side (within ``search_px`` of it, 0.5 px steps, bilinear) give the position of the
     dark-to-light rise outward (the tag's black border against its white margin: the
     squared-gradient weighted mean, as the AprilTag library's edge refinement takes it); a line
-    through each side's positions, and the corners where adjacent lines meet. A second pass
-    searches 1.5 px around the first one's lines. A quad is refined (``ok``) when at least
-    ``EDGE_SAMPLES - 2`` samples of every side rise by :data:`MIN_EDGE_CONTRAST` grey levels in
-    the first pass and all of them in the second (a side partly covered fails), no corner
-    moves by more than :data:`MAX_SHAPE_CHANGE_PX` beyond the tag's mean move (a tag moves
-    nearly rigidly from one frame to the next; a corner cut off by something in front does not),
-    their RMS distance from the line is at most :data:`MAX_EDGE_RMS_PX`, no corner moves by
-    more than ``search_px + 1`` px and no sample falls outside the image; otherwise the tag is
-    to be detected again.
+    through each side's positions, and the corners where adjacent lines meet. A quad is refined
+    (``ok``) when every sample of every side lies inside the image and rises by
+    :data:`MIN_EDGE_CONTRAST` grey levels within the search (a side partly covered fails), the
+    samples' RMS distance from their line is at most :data:`MAX_EDGE_RMS_PX`, no corner moves by
+    more than ``search_px + 1`` px, and none by more than :data:`MAX_SHAPE_CHANGE_PX` beyond the
+    tag's mean move (a tag moves nearly rigidly from one frame to the next; a corner cut off by
+    something in front of it does not); otherwise the tag is to be detected again. One pass:
+    a second one around the first one's lines was measured (rendered frames, predictions 1 px
+    off) to bring the median corner error from 0.044 to 0.041 px only (max 0.17 to 0.14 px).
 
     Use it to track tags whose identity is known from a detection a few frames before (the
     decoding is what costs); see :class:`~constrained_servo.vision.target.TargetTagTracker`.
@@ -751,7 +733,7 @@ def refine_quads_in(
     height = max(b[3] for b in boxes)
     if height < 2 or x_at < 3:
         return [RefinedQuads(q, np.zeros(len(q), bool)) for q in qs]
-    canvas = np.zeros((height, x_at), np.float32)
+    canvas = np.full((height, x_at), np.nan, np.float32)  # NaN: no image there
     for image, (x0, y0, cw, ch, _, _), (sx, _) in zip(images, boxes, shift):
         if cw and ch:
             crop: Any = image[y0 : y0 + ch, x0 : x0 + cw]
@@ -763,21 +745,8 @@ def refine_quads_in(
     )
     allq = np.concatenate(qs)
     local = allq + offsets
-    first, ok1 = _edge_pass(canvas, local, search_px, EDGE_SAMPLES - 2)
-    # every sample of the second pass must rise: a side partly covered fails
-    second, ok2 = _edge_pass(canvas, np.where(ok1[:, None, None], first, local), 1.5, EDGE_SAMPLES)
-    ok = ok1 & ok2 & (np.abs(second - local) <= search_px + 1.0).all(axis=(1, 2))
-    # a sample outside the image (a crop's padding): not an edge of the tag
-    lim = np.concatenate([np.tile([b[4], b[5]], (len(q), 1)) for q, b in zip(qs, boxes)])
-    inside = (allq.min(axis=1) >= search_px + 2.0).all(axis=1) & (
-        allq.max(axis=1) <= lim - 1.0 - (search_px + 2.0)
-    ).all(axis=1)
-    # a tag moves nearly rigidly between frames: a corner that moved apart from the others
-    # (a side cut off by something in front of the tag) is not the tag's
-    move = second - local
-    ok &= (np.abs(move - move.mean(axis=1, keepdims=True)) <= MAX_SHAPE_CHANGE_PX).all(axis=(1, 2))
-    ok &= inside
-    refined = np.where(ok[:, None, None], second - offsets, allq)
+    found, ok = _edge_pass(canvas, local, search_px)
+    refined = np.where(ok[:, None, None], found - offsets, allq)
     out, at = [], 0
     for q in qs:
         out.append(RefinedQuads(refined[at : at + len(q)], ok[at : at + len(q)]))

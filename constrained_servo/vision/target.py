@@ -137,6 +137,29 @@ class TargetEstimator:
         self._baseline = cams[1].center - cams[0].center
         self._centre_sum = cams[0].center + cams[1].center
         self._distorted = rig.left.has_distortion or rig.right.has_distortion
+        # The fused hot path (:meth:`_pose`): rows [x_l, y_l, x_r, y_r] of corner pairs times
+        # _lin plus _off give the correction's vectors S F x_r, S F^T x_l and (F x_r)_3 ...
+        F = self._F
+        lin = np.zeros((4, 5))
+        lin[2:, 0:2] = F[:2, :2].T  # S F x_r
+        lin[:2, 2:4] = F[:2, :2]  # S F^T x_l
+        lin[2:, 4] = F[2, :2]  # (F x_r)_3
+        self._lin = lin
+        self._off = np.concatenate([F[:2, 2], F[2, :2], F[2, 2:3]])
+        # ... and the block map [n, n'] -> [E n', E^T n] of Lindstrom's iteration
+        G = np.zeros((4, 4))
+        G[2:, :2] = F[:2, :2].T
+        G[:2, 2:] = F[:2, :2]
+        self._G = G
+        # the rays of both pixels at once: [x_l, y_l, x_r, y_r] @ _ray_lin + _ray_off
+        ray_lin = np.zeros((4, 6))
+        ray_lin[:2, :3] = self._ray[0][:, :2].T
+        ray_lin[2:, 3:] = self._ray[1][:, :2].T
+        self._ray_lin = ray_lin
+        self._ray_off = np.concatenate([self._ray[0][:, 2], self._ray[1][:, 2]])
+        # the model centred, for frames that see every tag
+        self._all_mean = self._all.mean(axis=0)
+        self._all_centred = self._all - self._all_mean
 
     def __call__(self, tags_left: Detections, tags_right: Detections) -> TargetPose:
         """The target's pose from the left and right detections of one frame."""
@@ -145,39 +168,73 @@ class TargetEstimator:
         if len(both) < MIN_TAGS:
             return _not_seen(len(both))
         try:
-            ql = np.concatenate([left[i] for i in both], dtype=np.float64)
-            qr = np.concatenate([right[i] for i in both], dtype=np.float64)
+            q = np.array([left[i] for i in both] + [right[i] for i in both], dtype=np.float64)
         except (TypeError, ValueError):
             return _not_seen(len(both))
-        if ql.shape != (4 * len(both), 2) or qr.shape != ql.shape:
+        if q.shape != (2 * len(both), 4, 2) or not math.isfinite(np.add.reduce(q, axis=None)):
             return _not_seen(len(both))
-        if not np.isfinite(np.add.reduce(ql, axis=None) + np.add.reduce(qr, axis=None)):
-            return _not_seen(len(both))
-        cl: FloatArray = ql
-        cr: FloatArray = qr
+        n = 4 * len(both)
+        q = q.reshape(2, n, 2)
         if self._distorted:
-            cl = undistort_corners(ql.reshape(-1, 4, 2), self.rig.left).reshape(-1, 2)
-            cr = undistort_corners(qr.reshape(-1, 4, 2), self.rig.right).reshape(-1, 2)
-        if self.correction == "fast":
-            cl, cr = correct_matches_fast(self._F, cl, cr)
-        elif self.correction == "opencv":
-            nl, nr = cv2.correctMatches(self._F_cv, cl[None], cr[None])
-            cl, cr = (
-                np.asarray(nl, np.float64).reshape(-1, 2),
-                np.asarray(nr, np.float64).reshape(-1, 2),
+            q = np.stack(
+                [
+                    undistort_corners(q[0].reshape(-1, 4, 2), self.rig.left).reshape(-1, 2),
+                    undistort_corners(q[1].reshape(-1, 4, 2), self.rig.right).reshape(-1, 2),
+                ]
             )
-        pts, ok = self.triangulate(cl, cr)
+        if self.correction == "opencv":
+            nl, nr = cv2.correctMatches(self._F_cv, q[0][None], q[1][None])
+            q = np.stack(
+                [
+                    np.asarray(nl, np.float64).reshape(-1, 2),
+                    np.asarray(nr, np.float64).reshape(-1, 2),
+                ]
+            )
+        X = np.concatenate([q[0], q[1]], axis=1)  # (n, 4) rows [x_l, y_l, x_r, y_r]
+        if self.correction == "fast":
+            X = self._correct(X)
+        pts, ok = self._triangulate(X)
         if not ok:
             return _not_seen(len(both))
-        model = (
-            self._all
-            if len(both) == len(self.ids)
-            else np.concatenate([self._model[i] for i in both])
-        )
-        T, rms = kabsch(pts, model)
+        if len(both) == len(self.ids):
+            T, rms = _kabsch_centred(pts, self._all_centred, self._all_mean)
+        else:
+            T, rms = kabsch(pts, np.concatenate([self._model[i] for i in both]))
         if not rms <= self.max_rms_m:
             return TargetPose(False, np.full((4, 4), np.nan), len(both), rms)
         return TargetPose(True, T, len(both), rms)
+
+    def _correct(self, X: FloatArray) -> FloatArray:
+        """:func:`correct_matches_fast` on rows [x_l, y_l, x_r, y_r] (the same numbers, fused:
+        the two 2-vectors of Lindstrom's iteration side by side)."""
+        Y = X @ self._lin + self._off
+        N = Y[:, :4]  # [S F x_r, S F^T x_l]
+        c = (X[:, :2] * N[:, :2]).sum(axis=1) + Y[:, 4]  # x_l^T F x_r
+        NG = N @ self._G  # [E n', E^T n]
+        a = 0.5 * (N * NG).sum(axis=1)
+        b = 0.5 * (N * N).sum(axis=1)
+        d = np.sqrt(np.maximum(b * b - a * c, 0.0))
+        lam = c / (b + d)
+        N2 = N - lam[:, None] * NG
+        lam2 = lam * 2.0 * d / (N2 * N2).sum(axis=1)
+        out: FloatArray = X - lam2[:, None] * N2
+        return out
+
+    def _triangulate(self, X: FloatArray) -> tuple[FloatArray, bool]:
+        """:meth:`triangulate` on rows [x_l, y_l, x_r, y_r] (both rays from one product)."""
+        D = X @ self._ray_lin + self._ray_off
+        dl, dr = D[:, :3], D[:, 3:]
+        a = (dl * dl).sum(axis=1)
+        b = (dl * dr).sum(axis=1)
+        c = (dr * dr).sum(axis=1)
+        e, f = dl @ self._baseline, dr @ self._baseline
+        den = a * c - b * b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ll = (c * e - b * f) / den
+            lr = (b * e - a * f) / den
+        ok = bool(ll.min() > MIN_DEPTH and lr.min() > MIN_DEPTH)  # False for NaN too
+        pts = 0.5 * (dl * ll[:, None] + dr * lr[:, None] + self._centre_sum)
+        return pts, ok
 
     def triangulate(self, left: FloatArray, right: FloatArray) -> tuple[FloatArray, bool]:
         """Midpoints of the closest points of the rays of pixel pairs (n, 2) [px]: (n, 3) [m]
@@ -202,10 +259,18 @@ class TargetEstimator:
 
 def kabsch(points_world: FloatArray, points_model: FloatArray) -> tuple[FloatArray, float]:
     """world_T_model (4, 4) minimising the squared distances, and the RMS residual [m]."""
+    cb = points_model.sum(axis=0) / len(points_model)
+    return _kabsch_centred(points_world, points_model - cb, cb)
+
+
+def _kabsch_centred(
+    points_world: FloatArray, B: FloatArray, cb: FloatArray
+) -> tuple[FloatArray, float]:
+    """:func:`kabsch` with the model given centred (``B``, summing to zero) and its mean
+    ``cb`` (the cross-covariance is then B^T P, without centring P)."""
     n = len(points_world)
-    ca, cb = points_world.sum(axis=0) / n, points_model.sum(axis=0) / n
-    A, B = points_world - ca, points_model - cb
-    U, _, Vt = np.linalg.svd(B.T @ A)
+    ca = points_world.sum(axis=0) / n
+    U, _, Vt = np.linalg.svd(B.T @ points_world)
     R = Vt.T @ U.T
     (a, b, c), (d, e, f), (g, h, i) = R.tolist()
     if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0.0:
@@ -213,9 +278,11 @@ def kabsch(points_world: FloatArray, points_model: FloatArray) -> tuple[FloatArr
         R = Vt.T @ U.T
     T = np.eye(4)
     T[:3, :3] = R
-    T[:3, 3] = ca - R @ cb
-    r = B @ R.T - A
-    return T, math.sqrt(float((r * r).sum()) / n)
+    t = ca - R @ cb
+    T[:3, 3] = t
+    # the residual exactly (a formula from the singular values cancels to 1e-8 m)
+    r = B @ R.T - (points_world - ca)
+    return T, math.sqrt(float(np.vdot(r, r)) / n)
 
 
 def estimate_target_pose(

@@ -197,3 +197,21 @@ def test_a_taught_placement_is_the_tool_relative_to_the_target(panda_target):
     taught = taught_tool_in_target(setup.rig, s_tool, setup.points_tool, seen.world_T_target)
     s_goal = goal_features(setup.rig, seen.world_T_target, taught, setup.points_tool)
     np.testing.assert_allclose(s_goal, s_tool, atol=1e-6)  # the placement is relative
+
+
+def test_the_goals_hot_path_is_goal_features_and_rate(panda_target):
+    """TargetGoal's precomputed projection gives goal_features_and_rate's numbers."""
+    setup, spec = panda_target
+    goal = TargetGoal(setup.rig, setup.points_tool, spec.tool_in_target)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        W = spec.world_T_target.copy()
+        W[:3, :3] = pin.exp3(rng.normal(0, 0.2, 3)) @ W[:3, :3]
+        W[:3, 3] += rng.normal(0, 0.03, 3)
+        twist = rng.normal(0, 0.1, 6)
+        s, rate = goal._features(W, twist)
+        s_ref, rate_ref = goal_features_and_rate(
+            setup.rig, W, spec.tool_in_target, setup.points_tool, twist
+        )
+        np.testing.assert_allclose(s, s_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(rate, rate_ref, rtol=0, atol=1e-9)

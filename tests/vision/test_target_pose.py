@@ -209,3 +209,27 @@ def test_time_per_frame(panda, capsys):
         print("\ntarget pose per frame [us CPU]:", {c: round(1e6 * t, 1) for c, t in out.items()})
     assert out["fast"] < 2e-3
     assert out["fast"] < out["opencv"]
+
+
+@pytest.mark.parametrize("robot", ["panda", "ur5"])
+def test_the_fused_pose_is_the_step_by_step_one(robot):
+    """The estimator's fused hot path (correction and rays on [x_l, y_l, x_r, y_r] rows, the
+    model centred beforehand) against the public steps: correct_matches_fast, triangulate,
+    kabsch; all tags and a subset."""
+    setup, spec = _setup(robot)
+    est = TargetEstimator(spec, setup.rig)
+    rng = np.random.default_rng(5)
+    corners = spec.tag_corners()
+    for ids in (spec.ids, spec.ids[1:4]):
+        uv = _corners(setup.rig, spec) + rng.normal(0, 1.0, (len(spec.ids), 4, 2, 2))
+        left, right = _tags(uv, spec.ids)
+        left = {i: left[i] for i in ids}
+        out = est(left, right)
+        ql = np.concatenate([left[i] for i in ids])
+        qr = np.concatenate([right[i] for i in ids])
+        cl, cr = correct_matches_fast(setup.rig.F, ql, qr)
+        pts, ok = est.triangulate(cl, cr)
+        T, rms = kabsch(pts, np.concatenate([corners[i] for i in ids]))
+        assert ok and out.seen and out.tags_used == len(ids)
+        np.testing.assert_allclose(out.world_T_target, T, atol=1e-12)
+        assert out.rms_m == pytest.approx(rms, rel=1e-9, abs=1e-15)
