@@ -1,10 +1,19 @@
-"""Benchmark images in the loop: a stereo frame rendered and tracked, and a 10 s run.
+"""Benchmark images in the loop: a stereo frame rendered and tracked, a target's tags and goal,
+and a 10 s run.
 
-Run: ``python studies/bench_images.py [--frames 200] [--seconds 10]``. Prints two Markdown
-tables: the median and p99 times [ms] of one stereo frame (render both 640x480 images,
-detect the tags in both, assemble the features) per tag detector, measured along the
-Panda's path from start to goal; and the wall time of a ``--seconds`` image-in-the-loop
-run (2 ms control period, 30 Hz camera, constrained law) per detector.
+Run: ``python studies/bench_images.py [--frames 200] [--seconds 10] [--only target]``. Prints
+Markdown tables: the median and p99 times [ms] of one stereo frame (render both 640x480
+images, detect the tags in both, assemble the features) per tag detector, measured along the
+Panda's path from start to goal; the tool's detection alone (no target in the scene) against
+the tool's and the target's (the Panda's default target in view, its tags tracked:
+:class:`~constrained_servo.vision.target.TargetTagTracker`) per stereo pair, wall and CPU
+time; the goal update per frame (the target's pose, then s* and its rate through the pose
+filter); and the wall time of a ``--seconds`` image-in-the-loop run (2 ms control period, 30 Hz
+camera, constrained law) per detector. ``--only target`` prints the target's tables only.
+
+CPU times (``time.thread_time``) are given beside the wall times because the machine these
+run on is shared: a process waiting for a core adds to the wall time, not to the CPU time. A
+reference operation (a (24, 2) numpy addition) is timed in the same process, for scale.
 """
 
 from __future__ import annotations
@@ -50,11 +59,150 @@ def _ms(values: list[float]) -> str:
     return f"{np.median(t):.2f} | {np.percentile(t, 99):.2f}"
 
 
+def target_detection_times(frames: int) -> tuple[dict[str, dict[str, list[float]]], str]:
+    """Per stereo pair, interleaved along the Panda's path: the detection and the features of
+    the tool alone (a world without the target) and of the tool and the target (the default
+    target in view, its tags from the shared detector call or tracked), wall and CPU [s]; and
+    how the target's tags were found."""
+    setup = load_robot("panda")
+    target = setup.target
+    alone, seen = MujocoWorld(setup), MujocoWorld(setup, target=target)
+    tool = Measurement(setup)
+    both = Measurement(setup, target_ids=target.ids)
+    out = {k: {"wall": [], "cpu": []} for k in ("tool only", "tool + target")}
+    for k, a in enumerate(np.linspace(0.0, 1.0, frames)):
+        q = (1 - a) * setup.q_start + a * setup.q_goal
+        alone.reset(q)
+        seen.reset(q)
+        pairs = (("tool only", tool, alone.render()), ("tool + target", both, seen.render()))
+        for name, measure, frame in pairs if k % 2 else pairs[::-1]:
+            w0, c0 = time.perf_counter(), time.thread_time()
+            measure(frame)
+            c1, w1 = time.thread_time(), time.perf_counter()
+            if k > 2:  # warm-up
+                out[name]["wall"].append(w1 - w0)
+                out[name]["cpu"].append(c1 - c0)
+    alone.close()
+    seen.close()
+    tracker = both.target_tracker
+    assert tracker is not None
+    how = (
+        f"{tracker.refined} tags found by the edge fit, {tracker.detections} detector calls "
+        f"for lost ones, {both.trackers[0].full_searches + both.trackers[1].full_searches} "
+        "whole-image searches of the tool's trackers"
+    )
+    return out, how
+
+
+def goal_update_times(frames: int) -> dict[str, dict[str, list[float]]]:
+    """Per frame, the goal update of :class:`~constrained_servo.servo.TargetGoalSource` from
+    the kinematic world's target corners (0.2 px noise, the target on a line at 30 mm/s, 50 Hz):
+    the pose, the goal (projection and filter), and ``observe`` (both, and the snapshot the
+    cycle uses), wall and CPU [s]."""
+    from constrained_servo.geometry.target_goal import TargetGoal
+    from constrained_servo.robot.target import parse_motion
+    from constrained_servo.servo.target import TargetGoalSource
+    from constrained_servo.vision.target import TargetEstimator
+    from constrained_servo.world.kinematic import KinematicWorld
+
+    setup = load_robot("panda")
+    target = setup.target
+    motion = parse_motion("line:0.03,0,0", target.world_T_target)
+    world = KinematicWorld(setup, noise_px=0.2, seed=0, target=target, motion=motion)
+    tags = []
+    for _ in range(frames):
+        frame = world.render()
+        tags.append((frame.target_tags, frame.time_s))
+        world.advance(0.02)
+    estimate = TargetEstimator(target, setup.rig)
+    goal = TargetGoal(setup.rig, setup.points_tool, target.tool_in_target)
+    source = TargetGoalSource(target, setup.rig, setup.points_tool)
+    out = {k: {"wall": [], "cpu": []} for k in ("pose", "goal", "observe")}
+    for rep in range(3):
+        goal.reset()
+        source.reset()
+        for k, (pair, t) in enumerate(tags):
+            stamp = t + rep * frames * 0.02
+            w0, c0 = time.perf_counter(), time.thread_time()
+            pose = estimate(*pair)
+            c1, w1 = time.thread_time(), time.perf_counter()
+            goal.update(pose, stamp)
+            c2, w2 = time.thread_time(), time.perf_counter()
+            source.observe(pair, stamp)
+            c3, w3 = time.thread_time(), time.perf_counter()
+            if k > 2:
+                for name, w, c in (
+                    ("pose", w1 - w0, c1 - c0),
+                    ("goal", w2 - w1, c2 - c1),
+                    ("observe", w3 - w2, c3 - c2),
+                ):
+                    out[name]["wall"].append(w)
+                    out[name]["cpu"].append(c)
+    return out
+
+
+def reference_op_us(calls: int = 20000) -> float:
+    """Median CPU time of a (24, 2) numpy addition [us]: the machine's speed, for scale."""
+    a = np.random.default_rng(0).random((24, 2))
+    t = np.empty(calls)
+    for k in range(calls):
+        c0 = time.thread_time()
+        _ = a + a
+        t[k] = time.thread_time() - c0
+    return float(np.median(t)) * 1e6
+
+
+def _us(values: list[float]) -> str:
+    t = np.asarray(values) * 1e6
+    return f"{np.median(t):.1f} | {np.percentile(t, 99):.1f}"
+
+
+def print_target_tables(frames: int) -> None:
+    """The target's tables (see the module)."""
+    times, how = target_detection_times(frames)
+    print(
+        f"\nTarget detection per stereo pair (2 x 640x480, Panda, {frames} frames along the "
+        f"path, AprilTag library; {how}):\n"
+    )
+    print("| tags | wall median [ms] | wall p99 [ms] | CPU median [ms] | CPU p99 [ms] |")
+    print("|---|---|---|---|---|")
+    for name, t in times.items():
+        print(f"| {name} | {_ms(t['wall'])} | {_ms(t['cpu'])} |")
+    extra = {
+        k: float(np.median(times["tool + target"][k]) - np.median(times["tool only"][k])) * 1e3
+        for k in ("wall", "cpu")
+    }
+    print(
+        f"| target's share (difference of the medians) | {extra['wall']:.2f} | - | "
+        f"{extra['cpu']:.2f} | - |"
+    )
+    goal = goal_update_times(frames)
+    print(
+        f"\nGoal update per frame (Panda's target, 0.2 px noise, 30 mm/s, {frames} frames x 3; "
+        f"a (24, 2) numpy addition took {reference_op_us():.2f} us CPU here):\n"
+    )
+    print("| step | wall median [us] | wall p99 [us] | CPU median [us] | CPU p99 [us] |")
+    print("|---|---|---|---|---|")
+    names = {
+        "pose": "pose (correction, triangulation, rigid fit)",
+        "goal": "goal (filter, projection and rate)",
+        "observe": "TargetGoalSource.observe (both, and the cycle's snapshot)",
+    }
+    for name, t in goal.items():
+        print(f"| {names[name]} | {_us(t['wall'])} | {_us(t['cpu'])} |")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=200, help="stereo frames per detector")
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated run length [s]")
+    parser.add_argument(
+        "--only", choices=("target",), default=None, help="the target's tables only"
+    )
     args = parser.parse_args(argv)
+    if args.only == "target":
+        print_target_tables(args.frames)
+        return
 
     print(
         f"\nOne stereo frame (2 x 640x480), Panda, {args.frames} frames along the path "
@@ -73,6 +221,8 @@ def main(argv: list[str] | None = None) -> None:
             print(
                 f"| {scene} | {d} | {_ms(t['render'])} | {_ms(t['detect'])} | {_ms(t['total'])} |"
             )
+
+    print_target_tables(args.frames)
 
     setup = load_robot("panda")
     steps = int(round(args.seconds / 0.002))
