@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -40,6 +40,9 @@ from ..geometry.stereo import StereoRig
 from ..robot.target import TargetSpec
 from .features import undistort_corners
 from .tags import TagDetection
+
+if TYPE_CHECKING:
+    from .target_compiled import CompiledPose
 
 Correction = Literal["fast", "opencv", "none"]
 CORRECTIONS: tuple[Correction, ...] = ("fast", "opencv", "none")
@@ -108,6 +111,16 @@ class TargetEstimator:
         correction: ``"fast"`` (default), ``"opencv"`` or ``"none"`` (see the module).
         max_rms_m: A fit whose RMS residual exceeds this [m] is "not seen" (mismatched tags, a
             wrong rig): the corners are not the target's shape.
+        compiled: A frame that sees every tag of a flat target with the ``"fast"`` correction
+            is done by one generated C call (:mod:`~constrained_servo.vision.target_compiled`:
+            the same numbers, tested): None (default) where it can be (a C compiler or a library
+            built before), else numpy; True: required; False: numpy.
+
+    Raises:
+        UnknownNameError: an unknown correction.
+        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
+        InvalidInputError: ``compiled=True`` for a target whose corners are not in one plane,
+            or with another correction.
     """
 
     def __init__(
@@ -116,6 +129,7 @@ class TargetEstimator:
         rig: StereoRig,
         correction: Correction = "fast",
         max_rms_m: float = DEFAULT_MAX_RMS_M,
+        compiled: bool | None = None,
     ) -> None:
         if correction not in CORRECTIONS:
             raise UnknownNameError(
@@ -160,6 +174,47 @@ class TargetEstimator:
         # the model centred, for frames that see every tag
         self._all_mean = self._all.mean(axis=0)
         self._all_centred = self._all - self._all_mean
+        self._compiled = self._compile(compiled)
+
+    def _compile(self, compiled: bool | None) -> CompiledPose | None:
+        """The C path of a frame that sees every tag, or None (see ``compiled``)."""
+        from ..exceptions import BackendNotInstalledError
+        from .target_compiled import CompiledPose
+
+        if compiled is False:
+            return None
+        if self.correction != "fast":
+            if compiled:
+                raise InvalidInputError(
+                    f"compiled=True needs the 'fast' correction, got {self.correction!r}"
+                )
+            return None
+        try:
+            return CompiledPose(
+                self._lin,
+                self._off,
+                self._G,
+                self._ray_lin,
+                self._ray_off,
+                self._baseline,
+                self._centre_sum,
+                self._all,
+            )
+        except ValueError as e:  # not flat
+            if compiled:
+                raise InvalidInputError(
+                    f"{self.spec.source or 'target'}: compiled=True: {e}"
+                ) from e
+            return None
+        except BackendNotInstalledError:
+            if compiled:
+                raise
+            return None
+
+    @property
+    def implementation(self) -> str:
+        """``"compiled"`` or ``"numpy"`` (for a frame that sees every tag)."""
+        return "numpy" if self._compiled is None else "compiled"
 
     def __call__(self, tags_left: Detections, tags_right: Detections) -> TargetPose:
         """The target's pose from the left and right detections of one frame."""
@@ -191,6 +246,13 @@ class TargetEstimator:
                 ]
             )
         X = np.concatenate([q[0], q[1]], axis=1)  # (n, 4) rows [x_l, y_l, x_r, y_r]
+        if self._compiled is not None and len(both) == len(self.ids):
+            T, rms, depth = self._compiled(X)
+            if not depth > MIN_DEPTH:  # behind a camera, or NaN
+                return _not_seen(len(both))
+            if not rms <= self.max_rms_m:
+                return TargetPose(False, np.full((4, 4), np.nan), len(both), rms)
+            return TargetPose(True, T, len(both), rms)
         if self.correction == "fast":
             X = self._correct(X)
         pts, ok = self._triangulate(X)

@@ -233,3 +233,38 @@ def test_the_fused_pose_is_the_step_by_step_one(robot):
         assert ok and out.seen and out.tags_used == len(ids)
         np.testing.assert_allclose(out.world_T_target, T, atol=1e-12)
         assert out.rms_m == pytest.approx(rms, rel=1e-9, abs=1e-15)
+
+
+def test_the_compiled_pose_is_the_numpy_one(panda):
+    """The generated C path (a flat target seen whole) against the numpy path, noisy frames;
+    a target not in one plane and another correction stay in numpy or are refused."""
+    import dataclasses
+
+    from constrained_servo.exceptions import InvalidInputError
+
+    _, spec = _setup("panda")
+    fast = TargetEstimator(spec, panda.rig, compiled=True)
+    slow = TargetEstimator(spec, panda.rig, compiled=False)
+    assert fast.implementation == "compiled" and slow.implementation == "numpy"
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        W = spec.world_T_target.copy()
+        W[:3, :3] = pin.exp3(rng.normal(0, 0.1, 3)) @ W[:3, :3]
+        W[:3, 3] += rng.normal(0, 0.02, 3)
+        uv = _corners(panda.rig, spec, W) + rng.normal(0, NOISE_PX, (6, 4, 2, 2))
+        a, b = fast(*_tags(uv, spec.ids)), slow(*_tags(uv, spec.ids))
+        assert a.seen and b.seen
+        np.testing.assert_allclose(a.world_T_target, b.world_T_target, atol=1e-12)
+        assert a.rms_m == pytest.approx(b.rms_m, rel=1e-9)
+    # a shape that is not the target's: refused alike
+    uv = _corners(panda.rig, spec) + rng.normal(0, 20.0, (6, 4, 2, 2))
+    assert not fast(*_tags(uv, spec.ids)).seen and not slow(*_tags(uv, spec.ids)).seen
+    # one tag tilted out of the part's plane: numpy (or refused when required)
+    poses = spec.tag_poses.copy()
+    poses[0, :3, :3] = pin.exp3(np.array([0.3, 0.0, 0.0])) @ poses[0, :3, :3]
+    bent = dataclasses.replace(spec, tag_poses=poses)
+    assert TargetEstimator(bent, panda.rig).implementation == "numpy"
+    with pytest.raises(InvalidInputError, match="plane"):
+        TargetEstimator(bent, panda.rig, compiled=True)
+    with pytest.raises(InvalidInputError, match="fast"):
+        TargetEstimator(spec, panda.rig, "opencv", compiled=True)
