@@ -94,11 +94,12 @@ def target_detection_times(frames: int) -> tuple[dict[str, dict[str, list[float]
     return out, how
 
 
-def goal_update_times(frames: int) -> dict[str, dict[str, list[float]]]:
+def goal_update_times(frames: int) -> tuple[dict[str, dict[str, list[float]]], str]:
     """Per frame, the goal update of :class:`~constrained_servo.servo.TargetGoalSource` from
-    the kinematic world's target corners (0.2 px noise, the target on a line at 30 mm/s, 50 Hz):
+    the kinematic world's target corners (0.2 px noise, the target on a circle of 2 cm in 4 s,
+    every tag in view, 50 Hz):
     the pose, the goal (projection and filter), and ``observe`` (both, and the snapshot the
-    cycle uses), wall and CPU [s]."""
+    cycle uses), wall and CPU [s]; and the pose's implementation."""
     from constrained_servo.geometry.target_goal import TargetGoal
     from constrained_servo.robot.target import parse_motion
     from constrained_servo.servo.target import TargetGoalSource
@@ -107,7 +108,7 @@ def goal_update_times(frames: int) -> dict[str, dict[str, list[float]]]:
 
     setup = load_robot("panda")
     target = setup.target
-    motion = parse_motion("line:0.03,0,0", target.world_T_target)
+    motion = parse_motion("circle:0.02,4", target.world_T_target)
     world = KinematicWorld(setup, noise_px=0.2, seed=0, target=target, motion=motion)
     tags = []
     for _ in range(frames):
@@ -138,7 +139,7 @@ def goal_update_times(frames: int) -> dict[str, dict[str, list[float]]]:
                 ):
                     out[name]["wall"].append(w)
                     out[name]["cpu"].append(c)
-    return out
+    return out, estimate.implementation
 
 
 def reference_op_us(calls: int = 20000) -> float:
@@ -176,9 +177,10 @@ def print_target_tables(frames: int) -> None:
         f"| target's share (difference of the medians) | {extra['wall']:.2f} | - | "
         f"{extra['cpu']:.2f} | - |"
     )
-    goal = goal_update_times(frames)
+    goal, impl = goal_update_times(frames)
     print(
-        f"\nGoal update per frame (Panda's target, 0.2 px noise, 30 mm/s, {frames} frames x 3; "
+        f"\nGoal update per frame (Panda's target, 0.2 px noise, on a circle, {frames} frames "
+        f"x 3; pose: {impl}; "
         f"a (24, 2) numpy addition took {reference_op_us():.2f} us CPU here):\n"
     )
     print("| step | wall median [us] | wall p99 [us] | CPU median [us] | CPU p99 [us] |")
