@@ -160,3 +160,19 @@ def test_a_hidden_target_is_lost_then_found_again(panda):
     # a budget of zero never detects: the lost target stays lost
     frugal = TargetTagTracker(target.ids, target.family, detect_budget_s=0.0)
     assert frugal(shown.left, shown.right) == ({}, {}) and frugal.detections == 0
+
+
+def test_the_tools_tracker_windows_the_tools_tags_only(panda, views):
+    """With ``window_ids`` the tool's tracker searches around the tool's tags alone, so the
+    target's small tags elsewhere do not widen its window (they are the target tracker's)."""
+    from constrained_servo.vision import TagTracker
+
+    tool, frame = list(panda.tags.ids), views[0]
+    narrow = TagTracker(ids=tool, window_ids=tool, full_every=0)
+    wide = TagTracker(ids=tool, full_every=0)
+    for tracker in (narrow, wide):
+        first = tracker(frame.left)  # the whole image: every tag
+        assert set(panda.target.ids) <= set(first) and set(tool) <= set(first)
+    assert set(narrow(frame.left)) == set(tool)  # the window around the tool's tags
+    assert set(panda.target.ids) <= set(wide(frame.left))  # a window spanning both
+    assert narrow.full_searches == wide.full_searches == 1
