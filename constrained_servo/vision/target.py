@@ -114,11 +114,13 @@ class TargetEstimator:
         compiled: A frame that sees every tag of a flat target with the ``"fast"`` correction
             is done by one generated C call (:mod:`~constrained_servo.vision.target_compiled`:
             the same numbers, tested): None (default) where it can be (a C compiler or a library
-            built before), else numpy; True: required; False: numpy.
+            built before; a build that fails leaves numpy), else numpy; True: required;
+            False: numpy.
 
     Raises:
         UnknownNameError: an unknown correction.
-        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
+        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library
+            (SolverError, OSError: its build failed).
         InvalidInputError: ``compiled=True`` for a target whose corners are not in one plane,
             or with another correction.
     """
@@ -178,7 +180,7 @@ class TargetEstimator:
 
     def _compile(self, compiled: bool | None) -> CompiledPose | None:
         """The C path of a frame that sees every tag, or None (see ``compiled``)."""
-        from ..exceptions import BackendNotInstalledError
+        from ..exceptions import BackendNotInstalledError, SolverError
         from .target_compiled import CompiledPose
 
         if compiled is False:
@@ -206,7 +208,8 @@ class TargetEstimator:
                     f"{self.spec.source or 'target'}: compiled=True: {e}"
                 ) from e
             return None
-        except BackendNotInstalledError:
+        except (BackendNotInstalledError, SolverError, OSError):
+            # no compiler, a build that failed, a cache folder that cannot be written
             if compiled:
                 raise
             return None

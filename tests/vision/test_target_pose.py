@@ -12,6 +12,7 @@ import pinocchio as pin
 import pytest
 
 from constrained_servo import Camera, StereoRig, load_robot
+from constrained_servo.compiled.codegen import find_compiler
 from constrained_servo.exceptions import UnknownNameError
 from constrained_servo.geometry.epipolar import epipolar_residual
 from constrained_servo.geometry.pose import fit_rigid_transform
@@ -235,6 +236,7 @@ def test_the_fused_pose_is_the_step_by_step_one(robot):
         assert out.rms_m == pytest.approx(rms, rel=1e-9, abs=1e-15)
 
 
+@pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
 def test_the_compiled_pose_is_the_numpy_one(panda):
     """The generated C path (a flat target seen whole) against the numpy path, noisy frames;
     a target not in one plane and another correction stay in numpy or are refused."""
