@@ -12,13 +12,14 @@ from __future__ import annotations
 import atexit
 import warnings
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
 from typing import Any, NamedTuple, cast
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .._types import FloatArray
 from ..exceptions import (
@@ -591,4 +592,163 @@ def refine_found(
                 )
                 best_move = move
         out.append(best)
+    return out
+
+
+class RefinedQuads(NamedTuple):
+    """The result of :func:`refine_quads`."""
+
+    corners: FloatArray
+    """(k, 4, 2) refined corners [px] (OpenCV's order and pixel convention); where ``ok`` is
+    False, the predicted ones."""
+    ok: NDArray[np.bool_]
+    """(k,) the tag's four edges were found (contrast, straightness, within the search range)."""
+
+
+#: Edge samples per side of a quad in :func:`refine_quads` (at (1 + j) / (n + 1) of its length).
+EDGE_SAMPLES = 8
+#: Step along the edge normal of :func:`refine_quads`'s profiles [px].
+_PROFILE_STEP = 0.5
+#: Smallest grey-level rise across an edge (over 2 px) for an edge sample to count [grey levels].
+MIN_EDGE_CONTRAST = 20.0
+#: Largest move of a corner from its prediction, beyond the tag's mean move [px] (per axis).
+MAX_SHAPE_CHANGE_PX = 0.75
+#: Largest RMS distance of an edge's samples from its fitted line [px].
+MAX_EDGE_RMS_PX = 0.5
+
+
+def _edge_pass(grey: Any, quads: FloatArray, search_px: float) -> tuple[FloatArray, Any]:
+    """:func:`refine_quads` in a float32 grey canvas (NaN outside the images): quads (k, 4, 2)
+    in canvas pixels in, the corners where the sides' fitted lines meet and which quads passed
+    the checks out. Points are complex numbers x + iy."""
+    k = len(quads)
+    z = np.ascontiguousarray(quads).view(np.complex128)[..., 0]  # (k, 4)
+    t = z[:, _NEXT_CORNER] - z  # the sides
+    n = t / np.abs(t) * -1j  # outward for OpenCV's (clockwise) order ...
+    flip = (z.conj() * t).imag.sum(axis=1) < 0.0  # ... else flipped
+    n[flip] = -n[flip]
+    base = (z[..., None] + t[..., None] * _EDGE_FRACTIONS).ravel()  # (N,) samples on the sides
+    nn = np.repeat(n.ravel(), EDGE_SAMPLES)
+    steps = int(round(search_px / _PROFILE_STEP)) + 2  # 2 more each side for the gradient
+    d = _PROFILE_STEP * np.arange(-steps, steps + 1)
+    pos = base + d[:, None] * nn  # (L, N) the profiles across the sides
+    v = cv2.remap(grey, pos.real.astype(np.float32), pos.imag.astype(np.float32), cv2.INTER_LINEAR)
+    g = v[4:] - v[:-4]  # the rise outward over 2 px, at d[2:-2]
+    good = g.min(axis=0) > -np.inf  # no NaN: inside the image
+    good &= g.max(axis=0) >= MIN_EDGE_CONTRAST
+    w = np.maximum(g, 0.0)
+    w *= w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = (d[2:-2].astype(np.float32) @ w) / w.sum(axis=0)  # along the normal [px]
+    good &= np.abs(off) < search_px
+    pts = (base + np.where(good, off, 0.0) * nn).reshape(4 * k, EDGE_SAMPLES)
+    c = pts.mean(axis=1)
+    r = pts - c[:, None]
+    r2 = (r * r).sum(axis=1)  # (sxx - syy) + 2i sxy: twice the principal angle
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.sqrt(r2 / np.abs(r2))  # the lines' directions
+        # the squared RMS distance of the samples from the line: the scatter's smaller eigenvalue
+        rms2 = (0.5 / EDGE_SAMPLES) * ((r.real**2 + r.imag**2).sum(axis=1) - np.abs(r2))
+        c, u = c.reshape(k, 4), u.reshape(k, 4)
+        cp, up = c[:, _PREV_EDGE], u[:, _PREV_EDGE]  # corner j: side j-1 meets side j
+        cu = u.conj()
+        corners = cp + ((cu * (c - cp)).imag / (cu * up).imag) * up
+    move = corners - z
+    ok = (
+        good.reshape(k, 4 * EDGE_SAMPLES).all(axis=1)
+        & (rms2.reshape(k, 4) <= MAX_EDGE_RMS_PX**2).all(axis=1)
+        & (np.abs(move) <= search_px + 1.0).all(axis=1)
+        & (np.abs(move - move.mean(axis=1, keepdims=True)) <= MAX_SHAPE_CHANGE_PX).all(axis=1)
+    )
+    return np.stack([corners.real, corners.imag], axis=2), ok
+
+
+#: Where the samples sit along each side [fraction of its length].
+_EDGE_FRACTIONS = (1.0 + np.arange(EDGE_SAMPLES)) / (EDGE_SAMPLES + 1.0)
+#: Corner k's neighbour along the quad, and the edge ending at corner k.
+_NEXT_CORNER = np.array([1, 2, 3, 0])
+_PREV_EDGE = np.array([3, 0, 1, 2])
+
+
+def refine_quads(
+    image: NDArray[np.uint8], quads: ArrayLike, search_px: float = 2.0
+) -> RefinedQuads:
+    """Tags' outer corners found again near predicted ones, without a detector: an edge fit.
+
+    For each side of each predicted quad, :data:`EDGE_SAMPLES` grey-level profiles across the
+    side (within ``search_px`` of it, 0.5 px steps, bilinear) give the position of the
+    dark-to-light rise outward (the tag's black border against its white margin: the
+    squared-gradient weighted mean, as the AprilTag library's edge refinement takes it); a line
+    through each side's positions, and the corners where adjacent lines meet. A quad is refined
+    (``ok``) when every sample of every side lies inside the image and rises by
+    :data:`MIN_EDGE_CONTRAST` grey levels within the search (a side partly covered fails), the
+    samples' RMS distance from their line is at most :data:`MAX_EDGE_RMS_PX`, no corner moves by
+    more than ``search_px + 1`` px, and none by more than :data:`MAX_SHAPE_CHANGE_PX` beyond the
+    tag's mean move (a tag moves nearly rigidly from one frame to the next; a corner cut off by
+    something in front of it does not); otherwise the tag is to be detected again. One pass:
+    a second one around the first one's lines was measured (rendered frames, predictions 1 px
+    off) to bring the median corner error from 0.044 to 0.041 px only (max 0.17 to 0.14 px).
+
+    Use it to track tags whose identity is known from a detection a few frames before (the
+    decoding is what costs); see :class:`~constrained_servo.vision.target.TargetTagTracker`.
+
+    Args:
+        image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
+        quads: (k, 4, 2) predicted corners [px], OpenCV's order (any consistent winding).
+        search_px: How far from the predicted sides the edges may be [px].
+
+    Returns:
+        :class:`RefinedQuads`.
+    """
+    return refine_quads_in([image], [quads], search_px)[0]
+
+
+def refine_quads_in(
+    images: Sequence[NDArray[np.uint8]], quads: Sequence[ArrayLike], search_px: float = 2.0
+) -> list[RefinedQuads]:
+    """:func:`refine_quads` in several images at once (e.g. a stereo pair: one pass over the
+    quads of both, their crops side by side); ``quads[i]`` are image i's."""
+    qs = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
+    if len(qs) != len(images):
+        raise InvalidInputError(
+            f"refine_quads_in: {len(images)} images but {len(qs)} sets of quads"
+        )
+    boxes: list[tuple[int, int, int, int, int, int]] = []
+    shift: list[tuple[int, int]] = []
+    m = search_px + 4.0
+    x_at = 0
+    for image, q in zip(images, qs):
+        if len(q) and not np.isfinite(q).all():
+            raise InvalidInputError("refine_quads: the predicted corners must be finite")
+        h, w = image.shape[:2]
+        if len(q):
+            x0, y0 = max(int(q[..., 0].min() - m), 0), max(int(q[..., 1].min() - m), 0)
+            x1 = min(int(np.ceil(q[..., 0].max() + m)) + 1, w)
+            y1 = min(int(np.ceil(q[..., 1].max() + m)) + 1, h)
+        else:
+            x0 = y0 = x1 = y1 = 0
+        boxes.append((x0, y0, max(x1 - x0, 0), max(y1 - y0, 0), w, h))
+        shift.append((x_at - x0, -y0))
+        x_at += max(x1 - x0, 0) + 1
+    height = max(b[3] for b in boxes)
+    if height < 2 or x_at < 3:
+        return [RefinedQuads(q, np.zeros(len(q), bool)) for q in qs]
+    canvas = np.full((height, x_at), np.nan, np.float32)  # NaN: no image there
+    for image, (x0, y0, cw, ch, _, _), (sx, _) in zip(images, boxes, shift):
+        if cw and ch:
+            crop: Any = image[y0 : y0 + ch, x0 : x0 + cw]
+            if crop.ndim == 3:
+                crop = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY)
+            canvas[:ch, sx + x0 : sx + x0 + cw] = crop
+    offsets = np.concatenate(
+        [np.broadcast_to(np.asarray(sh, np.float64), (len(q), 1, 2)) for q, sh in zip(qs, shift)]
+    )
+    allq = np.concatenate(qs)
+    local = allq + offsets
+    found, ok = _edge_pass(canvas, local, search_px)
+    refined = np.where(ok[:, None, None], found - offsets, allq)
+    out, at = [], 0
+    for q in qs:
+        out.append(RefinedQuads(refined[at : at + len(q)], ok[at : at + len(q)]))
+        at += len(q)
     return out

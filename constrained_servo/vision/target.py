@@ -25,20 +25,24 @@ ill-conditioned), points that triangulate behind a camera, or a fit whose RMS re
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Mapping, Sequence
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from .._types import FloatArray
 from ..constants import MIN_DEPTH
-from ..exceptions import UnknownNameError
+from ..exceptions import InvalidInputError, UnknownNameError
 from ..geometry.stereo import StereoRig
 from ..robot.target import TargetSpec
 from .features import undistort_corners
 from .tags import TagDetection
+
+if TYPE_CHECKING:
+    from .target_compiled import CompiledPose
 
 Correction = Literal["fast", "opencv", "none"]
 CORRECTIONS: tuple[Correction, ...] = ("fast", "opencv", "none")
@@ -107,6 +111,18 @@ class TargetEstimator:
         correction: ``"fast"`` (default), ``"opencv"`` or ``"none"`` (see the module).
         max_rms_m: A fit whose RMS residual exceeds this [m] is "not seen" (mismatched tags, a
             wrong rig): the corners are not the target's shape.
+        compiled: A frame that sees every tag of a flat target with the ``"fast"`` correction
+            is done by one generated C call (:mod:`~constrained_servo.vision.target_compiled`:
+            the same numbers, tested): None (default) where it can be (a C compiler or a library
+            built before; a build that fails leaves numpy), else numpy; True: required;
+            False: numpy.
+
+    Raises:
+        UnknownNameError: an unknown correction.
+        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library
+            (SolverError, OSError: its build failed).
+        InvalidInputError: ``compiled=True`` for a target whose corners are not in one plane,
+            or with another correction.
     """
 
     def __init__(
@@ -115,6 +131,7 @@ class TargetEstimator:
         rig: StereoRig,
         correction: Correction = "fast",
         max_rms_m: float = DEFAULT_MAX_RMS_M,
+        compiled: bool | None = None,
     ) -> None:
         if correction not in CORRECTIONS:
             raise UnknownNameError(
@@ -136,6 +153,71 @@ class TargetEstimator:
         self._baseline = cams[1].center - cams[0].center
         self._centre_sum = cams[0].center + cams[1].center
         self._distorted = rig.left.has_distortion or rig.right.has_distortion
+        # The fused hot path (:meth:`_pose`): rows [x_l, y_l, x_r, y_r] of corner pairs times
+        # _lin plus _off give the correction's vectors S F x_r, S F^T x_l and (F x_r)_3 ...
+        F = self._F
+        lin = np.zeros((4, 5))
+        lin[2:, 0:2] = F[:2, :2].T  # S F x_r
+        lin[:2, 2:4] = F[:2, :2]  # S F^T x_l
+        lin[2:, 4] = F[2, :2]  # (F x_r)_3
+        self._lin = lin
+        self._off = np.concatenate([F[:2, 2], F[2, :2], F[2, 2:3]])
+        # ... and the block map [n, n'] -> [E n', E^T n] of Lindstrom's iteration
+        G = np.zeros((4, 4))
+        G[2:, :2] = F[:2, :2].T
+        G[:2, 2:] = F[:2, :2]
+        self._G = G
+        # the rays of both pixels at once: [x_l, y_l, x_r, y_r] @ _ray_lin + _ray_off
+        ray_lin = np.zeros((4, 6))
+        ray_lin[:2, :3] = self._ray[0][:, :2].T
+        ray_lin[2:, 3:] = self._ray[1][:, :2].T
+        self._ray_lin = ray_lin
+        self._ray_off = np.concatenate([self._ray[0][:, 2], self._ray[1][:, 2]])
+        # the model centred, for frames that see every tag
+        self._all_mean = self._all.mean(axis=0)
+        self._all_centred = self._all - self._all_mean
+        self._compiled = self._compile(compiled)
+
+    def _compile(self, compiled: bool | None) -> CompiledPose | None:
+        """The C path of a frame that sees every tag, or None (see ``compiled``)."""
+        from ..exceptions import BackendNotInstalledError, SolverError
+        from .target_compiled import CompiledPose
+
+        if compiled is False:
+            return None
+        if self.correction != "fast":
+            if compiled:
+                raise InvalidInputError(
+                    f"compiled=True needs the 'fast' correction, got {self.correction!r}"
+                )
+            return None
+        try:
+            return CompiledPose(
+                self._lin,
+                self._off,
+                self._G,
+                self._ray_lin,
+                self._ray_off,
+                self._baseline,
+                self._centre_sum,
+                self._all,
+            )
+        except ValueError as e:  # not flat
+            if compiled:
+                raise InvalidInputError(
+                    f"{self.spec.source or 'target'}: compiled=True: {e}"
+                ) from e
+            return None
+        except (BackendNotInstalledError, SolverError, OSError):
+            # no compiler, a build that failed, a cache folder that cannot be written
+            if compiled:
+                raise
+            return None
+
+    @property
+    def implementation(self) -> str:
+        """``"compiled"`` or ``"numpy"`` (for a frame that sees every tag)."""
+        return "numpy" if self._compiled is None else "compiled"
 
     def __call__(self, tags_left: Detections, tags_right: Detections) -> TargetPose:
         """The target's pose from the left and right detections of one frame."""
@@ -144,39 +226,80 @@ class TargetEstimator:
         if len(both) < MIN_TAGS:
             return _not_seen(len(both))
         try:
-            ql = np.concatenate([left[i] for i in both], dtype=np.float64)
-            qr = np.concatenate([right[i] for i in both], dtype=np.float64)
+            q = np.array([left[i] for i in both] + [right[i] for i in both], dtype=np.float64)
         except (TypeError, ValueError):
             return _not_seen(len(both))
-        if ql.shape != (4 * len(both), 2) or qr.shape != ql.shape:
+        if q.shape != (2 * len(both), 4, 2) or not math.isfinite(np.add.reduce(q, axis=None)):
             return _not_seen(len(both))
-        if not np.isfinite(np.add.reduce(ql, axis=None) + np.add.reduce(qr, axis=None)):
-            return _not_seen(len(both))
-        cl: FloatArray = ql
-        cr: FloatArray = qr
+        n = 4 * len(both)
+        q = q.reshape(2, n, 2)
         if self._distorted:
-            cl = undistort_corners(ql.reshape(-1, 4, 2), self.rig.left).reshape(-1, 2)
-            cr = undistort_corners(qr.reshape(-1, 4, 2), self.rig.right).reshape(-1, 2)
-        if self.correction == "fast":
-            cl, cr = correct_matches_fast(self._F, cl, cr)
-        elif self.correction == "opencv":
-            nl, nr = cv2.correctMatches(self._F_cv, cl[None], cr[None])
-            cl, cr = (
-                np.asarray(nl, np.float64).reshape(-1, 2),
-                np.asarray(nr, np.float64).reshape(-1, 2),
+            q = np.stack(
+                [
+                    undistort_corners(q[0].reshape(-1, 4, 2), self.rig.left).reshape(-1, 2),
+                    undistort_corners(q[1].reshape(-1, 4, 2), self.rig.right).reshape(-1, 2),
+                ]
             )
-        pts, ok = self.triangulate(cl, cr)
+        if self.correction == "opencv":
+            nl, nr = cv2.correctMatches(self._F_cv, q[0][None], q[1][None])
+            q = np.stack(
+                [
+                    np.asarray(nl, np.float64).reshape(-1, 2),
+                    np.asarray(nr, np.float64).reshape(-1, 2),
+                ]
+            )
+        X = np.concatenate([q[0], q[1]], axis=1)  # (n, 4) rows [x_l, y_l, x_r, y_r]
+        if self._compiled is not None and len(both) == len(self.ids):
+            T, rms, depth = self._compiled(X)
+            if not depth > MIN_DEPTH:  # behind a camera, or NaN
+                return _not_seen(len(both))
+            if not rms <= self.max_rms_m:
+                return TargetPose(False, np.full((4, 4), np.nan), len(both), rms)
+            return TargetPose(True, T, len(both), rms)
+        if self.correction == "fast":
+            X = self._correct(X)
+        pts, ok = self._triangulate(X)
         if not ok:
             return _not_seen(len(both))
-        model = (
-            self._all
-            if len(both) == len(self.ids)
-            else np.concatenate([self._model[i] for i in both])
-        )
-        T, rms = kabsch(pts, model)
+        if len(both) == len(self.ids):
+            T, rms = _kabsch_centred(pts, self._all_centred, self._all_mean)
+        else:
+            T, rms = kabsch(pts, np.concatenate([self._model[i] for i in both]))
         if not rms <= self.max_rms_m:
             return TargetPose(False, np.full((4, 4), np.nan), len(both), rms)
         return TargetPose(True, T, len(both), rms)
+
+    def _correct(self, X: FloatArray) -> FloatArray:
+        """:func:`correct_matches_fast` on rows [x_l, y_l, x_r, y_r] (the same numbers, fused:
+        the two 2-vectors of Lindstrom's iteration side by side)."""
+        Y = X @ self._lin + self._off
+        N = Y[:, :4]  # [S F x_r, S F^T x_l]
+        c = (X[:, :2] * N[:, :2]).sum(axis=1) + Y[:, 4]  # x_l^T F x_r
+        NG = N @ self._G  # [E n', E^T n]
+        a = 0.5 * (N * NG).sum(axis=1)
+        b = 0.5 * (N * N).sum(axis=1)
+        d = np.sqrt(np.maximum(b * b - a * c, 0.0))
+        lam = c / (b + d)
+        N2 = N - lam[:, None] * NG
+        lam2 = lam * 2.0 * d / (N2 * N2).sum(axis=1)
+        out: FloatArray = X - lam2[:, None] * N2
+        return out
+
+    def _triangulate(self, X: FloatArray) -> tuple[FloatArray, bool]:
+        """:meth:`triangulate` on rows [x_l, y_l, x_r, y_r] (both rays from one product)."""
+        D = X @ self._ray_lin + self._ray_off
+        dl, dr = D[:, :3], D[:, 3:]
+        a = (dl * dl).sum(axis=1)
+        b = (dl * dr).sum(axis=1)
+        c = (dr * dr).sum(axis=1)
+        e, f = dl @ self._baseline, dr @ self._baseline
+        den = a * c - b * b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ll = (c * e - b * f) / den
+            lr = (b * e - a * f) / den
+        ok = bool(ll.min() > MIN_DEPTH and lr.min() > MIN_DEPTH)  # False for NaN too
+        pts = 0.5 * (dl * ll[:, None] + dr * lr[:, None] + self._centre_sum)
+        return pts, ok
 
     def triangulate(self, left: FloatArray, right: FloatArray) -> tuple[FloatArray, bool]:
         """Midpoints of the closest points of the rays of pixel pairs (n, 2) [px]: (n, 3) [m]
@@ -201,10 +324,18 @@ class TargetEstimator:
 
 def kabsch(points_world: FloatArray, points_model: FloatArray) -> tuple[FloatArray, float]:
     """world_T_model (4, 4) minimising the squared distances, and the RMS residual [m]."""
+    cb = points_model.sum(axis=0) / len(points_model)
+    return _kabsch_centred(points_world, points_model - cb, cb)
+
+
+def _kabsch_centred(
+    points_world: FloatArray, B: FloatArray, cb: FloatArray
+) -> tuple[FloatArray, float]:
+    """:func:`kabsch` with the model given centred (``B``, summing to zero) and its mean
+    ``cb`` (the cross-covariance is then B^T P, without centring P)."""
     n = len(points_world)
-    ca, cb = points_world.sum(axis=0) / n, points_model.sum(axis=0) / n
-    A, B = points_world - ca, points_model - cb
-    U, _, Vt = np.linalg.svd(B.T @ A)
+    ca = points_world.sum(axis=0) / n
+    U, _, Vt = np.linalg.svd(B.T @ points_world)
     R = Vt.T @ U.T
     (a, b, c), (d, e, f), (g, h, i) = R.tolist()
     if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0.0:
@@ -212,9 +343,11 @@ def kabsch(points_world: FloatArray, points_model: FloatArray) -> tuple[FloatArr
         R = Vt.T @ U.T
     T = np.eye(4)
     T[:3, :3] = R
-    T[:3, 3] = ca - R @ cb
-    r = B @ R.T - A
-    return T, math.sqrt(float((r * r).sum()) / n)
+    t = ca - R @ cb
+    T[:3, 3] = t
+    # the residual exactly (a formula from the singular values cancels to 1e-8 m)
+    r = B @ R.T - (points_world - ca)
+    return T, math.sqrt(float(np.vdot(r, r)) / n)
 
 
 def estimate_target_pose(
@@ -226,3 +359,172 @@ def estimate_target_pose(
 ) -> TargetPose:
     """One-shot :class:`TargetEstimator` (build the estimator once in a loop)."""
     return TargetEstimator(spec, rig, correction)(tags_left, tags_right)
+
+
+#: Default time budget of :class:`TargetTagTracker`'s detections of lost tags [s per frame,
+#: averaged; at most 30 frames of it saved up].
+DEFAULT_DETECT_BUDGET_S = 0.002
+_DETECT_BUDGET_FRAMES = 30
+#: Margin of the window a lost target tag is detected in, around the target's last corners
+#: [px], at least (and a quarter of the tags' largest extent).
+DETECT_MARGIN_PX = 20.0
+
+TagDict = dict[int, FloatArray]
+
+
+class TargetTagTracker:
+    r"""The target's tags in both images, frame after frame, at a fraction of a detection's cost.
+
+    A target's tags are small and sit away from the tool's, so detecting them costs a
+    fine-grained search over a second region of each image. They also barely move between
+    frames, and their identity is known once they have been decoded. So, per camera:
+
+    1. the target's tags that the frame's shared detector call found (``found``: the tool's
+       tracker, which sees them whenever its window or its periodic whole-image search covers
+       them) are taken as they are;
+    2. every other tag seen before is found again by an edge fit at its predicted corners (the
+       last ones, moved at the last frame-to-frame velocity):
+       :func:`~constrained_servo.vision.tags.refine_quads_in`, one pass over both images;
+    3. tags still missing (never seen, lost, occluded) are detected in a window around the
+       target's last corners (the whole image when none is known), within a time budget.
+
+    The corners are in the detector's order and pixel convention. Measured against the true
+    corners on rendered frames: the edge fit's within 0.017 px median, 0.15 px at most, the
+    AprilTag library's 0.038 / 0.23 px (docs/target.md).
+
+    Args:
+        ids: The target's tag ids.
+        family: Their tag family.
+        backend: The detection backend for step 3 (None: the family's default).
+        search_px: How far the edges may be from the predicted corners [px] (step 2).
+        detect_budget_s: Time step 3 may take on average per frame [s] (``math.inf``: every
+            frame a tag is missing, so the result depends on the images only).
+    """
+
+    def __init__(
+        self,
+        ids: Sequence[int],
+        family: str = "tag36h11",
+        backend: str | None = None,
+        search_px: float = 2.0,
+        detect_budget_s: float = DEFAULT_DETECT_BUDGET_S,
+    ) -> None:
+        from .tags import default_backend
+
+        if not (math.isfinite(search_px) and search_px > 0):
+            raise InvalidInputError(f"search_px must be finite and > 0 [px], got {search_px}")
+        if math.isnan(detect_budget_s) or detect_budget_s < 0:
+            raise InvalidInputError(
+                f"detect_budget_s must be >= 0 [s per frame] (math.inf: no bound), got "
+                f"{detect_budget_s}"
+            )
+        self.ids = tuple(int(i) for i in ids)
+        self.family = family
+        self.backend = default_backend(family) if backend is None else backend
+        self.search_px = float(search_px)
+        self.detect_budget_s = float(detect_budget_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the tags (a new run)."""
+        self._last: tuple[TagDict, TagDict] = ({}, {})  # last corners of every tag seen
+        self._prev: tuple[TagDict, TagDict] = ({}, {})  # the frame before, where seen in both
+        self._credit = _DETECT_BUDGET_FRAMES * self.detect_budget_s
+        self.refined = 0
+        """Tags found by the edge fit so far (both images)."""
+        self.detections = 0
+        """Detector calls of step 3 so far."""
+        self._seen: tuple[frozenset[int], frozenset[int]] = (frozenset(), frozenset())
+
+    def __call__(
+        self,
+        left: NDArray[np.uint8],
+        right: NDArray[np.uint8],
+        found: tuple[Mapping[int, FloatArray], Mapping[int, FloatArray]] | None = None,
+    ) -> tuple[TagDict, TagDict]:
+        """The target's ``{id: (4, 2) corners [px]}`` in the left and right images."""
+        from .tags import refine_quads_in
+
+        images = (left, right)
+        budget = _DETECT_BUDGET_FRAMES * self.detect_budget_s
+        self._credit = min(self._credit + self.detect_budget_s, budget)
+        out: tuple[TagDict, TagDict] = ({}, {})
+        tracked: list[list[int]] = [[], []]
+        preds: list[list[FloatArray]] = [[], []]
+        for c in (0, 1):
+            given = found[c] if found is not None else {}
+            last, prev = self._last[c], self._prev[c]
+            for i in self.ids:
+                if i in given:
+                    out[c][i] = np.asarray(given[i], dtype=np.float64)
+                elif i in last:
+                    q = last[i]
+                    p = prev.get(i)
+                    tracked[c].append(i)
+                    preds[c].append(q if p is None else 2.0 * q - p)
+        if tracked[0] or tracked[1]:
+            res = refine_quads_in(
+                images, [np.asarray(p).reshape(-1, 4, 2) for p in preds], self.search_px
+            )
+            for c in (0, 1):
+                for i, q, ok in zip(tracked[c], res[c].corners, res[c].ok):
+                    if ok:
+                        out[c][i] = q
+                        self.refined += 1
+        for c in (0, 1):
+            missing = [i for i in self.ids if i not in out[c]]
+            if missing and self._credit > 0:
+                t0 = time.perf_counter()
+                out[c].update(self._detect(images[c], self._last[c], missing))
+                self._credit -= time.perf_counter() - t0
+            seen = out[c]
+            last, prev = self._last[c], self._prev[c]
+            for i in self.ids:
+                if i in seen:
+                    if i in last and i in self._seen[c]:
+                        prev[i] = last[i]
+                    else:
+                        prev.pop(i, None)
+                    last[i] = seen[i]
+                else:
+                    prev.pop(i, None)  # lost: predicted where it was last, at rest
+        self._seen = (frozenset(out[0]), frozenset(out[1]))
+        return out
+
+    def _detect(self, image: NDArray[np.uint8], last: TagDict, missing: list[int]) -> TagDict:
+        """The missing tags detected in the window around the target's last corners (the
+        whole image when none is known)."""
+        from .tags import (
+            FULL_SEARCH,
+            as_grey_image,
+            detect_all,
+            min_margin,
+            select_unique,
+            tracked_settings,
+        )
+
+        self.detections += 1
+        h, w = image.shape[:2]
+        x0 = y0 = 0
+        crop = image
+        settings = FULL_SEARCH
+        if last:
+            pts = np.concatenate(list(last.values()))
+            extent = max(float(np.ptp(c, axis=0).max()) for c in last.values())
+            m = max(DETECT_MARGIN_PX, 0.25 * extent)
+            x0, y0 = max(int(pts[:, 0].min() - m), 0), max(int(pts[:, 1].min() - m), 0)
+            x0, y0 = x0 - x0 % 12, y0 - y0 % 12  # the decimated pixel grid of the whole image
+            x1 = min(int(np.ceil(pts[:, 0].max() + m)) + 1, w)
+            y1 = min(int(np.ceil(pts[:, 1].max() + m)) + 1, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return {}
+            crop = image[y0:y1, x0:x1]
+            side = min(
+                float(np.sqrt(((c[[1, 2, 3, 0]] - c) ** 2).sum(axis=1).min()))
+                for c in last.values()
+            )
+            settings = tracked_settings(side)[0] if self.backend == "apriltag" else FULL_SEARCH
+        found = detect_all(as_grey_image(crop), self.family, self.backend, settings=settings)
+        tags = select_unique(found, min_margin(self.family)).tags
+        off = np.array([x0, y0], dtype=np.float64)
+        return {i: tags[i] + off for i in missing if i in tags}
