@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import functools
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,10 @@ SERVE_WORLDS = ("mujoco-realtime",)
 DETECTION_MODES = ("process", "thread")
 #: Camera kinds of ``serve --camera KIND:SPEC``.
 CAMERA_KINDS = ("opencv",)
+#: Exit status of a ``serve`` whose log could not be written (e.g. a full disk): the arm was
+#: stopped ('stopped-log-failed'), the summary printed, the bag keeps what was written. Not 2,
+#: which means refused before any motion.
+LOG_FAILED_EXIT = 3
 
 
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
@@ -37,8 +42,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         "the feature-age, skew and camera-fault stops.\n\n"
         "  serve --world mujoco-realtime --seconds 5\n"
         "  serve --camera opencv:0,1 --robot-driver my_arm:Arm\n\n"
-        "Ctrl-C stops the arm (zero velocity), prints the summary and exits 0. "
-        "Drivers: docs/runtime.md.",
+        "Ctrl-C stops the arm (zero velocity), prints the summary and exits 0; a --log "
+        "that cannot be written (a full disk) stops the arm (status stopped-log-failed), "
+        "keeps what was written and exits 3. Drivers: docs/runtime.md.",
         formatter_class=HelpFormatter,
     )
     p.add_argument("--robot", default="panda", help="robot name (robots/NAME.toml) or TOML path")
@@ -544,7 +550,7 @@ def _serve(args: argparse.Namespace) -> int:
             if reporter is not None:
                 reporter.stop()
             if recorder is not None:
-                recorder.close()
+                recorder.close(check=False)  # a failure: one line and LOG_FAILED_EXIT below
         if sim is not None:
             summary.extra.update(
                 physics_max_lag_s=sim.max_lag_s, missed_captures=sim.missed_captures
@@ -583,7 +589,8 @@ def _serve(args: argparse.Namespace) -> int:
             f"dry run: nothing was commanded; the law computed {held.commands} commands "
             f"(largest |qdot| {held.largest_speed:.4f} rad/s) for the held configuration"
         )
-    if args.log is not None and recorder is not None:
+    log_failed = None if recorder is None else recorder.failure_message()
+    if args.log is not None and recorder is not None and log_failed is None:
         counts = recorder.counts
         print(
             f"log written to {args.log} ({counts['/servo/cycle']} cycles, "
@@ -592,8 +599,19 @@ def _serve(args: argparse.Namespace) -> int:
     if args.json is not None:
         data = summary.to_dict()
         data.update(robot=setup.name, law=args.law, source=source, dry_run=bool(args.dry_run))
+        data.update(log_failed=log_failed)
         args.json.write_text(json.dumps(data, indent=2, default=float) + "\n")
         print(f"summary written to {args.json}")
+    if log_failed is not None:
+        from .common import PROG
+
+        stopped = (
+            "the arm was stopped (status stopped-log-failed)"
+            if summary.log_error is not None
+            else "after the run had ended"
+        )
+        print(f"{PROG}: error: {log_failed}; {stopped}", file=sys.stderr, flush=True)
+        return LOG_FAILED_EXIT
     return 0
 
 

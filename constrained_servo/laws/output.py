@@ -49,6 +49,10 @@ class ControlStatus(str, Enum):
     STOPPED_NO_RESPONSE = "stopped-no-response"
     """A loop stopped because the images did not move while the commands should have moved
     the features by several pixels: zero velocity for the rest of the run."""
+    STOPPED_LOG_FAILED = "stopped-log-failed"
+    """A loop stopped because its log could not be written (e.g. the disk is full: the
+    writer raised ``OSError`` ENOSPC): zero velocity, and the run ends; what was written
+    before the failure stays readable."""
     STALLED = "stalled"
     """The law has stopped away from its goal, at a stationary point: the image motion of the
     commanded screw has stayed negligible against g times the error for a few cycles while

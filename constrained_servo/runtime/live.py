@@ -248,6 +248,17 @@ class RecorderTee:
         for r in self.recorders:
             r.cycle(record)
 
+    @property
+    def failure(self) -> BaseException | None:
+        """The first failure a recorder reports on its ``failure`` (a bag whose writing
+        failed), which stops the run; None while they work (the live view reports its own
+        errors on ``error`` and never stops a run)."""
+        for r in self.recorders:
+            f = getattr(r, "failure", None)
+            if isinstance(f, BaseException):
+                return f
+        return None
+
 
 def simulated_cycle(
     now: float, q: Any, qdot: Any, status: str, s: Any = None, valid: Any = None

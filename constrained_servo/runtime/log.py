@@ -15,7 +15,9 @@ encoders and clock, and compares the recomputed commands with the recorded ones.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import math
 import os
@@ -26,6 +28,7 @@ import threading
 import time
 import warnings
 import xml.etree.ElementTree as ET
+from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -326,6 +329,15 @@ class BagRecorder(RunTopics):
     disk delays the log, not the control loop. :meth:`close` writes what is queued, then a
     ``metadata.yaml`` of rosbag2 version 5 (Humble's; :func:`write_humble_metadata`).
 
+    A write that fails (``OSError``, e.g. ENOSPC on a full disk, or any error of the
+    writer) ends the writing: :attr:`failure` holds the error (the runner stops the arm
+    with status 'stopped-log-failed' at its next cycle), later messages are not written,
+    and :meth:`close` keeps what was written readable: the bag is cut back to its last
+    complete MCAP chunk (a chunk the failure left half written is dropped) and closed with
+    its index and ``metadata.yaml``. When even they cannot be written (the disk is still
+    full), the MCAP file ends at that last complete chunk, which an MCAP reader reads
+    without an index (``mcap recover`` writes one).
+
     With ``setup``, the bag has what the ROS tools show: per camera ``CameraInfo`` and the
     detections and goals as ``foxglove_msgs/ImageAnnotations`` beside the images (frame:
     the camera's optical frame), ``/tf_static`` (the cameras in the robot's base frame, the
@@ -386,6 +398,9 @@ class BagRecorder(RunTopics):
         self.restamped: dict[str, int] = {t: 0 for t in TOPICS}
         """Messages whose stamp was moved 1 ns past the topic's previous one."""
         self._last: dict[str, int] = {t: -1 for t in TOPICS}
+        self._chunks_done = 0
+        self._good: dict[str, Any] = {}
+        self._mark_good()  # the header alone: nothing else has reached the file yet
         self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue(MAX_QUEUED)
         self.dropped = 0
         """Frames and cycles not logged: the writer had fallen ``MAX_QUEUED`` behind."""
@@ -399,6 +414,9 @@ class BagRecorder(RunTopics):
         for topic, ns, msg in self.latched_messages(t):
             self._write(topic, ns, msg)
         self._error: Exception | None = None
+        self.close_error: Exception | None = None
+        """Why the bag's index or ``metadata.yaml`` could not be written at :meth:`close`
+        after a failure (None: the bag was closed)."""
         self._thread = threading.Thread(target=self._drain, name="bag-writer", daemon=True)
         self._thread.start()
 
@@ -426,6 +444,38 @@ class BagRecorder(RunTopics):
         data = self._msgs.store.serialize_cdr(msg, TOPICS[topic])
         self._writer.write(self._conns[topic], ns, data)
         self.counts[topic] += 1
+        storage = getattr(self._writer, "storage", None)
+        chunks = getattr(storage, "chunks", None)
+        if chunks is not None and len(chunks) != self._chunks_done:  # a chunk reached the file
+            self._chunks_done = len(chunks)
+            self._mark_good()
+
+    def _mark_good(self) -> None:
+        """Remember the file's end and the counts at a complete chunk (the point a failed
+        write is cut back to)."""
+        storage = getattr(self._writer, "storage", None)
+        if storage is None or not hasattr(storage, "bio"):
+            return
+        w = self._writer
+        self._good = {
+            "end": storage.bio.tell(),
+            "counts": dict(self.counts),
+            "writer_counts": dict(w.counts),
+            "channel_stats": dict(storage.channel_stats),
+            "times": (w.min_timestamp, w.max_timestamp),
+            "storage_times": (storage.message_start_time, storage.message_end_time),
+        }
+
+    @property
+    def failure(self) -> Exception | None:
+        """The error that ended the writing (None while it works): what the runner checks
+        each cycle (:class:`~constrained_servo.runtime.runner.RunRecorder`)."""
+        return self._error
+
+    @property
+    def written(self) -> int:
+        """Messages written to the bag so far (every topic)."""
+        return sum(self.counts.values())
 
     def _write_frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
         for topic, ns, msg in self.frame_messages(frame, features):
@@ -452,22 +502,96 @@ class BagRecorder(RunTopics):
                     self._write_frame(*payload)
                 else:
                     self._write_cycle(payload)
-            except Exception as e:  # noqa: BLE001 -- reported by close()
+            except Exception as e:  # noqa: BLE001 -- self.failure: the runner stops the arm
                 self._error = e
 
-    def close(self) -> None:
+    def failure_message(self) -> str | None:
+        """One line: why the writing failed and what the bag holds; None without a failure."""
+        if self._error is None:
+            return None
+        e = self._error
+        pairs, cycles = self.counts["/camera/left/image_raw"], self.counts["/servo/cycle"]
+        kept = (
+            f"the bag keeps the {cycles} cycles and {pairs} stereo pairs written before it"
+            if self.close_error is None
+            else f"the MCAP file ends at its last complete chunk (its index could not be "
+            f"written: {type(self.close_error).__name__}: {self.close_error}; "
+            "'mcap recover' restores it)"
+        )
+        return " ".join(
+            f"--log {self.path}: writing failed ({type(e).__name__}: {e}); {kept}".split()
+        )
+
+    def _intact(self) -> bool:
+        """Whether the file ends where the last complete chunk left it (a failure outside
+        the file, e.g. in serialising: the chunk being built is whole and can be written)."""
+        storage = getattr(self._writer, "storage", None)
+        try:
+            storage.bio.flush()  # type: ignore[union-attr]
+            return bool(storage.bio.tell() == self._good.get("end"))  # type: ignore[union-attr]
+        except Exception:  # noqa: BLE001 -- a buffer the full disk refused
+            return False
+
+    def _cut_back(self) -> None:
+        """After a failed write into the file: drop the chunk being built (and any half
+        written) so that the MCAP file ends at its last complete chunk, with the counts
+        of what it holds."""
+        from rosbags.rosbag2.storage_mcap import PendingChunk
+
+        storage = getattr(self._writer, "storage", None)
+        if storage is None or not hasattr(storage, "bio") or not self._good:
+            return
+        good = self._good
+        with contextlib.suppress(Exception):  # a buffer the full disk refused: let it go
+            storage.bio.close()
+        bio = storage.path.open("r+b")
+        bio.truncate(good["end"])
+        bio.seek(good["end"])
+        storage.bio = bio
+        storage.chunk = PendingChunk(2**63 - 1, 0, io.BytesIO(), defaultdict(list))
+        storage.chunks = storage.chunks[: self._chunks_done]
+        storage.channel_stats = dict(good["channel_stats"])
+        storage.message_start_time, storage.message_end_time = good["storage_times"]
+        w = self._writer
+        w.counts = dict(good["writer_counts"])
+        w.min_timestamp, w.max_timestamp = good["times"]
+        self.counts = dict(good["counts"])
+
+    def close(self, check: bool = True) -> None:
         """Write what is queued, close the bag and write its Humble ``metadata.yaml``.
 
+        After a failed write (:attr:`failure`) the bag is cut back to its last complete
+        chunk first, so that what was written stays readable.
+
+        Args:
+            check: Raise when the writing failed; False: the caller reports
+                :meth:`failure_message` (as ``serve`` does).
+
         Raises:
-            LogFormatError: If a message could not be written.
+            LogFormatError: If a message could not be written (``check``).
         """
         if self._thread.is_alive():
             self._queue.put(None)  # blocks until there is room: the end of the queue
             self._thread.join()
-        self._writer.close()
-        write_humble_metadata(self.path)
-        if self._error is not None:
-            raise LogFormatError(f"--log {self.path}: writing failed: {self._error}")
+        if self._error is None:
+            self._writer.close()
+            write_humble_metadata(self.path)
+        else:
+            try:
+                if not self._intact():
+                    self._cut_back()
+                self._writer.close()
+                write_humble_metadata(self.path)
+            except Exception as e:  # noqa: BLE001 -- the disk is still full: said in the message
+                self.close_error = e
+                storage = getattr(self._writer, "storage", None)
+                if storage is not None and self._good:
+                    with contextlib.suppress(Exception):
+                        storage.bio.close()
+                    with contextlib.suppress(Exception):
+                        os.truncate(storage.path, self._good["end"])
+            if check:
+                raise LogFormatError(self.failure_message() or "")
         if self.dropped:
             warnings.warn(
                 f"--log {self.path}: {self.dropped} frames or cycles were not logged "

@@ -21,6 +21,9 @@ clock and the devices:
   into its defined stop);
 * persistent skew gives status 'stopped-desync', persistent camera failures
   'stopped-camera-fault' (zero velocity both);
+* a recorder that fails (a log writer whose disk is full: it raises, or reports its error
+  on ``failure``) stops the arm with status 'stopped-log-failed' at the next cycle and ends
+  the run normally, the error in :attr:`RunSummary.log_error` (not a traceback);
 * whatever happens (end of the run, Ctrl-C, an exception), the robot gets a zero command and
   ``robot.stop()`` before :meth:`ServoRunner.run` returns or raises.
 """
@@ -111,7 +114,10 @@ class RunRecorder(Protocol):
     """Receives the frames the detection used and every cycle (e.g. a ROS 2 bag writer).
 
     Called from the detection thread and from the control loop: it must not block (queue
-    the work)."""
+    the work). A recorder that writes in a thread of its own reports the error that ended
+    its writing on an attribute ``failure`` (None while it works; optional): the runner
+    checks it every cycle and stops the arm ('stopped-log-failed'), as it does when
+    :meth:`frame` or :meth:`cycle` raise."""
 
     def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
         """A new pair: its features, or None when it was not used (skewed or refused)."""
@@ -155,6 +161,9 @@ class RunSummary:
     refused: int = 0
     camera_errors: int = 0
     robot_errors: int = 0
+    log_error: str | None = None
+    """Why the recorder (the log) failed, which stopped the run ('stopped-log-failed');
+    None when it did not."""
     extra: dict[str, Any] = field(default_factory=dict)
     """More measurements (e.g. the world's)."""
 
@@ -219,6 +228,7 @@ class RunSummary:
             ("refused frames", str(self.refused)),
             ("stops by status", stops),
             ("robot errors", str(self.robot_errors)),
+            *([] if self.log_error is None else [("log failed", self.log_error)]),
             (
                 "final pixel error [px]",
                 "n/a" if self.final_error_px is None else f"{self.final_error_px:.3f}",
@@ -365,10 +375,16 @@ class ServoRunner:
         )
         self._stop = threading.Event()
         self._detection_error: Exception | None = None
+        self._recorder_error: Exception | None = None
+        self.log_error: str | None = None
+        """Why the recorder failed in the last run (None: it did not)."""
         m = controller.m
         self._nan = np.full(4 * m, np.nan)
         self._no_mask = np.zeros(m, dtype=bool)
         self.statuses: Counter[str] = Counter()
+        self.last_q: FloatArray | None = None
+        """The last joint reading [rad] (None: none yet)."""
+        self.last_q_time = math.nan
         self.robot_errors = 0
         self._robot_error_run = 0
         self._last_used_seq = -1
@@ -408,8 +424,11 @@ class ServoRunner:
         feats = intake.features
         if feats is not None:
             self.detection_s.append(intake.detection_s)
-        if self.recorder is not None:
-            self.recorder.frame(frame, feats)
+        if self.recorder is not None and self._recorder_error is None:
+            try:
+                self.recorder.frame(frame, feats)
+            except Exception as e:  # noqa: BLE001 -- a log's failure stops the arm, not the thread
+                self._recorder_error = e
         return True
 
     def _detection_loop(self) -> None:
@@ -450,6 +469,7 @@ class ServoRunner:
         except Exception as e:  # noqa: BLE001 -- a driver may raise anything
             self._robot_failed(e)
             return None
+        self.last_q, self.last_q_time = q, float(reading.time)
         out = self.cycle.command(q, now, reading.time)
         feats = self.cycle.used
         try:
@@ -465,12 +485,21 @@ class ServoRunner:
             self.arrival_to_command.append(sent - feats.received_at)
         self.statuses[out.status.value] += 1
         self.last_output, self.last_features = out, feats
-        if self.recorder is not None:
+        self._record(now, q, float(reading.time), out, feats)
+        return out
+
+    def _record(
+        self, now: float, q: FloatArray, q_time: float, out: ControlOutput, feats: Features | None
+    ) -> None:
+        """Hand the cycle to the recorder; a recorder that raises is a failed log."""
+        if self.recorder is None or self._recorder_error is not None:
+            return
+        try:
             self.recorder.cycle(
                 CycleRecord(
                     now,
                     q,
-                    float(reading.time),
+                    q_time,
                     out.qdot,
                     self._nan if feats is None else feats.s,
                     self._no_mask if feats is None else feats.valid,
@@ -479,7 +508,41 @@ class ServoRunner:
                     out.status.value,
                 )
             )
-        return out
+        except Exception as e:  # noqa: BLE001 -- a log's failure stops the arm: next cycle
+            self._recorder_error = e
+
+    def recorder_failure(self) -> Exception | None:
+        """The recorder's failure: an exception its :meth:`RunRecorder.frame` or
+        :meth:`RunRecorder.cycle` raised, or its ``failure`` attribute (a writer thread's
+        error); None while it works."""
+        if self._recorder_error is not None:
+            return self._recorder_error
+        failure = getattr(self.recorder, "failure", None)
+        return failure if isinstance(failure, BaseException) else None  # type: ignore[return-value]
+
+    def _stop_for_log(self, now: float, error: BaseException) -> None:
+        """The last cycle of a run whose log failed: zero, status 'stopped-log-failed'."""
+        reason = f"the log could not be written: {type(error).__name__}: {error}"
+        self.log_error = " ".join(reason.split())
+        feats = self.cycle.used
+        q = self.last_q
+        if q is None:  # no reading yet: hold still without the controller
+            try:
+                self.robot.command(np.zeros(self.controller.kin.nv))
+            except Exception:  # noqa: BLE001 -- run() commands zero again and stops
+                pass
+            self.statuses[ControlStatus.STOPPED_LOG_FAILED.value] += 1
+            return
+        out = self.cycle_output(
+            q, feats, now, stop=Stop(ControlStatus.STOPPED_LOG_FAILED, self.log_error)
+        )
+        try:
+            self.robot.command(out.qdot)
+        except Exception:  # noqa: BLE001 -- run() commands zero again and stops
+            pass
+        self.statuses[out.status.value] += 1
+        self.last_output = out
+        self._record(now, q, self.last_q_time, out, feats)  # e.g. to the live view
 
     def _robot_failed(self, error: Exception) -> None:
         self.robot_errors += 1
@@ -503,6 +566,9 @@ class ServoRunner:
         """Run until ``duration_s`` [s] have passed (None: until :meth:`request_stop` or
         Ctrl-C). Ctrl-C (KeyboardInterrupt) ends the run normally, ``interrupted`` set.
 
+        A recorder that fails ends the run after a last cycle commanding zero with status
+        'stopped-log-failed' (:attr:`RunSummary.log_error` says why).
+
         Raises:
             DeviceError: When the robot fails ``fault_after`` times in a row (after the stop).
             LoopAbortedError: When the detection thread failed (after the stop).
@@ -510,6 +576,7 @@ class ServoRunner:
         if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
             raise InvalidInputError(f"duration [s] must be finite and > 0, got {duration_s}")
         self._stop.clear()
+        self._recorder_error, self.log_error = None, None
         rate = FixedRate(self.period, self.clock, self.sleep, self.spin_s)
         hygiene = LoopHygiene(self.realtime_priority, self.manage_gc)
         interrupted = False
@@ -538,6 +605,10 @@ class ServoRunner:
                             f"{type(self._detection_error).__name__}: "
                             f"{self._detection_error}"
                         ) from self._detection_error
+                    failure = self.recorder_failure()
+                    if failure is not None:  # a log that cannot be written: stop the arm
+                        self._stop_for_log(tick.now, failure)
+                        break
                     self.control_once(tick.now)
                     self.lateness.append(tick.lateness)
                     rate.finish()
@@ -599,6 +670,7 @@ class ServoRunner:
             refused=mon.refused,
             camera_errors=mon.errors,
             robot_errors=self.robot_errors,
+            log_error=self.log_error,
             extra={
                 "scheduling": self.scheduling,
                 "detection_scheduling": self.detection_scheduling,

@@ -209,20 +209,17 @@ def test_persistent_skew_is_a_desync_stop(panda, start_features):
 
 
 def test_a_failing_detection_thread_ends_the_run_with_the_arm_stopped(panda, start_features):
+    """(A recorder that raises is a failed log instead: tests/runtime/test_log_failure.py.)"""
     from constrained_servo.exceptions import LoopAbortedError
 
-    class Broken:
-        def frame(self, frame, features):
-            raise OSError("disk full (fake)")
-
-        def cycle(self, record):
-            pass
-
     robot = FakeRobot(panda)
-    runner = fake_runner(
-        panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep, recorder=Broken()
-    )
-    with pytest.raises(LoopAbortedError, match="disk full"):
+    runner = fake_runner(panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep)
+
+    def take(frame, received):
+        raise RuntimeError("intake bug (fake)")
+
+    runner.cycle.take = take
+    with pytest.raises(LoopAbortedError, match="intake bug"):
         runner.run(10.0)
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
 
