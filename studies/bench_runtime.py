@@ -1,6 +1,8 @@
 """Benchmark of the wall-clock runtime: ServoRunner on MujocoRealtime (not a test).
 
-Run: ``python studies/bench_runtime.py [--seconds 10] [--rate 500] [--camera-rate 30]``.
+Run: ``python studies/bench_runtime.py [--seconds 10] [--rate 500] [--camera-rate 30]``;
+the cost of logging and of the live view: ``python studies/bench_runtime.py --compare
+[--repeats 3]``.
 
 Two loops of ``--seconds`` each, on this machine, one after the other:
 
@@ -25,6 +27,12 @@ jitter p99 <= 1 ms, misses <= the empty loop's + 1 per 10^4, and arrival-to-comm
 <= the tracker's median + 2 control periods (the camera's own capture-to-delivery time is
 the camera's, not the runtime's). Last ``uptime``'s load average, which says how busy the
 machine was: numbers from a shared machine are upper bounds of what the code costs.
+
+``--log`` and ``--live`` add a column each: the runtime (normal scheduler) recording a bag as
+``serve --log`` does, or streaming to a Foxglove live view with a client subscribed to every
+channel. ``--compare`` runs only those three (without, ``--log``, ``--live``) on the normal
+scheduler, interleaved ``--repeats`` times, and prints one table of their deadline misses and
+jitter (each run and the median), the control process's CPU and what was written or sent.
 """
 
 from __future__ import annotations
@@ -85,10 +93,16 @@ def runtime_loop(
     sim_nice: int | None = None,
     render_threads: int | None = None,
     live: bool = False,
+    log: bool = False,
 ) -> dict:
     """ServoRunner on MujocoRealtime (its own process) from the robot file's start to its
     goal; with ``live``, streaming to a Foxglove live view with a client subscribed to
-    every channel (:func:`_live_client`)."""
+    every channel (:func:`_live_client`); with ``log``, recording a bag
+    (:class:`~constrained_servo.runtime.log.BagRecorder`, as ``serve --log``) in a
+    temporary folder."""
+    import shutil
+    import tempfile
+
     from constrained_servo import load_robot, make_controller
     from constrained_servo.loops.image_loop import Measurement
     from constrained_servo.runtime import MujocoRealtime, ServoRunner
@@ -126,13 +140,31 @@ def runtime_loop(
             realtime_priority=priority,
             truth=lambda: float(np.linalg.norm(sim.points_world() - goal, axis=1).mean()),
         )
-        view = client = None
+        view = client = bag = None
+        folder = None
+        if log:
+            from constrained_servo.runtime.log import BagRecorder
+
+            folder = tempfile.mkdtemp(prefix="bench-runtime-log-")
+            bag = BagRecorder(
+                Path(folder) / "run",
+                setup.joint_names,
+                s_goal,
+                {"law": "constrained", "gain": gain, "dt": 1.0 / rate},
+                setup=setup,
+                rig=ctrl.rig,
+            )
         if live:
             from constrained_servo.runtime.live import LiveView
 
             view = LiveView(setup.joint_names, s_goal, setup=setup, port=0)
-            runner.recorder = view
             client = _live_client(view.url)
+        if bag is not None and view is not None:
+            from constrained_servo.runtime.live import RecorderTee
+
+            runner.recorder = RecorderTee(bag, view)
+        else:
+            runner.recorder = bag if bag is not None else view
         cpu_parent0 = time.process_time()
         summary = runner.run(seconds)
         cpu_parent = time.process_time() - cpu_parent0
@@ -141,6 +173,20 @@ def runtime_loop(
             client.wait(timeout=10.0)
             summary.extra["live_dropped"] = view.dropped
             summary.extra["live_sent"] = sum(view.sent.values())
+        if bag is not None:
+            t_close = time.perf_counter()
+            bag.close()
+            summary.extra["log_close_s"] = time.perf_counter() - t_close
+            summary.extra["log_written"] = bag.written
+            summary.extra["log_dropped"] = bag.dropped
+            summary.extra["log_mb"] = (
+                sum(
+                    f.stat().st_size
+                    for f in (Path(folder) / "run").iterdir()  # type: ignore[arg-type]
+                )
+                / 1e6
+            )
+            shutil.rmtree(folder, ignore_errors=True)  # type: ignore[arg-type]
     # the simulator's figures come from its process, sent when it closed
     cpu = {**runner.thread_cpu_s, **sim.thread_cpu_s, "control process": cpu_parent}
     return {
@@ -263,6 +309,86 @@ def targets(empty: dict, run: dict, rate: float) -> list[tuple[str, str, bool]]:
     ]
 
 
+#: The configurations ``--compare`` runs side by side: (name, live, log).
+COMPARED = (("runtime", False, False), ("--log", False, True), ("--live", True, False))
+
+
+def compare_table(results: dict[str, list[dict]], rate: float) -> str:
+    """One Markdown table: per configuration, the deadline misses and the jitter of each
+    run and their medians, the control process's CPU, and what the log or the live view
+    wrote or sent and dropped."""
+
+    def med(xs: list[float]) -> float:
+        return float(np.median(xs)) if xs else float("nan")
+
+    lines = [
+        f"| {rate:g} Hz, normal scheduler | runs | misses per 10^4: median (each) | jitter p99 "
+        "[ms]: median (each) | jitter p99.9 / max [ms] (median) | control process CPU [%] "
+        "| written or sent / dropped |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, runs in results.items():
+        per = [1e4 * r["misses"] / max(r["cycles"] + r["misses"], 1) for r in runs]
+        p99 = [1e3 * _pct(r["late"], (99,))[0] for r in runs]
+        p999 = [1e3 * _pct(r["late"], (99.9,))[0] for r in runs]
+        mx = [1e3 * max(r["late"], default=float("nan")) for r in runs]
+        cpu = [100 * r["cpu"].get("control process", float("nan")) for r in runs]
+        extra = [r["summary"].extra for r in runs]
+        if "log_written" in extra[0]:
+            io = ", ".join(
+                f"{e['log_written']} messages ({e['log_mb']:.0f} MB) / {e['log_dropped']}"
+                for e in extra
+            )
+        elif "live_sent" in extra[0]:
+            io = ", ".join(f"{e['live_sent']} / {e['live_dropped']}" for e in extra)
+        else:
+            io = ""
+        lines.append(
+            f"| {name} | {len(runs)} | {med(per):.0f} ({', '.join(f'{x:.0f}' for x in per)}) "
+            f"| {med(p99):.2f} ({', '.join(f'{x:.2f}' for x in p99)}) "
+            f"| {med(p999):.2f} / {med(mx):.2f} | {med(cpu):.0f} | {io} |"
+        )
+    return "\n".join(lines)
+
+
+def compare(args: argparse.Namespace) -> int:
+    """``--compare``: the runtime without, with ``--log`` and with ``--live``, interleaved
+    ``--repeats`` times (so that a change of the machine's load hits all three alike), one
+    table."""
+    load0 = os.getloadavg()
+    results: dict[str, list[dict]] = {name: [] for name, _, _ in COMPARED}
+    for _ in range(args.repeats):
+        for name, live, log in COMPARED:
+            results[name].append(
+                runtime_loop(
+                    args.seconds,
+                    args.rate,
+                    args.camera_rate,
+                    args.spin,
+                    args.gain,
+                    None,
+                    args.sim_nice,
+                    args.render_threads,
+                    live=live,
+                    log=log,
+                )
+            )
+    load1 = os.getloadavg()
+    print(
+        f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
+        f"{args.camera_rate:g} Hz: without, with --log and with --live, {args.repeats} "
+        "interleaved runs each**"
+    )
+    print()
+    print(compare_table(results, args.rate))
+    print()
+    print(
+        f"{os.cpu_count()} cores; 1-min load average {load0[0]:.2f} before, {load1[0]:.2f} "
+        "after (other users' work included)"
+    )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
@@ -297,11 +423,27 @@ def main(argv: list[str] | None = None) -> int:
         help="also run the runtime (normal scheduler) streaming to a Foxglove live view "
         "with a client subscribed to every channel, side by side",
     )
+    p.add_argument(
+        "--log",
+        action="store_true",
+        help="also run the runtime (normal scheduler) recording a bag (serve --log), side by side",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="only the logging and live cost: the runtime without, with --log and with "
+        "--live (normal scheduler), --repeats interleaved runs each, one table",
+    )
+    p.add_argument("--repeats", type=int, default=3, help="runs per configuration (--compare)")
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error(f"--repeats must be >= 1, got {args.repeats}")
     try:
         import constrained_servo  # noqa: F401
     except ModuleNotFoundError:
         sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    if args.compare:
+        return compare(args)
     load0 = os.getloadavg()
     columns: list[tuple[str, dict]] = []
     verdicts: list[tuple[str, list[tuple[str, str, bool]]]] = []
@@ -337,6 +479,26 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"live view: {extra['live_sent']} messages sent, {extra['live_dropped']} "
                 "frames or cycles dropped",
+                file=sys.stderr,
+            )
+        if args.log and priority is None:
+            with_log = runtime_loop(
+                args.seconds,
+                args.rate,
+                args.camera_rate,
+                args.spin,
+                args.gain,
+                priority,
+                args.sim_nice,
+                args.render_threads,
+                log=True,
+            )
+            columns.append((f"runtime + --log ({which})", with_log))
+            extra = with_log["summary"].extra
+            print(
+                f"log: {extra['log_written']} messages written ({extra['log_mb']:.0f} MB), "
+                f"{extra['log_dropped']} frames or cycles dropped, "
+                f"close {extra['log_close_s']:.2f} s",
                 file=sys.stderr,
             )
     load1 = os.getloadavg()

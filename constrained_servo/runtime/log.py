@@ -725,13 +725,40 @@ class RunLog:
         return e if isinstance(e, dict) else None
 
 
-def _messages(path: Path) -> Iterator[tuple[str, int, Any]]:
+#: The topics :func:`read_log` decodes (the others are counted, not decoded: a replay needs
+#: neither the camera info, the annotations nor tf, and decoding them took half its time).
+READ_TOPICS = (
+    "/camera/left/image_raw",
+    "/camera/right/image_raw",
+    "/servo/frame",
+    "/servo/cycle",
+    "/joint_states",
+    "/servo/command",
+    "/servo/features",
+    "/servo/mask",
+    "/servo/status",
+    "/servo/goal",
+    "/servo/config",
+    "/servo/target_goal",
+    "/robot_description",
+)
+
+
+def _messages(
+    path: Path, topics: tuple[str, ...] | None = None, counts: dict[str, int] | None = None
+) -> Iterator[tuple[str, int, Any]]:
+    """(topic, log time [ns], message) of the bag's messages on ``topics`` (None: all);
+    ``counts`` receives the messages per topic of every topic (from the bag's index)."""
     from rosbags.rosbag2 import Reader
 
     store = typestore()
     try:
         with Reader(path) as reader:
-            for conn, t, raw in reader.messages():
+            if counts is not None:
+                for c in reader.connections:
+                    counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            for conn, t, raw in reader.messages(connections=conns):
                 yield conn.topic, t, store.deserialize_cdr(raw, conn.msgtype)
     except LogFormatError:
         raise
@@ -751,12 +778,10 @@ def read_log(path: str | Path) -> RunLog:
     p = Path(path)
     if not p.exists():
         raise LogFormatError(f"LOG {p}: no such file or folder")
-    by_topic: dict[str, list[Any]] = {t: [] for t in TOPICS}
+    by_topic: dict[str, list[Any]] = {t: [] for t in READ_TOPICS}
     counts: dict[str, int] = {}
-    for topic, _, msg in _messages(p):
-        counts[topic] = counts.get(topic, 0) + 1
-        if topic in by_topic:
-            by_topic[topic].append(msg)
+    for topic, _, msg in _messages(p, READ_TOPICS, counts):
+        by_topic[topic].append(msg)
     if not by_topic["/servo/config"] or not by_topic["/servo/goal"]:
         raise LogFormatError(
             f"LOG {p}: a ROS 2 bag, but not a runtime log (no /servo/config "
