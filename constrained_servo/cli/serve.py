@@ -499,6 +499,10 @@ def _serve(args: argparse.Namespace) -> int:
                     "max_skew_s": runner.monitor.max_skew_s,
                     "predict": runner.predict,
                     "detector": args.detector,
+                    # a target's tags, which the tracker detects in the same call
+                    "target_ids": [] if target is None else [int(i) for i in target.ids],
+                    "target_family": None if target is None else target.family,
+                    "goal": "fixed" if choice is None else f"target ({choice.mode})",
                     "rig_file": None if args.rig is None else str(args.rig.resolve()),
                     "source": args.world or args.camera or args.camera_driver,
                     # the files themselves, so that a replay runs anywhere

@@ -42,6 +42,7 @@ TOPICS: dict[str, str] = {
     "/servo/mask": "std_msgs/msg/UInt8MultiArray",
     "/servo/status": "std_msgs/msg/String",
     "/servo/goal": "std_msgs/msg/Float64MultiArray",
+    "/servo/target_goal": "std_msgs/msg/Float64MultiArray",
     "/servo/config": "std_msgs/msg/String",
 }
 """Topic -> message type of a runtime log."""

@@ -32,7 +32,7 @@ from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,6 +48,7 @@ from .runner import CycleRecord, Features, ServoRunner
 if TYPE_CHECKING:
     from ..geometry.stereo import StereoRig
     from ..robot.setup import RobotSetup
+    from ..servo import GoalState
 
 
 __all__ = [
@@ -77,6 +78,11 @@ WATCH_STOPS = (
     ControlStatus.STOPPED_ROBOT_STALE.value,
     ControlStatus.STOPPED_ROBOT_JUMP.value,
     ControlStatus.STOPPED_NO_RESPONSE.value,
+)
+#: Layout label of ``/servo/target_goal`` (per cycle of a run servoing to a target).
+TARGET_GOAL_LAYOUT = (
+    "now [s], seen in its frame (1/0), last seen [s], feed-forward (1/0), goal time [s] "
+    "(monotonic clock), s* (u_l, v_l, u_r, v_r per point) [px], its rate [px/s]"
 )
 #: rosbag2 metadata version of the ``metadata.yaml`` written: Humble's (read by every later
 #: distribution too).
@@ -250,6 +256,8 @@ class RunTopics:
         out: list[tuple[str, int, Any]] = []
         m = self.s_goal.size // 4
         goal = self.s_goal.reshape(m, 4)
+        if features is not None and features.goal is not None:  # a target's: this frame's
+            goal = np.asarray(features.goal.s_goal, float).reshape(m, 4)
         seen = None if features is None else np.asarray(features.s, float).reshape(m, 4)
         for k, (side, img, t) in enumerate(
             (("left", frame.left, frame.t_left), ("right", frame.right, frame.t_right))
@@ -310,6 +318,26 @@ class RunTopics:
             ("/servo/mask", ns, M.u8(r.valid, "point seen in both images")),
             ("/servo/status", ns, M.String(data=r.status)),
         ]
+        if r.goal is not None:  # a target's goal: what the cycle took, for the replay
+            g = r.goal
+            t = r.goal_time
+            s_goal, rate = g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
+            out.append(
+                (
+                    "/servo/target_goal",
+                    ns,
+                    M.f64(
+                        np.concatenate(
+                            (
+                                [r.now, float(g.seen), g.last_seen, float(g.feedforward), t],
+                                np.asarray(s_goal, float).reshape(-1),
+                                np.asarray(rate, float).reshape(-1),
+                            )
+                        ),
+                        TARGET_GOAL_LAYOUT,
+                    ),
+                )
+            )
         if self._frames is not None and np.all(np.isfinite(r.q)):
             fr = self._frames
             out.append(
@@ -717,6 +745,11 @@ class RunLog:
     """Messages per topic."""
     urdf_text: str | None = None
     """The URDF on ``/robot_description`` (None: an older log)."""
+    target_goal: FloatArray | None = None
+    """(k, 5 + 8m) ``/servo/target_goal`` of a run servoing to a target (None: a fixed goal,
+    or an older log): per cycle with features, ``now`` [s], seen once (1/0), last seen [s],
+    feed-forward (1/0), goal time [s], then s* [px] and its rate [px/s]
+    (:data:`TARGET_GOAL_LAYOUT`)."""
 
     @property
     def embedded(self) -> dict[str, Any] | None:
@@ -825,6 +858,11 @@ def read_log(path: str | Path) -> RunLog:
         urdf_text=by_topic["/robot_description"][0].data
         if by_topic["/robot_description"]
         else None,
+        target_goal=np.array([m.data for m in by_topic["/servo/target_goal"]], float).reshape(
+            len(by_topic["/servo/target_goal"]), -1
+        )
+        if by_topic["/servo/target_goal"]
+        else None,
     )
 
 
@@ -920,6 +958,32 @@ class _Nothing:
 
     def stop(self) -> None:
         """Nothing to stop."""
+
+
+class _LoggedGoalSource:
+    """The goal source of a target run's replay: its goals are the logged ones."""
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+
+def _logged_goals(run: RunLog) -> dict[float, GoalState] | None:
+    """A target run's goals per cycle time (``/servo/target_goal``), as the goal states the
+    cycles took (``at()`` of any time gives the logged s* and rate); None: a fixed goal."""
+    from ..servo import GoalState
+
+    rows = run.target_goal
+    if rows is None:
+        return None
+    n4 = (rows.shape[1] - 5) // 2
+    out: dict[float, GoalState] = {}
+    for r in rows:
+        s_goal, rate = r[5 : 5 + n4].copy(), r[5 + n4 : 5 + 2 * n4].copy()
+        # its valid is math.isfinite(last_seen): -inf while the target was never seen
+        out[float(r[0])] = GoalState(
+            s_goal, rate, bool(r[1]), float(r[4]), float(r[2]), None, None, bool(r[3])
+        )
+    return out
 
 
 def _differs(label: str, path: str, sha: str) -> str | None:
@@ -1044,17 +1108,26 @@ def replay(
                 accelerate=accelerate or cfg.get("accelerate", "auto"),
                 max_feature_age=cfg["max_feature_age"],
             )
-            measure = Measurement(setup, cfg.get("detector", "opencv"))
+            measure = Measurement(
+                setup,
+                cfg.get("detector", "opencv"),
+                target_ids=tuple(int(i) for i in cfg.get("target_ids", ())),
+                target_family=cfg.get("target_family"),
+            )
+            goals = _logged_goals(run)
             runner = ServoRunner(
                 controller,
                 _Nothing(),
                 _Nothing(),
-                run.s_goal,
+                None if goals is not None else run.s_goal,
                 measure=measure,  # type: ignore[arg-type]
                 camera_rate_hz=cfg["camera_rate_hz"],
                 latency_s=cfg["latency_s"],
                 max_skew_s=cfg["max_skew_s"],
                 predict=cfg["predict"],
+                # a target's goals: the logged ones (the cycle only asks whether there is a
+                # source; the goals come with the features below)
+                goal_source=None if goals is None else cast(Any, _LoggedGoalSource()),
             )
         except KeyError as e:
             raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
@@ -1083,6 +1156,8 @@ def replay(
         if f is not None:
             # the held features: the recorded stamp (bit-exact) with the recomputed pixels
             f = f._replace(stamp=float(run.stamp[k]))
+            if goals is not None:  # and the goal the cycle took, as logged
+                f = f._replace(goal=goals.get(float(run.now[k])))
             d = np.abs(f.s - run.features[k])
             if np.any(np.isfinite(d)):
                 fdiff = max(fdiff, float(np.nanmax(d)))

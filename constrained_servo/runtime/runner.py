@@ -50,6 +50,7 @@ from ..robot.setup import RobotSetup
 from ..servo import (
     Features,
     FrameStatus,
+    GoalState,
     Measure,
     MotionIntegral,
     ServoCycle,
@@ -108,6 +109,11 @@ class CycleRecord(NamedTuple):
     """Their capture time [s] (NaN: none)."""
     status: str
     """The controller's status."""
+    goal: GoalState | None = None
+    """With a goal source (a target), the goal the held features came with (None: none)."""
+    goal_time: float = math.nan
+    """When the cycle took that goal [s]: its time, or the features' capture time when they
+    were too old to predict (the goal used is ``goal.at(goal_time)``)."""
 
 
 class RunRecorder(Protocol):
@@ -494,6 +500,11 @@ class ServoRunner:
         """Hand the cycle to the recorder; a recorder that raises is a failed log."""
         if self.recorder is None or self._recorder_error is not None:
             return
+        goal = None if feats is None else feats.goal
+        goal_time = math.nan
+        if goal is not None and feats is not None:  # the time the cycle took s* at
+            fresh = self.policy.predict and now - feats.stamp <= self.max_feature_age
+            goal_time = now if fresh else feats.stamp
         try:
             self.recorder.cycle(
                 CycleRecord(
@@ -506,6 +517,8 @@ class ServoRunner:
                     -1 if feats is None else feats.seq,
                     math.nan if feats is None else feats.stamp,
                     out.status.value,
+                    goal,
+                    goal_time,
                 )
             )
         except Exception as e:  # noqa: BLE001 -- a log's failure stops the arm: next cycle
