@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from .._types import FloatArray
 from ..controller.controller import StereoServoController
 from ..exceptions import DeviceError, InvalidInputError, LoopAbortedError
-from ..laws.output import ControlOutput, ControlStatus
+from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..robot.setup import RobotSetup
 from ..servo import (
     Features,
@@ -540,8 +540,17 @@ class ServoRunner:
         feats = self.cycle.used
         q = self.last_q
         if q is None:  # no reading yet: hold still without the controller
+            nv = self.controller.kin.nv
+            self.last_output = ControlOutput(
+                np.zeros(nv),
+                np.zeros(6),
+                np.zeros_like(self._nan),
+                np.zeros(0, np.intp),
+                CycleInfo(stop_reason=self.log_error),
+                ControlStatus.STOPPED_LOG_FAILED,
+            )
             try:
-                self.robot.command(np.zeros(self.controller.kin.nv))
+                self.robot.command(np.zeros(nv))
             except Exception:  # noqa: BLE001 -- run() commands zero again and stops
                 pass
             self.statuses[ControlStatus.STOPPED_LOG_FAILED.value] += 1

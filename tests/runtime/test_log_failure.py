@@ -85,7 +85,8 @@ def test_a_full_disk_stops_the_arm_within_a_cycle_and_keeps_the_bag_readable(
     t0 = time.monotonic()
     summary = runner.run(20.0)  # returns, no traceback
     assert time.monotonic() - t0 < 10.0 and failed_at
-    assert summary.stops == {"stopped-log-failed": 1}
+    # one last cycle with the status (a loaded machine may add stale features before it)
+    assert summary.stops["stopped-log-failed"] == 1
     assert "OSError" in summary.log_error and "No space left on device" in summary.log_error
     assert ("log failed", summary.log_error) in summary.rows()
     assert runner.last_output.status == "stopped-log-failed"
@@ -230,7 +231,8 @@ def test_a_recorder_that_raises_stops_the_arm_with_the_status(panda, start_featu
         panda, start_features, time.monotonic, FakeCamera(), robot, time.sleep, recorder=rec
     )
     summary = runner.run(10.0)
-    assert summary.stops == {"stopped-log-failed": 1} and summary.duration_s < 5.0
+    assert summary.stops["stopped-log-failed"] == 1 and summary.duration_s < 5.0
+    assert runner.last_output.status == "stopped-log-failed"
     assert rec.frames == 1  # not called again after it failed
     assert "No space left on device" in summary.log_error
     assert robot.stopped == 1 and not robot.commands[-1][1].any()

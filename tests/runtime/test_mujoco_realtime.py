@@ -94,7 +94,7 @@ def test_log_has_the_topics_and_counts(served):
             seen[channel.topic] = seen.get(channel.topic, 0) + 1
             if channel.topic == "/camera/left/image_raw" and seen[channel.topic] == 1:
                 assert (msg.width, msg.height, msg.encoding) == (640, 480, "mono8")
-    assert seen == counts
+    assert seen == {t: n for t, n in counts.items() if n}  # /servo/target_goal: 0
 
 
 def test_replay_is_identical_and_another_law_differs(served, capsys):
