@@ -275,7 +275,8 @@ class Messages:
         Args:
             ns: The image's stamp [ns].
             camera: The camera the pixels are in (its lens puts them on the image).
-            goal: (m, 2) goal pixels [px] (undistorted, as the laws use them).
+            goal: (m, 2) goal pixels [px] (undistorted, as the laws use them; NaN: not drawn,
+                e.g. a target not seen yet).
             seen: (m, 2) detected pixels [px] (undistorted, NaN where lost), or None.
         """
         T = self.T
@@ -289,8 +290,12 @@ class Messages:
             T["foxglove_msgs/msg/TextAnnotation"],
         )
         circles, labels, segments = [], [], []
-        g_img = image_pixels(camera, goal)
-        for u, v in g_img:
+        goal = np.asarray(goal, float)
+        g_ok = np.all(np.isfinite(goal), axis=1)  # a target not seen yet: no goal to draw
+        g_img = np.full_like(goal, math.nan)
+        if g_ok.any():
+            g_img[g_ok] = image_pixels(camera, goal[g_ok])
+        for u, v in g_img[g_ok]:
             circles.append(
                 Circle(
                     timestamp=stamp,
@@ -318,7 +323,8 @@ class Messages:
                         outline_color=green,
                     )
                 )
-                segments += [P2(x=u, y=v), P2(x=float(g_img[i, 0]), y=float(g_img[i, 1]))]
+                if g_ok[i]:
+                    segments += [P2(x=u, y=v), P2(x=float(g_img[i, 0]), y=float(g_img[i, 1]))]
                 labels.append(
                     Text(
                         timestamp=stamp,

@@ -74,3 +74,23 @@ def test_optical_frames_and_the_qos_of_latched_and_streamed_topics():
         assert q.durability == QosDurability.TRANSIENT_LOCAL and q.depth == 1
     (q,) = qos_profiles("/joint_states")
     assert q.durability == QosDurability.VOLATILE and q.depth == 10
+
+
+def test_annotations_leave_out_a_goal_not_known_yet():
+    """A target not seen yet gives NaN goals: no ring and no line for them, nothing NaN."""
+    from constrained_servo.geometry.camera import Camera
+    from constrained_servo.runtime.bag_messages import Messages
+
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+    cam = Camera(K, np.eye(4), 640, 480)
+    goal = np.array([[100.0, 120.0], [np.nan, np.nan], [300.0, 200.0]])
+    seen = np.array([[110.0, 125.0], [200.0, 210.0], [np.nan, np.nan]])
+    msg = Messages(typestore()).annotations(1_000, cam, goal, seen)
+    rings = [c for c in msg.circles if c.diameter == 14.0]
+    dots = [c for c in msg.circles if c.diameter == 8.0]
+    assert [(c.position.x, c.position.y) for c in rings] == [(100.0, 120.0), (300.0, 200.0)]
+    assert [(c.position.x, c.position.y) for c in dots] == [(110.0, 125.0), (200.0, 210.0)]
+    (line,) = msg.points
+    xy = [(p.x, p.y) for p in line.points]
+    assert xy == [(110.0, 125.0), (100.0, 120.0)]  # only point 0 has both
+    assert [t.text for t in msg.labels] == ["0", "1"]
