@@ -30,9 +30,10 @@ machine was: numbers from a shared machine are upper bounds of what the code cos
 
 ``--log`` and ``--live`` add a column each: the runtime (normal scheduler) recording a bag as
 ``serve --log`` does, or streaming to a Foxglove live view with a client subscribed to every
-channel. ``--compare`` runs only those three (without, ``--log``, ``--live``) on the normal
-scheduler, interleaved ``--repeats`` times, and prints one table of their deadline misses and
-jitter (each run and the median), the control process's CPU and what was written or sent.
+channel. ``--compare`` runs only those three (without, ``--log``, ``--live``), on the normal
+scheduler and with the control thread on SCHED_FIFO ``--priority`` (0: not), interleaved
+``--repeats`` times, and prints one table of their deadline misses and jitter (each run and
+the median), the control process's CPU and what was written or sent.
 """
 
 from __future__ import annotations
@@ -322,7 +323,8 @@ def compare_table(results: dict[str, list[dict]], rate: float) -> str:
         return float(np.median(xs)) if xs else float("nan")
 
     lines = [
-        f"| {rate:g} Hz, normal scheduler | runs | misses per 10^4: median (each) | jitter p99 "
+        f"| {rate:g} Hz: configuration, control thread | runs | misses per 10^4: median (each) "
+        "| jitter p99 "
         "[ms]: median (each) | jitter p99.9 / max [ms] (median) | control process CPU [%] "
         "| written or sent / dropped |",
         "|---|---|---|---|---|---|---|",
@@ -351,33 +353,42 @@ def compare_table(results: dict[str, list[dict]], rate: float) -> str:
     return "\n".join(lines)
 
 
+def _writer_nice() -> int:
+    from constrained_servo.runtime import log as log_module
+
+    return int(log_module.WRITER_NICENESS)
+
+
 def compare(args: argparse.Namespace) -> int:
-    """``--compare``: the runtime without, with ``--log`` and with ``--live``, interleaved
-    ``--repeats`` times (so that a change of the machine's load hits all three alike), one
-    table."""
+    """``--compare``: the runtime without, with ``--log`` and with ``--live``, on the normal
+    scheduler and (``--priority`` N > 0) with the control thread on SCHED_FIFO N,
+    interleaved ``--repeats`` times (so that a change of the machine's load hits all alike),
+    one table."""
     load0 = os.getloadavg()
-    results: dict[str, list[dict]] = {name: [] for name, _, _ in COMPARED}
+    schedulers: list[int | None] = [None] + ([args.priority] if args.priority else [])
+    results: dict[str, list[dict]] = {}
     for _ in range(args.repeats):
-        for name, live, log in COMPARED:
-            results[name].append(
-                runtime_loop(
+        for priority in schedulers:
+            which = "normal" if priority is None else f"SCHED_FIFO {priority}"
+            for name, live, log in COMPARED:
+                run = runtime_loop(
                     args.seconds,
                     args.rate,
                     args.camera_rate,
                     args.spin,
                     args.gain,
-                    None,
+                    priority,
                     args.sim_nice,
                     args.render_threads,
                     live=live,
                     log=log,
                 )
-            )
+                results.setdefault(f"{name}, {which}", []).append(run)
     load1 = os.getloadavg()
     print(
         f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
         f"{args.camera_rate:g} Hz: without, with --log and with --live, {args.repeats} "
-        "interleaved runs each**"
+        f"interleaved runs each; writer threads at nice {_writer_nice()}**"
     )
     print()
     print(compare_table(results, args.rate))
@@ -432,9 +443,17 @@ def main(argv: list[str] | None = None) -> int:
         "--compare",
         action="store_true",
         help="only the logging and live cost: the runtime without, with --log and with "
-        "--live (normal scheduler), --repeats interleaved runs each, one table",
+        "--live (normal scheduler, and SCHED_FIFO --priority unless 0), --repeats "
+        "interleaved runs each, one table",
     )
     p.add_argument("--repeats", type=int, default=3, help="runs per configuration (--compare)")
+    p.add_argument(
+        "--writer-nice",
+        type=int,
+        default=None,
+        help="niceness of the bag writer's and the live view's threads; None: the "
+        "runtime's (WRITER_NICENESS)",
+    )
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
@@ -442,6 +461,11 @@ def main(argv: list[str] | None = None) -> int:
         import constrained_servo  # noqa: F401
     except ModuleNotFoundError:
         sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    if args.writer_nice is not None:
+        import constrained_servo.runtime.live as live_module
+        import constrained_servo.runtime.log as log_module
+
+        log_module.WRITER_NICENESS = live_module.WRITER_NICENESS = args.writer_nice
     if args.compare:
         return compare(args)
     load0 = os.getloadavg()
