@@ -248,6 +248,12 @@ class RecorderTee:
         for r in self.recorders:
             r.cycle(record)
 
+    def realtime(self, priority: int | None) -> str:
+        """Each recorder's thread on SCHED_FIFO ``priority`` (None: the normal scheduler),
+        where it has a ``realtime`` method; what they run on."""
+        out = [str(r.realtime(priority)) for r in self.recorders if hasattr(r, "realtime")]
+        return "; ".join(dict.fromkeys(out)) or "normal"
+
     @property
     def failure(self) -> BaseException | None:
         """The first failure a recorder reports on its ``failure`` (a bag whose writing

@@ -223,6 +223,28 @@ class RunTopics:
         self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
         self._msgs = Messages(typestore())
 
+    def realtime(self, priority: int | None) -> str:
+        """Put this recorder's thread (the bag writer, the live view's publisher) on
+        SCHED_FIFO ``priority``, or back on the normal scheduler at
+        :data:`WRITER_NICENESS` (None); what it runs on. The runner does it while its control
+        thread is on SCHED_FIFO (:data:`~constrained_servo.runtime.runner.RECORDER_FIFO_PRIORITY`):
+        a thread that shares the control thread's interpreter lock must not be preempted by
+        other processes while it holds it."""
+        thread = getattr(self, "_thread", None)
+        tid = getattr(thread, "native_id", None)
+        if tid is None or not hasattr(os, "sched_setscheduler"):
+            return "normal (no thread, or SCHED_FIFO not available on this platform)"
+        try:
+            if priority is None:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                with contextlib.suppress(OSError):
+                    os.setpriority(os.PRIO_PROCESS, tid, WRITER_NICENESS)
+                return "normal"
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+        except (OSError, ValueError) as e:
+            return f"normal (SCHED_FIFO {priority} refused: {e})"
+        return f"SCHED_FIFO {priority}"
+
     def wall(self, t: float) -> int:
         """A monotonic time [s] on the wall clock [ns] (0 for a non-finite time)."""
         return _ns(t) + self.wall_minus_monotonic_ns if math.isfinite(t) else 0

@@ -67,6 +67,7 @@ __all__ = [
     "AGE_PERIODS",
     "HISTORY",
     "MISS_ADVICE_PERCENT",
+    "RECORDER_FIFO_PRIORITY",
     "SKEW_PERIODS",
     "SWITCH_INTERVAL_S",
     "CycleRecord",
@@ -86,6 +87,12 @@ HISTORY = 1_000_000
 SWITCH_INTERVAL_S = 2e-4
 #: Deadlines missed [%] above which the summary suggests ``--rt-priority``.
 MISS_ADVICE_PERCENT = 1.0
+#: SCHED_FIFO priority of a recorder's thread (the bag writer, the live view) while the
+#: control thread runs on SCHED_FIFO: the lowest, below every other thread of the run, yet
+#: above the normal processes, so that none of them preempts it while it holds the
+#: interpreter lock the real-time threads wait for (measured: a niced writer on the normal
+#: scheduler took the control thread from 8 to 2900 missed deadlines per 10^4).
+RECORDER_FIFO_PRIORITY = 1
 
 
 class CycleRecord(NamedTuple):
@@ -130,6 +137,10 @@ class RunRecorder(Protocol):
 
     def cycle(self, record: CycleRecord) -> None:
         """One control cycle."""
+
+    # optional: ``realtime(priority: int | None) -> str`` puts the recorder's own thread on
+    # SCHED_FIFO ``priority`` (None: back to the normal scheduler) and says what it runs on;
+    # the runner calls it while its control thread is on SCHED_FIFO
 
 
 @dataclass
@@ -347,6 +358,9 @@ class ServoRunner:
         """The control thread's scheduler in the last run (or why SCHED_FIFO was refused)."""
         self.detection_scheduling = "normal"
         """The detection thread's (SCHED_FIFO one below the control thread's, if any)."""
+        self.recorder_scheduling = "normal"
+        """The recorder's thread's (SCHED_FIFO :data:`RECORDER_FIFO_PRIORITY` while the
+        control thread is on SCHED_FIFO, for recorders with a ``realtime`` method)."""
         self.policy = ServoPolicy(
             rate_hz=float(camera_rate_hz),
             latency_s=latency_s,
@@ -615,6 +629,8 @@ class ServoRunner:
             self._warm_up()
             with hygiene:
                 self.scheduling = hygiene.scheduling
+                if self.scheduling.startswith("SCHED_FIFO"):
+                    self.recorder_scheduling = self._recorder_realtime(RECORDER_FIFO_PRIORITY)
                 t0 = self.clock()
                 rate.start(t0)
                 while not self._stop.is_set():
@@ -641,6 +657,8 @@ class ServoRunner:
             t_end = self.clock()
             self._stop.set()
             sys.setswitchinterval(switch)
+            if self.recorder_scheduling.startswith("SCHED_FIFO"):
+                self._recorder_realtime(None)  # what is left is written on the normal scheduler
             try:
                 self.robot.command(np.zeros(self.controller.kin.nv))
             except Exception:  # noqa: BLE001 -- stop() below is the one that must happen
@@ -653,6 +671,17 @@ class ServoRunner:
                 self.thread_cpu_s["control"] = time.thread_time() - cpu0
                 self.camera.stop()
         return self._summary(rate, t_end - t0, interrupted)
+
+    def _recorder_realtime(self, priority: int | None) -> str:
+        """The recorder's thread on SCHED_FIFO ``priority`` (None: the normal scheduler);
+        what it runs on ('normal' for a recorder without a ``realtime`` method)."""
+        realtime = getattr(self.recorder, "realtime", None)
+        if realtime is None:
+            return "normal"
+        try:
+            return str(realtime(priority))
+        except Exception as e:  # noqa: BLE001 -- a recorder's: the run goes on as it is
+            return f"normal ({type(e).__name__}: {e})"
 
     def _warm_up(self) -> None:
         """Wait for the first published features (at most ``warmup_s``)."""
@@ -696,5 +725,6 @@ class ServoRunner:
             extra={
                 "scheduling": self.scheduling,
                 "detection_scheduling": self.detection_scheduling,
+                "recorder_scheduling": self.recorder_scheduling,
             },
         )

@@ -274,3 +274,53 @@ def test_serve_with_a_full_disk_prints_one_line_and_exits_3(tmp_path, capsys, mo
     assert robot.stopped == 1 and not robot.commands[-1][1].any()
     counts = _read_rosbags(tmp_path / "bag")
     assert sum(counts.values()) == 299 and counts["/servo/cycle"] > 0
+
+
+# -- the writer thread beside a real-time control thread ------------------------------------
+def test_the_writer_thread_goes_on_sched_fifo_and_back(panda, tmp_path):
+    import os
+
+    rec = _recorder(panda, tmp_path / "bag")
+    tid = rec._thread.native_id
+    got = rec.realtime(1)
+    if got.startswith("SCHED_FIFO"):
+        assert got == "SCHED_FIFO 1" and os.sched_getscheduler(tid) == os.SCHED_FIFO
+        assert os.sched_getparam(tid).sched_priority == 1
+    else:  # not allowed here (no root, no CAP_SYS_NICE): said, and nothing changed
+        assert got.startswith("normal (SCHED_FIFO 1 refused")
+    assert rec.realtime(None) == "normal" and os.sched_getscheduler(tid) == os.SCHED_OTHER
+    rec.close()
+
+
+def test_the_runner_puts_the_recorder_on_sched_fifo_while_its_loop_is(panda, start_features):
+    from runtime_fakes import CycleRecorder
+
+    class RealtimeRecorder(CycleRecorder):
+        def __init__(self) -> None:
+            super().__init__()
+            self.calls: list = []
+
+        def realtime(self, priority):
+            self.calls.append(priority)
+            return "normal" if priority is None else f"SCHED_FIFO {priority}"
+
+    from constrained_servo.runtime.runner import RECORDER_FIFO_PRIORITY
+
+    rec = RealtimeRecorder()
+    runner = fake_runner(
+        panda,
+        start_features,
+        time.monotonic,
+        FakeCamera(),
+        FakeRobot(panda),
+        time.sleep,
+        recorder=rec,
+        realtime_priority=10,
+    )
+    summary = runner.run(0.2)
+    if runner.scheduling.startswith("SCHED_FIFO"):
+        assert rec.calls == [RECORDER_FIFO_PRIORITY, None] == [1, None]
+        assert summary.extra["recorder_scheduling"] == "SCHED_FIFO 1"
+    else:  # the control thread was refused SCHED_FIFO: the recorder stays as it is
+        assert rec.calls == [] and summary.extra["recorder_scheduling"] == "normal"
+    assert len(rec.records) == summary.cycles > 0
