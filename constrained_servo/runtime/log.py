@@ -15,7 +15,9 @@ encoders and clock, and compares the recomputed commands with the recorded ones.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import math
 import os
@@ -26,10 +28,11 @@ import threading
 import time
 import warnings
 import xml.etree.ElementTree as ET
+from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +48,7 @@ from .runner import CycleRecord, Features, ServoRunner
 if TYPE_CHECKING:
     from ..geometry.stereo import StereoRig
     from ..robot.setup import RobotSetup
+    from ..servo import GoalState
 
 
 __all__ = [
@@ -74,6 +78,11 @@ WATCH_STOPS = (
     ControlStatus.STOPPED_ROBOT_STALE.value,
     ControlStatus.STOPPED_ROBOT_JUMP.value,
     ControlStatus.STOPPED_NO_RESPONSE.value,
+)
+#: Layout label of ``/servo/target_goal`` (per cycle of a run servoing to a target).
+TARGET_GOAL_LAYOUT = (
+    "now [s], seen in its frame (1/0), last seen [s], feed-forward (1/0), goal time [s] "
+    "(monotonic clock), s* (u_l, v_l, u_r, v_r per point) [px], its rate [px/s]"
 )
 #: rosbag2 metadata version of the ``metadata.yaml`` written: Humble's (read by every later
 #: distribution too).
@@ -214,6 +223,28 @@ class RunTopics:
         self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
         self._msgs = Messages(typestore())
 
+    def realtime(self, priority: int | None) -> str:
+        """Put this recorder's thread (the bag writer, the live view's publisher) on
+        SCHED_FIFO ``priority``, or back on the normal scheduler at
+        :data:`WRITER_NICENESS` (None); what it runs on. The runner does it while its control
+        thread is on SCHED_FIFO (:data:`~constrained_servo.runtime.runner.RECORDER_FIFO_PRIORITY`):
+        a thread that shares the control thread's interpreter lock must not be preempted by
+        other processes while it holds it."""
+        thread = getattr(self, "_thread", None)
+        tid = getattr(thread, "native_id", None)
+        if tid is None or not hasattr(os, "sched_setscheduler"):
+            return "normal (no thread, or SCHED_FIFO not available on this platform)"
+        try:
+            if priority is None:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                with contextlib.suppress(OSError):
+                    os.setpriority(os.PRIO_PROCESS, tid, WRITER_NICENESS)
+                return "normal"
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+        except (OSError, ValueError) as e:
+            return f"normal (SCHED_FIFO {priority} refused: {e})"
+        return f"SCHED_FIFO {priority}"
+
     def wall(self, t: float) -> int:
         """A monotonic time [s] on the wall clock [ns] (0 for a non-finite time)."""
         return _ns(t) + self.wall_minus_monotonic_ns if math.isfinite(t) else 0
@@ -247,6 +278,8 @@ class RunTopics:
         out: list[tuple[str, int, Any]] = []
         m = self.s_goal.size // 4
         goal = self.s_goal.reshape(m, 4)
+        if features is not None and features.goal is not None:  # a target's: this frame's
+            goal = np.asarray(features.goal.s_goal, float).reshape(m, 4)
         seen = None if features is None else np.asarray(features.s, float).reshape(m, 4)
         for k, (side, img, t) in enumerate(
             (("left", frame.left, frame.t_left), ("right", frame.right, frame.t_right))
@@ -307,6 +340,26 @@ class RunTopics:
             ("/servo/mask", ns, M.u8(r.valid, "point seen in both images")),
             ("/servo/status", ns, M.String(data=r.status)),
         ]
+        if r.goal is not None:  # a target's goal: what the cycle took, for the replay
+            g = r.goal
+            t = r.goal_time
+            s_goal, rate = g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
+            out.append(
+                (
+                    "/servo/target_goal",
+                    ns,
+                    M.f64(
+                        np.concatenate(
+                            (
+                                [r.now, float(g.seen), g.last_seen, float(g.feedforward), t],
+                                np.asarray(s_goal, float).reshape(-1),
+                                np.asarray(rate, float).reshape(-1),
+                            )
+                        ),
+                        TARGET_GOAL_LAYOUT,
+                    ),
+                )
+            )
         if self._frames is not None and np.all(np.isfinite(r.q)):
             fr = self._frames
             out.append(
@@ -325,6 +378,15 @@ class BagRecorder(RunTopics):
     The runner's threads only queue; one writer thread serialises and writes, so a slow
     disk delays the log, not the control loop. :meth:`close` writes what is queued, then a
     ``metadata.yaml`` of rosbag2 version 5 (Humble's; :func:`write_humble_metadata`).
+
+    A write that fails (``OSError``, e.g. ENOSPC on a full disk, or any error of the
+    writer) ends the writing: :attr:`failure` holds the error (the runner stops the arm
+    with status 'stopped-log-failed' at its next cycle), later messages are not written,
+    and :meth:`close` keeps what was written readable: the bag is cut back to its last
+    complete MCAP chunk (a chunk the failure left half written is dropped) and closed with
+    its index and ``metadata.yaml``. When even they cannot be written (the disk is still
+    full), the MCAP file ends at that last complete chunk, which an MCAP reader reads
+    without an index (``mcap recover`` writes one).
 
     With ``setup``, the bag has what the ROS tools show: per camera ``CameraInfo`` and the
     detections and goals as ``foxglove_msgs/ImageAnnotations`` beside the images (frame:
@@ -386,6 +448,9 @@ class BagRecorder(RunTopics):
         self.restamped: dict[str, int] = {t: 0 for t in TOPICS}
         """Messages whose stamp was moved 1 ns past the topic's previous one."""
         self._last: dict[str, int] = {t: -1 for t in TOPICS}
+        self._chunks_done = 0
+        self._good: dict[str, Any] = {}
+        self._mark_good()  # the header alone: nothing else has reached the file yet
         self._queue: queue.Queue[tuple[str, Any] | None] = queue.Queue(MAX_QUEUED)
         self.dropped = 0
         """Frames and cycles not logged: the writer had fallen ``MAX_QUEUED`` behind."""
@@ -399,6 +464,9 @@ class BagRecorder(RunTopics):
         for topic, ns, msg in self.latched_messages(t):
             self._write(topic, ns, msg)
         self._error: Exception | None = None
+        self.close_error: Exception | None = None
+        """Why the bag's index or ``metadata.yaml`` could not be written at :meth:`close`
+        after a failure (None: the bag was closed)."""
         self._thread = threading.Thread(target=self._drain, name="bag-writer", daemon=True)
         self._thread.start()
 
@@ -426,6 +494,38 @@ class BagRecorder(RunTopics):
         data = self._msgs.store.serialize_cdr(msg, TOPICS[topic])
         self._writer.write(self._conns[topic], ns, data)
         self.counts[topic] += 1
+        storage = getattr(self._writer, "storage", None)
+        chunks = getattr(storage, "chunks", None)
+        if chunks is not None and len(chunks) != self._chunks_done:  # a chunk reached the file
+            self._chunks_done = len(chunks)
+            self._mark_good()
+
+    def _mark_good(self) -> None:
+        """Remember the file's end and the counts at a complete chunk (the point a failed
+        write is cut back to)."""
+        storage = getattr(self._writer, "storage", None)
+        if storage is None or not hasattr(storage, "bio"):
+            return
+        w = self._writer
+        self._good = {
+            "end": storage.bio.tell(),
+            "counts": dict(self.counts),
+            "writer_counts": dict(w.counts),
+            "channel_stats": dict(storage.channel_stats),
+            "times": (w.min_timestamp, w.max_timestamp),
+            "storage_times": (storage.message_start_time, storage.message_end_time),
+        }
+
+    @property
+    def failure(self) -> Exception | None:
+        """The error that ended the writing (None while it works): what the runner checks
+        each cycle (:class:`~constrained_servo.runtime.runner.RunRecorder`)."""
+        return self._error
+
+    @property
+    def written(self) -> int:
+        """Messages written to the bag so far (every topic)."""
+        return sum(self.counts.values())
 
     def _write_frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
         for topic, ns, msg in self.frame_messages(frame, features):
@@ -452,22 +552,96 @@ class BagRecorder(RunTopics):
                     self._write_frame(*payload)
                 else:
                     self._write_cycle(payload)
-            except Exception as e:  # noqa: BLE001 -- reported by close()
+            except Exception as e:  # noqa: BLE001 -- self.failure: the runner stops the arm
                 self._error = e
 
-    def close(self) -> None:
+    def failure_message(self) -> str | None:
+        """One line: why the writing failed and what the bag holds; None without a failure."""
+        if self._error is None:
+            return None
+        e = self._error
+        pairs, cycles = self.counts["/camera/left/image_raw"], self.counts["/servo/cycle"]
+        kept = (
+            f"the bag keeps the {cycles} cycles and {pairs} stereo pairs written before it"
+            if self.close_error is None
+            else f"the MCAP file ends at its last complete chunk (its index could not be "
+            f"written: {type(self.close_error).__name__}: {self.close_error}; "
+            "'mcap recover' restores it)"
+        )
+        return " ".join(
+            f"--log {self.path}: writing failed ({type(e).__name__}: {e}); {kept}".split()
+        )
+
+    def _intact(self) -> bool:
+        """Whether the file ends where the last complete chunk left it (a failure outside
+        the file, e.g. in serialising: the chunk being built is whole and can be written)."""
+        storage = getattr(self._writer, "storage", None)
+        try:
+            storage.bio.flush()  # type: ignore[union-attr]
+            return bool(storage.bio.tell() == self._good.get("end"))  # type: ignore[union-attr]
+        except Exception:  # noqa: BLE001 -- a buffer the full disk refused
+            return False
+
+    def _cut_back(self) -> None:
+        """After a failed write into the file: drop the chunk being built (and any half
+        written) so that the MCAP file ends at its last complete chunk, with the counts
+        of what it holds."""
+        from rosbags.rosbag2.storage_mcap import PendingChunk
+
+        storage = getattr(self._writer, "storage", None)
+        if storage is None or not hasattr(storage, "bio") or not self._good:
+            return
+        good = self._good
+        with contextlib.suppress(Exception):  # a buffer the full disk refused: let it go
+            storage.bio.close()
+        bio = storage.path.open("r+b")
+        bio.truncate(good["end"])
+        bio.seek(good["end"])
+        storage.bio = bio
+        storage.chunk = PendingChunk(2**63 - 1, 0, io.BytesIO(), defaultdict(list))
+        storage.chunks = storage.chunks[: self._chunks_done]
+        storage.channel_stats = dict(good["channel_stats"])
+        storage.message_start_time, storage.message_end_time = good["storage_times"]
+        w = self._writer
+        w.counts = dict(good["writer_counts"])
+        w.min_timestamp, w.max_timestamp = good["times"]
+        self.counts = dict(good["counts"])
+
+    def close(self, check: bool = True) -> None:
         """Write what is queued, close the bag and write its Humble ``metadata.yaml``.
 
+        After a failed write (:attr:`failure`) the bag is cut back to its last complete
+        chunk first, so that what was written stays readable.
+
+        Args:
+            check: Raise when the writing failed; False: the caller reports
+                :meth:`failure_message` (as ``serve`` does).
+
         Raises:
-            LogFormatError: If a message could not be written.
+            LogFormatError: If a message could not be written (``check``).
         """
         if self._thread.is_alive():
             self._queue.put(None)  # blocks until there is room: the end of the queue
             self._thread.join()
-        self._writer.close()
-        write_humble_metadata(self.path)
-        if self._error is not None:
-            raise LogFormatError(f"--log {self.path}: writing failed: {self._error}")
+        if self._error is None:
+            self._writer.close()
+            write_humble_metadata(self.path)
+        else:
+            try:
+                if not self._intact():
+                    self._cut_back()
+                self._writer.close()
+                write_humble_metadata(self.path)
+            except Exception as e:  # noqa: BLE001 -- the disk is still full: said in the message
+                self.close_error = e
+                storage = getattr(self._writer, "storage", None)
+                if storage is not None and self._good:
+                    with contextlib.suppress(Exception):
+                        storage.bio.close()
+                    with contextlib.suppress(Exception):
+                        os.truncate(storage.path, self._good["end"])
+            if check:
+                raise LogFormatError(self.failure_message() or "")
         if self.dropped:
             warnings.warn(
                 f"--log {self.path}: {self.dropped} frames or cycles were not logged "
@@ -593,6 +767,11 @@ class RunLog:
     """Messages per topic."""
     urdf_text: str | None = None
     """The URDF on ``/robot_description`` (None: an older log)."""
+    target_goal: FloatArray | None = None
+    """(k, 5 + 8m) ``/servo/target_goal`` of a run servoing to a target (None: a fixed goal,
+    or an older log): per cycle with features, ``now`` [s], seen once (1/0), last seen [s],
+    feed-forward (1/0), goal time [s], then s* [px] and its rate [px/s]
+    (:data:`TARGET_GOAL_LAYOUT`)."""
 
     @property
     def embedded(self) -> dict[str, Any] | None:
@@ -601,13 +780,40 @@ class RunLog:
         return e if isinstance(e, dict) else None
 
 
-def _messages(path: Path) -> Iterator[tuple[str, int, Any]]:
+#: The topics :func:`read_log` decodes (the others are counted, not decoded: a replay needs
+#: neither the camera info, the annotations nor tf, and decoding them took half its time).
+READ_TOPICS = (
+    "/camera/left/image_raw",
+    "/camera/right/image_raw",
+    "/servo/frame",
+    "/servo/cycle",
+    "/joint_states",
+    "/servo/command",
+    "/servo/features",
+    "/servo/mask",
+    "/servo/status",
+    "/servo/goal",
+    "/servo/config",
+    "/servo/target_goal",
+    "/robot_description",
+)
+
+
+def _messages(
+    path: Path, topics: tuple[str, ...] | None = None, counts: dict[str, int] | None = None
+) -> Iterator[tuple[str, int, Any]]:
+    """(topic, log time [ns], message) of the bag's messages on ``topics`` (None: all);
+    ``counts`` receives the messages per topic of every topic (from the bag's index)."""
     from rosbags.rosbag2 import Reader
 
     store = typestore()
     try:
         with Reader(path) as reader:
-            for conn, t, raw in reader.messages():
+            if counts is not None:
+                for c in reader.connections:
+                    counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            for conn, t, raw in reader.messages(connections=conns):
                 yield conn.topic, t, store.deserialize_cdr(raw, conn.msgtype)
     except LogFormatError:
         raise
@@ -627,12 +833,10 @@ def read_log(path: str | Path) -> RunLog:
     p = Path(path)
     if not p.exists():
         raise LogFormatError(f"LOG {p}: no such file or folder")
-    by_topic: dict[str, list[Any]] = {t: [] for t in TOPICS}
+    by_topic: dict[str, list[Any]] = {t: [] for t in READ_TOPICS}
     counts: dict[str, int] = {}
-    for topic, _, msg in _messages(p):
-        counts[topic] = counts.get(topic, 0) + 1
-        if topic in by_topic:
-            by_topic[topic].append(msg)
+    for topic, _, msg in _messages(p, READ_TOPICS, counts):
+        by_topic[topic].append(msg)
     if not by_topic["/servo/config"] or not by_topic["/servo/goal"]:
         raise LogFormatError(
             f"LOG {p}: a ROS 2 bag, but not a runtime log (no /servo/config "
@@ -675,6 +879,11 @@ def read_log(path: str | Path) -> RunLog:
         counts=counts,
         urdf_text=by_topic["/robot_description"][0].data
         if by_topic["/robot_description"]
+        else None,
+        target_goal=np.array([m.data for m in by_topic["/servo/target_goal"]], float).reshape(
+            len(by_topic["/servo/target_goal"]), -1
+        )
+        if by_topic["/servo/target_goal"]
         else None,
     )
 
@@ -771,6 +980,32 @@ class _Nothing:
 
     def stop(self) -> None:
         """Nothing to stop."""
+
+
+class _LoggedGoalSource:
+    """The goal source of a target run's replay: its goals are the logged ones."""
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+
+def _logged_goals(run: RunLog) -> dict[float, GoalState] | None:
+    """A target run's goals per cycle time (``/servo/target_goal``), as the goal states the
+    cycles took (``at()`` of any time gives the logged s* and rate); None: a fixed goal."""
+    from ..servo import GoalState
+
+    rows = run.target_goal
+    if rows is None:
+        return None
+    n4 = (rows.shape[1] - 5) // 2
+    out: dict[float, GoalState] = {}
+    for r in rows:
+        s_goal, rate = r[5 : 5 + n4].copy(), r[5 + n4 : 5 + 2 * n4].copy()
+        # its valid is math.isfinite(last_seen): -inf while the target was never seen
+        out[float(r[0])] = GoalState(
+            s_goal, rate, bool(r[1]), float(r[4]), float(r[2]), None, None, bool(r[3])
+        )
+    return out
 
 
 def _differs(label: str, path: str, sha: str) -> str | None:
@@ -895,17 +1130,26 @@ def replay(
                 accelerate=accelerate or cfg.get("accelerate", "auto"),
                 max_feature_age=cfg["max_feature_age"],
             )
-            measure = Measurement(setup, cfg.get("detector", "opencv"))
+            measure = Measurement(
+                setup,
+                cfg.get("detector", "opencv"),
+                target_ids=tuple(int(i) for i in cfg.get("target_ids", ())),
+                target_family=cfg.get("target_family"),
+            )
+            goals = _logged_goals(run)
             runner = ServoRunner(
                 controller,
                 _Nothing(),
                 _Nothing(),
-                run.s_goal,
+                None if goals is not None else run.s_goal,
                 measure=measure,  # type: ignore[arg-type]
                 camera_rate_hz=cfg["camera_rate_hz"],
                 latency_s=cfg["latency_s"],
                 max_skew_s=cfg["max_skew_s"],
                 predict=cfg["predict"],
+                # a target's goals: the logged ones (the cycle only asks whether there is a
+                # source; the goals come with the features below)
+                goal_source=None if goals is None else cast(Any, _LoggedGoalSource()),
             )
         except KeyError as e:
             raise LogFormatError(f"LOG {run.path}: /servo/config lacks {e}") from e
@@ -934,6 +1178,8 @@ def replay(
         if f is not None:
             # the held features: the recorded stamp (bit-exact) with the recomputed pixels
             f = f._replace(stamp=float(run.stamp[k]))
+            if goals is not None:  # and the goal the cycle took, as logged
+                f = f._replace(goal=goals.get(float(run.now[k])))
             d = np.abs(f.s - run.features[k])
             if np.any(np.isfinite(d)):
                 fdiff = max(fdiff, float(np.nanmax(d)))
