@@ -13,11 +13,13 @@ from ..geometry.pose import estimate_tool_pose, estimate_tool_pose_monocular
 from ..geometry.stereo import camera_rows, check_depths
 from ..laws.registry import camera_of
 from ..robot.kinematics import KinematicState
+from .broyden import MIN_STEP_M, RLSBroyden
 from .config import LawConfig
 
-#: Broyden: a period whose commanded motion |T dt| is below this [m, rad] does not update
-#: (its feature change is the measurement noise's, not the motion's).
-BROYDEN_MIN_STEP = 1e-4
+#: Broyden: a period whose commanded motion (its rotation scaled by the points' RMS distance
+#: from the tool origin) is below this [m] does not update (its feature change is the
+#: measurement noise's, not the motion's).
+BROYDEN_MIN_STEP = MIN_STEP_M
 
 
 class ImageJacobian:
@@ -31,14 +33,13 @@ class ImageJacobian:
     estimated online from the motion, the paper's weak-calibration premise: started from a
     rough model (the 'desired' Jacobian with every depth multiplied by
     ``config.broyden_depth_factor``, i.e. divided by it, since each point's rows scale as
-    1/Z) and corrected every cycle by Broyden's rank-one update from the measured feature
-    change over the last period and the screw commanded then (:meth:`commanded`):
-
-    .. math:: \hat J \leftarrow \hat J + \frac{(\Delta s - \hat J \Delta x)\,
-              \Delta x^\top}{\Delta x^\top \Delta x}, \qquad \Delta x = T_{k-1}\, dt
-
-    (Δx in m and rad: the update's metric mixes them, as uncalibrated servoing does). A
-    cycle with lost points, or after a motion below :data:`BROYDEN_MIN_STEP`, does not update.
+    1/Z) and corrected every cycle by Hosoda and Asada's recursive-least-squares Broyden
+    update (:class:`~constrained_servo.controller.broyden.RLSBroyden`, forgetting factor
+    :data:`~constrained_servo.controller.broyden.FORGETTING`) from the measured feature
+    change over the last period and the screw commanded then (:meth:`commanded`),
+    :math:`\Delta x = T_{k-1}\, dt`, its rotation weighed by the control points' RMS
+    distance from the tool origin (consistent units). A cycle with lost points, or after a
+    motion below :data:`BROYDEN_MIN_STEP` [m, scaled], does not update.
     """
 
     def __init__(self, config: LawConfig) -> None:
@@ -46,16 +47,22 @@ class ImageJacobian:
         self._camera = camera_of(config.law)  # a monocular law's pose: in its camera
         self._desired_key: bytes | None = None
         self._desired_J: FloatArray | None = None
-        self._broyden_J: FloatArray | None = None
+        self._rls: RLSBroyden | None = None
         self._last_s: FloatArray | None = None
         self._last_dx: FloatArray | None = None
         self.broyden_updates = 0
-        """Rank-one updates applied since the last :meth:`reset`."""
+        """Recursive-least-squares updates applied since the last :meth:`reset`."""
 
     def reset(self) -> None:
         """A new episode: the online estimate starts again from its rough model."""
-        self._broyden_J = self._last_s = self._last_dx = None
+        self._rls = None
+        self._last_s = self._last_dx = None
         self.broyden_updates = 0
+
+    @property
+    def _broyden_J(self) -> FloatArray | None:
+        """The online estimate (None before the first cycle of an episode)."""
+        return None if self._rls is None else self._rls.J
 
     def commanded(self, screw: FloatArray, visible: NDArray[np.bool_] | None = None) -> None:
         """The screw [m/s, rad/s] this cycle commanded (held for one period): what the next
@@ -134,16 +141,19 @@ class ImageJacobian:
     def _broyden(
         self, s: FloatArray, s_goal: FloatArray, visible: NDArray[np.bool_] | None
     ) -> FloatArray:
-        J = self._broyden_J
-        if J is None:
-            J = self._desired(s_goal) / self.config.broyden_depth_factor
+        rls = self._rls
+        if rls is None:
+            pts = self.config.points_tool
+            length = float(np.sqrt(np.mean(np.sum(pts * pts, axis=1))))
+            rls = self._rls = RLSBroyden(
+                self._desired(s_goal) / self.config.broyden_depth_factor,
+                length if length > 1e-3 else 1e-3,
+                min_step_m=BROYDEN_MIN_STEP,
+            )
         elif visible is None and self._last_s is not None and self._last_dx is not None:
-            dx = self._last_dx
-            n2 = float(dx.dot(dx))
-            if n2 > BROYDEN_MIN_STEP**2:
-                J = J + np.outer(s - self._last_s - J.dot(dx), dx / n2)
+            if rls.update(self._last_dx, s - self._last_s):
                 self.broyden_updates += 1
-        self._broyden_J = J
         self._last_s = None if visible is not None else s.copy()
         self._last_dx = None
+        J = rls.J
         return J
