@@ -28,10 +28,19 @@ a stalled run is never a second solution by construction: second solutions end a
 below the floor, as *unsettled* runs at rest, which is why those are checked too (a pose
 fit costs about a second: runs still moving at the cycle cap are not checked).
 
+Noisy images (``--noise``, default 0.5 px): the same pairs again by the monocular and stereo
+laws with the Jacobian re-estimated every cycle from the noisy images (``jacobian=
+"estimated"``: planar IPPE pose in the law's camera, triangulation for stereo), the same
+noise draws for every law, every cycle run. Stereo against each monocular law is paired by
+pair (McNemar's exact test, a paired interval of the reached fractions) for every Jacobian,
+the mean Jacobian's result in the headline beside the current one's.
+
 Weak calibration (``--weak-pairs``): some of the pairs again, with 1 px error on s* and 0.5 px
 measurement noise, by the stacked and constrained laws whose rig has one camera off by 2 deg
 and 20 mm and whose F is estimated from 8-30 noisy correspondences, with J from that model
-(current, desired) or estimated online (``jacobian="broyden"``): reached fraction, final 3-D
+(current, desired) or estimated online (``jacobian="broyden"``: Hosoda and Asada's
+recursive-least-squares Broyden estimate with a forgetting factor,
+:class:`~constrained_servo.controller.broyden.RLSBroyden`): reached fraction, final 3-D
 error and the paired constrained - stacked difference, with intervals.
 """
 
@@ -47,6 +56,7 @@ import numpy as np
 import pinocchio as pin
 
 from .._types import FloatArray
+from ..controller.broyden import FORGETTING
 from ..controller.controller import StereoServoController
 from ..controller.stall import STALL_CYCLES, STALL_STRIDE
 from ..exceptions import ConstrainedServoError, InvalidInputError, SingularTaskError
@@ -99,6 +109,11 @@ WEAK_NOISE_PX = 0.5
 WEAK_GOAL_NOISE_PX = 1.0
 WEAK_LAWS = ("stereo", "constrained")
 WEAK_JACOBIANS = ("current", "desired", "broyden")
+#: The noisy-image runs: these laws with the Jacobian re-estimated from the images.
+NOISY_LAWS = ("left", "right", "stereo")
+NOISY_JACOBIAN = "estimated"
+#: Default measurement noise of the noisy-image runs [px] (0: none).
+NOISE_PX = 0.5
 #: The IK follows the displacement in this many stages (each from the last solution).
 IK_STAGES = 8
 #: An end pose reprojecting s* within this of the global fit's RMS residual is a second
@@ -161,6 +176,8 @@ class BasinTask:
     attempts: int
     weak: bool = False
     """The weak-calibration runs instead (miscalibrated model, F from a few correspondences)."""
+    noise_px: float = 0.0
+    """Measurement noise of the noisy-image runs [px] (0: none)."""
 
 
 class StallCheck(NamedTuple):
@@ -550,6 +567,17 @@ def run_pair(task: BasinTask) -> BasinOutcome:
             ):
                 check = pose_fit_check(setup, law, q_end, qg, rng)
             runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, n, check)
+    if task.noise_px > 0:
+        for law in (x for x in NOISY_LAWS if x in task.laws):
+            ctrl = _controller(task.robot, law, NOISY_JACOBIAN, task.gain, task.dt)
+            noise = np.random.default_rng(task.seed + 11)  # the same draws for every law
+            try:
+                outcome, err3, n, _ = servo_outcome(
+                    setup, ctrl, qs, qg, task.steps, 0.0, task.noise_px, noise
+                )
+            except ConstrainedServoError:
+                outcome, err3, n = Outcome.SINGULAR, math.nan, 0
+            runs[f"{law}/{NOISY_JACOBIAN}"] = RunOutcome(outcome, err3, n, None)
     return BasinOutcome(task.level, task.pair, True, used, runs, time.perf_counter() - t0)
 
 
@@ -579,6 +607,7 @@ def tasks(ctx: Context) -> list[BasinTask]:
             ctx.dt,
             ctx.gain,
             ctx.attempts,
+            noise_px=ctx.noise,
         )
         for li, lv in enumerate(levels)
         for i in range(ctx.pairs)
@@ -612,33 +641,33 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
     for lv in levels:
         mine = [r for r in results if r.level == lv and r.found]
         drawn = [r for r in results if r.level == lv]
-        for law in ctx.laws:
-            for jac in ctx.jacobians:
-                key = f"{law}/{jac}"
-                outs = [r.runs[key] for r in mine if key in r.runs]
-                n = len(outs)
-                cell: dict[str, Any] = {
-                    "level": lv,
-                    "law": law,
-                    "jacobian": jac,
-                    "pairs": n,
-                    "pairs_not_found": len(drawn) - len(mine),
-                }
-                for o in OUTCOMES:
-                    p, lo, hi = wilson(sum(x.outcome == o for x in outs), n)
-                    cell[o] = p
-                    cell[f"{o}_ci95"] = [lo, hi]
-                for outcome, pre in CHECKED_OUTCOMES.items():
-                    checks = [x.check for x in outs if x.check is not None and x.outcome == outcome]
-                    cell.update(check_counts(checks, pre))
-                reached = [x.error_3d_m for x in outs if x.outcome == Outcome.STALLED]
-                cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
-                cells.append(cell)
+        for law, jac in law_jacobians(ctx):
+            key = f"{law}/{jac}"
+            outs = [r.runs[key] for r in mine if key in r.runs]
+            n = len(outs)
+            cell: dict[str, Any] = {
+                "level": lv,
+                "law": law,
+                "jacobian": jac,
+                "pairs": n,
+                "pairs_not_found": len(drawn) - len(mine),
+            }
+            for o in OUTCOMES:
+                p, lo, hi = wilson(sum(x.outcome == o for x in outs), n)
+                cell[o] = p
+                cell[f"{o}_ci95"] = [lo, hi]
+            for outcome, pre in CHECKED_OUTCOMES.items():
+                checks = [x.check for x in outs if x.check is not None and x.outcome == outcome]
+                cell.update(check_counts(checks, pre))
+            reached = [x.error_3d_m for x in outs if x.outcome == Outcome.STALLED]
+            cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
+            cells.append(cell)
     found = [r for r in results if r.found]
     return {
         "levels": levels,
         "laws": list(ctx.laws),
-        "jacobians": list(ctx.jacobians),
+        "jacobians": all_jacobians(ctx),
+        "noise_px": float(getattr(ctx, "noise", 0.0)),
         "pairs_per_level": ctx.pairs,
         "steps": ctx.steps,
         "dt": ctx.dt,
@@ -649,6 +678,23 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
         "draw_attempts_mean": float(np.mean([r.attempts for r in found])) if found else None,
         "weak": summarize_weak(ctx, levels, weak),
     }
+
+
+def all_jacobians(ctx: Any) -> list[str]:
+    """``--jacobians``, then the noisy-image runs' 'estimated' when ``--noise`` > 0."""
+    jacs = list(ctx.jacobians)
+    if float(getattr(ctx, "noise", 0.0)) > 0 and NOISY_JACOBIAN not in jacs:
+        jacs.append(NOISY_JACOBIAN)
+    return jacs
+
+
+def law_jacobians(ctx: Any) -> list[tuple[str, str]]:
+    """Every (law, Jacobian) run on each pair: ``--laws`` x ``--jacobians``, then the
+    noisy-image laws with the re-estimated Jacobian."""
+    out = [(law, jac) for law in ctx.laws for jac in ctx.jacobians]
+    if NOISY_JACOBIAN in all_jacobians(ctx) and NOISY_JACOBIAN not in ctx.jacobians:
+        out += [(law, NOISY_JACOBIAN) for law in NOISY_LAWS if law in ctx.laws]
+    return out
 
 
 def check_counts(checks: list[StallCheck], prefix: str) -> dict[str, Any]:
@@ -675,7 +721,7 @@ def paired_reached(ctx: Context, results: list[BasinOutcome]) -> list[dict[str, 
     out = []
     for lv in _levels(ctx):
         mine = [r for r in results if r.level == lv and r.found]
-        for jac in ctx.jacobians:
+        for jac in all_jacobians(ctx):
             for mono in ("left", "right"):
                 ks, km = f"stereo/{jac}", f"{mono}/{jac}"
                 both = [r for r in mine if ks in r.runs and km in r.runs]
@@ -823,7 +869,18 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
         f"most {s['steps']} cycles. Levels: rz = rotation about the rig's mean optical axis "
         "[deg], rx = about a random axis in the image plane [deg], tz = translation in depth "
         "[m], about the control points' centroid. Percent of pairs with 95 % Wilson intervals."
+        + (
+            f" J {NOISY_JACOBIAN}: the same pairs by the "
+            + ", ".join(x for x in NOISY_LAWS if x in s["laws"])
+            + f" laws with {s['noise_px']:g} px Gaussian noise on every measured image and the "
+            "Jacobian re-estimated from those images every cycle (monocular: IPPE planar pose "
+            "in the law's camera; stereo: triangulation and a rigid fit), the same noise "
+            "draws for every law, every cycle run."
+            if NOISY_JACOBIAN in s["jacobians"]
+            else ""
+        )
     )
+    rep.text(headline(s) + ".")
     rep.heading("Outcomes per level, law and Jacobian")
     rep.table(["level", "law", "J", "pairs"] + [f"{o} [%]" for o in OUTCOMES], table_rows(s))
     short = [c for c in s["cells"] if c["pairs_not_found"]]
@@ -863,8 +920,10 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
             f"{w['rotation_deg']:g} deg and {1e3 * w['shift_m']:g} mm (the image Jacobian's "
             f"model) and whose F was estimated from {w['correspondences'][0]}-"
             f"{w['correspondences'][1]} correspondences with {w['noise_px']:g} px noise; J at "
-            "the current pose of that model, at the goal, or Broyden's online estimate (from "
-            "the goal Jacobian with depths x 1.5). Numpy step."
+            "the current pose of that model, at the goal, or estimated online from the "
+            "motion (Hosoda and Asada's recursive-least-squares Broyden update, forgetting "
+            f"factor {FORGETTING:g}, rotations weighed by the points' RMS radius; from the "
+            "goal Jacobian with depths x 1.5). Numpy step."
         )
         rep.table(
             [
@@ -986,33 +1045,50 @@ def paired_ruling(s: dict[str, Any], jacobian: str = "current") -> tuple[vd.Ruli
     return vd.combine(rulings), "; ".join(said)
 
 
+#: The paired 2 x 2 table's cells, in :func:`~.verdicts.paired_proportion_difference`'s order.
+PAIRED_KEYS = ("both", "stereo_only", "mono_only", "neither")
+
+
+def _jacobian_text(s: dict[str, Any], jac: str) -> str:
+    if jac == NOISY_JACOBIAN:
+        return f"J {jac} from {s.get('noise_px', NOISE_PX):g} px noisy images"
+    return f"J {jac}"
+
+
 def claims(s: dict[str, Any]) -> list[Claim]:
-    """Stereo against mono over the basins (not a claim the paper tested): the paired
-    difference of reached fractions (the same pairs, Newcombe's paired interval and
+    """Stereo against mono over the basins (not a claim the paper tested), one row per
+    Jacobian (current first, then desired, mean, and re-estimated from noisy images): the
+    paired difference of reached fractions (the same pairs, Newcombe's paired interval and
     McNemar's test) beyond a practical margin; eq. 9 against eq. 4 under weak calibration,
     per Jacobian, beyond the practical margin."""
-    ruling, said = paired_ruling(s)
-    if ruling.n is None:
-        return [
+    jacs = list(dict.fromkeys(r["jacobian"] for r in s.get("paired_reached", [])))
+    out = []
+    for jac in sorted(jacs, key=lambda j: j != "current"):
+        ruling, said = paired_ruling(s, jac)
+        if ruling.n is None:
+            continue
+        out.append(
+            Claim.ruled(
+                f"(implied) two cameras servo more reliably than one ({_jacobian_text(s, jac)})",
+                ruling,
+                f"{_jacobian_text(s, jac)}, paired by start/goal pair, pooled over the levels: "
+                f"{said}; Newcombe paired interval (method 10); practical margin "
+                f"{REACHED_MARGIN:g}",
+                section="1 (implied)",
+                figure="basins_reached.png",
+            )
+        )
+    if not out:
+        out.append(
             Claim(
                 "(implied) two cameras servo more reliably than one",
                 "not testable",
-                "no current-Jacobian runs of the mono and stereo laws on the same pairs",
+                "no runs of the mono and stereo laws on the same pairs",
                 0,
                 section="1 (implied)",
                 figure="basins_reached.png",
             )
-        ]
-    out = [
-        Claim.ruled(
-            "(implied) two cameras servo more reliably than one",
-            ruling,
-            f"current J, paired by start/goal pair, pooled over the levels: {said}; Newcombe "
-            f"paired interval (method 10); practical margin {REACHED_MARGIN:g}",
-            section="1 (implied)",
-            figure="basins_reached.png",
         )
-    ]
     w = s.get("weak", {})
     cells = [c for c in w.get("cells", []) if c["pairs"] > 1]
     margin = w.get("equivalence_margin_m", MARGIN_M)
@@ -1025,7 +1101,12 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 f"eq. 9 (constrained) beats eq. 4 (stacked) when J and F come "
                 f"from weak calibration (J {jac})",
                 r,
-                f"practical margin {1e3 * margin:g} mm; n: pairs over the levels",
+                f"practical margin {1e3 * margin:g} mm; n: pairs over the levels"
+                + (
+                    "; J broyden: recursive least squares with forgetting (Hosoda-Asada)"
+                    if jac == "broyden"
+                    else ""
+                ),
                 kind=OWN,
                 section="eqs. 4, 9",
                 figure="basins_reached.png",
@@ -1035,17 +1116,30 @@ def claims(s: dict[str, Any]) -> list[Claim]:
 
 
 def headline(s: dict[str, Any]) -> str:
-    """Printed at the end."""
+    """Printed at the end: reached fractions (mean over levels) with the current, the mean
+    and the noisy re-estimated Jacobian, and stereo - mono paired over the pairs."""
     parts = []
-    for law in s["laws"]:
-        cs = [
-            c
-            for c in s["cells"]
-            if c["law"] == law and c["jacobian"] == s["jacobians"][0] and c["pairs"]
-        ]
-        if cs:
-            parts.append(f"{law} {np.mean([c['reached'] for c in cs]):.2f}")
-    return f"reached (J {s['jacobians'][0]}, mean over levels): " + ", ".join(parts)
+    for jac in [j for j in ("current", "mean", NOISY_JACOBIAN) if j in s["jacobians"]]:
+        got = []
+        for law in s["laws"]:
+            cs = [c for c in s["cells"] if c["law"] == law and c["jacobian"] == jac and c["pairs"]]
+            if cs:
+                got.append(f"{law} {np.mean([c['reached'] for c in cs]):.2f}")
+        if got:
+            diffs = []
+            for mono in ("left", "right"):
+                rows = [
+                    r
+                    for r in s.get("paired_reached", [])
+                    if r["jacobian"] == jac and r["mono"] == mono
+                ]
+                k = [int(sum(r[x] for r in rows)) for x in PAIRED_KEYS]
+                if sum(k):
+                    diffs.append(f"stereo - {mono} {vd.paired_proportion_difference(*k).text(2)}")
+            parts.append(
+                f"{_jacobian_text(s, jac)}: " + ", ".join(got) + "".join(f"; {d}" for d in diffs)
+            )
+    return "reached (mean over levels): " + " | ".join(parts)
 
 
 STUDY = declare(
@@ -1071,6 +1165,15 @@ STUDY = declare(
         Option("--steps", int, 120, "max control cycles per run", low=5, high=100000, quick=60),
         Option("--dt", float, 0.05, "control period [s]", low=1e-4, high=0.5),
         Option("--gain", float, 6.0, "task gain [1/s]", low=1e-3, high=1e3),
+        Option(
+            "--noise",
+            float,
+            NOISE_PX,
+            "measurement noise of the runs with the Jacobian re-estimated from the images "
+            "[px] (0: no such runs)",
+            low=0.0,
+            high=50.0,
+        ),
         Option(
             "--weak-pairs",
             int,

@@ -127,25 +127,51 @@ def test_quick_run_writes_table_figure_and_fractions(quick):
     text = (out / "report.md").read_text()
     assert "| level | law | J | pairs |" in text and "Wilson" in text
     cells = s["cells"]
-    assert len(cells) == len(b.QUICK_LEVELS) * len(b.LAWS) * len(b.JACOBIANS)
+    per_level = len(b.LAWS) * len(b.JACOBIANS) + len(b.NOISY_LAWS)
+    assert len(cells) == len(b.QUICK_LEVELS) * per_level
+    assert s["jacobians"] == [*b.JACOBIANS, "estimated"] and s["noise_px"] == b.NOISE_PX
+    noisy = [c for c in cells if c["jacobian"] == "estimated"]
+    assert sorted({c["law"] for c in noisy}) == sorted(b.NOISY_LAWS)
     for c in cells:
         assert c["pairs"] == 2
         assert sum(c[o] for o in b.OUTCOMES) == pytest.approx(1.0)
         for o in b.OUTCOMES:
             lo, hi = c[f"{o}_ci95"]
             assert lo <= c[o] <= hi
-    small = [c for c in cells if c["level"] == "rz:30"]
+    small = [c for c in cells if c["level"] == "rz:30" and c["jacobian"] != "estimated"]
     assert all(c["reached"] == 1.0 for c in small)  # a small displacement: every law reaches
-    for c in cells:  # every stalled monocular run was checked, unsettled ones at rest
+    for c in cells:  # every stalled noiseless monocular run was checked, unsettled at rest
+        if c["jacobian"] == "estimated":
+            assert c["stall_checks"] == 0 and c["unsettled_checks"] == 0
+            continue
         for outcome, pre in b.CHECKED_OUTCOMES.items():
             k = round(c[outcome] * c["pairs"]) if c["law"] in ("left", "right") else 0
             assert c[f"{pre}_checks"] == k if outcome == "stalled" else c[f"{pre}_checks"] <= k
             assert c[f"{pre}_fit_stays"] <= c[f"{pre}_checks"]
     paired = s["paired_reached"]
-    assert len(paired) == len(b.QUICK_LEVELS) * len(b.JACOBIANS) * 2
+    assert len(paired) == len(b.QUICK_LEVELS) * (len(b.JACOBIANS) + 1) * 2
     assert all(
         sum(r[k] for k in ("both", "stereo_only", "mono_only", "neither")) == 2 for r in paired
     )
+
+
+def test_stereo_against_mono_is_judged_per_jacobian_with_the_mean_in_the_headline(quick):
+    """One paired claim per Jacobian (current first, the noisy re-estimated one last), each
+    with its own pairs; the headline gives the mean Jacobian's result beside the current."""
+    out, s = quick
+    cs = [c for c in b.claims(s) if c.claim.startswith("(implied)")]
+    assert [c.claim.split("(J ")[1].split(")")[0].split(" ")[0] for c in cs] == [
+        "current",
+        "desired",
+        "mean",
+        "estimated",
+    ]
+    assert all(c.n == 2 * len(b.QUICK_LEVELS) for c in cs)
+    assert "0.5 px noisy images" in cs[-1].claim
+    h = b.headline(s)
+    assert "J current:" in h and "J mean:" in h and "J estimated from 0.5 px" in h
+    assert h.count("stereo - left") == 3
+    assert "J mean:" in (out / "report.md").read_text()
 
 
 def test_the_basins_figure_names_its_wilson_intervals(quick, monkeypatch):
