@@ -96,7 +96,10 @@ class RLSBroyden:
         # scale: x_scaled = D x, D = diag(1, 1, 1, L, L, L) [m]
         self._d = np.array([1.0, 1.0, 1.0, length_m, length_m, length_m])
         self._p_max = 1.0 / prior_step_m**2  # [1/m^2], the scaled P's largest eigenvalue
+        self.J0 = J0.copy()
+        """The starting model."""
         self.J = J0.copy()
+        """The current estimate."""
         self.P = np.diag(self._p_max * self._d**2)  # [1/m^2 | 1/(m rad) | 1/rad^2]
         self.updates = 0
         """Updates applied so far."""

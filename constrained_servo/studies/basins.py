@@ -211,6 +211,9 @@ class RunOutcome(NamedTuple):
     error_3d_m: float
     steps: int
     check: StallCheck | None
+    jacobian_error: tuple[float, float] | None = None
+    """Online-estimated J: relative error against the true Jacobian at the end, of the
+    starting model and of the final estimate [-] (:func:`jacobian_relative_error`)."""
 
 
 class BasinOutcome(NamedTuple):
@@ -501,6 +504,23 @@ def weak_rig(setup: RobotSetup, rng: np.random.Generator) -> tuple[StereoRig, in
     return perturb_rig(rig, WEAK_ROTATION_DEG, WEAK_SHIFT_M, rng).with_fundamental(F), n
 
 
+def true_jacobian(setup: RobotSetup, q: FloatArray) -> FloatArray:
+    """The (4m, 6) image Jacobian of the true rig at q."""
+    data = setup.model.createData()
+    pin.framesForwardKinematics(setup.model, data, q)
+    M = data.oMf[setup.model.getFrameId(setup.tool_frame)]
+    pts = setup.points_tool @ M.rotation.T + M.translation
+    out: FloatArray = setup.rig.features_and_jacobian(pts, M.translation, check=False).jacobian
+    return out
+
+
+def jacobian_relative_error(J: FloatArray, J_true: FloatArray, length_m: float) -> float:
+    """||J - J_true|| / ||J_true|| (Frobenius) with the rotation columns [px/rad] divided by
+    ``length_m`` [m], so that every column is in px/m (consistent units) [-]."""
+    d = np.array([1.0, 1.0, 1.0, 1.0 / length_m, 1.0 / length_m, 1.0 / length_m])
+    return float(np.linalg.norm((J - J_true) * d) / np.linalg.norm(J_true * d))
+
+
 def run_weak(
     task: BasinTask, setup: RobotSetup, qs: FloatArray, qg: FloatArray, rng: np.random.Generator
 ) -> tuple[dict[str, RunOutcome], int]:
@@ -524,13 +544,22 @@ def run_weak(
                 stall_floor_px=None,
             )
             noise = np.random.default_rng(task.seed + 1)  # the same draws for every law
+            jerr = None
             try:
-                outcome, err3, k, _ = servo_outcome(
+                outcome, err3, k, q_end = servo_outcome(
                     setup, ctrl, qs, qg, task.steps, WEAK_GOAL_NOISE_PX, WEAK_NOISE_PX, noise
                 )
+                est: Any = ctrl.law_step
+                if jac == "broyden" and est.jacobian._rls is not None:
+                    rls = est.jacobian._rls
+                    J_true = true_jacobian(setup, q_end)
+                    jerr = (
+                        jacobian_relative_error(rls.J0, J_true, rls.length_m),
+                        jacobian_relative_error(rls.J, J_true, rls.length_m),
+                    )
             except ConstrainedServoError:
                 outcome, err3, k = Outcome.SINGULAR, math.nan, 0
-            runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, k, None)
+            runs[f"{law}/{jac}"] = RunOutcome(outcome, err3, k, None, jerr)
     return runs, n
 
 
@@ -756,6 +785,14 @@ def summarize_weak(ctx: Context, levels: list[str], results: list[BasinOutcome])
                 p, lo, hi = wilson(sum(o.outcome == Outcome.REACHED for o in outs), len(outs))
                 cell[f"{law}_reached"], cell[f"{law}_reached_ci95"] = p, [lo, hi]
                 errs[law] = np.array([o.error_3d_m for o in outs])
+                je = [o.jacobian_error for o in outs if o.jacobian_error is not None]
+                if je:
+                    cell[f"{law}_jacobian_error_start_median"] = float(
+                        np.median([a for a, _ in je])
+                    )
+                    cell[f"{law}_jacobian_error_final_median"] = float(
+                        np.median([b for _, b in je])
+                    )
                 st.with_ci(cell, f"{law}_error_3d_m", st.mean_ci(errs[law], ctx.seed + li + ji))
             st.with_ci(
                 cell,
@@ -954,6 +991,28 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
             ],
         )
         rep.text(weak_sentence(w))
+        je = [
+            c
+            for c in w["cells"]
+            if c["jacobian"] == "broyden" and "stereo_jacobian_error_final_median" in c
+        ]
+        if je:
+            rep.text(
+                "The online estimate against the true Jacobian at the end of each run (relative "
+                "Frobenius error, rotation columns divided by the points' RMS radius; medians "
+                "over pairs, starting model -> final estimate): "
+                + "; ".join(
+                    f"{c['level']} "
+                    + ", ".join(
+                        f"{law} {c[f'{law}_jacobian_error_start_median']:.2f} -> "
+                        f"{c[f'{law}_jacobian_error_final_median']:.2f}"
+                        for law in WEAK_LAWS
+                        if f"{law}_jacobian_error_final_median" in c
+                    )
+                    for c in je
+                )
+                + "."
+            )
     rep.heading("Stalled monocular runs against the global pose fit")
     rep.text(stall_sentence(s))
     rep.text(
