@@ -690,6 +690,9 @@ def summarize(ctx: Context, results: list[BasinOutcome]) -> dict[str, Any]:
                 cell.update(check_counts(checks, pre))
             reached = [x.error_3d_m for x in outs if x.outcome == Outcome.STALLED]
             cell["stalled_error_3d_m_median"] = float(np.median(reached)) if reached else None
+            finals = [x.error_3d_m for x in outs if np.isfinite(x.error_3d_m)]
+            cell["error_3d_m_median"] = float(np.median(finals)) if finals else None
+            cell["error_3d_m_p90"] = float(np.percentile(finals, 90)) if finals else None
             cells.append(cell)
     found = [r for r in results if r.found]
     return {
@@ -920,6 +923,20 @@ def report(ctx: Context, s: dict[str, Any], results: list[BasinOutcome], rep: Re
     rep.text(headline(s) + ".")
     rep.heading("Outcomes per level, law and Jacobian")
     rep.table(["level", "law", "J", "pairs"] + [f"{o} [%]" for o in OUTCOMES], table_rows(s))
+    noisy = [c for c in s["cells"] if c["jacobian"] == NOISY_JACOBIAN and c["pairs"]]
+    if noisy:
+        rep.text(
+            f"Final 3-D error of the runs with J {NOISY_JACOBIAN} ({s['noise_px']:g} px), "
+            "median / 90th percentile over the pairs [mm] (a run that ends *unsettled* near "
+            "the goal jitters there; one far from it left the basin): "
+            + "; ".join(
+                f"{c['level']} {c['law']} {1e3 * c['error_3d_m_median']:.3g} / "
+                f"{1e3 * c['error_3d_m_p90']:.3g}"
+                for c in noisy
+                if c.get("error_3d_m_median") is not None
+            )
+            + "."
+        )
     short = [c for c in s["cells"] if c["pairs_not_found"]]
     if short:
         rep.text(
