@@ -62,7 +62,8 @@ SIZES: dict[str, tuple[list[str], list[str]]] = {
 QUICK_LEAVES_OUT: dict[str, str] = {
     "mono-vs-stereo": "the baseline / distance / goal-noise sweep, 79 of the 99 positions, "
     "cycles beyond 40",
-    "smoothness": "27 of the 30 positions (its rows: n too small), cycles beyond 60",
+    "smoothness": "27 of the 30 positions (its rows: n too small), cycles beyond 60, the noise "
+    "sweep's levels other than 0.05 and 1 px and 7 of its 10 positions",
     "constrained-vs-stacked": "10 of the 30 positions, cycles beyond 40; large noise 2 px only",
     "closed-form-vs-qp": "cycles beyond 150",
     "calibration": "37 of the 40 positions and most error levels (its rows: n too small)",
