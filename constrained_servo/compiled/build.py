@@ -289,7 +289,18 @@ class Entry(NamedTuple):
     """Offset of the (single) output inside mem."""
     status: int
     """Offset of the status inside mem (its value is the entry's return value)."""
+    outs: tuple[int, ...] = ()
+    """Offsets of further outputs, in order after the first."""
+    copies: tuple[tuple[int, int, int, int], ...] = ()
+    """(from, to, count, when): copied inside mem after each call (outputs made the next
+    call's inputs: state kept in C between calls); ``when`` >= 0: only if mem[when] is 0."""
+    flag: int = -1
+    """Offset of a flag (>= 0): when not 0, :data:`FLAGGED` is added to the return value."""
 
+
+#: Added to an entry's return value when its flag is set (:attr:`Entry.flag`): above every
+#: status code.
+FLAGGED = 256
 
 #: What a build function returns: the entries, the buffer's size before the work area, and
 #: metadata to keep beside the library.
@@ -307,12 +318,18 @@ def _wrapper(entries: list[Entry], w_offset: int) -> str:
             f"  casadi_int iw[{max(1, f.sz_iw())}];",
         ]
         lines += [f"  arg[{i}] = mem + {off};" for i, off in enumerate(e.args)]
+        lines += [f"  res[{i + 1}] = mem + {off};" for i, off in enumerate(e.outs)]
         lines += [
             f"  res[0] = mem + {e.out};",
             f"  if ({f.name()}(arg, res, iw, mem + {w_offset}, 0)) return -1;",
-            f"  return (int) mem[{e.status}];",
-            "}",
         ]
+        for src, dst, count, when in e.copies:
+            guard = f"if (mem[{when}] == 0) " if when >= 0 else ""
+            lines.append(
+                f"  {guard}for (int k = 0; k < {count}; ++k) mem[{dst} + k] = mem[{src} + k];"
+            )
+        flag = f" + (mem[{e.flag}] != 0 ? {FLAGGED} : 0)" if e.flag >= 0 else ""
+        lines += [f"  return (int) mem[{e.status}]{flag};", "}"]
     return "\n".join(lines) + "\n"
 
 

@@ -42,8 +42,9 @@ from ..laws.base import ClosedFormLaw
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.registry import get_law
 from ..robot.joints import angles_of
-from .build import Entry
+from .build import FLAGGED, Entry
 from .codegen import Reader, cholesky_solve
+from .gate import GateIO, GateLayout, gate_block, state_copy
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .step import NO_INDICES, STATUS, CompiledStep, Reference, c_name
 from .symbolic_kinematics import joint_coordinates, tool_kinematics, wrapped_difference
@@ -59,6 +60,8 @@ __all__ = [
 ]
 
 _OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
+#: The status code in an entry point's return value (a gate flag above it).
+_STATUS_BITS = 255
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
 #: A law as the graphs take it: a registered law, its name or its :class:`~.reference.Law`.
@@ -344,8 +347,12 @@ def _closed_form_tail(
     return ca.Function(f"cs_tail_{c_name(law)}", [normal, flags, q, Jt, par], [out])
 
 
-def build_step(law: LawLike, model: pin.Model, frame: str, m: int) -> ca.Function:
-    """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function."""
+def build_step(
+    law: LawLike, model: pin.Model, frame: str, m: int, gated: bool = False
+) -> ca.Function:
+    """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function;
+    ``gated``: ``(x, p, g) -> (out, g_out)`` with the measurement gate's block
+    (:mod:`constrained_servo.compiled.gate`, its regions :class:`~.gate.GateLayout`)."""
     law = get_law(law)
     layout = StepLayout(m, int(model.nq), int(model.nv))
     x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
@@ -359,7 +366,13 @@ def build_step(law: LawLike, model: pin.Model, frame: str, m: int) -> ca.Functio
     tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
-    return ca.Function(f"cs_step_{c_name(law)}", [x, p], [out])
+    name = f"cs_step_{c_name(law)}"
+    if not gated:
+        return ca.Function(name, [x, p], [out])
+    g = ca.MX.sym("g", GateLayout(m, n).n_in)
+    s = x[layout.nq : layout.nq + 4 * m]
+    g_out = gate_block(m, q, R, o, Jt, points, rig, s, g)
+    return ca.Function(f"{name}_gated", [x, p, g], [out, g_out])
 
 
 def step_kinematics(model: pin.Model, frame: str) -> ca.Function:
@@ -399,6 +412,8 @@ class CompiledClosedFormStep(CompiledStep):
         schedule: An :class:`AdaptiveGain`, or None.
         reference: A callable (q, s, s_goal, visible) running the numpy step, called only
             to raise the numpy path's exception when the compiled step reports a failure.
+        gated: Build the measurement gate's block into the step (:mod:`.gate`): then
+            ``gate_io`` holds its views and :meth:`gated_step` runs it.
     """
 
     kind = "step"
@@ -421,6 +436,7 @@ class CompiledClosedFormStep(CompiledStep):
         velocity_limit: FloatArray,
         schedule: object | None = None,
         reference: Reference | None = None,
+        gated: bool = False,
     ) -> None:
         try:
             closed_form = get_law(law)
@@ -429,13 +445,34 @@ class CompiledClosedFormStep(CompiledStep):
         m = int(points_tool.shape[0])
         layout = StepLayout(m, int(model.nq), int(model.nv))
 
+        gl = GateLayout(m, layout.n)
+        end = layout.n_x + layout.n_p + layout.n_out  # the gate's regions follow
+
         def build():
-            f = build_step(closed_form, model, frame, m)
+            f = build_step(closed_form, model, frame, m, gated)
             n_x, n_p = layout.n_x, layout.n_p
             st = n_x + n_p + layout.n_out - 3
-            return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
+            if not gated:
+                return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], end, {}
+            g_in, g_out = end, end + gl.n_in
+            # after the call: the state (when nothing was flagged), and qdot as the previous
+            copies = (state_copy(g_in, g_out, gl), (n_x + n_p, g_in, layout.n, -1))
+            entry = Entry("cs_run", f, (0, n_x, g_in), n_x + n_p, st, (g_out,), copies, g_out)
+            return [entry], g_out + gl.n_out, {}
 
-        self._setup(closed_form, model, frame, m, layout, build, ("cs_run",), reference)
+        self._setup(
+            closed_form,
+            model,
+            frame,
+            m,
+            layout,
+            build,
+            ("cs_run",),
+            reference,
+            "_gated" if gated else "",
+        )
+        self.gate_io = GateIO(self.library.mem, end, end + gl.n_in, gl) if gated else None
+        """Views of the gate block's regions (``gated``), else None."""
         self._p[:] = np.concatenate(
             [
                 rig_parameters(rig),
@@ -469,7 +506,34 @@ class CompiledClosedFormStep(CompiledStep):
     ) -> ControlOutput:
         """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
         self._load(q, s, s_goal, visible)
+        return self._result(self._run(self._ptr) & _STATUS_BITS, q, s, s_goal, visible)
+
+    def gated_step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: object = None
+    ) -> ControlOutput | None:
+        """:meth:`step` with every point measured and the gate's pre-test in the same call
+        (a step built ``gated``; the previous command is the one in ``gate_io``): None when
+        it flagged a point (then nothing is raised and the gate's state is unchanged: the
+        caller runs the gate in Python), else the cycle's output."""
+        self._load(q, s, s_goal, None)
         status = self._run(self._ptr)
+        if not status:  # (the common cycle, in full here)
+            at_limit = np.flatnonzero(self._flags) if self._count[0] else NO_INDICES
+            return ControlOutput(
+                qdot=self._qdot.copy(),
+                screw=self._screw.copy(),
+                error=self._e.copy(),
+                at_limit=at_limit,
+                info=None,
+                status=_OK,
+            )
+        if status >= FLAGGED:
+            return None
+        return self._result(status, q, s, s_goal, None)
+
+    def _result(
+        self, status: int, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
+    ) -> ControlOutput:
         lost = self._lost[0]
         if status:
             if status == 6 and lost:

@@ -44,7 +44,7 @@ from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.registry import get_law
 from ..qp.backends.daqp_backend import DaqpWorkspace, failure_error
 from ..qp.law import constraint_violation_error, non_finite_solution_error
-from .build import Entry
+from .build import FLAGGED, Entry
 from .closed_form import (
     LawLike,
     adaptive_gain,
@@ -55,6 +55,7 @@ from .closed_form import (
     step_kinematics,
 )
 from .codegen import Reader, cholesky_solve, row_major
+from .gate import GateIO, GateLayout, gate_block, state_copy
 from .projection import RIG_SIZE, rig_parameters
 from .step import NO_INDICES, CompiledStep, Reference, c_name
 from .symbolic_kinematics import joint_coordinates, wrapped_difference
@@ -294,10 +295,16 @@ def _null_direction(H1: Sym, Jt: Sym, JJ: Sym) -> tuple[Sym, Sym]:
 
 
 def build_qp_cost(
-    objective: LawLike, model: pin.Model, frame: str, m: int, config: QPConfig | None = None
+    objective: LawLike,
+    model: pin.Model,
+    frame: str,
+    m: int,
+    config: QPConfig | None = None,
+    gated: bool = False,
 ) -> ca.Function:
     """The QP step's data ``(x, p) -> out`` (see :class:`QPLayout`) as one CasADi function
-    (``config`` None: the primary task alone)."""
+    (``config`` None: the primary task alone); ``gated``: ``(x, p, g) -> (out, g_out)`` with
+    the measurement gate's block (:mod:`constrained_servo.compiled.gate`)."""
     config = QPConfig() if config is None else config
     objective = get_law(objective)
     layout = QPLayout(m, int(model.nq), int(model.nv), config)
@@ -328,7 +335,12 @@ def build_qp_cost(
     if config.visibility and img is not None:  # visibility implies the rows
         parts += [img.G, img.h, img.row_flags[0]]
     parts.append(tail[k + head :])
-    return ca.Function(f"cs_qpcost_{c_name(objective)}", [x, p], [ca.vertcat(*parts)])
+    name = f"cs_qpcost_{c_name(objective)}"
+    if not gated:
+        return ca.Function(name, [x, p], [ca.vertcat(*parts)])
+    g = ca.MX.sym("g", GateLayout(m, n).n_in)
+    g_out = gate_block(m, q, R, o, Jt, points, rig, x[layout.nq : layout.nq + 4 * m], g)
+    return ca.Function(f"{name}_gated", [x, p, g], [ca.vertcat(*parts), g_out])
 
 
 def _post_output(
@@ -509,6 +521,8 @@ class _QPBase(CompiledStep):
         schedule: An :class:`AdaptiveGain`, or None.
         reference: A callable (q, s, s_goal, visible) running the numpy step, called only
             to raise the numpy path's exception when the compiled step reports a failure.
+        gated: Build the measurement gate's block into the cost call (:mod:`.gate`): then
+            ``gate_io`` holds its views and ``gated_step`` runs it.
     """
 
     kind = "qp"
@@ -524,6 +538,7 @@ class _QPBase(CompiledStep):
         gain: float,
         schedule: object | None = None,
         reference: Reference | None = None,
+        gated: bool = False,
     ) -> None:
         from ..constants import ACTIVE_TOL, FEASIBILITY_TOL, INFINITY
 
@@ -538,9 +553,11 @@ class _QPBase(CompiledStep):
         self.config = config
         n_rows = 8 * m if config.visibility else 0
         off = layout.offsets()
+        gl = GateLayout(m, n)
+        end = layout.n_x + layout.n_p + layout.n_out + layout.n_post  # the gate's regions
 
         def build():
-            f = build_qp_cost(objective, model, frame, m, config)
+            f = build_qp_cost(objective, model, frame, m, config, gated)
             n_x, n_p = layout.n_x, layout.n_p
             o = n_x + n_p
             post = o + layout.n_out
@@ -560,11 +577,14 @@ class _QPBase(CompiledStep):
                 g = build_qp_post(n, FEASIBILITY_TOL, ACTIVE_TOL, n_rows)
             if n_rows:
                 args += [o + off["G"][0], o + off["h"][0]]
-            entries = [
-                Entry("cs_cost", f, (0, n_x), o, o + off["status"][0]),
-                Entry("cs_post", g, tuple(args), post, post + 2 * n + 7),
-            ]
-            return entries, post + layout.n_post, {}
+            cost = Entry("cs_cost", f, (0, n_x), o, o + off["status"][0])
+            check = Entry("cs_post", g, tuple(args), post, post + 2 * n + 7)
+            if gated:  # after the calls: the gate's state (nothing flagged), qdot as previous
+                g_in, g_out = end, end + gl.n_in
+                copies = (state_copy(g_in, g_out, gl),)
+                cost = Entry("cs_cost", f, (0, n_x, g_in), o, cost.status, (g_out,), copies, g_out)
+                check = check._replace(copies=((post, g_in, n, -1),))
+            return [cost, check], end + (gl.n_in + gl.n_out if gated else 0), {}
 
         self._setup(
             objective,
@@ -575,8 +595,11 @@ class _QPBase(CompiledStep):
             build,
             ("cs_cost", "cs_post"),
             reference,
-            config.tag(),
+            config.tag() + ("_gated" if gated else ""),
         )
+        self.gate_io = GateIO(self.library.mem, end, end + gl.n_in, gl) if gated else None
+        """Views of the gate block's regions (``gated``), else None."""
+        self._gating = False
         lim = qp.limits
         par = [
             rig_parameters(rig),
@@ -639,9 +662,14 @@ class _QPBase(CompiledStep):
     def _built(
         self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
     ) -> ControlOutput | None:
-        """Load the inputs and run the cost call; the stop or the raise of a failed check."""
+        """Load the inputs and run the cost call; the stop or the raise of a failed check.
+        In :meth:`gated_step`, :data:`GATE_FLAGGED` when the gate's pre-test flagged a point."""
         self._load(q, s, s_goal, visible)
         status = self._cost(self._ptr)
+        if status >= FLAGGED:
+            if self._gating:
+                return GATE_FLAGGED
+            status -= FLAGGED
         if status:
             if status == 6:
                 return self._stopped(
@@ -655,6 +683,20 @@ class _QPBase(CompiledStep):
             joints = tuple(np.flatnonzero(self._relaxed).tolist()) if self._n_relaxed[0] else ()
             self.qp.warn_relaxed(joints, bool(self._n_vis[0]))
         return None
+
+    def gated_step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: object = None
+    ) -> ControlOutput | None:
+        """``step`` with every point measured and the gate's pre-test in the cost call (a
+        step built ``gated``; the previous command is the one in ``gate_io``): None when it
+        flagged a point (nothing raised, the gate's state unchanged), else the cycle's
+        output."""
+        self._gating = True
+        try:
+            out: ControlOutput = self.step(q, s, s_goal, None)  # type: ignore[attr-defined]
+        finally:
+            self._gating = False
+        return None if out is GATE_FLAGGED else out
 
     def _solve(self) -> int:
         """Stage 1 with daqp's workspace, then the C check; 0 when the solution is usable."""
@@ -728,10 +770,11 @@ class CompiledQPStep(_QPBase):
         gain: float,
         schedule: object | None = None,
         reference: Reference | None = None,
+        gated: bool = False,
     ) -> None:
         from ..constants import TIME_BUDGET_FRACTION
 
-        super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
+        super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference, gated)
         self.time_budget = float(self.options.time_budget or TIME_BUDGET_FRACTION * qp.dt)
 
     def step(
@@ -782,13 +825,14 @@ class CompiledStrictQPStep(_QPBase):
         gain: float,
         schedule: object | None = None,
         reference: Reference | None = None,
+        gated: bool = False,
     ) -> None:
         from ..qp.builder import CycleQP
         from ..qp.limits import JointBounds
         from ..qp.problem import QPProblem
         from ..qp.tasks import TaskGram
 
-        super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference)
+        super().__init__(qp, model, frame, rig, points_tool, gain, schedule, reference, gated)
         n, seg = self.layout.n, self._seg
         G = self._G if self._G.shape[0] else None
         problem = QPProblem(
@@ -870,6 +914,17 @@ class CompiledStrictQPStep(_QPBase):
         res = self.qp.solve_cycle(cyc, _redo_in_numpy, self._stage1)
         qdot = res.qdot
         return self._output(qdot, self._Jt @ qdot, res.at_limit, res.info)
+
+
+#: What the cost call returns in :meth:`_QPBase.gated_step` when the gate flagged a point.
+GATE_FLAGGED = ControlOutput(
+    qdot=np.zeros(0),
+    screw=np.zeros(6),
+    error=np.zeros(0),
+    at_limit=NO_INDICES,
+    info=None,
+    status=ControlStatus.OK,
+)
 
 
 def _redo_in_numpy() -> FloatArray:

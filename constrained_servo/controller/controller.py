@@ -32,6 +32,7 @@ from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
 from .stall import STALL_FLOOR_PX, StallMonitor
 
+_OK = ControlStatus.OK
 JacobianMode = Literal["current", "desired", "estimated", "mean", "broyden"]
 #: A feature this far from any image [px] is garbage, not a measurement: treated as lost.
 __all__ = [
@@ -217,11 +218,22 @@ class StereoServoController:
         """The law's frozen configuration (what its step was built from)."""
         self.stall = StallMonitor(self.config, config.stall_floor_px)
         """Counts the cycles at a stationary point of the law (the 'stalled' report)."""
-        steps = make_law_step(self.config, self._kin, config.accelerate, config.qp)
+        in_c = type(self.gate) is MeasurementGate and config.accelerate != "numpy"
+        steps = make_law_step(self.config, self._kin, config.accelerate, config.qp, in_c)
         self._law_step: LawStep = steps.step
         self._numpy_step: LawStep = steps.numpy
         # the one step every cycle runs: raw inputs, its own checks (and fallback to numpy)
-        self._step: Any = steps.step if steps.step.checks_inputs else RawInputs(steps.step)
+        step: Any = steps.step if steps.step.checks_inputs else RawInputs(steps.step)
+        self._step: Any = step
+        # a compiled step built with the gate's block runs the gate's pre-test in its C call
+        self._gate_io: Any = getattr(self._step, "gate_io", None) if in_c else None
+        self._gated_step: Any = None
+        self._gated_pass = False
+        """True on a cycle whose C call passed the gate (until :meth:`_within_limits`)."""
+        self._gate_reasons: dict[int, str] = {}
+        if self._gate is not None and self._gate_io is not None:
+            self._gate.attach(self._gate_io)
+            self._gated_step = step.gated_step
         self._lazy_kin = steps.step.implementation == "compiled"
         self._jacobian: ImageJacobian | None = None
         self._screw: ClosedFormScrew | None = None
@@ -307,24 +319,68 @@ class StereoServoController:
         """
         if s_goal_rate is not None:  # feed-forward: the law sees s* + rate / g
             shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
-            out = self.compute(q, s, shifted, visible, features_stamp=features_stamp, now=now)
-            return with_true_error(out, s, shift, visible)
+            ahead = self.compute(q, s, shifted, visible, features_stamp=features_stamp, now=now)
+            return with_true_error(ahead, s, shift, visible)
         if self.max_feature_age is not None and features_stamp is not None:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too
                 return self.stale_stop(q, s_goal, age)
+        # the law checks raw inputs; a failed compiled cycle is redone in numpy (.fallback)
         prev, gate = self.previous_qdot, self._gate
-        if gate is not None:  # flagged points join the lost ones
-            s, visible, gated = gate(s, visible, prev, self._gate_jacobian())
-        # the law: raw inputs checked, kinematics, limits; a failed compiled cycle redone in
-        # numpy inside the step (:mod:`.fallback`)
-        out = self._step.step(q, s, s_goal, visible, prev)
+        out: ControlOutput | None = None
+        if gate is not None:  # in the step's C call, or in Python (flagged points: lost)
+            s, visible, out = self._gate_cycle(q, s, s_goal, visible, prev)
+        if out is None:
+            out = self._step.step(q, s, s_goal, visible, prev)
+            if gate is not None:
+                out = self._gate_stepped(q, out, prev)
         self._kin_stale = self._lazy_kin
-        if gate is not None:
-            self._gate_q = np.array(q, dtype=float)  # the next cycle's jump bound is formed here
-            out = gate.hold(out, prev, gated)
         out = self._within_limits(out, self._step.needs_strict_pass())
         return self.stall.check(out, self._kin_now)
+
+    def _gate_cycle(
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: ArrayLike | None,
+        previous_qdot: FloatArray | None,
+    ) -> tuple[ArrayLike, ArrayLike | None, ControlOutput | None]:
+        """The gate's cycle: with a gated compiled step and every point measured, the law and
+        the gate's pre-test in one C call (its output returned when nothing was flagged);
+        else, or when a point was flagged, the gate in Python (on the state the step
+        holds), its flagged points masked: the features and mask for the step, no output."""
+        gate = self._gate
+        assert gate is not None
+        if gate.in_c and visible is None and previous_qdot is not None:
+            out: ControlOutput | None = self._gated_step(q, s, s_goal, previous_qdot)
+            if out is not None:
+                if gate._dirty:
+                    gate.passed()
+                self._gated_pass = True
+                return s, visible, out
+        if self._gate_io is None:
+            J = self._gate_jacobian()
+            s, visible, self._gate_reasons = gate(s, visible, previous_qdot, J)
+        else:
+            J = None if self._gate_q is None else self._gate_io.abs_jq_in  # last cycle's q
+            s, visible, self._gate_reasons = gate.in_python(s, visible, previous_qdot, J)
+        return s, visible, None
+
+    def _gate_stepped(
+        self, q: ArrayLike, out: ControlOutput, previous_qdot: FloatArray | None
+    ) -> ControlOutput:
+        """After the step on a cycle the gate decided in Python: the next cycle's jump bound
+        is formed at q; the output held when the gate cut (:meth:`GateFilter.hold`)."""
+        gate = self._gate
+        assert gate is not None
+        if self._gate_io is None:
+            self._gate_q = np.array(q, dtype=float)
+        else:
+            self._gate_q = _GATED  # (the step keeps its |J_q|)
+            gate.stepped()
+        reasons, self._gate_reasons = self._gate_reasons, {}
+        return gate.hold(out, previous_qdot, reasons)
 
     def _kin_now(self) -> KinematicState:
         return self.kin
@@ -358,7 +414,11 @@ class StereoServoController:
 
     def _within_limits(self, out: ControlOutput, strict: bool) -> ControlOutput:
         """The command inside every limit exactly (:func:`strictly_limited`: the ulps of a
-        compiled step, a held or stopping command), remembered as the previous one."""
+        compiled step, a held or stopping command), remembered as the previous one (also in
+        a gated compiled step's buffer, unless it is the step's own command, as after a
+        cycle its C call decided)."""
+        clean = self._gated_pass and out.status is _OK and not self._step._fell_back
+        self._gated_pass = False
         if strict:
             kin = self.kin
             qdot = strictly_limited(
@@ -373,7 +433,10 @@ class StereoServoController:
             )
             if qdot is not out.qdot:
                 out = out._replace(qdot=qdot, screw=kin.tool_jacobian @ qdot)
+                clean = False
         self.previous_qdot = out.qdot
+        if self._gate_io is not None and not clean:
+            np.copyto(self._gate_io.previous_qdot, out.qdot)
         return out
 
     def _gate_jacobian(self) -> Callable[[], FloatArray] | None:
@@ -400,6 +463,10 @@ class StereoServoController:
         if self._screw is None:
             self._screw = ClosedFormScrew(self.config)
         return self._screw(J, e, s)
+
+
+#: ``_gate_q`` of a controller whose compiled step keeps the gate's |J_q| (a gated cycle ran).
+_GATED = np.zeros(0)
 
 
 def _no_keywords_beside(config: ControllerConfig, given: dict[str, Any]) -> None:

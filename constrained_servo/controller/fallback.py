@@ -169,6 +169,21 @@ class WithFallback:
         self._fell_back = False
         return out
 
+    def gated_step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: FloatArray
+    ) -> ControlOutput | None:
+        """The compiled cycle with the gate's pre-test in C (every point measured): None when
+        it flagged a point, else the cycle's output, the numpy twin's on
+        ``CompiledSolveFailed`` as in :meth:`step`."""
+        try:
+            out: ControlOutput | None = self.compiled.gated_step(q, s, s_goal, previous_qdot)
+        except CompiledSolveFailed:
+            self.fallbacks += 1
+            self._fell_back = True
+            return self.numpy.step(q, s, s_goal, None, previous_qdot)
+        self._fell_back = False
+        return out
+
     def needs_strict_pass(self) -> bool:
         """Whether the last command needs the exact limit pass (always after a numpy cycle)."""
         return self._fell_back or bool(self.compiled.needs_strict_pass())

@@ -26,7 +26,7 @@ was an outlier for a few cycles is compared with its last good value, not with t
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -475,10 +475,89 @@ class GateFilter:
     def __init__(self, gate: MeasurementGate, m: int, dt: float) -> None:
         self.gate, self.m, self.dt = gate, int(m), float(dt)
         self._n = 4 * self.m
+        self._io: Any = None
+        self.in_c = False
+        """True when the next cycle's gate may run in the compiled step (:meth:`attach`): its
+        state is in the step's buffer and every point passed or was decided in Python."""
+        self._dirty = False
+        self._ready = False
 
     def reset(self) -> None:
         """A new episode: the gate forgets its references."""
         self.gate.reset()
+        self.in_c = self._ready = False
+
+    # -- the gate in the compiled step ---------------------------------------------------
+    def attach(self, io: Any) -> None:
+        """Run the gate's pre-test in a compiled step built with the gate block: ``io`` its
+        :class:`~constrained_servo.compiled.gate.GateIO`. The controller then calls
+        :meth:`passed` after a cycle the compiled pre-test passed, and :meth:`in_python`
+        (after its flagged call, or instead of it) to decide a cycle here. Only a
+        :class:`MeasurementGate` itself (not a subclass, whose tests may differ) is run in C."""
+        if type(self.gate) is not MeasurementGate:
+            raise InvalidInputError(
+                f"only a MeasurementGate runs in the compiled step, got {type(self.gate)!r}"
+            )
+        self._io = io
+        self.in_c = False
+
+    def passed(self) -> None:
+        """The compiled pre-test passed every point: the counters a pass clears, cleared."""
+        if self._dirty:
+            g = self.gate
+            if g._rejected is not None and g._ref_ok is not None:
+                g._rejected.fill(0)
+                g._ref_ok.fill(True)
+            g._all_ok = True
+            self._dirty = False
+
+    def in_python(
+        self,
+        s: ArrayLike,
+        visible: ArrayLike | None,
+        previous_qdot: FloatArray | None,
+        J_q_prev: JointJacobian,
+    ) -> Gated:
+        """:meth:`__call__` on the state the compiled step holds, which is then given back to
+        it (references, allowances, the gate's parameters); ``J_q_prev``: the compiled
+        |J_q| at the last cycle's q, or None at the start of an episode. After the step's
+        call, :meth:`stepped` keeps that call's |J_q| for the next cycle."""
+        io, g = self._io, self.gate
+        ref, allowed = g._ref, g._allowed
+        if self.in_c and ref is not None and allowed is not None and ref.shape == (self._n,):
+            np.copyto(ref, io.reference)
+            np.copyto(allowed, io.allowed)
+        self.in_c = False
+        out = self(s, visible, previous_qdot, J_q_prev)
+        ref, allowed = g._ref, g._allowed
+        if ref is None or allowed is None or ref.shape != (self._n,) or g._pending:
+            return out
+        from ..compiled.gate import gate_parameters  # (only with a compiled step)
+
+        np.copyto(io.reference, ref)
+        np.copyto(io.allowed, allowed)
+        io.parameters[:] = gate_parameters(
+            g._centre,
+            g._reach,
+            g._S,
+            None if g.epipolar_threshold is None else g._epi_k2,
+            g.jump_slack,
+            g.jump_floor,
+            self.dt,
+            ABSURD_PX,
+        )
+        rejected = g._rejected
+        self._dirty = not g._all_ok or rejected is None or bool(rejected.any())
+        self._ready = True
+        return out
+
+    def stepped(self) -> None:
+        """After the step's call on a cycle :meth:`in_python` decided: that call's |J_q| is the
+        next cycle's, and the next cycle's pre-test may run in C."""
+        if self._ready:
+            np.copyto(self._io.abs_jq_in, self._io.abs_jq)
+            self.in_c = True
+            self._ready = False
 
     def __call__(
         self,

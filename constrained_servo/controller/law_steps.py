@@ -375,6 +375,10 @@ class _Compiled:
         # the generated step is called directly: no Python layer between controller and C
         # (it takes previous_qdot and ignores it: no acceleration limit is compiled)
         self.step = self.fn.step
+        self.gate_io = self.fn.gate_io
+        """Views of the gate block in the buffer (a step built ``gated``), else None."""
+        if self.gate_io is not None:
+            self.gated_step = self.fn.gated_step
 
     def needs_strict_pass(self) -> bool:
         """Only when the generated step flagged its command (a zero limit margin, relaxed rows)."""
@@ -397,7 +401,7 @@ class CompiledClosedForm(_Compiled):
     """The closed-form step generated as C (:mod:`constrained_servo.compiled.closed_form`),
     masks included; takes the cycle's raw inputs."""
 
-    def __init__(self, config: LawConfig, kin: KinematicState) -> None:
+    def __init__(self, config: LawConfig, kin: KinematicState, gated: bool = False) -> None:
         from ..compiled.closed_form import CompiledClosedFormStep
 
         q_rest = config.q_rest
@@ -417,6 +421,7 @@ class CompiledClosedForm(_Compiled):
             kin.velocity_limit,
             config.gain_schedule,
             _defer,
+            gated,
         )
         self._bind()
 
@@ -428,12 +433,15 @@ class CompiledQP(_Compiled):
     runs the numpy law's two stages on the compiled data. Takes raw inputs.
     """
 
-    def __init__(self, config: LawConfig, kin: KinematicState, numpy_qp: NumpyQP) -> None:
+    def __init__(
+        self, config: LawConfig, kin: KinematicState, numpy_qp: NumpyQP, gated: bool = False
+    ) -> None:
         from ..compiled.qp import CompiledQPStep, CompiledStrictQPStep
 
         qp = numpy_qp.qp
         self.qp = qp  # the numpy QP law: options, and the cycle redone when the solve fails
         kind = CompiledStrictQPStep if qp.strict else CompiledQPStep
+        gated = gated and not qp.strict  # (strict priority: the gate runs in Python)
         self.fn = kind(
             qp,
             kin.model,
@@ -443,6 +451,7 @@ class CompiledQP(_Compiled):
             config.gain,
             config.gain_schedule,
             _defer,
+            gated,
         )
         self._bind()
 
@@ -451,7 +460,7 @@ class CompiledQP(_Compiled):
 
 
 def make_law_step(
-    config: LawConfig, kin: KinematicState, accelerate: str, qp_options: Any
+    config: LawConfig, kin: KinematicState, accelerate: str, qp_options: Any, gated: bool = False
 ) -> LawSteps:
     """The law objects for a configuration: chosen once, at construction.
 
@@ -461,6 +470,8 @@ def make_law_step(
         accelerate: 'numpy', 'compiled' or 'auto' (compiled where supported and a C compiler
             is found, numpy otherwise, with one warning when only the compiler is missing).
         qp_options: Options of the QP law, for law 'qp'.
+        gated: A compiled step gets the measurement gate's block (its ``gate_io`` and
+            ``gated_step``, see :mod:`constrained_servo.compiled.gate`).
     """
     if accelerate not in ACCELERATIONS:
         raise UnknownNameError(
@@ -491,8 +502,10 @@ def make_law_step(
         )
         return LawSteps(numpy_step, numpy_step)
     if isinstance(numpy_step, NumpyQP):
-        return LawSteps(WithFallback(CompiledQP(config, kin, numpy_step), numpy_step), numpy_step)
-    return LawSteps(WithFallback(CompiledClosedForm(config, kin), numpy_step), numpy_step)
+        compiled: _Compiled = CompiledQP(config, kin, numpy_step, gated)
+    else:
+        compiled = CompiledClosedForm(config, kin, gated)
+    return LawSteps(WithFallback(compiled, numpy_step), numpy_step)
 
 
 def _not_compilable(config: LawConfig, kin: KinematicState, numpy_step: Any) -> str:
