@@ -552,10 +552,14 @@ class GateFilter:
         return out
 
     def stepped(self) -> None:
-        """After the step's call on a cycle :meth:`in_python` decided: that call's |J_q| is the
+        """After the step's call on a cycle :meth:`in_python` decided: the gate's state given
+        to the step again (its call may have kept its own pre-test's), that call's |J_q| the
         next cycle's, and the next cycle's pre-test may run in C."""
-        if self._ready:
-            np.copyto(self._io.abs_jq_in, self._io.abs_jq)
+        io, ref, allowed = self._io, self.gate._ref, self.gate._allowed
+        if self._ready and ref is not None and allowed is not None:
+            np.copyto(io.reference, ref)
+            np.copyto(io.allowed, allowed)
+            np.copyto(io.abs_jq_in, io.abs_jq)
             self.in_c = True
             self._ready = False
 
