@@ -78,8 +78,10 @@ def test_sources_are_the_graphs_and_what_they_import():
         assert not any(p.startswith(group) for p in cf), group
     assert "laws/monocular.py" not in cf and "laws/__init__.py" not in cf
     assert "__init__.py" not in cf
+    assert "compiled/gate.py" in cf  # the measurement gate's block of the gated steps
     qp = _rel(package_sources(QP))
     assert {"compiled/qp.py", "compiled/tasks.py", "qp/law.py", "qp/builder.py"} <= qp
+    assert "compiled/gate.py" in qp
     assert not any(p.startswith("studies/") for p in qp)
     assert "compiled/pink_task.py" in _rel(package_sources(PINK))
 
@@ -130,6 +132,16 @@ def test_editing_a_baked_in_source_rebuilds(tree, path, old, new):
     before = source_digest(CLOSED_FORM, root)
     _edit(root, path, old, new)
     assert source_digest(CLOSED_FORM, root) != before
+
+
+def test_editing_the_gate_block_rebuilds_the_steps(tree):
+    root = tree("gate")
+    before = {mods: source_digest(mods, root) for mods in (CLOSED_FORM, LEFT, QP, PINK)}
+    _edit(root, "compiled/gate.py", "JUMP_MARGIN = 1e-9", "JUMP_MARGIN = 1e-8")
+    after = {mods: source_digest(mods, root) for mods in before}
+    assert after[CLOSED_FORM] != before[CLOSED_FORM] and after[LEFT] != before[LEFT]
+    assert after[QP] != before[QP]
+    assert after[PINK] == before[PINK]  # pink's task has no gate
 
 
 def test_qp_key_covers_the_qp_law(tree):
