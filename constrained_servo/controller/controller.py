@@ -228,8 +228,6 @@ class StereoServoController:
         # a compiled step built with the gate's block runs the gate's pre-test in its C call
         self._gate_io: Any = getattr(self._step, "gate_io", None) if in_c else None
         self._gated_step: Any = None
-        self._gated_pass = False
-        """True on a cycle whose C call passed the gate (until :meth:`_within_limits`)."""
         self._gate_reasons: dict[int, str] = {}
         if self._gate is not None and self._gate_io is not None:
             self._gate.attach(self._gate_io)
@@ -325,12 +323,12 @@ class StereoServoController:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too
                 return self.stale_stop(q, s_goal, age)
-        # the law checks raw inputs; a failed compiled cycle is redone in numpy (.fallback)
         prev, gate = self.previous_qdot, self._gate
-        out: ControlOutput | None = None
-        if gate is not None:  # in the step's C call, or in Python (flagged points: lost)
-            s, visible, out = self._gate_cycle(q, s, s_goal, visible, prev)
-        if out is None:
+        in_c = gate is not None and gate.in_c and visible is None and prev is not None
+        out = self._gated_step(q, s, s_goal, prev) if in_c else None  # law and gate: one call
+        if out is None:  # the law checks raw inputs, redoes a failed compiled cycle in numpy
+            if gate is not None:  # the gate in Python: its flagged points join the lost ones
+                s, visible = self._gate_in_python(s, visible, prev)
             out = self._step.step(q, s, s_goal, visible, prev)
             if gate is not None:
                 out = self._gate_stepped(q, out, prev)
@@ -338,34 +336,21 @@ class StereoServoController:
         out = self._within_limits(out, self._step.needs_strict_pass())
         return self.stall.check(out, self._kin_now)
 
-    def _gate_cycle(
-        self,
-        q: ArrayLike,
-        s: ArrayLike,
-        s_goal: ArrayLike,
-        visible: ArrayLike | None,
-        previous_qdot: FloatArray | None,
-    ) -> tuple[ArrayLike, ArrayLike | None, ControlOutput | None]:
-        """The gate's cycle: with a gated compiled step and every point measured, the law and
-        the gate's pre-test in one C call (its output returned when nothing was flagged);
-        else, or when a point was flagged, the gate in Python (on the state the step
-        holds), its flagged points masked: the features and mask for the step, no output."""
+    def _gate_in_python(
+        self, s: ArrayLike, visible: ArrayLike | None, previous_qdot: FloatArray | None
+    ) -> tuple[ArrayLike, ArrayLike | None]:
+        """The gate's cycle in Python (with a gated compiled step: on the state it holds, when
+        its C call flagged a point, a point is lost or there is no previous command): the
+        features and the mask for the law, the flagged points masked."""
         gate = self._gate
         assert gate is not None
-        if gate.in_c and visible is None and previous_qdot is not None:
-            out: ControlOutput | None = self._gated_step(q, s, s_goal, previous_qdot)
-            if out is not None:
-                if gate._dirty:
-                    gate.passed()
-                self._gated_pass = True
-                return s, visible, out
         if self._gate_io is None:
             J = self._gate_jacobian()
             s, visible, self._gate_reasons = gate(s, visible, previous_qdot, J)
         else:
             J = None if self._gate_q is None else self._gate_io.abs_jq_in  # last cycle's q
             s, visible, self._gate_reasons = gate.in_python(s, visible, previous_qdot, J)
-        return s, visible, None
+        return s, visible
 
     def _gate_stepped(
         self, q: ArrayLike, out: ControlOutput, previous_qdot: FloatArray | None
@@ -410,15 +395,14 @@ class StereoServoController:
             status=ControlStatus.STOPPED_STALE,
         )
         self.stall.reset()  # an interrupted episode starts its count again
-        return self._within_limits(out, True)
+        return self._within_limits(out, True, cycle=False)
 
-    def _within_limits(self, out: ControlOutput, strict: bool) -> ControlOutput:
+    def _within_limits(self, out: ControlOutput, strict: bool, cycle: bool = True) -> ControlOutput:
         """The command inside every limit exactly (:func:`strictly_limited`: the ulps of a
         compiled step, a held or stopping command), remembered as the previous one (also in
         a gated compiled step's buffer, unless it is the step's own command, as after a
         cycle its C call decided)."""
-        clean = self._gated_pass and out.status is _OK and not self._step._fell_back
-        self._gated_pass = False
+        changed = False
         if strict:
             kin = self.kin
             qdot = strictly_limited(
@@ -433,10 +417,17 @@ class StereoServoController:
             )
             if qdot is not out.qdot:
                 out = out._replace(qdot=qdot, screw=kin.tool_jacobian @ qdot)
-                clean = False
+                changed = True
         self.previous_qdot = out.qdot
-        if self._gate_io is not None and not clean:
-            np.copyto(self._gate_io.previous_qdot, out.qdot)
+        if self._gate_io is not None:  # the gate in the compiled step
+            gate = self._gate
+            assert gate is not None
+            in_c = cycle and not gate.in_python_now  # its C call passed every point
+            gate.in_python_now = False
+            if in_c and gate._dirty:
+                gate.passed()
+            if changed or not in_c or out.status is not _OK or self._step._fell_back:
+                np.copyto(self._gate_io.previous_qdot, out.qdot)  # (else the step's own)
         return out
 
     def _gate_jacobian(self) -> Callable[[], FloatArray] | None:

@@ -481,6 +481,8 @@ class GateFilter:
         state is in the step's buffer and every point passed or was decided in Python."""
         self._dirty = False
         self._ready = False
+        self.in_python_now = False
+        """True from :meth:`in_python` until the controller's cycle ends (it clears it)."""
 
     def reset(self) -> None:
         """A new episode: the gate forgets its references."""
@@ -523,6 +525,7 @@ class GateFilter:
         |J_q| at the last cycle's q, or None at the start of an episode. After the step's
         call, :meth:`stepped` keeps that call's |J_q| for the next cycle."""
         io, g = self._io, self.gate
+        self.in_python_now = True
         ref, allowed = g._ref, g._allowed
         if self.in_c and ref is not None and allowed is not None and ref.shape == (self._n,):
             np.copyto(ref, io.reference)
