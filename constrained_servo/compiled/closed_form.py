@@ -44,7 +44,7 @@ from ..laws.registry import get_law
 from ..robot.joints import angles_of
 from .build import FLAGGED, Entry
 from .codegen import Reader, cholesky_solve
-from .gate import GateIO, GateLayout, gate_block, state_copy
+from .gate import GATE_FIXED, GateIO, GateLayout, gate_inputs, gate_outputs, state_copy, with_gate
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .step import NO_INDICES, STATUS, CompiledStep, Reference, c_name
 from .symbolic_kinematics import joint_coordinates, tool_kinematics, wrapped_difference
@@ -214,6 +214,8 @@ class PointSums(NamedTuple):
     """(4m,) errors."""
     rows: ImageRows | None = None
     """The image rows, when asked for (``Jt`` given)."""
+    gate: Sym | None = None
+    """The gate block's output region, when asked for (``gate`` given)."""
 
 
 def per_point(
@@ -227,10 +229,13 @@ def per_point(
     stacked: bool = False,
     Jt: Sym | None = None,
     vpar: Sym | None = None,
+    gate: tuple[Sym, Sym, Sym] | None = None,
 ) -> PointSums:
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
 
-    With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too.
+    With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too. With
+    ``gate`` = (q, tool Jacobian, the gate's input region), the measurement gate's
+    per-point block in the same loop (:mod:`constrained_servo.compiled.gate`).
     """
     rows = 0 if Jt is None else int(Jt.shape[1])
     f = point_function(law, stacked, rows)
@@ -239,14 +244,23 @@ def per_point(
     vis = ca.reshape(x.take(m), 1, m)
     pts = ca.reshape(p_points, 3, m)
     args = [R, o, pts, s, sg, vis, rig] + ([Jt, vpar] if rows else [])
+    fixed = [0, 1, 6] + ([7, 8] if rows else [])
+    reduced = [0, 1] + ([4, 5, 10] if rows else [])
+    n_law = f.n_out()
+    if gate is not None:  # the gate's per-point inputs and outputs after the law's
+        gin = gate_inputs(m, gate[1], gate[2])
+        fixed += [len(args) + k for k in GATE_FIXED]
+        reduced.append(n_law)  # the flags, summed
+        args += list(gin)
+        f = with_gate(f, int(gate[1].shape[1]))
     if m == 1:
         res = f(*args)
     else:
-        fixed = [0, 1, 6] + ([7, 8] if rows else [])
-        reduced = [0, 1] + ([4, 5, 10] if rows else [])
         res = f.map(f"{f.name()}_map{m}", "serial", m, fixed, reduced)(*args)
+    gate_out = None if gate is None else gate_outputs(gate[0], *res[n_law:])
+    res = res[:n_law]
     if not rows:
-        return PointSums(res[0], res[1], ca.vec(res[2]))
+        return PointSums(res[0], res[1], ca.vec(res[2]), None, gate_out)
     normal, flags, e, jq, jq_sum, s_sum, g_up, g_lo, h_up, h_lo, row_flags = res
     return PointSums(
         normal,
@@ -259,6 +273,7 @@ def per_point(
             ca.vertcat(ca.vec(h_up), ca.vec(h_lo)),
             row_flags,
         ),
+        gate_out,
     )
 
 
@@ -362,16 +377,16 @@ def build_step(
     points = pr.take(3 * m)
     fk = step_kinematics(model, frame)
     R, o, Jt = fk(q)
-    normal, flags, e = per_point(law, m, R, o, xr, points, rig)[:3]
-    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
+    g = ca.MX.sym("g", GateLayout(m, n).n_in) if gated else None
+    sums = per_point(law, m, R, o, xr, points, rig, gate=None if g is None else (q, Jt, g))
+    normal, flags, e = sums[:3]
+    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
     name = f"cs_step_{c_name(law)}"
-    if not gated:
+    if g is None:
         return ca.Function(name, [x, p], [out])
-    g = ca.MX.sym("g", GateLayout(m, n).n_in)
-    s = x[layout.nq : layout.nq + 4 * m]
-    g_out = gate_block(m, q, R, o, Jt, points, rig, s, g)
+    g_out: Sym = sums.gate
     return ca.Function(f"{name}_gated", [x, p, g], [out, g_out])
 
 

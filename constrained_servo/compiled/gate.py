@@ -135,45 +135,60 @@ def gate_point_function(n: int) -> ca.Function:
     )
 
 
-def gate_block(
-    m: int, q: Sym, R: Sym, o: Sym, Jt: Sym, points: Sym, rig: Sym, s: Sym, g: Sym
-) -> Sym:
-    """The gate block's output region (see :class:`GateLayout`) from the step's kinematics,
-    its points, rig and features s (4m), and the gate's input region g."""
+class GateInputs(NamedTuple):
+    """The gate block's input region as the per-point loop takes it (see :func:`gate_inputs`)."""
+
+    Jt: Sym
+    """(6, n) the tool Jacobian (fixed over the points)."""
+    speed: Sym
+    """(n,) |previous command| (fixed)."""
+    ref: Sym
+    """(4, m) references."""
+    allowed: Sym
+    """(4, m) allowances."""
+    abs_prev: Sym
+    """(4n, m) the previous |J_q| rows."""
+    par: Sym
+    """The parameter block (fixed)."""
+
+
+def gate_inputs(m: int, Jt: Sym, g: Sym) -> GateInputs:
+    """The gate's input region g (see :class:`GateLayout`) split for the per-point loop."""
     n = int(Jt.shape[1])
-    lay = GateLayout(m, n)
-    off = 0
+    lay, off = GateLayout(m, n), n
+    ref, allowed = ca.reshape(g[off : off + 4 * m], 4, m), g[off + 4 * m : off + 8 * m]
+    off += 8 * m
+    abs_prev = ca.reshape(g[off : off + 4 * m * n], 4 * n, m)
+    par = g[off + 4 * m * n : lay.n_in]
+    return GateInputs(Jt, ca.fabs(g[:n]), ref, ca.reshape(allowed, 4, m), abs_prev, par)
 
-    def take(size: int) -> Sym:
-        nonlocal off
-        part = g[off : off + size]
-        off += size
-        return part
 
-    speed = ca.fabs(take(n))
-    ref, allowed, abs_prev = take(4 * m), take(4 * m), take(4 * m * n)
-    par = take(GATE_PARAMS)
-    assert off == lay.n_in
-    f = gate_point_function(n)
-    args = [
-        R,
-        o,
-        ca.reshape(points, 3, m),
-        rig,
-        Jt,
-        speed,
-        ca.reshape(s, 4, m),
-        ca.reshape(ref, 4, m),
-        ca.reshape(allowed, 4, m),
-        ca.reshape(abs_prev, 4 * n, m),
-        par,
-    ]
-    if m == 1:
-        flag, s_new, allowed_new, abs_jq = f(*args)
-    else:
-        mapped = f.map(f"{f.name()}_map{m}", "serial", m, [0, 1, 3, 4, 5, 10], [0])
-        flag, s_new, allowed_new, abs_jq = mapped(*args)
-    bad_q = ca.logic_not(ca.fabs(ca.sum1(q)) < ca.inf)  # NaN or inf: the Python path
+#: Which of the gate's per-point inputs stay fixed over the points (Jt, speed, parameters).
+GATE_FIXED = (0, 1, 5)
+
+
+def with_gate(law_point: ca.Function, n: int) -> ca.Function:
+    """A law's per-point function and the gate's in one (their shared projection computed
+    once): the law's inputs (R, o, point, s, ..., rig at index 6) and then the gate's
+    (:class:`GateInputs` order); the law's outputs and then the gate's (flag, s, allowances,
+    |J_q| rows)."""
+    ins = law_point.sx_in()
+    R, o, pt, s, rig = ins[0], ins[1], ins[2], ins[3], ins[6]
+    Jt, speed = ca.SX.sym("Jt_gate", 6, n), ca.SX.sym("speed", n)
+    ref, allowed = ca.SX.sym("ref", 4), ca.SX.sym("allowed", 4)
+    abs_prev, par = ca.SX.sym("abs_prev", 4 * n), ca.SX.sym("gpar", GATE_PARAMS)
+    gate = gate_point_function(n)
+    outs = law_point.call(ins) + gate.call(
+        [R, o, pt, rig, Jt, speed, s, ref, allowed, abs_prev, par]
+    )
+    extra = [Jt, speed, ref, allowed, abs_prev, par]
+    return ca.Function(f"{law_point.name()}_gated", ins + extra, ca.cse(outs))
+
+
+def gate_outputs(q: Sym, flag: Sym, s_new: Sym, allowed_new: Sym, abs_jq: Sym) -> Sym:
+    """The gate block's output region (see :class:`GateLayout`) from the per-point loop's
+    summed flag and stacked outputs; q not finite counts as a flag (the Python path)."""
+    bad_q = ca.logic_not(ca.fabs(ca.sum1(q)) < ca.inf)
     return ca.vertcat(flag + bad_q, ca.vec(s_new), ca.vec(allowed_new), ca.vec(abs_jq))
 
 

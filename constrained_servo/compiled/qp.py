@@ -55,7 +55,7 @@ from .closed_form import (
     step_kinematics,
 )
 from .codegen import Reader, cholesky_solve, row_major
-from .gate import GateIO, GateLayout, gate_block, state_copy
+from .gate import GateIO, GateLayout, state_copy
 from .projection import RIG_SIZE, rig_parameters
 from .step import NO_INDICES, CompiledStep, Reference, c_name
 from .symbolic_kinematics import joint_coordinates, wrapped_difference
@@ -318,8 +318,19 @@ def build_qp_cost(
     vpar = pr.take(VISIBILITY_SIZE) if config.rows else None
     tpar = pr.take(layout.n_tasks)
     R, o, Jt = step_kinematics(model, frame)(q)
+    g = ca.MX.sym("g", GateLayout(m, n).n_in) if gated else None
     sums = per_point(
-        objective, m, R, o, xr, points, rig, stacked=True, Jt=Jt if config.rows else None, vpar=vpar
+        objective,
+        m,
+        R,
+        o,
+        xr,
+        points,
+        rig,
+        stacked=True,
+        Jt=Jt if config.rows else None,
+        vpar=vpar,
+        gate=None if g is None else (q, Jt, g),
     )
     img = sums.rows
     if img is not None:  # config.rows
@@ -336,10 +347,9 @@ def build_qp_cost(
         parts += [img.G, img.h, img.row_flags[0]]
     parts.append(tail[k + head :])
     name = f"cs_qpcost_{c_name(objective)}"
-    if not gated:
+    if g is None:
         return ca.Function(name, [x, p], [ca.vertcat(*parts)])
-    g = ca.MX.sym("g", GateLayout(m, n).n_in)
-    g_out = gate_block(m, q, R, o, Jt, points, rig, x[layout.nq : layout.nq + 4 * m], g)
+    g_out: Sym = sums.gate
     return ca.Function(f"{name}_gated", [x, p, g], [ca.vertcat(*parts), g_out])
 
 
