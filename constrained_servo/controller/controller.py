@@ -27,7 +27,7 @@ from ..robot.kinematics import KinematicState
 from .config import JACOBIAN_MODES, ControllerConfig, LawConfig
 from .fallback import RawInputs
 from .feedforward import feedforward_goal, with_true_error
-from .gating import GateFilter, MeasurementGate
+from .gating import GATE_IN_C_MAX_POINTS, GateFilter, MeasurementGate
 from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
 from .stall import STALL_FLOOR_PX, StallMonitor
@@ -83,7 +83,11 @@ class StereoServoController:
             'reduced', ``info["dropped"]``, reasons in ``info["gate"]``); with too few left
             the command is a safe stop. On a cycle the gate cut, ``|qdot|`` never exceeds the
             previous cycle's (``info["gate_hold"]``: the factor applied). Features beyond
-            :data:`~constrained_servo.constants.ABSURD_PX` are always treated as lost.
+            :data:`~constrained_servo.constants.ABSURD_PX` are always treated as lost. With
+            a compiled step (closed form, or QP of weighted priority) and at most
+            :data:`~.gating.GATE_IN_C_MAX_POINTS` points, a :class:`MeasurementGate` runs its
+            pre-test in the step's C call (:mod:`constrained_servo.compiled.gate`): a cycle
+            every point passes is one C call; one with a flagged point decides in Python.
         max_feature_age: Oldest features [s] the controller obeys: a cycle whose
             ``features_stamp`` is older than this at ``now`` is the defined stop
             (``status`` 'stopped-stale'). None (default): no age check. The image loops and
@@ -218,7 +222,11 @@ class StereoServoController:
         """The law's frozen configuration (what its step was built from)."""
         self.stall = StallMonitor(self.config, config.stall_floor_px)
         """Counts the cycles at a stationary point of the law (the 'stalled' report)."""
-        in_c = type(self.gate) is MeasurementGate and config.accelerate != "numpy"
+        in_c = (
+            type(self.gate) is MeasurementGate
+            and config.accelerate != "numpy"
+            and self.m <= GATE_IN_C_MAX_POINTS
+        )
         steps = make_law_step(self.config, self._kin, config.accelerate, config.qp, in_c)
         self._law_step: LawStep = steps.step
         self._numpy_step: LawStep = steps.numpy

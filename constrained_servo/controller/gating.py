@@ -45,6 +45,10 @@ JointJacobian = ArrayLike | Callable[[], FloatArray | None] | None
 _FAST_RANGE = 1e12
 #: Relative margin of the vectorised epipolar pre-test: it may only flag more than ``check``.
 _EPIPOLAR_MARGIN = 1e-9
+#: Most control points whose gate a compiled step runs in its C call (the gate's per-point C
+#: costs about 0.2 us a point, its numpy a fixed 25 us and 0.04 us a point: measured on the
+#: Panda, C is faster up to m = 100 for both laws, numpy from m = 200 for the closed form).
+GATE_IN_C_MAX_POINTS = 100
 #: Most held cycles whose allowance waits (a callable J_q_prev); beyond, one is added per cycle.
 _MAX_PENDING = 8
 

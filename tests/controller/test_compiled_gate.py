@@ -179,3 +179,16 @@ def test_a_clean_run_commands_as_without_the_gate(panda):
         q = kin.integrate(q, a.qdot, panda.dt)
     gated.reset()
     assert not gated._gate.in_c and gated._gate.gate._ref is None
+
+
+def test_the_gate_runs_in_c_up_to_its_point_count(panda):
+    from constrained_servo.controller.gating import GATE_IN_C_MAX_POINTS
+
+    for m, in_c in ((GATE_IN_C_MAX_POINTS, True), (GATE_IN_C_MAX_POINTS + 1, False)):
+        grid = np.linspace(-0.04, 0.04, m)
+        points = np.column_stack([grid, np.zeros(m), np.full(m, 0.02)])
+        c = StereoServoController(
+            panda.model, panda.tool_frame, panda.rig, points, gate=True, accelerate="compiled"
+        )
+        assert (c._gated_step is not None) is in_c
+        assert (c._gate_io is not None) is in_c
