@@ -64,16 +64,10 @@ class HeldRobot:
 def hold_still(runner: Any) -> None:
     """Tell ``runner``'s servo cycle that the arm never moves (a dry run's is held).
 
-    An unchanged image is then a still scene, not a frozen camera. This reaches into the
-    cycle's motion log: the servo cycle has no option for an arm that ignores its commands.
+    An unchanged image is then a still scene, not a frozen camera
+    (:attr:`~constrained_servo.servo.cycle.ServoCycle.arm_ignores_commands`).
     """
-    moves = runner.cycle._moves
-    record = moves.record
-
-    def at_rest(now: float, moving: bool) -> None:
-        record(now, False)
-
-    moves.record = at_rest
+    runner.cycle.arm_ignores_commands = True
 
 
 def gate_verdict(gate: MeasurementGate, s: FloatArray) -> str:

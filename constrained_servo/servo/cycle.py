@@ -174,6 +174,9 @@ class ServoCycle:
             the frame's features; the prediction to the command time predicts s* too. A
             target not seen for longer than the feature-age limit, or never yet, stops the
             arm ('stopped-target-lost') until it is seen again.
+        arm_ignores_commands: The arm never moves, whatever it is commanded (a dry run's, held
+            still): an unchanged image is then a still scene, never a frozen camera
+            (:attr:`arm_ignores_commands`, settable later).
 
     Raises:
         ShapeError: ``s_goal`` is not a finite vector of length 4m.
@@ -189,8 +192,12 @@ class ServoCycle:
         *,
         timer: Callable[[], float] | None = None,
         goal_source: TargetGoalSource | None = None,
+        arm_ignores_commands: bool = False,
     ) -> None:
         self.controller = controller
+        self.arm_ignores_commands = bool(arm_ignores_commands)
+        """True: the arm never moves (its commands are not obeyed), so the motion log that
+        tells a still scene from a frozen camera records every command as zero."""
         self.policy = policy = policy or ServoPolicy()
         m = controller.m
         if s_goal is None and goal_source is None:
@@ -423,7 +430,7 @@ class ServoCycle:
             running = out.status not in _STOPS
             self.goal_used = self.s_goal if running else None
         moving = bool(out.qdot.any())
-        self._moves.record(now, moving)
+        self._moves.record(now, moving and not self.arm_ignores_commands)
         if self.policy.predict:
             rate = image_motion(self.controller, out.qdot) if moving else np.zeros_like(self._nan)
             self._motion.add(now, rate)

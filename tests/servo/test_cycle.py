@@ -385,3 +385,30 @@ def test_step_is_take_then_command(panda):
         [o.qdot for o in outs["step"]], [o.qdot for o in outs["take+command"]]
     )
     assert outs["step"][-1].status == ControlStatus.OK and outs["step"][-1].qdot.any()
+
+
+def test_an_arm_that_ignores_commands_sees_a_still_scene_not_a_frozen_camera(panda):
+    """A dry run's arm never moves: the same image again is then a still scene (the cycle
+    keeps commanding), where for an arm that obeys it is a frozen camera ('stopped-stale')."""
+    statuses = {}
+    for ignores in (False, True):
+        plant = Plant(panda)  # q never updated: the arm ignores its commands
+        left, right = plant.images()  # so its cameras see the same bytes every frame
+        cycle = ServoCycle(
+            _controller(panda),
+            _goal(panda),
+            plant.measure,
+            ServoPolicy(RATE, 0.0),
+            arm_ignores_commands=ignores,
+        )
+        assert cycle.arm_ignores_commands is ignores
+        got = []
+        for k in range(60):
+            t = k * DT
+            frame = Frame(left, right, t, t) if k % 5 == 0 else None
+            out = cycle.step(frame, plant.q, t)
+            got.append(out.status)
+        statuses[ignores] = got
+    assert ControlStatus.STOPPED_STALE in statuses[False]
+    assert ControlStatus.STOPPED_STALE not in statuses[True]
+    assert statuses[True][-1] is ControlStatus.OK
