@@ -28,11 +28,14 @@ import traceback
 from collections import deque
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .shm import Layout
+
+if TYPE_CHECKING:
+    from ..world.world import MujocoWorld
 
 #: Physics steps run at most per wake-up: a longer stall is reported as lag, not caught up.
 MAX_CATCH_UP_STEPS = 200
@@ -47,7 +50,12 @@ class SimCore:
     """The world, its physics and render threads, and the shared blocks they write."""
 
     def __init__(
-        self, world: Any, layout: Layout, buf: memoryview, camera_rate_hz: float, latency_s: float
+        self,
+        world: MujocoWorld,
+        layout: Layout,
+        buf: memoryview,
+        camera_rate_hz: float,
+        latency_s: float,
     ) -> None:
         from ..world.model import CAMERA_NAMES
 

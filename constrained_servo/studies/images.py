@@ -31,7 +31,7 @@ import importlib.util
 import math
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,6 +65,9 @@ from .verdicts import (
     relative_band,
     value_verdict,
 )
+
+if TYPE_CHECKING:
+    from ..runtime.interfaces import World
 
 NAME = "images"
 LAWS = ("left", "right", "stereo", "constrained")
@@ -201,7 +204,7 @@ class _GreyNoise:
     faster than numpy's on 640x480 frames), reseeded for every image from this world's own
     seeded generator, so a frame's noise depends on the seed and the frame's index only."""
 
-    def __init__(self, world: Any, std: float, seed: int) -> None:
+    def __init__(self, world: World, std: float, seed: int) -> None:
         self._world = world
         self._std = float(std)
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6E0]))
@@ -268,7 +271,7 @@ class _GoalError:
 class _Watch:
     """Per cycle: the true points, the status and the screw; settles the run (early stop)."""
 
-    def __init__(self, world: Any, dt: float, speed: float, window: float, stop: bool) -> None:
+    def __init__(self, world: World, dt: float, speed: float, window: float, stop: bool) -> None:
         self.world, self.dt, self.speed, self.stop = world, dt, speed, stop
         self.window = max(1, int(round(window / dt)))
         self.points: list[FloatArray] = []
@@ -300,7 +303,7 @@ def own_features(law: str, m: int) -> NDArray[np.intp]:
 
 
 def run_law(
-    task: ImageTask, setup: Any, believed: Any, world: Any, law: str, goal_points: FloatArray
+    task: ImageTask, setup: Any, believed: Any, world: World, law: str, goal_points: FloatArray
 ) -> tuple[RunOutcome, Any]:
     """One law until it settles or the cap; its outcome and (``keep_traces``) its trace."""
     from ..loops.image_loop import CameraTiming, simulate_images
