@@ -192,13 +192,31 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\nOne step on {robots}, {args.rounds} interleaved rounds x {args.steps} calls:\n")
     print("| step | points m | median [us] | p99 [us] | median / pink's |")
     print("|---|---|---|---|---|")
+    medians = {}
     for (name, m), t in times.items():
         t = np.concatenate(t) / 1e3
-        med = float(np.median(t))
+        med = medians[name, m] = float(np.median(t))
         print(
             f"| {name} | {m or '-'} | {med:.1f} | {np.percentile(t, 99):.1f} | "
             f"{med / (pink_med / 1e3):.2f} |"
         )
+    ratios = gate_ratios(medians)
+    if ratios:
+        print("\nGate on / gate off (median; issue 24: at most 1.2):\n")
+        for (name, m), r in ratios.items():
+            print(f"- {name}, m = {m}: {r:.2f}")
+
+
+def gate_ratios(medians: dict) -> dict:
+    """Each gate-on case's median over its gate-off twin's, keyed (name without the gate, m)."""
+    out = {}
+    for (name, m), med in medians.items():
+        if name.endswith(", gate on"):
+            base = name[: -len(", gate on")]
+            off = medians.get((base, m), medians.get((f"{base}, gate off", m)))
+            if off:
+                out[base, m] = med / off
+    return out
 
 
 if __name__ == "__main__":
