@@ -212,6 +212,37 @@ def test_a_process_without_a_compiler_loads_a_build_of_the_same_sources(monkeypa
     assert built == [1]
 
 
+@pytest.mark.skipif(build.find_compiler() is None, reason="no C compiler")
+def test_an_entry_point_copies_its_state_and_adds_its_flag(monkeypatch, tmp_path):
+    """Entry.outs, .copies and .flag: a second output, copies after the call (one only when
+    the flag is 0), and FLAGGED added to the return value when the flag is set."""
+    import casadi as ca
+
+    monkeypatch.setenv("CONSTRAINED_SERVO_CACHE", str(tmp_path))
+    x, st = ca.SX.sym("x", 2), ca.SX.sym("st", 2)
+    # out: (x0 + st0, status 0); second output: (flag = x1 > 0, new state st + 1)
+    f = ca.Function(
+        "cs_state", [x, st], [ca.vertcat(x[0] + st[0], 0.0), ca.vertcat(x[1] > 0, st + 1)]
+    )
+
+    def make():
+        # mem: x (0, 1), st (2, 3), out (4, 5), flag and new state (6, 7, 8), last out (9)
+        copies = ((7, 2, 2, 6), (4, 9, 1, -1))
+        return [build.Entry("cs_state_run", f, (0, 2), 4, 5, (6,), copies, 6)], 10, {}
+
+    path, meta = build.compile_library("cs_state", make, "cccc-1111")
+    lib = build.Library(path, meta, ("cs_state_run",))
+    run, mem = lib.functions[0], lib.mem
+    mem[:4] = [1.0, 0.0, 10.0, 20.0]
+    assert run(lib.pointer) == 0 and mem[4] == 11.0 and mem[9] == 11.0
+    assert list(mem[2:4]) == [11.0, 21.0]  # not flagged: the new state kept
+    mem[1] = 1.0
+    assert run(lib.pointer) == build.FLAGGED and mem[4] == 12.0 and mem[9] == 12.0
+    assert list(mem[2:4]) == [11.0, 21.0]  # flagged: the state unchanged
+    mem[1] = 0.0
+    assert run(lib.pointer) == 0 and list(mem[2:4]) == [12.0, 22.0]
+
+
 def test_the_import_scan_finds_every_import_a_full_parse_finds():
     import ast
 

@@ -68,9 +68,9 @@ def _script(panda, rng, n=240):
             moved = kin.points_world(POINTS)
             moved[i] += rng.normal(0.0, 0.01, 3)
             feats[4 * i : 4 * i + 4] = panda.rig.features(moved)[4 * i : 4 * i + 4]
-        elif fault == 7 and k == 200:
-            feats[3] = np.inf  # an error, the same in both
-        out.append((q.copy(), feats, vis))
+        if k == 200:
+            feats[3] = np.inf  # an error, the same in all
+        out.append((np.full_like(q, np.nan) if k == 150 else q.copy(), feats, vis))  # (an error)
         q = kin.integrate(q, ref.compute(q, s, goal, now=k * panda.dt).qdot, panda.dt)
     return goal, out
 
@@ -143,6 +143,7 @@ def test_the_compiled_gate_decides_as_the_python_gate(panda, law, options):
             np.testing.assert_array_equal(x[4], y[4], err_msg=str(k))  # the same C law
             np.testing.assert_allclose(x[4], z[4], rtol=1e-7, atol=1e-9, err_msg=str(k))
             flagged += bool(x[2])
+    assert a[150][0] == "NonFiniteError" and a[200][0] == "NonFiniteError"  # q, then s
     assert flagged >= 20  # the faults were seen, and dropped alike
     assert passes >= 75  # a third of the cycles at least (a fault every fourth): one C call
 
