@@ -12,6 +12,8 @@ The graphs, all built through :mod:`.build`:
   per-point share taken from the law's module (:mod:`constrained_servo.laws`).
 * :mod:`.qp`, :mod:`.tasks`: the QP law's cycle around daqp's workspace, the tasks' graphs.
 * :mod:`.pink_task`: pink's :class:`~constrained_servo.interop.pink.StereoServoTask`.
+* :mod:`.gate`: the measurement gate's per-point pre-test and state, in the per-point loop
+  of a closed-form or QP step built ``gated`` (one C call for a fault-free gated cycle).
 * :mod:`.symbolic_kinematics`, :mod:`.projection`, :mod:`.codegen`: the tool kinematics of a
   ``pin.Model``, the rig's projection and symbolic helpers shared by the graphs.
 

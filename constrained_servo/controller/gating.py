@@ -21,6 +21,13 @@ Three tests per control point i, each with its own reason:
 :meth:`MeasurementGate.check` is a pure function of its inputs. :meth:`MeasurementGate.filter`
 keeps, per point, the last accepted features and the motion allowed since, so a point that
 was an outlier for a few cycles is compared with its last good value, not with the outlier.
+
+With a compiled step built with the gate's block (:mod:`constrained_servo.compiled.gate`, at
+most :data:`GATE_IN_C_MAX_POINTS` points), :class:`GateFilter` keeps that state in the step's
+buffer: the step's C call runs the whole-array pre-test of :meth:`MeasurementGate._fast_filter`
+and, when it passes every point, the state update; a cycle it flags runs here
+(:meth:`GateFilter.in_python`) on the same state. The gate's thresholds are copied into the
+step on each cycle decided here (the first of an episode included).
 """
 
 from __future__ import annotations
