@@ -446,13 +446,14 @@ def test_generated_code_does_not_grow_with_m(tmp_path, monkeypatch):
     from constrained_servo.laws.reference import Law
 
     panda = load_robot("panda")
-    sizes = []
-    for m in (4, 200):
-        f = build_step(Law.CONSTRAINED, panda.model, panda.tool_frame, m)
-        monkeypatch.chdir(tmp_path)
-        f.generate(f"f{m}.c")
-        sizes.append((tmp_path / f"f{m}.c").stat().st_size)
-    assert sizes[1] < 1.05 * sizes[0]
+    for gated in (False, True):  # the gate's block is in the same per-point loop
+        sizes = []
+        for m in (4, 200):
+            f = build_step(Law.CONSTRAINED, panda.model, panda.tool_frame, m, gated)
+            monkeypatch.chdir(tmp_path)
+            f.generate(f"f{m}.c")
+            sizes.append((tmp_path / f"f{m}.c").stat().st_size)
+        assert sizes[1] < 1.05 * sizes[0]
 
 
 def test_generated_qp_code_does_not_grow_with_m(tmp_path, monkeypatch):
@@ -464,12 +465,14 @@ def test_generated_qp_code_does_not_grow_with_m(tmp_path, monkeypatch):
     panda = load_robot("panda")
     config = QPConfig(("posture", "image-centre", "orientation"), False, True)
     monkeypatch.chdir(tmp_path)
-    sizes = []
-    for m in (4, 200):
-        build_qp_cost(Law.CONSTRAINED, panda.model, panda.tool_frame, m, config).generate(f"c{m}.c")
-        build_qp_post(7, 1e-5, 1e-6, 8 * m).generate(f"p{m}.c")
-        sizes.append(sum((tmp_path / f"{k}{m}.c").stat().st_size for k in "cp"))
-    assert sizes[1] < 1.05 * sizes[0]
+    for gated in (False, True):  # the gate's block is in the same per-point loop
+        sizes = []
+        for m in (4, 200):
+            cost = build_qp_cost(Law.CONSTRAINED, panda.model, panda.tool_frame, m, config, gated)
+            cost.generate(f"c{m}.c")
+            build_qp_post(7, 1e-5, 1e-6, 8 * m).generate(f"p{m}.c")
+            sizes.append(sum((tmp_path / f"{k}{m}.c").stat().st_size for k in "cp"))
+        assert sizes[1] < 1.05 * sizes[0]
 
 
 def test_null_direction_certifies_the_numpy_null_space():
