@@ -42,8 +42,9 @@ from ..laws.base import ClosedFormLaw
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.registry import get_law
 from ..robot.joints import angles_of
-from .build import Entry
+from .build import FLAGGED, Entry
 from .codegen import Reader, cholesky_solve
+from .gate import GATE_FIXED, GateIO, GateLayout, gate_inputs, gate_outputs, state_copy, with_gate
 from .projection import RIG_SIZE, project_point, rig_parameters, rig_symbols
 from .step import NO_INDICES, STATUS, CompiledStep, Reference, c_name
 from .symbolic_kinematics import joint_coordinates, tool_kinematics, wrapped_difference
@@ -59,6 +60,8 @@ __all__ = [
 ]
 
 _OK, _REDUCED = ControlStatus.OK, ControlStatus.REDUCED
+#: The status code in an entry point's return value (a gate flag above it).
+_STATUS_BITS = 255
 #: A CasADi expression, SX or MX: its bundled hints keep the two apart, its graphs mix them.
 Sym = Any
 #: A law as the graphs take it: a registered law, its name or its :class:`~.reference.Law`.
@@ -211,6 +214,8 @@ class PointSums(NamedTuple):
     """(4m,) errors."""
     rows: ImageRows | None = None
     """The image rows, when asked for (``Jt`` given)."""
+    gate: Sym | None = None
+    """The gate block's output region, when asked for (``gate`` given)."""
 
 
 def per_point(
@@ -224,10 +229,13 @@ def per_point(
     stacked: bool = False,
     Jt: Sym | None = None,
     vpar: Sym | None = None,
+    gate: tuple[Sym, Sym, Sym] | None = None,
 ) -> PointSums:
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
 
-    With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too.
+    With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too. With
+    ``gate`` = (q, tool Jacobian, the gate's input region), the measurement gate's
+    per-point block in the same loop (:mod:`constrained_servo.compiled.gate`).
     """
     rows = 0 if Jt is None else int(Jt.shape[1])
     f = point_function(law, stacked, rows)
@@ -236,14 +244,23 @@ def per_point(
     vis = ca.reshape(x.take(m), 1, m)
     pts = ca.reshape(p_points, 3, m)
     args = [R, o, pts, s, sg, vis, rig] + ([Jt, vpar] if rows else [])
+    fixed = [0, 1, 6] + ([7, 8] if rows else [])
+    reduced = [0, 1] + ([4, 5, 10] if rows else [])
+    n_law = f.n_out()
+    if gate is not None:  # the gate's per-point inputs and outputs after the law's
+        gin = gate_inputs(m, gate[1], gate[2])
+        fixed += [len(args) + k for k in GATE_FIXED]
+        reduced.append(n_law)  # the flags, summed
+        args += list(gin)
+        f = with_gate(f, int(gate[1].shape[1]))
     if m == 1:
         res = f(*args)
     else:
-        fixed = [0, 1, 6] + ([7, 8] if rows else [])
-        reduced = [0, 1] + ([4, 5, 10] if rows else [])
         res = f.map(f"{f.name()}_map{m}", "serial", m, fixed, reduced)(*args)
+    gate_out = None if gate is None else gate_outputs(gate[0], *res[n_law:])
+    res = res[:n_law]
     if not rows:
-        return PointSums(res[0], res[1], ca.vec(res[2]))
+        return PointSums(res[0], res[1], ca.vec(res[2]), None, gate_out)
     normal, flags, e, jq, jq_sum, s_sum, g_up, g_lo, h_up, h_lo, row_flags = res
     return PointSums(
         normal,
@@ -256,6 +273,7 @@ def per_point(
             ca.vertcat(ca.vec(h_up), ca.vec(h_lo)),
             row_flags,
         ),
+        gate_out,
     )
 
 
@@ -344,8 +362,12 @@ def _closed_form_tail(
     return ca.Function(f"cs_tail_{c_name(law)}", [normal, flags, q, Jt, par], [out])
 
 
-def build_step(law: LawLike, model: pin.Model, frame: str, m: int) -> ca.Function:
-    """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function."""
+def build_step(
+    law: LawLike, model: pin.Model, frame: str, m: int, gated: bool = False
+) -> ca.Function:
+    """The closed-form step ``(x, p) -> out`` (see :class:`StepLayout`) as one CasADi function;
+    ``gated``: ``(x, p, g) -> (out, g_out)`` with the measurement gate's block
+    (:mod:`constrained_servo.compiled.gate`, its regions :class:`~.gate.GateLayout`)."""
     law = get_law(law)
     layout = StepLayout(m, int(model.nq), int(model.nv))
     x, p = ca.MX.sym("x", layout.n_x), ca.MX.sym("p", layout.n_p)
@@ -355,11 +377,17 @@ def build_step(law: LawLike, model: pin.Model, frame: str, m: int) -> ca.Functio
     points = pr.take(3 * m)
     fk = step_kinematics(model, frame)
     R, o, Jt = fk(q)
-    normal, flags, e = per_point(law, m, R, o, xr, points, rig)[:3]
-    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     n = layout.n
+    g = ca.MX.sym("g", GateLayout(m, n).n_in) if gated else None
+    sums = per_point(law, m, R, o, xr, points, rig, gate=None if g is None else (q, Jt, g))
+    normal, flags, e = sums[:3]
+    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
-    return ca.Function(f"cs_step_{c_name(law)}", [x, p], [out])
+    name = f"cs_step_{c_name(law)}"
+    if g is None:
+        return ca.Function(name, [x, p], [out])
+    g_out: Sym = sums.gate
+    return ca.Function(f"{name}_gated", [x, p, g], [out, g_out])
 
 
 def step_kinematics(model: pin.Model, frame: str) -> ca.Function:
@@ -399,6 +427,8 @@ class CompiledClosedFormStep(CompiledStep):
         schedule: An :class:`AdaptiveGain`, or None.
         reference: A callable (q, s, s_goal, visible) running the numpy step, called only
             to raise the numpy path's exception when the compiled step reports a failure.
+        gated: Build the measurement gate's block into the step (:mod:`.gate`): then
+            ``gate_io`` holds its views and :meth:`gated_step` runs it.
     """
 
     kind = "step"
@@ -421,6 +451,7 @@ class CompiledClosedFormStep(CompiledStep):
         velocity_limit: FloatArray,
         schedule: object | None = None,
         reference: Reference | None = None,
+        gated: bool = False,
     ) -> None:
         try:
             closed_form = get_law(law)
@@ -429,13 +460,34 @@ class CompiledClosedFormStep(CompiledStep):
         m = int(points_tool.shape[0])
         layout = StepLayout(m, int(model.nq), int(model.nv))
 
+        gl = GateLayout(m, layout.n)
+        end = layout.n_x + layout.n_p + layout.n_out  # the gate's regions follow
+
         def build():
-            f = build_step(closed_form, model, frame, m)
+            f = build_step(closed_form, model, frame, m, gated)
             n_x, n_p = layout.n_x, layout.n_p
             st = n_x + n_p + layout.n_out - 3
-            return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], n_x + n_p + layout.n_out, {}
+            if not gated:
+                return [Entry("cs_run", f, (0, n_x), n_x + n_p, st)], end, {}
+            g_in, g_out = end, end + gl.n_in
+            # after the call: the state (when nothing was flagged), and qdot as the previous
+            copies = (state_copy(g_in, g_out, gl), (n_x + n_p, g_in, layout.n, -1))
+            entry = Entry("cs_run", f, (0, n_x, g_in), n_x + n_p, st, (g_out,), copies, g_out)
+            return [entry], g_out + gl.n_out, {}
 
-        self._setup(closed_form, model, frame, m, layout, build, ("cs_run",), reference)
+        self._setup(
+            closed_form,
+            model,
+            frame,
+            m,
+            layout,
+            build,
+            ("cs_run",),
+            reference,
+            "_gated" if gated else "",
+        )
+        self.gate_io = GateIO(self.library.mem, end, end + gl.n_in, gl) if gated else None
+        """Views of the gate block's regions (``gated``), else None."""
         self._p[:] = np.concatenate(
             [
                 rig_parameters(rig),
@@ -469,7 +521,34 @@ class CompiledClosedFormStep(CompiledStep):
     ) -> ControlOutput:
         """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
         self._load(q, s, s_goal, visible)
+        return self._result(self._run(self._ptr) & _STATUS_BITS, q, s, s_goal, visible)
+
+    def gated_step(
+        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: object = None
+    ) -> ControlOutput | None:
+        """:meth:`step` with every point measured and the gate's pre-test in the same call
+        (a step built ``gated``; the previous command is the one in ``gate_io``): None when
+        it flagged a point (then nothing is raised and the gate's state is unchanged: the
+        caller runs the gate in Python), else the cycle's output."""
+        self._load(q, s, s_goal, None)
         status = self._run(self._ptr)
+        if not status:  # (the common cycle, in full here)
+            at_limit = np.flatnonzero(self._flags) if self._count[0] else NO_INDICES
+            return ControlOutput(
+                qdot=self._qdot.copy(),
+                screw=self._screw.copy(),
+                error=self._e.copy(),
+                at_limit=at_limit,
+                info=None,
+                status=_OK,
+            )
+        if status >= FLAGGED:
+            return None
+        return self._result(status, q, s, s_goal, None)
+
+    def _result(
+        self, status: int, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
+    ) -> ControlOutput:
         lost = self._lost[0]
         if status:
             if status == 6 and lost:

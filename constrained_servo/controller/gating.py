@@ -21,12 +21,19 @@ Three tests per control point i, each with its own reason:
 :meth:`MeasurementGate.check` is a pure function of its inputs. :meth:`MeasurementGate.filter`
 keeps, per point, the last accepted features and the motion allowed since, so a point that
 was an outlier for a few cycles is compared with its last good value, not with the outlier.
+
+With a compiled step built with the gate's block (:mod:`constrained_servo.compiled.gate`, at
+most :data:`GATE_IN_C_MAX_POINTS` points), :class:`GateFilter` keeps that state in the step's
+buffer: the step's C call runs the whole-array pre-test of :meth:`MeasurementGate._fast_filter`
+and, when it passes every point, the state update; a cycle it flags runs here
+(:meth:`GateFilter.in_python`) on the same state. The gate's thresholds are copied into the
+step on each cycle decided here (the first of an episode included).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -45,6 +52,10 @@ JointJacobian = ArrayLike | Callable[[], FloatArray | None] | None
 _FAST_RANGE = 1e12
 #: Relative margin of the vectorised epipolar pre-test: it may only flag more than ``check``.
 _EPIPOLAR_MARGIN = 1e-9
+#: Most control points whose gate a compiled step runs in its C call (the gate's per-point C
+#: costs about 0.2 us a point, its numpy a fixed 25 us and 0.04 us a point: measured on the
+#: Panda, C is faster up to m = 100 for both laws, numpy from m = 200 for the closed form).
+GATE_IN_C_MAX_POINTS = 100
 #: Most held cycles whose allowance waits (a callable J_q_prev); beyond, one is added per cycle.
 _MAX_PENDING = 8
 
@@ -475,10 +486,96 @@ class GateFilter:
     def __init__(self, gate: MeasurementGate, m: int, dt: float) -> None:
         self.gate, self.m, self.dt = gate, int(m), float(dt)
         self._n = 4 * self.m
+        self._io: Any = None
+        self.in_c = False
+        """True when the next cycle's gate may run in the compiled step (:meth:`attach`): its
+        state is in the step's buffer and every point passed or was decided in Python."""
+        self._dirty = False
+        self._ready = False
+        self.in_python_now = False
+        """True from :meth:`in_python` until the controller's cycle ends (it clears it)."""
 
     def reset(self) -> None:
         """A new episode: the gate forgets its references."""
         self.gate.reset()
+        self.in_c = self._ready = False
+
+    # -- the gate in the compiled step ---------------------------------------------------
+    def attach(self, io: Any) -> None:
+        """Run the gate's pre-test in a compiled step built with the gate block: ``io`` its
+        :class:`~constrained_servo.compiled.gate.GateIO`. The controller then calls
+        :meth:`passed` after a cycle the compiled pre-test passed, and :meth:`in_python`
+        (after its flagged call, or instead of it) to decide a cycle here. Only a
+        :class:`MeasurementGate` itself (not a subclass, whose tests may differ) is run in C."""
+        if type(self.gate) is not MeasurementGate:
+            raise InvalidInputError(
+                f"only a MeasurementGate runs in the compiled step, got {type(self.gate)!r}"
+            )
+        self._io = io
+        self.in_c = False
+
+    def passed(self) -> None:
+        """The compiled pre-test passed every point: the counters a pass clears, cleared."""
+        if self._dirty:
+            g = self.gate
+            if g._rejected is not None and g._ref_ok is not None:
+                g._rejected.fill(0)
+                g._ref_ok.fill(True)
+            g._all_ok = True
+            self._dirty = False
+
+    def in_python(
+        self,
+        s: ArrayLike,
+        visible: ArrayLike | None,
+        previous_qdot: FloatArray | None,
+        J_q_prev: JointJacobian,
+    ) -> Gated:
+        """:meth:`__call__` on the state the compiled step holds, which is then given back to
+        it (references, allowances, the gate's parameters); ``J_q_prev``: the compiled
+        |J_q| at the last cycle's q, or None at the start of an episode. After the step's
+        call, :meth:`stepped` keeps that call's |J_q| for the next cycle."""
+        io, g = self._io, self.gate
+        self.in_python_now = True
+        ref, allowed = g._ref, g._allowed
+        if self.in_c and ref is not None and allowed is not None and ref.shape == (self._n,):
+            np.copyto(ref, io.reference)
+            np.copyto(allowed, io.allowed)
+        self.in_c = False
+        out = self(s, visible, previous_qdot, J_q_prev)
+        ref, allowed = g._ref, g._allowed
+        if ref is None or allowed is None or ref.shape != (self._n,) or g._pending:
+            return out
+        from ..compiled.gate import gate_parameters  # (only with a compiled step)
+
+        np.copyto(io.reference, ref)
+        np.copyto(io.allowed, allowed)
+        io.parameters[:] = gate_parameters(
+            g._centre,
+            g._reach,
+            g._S,
+            None if g.epipolar_threshold is None else g._epi_k2,
+            g.jump_slack,
+            g.jump_floor,
+            self.dt,
+            ABSURD_PX,
+        )
+        rejected = g._rejected
+        self._dirty = not g._all_ok or rejected is None or bool(rejected.any())
+        self._ready = True
+        return out
+
+    def stepped(self) -> None:
+        """After the step's call on a cycle :meth:`in_python` decided: the gate's state given
+        to the step again (its call may have kept its own pre-test's), that call's |J_q| the
+        next cycle's, and the next cycle's pre-test may run in C."""
+        io, ref, allowed = self._io, self.gate._ref, self.gate._allowed
+        if self._ready and ref is not None and allowed is not None:
+            np.copyto(io.reference, ref)
+            np.copyto(io.allowed, allowed)
+            np.copyto(io.abs_jq_in, io.abs_jq)
+            self.in_c = True
+            self._ready = False
 
     def __call__(
         self,

@@ -78,8 +78,10 @@ def test_sources_are_the_graphs_and_what_they_import():
         assert not any(p.startswith(group) for p in cf), group
     assert "laws/monocular.py" not in cf and "laws/__init__.py" not in cf
     assert "__init__.py" not in cf
+    assert "compiled/gate.py" in cf  # the measurement gate's block of the gated steps
     qp = _rel(package_sources(QP))
     assert {"compiled/qp.py", "compiled/tasks.py", "qp/law.py", "qp/builder.py"} <= qp
+    assert "compiled/gate.py" in qp
     assert not any(p.startswith("studies/") for p in qp)
     assert "compiled/pink_task.py" in _rel(package_sources(PINK))
 
@@ -130,6 +132,16 @@ def test_editing_a_baked_in_source_rebuilds(tree, path, old, new):
     before = source_digest(CLOSED_FORM, root)
     _edit(root, path, old, new)
     assert source_digest(CLOSED_FORM, root) != before
+
+
+def test_editing_the_gate_block_rebuilds_the_steps(tree):
+    root = tree("gate")
+    before = {mods: source_digest(mods, root) for mods in (CLOSED_FORM, LEFT, QP, PINK)}
+    _edit(root, "compiled/gate.py", "JUMP_MARGIN = 1e-9", "JUMP_MARGIN = 1e-8")
+    after = {mods: source_digest(mods, root) for mods in before}
+    assert after[CLOSED_FORM] != before[CLOSED_FORM] and after[LEFT] != before[LEFT]
+    assert after[QP] != before[QP]
+    assert after[PINK] == before[PINK]  # pink's task has no gate
 
 
 def test_qp_key_covers_the_qp_law(tree):
@@ -198,6 +210,37 @@ def test_a_process_without_a_compiler_loads_a_build_of_the_same_sources(monkeypa
     with pytest.raises(BackendNotInstalledError, match="C compiler"):
         build.compile_library("cs_tiny", make, "bbbb-2222")  # other sources: must build
     assert built == [1]
+
+
+@pytest.mark.skipif(build.find_compiler() is None, reason="no C compiler")
+def test_an_entry_point_copies_its_state_and_adds_its_flag(monkeypatch, tmp_path):
+    """Entry.outs, .copies and .flag: a second output, copies after the call (one only when
+    the flag is 0), and FLAGGED added to the return value when the flag is set."""
+    import casadi as ca
+
+    monkeypatch.setenv("CONSTRAINED_SERVO_CACHE", str(tmp_path))
+    x, st = ca.SX.sym("x", 2), ca.SX.sym("st", 2)
+    # out: (x0 + st0, status 0); second output: (flag = x1 > 0, new state st + 1)
+    f = ca.Function(
+        "cs_state", [x, st], [ca.vertcat(x[0] + st[0], 0.0), ca.vertcat(x[1] > 0, st + 1)]
+    )
+
+    def make():
+        # mem: x (0, 1), st (2, 3), out (4, 5), flag and new state (6, 7, 8), last out (9)
+        copies = ((7, 2, 2, 6), (4, 9, 1, -1))
+        return [build.Entry("cs_state_run", f, (0, 2), 4, 5, (6,), copies, 6)], 10, {}
+
+    path, meta = build.compile_library("cs_state", make, "cccc-1111")
+    lib = build.Library(path, meta, ("cs_state_run",))
+    run, mem = lib.functions[0], lib.mem
+    mem[:4] = [1.0, 0.0, 10.0, 20.0]
+    assert run(lib.pointer) == 0 and mem[4] == 11.0 and mem[9] == 11.0
+    assert list(mem[2:4]) == [11.0, 21.0]  # not flagged: the new state kept
+    mem[1] = 1.0
+    assert run(lib.pointer) == build.FLAGGED and mem[4] == 12.0 and mem[9] == 12.0
+    assert list(mem[2:4]) == [11.0, 21.0]  # flagged: the state unchanged
+    mem[1] = 0.0
+    assert run(lib.pointer) == 0 and list(mem[2:4]) == [12.0, 22.0]
 
 
 def test_the_import_scan_finds_every_import_a_full_parse_finds():
