@@ -33,8 +33,12 @@ def goal_rate_cases(setup, accelerate: str = "compiled") -> dict[str, Callable[[
     kin.update(q)
     s = setup.rig.features(kin.points_world(setup.points_tool))
     s += np.random.default_rng(0).normal(0, 0.05, s.size)
-    # the goal's image velocity of a target moving at 30 mm/s about 1 m from the cameras
-    rate = np.random.default_rng(1).normal(0.0, 17.0, s.size)
+    # the goal's image velocity of a target moving at 30 mm/s (a rigid motion: the rate keeps
+    # the epipolar constraint, as a tracked target's does; a random rate would not)
+    goal_points = setup.rig.triangulate(s_goal)
+    v = 0.03 * np.array([0.6, 0.0, 0.8])  # [m/s]
+    dt = 1e-4
+    rate = (setup.rig.features(goal_points + v * dt) - s_goal) / dt
     cases: dict[str, Callable[[], None]] = {}
     for law in LAWS:
         qp = {"backend": "daqp"} if law == "qp" else None

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
 from .._types import FloatArray
-from ..exceptions import InvalidInputError, ShapeError
+from ..exceptions import InvalidInputError, NonFiniteError, ShapeError
 from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import AdaptiveGain, Law
@@ -26,7 +26,7 @@ from ..robot.joint_mapping import strictly_limited
 from ..robot.kinematics import KinematicState
 from .config import JACOBIAN_MODES, ControllerConfig, LawConfig
 from .fallback import RawInputs
-from .feedforward import feedforward_goal, with_true_error
+from .feedforward import check_rate, feedforward_goal, with_true_error
 from .gating import GATE_IN_C_MAX_POINTS, GateFilter, MeasurementGate
 from .jacobians import ImageJacobian
 from .law_steps import ACCELERATIONS, ClosedFormScrew, LawStep, make_law_step
@@ -323,10 +323,26 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
-        if s_goal_rate is not None:  # feed-forward: the law sees s* + rate / g
-            shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
-            ahead = self.compute(q, s, shifted, visible, features_stamp=features_stamp, now=now)
-            return with_true_error(ahead, s, shift, visible)
+        if s_goal_rate is None:
+            return self._compute(q, s, s_goal, visible, features_stamp, now)
+        # feed-forward: the law sees s* + rate / g, the output s - s*
+        shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
+        try:
+            out = self._compute(q, s, shifted, visible, features_stamp, now)
+        except NonFiniteError:
+            check_rate(self, s_goal_rate)  # a bad rate is named as such
+            raise
+        return with_true_error(out, s, shift, visible)
+
+    def _compute(
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: ArrayLike | None,
+        features_stamp: float | None,
+        now: float | None,
+    ) -> ControlOutput:
         if self.max_feature_age is not None and features_stamp is not None:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too

@@ -24,6 +24,7 @@ report a stall.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,20 +32,20 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import fast_vector
 from .._types import FloatArray
-from ..laws.output import ControlOutput
+from ..laws.output import ControlOutput, ControlStatus
 
 if TYPE_CHECKING:
     from .controller import StereoServoController
 
 
 def _lost(s: FloatArray, visible: ArrayLike | None, m: int) -> NDArray[np.bool_]:
-    """(4m,) entries of lost points (a NaN coordinate, or False in ``visible``)."""
+    """(m,) points lost (a NaN coordinate, or False in ``visible``)."""
     lost = np.isnan(s).reshape(m, 4).any(axis=1)
     if visible is not None:
         vis = np.asarray(visible)
         if vis.shape == (m,):
             lost = lost | ~vis.astype(bool)
-    return np.repeat(lost, 4)
+    return np.asarray(lost, dtype=bool)
 
 
 def feedforward_goal(
@@ -67,17 +68,44 @@ def feedforward_goal(
         ShapeError, NonFiniteError: a wrong length, or a non-finite rate.
     """
     n = 4 * controller.m
+    schedule = controller.gain_schedule
+    if (
+        schedule is None
+        and type(s_goal) is np.ndarray
+        and type(s_goal_rate) is np.ndarray
+        and s_goal.shape == s_goal_rate.shape == (n,)
+    ):  # the control loop's path: the law checks the shifted goal (NaN and inf in the rate
+        # propagate into it) and the controller names the rate (see :func:`check_rate`)
+        shift = s_goal_rate * (1.0 / controller.gain)
+        return s_goal + shift, shift
     goal = fast_vector(s_goal, n, "s_goal")
     rate = fast_vector(s_goal_rate, n, "s_goal_rate [px/s]")
     g = controller.gain
-    schedule = controller.gain_schedule
-    if schedule is not None:
-        sv = np.asarray(s, dtype=float)
-        if sv.shape == goal.shape:
-            e = np.where(_lost(sv, visible, controller.m), 0.0, sv - goal)
-            g = schedule(float(np.linalg.norm(e)))
+    sv = np.asarray(s, dtype=float)
+    if schedule is not None and sv.shape == goal.shape:
+        e = sv - goal
+        e[np.repeat(_lost(sv, visible, controller.m), 4)] = 0.0
+        g = schedule(float(np.linalg.norm(e)))
     shift = rate / g
     return goal + shift, shift
+
+
+def check_rate(controller: StereoServoController, s_goal_rate: ArrayLike) -> None:
+    """Raise if ``s_goal_rate`` is not a finite (4m,) vector [px/s] (called when the law refused
+    the shifted goal, to name the rate rather than the goal).
+
+    Raises:
+        ShapeError, NonFiniteError: a wrong length, or a non-finite rate.
+    """
+    fast_vector(s_goal_rate, 4 * controller.m, "s_goal_rate [px/s]")
+
+
+_ERROR = ControlOutput._fields.index("error")
+
+
+def _with_error(out: ControlOutput, error: FloatArray) -> ControlOutput:
+    """``out`` with another ``error`` (``NamedTuple._replace`` costs a microsecond a cycle)."""
+    return tuple.__new__(ControlOutput, (*out[:_ERROR], error, *out[_ERROR + 1 :]))
 
 
 def with_true_error(
@@ -85,14 +113,18 @@ def with_true_error(
 ) -> ControlOutput:
     """``out`` with ``error`` = s - s* (the law reported s - s* - shift), zero for lost points
     and for a cycle that reports no error (a stop)."""
+    if out.status == ControlStatus.OK:  # every point used, an error reported
+        return _with_error(out, out.error + shift)
     if not out.error.any():
         return out
-    sv = np.asarray(s, dtype=float)
-    m = out.error.size // 4
-    lost = _lost(sv, visible, m) if sv.shape == out.error.shape else np.zeros(out.error.size, bool)
+    error = out.error + shift
     dropped = out.info.dropped if out.info is not None else None
+    sv = s if type(s) is np.ndarray else np.asarray(s, dtype=float)
+    if visible is None and not dropped and math.isfinite(np.add.reduce(sv)):
+        return out._replace(error=error)  # every point measured: nothing to zero
+    m = error.size // 4
+    lost = _lost(sv, visible, m) if sv.shape == error.shape else np.zeros(m, bool)
     if dropped:  # lost or cut by the gate: they weigh zero
-        lost = lost.copy()
-        lost.reshape(m, 4)[dropped] = True
-    error = np.where(lost, 0.0, out.error + shift)
+        lost[dropped] = True
+    error.reshape(m, 4)[lost] = 0.0
     return out._replace(error=error)

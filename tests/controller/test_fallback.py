@@ -27,9 +27,13 @@ def _features(setup, q):
 def test_the_controller_holds_no_retry():
     source = inspect.getsource(controller_module)
     assert "CompiledSolveFailed" not in source and "compute_with" not in source
-    body = inspect.getsource(controller_module.StereoServoController.compute)
+    cls = controller_module.StereoServoController
+    body = inspect.getsource(cls.compute)
     code = body[body.index('"""', body.index('"""') + 3) + 3 :]  # after the docstring
-    assert code.count("self._step.step(") == 1 and len(code.strip().splitlines()) <= 20
+    inner = inspect.getsource(cls._compute)  # compute's one path (after the feed-forward)
+    assert "self._compute(" in code and "self._step.step(" not in code
+    assert inner.count("self._step.step(") == 1
+    assert len(code.strip().splitlines()) <= 20 and len(inner.strip().splitlines()) <= 30
 
 
 class _FailingCompiled:

@@ -88,15 +88,21 @@ def test_adaptive_gain_uses_the_gain_at_the_true_error(panda) -> None:  # type: 
     np.testing.assert_allclose(ff.qdot, shifted.qdot, atol=1e-10)
 
 
-def test_a_non_finite_rate_is_refused(panda) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("law", ("stereo", "constrained", "qp"))
+@pytest.mark.parametrize("accelerate", ("numpy", "compiled"))
+@pytest.mark.parametrize("bad", (np.nan, np.inf, -np.inf))
+def test_a_non_finite_rate_is_refused(panda, law, accelerate, bad) -> None:  # type: ignore[no-untyped-def]
     from constrained_servo.exceptions import InvalidInputError
 
     q, s, s_goal, rate = _inputs(panda)
-    rate[3] = np.nan
+    rate[3] = bad
+    qp = {"backend": "daqp"} if law == "qp" else None
+    c = make_controller(panda, law, accelerate=accelerate, qp=qp)
     with pytest.raises(InvalidInputError, match="s_goal_rate"):
-        make_controller(panda, "stereo").compute(q, s, s_goal, s_goal_rate=rate)
+        c.compute(q, s, s_goal, s_goal_rate=rate)
     with pytest.raises(InvalidInputError, match="s_goal_rate"):
-        make_controller(panda, "stereo").compute(q, s, s_goal, s_goal_rate=rate[:-1])
+        c.compute(q, s, s_goal, s_goal_rate=rate[:-1])
+    assert c.previous_qdot is None or np.all(np.isfinite(c.previous_qdot))
 
 
 @pytest.mark.parametrize("law", ("constrained", "qp"))
