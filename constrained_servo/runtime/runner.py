@@ -517,8 +517,7 @@ class ServoRunner:
         goal = None if feats is None else feats.goal
         goal_time = math.nan
         if goal is not None and feats is not None:  # the time the cycle took s* at
-            fresh = self.policy.predict and now - feats.stamp <= self.max_feature_age
-            goal_time = now if fresh else feats.stamp
+            goal_time = self.cycle.prediction_time(feats, now)
         try:
             self.recorder.cycle(
                 CycleRecord(

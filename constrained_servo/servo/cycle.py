@@ -401,7 +401,8 @@ class ServoCycle:
             out = self.stop(q, now, ControlStatus.STOPPED_TARGET_LOST, lost)
         else:
             s = feats.s
-            predicted = self.policy.predict and now - feats.stamp <= self.max_feature_age
+            at = self.prediction_time(feats, now)
+            predicted = at == now
             if predicted:
                 motion = self._motion.since(feats.stamp, now)  # else not obeyed: no need
                 if motion is not None:
@@ -409,7 +410,7 @@ class ServoCycle:
             mask = None if feats.valid.all() else feats.valid
             goal, rate = self.s_goal, None
             if feats.goal is not None:  # s* of the same frame, predicted as s is
-                goal, rate = feats.goal.at(now if predicted else feats.stamp)
+                goal, rate = feats.goal.at(at)
                 if not feats.goal.feedforward:
                     rate = None
             if not math.isfinite(np.add.reduce(goal)) or (
@@ -451,6 +452,13 @@ class ServoCycle:
             )
         out = self.controller.compute(q, self._nan, self.s_goal, features_stamp=-math.inf, now=now)
         return out._replace(status=status, info=CycleInfo(stop_reason=reason))
+
+    def prediction_time(self, feats: Features, now: float) -> float:
+        """The time [s] a command at ``now`` predicts the features (and a target's goal) to:
+        ``now`` when prediction is on and the features are within the age limit, else their
+        capture time (they are used as they are)."""
+        fresh = self.policy.predict and now - feats.stamp <= self.max_feature_age
+        return now if fresh else feats.stamp
 
     def _target_lost(self, feats: Features, now: float) -> str | None:
         """Why the target's goal cannot be used at ``now`` [s], or None. Features too old to
