@@ -75,7 +75,8 @@ KINDS: dict[str, tuple[str, str, tuple[float, ...]]] = {
 GOALS = ("taught", "modelled")
 #: Kinds whose error shrinks as the level grows (more correspondences, a better F).
 SHRINKING = ("fundamental",)
-#: Half-width of the taught-goal check's band around the exact rig's ratio [fraction].
+#: Half-width of the taught-goal check's band around 1, the ratio of a condition's mono / stereo
+#: to the exact rig's on the same positions [fraction].
 TAUGHT_CHECK_FRACTION = 0.10
 #: Default margin of "constrained = stacked" and of "they differ" [m].
 MARGIN_M = 1e-4
@@ -440,7 +441,26 @@ def _errs(group: list[CalibrationOutcome], law: str) -> FloatArray:
     return np.array([r.error_3d_m.get(law, np.nan) for r in group])
 
 
-def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
+def _ratio_to_exact(
+    left: FloatArray,
+    right: FloatArray,
+    stereo: FloatArray,
+    left0: FloatArray,
+    right0: FloatArray,
+    stereo0: FloatArray,
+    axis: int = -1,
+) -> Any:
+    """Mono / stereo of a condition over the exact rig's, on the same positions."""
+    return st.mono_ratio(left, right, stereo, axis=axis) / st.mono_ratio(
+        left0, right0, stereo0, axis=axis
+    )
+
+
+def _condition(
+    group: list[CalibrationOutcome],
+    seed: int,
+    exact: list[CalibrationOutcome] | None = None,
+) -> dict[str, Any]:
     d: dict[str, Any] = {"laws": {}}
     for j, law in enumerate(LAWS):
         d["laws"][law] = st.describe(_errs(group, law), seed + j, prefix="error_3d_m_")
@@ -454,6 +474,14 @@ def _condition(group: list[CalibrationOutcome], seed: int) -> dict[str, Any]:
         "ratio_mono_over_stereo",
         st.bootstrap_ci([left, right, stereo], st.mono_ratio, seed + 7, paired=True),
     )
+    if exact is not None:  # paired by position: a change of the ratio, not two samples
+        by_position = {r.position: r for r in exact}
+        pairs = [r for r in group if r.position in by_position]
+        base = [by_position[r.position] for r in pairs]
+        errs = [_errs(g, k) for g in (pairs, base) for k in ("left", "right", "stereo")]
+        st.with_ci(
+            d, "ratio_to_exact", st.bootstrap_ci(errs, _ratio_to_exact, seed + 11, paired=True)
+        )
     diff = np.abs(_errs(group, "constrained") - stereo)
     st.with_ci(d, "constrained_minus_stacked_abs_m", st.mean_ci(diff, seed + 8))
     st.with_ci(d, "gj_ratio", st.mean_ci([r.gj_ratio for r in group], seed + 9))
@@ -471,7 +499,8 @@ def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
     pipe = [r for r in results if isinstance(r, cp.PipelineOutcome)]
     basin = [r for r in results if isinstance(r, cp.BasinCalOutcome)]
     results = [r for r in results if isinstance(r, CalibrationOutcome)]
-    exact = _condition(_group(results, "exact", 0.0, "taught"), ctx.seed)
+    exact_group = _group(results, "exact", 0.0, "taught")
+    exact = _condition(exact_group, ctx.seed)
     kinds: dict[str, Any] = {}
     for ki, (kind, levels) in enumerate(_levels(ctx).items()):
         kinds[kind] = {"label": KINDS[kind][0], "unit": KINDS[kind][1], "goals": {}}
@@ -480,7 +509,9 @@ def summarize(ctx: Context, results: list[Any]) -> dict[str, Any]:
                 continue
             pts = []
             for li, lv in enumerate(levels):
-                c = _condition(_group(results, kind, lv, goal), ctx.seed + 100 * ki + 11 * li)
+                c = _condition(
+                    _group(results, kind, lv, goal), ctx.seed + 100 * ki + 11 * li, exact_group
+                )
                 c["level"] = lv
                 pts.append(c)
             kinds[kind]["goals"][goal] = pts
@@ -909,14 +940,24 @@ def claims(s: dict[str, Any]) -> list[Claim]:
                 out.append((f"{kind} {p['level']:g} {k['unit']}", p))
         return out
 
-    r0 = ex["ratio_mono_over_stereo"]
-    band = vd.relative_band(r0, TAUGHT_CHECK_FRACTION)
+    band = vd.relative_band(1.0, TAUGHT_CHECK_FRACTION)
+
+    def to_exact(p: dict[str, Any]) -> st.Interval:
+        if "ratio_to_exact" not in p:  # a summary from before the paired check
+            return st.Interval(float("nan"), float("nan"), float("nan"))
+        return st.Interval(p["ratio_to_exact"], *p["ratio_to_exact_ci95"])
+
     taught = vd.combine(
         [
             (
                 name,
                 vd.check_verdict(
-                    ratio(p), r0, band, "the exact rig's ratio", n=p.get("n"), digits=3
+                    to_exact(p),
+                    1.0,
+                    band,
+                    "mono / stereo over the exact rig's, paired by position",
+                    n=p.get("n"),
+                    digits=3,
                 ),
             )
             for name, p in worst("taught")

@@ -95,9 +95,11 @@ def test_output_folder_that_is_a_file_is_refused(tmp_path):
         run_study("calibration", ["--quick", "--out", str(f)])
 
 
-def _cond(level, ratio, ci, diff=0.0, diff_ci=(0.0, 0.0), gj=0.0):
+def _cond(level, ratio, ci, diff=0.0, diff_ci=(0.0, 0.0), gj=0.0, to_exact=(1.0, 0.99, 1.01)):
     return {
         "level": level,
+        "ratio_to_exact": to_exact[0],
+        "ratio_to_exact_ci95": list(to_exact[1:]),
         "ratio_mono_over_stereo": ratio,
         "ratio_mono_over_stereo_ci95": ci,
         "constrained_minus_stacked_abs_m": diff,
@@ -143,9 +145,13 @@ def test_taught_goal_claim_is_a_check_not_a_finding():
 
     same = [_cond(8.0, 2.2, [2.1, 2.3])]
     c = claims(_crafted(same))[0]
-    assert c.verdict == "check" and "predicted 2.2" in c.evidence and c.n == 40
-    moved = [_cond(8.0, 4.0, [3.8, 4.2])]
+    assert c.verdict == "check" and "predicted 1 " in c.evidence and c.n == 40
+    moved = [_cond(8.0, 4.0, [3.8, 4.2], to_exact=(1.8, 1.7, 1.9))]
     assert claims(_crafted(moved))[0].verdict == "check failed"
+    # the ratio's own sampling spread (n = 40) is wider than the band, but it is the same
+    # positions as the exact rig's: the paired ratio decides (the unpaired rule failed this)
+    wide = [_cond(8.0, 2.04, [1.71, 2.44], to_exact=(1.004, 0.998, 1.01))]
+    assert claims(_crafted(wide))[0].verdict == "check"
 
 
 def test_modelled_goal_claim_checks_the_direction_of_every_condition():
