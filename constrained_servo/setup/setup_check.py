@@ -15,15 +15,20 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import pinocchio as pin
 
 from .._types import FloatArray
 from ..exceptions import VisibilityError
+from ..geometry.camera import Camera
 from ..geometry.stereo import camera_rows
 from ..robot.kinematics import KinematicState
 from ..robot.setup import RobotSetup
+
+if TYPE_CHECKING:
+    from ..runtime.interfaces import World
 
 #: A control point closer than this to an image border [px] is a problem: a small motion,
 #: or the tracker's crop, loses it.
@@ -140,7 +145,7 @@ def _condition(J: FloatArray) -> float:
     return float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
 
 
-def _tag_sizes(setup: RobotSetup, cam: Any, world_T_tool: Any) -> tuple[float, ...]:
+def _tag_sizes(setup: RobotSetup, cam: Camera, world_T_tool: pin.SE3) -> tuple[float, ...]:
     from ..world.plate import tag_corners
 
     R, t = world_T_tool.rotation, world_T_tool.translation
@@ -151,7 +156,7 @@ def _tag_sizes(setup: RobotSetup, cam: Any, world_T_tool: Any) -> tuple[float, .
     return tuple(sizes)
 
 
-def _border_margin(cam: Any, points: FloatArray) -> float:
+def _border_margin(cam: Camera, points: FloatArray) -> float:
     proj = cam.project(points, check=False)
     if np.any(proj.depths <= 1e-9):
         return float("-inf")
@@ -163,7 +168,7 @@ def _border_margin(cam: Any, points: FloatArray) -> float:
 
 def render_views(
     setup: RobotSetup,
-    world: Any,
+    world: World,
     configurations: dict[str, FloatArray],
     out: Path | None = None,
     detector: str | None = "opencv",
@@ -255,7 +260,7 @@ def check_setup(
     out: Path | None = None,
     q_start: FloatArray | None = None,
     q_goal: FloatArray | None = None,
-    world: Any = None,
+    world: World | None = None,
     detector: str = "opencv",
 ) -> SetupReport:
     """Check that a run can work with ``setup``: views, conditioning, joint margins.
@@ -276,16 +281,18 @@ def check_setup(
         "start": setup.q_start if q_start is None else np.asarray(q_start, float),
         "goal": setup.q_goal if q_goal is None else np.asarray(q_goal, float),
     }
-    own = world is None
-    if own:
+    if world is None:
         from ..world import MujocoWorld
 
-        world = MujocoWorld(setup)
-    try:
+        own = MujocoWorld(setup)
+        try:
+            views = render_views(setup, own, configs, out, detector)
+            rig = own.rig
+        finally:
+            own.close()
+    else:
         views = render_views(setup, world, configs, out, detector)
-    finally:
-        if own:
-            world.close()
+        rig = world.rig
     problems = view_problems(views)
     checks = []
     kin = KinematicState(setup.model, setup.tool_frame)
@@ -294,7 +301,7 @@ def check_setup(
     names = setup.joint_names
     for name, q in configs.items():
         kin.update(q)
-        J = kin.image_jacobian(world.rig, setup.points_tool).jacobian
+        J = kin.image_jacobian(rig, setup.points_tool).jacobian
         cond = {
             "stereo": _condition(J),
             "left": _condition(J[camera_rows("left", m)]),
@@ -320,7 +327,7 @@ def check_setup(
 
 def goal_views_error(
     setup: RobotSetup,
-    world: Any,
+    world: World,
     q_goal: FloatArray,
     error: Exception | None = None,
     detector: str | None = "opencv",
