@@ -474,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     for priority in [None] + ([args.priority] if args.priority else []):
         which = "normal" if priority is None else f"SCHED_FIFO {priority}"
         empty = empty_loop(args.seconds, args.rate, args.spin, priority)
-        run = runtime_loop(
+        loop = functools.partial(
+            runtime_loop,
             args.seconds,
             args.rate,
             args.camera_rate,
@@ -484,20 +485,11 @@ def main(argv: list[str] | None = None) -> int:
             args.sim_nice,
             args.render_threads,
         )
+        run = loop()
         columns += [(f"empty loop ({which})", empty), (f"runtime ({which})", run)]
         verdicts.append((which, targets(empty, run, args.rate)))
         if args.live and priority is None:
-            with_live = runtime_loop(
-                args.seconds,
-                args.rate,
-                args.camera_rate,
-                args.spin,
-                args.gain,
-                priority,
-                args.sim_nice,
-                args.render_threads,
-                live=True,
-            )
+            with_live = loop(live=True)
             columns.append((f"runtime + --live ({which})", with_live))
             extra = with_live["summary"].extra
             print(
@@ -506,17 +498,7 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         if args.log and priority is None:
-            with_log = runtime_loop(
-                args.seconds,
-                args.rate,
-                args.camera_rate,
-                args.spin,
-                args.gain,
-                priority,
-                args.sim_nice,
-                args.render_threads,
-                log=True,
-            )
+            with_log = loop(log=True)
             columns.append((f"runtime + --log ({which})", with_log))
             extra = with_log["summary"].extra
             print(
