@@ -415,11 +415,10 @@ def claims(s: dict[str, Any]) -> list[Claim]:
         ),
         Claim.ruled(
             "... and the ratios of the variances (5.2.3)",
-            vd.combine(
-                _of_kind(real, "variance") + [("var right / left", real["var right / left"])]
-            ),
+            vd.combine(_of_kind(real, "variance")),
             fit,
             section="5.2.3",
+            paper=paper("variance"),
             figure="predictions.png",
         ),
         Claim.ruled(

@@ -4,28 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from target_files import PART
 
 from constrained_servo import load_robot
 from constrained_servo.cli.main import main as cli_main
 from constrained_servo.exceptions import RobotConfigError
 from constrained_servo.geometry.perturb import RigError, apply_rig_error
 from constrained_servo.robot.taught import load_taught_goal, rig_digest, write_taught_goal
-
-PART = """[target]
-family = "tag36h11"
-ids = [10, 11, 12, 13, 14, 15]
-size = 0.045
-tags = [
-  [-0.09, 0.07, 0.0, 0.0, 0.0, 0.0],
-  [0.0, 0.07, 0.0, 0.0, 0.0, 0.0],
-  [0.09, 0.07, 0.0, 0.0, 0.0, 0.0],
-  [-0.09, -0.07, 0.0, 0.0, 0.0, 0.0],
-  [0.0, -0.07, 0.0, 0.0, 0.0, 0.0],
-  [0.09, -0.07, 0.0, 0.0, 0.0, 0.0],
-]
-pose = [0.575, -0.275, 0.35, 0.0, 0.0, 0.4]
-taught = "goal.toml"
-"""
 
 
 @pytest.fixture()
