@@ -8,7 +8,9 @@ the numpy closed-form constrained law, the compiled one and the compiled QP law 
 joint position and velocity limits) for each m, the compiled ones also with the measurement
 gate on (``gate=True``, the default of the image loops and of ``serve``); then, at the first
 m, the QP law with a posture task (weighted and strict priority) and with visibility rows,
-numpy and compiled; and a replayed servo run (q and the features change every cycle, a
+numpy and compiled; the compiled constrained and QP laws with the goal's rate fed forward
+(``s_goal_rate``, a target moving at 30 mm/s; the ratio to the step without it is printed);
+and a replayed servo run (q and the features change every cycle, a
 camera at a third of the loop rate holds each frame for two cycles), gate off and on.
 Each round times every case once, ``--steps`` calls each, so that a load change on the
 machine hits all cases alike. Prints a Markdown table of the median and p99 [us], and
@@ -69,10 +71,25 @@ QP_VARIANTS = (
 )
 
 
+def goal_rate(setup, s_goal: np.ndarray, speed: float = 0.03) -> np.ndarray:
+    """The image velocity [px/s] of the goal of a target moving at ``speed`` [m/s] (a rigid
+    motion: the rate keeps the epipolar constraint, as a tracked target's does)."""
+    points = setup.rig.triangulate(s_goal)
+    v, dt = speed * np.array([0.6, 0.0, 0.8]), 1e-4
+    return (setup.rig.features(points + v * dt) - s_goal) / dt
+
+
 def controller_case(
-    setup, m: int, law: str, accelerate: str, qp: dict | None = None, gate: bool = False
+    setup,
+    m: int,
+    law: str,
+    accelerate: str,
+    qp: dict | None = None,
+    gate: bool = False,
+    rate: bool = False,
 ):
-    """A closure running one ``controller.compute`` with m points, and its implementation."""
+    """A closure running one ``controller.compute`` with m points (``rate``: with the goal's
+    rate fed forward, ``s_goal_rate``), and its implementation."""
     setup = dataclasses.replace(setup, points_tool=grid_points(m))
     if law == "qp":
         qp = {"backend": "daqp", **(qp or {})}
@@ -84,9 +101,10 @@ def controller_case(
     kin.update(q)
     s = setup.rig.features(kin.points_world(setup.points_tool))
     s += np.random.default_rng(0).normal(0, 0.05, s.size)
+    s_goal_rate = goal_rate(setup, s_goal) if rate else None
 
     def step() -> None:
-        c.compute(q, s, s_goal, now=0.0)
+        c.compute(q, s, s_goal, now=0.0, s_goal_rate=s_goal_rate)
 
     return step, c.implementation
 
@@ -151,6 +169,9 @@ def robot_cases(setup, points: list[int]) -> dict:
             fn, impl = controller_case(setup, m, law, acc, gate=gate)
             cases[(f"{r}: {law}, {impl}{', gate on' if gate else ''}", m)] = fn
     m0 = points[0]
+    for law in ("constrained", "qp"):  # issue 25: the goal's rate fed forward in the C call
+        fn, impl = controller_case(setup, m0, law, "compiled", rate=True)
+        cases[(f"{r}: {law}, {impl}, with s_goal_rate", m0)] = fn
     for name, opts in QP_VARIANTS:
         for acc in ("numpy", "compiled"):
             fn, impl = controller_case(setup, m0, "qp", acc, opts)
@@ -205,6 +226,11 @@ def main(argv: list[str] | None = None) -> None:
         print("\nGate on / gate off (median; issue 24: at most 1.2):\n")
         for (name, m), r in ratios.items():
             print(f"- {name}, m = {m}: {r:.2f}")
+    ratios = rate_ratios(medians)
+    if ratios:
+        print("\nWith s_goal_rate / without (median; issue 25: about 1.1):\n")
+        for (name, m), r in ratios.items():
+            print(f"- {name}, m = {m}: {r:.2f}")
 
 
 def gate_ratios(medians: dict) -> dict:
@@ -214,6 +240,18 @@ def gate_ratios(medians: dict) -> dict:
         if name.endswith(", gate on"):
             base = name[: -len(", gate on")]
             off = medians.get((base, m), medians.get((f"{base}, gate off", m)))
+            if off:
+                out[base, m] = med / off
+    return out
+
+
+def rate_ratios(medians: dict) -> dict:
+    """Each with-rate case's median over its twin's without the rate, keyed (name, m)."""
+    out = {}
+    for (name, m), med in medians.items():
+        if name.endswith(", with s_goal_rate"):
+            base = name[: -len(", with s_goal_rate")]
+            off = medians.get((base, m))
             if off:
                 out[base, m] = med / off
     return out

@@ -9,7 +9,10 @@ CasADi graph and compiles it once:
   the image Jacobian rows and the point's share of the 7x7 normal matrix
   :math:`[J \mid e]^\top W [J \mid e]`, the law's own
   (:meth:`~constrained_servo.laws.base.ClosedFormLaw.point_share`, in the law's module);
-  a lost point (``visible[i]`` false or a NaN in its features) weighs zero;
+  a lost point (``visible[i]`` false or a NaN in its features) weighs zero; the goal's
+  rate (an input, zero when none) is fed forward there: the law sees
+  :math:`s^*_i + \dot s^*_i / g`, the error output stays :math:`s_i - s^*_i`
+  (:mod:`constrained_servo.controller.feedforward`);
 - the solve (Cholesky with the Hadamard-ratio rank test), the damped joint
   mapping with the posture term, the joint-limit clipping (the QP law's step, built on
   the same per-point loop, is in :mod:`constrained_servo.compiled.qp`);
@@ -78,8 +81,8 @@ class StepLayout(NamedTuple):
 
     @property
     def n_x(self) -> int:
-        """q (nq), s (4m), s* (4m), visible (m)."""
-        return self.nq + 9 * self.m
+        """q (nq), s (4m), s* (4m), visible (m), the goal's rate (4m)."""
+        return self.nq + 13 * self.m
 
     @property
     def n_p(self) -> int:
@@ -107,10 +110,15 @@ def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Fun
 
     The share is the law's own (:meth:`~constrained_servo.laws.base.ClosedFormLaw.point_share`).
 
-    Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig.
-    Flags: goal not finite, s infinite, behind a camera (measured points), vanishing
-    gradient, lost. With ``stacked``, the share of the unweighted J^T J follows (36), for
-    the rank test of the visible points.
+    Inputs: R (3x3), o (3), point in the tool frame (3), s_i (4), s*_i (4), visible (1), rig,
+    then (after the rows' inputs, below) the goal's rate (4) [px/s] and the inverse gain
+    1/g [s]. The law sees the shifted goal :math:`s^*_i + \dot s^*_i / g` (the
+    feed-forward, :mod:`constrained_servo.controller.feedforward`): its error
+    :math:`e_{ff} = s_i - s^*_i - \dot s^*_i / g`; the error output is the true
+    :math:`s_i - s^*_i` (zero for a lost point, whose features are taken as the shifted goal).
+    Flags: goal (or, shifted, its rate) not finite, s infinite, behind a camera (measured
+    points), vanishing gradient, lost. With ``stacked``, the share of the unweighted
+    J^T J follows (36), for the rank test of the visible points.
 
     With ``rows = n`` (the QP's visibility rows or image-centre task), two more inputs, the
     tool Jacobian (6 x n) and the visibility block (upper bounds (4), lower bound, recovery,
@@ -123,6 +131,7 @@ def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Fun
     R, o = ca.SX.sym("R", 3, 3), ca.SX.sym("o", 3)
     pt, s, sg, vis = ca.SX.sym("pt", 3), ca.SX.sym("s", 4), ca.SX.sym("sg", 4), ca.SX.sym("vis")
     rig = ca.SX.sym("rig", RIG_SIZE)
+    rate, inv_gain = ca.SX.sym("rate", 4), ca.SX.sym("inv_gain")
     rs = rig_symbols(rig)
     B, b0 = rs.B, rs.b0
     # NaN features mark a lost point (as the controller's mask); inf is an error.
@@ -135,8 +144,9 @@ def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Fun
         )
         bad_s = ca.logic_or(bad_s, ca.fabs(s[k]) == ca.inf)
     lost = ca.logic_or(vis == 0, has_nan)
-    bad_goal = ca.logic_not(finite(sg))
-    s_safe = ca.if_else(lost, sg, s)
+    sg_ff = sg + rate * inv_gain  # the goal the law sees (a zero rate: sg itself)
+    bad_goal = ca.logic_not(finite(sg_ff))
+    s_safe = ca.if_else(lost, sg_ff, s)
     r = R @ pt
     pw = r + o
     seen = project_point(rs, pw)
@@ -144,9 +154,10 @@ def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Fun
     for Z in seen.depths:
         min_z = ca.fmin(min_z, Z)
     J = ca.vertcat(*[ca.horzcat(a.T, ca.cross(r, a).T) for a in seen.rates])
-    e = s_safe - sg
+    e = s_safe - sg_ff
     A, b, ee, bad_grad = get_law(law).point_share(J, e, s_safe, B, b0)
     keep = ca.logic_not(lost)
+    e_true = ca.if_else(keep, s_safe - sg, ca.SX.zeros(4))
     share: Sym = ca.vertcat(ca.vec(A), b, ee)
     if stacked:
         share = ca.vertcat(share, ca.vec(J.T @ J))
@@ -160,7 +171,9 @@ def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Fun
         + (f"_rows{rows}" if rows else "")
     )
     if not rows:
-        return ca.Function(name, [R, o, pt, s, sg, vis, rig], [normal, flags, e])
+        return ca.Function(
+            name, [R, o, pt, s, sg, vis, rig, rate, inv_gain], [normal, flags, e_true]
+        )
     Jt, vpar = ca.SX.sym("Jt", 6, rows), ca.SX.sym("vpar", 7)
     high, low, recovery, dt = vpar[:4], vpar[4], vpar[5], vpar[6]
     jq = ca.if_else(keep, ca.vec((J @ Jt).T), ca.SX.zeros(4 * rows, 1))
@@ -171,11 +184,11 @@ def point_function(law: LawLike, stacked: bool = False, rows: int = 0) -> ca.Fun
     bad_rows = ca.logic_not(ca.logic_and(finite(jq), finite(ca.vertcat(h_up, h_lo))))
     return ca.Function(
         name,
-        [R, o, pt, s, sg, vis, rig, Jt, vpar],
+        [R, o, pt, s, sg, vis, rig, Jt, vpar, rate, inv_gain],
         [
             normal,
             flags,
-            e,
+            e_true,
             jq,
             jq,
             s_safe,
@@ -230,21 +243,25 @@ def per_point(
     Jt: Sym | None = None,
     vpar: Sym | None = None,
     gate: tuple[Sym, Sym, Sym] | None = None,
+    gain: Sym = 1.0,
 ) -> PointSums:
     """Sum over the points (a C loop) of the normal matrix shares; flags summed; e stacked.
 
-    With ``Jt`` and ``vpar`` (see :func:`point_function`), the image rows too. With
-    ``gate`` = (q, tool Jacobian, the gate's input region), the measurement gate's
-    per-point block in the same loop (:mod:`constrained_servo.compiled.gate`).
+    ``x`` reads s, s*, visible and the goal's rate (4m) [px/s], fed forward with the fixed
+    ``gain`` [1/s] (the law sees s* + rate / gain; see :func:`point_function`). With ``Jt``
+    and ``vpar`` (see :func:`point_function`), the image rows too. With ``gate`` = (q, tool
+    Jacobian, the gate's input region), the measurement gate's per-point block in the same
+    loop (:mod:`constrained_servo.compiled.gate`).
     """
     rows = 0 if Jt is None else int(Jt.shape[1])
     f = point_function(law, stacked, rows)
     s = ca.reshape(x.take(4 * m), 4, m)
     sg = ca.reshape(x.take(4 * m), 4, m)
     vis = ca.reshape(x.take(m), 1, m)
+    rate = ca.reshape(x.take(4 * m), 4, m)
     pts = ca.reshape(p_points, 3, m)
-    args = [R, o, pts, s, sg, vis, rig] + ([Jt, vpar] if rows else [])
-    fixed = [0, 1, 6] + ([7, 8] if rows else [])
+    args = [R, o, pts, s, sg, vis, rig] + ([Jt, vpar] if rows else []) + [rate, 1.0 / gain]
+    fixed = [0, 1, 6] + ([7, 8] if rows else []) + [len(args) - 1]
     reduced = [0, 1] + ([4, 5, 10] if rows else [])
     n_law = f.n_out()
     if gate is not None:  # the gate's per-point inputs and outputs after the law's
@@ -379,9 +396,11 @@ def build_step(
     R, o, Jt = fk(q)
     n = layout.n
     g = ca.MX.sym("g", GateLayout(m, n).n_in) if gated else None
-    sums = per_point(law, m, R, o, xr, points, rig, gate=None if g is None else (q, Jt, g))
+    par = pr.take(6 + 4 * layout.n)  # its first entry: the gain (at infinity)
+    gate = None if g is None else (q, Jt, g)
+    sums = per_point(law, m, R, o, xr, points, rig, gate=gate, gain=par[0])
     normal, flags, e = sums[:3]
-    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, pr.take(6 + 4 * layout.n))
+    tail = _closed_form_tail(law, layout, model)(normal, flags, q, Jt, par)
     out = ca.vertcat(tail[: n + 6], e, tail[n + 6 :])
     name = f"cs_step_{c_name(law)}"
     if g is None:
@@ -518,19 +537,27 @@ class CompiledClosedFormStep(CompiledStep):
         s_goal: ArrayLike,
         visible: object = None,
         previous_qdot: object = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
-        """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost)."""
-        self._load(q, s, s_goal, visible)
+        """One cycle from q [rad], features s and goal s* [px] (NaN or not visible: lost),
+        and optionally the goal's rate [px/s], fed forward in C: the law sees the goal
+        s* + rate / g (g the fixed gain, a schedule's at infinity), ``error`` is s - s*."""
+        self._load(q, s, s_goal, visible, s_goal_rate)
         return self._result(self._run(self._ptr) & _STATUS_BITS, q, s, s_goal, visible)
 
     def gated_step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: object = None
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        previous_qdot: object = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput | None:
         """:meth:`step` with every point measured and the gate's pre-test in the same call
         (a step built ``gated``; the previous command is the one in ``gate_io``): None when
         it flagged a point (then nothing is raised and the gate's state is unchanged: the
         caller runs the gate in Python), else the cycle's output."""
-        self._load(q, s, s_goal, None)
+        self._load(q, s, s_goal, None, s_goal_rate)
         status = self._run(self._ptr)
         if not status:  # (the common cycle, in full here)
             at_limit = np.flatnonzero(self._flags) if self._count[0] else NO_INDICES

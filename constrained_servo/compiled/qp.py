@@ -112,8 +112,9 @@ class QPLayout(NamedTuple):
 
     @property
     def n_x(self) -> int:
-        """q (nq), s (4m), s* (4m), visible (m), the solver's solution (n)."""
-        return self.nq + 9 * self.m + self.n
+        """q (nq), s (4m), s* (4m), visible (m), the goal's rate (4m), the solver's solution
+        (n)."""
+        return self.nq + 13 * self.m + self.n
 
     @property
     def n_tasks(self) -> int:
@@ -331,6 +332,7 @@ def build_qp_cost(
         Jt=Jt if config.rows else None,
         vpar=vpar,
         gate=None if g is None else (q, Jt, g),
+        gain=par[0],
     )
     img = sums.rows
     if img is not None:  # config.rows
@@ -670,11 +672,17 @@ class _QPBase(CompiledStep):
             self._bu, self._bl = self._ub, self._lb
 
     def _built(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: object,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput | None:
         """Load the inputs and run the cost call; the stop or the raise of a failed check.
-        In :meth:`gated_step`, :data:`GATE_FLAGGED` when the gate's pre-test flagged a point."""
-        self._load(q, s, s_goal, visible)
+        In :meth:`gated_step`, :data:`GATE_FLAGGED` when the gate's pre-test flagged a point.
+        ``s_goal_rate`` [px/s] is fed forward in C (the QP's reference rate -g e + rate)."""
+        self._load(q, s, s_goal, visible, s_goal_rate)
         status = self._cost(self._ptr)
         if status >= FLAGGED:
             if self._gating:
@@ -695,7 +703,12 @@ class _QPBase(CompiledStep):
         return None
 
     def gated_step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: object = None
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        previous_qdot: object = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput | None:
         """``step`` with every point measured and the gate's pre-test in the cost call (a
         step built ``gated``; the previous command is the one in ``gate_io``): None when it
@@ -703,7 +716,9 @@ class _QPBase(CompiledStep):
         output."""
         self._gating = True
         try:
-            out: ControlOutput = self.step(q, s, s_goal, None)  # type: ignore[attr-defined]
+            out: ControlOutput = self.step(  # type: ignore[attr-defined]
+                q, s, s_goal, None, None, s_goal_rate
+            )
         finally:
             self._gating = False
         return None if out is GATE_FLAGGED else out
@@ -794,9 +809,11 @@ class CompiledQPStep(_QPBase):
         s_goal: ArrayLike,
         visible: object = None,
         previous_qdot: object = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
-        """One cycle: the QP's data (C), daqp, check and clip (C)."""
-        stop = self._built(q, s, s_goal, visible)
+        """One cycle: the QP's data (C), daqp, check and clip (C); ``s_goal_rate`` [px/s]:
+        the goal's rate, fed forward."""
+        stop = self._built(q, s, s_goal, visible, s_goal_rate)
         if stop is not None:
             return stop
         elapsed = self._solved()
@@ -884,9 +901,11 @@ class CompiledStrictQPStep(_QPBase):
         s_goal: ArrayLike,
         visible: object = None,
         previous_qdot: object = None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
-        """One cycle: both stages' data (C), stage 1 (daqp), check and stage 2 (C)."""
-        stop = self._built(q, s, s_goal, visible)
+        """One cycle: both stages' data (C), stage 1 (daqp), check and stage 2 (C).
+        ``s_goal_rate`` [px/s]: the goal's rate, fed forward."""
+        stop = self._built(q, s, s_goal, visible, s_goal_rate)
         if stop is not None:
             return stop
         if not self._cert[0]:

@@ -99,8 +99,11 @@ class CompiledStep:
         x = mem[: layout.n_x]
         self._q, self._s = x[:nq], x[nq : nq + 4 * m]
         self._sg, self._vis = x[nq + 4 * m : nq + 8 * m], x[nq + 8 * m : nq + 9 * m]
+        self._rate = x[nq + 9 * m : nq + 13 * m]
         self._vis[:] = 1.0
         self._all_visible = True
+        self._rate[:] = 0.0
+        self._no_rate = True
         self.last_q = self._q
         """The q of the last cycle (a view of the buffer)."""
         self._p = mem[layout.n_x : layout.n_x + layout.n_p]
@@ -108,17 +111,40 @@ class CompiledStep:
         self._ptr = self.library.pointer
         self._n_nan = np.zeros(1)
 
-    def _load(self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object) -> None:
-        """Copy one cycle's inputs into the buffer (shapes checked here, values in C)."""
+    def _load(
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        visible: object,
+        s_goal_rate: ArrayLike | None = None,
+    ) -> None:
+        """Copy one cycle's inputs into the buffer (shapes checked here, values in C); no
+        ``s_goal_rate``: a zero rate."""
         for value, buf, name in (
             (s_goal, self._sg, "s_goal"),
             (s, self._s, "s"),
             (q, self._q, "q"),
         ):
-            if type(value) is np.ndarray and value.shape == buf.shape and value.dtype == np.float64:
-                _copyto(buf, value)
-            else:
+            try:  # the size test and the copy's own checks: the cheapest that suffice
+                if type(value) is not np.ndarray or value.size != buf.size:
+                    raise TypeError
+                _copyto(buf, value)  # (same-kind casting; a (1, k) row is the vector)
+            except (TypeError, ValueError):
                 _copyto(buf, _vector(value, buf.size, name))
+        if s_goal_rate is None:
+            if not self._no_rate:
+                self._rate[:] = 0.0
+                self._no_rate = True
+        else:
+            rate, buf = s_goal_rate, self._rate
+            try:
+                if type(rate) is not np.ndarray or rate.size != buf.size:
+                    raise TypeError
+                _copyto(buf, rate)
+            except (TypeError, ValueError):
+                _copyto(buf, _vector(rate, buf.size, "s_goal_rate [px/s]"))
+            self._no_rate = False
         if visible is None:
             if not self._all_visible:
                 self._vis[:] = 1.0
@@ -141,9 +167,13 @@ class CompiledStep:
         self, status: int, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, visible: object
     ) -> None:
         """Raise what the numpy path raises for this failure (its message), else the mapped
-        class."""
+        class (a goal finite but its rate not: :class:`NonFiniteError` naming the rate)."""
         if self.reference is not None:
             self.reference(q, s, s_goal, visible)  # raises with the numpy path's details
+        if status == 1 and np.isfinite(self._sg).all() and not np.isfinite(self._rate).all():
+            from .._checks import fast_vector
+
+            fast_vector(self._rate, self._rate.size, "s_goal_rate [px/s]")  # raises, named
         raise _error_class(status)(
             f"law {self.law.name!r}: compiled step failed: {STATUS.get(status, status)}"
         )

@@ -323,9 +323,11 @@ class StereoServoController:
         Raises:
             ShapeError, NonFiniteError: a wrong length, an infinite feature or a NaN in q or s*.
         """
-        if s_goal_rate is None:
-            return self._compute(q, s, s_goal, visible, features_stamp, now)
-        # feed-forward: the law sees s* + rate / g, the output s - s*
+        if s_goal_rate is None or self.gain_schedule is None:
+            # a fixed gain: the step feeds the rate forward itself (in C when compiled: one
+            # call, as without a rate), its output's error s - s*
+            return self._compute(q, s, s_goal, visible, features_stamp, now, s_goal_rate)
+        # a gain schedule: the law sees s* + rate / g(|e|), the output s - s*
         shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
         try:
             out = self._compute(q, s, shifted, visible, features_stamp, now)
@@ -342,23 +344,26 @@ class StereoServoController:
         visible: ArrayLike | None,
         features_stamp: float | None,
         now: float | None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
+        """The cycle; ``s_goal_rate`` (a fixed gain only) is fed forward by the step."""
         if self.max_feature_age is not None and features_stamp is not None:
             age = (time.monotonic() if now is None else float(now)) - float(features_stamp)
             if not age <= self.max_feature_age:  # a NaN age is stale too
-                return self.stale_stop(q, s_goal, age)
+                return self.stale_stop(q, s_goal, age, s_goal_rate)
         prev, gate = self.previous_qdot, self._gate
         in_c = gate is not None and gate.in_c and visible is None and prev is not None
-        out = self._gated_step(q, s, s_goal, prev) if in_c else None  # law and gate: one call
+        # law and gate: one call
+        out = self._gated_step(q, s, s_goal, prev, s_goal_rate) if in_c else None
         if out is None:  # the law checks raw inputs, redoes a failed compiled cycle in numpy
             if gate is not None:  # the gate in Python: its flagged points join the lost ones
                 s, visible = self._gate_in_python(s, visible, prev)
-            out = self._step.step(q, s, s_goal, visible, prev)
+            out = self._step.step(q, s, s_goal, visible, prev, s_goal_rate)
             if gate is not None:
                 out = self._gate_stepped(q, out, prev)
         self._kin_stale = self._lazy_kin
         out = self._within_limits(out, self._step.needs_strict_pass())
-        return self.stall.check(out, self._kin_now)
+        return self.stall.check(out, self._kin_now, s_goal_rate)
 
     def _gate_in_python(
         self, s: ArrayLike, visible: ArrayLike | None, previous_qdot: FloatArray | None
@@ -394,10 +399,15 @@ class StereoServoController:
     def _kin_now(self) -> KinematicState:
         return self.kin
 
-    def stale_stop(self, q: ArrayLike, s_goal: ArrayLike, age: float) -> ControlOutput:
+    def stale_stop(
+        self, q: ArrayLike, s_goal: ArrayLike, age: float, s_goal_rate: ArrayLike | None = None
+    ) -> ControlOutput:
         """The defined stop for features too old to obey: zero velocity, or under an
-        acceleration limit the fastest stop it allows; ``status`` 'stopped-stale'."""
+        acceleration limit the fastest stop it allows; ``status`` 'stopped-stale' (the goal
+        and its rate, when given, checked as a cycle checks them)."""
         fast_vector(s_goal, self._n_features, "s_goal")
+        if s_goal_rate is not None:
+            check_rate(self, s_goal_rate)
         kin = self.kin
         kin.update(q)
         qdot = np.zeros(kin.nv)

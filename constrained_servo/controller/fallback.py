@@ -23,6 +23,7 @@ from .._types import BoolArray, FloatArray
 from ..constants import ABSURD_PX
 from ..exceptions import CompiledSolveFailed, NonFiniteError, ShapeError, SolverError
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
+from .feedforward import with_true_error
 
 _NONE = np.zeros(0, dtype=np.intp)
 
@@ -89,6 +90,8 @@ class RawInputs:
         self.kin = numpy_step.kin
         self.m: int = numpy_step.config.m
         self.law = numpy_step.config.law
+        self.gain: float = numpy_step.config.gain
+        """The fixed gain [1/s] a goal rate is fed forward with (a schedule's at infinity)."""
 
     def step(
         self,
@@ -97,10 +100,20 @@ class RawInputs:
         s_goal: ArrayLike,
         visible: ArrayLike | None,
         previous_qdot: FloatArray | None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
         """Check the inputs, update the kinematics at q and run the numpy step (a lost point:
-        NaN in ``s`` or ``visible`` False; none left: the stop 'stopped-no-points')."""
-        goal = fast_vector(s_goal, 4 * self.m, "s_goal")
+        NaN in ``s`` or ``visible`` False; none left: the stop 'stopped-no-points').
+
+        ``s_goal_rate`` [px/s]: the goal's rate, fed forward as the compiled step does: the
+        law runs on the shifted goal s* + rate / g (g the fixed gain, see
+        :mod:`~constrained_servo.controller.feedforward`), ``error`` is s - s*."""
+        n = 4 * self.m
+        goal = fast_vector(s_goal, n, "s_goal")
+        shift = None
+        if s_goal_rate is not None:
+            shift = fast_vector(s_goal_rate, n, "s_goal_rate [px/s]") * (1.0 / self.gain)
+            goal = goal + shift
         feats, mask = measured(s, visible, goal, self.m)
         kin = self.kin
         kin.update(q)
@@ -116,6 +129,8 @@ class RawInputs:
         out: ControlOutput = self.numpy.step(kin.q, feats, goal, mask, previous_qdot)
         if not math.isfinite(np.add.reduce(out.qdot)):
             raise SolverError(f"law {self.law.value!r} produced a non-finite velocity: {out.qdot}")
+        if shift is not None:
+            return with_true_error(out, s, shift, visible)
         return out
 
     def needs_strict_pass(self) -> bool:
@@ -158,29 +173,42 @@ class WithFallback:
         s_goal: ArrayLike,
         visible: ArrayLike | None,
         previous_qdot: FloatArray | None,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput:
-        """The compiled cycle, or on ``CompiledSolveFailed`` the numpy twin's on the same inputs."""
+        """The compiled cycle, or on ``CompiledSolveFailed`` the numpy twin's on the same inputs
+        (``s_goal_rate`` [px/s]: the goal's rate, fed forward by both)."""
         try:
-            out: ControlOutput = self._run(q, s, s_goal, visible, previous_qdot)
+            if s_goal_rate is None:  # (a compiled step may not take a rate)
+                out: ControlOutput = self._run(q, s, s_goal, visible, previous_qdot)
+            else:
+                out = self._run(q, s, s_goal, visible, previous_qdot, s_goal_rate)
         except CompiledSolveFailed:
             self.fallbacks += 1
             self._fell_back = True
-            return self.numpy.step(q, s, s_goal, visible, previous_qdot)
+            return self.numpy.step(q, s, s_goal, visible, previous_qdot, s_goal_rate)
         self._fell_back = False
         return out
 
     def gated_step(
-        self, q: ArrayLike, s: ArrayLike, s_goal: ArrayLike, previous_qdot: FloatArray
+        self,
+        q: ArrayLike,
+        s: ArrayLike,
+        s_goal: ArrayLike,
+        previous_qdot: FloatArray,
+        s_goal_rate: ArrayLike | None = None,
     ) -> ControlOutput | None:
         """The compiled cycle with the gate's pre-test in C (every point measured): None when
         it flagged a point, else the cycle's output, the numpy twin's on
         ``CompiledSolveFailed`` as in :meth:`step`."""
         try:
-            out: ControlOutput | None = self.compiled.gated_step(q, s, s_goal, previous_qdot)
+            if s_goal_rate is None:
+                out: ControlOutput | None = self.compiled.gated_step(q, s, s_goal, previous_qdot)
+            else:
+                out = self.compiled.gated_step(q, s, s_goal, previous_qdot, s_goal_rate)
         except CompiledSolveFailed:
             self.fallbacks += 1
             self._fell_back = True
-            return self.numpy.step(q, s, s_goal, None, previous_qdot)
+            return self.numpy.step(q, s, s_goal, None, previous_qdot, s_goal_rate)
         self._fell_back = False
         return out
 

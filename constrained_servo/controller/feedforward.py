@@ -1,4 +1,4 @@
-r"""Feed-forward of the goal's image velocity, without touching the laws or their compiled code.
+r"""Feed-forward of the goal's image velocity: the shift of the goal, and where it is made.
 
 A moving goal :math:`s^*(t)` with rate :math:`\dot s^*` [px/s] needs the reference
 :math:`\dot s = -g\,e + \dot s^*` (:math:`e = s - s^*`) instead of :math:`-g\,e`: then
@@ -10,16 +10,27 @@ the feed-forward enters exactly by handing the law the *shifted* error
 
 since :math:`-g\,\hat L^+ (e - \dot s^*/g) = -g\,\hat L^+ e + \hat L^+ \dot s^*`: the rate is added
 to :math:`g(s^* - s)` before the projector P, and the QP's reference rate is
-:math:`-g\,e + \dot s^*`. With an :class:`~constrained_servo.laws.reference.AdaptiveGain` the
-shift uses the gain at the *true* error's norm while the law evaluates its gain at the shifted
-error's norm, so the feed-forward is scaled by :math:`g(\|e_{ff}\|)/g(\|e\|)` (exact for a
-fixed gain, within the schedule's variation otherwise).
+:math:`-g\,e + \dot s^*`.
 
-The law's reported ``error`` is then :math:`e_{ff}`; :func:`with_true_error` restores
-:math:`s - s^*` (zero for lost points, as the laws report them). The stall monitor runs inside
-the law's cycle on the shifted error, consistently with the commanded screw (a law tracking a
-moving goal has :math:`\|J T\| \approx g\,\|e_{ff}\|`), so the feed-forward cannot make it
-report a stall.
+**Where the shift is made.** With a fixed gain the law's step makes it: the compiled steps
+inside their generated C call (the rate is an input of the buffer, zero when none; per point
+:math:`s^*_i + \dot s^*_i / g`, see
+:func:`~constrained_servo.compiled.closed_form.point_function`), so a cycle with a rate is
+one C call as one without; the numpy step in
+:meth:`~constrained_servo.controller.fallback.RawInputs.step` (the same shift, then
+:func:`with_true_error`). A non-finite rate makes the shifted goal non-finite: the cycle is
+refused with a :class:`~constrained_servo.exceptions.NonFiniteError` naming ``s_goal_rate``.
+With an :class:`~constrained_servo.laws.reference.AdaptiveGain` the controller makes it here,
+in Python (:func:`feedforward_goal`): the shift uses the gain at the *true* error's norm
+while the law evaluates its gain at the shifted error's norm, so the feed-forward is scaled
+by :math:`g(\|e_{ff}\|)/g(\|e\|)` (exact for a fixed gain, within the schedule's variation
+otherwise).
+
+Either way the reported ``error`` is :math:`s - s^*` (zero for lost points, as the laws
+report them). The stall monitor tests the shifted error, consistently with the commanded
+screw (a law tracking a moving goal has :math:`\|J T\| \approx g\,\|e_{ff}\|`; see
+:meth:`~constrained_servo.controller.stall.StallMonitor.check`), so the feed-forward cannot
+make it report a stall.
 """
 
 from __future__ import annotations

@@ -14,7 +14,11 @@ and ``visible`` is None (every point measured) or an (m,) boolean mask with at l
 False, the lost points' features filled with the goal's. A step with ``checks_inputs =
 True`` (compiled) takes the raw inputs, checks them and runs its own kinematics; when its
 check fails it raises :class:`~constrained_servo.exceptions.CompiledSolveFailed` and the
-caller runs the numpy step on the same inputs, whose exception carries the details.
+caller runs the numpy step on the same inputs, whose exception carries the details. A
+compiled step also takes the goal's rate, ``step(q, s, s_goal, visible, previous_qdot,
+s_goal_rate)`` [px/s] (None: zero), fed forward in its C call with the fixed gain
+(:mod:`constrained_servo.controller.feedforward`); the numpy steps are handed the shifted
+goal by :class:`~constrained_servo.controller.fallback.RawInputs`.
 ``needs_strict_pass()`` says whether the last command needs the caller's exact limit pass.
 
 A lost point weighs zero: its rows of the image Jacobian and of the error are zeroed, which

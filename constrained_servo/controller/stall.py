@@ -27,6 +27,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._types import FloatArray
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
@@ -84,25 +85,35 @@ class StallMonitor:
         self._J = None
         self._skip = 0
 
-    def check(self, out: ControlOutput, kin: Callable[[], KinematicState]) -> ControlOutput:
-        """``out``, with status 'stalled' and ``info["stall_error_px"]`` once stalled.
+    def check(
+        self,
+        out: ControlOutput,
+        kin: Callable[[], KinematicState],
+        s_goal_rate: ArrayLike | None = None,
+    ) -> ControlOutput:
+        r"""``out``, with status 'stalled' and ``info["stall_error_px"]`` once stalled.
 
         Args:
             out: The cycle's output (its screw and error are what is tested).
             kin: Returns the kinematics at this cycle's q (called only to form the Jacobian).
+            s_goal_rate: The goal's rate [px/s] the law fed forward with the fixed gain g, or
+                None: the error tested is then the one the law acted on,
+                :math:`e - \dot s^*/g` (zero for the dropped points), consistently with the
+                command (see :mod:`~constrained_servo.controller.feedforward`).
         """
         if self.floor_px is None:
             return out
         if self._skip:  # a cycle after a clear "not stalled": screened every few cycles only
             self._skip -= 1
             return out
+        if out.status not in _RUNNING or out.at_limit.size:
+            self.count, self._skip = 0, STALL_STRIDE - 1
+            return out
         e = out.error if self._rows is None else out.error[self._rows]
         e2 = float(e.dot(e))
-        if (
-            out.status not in _RUNNING
-            or out.at_limit.size
-            or e2 <= self.floor_px * self.floor_px * e.size
-        ):
+        if s_goal_rate is not None:
+            e2 = self._law_error2(out, e2, s_goal_rate)
+        if e2 <= self.floor_px * self.floor_px * e.size:
             self.count, self._skip = 0, STALL_STRIDE - 1
             return out
         cfg = self.config
@@ -142,3 +153,19 @@ class StallMonitor:
             else out.info.replace(stall_error_px=rms)
         )
         return out._replace(status=ControlStatus.STALLED, info=info)
+
+    def _law_error2(self, out: ControlOutput, e2: float, s_goal_rate: ArrayLike) -> float:
+        r"""The squared norm of the error the law acted on, :math:`e - \dot s^*/g` (zero for
+        the dropped points), of its features, from ``e2`` = :math:`\|e\|^2` of them."""
+        r = np.asarray(s_goal_rate, dtype=float)
+        k = 1.0 / self.config.gain
+        dropped = out.info.dropped if out.info is not None else None
+        if dropped or self._rows is not None:
+            e = out.error - r * k
+            if dropped:
+                e.reshape(-1, 4)[dropped] = 0.0
+            if self._rows is not None:
+                e = e[self._rows]
+            return float(e.dot(e))
+        # every point kept: |e - k r|^2 from dot products (no array formed)
+        return max(e2 - 2.0 * k * float(out.error.dot(r)) + k * k * float(r.dot(r)), 0.0)

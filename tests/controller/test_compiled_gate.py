@@ -193,3 +193,109 @@ def test_the_gate_runs_in_c_up_to_its_point_count(panda):
         )
         assert (c._gated_step is not None) is in_c
         assert (c._gate_io is not None) is in_c
+
+
+def _run_with_rate(c, goal, script, rates, dt, fed=True, tick=None):
+    """``_run`` with a goal rate per cycle: fed forward (``fed``), or the law handed the
+    shifted goal s* + rate / g itself (the reference); rows add the error reported;
+    ``tick()`` after each cycle."""
+    rows = []
+    g = c.gain
+    for k, ((q, s, vis), rate) in enumerate(zip(script, rates)):
+        try:
+            if fed:
+                out = c.compute(q, s, goal, vis, now=k * dt, s_goal_rate=rate)
+            else:
+                out = c.compute(q, s, goal + rate / g, vis, now=k * dt)
+        except Exception as e:  # noqa: BLE001 - the same exception for all is the check
+            rows.append((type(e).__name__, str(e)))
+        else:
+            info = out.info
+            rows.append(
+                (
+                    out.status,
+                    None if info is None else info.dropped,
+                    None if info is None else info.gate,
+                    None if info is None else info.gate_hold,
+                    out.qdot,
+                    out.error,
+                )
+            )
+        if tick is not None:
+            tick()
+    return rows
+
+
+@pytest.mark.parametrize("law", ["constrained", "qp"])
+@pytest.mark.parametrize("gate_on", [False, True])
+def test_a_goal_rate_in_the_compiled_step_is_the_numpy_law_on_the_shifted_goal(panda, law, gate_on):
+    """The script's faults (lost, absurd, masked, jumping and outside points, a NaN q, an
+    infinite pixel) with a goal rate every cycle: the compiled step feeds it forward in its
+    C call (gate in C when on) and commands, drops and gates as the numpy law handed the
+    shifted goal s* + rate / g, and as the numpy step fed the rate; the error is s - s*
+    (zero for a dropped point); a cycle with the rate is one C call, as one without."""
+    rng = np.random.default_rng(11)
+    goal, script = _script(panda, rng, n=210)
+    rates = [rng.normal(0.0, 15.0, 16) for _ in script]  # [px/s]
+    qp = {"backend": "daqp"} if law == "qp" else None
+
+    def controller(accelerate):
+        gate = MeasurementGate(panda.rig, velocity_limit=panda.model.velocityLimit)
+        return StereoServoController(
+            panda.model,
+            panda.tool_frame,
+            panda.rig,
+            POINTS,
+            law=law,
+            gain=2.0,
+            dt=panda.dt,
+            qp=qp,
+            gate=gate if gate_on else None,
+            accelerate=accelerate,
+        )
+
+    fed = controller("compiled")
+    assert fed.implementation == "compiled" and (fed._gated_step is not None) is gate_on
+    fn = fed.law_step.compiled.fn
+    entry = "_cost" if law == "qp" else "_run"  # the C call that takes the inputs
+    real = getattr(fn, entry)
+    calls, per_cycle = [0], []
+
+    def counting(ptr):
+        calls[0] += 1
+        return real(ptr)
+
+    def tick():
+        per_cycle.append(calls[0])
+        calls[0] = 0
+
+    setattr(fn, entry, counting)
+    a = _run_with_rate(fed, goal, script, rates, panda.dt, tick=tick)
+    b = _run_with_rate(controller("numpy"), goal, script, rates, panda.dt)
+    c = _run_with_rate(controller("numpy"), goal, script, rates, panda.dt, fed=False)
+    without = controller("compiled")
+    plain = _run(without, goal, script, panda.dt)  # no rate
+    dropped_cycles, moved = 0, 0.0
+    for k, (x, y, z) in enumerate(zip(a, b, c)):
+        assert x[:3] == y[:3] == z[:3], k  # statuses (or the error), dropped, gate reasons
+        if len(x) == 2:
+            continue
+        assert (x[3] is None) == (y[3] is None) == (z[3] is None), k  # hold factors
+        assert x[3] is None or x[3] == pytest.approx(z[3], rel=1e-9), k
+        np.testing.assert_allclose(x[4], z[4], rtol=1e-7, atol=1e-9, err_msg=str(k))
+        np.testing.assert_allclose(x[4], y[4], rtol=1e-7, atol=1e-9, err_msg=str(k))
+        moved += float(np.abs(x[4] - plain[k][4]).sum())
+        true = script[k][1] - goal
+        if x[1]:  # the dropped points (lost, absurd, masked or gated): zero
+            true.reshape(4, 4)[x[1]] = 0.0
+            dropped_cycles += 1
+        np.testing.assert_allclose(x[5], true, rtol=0, atol=1e-9, err_msg=str(k))
+        np.testing.assert_allclose(y[5], true, rtol=0, atol=1e-9, err_msg=str(k))
+    assert a[150][0] == "NonFiniteError" and a[200][0] == "NonFiniteError"  # q, then s
+    assert dropped_cycles >= 20
+    assert moved > 1.0  # the rate acts on the commands
+    # the C calls per cycle: one, or with the gate a second when its C pre-test flagged
+    assert set(per_cycle) <= ({1, 2} if gate_on else {1})
+    assert per_cycle.count(1) >= (75 if gate_on else len(script))
+    # only error cycles were redone in numpy, as without the rate: it never needs numpy
+    assert fed.law_step.fallbacks == without.law_step.fallbacks <= 2

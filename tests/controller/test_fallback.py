@@ -47,8 +47,9 @@ class _FailingCompiled:
         self.resets = 0
         self.last_q = np.zeros(7)
 
-    def step(self, q, s, s_goal, visible, previous_qdot):
+    def step(self, q, s, s_goal, visible, previous_qdot, s_goal_rate=None):
         self.calls += 1
+        self.rate = s_goal_rate
         raise CompiledSolveFailed("injected")
 
     def needs_strict_pass(self) -> bool:
@@ -92,6 +93,29 @@ def test_with_fallback_runs_the_numpy_twin_on_the_raw_inputs(panda):
         step.step(panda.q_start, s, sg, None, None)
     step.reset()
     assert compiled.resets == 1 and not step._fell_back
+
+
+def test_the_numpy_twin_redoes_a_cycle_with_its_goal_rate(panda):
+    """A failed compiled cycle with a goal rate is redone in numpy with the rate: the law on
+    the shifted goal s* + rate / g, the error s - s* (zero for the lost point)."""
+    compiled, numpy_step = _FailingCompiled(), _numpy_step(panda)
+    step = WithFallback(compiled, numpy_step)
+    raw = RawInputs(_numpy_step(panda))
+    sg = goal_features(panda)
+    s = _features(panda, panda.q_start)
+    s[4:8] = np.nan
+    rate = np.random.default_rng(5).normal(0.0, 20.0, sg.size)
+    out = step.step(panda.q_start, s, sg, None, None, rate)
+    assert compiled.rate is rate and step.fallbacks == 1
+    ref = raw.step(panda.q_start, s, sg + rate / numpy_step.config.gain, None, None)
+    np.testing.assert_allclose(out.qdot, ref.qdot, rtol=0, atol=1e-12)
+    expected = s - sg
+    expected[4:8] = 0.0
+    np.testing.assert_allclose(out.error, expected, rtol=0, atol=1e-9)
+    assert out.status == ControlStatus.REDUCED and out.info["dropped"] == [1]
+    rate[2] = np.nan
+    with pytest.raises(NonFiniteError, match="s_goal_rate"):
+        step.step(panda.q_start, s, sg, None, None, rate)
 
 
 @needs_cc
