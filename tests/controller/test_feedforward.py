@@ -149,3 +149,78 @@ def test_moving_target_lag_is_v_over_g_without_feedforward(panda, law: str) -> N
             assert tail == pytest.approx(0.03 / g, rel=0.05)
     # measured 0.122 px with it: 32 times smaller
     assert rms[True] < rms[False] / 10
+
+
+@pytest.mark.parametrize("law", ("constrained", "qp"))
+@pytest.mark.parametrize("gate", (False, True))
+@pytest.mark.parametrize("bad", (np.nan, np.inf))
+def test_a_non_finite_rate_with_a_lost_point_and_the_gate_is_refused_by_name(panda, law, gate, bad):  # type: ignore[no-untyped-def]
+    """A few cycles of a run (the gate in C from the second), a point lost on some: a NaN or
+    infinite rate is refused naming ``s_goal_rate`` by the compiled and the numpy step alike,
+    the previous command kept; the cycles after it command alike (compiled and numpy)."""
+    from constrained_servo import KinematicState
+    from constrained_servo.exceptions import NonFiniteError
+
+    q, _, s_goal, rate = _inputs(panda, 4)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    qp = {"backend": "daqp"} if law == "qp" else None
+    ctrl = {
+        acc: make_controller(panda, law, gain=2.0, accelerate=acc, qp=qp, gate=gate)
+        for acc in ("compiled", "numpy")
+    }
+    assert ctrl["compiled"].implementation == "compiled"
+    rng = np.random.default_rng(9)
+    bad_rate = rate.copy()
+    bad_rate[5] = bad
+    for k in range(8):
+        kin.update(q)
+        s = panda.rig.features(kin.points_world(panda.points_tool)) + rng.normal(0, 0.05, 16)
+        if k in (3, 4):
+            s[8:12] = np.nan  # point 2 lost
+        outs = {}
+        for acc, c in ctrl.items():
+            if k in (2, 4):
+                before = None if c.previous_qdot is None else c.previous_qdot.copy()
+                with pytest.raises(NonFiniteError, match="s_goal_rate"):
+                    c.compute(q, s, s_goal, now=k * panda.dt, s_goal_rate=bad_rate)
+                assert (before is None and c.previous_qdot is None) or np.array_equal(
+                    before, c.previous_qdot
+                )
+            outs[acc] = c.compute(q, s, s_goal, now=k * panda.dt, s_goal_rate=rate)
+        a, b = outs["compiled"], outs["numpy"]
+        assert a.status == b.status, k
+        np.testing.assert_allclose(a.qdot, b.qdot, rtol=1e-7, atol=1e-9, err_msg=str(k))
+        true = s - s_goal
+        true[np.isnan(true)] = 0.0
+        np.testing.assert_allclose(a.error, true, rtol=0, atol=1e-9, err_msg=str(k))
+        q = kin.integrate(q, a.qdot, panda.dt)
+
+
+def test_a_cycle_without_the_rate_after_one_with_it_feeds_nothing(panda) -> None:  # type: ignore[no-untyped-def]
+    """The compiled step's rate input is zeroed when the next cycle has none."""
+    q, s, s_goal, rate = _inputs(panda, 5)
+    c = make_controller(panda, "constrained", gain=2.0, accelerate="compiled")
+    fresh = make_controller(panda, "constrained", gain=2.0, accelerate="compiled")
+    fed = c.compute(q, s, s_goal, s_goal_rate=rate)
+    after = c.compute(q, s, s_goal)
+    np.testing.assert_array_equal(after.qdot, fresh.compute(q, s, s_goal).qdot)
+    assert not np.allclose(fed.qdot, after.qdot, atol=1e-6)
+
+
+def test_adaptive_gain_compiled_and_numpy_agree_with_a_rate(panda) -> None:  # type: ignore[no-untyped-def]
+    """A gain schedule keeps the controller's shift at the true error's gain, both ways."""
+    q, s, s_goal, rate = _inputs(panda, 6)
+    gain = AdaptiveGain(4.0, 1.0, 0.05)
+    outs = [
+        make_controller(panda, "constrained", gain=gain, accelerate=acc).compute(
+            q, s, s_goal, s_goal_rate=rate
+        )
+        for acc in ("numpy", "compiled")
+    ]
+    np.testing.assert_allclose(outs[0].qdot, outs[1].qdot, atol=1e-8, rtol=0)
+    g = gain(float(np.linalg.norm(s - s_goal)))
+    shifted = make_controller(panda, "constrained", gain=gain, accelerate="compiled")
+    np.testing.assert_allclose(
+        outs[1].qdot, shifted.compute(q, s, s_goal + rate / g).qdot, atol=1e-10, rtol=0
+    )
+    np.testing.assert_allclose(outs[1].error, s - s_goal, atol=1e-9, rtol=0)

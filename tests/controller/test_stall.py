@@ -84,3 +84,49 @@ def test_stalled_status_counts_consecutive_cycles_and_resets(panda):
         make_controller(panda, "right").__class__(
             panda.model, panda.tool_frame, panda.rig, panda.points_tool, stall_floor_px=-1.0
         )
+
+
+@pytest.mark.parametrize("law", ["right", "stereo"])
+@pytest.mark.parametrize("dropped", [None, [1]])
+def test_with_a_goal_rate_the_monitor_tests_the_shifted_error(panda, law, dropped):
+    """Given the true error s - s* and the rate fed forward, the monitor decides on the error
+    the law acted on, e - rate / g (zero for a dropped point), as when handed that error."""
+    from constrained_servo.controller.stall import StallMonitor
+    from constrained_servo.laws.output import ControlOutput, CycleInfo
+
+    c = make_controller(panda, law, 2.0)
+    kin = KinematicState(panda.model, panda.tool_frame)
+    kin.update(panda.q_start)
+    rng = np.random.default_rng(4)
+    e = rng.normal(0.0, 5.0, 16)
+    rate = rng.normal(0.0, 30.0, 16)
+    e_ff = e - rate / 2.0
+    if dropped:
+        e.reshape(4, 4)[dropped] = 0.0
+        e_ff.reshape(4, 4)[dropped] = 0.0
+    info = None if dropped is None else CycleInfo(dropped=dropped)
+    status = ControlStatus.OK if dropped is None else ControlStatus.REDUCED
+
+    def out(error, screw):
+        return ControlOutput(
+            qdot=np.zeros(7),
+            screw=screw,
+            error=error,
+            at_limit=np.zeros(0, dtype=np.intp),
+            info=info,
+            status=status,
+        )
+
+    fed, handed = StallMonitor(c.config), StallMonitor(c.config)
+    for k, screw in enumerate([np.full(6, 1e-7)] * STALL_CYCLES + [np.full(6, 0.05)]):
+        a = fed.check(out(e, screw), lambda: kin, rate)
+        b = handed.check(out(e_ff, screw), lambda: kin)
+        assert a.status == b.status and fed.count == handed.count, k
+        assert fed.last_ratio == pytest.approx(handed.last_ratio, rel=1e-12), k
+        if k == STALL_CYCLES - 1:
+            assert a.status == ControlStatus.STALLED
+            assert a.info.stall_error_px == pytest.approx(b.info.stall_error_px, rel=1e-12)
+    # the true error alone gives another ratio: the rate is what the monitor corrects for
+    plain = StallMonitor(c.config)
+    plain.check(out(e, np.full(6, 0.05)), lambda: kin)
+    assert plain.last_ratio != pytest.approx(fed.last_ratio, rel=1e-3)
