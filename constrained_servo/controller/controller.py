@@ -312,7 +312,9 @@ class StereoServoController:
                 project's loops always pass it).
             s_goal_rate: (4m,) the goal's image velocity [px/s], fed forward (added to
                 g (s* - s) before the projector, the QP's reference rate; see
-                :mod:`~constrained_servo.controller.feedforward`); ``error`` stays s - s*.
+                :mod:`~constrained_servo.controller.feedforward`): with a fixed gain inside
+                the law's step (a compiled step's one C call), with a gain schedule here;
+                ``error`` stays s - s*.
 
         Returns:
             The joint velocities and the screw, inside the joint limits. With lost points

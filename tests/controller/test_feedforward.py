@@ -224,3 +224,31 @@ def test_adaptive_gain_compiled_and_numpy_agree_with_a_rate(panda) -> None:  # t
         outs[1].qdot, shifted.compute(q, s, s_goal + rate / g).qdot, atol=1e-10, rtol=0
     )
     np.testing.assert_allclose(outs[1].error, s - s_goal, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "options",
+    (
+        {"secondary": ["posture"], "priority": "strict"},
+        {"secondary": ["posture"], "priority": "weighted", "visibility_margin": 10.0},
+    ),
+)
+@pytest.mark.parametrize("lost", (False, True))
+def test_compiled_qp_variants_feed_the_rate_as_numpy(panda, options, lost) -> None:  # type: ignore[no-untyped-def]
+    """Strict priority and visibility rows (a lost point filled with the shifted goal, as in
+    numpy): the compiled QP with the rate commands as the numpy QP on the shifted goal."""
+    q, s, s_goal, rate = _inputs(panda, 7)
+    if lost:
+        s[4:8] = np.nan
+    g = 2.0
+    qp = {"backend": "daqp", **options}
+    c = make_controller(panda, "qp", gain=g, accelerate="compiled", qp=qp)
+    assert c.implementation == "compiled"
+    fed = c.compute(q, s, s_goal, s_goal_rate=rate)
+    ref = make_controller(panda, "qp", gain=g, accelerate="numpy", qp=qp)
+    shifted = ref.compute(q, s, s_goal + rate / g)
+    assert fed.status == shifted.status and c.law_step.fallbacks == 0
+    np.testing.assert_allclose(fed.qdot, shifted.qdot, atol=1e-8, rtol=0)
+    true = s - s_goal
+    true[np.isnan(true)] = 0.0
+    np.testing.assert_allclose(fed.error, true, atol=1e-9, rtol=0)
