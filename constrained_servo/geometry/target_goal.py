@@ -34,8 +34,9 @@ frames and filters s* to 0.09 px.
 
 from __future__ import annotations
 
+import copy
 import math
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -210,7 +211,7 @@ class GoalUpdate(NamedTuple):
     """Time since the last measurement used [s]; inf until the target was seen."""
 
 
-def _as_pose(measurement: Any) -> FloatArray | None:
+def as_pose(measurement: Any) -> FloatArray | None:
     """A 4x4 pose from an array, a ``pin.SE3`` or a result with ``seen``/``world_T_target``;
     None for "not seen"."""
     if measurement is None:
@@ -226,6 +227,14 @@ def _as_pose(measurement: Any) -> FloatArray | None:
     if T.shape != (4, 4) or not math.isfinite(np.add.reduce(T, axis=None)):
         return None
     return T
+
+
+class GoalPredictor(Protocol):
+    """What a frame's goal state extrapolates with (:meth:`TargetGoal.snapshot`)."""
+
+    def goal_at(self, time_s: float) -> GoalUpdate:
+        """The goal extrapolated to ``time_s`` [s]."""
+        ...
 
 
 class TargetGoal:
@@ -267,10 +276,23 @@ class TargetGoal:
         self._offsets = np.ascontiguousarray(rig.projection_offsets)
         self.reset()
 
+    #: Where the live frame's work runs (:class:`~constrained_servo.compiled.target_goal.
+    #: CompiledTargetGoal`: ``"compiled"``).
+    implementation = "numpy"
+
     def reset(self) -> None:
         """A new run: forget the target."""
         self.filter.reset()
         self._fixed: FloatArray | None = None
+
+    def snapshot(self) -> GoalPredictor | None:
+        """The goal's filter after this frame, for a later :meth:`goal_at` (a copy: frames
+        taken since do not change it); None before the first measurement."""
+        if self.filter.count == 0:
+            return None
+        out = copy.copy(self)  # the filter's arrays are replaced, not mutated
+        out.filter = copy.copy(self.filter)
+        return out
 
     def _features(self, T: FloatArray, twist: FloatArray) -> tuple[FloatArray, FloatArray]:
         """:func:`goal_features_and_rate` with what does not change precomputed (the same
@@ -307,7 +329,7 @@ class TargetGoal:
                 ``seen`` and ``world_T_target``), or None when the target is not seen.
             time_s: The frame's capture time [s].
         """
-        T = _as_pose(measurement)
+        T = as_pose(measurement)
         if self._fixed is not None or T is None:
             return self.goal_at(time_s)
         if self.mode == "once":

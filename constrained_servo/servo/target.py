@@ -16,7 +16,6 @@ intake took since.
 
 from __future__ import annotations
 
-import copy
 import math
 from typing import Any, NamedTuple
 
@@ -27,7 +26,7 @@ from .._types import FloatArray
 from ..exceptions import InvalidInputError
 from ..geometry.perturb import RigError
 from ..geometry.stereo import StereoRig
-from ..geometry.target_goal import GoalMode, TargetGoal
+from ..geometry.target_goal import GoalMode, GoalPredictor, TargetGoal
 from ..robot.target import TargetSpec
 from ..vision.target import DEFAULT_MAX_RMS_M, TargetEstimator, TargetPose
 
@@ -50,8 +49,9 @@ class GoalState(NamedTuple):
     fixed goal: the frame's stamp, the goal never ages)."""
     pose: TargetPose | None
     """This frame's pose estimate (None: no detections of the target in the frame)."""
-    predictor: TargetGoal | None
-    """A snapshot of the goal's filter after this frame (for :meth:`at`)."""
+    predictor: GoalPredictor | None
+    """A snapshot of the goal's filter after this frame (for :meth:`at`;
+    :meth:`TargetGoal.snapshot <constrained_servo.geometry.target_goal.TargetGoal.snapshot>`)."""
     feedforward: bool = True
     """The rate is fed forward (else :attr:`s_goal_rate` is zeros, extrapolated or not)."""
 
@@ -99,6 +99,29 @@ def fit_bound(rig_error: RigError | None) -> float:
     )
 
 
+def _make_goal(
+    rig: StereoRig,
+    points_tool: ArrayLike,
+    placement: ArrayLike,
+    mode: GoalMode,
+    compiled: bool | None,
+) -> TargetGoal:
+    """The goal's filter and projection: compiled where it can be (see
+    :class:`TargetGoalSource`'s ``compiled``), else numpy; numpy for ``once`` (one
+    projection per run)."""
+    from ..compiled.target_goal import CompiledTargetGoal
+    from ..exceptions import BackendNotInstalledError, SolverError
+
+    if compiled is not False and mode == "live":
+        try:
+            return CompiledTargetGoal(rig, points_tool, placement, mode)
+        except (BackendNotInstalledError, SolverError, OSError):
+            # no compiler, a build that failed, a cache folder that cannot be written
+            if compiled:
+                raise
+    return TargetGoal(rig, points_tool, placement, mode)
+
+
 class TargetGoalSource:
     """s* from the target's pose, frame after frame (see the module).
 
@@ -111,10 +134,16 @@ class TargetGoalSource:
         feedforward: Feed the goal's image velocity forward (``live`` only).
         max_rms_m: The pose fit's residual bound [m] (:func:`fit_bound` for a rig known to be
             off).
+        compiled: The live goal's filter update, projection and rate as one generated C call
+            (:class:`~constrained_servo.compiled.target_goal.CompiledTargetGoal`, the same
+            numbers) and the pose's C path (:class:`~constrained_servo.vision.target.
+            TargetEstimator`'s ``compiled``): None (default) where they can be built (a build
+            that fails leaves numpy), True: required, False: numpy.
 
     Raises:
         InvalidInputError: the target has no ``tool_in_target`` (a taught goal needs its
             teach file), or ``mode`` is unknown.
+        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
     """
 
     def __init__(
@@ -126,6 +155,7 @@ class TargetGoalSource:
         mode: GoalMode = "live",
         feedforward: bool = True,
         max_rms_m: float = DEFAULT_MAX_RMS_M,
+        compiled: bool | None = None,
     ) -> None:
         placement = spec.tool_in_target if tool_in_target is None else tool_in_target
         if placement is None:
@@ -134,8 +164,8 @@ class TargetGoalSource:
                 "servoing to it needs tool_in_target (a pose) in this version"
             )
         self.spec = spec
-        self.estimator = TargetEstimator(spec, rig, max_rms_m=max_rms_m)
-        self.goal = TargetGoal(rig, points_tool, placement, mode)
+        self.estimator = TargetEstimator(spec, rig, max_rms_m=max_rms_m, compiled=compiled)
+        self.goal = _make_goal(rig, points_tool, placement, mode, compiled)
         self.mode = mode
         self.feedforward = bool(feedforward) and mode == "live"
         self.last: GoalState | None = None
@@ -160,10 +190,7 @@ class TargetGoalSource:
             self._last_seen = float(stamp)
         fixed = self.mode == "once" and up.seen
         last_seen = float(stamp) if fixed else self._last_seen
-        predictor = None
-        if self.mode == "live" and self.goal.filter.count > 0:
-            predictor = copy.copy(self.goal)  # the filter's arrays are replaced, not mutated
-            predictor.filter = copy.copy(self.goal.filter)
+        predictor = self.goal.snapshot() if self.mode == "live" else None
         rate = up.s_goal_rate if self.feedforward else np.zeros_like(up.s_goal_rate)
         self.last = GoalState(
             up.s_goal, rate, bool(seen), float(stamp), last_seen, pose, predictor, self.feedforward

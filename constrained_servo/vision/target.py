@@ -177,6 +177,8 @@ class TargetEstimator:
         self._all_mean = self._all.mean(axis=0)
         self._all_centred = self._all - self._all_mean
         self._compiled = self._compile(compiled)
+        # a frame that sees every tag through pinhole cameras: the corners go straight in
+        self._direct = None if self._distorted else self._compiled
 
     def _compile(self, compiled: bool | None) -> CompiledPose | None:
         """The C path of a frame that sees every tag, or None (see ``compiled``)."""
@@ -221,10 +223,13 @@ class TargetEstimator:
 
     def __call__(self, tags_left: Detections, tags_right: Detections) -> TargetPose:
         """The target's pose from the left and right detections of one frame."""
-        left, right = _as_mapping(tags_left), _as_mapping(tags_right)
+        left = tags_left if type(tags_left) is dict else _as_mapping(tags_left)
+        right = tags_right if type(tags_right) is dict else _as_mapping(tags_right)
         both = [i for i in self.ids if i in left and i in right]
         if len(both) < MIN_TAGS:
             return _not_seen(len(both))
+        if self._direct is not None and len(both) == len(self.ids):
+            return self._compiled_pose(self._direct, left, right)
         try:
             q = np.array([left[i] for i in both] + [right[i] for i in both], dtype=np.float64)
         except (TypeError, ValueError):
@@ -268,6 +273,29 @@ class TargetEstimator:
         if not rms <= self.max_rms_m:
             return TargetPose(False, np.full((4, 4), np.nan), len(both), rms)
         return TargetPose(True, T, len(both), rms)
+
+    def _compiled_pose(
+        self, c: CompiledPose, left: Mapping[int, ArrayLike], right: Mapping[int, ArrayLike]
+    ) -> TargetPose:
+        """The C path of a frame that sees every tag, the corners written straight into its
+        buffer (pinhole cameras)."""
+        k = len(self.ids)
+        try:
+            q = np.array([left[i] for i in self.ids] + [right[i] for i in self.ids], np.float64)
+        except (TypeError, ValueError):
+            return _not_seen(k)
+        if q.shape != (2 * k, 4, 2):
+            return _not_seen(k)
+        corners = c.corners
+        np.copyto(corners, q.reshape(2, k, 4, 2))
+        if not math.isfinite(np.add.reduce(corners, axis=None)):
+            return _not_seen(k)
+        T, rms, depth = c.run()
+        if not depth > MIN_DEPTH:  # behind a camera, or NaN
+            return _not_seen(k)
+        if not rms <= self.max_rms_m:
+            return TargetPose(False, np.full((4, 4), np.nan), k, rms)
+        return TargetPose(True, T, k, rms)
 
     def _correct(self, X: FloatArray) -> FloatArray:
         """:func:`correct_matches_fast` on rows [x_l, y_l, x_r, y_r] (the same numbers, fused:

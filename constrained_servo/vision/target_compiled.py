@@ -12,11 +12,12 @@ points (the reflection case cannot occur). Compiled through
 :mod:`constrained_servo.compiled.build` (cached per number of corners), so the numpy path's
 seventy-odd array operations become one C call.
 
-Buffer: x = corner rows ``[x_l, y_l, x_r, y_r]`` (n x 4, row-major); p = the correction's maps
+Buffer: x = the corners as the detector gives them, left then right (2 x n x 2, row-major:
+pair i is ``[x[2i], x[2i+1], x[2n+2i], x[2n+2i+1]]``); p = the correction's maps
 (5 x 4 + 5 and 4 x 4, row-major), the rays' (6 x 4 + 6), the baseline (3), the centres' sum
 (3), the model's centred plane coordinates (n x 2), its plane frame (3 x 3, rows) and mean
-(3); out = world_R_target (9, row-major), its translation (3), the fit's RMS residual [m] and
-the smallest depth along either ray [m].
+(3); out = world_T_target (16, row-major 4 x 4), the fit's RMS residual [m] and the smallest
+depth along either ray [m].
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ import numpy as np
 from .._types import FloatArray
 from ..compiled.codegen import row_major
 
-#: Out size: R (9), t (3), rms, smallest depth.
-_N_OUT = 14
+#: Out size: T (16), rms, smallest depth.
+_N_OUT = 18
 #: A model is flat when its smallest spread is below this fraction of its largest.
 FLAT_TOL = 1e-9
 
@@ -58,10 +59,9 @@ def pose_function(n: int) -> ca.Function:
     b2 = row_major(take(2 * n), n, 2)
     plane = row_major(take(9), 3, 3)  # rows: the plane's axes in the model frame
     cb = take(3)
-    X = row_major(x, n, 4)
     pts, depths = [], []
     for i in range(n):
-        xi = X[i, :]
+        xi = ca.horzcat(x[2 * i], x[2 * i + 1], x[2 * n + 2 * i], x[2 * n + 2 * i + 1])
         Y = xi @ lin + off.T  # (1, 5)
         N = Y[0, :4]
         c = xi[0, 0] * N[0, 0] + xi[0, 1] * N[0, 1] + Y[0, 4]
@@ -100,7 +100,8 @@ def pose_function(n: int) -> ca.Function:
     b3 = ca.horzcat(b2, ca.SX.zeros(n, 1))  # centred model in the plane frame
     res = b3 @ Rp.T - (P - ca.repmat(ca_.T, n, 1))
     rms = ca.sqrt(ca.sumsqr(res) / n)
-    out = ca.vertcat(ca.reshape(R.T, 9, 1), tr, rms, ca.mmin(ca.vertcat(*depths)))
+    T = ca.vertcat(ca.horzcat(R, tr), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
+    out = ca.vertcat(ca.reshape(T.T, 16, 1), rms, ca.mmin(ca.vertcat(*depths)))
     return ca.Function(f"cs_target_pose_{n}", [x, p], [out])
 
 
@@ -172,17 +173,22 @@ class CompiledPose:
                 cb,
             ]
         )
-        self._x = mem[:n_x].reshape(n, 4)
+        self.corners = mem[:n_x].reshape(2, n // 4, 4, 2)
+        """The input: (2 cameras, tags, 4, 2) corners [px] (write them, then :meth:`run`)."""
         self._out = mem[n_x + n_p : n_x + n_p + _N_OUT]
+        self._T = self._out[:16].reshape(4, 4)
 
-    def __call__(self, X: FloatArray) -> tuple[FloatArray, float, float]:
-        """(world_T_target (4, 4), RMS residual [m], smallest depth [m]) from corner rows
-        (n, 4) ``[x_l, y_l, x_r, y_r]`` [px] (-1, NaN: an evaluation error)."""
-        np.copyto(self._x, X)
+    def run(self) -> tuple[FloatArray, float, float]:
+        """(world_T_target (4, 4), RMS residual [m], smallest depth [m]) of the corners in
+        :attr:`corners` (NaN: an evaluation error)."""
         if self._fn(self._ptr) != 0:
             return np.full((4, 4), np.nan), float("nan"), float("nan")
         out = self._out
-        T = np.eye(4)
-        T[:3, :3] = out[:9].reshape(3, 3)
-        T[:3, 3] = out[9:12]
-        return T, float(out[12]), float(out[13])
+        return self._T.copy(), float(out[16]), float(out[17])
+
+    def __call__(self, X: FloatArray) -> tuple[FloatArray, float, float]:
+        """:meth:`run` on corner rows (n, 4) ``[x_l, y_l, x_r, y_r]`` [px]."""
+        c = self.corners.reshape(2, -1, 2)
+        np.copyto(c[0], X[:, :2])
+        np.copyto(c[1], X[:, 2:])
+        return self.run()
