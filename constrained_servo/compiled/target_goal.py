@@ -392,12 +392,17 @@ class CompiledTargetGoal(TargetGoal):
     def update(self, measurement: Any, time_s: float) -> GoalUpdate:
         """The goal at ``time_s`` [s] from this frame's measurement of the target (see
         :meth:`~constrained_servo.geometry.target_goal.TargetGoal.update`)."""
-        if self._fixed is not None or self.mode == "once":
-            return super().update(measurement, time_s)
         T = as_pose(measurement)
         if T is None:
             return self.goal_at(time_s)
-        up = self.filter.step(T, time_s, raw=not self.filtered)
+        return self.update_pose(T, time_s)
+
+    def update_pose(self, world_T_target: FloatArray, time_s: float) -> GoalUpdate:
+        """:meth:`update` with a measured pose known to be a finite (4, 4) array [m] (see
+        :meth:`~constrained_servo.geometry.target_goal.TargetGoal.update_pose`)."""
+        if self._fixed is not None or self.mode == "once":
+            return super().update_pose(world_T_target, time_s)
+        up = self.filter.step(world_T_target, time_s, raw=not self.filtered)
         if up is None:  # an evaluation error: the frame is not used
             return self.goal_at(time_s)
         return up

@@ -332,6 +332,14 @@ class TargetGoal:
         T = as_pose(measurement)
         if self._fixed is not None or T is None:
             return self.goal_at(time_s)
+        return self.update_pose(T, time_s)
+
+    def update_pose(self, world_T_target: FloatArray, time_s: float) -> GoalUpdate:
+        """:meth:`update` with a measured pose known to be a finite (4, 4) array [m] (a seen
+        :class:`~constrained_servo.vision.target.TargetPose`'s: the checks skipped)."""
+        T = world_T_target
+        if self._fixed is not None:
+            return self.goal_at(time_s)
         if self.mode == "once":
             self._fixed = goal_features(self.rig, T, self.tool_in_target, self.points_tool)
             return self.goal_at(time_s)

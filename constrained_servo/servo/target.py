@@ -185,7 +185,10 @@ class TargetGoalSource:
         seen = pose is not None and pose.seen
         if seen and not stamp > self._last_seen:
             seen = False  # a capture time that does not advance: not a new measurement
-        up = self.goal.update(pose if seen else None, stamp)
+        if seen and pose is not None:
+            up = self.goal.update_pose(pose.world_T_target, stamp)  # seen: finite
+        else:
+            up = self.goal.update(None, stamp)
         if seen:
             self._last_seen = float(stamp)
         fixed = self.mode == "once" and up.seen

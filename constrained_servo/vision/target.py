@@ -286,12 +286,9 @@ class TargetEstimator:
             return _not_seen(k)
         if q.shape != (2 * k, 4, 2):
             return _not_seen(k)
-        corners = c.corners
-        np.copyto(corners, q.reshape(2, k, 4, 2))
-        if not math.isfinite(np.add.reduce(corners, axis=None)):
-            return _not_seen(k)
+        np.copyto(c.corners, q.reshape(2, k, 4, 2))
         T, rms, depth = c.run()
-        if not depth > MIN_DEPTH:  # behind a camera, or NaN
+        if not depth > MIN_DEPTH:  # behind a camera, a corner not finite, or NaN
             return _not_seen(k)
         if not rms <= self.max_rms_m:
             return TargetPose(False, np.full((4, 4), np.nan), k, rms)

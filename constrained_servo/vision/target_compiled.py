@@ -16,12 +16,13 @@ Buffer: x = the corners as the detector gives them, left then right (2 x n x 2, 
 pair i is ``[x[2i], x[2i+1], x[2n+2i], x[2n+2i+1]]``); p = the correction's maps
 (5 x 4 + 5 and 4 x 4, row-major), the rays' (6 x 4 + 6), the baseline (3), the centres' sum
 (3), the model's centred plane coordinates (n x 2), its plane frame (3 x 3, rows) and mean
-(3); out = world_T_target (16, row-major 4 x 4), the fit's RMS residual [m] and the smallest
-depth along either ray [m].
+(3); out = world_T_target (16, row-major 4 x 4), the fit's RMS residual [m], the smallest
+depth along either ray [m] and the sum of the corners [px] (not finite: a corner is not).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import casadi as ca
@@ -30,8 +31,8 @@ import numpy as np
 from .._types import FloatArray
 from ..compiled.codegen import row_major
 
-#: Out size: T (16), rms, smallest depth.
-_N_OUT = 18
+#: Out size: T (16), rms, smallest depth, the corners' sum.
+_N_OUT = 19
 #: A model is flat when its smallest spread is below this fraction of its largest.
 FLAT_TOL = 1e-9
 
@@ -101,7 +102,7 @@ def pose_function(n: int) -> ca.Function:
     res = b3 @ Rp.T - (P - ca.repmat(ca_.T, n, 1))
     rms = ca.sqrt(ca.sumsqr(res) / n)
     T = ca.vertcat(ca.horzcat(R, tr), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
-    out = ca.vertcat(ca.reshape(T.T, 16, 1), rms, ca.mmin(ca.vertcat(*depths)))
+    out = ca.vertcat(ca.reshape(T.T, 16, 1), rms, ca.mmin(ca.vertcat(*depths)), ca.sum1(x))
     return ca.Function(f"cs_target_pose_{n}", [x, p], [out])
 
 
@@ -180,10 +181,10 @@ class CompiledPose:
 
     def run(self) -> tuple[FloatArray, float, float]:
         """(world_T_target (4, 4), RMS residual [m], smallest depth [m]) of the corners in
-        :attr:`corners` (NaN: an evaluation error)."""
-        if self._fn(self._ptr) != 0:
-            return np.full((4, 4), np.nan), float("nan"), float("nan")
+        :attr:`corners`; NaN for an evaluation error or a corner that is not finite."""
         out = self._out
+        if self._fn(self._ptr) != 0 or not math.isfinite(out[18]):
+            return np.full((4, 4), np.nan), float("nan"), float("nan")
         return self._T.copy(), float(out[16]), float(out[17])
 
     def __call__(self, X: FloatArray) -> tuple[FloatArray, float, float]:

@@ -246,3 +246,30 @@ def test_without_a_compiler_the_source_falls_back(panda, tmp_path, monkeypatch) 
     assert source.estimator.implementation == "numpy"
     with pytest.raises(BackendNotInstalledError, match="C compiler"):
         TargetGoalSource(panda.target, panda.rig, panda.points_tool, compiled=True)
+
+
+def test_the_pose_fast_path_refuses_bad_corners_like_numpy(panda) -> None:  # type: ignore[no-untyped-def]
+    """Every tag seen, the corners written straight into the C buffer: a corner that is NaN
+    or infinite, or a tag of the wrong shape, gives "not seen" as the numpy path does."""
+    from constrained_servo.vision.target import TargetEstimator
+
+    target = panda.target
+    world = KinematicWorld(panda, noise_px=0.2, seed=1, target=target, motion=None)
+    left, right = world.render().target_tags
+    fast = TargetEstimator(target, panda.rig, compiled=True)
+    slow = TargetEstimator(target, panda.rig, compiled=False)
+    a, b = fast(left, right), slow(left, right)
+    assert a.seen and b.seen
+    np.testing.assert_allclose(a.world_T_target, b.world_T_target, atol=1e-12)
+    first = next(iter(left))
+    for bad in (np.nan, np.inf, -np.inf):
+        broken = {i: np.array(c, float) for i, c in left.items()}
+        broken[first][2, 1] = bad
+        for est in (fast, slow):
+            out = est(broken, right)
+            assert not out.seen and out.tags_used == len(left)
+            assert np.isnan(out.world_T_target).all() and math.isnan(out.rms_m)
+    for shape in ((3, 2), (4, 3), (1, 2)):
+        odd = dict(left)
+        odd[first] = np.zeros(shape)
+        assert not fast(odd, right).seen and not slow(odd, right).seen
