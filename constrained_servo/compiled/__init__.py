@@ -14,6 +14,9 @@ The graphs, all built through :mod:`.build`:
 * :mod:`.pink_task`: pink's :class:`~constrained_servo.interop.pink.StereoServoTask`.
 * :mod:`.gate`: the measurement gate's per-point pre-test and state, in the per-point loop
   of a closed-form or QP step built ``gated`` (one C call for a fault-free gated cycle).
+* :mod:`.target_goal`: a target's goal update (the pose filter, s* and its rate) in one call
+  (:class:`~constrained_servo.compiled.target_goal.CompiledTargetGoal`, used by
+  :class:`~constrained_servo.servo.TargetGoalSource`).
 * :mod:`.symbolic_kinematics`, :mod:`.projection`, :mod:`.codegen`: the tool kinematics of a
   ``pin.Model``, the rig's projection and symbolic helpers shared by the graphs.
 

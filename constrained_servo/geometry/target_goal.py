@@ -30,6 +30,11 @@ RMS rate error after 0.5 s of 0.77 / 0.31 / 0.46 / 0.94 / 1.59 / 2.37 px/s for a
 0.15 / 0.2 / 0.3 / 0.4 / 0.5 (predicted steady state 0.13 / 0.25 / 0.41 / 0.82 / 1.40 / 2.18:
 below 0.2 the start has not settled in 0.5 s). :data:`DEFAULT_ALPHA` = 0.2 settles in 18
 frames and filters s* to 0.09 px.
+
+:class:`TargetGoal` is the numpy reference; :class:`~constrained_servo.compiled.target_goal.
+CompiledTargetGoal` (a layer up) does a live frame's filter update, projection and rate as one
+generated C call, the same numbers to 1e-9 px (tested), and is what
+:class:`~constrained_servo.servo.TargetGoalSource` uses where a C compiler is found.
 """
 
 from __future__ import annotations

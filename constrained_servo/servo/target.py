@@ -144,6 +144,8 @@ class TargetGoalSource:
         InvalidInputError: the target has no ``tool_in_target`` (a taught goal needs its
             teach file), or ``mode`` is unknown.
         BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
+        InvalidInputError: ``compiled=True`` for a target whose corners are not in one plane
+            (the pose's C path needs a flat target).
     """
 
     def __init__(
