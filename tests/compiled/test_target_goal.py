@@ -273,3 +273,36 @@ def test_the_pose_fast_path_refuses_bad_corners_like_numpy(panda) -> None:  # ty
         odd = dict(left)
         odd[first] = np.zeros(shape)
         assert not fast(odd, right).seen and not slow(odd, right).seen
+
+
+def test_snapshots_predict_right_while_another_thread_updates(panda) -> None:  # type: ignore[no-untyped-def]
+    """A runtime's logger extrapolates frames' goals in its own thread while the intake takes
+    new frames: the shared buffer is used under the library's lock."""
+    import threading
+
+    fast, slow = _pair(panda, "live")
+    frames = list(_measurements(panda.target.world_T_target, 6, 200))
+    snaps = []
+    for meas, t in frames[:40]:
+        fast.update(meas, t)
+        slow.update(meas, t)
+        snaps.append((fast.snapshot(), slow.snapshot(), t))
+    errors: list[float] = []
+
+    def predict() -> None:
+        for _ in range(20):
+            for a, b, t in snaps:
+                if a is None or b is None:
+                    continue
+                x, y = a.goal_at(t + 0.01), b.goal_at(t + 0.01)
+                errors.append(float(np.abs(x.s_goal - y.s_goal).max()))
+                errors.append(float(np.abs(x.s_goal_rate - y.s_goal_rate).max()))
+
+    worker = threading.Thread(target=predict)
+    worker.start()
+    for rep in range(5):
+        for meas, t in frames[40:]:
+            fast.update(meas, t + rep * 10.0)
+        fast.reset()
+    worker.join()
+    assert len(errors) > 1000 and max(errors) <= TOL_PX
