@@ -30,12 +30,18 @@ RMS rate error after 0.5 s of 0.77 / 0.31 / 0.46 / 0.94 / 1.59 / 2.37 px/s for a
 0.15 / 0.2 / 0.3 / 0.4 / 0.5 (predicted steady state 0.13 / 0.25 / 0.41 / 0.82 / 1.40 / 2.18:
 below 0.2 the start has not settled in 0.5 s). :data:`DEFAULT_ALPHA` = 0.2 settles in 18
 frames and filters s* to 0.09 px.
+
+:class:`TargetGoal` is the numpy reference; :class:`~constrained_servo.compiled.target_goal.
+CompiledTargetGoal` (a layer up) does a live frame's filter update, projection and rate as one
+generated C call, the same numbers to 1e-9 px (tested), and is what
+:class:`~constrained_servo.servo.TargetGoalSource` uses where a C compiler is found.
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -210,7 +216,7 @@ class GoalUpdate(NamedTuple):
     """Time since the last measurement used [s]; inf until the target was seen."""
 
 
-def _as_pose(measurement: Any) -> FloatArray | None:
+def as_pose(measurement: Any) -> FloatArray | None:
     """A 4x4 pose from an array, a ``pin.SE3`` or a result with ``seen``/``world_T_target``;
     None for "not seen"."""
     if measurement is None:
@@ -226,6 +232,14 @@ def _as_pose(measurement: Any) -> FloatArray | None:
     if T.shape != (4, 4) or not math.isfinite(np.add.reduce(T, axis=None)):
         return None
     return T
+
+
+class GoalPredictor(Protocol):
+    """What a frame's goal state extrapolates with (:meth:`TargetGoal.snapshot`)."""
+
+    def goal_at(self, time_s: float) -> GoalUpdate:
+        """The goal extrapolated to ``time_s`` [s]."""
+        ...
 
 
 class TargetGoal:
@@ -267,10 +281,23 @@ class TargetGoal:
         self._offsets = np.ascontiguousarray(rig.projection_offsets)
         self.reset()
 
+    #: Where the live frame's work runs (:class:`~constrained_servo.compiled.target_goal.
+    #: CompiledTargetGoal`: ``"compiled"``).
+    implementation = "numpy"
+
     def reset(self) -> None:
         """A new run: forget the target."""
         self.filter.reset()
         self._fixed: FloatArray | None = None
+
+    def snapshot(self) -> GoalPredictor | None:
+        """The goal's filter after this frame, for a later :meth:`goal_at` (a copy: frames
+        taken since do not change it); None before the first measurement."""
+        if self.filter.count == 0:
+            return None
+        out = copy.copy(self)  # the filter's arrays are replaced, not mutated
+        out.filter = copy.copy(self.filter)
+        return out
 
     def _features(self, T: FloatArray, twist: FloatArray) -> tuple[FloatArray, FloatArray]:
         """:func:`goal_features_and_rate` with what does not change precomputed (the same
@@ -307,8 +334,16 @@ class TargetGoal:
                 ``seen`` and ``world_T_target``), or None when the target is not seen.
             time_s: The frame's capture time [s].
         """
-        T = _as_pose(measurement)
+        T = as_pose(measurement)
         if self._fixed is not None or T is None:
+            return self.goal_at(time_s)
+        return self.update_pose(T, time_s)
+
+    def update_pose(self, world_T_target: FloatArray, time_s: float) -> GoalUpdate:
+        """:meth:`update` with a measured pose known to be a finite (4, 4) array [m] (a seen
+        :class:`~constrained_servo.vision.target.TargetPose`'s: the checks skipped)."""
+        T = world_T_target
+        if self._fixed is not None:
             return self.goal_at(time_s)
         if self.mode == "once":
             self._fixed = goal_features(self.rig, T, self.tool_in_target, self.points_tool)
