@@ -606,68 +606,141 @@ class RefinedQuads(NamedTuple):
 
 
 #: Edge samples per side of a quad in :func:`refine_quads` (at (1 + j) / (n + 1) of its length).
+#: Measured (``studies/bench_images.py``, the corner error against the truth of rendered frames):
+#: 6 samples made the median error 7-13 % larger than 8 (0.043 against 0.040 px along the
+#: benchmark's path), 4 samples 35 %; the time saved was about 15 % of the fit's.
 EDGE_SAMPLES = 8
 #: Step along the edge normal of :func:`refine_quads`'s profiles [px].
 _PROFILE_STEP = 0.5
 #: Smallest grey-level rise across an edge (over 2 px) for an edge sample to count [grey levels].
 MIN_EDGE_CONTRAST = 20.0
-#: Largest move of a corner from its prediction, beyond the tag's mean move [px] (per axis).
+#: Largest move of a corner from its prediction, beyond the tag's mean move [px].
 MAX_SHAPE_CHANGE_PX = 0.75
 #: Largest RMS distance of an edge's samples from its fitted line [px].
 MAX_EDGE_RMS_PX = 0.5
+#: Profile samples the rise is taken over (2 px at 0.5 px steps).
+_RISE_SPAN = 4
 
 
-def _edge_pass(grey: Any, quads: FloatArray, search_px: float) -> tuple[FloatArray, Any]:
-    """:func:`refine_quads` in a float32 grey canvas (NaN outside the images): quads (k, 4, 2)
-    in canvas pixels in, the corners where the sides' fitted lines meet and which quads passed
-    the checks out. Points are complex numbers x + iy."""
-    k = len(quads)
-    z = np.ascontiguousarray(quads).view(np.complex128)[..., 0]  # (k, 4)
-    t = z[:, _NEXT_CORNER] - z  # the sides
-    n = t / np.abs(t) * -1j  # outward for OpenCV's (clockwise) order ...
-    flip = (z.conj() * t).imag.sum(axis=1) < 0.0  # ... else flipped
-    n[flip] = -n[flip]
-    base = (z[..., None] + t[..., None] * _EDGE_FRACTIONS).ravel()  # (N,) samples on the sides
-    nn = np.repeat(n.ravel(), EDGE_SAMPLES)
-    steps = int(round(search_px / _PROFILE_STEP)) + 2  # 2 more each side for the gradient
+class _EdgePlan(NamedTuple):
+    """The constant matrices of :func:`_edge_fit` for one search range."""
+
+    samples: FloatArray
+    """(6, S * L * 2): a side's row ``[qx, qy, tx, ty, nx, ny]`` (its first corner, the side,
+    its outward normal) times this is its profiles' sample positions, (S, L, 2) flattened."""
+    band: FloatArray
+    """(6, 8): the same for the four corners of the band its profiles cover."""
+    moments: NDArray[np.float32]
+    """(L - span, 2): a profile's squared rises times this is (sum of d w, sum of w)."""
+    fit: FloatArray
+    """(S, 2): a side's S offsets times this is (offset at its middle, change over its
+    length), the least-squares line."""
+    design: FloatArray
+    """(2, S): that line's offsets at the samples."""
+    length: int
+    """L, the samples of a profile."""
+
+
+@lru_cache(maxsize=8)
+def _edge_plan(search_px: float) -> _EdgePlan:
+    s = EDGE_SAMPLES
+    f = (1.0 + np.arange(s)) / (s + 1.0)
+    steps = int(round(search_px / _PROFILE_STEP)) + _RISE_SPAN // 2
     d = _PROFILE_STEP * np.arange(-steps, steps + 1)
-    pos = base + d[:, None] * nn  # (L, N) the profiles across the sides
-    v = cv2.remap(grey, pos.real.astype(np.float32), pos.imag.astype(np.float32), cv2.INTER_LINEAR)
-    g = v[4:] - v[:-4]  # the rise outward over 2 px, at d[2:-2]
-    good = g.min(axis=0) > -np.inf  # no NaN: inside the image
-    good &= g.max(axis=0) >= MIN_EDGE_CONTRAST
-    w = np.maximum(g, 0.0)
-    w *= w
-    with np.errstate(invalid="ignore", divide="ignore"):
-        off = (d[2:-2].astype(np.float32) @ w) / w.sum(axis=0)  # along the normal [px]
-    good &= np.abs(off) < search_px
-    pts = (base + np.where(good, off, 0.0) * nn).reshape(4 * k, EDGE_SAMPLES)
-    c = pts.mean(axis=1)
-    r = pts - c[:, None]
-    r2 = (r * r).sum(axis=1)  # (sxx - syy) + 2i sxy: twice the principal angle
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.sqrt(r2 / np.abs(r2))  # the lines' directions
-        # the squared RMS distance of the samples from the line: the scatter's smaller eigenvalue
-        rms2 = (0.5 / EDGE_SAMPLES) * ((r.real**2 + r.imag**2).sum(axis=1) - np.abs(r2))
-        c, u = c.reshape(k, 4), u.reshape(k, 4)
-        cp, up = c[:, _PREV_EDGE], u[:, _PREV_EDGE]  # corner j: side j-1 meets side j
-        cu = u.conj()
-        corners = cp + ((cu * (c - cp)).imag / (cu * up).imag) * up
-    move = corners - z
-    ok = (
-        good.reshape(k, 4 * EDGE_SAMPLES).all(axis=1)
-        & (rms2.reshape(k, 4) <= MAX_EDGE_RMS_PX**2).all(axis=1)
-        & (np.abs(move) <= search_px + 1.0).all(axis=1)
-        & (np.abs(move - move.mean(axis=1, keepdims=True)) <= MAX_SHAPE_CHANGE_PX).all(axis=1)
+    length = len(d)
+
+    def rows(coef: FloatArray) -> FloatArray:  # (P, 3) coefficients of q, t, n -> (6, 2P)
+        m = np.zeros((6, len(coef), 2))
+        for c in range(3):
+            m[2 * c, :, 0] = m[2 * c + 1, :, 1] = coef[:, c]
+        return m.reshape(6, -1)
+
+    grid = np.stack(np.broadcast_arrays(1.0, f[:, None], d[None, :]), axis=-1).reshape(-1, 3)
+    ends = np.array([[1.0, a, b] for a in (f[0], f[-1]) for b in (d[0], d[-1])])
+    rise_at = d[_RISE_SPAN // 2 : length - _RISE_SPAN // 2]
+    fc = f - f.mean()
+    return _EdgePlan(
+        samples=rows(grid),
+        band=rows(ends),
+        moments=np.stack([rise_at, np.ones_like(rise_at)], axis=1).astype(np.float32),
+        fit=np.stack([np.full(s, 1.0 / s), fc / (fc @ fc)], axis=1),
+        design=np.stack([np.ones(s), fc]),
+        length=length,
     )
-    return np.stack([corners.real, corners.imag], axis=2), ok
 
 
-#: Where the samples sit along each side [fraction of its length].
-_EDGE_FRACTIONS = (1.0 + np.arange(EDGE_SAMPLES)) / (EDGE_SAMPLES + 1.0)
-#: Corner k's neighbour along the quad, and the edge ending at corner k.
-_NEXT_CORNER = np.array([1, 2, 3, 0])
-_PREV_EDGE = np.array([3, 0, 1, 2])
+def _edge_fit(
+    images: Sequence[NDArray[np.uint8]], quads: list[FloatArray], search_px: float
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """:func:`refine_quads_in`'s edge fit: ``quads[i]`` (k_i, 4, 2) of image i in, the corners
+    (sum k_i, 4, 2) where the sides' fitted lines meet and which quads passed the checks out.
+
+    One pass over every side of every quad: the sample positions of all profiles are one matrix
+    product, each image is sampled by one ``cv2.remap``, the rises, offsets, lines and corners
+    are array operations over all sides at once."""
+    plan = _edge_plan(search_px)
+    q = np.concatenate(quads) if len(quads) > 1 else quads[0]
+    k = len(q)
+    s, length = EDGE_SAMPLES, plan.length
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        qn = np.concatenate([q[:, 1:], q[:, :1]], axis=1)
+        t = qn - q  # (k, 4, 2) the sides
+        tx, ty = t[..., 0], t[..., 1]
+        # outward unit normals: (ty, -tx) / |t| for OpenCV's (clockwise) order, else flipped
+        area = (q[..., 0] * qn[..., 1] - q[..., 1] * qn[..., 0]).sum(axis=1)
+        scale = np.copysign(1.0 / np.hypot(tx, ty), area[:, None])
+        n = np.stack([ty * scale, -tx * scale], axis=2)
+        sides = np.concatenate([q, t, n], axis=2).reshape(4 * k, 6)
+        pos = (sides @ plan.samples).astype(np.float32).reshape(4 * k * s, length, 2)
+        band = (sides @ plan.band).reshape(k, 16, 2)  # every profile lies inside it
+        sizes = {image.shape[:2] for image in images}
+        if len(sizes) == 1:
+            ((h, w),) = sizes
+            limit: Any = (w - 1.0, h - 1.0)
+        else:
+            limit = np.concatenate(
+                [
+                    np.tile([im.shape[1] - 1.0, im.shape[0] - 1.0], (len(qi), 1, 1))
+                    for im, qi in zip(images, quads)
+                ]
+            )
+        ok = ((band >= 0.0) & (band <= limit)).reshape(k, 32).all(axis=1)
+        values = []
+        at = 0
+        for image, qi in zip(images, quads):
+            if len(qi):
+                v = cv2.remap(image, pos[at : at + 4 * s * len(qi)], None, cv2.INTER_LINEAR)
+                values.append(cv2.cvtColor(v, cv2.COLOR_RGB2GRAY) if v.ndim == 3 else v)
+                at += 4 * s * len(qi)
+        v = (np.concatenate(values) if len(values) > 1 else values[0]).astype(np.float32)
+        rise = v[:, _RISE_SPAN:] - v[:, :-_RISE_SPAN]  # (N, L - span) outward, over 2 px
+        good = rise.max(axis=1) >= MIN_EDGE_CONTRAST
+        np.maximum(rise, 0.0, out=rise)
+        rise *= rise  # the squared-gradient weights
+        mom = rise @ plan.moments
+        off = mom[:, 0] / mom[:, 1]  # the edge's offset along the normal [px]
+        good &= np.abs(off) < search_px
+        off = off.reshape(4 * k, s)
+        ab = off @ plan.fit  # per side: offset at the middle, change over the side [px]
+        r = off - ab @ plan.design
+        r *= r
+        ok &= (r.sum(axis=1) <= s * MAX_EDGE_RMS_PX**2).reshape(k, 4).all(axis=1)
+        ab = ab.reshape(k, 4, 2)
+        mid = q + 0.5 * t + ab[..., :1] * n  # the fitted lines: a point, a direction
+        direction = t + ab[..., 1:] * n
+        mp = np.concatenate([mid[:, 3:], mid[:, :3]], axis=1)  # corner j: side j-1 meets side j
+        dp = np.concatenate([direction[:, 3:], direction[:, :3]], axis=1)
+        gap = mid - mp
+        along = (direction[..., 0] * gap[..., 1] - direction[..., 1] * gap[..., 0]) / (
+            direction[..., 0] * dp[..., 1] - direction[..., 1] * dp[..., 0]
+        )
+        corners = mp + along[..., None] * dp
+        move = corners - q
+        dev = move - 0.25 * move.sum(axis=1, keepdims=True)
+        ok &= good.reshape(k, 4 * s).all(axis=1)
+        ok &= ((move * move).sum(axis=2) <= (search_px + 1.0) ** 2).all(axis=1)
+        ok &= ((dev * dev).sum(axis=2) <= MAX_SHAPE_CHANGE_PX**2).all(axis=1)
+    return corners, ok
 
 
 def refine_quads(
@@ -678,16 +751,17 @@ def refine_quads(
     For each side of each predicted quad, :data:`EDGE_SAMPLES` grey-level profiles across the
     side (within ``search_px`` of it, 0.5 px steps, bilinear) give the position of the
     dark-to-light rise outward (the tag's black border against its white margin: the
-    squared-gradient weighted mean, as the AprilTag library's edge refinement takes it); a line
-    through each side's positions, and the corners where adjacent lines meet. A quad is refined
-    (``ok``) when every sample of every side lies inside the image and rises by
-    :data:`MIN_EDGE_CONTRAST` grey levels within the search (a side partly covered fails), the
-    samples' RMS distance from their line is at most :data:`MAX_EDGE_RMS_PX`, no corner moves by
-    more than ``search_px + 1`` px, and none by more than :data:`MAX_SHAPE_CHANGE_PX` beyond the
-    tag's mean move (a tag moves nearly rigidly from one frame to the next; a corner cut off by
-    something in front of it does not); otherwise the tag is to be detected again. One pass:
-    a second one around the first one's lines was measured (rendered frames, predictions 1 px
-    off) to bring the median corner error from 0.044 to 0.041 px only (max 0.17 to 0.14 px).
+    squared-gradient weighted mean, as the AprilTag library's edge refinement takes it); a
+    least-squares line through each side's offsets along its normal, and the corners where
+    adjacent lines meet. A quad is refined (``ok``) when every sample of every side lies inside
+    the image and rises by :data:`MIN_EDGE_CONTRAST` grey levels within the search (a side
+    partly covered fails), the samples' RMS distance from their line is at most
+    :data:`MAX_EDGE_RMS_PX`, no corner moves by more than ``search_px + 1`` px, and none by more
+    than :data:`MAX_SHAPE_CHANGE_PX` beyond the tag's mean move (a tag moves nearly rigidly from
+    one frame to the next; a corner cut off by something in front of it does not); otherwise
+    the tag is to be detected again. One pass: a second one around the first one's lines was
+    measured (rendered frames, predictions 1 px off) to bring the median corner error from
+    0.044 to 0.041 px only (max 0.17 to 0.14 px).
 
     Use it to track tags whose identity is known from a detection a few frames before (the
     decoding is what costs); see :class:`~constrained_servo.vision.target.TargetTagTracker`.
@@ -699,56 +773,71 @@ def refine_quads(
 
     Returns:
         :class:`RefinedQuads`.
+
+    Raises:
+        InvalidInputError: for corners that are not finite, an image that is not uint8, or a
+            search range that is not finite and > 0.
+        ShapeError: for an image that is neither (H, W) nor (H, W, 3).
     """
     return refine_quads_in([image], [quads], search_px)[0]
 
 
 def refine_quads_in(
-    images: Sequence[NDArray[np.uint8]], quads: Sequence[ArrayLike], search_px: float = 2.0
+    images: Sequence[NDArray[np.uint8]],
+    quads: Sequence[ArrayLike],
+    search_px: float = 2.0,
+    *,
+    compiled: bool | None = None,
 ) -> list[RefinedQuads]:
     """:func:`refine_quads` in several images at once (e.g. a stereo pair: one pass over the
-    quads of both, their crops side by side); ``quads[i]`` are image i's."""
+    quads of both); ``quads[i]`` are image i's.
+
+    ``compiled``: the fit as generated C (:mod:`~constrained_servo.vision.tags_compiled`, built
+    on the first call and cached on disk) or as numpy array operations (False); None: the C
+    where it can be had (a C compiler or a library built before), else numpy. Both give the
+    same corners (to 1e-7 px) and checks.
+
+    Raises:
+        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
+    """
     qs = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
     if len(qs) != len(images):
         raise InvalidInputError(
             f"refine_quads_in: {len(images)} images but {len(qs)} sets of quads"
         )
-    boxes: list[tuple[int, int, int, int, int, int]] = []
-    shift: list[tuple[int, int]] = []
-    m = search_px + 4.0
-    x_at = 0
+    if not (np.isfinite(search_px) and search_px > 0):
+        raise InvalidInputError(
+            f"refine_quads: search_px must be finite and > 0 [px], got {search_px}"
+        )
     for image, q in zip(images, qs):
         if len(q) and not np.isfinite(q).all():
             raise InvalidInputError("refine_quads: the predicted corners must be finite")
-        h, w = image.shape[:2]
-        if len(q):
-            x0, y0 = max(int(q[..., 0].min() - m), 0), max(int(q[..., 1].min() - m), 0)
-            x1 = min(int(np.ceil(q[..., 0].max() + m)) + 1, w)
-            y1 = min(int(np.ceil(q[..., 1].max() + m)) + 1, h)
-        else:
-            x0 = y0 = x1 = y1 = 0
-        boxes.append((x0, y0, max(x1 - x0, 0), max(y1 - y0, 0), w, h))
-        shift.append((x_at - x0, -y0))
-        x_at += max(x1 - x0, 0) + 1
-    height = max(b[3] for b in boxes)
-    if height < 2 or x_at < 3:
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+            raise InvalidInputError(
+                "refine_quads: images must be numpy uint8 arrays (grey or RGB), got "
+                f"{getattr(image, 'dtype', type(image).__name__)}"
+            )
+        if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+            raise ShapeError(
+                f"refine_quads: an image must have shape (H, W) or (H, W, 3), got {image.shape}"
+            )
+    if not any(len(q) for q in qs):
         return [RefinedQuads(q, np.zeros(len(q), bool)) for q in qs]
-    canvas = np.full((height, x_at), np.nan, np.float32)  # NaN: no image there
-    for image, (x0, y0, cw, ch, _, _), (sx, _) in zip(images, boxes, shift):
-        if cw and ch:
-            crop: Any = image[y0 : y0 + ch, x0 : x0 + cw]
-            if crop.ndim == 3:
-                crop = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY)
-            canvas[:ch, sx + x0 : sx + x0 + cw] = crop
-    offsets = np.concatenate(
-        [np.broadcast_to(np.asarray(sh, np.float64), (len(q), 1, 2)) for q, sh in zip(qs, shift)]
-    )
-    allq = np.concatenate(qs)
-    local = allq + offsets
-    found, ok = _edge_pass(canvas, local, search_px)
-    refined = np.where(ok[:, None, None], found - offsets, allq)
+    fit = _edge_fit
+    if compiled or compiled is None:
+        from .tags_compiled import compiled_edge_fit, profile_length
+
+        c_fit = compiled_edge_fit(profile_length(float(search_px)))
+        if c_fit is not None:
+            fit = c_fit
+        elif compiled:
+            raise BackendNotInstalledError(
+                "refine_quads: compiled=True needs a C compiler (or the library built before)"
+            )
+    found, ok = fit(list(images), qs, float(search_px))
     out, at = [], 0
     for q in qs:
-        out.append(RefinedQuads(refined[at : at + len(q)], ok[at : at + len(q)]))
+        got = ok[at : at + len(q)]
+        out.append(RefinedQuads(np.where(got[:, None, None], found[at : at + len(q)], q), got))
         at += len(q)
     return out
