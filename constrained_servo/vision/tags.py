@@ -10,6 +10,7 @@ corner returned for a world point lands where
 from __future__ import annotations
 
 import atexit
+import math
 import warnings
 from collections import Counter
 from collections.abc import Sequence
@@ -670,16 +671,16 @@ def _edge_plan(search_px: float) -> _EdgePlan:
 
 
 def _edge_fit(
-    images: Sequence[NDArray[np.uint8]], quads: list[FloatArray], search_px: float
+    images: Sequence[NDArray[np.uint8]], counts: Sequence[int], q: FloatArray, search_px: float
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """:func:`refine_quads_in`'s edge fit: ``quads[i]`` (k_i, 4, 2) of image i in, the corners
-    (sum k_i, 4, 2) where the sides' fitted lines meet and which quads passed the checks out.
+    """:func:`refine_quads_in`'s edge fit in numpy: the quads (k, 4, 2), ``counts[i]`` of them
+    image i's, in; the corners (k, 4, 2) where the sides' fitted lines meet and which quads
+    passed the checks out.
 
     One pass over every side of every quad: the sample positions of all profiles are one matrix
     product, each image is sampled by one ``cv2.remap``, the rises, offsets, lines and corners
     are array operations over all sides at once."""
     plan = _edge_plan(search_px)
-    q = np.concatenate(quads) if len(quads) > 1 else quads[0]
     k = len(q)
     s, length = EDGE_SAMPLES, plan.length
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -693,25 +694,25 @@ def _edge_fit(
         sides = np.concatenate([q, t, n], axis=2).reshape(4 * k, 6)
         pos = (sides @ plan.samples).astype(np.float32).reshape(4 * k * s, length, 2)
         band = (sides @ plan.band).reshape(k, 16, 2)  # every profile lies inside it
-        sizes = {image.shape[:2] for image in images}
+        sizes = {image.shape[:2] for image, c in zip(images, counts) if c}
         if len(sizes) == 1:
             ((h, w),) = sizes
             limit: Any = (w - 1.0, h - 1.0)
         else:
             limit = np.concatenate(
                 [
-                    np.tile([im.shape[1] - 1.0, im.shape[0] - 1.0], (len(qi), 1, 1))
-                    for im, qi in zip(images, quads)
+                    np.tile([im.shape[1] - 1.0, im.shape[0] - 1.0], (c, 1, 1))
+                    for im, c in zip(images, counts)
                 ]
             )
         ok = ((band >= 0.0) & (band <= limit)).reshape(k, 32).all(axis=1)
         values = []
         at = 0
-        for image, qi in zip(images, quads):
-            if len(qi):
-                v = cv2.remap(image, pos[at : at + 4 * s * len(qi)], None, cv2.INTER_LINEAR)
+        for image, c in zip(images, counts):
+            if c:
+                v = cv2.remap(image, pos[at : at + 4 * s * c], None, cv2.INTER_LINEAR)
                 values.append(cv2.cvtColor(v, cv2.COLOR_RGB2GRAY) if v.ndim == 3 else v)
-                at += 4 * s * len(qi)
+                at += 4 * s * c
         v = (np.concatenate(values) if len(values) > 1 else values[0]).astype(np.float32)
         rise = v[:, _RISE_SPAN:] - v[:, :-_RISE_SPAN]  # (N, L - span) outward, over 2 px
         good = rise.max(axis=1) >= MIN_EDGE_CONTRAST
@@ -744,7 +745,11 @@ def _edge_fit(
 
 
 def refine_quads(
-    image: NDArray[np.uint8], quads: ArrayLike, search_px: float = 2.0
+    image: NDArray[np.uint8],
+    quads: ArrayLike,
+    search_px: float = 2.0,
+    *,
+    compiled: bool | None = None,
 ) -> RefinedQuads:
     """Tags' outer corners found again near predicted ones, without a detector: an edge fit.
 
@@ -770,6 +775,8 @@ def refine_quads(
         image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
         quads: (k, 4, 2) predicted corners [px], OpenCV's order (any consistent winding).
         search_px: How far from the predicted sides the edges may be [px].
+        compiled: The fit as generated C (True), as numpy array operations (False), or the C
+            where it can be had (None); see :func:`refine_quads_in`.
 
     Returns:
         :class:`RefinedQuads`.
@@ -778,8 +785,9 @@ def refine_quads(
         InvalidInputError: for corners that are not finite, an image that is not uint8, or a
             search range that is not finite and > 0.
         ShapeError: for an image that is neither (H, W) nor (H, W, 3).
+        BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
     """
-    return refine_quads_in([image], [quads], search_px)[0]
+    return refine_quads_in([image], [quads], search_px, compiled=compiled)[0]
 
 
 def refine_quads_in(
@@ -793,9 +801,12 @@ def refine_quads_in(
     quads of both); ``quads[i]`` are image i's.
 
     ``compiled``: the fit as generated C (:mod:`~constrained_servo.vision.tags_compiled`, built
-    on the first call and cached on disk) or as numpy array operations (False); None: the C
-    where it can be had (a C compiler or a library built before), else numpy. Both give the
-    same corners (to 1e-7 px) and checks.
+    on the first call and cached on disk; :func:`prepare_refine` builds it ahead) or as numpy
+    array operations (False); None: the C where it can be had (a C compiler or a library built
+    before), else numpy. The two sample the image differently (the C path interpolates the
+    grey levels of the pixels, as the AprilTag library's refinement; the numpy one the colour
+    channels, rounded, through ``cv2.remap``): measured, their corners differ by at most
+    0.004 px on rendered frames, equally accurate against the truth.
 
     Raises:
         BackendNotInstalledError: ``compiled=True`` without a C compiler or a built library.
@@ -805,13 +816,11 @@ def refine_quads_in(
         raise InvalidInputError(
             f"refine_quads_in: {len(images)} images but {len(qs)} sets of quads"
         )
-    if not (np.isfinite(search_px) and search_px > 0):
+    if not (math.isfinite(search_px) and search_px > 0):
         raise InvalidInputError(
             f"refine_quads: search_px must be finite and > 0 [px], got {search_px}"
         )
-    for image, q in zip(images, qs):
-        if len(q) and not np.isfinite(q).all():
-            raise InvalidInputError("refine_quads: the predicted corners must be finite")
+    for image in images:
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise InvalidInputError(
                 "refine_quads: images must be numpy uint8 arrays (grey or RGB), got "
@@ -821,23 +830,42 @@ def refine_quads_in(
             raise ShapeError(
                 f"refine_quads: an image must have shape (H, W) or (H, W, 3), got {image.shape}"
             )
-    if not any(len(q) for q in qs):
-        return [RefinedQuads(q, np.zeros(len(q), bool)) for q in qs]
-    fit = _edge_fit
-    if compiled or compiled is None:
-        from .tags_compiled import compiled_edge_fit, profile_length
-
-        c_fit = compiled_edge_fit(profile_length(float(search_px)))
+    allq = np.concatenate(qs) if len(qs) > 1 else qs[0]
+    if not len(allq):
+        return [RefinedQuads(q, np.zeros(0, bool)) for q in qs]
+    if not np.isfinite(allq).all():
+        raise InvalidInputError("refine_quads: the predicted corners must be finite")
+    search = float(search_px)
+    counts = [len(q) for q in qs]
+    if compiled is False:
+        found, ok = _edge_fit(images, counts, allq, search)
+    else:
+        c_fit = _compiled_fit(search)
         if c_fit is not None:
-            fit = c_fit
+            found, ok = c_fit(images, counts, allq, search)
         elif compiled:
             raise BackendNotInstalledError(
                 "refine_quads: compiled=True needs a C compiler (or the library built before)"
             )
-    found, ok = fit(list(images), qs, float(search_px))
+        else:
+            found, ok = _edge_fit(images, counts, allq, search)
+    refined = np.where(ok[:, None, None], found, allq)
     out, at = [], 0
-    for q in qs:
-        got = ok[at : at + len(q)]
-        out.append(RefinedQuads(np.where(got[:, None, None], found[at : at + len(q)], q), got))
-        at += len(q)
+    for n in counts:
+        out.append(RefinedQuads(refined[at : at + n], ok[at : at + n]))
+        at += n
     return out
+
+
+def _compiled_fit(search_px: float) -> Any:
+    """The compiled edge fit for ``search_px`` (:mod:`.tags_compiled`), or None."""
+    from .tags_compiled import compiled_edge_fit, profile_length
+
+    return compiled_edge_fit(profile_length(search_px))
+
+
+def prepare_refine(search_px: float = 2.0) -> bool:
+    """Build (or load) the compiled edge fit of :func:`refine_quads_in` for ``search_px`` now,
+    not on the first call (the first build of a machine takes a few seconds: call this before
+    a real-time loop starts). True when the C path is available."""
+    return _compiled_fit(float(search_px)) is not None

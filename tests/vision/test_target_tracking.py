@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from constrained_servo import load_robot
-from constrained_servo.exceptions import InvalidInputError
+from constrained_servo.compiled.codegen import find_compiler
+from constrained_servo.exceptions import InvalidInputError, ShapeError
 from constrained_servo.robot.target import parse_motion
 from constrained_servo.servo.measurement import Measurement
 from constrained_servo.vision import detect_tags
-from constrained_servo.vision.tags import refine_quads, refine_quads_in
+from constrained_servo.vision.tags import prepare_refine, refine_quads, refine_quads_in
 from constrained_servo.vision.target import TargetEstimator, TargetTagTracker
 
 
@@ -44,7 +45,15 @@ def _true_corners(setup: Any, camera: Any, T: np.ndarray) -> np.ndarray:
     )
 
 
-def test_the_edge_fit_finds_the_true_corners_from_predictions_a_pixel_off(panda, views):
+#: Both implementations of the edge fit: numpy, and generated C where a compiler is.
+PATHS = [
+    False,
+    pytest.param(True, marks=pytest.mark.skipif(find_compiler() is None, reason="no C compiler")),
+]
+
+
+@pytest.mark.parametrize("compiled", PATHS)
+def test_the_edge_fit_finds_the_true_corners_from_predictions_a_pixel_off(panda, views, compiled):
     rng = np.random.default_rng(3)
     T = panda.target.world_T_target
     edge, lib = [], []
@@ -54,7 +63,7 @@ def test_the_edge_fit_finds_the_true_corners_from_predictions_a_pixel_off(panda,
             # a tag moved by up to 1 px since its last corners, its shape barely changed
             pred = truth + rng.uniform(-1.0, 1.0, (len(truth), 1, 2))
             pred += rng.normal(0.0, 0.1, truth.shape)
-            r = refine_quads(img, pred)
+            r = refine_quads(img, pred, compiled=compiled)
             assert r.ok.all()
             edge.append(np.linalg.norm(r.corners - truth, axis=2).ravel())
             found = detect_tags(img)
@@ -64,30 +73,91 @@ def test_the_edge_fit_finds_the_true_corners_from_predictions_a_pixel_off(panda,
                 ).ravel()
             )
     edge_px, lib_px = np.concatenate(edge), np.concatenate(lib)
-    # measured (distance per corner): edge fit median 0.041 px, max 0.136 px; the AprilTag
-    # library 0.061 / 0.256 px
+    # measured (distance per corner): edge fit median 0.041 px, max 0.136 px (numpy and C
+    # alike); the AprilTag library 0.061 / 0.256 px
     assert np.median(edge_px) < 0.05 and edge_px.max() < 0.3
     assert np.median(edge_px) <= np.median(lib_px)
 
 
-def test_the_edge_fit_refuses_where_there_is_no_tag(panda, views):
+@pytest.mark.parametrize("compiled", PATHS)
+def test_the_edge_fit_refuses_where_there_is_no_tag(panda, views, compiled):
     frame = views[0]
     truth = _true_corners(panda, panda.rig.left, panda.target.world_T_target)
     # 8 px off (beyond the 2 px search), a quad in an empty part of the image, one at the border
     far = truth[:2] + [8.0, 0.0]
     empty = np.array([[[5.0, 5.0], [40.0, 5.0], [40.0, 40.0], [5.0, 40.0]]]) + [300.0, 0.0]
     edge = np.array([[[-10.0, 100.0], [20.0, 100.0], [20.0, 130.0], [-10.0, 130.0]]])
-    r = refine_quads(frame.left, np.concatenate([far, empty, edge]))
+    r = refine_quads(frame.left, np.concatenate([far, empty, edge]), compiled=compiled)
     assert not r.ok.any()
     np.testing.assert_array_equal(r.corners[:2], far)  # not refined: the prediction back
+    # a side covered (half the tag painted white): refused, the others kept
+    covered = frame.left.copy()
+    c = truth[0]
+    x0, y0 = np.floor(c.min(axis=0)).astype(int) - 3
+    x1 = int(np.ceil(c[:, 0].max())) + 3
+    ym = int(round(c[:, 1].mean()))
+    covered[y0:ym, x0:x1] = 255
+    r = refine_quads(covered, truth, compiled=compiled)
+    assert not r.ok[0] and r.ok[1:].all()
     # both images in one pass: the same result as one by one
-    pair = refine_quads_in([frame.left, frame.right], [truth, truth[:3]])
-    np.testing.assert_allclose(pair[0].corners, refine_quads(frame.left, truth).corners, atol=1e-9)
+    pair = refine_quads_in([frame.left, frame.right], [truth, truth[:3]], compiled=compiled)
+    one = refine_quads(frame.left, truth, compiled=compiled)
+    np.testing.assert_allclose(pair[0].corners, one.corners, atol=1e-9)
     assert pair[1].corners.shape == (3, 4, 2)
     with pytest.raises(InvalidInputError, match="finite"):
-        refine_quads(frame.left, np.full((1, 4, 2), np.nan))
+        refine_quads(frame.left, np.full((1, 4, 2), np.nan), compiled=compiled)
+    with pytest.raises(InvalidInputError, match="uint8"):
+        refine_quads(frame.left.astype(np.float32), truth, compiled=compiled)
+    with pytest.raises(ShapeError, match=r"\(H, W\)"):
+        refine_quads(frame.left[..., :2], truth, compiled=compiled)
+    with pytest.raises(InvalidInputError, match="search_px"):
+        refine_quads(frame.left, truth, 0.0, compiled=compiled)
     with pytest.raises(InvalidInputError, match="search_px"):
         TargetTagTracker([10, 11, 12], search_px=0.0)
+
+
+@pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
+def test_the_compiled_edge_fit_matches_the_numpy_one(panda, views):
+    """The C path (two generated calls, its own sampler) against numpy's on the same quads:
+    the same checks, corners within 0.01 px (they sample the image differently: grey levels of
+    the pixels against colour channels rounded by cv2.remap); grey images, views of an image
+    and more quads than one call holds too."""
+    from constrained_servo.vision.tags_compiled import CAPACITY
+
+    assert prepare_refine()
+    rng = np.random.default_rng(11)
+    T = panda.target.world_T_target
+    worst = 0.0
+    for frame in views:
+        truths = [_true_corners(panda, cam, T) for cam in (panda.rig.left, panda.rig.right)]
+        # predictions off by up to 1.5 px, some 4 px off (refused), one quad in the wrong winding
+        preds = [t + rng.uniform(-1.5, 1.5, (len(t), 1, 2)) for t in truths]
+        preds[0][0] += 4.0
+        preds[1][1] = preds[1][1][::-1]
+        images = [frame.left, frame.right]
+        grey = [np.ascontiguousarray(im.mean(axis=2).round().astype(np.uint8)) for im in images]
+        view = [np.pad(im, ((0, 0), (5, 0), (0, 0)))[:, 5:] for im in images]  # strided
+        for imgs in (images, grey, view):
+            c = refine_quads_in(imgs, preds, compiled=True)
+            n = refine_quads_in(imgs, preds, compiled=False)
+            for a, b in zip(c, n):
+                np.testing.assert_array_equal(a.ok, b.ok)
+                worst = max(worst, float(np.abs(a.corners - b.corners).max()))
+        assert not refine_quads_in(images, preds, compiled=True)[0].ok[0]
+        assert refine_quads_in(images, preds, compiled=True)[1].ok[1]  # any consistent winding
+    # measured: at most 0.0033 px apart
+    assert worst < 0.01
+    # more quads than one call holds: in several calls, the same as numpy
+    frame = views[1]
+    many = np.concatenate([_true_corners(panda, panda.rig.left, T)] * 3)  # 18 quads
+    many = many + rng.uniform(-1.0, 1.0, (len(many), 1, 2))
+    right = _true_corners(panda, panda.rig.right, T) + rng.uniform(-1.0, 1.0, (6, 1, 2))
+    assert len(many) + len(right) > CAPACITY
+    c = refine_quads_in([frame.left, frame.right], [many, right], compiled=True)
+    n = refine_quads_in([frame.left, frame.right], [many, right], compiled=False)
+    for a, b in zip(c, n):
+        assert a.ok.all() and b.ok.all()
+        np.testing.assert_allclose(a.corners, b.corners, atol=0.01)
 
 
 def test_the_tracked_pose_of_a_moving_target_matches_the_full_frame_one(panda):
