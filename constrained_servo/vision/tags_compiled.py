@@ -29,6 +29,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import math
+import threading
 from collections.abc import Sequence
 from functools import cache
 from typing import Any
@@ -356,18 +357,24 @@ def _sampler() -> Any:
     return fn
 
 
-_LOADED: dict[int, CompiledEdgeFit | None] = {}
+#: Per thread (each has its own buffer: ctypes lets go of the interpreter lock in a call):
+#: profile length -> the compiled fit, or None where it cannot be had.
+_LOADED = threading.local()
 
 
 def compiled_edge_fit(length: int) -> CompiledEdgeFit | None:
     """The compiled edge fit for profiles of ``length`` samples (built or loaded once per
-    process), or None where it cannot be had (no C compiler and none built before)."""
-    if length not in _LOADED:
+    process, a buffer per thread), or None where it cannot be had (no C compiler and none
+    built before)."""
+    fits: dict[int, CompiledEdgeFit | None] | None = getattr(_LOADED, "fits", None)
+    if fits is None:
+        fits = _LOADED.fits = {}
+    if length not in fits:
         try:
-            _LOADED[length] = CompiledEdgeFit(length)
+            fits[length] = CompiledEdgeFit(length)
         except (BackendNotInstalledError, SolverError, OSError):
-            _LOADED[length] = None
-    return _LOADED[length]
+            fits[length] = None
+    return fits[length]
 
 
 def profile_length(search_px: float) -> int:

@@ -158,6 +158,16 @@ def test_the_compiled_edge_fit_matches_the_numpy_one(panda, views):
     for a, b in zip(c, n):
         assert a.ok.all() and b.ok.all()
         np.testing.assert_allclose(a.corners, b.corners, atol=0.01)
+    # threads at once (a C call lets go of the interpreter lock): each its own buffer
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = [([f.left, f.right], [many[: 2 + k % 5], right]) for k, f in enumerate(views * 6)]
+    alone = [refine_quads_in(im, q, compiled=True) for im, q in jobs]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda job: refine_quads_in(*job, compiled=True), jobs))
+    for a, b in zip(alone, together):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x.corners, y.corners)
 
 
 def test_the_tracked_pose_of_a_moving_target_matches_the_full_frame_one(panda):
