@@ -7,9 +7,12 @@ images, detect the tags in both, assemble the features) per tag detector, measur
 Panda's path from start to goal; the tool's detection alone (no target in the scene) against
 the tool's and the target's (the Panda's default target in view, its tags tracked:
 :class:`~constrained_servo.vision.target.TargetTagTracker`) per stereo pair, wall and CPU
-time; the goal update per frame (the target's pose, then s* and its rate through the pose
-filter); and the wall time of a ``--seconds`` image-in-the-loop run (2 ms control period, 30 Hz
-camera, constrained law) per detector. ``--only target`` prints the target's tables only.
+time; where the target's share goes (the target tracker's edge fit,
+``vision.tags.refine_quads_in``, compiled and in numpy, and the rest of the tracker); the
+target's tracked corners against their true projections; the goal update per frame (the
+target's pose, then s* and its rate through the pose filter); and the wall time of a
+``--seconds`` image-in-the-loop run (2 ms control period, 30 Hz camera, constrained law) per
+detector. ``--only target`` prints the target's tables only.
 
 CPU times (``time.thread_time``) are given beside the wall times because the machine these
 run on is shared: a process waiting for a core adds to the wall time, not to the CPU time. A
@@ -20,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
+from typing import Any
 
 import numpy as np
 
@@ -92,6 +97,99 @@ def target_detection_times(frames: int) -> tuple[dict[str, dict[str, list[float]
         "whole-image searches of the tool's trackers"
     )
     return out, how
+
+
+def _seen_frames(frames: int) -> tuple[Any, list[Any]]:
+    """The Panda and its default target's rendered stereo pairs along its path."""
+    setup = load_robot("panda")
+    world = MujocoWorld(setup, target=setup.target)
+    out = []
+    for a in np.linspace(0.0, 1.0, frames):
+        world.reset((1 - a) * setup.q_start + a * setup.q_goal)
+        out.append(world.render())
+    world.close()
+    return setup, out
+
+
+def target_split_times(setup: Any, pairs: list[Any]) -> dict[str, list[float]]:
+    """Per stereo pair [s, CPU], the frames replayed through the target's measurement three
+    times, once with the compiled edge fit and once with numpy's (interleaved): the tool's
+    trackers, the target tracker, and inside it ``refine_quads_in`` (timed through a wrapper of
+    the module's function, which the tracker looks up at every call)."""
+    from constrained_servo.vision import tags
+
+    real = tags.refine_quads_in
+    runs = {"compiled": Measurement(setup, target_ids=setup.target.ids)}
+    if tags.prepare_refine():
+        runs["numpy"] = Measurement(setup, target_ids=setup.target.ids)
+    else:
+        runs = {"numpy": runs["compiled"]}
+    names = ("tool trackers", "target tracker", "refine_quads_in")
+    out: dict[str, list[float]] = {f"{path}: {n}": [] for path in runs for n in names}
+    inside: list[float] = []
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        c0 = time.thread_time()
+        try:
+            return real(*args, **kwargs)
+        finally:
+            inside.append(time.thread_time() - c0)
+
+    try:
+        for _ in range(3):
+            for m in runs.values():
+                m.reset()
+            for k, frame in enumerate(pairs):
+                order = list(runs) if k % 2 else list(runs)[::-1]
+                for path in order:
+                    m = runs[path]
+                    tags.refine_quads_in = (  # type: ignore[assignment]
+                        timed if path == "compiled" else partial(timed, compiled=False)
+                    )
+                    inside.clear()
+                    c0 = time.thread_time()
+                    left, right = m.trackers[0](frame.left), m.trackers[1](frame.right)
+                    c1 = time.thread_time()
+                    assert m.target_tracker is not None
+                    m.target_tracker(frame.left, frame.right, (left, right))
+                    c2 = time.thread_time()
+                    if k > 2:
+                        out[f"{path}: tool trackers"].append(c1 - c0)
+                        out[f"{path}: target tracker"].append(c2 - c1)
+                        out[f"{path}: refine_quads_in"].append(sum(inside))
+    finally:
+        tags.refine_quads_in = real  # type: ignore[assignment]
+    return out
+
+
+def target_corner_errors(setup: Any, pairs: list[Any]) -> dict[str, Any]:
+    """Distances [px] of the target's corners from their true projections (the target at rest
+    along the Panda's path, every corner of both images): as the measurement tracks them (the
+    shared detector call's, else the edge fit's) and as the AprilTag library detects them in
+    the whole image."""
+    from constrained_servo.vision import detect_tags
+
+    target = setup.target
+    T = target.world_T_target
+    model = target.tag_corners()
+    cams = (setup.rig.left, setup.rig.right)
+    truth = [
+        {i: c.project(model[i] @ T[:3, :3].T + T[:3, 3]).pixels for i in target.ids} for c in cams
+    ]
+    m = Measurement(setup, target_ids=target.ids)
+    tracked: list[Any] = []
+    detected: list[Any] = []
+    for frame in pairs:
+        m(frame)
+        assert m.last_tags is not None
+        for c, (img, seen) in enumerate(zip((frame.left, frame.right), m.last_tags)):
+            found = detect_tags(img)
+            for i, true in truth[c].items():
+                if i in seen:
+                    tracked.append(np.linalg.norm(seen[i] - true, axis=1))
+                if i in found:
+                    detected.append(np.linalg.norm(found[i] - true, axis=1))
+    return {"tracked": np.concatenate(tracked), "detected": np.concatenate(detected)}
 
 
 def goal_update_times(frames: int) -> tuple[dict[str, dict[str, list[float]]], str]:
@@ -177,6 +275,41 @@ def print_target_tables(frames: int) -> None:
         f"| target's share (difference of the medians) | {extra['wall']:.2f} | - | "
         f"{extra['cpu']:.2f} | - |"
     )
+    setup, pairs = _seen_frames(frames)
+    split = target_split_times(setup, pairs)
+    print(
+        f"\nWhere the target's share goes (the same {frames} pairs replayed 3 times, the "
+        "compiled edge fit and numpy's interleaved; CPU per pair):\n"
+    )
+    print("| part | CPU median [ms] | CPU p99 [ms] |")
+    print("|---|---|---|")
+    for name, t in split.items():
+        print(f"| {name} | {_ms(t)} |")
+    for path in ("compiled", "numpy"):
+        if f"{path}: target tracker" in split:
+            rest = np.median(split[f"{path}: target tracker"]) - np.median(
+                split[f"{path}: refine_quads_in"]
+            )
+            print(
+                f"| {path}: the target tracker's own work (difference of the medians) | "
+                f"{1e3 * rest:.2f} | - |"
+            )
+    errors = target_corner_errors(setup, pairs)
+    print(
+        f"\nThe target's corners against their true projections ({frames} pairs, target at "
+        "rest; distance per corner):\n"
+    )
+    print("| corners | n | median [px] | p95 [px] | max [px] |")
+    print("|---|---|---|---|---|")
+    names = {
+        "tracked": "tracked (the measurement: edge fit between the detector's)",
+        "detected": "detected in the whole image (AprilTag library)",
+    }
+    for name, e in errors.items():
+        print(
+            f"| {names[name]} | {e.size} | {np.median(e):.4f} | {np.percentile(e, 95):.4f} | "
+            f"{e.max():.4f} |"
+        )
     goal, impl = goal_update_times(frames)
     print(
         f"\nGoal update per frame (Panda's target, 0.2 px noise, on a circle, {frames} frames "
