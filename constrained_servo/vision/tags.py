@@ -859,9 +859,17 @@ def refine_quads_in(
 
 def _compiled_fit(search_px: float) -> Any:
     """The compiled edge fit for ``search_px`` (:mod:`.tags_compiled`), or None."""
-    from .tags_compiled import compiled_edge_fit, profile_length
+    from .tags_compiled import EdgeSettings, compiled_edge_fit
 
-    return compiled_edge_fit(profile_length(search_px))
+    cfg = EdgeSettings(
+        EDGE_SAMPLES,
+        _PROFILE_STEP,
+        _RISE_SPAN,
+        MIN_EDGE_CONTRAST,
+        MAX_SHAPE_CHANGE_PX,
+        MAX_EDGE_RMS_PX,
+    )
+    return compiled_edge_fit(cfg, _edge_plan(search_px).length)
 
 
 def prepare_refine(search_px: float = 2.0) -> bool:

@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import math
 import threading
 from collections.abc import Sequence
 from functools import cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -40,14 +39,26 @@ from numpy.typing import NDArray
 
 from .._types import FloatArray
 from ..exceptions import BackendNotInstalledError, SolverError
-from .tags import (
-    _PROFILE_STEP,
-    _RISE_SPAN,
-    EDGE_SAMPLES,
-    MAX_EDGE_RMS_PX,
-    MAX_SHAPE_CHANGE_PX,
-    MIN_EDGE_CONTRAST,
-)
+
+
+class EdgeSettings(NamedTuple):
+    """The edge fit's constants (:mod:`~constrained_servo.vision.tags`' ``EDGE_SAMPLES``,
+    ``_PROFILE_STEP``, ``_RISE_SPAN``, ``MIN_EDGE_CONTRAST``, ``MAX_SHAPE_CHANGE_PX``,
+    ``MAX_EDGE_RMS_PX``), baked into the generated code (and its cache key)."""
+
+    samples: int
+    """Profiles per side."""
+    step: float
+    """Step along a profile [px]."""
+    span: int
+    """Profile samples a rise is taken over."""
+    min_contrast: float
+    """Smallest rise of a profile [grey levels]."""
+    max_shape_change: float
+    """Largest move of a corner beyond the quad's mean move [px]."""
+    max_rms: float
+    """Largest RMS distance of a side's offsets from its line [px]."""
+
 
 #: Quads per call (a stereo pair of a target of up to 8 tags in one call).
 CAPACITY = 16
@@ -56,13 +67,13 @@ CAPACITY = 16
 SIZES = (4, 8, 12, CAPACITY)
 
 
-def _fractions() -> list[float]:
-    return [(1.0 + j) / (EDGE_SAMPLES + 1.0) for j in range(EDGE_SAMPLES)]
+def _fractions(cfg: EdgeSettings) -> list[float]:
+    return [(1.0 + j) / (cfg.samples + 1.0) for j in range(cfg.samples)]
 
 
-def _steps(length: int) -> list[float]:
+def _steps(cfg: EdgeSettings, length: int) -> list[float]:
     half = (length - 1) // 2
-    return [_PROFILE_STEP * (i - half) for i in range(length)]
+    return [cfg.step * (i - half) for i in range(length)]
 
 
 def _geometry(q: Any) -> tuple[list[Any], list[Any], list[Any]]:
@@ -78,27 +89,28 @@ def _geometry(q: Any) -> tuple[list[Any], list[Any], list[Any]]:
     return p, t, n
 
 
-def samples_function(length: int) -> ca.Function:
+def samples_function(cfg: EdgeSettings, length: int) -> ca.Function:
     """``q (8) -> positions (4 S L 2)`` of one quad (see the module)."""
     q = ca.SX.sym("q", 8)
     p, t, n = _geometry(q)
     out = []
     for j in range(4):
-        for f in _fractions():
+        for f in _fractions(cfg):
             bx, by = p[j][0] + f * t[j][0], p[j][1] + f * t[j][1]
-            for d in _steps(length):
+            for d in _steps(cfg, length):
                 out += [bx + d * n[j][0], by + d * n[j][1]]
     return ca.Function("cs_edge_samples_1", [q], [ca.vertcat(*out)])
 
 
-def fit_function(length: int) -> ca.Function:
+def fit_function(cfg: EdgeSettings, length: int) -> ca.Function:
     """``(q (8), limits (3), values (4 S L)) -> (corners (8), ok)`` of one quad."""
-    q, lim, v = ca.SX.sym("q", 8), ca.SX.sym("lim", 3), ca.SX.sym("v", 4 * EDGE_SAMPLES * length)
+    q, lim, v = ca.SX.sym("q", 8), ca.SX.sym("lim", 3), ca.SX.sym("v", 4 * cfg.samples * length)
     search = lim[2]
     p, t, n = _geometry(q)
-    f = _fractions()
-    d = _steps(length)
-    h = _RISE_SPAN // 2
+    f = _fractions(cfg)
+    d = _steps(cfg, length)
+    span = cfg.span
+    h = span // 2
     rise_at = d[h : length - h]
     f_mean = sum(f) / len(f)
     fc = [x - f_mean for x in f]
@@ -108,21 +120,21 @@ def fit_function(length: int) -> ca.Function:
     lines: list[Any] = []
     for j in range(4):
         offs = []
-        for s in range(EDGE_SAMPLES):
-            at = (j * EDGE_SAMPLES + s) * length
+        for s in range(cfg.samples):
+            at = (j * cfg.samples + s) * length
             prof = [v[at + i] for i in range(length)]
-            rise = [prof[i + _RISE_SPAN] - prof[i] for i in range(length - _RISE_SPAN)]
+            rise = [prof[i + span] - prof[i] for i in range(length - span)]
             top = rise[0]
             for r in rise[1:]:
                 top = ca.fmax(top, r)
             w = [ca.fmax(r, 0.0) ** 2 for r in rise]
             off = sum(dd * ww for dd, ww in zip(rise_at, w)) / sum(w)
-            checks += [top >= MIN_EDGE_CONTRAST, ca.fabs(off) < search]
+            checks += [top >= cfg.min_contrast, ca.fabs(off) < search]
             offs.append(off)
         a = sum(offs) / len(offs)
         b = sum(c * o for c, o in zip(fc, offs)) / fc2
         res = sum((o - a - b * c) ** 2 for o, c in zip(offs, fc))
-        checks.append(res <= len(offs) * MAX_EDGE_RMS_PX**2)
+        checks.append(res <= len(offs) * cfg.max_rms**2)
         # the band the side's profiles cover lies in the image
         for ff in (f[0], f[-1]):
             for dd in (-dmax, dmax):
@@ -143,7 +155,7 @@ def fit_function(length: int) -> ca.Function:
     my = sum(m[1] for m in moves) / 4.0
     for m in moves:
         checks.append(m[0] ** 2 + m[1] ** 2 <= (search + 1.0) ** 2)
-        checks.append((m[0] - mx) ** 2 + (m[1] - my) ** 2 <= MAX_SHAPE_CHANGE_PX**2)
+        checks.append((m[0] - mx) ** 2 + (m[1] - my) ** 2 <= cfg.max_shape_change**2)
     ok = checks[0]
     for c in checks[1:]:
         ok = ca.logic_and(ok, c)
@@ -152,17 +164,18 @@ def fit_function(length: int) -> ca.Function:
 
 
 class CompiledEdgeFit:
-    """The edge fit for profiles of ``length`` samples as two C calls (see the module).
+    """The edge fit with ``cfg`` for profiles of ``length`` samples as two C calls (see the
+    module).
 
     Raises:
         BackendNotInstalledError: no C compiler and no library built before.
     """
 
-    def __init__(self, length: int) -> None:
+    def __init__(self, cfg: EdgeSettings, length: int) -> None:
         from ..compiled.build import Entry, load_library
 
         self.length = length
-        k, s = CAPACITY, EDGE_SAMPLES
+        k, s = CAPACITY, cfg.samples
         self._rows = rows = 4 * s  # profiles per quad
         per = rows * length
         o_lim = 8 * k
@@ -172,7 +185,7 @@ class CompiledEdgeFit:
         status = o_fit + 9 * k
 
         def build() -> tuple[list[Any], int, dict[str, Any]]:
-            one_s, one_f = samples_function(length), fit_function(length)
+            one_s, one_f = samples_function(cfg, length), fit_function(cfg, length)
             entries = []
             for c in SIZES:  # the first c quads' slots: the same buffer for every size
                 entries += [
@@ -187,7 +200,7 @@ class CompiledEdgeFit:
         lib = load_library(
             f"cs_edge_fit_{length}_{k}",
             build,
-            f"edge fit {length} {SIZES}",
+            f"edge fit {length} {SIZES} {tuple(cfg)}",
             ("vision.tags_compiled",),
             names,
         )
@@ -362,22 +375,19 @@ def _sampler() -> Any:
 _LOADED = threading.local()
 
 
-def compiled_edge_fit(length: int) -> CompiledEdgeFit | None:
-    """The compiled edge fit for profiles of ``length`` samples (built or loaded once per
-    process, a buffer per thread), or None where it cannot be had (no C compiler and none
-    built before)."""
-    fits: dict[int, CompiledEdgeFit | None] | None = getattr(_LOADED, "fits", None)
+def compiled_edge_fit(cfg: EdgeSettings, length: int) -> CompiledEdgeFit | None:
+    """The compiled edge fit with ``cfg`` for profiles of ``length`` samples (built or loaded
+    once per process, a buffer per thread), or None where it cannot be had (no C compiler and
+    none built before)."""
+    fits: dict[tuple[EdgeSettings, int], CompiledEdgeFit | None] | None = getattr(
+        _LOADED, "fits", None
+    )
     if fits is None:
         fits = _LOADED.fits = {}
-    if length not in fits:
+    key = (cfg, length)
+    if key not in fits:
         try:
-            fits[length] = CompiledEdgeFit(length)
+            fits[key] = CompiledEdgeFit(cfg, length)
         except (BackendNotInstalledError, SolverError, OSError):
-            fits[length] = None
-    return fits[length]
-
-
-def profile_length(search_px: float) -> int:
-    """Samples of one profile for a search range [px] (as the numpy path's)."""
-    steps = int(round(search_px / _PROFILE_STEP)) + _RISE_SPAN // 2
-    return 2 * steps + 1 if math.isfinite(search_px) else 0
+            fits[key] = None
+    return fits[key]

@@ -256,3 +256,29 @@ def test_the_tools_tracker_windows_the_tools_tags_only(panda, views):
     assert set(narrow(frame.left)) == set(tool)  # the window around the tool's tags
     assert set(panda.target.ids) <= set(wide(frame.left))  # a window spanning both
     assert narrow.full_searches == wide.full_searches == 1
+
+
+def test_the_tools_whole_image_search_refines_a_targets_tags_by_the_edge_fit(panda, views):
+    """With ``window_ids``, the tool tracker's whole-image search refines the tags outside
+    them (a target's) by the edge fit at the found corners, not in a crop each: the tool's
+    corners stay the library's, the target's come out closer to the truth."""
+    from constrained_servo.vision import TagTracker
+    from constrained_servo.vision.tags import detect_all
+
+    tool, target = list(panda.tags.ids), panda.target
+    split, library = [], []
+    for frame in views:
+        for cam, img in ((panda.rig.left, frame.left), (panda.rig.right, frame.right)):
+            tracker = TagTracker(ids=tool, window_ids=tool, full_every=0)
+            tags = tracker(img)  # the first frame: the whole image
+            assert tracker.full_searches == 1
+            reference = {d.id: d.corners for d in detect_all(img)}  # every tag in a crop
+            for i in tool:
+                np.testing.assert_allclose(tags[i], reference[i], atol=1e-9)
+            truth = _true_corners(panda, cam, target.world_T_target)
+            for j, i in enumerate(target.ids):
+                split.append(np.linalg.norm(tags[i] - truth[j], axis=1))
+                library.append(np.linalg.norm(reference[i] - truth[j], axis=1))
+    # measured: median 0.038 px against the crops' 0.061 px (max 0.14 against 0.26 px)
+    assert np.median(np.concatenate(split)) < 0.8 * np.median(np.concatenate(library))
+    assert np.concatenate(split).max() < 0.3
