@@ -204,6 +204,7 @@ class CompiledEdgeFit:
             ("vision.tags_compiled",),
             names,
         )
+        _sampler()  # built now too, not in the first call
         self._lib, self._ptr = lib, lib.pointer
         fns = lib.functions
         self._calls = {c: (fns[2 * i], fns[2 * i + 1]) for i, c in enumerate(SIZES)}

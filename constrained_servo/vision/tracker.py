@@ -34,6 +34,7 @@ from .tags import (
     default_backend,
     detect_all,
     min_margin,
+    prepare_refine,
     refine_found,
     refine_quads,
     select_unique,
@@ -73,7 +74,9 @@ class TagTracker:
             are not counted against it.
         window_ids: The ids whose last corners make the window (default: every id seen; e.g.
             the tool's only, when another tracker follows a target's tags elsewhere in the
-            image: :class:`~constrained_servo.vision.target.TargetTagTracker`).
+            image: :class:`~constrained_servo.vision.target.TargetTagTracker`). With them, the
+            edge fit the whole-image search uses for the other tags is built (or loaded) here
+            (:func:`~constrained_servo.vision.tags.prepare_refine`), not in a frame.
 
     Settings of the AprilTag library: in the window, by the smallest side of the tags last seen
     (:func:`~constrained_servo.vision.tags.tracked_settings`: quad decimation 3 from 36 px, 2
@@ -117,6 +120,8 @@ class TagTracker:
         self.log = DetectionLog()
         """Ids left out of the last frame (ambiguous, weak) and the warnings of this run."""
         detect_all(np.zeros((8, 8), np.uint8), family, self.backend, refinement=refinement)
+        if self.window_ids is not None:
+            prepare_refine()  # the edge fit of the other tags (see _full): now, not in a frame
         self.reset()
 
     def reset(self) -> None:
