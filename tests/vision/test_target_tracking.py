@@ -282,3 +282,35 @@ def test_the_tools_whole_image_search_refines_a_targets_tags_by_the_edge_fit(pan
     # measured: median 0.038 px against the crops' 0.061 px (max 0.14 against 0.26 px)
     assert np.median(np.concatenate(split)) < 0.8 * np.median(np.concatenate(library))
     assert np.concatenate(split).max() < 0.3
+
+
+def test_without_a_compiler_the_edge_fit_runs_in_numpy(panda, views, monkeypatch, tmp_path):
+    """No C compiler and no library built before: the default path is numpy's (the same result
+    as ``compiled=False``), ``compiled=True`` says what is missing. In a new thread: the
+    compiled fits are kept per thread."""
+    import threading
+
+    from constrained_servo.exceptions import BackendNotInstalledError
+
+    monkeypatch.setenv("CONSTRAINED_SERVO_CACHE", str(tmp_path))
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    frame = views[0]
+    truth = _true_corners(panda, panda.rig.left, panda.target.world_T_target)
+    pred = truth + 0.5
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        out["prepared"] = prepare_refine()
+        out["auto"] = refine_quads(frame.left, pred)
+        out["numpy"] = refine_quads(frame.left, pred, compiled=False)
+        with pytest.raises(BackendNotInstalledError, match="C compiler"):
+            refine_quads(frame.left, pred, compiled=True)
+        out["raised"] = True
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    worker.join()
+    assert out["prepared"] is False and out["raised"]
+    assert out["auto"].ok.all()
+    np.testing.assert_array_equal(out["auto"].corners, out["numpy"].corners)
