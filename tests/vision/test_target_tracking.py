@@ -90,6 +90,18 @@ def test_the_edge_fit_refuses_where_there_is_no_tag(panda, views, compiled):
     r = refine_quads(frame.left, np.concatenate([far, empty, edge]), compiled=compiled)
     assert not r.ok.any()
     np.testing.assert_array_equal(r.corners[:2], far)  # not refined: the prediction back
+    # degenerate quads (a point, two equal corners, far outside, self-intersecting): refused
+    odd = np.array(
+        [
+            [[100.0, 100.0]] * 4,
+            [[100.0, 100.0], [130.0, 100.0], [130.0, 100.0], [100.0, 100.0]],
+            [[1e12, 1e12], [1e12 + 30, 1e12], [1e12 + 30, 1e12 + 30], [1e12, 1e12 + 30]],
+            [[100.0, 100.0], [130.0, 100.0], [100.0, 130.0], [130.0, 130.0]],
+        ]
+    )
+    r = refine_quads(frame.left, odd, compiled=compiled)
+    assert not r.ok.any()
+    np.testing.assert_array_equal(r.corners, odd)
     # a side covered (half the tag painted white): refused, the others kept
     covered = frame.left.copy()
     c = truth[0]
