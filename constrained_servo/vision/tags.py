@@ -859,6 +859,14 @@ def refine_quads_in(
 
 def _compiled_fit(search_px: float) -> Any:
     """The compiled edge fit for ``search_px`` (:mod:`.tags_compiled`), or None."""
+    get, cfg = _compiled_access()
+    return get(cfg, _edge_plan(search_px).length)
+
+
+@cache
+def _compiled_access() -> tuple[Any, Any]:
+    """:func:`~constrained_servo.vision.tags_compiled.compiled_edge_fit` and the fit's constants
+    as its :class:`~constrained_servo.vision.tags_compiled.EdgeSettings` (imported once)."""
     from .tags_compiled import EdgeSettings, compiled_edge_fit
 
     cfg = EdgeSettings(
@@ -869,7 +877,7 @@ def _compiled_fit(search_px: float) -> Any:
         MAX_SHAPE_CHANGE_PX,
         MAX_EDGE_RMS_PX,
     )
-    return compiled_edge_fit(cfg, _edge_plan(search_px).length)
+    return compiled_edge_fit, cfg
 
 
 def prepare_refine(search_px: float = 2.0) -> bool:
