@@ -198,7 +198,6 @@ def goal_update_times(frames: int) -> tuple[dict[str, dict[str, list[float]]], s
     every tag in view, 50 Hz):
     the pose, the goal (projection and filter), and ``observe`` (both, and the snapshot the
     cycle uses), wall and CPU [s]; and the pose's implementation."""
-    from constrained_servo.geometry.target_goal import TargetGoal
     from constrained_servo.robot.target import parse_motion
     from constrained_servo.servo.target import TargetGoalSource
     from constrained_servo.vision.target import TargetEstimator
@@ -214,8 +213,9 @@ def goal_update_times(frames: int) -> tuple[dict[str, dict[str, list[float]]], s
         tags.append((frame.target_tags, frame.time_s))
         world.advance(0.02)
     estimate = TargetEstimator(target, setup.rig)
-    goal = TargetGoal(setup.rig, setup.points_tool, target.tool_in_target)
     source = TargetGoalSource(target, setup.rig, setup.points_tool)
+    # the goal alone as the source runs it (generated C where a compiler is, else numpy)
+    goal = TargetGoalSource(target, setup.rig, setup.points_tool).goal
     out = {k: {"wall": [], "cpu": []} for k in ("pose", "goal", "observe")}
     for rep in range(3):
         goal.reset()

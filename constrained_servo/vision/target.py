@@ -39,7 +39,7 @@ from ..exceptions import InvalidInputError, UnknownNameError
 from ..geometry.stereo import StereoRig
 from ..robot.target import TargetSpec
 from .features import undistort_corners
-from .tags import TagDetection
+from .tags import TagDetection, prepare_refine
 
 if TYPE_CHECKING:
     from .target_compiled import CompiledPose
@@ -448,6 +448,7 @@ class TargetTagTracker:
         self.backend = default_backend(family) if backend is None else backend
         self.search_px = float(search_px)
         self.detect_budget_s = float(detect_budget_s)
+        prepare_refine(self.search_px)  # built now, so that no frame waits for the compiler
         self.reset()
 
     def reset(self) -> None:
