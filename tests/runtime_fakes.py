@@ -178,3 +178,23 @@ class CycleRecorder:
 
     def cycle(self, record) -> None:
         self.records.append(record)
+
+
+def fill_disk_after(n: int) -> None:
+    """Make every ``rosbags`` writer of this process raise ENOSPC from its ``n``-th message
+    on (a full disk): the hook a log writer process runs at its start in tests
+    (:attr:`~constrained_servo.runtime.log_process.RecorderProcess.child_init`)."""
+    import errno
+
+    from rosbags.rosbag2 import Writer
+
+    real = Writer.write
+    count = [0]
+
+    def write(self, connection, timestamp, data):
+        count[0] += 1
+        if count[0] >= n:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, connection, timestamp, data)
+
+    Writer.write = write  # type: ignore[method-assign]

@@ -74,11 +74,26 @@ class LiveView(RunTopics):
         cycle_rate_hz: Cycles sent per second at most [Hz].
         max_queued: Frames and cycles queued at most (more are dropped and counted).
         image_encoding: 'mono8' or 'rgb8'.
+        in_process: Serve from threads of this process (what the child process runs);
+            False (default): ``LiveView(...)`` is a
+            :class:`~constrained_servo.runtime.log_process.LiveViewProcess`, this view in a
+            child process, so that serialising never holds the control loop's interpreter
+            lock.
 
     Raises:
         BackendNotInstalledError: ``foxglove-sdk`` is not installed.
         ViewerError: The port cannot be bound (in use, or not allowed): one line.
     """
+
+    def __new__(cls, *args: Any, in_process: bool = False, **kwargs: Any) -> LiveView:
+        """Without ``in_process``: a
+        :class:`~constrained_servo.runtime.log_process.LiveViewProcess` (this view served
+        from a child process)."""
+        if cls is LiveView and not in_process:
+            from .log_process import LiveViewProcess
+
+            return super().__new__(LiveViewProcess)
+        return super().__new__(cls)
 
     def __init__(
         self,
@@ -91,6 +106,7 @@ class LiveView(RunTopics):
         cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ,
         max_queued: int = MAX_LIVE_QUEUED,
         image_encoding: str = "mono8",
+        in_process: bool = False,
     ) -> None:
         try:
             import foxglove

@@ -375,9 +375,12 @@ class RunTopics:
 class BagRecorder(RunTopics):
     """A :class:`~constrained_servo.runtime.runner.RunRecorder` writing a ROS 2 bag (MCAP).
 
-    The runner's threads only queue; one writer thread serialises and writes, so a slow
-    disk delays the log, not the control loop. :meth:`close` writes what is queued, then a
-    ``metadata.yaml`` of rosbag2 version 5 (Humble's; :func:`write_humble_metadata`).
+    The runner's threads only hand over; by default the writer runs in a child process
+    (:mod:`~constrained_servo.runtime.log_process`: the runner's threads copy a pair into
+    shared memory and write a cycle on a pipe), where one writer thread serialises and
+    writes, so that neither a slow disk nor the serialisation delays the control loop.
+    :meth:`close` writes what is queued, then a ``metadata.yaml`` of rosbag2 version 5
+    (Humble's; :func:`write_humble_metadata`).
 
     A write that fails (``OSError``, e.g. ENOSPC on a full disk, or any error of the
     writer) ends the writing: :attr:`failure` holds the error (the runner stops the arm
@@ -408,11 +411,26 @@ class BagRecorder(RunTopics):
             'rgb8'.
         setup: The robot (its URDF, model, tool frame; its rig unless ``rig``).
         rig: The rig the controller believes (CameraInfo, camera frames, annotations).
+        in_process: Write in a thread of this process (what the child process runs, and
+            the writer's own tests); False (default): ``BagRecorder(...)`` is a
+            :class:`~constrained_servo.runtime.log_process.BagRecorderProcess`, this writer
+            in a child process, so that serialising and writing never hold the control
+            loop's interpreter lock.
 
     Raises:
         OutputPathError: When ``path`` exists or cannot be created.
         LogFormatError: An unknown image encoding.
     """
+
+    def __new__(cls, *args: Any, in_process: bool = False, **kwargs: Any) -> BagRecorder:
+        """Without ``in_process``: a
+        :class:`~constrained_servo.runtime.log_process.BagRecorderProcess` (this writer in
+        a child process)."""
+        if cls is BagRecorder and not in_process:
+            from .log_process import BagRecorderProcess
+
+            return super().__new__(BagRecorderProcess)
+        return super().__new__(cls)
 
     def __init__(
         self,
@@ -424,6 +442,7 @@ class BagRecorder(RunTopics):
         *,
         setup: RobotSetup | None = None,
         rig: StereoRig | None = None,
+        in_process: bool = False,
     ) -> None:
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 

@@ -286,3 +286,84 @@ def end_child(
         shm.unlink()
     except FileNotFoundError:
         pass
+
+
+class FrameRing:
+    """``n`` stereo slots for one producer and one consumer in different processes (the
+    control process hands pairs to a log writer process): each slot a state word (0 free,
+    1 filled) and two image areas of ``capacity`` bytes. The producer takes a free slot,
+    copies both images in and marks it filled (:meth:`put`); the consumer copies them out
+    and frees it (:meth:`take`). No slot free: :meth:`put` refuses (the caller counts a
+    drop) instead of waiting, so the producer never waits for the consumer. The slot index
+    and the images' shapes travel beside, in the producer's message.
+
+    Memory order: as for the seqlocks above (x86-64 keeps the image stores before the state
+    store, and the consumer's loads in order).
+    """
+
+    def __init__(self, buf: memoryview, offset: int, n: int, capacity: int) -> None:
+        self.n, self.capacity = int(n), int(capacity)
+        self._state = np.ndarray((self.n,), np.int64, buf, offset)
+        offset += _align(8 * self.n)
+        self._data = [
+            (
+                np.ndarray((self.capacity,), np.uint8, buf, offset + 2 * k * _align(capacity)),
+                np.ndarray(
+                    (self.capacity,), np.uint8, buf, offset + (2 * k + 1) * _align(capacity)
+                ),
+            )
+            for k in range(self.n)
+        ]
+        self._next = 0
+
+    @staticmethod
+    def nbytes(n: int, capacity: int) -> int:
+        """Bytes of a ring of ``n`` slots of two images of ``capacity`` bytes."""
+        return _align(8 * n) + 2 * n * _align(capacity)
+
+    def put(self, left: NDArray[np.uint8], right: NDArray[np.uint8]) -> int | None:
+        """Copy a pair into a free slot (producer); its index, or None when no slot is free
+        or an image is larger than a slot (nothing copied)."""
+        if left.nbytes > self.capacity or right.nbytes > self.capacity:
+            return None
+        for j in range(self.n):
+            k = (self._next + j) % self.n
+            if self._state[k] == 0:
+                break
+        else:
+            return None
+        a, b = self._data[k]
+        a[: left.nbytes] = np.ascontiguousarray(left).reshape(-1).view(np.uint8)
+        b[: right.nbytes] = np.ascontiguousarray(right).reshape(-1).view(np.uint8)
+        self._state[k] = 1
+        self._next = (k + 1) % self.n
+        return k
+
+    def take(
+        self, k: int, shape_left: tuple[int, ...], shape_right: tuple[int, ...]
+    ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        """Copies of slot ``k``'s images with their shapes (consumer); the slot is free again.
+
+        Raises:
+            WorldError: The slot was not filled, or a shape larger than the slot.
+        """
+        if not 0 <= k < self.n or self._state[k] != 1:
+            raise WorldError(f"frame slot {k} of {self.n} was not filled by the producer")
+        sizes = [int(np.prod(s)) for s in (shape_left, shape_right)]
+        if max(sizes) > self.capacity:
+            raise WorldError(f"images of shapes {shape_left}, {shape_right} exceed a slot")
+        a, b = self._data[k]
+        left = a[: sizes[0]].reshape(shape_left).copy()
+        right = b[: sizes[1]].reshape(shape_right).copy()
+        self._state[k] = 0
+        return left, right
+
+    @property
+    def free(self) -> int:
+        """Slots free now."""
+        return int(np.count_nonzero(self._state == 0))
+
+    def release(self, k: int) -> None:
+        """Free slot ``k`` again without its consumer (producer: a pair it filled but could
+        not announce)."""
+        self._state[k] = 0

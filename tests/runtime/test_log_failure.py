@@ -19,8 +19,16 @@ ENOSPC = OSError(errno.ENOSPC, "No space left on device")
 
 def _full_after(monkeypatch, n: int, failed_at: list[float]) -> None:
     """Every ``rosbags`` writer raises ENOSPC from its ``n``-th message on (the time of the
-    first failure in ``failed_at``)."""
+    first failure in ``failed_at``), in this process and in a log writer process (its
+    start-up hook)."""
+    import functools
+
     from rosbags.rosbag2 import Writer
+    from runtime_fakes import fill_disk_after
+
+    from constrained_servo.runtime.log_process import RecorderProcess
+
+    monkeypatch.setattr(RecorderProcess, "child_init", functools.partial(fill_disk_after, n))
 
     real = Writer.write
     count = [0]
@@ -64,11 +72,19 @@ def _read_mcap(bag: Path) -> dict[str, int]:
 
 
 def _recorder(panda, bag: Path):
+    """The writer itself, in a thread of this process (what a log writer process runs;
+    tests/runtime/test_log_process.py: the same failures through the process)."""
     from constrained_servo.runtime.log import BagRecorder
 
     m = len(panda.points_tool)
     return BagRecorder(
-        bag, panda.joint_names, np.zeros(4 * m), {}, image_encoding="rgb8", setup=panda
+        bag,
+        panda.joint_names,
+        np.zeros(4 * m),
+        {},
+        image_encoding="rgb8",
+        setup=panda,
+        in_process=True,
     )
 
 

@@ -1,0 +1,811 @@
+"""The bag writer and the live view in a process of their own: logging off the control GIL.
+
+:class:`~constrained_servo.runtime.log.BagRecorder` and
+:class:`~constrained_servo.runtime.live.LiveView` build the messages of a run (rosbags'
+CDR serialisation, the MCAP chunks and their zstd compression, foxglove-sdk's channels) in
+pure Python, which in a thread of the control process holds the interpreter lock the
+control thread waits for (about 0.4 of a core for two 30 Hz cameras at 500 Hz). Built
+without ``in_process=True`` they are the classes of this module: a proxy in the control
+process and the real recorder in a child process (spawn context), as
+:mod:`~constrained_servo.runtime.sim_process` and
+:mod:`~constrained_servo.runtime.detection_process` move the physics and the tracker.
+
+What the control process pays:
+
+* per cycle (:meth:`RecorderProcess.cycle`): its record packed into one float64 buffer
+  (a few hundred bytes) and one ``write`` on a non-blocking pipe (a few us; see
+  ``studies/bench_runtime.py --compare``, "parent us per call");
+* per stereo pair (:meth:`RecorderProcess.frame`): one copy of both images into a free slot
+  of a shared-memory ring (:class:`~constrained_servo.runtime.shm.FrameRing`) and one small
+  message naming the slot.
+
+Neither ever waits: a full pipe or no free slot drops the item and counts it
+(:attr:`RecorderProcess.dropped`). Every message is at most ``PIPE_BUF`` bytes, so a write
+on the pipe is all or nothing even from two threads (the detection thread's frames and the
+control thread's cycles).
+
+The child owns the recorder (its writer thread, the bag, the foxglove server). A write that
+fails there (ENOSPC) is posted in a shared message area, which the parent's
+:attr:`RecorderProcess.failure` reads (one integer load per cycle): the runner stops the
+arm with 'stopped-log-failed' as before. A child that dies is a failure too (the next write
+on the pipe finds no reader): 'the log writer process ended (exit code N)'. :meth:`close`
+sends the end, waits for the child to write what is queued and close the bag, and takes its
+counts back.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import select
+import signal
+import threading
+import time
+import warnings
+import weakref
+from collections.abc import Callable
+from multiprocessing.connection import Connection
+from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
+
+import numpy as np
+
+from .. import exceptions
+from .._types import FloatArray
+from ..exceptions import ConstrainedServoError, DeviceError, LogFormatError, LoopAbortedError
+from .interfaces import StampedStereoFrame
+from .live import LiveView
+from .log import BagRecorder
+from .runner import CycleRecord, Features
+from .shm import MESSAGE_BYTES, FrameRing, Message, _align, end_child
+
+if TYPE_CHECKING:
+    from ..geometry.stereo import StereoRig
+    from ..robot.setup import RobotSetup
+
+__all__ = [
+    "CLOSE_TIMEOUT_S",
+    "BagRecorderProcess",
+    "LiveViewProcess",
+    "PIPE_BYTES",
+    "POLL_S",
+    "RING_SLOTS",
+    "START_TIMEOUT_S",
+    "RecorderProcess",
+    "pack_cycle",
+    "pack_frame",
+    "unpack_cycle",
+    "unpack_frame",
+]
+
+#: Longest wait for the child to import and build its recorder (bind its port) [s].
+START_TIMEOUT_S = 120.0
+#: Longest wait at :meth:`RecorderProcess.close` for the child to write what is queued [s].
+CLOSE_TIMEOUT_S = 600.0
+#: Stereo slots of the shared ring (pairs handed over and not yet taken by the child).
+RING_SLOTS = 8
+#: Period of the child's reads of the pipe and checks of its recorder's failure [s] (at
+#: 500 Hz, 5 cycles; the pipe holds about 3000 at :data:`PIPE_BYTES`).
+POLL_S = 0.01
+#: Size asked for the pipe [bytes] (Linux ``F_SETPIPE_SZ``; the default is 64 KiB).
+PIPE_BYTES = 1 << 20
+#: Bytes a message on the pipe may take (a pipe write up to PIPE_BUF is atomic).
+MAX_MESSAGE = int(getattr(select, "PIPE_BUF", 4096))
+
+_CYCLE, _FRAME, _CONTROL = b"C"[0], b"F"[0], b"P"[0]
+# the status segment: the failure message, then the child's counters (int64)
+_COUNTERS = 4  # dropped by the child, taken, written, alive (1)
+
+
+def _status_nbytes() -> int:
+    return _align(8 + MESSAGE_BYTES) + _align(8 * _COUNTERS)
+
+
+class _Goal(NamedTuple):
+    """The goal a cycle or a frame took, as the messages need it (a target's; the parent
+    evaluated ``at()`` already)."""
+
+    s_goal: FloatArray
+    s_goal_rate: FloatArray
+    seen: bool
+    last_seen: float
+    feedforward: bool
+
+    def at(self, time_s: float) -> tuple[FloatArray, FloatArray]:
+        """The goal and its rate (evaluated in the parent at the cycle's goal time)."""
+        return self.s_goal, self.s_goal_rate
+
+
+# -- the messages on the pipe ---------------------------------------------------------------
+def pack_cycle(r: CycleRecord) -> bytes:
+    """One cycle record as bytes (:func:`unpack_cycle` reverses it, floats bit for bit); a
+    target's goal is evaluated here at the cycle's goal time, as the bag writes it."""
+    q, qdot = np.asarray(r.q, float).reshape(-1), np.asarray(r.qdot, float).reshape(-1)
+    s, valid = np.asarray(r.s, float).reshape(-1), np.asarray(r.valid, bool).reshape(-1)
+    parts = [np.array([r.now, r.q_time, r.seq, r.stamp, r.goal_time]), q, qdot, s, valid]
+    ng = 0
+    if r.goal is not None:
+        g, t = r.goal, r.goal_time
+        s_goal, rate = g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
+        sg, rt = np.asarray(s_goal, float).reshape(-1), np.asarray(rate, float).reshape(-1)
+        ng = sg.size
+        parts += [np.array([float(g.seen), g.last_seen, float(g.feedforward)]), sg, rt]
+    status = r.status.encode()
+    head = np.array([q.size, qdot.size, s.size, valid.size, ng, len(status)], np.int32)
+    return bytes([_CYCLE]) + head.tobytes() + np.concatenate(parts).tobytes() + status
+
+
+def unpack_cycle(data: bytes) -> CycleRecord:
+    """The cycle record :func:`pack_cycle` packed (its goal: a :class:`_Goal`)."""
+    nq, nv, ns, nm, ng, nstat = (int(x) for x in np.frombuffer(data, np.int32, 6, 1))
+    n = 5 + nq + nv + ns + nm + (3 + 2 * ng if ng else 0)
+    v = np.frombuffer(data, np.float64, n, 25)
+    status = data[25 + 8 * n : 25 + 8 * n + nstat].decode()
+    k = 5
+    q, k = v[k : k + nq].copy(), k + nq
+    qdot, k = v[k : k + nv].copy(), k + nv
+    s, k = v[k : k + ns].copy(), k + ns
+    valid, k = v[k : k + nm] > 0.5, k + nm
+    goal: Any = None  # a stand-in with what the messages read of a GoalState
+    if ng:
+        seen, last_seen, ff = v[k : k + 3]
+        k += 3
+        goal = _Goal(
+            v[k : k + ng].copy(), v[k + ng : k + 2 * ng].copy(), bool(seen), last_seen, bool(ff)
+        )
+    now, q_time, seq, stamp, goal_time = (float(x) for x in v[:5])
+    return CycleRecord(
+        now,
+        q,
+        q_time,
+        qdot,
+        s,
+        valid,
+        int(seq),
+        stamp,
+        status,
+        goal,
+        goal_time,
+    )
+
+
+def pack_frame(slot: int, frame: StampedStereoFrame, features: Features | None) -> bytes:
+    """A pair's message: its ring slot, stamps, the images' shapes and what the messages use
+    of its features (the features, their mask, a target's goal of this frame)."""
+    shapes = [tuple(np.shape(frame.left)), tuple(np.shape(frame.right))]
+    dims = [len(s) for s in shapes]
+    ns = nm = ng = 0
+    parts = [np.array([slot, frame.seq, frame.t_left, frame.t_right], float)]
+    parts += [np.asarray(s, float) for s in shapes]
+    if features is not None:
+        s, valid = np.asarray(features.s, float).reshape(-1), np.asarray(features.valid, bool)
+        ns, nm = s.size, valid.size
+        parts += [
+            np.array([features.stamp, features.seq, features.detected_at, features.received_at]),
+            s,
+            valid.reshape(-1),
+        ]
+        if features.goal is not None:
+            sg = np.asarray(features.goal.s_goal, float).reshape(-1)
+            ng = sg.size
+            parts.append(sg)
+    head = np.array([dims[0], dims[1], int(features is not None), ns, nm, ng], np.int32)
+    return bytes([_FRAME]) + head.tobytes() + np.concatenate(parts).tobytes()
+
+
+def unpack_frame(data: bytes, ring: FrameRing) -> tuple[StampedStereoFrame, Features | None]:
+    """The pair :func:`pack_frame` announced, its images copied out of ``ring`` (the slot
+    is free again)."""
+    dl, dr, has, ns, nm, ng = (int(x) for x in np.frombuffer(data, np.int32, 6, 1))
+    n = 4 + dl + dr + (4 + ns + nm + ng if has else 0)
+    v = np.frombuffer(data, np.float64, n, 25)
+    slot, seq, t_left, t_right = v[:4]
+    k = 4
+    shape_l = tuple(int(x) for x in v[k : k + dl])
+    k += dl
+    shape_r = tuple(int(x) for x in v[k : k + dr])
+    k += dr
+    left, right = ring.take(int(slot), shape_l, shape_r)
+    frame = StampedStereoFrame(left, right, float(t_left), float(t_right), int(seq))
+    if not has:
+        return frame, None
+    stamp, fseq, detected, received = (float(x) for x in v[k : k + 4])
+    k += 4
+    s, valid = v[k : k + ns].copy(), v[k + ns : k + ns + nm] > 0.5
+    k += ns + nm
+    goal = None
+    if ng:
+        sg = v[k : k + ng].copy()
+        goal = _Goal(sg, np.zeros_like(sg), True, stamp, False)
+    return frame, Features(s, valid, stamp, int(fseq), detected, received, cast(Any, goal))
+
+
+# -- the child --------------------------------------------------------------------------
+def _error_text(e: BaseException) -> str:
+    return json.dumps(
+        {
+            "type": type(e).__name__,
+            "errno": getattr(e, "errno", None),
+            "strerror": getattr(e, "strerror", None),
+            "text": str(e),
+        }
+    )
+
+
+def _error_from(text: str) -> Exception:
+    """The exception :func:`_error_text` described, rebuilt (an OSError with its errno, a
+    project exception by its class, else a LogFormatError naming the class)."""
+    d = json.loads(text)
+    name, msg = d["type"], d["text"]
+    cls = getattr(exceptions, name, None)
+    if isinstance(cls, type) and issubclass(cls, ConstrainedServoError):
+        return cls(msg)
+    if d.get("errno") is not None:
+        return OSError(int(d["errno"]), d.get("strerror") or msg)
+    return LogFormatError(f"{name}: {msg}")
+
+
+def _build(kind: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+    if kind == "bag":
+        from .log import BagRecorder
+
+        return BagRecorder(*args, in_process=True, **kwargs)
+    from .live import LiveView
+
+    return LiveView(*args, in_process=True, **kwargs)
+
+
+def _report(kind: str, rec: Any, caught: list[warnings.WarningMessage]) -> dict[str, Any]:
+    if kind == "bag":
+        return {
+            "counts": dict(rec.counts),
+            "restamped": dict(rec.restamped),
+            "dropped": int(rec.dropped),
+            "failure": None if rec.failure is None else _error_text(rec.failure),
+            "failure_message": rec.failure_message(),
+            "close_error": None if rec.close_error is None else _error_text(rec.close_error),
+            "warnings": [str(w.message) for w in caught],
+        }
+    return {
+        "dropped": int(rec.dropped),
+        "taken": int(rec.taken),
+        "sent": dict(rec.sent),
+        "error": None if rec.error is None else f"{type(rec.error).__name__}: {rec.error}",
+        "warnings": [str(w.message) for w in caught],
+    }
+
+
+def _child_main(
+    conn: Connection,
+    status_name: str,
+    kind: str,
+    args: tuple[Any, ...],
+    kwargs: dict[str, Any],
+    child_init: Callable[[], Any] | None,
+    niceness: int,
+) -> None:
+    """The child: build the recorder, then hand it the pairs and cycles until the end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C ends the run; the parent ends this
+    try:
+        os.nice(niceness)  # the control and detection processes come first
+    except (AttributeError, OSError):
+        pass
+    status = SharedMemory(name=status_name)
+    buf = status.buf
+    assert buf is not None  # an open segment
+    message = Message(buf, 0)
+    counters = np.ndarray((_COUNTERS,), np.int64, buf, _align(8 + MESSAGE_BYTES))
+    ring: FrameRing | None = None
+    ring_shm: SharedMemory | None = None
+    rec: Any = None
+    try:
+        try:
+            if child_init is not None:
+                child_init()
+            rec = _build(kind, args, kwargs)
+        except BaseException as e:  # noqa: BLE001 -- raised again in the parent
+            conn.send(("error", _error_text(e)))
+            return
+        info = {}
+        if kind == "live":
+            info = {"port": rec.port, "app_url": rec.app_url()}
+        conn.send(("ok", info))
+        counters[3] = 1
+        reported = False
+        ending = False
+        while not ending:
+            # a timed sleep, then what came meanwhile: waiting on the pipe instead, each
+            # write of the parent would wake this process, which could preempt the
+            # control thread on its core (measured: 40-230 us per cycle on two cores)
+            time.sleep(POLL_S)
+            while True:
+                try:
+                    if not conn.poll(0):
+                        break
+                    data = conn.recv_bytes()
+                except (EOFError, OSError):  # the parent is gone: close what is written
+                    ending = True
+                    break
+                op = data[0]
+                if op == _CYCLE:
+                    rec.cycle(unpack_cycle(data))
+                elif op == _FRAME and ring is not None:
+                    rec.frame(*unpack_frame(data, ring))
+                elif op == _CONTROL:
+                    what, payload = json.loads(data[1:])
+                    if what == "close":
+                        ending = True
+                        break
+                    if what == "ring":
+                        ring_shm = SharedMemory(name=payload["name"])
+                        assert ring_shm.buf is not None
+                        ring = FrameRing(ring_shm.buf, 0, payload["n"], payload["capacity"])
+                    elif what == "goal":
+                        rec.s_goal = np.asarray(payload, float)
+            counters[0] = int(rec.dropped)
+            counters[1] = int(getattr(rec, "taken", 0))
+            failure = getattr(rec, "failure", None) if kind == "bag" else None
+            if failure is not None and not reported:
+                message.write(_error_text(failure))
+                reported = True
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if kind == "bag":
+                rec.close(check=False)
+            else:
+                rec.close()
+        report = _report(kind, rec, caught)
+        rec = None
+        try:
+            conn.send(("closed", report))
+        except (OSError, ValueError):
+            pass
+    finally:
+        if rec is not None:  # the parent went away: write what is queued, close the bag
+            try:
+                rec.close(check=False) if kind == "bag" else rec.close()
+            except Exception:  # noqa: BLE001 -- nobody left to tell
+                pass
+        counters[3] = 0
+        del counters, message
+        if ring is not None:
+            ring = None
+        if ring_shm is not None:
+            ring_shm.close()
+        status.close()
+
+
+# -- the parent -------------------------------------------------------------------------
+class RecorderProcess:
+    """A :class:`~constrained_servo.runtime.runner.RunRecorder` whose recorder runs in a
+    child process (see the module's docstring); the base of the proxies
+    :class:`BagRecorderProcess` and :class:`LiveViewProcess`.
+
+    Args:
+        kind: 'bag' or 'live'.
+        args: The recorder's positional arguments (picklable).
+        kwargs: Its keyword arguments (picklable; ``in_process`` is added in the child).
+        slots: Stereo slots of the shared ring.
+
+    Raises:
+        ConstrainedServoError: The recorder's error in the child (its class), e.g. a port
+            in use for the live view.
+        DeviceError: The child did not start.
+    """
+
+    #: Run in the child before the recorder is built (picklable; None: nothing). A test's
+    #: hook, e.g. to make the child's disk fill up.
+    child_init: Callable[[], Any] | None = None
+    #: Niceness added to the child.
+    niceness = 10
+
+    def _start(
+        self, kind: str, args: tuple[Any, ...], kwargs: dict[str, Any], slots: int
+    ) -> dict[str, Any]:
+        from .log import WRITER_NICENESS
+
+        self._kind = kind
+        self._slots = max(int(slots), 1)
+        self._lock = threading.Lock()  # the frames' ring (one producer at a time)
+        self._ring: FrameRing | None = None
+        self._ring_shm: SharedMemory | None = None
+        self._dead = False
+        self._failure: Exception | None = None
+        self._report: dict[str, Any] | None = None
+        self._status = SharedMemory(create=True, size=_status_nbytes())
+        buf = self._status.buf
+        assert buf is not None  # an open segment
+        self._message = Message(buf, 0)
+        self._counters = np.ndarray((_COUNTERS,), np.int64, buf, _align(8 + MESSAGE_BYTES))
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_child_main,
+            name=f"servo-{kind}-writer",
+            args=(
+                child,
+                self._status.name,
+                kind,
+                args,
+                kwargs,
+                type(self).child_init,
+                WRITER_NICENESS,
+            ),
+            daemon=True,
+        )
+        self._rings: list[SharedMemory | None] = [None]  # the ring's segment, once made
+        self._finalizer = weakref.finalize(
+            self, _end, self._proc, self._status, self._conn, self._rings
+        )
+        try:
+            self._proc.start()
+            child.close()
+            if not self._conn.poll(START_TIMEOUT_S):
+                raise DeviceError(
+                    f"the {kind} writer process did not start within {START_TIMEOUT_S:g} s"
+                )
+            answer, payload = self._conn.recv()
+        except (EOFError, OSError) as e:
+            self._finalizer()
+            raise DeviceError(
+                f"the {kind} writer process ended at its start (exit code {self._proc.exitcode})"
+            ) from e
+        except BaseException:
+            self._finalizer()
+            raise
+        if answer == "error":
+            self._finalizer()
+            raise _error_from(payload)
+        os.set_blocking(self._conn.fileno(), False)  # a full pipe drops, never waits
+        try:  # room for a second of a 500 Hz run's cycles while the child sleeps
+            import fcntl
+
+            fcntl.fcntl(self._conn.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+        except (ImportError, OSError):
+            pass  # not Linux, or more than /proc/sys/fs/pipe-max-size: the default size
+        self._dropped_here = 0
+        return dict(payload)
+
+    # -- sending ----------------------------------------------------------------------------
+    def _write_pipe(self, data: bytes) -> bool:
+        """Write one message (at most PIPE_BUF bytes: all or nothing); False: the pipe is
+        full (the child is behind). A child that is gone is the recorder's failure."""
+        if self._dead:
+            return False
+        try:
+            self._conn.send_bytes(data)
+        except BlockingIOError:
+            return False
+        except (OSError, ValueError) as e:  # EPIPE: no reader any more
+            self._dead = True
+            self._proc.join(timeout=0.5)
+            self._failure = DeviceError(
+                f"the {self._kind} writer process ended (exit code {self._proc.exitcode})"
+            )
+            self._failure.__cause__ = e
+            return False
+        return True
+
+    def _control(self, what: str, payload: Any, timeout: float = 10.0) -> None:
+        """A control message, retried while the pipe is full (for at most ``timeout`` [s])."""
+        data = bytes([_CONTROL]) + json.dumps([what, payload]).encode()
+        if len(data) > MAX_MESSAGE:
+            raise LogFormatError(f"a {what} message of {len(data)} bytes exceeds {MAX_MESSAGE}")
+        until = time.monotonic() + timeout
+        while not self._write_pipe(data):
+            if self._dead or time.monotonic() > until:
+                return
+            time.sleep(0.001)
+
+    def _drop(self) -> None:
+        self._dropped_here += 1
+
+    # -- the recorder protocol ----------------------------------------------------------------
+    def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
+        """A new pair: its images copied into the ring, a message sent (never waits)."""
+        left, right = np.asarray(frame.left), np.asarray(frame.right)
+        with self._lock:
+            if self._ring is None:
+                self._make_ring(max(left.nbytes, right.nbytes))
+            ring = self._ring
+            assert ring is not None
+            k = ring.put(left, right)
+            if k is None:
+                self._drop()
+                return
+            data = pack_frame(k, frame, features)
+            if len(data) > MAX_MESSAGE or not self._write_pipe(data):
+                ring.release(k)
+                self._drop()
+
+    def _make_ring(self, capacity: int) -> None:
+        self._ring_shm = SharedMemory(create=True, size=FrameRing.nbytes(self._slots, capacity))
+        self._rings[0] = self._ring_shm  # freed at the end too
+        assert self._ring_shm.buf is not None
+        self._ring = FrameRing(self._ring_shm.buf, 0, self._slots, capacity)
+        self._control("ring", {"name": self._ring_shm.name, "n": self._slots, "capacity": capacity})
+
+    def cycle(self, record: CycleRecord) -> None:
+        """A control cycle: packed and written on the pipe (never waits)."""
+        data = pack_cycle(record)
+        if len(data) > MAX_MESSAGE or not self._write_pipe(data):
+            self._drop()
+
+    @property
+    def failure(self) -> Exception | None:
+        """The error that ended the child's writing, or the child's end (None while it
+        works): what the runner checks each cycle."""
+        if self._failure is None and self._message._len[0] > 0:
+            text = self._message.read()
+            if text is not None:
+                self._failure = _error_from(text)
+        return self._failure
+
+    def realtime(self, priority: int | None) -> str:
+        """Nothing to do: the recorder runs in a process of its own, which does not hold
+        the control thread's interpreter lock (niced on the normal scheduler)."""
+        return f"a process of its own (normal scheduler, nice {self.niceness})"
+
+    @property
+    def alive(self) -> bool:
+        """Whether the child process is running."""
+        return self._proc.is_alive()
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id."""
+        return self._proc.pid
+
+    def _finish(self) -> dict[str, Any]:
+        """Send the end, wait for the child to close its recorder, take its report."""
+        if self._report is not None:
+            return self._report
+        report: dict[str, Any] = {}
+        if not self._dead and self._proc.is_alive():
+            self._control("close", None)
+            os.set_blocking(self._conn.fileno(), True)
+            until = time.monotonic() + CLOSE_TIMEOUT_S
+            try:  # the child writes what is queued: wait while it lives
+                while time.monotonic() < until:
+                    if self._conn.poll(0.2):
+                        answer, payload = self._conn.recv()
+                        if answer == "closed":
+                            report = payload
+                            break
+                    elif not self._proc.is_alive():
+                        break
+            except (EOFError, OSError):
+                pass
+        self._proc.join(timeout=10.0)
+        if not report and self._failure is None:
+            self._failure = DeviceError(
+                f"the {self._kind} writer process ended before it closed its recorder "
+                f"(exit code {self._proc.exitcode})"
+            )
+        self._report = report
+        if self._ring is not None:
+            del self._ring
+            self._ring = None
+        del self._counters
+        self._message._len = np.zeros(1, np.int64)  # no view of the segment is left
+        self._message._data = np.zeros(1, np.uint8)
+        self._finalizer()
+        for text in report.get("warnings", []):
+            warnings.warn(text, RuntimeWarning, stacklevel=3)
+        return report
+
+    def _child_counter(self, k: int) -> int:
+        counters = getattr(self, "_counters", None)
+        return 0 if counters is None else int(counters[k])
+
+
+def _end(proc: Any, status: SharedMemory, conn: Connection, rings: list[Any]) -> None:
+    end_child(proc, status, conn)
+    for shm in rings:
+        if shm is not None:
+            try:
+                shm.close()
+            except BufferError:
+                pass
+            try:
+                shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def _parent_counts() -> dict[str, int]:
+    from .bag_messages import TOPICS
+
+    return {t: 0 for t in TOPICS}
+
+
+class BagRecorderProcess(RecorderProcess, BagRecorder):
+    """What ``BagRecorder(...)`` builds (without ``in_process=True``): the bag written by a
+    :class:`~constrained_servo.runtime.log.BagRecorder` in a child process, with the same
+    arguments, protocol and attributes (:attr:`counts`, :attr:`restamped`, :attr:`dropped`,
+    :attr:`close_error` and :meth:`failure_message`, complete after :meth:`close`).
+
+    Raises:
+        OutputPathError: When ``path`` exists or cannot be created.
+        LogFormatError: An unknown image encoding.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        joint_names: list[str],
+        s_goal: Any,
+        config: dict[str, Any],
+        image_encoding: str = "mono8",
+        *,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
+        in_process: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        self.counts: dict[str, int] = _parent_counts()
+        """Messages written per topic (after :meth:`close`)."""
+        self.restamped: dict[str, int] = _parent_counts()
+        """Messages whose stamp was moved 1 ns past the topic's previous one (after
+        :meth:`close`)."""
+        self.close_error: Exception | None = None
+        """Why the bag's index or ``metadata.yaml`` could not be written at :meth:`close`."""
+        self._child_dropped = 0
+        self._start(
+            "bag",
+            (str(path), list(joint_names), np.asarray(s_goal, float), dict(config), image_encoding),
+            {"setup": setup, "rig": rig},
+            RING_SLOTS,
+        )
+
+    @property
+    def dropped(self) -> int:  # type: ignore[override]
+        """Frames and cycles not logged: the pipe or the ring was full here, or the child's
+        writer had fallen behind."""
+        return self._dropped_here + max(self._child_dropped, self._child_counter(0))
+
+    @property
+    def written(self) -> int:
+        """Messages written to the bag (every topic; after :meth:`close`)."""
+        return sum(self.counts.values())
+
+    def failure_message(self) -> str | None:
+        """One line: why the writing failed and what the bag holds; None without a failure."""
+        e = self.failure
+        if e is None:
+            return None
+        if self._report and self._report.get("failure_message"):
+            return str(self._report["failure_message"])
+        return " ".join(
+            f"--log {self.path}: writing failed ({type(e).__name__}: {e}); the MCAP file "
+            "ends at its last complete chunk ('mcap recover' restores its index)".split()
+        )
+
+    def close(self, check: bool = True) -> None:  # type: ignore[override]
+        """Send the end and wait for the child to write what is queued, close the bag and
+        write its Humble ``metadata.yaml`` (after a failure: cut back to its last complete
+        chunk, as :meth:`~constrained_servo.runtime.log.BagRecorder.close` does).
+
+        Args:
+            check: Raise when the writing failed; False: the caller reports
+                :meth:`failure_message`.
+
+        Raises:
+            LogFormatError: If a message could not be written (``check``).
+        """
+        report = self._finish()
+        if report:
+            self.counts.update(report["counts"])
+            self.restamped.update(report["restamped"])
+            self._child_dropped = int(report["dropped"])
+            if report["failure"] is not None:
+                self._failure = _error_from(report["failure"])
+            if report["close_error"] is not None:
+                self.close_error = _error_from(report["close_error"])
+        elif self._failure is not None:
+            self.close_error = self._failure  # the child ended: no index was written
+        if check and self.failure is not None:
+            raise LogFormatError(self.failure_message() or "")
+
+
+class LiveViewProcess(RecorderProcess, LiveView):
+    """What ``LiveView(...)`` builds (without ``in_process=True``): the live view served by
+    a :class:`~constrained_servo.runtime.live.LiveView` in a child process, with the same
+    arguments and attributes (:attr:`port`, :attr:`url`, :meth:`app_url`,
+    :attr:`dropped`; :attr:`taken`, :attr:`sent` and :attr:`error` after :meth:`close`).
+    Cycles are thinned to ``cycle_rate_hz`` here, before the pipe.
+
+    Raises:
+        ViewerError: The port cannot be bound (the child's one line), or a bad argument.
+    """
+
+    def __init__(
+        self,
+        joint_names: list[str],
+        s_goal: Any,
+        *,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
+        port: int = 8765,
+        cycle_rate_hz: float = 30.0,
+        max_queued: int = 256,
+        image_encoding: str = "mono8",
+        in_process: bool = False,
+    ) -> None:
+        from ..exceptions import ViewerError
+
+        if not (isinstance(port, int) and 0 <= port <= 65535):
+            raise ViewerError(f"--live-port must be a TCP port 0-65535, got {port!r}")
+        if not (math.isfinite(cycle_rate_hz) and cycle_rate_hz > 0):
+            raise ViewerError(f"cycle_rate_hz [Hz] must be finite and > 0, got {cycle_rate_hz}")
+        self._goal = np.asarray(s_goal, float).reshape(-1)
+        self._period = 1.0 / float(cycle_rate_hz)
+        self._last_cycle = -math.inf
+        self._last_status: str | None = None
+        self.taken = 0
+        """Frames and cycles the child's publisher took (after :meth:`close`)."""
+        self.sent: dict[str, int] = {}
+        """Messages sent per topic (after :meth:`close`)."""
+        self.error: Exception | None = None
+        """What stopped the publisher, if anything did (after :meth:`close`)."""
+        self._child_dropped = 0
+        info = self._start(
+            "live",
+            (list(joint_names), self._goal),
+            {
+                "setup": setup,
+                "rig": rig,
+                "port": port,
+                "cycle_rate_hz": cycle_rate_hz,
+                "max_queued": max_queued,
+                "image_encoding": image_encoding,
+            },
+            min(int(max_queued), RING_SLOTS),
+        )
+        self.port = int(info["port"])
+        self._app_url = str(info["app_url"])
+        from .live import LIVE_TOPICS
+
+        self.sent = {t: 0 for t in LIVE_TOPICS}
+
+    @property  # type: ignore[override]
+    def s_goal(self) -> FloatArray:
+        """The goal features [px] drawn when a frame has no goal of its own."""
+        return self._goal
+
+    @s_goal.setter
+    def s_goal(self, value: Any) -> None:
+        self._goal = np.asarray(value, float).reshape(-1)
+        self._control("goal", [float(x) for x in self._goal])
+
+    def app_url(self) -> str:
+        """A Foxglove app link that opens the live view."""
+        return self._app_url
+
+    @property
+    def dropped(self) -> int:  # type: ignore[override]
+        """Frames and cycles not sent: the pipe or the ring was full here, or the child's
+        publisher had fallen ``max_queued`` behind."""
+        return self._dropped_here + max(self._child_dropped, self._child_counter(0))
+
+    def cycle(self, record: CycleRecord) -> None:
+        """A control cycle (sent at most ``cycle_rate_hz``, and on a change of status)."""
+        if record.now - self._last_cycle < self._period and record.status == self._last_status:
+            return
+        self._last_cycle, self._last_status = record.now, record.status
+        RecorderProcess.cycle(self, record)
+
+    def close(self) -> None:
+        """Send what is queued, then stop the server (in the child), and end the child."""
+        report = self._finish()
+        if report:
+            self.taken = int(report["taken"])
+            self.sent.update(report["sent"])
+            self._child_dropped = int(report["dropped"])
+            if report["error"] is not None:
+                self.error = LoopAbortedError(report["error"])
+        elif self._failure is not None:
+            self.error = self._failure
