@@ -20,6 +20,7 @@ second, so that a client connecting late sees them.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import queue
@@ -29,10 +30,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..exceptions import BackendNotInstalledError, ViewerError
+from .._types import FloatArray
+from ..exceptions import BackendNotInstalledError, LoopAbortedError, ViewerError
 from .bag_messages import LATCHED, TOPICS
 from .interfaces import StampedStereoFrame
-from .log import WRITER_NICENESS, RunTopics
+from .log import RunTopics
+from .log_process import RING_SLOTS, WRITER_NICENESS, RecorderProcess
 from .runner import CycleRecord, Features
 
 if TYPE_CHECKING:
@@ -44,6 +47,7 @@ __all__ = [
     "LIVE_HOST",
     "LiveRun",
     "LiveView",
+    "LiveViewProcess",
     "RecorderTee",
     "simulated_cycle",
 ]
@@ -90,8 +94,6 @@ class LiveView(RunTopics):
         :class:`~constrained_servo.runtime.log_process.LiveViewProcess` (this view served
         from a child process)."""
         if cls is LiveView and not in_process:
-            from .log_process import LiveViewProcess
-
             return super().__new__(LiveViewProcess)
         return super().__new__(cls)
 
@@ -241,12 +243,126 @@ class LiveView(RunTopics):
             except Exception as e:  # noqa: BLE001 -- the view fails, never the run
                 self.error = e
 
+    # -- in a writer process (constrained_servo.runtime.log_process) ----------------------
+    def _child_info(self) -> dict[str, Any]:
+        """What the parent learns at the start: the port served and the app's link."""
+        return {"port": self.port, "app_url": self.app_url()}
+
+    def _child_close(self) -> None:
+        """Send what is queued and stop the server."""
+        self.close()
+
+    def _child_report(self) -> dict[str, Any]:
+        """What the parent learns at the end (JSON-ready)."""
+        return {
+            "dropped": int(self.dropped),
+            "taken": int(self.taken),
+            "sent": dict(self.sent),
+            "error": None if self.error is None else f"{type(self.error).__name__}: {self.error}",
+        }
+
     def close(self) -> None:
         """Send what is queued, then stop the server."""
         if self._thread.is_alive():
             self._queue.put(None)
             self._thread.join(timeout=10.0)
         self._server.stop()
+
+
+class LiveViewProcess(RecorderProcess, LiveView):
+    """What ``LiveView(...)`` builds (without ``in_process=True``): the live view served by
+    a :class:`~constrained_servo.runtime.live.LiveView` in a child process, with the same
+    arguments and attributes (:attr:`port`, :attr:`url`, :meth:`app_url`,
+    :attr:`dropped`; :attr:`taken`, :attr:`sent` and :attr:`error` after :meth:`close`).
+    Cycles are thinned to ``cycle_rate_hz`` here, before the pipe.
+
+    Raises:
+        ViewerError: The port cannot be bound (the child's one line), or a bad argument.
+    """
+
+    def __init__(
+        self,
+        joint_names: list[str],
+        s_goal: Any,
+        *,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
+        port: int = DEFAULT_LIVE_PORT,
+        cycle_rate_hz: float = DEFAULT_CYCLE_RATE_HZ,
+        max_queued: int = MAX_LIVE_QUEUED,
+        image_encoding: str = "mono8",
+        in_process: bool = False,
+    ) -> None:
+        if not (isinstance(port, int) and 0 <= port <= 65535):
+            raise ViewerError(f"--live-port must be a TCP port 0-65535, got {port!r}")
+        if not (math.isfinite(cycle_rate_hz) and cycle_rate_hz > 0):
+            raise ViewerError(f"cycle_rate_hz [Hz] must be finite and > 0, got {cycle_rate_hz}")
+        self._goal = np.asarray(s_goal, float).reshape(-1)
+        self._period = 1.0 / float(cycle_rate_hz)
+        self._last_cycle = -math.inf
+        self._last_status: str | None = None
+        self.taken = 0
+        """Frames and cycles the child's publisher took (after :meth:`close`)."""
+        self.sent: dict[str, int] = {}
+        """Messages sent per topic (after :meth:`close`)."""
+        self.error: Exception | None = None
+        """What stopped the publisher, if anything did (after :meth:`close`)."""
+        self._child_dropped = 0
+        factory = functools.partial(
+            LiveView,
+            list(joint_names),
+            self._goal,
+            setup=setup,
+            rig=rig,
+            port=port,
+            cycle_rate_hz=cycle_rate_hz,
+            max_queued=max_queued,
+            image_encoding=image_encoding,
+            in_process=True,
+        )
+        info = self._start("live", factory, min(int(max_queued), RING_SLOTS))
+        self.port = int(info["port"])
+        self._app_url = str(info["app_url"])
+        self.sent = {t: 0 for t in LIVE_TOPICS}
+
+    @property  # type: ignore[override]
+    def s_goal(self) -> FloatArray:
+        """The goal features [px] drawn when a frame has no goal of its own."""
+        return self._goal
+
+    @s_goal.setter
+    def s_goal(self, value: Any) -> None:
+        self._goal = np.asarray(value, float).reshape(-1)
+        self._control("goal", [float(x) for x in self._goal])
+
+    def app_url(self) -> str:
+        """A Foxglove app link that opens the live view."""
+        return self._app_url
+
+    @property
+    def dropped(self) -> int:  # type: ignore[override]
+        """Frames and cycles not sent: the pipe or the ring was full here, or the child's
+        publisher had fallen ``max_queued`` behind."""
+        return self._dropped_here + max(self._child_dropped, self._child_counter(0))
+
+    def cycle(self, record: CycleRecord) -> None:
+        """A control cycle (sent at most ``cycle_rate_hz``, and on a change of status)."""
+        if record.now - self._last_cycle < self._period and record.status == self._last_status:
+            return
+        self._last_cycle, self._last_status = record.now, record.status
+        RecorderProcess.cycle(self, record)
+
+    def close(self) -> None:
+        """Send what is queued, then stop the server (in the child), and end the child."""
+        report = self._finish()
+        if report:
+            self.taken = int(report["taken"])
+            self.sent.update(report["sent"])
+            self._child_dropped = int(report["dropped"])
+            if report["error"] is not None:
+                self.error = LoopAbortedError(report["error"])
+        elif self._failure is not None:
+            self.error = self._failure
 
 
 class RecorderTee:

@@ -16,6 +16,7 @@ encoders and clock, and compares the recomputed commands with the recorded ones.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -43,6 +44,7 @@ from ..laws.output import ControlStatus
 from ..servo.readings import Stop
 from .bag_messages import SIDES, TOPICS, Messages, optical_frame, qos_profiles, typestore
 from .interfaces import JointReading, StampedStereoFrame
+from .log_process import RING_SLOTS, WRITER_NICENESS, RecorderProcess, _error_from
 from .runner import CycleRecord, Features, ServoRunner
 
 if TYPE_CHECKING:
@@ -53,7 +55,9 @@ if TYPE_CHECKING:
 
 __all__ = [
     "TOPICS",
+    "WRITER_NICENESS",
     "BagRecorder",
+    "BagRecorderProcess",
     "LogCamera",
     "ReplayResult",
     "RunLog",
@@ -69,8 +73,6 @@ IMAGE_ENCODINGS = ("mono8", "rgb8")
 #: Messages queued at most for the writer (about a minute of a 250 Hz run with 30 Hz images):
 #: beyond, new ones are dropped and counted rather than growing the memory without bound.
 MAX_QUEUED = 20_000
-#: Niceness added to the writer thread (serialisation is pure Python and the bag can wait).
-WRITER_NICENESS = 10
 #: Version of the embedded configuration in ``/servo/config`` (absent: an older log).
 EMBED_VERSION = 1
 #: Statuses of the reading and response watch, replayed as recorded.
@@ -427,8 +429,6 @@ class BagRecorder(RunTopics):
         :class:`~constrained_servo.runtime.log_process.BagRecorderProcess` (this writer in
         a child process)."""
         if cls is BagRecorder and not in_process:
-            from .log_process import BagRecorderProcess
-
             return super().__new__(BagRecorderProcess)
         return super().__new__(cls)
 
@@ -626,6 +626,28 @@ class BagRecorder(RunTopics):
         w.min_timestamp, w.max_timestamp = good["times"]
         self.counts = dict(good["counts"])
 
+    # -- in a log writer process (constrained_servo.runtime.log_process) -------------------
+    def _child_info(self) -> dict[str, Any]:
+        """What the parent learns at the start: nothing."""
+        return {}
+
+    def _child_close(self) -> None:
+        """Write what is queued and close (a failure: reported, not raised)."""
+        self.close(check=False)
+
+    def _child_report(self) -> dict[str, Any]:
+        """What the parent learns at the end (JSON-ready)."""
+        from .log_process import _error_text
+
+        return {
+            "counts": dict(self.counts),
+            "restamped": dict(self.restamped),
+            "dropped": int(self.dropped),
+            "failure": None if self._error is None else _error_text(self._error),
+            "failure_message": self.failure_message(),
+            "close_error": None if self.close_error is None else _error_text(self.close_error),
+        }
+
     def close(self, check: bool = True) -> None:
         """Write what is queued, close the bag and write its Humble ``metadata.yaml``.
 
@@ -668,6 +690,101 @@ class BagRecorder(RunTopics):
                 RuntimeWarning,
                 stacklevel=2,
             )
+
+
+class BagRecorderProcess(RecorderProcess, BagRecorder):
+    """What ``BagRecorder(...)`` builds (without ``in_process=True``): the bag written by a
+    :class:`~constrained_servo.runtime.log.BagRecorder` in a child process, with the same
+    arguments, protocol and attributes (:attr:`counts`, :attr:`restamped`, :attr:`dropped`,
+    :attr:`close_error` and :meth:`failure_message`, complete after :meth:`close`).
+
+    Raises:
+        OutputPathError: When ``path`` exists or cannot be created.
+        LogFormatError: An unknown image encoding.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        joint_names: list[str],
+        s_goal: Any,
+        config: dict[str, Any],
+        image_encoding: str = "mono8",
+        *,
+        setup: RobotSetup | None = None,
+        rig: StereoRig | None = None,
+        in_process: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        self.counts: dict[str, int] = {t: 0 for t in TOPICS}
+        """Messages written per topic (after :meth:`close`)."""
+        self.restamped: dict[str, int] = {t: 0 for t in TOPICS}
+        """Messages whose stamp was moved 1 ns past the topic's previous one (after
+        :meth:`close`)."""
+        self.close_error: Exception | None = None
+        """Why the bag's index or ``metadata.yaml`` could not be written at :meth:`close`."""
+        self._child_dropped = 0
+        factory = functools.partial(
+            BagRecorder,
+            str(path),
+            list(joint_names),
+            np.asarray(s_goal, float),
+            dict(config),
+            image_encoding,
+            setup=setup,
+            rig=rig,
+            in_process=True,
+        )
+        self._start("bag", factory, RING_SLOTS)
+
+    @property
+    def dropped(self) -> int:  # type: ignore[override]
+        """Frames and cycles not logged: the pipe or the ring was full here, or the child's
+        writer had fallen behind."""
+        return self._dropped_here + max(self._child_dropped, self._child_counter(0))
+
+    @property
+    def written(self) -> int:
+        """Messages written to the bag (every topic; after :meth:`close`)."""
+        return sum(self.counts.values())
+
+    def failure_message(self) -> str | None:
+        """One line: why the writing failed and what the bag holds; None without a failure."""
+        e = self.failure
+        if e is None:
+            return None
+        if self._report and self._report.get("failure_message"):
+            return str(self._report["failure_message"])
+        return " ".join(
+            f"--log {self.path}: writing failed ({type(e).__name__}: {e}); the MCAP file "
+            "ends at its last complete chunk ('mcap recover' restores its index)".split()
+        )
+
+    def close(self, check: bool = True) -> None:  # type: ignore[override]
+        """Send the end and wait for the child to write what is queued, close the bag and
+        write its Humble ``metadata.yaml`` (after a failure: cut back to its last complete
+        chunk, as :meth:`~constrained_servo.runtime.log.BagRecorder.close` does).
+
+        Args:
+            check: Raise when the writing failed; False: the caller reports
+                :meth:`failure_message`.
+
+        Raises:
+            LogFormatError: If a message could not be written (``check``).
+        """
+        report = self._finish()
+        if report:
+            self.counts.update(report["counts"])
+            self.restamped.update(report["restamped"])
+            self._child_dropped = int(report["dropped"])
+            if report["failure"] is not None:
+                self._failure = _error_from(report["failure"])
+            if report["close_error"] is not None:
+                self.close_error = _error_from(report["close_error"])
+        elif self._failure is not None:
+            self.close_error = self._failure  # the child ended: no index was written
+        if check and self.failure is not None:
+            raise LogFormatError(self.failure_message() or "")
 
 
 def _qos_humble(profiles: Any) -> str:

@@ -48,32 +48,24 @@ import weakref
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 
 from .. import exceptions
 from .._types import FloatArray
-from ..exceptions import ConstrainedServoError, DeviceError, LogFormatError, LoopAbortedError
+from ..exceptions import ConstrainedServoError, DeviceError, LogFormatError
 from .interfaces import StampedStereoFrame
-from .live import LiveView
-from .log import BagRecorder
 from .runner import CycleRecord, Features
 from .shm import MESSAGE_BYTES, FrameRing, Message, _align, end_child
 
-if TYPE_CHECKING:
-    from ..geometry.stereo import StereoRig
-    from ..robot.setup import RobotSetup
-
 __all__ = [
     "CLOSE_TIMEOUT_S",
-    "BagRecorderProcess",
-    "LiveViewProcess",
     "PIPE_BYTES",
     "POLL_S",
     "RING_SLOTS",
     "START_TIMEOUT_S",
+    "WRITER_NICENESS",
     "RecorderProcess",
     "pack_cycle",
     "pack_frame",
@@ -81,6 +73,9 @@ __all__ = [
     "unpack_frame",
 ]
 
+#: Niceness added to a writer (the child process; a writer thread in process): serialisation is
+#: pure Python and the bag can wait.
+WRITER_NICENESS = 10
 #: Longest wait for the child to import and build its recorder (bind its port) [s].
 START_TIMEOUT_S = 120.0
 #: Longest wait at :meth:`RecorderProcess.close` for the child to write what is queued [s].
@@ -248,46 +243,18 @@ def _error_from(text: str) -> Exception:
     return LogFormatError(f"{name}: {msg}")
 
 
-def _build(kind: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
-    if kind == "bag":
-        from .log import BagRecorder
-
-        return BagRecorder(*args, in_process=True, **kwargs)
-    from .live import LiveView
-
-    return LiveView(*args, in_process=True, **kwargs)
-
-
-def _report(kind: str, rec: Any, caught: list[warnings.WarningMessage]) -> dict[str, Any]:
-    if kind == "bag":
-        return {
-            "counts": dict(rec.counts),
-            "restamped": dict(rec.restamped),
-            "dropped": int(rec.dropped),
-            "failure": None if rec.failure is None else _error_text(rec.failure),
-            "failure_message": rec.failure_message(),
-            "close_error": None if rec.close_error is None else _error_text(rec.close_error),
-            "warnings": [str(w.message) for w in caught],
-        }
-    return {
-        "dropped": int(rec.dropped),
-        "taken": int(rec.taken),
-        "sent": dict(rec.sent),
-        "error": None if rec.error is None else f"{type(rec.error).__name__}: {rec.error}",
-        "warnings": [str(w.message) for w in caught],
-    }
-
-
 def _child_main(
     conn: Connection,
     status_name: str,
-    kind: str,
-    args: tuple[Any, ...],
-    kwargs: dict[str, Any],
+    factory: Callable[[], Any],
     child_init: Callable[[], Any] | None,
     niceness: int,
 ) -> None:
-    """The child: build the recorder, then hand it the pairs and cycles until the end."""
+    """The child: build the recorder (``factory()``), then hand it the pairs and cycles
+    until the end. The recorder has the methods ``frame``, ``cycle``, an attribute
+    ``dropped``, optionally ``failure`` and ``taken``, and ``_child_info()`` (what the parent
+    learns at the start), ``_child_close()`` (close, write what is queued) and
+    ``_child_report()`` (what the parent learns at the end: JSON-ready)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C ends the run; the parent ends this
     try:
         os.nice(niceness)  # the control and detection processes come first
@@ -305,14 +272,11 @@ def _child_main(
         try:
             if child_init is not None:
                 child_init()
-            rec = _build(kind, args, kwargs)
+            rec = factory()
         except BaseException as e:  # noqa: BLE001 -- raised again in the parent
             conn.send(("error", _error_text(e)))
             return
-        info = {}
-        if kind == "live":
-            info = {"port": rec.port, "app_url": rec.app_url()}
-        conn.send(("ok", info))
+        conn.send(("ok", rec._child_info()))
         counters[3] = 1
         reported = False
         ending = False
@@ -347,17 +311,14 @@ def _child_main(
                         rec.s_goal = np.asarray(payload, float)
             counters[0] = int(rec.dropped)
             counters[1] = int(getattr(rec, "taken", 0))
-            failure = getattr(rec, "failure", None) if kind == "bag" else None
+            failure = getattr(rec, "failure", None)
             if failure is not None and not reported:
                 message.write(_error_text(failure))
                 reported = True
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            if kind == "bag":
-                rec.close(check=False)
-            else:
-                rec.close()
-        report = _report(kind, rec, caught)
+            rec._child_close()
+        report = {**rec._child_report(), "warnings": [str(w.message) for w in caught]}
         rec = None
         try:
             conn.send(("closed", report))
@@ -366,7 +327,7 @@ def _child_main(
     finally:
         if rec is not None:  # the parent went away: write what is queued, close the bag
             try:
-                rec.close(check=False) if kind == "bag" else rec.close()
+                rec._child_close()
             except Exception:  # noqa: BLE001 -- nobody left to tell
                 pass
         counters[3] = 0
@@ -385,9 +346,9 @@ class RecorderProcess:
     :class:`BagRecorderProcess` and :class:`LiveViewProcess`.
 
     Args:
-        kind: 'bag' or 'live'.
-        args: The recorder's positional arguments (picklable).
-        kwargs: Its keyword arguments (picklable; ``in_process`` is added in the child).
+        kind: What it records ('bag', 'live'), for the messages.
+        factory: Builds the recorder in the child (picklable, e.g. a
+            ``functools.partial`` of its class with ``in_process=True``).
         slots: Stereo slots of the shared ring.
 
     Raises:
@@ -400,13 +361,9 @@ class RecorderProcess:
     #: hook, e.g. to make the child's disk fill up.
     child_init: Callable[[], Any] | None = None
     #: Niceness added to the child.
-    niceness = 10
+    niceness = WRITER_NICENESS
 
-    def _start(
-        self, kind: str, args: tuple[Any, ...], kwargs: dict[str, Any], slots: int
-    ) -> dict[str, Any]:
-        from .log import WRITER_NICENESS
-
+    def _start(self, kind: str, factory: Callable[[], Any], slots: int) -> dict[str, Any]:
         self._kind = kind
         self._slots = max(int(slots), 1)
         self._lock = threading.Lock()  # the frames' ring (one producer at a time)
@@ -428,11 +385,9 @@ class RecorderProcess:
             args=(
                 child,
                 self._status.name,
-                kind,
-                args,
-                kwargs,
+                factory,
                 type(self).child_init,
-                WRITER_NICENESS,
+                self.niceness,
             ),
             daemon=True,
         )
@@ -614,198 +569,3 @@ def _end(proc: Any, status: SharedMemory, conn: Connection, rings: list[Any]) ->
                 shm.unlink()
             except FileNotFoundError:
                 pass
-
-
-def _parent_counts() -> dict[str, int]:
-    from .bag_messages import TOPICS
-
-    return {t: 0 for t in TOPICS}
-
-
-class BagRecorderProcess(RecorderProcess, BagRecorder):
-    """What ``BagRecorder(...)`` builds (without ``in_process=True``): the bag written by a
-    :class:`~constrained_servo.runtime.log.BagRecorder` in a child process, with the same
-    arguments, protocol and attributes (:attr:`counts`, :attr:`restamped`, :attr:`dropped`,
-    :attr:`close_error` and :meth:`failure_message`, complete after :meth:`close`).
-
-    Raises:
-        OutputPathError: When ``path`` exists or cannot be created.
-        LogFormatError: An unknown image encoding.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        joint_names: list[str],
-        s_goal: Any,
-        config: dict[str, Any],
-        image_encoding: str = "mono8",
-        *,
-        setup: RobotSetup | None = None,
-        rig: StereoRig | None = None,
-        in_process: bool = False,
-    ) -> None:
-        self.path = Path(path)
-        self.counts: dict[str, int] = _parent_counts()
-        """Messages written per topic (after :meth:`close`)."""
-        self.restamped: dict[str, int] = _parent_counts()
-        """Messages whose stamp was moved 1 ns past the topic's previous one (after
-        :meth:`close`)."""
-        self.close_error: Exception | None = None
-        """Why the bag's index or ``metadata.yaml`` could not be written at :meth:`close`."""
-        self._child_dropped = 0
-        self._start(
-            "bag",
-            (str(path), list(joint_names), np.asarray(s_goal, float), dict(config), image_encoding),
-            {"setup": setup, "rig": rig},
-            RING_SLOTS,
-        )
-
-    @property
-    def dropped(self) -> int:  # type: ignore[override]
-        """Frames and cycles not logged: the pipe or the ring was full here, or the child's
-        writer had fallen behind."""
-        return self._dropped_here + max(self._child_dropped, self._child_counter(0))
-
-    @property
-    def written(self) -> int:
-        """Messages written to the bag (every topic; after :meth:`close`)."""
-        return sum(self.counts.values())
-
-    def failure_message(self) -> str | None:
-        """One line: why the writing failed and what the bag holds; None without a failure."""
-        e = self.failure
-        if e is None:
-            return None
-        if self._report and self._report.get("failure_message"):
-            return str(self._report["failure_message"])
-        return " ".join(
-            f"--log {self.path}: writing failed ({type(e).__name__}: {e}); the MCAP file "
-            "ends at its last complete chunk ('mcap recover' restores its index)".split()
-        )
-
-    def close(self, check: bool = True) -> None:  # type: ignore[override]
-        """Send the end and wait for the child to write what is queued, close the bag and
-        write its Humble ``metadata.yaml`` (after a failure: cut back to its last complete
-        chunk, as :meth:`~constrained_servo.runtime.log.BagRecorder.close` does).
-
-        Args:
-            check: Raise when the writing failed; False: the caller reports
-                :meth:`failure_message`.
-
-        Raises:
-            LogFormatError: If a message could not be written (``check``).
-        """
-        report = self._finish()
-        if report:
-            self.counts.update(report["counts"])
-            self.restamped.update(report["restamped"])
-            self._child_dropped = int(report["dropped"])
-            if report["failure"] is not None:
-                self._failure = _error_from(report["failure"])
-            if report["close_error"] is not None:
-                self.close_error = _error_from(report["close_error"])
-        elif self._failure is not None:
-            self.close_error = self._failure  # the child ended: no index was written
-        if check and self.failure is not None:
-            raise LogFormatError(self.failure_message() or "")
-
-
-class LiveViewProcess(RecorderProcess, LiveView):
-    """What ``LiveView(...)`` builds (without ``in_process=True``): the live view served by
-    a :class:`~constrained_servo.runtime.live.LiveView` in a child process, with the same
-    arguments and attributes (:attr:`port`, :attr:`url`, :meth:`app_url`,
-    :attr:`dropped`; :attr:`taken`, :attr:`sent` and :attr:`error` after :meth:`close`).
-    Cycles are thinned to ``cycle_rate_hz`` here, before the pipe.
-
-    Raises:
-        ViewerError: The port cannot be bound (the child's one line), or a bad argument.
-    """
-
-    def __init__(
-        self,
-        joint_names: list[str],
-        s_goal: Any,
-        *,
-        setup: RobotSetup | None = None,
-        rig: StereoRig | None = None,
-        port: int = 8765,
-        cycle_rate_hz: float = 30.0,
-        max_queued: int = 256,
-        image_encoding: str = "mono8",
-        in_process: bool = False,
-    ) -> None:
-        from ..exceptions import ViewerError
-
-        if not (isinstance(port, int) and 0 <= port <= 65535):
-            raise ViewerError(f"--live-port must be a TCP port 0-65535, got {port!r}")
-        if not (math.isfinite(cycle_rate_hz) and cycle_rate_hz > 0):
-            raise ViewerError(f"cycle_rate_hz [Hz] must be finite and > 0, got {cycle_rate_hz}")
-        self._goal = np.asarray(s_goal, float).reshape(-1)
-        self._period = 1.0 / float(cycle_rate_hz)
-        self._last_cycle = -math.inf
-        self._last_status: str | None = None
-        self.taken = 0
-        """Frames and cycles the child's publisher took (after :meth:`close`)."""
-        self.sent: dict[str, int] = {}
-        """Messages sent per topic (after :meth:`close`)."""
-        self.error: Exception | None = None
-        """What stopped the publisher, if anything did (after :meth:`close`)."""
-        self._child_dropped = 0
-        info = self._start(
-            "live",
-            (list(joint_names), self._goal),
-            {
-                "setup": setup,
-                "rig": rig,
-                "port": port,
-                "cycle_rate_hz": cycle_rate_hz,
-                "max_queued": max_queued,
-                "image_encoding": image_encoding,
-            },
-            min(int(max_queued), RING_SLOTS),
-        )
-        self.port = int(info["port"])
-        self._app_url = str(info["app_url"])
-        from .live import LIVE_TOPICS
-
-        self.sent = {t: 0 for t in LIVE_TOPICS}
-
-    @property  # type: ignore[override]
-    def s_goal(self) -> FloatArray:
-        """The goal features [px] drawn when a frame has no goal of its own."""
-        return self._goal
-
-    @s_goal.setter
-    def s_goal(self, value: Any) -> None:
-        self._goal = np.asarray(value, float).reshape(-1)
-        self._control("goal", [float(x) for x in self._goal])
-
-    def app_url(self) -> str:
-        """A Foxglove app link that opens the live view."""
-        return self._app_url
-
-    @property
-    def dropped(self) -> int:  # type: ignore[override]
-        """Frames and cycles not sent: the pipe or the ring was full here, or the child's
-        publisher had fallen ``max_queued`` behind."""
-        return self._dropped_here + max(self._child_dropped, self._child_counter(0))
-
-    def cycle(self, record: CycleRecord) -> None:
-        """A control cycle (sent at most ``cycle_rate_hz``, and on a change of status)."""
-        if record.now - self._last_cycle < self._period and record.status == self._last_status:
-            return
-        self._last_cycle, self._last_status = record.now, record.status
-        RecorderProcess.cycle(self, record)
-
-    def close(self) -> None:
-        """Send what is queued, then stop the server (in the child), and end the child."""
-        report = self._finish()
-        if report:
-            self.taken = int(report["taken"])
-            self.sent.update(report["sent"])
-            self._child_dropped = int(report["dropped"])
-            if report["error"] is not None:
-                self.error = LoopAbortedError(report["error"])
-        elif self._failure is not None:
-            self.error = self._failure
