@@ -33,7 +33,11 @@ machine was: numbers from a shared machine are upper bounds of what the code cos
 channel. ``--compare`` runs only those three (without, ``--log``, ``--live``), on the normal
 scheduler and with the control thread on SCHED_FIFO ``--priority`` (0: not), interleaved
 ``--repeats`` times, and prints one table of their deadline misses and jitter (each run and
-the median), the control process's CPU and what was written or sent.
+the median), the control process's CPU, what the recorder calls cost the control process
+(per cycle and per pair, in us) and what was written or sent. The recorders run in their
+child processes as ``serve`` runs them (:mod:`~constrained_servo.runtime.log_process`);
+``--writers process,thread`` adds rows with their writer threads in the control process
+(``in_process=True``, as before), side by side.
 """
 
 from __future__ import annotations
@@ -95,12 +99,16 @@ def runtime_loop(
     render_threads: int | None = None,
     live: bool = False,
     log: bool = False,
+    writer: str = "process",
 ) -> dict:
     """ServoRunner on MujocoRealtime (its own process) from the robot file's start to its
     goal; with ``live``, streaming to a Foxglove live view with a client subscribed to
     every channel (:func:`_live_client`); with ``log``, recording a bag
     (:class:`~constrained_servo.runtime.log.BagRecorder`, as ``serve --log``) in a
-    temporary folder."""
+    temporary folder. ``writer``: 'process' (the recorders in their child processes, as
+    ``serve`` runs them) or 'thread' (``in_process=True``: their writer threads in the
+    control process, as before). The recorder calls of the control process are timed
+    (:class:`_Timed`)."""
     import shutil
     import tempfile
 
@@ -154,11 +162,14 @@ def runtime_loop(
                 {"law": "constrained", "gain": gain, "dt": 1.0 / rate},
                 setup=setup,
                 rig=ctrl.rig,
+                in_process=writer == "thread",
             )
         if live:
             from constrained_servo.runtime.live import LiveView
 
-            view = LiveView(setup.joint_names, s_goal, setup=setup, port=0)
+            view = LiveView(
+                setup.joint_names, s_goal, setup=setup, port=0, in_process=writer == "thread"
+            )
             client = _live_client(view.url)
         if bag is not None and view is not None:
             from constrained_servo.runtime.live import RecorderTee
@@ -166,6 +177,10 @@ def runtime_loop(
             runner.recorder = RecorderTee(bag, view)
         else:
             runner.recorder = bag if bag is not None else view
+        timed = None
+        if runner.recorder is not None:
+            timed = _Timed(runner.recorder)
+            runner.recorder = timed
         cpu_parent0 = time.process_time()
         summary = runner.run(seconds)
         cpu_parent = time.process_time() - cpu_parent0
@@ -203,7 +218,38 @@ def runtime_loop(
         "lag": sim.max_lag_s,
         "implementation": ctrl.implementation,
         "scheduling": runner.scheduling,
+        "calls": {} if timed is None else {"cycle": timed.cycle_s, "frame": timed.frame_s},
+        "writer": writer,
     }
+
+
+class _Timed:
+    """A recorder whose calls by the runner are timed in the control process [s]: what
+    logging costs the caller (a pipe write and a copy into shared memory with the recorders
+    in their processes, a queue put with their threads; not the GIL the threads take)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.cycle_s: list[float] = []
+        self.frame_s: list[float] = []
+
+    def frame(self, frame: Any, features: Any) -> None:
+        t0 = time.perf_counter()
+        self.inner.frame(frame, features)
+        self.frame_s.append(time.perf_counter() - t0)
+
+    def cycle(self, record: Any) -> None:
+        t0 = time.perf_counter()
+        self.inner.cycle(record)
+        self.cycle_s.append(time.perf_counter() - t0)
+
+    @property
+    def failure(self) -> Any:
+        return getattr(self.inner, "failure", None)
+
+    def realtime(self, priority: int | None) -> str:
+        realtime = getattr(self.inner, "realtime", None)
+        return "normal" if realtime is None else str(realtime(priority))
 
 
 #: The live view's client: subscribes to every channel and reads until the server closes.
@@ -312,6 +358,8 @@ def targets(empty: dict, run: dict, rate: float) -> list[tuple[str, str, bool]]:
 
 #: The configurations ``--compare`` runs side by side: (name, live, log).
 COMPARED = (("runtime", False, False), ("--log", False, True), ("--live", True, False))
+#: Where ``--compare`` runs the recorders by default (``--writers process,thread``: both).
+WRITERS = ("process",)
 
 
 def compare_table(results: dict[str, list[dict]], rate: float) -> str:
@@ -326,8 +374,8 @@ def compare_table(results: dict[str, list[dict]], rate: float) -> str:
         f"| {rate:g} Hz: configuration, control thread | runs | misses per 10^4: median (each) "
         "| jitter p99 "
         "[ms]: median (each) | jitter p99.9 / max [ms] (median) | control process CPU [%] "
-        "| written or sent / dropped |",
-        "|---|---|---|---|---|---|---|",
+        "| parent us per cycle / per pair p50 (p99) | written or sent / dropped |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, runs in results.items():
         per = [1e4 * r["misses"] / max(r["cycles"] + r["misses"], 1) for r in runs]
@@ -345,10 +393,17 @@ def compare_table(results: dict[str, list[dict]], rate: float) -> str:
             io = ", ".join(f"{e['live_sent']} / {e['live_dropped']}" for e in extra)
         else:
             io = ""
+        calls = ""
+        if runs[0].get("calls"):
+            us = {k: [1e6 * v for r in runs for v in r["calls"][k]] for k in ("cycle", "frame")}
+            calls = " / ".join(
+                f"{_pct(us[k], (50,))[0]:.0f} ({_pct(us[k], (99,))[0]:.0f})"
+                for k in ("cycle", "frame")
+            )
         lines.append(
             f"| {name} | {len(runs)} | {med(per):.0f} ({', '.join(f'{x:.0f}' for x in per)}) "
             f"| {med(p99):.2f} ({', '.join(f'{x:.2f}' for x in p99)}) "
-            f"| {med(p999):.2f} / {med(mx):.2f} | {med(cpu):.0f} | {io} |"
+            f"| {med(p999):.2f} / {med(mx):.2f} | {med(cpu):.0f} | {calls} | {io} |"
         )
     return "\n".join(lines)
 
@@ -370,7 +425,11 @@ def compare(args: argparse.Namespace) -> int:
     for _ in range(args.repeats):
         for priority in schedulers:
             which = "normal" if priority is None else f"SCHED_FIFO {priority}"
-            for name, live, log in COMPARED:
+            for name, live, log, writer in [
+                (n if not (lv or lg) or w == "process" else f"{n} (thread)", lv, lg, w)
+                for n, lv, lg in COMPARED
+                for w in (args.writers if (lv or lg) else ("process",))
+            ]:
                 run = runtime_loop(
                     args.seconds,
                     args.rate,
@@ -382,13 +441,15 @@ def compare(args: argparse.Namespace) -> int:
                     args.render_threads,
                     live=live,
                     log=log,
+                    writer=writer,
                 )
                 results.setdefault(f"{name}, {which}", []).append(run)
     load1 = os.getloadavg()
     print(
         f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
         f"{args.camera_rate:g} Hz: without, with --log and with --live, {args.repeats} "
-        f"interleaved runs each; writer threads at nice {_writer_nice()}**"
+        f"interleaved runs each; writers in {' and '.join(args.writers)} at nice "
+        f"{_writer_nice()}**"
     )
     print()
     print(compare_table(results, args.rate))
@@ -448,6 +509,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--repeats", type=int, default=3, help="runs per configuration (--compare)")
     p.add_argument(
+        "--writers",
+        type=lambda v: tuple(x.strip() for x in v.split(",") if x.strip()),
+        default=WRITERS,
+        help="where --compare runs the bag writer and the live view: 'process' (their child "
+        "processes, as serve does), 'thread' (threads of the control process, as before), or "
+        "both ('process,thread')",
+    )
+    p.add_argument(
         "--writer-nice",
         type=int,
         default=None,
@@ -457,6 +526,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
+    if not args.writers or set(args.writers) - {"process", "thread"}:
+        p.error(f"--writers must be 'process', 'thread' or both, got {','.join(args.writers)}")
     try:
         import constrained_servo  # noqa: F401
     except ModuleNotFoundError:
@@ -464,8 +535,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.writer_nice is not None:
         import constrained_servo.runtime.live as live_module
         import constrained_servo.runtime.log as log_module
+        from constrained_servo.runtime.log_process import RecorderProcess
 
         log_module.WRITER_NICENESS = live_module.WRITER_NICENESS = args.writer_nice
+        RecorderProcess.niceness = args.writer_nice
     if args.compare:
         return compare(args)
     load0 = os.getloadavg()

@@ -320,7 +320,12 @@ class LiveViewProcess(RecorderProcess, LiveView):
             image_encoding=image_encoding,
             in_process=True,
         )
-        info = self._start("live", factory, min(int(max_queued), RING_SLOTS))
+        info = self._start(
+            "live",
+            factory,
+            min(int(max_queued), RING_SLOTS),
+            rig if rig is not None or setup is None else setup.rig,
+        )
         self.port = int(info["port"])
         self._app_url = str(info["app_url"])
         self.sent = {t: 0 for t in LIVE_TOPICS}

@@ -735,7 +735,9 @@ class BagRecorderProcess(RecorderProcess, BagRecorder):
             rig=rig,
             in_process=True,
         )
-        self._start("bag", factory, RING_SLOTS)
+        self._start(
+            "bag", factory, RING_SLOTS, rig if rig is not None or setup is None else setup.rig
+        )
 
     @property
     def dropped(self) -> int:  # type: ignore[override]

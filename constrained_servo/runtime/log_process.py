@@ -12,9 +12,9 @@ process and the real recorder in a child process (spawn context), as
 
 What the control process pays:
 
-* per cycle (:meth:`RecorderProcess.cycle`): its record packed into one float64 buffer
-  (a few hundred bytes) and one ``write`` on a non-blocking pipe (a few us; see
-  ``studies/bench_runtime.py --compare``, "parent us per call");
+* per cycle (:meth:`RecorderProcess.cycle`): its record pickled as a tuple of scalars and
+  its arrays' bytes (about 300 bytes, 1.5 us) and one ``write`` on a non-blocking pipe
+  (a few us in all; ``studies/bench_runtime.py --compare``: "parent us per cycle");
 * per stereo pair (:meth:`RecorderProcess.frame`): one copy of both images into a free slot
   of a shared-memory ring (:class:`~constrained_servo.runtime.shm.FrameRing`) and one small
   message naming the slot.
@@ -39,6 +39,7 @@ import json
 import math
 import multiprocessing
 import os
+import pickle
 import select
 import signal
 import threading
@@ -48,7 +49,7 @@ import weakref
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -90,7 +91,7 @@ PIPE_BYTES = 1 << 20
 #: Bytes a message on the pipe may take (a pipe write up to PIPE_BUF is atomic).
 MAX_MESSAGE = int(getattr(select, "PIPE_BUF", 4096))
 
-_CYCLE, _FRAME, _CONTROL = b"C"[0], b"F"[0], b"P"[0]
+_CYCLE, _FRAME, _CONTROL = "C", "F", "P"  # the first item of each message
 # the status segment: the failure message, then the child's counters (int64)
 _COUNTERS = 4  # dropped by the child, taken, written, alive (1)
 
@@ -115,51 +116,67 @@ class _Goal(NamedTuple):
 
 
 # -- the messages on the pipe ---------------------------------------------------------------
+def _f8(x: Any) -> bytes:
+    """float64 bytes of an array (no copy to a new array when it is one already)."""
+    if isinstance(x, np.ndarray) and x.dtype == np.float64:
+        return x.tobytes()
+    return np.asarray(x, np.float64).tobytes()
+
+
+def _b1(x: Any) -> bytes:
+    if isinstance(x, np.ndarray) and x.dtype == np.bool_:
+        return x.tobytes()
+    return np.asarray(x, np.bool_).tobytes()
+
+
+def _arr(b: bytes) -> FloatArray:
+    return np.frombuffer(b, np.float64).copy()
+
+
 def pack_cycle(r: CycleRecord) -> bytes:
-    """One cycle record as bytes (:func:`unpack_cycle` reverses it, floats bit for bit); a
-    target's goal is evaluated here at the cycle's goal time, as the bag writes it."""
-    q, qdot = np.asarray(r.q, float).reshape(-1), np.asarray(r.qdot, float).reshape(-1)
-    s, valid = np.asarray(r.s, float).reshape(-1), np.asarray(r.valid, bool).reshape(-1)
-    parts = [np.array([r.now, r.q_time, r.seq, r.stamp, r.goal_time]), q, qdot, s, valid]
-    ng = 0
+    """One cycle record as bytes (:func:`unpack_cycle` reverses it, floats bit for bit): a
+    pickled tuple of its scalars and its arrays' bytes (about 1.5 us; packing the arrays
+    into one float64 buffer took 6). A target's goal is evaluated here at the cycle's goal
+    time, as the bag writes it."""
+    goal = None
     if r.goal is not None:
         g, t = r.goal, r.goal_time
         s_goal, rate = g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
-        sg, rt = np.asarray(s_goal, float).reshape(-1), np.asarray(rate, float).reshape(-1)
-        ng = sg.size
-        parts += [np.array([float(g.seen), g.last_seen, float(g.feedforward)]), sg, rt]
-    status = r.status.encode()
-    head = np.array([q.size, qdot.size, s.size, valid.size, ng, len(status)], np.int32)
-    return bytes([_CYCLE]) + head.tobytes() + np.concatenate(parts).tobytes() + status
+        goal = (bool(g.seen), float(g.last_seen), bool(g.feedforward), _f8(s_goal), _f8(rate))
+    return pickle.dumps(
+        (
+            _CYCLE,
+            float(r.now),
+            float(r.q_time),
+            int(r.seq),
+            float(r.stamp),
+            float(r.goal_time),
+            _f8(r.q),
+            _f8(r.qdot),
+            _f8(r.s),
+            _b1(r.valid),
+            str(r.status),
+            goal,
+        ),
+        protocol=pickle.HIGHEST_PROTOCOL,
+    )
 
 
-def unpack_cycle(data: bytes) -> CycleRecord:
+def unpack_cycle(data: bytes | tuple[Any, ...]) -> CycleRecord:
     """The cycle record :func:`pack_cycle` packed (its goal: a :class:`_Goal`)."""
-    nq, nv, ns, nm, ng, nstat = (int(x) for x in np.frombuffer(data, np.int32, 6, 1))
-    n = 5 + nq + nv + ns + nm + (3 + 2 * ng if ng else 0)
-    v = np.frombuffer(data, np.float64, n, 25)
-    status = data[25 + 8 * n : 25 + 8 * n + nstat].decode()
-    k = 5
-    q, k = v[k : k + nq].copy(), k + nq
-    qdot, k = v[k : k + nv].copy(), k + nv
-    s, k = v[k : k + ns].copy(), k + ns
-    valid, k = v[k : k + nm] > 0.5, k + nm
+    msg = pickle.loads(data) if isinstance(data, bytes) else data
+    _, now, q_time, seq, stamp, goal_time, q, qdot, s, valid, status, g = msg
     goal: Any = None  # a stand-in with what the messages read of a GoalState
-    if ng:
-        seen, last_seen, ff = v[k : k + 3]
-        k += 3
-        goal = _Goal(
-            v[k : k + ng].copy(), v[k + ng : k + 2 * ng].copy(), bool(seen), last_seen, bool(ff)
-        )
-    now, q_time, seq, stamp, goal_time = (float(x) for x in v[:5])
+    if g is not None:
+        goal = _Goal(_arr(g[3]), _arr(g[4]), g[0], g[1], g[2])
     return CycleRecord(
         now,
-        q,
+        _arr(q),
         q_time,
-        qdot,
-        s,
-        valid,
-        int(seq),
+        _arr(qdot),
+        _arr(s),
+        np.frombuffer(valid, np.bool_).copy(),
+        seq,
         stamp,
         status,
         goal,
@@ -170,52 +187,53 @@ def unpack_cycle(data: bytes) -> CycleRecord:
 def pack_frame(slot: int, frame: StampedStereoFrame, features: Features | None) -> bytes:
     """A pair's message: its ring slot, stamps, the images' shapes and what the messages use
     of its features (the features, their mask, a target's goal of this frame)."""
-    shapes = [tuple(np.shape(frame.left)), tuple(np.shape(frame.right))]
-    dims = [len(s) for s in shapes]
-    ns = nm = ng = 0
-    parts = [np.array([slot, frame.seq, frame.t_left, frame.t_right], float)]
-    parts += [np.asarray(s, float) for s in shapes]
+    feats = None
     if features is not None:
-        s, valid = np.asarray(features.s, float).reshape(-1), np.asarray(features.valid, bool)
-        ns, nm = s.size, valid.size
-        parts += [
-            np.array([features.stamp, features.seq, features.detected_at, features.received_at]),
-            s,
-            valid.reshape(-1),
-        ]
-        if features.goal is not None:
-            sg = np.asarray(features.goal.s_goal, float).reshape(-1)
-            ng = sg.size
-            parts.append(sg)
-    head = np.array([dims[0], dims[1], int(features is not None), ns, nm, ng], np.int32)
-    return bytes([_FRAME]) + head.tobytes() + np.concatenate(parts).tobytes()
+        goal = None if features.goal is None else _f8(features.goal.s_goal)
+        feats = (
+            float(features.stamp),
+            int(features.seq),
+            float(features.detected_at),
+            float(features.received_at),
+            _f8(features.s),
+            _b1(features.valid),
+            goal,
+        )
+    return pickle.dumps(
+        (
+            _FRAME,
+            int(slot),
+            int(frame.seq),
+            float(frame.t_left),
+            float(frame.t_right),
+            tuple(np.shape(frame.left)),
+            tuple(np.shape(frame.right)),
+            feats,
+        ),
+        protocol=pickle.HIGHEST_PROTOCOL,
+    )
 
 
-def unpack_frame(data: bytes, ring: FrameRing) -> tuple[StampedStereoFrame, Features | None]:
+def unpack_frame(
+    data: bytes | tuple[Any, ...], ring: FrameRing
+) -> tuple[StampedStereoFrame, Features | None]:
     """The pair :func:`pack_frame` announced, its images copied out of ``ring`` (the slot
     is free again)."""
-    dl, dr, has, ns, nm, ng = (int(x) for x in np.frombuffer(data, np.int32, 6, 1))
-    n = 4 + dl + dr + (4 + ns + nm + ng if has else 0)
-    v = np.frombuffer(data, np.float64, n, 25)
-    slot, seq, t_left, t_right = v[:4]
-    k = 4
-    shape_l = tuple(int(x) for x in v[k : k + dl])
-    k += dl
-    shape_r = tuple(int(x) for x in v[k : k + dr])
-    k += dr
-    left, right = ring.take(int(slot), shape_l, shape_r)
-    frame = StampedStereoFrame(left, right, float(t_left), float(t_right), int(seq))
-    if not has:
+    msg = pickle.loads(data) if isinstance(data, bytes) else data
+    _, slot, seq, t_left, t_right, shape_l, shape_r, feats = msg
+    left, right = ring.take(slot, shape_l, shape_r)
+    frame = StampedStereoFrame(left, right, t_left, t_right, seq)
+    if feats is None:
         return frame, None
-    stamp, fseq, detected, received = (float(x) for x in v[k : k + 4])
-    k += 4
-    s, valid = v[k : k + ns].copy(), v[k + ns : k + ns + nm] > 0.5
-    k += ns + nm
-    goal = None
-    if ng:
-        sg = v[k : k + ng].copy()
+    stamp, fseq, detected, received, s, valid, g = feats
+    goal: Any = None
+    if g is not None:
+        sg = _arr(g)
         goal = _Goal(sg, np.zeros_like(sg), True, stamp, False)
-    return frame, Features(s, valid, stamp, int(fseq), detected, received, cast(Any, goal))
+    features = Features(
+        _arr(s), np.frombuffer(valid, np.bool_).copy(), stamp, fseq, detected, received, goal
+    )
+    return frame, features
 
 
 # -- the child --------------------------------------------------------------------------
@@ -293,13 +311,14 @@ def _child_main(
                 except (EOFError, OSError):  # the parent is gone: close what is written
                     ending = True
                     break
-                op = data[0]
+                msg = pickle.loads(data)  # from the parent, which started this process
+                op = msg[0]
                 if op == _CYCLE:
-                    rec.cycle(unpack_cycle(data))
+                    rec.cycle(unpack_cycle(msg))
                 elif op == _FRAME and ring is not None:
-                    rec.frame(*unpack_frame(data, ring))
+                    rec.frame(*unpack_frame(msg, ring))
                 elif op == _CONTROL:
-                    what, payload = json.loads(data[1:])
+                    _, what, payload = msg
                     if what == "close":
                         ending = True
                         break
@@ -350,6 +369,8 @@ class RecorderProcess:
         factory: Builds the recorder in the child (picklable, e.g. a
             ``functools.partial`` of its class with ``in_process=True``).
         slots: Stereo slots of the shared ring.
+        rig: The cameras (``left``, ``right`` with ``width``, ``height`` [px]): the ring is
+            made at the start for their RGB images (None: at the first pair, its size).
 
     Raises:
         ConstrainedServoError: The recorder's error in the child (its class), e.g. a port
@@ -363,7 +384,9 @@ class RecorderProcess:
     #: Niceness added to the child.
     niceness = WRITER_NICENESS
 
-    def _start(self, kind: str, factory: Callable[[], Any], slots: int) -> dict[str, Any]:
+    def _start(
+        self, kind: str, factory: Callable[[], Any], slots: int, rig: Any = None
+    ) -> dict[str, Any]:
         self._kind = kind
         self._slots = max(int(slots), 1)
         self._lock = threading.Lock()  # the frames' ring (one producer at a time)
@@ -422,6 +445,9 @@ class RecorderProcess:
         except (ImportError, OSError):
             pass  # not Linux, or more than /proc/sys/fs/pipe-max-size: the default size
         self._dropped_here = 0
+        if rig is not None:  # the ring made before the run, for RGB images of the rig's sizes
+            cams = (rig.left, rig.right)
+            self._make_ring(max(int(c.width) * int(c.height) * 3 for c in cams))
         return dict(payload)
 
     # -- sending ----------------------------------------------------------------------------
@@ -446,7 +472,7 @@ class RecorderProcess:
 
     def _control(self, what: str, payload: Any, timeout: float = 10.0) -> None:
         """A control message, retried while the pipe is full (for at most ``timeout`` [s])."""
-        data = bytes([_CONTROL]) + json.dumps([what, payload]).encode()
+        data = pickle.dumps((_CONTROL, what, payload), protocol=pickle.HIGHEST_PROTOCOL)
         if len(data) > MAX_MESSAGE:
             raise LogFormatError(f"a {what} message of {len(data)} bytes exceeds {MAX_MESSAGE}")
         until = time.monotonic() + timeout
@@ -481,6 +507,7 @@ class RecorderProcess:
         self._rings[0] = self._ring_shm  # freed at the end too
         assert self._ring_shm.buf is not None
         self._ring = FrameRing(self._ring_shm.buf, 0, self._slots, capacity)
+        self._ring.touch()  # its pages mapped now, not at a pair's copy in the run
         self._control("ring", {"name": self._ring_shm.name, "n": self._slots, "capacity": capacity})
 
     def cycle(self, record: CycleRecord) -> None:

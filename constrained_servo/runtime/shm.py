@@ -363,6 +363,13 @@ class FrameRing:
         """Slots free now."""
         return int(np.count_nonzero(self._state == 0))
 
+    def touch(self) -> None:
+        """Write every slot once (producer, before use): the pages of a new segment are
+        mapped at their first write, which would otherwise fall on a pair's copy."""
+        for a, b in self._data:
+            a[:] = 0
+            b[:] = 0
+
     def release(self, k: int) -> None:
         """Free slot ``k`` again without its consumer (producer: a pair it filled but could
         not announce)."""
