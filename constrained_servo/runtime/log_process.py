@@ -88,8 +88,9 @@ RING_SLOTS = 8
 POLL_S = 0.01
 #: Size asked for the pipe [bytes] (Linux ``F_SETPIPE_SZ``; the default is 64 KiB).
 PIPE_BYTES = 1 << 20
-#: Bytes a message on the pipe may take (a pipe write up to PIPE_BUF is atomic).
-MAX_MESSAGE = int(getattr(select, "PIPE_BUF", 4096))
+#: Bytes a message on the pipe may take: a pipe write up to PIPE_BUF is atomic, and the
+#: connection adds a 4-byte length.
+MAX_MESSAGE = int(getattr(select, "PIPE_BUF", 4096)) - 4
 
 _CYCLE, _FRAME, _CONTROL = "C", "F", "P"  # the first item of each message
 # the status segment: the failure message, then the child's counters (int64)
