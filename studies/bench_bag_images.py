@@ -88,7 +88,8 @@ def write_bag(robot: str, images: list[np.ndarray], seconds: float, path: str) -
     setup = load_robot(robot)
     m = len(setup.points_tool)
     folder = Path(path or tempfile.mkdtemp(prefix="bench-bag-")) / "bag"
-    rec = BagRecorder(folder, setup.joint_names, np.zeros(4 * m), {}, setup=setup)
+    # the writer in a thread of this process, so that process_time() counts its CPU
+    rec = BagRecorder(folder, setup.joint_names, np.zeros(4 * m), {}, setup=setup, in_process=True)
     t0 = time.monotonic()
     cpu0 = time.process_time()
     pairs = int(seconds * 30)

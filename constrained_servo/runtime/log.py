@@ -787,6 +787,13 @@ class BagRecorderProcess(RecorderProcess, BagRecorder):
             self.close_error = self._failure  # the child ended: no index was written
         if check and self.failure is not None:
             raise LogFormatError(self.failure_message() or "")
+        if self.dropped:
+            warnings.warn(
+                f"--log {self.path}: {self.dropped} frames or cycles were not logged "
+                "(the writer fell behind); a replay of this log is not complete",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
 
 def _qos_humble(profiles: Any) -> str:

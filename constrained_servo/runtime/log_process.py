@@ -483,7 +483,8 @@ class RecorderProcess:
             time.sleep(0.001)
 
     def _drop(self) -> None:
-        self._dropped_here += 1
+        if not self._dead:  # after the child's end nothing is written: not a drop
+            self._dropped_here += 1
 
     # -- the recorder protocol ----------------------------------------------------------------
     def frame(self, frame: StampedStereoFrame, features: Features | None) -> None:
@@ -577,7 +578,8 @@ class RecorderProcess:
         self._message._data = np.zeros(1, np.uint8)
         self._finalizer()
         for text in report.get("warnings", []):
-            warnings.warn(text, RuntimeWarning, stacklevel=3)
+            if "were not logged" not in text:  # the drops: counted here with the parent's
+                warnings.warn(text, RuntimeWarning, stacklevel=3)
         return report
 
     def _child_counter(self, k: int) -> int:

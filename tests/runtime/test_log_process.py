@@ -291,3 +291,35 @@ def test_the_live_view_in_its_process_serves_and_a_dead_one_stops_the_arm(panda,
     assert "the live writer process ended" in summary.log_error
     view.close()
     assert view.error is not None
+
+
+def test_a_stalled_child_never_makes_the_caller_wait_and_every_item_is_counted(panda, tmp_path):
+    """The writer process stopped (SIGSTOP: a process that gets no core): the pipe and the
+    ring fill, later cycles and pairs are dropped and counted, none waits; resumed, what
+    was handed over is written."""
+    from constrained_servo.runtime.log import BagRecorder
+
+    m = len(panda.points_tool)
+    rec = BagRecorder(tmp_path / "bag", panda.joint_names, np.zeros(4 * m), {}, setup=panda)
+    s, valid = np.full(4 * m, 300.0), np.ones(m, bool)
+    img = np.zeros((480, 640, 3), np.uint8)
+    t0 = time.monotonic()
+    n_cycles, n_pairs = 6000, 20  # more than the 1 MiB pipe and the 8 slots hold
+    os.kill(rec.pid, signal.SIGSTOP)
+    try:
+        for k in range(n_pairs):
+            t = t0 + 0.03 * k
+            rec.frame(StampedStereoFrame(img, img, t, t, k), Features(s, valid, t, k, t))
+        assert rec.dropped == n_pairs - 8  # no slot free
+        for k in range(n_cycles):
+            t = t0 + 0.002 * k
+            rec.cycle(CycleRecord(t, panda.q_start, t, np.zeros(7), s, valid, -1, t, "ok"))
+        assert rec.dropped > n_pairs - 8 and rec.failure is None  # the pipe was full
+    finally:
+        os.kill(rec.pid, signal.SIGCONT)
+    with pytest.warns(RuntimeWarning, match="were not logged"):
+        rec.close()
+    cycles, pairs = rec.counts["/servo/cycle"], rec.counts["/camera/left/image_raw"]
+    assert pairs == 8  # the ring's slots, filled while the child was stopped
+    assert 0 < cycles < n_cycles
+    assert cycles + pairs + rec.dropped == n_cycles + n_pairs  # each written or counted
