@@ -5,16 +5,19 @@
 CDR serialisation, the MCAP chunks and their zstd compression, foxglove-sdk's channels) in
 pure Python, which in a thread of the control process holds the interpreter lock the
 control thread waits for (about 0.4 of a core for two 30 Hz cameras at 500 Hz). Built
-without ``in_process=True`` they are the classes of this module: a proxy in the control
-process and the real recorder in a child process (spawn context), as
+without ``in_process=True`` they are proxies in the control process
+(:class:`~constrained_servo.runtime.log.BagRecorderProcess`,
+:class:`~constrained_servo.runtime.live.LiveViewProcess`: a :class:`RecorderProcess` each)
+of the real recorder in a child process (spawn context), as
 :mod:`~constrained_servo.runtime.sim_process` and
 :mod:`~constrained_servo.runtime.detection_process` move the physics and the tracker.
 
 What the control process pays:
 
 * per cycle (:meth:`RecorderProcess.cycle`): its record pickled as a tuple of scalars and
-  its arrays' bytes (about 300 bytes, 1.5 us) and one ``write`` on a non-blocking pipe
-  (a few us in all; ``studies/bench_runtime.py --compare``: "parent us per cycle");
+  its arrays' bytes (about 300 bytes, 3.5 us in a tight loop) and one ``write`` on a
+  non-blocking pipe (about 2 us; ``studies/bench_runtime.py --compare``: "parent us per
+  cycle" in a run);
 * per stereo pair (:meth:`RecorderProcess.frame`): one copy of both images into a free slot
   of a shared-memory ring (:class:`~constrained_servo.runtime.shm.FrameRing`) and one small
   message naming the slot.
@@ -28,7 +31,8 @@ The child owns the recorder (its writer thread, the bag, the foxglove server). A
 fails there (ENOSPC) is posted in a shared message area, which the parent's
 :attr:`RecorderProcess.failure` reads (one integer load per cycle): the runner stops the
 arm with 'stopped-log-failed' as before. A child that dies is a failure too (the next write
-on the pipe finds no reader): 'the log writer process ended (exit code N)'. :meth:`close`
+on the pipe finds no reader): 'the bag writer process ended (exit code N)' ('live' for the
+live view's). :meth:`close`
 sends the end, waits for the child to write what is queued and close the bag, and takes its
 counts back.
 """
@@ -136,7 +140,7 @@ def _arr(b: bytes) -> FloatArray:
 
 def pack_cycle(r: CycleRecord) -> bytes:
     """One cycle record as bytes (:func:`unpack_cycle` reverses it, floats bit for bit): a
-    pickled tuple of its scalars and its arrays' bytes (about 1.5 us; packing the arrays
+    pickled tuple of its scalars and its arrays' bytes (about 3.5 us; packing the arrays
     into one float64 buffer took 6). A target's goal is evaluated here at the cycle's goal
     time, as the bag writes it."""
     goal = None
@@ -363,7 +367,9 @@ def _child_main(
 class RecorderProcess:
     """A :class:`~constrained_servo.runtime.runner.RunRecorder` whose recorder runs in a
     child process (see the module's docstring); the base of the proxies
-    :class:`BagRecorderProcess` and :class:`LiveViewProcess`.
+    :class:`~constrained_servo.runtime.log.BagRecorderProcess` and
+    :class:`~constrained_servo.runtime.live.LiveViewProcess`, whose ``__init__`` calls
+    :meth:`_start` with the arguments below.
 
     Args:
         kind: What it records ('bag', 'live'), for the messages.
