@@ -323,3 +323,63 @@ def test_a_stalled_child_never_makes_the_caller_wait_and_every_item_is_counted(p
     assert pairs == 8  # the ring's slots, filled while the child was stopped
     assert 0 < cycles < n_cycles
     assert cycles + pairs + rec.dropped == n_cycles + n_pairs  # each written or counted
+
+
+_ORPHAN = """
+import os, signal, sys, time
+import numpy as np
+from constrained_servo import load_robot
+from constrained_servo.runtime import CycleRecord
+from constrained_servo.runtime.log import BagRecorder
+
+if __name__ == "__main__":
+    setup = load_robot("panda")
+    m = len(setup.points_tool)
+    rec = BagRecorder(sys.argv[2], setup.joint_names, np.zeros(4 * m), {}, setup=setup)
+    s, valid, t = np.full(4 * m, 300.0), np.ones(m, bool), time.monotonic()
+    for k in range(50):
+        rec.cycle(CycleRecord(t + k, setup.q_start, t + k, np.zeros(7), s, valid, -1, t, "ok"))
+    print(rec.pid, rec._status.name, rec._rings[0].name, flush=True)
+    if sys.argv[1] == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    # else: the interpreter exits with the recorder open
+"""
+
+
+@pytest.mark.parametrize("how", ["exit", "kill"])
+def test_the_writer_ends_with_its_parent_and_closes_the_bag(tmp_path, how):
+    """A control process that dies (or exits without close()): its writer process sees the
+    pipe's end, writes what it was handed, closes the bag readable, and ends; the segments
+    are freed."""
+    import subprocess
+    import sys
+
+    from constrained_servo.runtime.log import read_log
+
+    script = tmp_path / "orphan.py"
+    script.write_text(_ORPHAN)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    bag = tmp_path / "bag"
+    out = subprocess.run(
+        [sys.executable, str(script), how, str(bag)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    ).stdout.split()
+    assert len(out) == 3, out
+    pid, names = int(out[0]), out[1:]
+
+    def gone() -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return not any(segment_exists(n) for n in names)
+        return False
+
+    t0 = time.monotonic()
+    while not gone() and time.monotonic() - t0 < 30.0:  # the resource tracker cleans up too
+        time.sleep(0.1)
+    assert gone()
+    log = read_log(bag)  # closed by the child: index and metadata.yaml
+    assert len(log.now) == 50 and (bag / "metadata.yaml").exists()
