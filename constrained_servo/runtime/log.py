@@ -747,8 +747,9 @@ class BagRecorderProcess(RecorderProcess, BagRecorder):
 
     @property
     def written(self) -> int:
-        """Messages written to the bag (every topic; after :meth:`close`)."""
-        return sum(self.counts.values())
+        """Messages written to the bag so far (every topic; during the run as the child last
+        counted them, every 10 ms; exact after :meth:`close`)."""
+        return max(sum(self.counts.values()), self._child_counter(2))
 
     def failure_message(self) -> str | None:
         """One line: why the writing failed and what the bag holds; None without a failure."""

@@ -335,6 +335,7 @@ def _child_main(
                         rec.s_goal = np.asarray(payload, float)
             counters[0] = int(rec.dropped)
             counters[1] = int(getattr(rec, "taken", 0))
+            counters[2] = int(getattr(rec, "written", 0))
             failure = getattr(rec, "failure", None)
             if failure is not None and not reported:
                 message.write(_error_text(failure))

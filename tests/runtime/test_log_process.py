@@ -145,6 +145,11 @@ def test_the_process_writes_the_bag_the_thread_writes(panda, tmp_path):
         assert isinstance(rec, BagRecorder)
         assert isinstance(rec, BagRecorderProcess) is not in_process
         _feed(rec, panda, t0, 120)
+        if not in_process:  # the child's count, while it writes
+            until = time.monotonic() + 10.0
+            while rec.written < 120 and time.monotonic() < until:
+                time.sleep(0.02)
+            assert rec.written >= 120
         rec.close()
         assert rec.dropped == 0 and rec.failure is None and rec.failure_message() is None
         logs[name] = (read_log(tmp_path / name), dict(rec.counts))
