@@ -87,11 +87,13 @@ HISTORY = 1_000_000
 SWITCH_INTERVAL_S = 2e-4
 #: Deadlines missed [%] above which the summary suggests ``--rt-priority``.
 MISS_ADVICE_PERCENT = 1.0
-#: SCHED_FIFO priority of a recorder's thread (the bag writer, the live view) while the
-#: control thread runs on SCHED_FIFO: the lowest, below every other thread of the run, yet
-#: above the normal processes, so that none of them preempts it while it holds the
-#: interpreter lock the real-time threads wait for (measured: a niced writer on the normal
-#: scheduler took the control thread from 8 to 2900 missed deadlines per 10^4).
+#: SCHED_FIFO priority of a recorder's thread in the control process (the bag writer or the
+#: live view made with ``in_process=True``; by default they write in a process of their own,
+#: :mod:`~constrained_servo.runtime.log_process`) while the control thread runs on SCHED_FIFO:
+#: the lowest, below every other thread of the run, yet above the normal processes, so that
+#: none of them preempts it while it holds the interpreter lock the real-time threads wait for
+#: (measured: a niced writer on the normal scheduler took the control thread from 8 to 2900
+#: missed deadlines per 10^4).
 RECORDER_FIFO_PRIORITY = 1
 
 
@@ -539,8 +541,8 @@ class ServoRunner:
 
     def recorder_failure(self) -> Exception | None:
         """The recorder's failure: an exception its :meth:`RunRecorder.frame` or
-        :meth:`RunRecorder.cycle` raised, or its ``failure`` attribute (a writer thread's
-        error); None while it works."""
+        :meth:`RunRecorder.cycle` raised, or its ``failure`` attribute (its writer thread's or
+        writer process's error); None while it works."""
         if self._recorder_error is not None:
             return self._recorder_error
         failure = getattr(self.recorder, "failure", None)

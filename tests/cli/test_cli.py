@@ -139,6 +139,19 @@ def test_version(capsys):
     assert rc == 0 and constrained_servo.__version__ in out
 
 
+@pytest.mark.parametrize("module", ["constrained_servo", "constrained_servo.cli"])
+def test_python_dash_m_runs_the_command(module):
+    import subprocess
+    import sys
+
+    import constrained_servo
+
+    r = subprocess.run(
+        [sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0 and constrained_servo.__version__ in r.stdout, r.stderr
+
+
 def test_help_of_every_subcommand_exits_0(capsys):
     for argv in (
         ["--help"],
