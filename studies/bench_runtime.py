@@ -408,10 +408,18 @@ def compare_table(results: dict[str, list[dict]], rate: float) -> str:
     return "\n".join(lines)
 
 
-def _writer_nice() -> int:
+def _writers_text(writers: list[str]) -> str:
+    """How the compared writers are scheduled (the process's child, the threads' niceness)."""
     from constrained_servo.runtime import log as log_module
 
-    return int(log_module.WRITER_NICENESS)
+    idle = hasattr(os, "SCHED_IDLE") and hasattr(os, "sched_setscheduler")
+    where = {
+        "process": "writer processes on "
+        + ("SCHED_IDLE" if idle else "nice ")
+        + ("" if idle else str(log_module.WRITER_NICENESS)),
+        "thread": f"writer threads at nice {log_module.WRITER_NICENESS}",
+    }
+    return ", ".join(where.get(w, w) for w in writers)
 
 
 def compare(args: argparse.Namespace) -> int:
@@ -448,8 +456,7 @@ def compare(args: argparse.Namespace) -> int:
     print(
         f"**{args.seconds:g} s at {args.rate:g} Hz, runtime on MujocoRealtime, camera "
         f"{args.camera_rate:g} Hz: without, with --log and with --live, {args.repeats} "
-        f"interleaved runs each; writers in {' and '.join(args.writers)} at nice "
-        f"{_writer_nice()}**"
+        f"interleaved runs each; {_writers_text(args.writers)}**"
     )
     print()
     print(compare_table(results, args.rate))

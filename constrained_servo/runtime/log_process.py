@@ -71,6 +71,7 @@ __all__ = [
     "RING_SLOTS",
     "START_TIMEOUT_S",
     "WRITER_NICENESS",
+    "writer_scheduling",
     "RecorderProcess",
     "pack_cycle",
     "pack_frame",
@@ -81,6 +82,31 @@ __all__ = [
 #: Niceness added to a writer (the child process; a writer thread in process): serialisation is
 #: pure Python and the bag can wait.
 WRITER_NICENESS = 10
+
+
+def writer_scheduling(niceness: int = WRITER_NICENESS) -> str:
+    """Put the calling process (a writer child) on Linux's SCHED_IDLE, else nice it by
+    ``niceness``; what it runs on.
+
+    SCHED_IDLE runs the writer only on a core nothing else wants. Measured
+    (``studies/bench_runtime.py --compare``, control thread on the normal scheduler, 2 cores):
+    niced by 10 the writer child still took the runtime from 176 to 398 missed deadlines per
+    10^4 with ``--log``; on SCHED_IDLE 138 without and 115 with, no message dropped. A writer
+    starved for longer than its ring and pipe hold drops and counts what does not fit
+    (warned at :meth:`RecorderProcess.close`); the control loop never waits for it."""
+    if hasattr(os, "SCHED_IDLE") and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return "SCHED_IDLE"
+        except OSError:
+            pass  # refused (a container's seccomp): niced as elsewhere
+    try:
+        os.nice(niceness)
+    except (AttributeError, OSError):
+        return "normal"
+    return f"nice {niceness}"
+
+
 #: Longest wait for the child to import and build its recorder (bind its port) [s].
 START_TIMEOUT_S = 120.0
 #: Longest wait at :meth:`RecorderProcess.close` for the child to write what is queued [s].
@@ -279,10 +305,7 @@ def _child_main(
     learns at the start), ``_child_close()`` (close, write what is queued) and
     ``_child_report()`` (what the parent learns at the end: JSON-ready)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C ends the run; the parent ends this
-    try:
-        os.nice(niceness)  # the control and detection processes come first
-    except (AttributeError, OSError):
-        pass
+    writer_scheduling(niceness)  # the control and detection processes come first
     status = SharedMemory(name=status_name)
     buf = status.buf
     assert buf is not None  # an open segment
@@ -537,8 +560,12 @@ class RecorderProcess:
 
     def realtime(self, priority: int | None) -> str:
         """Nothing to do: the recorder runs in a process of its own, which does not hold
-        the control thread's interpreter lock (niced on the normal scheduler)."""
-        return f"a process of its own (normal scheduler, nice {self.niceness})"
+        the control thread's interpreter lock (on SCHED_IDLE where Linux has it, else niced:
+        :func:`writer_scheduling`)."""
+        idle = hasattr(os, "SCHED_IDLE") and hasattr(os, "sched_setscheduler")
+        return "a process of its own (" + (
+            "SCHED_IDLE where allowed)" if idle else f"nice {self.niceness})"
+        )
 
     @property
     def alive(self) -> bool:

@@ -388,3 +388,14 @@ def test_the_writer_ends_with_its_parent_and_closes_the_bag(tmp_path, how):
     assert gone()
     log = read_log(bag)  # closed by the child: index and metadata.yaml
     assert len(log.now) == 50 and (bag / "metadata.yaml").exists()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
+def test_the_writer_child_runs_only_on_idle_cores(panda, tmp_path):
+    # niced by 10 it still doubled the missed deadlines of a normal-scheduler run (docs/runtime.md)
+    rec = _process_recorder(panda, tmp_path / "bag")
+    try:
+        assert os.sched_getscheduler(rec._proc.pid) == os.SCHED_IDLE
+        assert os.sched_getscheduler(0) != os.SCHED_IDLE  # the caller is left as it was
+    finally:
+        rec.close()
