@@ -89,3 +89,32 @@ def videos(tmp_path_factory, panda):
         vw.release()
         paths.append(str(path))
     return paths
+
+
+def count_bag_rosbags(bag: Path) -> dict[str, int]:
+    """Messages per topic of a bag read with rosbags, every one decoded."""
+    from rosbags.rosbag2 import Reader
+
+    from constrained_servo.runtime.bag_messages import typestore
+
+    store = typestore()
+    counts: dict[str, int] = {}
+    with Reader(bag) as reader:
+        for conn, _, raw in reader.messages():
+            store.deserialize_cdr(raw, conn.msgtype)  # every message decodes
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    return counts
+
+
+def count_bag_mcap(bag: Path) -> dict[str, int]:
+    """Messages per topic of a bag's MCAP file read with the mcap library, every one decoded."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    (path,) = bag.glob("*.mcap")
+    counts: dict[str, int] = {}
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, _, _ in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts

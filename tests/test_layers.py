@@ -163,8 +163,8 @@ def test_no_import_cycle() -> None:
 
 def test_nothing_imports_studies_or_cli() -> None:
     for module, targets in _graph().items():
-        if _group(module) in ("studies", "cli"):
-            continue
+        if _group(module) in ("studies", "cli") or module == "__main__":
+            continue  # (``python -m constrained_servo`` is the command: it runs the cli)
         assert not {t for t in targets if _group(t) in ("studies", "cli")}, module
 
 

@@ -8,7 +8,7 @@ control thread waits for (about 0.4 of a core for two 30 Hz cameras at 500 Hz). 
 without ``in_process=True`` they are proxies in the control process
 (:class:`~constrained_servo.runtime.log.BagRecorderProcess`,
 :class:`~constrained_servo.runtime.live.LiveViewProcess`: a :class:`RecorderProcess` each)
-of the real recorder in a child process (spawn context), as
+of the real recorder in a child process (forked by a fork server, :func:`_context`), as
 :mod:`~constrained_servo.runtime.sim_process` and
 :mod:`~constrained_servo.runtime.detection_process` move the physics and the tracker.
 
@@ -82,6 +82,26 @@ __all__ = [
 #: Niceness added to a writer (the child process; a writer thread in process): serialisation is
 #: pure Python and the bag can wait.
 WRITER_NICENESS = 10
+
+
+#: What a writer child needs, imported once by the fork server its children fork from.
+FORKSERVER_PRELOAD = (
+    "constrained_servo.runtime.log",
+    "constrained_servo.runtime.live",
+    "constrained_servo.robot",
+    "rosbags.rosbag2",
+)
+
+
+def _context() -> Any:
+    """The writers' start method: a fork server where the platform has one (its first child
+    costs an interpreter's start and the imports, each later one a fork of a clean process
+    that never ran a thread of the caller's), else spawn."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return ctx
 
 
 def writer_scheduling(niceness: int = WRITER_NICENESS) -> str:
@@ -431,7 +451,7 @@ class RecorderProcess:
         assert buf is not None  # an open segment
         self._message = Message(buf, 0)
         self._counters = np.ndarray((_COUNTERS,), np.int64, buf, _align(8 + MESSAGE_BYTES))
-        ctx = multiprocessing.get_context("spawn")
+        ctx = _context()
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_child_main,

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from runtime_fakes import FakeCamera, FakeRobot
+from runtime_helpers import count_bag_mcap as _read_mcap
+from runtime_helpers import count_bag_rosbags as _read_rosbags
 from runtime_helpers import fake_runner
 
 ENOSPC = OSError(errno.ENOSPC, "No space left on device")
@@ -42,33 +44,6 @@ def _full_after(monkeypatch, n: int, failed_at: list[float]) -> None:
         return real(self, connection, timestamp, data)
 
     monkeypatch.setattr(Writer, "write", write)
-
-
-def _read_rosbags(bag: Path) -> dict[str, int]:
-    from rosbags.rosbag2 import Reader
-
-    from constrained_servo.runtime.bag_messages import typestore
-
-    store = typestore()
-    counts: dict[str, int] = {}
-    with Reader(bag) as reader:
-        for conn, _, raw in reader.messages():
-            store.deserialize_cdr(raw, conn.msgtype)  # every message decodes
-            counts[conn.topic] = counts.get(conn.topic, 0) + 1
-    return counts
-
-
-def _read_mcap(bag: Path) -> dict[str, int]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    (path,) = bag.glob("*.mcap")
-    counts: dict[str, int] = {}
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, channel, _, _ in reader.iter_decoded_messages():
-            counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    return counts
 
 
 def _recorder(panda, bag: Path):

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from runtime_fakes import FakeCamera, FakeRobot, fill_disk_after
+from runtime_helpers import count_bag_mcap as _read_mcap
+from runtime_helpers import count_bag_rosbags as _read_rosbags
 from runtime_helpers import fake_runner, segment_exists
 
 from constrained_servo.runtime import CycleRecord, Features, StampedStereoFrame
@@ -172,32 +174,6 @@ def test_an_existing_folder_is_refused_by_the_child_as_before(panda, tmp_path):
     (tmp_path / "bag").mkdir()
     with pytest.raises(OutputPathError, match="exists"):
         BagRecorder(tmp_path / "bag", panda.joint_names, np.zeros(4), {}, setup=panda)
-
-
-def _read_rosbags(bag: Path) -> dict[str, int]:
-    from rosbags.rosbag2 import Reader
-
-    from constrained_servo.runtime.bag_messages import typestore
-
-    store, counts = typestore(), {}
-    with Reader(bag) as reader:
-        for conn, _, raw in reader.messages():
-            store.deserialize_cdr(raw, conn.msgtype)  # every message decodes
-            counts[conn.topic] = counts.get(conn.topic, 0) + 1
-    return counts
-
-
-def _read_mcap(bag: Path) -> dict[str, int]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    (path,) = bag.glob("*.mcap")
-    counts: dict[str, int] = {}
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, channel, _, _ in reader.iter_decoded_messages():
-            counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    return counts
 
 
 def _process_recorder(panda, bag: Path):
