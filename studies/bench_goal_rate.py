@@ -29,39 +29,21 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from bench_step import controller_case
 
-from constrained_servo import KinematicState, load_robot, make_controller
+from constrained_servo import load_robot
 
 LAWS = ("constrained", "qp")
 
 
 def goal_rate_cases(setup, accelerate: str = "compiled") -> dict[str, Callable[[], None]]:
-    """{name: one ``compute``} for each law, without and with ``s_goal_rate``."""
-    kin = KinematicState(setup.model, setup.tool_frame)
-    kin.update(setup.q_goal)
-    s_goal = setup.rig.features(kin.points_world(setup.points_tool))
-    q = setup.q_start.copy()
-    kin.update(q)
-    s = setup.rig.features(kin.points_world(setup.points_tool))
-    s += np.random.default_rng(0).normal(0, 0.05, s.size)
-    # the goal's image velocity of a target moving at 30 mm/s (a rigid motion: the rate keeps
-    # the epipolar constraint, as a tracked target's does; a random rate would not)
-    goal_points = setup.rig.triangulate(s_goal)
-    v = 0.03 * np.array([0.6, 0.0, 0.8])  # [m/s]
-    dt = 1e-4
-    rate = (setup.rig.features(goal_points + v * dt) - s_goal) / dt
+    """{name: one ``compute``} for each law, without and with ``s_goal_rate`` (the robot
+    file's points; ``bench_step.controller_case``)."""
     cases: dict[str, Callable[[], None]] = {}
     for law in LAWS:
-        qp = {"backend": "daqp"} if law == "qp" else None
         for with_rate in (False, True):
-            c = make_controller(setup, law, qp=qp, accelerate=accelerate)
-            r = rate if with_rate else None
-
-            def step(c=c, r=r) -> None:
-                c.compute(q, s, s_goal, now=0.0, s_goal_rate=r)
-
-            name = f"{law}, {c.implementation}, {'with' if with_rate else 'no'} s_goal_rate"
-            cases[name] = step
+            step, impl = controller_case(setup, None, law, accelerate, rate=with_rate)
+            cases[f"{law}, {impl}, {'with' if with_rate else 'no'} s_goal_rate"] = step
     return cases
 
 

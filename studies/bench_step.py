@@ -81,16 +81,17 @@ def goal_rate(setup, s_goal: np.ndarray, speed: float = 0.03) -> np.ndarray:
 
 def controller_case(
     setup,
-    m: int,
+    m: int | None,
     law: str,
     accelerate: str,
     qp: dict | None = None,
     gate: bool = False,
     rate: bool = False,
 ):
-    """A closure running one ``controller.compute`` with m points (``rate``: with the goal's
-    rate fed forward, ``s_goal_rate``), and its implementation."""
-    setup = dataclasses.replace(setup, points_tool=grid_points(m))
+    """A closure running one ``controller.compute`` with m points (None: the robot file's;
+    ``rate``: with the goal's rate fed forward, ``s_goal_rate``), and its implementation."""
+    if m is not None:
+        setup = dataclasses.replace(setup, points_tool=grid_points(m))
     if law == "qp":
         qp = {"backend": "daqp", **(qp or {})}
     c = make_controller(setup, law, qp=qp, accelerate=accelerate, gate=gate)

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._checks import as_array, fast_vector
 from .._types import FloatArray
-from ..exceptions import InvalidInputError, NonFiniteError, ShapeError
+from ..exceptions import InvalidInputError, ShapeError
 from ..geometry.stereo import StereoRig
 from ..laws.output import ControlOutput, ControlStatus, CycleInfo
 from ..laws.reference import AdaptiveGain, Law
@@ -330,12 +330,9 @@ class StereoServoController:
             # call, as without a rate), its output's error s - s*
             return self._compute(q, s, s_goal, visible, features_stamp, now, s_goal_rate)
         # a gain schedule: the law sees s* + rate / g(|e|), the output s - s*
+        # (a bad rate is refused there, by name)
         shifted, shift = feedforward_goal(self, s, s_goal, visible, s_goal_rate)
-        try:
-            out = self._compute(q, s, shifted, visible, features_stamp, now)
-        except NonFiniteError:
-            check_rate(self, s_goal_rate)  # a bad rate is named as such
-            raise
+        out = self._compute(q, s, shifted, visible, features_stamp, now)
         return with_true_error(out, s, shift, visible)
 
     def _compute(

@@ -80,15 +80,6 @@ def feedforward_goal(
     """
     n = 4 * controller.m
     schedule = controller.gain_schedule
-    if (
-        schedule is None
-        and type(s_goal) is np.ndarray
-        and type(s_goal_rate) is np.ndarray
-        and s_goal.shape == s_goal_rate.shape == (n,)
-    ):  # the control loop's path: the law checks the shifted goal (NaN and inf in the rate
-        # propagate into it) and the controller names the rate (see :func:`check_rate`)
-        shift = s_goal_rate * (1.0 / controller.gain)
-        return s_goal + shift, shift
     goal = fast_vector(s_goal, n, "s_goal")
     rate = fast_vector(s_goal_rate, n, "s_goal_rate [px/s]")
     g = controller.gain

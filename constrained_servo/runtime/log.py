@@ -342,10 +342,10 @@ class RunTopics:
             ("/servo/mask", ns, M.u8(r.valid, "point seen in both images")),
             ("/servo/status", ns, M.String(data=r.status)),
         ]
-        if r.goal is not None:  # a target's goal: what the cycle took, for the replay
-            g = r.goal
-            t = r.goal_time
-            s_goal, rate = g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
+        taken = r.goal_taken()
+        if r.goal is not None and taken is not None:  # a target's goal: for the replay
+            g, t = r.goal, r.goal_time
+            s_goal, rate = taken
             out.append(
                 (
                     "/servo/target_goal",

@@ -40,7 +40,6 @@ counts back.
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing
 import os
 import pickle
@@ -190,9 +189,9 @@ def pack_cycle(r: CycleRecord) -> bytes:
     into one float64 buffer took 6). A target's goal is evaluated here at the cycle's goal
     time, as the bag writes it."""
     goal = None
-    if r.goal is not None:
-        g, t = r.goal, r.goal_time
-        s_goal, rate = g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
+    taken = r.goal_taken()
+    if r.goal is not None and taken is not None:
+        g, (s_goal, rate) = r.goal, taken
         goal = (bool(g.seen), float(g.last_seen), bool(g.feedforward), _f8(s_goal), _f8(rate))
     return pickle.dumps(
         (

@@ -124,6 +124,14 @@ class CycleRecord(NamedTuple):
     """When the cycle took that goal [s]: its time, or the features' capture time when they
     were too old to predict (the goal used is ``goal.at(goal_time)``)."""
 
+    def goal_taken(self) -> tuple[FloatArray, FloatArray] | None:
+        """The goal s* [px] and its rate [px/s] the cycle took (``goal.at(goal_time)``; the
+        frame's own without a goal time); None without a goal source."""
+        g, t = self.goal, self.goal_time
+        if g is None:
+            return None
+        return g.at(t) if math.isfinite(t) else (g.s_goal, g.s_goal_rate)
+
 
 class RunRecorder(Protocol):
     """Receives the frames the detection used and every cycle (e.g. a ROS 2 bag writer).

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 import umsgpack
+from target_files import POSE, TAGS
 
 from constrained_servo import load_robot
 from constrained_servo.cli import main
@@ -19,16 +20,6 @@ from constrained_servo.viz.plots import plot_target_tracks
 from constrained_servo.viz.replay import build_replay
 from constrained_servo.viz.scene import TARGET_NODE
 
-#: The Panda's default target, as a file of its own (the robot file's [target]).
-TAGS = [
-    [-0.09, 0.07, 0.0, 0.0, 0.0, 0.0],
-    [0.0, 0.07, 0.0, 0.0, 0.0, 0.0],
-    [0.09, 0.07, 0.0, 0.0, 0.0, 0.0],
-    [-0.09, -0.07, 0.0, 0.0, 0.0, 0.0],
-    [0.0, -0.07, 0.0, 0.0, 0.0, 0.0],
-    [0.09, -0.07, 0.0, 0.0, 0.0, 0.0],
-]
-POSE = [0.575, -0.275, 0.35, 0.0, 0.0, 0.4]
 #: 5 cm from the default along the world's y.
 MOVED = "0.575,-0.225,0.35,0,0,0.4"
 
